@@ -1,0 +1,33 @@
+"""Plants and the tracking env. A new plant: subclass EulerLagrangePlant, then register_plant."""
+
+from metarl.envs.backends import BACKENDS
+from metarl.envs.events import EventsConfig
+from metarl.envs.friction import FrictionConfig
+from metarl.envs.manipulator import Manipulator2DoF
+from metarl.envs.plant import EulerLagrangePlant
+from metarl.envs.reference import ReferenceConfig, TFSReference
+from metarl.envs.tracking_env import SimulationDiverged, TrackingEnv, TrackingEnvConfig
+
+PLANTS: dict[str, type[EulerLagrangePlant]] = {}
+
+
+def register_plant(cls: type[EulerLagrangePlant]) -> type[EulerLagrangePlant]:
+    """Make a plant class available by its ``name`` (usable as a decorator)."""
+    if not cls.name:
+        raise ValueError("a plant class needs a name")
+    PLANTS[cls.name] = cls
+    return cls
+
+
+def make_plant(name: str, friction: FrictionConfig | None = None) -> EulerLagrangePlant:
+    if name not in PLANTS:
+        raise ValueError(f"unknown plant {name!r}; registered plants: {sorted(PLANTS)}")
+    return PLANTS[name](friction)
+
+
+register_plant(Manipulator2DoF)
+
+__all__ = [
+    "BACKENDS", "EventsConfig", "FrictionConfig", "Manipulator2DoF", "EulerLagrangePlant", "ReferenceConfig",
+    "TFSReference", "SimulationDiverged", "TrackingEnv", "TrackingEnvConfig", "PLANTS", "register_plant", "make_plant",
+]

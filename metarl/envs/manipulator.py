@@ -1,0 +1,94 @@
+"""The 2-DoF planar manipulator of the paper (eq5.1111, Tables 1-2), after Lewis et al. 2003.
+
+Point masses m1, m2 at the ends of links of lengths l1, l2 moving in a vertical plane; the
+joint angles x_1, x_2 are measured from the horizontal (x_1) and from link 1 (x_2), positive
+upwards, so gravity enters as eta4 eta1 cos(x1) + eta3 eta4 cos(x1 + x2) with
+eta1 = (m1 + m2) l1^2, eta2 = m2 l2^2, eta3 = m2 l1 l2, eta4 = g / l1.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from metarl.envs.plant import EulerLagrangePlant
+
+TABLE_2 = {"m1": 7.0, "m2": 4.0, "l1": 0.5, "l2": 0.5, "fs1": 0.8, "fs2": 0.8, "fv1": 4.0, "fv2": 4.0, "g": 9.8}
+
+
+class Manipulator2DoF(EulerLagrangePlant):
+    """eq5.1111: M(x) x_ddot + h(x, x_dot) + d + tau_f = u."""
+
+    name = "manipulator2dof"
+    n_dof = 2
+    param_names = ("m1", "m2", "l1", "l2", "fs1", "fs2", "fv1", "fv2", "g")
+    nominal = TABLE_2
+    uncertain = ("m1", "m2", "l1", "l2", "fs1", "fs2", "fv1", "fv2")
+    positive = ("m1", "m2", "l1", "l2")
+
+    @staticmethod
+    def _etas(p):
+        eta1 = (p["m1"] + p["m2"]) * p["l1"] ** 2
+        eta2 = p["m2"] * p["l2"] ** 2
+        eta3 = p["m2"] * p["l1"] * p["l2"]
+        eta4 = p["g"] / p["l1"]
+        return eta1, eta2, eta3, eta4
+
+    def mass_matrix(self, q, p):
+        eta1, eta2, eta3, _ = self._etas(p)
+        c2 = torch.cos(q[..., 1])
+        m11 = eta1 + eta2 + 2 * eta3 * c2
+        m12 = eta2 + eta3 * c2
+        return torch.stack([torch.stack([m11, m12], -1), torch.stack([m12, eta2.expand_as(m12)], -1)], -2)
+
+    def bias_forces(self, q, qd, p):
+        _, _, eta3, eta4 = self._etas(p)
+        eta1 = (p["m1"] + p["m2"]) * p["l1"] ** 2
+        s2 = torch.sin(q[..., 1])
+        g12 = eta3 * eta4 * torch.cos(q[..., 0] + q[..., 1])
+        h1 = -eta3 * (2 * qd[..., 0] * qd[..., 1] + qd[..., 1] ** 2) * s2 + eta4 * eta1 * torch.cos(q[..., 0]) + g12
+        h2 = eta3 * qd[..., 0] ** 2 * s2 + g12
+        return torch.stack([h1, h2], -1)
+
+    def forward_dynamics(self, q, qd, u, p, disturbance=None):
+        # closed-form 2x2 inverse: ~3x faster than linalg.solve for small batches
+        rhs = u - self.bias_forces(q, qd, p) - self.friction(qd, p)
+        if disturbance is not None:
+            rhs = rhs - disturbance
+        M = self.mass_matrix(q, p)
+        a, b, d = M[..., 0, 0], M[..., 0, 1], M[..., 1, 1]
+        det = a * d - b * b
+        r1, r2 = rhs[..., 0], rhs[..., 1]
+        return torch.stack([(d * r1 - b * r2) / det, (a * r2 - b * r1) / det], -1)
+
+    def mjcf(self, p):
+        """Point masses at the link ends (tiny rotational inertia), hinges about -y so that the
+        arm moves in the vertical x-z plane with positive angles upwards; viscous friction is the
+        joint damping (explicit: Euler with eulerdamp disabled), Coulomb friction is applied by
+        the backend as a generalised force."""
+        l1, l2, m1, m2 = p["l1"], p["l2"], p["m1"], p["m2"]
+        tiny = 1e-9
+        return f"""
+<mujoco model="manipulator2dof">
+  <compiler angle="radian" inertiafromgeom="false"/>
+  <option timestep="0.001" integrator="Euler" gravity="0 0 {-p['g']!r}">
+    <flag eulerdamp="disable" contact="disable"/>
+  </option>
+  <worldbody>
+    <body name="link1">
+      <joint name="shoulder" type="hinge" axis="0 -1 0" damping="{p['fv1']!r}"/>
+      <geom name="link1" type="capsule" fromto="0 0 0 {l1!r} 0 0" size="0.02" mass="0" contype="0" conaffinity="0"/>
+      <inertial pos="{l1!r} 0 0" mass="{m1!r}" diaginertia="{tiny} {tiny} {tiny}"/>
+      <body name="link2" pos="{l1!r} 0 0">
+        <joint name="elbow" type="hinge" axis="0 -1 0" damping="{p['fv2']!r}"/>
+        <geom name="link2" type="capsule" fromto="0 0 0 {l2!r} 0 0" size="0.02" mass="0" contype="0" conaffinity="0"/>
+        <inertial pos="{l2!r} 0 0" mass="{m2!r}" diaginertia="{tiny} {tiny} {tiny}"/>
+        <site name="tip" pos="{l2!r} 0 0"/>
+      </body>
+    </body>
+  </worldbody>
+  <actuator>
+    <motor name="shoulder" joint="shoulder" gear="1"/>
+    <motor name="elbow" joint="elbow" gear="1"/>
+  </actuator>
+</mujoco>
+"""

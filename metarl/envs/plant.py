@@ -1,0 +1,104 @@
+"""Euler-Lagrange plants: the base class a new plant fills in.
+
+A plant obeys  M(q) q_ddot + h(q, q_dot) + tau_f(q_dot) + d = u  (eq2.1 with g = M^-1),
+with the mass matrix M, the bias forces h (Coriolis, centrifugal, gravity) and the joint
+friction tau_f of :mod:`metarl.envs.friction`. A subclass declares its parameters and writes
+``mass_matrix`` and ``bias_forces`` (batched torch, float64); ``mjcf`` is optional and enables
+the MuJoCo backend. Parameters travel as a ``(B, P)`` tensor whose columns follow
+``param_names``; ``unpack`` turns it into a dict of ``(B,)`` tensors.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from metarl.envs.friction import FrictionConfig, coulomb_term
+
+
+class EulerLagrangePlant:
+    """Batched, differentiable analytic model of an n-DoF Euler-Lagrange plant."""
+
+    name: str = ""
+    n_dof: int = 0
+    param_names: tuple[str, ...] = ()
+    nominal: dict[str, float] = {}
+    uncertain: tuple[str, ...] = ()  # parameters sampled within +-p % by default
+    positive: tuple[str, ...] = ()  # parameters that must stay > 0 (masses, lengths, ...)
+
+    def __init__(self, friction: FrictionConfig | None = None):
+        self.friction_cfg = friction or FrictionConfig()
+        missing = [f"{kind}{i + 1}" for kind in ("fs", "fv") for i in range(self.n_dof) if f"{kind}{i + 1}" not in self.param_names]
+        if missing:
+            raise TypeError(f"plant {self.name!r} must declare friction parameters {missing}")
+
+    # --- to be written by a plant --------------------------------------------------------
+    def mass_matrix(self, q: torch.Tensor, p: dict[str, torch.Tensor]) -> torch.Tensor:
+        """M(q), shape (B, n, n)."""
+        raise NotImplementedError
+
+    def bias_forces(self, q: torch.Tensor, qd: torch.Tensor, p: dict[str, torch.Tensor]) -> torch.Tensor:
+        """h(q, q_dot): Coriolis, centrifugal and gravity torques, shape (B, n)."""
+        raise NotImplementedError
+
+    def mjcf(self, p: dict[str, float]) -> str:
+        """MJCF of one plant with parameters ``p`` (optional: enables the MuJoCo backend)."""
+        raise NotImplementedError(f"plant {self.name!r} has no MJCF; use backend='torch'")
+
+    # --- shared machinery ------------------------------------------------------------------
+    @property
+    def has_mjcf(self) -> bool:
+        return type(self).mjcf is not EulerLagrangePlant.mjcf
+
+    def unpack(self, params: torch.Tensor) -> dict[str, torch.Tensor]:
+        """(B, P) parameter tensor -> dict name -> (B,) tensor."""
+        if params.shape[-1] != len(self.param_names):
+            raise ValueError(f"plant {self.name!r} has {len(self.param_names)} parameters, got a tensor of shape {tuple(params.shape)}")
+        return {name: params[..., i] for i, name in enumerate(self.param_names)}
+
+    def nominal_params(self, batch: int = 1, **overrides: float) -> torch.Tensor:
+        """(B, P) tensor of nominal parameters, with named overrides."""
+        unknown = set(overrides) - set(self.param_names)
+        if unknown:
+            raise ValueError(f"unknown parameters {sorted(unknown)} for plant {self.name!r}; known: {self.param_names}")
+        values = {**self.nominal, **overrides}
+        row = torch.tensor([float(values[n]) for n in self.param_names], dtype=torch.float64)
+        self.validate_params(row[None])
+        return row.expand(batch, -1).clone()
+
+    def validate_params(self, params: torch.Tensor) -> None:
+        if not torch.isfinite(params).all():
+            raise ValueError(f"plant parameters must be finite, got {params}")
+        p = self.unpack(params)
+        for name in self.positive:
+            if not (p[name] > 0).all():
+                raise ValueError(f"parameter {name} of plant {self.name!r} must be > 0, got {p[name].tolist()}")
+        for i in range(self.n_dof):
+            for kind in ("fs", "fv"):
+                if not (p[f"{kind}{i + 1}"] >= 0).all():
+                    raise ValueError(f"friction parameter {kind}{i + 1} must be >= 0")
+
+    def viscous_coefficients(self, p: dict[str, torch.Tensor]) -> torch.Tensor:
+        return torch.stack([p[f"fv{i + 1}"] for i in range(self.n_dof)], dim=-1)
+
+    def coulomb_coefficients(self, p: dict[str, torch.Tensor]) -> torch.Tensor:
+        return torch.stack([p[f"fs{i + 1}"] for i in range(self.n_dof)], dim=-1)
+
+    def coulomb_friction(self, qd: torch.Tensor, p: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The dry part of tau_f (the viscous part is Fv q_dot)."""
+        return coulomb_term(qd, self.coulomb_coefficients(p), self.friction_cfg)
+
+    def friction(self, qd: torch.Tensor, p: dict[str, torch.Tensor]) -> torch.Tensor:
+        """tau_f(q_dot) = Coulomb part + Fv q_dot."""
+        return self.coulomb_friction(qd, p) + self.viscous_coefficients(p) * qd
+
+    def inverse_dynamics(self, q, qd, qdd, p, disturbance=None) -> torch.Tensor:
+        """u = M(q) q_ddot + h(q, q_dot) + tau_f(q_dot) [+ d]; on the desired trajectory this is u_ss (eq3.8)."""
+        u = (self.mass_matrix(q, p) @ qdd.unsqueeze(-1)).squeeze(-1) + self.bias_forces(q, qd, p) + self.friction(qd, p)
+        return u if disturbance is None else u + disturbance
+
+    def forward_dynamics(self, q, qd, u, p, disturbance=None) -> torch.Tensor:
+        """q_ddot = M(q)^-1 (u - d - h(q, q_dot) - tau_f(q_dot))."""
+        rhs = u - self.bias_forces(q, qd, p) - self.friction(qd, p)
+        if disturbance is not None:
+            rhs = rhs - disturbance
+        return torch.linalg.solve(self.mass_matrix(q, p), rhs)

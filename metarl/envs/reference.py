@@ -1,0 +1,44 @@
+"""Desired trajectories given by TFS coefficients and a frequency (eq3.13, eq_Kernel)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+
+from metarl.fourier import from_offset_cos_sin, tfs_eval
+
+
+@dataclass
+class ReferenceConfig:
+    """x_d,i(t) = offset_i + sum_k cos[i][k] cos((k+1) omega t) + sin[i][k] sin((k+1) omega t)."""
+
+    offset: list[float] = field(default_factory=lambda: [math.pi / 4, 0.0])
+    """constant part of each joint's reference (rad); the paper: [pi/4, 0]"""
+    cos: list[list[float]] = field(default_factory=lambda: [[0.2], [0.0]])
+    """cosine amplitudes per joint and harmonic (rad); the paper: [[0.2], [0]]"""
+    sin: list[list[float]] = field(default_factory=lambda: [[0.0], [1.0]])
+    """sine amplitudes per joint and harmonic (rad); the paper: [[0], [1]]"""
+    omega: float = 2 * math.pi
+    """fundamental frequency (rad/s); the paper: 2 pi"""
+
+
+class TFSReference:
+    """A periodic reference x_d(t) = C_xd Phi_omega(t) with analytic derivatives."""
+
+    def __init__(self, cfg: ReferenceConfig, n_dof: int):
+        if not (math.isfinite(cfg.omega) and cfg.omega > 0):
+            raise ValueError(f"reference omega must be finite and > 0, got {cfg.omega}")
+        self.coeffs = from_offset_cos_sin(cfg.offset, cfg.cos, cfg.sin)
+        if self.coeffs.shape[0] != n_dof:
+            raise ValueError(f"reference has {self.coeffs.shape[0]} joints, the plant has {n_dof}")
+        self.omega = float(cfg.omega)
+
+    @property
+    def n_harmonics(self) -> int:
+        return (self.coeffs.shape[-1] - 1) // 2
+
+    def __call__(self, t: torch.Tensor, order: int = 0) -> torch.Tensor:
+        """d^order x_d / dt^order at times t of shape (B,) -> (B, n)."""
+        return tfs_eval(self.coeffs, t, self.omega, order)

@@ -1,0 +1,246 @@
+"""A TorchRL env of B independent uncertain plants tracking a TFS reference."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from metarl import keys
+from metarl.envs.backends import BACKENDS, make_backend
+from metarl.envs.events import Events, EventsConfig
+from metarl.envs.friction import FrictionConfig
+from metarl.envs.plant import EulerLagrangePlant
+from metarl.envs.reference import ReferenceConfig, TFSReference
+
+
+class SimulationDiverged(RuntimeError):
+    """The plant state became non-finite or left the allowed box; names the time and the state."""
+
+    def __init__(self, message: str, t: float, state: dict):
+        super().__init__(message)
+        self.t = t
+        self.state = state
+        self.log = None  # the runner attaches what it logged before the failure
+
+
+@dataclass
+class TrackingEnvConfig:
+    """A batch of plants, their uncertainty, reference, events and integration settings."""
+
+    plant: str = "manipulator2dof"
+    """registered plant name (see metarl.envs.PLANTS)"""
+    backend: str = "mujoco"
+    """physics: mujoco (dm-control, the reference) or torch (analytic model, fast for large batches)"""
+    batch_size: int = 1
+    """number B of independent plants stepped together"""
+    params: dict[str, float] = field(default_factory=dict)
+    """overrides of the plant's nominal parameters, e.g. {g: 9.81, m2: 5}"""
+    uncertainty_pct: float = 50.0
+    """each uncertain parameter is drawn uniformly within +-p % of nominal; 0 = the nominal plant"""
+    uncertain: list[str] | None = None
+    """which parameters are uncertain; None = the plant's default (all 8 of the manipulator)"""
+    seed: int = 0
+    """seed of the parameter draw"""
+    friction: FrictionConfig = field(default_factory=FrictionConfig)
+    """joint friction law"""
+    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
+    """desired trajectory x_d(t)"""
+    events: EventsConfig = field(default_factory=EventsConfig)
+    """payload step and disturbance"""
+    control_dt: float = 1e-3
+    """control period (s)"""
+    substeps: int = 1
+    """physics steps per control period"""
+    t_final: float = 40.0
+    """episode length (s); the env truncates there"""
+    x0: list[float] | None = None
+    """initial joint positions (rad); None = zeros (the paper)"""
+    reward_q: float = 1.0
+    """Q of the reward r = exp(-(Q |x_tilde|_1 + R |u|_1)) (eq3.19)"""
+    reward_r: float = 0.0
+    """R of the reward"""
+    max_position: float = 100.0
+    """|x| above this (rad) counts as divergence"""
+    max_velocity: float = 1e4
+    """|x_dot| above this (rad/s) counts as divergence"""
+
+
+class TrackingEnv(EnvBase):
+    """B independent plants (each with its own parameters) tracking x_d(t).
+
+    Observation: time, measured x and x_dot, the reference x_d, x_d_dot, x_d_ddot, and under
+    ``"plant"`` privileged information (true parameters, the disturbance acting now) meant
+    for oracles and analysis only. Action: the joint torques u (float64). The episode is
+    truncated at ``t_final``. Plants are drawn once from ``seed`` (``set_seed`` draws anew).
+    """
+
+    batch_locked = True
+
+    def __init__(self, cfg: TrackingEnvConfig, plant: EulerLagrangePlant | None = None):
+        from metarl.envs import make_plant
+
+        if cfg.backend not in BACKENDS:
+            raise ValueError(f"unknown backend {cfg.backend!r}; choose one of {BACKENDS}")
+        if cfg.batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {cfg.batch_size}")
+        for name in ("control_dt", "t_final", "max_position", "max_velocity"):
+            v = getattr(cfg, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be finite and > 0, got {v}")
+        if cfg.substeps < 1:
+            raise ValueError(f"substeps must be >= 1, got {cfg.substeps}")
+        if not (0 <= cfg.uncertainty_pct < 100):
+            raise ValueError(f"uncertainty_pct must be in [0, 100), got {cfg.uncertainty_pct}")
+        super().__init__(batch_size=torch.Size([cfg.batch_size]), device="cpu")
+        self.cfg = cfg
+        self.plant = plant if plant is not None else make_plant(cfg.plant, cfg.friction)
+        n = self.plant.n_dof
+        self.nominal = self.plant.nominal_params(1, **cfg.params)[0]
+        self.uncertain = tuple(cfg.uncertain) if cfg.uncertain is not None else self.plant.uncertain
+        bad = set(self.uncertain) - set(self.plant.param_names)
+        if bad:
+            raise ValueError(f"unknown uncertain parameters {sorted(bad)}; the plant has {self.plant.param_names}")
+        self.reference = TFSReference(cfg.reference, n)
+        self.events = Events(cfg.events, self.plant.param_names, n)
+        x0 = torch.zeros(n, dtype=torch.float64) if cfg.x0 is None else torch.tensor(cfg.x0, dtype=torch.float64)
+        if x0.shape != (n,) or not torch.isfinite(x0).all():
+            raise ValueError(f"x0 must hold {n} finite values, got {cfg.x0}")
+        self.x0 = x0
+        self.dt = cfg.control_dt
+        self.n_steps = int(round(cfg.t_final / cfg.control_dt))
+        self._make_spec()
+        self._set_seed(cfg.seed)
+
+    # --- specs ------------------------------------------------------------------------------
+    def _make_spec(self) -> None:
+        B, n, P = self.batch_size[0], self.plant.n_dof, len(self.plant.param_names)
+        f64 = torch.float64
+        vec = lambda d: Unbounded((B, d), dtype=f64)  # noqa: E731
+        self.observation_spec = Composite(
+            {
+                keys.TIME: vec(1),
+                keys.POS: vec(n),
+                keys.VEL: vec(n),
+                "ref": Composite({"x": vec(n), "x_dot": vec(n), "x_ddot": vec(n)}, shape=(B,)),
+                "plant": Composite({"params": vec(P), "disturbance": vec(n)}, shape=(B,)),
+            },
+            shape=(B,),
+        )
+        self.action_spec = Unbounded((B, n), dtype=f64)
+        self.reward_spec = Bounded(0.0, 1.0, (B, 1), dtype=f64)
+        flag = lambda: Categorical(2, (B, 1), dtype=torch.bool)  # noqa: E731
+        self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=(B,))
+
+    # --- seeding and plants ------------------------------------------------------------------
+    def _set_seed(self, seed: int | None) -> None:
+        self.rng = torch.Generator().manual_seed(int(seed) if seed is not None else 0)
+        self.base_params = self.sample_params(self.batch_size[0])
+        self.params = self.base_params.clone()
+        self.backend = make_backend(self.cfg.backend, self.plant, self.params, self.dt / self.cfg.substeps)
+        self._k = torch.zeros(self.batch_size[0], dtype=torch.long)
+        self._loaded = False
+
+    def sample_params(self, batch: int) -> torch.Tensor:
+        """(B, P): every uncertain parameter uniform within +-p % of nominal (seeded)."""
+        params = self.nominal.expand(batch, -1).clone()
+        frac = self.cfg.uncertainty_pct / 100.0
+        for name in self.uncertain:
+            i = self.plant.param_names.index(name)
+            u = torch.rand(batch, generator=self.rng, dtype=torch.float64) * 2 - 1
+            params[:, i] = params[:, i] * (1 + frac * u)
+        self.plant.validate_params(params)
+        return params
+
+    def set_params(self, params: torch.Tensor) -> None:
+        """Replace the true plants (B, P); takes effect at the next reset."""
+        if params.shape != self.base_params.shape:
+            raise ValueError(f"params must have shape {tuple(self.base_params.shape)}, got {tuple(params.shape)}")
+        self.plant.validate_params(params)
+        self.base_params = params.to(torch.float64).clone()
+
+    # --- dynamics ---------------------------------------------------------------------------
+    def _observe(self, reward=None) -> TensorDict:
+        t = self._k.to(torch.float64) * self.dt
+        q, qd = self.backend.q, self.backend.qd
+        ref = self.reference
+        B = self.batch_size
+        out = TensorDict(
+            {
+                keys.TIME: t.unsqueeze(-1),
+                keys.POS: q,
+                keys.VEL: qd,
+                "ref": TensorDict({"x": ref(t, 0), "x_dot": ref(t, 1), "x_ddot": ref(t, 2)}, batch_size=B),
+                "plant": TensorDict({"params": self.params.clone(), "disturbance": self.events.disturbance(t.unsqueeze(-1), q.shape[-1])}, batch_size=B),
+            },
+            batch_size=B,
+        )
+        return out
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        mask = None
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict.get("_reset").reshape(-1)
+            if bool(mask.all()):
+                mask = None
+        if mask is None:
+            self._k.zero_()
+            self._loaded = False
+            self.params = self.base_params.clone()
+        else:
+            if self._loaded:
+                raise NotImplementedError("a partial reset after the parameter step is not supported; reset all plants")
+            self._k[mask] = 0
+        self.backend.set_params(self.params)
+        x0 = self.x0.expand(self.batch_size[0], -1)
+        self.backend.set_state(x0, torch.zeros_like(x0), mask)
+        out = self._observe()
+        out.set("done", torch.zeros(*self.batch_size, 1, dtype=torch.bool))
+        out.set("terminated", torch.zeros(*self.batch_size, 1, dtype=torch.bool))
+        out.set("truncated", torch.zeros(*self.batch_size, 1, dtype=torch.bool))
+        return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        u = tensordict.get(keys.ACTION)
+        if u.dtype != torch.float64:
+            u = u.to(torch.float64)
+        if not torch.isfinite(u).all():
+            self._diverged("the action is not finite", u=u)
+        t_now = float(self._k[0]) * self.dt
+        if not self._loaded and self.events.load_due(t_now):
+            self.params = self.events.loaded(self.params)
+            self.backend.set_params(self.params)
+            self._loaded = True
+        h = self.dt / self.cfg.substeps
+        t = self._k.to(torch.float64).unsqueeze(-1) * self.dt
+        for s in range(self.cfg.substeps):
+            self.backend.step(u, self.events.disturbance(t + s * h, u.shape[-1]))
+        self._k += 1
+        out = self._observe()
+        q, qd = out.get(keys.POS), out.get(keys.VEL)
+        if not (torch.isfinite(q).all() and torch.isfinite(qd).all()) or q.abs().max() > self.cfg.max_position or qd.abs().max() > self.cfg.max_velocity:
+            self._diverged("the plant state diverged", x=q, x_dot=qd)
+        x_tilde = q - out.get(keys.REF_POS)
+        cost = self.cfg.reward_q * x_tilde.abs().sum(-1, keepdim=True) + self.cfg.reward_r * u.abs().sum(-1, keepdim=True)
+        out.set("reward", torch.exp(-cost))  # eq3.19
+        truncated = (self._k >= self.n_steps).unsqueeze(-1)
+        out.set("truncated", truncated)
+        out.set("terminated", torch.zeros_like(truncated))
+        out.set("done", truncated.clone())
+        return out
+
+    def _diverged(self, what: str, **state) -> None:
+        t = float(self._k[0]) * self.dt
+        shown = {k: v.tolist() for k, v in state.items()}
+        bad = ""
+        for k, v in state.items():
+            rows = (~torch.isfinite(v)).any(-1) | (v.abs() > (self.cfg.max_position if k == "x" else self.cfg.max_velocity)).any(-1) if k != "u" else ~torch.isfinite(v).all(-1)
+            idx = rows.nonzero().flatten().tolist()
+            if idx:
+                bad = f" (plants {idx[:10]})"
+                break
+        raise SimulationDiverged(f"simulation diverged at t = {t:.4f} s: {what}{bad}; state {shown if self.batch_size[0] <= 4 else {k: v[idx[:4]].tolist() for k, v in state.items()}}", t, shown)
