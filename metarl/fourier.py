@@ -170,6 +170,8 @@ def from_offset_cos_sin(offset: list[float], cos: list[list[float]], sin: list[l
     ``s_i(t) = offset_i + sum_k cos[i][k] cos((k+1) w t) + sin[i][k] sin((k+1) w t)``.
     """
     n_ch = len(offset)
+    if any(not isinstance(r, (list, tuple)) and not hasattr(r, "__len__") for r in list(cos) + list(sin)):
+        raise ValueError(f"cos and sin must be lists of per-joint lists of amplitudes, got {cos}, {sin}")
     if len(cos) != n_ch or len(sin) != n_ch:
         raise ValueError(f"offset has {n_ch} channels but cos has {len(cos)} and sin has {len(sin)}")
     n = max([len(r) for r in cos] + [len(r) for r in sin] + [0])

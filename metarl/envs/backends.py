@@ -34,7 +34,7 @@ class TorchBackend:
 
     def set_params(self, params: torch.Tensor) -> None:
         self.params = params.clone()
-        self._p = self.plant.unpack(self.params)
+        self._p = self.plant.prepare(self.params)
 
     def set_state(self, q: torch.Tensor, qd: torch.Tensor, mask: torch.Tensor | None = None) -> None:
         if mask is None:
@@ -82,7 +82,7 @@ class MujocoBackend:
                 new.data.time = old.data.time
             self.physics[i] = new
         self.params = params.clone()
-        self._p = self.plant.unpack(self.params)
+        self._p = self.plant.prepare(self.params)
         self._raw = [(ph.model.ptr, ph.data.ptr) for ph in self.physics]
 
     @property

@@ -25,40 +25,44 @@ class Manipulator2DoF(EulerLagrangePlant):
     uncertain = ("m1", "m2", "l1", "l2", "fs1", "fs2", "fv1", "fv2")
     positive = ("m1", "m2", "l1", "l2")
 
-    @staticmethod
-    def _etas(p):
-        eta1 = (p["m1"] + p["m2"]) * p["l1"] ** 2
-        eta2 = p["m2"] * p["l2"] ** 2
-        eta3 = p["m2"] * p["l1"] * p["l2"]
+    def prepare(self, params):
+        p = super().prepare(params)
+        p["eta1"] = (p["m1"] + p["m2"]) * p["l1"] ** 2
+        p["eta2"] = p["m2"] * p["l2"] ** 2
+        p["eta3"] = p["m2"] * p["l1"] * p["l2"]
         eta4 = p["g"] / p["l1"]
-        return eta1, eta2, eta3, eta4
+        p["g1"] = eta4 * p["eta1"]  # gravity coefficient of cos(x1)
+        p["g12"] = p["eta3"] * eta4  # gravity coefficient of cos(x1 + x2)
+        return p
 
     def mass_matrix(self, q, p):
-        eta1, eta2, eta3, _ = self._etas(p)
+        eta2, eta3 = p["eta2"], p["eta3"]
         c2 = torch.cos(q[..., 1])
-        m11 = eta1 + eta2 + 2 * eta3 * c2
         m12 = eta2 + eta3 * c2
+        m11 = p["eta1"] + m12 + eta3 * c2
         return torch.stack([torch.stack([m11, m12], -1), torch.stack([m12, eta2.expand_as(m12)], -1)], -2)
 
     def bias_forces(self, q, qd, p):
-        _, _, eta3, eta4 = self._etas(p)
-        eta1 = (p["m1"] + p["m2"]) * p["l1"] ** 2
-        s2 = torch.sin(q[..., 1])
-        g12 = eta3 * eta4 * torch.cos(q[..., 0] + q[..., 1])
-        h1 = -eta3 * (2 * qd[..., 0] * qd[..., 1] + qd[..., 1] ** 2) * s2 + eta4 * eta1 * torch.cos(q[..., 0]) + g12
-        h2 = eta3 * qd[..., 0] ** 2 * s2 + g12
+        q1, q2 = q.unbind(-1)
+        v1, v2 = qd.unbind(-1)
+        s2 = p["eta3"] * torch.sin(q2)
+        g12 = p["g12"] * torch.cos(q1 + q2)
+        h1 = p["g1"] * torch.cos(q1) + g12 - s2 * (2 * v1 + v2) * v2
+        h2 = s2 * v1 * v1 + g12
         return torch.stack([h1, h2], -1)
 
     def forward_dynamics(self, q, qd, u, p, disturbance=None):
-        # closed-form 2x2 inverse: ~3x faster than linalg.solve for small batches
+        # the closed-form 2x2 inverse: several times faster than linalg.solve for small batches
         rhs = u - self.bias_forces(q, qd, p) - self.friction(qd, p)
         if disturbance is not None:
             rhs = rhs - disturbance
-        M = self.mass_matrix(q, p)
-        a, b, d = M[..., 0, 0], M[..., 0, 1], M[..., 1, 1]
-        det = a * d - b * b
-        r1, r2 = rhs[..., 0], rhs[..., 1]
-        return torch.stack([(d * r1 - b * r2) / det, (a * r2 - b * r1) / det], -1)
+        eta2, eta3 = p["eta2"], p["eta3"]
+        c2 = torch.cos(q[..., 1])
+        b = eta2 + eta3 * c2
+        a = p["eta1"] + b + eta3 * c2
+        r1, r2 = rhs.unbind(-1)
+        inv_det = 1.0 / (a * eta2 - b * b)
+        return torch.stack([(eta2 * r1 - b * r2) * inv_det, (a * r2 - b * r1) * inv_det], -1)
 
     def mjcf(self, p):
         """Point masses at the link ends (tiny rotational inertia), hinges about -y so that the

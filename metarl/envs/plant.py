@@ -5,7 +5,9 @@ with the mass matrix M, the bias forces h (Coriolis, centrifugal, gravity) and t
 friction tau_f of :mod:`metarl.envs.friction`. A subclass declares its parameters and writes
 ``mass_matrix`` and ``bias_forces`` (batched torch, float64); ``mjcf`` is optional and enables
 the MuJoCo backend. Parameters travel as a ``(B, P)`` tensor whose columns follow
-``param_names``; ``unpack`` turns it into a dict of ``(B,)`` tensors.
+``param_names``; ``prepare`` turns it into the dict ``p`` the model functions take (one
+``(B,)`` tensor per parameter, plus whatever derived constants a plant adds by overriding
+``prepare``, computed once per parameter change instead of once per step).
 """
 
 from __future__ import annotations
@@ -55,6 +57,14 @@ class EulerLagrangePlant:
             raise ValueError(f"plant {self.name!r} has {len(self.param_names)} parameters, got a tensor of shape {tuple(params.shape)}")
         return {name: params[..., i] for i, name in enumerate(self.param_names)}
 
+    def prepare(self, params: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The dict ``p`` of the model functions: the parameters and the friction coefficients
+        stacked per joint ("fs", "fv", shape (B, n)). Plants may add derived constants."""
+        p = self.unpack(params)
+        p["fs"] = torch.stack([p[f"fs{i + 1}"] for i in range(self.n_dof)], dim=-1)
+        p["fv"] = torch.stack([p[f"fv{i + 1}"] for i in range(self.n_dof)], dim=-1)
+        return p
+
     def nominal_params(self, batch: int = 1, **overrides: float) -> torch.Tensor:
         """(B, P) tensor of nominal parameters, with named overrides."""
         unknown = set(overrides) - set(self.param_names)
@@ -77,19 +87,13 @@ class EulerLagrangePlant:
                 if not (p[f"{kind}{i + 1}"] >= 0).all():
                     raise ValueError(f"friction parameter {kind}{i + 1} must be >= 0")
 
-    def viscous_coefficients(self, p: dict[str, torch.Tensor]) -> torch.Tensor:
-        return torch.stack([p[f"fv{i + 1}"] for i in range(self.n_dof)], dim=-1)
-
-    def coulomb_coefficients(self, p: dict[str, torch.Tensor]) -> torch.Tensor:
-        return torch.stack([p[f"fs{i + 1}"] for i in range(self.n_dof)], dim=-1)
-
     def coulomb_friction(self, qd: torch.Tensor, p: dict[str, torch.Tensor]) -> torch.Tensor:
         """The dry part of tau_f (the viscous part is Fv q_dot)."""
-        return coulomb_term(qd, self.coulomb_coefficients(p), self.friction_cfg)
+        return coulomb_term(qd, p["fs"], self.friction_cfg)
 
     def friction(self, qd: torch.Tensor, p: dict[str, torch.Tensor]) -> torch.Tensor:
         """tau_f(q_dot) = Coulomb part + Fv q_dot."""
-        return self.coulomb_friction(qd, p) + self.viscous_coefficients(p) * qd
+        return self.coulomb_friction(qd, p) + p["fv"] * qd
 
     def inverse_dynamics(self, q, qd, qdd, p, disturbance=None) -> torch.Tensor:
         """u = M(q) q_ddot + h(q, q_dot) + tau_f(q_dot) [+ d]; on the desired trajectory this is u_ss (eq3.8)."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 
@@ -16,10 +17,10 @@ class ReferenceConfig:
 
     offset: list[float] = field(default_factory=lambda: [math.pi / 4, 0.0])
     """constant part of each joint's reference (rad); the paper: [pi/4, 0]"""
-    cos: list[list[float]] = field(default_factory=lambda: [[0.2], [0.0]])
-    """cosine amplitudes per joint and harmonic (rad); the paper: [[0.2], [0]]"""
-    sin: list[list[float]] = field(default_factory=lambda: [[0.0], [1.0]])
-    """sine amplitudes per joint and harmonic (rad); the paper: [[0], [1]]"""
+    cos: list[Any] = field(default_factory=lambda: [[0.2], [0.0]])
+    """cosine amplitudes per joint and harmonic (rad), a list of lists; the paper: [[0.2], [0]]"""
+    sin: list[Any] = field(default_factory=lambda: [[0.0], [1.0]])
+    """sine amplitudes per joint and harmonic (rad), a list of lists; the paper: [[0], [1]]"""
     omega: float = 2 * math.pi
     """fundamental frequency (rad/s); the paper: 2 pi"""
 

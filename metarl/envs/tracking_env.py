@@ -107,12 +107,20 @@ class TrackingEnv(EnvBase):
             raise ValueError(f"unknown uncertain parameters {sorted(bad)}; the plant has {self.plant.param_names}")
         self.reference = TFSReference(cfg.reference, n)
         self.events = Events(cfg.events, self.plant.param_names, n)
+        if cfg.events.load_time is not None and cfg.events.load_time >= cfg.t_final:
+            raise ValueError(f"events.load_time = {cfg.events.load_time} s is not before t_final = {cfg.t_final} s")
         x0 = torch.zeros(n, dtype=torch.float64) if cfg.x0 is None else torch.tensor(cfg.x0, dtype=torch.float64)
         if x0.shape != (n,) or not torch.isfinite(x0).all():
             raise ValueError(f"x0 must hold {n} finite values, got {cfg.x0}")
         self.x0 = x0
         self.dt = cfg.control_dt
         self.n_steps = int(round(cfg.t_final / cfg.control_dt))
+        # the reference and the disturbance are known functions of time: tabulate them once
+        t_obs = torch.arange(self.n_steps + 1, dtype=torch.float64) * self.dt
+        self._ref_table = torch.stack([self.reference(t_obs, r) for r in range(3)], 1)  # (T+1, 3, n)
+        h = self.dt / cfg.substeps
+        t_sub = torch.arange((self.n_steps + 1) * cfg.substeps, dtype=torch.float64) * h
+        self._dist_table = self.events.disturbance(t_sub.unsqueeze(-1), n)  # ((T+1) S, n)
         self._make_spec()
         self._set_seed(cfg.seed)
 
@@ -164,22 +172,21 @@ class TrackingEnv(EnvBase):
         self.base_params = params.to(torch.float64).clone()
 
     # --- dynamics ---------------------------------------------------------------------------
-    def _observe(self, reward=None) -> TensorDict:
-        t = self._k.to(torch.float64) * self.dt
+    def _observe(self) -> TensorDict:
+        k = self._k
         q, qd = self.backend.q, self.backend.qd
-        ref = self.reference
+        x_d, x_d_dot, x_d_ddot = self._ref_table[k].unbind(1)
         B = self.batch_size
-        out = TensorDict(
+        return TensorDict(
             {
-                keys.TIME: t.unsqueeze(-1),
+                keys.TIME: (k.to(torch.float64) * self.dt).unsqueeze(-1),
                 keys.POS: q,
                 keys.VEL: qd,
-                "ref": TensorDict({"x": ref(t, 0), "x_dot": ref(t, 1), "x_ddot": ref(t, 2)}, batch_size=B),
-                "plant": TensorDict({"params": self.params.clone(), "disturbance": self.events.disturbance(t.unsqueeze(-1), q.shape[-1])}, batch_size=B),
+                "ref": TensorDict({"x": x_d, "x_dot": x_d_dot, "x_ddot": x_d_ddot}, batch_size=B),
+                "plant": TensorDict({"params": self.params.clone(), "disturbance": self._dist_table[k * self.cfg.substeps]}, batch_size=B),
             },
             batch_size=B,
         )
-        return out
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         mask = None
@@ -212,17 +219,16 @@ class TrackingEnv(EnvBase):
             self._diverged("the action is not finite", u=u)
         t_now = float(self._k[0]) * self.dt
         if not self._loaded and self.events.load_due(t_now):
-            self.params = self.events.loaded(self.params)
+            self.params = self.events.loaded(self.params)  # a new tensor: logged params stay as they were
             self.backend.set_params(self.params)
             self._loaded = True
-        h = self.dt / self.cfg.substeps
-        t = self._k.to(torch.float64).unsqueeze(-1) * self.dt
-        for s in range(self.cfg.substeps):
-            self.backend.step(u, self.events.disturbance(t + s * h, u.shape[-1]))
-        self._k += 1
+        S = self.cfg.substeps
+        for s in range(S):
+            self.backend.step(u, self._dist_table[self._k * S + s])
+        self._k = self._k + 1
         out = self._observe()
         q, qd = out.get(keys.POS), out.get(keys.VEL)
-        if not (torch.isfinite(q).all() and torch.isfinite(qd).all()) or q.abs().max() > self.cfg.max_position or qd.abs().max() > self.cfg.max_velocity:
+        if not bool((q.abs() <= self.cfg.max_position).all() & (qd.abs() <= self.cfg.max_velocity).all()):  # also catches NaN
             self._diverged("the plant state diverged", x=q, x_dot=qd)
         x_tilde = q - out.get(keys.REF_POS)
         cost = self.cfg.reward_q * x_tilde.abs().sum(-1, keepdim=True) + self.cfg.reward_r * u.abs().sum(-1, keepdim=True)

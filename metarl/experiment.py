@@ -1,0 +1,62 @@
+"""The manipulator experiments of the paper: simulations, controllers, metrics, tables, figures."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from pathlib import Path
+
+import torch
+
+from metarl.controllers import ControllersConfig, make_closed_loop
+from metarl.envs import TrackingEnv, TrackingEnvConfig
+from metarl.metrics import MetricsConfig, performance, recovery_time
+from metarl.rollout import atomic_save, run_closed_loop
+
+log = logging.getLogger(__name__)
+
+SIMULATIONS = ("sim1", "sim2")
+
+
+def simulation_env_config(sim: str, env_cfg: TrackingEnvConfig, load_time: float = 22.0, load_frac: float = 0.25) -> TrackingEnvConfig:
+    """sim1: payload step (m2 x (1 + load_frac) at load_time), no disturbance; sim2: disturbance eq5.2."""
+    if sim == "sim1":
+        events = dataclasses.replace(env_cfg.events, load_time=load_time, load_frac=load_frac, disturbance=False)
+    elif sim == "sim2":
+        events = dataclasses.replace(env_cfg.events, load_time=None, disturbance=True)
+    else:
+        raise ValueError(f"unknown simulation {sim!r}; choose from {SIMULATIONS}")
+    return dataclasses.replace(env_cfg, events=events)
+
+
+def run_controller(name: str, env_cfg: TrackingEnvConfig, controllers: ControllersConfig, metrics: MetricsConfig, progress: bool = True, out_dir: Path | None = None, tag: str = ""):
+    """Run one controller on the plants of ``env_cfg``; return (log, per-plant metrics)."""
+    env = TrackingEnv(env_cfg)
+    closed_loop, policy = make_closed_loop(name, env, controllers)
+    partial = None if out_dir is None else out_dir / f"partial_log_{tag}{name}.pt"
+    trajectory = run_closed_loop(closed_loop, policy, progress=progress, desc=f"{tag}{name}", partial_log_path=partial)
+    values = performance(trajectory, env.dt, metrics)
+    if env_cfg.events.load_time is not None:
+        values["recovery_s"] = recovery_time(trajectory, env_cfg.events.load_time, metrics.recovery_tol)
+    return trajectory, values
+
+
+def save_log(trajectory, path: Path, every: int = 10) -> None:
+    """The log decimated to every ``every``-th control period, saved atomically (torch.load(..., weights_only=True) reads it)."""
+    atomic_save(_flat(trajectory[:, ::every], every), path)
+
+
+def _flat(trajectory, every: int) -> dict:
+    out = {"every": torch.tensor(every)}
+    for key in trajectory.keys(True, True):
+        name = "/".join(key) if isinstance(key, tuple) else key
+        out[name] = trajectory.get(key).clone()
+    return out
+
+
+def validate_names(names, allowed, what: str) -> None:
+    bad = [n for n in names if n not in allowed]
+    if bad:
+        raise ValueError(f"unknown {what} {bad}; choose from {list(allowed)}")
+    if not names:
+        raise ValueError(f"no {what} selected")

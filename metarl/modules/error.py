@@ -1,0 +1,40 @@
+"""The filtered tracking error of eq18."""
+
+from __future__ import annotations
+
+import torch
+from metarl.modules.td import TensorModule
+from torch import nn
+
+from metarl import keys
+
+
+class FilteredError(nn.Module):
+    """e = lambda1 x_tilde_dot + lambda0 x_tilde with x_tilde = x - x_d (eq18, m = 2).
+
+    ``lambda0`` and ``lambda1`` are the diagonals of the (Hurwitz) gain matrices.
+    """
+
+    def __init__(self, lambda0: list[float], lambda1: list[float]):
+        super().__init__()
+        l0 = torch.tensor(lambda0, dtype=torch.float64)
+        l1 = torch.tensor(lambda1, dtype=torch.float64)
+        if l0.shape != l1.shape or l0.ndim != 1:
+            raise ValueError(f"lambda0 and lambda1 must be vectors of one length, got {lambda0}, {lambda1}")
+        if not (torch.isfinite(l0).all() and torch.isfinite(l1).all() and (l0 > 0).all() and (l1 > 0).all()):
+            raise ValueError(f"lambda0 and lambda1 must be finite and > 0 (Hurwitz), got {lambda0}, {lambda1}")
+        self.register_buffer("lambda0", l0)
+        self.register_buffer("lambda1", l1)
+
+    def forward(self, x, x_dot, x_d, x_d_dot):
+        if x.shape[-1] != self.lambda0.shape[0]:
+            raise ValueError(f"lambda0 has {self.lambda0.shape[0]} entries but the plant has {x.shape[-1]} joints")
+        return self.lambda1 * (x_dot - x_d_dot) + self.lambda0 * (x - x_d)  # eq18
+
+
+def make_error_module(lambda0: list[float], lambda1: list[float]) -> TensorModule:
+    return TensorModule(
+        FilteredError(lambda0, lambda1),
+        in_keys=[keys.POS, keys.VEL, keys.REF_POS, keys.REF_VEL],
+        out_keys=[keys.REG_E],
+    )

@@ -1,0 +1,109 @@
+"""RISE: robust integral of the sign of the error (eq17, Xian et al. 2004), the regulator."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from metarl.modules.td import TensorModule
+from torch import nn
+from torchrl.data import Unbounded
+
+from metarl import keys
+
+
+@dataclass
+class RISEConfig:
+    """Gains of the RISE regulator (Table 3) and how its output is applied."""
+
+    alpha: float = 5.0
+    """alpha of eq17 (> 0)"""
+    k: float = 20.0
+    """k of eq17 (> 0); the proportional gain is k + 1"""
+    beta: float = 0.0
+    """beta of eq17 (>= 0): gain of the integral of sgn(e); the proposed controllers use 0; the
+    initial beta-hat when beta_rate > 0"""
+    beta_rate: float = 0.0
+    """gamma_beta of the adaptive law beta_hat_dot = gamma_beta |e|_1 (the baseline); 0 = fixed beta"""
+    lambda0: list[float] = field(default_factory=lambda: [4.0, 2.0])
+    """diagonal of lambda_0 in eq18 (Table 3: diag(4, 2))"""
+    lambda1: list[float] = field(default_factory=lambda: [1.0, 1.0])
+    """diagonal of lambda_1 in eq18 (the velocity weight; identity)"""
+    zero_initial_control: bool = True
+    """apply u_new = u - u(0) so that the control starts at zero (the paper, Manipulator Robot)"""
+
+    def __post_init__(self):
+        for name in ("alpha", "k"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"RISE gain {name} must be finite and > 0, got {v}")
+        for name in ("beta", "beta_rate"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"RISE gain {name} must be finite and >= 0, got {v}")
+
+
+class RISE(nn.Module):
+    """The RISE law of eq17 in discrete time, with the feedforward added and the u(0) bias removed.
+
+    .. math::
+        u_reg(t) = -(k+1) e(t) - \\nu(t),\\qquad
+        \\nu(t) = \\int_0^t [\\alpha (k+1) e + \\beta\\, sgn(e)] d\\tau          (eq17)
+
+        u = \\hat u_{ss} + u_{reg} - u(0)                                   (u_new of the paper)
+
+    ``nu`` is integrated by forward Euler over the control period ``dt``. With ``beta_rate``
+    > 0 beta is the adaptive beta-hat of the baseline, beta_hat_dot = beta_rate |e|_1 (it grows
+    with the tracking error; after Yang et al. 2015, see :mod:`metarl.modules.rise_nn`).
+    The seed writes u(0) = k e(0) - C_uss(0) Phi(0); we subtract the actual first control
+    u(0) = u_ss-hat(0) - (k+1) e(0), which is what "bring the initial control input to zero" needs.
+    """
+
+    def __init__(self, cfg: RISEConfig, dt: float):
+        super().__init__()
+        if not (math.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt must be finite and > 0, got {dt}")
+        self.cfg = cfg
+        self.dt = dt
+        self.kp = cfg.k + 1.0
+
+    def forward(self, e, is_init, integral, u0, *rest):
+        rest = list(rest)
+        beta = rest.pop(0) if self.cfg.beta_rate > 0 else self.cfg.beta
+        u_ff = rest.pop(0) if rest else None
+        u_reg = -self.kp * e - integral  # eq17
+        u = u_reg if u_ff is None else u_ff + u_reg
+        if self.cfg.zero_initial_control:
+            u0 = torch.where(is_init, u, u0)
+            action = u - u0
+        else:
+            action = u
+        next_integral = integral + self.dt * (self.cfg.alpha * self.kp * e + beta * torch.sign(e))
+        out = (u_reg, action, next_integral, u0)
+        if self.cfg.beta_rate > 0:
+            out = out + (beta + self.dt * self.cfg.beta_rate * e.abs().sum(-1, keepdim=True),)
+        return out
+
+
+def make_rise_module(cfg: RISEConfig, dt: float, feedforward: bool) -> TensorModule:
+    """RISE as a TensorDictModule; reads ("reg", "e") and, if ``feedforward``, ("ff", "u")."""
+    in_keys = [keys.REG_E, keys.IS_INIT, keys.REG_INTEGRAL, keys.REG_U0]
+    out_keys = [keys.REG_U, keys.ACTION, ("next", *keys.REG_INTEGRAL), ("next", *keys.REG_U0)]
+    if cfg.beta_rate > 0:
+        in_keys.append(keys.REG_BETA)
+        out_keys.append(("next", *keys.REG_BETA))
+    if feedforward:
+        in_keys.append(keys.FF_U)
+    return TensorModule(RISE(cfg, dt), in_keys=in_keys, out_keys=out_keys)
+
+
+def rise_state(cfg: RISEConfig, n_dof: int, batch: int) -> dict:
+    """Carried state of RISE, key -> (spec, initial value): nu and u(0) start at 0, beta-hat at beta."""
+    state = {
+        keys.REG_INTEGRAL: (Unbounded((batch, n_dof), dtype=torch.float64), 0.0),
+        keys.REG_U0: (Unbounded((batch, n_dof), dtype=torch.float64), 0.0),
+    }
+    if cfg.beta_rate > 0:
+        state[keys.REG_BETA] = (Unbounded((batch, 1), dtype=torch.float64), float(cfg.beta))
+    return state

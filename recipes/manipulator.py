@@ -1,0 +1,119 @@
+"""The paper's manipulator simulations: metrics table and Figs. F_Result_x / F_Result_u.
+
+sim1: Table 2 plant, +25 % payload on link 2 at 22 s, no disturbance; sim2: disturbance eq5.2.
+Controllers: RISE alone (Table 3 gains, beta = 0), RISE + the exact inverse dynamics of the
+true plant (an oracle bound, not a controller), and the RISE-NN baseline with adaptive beta.
+
+    python recipes/manipulator.py                                   # defaults
+    python recipes/manipulator.py controllers=[rise,baseline] env.backend=torch
+    python recipes/manipulator.py env.uncertainty_pct=50 env.batch_size=20 env.backend=torch
+    python recipes/manipulator.py -m gains.rise.k=10,20,40          # a Hydra sweep
+
+Outputs (in the Hydra run folder): table.md, metrics.json, F_Result_x_<sim>.png,
+F_Result_u_<sim>.png, log_<sim>_<controller>.pt (decimated logs, torch.load(weights_only=True)).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import hydra
+from hydra.core.config_store import ConfigStore
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import OmegaConf
+
+from metarl.controllers import CONTROLLERS, ControllersConfig, make_policy
+from metarl.envs import TrackingEnv, TrackingEnvConfig
+from metarl.experiment import SIMULATIONS, run_controller, save_log, simulation_env_config, validate_names
+from metarl.metrics import PAPER_TABLE_4, MetricsConfig, markdown_table, summarize, write_json
+from metarl.plotting import plot_controls, plot_tracking
+
+log = logging.getLogger("manipulator")
+
+
+@dataclass
+class ManipulatorRecipe:
+    """Configuration of the manipulator recipe."""
+
+    env: TrackingEnvConfig = field(default_factory=lambda: TrackingEnvConfig(uncertainty_pct=0.0))
+    """plants: by default one plant with Table 2's values (the paper's single run)"""
+    gains: ControllersConfig = field(default_factory=ControllersConfig)
+    """controller gains"""
+    metrics: MetricsConfig = field(default_factory=MetricsConfig)
+    """weights of eq5.1 and the recovery tolerance"""
+    controllers: list[str] = field(default_factory=lambda: ["rise", "oracle", "baseline"])
+    """controllers to run (rise, oracle, baseline)"""
+    simulations: list[str] = field(default_factory=lambda: ["sim1", "sim2"])
+    """simulations to run (sim1: payload step, sim2: disturbance eq5.2)"""
+    load_time: float = 22.0
+    """time of sim1's payload step (s)"""
+    load_frac: float = 0.25
+    """size of sim1's payload step (fraction of m2)"""
+    log_every: int = 10
+    """save every n-th control period of each log"""
+    progress: bool = True
+    """show a progress bar"""
+
+
+ConfigStore.instance().store(name="manipulator", node=ManipulatorRecipe)
+
+METRICS = ["IAE", "CE", "IAR", "J_p", "recovery_s"]
+
+
+def check(cfg: ManipulatorRecipe) -> dict:
+    """Validate everything before simulating: names, gains, env configs, controller chains."""
+    validate_names(cfg.controllers, CONTROLLERS, "controllers")
+    validate_names(cfg.simulations, SIMULATIONS, "simulations")
+    if cfg.log_every < 1:
+        raise ValueError(f"log_every must be >= 1, got {cfg.log_every}")
+    env_cfgs = {sim: simulation_env_config(sim, cfg.env, cfg.load_time, cfg.load_frac) for sim in cfg.simulations}
+    for env_cfg in env_cfgs.values():
+        env = TrackingEnv(env_cfg)
+        for name in cfg.controllers:
+            make_policy(name, env, cfg.gains)
+    return env_cfgs
+
+
+def run(cfg: ManipulatorRecipe, out: Path) -> dict:
+    env_cfgs = check(cfg)
+    out.mkdir(parents=True, exist_ok=True)
+    results, raw = {}, {}
+    for sim, env_cfg in env_cfgs.items():
+        logs = {}
+        for name in cfg.controllers:
+            trajectory, values = run_controller(name, env_cfg, cfg.gains, cfg.metrics, cfg.progress, out, tag=f"{sim}/")
+            logs[name] = trajectory
+            results[f"{sim}/{name}"] = {m: summarize(v) for m, v in values.items()}
+            raw[f"{sim}/{name}"] = {m: v.tolist() for m, v in values.items()}
+            save_log(trajectory, out / f"log_{sim}_{name}.pt", cfg.log_every)
+        events = {"payload": cfg.load_time} if env_cfg.events.load_time is not None else {}
+        title = f"{sim}: " + ("+%d %% payload at %g s" % (round(100 * cfg.load_frac), cfg.load_time) if events else "disturbance eq5.2")
+        plot_tracking(logs, out / f"F_Result_x_{sim}.png", title=title, events=events)
+        plot_controls(logs, out / f"F_Result_u_{sim}.png", title=title, events=events)
+    table = markdown_table(results, METRICS)
+    ratios = {}
+    for col, res in results.items():
+        sim = col.split("/")[0]
+        base = results.get(f"{sim}/baseline")
+        if base is not None:
+            ratios[col] = {m: {"mean": res[m]["mean"] / base[m]["mean"]} for m in ("IAE", "CE", "IAR", "J_p")}
+    paper = {f"{sim}/{name}": {m: {"mean": v} for m, v in vals.items()} for sim, cols in PAPER_TABLE_4.items() for name, vals in cols.items()}
+    text = "# Manipulator: performance (eq5.1)\n\n" + table
+    if ratios:
+        text += "\n## Ratio to the baseline\n\n" + markdown_table(ratios, ["IAE", "CE", "IAR", "J_p"], digits=3)
+    text += "\n## The paper's Table 4\n\n" + markdown_table(paper, ["IAE", "CE", "IAR", "J_p"])
+    (out / "table.md").write_text(text)
+    write_json({"config": OmegaConf.to_container(OmegaConf.structured(cfg)), "summary": results, "per_plant": raw}, out / "metrics.json")
+    log.info("results in %s\n%s", out, text)
+    return results
+
+
+@hydra.main(version_base=None, config_name="manipulator")
+def main(cfg) -> None:
+    run(OmegaConf.to_object(cfg), Path(HydraConfig.get().runtime.output_dir))
+
+
+if __name__ == "__main__":
+    main()
