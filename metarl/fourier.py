@@ -151,7 +151,7 @@ def windowed_tfs(signal: torch.Tensor, dt: float, omega: float, n_harmonics: int
     # each window's coefficients in its own frame (t0 = 0), then rotated into the absolute frame
     coeffs = tfs_fit_period(frames.transpose(-1, -2), n_harmonics, t0=0.0, omega=omega)
     k = torch.arange(1, n_harmonics + 1, dtype=signal.dtype)
-    ang = omega * (starts * dt).to(signal.dtype).unsqueeze(-1) * k  # (W, n)
+    ang = omega * (starts.to(signal.dtype) * dt).unsqueeze(-1) * k  # (W, n)
     c, s = torch.cos(ang), torch.sin(ang)
     a = coeffs[..., 1 : n_harmonics + 1]
     b = coeffs[..., n_harmonics + 1 :]
@@ -160,8 +160,8 @@ def windowed_tfs(signal: torch.Tensor, dt: float, omega: float, n_harmonics: int
     # a cos(k w (t - t0)) + b sin(k w (t - t0)) = (a c - b s) cos(k w t) + (a s + b c) sin(k w t)
     a_abs = a * c - b * s
     b_abs = a * s + b * c
-    t_end = (starts + window - 1) * dt
-    return t_end.to(signal.dtype), torch.cat([coeffs[..., :1], a_abs, b_abs], dim=-1)
+    t_end = (starts + window - 1).to(signal.dtype) * dt
+    return t_end, torch.cat([coeffs[..., :1], a_abs, b_abs], dim=-1)
 
 
 def from_offset_cos_sin(offset: list[float], cos: list[list[float]], sin: list[list[float]]) -> torch.Tensor:

@@ -25,9 +25,9 @@ from tensordict import TensorDict
 from metarl import keys
 
 # calibrated by recipes/calibrate_metrics.py (see the module docstring)
-CALIBRATED_Q = 1.0
-CALIBRATED_R1 = 1.0
-CALIBRATED_R2 = 1.0
+CALIBRATED_Q = 4.19345
+CALIBRATED_R1 = 0.00606642
+CALIBRATED_R2 = 0.00148176
 
 PAPER_TABLE_4 = {
     "sim1": {"baseline": {"IAE": 16.43, "CE": 30.55, "IAR": 49.25, "J_p": 96.23},
@@ -43,12 +43,12 @@ PAPER_TABLE_4 = {
 class MetricsConfig:
     """Weights of eq5.1 and the recovery criterion."""
 
-    q: list[float] = field(default_factory=lambda: [CALIBRATED_Q, CALIBRATED_Q])
-    """diagonal of Q (per joint), weight of the tracking error in IAE"""
-    r1: list[float] = field(default_factory=lambda: [CALIBRATED_R1, CALIBRATED_R1])
-    """diagonal of R1 (per joint), weight of the control in CE"""
-    r2: list[float] = field(default_factory=lambda: [CALIBRATED_R2, CALIBRATED_R2])
-    """diagonal of R2 (per joint), weight of the control rate in IAR"""
+    q: list[float] = field(default_factory=lambda: [CALIBRATED_Q])
+    """diagonal of Q, weight of the tracking error in IAE (one entry per joint, or one for all)"""
+    r1: list[float] = field(default_factory=lambda: [CALIBRATED_R1])
+    """diagonal of R1, weight of the control in CE (one entry per joint, or one for all)"""
+    r2: list[float] = field(default_factory=lambda: [CALIBRATED_R2])
+    """diagonal of R2, weight of the control rate in IAR (one entry per joint, or one for all)"""
     recovery_tol: float = 0.05
     """|x_tilde|_inf (rad) below which the plant counts as recovered after an event"""
 
@@ -67,8 +67,8 @@ def performance(log: TensorDict, dt: float, cfg: MetricsConfig) -> dict[str, tor
     u = log.get(keys.ACTION)
     n = u.shape[-1]
     q, r1, r2 = (torch.tensor(getattr(cfg, w), dtype=torch.float64) for w in ("q", "r1", "r2"))
-    if not (q.shape == r1.shape == r2.shape == (n,)):
-        raise ValueError(f"metric weights need {n} entries per joint, got q={cfg.q}, r1={cfg.r1}, r2={cfg.r2}")
+    if any(w.shape not in ((n,), (1,)) for w in (q, r1, r2)):
+        raise ValueError(f"metric weights need one entry per joint ({n}) or one for all, got q={cfg.q}, r1={cfg.r1}, r2={cfg.r2}")
     iae = (x_tilde.abs() * q).sum((-1, -2)) * dt
     ce = (u.abs() * r1).sum((-1, -2)) * dt
     iar = ((u[:, 1:] - u[:, :-1]).abs() * r2).sum((-1, -2))

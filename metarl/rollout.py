@@ -64,10 +64,10 @@ def run_closed_loop(
                     bar.update(1000)
             k = n_steps
     except SimulationDiverged as err:
-        err.log = _to_td(buffers, k)
+        err.log = _to_td(buffers, k + 1 if buffers else 0)  # entry k holds the control that diverged
         if partial_log_path is not None:
             atomic_save(err.log.to_dict(), partial_log_path)
-            log.error("%s; partial log of %d steps saved to %s", err, k, partial_log_path)
+            log.error("%s; partial log of %d steps saved to %s", err, err.log.shape[-1] if err.log.batch_dims > 1 else 0, partial_log_path)
         raise
     finally:
         bar.close()

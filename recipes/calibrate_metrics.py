@@ -29,7 +29,7 @@ log = logging.getLogger("calibrate")
 @hydra.main(version_base=None, config_name="manipulator")
 def main(cfg) -> None:
     cfg: ManipulatorRecipe = OmegaConf.to_object(cfg)
-    unit = dataclasses.replace(cfg.metrics, q=[1.0] * len(cfg.metrics.q), r1=[1.0] * len(cfg.metrics.r1), r2=[1.0] * len(cfg.metrics.r2))
+    unit = dataclasses.replace(cfg.metrics, q=[1.0], r1=[1.0], r2=[1.0])
     env_cfg = simulation_env_config("sim1", cfg.env, cfg.load_time, cfg.load_frac)
     _, values = run_controller("baseline", env_cfg, cfg.gains, unit, cfg.progress)
     target = PAPER_TABLE_4["sim1"]["baseline"]

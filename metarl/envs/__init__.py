@@ -20,8 +20,20 @@ def register_plant(cls: type[EulerLagrangePlant]) -> type[EulerLagrangePlant]:
 
 
 def make_plant(name: str, friction: FrictionConfig | None = None) -> EulerLagrangePlant:
+    """A registered plant by name, or any plant class by import path ``"package.module:Class"``."""
+    if ":" in name:
+        import importlib
+
+        module, _, attr = name.partition(":")
+        try:
+            cls = getattr(importlib.import_module(module), attr)
+        except (ImportError, AttributeError) as err:
+            raise ValueError(f"cannot import plant {name!r}: {err}") from err
+        if not (isinstance(cls, type) and issubclass(cls, EulerLagrangePlant)):
+            raise ValueError(f"{name!r} is not an EulerLagrangePlant subclass")
+        return cls(friction)
     if name not in PLANTS:
-        raise ValueError(f"unknown plant {name!r}; registered plants: {sorted(PLANTS)}")
+        raise ValueError(f"unknown plant {name!r}; registered plants: {sorted(PLANTS)} (or give 'module:Class')")
     return PLANTS[name](friction)
 
 

@@ -1,0 +1,66 @@
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from metarl import keys
+from metarl.metrics import MetricsConfig, markdown_table, performance, recovery_time, summarize
+
+
+def synthetic_log(x_tilde, u, dt):
+    T = x_tilde.shape[0]
+    t = torch.arange(T, dtype=torch.float64) * dt
+    return TensorDict({keys.TIME: t[None, :, None], keys.POS: x_tilde[None], keys.REF_POS: torch.zeros_like(x_tilde)[None], keys.ACTION: u[None]}, batch_size=[1, T])
+
+
+def test_metrics_of_sinusoids_match_closed_form():
+    dt, w, T = 1e-4, 2 * math.pi, 30000  # three whole periods
+    t = torch.arange(T, dtype=torch.float64) * dt
+    x_tilde = torch.stack([0.1 * torch.sin(w * t), -0.3 * torch.ones_like(t)], -1)
+    u = torch.stack([5 * torch.cos(w * t), 2 * torch.sin(2 * w * t)], -1)
+    cfg = MetricsConfig(q=[2.0, 1.0], r1=[1.0, 3.0], r2=[0.5, 0.5])
+    m = performance(synthetic_log(x_tilde, u, dt), dt, cfg)
+    # int |a sin| over n periods = n * 4a / w ... = 2 a * (2/pi) * n T / 2
+    iae = 2.0 * 0.1 * (2 / math.pi) * 3.0 + 1.0 * 0.3 * 3.0
+    ce = 1.0 * 5 * (2 / math.pi) * 3.0 + 3.0 * 2 * (2 / math.pi) * 3.0
+    iar = 0.5 * (4 * 5 * 3) + 0.5 * (4 * 2 * 6)  # total variation: 4 amplitudes per period
+    assert float(m["IAE"]) == pytest.approx(iae, rel=1e-3)
+    assert float(m["CE"]) == pytest.approx(ce, rel=1e-3)
+    assert float(m["IAR"]) == pytest.approx(iar, rel=1e-3)
+    assert float(m["J_p"]) == pytest.approx(iae + ce + iar, rel=1e-3)
+
+
+def test_recovery_time():
+    dt = 0.01
+    t = torch.arange(1000, dtype=torch.float64) * dt
+    err = torch.where((t > 3.0) & (t < 4.5), 0.2, 0.001) * torch.ones(2, 1000, dtype=torch.float64)
+    err[1, 900:] = 1.0  # plant 1 never recovers
+    x_tilde = err.T.unsqueeze(0).expand(2, -1, -1).clone()
+    x_tilde[0, :, 1] = err[0]
+    x_tilde[1, :, 1] = err[1]
+    log = TensorDict({keys.TIME: t[None, :, None].expand(2, -1, -1), keys.POS: x_tilde, keys.REF_POS: torch.zeros_like(x_tilde)}, batch_size=[2, 1000])
+    rec = recovery_time(log, 3.0, tol=0.05)
+    assert float(rec[0]) == pytest.approx(1.5, abs=dt + 1e-9)
+    assert math.isinf(float(rec[1]))
+    assert float(recovery_time(log[:1], 6.0, tol=0.05)[0]) == 0.0  # never leaves the band
+    with pytest.raises(ValueError):
+        recovery_time(log, 50.0, tol=0.05)
+
+
+def test_summary_ci_and_table():
+    s = summarize(torch.tensor([1.0, 2.0, 3.0, 4.0]))
+    # t_{0.975, 3} = 3.182446; std = 1.290994
+    assert s["mean"] == 2.5 and s["ci95"] == pytest.approx(3.182446 * 1.290994 / 2, rel=1e-5)
+    table = markdown_table({"a": {"IAE": s}, "b": {"IAE": {"mean": 1.0}}}, ["IAE", "CE"])
+    assert "| IAE | 2.50 ± 2.05 | 1.00 |" in table and "| CE | – | – |" in table
+
+
+def test_bad_weights_are_rejected():
+    with pytest.raises(ValueError):
+        MetricsConfig(q=[-1.0, 1.0])
+    with pytest.raises(ValueError):
+        MetricsConfig(recovery_tol=0.0)
+    log = synthetic_log(torch.zeros(10, 2, dtype=torch.float64), torch.zeros(10, 2, dtype=torch.float64), 0.1)
+    with pytest.raises(ValueError, match="one entry per joint"):
+        performance(log, 0.1, MetricsConfig(q=[1.0, 1.0, 1.0]))

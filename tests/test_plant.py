@@ -1,0 +1,116 @@
+"""The analytic manipulator model against the paper's eq5.1111 written out independently, and the
+two physics backends against each other."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from metarl.envs import FrictionConfig, Manipulator2DoF, TrackingEnv, TrackingEnvConfig
+
+
+def eq5_1111_numpy(x, xd, xdd, m1, m2, l1, l2, fs1, fs2, fv1, fv2, g):
+    """u of eq5.1111, typed from the paper (d = 0)."""
+    e1, e2, e3, e4 = (m1 + m2) * l1**2, m2 * l2**2, m2 * l1 * l2, g / l1
+    tf1 = fs1 * np.sign(xd[0]) + fv1 * xd[0]
+    tf2 = fs2 * np.sign(xd[1]) + fv2 * xd[1]
+    u1 = ((e1 + e2 + 2 * e3 * math.cos(x[1])) * xdd[0] + (e2 + e3 * math.cos(x[1])) * xdd[1]
+          - e3 * (2 * xd[0] * xd[1] + xd[1] ** 2) * math.sin(x[1]) + e4 * e1 * math.cos(x[0])
+          + e3 * e4 * math.cos(x[0] + x[1]) + tf1)
+    u2 = ((e2 + e3 * math.cos(x[1])) * xdd[0] + e2 * xdd[1] + e3 * xd[0] ** 2 * math.sin(x[1])
+          + e3 * e4 * math.cos(x[0] + x[1]) + tf2)
+    return np.array([u1, u2])
+
+
+def random_states(n, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    r = lambda s: (torch.rand(n, 2, generator=g, dtype=torch.float64) * 2 - 1) * s  # noqa: E731
+    return r(3.0), r(5.0), r(20.0)
+
+
+def test_inverse_dynamics_matches_paper_equation():
+    plant = Manipulator2DoF()
+    env = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=16, seed=3))
+    params = env.base_params
+    q, qd, qdd = random_states(16)
+    u = plant.inverse_dynamics(q, qd, qdd, plant.prepare(params))
+    for i in range(16):
+        ref = eq5_1111_numpy(q[i].numpy(), qd[i].numpy(), qdd[i].numpy(), *params[i].tolist())
+        np.testing.assert_allclose(u[i].numpy(), ref, rtol=1e-12, atol=1e-10)
+
+
+def test_forward_dynamics_inverts_inverse_dynamics():
+    plant = Manipulator2DoF()
+    p = plant.prepare(plant.nominal_params(32))
+    q, qd, qdd = random_states(32, seed=1)
+    d = torch.randn(32, 2, dtype=torch.float64)
+    u = plant.inverse_dynamics(q, qd, qdd, p, d)
+    np.testing.assert_allclose(plant.forward_dynamics(q, qd, u, p, d).numpy(), qdd.numpy(), rtol=1e-10, atol=1e-10)
+    # the generic Euler-Lagrange solve agrees with the closed-form 2x2 inverse
+    generic = super(Manipulator2DoF, plant).forward_dynamics(q, qd, u, p, d)
+    np.testing.assert_allclose(generic.numpy(), qdd.numpy(), rtol=1e-10, atol=1e-10)
+
+
+def test_inverse_dynamics_is_differentiable():
+    plant = Manipulator2DoF()
+    params = plant.nominal_params(2).requires_grad_(True)
+    q, qd, qdd = random_states(2)
+    plant.inverse_dynamics(q, qd, qdd, plant.prepare(params)).sum().backward()
+    assert torch.isfinite(params.grad).all() and params.grad.abs().sum() > 0
+
+
+def test_mujoco_model_matches_analytic_terms():
+    import mujoco
+
+    plant = Manipulator2DoF()
+    env = TrackingEnv(TrackingEnvConfig(backend="mujoco", batch_size=4, seed=5))
+    p = plant.prepare(env.base_params)
+    q, qd, _ = random_states(4, seed=2)
+    for i, physics in enumerate(env.backend.physics):
+        m, d = physics.model.ptr, physics.data.ptr
+        d.qpos[:] = q[i].numpy()
+        d.qvel[:] = qd[i].numpy()
+        mujoco.mj_forward(m, d)
+        M = np.zeros((2, 2))
+        mujoco.mj_fullM(m, d, M)
+        sl = slice(i, i + 1)
+        np.testing.assert_allclose(M, plant.mass_matrix(q[sl], {k: v[sl] for k, v in p.items()})[0].numpy(), rtol=1e-6)
+        np.testing.assert_allclose(d.qfrc_bias, plant.bias_forces(q[sl], qd[sl], {k: v[sl] for k, v in p.items()})[0].numpy(), rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(-d.qfrc_passive, (p["fv"][i] * qd[i]).numpy(), rtol=1e-12)
+
+
+@pytest.mark.parametrize("law", ["coulomb_viscous", "tanh"])
+def test_backends_agree_over_two_seconds(law):
+    """Same torque sequence into both backends, random plants within +-50 %, friction on:
+    joint trajectories agree to 1e-3 rad over 2 s (velocities reverse several times)."""
+    cfg = dict(batch_size=3, seed=11, t_final=2.0, friction=FrictionConfig(law=law))
+    envs = [TrackingEnv(TrackingEnvConfig(backend=b, **cfg)) for b in ("torch", "mujoco")]
+    assert torch.equal(envs[0].base_params, envs[1].base_params)
+    tds = [e.reset() for e in envs]
+    t = torch.arange(2000, dtype=torch.float64) * 1e-3
+    U = torch.stack([60 + 30 * torch.sin(4 * t), 10 * torch.sin(7 * t) + 5], -1)
+    worst, reversals = 0.0, 0
+    prev = None
+    for k in range(2000):
+        for j, e in enumerate(envs):
+            tds[j].set("action", U[k].expand(3, -1).clone())
+            tds[j] = e.step(tds[j])["next"]
+        worst = max(worst, float((tds[0]["x"] - tds[1]["x"]).abs().max()))
+        s = torch.sign(tds[0]["x_dot"])
+        if prev is not None:
+            reversals += int((s != prev).sum())
+        prev = s
+    assert reversals >= 6
+    assert worst <= 1e-3, worst
+
+
+def test_friction_laws():
+    plant = Manipulator2DoF(FrictionConfig(law="coulomb_viscous"))
+    p = plant.prepare(plant.nominal_params(1))
+    v = torch.tensor([[0.5, -2.0]], dtype=torch.float64)
+    np.testing.assert_allclose(plant.friction(v, p).numpy(), [[0.8 + 4 * 0.5, -0.8 - 8.0]])
+    smooth = Manipulator2DoF(FrictionConfig(law="tanh", eps=0.1))
+    np.testing.assert_allclose(smooth.friction(v, p).numpy(), [[0.8 * math.tanh(5) + 2, -0.8 * math.tanh(20) - 8]], rtol=1e-12)
+    with pytest.raises(ValueError, match="unknown friction law"):
+        FrictionConfig(law="magic")

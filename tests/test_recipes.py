@@ -1,0 +1,53 @@
+"""The recipes end to end on tiny settings (subprocesses, as a user runs them)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run(script, *overrides, cwd):
+    return subprocess.run([sys.executable, str(ROOT / "recipes" / script), *overrides], cwd=cwd, capture_output=True, text=True, timeout=600)
+
+
+def test_manipulator_recipe_writes_table_figures_and_logs(tmp_path):
+    out = tmp_path / "run"
+    res = run("manipulator.py", "env.t_final=0.6", "load_time=0.3", "progress=false", f"hydra.run.dir={out}", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    table = (out / "table.md").read_text()
+    assert "sim1/baseline" in table and "sim2/oracle" in table and "Ratio to the baseline" in table
+    for sim in ("sim1", "sim2"):
+        for fig in ("F_Result_x", "F_Result_u"):
+            assert (out / f"{fig}_{sim}.png").stat().st_size > 10_000
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics["summary"]) == {f"{s}/{c}" for s in ("sim1", "sim2") for c in ("rise", "oracle", "baseline")}
+    assert metrics["summary"]["sim1/baseline"]["J_p"]["mean"] > 0
+    log = torch.load(out / "log_sim1_rise.pt", weights_only=True)
+    assert log["action"].shape == (1, 60, 2) and int(log["every"]) == 10
+
+
+def test_manipulator_recipe_rejects_bad_input_before_simulating(tmp_path):
+    for overrides, message in [
+        (["controllers=[rise,pid]"], "unknown controllers"),
+        (["gains.rise.k=-3"], "must be finite and > 0"),
+        (["env.t_final=10"], "not before t_final"),
+        (["env.plant=nope"], "unknown plant"),
+    ]:
+        out = tmp_path / "bad"
+        res = run("manipulator.py", *overrides, f"hydra.run.dir={out}", cwd=tmp_path)
+        assert res.returncode != 0
+        assert message in res.stderr, res.stderr[-2000:]
+        assert not list(out.glob("log_*")) and not list(out.glob("partial_*"))
+
+
+def test_calibration_recipe(tmp_path):
+    out = tmp_path / "cal"
+    res = run("calibrate_metrics.py", "env.t_final=0.6", "load_time=0.3", "progress=false", f"hydra.run.dir={out}", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    cal = json.loads((out / "calibration.json").read_text())
+    for w, m in (("q", "IAE"), ("r1", "CE"), ("r2", "IAR")):
+        assert abs(cal["weights"][w] * cal["unit_weight_metrics"][m] - cal["target"][m]) < 1e-9
