@@ -25,9 +25,9 @@ from tensordict import TensorDict
 from metarl import keys
 
 # calibrated by recipes/calibrate_metrics.py (see the module docstring)
-CALIBRATED_Q = 4.19345
-CALIBRATED_R1 = 0.00606642
-CALIBRATED_R2 = 0.00148176
+CALIBRATED_Q = 2.80249
+CALIBRATED_R1 = 0.00579337
+CALIBRATED_R2 = 0.00147277
 
 PAPER_TABLE_4 = {
     "sim1": {"baseline": {"IAE": 16.43, "CE": 30.55, "IAR": 49.25, "J_p": 96.23},

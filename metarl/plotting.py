@@ -60,8 +60,9 @@ def _plot(logs, path, plant, title, events, window, key, ylabel, reference):
                 ax.text(te, ax.get_ylim()[1], f" {label}", color="r", va="top", fontsize=8)
         ax.set_ylabel(ylabel.format(j + 1))
         ax.grid(alpha=0.3)
-    axes[0, 0].legend(loc="upper right", fontsize=8, ncol=len(logs) + 1)
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", bbox_to_anchor=(0.5, 1.0), fontsize=8, ncol=len(labels), frameon=False)
     axes[-1, 0].set_xlabel("t (s)")
     if title:
-        axes[0, 0].set_title(title)
+        fig.suptitle(title, y=1.06)
     _save(fig, path)

@@ -55,10 +55,9 @@ def run_closed_loop(
             for k in range(n_steps):
                 td = policy(td)
                 if k == 0:
-                    present = [key for key in log_keys if key in td.keys(True, True)]
-                    buffers = {key: torch.empty(td.batch_size[0], n_steps, *td.get(key).shape[1:], dtype=td.get(key).dtype) for key in present}
+                    buffers = {key: [] for key in log_keys if key in td.keys(True, True)}
                 for key, buf in buffers.items():
-                    buf[:, k] = td.get(key)
+                    buf.append(td.get(key))  # every entry is a fresh tensor: no copy needed
                 td = step(td)
                 if k % 1000 == 999:
                     bar.update(1000)
@@ -101,10 +100,11 @@ def _lean_step(env: TransformedEnv):
 
 
 def _to_td(buffers: dict, k: int) -> TensorDict:
-    if not buffers:
+    if not buffers or k == 0:
         return TensorDict({}, batch_size=[])
-    B = next(iter(buffers.values())).shape[0]
+    stacked = {key: torch.stack(buf[:k], 1) for key, buf in buffers.items()}
+    B = next(iter(stacked.values())).shape[0]
     out = TensorDict({}, batch_size=[B, k])
-    for key, buf in buffers.items():
-        out.set(key, buf[:, :k])
+    for key, value in stacked.items():
+        out.set(key, value)
     return out

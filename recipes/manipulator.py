@@ -10,7 +10,8 @@ true plant (an oracle bound, not a controller), and the RISE-NN baseline with ad
     python recipes/manipulator.py -m gains.rise.k=10,20,40          # a Hydra sweep
 
 Outputs (in the Hydra run folder): table.md, metrics.json, F_Result_x_<sim>.png,
-F_Result_u_<sim>.png, log_<sim>_<controller>.pt (decimated logs, torch.load(weights_only=True)).
+F_Result_u_<sim>.png (and *_zoom.png around the payload step), log_<sim>_<controller>.pt
+(decimated logs, torch.load(weights_only=True)).
 """
 
 from __future__ import annotations
@@ -92,6 +93,10 @@ def run(cfg: ManipulatorRecipe, out: Path) -> dict:
         title = f"{sim}: " + ("+%d %% payload at %g s" % (round(100 * cfg.load_frac), cfg.load_time) if events else "disturbance eq5.2")
         plot_tracking(logs, out / f"F_Result_x_{sim}.png", title=title, events=events)
         plot_controls(logs, out / f"F_Result_u_{sim}.png", title=title, events=events)
+        if events:  # a close look at the recovery after the payload
+            window = (cfg.load_time - 2.0, min(cfg.load_time + 4.0, env_cfg.t_final))
+            plot_tracking(logs, out / f"F_Result_x_{sim}_zoom.png", title=title, events=events, window=window)
+            plot_controls(logs, out / f"F_Result_u_{sim}_zoom.png", title=title, events=events, window=window)
     table = markdown_table(results, METRICS)
     ratios = {}
     for col, res in results.items():

@@ -44,7 +44,7 @@ class TorchBackend:
             self.qd = torch.where(mask[:, None], qd, self.qd)
 
     def step(self, u: torch.Tensor, d: torch.Tensor) -> None:
-        qdd = self.plant.forward_dynamics(self.q, self.qd, u, self._p, d)
+        qdd = self.plant.forward_dynamics(self.q, self.qd, u, self._p, d)  # d may be None (no disturbance)
         self.qd = self.qd + self.timestep * qdd
         self.q = self.q + self.timestep * self.qd
 
@@ -101,7 +101,8 @@ class MujocoBackend:
                 d.qvel[:] = qd[i].numpy()
 
     def step(self, u: torch.Tensor, d: torch.Tensor) -> None:
-        applied = -(self.plant.coulomb_friction(self.qd, self._p) + d)
+        dry = self.plant.coulomb_friction(self.qd, self._p)
+        applied = -(dry if d is None else dry + d)
         u_np = u.numpy()
         f_np = applied.numpy()
         for i, (m, data) in enumerate(self._raw):

@@ -55,11 +55,6 @@ class Events:
         w = self.cfg.dist_omega * t
         return self.a_sin * torch.sin(w) + self.a_cos * torch.cos(w)
 
-    def load_due(self, t: float) -> bool:
-        """Whether the parameter step is due at time t (applied once, by the env)."""
-        lt = self.cfg.load_time
-        return lt is not None and t >= lt - 1e-9
-
     def loaded(self, params: torch.Tensor) -> torch.Tensor:
         """Parameters after the step."""
         out = params.clone()

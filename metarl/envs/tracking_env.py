@@ -120,7 +120,9 @@ class TrackingEnv(EnvBase):
         self._ref_table = torch.stack([self.reference(t_obs, r) for r in range(3)], 1)  # (T+1, 3, n)
         h = self.dt / cfg.substeps
         t_sub = torch.arange((self.n_steps + 1) * cfg.substeps, dtype=torch.float64) * h
-        self._dist_table = self.events.disturbance(t_sub.unsqueeze(-1), n)  # ((T+1) S, n)
+        self._dist_table = self.events.disturbance(t_sub.unsqueeze(-1), n) if cfg.events.disturbance else None  # ((T+1) S, n)
+        lt = cfg.events.load_time
+        self._load_step = None if lt is None else int(math.ceil(lt / self.dt - 1e-6))  # first step with t >= load_time
         self._make_spec()
         self._set_seed(cfg.seed)
 
@@ -150,7 +152,8 @@ class TrackingEnv(EnvBase):
         self.base_params = self.sample_params(self.batch_size[0])
         self.params = self.base_params.clone()
         self.backend = make_backend(self.cfg.backend, self.plant, self.params, self.dt / self.cfg.substeps)
-        self._k = torch.zeros(self.batch_size[0], dtype=torch.long)
+        self._k = torch.zeros(self.batch_size[0], dtype=torch.long)  # control step of each plant
+        self._n = 0  # control steps since the last full reset
         self._loaded = False
 
     def sample_params(self, batch: int) -> torch.Tensor:
@@ -172,18 +175,23 @@ class TrackingEnv(EnvBase):
         self.base_params = params.to(torch.float64).clone()
 
     # --- dynamics ---------------------------------------------------------------------------
-    def _observe(self) -> TensorDict:
+    def _observe(self, **extra) -> TensorDict:
+        # TensorDict._new_unsafe skips per-entry validation (~20 us a step for B = 1): every
+        # entry is built here with the spec's shape and dtype (check_env_specs is tested)
         k = self._k
         q, qd = self.backend.q, self.backend.qd
         x_d, x_d_dot, x_d_ddot = self._ref_table[k].unbind(1)
         B = self.batch_size
-        return TensorDict(
+        dist = self._dist_table[k * self.cfg.substeps] if self._dist_table is not None else torch.zeros_like(q)
+        new = TensorDict._new_unsafe
+        return new(
             {
                 keys.TIME: (k.to(torch.float64) * self.dt).unsqueeze(-1),
                 keys.POS: q,
                 keys.VEL: qd,
-                "ref": TensorDict({"x": x_d, "x_dot": x_d_dot, "x_ddot": x_d_ddot}, batch_size=B),
-                "plant": TensorDict({"params": self.params.clone(), "disturbance": self._dist_table[k * self.cfg.substeps]}, batch_size=B),
+                "ref": new({"x": x_d, "x_dot": x_d_dot, "x_ddot": x_d_ddot}, batch_size=B),
+                "plant": new({"params": self.params.clone(), "disturbance": dist}, batch_size=B),
+                **extra,
             },
             batch_size=B,
         )
@@ -196,48 +204,44 @@ class TrackingEnv(EnvBase):
                 mask = None
         if mask is None:
             self._k.zero_()
+            self._n = 0
             self._loaded = False
             self.params = self.base_params.clone()
         else:
             if self._loaded:
                 raise NotImplementedError("a partial reset after the parameter step is not supported; reset all plants")
             self._k[mask] = 0
+            self._n = int(self._k.max())
         self.backend.set_params(self.params)
         x0 = self.x0.expand(self.batch_size[0], -1)
         self.backend.set_state(x0, torch.zeros_like(x0), mask)
-        out = self._observe()
-        out.set("done", torch.zeros(*self.batch_size, 1, dtype=torch.bool))
-        out.set("terminated", torch.zeros(*self.batch_size, 1, dtype=torch.bool))
-        out.set("truncated", torch.zeros(*self.batch_size, 1, dtype=torch.bool))
-        return out
+        flag = lambda: torch.zeros(*self.batch_size, 1, dtype=torch.bool)  # noqa: E731
+        return self._observe(done=flag(), terminated=flag(), truncated=flag())
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         u = tensordict.get(keys.ACTION)
         if u.dtype != torch.float64:
             u = u.to(torch.float64)
-        if not torch.isfinite(u).all():
-            self._diverged("the action is not finite", u=u)
-        t_now = float(self._k[0]) * self.dt
-        if not self._loaded and self.events.load_due(t_now):
+        if not self._loaded and self._load_step is not None and self._n >= self._load_step:
             self.params = self.events.loaded(self.params)  # a new tensor: logged params stay as they were
             self.backend.set_params(self.params)
             self._loaded = True
         S = self.cfg.substeps
         for s in range(S):
-            self.backend.step(u, self._dist_table[self._k * S + s])
+            self.backend.step(u, None if self._dist_table is None else self._dist_table[self._k * S + s])
         self._k = self._k + 1
-        out = self._observe()
-        q, qd = out.get(keys.POS), out.get(keys.VEL)
-        if not bool((q.abs() <= self.cfg.max_position).all() & (qd.abs() <= self.cfg.max_velocity).all()):  # also catches NaN
+        self._n += 1
+        q, qd = self.backend.q, self.backend.qd
+        if not bool((q.abs() <= self.cfg.max_position).all() & (qd.abs() <= self.cfg.max_velocity).all()):  # NaN fails too
+            if not bool(torch.isfinite(u).all()):
+                self._diverged("the action is not finite", u=u)
             self._diverged("the plant state diverged", x=q, x_dot=qd)
-        x_tilde = q - out.get(keys.REF_POS)
-        cost = self.cfg.reward_q * x_tilde.abs().sum(-1, keepdim=True) + self.cfg.reward_r * u.abs().sum(-1, keepdim=True)
-        out.set("reward", torch.exp(-cost))  # eq3.19
-        truncated = (self._k >= self.n_steps).unsqueeze(-1)
-        out.set("truncated", truncated)
-        out.set("terminated", torch.zeros_like(truncated))
-        out.set("done", truncated.clone())
-        return out
+        k = self._k
+        cost = self.cfg.reward_q * (q - self._ref_table[k, 0]).abs().sum(-1, keepdim=True)
+        if self.cfg.reward_r:
+            cost = cost + self.cfg.reward_r * u.abs().sum(-1, keepdim=True)
+        truncated = (k >= self.n_steps).unsqueeze(-1)
+        return self._observe(reward=torch.exp(-cost), done=truncated, terminated=torch.zeros_like(truncated), truncated=truncated.clone())  # reward: eq3.19
 
     def _diverged(self, what: str, **state) -> None:
         t = float(self._k[0]) * self.dt

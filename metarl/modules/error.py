@@ -27,8 +27,7 @@ class FilteredError(nn.Module):
         self.register_buffer("lambda1", l1)
 
     def forward(self, x, x_dot, x_d, x_d_dot):
-        if x.shape[-1] != self.lambda0.shape[0]:
-            raise ValueError(f"lambda0 has {self.lambda0.shape[0]} entries but the plant has {x.shape[-1]} joints")
+        # the number of joints is checked against the plant when the chain is built (make_policy)
         return self.lambda1 * (x_dot - x_d_dot) + self.lambda0 * (x - x_d)  # eq18
 
 

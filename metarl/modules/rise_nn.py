@@ -14,7 +14,7 @@ after the RISE-NN structure of Patre et al. 2008 and Yang et al. 2015):
 output-weight law (gradient law on the filtered error e of eq18 with e-modification, Lewis,
 Jagannathan & Yesildirek 1999, ch. 4; with x_tilde = x - x_d a lagging e < 0 must raise u):
 
-    W_hat_dot = -Gamma_w (phi e^T + kappa |e| W_hat)
+    W_hat_dot = -Gamma_w (phi e^T + kappa |e| W_hat),   then |W_hat_j| <= W_max (projection)
 
 adaptive beta (in :class:`metarl.modules.rise.RISE` with ``beta_rate`` > 0):
 
@@ -43,10 +43,12 @@ class RISENNConfig:
 
     n_features: int = 15
     """features of the hidden layer incl. the constant one (15 x 2 joints = 30 weights)"""
-    weight_rate: float = 100.0
+    weight_rate: float = 40.0
     """Gamma_w of the output-weight law"""
     leakage: float = 0.001
     """kappa of the e-modification (keeps W_hat bounded)"""
+    weight_bound: float = 0.0
+    """W_max: each joint's output-weight vector is projected onto |W_hat_j| <= W_max; 0 = no bound"""
     beta0: float = 0.5
     """beta_hat(0) of the adaptive beta"""
     beta_rate: float = 0.05
@@ -57,7 +59,7 @@ class RISENNConfig:
     def __post_init__(self):
         if self.n_features < 2:
             raise ValueError(f"n_features must be >= 2, got {self.n_features}")
-        for name in ("weight_rate", "leakage", "beta0", "beta_rate"):
+        for name in ("weight_rate", "leakage", "weight_bound", "beta0", "beta_rate"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {v}")
@@ -88,7 +90,11 @@ class NNFeedforward(nn.Module):
         phi = self.features(x_d, x_d_dot, x_d_ddot)  # (B, H)
         u = (phi.unsqueeze(-1) * weights).sum(-2)  # W^T phi, (B, n)
         grad = phi.unsqueeze(-1) * e.unsqueeze(-2) + self.cfg.leakage * e.norm(dim=-1, keepdim=True).unsqueeze(-1) * weights
-        return u, weights - self.dt * self.cfg.weight_rate * grad
+        weights = weights - self.dt * self.cfg.weight_rate * grad
+        if self.cfg.weight_bound > 0:  # projection onto the ball |W_hat_j| <= W_max
+            norm = weights.norm(dim=-2, keepdim=True)
+            weights = weights * (self.cfg.weight_bound / norm.clamp(min=self.cfg.weight_bound))
+        return u, weights
 
 
 def make_nn_feedforward(cfg: RISENNConfig, n_dof: int, omega: float, dt: float) -> TensorModule:

@@ -1,9 +1,11 @@
-"""A TensorDictModule that writes plain tensor outputs directly.
+"""A TensorDictModule with a lean call path for the per-step closed loop.
 
 tensordict 0.14.3 passes every output of a TensorDictModule through ``TensorDict.from_any``,
 which for a plain tensor ends in ``importlib.util.find_spec("pandas")`` (~90 us per output on
-this machine, most of a closed-loop step). Outputs here are always tensors, so we set them as
-they are; reading (``strict=True``) is unchanged.
+this machine), and its dispatch/wrapper layers cost ~20 us per call. Our modules take and
+return plain tensors, so ``forward`` gets the in_keys (a missing key is an error, as with
+``strict=True``), calls the module and sets the outputs. Anything else (kwargs, ``tensordict_out``)
+goes through the regular TensorDictModule path.
 """
 
 from __future__ import annotations
@@ -16,6 +18,23 @@ class TensorModule(TensorDictModule):
 
     def __init__(self, module, in_keys, out_keys):
         super().__init__(module, in_keys=in_keys, out_keys=out_keys, strict=True)
+
+    def forward(self, tensordict, *args, **kwargs):
+        if args or kwargs:
+            return super().forward(tensordict, *args, **kwargs)
+        try:
+            tensors = [tensordict.get(key) for key in self.in_keys]
+        except KeyError as err:
+            missing = [key for key in self.in_keys if key not in tensordict.keys(True, True)]
+            raise KeyError(f"{type(self.module).__name__} needs the keys {missing}, which the TensorDict does not hold") from err
+        out = self.module(*tensors)
+        if not isinstance(out, tuple):
+            out = (out,)
+        if len(out) != len(self.out_keys):
+            raise RuntimeError(f"{type(self.module).__name__} returned {len(out)} tensors for {len(self.out_keys)} out_keys {self.out_keys}")
+        for key, tensor in zip(self.out_keys, out):
+            tensordict.set(key, tensor)
+        return tensordict
 
     def _write_to_tensordict(self, tensordict, tensors, tensordict_out=None, out_keys=None):
         if out_keys is None:

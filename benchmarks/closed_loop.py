@@ -1,0 +1,158 @@
+"""Closed-loop throughput of the RISE loop for both backends, beside the raw MuJoCo step rate.
+
+    python benchmarks/closed_loop.py            # rewrites BENCHMARKS.md
+    python benchmarks/closed_loop.py --quick    # fewer steps, prints only
+
+Plant-steps/s = batch size x control steps / wall time of ``run_closed_loop`` (env + policy +
+logging, after a warm-up run). The profile section splits one B = 1 run of each backend by
+where cProfile finds the time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import os
+import platform
+import pstats
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "disable")
+
+import mujoco  # noqa: E402
+import torch  # noqa: E402
+
+from metarl.controllers import ControllersConfig, make_closed_loop  # noqa: E402
+from metarl.envs import Manipulator2DoF, TrackingEnv, TrackingEnvConfig  # noqa: E402
+from metarl.rollout import run_closed_loop  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+EPISODE_STEPS = 40_000  # 40 s at 1 kHz
+
+# (backend, B) -> target in plant-steps/s, and its wording
+TARGETS = {
+    ("mujoco", 1): (EPISODE_STEPS / 4.0, "40 s at 1 kHz in <= 4 s"),
+    ("torch", 1): (EPISODE_STEPS / 2.0, "40 s at 1 kHz in <= 2 s"),
+    ("torch", 1024): (2e6, ">= 2 M plant-steps/s"),
+}
+
+
+def closed_loop(backend: str, batch: int, steps: int, controller: str = "rise"):
+    env = TrackingEnv(TrackingEnvConfig(backend=backend, batch_size=batch, t_final=steps * 1e-3, uncertainty_pct=50.0))
+    loop, policy = make_closed_loop(controller, env, ControllersConfig())
+    return loop, policy
+
+
+def closed_loop_rate(backend: str, batch: int, steps: int) -> float:
+    loop, policy = closed_loop(backend, batch, steps)
+    run_closed_loop(loop, policy, progress=False)  # warm-up
+    t0 = time.perf_counter()
+    run_closed_loop(loop, policy, progress=False)
+    return batch * steps / (time.perf_counter() - t0)
+
+
+def raw_mujoco_rate(steps: int) -> float:
+    plant = Manipulator2DoF()
+    model = mujoco.MjModel.from_xml_string(plant.mjcf(plant.nominal))
+    data = mujoco.MjData(model)
+    data.ctrl[:] = [50.0, 10.0]
+    for _ in range(1000):
+        mujoco.mj_step(model, data)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        mujoco.mj_step(model, data)
+    return steps / (time.perf_counter() - t0)
+
+
+CATEGORIES = [
+    ("MuJoCo mj_step (C)", lambda f, fn: "mj_step" in fn),
+    ("torch kernels (C++ ops)", lambda f, fn: f == "~" and ("torch" in fn or "Tensor" in fn)),
+    ("plant model (metarl/envs: model, friction)", lambda f, fn: any(s in f for s in ("metarl/envs/manipulator", "metarl/envs/plant", "metarl/envs/friction"))),
+    ("env step + backends (metarl/envs)", lambda f, fn: "metarl/envs" in f),
+    ("controller modules (metarl/modules)", lambda f, fn: "metarl/modules" in f or "metarl/controllers" in f),
+    ("runner + logging (metarl/rollout)", lambda f, fn: "metarl/rollout" in f),
+    ("tensordict plumbing (get/set/construct)", lambda f, fn: "tensordict" in f),
+    ("torchrl", lambda f, fn: "torchrl" in f),
+    ("torch python (nn.Module call, ...)", lambda f, fn: "/torch/" in f),
+    ("numpy / other", lambda f, fn: True),
+]
+
+
+def profile(backend: str, steps: int) -> list[tuple[str, float]]:
+    loop, policy = closed_loop(backend, 1, steps)
+    run_closed_loop(loop, policy, progress=False)
+    prof = cProfile.Profile()
+    prof.enable()
+    run_closed_loop(loop, policy, progress=False)
+    prof.disable()
+    stats = pstats.Stats(prof).stats
+    totals = {name: 0.0 for name, _ in CATEGORIES}
+    for (file, _, func), (_, _, tottime, _, _) in stats.items():
+        for name, match in CATEGORIES:
+            if match(file, func):
+                totals[name] += tottime
+                break
+    whole = sum(totals.values())
+    return [(name, 100 * t / whole) for name, t in sorted(totals.items(), key=lambda kv: -kv[1]) if t > 0]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer steps; print, do not write BENCHMARKS.md")
+    args = parser.parse_args()
+    scale = 0.2 if args.quick else 1.0
+    steps = {1: 4000, 64: 2000, 1024: 500}
+    rows = []
+    for backend in ("mujoco", "torch"):
+        for batch in (1, 64, 1024):
+            n = int(steps[batch] * scale) if not (backend == "mujoco" and batch == 1024) else int(100 * scale)
+            rate = closed_loop_rate(backend, batch, max(n, 20))
+            rows.append((backend, batch, rate))
+            print(f"{backend:6s} B={batch:5d}: {rate:,.0f} plant-steps/s", flush=True)
+    raw = raw_mujoco_rate(int(200_000 * scale))
+    print(f"raw MuJoCo mj_step: {raw:,.0f} steps/s")
+    profiles = {b: profile(b, int(2000 * scale)) for b in ("mujoco", "torch")}
+    if args.quick:
+        for b, p in profiles.items():
+            print(b, p)
+        return
+    lines = [
+        "# Benchmarks",
+        "",
+        f"Measured by `python benchmarks/closed_loop.py` on {platform.machine()}, {os.cpu_count()} cores, "
+        f"torch {torch.__version__} ({torch.get_num_threads()} threads), MuJoCo {mujoco.__version__}, "
+        f"{time.strftime('%Y-%m-%d')}. Closed loop = RISE (error -> RISE, Table 3 gains) on plants within +-50 %, "
+        "1 ms control period, including the env step, the policy chain and logging.",
+        "",
+        "## Closed-loop throughput",
+        "",
+        "| backend | B | plant-steps/s | one 40 s episode (s) | target | vs target |",
+        "|---|---|---|---|---|---|",
+    ]
+    for backend, batch, rate in rows:
+        target = TARGETS.get((backend, batch))
+        episode = EPISODE_STEPS * batch / rate
+        if target is None:
+            verdict, wording = "–", "–"
+        else:
+            wording = target[1]
+            verdict = "met" if rate >= target[0] else f"missed: {target[0] / rate:.1f}x too slow"
+        lines.append(f"| {backend} | {batch} | {rate:,.0f} | {episode:.1f} | {wording} | {verdict} |")
+    lines += [
+        "",
+        f"Raw MuJoCo `mj_step` of the same MJCF (one model, no Python per step but the loop): **{raw:,.0f} steps/s** "
+        f"(40 s at 1 kHz in {EPISODE_STEPS / raw:.2f} s).",
+        "",
+        "## Where the time goes (cProfile, B = 1, share of profiled time)",
+        "",
+    ]
+    for backend, parts in profiles.items():
+        lines.append(f"**{backend}**: " + "; ".join(f"{name} {share:.0f} %" for name, share in parts))
+        lines.append("")
+    (ROOT / "BENCHMARKS.md").write_text("\n".join(lines) + "\n")
+    print((ROOT / "BENCHMARKS.md").read_text())
+
+
+if __name__ == "__main__":
+    main()
