@@ -61,8 +61,9 @@ def _plot(logs, path, plant, title, events, window, key, ylabel, reference):
         ax.set_ylabel(ylabel.format(j + 1))
         ax.grid(alpha=0.3)
     handles, labels = axes[0, 0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", bbox_to_anchor=(0.5, 1.0), fontsize=8, ncol=len(labels), frameon=False)
     axes[-1, 0].set_xlabel("t (s)")
     if title:
-        fig.suptitle(title, y=1.06)
+        fig.suptitle(title, y=0.995)
+    fig.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.955), fontsize=9, ncol=len(labels), frameon=False)
+    fig.tight_layout(rect=(0, 0, 1, 0.91))
     _save(fig, path)

@@ -11,13 +11,25 @@ from metarl.rollout import run_closed_loop
 
 
 @pytest.mark.parametrize("name", ["rise", "oracle", "baseline"])
-def test_lean_runner_equals_torchrl_rollout(name):
+def test_fast_runner_equals_torchrl_rollout(name):
     env = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=2, t_final=0.3, events=EventsConfig(load_time=0.1)))
     closed_loop, policy = make_closed_loop(name, env, ControllersConfig())
     lean = run_closed_loop(closed_loop, policy, progress=False)
     reference = closed_loop.rollout(300, policy, break_when_any_done=False)
     for key in (keys.POS, keys.ACTION, keys.REG_E):
         torch.testing.assert_close(lean[key], reference[key], rtol=0, atol=0)
+
+
+def test_generic_path_with_other_transforms_equals_fast_path():
+    from torchrl.envs import RewardSum
+
+    env = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=2, t_final=0.2))
+    closed_loop, policy = make_closed_loop("baseline", env, ControllersConfig())
+    fast = run_closed_loop(closed_loop, policy, progress=False)
+    closed_loop.append_transform(RewardSum())
+    generic = run_closed_loop(closed_loop, policy, progress=False)
+    for key in (keys.POS, keys.ACTION, keys.FF_U):
+        torch.testing.assert_close(fast[key], generic[key], rtol=0, atol=0)
 
 
 @pytest.mark.parametrize("backend", ["torch", "mujoco"])

@@ -84,14 +84,12 @@ class MujocoBackend:
         self.params = params.clone()
         self._p = self.plant.prepare(self.params)
         self._raw = [(ph.model.ptr, ph.data.ptr) for ph in self.physics]
+        self._read_state()
 
-    @property
-    def q(self) -> torch.Tensor:
-        return torch.from_numpy(np.stack([d.qpos for _, d in self._raw]))
-
-    @property
-    def qd(self) -> torch.Tensor:
-        return torch.from_numpy(np.stack([d.qvel for _, d in self._raw]))
+    def _read_state(self) -> None:
+        """Copy qpos, qvel of every plant into fresh (B, n) tensors (read once per step)."""
+        self.q = torch.from_numpy(np.stack([d.qpos for _, d in self._raw]))
+        self.qd = torch.from_numpy(np.stack([d.qvel for _, d in self._raw]))
 
     def set_state(self, q: torch.Tensor, qd: torch.Tensor, mask: torch.Tensor | None = None) -> None:
         for i, (m, d) in enumerate(self._raw):
@@ -99,6 +97,7 @@ class MujocoBackend:
                 mujoco.mj_resetData(m, d)
                 d.qpos[:] = q[i].numpy()
                 d.qvel[:] = qd[i].numpy()
+        self._read_state()
 
     def step(self, u: torch.Tensor, d: torch.Tensor) -> None:
         dry = self.plant.coulomb_friction(self.qd, self._p)
@@ -109,6 +108,7 @@ class MujocoBackend:
             data.ctrl[:] = u_np[i]
             data.qfrc_applied[:] = f_np[i]
             mujoco.mj_step(m, data)
+        self._read_state()
 
 
 def make_backend(name: str, plant: EulerLagrangePlant, params: torch.Tensor, timestep: float):

@@ -175,26 +175,38 @@ class TrackingEnv(EnvBase):
         self.base_params = params.to(torch.float64).clone()
 
     # --- dynamics ---------------------------------------------------------------------------
-    def _observe(self, **extra) -> TensorDict:
-        # TensorDict._new_unsafe skips per-entry validation (~20 us a step for B = 1): every
-        # entry is built here with the spec's shape and dtype (check_env_specs is tested)
+    def _observation(self, **extra) -> dict:
+        """The observation as a flat dict keyed like the spec (nested keys as tuples)."""
         k = self._k
         q, qd = self.backend.q, self.backend.qd
         x_d, x_d_dot, x_d_ddot = self._ref_table[k].unbind(1)
-        B = self.batch_size
         dist = self._dist_table[k * self.cfg.substeps] if self._dist_table is not None else torch.zeros_like(q)
-        new = TensorDict._new_unsafe
-        return new(
-            {
-                keys.TIME: (k.to(torch.float64) * self.dt).unsqueeze(-1),
-                keys.POS: q,
-                keys.VEL: qd,
-                "ref": new({"x": x_d, "x_dot": x_d_dot, "x_ddot": x_d_ddot}, batch_size=B),
-                "plant": new({"params": self.params.clone(), "disturbance": dist}, batch_size=B),
-                **extra,
-            },
-            batch_size=B,
-        )
+        return {
+            keys.TIME: (k.to(torch.float64) * self.dt).unsqueeze(-1),
+            keys.POS: q,
+            keys.VEL: qd,
+            keys.REF_POS: x_d,
+            keys.REF_VEL: x_d_dot,
+            keys.REF_ACC: x_d_ddot,
+            keys.PLANT_PARAMS: self.params.clone(),
+            keys.PLANT_DISTURBANCE: dist,
+            **extra,
+        }
+
+    def _as_tensordict(self, flat: dict) -> TensorDict:
+        # TensorDict._new_unsafe skips per-entry validation (~20 us a step for B = 1): every
+        # entry is built by _observation with the spec's shape and dtype (check_env_specs is tested)
+        new, B = TensorDict._new_unsafe, self.batch_size
+        groups: dict = {}
+        top = {}
+        for key, value in flat.items():
+            if isinstance(key, tuple):
+                groups.setdefault(key[0], {})[key[1]] = value
+            else:
+                top[key] = value
+        for name, group in groups.items():
+            top[name] = new(group, batch_size=B)
+        return new(top, batch_size=B)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         mask = None
@@ -216,10 +228,15 @@ class TrackingEnv(EnvBase):
         x0 = self.x0.expand(self.batch_size[0], -1)
         self.backend.set_state(x0, torch.zeros_like(x0), mask)
         flag = lambda: torch.zeros(*self.batch_size, 1, dtype=torch.bool)  # noqa: E731
-        return self._observe(done=flag(), terminated=flag(), truncated=flag())
+        return self._as_tensordict(self._observation(done=flag(), terminated=flag(), truncated=flag()))
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        u = tensordict.get(keys.ACTION)
+        return self._as_tensordict(self.advance(tensordict.get(keys.ACTION)))
+
+    def advance(self, u: torch.Tensor) -> dict:
+        """One control period under the control u (B, n); the next observation, reward and
+        done flags as a flat dict (what ``_step`` wraps into a TensorDict). Raises
+        :class:`SimulationDiverged` naming the time and the state."""
         if u.dtype != torch.float64:
             u = u.to(torch.float64)
         if not self._loaded and self._load_step is not None and self._n >= self._load_step:
@@ -232,7 +249,7 @@ class TrackingEnv(EnvBase):
         self._k = self._k + 1
         self._n += 1
         q, qd = self.backend.q, self.backend.qd
-        if not bool((q.abs() <= self.cfg.max_position).all() & (qd.abs() <= self.cfg.max_velocity).all()):  # NaN fails too
+        if not (float(q.abs().max()) <= self.cfg.max_position and float(qd.abs().max()) <= self.cfg.max_velocity):  # NaN fails too
             if not bool(torch.isfinite(u).all()):
                 self._diverged("the action is not finite", u=u)
             self._diverged("the plant state diverged", x=q, x_dot=qd)
@@ -241,7 +258,7 @@ class TrackingEnv(EnvBase):
         if self.cfg.reward_r:
             cost = cost + self.cfg.reward_r * u.abs().sum(-1, keepdim=True)
         truncated = (k >= self.n_steps).unsqueeze(-1)
-        return self._observe(reward=torch.exp(-cost), done=truncated, terminated=torch.zeros_like(truncated), truncated=truncated.clone())  # reward: eq3.19
+        return self._observation(reward=torch.exp(-cost), done=truncated, terminated=torch.zeros_like(truncated), truncated=truncated.clone())  # reward: eq3.19
 
     def _diverged(self, what: str, **state) -> None:
         t = float(self._k[0]) * self.dt
