@@ -37,7 +37,7 @@ def run_controller(name: str, env_cfg: TrackingEnvConfig, controllers: Controlle
     trajectory = run_closed_loop(closed_loop, policy, progress=progress, desc=f"{tag}{name}", partial_log_path=partial)
     values = performance(trajectory, env.dt, metrics)
     if env_cfg.events.load_time is not None:
-        values["recovery_s"] = recovery_time(trajectory, env_cfg.events.load_time, metrics.recovery_tol)
+        values["recovery_s"] = recovery_time(trajectory, env_cfg.events.load_time, metrics.recovery_tol, metrics.recovery_hold)
     return trajectory, values
 
 

@@ -51,6 +51,8 @@ class MetricsConfig:
     """diagonal of R2, weight of the control rate in IAR (one entry per joint, or one for all)"""
     recovery_tol: float = 0.05
     """|x_tilde|_inf (rad) below which the plant counts as recovered after an event"""
+    recovery_hold: float = 1.0
+    """the error must stay below recovery_tol for at least this long (s) before the log ends"""
 
     def __post_init__(self):
         for name in ("q", "r1", "r2"):
@@ -59,6 +61,8 @@ class MetricsConfig:
                 raise ValueError(f"metric weights {name} must be finite and >= 0, got {w}")
         if not (math.isfinite(self.recovery_tol) and self.recovery_tol > 0):
             raise ValueError(f"recovery_tol must be > 0, got {self.recovery_tol}")
+        if not (math.isfinite(self.recovery_hold) and self.recovery_hold >= 0):
+            raise ValueError(f"recovery_hold must be >= 0, got {self.recovery_hold}")
 
 
 def performance(log: TensorDict, dt: float, cfg: MetricsConfig) -> dict[str, torch.Tensor]:
@@ -75,10 +79,11 @@ def performance(log: TensorDict, dt: float, cfg: MetricsConfig) -> dict[str, tor
     return {"IAE": iae, "CE": ce, "IAR": iar, "J_p": iae + ce + iar}
 
 
-def recovery_time(log: TensorDict, t_event: float, tol: float) -> torch.Tensor:
+def recovery_time(log: TensorDict, t_event: float, tol: float, hold: float = 0.0) -> torch.Tensor:
     """Time after ``t_event`` from which |x_tilde|_inf stays below ``tol`` to the end of the log.
 
-    Returns (B,) seconds; ``inf`` where the plant never settles, 0 where it never leaves the band.
+    Returns (B,) seconds; ``inf`` where the plant does not settle at least ``hold`` seconds
+    before the end of the log, 0 where it never leaves the band.
     """
     t = log.get(keys.TIME)[0, :, 0]
     err = (log.get(keys.POS) - log.get(keys.REF_POS)).abs().amax(-1)  # (B, T)
@@ -91,8 +96,8 @@ def recovery_time(log: TensorDict, t_event: float, tol: float) -> torch.Tensor:
     last_bad = torch.where(bad, idx, torch.full_like(idx, -1)).amax(-1)
     out = torch.zeros(err.shape[0], dtype=torch.float64)
     has_bad = last_bad >= 0
-    never = has_bad & (last_bad == t.shape[0] - 1)
     settle = t[(last_bad + 1).clamp(max=t.shape[0] - 1)]
+    never = has_bad & ((last_bad == t.shape[0] - 1) | (settle > t[-1] - hold + 1e-12))
     out = torch.where(has_bad, settle - t_event, out)
     return torch.where(never, torch.full_like(out, math.inf), out)
 

@@ -44,6 +44,9 @@ def test_recovery_time():
     assert float(rec[0]) == pytest.approx(1.5, abs=dt + 1e-9)
     assert math.isinf(float(rec[1]))
     assert float(recovery_time(log[:1], 6.0, tol=0.05)[0]) == 0.0  # never leaves the band
+    # settling 1.5 s after the event leaves 5.5 s of band before the end: with a 6 s hold, not recovered
+    assert float(recovery_time(log[:1], 3.0, tol=0.05, hold=5.0)[0]) == pytest.approx(1.5, abs=dt + 1e-9)
+    assert math.isinf(float(recovery_time(log[:1], 3.0, tol=0.05, hold=6.0)[0]))
     with pytest.raises(ValueError):
         recovery_time(log, 50.0, tol=0.05)
 

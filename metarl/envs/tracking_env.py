@@ -261,13 +261,12 @@ class TrackingEnv(EnvBase):
         return self._observation(reward=torch.exp(-cost), done=truncated, terminated=torch.zeros_like(truncated), truncated=truncated.clone())  # reward: eq3.19
 
     def _diverged(self, what: str, **state) -> None:
+        """Raise SimulationDiverged naming the time, the offending plants and their state."""
         t = float(self._k[0]) * self.dt
-        shown = {k: v.tolist() for k, v in state.items()}
-        bad = ""
-        for k, v in state.items():
-            rows = (~torch.isfinite(v)).any(-1) | (v.abs() > (self.cfg.max_position if k == "x" else self.cfg.max_velocity)).any(-1) if k != "u" else ~torch.isfinite(v).all(-1)
-            idx = rows.nonzero().flatten().tolist()
-            if idx:
-                bad = f" (plants {idx[:10]})"
-                break
-        raise SimulationDiverged(f"simulation diverged at t = {t:.4f} s: {what}{bad}; state {shown if self.batch_size[0] <= 4 else {k: v[idx[:4]].tolist() for k, v in state.items()}}", t, shown)
+        limits = {"x": self.cfg.max_position, "x_dot": self.cfg.max_velocity, "u": math.inf}
+        bad = torch.zeros(self.batch_size[0], dtype=torch.bool)
+        for name, value in state.items():
+            bad |= ~(value.abs() <= limits[name]).all(-1)  # NaN counts as bad
+        plants = bad.nonzero().flatten().tolist()[:4] or [0]
+        shown = {name: value[plants].tolist() for name, value in state.items()}
+        raise SimulationDiverged(f"simulation diverged at t = {t:.4f} s: {what} (plants {plants}); state {shown}", t, shown)
