@@ -4,7 +4,7 @@
     python benchmarks/closed_loop.py --quick    # fewer steps, prints only
 
 Plant-steps/s = batch size x control steps / wall time of ``run_closed_loop`` (env + policy +
-logging, after a warm-up run). The profile section splits one B = 1 run of each backend by
+logging of every step, after a warm-up run; the median of three runs). The profile section splits one B = 1 run of each backend by
 where cProfile finds the time.
 """
 
@@ -44,12 +44,16 @@ def closed_loop(backend: str, batch: int, steps: int, controller: str = "rise"):
     return loop, policy
 
 
-def closed_loop_rate(backend: str, batch: int, steps: int) -> float:
+def closed_loop_rate(backend: str, batch: int, steps: int, repeats: int = 3) -> float:
+    """Median over ``repeats`` runs (after a warm-up) of plant-steps per second."""
     loop, policy = closed_loop(backend, batch, steps)
     run_closed_loop(loop, policy, progress=False)  # warm-up
-    t0 = time.perf_counter()
-    run_closed_loop(loop, policy, progress=False)
-    return batch * steps / (time.perf_counter() - t0)
+    rates = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        run_closed_loop(loop, policy, progress=False)
+        rates.append(batch * steps / (time.perf_counter() - t0))
+    return sorted(rates)[len(rates) // 2]
 
 
 def raw_mujoco_rate(steps: int) -> float:
@@ -149,7 +153,8 @@ def main() -> None:
         f"Measured by `python benchmarks/closed_loop.py` on {platform.machine()}, {os.cpu_count()} cores, "
         f"torch {torch.__version__} ({torch.get_num_threads()} threads), MuJoCo {mujoco.__version__}, "
         f"{time.strftime('%Y-%m-%d')}. Closed loop = RISE (error -> RISE, Table 3 gains) on plants within +-50 %, "
-        "1 ms control period, including the env step, the policy chain and logging.",
+        "1 ms control period, including the env step, the policy chain and logging every step; "
+        "the median of three runs.",
         "",
         "## Closed-loop throughput",
         "",

@@ -3,17 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
-import logging
 from pathlib import Path
 
 import torch
 
 from metarl.controllers import ControllersConfig, make_closed_loop
 from metarl.envs import TrackingEnv, TrackingEnvConfig
-from metarl.metrics import MetricsConfig, performance, recovery_time
+from metarl.metrics import MetricsConfig, PerformanceAccumulator
 from metarl.rollout import atomic_save, run_closed_loop
-
-log = logging.getLogger(__name__)
 
 SIMULATIONS = ("sim1", "sim2")
 
@@ -29,21 +26,32 @@ def simulation_env_config(sim: str, env_cfg: TrackingEnvConfig, load_time: float
     return dataclasses.replace(env_cfg, events=events)
 
 
-def run_controller(name: str, env_cfg: TrackingEnvConfig, controllers: ControllersConfig, metrics: MetricsConfig, progress: bool = True, out_dir: Path | None = None, tag: str = ""):
-    """Run one controller on the plants of ``env_cfg``; return (log, per-plant metrics)."""
+def run_controller(
+    name: str,
+    env_cfg: TrackingEnvConfig,
+    controllers: ControllersConfig,
+    metrics: MetricsConfig,
+    progress: bool = True,
+    out_dir: Path | None = None,
+    tag: str = "",
+    log_every: int = 1,
+):
+    """Run one controller on the plants of ``env_cfg``; return (log, per-plant metrics).
+
+    The metrics see every control period; the returned log keeps every ``log_every``-th."""
     env = TrackingEnv(env_cfg)
     closed_loop, policy = make_closed_loop(name, env, controllers)
-    partial = None if out_dir is None else out_dir / f"partial_log_{tag}{name}.pt"
-    trajectory = run_closed_loop(closed_loop, policy, progress=progress, desc=f"{tag}{name}", partial_log_path=partial)
-    values = performance(trajectory, env.dt, metrics)
-    if env_cfg.events.load_time is not None:
-        values["recovery_s"] = recovery_time(trajectory, env_cfg.events.load_time, metrics.recovery_tol, metrics.recovery_hold)
-    return trajectory, values
+    label = f"{tag}_{name}" if tag else name
+    partial = None if out_dir is None else out_dir / f"partial_log_{label}.pt"
+    acc = PerformanceAccumulator(metrics, env.dt, env_cfg.events.load_time)
+    trajectory = run_closed_loop(closed_loop, policy, progress=progress, desc=label, partial_log_path=partial, log_every=log_every, on_chunk=acc.update)
+    return trajectory, acc.result()
 
 
-def save_log(trajectory, path: Path, every: int = 10) -> None:
-    """The log decimated to every ``every``-th control period, saved atomically (torch.load(..., weights_only=True) reads it)."""
-    atomic_save(_flat(trajectory[:, ::every], every), path)
+def save_log(trajectory, path: Path, every: int) -> None:
+    """A (decimated) log, keys flattened with "/", saved atomically; ``every`` = control periods
+    between entries. ``torch.load(path, weights_only=True)`` reads it."""
+    atomic_save(_flat(trajectory, every), path)
 
 
 def _flat(trajectory, every: int) -> dict:

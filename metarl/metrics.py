@@ -65,41 +65,84 @@ class MetricsConfig:
             raise ValueError(f"recovery_hold must be >= 0, got {self.recovery_hold}")
 
 
+class PerformanceAccumulator:
+    """The eq5.1 integrals, and the recovery time after ``t_event``, accumulated over consecutive
+    (B, T_chunk) chunks of a closed-loop log at the control rate, so that a long run of many
+    plants needs no full-rate log in memory. ``update`` each chunk in order, then ``result``."""
+
+    def __init__(self, cfg: MetricsConfig, dt: float, t_event: float | None = None):
+        self.cfg, self.dt, self.t_event = cfg, dt, t_event
+        self.weights = None
+        self.totals = None  # (IAE, CE, IAR), each (B,)
+        self.u_last = None
+        self.last_bad = None  # time of the last out-of-band sample after t_event, -inf if none
+        self.t_end = None
+
+    def _weights(self, n: int):
+        ws = [torch.tensor(getattr(self.cfg, w), dtype=torch.float64) for w in ("q", "r1", "r2")]
+        if any(w.shape not in ((n,), (1,)) for w in ws):
+            raise ValueError(f"metric weights need one entry per joint ({n}) or one for all, got q={self.cfg.q}, r1={self.cfg.r1}, r2={self.cfg.r2}")
+        return ws
+
+    def update(self, chunk: TensorDict) -> None:
+        x_tilde = chunk.get(keys.POS) - chunk.get(keys.REF_POS)
+        u = chunk.get(keys.ACTION)
+        if self.weights is None:
+            self.weights = self._weights(u.shape[-1])
+            self.totals = [torch.zeros(u.shape[0], dtype=torch.float64) for _ in range(3)]
+        q, r1, r2 = self.weights
+        du = u[:, 1:] - u[:, :-1]
+        if self.u_last is not None:
+            du = torch.cat([(u[:, 0] - self.u_last).unsqueeze(1), du], 1)
+        self.u_last = u[:, -1]
+        self.totals[0] += (x_tilde.abs() * q).sum((-1, -2)) * self.dt  # IAE
+        self.totals[1] += (u.abs() * r1).sum((-1, -2)) * self.dt  # CE
+        self.totals[2] += (du.abs() * r2).sum((-1, -2))  # IAR: total variation of u
+        if self.t_event is not None:
+            t = chunk.get(keys.TIME)[:, :, 0]  # (B, T)
+            err = x_tilde.abs().amax(-1)
+            bad = (err > self.cfg.recovery_tol) & (t >= self.t_event - 1e-12)
+            last = torch.where(bad, t, torch.full_like(t, -math.inf)).amax(-1)
+            self.last_bad = last if self.last_bad is None else torch.maximum(self.last_bad, last)
+            self.t_end = t[:, -1]
+
+    def result(self) -> dict[str, torch.Tensor]:
+        """IAE, CE, IAR, J_p (B,) and, with an event, recovery_s: seconds after t_event from
+        which |x_tilde|_inf stays below recovery_tol, held at least recovery_hold before the
+        end of the log (inf if not), 0 if the error never left the band."""
+        if self.totals is None:
+            raise ValueError("no samples were accumulated")
+        iae, ce, iar = self.totals
+        out = {"IAE": iae, "CE": ce, "IAR": iar, "J_p": iae + ce + iar}
+        if self.t_event is not None:
+            if bool((self.t_end < self.t_event - 1e-12).any()):
+                raise ValueError(f"event time {self.t_event} is after the end of the log ({float(self.t_end.min())} s)")
+            settle = self.last_bad + self.dt  # the first sample back in the band
+            never = (self.last_bad >= self.t_end - 1e-12) | (settle > self.t_end - self.cfg.recovery_hold + 1e-12)
+            rec = torch.where(torch.isinf(self.last_bad), torch.zeros_like(settle), settle - self.t_event)
+            out["recovery_s"] = torch.where(never & ~torch.isinf(self.last_bad), torch.full_like(rec, math.inf), rec)
+        return out
+
+
 def performance(log: TensorDict, dt: float, cfg: MetricsConfig) -> dict[str, torch.Tensor]:
     """IAE, CE, IAR and J_p (eq5.1) of each plant of a (B, T) closed-loop log -> (B,) each."""
-    x_tilde = log.get(keys.POS) - log.get(keys.REF_POS)
-    u = log.get(keys.ACTION)
-    n = u.shape[-1]
-    q, r1, r2 = (torch.tensor(getattr(cfg, w), dtype=torch.float64) for w in ("q", "r1", "r2"))
-    if any(w.shape not in ((n,), (1,)) for w in (q, r1, r2)):
-        raise ValueError(f"metric weights need one entry per joint ({n}) or one for all, got q={cfg.q}, r1={cfg.r1}, r2={cfg.r2}")
-    iae = (x_tilde.abs() * q).sum((-1, -2)) * dt
-    ce = (u.abs() * r1).sum((-1, -2)) * dt
-    iar = ((u[:, 1:] - u[:, :-1]).abs() * r2).sum((-1, -2))
-    return {"IAE": iae, "CE": ce, "IAR": iar, "J_p": iae + ce + iar}
+    acc = PerformanceAccumulator(cfg, dt)
+    acc.update(log)
+    return acc.result()
 
 
 def recovery_time(log: TensorDict, t_event: float, tol: float, hold: float = 0.0) -> torch.Tensor:
     """Time after ``t_event`` from which |x_tilde|_inf stays below ``tol`` to the end of the log.
 
     Returns (B,) seconds; ``inf`` where the plant does not settle at least ``hold`` seconds
-    before the end of the log, 0 where it never leaves the band.
+    before the end of the log, 0 where it never leaves the band. The log's samples must be
+    uniformly spaced (its sample spacing plays the role of dt).
     """
     t = log.get(keys.TIME)[0, :, 0]
-    err = (log.get(keys.POS) - log.get(keys.REF_POS)).abs().amax(-1)  # (B, T)
-    after = t >= t_event - 1e-12
-    if not bool(after.any()):
-        raise ValueError(f"event time {t_event} is after the end of the log ({float(t[-1])} s)")
-    bad = (err > tol) & after
-    # index of the last violation; recovered from the next sample on
-    idx = torch.arange(t.shape[0]).expand_as(bad)
-    last_bad = torch.where(bad, idx, torch.full_like(idx, -1)).amax(-1)
-    out = torch.zeros(err.shape[0], dtype=torch.float64)
-    has_bad = last_bad >= 0
-    settle = t[(last_bad + 1).clamp(max=t.shape[0] - 1)]
-    never = has_bad & ((last_bad == t.shape[0] - 1) | (settle > t[-1] - hold + 1e-12))
-    out = torch.where(has_bad, settle - t_event, out)
-    return torch.where(never, torch.full_like(out, math.inf), out)
+    spacing = float(t[1] - t[0]) if t.shape[0] > 1 else 0.0
+    acc = PerformanceAccumulator(MetricsConfig(recovery_tol=tol, recovery_hold=hold), spacing, t_event)
+    acc.update(log.select(keys.TIME, keys.POS, keys.REF_POS).set(keys.ACTION, torch.zeros_like(log.get(keys.POS))))
+    return acc.result()["recovery_s"]
 
 
 def summarize(values: torch.Tensor) -> dict[str, float]:

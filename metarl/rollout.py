@@ -31,6 +31,47 @@ def atomic_save(obj, path: str | os.PathLike) -> None:
     os.replace(tmp, path)
 
 
+class ChunkedLog:
+    """Per-step tensors gathered in chunks of ``chunk`` steps: each full chunk (B, chunk) is
+    handed to ``on_chunk`` (e.g. a metrics accumulator, at the full control rate) and kept
+    decimated to every ``every``-th step, so memory stays bounded for long runs of many plants."""
+
+    def __init__(self, log_keys, every: int = 1, chunk: int = 1000, on_chunk=None):
+        if every < 1 or chunk < 1:
+            raise ValueError(f"log every and chunk must be >= 1, got {every}, {chunk}")
+        self.keys, self.every, self.chunk, self.on_chunk = list(log_keys), every, chunk, on_chunk
+        self.current = {key: [] for key in self.keys}
+        self.kept: list[TensorDict] = []
+        self.n = 0  # steps seen
+        self.offset = 0  # steps before the current chunk
+
+    def append(self, values) -> None:
+        for key, buf in self.current.items():
+            buf.append(values[key])  # every entry is a fresh tensor: no copy needed
+        self.n += 1
+        if self.n - self.offset == self.chunk:
+            self.flush()
+
+    def flush(self) -> None:
+        m = self.n - self.offset
+        if m == 0:
+            return
+        stacked = {key: torch.stack(buf, 1) for key, buf in self.current.items()}
+        chunk = TensorDict(stacked, batch_size=next(iter(stacked.values())).shape[:2])
+        if self.on_chunk is not None:
+            self.on_chunk(chunk)
+        first = (-self.offset) % self.every  # keep global steps 0, every, 2 every, ...
+        self.kept.append(chunk[:, first :: self.every])
+        self.current = {key: [] for key in self.keys}
+        self.offset = self.n
+
+    def result(self) -> TensorDict:
+        self.flush()
+        if not self.kept:
+            return TensorDict({}, batch_size=[])
+        return torch.cat(self.kept, 1)
+
+
 def run_closed_loop(
     env: TransformedEnv,
     policy,
@@ -38,12 +79,17 @@ def run_closed_loop(
     progress: bool = True,
     desc: str = "closed loop",
     partial_log_path: str | os.PathLike | None = None,
+    log_every: int = 1,
+    on_chunk=None,
+    chunk: int = 1000,
 ) -> TensorDict:
-    """Step ``policy`` and ``env`` until the episode ends; return the log, shape (B, T).
+    """Step ``policy`` and ``env`` until the episode ends; return the log, shape (B, T / log_every).
 
     Entry k of the log holds the observation at t_k and the control applied on [t_k, t_k+1).
-    If the simulation diverges, the log up to the failure is attached to the raised
-    :class:`SimulationDiverged` (``err.log``) and, if ``partial_log_path`` is given, saved there.
+    ``on_chunk`` sees every step (in chunks of ``chunk`` steps, e.g. to accumulate metrics)
+    while the returned log keeps every ``log_every``-th. If the simulation diverges, the log up
+    to the failure is attached to the raised :class:`SimulationDiverged` (``err.log``) and, if
+    ``partial_log_path`` is given, saved there.
 
     When the policy is a chain of :class:`~metarl.modules.td.TensorModule` and the env's only
     transforms are InitTracker and TensorDictPrimers (every closed loop metarl builds), the loop
@@ -56,16 +102,16 @@ def run_closed_loop(
     program = _tensor_program(env, policy)
     td = env.reset()
     state = {key: td.get(key) for key in td.keys(True, True)} if program else td
-    buffers: dict = {}
+    record = None
     bar = tqdm(total=n_steps, desc=desc, disable=not progress, mininterval=0.5, unit="step")
-    k = 0
     try:
         with torch.no_grad():
             if program:
                 modules, carried, init_keys = program
                 _check_keys(modules, state)
                 not_init = torch.zeros(*base.batch_size, 1, dtype=torch.bool)
-                buffers = {key: [] for key in log_keys if key in state or any(key in m.out_keys for m in modules)}
+                produced = set(state).union(*(m.out_keys for m in modules))
+                record = ChunkedLog([key for key in log_keys if key in produced], log_every, chunk, on_chunk)
                 for k in range(n_steps):
                     for m in modules:
                         out = m.module(*[state[key] for key in m.in_keys])
@@ -73,8 +119,7 @@ def run_closed_loop(
                             out = (out,)
                         for key, value in zip(m.out_keys, out):
                             state[key] = value
-                    for key, buf in buffers.items():
-                        buf.append(state[key])  # every entry is a fresh tensor: no copy needed
+                    record.append(state)
                     nxt = base.advance(state[keys.ACTION])
                     for key in carried:
                         nxt[key] = state.get(("next", *key), state[key])
@@ -86,23 +131,21 @@ def run_closed_loop(
             else:
                 for k in range(n_steps):
                     td = policy(td)
-                    if k == 0:
-                        buffers = {key: [] for key in log_keys if key in td.keys(True, True)}
-                    for key, buf in buffers.items():
-                        buf.append(td.get(key))
+                    if record is None:
+                        record = ChunkedLog([key for key in log_keys if key in td.keys(True, True)], log_every, chunk, on_chunk)
+                    record.append(td)
                     td = step_mdp(env.step(td), exclude_action=False)
                     if k % 1000 == 999:
                         bar.update(1000)
-            k = n_steps
     except SimulationDiverged as err:
-        err.log = _to_td(buffers, k + 1 if buffers else 0)  # entry k holds the control that diverged
+        err.log = record.result() if record is not None else TensorDict({}, batch_size=[])  # the last entry holds the control that diverged
         if partial_log_path is not None:
             atomic_save(err.log.to_dict(), partial_log_path)
-            log.error("%s; partial log of %d steps saved to %s", err, err.log.shape[-1] if err.log.batch_dims > 1 else 0, partial_log_path)
+            log.error("%s; partial log of %d entries saved to %s", err, err.log.shape[-1] if err.log.batch_dims > 1 else 0, partial_log_path)
         raise
     finally:
         bar.close()
-    return _to_td(buffers, k)
+    return record.result()
 
 
 def _tensor_program(env: TransformedEnv, policy):
@@ -140,14 +183,3 @@ def _check_keys(modules, state) -> None:
         if missing:
             raise KeyError(f"{type(m.module).__name__} needs the keys {missing}, which neither the env nor an earlier module provides")
         known.update(m.out_keys)
-
-
-def _to_td(buffers: dict, k: int) -> TensorDict:
-    if not buffers or k == 0:
-        return TensorDict({}, batch_size=[])
-    stacked = {key: torch.stack(buf[:k], 1) for key, buf in buffers.items()}
-    B = next(iter(stacked.values())).shape[0]
-    out = TensorDict({}, batch_size=[B, k])
-    for key, value in stacked.items():
-        out.set(key, value)
-    return out

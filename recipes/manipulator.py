@@ -53,7 +53,7 @@ class ManipulatorRecipe:
     load_frac: float = 0.25
     """size of sim1's payload step (fraction of m2)"""
     log_every: int = 10
-    """save every n-th control period of each log"""
+    """keep every n-th control period in the logs and figures (metrics use every period)"""
     progress: bool = True
     """show a progress bar"""
 
@@ -84,7 +84,7 @@ def run(cfg: ManipulatorRecipe, out: Path) -> dict:
     for sim, env_cfg in env_cfgs.items():
         logs = {}
         for name in cfg.controllers:
-            trajectory, values = run_controller(name, env_cfg, cfg.gains, cfg.metrics, cfg.progress, out, tag=f"{sim}/")
+            trajectory, values = run_controller(name, env_cfg, cfg.gains, cfg.metrics, cfg.progress, out, tag=sim, log_every=cfg.log_every)
             logs[name] = trajectory
             results[f"{sim}/{name}"] = {m: summarize(v) for m, v in values.items()}
             raw[f"{sim}/{name}"] = {m: v.tolist() for m, v in values.items()}

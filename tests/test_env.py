@@ -129,3 +129,18 @@ def test_non_finite_action_is_rejected():
     td.set("action", torch.tensor([[float("nan"), 0.0]], dtype=torch.float64))
     with pytest.raises(SimulationDiverged, match="action is not finite"):
         env.step(td)
+
+
+def test_partial_reset_restarts_only_the_selected_plants():
+    env = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=3, t_final=1.0))
+    td = env.reset()
+    for _ in range(5):
+        td.set("action", torch.ones(3, 2, dtype=torch.float64))
+        td = env.step(td)["next"]
+    moved = td[keys.POS].clone()
+    out = env.reset(td.set("_reset", torch.tensor([[False], [True], [False]])))
+    assert out[keys.TIME][:, 0].tolist() == pytest.approx([0.005, 0.0, 0.005])
+    assert torch.equal(out[keys.POS][1], torch.zeros(2, dtype=torch.float64))
+    assert torch.equal(out[keys.POS][0], moved[0])
+    ref = env.reference(out[keys.TIME][:, 0], 0)
+    torch.testing.assert_close(out[keys.REF_POS], ref)

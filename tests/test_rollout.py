@@ -56,3 +56,21 @@ def test_divergence_names_time_and_state_and_keeps_the_log(tmp_path):
     saved = torch.load(path, weights_only=True)
     assert saved["action"].shape == (1, n, 2)
     assert not list(tmp_path.glob(".*tmp*"))  # nothing half-written left behind
+
+
+def test_chunked_metrics_and_decimated_log_match_the_full_log():
+    from metarl.metrics import MetricsConfig, PerformanceAccumulator, performance, recovery_time
+
+    env = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=3, t_final=1.0, events=EventsConfig(load_time=0.4)))
+    closed_loop, policy = make_closed_loop("baseline", env, ControllersConfig())
+    full = run_closed_loop(closed_loop, policy, progress=False)
+    cfg = MetricsConfig(recovery_tol=0.5, recovery_hold=0.1)
+    acc = PerformanceAccumulator(cfg, env.dt, 0.4)
+    decimated = run_closed_loop(closed_loop, policy, progress=False, log_every=7, on_chunk=acc.update, chunk=123)
+    chunked = acc.result()
+    whole = performance(full, env.dt, cfg)
+    for m in ("IAE", "CE", "IAR", "J_p"):
+        torch.testing.assert_close(chunked[m], whole[m], rtol=1e-12, atol=0)
+    torch.testing.assert_close(chunked["recovery_s"], recovery_time(full, 0.4, 0.5, 0.1), rtol=0, atol=1e-12)
+    torch.testing.assert_close(decimated[keys.POS], full[keys.POS][:, ::7], rtol=0, atol=0)
+    assert decimated.shape == (3, len(range(0, 1000, 7)))

@@ -154,6 +154,7 @@ class TrackingEnv(EnvBase):
         self.backend = make_backend(self.cfg.backend, self.plant, self.params, self.dt / self.cfg.substeps)
         self._k = torch.zeros(self.batch_size[0], dtype=torch.long)  # control step of each plant
         self._n = 0  # control steps since the last full reset
+        self._sync = True  # all plants at the same step (no partial reset since the last full one)
         self._loaded = False
 
     def sample_params(self, batch: int) -> torch.Tensor:
@@ -177,12 +178,21 @@ class TrackingEnv(EnvBase):
     # --- dynamics ---------------------------------------------------------------------------
     def _observation(self, **extra) -> dict:
         """The observation as a flat dict keyed like the spec (nested keys as tuples)."""
-        k = self._k
         q, qd = self.backend.q, self.backend.qd
-        x_d, x_d_dot, x_d_ddot = self._ref_table[k].unbind(1)
-        dist = self._dist_table[k * self.cfg.substeps] if self._dist_table is not None else torch.zeros_like(q)
+        B, S = self.batch_size[0], self.cfg.substeps
+        if self._sync:  # all plants at step n (the usual case): copy one table row per plant
+            n = self._n
+            ref = self._ref_table[n].expand(B, -1, -1).clone()
+            t = torch.full((B, 1), n * self.dt, dtype=torch.float64)
+            dist = self._dist_table[n * S].expand(B, -1).clone() if self._dist_table is not None else torch.zeros_like(q)
+        else:  # after a partial reset each plant has its own step k
+            k = self._k
+            ref = self._ref_table[k]
+            t = (k.to(torch.float64) * self.dt).unsqueeze(-1)
+            dist = self._dist_table[k * S] if self._dist_table is not None else torch.zeros_like(q)
+        x_d, x_d_dot, x_d_ddot = ref.unbind(1)
         return {
-            keys.TIME: (k.to(torch.float64) * self.dt).unsqueeze(-1),
+            keys.TIME: t,
             keys.POS: q,
             keys.VEL: qd,
             keys.REF_POS: x_d,
@@ -217,6 +227,7 @@ class TrackingEnv(EnvBase):
         if mask is None:
             self._k.zero_()
             self._n = 0
+            self._sync = True
             self._loaded = False
             self.params = self.base_params.clone()
         else:
@@ -224,6 +235,7 @@ class TrackingEnv(EnvBase):
                 raise NotImplementedError("a partial reset after the parameter step is not supported; reset all plants")
             self._k[mask] = 0
             self._n = int(self._k.max())
+            self._sync = bool((self._k == self._k[0]).all())
         self.backend.set_params(self.params)
         x0 = self.x0.expand(self.batch_size[0], -1)
         self.backend.set_state(x0, torch.zeros_like(x0), mask)
@@ -253,12 +265,13 @@ class TrackingEnv(EnvBase):
             if not bool(torch.isfinite(u).all()):
                 self._diverged("the action is not finite", u=u)
             self._diverged("the plant state diverged", x=q, x_dot=qd)
-        k = self._k
-        cost = self.cfg.reward_q * (q - self._ref_table[k, 0]).abs().sum(-1, keepdim=True)
+        truncated = (self._k >= self.n_steps).unsqueeze(-1)
+        obs = self._observation(done=truncated, terminated=torch.zeros_like(truncated), truncated=truncated.clone())
+        cost = self.cfg.reward_q * (q - obs[keys.REF_POS]).abs().sum(-1, keepdim=True)
         if self.cfg.reward_r:
             cost = cost + self.cfg.reward_r * u.abs().sum(-1, keepdim=True)
-        truncated = (k >= self.n_steps).unsqueeze(-1)
-        return self._observation(reward=torch.exp(-cost), done=truncated, terminated=torch.zeros_like(truncated), truncated=truncated.clone())  # reward: eq3.19
+        obs["reward"] = torch.exp(-cost)  # eq3.19
+        return obs
 
     def _diverged(self, what: str, **state) -> None:
         """Raise SimulationDiverged naming the time, the offending plants and their state."""
