@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
 from pathlib import Path
@@ -104,6 +105,8 @@ def run_closed_loop(
     state = {key: td.get(key) for key in td.keys(True, True)} if program else td
     record = None
     bar = tqdm(total=n_steps, desc=desc, disable=not progress, mininterval=0.5, unit="step")
+    gc_was_enabled = gc.isenabled()
+    gc.disable()  # the loop makes ~10 short-lived tensors a step and no reference cycles
     try:
         with torch.no_grad():
             if program:
@@ -112,12 +115,13 @@ def run_closed_loop(
                 not_init = torch.zeros(*base.batch_size, 1, dtype=torch.bool)
                 produced = set(state).union(*(m.out_keys for m in modules))
                 record = ChunkedLog([key for key in log_keys if key in produced], log_every, chunk, on_chunk)
+                calls = [(_callable(m.module), tuple(m.in_keys), tuple(m.out_keys)) for m in modules]
                 for k in range(n_steps):
-                    for m in modules:
-                        out = m.module(*[state[key] for key in m.in_keys])
+                    for fn, in_keys, out_keys in calls:
+                        out = fn(*[state[key] for key in in_keys])
                         if not isinstance(out, tuple):
                             out = (out,)
-                        for key, value in zip(m.out_keys, out):
+                        for key, value in zip(out_keys, out):
                             state[key] = value
                     record.append(state)
                     nxt = base.advance(state[keys.ACTION])
@@ -144,6 +148,8 @@ def run_closed_loop(
             log.error("%s; partial log of %d entries saved to %s", err, err.log.shape[-1] if err.log.batch_dims > 1 else 0, partial_log_path)
         raise
     finally:
+        if gc_was_enabled:
+            gc.enable()
         bar.close()
     return record.result()
 
@@ -159,6 +165,12 @@ def _tensor_program(env: TransformedEnv, policy):
     init_keys = [t.init_key for t in transforms if isinstance(t, InitTracker)]
     carried = [key if isinstance(key, tuple) else (key,) for t in transforms if isinstance(t, TensorDictPrimer) for key in t.primers.keys(True, True)]
     return modules, carried, init_keys
+
+
+def _callable(module):
+    """``module.forward`` when no hooks are registered (saves nn.Module's call machinery)."""
+    hooks = (module._forward_hooks, module._forward_pre_hooks, module._backward_hooks, module._backward_pre_hooks)
+    return module if any(hooks) or torch.nn.modules.module._has_any_global_hook() else module.forward
 
 
 def _flatten(policy):

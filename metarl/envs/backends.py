@@ -88,8 +88,13 @@ class MujocoBackend:
 
     def _read_state(self) -> None:
         """Copy qpos, qvel of every plant into fresh (B, n) tensors (read once per step)."""
-        self.q = torch.from_numpy(np.stack([d.qpos for _, d in self._raw]))
-        self.qd = torch.from_numpy(np.stack([d.qvel for _, d in self._raw]))
+        if len(self._raw) == 1:  # np.stack costs ~5 us even for one row
+            d = self._raw[0][1]
+            self.q = torch.from_numpy(d.qpos.copy()).unsqueeze(0)
+            self.qd = torch.from_numpy(d.qvel.copy()).unsqueeze(0)
+        else:
+            self.q = torch.from_numpy(np.stack([d.qpos for _, d in self._raw]))
+            self.qd = torch.from_numpy(np.stack([d.qvel for _, d in self._raw]))
 
     def set_state(self, q: torch.Tensor, qd: torch.Tensor, mask: torch.Tensor | None = None) -> None:
         for i, (m, d) in enumerate(self._raw):

@@ -70,6 +70,16 @@ class TrackingEnvConfig:
     """|x_dot| above this (rad/s) counts as divergence"""
 
 
+@dataclass
+class _Clock:
+    """Step counters of a TrackingEnv."""
+
+    k: torch.Tensor  # control step of each plant
+    n: int = 0  # control steps since the last full reset
+    sync: bool = True  # all plants at the same step (no partial reset since the last full one)
+    loaded: bool = False  # the parameter step has happened
+
+
 class TrackingEnv(EnvBase):
     """B independent plants (each with its own parameters) tracking x_d(t).
 
@@ -152,10 +162,9 @@ class TrackingEnv(EnvBase):
         self.base_params = self.sample_params(self.batch_size[0])
         self.params = self.base_params.clone()
         self.backend = make_backend(self.cfg.backend, self.plant, self.params, self.dt / self.cfg.substeps)
-        self._k = torch.zeros(self.batch_size[0], dtype=torch.long)  # control step of each plant
-        self._n = 0  # control steps since the last full reset
-        self._sync = True  # all plants at the same step (no partial reset since the last full one)
-        self._loaded = False
+        # the step counters live on a plain object: setting attributes of an EnvBase (an
+        # nn.Module) costs ~3 us each, twice a step
+        self._clock = _Clock(k=torch.zeros(self.batch_size[0], dtype=torch.long))
 
     def sample_params(self, batch: int) -> torch.Tensor:
         """(B, P): every uncertain parameter uniform within +-p % of nominal (seeded)."""
@@ -180,13 +189,13 @@ class TrackingEnv(EnvBase):
         """The observation as a flat dict keyed like the spec (nested keys as tuples)."""
         q, qd = self.backend.q, self.backend.qd
         B, S = self.batch_size[0], self.cfg.substeps
-        if self._sync:  # all plants at step n (the usual case): copy one table row per plant
-            n = self._n
+        if self._clock.sync:  # all plants at step n (the usual case): copy one table row per plant
+            n = self._clock.n
             ref = self._ref_table[n].expand(B, -1, -1).clone()
             t = torch.full((B, 1), n * self.dt, dtype=torch.float64)
             dist = self._dist_table[n * S].expand(B, -1).clone() if self._dist_table is not None else torch.zeros_like(q)
         else:  # after a partial reset each plant has its own step k
-            k = self._k
+            k = self._clock.k
             ref = self._ref_table[k]
             t = (k.to(torch.float64) * self.dt).unsqueeze(-1)
             dist = self._dist_table[k * S] if self._dist_table is not None else torch.zeros_like(q)
@@ -225,17 +234,17 @@ class TrackingEnv(EnvBase):
             if bool(mask.all()):
                 mask = None
         if mask is None:
-            self._k.zero_()
-            self._n = 0
-            self._sync = True
-            self._loaded = False
+            self._clock.k.zero_()
+            self._clock.n = 0
+            self._clock.sync = True
+            self._clock.loaded = False
             self.params = self.base_params.clone()
         else:
-            if self._loaded:
+            if self._clock.loaded:
                 raise NotImplementedError("a partial reset after the parameter step is not supported; reset all plants")
-            self._k[mask] = 0
-            self._n = int(self._k.max())
-            self._sync = bool((self._k == self._k[0]).all())
+            self._clock.k[mask] = 0
+            self._clock.n = int(self._clock.k.max())
+            self._clock.sync = bool((self._clock.k == self._clock.k[0]).all())
         self.backend.set_params(self.params)
         x0 = self.x0.expand(self.batch_size[0], -1)
         self.backend.set_state(x0, torch.zeros_like(x0), mask)
@@ -251,22 +260,31 @@ class TrackingEnv(EnvBase):
         :class:`SimulationDiverged` naming the time and the state."""
         if u.dtype != torch.float64:
             u = u.to(torch.float64)
-        if not self._loaded and self._load_step is not None and self._n >= self._load_step:
+        if not self._clock.loaded and self._load_step is not None and self._clock.n >= self._load_step:
             self.params = self.events.loaded(self.params)  # a new tensor: logged params stay as they were
             self.backend.set_params(self.params)
-            self._loaded = True
-        S = self.cfg.substeps
+            self._clock.loaded = True
+        S, B = self.cfg.substeps, self.batch_size[0]
         for s in range(S):
-            self.backend.step(u, None if self._dist_table is None else self._dist_table[self._k * S + s])
-        self._k = self._k + 1
-        self._n += 1
+            if self._dist_table is None:
+                d = None
+            elif self._clock.sync:
+                d = self._dist_table[self._clock.n * S + s].expand(B, -1)
+            else:
+                d = self._dist_table[self._clock.k * S + s]
+            self.backend.step(u, d)
+        self._clock.k += 1
+        self._clock.n += 1
         q, qd = self.backend.q, self.backend.qd
         if not (float(q.abs().max()) <= self.cfg.max_position and float(qd.abs().max()) <= self.cfg.max_velocity):  # NaN fails too
             if not bool(torch.isfinite(u).all()):
                 self._diverged("the action is not finite", u=u)
             self._diverged("the plant state diverged", x=q, x_dot=qd)
-        truncated = (self._k >= self.n_steps).unsqueeze(-1)
-        obs = self._observation(done=truncated, terminated=torch.zeros_like(truncated), truncated=truncated.clone())
+        if self._clock.sync:
+            truncated = torch.full((B, 1), self._clock.n >= self.n_steps, dtype=torch.bool)
+        else:
+            truncated = (self._clock.k >= self.n_steps).unsqueeze(-1)
+        obs = self._observation(done=truncated, terminated=torch.zeros((B, 1), dtype=torch.bool), truncated=truncated.clone())
         cost = self.cfg.reward_q * (q - obs[keys.REF_POS]).abs().sum(-1, keepdim=True)
         if self.cfg.reward_r:
             cost = cost + self.cfg.reward_r * u.abs().sum(-1, keepdim=True)
@@ -275,7 +293,7 @@ class TrackingEnv(EnvBase):
 
     def _diverged(self, what: str, **state) -> None:
         """Raise SimulationDiverged naming the time, the offending plants and their state."""
-        t = float(self._k[0]) * self.dt
+        t = float(self._clock.k[0]) * self.dt
         limits = {"x": self.cfg.max_position, "x_dot": self.cfg.max_velocity, "u": math.inf}
         bad = torch.zeros(self.batch_size[0], dtype=torch.bool)
         for name, value in state.items():

@@ -23,8 +23,9 @@ class FilteredError(nn.Module):
             raise ValueError(f"lambda0 and lambda1 must be vectors of one length, got {lambda0}, {lambda1}")
         if not (torch.isfinite(l0).all() and torch.isfinite(l1).all() and (l0 > 0).all() and (l1 > 0).all()):
             raise ValueError(f"lambda0 and lambda1 must be finite and > 0 (Hurwitz), got {lambda0}, {lambda1}")
-        self.register_buffer("lambda0", l0)
-        self.register_buffer("lambda1", l1)
+        # plain attributes, not buffers: fixed gains, read every step (buffer lookup costs ~1 us)
+        self.lambda0 = l0
+        self.lambda1 = l1
 
     def forward(self, x, x_dot, x_d, x_d_dot):
         # the number of joints is checked against the plant when the chain is built (make_policy)

@@ -67,10 +67,14 @@ class RISE(nn.Module):
         self.cfg = cfg
         self.dt = dt
         self.kp = cfg.k + 1.0
+        self.adaptive = cfg.beta_rate > 0
+        # forward-Euler gains of the integrand of eq17, folded once
+        self.ki = dt * cfg.alpha * self.kp
+        self.kb = dt * cfg.beta
 
     def forward(self, e, is_init, integral, u0, *rest):
         rest = list(rest)
-        beta = rest.pop(0) if self.cfg.beta_rate > 0 else self.cfg.beta
+        beta = rest.pop(0) if self.adaptive else None
         u_ff = rest.pop(0) if rest else None
         u_reg = -self.kp * e - integral  # eq17
         u = u_reg if u_ff is None else u_ff + u_reg
@@ -79,11 +83,13 @@ class RISE(nn.Module):
             action = u - u0
         else:
             action = u
-        next_integral = integral + self.dt * (self.cfg.alpha * self.kp * e + beta * torch.sign(e))
-        out = (u_reg, action, next_integral, u0)
-        if self.cfg.beta_rate > 0:
-            out = out + (beta + self.dt * self.cfg.beta_rate * e.abs().sum(-1, keepdim=True),)
-        return out
+        next_integral = integral + self.ki * e  # nu += dt [alpha (k+1) e + beta sgn(e)]
+        if self.adaptive:
+            next_integral = next_integral + self.dt * beta * torch.sign(e)
+            return u_reg, action, next_integral, u0, beta + self.dt * self.cfg.beta_rate * e.abs().sum(-1, keepdim=True)
+        if self.kb:
+            next_integral = next_integral + self.kb * torch.sign(e)
+        return u_reg, action, next_integral, u0
 
 
 def make_rise_module(cfg: RISEConfig, dt: float, feedforward: bool) -> TensorModule:
