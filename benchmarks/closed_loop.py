@@ -123,6 +123,15 @@ def component_times(backend: str, reps: int = 3000) -> list[tuple[str, float]]:
     out.append(("env.advance (physics + checks + reward + observation)", timed(lambda: env.advance(u))))
     for m in policy:
         out.append((f"module {type(m.module).__name__}", timed(lambda m=m: m.module(*[state[k] for k in m.in_keys]))))
+    # the same step through TorchRL's generic path: policy on a TensorDict, env.step, step_mdp
+    from torchrl.envs.utils import step_mdp
+
+    box = [loop.reset()]
+
+    def generic():
+        box[0] = step_mdp(loop.step(policy(box[0])), exclude_action=False)
+
+    out.append(("whole step via TorchRL env.step + step_mdp (for comparison)", timed(generic, n=min(reps, 2000))))
     return out
 
 
@@ -191,10 +200,11 @@ def main() -> None:
         "MuJoCo's own step is a few us of it. The rest is Python issuing some 60-80 small tensor ops of ~1-2 us each "
         "(the reference gather, the divergence check and the reward in the env step; the filtered error and RISE; the "
         "analytic plant model, ~45 ops, in the torch backend) plus the log. The closed loop already runs the modules and "
-        "the env dynamics on a plain dict of tensors (TorchRL's per-step TensorDict plumbing cost 2-3x more). Closing the "
-        "B = 1 gap needs the per-step math fused: torch.compile of the torch plant step alone measured 71 -> 34 us per call "
-        "at an 18 s compile, which we do not pay by default. For batches the op overhead is shared: the torch backend "
-        "meets its B = 1024 target.",
+        "the env dynamics on a plain dict of tensors (the last row: the same step through TorchRL's TensorDict path). "
+        "The torch backend's B = 1 target (50 us a step) is below what the rest of the step costs even with free physics; "
+        "closing it needs the whole per-step math fused (torch.compile of the torch plant step alone measured 71 -> 34 us "
+        "per call at an 18 s compile, which we do not pay by default). For batches the op overhead is shared: the torch "
+        "backend meets its B = 1024 target, and MuJoCo is the backend for single plants.",
     ]
     (ROOT / "BENCHMARKS.md").write_text("\n".join(lines) + "\n")
     print((ROOT / "BENCHMARKS.md").read_text())
