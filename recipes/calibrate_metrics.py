@@ -18,7 +18,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf
 
 from metarl.experiment import run_controller, simulation_env_config
-from metarl.metrics import PAPER_TABLE_4, MetricsConfig, write_json
+from metarl.metrics import PAPER_TABLE_4, write_json
 
 # the manipulator recipe's config: same plant, gains and simulation
 from manipulator import ManipulatorRecipe  # noqa: F401  (registers the "manipulator" config)

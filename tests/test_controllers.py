@@ -1,6 +1,5 @@
 """RISE, the baseline's laws and the oracle against hand computations, and closed-loop behaviour."""
 
-import dataclasses
 
 import numpy as np
 import pytest
