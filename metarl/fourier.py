@@ -190,3 +190,4 @@ def _harmonics_of(coeffs: torch.Tensor) -> int:
     if m % 2 != 1:
         raise ValueError(f"TFS coefficients must have 2n+1 columns, got {m}")
     return (m - 1) // 2
+

@@ -67,3 +67,46 @@ def _plot(logs, path, plant, title, events, window, key, ylabel, reference):
     fig.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.955), fontsize=9, ncol=len(labels), frameon=False)
     fig.tight_layout(rect=(0, 0, 1, 0.91))
     _save(fig, path)
+
+
+def plot_cgan_diagnostics(history: dict, d_real, d_fake, tsne_real, tsne_fake, t, u_real, u_fake, path) -> None:
+    """The four panels of Fig. F_CGAN for one label.
+
+    (a) D on held-out real and on generated C_uss, (b) the G and D losses against log 2,
+    (c) t-SNE of real and generated C_uss (per joint), (d) u_ss(t) over a period, real vs generated.
+    ``tsne_*``: (N, n_dof, 2) embeddings; ``u_*``: (N, S, n_dof) samples at times ``t`` (S,).
+    """
+    import math
+
+    import numpy as np
+
+    fig, ax = plt.subplots(2, 2, figsize=(12, 8.5))
+    bins = np.linspace(0, 1, 41)
+    ax[0, 0].hist(np.asarray(d_real), bins=bins, color="tab:green", alpha=0.5, label="real (held out)")
+    ax[0, 0].hist(np.asarray(d_fake), bins=bins, color="tab:blue", alpha=0.5, label="generated")
+    ax[0, 0].axvline(0.5, color="k", lw=0.8, ls="--")
+    ax[0, 0].set(xlabel="D(C_uss | C_xd, ω)", ylabel="count", title="(a) discriminator output")
+    ax[0, 0].legend(fontsize=8)
+    w = max(1, len(history["loss_generator"]) // 200)
+    smooth = lambda v: np.convolve(np.asarray(v), np.ones(w) / w, mode="valid")  # noqa: E731
+    ax[0, 1].plot(smooth(history["loss_generator"]), color="tab:blue", lw=1, label="generator")
+    ax[0, 1].plot(smooth(history["loss_discriminator"]), color="tab:red", lw=1, label="discriminator")
+    ax[0, 1].axhline(math.log(2), color="k", lw=0.8, ls="--", label="log 2")
+    ax[0, 1].set(xlabel="step", ylabel="loss", title="(b) losses (moving average)")
+    ax[0, 1].legend(fontsize=8)
+    colors = [("tab:blue", "tab:cyan"), ("purple", "tab:green")]
+    for j in range(tsne_real.shape[1]):
+        cr, cf = colors[j % 2]
+        ax[1, 0].scatter(tsne_real[:, j, 0], tsne_real[:, j, 1], s=4, color=cr, alpha=0.6, label=f"real u_ss{j + 1}")
+        ax[1, 0].scatter(tsne_fake[:, j, 0], tsne_fake[:, j, 1], s=4, color=cf, alpha=0.6, label=f"generated u_ss{j + 1}")
+    ax[1, 0].set(title="(c) t-SNE of C_uss", xticks=[], yticks=[])
+    ax[1, 0].legend(fontsize=7, markerscale=3)
+    for j in range(u_real.shape[-1]):
+        ax[1, 1].plot(t, np.asarray(u_real[:, :, j]).T, color="tab:green", alpha=0.08, lw=0.8)
+        ax[1, 1].plot(t, np.asarray(u_fake[:, :, j]).T, color="tab:blue", alpha=0.08, lw=0.8)
+    ax[1, 1].plot([], [], color="tab:green", label="real")
+    ax[1, 1].plot([], [], color="tab:blue", label="generated")
+    ax[1, 1].set(xlabel="t (s)", ylabel="u_ss (N m)", title="(d) steady-state control over one period")
+    ax[1, 1].legend(fontsize=8)
+    fig.tight_layout()
+    _save(fig, path)

@@ -75,6 +75,16 @@ class EulerLagrangePlant:
         self.validate_params(row[None])
         return row.expand(batch, -1).clone()
 
+    def sample_params(self, n: int, nominal: torch.Tensor, uncertain, pct: float, generator: torch.Generator) -> torch.Tensor:
+        """(n, P): each parameter in ``uncertain`` uniform within +-pct % of ``nominal`` (P,)."""
+        params = nominal.expand(n, -1).clone()
+        for name in uncertain:
+            i = self.param_names.index(name)
+            u = torch.rand(n, generator=generator, dtype=torch.float64) * 2 - 1
+            params[:, i] = params[:, i] * (1 + pct / 100.0 * u)
+        self.validate_params(params)
+        return params
+
     def validate_params(self, params: torch.Tensor) -> None:
         if not torch.isfinite(params).all():
             raise ValueError(f"plant parameters must be finite, got {params}")

@@ -168,14 +168,7 @@ class TrackingEnv(EnvBase):
 
     def sample_params(self, batch: int) -> torch.Tensor:
         """(B, P): every uncertain parameter uniform within +-p % of nominal (seeded)."""
-        params = self.nominal.expand(batch, -1).clone()
-        frac = self.cfg.uncertainty_pct / 100.0
-        for name in self.uncertain:
-            i = self.plant.param_names.index(name)
-            u = torch.rand(batch, generator=self.rng, dtype=torch.float64) * 2 - 1
-            params[:, i] = params[:, i] * (1 + frac * u)
-        self.plant.validate_params(params)
-        return params
+        return self.plant.sample_params(batch, self.nominal, self.uncertain, self.cfg.uncertainty_pct, self.rng)
 
     def set_params(self, params: torch.Tensor) -> None:
         """Replace the true plants (B, P); takes effect at the next reset."""

@@ -1,0 +1,133 @@
+"""Training the CGAN on D2, with resumable, atomic checkpoints."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+from tqdm.auto import tqdm
+
+from metarl.losses.cgan import CGANLoss
+from metarl.modules.cgan import CGAN, CGANConfig
+from metarl.rollout import atomic_save
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class CGANTrainConfig:
+    """Optimisation of the CGAN."""
+
+    steps: int = 6000
+    """optimisation steps (one generator and one discriminator update each)"""
+    batch_size: int = 512
+    """samples per step"""
+    lr_generator: float = 2e-4
+    """Adam learning rate of the generator"""
+    lr_discriminator: float = 2e-4
+    """Adam learning rate of the discriminator"""
+    beta1: float = 0.5
+    """Adam beta1 (the DCGAN setting)"""
+    seed: int = 0
+    """seed of the initialisation, the batches and z"""
+    checkpoint_every: int = 1000
+    """steps between checkpoints"""
+
+    def __post_init__(self):
+        if self.steps < 1 or self.batch_size < 1 or self.checkpoint_every < 1:
+            raise ValueError(f"steps, batch_size and checkpoint_every must be >= 1, got {self}")
+        for name in ("lr_generator", "lr_discriminator"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be finite and > 0, got {v}")
+
+
+def build_cgan(cfg: CGANConfig, data: TensorDict, seed: int) -> CGAN:
+    """A CGAN sized for ``data`` (D2) with its standardisation fitted, initialised from ``seed``."""
+    torch.manual_seed(seed)
+    n_dof, cx = data["x_coeffs"].shape[-2:]
+    cu = data["u_coeffs"].shape[-1]
+    cgan = CGAN(cfg, n_dof, (cx - 1) // 2, (cu - 1) // 2)
+    cgan.fit_normalization(data["x_coeffs"], data["omega"], data["u_coeffs"])
+    return cgan
+
+
+def save_checkpoint(path, cgan: CGAN, opt_g, opt_d, step: int, history: dict, meta: dict, rng: torch.Generator) -> None:
+    atomic_save(
+        {"meta": meta, "step": step, "model": cgan.state_dict(), "opt_generator": opt_g.state_dict(),
+         "opt_discriminator": opt_d.state_dict(), "history": history, "rng": rng.get_state()},
+        path,
+    )
+
+
+def load_cgan(path) -> tuple[CGAN, dict]:
+    """A trained CGAN from a checkpoint (``torch.load(..., weights_only=True)``) and its metadata."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no CGAN checkpoint at {path}; train one with recipes/train_cgan.py")
+    ckpt = torch.load(path, weights_only=True)
+    meta = ckpt["meta"]
+    cgan = CGAN(CGANConfig(**meta["cgan"]), meta["n_dof"], meta["n_x"], meta["n_u"])
+    cgan.load_state_dict(ckpt["model"])
+    return cgan.eval(), meta
+
+
+def train_cgan(
+    cgan: CGAN,
+    data: TensorDict,
+    cfg: CGANTrainConfig,
+    meta: dict,
+    checkpoint: str | Path | None = None,
+    progress: bool = True,
+) -> dict:
+    """Train ``cgan`` on ``data`` (D2); resume from ``checkpoint`` if it exists and matches.
+
+    ``meta`` (configs and the data set's hash) is stored in the checkpoint; a checkpoint with
+    other metadata is an error, not silently resumed. Returns the history of the losses and
+    of the mean discriminator outputs (one entry per step).
+    """
+    meta = {**meta, "cgan": dataclasses.asdict(cgan.cfg), "n_dof": cgan.n_dof, "n_x": cgan.n_x, "n_u": cgan.n_u, "train": dataclasses.asdict(cfg)}
+    rng = torch.Generator().manual_seed(cfg.seed)
+    loss_fn = CGANLoss(cgan, rng)
+    opt_g = torch.optim.Adam(cgan.generator.parameters(), lr=cfg.lr_generator, betas=(cfg.beta1, 0.999))
+    opt_d = torch.optim.Adam(cgan.discriminator.parameters(), lr=cfg.lr_discriminator, betas=(cfg.beta1, 0.999))
+    history = {"loss_generator": [], "loss_discriminator": [], "d_real": [], "d_fake": []}
+    start = 0
+    if checkpoint is not None and Path(checkpoint).is_file():
+        ckpt = torch.load(checkpoint, weights_only=True)
+        saved = {k: v for k, v in ckpt["meta"].items() if k != "train"}
+        wanted = {k: v for k, v in meta.items() if k != "train"}
+        if saved != wanted or ckpt["meta"]["train"]["seed"] != cfg.seed:
+            raise ValueError(f"checkpoint {checkpoint} was made for other data or settings ({saved}); remove it or choose another path")
+        cgan.load_state_dict(ckpt["model"])
+        opt_g.load_state_dict(ckpt["opt_generator"])
+        opt_d.load_state_dict(ckpt["opt_discriminator"])
+        rng.set_state(ckpt["rng"])
+        history = {k: list(v) for k, v in ckpt["history"].items()}
+        start = ckpt["step"]
+        log.info("resumed CGAN training from %s at step %d", checkpoint, start)
+    batch_rng = rng
+    n = data.batch_size[0]
+    cgan.train()
+    for step in tqdm(range(start, cfg.steps), desc="CGAN", disable=not progress, initial=start, total=cfg.steps, mininterval=1.0):
+        batch = data[torch.randint(n, (cfg.batch_size,), generator=batch_rng)]
+        out = loss_fn(batch)
+        opt_g.zero_grad()
+        out["loss_generator"].backward()
+        opt_g.step()
+        opt_d.zero_grad()  # also drops what the generator's backward left on D
+        out["loss_discriminator"].backward()
+        opt_d.step()
+        for key in history:
+            history[key].append(float(out[key].detach()))
+        if not math.isfinite(history["loss_discriminator"][-1] + history["loss_generator"][-1]):
+            raise FloatingPointError(f"CGAN training diverged at step {step}: losses {history['loss_discriminator'][-1]}, {history['loss_generator'][-1]}")
+        if checkpoint is not None and ((step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps):
+            save_checkpoint(checkpoint, cgan, opt_g, opt_d, step + 1, history, meta, rng)
+    cgan.eval()
+    return history

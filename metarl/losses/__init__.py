@@ -1,0 +1,1 @@
+"""Losses of metarl as TorchRL LossModules."""

@@ -1,0 +1,104 @@
+"""The conditional GAN of the steady-state policy (Mirza & Osindero 2014; eq16).
+
+Generator Gen(z | C_xd, omega) -> C_uss and discriminator D(C_uss | C_xd, omega) -> (0, 1), both
+MLPs on standardised inputs. The label is the flattened C_xd with omega; the target the
+flattened C_uss. The standardisation constants come from the training set and are buffers, so
+a checkpoint carries them. Networks run in float32; inputs are converted at the boundary.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+
+@dataclass
+class CGANConfig:
+    """Sizes of the CGAN."""
+
+    latent_dim: int = 2
+    """l_z, the dimension of the latent z (the policy's tunable parameters)"""
+    hidden: int = 256
+    """width of the hidden layers"""
+    layers: int = 3
+    """hidden layers of the generator"""
+    disc_layers: int = 2
+    """hidden layers of the discriminator"""
+
+    def __post_init__(self):
+        if self.latent_dim < 1 or self.hidden < 1 or self.layers < 1 or self.disc_layers < 1:
+            raise ValueError(f"CGAN sizes must be >= 1, got {self}")
+
+
+def _mlp(n_in: int, n_out: int, hidden: int, layers: int) -> nn.Sequential:
+    mods, d = [], n_in
+    for _ in range(layers):
+        mods += [nn.Linear(d, hidden), nn.LeakyReLU(0.2)]
+        d = hidden
+    mods.append(nn.Linear(d, n_out))
+    return nn.Sequential(*mods)
+
+
+class CGAN(nn.Module):
+    """Generator and discriminator with the standardisation of labels and targets.
+
+    Shapes: ``x_coeffs`` (..., n, 2 n_x + 1), ``omega`` (...), ``u_coeffs`` (..., n, 2 n_u + 1),
+    ``z`` (..., l_z).
+    """
+
+    def __init__(self, cfg: CGANConfig, n_dof: int, n_x: int, n_u: int):
+        super().__init__()
+        self.cfg, self.n_dof, self.n_x, self.n_u = cfg, n_dof, n_x, n_u
+        self.label_dim = n_dof * (2 * n_x + 1) + 1
+        self.target_dim = n_dof * (2 * n_u + 1)
+        self.generator = _mlp(cfg.latent_dim + self.label_dim, self.target_dim, cfg.hidden, cfg.layers)
+        self.discriminator = _mlp(self.target_dim + self.label_dim, 1, cfg.hidden, cfg.disc_layers)
+        for name, dim in (("label", self.label_dim), ("target", self.target_dim)):
+            self.register_buffer(f"{name}_mean", torch.zeros(dim))
+            self.register_buffer(f"{name}_std", torch.ones(dim))
+
+    def fit_normalization(self, x_coeffs: torch.Tensor, omega: torch.Tensor, u_coeffs: torch.Tensor) -> None:
+        """Standardise labels and targets by the training set's mean and std."""
+        label, target = self.label(x_coeffs, omega), u_coeffs.flatten(-2).float()
+        self.label_mean.copy_(label.mean(0))
+        self.label_std.copy_(label.std(0).clamp(min=1e-6))
+        self.target_mean.copy_(target.mean(0))
+        self.target_std.copy_(target.std(0).clamp(min=1e-6))
+
+    def label(self, x_coeffs: torch.Tensor, omega: torch.Tensor) -> torch.Tensor:
+        """The raw label vector [C_xd flattened, omega] in float32."""
+        if x_coeffs.shape[-2:] != (self.n_dof, 2 * self.n_x + 1):
+            raise ValueError(f"C_xd must have shape (..., {self.n_dof}, {2 * self.n_x + 1}), got {tuple(x_coeffs.shape)}")
+        return torch.cat([x_coeffs.flatten(-2), torch.as_tensor(omega).unsqueeze(-1).to(x_coeffs.dtype)], -1).float()
+
+    def _label_n(self, x_coeffs, omega):
+        return (self.label(x_coeffs, omega) - self.label_mean) / self.label_std
+
+    def generate_normalized(self, z: torch.Tensor, x_coeffs: torch.Tensor, omega: torch.Tensor) -> torch.Tensor:
+        """Gen(z | label) in the standardised target space, (..., target_dim)."""
+        label = self._label_n(x_coeffs, omega)
+        z = z.float().expand(*label.shape[:-1], -1)
+        return self.generator(torch.cat([z, label], -1))
+
+    def generate(self, z: torch.Tensor, x_coeffs: torch.Tensor, omega: torch.Tensor) -> torch.Tensor:
+        """C_uss-hat = Gen(z | C_xd, omega) (eq16), (..., n, 2 n_u + 1), float64."""
+        out = self.generate_normalized(z, x_coeffs, omega) * self.target_std + self.target_mean
+        return out.double().unflatten(-1, (self.n_dof, 2 * self.n_u + 1))
+
+    def normalize_target(self, u_coeffs: torch.Tensor) -> torch.Tensor:
+        return (u_coeffs.flatten(-2).float() - self.target_mean) / self.target_std
+
+    def logit_normalized(self, target_n: torch.Tensor, x_coeffs: torch.Tensor, omega: torch.Tensor) -> torch.Tensor:
+        """Discriminator logit on a standardised target, (...)."""
+        label = self._label_n(x_coeffs, omega).expand(*target_n.shape[:-1], -1)
+        return self.discriminator(torch.cat([target_n, label], -1)).squeeze(-1)
+
+    def score(self, u_coeffs: torch.Tensor, x_coeffs: torch.Tensor, omega: torch.Tensor) -> torch.Tensor:
+        """D(C_uss | C_xd, omega) in (0, 1): ~1/2 on the training distribution at the optimum."""
+        return torch.sigmoid(self.logit_normalized(self.normalize_target(u_coeffs), x_coeffs, omega))
+
+
+LOG2 = math.log(2.0)

@@ -1,0 +1,101 @@
+"""Train the CGAN steady-state policy on D2 and draw the diagnostics of Fig. F_CGAN.
+
+    python recipes/train_cgan.py                                  # defaults
+    python recipes/train_cgan.py cgan.latent_dim=3 train.steps=20000
+    python recipes/train_cgan.py checkpoint=/path/cgan.pt          # resumes if it is there
+
+D1 comes from inverse dynamics over sampled plants and references (metarl.data.steady_state);
+the figure's panels (a), (c), (d) use plants held out of training (another seed) on the
+paper's default trajectory. Outputs in the run folder: F_CGAN.png, cgan_diagnostics.json and,
+unless ``checkpoint`` is given, cgan.pt (atomic; torch.load(..., weights_only=True)).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import hydra
+import torch
+from hydra.core.config_store import ConfigStore
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import OmegaConf
+
+from metarl.cgan_training import CGANTrainConfig, build_cgan, train_cgan
+from metarl.data.steady_state import SteadyStateDataConfig, TrajectoryRanges, dataset_hash, make_steady_state_data
+from metarl.fourier import tfs_eval
+from metarl.metrics import write_json
+from metarl.modules.cgan import CGANConfig
+from metarl.plotting import plot_cgan_diagnostics
+
+log = logging.getLogger("train_cgan")
+
+
+@dataclass
+class TrainCGANRecipe:
+    """Configuration of the CGAN training recipe."""
+
+    data: SteadyStateDataConfig = field(default_factory=lambda: SteadyStateDataConfig(n_samples=40000))
+    """D1/D2: plants, references, harmonics"""
+    cgan: CGANConfig = field(default_factory=CGANConfig)
+    """network sizes and l_z"""
+    train: CGANTrainConfig = field(default_factory=CGANTrainConfig)
+    """optimisation"""
+    held_out: int = 500
+    """held-out plants on the default trajectory for the diagnostics"""
+    checkpoint: str | None = None
+    """checkpoint path (resumed if present); None = cgan.pt in the run folder"""
+    progress: bool = True
+    """show a progress bar"""
+
+
+ConfigStore.instance().store(name="train_cgan", node=TrainCGANRecipe)
+
+
+def diagnostics(cgan, cfg: TrainCGANRecipe, history: dict, out: Path) -> dict:
+    """Fig. F_CGAN and its numbers on held-out plants at the default trajectory."""
+    from sklearn.manifold import TSNE
+
+    held = make_steady_state_data(dataclasses.replace(cfg.data, n_samples=cfg.held_out, seed=cfg.data.seed + 10_000,
+                                                      trajectories=dataclasses.replace(cfg.data.trajectories, default_fraction=1.0)))
+    x, w, real = held["x_coeffs"], held["omega"], held["u_coeffs"]
+    g = torch.Generator().manual_seed(cfg.train.seed + 1)
+    with torch.no_grad():
+        fake = cgan.generate(torch.randn(cfg.held_out, cgan.cfg.latent_dim, generator=g), x, w)
+        d_real, d_fake = cgan.score(real, x, w), cgan.score(fake, x, w)
+    # one embedding for all points: every (sample, joint) pair is a point of 2 n_u + 1 coefficients
+    both = torch.cat([real, fake])  # (2N, n, 2nu+1)
+    flat = both.reshape(-1, both.shape[-1]).numpy()
+    emb = torch.from_numpy(TSNE(2, random_state=0, init="pca", perplexity=30).fit_transform(flat)).reshape(both.shape[0], both.shape[1], 2)
+    S = cfg.data.samples_per_period
+    t = torch.arange(S, dtype=torch.float64) / S * (2 * torch.pi / float(w[0]))
+    series = lambda C: tfs_eval(C[:, None].expand(-1, S, -1, -1), t, float(w[0]))  # noqa: E731
+    plot_cgan_diagnostics(history, d_real, d_fake, emb[: cfg.held_out].numpy(), emb[cfg.held_out :].numpy(), t.numpy(),
+                          series(real[:100]).numpy(), series(fake[:100]).numpy(), out / "F_CGAN.png")
+    tail = max(1, len(history["loss_generator"]) // 20)
+    return {
+        "d_real_held_out_mean": float(d_real.mean()),
+        "d_fake_mean": float(d_fake.mean()),
+        "loss_generator_last5pct": sum(history["loss_generator"][-tail:]) / tail,
+        "loss_discriminator_last5pct": sum(history["loss_discriminator"][-tail:]) / tail,
+    }
+
+
+@hydra.main(version_base=None, config_name="train_cgan")
+def main(cfg) -> None:
+    cfg: TrainCGANRecipe = OmegaConf.to_object(cfg)
+    out = Path(HydraConfig.get().runtime.output_dir)
+    data = make_steady_state_data(cfg.data)
+    meta = {"data": dataset_hash(data), "data_config": OmegaConf.to_container(OmegaConf.structured(cfg.data))}
+    cgan = build_cgan(cfg.cgan, data, cfg.train.seed)
+    checkpoint = Path(cfg.checkpoint) if cfg.checkpoint else out / "cgan.pt"
+    history = train_cgan(cgan, data, cfg.train, meta, checkpoint=checkpoint, progress=cfg.progress)
+    numbers = diagnostics(cgan, cfg, history, out)
+    write_json({"checkpoint": str(checkpoint), "data_hash": meta["data"], **numbers}, out / "cgan_diagnostics.json")
+    log.info("checkpoint %s; diagnostics %s", checkpoint, numbers)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,60 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from metarl.data.steady_state import SteadyStateDataConfig, TrajectoryRanges, dataset_hash, make_steady_state_data
+from test_plant import eq5_1111_numpy
+
+
+def small(**kw):
+    return SteadyStateDataConfig(**{"n_samples": 40, "samples_per_period": 32, "n_u": 5, **kw})
+
+
+def test_targets_are_the_inverse_dynamics_along_the_reference():
+    d = make_steady_state_data(small(friction_laws=["coulomb_viscous"]))
+    for i in (0, 17, 39):  # j avoids the instants where x_d_dot = 0 exactly (sgn there is round-off)
+        C, w = d["x_coeffs"][i].numpy(), float(d["omega"][i])
+        for j in (3, 5, 29):
+            t = j / 32 * 2 * math.pi / w
+            x = 0.5 * C[:, 0] + C[:, 1] * np.cos(w * t) + C[:, 2] * np.sin(w * t)
+            xd = -w * C[:, 1] * np.sin(w * t) + w * C[:, 2] * np.cos(w * t)
+            xdd = -(w**2) * C[:, 1] * np.cos(w * t) - w**2 * C[:, 2] * np.sin(w * t)
+            ref = eq5_1111_numpy(x, xd, xdd, *d["params"][i].tolist())
+            np.testing.assert_allclose(d["u"][i, j].numpy(), ref, rtol=1e-10, atol=1e-9)
+
+
+def test_u_coefficients_match_numpy_fft():
+    d = make_steady_state_data(small())
+    u = d["u"].numpy()  # (N, S, n)
+    X = np.fft.rfft(u, axis=1) * 2 / u.shape[1]
+    C = d["u_coeffs"].numpy()
+    np.testing.assert_allclose(C[..., 0], X[:, 0].real, atol=1e-9)
+    np.testing.assert_allclose(C[..., 1:6], np.swapaxes(X[:, 1:6].real, 1, 2), atol=1e-9)
+    np.testing.assert_allclose(C[..., 6:], np.swapaxes(-X[:, 1:6].imag, 1, 2), atol=1e-9)
+
+
+def test_draws_are_seeded_and_within_ranges():
+    a, b, c = (make_steady_state_data(small(seed=s)) for s in (1, 1, 2))
+    assert dataset_hash(a) == dataset_hash(b) != dataset_hash(c)
+    ratio = a["params"][:, :8] / torch.tensor([7.0, 4.0, 0.5, 0.5, 0.8, 0.8, 4.0, 4.0], dtype=torch.float64)
+    assert ratio.min() >= 0.5 and ratio.max() <= 1.5
+    r = TrajectoryRanges()
+    n_default = round(r.default_fraction * 40)
+    default = torch.tensor([[math.pi / 2, 0.2, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    assert torch.allclose(a["x_coeffs"][:n_default], default.expand(n_default, -1, -1))
+    assert torch.all(a["omega"][:n_default] == 2 * math.pi)
+    rest = a["x_coeffs"][n_default:]
+    offset = rest[..., 0] / 2
+    assert (offset >= torch.tensor(r.offset_low)).all() and (offset <= torch.tensor(r.offset_high)).all()
+    assert (rest[..., 1:].abs() <= torch.tensor(r.amplitude)[:, None]).all()
+    w = a["omega"][n_default:]
+    assert (w >= r.omega_low).all() and (w <= r.omega_high).all()
+    assert set(a["friction_law"].tolist()) == {0, 1}
+
+
+@pytest.mark.parametrize("kw", [dict(n_samples=0), dict(n_u=20), dict(friction_laws=["magic"]), dict(trajectories=TrajectoryRanges(omega_low=-1.0))])
+def test_bad_data_config_is_rejected(kw):
+    with pytest.raises(ValueError):
+        small(**kw)
