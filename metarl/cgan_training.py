@@ -33,6 +33,8 @@ class CGANTrainConfig:
     """Adam learning rate of the discriminator"""
     beta1: float = 0.5
     """Adam beta1 (the DCGAN setting)"""
+    r1_gamma: float = 0.0
+    """weight of the R1 penalty on the discriminator (0 = plain CGAN losses)"""
     seed: int = 0
     """seed of the initialisation, the batches and z"""
     checkpoint_every: int = 1000
@@ -93,7 +95,7 @@ def train_cgan(
     """
     meta = {**meta, "cgan": dataclasses.asdict(cgan.cfg), "n_dof": cgan.n_dof, "n_x": cgan.n_x, "n_u": cgan.n_u, "train": dataclasses.asdict(cfg)}
     rng = torch.Generator().manual_seed(cfg.seed)
-    loss_fn = CGANLoss(cgan, rng)
+    loss_fn = CGANLoss(cgan, rng, cfg.r1_gamma)
     opt_g = torch.optim.Adam(cgan.generator.parameters(), lr=cfg.lr_generator, betas=(cfg.beta1, 0.999))
     opt_d = torch.optim.Adam(cgan.discriminator.parameters(), lr=cfg.lr_discriminator, betas=(cfg.beta1, 0.999))
     history = {"loss_generator": [], "loss_discriminator": [], "d_real": [], "d_fake": []}

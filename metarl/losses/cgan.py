@@ -21,7 +21,9 @@ class CGANLoss(LossModule):
         L_G = -\\log D(Gen(z | y) | y),\\qquad z \\sim N(0, I)
 
     with y = (C_xd, omega). At the optimum of the game D = 1/2 everywhere, so both losses
-    approach log 2 (the paper's Fig. F_CGAN (b)). ``loss_discriminator`` carries no gradient to
+    approach log 2 (the paper's Fig. F_CGAN (b)). With ``r1_gamma`` > 0 the discriminator loss
+    adds the R1 penalty (gamma / 2) E |d logit / d C|^2 on real samples (Mescheder et al. 2018),
+    which steadies the game near its equilibrium. ``loss_discriminator`` carries no gradient to
     the generator (fake samples are detached) and ``loss_generator`` is to be stepped with the
     generator's optimiser only. ``forward`` returns both plus detached diagnostics: the mean D
     on real and on generated samples.
@@ -37,10 +39,13 @@ class CGANLoss(LossModule):
 
     default_keys = _AcceptedKeys
 
-    def __init__(self, cgan: CGAN, generator: torch.Generator | None = None):
+    def __init__(self, cgan: CGAN, generator: torch.Generator | None = None, r1_gamma: float = 0.0):
         super().__init__()
+        if not r1_gamma >= 0:
+            raise ValueError(f"r1_gamma must be >= 0, got {r1_gamma}")
         self.cgan = cgan
         self.rng = generator
+        self.r1_gamma = r1_gamma
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -52,10 +57,15 @@ class CGANLoss(LossModule):
         z = torch.randn(n, self.cgan.cfg.latent_dim, generator=self.rng)
         fake_n = self.cgan.generate_normalized(z, x, w)
         real_n = self.cgan.normalize_target(real)
+        if self.r1_gamma > 0:
+            real_n = real_n.detach().requires_grad_(True)
         logit_real = self.cgan.logit_normalized(real_n, x, w)
         logit_fake_d = self.cgan.logit_normalized(fake_n.detach(), x, w)
         loss_d = 0.5 * (F.binary_cross_entropy_with_logits(logit_real, torch.ones_like(logit_real))
                         + F.binary_cross_entropy_with_logits(logit_fake_d, torch.zeros_like(logit_fake_d)))
+        if self.r1_gamma > 0:
+            (grad,) = torch.autograd.grad(logit_real.sum(), real_n, create_graph=True)
+            loss_d = loss_d + 0.5 * self.r1_gamma * grad.pow(2).sum(-1).mean()
         logit_fake_g = self.cgan.logit_normalized(fake_n, x, w)
         loss_g = F.binary_cross_entropy_with_logits(logit_fake_g, torch.ones_like(logit_fake_g))
         return TensorDict(
