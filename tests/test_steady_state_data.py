@@ -58,3 +58,24 @@ def test_draws_are_seeded_and_within_ranges():
 def test_bad_data_config_is_rejected(kw):
     with pytest.raises(ValueError):
         small(**kw)
+
+
+def test_distilled_steady_state_matches_the_inverse_dynamics():
+    """Source (b) against source (a): two independent ways to the same C_uss."""
+    from metarl.data.distillation import DistillationConfig, distill_steady_state
+    from metarl.envs import Manipulator2DoF, ReferenceConfig
+
+    plant = Manipulator2DoF()
+    g = torch.Generator().manual_seed(5)
+    params = plant.sample_params(4, plant.nominal_params(1)[0], plant.uncertain, 50.0, g)
+    data, dropped = distill_steady_state("manipulator2dof", params, ReferenceConfig(), n_u=5, samples_per_period=64,
+                                         cfg=DistillationConfig(settle_periods=4))
+    assert dropped == 0 and data.batch_size[0] == 4
+    from metarl.data.steady_state import steady_state_control
+    from metarl.fourier import tfs_fit_period
+
+    _, u_id = steady_state_control(plant, params, data["x_coeffs"], data["omega"], 64)
+    C_id = tfs_fit_period(u_id, 5, 0.0, 2 * math.pi)
+    rel = (data["u_coeffs"] - C_id).flatten(1).norm(dim=1) / C_id.flatten(1).norm(dim=1)
+    assert rel.max() < 0.03, rel
+    assert data["settle_error"].max() < 0.02
