@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+import torch
 from tensordict.nn import TensorDictSequential
 from torchrl.data import Composite
 from torchrl.envs import Compose, InitTracker, TensorDictPrimer, TransformedEnv
@@ -15,7 +16,7 @@ from metarl.modules.oracle import make_oracle_feedforward
 from metarl.modules.rise import RISEConfig, make_rise_module, rise_state
 from metarl.modules.rise_nn import RISENNConfig, make_nn_feedforward, nn_state
 
-CONTROLLERS = ("rise", "oracle", "baseline")
+CONTROLLERS = ("rise", "oracle", "baseline", "cgan_z0", "cgan_best")
 
 
 @dataclass
@@ -28,13 +29,18 @@ class ControllersConfig:
     """the RISE-NN baseline with adaptive beta"""
     oracle_disturbance: bool = True
     """the oracle's feedforward also cancels the true disturbance d(t)"""
+    cgan_checkpoint: str | None = None
+    """trained CGAN (recipes/train_cgan.py) for the cgan_* controllers"""
 
 
 def make_policy(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tuple[TensorDictSequential, TensorDictPrimer]:
     """The controller ``name`` as a TensorDictSequential and the primer of its carried state.
 
     Chains: rise = error -> RISE; oracle = error -> exact inverse dynamics -> RISE;
-    baseline = error -> NN feedforward -> RISE with adaptive beta.
+    baseline = error -> NN feedforward -> RISE with adaptive beta; cgan_z0 = error -> CGAN
+    policy with z fixed at 0 -> RISE; cgan_best = the same with z fixed at the best z for each
+    true plant (found with the generator fixed against the plant's exact C_uss on the
+    reference: what perfect adaptation could reach).
     """
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; choose one of {CONTROLLERS}")
@@ -46,6 +52,18 @@ def make_policy(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tuple[Te
     state = {}
     if name == "oracle":
         chain.append(make_oracle_feedforward(env.plant, cfg.oracle_disturbance))
+    elif name.startswith("cgan"):
+        from metarl.cgan_training import load_cgan
+        from metarl.modules.cgan_policy import cgan_state, make_cgan_policy
+
+        if cfg.cgan_checkpoint is None:
+            raise ValueError(f"controller {name!r} needs gains.cgan_checkpoint (train one with recipes/train_cgan.py)")
+        cgan, _ = load_cgan(cfg.cgan_checkpoint)
+        z_init = torch.zeros(B, cgan.cfg.latent_dim, dtype=torch.float64)
+        if name == "cgan_best":
+            z_init = best_latent_for(env, cgan)
+        chain.append(make_cgan_policy(cgan, z_init))
+        state.update(cgan_state(cgan, B))
     elif name == "baseline":
         chain.append(make_nn_feedforward(cfg.baseline, n, env.reference.omega, dt))
         state.update(nn_state(cfg.baseline, n, B))
@@ -58,6 +76,21 @@ def make_policy(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tuple[Te
         reset_key="_reset",
     )
     return TensorDictSequential(*chain), primer
+
+
+def best_latent_for(env: TrackingEnv, cgan) -> torch.Tensor:
+    """The best z (B, l_z) of each of the env's true plants on its reference (generator fixed)."""
+    from metarl.data.steady_state import pad_harmonics, steady_state_control
+    from metarl.fourier import tfs_fit_period
+    from metarl.modules.cgan_policy import best_latent
+
+    B = env.batch_size[0]
+    C_x = env.reference.coeffs.expand(B, -1, -1)
+    omega = torch.full((B,), env.reference.omega, dtype=torch.float64)
+    _, u = steady_state_control(env.plant, env.base_params, C_x, omega, 64)
+    target = tfs_fit_period(u, cgan.n_u, 0.0, env.reference.omega)
+    z, _ = best_latent(cgan, pad_harmonics(C_x, cgan.n_x), omega, target)
+    return z
 
 
 def make_closed_loop(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tuple[TransformedEnv, TensorDictSequential]:

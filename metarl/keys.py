@@ -13,6 +13,11 @@ ACTION = "action"  # applied control u (N m)
 REF_POS = ("ref", "x")  # desired x_d(t)
 REF_VEL = ("ref", "x_dot")  # desired velocity
 REF_ACC = ("ref", "x_ddot")  # desired acceleration
+REF_COEFFS = ("ref", "coeffs")  # TFS coefficients C_xd of x_d (eq3.13)
+REF_OMEGA = ("ref", "omega")  # fundamental frequency of x_d
+
+LATENT_Z = ("latent", "z")  # the CGAN latent z: the steady-state policy's tunable parameters
+FF_COEFFS = ("ff", "coeffs")  # generated TFS coefficients C_uss-hat (eq16)
 
 FF_U = ("ff", "u")  # steady-state (feedforward) control u_ss-hat
 

@@ -83,7 +83,8 @@ class _Clock:
 class TrackingEnv(EnvBase):
     """B independent plants (each with its own parameters) tracking x_d(t).
 
-    Observation: time, measured x and x_dot, the reference x_d, x_d_dot, x_d_ddot, and under
+    Observation: time, measured x and x_dot, the reference x_d, x_d_dot, x_d_ddot with its TFS
+    description (C_xd, omega: the designed trajectory, as a TFS planner outputs it), and under
     ``"plant"`` privileged information (true parameters, the disturbance acting now) meant
     for oracles and analysis only. Action: the joint torques u (float64). The episode is
     truncated at ``t_final``. Plants are drawn once from ``seed`` (``set_seed`` draws anew).
@@ -146,7 +147,7 @@ class TrackingEnv(EnvBase):
                 keys.TIME: vec(1),
                 keys.POS: vec(n),
                 keys.VEL: vec(n),
-                "ref": Composite({"x": vec(n), "x_dot": vec(n), "x_ddot": vec(n)}, shape=(B,)),
+                "ref": Composite({"x": vec(n), "x_dot": vec(n), "x_ddot": vec(n), "coeffs": Unbounded((B, *self.reference.coeffs.shape), dtype=f64), "omega": vec(1)}, shape=(B,)),
                 "plant": Composite({"params": vec(P), "disturbance": vec(n)}, shape=(B,)),
             },
             shape=(B,),
@@ -200,6 +201,8 @@ class TrackingEnv(EnvBase):
             keys.REF_POS: x_d,
             keys.REF_VEL: x_d_dot,
             keys.REF_ACC: x_d_ddot,
+            keys.REF_COEFFS: self.reference.coeffs.expand(B, -1, -1).clone(),
+            keys.REF_OMEGA: torch.full((B, 1), self.reference.omega, dtype=torch.float64),
             keys.PLANT_PARAMS: self.params.clone(),
             keys.PLANT_DISTURBANCE: dist,
             **extra,

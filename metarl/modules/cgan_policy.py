@@ -1,0 +1,83 @@
+"""The conditional generator as the steady-state policy in the loop (eq16), and the best-z search."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torchrl.data import Unbounded
+
+from metarl import keys
+from metarl.data.steady_state import pad_harmonics
+from metarl.fourier import tfs_kernel
+from metarl.modules.cgan import CGAN
+from metarl.modules.td import TensorModule
+
+
+class CGANPolicy(nn.Module):
+    """u_ss-hat = Gen(z | C_xd, omega) Phi_omega^{n_u}(t)  (eq16).
+
+    z is per-plant carried state: at the first step (``is_init``) it is set to ``z_init``
+    (B, l_z) and afterwards carried unchanged (an adaptation module, when present, writes the
+    next z instead). The generator is shared by the batch and runs in float32; the control is
+    float64.
+    """
+
+    def __init__(self, cgan: CGAN, z_init: torch.Tensor):
+        super().__init__()
+        if z_init.ndim != 2 or z_init.shape[-1] != cgan.cfg.latent_dim or not torch.isfinite(z_init).all():
+            raise ValueError(f"z_init must be a finite (B, {cgan.cfg.latent_dim}) tensor, got {tuple(z_init.shape)}")
+        self.cgan = cgan.eval()
+        self.z_init = z_init.to(torch.float64)
+
+    def forward(self, t, x_coeffs, omega, is_init, z):
+        z = torch.where(is_init, self.z_init, z)
+        if x_coeffs.shape[-1] != 2 * self.cgan.n_x + 1:  # a reference with fewer harmonics than the CGAN's labels
+            x_coeffs = pad_harmonics(x_coeffs, self.cgan.n_x)
+        with torch.no_grad():
+            C = self.cgan.generate(z, x_coeffs, omega.squeeze(-1))  # (B, n, 2 n_u + 1)
+        phi = tfs_kernel(t.squeeze(-1), omega.squeeze(-1), self.cgan.n_u)  # (B, 2 n_u + 1)
+        u = (C * phi.unsqueeze(-2)).sum(-1)
+        return C, u, z
+
+
+def make_cgan_policy(cgan: CGAN, z_init: torch.Tensor) -> TensorModule:
+    return TensorModule(
+        CGANPolicy(cgan, z_init),
+        in_keys=[keys.TIME, keys.REF_COEFFS, keys.REF_OMEGA, keys.IS_INIT, keys.LATENT_Z],
+        out_keys=[keys.FF_COEFFS, keys.FF_U, ("next", *keys.LATENT_Z)],
+    )
+
+
+def cgan_state(cgan: CGAN, batch: int) -> dict:
+    """Carried state of the CGAN policy, key -> (spec, initial value)."""
+    return {keys.LATENT_Z: (Unbounded((batch, cgan.cfg.latent_dim), dtype=torch.float64), 0.0)}
+
+
+def best_latent(cgan: CGAN, x_coeffs: torch.Tensor, omega: torch.Tensor, target: torch.Tensor, starts: int = 16, iters: int = 400, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """argmin_z |Gen(z | C_xd, omega) - C_uss| per sample (generator fixed), by Adam from
+    ``starts`` random starts in the standardised target space.
+
+    Returns (z (N, l_z) float64, relative coefficient error |C-hat - C| / |C| (N,)).
+    """
+    g = torch.Generator().manual_seed(seed)
+    N = target.shape[0]
+    z = torch.randn(starts, N, cgan.cfg.latent_dim, generator=g).requires_grad_(True)
+    opt = torch.optim.Adam([z], lr=0.05)
+    goal = cgan.normalize_target(target)
+    xs, ws = x_coeffs.expand(starts, *x_coeffs.shape), omega.expand(starts, *omega.shape)
+    for p in cgan.parameters():
+        p.requires_grad_(False)
+    try:
+        for _ in range(iters):
+            loss = ((cgan.generate_normalized(z, xs, ws) - goal) ** 2).sum()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    finally:
+        for p in cgan.parameters():
+            p.requires_grad_(True)
+    with torch.no_grad():
+        err = (cgan.generate(z, xs, ws) - target).flatten(-2).norm(dim=-1) / target.flatten(-2).norm(dim=-1)  # (starts, N)
+        best = err.argmin(0)
+        idx = torch.arange(N)
+        return z[best, idx].double(), err[best, idx]

@@ -1,0 +1,78 @@
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import check_env_specs
+
+from metarl import keys
+from metarl.cgan_training import CGANTrainConfig, build_cgan, train_cgan
+from metarl.controllers import ControllersConfig, make_closed_loop
+from metarl.data.steady_state import SteadyStateDataConfig, dataset_hash, make_steady_state_data
+from metarl.envs import TrackingEnv, TrackingEnvConfig
+from metarl.fourier import tfs_eval
+from metarl.modules.cgan import CGANConfig
+from metarl.modules.cgan_policy import best_latent, make_cgan_policy
+from metarl.rollout import run_closed_loop
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    data = make_steady_state_data(SteadyStateDataConfig(n_samples=512, samples_per_period=32))
+    cgan = build_cgan(CGANConfig(hidden=32), data, seed=0)
+    path = tmp_path_factory.mktemp("ckpt") / "cgan.pt"
+    train_cgan(cgan, data, CGANTrainConfig(steps=30, batch_size=64), {"data": dataset_hash(data)}, checkpoint=path, progress=False)
+    return cgan, path
+
+
+def test_policy_output_is_the_generated_series_and_z_is_carried(trained):
+    cgan, _ = trained
+    z0 = torch.tensor([[0.3, -1.0], [1.2, 0.4]], dtype=torch.float64)
+    module = make_cgan_policy(cgan, z0)
+    C_x = torch.tensor([[math.pi / 2, 0.2, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64).expand(2, -1, -1)
+    td = TensorDict({keys.TIME: torch.tensor([[0.13], [0.71]], dtype=torch.float64), keys.REF_COEFFS: C_x.clone(),
+                     keys.REF_OMEGA: torch.full((2, 1), 2 * math.pi, dtype=torch.float64), keys.IS_INIT: torch.ones(2, 1, dtype=torch.bool),
+                     keys.LATENT_Z: torch.zeros(2, 2, dtype=torch.float64)}, batch_size=[2])
+    module(td)
+    C = cgan.generate(z0, C_x, torch.full((2,), 2 * math.pi, dtype=torch.float64))
+    torch.testing.assert_close(td[keys.FF_COEFFS], C)
+    u = torch.stack([tfs_eval(C[i], torch.tensor(t), 2 * math.pi) for i, t in enumerate((0.13, 0.71))])
+    torch.testing.assert_close(td[keys.FF_U], u)
+    torch.testing.assert_close(td["next", *keys.LATENT_Z], z0)
+    td.set(keys.IS_INIT, torch.zeros(2, 1, dtype=torch.bool)).set(keys.LATENT_Z, torch.ones(2, 2, dtype=torch.float64))
+    module(td)
+    torch.testing.assert_close(td["next", *keys.LATENT_Z], torch.ones(2, 2, dtype=torch.float64))  # carried, not reset
+    with pytest.raises(ValueError, match="z_init"):
+        make_cgan_policy(cgan, torch.zeros(2, 3))
+
+
+def test_best_latent_recovers_a_generated_target(trained):
+    cgan, _ = trained
+    g = torch.Generator().manual_seed(3)
+    z_true = torch.randn(8, 2, generator=g) * 0.7
+    C_x = torch.tensor([[math.pi / 2, 0.2, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64).expand(8, -1, -1)
+    w = torch.full((8,), 2 * math.pi, dtype=torch.float64)
+    with torch.no_grad():
+        target = cgan.generate(z_true, C_x, w)
+    _, err = best_latent(cgan, C_x, w, target, starts=8, iters=300)
+    assert err.max() < 1e-2
+
+
+@pytest.mark.parametrize("name", ["cgan_z0", "cgan_best"])
+def test_cgan_controllers_run_in_the_loop(trained, name):
+    _, path = trained
+    env = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=2, t_final=0.2))
+    closed_loop, policy = make_closed_loop(name, env, ControllersConfig(cgan_checkpoint=str(path)))
+    check_env_specs(closed_loop)
+    log = run_closed_loop(closed_loop, policy, progress=False)
+    assert torch.isfinite(log[keys.ACTION]).all() and log[keys.FF_U].abs().sum() > 0
+    reference = closed_loop.rollout(200, policy, break_when_any_done=False)
+    torch.testing.assert_close(log[keys.ACTION], reference[keys.ACTION], rtol=0, atol=0)
+
+
+def test_cgan_controller_without_checkpoint_is_a_clear_error(tmp_path):
+    env = TrackingEnv(TrackingEnvConfig(backend="torch"))
+    with pytest.raises(ValueError, match="cgan_checkpoint"):
+        make_closed_loop("cgan_z0", env, ControllersConfig())
+    with pytest.raises(FileNotFoundError, match="no CGAN checkpoint"):
+        make_closed_loop("cgan_z0", env, ControllersConfig(cgan_checkpoint=str(tmp_path / "none.pt")))
