@@ -27,6 +27,8 @@ from metarl.controllers import ControllersConfig, make_closed_loop  # noqa: E402
 from metarl.envs import Manipulator2DoF, TrackingEnv, TrackingEnvConfig  # noqa: E402
 from metarl.rollout import run_closed_loop  # noqa: E402
 
+from report import write_section  # noqa: E402  (benchmarks/report.py, beside this script)
+
 ROOT = Path(__file__).resolve().parents[1]
 EPISODE_STEPS = 40_000  # 40 s at 1 kHz
 
@@ -157,7 +159,7 @@ def main() -> None:
             print(b, p)
         return
     lines = [
-        "# Benchmarks",
+        "## Closed loop",
         "",
         f"Measured by `python benchmarks/closed_loop.py` on {platform.machine()}, {os.cpu_count()} cores, "
         f"torch {torch.__version__} ({torch.get_num_threads()} threads), MuJoCo {mujoco.__version__}, "
@@ -165,7 +167,7 @@ def main() -> None:
         "1 ms control period, including the env step, the policy chain and logging every step; "
         "the median of three runs.",
         "",
-        "## Closed-loop throughput",
+        "### Throughput",
         "",
         "| backend | B | plant-steps/s | one 40 s episode (s) | target | vs target |",
         "|---|---|---|---|---|---|",
@@ -184,7 +186,7 @@ def main() -> None:
         f"Raw MuJoCo `mj_step` of the same MJCF (one model, no Python per step but the loop): **{raw:,.0f} steps/s** "
         f"(40 s at 1 kHz in {EPISODE_STEPS / raw:.2f} s).",
         "",
-        "## Where the time goes (cProfile, B = 1, share of profiled time)",
+        "### Where the time goes (cProfile, B = 1, share of profiled time)",
         "",
     ]
     for backend, parts in profiles.items():
@@ -206,8 +208,8 @@ def main() -> None:
         "per call at an 18 s compile, which we do not pay by default). For batches the op overhead is shared: the torch "
         "backend meets its B = 1024 target, and MuJoCo is the backend for single plants.",
     ]
-    (ROOT / "BENCHMARKS.md").write_text("\n".join(lines) + "\n")
-    print((ROOT / "BENCHMARKS.md").read_text())
+    write_section("closed_loop", "\n".join(lines))
+    print("\n".join(lines))
 
 
 if __name__ == "__main__":

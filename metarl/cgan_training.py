@@ -27,13 +27,13 @@ class CGANTrainConfig:
     """optimisation steps (one generator and one discriminator update each)"""
     batch_size: int = 512
     """samples per step"""
-    lr_generator: float = 2e-4
+    lr_generator: float = 1e-4
     """Adam learning rate of the generator"""
-    lr_discriminator: float = 2e-4
-    """Adam learning rate of the discriminator"""
+    lr_discriminator: float = 4e-4
+    """Adam learning rate of the discriminator (two time-scale: faster than the generator)"""
     beta1: float = 0.5
     """Adam beta1 (the DCGAN setting)"""
-    r1_gamma: float = 0.0
+    r1_gamma: float = 1.0
     """weight of the R1 penalty on the discriminator (0 = plain CGAN losses)"""
     seed: int = 0
     """seed of the initialisation, the batches and z"""

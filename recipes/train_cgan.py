@@ -24,7 +24,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf
 
 from metarl.cgan_training import CGANTrainConfig, build_cgan, train_cgan
-from metarl.data.steady_state import SteadyStateDataConfig, TrajectoryRanges, dataset_hash, make_steady_state_data
+from metarl.data.steady_state import SteadyStateDataConfig, dataset_hash, make_steady_state_data
 from metarl.fourier import tfs_eval
 from metarl.metrics import write_json
 from metarl.modules.cgan import CGANConfig

@@ -51,3 +51,21 @@ def test_calibration_recipe(tmp_path):
     cal = json.loads((out / "calibration.json").read_text())
     for w, m in (("q", "IAE"), ("r1", "CE"), ("r2", "IAR")):
         assert abs(cal["weights"][w] * cal["unit_weight_metrics"][m] - cal["target"][m]) < 1e-9
+
+
+def test_train_cgan_recipe_writes_figure_checkpoint_and_resumes(tmp_path):
+    out = tmp_path / "cgan"
+    args = ["data.n_samples=600", "data.samples_per_period=32", "cgan.hidden=32", "train.steps=40", "train.batch_size=64", "held_out=60", "progress=false"]
+    res = run("train_cgan.py", *args, f"hydra.run.dir={out}", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert (out / "F_CGAN.png").stat().st_size > 20_000
+    diag = json.loads((out / "cgan_diagnostics.json").read_text())
+    assert 0 < diag["d_real_held_out_mean"] < 1 and 0 < diag["d_fake_mean"] < 1
+    ckpt = torch.load(out / "cgan.pt", weights_only=True)
+    assert ckpt["step"] == 40 and ckpt["meta"]["data"] == diag["data_hash"]
+    # more steps on the same checkpoint resume from step 40; other data is refused
+    res = run("train_cgan.py", *args[:-4], "train.steps=60", "train.batch_size=64", "held_out=60", "progress=false", f"checkpoint={out / 'cgan.pt'}", f"hydra.run.dir={tmp_path / 'again'}", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert torch.load(out / "cgan.pt", weights_only=True)["step"] == 60
+    res = run("train_cgan.py", "data.n_samples=700", *args[1:], f"checkpoint={out / 'cgan.pt'}", f"hydra.run.dir={tmp_path / 'other'}", cwd=tmp_path)
+    assert res.returncode != 0 and "other data" in res.stderr

@@ -27,10 +27,15 @@ class CGANConfig:
     """hidden layers of the generator"""
     disc_layers: int = 2
     """hidden layers of the discriminator"""
+    target_scaling: str = "per_dim"
+    """standardise C_uss per coefficient (per_dim) or by one common std (global: the large
+    low harmonics keep their weight, as in the relative coefficient error)"""
 
     def __post_init__(self):
         if self.latent_dim < 1 or self.hidden < 1 or self.layers < 1 or self.disc_layers < 1:
             raise ValueError(f"CGAN sizes must be >= 1, got {self}")
+        if self.target_scaling not in ("per_dim", "global"):
+            raise ValueError(f"target_scaling must be per_dim or global, got {self.target_scaling!r}")
 
 
 def _mlp(n_in: int, n_out: int, hidden: int, layers: int) -> nn.Sequential:
@@ -66,7 +71,8 @@ class CGAN(nn.Module):
         self.label_mean.copy_(label.mean(0))
         self.label_std.copy_(label.std(0).clamp(min=1e-6))
         self.target_mean.copy_(target.mean(0))
-        self.target_std.copy_(target.std(0).clamp(min=1e-6))
+        std = target.std(0) if self.cfg.target_scaling == "per_dim" else (target - target.mean(0)).pow(2).mean().sqrt().expand(target.shape[-1])
+        self.target_std.copy_(std.clamp(min=1e-6))
 
     def label(self, x_coeffs: torch.Tensor, omega: torch.Tensor) -> torch.Tensor:
         """The raw label vector [C_xd flattened, omega] in float32."""

@@ -55,7 +55,8 @@ def cgan_state(cgan: CGAN, batch: int) -> dict:
 
 def best_latent(cgan: CGAN, x_coeffs: torch.Tensor, omega: torch.Tensor, target: torch.Tensor, starts: int = 16, iters: int = 400, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     """argmin_z |Gen(z | C_xd, omega) - C_uss| per sample (generator fixed), by Adam from
-    ``starts`` random starts in the standardised target space.
+    ``starts`` random starts; the error is measured in the raw coefficient space (the
+    standardised output times the training std), the space of the returned relative error.
 
     Returns (z (N, l_z) float64, relative coefficient error |C-hat - C| / |C| (N,)).
     """
@@ -69,7 +70,7 @@ def best_latent(cgan: CGAN, x_coeffs: torch.Tensor, omega: torch.Tensor, target:
         p.requires_grad_(False)
     try:
         for _ in range(iters):
-            loss = ((cgan.generate_normalized(z, xs, ws) - goal) ** 2).sum()
+            loss = (((cgan.generate_normalized(z, xs, ws) - goal) * cgan.target_std) ** 2).sum()
             opt.zero_grad()
             loss.backward()
             opt.step()
