@@ -39,8 +39,13 @@ class CGANTrainConfig:
     """seed of the initialisation, the batches and z"""
     checkpoint_every: int = 1000
     """steps between checkpoints"""
+    ema_decay: float = 0.0
+    """decay of an exponential moving average of the generator's weights, used after training
+    (Yazici et al. 2019); 0 = the last weights"""
 
     def __post_init__(self):
+        if not 0 <= self.ema_decay < 1:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         if self.steps < 1 or self.batch_size < 1 or self.checkpoint_every < 1:
             raise ValueError(f"steps, batch_size and checkpoint_every must be >= 1, got {self}")
         for name in ("lr_generator", "lr_discriminator"):
@@ -59,10 +64,10 @@ def build_cgan(cfg: CGANConfig, data: TensorDict, seed: int) -> CGAN:
     return cgan
 
 
-def save_checkpoint(path, cgan: CGAN, opt_g, opt_d, step: int, history: dict, meta: dict, rng: torch.Generator) -> None:
+def save_checkpoint(path, cgan: CGAN, opt_g, opt_d, step: int, history: dict, meta: dict, rng: torch.Generator, ema: dict | None) -> None:
     atomic_save(
         {"meta": meta, "step": step, "model": cgan.state_dict(), "opt_generator": opt_g.state_dict(),
-         "opt_discriminator": opt_d.state_dict(), "history": history, "rng": rng.get_state()},
+         "opt_discriminator": opt_d.state_dict(), "history": history, "rng": rng.get_state(), "ema_generator": ema or {}},
         path,
     )
 
@@ -76,6 +81,8 @@ def load_cgan(path) -> tuple[CGAN, dict]:
     meta = ckpt["meta"]
     cgan = CGAN(CGANConfig(**meta["cgan"]), meta["n_dof"], meta["n_x"], meta["n_u"])
     cgan.load_state_dict(ckpt["model"])
+    if ckpt.get("ema_generator"):
+        cgan.generator.load_state_dict(ckpt["ema_generator"])
     return cgan.eval(), meta
 
 
@@ -99,6 +106,7 @@ def train_cgan(
     opt_g = torch.optim.Adam(cgan.generator.parameters(), lr=cfg.lr_generator, betas=(cfg.beta1, 0.999))
     opt_d = torch.optim.Adam(cgan.discriminator.parameters(), lr=cfg.lr_discriminator, betas=(cfg.beta1, 0.999))
     history = {"loss_generator": [], "loss_discriminator": [], "d_real": [], "d_fake": []}
+    ema = {k: v.detach().clone() for k, v in cgan.generator.state_dict().items()} if cfg.ema_decay > 0 else None
     start = 0
     if checkpoint is not None and Path(checkpoint).is_file():
         ckpt = torch.load(checkpoint, weights_only=True)
@@ -111,6 +119,8 @@ def train_cgan(
         opt_d.load_state_dict(ckpt["opt_discriminator"])
         rng.set_state(ckpt["rng"])
         history = {k: list(v) for k, v in ckpt["history"].items()}
+        if ema is not None:
+            ema = {k: v.clone() for k, v in ckpt["ema_generator"].items()}
         start = ckpt["step"]
         log.info("resumed CGAN training from %s at step %d", checkpoint, start)
     batch_rng = rng
@@ -122,6 +132,10 @@ def train_cgan(
         opt_g.zero_grad()
         out["loss_generator"].backward()
         opt_g.step()
+        if ema is not None:
+            with torch.no_grad():
+                for k, v in cgan.generator.state_dict().items():
+                    ema[k].mul_(cfg.ema_decay).add_(v, alpha=1 - cfg.ema_decay)
         opt_d.zero_grad()  # also drops what the generator's backward left on D
         out["loss_discriminator"].backward()
         opt_d.step()
@@ -130,6 +144,8 @@ def train_cgan(
         if not math.isfinite(history["loss_discriminator"][-1] + history["loss_generator"][-1]):
             raise FloatingPointError(f"CGAN training diverged at step {step}: losses {history['loss_discriminator'][-1]}, {history['loss_generator'][-1]}")
         if checkpoint is not None and ((step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps):
-            save_checkpoint(checkpoint, cgan, opt_g, opt_d, step + 1, history, meta, rng)
+            save_checkpoint(checkpoint, cgan, opt_g, opt_d, step + 1, history, meta, rng, ema)
+    if ema is not None:  # use the averaged generator from here on (the checkpoint keeps both)
+        cgan.generator.load_state_dict(ema)
     cgan.eval()
     return history

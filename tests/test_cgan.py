@@ -53,14 +53,15 @@ def test_standardisation_is_the_training_statistics(data):
     assert C.shape == (3, 2, 11) and C.dtype == torch.float64
 
 
-def test_checkpoint_resume_is_exact_and_loads_with_weights_only(data, tmp_path):
+@pytest.mark.parametrize("ema", [0.0, 0.9])
+def test_checkpoint_resume_is_exact_and_loads_with_weights_only(data, tmp_path, ema):
     meta = {"data": dataset_hash(data)}
-    cfg = CGANTrainConfig(steps=20, batch_size=32, checkpoint_every=10)
+    cfg = CGANTrainConfig(steps=20, batch_size=32, checkpoint_every=10, ema_decay=ema)
     straight = small_cgan(data)
     train_cgan(straight, data, cfg, meta, checkpoint=tmp_path / "a.pt", progress=False)
     # the same run interrupted after 10 steps, then resumed from its checkpoint
     first = small_cgan(data)
-    train_cgan(first, data, CGANTrainConfig(steps=10, batch_size=32, checkpoint_every=10), meta, checkpoint=tmp_path / "b.pt", progress=False)
+    train_cgan(first, data, CGANTrainConfig(steps=10, batch_size=32, checkpoint_every=10, ema_decay=ema), meta, checkpoint=tmp_path / "b.pt", progress=False)
     resumed = small_cgan(data)
     history = train_cgan(resumed, data, cfg, meta, checkpoint=tmp_path / "b.pt", progress=False)
     assert len(history["loss_generator"]) == 20
