@@ -39,7 +39,7 @@ class CGANTrainConfig:
     """seed of the initialisation, the batches and z"""
     checkpoint_every: int = 1000
     """steps between checkpoints"""
-    ema_decay: float = 0.0
+    ema_decay: float = 0.999
     """decay of an exponential moving average of the generator's weights, used after training
     (Yazici et al. 2019); 0 = the last weights"""
 

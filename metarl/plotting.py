@@ -110,3 +110,28 @@ def plot_cgan_diagnostics(history: dict, d_real, d_fake, tsne_real, tsne_fake, t
     ax[1, 1].legend(fontsize=8)
     fig.tight_layout()
     _save(fig, path)
+
+
+def plot_latent_study(errors: dict, path) -> None:
+    """Distributions of the relative coefficient error per l_z: generator (best z) beside PCA.
+
+    ``errors[l_z] = (generator_errors, pca_errors)`` (arrays over held-out plants).
+    """
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    dims = sorted(errors)
+    pos = np.arange(len(dims))
+    g = ax.boxplot([errors[d][0] for d in dims], positions=pos - 0.18, widths=0.3, patch_artist=True, showfliers=False)
+    p = ax.boxplot([errors[d][1] for d in dims], positions=pos + 0.18, widths=0.3, patch_artist=True, showfliers=False)
+    for box in g["boxes"]:
+        box.set_facecolor("tab:blue")
+    for box in p["boxes"]:
+        box.set_facecolor("tab:gray")
+    ax.set_xticks(pos, [f"l_z = {d}" for d in dims])
+    ax.set_ylabel("|C_uss-hat - C_uss| / |C_uss|")
+    ax.set_yscale("log")
+    ax.legend([g["boxes"][0], p["boxes"][0]], ["generator, best z", "PCA, rank l_z"], fontsize=9)
+    ax.set_title("held-out plants on the default trajectory (boxes: quartiles, whiskers: 1.5 IQR)")
+    ax.grid(alpha=0.3, axis="y")
+    _save(fig, path)

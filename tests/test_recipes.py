@@ -69,3 +69,15 @@ def test_train_cgan_recipe_writes_figure_checkpoint_and_resumes(tmp_path):
     assert torch.load(out / "cgan.pt", weights_only=True)["step"] == 60
     res = run("train_cgan.py", "data.n_samples=700", *args[1:], f"checkpoint={out / 'cgan.pt'}", f"hydra.run.dir={tmp_path / 'other'}", cwd=tmp_path)
     assert res.returncode != 0 and "other data" in res.stderr
+
+
+def test_latent_study_recipe(tmp_path):
+    out = tmp_path / "ls"
+    res = run("cgan_latent_study.py", "latent_dims=[1,2]", "data.n_samples=1000", "data.samples_per_period=32", "cgan.hidden=32",
+              "train.steps=30", "train.batch_size=64", "held_out=40", "pca_fit=100", "progress=false", f"hydra.run.dir={out}", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    rows = json.loads((out / "latent_study.json").read_text())
+    assert set(rows) == {"1", "2"} and rows["2"]["pca_median"] < rows["1"]["pca_median"]  # more rank, less error
+    assert (out / "F_latent_study.png").stat().st_size > 10_000
+    res = run("cgan_latent_study.py", "latent_dims=[0]", f"hydra.run.dir={tmp_path / 'bad'}", cwd=tmp_path)
+    assert res.returncode != 0 and "latent_dims" in res.stderr
