@@ -2,7 +2,10 @@
 
 sim1: Table 2 plant, +25 % payload on link 2 at 22 s, no disturbance; sim2: disturbance eq5.2.
 Controllers: RISE alone (Table 3 gains, beta = 0), RISE + the exact inverse dynamics of the
-true plant (an oracle bound, not a controller), and the RISE-NN baseline with adaptive beta.
+true plant (an oracle bound, not a controller), the RISE-NN baseline with adaptive beta, and
+RISE + the CGAN policy with z fixed at 0 (cgan_z0) or at the best z for each true plant
+(cgan_best: what perfect adaptation could reach). Without gains.cgan_checkpoint the CGAN is
+trained first (~1 min) and cached under cgan_cache.
 
     python recipes/manipulator.py                                   # defaults
     python recipes/manipulator.py controllers=[rise,baseline] env.backend=torch
@@ -16,6 +19,7 @@ F_Result_u_<sim>.png (and *_zoom.png around the payload step), log_<sim>_<contro
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,10 +27,14 @@ from pathlib import Path
 import hydra
 from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
+from hydra.utils import to_absolute_path
 from omegaconf import OmegaConf
 
+from metarl.cgan_training import CGANTrainConfig, ensure_cgan
 from metarl.controllers import CONTROLLERS, ControllersConfig, make_policy
+from metarl.data.steady_state import SteadyStateDataConfig
 from metarl.envs import TrackingEnv, TrackingEnvConfig
+from metarl.modules.cgan import CGANConfig
 from metarl.experiment import SIMULATIONS, run_controller, save_log, simulation_env_config, validate_names
 from metarl.metrics import PAPER_TABLE_4, MetricsConfig, markdown_table, summarize, write_json
 from metarl.plotting import plot_controls, plot_tracking
@@ -44,8 +52,16 @@ class ManipulatorRecipe:
     """controller gains"""
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     """weights of eq5.1 and the recovery tolerance"""
-    controllers: list[str] = field(default_factory=lambda: ["rise", "oracle", "baseline"])
-    """controllers to run (rise, oracle, baseline)"""
+    controllers: list[str] = field(default_factory=lambda: ["rise", "oracle", "baseline", "cgan_z0", "cgan_best"])
+    """controllers to run (rise, oracle, baseline, cgan_z0, cgan_best)"""
+    cgan_data: SteadyStateDataConfig = field(default_factory=lambda: SteadyStateDataConfig(n_samples=40000))
+    """data of the CGAN trained when gains.cgan_checkpoint is not given"""
+    cgan_model: CGANConfig = field(default_factory=CGANConfig)
+    """sizes of that CGAN"""
+    cgan_train: CGANTrainConfig = field(default_factory=CGANTrainConfig)
+    """its optimisation"""
+    cgan_cache: str = "checkpoints"
+    """folder (relative to where the recipe is started) caching trained CGANs by a hash of their settings"""
     simulations: list[str] = field(default_factory=lambda: ["sim1", "sim2"])
     """simulations to run (sim1: payload step, sim2: disturbance eq5.2)"""
     load_time: float = 22.0
@@ -64,8 +80,12 @@ METRICS = ["IAE", "CE", "IAR", "J_p", "recovery_s"]
 
 
 def check(cfg: ManipulatorRecipe) -> dict:
-    """Validate everything before simulating: names, gains, env configs, controller chains."""
+    """Validate everything before simulating: names, gains, env configs, controller chains
+    (training and caching the CGAN first if a cgan_* controller needs one)."""
     validate_names(cfg.controllers, CONTROLLERS, "controllers")
+    if any(name.startswith("cgan") for name in cfg.controllers) and cfg.gains.cgan_checkpoint is None:
+        path = ensure_cgan(cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, to_absolute_path(cfg.cgan_cache), cfg.progress)
+        cfg.gains = dataclasses.replace(cfg.gains, cgan_checkpoint=str(path))
     validate_names(cfg.simulations, SIMULATIONS, "simulations")
     if cfg.log_every < 1:
         raise ValueError(f"log_every must be >= 1, got {cfg.log_every}")

@@ -24,8 +24,8 @@ def test_losses_equal_log2_when_the_discriminator_says_one_half(data):
     torch.nn.init.zeros_(last.weight)
     torch.nn.init.zeros_(last.bias)
     out = CGANLoss(cgan, torch.Generator().manual_seed(0))(data[:64])
-    assert float(out["loss_discriminator"]) == pytest.approx(math.log(2), rel=1e-6)
-    assert float(out["loss_generator"]) == pytest.approx(math.log(2), rel=1e-6)
+    assert float(out["loss_discriminator"].detach()) == pytest.approx(math.log(2), rel=1e-6)
+    assert float(out["loss_generator"].detach()) == pytest.approx(math.log(2), rel=1e-6)
     assert float(out["d_real"]) == pytest.approx(0.5) and float(out["d_fake"]) == pytest.approx(0.5)
 
 

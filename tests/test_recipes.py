@@ -16,15 +16,23 @@ def run(script, *overrides, cwd):
 
 def test_manipulator_recipe_writes_table_figures_and_logs(tmp_path):
     out = tmp_path / "run"
-    res = run("manipulator.py", "env.t_final=0.6", "load_time=0.3", "progress=false", f"hydra.run.dir={out}", cwd=tmp_path)
+    tiny_cgan = ["cgan_data.n_samples=400", "cgan_data.samples_per_period=32", "cgan_model.hidden=16", "cgan_train.steps=20",
+                 "cgan_train.batch_size=32", f"cgan_cache={tmp_path / 'cache'}"]
+    res = run("manipulator.py", "env.t_final=0.6", "load_time=0.3", "progress=false", *tiny_cgan, f"hydra.run.dir={out}", cwd=tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
     table = (out / "table.md").read_text()
-    assert "sim1/baseline" in table and "sim2/oracle" in table and "Ratio to the baseline" in table
+    assert "sim1/baseline" in table and "sim2/oracle" in table and "sim1/cgan_best" in table and "Ratio to the baseline" in table
+    cached = list((tmp_path / "cache").glob("cgan_*.pt"))
+    assert len(cached) == 1
+    # a second run reuses the cached CGAN
+    res = run("manipulator.py", "env.t_final=0.6", "load_time=0.3", "progress=false", "controllers=[cgan_z0]", "simulations=[sim1]", *tiny_cgan,
+              f"hydra.run.dir={tmp_path / 'again'}", cwd=tmp_path)
+    assert res.returncode == 0 and "using the cached CGAN" in res.stdout + res.stderr
     for sim in ("sim1", "sim2"):
         for fig in ("F_Result_x", "F_Result_u"):
             assert (out / f"{fig}_{sim}.png").stat().st_size > 10_000
     metrics = json.loads((out / "metrics.json").read_text())
-    assert set(metrics["summary"]) == {f"{s}/{c}" for s in ("sim1", "sim2") for c in ("rise", "oracle", "baseline")}
+    assert set(metrics["summary"]) == {f"{s}/{c}" for s in ("sim1", "sim2") for c in ("rise", "oracle", "baseline", "cgan_z0", "cgan_best")}
     assert metrics["summary"]["sim1/baseline"]["J_p"]["mean"] > 0
     log = torch.load(out / "log_sim1_rise.pt", weights_only=True)
     assert log["action"].shape == (1, 60, 2) and int(log["every"]) == 10
