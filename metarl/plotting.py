@@ -18,6 +18,8 @@ STYLES = {
     "indirect": dict(color="tab:purple", ls="--"),
     "rise": dict(color="tab:orange", ls="-."),
     "oracle": dict(color="tab:gray", ls=":"),
+    "cgan_z0": dict(color="tab:cyan", ls="--"),
+    "cgan_best": dict(color="tab:red", ls="--"),
 }
 
 
