@@ -11,7 +11,6 @@ bound (wanted within 1.1x).
 
 from __future__ import annotations
 
-import dataclasses
 import platform
 import time
 
@@ -20,18 +19,9 @@ import torch
 from metarl.cgan_training import CGANTrainConfig, build_cgan, train_cgan
 from metarl.data.steady_state import SteadyStateDataConfig, dataset_hash, make_steady_state_data
 from metarl.modules.cgan import CGANConfig
-from metarl.modules.cgan_policy import best_latent
+from metarl.latent_fit import latent_fit
 
 from report import write_section  # benchmarks/report.py
-
-
-def pca_bound(train: torch.Tensor, test: torch.Tensor, rank: int) -> torch.Tensor:
-    """Relative error of the best rank-``rank`` affine (PCA) reconstruction of ``test``."""
-    X, Y = train.flatten(1), test.flatten(1)
-    mu = X.mean(0)
-    V = torch.linalg.svd(X - mu, full_matrices=False).Vh[:rank].T
-    rec = (Y - mu) @ V @ V.T + mu
-    return (rec - Y).norm(dim=1) / Y.norm(dim=1)
 
 
 def main() -> None:
@@ -43,20 +33,14 @@ def main() -> None:
     rate = sorted(rates)[1]
     cfg = SteadyStateDataConfig(n_samples=40_000)
     data = make_steady_state_data(cfg)
-    on_default = dataclasses.replace(cfg.trajectories, default_fraction=1.0)
-    held = make_steady_state_data(dataclasses.replace(cfg, n_samples=500, seed=10_000, trajectories=on_default))
-    fit_set = make_steady_state_data(dataclasses.replace(cfg, n_samples=4000, seed=20_000, trajectories=on_default))
     train_cfg = CGANTrainConfig()
     cgan = build_cgan(CGANConfig(), data, train_cfg.seed)
     t0 = time.perf_counter()
     train_cgan(cgan, data, train_cfg, {"data": dataset_hash(data)}, progress=False)
     wall = time.perf_counter() - t0
-    x, w, C = held["x_coeffs"], held["omega"], held["u_coeffs"]
-    with torch.no_grad():
-        d_real = float(cgan.score(C, x, w).mean())
-        d_fake = float(cgan.score(cgan.generate(torch.randn(500, cgan.cfg.latent_dim), x, w), x, w).mean())
-    _, err = best_latent(cgan, x, w, C)
-    gen, pca = float(err.median()), float(pca_bound(fit_set["u_coeffs"], C, cgan.cfg.latent_dim).median())
+    fit = latent_fit(cgan, cfg)
+    d_real, d_fake = fit["d_real"], fit["d_fake"]
+    gen, pca = float(fit["generator"].median()), float(fit["pca"].median())
     d_ok = 0.45 <= min(d_real, d_fake) and max(d_real, d_fake) <= 0.55
     fit_ok = gen <= 1.1 * pca
     if wall > 120:

@@ -20,7 +20,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import hydra
-import torch
 from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf
@@ -29,7 +28,7 @@ from metarl.cgan_training import CGANTrainConfig, build_cgan, train_cgan
 from metarl.data.steady_state import SteadyStateDataConfig, dataset_hash, make_steady_state_data
 from metarl.metrics import write_json
 from metarl.modules.cgan import CGANConfig
-from metarl.modules.cgan_policy import best_latent
+from metarl.latent_fit import latent_fit
 from metarl.plotting import plot_latent_study
 
 log = logging.getLogger("latent_study")
@@ -58,14 +57,6 @@ class LatentStudyRecipe:
 ConfigStore.instance().store(name="cgan_latent_study", node=LatentStudyRecipe)
 
 
-def pca_errors(train: torch.Tensor, test: torch.Tensor, rank: int) -> torch.Tensor:
-    """Relative error of the best rank-``rank`` affine (PCA) reconstruction of ``test``."""
-    X, Y = train.flatten(1), test.flatten(1)
-    mu = X.mean(0)
-    V = torch.linalg.svd(X - mu, full_matrices=False).Vh[:rank].T
-    return (((Y - mu) @ V @ V.T + mu) - Y).norm(dim=1) / Y.norm(dim=1)
-
-
 @hydra.main(version_base=None, config_name="cgan_latent_study")
 def main(cfg) -> None:
     cfg: LatentStudyRecipe = OmegaConf.to_object(cfg)
@@ -73,19 +64,12 @@ def main(cfg) -> None:
         raise ValueError(f"latent_dims must be a non-empty list of sizes >= 1, got {cfg.latent_dims}")
     out = Path(HydraConfig.get().runtime.output_dir)
     data = make_steady_state_data(cfg.data)
-    on_default = dataclasses.replace(cfg.data.trajectories, default_fraction=1.0)
-    held = make_steady_state_data(dataclasses.replace(cfg.data, n_samples=cfg.held_out, seed=cfg.data.seed + 10_000, trajectories=on_default))
-    fit_set = make_steady_state_data(dataclasses.replace(cfg.data, n_samples=cfg.pca_fit, seed=cfg.data.seed + 20_000, trajectories=on_default))
-    x, w, C = held["x_coeffs"], held["omega"], held["u_coeffs"]
     rows, errors = {}, {}
     for lz in cfg.latent_dims:
         cgan = build_cgan(dataclasses.replace(cfg.cgan, latent_dim=lz), data, cfg.train.seed)
         train_cgan(cgan, data, cfg.train, {"data": dataset_hash(data)}, checkpoint=out / f"cgan_lz{lz}.pt", progress=cfg.progress)
-        with torch.no_grad():
-            d_real = float(cgan.score(C, x, w).mean())
-            d_fake = float(cgan.score(cgan.generate(torch.randn(cfg.held_out, lz), x, w), x, w).mean())
-        _, gen = best_latent(cgan, x, w, C)
-        pca = pca_errors(fit_set["u_coeffs"], C, lz)
+        fit = latent_fit(cgan, cfg.data, cfg.held_out, cfg.pca_fit)
+        gen, pca, d_real, d_fake = fit["generator"], fit["pca"], fit["d_real"], fit["d_fake"]
         errors[lz] = (gen, pca)
         rows[lz] = {"generator_median": float(gen.median()), "generator_p90": float(gen.quantile(0.9)), "pca_median": float(pca.median()),
                     "pca_p90": float(pca.quantile(0.9)), "ratio_of_medians": float(gen.median() / pca.median()), "d_real": d_real, "d_fake": d_fake}

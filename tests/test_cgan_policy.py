@@ -76,3 +76,18 @@ def test_cgan_controller_without_checkpoint_is_a_clear_error(tmp_path):
         make_closed_loop("cgan_z0", env, ControllersConfig())
     with pytest.raises(FileNotFoundError, match="no CGAN checkpoint"):
         make_closed_loop("cgan_z0", env, ControllersConfig(cgan_checkpoint=str(tmp_path / "none.pt")))
+
+
+def test_pca_bound_matches_scikit_learn():
+    from sklearn.decomposition import PCA
+
+    from metarl.latent_fit import pca_reconstruction_error
+
+    g = torch.Generator().manual_seed(0)
+    train = torch.randn(300, 2, 11, generator=g, dtype=torch.float64) * torch.linspace(3, 0.1, 11, dtype=torch.float64) + 5
+    test = torch.randn(50, 2, 11, generator=g, dtype=torch.float64) * torch.linspace(3, 0.1, 11, dtype=torch.float64) + 5
+    for rank in (1, 3):
+        pca = PCA(rank).fit(train.flatten(1).numpy())
+        rec = torch.from_numpy(pca.inverse_transform(pca.transform(test.flatten(1).numpy())))
+        expected = (rec - test.flatten(1)).norm(dim=1) / test.flatten(1).norm(dim=1)
+        torch.testing.assert_close(pca_reconstruction_error(train, test, rank), expected, rtol=1e-8, atol=1e-10)

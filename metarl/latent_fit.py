@@ -1,0 +1,36 @@
+"""Does the latent encode the uncertainty? The best-z fit of a trained CGAN on held-out plants."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+from metarl.data.steady_state import SteadyStateDataConfig, make_steady_state_data
+from metarl.modules.cgan import CGAN
+from metarl.modules.cgan_policy import best_latent
+
+
+def pca_reconstruction_error(train: torch.Tensor, test: torch.Tensor, rank: int) -> torch.Tensor:
+    """Relative error of the best rank-``rank`` affine (PCA, fitted on ``train``) reconstruction of ``test``."""
+    X, Y = train.flatten(1), test.flatten(1)
+    mu = X.mean(0)
+    V = torch.linalg.svd(X - mu, full_matrices=False).Vh[:rank].T
+    return (((Y - mu) @ V @ V.T + mu) - Y).norm(dim=1) / Y.norm(dim=1)
+
+
+def latent_fit(cgan: CGAN, data_cfg: SteadyStateDataConfig, held_out: int = 500, pca_fit: int = 4000) -> dict:
+    """On ``held_out`` plants outside the training draw (another seed), on the default trajectory:
+    the best-z relative coefficient errors (N,), the rank-l_z PCA errors of the same plants
+    (PCA fitted on ``pca_fit`` other samples of the default trajectory), and the mean
+    discriminator output on the real and on generated samples."""
+    on_default = dataclasses.replace(data_cfg.trajectories, default_fraction=1.0)
+    held = make_steady_state_data(dataclasses.replace(data_cfg, n_samples=held_out, seed=data_cfg.seed + 10_000, trajectories=on_default))
+    fit_set = make_steady_state_data(dataclasses.replace(data_cfg, n_samples=pca_fit, seed=data_cfg.seed + 20_000, trajectories=on_default))
+    x, w, C = held["x_coeffs"], held["omega"], held["u_coeffs"]
+    g = torch.Generator().manual_seed(data_cfg.seed)
+    with torch.no_grad():
+        d_real = float(cgan.score(C, x, w).mean())
+        d_fake = float(cgan.score(cgan.generate(torch.randn(held_out, cgan.cfg.latent_dim, generator=g), x, w), x, w).mean())
+    _, gen = best_latent(cgan, x, w, C)
+    return {"generator": gen, "pca": pca_reconstruction_error(fit_set["u_coeffs"], C, cgan.cfg.latent_dim), "d_real": d_real, "d_fake": d_fake}
