@@ -23,6 +23,7 @@ __all__ = [
     "tfs_fit_period",
     "windowed_tfs",
     "from_offset_cos_sin",
+    "AdaptiveFrequencyOscillator",
 ]
 
 
@@ -191,3 +192,55 @@ def _harmonics_of(coeffs: torch.Tensor) -> int:
         raise ValueError(f"TFS coefficients must have 2n+1 columns, got {m}")
     return (m - 1) // 2
 
+
+
+class AdaptiveFrequencyOscillator:
+    """The online TFS encoder of Gams et al. 2009: an adaptive-frequency phase oscillator with
+    a Fourier-series output learned online (after Righetti, Buchli & Ijspeert 2006).
+
+    .. math::
+        e = y - \\hat y,\\quad \\hat y = \\tfrac12\\alpha_0 + \\sum_k \\alpha_k \\cos k\\phi + \\beta_k \\sin k\\phi
+
+        \\dot\\phi = \\Omega - K e \\sin\\phi,\\quad \\dot\\Omega = -K e \\sin\\phi,\\quad
+        \\dot\\alpha_k = \\eta e \\cos k\\phi,\\quad \\dot\\beta_k = \\eta e \\sin k\\phi
+
+    One oscillator per channel, batched: ``y`` has shape (..., channels). Integrated by forward
+    Euler. ``coefficients(t)`` returns the learned coefficients in the absolute time frame of
+    eq_Kernel (rotated by the phase offset phi - Omega t), so they can be compared with
+    :func:`tfs_fit`; ``omega`` is the learned frequency. The defaults K = 2, eta = 2 lock onto
+    a unit-amplitude signal at ~3 rad/s from a 20 % frequency error within ~10 s at dt = 1 ms
+    (K = 20, as in Gams et al., kept the frequency wandering for that signal); K = 0 is the
+    fixed-frequency Fourier linear combiner.
+    """
+
+    def __init__(self, shape: tuple[int, ...], n_harmonics: int, omega0: float, coupling: float = 2.0, learning_rate: float = 2.0):
+        if not (omega0 > 0 and coupling >= 0 and learning_rate > 0):
+            raise ValueError(f"omega0 and learning_rate must be > 0 and coupling >= 0, got {omega0}, {coupling}, {learning_rate}")
+        self.n, self.K, self.eta = n_harmonics, coupling, learning_rate
+        self.phi = torch.zeros(shape, dtype=torch.float64)
+        self.omega = torch.full(shape, float(omega0), dtype=torch.float64)
+        self.alpha = torch.zeros(*shape, n_harmonics + 1, dtype=torch.float64)
+        self.beta = torch.zeros(*shape, n_harmonics, dtype=torch.float64)
+        self._k = torch.arange(1, n_harmonics + 1, dtype=torch.float64)
+
+    def step(self, y: torch.Tensor, dt: float) -> torch.Tensor:
+        """Advance by dt with the sample y; returns the current estimate y-hat (before the update)."""
+        kphi = self.phi.unsqueeze(-1) * self._k
+        c, s = torch.cos(kphi), torch.sin(kphi)
+        y_hat = 0.5 * self.alpha[..., 0] + (self.alpha[..., 1:] * c).sum(-1) + (self.beta * s).sum(-1)
+        e = y - y_hat
+        coupling = self.K * e * torch.sin(self.phi)
+        self.phi = self.phi + dt * (self.omega - coupling)
+        self.omega = self.omega - dt * coupling
+        ee = e.unsqueeze(-1)
+        self.alpha = self.alpha + dt * self.eta * torch.cat([2 * ee, ee * c], -1)  # d(alpha_0 / 2) = eta e
+        self.beta = self.beta + dt * self.eta * ee * s
+        return y_hat
+
+    def coefficients(self, t: float) -> torch.Tensor:
+        """(..., channels, 2n+1) in the absolute frame: y-hat(t') ~ C Phi_Omega(t') near t' = t."""
+        offset = (self.phi - self.omega * t).unsqueeze(-1) * self._k  # k (phi - Omega t)
+        c, s = torch.cos(offset), torch.sin(offset)
+        a, b = self.alpha[..., 1:], self.beta
+        # a cos(k(Omega t + d)) + b sin(k(Omega t + d)) = (a c + b s) cos(k Omega t) + (b c - a s) sin(k Omega t)
+        return torch.cat([self.alpha[..., :1], a * c + b * s, b * c - a * s], -1)

@@ -74,3 +74,35 @@ def test_offset_cos_sin_and_errors():
         tfs_fit_period(torch.zeros(8, 1), 4)
     with pytest.raises(ValueError):
         windowed_tfs(torch.zeros(100, 1), 1e-3, 2 * math.pi, 2)
+
+
+def _drive(osc, signal, seconds, dt=1e-3):
+    for k in range(int(round(seconds / dt))):
+        osc.step(signal(k * dt), dt)
+    return seconds
+
+
+def test_adaptive_oscillator_locks_onto_unknown_frequency_and_amplitude():
+    from metarl.fourier import AdaptiveFrequencyOscillator
+
+    w, phase = 3.1, 0.4
+    sig = lambda t: torch.tensor([0.5 + 1.2 * math.sin(w * t + phase) + 0.3 * math.cos(2 * w * t)], dtype=torch.float64)  # noqa: E731
+    osc = AdaptiveFrequencyOscillator((1,), 3, omega0=2.5)  # 20 % off
+    T = _drive(osc, sig, 40.0)
+    assert float(osc.omega) == pytest.approx(w, abs=2e-3)
+    # the learned series, in the absolute frame, against a least-squares TFS fit of the signal
+    t = torch.linspace(T - 2 * math.pi / w, T, 400, dtype=torch.float64)
+    fit = tfs_fit(t, torch.stack([sig(float(ti)) for ti in t]), w, 3)
+    np.testing.assert_allclose(osc.coefficients(T).numpy(), fit.numpy(), atol=0.03)
+
+
+def test_fixed_frequency_combiner_converges_to_the_tfs_coefficients():
+    from metarl.fourier import AdaptiveFrequencyOscillator
+
+    w = 2 * math.pi
+    sig = lambda t: torch.tensor([math.pi / 4 + 0.2 * math.cos(w * t), math.sin(w * t)], dtype=torch.float64)  # noqa: E731
+    osc = AdaptiveFrequencyOscillator((2,), 1, omega0=w, coupling=0.0)
+    T = _drive(osc, sig, 15.0)
+    expected = from_offset_cos_sin([math.pi / 4, 0.0], [[0.2], [0.0]], [[0.0], [1.0]])
+    np.testing.assert_allclose(osc.coefficients(T).numpy(), expected.numpy(), atol=1e-3)
+    assert float(osc.omega.max()) == w
