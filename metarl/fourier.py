@@ -221,26 +221,41 @@ class AdaptiveFrequencyOscillator:
         self.omega = torch.full(shape, float(omega0), dtype=torch.float64)
         self.alpha = torch.zeros(*shape, n_harmonics + 1, dtype=torch.float64)
         self.beta = torch.zeros(*shape, n_harmonics, dtype=torch.float64)
-        self._k = torch.arange(1, n_harmonics + 1, dtype=torch.float64)
 
     def step(self, y: torch.Tensor, dt: float) -> torch.Tensor:
         """Advance by dt with the sample y; returns the current estimate y-hat (before the update)."""
-        kphi = self.phi.unsqueeze(-1) * self._k
-        c, s = torch.cos(kphi), torch.sin(kphi)
-        y_hat = 0.5 * self.alpha[..., 0] + (self.alpha[..., 1:] * c).sum(-1) + (self.beta * s).sum(-1)
-        e = y - y_hat
-        coupling = self.K * e * torch.sin(self.phi)
-        self.phi = self.phi + dt * (self.omega - coupling)
-        self.omega = self.omega - dt * coupling
-        ee = e.unsqueeze(-1)
-        self.alpha = self.alpha + dt * self.eta * torch.cat([2 * ee, ee * c], -1)  # d(alpha_0 / 2) = eta e
-        self.beta = self.beta + dt * self.eta * ee * s
+        y_hat, self.phi, self.omega, self.alpha, self.beta = afo_step(self.phi, self.omega, self.alpha, self.beta, y, dt, self.K, self.eta)
         return y_hat
 
-    def coefficients(self, t: float) -> torch.Tensor:
+    def coefficients(self, t) -> torch.Tensor:
         """(..., channels, 2n+1) in the absolute frame: y-hat(t') ~ C Phi_Omega(t') near t' = t."""
-        offset = (self.phi - self.omega * t).unsqueeze(-1) * self._k  # k (phi - Omega t)
-        c, s = torch.cos(offset), torch.sin(offset)
-        a, b = self.alpha[..., 1:], self.beta
-        # a cos(k(Omega t + d)) + b sin(k(Omega t + d)) = (a c + b s) cos(k Omega t) + (b c - a s) sin(k Omega t)
-        return torch.cat([self.alpha[..., :1], a * c + b * s, b * c - a * s], -1)
+        return afo_coefficients(self.phi, self.omega, self.alpha, self.beta, t)
+
+
+def afo_step(phi, omega, alpha, beta, y, dt: float, coupling: float, learning_rate: float):
+    """One forward-Euler step of the oscillator above: (y_hat, phi, omega, alpha, beta) after it.
+
+    ``phi`` and ``omega`` have the channels of ``y`` or a single one shared by all channels
+    (a multi-joint reference has one fundamental frequency)."""
+    k = torch.arange(1, beta.shape[-1] + 1, dtype=phi.dtype)
+    kphi = phi.unsqueeze(-1) * k
+    c, s = torch.cos(kphi), torch.sin(kphi)
+    y_hat = 0.5 * alpha[..., 0] + (alpha[..., 1:] * c).sum(-1) + (beta * s).sum(-1)
+    e = y - y_hat
+    pull = coupling * e * torch.sin(phi)
+    if pull.shape[-1] != phi.shape[-1]:  # one phase shared by all channels: their pulls add up
+        pull = pull.sum(-1, keepdim=True)
+    ee = e.unsqueeze(-1)
+    alpha = alpha + dt * learning_rate * torch.cat([2 * ee, ee * c], -1)  # d(alpha_0 / 2) = eta e
+    beta = beta + dt * learning_rate * ee * s
+    return y_hat, phi + dt * (omega - pull), omega - dt * pull, alpha, beta
+
+
+def afo_coefficients(phi, omega, alpha, beta, t) -> torch.Tensor:
+    """The oscillator's series in the absolute frame of eq_Kernel at time t (broadcastable to phi)."""
+    k = torch.arange(1, beta.shape[-1] + 1, dtype=phi.dtype)
+    offset = (phi - omega * t).unsqueeze(-1) * k  # k (phi - Omega t)
+    c, s = torch.cos(offset), torch.sin(offset)
+    a, b = alpha[..., 1:], beta
+    # a cos(k(Omega t + d)) + b sin(k(Omega t + d)) = (a c + b s) cos(k Omega t) + (b c - a s) sin(k Omega t)
+    return torch.cat([alpha[..., :1], a * c + b * s, b * c - a * s], -1)

@@ -91,3 +91,26 @@ def test_pca_bound_matches_scikit_learn():
         rec = torch.from_numpy(pca.inverse_transform(pca.transform(test.flatten(1).numpy())))
         expected = (rec - test.flatten(1)).norm(dim=1) / test.flatten(1).norm(dim=1)
         torch.testing.assert_close(pca_reconstruction_error(train, test, rank), expected, rtol=1e-8, atol=1e-10)
+
+
+def test_fourier_encoder_in_the_loop_learns_the_reference():
+    """The encoder, fed the env's x_d samples, converges to the env's designed C_xd (independent)."""
+    from torchrl.data import Composite
+    from torchrl.envs import Compose, InitTracker, TensorDictPrimer, TransformedEnv
+
+    from metarl.modules.fourier_encoder import FourierEncoderConfig, encoder_state, make_fourier_encoder
+
+    env = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=2, t_final=20.0))
+    cfg = FourierEncoderConfig(omega0=0.9 * 2 * math.pi)
+    state = encoder_state(cfg, 2, 2)
+    primer = TensorDictPrimer(Composite({k: s for k, (s, _) in state.items()}, shape=(2,)), default_value={k: v for k, (_, v) in state.items()}, reset_key="_reset")
+    loop = TransformedEnv(env, Compose(InitTracker(), primer))
+    encoder = make_fourier_encoder(cfg, env.dt)
+    from tensordict.nn import TensorDictSequential
+
+    from metarl.modules.td import TensorModule as TM
+
+    hold = TM(torch.nn.Identity(), in_keys=[keys.REF_VEL], out_keys=[keys.ACTION])  # any action: the plant does not matter here
+    log = run_closed_loop(loop, TensorDictSequential(encoder, hold), log_keys=(keys.TIME, keys.REF_COEFFS, keys.REF_OMEGA), progress=False)
+    torch.testing.assert_close(log[keys.REF_OMEGA][:, -1, 0], torch.full((2,), 2 * math.pi, dtype=torch.float64), atol=5e-3, rtol=0)
+    torch.testing.assert_close(log[keys.REF_COEFFS][:, -1], env.reference.coeffs.expand(2, -1, -1), atol=0.02, rtol=0)
