@@ -123,11 +123,10 @@ def train_cgan(
             ema = {k: v.clone() for k, v in ckpt["ema_generator"].items()}
         start = ckpt["step"]
         log.info("resumed CGAN training from %s at step %d", checkpoint, start)
-    batch_rng = rng
     n = data.batch_size[0]
     cgan.train()
     for step in tqdm(range(start, cfg.steps), desc="CGAN", disable=not progress, initial=start, total=cfg.steps, mininterval=1.0):
-        batch = data[torch.randint(n, (cfg.batch_size,), generator=batch_rng)]
+        batch = data[torch.randint(n, (cfg.batch_size,), generator=rng)]
         out = loss_fn(batch)
         opt_g.zero_grad()
         out["loss_generator"].backward()

@@ -19,14 +19,20 @@ def pca_reconstruction_error(train: torch.Tensor, test: torch.Tensor, rank: int)
     return (((Y - mu) @ V @ V.T + mu) - Y).norm(dim=1) / Y.norm(dim=1)
 
 
+def default_trajectory_samples(data_cfg: SteadyStateDataConfig, n: int, seed_offset: int):
+    """``n`` samples of the default trajectory from a draw of its own (seed + ``seed_offset``),
+    so the plants are outside the training draw."""
+    on_default = dataclasses.replace(data_cfg.trajectories, default_fraction=1.0)
+    return make_steady_state_data(dataclasses.replace(data_cfg, n_samples=n, seed=data_cfg.seed + seed_offset, trajectories=on_default))
+
+
 def latent_fit(cgan: CGAN, data_cfg: SteadyStateDataConfig, held_out: int = 500, pca_fit: int = 4000) -> dict:
     """On ``held_out`` plants outside the training draw (another seed), on the default trajectory:
     the best-z relative coefficient errors (N,), the rank-l_z PCA errors of the same plants
     (PCA fitted on ``pca_fit`` other samples of the default trajectory), and the mean
     discriminator output on the real and on generated samples."""
-    on_default = dataclasses.replace(data_cfg.trajectories, default_fraction=1.0)
-    held = make_steady_state_data(dataclasses.replace(data_cfg, n_samples=held_out, seed=data_cfg.seed + 10_000, trajectories=on_default))
-    fit_set = make_steady_state_data(dataclasses.replace(data_cfg, n_samples=pca_fit, seed=data_cfg.seed + 20_000, trajectories=on_default))
+    held = default_trajectory_samples(data_cfg, held_out, 10_000)
+    fit_set = default_trajectory_samples(data_cfg, pca_fit, 20_000)
     x, w, C = held["x_coeffs"], held["omega"], held["u_coeffs"]
     g = torch.Generator().manual_seed(data_cfg.seed)
     with torch.no_grad():

@@ -12,7 +12,6 @@ unless ``checkpoint`` is given, cgan.pt (atomic; torch.load(..., weights_only=Tr
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,6 +25,7 @@ from omegaconf import OmegaConf
 from metarl.cgan_training import CGANTrainConfig, build_cgan, train_cgan
 from metarl.data.steady_state import SteadyStateDataConfig, dataset_hash, make_steady_state_data
 from metarl.fourier import tfs_eval
+from metarl.latent_fit import default_trajectory_samples
 from metarl.metrics import write_json
 from metarl.modules.cgan import CGANConfig
 from metarl.plotting import plot_cgan_diagnostics
@@ -58,8 +58,7 @@ def diagnostics(cgan, cfg: TrainCGANRecipe, history: dict, out: Path) -> dict:
     """Fig. F_CGAN and its numbers on held-out plants at the default trajectory."""
     from sklearn.manifold import TSNE
 
-    held = make_steady_state_data(dataclasses.replace(cfg.data, n_samples=cfg.held_out, seed=cfg.data.seed + 10_000,
-                                                      trajectories=dataclasses.replace(cfg.data.trajectories, default_fraction=1.0)))
+    held = default_trajectory_samples(cfg.data, cfg.held_out, 10_000)
     x, w, real = held["x_coeffs"], held["omega"], held["u_coeffs"]
     g = torch.Generator().manual_seed(cfg.train.seed + 1)
     with torch.no_grad():
