@@ -35,6 +35,10 @@ class CGANTrainConfig:
     """Adam beta1 (the DCGAN setting)"""
     r1_gamma: float = 1.0
     """weight of the R1 penalty on the discriminator (0 = plain CGAN losses)"""
+    reconstruction_weight: float = 0.0
+    """weight of the cVAE-GAN reconstruction term (needs cgan.encoder_layers >= 1; 0 = off)"""
+    kl_weight: float = 0.0
+    """weight of the encoder's KL term to the N(0, I) prior"""
     seed: int = 0
     """seed of the initialisation, the batches and z"""
     checkpoint_every: int = 1000
@@ -86,6 +90,17 @@ def load_cgan(path) -> tuple[CGAN, dict]:
     return cgan.eval(), meta
 
 
+def stored_data_config(meta: dict):
+    """The SteadyStateDataConfig a checkpoint's CGAN was trained on (from its metadata)."""
+    from omegaconf import OmegaConf
+
+    from metarl.data.steady_state import SteadyStateDataConfig
+
+    if "data_config" not in meta:
+        raise ValueError("this CGAN checkpoint does not record its data settings (train it with recipes/train_cgan.py or ensure_cgan)")
+    return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(SteadyStateDataConfig), meta["data_config"]))
+
+
 def train_cgan(
     cgan: CGAN,
     data: TensorDict,
@@ -102,10 +117,13 @@ def train_cgan(
     """
     meta = {**meta, "cgan": dataclasses.asdict(cgan.cfg), "n_dof": cgan.n_dof, "n_x": cgan.n_x, "n_u": cgan.n_u, "train": dataclasses.asdict(cfg)}
     rng = torch.Generator().manual_seed(cfg.seed)
-    loss_fn = CGANLoss(cgan, rng, cfg.r1_gamma)
-    opt_g = torch.optim.Adam(cgan.generator.parameters(), lr=cfg.lr_generator, betas=(cfg.beta1, 0.999))
+    loss_fn = CGANLoss(cgan, rng, cfg.r1_gamma, cfg.reconstruction_weight, cfg.kl_weight)
+    g_params = list(cgan.generator.parameters()) + (list(cgan.encoder.parameters()) if cgan.encoder is not None else [])
+    opt_g = torch.optim.Adam(g_params, lr=cfg.lr_generator, betas=(cfg.beta1, 0.999))
     opt_d = torch.optim.Adam(cgan.discriminator.parameters(), lr=cfg.lr_discriminator, betas=(cfg.beta1, 0.999))
     history = {"loss_generator": [], "loss_discriminator": [], "d_real": [], "d_fake": []}
+    if cfg.reconstruction_weight > 0:
+        history.update(loss_adversarial=[], loss_reconstruction=[], loss_kl=[])
     ema = {k: v.detach().clone() for k, v in cgan.generator.state_dict().items()} if cfg.ema_decay > 0 else None
     start = 0
     if checkpoint is not None and Path(checkpoint).is_file():

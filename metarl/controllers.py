@@ -11,12 +11,15 @@ from torchrl.data import Composite
 from torchrl.envs import Compose, InitTracker, TensorDictPrimer, TransformedEnv
 
 from metarl.envs import TrackingEnv
+from metarl.modules.ekf import EKFConfig, ekf_state, make_ekf_modules
 from metarl.modules.error import make_error_module
+from metarl.modules.indirect import IndirectAdaptorConfig
+from metarl.modules.meta_rl import DirectConfig, direct_state, make_direct_modules
 from metarl.modules.oracle import make_oracle_feedforward
 from metarl.modules.rise import RISEConfig, make_rise_module, rise_state
 from metarl.modules.rise_nn import RISENNConfig, make_nn_feedforward, nn_state
 
-CONTROLLERS = ("rise", "oracle", "baseline", "cgan_z0", "cgan_best")
+CONTROLLERS = ("rise", "oracle", "baseline", "cgan_z0", "cgan_best", "direct", "indirect")
 
 
 @dataclass
@@ -30,7 +33,13 @@ class ControllersConfig:
     oracle_disturbance: bool = True
     """the oracle's feedforward also cancels the true disturbance d(t)"""
     cgan_checkpoint: str | None = None
-    """trained CGAN (recipes/train_cgan.py) for the cgan_* controllers"""
+    """trained CGAN (recipes/train_cgan.py) for the cgan_*, direct and indirect controllers"""
+    direct: DirectConfig = field(default_factory=DirectConfig)
+    """critic, reward and adaptor of the direct (Meta-RL) approach (beta = 0, Table 3)"""
+    ekf: EKFConfig = field(default_factory=EKFConfig)
+    """the EKF identifier of the indirect approach"""
+    indirect: IndirectAdaptorConfig = field(default_factory=IndirectAdaptorConfig)
+    """the indirect adaptor psi_w(theta-hat) -> z and its training on D3"""
 
 
 def make_policy(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tuple[TensorDictSequential, TensorDictPrimer]:
@@ -40,7 +49,10 @@ def make_policy(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tuple[Te
     baseline = error -> NN feedforward -> RISE with adaptive beta; cgan_z0 = error -> CGAN
     policy with z fixed at 0 -> RISE; cgan_best = the same with z fixed at the best z for each
     true plant (found with the generator fixed against the plant's exact C_uss on the
-    reference: what perfect adaptation could reach).
+    reference: what perfect adaptation could reach); direct = error -> z from the adaptor
+    (eq4.14) -> CGAN policy -> RISE -> critic with continuous TD and replay (eq4.10) ->
+    adaptor weights (eq4.12); indirect = error -> EKF theta-hat -> adaptor psi_w -> z -> CGAN policy
+    -> RISE (the adaptor trained on D3 of the CGAN's data and cached beside its checkpoint).
     """
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; choose one of {CONTROLLERS}")
@@ -52,24 +64,39 @@ def make_policy(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tuple[Te
     state = {}
     if name == "oracle":
         chain.append(make_oracle_feedforward(env.plant, cfg.oracle_disturbance))
-    elif name.startswith("cgan"):
-        from metarl.cgan_training import load_cgan
+    elif name.startswith("cgan") or name in ("direct", "indirect"):
+        from metarl.cgan_training import load_cgan, stored_data_config
         from metarl.modules.cgan_policy import cgan_state, make_cgan_policy
 
         if cfg.cgan_checkpoint is None:
             raise ValueError(f"controller {name!r} needs gains.cgan_checkpoint (train one with recipes/train_cgan.py)")
-        cgan, _ = load_cgan(cfg.cgan_checkpoint)
+        cgan, meta = load_cgan(cfg.cgan_checkpoint)
         z_init = torch.zeros(B, cgan.cfg.latent_dim, dtype=torch.float64)
         if name == "cgan_best":
             z_init = best_latent_for(env, cgan)
-        chain.append(make_cgan_policy(cgan, z_init))
-        state.update(cgan_state(cgan, B))
+        if name == "direct":
+            latent, after_rise = make_direct_modules(cfg.direct, z_init, n, dt)
+            chain += [latent, make_cgan_policy(cgan, None, jacobian=True)]
+            state.update(direct_state(cfg.direct, n, cgan.cfg.latent_dim, B))
+        elif name == "indirect":
+            from metarl.modules.indirect import ensure_latent_adaptor, make_indirect_latent
+
+            adaptor = ensure_latent_adaptor(cfg.cgan_checkpoint, cgan, stored_data_config(meta), env.plant, cfg.indirect)
+            ekf, memory = make_ekf_modules(env.plant, env.nominal.expand(B, -1), cfg.ekf, dt)
+            chain += [ekf, make_indirect_latent(adaptor), make_cgan_policy(cgan, None)]
+            after_rise = [memory]
+            state.update(ekf_state(env.plant, B))
+        else:
+            chain.append(make_cgan_policy(cgan, z_init))
+            state.update(cgan_state(cgan, B))
     elif name == "baseline":
         chain.append(make_nn_feedforward(cfg.baseline, n, env.reference.omega, dt))
         state.update(nn_state(cfg.baseline, n, B))
         rise_cfg = dataclasses.replace(rise_cfg, beta=cfg.baseline.beta0, beta_rate=cfg.baseline.beta_rate)
     chain.append(make_rise_module(rise_cfg, dt, feedforward=name != "rise"))
     state.update(rise_state(rise_cfg, n, B))
+    if name in ("direct", "indirect"):
+        chain += after_rise
     primer = TensorDictPrimer(
         Composite({k: spec for k, (spec, _) in state.items()}, shape=(B,)),
         default_value={k: v for k, (_, v) in state.items()},

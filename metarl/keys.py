@@ -20,12 +20,34 @@ LATENT_Z = ("latent", "z")  # the CGAN latent z: the steady-state policy's tunab
 FF_COEFFS = ("ff", "coeffs")  # generated TFS coefficients C_uss-hat (eq16)
 
 FF_U = ("ff", "u")  # steady-state (feedforward) control u_ss-hat
+FF_DU_DZ = ("ff", "du_dz")  # d u_ss-hat / d z = Phi^T dGen/dz, (B, n, l_z): the adaptor's chain rule (eq3.22)
 
 REG_E = ("reg", "e")  # filtered tracking error e (eq18)
 REG_U = ("reg", "u")  # regulation control u_reg (eq17)
 REG_INTEGRAL = ("reg", "integral")  # RISE integral state (eq17)
 REG_U0 = ("reg", "u0")  # u(0), subtracted from u for the paper's u_new = u - u(0)
 REG_BETA = ("reg", "beta")  # adaptive beta-hat of the baseline
+
+CRITIC_V = ("critic", "v")  # critic output weights v, per plant (eq4.81)
+CRITIC_FEATURES = ("critic", "a")  # a(t) = tanh(Gamma [X; u]) (eq4.81)
+CRITIC_FEATURES_PREV = ("critic", "a_prev")  # a(t - dt), for a_dot by a backward difference
+CRITIC_VALUE = ("critic", "value")  # V-hat(X, u)
+CRITIC_REWARD = ("critic", "reward")  # r = exp(-J) (eq3.19)
+CRITIC_TD = ("critic", "td_error")  # continuous TD error (eq3.20)
+REPLAY_B = ("critic", "replay_b")  # sum_i a_i r_i over the recorded points (eq4.10)
+REPLAY_M = ("critic", "replay_m")  # sum_i a_i (a_dot_i - gamma a_i)^T over the recorded points (eq4.10)
+REPLAY_LAMBDA_MIN = ("critic", "lambda_min")  # lambda_min(Pi), Pi = sum_i a_i a_i^T (eq4.11)
+REPLAY_COUNT = ("critic", "replay_count")  # recorded points held
+
+ADAPT_W = ("adapt", "w")  # adaptor weights w_j, (B, l_z, n) (eq4.82, eq4.12)
+ADAPT_INTEGRAL = ("adapt", "integral")  # int_0^t v^T Lambda_j |e|^2 dtau of eq4.14, (B, l_z)
+ADAPT_Z_INIT = ("adapt", "z0")  # z(0), (B, l_z)
+ADAPT_GRAD = ("adapt", "v_lambda")  # v^T Lambda_j = eta_w dV/du du/dz_j, (B, l_z) (eq4.13)
+
+EKF_MEAN = ("ekf", "mean")  # EKF state estimate [q, q_dot, theta], (B, 2n + P)
+EKF_COV = ("ekf", "cov")  # its covariance, (B, 2n + P, 2n + P)
+EKF_THETA = ("ekf", "theta")  # estimated plant parameters theta-hat, (B, P)
+EKF_U_PREV = ("ekf", "u_prev")  # the control applied over the last period
 
 NN_WEIGHTS = ("nn", "weights")  # online-adapted output weights of the RISE-NN baseline
 

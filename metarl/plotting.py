@@ -91,7 +91,8 @@ def plot_cgan_diagnostics(history: dict, d_real, d_fake, tsne_real, tsne_fake, t
     ax[0, 0].legend(fontsize=8)
     w = max(1, len(history["loss_generator"]) // 200)
     smooth = lambda v: np.convolve(np.asarray(v), np.ones(w) / w, mode="valid")  # noqa: E731
-    ax[0, 1].plot(smooth(history["loss_generator"]), color="tab:blue", lw=1, label="generator")
+    g_key = "loss_adversarial" if "loss_adversarial" in history else "loss_generator"  # the GAN term alone
+    ax[0, 1].plot(smooth(history[g_key]), color="tab:blue", lw=1, label="generator")
     ax[0, 1].plot(smooth(history["loss_discriminator"]), color="tab:red", lw=1, label="discriminator")
     ax[0, 1].axhline(math.log(2), color="k", lw=0.8, ls="--", label="log 2")
     ax[0, 1].set(xlabel="step", ylabel="loss", title="(b) losses (moving average)")

@@ -18,7 +18,8 @@ from metarl import keys
 from metarl.envs import SimulationDiverged
 from metarl.modules.td import TensorModule
 
-LOG_KEYS = (keys.TIME, keys.POS, keys.VEL, keys.REF_POS, keys.REF_VEL, keys.ACTION, keys.FF_U, keys.REG_U, keys.REG_E, keys.REG_BETA)
+LOG_KEYS = (keys.TIME, keys.POS, keys.VEL, keys.REF_POS, keys.REF_VEL, keys.ACTION, keys.FF_U, keys.REG_U, keys.REG_E, keys.REG_BETA,
+            keys.LATENT_Z, keys.EKF_THETA, keys.CRITIC_VALUE, keys.CRITIC_REWARD, keys.CRITIC_TD, keys.REPLAY_LAMBDA_MIN)
 
 log = logging.getLogger(__name__)
 

@@ -83,7 +83,7 @@ def check(cfg: ManipulatorRecipe) -> dict:
     """Validate everything before simulating: names, gains, env configs, controller chains
     (training and caching the CGAN first if a cgan_* controller needs one)."""
     validate_names(cfg.controllers, CONTROLLERS, "controllers")
-    if any(name.startswith("cgan") for name in cfg.controllers) and cfg.gains.cgan_checkpoint is None:
+    if any(name.startswith("cgan") or name in ("direct", "indirect") for name in cfg.controllers) and cfg.gains.cgan_checkpoint is None:
         path = ensure_cgan(cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, to_absolute_path(cfg.cgan_cache), cfg.progress)
         cfg.gains = dataclasses.replace(cfg.gains, cgan_checkpoint=str(path))
     validate_names(cfg.simulations, SIMULATIONS, "simulations")

@@ -77,7 +77,7 @@ def diagnostics(cgan, cfg: TrainCGANRecipe, history: dict, out: Path) -> dict:
     return {
         "d_real_held_out_mean": float(d_real.mean()),
         "d_fake_mean": float(d_fake.mean()),
-        "loss_generator_last5pct": sum(history["loss_generator"][-tail:]) / tail,
+        "loss_generator_last5pct": sum(history.get("loss_adversarial", history["loss_generator"])[-tail:]) / tail,
         "loss_discriminator_last5pct": sum(history["loss_discriminator"][-tail:]) / tail,
     }
 

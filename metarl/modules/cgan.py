@@ -27,12 +27,16 @@ class CGANConfig:
     """hidden layers of the generator"""
     disc_layers: int = 2
     """hidden layers of the discriminator"""
+    encoder_layers: int = 0
+    """hidden layers of an encoder E(C_uss | C_xd, omega) -> (mu, log var) of z used in
+    training only (the cVAE-GAN term of the loss, Larsen et al. 2016; Zhu et al. 2017);
+    0 = no encoder, the plain CGAN"""
     target_scaling: str = "per_dim"
     """standardise C_uss per coefficient (per_dim) or by one common std (global: the large
     low harmonics keep their weight, as in the relative coefficient error)"""
 
     def __post_init__(self):
-        if self.latent_dim < 1 or self.hidden < 1 or self.layers < 1 or self.disc_layers < 1:
+        if self.encoder_layers < 0 or self.latent_dim < 1 or self.hidden < 1 or self.layers < 1 or self.disc_layers < 1:
             raise ValueError(f"CGAN sizes must be >= 1, got {self}")
         if self.target_scaling not in ("per_dim", "global"):
             raise ValueError(f"target_scaling must be per_dim or global, got {self.target_scaling!r}")
@@ -61,6 +65,7 @@ class CGAN(nn.Module):
         self.target_dim = n_dof * (2 * n_u + 1)
         self.generator = _mlp(cfg.latent_dim + self.label_dim, self.target_dim, cfg.hidden, cfg.layers)
         self.discriminator = _mlp(self.target_dim + self.label_dim, 1, cfg.hidden, cfg.disc_layers)
+        self.encoder = _mlp(self.target_dim + self.label_dim, 2 * cfg.latent_dim, cfg.hidden, cfg.encoder_layers) if cfg.encoder_layers else None
         for name, dim in (("label", self.label_dim), ("target", self.target_dim)):
             self.register_buffer(f"{name}_mean", torch.zeros(dim))
             self.register_buffer(f"{name}_std", torch.ones(dim))
@@ -94,8 +99,40 @@ class CGAN(nn.Module):
         out = self.generate_normalized(z, x_coeffs, omega) * self.target_std + self.target_mean
         return out.double().unflatten(-1, (self.n_dof, 2 * self.n_u + 1))
 
+    def generate_with_jacobian(self, z: torch.Tensor, x_coeffs: torch.Tensor, omega: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """C_uss-hat (B, n, 2 n_u + 1) and its Jacobian dC/dz (B, n, 2 n_u + 1, l_z), float64.
+
+        One forward pass carrying the l_z tangents along (forward mode through the MLP's Linear
+        and LeakyReLU layers), for the adaptors' chain rule (eq3.22, eq4.13).
+        """
+        label = self._label_n(x_coeffs, omega)
+        h = torch.cat([z.float().expand(*label.shape[:-1], -1), label], -1)
+        lz = self.cfg.latent_dim
+        first = self.generator[0]
+        tangent = first.weight[:, :lz].T.expand(*h.shape[:-1], lz, -1)  # d(first layer)/dz, (B, l_z, hidden)
+        h = first(h)
+        for layer in list(self.generator)[1:]:
+            if isinstance(layer, nn.Linear):
+                h, tangent = layer(h), tangent @ layer.weight.T
+            elif isinstance(layer, nn.LeakyReLU):
+                slope = torch.where(h > 0, 1.0, layer.negative_slope)
+                h, tangent = layer(h), tangent * slope.unsqueeze(-2)
+            else:  # pragma: no cover - the generator is built by _mlp
+                raise TypeError(f"unexpected generator layer {layer}")
+        shape = (self.n_dof, 2 * self.n_u + 1)
+        C = (h * self.target_std + self.target_mean).double().unflatten(-1, shape)
+        J = (tangent * self.target_std).double().transpose(-1, -2).unflatten(-2, shape)
+        return C, J
+
     def normalize_target(self, u_coeffs: torch.Tensor) -> torch.Tensor:
         return (u_coeffs.flatten(-2).float() - self.target_mean) / self.target_std
+
+    def encode_normalized(self, target_n: torch.Tensor, x_coeffs: torch.Tensor, omega: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The encoder's (mu, log var) of z for a standardised target (training aid)."""
+        if self.encoder is None:
+            raise RuntimeError("this CGAN has no encoder (CGANConfig.encoder_layers = 0)")
+        label = self._label_n(x_coeffs, omega).expand(*target_n.shape[:-1], -1)
+        return self.encoder(torch.cat([target_n, label], -1)).chunk(2, -1)
 
     def logit_normalized(self, target_n: torch.Tensor, x_coeffs: torch.Tensor, omega: torch.Tensor) -> torch.Tensor:
         """Discriminator logit on a standardised target, (...)."""

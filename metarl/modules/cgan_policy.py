@@ -16,36 +16,56 @@ from metarl.modules.td import TensorModule
 class CGANPolicy(nn.Module):
     """u_ss-hat = Gen(z | C_xd, omega) Phi_omega^{n_u}(t)  (eq16).
 
-    z is per-plant carried state: at the first step (``is_init``) it is set to ``z_init``
-    (B, l_z) and afterwards carried unchanged (an adaptation module, when present, writes the
-    next z instead). The generator is shared by the batch and runs in float32; the control is
-    float64.
+    With ``z_init`` given, z is per-plant carried state: at the first step (``is_init``) it is
+    set to ``z_init`` (B, l_z) and afterwards carried unchanged. With ``z_init=None`` z is an
+    input written by an adaptation module upstream (the direct or indirect approach). With
+    ``jacobian`` the policy also returns du_ss-hat/dz = Phi^T dGen/dz (B, n, l_z), for the
+    adaptor's chain rule (eq3.22). The generator is shared by the batch and runs in float32;
+    the control is float64.
     """
 
-    def __init__(self, cgan: CGAN, z_init: torch.Tensor):
+    def __init__(self, cgan: CGAN, z_init: torch.Tensor | None, jacobian: bool = False):
         super().__init__()
-        if z_init.ndim != 2 or z_init.shape[-1] != cgan.cfg.latent_dim or not torch.isfinite(z_init).all():
+        if z_init is not None and (z_init.ndim != 2 or z_init.shape[-1] != cgan.cfg.latent_dim or not torch.isfinite(z_init).all()):
             raise ValueError(f"z_init must be a finite (B, {cgan.cfg.latent_dim}) tensor, got {tuple(z_init.shape)}")
         self.cgan = cgan.eval()
-        self.z_init = z_init.to(torch.float64)
+        self.z_init = None if z_init is None else z_init.to(torch.float64)
+        self.jacobian = jacobian
 
-    def forward(self, t, x_coeffs, omega, is_init, z):
-        z = torch.where(is_init, self.z_init, z)
+    def forward(self, t, x_coeffs, omega, *rest):
+        if self.z_init is not None:
+            is_init, z = rest
+            z = torch.where(is_init, self.z_init, z)
+        else:
+            (z,) = rest
         if x_coeffs.shape[-1] != 2 * self.cgan.n_x + 1:  # a reference with fewer harmonics than the CGAN's labels
             x_coeffs = pad_harmonics(x_coeffs, self.cgan.n_x)
-        with torch.no_grad():
-            C = self.cgan.generate(z, x_coeffs, omega.squeeze(-1))  # (B, n, 2 n_u + 1)
         phi = tfs_kernel(t.squeeze(-1), omega.squeeze(-1), self.cgan.n_u)  # (B, 2 n_u + 1)
+        with torch.no_grad():
+            if self.jacobian:
+                C, J = self.cgan.generate_with_jacobian(z, x_coeffs, omega.squeeze(-1))
+            else:
+                C = self.cgan.generate(z, x_coeffs, omega.squeeze(-1))  # (B, n, 2 n_u + 1)
         u = (C * phi.unsqueeze(-2)).sum(-1)
-        return C, u, z
+        out = (C, u)
+        if self.jacobian:
+            out = out + ((J * phi[:, None, :, None]).sum(-2),)
+        if self.z_init is not None:
+            out = out + (z,)
+        return out
 
 
-def make_cgan_policy(cgan: CGAN, z_init: torch.Tensor) -> TensorModule:
-    return TensorModule(
-        CGANPolicy(cgan, z_init),
-        in_keys=[keys.TIME, keys.REF_COEFFS, keys.REF_OMEGA, keys.IS_INIT, keys.LATENT_Z],
-        out_keys=[keys.FF_COEFFS, keys.FF_U, ("next", *keys.LATENT_Z)],
-    )
+def make_cgan_policy(cgan: CGAN, z_init: torch.Tensor | None, jacobian: bool = False) -> TensorModule:
+    in_keys = [keys.TIME, keys.REF_COEFFS, keys.REF_OMEGA]
+    out_keys = [keys.FF_COEFFS, keys.FF_U]
+    if jacobian:
+        out_keys.append(keys.FF_DU_DZ)
+    if z_init is not None:
+        in_keys += [keys.IS_INIT, keys.LATENT_Z]
+        out_keys.append(("next", *keys.LATENT_Z))
+    else:
+        in_keys.append(keys.LATENT_Z)
+    return TensorModule(CGANPolicy(cgan, z_init, jacobian), in_keys=in_keys, out_keys=out_keys)
 
 
 def cgan_state(cgan: CGAN, batch: int) -> dict:

@@ -1,0 +1,196 @@
+"""The direct approach: the novel Meta-RL adaptation of the latent z (eq3.19-eq3.23, eq4.10-eq4.14).
+
+Per step, for each plant of the batch (every quantity below is per-plant state or output):
+
+1. ``LatentFromAdaptor`` (eq4.14): z_j(t) = z_j(0) + w_j^T(t) e(t) - w_j^T(0) e(0)
+   - int_0^t v^T Lambda_j |e|^2 dtau, with w(0) = 0 (so the w(0) term vanishes). This is the
+   integral of z_j-dot = w_j^T e-dot (eq4.82) by parts, without the unmeasured e-dot.
+   ``z_law="gradient"`` instead uses z_j = z_j(0) + w_j^T (e(t) - e(0)), the chain rule of
+   eq3.22-eq3.23 with dz/dw = int e-dot = e - e(0) taken at the current w (see the class).
+2. the CGAN policy (eq16) gives u_ss-hat and du_ss-hat/dz = Phi^T dGen/dz.
+3. RISE gives the applied u.
+4. ``CriticUpdate``: r = exp(-J), J = Q|x-tilde|_1 + R|u|_1 (eq3.19, eq3.192); a = tanh(Gamma [X; u])
+   (eq4.81); the continuous TD error delta = r + (a_dot - gamma a)^T v (eq3.20), a_dot by a
+   backward difference over the control period; the concurrent-learning law (eq4.10)
+   v-dot = eta_v [a delta + sum_i a_i (r_i + (a_dot_i - gamma a_i)^T v)] over the p recorded
+   points of a FIFO replay (``ConcurrentLearningBuffer``), recorded every ``record_every``
+   steps; lambda_min(Pi) of eq4.11 is carried and logged. The recorded regressors enter with the
+   current v (the stability analysis's Pi = sum a_i a_i^T needs that; eq4.10 writes v(t_i)).
+5. ``AdaptorUpdate`` (eq4.12, eq4.13): v^T Lambda_j = eta_w (dV-hat/du)(du/dz_j) with
+   dV-hat/du = (v * (1 - a^2))^T Gamma_u; w_j-dot = v^T Lambda_j e; and the integral of eq4.14
+   grows by v^T Lambda_j |e|^2 dt.
+
+The generator stays fixed. All integrals are forward Euler over the control period.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+from torchrl.data import Unbounded
+
+from metarl import keys
+from metarl.data.replay import ConcurrentLearningBuffer
+from metarl.losses.td import td_error
+from metarl.modules.critic import Critic
+from metarl.modules.td import TensorModule
+
+Z_LAWS = ("eq4.14", "gradient")
+
+
+@dataclass
+class DirectConfig:
+    """Critic, reward and adaptor of the direct (Meta-RL) approach."""
+
+    critic_hidden: int = 32
+    """l_c, hidden units of the critic (the paper does not give it)"""
+    critic_seed: int = 0
+    """seed of the fixed Glorot draw of Gamma"""
+    input_scale: list[float] = field(default_factory=lambda: [0.1, 1.0, 1.0, 6.0, 50.0])
+    """scales dividing x-tilde (rad), x-tilde_dot (rad/s), x_d (rad), x_d_dot (rad/s), u (N m) before Gamma"""
+    q: list[float] = field(default_factory=lambda: [10.0])
+    """Q of J = Q|x-tilde|_1 + R|u|_1 (eq3.192), one value per joint or one for all"""
+    r: list[float] = field(default_factory=lambda: [0.01])
+    """R of J, one value per joint or one for all"""
+    gamma: float = 1.0
+    """attenuation rate gamma of the value function (1/s, eq3.199)"""
+    eta_v: float = 1.0
+    """critic learning rate eta_v (eq4.10)"""
+    eta_w: float = 1.0
+    """adaptor learning rate eta_w (eq4.13)"""
+    replay_size: int = 50
+    """p, recorded points of the concurrent-learning replay (0 = online TD only)"""
+    record_every: int = 20
+    """control steps between recorded points"""
+    z_law: str = "eq4.14"
+    """eq4.14 (the paper's implementable law) or gradient (z = z0 + w^T (e - e(0)))"""
+
+    def __post_init__(self):
+        if self.z_law not in Z_LAWS:
+            raise ValueError(f"z_law must be one of {Z_LAWS}, got {self.z_law!r}")
+        for name in ("gamma", "eta_v", "eta_w"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"direct.{name} must be finite and > 0, got {v}")
+        if self.critic_hidden < 1 or self.replay_size < 0 or self.record_every < 1:
+            raise ValueError(f"direct: critic_hidden >= 1, replay_size >= 0, record_every >= 1 needed, got {self}")
+        for name in ("q", "r", "input_scale"):
+            vals = getattr(self, name)
+            if not vals or not all(math.isfinite(x) and x > 0 for x in vals):
+                raise ValueError(f"direct.{name} must be finite positive values, got {vals}")
+        if len(self.input_scale) != 5:
+            raise ValueError(f"direct.input_scale needs 5 scales (x-tilde, x-tilde_dot, x_d, x_d_dot, u), got {self.input_scale}")
+
+    def weights(self, name: str, n_dof: int) -> torch.Tensor:
+        vals = getattr(self, name)
+        if len(vals) not in (1, n_dof):
+            raise ValueError(f"direct.{name} needs 1 or {n_dof} values, got {vals}")
+        return torch.tensor(vals * (n_dof if len(vals) == 1 else 1), dtype=torch.float64)
+
+
+class LatentFromAdaptor(nn.Module):
+    """z(t) from the adaptor state (eq4.14, or the gradient law), before the CGAN policy."""
+
+    def __init__(self, z_init: torch.Tensor, law: str):
+        super().__init__()
+        self.z_init, self.law = z_init.to(torch.float64), law
+
+    def forward(self, e, is_init, w, integral, e0):
+        e0 = torch.where(is_init, e, e0)
+        if self.law == "eq4.14":
+            z = self.z_init + (w * e.unsqueeze(-2)).sum(-1) - integral  # w(0) = 0: no w(0)^T e(0) term
+        else:
+            z = self.z_init + (w * (e - e0).unsqueeze(-2)).sum(-1)
+        return z, e0
+
+
+class CriticUpdate(nn.Module):
+    """Reward, critic features, continuous TD error and the concurrent-learning step of v (eq4.10)."""
+
+    def __init__(self, cfg: DirectConfig, n_dof: int, dt: float):
+        super().__init__()
+        self.cfg, self.dt = cfg, dt
+        scale = torch.tensor([cfg.input_scale[i] for i in range(5) for _ in range(n_dof)], dtype=torch.float64)
+        self.critic = Critic(n_dof, cfg.critic_hidden, scale, cfg.critic_seed)
+        self.register_buffer("q", cfg.weights("q", n_dof))
+        self.register_buffer("r", cfg.weights("r", n_dof))
+        self.replay = ConcurrentLearningBuffer(cfg.replay_size, cfg.gamma)
+        self.lc = cfg.critic_hidden
+
+    def forward(self, t, x, x_dot, x_d, x_d_dot, u, is_init, v, a_prev, b, M, lam, count):
+        cfg, dt = self.cfg, self.dt
+        a = self.critic.features(x, x_dot, x_d, x_d_dot, u)
+        a_dot = torch.where(is_init, 0.0, (a - a_prev) / dt)
+        J = ((x - x_d).abs() * self.q).sum(-1, keepdim=True) + (u.abs() * self.r).sum(-1, keepdim=True)  # eq3.192
+        reward = torch.exp(-J)  # eq3.19
+        delta = td_error(reward, v, a, a_dot, cfg.gamma)  # eq3.20
+        value = (v * a).sum(-1, keepdim=True)
+        replay_term = b + (M @ v.unsqueeze(-1)).squeeze(-1)
+        next_v = v + dt * cfg.eta_v * (a * delta + replay_term)  # eq4.10
+        if self.replay.buffer is not None:
+            if bool(is_init.any()):
+                if bool(is_init.all()):
+                    self.replay.empty()
+                else:
+                    self.replay.invalidate(is_init.squeeze(-1))
+            step = torch.round(t / dt)
+            rec = (step % cfg.record_every) == 0
+            if bool(rec.any()):
+                self.replay.record(a, a_dot, reward, t, rec)
+                b, M, lam, count = self.replay.sums(a.shape[0], self.lc)
+        return value, reward, delta, a, next_v, a, b, M, lam, count
+
+
+class AdaptorUpdate(nn.Module):
+    """v^T Lambda_j (eq4.13), the adaptor weights' law (eq4.12) and the integral of eq4.14."""
+
+    def __init__(self, critic: Critic, cfg: DirectConfig, dt: float):
+        super().__init__()
+        self.critic, self.eta_w, self.dt = critic, cfg.eta_w, dt
+
+    def forward(self, a, v, du_dz, e, w, integral):
+        dV_du = (v * (1 - a * a)) @ self.critic.action_columns  # (B, n)
+        v_lambda = self.eta_w * (dV_du.unsqueeze(-1) * du_dz).sum(-2)  # (B, l_z) = eta_w dV/du du/dz_j (eq4.13)
+        next_w = w + self.dt * v_lambda.unsqueeze(-1) * e.unsqueeze(-2)  # w_j-dot = v^T Lambda_j e (eq4.12)
+        next_integral = integral + self.dt * v_lambda * (e * e).sum(-1, keepdim=True)  # eq4.14's integrand
+        return v_lambda, next_w, next_integral
+
+
+def make_direct_modules(cfg: DirectConfig, z_init: torch.Tensor, n_dof: int, dt: float) -> tuple[TensorModule, list[TensorModule]]:
+    """(the module computing z before the CGAN policy, the modules after RISE)."""
+    if not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be finite and > 0, got {dt}")
+    latent = TensorModule(
+        LatentFromAdaptor(z_init, cfg.z_law),
+        in_keys=[keys.REG_E, keys.IS_INIT, keys.ADAPT_W, keys.ADAPT_INTEGRAL, ("adapt", "e0")],
+        out_keys=[keys.LATENT_Z, ("next", "adapt", "e0")],
+    )
+    critic = CriticUpdate(cfg, n_dof, dt)
+    critic_module = TensorModule(
+        critic,
+        in_keys=[keys.TIME, keys.POS, keys.VEL, keys.REF_POS, keys.REF_VEL, keys.ACTION, keys.IS_INIT, keys.CRITIC_V,
+                 keys.CRITIC_FEATURES_PREV, keys.REPLAY_B, keys.REPLAY_M, keys.REPLAY_LAMBDA_MIN, keys.REPLAY_COUNT],
+        out_keys=[keys.CRITIC_VALUE, keys.CRITIC_REWARD, keys.CRITIC_TD, keys.CRITIC_FEATURES, ("next", *keys.CRITIC_V),
+                  ("next", *keys.CRITIC_FEATURES_PREV), ("next", *keys.REPLAY_B), ("next", *keys.REPLAY_M),
+                  ("next", *keys.REPLAY_LAMBDA_MIN), ("next", *keys.REPLAY_COUNT)],
+    )
+    adaptor = TensorModule(
+        AdaptorUpdate(critic.critic, cfg, dt),
+        in_keys=[keys.CRITIC_FEATURES, keys.CRITIC_V, keys.FF_DU_DZ, keys.REG_E, keys.ADAPT_W, keys.ADAPT_INTEGRAL],
+        out_keys=[keys.ADAPT_GRAD, ("next", *keys.ADAPT_W), ("next", *keys.ADAPT_INTEGRAL)],
+    )
+    return latent, [critic_module, adaptor]
+
+
+def direct_state(cfg: DirectConfig, n_dof: int, latent_dim: int, batch: int) -> dict:
+    """Carried state of the direct approach, key -> (spec, initial value): everything starts at 0."""
+    f64, lc = torch.float64, cfg.critic_hidden
+    shapes = {
+        keys.CRITIC_V: (lc,), keys.CRITIC_FEATURES_PREV: (lc,), keys.REPLAY_B: (lc,), keys.REPLAY_M: (lc, lc),
+        keys.REPLAY_LAMBDA_MIN: (1,), keys.REPLAY_COUNT: (1,), keys.ADAPT_W: (latent_dim, n_dof),
+        keys.ADAPT_INTEGRAL: (latent_dim,), ("adapt", "e0"): (n_dof,),
+    }
+    return {k: (Unbounded((batch, *s), dtype=f64), 0.0) for k, s in shapes.items()}

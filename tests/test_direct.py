@@ -1,0 +1,146 @@
+"""The direct (Meta-RL) approach: critic, continuous TD, concurrent-learning replay, adaptor."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from metarl import keys
+from metarl.data.replay import ConcurrentLearningBuffer
+from metarl.losses.td import ContinuousTDLoss
+from metarl.modules.cgan import CGAN, CGANConfig
+from metarl.modules.critic import glorot_uniform, make_critic
+from metarl.modules.meta_rl import AdaptorUpdate, CriticUpdate, DirectConfig, LatentFromAdaptor
+
+
+def test_td_loss_against_hand_computation():
+    # one plant, l_c = 2: delta = r + (a_dot - gamma a)^T v by hand, and -dL/dv = sum_i delta_i a_i
+    a = torch.tensor([[0.5, -0.25], [0.1, 0.2]], dtype=torch.float64)
+    a_dot = torch.tensor([[1.0, 2.0], [0.0, -1.0]], dtype=torch.float64)
+    r = torch.tensor([[0.3], [0.9]], dtype=torch.float64)
+    v = torch.tensor([[2.0, -1.0], [2.0, -1.0]], dtype=torch.float64, requires_grad=True)
+    gamma = 0.5
+    out = ContinuousTDLoss(gamma)(TensorDict({keys.CRITIC_FEATURES: a, ("critic", "a_dot"): a_dot, keys.CRITIC_REWARD: r, keys.CRITIC_V: v}, [2]))
+    d0 = 0.3 + (1.0 - 0.25) * 2.0 + (2.0 + 0.125) * -1.0  # = 0.3 + 1.5 - 2.125
+    d1 = 0.9 + (0.0 - 0.05) * 2.0 + (-1.0 - 0.1) * -1.0  # = 0.9 - 0.1 + 1.1
+    assert out["td_error"].squeeze(-1).tolist() == pytest.approx([d0, d1])
+    out["loss_td"].backward()
+    expected = -(d0 * a[0] + d1 * a[1])
+    assert v.grad.sum(0).tolist() == pytest.approx(expected.tolist())
+
+
+def test_critic_is_a_value_operator_with_glorot_gamma():
+    scale = torch.ones(10, dtype=torch.float64)
+    critic = make_critic(2, 16, scale, seed=3)
+    G = critic.module.gamma_matrix
+    bound = math.sqrt(6 / (16 + 10))
+    assert G.shape == (16, 10) and float(G.abs().max()) <= bound and float(G.abs().max()) > 0.8 * bound
+    torch.testing.assert_close(G, glorot_uniform(16, 10, 3))
+    B = 3
+    g = torch.Generator().manual_seed(0)
+    td = TensorDict({k: torch.randn(B, 2, generator=g, dtype=torch.float64) for k in (keys.POS, keys.VEL, keys.REF_POS, keys.REF_VEL, keys.ACTION)}, [B])
+    td[keys.CRITIC_V] = torch.randn(B, 16, generator=g, dtype=torch.float64)
+    critic(td)
+    X = torch.cat([td[keys.POS] - td[keys.REF_POS], td[keys.VEL] - td[keys.REF_VEL], td[keys.REF_POS], td[keys.REF_VEL], td[keys.ACTION]], -1)
+    a = np.tanh(X.numpy() @ G.numpy().T)
+    np.testing.assert_allclose(td[keys.CRITIC_FEATURES].numpy(), a)
+    np.testing.assert_allclose(td[keys.CRITIC_VALUE].squeeze(-1).numpy(), (a * td[keys.CRITIC_V].numpy()).sum(-1))
+
+
+def test_replay_sums_and_rank_condition():
+    g = torch.Generator().manual_seed(1)
+    buf = ConcurrentLearningBuffer(size=4, gamma=0.7)
+    pts = [(torch.randn(2, 3, generator=g, dtype=torch.float64), torch.randn(2, 3, generator=g, dtype=torch.float64),
+            torch.rand(2, 1, generator=g, dtype=torch.float64)) for _ in range(6)]
+    for i, (a, ad, r) in enumerate(pts):
+        buf.record(a, ad, r, torch.full((2, 1), float(i)), torch.ones(2, 1, dtype=torch.bool))
+    b, M, lam, count = buf.sums(2, 3)
+    kept = pts[2:]  # FIFO: the 4 most recent
+    for p in range(2):
+        A = np.stack([k[0][p].numpy() for k in kept])  # (4, 3)
+        Ad = np.stack([k[1][p].numpy() for k in kept])
+        R = np.array([float(k[2][p]) for k in kept])
+        np.testing.assert_allclose(b[p].numpy(), A.T @ R)
+        np.testing.assert_allclose(M[p].numpy(), A.T @ (Ad - 0.7 * A))
+        assert float(lam[p]) == pytest.approx(np.linalg.eigvalsh(A.T @ A).min())
+        assert float(count[p]) == 4
+    assert sorted(float(t) for t in buf.points()["t"][:, 0, 0]) == [2.0, 3.0, 4.0, 5.0]
+    buf.invalidate(torch.tensor([True, False]))
+    b, M, lam, count = buf.sums(2, 3)
+    assert float(count[0]) == 0 and float(b[0].abs().sum()) == 0 and float(count[1]) == 4
+
+
+def test_critic_update_is_the_td_loss_descent():
+    # the closed-form step of eq4.10 in the loop equals -eta_v dt dL/dv of the LossModule over
+    # the current point and the recorded ones
+    cfg = DirectConfig(critic_hidden=8, gamma=0.8, eta_v=3.0, replay_size=5, record_every=7)
+    dt = 1e-3
+    upd = CriticUpdate(cfg, 2, dt)
+    g = torch.Generator().manual_seed(2)
+    B = 2
+    rnd = lambda *s: torch.randn(*s, generator=g, dtype=torch.float64)  # noqa: E731
+    for k in range(3):  # fill the replay with three recorded points
+        a = rnd(B, 8).tanh()
+        upd.replay.record(a, rnd(B, 8), rnd(B, 1).abs(), torch.full((B, 1), 1.0 + k), torch.ones(B, 1, dtype=torch.bool))
+    b, M, lam, count = upd.replay.sums(B, 8)
+    x, xd, xr, xdr, u, v, a_prev = rnd(B, 2), rnd(B, 2), rnd(B, 2), rnd(B, 2), 30 * rnd(B, 2), rnd(B, 8), rnd(B, 8).tanh()
+    t = torch.full((B, 1), 0.010, dtype=torch.float64)  # step 10: not a recording step (every 7th), so the replay is as filled above
+    is_init = torch.zeros(B, 1, dtype=torch.bool)
+    value, reward, delta, a, next_v, *_ = upd(t, x, xd, xr, xdr, u, is_init, v, a_prev, b, M, lam, count)
+    # the same through the LossModule, with autograd
+    pts = upd.replay.points()
+    vv = v.clone().requires_grad_(True)
+    J = (10 * (x - xr).abs()).sum(-1, keepdim=True) + (0.01 * u.abs()).sum(-1, keepdim=True)
+    cur = TensorDict({keys.CRITIC_FEATURES: a, ("critic", "a_dot"): (a - a_prev) / dt, keys.CRITIC_REWARD: torch.exp(-J), keys.CRITIC_V: vv}, [B])
+    rep = TensorDict({keys.CRITIC_FEATURES: pts["a"], ("critic", "a_dot"): pts["a_dot"], keys.CRITIC_REWARD: pts["reward"],
+                      keys.CRITIC_V: vv.expand(pts["a"].shape[0], B, 8)}, [pts["a"].shape[0], B])
+    loss = ContinuousTDLoss(0.8)
+    total = loss(cur)["loss_td"] + loss(rep)["loss_td"]
+    total.backward()
+    torch.testing.assert_close(next_v, v - dt * 3.0 * vv.grad)
+    torch.testing.assert_close(reward, torch.exp(-J))
+
+
+def test_adaptor_laws_by_hand():
+    cfg = DirectConfig(critic_hidden=4, eta_w=2.0)
+    upd = CriticUpdate(cfg, 2, 1e-3)
+    adapt = AdaptorUpdate(upd.critic, cfg, 1e-3)
+    g = torch.Generator().manual_seed(4)
+    a, v = torch.rand(1, 4, generator=g, dtype=torch.float64), torch.randn(1, 4, generator=g, dtype=torch.float64)
+    du_dz = torch.randn(1, 2, 3, generator=g, dtype=torch.float64)  # n = 2, l_z = 3
+    e, w, integral = torch.randn(1, 2, generator=g, dtype=torch.float64), torch.randn(1, 3, 2, generator=g, dtype=torch.float64), torch.zeros(1, 3, dtype=torch.float64)
+    v_lambda, next_w, next_int = adapt(a, v, du_dz, e, w, integral)
+    # dV/du by autograd through the critic's features, then eta_w dV/du du/dz_j
+    u = torch.zeros(1, 2, dtype=torch.float64, requires_grad=True)
+    Gu = upd.critic.action_columns
+    pre = torch.atanh(a)  # a = tanh(pre); moving u moves pre by Gu u
+    V = (v * torch.tanh(pre + u @ Gu.T)).sum()
+    (dVdu,) = torch.autograd.grad(V, u)
+    expected = 2.0 * (dVdu.unsqueeze(-1) * du_dz).sum(-2)
+    torch.testing.assert_close(v_lambda, expected)
+    torch.testing.assert_close(next_w, w + 1e-3 * expected.unsqueeze(-1) * e.unsqueeze(-2))
+    torch.testing.assert_close(next_int, 1e-3 * expected * (e * e).sum())
+    # eq4.14: z = z0 + w^T e - integral
+    lat = LatentFromAdaptor(torch.tensor([[0.5, 0.0, -0.5]], dtype=torch.float64), "eq4.14")
+    z, _ = lat(e, torch.zeros(1, 1, dtype=torch.bool), next_w, next_int, torch.zeros(1, 2, dtype=torch.float64))
+    torch.testing.assert_close(z, torch.tensor([[0.5, 0.0, -0.5]], dtype=torch.float64) + (next_w * e.unsqueeze(-2)).sum(-1) - next_int)
+
+
+def test_generator_jacobian_matches_autograd():
+    torch.manual_seed(0)
+    cgan = CGAN(CGANConfig(latent_dim=3), 2, 3, 5)
+    cgan.target_std.uniform_(0.5, 2.0)
+    z = torch.randn(4, 3, dtype=torch.float64)
+    x, w = torch.randn(4, 2, 7, dtype=torch.float64), torch.rand(4, dtype=torch.float64) + 5
+    C, J = cgan.generate_with_jacobian(z, x, w)
+    Jr = torch.func.vmap(torch.func.jacrev(lambda zz, xx, ww: cgan.generate(zz, xx, ww)))(z, x, w)
+    torch.testing.assert_close(C, cgan.generate(z, x, w))
+    torch.testing.assert_close(J, Jr, atol=1e-6, rtol=1e-4)
+
+
+def test_bad_direct_config():
+    for bad in ({"gamma": 0.0}, {"eta_v": -1.0}, {"z_law": "nope"}, {"replay_size": -1}, {"q": [float("nan")]}, {"input_scale": [1.0]}):
+        with pytest.raises(ValueError):
+            DirectConfig(**bad)

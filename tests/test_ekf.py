@@ -1,0 +1,55 @@
+"""The EKF identifier of the indirect approach, and the indirect adaptor's loss."""
+
+import pytest
+import torch
+
+from metarl.controllers import ControllersConfig
+from metarl.envs import TrackingEnv, TrackingEnvConfig
+from metarl.experiment import run_controller
+from metarl.losses.tfs import TFSLoss
+from metarl.metrics import MetricsConfig
+from metarl.modules.ekf import EKFConfig, EKFIdentifier
+from metarl.fourier import tfs_eval
+
+
+def test_ekf_converges_on_a_noise_free_run_without_disturbance():
+    # three plants within +-50 %, tracked by RISE + exact feedforward (the oracle) for 8 s on the
+    # torch backend; the EKF sees only the positions and the applied torques, and starts from the
+    # nominal parameters
+    cfg = TrackingEnvConfig(backend="torch", t_final=8.0, uncertainty_pct=50.0, batch_size=3, seed=5)
+    env = TrackingEnv(cfg)
+    log, _ = run_controller("oracle", cfg, ControllersConfig(), MetricsConfig(), progress=False)
+    x, u = log["x"], log["action"]
+    ekf = EKFIdentifier(env.plant, env.nominal.expand(3, -1), EKFConfig(), env.dt)
+    B, T = x.shape[:2]
+    mean, cov, up = torch.zeros(B, 12, dtype=torch.float64), torch.zeros(B, 12, 12, dtype=torch.float64), torch.zeros(B, 2, dtype=torch.float64)
+    start_err = None
+    for k in range(T):
+        theta, mean, cov = ekf(x[:, k], torch.full((B, 1), k == 0), mean, cov, up)
+        up = u[:, k]
+        if k == 0:
+            start_err = (theta[:, :8] / env.base_params[:, :8] - 1).abs()
+    err = (theta[:, :8] / env.base_params[:, :8] - 1).abs()
+    inertial = err[:, :4]  # m1, m2, l1, l2
+    assert float(start_err[:, :4].max()) > 0.1  # it had something to learn
+    assert float(inertial.max()) < 0.03, err
+    assert float(err[:, 6:].max()) < 0.1, err  # viscous friction
+    assert float((mean[:, :2] - x[:, -1]).abs().max()) < 1e-3
+
+
+def test_bad_ekf_config():
+    for bad in ({"meas_std": 0.0}, {"fading": 1.5}, {"theta_min": 1.2}, {"param_std": float("nan")}):
+        with pytest.raises(ValueError):
+            EKFConfig(**bad)
+
+
+def test_tfs_loss_is_the_period_mean_for_harmonics():
+    # for coefficients without offset the P-weighted loss equals (1/T) int |u - u_hat|^2 dt
+    g = torch.Generator().manual_seed(0)
+    C, C_hat = torch.randn(4, 2, 11, generator=g, dtype=torch.float64), torch.randn(4, 2, 11, generator=g, dtype=torch.float64)
+    C[..., 0] = C_hat[..., 0] = 0.0
+    omega = 2 * torch.pi
+    t = torch.arange(4000, dtype=torch.float64) / 4000
+    du = tfs_eval(C[:, None].expand(-1, 4000, -1, -1), t, omega) - tfs_eval(C_hat[:, None].expand(-1, 4000, -1, -1), t, omega)
+    mean_sq = du.pow(2).sum(-1).mean(-1).mean()
+    assert float(TFSLoss(5)(C_hat, C)) == pytest.approx(float(mean_sq), rel=1e-9)
