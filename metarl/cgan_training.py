@@ -35,9 +35,9 @@ class CGANTrainConfig:
     """Adam beta1 (the DCGAN setting)"""
     r1_gamma: float = 1.0
     """weight of the R1 penalty on the discriminator (0 = plain CGAN losses)"""
-    reconstruction_weight: float = 0.0
+    reconstruction_weight: float = 10.0
     """weight of the cVAE-GAN reconstruction term (needs cgan.encoder_layers >= 1; 0 = off)"""
-    kl_weight: float = 0.0
+    kl_weight: float = 0.01
     """weight of the encoder's KL term to the N(0, I) prior"""
     seed: int = 0
     """seed of the initialisation, the batches and z"""

@@ -124,3 +124,17 @@ def make_closed_loop(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tup
     """The env with InitTracker and the controller's primers, and the policy."""
     policy, primer = make_policy(name, env, cfg)
     return TransformedEnv(env, Compose(InitTracker(), primer)), policy
+
+
+def tunable_parameters(name: str, env: TrackingEnv, cfg: ControllersConfig) -> int:
+    """N_p of Table 3: the parameters the policy tunes online (the baseline's output weights
+    and beta-hat; the latent z of the CGAN controllers; none for RISE alone and the oracle)."""
+    if name not in CONTROLLERS:
+        raise ValueError(f"unknown controller {name!r}; choose one of {CONTROLLERS}")
+    if name == "baseline":
+        return cfg.baseline.n_features * env.plant.n_dof + 1
+    if name.startswith("cgan") or name in ("direct", "indirect"):
+        from metarl.cgan_training import load_cgan
+
+        return load_cgan(cfg.cgan_checkpoint)[0].cfg.latent_dim
+    return 0

@@ -138,3 +138,31 @@ def plot_latent_study(errors: dict, path) -> None:
     ax.set_title("held-out plants on the default trajectory (boxes: quartiles, whiskers: 1.5 IQR)")
     ax.grid(alpha=0.3, axis="y")
     _save(fig, path)
+
+
+def plot_latent(logs: dict, path, plant: int = 0, title: str = "", events: dict | None = None, targets: dict | None = None) -> None:
+    """The latent z(t) of each adaptive controller, one panel per component; ``targets`` maps a
+    label to a best z (l_z,) drawn as a dashed level with the time span (t0, t1) it applies to."""
+    logs = {name: log for name, log in logs.items() if keys.LATENT_Z in log.keys(True, True)}
+    if not logs:
+        return
+    lz = next(iter(logs.values())).get(keys.LATENT_Z).shape[-1]
+    fig, axes = plt.subplots(lz, 1, figsize=(10, 2.4 * lz), sharex=True, squeeze=False)
+    for j in range(lz):
+        ax = axes[j, 0]
+        for name, log in logs.items():
+            t = log.get(keys.TIME)[plant, :, 0].numpy()
+            ax.plot(t, log.get(keys.LATENT_Z)[plant, :, j].numpy(), lw=1.0, label=name, **STYLES.get(name, {}))
+        for k, (label, (z, (t0, t1))) in enumerate((targets or {}).items()):
+            ax.hlines(float(z[j]), t0, t1, colors="k", linestyles=(0, (2, 2)), lw=1.0, alpha=0.5 + 0.5 * (k % 2), label=label)
+        for label, te in (events or {}).items():
+            ax.axvline(te, color="r", lw=0.8, ls=":")
+        ax.set_ylabel(f"z_{j + 1}")
+        ax.grid(alpha=0.3)
+    axes[-1, 0].set_xlabel("t (s)")
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    if title:
+        fig.suptitle(title, y=0.995)
+    fig.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.95), fontsize=9, ncol=len(labels), frameon=False)
+    fig.tight_layout(rect=(0, 0, 1, 0.9))
+    _save(fig, path)

@@ -1,11 +1,15 @@
-"""The paper's manipulator simulations: metrics table and Figs. F_Result_x / F_Result_u.
+"""The paper's manipulator simulations: Table 4, Figs. F_Result_x / F_Result_u, z(t), and a population.
 
 sim1: Table 2 plant, +25 % payload on link 2 at 22 s, no disturbance; sim2: disturbance eq5.2.
 Controllers: RISE alone (Table 3 gains, beta = 0), RISE + the exact inverse dynamics of the
-true plant (an oracle bound, not a controller), the RISE-NN baseline with adaptive beta, and
+true plant (an oracle bound, not a controller), the RISE-NN baseline with adaptive beta,
 RISE + the CGAN policy with z fixed at 0 (cgan_z0) or at the best z for each true plant
-(cgan_best: what perfect adaptation could reach). Without gains.cgan_checkpoint the CGAN is
-trained first (~1 min) and cached under cgan_cache.
+(cgan_best: what perfect adaptation could reach), and the paper's two adaptive controllers
+(beta = 0): indirect (EKF -> adaptor -> z) and direct (Meta-RL: critic + continuous TD +
+concurrent-learning replay -> adaptor -> z). Without gains.cgan_checkpoint the CGAN is trained
+first (~2 min) and cached under cgan_cache; the indirect adaptor is trained (~20 s) and cached
+beside it. Then the same simulations over population.n_plants random plants within +-50 %
+(torch backend, batched) give mean +- 95 % CI and the paired ratio to the baseline.
 
     python recipes/manipulator.py                                   # defaults
     python recipes/manipulator.py controllers=[rise,baseline] env.backend=torch
@@ -13,8 +17,9 @@ trained first (~1 min) and cached under cgan_cache.
     python recipes/manipulator.py -m gains.rise.k=10,20,40          # a Hydra sweep
 
 Outputs (in the Hydra run folder): table.md, metrics.json, F_Result_x_<sim>.png,
-F_Result_u_<sim>.png (and *_zoom.png around the payload step), log_<sim>_<controller>.pt
-(decimated logs, torch.load(weights_only=True)).
+F_Result_u_<sim>.png (and *_zoom.png around the payload step), F_z_<sim>.png (z(t) of the
+adaptive controllers beside the best z of the true plant), table_population.md,
+log_<sim>_<controller>.pt (decimated logs, torch.load(weights_only=True)).
 """
 
 from __future__ import annotations
@@ -31,15 +36,31 @@ from hydra.utils import to_absolute_path
 from omegaconf import OmegaConf
 
 from metarl.cgan_training import CGANTrainConfig, ensure_cgan
-from metarl.controllers import CONTROLLERS, ControllersConfig, make_policy
+from metarl.controllers import CONTROLLERS, ControllersConfig, best_latent_for, make_policy, tunable_parameters
 from metarl.data.steady_state import SteadyStateDataConfig
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.modules.cgan import CGANConfig
 from metarl.experiment import SIMULATIONS, run_controller, save_log, simulation_env_config, validate_names
 from metarl.metrics import PAPER_TABLE_4, MetricsConfig, markdown_table, summarize, write_json
-from metarl.plotting import plot_controls, plot_tracking
+from metarl.plotting import plot_controls, plot_latent, plot_tracking
 
 log = logging.getLogger("manipulator")
+
+
+@dataclass
+class PopulationConfig:
+    """The same simulations over random plants (beyond the paper's single runs)."""
+
+    n_plants: int = 20
+    """random plants per simulation (0 = skip the population study)"""
+    uncertainty_pct: float = 50.0
+    """each uncertain parameter uniform within +-p % of nominal"""
+    seed: int = 1
+    """seed of the plant draw"""
+    backend: str = "torch"
+    """physics of the batched population runs"""
+    controllers: list[str] = field(default_factory=lambda: ["baseline", "cgan_z0", "indirect", "direct"])
+    """controllers of the population study"""
 
 
 @dataclass
@@ -52,8 +73,10 @@ class ManipulatorRecipe:
     """controller gains"""
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     """weights of eq5.1 and the recovery tolerance"""
-    controllers: list[str] = field(default_factory=lambda: ["rise", "oracle", "baseline", "cgan_z0", "cgan_best"])
-    """controllers to run (rise, oracle, baseline, cgan_z0, cgan_best)"""
+    controllers: list[str] = field(default_factory=lambda: ["rise", "oracle", "baseline", "cgan_z0", "cgan_best", "indirect", "direct"])
+    """controllers to run (rise, oracle, baseline, cgan_z0, cgan_best, indirect, direct)"""
+    population: PopulationConfig = field(default_factory=PopulationConfig)
+    """the population study"""
     cgan_data: SteadyStateDataConfig = field(default_factory=lambda: SteadyStateDataConfig(n_samples=40000))
     """data of the CGAN trained when gains.cgan_checkpoint is not given"""
     cgan_model: CGANConfig = field(default_factory=CGANConfig)
@@ -77,13 +100,20 @@ class ManipulatorRecipe:
 ConfigStore.instance().store(name="manipulator", node=ManipulatorRecipe)
 
 METRICS = ["IAE", "CE", "IAR", "J_p", "recovery_s"]
+ADAPTIVE = ("indirect", "direct")
 
 
 def check(cfg: ManipulatorRecipe) -> dict:
     """Validate everything before simulating: names, gains, env configs, controller chains
     (training and caching the CGAN first if a cgan_* controller needs one)."""
     validate_names(cfg.controllers, CONTROLLERS, "controllers")
-    if any(name.startswith("cgan") or name in ("direct", "indirect") for name in cfg.controllers) and cfg.gains.cgan_checkpoint is None:
+    pop = cfg.population
+    if pop.n_plants < 0 or not 0 <= pop.uncertainty_pct < 100:
+        raise ValueError(f"population needs n_plants >= 0 and 0 <= uncertainty_pct < 100, got {pop}")
+    if pop.n_plants:
+        validate_names(pop.controllers, CONTROLLERS, "population controllers")
+    names = set(cfg.controllers) | (set(pop.controllers) if pop.n_plants else set())
+    if any(name.startswith("cgan") or name in ADAPTIVE for name in names) and cfg.gains.cgan_checkpoint is None:
         path = ensure_cgan(cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, to_absolute_path(cfg.cgan_cache), cfg.progress)
         cfg.gains = dataclasses.replace(cfg.gains, cgan_checkpoint=str(path))
     validate_names(cfg.simulations, SIMULATIONS, "simulations")
@@ -94,7 +124,50 @@ def check(cfg: ManipulatorRecipe) -> dict:
         env = TrackingEnv(env_cfg)
         for name in cfg.controllers:
             make_policy(name, env, cfg.gains)
+        if pop.n_plants:
+            pop_env = TrackingEnv(population_env_config(env_cfg, pop))
+            for name in pop.controllers:
+                make_policy(name, pop_env, cfg.gains)
     return env_cfgs
+
+
+def population_env_config(env_cfg: TrackingEnvConfig, pop: PopulationConfig) -> TrackingEnvConfig:
+    return dataclasses.replace(env_cfg, batch_size=pop.n_plants, uncertainty_pct=pop.uncertainty_pct, seed=pop.seed, backend=pop.backend)
+
+
+def latent_targets(env_cfg: TrackingEnvConfig, gains: ControllersConfig, load_time: float, load_frac: float) -> dict:
+    """The best z of the true plant of plant 0 (before and, in sim1, after the payload step)."""
+    from metarl.cgan_training import load_cgan
+
+    cgan, _ = load_cgan(gains.cgan_checkpoint)
+    env = TrackingEnv(env_cfg)
+    t_f = env_cfg.t_final
+    if env_cfg.events.load_time is None:
+        return {"best z (true plant)": (best_latent_for(env, cgan)[0], (0.0, t_f))}
+    before = best_latent_for(env, cgan)[0]
+    loaded = env.base_params.clone()
+    loaded[:, env.plant.param_names.index("m2")] *= 1 + load_frac
+    env.set_params(loaded)
+    return {"best z before the payload": (before, (0.0, load_time)), "best z after": (best_latent_for(env, cgan)[0], (load_time, t_f))}
+
+
+def run_population(cfg: ManipulatorRecipe, env_cfgs: dict, out: Path) -> tuple[dict, dict]:
+    """Mean +- 95 % CI over random plants, and each controller's paired per-plant ratio to the baseline."""
+    import torch
+
+    results, ratios, raw = {}, {}, {}
+    for sim, env_cfg in env_cfgs.items():
+        pop_cfg = population_env_config(env_cfg, cfg.population)
+        values = {}
+        for name in cfg.population.controllers:
+            _, values[name] = run_controller(name, pop_cfg, cfg.gains, cfg.metrics, cfg.progress, out, tag=f"population_{sim}")
+            results[f"{sim}/{name}"] = {m: summarize(v) for m, v in values[name].items()}
+            raw[f"{sim}/{name}"] = {m: v.tolist() for m, v in values[name].items()}
+        if "baseline" in values:
+            for name, vals in values.items():
+                ratios[f"{sim}/{name}"] = {m: summarize(vals[m] / values["baseline"][m]) for m in ("IAE", "CE", "IAR", "J_p")}
+                ratios[f"{sim}/{name}"]["J_p below baseline"] = {"mean": float((vals["J_p"] < values["baseline"]["J_p"]).to(torch.float64).mean())}
+    return {"summary": results, "ratio_to_baseline": ratios, "per_plant": raw}, results
 
 
 def run(cfg: ManipulatorRecipe, out: Path) -> dict:
@@ -113,11 +186,16 @@ def run(cfg: ManipulatorRecipe, out: Path) -> dict:
         title = f"{sim}: " + ("+%d %% payload at %g s" % (round(100 * cfg.load_frac), cfg.load_time) if events else "disturbance eq5.2")
         plot_tracking(logs, out / f"F_Result_x_{sim}.png", title=title, events=events)
         plot_controls(logs, out / f"F_Result_u_{sim}.png", title=title, events=events)
+        if any(name in ADAPTIVE for name in logs):
+            targets = latent_targets(env_cfg, cfg.gains, cfg.load_time, cfg.load_frac)
+            plot_latent({n: lg for n, lg in logs.items() if n in ADAPTIVE}, out / f"F_z_{sim}.png", title=f"{title}: the latent z(t)", events=events, targets=targets)
         if events:  # a close look at the recovery after the payload
             window = (cfg.load_time - 2.0, min(cfg.load_time + 4.0, env_cfg.t_final))
             plot_tracking(logs, out / f"F_Result_x_{sim}_zoom.png", title=title, events=events, window=window)
             plot_controls(logs, out / f"F_Result_u_{sim}_zoom.png", title=title, events=events, window=window)
-    table = markdown_table(results, METRICS)
+    for col in results:
+        results[col]["N_p"] = {"mean": float(tunable_parameters(col.split("/")[1], TrackingEnv(next(iter(env_cfgs.values()))), cfg.gains))}
+    table = markdown_table(results, METRICS + ["N_p"])
     ratios = {}
     for col, res in results.items():
         sim = col.split("/")[0]
@@ -129,8 +207,19 @@ def run(cfg: ManipulatorRecipe, out: Path) -> dict:
     if ratios:
         text += "\n## Ratio to the baseline\n\n" + markdown_table(ratios, ["IAE", "CE", "IAR", "J_p"], digits=3)
     text += "\n## The paper's Table 4\n\n" + markdown_table(paper, ["IAE", "CE", "IAR", "J_p"])
+    population = None
+    if cfg.population.n_plants:
+        population, pop_results = run_population(cfg, env_cfgs, out)
+        pop = cfg.population
+        pop_text = (f"# Population: {pop.n_plants} random plants within +-{pop.uncertainty_pct:g} % (seed {pop.seed}, {pop.backend} backend)\n\n"
+                    "Mean +- 95 % CI (Student t) over the plants.\n\n" + markdown_table(pop_results, METRICS))
+        if population["ratio_to_baseline"]:
+            pop_text += ("\n## Paired ratio to the baseline (per plant, then mean +- 95 % CI)\n\n"
+                         + markdown_table(population["ratio_to_baseline"], ["IAE", "CE", "IAR", "J_p", "J_p below baseline"], digits=3))
+        (out / "table_population.md").write_text(pop_text)
+        text += "\n" + pop_text.replace("# Population", "## Population", 1).replace("\n## Paired", "\n### Paired")
     (out / "table.md").write_text(text)
-    write_json({"config": OmegaConf.to_container(OmegaConf.structured(cfg)), "summary": results, "per_plant": raw}, out / "metrics.json")
+    write_json({"config": OmegaConf.to_container(OmegaConf.structured(cfg)), "summary": results, "per_plant": raw, "population": population}, out / "metrics.json")
     log.info("results in %s\n%s", out, text)
     return results
 

@@ -93,9 +93,10 @@ def test_critic_update_is_the_td_loss_descent():
     pts = upd.replay.points()
     vv = v.clone().requires_grad_(True)
     J = (10 * (x - xr).abs()).sum(-1, keepdim=True) + (0.01 * u.abs()).sum(-1, keepdim=True)
-    cur = TensorDict({keys.CRITIC_FEATURES: a, ("critic", "a_dot"): (a - a_prev) / dt, keys.CRITIC_REWARD: torch.exp(-J), keys.CRITIC_V: vv}, [B])
-    rep = TensorDict({keys.CRITIC_FEATURES: pts["a"], ("critic", "a_dot"): pts["a_dot"], keys.CRITIC_REWARD: pts["reward"],
-                      keys.CRITIC_V: vv.expand(pts["a"].shape[0], B, 8)}, [pts["a"].shape[0], B])
+    cur = TensorDict({keys.CRITIC_FEATURES: a, ("critic", "a_dot"): (a - a_prev) / dt, keys.CRITIC_FEATURES_PREV: a_prev,
+                      keys.CRITIC_REWARD: torch.exp(-J), keys.CRITIC_V: vv}, [B])
+    rep = TensorDict({keys.CRITIC_FEATURES: pts["a"], ("critic", "a_dot"): pts["a_dot"], keys.CRITIC_FEATURES_PREV: pts["a_grad"],
+                      keys.CRITIC_REWARD: pts["reward"], keys.CRITIC_V: vv.expand(pts["a"].shape[0], B, 8)}, [pts["a"].shape[0], B])
     loss = ContinuousTDLoss(0.8)
     total = loss(cur)["loss_td"] + loss(rep)["loss_td"]
     total.backward()

@@ -7,7 +7,16 @@ recording instant for the whole batch: features a (B, l_c), their derivative a_d
 invalidated), so the buffer is per plant column-wise. After each write the sums that eq4.10
 needs are formed once, per plant:
 
-    b = sum_i a_i r_i,   M = sum_i a_i (a_dot_i - gamma a_i)^T,   Pi = sum_i a_i a_i^T
+    b = sum_i g_i r_i,   M = sum_i g_i (a_dot_i - gamma a_i)^T,   Pi = sum_i a_i a_i^T
+
+with g_i the features the TD error is credited to: a(t_i - dt) (see
+:class:`metarl.losses.td.ContinuousTDLoss`; g_i -> a_i as dt -> 0). That is eq4.10
+(``gradient="semi"``). Its replay term is a constant linear system between writes whose
+symmetric part has the sign of a_dot_i's projection and is stable only when the features move
+slowly against gamma (the gain condition eq4.30). ``gradient="residual"`` replays instead the
+normalised gradient of delta_i^2 / 2, -phi_i delta_i / (1 + phi_i^T phi_i), phi_i = a_dot_i -
+gamma a_i (the concurrent-learning critic of Kamalapurkar, Walters & Dixon 2016), which is
+negative semi-definite in v whatever a_dot_i is.
 
 and lambda_min(Pi), the rank condition eq4.11 (Pi is positive definite iff the recorded
 features span R^{l_c}).
@@ -20,13 +29,18 @@ from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
 
+REPLAY_GRADIENTS = ("semi", "residual")
+
+
 class ConcurrentLearningBuffer:
     """FIFO replay of recorded critic points for a batch of B plants."""
 
-    def __init__(self, size: int, gamma: float):
+    def __init__(self, size: int, gamma: float, gradient: str = "semi"):
         if size < 0:
             raise ValueError(f"replay size p must be >= 0, got {size}")
-        self.size, self.gamma = size, gamma
+        if gradient not in REPLAY_GRADIENTS:
+            raise ValueError(f"replay gradient must be one of {REPLAY_GRADIENTS}, got {gradient!r}")
+        self.size, self.gamma, self.gradient = size, gamma, gradient
         self.buffer = ReplayBuffer(storage=LazyTensorStorage(size)) if size > 0 else None
         self.history: list[TensorDict] = []  # every write, for analysis (what the buffer kept when)
 
@@ -41,10 +55,13 @@ class ConcurrentLearningBuffer:
             valid = self.buffer.storage._storage["valid"]
             valid[: len(self.buffer)] &= ~plants.view(1, -1, 1)
 
-    def record(self, a: torch.Tensor, a_dot: torch.Tensor, reward: torch.Tensor, t: torch.Tensor, valid: torch.Tensor) -> None:
+    def record(self, a: torch.Tensor, a_dot: torch.Tensor, reward: torch.Tensor, t: torch.Tensor, valid: torch.Tensor,
+               a_grad: torch.Tensor | None = None) -> None:
+        """Record one instant for the batch; ``a_grad`` (default ``a``) is what the TD error is credited to."""
         if self.buffer is None:
             return
-        entry = TensorDict({"a": a, "a_dot": a_dot, "reward": reward, "t": t, "valid": valid}, batch_size=[])
+        a_grad = a if a_grad is None else a_grad
+        entry = TensorDict({"a": a, "a_grad": a_grad, "a_dot": a_dot, "reward": reward, "t": t, "valid": valid}, batch_size=[])
         self.buffer.add(entry)
         self.history.append(entry.clone())
 
@@ -59,9 +76,15 @@ class ConcurrentLearningBuffer:
             return torch.zeros(batch, features, dtype=dtype), torch.zeros(batch, features, features, dtype=dtype), z, z.clone()
         pts = self.points()
         m = pts["valid"].to(dtype)  # (n, B, 1)
-        a, a_dot, r = pts["a"] * m, pts["a_dot"], pts["reward"]
-        b = (a * r).sum(0)
-        M = torch.einsum("nbi,nbj->bij", a, a_dot - self.gamma * pts["a"])
+        a, g, a_dot, r = pts["a"] * m, pts["a_grad"] * m, pts["a_dot"], pts["reward"]
+        phi = a_dot - self.gamma * pts["a"]  # d delta_i / d v
+        if self.gradient == "residual":  # -phi_i delta_i / (1 + phi_i^T phi_i)
+            w = m / (1 + (phi * phi).sum(-1, keepdim=True))
+            b = -(w * phi * r).sum(0)
+            M = -torch.einsum("nbi,nbj->bij", w * phi, phi)
+        else:  # eq4.10: g_i delta_i
+            b = (g * r).sum(0)
+            M = torch.einsum("nbi,nbj->bij", g, phi)
         Pi = torch.einsum("nbi,nbj->bij", a, a)
         lam = torch.linalg.eigvalsh(Pi)[:, :1]
         return b, M, lam, m.sum(0)

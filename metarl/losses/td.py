@@ -41,6 +41,7 @@ class ContinuousTDLoss(LossModule):
 
         features: NestedKey = keys.CRITIC_FEATURES
         features_dot: NestedKey = ("critic", "a_dot")
+        credited: NestedKey = keys.CRITIC_FEATURES_PREV
         reward: NestedKey = keys.CRITIC_REWARD
         weights: NestedKey = keys.CRITIC_V
 
@@ -58,8 +59,9 @@ class ContinuousTDLoss(LossModule):
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         k = self.tensor_keys
         a, a_dot, r, v = (tensordict.get(key) for key in (k.features, k.features_dot, k.reward, k.weights))
+        g = tensordict.get(k.credited, a)
         delta = td_error(r, v, a, a_dot, self.gamma)
-        value = (v * a).sum(-1, keepdim=True)
+        value = (v * g).sum(-1, keepdim=True)
         return TensorDict(
             {"loss_td": -(delta.detach() * value).sum(), "td_error": delta.detach(), "td_error_squared": delta.detach().pow(2).mean()},
             batch_size=[],

@@ -27,11 +27,11 @@ class CGANConfig:
     """hidden layers of the generator"""
     disc_layers: int = 2
     """hidden layers of the discriminator"""
-    encoder_layers: int = 0
+    encoder_layers: int = 2
     """hidden layers of an encoder E(C_uss | C_xd, omega) -> (mu, log var) of z used in
     training only (the cVAE-GAN term of the loss, Larsen et al. 2016; Zhu et al. 2017);
     0 = no encoder, the plain CGAN"""
-    target_scaling: str = "per_dim"
+    target_scaling: str = "global"
     """standardise C_uss per coefficient (per_dim) or by one common std (global: the large
     low harmonics keep their weight, as in the relative coefficient error)"""
 

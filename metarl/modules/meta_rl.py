@@ -12,10 +12,12 @@ Per step, for each plant of the batch (every quantity below is per-plant state o
 4. ``CriticUpdate``: r = exp(-J), J = Q|x-tilde|_1 + R|u|_1 (eq3.19, eq3.192); a = tanh(Gamma [X; u])
    (eq4.81); the continuous TD error delta = r + (a_dot - gamma a)^T v (eq3.20), a_dot by a
    backward difference over the control period; the concurrent-learning law (eq4.10)
-   v-dot = eta_v [a delta + sum_i a_i (r_i + (a_dot_i - gamma a_i)^T v)] over the p recorded
+   v-dot = eta_v [g delta + sum_i g_i (r_i + (a_dot_i - gamma a_i)^T v)] over the p recorded
    points of a FIFO replay (``ConcurrentLearningBuffer``), recorded every ``record_every``
-   steps; lambda_min(Pi) of eq4.11 is carried and logged. The recorded regressors enter with the
-   current v (the stability analysis's Pi = sum a_i a_i^T needs that; eq4.10 writes v(t_i)).
+   steps, with g = a(t - dt), the discrete-time form of dV-hat/dv = a (see
+   :class:`metarl.losses.td.ContinuousTDLoss`); lambda_min(Pi) of eq4.11 is carried and logged.
+   The recorded regressors enter with the current v (the stability analysis's
+   Pi = sum a_i a_i^T needs that; eq4.10 writes v(t_i)).
 5. ``AdaptorUpdate`` (eq4.12, eq4.13): v^T Lambda_j = eta_w (dV-hat/du)(du/dz_j) with
    dV-hat/du = (v * (1 - a^2))^T Gamma_u; w_j-dot = v^T Lambda_j e; and the integral of eq4.14
    grows by v^T Lambda_j |e|^2 dt.
@@ -51,7 +53,7 @@ class DirectConfig:
     """seed of the fixed Glorot draw of Gamma"""
     input_scale: list[float] = field(default_factory=lambda: [0.1, 1.0, 1.0, 6.0, 50.0])
     """scales dividing x-tilde (rad), x-tilde_dot (rad/s), x_d (rad), x_d_dot (rad/s), u (N m) before Gamma"""
-    q: list[float] = field(default_factory=lambda: [10.0])
+    q: list[float] = field(default_factory=lambda: [5.0])
     """Q of J = Q|x-tilde|_1 + R|u|_1 (eq3.192), one value per joint or one for all"""
     r: list[float] = field(default_factory=lambda: [0.01])
     """R of J, one value per joint or one for all"""
@@ -65,10 +67,17 @@ class DirectConfig:
     """p, recorded points of the concurrent-learning replay (0 = online TD only)"""
     record_every: int = 20
     """control steps between recorded points"""
+    replay_gradient: str = "residual"
+    """semi: the recorded points enter as in eq4.10; residual: as the normalised gradient of
+    delta_i^2 (Kamalapurkar et al. 2016), stable for any feature rate (see data/replay.py)"""
     z_law: str = "eq4.14"
     """eq4.14 (the paper's implementable law) or gradient (z = z0 + w^T (e - e(0)))"""
 
     def __post_init__(self):
+        from metarl.data.replay import REPLAY_GRADIENTS
+
+        if self.replay_gradient not in REPLAY_GRADIENTS:
+            raise ValueError(f"replay_gradient must be one of {REPLAY_GRADIENTS}, got {self.replay_gradient!r}")
         if self.z_law not in Z_LAWS:
             raise ValueError(f"z_law must be one of {Z_LAWS}, got {self.z_law!r}")
         for name in ("gamma", "eta_v", "eta_w"):
@@ -117,19 +126,20 @@ class CriticUpdate(nn.Module):
         self.critic = Critic(n_dof, cfg.critic_hidden, scale, cfg.critic_seed)
         self.register_buffer("q", cfg.weights("q", n_dof))
         self.register_buffer("r", cfg.weights("r", n_dof))
-        self.replay = ConcurrentLearningBuffer(cfg.replay_size, cfg.gamma)
+        self.replay = ConcurrentLearningBuffer(cfg.replay_size, cfg.gamma, cfg.replay_gradient)
         self.lc = cfg.critic_hidden
 
     def forward(self, t, x, x_dot, x_d, x_d_dot, u, is_init, v, a_prev, b, M, lam, count):
         cfg, dt = self.cfg, self.dt
         a = self.critic.features(x, x_dot, x_d, x_d_dot, u)
-        a_dot = torch.where(is_init, 0.0, (a - a_prev) / dt)
+        a_prev = torch.where(is_init, a, a_prev)
+        a_dot = (a - a_prev) / dt
         J = ((x - x_d).abs() * self.q).sum(-1, keepdim=True) + (u.abs() * self.r).sum(-1, keepdim=True)  # eq3.192
         reward = torch.exp(-J)  # eq3.19
         delta = td_error(reward, v, a, a_dot, cfg.gamma)  # eq3.20
         value = (v * a).sum(-1, keepdim=True)
         replay_term = b + (M @ v.unsqueeze(-1)).squeeze(-1)
-        next_v = v + dt * cfg.eta_v * (a * delta + replay_term)  # eq4.10
+        next_v = v + dt * cfg.eta_v * (a_prev * delta + replay_term)  # eq4.10, credited to a(t - dt)
         if self.replay.buffer is not None:
             if bool(is_init.any()):
                 if bool(is_init.all()):
@@ -139,7 +149,7 @@ class CriticUpdate(nn.Module):
             step = torch.round(t / dt)
             rec = (step % cfg.record_every) == 0
             if bool(rec.any()):
-                self.replay.record(a, a_dot, reward, t, rec)
+                self.replay.record(a, a_dot, reward, t, rec, a_grad=a_prev)
                 b, M, lam, count = self.replay.sums(a.shape[0], self.lc)
         return value, reward, delta, a, next_v, a, b, M, lam, count
 
