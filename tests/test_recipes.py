@@ -17,22 +17,26 @@ def run(script, *overrides, cwd):
 def test_manipulator_recipe_writes_table_figures_and_logs(tmp_path):
     out = tmp_path / "run"
     tiny_cgan = ["cgan_data.n_samples=400", "cgan_data.samples_per_period=32", "cgan_model.hidden=16", "cgan_train.steps=20",
-                 "cgan_train.batch_size=32", f"cgan_cache={tmp_path / 'cache'}"]
-    res = run("manipulator.py", "env.t_final=0.6", "load_time=0.3", "progress=false", *tiny_cgan, f"hydra.run.dir={out}", cwd=tmp_path)
+                 "cgan_train.batch_size=32", f"cgan_cache={tmp_path / 'cache'}", "gains.indirect.steps=20", "gains.indirect.batch_size=32"]
+    res = run("manipulator.py", "env.t_final=0.6", "load_time=0.3", "progress=false", "population.n_plants=3", *tiny_cgan, f"hydra.run.dir={out}", cwd=tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
     table = (out / "table.md").read_text()
     assert "sim1/baseline" in table and "sim2/oracle" in table and "sim1/cgan_best" in table and "Ratio to the baseline" in table
+    assert "| N_p | 0.00 | 0.00 | 31.00 |" in table and "sim2/direct" in table and "Paired ratio to the baseline" in table
+    assert "sim1/indirect" in (out / "table_population.md").read_text()
     cached = list((tmp_path / "cache").glob("cgan_*.pt"))
-    assert len(cached) == 1
+    assert len(cached) == 2 and len([p for p in cached if "_indirect_" in p.name]) == 1  # the CGAN and its indirect adaptor
     # a second run reuses the cached CGAN
-    res = run("manipulator.py", "env.t_final=0.6", "load_time=0.3", "progress=false", "controllers=[cgan_z0]", "simulations=[sim1]", *tiny_cgan,
+    res = run("manipulator.py", "env.t_final=0.6", "load_time=0.3", "progress=false", "controllers=[cgan_z0]", "simulations=[sim1]", "population.n_plants=0", *tiny_cgan,
               f"hydra.run.dir={tmp_path / 'again'}", cwd=tmp_path)
     assert res.returncode == 0 and "using the cached CGAN" in res.stdout + res.stderr
     for sim in ("sim1", "sim2"):
-        for fig in ("F_Result_x", "F_Result_u"):
+        for fig in ("F_Result_x", "F_Result_u", "F_z"):
             assert (out / f"{fig}_{sim}.png").stat().st_size > 10_000
     metrics = json.loads((out / "metrics.json").read_text())
-    assert set(metrics["summary"]) == {f"{s}/{c}" for s in ("sim1", "sim2") for c in ("rise", "oracle", "baseline", "cgan_z0", "cgan_best")}
+    names = ("rise", "oracle", "baseline", "cgan_z0", "cgan_best", "indirect", "direct")
+    assert set(metrics["summary"]) == {f"{s}/{c}" for s in ("sim1", "sim2") for c in names}
+    assert len(metrics["population"]["per_plant"]["sim1/direct"]["J_p"]) == 3
     assert metrics["summary"]["sim1/baseline"]["J_p"]["mean"] > 0
     log = torch.load(out / "log_sim1_rise.pt", weights_only=True)
     assert log["action"].shape == (1, 60, 2) and int(log["every"]) == 10

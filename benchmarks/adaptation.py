@@ -1,0 +1,103 @@
+"""Closed-loop throughput of the adaptive controllers, online learning included.
+
+    python benchmarks/adaptation.py            # rewrites the "adaptation" section of BENCHMARKS.md
+    python benchmarks/adaptation.py --quick    # fewer steps, prints only
+
+The direct controller (z from the adaptor -> CGAN policy with its Jacobian -> RISE -> critic,
+continuous TD and concurrent-learning replay -> adaptor weights) and the indirect one (EKF ->
+adaptor -> CGAN policy -> RISE), on plants within +-50 %, 1 ms control period, every step logged.
+Plant-steps/s = B x steps / wall time of ``run_closed_loop`` after a warm-up (median of three).
+Needs a trained CGAN: the one the manipulator recipe caches (trained here if absent).
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import os
+import platform
+import pstats
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "disable")
+
+import torch  # noqa: E402
+
+from metarl.cgan_training import CGANTrainConfig, ensure_cgan  # noqa: E402
+from metarl.controllers import ControllersConfig, make_closed_loop  # noqa: E402
+from metarl.data.steady_state import SteadyStateDataConfig  # noqa: E402
+from metarl.envs import TrackingEnv, TrackingEnvConfig  # noqa: E402
+from metarl.modules.cgan import CGANConfig  # noqa: E402
+from metarl.rollout import run_closed_loop  # noqa: E402
+
+from report import write_section  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+EPISODE_STEPS = 40_000
+TARGETS = {("direct", "mujoco", 1): (EPISODE_STEPS / 4.0, "40 s at 1 kHz in <= 4 s"), ("direct", "torch", 1): (EPISODE_STEPS / 4.0, "40 s at 1 kHz in <= 4 s"),
+           ("direct", "torch", 1024): (1e6, ">= 1 M plant-steps/s")}
+
+
+def rate(gains, controller: str, backend: str, batch: int, steps: int, repeats: int = 3) -> float:
+    env = TrackingEnv(TrackingEnvConfig(backend=backend, batch_size=batch, t_final=steps * 1e-3, uncertainty_pct=50.0))
+    loop, policy = make_closed_loop(controller, env, gains)
+    run_closed_loop(loop, policy, progress=False)
+    rates = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        run_closed_loop(loop, policy, progress=False)
+        rates.append(batch * steps / (time.perf_counter() - t0))
+    return sorted(rates)[len(rates) // 2]
+
+
+def profile_shares(gains, controller: str, steps: int) -> list[tuple[str, float]]:
+    env = TrackingEnv(TrackingEnvConfig(backend="mujoco", batch_size=1, t_final=steps * 1e-3, uncertainty_pct=50.0))
+    loop, policy = make_closed_loop(controller, env, gains)
+    prof = cProfile.Profile()
+    prof.enable()
+    run_closed_loop(loop, policy, progress=False)
+    prof.disable()
+    stats = pstats.Stats(prof).stats
+    total = sum(v[2] for v in stats.values())
+    per_file: dict[str, float] = {}
+    for (f, _, fn), v in stats.items():
+        key = Path(f).name if "metarl" in f else ("torch ops (C++)" if f == "~" else "other")
+        per_file[key] = per_file.get(key, 0.0) + v[2]
+    return sorted(((k, v / total) for k, v in per_file.items()), key=lambda kv: -kv[1])[:6]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--quick", action="store_true")
+    args = parser.parse_args()
+    torch.set_num_threads(2)
+    ckpt = ensure_cgan(SteadyStateDataConfig(n_samples=40000), CGANConfig(), CGANTrainConfig(), ROOT / "checkpoints", progress=False)
+    gains = ControllersConfig(cgan_checkpoint=str(ckpt))
+    steps = 500 if args.quick else 4000
+    rows = []
+    for controller, backend, batch in [("direct", "mujoco", 1), ("direct", "torch", 1), ("direct", "torch", 64), ("direct", "torch", 1024),
+                                       ("indirect", "mujoco", 1), ("indirect", "torch", 64), ("indirect", "torch", 1024)]:
+        n = steps if batch < 1024 else max(200, steps // 10)
+        r = rate(gains, controller, backend, batch, n, repeats=1 if args.quick else 3)
+        target = TARGETS.get((controller, backend, batch))
+        verdict = "–" if target is None else ("met" if r >= target[0] else f"missed: {target[0] / r:.1f}x too slow")
+        rows.append(f"| {controller} | {backend} | {batch} | {r:,.0f} | {batch * EPISODE_STEPS / r:.1f} | {target[1] if target else '–'} | {verdict} |")
+        print(rows[-1], flush=True)
+    shares = {c: profile_shares(gains, c, 1000 if args.quick else 3000) for c in ("direct", "indirect")}
+    text = "\n".join([
+        "## Adaptive controllers (online learning included)", "",
+        f"Measured by `python benchmarks/adaptation.py` on {platform.machine()}, torch {torch.__version__} (2 threads), {time.strftime('%Y-%m-%d')}. "
+        "Plants within +-50 %, no disturbance, 1 ms control period, every step logged; median of three runs after a warm-up.", "",
+        "| controller | backend | B | plant-steps/s | one 40 s episode (s) | target | vs target |", "|---|---|---|---|---|---|---|", *rows, "",
+        "Where the time goes (cProfile, B = 1, MuJoCo, share of profiled time by file):", "",
+        *[f"- **{c}**: " + "; ".join(f"{k} {100 * v:.0f} %" for k, v in s) for c, s in shares.items()], "",
+    ])
+    if args.quick:
+        print(text)
+    else:
+        write_section("adaptation", text)
+
+
+if __name__ == "__main__":
+    main()
