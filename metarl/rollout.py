@@ -24,6 +24,9 @@ LOG_KEYS = (keys.TIME, keys.POS, keys.VEL, keys.REF_POS, keys.REF_VEL, keys.ACTI
 log = logging.getLogger(__name__)
 
 
+SMALL_BATCH = 256  # below this many plants the closed loop runs on one thread (measured: 2.8x faster for B = 1 on a busy 2-core machine)
+
+
 def atomic_save(obj, path: str | os.PathLike) -> None:
     """torch.save to a temporary file in the same folder, then rename (never half-written)."""
     path = Path(path)
@@ -101,6 +104,9 @@ def run_closed_loop(
     """
     base = env.base_env
     n_steps = base.n_steps
+    threads = torch.get_num_threads()
+    if base.batch_size[0] < SMALL_BATCH:  # intra-op threads only add synchronisation to tiny tensors
+        torch.set_num_threads(1)
     program = _tensor_program(env, policy)
     td = env.reset()
     state = {key: td.get(key) for key in td.keys(True, True)} if program else td
@@ -151,6 +157,7 @@ def run_closed_loop(
     finally:
         if gc_was_enabled:
             gc.enable()
+        torch.set_num_threads(threads)
         bar.close()
     return record.result()
 

@@ -59,7 +59,7 @@ class PopulationConfig:
     """seed of the plant draw"""
     backend: str = "torch"
     """physics of the batched population runs"""
-    controllers: list[str] = field(default_factory=lambda: ["baseline", "cgan_z0", "indirect", "direct"])
+    controllers: list[str] = field(default_factory=lambda: ["baseline", "indirect", "direct"])
     """controllers of the population study"""
 
 
