@@ -36,6 +36,9 @@ class ControllersConfig:
     """trained CGAN (recipes/train_cgan.py) for the cgan_*, direct and indirect controllers"""
     direct: DirectConfig = field(default_factory=DirectConfig)
     """critic, reward and adaptor of the direct (Meta-RL) approach (beta = 0, Table 3)"""
+    generator_refresh: int = 10
+    """control periods between evaluations of the generator and its Jacobian in the adaptive
+    controllers (first-order hold in z between them; 1 = every period)"""
     ekf: EKFConfig = field(default_factory=EKFConfig)
     """the EKF identifier of the indirect approach"""
     indirect: IndirectAdaptorConfig = field(default_factory=IndirectAdaptorConfig)
@@ -58,6 +61,8 @@ def make_policy(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tuple[Te
         raise ValueError(f"unknown controller {name!r}; choose one of {CONTROLLERS}")
     n, B, dt = env.plant.n_dof, env.batch_size[0], env.dt
     rise_cfg = cfg.rise
+    if cfg.generator_refresh < 1:
+        raise ValueError(f"generator_refresh must be >= 1, got {cfg.generator_refresh}")
     if len(rise_cfg.lambda0) != n:
         raise ValueError(f"rise.lambda0 has {len(rise_cfg.lambda0)} entries, the plant has {n} joints")
     chain = [make_error_module(rise_cfg.lambda0, rise_cfg.lambda1)]
@@ -66,7 +71,7 @@ def make_policy(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tuple[Te
         chain.append(make_oracle_feedforward(env.plant, cfg.oracle_disturbance))
     elif name.startswith("cgan") or name in ("direct", "indirect"):
         from metarl.cgan_training import load_cgan, stored_data_config
-        from metarl.modules.cgan_policy import cgan_state, make_cgan_policy
+        from metarl.modules.cgan_policy import adaptive_cgan_state, cgan_state, make_adaptive_cgan_policy, make_cgan_policy
 
         if cfg.cgan_checkpoint is None:
             raise ValueError(f"controller {name!r} needs gains.cgan_checkpoint (train one with recipes/train_cgan.py)")
@@ -76,16 +81,18 @@ def make_policy(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tuple[Te
             z_init = best_latent_for(env, cgan)
         if name == "direct":
             latent, after_rise = make_direct_modules(cfg.direct, z_init, n, dt)
-            chain += [latent, make_cgan_policy(cgan, None, jacobian=True)]
+            chain += [latent, make_adaptive_cgan_policy(cgan, dt, cfg.generator_refresh)]
             state.update(direct_state(cfg.direct, n, cgan.cfg.latent_dim, B))
+            state.update(adaptive_cgan_state(cgan, B))
         elif name == "indirect":
             from metarl.modules.indirect import ensure_latent_adaptor, make_indirect_latent
 
             adaptor = ensure_latent_adaptor(cfg.cgan_checkpoint, cgan, stored_data_config(meta), env.plant, cfg.indirect)
             ekf, memory = make_ekf_modules(env.plant, env.nominal.expand(B, -1), cfg.ekf, dt)
-            chain += [ekf, make_indirect_latent(adaptor), make_cgan_policy(cgan, None)]
+            chain += [ekf, make_indirect_latent(adaptor), make_adaptive_cgan_policy(cgan, dt, cfg.generator_refresh)]
             after_rise = [memory]
             state.update(ekf_state(env.plant, B))
+            state.update(adaptive_cgan_state(cgan, B))
         else:
             chain.append(make_cgan_policy(cgan, z_init))
             state.update(cgan_state(cgan, B))

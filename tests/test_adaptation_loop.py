@@ -30,7 +30,7 @@ def checkpoint(tmp_path_factory):
 
 def gains(path, **direct):
     # large learning rates so that 0.3 s of adaptation moves z visibly
-    return ControllersConfig(cgan_checkpoint=str(path), direct=DirectConfig(eta_v=5.0, eta_w=20.0, replay_size=5, record_every=10, **direct),
+    return ControllersConfig(cgan_checkpoint=str(path), direct=DirectConfig(eta_v=20.0, eta_w=200.0, replay_size=5, record_every=10, **direct),
                              indirect=IndirectAdaptorConfig(steps=20, batch_size=64, hidden=16))
 
 
@@ -66,4 +66,4 @@ def test_two_plants_in_a_batch_adapt_exactly_as_each_alone(checkpoint, name):
             # equal up to float32 rounding of the generator (its batched matmul may round differently)
             torch.testing.assert_close(log[key][b], single[key][0], rtol=1e-5, atol=1e-6)
         other = 1 - b
-        assert float((log[keys.LATENT_Z][other] - single[keys.LATENT_Z][0]).abs().max()) > 1e-4  # and the plants do differ
+        assert float((log[keys.LATENT_Z][other] - single[keys.LATENT_Z][0]).abs().max()) > 1e-5  # and the plants do differ

@@ -75,7 +75,7 @@ def test_replay_sums_and_rank_condition():
 def test_critic_update_is_the_td_loss_descent():
     # the closed-form step of eq4.10 in the loop equals -eta_v dt dL/dv of the LossModule over
     # the current point and the recorded ones
-    cfg = DirectConfig(critic_hidden=8, gamma=0.8, eta_v=3.0, replay_size=5, record_every=7)
+    cfg = DirectConfig(critic_hidden=8, gamma=0.8, eta_v=3.0, replay_size=5, record_every=7, replay_gradient="semi")
     dt = 1e-3
     upd = CriticUpdate(cfg, 2, dt)
     g = torch.Generator().manual_seed(2)
@@ -92,7 +92,7 @@ def test_critic_update_is_the_td_loss_descent():
     # the same through the LossModule, with autograd
     pts = upd.replay.points()
     vv = v.clone().requires_grad_(True)
-    J = (10 * (x - xr).abs()).sum(-1, keepdim=True) + (0.01 * u.abs()).sum(-1, keepdim=True)
+    J = (5 * (x - xr).abs()).sum(-1, keepdim=True) + (0.01 * u.abs()).sum(-1, keepdim=True)  # the default Q and R
     cur = TensorDict({keys.CRITIC_FEATURES: a, ("critic", "a_dot"): (a - a_prev) / dt, keys.CRITIC_FEATURES_PREV: a_prev,
                       keys.CRITIC_REWARD: torch.exp(-J), keys.CRITIC_V: vv}, [B])
     rep = TensorDict({keys.CRITIC_FEATURES: pts["a"], ("critic", "a_dot"): pts["a_dot"], keys.CRITIC_FEATURES_PREV: pts["a_grad"],
@@ -102,6 +102,13 @@ def test_critic_update_is_the_td_loss_descent():
     total.backward()
     torch.testing.assert_close(next_v, v - dt * 3.0 * vv.grad)
     torch.testing.assert_close(reward, torch.exp(-J))
+    # the residual replay: -phi_i delta_i / (1 + |phi_i|^2), phi_i = a_dot_i - gamma a_i, by hand
+    upd.replay.gradient = "residual"
+    b, M, lam, count = upd.replay.sums(B, 8)
+    phi = pts["a_dot"] - 0.8 * pts["a"]
+    delta = pts["reward"] + (phi * v).sum(-1, keepdim=True)
+    by_hand = -(phi * delta / (1 + (phi * phi).sum(-1, keepdim=True))).sum(0)
+    torch.testing.assert_close(b + (M @ v.unsqueeze(-1)).squeeze(-1), by_hand)
 
 
 def test_adaptor_laws_by_hand():
@@ -145,3 +152,29 @@ def test_bad_direct_config():
     for bad in ({"gamma": 0.0}, {"eta_v": -1.0}, {"z_law": "nope"}, {"replay_size": -1}, {"q": [float("nan")]}, {"input_scale": [1.0]}):
         with pytest.raises(ValueError):
             DirectConfig(**bad)
+
+
+def test_adaptive_policy_holds_the_generator_to_first_order():
+    from metarl.fourier import tfs_kernel
+    from metarl.modules.cgan_policy import AdaptiveCGANPolicy
+
+    torch.manual_seed(0)
+    cgan = CGAN(CGANConfig(hidden=32), 2, 1, 5)
+    pol = AdaptiveCGANPolicy(cgan, dt=1e-3, refresh_every=10)
+    x = torch.tensor([[[0.78, 0.2, 0.0], [0.0, 0.0, 1.0]]], dtype=torch.float64)
+    w = torch.full((1, 1), 2 * math.pi, dtype=torch.float64)
+    hold = (torch.zeros(1, 2, 11, dtype=torch.float64), torch.zeros(1, 2, 11, 2, dtype=torch.float64), torch.zeros(1, 2, dtype=torch.float64))
+    z0 = torch.tensor([[0.3, -0.2]], dtype=torch.float64)
+    for k in range(15):
+        t = torch.full((1, 1), k * 1e-3, dtype=torch.float64)
+        z = z0 + 1e-3 * k  # a slowly moving latent
+        C, u, du_dz, *hold = pol(t, x, w, z, torch.full((1, 1), k == 0), *hold)
+        with torch.no_grad():
+            exact = cgan.generate(z, x, w.squeeze(-1))
+        if k % 10 == 0:
+            torch.testing.assert_close(C, exact)  # refreshed: the generator itself
+        else:
+            err = float((C - exact).abs().max())
+            assert err < 1e-3 * float(exact.abs().max())  # first-order hold between refreshes
+        phi = tfs_kernel(t.squeeze(-1), w.squeeze(-1), 5)
+        torch.testing.assert_close(u, (C * phi.unsqueeze(-2)).sum(-1))

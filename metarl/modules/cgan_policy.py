@@ -68,6 +68,62 @@ def make_cgan_policy(cgan: CGAN, z_init: torch.Tensor | None, jacobian: bool = F
     return TensorModule(CGANPolicy(cgan, z_init, jacobian), in_keys=in_keys, out_keys=out_keys)
 
 
+class AdaptiveCGANPolicy(nn.Module):
+    """eq16 for a z written every step by an adaptor, with the generator refreshed every
+    ``refresh_every`` control periods and linearised in between:
+
+        C_uss-hat(z) = Gen(z_k) + dGen/dz(z_k) (z - z_k),   z_k = z at the last refresh,
+
+    (a first-order hold; exact at the refresh steps, error O(|z - z_k|^2) between them), so the
+    generator and its Jacobian, the costliest part of an adaptive step, run once per refresh.
+    Also returns du_ss-hat/dz = Phi^T dGen/dz(z_k) (B, n, l_z) for the direct adaptor (eq3.22).
+    The held Gen(z_k), dGen/dz(z_k) and z_k are per-plant carried state; a plant refreshes at
+    its first step and whenever round(t / dt) is a multiple of ``refresh_every``.
+    """
+
+    def __init__(self, cgan: CGAN, dt: float, refresh_every: int = 1):
+        super().__init__()
+        if refresh_every < 1:
+            raise ValueError(f"refresh_every must be >= 1, got {refresh_every}")
+        self.cgan, self.dt, self.refresh_every = cgan.eval(), dt, refresh_every
+
+    def forward(self, t, x_coeffs, omega, z, is_init, c_hold, j_hold, z_hold):
+        refresh = is_init | ((torch.round(t / self.dt) % self.refresh_every) == 0)  # (B, 1)
+        if bool(refresh.any()):
+            if x_coeffs.shape[-1] != 2 * self.cgan.n_x + 1:
+                x_coeffs = pad_harmonics(x_coeffs, self.cgan.n_x)
+            with torch.no_grad():
+                C_new, J_new = self.cgan.generate_with_jacobian(z, x_coeffs, omega.squeeze(-1))
+            if bool(refresh.all()):
+                c_hold, j_hold, z_hold = C_new, J_new, z
+            else:
+                r = refresh.view(-1, 1, 1)
+                c_hold, j_hold, z_hold = torch.where(r, C_new, c_hold), torch.where(r.unsqueeze(-1), J_new, j_hold), torch.where(refresh, z, z_hold)
+        C = c_hold + (j_hold * (z - z_hold)[:, None, None, :]).sum(-1)
+        phi = tfs_kernel(t.squeeze(-1), omega.squeeze(-1), self.cgan.n_u)  # (B, 2 n_u + 1)
+        u = (C * phi.unsqueeze(-2)).sum(-1)
+        du_dz = (j_hold * phi[:, None, :, None]).sum(-2)
+        return C, u, du_dz, c_hold, j_hold, z_hold
+
+
+HOLD_C, HOLD_J, HOLD_Z = ("ff", "gen_hold"), ("ff", "jac_hold"), ("ff", "z_hold")
+
+
+def make_adaptive_cgan_policy(cgan: CGAN, dt: float, refresh_every: int) -> TensorModule:
+    return TensorModule(
+        AdaptiveCGANPolicy(cgan, dt, refresh_every),
+        in_keys=[keys.TIME, keys.REF_COEFFS, keys.REF_OMEGA, keys.LATENT_Z, keys.IS_INIT, HOLD_C, HOLD_J, HOLD_Z],
+        out_keys=[keys.FF_COEFFS, keys.FF_U, keys.FF_DU_DZ, ("next", *HOLD_C), ("next", *HOLD_J), ("next", *HOLD_Z)],
+    )
+
+
+def adaptive_cgan_state(cgan: CGAN, batch: int) -> dict:
+    """Carried state of the adaptive CGAN policy (the held generator output, Jacobian and z)."""
+    f64, shape, lz = torch.float64, (cgan.n_dof, 2 * cgan.n_u + 1), cgan.cfg.latent_dim
+    return {HOLD_C: (Unbounded((batch, *shape), dtype=f64), 0.0), HOLD_J: (Unbounded((batch, *shape, lz), dtype=f64), 0.0),
+            HOLD_Z: (Unbounded((batch, lz), dtype=f64), 0.0)}
+
+
 def cgan_state(cgan: CGAN, batch: int) -> dict:
     """Carried state of the CGAN policy, key -> (spec, initial value)."""
     return {keys.LATENT_Z: (Unbounded((batch, cgan.cfg.latent_dim), dtype=torch.float64), 0.0)}
