@@ -35,9 +35,9 @@ def test_policy_output_is_the_generated_series_and_z_is_carried(trained):
                      keys.LATENT_Z: torch.zeros(2, 2, dtype=torch.float64)}, batch_size=[2])
     module(td)
     C = cgan.generate(z0, C_x, torch.full((2,), 2 * math.pi, dtype=torch.float64))
-    torch.testing.assert_close(td[keys.FF_COEFFS], C)
+    torch.testing.assert_close(td[keys.FF_COEFFS], C, rtol=1e-6, atol=1e-5)  # the generator runs in float32
     u = torch.stack([tfs_eval(C[i], torch.tensor(t), 2 * math.pi) for i, t in enumerate((0.13, 0.71))])
-    torch.testing.assert_close(td[keys.FF_U], u)
+    torch.testing.assert_close(td[keys.FF_U], u, rtol=1e-6, atol=1e-5)
     torch.testing.assert_close(td["next", *keys.LATENT_Z], z0)
     td.set(keys.IS_INIT, torch.zeros(2, 1, dtype=torch.bool)).set(keys.LATENT_Z, torch.ones(2, 2, dtype=torch.float64))
     module(td)

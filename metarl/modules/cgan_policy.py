@@ -31,6 +31,16 @@ class CGANPolicy(nn.Module):
         self.cgan = cgan.eval()
         self.z_init = None if z_init is None else z_init.to(torch.float64)
         self.jacobian = jacobian
+        self._cache = None  # (z, C_xd, omega, outputs of the generator): z and the label rarely change
+
+    def _generate(self, z, x_coeffs, omega):
+        c = self._cache
+        if c is not None and c[0].shape == z.shape and c[1].shape == x_coeffs.shape and torch.equal(c[0], z) and torch.equal(c[1], x_coeffs) and torch.equal(c[2], omega):
+            return c[3]
+        with torch.no_grad():
+            out = self.cgan.generate_with_jacobian(z, x_coeffs, omega) if self.jacobian else (self.cgan.generate(z, x_coeffs, omega),)
+        self._cache = (z.clone(), x_coeffs.clone(), omega.clone(), out)
+        return out
 
     def forward(self, t, x_coeffs, omega, *rest):
         if self.z_init is not None:
@@ -41,15 +51,12 @@ class CGANPolicy(nn.Module):
         if x_coeffs.shape[-1] != 2 * self.cgan.n_x + 1:  # a reference with fewer harmonics than the CGAN's labels
             x_coeffs = pad_harmonics(x_coeffs, self.cgan.n_x)
         phi = tfs_kernel(t.squeeze(-1), omega.squeeze(-1), self.cgan.n_u)  # (B, 2 n_u + 1)
-        with torch.no_grad():
-            if self.jacobian:
-                C, J = self.cgan.generate_with_jacobian(z, x_coeffs, omega.squeeze(-1))
-            else:
-                C = self.cgan.generate(z, x_coeffs, omega.squeeze(-1))  # (B, n, 2 n_u + 1)
+        gen = self._generate(z, x_coeffs, omega.squeeze(-1))  # C (B, n, 2 n_u + 1) [, dC/dz]
+        C = gen[0]
         u = (C * phi.unsqueeze(-2)).sum(-1)
         out = (C, u)
         if self.jacobian:
-            out = out + ((J * phi[:, None, :, None]).sum(-2),)
+            out = out + ((gen[1] * phi[:, None, :, None]).sum(-2),)
         if self.z_init is not None:
             out = out + (z,)
         return out
