@@ -68,3 +68,30 @@ def validate_names(names, allowed, what: str) -> None:
         raise ValueError(f"unknown {what} {bad}; choose from {list(allowed)}")
     if not names:
         raise ValueError(f"no {what} selected")
+
+
+def run_controllers(names, env_cfg: TrackingEnvConfig, controllers: ControllersConfig, metrics: MetricsConfig, progress: bool = True,
+                    out_dir: Path | None = None, tag: str = "", log_every: int = 1, keep_logs: bool = True) -> dict:
+    """Run each controller of ``names`` in turn on ``env_cfg``: {name: (log or None, per-plant metrics)}.
+
+    A module-level function so that a process pool can run one simulation per worker."""
+    return {name: (lambda r: (r[0] if keep_logs else None, r[1]))(run_controller(name, env_cfg, controllers, metrics, progress, out_dir, tag, log_every))
+            for name in names}
+
+
+def run_jobs(jobs: list[dict], workers: int) -> list[dict]:
+    """``run_controllers(**job)`` for every job, in ``workers`` processes (1 = here, in order).
+
+    The closed loops of a few plants run on one thread each (see metarl.rollout), so on a
+    machine with c cores up to c simulations run side by side; results come back in job order
+    and are the same numbers as a sequential run (each run seeds its own plants)."""
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    if workers == 1 or len(jobs) == 1:
+        return [run_controllers(**job) for job in jobs]
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
+        futures = [pool.submit(run_controllers, **job) for job in jobs]
+        return [f.result() for f in futures]

@@ -40,7 +40,7 @@ from metarl.controllers import CONTROLLERS, ControllersConfig, best_latent_for, 
 from metarl.data.steady_state import SteadyStateDataConfig
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.modules.cgan import CGANConfig
-from metarl.experiment import SIMULATIONS, run_controller, save_log, simulation_env_config, validate_names
+from metarl.experiment import SIMULATIONS, run_jobs, save_log, simulation_env_config, validate_names
 from metarl.metrics import PAPER_TABLE_4, MetricsConfig, markdown_table, summarize, write_json
 from metarl.plotting import plot_controls, plot_latent, plot_tracking
 
@@ -93,6 +93,8 @@ class ManipulatorRecipe:
     """size of sim1's payload step (fraction of m2)"""
     log_every: int = 10
     """keep every n-th control period in the logs and figures (metrics use every period)"""
+    workers: int = 2
+    """simulations run side by side in this many processes (1 = one after the other; same numbers)"""
     progress: bool = True
     """show a progress bar"""
 
@@ -117,8 +119,8 @@ def check(cfg: ManipulatorRecipe) -> dict:
         path = ensure_cgan(cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, to_absolute_path(cfg.cgan_cache), cfg.progress)
         cfg.gains = dataclasses.replace(cfg.gains, cgan_checkpoint=str(path))
     validate_names(cfg.simulations, SIMULATIONS, "simulations")
-    if cfg.log_every < 1:
-        raise ValueError(f"log_every must be >= 1, got {cfg.log_every}")
+    if cfg.log_every < 1 or cfg.workers < 1:
+        raise ValueError(f"log_every and workers must be >= 1, got {cfg.log_every}, {cfg.workers}")
     env_cfgs = {sim: simulation_env_config(sim, cfg.env, cfg.load_time, cfg.load_frac) for sim in cfg.simulations}
     for env_cfg in env_cfgs.values():
         env = TrackingEnv(env_cfg)
@@ -151,18 +153,15 @@ def latent_targets(env_cfg: TrackingEnvConfig, gains: ControllersConfig, load_ti
     return {"best z before the payload": (before, (0.0, load_time)), "best z after": (best_latent_for(env, cgan)[0], (load_time, t_f))}
 
 
-def run_population(cfg: ManipulatorRecipe, env_cfgs: dict, out: Path) -> tuple[dict, dict]:
+def population_results(cfg: ManipulatorRecipe, values_per_sim: dict) -> tuple[dict, dict]:
     """Mean +- 95 % CI over random plants, and each controller's paired per-plant ratio to the baseline."""
     import torch
 
     results, ratios, raw = {}, {}, {}
-    for sim, env_cfg in env_cfgs.items():
-        pop_cfg = population_env_config(env_cfg, cfg.population)
-        values = {}
-        for name in cfg.population.controllers:
-            _, values[name] = run_controller(name, pop_cfg, cfg.gains, cfg.metrics, cfg.progress, out, tag=f"population_{sim}")
-            results[f"{sim}/{name}"] = {m: summarize(v) for m, v in values[name].items()}
-            raw[f"{sim}/{name}"] = {m: v.tolist() for m, v in values[name].items()}
+    for sim, values in values_per_sim.items():
+        for name, vals in values.items():
+            results[f"{sim}/{name}"] = {m: summarize(v) for m, v in vals.items()}
+            raw[f"{sim}/{name}"] = {m: v.tolist() for m, v in vals.items()}
         if "baseline" in values:
             for name, vals in values.items():
                 ratios[f"{sim}/{name}"] = {m: summarize(vals[m] / values["baseline"][m]) for m in ("IAE", "CE", "IAR", "J_p")}
@@ -174,10 +173,16 @@ def run(cfg: ManipulatorRecipe, out: Path) -> dict:
     env_cfgs = check(cfg)
     out.mkdir(parents=True, exist_ok=True)
     results, raw = {}, {}
-    for sim, env_cfg in env_cfgs.items():
+    common = dict(controllers=cfg.gains, metrics=cfg.metrics, progress=cfg.progress, out_dir=out)
+    jobs = [dict(names=cfg.controllers, env_cfg=env_cfg, tag=sim, log_every=cfg.log_every, **common) for sim, env_cfg in env_cfgs.items()]
+    if cfg.population.n_plants:
+        jobs += [dict(names=cfg.population.controllers, env_cfg=population_env_config(env_cfg, cfg.population), tag=f"population_{sim}",
+                      keep_logs=False, **common) for sim, env_cfg in env_cfgs.items()]
+    done = run_jobs(jobs, cfg.workers)
+    single, pop_values = done[: len(env_cfgs)], dict(zip(env_cfgs, ({n: v for n, (_, v) in d.items()} for d in done[len(env_cfgs) :])))
+    for (sim, env_cfg), runs in zip(env_cfgs.items(), single):
         logs = {}
-        for name in cfg.controllers:
-            trajectory, values = run_controller(name, env_cfg, cfg.gains, cfg.metrics, cfg.progress, out, tag=sim, log_every=cfg.log_every)
+        for name, (trajectory, values) in runs.items():
             logs[name] = trajectory
             results[f"{sim}/{name}"] = {m: summarize(v) for m, v in values.items()}
             raw[f"{sim}/{name}"] = {m: v.tolist() for m, v in values.items()}
@@ -209,7 +214,7 @@ def run(cfg: ManipulatorRecipe, out: Path) -> dict:
     text += "\n## The paper's Table 4\n\n" + markdown_table(paper, ["IAE", "CE", "IAR", "J_p"])
     population = None
     if cfg.population.n_plants:
-        population, pop_results = run_population(cfg, env_cfgs, out)
+        population, pop_results = population_results(cfg, pop_values)
         pop = cfg.population
         pop_text = (f"# Population: {pop.n_plants} random plants within +-{pop.uncertainty_pct:g} % (seed {pop.seed}, {pop.backend} backend)\n\n"
                     "Mean +- 95 % CI (Student t) over the plants.\n\n" + markdown_table(pop_results, METRICS))
