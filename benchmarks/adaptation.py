@@ -31,7 +31,7 @@ from metarl.envs import TrackingEnv, TrackingEnvConfig  # noqa: E402
 from metarl.modules.cgan import CGANConfig  # noqa: E402
 from metarl.rollout import run_closed_loop  # noqa: E402
 
-from report import write_section  # noqa: E402
+from report import median_rate, write_section  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 EPISODE_STEPS = 40_000
@@ -42,13 +42,7 @@ TARGETS = {("direct", "mujoco", 1): (EPISODE_STEPS / 4.0, "40 s at 1 kHz in <= 4
 def rate(gains, controller: str, backend: str, batch: int, steps: int, repeats: int = 3) -> float:
     env = TrackingEnv(TrackingEnvConfig(backend=backend, batch_size=batch, t_final=steps * 1e-3, uncertainty_pct=50.0))
     loop, policy = make_closed_loop(controller, env, gains)
-    run_closed_loop(loop, policy, progress=False)
-    rates = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        run_closed_loop(loop, policy, progress=False)
-        rates.append(batch * steps / (time.perf_counter() - t0))
-    return sorted(rates)[len(rates) // 2]
+    return median_rate(lambda: run_closed_loop(loop, policy, progress=False), batch * steps, repeats)
 
 
 def profile_shares(gains, controller: str, steps: int) -> list[tuple[str, float]]:

@@ -27,7 +27,7 @@ from metarl.controllers import ControllersConfig, make_closed_loop  # noqa: E402
 from metarl.envs import Manipulator2DoF, TrackingEnv, TrackingEnvConfig  # noqa: E402
 from metarl.rollout import run_closed_loop  # noqa: E402
 
-from report import write_section  # noqa: E402  (benchmarks/report.py, beside this script)
+from report import median_rate, write_section  # noqa: E402  (benchmarks/report.py, beside this script)
 
 ROOT = Path(__file__).resolve().parents[1]
 EPISODE_STEPS = 40_000  # 40 s at 1 kHz
@@ -49,13 +49,7 @@ def closed_loop(backend: str, batch: int, steps: int, controller: str = "rise"):
 def closed_loop_rate(backend: str, batch: int, steps: int, repeats: int = 3) -> float:
     """Median over ``repeats`` runs (after a warm-up) of plant-steps per second."""
     loop, policy = closed_loop(backend, batch, steps)
-    run_closed_loop(loop, policy, progress=False)  # warm-up
-    rates = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        run_closed_loop(loop, policy, progress=False)
-        rates.append(batch * steps / (time.perf_counter() - t0))
-    return sorted(rates)[len(rates) // 2]
+    return median_rate(lambda: run_closed_loop(loop, policy, progress=False), batch * steps, repeats)
 
 
 def raw_mujoco_rate(steps: int) -> float:

@@ -19,3 +19,16 @@ def write_section(name: str, text: str) -> None:
     tmp = BENCHMARKS.with_name(f".{BENCHMARKS.name}.tmp-{os.getpid()}")
     tmp.write_text(new)
     os.replace(tmp, BENCHMARKS)
+
+
+def median_rate(run, work: float, repeats: int = 3) -> float:
+    """Median over ``repeats`` calls of ``run()`` (after one warm-up call) of ``work`` per second."""
+    import time
+
+    run()
+    rates = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        run()
+        rates.append(work / (time.perf_counter() - t0))
+    return sorted(rates)[len(rates) // 2]
