@@ -44,10 +44,16 @@ def test_gradients_flow_only_where_they_should_and_input_is_untouched(data):
 
 
 def test_standardisation_is_the_training_statistics(data):
+    per_dim = small_cgan(data, target_scaling="per_dim").normalize_target(data["u_coeffs"])
+    assert torch.allclose(per_dim.mean(0), torch.zeros(per_dim.shape[-1]), atol=1e-4)
+    assert torch.allclose(per_dim.std(0), torch.ones(per_dim.shape[-1]), atol=1e-3)
+    # global (the default): one scale for all coefficients, the RMS of the centred targets
+    flat = data["u_coeffs"].flatten(1).double()
+    rms = (flat - flat.mean(0)).pow(2).mean().sqrt()
     cgan = small_cgan(data)
     target = cgan.normalize_target(data["u_coeffs"])
     assert torch.allclose(target.mean(0), torch.zeros(target.shape[-1]), atol=1e-4)
-    assert torch.allclose(target.std(0), torch.ones(target.shape[-1]), atol=1e-3)
+    torch.testing.assert_close(target.double(), ((flat - flat.mean(0)) / rms), rtol=1e-4, atol=1e-5)
     z = torch.zeros(3, 2)
     C = cgan.generate(z, data["x_coeffs"][:3], data["omega"][:3])
     assert C.shape == (3, 2, 11) and C.dtype == torch.float64
