@@ -75,8 +75,11 @@ def run_controllers(names, env_cfg: TrackingEnvConfig, controllers: ControllersC
     """Run each controller of ``names`` in turn on ``env_cfg``: {name: (log or None, per-plant metrics)}.
 
     A module-level function so that a process pool can run one simulation per worker."""
-    return {name: (lambda r: (r[0] if keep_logs else None, r[1]))(run_controller(name, env_cfg, controllers, metrics, progress, out_dir, tag, log_every))
-            for name in names}
+    runs = {}
+    for name in names:
+        trajectory, values = run_controller(name, env_cfg, controllers, metrics, progress, out_dir, tag, log_every)
+        runs[name] = (trajectory if keep_logs else None, values)
+    return runs
 
 
 def run_jobs(jobs: list[dict], workers: int) -> list[dict]:

@@ -104,9 +104,6 @@ def run_closed_loop(
     """
     base = env.base_env
     n_steps = base.n_steps
-    threads = torch.get_num_threads()
-    if base.batch_size[0] < SMALL_BATCH:  # intra-op threads only add synchronisation to tiny tensors
-        torch.set_num_threads(1)
     program = _tensor_program(env, policy)
     td = env.reset()
     state = {key: td.get(key) for key in td.keys(True, True)} if program else td
@@ -114,6 +111,9 @@ def run_closed_loop(
     bar = tqdm(total=n_steps, desc=desc, disable=not progress, mininterval=0.5, unit="step")
     gc_was_enabled = gc.isenabled()
     gc.disable()  # the loop makes ~10 short-lived tensors a step and no reference cycles
+    threads = torch.get_num_threads()
+    if base.batch_size[0] < SMALL_BATCH:  # intra-op threads only add synchronisation to tiny tensors
+        torch.set_num_threads(1)
     try:
         with torch.no_grad():
             if program:

@@ -198,8 +198,10 @@ def run(cfg: ManipulatorRecipe, out: Path) -> dict:
             window = (cfg.load_time - 2.0, min(cfg.load_time + 4.0, env_cfg.t_final))
             plot_tracking(logs, out / f"F_Result_x_{sim}_zoom.png", title=title, events=events, window=window)
             plot_controls(logs, out / f"F_Result_u_{sim}_zoom.png", title=title, events=events, window=window)
+    any_env = TrackingEnv(next(iter(env_cfgs.values())))
+    n_p = {name: float(tunable_parameters(name, any_env, cfg.gains)) for name in cfg.controllers}
     for col in results:
-        results[col]["N_p"] = {"mean": float(tunable_parameters(col.split("/")[1], TrackingEnv(next(iter(env_cfgs.values()))), cfg.gains))}
+        results[col]["N_p"] = {"mean": n_p[col.split("/")[1]]}
     table = markdown_table(results, METRICS + ["N_p"])
     ratios = {}
     for col, res in results.items():

@@ -9,7 +9,8 @@ needs are formed once, per plant:
 
     b = sum_i g_i r_i,   M = sum_i g_i (a_dot_i - gamma a_i)^T,   Pi = sum_i a_i a_i^T
 
-with g_i the features the TD error is credited to: a(t_i - dt) (see
+and lambda_min(Pi), the rank condition eq4.11 (Pi is positive definite iff the recorded
+features span R^{l_c}), with g_i the features the TD error is credited to: a(t_i - dt) (see
 :class:`metarl.losses.td.ContinuousTDLoss`; g_i -> a_i as dt -> 0). That is eq4.10
 (``gradient="semi"``). Its replay term is a constant linear system between writes whose
 symmetric part has the sign of a_dot_i's projection and is stable only when the features move
@@ -17,9 +18,6 @@ slowly against gamma (the gain condition eq4.30). ``gradient="residual"`` replay
 normalised gradient of delta_i^2 / 2, -phi_i delta_i / (1 + phi_i^T phi_i), phi_i = a_dot_i -
 gamma a_i (the concurrent-learning critic of Kamalapurkar, Walters & Dixon 2016), which is
 negative semi-definite in v whatever a_dot_i is.
-
-and lambda_min(Pi), the rank condition eq4.11 (Pi is positive definite iff the recorded
-features span R^{l_c}).
 """
 
 from __future__ import annotations
@@ -42,12 +40,10 @@ class ConcurrentLearningBuffer:
             raise ValueError(f"replay gradient must be one of {REPLAY_GRADIENTS}, got {gradient!r}")
         self.size, self.gamma, self.gradient = size, gamma, gradient
         self.buffer = ReplayBuffer(storage=LazyTensorStorage(size)) if size > 0 else None
-        self.history: list[TensorDict] = []  # every write, for analysis (what the buffer kept when)
 
     def empty(self) -> None:
         if self.buffer is not None:
             self.buffer.empty()
-        self.history.clear()
 
     def invalidate(self, plants: torch.Tensor) -> None:
         """Drop the points of the plants in the (B,) bool mask (they were reset)."""
@@ -63,7 +59,6 @@ class ConcurrentLearningBuffer:
         a_grad = a if a_grad is None else a_grad
         entry = TensorDict({"a": a, "a_grad": a_grad, "a_dot": a_dot, "reward": reward, "t": t, "valid": valid}, batch_size=[])
         self.buffer.add(entry)
-        self.history.append(entry.clone())
 
     def points(self) -> TensorDict:
         """The held points, (n, B, ...) with n <= p (oldest first is not guaranteed)."""

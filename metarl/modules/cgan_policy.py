@@ -14,65 +14,47 @@ from metarl.modules.td import TensorModule
 
 
 class CGANPolicy(nn.Module):
-    """u_ss-hat = Gen(z | C_xd, omega) Phi_omega^{n_u}(t)  (eq16).
+    """u_ss-hat = Gen(z | C_xd, omega) Phi_omega^{n_u}(t)  (eq16) with z fixed per plant.
 
-    With ``z_init`` given, z is per-plant carried state: at the first step (``is_init``) it is
-    set to ``z_init`` (B, l_z) and afterwards carried unchanged. With ``z_init=None`` z is an
-    input written by an adaptation module upstream (the direct or indirect approach). With
-    ``jacobian`` the policy also returns du_ss-hat/dz = Phi^T dGen/dz (B, n, l_z), for the
-    adaptor's chain rule (eq3.22). The generator is shared by the batch and runs in float32;
-    the control is float64.
+    z is per-plant carried state: at the first step (``is_init``) it is set to ``z_init``
+    (B, l_z) and afterwards carried unchanged (an adaptive z goes through
+    :class:`AdaptiveCGANPolicy`). The generator is shared by the batch and runs in float32; the
+    control is float64. Its output is cached while z and the label do not change.
     """
 
-    def __init__(self, cgan: CGAN, z_init: torch.Tensor | None, jacobian: bool = False):
+    def __init__(self, cgan: CGAN, z_init: torch.Tensor):
         super().__init__()
-        if z_init is not None and (z_init.ndim != 2 or z_init.shape[-1] != cgan.cfg.latent_dim or not torch.isfinite(z_init).all()):
+        if z_init.ndim != 2 or z_init.shape[-1] != cgan.cfg.latent_dim or not torch.isfinite(z_init).all():
             raise ValueError(f"z_init must be a finite (B, {cgan.cfg.latent_dim}) tensor, got {tuple(z_init.shape)}")
         self.cgan = cgan.eval()
-        self.z_init = None if z_init is None else z_init.to(torch.float64)
-        self.jacobian = jacobian
-        self._cache = None  # (z, C_xd, omega, outputs of the generator): z and the label rarely change
+        self.z_init = z_init.to(torch.float64)
+        self._cache = None  # (z, C_xd, omega, C)
 
     def _generate(self, z, x_coeffs, omega):
         c = self._cache
         if c is not None and c[0].shape == z.shape and c[1].shape == x_coeffs.shape and torch.equal(c[0], z) and torch.equal(c[1], x_coeffs) and torch.equal(c[2], omega):
             return c[3]
         with torch.no_grad():
-            out = self.cgan.generate_with_jacobian(z, x_coeffs, omega) if self.jacobian else (self.cgan.generate(z, x_coeffs, omega),)
-        self._cache = (z.clone(), x_coeffs.clone(), omega.clone(), out)
-        return out
+            C = self.cgan.generate(z, x_coeffs, omega)
+        self._cache = (z.clone(), x_coeffs.clone(), omega.clone(), C)
+        return C
 
-    def forward(self, t, x_coeffs, omega, *rest):
-        if self.z_init is not None:
-            is_init, z = rest
-            z = torch.where(is_init, self.z_init, z)
-        else:
-            (z,) = rest
+    def forward(self, t, x_coeffs, omega, is_init, z):
+        z = torch.where(is_init, self.z_init, z)
         if x_coeffs.shape[-1] != 2 * self.cgan.n_x + 1:  # a reference with fewer harmonics than the CGAN's labels
             x_coeffs = pad_harmonics(x_coeffs, self.cgan.n_x)
         phi = tfs_kernel(t.squeeze(-1), omega.squeeze(-1), self.cgan.n_u)  # (B, 2 n_u + 1)
-        gen = self._generate(z, x_coeffs, omega.squeeze(-1))  # C (B, n, 2 n_u + 1) [, dC/dz]
-        C = gen[0]
+        C = self._generate(z, x_coeffs, omega.squeeze(-1))  # (B, n, 2 n_u + 1)
         u = (C * phi.unsqueeze(-2)).sum(-1)
-        out = (C, u)
-        if self.jacobian:
-            out = out + ((gen[1] * phi[:, None, :, None]).sum(-2),)
-        if self.z_init is not None:
-            out = out + (z,)
-        return out
+        return C, u, z
 
 
-def make_cgan_policy(cgan: CGAN, z_init: torch.Tensor | None, jacobian: bool = False) -> TensorModule:
-    in_keys = [keys.TIME, keys.REF_COEFFS, keys.REF_OMEGA]
-    out_keys = [keys.FF_COEFFS, keys.FF_U]
-    if jacobian:
-        out_keys.append(keys.FF_DU_DZ)
-    if z_init is not None:
-        in_keys += [keys.IS_INIT, keys.LATENT_Z]
-        out_keys.append(("next", *keys.LATENT_Z))
-    else:
-        in_keys.append(keys.LATENT_Z)
-    return TensorModule(CGANPolicy(cgan, z_init, jacobian), in_keys=in_keys, out_keys=out_keys)
+def make_cgan_policy(cgan: CGAN, z_init: torch.Tensor) -> TensorModule:
+    return TensorModule(
+        CGANPolicy(cgan, z_init),
+        in_keys=[keys.TIME, keys.REF_COEFFS, keys.REF_OMEGA, keys.IS_INIT, keys.LATENT_Z],
+        out_keys=[keys.FF_COEFFS, keys.FF_U, ("next", *keys.LATENT_Z)],
+    )
 
 
 class AdaptiveCGANPolicy(nn.Module):

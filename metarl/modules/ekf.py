@@ -77,15 +77,13 @@ class EKFIdentifier(nn.Module):
         self.idx = torch.tensor([plant.param_names.index(name) for name in plant.uncertain])
         self.P = len(plant.uncertain)
         self.nominal = nominal.to(torch.float64)
-        S = 2 * self.n + self.P
         q = torch.cat([torch.full((self.n,), cfg.pos_std**2), torch.full((self.n,), cfg.vel_std**2), torch.full((self.P,), cfg.param_std**2)])
         self.Q = torch.diag(q).to(torch.float64)
         self.P0 = torch.diag(torch.cat([torch.full((self.n,), cfg.meas_std**2), torch.full((self.n,), 1e-2), torch.full((self.P,), cfg.param_init_std**2)])).to(torch.float64)
-        self.S = S
 
     def params(self, ratio: torch.Tensor, nominal: torch.Tensor) -> torch.Tensor:
         """Full parameter tensor with the uncertain columns at ``ratio`` x nominal."""
-        full = nominal.clone() if ratio.ndim == nominal.ndim else nominal.expand(*ratio.shape[:-1], -1).clone()
+        full = nominal.clone()
         full[..., self.idx] = nominal[..., self.idx] * ratio
         return full
 

@@ -24,6 +24,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from metarl import keys
+from metarl.data.steady_state import pad_harmonics
 from metarl.losses.tfs import TFSLoss
 from metarl.modules.cgan import CGAN, _mlp
 from metarl.modules.td import TensorModule
@@ -76,8 +77,6 @@ class LatentAdaptor(nn.Module):
         return self.net(torch.cat([ratio.float(), self.cgan._label_n(x_coeffs, omega)], -1)).double()
 
     def forward(self, theta, x_coeffs, omega):
-        from metarl.data.steady_state import pad_harmonics
-
         if x_coeffs.shape[-1] != 2 * self.cgan.n_x + 1:
             x_coeffs = pad_harmonics(x_coeffs, self.cgan.n_x)
         with torch.no_grad():

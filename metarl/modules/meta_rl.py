@@ -35,7 +35,7 @@ from torch import nn
 from torchrl.data import Unbounded
 
 from metarl import keys
-from metarl.data.replay import ConcurrentLearningBuffer
+from metarl.data.replay import REPLAY_GRADIENTS, ConcurrentLearningBuffer
 from metarl.losses.td import td_error
 from metarl.modules.critic import Critic
 from metarl.modules.td import TensorModule
@@ -74,8 +74,6 @@ class DirectConfig:
     """eq4.14 (the paper's implementable law) or gradient (z = z0 + w^T (e - e(0)))"""
 
     def __post_init__(self):
-        from metarl.data.replay import REPLAY_GRADIENTS
-
         if self.replay_gradient not in REPLAY_GRADIENTS:
             raise ValueError(f"replay_gradient must be one of {REPLAY_GRADIENTS}, got {self.replay_gradient!r}")
         if self.z_law not in Z_LAWS:
