@@ -127,9 +127,26 @@ def best_latent_for(env: TrackingEnv, cgan) -> torch.Tensor:
     return z
 
 
-def make_closed_loop(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tuple[TransformedEnv, TensorDictSequential]:
-    """The env with InitTracker and the controller's primers, and the policy."""
+def make_closed_loop(name: str, env: TrackingEnv, cfg: ControllersConfig, fault_detector=None) -> tuple[TransformedEnv, TensorDictSequential]:
+    """The env with InitTracker and the controller's primers, and the policy; with a
+    :class:`~metarl.modules.fault_detector.FaultDetectorConfig`, the discriminator of
+    ``cfg.cgan_checkpoint`` watches the applied control (appended after the controller)."""
     policy, primer = make_policy(name, env, cfg)
+    if fault_detector is not None:
+        from metarl.cgan_training import load_cgan
+        from metarl.modules.fault_detector import fault_detector_state, make_fault_detector
+
+        if cfg.cgan_checkpoint is None:
+            raise ValueError("the fault detector needs gains.cgan_checkpoint (its discriminator)")
+        cgan, _ = load_cgan(cfg.cgan_checkpoint)
+        B, omega = env.batch_size[0], env.reference.omega
+        state = fault_detector_state(cgan, fault_detector, env.dt, omega, B)
+        policy = TensorDictSequential(*policy.module, make_fault_detector(cgan, fault_detector, env.dt, omega))
+        primer = TensorDictPrimer(
+            Composite({**{k: v for k, v in primer.primers.items(True, True)}, **{k: spec for k, (spec, _) in state.items()}}, shape=(B,)),
+            default_value={**primer.default_value, **{k: v for k, (_, v) in state.items()}},
+            reset_key="_reset",
+        )
     return TransformedEnv(env, Compose(InitTracker(), primer)), policy
 
 

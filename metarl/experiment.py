@@ -35,12 +35,15 @@ def run_controller(
     out_dir: Path | None = None,
     tag: str = "",
     log_every: int = 1,
+    fault_detector=None,
 ):
     """Run one controller on the plants of ``env_cfg``; return (log, per-plant metrics).
 
-    The metrics see every control period; the returned log keeps every ``log_every``-th."""
+    The metrics see every control period; the returned log keeps every ``log_every``-th. A
+    :class:`~metarl.modules.fault_detector.FaultDetectorConfig` adds the discriminator's fault
+    detector to the loop."""
     env = TrackingEnv(env_cfg)
-    closed_loop, policy = make_closed_loop(name, env, controllers)
+    closed_loop, policy = make_closed_loop(name, env, controllers, fault_detector)
     label = f"{tag}_{name}" if tag else name
     partial = None if out_dir is None else out_dir / f"partial_log_{label}.pt"
     acc = PerformanceAccumulator(metrics, env.dt, env_cfg.events.load_time)
@@ -71,13 +74,13 @@ def validate_names(names, allowed, what: str) -> None:
 
 
 def run_controllers(names, env_cfg: TrackingEnvConfig, controllers: ControllersConfig, metrics: MetricsConfig, progress: bool = True,
-                    out_dir: Path | None = None, tag: str = "", log_every: int = 1, keep_logs: bool = True) -> dict:
+                    out_dir: Path | None = None, tag: str = "", log_every: int = 1, keep_logs: bool = True, fault_detector=None) -> dict:
     """Run each controller of ``names`` in turn on ``env_cfg``: {name: (log or None, per-plant metrics)}.
 
     A module-level function so that a process pool can run one simulation per worker."""
     runs = {}
     for name in names:
-        trajectory, values = run_controller(name, env_cfg, controllers, metrics, progress, out_dir, tag, log_every)
+        trajectory, values = run_controller(name, env_cfg, controllers, metrics, progress, out_dir, tag, log_every, fault_detector)
         runs[name] = (trajectory if keep_logs else None, values)
     return runs
 

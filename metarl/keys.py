@@ -2,7 +2,7 @@
 
 Keys are nested by what they hold: the plant's measured state at the top level, the reference
 under ``"ref"``, the feedforward (steady-state) control under ``"ff"``, the regulator under
-``"reg"``, privileged plant information (for oracles and analysis only) under ``"plant"``.
+``"reg"``, the fault detector under ``"fault"``, privileged plant information (for oracles and analysis only) under ``"plant"``.
 """
 
 TIME = "t"
@@ -50,6 +50,12 @@ EKF_THETA = ("ekf", "theta")  # estimated plant parameters theta-hat, (B, P)
 EKF_U_PREV = ("ekf", "u_prev")  # the control applied over the last period
 
 NN_WEIGHTS = ("nn", "weights")  # online-adapted output weights of the RISE-NN baseline
+
+FAULT_COEFFS = ("fault", "coeffs")  # TFS coefficients C_u of the applied u over the last period
+FAULT_SCORE = ("fault", "score")  # discriminator verdict D(C_u | C_xd, omega), held between evaluations
+FAULT_FILTERED = ("fault", "filtered")  # its low-pass
+FAULT_ALARM = ("fault", "alarm")  # latched fault flag
+FAULT_TIME = ("fault", "time")  # time of the alarm (inf while none)
 
 PLANT_PARAMS = ("plant", "params")  # privileged: true plant parameters (oracles, analysis)
 PLANT_DISTURBANCE = ("plant", "disturbance")  # privileged: disturbance d(t) acting now

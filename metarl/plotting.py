@@ -166,3 +166,79 @@ def plot_latent(logs: dict, path, plant: int = 0, title: str = "", events: dict 
     fig.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.95), fontsize=9, ncol=len(labels), frameon=False)
     fig.tight_layout(rect=(0, 0, 1, 0.9))
     _save(fig, path)
+
+
+def plot_fault_curve(log_fault, log_healthy, det, t_fault: float, path, title: str = "", plant: int = 0) -> None:
+    """Fig. F_Fault_Curve: the filtered discriminator verdict against the ideal band, with the
+    fault time and the alarm; the same plant without the fault for comparison."""
+    fig, ax = plt.subplots(figsize=(10, 4))
+    for log, label, style in ((log_healthy, "no fault", dict(color="tab:gray", ls="--")), (log_fault, "with the fault", dict(color="tab:blue"))):
+        t = log.get(keys.TIME)[plant, :, 0].numpy()
+        ax.plot(t, log.get(keys.FAULT_SCORE)[plant, :, 0].numpy(), lw=0.6, alpha=0.35, color=style["color"])
+        ax.plot(t, log.get(keys.FAULT_FILTERED)[plant, :, 0].numpy(), lw=1.4, label=f"filtered D, {label}", **style)
+    ax.axhspan(det.band[0], det.band[1], color="tab:green", alpha=0.12, label=f"ideal band {det.band}")
+    ax.axvline(t_fault, color="r", lw=0.9, ls=":", label=f"fault at {t_fault:g} s")
+    ax.axvline(det.arm_time, color="k", lw=0.7, ls=":", alpha=0.6, label=f"armed at {det.arm_time:g} s")
+    alarm = float(log_fault.get(keys.FAULT_TIME)[plant, -1, 0])
+    if alarm < float("inf"):
+        ax.axvline(alarm, color="tab:red", lw=1.2, label=f"alarm at {alarm:.2f} s")
+    ax.set(xlabel="t (s)", ylabel="D(C_u | C_xd, ω)", title=title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def plot_fault_roc(roc: dict, half_width: float, path) -> None:
+    """ROC curves of the detector over the band's half-width, one panel per centre mode:
+    false-alarm rate on the healthy runs against the detection rate of each fault case."""
+    import numpy as np
+
+    fig, axes = plt.subplots(1, len(roc), figsize=(6 * len(roc), 5), squeeze=False)
+    for ax, (center, curves) in zip(axes[0], roc.items()):
+        h = np.asarray(curves["half_width"])
+        fa = np.asarray(curves["false_alarm"]["healthy"])
+        i = int(np.abs(h - half_width).argmin())
+        for case, det in curves["detection"].items():
+            d = np.asarray(det)
+            line, = ax.plot(fa, d, lw=1.2, label=case)
+            ax.plot(fa[i], d[i], "o", color=line.get_color(), ms=4)
+        ax.plot([0, 1], [0, 1], color="k", lw=0.7, ls=":")
+        ax.set(xlim=(-0.02, 1.02), ylim=(-0.02, 1.02), xlabel="false-alarm rate (healthy plants)", ylabel="detection rate",
+               title=f"center = {center} (dots: half-width {half_width:g})")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def plot_fault_scores(traces: dict, det, t_fault: float, path) -> None:
+    """The study's filtered verdicts over time: (a) the healthy plants (median, 5-95 %) against
+    the band; (b) each case's change from the plant's own verdict at the arming time (median,
+    25-75 %): which faults move the discriminator, and how far."""
+    import numpy as np
+
+    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(13, 4.5))
+    for name, (filtered, t) in traces.items():
+        f, tt = filtered.numpy(), t.numpy()
+        arm = int(np.abs(tt - det.arm_time).argmin())
+        if name == "healthy":
+            lo, med, hi = np.quantile(f, [0.05, 0.5, 0.95], axis=0)
+            ax0.plot(tt, med, color="k", lw=1.3, label="healthy: median")
+            ax0.fill_between(tt, lo, hi, color="k", alpha=0.15, label="healthy: 5-95 %")
+        change = f - f[:, arm : arm + 1]
+        lo, med, hi = np.quantile(change[:, arm:], [0.25, 0.5, 0.75], axis=0)
+        line, = ax1.plot(tt[arm:], med, lw=1.4 if name == "healthy" else 1.0, label=name, color="k" if name == "healthy" else None)
+        ax1.fill_between(tt[arm:], lo, hi, color=line.get_color(), alpha=0.12)
+    ax0.axhspan(det.band[0], det.band[1], color="tab:green", alpha=0.12, label=f"band {det.band}")
+    ax0.set(xlabel="t (s)", ylabel="filtered D", title="(a) healthy plants within the training range", ylim=(0, 1))
+    ax0.legend(fontsize=8, loc="lower right")
+    half = 0.5 * (det.band[1] - det.band[0])
+    ax1.axhspan(-half, half, color="tab:green", alpha=0.12)
+    ax1.set(xlabel="t (s)", ylabel=f"filtered D - filtered D({det.arm_time:g} s)", title="(b) change since the arming time (median, 25-75 %)")
+    for ax in (ax0, ax1):
+        ax.axvline(t_fault, color="r", lw=0.9, ls=":")
+        ax.grid(alpha=0.3)
+    ax1.legend(fontsize=8, ncol=2, loc="upper left")
+    fig.tight_layout()
+    _save(fig, path)

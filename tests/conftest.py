@@ -11,3 +11,21 @@ import torch  # noqa: E402
 def _one_thread():
     torch.set_num_threads(1)
     yield
+
+
+@pytest.fixture(scope="session")
+def checkpoint(tmp_path_factory):
+    """A tiny CGAN trained for a few steps: the plumbing of the CGAN controllers, not their quality."""
+    import dataclasses
+
+    from metarl.cgan_training import CGANTrainConfig, build_cgan, train_cgan
+    from metarl.data.steady_state import SteadyStateDataConfig, dataset_hash, make_steady_state_data
+    from metarl.modules.cgan import CGANConfig
+
+    data_cfg = SteadyStateDataConfig(n_samples=512, samples_per_period=32)
+    data = make_steady_state_data(data_cfg)
+    cgan = build_cgan(CGANConfig(hidden=32), data, seed=0)
+    path = tmp_path_factory.mktemp("ckpt") / "cgan.pt"
+    meta = {"data": dataset_hash(data), "data_config": dataclasses.asdict(data_cfg)}
+    train_cgan(cgan, data, CGANTrainConfig(steps=30, batch_size=64), meta, checkpoint=path, progress=False)
+    return path

@@ -7,25 +7,11 @@ import torch
 from torchrl.envs.utils import check_env_specs
 
 from metarl import keys
-from metarl.cgan_training import CGANTrainConfig, build_cgan, train_cgan
 from metarl.controllers import ControllersConfig, make_closed_loop
-from metarl.data.steady_state import SteadyStateDataConfig, dataset_hash, make_steady_state_data
 from metarl.envs import TrackingEnv, TrackingEnvConfig
-from metarl.modules.cgan import CGANConfig
 from metarl.modules.indirect import IndirectAdaptorConfig
 from metarl.modules.meta_rl import DirectConfig
 from metarl.rollout import run_closed_loop
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    data_cfg = SteadyStateDataConfig(n_samples=512, samples_per_period=32)
-    data = make_steady_state_data(data_cfg)
-    cgan = build_cgan(CGANConfig(hidden=32), data, seed=0)
-    path = tmp_path_factory.mktemp("ckpt") / "cgan.pt"
-    meta = {"data": dataset_hash(data), "data_config": dataclasses.asdict(data_cfg)}
-    train_cgan(cgan, data, CGANTrainConfig(steps=30, batch_size=64), meta, checkpoint=path, progress=False)
-    return path
 
 
 def gains(path, **direct):

@@ -111,6 +111,34 @@ def test_critic_update_is_the_td_loss_descent():
     torch.testing.assert_close(b + (M @ v.unsqueeze(-1)).squeeze(-1), by_hand)
 
 
+def test_rank_monitor_is_sampled_every_monitor_every_points():
+    # lambda_min(Pi) is computed at every monitor_every-th recorded point and held in between;
+    # where computed it is numpy's smallest eigenvalue of sum a_i a_i^T
+    cfg = DirectConfig(critic_hidden=3, replay_size=4, record_every=2, monitor_every=3)
+    dt = 1e-3
+    upd = CriticUpdate(cfg, 1, dt)
+    upd.critic.gamma_matrix.copy_(torch.randn(3, 5, generator=torch.Generator().manual_seed(5), dtype=torch.float64))
+    g = torch.Generator().manual_seed(6)
+    B, lc = 1, 3
+    v, a_prev = torch.zeros(B, lc, dtype=torch.float64), torch.zeros(B, lc, dtype=torch.float64)
+    b, M, lam, count = torch.zeros(B, lc, dtype=torch.float64), torch.zeros(B, lc, lc, dtype=torch.float64), torch.zeros(B, 1, dtype=torch.float64), torch.zeros(B, 1, dtype=torch.float64)
+    lams, recorded = [], []
+    for k in range(14):
+        x = [torch.randn(B, 1, generator=g, dtype=torch.float64) for _ in range(5)]
+        t = torch.full((B, 1), k * dt, dtype=torch.float64)
+        _, _, _, a, v, a_prev, b, M, lam, count = upd(t, *x, torch.full((B, 1), k == 0), v, a_prev, b, M, lam, count)
+        if k % 2 == 0:
+            recorded.append(a[0].numpy().copy())
+        lams.append(float(lam[0]))
+    for k in range(14):
+        if k % 6 == 0:  # a monitor step: points 0, 3, 6 (steps 0, 6, 12)
+            A = np.stack(recorded[max(0, k // 2 - 3): k // 2 + 1])
+            assert lams[k] == pytest.approx(np.linalg.eigvalsh(A.T @ A).min(), abs=1e-12)
+        else:
+            assert lams[k] == lams[k - 1]
+    assert lams[6] != lams[5] and lams[12] != lams[11]
+
+
 def test_adaptor_laws_by_hand():
     cfg = DirectConfig(critic_hidden=4, eta_w=2.0)
     upd = CriticUpdate(cfg, 2, 1e-3)

@@ -26,7 +26,6 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
-
 REPLAY_GRADIENTS = ("semi", "residual")
 
 
@@ -64,8 +63,12 @@ class ConcurrentLearningBuffer:
         """The held points, (n, B, ...) with n <= p (oldest first is not guaranteed)."""
         return self.buffer.storage._storage[: len(self.buffer)]
 
-    def sums(self, batch: int, features: int, dtype=torch.float64) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(b (B, l_c), M (B, l_c, l_c), lambda_min(Pi) (B, 1), count (B, 1)) over the valid points."""
+    def sums(self, batch: int, features: int, dtype=torch.float64, lam: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(b (B, l_c), M (B, l_c, l_c), lambda_min(Pi) (B, 1), count (B, 1)) over the valid points.
+
+        A given ``lam`` is returned as it is instead of lambda_min(Pi): the eigenvalues of B
+        l_c x l_c matrices cost ~20x the sums (30 ms for B = 1024, l_c = 32), so the monitor
+        of eq4.11 may be sampled less often than the points are written."""
         if self.buffer is None or len(self.buffer) == 0:
             z = torch.zeros(batch, 1, dtype=dtype)
             return torch.zeros(batch, features, dtype=dtype), torch.zeros(batch, features, features, dtype=dtype), z, z.clone()
@@ -80,6 +83,6 @@ class ConcurrentLearningBuffer:
         else:  # eq4.10: g_i delta_i
             b = (g * r).sum(0)
             M = torch.einsum("nbi,nbj->bij", g, phi)
-        Pi = torch.einsum("nbi,nbj->bij", a, a)
-        lam = torch.linalg.eigvalsh(Pi)[:, :1]
+        if lam is None:
+            lam = torch.linalg.eigvalsh(torch.einsum("nbi,nbj->bij", a, a))[:, :1]  # Pi = sum a_i a_i^T (eq4.11)
         return b, M, lam, m.sum(0)

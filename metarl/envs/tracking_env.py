@@ -13,6 +13,7 @@ from torchrl.envs import EnvBase
 from metarl import keys
 from metarl.envs.backends import BACKENDS, make_backend
 from metarl.envs.events import Events, EventsConfig
+from metarl.envs.faults import Fault, FaultConfig
 from metarl.envs.friction import FrictionConfig
 from metarl.envs.plant import EulerLagrangePlant
 from metarl.envs.reference import ReferenceConfig, TFSReference
@@ -52,6 +53,8 @@ class TrackingEnvConfig:
     """desired trajectory x_d(t)"""
     events: EventsConfig = field(default_factory=EventsConfig)
     """payload step and disturbance"""
+    fault: FaultConfig = field(default_factory=FaultConfig)
+    """a fault injected during the run (payload, friction, actuator, sensor bias; none by default)"""
     control_dt: float = 1e-3
     """control period (s)"""
     substeps: int = 1
@@ -78,6 +81,7 @@ class _Clock:
     n: int = 0  # control steps since the last full reset
     sync: bool = True  # all plants at the same step (no partial reset since the last full one)
     loaded: bool = False  # the parameter step has happened
+    faulted: bool = False  # the fault is present
 
 
 class TrackingEnv(EnvBase):
@@ -132,6 +136,10 @@ class TrackingEnv(EnvBase):
         h = self.dt / cfg.substeps
         t_sub = torch.arange((self.n_steps + 1) * cfg.substeps, dtype=torch.float64) * h
         self._dist_table = self.events.disturbance(t_sub.unsqueeze(-1), n) if cfg.events.disturbance else None  # ((T+1) S, n)
+        self.fault = Fault(cfg.fault, self.plant.param_names, n)
+        if self.fault.active_kind and cfg.fault.time >= cfg.t_final:
+            raise ValueError(f"fault.time = {cfg.fault.time} s is not before t_final = {cfg.t_final} s")
+        self._fault_step = int(math.ceil(cfg.fault.time / self.dt - 1e-6)) if self.fault.active_kind else None
         lt = cfg.events.load_time
         self._load_step = None if lt is None else int(math.ceil(lt / self.dt - 1e-6))  # first step with t >= load_time
         self._make_spec()
@@ -141,7 +149,7 @@ class TrackingEnv(EnvBase):
     def _make_spec(self) -> None:
         B, n, P = self.batch_size[0], self.plant.n_dof, len(self.plant.param_names)
         f64 = torch.float64
-        vec = lambda d: Unbounded((B, d), dtype=f64)  # noqa: E731
+        vec = lambda d: Unbounded((B, d), dtype=f64)
         self.observation_spec = Composite(
             {
                 keys.TIME: vec(1),
@@ -154,7 +162,7 @@ class TrackingEnv(EnvBase):
         )
         self.action_spec = Unbounded((B, n), dtype=f64)
         self.reward_spec = Bounded(0.0, 1.0, (B, 1), dtype=f64)
-        flag = lambda: Categorical(2, (B, 1), dtype=torch.bool)  # noqa: E731
+        flag = lambda: Categorical(2, (B, 1), dtype=torch.bool)
         self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=(B,))
 
     # --- seeding and plants ------------------------------------------------------------------
@@ -182,6 +190,8 @@ class TrackingEnv(EnvBase):
     def _observation(self, **extra) -> dict:
         """The observation as a flat dict keyed like the spec (nested keys as tuples)."""
         q, qd = self.backend.q, self.backend.qd
+        if self._clock.faulted:
+            q = self.fault.measured(q)
         B, S = self.batch_size[0], self.cfg.substeps
         if self._clock.sync:  # all plants at step n (the usual case): copy one table row per plant
             n = self._clock.n
@@ -234,17 +244,18 @@ class TrackingEnv(EnvBase):
             self._clock.n = 0
             self._clock.sync = True
             self._clock.loaded = False
+            self._clock.faulted = False
             self.params = self.base_params.clone()
         else:
-            if self._clock.loaded:
-                raise NotImplementedError("a partial reset after the parameter step is not supported; reset all plants")
+            if self._clock.loaded or self._clock.faulted:
+                raise NotImplementedError("a partial reset after the parameter step or the fault is not supported; reset all plants")
             self._clock.k[mask] = 0
             self._clock.n = int(self._clock.k.max())
             self._clock.sync = bool((self._clock.k == self._clock.k[0]).all())
         self.backend.set_params(self.params)
         x0 = self.x0.expand(self.batch_size[0], -1)
         self.backend.set_state(x0, torch.zeros_like(x0), mask)
-        flag = lambda: torch.zeros(*self.batch_size, 1, dtype=torch.bool)  # noqa: E731
+        flag = lambda: torch.zeros(*self.batch_size, 1, dtype=torch.bool)
         return self._as_tensordict(self._observation(done=flag(), terminated=flag(), truncated=flag()))
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -260,6 +271,13 @@ class TrackingEnv(EnvBase):
             self.params = self.events.loaded(self.params)  # a new tensor: logged params stay as they were
             self.backend.set_params(self.params)
             self._clock.loaded = True
+        if not self._clock.faulted and self._fault_step is not None and self._clock.n >= self._fault_step:
+            self.params = self.fault.params(self.params)
+            self.backend.set_params(self.params)
+            self._clock.faulted = True
+        commanded = u
+        if self._clock.faulted:
+            u = self.fault.applied(u)
         S, B = self.cfg.substeps, self.batch_size[0]
         for s in range(S):
             if self._dist_table is None:
@@ -273,17 +291,17 @@ class TrackingEnv(EnvBase):
         self._clock.n += 1
         q, qd = self.backend.q, self.backend.qd
         if not (float(q.abs().max()) <= self.cfg.max_position and float(qd.abs().max()) <= self.cfg.max_velocity):  # NaN fails too
-            if not bool(torch.isfinite(u).all()):
-                self._diverged("the action is not finite", u=u)
+            if not bool(torch.isfinite(commanded).all()):
+                self._diverged("the action is not finite", u=commanded)
             self._diverged("the plant state diverged", x=q, x_dot=qd)
         if self._clock.sync:
             truncated = torch.full((B, 1), self._clock.n >= self.n_steps, dtype=torch.bool)
         else:
             truncated = (self._clock.k >= self.n_steps).unsqueeze(-1)
         obs = self._observation(done=truncated, terminated=torch.zeros((B, 1), dtype=torch.bool), truncated=truncated.clone())
-        cost = self.cfg.reward_q * (q - obs[keys.REF_POS]).abs().sum(-1, keepdim=True)
+        cost = self.cfg.reward_q * (q - obs[keys.REF_POS]).abs().sum(-1, keepdim=True)  # the true q
         if self.cfg.reward_r:
-            cost = cost + self.cfg.reward_r * u.abs().sum(-1, keepdim=True)
+            cost = cost + self.cfg.reward_r * commanded.abs().sum(-1, keepdim=True)
         obs["reward"] = torch.exp(-cost)  # eq3.19
         return obs
 
