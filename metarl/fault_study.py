@@ -41,18 +41,19 @@ def wilson_interval(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
     return max(0.0, mid - half), min(1.0, mid + half)
 
 
-def _alarms(traces: dict, det: FaultDetectorConfig, dt: float) -> dict[str, torch.Tensor]:
-    return {name: alarm_times(filtered, t, det, dt) for name, (filtered, t) in traces.items()}
+def _alarms(traces: dict, det: FaultDetectorConfig, dt: float, omega: float) -> dict[str, torch.Tensor]:
+    return {name: alarm_times(filtered, t, det, dt, omega) for name, (filtered, t) in traces.items()}
 
 
-def detection_summary(traces: dict, det: FaultDetectorConfig, dt: float, t_fault: float, in_range: dict) -> dict:
-    """Per run set (``"healthy"`` and the fault cases): runs, early alarms (healthy: any alarm;
+def detection_summary(traces: dict, det: FaultDetectorConfig, dt: float, omega: float, t_fault: float, in_range: dict) -> dict:
+    """``traces[name] = (filtered (B, T), t (T,))`` logged verdicts of each run set, ``dt`` the
+    control period, ``omega`` the reference's frequency. Per run set (``"healthy"`` and the fault cases): runs, early alarms (healthy: any alarm;
     faulty: an alarm before the fault), detections (an alarm at or after the fault), the
     delay's median and quartiles over the detected runs, and detections split by whether the
     faulty plant is still inside the training box (``in_range[name]``, (B,) bool, for the run
     sets it holds)."""
     rows = {}
-    for name, alarm in _alarms(traces, det, dt).items():
+    for name, alarm in _alarms(traces, det, dt, omega).items():
         healthy = name == "healthy"
         early = torch.isfinite(alarm) if healthy else alarm < t_fault - 1e-9
         detected = torch.zeros_like(early) if healthy else torch.isfinite(alarm) & ~early
@@ -66,7 +67,7 @@ def detection_summary(traces: dict, det: FaultDetectorConfig, dt: float, t_fault
     return rows
 
 
-def roc_curves(traces: dict, det: FaultDetectorConfig, dt: float, t_fault: float, half_widths) -> dict:
+def roc_curves(traces: dict, det: FaultDetectorConfig, dt: float, omega: float, t_fault: float, half_widths) -> dict:
     """False-alarm rate on the healthy runs and detection rate of each fault case for bands
     of the given half-widths around the detector's centre (the band's middle, or the learned one)."""
     if "healthy" not in traces:
@@ -76,7 +77,7 @@ def roc_curves(traces: dict, det: FaultDetectorConfig, dt: float, t_fault: float
     for h in half_widths:
         if not 0 < h <= min(mid, 1 - mid) + 1e-12:
             raise ValueError(f"half-width {h} does not fit around {mid} in [0, 1]")
-        rows = detection_summary(traces, dataclasses.replace(det, band=[max(0.0, mid - h), min(1.0, mid + h)]), dt, t_fault, {})
+        rows = detection_summary(traces, dataclasses.replace(det, band=[max(0.0, mid - h), min(1.0, mid + h)]), dt, omega, t_fault, {})
         out["half_width"].append(float(h))
         for name, r in rows.items():
             if name == "healthy":

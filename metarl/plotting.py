@@ -190,24 +190,37 @@ def plot_fault_curve(log_fault, log_healthy, det, t_fault: float, path, title: s
 
 
 def plot_fault_roc(roc: dict, half_width: float, path) -> None:
-    """ROC curves of the detector over the band's half-width, one panel per centre mode:
-    false-alarm rate on the healthy runs against the detection rate of each fault case."""
+    """(a) ROC of the paper's band over its half-width: false-alarm rate on the healthy plants
+    against the detection rate of each fault case; then, per centre mode, both rates against
+    the half-width (a noise-free healthy loop settles to a constant verdict, so with the learned
+    centre the false-alarm rate can stay 0 at every width: its ROC degenerates to a line)."""
     import numpy as np
 
-    fig, axes = plt.subplots(1, len(roc), figsize=(6 * len(roc), 5), squeeze=False)
-    for ax, (center, curves) in zip(axes[0], roc.items()):
-        h = np.asarray(curves["half_width"])
-        fa = np.asarray(curves["false_alarm"]["healthy"])
+    modes = list(roc)
+    fig, axes = plt.subplots(1, 1 + len(modes), figsize=(5.5 * (1 + len(modes)), 4.8), squeeze=False)
+    axes = axes[0]
+    if "band" in roc:
+        curves = roc["band"]
+        h, fa = np.asarray(curves["half_width"]), np.asarray(curves["false_alarm"]["healthy"])
         i = int(np.abs(h - half_width).argmin())
         for case, det in curves["detection"].items():
-            d = np.asarray(det)
-            line, = ax.plot(fa, d, lw=1.2, label=case)
-            ax.plot(fa[i], d[i], "o", color=line.get_color(), ms=4)
-        ax.plot([0, 1], [0, 1], color="k", lw=0.7, ls=":")
-        ax.set(xlim=(-0.02, 1.02), ylim=(-0.02, 1.02), xlabel="false-alarm rate (healthy plants)", ylabel="detection rate",
-               title=f"center = {center} (dots: half-width {half_width:g})")
+            line, = axes[0].plot(fa, det, lw=1.2, label=case)
+            axes[0].plot(fa[i], det[i], "o", color=line.get_color(), ms=4)
+        axes[0].plot([0, 1], [0, 1], color="k", lw=0.7, ls=":")
+        axes[0].set(xlim=(-0.02, 1.02), ylim=(-0.02, 1.02), xlabel="false-alarm rate (healthy plants)", ylabel="detection rate",
+                    title=f"(a) ROC, the paper's band (dots: half-width {half_width:g})")
+        axes[0].legend(fontsize=7, loc="lower right")
+    for ax, center, letter in zip(axes[1:], modes, "bcd"):
+        curves = roc[center]
+        h = np.asarray(curves["half_width"])
+        for case, det in curves["detection"].items():
+            ax.plot(h, det, lw=1.1, label=case)
+        ax.plot(h, curves["false_alarm"]["healthy"], color="k", lw=1.8, label="false alarm (healthy)")
+        ax.axvline(half_width, color="k", lw=0.7, ls=":")
+        ax.set(xlim=(0, h.max()), ylim=(-0.02, 1.02), xlabel="band half-width", ylabel="rate", title=f"({letter}) center = {center}")
+        ax.legend(fontsize=7, loc="upper right")
+    for ax in axes:
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, loc="lower right")
     fig.tight_layout()
     _save(fig, path)
 

@@ -124,6 +124,8 @@ def check(cfg: FaultDetectionRecipe) -> dict:
         raise ValueError("env.fault.kind is none: the scenario needs a fault (e.g. env.fault.kind=payload)")
     if cfg.roc_points < 2 or cfg.log_every < 1 or cfg.workers < 1:
         raise ValueError(f"roc_points >= 2, log_every >= 1, workers >= 1 needed, got {cfg.roc_points}, {cfg.log_every}, {cfg.workers}")
+    if cfg.detector.score_every % cfg.log_every:
+        raise ValueError(f"log_every = {cfg.log_every} must divide detector.score_every = {cfg.detector.score_every} (the study re-reads every verdict)")
     if cfg.detector.arm_time >= cfg.env.fault.time:
         raise ValueError(f"detector.arm_time = {cfg.detector.arm_time} s must come before the fault at {cfg.env.fault.time} s")
     if cfg.gains.cgan_checkpoint is None:
@@ -168,13 +170,14 @@ def run(cfg: FaultDetectionRecipe, out: Path) -> dict:
     study = None
     if cfg.study.n_healthy:
         traces = {name: (lg[keys.FAULT_FILTERED][..., 0], lg[keys.TIME][0, :, 0]) for name, lg in logs.items() if not name.startswith("scenario")}
+        omega = TrackingEnv(cfg.env).reference.omega
         in_range = {name: faulty_plants_in_range(runs[name], cfg.study.uncertainty_pct) for name in traces if runs[name].fault.kind in ("payload", "friction")}
         study = {}
         for center in ("band", "learned"):
             det = dataclasses.replace(cfg.detector, center=center)
-            study[center] = detection_summary(traces, det, dt_log, t_fault, in_range)
+            study[center] = detection_summary(traces, det, cfg.env.control_dt, omega, t_fault, in_range)
         half_widths = torch.linspace(0.5 / cfg.roc_points, 0.5, cfg.roc_points).tolist()
-        roc = {center: roc_curves(traces, dataclasses.replace(cfg.detector, center=center), dt_log, t_fault, half_widths) for center in ("band", "learned")}
+        roc = {center: roc_curves(traces, dataclasses.replace(cfg.detector, center=center), cfg.env.control_dt, omega, t_fault, half_widths) for center in ("band", "learned")}
         plot_fault_roc(roc, half_width=0.5 * (cfg.detector.band[1] - cfg.detector.band[0]), path=out / "F_Fault_ROC.png")
         plot_fault_scores(traces, cfg.detector, t_fault, out / "F_Fault_Scores.png")
         text += study_table(cfg, study)
@@ -207,13 +210,17 @@ def study_table(cfg: FaultDetectionRecipe, study: dict) -> str:
             "In range: the faulty plant's parameters are still inside the training box (parameter faults only).\n")
     for center, rows in study.items():
         title = {"band": f"the paper's band {det.band}", "learned": f"the band's width around each plant's verdict at {det.arm_time:g} s (center=learned)"}[center]
-        text += (f"\n### {title}\n\n| case | runs | alarm before the fault | detected | delay median (s) | delay IQR (s) | detected in range | detected out of range |\n"
+        text += (f"\n### {title}\n\n| case | runs | false alarm (healthy: any; faulty: before the fault) | detected | delay median (s) | delay IQR (s) | detected in range | detected out of range |\n"
                  "|---|---|---|---|---|---|---|---|\n")
         for case, r in rows.items():
             text += (f"| {case} | {r['runs']} | {fmt_rate(r['early'], r['runs'])} | {fmt_rate(r['detected'], r['runs']) if case != 'healthy' else '–'} | "
-                     f"{r['delay_median']:.2f} | {r['delay_q25']:.2f}–{r['delay_q75']:.2f} | {fmt_rate(r['detected_in'], r['in_range']) if 'in_range' in r else '–'} | "
+                     f"{fmt_time(r['delay_median'])} | {fmt_time(r['delay_q25'])}–{fmt_time(r['delay_q75'])} | {fmt_rate(r['detected_in'], r['in_range']) if 'in_range' in r else '–'} | "
                      f"{fmt_rate(r['detected_out'], r['runs'] - r['in_range']) if 'in_range' in r else '–'} |\n")
     return text
+
+
+def fmt_time(x: float) -> str:
+    return "–" if math.isnan(x) else f"{x:.2f}"
 
 
 def fmt_rate(k: int, n: int) -> str:

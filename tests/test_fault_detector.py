@@ -31,19 +31,22 @@ def detector_loop(checkpoint, det, batch=2, t_final=2.5, fault=None, seed=0, par
 
 
 def test_moving_window_coefficients_equal_the_offline_fft(checkpoint):
-    loop, policy = detector_loop(checkpoint, FaultDetectorConfig(arm_time=1.0))
+    loop, policy = detector_loop(checkpoint, FaultDetectorConfig(arm_time=1.0, score_every=7))
     check_env_specs(loop)
     log = run_closed_loop(loop, policy, log_keys=(*LOG_KEYS, keys.FAULT_COEFFS), progress=False)
     u, C = log[keys.ACTION], log[keys.FAULT_COEFFS]
-    t_end, C_fft = windowed_tfs(u, 1e-3, 2 * math.pi, 5, hop=1)  # window j ends at step j + N - 1
+    _, C_fft = windowed_tfs(u, 1e-3, 2 * math.pi, 5, hop=1)  # window j: samples j .. j + N - 1
     N = 1000
-    torch.testing.assert_close(log[keys.TIME][0, N - 1 :, 0], t_end)
-    torch.testing.assert_close(C[:, N - 1 :], C_fft, rtol=0, atol=1e-9 * float(u.abs().max()))
+    scored = [k for k in range(N - 1, u.shape[1]) if k % 7 == 0]  # the verdict instants
+    assert scored[0] == 1001
+    for k in scored:
+        torch.testing.assert_close(C[:, k], C_fft[:, k - N + 1], rtol=0, atol=1e-9 * float(u.abs().max()))
+        torch.testing.assert_close(C[:, k + 1 : k + 7], C[:, k : k + 1].expand_as(C[:, k + 1 : k + 7]))  # held in between
     assert float(C_fft[..., 1:].abs().max()) > 1.0  # the control is not trivially constant
 
 
 def test_filter_and_alarm_follow_their_definitions(checkpoint):
-    # the low-pass against a numpy recursion of the logged verdict, and the online alarm against
+    # the low-pass against a numpy recursion of the logged verdicts, and the online alarm against
     # the offline rule (alarm_times) on the logged filtered verdict, for both centre modes
     fired = 0
     for det in (FaultDetectorConfig(arm_time=1.2, center="learned", band=[0.495, 0.505], hold=0.05, filter_tau=0.2, score_every=5),
@@ -52,15 +55,23 @@ def test_filter_and_alarm_follow_their_definitions(checkpoint):
         loop, policy = detector_loop(checkpoint, det, t_final=2.5, fault=FaultConfig(kind="payload", time=1.5, payload_frac=1.0))
         log = run_closed_loop(loop, policy, progress=False)
         score, filtered, t = log[keys.FAULT_SCORE][..., 0].numpy(), log[keys.FAULT_FILTERED][..., 0].numpy(), log[keys.TIME][0, :, 0]
-        a = 1 - math.exp(-1e-3 / det.filter_tau)
+        every = det.score_every
+        a = 1 - math.exp(-every * 1e-3 / det.filter_tau)
         y = np.full_like(score, 0.5 * (det.band[0] + det.band[1]))
-        y[:, 999] = score[:, 999]
-        for k in range(1000, score.shape[1]):
-            y[:, k] = y[:, k - 1] + a * (score[:, k] - y[:, k - 1])
+        first = -(-999 // every) * every  # the first verdict instant with a full window
+        for k in range(first, score.shape[1]):
+            if k == first:
+                y[:, k] = score[:, k]
+            elif k % every == 0:
+                y[:, k] = y[:, k - 1] + a * (score[:, k] - y[:, k - 1])
+            else:
+                y[:, k] = y[:, k - 1]
         np.testing.assert_allclose(filtered, y, rtol=0, atol=1e-12)
-        offline = alarm_times(log[keys.FAULT_FILTERED][..., 0], t, det, 1e-3)
+        offline = alarm_times(log[keys.FAULT_FILTERED][..., 0], t, det, 1e-3, 2 * math.pi)
         online = log[keys.FAULT_TIME][:, -1, 0]
         torch.testing.assert_close(online, offline)
+        every_10 = alarm_times(log[keys.FAULT_FILTERED][:, ::5, 0], t[::5], det, 1e-3, 2 * math.pi)  # a decimated log holding every verdict
+        torch.testing.assert_close(every_10, offline)
         assert bool((log[keys.FAULT_ALARM][:, -1, 0] == torch.isfinite(online)).all())
         fired += int(torch.isfinite(online).sum())
         if det.band == [0.0, 1.0]:

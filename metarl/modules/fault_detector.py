@@ -77,11 +77,25 @@ class FaultDetectorConfig:
 
 
 def period_samples(omega: float, dt: float) -> int:
-    """N = T / dt samples in one period; the period must be a whole number of control periods."""
-    n = int(round(2 * math.pi / (omega * dt)))
-    if n < 1 or abs(n * dt * omega - 2 * math.pi) > 1e-6 * 2 * math.pi:
+    """N = T / dt samples in one period; the period must be a whole number of control periods
+    (to rounding: the window's basis is tabulated over one period)."""
+    n = round(2 * math.pi / (omega * dt))
+    if n < 1 or abs(n * dt * omega - 2 * math.pi) > 1e-9 * 2 * math.pi:
         raise ValueError(f"the period 2 pi / omega = {2 * math.pi / omega} s is not a whole number of control periods dt = {dt}")
     return n
+
+
+class DetectorSchedule:
+    """When the detector acts, in control periods k: the verdict at every k that is a multiple
+    of ``score_every`` once the window is full; the alarm test at those of them from arm_time on."""
+
+    def __init__(self, cfg: FaultDetectorConfig, dt: float, n_window: int):
+        self.every = cfg.score_every
+        self.first = math.ceil((n_window - 1) / self.every) * self.every  # first verdict: the window is full
+        self.arm = max(self.first, math.ceil(round(cfg.arm_time / dt, 9) / self.every) * self.every)
+        self.step = self.every * dt  # time between verdicts
+        self.hold = max(1, math.ceil(round(cfg.hold / self.step, 9)))  # verdicts outside the band before the alarm
+        self.alpha = 1.0 - math.exp(-self.step / cfg.filter_tau)  # exact first-order low-pass of the held verdict
 
 
 class FaultDetector(nn.Module):
@@ -91,58 +105,55 @@ class FaultDetector(nn.Module):
         super().__init__()
         self.cgan, self.cfg, self.dt = cgan.eval(), cfg, dt
         self.n_window = period_samples(omega, dt)
-        self.period = self.n_window * dt
-        self.arm_step = int(math.ceil(cfg.arm_time / dt - 1e-9))
-        if self.arm_step < self.n_window - 1:
-            raise ValueError(f"fault arm_time = {cfg.arm_time} s is shorter than one period ({self.period} s): the window is not full yet")
-        self.hold_steps = max(1, int(round(cfg.hold / dt)))
-        self.alpha = 1.0 - math.exp(-dt / cfg.filter_tau)  # exact discretisation of the first-order low-pass
+        self.when = DetectorSchedule(cfg, dt, self.n_window)
+        if cfg.arm_time < (self.n_window - 1) * dt - 1e-12:
+            raise ValueError(f"fault arm_time = {cfg.arm_time} s is shorter than one period ({self.n_window * dt} s): the window is not full yet")
+        phi = tfs_kernel(torch.arange(self.n_window, dtype=torch.float64) * dt, omega, cgan.n_u)  # [1/2, cos, sin] at j dt
+        self.basis = torch.cat([2 * phi[:, :1], phi[:, 1:]], -1)  # (N, 2 n_u + 1): [1, cos k w t, sin k w t], periodic in j
         self.mid = 0.5 * (cfg.band[0] + cfg.band[1])
         self.below, self.above = self.mid - cfg.band[0], cfg.band[1] - self.mid
 
-    def _basis(self, t, omega):
-        phi = tfs_kernel(t.squeeze(-1), omega.squeeze(-1), self.cgan.n_u)  # [1/2, cos, sin]
-        return torch.cat([2 * phi[:, :1], phi[:, 1:]], -1)  # [1, cos k w t, sin k w t]
-
-    def forward(self, t, u, x_coeffs, omega, is_init, window, sums, score, filtered, center, run, alarm, alarm_time):
+    def forward(self, t, u, x_coeffs, omega, is_init, window, sums, coeffs, score, filtered, center, run, alarm, alarm_time):
         B, n = u.shape
-        N = self.n_window
+        when = self.when
         k = torch.round(t / self.dt).long()  # (B, 1)
         if bool(is_init.any()):  # a fresh window
             window.masked_fill_(is_init.view(B, 1, 1), 0.0)
             sums = torch.where(is_init.unsqueeze(-1), 0.0, sums)
-        # 1. sliding DFT over the last N samples; the ring buffer is updated in place
-        idx = (k % N).view(B, 1, 1).expand(B, 1, n)
+        # 1. sliding DFT over the last N samples: the sample leaving the ring buffer (in place)
+        # has the same basis value as the one entering (one period apart)
+        slot = k % self.n_window
+        idx = slot.view(B, 1, 1).expand(B, 1, n)
         leaving = window.gather(1, idx).squeeze(1)  # u(t - T), zero while the window fills
         window.scatter_(1, idx, u.unsqueeze(1))
-        sums = sums + u.unsqueeze(-1) * self._basis(t, omega).unsqueeze(-2) - leaving.unsqueeze(-1) * self._basis(t - self.period, omega).unsqueeze(-2)
-        coeffs = sums * (2.0 / N)  # C_u of eq3.13 over [t - T + dt, t]
-        # 2. the discriminator's verdict, held between evaluations
-        since_full = k - (N - 1)
-        evaluate = (since_full >= 0) & (since_full % self.cfg.score_every == 0)
-        if bool(evaluate.any()):
-            if x_coeffs.shape[-1] != 2 * self.cgan.n_x + 1:
-                x_coeffs = pad_harmonics(x_coeffs, self.cgan.n_x)
-            with torch.no_grad():
-                d = self.cgan.score(coeffs, x_coeffs, omega.squeeze(-1)).double().unsqueeze(-1)
-            score = torch.where(evaluate, d, score)
+        sums = sums + (u - leaving).unsqueeze(-1) * self.basis[slot.squeeze(-1)].unsqueeze(-2)
+        evaluate = (k >= when.first) & (k % when.every == 0)  # (B, 1)
+        if not bool(evaluate.any()):
+            return score, filtered, alarm, alarm_time, coeffs, window, sums, coeffs, score, filtered, center, run, alarm, alarm_time
+        # 2. the discriminator's verdict on C_u of eq3.13 over [t - T + dt, t]
+        new_coeffs = sums * (2.0 / self.n_window)
+        if x_coeffs.shape[-1] != 2 * self.cgan.n_x + 1:
+            x_coeffs = pad_harmonics(x_coeffs, self.cgan.n_x)
+        with torch.no_grad():
+            d = self.cgan.score(new_coeffs, x_coeffs, omega.squeeze(-1)).double().unsqueeze(-1)
+        coeffs = torch.where(evaluate.unsqueeze(-1), new_coeffs, coeffs)
+        score = torch.where(evaluate, d, score)
         # 3. low-pass, started at the first verdict
-        filtered = torch.where(since_full == 0, score, filtered + self.alpha * (score - filtered))
-        filtered = torch.where(since_full < 0, torch.full_like(filtered, self.mid), filtered)
-        # 4. band test after the transient, with the hold time; the alarm latches
+        filtered = torch.where(evaluate, torch.where(k == when.first, d, filtered + when.alpha * (d - filtered)), filtered)
+        # 4. band test from arm_time on, hold, latch
         if self.cfg.center == "learned":
-            center = torch.where(k == self.arm_step, filtered, center)
-        armed = k >= self.arm_step
-        outside = armed & ((filtered < center - self.below) | (filtered > center + self.above))
-        run = torch.where(outside, run + 1, torch.zeros_like(run))
-        fire = ~alarm & (run >= self.hold_steps)
+            center = torch.where(evaluate & (k == when.arm), filtered, center)
+        test = evaluate & (k >= when.arm)
+        outside = test & ((filtered < center - self.below) | (filtered > center + self.above))
+        run = torch.where(test, torch.where(outside, run + 1, torch.zeros_like(run)), run)
+        fire = ~alarm & (run >= when.hold)
         alarm_time = torch.where(fire, t, alarm_time)
         alarm = alarm | fire
-        return score, filtered, alarm, alarm_time, coeffs, window, sums, score, filtered, center, run, alarm, alarm_time
+        return score, filtered, alarm, alarm_time, coeffs, window, sums, coeffs, score, filtered, center, run, alarm, alarm_time
 
 
 def make_fault_detector(cgan: CGAN, cfg: FaultDetectorConfig, dt: float, omega: float) -> TensorModule:
-    names = (WINDOW, SUMS, keys.FAULT_SCORE, keys.FAULT_FILTERED, CENTER, RUN, keys.FAULT_ALARM, keys.FAULT_TIME)
+    names = (WINDOW, SUMS, keys.FAULT_COEFFS, keys.FAULT_SCORE, keys.FAULT_FILTERED, CENTER, RUN, keys.FAULT_ALARM, keys.FAULT_TIME)
     return TensorModule(
         FaultDetector(cgan, cfg, dt, omega),
         in_keys=[keys.TIME, keys.ACTION, keys.REF_COEFFS, keys.REF_OMEGA, keys.IS_INIT, *names],
@@ -156,32 +167,38 @@ def fault_detector_state(cgan: CGAN, cfg: FaultDetectorConfig, dt: float, omega:
     mid = 0.5 * (cfg.band[0] + cfg.band[1])
     vec = lambda *s: Unbounded((batch, *s), dtype=f64)
     return {
-        WINDOW: (vec(N, n), 0.0), SUMS: (vec(n, 2 * cgan.n_u + 1), 0.0), keys.FAULT_SCORE: (vec(1), mid), keys.FAULT_FILTERED: (vec(1), mid),
+        WINDOW: (vec(N, n), 0.0), SUMS: (vec(n, 2 * cgan.n_u + 1), 0.0), keys.FAULT_COEFFS: (vec(n, 2 * cgan.n_u + 1), 0.0), keys.FAULT_SCORE: (vec(1), mid), keys.FAULT_FILTERED: (vec(1), mid),
         CENTER: (vec(1), mid), RUN: (vec(1), 0.0), keys.FAULT_ALARM: (Categorical(2, (batch, 1), dtype=torch.bool), False),
         keys.FAULT_TIME: (vec(1), math.inf),
     }
 
 
-def alarm_times(filtered: torch.Tensor, t: torch.Tensor, cfg: FaultDetectorConfig, dt: float) -> torch.Tensor:
-    """The detector's rule 4 applied offline to logged filtered verdicts (B, T) at times t (T,)
-    (every control period from t = 0): the alarm time of each plant (B,), inf if none. For
-    sweeping the band, the hold or the arming time over one set of runs (the ROC)."""
+def alarm_times(filtered: torch.Tensor, t: torch.Tensor, cfg: FaultDetectorConfig, dt: float, omega: float) -> torch.Tensor:
+    """The detector's rule 4 applied offline to a log of filtered verdicts (B, T) at times t (T,)
+    (every control period or every few, as long as every verdict instant is in the log): the
+    alarm time of each plant (B,), inf if none. For sweeping the band, the hold or the arming
+    time over one set of runs (the ROC) without simulating again; ``dt`` is the control period."""
     if filtered.ndim != 2 or t.shape != filtered.shape[-1:]:
         raise ValueError(f"need filtered (B, T) and t (T,), got {tuple(filtered.shape)} and {tuple(t.shape)}")
+    when = DetectorSchedule(cfg, dt, period_samples(omega, dt))
     k = torch.round(t / dt).long()
-    arm_step = int(math.ceil(cfg.arm_time / dt - 1e-9))
-    hold_steps = max(1, int(round(cfg.hold / dt)))
-    mid = 0.5 * (cfg.band[0] + cfg.band[1])
+    at = (k >= when.first) & (k % when.every == 0)
+    expected = torch.arange(when.first, int(k[-1]) + 1, when.every)
+    if not torch.equal(k[at], expected):
+        raise ValueError(f"the log must hold every verdict instant (every {when.every} control periods from step {when.first})")
+    f, k = filtered[:, at], k[at]
     if cfg.center == "learned":
-        at = (k == arm_step).nonzero().flatten()
-        if len(at) == 0:
+        hit = (k == when.arm).nonzero().flatten()
+        if len(hit) == 0:
             raise ValueError(f"the log does not reach arm_time = {cfg.arm_time} s")
-        center = filtered[:, int(at[0]) : int(at[0]) + 1]
+        center = f[:, int(hit[0]) : int(hit[0]) + 1]
     else:
-        center = torch.full_like(filtered[:, :1], mid)
-    outside = (k >= arm_step) & ((filtered < center - (mid - cfg.band[0])) | (filtered > center + (cfg.band[1] - mid)))
+        center = torch.full_like(f[:, :1], 0.5 * (cfg.band[0] + cfg.band[1]))
+    mid = 0.5 * (cfg.band[0] + cfg.band[1])
+    outside = (k >= when.arm) & ((f < center - (mid - cfg.band[0])) | (f > center + (cfg.band[1] - mid)))
     count = outside.long().cumsum(-1)
-    run = count - torch.cummax(torch.where(outside, 0, count), -1).values  # consecutive outside steps
-    fired = run >= hold_steps
+    run = count - torch.cummax(torch.where(outside, 0, count), -1).values  # consecutive verdicts outside the band
+    fired = run >= when.hold
     first = torch.where(fired.any(-1), fired.long().argmax(-1), -1)
-    return torch.where(first >= 0, t[first.clamp(min=0)], torch.full_like(first, math.inf, dtype=t.dtype))
+    times = t[at]
+    return torch.where(first >= 0, times[first.clamp(min=0)], torch.full_like(first, math.inf, dtype=t.dtype))
