@@ -51,16 +51,22 @@ def detection_summary(traces: dict, det: FaultDetectorConfig, dt: float, omega: 
     faulty: an alarm before the fault), detections (an alarm at or after the fault), the
     delay's median and quartiles over the detected runs, and detections split by whether the
     faulty plant is still inside the training box (``in_range[name]``, (B,) bool, for the run
-    sets it holds)."""
+    sets it holds); and the filtered verdict at the arming time (5 %, median, 95 % over the
+    plants) with the median |change| of the filtered verdict from then to the end of the run."""
     rows = {}
+    arm = det.arm_time
     for name, alarm in _alarms(traces, det, dt, omega).items():
+        filtered, t = traces[name]
+        at_arm = filtered[:, int((t - arm).abs().argmin())]
+        verdict = torch.quantile(at_arm, torch.tensor([0.05, 0.5, 0.95], dtype=at_arm.dtype)).tolist()
+        shift = float((filtered[:, -1] - at_arm).abs().median())
         healthy = name == "healthy"
         early = torch.isfinite(alarm) if healthy else alarm < t_fault - 1e-9
         detected = torch.zeros_like(early) if healthy else torch.isfinite(alarm) & ~early
         delay = (alarm[detected] - t_fault).to(torch.float64)
         q = torch.quantile(delay, torch.tensor([0.25, 0.5, 0.75], dtype=torch.float64)).tolist() if len(delay) else [math.nan] * 3
         rows[name] = {"runs": len(alarm), "early": int(early.sum()), "detected": int(detected.sum()), "delay_q25": q[0], "delay_median": q[1],
-                      "delay_q75": q[2]}
+                      "delay_q75": q[2], "verdict_q05": verdict[0], "verdict_median": verdict[1], "verdict_q95": verdict[2], "shift_median": shift}
         if name in in_range:
             inside = in_range[name]
             rows[name].update(in_range=int(inside.sum()), detected_in=int((detected & inside).sum()), detected_out=int((detected & ~inside).sum()))

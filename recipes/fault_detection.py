@@ -39,7 +39,7 @@ from omegaconf import OmegaConf
 
 from metarl import keys
 from metarl.cgan_training import CGANTrainConfig, ensure_cgan
-from metarl.controllers import CONTROLLERS, ControllersConfig, make_closed_loop
+from metarl.controllers import CONTROLLERS, ControllersConfig, make_closed_loop, make_policy
 from metarl.data.steady_state import SteadyStateDataConfig
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.envs.faults import FaultConfig
@@ -128,17 +128,20 @@ def check(cfg: FaultDetectionRecipe) -> dict:
         raise ValueError(f"log_every = {cfg.log_every} must divide detector.score_every = {cfg.detector.score_every} (the study re-reads every verdict)")
     if cfg.detector.arm_time >= cfg.env.fault.time:
         raise ValueError(f"detector.arm_time = {cfg.detector.arm_time} s must come before the fault at {cfg.env.fault.time} s")
-    if cfg.gains.cgan_checkpoint is None:
-        path = ensure_cgan(cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, to_absolute_path(cfg.cgan_cache), cfg.progress)
-        cfg.gains = dataclasses.replace(cfg.gains, cgan_checkpoint=str(path))
     runs = {"scenario_fault": cfg.env, "scenario_healthy": dataclasses.replace(cfg.env, fault=dataclasses.replace(cfg.env.fault, kind="none"))}
     if st.n_healthy:
         base = dataclasses.replace(cfg.env, uncertainty_pct=st.uncertainty_pct, backend=st.backend)
         runs["healthy"] = dataclasses.replace(base, batch_size=st.n_healthy, seed=st.seed, fault=dataclasses.replace(cfg.env.fault, kind="none"))
         for i, (case, fault) in enumerate(fault_cases(st.cases, cfg.env.fault.time, st.sensor_bias).items()):
             runs[case] = dataclasses.replace(base, batch_size=st.n_per_fault, seed=st.seed + 1 + i, fault=fault)
-    for env_cfg in runs.values():
-        make_closed_loop(cfg.controller, TrackingEnv(env_cfg), cfg.gains, cfg.detector)  # builds every module: bad gains fail here
+    envs = [TrackingEnv(env_cfg) for env_cfg in runs.values()]  # env errors before any training
+    if not (cfg.controller.startswith("cgan") or cfg.controller in ("direct", "indirect")):
+        make_policy(cfg.controller, envs[0], cfg.gains)  # and the controller's gains
+    if cfg.gains.cgan_checkpoint is None:
+        path = ensure_cgan(cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, to_absolute_path(cfg.cgan_cache), cfg.progress)
+        cfg.gains = dataclasses.replace(cfg.gains, cgan_checkpoint=str(path))
+    for env in envs:
+        make_closed_loop(cfg.controller, env, cfg.gains, cfg.detector)  # builds every module: bad gains fail here
     return runs
 
 
@@ -210,12 +213,13 @@ def study_table(cfg: FaultDetectionRecipe, study: dict) -> str:
             "In range: the faulty plant's parameters are still inside the training box (parameter faults only).\n")
     for center, rows in study.items():
         title = {"band": f"the paper's band {det.band}", "learned": f"the band's width around each plant's verdict at {det.arm_time:g} s (center=learned)"}[center]
-        text += (f"\n### {title}\n\n| case | runs | false alarm (healthy: any; faulty: before the fault) | detected | delay median (s) | delay IQR (s) | detected in range | detected out of range |\n"
-                 "|---|---|---|---|---|---|---|---|\n")
+        text += (f"\n### {title}\n\n| case | runs | false alarm (healthy: any; faulty: before the fault) | detected | delay median (s) | delay IQR (s) | detected in range | detected out of range | verdict at arming: median [5-95 %] | median abs change to the end |\n"
+                 "|---|---|---|---|---|---|---|---|---|---|\n")
         for case, r in rows.items():
             text += (f"| {case} | {r['runs']} | {fmt_rate(r['early'], r['runs'])} | {fmt_rate(r['detected'], r['runs']) if case != 'healthy' else '–'} | "
                      f"{fmt_time(r['delay_median'])} | {fmt_time(r['delay_q25'])}–{fmt_time(r['delay_q75'])} | {fmt_rate(r['detected_in'], r['in_range']) if 'in_range' in r else '–'} | "
-                     f"{fmt_rate(r['detected_out'], r['runs'] - r['in_range']) if 'in_range' in r else '–'} |\n")
+                     f"{fmt_rate(r['detected_out'], r['runs'] - r['in_range']) if 'in_range' in r else '–'} | "
+                     f"{r['verdict_median']:.3f} [{r['verdict_q05']:.3f}–{r['verdict_q95']:.3f}] | {r['shift_median']:.3f} |\n")
     return text
 
 

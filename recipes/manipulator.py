@@ -114,22 +114,25 @@ def check(cfg: ManipulatorRecipe) -> dict:
         raise ValueError(f"population needs n_plants >= 0 and 0 <= uncertainty_pct < 100, got {pop}")
     if pop.n_plants:
         validate_names(pop.controllers, CONTROLLERS, "population controllers")
-    names = set(cfg.controllers) | (set(pop.controllers) if pop.n_plants else set())
-    if any(name.startswith("cgan") or name in ADAPTIVE for name in names) and cfg.gains.cgan_checkpoint is None:
-        path = ensure_cgan(cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, to_absolute_path(cfg.cgan_cache), cfg.progress)
-        cfg.gains = dataclasses.replace(cfg.gains, cgan_checkpoint=str(path))
     validate_names(cfg.simulations, SIMULATIONS, "simulations")
     if cfg.log_every < 1 or cfg.workers < 1:
         raise ValueError(f"log_every and workers must be >= 1, got {cfg.log_every}, {cfg.workers}")
     env_cfgs = {sim: simulation_env_config(sim, cfg.env, cfg.load_time, cfg.load_frac) for sim in cfg.simulations}
-    for env_cfg in env_cfgs.values():
-        env = TrackingEnv(env_cfg)
-        for name in cfg.controllers:
-            make_policy(name, env, cfg.gains)
-        if pop.n_plants:
-            pop_env = TrackingEnv(population_env_config(env_cfg, pop))
-            for name in pop.controllers:
-                make_policy(name, pop_env, cfg.gains)
+    runs = [(TrackingEnv(env_cfg), cfg.controllers) for env_cfg in env_cfgs.values()]  # env errors before any training
+    if pop.n_plants:
+        runs += [(TrackingEnv(population_env_config(env_cfg, pop)), pop.controllers) for env_cfg in env_cfgs.values()]
+    needs_cgan = lambda name: name.startswith("cgan") or name in ADAPTIVE  # noqa: E731
+    for env, names in runs:  # the controllers without a CGAN: their gains are checked before one is trained
+        for name in names:
+            if not needs_cgan(name):
+                make_policy(name, env, cfg.gains)
+    if any(needs_cgan(name) for _, names in runs for name in names) and cfg.gains.cgan_checkpoint is None:
+        path = ensure_cgan(cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, to_absolute_path(cfg.cgan_cache), cfg.progress)
+        cfg.gains = dataclasses.replace(cfg.gains, cgan_checkpoint=str(path))
+    for env, names in runs:
+        for name in names:
+            if needs_cgan(name):
+                make_policy(name, env, cfg.gains)
     return env_cfgs
 
 

@@ -208,3 +208,9 @@ def test_fault_recipe_writes_tables_and_figures(tmp_path, checkpoint):
                              cwd=tmp_path, capture_output=True, text=True, timeout=600)
         assert res.returncode != 0 and message in res.stderr, res.stderr[-2000:]
         assert not list(bad.glob("*.png"))
+    # without a checkpoint: bad input still fails before a CGAN is trained
+    for overrides, message in [(["env.t_final=10"], "not before t_final"), (["gains.rise.lambda0=[1.0]"], "lambda0 has 1 entries")]:
+        res = subprocess.run([sys.executable, str(ROOT / "recipes" / "fault_detection.py"), *overrides, f"cgan_cache={tmp_path / 'cache'}",
+                              f"hydra.run.dir={tmp_path / 'bad2'}"], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+        assert res.returncode != 0 and message in res.stderr, res.stderr[-2000:]
+        assert not (tmp_path / "cache").exists() or not list((tmp_path / "cache").iterdir())

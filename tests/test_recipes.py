@@ -48,12 +48,14 @@ def test_manipulator_recipe_rejects_bad_input_before_simulating(tmp_path):
         (["gains.rise.k=-3"], "must be finite and > 0"),
         (["env.t_final=10"], "not before t_final"),
         (["env.plant=nope"], "unknown plant"),
+        (["gains.rise.lambda0=[1.0]"], "lambda0 has 1 entries"),
     ]:
         out = tmp_path / "bad"
-        res = run("manipulator.py", *overrides, f"hydra.run.dir={out}", cwd=tmp_path)
+        res = run("manipulator.py", *overrides, f"cgan_cache={tmp_path / 'cache'}", f"hydra.run.dir={out}", cwd=tmp_path)
         assert res.returncode != 0
         assert message in res.stderr, res.stderr[-2000:]
         assert not list(out.glob("log_*")) and not list(out.glob("partial_*"))
+        assert not list((tmp_path / "cache").glob("*.pt"))  # failed before training a CGAN
 
 
 def test_calibration_recipe(tmp_path):
