@@ -1,0 +1,86 @@
+"""Computed muscle control on MyoTorso: the static optimisation's solve time, and the torque model.
+
+    python benchmarks/cmc.py            # rewrites the "cmc" section of BENCHMARKS.md
+    python benchmarks/cmc.py --quick    # fewer repeats, prints only
+
+The problems are MyoTorso's (the paper's 162 muscles) at postures along a flexion-extension
+sweep with required virtual-DoF torques of the size the spine controller asks for. "cold" starts
+the dual at 0; "warm" from the previous solution of a 1 % different torque (a closed-loop step
+after the first). The torque model is MuJoCo's moment arms and the muscles' gains and passive
+forces at the current state (three mj_fwdActuation calls). Also the raw mj_step rate of the model.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+
+import mujoco
+import numpy as np
+import torch
+from report import write_section  # benchmarks/report.py
+
+from metarl.envs.spine import SpineModelConfig, build_spine_model, muscle_torque_model, select_muscles, virtual_jacobian
+from metarl.modules.cmc import CMCConfig, static_optimisation
+
+TARGET_US = 100.0  # per solve, 162 muscles
+
+
+def per_call_us(fn, repeats: int) -> float:
+    fn()
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        fn()
+    return (time.perf_counter() - t0) / repeats * 1e6
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--quick", action="store_true")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    repeats = 50 if args.quick else 500
+    model = build_spine_model(SpineModelConfig())
+    ids, J = select_muscles(model, "paper162"), virtual_jacobian(model)
+    rng = np.random.default_rng(0)
+    problems = []
+    for q_fe in np.linspace(-0.9, 0.5, 64):
+        data = mujoco.MjData(model)
+        data.qpos[:] = J @ np.array([q_fe, 0.0, 0.0])
+        mujoco.mj_forward(model, data)
+        A, b = muscle_torque_model(model, data, ids, J)
+        problems.append((A, b, np.array([rng.uniform(-80, 80), rng.uniform(-20, 20), rng.uniform(-10, 10)])))
+    cfg = CMCConfig()
+    rows = []
+    for B in (1, 64):
+        A, b, tau = (torch.tensor(np.stack([p[k] for p in problems[:B]])) for k in range(3))
+        _, lam, _, it_cold = static_optimisation(A, b, tau, cfg)
+        _, _, _, it_warm = static_optimisation(A, b, 1.01 * tau, cfg, lam0=lam)
+        cold = per_call_us(lambda: static_optimisation(A, b, tau, cfg), repeats)
+        warm = per_call_us(lambda: static_optimisation(A, b, 1.01 * tau, cfg, lam0=lam), repeats)
+        for start, us, it in (("cold", cold, it_cold), ("warm", warm, it_warm)):
+            verdict = "–" if B != 1 else ("met" if us <= TARGET_US else f"missed: {us / TARGET_US:.1f}x too slow")
+            rows.append(f"| {B} | {start} | {it} | {us:,.0f} | {us / B:,.1f} | {'<= 100 us' if B == 1 else '–'} | {verdict} |")
+            print(rows[-1], flush=True)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    torque_us = per_call_us(lambda: muscle_torque_model(model, data, ids, J), repeats)
+    forward_us = per_call_us(lambda: mujoco.mj_forward(model, data), repeats)
+    step_us = per_call_us(lambda: mujoco.mj_step(model, data), repeats)
+    text = "\n".join([
+        "## Computed muscle control (MyoTorso, 162 muscles)", "",
+        f"Measured by `python benchmarks/cmc.py` on {platform.machine()}, torch {torch.__version__} (1 thread), mujoco {mujoco.__version__}, "
+        f"{time.strftime('%Y-%m-%d')}. Static optimisation (metarl/modules/cmc.py) on MyoTorso problems along a flexion-extension sweep.", "",
+        "| B | start | Newton iterations | per call (us) | per plant (us) | target | vs target |", "|---|---|---|---|---|---|---|", *rows, "",
+        f"Per step besides: the torque model A, b (moment arms, gains, passive forces) {torque_us:,.0f} us; mj_forward {forward_us:,.0f} us; "
+        f"raw mj_step {step_us:,.0f} us ({1e6 / step_us:,.0f} steps/s = {2e-3 * 1e6 / step_us:.1f}x real time at dt = 2 ms).", "",
+    ])
+    if args.quick:
+        print(text)
+    else:
+        write_section("cmc", text)
+
+
+if __name__ == "__main__":
+    main()
