@@ -124,6 +124,7 @@ def run_closed_loop(
                 produced = set(state).union(*(m.out_keys for m in modules))
                 record = ChunkedLog([key for key in log_keys if key in produced], log_every, chunk, on_chunk)
                 calls = [(_callable(m.module), tuple(m.in_keys), tuple(m.out_keys)) for m in modules]
+                action_key = base.action_key
                 for k in range(n_steps):
                     for fn, in_keys, out_keys in calls:
                         out = fn(*[state[key] for key in in_keys])
@@ -132,7 +133,7 @@ def run_closed_loop(
                         for key, value in zip(out_keys, out):
                             state[key] = value
                     record.append(state)
-                    nxt = base.advance(state[keys.ACTION])
+                    nxt = base.advance(state[action_key])
                     for key in carried:
                         nxt[key] = state.get(("next", *key), state[key])
                     for key in init_keys:
@@ -166,6 +167,8 @@ def run_closed_loop(
 def _tensor_program(env: TransformedEnv, policy):
     """(modules, carried keys, init keys) if the closed loop can run on a dict of tensors, else None."""
     transforms = list(env.transform) if isinstance(env.transform, Compose) else [env.transform]
+    if not hasattr(env.base_env, "advance"):  # the env has no flat-dict step
+        return None
     if not all(isinstance(t, (InitTracker, TensorDictPrimer)) for t in transforms):
         return None
     modules = _flatten(policy)

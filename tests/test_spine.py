@@ -81,3 +81,66 @@ def test_cmc_on_the_spine_matches_osqp(spine):
     for i in range(len(problems)):
         np.testing.assert_allclose(a[i].numpy(), osqp_solution(As[i], bs[i], taus[i], cfg.torque_weight), atol=1e-6)
     assert float((achieved[:2] - tau[:2]).abs().max()) < 1e-4
+
+
+def spine_loop(cfg, rise=None):
+    from tensordict.nn import TensorDictSequential
+    from torchrl.data import Composite
+    from torchrl.envs import Compose, InitTracker, TensorDictPrimer, TransformedEnv
+
+    from metarl.envs.spine_env import SpineEnv
+    from metarl.modules.cmc import cmc_state, make_cmc_module
+    from metarl.modules.error import make_error_module
+    from metarl.modules.rise import RISEConfig, make_rise_module, rise_state
+
+    rise = rise or RISEConfig(k=300.0, beta=50.0, alpha=10.0, lambda0=[10.0] * 3, lambda1=[1.0] * 3)
+    env = SpineEnv(cfg)
+    B = cfg.batch_size
+    state = {**rise_state(rise, 3, B), **cmc_state(3, B)}
+    primer = TensorDictPrimer(Composite({k: s for k, (s, _) in state.items()}, shape=(B,)), default_value={k: v for k, (_, v) in state.items()}, reset_key="_reset")
+    policy = TensorDictSequential(make_error_module(rise.lambda0, rise.lambda1), make_rise_module(rise, env.dt, feedforward=False), make_cmc_module(CMCConfig()))
+    return TransformedEnv(env, Compose(InitTracker(), primer)), policy
+
+
+def test_spine_env_specs_fast_path_and_seeding():
+    from torchrl.envs.utils import check_env_specs
+
+    from metarl.envs.spine_env import ACTIVATION, SpineEnvConfig
+    from metarl.rollout import run_closed_loop
+
+    cfg = SpineEnvConfig(batch_size=2, uncertainty_pct=20.0, seed=3, t_final=0.1, load_time=0.05)
+    loop, policy = spine_loop(cfg)
+    check_env_specs(loop)
+    f = loop.base_env.factors
+    assert not np.allclose(f["mass"][0], f["mass"][1]) and np.abs(f["peak_force"] - 1).max() <= 0.2
+    again, _ = spine_loop(cfg)
+    assert all(np.array_equal(f[k], again.base_env.factors[k]) for k in f)  # the same seed, the same plants
+    fast = run_closed_loop(loop, policy, log_keys=("x", ACTIVATION, ("plant", "load_on")), progress=False)
+    slow = loop.rollout(loop.base_env.n_steps, policy, break_when_any_done=False)
+    torch.testing.assert_close(fast["x"], slow["x"], rtol=0, atol=1e-12)
+    torch.testing.assert_close(fast[ACTIVATION], slow[ACTIVATION], rtol=0, atol=1e-12)
+    on = fast["plant", "load_on"][0, :, 0]
+    assert not bool(on[:25].any()) and bool(on[26:].all())  # the load from t = 0.05 s (step 25) on
+
+
+def test_rise_with_cmc_tracks_flexion_extension():
+    # RISE producing virtual-DoF torques, CMC turning them into activations: flexion to 50 deg
+    # and back every 1.5 s is tracked to well under the paper's 2 deg RMS within two periods
+    from metarl.envs.spine_env import SpineEnvConfig
+    from metarl.rollout import run_closed_loop
+
+    loop, policy = spine_loop(SpineEnvConfig(t_final=3.0))
+    log = run_closed_loop(loop, policy, progress=False)
+    err = torch.rad2deg(log["x"] - log["ref", "x"])[0]
+    assert float(torch.rad2deg(log["ref", "x"][0, :, 0]).min()) == pytest.approx(-50.0, abs=0.1)  # negative = flexion
+    second = err[err.shape[0] // 2 :]
+    assert float(second[:, 0].pow(2).mean().sqrt()) < 2.0 and float(second[:, 1:].abs().max()) < 0.5
+
+
+def test_bad_spine_settings_are_rejected():
+    from metarl.envs.spine_env import SpineEnvConfig
+
+    for bad, msg in [({"batch_size": 0}, "batch_size"), ({"uncertainty_pct": 120.0}, "uncertainty_pct"), ({"load_time": 50.0}, "load_time"),
+                     ({"load_force": [1.0, 2.0]}, "load_force"), ({"control_dt": float("nan")}, "control_dt")]:
+        with pytest.raises(ValueError, match=msg):
+            SpineEnvConfig(**bad)

@@ -73,6 +73,24 @@ class TrackingEnvConfig:
     """|x_dot| above this (rad/s) counts as divergence"""
 
 
+def flat_to_tensordict(flat: dict, batch_size: torch.Size) -> TensorDict:
+    """A flat dict keyed like a spec (nested keys as 2-tuples) as a TensorDict.
+
+    TensorDict._new_unsafe skips per-entry validation (~20 us a step for B = 1): the envs build
+    every entry with the spec's shape and dtype (check_env_specs is tested)."""
+    new = TensorDict._new_unsafe
+    groups: dict = {}
+    top = {}
+    for key, value in flat.items():
+        if isinstance(key, tuple):
+            groups.setdefault(key[0], {})[key[1]] = value
+        else:
+            top[key] = value
+    for name, group in groups.items():
+        top[name] = new(group, batch_size=batch_size)
+    return new(top, batch_size=batch_size)
+
+
 @dataclass
 class _Clock:
     """Step counters of a TrackingEnv."""
@@ -219,19 +237,7 @@ class TrackingEnv(EnvBase):
         }
 
     def _as_tensordict(self, flat: dict) -> TensorDict:
-        # TensorDict._new_unsafe skips per-entry validation (~20 us a step for B = 1): every
-        # entry is built by _observation with the spec's shape and dtype (check_env_specs is tested)
-        new, B = TensorDict._new_unsafe, self.batch_size
-        groups: dict = {}
-        top = {}
-        for key, value in flat.items():
-            if isinstance(key, tuple):
-                groups.setdefault(key[0], {})[key[1]] = value
-            else:
-                top[key] = value
-        for name, group in groups.items():
-            top[name] = new(group, batch_size=B)
-        return new(top, batch_size=B)
+        return flat_to_tensordict(flat, self.batch_size)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         mask = None

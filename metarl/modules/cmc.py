@@ -108,3 +108,35 @@ def static_optimisation(A: torch.Tensor, b: torch.Tensor, tau: torch.Tensor, cfg
         lam, g, a, z, Aa = lam_new, g_new, a_new, z_new, Aa_new
     t = torch.from_numpy
     return t(a), t(lam), t(Aa + b), it
+
+
+class ComputedMuscleControl(torch.nn.Module):
+    """The CMC step in the loop: the controller's required torques u (B, d) -> activations (B, m),
+    with the env's torque model (A, b) and the previous step's dual variable as warm start."""
+
+    def __init__(self, cfg: CMCConfig):
+        super().__init__()
+        self.cfg = cfg
+
+    def forward(self, u, A, b, is_init, lam):
+        lam = torch.where(is_init, torch.zeros_like(lam), lam)
+        a, lam, achieved, _ = static_optimisation(A, b, u, self.cfg, lam0=lam)
+        return a, achieved, lam
+
+
+CMC_LAMBDA = ("muscle", "dual")  # the static optimisation's dual variable: the next step's warm start
+CMC_TORQUE = ("muscle", "torque")  # the torque A a + b the activations produce (differs from u when saturated)
+
+
+def make_cmc_module(cfg: CMCConfig, activation_key=("muscle", "activation"), a_key=("muscle", "A"), b_key=("muscle", "b")):
+    from metarl import keys
+    from metarl.modules.td import TensorModule
+
+    return TensorModule(ComputedMuscleControl(cfg), in_keys=[keys.ACTION, a_key, b_key, keys.IS_INIT, CMC_LAMBDA],
+                        out_keys=[activation_key, CMC_TORQUE, ("next", *CMC_LAMBDA)])
+
+
+def cmc_state(n_dof: int, batch: int) -> dict:
+    from torchrl.data import Unbounded
+
+    return {CMC_LAMBDA: (Unbounded((batch, n_dof), dtype=torch.float64), 0.0)}

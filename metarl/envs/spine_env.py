@@ -1,0 +1,227 @@
+"""A TorchRL env of B uncertain lumbar spines (MyoTorso through dm-control) tracking a TFS reference.
+
+State: the 3 virtual DoF (``flex_extension``, ``lat_bending``, ``axial_rotation``; negative
+flex_extension is flexion) under the usual keys (``"x"``, ``"x_dot"``, ``"ref"``, ...), so the
+manipulator's modules (filtered error, RISE, the CGAN policy, the adaptors) run on it unchanged;
+the two C7 marker sites on the trunk (``("spine", "markers")``, (B, 2, 3) in m). Action: the
+activations of the selected muscles, ``("muscle", "activation")`` (B, m) in [0, 1]. The
+observation also carries what computed muscle control needs — the muscles' affine torque model
+on the virtual DoF, ``("muscle", "A")`` (B, 3, m) and ``("muscle", "b")`` (B, 3), at the
+current state — see :mod:`metarl.envs.spine` and :mod:`metarl.modules.cmc`. A step is MuJoCo's
+mj_step split in two: mj_step2 integrates under the new activations, then mj_step1 evaluates
+the new state's kinematics, muscle lengths and velocities (what the observation and the next
+control need), so every observed quantity is current at the cost of one mj_step.
+
+Per plant, uncertainty (uniform within +-p % of MyoTorso's values, seeded): every body mass (and
+its inertia, with it), every muscle's peak force F0, and the muscles' passive force scale
+(MyoTorso's passive stiffness: it has no joint springs). An external load unknown to the
+controller, a force ``load_force`` (N, world frame) at the torso's centre of mass, is switched on
+at ``load_time``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from metarl import keys
+from metarl.envs.reference import ReferenceConfig, TFSReference
+from metarl.envs.spine import SPINE_DOFS, SpineModelConfig, build_spine_model, muscle_torque_model, select_muscles, virtual_jacobian
+from metarl.envs.tracking_env import SimulationDiverged, flat_to_tensordict
+
+ACTIVATION = ("muscle", "activation")
+MUSCLE_A = ("muscle", "A")
+MUSCLE_B = ("muscle", "b")
+MARKERS = ("spine", "markers")
+LOAD_ON = ("plant", "load_on")
+MARKER_SITES = ("C7_marker_r", "C7_marker_l")
+
+
+def fe_reference(amplitude_deg: float = 50.0, period: float = 1.5) -> ReferenceConfig:
+    """Flexion to ``amplitude_deg`` and back every ``period`` s, from upright: x_FE = -A/2 (1 - cos w t)."""
+    half = math.radians(amplitude_deg) / 2
+    return ReferenceConfig(offset=[-half, 0.0, 0.0], cos=[[half], [0.0], [0.0]], sin=[[0.0], [0.0], [0.0]], omega=2 * math.pi / period)
+
+
+@dataclass
+class SpineEnvConfig:
+    """A batch of uncertain MyoTorso spines, their reference, load and integration settings."""
+
+    model: SpineModelConfig = field(default_factory=SpineModelConfig)
+    """the MyoTorso build (muscle set, activation dynamics)"""
+    batch_size: int = 1
+    """number B of independent spines"""
+    uncertainty_pct: float = 0.0
+    """body masses, muscle peak forces and passive force scales uniform within +-p % (0 = MyoTorso as shipped)"""
+    seed: int = 0
+    """seed of the draw"""
+    reference: ReferenceConfig = field(default_factory=fe_reference)
+    """desired virtual-DoF trajectory (default: flexion to 50 deg and back, 1.5 s period)"""
+    load_time: float | None = None
+    """time (s) the external load is switched on; None = never (the paper's F_FE runs: 8)"""
+    load_force: list[float] = field(default_factory=lambda: [0.0, 0.0, -100.0])
+    """the load: a force (N, world frame) at the torso's centre of mass"""
+    control_dt: float = 0.002
+    """control period (s): MyoTorso's timestep, one physics step per period"""
+    t_final: float = 12.0
+    """episode length (s)"""
+    max_angle: float = 3.0
+    """|virtual DoF| above this (rad) counts as divergence"""
+
+    def __post_init__(self):
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+        if not 0 <= self.uncertainty_pct < 100:
+            raise ValueError(f"uncertainty_pct must be in [0, 100), got {self.uncertainty_pct}")
+        for name in ("control_dt", "t_final", "max_angle"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be finite and > 0, got {v}")
+        if self.load_time is not None and not (math.isfinite(self.load_time) and 0 <= self.load_time < self.t_final):
+            raise ValueError(f"load_time must be in [0, t_final = {self.t_final}), got {self.load_time}")
+        if len(self.load_force) != 3 or not all(math.isfinite(f) for f in self.load_force):
+            raise ValueError(f"load_force needs 3 finite values (N), got {self.load_force}")
+
+
+class SpineEnv(EnvBase):
+    """B MyoTorso spines, each its own dm-control Physics (its own sampled parameters)."""
+
+    batch_locked = True
+
+    def __init__(self, cfg: SpineEnvConfig):
+        from dm_control import mujoco as dm_mujoco
+
+        super().__init__(batch_size=torch.Size([cfg.batch_size]), device="cpu")
+        self.cfg = cfg
+        base = build_spine_model(cfg.model)
+        self.muscles = select_muscles(base, cfg.model.muscles)
+        self.J = virtual_jacobian(base)
+        self.dofs = np.array([int(base.joint(name).dofadr[0]) for name in SPINE_DOFS])
+        self.qpos_of = np.array([int(base.joint(name).qposadr[0]) for name in SPINE_DOFS])
+        if not np.array_equal(self.dofs, self.qpos_of):
+            raise ValueError("MyoTorso's virtual DoF have different qpos and qvel addresses; this env assumes hinges only")
+        self.sites = [int(base.site(name).id) for name in MARKER_SITES]
+        self.torso = int(base.body("torso").id)
+        self.n_dof, self.n_muscles = 3, len(self.muscles)
+        self.dt = cfg.control_dt
+        self.n_steps = round(cfg.t_final / self.dt)
+        self.reference = TFSReference(cfg.reference, self.n_dof)
+        t_obs = torch.arange(self.n_steps + 1, dtype=torch.float64) * self.dt
+        self._ref_table = torch.stack([self.reference(t_obs, r) for r in range(3)], 1)  # (T+1, 3, n)
+        self._load_step = None if cfg.load_time is None else math.ceil(cfg.load_time / self.dt - 1e-6)
+        self._base = base
+        self._dm = dm_mujoco
+        self._make_spec()
+        self._set_seed(cfg.seed)
+
+    # --- plants -----------------------------------------------------------------------------
+    def _set_seed(self, seed: int | None) -> None:
+        self.rng = np.random.default_rng(int(seed) if seed is not None else 0)
+        p = self.cfg.uncertainty_pct / 100
+        B, base = self.batch_size[0], self._base
+        draw = lambda n: 1.0 + p * (2 * self.rng.random((B, n)) - 1)  # noqa: E731
+        self.factors = {"mass": draw(base.nbody), "peak_force": draw(base.nu), "passive": draw(base.nu)}
+        self.physics = []
+        for i in range(B):
+            physics = self._dm.Physics.from_model(self._dm.wrapper.MjModel(build_spine_model(self.cfg.model)))
+            m = physics.model.ptr
+            m.body_mass[:] *= self.factors["mass"][i]
+            m.body_inertia[:] *= self.factors["mass"][i][:, None]
+            m.actuator_gainprm[:, 2] *= self.factors["peak_force"][i]
+            m.actuator_biasprm[:, 2] *= self.factors["peak_force"][i]
+            m.actuator_gainprm[:, 7] *= self.factors["passive"][i]
+            m.actuator_biasprm[:, 7] *= self.factors["passive"][i]
+            m.opt.timestep = self.dt
+            mujoco.mj_setConst(m, physics.data.ptr)
+            self.physics.append(physics)
+        self._raw = [(ph.model.ptr, ph.data.ptr) for ph in self.physics]
+        self._k = 0
+        self._load_on = False
+
+    # --- specs ------------------------------------------------------------------------------
+    def _make_spec(self) -> None:
+        B, n, m = self.batch_size[0], self.n_dof, self.n_muscles
+        f64 = torch.float64
+        vec = lambda *s: Unbounded((B, *s), dtype=f64)  # noqa: E731
+        self.observation_spec = Composite(
+            {
+                keys.TIME: vec(1), keys.POS: vec(n), keys.VEL: vec(n),
+                "ref": Composite({"x": vec(n), "x_dot": vec(n), "x_ddot": vec(n), "coeffs": vec(*self.reference.coeffs.shape), "omega": vec(1)}, shape=(B,)),
+                "muscle": Composite({"A": vec(n, m), "b": vec(n)}, shape=(B,)),
+                "spine": Composite({"markers": vec(len(MARKER_SITES), 3)}, shape=(B,)),
+                "plant": Composite({"load_on": Categorical(2, (B, 1), dtype=torch.bool)}, shape=(B,)),
+            },
+            shape=(B,),
+        )
+        self.full_action_spec = Composite({"muscle": Composite({"activation": Bounded(0.0, 1.0, (B, m), dtype=f64)}, shape=(B,))}, shape=(B,))
+        self.reward_spec = Bounded(0.0, 1.0, (B, 1), dtype=f64)
+        flag = lambda: Categorical(2, (B, 1), dtype=torch.bool)  # noqa: E731
+        self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=(B,))
+
+    # --- dynamics ---------------------------------------------------------------------------
+    def _observation(self, **extra) -> dict:
+        """The observation as a flat dict keyed like the spec (nested keys as tuples)."""
+        B, k = self.batch_size[0], self._k
+        t = lambda a: torch.from_numpy(np.ascontiguousarray(a))  # noqa: E731
+        Ab = [muscle_torque_model(m, d, self.muscles, self.J) for m, d in self._raw]
+        ref = self._ref_table[k].expand(B, -1, -1)
+        return {
+            keys.TIME: torch.full((B, 1), k * self.dt, dtype=torch.float64),
+            keys.POS: t(np.stack([d.qpos[self.qpos_of] for _, d in self._raw])),
+            keys.VEL: t(np.stack([d.qvel[self.dofs] for _, d in self._raw])),
+            keys.REF_POS: ref[:, 0].clone(), keys.REF_VEL: ref[:, 1].clone(), keys.REF_ACC: ref[:, 2].clone(),
+            keys.REF_COEFFS: self.reference.coeffs.expand(B, -1, -1).clone(),
+            keys.REF_OMEGA: torch.full((B, 1), self.reference.omega, dtype=torch.float64),
+            MUSCLE_A: t(np.stack([a for a, _ in Ab])), MUSCLE_B: t(np.stack([b for _, b in Ab])),
+            MARKERS: t(np.stack([d.site_xpos[self.sites] for _, d in self._raw])),
+            LOAD_ON: torch.full((B, 1), self._load_on, dtype=torch.bool),
+            **extra,
+        }
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        if tensordict is not None and "_reset" in tensordict.keys() and not bool(tensordict.get("_reset").all()):
+            raise NotImplementedError("the spine env resets all plants together")
+        for m, d in self._raw:
+            mujoco.mj_resetData(m, d)
+            d.qpos[:] = self.J @ self._ref_table[0, 0].numpy()  # start on the reference, coupled joints consistent
+            mujoco.mj_forward(m, d)
+        self._k, self._load_on = 0, False
+        flag = lambda: torch.zeros(*self.batch_size, 1, dtype=torch.bool)  # noqa: E731
+        return flat_to_tensordict(self._observation(done=flag(), terminated=flag(), truncated=flag()), self.batch_size)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return flat_to_tensordict(self.advance(tensordict.get(ACTIVATION)), self.batch_size)
+
+    def advance(self, act: torch.Tensor) -> dict:
+        """One control period under the activations (B, m); the next observation, reward and
+        done flags as a flat dict. Raises :class:`SimulationDiverged` naming the time and the state."""
+        if act.shape != (self.batch_size[0], self.n_muscles):
+            raise ValueError(f"activations must have shape ({self.batch_size[0]}, {self.n_muscles}), got {tuple(act.shape)}")
+        a = act.detach().to(torch.float64).clamp(0.0, 1.0).numpy()
+        if self._load_step is not None and not self._load_on and self._k >= self._load_step:
+            self._load_on = True
+        force = np.asarray(self.cfg.load_force) if self._load_on else np.zeros(3)
+        for i, (m, d) in enumerate(self._raw):
+            d.ctrl[:] = 0.0
+            d.ctrl[self.muscles] = a[i]
+            d.xfrc_applied[self.torso, :3] = force
+            mujoco.mj_step2(m, d)  # integrate (mj_step1 of this state ran before the observation)
+            mujoco.mj_step1(m, d)  # the new state's positions, velocities, muscle lengths
+        self._k += 1
+        B = self.batch_size[0]
+        q = np.stack([d.qpos[self.qpos_of] for _, d in self._raw])
+        if not (np.abs(q).max() <= self.cfg.max_angle):
+            bad = np.flatnonzero(~(np.abs(q) <= self.cfg.max_angle).all(-1))[:4].tolist() or [0]
+            raise SimulationDiverged(f"simulation diverged at t = {self._k * self.dt:.4f} s: the spine state left |q| <= {self.cfg.max_angle} rad "
+                                     f"(plants {bad}); state {{'x': {q[bad].tolist()}}}", self._k * self.dt, {"x": q[bad].tolist()})
+        truncated = torch.full((B, 1), self._k >= self.n_steps, dtype=torch.bool)
+        obs = self._observation(done=truncated, terminated=torch.zeros((B, 1), dtype=torch.bool), truncated=truncated.clone())
+        obs["reward"] = torch.exp(-(obs[keys.POS] - obs[keys.REF_POS]).abs().sum(-1, keepdim=True))  # eq3.19 with Q = 1, R = 0
+        return obs
