@@ -255,3 +255,22 @@ def plot_fault_scores(traces: dict, det, t_fault: float, path) -> None:
     ax1.legend(fontsize=8, ncol=2, loc="upper left")
     fig.tight_layout()
     _save(fig, path)
+
+
+def plot_activations(log, columns: list[int], names: list[str], path, plant: int = 0, title: str = "", events: dict | None = None) -> None:
+    """Muscle activations over time (Figs. F_FE_Flex, F_FE_Ext): one line per muscle of ``columns``."""
+    fig, ax = plt.subplots(figsize=(10, 4))
+    t = log.get(keys.TIME)[plant, :, 0].numpy()
+    act = log.get(("muscle", "activation"))[plant].numpy()
+    cmap = plt.get_cmap("viridis")
+    for k, (col, name) in enumerate(zip(columns, names)):
+        ax.plot(t, act[:, col], lw=0.9, color=cmap(k / max(1, len(columns) - 1)), label=name if len(columns) <= 12 else None)
+    for label, te in (events or {}).items():
+        ax.axvline(te, color="r", lw=0.8, ls=":")
+        ax.text(te, 1.02, f" {label}", color="r", va="bottom", fontsize=8)
+    ax.set(xlabel="t (s)", ylabel="activation", ylim=(-0.02, 1.05), title=f"{title} ({len(columns)} muscles)")
+    ax.grid(alpha=0.3)
+    if len(columns) <= 12:
+        ax.legend(fontsize=7, ncol=4, loc="upper right")
+    fig.tight_layout()
+    _save(fig, path)
