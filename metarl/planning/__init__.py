@@ -1,0 +1,1 @@
+"""Trajectory planning in TFS space."""
