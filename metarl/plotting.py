@@ -274,3 +274,19 @@ def plot_activations(log, columns: list[int], names: list[str], path, plant: int
         ax.legend(fontsize=7, ncol=4, loc="upper right")
     fig.tight_layout()
     _save(fig, path)
+
+
+def plot_marker_paths(tracked, desired, names: list[str], path, title: str = "") -> None:
+    """Fig. F_OSC_Mark: marker paths in 3-D, tracked (solid) and desired (dashed); (T, k, 3) arrays in m."""
+    fig = plt.figure(figsize=(8, 6.5))
+    ax = fig.add_subplot(projection="3d")
+    colors = ("tab:blue", "tab:orange", "tab:green", "tab:red")
+    for j, name in enumerate(names):
+        c = colors[j % len(colors)]
+        ax.plot(*tracked[:, j].T, color=c, lw=1.4, label=f"{name} tracked")
+        ax.plot(*desired[:, j].T, color=c, lw=1.0, ls="--", label=f"{name} desired")
+        ax.scatter(*tracked[0, j], color=c, marker="o", s=20)
+    ax.set(xlabel="x (m)", ylabel="y (m)", zlabel="z (m)", title=title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    _save(fig, path)

@@ -16,6 +16,7 @@ F_FE_Ext.png, log_spine.pt (torch.load(weights_only=True)).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 import math
@@ -27,20 +28,17 @@ import torch
 from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf
-from tensordict.nn import TensorDictSequential
-from torchrl.data import Composite
-from torchrl.envs import Compose, InitTracker, TensorDictPrimer, TransformedEnv
 
 from metarl import keys
 from metarl.envs.spine import muscle_group
-from metarl.envs.spine_env import ACTIVATION, SpineEnv, SpineEnvConfig
+from metarl.envs.spine_env import ACTIVATION, SpineEnvConfig
 from metarl.experiment import save_log
 from metarl.metrics import write_json
-from metarl.modules.cmc import CMC_TORQUE, CMCConfig, cmc_state, make_cmc_module
-from metarl.modules.error import make_error_module
-from metarl.modules.rise import RISEConfig, make_rise_module, rise_state
+from metarl.modules.cmc import CMC_TORQUE, CMCConfig
+from metarl.modules.rise import RISEConfig
 from metarl.plotting import plot_activations, plot_tracking
 from metarl.rollout import LOG_KEYS, run_closed_loop
+from metarl.spine_loop import SPINE_RISE, make_spine_loop
 
 log = logging.getLogger("spine")
 
@@ -54,7 +52,7 @@ class SpineRecipe:
 
     env: SpineEnvConfig = field(default_factory=lambda: SpineEnvConfig(t_final=12.0, load_time=8.0))
     """the spines, the reference (flexion to 50 deg and back, 1.5 s) and the load (100 N down at the torso from 8 s)"""
-    gains: RISEConfig = field(default_factory=lambda: RISEConfig(k=300.0, beta=50.0, alpha=10.0, lambda0=[10.0, 10.0, 10.0], lambda1=[1.0, 1.0, 1.0]))
+    gains: RISEConfig = field(default_factory=lambda: dataclasses.replace(SPINE_RISE))
     """RISE on the 3 virtual DoF (the paper gives no spine gains; k 300, beta 50, alpha 10, lambda0 10 measured to track)"""
     cmc: CMCConfig = field(default_factory=CMCConfig)
     """the static optimisation"""
@@ -70,14 +68,7 @@ ConfigStore.instance().store(name="spine", node=SpineRecipe)
 
 
 def build(cfg: SpineRecipe):
-    env = SpineEnv(cfg.env)
-    B, rise = cfg.env.batch_size, cfg.gains
-    if len(rise.lambda0) != 3 or len(rise.lambda1) != 3:
-        raise ValueError(f"gains.lambda0 and gains.lambda1 need 3 entries (the virtual DoF), got {rise.lambda0}, {rise.lambda1}")
-    state = {**rise_state(rise, 3, B), **cmc_state(3, B)}
-    primer = TensorDictPrimer(Composite({k: s for k, (s, _) in state.items()}, shape=(B,)), default_value={k: v for k, (_, v) in state.items()}, reset_key="_reset")
-    policy = TensorDictSequential(make_error_module(rise.lambda0, rise.lambda1), make_rise_module(rise, env.dt, feedforward=False), make_cmc_module(cfg.cmc))
-    return TransformedEnv(env, Compose(InitTracker(), primer)), policy
+    return make_spine_loop(cfg.env, cfg.gains, cfg.cmc)
 
 
 def run(cfg: SpineRecipe, out: Path) -> dict:

@@ -83,23 +83,10 @@ def test_cmc_on_the_spine_matches_osqp(spine):
     assert float((achieved[:2] - tau[:2]).abs().max()) < 1e-4
 
 
-def spine_loop(cfg, rise=None):
-    from tensordict.nn import TensorDictSequential
-    from torchrl.data import Composite
-    from torchrl.envs import Compose, InitTracker, TensorDictPrimer, TransformedEnv
+def spine_loop(cfg):
+    from metarl.spine_loop import SPINE_RISE, make_spine_loop
 
-    from metarl.envs.spine_env import SpineEnv
-    from metarl.modules.cmc import cmc_state, make_cmc_module
-    from metarl.modules.error import make_error_module
-    from metarl.modules.rise import RISEConfig, make_rise_module, rise_state
-
-    rise = rise or RISEConfig(k=300.0, beta=50.0, alpha=10.0, lambda0=[10.0] * 3, lambda1=[1.0] * 3)
-    env = SpineEnv(cfg)
-    B = cfg.batch_size
-    state = {**rise_state(rise, 3, B), **cmc_state(3, B)}
-    primer = TensorDictPrimer(Composite({k: s for k, (s, _) in state.items()}, shape=(B,)), default_value={k: v for k, (_, v) in state.items()}, reset_key="_reset")
-    policy = TensorDictSequential(make_error_module(rise.lambda0, rise.lambda1), make_rise_module(rise, env.dt, feedforward=False), make_cmc_module(CMCConfig()))
-    return TransformedEnv(env, Compose(InitTracker(), primer)), policy
+    return make_spine_loop(cfg, SPINE_RISE, CMCConfig())
 
 
 def test_spine_env_specs_fast_path_and_seeding():
@@ -165,3 +152,26 @@ def test_spine_recipe_writes_table_figures_and_log(tmp_path):
     res = subprocess.run([sys.executable, str(root / "recipes" / "spine.py"), "gains.lambda0=[1.0]", f"hydra.run.dir={tmp_path / 'bad'}"],
                          cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert res.returncode != 0 and "need 3 entries" in res.stderr
+
+
+def test_p2p_recipe_plans_tracks_and_draws(tmp_path):
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    script = str(root / "recipes" / "spine_p2p.py")
+    for args, figs in [(["t_final=3.0", "plan.obstacle=null"], ("F_OSC_Mark", "F_OSC_Flex", "F_OSC_Ext", "F_P2POSC_q")),
+                       (["mode=P2PREG", "reg_reach_time=1.0", "t_final=2.0", "plan.obstacle=null"], ("F_REG", "F_P2PREG_q"))]:
+        out = tmp_path / ("reg" if "mode=P2PREG" in args else "osc")
+        res = subprocess.run([sys.executable, script, *args, "progress=false", f"hydra.run.dir={out}"], cwd=tmp_path, capture_output=True, text=True, timeout=600)
+        assert res.returncode == 0, res.stderr[-3000:]
+        for fig in figs:
+            assert (out / f"{fig}.png").stat().st_size > 10_000
+        mode = "P2PREG" if "mode=P2PREG" in args else "P2POSC"
+        summary = json.loads((out / f"{mode}.json").read_text())["summary"]
+        assert summary["marker_rms_mm"] < 5.0 and max(summary["rms_error_deg"]) < 2.0
+        np.testing.assert_allclose(summary["q_f_deg"], np.degrees([-1.0, 0.15, 0.1]), atol=1e-3)  # the IK of the default final markers
+    res = subprocess.run([sys.executable, script, "mode=P2PX", f"hydra.run.dir={tmp_path / 'bad'}"], cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert res.returncode != 0 and "unknown mode" in res.stderr

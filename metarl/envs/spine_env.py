@@ -64,6 +64,8 @@ class SpineEnvConfig:
     """seed of the draw"""
     reference: ReferenceConfig = field(default_factory=fe_reference)
     """desired virtual-DoF trajectory (default: flexion to 50 deg and back, 1.5 s period)"""
+    hold_after: float | None = None
+    """from this time (s) on the reference holds its value there, at rest (P2PREG: reach q_f at T / 2 and stay); None = periodic"""
     load_time: float | None = None
     """time (s) the external load is switched on; None = never (the paper's F_FE runs: 8)"""
     load_force: list[float] = field(default_factory=lambda: [0.0, 0.0, -100.0])
@@ -86,6 +88,8 @@ class SpineEnvConfig:
                 raise ValueError(f"{name} must be finite and > 0, got {v}")
         if self.load_time is not None and not (math.isfinite(self.load_time) and 0 <= self.load_time < self.t_final):
             raise ValueError(f"load_time must be in [0, t_final = {self.t_final}), got {self.load_time}")
+        if self.hold_after is not None and not (math.isfinite(self.hold_after) and self.hold_after >= 0):
+            raise ValueError(f"hold_after must be finite and >= 0, got {self.hold_after}")
         if len(self.load_force) != 3 or not all(math.isfinite(f) for f in self.load_force):
             raise ValueError(f"load_force needs 3 finite values (N), got {self.load_force}")
 
@@ -115,6 +119,10 @@ class SpineEnv(EnvBase):
         self.reference = TFSReference(cfg.reference, self.n_dof)
         t_obs = torch.arange(self.n_steps + 1, dtype=torch.float64) * self.dt
         self._ref_table = torch.stack([self.reference(t_obs, r) for r in range(3)], 1)  # (T+1, 3, n)
+        if cfg.hold_after is not None:  # hold the value reached at hold_after, at rest
+            k0 = min(round(cfg.hold_after / self.dt), self.n_steps)
+            self._ref_table[k0:, 0] = self.reference(torch.tensor([k0 * self.dt], dtype=torch.float64), 0)[0]
+            self._ref_table[k0:, 1:] = 0.0
         self._load_step = None if cfg.load_time is None else math.ceil(cfg.load_time / self.dt - 1e-6)
         self._base = base
         self._dm = dm_mujoco

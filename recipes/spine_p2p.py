@@ -1,0 +1,170 @@
+"""Point-to-point spine motions planned in TFS space: P2POSC (Figs. F_OSC_Mark, F_OSC_Flex,
+F_OSC_Ext) and P2PREG (Fig. F_REG), on MyoTorso with RISE + computed muscle control.
+
+The desired marker positions (the two C7 markers: at the start, and at the final point, given
+here as the markers of ``final_posture`` or explicitly as ``final_markers``) are turned into
+joint space by the markers' inverse kinematics (pytorch-kinematics), the trajectory is planned
+in TFS space (eq:cost_TP ... eq:cons_sym_TP: least velocity, MyoTorso's range of motion, an
+obstacle in joint space kept at a distance by DCCP, zero sine terms), and tracked. P2POSC
+reaches the final point at T / 2 and returns, every T = 5 s; P2PREG reaches it after 5 s (a plan
+of period 10 s, its first half) and holds it.
+
+    python recipes/spine_p2p.py                      # P2POSC, defaults
+    python recipes/spine_p2p.py mode=P2PREG
+    python recipes/spine_p2p.py final_posture=[-1.0,0.2,0.2] plan.obstacle=null
+
+Outputs (in the Hydra run folder): F_OSC_Mark.png, F_OSC_Flex.png, F_OSC_Ext.png (P2POSC) or
+F_REG.png (P2PREG), F_<mode>_q.png, table_<mode>.md, <mode>.json, log_<mode>.pt.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import hydra
+import numpy as np
+import torch
+from hydra.core.config_store import ConfigStore
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import OmegaConf
+
+from metarl import keys
+from metarl.envs.reference import ReferenceConfig
+from metarl.envs.spine import SPINE_DOFS, SpineModelConfig, build_spine_model, muscle_group, virtual_jacobian
+from metarl.envs.spine_env import ACTIVATION, MARKER_SITES, MARKERS, SpineEnvConfig
+from metarl.experiment import save_log
+from metarl.metrics import write_json
+from metarl.modules.cmc import CMCConfig
+from metarl.modules.rise import RISEConfig
+from metarl.planning.marker_ik import MarkerIK, MarkerKinematics
+from metarl.planning.tfs_planning import TrajectoryPlanConfig, plan_tfs
+from metarl.plotting import plot_activations, plot_marker_paths, plot_tracking
+from metarl.rollout import LOG_KEYS, run_closed_loop
+from metarl.spine_loop import SPINE_RISE, make_spine_loop
+
+log = logging.getLogger("spine_p2p")
+MODES = ("P2POSC", "P2PREG")
+FLEXORS = ("rect_abd", "EO", "IO")
+EXTENSORS = ("IL", "LTpT", "LTpL", "MF", "QL")
+
+
+@dataclass
+class SpineP2PRecipe:
+    """Configuration of the point-to-point spine recipe."""
+
+    mode: str = "P2POSC"
+    """P2POSC (to the final point and back every period) or P2PREG (to the final point, then hold)"""
+    final_posture: list[float] = field(default_factory=lambda: [-1.0, 0.15, 0.1])
+    """virtual-DoF posture (rad) whose markers are the final point (flexion is negative)"""
+    final_markers: list[list[float]] | None = None
+    """the final marker positions (m, world frame, one row per C7 marker); None = those of final_posture"""
+    plan: TrajectoryPlanConfig = field(default_factory=lambda: TrajectoryPlanConfig(obstacle=[-0.5, 0.12, 0.02], obstacle_distance=0.0225))
+    """the TFS planner (n_x 3, T = 5 s; an obstacle in joint space at 0.15 rad distance; MyoTorso's range of motion is added)"""
+    reg_reach_time: float = 5.0
+    """P2PREG: the final point is reached at this time (the paper: 5 s; the plan's period is twice it)"""
+    t_final: float = 10.0
+    """simulated time (s)"""
+    gains: RISEConfig = field(default_factory=lambda: dataclasses.replace(SPINE_RISE))
+    """RISE on the 3 virtual DoF"""
+    cmc: CMCConfig = field(default_factory=CMCConfig)
+    """the static optimisation"""
+    log_every: int = 5
+    """keep every n-th control period in the log and figures"""
+    progress: bool = True
+    """show a progress bar"""
+
+
+ConfigStore.instance().store(name="spine_p2p", node=SpineP2PRecipe)
+
+
+def reference_from_coeffs(C: np.ndarray, period: float) -> ReferenceConfig:
+    """The planned coefficients [a0, a_k, b_k] (kernel [1/2, cos, sin]) as a ReferenceConfig."""
+    nx = (C.shape[1] - 1) // 2
+    return ReferenceConfig(offset=(C[:, 0] / 2).tolist(), cos=C[:, 1 : nx + 1].tolist(), sin=C[:, nx + 1 :].tolist(), omega=2 * math.pi / period)
+
+
+def run(cfg: SpineP2PRecipe, out: Path) -> dict:
+    if cfg.mode not in MODES:
+        raise ValueError(f"unknown mode {cfg.mode!r}; choose one of {MODES}")
+    reach = cfg.reg_reach_time if cfg.mode == "P2PREG" else cfg.plan.period / 2
+    if not (math.isfinite(cfg.t_final) and cfg.t_final > reach) or cfg.log_every < 1 or not cfg.reg_reach_time > 0:
+        raise ValueError(f"t_final must exceed the time the final point is reached ({reach} s), log_every >= 1, reg_reach_time > 0; got {cfg.t_final}, {cfg.log_every}, {cfg.reg_reach_time}")
+    from myo_sim.build.compose import build_spec
+
+    model = build_spine_model(SpineModelConfig())
+    J = virtual_jacobian(model)
+    fk = MarkerKinematics(build_spec("myotorso").to_xml(), J, [model.joint(i).name for i in range(model.njnt)], list(MARKER_SITES))
+    ranges = np.array([model.jnt_range[model.joint(name).id] for name in SPINE_DOFS])  # MyoTorso's range of motion
+    q0 = np.zeros(3)  # upright: the start markers are those of q_v = 0
+    with torch.no_grad():
+        final = fk(torch.tensor([cfg.final_posture], dtype=torch.float64)) if cfg.final_markers is None else torch.tensor([cfg.final_markers], dtype=torch.float64)
+    if final.shape != (1, len(MARKER_SITES), 3):
+        raise ValueError(f"final_markers needs {len(MARKER_SITES)} rows of 3 coordinates, got {cfg.final_markers}")
+    qf, residual = MarkerIK(fk)(final)
+    if float(residual[0]) > 1e-4:
+        raise ValueError(f"the final markers are out of reach: the closest posture leaves them {float(residual[0]):.4f} m away")
+    qf = qf[0].numpy()
+    period = 2 * cfg.reg_reach_time if cfg.mode == "P2PREG" else cfg.plan.period
+    plan_cfg = dataclasses.replace(cfg.plan, period=period, q_min=cfg.plan.q_min or ranges[:, 0].tolist(), q_max=cfg.plan.q_max or ranges[:, 1].tolist())
+    C, report = plan_tfs(q0, qf, plan_cfg)
+    env_cfg = SpineEnvConfig(reference=reference_from_coeffs(C, plan_cfg.period), t_final=cfg.t_final,
+                             hold_after=plan_cfg.period / 2 if cfg.mode == "P2PREG" else None)
+    loop, policy = make_spine_loop(env_cfg, cfg.gains, cfg.cmc)
+    out.mkdir(parents=True, exist_ok=True)
+    trajectory = run_closed_loop(loop, policy, log_keys=(*LOG_KEYS, ACTIVATION, MARKERS), progress=cfg.progress, desc=cfg.mode,
+                                 partial_log_path=out / f"partial_log_{cfg.mode}.pt")
+    env = loop.base_env
+    t = trajectory[keys.TIME][0, :, 0]
+    err = torch.rad2deg(trajectory[keys.POS] - trajectory[keys.REF_POS])[0]
+    after_first = t >= plan_cfg.period / 2 if cfg.mode == "P2PREG" else t >= 0
+    with torch.no_grad():
+        desired_markers = fk(trajectory[keys.REF_POS][0])  # (T, 2, 3)
+    marker_err = (trajectory[MARKERS][0] - desired_markers).norm(dim=-1)  # (T, 2) m
+    names = [env._base.actuator(int(i)).name for i in env.muscles]
+    flexors = [k for k, n in enumerate(names) if muscle_group(n) in FLEXORS and n.endswith("_r")]
+    near_end = (t % plan_cfg.period - plan_cfg.period / 2).abs() < 0.25
+    summary = {
+        "q_f_deg": np.degrees(qf).tolist(), "plan": report, "rms_error_deg": err.pow(2).mean(0).sqrt().tolist(),
+        "max_error_deg": err.abs().max(0).values.tolist(), "rms_error_deg_after_reach": err[after_first].pow(2).mean(0).sqrt().tolist() if cfg.mode == "P2PREG" else None,
+        "marker_rms_mm": float(1000 * marker_err.pow(2).mean().sqrt()), "marker_max_mm": float(1000 * marker_err.max()),
+        "flexors_saturated_near_final_point": int((trajectory[ACTIVATION][0][near_end][:, flexors] >= 0.999).any(0).sum()),
+        "obstacle_distance_min": float(((trajectory[keys.POS][0] - torch.tensor(plan_cfg.obstacle, dtype=torch.float64)) ** 2).sum(-1).min()) if plan_cfg.obstacle else None,
+    }
+    decimated = trajectory[:, :: cfg.log_every]
+    plot_tracking({"RISE + CMC": decimated}, out / f"F_{cfg.mode}_q.png", title=f"{cfg.mode}: the virtual DoF against the plan")
+    if cfg.mode == "P2POSC":
+        plot_marker_paths(decimated[MARKERS][0].numpy(), desired_markers[:: cfg.log_every].numpy(), list(MARKER_SITES), out / "F_OSC_Mark.png",
+                          title=f"P2POSC: the C7 markers, desired (dashed) and tracked; final point at T/2 = {plan_cfg.period / 2:g} s")
+        for fig, groups, label in (("F_OSC_Flex", FLEXORS, "flexors"), ("F_OSC_Ext", EXTENSORS, "extensors")):
+            cols = [k for k, n in enumerate(names) if muscle_group(n) in groups and n.endswith("_r")]
+            plot_activations(decimated, cols, [names[k] for k in cols], out / f"{fig}.png", title=f"P2POSC: activations of the right-hand {label}")
+    else:
+        plot_tracking({"RISE + CMC": decimated}, out / "F_REG.png", title=f"P2PREG: reach q_f at {plan_cfg.period / 2:g} s and hold", events={"q_f reached": plan_cfg.period / 2})
+    save_log(decimated, out / f"log_{cfg.mode}.pt", cfg.log_every)
+    fmt = lambda v: ", ".join(f"{x:.2f}" for x in v)  # noqa: E731
+    text = (f"# Spine {cfg.mode}: planned in TFS space, RISE + CMC on MyoTorso\n\n| | value |\n|---|---|\n"
+            f"| final posture from the markers' IK (deg) | {fmt(summary['q_f_deg'])} |\n"
+            f"| plan: status, cost | {report['status']}, {report['cost']:.4f} |\n"
+            f"| plan: least squared distance to the obstacle (rad^2, wanted >= {plan_cfg.obstacle_distance:g}) | {report.get('min_obstacle_distance2', float('nan')):.4f} |\n"
+            f"| tracked: least squared distance to the obstacle (rad^2) | {summary['obstacle_distance_min'] if summary['obstacle_distance_min'] is not None else float('nan'):.4f} |\n"
+            f"| RMS / max tracking error per DoF (deg) | {fmt(summary['rms_error_deg'])} / {fmt(summary['max_error_deg'])} |\n"
+            + (f"| RMS tracking error per DoF once q_f is reached (deg) | {fmt(summary['rms_error_deg_after_reach'])} |\n" if cfg.mode == "P2PREG" else "")
+            + f"| marker RMS / max error (mm) | {summary['marker_rms_mm']:.2f} / {summary['marker_max_mm']:.2f} |\n"
+            f"| right-hand flexors saturated within 0.25 s of the final point | {summary['flexors_saturated_near_final_point']} |\n")
+    (out / f"table_{cfg.mode}.md").write_text(text)
+    write_json({"config": OmegaConf.to_container(OmegaConf.structured(cfg)), "summary": summary, "coeffs": C.tolist()}, out / f"{cfg.mode}.json")
+    log.info("results in %s\n%s", out, text)
+    return summary
+
+
+@hydra.main(version_base=None, config_name="spine_p2p")
+def main(cfg) -> None:
+    run(OmegaConf.to_object(cfg), Path(HydraConfig.get().runtime.output_dir))
+
+
+if __name__ == "__main__":
+    main()
