@@ -174,21 +174,26 @@ class SpineEnv(EnvBase):
         self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=(B,))
 
     # --- dynamics ---------------------------------------------------------------------------
+    def _stack(self, rows) -> torch.Tensor:
+        """Per-plant arrays as one (B, ...) tensor (np.stack costs ~10 us even for one row)."""
+        rows = list(rows)
+        return torch.from_numpy(rows[0][None].copy() if len(rows) == 1 else np.stack(rows))
+
     def _observation(self, **extra) -> dict:
         """The observation as a flat dict keyed like the spec (nested keys as tuples)."""
         B, k = self.batch_size[0], self._k
-        t = lambda a: torch.from_numpy(np.ascontiguousarray(a))  # noqa: E731
         Ab = [muscle_torque_model(m, d, self.muscles, self.J) for m, d in self._raw]
         ref = self._ref_table[k].expand(B, -1, -1)
+        stack = self._stack
         return {
             keys.TIME: torch.full((B, 1), k * self.dt, dtype=torch.float64),
-            keys.POS: t(np.stack([d.qpos[self.qpos_of] for _, d in self._raw])),
-            keys.VEL: t(np.stack([d.qvel[self.dofs] for _, d in self._raw])),
+            keys.POS: stack(d.qpos[self.qpos_of] for _, d in self._raw),
+            keys.VEL: stack(d.qvel[self.dofs] for _, d in self._raw),
             keys.REF_POS: ref[:, 0].clone(), keys.REF_VEL: ref[:, 1].clone(), keys.REF_ACC: ref[:, 2].clone(),
             keys.REF_COEFFS: self.reference.coeffs.expand(B, -1, -1).clone(),
             keys.REF_OMEGA: torch.full((B, 1), self.reference.omega, dtype=torch.float64),
-            MUSCLE_A: t(np.stack([a for a, _ in Ab])), MUSCLE_B: t(np.stack([b for _, b in Ab])),
-            MARKERS: t(np.stack([d.site_xpos[self.sites] for _, d in self._raw])),
+            MUSCLE_A: stack(a for a, _ in Ab), MUSCLE_B: stack(b for _, b in Ab),
+            MARKERS: stack(d.site_xpos[self.sites] for _, d in self._raw),
             LOAD_ON: torch.full((B, 1), self._load_on, dtype=torch.bool),
             **extra,
         }
