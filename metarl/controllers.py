@@ -45,8 +45,17 @@ class ControllersConfig:
     """the indirect adaptor psi_w(theta-hat) -> z and its training on D3"""
 
 
-def make_policy(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tuple[TensorDictSequential, TensorDictPrimer]:
-    """The controller ``name`` as a TensorDictSequential and the primer of its carried state.
+def state_primer(state: dict, batch: int) -> TensorDictPrimer:
+    """The TensorDictPrimer of carried state given as key -> (spec, initial value)."""
+    return TensorDictPrimer(
+        Composite({k: spec for k, (spec, _) in state.items()}, shape=(batch,)),
+        default_value={k: v for k, (_, v) in state.items()},
+        reset_key="_reset",
+    )
+
+
+def policy_chain(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tuple[TensorDictSequential, dict]:
+    """The controller ``name`` as a TensorDictSequential and its carried state, key -> (spec, initial value).
 
     Chains: rise = error -> RISE; oracle = error -> exact inverse dynamics -> RISE;
     baseline = error -> NN feedforward -> RISE with adaptive beta; cgan_z0 = error -> CGAN
@@ -104,12 +113,13 @@ def make_policy(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tuple[Te
     state.update(rise_state(rise_cfg, n, B))
     if name in ("direct", "indirect"):
         chain += after_rise
-    primer = TensorDictPrimer(
-        Composite({k: spec for k, (spec, _) in state.items()}, shape=(B,)),
-        default_value={k: v for k, (_, v) in state.items()},
-        reset_key="_reset",
-    )
-    return TensorDictSequential(*chain), primer
+    return TensorDictSequential(*chain), state
+
+
+def make_policy(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tuple[TensorDictSequential, TensorDictPrimer]:
+    """The controller ``name`` as a TensorDictSequential and the primer of its carried state (see :func:`policy_chain`)."""
+    policy, state = policy_chain(name, env, cfg)
+    return policy, state_primer(state, env.batch_size[0])
 
 
 def best_latent_for(env: TrackingEnv, cgan) -> torch.Tensor:
@@ -131,7 +141,7 @@ def make_closed_loop(name: str, env: TrackingEnv, cfg: ControllersConfig, fault_
     """The env with InitTracker and the controller's primers, and the policy; with a
     :class:`~metarl.modules.fault_detector.FaultDetectorConfig`, the discriminator of
     ``cfg.cgan_checkpoint`` watches the applied control (appended after the controller)."""
-    policy, primer = make_policy(name, env, cfg)
+    policy, state = policy_chain(name, env, cfg)
     if fault_detector is not None:
         from metarl.cgan_training import load_cgan
         from metarl.modules.fault_detector import fault_detector_state, make_fault_detector
@@ -139,15 +149,10 @@ def make_closed_loop(name: str, env: TrackingEnv, cfg: ControllersConfig, fault_
         if cfg.cgan_checkpoint is None:
             raise ValueError("the fault detector needs gains.cgan_checkpoint (its discriminator)")
         cgan, _ = load_cgan(cfg.cgan_checkpoint)
-        B, omega = env.batch_size[0], env.reference.omega
-        state = fault_detector_state(cgan, fault_detector, env.dt, omega, B)
+        omega = env.reference.omega
+        state = {**state, **fault_detector_state(cgan, fault_detector, env.dt, omega, env.batch_size[0])}
         policy = TensorDictSequential(*policy.module, make_fault_detector(cgan, fault_detector, env.dt, omega))
-        primer = TensorDictPrimer(
-            Composite({**{k: v for k, v in primer.primers.items(True, True)}, **{k: spec for k, (spec, _) in state.items()}}, shape=(B,)),
-            default_value={**primer.default_value, **{k: v for k, (_, v) in state.items()}},
-            reset_key="_reset",
-        )
-    return TransformedEnv(env, Compose(InitTracker(), primer)), policy
+    return TransformedEnv(env, Compose(InitTracker(), state_primer(state, env.batch_size[0]))), policy
 
 
 def tunable_parameters(name: str, env: TrackingEnv, cfg: ControllersConfig) -> int:

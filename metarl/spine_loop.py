@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 from tensordict.nn import TensorDictSequential
-from torchrl.data import Composite
-from torchrl.envs import Compose, InitTracker, TensorDictPrimer, TransformedEnv
+from torchrl.envs import Compose, InitTracker, TransformedEnv
 
+from metarl.controllers import state_primer
 from metarl.envs.spine_env import SpineEnv, SpineEnvConfig
 from metarl.modules.cmc import CMCConfig, cmc_state, make_cmc_module
 from metarl.modules.error import make_error_module
@@ -19,9 +19,8 @@ def make_spine_loop(env_cfg: SpineEnvConfig, rise: RISEConfig, cmc: CMCConfig) -
     env = SpineEnv(env_cfg)
     B = env_cfg.batch_size
     state = {**rise_state(rise, 3, B), **cmc_state(3, B)}
-    primer = TensorDictPrimer(Composite({k: s for k, (s, _) in state.items()}, shape=(B,)), default_value={k: v for k, (_, v) in state.items()}, reset_key="_reset")
     policy = TensorDictSequential(make_error_module(rise.lambda0, rise.lambda1), make_rise_module(rise, env.dt, feedforward=False), make_cmc_module(cmc))
-    return TransformedEnv(env, Compose(InitTracker(), primer)), policy
+    return TransformedEnv(env, Compose(InitTracker(), state_primer(state, B))), policy
 
 
 SPINE_RISE = RISEConfig(k=300.0, beta=50.0, alpha=10.0, lambda0=[10.0, 10.0, 10.0], lambda1=[1.0, 1.0, 1.0])  # measured to track (the paper gives no spine gains)

@@ -173,7 +173,7 @@ def run(cfg: FaultDetectionRecipe, out: Path) -> dict:
     study = None
     if cfg.study.n_healthy:
         traces = {name: (lg[keys.FAULT_FILTERED][..., 0], lg[keys.TIME][0, :, 0]) for name, lg in logs.items() if not name.startswith("scenario")}
-        omega = TrackingEnv(cfg.env).reference.omega
+        omega = cfg.env.reference.omega
         in_range = {name: faulty_plants_in_range(runs[name], cfg.study.uncertainty_pct) for name in traces if runs[name].fault.kind in ("payload", "friction")}
         study = {}
         for center in ("band", "learned"):

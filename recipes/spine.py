@@ -67,14 +67,10 @@ class SpineRecipe:
 ConfigStore.instance().store(name="spine", node=SpineRecipe)
 
 
-def build(cfg: SpineRecipe):
-    return make_spine_loop(cfg.env, cfg.gains, cfg.cmc)
-
-
 def run(cfg: SpineRecipe, out: Path) -> dict:
     if cfg.log_every < 1 or not (math.isfinite(cfg.recovery_tol_deg) and cfg.recovery_tol_deg > 0):
         raise ValueError(f"log_every >= 1 and recovery_tol_deg > 0 needed, got {cfg.log_every}, {cfg.recovery_tol_deg}")
-    loop, policy = build(cfg)
+    loop, policy = make_spine_loop(cfg.env, cfg.gains, cfg.cmc)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     trajectory = run_closed_loop(loop, policy, log_keys=(*LOG_KEYS, ACTIVATION, CMC_TORQUE, ("spine", "markers")), progress=cfg.progress,

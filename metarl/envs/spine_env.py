@@ -21,6 +21,7 @@ at ``load_time``.
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
 
@@ -121,7 +122,7 @@ class SpineEnv(EnvBase):
         self._ref_table = torch.stack([self.reference(t_obs, r) for r in range(3)], 1)  # (T+1, 3, n)
         if cfg.hold_after is not None:  # hold the value reached at hold_after, at rest
             k0 = min(round(cfg.hold_after / self.dt), self.n_steps)
-            self._ref_table[k0:, 0] = self.reference(torch.tensor([k0 * self.dt], dtype=torch.float64), 0)[0]
+            self._ref_table[k0:, 0] = self._ref_table[k0, 0].clone()
             self._ref_table[k0:, 1:] = 0.0
         self._load_step = None if cfg.load_time is None else math.ceil(cfg.load_time / self.dt - 1e-6)
         self._base = base
@@ -138,7 +139,7 @@ class SpineEnv(EnvBase):
         self.factors = {"mass": draw(base.nbody), "peak_force": draw(base.nu), "passive": draw(base.nu)}
         self.physics = []
         for i in range(B):
-            physics = self._dm.Physics.from_model(self._dm.wrapper.MjModel(build_spine_model(self.cfg.model)))
+            physics = self._dm.Physics.from_model(self._dm.wrapper.MjModel(copy.deepcopy(self._base)))  # 20 ms vs 350 ms to rebuild
             m = physics.model.ptr
             m.body_mass[:] *= self.factors["mass"][i]
             m.body_inertia[:] *= self.factors["mass"][i][:, None]
@@ -229,12 +230,12 @@ class SpineEnv(EnvBase):
             mujoco.mj_step1(m, d)  # the new state's positions, velocities, muscle lengths
         self._k += 1
         B = self.batch_size[0]
-        q = np.stack([d.qpos[self.qpos_of] for _, d in self._raw])
-        if not (np.abs(q).max() <= self.cfg.max_angle):
-            bad = np.flatnonzero(~(np.abs(q) <= self.cfg.max_angle).all(-1))[:4].tolist() or [0]
-            raise SimulationDiverged(f"simulation diverged at t = {self._k * self.dt:.4f} s: the spine state left |q| <= {self.cfg.max_angle} rad "
-                                     f"(plants {bad}); state {{'x': {q[bad].tolist()}}}", self._k * self.dt, {"x": q[bad].tolist()})
         truncated = torch.full((B, 1), self._k >= self.n_steps, dtype=torch.bool)
         obs = self._observation(done=truncated, terminated=torch.zeros((B, 1), dtype=torch.bool), truncated=truncated.clone())
+        q = obs[keys.POS]
+        if not (float(q.abs().max()) <= self.cfg.max_angle):  # NaN fails too
+            bad = (~(q.abs() <= self.cfg.max_angle).all(-1)).nonzero().flatten()[:4].tolist() or [0]
+            raise SimulationDiverged(f"simulation diverged at t = {self._k * self.dt:.4f} s: the spine state left |q| <= {self.cfg.max_angle} rad "
+                                     f"(plants {bad}); state {{'x': {q[bad].tolist()}}}", self._k * self.dt, {"x": q[bad].tolist()})
         obs["reward"] = torch.exp(-(obs[keys.POS] - obs[keys.REF_POS]).abs().sum(-1, keepdim=True))  # eq3.19 with Q = 1, R = 0
         return obs

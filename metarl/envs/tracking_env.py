@@ -167,7 +167,7 @@ class TrackingEnv(EnvBase):
     def _make_spec(self) -> None:
         B, n, P = self.batch_size[0], self.plant.n_dof, len(self.plant.param_names)
         f64 = torch.float64
-        vec = lambda d: Unbounded((B, d), dtype=f64)
+        vec = lambda d: Unbounded((B, d), dtype=f64)  # noqa: E731
         self.observation_spec = Composite(
             {
                 keys.TIME: vec(1),
@@ -180,7 +180,7 @@ class TrackingEnv(EnvBase):
         )
         self.action_spec = Unbounded((B, n), dtype=f64)
         self.reward_spec = Bounded(0.0, 1.0, (B, 1), dtype=f64)
-        flag = lambda: Categorical(2, (B, 1), dtype=torch.bool)
+        flag = lambda: Categorical(2, (B, 1), dtype=torch.bool)  # noqa: E731
         self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=(B,))
 
     # --- seeding and plants ------------------------------------------------------------------
@@ -261,7 +261,7 @@ class TrackingEnv(EnvBase):
         self.backend.set_params(self.params)
         x0 = self.x0.expand(self.batch_size[0], -1)
         self.backend.set_state(x0, torch.zeros_like(x0), mask)
-        flag = lambda: torch.zeros(*self.batch_size, 1, dtype=torch.bool)
+        flag = lambda: torch.zeros(*self.batch_size, 1, dtype=torch.bool)  # noqa: E731
         return self._as_tensordict(self._observation(done=flag(), terminated=flag(), truncated=flag()))
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -31,6 +31,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from torchrl.data import Unbounded
+
+from metarl import keys
+from metarl.modules.td import TensorModule
 
 STEPS = np.array([0.5, 0.25, 0.125, 0.0625, 1 / 32, 1 / 256])  # line-search fallbacks when the full Newton step does not ascend
 
@@ -128,15 +132,11 @@ CMC_LAMBDA = ("muscle", "dual")  # the static optimisation's dual variable: the 
 CMC_TORQUE = ("muscle", "torque")  # the torque A a + b the activations produce (differs from u when saturated)
 
 
-def make_cmc_module(cfg: CMCConfig, activation_key=("muscle", "activation"), a_key=("muscle", "A"), b_key=("muscle", "b")):
-    from metarl import keys
-    from metarl.modules.td import TensorModule
-
+def make_cmc_module(cfg: CMCConfig, activation_key=("muscle", "activation"), a_key=("muscle", "A"), b_key=("muscle", "b")) -> TensorModule:
     return TensorModule(ComputedMuscleControl(cfg), in_keys=[keys.ACTION, a_key, b_key, keys.IS_INIT, CMC_LAMBDA],
                         out_keys=[activation_key, CMC_TORQUE, ("next", *CMC_LAMBDA)])
 
 
 def cmc_state(n_dof: int, batch: int) -> dict:
-    from torchrl.data import Unbounded
-
+    """Carried state, key -> (spec, initial value): the dual variable, 0 (a cold start)."""
     return {CMC_LAMBDA: (Unbounded((batch, n_dof), dtype=torch.float64), 0.0)}

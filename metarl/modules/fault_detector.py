@@ -165,7 +165,7 @@ def fault_detector_state(cgan: CGAN, cfg: FaultDetectorConfig, dt: float, omega:
     """Carried state, key -> (spec, initial value): an empty window, verdicts at the band's middle, no alarm."""
     f64, n, N = torch.float64, cgan.n_dof, period_samples(omega, dt)
     mid = 0.5 * (cfg.band[0] + cfg.band[1])
-    vec = lambda *s: Unbounded((batch, *s), dtype=f64)
+    vec = lambda *s: Unbounded((batch, *s), dtype=f64)  # noqa: E731
     return {
         WINDOW: (vec(N, n), 0.0), SUMS: (vec(n, 2 * cgan.n_u + 1), 0.0), keys.FAULT_COEFFS: (vec(n, 2 * cgan.n_u + 1), 0.0), keys.FAULT_SCORE: (vec(1), mid), keys.FAULT_FILTERED: (vec(1), mid),
         CENTER: (vec(1), mid), RUN: (vec(1), 0.0), keys.FAULT_ALARM: (Categorical(2, (batch, 1), dtype=torch.bool), False),

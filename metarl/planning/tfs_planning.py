@@ -24,6 +24,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import torch
+
+from metarl.fourier import tfs_kernel
 
 @dataclass
 class TrajectoryPlanConfig:
@@ -58,10 +61,8 @@ class TrajectoryPlanConfig:
 
 
 def kernel(t: np.ndarray, omega: float, n: int) -> np.ndarray:
-    """Phi_omega^n(t) (len(t), 2 n + 1) with the layout of metarl.fourier.tfs_kernel."""
-    k = np.arange(1, n + 1)
-    ph = np.outer(t, k) * omega
-    return np.concatenate([np.full((len(t), 1), 0.5), np.cos(ph), np.sin(ph)], 1)
+    """metarl.fourier.tfs_kernel as a numpy array (len(t), 2 n + 1), for the solvers."""
+    return tfs_kernel(torch.as_tensor(np.asarray(t, dtype=np.float64)), omega, n).numpy()
 
 
 def plan_tfs(q0, qf, cfg: TrajectoryPlanConfig) -> tuple[np.ndarray, dict]:
