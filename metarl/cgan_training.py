@@ -168,18 +168,22 @@ def train_cgan(
     return history
 
 
-def ensure_cgan(data_cfg, cgan_cfg: CGANConfig, train_cfg: CGANTrainConfig, cache_dir: str | Path, progress: bool = True) -> Path:
+def ensure_cgan(data_cfg, cgan_cfg: CGANConfig, train_cfg: CGANTrainConfig, cache_dir: str | Path, progress: bool = True,
+                data: TensorDict | None = None) -> Path:
     """The path of a CGAN trained with these settings, training (or finishing) it if needed.
 
-    The file name carries a hash of the data set and of every setting, so a cached checkpoint
-    is only reused for exactly the same data, networks and optimisation.
+    ``data`` is the data set made from ``data_cfg`` (default: D2 of
+    :func:`~metarl.data.steady_state.make_steady_state_data`, the manipulator's; the spine passes
+    its own). The file name carries a hash of the data set and of every setting, so a cached
+    checkpoint is only reused for exactly the same data, networks and optimisation.
     """
     import hashlib
     import json
 
     from metarl.data.steady_state import dataset_hash, make_steady_state_data
 
-    data = make_steady_state_data(data_cfg)
+    if data is None:
+        data = make_steady_state_data(data_cfg)
     meta = {"data": dataset_hash(data), "data_config": dataclasses.asdict(data_cfg)}
     key = json.dumps([meta["data"], dataclasses.asdict(cgan_cfg), dataclasses.asdict(train_cfg)], sort_keys=True, default=str)
     path = Path(cache_dir) / f"cgan_{hashlib.sha256(key.encode()).hexdigest()[:12]}.pt"

@@ -75,12 +75,12 @@ def policy_chain(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tuple[T
     if len(rise_cfg.lambda0) != n:
         raise ValueError(f"rise.lambda0 has {len(rise_cfg.lambda0)} entries, the plant has {n} joints")
     chain = [make_error_module(rise_cfg.lambda0, rise_cfg.lambda1)]
-    state = {}
+    state, after_rise = {}, []
     if name == "oracle":
         chain.append(make_oracle_feedforward(env.plant, cfg.oracle_disturbance))
     elif name.startswith("cgan") or name in ("direct", "indirect"):
         from metarl.cgan_training import load_cgan, stored_data_config
-        from metarl.modules.cgan_policy import adaptive_cgan_state, cgan_state, make_adaptive_cgan_policy, make_cgan_policy
+        from metarl.modules.cgan_policy import adaptive_cgan_state, make_adaptive_cgan_policy
 
         if cfg.cgan_checkpoint is None:
             raise ValueError(f"controller {name!r} needs gains.cgan_checkpoint (train one with recipes/train_cgan.py)")
@@ -88,12 +88,7 @@ def policy_chain(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tuple[T
         z_init = torch.zeros(B, cgan.cfg.latent_dim, dtype=torch.float64)
         if name == "cgan_best":
             z_init = best_latent_for(env, cgan)
-        if name == "direct":
-            latent, after_rise = make_direct_modules(cfg.direct, z_init, n, dt)
-            chain += [latent, make_adaptive_cgan_policy(cgan, dt, cfg.generator_refresh)]
-            state.update(direct_state(cfg.direct, n, cgan.cfg.latent_dim, B))
-            state.update(adaptive_cgan_state(cgan, B))
-        elif name == "indirect":
+        if name == "indirect":
             from metarl.modules.indirect import ensure_latent_adaptor, make_indirect_latent
 
             adaptor = ensure_latent_adaptor(cfg.cgan_checkpoint, cgan, stored_data_config(meta), env.plant, cfg.indirect)
@@ -103,17 +98,31 @@ def policy_chain(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tuple[T
             state.update(ekf_state(env.plant, B))
             state.update(adaptive_cgan_state(cgan, B))
         else:
-            chain.append(make_cgan_policy(cgan, z_init))
-            state.update(cgan_state(cgan, B))
+            before, after_rise, ff_state = cgan_feedforward(name, cgan, z_init, n, dt, cfg.direct, cfg.generator_refresh)
+            chain += before
+            state.update(ff_state)
     elif name == "baseline":
         chain.append(make_nn_feedforward(cfg.baseline, n, env.reference.omega, dt))
         state.update(nn_state(cfg.baseline, n, B))
         rise_cfg = dataclasses.replace(rise_cfg, beta=cfg.baseline.beta0, beta_rate=cfg.baseline.beta_rate)
     chain.append(make_rise_module(rise_cfg, dt, feedforward=name != "rise"))
     state.update(rise_state(rise_cfg, n, B))
-    if name in ("direct", "indirect"):
-        chain += after_rise
-    return TensorDictSequential(*chain), state
+    return TensorDictSequential(*chain, *after_rise), state
+
+
+def cgan_feedforward(name: str, cgan, z_init: torch.Tensor, n_dof: int, dt: float, direct: DirectConfig, generator_refresh: int) -> tuple[list, list, dict]:
+    """The CGAN steady-state policy of a controller for any plant: (modules before RISE, modules after
+    RISE, carried state). ``direct``: z from the adaptor (eq4.14) -> the adaptive CGAN policy, and
+    after RISE the critic with continuous TD and replay (eq4.10) -> the adaptor weights (eq4.12);
+    any other name: the CGAN policy with z fixed at ``z_init`` (B, l_z)."""
+    from metarl.modules.cgan_policy import adaptive_cgan_state, cgan_state, make_adaptive_cgan_policy, make_cgan_policy
+
+    B = z_init.shape[0]
+    if name == "direct":
+        latent, after_rise = make_direct_modules(direct, z_init, n_dof, dt)
+        state = {**direct_state(direct, n_dof, cgan.cfg.latent_dim, B), **adaptive_cgan_state(cgan, B)}
+        return [latent, make_adaptive_cgan_policy(cgan, dt, generator_refresh)], after_rise, state
+    return [make_cgan_policy(cgan, z_init)], [], cgan_state(cgan, B)
 
 
 def make_policy(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tuple[TensorDictSequential, TensorDictPrimer]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
@@ -40,6 +41,26 @@ def plot_tracking(logs: dict, path, plant: int = 0, title: str = "", events: dic
 def plot_controls(logs: dict, path, plant: int = 0, title: str = "", events: dict | None = None, window: tuple[float, float] | None = None) -> None:
     """Applied torques of each controller (Fig. F_Result_u), one panel per joint."""
     _plot(logs, path, plant, title, events, window, keys.ACTION, "u_{} (N m)", reference=False)
+
+
+def plot_tracking_error(logs: dict, path, joint: int = 0, plant: int = 0, title: str = "", events: dict | None = None, degrees: bool = True) -> None:
+    """The tracking error x - x_d of one joint for each controller (deg by default), on one axis."""
+    fig, ax = plt.subplots(1, 1, figsize=(10, 3.2))
+    for name, log in logs.items():
+        t = log.get(keys.TIME)[plant, :, 0].numpy()
+        err = (log.get(keys.POS) - log.get(keys.REF_POS))[plant, :, joint]
+        ax.plot(t, (err.numpy() * 180 / math.pi) if degrees else err.numpy(), lw=1.0, label=name, **STYLES.get(name, {}))
+    for label, te in (events or {}).items():
+        ax.axvline(te, color="r", lw=0.8, ls=":")
+        ax.text(te, 1.0, f" {label}", color="r", fontsize=8, va="top", transform=ax.get_xaxis_transform())
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel(f"x_{joint + 1} - x_d,{joint + 1} ({'deg' if degrees else 'rad'})")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=9, ncol=len(logs), frameon=False)
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    _save(fig, path)
 
 
 def _plot(logs, path, plant, title, events, window, key, ylabel, reference):

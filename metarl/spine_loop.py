@@ -1,26 +1,116 @@
-"""The spine's closed loop: filtered error -> RISE (virtual-DoF torques) -> computed muscle control."""
+"""The spine's closed loop: filtered error -> [CGAN steady-state policy, adapted] -> RISE
+(virtual-DoF torques) -> [critic + adaptor] -> computed muscle control -> activations.
+
+The modules are the manipulator's (:func:`metarl.controllers.cgan_feedforward`): only the
+plant, the gains and the CMC stage at the end differ.
+"""
 
 from __future__ import annotations
 
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+import torch
 from tensordict.nn import TensorDictSequential
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 
-from metarl.controllers import state_primer
+from metarl.controllers import cgan_feedforward, state_primer
 from metarl.envs.spine_env import SpineEnv, SpineEnvConfig
 from metarl.modules.cmc import CMCConfig, cmc_state, make_cmc_module
 from metarl.modules.error import make_error_module
+from metarl.modules.meta_rl import DirectConfig
 from metarl.modules.rise import RISEConfig, make_rise_module, rise_state
 
+SPINE_CONTROLLERS = ("rise", "cgan_z0", "direct")
 
-def make_spine_loop(env_cfg: SpineEnvConfig, rise: RISEConfig, cmc: CMCConfig) -> tuple[TransformedEnv, TensorDictSequential]:
-    """The spine env with InitTracker and the carried state's primer, and the policy."""
+SPINE_RISE = RISEConfig(k=300.0, beta=50.0, alpha=10.0, lambda0=[10.0, 10.0, 10.0], lambda1=[1.0, 1.0, 1.0])  # measured to track (the paper gives no spine gains)
+
+
+def spine_direct() -> DirectConfig:
+    """The direct approach's critic and adaptor scaled to the spine (torques ~100 N m, errors ~0.01 rad;
+    eta_w 1e4 and the projection |z_j| <= 4 measured on the F_FE task: unbounded, eta_w 3e4 and 1e5 drove z
+    out of the generator's range after the load and the spine fell)."""
+    return DirectConfig(input_scale=[0.02, 0.2, 0.5, 2.0, 100.0], q=[20.0], r=[0.002], eta_w=1e4, z_bound=4.0)
+
+
+@dataclass
+class SpineControllerConfig:
+    """Gains of the spine's controllers (torques on the 3 virtual DoF; CMC turns them into activations)."""
+
+    rise: RISEConfig = field(default_factory=lambda: dataclasses.replace(SPINE_RISE))
+    """RISE on the 3 virtual DoF (the paper gives no spine gains; k 300, beta 50, alpha 10, lambda0 10 measured to track)"""
+    cgan_checkpoint: str | None = None
+    """the spine's trained CGAN (recipes/spine.py trains and caches one) for cgan_z0 and direct"""
+    z_init: list[float] | None = None
+    """the latent the CGAN controllers start from (l_z values; None = 0, the prior's mean)"""
+    direct: DirectConfig = field(default_factory=spine_direct)
+    """critic, reward and adaptor of the direct (Meta-RL) approach on the spine"""
+    generator_refresh: int = 10
+    """control periods between evaluations of the generator and its Jacobian (first-order hold in z between)"""
+    cmc: CMCConfig = field(default_factory=CMCConfig)
+    """the static optimisation"""
+
+
+def make_spine_loop(env_cfg: SpineEnvConfig, controller: str = "rise", gains: SpineControllerConfig | None = None) -> tuple[TransformedEnv, TensorDictSequential]:
+    """The spine env with InitTracker and the carried state's primer, and the policy of
+    ``controller``: rise = error -> RISE -> CMC; cgan_z0 = error -> CGAN policy (z = 0) -> RISE -> CMC;
+    direct = error -> z (eq4.14) -> CGAN policy -> RISE -> critic (eq4.10) -> adaptor (eq4.12) -> CMC."""
+    gains = gains or SpineControllerConfig()
+    if controller not in SPINE_CONTROLLERS:
+        raise ValueError(f"unknown spine controller {controller!r}; choose one of {SPINE_CONTROLLERS}")
+    rise = gains.rise
     if len(rise.lambda0) != 3 or len(rise.lambda1) != 3:
-        raise ValueError(f"gains.lambda0 and gains.lambda1 need 3 entries (the virtual DoF), got {rise.lambda0}, {rise.lambda1}")
+        raise ValueError(f"gains.rise.lambda0 and lambda1 need 3 entries (the virtual DoF), got {rise.lambda0}, {rise.lambda1}")
+    if gains.generator_refresh < 1:
+        raise ValueError(f"generator_refresh must be >= 1, got {gains.generator_refresh}")
+    cgan = None
+    if controller != "rise":
+        from metarl.cgan_training import load_cgan
+
+        if gains.cgan_checkpoint is None:
+            raise ValueError(f"controller {controller!r} needs gains.cgan_checkpoint (a CGAN trained on spine data)")
+        cgan, _ = load_cgan(gains.cgan_checkpoint)
+        if cgan.n_dof != 3:
+            raise ValueError(f"the CGAN {gains.cgan_checkpoint} was trained for {cgan.n_dof} DoF, the spine has 3 (train it on spine data)")
     env = SpineEnv(env_cfg)
     B = env_cfg.batch_size
+    before, after = [], []
     state = {**rise_state(rise, 3, B), **cmc_state(3, B)}
-    policy = TensorDictSequential(make_error_module(rise.lambda0, rise.lambda1), make_rise_module(rise, env.dt, feedforward=False), make_cmc_module(cmc))
+    if cgan is not None:
+        n_x = (env.reference.coeffs.shape[-1] - 1) // 2
+        if n_x > cgan.n_x:
+            raise ValueError(f"the reference has {n_x} harmonics, the CGAN's labels {cgan.n_x}")
+        z_init = torch.zeros(B, cgan.cfg.latent_dim, dtype=torch.float64)
+        if gains.z_init is not None:
+            if len(gains.z_init) != cgan.cfg.latent_dim or not all(math.isfinite(v) for v in gains.z_init):
+                raise ValueError(f"gains.z_init needs {cgan.cfg.latent_dim} finite values (the CGAN's l_z), got {gains.z_init}")
+            z_init[:] = torch.tensor(gains.z_init, dtype=torch.float64)
+        before, after, ff_state = cgan_feedforward(controller, cgan, z_init, 3, env.dt, gains.direct, gains.generator_refresh)
+        state.update(ff_state)
+    policy = TensorDictSequential(make_error_module(rise.lambda0, rise.lambda1), *before, make_rise_module(rise, env.dt, feedforward=cgan is not None),
+                                  *after, make_cmc_module(gains.cmc))
     return TransformedEnv(env, Compose(InitTracker(), state_primer(state, B))), policy
 
 
-SPINE_RISE = RISEConfig(k=300.0, beta=50.0, alpha=10.0, lambda0=[10.0, 10.0, 10.0], lambda1=[1.0, 1.0, 1.0])  # measured to track (the paper gives no spine gains)
+def best_spine_latent(cgan, env: SpineEnv, load_force, n_points: int = 64) -> tuple[torch.Tensor, torch.Tensor]:
+    """The best z (B, l_z) of each of the env's spines (its sampled body masses) under the load
+    ``load_force`` (3,) N on its reference, the generator fixed (what perfect adaptation could
+    reach; the spine's counterpart of :func:`metarl.controllers.best_latent_for`), and the
+    relative coefficient error there (B,)."""
+    import numpy as np
+
+    from metarl.data.spine_steady_state import SpineInverseDynamics
+    from metarl.data.steady_state import pad_harmonics
+    from metarl.fourier import tfs_fit_period
+    from metarl.modules.cgan_policy import best_latent
+
+    inv = SpineInverseDynamics(env.cfg.model)
+    ref = env.reference
+    t = torch.arange(n_points, dtype=torch.float64) / n_points * (2 * math.pi / ref.omega)
+    x, xd, xdd = (ref(t, r).numpy() for r in range(3))
+    B = env.batch_size[0]
+    u = torch.stack([torch.from_numpy(inv(env.factors["mass"][i], np.asarray(load_force, dtype=float), x, xd, xdd)) for i in range(B)])
+    target = tfs_fit_period(u, cgan.n_u, 0.0, ref.omega)
+    C_x = pad_harmonics(ref.coeffs, cgan.n_x).expand(B, -1, -1)
+    return best_latent(cgan, C_x, torch.full((B,), ref.omega, dtype=torch.float64), target)

@@ -1,25 +1,30 @@
 """The lumbar spine (MyoTorso): flexion-extension to 50 deg and back, an unknown load after 8 s.
 
-Figs. F_FE_q (the virtual DoF against the reference), F_FE_Flex and F_FE_Ext (activations of
-the right-hand flexors and extensors). The controller produces virtual-DoF torques and computed
-muscle control (static optimisation, metarl/modules/cmc.py) turns them into the activations of
-the paper's 162 muscles. So far the controller is RISE alone (the CGAN steady-state policy and
-its Meta-RL adaptation on spine data are the next part of issue 6).
+Figs. F_FE_q (the virtual DoF against the reference, every controller), F_FE_Flex and F_FE_Ext
+(activations of the right-hand flexors and extensors under the last controller, by default the
+direct Meta-RL one), F_FE_z (its latent z against the best latents of the unloaded and the
+loaded spine). Controllers (torques on the 3 virtual DoF; computed muscle control,
+metarl/modules/cmc.py, turns them into the activations of the paper's 162 muscles): rise = RISE
+alone; cgan_z0 = the spine's CGAN steady-state policy with z = 0 + RISE; direct = the same CGAN
+with z adapted online by the direct Meta-RL approach (critic, continuous TD, concurrent-learning
+replay, adaptor; the manipulator's modules) + RISE. The spine's CGAN is trained on
+steady-state torques of spines with sampled masses and loads (metarl/data/spine_steady_state.py)
+on first use and cached under cgan_cache (~45 s of data, ~90 s of training).
 
     python recipes/spine.py                                  # defaults
-    python recipes/spine.py env.load_force=[0,0,-200] env.batch_size=4 env.uncertainty_pct=20
-    python recipes/spine.py -m gains.k=100,300               # a Hydra sweep
+    python recipes/spine.py controllers=[rise,direct] env.load_force=[0,0,-150] env.batch_size=4 env.uncertainty_pct=20
+    python recipes/spine.py -m gains.direct.eta_w=3000,10000,30000   # a Hydra sweep
 
 Outputs (in the Hydra run folder): table_spine.md, spine.json, F_FE_q.png, F_FE_Flex.png,
-F_FE_Ext.png, log_spine.pt (torch.load(weights_only=True)).
+F_FE_Ext.png, F_FE_z.png, F_FE_error.png (the FE error of every controller), log_spine_<controller>.pt (torch.load(weights_only=True)).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
-import time
 import math
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,18 +32,21 @@ import hydra
 import torch
 from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
+from hydra.utils import to_absolute_path
 from omegaconf import OmegaConf
 
 from metarl import keys
+from metarl.cgan_training import CGANTrainConfig, ensure_cgan, load_cgan
+from metarl.data.spine_steady_state import SpineSteadyStateDataConfig, cached_spine_data
 from metarl.envs.spine import muscle_group
 from metarl.envs.spine_env import ACTIVATION, SpineEnvConfig
-from metarl.experiment import save_log
+from metarl.experiment import save_log, validate_names
 from metarl.metrics import write_json
-from metarl.modules.cmc import CMC_TORQUE, CMCConfig
-from metarl.modules.rise import RISEConfig
-from metarl.plotting import plot_activations, plot_tracking
+from metarl.modules.cgan import CGANConfig
+from metarl.modules.cmc import CMC_TORQUE
+from metarl.plotting import plot_activations, plot_latent, plot_tracking, plot_tracking_error
 from metarl.rollout import LOG_KEYS, run_closed_loop
-from metarl.spine_loop import SPINE_RISE, make_spine_loop
+from metarl.spine_loop import SPINE_CONTROLLERS, SpineControllerConfig, best_spine_latent, make_spine_loop
 
 log = logging.getLogger("spine")
 
@@ -52,37 +60,56 @@ class SpineRecipe:
 
     env: SpineEnvConfig = field(default_factory=lambda: SpineEnvConfig(t_final=12.0, load_time=8.0))
     """the spines, the reference (flexion to 50 deg and back, 1.5 s) and the load (100 N down at the torso from 8 s)"""
-    gains: RISEConfig = field(default_factory=lambda: dataclasses.replace(SPINE_RISE))
-    """RISE on the 3 virtual DoF (the paper gives no spine gains; k 300, beta 50, alpha 10, lambda0 10 measured to track)"""
-    cmc: CMCConfig = field(default_factory=CMCConfig)
-    """the static optimisation"""
+    controllers: list[str] = field(default_factory=lambda: ["rise", "cgan_z0", "direct"])
+    """controllers to run, each on the same spines (rise, cgan_z0, direct); the last one's activations and z are drawn"""
+    gains: SpineControllerConfig = field(default_factory=SpineControllerConfig)
+    """RISE, the direct approach, CMC and the CGAN checkpoint (None = train and cache the spine's CGAN)"""
+    cgan_data: SpineSteadyStateDataConfig = field(default_factory=SpineSteadyStateDataConfig)
+    """the spine's steady-state data the CGAN is trained on (when gains.cgan_checkpoint is None)"""
+    cgan_model: CGANConfig = field(default_factory=CGANConfig)
+    """sizes of the spine's CGAN"""
+    cgan_train: CGANTrainConfig = field(default_factory=lambda: CGANTrainConfig(steps=4000))
+    """its optimisation"""
+    cgan_cache: str = "checkpoints"
+    """folder of the cached data set and CGAN (relative to the launch folder)"""
     recovery_tol_deg: float = 2.0
     """recovered once the flexion-extension error stays below this (deg)"""
     log_every: int = 5
-    """keep every n-th control period in the log and figures (metrics use every period)"""
+    """keep every n-th control period in the logs and figures (metrics use every period)"""
     progress: bool = True
-    """show a progress bar"""
+    """show progress bars"""
 
 
 ConfigStore.instance().store(name="spine", node=SpineRecipe)
 
 
-def run(cfg: SpineRecipe, out: Path) -> dict:
+def check(cfg: SpineRecipe) -> SpineControllerConfig:
+    """Validate everything before simulating (training and caching the spine's CGAN first if a
+    controller needs one and no checkpoint is given); returns the gains with the checkpoint."""
+    validate_names(cfg.controllers, SPINE_CONTROLLERS, "controllers")
     if cfg.log_every < 1 or not (math.isfinite(cfg.recovery_tol_deg) and cfg.recovery_tol_deg > 0):
         raise ValueError(f"log_every >= 1 and recovery_tol_deg > 0 needed, got {cfg.log_every}, {cfg.recovery_tol_deg}")
-    loop, policy = make_spine_loop(cfg.env, cfg.gains, cfg.cmc)
-    out.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    trajectory = run_closed_loop(loop, policy, log_keys=(*LOG_KEYS, ACTIVATION, CMC_TORQUE, ("spine", "markers")), progress=cfg.progress,
-                                 desc="spine", partial_log_path=out / "partial_log_spine.pt")
-    real_time = cfg.env.t_final / (time.perf_counter() - t0)
-    env = loop.base_env
+    make_spine_loop(dataclasses.replace(cfg.env, batch_size=1), "rise", cfg.gains)  # env and RISE/CMC errors before any training
+    gains = cfg.gains
+    if any(c != "rise" for c in cfg.controllers) and gains.cgan_checkpoint is None:
+        cache = to_absolute_path(cfg.cgan_cache)
+        data = cached_spine_data(cfg.cgan_data, cache, cfg.progress)
+        path = ensure_cgan(cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, cache, cfg.progress, data=data)
+        gains = dataclasses.replace(gains, cgan_checkpoint=str(path))
+    elif gains.cgan_checkpoint is not None:
+        gains = dataclasses.replace(gains, cgan_checkpoint=to_absolute_path(gains.cgan_checkpoint))
+    for c in cfg.controllers:
+        if c != "rise":
+            make_spine_loop(dataclasses.replace(cfg.env, batch_size=1), c, gains)
+    return gains
+
+
+def summarise(trajectory, cfg: SpineRecipe, period: float) -> dict:
     t = trajectory[keys.TIME][0, :, 0]
     err = torch.rad2deg(trajectory[keys.POS] - trajectory[keys.REF_POS])  # (B, T, 3)
     fe = err[..., 0]
     summary = {"rms_fe_deg_before_load": None, "rms_fe_deg_after": None, "recovery_s": None}
     t_load = cfg.env.load_time
-    period = 2 * math.pi / env.reference.omega
     if t_load is not None:
         before = (t >= t_load - period) & (t < t_load)
         summary["rms_fe_deg_before_load"] = fe[:, before].pow(2).mean(-1).sqrt().tolist()
@@ -91,38 +118,72 @@ def run(cfg: SpineRecipe, out: Path) -> dict:
         summary["recovery_s"] = 0.0 if last is None else float(t[last] - t_load)
         reconverged = t >= (t_load if last is None else float(t[last]))
         summary["rms_fe_deg_after"] = fe[:, reconverged].pow(2).mean(-1).sqrt().tolist()
+        summary["rms_fe_deg_last_period"] = fe[:, t >= t[-1] - period].pow(2).mean(-1).sqrt().tolist()
     else:
         summary["rms_fe_deg_after"] = fe[:, t >= period].pow(2).mean(-1).sqrt().tolist()
     summary["max_other_dof_error_deg"] = float(err[:, t >= period, 1:].abs().max())
     summary["saturated_muscles_max"] = int((trajectory[ACTIVATION] >= 0.999).sum(-1).max())
-    names = [env._base.actuator(int(i)).name for i in env.muscles]
-    decimated = trajectory[:, :: cfg.log_every]
-    logs = {"RISE + CMC": decimated}
-    events = {"load": t_load} if t_load is not None else {}
-    plot_tracking(logs, out / "F_FE_q.png", title="flexion-extension: the virtual DoF (negative flex_extension = flexion)", events=events)
-    for fig, groups, label in (("F_FE_Flex", FLEXORS, "flexors"), ("F_FE_Ext", EXTENSORS, "extensors")):
-        cols = [k for k, n in enumerate(names) if muscle_group(n) in groups and n.endswith("_r")]
-        plot_activations(decimated, cols, [names[k] for k in cols], out / f"{fig}.png", title=f"activations of the right-hand {label}", events=events)
-    save_log(decimated, out / "log_spine.pt", cfg.log_every)
-    text = ("# Spine: flexion-extension to 50 deg and back (1.5 s), RISE + CMC on MyoTorso (162 muscles)\n\n"
-            f"Load {cfg.env.load_force} N at the torso from {t_load} s; {cfg.env.batch_size} plant(s), uncertainty +-{cfg.env.uncertainty_pct:g} %.\n\n"
-            "| | value |\n|---|---|\n"
-            f"| FE RMS error over the period before the load (deg) | {fmt(summary['rms_fe_deg_before_load'])} |\n"
-            f"| FE RMS error once re-converged (deg, target <= 2) | {fmt(summary['rms_fe_deg_after'])} |\n"
-            f"| recovery after the load (s, target <= 1.5; error back within {cfg.recovery_tol_deg:g} deg for good) | {summary['recovery_s']} |\n"
-            f"| max error of lateral bending / axial rotation (deg) | {summary['max_other_dof_error_deg']:.3f} |\n"
-            f"| most muscles saturated at once | {summary['saturated_muscles_max']} |\n"
-            f"| closed loop (CMC included) speed | {real_time:.2f}x real time (target >= 5x) |\n")
-    (out / "table_spine.md").write_text(text)
-    write_json({"config": OmegaConf.to_container(OmegaConf.structured(cfg)), "summary": summary, "real_time_factor": real_time}, out / "spine.json")
-    log.info("results in %s\n%s", out, text)
     return summary
 
 
-def fmt(values) -> str:
+def run(cfg: SpineRecipe, out: Path) -> dict:
+    gains = check(cfg)
+    out.mkdir(parents=True, exist_ok=True)
+    logs, summaries = {}, {}
+    for name in cfg.controllers:
+        loop, policy = make_spine_loop(cfg.env, name, gains)
+        extra = (keys.LATENT_Z,) if name != "rise" else ()
+        t0 = time.perf_counter()
+        trajectory = run_closed_loop(loop, policy, log_keys=(*LOG_KEYS, ACTIVATION, CMC_TORQUE, ("spine", "markers"), *extra), progress=cfg.progress,
+                                     desc=f"spine {name}", partial_log_path=out / f"partial_log_spine_{name}.pt")
+        real_time = cfg.env.t_final / (time.perf_counter() - t0)
+        env = loop.base_env
+        period = 2 * math.pi / env.reference.omega
+        summaries[name] = {**summarise(trajectory, cfg, period), "real_time_factor": real_time}
+        logs[name] = trajectory[:, :: cfg.log_every]
+        save_log(logs[name], out / f"log_spine_{name}.pt", cfg.log_every)
+    t_load = cfg.env.load_time
+    events = {"load": t_load} if t_load is not None else {}
+    last = cfg.controllers[-1]
+    names = [env._base.actuator(int(i)).name for i in env.muscles]
+    plot_tracking(logs, out / "F_FE_q.png", title="flexion-extension: the virtual DoF (negative flex_extension = flexion)", events=events)
+    plot_tracking_error(logs, out / "F_FE_error.png", joint=0, title="flexion-extension tracking error", events=events)
+    for fig, groups, label in (("F_FE_Flex", FLEXORS, "flexors"), ("F_FE_Ext", EXTENSORS, "extensors")):
+        cols = [k for k, n in enumerate(names) if muscle_group(n) in groups and n.endswith("_r")]
+        plot_activations(logs[last], cols, [names[k] for k in cols], out / f"{fig}.png", title=f"activations of the right-hand {label} ({last})", events=events)
+    best = {}
+    if last != "rise":
+        cgan, _ = load_cgan(gains.cgan_checkpoint)
+        spans = {"best z, no load": ([0.0, 0.0, 0.0], (0.0, t_load if t_load is not None else cfg.env.t_final))}
+        if t_load is not None:
+            spans["best z, loaded"] = (cfg.env.load_force, (t_load, cfg.env.t_final))
+        for label, (force, span) in spans.items():
+            z, rel = best_spine_latent(cgan, env, force)
+            best[label] = {"z": z[0].tolist(), "relative_error": float(rel[0])}
+            spans[label] = (z[0], span)
+        plot_latent({last: logs[last]}, out / "F_FE_z.png", title=f"the latent z of {last} (plant 0)", events=events, targets=spans)
+    text = ("# Spine: flexion-extension to 50 deg and back (1.5 s) on MyoTorso (162 muscles), torques -> CMC\n\n"
+            f"Load {cfg.env.load_force} N at the torso from {t_load} s; {cfg.env.batch_size} plant(s), uncertainty +-{cfg.env.uncertainty_pct:g} %.\n\n"
+            "| controller | FE RMS before the load (deg) | FE RMS once re-converged (deg, target <= 2) | FE RMS over the last period (deg) | "
+            f"recovery (s, target <= 1.5; within {cfg.recovery_tol_deg:g} deg for good) | max LB / AR error (deg) | most muscles saturated | speed (x real time, target >= 5) |\n"
+            "|---|---|---|---|---|---|---|---|\n")
+    for name, s in summaries.items():
+        text += (f"| {name} | {fmt(s['rms_fe_deg_before_load'])} | {fmt(s['rms_fe_deg_after'])} | {fmt(s.get('rms_fe_deg_last_period'))} | {s['recovery_s']} | "
+                 f"{s['max_other_dof_error_deg']:.3f} | {s['saturated_muscles_max']} | {s['real_time_factor']:.2f} |\n")
+    if best:
+        z_end = logs[last][keys.LATENT_Z][0, -1].tolist()
+        text += f"\n{last}: z at the end {fmt(z_end)}; " + "; ".join(f"{k}: {fmt(v['z'])} (generator error there {v['relative_error']:.3f})" for k, v in best.items()) + "\n"
+    (out / "table_spine.md").write_text(text)
+    write_json({"config": OmegaConf.to_container(OmegaConf.structured(cfg)), "cgan_checkpoint": gains.cgan_checkpoint, "summary": summaries, "best_latent": best},
+               out / "spine.json")
+    log.info("results in %s\n%s", out, text)
+    return summaries
+
+
+def fmt(values, digits: int = 3) -> str:
     if values is None:
         return "–"
-    return ", ".join(f"{v:.2f}" for v in values)
+    return ", ".join(f"{v:.{digits}f}" for v in values)
 
 
 @hydra.main(version_base=None, config_name="spine")

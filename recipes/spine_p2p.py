@@ -44,7 +44,7 @@ from metarl.planning.marker_ik import MarkerIK, MarkerKinematics
 from metarl.planning.tfs_planning import TrajectoryPlanConfig, plan_tfs
 from metarl.plotting import plot_activations, plot_marker_paths, plot_tracking
 from metarl.rollout import LOG_KEYS, run_closed_loop
-from metarl.spine_loop import SPINE_RISE, make_spine_loop
+from metarl.spine_loop import SPINE_RISE, SpineControllerConfig, make_spine_loop
 
 log = logging.getLogger("spine_p2p")
 MODES = ("P2POSC", "P2PREG")
@@ -113,7 +113,7 @@ def run(cfg: SpineP2PRecipe, out: Path) -> dict:
     C, report = plan_tfs(q0, qf, plan_cfg)
     env_cfg = SpineEnvConfig(reference=reference_from_coeffs(C, plan_cfg.period), t_final=cfg.t_final,
                              hold_after=plan_cfg.period / 2 if cfg.mode == "P2PREG" else None)
-    loop, policy = make_spine_loop(env_cfg, cfg.gains, cfg.cmc)
+    loop, policy = make_spine_loop(env_cfg, "rise", SpineControllerConfig(rise=cfg.gains, cmc=cfg.cmc))
     out.mkdir(parents=True, exist_ok=True)
     trajectory = run_closed_loop(loop, policy, log_keys=(*LOG_KEYS, ACTIVATION, MARKERS), progress=cfg.progress, desc=cfg.mode,
                                  partial_log_path=out / f"partial_log_{cfg.mode}.pt")

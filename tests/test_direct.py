@@ -160,8 +160,27 @@ def test_adaptor_laws_by_hand():
     torch.testing.assert_close(next_int, 1e-3 * expected * (e * e).sum())
     # eq4.14: z = z0 + w^T e - integral
     lat = LatentFromAdaptor(torch.tensor([[0.5, 0.0, -0.5]], dtype=torch.float64), "eq4.14")
-    z, _ = lat(e, torch.zeros(1, 1, dtype=torch.bool), next_w, next_int, torch.zeros(1, 2, dtype=torch.float64))
+    z, integral, _ = lat(e, torch.zeros(1, 1, dtype=torch.bool), next_w, next_int, torch.zeros(1, 2, dtype=torch.float64))
     torch.testing.assert_close(z, torch.tensor([[0.5, 0.0, -0.5]], dtype=torch.float64) + (next_w * e.unsqueeze(-2)).sum(-1) - next_int)
+    assert torch.equal(integral, next_int)  # no bound: the integral passes through
+
+
+def test_latent_projection_clips_and_reanchors_the_integral():
+    z0 = torch.tensor([[0.5, 0.0, -0.5]], dtype=torch.float64)
+    w = torch.tensor([[[4.0, 0.0], [0.0, 1.0], [-6.0, 0.0]]], dtype=torch.float64)  # (1, l_z, n)
+    e, no = torch.tensor([[1.0, 0.5]], dtype=torch.float64), torch.zeros(1, 1, dtype=torch.bool)
+    integral = torch.tensor([[0.5, 0.0, 0.0]], dtype=torch.float64)
+    raw = z0 + (w * e.unsqueeze(-2)).sum(-1) - integral  # [4.0, 0.5, -6.5]
+    z, re_anchored, _ = LatentFromAdaptor(z0, "eq4.14", z_bound=2.0)(e, no, w, integral, torch.zeros(1, 2, dtype=torch.float64))
+    torch.testing.assert_close(z, torch.tensor([[2.0, 0.5, -2.0]], dtype=torch.float64))
+    torch.testing.assert_close(re_anchored, integral + raw - z)
+    # the re-anchored integral puts eq4.14 exactly on the bound, so the law continues from there
+    torch.testing.assert_close(z0 + (w * e.unsqueeze(-2)).sum(-1) - re_anchored, z)
+    zg, ig, _ = LatentFromAdaptor(z0, "gradient", z_bound=0.25)(e, no, w, integral, torch.zeros(1, 2, dtype=torch.float64))
+    torch.testing.assert_close(zg, (z0 + (w * e.unsqueeze(-2)).sum(-1)).clamp(-0.25, 0.25))
+    assert torch.equal(ig, integral)
+    with pytest.raises(ValueError, match="z_bound"):
+        DirectConfig(z_bound=0.0)
 
 
 def test_generator_jacobian_matches_autograd():

@@ -84,9 +84,9 @@ def test_cmc_on_the_spine_matches_osqp(spine):
 
 
 def spine_loop(cfg):
-    from metarl.spine_loop import SPINE_RISE, make_spine_loop
+    from metarl.spine_loop import SPINE_RISE, SpineControllerConfig, make_spine_loop
 
-    return make_spine_loop(cfg, SPINE_RISE, CMCConfig())
+    return make_spine_loop(cfg, "rise", SpineControllerConfig(rise=SPINE_RISE, cmc=CMCConfig()))
 
 
 def test_spine_env_specs_fast_path_and_seeding():

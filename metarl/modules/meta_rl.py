@@ -74,6 +74,8 @@ class DirectConfig:
     delta_i^2 (Kamalapurkar et al. 2016), stable for any feature rate (see data/replay.py)"""
     z_law: str = "eq4.14"
     """eq4.14 (the paper's implementable law) or gradient (z = z0 + w^T (e - e(0)))"""
+    z_bound: float | None = None
+    """project z onto |z_j| <= z_bound (with anti-windup of eq4.14's integral); None = unbounded (the paper)"""
 
     def __post_init__(self):
         if self.replay_gradient not in REPLAY_GRADIENTS:
@@ -90,6 +92,8 @@ class DirectConfig:
             vals = getattr(self, name)
             if not vals or not all(math.isfinite(x) and x > 0 for x in vals):
                 raise ValueError(f"direct.{name} must be finite positive values, got {vals}")
+        if self.z_bound is not None and not (math.isfinite(self.z_bound) and self.z_bound > 0):
+            raise ValueError(f"direct.z_bound must be finite and > 0 (or None), got {self.z_bound}")
         if len(self.input_scale) != 5:
             raise ValueError(f"direct.input_scale needs 5 scales (x-tilde, x-tilde_dot, x_d, x_d_dot, u), got {self.input_scale}")
 
@@ -101,11 +105,19 @@ class DirectConfig:
 
 
 class LatentFromAdaptor(nn.Module):
-    """z(t) from the adaptor state (eq4.14, or the gradient law), before the CGAN policy."""
+    """z(t) from the adaptor state (eq4.14, or the gradient law), before the CGAN policy.
 
-    def __init__(self, z_init: torch.Tensor, law: str):
+    With ``z_bound``, z is projected onto the box |z_j| <= z_bound (the generator is only
+    meaningful near the latents it was trained on; parameter projection keeps the estimate
+    bounded, Ioannou & Sun 1996, ch. 4.10). Under eq4.14 the integral is re-anchored when z is
+    clipped (back-calculation: the excess goes into the integral, so the law continues from the
+    bound instead of winding up beyond it); the gradient law is clipped only. Returns z, the
+    (re-anchored) integral and e(0).
+    """
+
+    def __init__(self, z_init: torch.Tensor, law: str, z_bound: float | None = None):
         super().__init__()
-        self.z_init, self.law = z_init.to(torch.float64), law
+        self.z_init, self.law, self.z_bound = z_init.to(torch.float64), law, z_bound
 
     def forward(self, e, is_init, w, integral, e0):
         e0 = torch.where(is_init, e, e0)
@@ -113,7 +125,12 @@ class LatentFromAdaptor(nn.Module):
             z = self.z_init + (w * e.unsqueeze(-2)).sum(-1) - integral  # w(0) = 0: no w(0)^T e(0) term
         else:
             z = self.z_init + (w * (e - e0).unsqueeze(-2)).sum(-1)
-        return z, e0
+        if self.z_bound is not None:
+            clipped = z.clamp(-self.z_bound, self.z_bound)
+            if self.law == "eq4.14":
+                integral = integral + (z - clipped)
+            z = clipped
+        return z, integral, e0
 
 
 class CriticUpdate(nn.Module):
@@ -175,9 +192,9 @@ def make_direct_modules(cfg: DirectConfig, z_init: torch.Tensor, n_dof: int, dt:
     if not (math.isfinite(dt) and dt > 0):
         raise ValueError(f"dt must be finite and > 0, got {dt}")
     latent = TensorModule(
-        LatentFromAdaptor(z_init, cfg.z_law),
+        LatentFromAdaptor(z_init, cfg.z_law, cfg.z_bound),
         in_keys=[keys.REG_E, keys.IS_INIT, keys.ADAPT_W, keys.ADAPT_INTEGRAL, ("adapt", "e0")],
-        out_keys=[keys.LATENT_Z, ("next", "adapt", "e0")],
+        out_keys=[keys.LATENT_Z, keys.ADAPT_INTEGRAL, ("next", "adapt", "e0")],
     )
     critic = CriticUpdate(cfg, n_dof, dt)
     critic_module = TensorModule(
