@@ -133,27 +133,6 @@ def test_bad_spine_settings_are_rejected():
             SpineEnvConfig(**bad)
 
 
-def test_spine_recipe_writes_table_figures_and_log(tmp_path):
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    root = Path(__file__).resolve().parents[1]
-    out = tmp_path / "run"
-    res = subprocess.run([sys.executable, str(root / "recipes" / "spine.py"), "env.t_final=1.6", "env.load_time=0.8", "progress=false", f"hydra.run.dir={out}"],
-                         cwd=tmp_path, capture_output=True, text=True, timeout=600)
-    assert res.returncode == 0, res.stderr[-3000:]
-    table = (out / "table_spine.md").read_text()
-    assert "FE RMS error once re-converged" in table and "real time" in table
-    for fig in ("F_FE_q", "F_FE_Flex", "F_FE_Ext"):
-        assert (out / f"{fig}.png").stat().st_size > 10_000
-    log = torch.load(out / "log_spine.pt", weights_only=True)
-    assert log["muscle/activation"].shape == (1, 160, 162)
-    res = subprocess.run([sys.executable, str(root / "recipes" / "spine.py"), "gains.lambda0=[1.0]", f"hydra.run.dir={tmp_path / 'bad'}"],
-                         cwd=tmp_path, capture_output=True, text=True, timeout=600)
-    assert res.returncode != 0 and "need 3 entries" in res.stderr
-
-
 def test_p2p_recipe_plans_tracks_and_draws(tmp_path):
     import json
     import subprocess

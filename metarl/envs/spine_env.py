@@ -136,7 +136,20 @@ class SpineEnv(EnvBase):
         p = self.cfg.uncertainty_pct / 100
         B, base = self.batch_size[0], self._base
         draw = lambda n: 1.0 + p * (2 * self.rng.random((B, n)) - 1)  # noqa: E731
-        self.factors = {"mass": draw(base.nbody), "peak_force": draw(base.nu), "passive": draw(base.nu)}
+        self.set_factors({"mass": draw(base.nbody), "peak_force": draw(base.nu), "passive": draw(base.nu)})
+
+    def set_factors(self, factors: dict) -> None:
+        """Rebuild the plants with the given uncertainty factors (arrays (B, nbody) for "mass", (B, nu) for
+        "peak_force" and "passive": multipliers of MyoTorso's values), e.g. one plant of another batch."""
+        B, base = self.batch_size[0], self._base
+        shapes = {"mass": (B, base.nbody), "peak_force": (B, base.nu), "passive": (B, base.nu)}
+        if set(factors) != set(shapes):
+            raise ValueError(f"factors need the keys {sorted(shapes)}, got {sorted(factors)}")
+        factors = {k: np.asarray(v, dtype=float) for k, v in factors.items()}
+        for k, shape in shapes.items():
+            if factors[k].shape != shape or not (np.isfinite(factors[k]).all() and (factors[k] > 0).all()):
+                raise ValueError(f"factors[{k!r}] must be finite, positive and of shape {shape}, got {factors[k].shape}")
+        self.factors = factors
         self.physics = []
         for i in range(B):
             physics = self._dm.Physics.from_model(self._dm.wrapper.MjModel(copy.deepcopy(self._base)))  # 20 ms vs 350 ms to rebuild

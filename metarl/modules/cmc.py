@@ -86,10 +86,12 @@ def static_optimisation(A: torch.Tensor, b: torch.Tensor, tau: torch.Tensor, cfg
     lam = np.zeros((B, d)) if lam0 is None else np.array(lam0, dtype=np.float64)
     ridge = np.eye(d) / (2 * w)
     g, a, z, Aa = _dual(A, c, lam, w)
+    done = np.zeros(B, dtype=bool)  # a plant stops at its own convergence: batched == each plant alone
     it = 0
     for it in range(1, cfg.max_iterations + 1):
         grad = Aa + c - lam / (2 * w)
-        if np.abs(grad).max() < cfg.tolerance:
+        done |= np.abs(grad).max(-1) < cfg.tolerance
+        if done.all():
             it -= 1
             break
         free = ((z >= 0) & (z < 1)).astype(np.float64)  # z = 0 counts as free: a start at lambda = 0 moves
@@ -103,13 +105,16 @@ def static_optimisation(A: torch.Tensor, b: torch.Tensor, tau: torch.Tensor, cfg
             best = g_trial.argmax(0)
             g_best = g_trial[best, np.arange(B)]
             fallback = ~up & (g_best > g)
-            if not (up | fallback).any():  # at the optimum to rounding
-                break
-            lam_new = np.where(up[:, None], lam + direction, np.where(fallback[:, None], trial[best, np.arange(B)], lam))
-            g_new, a_new, z_new, Aa_new = _dual(A, c, lam_new, w)
+            done |= ~(up | fallback)  # at the optimum to rounding
+            lam = np.where(up[:, None] & ~done[:, None], lam + direction, np.where(fallback[:, None] & ~done[:, None], trial[best, np.arange(B)], lam))
+            g, a, z, Aa = _dual(A, c, lam, w)
+        elif done.any():
+            lam = np.where(done[:, None], lam, lam + direction)
+            g, a, z, Aa = _dual(A, c, lam, w)
         else:
-            lam_new = lam + direction
-        lam, g, a, z, Aa = lam_new, g_new, a_new, z_new, Aa_new
+            lam, g, a, z, Aa = lam + direction, g_new, a_new, z_new, Aa_new
+        if done.all():
+            break
     t = torch.from_numpy
     return t(a), t(lam), t(Aa + b), it
 

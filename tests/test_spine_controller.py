@@ -1,0 +1,163 @@
+"""The spine's CGAN data (MuJoCo inverse dynamics), its CGAN feedforward and the direct Meta-RL controller on MyoTorso."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from metarl import keys
+from metarl.data.spine_steady_state import SpineInverseDynamics, SpineSteadyStateDataConfig, cached_spine_data, make_spine_steady_state_data
+from metarl.envs.spine_env import ACTIVATION, SpineEnvConfig
+from metarl.fourier import tfs_fit_period
+from metarl.rollout import run_closed_loop
+from metarl.spine_loop import SpineControllerConfig, make_spine_loop
+
+SMALL_DATA = dict(n_samples=1000)  # the recipe test passes the same settings, so it reuses this CGAN
+SMALL_STEPS = 1500
+
+
+@pytest.fixture(scope="module")
+def spine_cgan(tmp_path_factory):
+    """A small CGAN on spine data (1000 samples, 1500 steps: ~50 s), and its cache folder."""
+    from metarl.cgan_training import CGANTrainConfig, ensure_cgan
+    from metarl.modules.cgan import CGANConfig
+
+    cache = tmp_path_factory.mktemp("spine_cgan")
+    cfg = SpineSteadyStateDataConfig(**SMALL_DATA)
+    data = cached_spine_data(cfg, cache, progress=False)
+    return cache, ensure_cgan(cfg, CGANConfig(), CGANTrainConfig(steps=SMALL_STEPS), cache, progress=False, data=data)
+
+
+def last_period_coeffs(log, omega, dt, n_u=5):
+    steps = round(2 * math.pi / omega / dt)
+    last = log[:, -steps:]
+    return tfs_fit_period(last[keys.ACTION], n_u, float(last[keys.TIME][0, 0, 0]), omega)[0]
+
+
+def test_inverse_dynamics_torque_is_what_the_closed_loop_settles_on():
+    # An uncertain spine under an 80 N load from t = 0: the virtual-DoF torque RISE + CMC requests over the
+    # third period (no model: the loop finds it through the tracking error) == MuJoCo's inverse dynamics of
+    # the same plant along the reference, and differs clearly from the unloaded plant's
+    cfg = SpineEnvConfig(uncertainty_pct=20.0, seed=3, load_time=0.0, load_force=[0.0, 0.0, -80.0], t_final=4.5)
+    loop, policy = make_spine_loop(cfg, "rise")
+    env = loop.base_env
+    closed = last_period_coeffs(run_closed_loop(loop, policy, log_keys=(keys.TIME, keys.ACTION), progress=False), env.reference.omega, env.dt)
+    inv = SpineInverseDynamics(cfg.model)
+    S = 64
+    t = torch.arange(S, dtype=torch.float64) / S * (2 * math.pi / env.reference.omega)
+    x, xd, xdd = (env.reference(t, r).numpy() for r in range(3))
+
+    def coeffs(load):
+        u = inv(env.factors["mass"][0], np.asarray(load), x, xd, xdd)
+        return tfs_fit_period(torch.from_numpy(u)[None], 5, 0.0, env.reference.omega)[0]
+
+    loaded, unloaded = coeffs([0.0, 0.0, -80.0]), coeffs([0.0, 0.0, 0.0])
+    rel = lambda a, b: float((a - b).norm() / b.norm())  # noqa: E731
+    assert rel(closed, loaded) < 0.04
+    assert rel(unloaded, loaded) > 0.15
+    # the plant's masses matter too: the nominal spine's torque is off by more than the loop's agreement
+    nominal = tfs_fit_period(torch.from_numpy(inv(np.ones(inv.model.nbody), np.array([0.0, 0.0, -80.0]), x, xd, xdd))[None], 5, 0.0, env.reference.omega)[0]
+    assert rel(nominal, loaded) > rel(closed, loaded)
+
+
+def test_spine_data_is_seeded_cached_and_checked(tmp_path):
+    cfg = SpineSteadyStateDataConfig(n_samples=12, seed=4)
+    a, b = make_spine_steady_state_data(cfg), make_spine_steady_state_data(cfg)
+    assert all(torch.equal(a[k], b[k]) for k in a.keys())
+    assert a["u_coeffs"].shape == (12, 3, 11) and a["x_coeffs"].shape == (12, 3, 3) and a["params"].shape == (12, 17)
+    loaded = a["params"][:, -1] > 0
+    assert bool(loaded.any()) and bool((~loaded).any())
+    torch.testing.assert_close(a["load"][:, 2], -a["params"][:, -1])  # straight down, of the sampled size
+    # the stored u is the TFS of the coefficients (the D1 <-> D2 encoding)
+    torch.testing.assert_close(tfs_fit_period(a["u"], 5, 0.0, a["omega"][:, None, None]), a["u_coeffs"])
+    first = cached_spine_data(cfg, tmp_path, progress=False)
+    files = list(tmp_path.glob("spine_data_*.pt"))
+    assert len(files) == 1 and all(torch.equal(first[k], a[k]) for k in a.keys())
+    assert all(torch.equal(cached_spine_data(cfg, tmp_path, progress=False)[k], a[k]) for k in a.keys())
+    deep = dataclasses.replace(cfg.trajectories, amplitude=[1.5, 0.1, 0.1])
+    with pytest.raises(ValueError, match="range of motion"):
+        make_spine_steady_state_data(dataclasses.replace(cfg, trajectories=deep))
+    for bad, msg in [({"load_direction": [0.0, 0.0, 0.0]}, "load_direction"), ({"load_fraction": 2.0}, "load_fraction"),
+                     ({"n_u": 40}, "cannot resolve"), ({"uncertainty_pct": 100.0}, "uncertainty_pct")]:
+        with pytest.raises(ValueError, match=msg):
+            SpineSteadyStateDataConfig(**bad)
+
+
+def test_spine_cgan_feedforward_beats_rise_alone(spine_cgan):
+    # the CGAN's steady-state torque (learned from inverse dynamics of other spines) as feedforward, z = 0:
+    # the flexion-extension error over the second period is well below RISE's alone on the same spine
+    _, ckpt = spine_cgan
+    cfg = SpineEnvConfig(t_final=3.0)
+    rms = {}
+    for name in ("rise", "cgan_z0"):
+        loop, policy = make_spine_loop(cfg, name, SpineControllerConfig(cgan_checkpoint=str(ckpt)))
+        log = run_closed_loop(loop, policy, log_keys=(keys.TIME, keys.POS, keys.REF_POS), progress=False)
+        fe = torch.rad2deg(log[keys.POS] - log[keys.REF_POS])[0, 750:, 0]
+        rms[name] = float(fe.pow(2).mean().sqrt())
+    assert rms["cgan_z0"] < 0.6 * rms["rise"], rms
+
+
+def test_direct_on_the_spine_two_plants_adapt_as_each_alone(spine_cgan):
+    _, ckpt = spine_cgan
+    gains = SpineControllerConfig(cgan_checkpoint=str(ckpt))
+    cfg = SpineEnvConfig(batch_size=2, uncertainty_pct=20.0, seed=5, t_final=0.4, load_time=0.2)
+    lk = (keys.LATENT_Z, ACTIVATION, keys.POS, keys.CRITIC_V)
+    loop, policy = make_spine_loop(cfg, "direct", gains)
+    both = run_closed_loop(loop, policy, log_keys=lk, progress=False)
+    assert float(both[keys.LATENT_Z].abs().max()) > 1e-4  # z adapts
+    assert not torch.allclose(both[keys.LATENT_Z][0], both[keys.LATENT_Z][1])
+    factors = loop.base_env.factors
+    for i in range(2):
+        single, policy1 = make_spine_loop(dataclasses.replace(cfg, batch_size=1), "direct", gains)
+        single.base_env.set_factors({k: v[i : i + 1] for k, v in factors.items()})
+        alone = run_closed_loop(single, policy1, log_keys=lk, progress=False)
+        for key in lk:  # the generator runs in float32, whose batched kernels round unlike one row's (as on the manipulator)
+            torch.testing.assert_close(both[key][i], alone[key][0], rtol=1e-5, atol=1e-6)
+
+
+def test_spine_controller_settings_are_checked(spine_cgan):
+    _, ckpt = spine_cgan
+    cfg = SpineEnvConfig(t_final=0.1)
+    with pytest.raises(ValueError, match="unknown spine controller"):
+        make_spine_loop(cfg, "oracle")
+    with pytest.raises(ValueError, match="cgan_checkpoint"):
+        make_spine_loop(cfg, "direct")
+    with pytest.raises(FileNotFoundError, match="no CGAN checkpoint"):
+        make_spine_loop(cfg, "direct", SpineControllerConfig(cgan_checkpoint="/nonexistent/cgan.pt"))
+    with pytest.raises(ValueError, match="z_init"):
+        make_spine_loop(cfg, "cgan_z0", SpineControllerConfig(cgan_checkpoint=str(ckpt), z_init=[0.0]))
+    loop, _ = make_spine_loop(cfg, "rise")
+    with pytest.raises(ValueError, match="factors"):
+        loop.base_env.set_factors({"mass": np.ones((1, 3))})
+
+
+def test_spine_recipe_writes_table_figures_and_logs(tmp_path, spine_cgan):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    cache, _ = spine_cgan
+    root = Path(__file__).resolve().parents[1]
+    script = str(root / "recipes" / "spine.py")
+    small = [f"cgan_cache={cache}", f"cgan_data.n_samples={SMALL_DATA['n_samples']}", f"cgan_train.steps={SMALL_STEPS}"]
+    before = sorted(p.name for p in cache.iterdir())
+    out = tmp_path / "run"
+    res = subprocess.run([sys.executable, script, "env.t_final=1.6", "env.load_time=0.8", "progress=false", *small, f"hydra.run.dir={out}"],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert sorted(p.name for p in cache.iterdir()) == before  # the cached data set and CGAN were reused
+    table = (out / "table_spine.md").read_text()
+    assert "FE RMS once re-converged" in table and all(f"| {c} |" in table for c in ("rise", "cgan_z0", "direct"))
+    for fig in ("F_FE_q", "F_FE_Flex", "F_FE_Ext", "F_FE_z", "F_FE_error"):
+        assert (out / f"{fig}.png").stat().st_size > 10_000
+    for c in ("rise", "cgan_z0", "direct"):
+        log = torch.load(out / f"log_spine_{c}.pt", weights_only=True)
+        assert log["muscle/activation"].shape == (1, 160, 162)
+    assert torch.load(out / "log_spine_direct.pt", weights_only=True)["latent/z"].shape == (1, 160, 2)
+    for args, msg in [(["gains.rise.lambda0=[1.0]"], "need 3 entries"), (["controllers=[rise,oracle]"], "unknown controllers")]:
+        res = subprocess.run([sys.executable, script, *args, f"cgan_cache={tmp_path / 'fresh'}", f"hydra.run.dir={tmp_path / 'bad'}"],
+                             cwd=tmp_path, capture_output=True, text=True, timeout=600)
+        assert res.returncode != 0 and msg in res.stderr, res.stderr[-2000:]
+        assert not (tmp_path / "fresh").exists()  # failed before generating data or training a CGAN
