@@ -7,7 +7,10 @@ The problems are MyoTorso's (the paper's 162 muscles) at postures along a flexio
 sweep with required virtual-DoF torques of the size the spine controller asks for. "cold" starts
 the dual at 0; "warm" from the previous solution of a 1 % different torque (a closed-loop step
 after the first). The torque model is MuJoCo's moment arms and the muscles' gains and passive
-forces at the current state (three mj_fwdActuation calls). Also the raw mj_step rate of the model.
+forces at the current state (two mj_fwdActuation calls and the moment arms projected on the
+virtual DoF). Also the raw mj_step rate of the model, and the spine's closed loop (the F_FE task,
+one spine, 4 s with the load at 2 s) per controller: RISE + CMC, and the direct Meta-RL controller
++ RISE + CMC (its CGAN trained and cached under checkpoints/ on first use, as recipes/spine.py does).
 """
 
 from __future__ import annotations
@@ -68,6 +71,7 @@ def main() -> None:
     torque_us = per_call_us(lambda: muscle_torque_model(model, data, ids, J), repeats)
     forward_us = per_call_us(lambda: mujoco.mj_forward(model, data), repeats)
     step_us = per_call_us(lambda: mujoco.mj_step(model, data), repeats)
+    loop_rows = closed_loop_rows(step_us)
     text = "\n".join([
         "## Computed muscle control (MyoTorso, 162 muscles)", "",
         f"Measured by `python benchmarks/cmc.py` on {platform.machine()}, torch {torch.__version__} (1 thread), mujoco {mujoco.__version__}, "
@@ -75,11 +79,44 @@ def main() -> None:
         "| B | start | Newton iterations | per call (us) | per plant (us) | target | vs target |", "|---|---|---|---|---|---|---|", *rows, "",
         f"Per step besides: the torque model A, b (moment arms, gains, passive forces) {torque_us:,.0f} us; mj_forward {forward_us:,.0f} us; "
         f"raw mj_step {step_us:,.0f} us ({1e6 / step_us:,.0f} steps/s = {2e-3 * 1e6 / step_us:.1f}x real time at dt = 2 ms).", "",
+        "### The spine's closed loop (one spine, dt = 2 ms, every step logged; raw mj_step measured in the same run)", "",
+        "| controller | per control step (us) | x real time | target | vs target | raw mj_step share |", "|---|---|---|---|---|---|", *loop_rows, "",
     ])
     if args.quick:
         print(text)
     else:
         write_section("cmc", text)
+
+
+def closed_loop_rows(step_us: float) -> list[str]:
+    from pathlib import Path
+
+    from metarl.cgan_training import CGANTrainConfig, ensure_cgan
+    from metarl.data.spine_steady_state import SpineSteadyStateDataConfig, cached_spine_data
+    from metarl.envs.spine_env import SpineEnvConfig
+    from metarl.modules.cgan import CGANConfig
+    from metarl.rollout import run_closed_loop
+    from metarl.spine_loop import SpineControllerConfig, make_spine_loop
+
+    cache = Path(__file__).resolve().parents[1] / "checkpoints"
+    data_cfg = SpineSteadyStateDataConfig()  # the recipe's defaults, so its cached CGAN is shared
+    ckpt = ensure_cgan(data_cfg, CGANConfig(), CGANTrainConfig(steps=4000), cache, progress=False, data=cached_spine_data(data_cfg, cache, progress=False))
+    rows = []
+    for name, label in (("rise", "RISE + CMC"), ("direct", "direct Meta-RL + RISE + CMC")):
+        env_cfg = SpineEnvConfig(t_final=4.0, load_time=2.0)
+        loop, policy = make_spine_loop(env_cfg, name, SpineControllerConfig(cgan_checkpoint=str(ckpt)))
+        run_closed_loop(loop, policy, progress=False)  # warm-up (numba, caches)
+        walls = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            run_closed_loop(loop, policy, progress=False)
+            walls.append(time.perf_counter() - t0)
+        us = sorted(walls)[1] / loop.base_env.n_steps * 1e6
+        factor = env_cfg.control_dt * 1e6 / us
+        verdict = "met" if factor >= 5 else f"missed: {5 / factor:.1f}x too slow"
+        rows.append(f"| {label} | {us:,.0f} | {factor:.2f} | >= 5x | {verdict} | {100 * step_us / us:.0f} % |")
+        print(rows[-1], flush=True)
+    return rows
 
 
 if __name__ == "__main__":

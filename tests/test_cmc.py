@@ -64,3 +64,16 @@ def test_bad_input_is_rejected():
         static_optimisation(A, b, tau * float("nan"), CMCConfig())
     with pytest.raises(ValueError, match="torque_weight"):
         CMCConfig(torque_weight=0.0)
+
+
+def test_cmc_module_stops_a_diverged_loop_naming_the_time():
+    from metarl.envs.tracking_env import SimulationDiverged
+    from metarl.modules.cmc import ComputedMuscleControl
+
+    rng = np.random.default_rng(3)
+    A, b = torch.from_numpy(rng.normal(size=(2, 3, 8))), torch.zeros(2, 3, dtype=torch.float64)
+    u = torch.tensor([[1.0, 0.0, 0.0], [float("nan"), 0.0, 0.0]], dtype=torch.float64)
+    t = torch.full((2, 1), 1.25, dtype=torch.float64)
+    with pytest.raises(SimulationDiverged, match=r"t = 1\.2500 s.*plants \[1\]") as err:
+        ComputedMuscleControl(CMCConfig())(t, u, A, b, torch.ones(2, 1, dtype=torch.bool), torch.zeros(2, 3, dtype=torch.float64))
+    assert err.value.t == 1.25

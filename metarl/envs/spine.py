@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+from numba import njit
 
 SPINE_DOFS = ("flex_extension", "lat_bending", "axial_rotation")
 MUSCLE_SETS = ("paper162", "all210")
@@ -117,20 +118,46 @@ def moment_arms(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
     return R
 
 
-def muscle_torque_model(model: mujoco.MjModel, data: mujoco.MjData, muscles: np.ndarray, J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def muscle_torque_model(model: mujoco.MjModel, data: mujoco.MjData, muscles: np.ndarray, J: np.ndarray, restore: bool = True,
+                        out: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(A (3, m), b (3,)): the virtual-DoF torques tau = A a + b of the selected muscles'
     activations a, every other muscle at zero activation, at the state of ``data`` (its
-    positions and velocities must be current: after mj_forward). Leaves ``data`` as it was."""
+    positions and velocities must be current: after mj_forward or mj_step1). ``restore=False``
+    leaves ``data.ctrl`` at 1 on the selected muscles and 0 elsewhere (for a caller that writes
+    the controls next); otherwise ``data`` is left as it was. ``muscles``: sorted actuator indices
+    (as :func:`select_muscles` gives them); ``out`` = arrays to write A, b into."""
     if model.na:
         raise ValueError("the torque model needs activation_dynamics=False (force = gain * ctrl + bias)")
-    ctrl = data.ctrl.copy()
+    ctrl = data.ctrl.copy() if restore else None
     data.ctrl[:] = 0.0
     mujoco.mj_fwdActuation(model, data)
     bias = data.actuator_force.copy()
     data.ctrl[muscles] = 1.0
     mujoco.mj_fwdActuation(model, data)
     gain = data.actuator_force[muscles] - bias[muscles]
-    data.ctrl[:] = ctrl
-    mujoco.mj_fwdActuation(model, data)
-    RJ = moment_arms(model, data) @ J  # (nu, 3): moment arms on the virtual DoF
-    return (RJ[muscles] * gain[:, None]).T, RJ.T @ bias
+    if restore:
+        data.ctrl[:] = ctrl
+        mujoco.mj_fwdActuation(model, data)
+    A, b = out if out is not None else (np.empty((J.shape[1], len(muscles))), np.empty(J.shape[1]))
+    _project_moments(data.actuator_moment, data.moment_rownnz, data.moment_rowadr, data.moment_colind, J, np.asarray(muscles), gain, bias, A, b)
+    return A, b
+
+
+@njit(cache=True)
+def _project_moments(moment, rownnz, rowadr, colind, J, muscles, gain, bias, A, b):
+    """A = (R J)[muscles]^T diag(gain), b = (R J)^T bias from MuJoCo's sparse moment arms R (nu, nv)."""
+    d = J.shape[1]
+    b[:] = 0.0
+    rj = np.empty(d)
+    p = 0
+    for r in range(rownnz.shape[0]):
+        rj[:] = 0.0
+        for k in range(rowadr[r], rowadr[r] + rownnz[r]):
+            for i in range(d):
+                rj[i] += moment[k] * J[colind[k], i]
+        for i in range(d):
+            b[i] += rj[i] * bias[r]
+        if p < muscles.shape[0] and muscles[p] == r:  # muscles is sorted
+            for i in range(d):
+                A[i, p] = rj[i] * gain[p]
+            p += 1

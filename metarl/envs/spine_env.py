@@ -72,7 +72,9 @@ class SpineEnvConfig:
     load_force: list[float] = field(default_factory=lambda: [0.0, 0.0, -100.0])
     """the load: a force (N, world frame) at the torso's centre of mass"""
     control_dt: float = 0.002
-    """control period (s): MyoTorso's timestep, one physics step per period"""
+    """control period (s); MuJoCo's timestep is control_dt / substeps"""
+    substeps: int = 1
+    """physics steps per control period (the activations are held over them)"""
     t_final: float = 12.0
     """episode length (s)"""
     max_angle: float = 3.0
@@ -83,6 +85,8 @@ class SpineEnvConfig:
             raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
         if not 0 <= self.uncertainty_pct < 100:
             raise ValueError(f"uncertainty_pct must be in [0, 100), got {self.uncertainty_pct}")
+        if self.substeps < 1:
+            raise ValueError(f"substeps must be >= 1, got {self.substeps}")
         for name in ("control_dt", "t_final", "max_angle"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -127,7 +131,10 @@ class SpineEnv(EnvBase):
         self._load_step = None if cfg.load_time is None else math.ceil(cfg.load_time / self.dt - 1e-6)
         self._base = base
         self._dm = dm_mujoco
+        if not np.all(np.diff(self.muscles) > 0):
+            raise ValueError("the selected muscles must be sorted actuator indices")
         self._make_spec()
+        self._constants()
         self._set_seed(cfg.seed)
 
     # --- plants -----------------------------------------------------------------------------
@@ -160,12 +167,11 @@ class SpineEnv(EnvBase):
             m.actuator_biasprm[:, 2] *= self.factors["peak_force"][i]
             m.actuator_gainprm[:, 7] *= self.factors["passive"][i]
             m.actuator_biasprm[:, 7] *= self.factors["passive"][i]
-            m.opt.timestep = self.dt
+            m.opt.timestep = self.dt / self.cfg.substeps
             mujoco.mj_setConst(m, physics.data.ptr)
             self.physics.append(physics)
         self._raw = [(ph.model.ptr, ph.data.ptr) for ph in self.physics]
-        self._k = 0
-        self._load_on = False
+        self._set_clock(0, False)
 
     # --- specs ------------------------------------------------------------------------------
     def _make_spec(self) -> None:
@@ -188,28 +194,48 @@ class SpineEnv(EnvBase):
         self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=(B,))
 
     # --- dynamics ---------------------------------------------------------------------------
-    def _stack(self, rows) -> torch.Tensor:
-        """Per-plant arrays as one (B, ...) tensor (np.stack costs ~10 us even for one row)."""
-        rows = list(rows)
-        return torch.from_numpy(rows[0][None].copy() if len(rows) == 1 else np.stack(rows))
+    def _set_clock(self, k: int, load_on: bool) -> None:
+        """The step index and the load flag, set past nn.Module.__setattr__ (~3 us per assignment)."""
+        object.__setattr__(self, "_k", k)
+        object.__setattr__(self, "_load_on", load_on)
 
-    def _observation(self, **extra) -> dict:
-        """The observation as a flat dict keyed like the spec (nested keys as tuples)."""
-        B, k = self.batch_size[0], self._k
-        Ab = [muscle_torque_model(m, d, self.muscles, self.J) for m, d in self._raw]
-        ref = self._ref_table[k].expand(B, -1, -1)
-        stack = self._stack
+    def _constants(self) -> None:
+        """Tensors that are the same at every step (returned as they are: no step writes into them)."""
+        B, n, m = self.batch_size[0], self.n_dof, self.n_muscles
+        self._t_obs = (torch.arange(self.n_steps + 1, dtype=torch.float64) * self.dt)[:, None, None].expand(-1, B, 1)
+        self._coeffs_obs = self.reference.coeffs.expand(B, -1, -1).clone()
+        self._omega_obs = torch.full((B, 1), self.reference.omega, dtype=torch.float64)
+        self._flags = {v: torch.full((B, 1), v, dtype=torch.bool) for v in (False, True)}
+        self._flags2 = {v: torch.full((B, 1), v, dtype=torch.bool) for v in (False, True)}  # truncated: not the done tensor itself
+        self._load_flags = {v: torch.full((B, 1), v, dtype=torch.bool) for v in (False, True)}
+        # one buffer row per plant per step: q (n), q_dot (n), A (n m), b (n), markers (2 x 3)
+        self._layout = tuple(int(v) for v in np.cumsum([0, n, n, n * m, n, 3 * len(MARKER_SITES)]))
+        self._sizes = tuple(b - a for a, b in zip(self._layout[:-1], self._layout[1:]))
+        self._ref_obs = self._ref_table[:, :, None].expand(-1, -1, B, -1)  # (T+1, 3, B, n): views per step, no copies
+        self._load_force, self._no_force = np.asarray(self.cfg.load_force, dtype=float), np.zeros(3)
+
+    def _observation(self, done: bool = False) -> dict:
+        """The observation as a flat dict keyed like the spec (nested keys as tuples), with the
+        flags done = truncated = ``done`` and terminated = False."""
+        B, k, n, m = self.batch_size[0], self._k, self.n_dof, self.n_muscles
+        o = self._layout
+        buf = np.empty((B, o[-1]))
+        for i, (mm, d) in enumerate(self._raw):
+            row = buf[i]
+            row[o[0] : o[1]] = d.qpos[self.qpos_of]
+            row[o[1] : o[2]] = d.qvel[self.dofs]
+            muscle_torque_model(mm, d, self.muscles, self.J, restore=False, out=(row[o[2] : o[3]].reshape(n, m), row[o[3] : o[4]]))
+            row[o[4] : o[5]] = d.site_xpos[self.sites].ravel()
+        q, q_dot, A, b, markers = torch.from_numpy(buf).split(self._sizes, dim=1)
+        ref = self._ref_obs[k]
         return {
-            keys.TIME: torch.full((B, 1), k * self.dt, dtype=torch.float64),
-            keys.POS: stack(d.qpos[self.qpos_of] for _, d in self._raw),
-            keys.VEL: stack(d.qvel[self.dofs] for _, d in self._raw),
-            keys.REF_POS: ref[:, 0].clone(), keys.REF_VEL: ref[:, 1].clone(), keys.REF_ACC: ref[:, 2].clone(),
-            keys.REF_COEFFS: self.reference.coeffs.expand(B, -1, -1).clone(),
-            keys.REF_OMEGA: torch.full((B, 1), self.reference.omega, dtype=torch.float64),
-            MUSCLE_A: stack(a for a, _ in Ab), MUSCLE_B: stack(b for _, b in Ab),
-            MARKERS: stack(d.site_xpos[self.sites] for _, d in self._raw),
-            LOAD_ON: torch.full((B, 1), self._load_on, dtype=torch.bool),
-            **extra,
+            keys.TIME: self._t_obs[k],
+            keys.POS: q, keys.VEL: q_dot,
+            keys.REF_POS: ref[0], keys.REF_VEL: ref[1], keys.REF_ACC: ref[2],
+            keys.REF_COEFFS: self._coeffs_obs, keys.REF_OMEGA: self._omega_obs,
+            MUSCLE_A: A.view(B, n, m), MUSCLE_B: b, MARKERS: markers.view(B, len(MARKER_SITES), 3),
+            LOAD_ON: self._load_flags[self._load_on],
+            "done": self._flags[done], "terminated": self._flags[False], "truncated": self._flags2[done],
         }
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
@@ -219,9 +245,8 @@ class SpineEnv(EnvBase):
             mujoco.mj_resetData(m, d)
             d.qpos[:] = self.J @ self._ref_table[0, 0].numpy()  # start on the reference, coupled joints consistent
             mujoco.mj_forward(m, d)
-        self._k, self._load_on = 0, False
-        flag = lambda: torch.zeros(*self.batch_size, 1, dtype=torch.bool)  # noqa: E731
-        return flat_to_tensordict(self._observation(done=flag(), terminated=flag(), truncated=flag()), self.batch_size)
+        self._set_clock(0, False)
+        return flat_to_tensordict(self._observation(), self.batch_size)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         return flat_to_tensordict(self.advance(tensordict.get(ACTIVATION)), self.batch_size)
@@ -233,22 +258,21 @@ class SpineEnv(EnvBase):
             raise ValueError(f"activations must have shape ({self.batch_size[0]}, {self.n_muscles}), got {tuple(act.shape)}")
         a = act.detach().to(torch.float64).clamp(0.0, 1.0).numpy()
         if self._load_step is not None and not self._load_on and self._k >= self._load_step:
-            self._load_on = True
-        force = np.asarray(self.cfg.load_force) if self._load_on else np.zeros(3)
+            self._set_clock(self._k, True)
+        force = self._load_force if self._load_on else self._no_force
         for i, (m, d) in enumerate(self._raw):
             d.ctrl[:] = 0.0
             d.ctrl[self.muscles] = a[i]
             d.xfrc_applied[self.torso, :3] = force
-            mujoco.mj_step2(m, d)  # integrate (mj_step1 of this state ran before the observation)
-            mujoco.mj_step1(m, d)  # the new state's positions, velocities, muscle lengths
-        self._k += 1
-        B = self.batch_size[0]
-        truncated = torch.full((B, 1), self._k >= self.n_steps, dtype=torch.bool)
-        obs = self._observation(done=truncated, terminated=torch.zeros((B, 1), dtype=torch.bool), truncated=truncated.clone())
+            for _ in range(self.cfg.substeps):
+                mujoco.mj_step2(m, d)  # integrate (mj_step1 of this state ran before)
+                mujoco.mj_step1(m, d)  # the new state's positions, velocities, muscle lengths
+        self._set_clock(self._k + 1, self._load_on)
+        obs = self._observation(done=self._k >= self.n_steps)
         q = obs[keys.POS]
         if not (float(q.abs().max()) <= self.cfg.max_angle):  # NaN fails too
             bad = (~(q.abs() <= self.cfg.max_angle).all(-1)).nonzero().flatten()[:4].tolist() or [0]
             raise SimulationDiverged(f"simulation diverged at t = {self._k * self.dt:.4f} s: the spine state left |q| <= {self.cfg.max_angle} rad "
                                      f"(plants {bad}); state {{'x': {q[bad].tolist()}}}", self._k * self.dt, {"x": q[bad].tolist()})
-        obs["reward"] = torch.exp(-(obs[keys.POS] - obs[keys.REF_POS]).abs().sum(-1, keepdim=True))  # eq3.19 with Q = 1, R = 0
+        obs["reward"] = torch.exp(-(q - obs[keys.REF_POS]).abs().sum(-1, keepdim=True))  # eq3.19 with Q = 1, R = 0
         return obs

@@ -18,7 +18,8 @@ multiplier of r = A a + b - tau_req,
     grad g = A a + b - tau_req - lambda / (2 w),
 
 maximised by a semi-smooth Newton method (generalised Hessian -(A_F A_F^T / 2 + I / (2 w)), F
-the muscles inside their bounds) with a batched backtracking line search (tried only where the full step does not ascend). The dual
+the muscles inside their bounds) with a backtracking line search (tried only where the full step
+does not ascend), each plant on its own until its gradient is below the tolerance. The dual
 is strongly concave, so the iteration converges from any start; in a closed loop the previous
 step's lambda (per-plant carried state) is an excellent warm start. a(lambda*) is the exact
 primal optimum (tested against OSQP on the same problems).
@@ -31,6 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from numba import njit
 from torchrl.data import Unbounded
 
 from metarl import keys
@@ -57,14 +59,118 @@ class CMCConfig:
             raise ValueError(f"cmc needs max_iterations >= 1 and a finite tolerance > 0, got {self}")
 
 
-def _dual(A, c, lam, w):
-    """g(lambda), a(lambda), z = -A^T lambda / 2 and A a for A (B, d, m), c = b - tau_req (B, d),
-    lambda (..., B, d)."""
-    z = -0.5 * (lam[..., None, :] @ A)[..., 0, :]
-    a = np.clip(z, 0.0, 1.0)
-    Aa = (A @ a[..., None])[..., 0]
-    g = (a * a).sum(-1) + (lam * (Aa + c)).sum(-1) - (lam * lam).sum(-1) / (4 * w)
-    return g, a, z, Aa
+@njit(cache=True)
+def _dual(A, c, lam, w, a, Aa):
+    """g(lambda) for one plant, A (d, m), c = b - tau_req (d,); writes a(lambda) into ``a`` and A a into ``Aa``."""
+    d, m = A.shape
+    g = 0.0
+    for j in range(m):
+        zj = 0.0
+        for i in range(d):
+            zj -= 0.5 * lam[i] * A[i, j]
+        a[j] = min(max(zj, 0.0), 1.0)
+        g += a[j] * a[j]
+    for i in range(d):
+        s = 0.0
+        for j in range(m):
+            s += A[i, j] * a[j]
+        Aa[i] = s
+        g += lam[i] * (s + c[i]) - lam[i] * lam[i] / (4 * w)
+    return g
+
+
+@njit(cache=True)
+def _solve_spd(H, r):
+    """H x = r for a small symmetric positive definite H (Cholesky, in place on copies)."""
+    d = H.shape[0]
+    L = np.zeros((d, d))
+    for i in range(d):
+        for k in range(i + 1):
+            s = H[i, k]
+            for j in range(k):
+                s -= L[i, j] * L[k, j]
+            L[i, k] = math.sqrt(s) if i == k else s / L[k, k]
+    y = np.empty(d)
+    for i in range(d):
+        s = r[i]
+        for j in range(i):
+            s -= L[i, j] * y[j]
+        y[i] = s / L[i, i]
+    x = np.empty(d)
+    for i in range(d - 1, -1, -1):
+        s = y[i]
+        for j in range(i + 1, d):
+            s -= L[j, i] * x[j]
+        x[i] = s / L[i, i]
+    return x
+
+
+@njit(cache=True)
+def _all_finite(x):
+    for v in x.ravel():
+        if not np.isfinite(v):
+            return False
+    return True
+
+
+@njit(cache=True)
+def _solve_batch(A, b, tau, lam, w, tol, max_it, steps):
+    """The dual semi-smooth Newton method for each plant on its own (so a batch gives exactly
+    what each plant alone would): activations (B, m), lambda (B, d), the torque A a + b (B, d),
+    most iterations; (None, ..., -1) if an input is not finite (checked before any work)."""
+    B, d, m = A.shape
+    if not (_all_finite(A) and _all_finite(b) and _all_finite(tau) and _all_finite(lam)):
+        return np.empty((0, m)), lam, b, -1
+    c = b - tau
+    a_out, Aa_out, lam_out = np.empty((B, m)), np.empty((B, d)), lam.copy()
+    most = 0
+    a_new, Aa_new, a_try, Aa_try = np.empty(m), np.empty(d), np.empty(m), np.empty(d)
+    H = np.empty((d, d))
+    for p in range(B):
+        Ap, cp, lp = A[p], c[p], lam_out[p]
+        a, Aa = a_out[p], Aa_out[p]
+        g = _dual(Ap, cp, lp, w, a, Aa)
+        it = 0
+        for it in range(1, max_it + 1):
+            grad = Aa + cp - lp / (2 * w)
+            if np.abs(grad).max() < tol:
+                it -= 1
+                break
+            H[:] = 0.0  # -(generalised Hessian of g): A_F A_F^T / 2 + I / (2 w), F = muscles inside their bounds
+            for j in range(m):
+                zj = 0.0
+                for q in range(d):
+                    zj -= 0.5 * lp[q] * Ap[q, j]
+                if zj >= 0.0 and zj < 1.0:  # z = 0 counts as free: a start at lambda = 0 moves
+                    for i in range(d):
+                        for k in range(i + 1):
+                            H[i, k] += 0.5 * Ap[i, j] * Ap[k, j]
+            for i in range(d):
+                H[i, i] += 1.0 / (2 * w)
+                for k in range(i):
+                    H[k, i] = H[i, k]
+            direction = _solve_spd(H, grad)  # the Newton ascent direction
+            g_new = _dual(Ap, cp, lp + direction, w, a_new, Aa_new)
+            if g_new > g:
+                lp += direction
+                g = g_new
+                a[:], Aa[:] = a_new, Aa_new
+                continue
+            best, g_best = -1, g  # backtrack: the best of the shorter steps, if any ascends
+            for k in range(steps.shape[0]):
+                g_try = _dual(Ap, cp, lp + steps[k] * direction, w, a_try, Aa_try)
+                if g_try > g_best:
+                    best, g_best = k, g_try
+            if best < 0:
+                break  # at the optimum to rounding
+            lp += steps[best] * direction
+            g = _dual(Ap, cp, lp, w, a, Aa)
+        most = max(most, it)
+    return a_out, lam_out, Aa_out + b, most
+
+
+class NonFiniteProblem(ValueError):
+    """The static optimisation was given non-finite numbers."""
 
 
 def static_optimisation(A: torch.Tensor, b: torch.Tensor, tau: torch.Tensor, cfg: CMCConfig, lam0: torch.Tensor | None = None):
@@ -72,51 +178,32 @@ def static_optimisation(A: torch.Tensor, b: torch.Tensor, tau: torch.Tensor, cfg
     tau(a) = A a + b, A (B, d, m), b (B, d).
 
     Returns (a, lambda (B, d) — the warm start of the next call —, the achieved torque A a + b,
-    Newton iterations used), as float64 tensors. Raises ValueError on wrong shapes or
-    non-finite input. Runs in numpy: for these small dense problems its per-call overhead is a
-    fraction of torch's (the solve is the CMC step of every control period)."""
+    Newton iterations used (the most of any plant)), as float64 tensors. Raises ValueError on
+    wrong shapes or non-finite input. Compiled with numba (cached on disk after the first call):
+    per plant a few Newton steps of O(d^2 m) loops, no per-operation overhead."""
     if A.ndim != 3 or tuple(b.shape) != tuple(A.shape[:2]) or tuple(tau.shape) != tuple(A.shape[:2]):
         raise ValueError(f"need A (B, d, m), b and tau (B, d); got {tuple(A.shape)}, {tuple(b.shape)}, {tuple(tau.shape)}")
-    A, b, tau = (np.asarray(x, dtype=np.float64) for x in (A, b, tau))
-    if not (np.isfinite(A).all() and np.isfinite(b).all() and np.isfinite(tau).all()):
-        raise ValueError("static optimisation: A, b and the required torques must be finite")
-    w = cfg.torque_weight
-    B, d, _ = A.shape
-    c = b - tau
-    lam = np.zeros((B, d)) if lam0 is None else np.array(lam0, dtype=np.float64)
-    ridge = np.eye(d) / (2 * w)
-    g, a, z, Aa = _dual(A, c, lam, w)
-    done = np.zeros(B, dtype=bool)  # a plant stops at its own convergence: batched == each plant alone
-    it = 0
-    for it in range(1, cfg.max_iterations + 1):
-        grad = Aa + c - lam / (2 * w)
-        done |= np.abs(grad).max(-1) < cfg.tolerance
-        if done.all():
-            it -= 1
-            break
-        free = ((z >= 0) & (z < 1)).astype(np.float64)  # z = 0 counts as free: a start at lambda = 0 moves
-        H = 0.5 * (A * free[:, None, :]) @ A.transpose(0, 2, 1) + ridge  # -(generalised Hessian of g)
-        direction = np.linalg.solve(H, grad[..., None])[..., 0]  # the Newton ascent direction
-        g_new, a_new, z_new, Aa_new = _dual(A, c, lam + direction, w)
-        up = g_new > g
-        if not up.all():  # backtrack where the full step does not ascend
-            trial = lam + STEPS[:, None, None] * direction
-            g_trial, _, _, _ = _dual(A, c, trial, w)
-            best = g_trial.argmax(0)
-            g_best = g_trial[best, np.arange(B)]
-            fallback = ~up & (g_best > g)
-            done |= ~(up | fallback)  # at the optimum to rounding
-            lam = np.where(up[:, None] & ~done[:, None], lam + direction, np.where(fallback[:, None] & ~done[:, None], trial[best, np.arange(B)], lam))
-            g, a, z, Aa = _dual(A, c, lam, w)
-        elif done.any():
-            lam = np.where(done[:, None], lam, lam + direction)
-            g, a, z, Aa = _dual(A, c, lam, w)
-        else:
-            lam, g, a, z, Aa = lam + direction, g_new, a_new, z_new, Aa_new
-        if done.all():
-            break
+    A, b, tau = _f64(A), _f64(b), _f64(tau)
+    lam = np.zeros(b.shape) if lam0 is None else _f64(lam0)  # copied inside the solver
+    if lam.shape != b.shape:
+        raise ValueError(f"lam0 must have the shape of tau {tuple(b.shape)}, got {tuple(lam.shape)}")
+    a, lam, achieved, it = _solve_batch(A, b, tau, lam, float(cfg.torque_weight), float(cfg.tolerance), int(cfg.max_iterations), STEPS)
+    if it < 0:
+        raise NonFiniteProblem("static optimisation: A, b, the required torques and the warm start must be finite")
     t = torch.from_numpy
-    return t(a), t(lam), t(Aa + b), it
+    return t(a), t(lam), t(achieved), it
+
+
+def _f64(x) -> np.ndarray:
+    """A C-contiguous float64 numpy view of a tensor or array (a copy only if needed)."""
+    if isinstance(x, torch.Tensor):
+        if x.dtype is torch.float64 and not x.requires_grad and x.is_contiguous():
+            return x.numpy()  # the common case, without the conversions' overhead
+        x = x.detach()
+        x = (x if x.dtype == torch.float64 else x.double()).contiguous().numpy()
+    else:
+        x = np.ascontiguousarray(x, dtype=np.float64)
+    return x
 
 
 class ComputedMuscleControl(torch.nn.Module):
@@ -127,9 +214,17 @@ class ComputedMuscleControl(torch.nn.Module):
         super().__init__()
         self.cfg = cfg
 
-    def forward(self, u, A, b, is_init, lam):
+    def forward(self, t, u, A, b, is_init, lam):
         lam = torch.where(is_init, torch.zeros_like(lam), lam)
-        a, lam, achieved, _ = static_optimisation(A, b, u, self.cfg, lam0=lam)
+        try:
+            a, lam, achieved, _ = static_optimisation(A, b, u, self.cfg, lam0=lam)
+        except NonFiniteProblem as err:  # a controller that blew up: stop as a diverged simulation, naming the time
+            from metarl.envs.tracking_env import SimulationDiverged
+
+            bad = (~torch.isfinite(u).all(-1)).nonzero().flatten()[:4].tolist()
+            time = float(t.reshape(-1)[0])
+            raise SimulationDiverged(f"the closed loop diverged at t = {time:.4f} s: computed muscle control got non-finite input "
+                                     f"(required torques of plants {bad}: {u[bad].tolist()})", time, {"u": u[bad].tolist()}) from err
         return a, achieved, lam
 
 
@@ -138,7 +233,7 @@ CMC_TORQUE = ("muscle", "torque")  # the torque A a + b the activations produce 
 
 
 def make_cmc_module(cfg: CMCConfig, activation_key=("muscle", "activation"), a_key=("muscle", "A"), b_key=("muscle", "b")) -> TensorModule:
-    return TensorModule(ComputedMuscleControl(cfg), in_keys=[keys.ACTION, a_key, b_key, keys.IS_INIT, CMC_LAMBDA],
+    return TensorModule(ComputedMuscleControl(cfg), in_keys=[keys.TIME, keys.ACTION, a_key, b_key, keys.IS_INIT, CMC_LAMBDA],
                         out_keys=[activation_key, CMC_TORQUE, ("next", *CMC_LAMBDA)])
 
 
