@@ -36,7 +36,7 @@ from torchrl.data import Unbounded
 
 from metarl import keys
 from metarl.data.replay import REPLAY_GRADIENTS, ConcurrentLearningBuffer
-from metarl.losses.td import td_error
+from metarl.modules.direct_kernels import adaptor_step, as_numpy, critic_step
 from metarl.modules.critic import Critic
 from metarl.modules.td import TensorModule
 
@@ -145,18 +145,14 @@ class CriticUpdate(nn.Module):
         self.register_buffer("r", cfg.weights("r", n_dof))
         self.replay = ConcurrentLearningBuffer(cfg.replay_size, cfg.gamma, cfg.replay_gradient)
         self.lc = cfg.critic_hidden
+        self._gamma_np, self._q_np, self._r_np = (as_numpy(x_).copy() for x_ in (self.critic.gamma_matrix, self.q, self.r))
 
     def forward(self, t, x, x_dot, x_d, x_d_dot, u, is_init, v, a_prev, b, M, lam, count):
         cfg, dt = self.cfg, self.dt
-        a = self.critic.features(x, x_dot, x_d, x_d_dot, u)
-        a_prev = torch.where(is_init, a, a_prev)
-        a_dot = (a - a_prev) / dt
-        J = ((x - x_d).abs() * self.q).sum(-1, keepdim=True) + (u.abs() * self.r).sum(-1, keepdim=True)  # eq3.192
-        reward = torch.exp(-J)  # eq3.19
-        delta = td_error(reward, v, a, a_dot, cfg.gamma)  # eq3.20
-        value = (v * a).sum(-1, keepdim=True)
-        replay_term = b + (v.unsqueeze(-2) @ M.mT).squeeze(-2)  # M v (row form: 1.4x faster than bmm for B = 1024, measured)
-        next_v = v + dt * cfg.eta_v * (a_prev * delta + replay_term)  # eq4.10, credited to a(t - dt)
+        # eq4.81, eq3.192, eq3.19, eq3.20 and eq4.10 (credited to a(t - dt)) in one compiled pass per plant
+        outs = critic_step(*(as_numpy(x_) for x_ in (x, x_dot, x_d, x_d_dot, u, is_init, v, a_prev, b, M)), self._gamma_np, self._q_np, self._r_np,
+                           float(cfg.gamma), float(cfg.eta_v), float(dt))
+        value, reward, delta, a, next_v = (torch.from_numpy(o) for o in outs)
         if self.replay.buffer is not None:
             if bool(is_init.any()):
                 if bool(is_init.all()):
@@ -166,7 +162,8 @@ class CriticUpdate(nn.Module):
             step = torch.round(t / dt)
             rec = (step % cfg.record_every) == 0
             if bool(rec.any()):
-                self.replay.record(a, a_dot, reward, t, rec, a_grad=a_prev)
+                a_prev = torch.where(is_init, a, a_prev)
+                self.replay.record(a, (a - a_prev) / dt, reward, t, rec, a_grad=a_prev)
                 monitor = bool(((step % (cfg.record_every * cfg.monitor_every)) == 0).any())
                 b, M, lam, count = self.replay.sums(a.shape[0], self.lc, lam=None if monitor else lam)
         return value, reward, delta, a, next_v, a, b, M, lam, count
@@ -178,13 +175,12 @@ class AdaptorUpdate(nn.Module):
     def __init__(self, critic: Critic, cfg: DirectConfig, dt: float):
         super().__init__()
         self.critic, self.eta_w, self.dt = critic, cfg.eta_w, dt
+        self._columns = as_numpy(critic.action_columns).copy()
 
     def forward(self, a, v, du_dz, e, w, integral):
-        dV_du = (v * (1 - a * a)) @ self.critic.action_columns  # (B, n)
-        v_lambda = self.eta_w * (dV_du.unsqueeze(-1) * du_dz).sum(-2)  # (B, l_z) = eta_w dV/du du/dz_j (eq4.13)
-        next_w = w + self.dt * v_lambda.unsqueeze(-1) * e.unsqueeze(-2)  # w_j-dot = v^T Lambda_j e (eq4.12)
-        next_integral = integral + self.dt * v_lambda * (e * e).sum(-1, keepdim=True)  # eq4.14's integrand
-        return v_lambda, next_w, next_integral
+        # eq4.13: v^T Lambda_j = eta_w dV/du du/dz_j; eq4.12: w_j-dot = v^T Lambda_j e; eq4.14's integrand
+        outs = adaptor_step(*(as_numpy(x_) for x_ in (a, v, du_dz, e, w, integral)), self._columns, float(self.eta_w), float(self.dt))
+        return tuple(torch.from_numpy(o) for o in outs)
 
 
 def make_direct_modules(cfg: DirectConfig, z_init: torch.Tensor, n_dof: int, dt: float) -> tuple[TensorModule, list[TensorModule]]:
