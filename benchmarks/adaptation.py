@@ -79,10 +79,16 @@ def main() -> None:
         rows.append(f"| {controller} | {backend} | {batch} | {r:,.0f} | {batch * EPISODE_STEPS / r:.1f} | {target[1] if target else '–'} | {verdict} |")
         print(rows[-1], flush=True)
     shares = {c: profile_shares(gains, c, 1000 if args.quick else 3000) for c in ("direct", "indirect")}
+    from closed_loop import raw_mujoco_rate  # benchmarks/closed_loop.py: the host's speed beside the figures
+
+    raw = raw_mujoco_rate(50_000 if args.quick else 200_000)
     text = "\n".join([
         "## Adaptive controllers (online learning included)", "",
         f"Measured by `python benchmarks/adaptation.py` on {platform.machine()}, torch {torch.__version__} (2 threads), {time.strftime('%Y-%m-%d')}. "
-        "Plants within +-50 %, no disturbance, 1 ms control period, every step logged; median of three runs after a warm-up.", "",
+        "Plants within +-50 %, no disturbance, 1 ms control period, every step logged; median of three runs after a warm-up. "
+        f"This host's speed in the same run: raw MuJoCo `mj_step` of the manipulator MJCF {raw:,.0f} steps/s (it has varied 3x between days). "
+        "The direct approach's per-step math (critic, TD, eq4.10 step, adaptor, held generator output) runs in compiled per-plant kernels "
+        "(metarl/modules/direct_kernels.py).", "",
         "| controller | backend | B | plant-steps/s | one 40 s episode (s) | target | vs target |", "|---|---|---|---|---|---|---|", *rows, "",
         "Where the time goes (cProfile, B = 1, MuJoCo, share of profiled time by file):", "",
         *[f"- **{c}**: " + "; ".join(f"{k} {100 * v:.0f} %" for k, v in s) for c, s in shares.items()], "",

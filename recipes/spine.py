@@ -41,7 +41,7 @@ from metarl.data.spine_steady_state import SpineSteadyStateDataConfig, cached_sp
 from metarl.envs.spine import muscle_group
 from metarl.envs.spine_env import ACTIVATION, SpineEnvConfig
 from metarl.experiment import save_log, validate_names
-from metarl.metrics import write_json
+from metarl.metrics import summarize, write_json
 from metarl.modules.cgan import CGANConfig
 from metarl.modules.cmc import CMC_TORQUE
 from metarl.plotting import plot_activations, plot_latent, plot_tracking, plot_tracking_error
@@ -170,20 +170,31 @@ def run(cfg: SpineRecipe, out: Path) -> dict:
     for name, s in summaries.items():
         text += (f"| {name} | {fmt(s['rms_fe_deg_before_load'])} | {fmt(s['rms_fe_deg_after'])} | {fmt(s.get('rms_fe_deg_last_period'))} | {s['recovery_s']} | "
                  f"{s['max_other_dof_error_deg']:.3f} | {s['saturated_muscles_max']} | {s['real_time_factor']:.2f} |\n")
+    first = cfg.controllers[0]
+    key = "rms_fe_deg_last_period" if t_load is not None else "rms_fe_deg_after"
+    ratios = {name: [a / b for a, b in zip(summaries[name][key], summaries[first][key])] for name in cfg.controllers[1:]}
+    if ratios:
+        text += (f"\nFE RMS over the last period relative to {first}, per plant: "
+                 + "; ".join(f"{name} {fmt(r)}" for name, r in ratios.items()) + "\n")
     if best:
         z_end = logs[last][keys.LATENT_Z][0, -1].tolist()
-        text += f"\n{last}: z at the end {fmt(z_end)}; " + "; ".join(f"{k}: {fmt(v['z'])} (generator error there {v['relative_error']:.3f})" for k, v in best.items()) + "\n"
+        text += f"\n{last} (plant 0): z at the end {', '.join(f'{v:.3f}' for v in z_end)}; " + "; ".join(f"{k}: {', '.join(f'{x:.3f}' for x in v['z'])} (generator error there {v['relative_error']:.3f})" for k, v in best.items()) + "\n"
     (out / "table_spine.md").write_text(text)
-    write_json({"config": OmegaConf.to_container(OmegaConf.structured(cfg)), "cgan_checkpoint": gains.cgan_checkpoint, "summary": summaries, "best_latent": best},
+    write_json({"config": OmegaConf.to_container(OmegaConf.structured(cfg)), "cgan_checkpoint": gains.cgan_checkpoint, "summary": summaries,
+                "ratio_to_first": ratios, "best_latent": best},
                out / "spine.json")
     log.info("results in %s\n%s", out, text)
     return summaries
 
 
 def fmt(values, digits: int = 3) -> str:
+    """One plant's value, or mean +- 95 % CI (Student t) over several (the per-plant values are in spine.json)."""
     if values is None:
         return "–"
-    return ", ".join(f"{v:.{digits}f}" for v in values)
+    if len(values) == 1:
+        return f"{values[0]:.{digits}f}"
+    s = summarize(torch.tensor(values, dtype=torch.float64))
+    return f"{s['mean']:.{digits}f} ± {s['ci95']:.{digits}f} (n = {s['n']})"
 
 
 @hydra.main(version_base=None, config_name="spine")

@@ -225,3 +225,31 @@ def test_adaptive_policy_holds_the_generator_to_first_order():
             assert err < 1e-3 * float(exact.abs().max())  # first-order hold between refreshes
         phi = tfs_kernel(t.squeeze(-1), w.squeeze(-1), 5)
         torch.testing.assert_close(u, (C * phi.unsqueeze(-2)).sum(-1))
+
+
+def test_compiled_and_vectorised_forms_agree():
+    # below KERNEL_BATCH plants the direct approach's per-step math runs in numba kernels, from it on in
+    # torch: the same 140 plants in one batch (torch) and in two batches of 70 (kernels) give the same numbers
+    from metarl.modules.cgan_policy import AdaptiveCGANPolicy
+    from metarl.modules.direct_kernels import KERNEL_BATCH
+
+    B, n, lc, lz = 140, 2, 8, 3
+    assert B >= KERNEL_BATCH > B // 2
+    g = torch.Generator().manual_seed(7)
+    rnd = lambda *s: torch.randn(*s, generator=g, dtype=torch.float64)  # noqa: E731
+    cfg = DirectConfig(critic_hidden=lc, gamma=0.7, eta_v=2.0, eta_w=3.0, replay_size=0)
+    upd, dt = CriticUpdate(cfg, n, 1e-3), 1e-3
+    is_init = torch.rand(B, 1, generator=g) < 0.3
+    critic_in = [torch.full((B, 1), 0.005, dtype=torch.float64), rnd(B, n), rnd(B, n), rnd(B, n), rnd(B, n), 30 * rnd(B, n), is_init,
+                 rnd(B, lc), rnd(B, lc).tanh(), rnd(B, lc), rnd(B, lc, lc), torch.zeros(B, 1, dtype=torch.float64), torch.zeros(B, 1, dtype=torch.float64)]
+    adaptor = AdaptorUpdate(upd.critic, cfg, dt)
+    adaptor_in = [rnd(B, lc).tanh(), rnd(B, lc), rnd(B, n, lz), rnd(B, n), rnd(B, lz, n), rnd(B, lz)]
+    cgan = CGAN(CGANConfig(hidden=16, latent_dim=lz), n, 1, 5)
+    pol = AdaptiveCGANPolicy(cgan, dt, refresh_every=10)
+    pol_in = [torch.full((B, 1), 0.123, dtype=torch.float64), rnd(B, n, 3), torch.full((B, 1), 6.0, dtype=torch.float64), rnd(B, lz),
+              torch.zeros(B, 1, dtype=torch.bool), rnd(B, n, 11), rnd(B, n, 11, lz), rnd(B, lz)]
+    for module, args in ((upd, critic_in), (adaptor, adaptor_in), (pol, pol_in)):
+        whole = module(*args)
+        halves = [module(*[a[:70] for a in args]), module(*[a[70:] for a in args])]
+        for w, h0, h1 in zip(whole, *halves):
+            torch.testing.assert_close(w, torch.cat([h0, h1]), rtol=1e-12, atol=1e-12)

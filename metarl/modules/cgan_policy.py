@@ -10,7 +10,7 @@ from metarl import keys
 from metarl.data.steady_state import pad_harmonics
 from metarl.fourier import tfs_kernel
 from metarl.modules.cgan import CGAN
-from metarl.modules.direct_kernels import as_numpy, held_generator_output
+from metarl.modules.direct_kernels import KERNEL_BATCH, as_numpy, held_generator_output
 from metarl.modules.td import TensorModule
 
 
@@ -89,7 +89,13 @@ class AdaptiveCGANPolicy(nn.Module):
             else:
                 r = refresh.view(-1, 1, 1)
                 c_hold, j_hold, z_hold = torch.where(r, C_new, c_hold), torch.where(r.unsqueeze(-1), J_new, j_hold), torch.where(refresh, z, z_hold)
-        C, u, du_dz = (torch.from_numpy(o) for o in held_generator_output(*(as_numpy(x) for x in (t, omega, c_hold, j_hold, z, z_hold)), self.cgan.n_u))
+        if t.shape[0] < KERNEL_BATCH:  # compiled, per plant
+            C, u, du_dz = (torch.from_numpy(o) for o in held_generator_output(*(as_numpy(x) for x in (t, omega, c_hold, j_hold, z, z_hold)), self.cgan.n_u))
+            return C, u, du_dz, c_hold, j_hold, z_hold
+        C = c_hold + (j_hold * (z - z_hold)[:, None, None, :]).sum(-1)
+        phi = tfs_kernel(t.squeeze(-1), omega.squeeze(-1), self.cgan.n_u)  # (B, 2 n_u + 1)
+        u = (C * phi.unsqueeze(-2)).sum(-1)
+        du_dz = (j_hold * phi[:, None, :, None]).sum(-2)
         return C, u, du_dz, c_hold, j_hold, z_hold
 
 
