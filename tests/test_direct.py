@@ -12,7 +12,7 @@ from metarl.data.replay import ConcurrentLearningBuffer
 from metarl.losses.td import ContinuousTDLoss
 from metarl.modules.cgan import CGAN, CGANConfig
 from metarl.modules.critic import glorot_uniform, make_critic
-from metarl.modules.meta_rl import AdaptorUpdate, CriticUpdate, DirectConfig, LatentFromAdaptor
+from metarl.modules.meta_rl import Z_LAWS, AdaptorUpdate, CriticUpdate, DirectConfig, LatentFromAdaptor
 
 
 def test_td_loss_against_hand_computation():
@@ -248,6 +248,14 @@ def test_compiled_and_vectorised_forms_agree():
     pol = AdaptiveCGANPolicy(cgan, dt, refresh_every=10)
     pol_in = [torch.full((B, 1), 0.123, dtype=torch.float64), rnd(B, n, 3), torch.full((B, 1), 6.0, dtype=torch.float64), rnd(B, lz),
               torch.zeros(B, 1, dtype=torch.bool), rnd(B, n, 11), rnd(B, n, 11, lz), rnd(B, lz)]
+    z0 = rnd(B, lz)
+    latent_in = [rnd(B, n), is_init, rnd(B, lz, n), rnd(B, lz), rnd(B, n)]
+    for law in Z_LAWS:
+        whole = LatentFromAdaptor(z0, law, z_bound=1.5)(*latent_in)
+        halves = [LatentFromAdaptor(z0[:70], law, 1.5)(*[a[:70] for a in latent_in]), LatentFromAdaptor(z0[70:], law, 1.5)(*[a[70:] for a in latent_in])]
+        assert float(whole[0].abs().max()) == 1.5  # some plants are projected
+        for w, h0, h1 in zip(whole, *halves):
+            torch.testing.assert_close(w, torch.cat([h0, h1]), rtol=1e-12, atol=1e-12)
     for module, args in ((upd, critic_in), (adaptor, adaptor_in), (pol, pol_in)):
         whole = module(*args)
         halves = [module(*[a[:70] for a in args]), module(*[a[70:] for a in args])]

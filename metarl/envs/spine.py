@@ -134,30 +134,54 @@ def muscle_torque_model(model: mujoco.MjModel, data: mujoco.MjData, muscles: np.
     bias = data.actuator_force.copy()
     data.ctrl[muscles] = 1.0
     mujoco.mj_fwdActuation(model, data)
-    gain = data.actuator_force[muscles] - bias[muscles]
+    full = data.actuator_force  # gain + bias on the selected muscles, bias elsewhere
+    A, b = out if out is not None else (np.empty((J.shape[1], len(muscles))), np.empty(J.shape[1]))
+    column, weight = _coupling(J)
+    _project_moments(data.actuator_moment, data.moment_rownnz, data.moment_rowadr, data.moment_colind, column, weight, np.asarray(muscles), full, bias, A, b)
     if restore:
         data.ctrl[:] = ctrl
         mujoco.mj_fwdActuation(model, data)
-    A, b = out if out is not None else (np.empty((J.shape[1], len(muscles))), np.empty(J.shape[1]))
-    _project_moments(data.actuator_moment, data.moment_rownnz, data.moment_rowadr, data.moment_colind, J, np.asarray(muscles), gain, bias, A, b)
     return A, b
 
 
+_COUPLINGS: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
+def _coupling(J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """J (nv, d) as (the virtual DoF of each joint, its coefficient), cached per J (every joint is
+    coupled to at most one virtual DoF, as virtual_jacobian builds it; checked)."""
+    hit = _COUPLINGS.get(id(J))
+    if hit is not None and hit[0] is J:
+        return hit[1], hit[2]
+    nonzero = J != 0
+    if (nonzero.sum(1) > 1).any():
+        raise ValueError("the torque model needs every joint coupled to at most one virtual DoF")
+    column = np.where(nonzero.any(1), nonzero.argmax(1), -1).astype(np.int64)
+    weight = np.where(column >= 0, J[np.arange(J.shape[0]), np.maximum(column, 0)], 0.0)
+    if len(_COUPLINGS) > 64:
+        _COUPLINGS.clear()
+    _COUPLINGS[id(J)] = (J, column, weight)
+    return column, weight
+
+
 @njit(cache=True)
-def _project_moments(moment, rownnz, rowadr, colind, J, muscles, gain, bias, A, b):
-    """A = (R J)[muscles]^T diag(gain), b = (R J)^T bias from MuJoCo's sparse moment arms R (nu, nv)."""
-    d = J.shape[1]
+def _project_moments(moment, rownnz, rowadr, colind, column, weight, muscles, full, bias, A, b):
+    """A = (R J)[muscles]^T diag(full - bias), b = (R J)^T bias from MuJoCo's sparse moment arms
+    R (nu, nv); J given by each joint's virtual DoF ``column`` (-1: none) and ``weight``."""
+    d = A.shape[0]
     b[:] = 0.0
     rj = np.empty(d)
     p = 0
     for r in range(rownnz.shape[0]):
         rj[:] = 0.0
         for k in range(rowadr[r], rowadr[r] + rownnz[r]):
-            for i in range(d):
-                rj[i] += moment[k] * J[colind[k], i]
+            c = column[colind[k]]
+            if c >= 0:
+                rj[c] += moment[k] * weight[colind[k]]
         for i in range(d):
             b[i] += rj[i] * bias[r]
         if p < muscles.shape[0] and muscles[p] == r:  # muscles is sorted
+            g = full[r] - bias[r]
             for i in range(d):
-                A[i, p] = rj[i] * gain[p]
+                A[i, p] = rj[i] * g
             p += 1

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 from torchrl.data import Unbounded
@@ -78,13 +79,14 @@ class AdaptiveCGANPolicy(nn.Module):
         self.cgan, self.dt, self.refresh_every = cgan.eval(), dt, refresh_every
 
     def forward(self, t, x_coeffs, omega, z, is_init, c_hold, j_hold, z_hold):
-        refresh = is_init | ((torch.round(t / self.dt) % self.refresh_every) == 0)  # (B, 1)
-        if bool(refresh.any()):
+        refresh_np = as_numpy(is_init) | ((np.rint(as_numpy(t) / self.dt) % self.refresh_every) == 0)  # (B, 1); numpy: tiny masks
+        if refresh_np.any():
+            refresh = torch.from_numpy(refresh_np)
             if x_coeffs.shape[-1] != 2 * self.cgan.n_x + 1:
                 x_coeffs = pad_harmonics(x_coeffs, self.cgan.n_x)
             with torch.no_grad():
                 C_new, J_new = self.cgan.generate_with_jacobian(z, x_coeffs, omega.squeeze(-1))
-            if bool(refresh.all()):
+            if refresh_np.all():
                 c_hold, j_hold, z_hold = C_new, J_new, z
             else:
                 r = refresh.view(-1, 1, 1)

@@ -130,3 +130,26 @@ def held_generator_output(t, omega, c_hold, j_hold, z, z_hold, n_u):
                     s += j_hold[p, k, c, l] * phi[c]
                 du[p, k, l] = s
     return C, u, du
+
+
+@njit(cache=True)
+def latent_step(z_init, e, is_init, w, integral, e0, eq414, bound):
+    """z from the adaptor state: eq4.14 (z_j = z_j(0) + w_j^T e - integral_j) or the gradient law
+    (z_j(0) + w_j^T (e - e(0))), projected onto |z_j| <= bound (inf: none) with the integral
+    re-anchored under eq4.14. Returns (z, integral, e(0))."""
+    B, lz, n = w.shape
+    z, integral_out, e0_out = np.empty((B, lz)), integral.copy(), np.empty((B, n))
+    for p in range(B):
+        for k in range(n):
+            e0_out[p, k] = e[p, k] if is_init[p, 0] else e0[p, k]
+        for j in range(lz):
+            s = z_init[p, j]
+            for k in range(n):
+                s += w[p, j, k] * (e[p, k] if eq414 else e[p, k] - e0_out[p, k])
+            if eq414:
+                s -= integral[p, j]
+            c = min(max(s, -bound), bound)
+            if eq414:
+                integral_out[p, j] += s - c
+            z[p, j] = c
+    return z, integral_out, e0_out

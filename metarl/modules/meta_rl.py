@@ -30,6 +30,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 from torch import nn
 from torchrl.data import Unbounded
@@ -37,7 +38,7 @@ from torchrl.data import Unbounded
 from metarl import keys
 from metarl.data.replay import REPLAY_GRADIENTS, ConcurrentLearningBuffer
 from metarl.losses.td import td_error
-from metarl.modules.direct_kernels import KERNEL_BATCH, adaptor_step, as_numpy, critic_step
+from metarl.modules.direct_kernels import KERNEL_BATCH, adaptor_step, as_numpy, critic_step, latent_step
 from metarl.modules.critic import Critic
 from metarl.modules.td import TensorModule
 
@@ -119,8 +120,15 @@ class LatentFromAdaptor(nn.Module):
     def __init__(self, z_init: torch.Tensor, law: str, z_bound: float | None = None):
         super().__init__()
         self.z_init, self.law, self.z_bound = z_init.to(torch.float64), law, z_bound
+        self._z_init_np = None
 
     def forward(self, e, is_init, w, integral, e0):
+        if e.shape[0] < KERNEL_BATCH and self.z_init.shape[0] == e.shape[0]:  # compiled, per plant
+            bound = math.inf if self.z_bound is None else float(self.z_bound)
+            if self._z_init_np is None:
+                self._z_init_np = self.z_init.numpy().copy()
+            out = latent_step(self._z_init_np, *(as_numpy(x_) for x_ in (e, is_init, w, integral, e0)), self.law == "eq4.14", bound)
+            return tuple(torch.from_numpy(o) for o in out)
         e0 = torch.where(is_init, e, e0)
         if self.law == "eq4.14":
             z = self.z_init + (w * e.unsqueeze(-2)).sum(-1) - integral  # w(0) = 0: no w(0)^T e(0) term
@@ -164,16 +172,17 @@ class CriticUpdate(nn.Module):
             replay_term = b + (v.unsqueeze(-2) @ M.mT).squeeze(-2)  # M v (row form: 1.4x faster than bmm for B = 1024, measured)
             next_v = v + dt * cfg.eta_v * (a_used * delta + replay_term)  # eq4.10, credited to a(t - dt)
         if self.replay.buffer is not None:
-            if bool(is_init.any()):
-                if bool(is_init.all()):
+            init = as_numpy(is_init)  # the bookkeeping's tests on (B, 1) masks in numpy: ~1 us each, not ~4
+            if init.any():
+                if init.all():
                     self.replay.empty()
                 else:
                     self.replay.invalidate(is_init.squeeze(-1))
-            step = torch.round(t / dt)
+            step = np.rint(as_numpy(t) / dt)  # round half to even, as torch.round
             rec = (step % cfg.record_every) == 0
-            if bool(rec.any()):
+            if rec.any():
                 a_prev = torch.where(is_init, a, a_prev)
-                self.replay.record(a, (a - a_prev) / dt, reward, t, rec, a_grad=a_prev)
+                self.replay.record(a, (a - a_prev) / dt, reward, t, torch.from_numpy(rec), a_grad=a_prev)
                 monitor = bool(((step % (cfg.record_every * cfg.monitor_every)) == 0).any())
                 b, M, lam, count = self.replay.sums(a.shape[0], self.lc, lam=None if monitor else lam)
         return value, reward, delta, a, next_v, a, b, M, lam, count
