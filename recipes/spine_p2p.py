@@ -1,5 +1,6 @@
 """Point-to-point spine motions planned in TFS space: P2POSC (Figs. F_OSC_Mark, F_OSC_Flex,
-F_OSC_Ext) and P2PREG (Fig. F_REG), on MyoTorso with RISE + computed muscle control.
+F_OSC_Ext) and P2PREG (Fig. F_REG), on MyoTorso; the controllers (rise, cgan_z0, direct) produce
+virtual-DoF torques and computed muscle control the activations, as in recipes/spine.py.
 
 The desired marker positions (the two C7 markers: at the start, and at the final point, given
 here as the markers of ``final_posture`` or explicitly as ``final_markers``) are turned into
@@ -7,14 +8,16 @@ joint space by the markers' inverse kinematics (pytorch-kinematics), the traject
 in TFS space (eq:cost_TP ... eq:cons_sym_TP: least velocity, MyoTorso's range of motion, an
 obstacle in joint space kept at a distance by DCCP, zero sine terms), and tracked. P2POSC
 reaches the final point at T / 2 and returns, every T = 5 s; P2PREG reaches it after 5 s (a plan
-of period 10 s, its first half) and holds it.
+of period 10 s, its first half) and holds it (the controllers' label C_xd is then the constant
+posture's). The CGAN controllers use a CGAN trained on point-to-point plans and holds of spines
+with sampled masses and loads (``cgan_data.point_to_point``), trained and cached on first use.
 
     python recipes/spine_p2p.py                      # P2POSC, defaults
     python recipes/spine_p2p.py mode=P2PREG
     python recipes/spine_p2p.py final_posture=[-1.0,0.2,0.2] plan.obstacle=null
 
 Outputs (in the Hydra run folder): F_OSC_Mark.png, F_OSC_Flex.png, F_OSC_Ext.png (P2POSC) or
-F_REG.png (P2PREG), F_<mode>_q.png, table_<mode>.md, <mode>.json, log_<mode>.pt.
+F_REG.png (P2PREG), F_<mode>_q.png, table_<mode>.md, <mode>.json, log_<mode>_<controller>.pt.
 """
 
 from __future__ import annotations
@@ -30,21 +33,23 @@ import numpy as np
 import torch
 from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
+from hydra.utils import to_absolute_path
 from omegaconf import OmegaConf
 
 from metarl import keys
 from metarl.envs.reference import ReferenceConfig
 from metarl.envs.spine import SPINE_DOFS, SpineModelConfig, build_spine_model, muscle_group, virtual_jacobian
 from metarl.envs.spine_env import ACTIVATION, MARKER_SITES, MARKERS, SpineEnvConfig
-from metarl.experiment import save_log
+from metarl.cgan_training import CGANTrainConfig, ensure_cgan
+from metarl.data.spine_steady_state import PointToPointRanges, SpineSteadyStateDataConfig, cached_spine_data
+from metarl.experiment import save_log, validate_names
 from metarl.metrics import write_json
-from metarl.modules.cmc import CMCConfig
-from metarl.modules.rise import RISEConfig
+from metarl.modules.cgan import CGANConfig
 from metarl.planning.marker_ik import MarkerIK, MarkerKinematics
 from metarl.planning.tfs_planning import TrajectoryPlanConfig, plan_tfs
 from metarl.plotting import plot_activations, plot_marker_paths, plot_tracking
 from metarl.rollout import LOG_KEYS, run_closed_loop
-from metarl.spine_loop import SPINE_RISE, SpineControllerConfig, make_spine_loop
+from metarl.spine_loop import SPINE_CONTROLLERS, SpineControllerConfig, make_spine_loop
 
 log = logging.getLogger("spine_p2p")
 MODES = ("P2POSC", "P2PREG")
@@ -68,10 +73,18 @@ class SpineP2PRecipe:
     """P2PREG: the final point is reached at this time (the paper: 5 s; the plan's period is twice it)"""
     t_final: float = 10.0
     """simulated time (s)"""
-    gains: RISEConfig = field(default_factory=lambda: dataclasses.replace(SPINE_RISE))
-    """RISE on the 3 virtual DoF"""
-    cmc: CMCConfig = field(default_factory=CMCConfig)
-    """the static optimisation"""
+    controllers: list[str] = field(default_factory=lambda: ["rise", "direct"])
+    """controllers to run on the same plan (rise, cgan_z0, direct); the last one's activations are drawn"""
+    gains: SpineControllerConfig = field(default_factory=SpineControllerConfig)
+    """RISE, the direct approach, CMC and the CGAN checkpoint (None = train and cache the point-to-point CGAN)"""
+    cgan_data: SpineSteadyStateDataConfig = field(default_factory=lambda: SpineSteadyStateDataConfig(point_to_point=PointToPointRanges()))
+    """the CGAN's data: steady-state torques of uncertain, loaded spines along random point-to-point plans and holds"""
+    cgan_model: CGANConfig = field(default_factory=CGANConfig)
+    """sizes of the CGAN"""
+    cgan_train: CGANTrainConfig = field(default_factory=lambda: CGANTrainConfig(steps=4000))
+    """its optimisation"""
+    cgan_cache: str = "checkpoints"
+    """folder of the cached data set and CGAN (relative to the launch folder)"""
     log_every: int = 5
     """keep every n-th control period in the log and figures"""
     progress: bool = True
@@ -90,6 +103,7 @@ def reference_from_coeffs(C: np.ndarray, period: float) -> ReferenceConfig:
 def run(cfg: SpineP2PRecipe, out: Path) -> dict:
     if cfg.mode not in MODES:
         raise ValueError(f"unknown mode {cfg.mode!r}; choose one of {MODES}")
+    validate_names(cfg.controllers, SPINE_CONTROLLERS, "controllers")
     reach = cfg.reg_reach_time if cfg.mode == "P2PREG" else cfg.plan.period / 2
     if not (math.isfinite(cfg.t_final) and cfg.t_final > reach) or cfg.log_every < 1 or not cfg.reg_reach_time > 0:
         raise ValueError(f"t_final must exceed the time the final point is reached ({reach} s), log_every >= 1, reg_reach_time > 0; got {cfg.t_final}, {cfg.log_every}, {cfg.reg_reach_time}")
@@ -113,11 +127,57 @@ def run(cfg: SpineP2PRecipe, out: Path) -> dict:
     C, report = plan_tfs(q0, qf, plan_cfg)
     env_cfg = SpineEnvConfig(reference=reference_from_coeffs(C, plan_cfg.period), t_final=cfg.t_final,
                              hold_after=plan_cfg.period / 2 if cfg.mode == "P2PREG" else None)
-    loop, policy = make_spine_loop(env_cfg, "rise", SpineControllerConfig(rise=cfg.gains, cmc=cfg.cmc))
+    make_spine_loop(dataclasses.replace(env_cfg, t_final=env_cfg.control_dt), "rise", cfg.gains)  # gain errors before any training
+    gains = cfg.gains
+    if any(c != "rise" for c in cfg.controllers) and gains.cgan_checkpoint is None:
+        cache = to_absolute_path(cfg.cgan_cache)
+        data = cached_spine_data(cfg.cgan_data, cache, cfg.progress)
+        gains = dataclasses.replace(gains, cgan_checkpoint=str(ensure_cgan(cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, cache, cfg.progress, data=data)))
+    elif gains.cgan_checkpoint is not None:
+        gains = dataclasses.replace(gains, cgan_checkpoint=to_absolute_path(gains.cgan_checkpoint))
     out.mkdir(parents=True, exist_ok=True)
-    trajectory = run_closed_loop(loop, policy, log_keys=(*LOG_KEYS, ACTIVATION, MARKERS), progress=cfg.progress, desc=cfg.mode,
-                                 partial_log_path=out / f"partial_log_{cfg.mode}.pt")
+    summaries, logs = {}, {}
+    for name in cfg.controllers:
+        loop, policy = make_spine_loop(env_cfg, name, gains)
+        trajectory = run_closed_loop(loop, policy, log_keys=(*LOG_KEYS, ACTIVATION, MARKERS), progress=cfg.progress, desc=f"{cfg.mode} {name}",
+                                     partial_log_path=out / f"partial_log_{cfg.mode}_{name}.pt")
+        summaries[name], desired_markers = summarise(trajectory, fk, cfg, plan_cfg, loop.base_env, qf, report)
+        logs[name] = trajectory[:, :: cfg.log_every]
+        save_log(logs[name], out / f"log_{cfg.mode}_{name}.pt", cfg.log_every)
     env = loop.base_env
+    names = [env._base.actuator(int(i)).name for i in env.muscles]
+    last = cfg.controllers[-1]
+    decimated = logs[last]
+    plot_tracking(logs, out / f"F_{cfg.mode}_q.png", title=f"{cfg.mode}: the virtual DoF against the plan")
+    if cfg.mode == "P2POSC":
+        plot_marker_paths(decimated[MARKERS][0].numpy(), desired_markers[:: cfg.log_every].numpy(), list(MARKER_SITES), out / "F_OSC_Mark.png",
+                          title=f"P2POSC ({last}): the C7 markers, desired (dashed) and tracked; final point at T/2 = {plan_cfg.period / 2:g} s")
+        for fig, groups, label in (("F_OSC_Flex", FLEXORS, "flexors"), ("F_OSC_Ext", EXTENSORS, "extensors")):
+            cols = [k for k, n in enumerate(names) if muscle_group(n) in groups and n.endswith("_r")]
+            plot_activations(decimated, cols, [names[k] for k in cols], out / f"{fig}.png", title=f"P2POSC ({last}): activations of the right-hand {label}")
+    else:
+        plot_tracking(logs, out / "F_REG.png", title=f"P2PREG: reach q_f at {plan_cfg.period / 2:g} s and hold", events={"q_f reached": plan_cfg.period / 2})
+    fmt = lambda v: ", ".join(f"{x:.2f}" for x in v)  # noqa: E731
+    cols = " | ".join(cfg.controllers)
+    row = lambda label, f: f"| {label} | " + " | ".join(f(summaries[c]) for c in cfg.controllers) + " |\n"  # noqa: E731
+    obstacle = lambda s: f"{s['obstacle_distance_min']:.4f}" if s["obstacle_distance_min"] is not None else "–"  # noqa: E731
+    text = (f"# Spine {cfg.mode}: planned in TFS space, torques -> CMC on MyoTorso\n\n"
+            f"Final posture from the markers' IK: {fmt(np.degrees(qf))} deg; plan: {report['status']}, cost {report['cost']:.4f}, "
+            f"least squared distance to the obstacle {report.get('min_obstacle_distance2', float('nan')):.4f} rad^2 (wanted >= {plan_cfg.obstacle_distance:g}).\n\n"
+            f"| | {cols} |\n|---|" + "---|" * len(cfg.controllers) + "\n"
+            + row("tracked: least squared distance to the obstacle (rad^2)", obstacle)
+            + row("RMS / max tracking error per DoF (deg)", lambda s: f"{fmt(s['rms_error_deg'])} / {fmt(s['max_error_deg'])}")
+            + (row("RMS tracking error per DoF once q_f is reached (deg)", lambda s: fmt(s["rms_error_deg_after_reach"])) if cfg.mode == "P2PREG" else "")
+            + row("marker RMS / max error (mm)", lambda s: f"{s['marker_rms_mm']:.2f} / {s['marker_max_mm']:.2f}")
+            + row("right-hand flexors saturated within 0.25 s of the final point", lambda s: str(s["flexors_saturated_near_final_point"])))
+    (out / f"table_{cfg.mode}.md").write_text(text)
+    write_json({"config": OmegaConf.to_container(OmegaConf.structured(cfg)), "cgan_checkpoint": gains.cgan_checkpoint, "q_f_deg": np.degrees(qf).tolist(),
+                "plan": report, "summary": summaries, "coeffs": C.tolist()}, out / f"{cfg.mode}.json")
+    log.info("results in %s\n%s", out, text)
+    return summaries
+
+
+def summarise(trajectory, fk, cfg: SpineP2PRecipe, plan_cfg, env, qf, report) -> tuple[dict, torch.Tensor]:
     t = trajectory[keys.TIME][0, :, 0]
     err = torch.rad2deg(trajectory[keys.POS] - trajectory[keys.REF_POS])[0]
     after_first = t >= plan_cfg.period / 2 if cfg.mode == "P2PREG" else t >= 0
@@ -127,38 +187,13 @@ def run(cfg: SpineP2PRecipe, out: Path) -> dict:
     names = [env._base.actuator(int(i)).name for i in env.muscles]
     flexors = [k for k, n in enumerate(names) if muscle_group(n) in FLEXORS and n.endswith("_r")]
     near_end = (t % plan_cfg.period - plan_cfg.period / 2).abs() < 0.25
-    summary = {
-        "q_f_deg": np.degrees(qf).tolist(), "plan": report, "rms_error_deg": err.pow(2).mean(0).sqrt().tolist(),
-        "max_error_deg": err.abs().max(0).values.tolist(), "rms_error_deg_after_reach": err[after_first].pow(2).mean(0).sqrt().tolist() if cfg.mode == "P2PREG" else None,
+    return {
+        "rms_error_deg": err.pow(2).mean(0).sqrt().tolist(), "max_error_deg": err.abs().max(0).values.tolist(),
+        "rms_error_deg_after_reach": err[after_first].pow(2).mean(0).sqrt().tolist() if cfg.mode == "P2PREG" else None,
         "marker_rms_mm": float(1000 * marker_err.pow(2).mean().sqrt()), "marker_max_mm": float(1000 * marker_err.max()),
         "flexors_saturated_near_final_point": int((trajectory[ACTIVATION][0][near_end][:, flexors] >= 0.999).any(0).sum()),
         "obstacle_distance_min": float(((trajectory[keys.POS][0] - torch.tensor(plan_cfg.obstacle, dtype=torch.float64)) ** 2).sum(-1).min()) if plan_cfg.obstacle else None,
-    }
-    decimated = trajectory[:, :: cfg.log_every]
-    plot_tracking({"RISE + CMC": decimated}, out / f"F_{cfg.mode}_q.png", title=f"{cfg.mode}: the virtual DoF against the plan")
-    if cfg.mode == "P2POSC":
-        plot_marker_paths(decimated[MARKERS][0].numpy(), desired_markers[:: cfg.log_every].numpy(), list(MARKER_SITES), out / "F_OSC_Mark.png",
-                          title=f"P2POSC: the C7 markers, desired (dashed) and tracked; final point at T/2 = {plan_cfg.period / 2:g} s")
-        for fig, groups, label in (("F_OSC_Flex", FLEXORS, "flexors"), ("F_OSC_Ext", EXTENSORS, "extensors")):
-            cols = [k for k, n in enumerate(names) if muscle_group(n) in groups and n.endswith("_r")]
-            plot_activations(decimated, cols, [names[k] for k in cols], out / f"{fig}.png", title=f"P2POSC: activations of the right-hand {label}")
-    else:
-        plot_tracking({"RISE + CMC": decimated}, out / "F_REG.png", title=f"P2PREG: reach q_f at {plan_cfg.period / 2:g} s and hold", events={"q_f reached": plan_cfg.period / 2})
-    save_log(decimated, out / f"log_{cfg.mode}.pt", cfg.log_every)
-    fmt = lambda v: ", ".join(f"{x:.2f}" for x in v)  # noqa: E731
-    text = (f"# Spine {cfg.mode}: planned in TFS space, RISE + CMC on MyoTorso\n\n| | value |\n|---|---|\n"
-            f"| final posture from the markers' IK (deg) | {fmt(summary['q_f_deg'])} |\n"
-            f"| plan: status, cost | {report['status']}, {report['cost']:.4f} |\n"
-            f"| plan: least squared distance to the obstacle (rad^2, wanted >= {plan_cfg.obstacle_distance:g}) | {report.get('min_obstacle_distance2', float('nan')):.4f} |\n"
-            f"| tracked: least squared distance to the obstacle (rad^2) | {summary['obstacle_distance_min'] if summary['obstacle_distance_min'] is not None else float('nan'):.4f} |\n"
-            f"| RMS / max tracking error per DoF (deg) | {fmt(summary['rms_error_deg'])} / {fmt(summary['max_error_deg'])} |\n"
-            + (f"| RMS tracking error per DoF once q_f is reached (deg) | {fmt(summary['rms_error_deg_after_reach'])} |\n" if cfg.mode == "P2PREG" else "")
-            + f"| marker RMS / max error (mm) | {summary['marker_rms_mm']:.2f} / {summary['marker_max_mm']:.2f} |\n"
-            f"| right-hand flexors saturated within 0.25 s of the final point | {summary['flexors_saturated_near_final_point']} |\n")
-    (out / f"table_{cfg.mode}.md").write_text(text)
-    write_json({"config": OmegaConf.to_container(OmegaConf.structured(cfg)), "summary": summary, "coeffs": C.tolist()}, out / f"{cfg.mode}.json")
-    log.info("results in %s\n%s", out, text)
-    return summary
+    }, desired_markers
 
 
 @hydra.main(version_base=None, config_name="spine_p2p")

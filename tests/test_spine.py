@@ -141,16 +141,43 @@ def test_p2p_recipe_plans_tracks_and_draws(tmp_path):
 
     root = Path(__file__).resolve().parents[1]
     script = str(root / "recipes" / "spine_p2p.py")
+    small = [f"cgan_cache={tmp_path / 'cache'}", "cgan_data.n_samples=200", "cgan_train.steps=100"]  # a small CGAN: the plumbing, not its quality
     for args, figs in [(["t_final=3.0", "plan.obstacle=null"], ("F_OSC_Mark", "F_OSC_Flex", "F_OSC_Ext", "F_P2POSC_q")),
                        (["mode=P2PREG", "reg_reach_time=1.0", "t_final=2.0", "plan.obstacle=null"], ("F_REG", "F_P2PREG_q"))]:
         out = tmp_path / ("reg" if "mode=P2PREG" in args else "osc")
-        res = subprocess.run([sys.executable, script, *args, "progress=false", f"hydra.run.dir={out}"], cwd=tmp_path, capture_output=True, text=True, timeout=600)
+        res = subprocess.run([sys.executable, script, *args, *small, "progress=false", f"hydra.run.dir={out}"], cwd=tmp_path, capture_output=True, text=True, timeout=600)
         assert res.returncode == 0, res.stderr[-3000:]
         for fig in figs:
             assert (out / f"{fig}.png").stat().st_size > 10_000
         mode = "P2PREG" if "mode=P2PREG" in args else "P2POSC"
-        summary = json.loads((out / f"{mode}.json").read_text())["summary"]
-        assert summary["marker_rms_mm"] < 5.0 and max(summary["rms_error_deg"]) < 2.0
-        np.testing.assert_allclose(summary["q_f_deg"], np.degrees([-1.0, 0.15, 0.1]), atol=1e-3)  # the IK of the default final markers
-    res = subprocess.run([sys.executable, script, "mode=P2PX", f"hydra.run.dir={tmp_path / 'bad'}"], cwd=tmp_path, capture_output=True, text=True, timeout=600)
-    assert res.returncode != 0 and "unknown mode" in res.stderr
+        result = json.loads((out / f"{mode}.json").read_text())
+        for name in ("rise", "direct"):
+            summary = result["summary"][name]
+            assert summary["marker_rms_mm"] < 5.0 and max(summary["rms_error_deg"]) < 2.0
+            assert (out / f"log_{mode}_{name}.pt").is_file()
+        np.testing.assert_allclose(result["q_f_deg"], np.degrees([-1.0, 0.15, 0.1]), atol=1e-3)  # the IK of the default final markers
+    res = subprocess.run([sys.executable, script, "controllers=[rise,oracle]", f"cgan_cache={tmp_path / 'fresh'}", f"hydra.run.dir={tmp_path / 'bad'}"],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert res.returncode != 0 and "unknown controllers" in res.stderr and not (tmp_path / "fresh").exists()
+
+
+def test_held_reference_is_labelled_by_its_constant():
+    # P2PREG: from hold_after on the reference holds its value at rest, and the observed TFS coefficients
+    # (the CGAN controllers' label) describe that constant
+    from metarl import keys
+    from metarl.envs.spine_env import SpineEnv, SpineEnvConfig
+    from metarl.fourier import tfs_eval
+
+    env = SpineEnv(SpineEnvConfig(t_final=0.6, hold_after=0.3))
+    env.reset()
+    act = torch.full((1, env.n_muscles), 0.05, dtype=torch.float64)
+    for k in range(1, 300):
+        obs = env.advance(act)
+        t = obs[keys.TIME][:, 0]
+        described = tfs_eval(obs[keys.REF_COEFFS], t, obs[keys.REF_OMEGA][:, 0])
+        if k >= 150:
+            torch.testing.assert_close(described, obs[keys.REF_POS])  # the constant's coefficients give the held posture
+            assert float(obs[keys.REF_VEL].abs().max()) == 0.0
+        elif k == 149:
+            assert not torch.allclose(obs[keys.REF_COEFFS], env._coeffs_hold)
+            torch.testing.assert_close(described, obs[keys.REF_POS])  # the periodic plan before the hold

@@ -161,3 +161,23 @@ def test_spine_recipe_writes_table_figures_and_logs(tmp_path, spine_cgan):
                              cwd=tmp_path, capture_output=True, text=True, timeout=600)
         assert res.returncode != 0 and msg in res.stderr, res.stderr[-2000:]
         assert not (tmp_path / "fresh").exists()  # failed before generating data or training a CGAN
+
+
+def test_point_to_point_references_are_plans_and_holds():
+    from metarl.data.spine_steady_state import PointToPointRanges, sample_point_to_point
+    from metarl.fourier import tfs_eval
+
+    r = PointToPointRanges(jitter=0.0, static_fraction=0.3)
+    C, omega = sample_point_to_point(r, 400, torch.Generator().manual_seed(1))
+    assert C.shape == (400, 3, 7) and bool((C[..., 4:] == 0).all())  # zero sine terms (eq:cons_sym_TP)
+    static = (C[..., 1:] == 0).all(-1).all(-1)
+    assert 0.2 < float(static.float().mean()) < 0.4
+    period = 2 * math.pi / omega
+    assert float(period.min()) >= 4.0 and float(period.max()) <= 12.0
+    start = tfs_eval(C, torch.zeros(400, dtype=torch.float64), omega)
+    half = tfs_eval(C, period / 2, omega)
+    moving = ~static
+    torch.testing.assert_close(start[moving], torch.zeros_like(start[moving]))  # from upright ...
+    lo, hi = torch.tensor(r.final_low, dtype=torch.float64), torch.tensor(r.final_high, dtype=torch.float64)
+    assert bool(((half >= lo - 1e-12) & (half <= hi + 1e-12)).all())  # ... to a final posture in the box at T / 2
+    torch.testing.assert_close(start[static], half[static])  # a hold stays put

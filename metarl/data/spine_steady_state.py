@@ -57,6 +57,47 @@ def _fe_default() -> ReferenceConfig:
 
 
 @dataclass
+class PointToPointRanges:
+    """Point-to-point references (the P2P recipes' plans): from upright to a random final posture q_f
+    and back every period, the obstacle-free minimum-velocity TFS plan (a cosine series, the
+    closed form of metarl.planning.analytic_symmetric_plan) with each cosine coefficient jittered
+    (plans around obstacles differ from it); a share of the samples hold a constant posture (P2PREG
+    after reaching q_f)."""
+
+    final_low: list[float] = field(default_factory=lambda: [-1.2, -0.25, -0.2])
+    """lowest final posture per virtual DoF (rad; flexion is negative)"""
+    final_high: list[float] = field(default_factory=lambda: [-0.2, 0.25, 0.2])
+    """highest final posture per virtual DoF (rad)"""
+    period_low: float = 4.0
+    """shortest period (s)"""
+    period_high: float = 12.0
+    """longest period (s; P2PREG's plan has twice the reach time)"""
+    n_harmonics: int = 3
+    """harmonics n_x of the plans"""
+    jitter: float = 0.03
+    """each cosine coefficient moves by up to +-jitter (rad)"""
+    static_fraction: float = 0.2
+    """share of the samples holding a constant posture within [final_low, final_high]"""
+
+
+def sample_point_to_point(r: PointToPointRanges, n: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """(C_xd (n, 3, 2 n_x + 1), omega (n,)) of random point-to-point plans and holds."""
+    from metarl.planning.tfs_planning import analytic_symmetric_plan
+
+    rand = lambda *s: torch.rand(*s, generator=g, dtype=torch.float64)  # noqa: E731
+    lo, hi = torch.tensor(r.final_low, dtype=torch.float64), torch.tensor(r.final_high, dtype=torch.float64)
+    qf = lo + (hi - lo) * rand(n, 3)
+    nx = r.n_harmonics
+    C = torch.stack([torch.from_numpy(analytic_symmetric_plan(np.zeros(3), q.numpy(), nx)) for q in qf])  # (n, 3, 2 nx + 1)
+    C[..., 1 : nx + 1] += r.jitter * (2 * rand(n, 3, nx) - 1)
+    static = rand(n) < r.static_fraction
+    C[static] = 0.0
+    C[static, :, 0] = 2 * qf[static]  # the TFS of a constant posture: its offset
+    omega = 2 * math.pi / (r.period_low + (r.period_high - r.period_low) * rand(n))
+    return C, omega
+
+
+@dataclass
 class SpineSteadyStateDataConfig:
     """Spine samples (uncertain masses, a load, a reference) and their steady-state virtual-DoF torques."""
 
@@ -78,6 +119,8 @@ class SpineSteadyStateDataConfig:
     """direction of the load (world frame; normalised), at the torso's centre of mass as in SpineEnv"""
     trajectories: TrajectoryRanges = field(default_factory=spine_trajectories)
     """ranges of the random references (3 virtual DoF); every one must stay inside MyoTorso's range of motion"""
+    point_to_point: PointToPointRanges | None = None
+    """if set, the references are random point-to-point plans (the P2P recipes) instead of ``trajectories``"""
     reference: ReferenceConfig = field(default_factory=_fe_default)
     """the default trajectory (the paper's flexion to 50 deg and back, 1.5 s)"""
     seed: int = 0
@@ -100,6 +143,14 @@ class SpineSteadyStateDataConfig:
             raise ValueError("the spine's trajectory ranges need 3 entries per list (the virtual DoF)")
         if not (0 < r.omega_low <= r.omega_high and math.isfinite(r.omega_high)):
             raise ValueError(f"need 0 < omega_low <= omega_high, got {r.omega_low}, {r.omega_high}")
+        p = self.point_to_point
+        if p is not None:
+            if len(p.final_low) != 3 or len(p.final_high) != 3 or any(a > b for a, b in zip(p.final_low, p.final_high)):
+                raise ValueError(f"point_to_point needs final_low <= final_high, 3 values each, got {p.final_low}, {p.final_high}")
+            if not (0 < p.period_low <= p.period_high and math.isfinite(p.period_high)) or p.n_harmonics < 1:
+                raise ValueError(f"point_to_point needs 0 < period_low <= period_high and n_harmonics >= 1, got {p}")
+            if not (p.jitter >= 0 and 0 <= p.static_fraction <= 1):
+                raise ValueError(f"point_to_point needs jitter >= 0 and static_fraction in [0, 1], got {p.jitter}, {p.static_fraction}")
 
 
 class SpineInverseDynamics:
@@ -141,7 +192,7 @@ def make_spine_steady_state_data(cfg: SpineSteadyStateDataConfig, progress: bool
     g = torch.Generator().manual_seed(cfg.seed)
     inv = SpineInverseDynamics(cfg.model)
     N, S = cfg.n_samples, cfg.samples_per_period
-    C_xd, omega = sample_references(cfg, N, 3, g)
+    C_xd, omega = sample_references(cfg, N, 3, g) if cfg.point_to_point is None else sample_point_to_point(cfg.point_to_point, N, g)
     t = torch.arange(S, dtype=torch.float64) / S * (2 * math.pi / omega[:, None])  # (N, S)
     Cr, wr = C_xd[:, None].expand(N, S, 3, C_xd.shape[-1]), omega[:, None].expand(N, S)
     x, xd, xdd = (tfs_eval(Cr, t, wr, order) for order in range(3))

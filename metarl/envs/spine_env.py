@@ -66,7 +66,8 @@ class SpineEnvConfig:
     reference: ReferenceConfig = field(default_factory=fe_reference)
     """desired virtual-DoF trajectory (default: flexion to 50 deg and back, 1.5 s period)"""
     hold_after: float | None = None
-    """from this time (s) on the reference holds its value there, at rest (P2PREG: reach q_f at T / 2 and stay); None = periodic"""
+    """from this time (s) on the reference holds its value there, at rest (P2PREG: reach q_f at T / 2 and stay), and its
+    observed TFS coefficients are those of that constant; None = periodic"""
     load_time: float | None = None
     """time (s) the external load is switched on; None = never (the paper's F_FE runs: 8)"""
     load_force: list[float] = field(default_factory=lambda: [0.0, 0.0, -100.0])
@@ -204,6 +205,11 @@ class SpineEnv(EnvBase):
         B, n, m = self.batch_size[0], self.n_dof, self.n_muscles
         self._t_obs = (torch.arange(self.n_steps + 1, dtype=torch.float64) * self.dt)[:, None, None].expand(-1, B, 1)
         self._coeffs_obs = self.reference.coeffs.expand(B, -1, -1).clone()
+        self._hold_step, self._coeffs_hold = None, None
+        if self.cfg.hold_after is not None:  # from the hold on, the reference is the constant posture: its TFS is the offset alone
+            self._hold_step = min(round(self.cfg.hold_after / self.dt), self.n_steps)
+            self._coeffs_hold = torch.zeros_like(self._coeffs_obs)
+            self._coeffs_hold[..., 0] = 2 * self._ref_table[self._hold_step, 0]
         self._omega_obs = torch.full((B, 1), self.reference.omega, dtype=torch.float64)
         self._flags = {v: torch.full((B, 1), v, dtype=torch.bool) for v in (False, True)}
         self._flags2 = {v: torch.full((B, 1), v, dtype=torch.bool) for v in (False, True)}  # truncated: not the done tensor itself
@@ -232,7 +238,8 @@ class SpineEnv(EnvBase):
             keys.TIME: self._t_obs[k],
             keys.POS: q, keys.VEL: q_dot,
             keys.REF_POS: ref[0], keys.REF_VEL: ref[1], keys.REF_ACC: ref[2],
-            keys.REF_COEFFS: self._coeffs_obs, keys.REF_OMEGA: self._omega_obs,
+            keys.REF_COEFFS: self._coeffs_obs if self._hold_step is None or k < self._hold_step else self._coeffs_hold,
+            keys.REF_OMEGA: self._omega_obs,
             MUSCLE_A: A.view(B, n, m), MUSCLE_B: b, MARKERS: markers.view(B, len(MARKER_SITES), 3),
             LOAD_ON: self._load_flags[self._load_on],
             "done": self._flags[done], "terminated": self._flags[False], "truncated": self._flags2[done],
