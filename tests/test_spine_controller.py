@@ -14,20 +14,29 @@ from metarl.fourier import tfs_fit_period
 from metarl.rollout import run_closed_loop
 from metarl.spine_loop import SpineControllerConfig, make_spine_loop
 
+SPINE_CGAN = pytest.mark.xdist_group("spine_cgan")  # the tests on the small CGAN run on one worker: it is set up once
 SMALL_DATA = dict(n_samples=1000)  # the recipe test passes the same settings, so it reuses this CGAN
 SMALL_STEPS = 1500
 
 
 @pytest.fixture(scope="module")
-def spine_cgan(tmp_path_factory):
-    """A small CGAN on spine data (1000 samples, 1500 steps: ~50 s), and its cache folder."""
+def spine_cgan():
+    """A small CGAN on spine data (1000 samples, 1500 steps: ~50 s), and its cache folder. Cached under
+    checkpoints/ (file names carry the settings' hash) behind a lock, so the pytest-xdist workers that
+    each set this module fixture up train it once."""
+    from pathlib import Path
+
+    from filelock import FileLock
+
     from metarl.cgan_training import CGANTrainConfig, ensure_cgan
     from metarl.modules.cgan import CGANConfig
 
-    cache = tmp_path_factory.mktemp("spine_cgan")
+    cache = Path(__file__).resolve().parents[1] / "checkpoints" / "test_spine"
+    cache.mkdir(parents=True, exist_ok=True)
     cfg = SpineSteadyStateDataConfig(**SMALL_DATA)
-    data = cached_spine_data(cfg, cache, progress=False)
-    return cache, ensure_cgan(cfg, CGANConfig(), CGANTrainConfig(steps=SMALL_STEPS), cache, progress=False, data=data)
+    with FileLock(str(cache / "train.lock")):
+        data = cached_spine_data(cfg, cache, progress=False)
+        return cache, ensure_cgan(cfg, CGANConfig(), CGANTrainConfig(steps=SMALL_STEPS), cache, progress=False, data=data)
 
 
 def last_period_coeffs(log, omega, dt, n_u=5):
@@ -85,6 +94,7 @@ def test_spine_data_is_seeded_cached_and_checked(tmp_path):
             SpineSteadyStateDataConfig(**bad)
 
 
+@SPINE_CGAN
 def test_spine_cgan_feedforward_beats_rise_alone(spine_cgan):
     # the CGAN's steady-state torque (learned from inverse dynamics of other spines) as feedforward, z = 0:
     # the flexion-extension error over the second period is well below RISE's alone on the same spine
@@ -99,6 +109,7 @@ def test_spine_cgan_feedforward_beats_rise_alone(spine_cgan):
     assert rms["cgan_z0"] < 0.6 * rms["rise"], rms
 
 
+@SPINE_CGAN
 def test_direct_on_the_spine_two_plants_adapt_as_each_alone(spine_cgan):
     _, ckpt = spine_cgan
     gains = SpineControllerConfig(cgan_checkpoint=str(ckpt))
@@ -117,6 +128,7 @@ def test_direct_on_the_spine_two_plants_adapt_as_each_alone(spine_cgan):
             torch.testing.assert_close(both[key][i], alone[key][0], rtol=1e-5, atol=1e-6)
 
 
+@SPINE_CGAN
 def test_spine_controller_settings_are_checked(spine_cgan):
     _, ckpt = spine_cgan
     cfg = SpineEnvConfig(t_final=0.1)
@@ -133,6 +145,7 @@ def test_spine_controller_settings_are_checked(spine_cgan):
         loop.base_env.set_factors({"mass": np.ones((1, 3))})
 
 
+@SPINE_CGAN
 def test_spine_recipe_writes_table_figures_and_logs(tmp_path, spine_cgan):
     import subprocess
     import sys
@@ -142,12 +155,12 @@ def test_spine_recipe_writes_table_figures_and_logs(tmp_path, spine_cgan):
     root = Path(__file__).resolve().parents[1]
     script = str(root / "recipes" / "spine.py")
     small = [f"cgan_cache={cache}", f"cgan_data.n_samples={SMALL_DATA['n_samples']}", f"cgan_train.steps={SMALL_STEPS}"]
-    before = sorted(p.name for p in cache.iterdir())
+    before = sorted(p.name for p in cache.iterdir() if p.suffix == ".pt")
     out = tmp_path / "run"
     res = subprocess.run([sys.executable, script, "env.t_final=1.6", "env.load_time=0.8", "progress=false", *small, f"hydra.run.dir={out}"],
                          cwd=tmp_path, capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stderr[-3000:]
-    assert sorted(p.name for p in cache.iterdir()) == before  # the cached data set and CGAN were reused
+    assert sorted(p.name for p in cache.iterdir() if p.suffix == ".pt") == before  # the cached data set and CGAN were reused
     table = (out / "table_spine.md").read_text()
     assert "FE RMS once re-converged" in table and all(f"| {c} |" in table for c in ("rise", "cgan_z0", "direct"))
     for fig in ("F_FE_q", "F_FE_Flex", "F_FE_Ext", "F_FE_z", "F_FE_error"):
