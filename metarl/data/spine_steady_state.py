@@ -35,7 +35,7 @@ import torch
 from tensordict import TensorDict
 from tqdm.auto import tqdm
 
-from metarl.data.steady_state import TrajectoryRanges, dataset_hash, sample_references
+from metarl.data.steady_state import TrajectoryRanges, check_sampling, dataset_hash, sample_references
 from metarl.envs.reference import ReferenceConfig
 from metarl.envs.spine import SPINE_DOFS, SpineModelConfig, build_spine_model, virtual_jacobian
 from metarl.fourier import tfs_eval, tfs_fit_period
@@ -78,6 +78,14 @@ class PointToPointRanges:
     """each cosine coefficient moves by up to +-jitter (rad)"""
     static_fraction: float = 0.2
     """share of the samples holding a constant posture within [final_low, final_high]"""
+
+    def __post_init__(self):
+        if len(self.final_low) != 3 or len(self.final_high) != 3 or any(a > b for a, b in zip(self.final_low, self.final_high)):
+            raise ValueError(f"point_to_point needs final_low <= final_high, 3 values each, got {self.final_low}, {self.final_high}")
+        if not (0 < self.period_low <= self.period_high and math.isfinite(self.period_high)) or self.n_harmonics < 1:
+            raise ValueError(f"point_to_point needs 0 < period_low <= period_high and n_harmonics >= 1, got {self}")
+        if not (self.jitter >= 0 and 0 <= self.static_fraction <= 1):
+            raise ValueError(f"point_to_point needs jitter >= 0 and static_fraction in [0, 1], got {self.jitter}, {self.static_fraction}")
 
 
 def sample_point_to_point(r: PointToPointRanges, n: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
@@ -127,10 +135,7 @@ class SpineSteadyStateDataConfig:
     """seed of every draw"""
 
     def __post_init__(self):
-        if self.n_samples < 1:
-            raise ValueError(f"n_samples must be >= 1, got {self.n_samples}")
-        if 2 * self.n_u >= self.samples_per_period:
-            raise ValueError(f"samples_per_period = {self.samples_per_period} cannot resolve n_u = {self.n_u} harmonics")
+        check_sampling(self.n_samples, self.n_u, self.samples_per_period, self.trajectories)
         if not 0 <= self.uncertainty_pct < 100:
             raise ValueError(f"uncertainty_pct must be in [0, 100), got {self.uncertainty_pct}")
         if not 0 <= self.load_fraction <= 1 or not (math.isfinite(self.load_max) and self.load_max >= 0):
@@ -141,16 +146,6 @@ class SpineSteadyStateDataConfig:
         r = self.trajectories
         if not (len(r.offset_low) == len(r.offset_high) == len(r.amplitude) == 3):
             raise ValueError("the spine's trajectory ranges need 3 entries per list (the virtual DoF)")
-        if not (0 < r.omega_low <= r.omega_high and math.isfinite(r.omega_high)):
-            raise ValueError(f"need 0 < omega_low <= omega_high, got {r.omega_low}, {r.omega_high}")
-        p = self.point_to_point
-        if p is not None:
-            if len(p.final_low) != 3 or len(p.final_high) != 3 or any(a > b for a, b in zip(p.final_low, p.final_high)):
-                raise ValueError(f"point_to_point needs final_low <= final_high, 3 values each, got {p.final_low}, {p.final_high}")
-            if not (0 < p.period_low <= p.period_high and math.isfinite(p.period_high)) or p.n_harmonics < 1:
-                raise ValueError(f"point_to_point needs 0 < period_low <= period_high and n_harmonics >= 1, got {p}")
-            if not (p.jitter >= 0 and 0 <= p.static_fraction <= 1):
-                raise ValueError(f"point_to_point needs jitter >= 0 and static_fraction in [0, 1], got {p.jitter}, {p.static_fraction}")
 
 
 class SpineInverseDynamics:

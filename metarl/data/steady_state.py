@@ -69,18 +69,24 @@ class SteadyStateDataConfig:
     """seed of every draw"""
 
     def __post_init__(self):
-        if self.n_samples < 1:
-            raise ValueError(f"n_samples must be >= 1, got {self.n_samples}")
-        if 2 * self.n_u >= self.samples_per_period:
-            raise ValueError(f"samples_per_period = {self.samples_per_period} cannot resolve n_u = {self.n_u} harmonics")
+        check_sampling(self.n_samples, self.n_u, self.samples_per_period, self.trajectories)
         bad = [law for law in self.friction_laws if law not in FRICTION_LAWS]
         if bad or not self.friction_laws:
             raise ValueError(f"unknown friction laws {bad}; choose from {FRICTION_LAWS}")
-        r = self.trajectories
-        if not (0 < r.omega_low <= r.omega_high and math.isfinite(r.omega_high)):
-            raise ValueError(f"need 0 < omega_low <= omega_high, got {r.omega_low}, {r.omega_high}")
-        if not 0 <= r.default_fraction <= 1:
-            raise ValueError(f"default_fraction must be in [0, 1], got {r.default_fraction}")
+
+
+def check_sampling(n_samples: int, n_u: int, samples_per_period: int, trajectories: TrajectoryRanges) -> None:
+    """The checks every steady-state data config shares: the sample count, the resolution of n_u
+    harmonics, the references' frequency range and default share."""
+    if n_samples < 1:
+        raise ValueError(f"n_samples must be >= 1, got {n_samples}")
+    if 2 * n_u >= samples_per_period:
+        raise ValueError(f"samples_per_period = {samples_per_period} cannot resolve n_u = {n_u} harmonics")
+    r = trajectories
+    if not (0 < r.omega_low <= r.omega_high and math.isfinite(r.omega_high)):
+        raise ValueError(f"need 0 < omega_low <= omega_high, got {r.omega_low}, {r.omega_high}")
+    if not 0 <= r.default_fraction <= 1:
+        raise ValueError(f"default_fraction must be in [0, 1], got {r.default_fraction}")
 
 
 def default_coefficients(cfg: SteadyStateDataConfig, n_dof: int) -> tuple[torch.Tensor, float]:
