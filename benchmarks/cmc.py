@@ -91,20 +91,20 @@ def main() -> None:
 def closed_loop_rows(step_us: float) -> list[str]:
     from pathlib import Path
 
-    from metarl.cgan_training import CGANTrainConfig, ensure_cgan
-    from metarl.data.spine_steady_state import SpineSteadyStateDataConfig, cached_spine_data
+    from metarl.cgan_training import CGANTrainConfig
+    from metarl.data.spine_steady_state import SpineSteadyStateDataConfig
     from metarl.envs.spine_env import SpineEnvConfig
     from metarl.modules.cgan import CGANConfig
     from metarl.rollout import run_closed_loop
-    from metarl.spine_loop import SpineControllerConfig, make_spine_loop
+    from metarl.spine_loop import SpineControllerConfig, make_spine_loop, spine_gains_with_cgan
 
     cache = Path(__file__).resolve().parents[1] / "checkpoints"
     data_cfg = SpineSteadyStateDataConfig()  # the recipe's defaults, so its cached CGAN is shared
-    ckpt = ensure_cgan(data_cfg, CGANConfig(), CGANTrainConfig(steps=4000), cache, progress=False, data=cached_spine_data(data_cfg, cache, progress=False))
+    gains = spine_gains_with_cgan(SpineControllerConfig(), ["direct"], data_cfg, CGANConfig(), CGANTrainConfig(steps=4000), cache, progress=False)
     rows = []
     for name, label in (("rise", "RISE + CMC"), ("direct", "direct Meta-RL + RISE + CMC")):
         env_cfg = SpineEnvConfig(t_final=4.0, load_time=2.0)
-        loop, policy = make_spine_loop(env_cfg, name, SpineControllerConfig(cgan_checkpoint=str(ckpt)))
+        loop, policy = make_spine_loop(env_cfg, name, gains)
         run_closed_loop(loop, policy, progress=False)  # warm-up (numba, caches)
         walls = []
         for _ in range(3):

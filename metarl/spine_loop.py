@@ -52,6 +52,19 @@ class SpineControllerConfig:
     """the static optimisation"""
 
 
+def spine_gains_with_cgan(gains: SpineControllerConfig, controllers, data_cfg, cgan_cfg, train_cfg, cache_dir, progress: bool = True) -> SpineControllerConfig:
+    """``gains`` with a CGAN checkpoint if a controller needs one: the given one, or the spine CGAN of
+    these data, network and training settings (the data set and the CGAN generated, trained and cached
+    in ``cache_dir`` if absent)."""
+    if gains.cgan_checkpoint is not None or all(c == "rise" for c in controllers):
+        return gains
+    from metarl.cgan_training import ensure_cgan
+    from metarl.data.spine_steady_state import cached_spine_data
+
+    data = cached_spine_data(data_cfg, cache_dir, progress)
+    return dataclasses.replace(gains, cgan_checkpoint=str(ensure_cgan(data_cfg, cgan_cfg, train_cfg, cache_dir, progress, data=data)))
+
+
 def make_spine_loop(env_cfg: SpineEnvConfig, controller: str = "rise", gains: SpineControllerConfig | None = None) -> tuple[TransformedEnv, TensorDictSequential]:
     """The spine env with InitTracker and the carried state's primer, and the policy of
     ``controller``: rise = error -> RISE -> CMC; cgan_z0 = error -> CGAN policy (z = 0) -> RISE -> CMC;

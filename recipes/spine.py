@@ -36,8 +36,8 @@ from hydra.utils import to_absolute_path
 from omegaconf import OmegaConf
 
 from metarl import keys
-from metarl.cgan_training import CGANTrainConfig, ensure_cgan, load_cgan
-from metarl.data.spine_steady_state import SpineSteadyStateDataConfig, cached_spine_data
+from metarl.cgan_training import CGANTrainConfig, load_cgan
+from metarl.data.spine_steady_state import SpineSteadyStateDataConfig
 from metarl.envs.spine import muscle_group
 from metarl.envs.spine_env import ACTIVATION, SpineEnvConfig
 from metarl.experiment import save_log, validate_names
@@ -46,7 +46,7 @@ from metarl.modules.cgan import CGANConfig
 from metarl.modules.cmc import CMC_TORQUE
 from metarl.plotting import plot_activations, plot_latent, plot_tracking, plot_tracking_error
 from metarl.rollout import LOG_KEYS, run_closed_loop
-from metarl.spine_loop import SPINE_CONTROLLERS, SpineControllerConfig, best_spine_latent, make_spine_loop
+from metarl.spine_loop import SPINE_CONTROLLERS, SpineControllerConfig, best_spine_latent, make_spine_loop, spine_gains_with_cgan
 
 log = logging.getLogger("spine")
 
@@ -90,14 +90,8 @@ def check(cfg: SpineRecipe) -> SpineControllerConfig:
     if cfg.log_every < 1 or not (math.isfinite(cfg.recovery_tol_deg) and cfg.recovery_tol_deg > 0):
         raise ValueError(f"log_every >= 1 and recovery_tol_deg > 0 needed, got {cfg.log_every}, {cfg.recovery_tol_deg}")
     make_spine_loop(dataclasses.replace(cfg.env, batch_size=1), "rise", cfg.gains)  # env and RISE/CMC errors before any training
-    gains = cfg.gains
-    if any(c != "rise" for c in cfg.controllers) and gains.cgan_checkpoint is None:
-        cache = to_absolute_path(cfg.cgan_cache)
-        data = cached_spine_data(cfg.cgan_data, cache, cfg.progress)
-        path = ensure_cgan(cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, cache, cfg.progress, data=data)
-        gains = dataclasses.replace(gains, cgan_checkpoint=str(path))
-    elif gains.cgan_checkpoint is not None:
-        gains = dataclasses.replace(gains, cgan_checkpoint=to_absolute_path(gains.cgan_checkpoint))
+    gains = cfg.gains if cfg.gains.cgan_checkpoint is None else dataclasses.replace(cfg.gains, cgan_checkpoint=to_absolute_path(cfg.gains.cgan_checkpoint))
+    gains = spine_gains_with_cgan(gains, cfg.controllers, cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, to_absolute_path(cfg.cgan_cache), cfg.progress)
     for c in cfg.controllers:
         if c != "rise":
             make_spine_loop(dataclasses.replace(cfg.env, batch_size=1), c, gains)

@@ -40,8 +40,8 @@ from metarl import keys
 from metarl.envs.reference import ReferenceConfig
 from metarl.envs.spine import SPINE_DOFS, SpineModelConfig, build_spine_model, muscle_group, virtual_jacobian
 from metarl.envs.spine_env import ACTIVATION, MARKER_SITES, MARKERS, SpineEnvConfig
-from metarl.cgan_training import CGANTrainConfig, ensure_cgan
-from metarl.data.spine_steady_state import PointToPointRanges, SpineSteadyStateDataConfig, cached_spine_data
+from metarl.cgan_training import CGANTrainConfig
+from metarl.data.spine_steady_state import PointToPointRanges, SpineSteadyStateDataConfig
 from metarl.experiment import save_log, validate_names
 from metarl.metrics import write_json
 from metarl.modules.cgan import CGANConfig
@@ -49,7 +49,7 @@ from metarl.planning.marker_ik import MarkerIK, MarkerKinematics
 from metarl.planning.tfs_planning import TrajectoryPlanConfig, plan_tfs
 from metarl.plotting import plot_activations, plot_marker_paths, plot_tracking
 from metarl.rollout import LOG_KEYS, run_closed_loop
-from metarl.spine_loop import SPINE_CONTROLLERS, SpineControllerConfig, make_spine_loop
+from metarl.spine_loop import SPINE_CONTROLLERS, SpineControllerConfig, make_spine_loop, spine_gains_with_cgan
 
 log = logging.getLogger("spine_p2p")
 MODES = ("P2POSC", "P2PREG")
@@ -128,13 +128,8 @@ def run(cfg: SpineP2PRecipe, out: Path) -> dict:
     env_cfg = SpineEnvConfig(reference=reference_from_coeffs(C, plan_cfg.period), t_final=cfg.t_final,
                              hold_after=plan_cfg.period / 2 if cfg.mode == "P2PREG" else None)
     make_spine_loop(dataclasses.replace(env_cfg, t_final=env_cfg.control_dt), "rise", cfg.gains)  # gain errors before any training
-    gains = cfg.gains
-    if any(c != "rise" for c in cfg.controllers) and gains.cgan_checkpoint is None:
-        cache = to_absolute_path(cfg.cgan_cache)
-        data = cached_spine_data(cfg.cgan_data, cache, cfg.progress)
-        gains = dataclasses.replace(gains, cgan_checkpoint=str(ensure_cgan(cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, cache, cfg.progress, data=data)))
-    elif gains.cgan_checkpoint is not None:
-        gains = dataclasses.replace(gains, cgan_checkpoint=to_absolute_path(gains.cgan_checkpoint))
+    gains = cfg.gains if cfg.gains.cgan_checkpoint is None else dataclasses.replace(cfg.gains, cgan_checkpoint=to_absolute_path(cfg.gains.cgan_checkpoint))
+    gains = spine_gains_with_cgan(gains, cfg.controllers, cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, to_absolute_path(cfg.cgan_cache), cfg.progress)
     out.mkdir(parents=True, exist_ok=True)
     summaries, logs = {}, {}
     for name in cfg.controllers:

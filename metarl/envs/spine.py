@@ -119,13 +119,14 @@ def moment_arms(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
 
 
 def muscle_torque_model(model: mujoco.MjModel, data: mujoco.MjData, muscles: np.ndarray, J: np.ndarray, restore: bool = True,
-                        out: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+                        out: tuple[np.ndarray, np.ndarray] | None = None, coupling: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(A (3, m), b (3,)): the virtual-DoF torques tau = A a + b of the selected muscles'
     activations a, every other muscle at zero activation, at the state of ``data`` (its
     positions and velocities must be current: after mj_forward or mj_step1). ``restore=False``
     leaves ``data.ctrl`` at 1 on the selected muscles and 0 elsewhere (for a caller that writes
     the controls next); otherwise ``data`` is left as it was. ``muscles``: sorted actuator indices
-    (as :func:`select_muscles` gives them); ``out`` = arrays to write A, b into."""
+    (as :func:`select_muscles` gives them); ``out`` = arrays to write A, b into; ``coupling`` =
+    :func:`joint_coupling` of J, for a caller that evaluates the model every step."""
     if model.na:
         raise ValueError("the torque model needs activation_dynamics=False (force = gain * ctrl + bias)")
     ctrl = data.ctrl.copy() if restore else None
@@ -136,7 +137,7 @@ def muscle_torque_model(model: mujoco.MjModel, data: mujoco.MjData, muscles: np.
     mujoco.mj_fwdActuation(model, data)
     full = data.actuator_force  # gain + bias on the selected muscles, bias elsewhere
     A, b = out if out is not None else (np.empty((J.shape[1], len(muscles))), np.empty(J.shape[1]))
-    column, weight = _coupling(J)
+    column, weight = coupling if coupling is not None else joint_coupling(J)
     _project_moments(data.actuator_moment, data.moment_rownnz, data.moment_rowadr, data.moment_colind, column, weight, np.asarray(muscles), full, bias, A, b)
     if restore:
         data.ctrl[:] = ctrl
@@ -144,23 +145,14 @@ def muscle_torque_model(model: mujoco.MjModel, data: mujoco.MjData, muscles: np.
     return A, b
 
 
-_COUPLINGS: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-
-
-def _coupling(J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """J (nv, d) as (the virtual DoF of each joint, its coefficient), cached per J (every joint is
-    coupled to at most one virtual DoF, as virtual_jacobian builds it; checked)."""
-    hit = _COUPLINGS.get(id(J))
-    if hit is not None and hit[0] is J:
-        return hit[1], hit[2]
+def joint_coupling(J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """J (nv, d) as (the virtual DoF of each joint, -1 for none; its coefficient): every joint is
+    coupled to at most one virtual DoF, as :func:`virtual_jacobian` builds J (checked)."""
     nonzero = J != 0
     if (nonzero.sum(1) > 1).any():
         raise ValueError("the torque model needs every joint coupled to at most one virtual DoF")
     column = np.where(nonzero.any(1), nonzero.argmax(1), -1).astype(np.int64)
     weight = np.where(column >= 0, J[np.arange(J.shape[0]), np.maximum(column, 0)], 0.0)
-    if len(_COUPLINGS) > 64:
-        _COUPLINGS.clear()
-    _COUPLINGS[id(J)] = (J, column, weight)
     return column, weight
 
 

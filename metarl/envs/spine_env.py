@@ -34,7 +34,7 @@ from torchrl.envs import EnvBase
 
 from metarl import keys
 from metarl.envs.reference import ReferenceConfig, TFSReference
-from metarl.envs.spine import SPINE_DOFS, SpineModelConfig, build_spine_model, muscle_torque_model, select_muscles, virtual_jacobian
+from metarl.envs.spine import SPINE_DOFS, SpineModelConfig, build_spine_model, joint_coupling, muscle_torque_model, select_muscles, virtual_jacobian
 from metarl.envs.tracking_env import SimulationDiverged, flat_to_tensordict
 
 ACTIVATION = ("muscle", "activation")
@@ -113,6 +113,7 @@ class SpineEnv(EnvBase):
         base = build_spine_model(cfg.model)
         self.muscles = select_muscles(base, cfg.model.muscles)
         self.J = virtual_jacobian(base)
+        self._coupling = joint_coupling(self.J)
         self.dofs = np.array([int(base.joint(name).dofadr[0]) for name in SPINE_DOFS])
         self.qpos_of = np.array([int(base.joint(name).qposadr[0]) for name in SPINE_DOFS])
         if not np.array_equal(self.dofs, self.qpos_of):
@@ -230,7 +231,7 @@ class SpineEnv(EnvBase):
             row = buf[i]
             row[o[0] : o[1]] = d.qpos[self.qpos_of]
             row[o[1] : o[2]] = d.qvel[self.dofs]
-            muscle_torque_model(mm, d, self.muscles, self.J, restore=False, out=(row[o[2] : o[3]].reshape(n, m), row[o[3] : o[4]]))
+            muscle_torque_model(mm, d, self.muscles, self.J, restore=False, out=(row[o[2] : o[3]].reshape(n, m), row[o[3] : o[4]]), coupling=self._coupling)
             row[o[4] : o[5]] = d.site_xpos[self.sites].ravel()
         q, q_dot, A, b, markers = torch.from_numpy(buf).split(self._sizes, dim=1)
         ref = self._ref_obs[k]

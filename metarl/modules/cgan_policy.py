@@ -11,8 +11,8 @@ from metarl import keys
 from metarl.data.steady_state import pad_harmonics
 from metarl.fourier import tfs_kernel
 from metarl.modules.cgan import CGAN
-from metarl.modules.direct_kernels import KERNEL_BATCH, as_numpy, held_generator_output
-from metarl.modules.td import TensorModule
+from metarl.modules.direct_kernels import KERNEL_BATCH, held_generator_output
+from metarl.modules.td import TensorModule, as_numpy
 
 
 class CGANPolicy(nn.Module):

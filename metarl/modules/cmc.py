@@ -36,7 +36,7 @@ from numba import njit
 from torchrl.data import Unbounded
 
 from metarl import keys
-from metarl.modules.td import TensorModule
+from metarl.modules.td import TensorModule, as_numpy
 
 STEPS = np.array([0.5, 0.25, 0.125, 0.0625, 1 / 32, 1 / 256])  # line-search fallbacks when the full Newton step does not ascend
 
@@ -196,14 +196,7 @@ def static_optimisation(A: torch.Tensor, b: torch.Tensor, tau: torch.Tensor, cfg
 
 def _f64(x) -> np.ndarray:
     """A C-contiguous float64 numpy view of a tensor or array (a copy only if needed)."""
-    if isinstance(x, torch.Tensor):
-        if x.dtype is torch.float64 and not x.requires_grad and x.is_contiguous():
-            return x.numpy()  # the common case, without the conversions' overhead
-        x = x.detach()
-        x = (x if x.dtype == torch.float64 else x.double()).contiguous().numpy()
-    else:
-        x = np.ascontiguousarray(x, dtype=np.float64)
-    return x
+    return np.ascontiguousarray(as_numpy(x) if isinstance(x, torch.Tensor) else x, dtype=np.float64)
 
 
 class ComputedMuscleControl(torch.nn.Module):

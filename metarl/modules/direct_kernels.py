@@ -17,20 +17,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import torch
 from numba import njit
 
 KERNEL_BATCH = 128  # batches this large and larger use the modules' vectorised torch form
-
-
-def as_numpy(x: torch.Tensor) -> np.ndarray:
-    """A float64 (or bool) numpy view of a tensor (a copy only if it needs converting)."""
-    if x.dtype is not torch.float64 and x.dtype is not torch.bool:
-        x = x.double()
-    try:
-        return x.numpy()  # the closed loop runs under no_grad: a view, without detach's cost
-    except RuntimeError:  # a tensor that requires grad
-        return x.detach().numpy()
 
 
 @njit(cache=True)

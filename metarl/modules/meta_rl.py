@@ -38,9 +38,9 @@ from torchrl.data import Unbounded
 from metarl import keys
 from metarl.data.replay import REPLAY_GRADIENTS, ConcurrentLearningBuffer
 from metarl.losses.td import td_error
-from metarl.modules.direct_kernels import KERNEL_BATCH, adaptor_step, as_numpy, critic_step, latent_step
+from metarl.modules.direct_kernels import KERNEL_BATCH, adaptor_step, critic_step, latent_step
 from metarl.modules.critic import Critic
-from metarl.modules.td import TensorModule
+from metarl.modules.td import TensorModule, as_numpy
 
 Z_LAWS = ("eq4.14", "gradient")
 
@@ -120,14 +120,11 @@ class LatentFromAdaptor(nn.Module):
     def __init__(self, z_init: torch.Tensor, law: str, z_bound: float | None = None):
         super().__init__()
         self.z_init, self.law, self.z_bound = z_init.to(torch.float64), law, z_bound
-        self._z_init_np = None
+        self._z_init_np, self._bound = as_numpy(self.z_init), math.inf if z_bound is None else float(z_bound)  # the kernel's arguments
 
     def forward(self, e, is_init, w, integral, e0):
-        if e.shape[0] < KERNEL_BATCH and self.z_init.shape[0] == e.shape[0]:  # compiled, per plant
-            bound = math.inf if self.z_bound is None else float(self.z_bound)
-            if self._z_init_np is None:
-                self._z_init_np = self.z_init.numpy().copy()
-            out = latent_step(self._z_init_np, *(as_numpy(x_) for x_ in (e, is_init, w, integral, e0)), self.law == "eq4.14", bound)
+        if e.shape[0] < KERNEL_BATCH and self.z_init.shape[0] == e.shape[0]:  # compiled, per plant (z_init given per plant)
+            out = latent_step(self._z_init_np, *(as_numpy(x_) for x_ in (e, is_init, w, integral, e0)), self.law == "eq4.14", self._bound)
             return tuple(torch.from_numpy(o) for o in out)
         e0 = torch.where(is_init, e, e0)
         if self.law == "eq4.14":

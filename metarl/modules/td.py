@@ -5,12 +5,25 @@ which for a plain tensor ends in ``importlib.util.find_spec("pandas")`` (~90 us 
 this machine), and its dispatch/wrapper layers cost ~20 us per call. Our modules take and
 return plain tensors, so ``forward`` gets the in_keys (a missing key is an error, as with
 ``strict=True``), calls the module and sets the outputs. Anything else (kwargs, ``tensordict_out``)
-goes through the regular TensorDictModule path.
+goes through the regular TensorDictModule path. ``as_numpy`` hands a module's tensors to a
+compiled (numba) body without copies.
 """
 
 from __future__ import annotations
 
+import numpy as np
+import torch
 from tensordict.nn import TensorDictModule
+
+
+def as_numpy(x: torch.Tensor) -> np.ndarray:
+    """A float64 (or bool) numpy view of a tensor for a compiled module body (a copy only if it needs converting)."""
+    if x.dtype is not torch.float64 and x.dtype is not torch.bool:
+        x = x.double()
+    try:
+        return x.numpy()  # the closed loop runs under no_grad: a view, without detach's cost
+    except RuntimeError:  # a tensor that requires grad
+        return x.detach().numpy()
 
 
 class TensorModule(TensorDictModule):
