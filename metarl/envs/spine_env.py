@@ -212,9 +212,8 @@ class SpineEnv(EnvBase):
             self._coeffs_hold = torch.zeros_like(self._coeffs_obs)
             self._coeffs_hold[..., 0] = 2 * self._ref_table[self._hold_step, 0]
         self._omega_obs = torch.full((B, 1), self.reference.omega, dtype=torch.float64)
-        self._flags = {v: torch.full((B, 1), v, dtype=torch.bool) for v in (False, True)}
-        self._flags2 = {v: torch.full((B, 1), v, dtype=torch.bool) for v in (False, True)}  # truncated: not the done tensor itself
-        self._load_flags = {v: torch.full((B, 1), v, dtype=torch.bool) for v in (False, True)}
+        flags = lambda: {v: torch.full((B, 1), v, dtype=torch.bool) for v in (False, True)}  # noqa: E731
+        self._flags, self._flags2, self._load_flags = flags(), flags(), flags()  # done, truncated, load_on: distinct tensors
         # one buffer row per plant per step: q (n), q_dot (n), A (n m), b (n), markers (2 x 3)
         self._layout = tuple(int(v) for v in np.cumsum([0, n, n, n * m, n, 3 * len(MARKER_SITES)]))
         self._sizes = tuple(b - a for a, b in zip(self._layout[:-1], self._layout[1:]))
