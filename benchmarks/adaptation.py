@@ -1,13 +1,13 @@
-"""Closed-loop throughput of the adaptive controllers, online learning included.
+"""Where the adaptive controllers' closed-loop time goes (their throughput is in benchmarks/closed_loop.py).
 
     python benchmarks/adaptation.py            # rewrites the "adaptation" section of BENCHMARKS.md
     python benchmarks/adaptation.py --quick    # fewer steps, prints only
 
 The direct controller (z from the adaptor -> CGAN policy with its Jacobian -> RISE -> critic,
 continuous TD and concurrent-learning replay -> adaptor weights) and the indirect one (EKF ->
-adaptor -> CGAN policy -> RISE), on plants within +-50 %, 1 ms control period, every step logged.
-Plant-steps/s = B x steps / wall time of ``run_closed_loop`` after a warm-up (median of three).
-Needs a trained CGAN: the one the manipulator recipe caches (trained here if absent).
+adaptor -> CGAN policy -> RISE), one plant within +-50 %, MuJoCo, 1 ms control period, every
+step logged, split by cProfile by file. Needs a trained CGAN: the one the manipulator recipe
+caches (trained here if absent).
 """
 
 from __future__ import annotations
@@ -31,18 +31,9 @@ from metarl.envs import TrackingEnv, TrackingEnvConfig  # noqa: E402
 from metarl.modules.cgan import CGANConfig  # noqa: E402
 from metarl.rollout import run_closed_loop  # noqa: E402
 
-from report import median_rate, write_section  # noqa: E402
+from report import write_section  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-EPISODE_STEPS = 40_000
-TARGETS = {("direct", "mujoco", 1): (EPISODE_STEPS / 4.0, "40 s at 1 kHz in <= 4 s"), ("direct", "torch", 1): (EPISODE_STEPS / 4.0, "40 s at 1 kHz in <= 4 s"),
-           ("direct", "torch", 1024): (1e6, ">= 1 M plant-steps/s")}
-
-
-def rate(gains, controller: str, backend: str, batch: int, steps: int, repeats: int = 3) -> float:
-    env = TrackingEnv(TrackingEnvConfig(backend=backend, batch_size=batch, t_final=steps * 1e-3, uncertainty_pct=50.0))
-    loop, policy = make_closed_loop(controller, env, gains)
-    return median_rate(lambda: run_closed_loop(loop, policy, progress=False), batch * steps, repeats)
 
 
 def profile_shares(gains, controller: str, steps: int) -> list[tuple[str, float]]:
@@ -68,28 +59,17 @@ def main() -> None:
     torch.set_num_threads(2)
     ckpt = ensure_cgan(SteadyStateDataConfig(n_samples=40000), CGANConfig(), CGANTrainConfig(), ROOT / "checkpoints", progress=False)
     gains = ControllersConfig(cgan_checkpoint=str(ckpt))
-    steps = 500 if args.quick else 4000
-    rows = []
-    for controller, backend, batch in [("direct", "mujoco", 1), ("direct", "torch", 1), ("direct", "torch", 64), ("direct", "torch", 1024),
-                                       ("indirect", "mujoco", 1), ("indirect", "torch", 64), ("indirect", "torch", 1024)]:
-        n = steps if batch < 1024 else max(200, steps // 10)
-        r = rate(gains, controller, backend, batch, n, repeats=1 if args.quick else 3)
-        target = TARGETS.get((controller, backend, batch))
-        verdict = "–" if target is None else ("met" if r >= target[0] else f"missed: {target[0] / r:.1f}x too slow")
-        rows.append(f"| {controller} | {backend} | {batch} | {r:,.0f} | {batch * EPISODE_STEPS / r:.1f} | {target[1] if target else '–'} | {verdict} |")
-        print(rows[-1], flush=True)
     shares = {c: profile_shares(gains, c, 1000 if args.quick else 3000) for c in ("direct", "indirect")}
     from closed_loop import raw_mujoco_rate  # benchmarks/closed_loop.py: the host's speed beside the figures
 
     raw = raw_mujoco_rate(50_000 if args.quick else 200_000)
     text = "\n".join([
-        "## Adaptive controllers (online learning included)", "",
+        "## Adaptive controllers: where the time goes", "",
         f"Measured by `python benchmarks/adaptation.py` on {platform.machine()}, torch {torch.__version__} (2 threads), {time.strftime('%Y-%m-%d')}. "
-        "Plants within +-50 %, no disturbance, 1 ms control period, every step logged; median of three runs after a warm-up. "
+        "Their throughput per backend and batch size, beside the targets, is in the closed-loop table above. "
         f"This host's speed in the same run: raw MuJoCo `mj_step` of the manipulator MJCF {raw:,.0f} steps/s (it has varied 3x between days). "
         "The direct approach's per-step math (critic, TD, eq4.10 step, adaptor, held generator output) runs in compiled per-plant kernels "
         "(metarl/modules/direct_kernels.py).", "",
-        "| controller | backend | B | plant-steps/s | one 40 s episode (s) | target | vs target |", "|---|---|---|---|---|---|---|", *rows, "",
         "Where the time goes (cProfile, B = 1, MuJoCo, share of profiled time by file):", "",
         *[f"- **{c}**: " + "; ".join(f"{k} {100 * v:.0f} %" for k, v in s) for c, s in shares.items()], "",
     ])

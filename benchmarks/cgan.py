@@ -21,7 +21,7 @@ from metarl.data.steady_state import SteadyStateDataConfig, dataset_hash, make_s
 from metarl.modules.cgan import CGANConfig
 from metarl.latent_fit import latent_fit
 
-from report import write_section  # benchmarks/report.py
+from report import record_headline, write_section  # benchmarks/report.py
 
 
 def main() -> None:
@@ -62,6 +62,12 @@ def main() -> None:
         f"| best-z median relative error, l_z = {cgan.cfg.latent_dim} (PCA rank-{cgan.cfg.latent_dim} bound) | {gen:.3f} ({pca:.3f}) | <= 1.1 x bound | {'met' if fit_ok else f'missed: {gen / pca:.2f}x the bound'} |",
     ]
     write_section("cgan", "\n".join(lines))
+    record_headline("cgan", [
+        {"what": "D1 inverse-dynamics data generation", "measured": f"{rate:,.0f} samples/s (100 k in {100_000 / rate:.1f} s)", "target": "100 k in <= 10 s",
+         "verdict": "met" if 100_000 / rate <= 10 else f"missed: {100_000 / rate / 10:.1f}x too slow"},
+        {"what": f"CGAN training to the diagnostics ({train_cfg.steps} steps, 40 k samples)", "measured": f"{wall:.0f} s", "target": "<= 120 s", "verdict": train_verdict},
+        {"what": "CGAN: mean D, held-out real / generated", "measured": f"{d_real:.3f} / {d_fake:.3f}", "target": "in [0.45, 0.55]", "verdict": "met" if d_ok else "missed"},
+    ])
     print("\n".join(lines))
 
 

@@ -1,11 +1,12 @@
-"""Closed-loop throughput of the RISE loop for both backends, beside the raw MuJoCo step rate.
+"""Closed-loop throughput of every controller for both backends at B = 1/64/1024, beside the raw MuJoCo step rate.
 
     python benchmarks/closed_loop.py            # rewrites BENCHMARKS.md
     python benchmarks/closed_loop.py --quick    # fewer steps, prints only
 
 Plant-steps/s = batch size x control steps / wall time of ``run_closed_loop`` (env + policy +
-logging of every step, after a warm-up run; the median of three runs). The profile section splits one B = 1 run of each backend by
-where cProfile finds the time.
+logging of every step, online learning included, after a warm-up run; the median of three runs).
+The CGAN controllers use the CGAN the manipulator recipe caches (trained here if absent). The
+profile section splits one B = 1 RISE run of each backend by where cProfile finds the time.
 """
 
 from __future__ import annotations
@@ -27,28 +28,49 @@ from metarl.controllers import ControllersConfig, make_closed_loop  # noqa: E402
 from metarl.envs import Manipulator2DoF, TrackingEnv, TrackingEnvConfig  # noqa: E402
 from metarl.rollout import run_closed_loop  # noqa: E402
 
-from report import median_rate, write_section  # noqa: E402  (benchmarks/report.py, beside this script)
+from report import median_rate, record_headline, verdict, write_section  # noqa: E402  (benchmarks/report.py, beside this script)
 
 ROOT = Path(__file__).resolve().parents[1]
 EPISODE_STEPS = 40_000  # 40 s at 1 kHz
 
-# (backend, B) -> target in plant-steps/s, and its wording
+CONTROLLERS = ("rise", "baseline", "cgan_z0", "indirect", "direct")
+# (controller, backend, B) -> target in plant-steps/s, and its wording (issues 1 and 4)
 TARGETS = {
-    ("mujoco", 1): (EPISODE_STEPS / 4.0, "40 s at 1 kHz in <= 4 s"),
-    ("torch", 1): (EPISODE_STEPS / 2.0, "40 s at 1 kHz in <= 2 s"),
-    ("torch", 1024): (2e6, ">= 2 M plant-steps/s"),
+    ("rise", "mujoco", 1): (EPISODE_STEPS / 4.0, "40 s at 1 kHz in <= 4 s"),
+    ("rise", "torch", 1): (EPISODE_STEPS / 2.0, "40 s at 1 kHz in <= 2 s"),
+    ("rise", "torch", 1024): (2e6, ">= 2 M plant-steps/s"),
+    ("direct", "mujoco", 1): (EPISODE_STEPS / 4.0, "40 s at 1 kHz in <= 4 s"),
+    ("direct", "torch", 1): (EPISODE_STEPS / 4.0, "40 s at 1 kHz in <= 4 s"),
+    ("direct", "torch", 1024): (1e6, ">= 1 M plant-steps/s"),
 }
+STEPS = {1: 4000, 64: 1000, 1024: 200}  # control steps per timed run (RISE, baseline, cgan_z0)
+ADAPTIVE_STEPS = {1: 1500, 64: 300, 1024: 100}  # indirect, direct
+_GAINS = {}
+
+
+def gains_for(controller: str) -> ControllersConfig:
+    """Table 3's gains, with the recipe's cached CGAN for the controllers that need one."""
+    if controller in ("rise", "baseline", "oracle"):
+        return ControllersConfig()
+    if "cgan" not in _GAINS:
+        from metarl.cgan_training import CGANTrainConfig, ensure_cgan
+        from metarl.data.steady_state import SteadyStateDataConfig
+        from metarl.modules.cgan import CGANConfig
+
+        path = ensure_cgan(SteadyStateDataConfig(n_samples=40000), CGANConfig(), CGANTrainConfig(), ROOT / "checkpoints", progress=False)
+        _GAINS["cgan"] = ControllersConfig(cgan_checkpoint=str(path))
+    return _GAINS["cgan"]
 
 
 def closed_loop(backend: str, batch: int, steps: int, controller: str = "rise"):
     env = TrackingEnv(TrackingEnvConfig(backend=backend, batch_size=batch, t_final=steps * 1e-3, uncertainty_pct=50.0))
-    loop, policy = make_closed_loop(controller, env, ControllersConfig())
+    loop, policy = make_closed_loop(controller, env, gains_for(controller))
     return loop, policy
 
 
-def closed_loop_rate(backend: str, batch: int, steps: int, repeats: int = 3) -> float:
+def closed_loop_rate(backend: str, batch: int, steps: int, repeats: int = 3, controller: str = "rise") -> float:
     """Median over ``repeats`` runs (after a warm-up) of plant-steps per second."""
-    loop, policy = closed_loop(backend, batch, steps)
+    loop, policy = closed_loop(backend, batch, steps, controller)
     return median_rate(lambda: run_closed_loop(loop, policy, progress=False), batch * steps, repeats)
 
 
@@ -134,16 +156,18 @@ def component_times(backend: str, reps: int = 3000) -> list[tuple[str, float]]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer steps; print, do not write BENCHMARKS.md")
+    parser.add_argument("--controllers", nargs="+", default=list(CONTROLLERS), choices=CONTROLLERS)
     args = parser.parse_args()
     scale = 0.2 if args.quick else 1.0
-    steps = {1: 4000, 64: 2000, 1024: 500}
     rows = []
-    for backend in ("mujoco", "torch"):
-        for batch in (1, 64, 1024):
-            n = int(steps[batch] * scale) if not (backend == "mujoco" and batch == 1024) else int(100 * scale)
-            rate = closed_loop_rate(backend, batch, max(n, 20))
-            rows.append((backend, batch, rate))
-            print(f"{backend:6s} B={batch:5d}: {rate:,.0f} plant-steps/s", flush=True)
+    for controller in args.controllers:
+        for backend in ("mujoco", "torch"):
+            for batch in (1, 64, 1024):
+                n = (ADAPTIVE_STEPS if controller in ("indirect", "direct") else STEPS)[batch]
+                n = int((100 if backend == "mujoco" and batch == 1024 else n) * scale)
+                rate = closed_loop_rate(backend, batch, max(n, 20), controller=controller)
+                rows.append((controller, backend, batch, rate))
+                print(f"{controller:8s} {backend:6s} B={batch:5d}: {rate:,.0f} plant-steps/s", flush=True)
     raw = raw_mujoco_rate(int(200_000 * scale))
     print(f"raw MuJoCo mj_step: {raw:,.0f} steps/s")
     profiles = {b: profile(b, int(2000 * scale)) for b in ("mujoco", "torch")}
@@ -163,18 +187,18 @@ def main() -> None:
         "",
         "### Throughput",
         "",
-        "| backend | B | plant-steps/s | one 40 s episode (s) | target | vs target |",
-        "|---|---|---|---|---|---|",
+        "| controller | backend | B | plant-steps/s | one 40 s episode (s) | target | vs target |",
+        "|---|---|---|---|---|---|---|",
     ]
-    for backend, batch, rate in rows:
-        target = TARGETS.get((backend, batch))
+    headline = []
+    for controller, backend, batch, rate in rows:
+        target = TARGETS.get((controller, backend, batch))
         episode = EPISODE_STEPS * batch / rate
-        if target is None:
-            verdict, wording = "–", "–"
-        else:
-            wording = target[1]
-            verdict = "met" if rate >= target[0] else f"missed: {target[0] / rate:.1f}x too slow"
-        lines.append(f"| {backend} | {batch} | {rate:,.0f} | {episode:.1f} | {wording} | {verdict} |")
+        wording, judged = ("–", "–") if target is None else (target[1], verdict(rate, target[0]))
+        lines.append(f"| {controller} | {backend} | {batch} | {rate:,.0f} | {episode:.1f} | {wording} | {judged} |")
+        if target is not None:
+            headline.append({"what": f"{controller} closed loop, {backend}, B = {batch}", "measured": f"{rate:,.0f} plant-steps/s ({episode:.1f} s per 40 s episode)",
+                             "target": wording, "verdict": judged})
     lines += [
         "",
         f"Raw MuJoCo `mj_step` of the same MJCF (one model, no Python per step but the loop): **{raw:,.0f} steps/s** "
@@ -189,20 +213,23 @@ def main() -> None:
     lines += ["Per call, B = 1 (microseconds):", "", "| piece | mujoco | torch |", "|---|---|---|"]
     for (name, t_mj), (_, t_torch) in zip(components["mujoco"], components["torch"]):
         lines.append(f"| {name.replace(' (mujoco backend)', '')} | {t_mj:.1f} | {t_torch:.1f} |")
-    per_step = {b: 1e6 / r for b, B, r in rows if B == 1}
+    per_step = {b: 1e6 / r for c, b, B, r in rows if B == 1 and c == "rise"}
     lines += [
         "",
-        f"Reading: a B = 1 closed-loop step costs {per_step['mujoco']:.0f} us (MuJoCo) and {per_step['torch']:.0f} us (torch); "
+        f"Reading: a B = 1 RISE closed-loop step costs {per_step.get('mujoco', float('nan')):.0f} us (MuJoCo) and {per_step.get('torch', float('nan')):.0f} us (torch); "
         "MuJoCo's own step is a few us of it. The rest is Python issuing some 60-80 small tensor ops of ~1-2 us each "
         "(the reference gather, the divergence check and the reward in the env step; the filtered error and RISE; the "
         "analytic plant model, ~45 ops, in the torch backend) plus the log. The closed loop already runs the modules and "
         "the env dynamics on a plain dict of tensors (the last row: the same step through TorchRL's TensorDict path). "
         "The torch backend's B = 1 target (50 us a step) is below what the rest of the step costs even with free physics; "
         "closing it needs the whole per-step math fused (torch.compile of the torch plant step alone measured 71 -> 34 us "
-        "per call at an 18 s compile, which we do not pay by default). For batches the op overhead is shared: the torch "
-        "backend meets its B = 1024 target, and MuJoCo is the backend for single plants.",
+        "per call at an 18 s compile, which we do not pay by default). For batches the op overhead is shared, and MuJoCo is the "
+        "backend for single plants.",
     ]
+    lines.insert(lines.index("### Throughput") + 1, f"\nThis host's speed in the same run: raw MuJoCo `mj_step` {raw:,.0f} steps/s (it has varied 3x between days).")
     write_section("closed_loop", "\n".join(lines))
+    headline.append({"what": "raw MuJoCo mj_step of the manipulator MJCF (the host's speed)", "measured": f"{raw:,.0f} steps/s", "target": "–", "verdict": "–"})
+    record_headline("closed_loop", headline)
     print("\n".join(lines))
 
 

@@ -22,7 +22,7 @@ import time
 import mujoco
 import numpy as np
 import torch
-from report import write_section  # benchmarks/report.py
+from report import record_headline, write_section  # benchmarks/report.py
 
 from metarl.envs.spine import SpineModelConfig, build_spine_model, muscle_torque_model, select_muscles, virtual_jacobian
 from metarl.modules.cmc import CMCConfig, static_optimisation
@@ -55,7 +55,7 @@ def main() -> None:
         A, b = muscle_torque_model(model, data, ids, J)
         problems.append((A, b, np.array([rng.uniform(-80, 80), rng.uniform(-20, 20), rng.uniform(-10, 10)])))
     cfg = CMCConfig()
-    rows = []
+    rows, headline = [], []
     for B in (1, 64):
         A, b, tau = (torch.tensor(np.stack([p[k] for p in problems[:B]])) for k in range(3))
         _, lam, _, it_cold = static_optimisation(A, b, tau, cfg)
@@ -65,13 +65,16 @@ def main() -> None:
         for start, us, it in (("cold", cold, it_cold), ("warm", warm, it_warm)):
             verdict = "–" if B != 1 else ("met" if us <= TARGET_US else f"missed: {us / TARGET_US:.1f}x too slow")
             rows.append(f"| {B} | {start} | {it} | {us:,.0f} | {us / B:,.1f} | {'<= 100 us' if B == 1 else '–'} | {verdict} |")
+            if B == 1:
+                headline.append({"what": f"CMC static optimisation, 162 muscles, B = 1, {start} start", "measured": f"{us:,.0f} us per solve",
+                                 "target": "<= 100 us", "verdict": verdict})
             print(rows[-1], flush=True)
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     torque_us = per_call_us(lambda: muscle_torque_model(model, data, ids, J), repeats)
     forward_us = per_call_us(lambda: mujoco.mj_forward(model, data), repeats)
     step_us = per_call_us(lambda: mujoco.mj_step(model, data), repeats)
-    loop_rows = closed_loop_rows(step_us)
+    loop_rows = closed_loop_rows(step_us, headline)
     text = "\n".join([
         "## Computed muscle control (MyoTorso, 162 muscles)", "",
         f"Measured by `python benchmarks/cmc.py` on {platform.machine()}, torch {torch.__version__} (1 thread), mujoco {mujoco.__version__}, "
@@ -86,9 +89,11 @@ def main() -> None:
         print(text)
     else:
         write_section("cmc", text)
+        headline.append({"what": "raw MyoTorso mj_step (the host's speed)", "measured": f"{step_us:,.0f} us", "target": "–", "verdict": "–"})
+        record_headline("cmc", headline)
 
 
-def closed_loop_rows(step_us: float) -> list[str]:
+def closed_loop_rows(step_us: float, headline: list) -> list[str]:
     from pathlib import Path
 
     from metarl.cgan_training import CGANTrainConfig
@@ -115,6 +120,8 @@ def closed_loop_rows(step_us: float) -> list[str]:
         factor = env_cfg.control_dt * 1e6 / us
         verdict = "met" if factor >= 5 else f"missed: {5 / factor:.1f}x too slow"
         rows.append(f"| {label} | {us:,.0f} | {factor:.2f} | >= 5x | {verdict} | {100 * step_us / us:.0f} % |")
+        headline.append({"what": f"spine closed loop, {label}, one spine", "measured": f"{factor:.2f}x real time ({us:,.0f} us per 2 ms step)",
+                         "target": ">= 5x real time", "verdict": verdict})
         print(rows[-1], flush=True)
     return rows
 

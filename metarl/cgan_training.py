@@ -181,16 +181,18 @@ def ensure_cgan(data_cfg, cgan_cfg: CGANConfig, train_cfg: CGANTrainConfig, cach
     import json
 
     from metarl.data.steady_state import dataset_hash, make_steady_state_data
+    from metarl.rollout import cache_lock
 
     if data is None:
         data = make_steady_state_data(data_cfg)
     meta = {"data": dataset_hash(data), "data_config": dataclasses.asdict(data_cfg)}
     key = json.dumps([meta["data"], dataclasses.asdict(cgan_cfg), dataclasses.asdict(train_cfg)], sort_keys=True, default=str)
     path = Path(cache_dir) / f"cgan_{hashlib.sha256(key.encode()).hexdigest()[:12]}.pt"
-    if path.is_file() and torch.load(path, weights_only=True)["step"] >= train_cfg.steps:
-        log.info("using the cached CGAN %s", path)
-        return path
-    log.info("training the CGAN (cached at %s)", path)
-    cgan = build_cgan(cgan_cfg, data, train_cfg.seed)
-    train_cgan(cgan, data, train_cfg, meta, checkpoint=path, progress=progress)
+    with cache_lock(path):  # one process trains; concurrent sweep jobs wait, then reuse it
+        if path.is_file() and torch.load(path, weights_only=True)["step"] >= train_cfg.steps:
+            log.info("using the cached CGAN %s", path)
+            return path
+        log.info("training the CGAN (cached at %s)", path)
+        cgan = build_cgan(cgan_cfg, data, train_cfg.seed)
+        train_cgan(cgan, data, train_cfg, meta, checkpoint=path, progress=progress)
     return path

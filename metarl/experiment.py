@@ -8,6 +8,7 @@ from pathlib import Path
 import torch
 
 from metarl.controllers import ControllersConfig, make_closed_loop
+from metarl.data.replay import ConcurrentLearningBuffer, ReplayHistory
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.metrics import MetricsConfig, PerformanceAccumulator
 from metarl.rollout import atomic_save, run_closed_loop
@@ -36,18 +37,30 @@ def run_controller(
     tag: str = "",
     log_every: int = 1,
     fault_detector=None,
+    replay_history: bool = False,
 ):
     """Run one controller on the plants of ``env_cfg``; return (log, per-plant metrics).
 
     The metrics see every control period; the returned log keeps every ``log_every``-th. A
     :class:`~metarl.modules.fault_detector.FaultDetectorConfig` adds the discriminator's fault
-    detector to the loop."""
+    detector to the loop. With ``replay_history`` and an ``out_dir``, a controller with a
+    concurrent-learning replay (direct) saves what its replay was offered and held to
+    ``out_dir/replay_<tag>_<name>.pt`` (:class:`~metarl.data.replay.ReplayHistory`)."""
     env = TrackingEnv(env_cfg)
     closed_loop, policy = make_closed_loop(name, env, controllers, fault_detector)
     label = f"{tag}_{name}" if tag else name
     partial = None if out_dir is None else out_dir / f"partial_log_{label}.pt"
     acc = PerformanceAccumulator(metrics, env.dt, env_cfg.events.load_time)
+    replays = [m.replay for m in policy.modules() if isinstance(getattr(m, "replay", None), ConcurrentLearningBuffer) and m.replay.buffer is not None]
+    if replay_history and out_dir is not None:
+        for replay in replays:
+            replay.history = ReplayHistory()
     trajectory = run_closed_loop(closed_loop, policy, progress=progress, desc=label, partial_log_path=partial, log_every=log_every, on_chunk=acc.update)
+    for replay in replays:
+        if replay.history is not None:
+            record_every = next(m.cfg.record_every for m in policy.modules() if getattr(m, "replay", None) is replay)
+            atomic_save({**replay.history.as_dict(), "p": torch.tensor(replay.size), "gamma": torch.tensor(replay.gamma, dtype=torch.float64),
+                         "dt": torch.tensor(env.dt, dtype=torch.float64), "record_every": torch.tensor(record_every)}, out_dir / f"replay_{label}.pt")
     return trajectory, acc.result()
 
 
@@ -74,13 +87,14 @@ def validate_names(names, allowed, what: str) -> None:
 
 
 def run_controllers(names, env_cfg: TrackingEnvConfig, controllers: ControllersConfig, metrics: MetricsConfig, progress: bool = True,
-                    out_dir: Path | None = None, tag: str = "", log_every: int = 1, keep_logs: bool = True, fault_detector=None) -> dict:
+                    out_dir: Path | None = None, tag: str = "", log_every: int = 1, keep_logs: bool = True, fault_detector=None,
+                    replay_history: bool = False) -> dict:
     """Run each controller of ``names`` in turn on ``env_cfg``: {name: (log or None, per-plant metrics)}.
 
     A module-level function so that a process pool can run one simulation per worker."""
     runs = {}
     for name in names:
-        trajectory, values = run_controller(name, env_cfg, controllers, metrics, progress, out_dir, tag, log_every, fault_detector)
+        trajectory, values = run_controller(name, env_cfg, controllers, metrics, progress, out_dir, tag, log_every, fault_detector, replay_history)
         runs[name] = (trajectory if keep_logs else None, values)
     return runs
 

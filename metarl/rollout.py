@@ -37,6 +37,16 @@ def atomic_save(obj, path: str | os.PathLike) -> None:
     os.replace(tmp, path)
 
 
+def cache_lock(path: str | os.PathLike):
+    """An inter-process lock beside a cached file (``.<name>.lock``): parallel sweep jobs that need
+    the same CGAN or data set make it once."""
+    from filelock import FileLock
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return FileLock(str(path.with_name(f".{path.name}.lock")))
+
+
 class ChunkedLog:
     """Per-step tensors gathered in chunks of ``chunk`` steps: each full chunk (B, chunk) is
     handed to ``on_chunk`` (e.g. a metrics accumulator, at the full control rate) and kept

@@ -24,6 +24,7 @@ from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf
 
+from metarl.sweeps import recipe_defaults
 from metarl.cgan_training import CGANTrainConfig, build_cgan, train_cgan
 from metarl.data.steady_state import SteadyStateDataConfig, dataset_hash, make_steady_state_data
 from metarl.metrics import write_json
@@ -38,6 +39,8 @@ log = logging.getLogger("latent_study")
 class LatentStudyRecipe:
     """Configuration of the latent study."""
 
+    defaults: list = field(default_factory=recipe_defaults)
+    """Hydra's defaults list: sweeps (-m) run through the joblib launcher (hydra/launcher=ray_cluster for a Ray cluster)"""
     data: SteadyStateDataConfig = field(default_factory=lambda: SteadyStateDataConfig(n_samples=40000))
     """training data (D1/D2)"""
     cgan: CGANConfig = field(default_factory=CGANConfig)

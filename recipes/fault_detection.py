@@ -37,6 +37,8 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import to_absolute_path
 from omegaconf import OmegaConf
 
+from metarl.run_logging import LoggerConfig, log_run
+from metarl.sweeps import config_record, recipe_defaults
 from metarl import keys
 from metarl.cgan_training import CGANTrainConfig, ensure_cgan
 from metarl.controllers import CONTROLLERS, ControllersConfig, make_closed_loop, make_policy
@@ -78,6 +80,8 @@ class FaultStudyConfig:
 class FaultDetectionRecipe:
     """Configuration of the fault-detection recipe."""
 
+    defaults: list = field(default_factory=recipe_defaults)
+    """Hydra's defaults list: sweeps (-m) run through the joblib launcher (hydra/launcher=ray_cluster for a Ray cluster)"""
     env: TrackingEnvConfig = field(default_factory=lambda: TrackingEnvConfig(
         uncertainty_pct=0.0, t_final=30.0, fault=FaultConfig(kind="payload", time=18.0, payload_frac=0.6)))
     """the paper's scenario: the Table 2 plant, +60 % of m2 at 18 s"""
@@ -105,6 +109,8 @@ class FaultDetectionRecipe:
     """keep every n-th control period in the logs (the ROC reads the kept entries)"""
     workers: int = 2
     """simulations run side by side in this many processes"""
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+    """per-step scalars of the scenario's two runs (incl. the discriminator's verdict) and the figures (wandb offline by default)"""
     progress: bool = True
     """show a progress bar"""
 
@@ -124,6 +130,7 @@ def check(cfg: FaultDetectionRecipe) -> dict:
         raise ValueError("env.fault.kind is none: the scenario needs a fault (e.g. env.fault.kind=payload)")
     if cfg.roc_points < 2 or cfg.log_every < 1 or cfg.workers < 1:
         raise ValueError(f"roc_points >= 2, log_every >= 1, workers >= 1 needed, got {cfg.roc_points}, {cfg.log_every}, {cfg.workers}")
+    cfg.logger.check_rate(cfg.log_every)
     if cfg.detector.score_every % cfg.log_every:
         raise ValueError(f"log_every = {cfg.log_every} must divide detector.score_every = {cfg.detector.score_every} (the study re-reads every verdict)")
     if cfg.detector.arm_time >= cfg.env.fault.time:
@@ -186,7 +193,9 @@ def run(cfg: FaultDetectionRecipe, out: Path) -> dict:
         text += study_table(cfg, study)
         study["roc"] = roc
     (out / "table_fault.md").write_text(text)
-    write_json({"config": OmegaConf.to_container(OmegaConf.structured(cfg)), "scenario": scenario, "study": study}, out / "fault.json")
+    write_json({"config": config_record(cfg), "scenario": scenario, "study": study}, out / "fault.json")
+    log_run(cfg.logger, out, "fault_detection", config_record(cfg), {name: logs[name] for name in ("scenario_fault", "scenario_healthy")},
+            cfg.log_every, cfg.env.control_dt, sorted(out.glob("F_*.png")), {"scenario": {k: {"mean": v} for k, v in scenario.items()}})
     log.info("results in %s\n%s", out, text)
     return {"scenario": scenario, "study": study}
 

@@ -35,6 +35,7 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import to_absolute_path
 from omegaconf import OmegaConf
 
+from metarl.sweeps import config_record, recipe_defaults
 from metarl.cgan_training import CGANTrainConfig, ensure_cgan
 from metarl.controllers import CONTROLLERS, ControllersConfig, best_latent_for, make_policy, tunable_parameters
 from metarl.data.steady_state import SteadyStateDataConfig
@@ -43,6 +44,7 @@ from metarl.modules.cgan import CGANConfig
 from metarl.experiment import SIMULATIONS, run_jobs, save_log, simulation_env_config, validate_names
 from metarl.metrics import PAPER_TABLE_4, MetricsConfig, markdown_table, summarize, write_json
 from metarl.plotting import plot_controls, plot_latent, plot_tracking
+from metarl.run_logging import LoggerConfig, log_run
 
 log = logging.getLogger("manipulator")
 
@@ -67,6 +69,8 @@ class PopulationConfig:
 class ManipulatorRecipe:
     """Configuration of the manipulator recipe."""
 
+    defaults: list = field(default_factory=recipe_defaults)
+    """Hydra's defaults list: sweeps (-m) run through the joblib launcher (hydra/launcher=ray_cluster for a Ray cluster)"""
     env: TrackingEnvConfig = field(default_factory=lambda: TrackingEnvConfig(uncertainty_pct=0.0))
     """plants: by default one plant with Table 2's values (the paper's single run)"""
     gains: ControllersConfig = field(default_factory=ControllersConfig)
@@ -95,6 +99,10 @@ class ManipulatorRecipe:
     """keep every n-th control period in the logs and figures (metrics use every period)"""
     workers: int = 2
     """simulations run side by side in this many processes (1 = one after the other; same numbers)"""
+    replay_history: bool = True
+    """save what the direct controller's replay was offered and held (replay_<sim>_direct.pt, for notebooks/replay_buffer_analysis.ipynb)"""
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+    """per-step scalars and figures (wandb offline by default)"""
     progress: bool = True
     """show a progress bar"""
 
@@ -117,6 +125,7 @@ def check(cfg: ManipulatorRecipe) -> dict:
     validate_names(cfg.simulations, SIMULATIONS, "simulations")
     if cfg.log_every < 1 or cfg.workers < 1:
         raise ValueError(f"log_every and workers must be >= 1, got {cfg.log_every}, {cfg.workers}")
+    cfg.logger.check_rate(cfg.log_every)
     env_cfgs = {sim: simulation_env_config(sim, cfg.env, cfg.load_time, cfg.load_frac) for sim in cfg.simulations}
     runs = [(TrackingEnv(env_cfg), cfg.controllers) for env_cfg in env_cfgs.values()]  # env errors before any training
     if pop.n_plants:
@@ -177,16 +186,18 @@ def run(cfg: ManipulatorRecipe, out: Path) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     results, raw = {}, {}
     common = dict(controllers=cfg.gains, metrics=cfg.metrics, progress=cfg.progress, out_dir=out)
-    jobs = [dict(names=cfg.controllers, env_cfg=env_cfg, tag=sim, log_every=cfg.log_every, **common) for sim, env_cfg in env_cfgs.items()]
+    jobs = [dict(names=cfg.controllers, env_cfg=env_cfg, tag=sim, log_every=cfg.log_every, replay_history=cfg.replay_history, **common)
+            for sim, env_cfg in env_cfgs.items()]
     if cfg.population.n_plants:
         jobs += [dict(names=cfg.population.controllers, env_cfg=population_env_config(env_cfg, cfg.population), tag=f"population_{sim}",
                       keep_logs=False, **common) for sim, env_cfg in env_cfgs.items()]
     done = run_jobs(jobs, cfg.workers)
     single, pop_values = done[: len(env_cfgs)], dict(zip(env_cfgs, ({n: v for n, (_, v) in d.items()} for d in done[len(env_cfgs) :])))
+    all_logs = {}
     for (sim, env_cfg), runs in zip(env_cfgs.items(), single):
         logs = {}
         for name, (trajectory, values) in runs.items():
-            logs[name] = trajectory
+            logs[name] = all_logs[f"{sim}/{name}"] = trajectory
             results[f"{sim}/{name}"] = {m: summarize(v) for m, v in values.items()}
             raw[f"{sim}/{name}"] = {m: v.tolist() for m, v in values.items()}
             save_log(trajectory, out / f"log_{sim}_{name}.pt", cfg.log_every)
@@ -229,7 +240,9 @@ def run(cfg: ManipulatorRecipe, out: Path) -> dict:
         (out / "table_population.md").write_text(pop_text)
         text += "\n" + pop_text.replace("# Population", "## Population", 1).replace("\n## Paired", "\n### Paired")
     (out / "table.md").write_text(text)
-    write_json({"config": OmegaConf.to_container(OmegaConf.structured(cfg)), "summary": results, "per_plant": raw, "population": population}, out / "metrics.json")
+    config = config_record(cfg)
+    write_json({"config": config, "summary": results, "per_plant": raw, "population": population}, out / "metrics.json")
+    log_run(cfg.logger, out, "manipulator", config, all_logs, cfg.log_every, any_env.dt, sorted(out.glob("F_*.png")), results)
     log.info("results in %s\n%s", out, text)
     return results
 

@@ -35,6 +35,8 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import to_absolute_path
 from omegaconf import OmegaConf
 
+from metarl.run_logging import LoggerConfig, log_run, summary_means
+from metarl.sweeps import config_record, recipe_defaults
 from metarl import keys
 from metarl.cgan_training import CGANTrainConfig, load_cgan
 from metarl.data.spine_steady_state import SpineSteadyStateDataConfig
@@ -58,6 +60,8 @@ EXTENSORS = ("IL", "LTpT", "LTpL", "MF", "QL")
 class SpineRecipe:
     """Configuration of the spine recipe."""
 
+    defaults: list = field(default_factory=recipe_defaults)
+    """Hydra's defaults list: sweeps (-m) run through the joblib launcher (hydra/launcher=ray_cluster for a Ray cluster)"""
     env: SpineEnvConfig = field(default_factory=lambda: SpineEnvConfig(t_final=12.0, load_time=8.0))
     """the spines, the reference (flexion to 50 deg and back, 1.5 s) and the load (100 N down at the torso from 8 s)"""
     controllers: list[str] = field(default_factory=lambda: ["rise", "cgan_z0", "direct"])
@@ -76,6 +80,8 @@ class SpineRecipe:
     """recovered once the flexion-extension error stays below this (deg)"""
     log_every: int = 5
     """keep every n-th control period in the logs and figures (metrics use every period)"""
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+    """per-step scalars and figures (wandb offline by default)"""
     progress: bool = True
     """show progress bars"""
 
@@ -89,6 +95,7 @@ def check(cfg: SpineRecipe) -> SpineControllerConfig:
     validate_names(cfg.controllers, SPINE_CONTROLLERS, "controllers")
     if cfg.log_every < 1 or not (math.isfinite(cfg.recovery_tol_deg) and cfg.recovery_tol_deg > 0):
         raise ValueError(f"log_every >= 1 and recovery_tol_deg > 0 needed, got {cfg.log_every}, {cfg.recovery_tol_deg}")
+    cfg.logger.check_rate(cfg.log_every)
     make_spine_loop(dataclasses.replace(cfg.env, batch_size=1), "rise", cfg.gains)  # env and RISE/CMC errors before any training
     gains = cfg.gains if cfg.gains.cgan_checkpoint is None else dataclasses.replace(cfg.gains, cgan_checkpoint=to_absolute_path(cfg.gains.cgan_checkpoint))
     gains = spine_gains_with_cgan(gains, cfg.controllers, cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, to_absolute_path(cfg.cgan_cache), cfg.progress)
@@ -174,9 +181,11 @@ def run(cfg: SpineRecipe, out: Path) -> dict:
         z_end = logs[last][keys.LATENT_Z][0, -1].tolist()
         text += f"\n{last} (plant 0): z at the end {', '.join(f'{v:.3f}' for v in z_end)}; " + "; ".join(f"{k}: {', '.join(f'{x:.3f}' for x in v['z'])} (generator error there {v['relative_error']:.3f})" for k, v in best.items()) + "\n"
     (out / "table_spine.md").write_text(text)
-    write_json({"config": OmegaConf.to_container(OmegaConf.structured(cfg)), "cgan_checkpoint": gains.cgan_checkpoint, "summary": summaries,
+    write_json({"config": config_record(cfg), "cgan_checkpoint": gains.cgan_checkpoint, "summary": summaries,
                 "ratio_to_first": ratios, "best_latent": best},
                out / "spine.json")
+    log_run(cfg.logger, out, "spine", config_record(cfg), {f"spine/{n}": lg for n, lg in logs.items()}, cfg.log_every, env.dt, sorted(out.glob("F_*.png")),
+            {n: summary_means(s) for n, s in summaries.items()})
     log.info("results in %s\n%s", out, text)
     return summaries
 

@@ -36,6 +36,8 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import to_absolute_path
 from omegaconf import OmegaConf
 
+from metarl.run_logging import LoggerConfig, log_run, summary_means
+from metarl.sweeps import config_record, recipe_defaults
 from metarl import keys
 from metarl.envs.reference import ReferenceConfig
 from metarl.envs.spine import SPINE_DOFS, SpineModelConfig, build_spine_model, muscle_group, virtual_jacobian
@@ -61,6 +63,8 @@ EXTENSORS = ("IL", "LTpT", "LTpL", "MF", "QL")
 class SpineP2PRecipe:
     """Configuration of the point-to-point spine recipe."""
 
+    defaults: list = field(default_factory=recipe_defaults)
+    """Hydra's defaults list: sweeps (-m) run through the joblib launcher (hydra/launcher=ray_cluster for a Ray cluster)"""
     mode: str = "P2POSC"
     """P2POSC (to the final point and back every period) or P2PREG (to the final point, then hold)"""
     final_posture: list[float] = field(default_factory=lambda: [-1.0, 0.15, 0.1])
@@ -87,6 +91,8 @@ class SpineP2PRecipe:
     """folder of the cached data set and CGAN (relative to the launch folder)"""
     log_every: int = 5
     """keep every n-th control period in the log and figures"""
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+    """per-step scalars and figures (wandb offline by default)"""
     progress: bool = True
     """show a progress bar"""
 
@@ -107,6 +113,7 @@ def run(cfg: SpineP2PRecipe, out: Path) -> dict:
     reach = cfg.reg_reach_time if cfg.mode == "P2PREG" else cfg.plan.period / 2
     if not (math.isfinite(cfg.t_final) and cfg.t_final > reach) or cfg.log_every < 1 or not cfg.reg_reach_time > 0:
         raise ValueError(f"t_final must exceed the time the final point is reached ({reach} s), log_every >= 1, reg_reach_time > 0; got {cfg.t_final}, {cfg.log_every}, {cfg.reg_reach_time}")
+    cfg.logger.check_rate(cfg.log_every)
     from myo_sim.build.compose import build_spec
 
     model = build_spine_model(SpineModelConfig())
@@ -166,8 +173,10 @@ def run(cfg: SpineP2PRecipe, out: Path) -> dict:
             + row("marker RMS / max error (mm)", lambda s: f"{s['marker_rms_mm']:.2f} / {s['marker_max_mm']:.2f}")
             + row("right-hand flexors saturated within 0.25 s of the final point", lambda s: str(s["flexors_saturated_near_final_point"])))
     (out / f"table_{cfg.mode}.md").write_text(text)
-    write_json({"config": OmegaConf.to_container(OmegaConf.structured(cfg)), "cgan_checkpoint": gains.cgan_checkpoint, "q_f_deg": np.degrees(qf).tolist(),
+    write_json({"config": config_record(cfg), "cgan_checkpoint": gains.cgan_checkpoint, "q_f_deg": np.degrees(qf).tolist(),
                 "plan": report, "summary": summaries, "coeffs": C.tolist()}, out / f"{cfg.mode}.json")
+    log_run(cfg.logger, out, f"spine_{cfg.mode}", config_record(cfg), {f"{cfg.mode}/{n}": lg for n, lg in logs.items()}, cfg.log_every, env.dt,
+            sorted(out.glob("F_*.png")), {f"{cfg.mode}/{n}": summary_means(s) for n, s in summaries.items()})
     log.info("results in %s\n%s", out, text)
     return summaries
 

@@ -22,6 +22,7 @@ from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf
 
+from metarl.sweeps import recipe_defaults
 from metarl.cgan_training import CGANTrainConfig, build_cgan, train_cgan
 from metarl.data.steady_state import SteadyStateDataConfig, dataset_hash, make_steady_state_data
 from metarl.fourier import tfs_eval
@@ -37,6 +38,8 @@ log = logging.getLogger("train_cgan")
 class TrainCGANRecipe:
     """Configuration of the CGAN training recipe."""
 
+    defaults: list = field(default_factory=recipe_defaults)
+    """Hydra's defaults list: sweeps (-m) run through the joblib launcher (hydra/launcher=ray_cluster for a Ray cluster)"""
     data: SteadyStateDataConfig = field(default_factory=lambda: SteadyStateDataConfig(n_samples=40000))
     """D1/D2: plants, references, harmonics"""
     cgan: CGANConfig = field(default_factory=CGANConfig)

@@ -190,13 +190,18 @@ def test_fault_recipe_writes_tables_and_figures(tmp_path, checkpoint):
 
     out = tmp_path / "run"
     args = ["env.t_final=2.4", "env.fault.time=1.8", "detector.arm_time=1.2", "detector.hold=0.05", "study.n_healthy=3", "study.n_per_fault=2",
-            "study.cases=[payload100,actuator30]", "roc_points=5", f"gains.cgan_checkpoint={checkpoint}", "progress=false", f"hydra.run.dir={out}"]
+            "study.cases=[payload100,actuator30]", "roc_points=5", f"gains.cgan_checkpoint={checkpoint}", "progress=false", "logger.backend=csv", f"hydra.run.dir={out}"]
     res = subprocess.run([sys.executable, str(ROOT / "recipes" / "fault_detection.py"), *args], cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
     table = (out / "table_fault.md").read_text()
     assert "| payload100 | 2 |" in table and "| healthy | 3 |" in table and "center=learned" in table
     for fig in ("F_Fault_Curve", "F_Fault_ROC", "F_Fault_Scores"):
         assert (out / f"{fig}.png").stat().st_size > 10_000
+    # the logger's per-step discriminator verdict is the logged one, every 100 control periods
+    log = torch.load(out / "log_scenario_fault.pt", weights_only=True)
+    rows = np.loadtxt(out / "csv" / "fault_detection" / "scalars" / "scenario_fault" / "discriminator.csv", delimiter=",")
+    np.testing.assert_array_equal(rows[:, 0], np.arange(0, 2400, 100))
+    np.testing.assert_allclose(rows[:, 1], log["fault/score"][0, rows[:, 0].astype(int) // 10, 0].numpy(), rtol=1e-12, atol=1e-15)
     result = json.loads((out / "fault.json").read_text())
     assert len(result["study"]["roc"]["band"]["half_width"]) == 5 and set(result["study"]["band"]) == {"healthy", "payload100", "actuator30"}
     log = torch.load(out / "log_scenario_fault.pt", weights_only=True)

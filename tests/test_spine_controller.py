@@ -157,7 +157,7 @@ def test_spine_recipe_writes_table_figures_and_logs(tmp_path, spine_cgan):
     small = [f"cgan_cache={cache}", f"cgan_data.n_samples={SMALL_DATA['n_samples']}", f"cgan_train.steps={SMALL_STEPS}"]
     before = sorted(p.name for p in cache.iterdir() if p.suffix == ".pt")
     out = tmp_path / "run"
-    res = subprocess.run([sys.executable, script, "env.t_final=1.6", "env.load_time=0.8", "progress=false", *small, f"hydra.run.dir={out}"],
+    res = subprocess.run([sys.executable, script, "env.t_final=1.6", "env.load_time=0.8", "progress=false", "logger.backend=csv", *small, f"hydra.run.dir={out}"],
                          cwd=tmp_path, capture_output=True, text=True, timeout=900)
     assert res.returncode == 0, res.stderr[-3000:]
     assert sorted(p.name for p in cache.iterdir() if p.suffix == ".pt") == before  # the cached data set and CGAN were reused
@@ -169,6 +169,15 @@ def test_spine_recipe_writes_table_figures_and_logs(tmp_path, spine_cgan):
         log = torch.load(out / f"log_spine_{c}.pt", weights_only=True)
         assert log["muscle/activation"].shape == (1, 160, 162)
     assert torch.load(out / "log_spine_direct.pt", weights_only=True)["latent/z"].shape == (1, 160, 2)
+    # the logger's FE tracking error and z, every 100 control periods, are the logged ones
+    log = torch.load(out / "log_spine_direct.pt", weights_only=True)
+    scalars = out / "csv" / "spine" / "scalars" / "spine" / "direct"
+    err = np.loadtxt(scalars / "tracking_error_0.csv", delimiter=",")
+    np.testing.assert_array_equal(err[:, 0], np.arange(0, 800, 100))
+    idx = err[:, 0].astype(int) // 5
+    np.testing.assert_allclose(err[:, 1], (log["ref/x"] - log["x"])[0, idx, 0].numpy(), rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(np.loadtxt(scalars / "z_1.csv", delimiter=",")[:, 1], log["latent/z"][0, idx, 1].numpy(), rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(np.loadtxt(scalars / "u_2.csv", delimiter=",")[:, 1], log["action"][0, idx, 2].numpy(), rtol=1e-12, atol=1e-12)  # the torque command
     for args, msg in [(["gains.rise.lambda0=[1.0]"], "need 3 entries"), (["controllers=[rise,oracle]"], "unknown controllers")]:
         res = subprocess.run([sys.executable, script, *args, f"cgan_cache={tmp_path / 'fresh'}", f"hydra.run.dir={tmp_path / 'bad'}"],
                              cwd=tmp_path, capture_output=True, text=True, timeout=600)

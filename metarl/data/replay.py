@@ -29,8 +29,47 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 REPLAY_GRADIENTS = ("semi", "residual")
 
 
+class ReplayHistory:
+    """What a replay was offered and what it held, for analysis (``notebooks/replay_buffer_analysis.ipynb``).
+
+    Every recorded point (time, features a, a_dot, reward, validity) in order, and at every
+    evaluation of lambda_min(Pi) the times of the points held then (NaN where a slot is empty or
+    its point invalid), lambda_min and the count. ``as_dict`` gives plain tensors for ``torch.save``."""
+
+    def __init__(self):
+        self.offered: list[TensorDict] = []
+        self.monitor_t: list[torch.Tensor] = []
+        self.held_t: list[torch.Tensor] = []
+        self.lambda_min: list[torch.Tensor] = []
+        self.count: list[torch.Tensor] = []
+
+    def add(self, entry: TensorDict) -> None:
+        self.offered.append(entry.clone())
+
+    def snapshot(self, points: TensorDict, size: int, lam: torch.Tensor, count: torch.Tensor) -> None:
+        t = torch.where(points["valid"], points["t"], torch.nan)[..., 0]  # (n, B)
+        held = torch.full((size, t.shape[1]), torch.nan, dtype=t.dtype)
+        held[: t.shape[0]] = t
+        self.monitor_t.append(self.offered[-1]["t"][..., 0].clone())
+        self.held_t.append(held)
+        self.lambda_min.append(lam[:, 0].clone())
+        self.count.append(count[:, 0].clone())
+
+    def as_dict(self) -> dict:
+        out = {}
+        if self.offered:
+            offered = torch.stack(self.offered, 0)  # (N, B, ...)
+            out.update({f"offered/{k}": offered[k] for k in ("t", "a", "a_dot", "reward", "valid")})
+            out["offered/t"], out["offered/reward"], out["offered/valid"] = (out[f"offered/{k}"][..., 0] for k in ("t", "reward", "valid"))
+        if self.monitor_t:
+            out.update({"monitor/t": torch.stack(self.monitor_t), "monitor/held_t": torch.stack(self.held_t),
+                        "monitor/lambda_min": torch.stack(self.lambda_min), "monitor/count": torch.stack(self.count)})
+        return out
+
+
 class ConcurrentLearningBuffer:
-    """FIFO replay of recorded critic points for a batch of B plants."""
+    """FIFO replay of recorded critic points for a batch of B plants; ``history`` (a
+    :class:`ReplayHistory`, off by default) keeps what it was offered and held."""
 
     def __init__(self, size: int, gamma: float, gradient: str = "semi"):
         if size < 0:
@@ -39,6 +78,7 @@ class ConcurrentLearningBuffer:
             raise ValueError(f"replay gradient must be one of {REPLAY_GRADIENTS}, got {gradient!r}")
         self.size, self.gamma, self.gradient = size, gamma, gradient
         self.buffer = ReplayBuffer(storage=LazyTensorStorage(size)) if size > 0 else None
+        self.history: ReplayHistory | None = None
 
     def empty(self) -> None:
         if self.buffer is not None:
@@ -58,6 +98,8 @@ class ConcurrentLearningBuffer:
         a_grad = a if a_grad is None else a_grad
         entry = TensorDict({"a": a, "a_grad": a_grad, "a_dot": a_dot, "reward": reward, "t": t, "valid": valid}, batch_size=[])
         self.buffer.add(entry)
+        if self.history is not None:
+            self.history.add(entry)
 
     def points(self) -> TensorDict:
         """The held points, (n, B, ...) with n <= p (oldest first is not guaranteed)."""
@@ -83,6 +125,9 @@ class ConcurrentLearningBuffer:
         else:  # eq4.10: g_i delta_i
             b = (g * r).sum(0)
             M = torch.einsum("nbi,nbj->bij", g, phi)
+        count = m.sum(0)
         if lam is None:
             lam = torch.linalg.eigvalsh(torch.einsum("nbi,nbj->bij", a, a))[:, :1]  # Pi = sum a_i a_i^T (eq4.11)
-        return b, M, lam, m.sum(0)
+            if self.history is not None:
+                self.history.snapshot(pts, self.size, lam, count)
+        return b, M, lam, count

@@ -219,18 +219,18 @@ def make_spine_steady_state_data(cfg: SpineSteadyStateDataConfig, progress: bool
 def cached_spine_data(cfg: SpineSteadyStateDataConfig, cache_dir: str | Path, progress: bool = True) -> TensorDict:
     """The data set of ``cfg``, generated once and cached in ``cache_dir`` (atomic write; the
     file name carries a hash of every setting)."""
-    from metarl.rollout import atomic_save
+    from metarl.rollout import atomic_save, cache_lock
 
     key = json.dumps(dataclasses.asdict(cfg), sort_keys=True, default=str)
     path = Path(cache_dir) / f"spine_data_{hashlib.sha256(key.encode()).hexdigest()[:12]}.pt"
-    if path.is_file():
-        stored = torch.load(path, weights_only=True)
-        data = TensorDict(stored["data"], batch_size=[stored["n"]])
-        if dataset_hash(data) == stored["hash"]:
-            return data
-        log.warning("the cached spine data %s does not match its hash; regenerating", path)
-    log.info("generating the spine's steady-state data (%d samples; cached at %s)", cfg.n_samples, path)
-    data = make_spine_steady_state_data(cfg, progress=progress)
-    Path(cache_dir).mkdir(parents=True, exist_ok=True)
-    atomic_save({"data": data.to_dict(), "n": cfg.n_samples, "hash": dataset_hash(data)}, path)
+    with cache_lock(path):  # one process generates; concurrent sweep jobs wait, then reuse it
+        if path.is_file():
+            stored = torch.load(path, weights_only=True)
+            data = TensorDict(stored["data"], batch_size=[stored["n"]])
+            if dataset_hash(data) == stored["hash"]:
+                return data
+            log.warning("the cached spine data %s does not match its hash; regenerating", path)
+        log.info("generating the spine's steady-state data (%d samples; cached at %s)", cfg.n_samples, path)
+        data = make_spine_steady_state_data(cfg, progress=progress)
+        atomic_save({"data": data.to_dict(), "n": cfg.n_samples, "hash": dataset_hash(data)}, path)
     return data

@@ -112,6 +112,7 @@ def ensure_latent_adaptor(cgan_path: str | Path, cgan: CGAN, data_cfg, plant, cf
     """The indirect adaptor for this CGAN and data, trained and cached beside the CGAN checkpoint
     (atomically; the file name carries a hash of the CGAN file, the data settings and ``cfg``)."""
     from metarl.data.steady_state import make_steady_state_data
+    from metarl.rollout import cache_lock
 
     cgan_path = Path(cgan_path)
     key = json.dumps([hashlib.sha256(cgan_path.read_bytes()).hexdigest(), dataclasses.asdict(data_cfg), dataclasses.asdict(cfg)], sort_keys=True, default=str)
@@ -119,14 +120,15 @@ def ensure_latent_adaptor(cgan_path: str | Path, cgan: CGAN, data_cfg, plant, cf
     nominal = plant.nominal_params(1, **data_cfg.params)[0]
     idx = [plant.param_names.index(name) for name in plant.uncertain]
     adaptor = LatentAdaptor(cgan, nominal, idx, cfg)
-    if path.is_file():
-        adaptor.net.load_state_dict(torch.load(path, weights_only=True)["net"])
-        log.info("using the cached indirect adaptor %s", path)
-        return adaptor.eval()
-    log.info("training the indirect adaptor on D3 (cached at %s)", path)
-    adaptor, history = train_latent_adaptor(cgan, make_steady_state_data(data_cfg), nominal, idx, cfg, progress)
-    atomic_save({"net": adaptor.net.state_dict(), "history": torch.tensor(history), "config": dataclasses.asdict(cfg)}, path)
-    return adaptor
+    with cache_lock(path):  # one process trains; concurrent sweep jobs wait, then reuse it
+        if path.is_file():
+            adaptor.net.load_state_dict(torch.load(path, weights_only=True)["net"])
+            log.info("using the cached indirect adaptor %s", path)
+            return adaptor.eval()
+        log.info("training the indirect adaptor on D3 (cached at %s)", path)
+        adaptor, history = train_latent_adaptor(cgan, make_steady_state_data(data_cfg), nominal, idx, cfg, progress)
+        atomic_save({"net": adaptor.net.state_dict(), "history": torch.tensor(history), "config": dataclasses.asdict(cfg)}, path)
+        return adaptor
 
 
 def make_indirect_latent(adaptor: LatentAdaptor) -> TensorModule:
