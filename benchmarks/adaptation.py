@@ -31,7 +31,7 @@ from metarl.envs import TrackingEnv, TrackingEnvConfig  # noqa: E402
 from metarl.modules.cgan import CGANConfig  # noqa: E402
 from metarl.rollout import run_closed_loop  # noqa: E402
 
-from report import write_section  # noqa: E402
+from report import record_headline, write_section  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -77,6 +77,7 @@ def main() -> None:
         print(text)
     else:
         write_section("adaptation", text)
+        record_headline("adaptation", [])  # profiles only: the adaptive controllers' targets are in closed_loop's rows
 
 
 if __name__ == "__main__":

@@ -181,9 +181,10 @@ def main() -> None:
         "",
         f"Measured by `python benchmarks/closed_loop.py` on {platform.machine()}, {os.cpu_count()} cores, "
         f"torch {torch.__version__} ({torch.get_num_threads()} threads), MuJoCo {mujoco.__version__}, "
-        f"{time.strftime('%Y-%m-%d')}. Closed loop = RISE (error -> RISE, Table 3 gains) on plants within +-50 %, "
-        "1 ms control period, including the env step, the policy chain and logging every step; "
-        "the median of three runs.",
+        f"{time.strftime('%Y-%m-%d')}. Closed loop = each controller (Table 3 gains; the CGAN controllers with the recipe's cached CGAN) "
+        "on plants within +-50 %, 1 ms control period, including the env step, the policy chain, online learning (baseline, indirect, "
+        "direct) and logging every step; the median of three runs after a warm-up. indirect and direct are timed on 1500 / 300 / 100 "
+        "steps at B = 1 / 64 / 1024, the others on 4000 / 1000 / 200 (100 on MuJoCo at B = 1024).",
         "",
         "### Throughput",
         "",

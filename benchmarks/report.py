@@ -72,6 +72,8 @@ def headline_table(order: list[str]) -> str:
         if name not in stored:
             lines.append(f"| `{name}` | not measured yet | – | – | – |")
             continue
+        if not stored[name]["rows"]:
+            continue  # a benchmark without targets (profiles only)
         for row in stored[name]["rows"]:
             lines.append(f"| `{name}` ({stored[name]['date']}) | {row['what']} | {row['measured']} | {row['target']} | {row['verdict']} |")
     return "\n".join(lines)
