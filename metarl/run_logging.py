@@ -77,7 +77,7 @@ def make_logger(cfg: LoggerConfig, out: Path, name: str):
     return WandbLogger(exp_name=name, offline=not cfg.online, save_dir=str(out), project=cfg.project, log_env_packages=False)
 
 
-def step_scalars(trajectory, log_every: int, every: int, dt: float) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+def step_scalars(trajectory, log_every: int, every: int) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """(control periods k (T,), {scalar name: values (T,)}) of a log (B, T_log) kept every ``log_every`` periods,
     sampled every ``every`` periods and averaged over the plants."""
     stride = every // log_every
@@ -104,7 +104,7 @@ def log_trajectory(logger, prefix: str, trajectory, log_every: int, every: int, 
     """Log the per-step scalars of a closed loop's log under ``prefix/``; returns the number of rows."""
     if logger is None or trajectory is None or trajectory.batch_dims < 2 or trajectory.shape[-1] == 0:
         return 0
-    steps, scalars = step_scalars(trajectory, log_every, every, dt)
+    steps, scalars = step_scalars(trajectory, log_every, every)
     for i, k in enumerate(steps.tolist()):
         row = {f"{prefix}/{name}": float(v[i]) for name, v in scalars.items() if math.isfinite(float(v[i]))}
         row[f"{prefix}/t"] = k * dt  # one step key per prefix: wandb plots every scalar of a run against <prefix>/step

@@ -85,6 +85,9 @@ def _flatten(obj, prefix: str, out: dict) -> None:
             n, mean = len(values), out[f"{prefix}/mean"]
             sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
             out[f"{prefix}/ci95"] = float(stats.t.ppf(0.975, n - 1)) * sd / math.sqrt(n)
+    elif isinstance(obj, list) and obj and all(isinstance(v, dict) for v in obj):
+        for i, v in enumerate(obj):  # e.g. one row per studied l_z
+            _flatten(v, f"{prefix}/{i}", out)
     elif isinstance(obj, bool):
         out[prefix] = float(obj)
     elif isinstance(obj, (int, float)):
@@ -93,7 +96,8 @@ def _flatten(obj, prefix: str, out: dict) -> None:
 
 def run_metrics(run_dir: Path) -> dict[str, float]:
     """Every numeric leaf of the JSON files a run wrote, keyed ``<file stem>/<path>`` (the config skipped; a list of
-    numbers, e.g. per-plant values, becomes ``<path>/mean`` and ``<path>/ci95``; other lists are skipped)."""
+    numbers, e.g. per-plant values, becomes ``<path>/mean`` and ``<path>/ci95``; a list of objects ``<path>/<index>/...``;
+    other lists are skipped)."""
     out: dict[str, float] = {}
     for path in sorted(run_dir.glob("*.json")):
         try:

@@ -18,7 +18,8 @@ def test_manipulator_recipe_writes_table_figures_and_logs(tmp_path):
     out = tmp_path / "run"
     tiny_cgan = ["cgan_data.n_samples=400", "cgan_data.samples_per_period=32", "cgan_model.hidden=16", "cgan_train.steps=20",
                  "cgan_train.batch_size=32", f"cgan_cache={tmp_path / 'cache'}", "gains.indirect.steps=20", "gains.indirect.batch_size=32"]
-    res = run("manipulator.py", "env.t_final=0.6", "load_time=0.3", "progress=false", "population.n_plants=3", *tiny_cgan, f"hydra.run.dir={out}", cwd=tmp_path)
+    res = run("manipulator.py", "env.t_final=0.6", "load_time=0.3", "progress=false", "population.n_plants=3", "logger.backend=none", *tiny_cgan,
+              f"hydra.run.dir={out}", cwd=tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
     table = (out / "table.md").read_text()
     assert "sim1/baseline" in table and "sim2/oracle" in table and "sim1/cgan_best" in table and "Ratio to the baseline" in table
@@ -27,7 +28,8 @@ def test_manipulator_recipe_writes_table_figures_and_logs(tmp_path):
     cached = list((tmp_path / "cache").glob("cgan_*.pt"))
     assert len(cached) == 2 and len([p for p in cached if "_indirect_" in p.name]) == 1  # the CGAN and its indirect adaptor
     # a second run reuses the cached CGAN
-    res = run("manipulator.py", "env.t_final=0.6", "load_time=0.3", "progress=false", "controllers=[cgan_z0]", "simulations=[sim1]", "population.n_plants=0", *tiny_cgan,
+    res = run("manipulator.py", "env.t_final=0.6", "load_time=0.3", "progress=false", "controllers=[cgan_z0]", "simulations=[sim1]", "population.n_plants=0",
+              "logger.backend=none", *tiny_cgan,
               f"hydra.run.dir={tmp_path / 'again'}", cwd=tmp_path)
     assert res.returncode == 0 and "using the cached CGAN" in res.stdout + res.stderr
     for sim in ("sim1", "sim2"):

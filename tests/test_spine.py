@@ -145,7 +145,8 @@ def test_p2p_recipe_plans_tracks_and_draws(tmp_path):
     for args, figs in [(["t_final=3.0", "plan.obstacle=null"], ("F_OSC_Mark", "F_OSC_Flex", "F_OSC_Ext", "F_P2POSC_q")),
                        (["mode=P2PREG", "reg_reach_time=1.0", "t_final=2.0", "plan.obstacle=null", "controllers=[direct]"], ("F_REG", "F_P2PREG_q"))]:
         out = tmp_path / ("reg" if "mode=P2PREG" in args else "osc")
-        res = subprocess.run([sys.executable, script, *args, *small, "progress=false", f"hydra.run.dir={out}"], cwd=tmp_path, capture_output=True, text=True, timeout=600)
+        res = subprocess.run([sys.executable, script, *args, *small, "progress=false", "logger.backend=none", f"hydra.run.dir={out}"], cwd=tmp_path,
+                             capture_output=True, text=True, timeout=600)
         assert res.returncode == 0, res.stderr[-3000:]
         for fig in figs:
             assert (out / f"{fig}.png").stat().st_size > 10_000
