@@ -161,7 +161,7 @@ def recipe_cgan():
     from metarl.data.steady_state import SteadyStateDataConfig
     from metarl.modules.cgan import CGANConfig
 
-    torch.set_num_threads(2)
+    torch.set_num_threads(1)  # the other xdist worker runs tests meanwhile: 2 threads on 2 shared cores measured 4x slower (566 s)
     return ensure_cgan(SteadyStateDataConfig(n_samples=40000), CGANConfig(), CGANTrainConfig(), ROOT / "checkpoints", progress=False)
 
 
