@@ -157,11 +157,12 @@ def grouped(runs: list[dict], x: str, metric: str) -> dict[tuple, list[tuple[obj
     if not any(x in r["overrides"] for r in runs):
         raise KeyError(f"{x!r} was not swept; swept fields: {sorted(set().union(*(r['overrides'] for r in runs)))}")
     seedlike = lambda k: k.split(".")[-1] in ("seed", "critic_seed")  # noqa: E731
+    varying = {k for r in runs for k in r["overrides"] if len({q["overrides"].get(k) for q in runs}) > 1}  # fixed fields do not split lines
     lines: dict[tuple, dict] = {}
     for r in runs:
         if key not in r["metrics"] or x not in r["overrides"]:
             continue
-        line = tuple(sorted((k, v) for k, v in r["overrides"].items() if k != x and not seedlike(k)))
+        line = tuple(sorted((k, v) for k, v in r["overrides"].items() if k != x and k in varying and not seedlike(k)))
         lines.setdefault(line, {}).setdefault(_value(r["overrides"][x]), []).append(r)
     out = {}
     for line, points in lines.items():
@@ -219,6 +220,9 @@ def plot_sweep(runs: list[dict], x: str, metric: str, path: Path) -> None:
         ax.errorbar(xs, means, yerr=halves, marker="o", capsize=4, label=", ".join(f"{k}={v}" for k, v in line) or None)
     if categorical:
         ax.set_xticks(range(len(labels)), labels)
+    else:
+        ticks = sorted({xv for rows in lines.values() for xv, *_ in rows})
+        ax.set_xticks(ticks, [f"{t:g}" for t in ticks])
     ax.set_xlabel(x)
     ax.set_ylabel(metric.split("/", 1)[-1])
     n = sorted({n for rows in lines.values() for *_, n in rows})
