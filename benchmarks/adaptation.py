@@ -24,16 +24,11 @@ os.environ.setdefault("MUJOCO_GL", "disable")
 
 import torch  # noqa: E402
 
-from metarl.cgan_training import CGANTrainConfig, ensure_cgan  # noqa: E402
-from metarl.controllers import ControllersConfig, make_closed_loop  # noqa: E402
-from metarl.data.steady_state import SteadyStateDataConfig  # noqa: E402
+from metarl.controllers import make_closed_loop  # noqa: E402
 from metarl.envs import TrackingEnv, TrackingEnvConfig  # noqa: E402
-from metarl.modules.cgan import CGANConfig  # noqa: E402
 from metarl.rollout import run_closed_loop  # noqa: E402
 
 from report import record_headline, write_section  # noqa: E402
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def profile_shares(gains, controller: str, steps: int) -> list[tuple[str, float]]:
@@ -57,11 +52,10 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true")
     args = parser.parse_args()
     torch.set_num_threads(2)
-    ckpt = ensure_cgan(SteadyStateDataConfig(n_samples=40000), CGANConfig(), CGANTrainConfig(), ROOT / "checkpoints", progress=False)
-    gains = ControllersConfig(cgan_checkpoint=str(ckpt))
-    shares = {c: profile_shares(gains, c, 1000 if args.quick else 3000) for c in ("direct", "indirect")}
-    from closed_loop import raw_mujoco_rate  # benchmarks/closed_loop.py: the host's speed beside the figures
+    from closed_loop import gains_for, raw_mujoco_rate  # benchmarks/closed_loop.py: the recipe's cached CGAN, the host's speed
 
+    gains = gains_for("direct")
+    shares = {c: profile_shares(gains, c, 1000 if args.quick else 3000) for c in ("direct", "indirect")}
     raw = raw_mujoco_rate(50_000 if args.quick else 200_000)
     text = "\n".join([
         "## Adaptive controllers: where the time goes", "",

@@ -21,7 +21,7 @@ from metarl.data.steady_state import SteadyStateDataConfig, dataset_hash, make_s
 from metarl.modules.cgan import CGANConfig
 from metarl.latent_fit import latent_fit
 
-from report import record_headline, write_section  # benchmarks/report.py
+from report import record_headline, verdict, write_section  # benchmarks/report.py
 
 
 def main() -> None:
@@ -64,7 +64,7 @@ def main() -> None:
     write_section("cgan", "\n".join(lines))
     record_headline("cgan", [
         {"what": "D1 inverse-dynamics data generation", "measured": f"{rate:,.0f} samples/s (100 k in {100_000 / rate:.1f} s)", "target": "100 k in <= 10 s",
-         "verdict": "met" if 100_000 / rate <= 10 else f"missed: {100_000 / rate / 10:.1f}x too slow"},
+         "verdict": verdict(100_000 / rate, 10.0, higher_is_better=False)},
         {"what": f"CGAN training to the diagnostics ({train_cfg.steps} steps, 40 k samples)", "measured": f"{wall:.0f} s", "target": "<= 120 s", "verdict": train_verdict},
         {"what": "CGAN: mean D, held-out real / generated", "measured": f"{d_real:.3f} / {d_fake:.3f}", "target": "in [0.45, 0.55]", "verdict": "met" if d_ok else "missed"},
     ])

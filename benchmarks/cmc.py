@@ -22,7 +22,7 @@ import time
 import mujoco
 import numpy as np
 import torch
-from report import record_headline, write_section  # benchmarks/report.py
+from report import record_headline, verdict, write_section  # benchmarks/report.py
 
 from metarl.envs.spine import SpineModelConfig, build_spine_model, muscle_torque_model, select_muscles, virtual_jacobian
 from metarl.modules.cmc import CMCConfig, static_optimisation
@@ -63,11 +63,11 @@ def main() -> None:
         cold = per_call_us(lambda: static_optimisation(A, b, tau, cfg), repeats)
         warm = per_call_us(lambda: static_optimisation(A, b, 1.01 * tau, cfg, lam0=lam), repeats)
         for start, us, it in (("cold", cold, it_cold), ("warm", warm, it_warm)):
-            verdict = "–" if B != 1 else ("met" if us <= TARGET_US else f"missed: {us / TARGET_US:.1f}x too slow")
-            rows.append(f"| {B} | {start} | {it} | {us:,.0f} | {us / B:,.1f} | {'<= 100 us' if B == 1 else '–'} | {verdict} |")
+            judged = "–" if B != 1 else verdict(us, TARGET_US, higher_is_better=False)
+            rows.append(f"| {B} | {start} | {it} | {us:,.0f} | {us / B:,.1f} | {'<= 100 us' if B == 1 else '–'} | {judged} |")
             if B == 1:
                 headline.append({"what": f"CMC static optimisation, 162 muscles, B = 1, {start} start", "measured": f"{us:,.0f} us per solve",
-                                 "target": "<= 100 us", "verdict": verdict})
+                                 "target": "<= 100 us", "verdict": judged})
             print(rows[-1], flush=True)
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
@@ -118,10 +118,10 @@ def closed_loop_rows(step_us: float, headline: list) -> list[str]:
             walls.append(time.perf_counter() - t0)
         us = sorted(walls)[1] / loop.base_env.n_steps * 1e6
         factor = env_cfg.control_dt * 1e6 / us
-        verdict = "met" if factor >= 5 else f"missed: {5 / factor:.1f}x too slow"
-        rows.append(f"| {label} | {us:,.0f} | {factor:.2f} | >= 5x | {verdict} | {100 * step_us / us:.0f} % |")
+        judged = verdict(factor, 5.0)
+        rows.append(f"| {label} | {us:,.0f} | {factor:.2f} | >= 5x | {judged} | {100 * step_us / us:.0f} % |")
         headline.append({"what": f"spine closed loop, {label}, one spine", "measured": f"{factor:.2f}x real time ({us:,.0f} us per 2 ms step)",
-                         "target": ">= 5x real time", "verdict": verdict})
+                         "target": ">= 5x real time", "verdict": judged})
         print(rows[-1], flush=True)
     return rows
 

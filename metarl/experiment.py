@@ -8,9 +8,10 @@ from pathlib import Path
 import torch
 
 from metarl.controllers import ControllersConfig, make_closed_loop
-from metarl.data.replay import ConcurrentLearningBuffer, ReplayHistory
+from metarl.data.replay import ReplayHistory
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.metrics import MetricsConfig, PerformanceAccumulator
+from metarl.modules.meta_rl import CriticUpdate
 from metarl.rollout import atomic_save, run_closed_loop
 
 SIMULATIONS = ("sim1", "sim2")
@@ -51,16 +52,14 @@ def run_controller(
     label = f"{tag}_{name}" if tag else name
     partial = None if out_dir is None else out_dir / f"partial_log_{label}.pt"
     acc = PerformanceAccumulator(metrics, env.dt, env_cfg.events.load_time)
-    replays = [m.replay for m in policy.modules() if isinstance(getattr(m, "replay", None), ConcurrentLearningBuffer) and m.replay.buffer is not None]
-    if replay_history and out_dir is not None:
-        for replay in replays:
-            replay.history = ReplayHistory()
+    critics = [m for m in policy.modules() if isinstance(m, CriticUpdate) and m.replay.buffer is not None] if replay_history and out_dir is not None else []
+    for critic in critics:
+        critic.replay.history = ReplayHistory()
     trajectory = run_closed_loop(closed_loop, policy, progress=progress, desc=label, partial_log_path=partial, log_every=log_every, on_chunk=acc.update)
-    for replay in replays:
-        if replay.history is not None:
-            record_every = next(m.cfg.record_every for m in policy.modules() if getattr(m, "replay", None) is replay)
-            atomic_save({**replay.history.as_dict(), "p": torch.tensor(replay.size), "gamma": torch.tensor(replay.gamma, dtype=torch.float64),
-                         "dt": torch.tensor(env.dt, dtype=torch.float64), "record_every": torch.tensor(record_every)}, out_dir / f"replay_{label}.pt")
+    for critic in critics:
+        replay = critic.replay
+        atomic_save({**replay.history.as_dict(), "p": torch.tensor(replay.size), "gamma": torch.tensor(replay.gamma, dtype=torch.float64),
+                     "dt": torch.tensor(env.dt, dtype=torch.float64), "record_every": torch.tensor(critic.cfg.record_every)}, out_dir / f"replay_{label}.pt")
     return trajectory, acc.result()
 
 

@@ -72,8 +72,7 @@ def make_logger(cfg: LoggerConfig, out: Path, name: str):
     from torchrl.record.loggers import WandbLogger
 
     os.environ.setdefault("WANDB_SILENT", "true")
-    if not cfg.online:
-        os.environ["WANDB_MODE"] = "offline"
+    # offline: torchrl's WandbLogger sets WANDB_MODE before wandb.init
     return WandbLogger(exp_name=name, offline=not cfg.online, save_dir=str(out), project=cfg.project, log_env_packages=False)
 
 
@@ -105,8 +104,9 @@ def log_trajectory(logger, prefix: str, trajectory, log_every: int, every: int, 
     if logger is None or trajectory is None or trajectory.batch_dims < 2 or trajectory.shape[-1] == 0:
         return 0
     steps, scalars = step_scalars(trajectory, log_every, every)
+    scalars = {f"{prefix}/{name}": v.tolist() for name, v in scalars.items()}
     for i, k in enumerate(steps.tolist()):
-        row = {f"{prefix}/{name}": float(v[i]) for name, v in scalars.items() if math.isfinite(float(v[i]))}
+        row = {name: v[i] for name, v in scalars.items() if math.isfinite(v[i])}
         row[f"{prefix}/t"] = k * dt  # one step key per prefix: wandb plots every scalar of a run against <prefix>/step
         logger.log_metrics(row, step=int(k))
     return len(steps)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
 import math
 import os
@@ -70,6 +71,22 @@ def config_record(cfg) -> dict:
     return record
 
 
+def _summarize(values: list) -> dict[str, float]:
+    """Mean and Student-t 95 % half-width of plain numbers (metarl.metrics.summarize)."""
+    import torch
+
+    from metarl.metrics import summarize
+
+    return summarize(torch.tensor([float(v) for v in values], dtype=torch.float64))
+
+
+def _write_text(path: Path, text: str) -> None:
+    """Written to a temporary file and renamed."""
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
 def _flatten(obj, prefix: str, out: dict) -> None:
     if isinstance(obj, dict):
         for k, v in obj.items():
@@ -77,14 +94,10 @@ def _flatten(obj, prefix: str, out: dict) -> None:
                 continue
             _flatten(v, f"{prefix}/{k}", out)
     elif isinstance(obj, list) and obj and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in obj):
-        values = [float(v) for v in obj]  # per-plant values: their mean, and the 95 % CI when there are several
-        out[f"{prefix}/mean"] = sum(values) / len(values)
-        if len(values) > 1:
-            from scipy import stats
-
-            n, mean = len(values), out[f"{prefix}/mean"]
-            sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
-            out[f"{prefix}/ci95"] = float(stats.t.ppf(0.975, n - 1)) * sd / math.sqrt(n)
+        stats = _summarize(obj)  # per-plant values: their mean, and the 95 % CI when there are several
+        out[f"{prefix}/mean"] = stats["mean"]
+        if stats["n"] > 1:
+            out[f"{prefix}/ci95"] = stats["ci95"]
     elif isinstance(obj, list) and obj and all(isinstance(v, dict) for v in obj):
         for i, v in enumerate(obj):  # e.g. one row per studied l_z
             _flatten(v, f"{prefix}/{i}", out)
@@ -151,8 +164,6 @@ def grouped(runs: list[dict], x: str, metric: str) -> dict[tuple, list[tuple[obj
 
     Runs that differ only in a seed-like field average into one point (Student t CI over them);
     a single run keeps its own CI over its plants when the metric has one."""
-    from scipy import stats
-
     key, ci_key = resolve_metric(runs, metric)
     if not any(x in r["overrides"] for r in runs):
         raise KeyError(f"{x!r} was not swept; swept fields: {sorted(set().union(*(r['overrides'] for r in runs)))}")
@@ -168,14 +179,9 @@ def grouped(runs: list[dict], x: str, metric: str) -> dict[tuple, list[tuple[obj
     for line, points in lines.items():
         rows = []
         for xv, members in sorted(points.items(), key=lambda kv: (isinstance(kv[0], str), kv[0])):
-            vals = [m["metrics"][key] for m in members]
-            mean = sum(vals) / len(vals)
-            if len(vals) > 1:
-                sd = math.sqrt(sum((v - mean) ** 2 for v in vals) / (len(vals) - 1))
-                half = float(stats.t.ppf(0.975, len(vals) - 1)) * sd / math.sqrt(len(vals))
-            else:
-                half = members[0]["metrics"].get(ci_key, math.nan) if ci_key else math.nan
-            rows.append((xv, mean, half, len(vals)))
+            stats = _summarize([m["metrics"][key] for m in members])
+            half = stats["ci95"] if stats["n"] > 1 else (members[0]["metrics"].get(ci_key, math.nan) if ci_key else math.nan)
+            rows.append((xv, stats["mean"], half, stats["n"]))
         out[line] = rows
     return out
 
@@ -195,14 +201,10 @@ def write_table(runs: list[dict], metrics: list[str], path: Path) -> str:
     fmt = lambda v: f"{v:.6g}" if isinstance(v, float) else str(v)  # noqa: E731
     text = "\n".join([f"{len(runs)} runs" + (f"; fixed: {' '.join(fixed)}" if fixed else ""), "",
                       "| " + " | ".join(header) + " |", "|" + "---|" * len(header), *("| " + " | ".join(fmt(c) for c in row) + " |" for row in rows)])
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text + "\n")
-    os.replace(tmp, path)
-    csv_path = path.with_suffix(".csv")
-    tmp = csv_path.with_name(f".{csv_path.name}.tmp-{os.getpid()}")
-    with open(tmp, "w", newline="") as f:
-        csv.writer(f).writerows([header, *rows])
-    os.replace(tmp, csv_path)
+    _write_text(path, text + "\n")
+    table = io.StringIO(newline="")
+    csv.writer(table).writerows([header, *rows])
+    _write_text(path.with_suffix(".csv"), table.getvalue())
     return text
 
 

@@ -193,8 +193,9 @@ def run(cfg: FaultDetectionRecipe, out: Path) -> dict:
         text += study_table(cfg, study)
         study["roc"] = roc
     (out / "table_fault.md").write_text(text)
-    write_json({"config": config_record(cfg), "scenario": scenario, "study": study}, out / "fault.json")
-    log_run(cfg.logger, out, "fault_detection", config_record(cfg), {name: logs[name] for name in ("scenario_fault", "scenario_healthy")},
+    config = config_record(cfg)
+    write_json({"config": config, "scenario": scenario, "study": study}, out / "fault.json")
+    log_run(cfg.logger, out, "fault_detection", config, {name: logs[name] for name in ("scenario_fault", "scenario_healthy")},
             cfg.log_every, cfg.env.control_dt, sorted(out.glob("F_*.png")), {"scenario": {k: {"mean": v} for k, v in scenario.items()}})
     log.info("results in %s\n%s", out, text)
     return {"scenario": scenario, "study": study}

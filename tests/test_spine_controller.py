@@ -22,21 +22,17 @@ SMALL_STEPS = 1500
 @pytest.fixture(scope="module")
 def spine_cgan():
     """A small CGAN on spine data (1000 samples, 1500 steps: ~50 s), and its cache folder. Cached under
-    checkpoints/ (file names carry the settings' hash) behind a lock, so the pytest-xdist workers that
-    each set this module fixture up train it once."""
+    checkpoints/ (file names carry the settings' hash); the caches' own locks make the pytest-xdist
+    workers that each set this module fixture up generate and train it once."""
     from pathlib import Path
-
-    from filelock import FileLock
 
     from metarl.cgan_training import CGANTrainConfig, ensure_cgan
     from metarl.modules.cgan import CGANConfig
 
     cache = Path(__file__).resolve().parents[1] / "checkpoints" / "test_spine"
-    cache.mkdir(parents=True, exist_ok=True)
     cfg = SpineSteadyStateDataConfig(**SMALL_DATA)
-    with FileLock(str(cache / "train.lock")):
-        data = cached_spine_data(cfg, cache, progress=False)
-        return cache, ensure_cgan(cfg, CGANConfig(), CGANTrainConfig(steps=SMALL_STEPS), cache, progress=False, data=data)
+    data = cached_spine_data(cfg, cache, progress=False)
+    return cache, ensure_cgan(cfg, CGANConfig(), CGANTrainConfig(steps=SMALL_STEPS), cache, progress=False, data=data)
 
 
 def last_period_coeffs(log, omega, dt, n_u=5):

@@ -59,8 +59,8 @@ class ReplayHistory:
         out = {}
         if self.offered:
             offered = torch.stack(self.offered, 0)  # (N, B, ...)
-            out.update({f"offered/{k}": offered[k] for k in ("t", "a", "a_dot", "reward", "valid")})
-            out["offered/t"], out["offered/reward"], out["offered/valid"] = (out[f"offered/{k}"][..., 0] for k in ("t", "reward", "valid"))
+            out.update({f"offered/{k}": offered[k] for k in ("a", "a_dot")})  # (N, B, l_c)
+            out.update({f"offered/{k}": offered[k][..., 0] for k in ("t", "reward", "valid")})  # (N, B)
         if self.monitor_t:
             out.update({"monitor/t": torch.stack(self.monitor_t), "monitor/held_t": torch.stack(self.held_t),
                         "monitor/lambda_min": torch.stack(self.lambda_min), "monitor/count": torch.stack(self.count)})
