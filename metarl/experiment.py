@@ -39,6 +39,7 @@ def run_controller(
     log_every: int = 1,
     fault_detector=None,
     replay_history: bool = False,
+    engine: str = "modules",
 ):
     """Run one controller on the plants of ``env_cfg``; return (log, per-plant metrics).
 
@@ -46,12 +47,22 @@ def run_controller(
     :class:`~metarl.modules.fault_detector.FaultDetectorConfig` adds the discriminator's fault
     detector to the loop. With ``replay_history`` and an ``out_dir``, a controller with a
     concurrent-learning replay (direct) saves what its replay was offered and held to
-    ``out_dir/replay_<tag>_<name>.pt`` (:class:`~metarl.data.replay.ReplayHistory`)."""
+    ``out_dir/replay_<tag>_<name>.pt`` (:class:`~metarl.data.replay.ReplayHistory`). ``engine``
+    (metarl.fused.ENGINES): "modules" steps the TorchRL module chain, "fused" the compiled closed
+    loop of :mod:`metarl.fused` (the direct controller on the torch backend; the same numbers),
+    "auto" the fused loop where it applies."""
+    from metarl.fused import FusedDirectLoop, resolve_engine
+
     env = TrackingEnv(env_cfg)
-    closed_loop, policy = make_closed_loop(name, env, controllers, fault_detector)
+    engine = resolve_engine(engine, name, env, controllers, replay_history and out_dir is not None, fault_detector)
     label = f"{tag}_{name}" if tag else name
     partial = None if out_dir is None else out_dir / f"partial_log_{label}.pt"
     acc = PerformanceAccumulator(metrics, env.dt, env_cfg.events.load_time)
+    if engine == "fused":
+        trajectory = FusedDirectLoop(env, controllers).run(progress=progress, desc=f"{label} (fused)", partial_log_path=partial, log_every=log_every,
+                                                           on_chunk=acc.update)
+        return trajectory, acc.result()
+    closed_loop, policy = make_closed_loop(name, env, controllers, fault_detector)
     critics = [m for m in policy.modules() if isinstance(m, CriticUpdate) and m.replay.buffer is not None] if replay_history and out_dir is not None else []
     for critic in critics:
         critic.replay.history = ReplayHistory()
@@ -87,13 +98,13 @@ def validate_names(names, allowed, what: str) -> None:
 
 def run_controllers(names, env_cfg: TrackingEnvConfig, controllers: ControllersConfig, metrics: MetricsConfig, progress: bool = True,
                     out_dir: Path | None = None, tag: str = "", log_every: int = 1, keep_logs: bool = True, fault_detector=None,
-                    replay_history: bool = False) -> dict:
+                    replay_history: bool = False, engine: str = "modules") -> dict:
     """Run each controller of ``names`` in turn on ``env_cfg``: {name: (log or None, per-plant metrics)}.
 
     A module-level function so that a process pool can run one simulation per worker."""
     runs = {}
     for name in names:
-        trajectory, values = run_controller(name, env_cfg, controllers, metrics, progress, out_dir, tag, log_every, fault_detector, replay_history)
+        trajectory, values = run_controller(name, env_cfg, controllers, metrics, progress, out_dir, tag, log_every, fault_detector, replay_history, engine)
         runs[name] = (trajectory if keep_logs else None, values)
     return runs
 

@@ -69,16 +69,25 @@ class ChunkedLog:
             self.flush()
 
     def flush(self) -> None:
-        m = self.n - self.offset
-        if m == 0:
+        if self.n - self.offset == 0:
             return
         stacked = {key: torch.stack(buf, 1) for key, buf in self.current.items()}
+        self.current = {key: [] for key in self.keys}
+        self._take(stacked)
+
+    def add_chunk(self, values: dict) -> None:
+        """Steps already stacked, key -> (B, m, ...) (after the steps appended so far, if any)."""
+        self.flush()
+        self.n += next(iter(values.values())).shape[1]
+        self._take(values)
+
+    def _take(self, stacked: dict) -> None:
         chunk = TensorDict(stacked, batch_size=next(iter(stacked.values())).shape[:2])
         if self.on_chunk is not None:
             self.on_chunk(chunk)
         first = (-self.offset) % self.every  # keep global steps 0, every, 2 every, ...
-        self.kept.append(chunk[:, first :: self.every])
-        self.current = {key: [] for key in self.keys}
+        kept = chunk[:, first :: self.every]
+        self.kept.append(kept.clone() if self.every > 1 else kept)  # a copy: a strided view would keep the whole chunk alive
         self.offset = self.n
 
     def result(self) -> TensorDict:
@@ -161,10 +170,7 @@ def run_closed_loop(
                     if k % 1000 == 999:
                         bar.update(1000)
     except SimulationDiverged as err:
-        err.log = record.result() if record is not None else TensorDict({}, batch_size=[])  # the last entry holds the control that diverged
-        if partial_log_path is not None:
-            atomic_save(err.log.to_dict(), partial_log_path)
-            log.error("%s; partial log of %d entries saved to %s", err, err.log.shape[-1] if err.log.batch_dims > 1 else 0, partial_log_path)
+        save_partial_log(err, record, partial_log_path)  # the last entry holds the control that diverged
         raise
     finally:
         if gc_was_enabled:
@@ -172,6 +178,14 @@ def run_closed_loop(
         torch.set_num_threads(threads)
         bar.close()
     return record.result()
+
+
+def save_partial_log(err: SimulationDiverged, record: ChunkedLog | None, path: str | os.PathLike | None) -> None:
+    """Attach what was logged before a divergence to the error (``err.log``) and, with a path, save it."""
+    err.log = record.result() if record is not None else TensorDict({}, batch_size=[])
+    if path is not None:
+        atomic_save(err.log.to_dict(), path)
+        log.error("%s; partial log of %d entries saved to %s", err, err.log.shape[-1] if err.log.batch_dims > 1 else 0, path)
 
 
 def _tensor_program(env: TransformedEnv, policy):

@@ -40,6 +40,7 @@ from metarl.cgan_training import CGANTrainConfig, ensure_cgan
 from metarl.controllers import CONTROLLERS, ControllersConfig, best_latent_for, make_policy, tunable_parameters
 from metarl.data.steady_state import SteadyStateDataConfig
 from metarl.envs import TrackingEnv, TrackingEnvConfig
+from metarl.fused import resolve_engine
 from metarl.modules.cgan import CGANConfig
 from metarl.experiment import SIMULATIONS, run_jobs, save_log, simulation_env_config, validate_names
 from metarl.metrics import PAPER_TABLE_4, MetricsConfig, markdown_table, summarize, write_json
@@ -63,6 +64,8 @@ class PopulationConfig:
     """physics of the batched population runs"""
     controllers: list[str] = field(default_factory=lambda: ["baseline", "indirect", "direct"])
     """controllers of the population study"""
+    engine: str = "auto"
+    """modules (the TorchRL module chain), fused (metarl.fused: the direct controller compiled, torch backend; the same numbers) or auto (fused where it applies)"""
 
 
 @dataclass
@@ -99,6 +102,8 @@ class ManipulatorRecipe:
     """keep every n-th control period in the logs and figures (metrics use every period)"""
     workers: int = 2
     """simulations run side by side in this many processes (1 = one after the other; same numbers)"""
+    engine: str = "auto"
+    """closed loop of the single runs: modules, fused or auto (as population.engine; auto runs the module chain where a replay history is kept)"""
     replay_history: bool = True
     """save what the direct controller's replay was offered and held (replay_<sim>_direct.pt, for notebooks/replay_buffer_analysis.ipynb)"""
     logger: LoggerConfig = field(default_factory=LoggerConfig)
@@ -142,6 +147,10 @@ def check(cfg: ManipulatorRecipe) -> dict:
         for name in names:
             if needs_cgan(name):
                 make_policy(name, env, cfg.gains)
+    for i, (env, names) in enumerate(runs):  # the single runs first, then the population's
+        engine, history = (cfg.engine, cfg.replay_history) if i < len(env_cfgs) else (pop.engine, False)
+        for name in names:
+            resolve_engine(engine, name, env, cfg.gains, history)
     return env_cfgs
 
 
@@ -186,11 +195,11 @@ def run(cfg: ManipulatorRecipe, out: Path) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     results, raw = {}, {}
     common = dict(controllers=cfg.gains, metrics=cfg.metrics, progress=cfg.progress, out_dir=out)
-    jobs = [dict(names=cfg.controllers, env_cfg=env_cfg, tag=sim, log_every=cfg.log_every, replay_history=cfg.replay_history, **common)
+    jobs = [dict(names=cfg.controllers, env_cfg=env_cfg, tag=sim, log_every=cfg.log_every, replay_history=cfg.replay_history, engine=cfg.engine, **common)
             for sim, env_cfg in env_cfgs.items()]
     if cfg.population.n_plants:
         jobs += [dict(names=cfg.population.controllers, env_cfg=population_env_config(env_cfg, cfg.population), tag=f"population_{sim}",
-                      keep_logs=False, **common) for sim, env_cfg in env_cfgs.items()]
+                      keep_logs=False, engine=cfg.population.engine, **common) for sim, env_cfg in env_cfgs.items()]
     done = run_jobs(jobs, cfg.workers)
     single, pop_values = done[: len(env_cfgs)], dict(zip(env_cfgs, ({n: v for n, (_, v) in d.items()} for d in done[len(env_cfgs) :])))
     all_logs = {}

@@ -22,6 +22,135 @@ from numba import njit
 KERNEL_BATCH = 128  # batches this large and larger use the modules' vectorised torch form
 
 
+# --- one plant: shared by the batch kernels below and the fused closed loop (metarl/fused) ---------------
+
+
+@njit(cache=True)
+def critic_features_plant(x, x_dot, x_d, x_d_dot, u, gamma_t, q, r, X, a):
+    """One plant: X = [x-tilde, x-tilde_dot, x_d, x_d_dot, u], a = tanh(Gamma X) (eq4.81, ``gamma_t`` =
+    Gamma^T, (5 n, l_c)) written into ``a``; returns the reward exp(-J), J = Q|x-tilde|_1 + R|u|_1
+    (eq3.19, eq3.192)."""
+    n, lc = x.shape[0], a.shape[0]
+    J = 0.0
+    for k in range(n):
+        X[k] = x[k] - x_d[k]
+        X[n + k] = x_dot[k] - x_d_dot[k]
+        X[2 * n + k] = x_d[k]
+        X[3 * n + k] = x_d_dot[k]
+        X[4 * n + k] = u[k]
+        J += q[k] * abs(X[k]) + r[k] * abs(u[k])
+    for i in range(lc):
+        a[i] = 0.0
+    for c in range(5 * n):
+        xc = X[c]
+        for i in range(lc):
+            a[i] += gamma_t[c, i] * xc
+    for i in range(lc):
+        a[i] = math.tanh(a[i])
+    return math.exp(-J)
+
+
+@njit(cache=True)
+def critic_td_plant(a, a_prev, init, v, b, Mt, reward, gamma, eta_v, dt, next_v):
+    """One plant: the continuous TD error delta = r + (a_dot - gamma a)^T v (eq3.20, a_dot by a backward
+    difference), V-hat = v^T a, and next_v = v + dt eta_v (a(t - dt) delta + b + M v) (eq4.10), with
+    ``Mt`` = M^T. Returns (value, delta)."""
+    lc = a.shape[0]
+    td, val = reward, 0.0
+    for i in range(lc):
+        ap = a[i] if init else a_prev[i]
+        td += v[i] * ((a[i] - ap) / dt - gamma * a[i])
+        val += v[i] * a[i]
+    for i in range(lc):
+        next_v[i] = b[i]
+    for j in range(lc):
+        vj = v[j]
+        for i in range(lc):
+            next_v[i] += Mt[j, i] * vj
+    for i in range(lc):
+        ap = a[i] if init else a_prev[i]
+        next_v[i] = v[i] + dt * eta_v * (ap * td + next_v[i])
+    return val, td
+
+
+@njit(cache=True)
+def adaptor_plant(a, v, du_dz, e, w, integral, action_columns, eta_w, dt, dV, v_lambda, next_w, next_int):
+    """One plant: v^T Lambda_j = eta_w (dV-hat/du)(du/dz_j) with dV-hat/du = (v * (1 - a^2))^T Gamma_u
+    (eq4.13), w_j + dt v^T Lambda_j e (eq4.12) and the integral of eq4.14 + dt v^T Lambda_j |e|^2;
+    the outputs may be the inputs (element-wise in place). ``dV`` is (n,) scratch."""
+    n, lz = du_dz.shape
+    lc = v.shape[0]
+    ee = 0.0
+    for k in range(n):
+        ee += e[k] * e[k]
+        s = 0.0
+        for i in range(lc):
+            s += v[i] * (1.0 - a[i] * a[i]) * action_columns[i, k]
+        dV[k] = s
+    for j in range(lz):
+        s = 0.0
+        for k in range(n):
+            s += dV[k] * du_dz[k, j]
+        vl = eta_w * s
+        v_lambda[j] = vl
+        for k in range(n):
+            next_w[j, k] = w[j, k] + dt * vl * e[k]
+        next_int[j] = integral[j] + dt * vl * ee
+
+
+@njit(cache=True)
+def tfs_phi(t, omega, n_u, phi):
+    """Phi(t) = [1/2, cos(h omega t), sin(h omega t)] for h = 1..n_u (eq16's TFS kernel) into ``phi``."""
+    phi[0] = 0.5
+    for h in range(1, n_u + 1):
+        phase = h * omega * t
+        phi[h] = math.cos(phase)
+        phi[n_u + h] = math.sin(phase)
+
+
+@njit(cache=True)
+def held_plant(phi, c_hold, j_hold, z, z_hold, C, u, du):
+    """One plant between generator refreshes: C = Gen(z_k) + dGen/dz(z_k) (z - z_k), u = C Phi (eq16)
+    and du/dz = Phi^T dGen/dz(z_k), written into C (n, n_c), u (n,), du (n, l_z)."""
+    n, nc, lz = j_hold.shape
+    for k in range(n):
+        uk = 0.0
+        for c in range(nc):
+            s = c_hold[k, c]
+            for l in range(lz):
+                s += j_hold[k, c, l] * (z[l] - z_hold[l])
+            C[k, c] = s
+            uk += s * phi[c]
+        u[k] = uk
+        for l in range(lz):
+            s = 0.0
+            for c in range(nc):
+                s += j_hold[k, c, l] * phi[c]
+            du[k, l] = s
+
+
+@njit(cache=True)
+def latent_plant(z_init, e, init, w, integral, e0, eq414, bound, z, integral_out, e0_out):
+    """One plant: z from the adaptor state, eq4.14 (z_j = z_j(0) + w_j^T e - integral_j) or the
+    gradient law (z_j(0) + w_j^T (e - e(0))), projected onto |z_j| <= bound (inf: none) with the
+    integral re-anchored under eq4.14; the outputs may be the inputs."""
+    lz, n = w.shape
+    for k in range(n):
+        e0_out[k] = e[k] if init else e0[k]
+    for j in range(lz):
+        s = z_init[j]
+        for k in range(n):
+            s += w[j, k] * (e[k] if eq414 else e[k] - e0_out[k])
+        if eq414:
+            s -= integral[j]
+        c = min(max(s, -bound), bound)
+        integral_out[j] = integral[j] + (s - c) if eq414 else integral[j]
+        z[j] = c
+
+
+# --- batches of plants: the modules' compiled bodies ------------------------------------------------------
+
+
 @njit(cache=True)
 def critic_step(x, x_dot, x_d, x_d_dot, u, is_init, v, a_prev, b, M, gamma_matrix, q, r, gamma, eta_v, dt):
     """Features a = tanh(Gamma [X; u]) (eq4.81), reward exp(-J) (eq3.19, eq3.192), the continuous TD
@@ -32,113 +161,44 @@ def critic_step(x, x_dot, x_d, x_d_dot, u, is_init, v, a_prev, b, M, gamma_matri
     value, reward, delta = np.empty((B, 1)), np.empty((B, 1)), np.empty((B, 1))
     a_out, next_v = np.empty((B, lc)), np.empty((B, lc))
     X = np.empty(5 * n)
+    gamma_t = np.ascontiguousarray(gamma_matrix.T)
     for p in range(B):
-        J = 0.0
-        for k in range(n):
-            X[k] = x[p, k] - x_d[p, k]
-            X[n + k] = x_dot[p, k] - x_d_dot[p, k]
-            X[2 * n + k] = x_d[p, k]
-            X[3 * n + k] = x_d_dot[p, k]
-            X[4 * n + k] = u[p, k]
-            J += q[k] * abs(X[k]) + r[k] * abs(u[p, k])
-        rew = math.exp(-J)
-        td, val = rew, 0.0
-        for i in range(lc):
-            s = 0.0
-            for c in range(5 * n):
-                s += gamma_matrix[i, c] * X[c]
-            ai = math.tanh(s)
-            a_out[p, i] = ai
-            ap = ai if is_init[p, 0] else a_prev[p, i]
-            td += v[p, i] * ((ai - ap) / dt - gamma * ai)
-            val += v[p, i] * ai
-        for i in range(lc):
-            mv = b[p, i]
-            for j in range(lc):
-                mv += M[p, i, j] * v[p, j]
-            ap = a_out[p, i] if is_init[p, 0] else a_prev[p, i]
-            next_v[p, i] = v[p, i] + dt * eta_v * (ap * td + mv)
+        rew = critic_features_plant(x[p], x_dot[p], x_d[p], x_d_dot[p], u[p], gamma_t, q, r, X, a_out[p])
+        val, td = critic_td_plant(a_out[p], a_prev[p], is_init[p, 0], v[p], b[p], M[p].T, rew, gamma, eta_v, dt, next_v[p])
         value[p, 0], reward[p, 0], delta[p, 0] = val, rew, td
     return value, reward, delta, a_out, next_v
 
 
 @njit(cache=True)
 def adaptor_step(a, v, du_dz, e, w, integral, action_columns, eta_w, dt):
-    """v^T Lambda_j = eta_w (dV-hat/du)(du/dz_j) with dV-hat/du = (v * (1 - a^2))^T Gamma_u (eq4.13),
-    w_j + dt v^T Lambda_j e (eq4.12) and the integral of eq4.14 + dt v^T Lambda_j |e|^2.
+    """v^T Lambda_j (eq4.13), w_j + dt v^T Lambda_j e (eq4.12) and the integral of eq4.14 for a batch.
     Returns (v_lambda (B, l_z), next_w (B, l_z, n), next_integral (B, l_z))."""
     B, n, lz = du_dz.shape
-    lc = v.shape[1]
     v_lambda, next_w, next_int = np.empty((B, lz)), np.empty((B, lz, n)), np.empty((B, lz))
     dV = np.empty(n)
     for p in range(B):
-        ee = 0.0
-        for k in range(n):
-            ee += e[p, k] * e[p, k]
-            s = 0.0
-            for i in range(lc):
-                s += v[p, i] * (1.0 - a[p, i] * a[p, i]) * action_columns[i, k]
-            dV[k] = s
-        for j in range(lz):
-            s = 0.0
-            for k in range(n):
-                s += dV[k] * du_dz[p, k, j]
-            vl = eta_w * s
-            v_lambda[p, j] = vl
-            for k in range(n):
-                next_w[p, j, k] = w[p, j, k] + dt * vl * e[p, k]
-            next_int[p, j] = integral[p, j] + dt * vl * ee
+        adaptor_plant(a[p], v[p], du_dz[p], e[p], w[p], integral[p], action_columns, eta_w, dt, dV, v_lambda[p], next_w[p], next_int[p])
     return v_lambda, next_w, next_int
 
 
 @njit(cache=True)
 def held_generator_output(t, omega, c_hold, j_hold, z, z_hold, n_u):
-    """Between refreshes: C = Gen(z_k) + dGen/dz(z_k) (z - z_k), u = C Phi(t) (eq16) and
+    """Between refreshes, for a batch: C = Gen(z_k) + dGen/dz(z_k) (z - z_k), u = C Phi(t) (eq16) and
     du/dz = Phi^T dGen/dz(z_k). Returns (C (B, n, 2 n_u + 1), u (B, n), du_dz (B, n, l_z))."""
     B, n, nc, lz = j_hold.shape
     C, u, du = np.empty((B, n, nc)), np.empty((B, n)), np.empty((B, n, lz))
     phi = np.empty(nc)
     for p in range(B):
-        phi[0] = 0.5
-        for h in range(1, n_u + 1):
-            phase = h * omega[p, 0] * t[p, 0]
-            phi[h] = math.cos(phase)
-            phi[n_u + h] = math.sin(phase)
-        for k in range(n):
-            uk = 0.0
-            for c in range(nc):
-                s = c_hold[p, k, c]
-                for l in range(lz):
-                    s += j_hold[p, k, c, l] * (z[p, l] - z_hold[p, l])
-                C[p, k, c] = s
-                uk += s * phi[c]
-            u[p, k] = uk
-            for l in range(lz):
-                s = 0.0
-                for c in range(nc):
-                    s += j_hold[p, k, c, l] * phi[c]
-                du[p, k, l] = s
+        tfs_phi(t[p, 0], omega[p, 0], n_u, phi)
+        held_plant(phi, c_hold[p], j_hold[p], z[p], z_hold[p], C[p], u[p], du[p])
     return C, u, du
 
 
 @njit(cache=True)
 def latent_step(z_init, e, is_init, w, integral, e0, eq414, bound):
-    """z from the adaptor state: eq4.14 (z_j = z_j(0) + w_j^T e - integral_j) or the gradient law
-    (z_j(0) + w_j^T (e - e(0))), projected onto |z_j| <= bound (inf: none) with the integral
-    re-anchored under eq4.14. Returns (z, integral, e(0))."""
+    """z from the adaptor state for a batch (see :func:`latent_plant`). Returns (z, integral, e(0))."""
     B, lz, n = w.shape
-    z, integral_out, e0_out = np.empty((B, lz)), integral.copy(), np.empty((B, n))
+    z, integral_out, e0_out = np.empty((B, lz)), np.empty((B, lz)), np.empty((B, n))
     for p in range(B):
-        for k in range(n):
-            e0_out[p, k] = e[p, k] if is_init[p, 0] else e0[p, k]
-        for j in range(lz):
-            s = z_init[p, j]
-            for k in range(n):
-                s += w[p, j, k] * (e[p, k] if eq414 else e[p, k] - e0_out[p, k])
-            if eq414:
-                s -= integral[p, j]
-            c = min(max(s, -bound), bound)
-            if eq414:
-                integral_out[p, j] += s - c
-            z[p, j] = c
+        latent_plant(z_init[p], e[p], is_init[p, 0], w[p], integral[p], e0[p], eq414, bound, z[p], integral_out[p], e0_out[p])
     return z, integral_out, e0_out

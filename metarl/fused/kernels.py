@@ -1,0 +1,196 @@
+"""The direct approach's closed loop on the 2-DoF manipulator as one compiled pass per plant (numba).
+
+:func:`direct_steps` runs control steps k0 .. k1 - 1 of a batch of manipulators under the direct
+Meta-RL controller: the same per-step equations, in the same order, as the module chain
+``error -> LatentFromAdaptor -> AdaptiveCGANPolicy -> RISE -> CriticUpdate -> AdaptorUpdate`` on
+the torch backend (metarl/controllers.py, metarl/envs/backends.py), with the per-plant helpers
+of :mod:`metarl.modules.direct_kernels`. Plants are independent, so each runs its k1 - k0 steps
+in turn (``prange``: the batch is split over the cores) with its state in cache. The generator
+is not evaluated here: steps k0 .. k1 - 1 lie between two refreshes (the driver,
+:mod:`metarl.fused.loop`, refreshes the held Gen(z_k), dGen/dz(z_k) with the torch generator).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from metarl.modules.direct_kernels import adaptor_plant, critic_features_plant, critic_td_plant, held_plant, latent_plant, tfs_phi
+
+FRICTION_CODES = {"coulomb_viscous": 0, "tanh": 1, "stribeck": 2}
+
+# columns of one log row (see LOG_LAYOUT in metarl.fused.loop): t, x, x_dot, x_d, x_d_dot, u, u_ff, u_reg, e, z, value, reward, delta, lambda_min
+
+
+@njit(cache=True)
+def _sign(x):
+    return 1.0 if x > 0 else (-1.0 if x < 0 else x)  # torch.sign: 0 at 0, NaN at NaN
+
+
+@njit(cache=True)
+def _coulomb(qd, fs, law, eps, ratio, vs):
+    """The dry part of tau_f of metarl.envs.friction."""
+    if law == 0:
+        return fs * _sign(qd)
+    if law == 1:
+        return fs * math.tanh(qd / eps)
+    bump = 1.0 + (ratio - 1.0) * math.exp(-((qd / vs) ** 2))
+    return fs * bump * _sign(qd)
+
+
+@njit(cache=True)
+def manipulator_step(q, qd, u, d, pp, h, law, eps, ratio, vs):
+    """One semi-implicit Euler step of eq5.1111 (TorchBackend.step with Manipulator2DoF's closed-form
+    forward dynamics), in place. ``pp`` = [eta1, eta2, eta3, g1, g12, fs1, fs2, fv1, fv2]."""
+    eta1, eta2, eta3, g1, g12c = pp[0], pp[1], pp[2], pp[3], pp[4]
+    q1, q2, v1, v2 = q[0], q[1], qd[0], qd[1]
+    s2 = eta3 * math.sin(q2)
+    g12 = g12c * math.cos(q1 + q2)
+    h1 = g1 * math.cos(q1) + g12 - s2 * (2 * v1 + v2) * v2
+    h2 = s2 * v1 * v1 + g12
+    r1 = u[0] - h1 - (_coulomb(v1, pp[5], law, eps, ratio, vs) + pp[7] * v1) - d[0]
+    r2 = u[1] - h2 - (_coulomb(v2, pp[6], law, eps, ratio, vs) + pp[8] * v2) - d[1]
+    c2 = math.cos(q2)
+    b = eta2 + eta3 * c2
+    a = eta1 + b + eta3 * c2
+    inv_det = 1.0 / (a * eta2 - b * b)
+    qd[0] = v1 + h * ((eta2 * r1 - b * r2) * inv_det)
+    qd[1] = v2 + h * ((a * r2 - b * r1) * inv_det)
+    q[0] = q1 + h * qd[0]
+    q[1] = q2 + h * qd[1]
+
+
+@njit(cache=True)
+def replay_sums(ra, rg, rad, rr, held, gamma, residual, b, Mt):
+    """b and M^T of eq4.10 over the first ``held`` slots of one plant's FIFO (ConcurrentLearningBuffer.sums)."""
+    lc = b.shape[0]
+    phi = np.empty(lc)
+    b[:] = 0.0
+    Mt[:, :] = 0.0
+    for s in range(held):
+        pp = 0.0
+        for i in range(lc):
+            phi[i] = rad[s, i] - gamma * ra[s, i]
+            pp += phi[i] * phi[i]
+        if residual:  # -phi_i delta_i / (1 + phi_i^T phi_i): M = -sum w phi phi^T (symmetric)
+            wgt = 1.0 / (1.0 + pp)
+            for i in range(lc):
+                wp = wgt * phi[i]
+                b[i] -= wp * rr[s]
+                for j in range(lc):
+                    Mt[i, j] -= wp * phi[j]
+        else:  # eq4.10: M = sum g phi^T, Mt[j, i] = M[i, j]
+            for i in range(lc):
+                g = rg[s, i]
+                b[i] += g * rr[s]
+                for j in range(lc):
+                    Mt[j, i] += g * phi[j]
+
+
+@njit(cache=True)
+def latent_at(k, ref, q, qd, l0, l1, z_init, w, integral, e0, eq414, bound):
+    """z (B, l_z) at step k from the carried state, without changing it (what the generator is
+    refreshed at)."""
+    B, lz, n = w.shape
+    z = np.empty((B, lz))
+    e, e0_s, int_s = np.empty(n), np.empty(n), np.empty(lz)
+    for p in range(B):
+        for j in range(n):
+            e[j] = l1[j] * (qd[p, j] - ref[k, 1, j]) + l0[j] * (q[p, j] - ref[k, 0, j])
+        latent_plant(z_init[p], e, k == 0, w[p], integral[p], e0[p], eq414, bound, z[p], int_s, e0_s)
+    return z
+
+
+@njit(cache=True, parallel=True, fastmath=True)
+def direct_steps(k0, k1, log_start, dt, h, substeps, ref, dist, load_step, pre, post, friction,
+                 l0, l1, z_init, eq414, bound, omega, n_u, kp, ki, kb, zero_u0,
+                 gamma_t, q_w, r_w, gamma, eta_v, p_size, rec_every, mon_every, residual, cols, eta_w, max_pos, max_vel,
+                 q, qd, nu, u0, v, a_prev, b, Mt, lam, count, w, integral, e0, c_hold, j_hold, z_hold,
+                 ra, rg, rad, rr, log, status):
+    """Steps k0 .. k1 - 1 of every plant, in place on the carried state; row k - log_start of ``log``
+    (B, L, W) gets step k's entry. A plant whose state leaves the box (or turns non-finite) stops with
+    ``status[p]`` = (its step, 1 if the action was not finite else 2); 0 in ``status[p, 1]`` = running."""
+    B, n = q.shape
+    lz, lc, nc = w.shape[1], v.shape[1], c_hold.shape[2]
+    law, eps, ratio, vs = int(friction[0]), friction[1], friction[2], friction[3]
+    m = k1 - k0
+    phis = np.empty((m, nc))
+    for i in range(m):
+        tfs_phi((k0 + i) * dt, omega, n_u, phis[i])
+    for p in prange(B):
+        # per-plant views made once (a view per step costs a reference count, shared by the threads)
+        qp, qdp, nup, u0p, vp, app, bp, Mtp, wp, intp, e0p = q[p], qd[p], nu[p], u0[p], v[p], a_prev[p], b[p], Mt[p], w[p], integral[p], e0[p]
+        zip_, chp, jhp, zhp, pre_p, post_p = z_init[p], c_hold[p], j_hold[p], z_hold[p], pre[p], post[p]
+        rap, rgp, radp, rrp, logp = ra[p], rg[p], rad[p], rr[p], log[p]
+        gt, qw, rw, cl, l0p, l1p = gamma_t, q_w, r_w, cols, l0, l1
+        e, z, ff, ureg, act = np.empty(n), np.empty(lz), np.empty(n), np.empty(n), np.empty(n)
+        C, du, X, a, nv, dV, vl = np.empty((n, nc)), np.empty((n, lz)), np.empty(5 * n), np.empty(lc), np.empty(lc), np.empty(n), np.empty(lz)
+        xd, xdd, d, phi, Pi = np.empty(n), np.empty(n), np.zeros(n), np.empty(nc), np.empty((lc, lc))
+        for k in range(k0, k1):
+            if status[p, 1] != 0:
+                break
+            init = k == 0
+            for j in range(n):
+                xd[j], xdd[j] = ref[k, 0, j], ref[k, 1, j]
+            for c in range(nc):
+                phi[c] = phis[k - k0, c]
+            for j in range(n):  # eq18
+                e[j] = l1p[j] * (qdp[j] - xdd[j]) + l0p[j] * (qp[j] - xd[j])
+            latent_plant(zip_, e, init, wp, intp, e0p, eq414, bound, z, intp, e0p)  # eq4.14
+            held_plant(phi, chp, jhp, z, zhp, C, ff, du)  # eq16, first-order hold
+            finite = True
+            for j in range(n):  # eq17, u_new = u - u(0)
+                ureg[j] = -kp * e[j] - nup[j]
+                uj = ff[j] + ureg[j]
+                if zero_u0:
+                    if init:
+                        u0p[j] = uj
+                    act[j] = uj - u0p[j]
+                else:
+                    act[j] = uj
+                finite = finite and math.isfinite(act[j])
+                nup[j] = nup[j] + ki * e[j]
+                if kb != 0.0:
+                    nup[j] = nup[j] + kb * _sign(e[j])
+            reward = critic_features_plant(qp, qdp, xd, xdd, act, gt, qw, rw, X, a)  # eq4.81, eq3.19
+            value, delta = critic_td_plant(a, app, init, vp, bp, Mtp, reward, gamma, eta_v, dt, nv)  # eq3.20, eq4.10
+            r = k - log_start
+            logp[r, 0] = k * dt
+            for j in range(n):
+                logp[r, 1 + j], logp[r, 1 + n + j], logp[r, 1 + 2 * n + j], logp[r, 1 + 3 * n + j] = qp[j], qdp[j], xd[j], xdd[j]
+                logp[r, 1 + 4 * n + j], logp[r, 1 + 5 * n + j], logp[r, 1 + 6 * n + j], logp[r, 1 + 7 * n + j] = act[j], ff[j], ureg[j], e[j]
+            for j in range(lz):
+                logp[r, 1 + 8 * n + j] = z[j]
+            c = 1 + 8 * n + lz
+            logp[r, c], logp[r, c + 1], logp[r, c + 2], logp[r, c + 3] = value, reward, delta, lam[p, 0]
+            if p_size > 0 and k % rec_every == 0:  # record a point; the FIFO's slot (k / rec_every) mod p
+                slot = (k // rec_every) % p_size
+                for i in range(lc):
+                    ap = a[i] if init else app[i]
+                    rap[slot, i], rgp[slot, i], radp[slot, i] = a[i], ap, (a[i] - ap) / dt
+                rrp[slot] = reward
+                held = min(k // rec_every + 1, p_size)
+                replay_sums(rap, rgp, radp, rrp, held, gamma, residual, bp, Mtp)
+                count[p, 0] = held
+                if k % (rec_every * mon_every) == 0:  # eq4.11: lambda_min(sum a_i a_i^T)
+                    Pi[:, :] = 0.0
+                    for s in range(held):
+                        for i in range(lc):
+                            for jj in range(lc):
+                                Pi[i, jj] += rap[s, i] * rap[s, jj]
+                    lam[p, 0] = np.linalg.eigvalsh(Pi)[0]
+            adaptor_plant(a, vp, du, e, wp, intp, cl, eta_w, dt, dV, vl, wp, intp)  # eq4.12, eq4.13
+            for i in range(lc):
+                vp[i] = nv[i]
+                app[i] = a[i]
+            loaded = load_step >= 0 and k >= load_step
+            for s in range(substeps):
+                if dist.shape[0] > 0:
+                    for j in range(n):
+                        d[j] = dist[k * substeps + s, j]
+                manipulator_step(qp, qdp, act, d, post_p if loaded else pre_p, h, law, eps, ratio, vs)
+            for j in range(n):  # TrackingEnv.advance's check (NaN fails too)
+                if not (abs(qp[j]) <= max_pos and abs(qdp[j]) <= max_vel):
+                    status[p, 0], status[p, 1] = k, 2 if finite else 1

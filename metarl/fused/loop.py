@@ -1,0 +1,196 @@
+"""The direct controller's closed loop on the manipulator, fused: ``engine="fused"``.
+
+:func:`metarl.rollout.run_closed_loop` steps the TorchRL module chain of a controller and the
+env once per control period: some 150 small tensor operations and kernel calls per step, whose
+Python overhead is most of a step's cost (700 us for one plant, measured in BENCHMARKS.md).
+:class:`FusedDirectLoop` runs the same closed loop (the direct Meta-RL controller of
+``policy_chain("direct", ...)``, on the torch backend's analytic manipulator) with every control
+step compiled: :func:`metarl.fused.kernels.direct_steps` advances each plant from one generator
+refresh to the next, and the generator and its Jacobian are refreshed here with the torch CGAN,
+for the whole batch, every ``generator_refresh`` periods. The modules are built first (so every
+gain and shape is checked as for the module chain) and their constants are what the kernel
+uses; the log has the module chain's keys and layout and is tested equal to it.
+
+What it does not cover raises before any work: other controllers, the MuJoCo backend, plants
+other than the 2-DoF manipulator, injected faults, the adaptive-beta RISE, and the replay history.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from tqdm.auto import tqdm
+
+from metarl import keys
+from metarl.envs import SimulationDiverged, TrackingEnv
+from metarl.envs.manipulator import Manipulator2DoF
+from metarl.fused.kernels import FRICTION_CODES, direct_steps, latent_at
+from metarl.modules.cgan_policy import AdaptiveCGANPolicy
+from metarl.modules.error import FilteredError
+from metarl.modules.meta_rl import AdaptorUpdate, CriticUpdate, LatentFromAdaptor
+from metarl.modules.rise import RISE
+from metarl.rollout import LOG_KEYS, SMALL_BATCH, ChunkedLog, save_partial_log
+
+ENGINES = ("modules", "fused", "auto")  # auto: fused where it applies (see fused_unsupported), else the module chain
+
+
+def log_layout(n: int, lz: int) -> list[tuple]:
+    """(key, width) of the columns of one row of the kernel's log, in order."""
+    return [(keys.TIME, 1), (keys.POS, n), (keys.VEL, n), (keys.REF_POS, n), (keys.REF_VEL, n), (keys.ACTION, n), (keys.FF_U, n),
+            (keys.REG_U, n), (keys.REG_E, n), (keys.LATENT_Z, lz), (keys.CRITIC_VALUE, 1), (keys.CRITIC_REWARD, 1), (keys.CRITIC_TD, 1),
+            (keys.REPLAY_LAMBDA_MIN, 1)]
+
+
+def _packed_params(plant: Manipulator2DoF, params: torch.Tensor) -> np.ndarray:
+    """(B, 9) [eta1, eta2, eta3, g1, g12, fs1, fs2, fv1, fv2] from the plant's own ``prepare``."""
+    p = plant.prepare(params)
+    cols = [p["eta1"], p["eta2"], p["eta3"], p["g1"], p["g12"], p["fs"][:, 0], p["fs"][:, 1], p["fv"][:, 0], p["fv"][:, 1]]
+    return np.ascontiguousarray(torch.stack(cols, -1).numpy())
+
+
+class FusedDirectLoop:
+    """The direct controller (``policy_chain("direct", env, cfg)``) and ``env`` as one compiled loop."""
+
+    def __init__(self, env: TrackingEnv, cfg):
+        from metarl.controllers import policy_chain
+
+        problems = fused_unsupported("direct", env, cfg)
+        if problems:
+            raise ValueError("engine='fused' cannot run this closed loop: " + "; ".join(problems) + "; use engine='modules'")
+        policy, _ = policy_chain("direct", env, cfg)  # the modules: every gain and shape checked as for the chain
+        found = {type(m.module): m.module for m in policy.module}
+        self.env, self.cfg = env, cfg
+        self.error, self.latent, self.policy = found[FilteredError], found[LatentFromAdaptor], found[AdaptiveCGANPolicy]
+        self.rise, self.critic, self.adaptor = found[RISE], found[CriticUpdate], found[AdaptorUpdate]
+
+    def run(self, log_keys=LOG_KEYS, progress: bool = True, desc: str = "closed loop (fused)", partial_log_path: str | os.PathLike | None = None,
+            log_every: int = 1, on_chunk=None, chunk: int = 1000) -> TensorDict:
+        """The episode from a reset; the same contract as :func:`metarl.rollout.run_closed_loop`."""
+        env, dt = self.env, self.env.dt
+        env.reset()
+        B, n, T = env.batch_size[0], env.plant.n_dof, env.n_steps
+        cgan, R = self.policy.cgan, self.policy.refresh_every
+        lz, lc, nc = cgan.cfg.latent_dim, self.critic.lc, 2 * cgan.n_u + 1
+        crit, dcfg = self.critic, self.critic.cfg
+        f = env.cfg.friction
+        friction = np.array([FRICTION_CODES[f.law], f.eps, f.stribeck_ratio, f.stribeck_velocity])
+        ref = np.ascontiguousarray(env._ref_table.numpy())
+        dist = np.zeros((0, n)) if env._dist_table is None else np.ascontiguousarray(env._dist_table.numpy())
+        load_step = -1 if env._load_step is None else env._load_step
+        pre = _packed_params(env.plant, env.params)
+        post = _packed_params(env.plant, env.events.loaded(env.params)) if load_step >= 0 else pre
+        z_init = np.ascontiguousarray(self.latent._z_init_np)
+        eq414, bound = self.latent.law == "eq4.14", self.latent._bound
+        l0, l1 = self.error.lambda0.numpy(), self.error.lambda1.numpy()
+        gamma_t = np.ascontiguousarray(crit._gamma_np.T)
+        p_size = crit.replay.size
+        zeros = lambda *s: np.zeros((B, *s))  # noqa: E731 - every carried state starts at 0 (direct_state, rise_state)
+        q, qd = env.backend.q.numpy().copy(), env.backend.qd.numpy().copy()
+        state = dict(nu=zeros(n), u0=zeros(n), v=zeros(lc), a_prev=zeros(lc), b=zeros(lc), Mt=zeros(lc, lc), lam=zeros(1), count=zeros(1),
+                     w=zeros(lz, n), integral=zeros(lz), e0=zeros(n), c_hold=zeros(n, nc), j_hold=zeros(n, nc, lz), z_hold=zeros(lz),
+                     ra=zeros(max(p_size, 1), lc), rg=zeros(max(p_size, 1), lc), rad=zeros(max(p_size, 1), lc), rr=zeros(max(p_size, 1)))
+        status = np.zeros((B, 2), dtype=np.int64)
+        x_coeffs = env.reference.coeffs.expand(B, -1, -1)
+        if x_coeffs.shape[-1] != 2 * cgan.n_x + 1:
+            from metarl.data.steady_state import pad_harmonics
+
+            x_coeffs = pad_harmonics(x_coeffs, cgan.n_x)
+        omega = torch.full((B,), env.reference.omega, dtype=torch.float64)
+        layout = log_layout(n, lz)
+        width = sum(w for _, w in layout)
+        wanted = [key for key in log_keys if any(key == k for k, _ in layout)]
+        record = ChunkedLog(wanted, log_every, chunk, on_chunk)
+        consts = (dt, dt / env.cfg.substeps, env.cfg.substeps, ref, dist, load_step, pre, post, friction, l0, l1, z_init, eq414, bound,
+                  float(env.reference.omega), cgan.n_u, self.rise.kp, self.rise.ki, float(self.rise.kb), self.rise.cfg.zero_initial_control,
+                  gamma_t, crit._q_np, crit._r_np, float(dcfg.gamma), float(dcfg.eta_v), p_size, dcfg.record_every, dcfg.monitor_every,
+                  dcfg.replay_gradient == "residual", self.adaptor._columns, float(self.adaptor.eta_w), float(env.cfg.max_position),
+                  float(env.cfg.max_velocity))
+        carried = (q, qd, *state.values())
+        bar = tqdm(total=T, desc=desc, disable=not progress, mininterval=0.5, unit="step")
+        threads = torch.get_num_threads()
+        if B < SMALL_BATCH:
+            torch.set_num_threads(1)
+        k = 0
+        try:
+            with torch.no_grad():
+                while k < T:
+                    start, L = k, min(chunk, T - k)
+                    buf = np.empty((B, L, width))
+                    while k < start + L:
+                        if k % R == 0:  # AdaptiveCGANPolicy's refresh: Gen(z_k) and dGen/dz(z_k) at this step's z
+                            z = latent_at(k, ref, q, qd, l0, l1, z_init, state["w"], state["integral"], state["e0"], eq414, bound)
+                            C, J = cgan.generate_with_jacobian(torch.from_numpy(z), x_coeffs, omega)
+                            state["c_hold"][:], state["j_hold"][:], state["z_hold"][:] = C.numpy(), J.numpy(), z
+                        k1 = min((k // R + 1) * R, start + L)
+                        direct_steps(k, k1, start, *consts, *carried, buf, status)
+                        if status[:, 1].any():
+                            self._diverged(status, buf, start, layout, record, q, qd)
+                        bar.update(k1 - k)
+                        k = k1
+                    record.add_chunk(_columns(buf, layout, wanted))
+        except SimulationDiverged as err:
+            save_partial_log(err, record, partial_log_path)
+            raise
+        finally:
+            torch.set_num_threads(threads)
+            bar.close()
+        return record.result()
+
+    def _diverged(self, status, buf, start, layout, record, q, qd) -> None:
+        """Keep the log up to the first failing step (its entry holds the control that diverged) and
+        raise SimulationDiverged as TrackingEnv does."""
+        failed = status[:, 1] != 0
+        kd = int(status[failed, 0].min())
+        plants = [p for p in range(status.shape[0]) if failed[p] and status[p, 0] == kd][:4]
+        record.add_chunk(_columns(buf[:, : kd - start + 1], layout, record.keys))
+        if status[plants[0], 1] == 1:
+            what, shown = "the action is not finite", {"u": buf[plants, kd - start, 1 + 4 * q.shape[1] : 1 + 5 * q.shape[1]].tolist()}
+        else:
+            what, shown = "the plant state diverged", {"x": q[plants].tolist(), "x_dot": qd[plants].tolist()}
+        t = (kd + 1) * self.env.dt
+        raise SimulationDiverged(f"simulation diverged at t = {t:.4f} s: {what} (plants {plants}); state {shown}", t, shown)
+
+
+def _columns(buf: np.ndarray, layout, wanted) -> dict:
+    """The log keys of a (B, m, W) block as (B, m, width) tensors."""
+    out, c = {}, 0
+    for key, w in layout:
+        if key in wanted:
+            out[key] = torch.from_numpy(np.ascontiguousarray(buf[:, :, c : c + w]))
+        c += w
+    return out
+
+
+def fused_unsupported(name: str, env: TrackingEnv, cfg, replay_history: bool = False, fault_detector=None) -> list[str]:
+    """Why ``engine='fused'`` cannot run controller ``name`` on ``env`` (empty: it can)."""
+    problems = []
+    if name != "direct":
+        problems.append(f"it runs the direct controller only (got {name!r})")
+    if env.cfg.backend != "torch":
+        problems.append(f"it needs the torch backend (got {env.cfg.backend!r})")
+    if not isinstance(env.plant, Manipulator2DoF):
+        problems.append(f"it needs the 2-DoF manipulator (got plant {env.plant.name!r})")
+    if env.fault.active_kind:
+        problems.append(f"it has no injected faults (got {env.cfg.fault.kind!r})")
+    if cfg.rise.beta_rate > 0:
+        problems.append("it needs a fixed RISE beta (got rise.beta_rate > 0)")
+    if replay_history:
+        problems.append("it keeps no replay history")
+    if fault_detector is not None:
+        problems.append("it has no fault detector")
+    return problems
+
+
+def resolve_engine(engine: str, name: str, env: TrackingEnv, cfg, replay_history: bool = False, fault_detector=None) -> str:
+    """"modules" or "fused" for ``engine`` (one of ENGINES); "fused" where it cannot run is an error."""
+    if engine not in ENGINES:
+        raise ValueError(f"unknown engine {engine!r}; choose one of {ENGINES}")
+    if engine == "modules":
+        return engine
+    problems = fused_unsupported(name, env, cfg, replay_history, fault_detector)
+    if engine == "fused" and problems:
+        raise ValueError(f"engine='fused' cannot run {name!r} here: " + "; ".join(problems) + "; use engine='modules' or 'auto'")
+    return "modules" if problems else "fused"

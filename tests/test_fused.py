@@ -1,0 +1,117 @@
+"""The fused (compiled) closed loop of the direct controller against the TorchRL module chain."""
+
+import dataclasses
+
+import pytest
+import torch
+
+from metarl.controllers import ControllersConfig, make_closed_loop
+from metarl.envs import SimulationDiverged, TrackingEnv, TrackingEnvConfig
+from metarl.envs.events import EventsConfig
+from metarl.envs.faults import FaultConfig
+from metarl.envs.friction import FrictionConfig
+from metarl.fused import FusedDirectLoop, resolve_engine
+from metarl.modules.meta_rl import DirectConfig
+from metarl.rollout import run_closed_loop
+
+
+def gains(path, **direct):
+    return ControllersConfig(cgan_checkpoint=str(path), direct=DirectConfig(record_every=5, monitor_every=3, **direct))
+
+
+def env_config(batch=2, steps=400, **kw):
+    return TrackingEnvConfig(backend="torch", batch_size=batch, t_final=steps * 1e-3, uncertainty_pct=50.0, seed=3, **kw)
+
+
+def assert_logs_equal(a, b):
+    assert set(a.keys(True, True)) == set(b.keys(True, True))
+    for key in a.keys(True, True):
+        x, y = a.get(key), b.get(key)
+        assert x.shape == y.shape, key
+        # lambda_min(Pi) is ~1e-8 of lambda_max: its rounding is relative to lambda_max
+        atol = 1e-13 if key == ("critic", "lambda_min") else 1e-9
+        torch.testing.assert_close(y, x, rtol=1e-9, atol=atol, msg=lambda m: f"{key}: {m}")
+
+
+CASES = {
+    "payload step, residual replay": (dict(events=EventsConfig(load_time=0.2)), {}),
+    "disturbance, 2 substeps, tanh friction, semi replay, bounded z": (
+        dict(events=EventsConfig(disturbance=True), substeps=2, friction=FrictionConfig(law="tanh")), dict(replay_gradient="semi", z_bound=0.05)),
+    "stribeck friction, gradient law, no replay": (dict(friction=FrictionConfig(law="stribeck")), dict(z_law="gradient", replay_size=0)),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_fused_loop_equals_the_module_chain(checkpoint, case):
+    env_kw, direct = CASES[case]
+    cfg, g = env_config(**env_kw), gains(checkpoint, **direct)
+    env = TrackingEnv(cfg)
+    loop, policy = make_closed_loop("direct", env, g)
+    chain = run_closed_loop(loop, policy, progress=False, log_every=3, chunk=64)
+    fused = FusedDirectLoop(TrackingEnv(cfg), g).run(progress=False, log_every=3, chunk=64)
+    assert chain.shape == fused.shape == (2, 134)
+    assert float(fused.get(("latent", "z")).abs().max()) > 0  # z adapted
+    if direct.get("replay_size", 50):
+        assert float(fused.get(("critic", "lambda_min")).abs().max()) > 0  # the monitor ran
+    assert_logs_equal(chain, fused)
+
+
+def test_fused_plants_adapt_as_each_alone(checkpoint):
+    cfg, g = env_config(batch=2, steps=300, events=EventsConfig(load_time=0.1)), gains(checkpoint)
+    both = FusedDirectLoop(TrackingEnv(cfg), g).run(progress=False)
+    params = TrackingEnv(cfg).base_params
+    for i in range(2):
+        env = TrackingEnv(dataclasses.replace(cfg, batch_size=1))
+        env.set_params(params[i : i + 1])
+        alone = FusedDirectLoop(env, g).run(progress=False)
+        for key in (("latent", "z"), "action", "x", ("critic", "td_error")):
+            # equal up to float32 rounding of the generator (its batched matmul may round differently)
+            torch.testing.assert_close(both[key][i], alone[key][0], rtol=1e-5, atol=1e-6)
+        assert float((both["x"][1 - i] - alone["x"][0]).abs().max()) > 1e-3  # and the plants do differ
+
+
+def test_fused_metrics_match_the_chain_through_run_controller(checkpoint):
+    from metarl.experiment import run_controller
+    from metarl.metrics import MetricsConfig
+
+    cfg, g = env_config(steps=300, events=EventsConfig(load_time=0.1)), gains(checkpoint)
+    _, chain = run_controller("direct", cfg, g, MetricsConfig(), progress=False, engine="modules")
+    _, fused = run_controller("direct", cfg, g, MetricsConfig(), progress=False, engine="auto")
+    assert set(chain) == set(fused)
+    for m in chain:
+        torch.testing.assert_close(fused[m], chain[m], rtol=1e-9, atol=1e-12)
+
+
+def test_fused_divergence_names_the_same_time_and_keeps_the_log(checkpoint, tmp_path):
+    cfg, g = env_config(steps=2000, max_velocity=4.0), gains(checkpoint)
+    errors = []
+    for run in (lambda env: run_closed_loop(*make_closed_loop("direct", env, g), progress=False),
+                lambda env: FusedDirectLoop(env, g).run(progress=False, partial_log_path=tmp_path / "partial.pt")):
+        with pytest.raises(SimulationDiverged) as info:
+            run(TrackingEnv(cfg))
+        errors.append(info.value)
+    chain, fused = errors
+    assert fused.t == chain.t and str(fused).split("; state")[0] == str(chain).split("; state")[0]  # the time, the cause, the plants
+    assert str(fused).startswith("simulation diverged at t = ")
+    assert fused.log.shape == chain.log.shape and fused.log.shape[1] == round(fused.t / 1e-3)
+    assert_logs_equal(chain.log, fused.log)
+    saved = torch.load(tmp_path / "partial.pt", weights_only=True)
+    torch.testing.assert_close(saved["x"], fused.log.get("x"))
+
+
+def test_engine_choice_and_unsupported_loops(checkpoint):
+    g = gains(checkpoint)
+    torch_env, mujoco_env = TrackingEnv(env_config()), TrackingEnv(dataclasses.replace(env_config(), backend="mujoco"))
+    assert resolve_engine("auto", "direct", torch_env, g) == "fused"
+    assert resolve_engine("auto", "direct", mujoco_env, g) == "modules"
+    assert resolve_engine("auto", "baseline", torch_env, g) == "modules"
+    assert resolve_engine("auto", "direct", torch_env, g, replay_history=True) == "modules"
+    with pytest.raises(ValueError, match="unknown engine"):
+        resolve_engine("jit", "direct", torch_env, g)
+    with pytest.raises(ValueError, match="torch backend"):
+        resolve_engine("fused", "direct", mujoco_env, g)
+    with pytest.raises(ValueError, match="direct controller only"):
+        resolve_engine("fused", "indirect", torch_env, g)
+    faulty = TrackingEnv(dataclasses.replace(env_config(), fault=FaultConfig(kind="actuator", time=0.1)))
+    with pytest.raises(ValueError, match="injected faults"):
+        FusedDirectLoop(faulty, g)
