@@ -115,3 +115,17 @@ def test_engine_choice_and_unsupported_loops(checkpoint):
     faulty = TrackingEnv(dataclasses.replace(env_config(), fault=FaultConfig(kind="actuator", time=0.1)))
     with pytest.raises(ValueError, match="injected faults"):
         FusedDirectLoop(faulty, g)
+
+
+def test_fast_tanh_is_libm_tanh_to_rounding():
+    import math
+
+    import numpy as np
+
+    from metarl.modules.direct_kernels import fast_tanh
+
+    x = np.concatenate([np.linspace(-30, 30, 20001), np.geomspace(1e-300, 1.0, 2000), -np.geomspace(1e-300, 1.0, 2000), [0.0, np.inf, -np.inf]])
+    ours = np.array([fast_tanh(v) for v in x])
+    exact = np.array([math.tanh(v) for v in x])
+    assert np.abs(ours - exact).max() <= 4e-16  # absolute: two units in the last place of |tanh| ~ 1
+    assert np.isnan(fast_tanh(np.nan))

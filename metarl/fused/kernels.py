@@ -17,7 +17,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from metarl.modules.direct_kernels import adaptor_plant, critic_features_plant, critic_td_plant, held_plant, latent_plant, tfs_phi
+from metarl.modules.direct_kernels import FAST, adaptor_plant, critic_features_plant, critic_td_plant, held_plant, latent_plant, tfs_phi
 
 FRICTION_CODES = {"coulomb_viscous": 0, "tanh": 1, "stribeck": 2}
 
@@ -62,31 +62,41 @@ def manipulator_step(q, qd, u, d, pp, h, law, eps, ratio, vs):
     q[1] = q2 + h * qd[1]
 
 
-@njit(cache=True)
-def replay_sums(ra, rg, rad, rr, held, gamma, residual, b, Mt):
-    """b and M^T of eq4.10 over the first ``held`` slots of one plant's FIFO (ConcurrentLearningBuffer.sums)."""
+@njit(cache=True, fastmath=FAST)
+def replay_point(a, g, a_dot, r, gamma, residual, sign, b, M, phi):
+    """Add (sign = 1) or remove (-1) one recorded point's terms of b and M (eq4.10; the
+    ConcurrentLearningBuffer.sums of metarl/data/replay.py). ``phi`` is (l_c,) scratch."""
     lc = b.shape[0]
-    phi = np.empty(lc)
-    b[:] = 0.0
-    Mt[:, :] = 0.0
-    for s in range(held):
-        pp = 0.0
+    pp = 0.0
+    for i in range(lc):
+        phi[i] = a_dot[i] - gamma * a[i]
+        pp += phi[i] * phi[i]
+    if residual:  # -phi_i delta_i / (1 + phi_i^T phi_i): b = -sum w phi r, M = -sum w phi phi^T
+        wgt = sign / (1.0 + pp)
         for i in range(lc):
-            phi[i] = rad[s, i] - gamma * ra[s, i]
-            pp += phi[i] * phi[i]
-        if residual:  # -phi_i delta_i / (1 + phi_i^T phi_i): M = -sum w phi phi^T (symmetric)
-            wgt = 1.0 / (1.0 + pp)
-            for i in range(lc):
-                wp = wgt * phi[i]
-                b[i] -= wp * rr[s]
-                for j in range(lc):
-                    Mt[i, j] -= wp * phi[j]
-        else:  # eq4.10: M = sum g phi^T, Mt[j, i] = M[i, j]
-            for i in range(lc):
-                g = rg[s, i]
-                b[i] += g * rr[s]
-                for j in range(lc):
-                    Mt[j, i] += g * phi[j]
+            wp = wgt * phi[i]
+            b[i] -= wp * r
+            for j in range(lc):
+                M[i, j] -= wp * phi[j]
+    else:  # eq4.10: b = sum g r, M = sum g phi^T
+        for i in range(lc):
+            gs = sign * g[i]
+            b[i] += gs * r
+            for j in range(lc):
+                M[i, j] += gs * phi[j]
+
+
+@njit(cache=True, fastmath=FAST)
+def gram_lambda_min(ra, held, Pi):
+    """lambda_min(Pi), Pi = sum_i a_i a_i^T over the first ``held`` points (eq4.11), by LAPACK."""
+    lc = Pi.shape[0]
+    Pi[:, :] = 0.0
+    for s in range(held):
+        for i in range(lc):
+            ai = ra[s, i]
+            for j in range(lc):
+                Pi[i, j] += ai * ra[s, j]
+    return np.linalg.eigvalsh(Pi)[0]
 
 
 @njit(cache=True)
@@ -103,11 +113,11 @@ def latent_at(k, ref, q, qd, l0, l1, z_init, w, integral, e0, eq414, bound):
     return z
 
 
-@njit(cache=True, parallel=True, fastmath=True)
+@njit(cache=True, parallel=True, fastmath=FAST)
 def direct_steps(k0, k1, log_start, dt, h, substeps, ref, dist, load_step, pre, post, friction,
                  l0, l1, z_init, eq414, bound, omega, n_u, kp, ki, kb, zero_u0,
                  gamma_t, q_w, r_w, gamma, eta_v, p_size, rec_every, mon_every, residual, cols, eta_w, max_pos, max_vel,
-                 q, qd, nu, u0, v, a_prev, b, Mt, lam, count, w, integral, e0, c_hold, j_hold, z_hold,
+                 q, qd, nu, u0, v, a_prev, b, M, lam, count, w, integral, e0, c_hold, j_hold, z_hold,
                  ra, rg, rad, rr, log, status):
     """Steps k0 .. k1 - 1 of every plant, in place on the carried state; row k - log_start of ``log``
     (B, L, W) gets step k's entry. A plant whose state leaves the box (or turns non-finite) stops with
@@ -121,13 +131,12 @@ def direct_steps(k0, k1, log_start, dt, h, substeps, ref, dist, load_step, pre, 
         tfs_phi((k0 + i) * dt, omega, n_u, phis[i])
     for p in prange(B):
         # per-plant views made once (a view per step costs a reference count, shared by the threads)
-        qp, qdp, nup, u0p, vp, app, bp, Mtp, wp, intp, e0p = q[p], qd[p], nu[p], u0[p], v[p], a_prev[p], b[p], Mt[p], w[p], integral[p], e0[p]
+        qp, qdp, nup, u0p, vp, app, bp, Mp, wp, intp, e0p = q[p], qd[p], nu[p], u0[p], v[p], a_prev[p], b[p], M[p], w[p], integral[p], e0[p]
         zip_, chp, jhp, zhp, pre_p, post_p = z_init[p], c_hold[p], j_hold[p], z_hold[p], pre[p], post[p]
         rap, rgp, radp, rrp, logp = ra[p], rg[p], rad[p], rr[p], log[p]
-        gt, qw, rw, cl, l0p, l1p = gamma_t, q_w, r_w, cols, l0, l1
         e, z, ff, ureg, act = np.empty(n), np.empty(lz), np.empty(n), np.empty(n), np.empty(n)
         C, du, X, a, nv, dV, vl = np.empty((n, nc)), np.empty((n, lz)), np.empty(5 * n), np.empty(lc), np.empty(lc), np.empty(n), np.empty(lz)
-        xd, xdd, d, phi, Pi = np.empty(n), np.empty(n), np.zeros(n), np.empty(nc), np.empty((lc, lc))
+        xd, xdd, d, phi, Pi, phi_r = np.empty(n), np.empty(n), np.zeros(n), np.empty(nc), np.empty((lc, lc)), np.empty(lc)
         for k in range(k0, k1):
             if status[p, 1] != 0:
                 break
@@ -137,7 +146,7 @@ def direct_steps(k0, k1, log_start, dt, h, substeps, ref, dist, load_step, pre, 
             for c in range(nc):
                 phi[c] = phis[k - k0, c]
             for j in range(n):  # eq18
-                e[j] = l1p[j] * (qdp[j] - xdd[j]) + l0p[j] * (qp[j] - xd[j])
+                e[j] = l1[j] * (qdp[j] - xdd[j]) + l0[j] * (qp[j] - xd[j])
             latent_plant(zip_, e, init, wp, intp, e0p, eq414, bound, z, intp, e0p)  # eq4.14
             held_plant(phi, chp, jhp, z, zhp, C, ff, du)  # eq16, first-order hold
             finite = True
@@ -154,8 +163,8 @@ def direct_steps(k0, k1, log_start, dt, h, substeps, ref, dist, load_step, pre, 
                 nup[j] = nup[j] + ki * e[j]
                 if kb != 0.0:
                     nup[j] = nup[j] + kb * _sign(e[j])
-            reward = critic_features_plant(qp, qdp, xd, xdd, act, gt, qw, rw, X, a)  # eq4.81, eq3.19
-            value, delta = critic_td_plant(a, app, init, vp, bp, Mtp, reward, gamma, eta_v, dt, nv)  # eq3.20, eq4.10
+            reward = critic_features_plant(qp, qdp, xd, xdd, act, gamma_t, q_w, r_w, X, a)  # eq4.81, eq3.19
+            value, delta = critic_td_plant(a, app, init, vp, bp, Mp, reward, gamma, eta_v, dt, nv)  # eq3.20, eq4.10
             r = k - log_start
             logp[r, 0] = k * dt
             for j in range(n):
@@ -165,23 +174,26 @@ def direct_steps(k0, k1, log_start, dt, h, substeps, ref, dist, load_step, pre, 
                 logp[r, 1 + 8 * n + j] = z[j]
             c = 1 + 8 * n + lz
             logp[r, c], logp[r, c + 1], logp[r, c + 2], logp[r, c + 3] = value, reward, delta, lam[p, 0]
-            if p_size > 0 and k % rec_every == 0:  # record a point; the FIFO's slot (k / rec_every) mod p
-                slot = (k // rec_every) % p_size
+            if p_size > 0 and k % rec_every == 0:  # record a point into the FIFO's slot (k / rec_every) mod p
+                n_rec = k // rec_every
+                slot, held = n_rec % p_size, min(n_rec + 1, p_size)
+                if n_rec >= p_size and slot != 0:  # the oldest point leaves: its terms out (b, M updated, not re-summed)
+                    replay_point(rap[slot], rgp[slot], radp[slot], rrp[slot], gamma, residual, -1.0, bp, Mp, phi_r)
                 for i in range(lc):
                     ap = a[i] if init else app[i]
                     rap[slot, i], rgp[slot, i], radp[slot, i] = a[i], ap, (a[i] - ap) / dt
                 rrp[slot] = reward
-                held = min(k // rec_every + 1, p_size)
-                replay_sums(rap, rgp, radp, rrp, held, gamma, residual, bp, Mtp)
-                count[p, 0] = held
-                if k % (rec_every * mon_every) == 0:  # eq4.11: lambda_min(sum a_i a_i^T)
-                    Pi[:, :] = 0.0
+                if slot == 0:  # once per turn of the FIFO, b and M re-summed from the points (no drift of the updates)
+                    bp[:] = 0.0
+                    Mp[:, :] = 0.0
                     for s in range(held):
-                        for i in range(lc):
-                            for jj in range(lc):
-                                Pi[i, jj] += rap[s, i] * rap[s, jj]
-                    lam[p, 0] = np.linalg.eigvalsh(Pi)[0]
-            adaptor_plant(a, vp, du, e, wp, intp, cl, eta_w, dt, dV, vl, wp, intp)  # eq4.12, eq4.13
+                        replay_point(rap[s], rgp[s], radp[s], rrp[s], gamma, residual, 1.0, bp, Mp, phi_r)
+                else:
+                    replay_point(rap[slot], rgp[slot], radp[slot], rrp[slot], gamma, residual, 1.0, bp, Mp, phi_r)
+                count[p, 0] = held
+                if k % (rec_every * mon_every) == 0:  # eq4.11
+                    lam[p, 0] = gram_lambda_min(rap, held, Pi)
+            adaptor_plant(a, vp, du, e, wp, intp, cols, eta_w, dt, dV, vl, wp, intp)  # eq4.12, eq4.13
             for i in range(lc):
                 vp[i] = nv[i]
                 app[i] = a[i]

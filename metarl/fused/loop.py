@@ -89,7 +89,7 @@ class FusedDirectLoop:
         p_size = crit.replay.size
         zeros = lambda *s: np.zeros((B, *s))  # noqa: E731 - every carried state starts at 0 (direct_state, rise_state)
         q, qd = env.backend.q.numpy().copy(), env.backend.qd.numpy().copy()
-        state = dict(nu=zeros(n), u0=zeros(n), v=zeros(lc), a_prev=zeros(lc), b=zeros(lc), Mt=zeros(lc, lc), lam=zeros(1), count=zeros(1),
+        state = dict(nu=zeros(n), u0=zeros(n), v=zeros(lc), a_prev=zeros(lc), b=zeros(lc), M=zeros(lc, lc), lam=zeros(1), count=zeros(1),
                      w=zeros(lz, n), integral=zeros(lz), e0=zeros(n), c_hold=zeros(n, nc), j_hold=zeros(n, nc, lz), z_hold=zeros(lz),
                      ra=zeros(max(p_size, 1), lc), rg=zeros(max(p_size, 1), lc), rad=zeros(max(p_size, 1), lc), rr=zeros(max(p_size, 1)))
         status = np.zeros((B, 2), dtype=np.int64)
