@@ -129,3 +129,33 @@ def test_fast_tanh_is_libm_tanh_to_rounding():
     exact = np.array([math.tanh(v) for v in x])
     assert np.abs(ours - exact).max() <= 4e-16  # absolute: two units in the last place of |tanh| ~ 1
     assert np.isnan(fast_tanh(np.nan))
+
+
+def test_smallest_eigenvalue_against_lapack():
+    import numpy as np
+
+    from metarl.fused.kernels import sym_lambda_min
+
+    rng, n = np.random.default_rng(0), 32
+    d, e = np.empty(n), np.empty(n)
+    for trial in range(200):
+        kind = trial % 5
+        if kind == 0:  # indefinite
+            A = rng.standard_normal((n, n))
+            A = A + A.T
+        elif kind == 1:  # a Gram matrix of slowly varying tanh features: lambda_min ~ 1e-9 of lambda_max
+            X = np.tanh(rng.standard_normal(n) + 0.01 * rng.standard_normal((50, n)))
+            A = X.T @ X
+        elif kind == 2:  # rank 10 < n: lambda_min = 0
+            X = np.tanh(rng.standard_normal((10, n)))
+            A = X.T @ X
+        elif kind == 3:
+            A = np.diag(rng.standard_normal(n))
+        else:  # graded
+            X = np.tanh(rng.standard_normal(n)) + 1e-5 * rng.standard_normal((50, n)) * np.geomspace(1, 1e-3, n)
+            A = X.T @ X
+        exact = np.linalg.eigvalsh(A)
+        ours = sym_lambda_min(A, d, e)
+        assert abs(ours - exact[0]) <= n * 2.2e-16 * np.abs(exact).max(), (kind, ours, exact[0])
+    assert sym_lambda_min(np.zeros((n, n)), d, e) == 0.0
+    assert sym_lambda_min(np.array([[3.0]]), d, e) == 3.0

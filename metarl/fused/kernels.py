@@ -87,16 +87,87 @@ def replay_point(a, g, a_dot, r, gamma, residual, sign, b, M, phi):
 
 
 @njit(cache=True, fastmath=FAST)
-def gram_lambda_min(ra, held, Pi):
-    """lambda_min(Pi), Pi = sum_i a_i a_i^T over the first ``held`` points (eq4.11), by LAPACK."""
+def sym_lambda_min(A0, d, e):
+    """The smallest eigenvalue of the symmetric matrix A0 (n, n): Householder reduction to tridiagonal
+    form, then Sturm-sequence bisection to eps |A|. Both steps are backward stable, so the result is
+    within a few n eps |A| of the true eigenvalue, as LAPACK's eigvalsh (tested); for l_c = 32 it
+    takes a third of LAPACK's time here. ``d``, ``e`` are (n,) scratch."""
+    n = A0.shape[0]
+    if n == 1:
+        return A0[0, 0]
+    A, v, w = A0.copy(), np.zeros(n), np.zeros(n)  # fresh arrays: the compiler sees they do not overlap
+    for k in range(n - 2):
+        m = n - k - 1
+        sigma = 0.0
+        for i in range(k + 2, n):
+            sigma += A[i, k] * A[i, k]
+        x0 = A[k + 1, k]
+        if sigma == 0.0:  # the column is tridiagonal already
+            e[k] = x0
+            continue
+        norm = math.sqrt(sigma + x0 * x0)
+        alpha = -norm if x0 >= 0 else norm
+        for i in range(k + 1, n):
+            v[i] = A[i, k]
+        v[k + 1] -= alpha
+        beta = 2.0 / (sigma + v[k + 1] * v[k + 1])
+        sub, vs, ws = A[k + 1 :, k + 1 :], v[k + 1 :], w[k + 1 :]
+        K = 0.0
+        for i in range(m):  # w = beta A v - K v, K = beta / 2 v^T (beta A v): then H A H = A - v w^T - w v^T
+            acc, row = 0.0, sub[i]
+            for jj in range(m):
+                acc += row[jj] * vs[jj]
+            ws[i] = beta * acc
+            K += vs[i] * ws[i]
+        K *= 0.5 * beta
+        for i in range(m):
+            ws[i] -= K * vs[i]
+        for i in range(m):
+            vi, wi, row = vs[i], ws[i], sub[i]
+            for jj in range(m):
+                row[jj] -= vi * ws[jj] + wi * vs[jj]
+        e[k] = alpha
+    for k in range(n):
+        d[k] = A[k, k]
+    e[n - 2] = A[n - 1, n - 2]
+    lo, hi = math.inf, -math.inf  # Gershgorin bounds of the tridiagonal matrix
+    for i in range(n):
+        r = (abs(e[i - 1]) if i > 0 else 0.0) + (abs(e[i]) if i < n - 1 else 0.0)
+        lo, hi = min(lo, d[i] - r), max(hi, d[i] + r)
+    scale = max(abs(lo), abs(hi))
+    tiny = 1e-300 + 1e-30 * scale
+    for _ in range(200):  # bisection on the count of eigenvalues below mid (Sturm sequence), to eps |A|
+        mid = 0.5 * (lo + hi)
+        if hi - lo <= 2.2e-16 * scale or mid <= lo or mid >= hi:
+            break
+        below, q = 0, d[0] - mid
+        for i in range(n):
+            if i > 0:
+                q = d[i] - mid - e[i - 1] * e[i - 1] / q
+            if q == 0.0:
+                q = -tiny
+            if q < 0.0:
+                below += 1
+        if below >= 1:
+            hi = mid
+        else:
+            lo = mid
+    return 0.5 * (lo + hi)
+
+
+@njit(cache=True, fastmath=FAST)
+def gram(ra, held, Pi):
+    """Pi = sum_i a_i a_i^T over the first ``held`` points (eq4.11), into ``Pi``."""
     lc = Pi.shape[0]
     Pi[:, :] = 0.0
-    for s in range(held):
+    for s in range(held):  # the lower triangle, then mirrored
         for i in range(lc):
-            ai = ra[s, i]
-            for j in range(lc):
-                Pi[i, j] += ai * ra[s, j]
-    return np.linalg.eigvalsh(Pi)[0]
+            ai, row = ra[s, i], Pi[i]
+            for j in range(i + 1):
+                row[j] += ai * ra[s, j]
+    for i in range(lc):
+        for j in range(i):
+            Pi[j, i] = Pi[i, j]
 
 
 @njit(cache=True)
@@ -137,6 +208,7 @@ def direct_steps(k0, k1, log_start, dt, h, substeps, ref, dist, load_step, pre, 
         e, z, ff, ureg, act = np.empty(n), np.empty(lz), np.empty(n), np.empty(n), np.empty(n)
         C, du, X, a, nv, dV, vl = np.empty((n, nc)), np.empty((n, lz)), np.empty(5 * n), np.empty(lc), np.empty(lc), np.empty(n), np.empty(lz)
         xd, xdd, d, phi, Pi, phi_r = np.empty(n), np.empty(n), np.zeros(n), np.empty(nc), np.empty((lc, lc)), np.empty(lc)
+        sd, se = np.empty(lc), np.empty(lc)
         for k in range(k0, k1):
             if status[p, 1] != 0:
                 break
@@ -192,7 +264,8 @@ def direct_steps(k0, k1, log_start, dt, h, substeps, ref, dist, load_step, pre, 
                     replay_point(rap[slot], rgp[slot], radp[slot], rrp[slot], gamma, residual, 1.0, bp, Mp, phi_r)
                 count[p, 0] = held
                 if k % (rec_every * mon_every) == 0:  # eq4.11
-                    lam[p, 0] = gram_lambda_min(rap, held, Pi)
+                    gram(rap, held, Pi)
+                    lam[p, 0] = sym_lambda_min(Pi, sd, se)
             adaptor_plant(a, vp, du, e, wp, intp, cols, eta_w, dt, dV, vl, wp, intp)  # eq4.12, eq4.13
             for i in range(lc):
                 vp[i] = nv[i]

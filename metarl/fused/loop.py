@@ -155,11 +155,11 @@ class FusedDirectLoop:
 
 
 def _columns(buf: np.ndarray, layout, wanted) -> dict:
-    """The log keys of a (B, m, W) block as (B, m, width) tensors."""
+    """The log keys of a (B, m, W) block as (B, m, width) tensors (strided views: the block is fresh per chunk)."""
     out, c = {}, 0
     for key, w in layout:
         if key in wanted:
-            out[key] = torch.from_numpy(np.ascontiguousarray(buf[:, :, c : c + w]))
+            out[key] = torch.from_numpy(buf[:, :, c : c + w])
         c += w
     return out
 
