@@ -184,15 +184,99 @@ def latent_at(k, ref, q, qd, l0, l1, z_init, w, integral, e0, eq414, bound):
     return z
 
 
+@njit(cache=True, fastmath=FAST, inline="always")
+def direct_control(k, dt, q, qd, xd, xdd, phi, gains, state, scratch, act, log, r):
+    """One control step of one plant (the module chain's order): the filtered error (eq18), z (eq4.14),
+    the held generator output (eq16), RISE (eq17) into ``act``; with ``adaptive``, the critic, TD and
+    replay (eq4.81, eq3.19, eq3.20, eq4.10, eq4.11) and the adaptor (eq4.12, eq4.13); ``has_ff`` =
+    False: no feedforward (RISE alone). The carried ``state`` is updated in place; row ``r`` of ``log``
+    gets the log entry (the layout of metarl.fused.loop.log_layout; indexed, not viewed: a view per
+    step would count references on an array the threads share). Returns whether ``act`` is finite."""
+    (l0, l1, z_init, eq414, bound, kp, ki, kb, zero_u0, gamma_t, q_w, r_w, gamma, eta_v, p_size, rec_every, mon_every, residual,
+     cols, eta_w, has_ff, adaptive) = gains
+    nup, u0p, vp, app, bp, Mp, wp, intp, e0p, chp, jhp, zhp, rap, rgp, radp, rrp, lam, count = state
+    e, z, ff, ureg, C, du, X, a, nv, dV, vl, Pi, phi_r, sd, se = scratch
+    n, lz, lc = q.shape[0], z.shape[0], a.shape[0]
+    init = k == 0
+    for j in range(n):  # eq18
+        e[j] = l1[j] * (qd[j] - xdd[j]) + l0[j] * (q[j] - xd[j])
+    if has_ff:
+        latent_plant(z_init, e, init, wp, intp, e0p, eq414, bound, z, intp, e0p)  # eq4.14
+        held_plant(phi, chp, jhp, z, zhp, C, ff, du)  # eq16, first-order hold
+    else:
+        ff[:] = 0.0
+    finite = True
+    for j in range(n):  # eq17, u_new = u - u(0)
+        ureg[j] = -kp * e[j] - nup[j]
+        uj = ff[j] + ureg[j] if has_ff else ureg[j]
+        if zero_u0:
+            if init:
+                u0p[j] = uj
+            act[j] = uj - u0p[j]
+        else:
+            act[j] = uj
+        finite = finite and math.isfinite(act[j])
+        nup[j] = nup[j] + ki * e[j]
+        if kb != 0.0:
+            nup[j] = nup[j] + kb * _sign(e[j])
+    log[r, 0] = k * dt
+    for j in range(n):
+        log[r, 1 + j], log[r, 1 + n + j], log[r, 1 + 2 * n + j], log[r, 1 + 3 * n + j] = q[j], qd[j], xd[j], xdd[j]
+        log[r, 1 + 4 * n + j], log[r, 1 + 5 * n + j], log[r, 1 + 6 * n + j], log[r, 1 + 7 * n + j] = act[j], ff[j], ureg[j], e[j]
+    if not adaptive:
+        for j in range(lz + 4):
+            log[r, 1 + 8 * n + j] = 0.0
+        return finite
+    reward = critic_features_plant(q, qd, xd, xdd, act, gamma_t, q_w, r_w, X, a)  # eq4.81, eq3.19
+    value, delta = critic_td_plant(a, app, init, vp, bp, Mp, reward, gamma, eta_v, dt, nv)  # eq3.20, eq4.10
+    for j in range(lz):
+        log[r, 1 + 8 * n + j] = z[j]
+    c = 1 + 8 * n + lz
+    log[r, c], log[r, c + 1], log[r, c + 2], log[r, c + 3] = value, reward, delta, lam[0]
+    if p_size > 0 and k % rec_every == 0:  # record a point into the FIFO's slot (k / rec_every) mod p
+        n_rec = k // rec_every
+        slot, held = n_rec % p_size, min(n_rec + 1, p_size)
+        if n_rec >= p_size and slot != 0:  # the oldest point leaves: its terms out (b, M updated, not re-summed)
+            replay_point(rap[slot], rgp[slot], radp[slot], rrp[slot], gamma, residual, -1.0, bp, Mp, phi_r)
+        for i in range(lc):
+            ap = a[i] if init else app[i]
+            rap[slot, i], rgp[slot, i], radp[slot, i] = a[i], ap, (a[i] - ap) / dt
+        rrp[slot] = reward
+        if slot == 0:  # once per turn of the FIFO, b and M re-summed from the points (no drift of the updates)
+            bp[:] = 0.0
+            Mp[:, :] = 0.0
+            for s in range(held):
+                replay_point(rap[s], rgp[s], radp[s], rrp[s], gamma, residual, 1.0, bp, Mp, phi_r)
+        else:
+            replay_point(rap[slot], rgp[slot], radp[slot], rrp[slot], gamma, residual, 1.0, bp, Mp, phi_r)
+        count[0] = held
+        if k % (rec_every * mon_every) == 0:  # eq4.11
+            gram(rap, held, Pi)
+            lam[0] = sym_lambda_min(Pi, sd, se)
+    adaptor_plant(a, vp, du, e, wp, intp, cols, eta_w, dt, dV, vl, wp, intp)  # eq4.12, eq4.13
+    for i in range(lc):
+        vp[i] = nv[i]
+        app[i] = a[i]
+    return finite
+
+
+@njit(cache=True)
+def control_scratch(n, lz, lc, nc):
+    """The scratch arrays of :func:`direct_control`."""
+    return (np.empty(n), np.empty(lz), np.empty(n), np.empty(n), np.empty((n, nc)), np.empty((n, lz)), np.empty(5 * n), np.empty(lc),
+            np.empty(lc), np.empty(n), np.empty(lz), np.empty((lc, lc)), np.empty(lc), np.empty(lc), np.empty(lc))
+
+
 @njit(cache=True, parallel=True, fastmath=FAST)
 def direct_steps(k0, k1, log_start, dt, h, substeps, ref, dist, load_step, pre, post, friction,
                  l0, l1, z_init, eq414, bound, omega, n_u, kp, ki, kb, zero_u0,
                  gamma_t, q_w, r_w, gamma, eta_v, p_size, rec_every, mon_every, residual, cols, eta_w, max_pos, max_vel,
                  q, qd, nu, u0, v, a_prev, b, M, lam, count, w, integral, e0, c_hold, j_hold, z_hold,
                  ra, rg, rad, rr, log, status):
-    """Steps k0 .. k1 - 1 of every plant, in place on the carried state; row k - log_start of ``log``
-    (B, L, W) gets step k's entry. A plant whose state leaves the box (or turns non-finite) stops with
-    ``status[p]`` = (its step, 1 if the action was not finite else 2); 0 in ``status[p, 1]`` = running."""
+    """Steps k0 .. k1 - 1 of every manipulator under the direct controller, in place on the carried
+    state; row k - log_start of ``log`` (B, L, W) gets step k's entry. A plant whose state leaves the
+    box (or turns non-finite) stops with ``status[p]`` = (its step, 1 if the action was not finite
+    else 2); 0 in ``status[p, 1]`` = running."""
     B, n = q.shape
     lz, lc, nc = w.shape[1], v.shape[1], c_hold.shape[2]
     law, eps, ratio, vs = int(friction[0]), friction[1], friction[2], friction[3]
@@ -202,74 +286,21 @@ def direct_steps(k0, k1, log_start, dt, h, substeps, ref, dist, load_step, pre, 
         tfs_phi((k0 + i) * dt, omega, n_u, phis[i])
     for p in prange(B):
         # per-plant views made once (a view per step costs a reference count, shared by the threads)
-        qp, qdp, nup, u0p, vp, app, bp, Mp, wp, intp, e0p = q[p], qd[p], nu[p], u0[p], v[p], a_prev[p], b[p], M[p], w[p], integral[p], e0[p]
-        zip_, chp, jhp, zhp, pre_p, post_p = z_init[p], c_hold[p], j_hold[p], z_hold[p], pre[p], post[p]
-        rap, rgp, radp, rrp, logp = ra[p], rg[p], rad[p], rr[p], log[p]
-        e, z, ff, ureg, act = np.empty(n), np.empty(lz), np.empty(n), np.empty(n), np.empty(n)
-        C, du, X, a, nv, dV, vl = np.empty((n, nc)), np.empty((n, lz)), np.empty(5 * n), np.empty(lc), np.empty(lc), np.empty(n), np.empty(lz)
-        xd, xdd, d, phi, Pi, phi_r = np.empty(n), np.empty(n), np.zeros(n), np.empty(nc), np.empty((lc, lc)), np.empty(lc)
-        sd, se = np.empty(lc), np.empty(lc)
+        qp, qdp, pre_p, post_p, logp = q[p], qd[p], pre[p], post[p], log[p]
+        gains = (l0, l1, z_init[p], eq414, bound, kp, ki, kb, zero_u0, gamma_t, q_w, r_w, gamma, eta_v, p_size, rec_every, mon_every, residual,
+                 cols, eta_w, True, True)
+        state = (nu[p], u0[p], v[p], a_prev[p], b[p], M[p], w[p], integral[p], e0[p], c_hold[p], j_hold[p], z_hold[p], ra[p], rg[p], rad[p], rr[p],
+                 lam[p], count[p])
+        scratch = control_scratch(n, lz, lc, nc)
+        act, xd, xdd, d, phi = np.empty(n), np.empty(n), np.empty(n), np.zeros(n), np.empty(nc)
         for k in range(k0, k1):
             if status[p, 1] != 0:
                 break
-            init = k == 0
             for j in range(n):
                 xd[j], xdd[j] = ref[k, 0, j], ref[k, 1, j]
             for c in range(nc):
                 phi[c] = phis[k - k0, c]
-            for j in range(n):  # eq18
-                e[j] = l1[j] * (qdp[j] - xdd[j]) + l0[j] * (qp[j] - xd[j])
-            latent_plant(zip_, e, init, wp, intp, e0p, eq414, bound, z, intp, e0p)  # eq4.14
-            held_plant(phi, chp, jhp, z, zhp, C, ff, du)  # eq16, first-order hold
-            finite = True
-            for j in range(n):  # eq17, u_new = u - u(0)
-                ureg[j] = -kp * e[j] - nup[j]
-                uj = ff[j] + ureg[j]
-                if zero_u0:
-                    if init:
-                        u0p[j] = uj
-                    act[j] = uj - u0p[j]
-                else:
-                    act[j] = uj
-                finite = finite and math.isfinite(act[j])
-                nup[j] = nup[j] + ki * e[j]
-                if kb != 0.0:
-                    nup[j] = nup[j] + kb * _sign(e[j])
-            reward = critic_features_plant(qp, qdp, xd, xdd, act, gamma_t, q_w, r_w, X, a)  # eq4.81, eq3.19
-            value, delta = critic_td_plant(a, app, init, vp, bp, Mp, reward, gamma, eta_v, dt, nv)  # eq3.20, eq4.10
-            r = k - log_start
-            logp[r, 0] = k * dt
-            for j in range(n):
-                logp[r, 1 + j], logp[r, 1 + n + j], logp[r, 1 + 2 * n + j], logp[r, 1 + 3 * n + j] = qp[j], qdp[j], xd[j], xdd[j]
-                logp[r, 1 + 4 * n + j], logp[r, 1 + 5 * n + j], logp[r, 1 + 6 * n + j], logp[r, 1 + 7 * n + j] = act[j], ff[j], ureg[j], e[j]
-            for j in range(lz):
-                logp[r, 1 + 8 * n + j] = z[j]
-            c = 1 + 8 * n + lz
-            logp[r, c], logp[r, c + 1], logp[r, c + 2], logp[r, c + 3] = value, reward, delta, lam[p, 0]
-            if p_size > 0 and k % rec_every == 0:  # record a point into the FIFO's slot (k / rec_every) mod p
-                n_rec = k // rec_every
-                slot, held = n_rec % p_size, min(n_rec + 1, p_size)
-                if n_rec >= p_size and slot != 0:  # the oldest point leaves: its terms out (b, M updated, not re-summed)
-                    replay_point(rap[slot], rgp[slot], radp[slot], rrp[slot], gamma, residual, -1.0, bp, Mp, phi_r)
-                for i in range(lc):
-                    ap = a[i] if init else app[i]
-                    rap[slot, i], rgp[slot, i], radp[slot, i] = a[i], ap, (a[i] - ap) / dt
-                rrp[slot] = reward
-                if slot == 0:  # once per turn of the FIFO, b and M re-summed from the points (no drift of the updates)
-                    bp[:] = 0.0
-                    Mp[:, :] = 0.0
-                    for s in range(held):
-                        replay_point(rap[s], rgp[s], radp[s], rrp[s], gamma, residual, 1.0, bp, Mp, phi_r)
-                else:
-                    replay_point(rap[slot], rgp[slot], radp[slot], rrp[slot], gamma, residual, 1.0, bp, Mp, phi_r)
-                count[p, 0] = held
-                if k % (rec_every * mon_every) == 0:  # eq4.11
-                    gram(rap, held, Pi)
-                    lam[p, 0] = sym_lambda_min(Pi, sd, se)
-            adaptor_plant(a, vp, du, e, wp, intp, cols, eta_w, dt, dV, vl, wp, intp)  # eq4.12, eq4.13
-            for i in range(lc):
-                vp[i] = nv[i]
-                app[i] = a[i]
+            finite = direct_control(k, dt, qp, qdp, xd, xdd, phi, gains, state, scratch, act, logp, k - log_start)
             loaded = load_step >= 0 and k >= load_step
             for s in range(substeps):
                 if dist.shape[0] > 0:
