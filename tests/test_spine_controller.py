@@ -199,3 +199,47 @@ def test_point_to_point_references_are_plans_and_holds():
     lo, hi = torch.tensor(r.final_low, dtype=torch.float64), torch.tensor(r.final_high, dtype=torch.float64)
     assert bool(((half >= lo - 1e-12) & (half <= hi + 1e-12)).all())  # ... to a final posture in the box at T / 2
     torch.testing.assert_close(start[static], half[static])  # a hold stays put
+
+
+@SPINE_CGAN
+@pytest.mark.parametrize("controller", ["rise", "direct"])
+def test_fused_spine_loop_equals_the_module_chain(spine_cgan, controller):
+    from metarl.envs.spine_env import MARKERS
+    from metarl.fused.spine import FusedSpineLoop
+    from metarl.modules.cmc import CMC_TORQUE
+    from metarl.rollout import LOG_KEYS
+
+    _, ckpt = spine_cgan
+    gains = SpineControllerConfig(cgan_checkpoint=str(ckpt))
+    cfg = SpineEnvConfig(batch_size=2, uncertainty_pct=20.0, seed=5, t_final=0.5, load_time=0.2)
+    lk = (*LOG_KEYS, ACTIVATION, CMC_TORQUE, MARKERS)
+    chain = run_closed_loop(*make_spine_loop(cfg, controller, gains), log_keys=lk, progress=False, log_every=3, chunk=64)
+    fused = FusedSpineLoop(cfg, controller, gains).run(log_keys=lk, progress=False, log_every=3, chunk=64)
+    assert set(chain.keys(True, True)) == set(fused.keys(True, True)) and chain.shape == fused.shape == (2, 84)
+    if controller == "direct":
+        assert float(fused[keys.LATENT_Z].abs().max()) > 1e-4  # z adapts
+    for key in chain.keys(True, True):
+        atol = 1e-12 if key == keys.REPLAY_LAMBDA_MIN else 1e-8  # lambda_min ~1e-8 of lambda_max: rounding relative to lambda_max
+        torch.testing.assert_close(fused[key], chain[key], rtol=1e-7, atol=atol, msg=lambda m: f"{key}: {m}")
+
+
+@SPINE_CGAN
+def test_fused_spine_divergence_names_the_time_as_the_chain(spine_cgan):
+    from metarl.envs.tracking_env import SimulationDiverged
+    from metarl.fused.spine import FusedSpineLoop
+
+    _, ckpt = spine_cgan
+    gains = SpineControllerConfig(cgan_checkpoint=str(ckpt))
+    cfg = SpineEnvConfig(t_final=1.0, max_angle=0.05)  # the flexion reaches 0.05 rad within ~0.1 s
+    errors = []
+    for run in (lambda: run_closed_loop(*make_spine_loop(cfg, "direct", gains), progress=False),
+                lambda: FusedSpineLoop(cfg, "direct", gains).run(progress=False)):
+        with pytest.raises(SimulationDiverged) as info:
+            run()
+        errors.append(info.value)
+    chain, fused = errors
+    assert fused.t == chain.t and str(fused).split("; state")[0] == str(chain).split("; state")[0]
+    assert fused.log.shape == chain.log.shape
+    torch.testing.assert_close(fused.log[keys.POS], chain.log[keys.POS], rtol=1e-7, atol=1e-8)
+    with pytest.raises(ValueError, match="spine controllers"):
+        FusedSpineLoop(cfg, "cgan_z0", gains)

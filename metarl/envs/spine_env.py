@@ -224,15 +224,7 @@ class SpineEnv(EnvBase):
         """The observation as a flat dict keyed like the spec (nested keys as tuples), with the
         flags done = truncated = ``done`` and terminated = False."""
         B, k, n, m = self.batch_size[0], self._k, self.n_dof, self.n_muscles
-        o = self._layout
-        buf = np.empty((B, o[-1]))
-        for i, (mm, d) in enumerate(self._raw):
-            row = buf[i]
-            row[o[0] : o[1]] = d.qpos[self.qpos_of]
-            row[o[1] : o[2]] = d.qvel[self.dofs]
-            muscle_torque_model(mm, d, self.muscles, self.J, restore=False, out=(row[o[2] : o[3]].reshape(n, m), row[o[3] : o[4]]), coupling=self._coupling)
-            row[o[4] : o[5]] = d.site_xpos[self.sites].ravel()
-        q, q_dot, A, b, markers = torch.from_numpy(buf).split(self._sizes, dim=1)
+        q, q_dot, A, b, markers = torch.from_numpy(self.read_state()).split(self._sizes, dim=1)
         ref = self._ref_obs[k]
         return {
             keys.TIME: self._t_obs[k],
@@ -244,6 +236,19 @@ class SpineEnv(EnvBase):
             LOAD_ON: self._load_flags[self._load_on],
             "done": self._flags[done], "terminated": self._flags[False], "truncated": self._flags2[done],
         }
+
+    def read_state(self, buf: np.ndarray | None = None) -> np.ndarray:
+        """Every plant's current q, q_dot, torque model A (3 x m, row-major), b and the two markers' positions,
+        one row (B, W) per plant (the observation's layout, ``self._layout``), into ``buf`` if given."""
+        n, m, o = self.n_dof, self.n_muscles, self._layout
+        buf = np.empty((self.batch_size[0], o[-1])) if buf is None else buf
+        for i, (mm, d) in enumerate(self._raw):
+            row = buf[i]
+            row[o[0] : o[1]] = d.qpos[self.qpos_of]
+            row[o[1] : o[2]] = d.qvel[self.dofs]
+            muscle_torque_model(mm, d, self.muscles, self.J, restore=False, out=(row[o[2] : o[3]].reshape(n, m), row[o[3] : o[4]]), coupling=self._coupling)
+            row[o[4] : o[5]] = d.site_xpos[self.sites].ravel()
+        return buf
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         if tensordict is not None and "_reset" in tensordict.keys() and not bool(tensordict.get("_reset").all()):
@@ -263,7 +268,17 @@ class SpineEnv(EnvBase):
         done flags as a flat dict. Raises :class:`SimulationDiverged` naming the time and the state."""
         if act.shape != (self.batch_size[0], self.n_muscles):
             raise ValueError(f"activations must have shape ({self.batch_size[0]}, {self.n_muscles}), got {tuple(act.shape)}")
-        a = act.detach().to(torch.float64).clamp(0.0, 1.0).numpy()
+        self.physics_step(act.detach().to(torch.float64).numpy())
+        obs = self._observation(done=self._k >= self.n_steps)
+        q = obs[keys.POS]
+        self.check_state(q.numpy())
+        obs["reward"] = torch.exp(-(q - obs[keys.REF_POS]).abs().sum(-1, keepdim=True))  # eq3.19 with Q = 1, R = 0
+        return obs
+
+    def physics_step(self, act: np.ndarray) -> None:
+        """One control period under the activations (B, m) (clamped to [0, 1]) and the load if it is on;
+        the clock advances."""
+        a = np.clip(act, 0.0, 1.0)
         if self._load_step is not None and not self._load_on and self._k >= self._load_step:
             self._set_clock(self._k, True)
         force = self._load_force if self._load_on else self._no_force
@@ -275,11 +290,10 @@ class SpineEnv(EnvBase):
                 mujoco.mj_step2(m, d)  # integrate (mj_step1 of this state ran before)
                 mujoco.mj_step1(m, d)  # the new state's positions, velocities, muscle lengths
         self._set_clock(self._k + 1, self._load_on)
-        obs = self._observation(done=self._k >= self.n_steps)
-        q = obs[keys.POS]
-        if not (float(q.abs().max()) <= self.cfg.max_angle):  # NaN fails too
-            bad = (~(q.abs() <= self.cfg.max_angle).all(-1)).nonzero().flatten()[:4].tolist() or [0]
+
+    def check_state(self, q: np.ndarray) -> None:
+        """Raise SimulationDiverged naming the time and the plants if q (B, 3) left |q| <= max_angle (NaN fails)."""
+        if not (np.abs(q) <= self.cfg.max_angle).all():
+            bad = np.flatnonzero(~(np.abs(q) <= self.cfg.max_angle).all(-1))[:4].tolist() or [0]
             raise SimulationDiverged(f"simulation diverged at t = {self._k * self.dt:.4f} s: the spine state left |q| <= {self.cfg.max_angle} rad "
                                      f"(plants {bad}); state {{'x': {q[bad].tolist()}}}", self._k * self.dt, {"x": q[bad].tolist()})
-        obs["reward"] = torch.exp(-(q - obs[keys.REF_POS]).abs().sum(-1, keepdim=True))  # eq3.19 with Q = 1, R = 0
-        return obs

@@ -310,3 +310,28 @@ def direct_steps(k0, k1, log_start, dt, h, substeps, ref, dist, load_step, pre, 
             for j in range(n):  # TrackingEnv.advance's check (NaN fails too)
                 if not (abs(qp[j]) <= max_pos and abs(qdp[j]) <= max_vel):
                     status[p, 0], status[p, 1] = k, 2 if finite else 1
+
+
+@njit(cache=True)
+def control_step(k, dt, obs, ref, omega, n_u, l0, l1, z_init, eq414, bound, kp, ki, kb, zero_u0, gamma_t, q_w, r_w, gamma, eta_v, p_size,
+                 rec_every, mon_every, residual, cols, eta_w, has_ff, adaptive, nu, u0, v, a_prev, b, M, lam, count, w, integral, e0,
+                 c_hold, j_hold, z_hold, ra, rg, rad, rr, act, log, r):
+    """Control step k of every plant of a batch whose plant is stepped elsewhere (the spine, in MuJoCo):
+    ``obs`` (B, >= 2 n) holds q and q_dot first; the controls go to ``act`` (B, n), the log entries to
+    row r of ``log`` (B, L, W). Returns the first plant whose control is not finite (-1: none)."""
+    B, n = act.shape
+    lz, lc, nc = w.shape[1], v.shape[1], c_hold.shape[2]
+    scratch = control_scratch(n, lz, lc, nc)
+    phi = np.empty(nc)
+    tfs_phi(k * dt, omega, n_u, phi)
+    xd, xdd = ref[k, 0].copy(), ref[k, 1].copy()
+    bad = -1
+    for p in range(B):
+        gains = (l0, l1, z_init[p], eq414, bound, kp, ki, kb, zero_u0, gamma_t, q_w, r_w, gamma, eta_v, p_size, rec_every, mon_every, residual,
+                 cols, eta_w, has_ff, adaptive)
+        state = (nu[p], u0[p], v[p], a_prev[p], b[p], M[p], w[p], integral[p], e0[p], c_hold[p], j_hold[p], z_hold[p], ra[p], rg[p], rad[p], rr[p],
+                 lam[p], count[p])
+        q, qd = obs[p, :n].copy(), obs[p, n : 2 * n].copy()
+        if not direct_control(k, dt, q, qd, xd, xdd, phi, gains, state, scratch, act[p], log[p], r) and bad < 0:
+            bad = p
+    return bad

@@ -17,6 +17,7 @@ other than the 2-DoF manipulator, injected faults, the adaptive-beta RISE, and t
 
 from __future__ import annotations
 
+import math
 import os
 
 import numpy as np
@@ -42,6 +43,56 @@ def log_layout(n: int, lz: int) -> list[tuple]:
     return [(keys.TIME, 1), (keys.POS, n), (keys.VEL, n), (keys.REF_POS, n), (keys.REF_VEL, n), (keys.ACTION, n), (keys.FF_U, n),
             (keys.REG_U, n), (keys.REG_E, n), (keys.LATENT_Z, lz), (keys.CRITIC_VALUE, 1), (keys.CRITIC_REWARD, 1), (keys.CRITIC_TD, 1),
             (keys.REPLAY_LAMBDA_MIN, 1)]
+
+
+class ControllerConstants:
+    """What the compiled control step (metarl.fused.kernels.direct_control) takes from the built modules:
+    ``law`` = (lambda0, lambda1, z(0) per plant, eq4.14?, z bound), ``rise`` = (k + 1, dt alpha (k + 1),
+    dt beta, zero u(0)?), ``critic`` = (Gamma^T, Q, R, gamma, eta_v, p, record_every, monitor_every,
+    residual?, Gamma_u, eta_w), and the sizes (l_z, l_c, n_c, p). Without the adaptive modules (RISE
+    alone) the critic and latent parts are placeholders of size 1 that the step does not read."""
+
+    def __init__(self, error: FilteredError, rise: RISE, latent: LatentFromAdaptor | None, critic: CriticUpdate | None,
+                 adaptor: AdaptorUpdate | None, cgan=None, batch: int = 1):
+        n = error.lambda0.shape[0]
+        l0, l1 = error.lambda0.numpy(), error.lambda1.numpy()
+        self.rise = (rise.kp, rise.ki, float(rise.kb), rise.cfg.zero_initial_control)
+        if latent is None:
+            self.lz, self.lc, self.nc, self.p = 1, 1, 1, 0
+            self.law = (l0, l1, np.zeros((batch, 1)), True, math.inf)
+            self.critic = (np.zeros((5 * n, 1)), np.ones(n), np.ones(n), 1.0, 1.0, 0, 1, 1, True, np.zeros((1, n)), 1.0)
+            return
+        dcfg = critic.cfg
+        self.lz, self.lc, self.nc, self.p = cgan.cfg.latent_dim, critic.lc, 2 * cgan.n_u + 1, critic.replay.size
+        self.law = (l0, l1, np.ascontiguousarray(latent._z_init_np), latent.law == "eq4.14", latent._bound)
+        self.critic = (np.ascontiguousarray(critic._gamma_np.T), critic._q_np, critic._r_np, float(dcfg.gamma), float(dcfg.eta_v), self.p,
+                       dcfg.record_every, dcfg.monitor_every, dcfg.replay_gradient == "residual", adaptor._columns, float(adaptor.eta_w))
+
+    def initial_state(self, batch: int, n: int) -> dict:
+        """The carried state, all zeros (as direct_state, rise_state and adaptive_cgan_state start), in the kernels' order."""
+        B, lz, lc, nc, p = batch, self.lz, self.lc, self.nc, max(self.p, 1)
+        zeros = lambda *s: np.zeros((B, *s))  # noqa: E731
+        return dict(nu=zeros(n), u0=zeros(n), v=zeros(lc), a_prev=zeros(lc), b=zeros(lc), M=zeros(lc, lc), lam=zeros(1), count=zeros(1),
+                    w=zeros(lz, n), integral=zeros(lz), e0=zeros(n), c_hold=zeros(n, nc), j_hold=zeros(n, nc, lz), z_hold=zeros(lz),
+                    ra=zeros(p, lc), rg=zeros(p, lc), rad=zeros(p, lc), rr=zeros(p))
+
+
+def label_for(cgan, coeffs: torch.Tensor, omega: float, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The generator's label for a reference's TFS coefficients (padded to the CGAN's harmonics) and omega, per plant."""
+    x_coeffs = coeffs.expand(batch, -1, -1)
+    if x_coeffs.shape[-1] != 2 * cgan.n_x + 1:
+        from metarl.data.steady_state import pad_harmonics
+
+        x_coeffs = pad_harmonics(x_coeffs, cgan.n_x)
+    return x_coeffs, torch.full((batch,), omega, dtype=torch.float64)
+
+
+def refresh(cgan, ctl: ControllerConstants, k: int, ref: np.ndarray, q: np.ndarray, qd: np.ndarray, state: dict, x_coeffs, omega) -> None:
+    """AdaptiveCGANPolicy's refresh at step k: Gen(z_k) and dGen/dz(z_k) at this step's z, held in ``state``."""
+    l0, l1, z_init, eq414, bound = ctl.law
+    z = latent_at(k, ref, q, qd, l0, l1, z_init, state["w"], state["integral"], state["e0"], eq414, bound)
+    C, J = cgan.generate_with_jacobian(torch.from_numpy(z), x_coeffs, omega)
+    state["c_hold"][:], state["j_hold"][:], state["z_hold"][:] = C.numpy(), J.numpy(), z
 
 
 def _packed_params(plant: Manipulator2DoF, params: torch.Tensor) -> np.ndarray:
@@ -73,41 +124,25 @@ class FusedDirectLoop:
         env.reset()
         B, n, T = env.batch_size[0], env.plant.n_dof, env.n_steps
         cgan, R = self.policy.cgan, self.policy.refresh_every
-        lz, lc, nc = cgan.cfg.latent_dim, self.critic.lc, 2 * cgan.n_u + 1
-        crit, dcfg = self.critic, self.critic.cfg
         f = env.cfg.friction
         friction = np.array([FRICTION_CODES[f.law], f.eps, f.stribeck_ratio, f.stribeck_velocity])
         ref = np.ascontiguousarray(env._ref_table.numpy())
+        lz = cgan.cfg.latent_dim
         dist = np.zeros((0, n)) if env._dist_table is None else np.ascontiguousarray(env._dist_table.numpy())
         load_step = -1 if env._load_step is None else env._load_step
         pre = _packed_params(env.plant, env.params)
         post = _packed_params(env.plant, env.events.loaded(env.params)) if load_step >= 0 else pre
-        z_init = np.ascontiguousarray(self.latent._z_init_np)
-        eq414, bound = self.latent.law == "eq4.14", self.latent._bound
-        l0, l1 = self.error.lambda0.numpy(), self.error.lambda1.numpy()
-        gamma_t = np.ascontiguousarray(crit._gamma_np.T)
-        p_size = crit.replay.size
-        zeros = lambda *s: np.zeros((B, *s))  # noqa: E731 - every carried state starts at 0 (direct_state, rise_state)
+        ctl = ControllerConstants(self.error, self.rise, self.latent, self.critic, self.adaptor, cgan, B)
         q, qd = env.backend.q.numpy().copy(), env.backend.qd.numpy().copy()
-        state = dict(nu=zeros(n), u0=zeros(n), v=zeros(lc), a_prev=zeros(lc), b=zeros(lc), M=zeros(lc, lc), lam=zeros(1), count=zeros(1),
-                     w=zeros(lz, n), integral=zeros(lz), e0=zeros(n), c_hold=zeros(n, nc), j_hold=zeros(n, nc, lz), z_hold=zeros(lz),
-                     ra=zeros(max(p_size, 1), lc), rg=zeros(max(p_size, 1), lc), rad=zeros(max(p_size, 1), lc), rr=zeros(max(p_size, 1)))
+        state = ctl.initial_state(B, n)
         status = np.zeros((B, 2), dtype=np.int64)
-        x_coeffs = env.reference.coeffs.expand(B, -1, -1)
-        if x_coeffs.shape[-1] != 2 * cgan.n_x + 1:
-            from metarl.data.steady_state import pad_harmonics
-
-            x_coeffs = pad_harmonics(x_coeffs, cgan.n_x)
-        omega = torch.full((B,), env.reference.omega, dtype=torch.float64)
+        x_coeffs, omega = label_for(cgan, env.reference.coeffs, env.reference.omega, B)
         layout = log_layout(n, lz)
         width = sum(w for _, w in layout)
         wanted = [key for key in log_keys if any(key == k for k, _ in layout)]
         record = ChunkedLog(wanted, log_every, chunk, on_chunk)
-        consts = (dt, dt / env.cfg.substeps, env.cfg.substeps, ref, dist, load_step, pre, post, friction, l0, l1, z_init, eq414, bound,
-                  float(env.reference.omega), cgan.n_u, self.rise.kp, self.rise.ki, float(self.rise.kb), self.rise.cfg.zero_initial_control,
-                  gamma_t, crit._q_np, crit._r_np, float(dcfg.gamma), float(dcfg.eta_v), p_size, dcfg.record_every, dcfg.monitor_every,
-                  dcfg.replay_gradient == "residual", self.adaptor._columns, float(self.adaptor.eta_w), float(env.cfg.max_position),
-                  float(env.cfg.max_velocity))
+        consts = (dt, dt / env.cfg.substeps, env.cfg.substeps, ref, dist, load_step, pre, post, friction, *ctl.law, float(env.reference.omega),
+                  cgan.n_u, *ctl.rise, *ctl.critic, float(env.cfg.max_position), float(env.cfg.max_velocity))
         carried = (q, qd, *state.values())
         bar = tqdm(total=T, desc=desc, disable=not progress, mininterval=0.5, unit="step")
         threads = torch.get_num_threads()
@@ -120,10 +155,8 @@ class FusedDirectLoop:
                     start, L = k, min(chunk, T - k)
                     buf = np.empty((B, L, width))
                     while k < start + L:
-                        if k % R == 0:  # AdaptiveCGANPolicy's refresh: Gen(z_k) and dGen/dz(z_k) at this step's z
-                            z = latent_at(k, ref, q, qd, l0, l1, z_init, state["w"], state["integral"], state["e0"], eq414, bound)
-                            C, J = cgan.generate_with_jacobian(torch.from_numpy(z), x_coeffs, omega)
-                            state["c_hold"][:], state["j_hold"][:], state["z_hold"][:] = C.numpy(), J.numpy(), z
+                        if k % R == 0:
+                            refresh(cgan, ctl, k, ref, q, qd, state, x_coeffs, omega)
                         k1 = min((k // R + 1) * R, start + L)
                         direct_steps(k, k1, start, *consts, *carried, buf, status)
                         if status[:, 1].any():

@@ -1,0 +1,137 @@
+"""The spine's closed loop with the controller compiled: ``engine="fused"`` for recipes/spine.py.
+
+:func:`metarl.rollout.run_closed_loop` on :func:`metarl.spine_loop.make_spine_loop` issues the
+module chain's ~150 small tensor operations a step; here one compiled call
+(:func:`metarl.fused.kernels.control_step`, the manipulator's control law) gives every spine's
+virtual-DoF torques, the CMC solver (:mod:`metarl.modules.cmc`, compiled already) turns them into
+activations, and the env steps MuJoCo as it always does (``SpineEnv.physics_step``, then
+``read_state`` for the next state and torque model). The generator is refreshed with the torch CGAN
+every ``generator_refresh`` periods. The modules are built first, so every gain is checked as for
+the chain, and their constants are what the compiled step uses; the log has the chain's keys and
+is tested equal to it. Controllers: rise and direct.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from tqdm.auto import tqdm
+
+from metarl import keys
+from metarl.envs.spine_env import ACTIVATION, MARKERS, SpineEnvConfig
+from metarl.envs.tracking_env import SimulationDiverged
+from metarl.fused.kernels import control_step
+from metarl.fused.loop import ControllerConstants, label_for, log_layout, refresh
+from metarl.modules.cgan_policy import AdaptiveCGANPolicy
+from metarl.modules.cmc import CMC_TORQUE, STEPS, ComputedMuscleControl, _solve_batch
+from metarl.modules.error import FilteredError
+from metarl.modules.meta_rl import AdaptorUpdate, CriticUpdate, LatentFromAdaptor
+from metarl.modules.rise import RISE
+from metarl.rollout import LOG_KEYS, SMALL_BATCH, ChunkedLog, save_partial_log
+
+SPINE_FUSED = ("rise", "direct")
+ADAPTIVE_KEYS = (keys.FF_U, keys.LATENT_Z, keys.CRITIC_VALUE, keys.CRITIC_REWARD, keys.CRITIC_TD, keys.REPLAY_LAMBDA_MIN)
+
+
+class FusedSpineLoop:
+    """``make_spine_loop(env_cfg, controller, gains)`` with the controller compiled."""
+
+    def __init__(self, env_cfg: SpineEnvConfig, controller: str, gains):
+        from metarl.spine_loop import make_spine_loop
+
+        if controller not in SPINE_FUSED:
+            raise ValueError(f"engine='fused' runs the spine controllers {SPINE_FUSED}, not {controller!r}; use engine='modules'")
+        if gains.rise.beta_rate > 0:
+            raise ValueError("engine='fused' needs a fixed RISE beta (got rise.beta_rate > 0); use engine='modules'")
+        loop, policy = make_spine_loop(env_cfg, controller, gains)  # every gain and shape checked as for the chain
+        found = {type(m.module): m.module for m in policy.module}
+        self.env, self.controller = loop.base_env, controller
+        self.cmc = found[ComputedMuscleControl].cfg
+        self.adaptive = controller == "direct"
+        self.policy = found.get(AdaptiveCGANPolicy)
+        modules = (found[FilteredError], found[RISE], found.get(LatentFromAdaptor), found.get(CriticUpdate), found.get(AdaptorUpdate))
+        self.ctl = ControllerConstants(*modules, self.policy.cgan if self.adaptive else None, env_cfg.batch_size)
+
+    def run(self, log_keys=(*LOG_KEYS, ACTIVATION, CMC_TORQUE, MARKERS), progress: bool = True, desc: str = "spine (fused)",
+            partial_log_path: str | os.PathLike | None = None, log_every: int = 1, on_chunk=None, chunk: int = 1000) -> TensorDict:
+        """The episode from a reset; the same contract as :func:`metarl.rollout.run_closed_loop`."""
+        env, ctl, dt = self.env, self.ctl, self.env.dt
+        env.reset()
+        B, n, m, T = env.batch_size[0], env.n_dof, env.n_muscles, env.n_steps
+        o = env._layout
+        ref = np.ascontiguousarray(env._ref_table.numpy())
+        state = ctl.initial_state(B, n)
+        layout = log_layout(n, ctl.lz)
+        width = sum(w for _, w in layout)
+        produced = [k for k, _ in layout if self.adaptive or k not in ADAPTIVE_KEYS] + [ACTIVATION, CMC_TORQUE, MARKERS]
+        wanted = [key for key in log_keys if key in produced]
+        record = ChunkedLog(wanted, log_every, chunk, on_chunk)
+        if self.adaptive:
+            cgan, R = self.policy.cgan, self.policy.refresh_every
+            labels = {False: label_for(cgan, env._coeffs_obs[0], env.reference.omega, B)}
+            if env._hold_step is not None:
+                labels[True] = label_for(cgan, env._coeffs_hold[0], env.reference.omega, B)
+        n_u = self.policy.cgan.n_u if self.adaptive else 0
+        consts = (float(env.reference.omega), n_u, *ctl.law, *ctl.rise, *ctl.critic, self.adaptive, self.adaptive)
+        carried = tuple(state.values())
+        cmc = (float(self.cmc.torque_weight), float(self.cmc.tolerance), int(self.cmc.max_iterations), STEPS)
+        obs, lam = env.read_state(), np.zeros((B, n))
+        act = np.empty((B, n))
+        bar = tqdm(total=T, desc=desc, disable=not progress, mininterval=0.5, unit="step")
+        threads = torch.get_num_threads()
+        if B < SMALL_BATCH:  # the generator's small products: intra-op threads only add synchronisation
+            torch.set_num_threads(1)
+        k = 0
+        try:
+            with torch.no_grad():
+                while k < T:
+                    start, L = k, min(chunk, T - k)
+                    buf, act_log, torque_log, marker_log = np.empty((B, L, width)), np.empty((B, L, m)), np.empty((B, L, n)), np.empty((B, L, 2, 3))
+                    for k in range(start, start + L):
+                        r = k - start
+                        if self.adaptive and k % R == 0:
+                            q, qd = np.ascontiguousarray(obs[:, :n]), np.ascontiguousarray(obs[:, n : 2 * n])
+                            refresh(cgan, ctl, k, ref, q, qd, state, *labels[env._hold_step is not None and k >= env._hold_step])
+                        bad = control_step(k, dt, obs, ref, *consts, *carried, act, buf, r)
+                        A, b = np.ascontiguousarray(obs[:, o[2] : o[3]]).reshape(B, n, m), np.ascontiguousarray(obs[:, o[3] : o[4]])
+                        a, lam, achieved, it = _solve_batch(A, b, act, lam, *cmc)
+                        if it < 0 or bad >= 0:  # as ComputedMuscleControl: a controller that blew up stops the run, naming the time
+                            record.add_chunk(self._columns(buf, act_log, torque_log, marker_log, r, layout, wanted))
+                            plants = [i for i in range(B) if not np.isfinite(act[i]).all()][:4]
+                            raise SimulationDiverged(f"the closed loop diverged at t = {k * dt:.4f} s: computed muscle control got non-finite input "
+                                                     f"(required torques of plants {plants}: {act[plants].tolist()})", k * dt, {"u": act[plants].tolist()})
+                        act_log[:, r], torque_log[:, r], marker_log[:, r] = a, achieved, obs[:, o[4] : o[5]].reshape(B, 2, 3)
+                        env.physics_step(a)
+                        obs = env.read_state(obs)
+                        try:
+                            env.check_state(obs[:, :n])
+                        except SimulationDiverged:
+                            record.add_chunk(self._columns(buf, act_log, torque_log, marker_log, r + 1, layout, wanted))
+                            raise
+                        if k % 100 == 99:
+                            bar.update(100)
+                    k = start + L
+                    record.add_chunk(self._columns(buf, act_log, torque_log, marker_log, L, layout, wanted))
+        except SimulationDiverged as err:
+            save_partial_log(err, record, partial_log_path)
+            raise
+        finally:
+            torch.set_num_threads(threads)
+            bar.close()
+        return record.result()
+
+    @staticmethod
+    def _columns(buf, act_log, torque_log, marker_log, rows: int, layout, wanted) -> dict:
+        """The first ``rows`` steps of a chunk as (B, rows, ...) tensors of the wanted keys."""
+        out, c = {}, 0
+        for key, w in layout:
+            if key in wanted:
+                out[key] = torch.from_numpy(buf[:, :rows, c : c + w])
+            c += w
+        for key, arr in ((ACTIVATION, act_log), (CMC_TORQUE, torque_log), (MARKERS, marker_log)):
+            if key in wanted:
+                out[key] = torch.from_numpy(arr[:, :rows])
+        return {key: out[key] for key in wanted}
