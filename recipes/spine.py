@@ -47,7 +47,8 @@ from metarl.metrics import summarize, write_json
 from metarl.modules.cgan import CGANConfig
 from metarl.modules.cmc import CMC_TORQUE
 from metarl.plotting import plot_activations, plot_latent, plot_tracking, plot_tracking_error
-from metarl.rollout import LOG_KEYS, run_closed_loop
+from metarl.fused.spine import run_spine_loop, spine_engine
+from metarl.rollout import LOG_KEYS
 from metarl.spine_loop import SPINE_CONTROLLERS, SpineControllerConfig, best_spine_latent, make_spine_loop, spine_gains_with_cgan
 
 log = logging.getLogger("spine")
@@ -82,6 +83,8 @@ class SpineRecipe:
     """keep every n-th control period in the logs and figures (metrics use every period)"""
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     """per-step scalars and figures (wandb offline by default)"""
+    engine: str = "auto"
+    """closed loop: modules (the TorchRL module chain), fused (metarl.fused: rise and direct compiled; the same numbers) or auto (fused where it applies)"""
     progress: bool = True
     """show progress bars"""
 
@@ -96,6 +99,8 @@ def check(cfg: SpineRecipe) -> SpineControllerConfig:
     if cfg.log_every < 1 or not (math.isfinite(cfg.recovery_tol_deg) and cfg.recovery_tol_deg > 0):
         raise ValueError(f"log_every >= 1 and recovery_tol_deg > 0 needed, got {cfg.log_every}, {cfg.recovery_tol_deg}")
     cfg.logger.check_rate(cfg.log_every)
+    for c in cfg.controllers:
+        spine_engine(cfg.engine, c, cfg.gains)
     make_spine_loop(dataclasses.replace(cfg.env, batch_size=1), "rise", cfg.gains)  # env and RISE/CMC errors before any training
     gains = cfg.gains if cfg.gains.cgan_checkpoint is None else dataclasses.replace(cfg.gains, cgan_checkpoint=to_absolute_path(cfg.gains.cgan_checkpoint))
     gains = spine_gains_with_cgan(gains, cfg.controllers, cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, to_absolute_path(cfg.cgan_cache), cfg.progress)
@@ -132,13 +137,11 @@ def run(cfg: SpineRecipe, out: Path) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     logs, summaries = {}, {}
     for name in cfg.controllers:
-        loop, policy = make_spine_loop(cfg.env, name, gains)
         extra = (keys.LATENT_Z,) if name != "rise" else ()
         t0 = time.perf_counter()
-        trajectory = run_closed_loop(loop, policy, log_keys=(*LOG_KEYS, ACTIVATION, CMC_TORQUE, ("spine", "markers"), *extra), progress=cfg.progress,
-                                     desc=f"spine {name}", partial_log_path=out / f"partial_log_spine_{name}.pt")
+        trajectory, env = run_spine_loop(cfg.env, name, gains, cfg.engine, log_keys=(*LOG_KEYS, ACTIVATION, CMC_TORQUE, ("spine", "markers"), *extra),
+                                         progress=cfg.progress, desc=f"spine {name}", partial_log_path=out / f"partial_log_spine_{name}.pt")
         real_time = cfg.env.t_final / (time.perf_counter() - t0)
-        env = loop.base_env
         period = 2 * math.pi / env.reference.omega
         summaries[name] = {**summarise(trajectory, cfg, period), "real_time_factor": real_time}
         logs[name] = trajectory[:, :: cfg.log_every]

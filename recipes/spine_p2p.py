@@ -50,7 +50,8 @@ from metarl.modules.cgan import CGANConfig
 from metarl.planning.marker_ik import MarkerIK, MarkerKinematics
 from metarl.planning.tfs_planning import TrajectoryPlanConfig, plan_tfs
 from metarl.plotting import plot_activations, plot_marker_paths, plot_tracking
-from metarl.rollout import LOG_KEYS, run_closed_loop
+from metarl.fused.spine import run_spine_loop, spine_engine
+from metarl.rollout import LOG_KEYS
 from metarl.spine_loop import SPINE_CONTROLLERS, SpineControllerConfig, make_spine_loop, spine_gains_with_cgan
 
 log = logging.getLogger("spine_p2p")
@@ -93,6 +94,8 @@ class SpineP2PRecipe:
     """keep every n-th control period in the log and figures"""
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     """per-step scalars and figures (wandb offline by default)"""
+    engine: str = "auto"
+    """closed loop: modules (the TorchRL module chain), fused (metarl.fused: rise and direct compiled; the same numbers) or auto (fused where it applies)"""
     progress: bool = True
     """show a progress bar"""
 
@@ -135,18 +138,18 @@ def run(cfg: SpineP2PRecipe, out: Path) -> dict:
     env_cfg = SpineEnvConfig(reference=reference_from_coeffs(C, plan_cfg.period), t_final=cfg.t_final,
                              hold_after=plan_cfg.period / 2 if cfg.mode == "P2PREG" else None)
     make_spine_loop(dataclasses.replace(env_cfg, t_final=env_cfg.control_dt), "rise", cfg.gains)  # gain errors before any training
+    for c in cfg.controllers:
+        spine_engine(cfg.engine, c, cfg.gains)
     gains = cfg.gains if cfg.gains.cgan_checkpoint is None else dataclasses.replace(cfg.gains, cgan_checkpoint=to_absolute_path(cfg.gains.cgan_checkpoint))
     gains = spine_gains_with_cgan(gains, cfg.controllers, cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, to_absolute_path(cfg.cgan_cache), cfg.progress)
     out.mkdir(parents=True, exist_ok=True)
     summaries, logs = {}, {}
     for name in cfg.controllers:
-        loop, policy = make_spine_loop(env_cfg, name, gains)
-        trajectory = run_closed_loop(loop, policy, log_keys=(*LOG_KEYS, ACTIVATION, MARKERS), progress=cfg.progress, desc=f"{cfg.mode} {name}",
-                                     partial_log_path=out / f"partial_log_{cfg.mode}_{name}.pt")
-        summaries[name], desired_markers = summarise(trajectory, fk, cfg, plan_cfg, loop.base_env, qf, report)
+        trajectory, env = run_spine_loop(env_cfg, name, gains, cfg.engine, log_keys=(*LOG_KEYS, ACTIVATION, MARKERS), progress=cfg.progress,
+                                         desc=f"{cfg.mode} {name}", partial_log_path=out / f"partial_log_{cfg.mode}_{name}.pt")
+        summaries[name], desired_markers = summarise(trajectory, fk, cfg, plan_cfg, env, qf, report)
         logs[name] = trajectory[:, :: cfg.log_every]
         save_log(logs[name], out / f"log_{cfg.mode}_{name}.pt", cfg.log_every)
-    env = loop.base_env
     names = [env._base.actuator(int(i)).name for i in env.muscles]
     last = cfg.controllers[-1]
     decimated = logs[last]

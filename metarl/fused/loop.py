@@ -163,7 +163,7 @@ class FusedDirectLoop:
                             self._diverged(status, buf, start, layout, record, q, qd)
                         bar.update(k1 - k)
                         k = k1
-                    record.add_chunk(_columns(buf, layout, wanted))
+                    record.add_chunk(log_columns(buf, layout, wanted))
         except SimulationDiverged as err:
             save_partial_log(err, record, partial_log_path)
             raise
@@ -178,7 +178,7 @@ class FusedDirectLoop:
         failed = status[:, 1] != 0
         kd = int(status[failed, 0].min())
         plants = [p for p in range(status.shape[0]) if failed[p] and status[p, 0] == kd][:4]
-        record.add_chunk(_columns(buf[:, : kd - start + 1], layout, record.keys))
+        record.add_chunk(log_columns(buf[:, : kd - start + 1], layout, record.keys))
         if status[plants[0], 1] == 1:
             what, shown = "the action is not finite", {"u": buf[plants, kd - start, 1 + 4 * q.shape[1] : 1 + 5 * q.shape[1]].tolist()}
         else:
@@ -187,7 +187,7 @@ class FusedDirectLoop:
         raise SimulationDiverged(f"simulation diverged at t = {t:.4f} s: {what} (plants {plants}); state {shown}", t, shown)
 
 
-def _columns(buf: np.ndarray, layout, wanted) -> dict:
+def log_columns(buf: np.ndarray, layout, wanted) -> dict:
     """The log keys of a (B, m, W) block as (B, m, width) tensors (strided views: the block is fresh per chunk)."""
     out, c = {}, 0
     for key, w in layout:

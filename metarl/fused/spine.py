@@ -24,7 +24,7 @@ from metarl import keys
 from metarl.envs.spine_env import ACTIVATION, MARKERS, SpineEnvConfig
 from metarl.envs.tracking_env import SimulationDiverged
 from metarl.fused.kernels import control_step
-from metarl.fused.loop import ControllerConstants, label_for, log_layout, refresh
+from metarl.fused.loop import ControllerConstants, log_columns, label_for, log_layout, refresh
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy
 from metarl.modules.cmc import CMC_TORQUE, STEPS, ComputedMuscleControl, _solve_batch
 from metarl.modules.error import FilteredError
@@ -99,7 +99,7 @@ class FusedSpineLoop:
                         A, b = np.ascontiguousarray(obs[:, o[2] : o[3]]).reshape(B, n, m), np.ascontiguousarray(obs[:, o[3] : o[4]])
                         a, lam, achieved, it = _solve_batch(A, b, act, lam, *cmc)
                         if it < 0 or bad >= 0:  # as ComputedMuscleControl: a controller that blew up stops the run, naming the time
-                            record.add_chunk(self._columns(buf, act_log, torque_log, marker_log, r, layout, wanted))
+                            record.add_chunk(self.log_columns(buf, act_log, torque_log, marker_log, r, layout, wanted))
                             plants = [i for i in range(B) if not np.isfinite(act[i]).all()][:4]
                             raise SimulationDiverged(f"the closed loop diverged at t = {k * dt:.4f} s: computed muscle control got non-finite input "
                                                      f"(required torques of plants {plants}: {act[plants].tolist()})", k * dt, {"u": act[plants].tolist()})
@@ -109,12 +109,12 @@ class FusedSpineLoop:
                         try:
                             env.check_state(obs[:, :n])
                         except SimulationDiverged:
-                            record.add_chunk(self._columns(buf, act_log, torque_log, marker_log, r + 1, layout, wanted))
+                            record.add_chunk(self.log_columns(buf, act_log, torque_log, marker_log, r + 1, layout, wanted))
                             raise
                         if k % 100 == 99:
                             bar.update(100)
                     k = start + L
-                    record.add_chunk(self._columns(buf, act_log, torque_log, marker_log, L, layout, wanted))
+                    record.add_chunk(self.log_columns(buf, act_log, torque_log, marker_log, L, layout, wanted))
         except SimulationDiverged as err:
             save_partial_log(err, record, partial_log_path)
             raise
@@ -124,14 +124,36 @@ class FusedSpineLoop:
         return record.result()
 
     @staticmethod
-    def _columns(buf, act_log, torque_log, marker_log, rows: int, layout, wanted) -> dict:
+    def log_columns(buf, act_log, torque_log, marker_log, rows: int, layout, wanted) -> dict:
         """The first ``rows`` steps of a chunk as (B, rows, ...) tensors of the wanted keys."""
-        out, c = {}, 0
-        for key, w in layout:
-            if key in wanted:
-                out[key] = torch.from_numpy(buf[:, :rows, c : c + w])
-            c += w
+        out = log_columns(buf[:, :rows], layout, wanted)
         for key, arr in ((ACTIVATION, act_log), (CMC_TORQUE, torque_log), (MARKERS, marker_log)):
             if key in wanted:
                 out[key] = torch.from_numpy(arr[:, :rows])
         return {key: out[key] for key in wanted}
+
+
+def spine_engine(engine: str, controller: str, gains) -> str:
+    """"modules" or "fused" for ``engine`` (one of metarl.fused.ENGINES) on the spine; "fused" where it cannot run is an error."""
+    from metarl.fused.loop import ENGINES
+
+    if engine not in ENGINES:
+        raise ValueError(f"unknown engine {engine!r}; choose one of {ENGINES}")
+    fits = controller in SPINE_FUSED and gains.rise.beta_rate == 0
+    if engine == "fused" and not fits:
+        raise ValueError(f"engine='fused' runs the spine controllers {SPINE_FUSED} with a fixed RISE beta, not {controller!r}; use engine='modules' or 'auto'")
+    return "fused" if engine == "fused" or (engine == "auto" and fits) else "modules"
+
+
+def run_spine_loop(env_cfg: SpineEnvConfig, controller: str, gains, engine: str = "modules", **run):
+    """The spine's closed loop of ``controller`` to the end of the episode with ``engine`` (modules, fused
+    or auto); ``run`` goes to :func:`metarl.rollout.run_closed_loop` (or its fused counterpart). Returns
+    (the log, the env)."""
+    if spine_engine(engine, controller, gains) == "fused":
+        loop = FusedSpineLoop(env_cfg, controller, gains)
+        return loop.run(**run), loop.env
+    from metarl.rollout import run_closed_loop
+    from metarl.spine_loop import make_spine_loop
+
+    env, policy = make_spine_loop(env_cfg, controller, gains)
+    return run_closed_loop(env, policy, **run), env.base_env
