@@ -198,7 +198,7 @@ def main() -> None:
         wording, judged = ("–", "–") if target is None else (target[1], verdict(rate, target[0]))
         lines.append(f"| {controller} | {backend} | {batch} | {rate:,.0f} | {episode:.1f} | {wording} | {judged} |")
         if target is not None:
-            headline.append({"what": f"{controller} closed loop, {backend}, B = {batch}", "measured": f"{rate:,.0f} plant-steps/s ({episode:.1f} s per 40 s episode)",
+            headline.append({"what": f"{controller} closed loop (module chain), {backend}, B = {batch}", "measured": f"{rate:,.0f} plant-steps/s ({episode:.1f} s per 40 s episode)",
                              "target": wording, "verdict": judged})
     lines += [
         "",
@@ -223,9 +223,10 @@ def main() -> None:
         "analytic plant model, ~45 ops, in the torch backend) plus the log. The closed loop already runs the modules and "
         "the env dynamics on a plain dict of tensors (the last row: the same step through TorchRL's TensorDict path). "
         "The torch backend's B = 1 target (50 us a step) is below what the rest of the step costs even with free physics; "
-        "closing it needs the whole per-step math fused (torch.compile of the torch plant step alone measured 71 -> 34 us "
-        "per call at an 18 s compile, which we do not pay by default). For batches the op overhead is shared, and MuJoCo is the "
-        "backend for single plants.",
+        "closing it needs the whole per-step math fused: for the direct controller that is `engine=fused` (metarl/fused, the "
+        "section \"The fused closed loop\" below; torch.compile of the torch plant step alone measured 71 -> 34 us per call at an "
+        "18 s compile, which we do not pay by default). For batches the op overhead is shared, and MuJoCo is the backend for "
+        "single plants in the module chain.",
     ]
     lines.insert(lines.index("### Throughput") + 1, f"\nThis host's speed in the same run: raw MuJoCo `mj_step` {raw:,.0f} steps/s (it has varied 3x between days).")
     write_section("closed_loop", "\n".join(lines))

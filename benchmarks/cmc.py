@@ -83,7 +83,9 @@ def main() -> None:
         f"Per step besides: the torque model A, b (moment arms, gains, passive forces) {torque_us:,.0f} us; mj_forward {forward_us:,.0f} us; "
         f"raw mj_step {step_us:,.0f} us ({1e6 / step_us:,.0f} steps/s = {2e-3 * 1e6 / step_us:.1f}x real time at dt = 2 ms).", "",
         "### The spine's closed loop (one spine, dt = 2 ms, every step logged; raw mj_step measured in the same run)", "",
-        "| controller | per control step (us) | x real time | target | vs target | raw mj_step share |", "|---|---|---|---|---|---|", *loop_rows, "",
+        "| controller | engine | per control step (us) | x real time | target | vs target | raw mj_step share |", "|---|---|---|---|---|---|---|", *loop_rows, "",
+        "engine: modules = the TorchRL module chain (metarl.rollout.run_closed_loop), fused = the controller's step compiled "
+        "(metarl/fused/spine.py, tested equal to the chain; the recipes' default, engine=auto). Both include CMC, MuJoCo and the log of every step.", "",
     ])
     if args.quick:
         print(text)
@@ -101,6 +103,7 @@ def closed_loop_rows(step_us: float, headline: list) -> list[str]:
     from metarl.envs.spine_env import SpineEnvConfig
     from metarl.modules.cgan import CGANConfig
     from metarl.rollout import run_closed_loop
+    from metarl.fused.spine import FusedSpineLoop
     from metarl.spine_loop import SpineControllerConfig, make_spine_loop, spine_gains_with_cgan
 
     cache = Path(__file__).resolve().parents[1] / "checkpoints"
@@ -108,21 +111,27 @@ def closed_loop_rows(step_us: float, headline: list) -> list[str]:
     gains = spine_gains_with_cgan(SpineControllerConfig(), ["direct"], data_cfg, CGANConfig(), CGANTrainConfig(steps=4000), cache, progress=False)
     rows = []
     for name, label in (("rise", "RISE + CMC"), ("direct", "direct Meta-RL + RISE + CMC")):
-        env_cfg = SpineEnvConfig(t_final=4.0, load_time=2.0)
-        loop, policy = make_spine_loop(env_cfg, name, gains)
-        run_closed_loop(loop, policy, progress=False)  # warm-up (numba, caches)
-        walls = []
-        for _ in range(3):
-            t0 = time.perf_counter()
-            run_closed_loop(loop, policy, progress=False)
-            walls.append(time.perf_counter() - t0)
-        us = sorted(walls)[1] / loop.base_env.n_steps * 1e6
-        factor = env_cfg.control_dt * 1e6 / us
-        judged = verdict(factor, 5.0)
-        rows.append(f"| {label} | {us:,.0f} | {factor:.2f} | >= 5x | {judged} | {100 * step_us / us:.0f} % |")
-        headline.append({"what": f"spine closed loop, {label}, one spine", "measured": f"{factor:.2f}x real time ({us:,.0f} us per 2 ms step)",
-                         "target": ">= 5x real time", "verdict": judged})
-        print(rows[-1], flush=True)
+        for engine in ("modules", "fused"):
+            env_cfg = SpineEnvConfig(t_final=4.0, load_time=2.0)
+            if engine == "fused":
+                fused = FusedSpineLoop(env_cfg, name, gains)
+                run, n_steps = (lambda: fused.run(progress=False)), fused.env.n_steps
+            else:
+                loop, policy = make_spine_loop(env_cfg, name, gains)
+                run, n_steps = (lambda: run_closed_loop(loop, policy, progress=False)), loop.base_env.n_steps
+            run()  # warm-up (numba, caches)
+            walls = []
+            for _ in range(3):
+                t0 = time.perf_counter()
+                run()
+                walls.append(time.perf_counter() - t0)
+            us = sorted(walls)[1] / n_steps * 1e6
+            factor = env_cfg.control_dt * 1e6 / us
+            judged = verdict(factor, 5.0)
+            rows.append(f"| {label} | {engine} | {us:,.0f} | {factor:.2f} | >= 5x | {judged} | {100 * step_us / us:.0f} % |")
+            headline.append({"what": f"spine closed loop, {label}, one spine, {engine} engine", "measured": f"{factor:.2f}x real time ({us:,.0f} us per 2 ms step)",
+                             "target": ">= 5x real time", "verdict": judged})
+            print(rows[-1], flush=True)
     return rows
 
 
