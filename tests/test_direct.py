@@ -195,6 +195,33 @@ def test_generator_jacobian_matches_autograd():
     torch.testing.assert_close(J, Jr, atol=1e-6, rtol=1e-4)
 
 
+def test_compiled_generator_agrees_with_torch_and_autograd(monkeypatch):
+    import metarl.modules.cgan as cgan_module
+
+    torch.manual_seed(1)
+    cgan = CGAN(CGANConfig(latent_dim=2, hidden=64), 3, 1, 5)
+    cgan.target_std.uniform_(0.5, 2.0)
+    cgan.target_mean.uniform_(-1.0, 1.0)
+    z = torch.randn(5, 2, dtype=torch.float64)
+    x, w = torch.randn(5, 3, 3, dtype=torch.float64), torch.rand(5, dtype=torch.float64) + 4
+    assert 5 < cgan_module.COMPILED_BATCH
+    with torch.no_grad():
+        C, J = cgan.generate_with_jacobian(z, x, w)  # compiled
+        monkeypatch.setattr(cgan_module, "COMPILED_BATCH", 0)
+        C_t, J_t = cgan.generate_with_jacobian(z, x, w)  # torch
+    assert C.shape == C_t.shape == (5, 3, 11) and J.shape == J_t.shape == (5, 3, 11, 2)
+    torch.testing.assert_close(C, C_t, rtol=1e-5, atol=1e-5)  # float32 both, summed in different orders
+    torch.testing.assert_close(J, J_t, rtol=1e-5, atol=1e-5)
+    Jr = torch.func.vmap(torch.func.jacrev(lambda zz, xx, ww: cgan.generate(zz, xx, ww)))(z, x, w)
+    torch.testing.assert_close(J, Jr, atol=1e-5, rtol=1e-4)
+    with torch.no_grad():  # new weights (as training writes them) are picked up
+        cgan.generator[0].weight.mul_(2.0)
+        monkeypatch.setattr(cgan_module, "COMPILED_BATCH", 32)
+        C2, _ = cgan.generate_with_jacobian(z, x, w)
+        torch.testing.assert_close(C2, cgan.generate(z, x, w), rtol=1e-5, atol=1e-5)
+        assert float((C2 - C).abs().max()) > 1e-3
+
+
 def test_bad_direct_config():
     for bad in ({"gamma": 0.0}, {"eta_v": -1.0}, {"z_law": "nope"}, {"replay_size": -1}, {"q": [float("nan")]}, {"input_scale": [1.0]}):
         with pytest.raises(ValueError):
@@ -219,7 +246,7 @@ def test_adaptive_policy_holds_the_generator_to_first_order():
         with torch.no_grad():
             exact = cgan.generate(z, x, w.squeeze(-1))
         if k % 10 == 0:
-            torch.testing.assert_close(C, exact)  # refreshed: the generator itself
+            torch.testing.assert_close(C, exact, rtol=1e-5, atol=1e-5)  # refreshed: the generator itself (float32, compiled or torch)
         else:
             err = float((C - exact).abs().max())
             assert err < 1e-3 * float(exact.abs().max())  # first-order hold between refreshes

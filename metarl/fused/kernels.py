@@ -1,4 +1,4 @@
-"""The direct approach's closed loop on the 2-DoF manipulator as one compiled pass per plant (numba).
+"""The direct approach's closed loop compiled (numba): on the 2-DoF manipulator one pass per plant.
 
 :func:`direct_steps` runs control steps k0 .. k1 - 1 of a batch of manipulators under the direct
 Meta-RL controller: the same per-step equations, in the same order, as the module chain
@@ -8,6 +8,8 @@ of :mod:`metarl.modules.direct_kernels`. Plants are independent, so each runs it
 in turn (``prange``: the batch is split over the cores) with its state in cache. The generator
 is not evaluated here: steps k0 .. k1 - 1 lie between two refreshes (the driver,
 :mod:`metarl.fused.loop`, refreshes the held Gen(z_k), dGen/dz(z_k) with the torch generator).
+The control law of one plant and step is :func:`direct_control`; :func:`control_step` applies it to
+a batch whose plant is stepped elsewhere (the spine in MuJoCo, :mod:`metarl.fused.spine`).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from metarl.modules.direct_kernels import FAST, adaptor_plant, critic_features_p
 
 FRICTION_CODES = {"coulomb_viscous": 0, "tanh": 1, "stribeck": 2}
 
-# columns of one log row (see LOG_LAYOUT in metarl.fused.loop): t, x, x_dot, x_d, x_d_dot, u, u_ff, u_reg, e, z, value, reward, delta, lambda_min
+# columns of one log row (metarl.fused.loop.log_layout): t, x, x_dot, x_d, x_d_dot, u, u_ff, u_reg, e, z, value, reward, delta, lambda_min
 
 
 @njit(cache=True)

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from metarl.modules.generator_kernel import COMPILED_BATCH, generator_with_tangents
+
 
 @dataclass
 class CGANConfig:
@@ -103,11 +105,17 @@ class CGAN(nn.Module):
         """C_uss-hat (B, n, 2 n_u + 1) and its Jacobian dC/dz (B, n, 2 n_u + 1, l_z), float64.
 
         One forward pass carrying the l_z tangents along (forward mode through the MLP's Linear
-        and LeakyReLU layers), for the adaptors' chain rule (eq3.22, eq4.13).
+        and LeakyReLU layers), for the adaptors' chain rule (eq3.22, eq4.13). Below
+        ``COMPILED_BATCH`` plants (and without autograd) the same passes run compiled
+        (:mod:`metarl.modules.generator_kernel`): equal to float32 rounding.
         """
         label = self._label_n(x_coeffs, omega)
         h = torch.cat([z.float().expand(*label.shape[:-1], -1), label], -1)
         lz = self.cfg.latent_dim
+        shape = (self.n_dof, 2 * self.n_u + 1)
+        if h.ndim == 2 and h.shape[0] < COMPILED_BATCH and not torch.is_grad_enabled():  # a few plants: the compiled passes
+            out, jac = generator_with_tangents(h.numpy(), lz, *self._compiled_generator())
+            return torch.from_numpy(out).view(-1, *shape), torch.from_numpy(jac).view(-1, *shape, lz)
         first = self.generator[0]
         tangent = first.weight[:, :lz].T.expand(*h.shape[:-1], lz, -1)  # d(first layer)/dz, (B, l_z, hidden)
         h = first(h)
@@ -119,10 +127,24 @@ class CGAN(nn.Module):
                 h, tangent = layer(h), tangent * slope.unsqueeze(-2)
             else:  # pragma: no cover - the generator is built by _mlp
                 raise TypeError(f"unexpected generator layer {layer}")
-        shape = (self.n_dof, 2 * self.n_u + 1)
         C = (h * self.target_std + self.target_mean).double().unflatten(-1, shape)
         J = (tangent * self.target_std).double().transpose(-1, -2).unflatten(-2, shape)
         return C, J
+
+    def _compiled_generator(self) -> tuple:
+        """(weights, biases, LeakyReLU slope, target std, target mean) as numpy views for the compiled
+        generator, remade when a parameter or buffer changed in place (training and load_state_dict bump
+        their versions)."""
+        cached = getattr(self, "_compiled_cache", None)
+        if cached is not None and all(t._version == v for t, v in zip(cached[0], cached[1])):
+            return cached[2]
+        tensors = [*self.generator.parameters(), self.target_std, self.target_mean]
+        linears = [m for m in self.generator if isinstance(m, nn.Linear)]
+        slope = next(m.negative_slope for m in self.generator if isinstance(m, nn.LeakyReLU))
+        args = (tuple(m.weight.detach().numpy() for m in linears), tuple(m.bias.detach().numpy() for m in linears), slope,
+                self.target_std.numpy(), self.target_mean.numpy())
+        object.__setattr__(self, "_compiled_cache", (tensors, [t._version for t in tensors], args))  # past nn.Module.__setattr__
+        return args
 
     def normalize_target(self, u_coeffs: torch.Tensor) -> torch.Tensor:
         return (u_coeffs.flatten(-2).float() - self.target_mean) / self.target_std
