@@ -24,7 +24,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -138,10 +137,9 @@ def run(cfg: SpineRecipe, out: Path) -> dict:
     logs, summaries = {}, {}
     for name in cfg.controllers:
         extra = (keys.LATENT_Z,) if name != "rise" else ()
-        t0 = time.perf_counter()
-        trajectory, env = run_spine_loop(cfg.env, name, gains, cfg.engine, log_keys=(*LOG_KEYS, ACTIVATION, CMC_TORQUE, ("spine", "markers"), *extra),
-                                         progress=cfg.progress, desc=f"spine {name}", partial_log_path=out / f"partial_log_spine_{name}.pt")
-        real_time = cfg.env.t_final / (time.perf_counter() - t0)
+        trajectory, env, wall = run_spine_loop(cfg.env, name, gains, cfg.engine, log_keys=(*LOG_KEYS, ACTIVATION, CMC_TORQUE, ("spine", "markers"), *extra),
+                                               progress=cfg.progress, desc=f"spine {name}", partial_log_path=out / f"partial_log_spine_{name}.pt")
+        real_time = cfg.env.t_final / wall
         period = 2 * math.pi / env.reference.omega
         summaries[name] = {**summarise(trajectory, cfg, period), "real_time_factor": real_time}
         logs[name] = trajectory[:, :: cfg.log_every]

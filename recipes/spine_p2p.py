@@ -145,7 +145,7 @@ def run(cfg: SpineP2PRecipe, out: Path) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     summaries, logs = {}, {}
     for name in cfg.controllers:
-        trajectory, env = run_spine_loop(env_cfg, name, gains, cfg.engine, log_keys=(*LOG_KEYS, ACTIVATION, MARKERS), progress=cfg.progress,
+        trajectory, env, _ = run_spine_loop(env_cfg, name, gains, cfg.engine, log_keys=(*LOG_KEYS, ACTIVATION, MARKERS), progress=cfg.progress,
                                          desc=f"{cfg.mode} {name}", partial_log_path=out / f"partial_log_{cfg.mode}_{name}.pt")
         summaries[name], desired_markers = summarise(trajectory, fk, cfg, plan_cfg, env, qf, report)
         logs[name] = trajectory[:, :: cfg.log_every]

@@ -54,13 +54,16 @@ class FusedSpineLoop:
         self.policy = found.get(AdaptiveCGANPolicy)
         modules = (found[FilteredError], found[RISE], found.get(LatentFromAdaptor), found.get(CriticUpdate), found.get(AdaptorUpdate))
         self.ctl = ControllerConstants(*modules, self.policy.cgan if self.adaptive else None, env_cfg.batch_size)
+        self.run(progress=False, steps=1)  # compiles or loads the kernels for these shapes now, not in the first timed run
 
     def run(self, log_keys=(*LOG_KEYS, ACTIVATION, CMC_TORQUE, MARKERS), progress: bool = True, desc: str = "spine (fused)",
-            partial_log_path: str | os.PathLike | None = None, log_every: int = 1, on_chunk=None, chunk: int = 1000) -> TensorDict:
-        """The episode from a reset; the same contract as :func:`metarl.rollout.run_closed_loop`."""
+            partial_log_path: str | os.PathLike | None = None, log_every: int = 1, on_chunk=None, chunk: int = 1000,
+            steps: int | None = None) -> TensorDict:
+        """The episode from a reset (its first ``steps`` control periods if given); the same contract as
+        :func:`metarl.rollout.run_closed_loop`."""
         env, ctl, dt = self.env, self.ctl, self.env.dt
         env.reset()
-        B, n, m, T = env.batch_size[0], env.n_dof, env.n_muscles, env.n_steps
+        B, n, m, T = env.batch_size[0], env.n_dof, env.n_muscles, env.n_steps if steps is None else min(steps, env.n_steps)
         o = env._layout
         ref = np.ascontiguousarray(env._ref_table.numpy())
         state = ctl.initial_state(B, n)
@@ -148,12 +151,16 @@ def spine_engine(engine: str, controller: str, gains) -> str:
 def run_spine_loop(env_cfg: SpineEnvConfig, controller: str, gains, engine: str = "modules", **run):
     """The spine's closed loop of ``controller`` to the end of the episode with ``engine`` (modules, fused
     or auto); ``run`` goes to :func:`metarl.rollout.run_closed_loop` (or its fused counterpart). Returns
-    (the log, the env)."""
+    (the log, the env, the wall time of the run in s: the loop's, its building not included)."""
+    import time
+
     if spine_engine(engine, controller, gains) == "fused":
         loop = FusedSpineLoop(env_cfg, controller, gains)
-        return loop.run(**run), loop.env
+        t0 = time.perf_counter()
+        return loop.run(**run), loop.env, time.perf_counter() - t0
     from metarl.rollout import run_closed_loop
     from metarl.spine_loop import make_spine_loop
 
     env, policy = make_spine_loop(env_cfg, controller, gains)
-    return run_closed_loop(env, policy, **run), env.base_env
+    t0 = time.perf_counter()
+    return run_closed_loop(env, policy, **run), env.base_env, time.perf_counter() - t0
