@@ -28,7 +28,7 @@ FAST = {"reassoc", "contract", "nsz"}
 @njit(cache=True, fastmath=FAST)
 def fast_tanh(x):
     """tanh(x) = sign(x) (1 - e) / (1 + e), e = exp(-2|x|): a third faster than libm's tanh here;
-    equal to it within 4e-16 absolute (tested; relative accuracy is lost only where |x| < 1e-8, below that absolute size)."""
+    equal to it within 4e-16 absolute (tested); for |x| < 1e-8 its relative error grows, its absolute error does not."""
     e = math.exp(-2.0 * abs(x))
     t = (1.0 - e) / (1.0 + e)
     return t if x >= 0 else -t
