@@ -10,6 +10,7 @@ import torch
 from metarl.controllers import ControllersConfig, make_closed_loop
 from metarl.data.replay import ReplayHistory
 from metarl.envs import TrackingEnv, TrackingEnvConfig
+from metarl.fused import FusedDirectLoop, resolve_engine
 from metarl.metrics import MetricsConfig, PerformanceAccumulator
 from metarl.modules.meta_rl import CriticUpdate
 from metarl.rollout import atomic_save, run_closed_loop
@@ -51,8 +52,6 @@ def run_controller(
     (metarl.fused.ENGINES): "modules" steps the TorchRL module chain, "fused" the compiled closed
     loop of :mod:`metarl.fused` (the direct controller on the torch backend; the same numbers),
     "auto" the fused loop where it applies."""
-    from metarl.fused import FusedDirectLoop, resolve_engine
-
     env = TrackingEnv(env_cfg)
     engine = resolve_engine(engine, name, env, controllers, replay_history and out_dir is not None, fault_detector)
     label = f"{tag}_{name}" if tag else name

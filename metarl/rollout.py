@@ -5,6 +5,7 @@ from __future__ import annotations
 import gc
 import logging
 import os
+from contextlib import contextmanager
 from pathlib import Path
 
 import torch
@@ -128,14 +129,10 @@ def run_closed_loop(
     td = env.reset()
     state = {key: td.get(key) for key in td.keys(True, True)} if program else td
     record = None
-    bar = tqdm(total=n_steps, desc=desc, disable=not progress, mininterval=0.5, unit="step")
     gc_was_enabled = gc.isenabled()
     gc.disable()  # the loop makes ~10 short-lived tensors a step and no reference cycles
-    threads = torch.get_num_threads()
-    if base.batch_size[0] < SMALL_BATCH:  # intra-op threads only add synchronisation to tiny tensors
-        torch.set_num_threads(1)
     try:
-        with torch.no_grad():
+        with closed_loop_run(base.batch_size[0], n_steps, desc, progress, partial_log_path, lambda: record) as bar:
             if program:
                 modules, carried, init_keys = program
                 _check_keys(modules, state)
@@ -169,15 +166,30 @@ def run_closed_loop(
                     td = step_mdp(env.step(td), exclude_action=False)
                     if k % 1000 == 999:
                         bar.update(1000)
-    except SimulationDiverged as err:
-        save_partial_log(err, record, partial_log_path)  # the last entry holds the control that diverged
-        raise
     finally:
         if gc_was_enabled:
             gc.enable()
+    return record.result()
+
+
+@contextmanager
+def closed_loop_run(batch: int, steps: int, desc: str, progress: bool, partial_log_path: str | os.PathLike | None, record):
+    """What every closed-loop runner does around its steps: a progress bar (yielded), one intra-op
+    thread below ``SMALL_BATCH`` plants, no autograd, and on a divergence the log so far (``record()``,
+    the runner's ChunkedLog or None) attached to the error and saved (:func:`save_partial_log`)."""
+    bar = tqdm(total=steps, desc=desc, disable=not progress, mininterval=0.5, unit="step")
+    threads = torch.get_num_threads()
+    if batch < SMALL_BATCH:  # intra-op threads only add synchronisation to tiny tensors
+        torch.set_num_threads(1)
+    try:
+        with torch.no_grad():
+            yield bar
+    except SimulationDiverged as err:
+        save_partial_log(err, record(), partial_log_path)  # the last entry holds the control that diverged
+        raise
+    finally:
         torch.set_num_threads(threads)
         bar.close()
-    return record.result()
 
 
 def save_partial_log(err: SimulationDiverged, record: ChunkedLog | None, path: str | os.PathLike | None) -> None:

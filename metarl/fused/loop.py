@@ -23,7 +23,6 @@ import os
 import numpy as np
 import torch
 from tensordict import TensorDict
-from tqdm.auto import tqdm
 
 from metarl import keys
 from metarl.envs import SimulationDiverged, TrackingEnv
@@ -33,7 +32,7 @@ from metarl.modules.cgan_policy import AdaptiveCGANPolicy
 from metarl.modules.error import FilteredError
 from metarl.modules.meta_rl import AdaptorUpdate, CriticUpdate, LatentFromAdaptor
 from metarl.modules.rise import RISE
-from metarl.rollout import LOG_KEYS, SMALL_BATCH, ChunkedLog, save_partial_log
+from metarl.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
 
 ENGINES = ("modules", "fused", "auto")  # auto: fused where it applies (see fused_unsupported), else the module chain
 
@@ -113,7 +112,7 @@ class FusedDirectLoop:
             raise ValueError("engine='fused' cannot run this closed loop: " + "; ".join(problems) + "; use engine='modules'")
         policy, _ = policy_chain("direct", env, cfg)  # the modules: every gain and shape checked as for the chain
         found = {type(m.module): m.module for m in policy.module}
-        self.env, self.cfg = env, cfg
+        self.env = env
         self.error, self.latent, self.policy = found[FilteredError], found[LatentFromAdaptor], found[AdaptiveCGANPolicy]
         self.rise, self.critic, self.adaptor = found[RISE], found[CriticUpdate], found[AdaptorUpdate]
 
@@ -144,32 +143,21 @@ class FusedDirectLoop:
         consts = (dt, dt / env.cfg.substeps, env.cfg.substeps, ref, dist, load_step, pre, post, friction, *ctl.law, float(env.reference.omega),
                   cgan.n_u, *ctl.rise, *ctl.critic, float(env.cfg.max_position), float(env.cfg.max_velocity))
         carried = (q, qd, *state.values())
-        bar = tqdm(total=T, desc=desc, disable=not progress, mininterval=0.5, unit="step")
-        threads = torch.get_num_threads()
-        if B < SMALL_BATCH:
-            torch.set_num_threads(1)
         k = 0
-        try:
-            with torch.no_grad():
-                while k < T:
-                    start, L = k, min(chunk, T - k)
-                    buf = np.empty((B, L, width))
-                    while k < start + L:
-                        if k % R == 0:
-                            refresh(cgan, ctl, k, ref, q, qd, state, x_coeffs, omega)
-                        k1 = min((k // R + 1) * R, start + L)
-                        direct_steps(k, k1, start, *consts, *carried, buf, status)
-                        if status[:, 1].any():
-                            self._diverged(status, buf, start, layout, record, q, qd)
-                        bar.update(k1 - k)
-                        k = k1
-                    record.add_chunk(log_columns(buf, layout, wanted))
-        except SimulationDiverged as err:
-            save_partial_log(err, record, partial_log_path)
-            raise
-        finally:
-            torch.set_num_threads(threads)
-            bar.close()
+        with closed_loop_run(B, T, desc, progress, partial_log_path, lambda: record) as bar:
+            while k < T:
+                start, L = k, min(chunk, T - k)
+                buf = np.empty((B, L, width))
+                while k < start + L:
+                    if k % R == 0:
+                        refresh(cgan, ctl, k, ref, q, qd, state, x_coeffs, omega)
+                    k1 = min((k // R + 1) * R, start + L)
+                    direct_steps(k, k1, start, *consts, *carried, buf, status)
+                    if status[:, 1].any():
+                        self._diverged(status, buf, start, layout, record, q, qd)
+                    bar.update(k1 - k)
+                    k = k1
+                record.add_chunk(log_columns(buf, layout, wanted))
         return record.result()
 
     def _diverged(self, status, buf, start, layout, record, q, qd) -> None:

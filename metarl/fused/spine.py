@@ -18,7 +18,6 @@ import os
 import numpy as np
 import torch
 from tensordict import TensorDict
-from tqdm.auto import tqdm
 
 from metarl import keys
 from metarl.envs.spine_env import ACTIVATION, MARKERS, SpineEnvConfig
@@ -30,7 +29,7 @@ from metarl.modules.cmc import CMC_TORQUE, STEPS, ComputedMuscleControl, _solve_
 from metarl.modules.error import FilteredError
 from metarl.modules.meta_rl import AdaptorUpdate, CriticUpdate, LatentFromAdaptor
 from metarl.modules.rise import RISE
-from metarl.rollout import LOG_KEYS, SMALL_BATCH, ChunkedLog, save_partial_log
+from metarl.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
 
 SPINE_FUSED = ("rise", "direct")
 ADAPTIVE_KEYS = (keys.FF_U, keys.LATENT_Z, keys.CRITIC_VALUE, keys.CRITIC_REWARD, keys.CRITIC_TD, keys.REPLAY_LAMBDA_MIN)
@@ -83,51 +82,39 @@ class FusedSpineLoop:
         cmc = (float(self.cmc.torque_weight), float(self.cmc.tolerance), int(self.cmc.max_iterations), STEPS)
         obs, lam = env.read_state(), np.zeros((B, n))
         act = np.empty((B, n))
-        bar = tqdm(total=T, desc=desc, disable=not progress, mininterval=0.5, unit="step")
-        threads = torch.get_num_threads()
-        if B < SMALL_BATCH:  # the generator's small products: intra-op threads only add synchronisation
-            torch.set_num_threads(1)
-        k = 0
-        try:
-            with torch.no_grad():
-                while k < T:
-                    start, L = k, min(chunk, T - k)
-                    buf, act_log, torque_log, marker_log = np.empty((B, L, width)), np.empty((B, L, m)), np.empty((B, L, n)), np.empty((B, L, 2, 3))
-                    for k in range(start, start + L):
-                        r = k - start
-                        if self.adaptive and k % R == 0:
-                            q, qd = np.ascontiguousarray(obs[:, :n]), np.ascontiguousarray(obs[:, n : 2 * n])
-                            refresh(cgan, ctl, k, ref, q, qd, state, *labels[env._hold_step is not None and k >= env._hold_step])
-                        bad = control_step(k, dt, obs, ref, *consts, *carried, act, buf, r)
-                        A, b = np.ascontiguousarray(obs[:, o[2] : o[3]]).reshape(B, n, m), np.ascontiguousarray(obs[:, o[3] : o[4]])
-                        a, lam, achieved, it = _solve_batch(A, b, act, lam, *cmc)
-                        if it < 0 or bad >= 0:  # as ComputedMuscleControl: a controller that blew up stops the run, naming the time
-                            record.add_chunk(self.log_columns(buf, act_log, torque_log, marker_log, r, layout, wanted))
-                            plants = [i for i in range(B) if not np.isfinite(act[i]).all()][:4]
-                            raise SimulationDiverged(f"the closed loop diverged at t = {k * dt:.4f} s: computed muscle control got non-finite input "
-                                                     f"(required torques of plants {plants}: {act[plants].tolist()})", k * dt, {"u": act[plants].tolist()})
-                        act_log[:, r], torque_log[:, r], marker_log[:, r] = a, achieved, obs[:, o[4] : o[5]].reshape(B, 2, 3)
-                        env.physics_step(a)
-                        obs = env.read_state(obs)
-                        try:
-                            env.check_state(obs[:, :n])
-                        except SimulationDiverged:
-                            record.add_chunk(self.log_columns(buf, act_log, torque_log, marker_log, r + 1, layout, wanted))
-                            raise
-                        if k % 100 == 99:
-                            bar.update(100)
-                    k = start + L
-                    record.add_chunk(self.log_columns(buf, act_log, torque_log, marker_log, L, layout, wanted))
-        except SimulationDiverged as err:
-            save_partial_log(err, record, partial_log_path)
-            raise
-        finally:
-            torch.set_num_threads(threads)
-            bar.close()
+        with closed_loop_run(B, T, desc, progress, partial_log_path, lambda: record) as bar:  # one torch thread for few spines
+            for start in range(0, T, chunk):
+                L = min(chunk, T - start)
+                buf, act_log, torque_log, marker_log = np.empty((B, L, width)), np.empty((B, L, m)), np.empty((B, L, n)), np.empty((B, L, 2, 3))
+                columns = lambda rows: self._chunk_columns(buf, act_log, torque_log, marker_log, rows, layout, wanted)  # noqa: E731
+                for k in range(start, start + L):
+                    r = k - start
+                    if self.adaptive and k % R == 0:
+                        q, qd = np.ascontiguousarray(obs[:, :n]), np.ascontiguousarray(obs[:, n : 2 * n])
+                        refresh(cgan, ctl, k, ref, q, qd, state, *labels[env._hold_step is not None and k >= env._hold_step])
+                    bad = control_step(k, dt, obs, ref, *consts, *carried, act, buf, r)
+                    A, b = np.ascontiguousarray(obs[:, o[2] : o[3]]).reshape(B, n, m), np.ascontiguousarray(obs[:, o[3] : o[4]])
+                    a, lam, achieved, it = _solve_batch(A, b, act, lam, *cmc)
+                    if it < 0 or bad >= 0:  # as ComputedMuscleControl: a controller that blew up stops the run, naming the time
+                        record.add_chunk(columns(r))
+                        plants = [i for i in range(B) if not np.isfinite(act[i]).all()][:4]
+                        raise SimulationDiverged(f"the closed loop diverged at t = {k * dt:.4f} s: computed muscle control got non-finite input "
+                                                 f"(required torques of plants {plants}: {act[plants].tolist()})", k * dt, {"u": act[plants].tolist()})
+                    act_log[:, r], torque_log[:, r], marker_log[:, r] = a, achieved, obs[:, o[4] : o[5]].reshape(B, 2, 3)
+                    env.physics_step(a)
+                    obs = env.read_state(obs)
+                    try:
+                        env.check_state(obs[:, :n])
+                    except SimulationDiverged:
+                        record.add_chunk(columns(r + 1))
+                        raise
+                    if k % 100 == 99:
+                        bar.update(100)
+                record.add_chunk(columns(L))
         return record.result()
 
     @staticmethod
-    def log_columns(buf, act_log, torque_log, marker_log, rows: int, layout, wanted) -> dict:
+    def _chunk_columns(buf, act_log, torque_log, marker_log, rows: int, layout, wanted) -> dict:
         """The first ``rows`` steps of a chunk as (B, rows, ...) tensors of the wanted keys."""
         out = log_columns(buf[:, :rows], layout, wanted)
         for key, arr in ((ACTIVATION, act_log), (CMC_TORQUE, torque_log), (MARKERS, marker_log)):
