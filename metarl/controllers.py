@@ -14,12 +14,15 @@ from metarl.envs import TrackingEnv
 from metarl.modules.ekf import EKFConfig, ekf_state, make_ekf_modules
 from metarl.modules.error import make_error_module
 from metarl.modules.indirect import IndirectAdaptorConfig
+from metarl.modules.latent_window import LatentAdaptationConfig, latent_state, make_latent_modules
 from metarl.modules.meta_rl import DirectConfig, direct_state, make_direct_modules
 from metarl.modules.oracle import make_oracle_feedforward
 from metarl.modules.rise import RISEConfig, make_rise_module, rise_state
 from metarl.modules.rise_nn import RISENNConfig, make_nn_feedforward, nn_state
 
-CONTROLLERS = ("rise", "oracle", "baseline", "cgan_z0", "cgan_best", "direct", "indirect")
+CONTROLLERS = ("rise", "oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_best", "direct", "direct_paper", "indirect")
+ADAPTIVE = ("direct", "direct_paper", "indirect")  # the controllers that adapt z online
+CGAN_CONTROLLERS = ("cgan_z0", "cgan_best", *ADAPTIVE)  # the controllers that need a trained CGAN
 
 
 @dataclass
@@ -34,8 +37,10 @@ class ControllersConfig:
     """the oracle's feedforward also cancels the true disturbance d(t)"""
     cgan_checkpoint: str | None = None
     """trained CGAN (recipes/train_cgan.py) for the cgan_*, direct and indirect controllers"""
-    direct: DirectConfig = field(default_factory=DirectConfig)
-    """critic, reward and adaptor of the direct (Meta-RL) approach (beta = 0, Table 3)"""
+    direct: LatentAdaptationConfig = field(default_factory=LatentAdaptationConfig)
+    """the direct controller's windowed latent adaptation (metarl.modules.latent_window; beta = 0, Table 3)"""
+    direct_paper: DirectConfig = field(default_factory=DirectConfig)
+    """critic, reward and adaptor of the paper's direct (Meta-RL) approach, eq4.10-eq4.14 (beta = 0, Table 3)"""
     generator_refresh: int = 10
     """control periods between evaluations of the generator and its Jacobian in the adaptive
     controllers (first-order hold in z between them; 1 = every period)"""
@@ -57,13 +62,16 @@ def state_primer(state: dict, batch: int) -> TensorDictPrimer:
 def policy_chain(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tuple[TensorDictSequential, dict]:
     """The controller ``name`` as a TensorDictSequential and its carried state, key -> (spec, initial value).
 
-    Chains: rise = error -> RISE; oracle = error -> exact inverse dynamics -> RISE;
+    Chains: rise = error -> RISE; oracle = error -> exact inverse dynamics (and, with
+    ``oracle_disturbance``, the true d) -> RISE; oracle_nod = the same never cancelling d (the
+    bound of a latent, which cannot cancel d);
     baseline = error -> NN feedforward -> RISE with adaptive beta; cgan_z0 = error -> CGAN
     policy with z fixed at 0 -> RISE; cgan_best = the same with z fixed at the best z for each
     true plant (found with the generator fixed against the plant's exact C_uss on the
-    reference: what perfect adaptation could reach); direct = error -> z from the adaptor
-    (eq4.14) -> CGAN policy -> RISE -> critic with continuous TD and replay (eq4.10) ->
-    adaptor weights (eq4.12); indirect = error -> EKF theta-hat -> adaptor psi_w -> z -> CGAN policy
+    reference: what perfect adaptation could reach); direct = error -> z-hat (+ dither) -> CGAN
+    policy -> RISE -> the windowed latent adaptation (metarl.modules.latent_window); direct_paper =
+    error -> z from the adaptor (eq4.14) -> CGAN policy -> RISE -> critic with continuous TD and
+    replay (eq4.10) -> adaptor weights (eq4.12); indirect = error -> EKF theta-hat -> adaptor psi_w -> z -> CGAN policy
     -> RISE (the adaptor trained on D3 of the CGAN's data and cached beside its checkpoint).
     """
     if name not in CONTROLLERS:
@@ -76,9 +84,9 @@ def policy_chain(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tuple[T
         raise ValueError(f"rise.lambda0 has {len(rise_cfg.lambda0)} entries, the plant has {n} joints")
     chain = [make_error_module(rise_cfg.lambda0, rise_cfg.lambda1)]
     state, after_rise = {}, []
-    if name == "oracle":
-        chain.append(make_oracle_feedforward(env.plant, cfg.oracle_disturbance))
-    elif name.startswith("cgan") or name in ("direct", "indirect"):
+    if name in ("oracle", "oracle_nod"):
+        chain.append(make_oracle_feedforward(env.plant, cfg.oracle_disturbance and name == "oracle"))
+    elif name in CGAN_CONTROLLERS:
         from metarl.cgan_training import load_cgan, stored_data_config
         from metarl.modules.cgan_policy import adaptive_cgan_state, make_adaptive_cgan_policy
 
@@ -98,7 +106,7 @@ def policy_chain(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tuple[T
             state.update(ekf_state(env.plant, B))
             state.update(adaptive_cgan_state(cgan, B))
         else:
-            before, after_rise, ff_state = cgan_feedforward(name, cgan, z_init, n, dt, cfg.direct, cfg.generator_refresh)
+            before, after_rise, ff_state = cgan_feedforward(name, cgan, z_init, n, dt, cfg.direct_paper, cfg.generator_refresh, cfg.direct)
             chain += before
             state.update(ff_state)
     elif name == "baseline":
@@ -110,17 +118,23 @@ def policy_chain(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tuple[T
     return TensorDictSequential(*chain, *after_rise), state
 
 
-def cgan_feedforward(name: str, cgan, z_init: torch.Tensor, n_dof: int, dt: float, direct: DirectConfig, generator_refresh: int) -> tuple[list, list, dict]:
+def cgan_feedforward(name: str, cgan, z_init: torch.Tensor, n_dof: int, dt: float, direct_paper: DirectConfig, generator_refresh: int,
+                     direct: LatentAdaptationConfig | None = None) -> tuple[list, list, dict]:
     """The CGAN steady-state policy of a controller for any plant: (modules before RISE, modules after
-    RISE, carried state). ``direct``: z from the adaptor (eq4.14) -> the adaptive CGAN policy, and
-    after RISE the critic with continuous TD and replay (eq4.10) -> the adaptor weights (eq4.12);
-    any other name: the CGAN policy with z fixed at ``z_init`` (B, l_z)."""
+    RISE, carried state). ``direct``: z-hat (+ dither) -> the adaptive CGAN policy, and after RISE
+    the windowed latent adaptation (``direct``); ``direct_paper``: z from the adaptor (eq4.14) -> the
+    adaptive CGAN policy, and after RISE the critic with continuous TD and replay (eq4.10) -> the
+    adaptor weights (eq4.12); any other name: the CGAN policy with z fixed at ``z_init`` (B, l_z)."""
     from metarl.modules.cgan_policy import adaptive_cgan_state, cgan_state, make_adaptive_cgan_policy, make_cgan_policy
 
     B = z_init.shape[0]
     if name == "direct":
-        latent, after_rise = make_direct_modules(direct, z_init, n_dof, dt)
-        state = {**direct_state(direct, n_dof, cgan.cfg.latent_dim, B), **adaptive_cgan_state(cgan, B)}
+        source, after_rise = make_latent_modules(direct or LatentAdaptationConfig(), cgan, z_init, dt)
+        state = {**latent_state(cgan, B), **adaptive_cgan_state(cgan, B)}
+        return [source, make_adaptive_cgan_policy(cgan, dt, generator_refresh)], after_rise, state
+    if name == "direct_paper":
+        latent, after_rise = make_direct_modules(direct_paper, z_init, n_dof, dt)
+        state = {**direct_state(direct_paper, n_dof, cgan.cfg.latent_dim, B), **adaptive_cgan_state(cgan, B)}
         return [latent, make_adaptive_cgan_policy(cgan, dt, generator_refresh)], after_rise, state
     return [make_cgan_policy(cgan, z_init)], [], cgan_state(cgan, B)
 
@@ -171,7 +185,7 @@ def tunable_parameters(name: str, env: TrackingEnv, cfg: ControllersConfig) -> i
         raise ValueError(f"unknown controller {name!r}; choose one of {CONTROLLERS}")
     if name == "baseline":
         return cfg.baseline.n_features * env.plant.n_dof + 1
-    if name.startswith("cgan") or name in ("direct", "indirect"):
+    if name in CGAN_CONTROLLERS:
         from metarl.cgan_training import load_cgan
 
         return load_cgan(cfg.cgan_checkpoint)[0].cfg.latent_dim

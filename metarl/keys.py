@@ -42,6 +42,8 @@ REPLAY_COUNT = ("critic", "replay_count")  # recorded points held
 ADAPT_W = ("adapt", "w")  # adaptor weights w_j, (B, l_z, n) (eq4.82, eq4.12)
 ADAPT_INTEGRAL = ("adapt", "integral")  # int_0^t v^T Lambda_j |e|^2 dtau of eq4.14, (B, l_z)
 ADAPT_Z_INIT = ("adapt", "z0")  # z(0), (B, l_z)
+ADAPT_LAMBDA_MIN = ("adapt", "lambda_min")  # lambda_min of the windowed adaptation's excitation matrix int_W Y^T Y dt / |W| (metarl.modules.latent_window)
+ADAPT_RESIDUAL = ("adapt", "residual")  # its relative fit residual over the window
 ADAPT_GRAD = ("adapt", "v_lambda")  # v^T Lambda_j = eta_w dV/du du/dz_j, (B, l_z) (eq4.13)
 
 EKF_MEAN = ("ekf", "mean")  # EKF state estimate [q, q_dot, theta], (B, 2n + P)

@@ -4,7 +4,7 @@
 env once per control period: some 150 small tensor operations and kernel calls per step, whose
 Python overhead is most of a step's cost (700 us for one plant, measured in BENCHMARKS.md).
 :class:`FusedDirectLoop` runs the same closed loop (the direct Meta-RL controller of
-``policy_chain("direct", ...)``, on the torch backend's analytic manipulator) with every control
+``policy_chain("direct_paper", ...)``, on the torch backend's analytic manipulator) with every control
 step compiled: :func:`metarl.fused.kernels.direct_steps` advances each plant from one generator
 refresh to the next, and the generator and its Jacobian are refreshed here with the torch CGAN,
 for the whole batch, every ``generator_refresh`` periods. The modules are built first (so every
@@ -102,15 +102,15 @@ def _packed_params(plant: Manipulator2DoF, params: torch.Tensor) -> np.ndarray:
 
 
 class FusedDirectLoop:
-    """The direct controller (``policy_chain("direct", env, cfg)``) and ``env`` as one compiled loop."""
+    """The direct controller (``policy_chain("direct_paper", env, cfg)``) and ``env`` as one compiled loop."""
 
     def __init__(self, env: TrackingEnv, cfg):
         from metarl.controllers import policy_chain
 
-        problems = fused_unsupported("direct", env, cfg)
+        problems = fused_unsupported("direct_paper", env, cfg)
         if problems:
             raise ValueError("engine='fused' cannot run this closed loop: " + "; ".join(problems) + "; use engine='modules'")
-        policy, _ = policy_chain("direct", env, cfg)  # the modules: every gain and shape checked as for the chain
+        policy, _ = policy_chain("direct_paper", env, cfg)  # the modules: every gain and shape checked as for the chain
         found = {type(m.module): m.module for m in policy.module}
         self.env = env
         self.error, self.latent, self.policy = found[FilteredError], found[LatentFromAdaptor], found[AdaptiveCGANPolicy]
@@ -188,8 +188,8 @@ def log_columns(buf: np.ndarray, layout, wanted) -> dict:
 def fused_unsupported(name: str, env: TrackingEnv, cfg, replay_history: bool = False, fault_detector=None) -> list[str]:
     """Why ``engine='fused'`` cannot run controller ``name`` on ``env`` (empty: it can)."""
     problems = []
-    if name != "direct":
-        problems.append(f"it runs the direct controller only (got {name!r})")
+    if name != "direct_paper":
+        problems.append(f"it runs the paper's direct controller (direct_paper) only (got {name!r})")
     if env.cfg.backend != "torch":
         problems.append(f"it needs the torch backend (got {env.cfg.backend!r})")
     if not isinstance(env.plant, Manipulator2DoF):

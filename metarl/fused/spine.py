@@ -8,7 +8,7 @@ activations, and the env steps MuJoCo as it always does (``SpineEnv.physics_step
 ``read_state`` for the next state and torque model). The generator is refreshed with the torch CGAN
 every ``generator_refresh`` periods. The modules are built first, so every gain is checked as for
 the chain, and their constants are what the compiled step uses; the log has the chain's keys and
-is tested equal to it. Controllers: rise and direct.
+is tested equal to it. Controllers: rise and direct_paper (the paper's direct law).
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from metarl.modules.meta_rl import AdaptorUpdate, CriticUpdate, LatentFromAdapto
 from metarl.modules.rise import RISE
 from metarl.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
 
-SPINE_FUSED = ("rise", "direct")
+SPINE_FUSED = ("rise", "direct_paper")
 ADAPTIVE_KEYS = (keys.FF_U, keys.LATENT_Z, keys.CRITIC_VALUE, keys.CRITIC_REWARD, keys.CRITIC_TD, keys.REPLAY_LAMBDA_MIN)
 
 
@@ -49,7 +49,7 @@ class FusedSpineLoop:
         found = {type(m.module): m.module for m in policy.module}
         self.env, self.controller = loop.base_env, controller
         self.cmc = found[ComputedMuscleControl].cfg
-        self.adaptive = controller == "direct"
+        self.adaptive = controller == "direct_paper"
         self.policy = found.get(AdaptiveCGANPolicy)
         modules = (found[FilteredError], found[RISE], found.get(LatentFromAdaptor), found.get(CriticUpdate), found.get(AdaptorUpdate))
         self.ctl = ControllerConstants(*modules, self.policy.cgan if self.adaptive else None, env_cfg.batch_size)

@@ -1,0 +1,254 @@
+"""The direct approach that adapts: a windowed, model-free adaptation of the latent z.
+
+The paper's direct law (eq4.10-eq4.14, :mod:`metarl.modules.meta_rl`, the ``direct_paper``
+controller) does not steer z here (see the README). This module keeps the paper's structure (the
+generator fixed, z adapted online from the closed loop's signals, a concurrent-learning replay
+whose excitation matrix is monitored) with laws that use what tells how wrong z is. The signals:
+u the applied control, u_ss-hat = Phi(t)^T Gen(z | C_xd, omega) the feedforward (eq16), u_fb =
+u - u_ss-hat what the feedback (RISE) adds, x the measured positions. The replay
+(:class:`metarl.data.block_replay.BlockReplay`) holds their projections on the TFS kernel over
+the last p blocks; over that window W, for a TFS coefficient matrix C,
+
+    E_W(C; s) = int_W |s(t) - C Phi(t)|^2 dt = const - 2 <P_s, C> + <C G, C>,   P_s = int_W s Phi^T, G = int_W Phi Phi^T.
+
+Every ``block`` control periods, with t >= ``start`` and a full window, each plant takes a
+damped Gauss-Newton step of size ``rate`` on its own z:
+
+    z <- proj_box( z + rate (H + mu I)^-1 g ),   H = sum J^T G J (the excitation matrix),  g = sum J^T r
+
+- ``fel``, feedback-error learning in the latent (Kawato et al. 1987; Nakanishi & Schaal 2004):
+  r = P_fb = int_W u_fb Phi^T and J = dGen/dz at the reference's label, so g = int_W Y^T u_fb dt
+  and H = int_W Y^T Y dt with Y = Phi^T dGen/dz: the normalised FEL law z-dot ~ (int Y^T Y)^-1 int Y^T u_fb
+  averaged over the window (the concurrent-learning replay of the last blocks). Its fixed point is
+  int Y^T u_fb = 0.
+- ``realized``, FEL with the label of the realized trajectory (ours): u = ID_theta(x) holds along
+  whatever trajectory x the plant follows, so over the window the applied u is the steady-state
+  control of the *realized* x, whose TFS coefficients C_x = P_x G^-1 the generator takes as its
+  label: r = P_u - Gen(z | C_x) G, J = dGen/dz at C_x. This is an output-error identification of z
+  through the generator (the generator is the model; no plant equation or parameter is used) and,
+  unlike FEL, its target does not depend on how the loop shapes u_fb: in a low-gain loop x != x_d
+  and u != u_ss(x_d) (the closed-loop identification bias, Boeren & Oomen 2013), which FEL
+  mistakes for a latent error. With x = x_d it is FEL: Gen(z | C_xd) G = P_ff.
+- ``advantage``, a compatible-advantage critic with a dither (Silver et al. 2014; Peters &
+  Schaal 2008; Tallec et al. 2019): each block applies z + eps, eps ~ N(0, sigma^2 I) held for the
+  block; the block's cost c = int (q |x-tilde|_1 + r |u_fb|_1) dt weighs the feedback's effort
+  instead of the total u (with RISE in the loop the total u tends to the plant's inverse dynamics
+  whatever z is; u_fb is what a wrong z costs). The n-block discounted return R_i of the blocks
+  after block i, less a value baseline (its mean over the replay), is regressed on the compatible
+  features psi_i = eps_i / sigma (ridge least squares over the replay) and z descends along the
+  natural gradient: the fitted w. ``rate`` scales that step, ``damping`` is the ridge.
+
+The excitation matrix H (per unit time of the window) and its lambda_min are carried and
+logged, beside the relative residual |r|/|P_u| of the fit. The generator stays fixed. z is
+projected onto the box |z_j| <= ``z_bound`` (the region the generator was trained on); the law
+has no integrator beyond z itself, so the projection needs no separate anti-windup.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+from torchrl.data import Unbounded
+
+from metarl import keys
+from metarl.data.block_replay import BlockReplay
+from metarl.data.steady_state import pad_harmonics
+from metarl.fourier import tfs_kernel
+from metarl.modules.td import TensorModule, as_numpy
+
+LATENT_LAWS = ("realized", "fel", "advantage")
+
+
+@dataclass
+class LatentAdaptationConfig:
+    """The windowed latent adaptation of the direct controller (law, window, step, projection)."""
+
+    law: str = "realized"
+    """realized (FEL on the realized trajectory's label), fel (feedback-error learning) or advantage (dithered compatible critic)"""
+    block: int = 100
+    """control periods per block: the replay's unit and the update interval"""
+    window: int = 20
+    """blocks the replay holds: the fit's window (block x window control periods)"""
+    rate: float = 0.05
+    """fraction of the damped Gauss-Newton (or natural-gradient) step taken per block"""
+    damping: float = 1e-3
+    """Levenberg-Marquardt damping mu of (H + mu I), relative to H's mean diagonal (the advantage law's ridge)"""
+    start: float = 2.0
+    """no update before this time (s): the initial transient is not a steady state"""
+    z_bound: float = 3.0
+    """project z onto |z_j| <= z_bound (the generator's trained region)"""
+    dither: float = 0.2
+    """advantage: std sigma of the block-held latent dither"""
+    cost_q: float = 1.0
+    """advantage: weight of |x-tilde|_1 (rad) in the block cost"""
+    cost_r: float = 0.02
+    """advantage: weight of |u_fb|_1 (N m) in the block cost"""
+    horizon: int = 5
+    """advantage: blocks in the discounted return credited to a block's dither"""
+    gamma: float = 1.0
+    """advantage: discount rate (1/s) of that return"""
+    seed: int = 0
+    """advantage: seed of the dither"""
+
+    def __post_init__(self):
+        if self.law not in LATENT_LAWS:
+            raise ValueError(f"direct.law must be one of {LATENT_LAWS}, got {self.law!r}")
+        if self.block < 1 or self.window < 1 or self.horizon < 1:
+            raise ValueError(f"direct: block, window and horizon must be >= 1, got {self.block}, {self.window}, {self.horizon}")
+        if self.law == "advantage" and self.horizon >= self.window:
+            raise ValueError(f"direct.horizon ({self.horizon}) must be below direct.window ({self.window}) blocks")
+        for name in ("rate", "damping", "z_bound", "dither", "cost_q", "cost_r", "gamma"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"direct.{name} must be finite and > 0, got {v}")
+        if not (math.isfinite(self.start) and self.start >= 0):
+            raise ValueError(f"direct.start must be finite and >= 0, got {self.start}")
+
+
+Z_HAT = ("adapt", "z_hat")  # the adapted latent (without the dither)
+DITHER = ("adapt", "dither")  # the advantage law's block-held dither eps
+ACC_X, ACC_U, ACC_FF, ACC_G, ACC_COST = (("adapt", k) for k in ("acc_x", "acc_u", "acc_ff", "acc_gram", "acc_cost"))
+
+
+class LatentSource(nn.Module):
+    """The latent the CGAN policy applies: z-hat (set to ``z_init`` at a plant's first step) plus the dither."""
+
+    def __init__(self, z_init: torch.Tensor):
+        super().__init__()
+        self.z_init = z_init.to(torch.float64)
+
+    def forward(self, is_init, z_hat, dither):
+        z_hat = torch.where(is_init, self.z_init, z_hat)
+        dither = torch.where(is_init, 0.0, dither)
+        return z_hat + dither, z_hat, dither
+
+
+class WindowedLatentUpdate(nn.Module):
+    """Accumulates the block's projections every step; at a block's end records it in the replay and
+    steps z (see the module docstring)."""
+
+    def __init__(self, cfg: LatentAdaptationConfig, cgan, dt: float):
+        super().__init__()
+        if not (math.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt must be finite and > 0, got {dt}")
+        self.cfg, self.cgan, self.dt = cfg, cgan.eval(), dt
+        self.n_u, self.n_x, self.lz = cgan.n_u, cgan.n_x, cgan.cfg.latent_dim
+        self.replay = BlockReplay(cfg.window)
+        self.rng = torch.Generator().manual_seed(cfg.seed)
+
+    def forward(self, t, x, x_d, u, u_ff, x_coeffs, omega, is_init, z_hat, dither, acc_x, acc_u, acc_ff, acc_G, acc_cost, lam, resid):
+        cfg, dt = self.cfg, self.dt
+        init = as_numpy(is_init)
+        if init.any():
+            if init.all():
+                self.replay.empty()
+            else:
+                self.replay.invalidate(is_init.squeeze(-1))
+            keep = (~is_init).to(torch.float64)
+            acc_x, acc_u, acc_ff = (a * keep.unsqueeze(-1) for a in (acc_x, acc_u, acc_ff))
+            acc_G, acc_cost = acc_G * keep.unsqueeze(-1), acc_cost * keep
+        phi = tfs_kernel(t.squeeze(-1), omega.squeeze(-1), self.n_u) * dt  # (B, K), Phi dt
+        phi_dt = phi.unsqueeze(-2)
+        acc_x = acc_x + x.unsqueeze(-1) * phi_dt
+        acc_u = acc_u + u.unsqueeze(-1) * phi_dt
+        acc_ff = acc_ff + u_ff.unsqueeze(-1) * phi_dt
+        acc_G = acc_G + phi.unsqueeze(-1) * (phi_dt / dt)
+        if cfg.law == "advantage":
+            acc_cost = acc_cost + dt * (cfg.cost_q * (x - x_d).abs().sum(-1, keepdim=True) + cfg.cost_r * (u - u_ff).abs().sum(-1, keepdim=True))
+        step = np.rint(as_numpy(t) / dt) + 1  # control periods done after this one
+        ends = (step % cfg.block) == 0  # (B, 1)
+        if not ends.any():
+            return z_hat, dither, acc_x, acc_u, acc_ff, acc_G, acc_cost, lam, resid
+        end = torch.from_numpy(ends)
+        block = {"P_x": acc_x, "P_u": acc_u, "P_ff": acc_ff, "G": acc_G, "t": t + dt - cfg.block * dt, "valid": end}
+        if cfg.law == "advantage":
+            block.update(eps=dither, cost=acc_cost)
+        self.replay.record(block)
+        fresh = ~end
+        acc_x, acc_u, acc_ff = (torch.where(fresh.unsqueeze(-1), a, 0.0) for a in (acc_x, acc_u, acc_ff))
+        acc_G, acc_cost = torch.where(fresh.unsqueeze(-1), acc_G, 0.0), torch.where(fresh, acc_cost, 0.0)
+        win = self.replay.window()
+        due = end & (win["count"] >= cfg.window) & (t + dt >= cfg.start - 1e-9)
+        if due.any():
+            dz, lam_new, resid_new = self.step_of(win, z_hat, x_coeffs, omega)
+            z_new = (z_hat + cfg.rate * dz).clamp(-cfg.z_bound, cfg.z_bound)
+            z_hat = torch.where(due, z_new, z_hat)
+            lam, resid = torch.where(due, lam_new, lam), torch.where(due, resid_new, resid)
+        if cfg.law == "advantage":
+            eps = cfg.dither * torch.randn(dither.shape, generator=self.rng, dtype=torch.float64)
+            dither = torch.where(end, eps, dither)
+        return z_hat, dither, acc_x, acc_u, acc_ff, acc_G, acc_cost, lam, resid
+
+    def step_of(self, win, z, x_coeffs, omega) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(the step direction (B, l_z), lambda_min of the excitation per unit time (B, 1), the relative residual (B, 1))."""
+        if self.cfg.law == "advantage":
+            return self._advantage_step(z)
+        G, P_u = win["G"], win["P_u"]  # (B, K, K), (B, n, K)
+        length = G[:, 0, 0] * 4  # int_W (1/2)^2 dt = |W| / 4
+        om = omega.squeeze(-1)
+        with torch.no_grad():
+            if self.cfg.law == "fel":
+                label = pad_harmonics(x_coeffs, self.n_x) if x_coeffs.shape[-1] != 2 * self.n_x + 1 else x_coeffs
+                _, J = self.cgan.generate_with_jacobian(z, label, om)  # J (B, n, K, l_z)
+                r = win["P_u"] - win["P_ff"]  # P_fb
+            else:  # realized: the label of the realized trajectory over the window
+                C_x = torch.linalg.solve(G, win["P_x"].mT).mT  # (B, n, K): least-squares TFS coefficients of x
+                label = torch.cat([C_x[..., : self.n_x + 1], C_x[..., self.n_u + 1 : self.n_u + 1 + self.n_x]], -1)
+                C, J = self.cgan.generate_with_jacobian(z, label, om)
+                r = P_u - C @ G
+        GJ = torch.einsum("bkl,bnlz->bnkz", G, J)
+        H = torch.einsum("bnkz,bnky->bzy", J, GJ)  # sum_n J_n^T G J_n = int_W Y^T Y dt
+        g = torch.einsum("bnkz,bnk->bz", J, r)
+        H_mean = H.diagonal(dim1=-2, dim2=-1).mean(-1)
+        eye = torch.eye(self.lz, dtype=H.dtype)
+        dz = torch.linalg.solve(H + self.cfg.damping * H_mean[:, None, None] * eye, g.unsqueeze(-1)).squeeze(-1)
+        lam = torch.linalg.eigvalsh(H)[:, :1] / length.unsqueeze(-1)
+        P_norm = P_u.flatten(1).norm(dim=-1, keepdim=True).clamp(min=1e-12)
+        return dz, lam, r.flatten(1).norm(dim=-1, keepdim=True) / P_norm
+
+    def _advantage_step(self, z) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        cfg = self.cfg
+        pts = self.replay.entries()  # (p, B, ...)
+        order = torch.argsort(pts["t"][..., 0], 0)  # FIFO slots in time order per plant
+        eps = torch.take_along_dim(pts["eps"], order.unsqueeze(-1), 0)  # (p, B, l_z)
+        cost = torch.take_along_dim(pts["cost"], order.unsqueeze(-1), 0)[..., 0]  # (p, B)
+        valid = torch.take_along_dim(pts["valid"], order.unsqueeze(-1), 0)[..., 0]
+        p, h = eps.shape[0], cfg.horizon
+        disc = torch.exp(-cfg.gamma * cfg.block * self.dt * torch.arange(h, dtype=torch.float64))
+        ret = torch.stack([(cost[i : i + h] * disc[:, None]).sum(0) for i in range(p - h + 1)])  # (p - h + 1, B)
+        ok = torch.stack([valid[i : i + h].all(0) for i in range(p - h + 1)]).to(torch.float64)
+        psi = eps[: p - h + 1] / cfg.dither  # compatible features of the Gaussian dither
+        n_ok = ok.sum(0).clamp(min=1)
+        baseline = (ret * ok).sum(0) / n_ok  # the value baseline: the mean return over the replay
+        adv = (ret - baseline) * ok
+        A = torch.einsum("pbi,pbj->bij", psi * ok.unsqueeze(-1), psi)  # (B, l_z, l_z)
+        b = torch.einsum("pbi,pb->bi", psi, adv)
+        eye = torch.eye(self.lz, dtype=A.dtype)
+        w = torch.linalg.solve(A + cfg.damping * n_ok[:, None, None] * eye, b.unsqueeze(-1)).squeeze(-1)  # d return / d(eps / sigma)
+        lam = torch.linalg.eigvalsh(A)[:, :1] / n_ok.unsqueeze(-1)
+        return -w, lam, (adv.abs().sum(0) / n_ok / baseline.abs().clamp(min=1e-12)).unsqueeze(-1)
+
+
+def make_latent_modules(cfg: LatentAdaptationConfig, cgan, z_init: torch.Tensor, dt: float) -> tuple[TensorModule, list[TensorModule]]:
+    """(the module giving the applied z before the CGAN policy, the update module after RISE)."""
+    source = TensorModule(LatentSource(z_init), in_keys=[keys.IS_INIT, Z_HAT, DITHER], out_keys=[keys.LATENT_Z, Z_HAT, DITHER])
+    update = TensorModule(
+        WindowedLatentUpdate(cfg, cgan, dt),
+        in_keys=[keys.TIME, keys.POS, keys.REF_POS, keys.ACTION, keys.FF_U, keys.REF_COEFFS, keys.REF_OMEGA, keys.IS_INIT, Z_HAT, DITHER,
+                 ACC_X, ACC_U, ACC_FF, ACC_G, ACC_COST, keys.ADAPT_LAMBDA_MIN, keys.ADAPT_RESIDUAL],
+        out_keys=[("next", *Z_HAT), ("next", *DITHER), ("next", *ACC_X), ("next", *ACC_U), ("next", *ACC_FF), ("next", *ACC_G), ("next", *ACC_COST),
+                  ("next", *keys.ADAPT_LAMBDA_MIN), ("next", *keys.ADAPT_RESIDUAL)],
+    )
+    return source, [update]
+
+
+def latent_state(cgan, batch: int) -> dict:
+    """Carried state of the windowed latent adaptation, key -> (spec, initial value)."""
+    n, K, lz, f64 = cgan.n_dof, 2 * cgan.n_u + 1, cgan.cfg.latent_dim, torch.float64
+    shapes = {Z_HAT: (lz,), DITHER: (lz,), ACC_X: (n, K), ACC_U: (n, K), ACC_FF: (n, K), ACC_G: (K, K), ACC_COST: (1,),
+              keys.ADAPT_LAMBDA_MIN: (1,), keys.ADAPT_RESIDUAL: (1,)}
+    return {k: (Unbounded((batch, *s), dtype=f64), 0.0) for k, s in shapes.items()}
