@@ -53,6 +53,8 @@ class MetricsConfig:
     """|x_tilde|_inf (rad) below which the plant counts as recovered after an event"""
     recovery_hold: float = 1.0
     """the error must stay below recovery_tol for at least this long (s) before the log ends"""
+    rms_windows: list[list[float]] = field(default_factory=lambda: [[12.0, 22.0], [32.0, 40.0]])
+    """[t0, t1] windows (s) of the steady-state RMS of x-tilde (rms_<t0>_<t1>; windows past the run's end are skipped)"""
 
     def __post_init__(self):
         for name in ("q", "r1", "r2"):
@@ -63,6 +65,9 @@ class MetricsConfig:
             raise ValueError(f"recovery_tol must be > 0, got {self.recovery_tol}")
         if not (math.isfinite(self.recovery_hold) and self.recovery_hold >= 0):
             raise ValueError(f"recovery_hold must be >= 0, got {self.recovery_hold}")
+        for w in self.rms_windows:
+            if len(w) != 2 or not all(math.isfinite(v) for v in w) or not 0 <= w[0] < w[1]:
+                raise ValueError(f"rms_windows need [t0, t1] with 0 <= t0 < t1, got {w}")
 
 
 class PerformanceAccumulator:
@@ -77,6 +82,7 @@ class PerformanceAccumulator:
         self.u_last = None
         self.last_bad = None  # time of the last out-of-band sample after t_event, -inf if none
         self.t_end = None
+        self.rms = {tuple(w): None for w in cfg.rms_windows}  # window -> (sum |x_tilde|^2, samples), each (B,)
 
     def _weights(self, n: int):
         ws = [torch.tensor(getattr(self.cfg, w), dtype=torch.float64) for w in ("q", "r1", "r2")]
@@ -89,6 +95,7 @@ class PerformanceAccumulator:
         u = chunk.get(keys.ACTION)
         if self.weights is None:
             self.weights = self._weights(u.shape[-1])
+            self._n = u.shape[-1]
             self.totals = [torch.zeros(u.shape[0], dtype=torch.float64) for _ in range(3)]
         q, r1, r2 = self.weights
         du = u[:, 1:] - u[:, :-1]
@@ -98,8 +105,12 @@ class PerformanceAccumulator:
         self.totals[0] += (x_tilde.abs() * q).sum((-1, -2)) * self.dt  # IAE
         self.totals[1] += (u.abs() * r1).sum((-1, -2)) * self.dt  # CE
         self.totals[2] += (du.abs() * r2).sum((-1, -2))  # IAR: total variation of u
+        t = chunk.get(keys.TIME)[:, :, 0]  # (B, T)
+        for (t0, t1), acc in self.rms.items():
+            inside = ((t >= t0 - 1e-9) & (t < t1 - 1e-9)).to(torch.float64)
+            sq = ((x_tilde**2).sum(-1) * inside).sum(-1)
+            self.rms[(t0, t1)] = (sq, inside.sum(-1)) if acc is None else (acc[0] + sq, acc[1] + inside.sum(-1))
         if self.t_event is not None:
-            t = chunk.get(keys.TIME)[:, :, 0]  # (B, T)
             err = x_tilde.abs().amax(-1)
             bad = (err > self.cfg.recovery_tol) & (t >= self.t_event - 1e-12)
             last = torch.where(bad, t, torch.full_like(t, -math.inf)).amax(-1)
@@ -114,6 +125,9 @@ class PerformanceAccumulator:
             raise ValueError("no samples were accumulated")
         iae, ce, iar = self.totals
         out = {"IAE": iae, "CE": ce, "IAR": iar, "J_p": iae + ce + iar}
+        for (t0, t1), (sq, count) in self.rms.items():
+            if bool((count > 0).all()):  # the RMS over both joints of x_tilde (rad)
+                out[f"rms_{t0:g}_{t1:g}"] = (sq / (count * self._n)).sqrt()
         if self.t_event is not None:
             if bool((self.t_end < self.t_event - 1e-12).any()):
                 raise ValueError(f"event time {self.t_event} is after the end of the log ({float(self.t_end.min())} s)")
@@ -156,6 +170,47 @@ def summarize(values: torch.Tensor) -> dict[str, float]:
 
     half = float(stats.t.ppf(0.975, n - 1) * v.std(unbiased=True) / math.sqrt(n))
     return {"mean": mean, "ci95": half, "n": n}
+
+
+def adaptation_efficiency(iae: torch.Tensor, iae_z0: torch.Tensor, iae_oracle: torch.Tensor) -> torch.Tensor:
+    """eta = (IAE_cgan_z0 - IAE) / (IAE_cgan_z0 - IAE_oracle) per plant (DESIGN.md, "How adaptation is
+    judged"): 0 is no better than the non-adaptive CGAN, 1 as good as the true plant's inverse dynamics
+    (the oracle that does not cancel d). NaN where the oracle is not better than cgan_z0."""
+    gap = iae_z0 - iae_oracle
+    return torch.where(gap > 0, (iae_z0 - iae) / gap, torch.nan)
+
+
+def summarize_median(values: torch.Tensor) -> dict[str, float]:
+    """Median and its distribution-free 95 % confidence interval over plants (the order statistics
+    whose ranks bound the median with >= 95 % binomial coverage; NaNs dropped): {"median", "lo", "hi", "n"}."""
+    v = values.to(torch.float64)
+    v = torch.sort(v[~torch.isnan(v)]).values
+    n = v.numel()
+    if n == 0:
+        return {"median": float("nan"), "lo": float("nan"), "hi": float("nan"), "n": 0}
+    med = float(v.median()) if n % 2 else float(0.5 * (v[n // 2 - 1] + v[n // 2]))
+    from scipy import stats
+
+    j = int(stats.binom.ppf(0.025, n, 0.5))  # ranks j+1 .. n-j (1-based) cover the median with >= 95 %
+    while j > 0 and stats.binom.cdf(j - 1, n, 0.5) * 2 > 0.05:
+        j -= 1
+    if j == 0:  # too few plants for a 95 % interval
+        return {"median": med, "lo": float(v[0]), "hi": float(v[-1]), "n": n}
+    lo, hi = float(v[j - 1]), float(v[n - j])
+    return {"median": med, "lo": lo, "hi": hi, "n": n}
+
+
+def median_table(results: dict[str, dict[str, dict[str, float]]], metrics: list[str], digits: int = 2) -> str:
+    """results[column][metric] = summarize_median(...) -> a markdown table "median [lo, hi]", metrics as rows."""
+    cols = list(results)
+    lines = ["| metric | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+    for m in metrics:
+        cells = []
+        for c in cols:
+            s = results[c].get(m)
+            cells.append("–" if s is None else f"{s['median']:.{digits}f} [{s['lo']:.{digits}f}, {s['hi']:.{digits}f}]")
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def markdown_table(results: dict[str, dict[str, dict[str, float]]], metrics: list[str], digits: int = 2) -> str:

@@ -37,13 +37,14 @@ from omegaconf import OmegaConf
 
 from metarl.sweeps import config_record, recipe_defaults
 from metarl.cgan_training import CGANTrainConfig, ensure_cgan
-from metarl.controllers import CONTROLLERS, ControllersConfig, best_latent_for, make_policy, tunable_parameters
+from metarl.adaptation_metrics import LatentTargets, generator_errors
+from metarl.controllers import ADAPTIVE, CGAN_CONTROLLERS, CONTROLLERS, ControllersConfig, best_latent_for, make_policy, tunable_parameters
 from metarl.data.steady_state import SteadyStateDataConfig
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.fused import resolve_engine
 from metarl.modules.cgan import CGANConfig
 from metarl.experiment import SIMULATIONS, run_jobs, save_log, simulation_env_config, validate_names
-from metarl.metrics import PAPER_TABLE_4, MetricsConfig, markdown_table, summarize, write_json
+from metarl.metrics import PAPER_TABLE_4, MetricsConfig, adaptation_efficiency, markdown_table, median_table, summarize, summarize_median, write_json
 from metarl.plotting import plot_controls, plot_latent, plot_tracking
 from metarl.run_logging import LoggerConfig, log_run
 
@@ -62,8 +63,8 @@ class PopulationConfig:
     """seed of the plant draw"""
     backend: str = "torch"
     """physics of the batched population runs"""
-    controllers: list[str] = field(default_factory=lambda: ["baseline", "indirect", "direct"])
-    """controllers of the population study"""
+    controllers: list[str] = field(default_factory=lambda: ["oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_best", "indirect", "direct_paper", "direct"])
+    """controllers of the population study (any of the recipe's; eta needs cgan_z0 and oracle_nod)"""
     engine: str = "auto"
     """modules (the TorchRL module chain), fused (metarl.fused: the direct controller compiled, torch backend; the same numbers) or auto (fused where it applies)"""
 
@@ -80,8 +81,8 @@ class ManipulatorRecipe:
     """controller gains"""
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     """weights of eq5.1 and the recovery tolerance"""
-    controllers: list[str] = field(default_factory=lambda: ["rise", "oracle", "baseline", "cgan_z0", "cgan_best", "indirect", "direct"])
-    """controllers to run (rise, oracle, baseline, cgan_z0, cgan_best, indirect, direct)"""
+    controllers: list[str] = field(default_factory=lambda: ["rise", "oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_best", "indirect", "direct_paper", "direct"])
+    """controllers to run (rise, oracle, oracle_nod, baseline, cgan_z0, cgan_best, indirect, direct_paper, direct)"""
     population: PopulationConfig = field(default_factory=PopulationConfig)
     """the population study"""
     cgan_data: SteadyStateDataConfig = field(default_factory=lambda: SteadyStateDataConfig(n_samples=40000))
@@ -115,7 +116,7 @@ class ManipulatorRecipe:
 ConfigStore.instance().store(name="manipulator", node=ManipulatorRecipe)
 
 METRICS = ["IAE", "CE", "IAR", "J_p", "recovery_s"]
-ADAPTIVE = ("indirect", "direct")
+POPULATION_LOG_EVERY = 100  # control periods between the population's logged entries (z(t) for the Gen(z) errors)
 
 
 def check(cfg: ManipulatorRecipe) -> dict:
@@ -135,7 +136,7 @@ def check(cfg: ManipulatorRecipe) -> dict:
     runs = [(TrackingEnv(env_cfg), cfg.controllers) for env_cfg in env_cfgs.values()]  # env errors before any training
     if pop.n_plants:
         runs += [(TrackingEnv(population_env_config(env_cfg, pop)), pop.controllers) for env_cfg in env_cfgs.values()]
-    needs_cgan = lambda name: name.startswith("cgan") or name in ADAPTIVE  # noqa: E731
+    needs_cgan = lambda name: name in CGAN_CONTROLLERS  # noqa: E731
     for env, names in runs:  # the controllers without a CGAN: their gains are checked before one is trained
         for name in names:
             if not needs_cgan(name):
@@ -174,20 +175,43 @@ def latent_targets(env_cfg: TrackingEnvConfig, gains: ControllersConfig, load_ti
     return {"best z before the payload": (before, (0.0, load_time)), "best z after": (best_latent_for(env, cgan)[0], (load_time, t_f))}
 
 
+ADAPTATION_ROWS = ["eta", "rms_12_22", "rms_32_40", "gen_err_5", "gen_err_21", "gen_err_25", "gen_err_40",
+                   "gen_err_ratio_5", "gen_err_ratio_21", "gen_err_ratio_25", "gen_err_ratio_40"]
+
+
+def adaptation_metrics(cfg: ManipulatorRecipe, env_cfg: TrackingEnvConfig, runs: dict) -> dict:
+    """Each controller's per-plant metrics with the adaptation measures added: eta (with cgan_z0 and
+    oracle_nod in the run) and, for the controllers with a latent, the error of Gen(z(t)) against the
+    true plant's C_uss at metarl.adaptation_metrics.ERROR_TIMES (alone and over the best z's error)."""
+    values = {name: dict(v) for name, (_, v) in runs.items()}
+    if "cgan_z0" in values and "oracle_nod" in values:
+        for vals in values.values():
+            vals["eta"] = adaptation_efficiency(vals["IAE"], values["cgan_z0"]["IAE"], values["oracle_nod"]["IAE"])
+    with_latent = [name for name, (log, _) in runs.items() if log is not None and name in CGAN_CONTROLLERS]
+    if with_latent:
+        from metarl.cgan_training import load_cgan
+
+        targets = LatentTargets(TrackingEnv(env_cfg), load_cgan(cfg.gains.cgan_checkpoint)[0])
+        for name in with_latent:
+            values[name].update(generator_errors(runs[name][0], targets))
+    return values
+
+
 def population_results(cfg: ManipulatorRecipe, values_per_sim: dict) -> tuple[dict, dict]:
-    """Mean +- 95 % CI over random plants, and each controller's paired per-plant ratio to the baseline."""
+    """Mean +- 95 % CI and median [95 % CI] over random plants, and each controller's paired per-plant ratio to the baseline."""
     import torch
 
-    results, ratios, raw = {}, {}, {}
+    results, ratios, raw, medians = {}, {}, {}, {}
     for sim, values in values_per_sim.items():
         for name, vals in values.items():
-            results[f"{sim}/{name}"] = {m: summarize(v) for m, v in vals.items()}
+            results[f"{sim}/{name}"] = {m: summarize(v[~torch.isnan(v)]) for m, v in vals.items()}
+            medians[f"{sim}/{name}"] = {m: summarize_median(v) for m, v in vals.items()}
             raw[f"{sim}/{name}"] = {m: v.tolist() for m, v in vals.items()}
         if "baseline" in values:
             for name, vals in values.items():
                 ratios[f"{sim}/{name}"] = {m: summarize(vals[m] / values["baseline"][m]) for m in ("IAE", "CE", "IAR", "J_p")}
                 ratios[f"{sim}/{name}"]["J_p below baseline"] = {"mean": float((vals["J_p"] < values["baseline"]["J_p"]).to(torch.float64).mean())}
-    return {"summary": results, "ratio_to_baseline": ratios, "per_plant": raw}, results
+    return {"summary": results, "median": medians, "ratio_to_baseline": ratios, "per_plant": raw}, results
 
 
 def run(cfg: ManipulatorRecipe, out: Path) -> dict:
@@ -199,13 +223,16 @@ def run(cfg: ManipulatorRecipe, out: Path) -> dict:
             for sim, env_cfg in env_cfgs.items()]
     if cfg.population.n_plants:
         jobs += [dict(names=cfg.population.controllers, env_cfg=population_env_config(env_cfg, cfg.population), tag=f"population_{sim}",
-                      keep_logs=False, engine=cfg.population.engine, **common) for sim, env_cfg in env_cfgs.items()]
+                      log_every=POPULATION_LOG_EVERY, engine=cfg.population.engine, **common) for sim, env_cfg in env_cfgs.items()]
     done = run_jobs(jobs, cfg.workers)
-    single, pop_values = done[: len(env_cfgs)], dict(zip(env_cfgs, ({n: v for n, (_, v) in d.items()} for d in done[len(env_cfgs) :])))
+    single = done[: len(env_cfgs)]
+    pop_values = {sim: adaptation_metrics(cfg, population_env_config(env_cfg, cfg.population), d) for (sim, env_cfg), d in zip(env_cfgs.items(), done[len(env_cfgs) :])}
     all_logs = {}
     for (sim, env_cfg), runs in zip(env_cfgs.items(), single):
         logs = {}
-        for name, (trajectory, values) in runs.items():
+        runs_values = adaptation_metrics(cfg, env_cfg, runs)
+        for name, (trajectory, _) in runs.items():
+            values = runs_values[name]
             logs[name] = all_logs[f"{sim}/{name}"] = trajectory
             results[f"{sim}/{name}"] = {m: summarize(v) for m, v in values.items()}
             raw[f"{sim}/{name}"] = {m: v.tolist() for m, v in values.items()}
@@ -225,7 +252,7 @@ def run(cfg: ManipulatorRecipe, out: Path) -> dict:
     n_p = {name: float(tunable_parameters(name, any_env, cfg.gains)) for name in cfg.controllers}
     for col in results:
         results[col]["N_p"] = {"mean": n_p[col.split("/")[1]]}
-    table = markdown_table(results, METRICS + ["N_p"])
+    table = markdown_table(results, METRICS + ADAPTATION_ROWS + ["N_p"])
     ratios = {}
     for col, res in results.items():
         sim = col.split("/")[0]
@@ -242,7 +269,9 @@ def run(cfg: ManipulatorRecipe, out: Path) -> dict:
         population, pop_results = population_results(cfg, pop_values)
         pop = cfg.population
         pop_text = (f"# Population: {pop.n_plants} random plants within +-{pop.uncertainty_pct:g} % (seed {pop.seed}, {pop.backend} backend)\n\n"
-                    "Mean +- 95 % CI (Student t) over the plants.\n\n" + markdown_table(pop_results, METRICS))
+                    "Median [95 % CI of the median, distribution-free] over the plants (eta: over the plants where the oracle_nod beats cgan_z0).\n\n"
+                    + median_table(population["median"], METRICS + ADAPTATION_ROWS)
+                    + "\n## Mean +- 95 % CI (Student t) over the plants\n\n" + markdown_table(pop_results, METRICS + ADAPTATION_ROWS))
         if population["ratio_to_baseline"]:
             pop_text += ("\n## Paired ratio to the baseline (per plant, then mean +- 95 % CI)\n\n"
                          + markdown_table(population["ratio_to_baseline"], ["IAE", "CE", "IAR", "J_p", "J_p below baseline"], digits=3))

@@ -23,8 +23,9 @@ def test_manipulator_recipe_writes_table_figures_and_logs(tmp_path):
     assert res.returncode == 0, res.stderr[-3000:]
     table = (out / "table.md").read_text()
     assert "sim1/baseline" in table and "sim2/oracle" in table and "sim1/cgan_best" in table and "Ratio to the baseline" in table
-    assert "| N_p | 0.00 | 0.00 | 31.00 |" in table and "sim2/direct" in table and "Paired ratio to the baseline" in table
-    assert "sim1/indirect" in (out / "table_population.md").read_text()
+    assert "| N_p | 0.00 | 0.00 | 0.00 | 31.00 |" in table and "sim2/direct" in table and "sim2/direct_paper" in table and "Paired ratio to the baseline" in table
+    population = (out / "table_population.md").read_text()
+    assert "sim1/indirect" in population and "sim2/direct_paper" in population and "| eta |" in population and "Median [95 % CI" in population
     cached = list((tmp_path / "cache").glob("cgan_*.pt"))
     assert len(cached) == 2 and len([p for p in cached if "_indirect_" in p.name]) == 1  # the CGAN and its indirect adaptor
     # a second run reuses the cached CGAN
@@ -36,9 +37,14 @@ def test_manipulator_recipe_writes_table_figures_and_logs(tmp_path):
         for fig in ("F_Result_x", "F_Result_u", "F_z"):
             assert (out / f"{fig}_{sim}.png").stat().st_size > 10_000
     metrics = json.loads((out / "metrics.json").read_text())
-    names = ("rise", "oracle", "baseline", "cgan_z0", "cgan_best", "indirect", "direct")
+    names = ("rise", "oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_best", "indirect", "direct_paper", "direct")
     assert set(metrics["summary"]) == {f"{s}/{c}" for s in ("sim1", "sim2") for c in names}
     assert len(metrics["population"]["per_plant"]["sim1/direct"]["J_p"]) == 3
+    eta = metrics["population"]["per_plant"]["sim1/direct"]["eta"]  # eta from the per-plant IAEs of the same run
+    iae = {c: metrics["population"]["per_plant"][f"sim1/{c}"]["IAE"] for c in ("direct", "cgan_z0", "oracle_nod")}
+    for i, e in enumerate(eta):
+        gap = iae["cgan_z0"][i] - iae["oracle_nod"][i]
+        assert (e != e) if gap <= 0 else abs(e - (iae["cgan_z0"][i] - iae["direct"][i]) / gap) < 1e-9
     assert metrics["summary"]["sim1/baseline"]["J_p"]["mean"] > 0
     log = torch.load(out / "log_sim1_rise.pt", weights_only=True)
     assert log["action"].shape == (1, 60, 2) and int(log["every"]) == 10

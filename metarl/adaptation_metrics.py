@@ -1,0 +1,78 @@
+"""How well a latent is adapted: the generator's error against the true plant's steady-state control.
+
+For each plant, the target is the TFS coefficients C_uss of the true plant's exact steady-state
+control along the reference (eq3.8, without the disturbance, which no latent can represent):
+before the payload step the plant as drawn, after it the loaded plant. The error of a latent z is
+|Gen(z | C_xd, omega) - C_uss| / |C_uss| (Frobenius), the measure of :func:`metarl.modules.cgan_policy.best_latent`.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from metarl import keys
+from metarl.data.steady_state import pad_harmonics, steady_state_control
+from metarl.envs import TrackingEnv
+from metarl.fourier import tfs_fit_period
+from metarl.modules.cgan_policy import best_latent
+
+ERROR_TIMES = (5.0, 21.0, 25.0, 40.0)  # s: the times of the adaptation issue's Gen(z(t)) error
+
+
+def true_coefficients(env: TrackingEnv, params: torch.Tensor, n_u: int, n_points: int = 64) -> torch.Tensor:
+    """C_uss (B, n, 2 n_u + 1) of the plants ``params`` (B, P) on the env's reference."""
+    B = params.shape[0]
+    C_x = env.reference.coeffs.expand(B, -1, -1)
+    omega = torch.full((B,), env.reference.omega, dtype=torch.float64)
+    _, u = steady_state_control(env.plant, params, C_x, omega, n_points)
+    return tfs_fit_period(u, n_u, 0.0, env.reference.omega)
+
+
+class LatentTargets:
+    """The true coefficients and the best z of every plant of ``env`` before and (with a payload
+    step of ``load_frac`` on ``events.load_param`` at ``load_time``) after the step."""
+
+    def __init__(self, env: TrackingEnv, cgan):
+        self.cgan, self.env = cgan, env
+        B = env.batch_size[0]
+        self.label = pad_harmonics(env.reference.coeffs, cgan.n_x).expand(B, -1, -1)
+        self.omega = torch.full((B,), env.reference.omega, dtype=torch.float64)
+        self.load_time = env.cfg.events.load_time
+        params = [env.base_params]
+        if self.load_time is not None:
+            params.append(env.events.loaded(env.base_params))
+        self.coeffs = [true_coefficients(env, p, cgan.n_u) for p in params]
+        self.best = [best_latent(cgan, self.label, self.omega, c) for c in self.coeffs]  # [(z (B, l_z), error (B,))]
+
+    def phase(self, t: float) -> int:
+        """0 before the payload step, 1 after it."""
+        return int(self.load_time is not None and t >= self.load_time)
+
+    def error(self, z: torch.Tensor, t: float) -> torch.Tensor:
+        """|Gen(z) - C_uss(t)| / |C_uss(t)| (B,) for latents z (B, l_z) held at time t."""
+        target = self.coeffs[self.phase(t)]
+        with torch.no_grad():
+            C = self.cgan.generate(z, self.label, self.omega)
+        return (C - target).flatten(1).norm(dim=-1) / target.flatten(1).norm(dim=-1)
+
+    def best_error(self, t: float) -> torch.Tensor:
+        """The best latent's error (B,) at time t: the floor of any z."""
+        return self.best[self.phase(t)][1]
+
+
+def latent_at(log, t: float) -> torch.Tensor:
+    """The logged latent z (B, l_z) at the last log entry at or before time t."""
+    times = log.get(keys.TIME)[0, :, 0]
+    i = int(torch.searchsorted(times, torch.tensor(t + 1e-9, dtype=times.dtype))) - 1
+    return log.get(keys.LATENT_Z)[:, max(i, 0)]
+
+
+def generator_errors(log, targets: LatentTargets, times=ERROR_TIMES) -> dict[str, torch.Tensor]:
+    """{"gen_err_<t>": (B,), "gen_err_ratio_<t>": error / the best latent's error} at each time (the
+    last logged z at or before it) for a log holding the latent."""
+    out = {}
+    for t in times:
+        err = targets.error(latent_at(log, t), t)
+        out[f"gen_err_{t:g}"] = err
+        out[f"gen_err_ratio_{t:g}"] = err / targets.best_error(t).clamp(min=1e-12)
+    return out

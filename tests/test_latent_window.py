@@ -1,0 +1,160 @@
+"""The windowed latent adaptation of the direct controller (metarl.modules.latent_window)."""
+
+import dataclasses
+import math
+
+import pytest
+import torch
+
+from metarl import keys
+from metarl.cgan_training import load_cgan
+from metarl.controllers import ControllersConfig
+from metarl.data.steady_state import pad_harmonics
+from metarl.envs import TrackingEnvConfig
+from metarl.experiment import run_controller, simulation_env_config
+from metarl.fourier import tfs_fit, tfs_kernel
+from metarl.metrics import MetricsConfig
+from metarl.modules.latent_window import LatentAdaptationConfig, WindowedLatentUpdate, latent_state
+
+DT, OMEGA = 0.01, 2 * math.pi
+C_XD = torch.tensor([[[1.5708, 0.2, 0.0], [0.0, 0.0, 1.0]]], dtype=torch.float64)  # the paper's x_d, (1, n, 3)
+
+
+def drive(update: WindowedLatentUpdate, signals, steps: int, z0: torch.Tensor):
+    """Step the update module over ``steps`` control periods; ``signals(t, z)`` -> (x, u, u_ff) for (B, 1) times."""
+    cgan = update.cgan
+    B = z0.shape[0]
+    state = {k: torch.zeros(s.shape, dtype=torch.float64) for k, (s, _) in latent_state(cgan, B).items()}
+    z = z0.clone()
+    zs = []
+    for k in range(steps):
+        t = torch.full((B, 1), k * DT, dtype=torch.float64)
+        x, u, u_ff = signals(t, z)
+        out = update(t, x, x, u, u_ff, C_XD.expand(B, -1, -1), torch.full((B, 1), OMEGA, dtype=torch.float64),
+                     torch.full((B, 1), k == 0), z, *(state[k_] for k_ in list(state)[1:]))
+        z = out[0]
+        state = dict(zip(state, out))
+        zs.append(z.clone())
+    return torch.stack(zs, 1), state
+
+
+def periodic(cgan, z_true, label=C_XD, x_coeffs=C_XD):
+    """x along ``x_coeffs`` and u = Phi^T Gen(z_true | label): a plant whose steady-state control the generator holds."""
+    B = z_true.shape[0]
+    lab = pad_harmonics(label, cgan.n_x).expand(B, -1, -1)
+    om = torch.full((B,), OMEGA, dtype=torch.float64)
+    with torch.no_grad():
+        C_true = cgan.generate(z_true, lab, om)
+
+    def signals(t, z):
+        phi_x = tfs_kernel(t.squeeze(-1), OMEGA, (x_coeffs.shape[-1] - 1) // 2)
+        x = (x_coeffs * phi_x[:, None]).sum(-1).expand(t.shape[0], -1)
+        phi = tfs_kernel(t.squeeze(-1), OMEGA, cgan.n_u)
+        with torch.no_grad():
+            C_ff = cgan.generate(z, lab[:1].expand(z.shape[0], -1, -1), om[:1].expand(z.shape[0]))
+        return x, (C_true * phi[:, None]).sum(-1), (C_ff * phi[:, None]).sum(-1)
+
+    return signals, C_true
+
+
+@pytest.mark.parametrize("law", ["realized", "fel"])
+def test_one_step_equals_a_gauss_newton_step_computed_by_lstsq_and_autograd(checkpoint, law):
+    """After one full window the module's step equals a damped Gauss-Newton step on the time-domain
+    fit error computed independently: the label by torch.linalg.lstsq on the samples, the Jacobian by
+    autograd, the sums over the samples."""
+    cgan, _ = load_cgan(checkpoint)
+    cfg = LatentAdaptationConfig(law=law, block=10, window=10, rate=0.7, damping=1e-2, start=0.0, z_bound=10.0)
+    update = WindowedLatentUpdate(cfg, cgan, DT)
+    z_true, z0 = torch.tensor([[0.6, -0.4]], dtype=torch.float64), torch.tensor([[0.1, 0.2]], dtype=torch.float64)
+    x_coeffs = torch.tensor([[[1.5, 0.15, 0.05], [0.1, 0.03, 0.9]]], dtype=torch.float64)  # the realized trajectory differs from x_d
+    signals, _ = periodic(cgan, z_true, label=x_coeffs, x_coeffs=x_coeffs)
+    n_steps = cfg.block * cfg.window
+    zs, _ = drive(update, signals, n_steps, z0)
+    assert torch.equal(zs[:, n_steps - 2], z0)  # nothing moves before the window is full
+    # the independent computation
+    t = torch.arange(n_steps, dtype=torch.float64) * DT
+    x, u, u_ff = signals(t[:, None], z0.expand(n_steps, -1))
+    om = torch.tensor([OMEGA], dtype=torch.float64)
+    phi = tfs_kernel(t, OMEGA, cgan.n_u)  # (T, K)
+    if law == "realized":
+        C_x = tfs_fit(t, x, OMEGA, 1)[None]  # (1, n, 3)
+        target = u  # the applied u, fitted by Gen(z | C_x)
+    else:
+        C_x = pad_harmonics(C_XD, cgan.n_x)
+        target = u - u_ff + (cgan.generate(z0, C_x, om)[0] @ phi.T).T.detach()  # FEL: u_fb around Gen(z0)
+
+    def predicted(z):
+        return (cgan.generate(z, C_x, om)[0] @ phi.T).T  # (T, n)
+
+    J = torch.autograd.functional.jacobian(lambda z: predicted(z[None]), z0[0])  # (T, n, l_z)
+    resid = target - predicted(z0).detach()
+    H = torch.einsum("tnz,tny->zy", J, J) * DT
+    g = torch.einsum("tnz,tn->z", J, resid) * DT
+    dz = torch.linalg.solve(H + cfg.damping * H.diagonal().mean() * torch.eye(2, dtype=torch.float64), g)
+    torch.testing.assert_close(zs[0, n_steps - 1], z0[0] + cfg.rate * dz, rtol=2e-3, atol=2e-4)
+
+
+@pytest.mark.parametrize("law", ["realized", "fel"])
+def test_fixed_point_is_the_latent_of_the_plants_steady_state_control(checkpoint, law):
+    """With u = Phi^T Gen(z*) along x = x_d, both laws converge to z* (the wrong sign would leave it).
+    FEL's residual holds the feedforward of the z's of the whole window (a delayed integrator), so it
+    needs a step below ~1 / window; the realized law identifies z from (x, u) whatever z made them."""
+    cgan, _ = load_cgan(checkpoint)
+    cfg = LatentAdaptationConfig(law=law, block=10, window=10, rate=0.5 if law == "realized" else 0.05, start=0.0)
+    z_true = torch.tensor([[0.2, -0.15], [-0.15, 0.1]], dtype=torch.float64)  # near z = 0: the tiny test CGAN is nearly flat in z, not globally invertible
+    signals, _ = periodic(cgan, z_true)
+    zs, state = drive(WindowedLatentUpdate(cfg, cgan, DT), signals, 3000, torch.zeros(2, 2, dtype=torch.float64))
+    err0 = (z_true - 0).norm(dim=-1)
+    assert ((zs[:, -1] - z_true).norm(dim=-1) < 0.02 * err0).all(), zs[:, -1]
+    assert (state[keys.ADAPT_LAMBDA_MIN] > 0).all()  # the excitation matrix is positive definite
+
+
+def test_advantage_law_descends_the_block_cost(checkpoint):
+    """The dithered compatible-advantage law moves z towards the latent whose feedforward cancels the
+    steady-state control (the block cost is |u_fb|, minimal at z*), from the dither alone."""
+    cgan, _ = load_cgan(checkpoint)
+    cfg = LatentAdaptationConfig(law="advantage", block=10, window=40, horizon=1, rate=0.3, start=0.0, dither=0.1, cost_q=1e-9, cost_r=1.0)
+    z_true = torch.tensor([[0.8, -0.5]], dtype=torch.float64)
+    signals, _ = periodic(cgan, z_true)
+
+    def with_dither(t, z):  # the applied latent is z-hat + eps: the module's state carries eps
+        return signals(t, z + with_dither.eps)
+
+    with_dither.eps = torch.zeros(1, 2, dtype=torch.float64)
+    update = WindowedLatentUpdate(cfg, cgan, DT)
+    B = 1
+    state = {k: torch.zeros(s.shape, dtype=torch.float64) for k, (s, _) in latent_state(cgan, B).items()}
+    z = torch.zeros(1, 2, dtype=torch.float64)
+    for k in range(8000):
+        t = torch.full((B, 1), k * DT, dtype=torch.float64)
+        with_dither.eps = state[("adapt", "dither")]
+        x, u, u_ff = with_dither(t, z)
+        out = update(t, x, x, u, u_ff, C_XD, torch.full((B, 1), OMEGA, dtype=torch.float64), torch.full((B, 1), k == 0), z,
+                     *(state[k_] for k_ in list(state)[1:]))
+        z = out[0]
+        state = dict(zip(state, out))
+    assert (z - z_true).norm() < 0.3 * z_true.norm(), z
+
+
+def test_bad_config_is_refused():
+    for kw, msg in [({"law": "magic"}, "law must be one of"), ({"rate": 0.0}, "rate must be finite"), ({"block": 0}, "must be >= 1"),
+                    ({"law": "advantage", "horizon": 20, "window": 20}, "horizon"), ({"start": float("nan")}, "start")]:
+        with pytest.raises(ValueError, match=msg):
+            LatentAdaptationConfig(**kw)
+
+
+def test_two_plants_in_one_batch_adapt_as_each_alone(checkpoint):
+    """The closed loop of two different plants in one batch gives each plant's z(t) and metrics as its own run."""
+    gains = ControllersConfig(cgan_checkpoint=str(checkpoint), direct=LatentAdaptationConfig(block=50, window=10, start=0.5, rate=0.2))
+    cfg = simulation_env_config("sim1", TrackingEnvConfig(backend="torch", batch_size=2, uncertainty_pct=40.0, seed=3, t_final=2.0), load_time=1.2)
+    log2, m2 = run_controller("direct", cfg, gains, MetricsConfig(rms_windows=[]), progress=False)
+    z2 = log2.get(keys.LATENT_Z)
+    assert not torch.equal(z2[0, -1], z2[1, -1]) and not torch.equal(z2[0, -1], z2[0, 0])  # the plants adapt, differently
+    from metarl.envs import TrackingEnv
+
+    params = TrackingEnv(cfg).base_params
+    for i in range(2):
+        one = dataclasses.replace(cfg, batch_size=1, uncertainty_pct=0.0, params={name: float(params[i, j]) for j, name in enumerate(TrackingEnv(cfg).plant.param_names)})
+        log1, m1 = run_controller("direct", one, gains, MetricsConfig(rms_windows=[]), progress=False)
+        torch.testing.assert_close(log1.get(keys.LATENT_Z)[0], z2[i], rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(m1["IAE"][0], m2["IAE"][i], rtol=1e-9, atol=1e-9)
