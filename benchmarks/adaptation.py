@@ -54,8 +54,8 @@ def main() -> None:
     torch.set_num_threads(2)
     from closed_loop import gains_for, raw_mujoco_rate  # benchmarks/closed_loop.py: the recipe's cached CGAN, the host's speed
 
-    gains = gains_for("direct")
-    shares = {c: profile_shares(gains, c, 1000 if args.quick else 3000) for c in ("direct", "indirect")}
+    gains = gains_for("direct_paper")
+    shares = {c: profile_shares(gains, c, 1000 if args.quick else 3000) for c in ("direct_paper", "indirect")}
     raw = raw_mujoco_rate(50_000 if args.quick else 200_000)
     text = "\n".join([
         "## Adaptive controllers: where the time goes", "",

@@ -33,15 +33,15 @@ from report import median_rate, record_headline, verdict, write_section  # noqa:
 ROOT = Path(__file__).resolve().parents[1]
 EPISODE_STEPS = 40_000  # 40 s at 1 kHz
 
-CONTROLLERS = ("rise", "baseline", "cgan_z0", "indirect", "direct")
+CONTROLLERS = ("rise", "baseline", "cgan_z0", "indirect", "direct_paper")
 # (controller, backend, B) -> target in plant-steps/s, and its wording (issues 1 and 4)
 TARGETS = {
     ("rise", "mujoco", 1): (EPISODE_STEPS / 4.0, "40 s at 1 kHz in <= 4 s"),
     ("rise", "torch", 1): (EPISODE_STEPS / 2.0, "40 s at 1 kHz in <= 2 s"),
     ("rise", "torch", 1024): (2e6, ">= 2 M plant-steps/s"),
-    ("direct", "mujoco", 1): (EPISODE_STEPS / 4.0, "40 s at 1 kHz in <= 4 s"),
-    ("direct", "torch", 1): (EPISODE_STEPS / 4.0, "40 s at 1 kHz in <= 4 s"),
-    ("direct", "torch", 1024): (1e6, ">= 1 M plant-steps/s"),
+    ("direct_paper", "mujoco", 1): (EPISODE_STEPS / 4.0, "40 s at 1 kHz in <= 4 s"),
+    ("direct_paper", "torch", 1): (EPISODE_STEPS / 4.0, "40 s at 1 kHz in <= 4 s"),
+    ("direct_paper", "torch", 1024): (1e6, ">= 1 M plant-steps/s"),
 }
 STEPS = {1: 4000, 64: 1000, 1024: 200}  # control steps per timed run (RISE, baseline, cgan_z0)
 ADAPTIVE_STEPS = {1: 1500, 64: 300, 1024: 100}  # indirect, direct
@@ -163,7 +163,7 @@ def main() -> None:
     for controller in args.controllers:
         for backend in ("mujoco", "torch"):
             for batch in (1, 64, 1024):
-                n = (ADAPTIVE_STEPS if controller in ("indirect", "direct") else STEPS)[batch]
+                n = (ADAPTIVE_STEPS if controller in ("indirect", "direct_paper") else STEPS)[batch]
                 n = int((100 if backend == "mujoco" and batch == 1024 else n) * scale)
                 rate = closed_loop_rate(backend, batch, max(n, 20), controller=controller)
                 rows.append((controller, backend, batch, rate))

@@ -108,9 +108,9 @@ def closed_loop_rows(step_us: float, headline: list) -> list[str]:
 
     cache = Path(__file__).resolve().parents[1] / "checkpoints"
     data_cfg = SpineSteadyStateDataConfig()  # the recipe's defaults, so its cached CGAN is shared
-    gains = spine_gains_with_cgan(SpineControllerConfig(), ["direct"], data_cfg, CGANConfig(), CGANTrainConfig(steps=4000), cache, progress=False)
+    gains = spine_gains_with_cgan(SpineControllerConfig(), ["direct_paper"], data_cfg, CGANConfig(), CGANTrainConfig(steps=4000), cache, progress=False)
     rows = []
-    for name, label in (("rise", "RISE + CMC"), ("direct", "direct Meta-RL + RISE + CMC")):
+    for name, label in (("rise", "RISE + CMC"), ("direct_paper", "direct Meta-RL + RISE + CMC")):
         for engine in ("modules", "fused"):
             env_cfg = SpineEnvConfig(t_final=4.0, load_time=2.0)
             if engine == "fused":

@@ -40,7 +40,7 @@ CHAIN_STEPS = {1: 1500, 64: 300, 1024: 100}
 
 
 def fused_loop_for(batch: int, steps: int, refresh: int = 10) -> FusedDirectLoop:
-    gains = dataclasses.replace(gains_for("direct"), generator_refresh=refresh)
+    gains = dataclasses.replace(gains_for("direct_paper"), generator_refresh=refresh)
     env = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=batch, t_final=steps * 1e-3, uncertainty_pct=50.0))
     return FusedDirectLoop(env, gains)
 
@@ -82,11 +82,11 @@ def split(batch: int, steps: int) -> dict:
 def refresh_study(refreshes, plants: int, t_final: float) -> dict:
     """sim -> refresh -> {metric: per-plant tensor} of the direct controller on the recipe's population."""
     out = {}
-    gains = gains_for("direct")
+    gains = gains_for("direct_paper")
     base = TrackingEnvConfig(backend="torch", batch_size=plants, uncertainty_pct=50.0, seed=1, t_final=t_final)
     for sim in ("sim1", "sim2"):
         env_cfg = simulation_env_config(sim, base, load_time=min(22.0, t_final / 2))
-        out[sim] = {r: run_controller("direct", env_cfg, dataclasses.replace(gains, generator_refresh=r), MetricsConfig(), progress=False, engine="fused")[1]
+        out[sim] = {r: run_controller("direct_paper", env_cfg, dataclasses.replace(gains, generator_refresh=r), MetricsConfig(), progress=False, engine="fused")[1]
                     for r in refreshes}
     return out
 
@@ -100,7 +100,7 @@ def main() -> None:
     rows = []
     for batch in (1, 64, 1024):
         rate = fused_rate(batch, int(STEPS[batch] * scale))
-        chain = closed_loop_rate("torch", batch, max(int(CHAIN_STEPS[batch] * scale), 20), controller="direct")
+        chain = closed_loop_rate("torch", batch, max(int(CHAIN_STEPS[batch] * scale), 20), controller="direct_paper")
         rows.append((batch, rate, chain))
         print(f"fused B={batch}: {rate:,.0f} plant-steps/s (module chain {chain:,.0f})", flush=True)
     parts = split(1024, int(STEPS[1024] * scale))

@@ -15,7 +15,9 @@ from metarl import keys  # noqa: E402
 
 STYLES = {
     "baseline": dict(color="tab:green", ls="-"),
-    "direct": dict(color="tab:blue", ls="--"),
+    "direct": dict(color="tab:blue", ls="-"),
+    "direct_paper": dict(color="tab:brown", ls="--"),
+    "oracle_nod": dict(color="k", ls=":"),
     "indirect": dict(color="tab:purple", ls="--"),
     "rise": dict(color="tab:orange", ls="-."),
     "oracle": dict(color="tab:gray", ls=":"),

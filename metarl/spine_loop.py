@@ -19,10 +19,11 @@ from metarl.controllers import cgan_feedforward, state_primer
 from metarl.envs.spine_env import SpineEnv, SpineEnvConfig
 from metarl.modules.cmc import CMCConfig, cmc_state, make_cmc_module
 from metarl.modules.error import make_error_module
+from metarl.modules.latent_window import LatentAdaptationConfig
 from metarl.modules.meta_rl import DirectConfig
 from metarl.modules.rise import RISEConfig, make_rise_module, rise_state
 
-SPINE_CONTROLLERS = ("rise", "cgan_z0", "direct")
+SPINE_CONTROLLERS = ("rise", "cgan_z0", "direct_paper", "direct")
 
 SPINE_RISE = RISEConfig(k=300.0, beta=50.0, alpha=10.0, lambda0=[10.0, 10.0, 10.0], lambda1=[1.0, 1.0, 1.0])  # measured to track (the paper gives no spine gains)
 
@@ -44,8 +45,10 @@ class SpineControllerConfig:
     """the spine's trained CGAN (recipes/spine.py trains and caches one) for cgan_z0 and direct"""
     z_init: list[float] | None = None
     """the latent the CGAN controllers start from (l_z values; None = 0, the prior's mean)"""
-    direct: DirectConfig = field(default_factory=spine_direct)
-    """critic, reward and adaptor of the direct (Meta-RL) approach on the spine"""
+    direct: LatentAdaptationConfig = field(default_factory=LatentAdaptationConfig)
+    """the direct controller's windowed latent adaptation (the manipulator's law and modules, metarl.modules.latent_window)"""
+    direct_paper: DirectConfig = field(default_factory=spine_direct)
+    """critic, reward and adaptor of the paper's direct (Meta-RL) approach on the spine (eq4.10-eq4.14)"""
     generator_refresh: int = 10
     """control periods between evaluations of the generator and its Jacobian (first-order hold in z between)"""
     cmc: CMCConfig = field(default_factory=CMCConfig)
@@ -68,7 +71,8 @@ def spine_gains_with_cgan(gains: SpineControllerConfig, controllers, data_cfg, c
 def make_spine_loop(env_cfg: SpineEnvConfig, controller: str = "rise", gains: SpineControllerConfig | None = None) -> tuple[TransformedEnv, TensorDictSequential]:
     """The spine env with InitTracker and the carried state's primer, and the policy of
     ``controller``: rise = error -> RISE -> CMC; cgan_z0 = error -> CGAN policy (z = 0) -> RISE -> CMC;
-    direct = error -> z (eq4.14) -> CGAN policy -> RISE -> critic (eq4.10) -> adaptor (eq4.12) -> CMC."""
+    direct_paper = error -> z (eq4.14) -> CGAN policy -> RISE -> critic (eq4.10) -> adaptor (eq4.12) -> CMC;
+    direct = error -> z-hat -> CGAN policy -> RISE -> the windowed latent adaptation -> CMC."""
     gains = gains or SpineControllerConfig()
     if controller not in SPINE_CONTROLLERS:
         raise ValueError(f"unknown spine controller {controller!r}; choose one of {SPINE_CONTROLLERS}")
@@ -99,7 +103,7 @@ def make_spine_loop(env_cfg: SpineEnvConfig, controller: str = "rise", gains: Sp
             if len(gains.z_init) != cgan.cfg.latent_dim or not all(math.isfinite(v) for v in gains.z_init):
                 raise ValueError(f"gains.z_init needs {cgan.cfg.latent_dim} finite values (the CGAN's l_z), got {gains.z_init}")
             z_init[:] = torch.tensor(gains.z_init, dtype=torch.float64)
-        before, after, ff_state = cgan_feedforward(controller, cgan, z_init, 3, env.dt, gains.direct, gains.generator_refresh)
+        before, after, ff_state = cgan_feedforward(controller, cgan, z_init, 3, env.dt, gains.direct_paper, gains.generator_refresh, gains.direct)
         state.update(ff_state)
     policy = TensorDictSequential(make_error_module(rise.lambda0, rise.lambda1), *before, make_rise_module(rise, env.dt, feedforward=cgan is not None),
                                   *after, make_cmc_module(gains.cmc))

@@ -3,14 +3,14 @@
 Every recipe's config is a dataclass registered with Hydra, so a sweep is Hydra's multirun over
 its fields; ``recipe_defaults`` makes the joblib launcher (local processes) the default:
 
-    python recipes/manipulator.py -m gains.direct.replay_size=10,50,200 population.seed=1,2,3
+    python recipes/manipulator.py -m gains.direct_paper.replay_size=10,50,200 population.seed=1,2,3
     python recipes/manipulator.py -m hydra/launcher=ray_cluster hydra.launcher.ray.init.address=HOST:6379 cgan_model.latent_dim=1,2,4
 
 Then one command collects the metrics of the runs into a table and plots a metric against a
 swept field, mean +- 95 % CI over the runs sharing a value (e.g. seeds), or the run's own CI
 over its plants when there is one run per value:
 
-    python -m metarl.sweeps multirun/<date>/<time> --x gains.direct.replay_size --metric metrics/summary/sim1/direct/J_p
+    python -m metarl.sweeps multirun/<date>/<time> --x gains.direct_paper.replay_size --metric metrics/summary/sim1/direct_paper/J_p
 
 writes ``summary.md``, ``summary.csv`` and ``summary_<metric>.png`` into the sweep folder.
 A metric is named ``<json file stem>/<path in the file>`` (``--list`` prints them all).
@@ -238,8 +238,8 @@ def plot_sweep(runs: list[dict], x: str, metric: str, path: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m metarl.sweeps", description="Summarise a Hydra sweep's runs: one table, and a metric against a swept field.")
     parser.add_argument("sweep_dir", help="the multirun folder (multirun/<date>/<time>)")
-    parser.add_argument("--metric", action="append", default=[], help="<json stem>/<path> of a result, e.g. metrics/summary/sim1/direct/J_p (repeatable)")
-    parser.add_argument("--x", help="the swept field to plot the metrics against, e.g. gains.direct.replay_size")
+    parser.add_argument("--metric", action="append", default=[], help="<json stem>/<path> of a result, e.g. metrics/summary/sim1/direct_paper/J_p (repeatable)")
+    parser.add_argument("--x", help="the swept field to plot the metrics against, e.g. gains.direct_paper.replay_size")
     parser.add_argument("--list", action="store_true", help="print the metric names the runs have and stop")
     args = parser.parse_args(argv)
     runs = collect(args.sweep_dir)

@@ -106,7 +106,7 @@ class ManipulatorRecipe:
     engine: str = "auto"
     """closed loop of the single runs: modules, fused or auto (as population.engine; auto runs the module chain where a replay history is kept)"""
     replay_history: bool = True
-    """save what the direct controller's replay was offered and held (replay_<sim>_direct.pt, for notebooks/replay_buffer_analysis.ipynb)"""
+    """save what the direct controller's replay was offered and held (replay_<sim>_direct_paper.pt, for notebooks/replay_buffer_analysis.ipynb)"""
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     """per-step scalars and figures (wandb offline by default)"""
     progress: bool = True

@@ -13,7 +13,7 @@ on first use and cached under cgan_cache (~45 s of data, ~90 s of training).
 
     python recipes/spine.py                                  # defaults
     python recipes/spine.py controllers=[rise,direct] env.load_force=[0,0,-150] env.batch_size=4 env.uncertainty_pct=20
-    python recipes/spine.py -m gains.direct.eta_w=3000,10000,30000   # a Hydra sweep
+    python recipes/spine.py -m gains.direct_paper.eta_w=3000,10000,30000   # a Hydra sweep
 
 Outputs (in the Hydra run folder): table_spine.md, spine.json, F_FE_q.png, F_FE_Flex.png,
 F_FE_Ext.png, F_FE_z.png, F_FE_error.png (the FE error of every controller), log_spine_<controller>.pt (torch.load(weights_only=True)).
@@ -64,7 +64,7 @@ class SpineRecipe:
     """Hydra's defaults list: sweeps (-m) run through the joblib launcher (hydra/launcher=ray_cluster for a Ray cluster)"""
     env: SpineEnvConfig = field(default_factory=lambda: SpineEnvConfig(t_final=12.0, load_time=8.0))
     """the spines, the reference (flexion to 50 deg and back, 1.5 s) and the load (100 N down at the torso from 8 s)"""
-    controllers: list[str] = field(default_factory=lambda: ["rise", "cgan_z0", "direct"])
+    controllers: list[str] = field(default_factory=lambda: ["rise", "cgan_z0", "direct_paper", "direct"])
     """controllers to run, each on the same spines (rise, cgan_z0, direct); the last one's activations and z are drawn"""
     gains: SpineControllerConfig = field(default_factory=SpineControllerConfig)
     """RISE, the direct approach, CMC and the CGAN checkpoint (None = train and cache the spine's CGAN)"""

@@ -78,7 +78,7 @@ class SpineP2PRecipe:
     """P2PREG: the final point is reached at this time (the paper: 5 s; the plan's period is twice it)"""
     t_final: float = 10.0
     """simulated time (s)"""
-    controllers: list[str] = field(default_factory=lambda: ["rise", "direct"])
+    controllers: list[str] = field(default_factory=lambda: ["rise", "direct_paper", "direct"])
     """controllers to run on the same plan (rise, cgan_z0, direct); the last one's activations are drawn"""
     gains: SpineControllerConfig = field(default_factory=SpineControllerConfig)
     """RISE, the direct approach, CMC and the CGAN checkpoint (None = train and cache the point-to-point CGAN)"""

@@ -16,11 +16,11 @@ from metarl.rollout import run_closed_loop
 
 def gains(path, **direct):
     # large learning rates so that 0.3 s of adaptation moves z visibly
-    return ControllersConfig(cgan_checkpoint=str(path), direct=DirectConfig(eta_v=20.0, eta_w=200.0, replay_size=5, record_every=10, **direct),
+    return ControllersConfig(cgan_checkpoint=str(path), direct_paper=DirectConfig(eta_v=20.0, eta_w=200.0, replay_size=5, record_every=10, **direct),
                              indirect=IndirectAdaptorConfig(steps=20, batch_size=64, hidden=16))
 
 
-@pytest.mark.parametrize("name", ["direct", "indirect"])
+@pytest.mark.parametrize("name", ["direct_paper", "indirect"])
 def test_adaptive_controllers_run_and_match_the_torchrl_rollout(checkpoint, name):
     env = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=2, t_final=0.3, uncertainty_pct=30.0))
     closed_loop, policy = make_closed_loop(name, env, gains(checkpoint))
@@ -32,12 +32,12 @@ def test_adaptive_controllers_run_and_match_the_torchrl_rollout(checkpoint, name
     closed_loop2, policy2 = make_closed_loop(name, TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=2, t_final=0.3, uncertainty_pct=30.0)), gains(checkpoint))
     reference = closed_loop2.rollout(300, policy2, break_when_any_done=False)
     torch.testing.assert_close(log[keys.ACTION], reference[keys.ACTION], rtol=0, atol=1e-12)
-    if name == "direct":
+    if name == "direct_paper":
         lam = log[keys.REPLAY_LAMBDA_MIN]
         assert float(lam[:, -1].min()) >= -1e-12 and float(log[keys.CRITIC_TD].abs().max()) > 0
 
 
-@pytest.mark.parametrize("name", ["direct", "indirect"])
+@pytest.mark.parametrize("name", ["direct_paper", "indirect"])
 def test_two_plants_in_a_batch_adapt_exactly_as_each_alone(checkpoint, name):
     cfg = TrackingEnvConfig(backend="torch", batch_size=2, t_final=0.3, uncertainty_pct=50.0, seed=7)
     env = TrackingEnv(cfg)

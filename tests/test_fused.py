@@ -16,7 +16,7 @@ from metarl.rollout import run_closed_loop
 
 
 def gains(path, **direct):
-    return ControllersConfig(cgan_checkpoint=str(path), direct=DirectConfig(record_every=5, monitor_every=3, **direct))
+    return ControllersConfig(cgan_checkpoint=str(path), direct_paper=DirectConfig(record_every=5, monitor_every=3, **direct))
 
 
 def env_config(batch=2, steps=400, **kw):
@@ -46,7 +46,7 @@ def test_fused_loop_equals_the_module_chain(checkpoint, case):
     env_kw, direct = CASES[case]
     cfg, g = env_config(**env_kw), gains(checkpoint, **direct)
     env = TrackingEnv(cfg)
-    loop, policy = make_closed_loop("direct", env, g)
+    loop, policy = make_closed_loop("direct_paper", env, g)
     chain = run_closed_loop(loop, policy, progress=False, log_every=3, chunk=64)
     fused = FusedDirectLoop(TrackingEnv(cfg), g).run(progress=False, log_every=3, chunk=64)
     assert chain.shape == fused.shape == (2, 134)
@@ -75,8 +75,8 @@ def test_fused_metrics_match_the_chain_through_run_controller(checkpoint):
     from metarl.metrics import MetricsConfig
 
     cfg, g = env_config(steps=300, events=EventsConfig(load_time=0.1)), gains(checkpoint)
-    _, chain = run_controller("direct", cfg, g, MetricsConfig(), progress=False, engine="modules")
-    _, fused = run_controller("direct", cfg, g, MetricsConfig(), progress=False, engine="auto")
+    _, chain = run_controller("direct_paper", cfg, g, MetricsConfig(), progress=False, engine="modules")
+    _, fused = run_controller("direct_paper", cfg, g, MetricsConfig(), progress=False, engine="auto")
     assert set(chain) == set(fused)
     for m in chain:
         torch.testing.assert_close(fused[m], chain[m], rtol=1e-9, atol=1e-12)
@@ -85,7 +85,7 @@ def test_fused_metrics_match_the_chain_through_run_controller(checkpoint):
 def test_fused_divergence_names_the_same_time_and_keeps_the_log(checkpoint, tmp_path):
     cfg, g = env_config(steps=2000, max_velocity=4.0), gains(checkpoint)
     errors = []
-    for run in (lambda env: run_closed_loop(*make_closed_loop("direct", env, g), progress=False),
+    for run in (lambda env: run_closed_loop(*make_closed_loop("direct_paper", env, g), progress=False),
                 lambda env: FusedDirectLoop(env, g).run(progress=False, partial_log_path=tmp_path / "partial.pt")):
         with pytest.raises(SimulationDiverged) as info:
             run(TrackingEnv(cfg))
@@ -102,15 +102,16 @@ def test_fused_divergence_names_the_same_time_and_keeps_the_log(checkpoint, tmp_
 def test_engine_choice_and_unsupported_loops(checkpoint):
     g = gains(checkpoint)
     torch_env, mujoco_env = TrackingEnv(env_config()), TrackingEnv(dataclasses.replace(env_config(), backend="mujoco"))
-    assert resolve_engine("auto", "direct", torch_env, g) == "fused"
-    assert resolve_engine("auto", "direct", mujoco_env, g) == "modules"
+    assert resolve_engine("auto", "direct_paper", torch_env, g) == "fused"
+    assert resolve_engine("auto", "direct_paper", mujoco_env, g) == "modules"
     assert resolve_engine("auto", "baseline", torch_env, g) == "modules"
-    assert resolve_engine("auto", "direct", torch_env, g, replay_history=True) == "modules"
+    assert resolve_engine("auto", "direct", torch_env, g) == "modules"  # the windowed latent law runs in the module chain only
+    assert resolve_engine("auto", "direct_paper", torch_env, g, replay_history=True) == "modules"
     with pytest.raises(ValueError, match="unknown engine"):
-        resolve_engine("jit", "direct", torch_env, g)
+        resolve_engine("jit", "direct_paper", torch_env, g)
     with pytest.raises(ValueError, match="torch backend"):
-        resolve_engine("fused", "direct", mujoco_env, g)
-    with pytest.raises(ValueError, match="direct controller only"):
+        resolve_engine("fused", "direct_paper", mujoco_env, g)
+    with pytest.raises(ValueError, match="direct controller \(direct_paper\) only"):
         resolve_engine("fused", "indirect", torch_env, g)
     faulty = TrackingEnv(dataclasses.replace(env_config(), fault=FaultConfig(kind="actuator", time=0.1)))
     with pytest.raises(ValueError, match="injected faults"):

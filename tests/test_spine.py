@@ -143,7 +143,7 @@ def test_p2p_recipe_plans_tracks_and_draws(tmp_path):
     script = str(root / "recipes" / "spine_p2p.py")
     small = [f"cgan_cache={tmp_path / 'cache'}", "cgan_data.n_samples=200", "cgan_train.steps=100"]  # a small CGAN: the plumbing, not its quality
     for args, figs in [(["t_final=3.0", "plan.obstacle=null"], ("F_OSC_Mark", "F_OSC_Flex", "F_OSC_Ext", "F_P2POSC_q")),
-                       (["mode=P2PREG", "reg_reach_time=1.0", "t_final=2.0", "plan.obstacle=null", "controllers=[direct]"], ("F_REG", "F_P2PREG_q"))]:
+                       (["mode=P2PREG", "reg_reach_time=1.0", "t_final=2.0", "plan.obstacle=null", "controllers=[direct_paper]"], ("F_REG", "F_P2PREG_q"))]:
         out = tmp_path / ("reg" if "mode=P2PREG" in args else "osc")
         res = subprocess.run([sys.executable, script, *args, *small, "progress=false", "logger.backend=none", f"hydra.run.dir={out}"], cwd=tmp_path,
                              capture_output=True, text=True, timeout=600)
@@ -152,7 +152,7 @@ def test_p2p_recipe_plans_tracks_and_draws(tmp_path):
             assert (out / f"{fig}.png").stat().st_size > 10_000
         mode = "P2PREG" if "mode=P2PREG" in args else "P2POSC"
         result = json.loads((out / f"{mode}.json").read_text())
-        for name in (("direct",) if mode == "P2PREG" else ("rise", "direct")):
+        for name in (("direct_paper",) if mode == "P2PREG" else ("rise", "direct_paper")):
             summary = result["summary"][name]
             assert summary["marker_rms_mm"] < 5.0 and max(summary["rms_error_deg"]) < 2.0
             assert (out / f"log_{mode}_{name}.pt").is_file()

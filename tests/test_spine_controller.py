@@ -111,13 +111,13 @@ def test_direct_on_the_spine_two_plants_adapt_as_each_alone(spine_cgan):
     gains = SpineControllerConfig(cgan_checkpoint=str(ckpt))
     cfg = SpineEnvConfig(batch_size=2, uncertainty_pct=20.0, seed=5, t_final=0.4, load_time=0.2)
     lk = (keys.LATENT_Z, ACTIVATION, keys.POS, keys.CRITIC_V)
-    loop, policy = make_spine_loop(cfg, "direct", gains)
+    loop, policy = make_spine_loop(cfg, "direct_paper", gains)
     both = run_closed_loop(loop, policy, log_keys=lk, progress=False)
     assert float(both[keys.LATENT_Z].abs().max()) > 1e-4  # z adapts
     assert not torch.allclose(both[keys.LATENT_Z][0], both[keys.LATENT_Z][1])
     factors = loop.base_env.factors
     for i in range(2):
-        single, policy1 = make_spine_loop(dataclasses.replace(cfg, batch_size=1), "direct", gains)
+        single, policy1 = make_spine_loop(dataclasses.replace(cfg, batch_size=1), "direct_paper", gains)
         single.base_env.set_factors({k: v[i : i + 1] for k, v in factors.items()})
         alone = run_closed_loop(single, policy1, log_keys=lk, progress=False)
         for key in lk:  # the generator runs in float32, whose batched kernels round unlike one row's (as on the manipulator)
@@ -131,9 +131,9 @@ def test_spine_controller_settings_are_checked(spine_cgan):
     with pytest.raises(ValueError, match="unknown spine controller"):
         make_spine_loop(cfg, "oracle")
     with pytest.raises(ValueError, match="cgan_checkpoint"):
-        make_spine_loop(cfg, "direct")
+        make_spine_loop(cfg, "direct_paper")
     with pytest.raises(FileNotFoundError, match="no CGAN checkpoint"):
-        make_spine_loop(cfg, "direct", SpineControllerConfig(cgan_checkpoint="/nonexistent/cgan.pt"))
+        make_spine_loop(cfg, "direct_paper", SpineControllerConfig(cgan_checkpoint="/nonexistent/cgan.pt"))
     with pytest.raises(ValueError, match="z_init"):
         make_spine_loop(cfg, "cgan_z0", SpineControllerConfig(cgan_checkpoint=str(ckpt), z_init=[0.0]))
     loop, _ = make_spine_loop(cfg, "rise")
@@ -158,16 +158,16 @@ def test_spine_recipe_writes_table_figures_and_logs(tmp_path, spine_cgan):
     assert res.returncode == 0, res.stderr[-3000:]
     assert sorted(p.name for p in cache.iterdir() if p.suffix == ".pt") == before  # the cached data set and CGAN were reused
     table = (out / "table_spine.md").read_text()
-    assert "FE RMS once re-converged" in table and all(f"| {c} |" in table for c in ("rise", "cgan_z0", "direct"))
+    assert "FE RMS once re-converged" in table and all(f"| {c} |" in table for c in ("rise", "cgan_z0", "direct_paper", "direct"))
     for fig in ("F_FE_q", "F_FE_Flex", "F_FE_Ext", "F_FE_z", "F_FE_error"):
         assert (out / f"{fig}.png").stat().st_size > 10_000
-    for c in ("rise", "cgan_z0", "direct"):
+    for c in ("rise", "cgan_z0", "direct_paper"):
         log = torch.load(out / f"log_spine_{c}.pt", weights_only=True)
         assert log["muscle/activation"].shape == (1, 160, 162)
-    assert torch.load(out / "log_spine_direct.pt", weights_only=True)["latent/z"].shape == (1, 160, 2)
+    assert torch.load(out / "log_spine_direct_paper.pt", weights_only=True)["latent/z"].shape == (1, 160, 2)
     # the logger's FE tracking error and z, every 100 control periods, are the logged ones
-    log = torch.load(out / "log_spine_direct.pt", weights_only=True)
-    scalars = out / "csv" / "spine" / "scalars" / "spine" / "direct"
+    log = torch.load(out / "log_spine_direct_paper.pt", weights_only=True)
+    scalars = out / "csv" / "spine" / "scalars" / "spine" / "direct_paper"
     err = np.loadtxt(scalars / "tracking_error_0.csv", delimiter=",")
     np.testing.assert_array_equal(err[:, 0], np.arange(0, 800, 100))
     idx = err[:, 0].astype(int) // 5
@@ -202,7 +202,7 @@ def test_point_to_point_references_are_plans_and_holds():
 
 
 @SPINE_CGAN
-@pytest.mark.parametrize("controller", ["rise", "direct"])
+@pytest.mark.parametrize("controller", ["rise", "direct_paper"])
 def test_fused_spine_loop_equals_the_module_chain(spine_cgan, controller):
     from metarl.envs.spine_env import MARKERS
     from metarl.fused.spine import FusedSpineLoop
@@ -216,7 +216,7 @@ def test_fused_spine_loop_equals_the_module_chain(spine_cgan, controller):
     chain = run_closed_loop(*make_spine_loop(cfg, controller, gains), log_keys=lk, progress=False, log_every=3, chunk=64)
     fused = FusedSpineLoop(cfg, controller, gains).run(log_keys=lk, progress=False, log_every=3, chunk=64)
     assert set(chain.keys(True, True)) == set(fused.keys(True, True)) and chain.shape == fused.shape == (2, 84)
-    if controller == "direct":
+    if controller == "direct_paper":
         assert float(fused[keys.LATENT_Z].abs().max()) > 1e-4  # z adapts
     for key in chain.keys(True, True):
         atol = 1e-12 if key == keys.REPLAY_LAMBDA_MIN else 1e-8  # lambda_min ~1e-8 of lambda_max: rounding relative to lambda_max
@@ -232,8 +232,8 @@ def test_fused_spine_divergence_names_the_time_as_the_chain(spine_cgan):
     gains = SpineControllerConfig(cgan_checkpoint=str(ckpt))
     cfg = SpineEnvConfig(t_final=1.0, max_angle=0.05)  # the flexion reaches 0.05 rad within ~0.1 s
     errors = []
-    for run in (lambda: run_closed_loop(*make_spine_loop(cfg, "direct", gains), progress=False),
-                lambda: FusedSpineLoop(cfg, "direct", gains).run(progress=False)):
+    for run in (lambda: run_closed_loop(*make_spine_loop(cfg, "direct_paper", gains), progress=False),
+                lambda: FusedSpineLoop(cfg, "direct_paper", gains).run(progress=False)):
         with pytest.raises(SimulationDiverged) as info:
             run()
         errors.append(info.value)

@@ -18,11 +18,11 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.xdist_group("sweeps")  # one worker builds the sweep the tests share
 P_VALUES = (10, 40)
-METRIC = "metrics/summary/sim1/direct/J_p"
+METRIC = "metrics/summary/sim1/direct_paper/J_p"
 
 
 def tiny(checkpoint) -> list[str]:
-    return ["controllers=[direct]", "simulations=[sim1]", "population.n_plants=0", "env.t_final=1.5", "load_time=0.75", "progress=false",
+    return ["controllers=[direct_paper]", "simulations=[sim1]", "population.n_plants=0", "env.t_final=1.5", "load_time=0.75", "progress=false",
             "workers=1", "logger.every=50", f"gains.cgan_checkpoint={checkpoint}"]
 
 
@@ -35,7 +35,7 @@ def recipe(*overrides, cwd, env=None):
 def sweep(checkpoint, tmp_path_factory):
     """A joblib sweep over the replay size p (CSV logger)."""
     tmp = tmp_path_factory.mktemp("sweep")
-    res = recipe("-m", *tiny(checkpoint), "logger.backend=csv", "gains.direct.replay_size=" + ",".join(map(str, P_VALUES)),
+    res = recipe("-m", *tiny(checkpoint), "logger.backend=csv", "gains.direct_paper.replay_size=" + ",".join(map(str, P_VALUES)),
                  f"hydra.sweep.dir={tmp / 'joblib'}", cwd=tmp)
     assert res.returncode == 0, res.stderr[-3000:]
     return tmp / "joblib"
@@ -43,13 +43,13 @@ def sweep(checkpoint, tmp_path_factory):
 
 def run_of(sweep_dir: Path, p: int) -> Path:
     for overrides in sweep_dir.glob("*/.hydra/overrides.yaml"):
-        if f"gains.direct.replay_size={p}" in yaml.safe_load(overrides.read_text()):
+        if f"gains.direct_paper.replay_size={p}" in yaml.safe_load(overrides.read_text()):
             return overrides.parent.parent
     raise AssertionError(f"no run with p = {p} in {sweep_dir}")
 
 
 def j_p(run_dir: Path) -> float:
-    return json.loads((run_dir / "metrics.json").read_text())["summary"]["sim1/direct"]["J_p"]["mean"]
+    return json.loads((run_dir / "metrics.json").read_text())["summary"]["sim1/direct_paper"]["J_p"]["mean"]
 
 
 def test_joblib_sweep_runs_every_value_and_matches_a_single_run(sweep, checkpoint, tmp_path):
@@ -59,7 +59,7 @@ def test_joblib_sweep_runs_every_value_and_matches_a_single_run(sweep, checkpoin
     assert values[P_VALUES[0]] != values[P_VALUES[1]]  # p reaches the controller
     # the same config outside a sweep (default logger: wandb, offline) gives the same numbers
     env = {k: v for k, v in os.environ.items() if not k.startswith("WANDB_")}  # the recipe's own default, not the suite's
-    res = recipe(*tiny(checkpoint), f"gains.direct.replay_size={P_VALUES[1]}", f"hydra.run.dir={tmp_path / 'single'}", cwd=tmp_path, env=env)
+    res = recipe(*tiny(checkpoint), f"gains.direct_paper.replay_size={P_VALUES[1]}", f"hydra.run.dir={tmp_path / 'single'}", cwd=tmp_path, env=env)
     assert res.returncode == 0, res.stderr[-3000:]
     assert j_p(tmp_path / "single") == values[P_VALUES[1]]
     # wandb ran offline: its history holds the same per-step scalars as the CSV logger of the sweep's run
@@ -67,18 +67,18 @@ def test_joblib_sweep_runs_every_value_and_matches_a_single_run(sweep, checkpoin
 
     offline = list((tmp_path / "single" / "wandb").glob("offline-run-*"))
     assert len(offline) == 1 and not list((tmp_path / "single" / "wandb").glob("run-*"))  # offline-run-*, never an online run-*
-    rows = [r for r in read_wandb_history(offline[0]) if "sim1/direct/td_error" in r]
-    csv_rows = list(csv.reader(open(run_of(sweep, P_VALUES[1]) / "csv" / "manipulator" / "scalars" / "sim1" / "direct" / "td_error.csv")))
+    rows = [r for r in read_wandb_history(offline[0]) if "sim1/direct_paper/td_error" in r]
+    csv_rows = list(csv.reader(open(run_of(sweep, P_VALUES[1]) / "csv" / "manipulator" / "scalars" / "sim1" / "direct_paper" / "td_error.csv")))
     assert len(rows) == len(csv_rows) == 30  # 1.5 s / (50 ms)
     for r, (step, value) in zip(rows, csv_rows):
-        assert r["sim1/direct/step"] == int(step) and r["sim1/direct/td_error"] == pytest.approx(float(value), rel=1e-12, abs=1e-15)
+        assert r["sim1/direct_paper/step"] == int(step) and r["sim1/direct_paper/td_error"] == pytest.approx(float(value), rel=1e-12, abs=1e-15)
 
 
 def test_csv_scalars_are_the_logged_closed_loop(sweep):
     run = run_of(sweep, P_VALUES[0])
-    log = torch.load(run / "log_sim1_direct.pt", weights_only=True)
+    log = torch.load(run / "log_sim1_direct_paper.pt", weights_only=True)
     every = int(log["every"])
-    scalars = run / "csv" / "manipulator" / "scalars" / "sim1" / "direct"
+    scalars = run / "csv" / "manipulator" / "scalars" / "sim1" / "direct_paper"
 
     def read(name):
         rows = list(csv.reader(open(scalars / f"{name}.csv")))
@@ -97,7 +97,7 @@ def test_csv_scalars_are_the_logged_closed_loop(sweep):
 
 def test_replay_history_is_a_fifo_of_the_offered_points(sweep):
     for p in P_VALUES:
-        h = torch.load(run_of(sweep, p) / "replay_sim1_direct.pt", weights_only=True)
+        h = torch.load(run_of(sweep, p) / "replay_sim1_direct_paper.pt", weights_only=True)
         assert int(h["p"]) == p
         t_off = h["offered/t"][:, 0].numpy()
         np.testing.assert_allclose(t_off, np.arange(len(t_off)) * int(h["record_every"]) * float(h["dt"]), atol=1e-9)
@@ -112,7 +112,7 @@ def test_replay_history_is_a_fifo_of_the_offered_points(sweep):
 
 
 def test_sweep_summary_command_writes_table_and_plot(sweep):
-    cmd = [sys.executable, "-m", "metarl.sweeps", str(sweep), "--x", "gains.direct.replay_size", "--metric", METRIC]
+    cmd = [sys.executable, "-m", "metarl.sweeps", str(sweep), "--x", "gains.direct_paper.replay_size", "--metric", METRIC]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
     table = (sweep / "summary.md").read_text()
@@ -121,7 +121,7 @@ def test_sweep_summary_command_writes_table_and_plot(sweep):
     rows = list(csv.DictReader(open(sweep / "summary.csv")))
     assert sorted(float(r[METRIC]) for r in rows) == sorted(j_p(run_of(sweep, p)) for p in P_VALUES)
     assert (sweep / f"summary_{METRIC.replace('/', '_')}.png").stat().st_size > 10_000
-    for args, message in [(["--metric", "metrics/summary/sim1/direct/nope"], "no metric"),
+    for args, message in [(["--metric", "metrics/summary/sim1/direct_paper/nope"], "no metric"),
                           (["--x", "gains.rise.k", "--metric", METRIC], "was not swept")]:
         res = subprocess.run([sys.executable, "-m", "metarl.sweeps", str(sweep), *args], capture_output=True, text=True, timeout=300)
         assert res.returncode != 0 and message in res.stderr
@@ -164,7 +164,7 @@ def test_ray_launcher_on_a_local_cluster_gives_the_joblib_numbers(sweep, checkpo
     assert start.returncode == 0, start.stderr[-2000:]
     try:
         res = recipe("-m", "hydra/launcher=ray_cluster", *tiny(checkpoint), "logger.backend=none",
-                     "gains.direct.replay_size=" + ",".join(map(str, P_VALUES)), f"hydra.sweep.dir={tmp_path / 'ray'}", cwd=tmp_path,
+                     "gains.direct_paper.replay_size=" + ",".join(map(str, P_VALUES)), f"hydra.sweep.dir={tmp_path / 'ray'}", cwd=tmp_path,
                      env={**env, "RAY_ADDRESS": f"127.0.0.1:{port}"})
         assert res.returncode == 0, res.stderr[-3000:]
     finally:
