@@ -103,7 +103,7 @@ def policy_chain(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tuple[T
             ekf, memory = make_ekf_modules(env.plant, env.nominal.expand(B, -1), cfg.ekf, dt)
             chain += [ekf, make_indirect_latent(adaptor), make_adaptive_cgan_policy(cgan, dt, cfg.generator_refresh)]
             after_rise = [memory]
-            state.update(ekf_state(env.plant, B))
+            state.update(ekf_state(env.plant, B, cfg.ekf))
             state.update(adaptive_cgan_state(cgan, B))
         else:
             before, after_rise, ff_state = cgan_feedforward(name, cgan, z_init, n, dt, cfg.direct_paper, cfg.generator_refresh, cfg.direct)

@@ -313,3 +313,33 @@ def plot_marker_paths(tracked, desired, names: list[str], path, title: str = "")
     ax.legend(fontsize=8)
     fig.tight_layout()
     _save(fig, path)
+
+
+def plot_critic_gradient(studies: dict, path) -> None:
+    """The paper's critic's dV-hat/dz against the twin plants' -dJ_period/dz (both scaled to unit norm per
+    time), one row per run, one column per latent component, and their direction cosine over time."""
+    lz = next(iter(studies.values()))["critic"].shape[-1]
+    fig, axes = plt.subplots(len(studies), lz + 1, figsize=(4.2 * (lz + 1), 2.8 * len(studies)), squeeze=False)
+    for i, (label, s) in enumerate(studies.items()):
+        t = s["t"].numpy()
+        crit = s["critic"] / s["critic"].norm(dim=-1, keepdim=True).clamp(min=1e-300)
+        fd = s["fd"] / s["fd"].norm(dim=-1, keepdim=True).clamp(min=1e-300)
+        for j in range(lz):
+            ax = axes[i, j]
+            ax.plot(t, crit[:, j].numpy(), "o-", color="tab:brown", lw=1.0, label="critic dV/dz (unit)")
+            ax.plot(t, fd[:, j].numpy(), "s--", color="k", lw=1.0, label="-dJ_period/dz, twin plants (unit)")
+            ax.axhline(0, color="gray", lw=0.5)
+            ax.set_ylim(-1.1, 1.1)
+            ax.set_title(f"{label}: z_{j + 1}", fontsize=9)
+            ax.grid(alpha=0.3)
+        ax = axes[i, lz]
+        ax.plot(t, s["cosine"].numpy(), "o-", color="tab:blue", lw=1.0)
+        ax.axhline(0, color="gray", lw=0.5)
+        ax.set_ylim(-1.05, 1.05)
+        ax.set_title(f"{label}: direction cosine", fontsize=9)
+        ax.grid(alpha=0.3)
+    for ax in axes[-1]:
+        ax.set_xlabel("t (s)")
+    axes[0, 0].legend(fontsize=7, frameon=False)
+    fig.tight_layout()
+    _save(fig, path)

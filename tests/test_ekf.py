@@ -20,7 +20,7 @@ def test_ekf_converges_on_a_noise_free_run_without_disturbance():
     env = TrackingEnv(cfg)
     log, _ = run_controller("oracle", cfg, ControllersConfig(), MetricsConfig(), progress=False)
     x, u = log["x"], log["action"]
-    ekf = EKFIdentifier(env.plant, env.nominal.expand(3, -1), EKFConfig(), env.dt)
+    ekf = EKFIdentifier(env.plant, env.nominal.expand(3, -1), EKFConfig(disturbance="none"), env.dt)
     B, T = x.shape[:2]
     mean, cov, up = torch.zeros(B, 12, dtype=torch.float64), torch.zeros(B, 12, 12, dtype=torch.float64), torch.zeros(B, 2, dtype=torch.float64)
     start_err = None

@@ -194,6 +194,8 @@ def fused_unsupported(name: str, env: TrackingEnv, cfg, replay_history: bool = F
         problems.append(f"it needs the torch backend (got {env.cfg.backend!r})")
     if not isinstance(env.plant, Manipulator2DoF):
         problems.append(f"it needs the 2-DoF manipulator (got plant {env.plant.name!r})")
+    if name == "direct_paper" and cfg.direct_paper.probe_std > 0:
+        problems.append("it has no probing noise (got direct_paper.probe_std > 0)")
     if env.fault.active_kind:
         problems.append(f"it has no injected faults (got {env.cfg.fault.kind!r})")
     if cfg.rise.beta_rate > 0:

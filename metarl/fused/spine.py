@@ -43,8 +43,8 @@ class FusedSpineLoop:
 
         if controller not in SPINE_FUSED:
             raise ValueError(f"engine='fused' runs the spine controllers {SPINE_FUSED}, not {controller!r}; use engine='modules'")
-        if gains.rise.beta_rate > 0:
-            raise ValueError("engine='fused' needs a fixed RISE beta (got rise.beta_rate > 0); use engine='modules'")
+        if gains.rise.beta_rate > 0 or gains.direct_paper.probe_std > 0:
+            raise ValueError("engine='fused' needs a fixed RISE beta and no probing noise (got rise.beta_rate or direct_paper.probe_std > 0); use engine='modules'")
         loop, policy = make_spine_loop(env_cfg, controller, gains)  # every gain and shape checked as for the chain
         found = {type(m.module): m.module for m in policy.module}
         self.env, self.controller = loop.base_env, controller
@@ -129,9 +129,10 @@ def spine_engine(engine: str, controller: str, gains) -> str:
 
     if engine not in ENGINES:
         raise ValueError(f"unknown engine {engine!r}; choose one of {ENGINES}")
-    fits = controller in SPINE_FUSED and gains.rise.beta_rate == 0
+    fits = controller in SPINE_FUSED and gains.rise.beta_rate == 0 and gains.direct_paper.probe_std == 0
     if engine == "fused" and not fits:
-        raise ValueError(f"engine='fused' runs the spine controllers {SPINE_FUSED} with a fixed RISE beta, not {controller!r}; use engine='modules' or 'auto'")
+        raise ValueError(f"engine='fused' runs the spine controllers {SPINE_FUSED} with a fixed RISE beta and no probing noise, not {controller!r}; "
+                         "use engine='modules' or 'auto'")
     return "fused" if engine == "fused" or (engine == "auto" and fits) else "modules"
 
 

@@ -6,7 +6,10 @@ uncertain parameters together from the measured joint positions. Its state is
 
     s = [q, q_dot, theta / theta_nominal]            (2n + P, P = the plant's uncertain parameters)
 
-and its model the plant's own discretisation (semi-implicit Euler, the env's integrator):
+(with ``disturbance="random_walk"`` augmented by a per-joint input disturbance d-hat,
+s = [q, q_dot, theta / theta_nominal, d-hat], a random walk: the standard disturbance-observer
+augmentation of a Kalman filter, so that a disturbance such as eq5.2 is not mistaken for a
+parameter error) and its model the plant's own discretisation (semi-implicit Euler, the env's integrator):
 q_dot' = q_dot + dt f(q, q_dot, u, theta), q' = q + dt q_dot', theta' = theta (a random walk
 with small process noise, so a payload step can be followed). The Jacobian F = ds'/ds is
 taken by forward differences in one batched model evaluation (torch.func.jacfwd was ~100x
@@ -33,6 +36,9 @@ from metarl.envs.plant import EulerLagrangePlant
 from metarl.modules.td import TensorModule
 
 
+EKF_DISTURBANCES = ("none", "random_walk")
+
+
 @dataclass
 class EKFConfig:
     """Noise models and limits of the EKF identifier."""
@@ -53,6 +59,12 @@ class EKFConfig:
     """lower clamp of theta / theta_nominal"""
     theta_max: float = 3.0
     """upper clamp of theta / theta_nominal"""
+    disturbance: str = "random_walk"
+    """none (the model has no disturbance: eq5.2 biases theta-hat) or random_walk (a per-joint input disturbance state)"""
+    disturbance_std: float = 1.0
+    """process noise std of the disturbance state per step (N m): d of eq5.2 moves by up to 0.8 N m per 1 ms"""
+    disturbance_init_std: float = 10.0
+    """initial std of the disturbance state (N m)"""
 
     def __post_init__(self):
         for name in ("meas_std", "pos_std", "vel_std", "param_std", "param_init_std"):
@@ -63,6 +75,16 @@ class EKFConfig:
             raise ValueError(f"ekf.fading must be in (0, 1], got {self.fading}")
         if not 0 < self.theta_min < 1 < self.theta_max:
             raise ValueError(f"ekf needs 0 < theta_min < 1 < theta_max, got {self.theta_min}, {self.theta_max}")
+        if self.disturbance not in EKF_DISTURBANCES:
+            raise ValueError(f"ekf.disturbance must be one of {EKF_DISTURBANCES}, got {self.disturbance!r}")
+        for name in ("disturbance_std", "disturbance_init_std"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"ekf.{name} must be finite and > 0, got {v}")
+
+    def state_size(self, n_dof: int, n_params: int) -> int:
+        """2 n + P, plus n with the disturbance state."""
+        return 2 * n_dof + n_params + (n_dof if self.disturbance == "random_walk" else 0)
 
 
 class EKFIdentifier(nn.Module):
@@ -77,9 +99,12 @@ class EKFIdentifier(nn.Module):
         self.idx = torch.tensor([plant.param_names.index(name) for name in plant.uncertain])
         self.P = len(plant.uncertain)
         self.nominal = nominal.to(torch.float64)
-        q = torch.cat([torch.full((self.n,), cfg.pos_std**2), torch.full((self.n,), cfg.vel_std**2), torch.full((self.P,), cfg.param_std**2)])
+        self.n_d = self.n if cfg.disturbance == "random_walk" else 0
+        q = torch.cat([torch.full((self.n,), cfg.pos_std**2), torch.full((self.n,), cfg.vel_std**2), torch.full((self.P,), cfg.param_std**2),
+                       torch.full((self.n_d,), cfg.disturbance_std**2)])
         self.Q = torch.diag(q).to(torch.float64)
-        self.P0 = torch.diag(torch.cat([torch.full((self.n,), cfg.meas_std**2), torch.full((self.n,), 1e-2), torch.full((self.P,), cfg.param_init_std**2)])).to(torch.float64)
+        self.P0 = torch.diag(torch.cat([torch.full((self.n,), cfg.meas_std**2), torch.full((self.n,), 1e-2), torch.full((self.P,), cfg.param_init_std**2),
+                                        torch.full((self.n_d,), cfg.disturbance_init_std**2)])).to(torch.float64)
 
     def params(self, ratio: torch.Tensor, nominal: torch.Tensor) -> torch.Tensor:
         """Full parameter tensor with the uncertain columns at ``ratio`` x nominal."""
@@ -90,14 +115,16 @@ class EKFIdentifier(nn.Module):
     def _step(self, s, u, nominal, qd_sign=None):
         """s' for a batch of EKF states (N, S); the dry-friction term is evaluated at ``qd_sign``
         (N, n) when given (its sgn held there), else at q_dot."""
-        n = self.n
-        q, qd, ratio = s[:, :n], s[:, n : 2 * n], s[:, 2 * n :]
+        n, P = self.n, self.P
+        q, qd, ratio, d = s[:, :n], s[:, n : 2 * n], s[:, 2 * n : 2 * n + P], s[:, 2 * n + P :]
         p = self.plant.prepare(self.params(ratio, nominal))
         coulomb = self.plant.coulomb_friction(qd if qd_sign is None else qd_sign, p)
         rhs = u - self.plant.bias_forces(q, qd, p) - coulomb - p["fv"] * qd
+        if self.n_d:
+            rhs = rhs - d  # M q_ddot + h + tau_f + d = u (the env's convention)
         qdd = torch.linalg.solve(self.plant.mass_matrix(q, p), rhs)
         qd_next = qd + self.dt * qdd
-        return torch.cat([q + self.dt * qd_next, qd_next, ratio], -1)
+        return torch.cat([q + self.dt * qd_next, qd_next, ratio, d], -1)
 
     def _predict(self, mean, u):
         """(s-, F = ds'/ds) by one batched evaluation at s and at s + h e_k for every k (forward
@@ -117,7 +144,7 @@ class EKFIdentifier(nn.Module):
         cfg, n = self.cfg, self.n
         B = y.shape[0]
         if bool(is_init.any()):
-            init_mean = torch.cat([y, torch.zeros(B, n, dtype=y.dtype), torch.ones(B, self.P, dtype=y.dtype)], -1)
+            init_mean = torch.cat([y, torch.zeros(B, n, dtype=y.dtype), torch.ones(B, self.P, dtype=y.dtype), torch.zeros(B, self.n_d, dtype=y.dtype)], -1)
             mean = torch.where(is_init, init_mean, mean)
             cov = torch.where(is_init.unsqueeze(-1), self.P0.expand(B, -1, -1), cov)
             u_prev = torch.where(is_init, 0.0, u_prev)
@@ -137,8 +164,8 @@ class EKFIdentifier(nn.Module):
         new_mean = s_pred + (K @ innov.unsqueeze(-1)).squeeze(-1)
         new_cov = P_pred - K @ P_pred[:, :n, :]
         new_cov = 0.5 * (new_cov + new_cov.transpose(-1, -2))
-        ratio = new_mean[:, 2 * n :].clamp(cfg.theta_min, cfg.theta_max)
-        new_mean = torch.cat([new_mean[:, : 2 * n], ratio], -1)
+        ratio = new_mean[:, 2 * n : 2 * n + self.P].clamp(cfg.theta_min, cfg.theta_max)
+        new_mean = torch.cat([new_mean[:, : 2 * n], ratio, new_mean[:, 2 * n + self.P :]], -1)
         theta = self.params(ratio, self.nominal)
         return theta, new_mean, new_cov
 
@@ -161,9 +188,9 @@ def make_ekf_modules(plant: EulerLagrangePlant, nominal: torch.Tensor, cfg: EKFC
     return ekf, memory
 
 
-def ekf_state(plant: EulerLagrangePlant, batch: int) -> dict:
+def ekf_state(plant: EulerLagrangePlant, batch: int, cfg: EKFConfig | None = None) -> dict:
     n, P = plant.n_dof, len(plant.uncertain)
-    S = 2 * n + P
+    S = (cfg or EKFConfig()).state_size(n, P)
     f64 = torch.float64
     return {
         keys.EKF_MEAN: (Unbounded((batch, S), dtype=f64), 0.0),

@@ -78,6 +78,10 @@ class DirectConfig:
     """eq4.14 (the paper's implementable law) or gradient (z = z0 + w^T (e - e(0)))"""
     z_bound: float | None = None
     """project z onto |z_j| <= z_bound (with anti-windup of eq4.14's integral); None = unbounded (the paper)"""
+    probe_std: float = 0.0
+    """std (N m) of a Gaussian probing noise added to the applied u each control period (0 = none, the paper)"""
+    probe_seed: int = 0
+    """seed of the probing noise"""
 
     def __post_init__(self):
         if self.replay_gradient not in REPLAY_GRADIENTS:
@@ -96,6 +100,8 @@ class DirectConfig:
                 raise ValueError(f"direct.{name} must be finite positive values, got {vals}")
         if self.z_bound is not None and not (math.isfinite(self.z_bound) and self.z_bound > 0):
             raise ValueError(f"direct.z_bound must be finite and > 0 (or None), got {self.z_bound}")
+        if not (math.isfinite(self.probe_std) and self.probe_std >= 0):
+            raise ValueError(f"direct_paper.probe_std must be finite and >= 0, got {self.probe_std}")
         if len(self.input_scale) != 5:
             raise ValueError(f"direct.input_scale needs 5 scales (x-tilde, x-tilde_dot, x_d, x_d_dot, u), got {self.input_scale}")
 
@@ -204,8 +210,21 @@ class AdaptorUpdate(nn.Module):
         return v_lambda, next_w, next_integral
 
 
+class ProbingNoise(nn.Module):
+    """u + xi, xi ~ N(0, std^2 I) drawn each control period from a seeded generator: the exploration that
+    makes the critic's action dependence identifiable (Silver et al. 2014), for the analysis of the paper's law."""
+
+    def __init__(self, std: float, seed: int):
+        super().__init__()
+        self.std, self.rng = std, torch.Generator().manual_seed(seed)
+
+    def forward(self, u):
+        return u + self.std * torch.randn(u.shape, generator=self.rng, dtype=u.dtype)
+
+
 def make_direct_modules(cfg: DirectConfig, z_init: torch.Tensor, n_dof: int, dt: float) -> tuple[TensorModule, list[TensorModule]]:
-    """(the module computing z before the CGAN policy, the modules after RISE)."""
+    """(the module computing z before the CGAN policy, the modules after RISE; with ``probe_std`` the
+    probing noise comes first after RISE, so that the critic and the plant see the same u)."""
     if not (math.isfinite(dt) and dt > 0):
         raise ValueError(f"dt must be finite and > 0, got {dt}")
     latent = TensorModule(
@@ -227,7 +246,8 @@ def make_direct_modules(cfg: DirectConfig, z_init: torch.Tensor, n_dof: int, dt:
         in_keys=[keys.CRITIC_FEATURES, keys.CRITIC_V, keys.FF_DU_DZ, keys.REG_E, keys.ADAPT_W, keys.ADAPT_INTEGRAL],
         out_keys=[keys.ADAPT_GRAD, ("next", *keys.ADAPT_W), ("next", *keys.ADAPT_INTEGRAL)],
     )
-    return latent, [critic_module, adaptor]
+    probe = [TensorModule(ProbingNoise(cfg.probe_std, cfg.probe_seed), in_keys=[keys.ACTION], out_keys=[keys.ACTION])] if cfg.probe_std > 0 else []
+    return latent, [*probe, critic_module, adaptor]
 
 
 def direct_state(cfg: DirectConfig, n_dof: int, latent_dim: int, batch: int) -> dict:

@@ -1,0 +1,95 @@
+"""Why the paper's direct law does not adapt here: its critic's dV-hat/dz against the period cost's gradient.
+
+Runs the paper's direct controller (``direct_paper``, eq4.10-eq4.14) on the Table 2 plant without
+events, with and without a probing noise on u, and at each of ``times`` compares the critic's
+period-averaged dV-hat/dz with a central difference of the period cost over twin plants with z
+held at z(t) +- h (metarl.critic_analysis). Writes F_critic_gradient.png and critic_gradient.json.
+
+    python recipes/direct_paper_analysis.py
+    python recipes/direct_paper_analysis.py probe_std=5.0 'times=[2,5,10]'
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import hydra
+from hydra.core.config_store import ConfigStore
+from hydra.core.hydra_config import HydraConfig
+from hydra.utils import to_absolute_path
+from omegaconf import OmegaConf
+
+from metarl.cgan_training import CGANTrainConfig, ensure_cgan
+from metarl.controllers import ControllersConfig
+from metarl.critic_analysis import critic_gradient_study
+from metarl.data.steady_state import SteadyStateDataConfig
+from metarl.envs import TrackingEnvConfig
+from metarl.metrics import write_json
+from metarl.modules.cgan import CGANConfig
+from metarl.plotting import plot_critic_gradient
+
+log = logging.getLogger("direct_paper_analysis")
+
+
+@dataclass
+class DirectPaperAnalysis:
+    """Configuration of the critic-gradient study of the paper's direct law."""
+
+    env: TrackingEnvConfig = field(default_factory=lambda: TrackingEnvConfig(uncertainty_pct=0.0, backend="torch", t_final=20.0))
+    """the plant (Table 2) and reference; no payload, no disturbance"""
+    gains: ControllersConfig = field(default_factory=ControllersConfig)
+    """controller gains (gains.direct_paper: the paper's critic and adaptor)"""
+    times: list[float] = field(default_factory=lambda: [2.0, 4.0, 6.0, 8.0, 10.0, 12.0, 14.0, 16.0, 18.0, 20.0])
+    """times (s) at which the critic's gradient is compared with the finite difference"""
+    h: float = 0.05
+    """step of the central difference in z"""
+    settle: float = 6.0
+    """seconds the twin plants run before their period cost is measured"""
+    probe_std: float = 2.0
+    """std (N m) of the probing noise of the second run"""
+    cgan_data: SteadyStateDataConfig = field(default_factory=lambda: SteadyStateDataConfig(n_samples=40000))
+    """data of the CGAN trained when gains.cgan_checkpoint is not given (the manipulator recipe's)"""
+    cgan_model: CGANConfig = field(default_factory=CGANConfig)
+    """sizes of that CGAN"""
+    cgan_train: CGANTrainConfig = field(default_factory=CGANTrainConfig)
+    """its optimisation"""
+    cgan_cache: str = "checkpoints"
+    """folder caching trained CGANs by a hash of their settings (shared with the manipulator recipe)"""
+    progress: bool = True
+    """show progress bars"""
+
+
+ConfigStore.instance().store(name="direct_paper_analysis", node=DirectPaperAnalysis)
+
+
+def run(cfg: DirectPaperAnalysis, out: Path) -> dict:
+    if cfg.env.batch_size != 1 or not (cfg.h > 0 and cfg.settle > 0 and cfg.probe_std > 0):
+        raise ValueError(f"one plant (env.batch_size=1) and h, settle, probe_std > 0 needed, got {cfg.env.batch_size}, {cfg.h}, {cfg.settle}, {cfg.probe_std}")
+    if cfg.env.events.load_time is not None or cfg.env.events.disturbance:
+        raise ValueError("the critic study runs without events (env.events.load_time=null, env.events.disturbance=false)")
+    gains = cfg.gains
+    if gains.cgan_checkpoint is None:
+        gains = dataclasses.replace(gains, cgan_checkpoint=str(ensure_cgan(cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, to_absolute_path(cfg.cgan_cache), cfg.progress)))
+    out.mkdir(parents=True, exist_ok=True)
+    studies = {}
+    for label, probe in (("no probing", 0.0), (f"probing noise {cfg.probe_std:g} N m", cfg.probe_std)):
+        g = dataclasses.replace(gains, direct_paper=dataclasses.replace(gains.direct_paper, probe_std=probe))
+        studies[label] = critic_gradient_study(cfg.env, g, cfg.times, cfg.h, cfg.settle, cfg.progress)
+    plot_critic_gradient(studies, out / "F_critic_gradient.png")
+    summary = {label: {k: s[k].tolist() for k in ("t", "critic", "fd", "cosine", "z")} for label, s in studies.items()}
+    write_json(summary, out / "critic_gradient.json")
+    for label, s in studies.items():
+        log.info("%s: cosine(dV/dz, -dJ/dz) over time %s", label, [round(float(c), 2) for c in s["cosine"]])
+    return summary
+
+
+@hydra.main(version_base=None, config_name="direct_paper_analysis")
+def main(cfg) -> None:
+    run(OmegaConf.to_object(cfg), Path(HydraConfig.get().runtime.output_dir))
+
+
+if __name__ == "__main__":
+    main()
