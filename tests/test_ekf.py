@@ -37,8 +37,37 @@ def test_ekf_converges_on_a_noise_free_run_without_disturbance():
     assert float((mean[:, :2] - x[:, -1]).abs().max()) < 1e-3
 
 
+def test_ekf_with_the_oscillator_disturbance_converges_under_eq5_2():
+    # the same three plants under the disturbance of eq5.2 (-80 sin 10t, 30 cos 10t), noise free: the EKF
+    # whose model carries d as a harmonic oscillator of unknown frequency (starting at 8 rad/s) finds the
+    # frequency, the disturbance and the parameters; the EKF without a disturbance state does not
+    from metarl.envs.events import EventsConfig
+
+    cfg = TrackingEnvConfig(backend="torch", t_final=16.0, uncertainty_pct=50.0, batch_size=3, seed=5, events=EventsConfig(disturbance=True))
+    env = TrackingEnv(cfg)
+    log, _ = run_controller("oracle", cfg, ControllersConfig(), MetricsConfig(rms_windows=[]), progress=False)
+    x, u = log["x"], log["action"]
+    t = log["t"][0, -1, 0]
+    d_true = torch.stack([-80 * torch.sin(10 * t), 30 * torch.cos(10 * t)])
+    errors = {}
+    for dist in ("none", "oscillator"):
+        ekf_cfg = EKFConfig(disturbance=dist)
+        ekf = EKFIdentifier(env.plant, env.nominal.expand(3, -1), ekf_cfg, env.dt)
+        S = ekf_cfg.state_size(2, 8)
+        mean, cov, up = torch.zeros(3, S, dtype=torch.float64), torch.zeros(3, S, S, dtype=torch.float64), torch.zeros(3, 2, dtype=torch.float64)
+        for k in range(x.shape[1]):
+            theta, mean, cov = ekf(x[:, k], torch.full((3, 1), k == 0), mean, cov, up)
+            up = u[:, k]
+        errors[dist] = (theta[:, :4] / env.base_params[:, :4] - 1).abs().max()
+        if dist == "oscillator":
+            assert float((mean[:, -1].sqrt() - 10.0).abs().max()) < 0.05  # the frequency of eq5.2
+            # d-hat predicts d over the last step (the state is d at the next control period)
+            torch.testing.assert_close(mean[:, 12:14], d_true.expand(3, -1) + 0 * mean[:, 12:14], rtol=0, atol=3.0)
+    assert float(errors["oscillator"]) < 0.03 and float(errors["none"]) > 0.3, errors
+
+
 def test_bad_ekf_config():
-    for bad in ({"meas_std": 0.0}, {"fading": 1.5}, {"theta_min": 1.2}, {"param_std": float("nan")}):
+    for bad in ({"meas_std": 0.0}, {"fading": 1.5}, {"theta_min": 1.2}, {"param_std": float("nan")}, {"disturbance": "colored"}, {"disturbance_std": 0.0}):
         with pytest.raises(ValueError):
             EKFConfig(**bad)
 

@@ -36,7 +36,7 @@ from metarl.envs.plant import EulerLagrangePlant
 from metarl.modules.td import TensorModule
 
 
-EKF_DISTURBANCES = ("none", "random_walk")
+EKF_DISTURBANCES = ("none", "random_walk", "oscillator")
 
 
 @dataclass
@@ -49,7 +49,7 @@ class EKFConfig:
     """process noise std of q per step (rad)"""
     vel_std: float = 1e-2
     """process noise std of q_dot per step (rad/s)"""
-    param_std: float = 1e-4
+    param_std: float = 3e-3
     """process noise std of theta / theta_nominal per step (random walk: follows parameter changes)"""
     param_init_std: float = 0.3
     """initial std of theta / theta_nominal (the prior: +-50 % uniform has std 0.29)"""
@@ -59,12 +59,17 @@ class EKFConfig:
     """lower clamp of theta / theta_nominal"""
     theta_max: float = 3.0
     """upper clamp of theta / theta_nominal"""
-    disturbance: str = "random_walk"
-    """none (the model has no disturbance: eq5.2 biases theta-hat) or random_walk (a per-joint input disturbance state)"""
-    disturbance_std: float = 1.0
-    """process noise std of the disturbance state per step (N m): d of eq5.2 moves by up to 0.8 N m per 1 ms"""
+    disturbance: str = "oscillator"
+    """none (the model has no disturbance: eq5.2 biases theta-hat), random_walk (a per-joint input disturbance state) or
+    oscillator (per joint d, d_dot with d_ddot = -w^2 d, the frequency w^2 one shared state of unknown value)"""
+    disturbance_std: float = 0.05
+    """process noise std of the disturbance state per step (N m; random_walk needs ~5: d of eq5.2 moves by up to 0.8 N m per 1 ms)"""
     disturbance_init_std: float = 10.0
     """initial std of the disturbance state (N m)"""
+    oscillator_omega: float = 8.0
+    """oscillator: initial guess of the disturbance frequency (rad/s)"""
+    oscillator_omega_std: float = 50.0
+    """oscillator: initial std of the squared frequency w^2 (rad^2/s^2)"""
 
     def __post_init__(self):
         for name in ("meas_std", "pos_std", "vel_std", "param_std", "param_init_std"):
@@ -77,14 +82,14 @@ class EKFConfig:
             raise ValueError(f"ekf needs 0 < theta_min < 1 < theta_max, got {self.theta_min}, {self.theta_max}")
         if self.disturbance not in EKF_DISTURBANCES:
             raise ValueError(f"ekf.disturbance must be one of {EKF_DISTURBANCES}, got {self.disturbance!r}")
-        for name in ("disturbance_std", "disturbance_init_std"):
+        for name in ("disturbance_std", "disturbance_init_std", "oscillator_omega", "oscillator_omega_std"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"ekf.{name} must be finite and > 0, got {v}")
 
     def state_size(self, n_dof: int, n_params: int) -> int:
         """2 n + P, plus n with the disturbance state."""
-        return 2 * n_dof + n_params + (n_dof if self.disturbance == "random_walk" else 0)
+        return 2 * n_dof + n_params + {"none": 0, "random_walk": n_dof, "oscillator": 2 * n_dof + 1}[self.disturbance]
 
 
 class EKFIdentifier(nn.Module):
@@ -99,12 +104,16 @@ class EKFIdentifier(nn.Module):
         self.idx = torch.tensor([plant.param_names.index(name) for name in plant.uncertain])
         self.P = len(plant.uncertain)
         self.nominal = nominal.to(torch.float64)
-        self.n_d = self.n if cfg.disturbance == "random_walk" else 0
-        q = torch.cat([torch.full((self.n,), cfg.pos_std**2), torch.full((self.n,), cfg.vel_std**2), torch.full((self.P,), cfg.param_std**2),
-                       torch.full((self.n_d,), cfg.disturbance_std**2)])
+        n = self.n
+        self.n_d = cfg.state_size(n, self.P) - 2 * n - self.P
+        d_q, d_p0 = [torch.full((self.n_d,), cfg.disturbance_std**2)], [torch.full((self.n_d,), cfg.disturbance_init_std**2)]
+        if cfg.disturbance == "oscillator":  # [d, d_dot, w^2]: d_dot scaled by the frequency guess, w^2 nearly constant
+            w0 = cfg.oscillator_omega
+            d_q = [torch.full((n,), cfg.disturbance_std**2), torch.full((n,), (w0 * cfg.disturbance_std) ** 2), torch.tensor([1e-6])]
+            d_p0 = [torch.full((n,), cfg.disturbance_init_std**2), torch.full((n,), (w0 * cfg.disturbance_init_std) ** 2), torch.tensor([cfg.oscillator_omega_std**2])]
+        q = torch.cat([torch.full((n,), cfg.pos_std**2), torch.full((n,), cfg.vel_std**2), torch.full((self.P,), cfg.param_std**2), *d_q])
         self.Q = torch.diag(q).to(torch.float64)
-        self.P0 = torch.diag(torch.cat([torch.full((self.n,), cfg.meas_std**2), torch.full((self.n,), 1e-2), torch.full((self.P,), cfg.param_init_std**2),
-                                        torch.full((self.n_d,), cfg.disturbance_init_std**2)])).to(torch.float64)
+        self.P0 = torch.diag(torch.cat([torch.full((n,), cfg.meas_std**2), torch.full((n,), 1e-2), torch.full((self.P,), cfg.param_init_std**2), *d_p0])).to(torch.float64)
 
     def params(self, ratio: torch.Tensor, nominal: torch.Tensor) -> torch.Tensor:
         """Full parameter tensor with the uncertain columns at ``ratio`` x nominal."""
@@ -116,7 +125,8 @@ class EKFIdentifier(nn.Module):
         """s' for a batch of EKF states (N, S); the dry-friction term is evaluated at ``qd_sign``
         (N, n) when given (its sgn held there), else at q_dot."""
         n, P = self.n, self.P
-        q, qd, ratio, d = s[:, :n], s[:, n : 2 * n], s[:, 2 * n : 2 * n + P], s[:, 2 * n + P :]
+        q, qd, ratio, dist = s[:, :n], s[:, n : 2 * n], s[:, 2 * n : 2 * n + P], s[:, 2 * n + P :]
+        d = dist[:, :n]
         p = self.plant.prepare(self.params(ratio, nominal))
         coulomb = self.plant.coulomb_friction(qd if qd_sign is None else qd_sign, p)
         rhs = u - self.plant.bias_forces(q, qd, p) - coulomb - p["fv"] * qd
@@ -124,7 +134,10 @@ class EKFIdentifier(nn.Module):
             rhs = rhs - d  # M q_ddot + h + tau_f + d = u (the env's convention)
         qdd = torch.linalg.solve(self.plant.mass_matrix(q, p), rhs)
         qd_next = qd + self.dt * qdd
-        return torch.cat([q + self.dt * qd_next, qd_next, ratio, d], -1)
+        if self.cfg.disturbance == "oscillator":  # semi-implicit Euler of d_ddot = -w^2 d
+            d_dot = dist[:, n : 2 * n] - self.dt * dist[:, 2 * n :] * d
+            dist = torch.cat([d + self.dt * d_dot, d_dot, dist[:, 2 * n :]], -1)
+        return torch.cat([q + self.dt * qd_next, qd_next, ratio, dist], -1)
 
     def _predict(self, mean, u):
         """(s-, F = ds'/ds) by one batched evaluation at s and at s + h e_k for every k (forward
@@ -144,7 +157,10 @@ class EKFIdentifier(nn.Module):
         cfg, n = self.cfg, self.n
         B = y.shape[0]
         if bool(is_init.any()):
-            init_mean = torch.cat([y, torch.zeros(B, n, dtype=y.dtype), torch.ones(B, self.P, dtype=y.dtype), torch.zeros(B, self.n_d, dtype=y.dtype)], -1)
+            init_dist = torch.zeros(B, self.n_d, dtype=y.dtype)
+            if cfg.disturbance == "oscillator":
+                init_dist[:, -1] = cfg.oscillator_omega**2
+            init_mean = torch.cat([y, torch.zeros(B, n, dtype=y.dtype), torch.ones(B, self.P, dtype=y.dtype), init_dist], -1)
             mean = torch.where(is_init, init_mean, mean)
             cov = torch.where(is_init.unsqueeze(-1), self.P0.expand(B, -1, -1), cov)
             u_prev = torch.where(is_init, 0.0, u_prev)
