@@ -202,32 +202,25 @@ def summarize_median(values: torch.Tensor) -> dict[str, float]:
 
 def median_table(results: dict[str, dict[str, dict[str, float]]], metrics: list[str], digits: int = 2) -> str:
     """results[column][metric] = summarize_median(...) -> a markdown table "median [lo, hi]", metrics as rows."""
-    cols = list(results)
-    lines = ["| metric | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
-    for m in metrics:
-        cells = []
-        for c in cols:
-            s = results[c].get(m)
-            cells.append("–" if s is None else f"{s['median']:.{digits}f} [{s['lo']:.{digits}f}, {s['hi']:.{digits}f}]")
-        lines.append(f"| {m} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+    return _table(results, metrics, lambda s: f"{s['median']:.{digits}f} [{s['lo']:.{digits}f}, {s['hi']:.{digits}f}]")
 
 
 def markdown_table(results: dict[str, dict[str, dict[str, float]]], metrics: list[str], digits: int = 2) -> str:
     """results[column][metric] = {"mean": ..., "ci95": ...} -> a markdown table, metrics as rows."""
+
+    def cell(s):
+        if s.get("n", 1) > 1 and math.isfinite(s.get("ci95", float("nan"))):
+            return f"{s['mean']:.{digits}f} ± {s['ci95']:.{digits}f}"
+        return f"{s['mean']:.{digits}f}"
+
+    return _table(results, metrics, cell)
+
+
+def _table(results: dict, metrics: list[str], cell) -> str:
     cols = list(results)
     lines = ["| metric | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
     for m in metrics:
-        cells = []
-        for c in cols:
-            s = results[c].get(m)
-            if s is None:
-                cells.append("–")
-            elif s.get("n", 1) > 1 and math.isfinite(s.get("ci95", float("nan"))):
-                cells.append(f"{s['mean']:.{digits}f} ± {s['ci95']:.{digits}f}")
-            else:
-                cells.append(f"{s['mean']:.{digits}f}")
-        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+        lines.append(f"| {m} | " + " | ".join("–" if results[c].get(m) is None else cell(results[c][m]) for c in cols) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -67,3 +67,40 @@ def test_bad_weights_are_rejected():
     log = synthetic_log(torch.zeros(10, 2, dtype=torch.float64), torch.zeros(10, 2, dtype=torch.float64), 0.1)
     with pytest.raises(ValueError, match="one entry per joint"):
         performance(log, 0.1, MetricsConfig(q=[1.0, 1.0, 1.0]))
+
+
+def test_median_ci_and_eta_against_independent_computations():
+    import numpy as np
+    from scipy import stats
+
+    from metarl.metrics import adaptation_efficiency, summarize_median
+
+    g = torch.Generator().manual_seed(0)
+    v = torch.randn(20, generator=g, dtype=torch.float64)
+    s = summarize_median(v)
+    assert s["median"] == pytest.approx(float(np.median(v.numpy())))
+    # the interval [v_(6), v_(15)] of 20 plants covers the median with P = 1 - 2 P(Bin(20, 1/2) <= 5) >= 0.95
+    ranked = np.sort(v.numpy())
+    assert (s["lo"], s["hi"]) == (ranked[5], ranked[14])
+    assert 1 - 2 * stats.binom.cdf(5, 20, 0.5) >= 0.95 > 1 - 2 * stats.binom.cdf(6, 20, 0.5)
+    eta = adaptation_efficiency(torch.tensor([10.0, 5.0, 3.0]), torch.tensor([20.0, 20.0, 3.0]), torch.tensor([0.0, 5.0, 4.0]))
+    assert eta[0] == pytest.approx(0.5) and eta[1] == pytest.approx(1.0) and torch.isnan(eta[2])  # no room between cgan_z0 and the oracle
+
+
+def test_rms_windows_equal_a_direct_computation():
+    from tensordict import TensorDict
+
+    from metarl import keys
+    from metarl.metrics import MetricsConfig, PerformanceAccumulator
+
+    g = torch.Generator().manual_seed(1)
+    T, dt = 400, 0.05
+    t = (torch.arange(T, dtype=torch.float64) * dt).view(1, T, 1).expand(2, T, 1)
+    x = torch.randn(2, T, 2, generator=g, dtype=torch.float64)
+    chunk = TensorDict({keys.TIME: t, keys.POS: x, keys.REF_POS: torch.zeros_like(x), keys.ACTION: torch.zeros_like(x)}, batch_size=[2, T])
+    acc = PerformanceAccumulator(MetricsConfig(rms_windows=[[5.0, 12.0]]), dt)
+    acc.update(chunk[:, :150])
+    acc.update(chunk[:, 150:])  # a window split across chunks
+    inside = (t[0, :, 0] >= 5.0 - 1e-9) & (t[0, :, 0] < 12.0 - 1e-9)
+    expected = x[:, inside].pow(2).mean((-1, -2)).sqrt()
+    torch.testing.assert_close(acc.result()["rms_5_12"], expected, rtol=1e-12, atol=0)
