@@ -20,9 +20,9 @@ from metarl.modules.oracle import make_oracle_feedforward
 from metarl.modules.rise import RISEConfig, make_rise_module, rise_state
 from metarl.modules.rise_nn import RISENNConfig, make_nn_feedforward, nn_state
 
-CONTROLLERS = ("rise", "oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_best", "direct", "direct_paper", "indirect")
+CONTROLLERS = ("rise", "oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_best", "cgan_ideal", "direct", "direct_paper", "indirect")
 ADAPTIVE = ("direct", "direct_paper", "indirect")  # the controllers that adapt z online
-CGAN_CONTROLLERS = ("cgan_z0", "cgan_best", *ADAPTIVE)  # the controllers that need a trained CGAN
+CGAN_CONTROLLERS = ("cgan_z0", "cgan_best", "cgan_ideal", *ADAPTIVE)  # the controllers that need a trained CGAN
 
 
 @dataclass
@@ -68,7 +68,8 @@ def policy_chain(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tuple[T
     baseline = error -> NN feedforward -> RISE with adaptive beta; cgan_z0 = error -> CGAN
     policy with z fixed at 0 -> RISE; cgan_best = the same with z fixed at the best z for each
     true plant (found with the generator fixed against the plant's exact C_uss on the
-    reference: what perfect adaptation could reach); direct = error -> z-hat (+ dither) -> CGAN
+    reference); cgan_ideal = the best z, switched to the loaded plant's best z at the payload step
+    (what perfect, instantaneous adaptation of z could reach: the ceiling of any latent law); direct = error -> z-hat (+ dither) -> CGAN
     policy -> RISE -> the windowed latent adaptation (metarl.modules.latent_window); direct_paper =
     error -> z from the adaptor (eq4.14) -> CGAN policy -> RISE -> critic with continuous TD and
     replay (eq4.10) -> adaptor weights (eq4.12); indirect = error -> EKF theta-hat -> adaptor psi_w -> z -> CGAN policy
@@ -94,8 +95,14 @@ def policy_chain(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tuple[T
             raise ValueError(f"controller {name!r} needs gains.cgan_checkpoint (train one with recipes/train_cgan.py)")
         cgan, meta = load_cgan(cfg.cgan_checkpoint)
         z_init = torch.zeros(B, cgan.cfg.latent_dim, dtype=torch.float64)
-        if name == "cgan_best":
+        if name in ("cgan_best", "cgan_ideal"):
             z_init = best_latent_for(env, cgan)
+        if name == "cgan_ideal" and env.cfg.events.load_time is not None:
+            from metarl.modules.cgan_policy import make_switched_latent
+
+            loaded = TrackingEnv(dataclasses.replace(env.cfg, batch_size=B))
+            loaded.set_params(env.events.loaded(env.base_params))
+            chain.append(make_switched_latent(z_init, best_latent_for(loaded, cgan), env.cfg.events.load_time))
         if name == "indirect":
             from metarl.modules.indirect import ensure_latent_adaptor, make_indirect_latent
 

@@ -23,6 +23,7 @@ STYLES = {
     "oracle": dict(color="tab:gray", ls=":"),
     "cgan_z0": dict(color="tab:cyan", ls="--"),
     "cgan_best": dict(color="tab:red", ls="--"),
+    "cgan_ideal": dict(color="tab:pink", ls=":"),
 }
 
 

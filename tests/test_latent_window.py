@@ -158,3 +158,24 @@ def test_two_plants_in_one_batch_adapt_as_each_alone(checkpoint):
         log1, m1 = run_controller("direct", one, gains, MetricsConfig(rms_windows=[]), progress=False)
         torch.testing.assert_close(log1.get(keys.LATENT_Z)[0], z2[i], rtol=1e-6, atol=1e-6)
         torch.testing.assert_close(m1["IAE"][0], m2["IAE"][i], rtol=1e-9, atol=1e-9)
+
+
+def test_cgan_ideal_switches_to_the_loaded_plants_best_latent(checkpoint):
+    """The cgan_ideal bound holds the best z until the payload and then a z that fits the loaded plant's
+    steady-state control (computed from the plant's inverse dynamics) better than the unloaded best z."""
+    from metarl.adaptation_metrics import true_coefficients
+    from metarl.envs import TrackingEnv
+
+    gains = ControllersConfig(cgan_checkpoint=str(checkpoint))
+    cfg = simulation_env_config("sim1", TrackingEnvConfig(backend="torch", batch_size=2, uncertainty_pct=30.0, seed=2, t_final=0.4), load_time=0.2)
+    log, _ = run_controller("cgan_ideal", cfg, gains, MetricsConfig(rms_windows=[]), progress=False)
+    z, t = log.get(keys.LATENT_Z), log.get(keys.TIME)[0, :, 0]
+    before, after = z[:, (t > 0) & (t < 0.2 - 1e-9)], z[:, t >= 0.2 - 1e-9]
+    assert (before == before[:, :1]).all() and (after == after[:, :1]).all() and not torch.equal(before[:, 0], after[:, 0])
+    env = TrackingEnv(cfg)
+    cgan, _ = load_cgan(checkpoint)
+    target = true_coefficients(env, env.events.loaded(env.base_params), cgan.n_u)
+    label = pad_harmonics(env.reference.coeffs, cgan.n_x).expand(2, -1, -1)
+    om = torch.full((2,), env.reference.omega, dtype=torch.float64)
+    err = {k: (cgan.generate(zz, label, om) - target).flatten(1).norm(dim=-1) for k, zz in (("before", before[:, 0]), ("after", after[:, 0]))}
+    assert (err["after"] < err["before"]).all(), err

@@ -51,6 +51,22 @@ class CGANPolicy(nn.Module):
         return C, u, z
 
 
+class SwitchedLatent(nn.Module):
+    """z = z_before until ``t_switch``, z_after from then on (B, l_z) each: a latent bound, not a controller."""
+
+    def __init__(self, z_before: torch.Tensor, z_after: torch.Tensor, t_switch: float):
+        super().__init__()
+        self.z_before, self.z_after, self.t_switch = z_before.to(torch.float64), z_after.to(torch.float64), float(t_switch)
+
+    def forward(self, t):
+        return torch.where(t >= self.t_switch - 1e-9, self.z_after, self.z_before)
+
+
+def make_switched_latent(z_before: torch.Tensor, z_after: torch.Tensor, t_switch: float) -> TensorModule:
+    """The latent of the cgan_ideal bound, written each step before the CGAN policy (which then holds it)."""
+    return TensorModule(SwitchedLatent(z_before, z_after, t_switch), in_keys=[keys.TIME], out_keys=[keys.LATENT_Z])
+
+
 def make_cgan_policy(cgan: CGAN, z_init: torch.Tensor) -> TensorModule:
     return TensorModule(
         CGANPolicy(cgan, z_init),
