@@ -103,3 +103,34 @@ def test_latent_study_recipe(tmp_path):
     assert (out / "F_latent_study.png").stat().st_size > 10_000
     res = run("cgan_latent_study.py", "latent_dims=[0]", f"hydra.run.dir={tmp_path / 'bad'}", cwd=tmp_path)
     assert res.returncode != 0 and "latent_dims" in res.stderr
+
+
+def test_direct_paper_analysis_recipe(tmp_path, checkpoint):
+    out = tmp_path / "dpa"
+    res = run("direct_paper_analysis.py", "env.t_final=2.0", "times=[1.0,2.0]", "settle=1.0", "progress=false", f"gains.cgan_checkpoint={checkpoint}",
+              f"hydra.run.dir={out}", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert (out / "F_critic_gradient.png").stat().st_size > 10_000
+    study = json.loads((out / "critic_gradient.json").read_text())
+    assert set(study) == {"no probing", "probing noise 2 N m"}
+    for s in study.values():
+        critic, fd, cos = torch.tensor(s["critic"]), torch.tensor(s["fd"]), torch.tensor(s["cosine"])
+        assert critic.shape == fd.shape == (2, 2) and torch.isfinite(fd).all()
+        assert (cos.abs() <= 1 + 1e-12).all()
+    res = run("direct_paper_analysis.py", "env.batch_size=2", f"gains.cgan_checkpoint={checkpoint}", f"hydra.run.dir={tmp_path / 'bad'}", cwd=tmp_path)
+    assert res.returncode != 0 and "one plant" in res.stderr
+
+
+def test_period_cost_gradient_is_a_converged_central_difference(checkpoint):
+    """The twin plants' central difference with h and h / 2 agree (the period cost is smooth in z there),
+    and flipping the sign of a step flips nothing (a central difference is symmetric in h)."""
+    from metarl.controllers import ControllersConfig
+    from metarl.critic_analysis import period_cost_gradient
+    from metarl.envs import TrackingEnvConfig
+
+    gains = ControllersConfig(cgan_checkpoint=str(checkpoint))
+    env_cfg = TrackingEnvConfig(backend="torch", uncertainty_pct=0.0, t_final=3.0)
+    z = torch.tensor([[0.2, -0.1]], dtype=torch.float64)
+    g1, g2, g3 = (period_cost_gradient(env_cfg, gains, z, h, settle=2.0) for h in (0.1, 0.05, -0.1))
+    torch.testing.assert_close(g1, g3, rtol=1e-9, atol=1e-12)
+    assert float((g1 - g2).norm() / g2.norm()) < 0.1, (g1, g2)
