@@ -8,6 +8,8 @@ before the payload step the plant as drawn, after it the loaded plant. The error
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from metarl import keys
@@ -76,3 +78,19 @@ def generator_errors(log, targets: LatentTargets, times=ERROR_TIMES) -> dict[str
         out[f"gen_err_{t:g}"] = err
         out[f"gen_err_ratio_{t:g}"] = err / targets.best_error(t).clamp(min=1e-12)
     return out
+
+
+def window_leakage(amplitude: float, omega_d: float, omega: float, n_harmonics: int, length: float, starts: int = 64, dt: float = 1e-3) -> torch.Tensor:
+    """What a sinusoid amplitude sin(omega_d t) leaks into the least-squares TFS coefficients (eq3.13) of
+    ``n_harmonics`` harmonics of ``omega`` over a window of ``length`` s: the largest amplitude
+    sqrt(a_k^2 + b_k^2) per harmonic k = 1..n over ``starts`` window start times within one period of
+    the disturbance, (n,). A disturbance off the harmonics (eq5.2: 10 rad/s against 2 pi) is what a
+    windowed latent law mistakes for a steady-state control."""
+    from metarl.fourier import tfs_fit
+
+    t = torch.arange(int(round(length / dt)), dtype=torch.float64) * dt
+    worst = torch.zeros(n_harmonics, dtype=torch.float64)
+    for s in torch.arange(starts, dtype=torch.float64) / starts * (2 * math.pi / omega_d):
+        C = tfs_fit(t + s, (amplitude * torch.sin(omega_d * (t + s))).unsqueeze(-1), omega, n_harmonics)[0]  # (2n + 1,)
+        worst = torch.maximum(worst, torch.hypot(C[1 : n_harmonics + 1], C[n_harmonics + 1 :]))
+    return worst

@@ -104,3 +104,18 @@ def test_rms_windows_equal_a_direct_computation():
     inside = (t[0, :, 0] >= 5.0 - 1e-9) & (t[0, :, 0] < 12.0 - 1e-9)
     expected = x[:, inside].pow(2).mean((-1, -2)).sqrt()
     torch.testing.assert_close(acc.result()["rms_5_12"], expected, rtol=1e-12, atol=0)
+
+
+def test_window_leakage_equals_the_fourier_integrals_over_a_whole_period():
+    """Over one whole period the least-squares TFS coefficients are the Fourier integrals, here in closed form."""
+    from metarl.adaptation_metrics import window_leakage
+
+    A, wd, w, L = 80.0, 10.0, 2 * math.pi, 1.0
+    expected = []
+    for k in range(1, 4):
+        b = k * w
+        a_k = (2 / L) * A * 0.5 * ((1 - math.cos((wd + b) * L)) / (wd + b) + (1 - math.cos((wd - b) * L)) / (wd - b))  # int sin(wd t) cos(b t)
+        b_k = (2 / L) * A * 0.5 * (math.sin((wd - b) * L) / (wd - b) - math.sin((wd + b) * L) / (wd + b))  # int sin(wd t) sin(b t)
+        expected.append(math.hypot(a_k, b_k))
+    got = window_leakage(A, wd, w, 3, L, starts=1, dt=1e-4)
+    torch.testing.assert_close(got, torch.tensor(expected, dtype=torch.float64), rtol=2e-3, atol=0)
