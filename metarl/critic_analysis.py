@@ -22,14 +22,12 @@ from torchrl.envs import Compose, InitTracker, TransformedEnv
 
 from metarl import keys
 from metarl.cgan_training import load_cgan
-from metarl.controllers import ControllersConfig, state_primer
+from metarl.controllers import ControllersConfig, make_closed_loop, state_primer
 from metarl.envs import TrackingEnv, TrackingEnvConfig
-from metarl.experiment import run_controller
-from metarl.metrics import MetricsConfig
 from metarl.modules.cgan_policy import cgan_state, make_cgan_policy
 from metarl.modules.error import make_error_module
 from metarl.modules.rise import make_rise_module, rise_state
-from metarl.rollout import run_closed_loop
+from metarl.rollout import LOG_KEYS, run_closed_loop
 
 
 def period_cost_gradient(env_cfg: TrackingEnvConfig, gains: ControllersConfig, z: torch.Tensor, h: float, settle: float,
@@ -68,7 +66,8 @@ def critic_gradient_study(env_cfg: TrackingEnvConfig, gains: ControllersConfig, 
     period = 2 * torch.pi / env_cfg.reference.omega
     if min(times) < period or max(times) > env_cfg.t_final:
         raise ValueError(f"times must lie within [{period:.3g}, {env_cfg.t_final}] s, got {times}")
-    log, _ = run_controller("direct_paper", env_cfg, gains, MetricsConfig(rms_windows=[]), progress=progress)  # the module chain logs dV/dz
+    log = run_closed_loop(*make_closed_loop("direct_paper", TrackingEnv(env_cfg), gains), log_keys=(*LOG_KEYS, keys.ADAPT_GRAD), progress=progress,
+                          desc="direct_paper")  # the module chain, logging dV/dz
     t = log.get(keys.TIME)[0, :, 0]
     grad = log.get(keys.ADAPT_GRAD)[0] / gains.direct_paper.eta_w  # dV-hat/du du/dz_j (eq4.13 over eta_w)
     zs, critic = [], []
