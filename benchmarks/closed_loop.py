@@ -33,7 +33,7 @@ from report import median_rate, record_headline, verdict, write_section  # noqa:
 ROOT = Path(__file__).resolve().parents[1]
 EPISODE_STEPS = 40_000  # 40 s at 1 kHz
 
-CONTROLLERS = ("rise", "baseline", "cgan_z0", "indirect", "direct_paper")
+CONTROLLERS = ("rise", "baseline", "cgan_z0", "indirect", "direct_paper", "direct")
 # (controller, backend, B) -> target in plant-steps/s, and its wording (issues 1 and 4)
 TARGETS = {
     ("rise", "mujoco", 1): (EPISODE_STEPS / 4.0, "40 s at 1 kHz in <= 4 s"),
@@ -44,7 +44,8 @@ TARGETS = {
     ("direct_paper", "torch", 1024): (1e6, ">= 1 M plant-steps/s"),
 }
 STEPS = {1: 4000, 64: 1000, 1024: 200}  # control steps per timed run (RISE, baseline, cgan_z0)
-ADAPTIVE_STEPS = {1: 1500, 64: 300, 1024: 100}  # indirect, direct
+ADAPTIVE_STEPS = {1: 1500, 64: 300, 1024: 100}  # indirect, direct_paper
+WINDOWED_STEPS = {1: 3000, 64: 2500, 1024: 2100}  # direct: past its first full window (2000 steps), so that z is updated
 _GAINS = {}
 
 
@@ -163,7 +164,7 @@ def main() -> None:
     for controller in args.controllers:
         for backend in ("mujoco", "torch"):
             for batch in (1, 64, 1024):
-                n = (ADAPTIVE_STEPS if controller in ("indirect", "direct_paper") else STEPS)[batch]
+                n = (WINDOWED_STEPS if controller == "direct" else ADAPTIVE_STEPS if controller in ("indirect", "direct_paper") else STEPS)[batch]
                 n = int((100 if backend == "mujoco" and batch == 1024 else n) * scale)
                 rate = closed_loop_rate(backend, batch, max(n, 20), controller=controller)
                 rows.append((controller, backend, batch, rate))
@@ -183,8 +184,9 @@ def main() -> None:
         f"torch {torch.__version__} ({torch.get_num_threads()} threads), MuJoCo {mujoco.__version__}, "
         f"{time.strftime('%Y-%m-%d')}. Closed loop = each controller (Table 3 gains; the CGAN controllers with the recipe's cached CGAN) "
         "on plants within +-50 %, 1 ms control period, including the env step, the policy chain, online learning (baseline, indirect, "
-        "direct) and logging every step; the median of three runs after a warm-up. indirect and direct are timed on 1500 / 300 / 100 "
-        "steps at B = 1 / 64 / 1024, the others on 4000 / 1000 / 200 (100 on MuJoCo at B = 1024).",
+        "direct_paper, direct) and logging every step; the median of three runs after a warm-up. indirect and direct_paper are timed on "
+        "1500 / 300 / 100 steps at B = 1 / 64 / 1024, direct (the windowed law) on 3000 / 2500 / 2100 (past its first full window), "
+        "the others on 4000 / 1000 / 200 (100 on MuJoCo at B = 1024).",
         "",
         "### Throughput",
         "",
