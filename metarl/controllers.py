@@ -100,9 +100,8 @@ def policy_chain(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tuple[T
         if name == "cgan_ideal" and env.cfg.events.load_time is not None:
             from metarl.modules.cgan_policy import make_switched_latent
 
-            loaded = TrackingEnv(dataclasses.replace(env.cfg, batch_size=B))
-            loaded.set_params(env.events.loaded(env.base_params))
-            chain.append(make_switched_latent(z_init, best_latent_for(loaded, cgan), env.cfg.events.load_time))
+            z_loaded = best_latent_for(env, cgan, env.events.loaded(env.base_params))
+            chain.append(make_switched_latent(z_init, z_loaded, env.cfg.events.load_time))
         if name == "indirect":
             from metarl.modules.indirect import ensure_latent_adaptor, make_indirect_latent
 
@@ -152,18 +151,17 @@ def make_policy(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tuple[Te
     return policy, state_primer(state, env.batch_size[0])
 
 
-def best_latent_for(env: TrackingEnv, cgan) -> torch.Tensor:
-    """The best z (B, l_z) of each of the env's true plants on its reference (generator fixed)."""
-    from metarl.data.steady_state import pad_harmonics, steady_state_control
-    from metarl.fourier import tfs_fit_period
+def best_latent_for(env: TrackingEnv, cgan, params: torch.Tensor | None = None) -> torch.Tensor:
+    """The best z (B, l_z) of each of the env's true plants (or of the plants ``params`` (B, P)) on its
+    reference (generator fixed)."""
+    from metarl.adaptation_metrics import true_coefficients
+    from metarl.data.steady_state import pad_harmonics
     from metarl.modules.cgan_policy import best_latent
 
     B = env.batch_size[0]
-    C_x = env.reference.coeffs.expand(B, -1, -1)
     omega = torch.full((B,), env.reference.omega, dtype=torch.float64)
-    _, u = steady_state_control(env.plant, env.base_params, C_x, omega, 64)
-    target = tfs_fit_period(u, cgan.n_u, 0.0, env.reference.omega)
-    z, _ = best_latent(cgan, pad_harmonics(C_x, cgan.n_x), omega, target)
+    target = true_coefficients(env, env.base_params if params is None else params, cgan.n_u)
+    z, _ = best_latent(cgan, pad_harmonics(env.reference.coeffs.expand(B, -1, -1), cgan.n_x), omega, target)
     return z
 
 

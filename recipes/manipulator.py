@@ -37,8 +37,8 @@ from omegaconf import OmegaConf
 
 from metarl.sweeps import config_record, recipe_defaults
 from metarl.cgan_training import CGANTrainConfig, ensure_cgan
-from metarl.adaptation_metrics import LatentTargets, generator_errors
-from metarl.controllers import ADAPTIVE, CGAN_CONTROLLERS, CONTROLLERS, ControllersConfig, best_latent_for, make_policy, tunable_parameters
+from metarl.adaptation_metrics import ERROR_TIMES, LatentTargets, generator_errors
+from metarl.controllers import ADAPTIVE, CGAN_CONTROLLERS, CONTROLLERS, ControllersConfig, make_policy, tunable_parameters
 from metarl.data.steady_state import SteadyStateDataConfig
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.fused import resolve_engine
@@ -159,42 +159,38 @@ def population_env_config(env_cfg: TrackingEnvConfig, pop: PopulationConfig) -> 
     return dataclasses.replace(env_cfg, batch_size=pop.n_plants, uncertainty_pct=pop.uncertainty_pct, seed=pop.seed, backend=pop.backend)
 
 
-def latent_targets(env_cfg: TrackingEnvConfig, gains: ControllersConfig, load_time: float, load_frac: float) -> dict:
-    """The best z of the true plant of plant 0 (before and, in sim1, after the payload step)."""
-    from metarl.cgan_training import load_cgan
-
-    cgan, _ = load_cgan(gains.cgan_checkpoint)
-    env = TrackingEnv(env_cfg)
-    t_f = env_cfg.t_final
-    if env_cfg.events.load_time is None:
-        return {"best z (true plant)": (best_latent_for(env, cgan)[0], (0.0, t_f))}
-    before = best_latent_for(env, cgan)[0]
-    loaded = env.base_params.clone()
-    loaded[:, env.plant.param_names.index("m2")] *= 1 + load_frac
-    env.set_params(loaded)
-    return {"best z before the payload": (before, (0.0, load_time)), "best z after": (best_latent_for(env, cgan)[0], (load_time, t_f))}
+def latent_targets(targets: LatentTargets, t_final: float) -> dict:
+    """The best z of plant 0 (before and, with a payload step, after it) for F_z: label -> (z, (t0, t1))."""
+    (z0, _), *after = targets.best
+    if not after:
+        return {"best z (true plant)": (z0[0], (0.0, t_final))}
+    return {"best z before the payload": (z0[0], (0.0, targets.load_time)), "best z after": (after[0][0][0], (targets.load_time, t_final))}
 
 
-ADAPTATION_ROWS = ["eta", "rms_12_22", "rms_32_40", "gen_err_5", "gen_err_21", "gen_err_25", "gen_err_40",
-                   "gen_err_ratio_5", "gen_err_ratio_21", "gen_err_ratio_25", "gen_err_ratio_40"]
+def adaptation_rows(metrics: MetricsConfig) -> list[str]:
+    """The table rows of the adaptation measures: eta, the RMS windows, the Gen(z) errors at ERROR_TIMES (alone, then over the best z's)."""
+    return ["eta", *(f"rms_{t0:g}_{t1:g}" for t0, t1 in metrics.rms_windows), *(f"gen_err_{t:g}" for t in ERROR_TIMES),
+            *(f"gen_err_ratio_{t:g}" for t in ERROR_TIMES)]
 
 
-def adaptation_metrics(cfg: ManipulatorRecipe, env_cfg: TrackingEnvConfig, runs: dict) -> dict:
+def adaptation_metrics(cfg: ManipulatorRecipe, env_cfg: TrackingEnvConfig, runs: dict) -> tuple[dict, LatentTargets | None]:
     """Each controller's per-plant metrics with the adaptation measures added: eta (with cgan_z0 and
     oracle_nod in the run) and, for the controllers with a latent, the error of Gen(z(t)) against the
-    true plant's C_uss at metarl.adaptation_metrics.ERROR_TIMES (alone and over the best z's error)."""
+    true plant's C_uss at metarl.adaptation_metrics.ERROR_TIMES (alone and over the best z's error);
+    and the latent targets (None without a controller holding a latent)."""
     values = {name: dict(v) for name, (_, v) in runs.items()}
     if "cgan_z0" in values and "oracle_nod" in values:
         for vals in values.values():
             vals["eta"] = adaptation_efficiency(vals["IAE"], values["cgan_z0"]["IAE"], values["oracle_nod"]["IAE"])
     with_latent = [name for name, (log, _) in runs.items() if log is not None and name in CGAN_CONTROLLERS]
+    targets = None
     if with_latent:
         from metarl.cgan_training import load_cgan
 
         targets = LatentTargets(TrackingEnv(env_cfg), load_cgan(cfg.gains.cgan_checkpoint)[0])
         for name in with_latent:
             values[name].update(generator_errors(runs[name][0], targets))
-    return values
+    return values, targets
 
 
 def population_results(cfg: ManipulatorRecipe, values_per_sim: dict) -> tuple[dict, dict]:
@@ -226,11 +222,11 @@ def run(cfg: ManipulatorRecipe, out: Path) -> dict:
                       log_every=POPULATION_LOG_EVERY, engine=cfg.population.engine, **common) for sim, env_cfg in env_cfgs.items()]
     done = run_jobs(jobs, cfg.workers)
     single = done[: len(env_cfgs)]
-    pop_values = {sim: adaptation_metrics(cfg, population_env_config(env_cfg, cfg.population), d) for (sim, env_cfg), d in zip(env_cfgs.items(), done[len(env_cfgs) :])}
+    pop_values = {sim: adaptation_metrics(cfg, population_env_config(env_cfg, cfg.population), d)[0] for (sim, env_cfg), d in zip(env_cfgs.items(), done[len(env_cfgs) :])}
     all_logs = {}
     for (sim, env_cfg), runs in zip(env_cfgs.items(), single):
         logs = {}
-        runs_values = adaptation_metrics(cfg, env_cfg, runs)
+        runs_values, targets = adaptation_metrics(cfg, env_cfg, runs)
         for name, (trajectory, _) in runs.items():
             values = runs_values[name]
             logs[name] = all_logs[f"{sim}/{name}"] = trajectory
@@ -242,8 +238,8 @@ def run(cfg: ManipulatorRecipe, out: Path) -> dict:
         plot_tracking(logs, out / f"F_Result_x_{sim}.png", title=title, events=events)
         plot_controls(logs, out / f"F_Result_u_{sim}.png", title=title, events=events)
         if any(name in ADAPTIVE for name in logs):
-            targets = latent_targets(env_cfg, cfg.gains, cfg.load_time, cfg.load_frac)
-            plot_latent({n: lg for n, lg in logs.items() if n in ADAPTIVE}, out / f"F_z_{sim}.png", title=f"{title}: the latent z(t)", events=events, targets=targets)
+            plot_latent({n: lg for n, lg in logs.items() if n in ADAPTIVE}, out / f"F_z_{sim}.png", title=f"{title}: the latent z(t)", events=events,
+                        targets=latent_targets(targets, env_cfg.t_final))
         if events:  # a close look at the recovery after the payload
             window = (cfg.load_time - 2.0, min(cfg.load_time + 4.0, env_cfg.t_final))
             plot_tracking(logs, out / f"F_Result_x_{sim}_zoom.png", title=title, events=events, window=window)
@@ -252,7 +248,7 @@ def run(cfg: ManipulatorRecipe, out: Path) -> dict:
     n_p = {name: float(tunable_parameters(name, any_env, cfg.gains)) for name in cfg.controllers}
     for col in results:
         results[col]["N_p"] = {"mean": n_p[col.split("/")[1]]}
-    table = markdown_table(results, METRICS + ADAPTATION_ROWS + ["N_p"])
+    table = markdown_table(results, METRICS + adaptation_rows(cfg.metrics) + ["N_p"])
     ratios = {}
     for col, res in results.items():
         sim = col.split("/")[0]
@@ -270,8 +266,8 @@ def run(cfg: ManipulatorRecipe, out: Path) -> dict:
         pop = cfg.population
         pop_text = (f"# Population: {pop.n_plants} random plants within +-{pop.uncertainty_pct:g} % (seed {pop.seed}, {pop.backend} backend)\n\n"
                     "Median [95 % CI of the median, distribution-free] over the plants (eta: over the plants where the oracle_nod beats cgan_z0).\n\n"
-                    + median_table(population["median"], METRICS + ADAPTATION_ROWS)
-                    + "\n## Mean +- 95 % CI (Student t) over the plants\n\n" + markdown_table(pop_results, METRICS + ADAPTATION_ROWS))
+                    + median_table(population["median"], METRICS + adaptation_rows(cfg.metrics))
+                    + "\n## Mean +- 95 % CI (Student t) over the plants\n\n" + markdown_table(pop_results, METRICS + adaptation_rows(cfg.metrics)))
         if population["ratio_to_baseline"]:
             pop_text += ("\n## Paired ratio to the baseline (per plant, then mean +- 95 % CI)\n\n"
                          + markdown_table(population["ratio_to_baseline"], ["IAE", "CE", "IAR", "J_p", "J_p below baseline"], digits=3))

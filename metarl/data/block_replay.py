@@ -30,7 +30,6 @@ class BlockReplay:
             raise ValueError(f"the block replay needs size >= 1, got {size}")
         self.size = size
         self.buffer = ReplayBuffer(storage=LazyTensorStorage(size))
-        self.history: list[TensorDict] | None = None  # with a list, every window offered is kept (analysis)
 
     def __len__(self) -> int:
         return len(self.buffer)
@@ -50,8 +49,8 @@ class BlockReplay:
 
     def window(self) -> TensorDict:
         """The sums over the held valid blocks of every entry but ``valid`` and ``t``, (B, ...), with
-        ``count`` (B, 1) the valid blocks summed and ``t_first`` (B, 1) the start of the oldest one."""
-        pts = self.buffer.storage._storage[: len(self.buffer)]
+        ``count`` (B, 1) the valid blocks summed."""
+        pts = self.entries()
         m = pts["valid"]  # (p, B, 1)
         out = {}
         for key, value in pts.items():
@@ -60,7 +59,6 @@ class BlockReplay:
             mask = m.to(value.dtype).view(*m.shape, *([1] * (value.ndim - m.ndim)))
             out[key] = (value * mask).sum(0)
         out["count"] = m.to(torch.float64).sum(0)
-        out["t_first"] = torch.where(m, pts["t"], torch.inf).amin(0)
         return TensorDict(out, batch_size=[])
 
     def entries(self) -> TensorDict:

@@ -111,7 +111,8 @@ class LatentAdaptationConfig:
 
 Z_HAT = ("adapt", "z_hat")  # the adapted latent (without the dither)
 DITHER = ("adapt", "dither")  # the advantage law's block-held dither eps
-ACC_X, ACC_U, ACC_FF, ACC_G, ACC_COST = (("adapt", k) for k in ("acc_x", "acc_u", "acc_ff", "acc_gram", "acc_cost"))
+ACC = ("adapt", "acc")  # the block so far: int [x; u; u_ss-hat] Phi^T dt, (B, 3 n, K)
+ACC_COST = ("adapt", "acc_cost")  # the advantage law's block cost so far
 
 
 class LatentSource(nn.Module):
@@ -128,19 +129,21 @@ class LatentSource(nn.Module):
 
 
 class WindowedLatentUpdate(nn.Module):
-    """Accumulates the block's projections every step; at a block's end records it in the replay and
-    steps z (see the module docstring)."""
+    """Accumulates the block's projections every step; at a block's end records it in the replay (with
+    its Gram matrix int Phi Phi^T dt, a function of the block's times alone, formed there) and steps z
+    (see the module docstring)."""
 
     def __init__(self, cfg: LatentAdaptationConfig, cgan, dt: float):
         super().__init__()
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt must be finite and > 0, got {dt}")
         self.cfg, self.cgan, self.dt = cfg, cgan.eval(), dt
-        self.n_u, self.n_x, self.lz = cgan.n_u, cgan.n_x, cgan.cfg.latent_dim
+        self.n, self.n_u, self.n_x, self.lz = cgan.n_dof, cgan.n_u, cgan.n_x, cgan.cfg.latent_dim
+        self.block_offsets = torch.arange(1 - cfg.block, 1, dtype=torch.float64) * dt  # the block's times before its last one
         self.replay = BlockReplay(cfg.window)
         self.rng = torch.Generator().manual_seed(cfg.seed)
 
-    def forward(self, t, x, x_d, u, u_ff, x_coeffs, omega, is_init, z_hat, dither, acc_x, acc_u, acc_ff, acc_G, acc_cost, lam, resid):
+    def forward(self, t, x, x_d, u, u_ff, x_coeffs, omega, is_init, z_hat, dither, acc, acc_cost, lam, resid):
         cfg, dt = self.cfg, self.dt
         init = as_numpy(is_init)
         if init.any():
@@ -149,28 +152,24 @@ class WindowedLatentUpdate(nn.Module):
             else:
                 self.replay.invalidate(is_init.squeeze(-1))
             keep = (~is_init).to(torch.float64)
-            acc_x, acc_u, acc_ff = (a * keep.unsqueeze(-1) for a in (acc_x, acc_u, acc_ff))
-            acc_G, acc_cost = acc_G * keep.unsqueeze(-1), acc_cost * keep
-        phi = tfs_kernel(t.squeeze(-1), omega.squeeze(-1), self.n_u) * dt  # (B, K), Phi dt
-        phi_dt = phi.unsqueeze(-2)
-        acc_x = acc_x + x.unsqueeze(-1) * phi_dt
-        acc_u = acc_u + u.unsqueeze(-1) * phi_dt
-        acc_ff = acc_ff + u_ff.unsqueeze(-1) * phi_dt
-        acc_G = acc_G + phi.unsqueeze(-1) * (phi_dt / dt)
+            acc, acc_cost = acc * keep.unsqueeze(-1), acc_cost * keep
+        phi_dt = tfs_kernel(t.squeeze(-1), omega.squeeze(-1), self.n_u).unsqueeze(-2) * dt  # (B, 1, K)
+        acc = acc + torch.cat([x, u, u_ff], -1).unsqueeze(-1) * phi_dt
         if cfg.law == "advantage":
             acc_cost = acc_cost + dt * (cfg.cost_q * (x - x_d).abs().sum(-1, keepdim=True) + cfg.cost_r * (u - u_ff).abs().sum(-1, keepdim=True))
         step = np.rint(as_numpy(t) / dt) + 1  # control periods done after this one
         ends = (step % cfg.block) == 0  # (B, 1)
         if not ends.any():
-            return z_hat, dither, acc_x, acc_u, acc_ff, acc_G, acc_cost, lam, resid
+            return z_hat, dither, acc, acc_cost, lam, resid
         end = torch.from_numpy(ends)
-        block = {"P_x": acc_x, "P_u": acc_u, "P_ff": acc_ff, "G": acc_G, "t": t + dt - cfg.block * dt, "valid": end}
+        phi = tfs_kernel(t + self.block_offsets, omega, self.n_u)  # (B, block, K): the kernel over the block's times
+        P_x, P_u, P_ff = acc.split(self.n, dim=-2)
+        block = {"P_x": P_x, "P_u": P_u, "P_ff": P_ff, "G": phi.mT @ phi * dt, "t": t + dt - cfg.block * dt, "valid": end}
         if cfg.law == "advantage":
             block.update(eps=dither, cost=acc_cost)
         self.replay.record(block)
         fresh = ~end
-        acc_x, acc_u, acc_ff = (torch.where(fresh.unsqueeze(-1), a, 0.0) for a in (acc_x, acc_u, acc_ff))
-        acc_G, acc_cost = torch.where(fresh.unsqueeze(-1), acc_G, 0.0), torch.where(fresh, acc_cost, 0.0)
+        acc, acc_cost = torch.where(fresh.unsqueeze(-1), acc, 0.0), torch.where(fresh, acc_cost, 0.0)
         win = self.replay.window()
         due = end & (win["count"] >= cfg.window) & (t + dt >= cfg.start - 1e-9)
         if due.any():
@@ -181,7 +180,7 @@ class WindowedLatentUpdate(nn.Module):
         if cfg.law == "advantage":
             eps = cfg.dither * torch.randn(dither.shape, generator=self.rng, dtype=torch.float64)
             dither = torch.where(end, eps, dither)
-        return z_hat, dither, acc_x, acc_u, acc_ff, acc_G, acc_cost, lam, resid
+        return z_hat, dither, acc, acc_cost, lam, resid
 
     def step_of(self, win, z, x_coeffs, omega) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(the step direction (B, l_z), lambda_min of the excitation per unit time (B, 1), the relative residual (B, 1))."""
@@ -239,8 +238,8 @@ def make_latent_modules(cfg: LatentAdaptationConfig, cgan, z_init: torch.Tensor,
     update = TensorModule(
         WindowedLatentUpdate(cfg, cgan, dt),
         in_keys=[keys.TIME, keys.POS, keys.REF_POS, keys.ACTION, keys.FF_U, keys.REF_COEFFS, keys.REF_OMEGA, keys.IS_INIT, Z_HAT, DITHER,
-                 ACC_X, ACC_U, ACC_FF, ACC_G, ACC_COST, keys.ADAPT_LAMBDA_MIN, keys.ADAPT_RESIDUAL],
-        out_keys=[("next", *Z_HAT), ("next", *DITHER), ("next", *ACC_X), ("next", *ACC_U), ("next", *ACC_FF), ("next", *ACC_G), ("next", *ACC_COST),
+                 ACC, ACC_COST, keys.ADAPT_LAMBDA_MIN, keys.ADAPT_RESIDUAL],
+        out_keys=[("next", *Z_HAT), ("next", *DITHER), ("next", *ACC), ("next", *ACC_COST),
                   ("next", *keys.ADAPT_LAMBDA_MIN), ("next", *keys.ADAPT_RESIDUAL)],
     )
     return source, [update]
@@ -249,6 +248,6 @@ def make_latent_modules(cfg: LatentAdaptationConfig, cgan, z_init: torch.Tensor,
 def latent_state(cgan, batch: int) -> dict:
     """Carried state of the windowed latent adaptation, key -> (spec, initial value)."""
     n, K, lz, f64 = cgan.n_dof, 2 * cgan.n_u + 1, cgan.cfg.latent_dim, torch.float64
-    shapes = {Z_HAT: (lz,), DITHER: (lz,), ACC_X: (n, K), ACC_U: (n, K), ACC_FF: (n, K), ACC_G: (K, K), ACC_COST: (1,),
+    shapes = {Z_HAT: (lz,), DITHER: (lz,), ACC: (3 * n, K), ACC_COST: (1,),
               keys.ADAPT_LAMBDA_MIN: (1,), keys.ADAPT_RESIDUAL: (1,)}
     return {k: (Unbounded((batch, *s), dtype=f64), 0.0) for k, s in shapes.items()}
