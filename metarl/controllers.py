@@ -23,6 +23,7 @@ from metarl.modules.rise_nn import RISENNConfig, make_nn_feedforward, nn_state
 CONTROLLERS = ("rise", "oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_best", "cgan_ideal", "direct", "direct_paper", "indirect")
 ADAPTIVE = ("direct", "direct_paper", "indirect")  # the controllers that adapt z online
 CGAN_CONTROLLERS = ("cgan_z0", "cgan_best", "cgan_ideal", *ADAPTIVE)  # the controllers that need a trained CGAN
+SAME_WITHOUT_DISTURBANCE = {"oracle_nod": "oracle"}  # controller -> the one whose closed loop it equals exactly when d = 0
 
 
 @dataclass

@@ -41,6 +41,7 @@ def run_controller(
     fault_detector=None,
     replay_history: bool = False,
     engine: str = "modules",
+    history_plants: slice | None = None,
 ):
     """Run one controller on the plants of ``env_cfg``; return (log, per-plant metrics).
 
@@ -48,7 +49,8 @@ def run_controller(
     :class:`~metarl.modules.fault_detector.FaultDetectorConfig` adds the discriminator's fault
     detector to the loop. With ``replay_history`` and an ``out_dir``, a controller with a
     concurrent-learning replay (direct) saves what its replay was offered and held to
-    ``out_dir/replay_<tag>_<name>.pt`` (:class:`~metarl.data.replay.ReplayHistory`). ``engine``
+    ``out_dir/replay_<tag>_<name>.pt`` (:class:`~metarl.data.replay.ReplayHistory`; of the plants
+    ``history_plants`` only, when given). ``engine``
     (metarl.fused.ENGINES): "modules" steps the TorchRL module chain, "fused" the compiled closed
     loop of :mod:`metarl.fused` (the direct controller on the torch backend; the same numbers),
     "auto" the fused loop where it applies."""
@@ -68,7 +70,10 @@ def run_controller(
     trajectory = run_closed_loop(closed_loop, policy, progress=progress, desc=label, partial_log_path=partial, log_every=log_every, on_chunk=acc.update)
     for critic in critics:
         replay = critic.replay
-        atomic_save({**replay.history.as_dict(), "p": torch.tensor(replay.size), "gamma": torch.tensor(replay.gamma, dtype=torch.float64),
+        held = replay.history.as_dict()
+        if history_plants is not None:  # entries are (N, B, ...)
+            held = {k: v[:, history_plants] for k, v in held.items()}
+        atomic_save({**held, "p": torch.tensor(replay.size), "gamma": torch.tensor(replay.gamma, dtype=torch.float64),
                      "dt": torch.tensor(env.dt, dtype=torch.float64), "record_every": torch.tensor(critic.cfg.record_every)}, out_dir / f"replay_{label}.pt")
     return trajectory, acc.result()
 
@@ -97,15 +102,22 @@ def validate_names(names, allowed, what: str) -> None:
 
 def run_controllers(names, env_cfg: TrackingEnvConfig, controllers: ControllersConfig, metrics: MetricsConfig, progress: bool = True,
                     out_dir: Path | None = None, tag: str = "", log_every: int = 1, keep_logs: bool = True, fault_detector=None,
-                    replay_history: bool = False, engine: str = "modules") -> dict:
+                    replay_history: bool = False, engine: str = "modules", history_plants: slice | None = None) -> dict:
     """Run each controller of ``names`` in turn on ``env_cfg``: {name: (log or None, per-plant metrics)}.
 
     A module-level function so that a process pool can run one simulation per worker."""
     runs = {}
     for name in names:
-        trajectory, values = run_controller(name, env_cfg, controllers, metrics, progress, out_dir, tag, log_every, fault_detector, replay_history, engine)
+        trajectory, values = run_controller(name, env_cfg, controllers, metrics, progress, out_dir, tag, log_every, fault_detector, replay_history, engine,
+                                            history_plants)
         runs[name] = (trajectory if keep_logs else None, values)
     return runs
+
+
+def _worker_threads(threads: int) -> None:
+    """A worker's share of the cores: w processes with all the cores' threads each oversubscribe
+    them (measured: 2 workers on 2 cores spent 2.1x the CPU time of one process)."""
+    torch.set_num_threads(threads)
 
 
 def run_jobs(jobs: list[dict], workers: int) -> list[dict]:
@@ -121,6 +133,7 @@ def run_jobs(jobs: list[dict], workers: int) -> list[dict]:
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn"), initializer=_worker_threads,
+                             initargs=(max(1, torch.get_num_threads() // workers),)) as pool:
         futures = [pool.submit(run_controllers, **job) for job in jobs]
         return [f.result() for f in futures]

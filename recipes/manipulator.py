@@ -38,7 +38,7 @@ from omegaconf import OmegaConf
 from metarl.sweeps import config_record, recipe_defaults
 from metarl.cgan_training import CGANTrainConfig, ensure_cgan
 from metarl.adaptation_metrics import ERROR_TIMES, LatentTargets, generator_errors
-from metarl.controllers import ADAPTIVE, CGAN_CONTROLLERS, CONTROLLERS, ControllersConfig, make_policy, tunable_parameters
+from metarl.controllers import ADAPTIVE, CGAN_CONTROLLERS, CONTROLLERS, SAME_WITHOUT_DISTURBANCE, ControllersConfig, make_policy, tunable_parameters
 from metarl.data.steady_state import SteadyStateDataConfig
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.fused import resolve_engine
@@ -66,7 +66,7 @@ class PopulationConfig:
     controllers: list[str] = field(default_factory=lambda: ["oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_best", "indirect", "direct_paper", "direct"])
     """controllers of the population study (any of the recipe's; eta needs cgan_z0 and oracle_nod)"""
     engine: str = "auto"
-    """modules (the TorchRL module chain), fused (metarl.fused: the direct controller compiled, torch backend; the same numbers) or auto (fused where it applies)"""
+    """modules (the TorchRL module chain), fused (metarl.fused: the direct controller compiled, torch backend; the same numbers) or auto (fused where it applies); when the single run rides along, the recipe's engine applies"""
 
 
 @dataclass
@@ -75,8 +75,8 @@ class ManipulatorRecipe:
 
     defaults: list = field(default_factory=recipe_defaults)
     """Hydra's defaults list: sweeps (-m) run through the joblib launcher (hydra/launcher=ray_cluster for a Ray cluster)"""
-    env: TrackingEnvConfig = field(default_factory=lambda: TrackingEnvConfig(uncertainty_pct=0.0))
-    """plants: by default one plant with Table 2's values (the paper's single run)"""
+    env: TrackingEnvConfig = field(default_factory=lambda: TrackingEnvConfig(uncertainty_pct=0.0, backend="torch"))
+    """plants: by default one plant with Table 2's values (the paper's single run) on the analytic torch physics, riding in the population's batch (env.backend=mujoco: on MuJoCo, run apart)"""
     gains: ControllersConfig = field(default_factory=ControllersConfig)
     """controller gains"""
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
@@ -133,23 +133,20 @@ def check(cfg: ManipulatorRecipe) -> dict:
         raise ValueError(f"log_every and workers must be >= 1, got {cfg.log_every}, {cfg.workers}")
     cfg.logger.check_rate(cfg.log_every)
     env_cfgs = {sim: simulation_env_config(sim, cfg.env, cfg.load_time, cfg.load_frac) for sim in cfg.simulations}
-    runs = [(TrackingEnv(env_cfg), cfg.controllers) for env_cfg in env_cfgs.values()]  # env errors before any training
-    if pop.n_plants:
-        runs += [(TrackingEnv(population_env_config(env_cfg, pop)), pop.controllers) for env_cfg in env_cfgs.values()]
+    runs = [(TrackingEnv(job["env_cfg"]), job["names"], job["engine"], job["replay_history"]) for job in simulation_jobs(cfg, env_cfgs)]  # env errors before any training
     needs_cgan = lambda name: name in CGAN_CONTROLLERS  # noqa: E731
-    for env, names in runs:  # the controllers without a CGAN: their gains are checked before one is trained
+    for env, names, *_ in runs:  # the controllers without a CGAN: their gains are checked before one is trained
         for name in names:
             if not needs_cgan(name):
                 make_policy(name, env, cfg.gains)
-    if any(needs_cgan(name) for _, names in runs for name in names) and cfg.gains.cgan_checkpoint is None:
+    if any(needs_cgan(name) for _, names, *_ in runs for name in names) and cfg.gains.cgan_checkpoint is None:
         path = ensure_cgan(cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, to_absolute_path(cfg.cgan_cache), cfg.progress)
         cfg.gains = dataclasses.replace(cfg.gains, cgan_checkpoint=str(path))
-    for env, names in runs:
+    for env, names, *_ in runs:
         for name in names:
             if needs_cgan(name):
                 make_policy(name, env, cfg.gains)
-    for i, (env, names) in enumerate(runs):  # the single runs first, then the population's
-        engine, history = (cfg.engine, cfg.replay_history) if i < len(env_cfgs) else (pop.engine, False)
+    for env, names, engine, history in runs:
         for name in names:
             resolve_engine(engine, name, env, cfg.gains, history)
     return env_cfgs
@@ -157,6 +154,83 @@ def check(cfg: ManipulatorRecipe) -> dict:
 
 def population_env_config(env_cfg: TrackingEnvConfig, pop: PopulationConfig) -> TrackingEnvConfig:
     return dataclasses.replace(env_cfg, batch_size=pop.n_plants, uncertainty_pct=pop.uncertainty_pct, seed=pop.seed, backend=pop.backend)
+
+
+def single_rides_along(cfg: ManipulatorRecipe) -> bool:
+    """The single run (one plant, nominal) rides in the population's batch as its plant 0 when both
+    use the same physics: one closed loop per controller and simulation instead of two (the same
+    numbers: the plants of a batch are independent, tested)."""
+    env, pop = cfg.env, cfg.population
+    return bool(pop.n_plants) and env.batch_size == 1 and env.uncertainty_pct == 0 and env.backend == pop.backend
+
+
+def combined_env_config(env_cfg: TrackingEnvConfig, pop: PopulationConfig) -> TrackingEnvConfig:
+    """Plant 0 the nominal plant of ``env_cfg``, plants 1..n the population's draw."""
+    return dataclasses.replace(population_env_config(env_cfg, pop), batch_size=pop.n_plants + 1, nominal_first=True)
+
+
+def simulation_jobs(cfg: ManipulatorRecipe, env_cfgs: dict) -> list[dict]:
+    """The closed-loop jobs (run_controllers' arguments): per simulation the single run and the
+    population's, or one combined job when the single rides along (single_rides_along)."""
+    pop = cfg.population
+    if single_rides_along(cfg):
+        names = list(dict.fromkeys([*cfg.controllers, *pop.controllers]))
+        return [dict(names=names, env_cfg=combined_env_config(env_cfg, pop), tag=sim, log_every=cfg.log_every, replay_history=cfg.replay_history,
+                     engine=cfg.engine, history_plants=slice(0, 1)) for sim, env_cfg in env_cfgs.items()]
+    jobs = [dict(names=cfg.controllers, env_cfg=env_cfg, tag=sim, log_every=cfg.log_every, replay_history=cfg.replay_history, engine=cfg.engine)
+            for sim, env_cfg in env_cfgs.items()]
+    if pop.n_plants:
+        jobs += [dict(names=pop.controllers, env_cfg=population_env_config(env_cfg, pop), tag=f"population_{sim}", log_every=POPULATION_LOG_EVERY,
+                      engine=pop.engine, replay_history=False) for sim, env_cfg in env_cfgs.items()]
+    return jobs
+
+
+RUN_COST = {"indirect": 3.0, "direct_paper": 1.3, "direct": 1.3, "cgan_best": 1.2, "rise": 0.5}  # a closed loop's cost relative to the oracle's (measured, B = 21): the slow ones start first
+
+
+def run_closed_loops(jobs: list[dict], workers: int) -> list[dict]:
+    """run_controllers for every job, one closed loop (controller) per task so that ``workers``
+    processes share the work evenly (the slowest first); a controller whose loop equals another's
+    exactly under the job's env (SAME_WITHOUT_DISTURBANCE) is not run twice."""
+    tasks, copies = [], []
+    for i, job in enumerate(jobs):
+        no_d = not job["env_cfg"].events.disturbance
+        for name in job["names"]:
+            same = SAME_WITHOUT_DISTURBANCE.get(name)
+            if no_d and same in job["names"]:
+                copies.append((i, name, same))
+            else:
+                tasks.append((i, name))
+    tasks.sort(key=lambda task: -RUN_COST.get(task[1], 1.0))
+    done = [{} for _ in jobs]
+    for (i, name), runs in zip(tasks, run_jobs([{**jobs[i], "names": [name]} for i, name in tasks], workers)):
+        done[i].update(runs)
+    for i, name, same in copies:
+        done[i][name] = done[i][same]
+    return [{name: done[i][name] for name in job["names"]} for i, job in enumerate(jobs)]
+
+
+def _plants(values: dict, plants: slice) -> dict:
+    return {m: v[plants] for m, v in values.items()}
+
+
+def simulation_results(cfg: ManipulatorRecipe, env_cfgs: dict, done: list[dict]) -> tuple[dict, dict]:
+    """From the jobs' runs: per simulation the single run's {name: (log, values)} with its latent
+    targets, and the population's per-plant values {name: values}."""
+    n_sims, pop = len(env_cfgs), cfg.population
+    singles, populations = {}, {}
+    for i, (sim, env_cfg) in enumerate(env_cfgs.items()):
+        if single_rides_along(cfg):
+            runs = done[i]
+            values, targets = adaptation_metrics(cfg, combined_env_config(env_cfg, pop), runs)
+            singles[sim] = ({name: (log[0:1], _plants(values[name], slice(0, 1))) for name, (log, _) in runs.items() if name in cfg.controllers}, targets)
+            populations[sim] = {name: _plants(values[name], slice(1, None)) for name in pop.controllers}
+            continue
+        values, targets = adaptation_metrics(cfg, env_cfg, done[i])
+        singles[sim] = ({name: (log, values[name]) for name, (log, _) in done[i].items()}, targets)
+        if pop.n_plants:
+            populations[sim] = adaptation_metrics(cfg, population_env_config(env_cfg, pop), done[n_sims + i])[0]
+    return singles, populations
 
 
 def latent_targets(targets: LatentTargets, t_final: float) -> dict:
@@ -215,20 +289,13 @@ def run(cfg: ManipulatorRecipe, out: Path) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     results, raw = {}, {}
     common = dict(controllers=cfg.gains, metrics=cfg.metrics, progress=cfg.progress, out_dir=out)
-    jobs = [dict(names=cfg.controllers, env_cfg=env_cfg, tag=sim, log_every=cfg.log_every, replay_history=cfg.replay_history, engine=cfg.engine, **common)
-            for sim, env_cfg in env_cfgs.items()]
-    if cfg.population.n_plants:
-        jobs += [dict(names=cfg.population.controllers, env_cfg=population_env_config(env_cfg, cfg.population), tag=f"population_{sim}",
-                      log_every=POPULATION_LOG_EVERY, engine=cfg.population.engine, **common) for sim, env_cfg in env_cfgs.items()]
-    done = run_jobs(jobs, cfg.workers)
-    single = done[: len(env_cfgs)]
-    pop_values = {sim: adaptation_metrics(cfg, population_env_config(env_cfg, cfg.population), d)[0] for (sim, env_cfg), d in zip(env_cfgs.items(), done[len(env_cfgs) :])}
+    done = run_closed_loops([{**job, **common} for job in simulation_jobs(cfg, env_cfgs)], cfg.workers)
+    singles, pop_values = simulation_results(cfg, env_cfgs, done)
     all_logs = {}
-    for (sim, env_cfg), runs in zip(env_cfgs.items(), single):
+    for sim, env_cfg in env_cfgs.items():
         logs = {}
-        runs_values, targets = adaptation_metrics(cfg, env_cfg, runs)
-        for name, (trajectory, _) in runs.items():
-            values = runs_values[name]
+        runs, targets = singles[sim]
+        for name, (trajectory, values) in runs.items():
             logs[name] = all_logs[f"{sim}/{name}"] = trajectory
             results[f"{sim}/{name}"] = {m: summarize(v) for m, v in values.items()}
             raw[f"{sim}/{name}"] = {m: v.tolist() for m, v in values.items()}

@@ -134,3 +134,45 @@ def test_period_cost_gradient_is_a_converged_central_difference(checkpoint):
     g1, g2, g3 = (period_cost_gradient(env_cfg, gains, z, h, settle=2.0) for h in (0.1, 0.05, -0.1))
     torch.testing.assert_close(g1, g3, rtol=1e-9, atol=1e-12)
     assert float((g1 - g2).norm() / g2.norm()) < 0.1, (g1, g2)
+
+
+def test_single_run_riding_in_the_population_batch_gives_the_separate_runs_numbers(checkpoint, monkeypatch):
+    """The recipe's combined batch (plant 0 the Table 2 plant, plants 1.. the population) against
+    each run on its own, and sim1's copied oracle_nod against its own closed loop."""
+    import dataclasses
+
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import manipulator as recipe
+
+    from metarl.controllers import ControllersConfig
+    from metarl.experiment import run_controller
+
+    cfg = recipe.ManipulatorRecipe(controllers=["oracle", "cgan_z0", "direct"], gains=ControllersConfig(cgan_checkpoint=str(checkpoint)), load_time=0.3,
+                                   replay_history=False, progress=False)
+    cfg.env = dataclasses.replace(cfg.env, t_final=0.6)
+    cfg.population = dataclasses.replace(cfg.population, n_plants=3, controllers=["oracle", "oracle_nod", "cgan_z0", "direct"])
+    env_cfgs = recipe.check(cfg)
+    assert recipe.single_rides_along(cfg)
+    run = lambda: recipe.simulation_results(cfg, env_cfgs, recipe.run_closed_loops(  # noqa: E731
+        [{**job, "controllers": cfg.gains, "metrics": cfg.metrics, "progress": False} for job in recipe.simulation_jobs(cfg, env_cfgs)], 1))
+    singles, populations = run()
+    monkeypatch.setattr(recipe, "single_rides_along", lambda cfg: False)
+    singles_apart, populations_apart = run()
+    for sim in env_cfgs:
+        assert set(singles[sim][0]) == set(cfg.controllers) and set(populations[sim]) == set(cfg.population.controllers)
+        for name, (log, values) in singles[sim][0].items():
+            log_apart, values_apart = singles_apart[sim][0][name]
+            assert log.batch_size == log_apart.batch_size
+            # exact for the oracle; the generator's float32 batched kernels round unlike one row's
+            tol = dict(rtol=0, atol=0) if name == "oracle" else dict(rtol=1e-6, atol=1e-7)
+            torch.testing.assert_close(log["x"], log_apart["x"], **tol)
+            for metric in ("IAE", "CE", "J_p", "eta"):
+                if metric in values_apart:
+                    torch.testing.assert_close(values[metric], values_apart[metric], **tol, equal_nan=True)
+        for name, values in populations[sim].items():
+            for metric in ("IAE", "IAR", "eta", "gen_err_5"):
+                if metric in (values_apart := populations_apart[sim][name]):
+                    torch.testing.assert_close(values[metric], values_apart[metric], rtol=1e-6, atol=1e-7, equal_nan=True)
+    env1 = recipe.combined_env_config(env_cfgs["sim1"], cfg.population)
+    _, own = run_controller("oracle_nod", env1, cfg.gains, cfg.metrics, progress=False)
+    torch.testing.assert_close(own["IAE"][1:], populations["sim1"]["oracle_nod"]["IAE"], rtol=0, atol=0)

@@ -47,6 +47,8 @@ class TrackingEnvConfig:
     """which parameters are uncertain; None = the plant's default (all 8 of the manipulator)"""
     seed: int = 0
     """seed of the parameter draw"""
+    nominal_first: bool = False
+    """plant 0 keeps the nominal parameters and plants 1..B-1 are the draw of B-1 plants (a single run riding in a population's batch)"""
     friction: FrictionConfig = field(default_factory=FrictionConfig)
     """joint friction law"""
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
@@ -186,7 +188,11 @@ class TrackingEnv(EnvBase):
     # --- seeding and plants ------------------------------------------------------------------
     def _set_seed(self, seed: int | None) -> None:
         self.rng = torch.Generator().manual_seed(int(seed) if seed is not None else 0)
-        self.base_params = self.sample_params(self.batch_size[0])
+        B = self.batch_size[0]
+        if self.cfg.nominal_first:  # plants 1.. are the same draw as a batch of B - 1 plants
+            self.base_params = torch.cat([self.nominal.unsqueeze(0), self.sample_params(B - 1)])
+        else:
+            self.base_params = self.sample_params(B)
         self.params = self.base_params.clone()
         self.backend = make_backend(self.cfg.backend, self.plant, self.params, self.dt / self.cfg.substeps)
         # the step counters live on a plain object: setting attributes of an EnvBase (an
