@@ -179,3 +179,27 @@ def test_cgan_ideal_switches_to_the_loaded_plants_best_latent(checkpoint):
     om = torch.full((2,), env.reference.omega, dtype=torch.float64)
     err = {k: (cgan.generate(zz, label, om) - target).flatten(1).norm(dim=-1) for k, zz in (("before", before[:, 0]), ("after", after[:, 0]))}
     assert (err["after"] < err["before"]).all(), err
+
+
+def test_line_search_takes_the_candidate_with_the_smallest_time_domain_fit_error(checkpoint):
+    """With line_search the step is the one of z0 + 2^-j dz (and z0) whose Gen(z | C_x) fits the applied u
+    best over the window, the fit error summed over the samples (independent of the module's projections)."""
+    cgan, _ = load_cgan(checkpoint)
+    cfg = LatentAdaptationConfig(block=10, window=10, rate=1.0, damping=1e-2, start=0.0, z_bound=10.0, line_search=4)
+    z_true, z0 = torch.tensor([[1.4, -1.1]], dtype=torch.float64), torch.tensor([[-0.3, 0.5]], dtype=torch.float64)
+    x_coeffs = torch.tensor([[[1.5, 0.15, 0.05], [0.1, 0.03, 0.9]]], dtype=torch.float64)
+    signals, _ = periodic(cgan, z_true, label=x_coeffs, x_coeffs=x_coeffs)
+    n_steps = cfg.block * cfg.window
+    zs, _ = drive(WindowedLatentUpdate(cfg, cgan, DT), signals, n_steps, z0)
+    plain, _ = drive(WindowedLatentUpdate(dataclasses.replace(cfg, line_search=0), cgan, DT), signals, n_steps, z0)
+    dz = plain[0, n_steps - 1] - z0[0]  # the full damped Gauss-Newton step (rate 1; tested above)
+    t = torch.arange(n_steps, dtype=torch.float64) * DT
+    x, u, _ = signals(t[:, None], z0.expand(n_steps, -1))
+    C_x, om, phi = tfs_fit(t, x, OMEGA, 1)[None], torch.tensor([OMEGA], dtype=torch.float64), tfs_kernel(t, OMEGA, cgan.n_u)
+    cands = [z0[0]] + [z0[0] + 0.5**j * dz for j in range(cfg.line_search)]
+    with torch.no_grad():
+        errors = [float(((u - (cgan.generate(c[None], C_x, om)[0] @ phi.T).T) ** 2).sum() * DT) for c in cands]
+    best = min(range(len(cands)), key=errors.__getitem__)
+    assert sorted(errors)[0] < 0.99 * sorted(errors)[1]  # a clear winner
+    torch.testing.assert_close(zs[0, n_steps - 1], cands[best], rtol=1e-3, atol=1e-4)
+

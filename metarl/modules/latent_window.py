@@ -79,6 +79,10 @@ class LatentAdaptationConfig:
     """Levenberg-Marquardt damping mu of (H + mu I), relative to H's mean diagonal (the advantage law's ridge)"""
     start: float = 2.0
     """no update before this time (s): the initial transient is not a steady state"""
+    min_blocks: int = 0
+    """blocks the replay must hold before a step (0 = a full window; fewer: steps start before the window fills)"""
+    line_search: int = 0
+    """realized: try the steps rate 2^-j, j < line_search, and take the one (or none) with the smallest fit error over the window (0 = the plain step of size rate)"""
     z_bound: float = 3.0
     """project z onto |z_j| <= z_bound (the generator's trained region)"""
     dither: float = 0.2
@@ -99,6 +103,10 @@ class LatentAdaptationConfig:
             raise ValueError(f"direct.law must be one of {LATENT_LAWS}, got {self.law!r}")
         if self.block < 1 or self.window < 1 or self.horizon < 1:
             raise ValueError(f"direct: block, window and horizon must be >= 1, got {self.block}, {self.window}, {self.horizon}")
+        if not 0 <= self.min_blocks <= self.window or self.line_search < 0:
+            raise ValueError(f"direct needs 0 <= min_blocks <= window and line_search >= 0, got {self.min_blocks}, {self.line_search}")
+        if self.law != "realized" and self.line_search:
+            raise ValueError(f"direct.line_search needs law=realized (got law={self.law!r})")
         if self.law == "advantage" and self.horizon >= self.window:
             raise ValueError(f"direct.horizon ({self.horizon}) must be below direct.window ({self.window}) blocks")
         for name in ("rate", "damping", "z_bound", "dither", "cost_q", "cost_r", "gamma"):
@@ -171,16 +179,39 @@ class WindowedLatentUpdate(nn.Module):
         fresh = ~end
         acc, acc_cost = torch.where(fresh.unsqueeze(-1), acc, 0.0), torch.where(fresh, acc_cost, 0.0)
         win = self.replay.window()
-        due = end & (win["count"] >= cfg.window) & (t + dt >= cfg.start - 1e-9)
+        due = end & (win["count"] >= (cfg.min_blocks or cfg.window)) & (t + dt >= cfg.start - 1e-9)
         if due.any():
             dz, lam_new, resid_new = self.step_of(win, z_hat, x_coeffs, omega)
-            z_new = (z_hat + cfg.rate * dz).clamp(-cfg.z_bound, cfg.z_bound)
+            if cfg.line_search:
+                z_new = self._line_search(win, z_hat, dz, omega)
+            else:
+                z_new = (z_hat + cfg.rate * dz).clamp(-cfg.z_bound, cfg.z_bound)
             z_hat = torch.where(due, z_new, z_hat)
             lam, resid = torch.where(due, lam_new, lam), torch.where(due, resid_new, resid)
         if cfg.law == "advantage":
             eps = cfg.dither * torch.randn(dither.shape, generator=self.rng, dtype=torch.float64)
             dither = torch.where(end, eps, dither)
         return z_hat, dither, acc, acc_cost, lam, resid
+
+    def _realized_label(self, win) -> tuple[torch.Tensor, torch.Tensor]:
+        """(C_x, the generator's label of the realized trajectory) over the window: the least-squares TFS coefficients of x."""
+        C_x = torch.linalg.solve(win["G"], win["P_x"].mT).mT  # (B, n, K)
+        return C_x, torch.cat([C_x[..., : self.n_x + 1], C_x[..., self.n_u + 1 : self.n_u + 1 + self.n_x]], -1)
+
+    def _line_search(self, win, z, dz, omega) -> torch.Tensor:
+        """The z among z + rate 2^-j dz (j < line_search, projected) and z itself with the smallest fit error
+        E_W(C) = -2 <P_u, C> + <C G, C> (the window's int |u - C Phi|^2 dt up to a constant), C = Gen(z | C_x)."""
+        cfg = self.cfg
+        steps = cfg.rate * 0.5 ** torch.arange(cfg.line_search, dtype=torch.float64)
+        cands = torch.cat([z.unsqueeze(1), (z.unsqueeze(1) + steps[None, :, None] * dz.unsqueeze(1)).clamp(-cfg.z_bound, cfg.z_bound)], 1)  # (B, m, l_z)
+        m = cands.shape[1]
+        _, label = self._realized_label(win)
+        with torch.no_grad():
+            C = self.cgan.generate(cands.flatten(0, 1), label.repeat_interleave(m, 0), omega.squeeze(-1).repeat_interleave(m, 0)).unflatten(0, (-1, m))
+        G, P_u = win["G"].unsqueeze(1), win["P_u"].unsqueeze(1)  # (B, 1, ...)
+        err = -2 * (P_u * C).sum((-1, -2)) + ((C @ G) * C).sum((-1, -2))  # (B, m)
+        best = err.argmin(1)
+        return cands[torch.arange(cands.shape[0]), best]
 
     def step_of(self, win, z, x_coeffs, omega) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(the step direction (B, l_z), lambda_min of the excitation per unit time (B, 1), the relative residual (B, 1))."""
@@ -195,8 +226,7 @@ class WindowedLatentUpdate(nn.Module):
                 _, J = self.cgan.generate_with_jacobian(z, label, om)  # J (B, n, K, l_z)
                 r = win["P_u"] - win["P_ff"]  # P_fb
             else:  # realized: the label of the realized trajectory over the window
-                C_x = torch.linalg.solve(G, win["P_x"].mT).mT  # (B, n, K): least-squares TFS coefficients of x
-                label = torch.cat([C_x[..., : self.n_x + 1], C_x[..., self.n_u + 1 : self.n_u + 1 + self.n_x]], -1)
+                _, label = self._realized_label(win)
                 C, J = self.cgan.generate_with_jacobian(z, label, om)
                 r = P_u - C @ G
         GJ = torch.einsum("bkl,bnlz->bnkz", G, J)
