@@ -70,9 +70,7 @@ def run_controller(
     trajectory = run_closed_loop(closed_loop, policy, progress=progress, desc=label, partial_log_path=partial, log_every=log_every, on_chunk=acc.update)
     for critic in critics:
         replay = critic.replay
-        held = replay.history.as_dict()
-        if history_plants is not None:  # entries are (N, B, ...)
-            held = {k: v[:, history_plants] for k, v in held.items()}
+        held = replay.history.as_dict(slice(None) if history_plants is None else history_plants)
         atomic_save({**held, "p": torch.tensor(replay.size), "gamma": torch.tensor(replay.gamma, dtype=torch.float64),
                      "dt": torch.tensor(env.dt, dtype=torch.float64), "record_every": torch.tensor(critic.cfg.record_every)}, out_dir / f"replay_{label}.pt")
     return trajectory, acc.result()

@@ -1,5 +1,6 @@
 """The recipes end to end on tiny settings (subprocesses, as a user runs them)."""
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -176,3 +177,23 @@ def test_single_run_riding_in_the_population_batch_gives_the_separate_runs_numbe
     env1 = recipe.combined_env_config(env_cfgs["sim1"], cfg.population)
     _, own = run_controller("oracle_nod", env1, cfg.gains, cfg.metrics, progress=False)
     torch.testing.assert_close(own["IAE"][1:], populations["sim1"]["oracle_nod"]["IAE"], rtol=0, atol=0)
+
+
+def test_replay_history_of_plant_zero_in_a_batch_is_that_plants_own(checkpoint, tmp_path):
+    """The replay history saved for plant 0 of a batch (history_plants) equals a run of plant 0 alone, every entry
+    with its layout: the offered points (N, 1, ...) and the held slots (N, p, 1)."""
+    from metarl.controllers import ControllersConfig
+    from metarl.envs import TrackingEnvConfig
+    from metarl.experiment import run_controller, simulation_env_config
+    from metarl.metrics import MetricsConfig
+
+    gains = ControllersConfig(cgan_checkpoint=str(checkpoint))
+    alone = simulation_env_config("sim1", TrackingEnvConfig(backend="torch", uncertainty_pct=0.0, t_final=0.6), load_time=0.3)
+    batch = dataclasses.replace(alone, batch_size=3, uncertainty_pct=40.0, seed=2, nominal_first=True)
+    for tag, cfg, plants in (("alone", alone, None), ("batch", batch, slice(0, 1))):
+        run_controller("direct_paper", cfg, gains, MetricsConfig(rms_windows=[]), progress=False, out_dir=tmp_path, tag=tag, replay_history=True,
+                       history_plants=plants)
+    a, b = (torch.load(tmp_path / f"replay_{tag}_direct_paper.pt", weights_only=True) for tag in ("alone", "batch"))
+    assert set(a) == set(b) and b["monitor/held_t"].shape[1:] == (int(b["p"]), 1)
+    for key in a:
+        torch.testing.assert_close(b[key], a[key], rtol=1e-6, atol=1e-7, equal_nan=True)

@@ -55,15 +55,16 @@ class ReplayHistory:
         self.lambda_min.append(lam[:, 0].clone())
         self.count.append(count[:, 0].clone())
 
-    def as_dict(self) -> dict:
+    def as_dict(self, plants: slice = slice(None)) -> dict:
+        """The history of the plants ``plants`` (all by default) as plain tensors, the plant axis kept."""
         out = {}
         if self.offered:
-            offered = torch.stack(self.offered, 0)  # (N, B, ...)
-            out.update({f"offered/{k}": offered[k] for k in ("a", "a_dot")})  # (N, B, l_c)
-            out.update({f"offered/{k}": offered[k][..., 0] for k in ("t", "reward", "valid")})  # (N, B)
+            offered = torch.stack(self.offered, 0)  # (N, B, ...) entries
+            out.update({f"offered/{k}": offered[k][:, plants] for k in ("a", "a_dot")})  # (N, B, l_c)
+            out.update({f"offered/{k}": offered[k][:, plants, 0] for k in ("t", "reward", "valid")})  # (N, B)
         if self.monitor_t:
-            out.update({"monitor/t": torch.stack(self.monitor_t), "monitor/held_t": torch.stack(self.held_t),
-                        "monitor/lambda_min": torch.stack(self.lambda_min), "monitor/count": torch.stack(self.count)})
+            out.update({"monitor/t": torch.stack(self.monitor_t)[:, plants], "monitor/held_t": torch.stack(self.held_t)[..., plants],  # (N, p, B)
+                        "monitor/lambda_min": torch.stack(self.lambda_min)[:, plants], "monitor/count": torch.stack(self.count)[:, plants]})
         return out
 
 

@@ -193,10 +193,10 @@ class WindowedLatentUpdate(nn.Module):
             dither = torch.where(end, eps, dither)
         return z_hat, dither, acc, acc_cost, lam, resid
 
-    def _realized_label(self, win) -> tuple[torch.Tensor, torch.Tensor]:
-        """(C_x, the generator's label of the realized trajectory) over the window: the least-squares TFS coefficients of x."""
+    def _realized_label(self, win) -> torch.Tensor:
+        """The generator's label of the realized trajectory over the window: the least-squares TFS coefficients C_x of x, to n_x harmonics."""
         C_x = torch.linalg.solve(win["G"], win["P_x"].mT).mT  # (B, n, K)
-        return C_x, torch.cat([C_x[..., : self.n_x + 1], C_x[..., self.n_u + 1 : self.n_u + 1 + self.n_x]], -1)
+        return torch.cat([C_x[..., : self.n_x + 1], C_x[..., self.n_u + 1 : self.n_u + 1 + self.n_x]], -1)
 
     def _line_search(self, win, z, dz, omega) -> torch.Tensor:
         """The z among z + rate 2^-j dz (j < line_search, projected) and z itself with the smallest fit error
@@ -205,7 +205,7 @@ class WindowedLatentUpdate(nn.Module):
         steps = cfg.rate * 0.5 ** torch.arange(cfg.line_search, dtype=torch.float64)
         cands = torch.cat([z.unsqueeze(1), (z.unsqueeze(1) + steps[None, :, None] * dz.unsqueeze(1)).clamp(-cfg.z_bound, cfg.z_bound)], 1)  # (B, m, l_z)
         m = cands.shape[1]
-        _, label = self._realized_label(win)
+        label = self._realized_label(win)
         with torch.no_grad():
             C = self.cgan.generate(cands.flatten(0, 1), label.repeat_interleave(m, 0), omega.squeeze(-1).repeat_interleave(m, 0)).unflatten(0, (-1, m))
         G, P_u = win["G"].unsqueeze(1), win["P_u"].unsqueeze(1)  # (B, 1, ...)
@@ -226,7 +226,7 @@ class WindowedLatentUpdate(nn.Module):
                 _, J = self.cgan.generate_with_jacobian(z, label, om)  # J (B, n, K, l_z)
                 r = win["P_u"] - win["P_ff"]  # P_fb
             else:  # realized: the label of the realized trajectory over the window
-                _, label = self._realized_label(win)
+                label = self._realized_label(win)
                 C, J = self.cgan.generate_with_jacobian(z, label, om)
                 r = P_u - C @ G
         GJ = torch.einsum("bkl,bnlz->bnkz", G, J)
