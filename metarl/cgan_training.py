@@ -14,9 +14,11 @@ from tqdm.auto import tqdm
 
 from metarl.losses.cgan import CGANLoss
 from metarl.modules.cgan import CGAN, CGANConfig
-from metarl.rollout import atomic_save
+from metarl.io import atomic_save, cached, load_artefact, settings_hash
 
 log = logging.getLogger(__name__)
+
+CHECKPOINT_KEYS = ("meta", "step", "model", "opt_generator", "opt_discriminator", "history", "rng")  # what save_checkpoint writes
 
 
 @dataclass
@@ -81,7 +83,7 @@ def load_cgan(path) -> tuple[CGAN, dict]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no CGAN checkpoint at {path}; train one with recipes/train_cgan.py")
-    ckpt = torch.load(path, weights_only=True)
+    ckpt = load_artefact(path, "CGAN checkpoint", CHECKPOINT_KEYS)
     meta = ckpt["meta"]
     cgan = CGAN(CGANConfig(**meta["cgan"]), meta["n_dof"], meta["n_x"], meta["n_u"])
     cgan.load_state_dict(ckpt["model"])
@@ -127,7 +129,7 @@ def train_cgan(
     ema = {k: v.detach().clone() for k, v in cgan.generator.state_dict().items()} if cfg.ema_decay > 0 else None
     start = 0
     if checkpoint is not None and Path(checkpoint).is_file():
-        ckpt = torch.load(checkpoint, weights_only=True)
+        ckpt = load_artefact(checkpoint, "CGAN checkpoint", CHECKPOINT_KEYS)
         saved = {k: v for k, v in ckpt["meta"].items() if k != "train"}
         wanted = {k: v for k, v in meta.items() if k != "train"}
         if saved != wanted or ckpt["meta"]["train"]["seed"] != cfg.seed:
@@ -177,22 +179,18 @@ def ensure_cgan(data_cfg, cgan_cfg: CGANConfig, train_cfg: CGANTrainConfig, cach
     its own). The file name carries a hash of the data set and of every setting, so a cached
     checkpoint is only reused for exactly the same data, networks and optimisation.
     """
-    import hashlib
-    import json
-
     from metarl.data.steady_state import dataset_hash, make_steady_state_data
-    from metarl.rollout import cache_lock
 
     if data is None:
         data = make_steady_state_data(data_cfg)
     meta = {"data": dataset_hash(data), "data_config": dataclasses.asdict(data_cfg)}
-    key = json.dumps([meta["data"], dataclasses.asdict(cgan_cfg), dataclasses.asdict(train_cfg)], sort_keys=True, default=str)
-    path = Path(cache_dir) / f"cgan_{hashlib.sha256(key.encode()).hexdigest()[:12]}.pt"
-    with cache_lock(path):  # one process trains; concurrent sweep jobs wait, then reuse it
-        if path.is_file() and torch.load(path, weights_only=True)["step"] >= train_cfg.steps:
-            log.info("using the cached CGAN %s", path)
-            return path
-        log.info("training the CGAN (cached at %s)", path)
-        cgan = build_cgan(cgan_cfg, data, train_cfg.seed)
-        train_cgan(cgan, data, train_cfg, meta, checkpoint=path, progress=progress)
-    return path
+    path = Path(cache_dir) / f"cgan_{settings_hash([meta['data'], dataclasses.asdict(cgan_cfg), dataclasses.asdict(train_cfg)])}.pt"
+
+    def complete(p: Path) -> Path | None:  # a checkpoint short of train_cfg.steps is resumed
+        return p if load_artefact(p, "CGAN checkpoint", CHECKPOINT_KEYS)["step"] >= train_cfg.steps else None
+
+    def train() -> Path:
+        train_cgan(build_cgan(cgan_cfg, data, train_cfg.seed), data, train_cfg, meta, checkpoint=path, progress=progress)
+        return path
+
+    return cached(path, complete, train, "CGAN")

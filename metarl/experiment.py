@@ -13,7 +13,8 @@ from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.fused import FusedDirectLoop, resolve_engine
 from metarl.metrics import MetricsConfig, PerformanceAccumulator
 from metarl.modules.meta_rl import CriticUpdate
-from metarl.rollout import atomic_save, run_closed_loop
+from metarl.io import atomic_save
+from metarl.rollout import run_closed_loop
 
 SIMULATIONS = ("sim1", "sim2")
 

@@ -6,7 +6,6 @@ import gc
 import logging
 import os
 from contextlib import contextmanager
-from pathlib import Path
 
 import torch
 from tensordict import TensorDict
@@ -17,6 +16,7 @@ from tqdm.auto import tqdm
 
 from metarl import keys
 from metarl.envs import SimulationDiverged
+from metarl.io import atomic_save
 from metarl.modules.td import TensorModule
 
 LOG_KEYS = (keys.TIME, keys.POS, keys.VEL, keys.REF_POS, keys.REF_VEL, keys.ACTION, keys.FF_U, keys.REG_U, keys.REG_E, keys.REG_BETA,
@@ -28,25 +28,6 @@ log = logging.getLogger(__name__)
 
 
 SMALL_BATCH = 256  # below this many plants the closed loop runs on one thread (measured: 2.8x faster for B = 1 on a busy 2-core machine)
-
-
-def atomic_save(obj, path: str | os.PathLike) -> None:
-    """torch.save to a temporary file in the same folder, then rename (never half-written)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
-def cache_lock(path: str | os.PathLike):
-    """An inter-process lock beside a cached file (``.<name>.lock``): parallel sweep jobs that need
-    the same CGAN or data set make it once."""
-    from filelock import FileLock
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    return FileLock(str(path.with_name(f".{path.name}.lock")))
 
 
 class ChunkedLog:

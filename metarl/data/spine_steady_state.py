@@ -22,8 +22,6 @@ activations, not u_ss. A RISE + CMC closed loop on the same plant settles on the
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import logging
 import math
 from dataclasses import dataclass, field
@@ -39,6 +37,7 @@ from metarl.data.steady_state import TrajectoryRanges, check_sampling, dataset_h
 from metarl.envs.reference import ReferenceConfig
 from metarl.envs.spine import SPINE_DOFS, SpineModelConfig, build_spine_model, virtual_jacobian
 from metarl.fourier import tfs_eval, tfs_fit_period
+from metarl.io import BrokenArtefact, atomic_save, cached, load_artefact, settings_hash
 
 log = logging.getLogger(__name__)
 
@@ -219,18 +218,18 @@ def make_spine_steady_state_data(cfg: SpineSteadyStateDataConfig, progress: bool
 def cached_spine_data(cfg: SpineSteadyStateDataConfig, cache_dir: str | Path, progress: bool = True) -> TensorDict:
     """The data set of ``cfg``, generated once and cached in ``cache_dir`` (atomic write; the
     file name carries a hash of every setting)."""
-    from metarl.rollout import atomic_save, cache_lock
+    path = Path(cache_dir) / f"spine_data_{settings_hash(dataclasses.asdict(cfg))}.pt"
 
-    key = json.dumps(dataclasses.asdict(cfg), sort_keys=True, default=str)
-    path = Path(cache_dir) / f"spine_data_{hashlib.sha256(key.encode()).hexdigest()[:12]}.pt"
-    with cache_lock(path):  # one process generates; concurrent sweep jobs wait, then reuse it
-        if path.is_file():
-            stored = torch.load(path, weights_only=True)
-            data = TensorDict(stored["data"], batch_size=[stored["n"]])
-            if dataset_hash(data) == stored["hash"]:
-                return data
-            log.warning("the cached spine data %s does not match its hash; regenerating", path)
-        log.info("generating the spine's steady-state data (%d samples; cached at %s)", cfg.n_samples, path)
+    def load(p: Path) -> TensorDict:
+        stored = load_artefact(p, "spine data set", ("data", "n", "hash"))
+        data = TensorDict(stored["data"], batch_size=[stored["n"]])
+        if dataset_hash(data) != stored["hash"]:
+            raise BrokenArtefact(f"{p} does not match its hash")
+        return data
+
+    def generate() -> TensorDict:
         data = make_spine_steady_state_data(cfg, progress=progress)
         atomic_save({"data": data.to_dict(), "n": cfg.n_samples, "hash": dataset_hash(data)}, path)
-    return data
+        return data
+
+    return cached(path, load, generate, "spine data set")

@@ -11,8 +11,6 @@ P-weighted TFS loss of eq3.27 through the fixed generator (eq3.28).
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import logging
 import math
 from dataclasses import dataclass
@@ -28,7 +26,7 @@ from metarl.data.steady_state import pad_harmonics
 from metarl.losses.tfs import TFSLoss
 from metarl.modules.cgan import CGAN, _mlp
 from metarl.modules.td import TensorModule
-from metarl.rollout import atomic_save
+from metarl.io import BrokenArtefact, atomic_save, cached, file_hash, load_artefact, settings_hash
 
 log = logging.getLogger(__name__)
 
@@ -112,23 +110,26 @@ def ensure_latent_adaptor(cgan_path: str | Path, cgan: CGAN, data_cfg, plant, cf
     """The indirect adaptor for this CGAN and data, trained and cached beside the CGAN checkpoint
     (atomically; the file name carries a hash of the CGAN file, the data settings and ``cfg``)."""
     from metarl.data.steady_state import make_steady_state_data
-    from metarl.rollout import cache_lock
 
     cgan_path = Path(cgan_path)
-    key = json.dumps([hashlib.sha256(cgan_path.read_bytes()).hexdigest(), dataclasses.asdict(data_cfg), dataclasses.asdict(cfg)], sort_keys=True, default=str)
-    path = cgan_path.with_name(f"{cgan_path.stem}_indirect_{hashlib.sha256(key.encode()).hexdigest()[:12]}.pt")
+    path = cgan_path.with_name(f"{cgan_path.stem}_indirect_{settings_hash([file_hash(cgan_path), dataclasses.asdict(data_cfg), dataclasses.asdict(cfg)])}.pt")
     nominal = plant.nominal_params(1, **data_cfg.params)[0]
     idx = [plant.param_names.index(name) for name in plant.uncertain]
-    adaptor = LatentAdaptor(cgan, nominal, idx, cfg)
-    with cache_lock(path):  # one process trains; concurrent sweep jobs wait, then reuse it
-        if path.is_file():
-            adaptor.net.load_state_dict(torch.load(path, weights_only=True)["net"])
-            log.info("using the cached indirect adaptor %s", path)
-            return adaptor.eval()
-        log.info("training the indirect adaptor on D3 (cached at %s)", path)
+
+    def load(p: Path) -> LatentAdaptor:
+        adaptor = LatentAdaptor(cgan, nominal, idx, cfg)
+        try:
+            adaptor.net.load_state_dict(load_artefact(p, "indirect adaptor", ("net",))["net"])
+        except RuntimeError as err:  # another network's weights
+            raise BrokenArtefact(f"{p} does not hold this indirect adaptor's weights ({err})") from err
+        return adaptor.eval()
+
+    def train() -> LatentAdaptor:
         adaptor, history = train_latent_adaptor(cgan, make_steady_state_data(data_cfg), nominal, idx, cfg, progress)
         atomic_save({"net": adaptor.net.state_dict(), "history": torch.tensor(history), "config": dataclasses.asdict(cfg)}, path)
         return adaptor
+
+    return cached(path, load, train, "indirect adaptor")
 
 
 def make_indirect_latent(adaptor: LatentAdaptor) -> TensorModule:
