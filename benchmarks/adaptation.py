@@ -24,9 +24,9 @@ os.environ.setdefault("MUJOCO_GL", "disable")
 
 import torch  # noqa: E402
 
-from metarl.controllers import make_closed_loop  # noqa: E402
 from metarl.envs import TrackingEnv, TrackingEnvConfig  # noqa: E402
-from metarl.rollout import run_closed_loop  # noqa: E402
+from metarl.loop.controllers import make_closed_loop  # noqa: E402
+from metarl.loop.rollout import run_closed_loop  # noqa: E402
 
 from report import record_headline, write_section  # noqa: E402
 

@@ -16,10 +16,10 @@ import time
 
 import torch
 
-from metarl.cgan_training import CGANTrainConfig, build_cgan, train_cgan
+from metarl.analysis.latent_fit import latent_fit
 from metarl.data.steady_state import SteadyStateDataConfig, dataset_hash, make_steady_state_data
 from metarl.modules.cgan import CGANConfig
-from metarl.latent_fit import latent_fit
+from metarl.training.cgan import CGANTrainConfig, build_cgan, train_cgan
 
 from report import record_headline, verdict, write_section  # benchmarks/report.py
 

@@ -24,9 +24,9 @@ os.environ.setdefault("MUJOCO_GL", "disable")
 import mujoco  # noqa: E402
 import torch  # noqa: E402
 
-from metarl.controllers import ControllersConfig, make_closed_loop  # noqa: E402
 from metarl.envs import Manipulator2DoF, TrackingEnv, TrackingEnvConfig  # noqa: E402
-from metarl.rollout import run_closed_loop  # noqa: E402
+from metarl.loop.controllers import ControllersConfig, make_closed_loop  # noqa: E402
+from metarl.loop.rollout import run_closed_loop  # noqa: E402
 
 from report import median_rate, record_headline, verdict, write_section  # noqa: E402  (benchmarks/report.py, beside this script)
 
@@ -54,7 +54,7 @@ def gains_for(controller: str) -> ControllersConfig:
     if controller in ("rise", "baseline", "oracle"):
         return ControllersConfig()
     if "cgan" not in _GAINS:
-        from metarl.cgan_training import CGANTrainConfig, ensure_cgan
+        from metarl.training.cgan import CGANTrainConfig, ensure_cgan
         from metarl.data.steady_state import SteadyStateDataConfig
         from metarl.modules.cgan import CGANConfig
 
@@ -93,8 +93,8 @@ CATEGORIES = [
     ("torch kernels (C++ ops)", lambda f, fn: f == "~" and ("torch" in fn or "Tensor" in fn)),
     ("plant model (metarl/envs: model, friction)", lambda f, fn: any(s in f for s in ("metarl/envs/manipulator", "metarl/envs/plant", "metarl/envs/friction"))),
     ("env step + backends (metarl/envs)", lambda f, fn: "metarl/envs" in f),
-    ("controller modules (metarl/modules)", lambda f, fn: "metarl/modules" in f or "metarl/controllers" in f),
-    ("runner + logging (metarl/rollout)", lambda f, fn: "metarl/rollout" in f),
+    ("controller modules (metarl/modules)", lambda f, fn: "metarl/modules" in f or "metarl/loop/controllers" in f),
+    ("runner + logging (metarl/loop/rollout)", lambda f, fn: "metarl/loop/rollout" in f),
     ("tensordict plumbing (get/set/construct)", lambda f, fn: "tensordict" in f),
     ("torchrl", lambda f, fn: "torchrl" in f),
     ("torch python (nn.Module call, ...)", lambda f, fn: "/torch/" in f),
@@ -225,7 +225,7 @@ def main() -> None:
         "analytic plant model, ~45 ops, in the torch backend) plus the log. The closed loop already runs the modules and "
         "the env dynamics on a plain dict of tensors (the last row: the same step through TorchRL's TensorDict path). "
         "The torch backend's B = 1 target (50 us a step) is below what the rest of the step costs even with free physics; "
-        "closing it needs the whole per-step math fused: for the direct controller that is `engine=fused` (metarl/fused, the "
+        "closing it needs the whole per-step math fused: for the direct controller that is `engine=fused` (metarl/loop/fused, the "
         "section \"The fused closed loop\" below; torch.compile of the torch plant step alone measured 71 -> 34 us per call at an "
         "18 s compile, which we do not pay by default). For batches the op overhead is shared, and MuJoCo is the backend for "
         "single plants in the module chain.",

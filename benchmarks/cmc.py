@@ -84,8 +84,8 @@ def main() -> None:
         f"raw mj_step {step_us:,.0f} us ({1e6 / step_us:,.0f} steps/s = {2e-3 * 1e6 / step_us:.1f}x real time at dt = 2 ms).", "",
         "### The spine's closed loop (one spine, dt = 2 ms, every step logged; raw mj_step measured in the same run)", "",
         "| controller | engine | per control step (us) | x real time | target | vs target | raw mj_step share |", "|---|---|---|---|---|---|---|", *loop_rows, "",
-        "engine: modules = the TorchRL module chain (metarl.rollout.run_closed_loop), fused = the controller's step compiled "
-        "(metarl/fused/spine.py, tested equal to the chain; the recipes' default, engine=auto). Both include CMC, MuJoCo and the log of every step.", "",
+        "engine: modules = the TorchRL module chain (metarl.loop.rollout.run_closed_loop), fused = the controller's step compiled "
+        "(metarl/loop/fused/spine.py, tested equal to the chain; the recipes' default, engine=auto). Both include CMC, MuJoCo and the log of every step.", "",
     ])
     if args.quick:
         print(text)
@@ -98,13 +98,13 @@ def main() -> None:
 def closed_loop_rows(step_us: float, headline: list) -> list[str]:
     from pathlib import Path
 
-    from metarl.cgan_training import CGANTrainConfig
+    from metarl.training.cgan import CGANTrainConfig
     from metarl.data.spine_steady_state import SpineSteadyStateDataConfig
     from metarl.envs.spine_env import SpineEnvConfig
     from metarl.modules.cgan import CGANConfig
-    from metarl.rollout import run_closed_loop
-    from metarl.fused.spine import FusedSpineLoop
-    from metarl.spine_loop import SpineControllerConfig, make_spine_loop, spine_gains_with_cgan
+    from metarl.loop.rollout import run_closed_loop
+    from metarl.loop.fused.spine import FusedSpineLoop
+    from metarl.loop.spine import SpineControllerConfig, make_spine_loop, spine_gains_with_cgan
 
     cache = Path(__file__).resolve().parents[1] / "checkpoints"
     data_cfg = SpineSteadyStateDataConfig()  # the recipe's defaults, so its cached CGAN is shared

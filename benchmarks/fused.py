@@ -1,4 +1,4 @@
-"""The direct controller's fused closed loop (metarl/fused): throughput, where its time goes, and the generator refresh.
+"""The direct controller's fused closed loop (metarl/loop/fused): throughput, where its time goes, and the generator refresh.
 
     python benchmarks/fused.py            # rewrites the "fused" section of BENCHMARKS.md
     python benchmarks/fused.py --quick    # fewer steps and plants, prints only
@@ -24,11 +24,11 @@ os.environ.setdefault("MUJOCO_GL", "disable")
 
 import torch  # noqa: E402
 
-import metarl.fused.loop as fused_loop  # noqa: E402
+import metarl.loop.fused.loop as fused_loop  # noqa: E402
+from metarl.analysis.metrics import MetricsConfig  # noqa: E402
 from metarl.envs import TrackingEnv, TrackingEnvConfig  # noqa: E402
-from metarl.experiment import run_controller, simulation_env_config  # noqa: E402
-from metarl.fused import FusedDirectLoop  # noqa: E402
-from metarl.metrics import MetricsConfig  # noqa: E402
+from metarl.loop.experiment import run_controller, simulation_env_config  # noqa: E402
+from metarl.loop.fused import FusedDirectLoop  # noqa: E402
 from metarl.modules.cgan import CGAN  # noqa: E402
 
 from closed_loop import EPISODE_STEPS, closed_loop_rate, gains_for, raw_mujoco_rate  # noqa: E402
@@ -113,7 +113,7 @@ def main() -> None:
         "",
         f"Measured by `python benchmarks/fused.py` on {platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__} (2 threads; "
         f"the compiled steps on numba's {os.cpu_count()} threads), {time.strftime('%Y-%m-%d')}. This host's speed in the same run: raw MuJoCo "
-        f"`mj_step` of the manipulator MJCF {raw:,.0f} steps/s. `engine=fused` (metarl/fused) runs the same closed loop as the "
+        f"`mj_step` of the manipulator MJCF {raw:,.0f} steps/s. `engine=fused` (metarl/loop/fused) runs the same closed loop as the "
         "module chain (tested equal to rounding): the direct controller, Table 3's gains, the recipe's cached CGAN (l_z = 2, "
         "3 x 256 hidden), its generator and Jacobian refreshed every 10 control periods; online learning and the log of every step "
         "included; the median of three runs after a warm-up.",

@@ -2,7 +2,7 @@
 
 Runs the baseline (RISE-NN, adaptive beta) in sim1 on the Table 2 plant with unit weights and
 prints the scalars q, r1, r2 that make its IAE, CE and IAR equal the paper's 16.43, 30.55 and
-49.25. Those numbers are the defaults in metarl/metrics.py (CALIBRATED_Q, _R1, _R2):
+49.25. Those numbers are the defaults in metarl/analysis/metrics.py (CALIBRATED_Q, _R1, _R2):
 
     python recipes/calibrate_metrics.py            # prints and writes calibration.json
 """
@@ -17,8 +17,8 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf
 
-from metarl.experiment import run_controller, simulation_env_config
-from metarl.metrics import PAPER_TABLE_4, write_json
+from metarl.analysis.metrics import PAPER_TABLE_4, write_json
+from metarl.loop.experiment import run_controller, simulation_env_config
 
 # the manipulator recipe's config: same plant, gains and simulation
 from manipulator import ManipulatorRecipe  # noqa: F401  (registers the "manipulator" config)

@@ -24,13 +24,13 @@ from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf
 
-from metarl.sweeps import recipe_defaults
-from metarl.cgan_training import CGANTrainConfig, build_cgan, train_cgan
+from metarl.analysis.latent_fit import latent_fit
+from metarl.analysis.metrics import write_json
+from metarl.analysis.plotting import plot_latent_study
+from metarl.analysis.sweeps import recipe_defaults
 from metarl.data.steady_state import SteadyStateDataConfig, dataset_hash, make_steady_state_data
-from metarl.metrics import write_json
 from metarl.modules.cgan import CGANConfig
-from metarl.latent_fit import latent_fit
-from metarl.plotting import plot_latent_study
+from metarl.training.cgan import CGANTrainConfig, build_cgan, train_cgan
 
 log = logging.getLogger("latent_study")
 

@@ -3,7 +3,7 @@
 Runs the paper's direct controller (``direct_paper``, eq4.10-eq4.14) on the Table 2 plant without
 events, with and without a probing noise on u, and at each of ``times`` compares the critic's
 period-averaged dV-hat/dz with a central difference of the period cost over twin plants with z
-held at z(t) +- h (metarl.critic_analysis). Writes F_critic_gradient.png and critic_gradient.json.
+held at z(t) +- h (metarl.loop.critic_analysis). Writes F_critic_gradient.png and critic_gradient.json.
 
     python recipes/direct_paper_analysis.py
     python recipes/direct_paper_analysis.py probe_std=5.0 'times=[2,5,10]'
@@ -22,14 +22,14 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import to_absolute_path
 from omegaconf import OmegaConf
 
-from metarl.cgan_training import CGANTrainConfig, ensure_cgan
-from metarl.controllers import ControllersConfig
-from metarl.critic_analysis import critic_gradient_study
+from metarl.analysis.metrics import write_json
+from metarl.analysis.plotting import plot_critic_gradient
 from metarl.data.steady_state import SteadyStateDataConfig
 from metarl.envs import TrackingEnvConfig
-from metarl.metrics import write_json
+from metarl.loop.controllers import ControllersConfig
+from metarl.loop.critic_analysis import critic_gradient_study
 from metarl.modules.cgan import CGANConfig
-from metarl.plotting import plot_critic_gradient
+from metarl.training.cgan import CGANTrainConfig, ensure_cgan
 
 log = logging.getLogger("direct_paper_analysis")
 

@@ -37,21 +37,21 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import to_absolute_path
 from omegaconf import OmegaConf
 
-from metarl.run_logging import LoggerConfig, log_run
-from metarl.sweeps import config_record, recipe_defaults
 from metarl import keys
-from metarl.cgan_training import CGANTrainConfig, ensure_cgan
-from metarl.controllers import CONTROLLERS, ControllersConfig, make_closed_loop, make_policy
+from metarl.analysis.fault_study import FAULT_CASES, detection_summary, fault_cases, roc_curves, wilson_interval
+from metarl.analysis.metrics import MetricsConfig, write_json
+from metarl.analysis.plotting import plot_fault_curve, plot_fault_roc, plot_fault_scores
+from metarl.analysis.run_logging import LoggerConfig, log_run
+from metarl.analysis.sweeps import config_record, recipe_defaults
 from metarl.data.steady_state import SteadyStateDataConfig
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.envs.faults import FaultConfig
-from metarl.experiment import run_jobs, save_log, validate_names
-from metarl.fault_study import FAULT_CASES, detection_summary, fault_cases, roc_curves, wilson_interval
-from metarl.metrics import MetricsConfig, write_json
+from metarl.loop.controllers import CONTROLLERS, ControllersConfig, make_closed_loop, make_policy
+from metarl.loop.experiment import run_jobs, save_log, validate_names
 from metarl.modules.cgan import CGANConfig
 from metarl.modules.fault_detector import FaultDetectorConfig
 from metarl.modules.rise import RISEConfig
-from metarl.plotting import plot_fault_curve, plot_fault_roc, plot_fault_scores
+from metarl.training.cgan import CGANTrainConfig, ensure_cgan
 
 log = logging.getLogger("fault_detection")
 
@@ -142,7 +142,7 @@ def check(cfg: FaultDetectionRecipe) -> dict:
         for i, (case, fault) in enumerate(fault_cases(st.cases, cfg.env.fault.time, st.sensor_bias).items()):
             runs[case] = dataclasses.replace(base, batch_size=st.n_per_fault, seed=st.seed + 1 + i, fault=fault)
     envs = [TrackingEnv(env_cfg) for env_cfg in runs.values()]  # env errors before any training
-    if not (cfg.controller.startswith("cgan") or cfg.controller in ("direct", "indirect")):
+    if not CONTROLLERS[cfg.controller].needs_cgan:
         make_policy(cfg.controller, envs[0], cfg.gains)  # and the controller's gains
     if cfg.gains.cgan_checkpoint is None:
         path = ensure_cgan(cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, to_absolute_path(cfg.cgan_cache), cfg.progress)

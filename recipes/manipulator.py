@@ -35,18 +35,18 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import to_absolute_path
 from omegaconf import OmegaConf
 
-from metarl.sweeps import config_record, recipe_defaults
-from metarl.cgan_training import CGANTrainConfig, ensure_cgan
-from metarl.adaptation_metrics import ERROR_TIMES, LatentTargets, generator_errors
-from metarl.controllers import ADAPTIVE, CGAN_CONTROLLERS, CONTROLLERS, SAME_WITHOUT_DISTURBANCE, ControllersConfig, make_policy, tunable_parameters
+from metarl.analysis.adaptation_metrics import ERROR_TIMES, LatentTargets, generator_errors
+from metarl.analysis.metrics import PAPER_TABLE_4, MetricsConfig, adaptation_efficiency, markdown_table, median_table, summarize, summarize_median, write_json
+from metarl.analysis.plotting import plot_controls, plot_latent, plot_tracking
+from metarl.analysis.run_logging import LoggerConfig, log_run
+from metarl.analysis.sweeps import config_record, recipe_defaults
 from metarl.data.steady_state import SteadyStateDataConfig
 from metarl.envs import TrackingEnv, TrackingEnvConfig
-from metarl.fused import resolve_engine
+from metarl.loop.controllers import CONTROLLERS, ControllersConfig, adaptive_controllers, cgan_controllers, make_policy, same_without_disturbance, tunable_parameters
+from metarl.loop.experiment import SIMULATIONS, run_jobs, save_log, simulation_env_config, validate_names
+from metarl.loop.fused import resolve_engine
 from metarl.modules.cgan import CGANConfig
-from metarl.experiment import SIMULATIONS, run_jobs, save_log, simulation_env_config, validate_names
-from metarl.metrics import PAPER_TABLE_4, MetricsConfig, adaptation_efficiency, markdown_table, median_table, summarize, summarize_median, write_json
-from metarl.plotting import plot_controls, plot_latent, plot_tracking
-from metarl.run_logging import LoggerConfig, log_run
+from metarl.training.cgan import CGANTrainConfig, ensure_cgan
 
 log = logging.getLogger("manipulator")
 
@@ -66,7 +66,7 @@ class PopulationConfig:
     controllers: list[str] = field(default_factory=lambda: ["oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_best", "indirect", "direct_paper", "direct"])
     """controllers of the population study (any of the recipe's; eta needs cgan_z0 and oracle_nod)"""
     engine: str = "auto"
-    """modules (the TorchRL module chain), fused (metarl.fused: the direct controller compiled, torch backend; the same numbers) or auto (fused where it applies); when the single run rides along, the recipe's engine applies"""
+    """modules (the TorchRL module chain), fused (metarl.loop.fused: the direct controller compiled, torch backend; the same numbers) or auto (fused where it applies); when the single run rides along, the recipe's engine applies"""
 
 
 @dataclass
@@ -134,7 +134,7 @@ def check(cfg: ManipulatorRecipe) -> dict:
     cfg.logger.check_rate(cfg.log_every)
     env_cfgs = {sim: simulation_env_config(sim, cfg.env, cfg.load_time, cfg.load_frac) for sim in cfg.simulations}
     runs = [(TrackingEnv(job["env_cfg"]), job["names"], job["engine"], job["replay_history"]) for job in simulation_jobs(cfg, env_cfgs)]  # env errors before any training
-    needs_cgan = lambda name: name in CGAN_CONTROLLERS  # noqa: E731
+    needs_cgan = lambda name: CONTROLLERS[name].needs_cgan  # noqa: E731
     for env, names, *_ in runs:  # the controllers without a CGAN: their gains are checked before one is trained
         for name in names:
             if not needs_cgan(name):
@@ -191,12 +191,12 @@ RUN_COST = {"indirect": 3.0, "direct_paper": 1.3, "direct": 1.3, "cgan_best": 1.
 def run_closed_loops(jobs: list[dict], workers: int) -> list[dict]:
     """run_controllers for every job, one closed loop (controller) per task so that ``workers``
     processes share the work evenly (the slowest first); a controller whose loop equals another's
-    exactly under the job's env (SAME_WITHOUT_DISTURBANCE) is not run twice."""
+    exactly under the job's env (same_without_disturbance) is not run twice."""
     tasks, copies = [], []
     for i, job in enumerate(jobs):
         no_d = not job["env_cfg"].events.disturbance
         for name in job["names"]:
-            same = SAME_WITHOUT_DISTURBANCE.get(name)
+            same = same_without_disturbance().get(name)
             if no_d and same in job["names"]:
                 copies.append((i, name, same))
             else:
@@ -250,16 +250,16 @@ def adaptation_rows(metrics: MetricsConfig) -> list[str]:
 def adaptation_metrics(cfg: ManipulatorRecipe, env_cfg: TrackingEnvConfig, runs: dict) -> tuple[dict, LatentTargets | None]:
     """Each controller's per-plant metrics with the adaptation measures added: eta (with cgan_z0 and
     oracle_nod in the run) and, for the controllers with a latent, the error of Gen(z(t)) against the
-    true plant's C_uss at metarl.adaptation_metrics.ERROR_TIMES (alone and over the best z's error);
+    true plant's C_uss at metarl.analysis.adaptation_metrics.ERROR_TIMES (alone and over the best z's error);
     and the latent targets (None without a controller holding a latent)."""
     values = {name: dict(v) for name, (_, v) in runs.items()}
     if "cgan_z0" in values and "oracle_nod" in values:
         for vals in values.values():
             vals["eta"] = adaptation_efficiency(vals["IAE"], values["cgan_z0"]["IAE"], values["oracle_nod"]["IAE"])
-    with_latent = [name for name, (log, _) in runs.items() if log is not None and name in CGAN_CONTROLLERS]
+    with_latent = [name for name, (log, _) in runs.items() if log is not None and name in cgan_controllers()]
     targets = None
     if with_latent:
-        from metarl.cgan_training import load_cgan
+        from metarl.training.cgan import load_cgan
 
         targets = LatentTargets(TrackingEnv(env_cfg), load_cgan(cfg.gains.cgan_checkpoint)[0])
         for name in with_latent:
@@ -304,8 +304,8 @@ def run(cfg: ManipulatorRecipe, out: Path) -> dict:
         title = f"{sim}: " + ("+%d %% payload at %g s" % (round(100 * cfg.load_frac), cfg.load_time) if events else "disturbance eq5.2")
         plot_tracking(logs, out / f"F_Result_x_{sim}.png", title=title, events=events)
         plot_controls(logs, out / f"F_Result_u_{sim}.png", title=title, events=events)
-        if any(name in ADAPTIVE for name in logs):
-            plot_latent({n: lg for n, lg in logs.items() if n in ADAPTIVE}, out / f"F_z_{sim}.png", title=f"{title}: the latent z(t)", events=events,
+        if any(name in adaptive_controllers() for name in logs):
+            plot_latent({n: lg for n, lg in logs.items() if n in adaptive_controllers()}, out / f"F_z_{sim}.png", title=f"{title}: the latent z(t)", events=events,
                         targets=latent_targets(targets, env_cfg.t_final))
         if events:  # a close look at the recovery after the payload
             window = (cfg.load_time - 2.0, min(cfg.load_time + 4.0, env_cfg.t_final))

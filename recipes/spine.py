@@ -34,21 +34,22 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import to_absolute_path
 from omegaconf import OmegaConf
 
-from metarl.run_logging import LoggerConfig, log_run, summary_means
-from metarl.sweeps import config_record, recipe_defaults
 from metarl import keys
-from metarl.cgan_training import CGANTrainConfig, load_cgan
+from metarl.analysis.metrics import summarize, write_json
+from metarl.analysis.plotting import plot_activations, plot_latent, plot_tracking, plot_tracking_error
+from metarl.analysis.run_logging import LoggerConfig, log_run, summary_means
+from metarl.analysis.sweeps import config_record, recipe_defaults
 from metarl.data.spine_steady_state import SpineSteadyStateDataConfig
 from metarl.envs.spine import muscle_group
 from metarl.envs.spine_env import ACTIVATION, SpineEnvConfig
-from metarl.experiment import save_log, validate_names
-from metarl.metrics import summarize, write_json
+from metarl.loop.experiment import save_log, validate_names
+from metarl.loop.fused.spine import run_spine_loop, spine_engine
+from metarl.loop.registry import spine_controllers
+from metarl.loop.rollout import LOG_KEYS
+from metarl.loop.spine import SpineControllerConfig, best_spine_latent, make_spine_loop, spine_gains_with_cgan
 from metarl.modules.cgan import CGANConfig
 from metarl.modules.cmc import CMC_TORQUE
-from metarl.plotting import plot_activations, plot_latent, plot_tracking, plot_tracking_error
-from metarl.fused.spine import run_spine_loop, spine_engine
-from metarl.rollout import LOG_KEYS
-from metarl.spine_loop import SPINE_CONTROLLERS, SpineControllerConfig, best_spine_latent, make_spine_loop, spine_gains_with_cgan
+from metarl.training.cgan import CGANTrainConfig, load_cgan
 
 log = logging.getLogger("spine")
 
@@ -83,7 +84,7 @@ class SpineRecipe:
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     """per-step scalars and figures (wandb offline by default)"""
     engine: str = "auto"
-    """closed loop: modules (the TorchRL module chain), fused (metarl.fused: rise and direct compiled; the same numbers) or auto (fused where it applies)"""
+    """closed loop: modules (the TorchRL module chain), fused (metarl.loop.fused: rise and direct compiled; the same numbers) or auto (fused where it applies)"""
     progress: bool = True
     """show progress bars"""
 
@@ -94,7 +95,7 @@ ConfigStore.instance().store(name="spine", node=SpineRecipe)
 def check(cfg: SpineRecipe) -> SpineControllerConfig:
     """Validate everything before simulating (training and caching the spine's CGAN first if a
     controller needs one and no checkpoint is given); returns the gains with the checkpoint."""
-    validate_names(cfg.controllers, SPINE_CONTROLLERS, "controllers")
+    validate_names(cfg.controllers, spine_controllers(), "controllers")
     if cfg.log_every < 1 or not (math.isfinite(cfg.recovery_tol_deg) and cfg.recovery_tol_deg > 0):
         raise ValueError(f"log_every >= 1 and recovery_tol_deg > 0 needed, got {cfg.log_every}, {cfg.recovery_tol_deg}")
     cfg.logger.check_rate(cfg.log_every)

@@ -36,23 +36,24 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import to_absolute_path
 from omegaconf import OmegaConf
 
-from metarl.run_logging import LoggerConfig, log_run, summary_means
-from metarl.sweeps import config_record, recipe_defaults
 from metarl import keys
+from metarl.analysis.metrics import write_json
+from metarl.analysis.plotting import plot_activations, plot_marker_paths, plot_tracking
+from metarl.analysis.run_logging import LoggerConfig, log_run, summary_means
+from metarl.analysis.sweeps import config_record, recipe_defaults
+from metarl.data.spine_steady_state import PointToPointRanges, SpineSteadyStateDataConfig
 from metarl.envs.reference import ReferenceConfig
 from metarl.envs.spine import SPINE_DOFS, SpineModelConfig, build_spine_model, muscle_group, virtual_jacobian
 from metarl.envs.spine_env import ACTIVATION, MARKER_SITES, MARKERS, SpineEnvConfig
-from metarl.cgan_training import CGANTrainConfig
-from metarl.data.spine_steady_state import PointToPointRanges, SpineSteadyStateDataConfig
-from metarl.experiment import save_log, validate_names
-from metarl.metrics import write_json
+from metarl.loop.experiment import save_log, validate_names
+from metarl.loop.fused.spine import run_spine_loop, spine_engine
+from metarl.loop.registry import spine_controllers
+from metarl.loop.rollout import LOG_KEYS
+from metarl.loop.spine import SpineControllerConfig, make_spine_loop, spine_gains_with_cgan
 from metarl.modules.cgan import CGANConfig
 from metarl.planning.marker_ik import MarkerIK, MarkerKinematics
 from metarl.planning.tfs_planning import TrajectoryPlanConfig, plan_tfs
-from metarl.plotting import plot_activations, plot_marker_paths, plot_tracking
-from metarl.fused.spine import run_spine_loop, spine_engine
-from metarl.rollout import LOG_KEYS
-from metarl.spine_loop import SPINE_CONTROLLERS, SpineControllerConfig, make_spine_loop, spine_gains_with_cgan
+from metarl.training.cgan import CGANTrainConfig
 
 log = logging.getLogger("spine_p2p")
 MODES = ("P2POSC", "P2PREG")
@@ -95,7 +96,7 @@ class SpineP2PRecipe:
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     """per-step scalars and figures (wandb offline by default)"""
     engine: str = "auto"
-    """closed loop: modules (the TorchRL module chain), fused (metarl.fused: rise and direct compiled; the same numbers) or auto (fused where it applies)"""
+    """closed loop: modules (the TorchRL module chain), fused (metarl.loop.fused: rise and direct compiled; the same numbers) or auto (fused where it applies)"""
     progress: bool = True
     """show a progress bar"""
 
@@ -112,7 +113,7 @@ def reference_from_coeffs(C: np.ndarray, period: float) -> ReferenceConfig:
 def run(cfg: SpineP2PRecipe, out: Path) -> dict:
     if cfg.mode not in MODES:
         raise ValueError(f"unknown mode {cfg.mode!r}; choose one of {MODES}")
-    validate_names(cfg.controllers, SPINE_CONTROLLERS, "controllers")
+    validate_names(cfg.controllers, spine_controllers(), "controllers")
     reach = cfg.reg_reach_time if cfg.mode == "P2PREG" else cfg.plan.period / 2
     if not (math.isfinite(cfg.t_final) and cfg.t_final > reach) or cfg.log_every < 1 or not cfg.reg_reach_time > 0:
         raise ValueError(f"t_final must exceed the time the final point is reached ({reach} s), log_every >= 1, reg_reach_time > 0; got {cfg.t_final}, {cfg.log_every}, {cfg.reg_reach_time}")

@@ -18,7 +18,7 @@ def checkpoint(tmp_path_factory):
     """A tiny CGAN trained for a few steps: the plumbing of the CGAN controllers, not their quality."""
     import dataclasses
 
-    from metarl.cgan_training import CGANTrainConfig, build_cgan, train_cgan
+    from metarl.training.cgan import CGANTrainConfig, build_cgan, train_cgan
     from metarl.data.steady_state import SteadyStateDataConfig, dataset_hash, make_steady_state_data
     from metarl.modules.cgan import CGANConfig
 

@@ -7,11 +7,11 @@ import torch
 from torchrl.envs.utils import check_env_specs
 
 from metarl import keys
-from metarl.controllers import ControllersConfig, make_closed_loop
 from metarl.envs import TrackingEnv, TrackingEnvConfig
+from metarl.loop.controllers import ControllersConfig, make_closed_loop
+from metarl.loop.rollout import run_closed_loop
 from metarl.modules.indirect import IndirectAdaptorConfig
 from metarl.modules.meta_rl import DirectConfig
-from metarl.rollout import run_closed_loop
 
 
 def gains(path, **direct):

@@ -3,10 +3,10 @@ import math
 import pytest
 import torch
 
-from metarl.cgan_training import CGANTrainConfig, build_cgan, load_cgan, train_cgan
 from metarl.data.steady_state import SteadyStateDataConfig, dataset_hash, make_steady_state_data
-from metarl.losses.cgan import CGANLoss
 from metarl.modules.cgan import CGANConfig
+from metarl.training.cgan import CGANTrainConfig, build_cgan, load_cgan, train_cgan
+from metarl.training.cgan_loss import CGANLoss
 
 
 @pytest.fixture(scope="module")

@@ -6,14 +6,14 @@ from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
 from metarl import keys
-from metarl.cgan_training import CGANTrainConfig, build_cgan, train_cgan
-from metarl.controllers import ControllersConfig, make_closed_loop
 from metarl.data.steady_state import SteadyStateDataConfig, dataset_hash, make_steady_state_data
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.fourier import tfs_eval
+from metarl.loop.controllers import ControllersConfig, make_closed_loop
+from metarl.loop.rollout import run_closed_loop
 from metarl.modules.cgan import CGANConfig
 from metarl.modules.cgan_policy import best_latent, make_cgan_policy
-from metarl.rollout import run_closed_loop
+from metarl.training.cgan import CGANTrainConfig, build_cgan, train_cgan
 
 
 @pytest.fixture(scope="module")
@@ -81,7 +81,7 @@ def test_cgan_controller_without_checkpoint_is_a_clear_error(tmp_path):
 def test_pca_bound_matches_scikit_learn():
     from sklearn.decomposition import PCA
 
-    from metarl.latent_fit import pca_reconstruction_error
+    from metarl.analysis.latent_fit import pca_reconstruction_error
 
     g = torch.Generator().manual_seed(0)
     train = torch.randn(300, 2, 11, generator=g, dtype=torch.float64) * torch.linspace(3, 0.1, 11, dtype=torch.float64) + 5

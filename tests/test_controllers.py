@@ -7,11 +7,11 @@ import torch
 from tensordict import TensorDict
 
 from metarl import keys
-from metarl.controllers import ControllersConfig, make_closed_loop, make_policy
 from metarl.envs import EventsConfig, TrackingEnv, TrackingEnvConfig
+from metarl.loop.controllers import ControllersConfig, make_closed_loop, make_policy
+from metarl.loop.rollout import run_closed_loop
 from metarl.modules.rise import RISEConfig, make_rise_module
 from metarl.modules.rise_nn import RISENNConfig, make_nn_feedforward
-from metarl.rollout import run_closed_loop
 
 
 def rise_by_hand(e_seq, ff_seq, alpha, k, beta0, beta_rate, dt):

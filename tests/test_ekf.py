@@ -3,13 +3,13 @@
 import pytest
 import torch
 
-from metarl.controllers import ControllersConfig
+from metarl.analysis.metrics import MetricsConfig
 from metarl.envs import TrackingEnv, TrackingEnvConfig
-from metarl.experiment import run_controller
-from metarl.losses.tfs import TFSLoss
-from metarl.metrics import MetricsConfig
-from metarl.modules.ekf import EKFConfig, EKFIdentifier
 from metarl.fourier import tfs_eval
+from metarl.loop.controllers import ControllersConfig
+from metarl.loop.experiment import run_controller
+from metarl.losses.tfs import TFSLoss
+from metarl.modules.ekf import EKFConfig, EKFIdentifier
 
 
 def test_ekf_converges_on_a_noise_free_run_without_disturbance():

@@ -5,8 +5,8 @@ import torch
 from torchrl.envs.utils import check_env_specs
 
 from metarl import keys
-from metarl.controllers import ControllersConfig, make_closed_loop
 from metarl.envs import EventsConfig, TrackingEnv, TrackingEnvConfig
+from metarl.loop.controllers import ControllersConfig, make_closed_loop
 
 
 @pytest.mark.parametrize("backend", ["torch", "mujoco"])

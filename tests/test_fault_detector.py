@@ -9,14 +9,14 @@ import torch
 from torchrl.envs.utils import check_env_specs
 
 from metarl import keys
-from metarl.controllers import ControllersConfig, make_closed_loop
+from metarl.analysis.fault_study import wilson_interval
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.envs.faults import FaultConfig
-from metarl.fault_study import wilson_interval
 from metarl.fourier import windowed_tfs
+from metarl.loop.controllers import ControllersConfig, make_closed_loop
+from metarl.loop.rollout import LOG_KEYS, run_closed_loop
 from metarl.modules.fault_detector import FaultDetectorConfig, alarm_times
 from metarl.modules.rise import RISEConfig
-from metarl.rollout import LOG_KEYS, run_closed_loop
 
 ROOT = Path(__file__).resolve().parents[1]
 TRACKING_RISE = RISEConfig(k=100.0, beta=100.0)  # the fault recipe's loop: tracks to ~0.05 rad
@@ -157,7 +157,7 @@ def test_wilson_interval_against_the_closed_form():
 @pytest.fixture(scope="module")
 def recipe_cgan():
     """The CGAN of the recipes (their defaults and cache; trained once, ~2 min, when absent)."""
-    from metarl.cgan_training import CGANTrainConfig, ensure_cgan
+    from metarl.training.cgan import CGANTrainConfig, ensure_cgan
     from metarl.data.steady_state import SteadyStateDataConfig
     from metarl.modules.cgan import CGANConfig
 
@@ -206,16 +206,16 @@ def test_fault_recipe_writes_tables_and_figures(tmp_path, checkpoint):
     assert len(result["study"]["roc"]["band"]["half_width"]) == 5 and set(result["study"]["band"]) == {"healthy", "payload100", "actuator30"}
     log = torch.load(out / "log_scenario_fault.pt", weights_only=True)
     assert log["fault/filtered"].shape == (1, 240, 1)
+    # bad input fails in the recipe's check, before any work (in this process: the config the same overrides make)
+    from recipe_config import recipe_config, recipe_module
+
+    check = recipe_module("fault_detection.py").check
     for overrides, message in [(["env.fault.kind=none"], "needs a fault"), (["study.cases=[meteor]"], "unknown fault cases"),
                                (["detector.band=[0.6,0.4]"], "fault band"), (["detector.arm_time=20"], "must come before the fault")]:
-        bad = tmp_path / "bad"
-        res = subprocess.run([sys.executable, str(ROOT / "recipes" / "fault_detection.py"), *overrides, f"gains.cgan_checkpoint={checkpoint}", f"hydra.run.dir={bad}"],
-                             cwd=tmp_path, capture_output=True, text=True, timeout=600)
-        assert res.returncode != 0 and message in res.stderr, res.stderr[-2000:]
-        assert not list(bad.glob("*.png"))
+        with pytest.raises(ValueError, match=message):
+            check(recipe_config("fault_detection.py", "fault_detection", [*overrides, f"gains.cgan_checkpoint={checkpoint}"]))
     # without a checkpoint: bad input still fails before a CGAN is trained
     for overrides, message in [(["env.t_final=10"], "not before t_final"), (["gains.rise.lambda0=[1.0]"], "lambda0 has 1 entries")]:
-        res = subprocess.run([sys.executable, str(ROOT / "recipes" / "fault_detection.py"), *overrides, f"cgan_cache={tmp_path / 'cache'}",
-                              f"hydra.run.dir={tmp_path / 'bad2'}"], cwd=tmp_path, capture_output=True, text=True, timeout=120)
-        assert res.returncode != 0 and message in res.stderr, res.stderr[-2000:]
+        with pytest.raises(ValueError, match=message):
+            check(recipe_config("fault_detection.py", "fault_detection", [*overrides, f"cgan_cache={tmp_path / 'cache'}"]))
         assert not (tmp_path / "cache").exists() or not list((tmp_path / "cache").iterdir())

@@ -5,14 +5,14 @@ import dataclasses
 import pytest
 import torch
 
-from metarl.controllers import ControllersConfig, make_closed_loop
 from metarl.envs import SimulationDiverged, TrackingEnv, TrackingEnvConfig
 from metarl.envs.events import EventsConfig
 from metarl.envs.faults import FaultConfig
 from metarl.envs.friction import FrictionConfig
-from metarl.fused import FusedDirectLoop, resolve_engine
+from metarl.loop.controllers import ControllersConfig, make_closed_loop
+from metarl.loop.fused import FusedDirectLoop, resolve_engine
+from metarl.loop.rollout import run_closed_loop
 from metarl.modules.meta_rl import DirectConfig
-from metarl.rollout import run_closed_loop
 
 
 def gains(path, **direct):
@@ -71,8 +71,8 @@ def test_fused_plants_adapt_as_each_alone(checkpoint):
 
 
 def test_fused_metrics_match_the_chain_through_run_controller(checkpoint):
-    from metarl.experiment import run_controller
-    from metarl.metrics import MetricsConfig
+    from metarl.loop.experiment import run_controller
+    from metarl.analysis.metrics import MetricsConfig
 
     cfg, g = env_config(steps=300, events=EventsConfig(load_time=0.1)), gains(checkpoint)
     _, chain = run_controller("direct_paper", cfg, g, MetricsConfig(), progress=False, engine="modules")
@@ -135,7 +135,7 @@ def test_fast_tanh_is_libm_tanh_to_rounding():
 def test_smallest_eigenvalue_against_lapack():
     import numpy as np
 
-    from metarl.fused.kernels import sym_lambda_min
+    from metarl.loop.fused.kernels import sym_lambda_min
 
     rng, n = np.random.default_rng(0), 32
     d, e = np.empty(n), np.empty(n)

@@ -7,14 +7,14 @@ import pytest
 import torch
 
 from metarl import keys
-from metarl.cgan_training import load_cgan
-from metarl.controllers import ControllersConfig
+from metarl.analysis.metrics import MetricsConfig
 from metarl.data.steady_state import pad_harmonics
 from metarl.envs import TrackingEnvConfig
-from metarl.experiment import run_controller, simulation_env_config
 from metarl.fourier import tfs_fit, tfs_kernel
-from metarl.metrics import MetricsConfig
+from metarl.loop.controllers import ControllersConfig
+from metarl.loop.experiment import run_controller, simulation_env_config
 from metarl.modules.latent_window import LatentAdaptationConfig, WindowedLatentUpdate, latent_state
+from metarl.training.cgan import load_cgan
 
 DT, OMEGA = 0.01, 2 * math.pi
 C_XD = torch.tensor([[[1.5708, 0.2, 0.0], [0.0, 0.0, 1.0]]], dtype=torch.float64)  # the paper's x_d, (1, n, 3)
@@ -163,7 +163,7 @@ def test_two_plants_in_one_batch_adapt_as_each_alone(checkpoint):
 def test_cgan_ideal_switches_to_the_loaded_plants_best_latent(checkpoint):
     """The cgan_ideal bound holds the best z until the payload and then a z that fits the loaded plant's
     steady-state control (computed from the plant's inverse dynamics) better than the unloaded best z."""
-    from metarl.adaptation_metrics import true_coefficients
+    from metarl.analysis.adaptation_metrics import true_coefficients
     from metarl.envs import TrackingEnv
 
     gains = ControllersConfig(cgan_checkpoint=str(checkpoint))

@@ -5,7 +5,7 @@ import torch
 from tensordict import TensorDict
 
 from metarl import keys
-from metarl.metrics import MetricsConfig, markdown_table, performance, recovery_time, summarize
+from metarl.analysis.metrics import MetricsConfig, markdown_table, performance, recovery_time, summarize
 
 
 def synthetic_log(x_tilde, u, dt):
@@ -73,7 +73,7 @@ def test_median_ci_and_eta_against_independent_computations():
     import numpy as np
     from scipy import stats
 
-    from metarl.metrics import adaptation_efficiency, summarize_median
+    from metarl.analysis.metrics import adaptation_efficiency, summarize_median
 
     g = torch.Generator().manual_seed(0)
     v = torch.randn(20, generator=g, dtype=torch.float64)
@@ -91,7 +91,7 @@ def test_rms_windows_equal_a_direct_computation():
     from tensordict import TensorDict
 
     from metarl import keys
-    from metarl.metrics import MetricsConfig, PerformanceAccumulator
+    from metarl.analysis.metrics import MetricsConfig, PerformanceAccumulator
 
     g = torch.Generator().manual_seed(1)
     T, dt = 400, 0.05
@@ -108,7 +108,7 @@ def test_rms_windows_equal_a_direct_computation():
 
 def test_window_leakage_equals_the_fourier_integrals_over_a_whole_period():
     """Over one whole period the least-squares TFS coefficients are the Fourier integrals, here in closed form."""
-    from metarl.adaptation_metrics import window_leakage
+    from metarl.analysis.adaptation_metrics import window_leakage
 
     A, wd, w, L = 80.0, 10.0, 2 * math.pi, 1.0
     expected = []

@@ -8,10 +8,10 @@ import torch
 from torchrl.envs.utils import check_env_specs
 
 from metarl import keys
-from metarl.controllers import ControllersConfig, make_closed_loop
 from metarl.envs import ReferenceConfig, TrackingEnv, TrackingEnvConfig
+from metarl.loop.controllers import ControllersConfig, make_closed_loop
+from metarl.loop.rollout import run_closed_loop
 from metarl.modules.rise import RISEConfig
-from metarl.rollout import run_closed_loop
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 

@@ -51,7 +51,14 @@ def test_manipulator_recipe_writes_table_figures_and_logs(tmp_path):
     assert log["action"].shape == (1, 60, 2) and int(log["every"]) == 10
 
 
-def test_manipulator_recipe_rejects_bad_input_before_simulating(tmp_path):
+def test_manipulator_recipe_rejects_bad_input_before_simulating(tmp_path, monkeypatch):
+    # in this process, the recipe's config from the same overrides and its check (what runs before any work);
+    # the command line's own path is the recipe test above and test_recipe_command_line_error_is_clear below
+    import pytest
+    from recipe_config import recipe_config, recipe_module
+
+    check = recipe_module("manipulator.py").check
+    monkeypatch.chdir(tmp_path)
     for overrides, message in [
         (["controllers=[rise,pid]"], "unknown controllers"),
         (["gains.rise.k=-3"], "must be finite and > 0"),
@@ -59,12 +66,17 @@ def test_manipulator_recipe_rejects_bad_input_before_simulating(tmp_path):
         (["env.plant=nope"], "unknown plant"),
         (["gains.rise.lambda0=[1.0]"], "lambda0 has 1 entries"),
     ]:
-        out = tmp_path / "bad"
-        res = run("manipulator.py", *overrides, f"cgan_cache={tmp_path / 'cache'}", f"hydra.run.dir={out}", cwd=tmp_path)
-        assert res.returncode != 0
-        assert message in res.stderr, res.stderr[-2000:]
-        assert not list(out.glob("log_*")) and not list(out.glob("partial_*"))
+        with pytest.raises(ValueError, match=message):
+            check(recipe_config("manipulator.py", "manipulator", [*overrides, f"cgan_cache={tmp_path / 'cache'}"]))
         assert not list((tmp_path / "cache").glob("*.pt"))  # failed before training a CGAN
+    assert not list(tmp_path.rglob("log_*")) and not list(tmp_path.rglob("partial_*"))
+
+
+def test_recipe_command_line_error_is_clear(tmp_path):
+    out = tmp_path / "bad"
+    res = run("manipulator.py", "controllers=[rise,pid]", f"cgan_cache={tmp_path / 'cache'}", f"hydra.run.dir={out}", cwd=tmp_path)
+    assert res.returncode != 0 and "unknown controllers" in res.stderr, res.stderr[-2000:]
+    assert not list(out.glob("log_*")) and not list((tmp_path / "cache").glob("*.pt"))
 
 
 def test_calibration_recipe(tmp_path):
@@ -125,8 +137,8 @@ def test_direct_paper_analysis_recipe(tmp_path, checkpoint):
 def test_period_cost_gradient_is_a_converged_central_difference(checkpoint):
     """The twin plants' central difference with h and h / 2 agree (the period cost is smooth in z there),
     and flipping the sign of a step flips nothing (a central difference is symmetric in h)."""
-    from metarl.controllers import ControllersConfig
-    from metarl.critic_analysis import period_cost_gradient
+    from metarl.loop.controllers import ControllersConfig
+    from metarl.loop.critic_analysis import period_cost_gradient
     from metarl.envs import TrackingEnvConfig
 
     gains = ControllersConfig(cgan_checkpoint=str(checkpoint))
@@ -145,8 +157,8 @@ def test_single_run_riding_in_the_population_batch_gives_the_separate_runs_numbe
     sys.path.insert(0, str(ROOT / "recipes"))
     import manipulator as recipe
 
-    from metarl.controllers import ControllersConfig
-    from metarl.experiment import run_controller
+    from metarl.loop.controllers import ControllersConfig
+    from metarl.loop.experiment import run_controller
 
     cfg = recipe.ManipulatorRecipe(controllers=["oracle", "cgan_z0", "direct"], gains=ControllersConfig(cgan_checkpoint=str(checkpoint)), load_time=0.3,
                                    replay_history=False, progress=False)
@@ -182,10 +194,10 @@ def test_single_run_riding_in_the_population_batch_gives_the_separate_runs_numbe
 def test_replay_history_of_plant_zero_in_a_batch_is_that_plants_own(checkpoint, tmp_path):
     """The replay history saved for plant 0 of a batch (history_plants) equals a run of plant 0 alone, every entry
     with its layout: the offered points (N, 1, ...) and the held slots (N, p, 1)."""
-    from metarl.controllers import ControllersConfig
+    from metarl.loop.controllers import ControllersConfig
     from metarl.envs import TrackingEnvConfig
-    from metarl.experiment import run_controller, simulation_env_config
-    from metarl.metrics import MetricsConfig
+    from metarl.loop.experiment import run_controller, simulation_env_config
+    from metarl.analysis.metrics import MetricsConfig
 
     gains = ControllersConfig(cgan_checkpoint=str(checkpoint))
     alone = simulation_env_config("sim1", TrackingEnvConfig(backend="torch", uncertainty_pct=0.0, t_final=0.6), load_time=0.3)

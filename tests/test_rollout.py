@@ -2,12 +2,12 @@ import pytest
 import torch
 
 from metarl import keys
-from metarl.controllers import ControllersConfig, make_closed_loop
+from metarl.analysis.metrics import MetricsConfig
 from metarl.envs import EventsConfig, SimulationDiverged, TrackingEnv, TrackingEnvConfig
-from metarl.experiment import run_controller
-from metarl.metrics import MetricsConfig
+from metarl.loop.controllers import ControllersConfig, make_closed_loop
+from metarl.loop.experiment import run_controller
+from metarl.loop.rollout import run_closed_loop
 from metarl.modules.rise import RISEConfig
-from metarl.rollout import run_closed_loop
 
 
 @pytest.mark.parametrize("name", ["rise", "oracle", "baseline"])
@@ -59,7 +59,7 @@ def test_divergence_names_time_and_state_and_keeps_the_log(tmp_path):
 
 
 def test_chunked_metrics_and_decimated_log_match_the_full_log():
-    from metarl.metrics import MetricsConfig, PerformanceAccumulator, performance, recovery_time
+    from metarl.analysis.metrics import MetricsConfig, PerformanceAccumulator, performance, recovery_time
 
     env = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=3, t_final=1.0, events=EventsConfig(load_time=0.4)))
     closed_loop, policy = make_closed_loop("baseline", env, ControllersConfig())

@@ -84,7 +84,7 @@ def test_cmc_on_the_spine_matches_osqp(spine):
 
 
 def spine_loop(cfg):
-    from metarl.spine_loop import SPINE_RISE, SpineControllerConfig, make_spine_loop
+    from metarl.loop.spine import SPINE_RISE, SpineControllerConfig, make_spine_loop
 
     return make_spine_loop(cfg, "rise", SpineControllerConfig(rise=SPINE_RISE, cmc=CMCConfig()))
 
@@ -93,7 +93,7 @@ def test_spine_env_specs_fast_path_and_seeding():
     from torchrl.envs.utils import check_env_specs
 
     from metarl.envs.spine_env import ACTIVATION, SpineEnvConfig
-    from metarl.rollout import run_closed_loop
+    from metarl.loop.rollout import run_closed_loop
 
     cfg = SpineEnvConfig(batch_size=2, uncertainty_pct=20.0, seed=3, t_final=0.1, load_time=0.05)
     loop, policy = spine_loop(cfg)
@@ -114,7 +114,7 @@ def test_rise_with_cmc_tracks_flexion_extension():
     # RISE producing virtual-DoF torques, CMC turning them into activations: flexion to 50 deg
     # and back every 1.5 s is tracked to well under the paper's 2 deg RMS within two periods
     from metarl.envs.spine_env import SpineEnvConfig
-    from metarl.rollout import run_closed_loop
+    from metarl.loop.rollout import run_closed_loop
 
     loop, policy = spine_loop(SpineEnvConfig(t_final=3.0))
     log = run_closed_loop(loop, policy, progress=False)

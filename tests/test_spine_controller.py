@@ -11,28 +11,29 @@ from metarl import keys
 from metarl.data.spine_steady_state import SpineInverseDynamics, SpineSteadyStateDataConfig, cached_spine_data, make_spine_steady_state_data
 from metarl.envs.spine_env import ACTIVATION, SpineEnvConfig
 from metarl.fourier import tfs_fit_period
-from metarl.rollout import run_closed_loop
-from metarl.spine_loop import SpineControllerConfig, make_spine_loop
+from metarl.loop.rollout import run_closed_loop
+from metarl.loop.spine import SpineControllerConfig, make_spine_loop
 
 SPINE_CGAN = pytest.mark.xdist_group("spine_cgan")  # the tests on the small CGAN run on one worker: it is set up once
 SMALL_DATA = dict(n_samples=1000)  # the recipe test passes the same settings, so it reuses this CGAN
 SMALL_STEPS = 1500
+SMALL_HIDDEN = 64  # the recipe's CGAN has 256: a quarter of the width trains ~4x faster and is enough for these tests
 
 
 @pytest.fixture(scope="module")
 def spine_cgan():
-    """A small CGAN on spine data (1000 samples, 1500 steps: ~50 s), and its cache folder. Cached under
+    """A small CGAN on spine data (1000 samples, 1500 steps, 64 wide), and its cache folder. Cached under
     checkpoints/ (file names carry the settings' hash); the caches' own locks make the pytest-xdist
     workers that each set this module fixture up generate and train it once."""
     from pathlib import Path
 
-    from metarl.cgan_training import CGANTrainConfig, ensure_cgan
+    from metarl.training.cgan import CGANTrainConfig, ensure_cgan
     from metarl.modules.cgan import CGANConfig
 
     cache = Path(__file__).resolve().parents[1] / "checkpoints" / "test_spine"
     cfg = SpineSteadyStateDataConfig(**SMALL_DATA)
     data = cached_spine_data(cfg, cache, progress=False)
-    return cache, ensure_cgan(cfg, CGANConfig(), CGANTrainConfig(steps=SMALL_STEPS), cache, progress=False, data=data)
+    return cache, ensure_cgan(cfg, CGANConfig(hidden=SMALL_HIDDEN), CGANTrainConfig(steps=SMALL_STEPS), cache, progress=False, data=data)
 
 
 def last_period_coeffs(log, omega, dt, n_u=5):
@@ -150,7 +151,7 @@ def test_spine_recipe_writes_table_figures_and_logs(tmp_path, spine_cgan):
     cache, _ = spine_cgan
     root = Path(__file__).resolve().parents[1]
     script = str(root / "recipes" / "spine.py")
-    small = [f"cgan_cache={cache}", f"cgan_data.n_samples={SMALL_DATA['n_samples']}", f"cgan_train.steps={SMALL_STEPS}"]
+    small = [f"cgan_cache={cache}", f"cgan_data.n_samples={SMALL_DATA['n_samples']}", f"cgan_train.steps={SMALL_STEPS}", f"cgan_model.hidden={SMALL_HIDDEN}"]
     before = sorted(p.name for p in cache.iterdir() if p.suffix == ".pt")
     out = tmp_path / "run"
     res = subprocess.run([sys.executable, script, "env.t_final=1.6", "env.load_time=0.8", "progress=false", "logger.backend=csv", *small, f"hydra.run.dir={out}"],
@@ -205,9 +206,9 @@ def test_point_to_point_references_are_plans_and_holds():
 @pytest.mark.parametrize("controller", ["rise", "direct_paper"])
 def test_fused_spine_loop_equals_the_module_chain(spine_cgan, controller):
     from metarl.envs.spine_env import MARKERS
-    from metarl.fused.spine import FusedSpineLoop
+    from metarl.loop.fused.spine import FusedSpineLoop
     from metarl.modules.cmc import CMC_TORQUE
-    from metarl.rollout import LOG_KEYS
+    from metarl.loop.rollout import LOG_KEYS
 
     _, ckpt = spine_cgan
     gains = SpineControllerConfig(cgan_checkpoint=str(ckpt))
@@ -226,7 +227,7 @@ def test_fused_spine_loop_equals_the_module_chain(spine_cgan, controller):
 @SPINE_CGAN
 def test_fused_spine_divergence_names_the_time_as_the_chain(spine_cgan):
     from metarl.envs.tracking_env import SimulationDiverged
-    from metarl.fused.spine import FusedSpineLoop
+    from metarl.loop.fused.spine import FusedSpineLoop
 
     _, ckpt = spine_cgan
     gains = SpineControllerConfig(cgan_checkpoint=str(ckpt))

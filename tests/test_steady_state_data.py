@@ -62,7 +62,7 @@ def test_bad_data_config_is_rejected(kw):
 
 def test_distilled_steady_state_matches_the_inverse_dynamics():
     """Source (b) against source (a): two independent ways to the same C_uss."""
-    from metarl.data.distillation import DistillationConfig, distill_steady_state
+    from metarl.loop.distillation import DistillationConfig, distill_steady_state
     from metarl.envs import Manipulator2DoF, ReferenceConfig
 
     plant = Manipulator2DoF()

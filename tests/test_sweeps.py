@@ -63,7 +63,7 @@ def test_joblib_sweep_runs_every_value_and_matches_a_single_run(sweep, checkpoin
     assert res.returncode == 0, res.stderr[-3000:]
     assert j_p(tmp_path / "single") == values[P_VALUES[1]]
     # wandb ran offline: its history holds the same per-step scalars as the CSV logger of the sweep's run
-    from metarl.run_logging import read_wandb_history
+    from metarl.analysis.run_logging import read_wandb_history
 
     offline = list((tmp_path / "single" / "wandb").glob("offline-run-*"))
     assert len(offline) == 1 and not list((tmp_path / "single" / "wandb").glob("run-*"))  # offline-run-*, never an online run-*
@@ -112,7 +112,7 @@ def test_replay_history_is_a_fifo_of_the_offered_points(sweep):
 
 
 def test_sweep_summary_command_writes_table_and_plot(sweep):
-    cmd = [sys.executable, "-m", "metarl.sweeps", str(sweep), "--x", "gains.direct_paper.replay_size", "--metric", METRIC]
+    cmd = [sys.executable, "-m", "metarl.analysis.sweeps", str(sweep), "--x", "gains.direct_paper.replay_size", "--metric", METRIC]
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
     table = (sweep / "summary.md").read_text()
@@ -123,9 +123,9 @@ def test_sweep_summary_command_writes_table_and_plot(sweep):
     assert (sweep / f"summary_{METRIC.replace('/', '_')}.png").stat().st_size > 10_000
     for args, message in [(["--metric", "metrics/summary/sim1/direct_paper/nope"], "no metric"),
                           (["--x", "gains.rise.k", "--metric", METRIC], "was not swept")]:
-        res = subprocess.run([sys.executable, "-m", "metarl.sweeps", str(sweep), *args], capture_output=True, text=True, timeout=300)
+        res = subprocess.run([sys.executable, "-m", "metarl.analysis.sweeps", str(sweep), *args], capture_output=True, text=True, timeout=300)
         assert res.returncode != 0 and message in res.stderr
-    res = subprocess.run([sys.executable, "-m", "metarl.sweeps", str(sweep / "missing"), "--metric", METRIC], capture_output=True, text=True)
+    res = subprocess.run([sys.executable, "-m", "metarl.analysis.sweeps", str(sweep / "missing"), "--metric", METRIC], capture_output=True, text=True)
     assert res.returncode != 0 and "no sweep folder" in res.stderr
 
 
@@ -133,7 +133,7 @@ def test_summary_ci_over_seeds_is_student_t(tmp_path):
     """Runs that differ only in a seed average into one point; its CI is Student t's over them."""
     from scipy import stats
 
-    from metarl.sweeps import collect, grouped
+    from metarl.analysis.sweeps import collect, grouped
 
     values = {(1, 1): 3.0, (1, 2): 4.0, (1, 3): 8.0, (2, 1): 1.0}
     for i, ((lz, seed), v) in enumerate(values.items()):

@@ -36,8 +36,10 @@ from tqdm.auto import tqdm
 from metarl.data.steady_state import TrajectoryRanges, check_sampling, dataset_hash, sample_references
 from metarl.envs.reference import ReferenceConfig
 from metarl.envs.spine import SPINE_DOFS, SpineModelConfig, build_spine_model, virtual_jacobian
+from metarl.envs.spine_env import fe_reference
 from metarl.fourier import tfs_eval, tfs_fit_period
 from metarl.io import BrokenArtefact, atomic_save, cached, load_artefact, settings_hash
+from metarl.planning.tfs_planning import analytic_symmetric_plan
 
 log = logging.getLogger(__name__)
 
@@ -50,7 +52,6 @@ def spine_trajectories() -> TrajectoryRanges:
 
 
 def _fe_default() -> ReferenceConfig:
-    from metarl.envs.spine_env import fe_reference
 
     return fe_reference()
 
@@ -89,7 +90,6 @@ class PointToPointRanges:
 
 def sample_point_to_point(r: PointToPointRanges, n: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
     """(C_xd (n, 3, 2 n_x + 1), omega (n,)) of random point-to-point plans and holds."""
-    from metarl.planning.tfs_planning import analytic_symmetric_plan
 
     rand = lambda *s: torch.rand(*s, generator=g, dtype=torch.float64)  # noqa: E731
     lo, hi = torch.tensor(r.final_low, dtype=torch.float64), torch.tensor(r.final_high, dtype=torch.float64)

@@ -17,6 +17,7 @@ from metarl.envs.faults import Fault, FaultConfig
 from metarl.envs.friction import FrictionConfig
 from metarl.envs.plant import EulerLagrangePlant
 from metarl.envs.reference import ReferenceConfig, TFSReference
+from metarl.envs.registry import make_plant
 
 
 class SimulationDiverged(RuntimeError):
@@ -117,8 +118,6 @@ class TrackingEnv(EnvBase):
     batch_locked = True
 
     def __init__(self, cfg: TrackingEnvConfig, plant: EulerLagrangePlant | None = None):
-        from metarl.envs import make_plant
-
         if cfg.backend not in BACKENDS:
             raise ValueError(f"unknown backend {cfg.backend!r}; choose one of {BACKENDS}")
         if cfg.batch_size < 1:

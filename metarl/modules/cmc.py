@@ -36,6 +36,7 @@ from numba import njit
 from torchrl.data import Unbounded
 
 from metarl import keys
+from metarl.envs.tracking_env import SimulationDiverged
 from metarl.modules.td import TensorModule, as_numpy
 
 STEPS = np.array([0.5, 0.25, 0.125, 0.0625, 1 / 32, 1 / 256])  # line-search fallbacks when the full Newton step does not ascend
@@ -212,14 +213,12 @@ class ComputedMuscleControl(torch.nn.Module):
         try:
             a, lam, achieved, _ = static_optimisation(A, b, u, self.cfg, lam0=lam)
         except NonFiniteProblem as err:  # a controller that blew up: stop as a diverged simulation, naming the time
-            from metarl.envs.tracking_env import SimulationDiverged
 
             bad = (~torch.isfinite(u).all(-1)).nonzero().flatten()[:4].tolist()
             time = float(t.reshape(-1)[0])
             raise SimulationDiverged(f"the closed loop diverged at t = {time:.4f} s: computed muscle control got non-finite input "
                                      f"(required torques of plants {bad}: {u[bad].tolist()})", time, {"u": u[bad].tolist()}) from err
         return a, achieved, lam
-
 
 CMC_LAMBDA = ("muscle", "dual")  # the static optimisation's dual variable: the next step's warm start
 CMC_TORQUE = ("muscle", "torque")  # the torque A a + b the activations produce (differs from u when saturated)

@@ -34,7 +34,7 @@ def fast_tanh(x):
     return t if x >= 0 else -t
 
 
-# --- one plant: shared by the batch kernels below and the fused closed loop (metarl/fused) ---------------
+# --- one plant: shared by the batch kernels below and the fused closed loop (metarl/loop/fused) ---------------
 
 
 @njit(cache=True, fastmath=FAST)

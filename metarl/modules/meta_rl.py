@@ -38,8 +38,8 @@ from torchrl.data import Unbounded
 from metarl import keys
 from metarl.data.replay import REPLAY_GRADIENTS, ConcurrentLearningBuffer
 from metarl.losses.td import td_error
-from metarl.modules.direct_kernels import KERNEL_BATCH, adaptor_step, critic_step, latent_step
 from metarl.modules.critic import Critic
+from metarl.modules.direct_kernels import KERNEL_BATCH, adaptor_step, critic_step, latent_step
 from metarl.modules.td import TensorModule, as_numpy
 
 Z_LAWS = ("eq4.14", "gradient")

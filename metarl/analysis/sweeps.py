@@ -10,7 +10,7 @@ Then one command collects the metrics of the runs into a table and plots a metri
 swept field, mean +- 95 % CI over the runs sharing a value (e.g. seeds), or the run's own CI
 over its plants when there is one run per value:
 
-    python -m metarl.sweeps multirun/<date>/<time> --x gains.direct_paper.replay_size --metric metrics/summary/sim1/direct_paper/J_p
+    python -m metarl.analysis.sweeps multirun/<date>/<time> --x gains.direct_paper.replay_size --metric metrics/summary/sim1/direct_paper/J_p
 
 writes ``summary.md``, ``summary.csv`` and ``summary_<metric>.png`` into the sweep folder.
 A metric is named ``<json file stem>/<path in the file>`` (``--list`` prints them all).
@@ -28,6 +28,9 @@ import sys
 from pathlib import Path
 
 import yaml
+
+from metarl.analysis.metrics import summarize
+from metarl.analysis.plotting import plt, save_figure
 
 SUMMARY_SKIP = ("config",)  # top-level parts of a run's JSON that are not results
 RAY_ADDRESS_ENV = "RAY_ADDRESS"
@@ -51,7 +54,6 @@ def register_ray_cluster_launcher() -> bool:
     ConfigStore.instance().store(group="hydra/launcher", name="ray_cluster", node=RayLauncherConf(ray=RayConf(init=init)), provider="metarl")
     return True
 
-
 register_ray_cluster_launcher()
 
 
@@ -72,10 +74,8 @@ def config_record(cfg) -> dict:
 
 
 def _summarize(values: list) -> dict[str, float]:
-    """Mean and Student-t 95 % half-width of plain numbers (metarl.metrics.summarize)."""
+    """Mean and Student-t 95 % half-width of plain numbers (metarl.analysis.metrics.summarize)."""
     import torch
-
-    from metarl.metrics import summarize
 
     return summarize(torch.tensor([float(v) for v in values], dtype=torch.float64))
 
@@ -210,7 +210,6 @@ def write_table(runs: list[dict], metrics: list[str], path: Path) -> str:
 
 def plot_sweep(runs: list[dict], x: str, metric: str, path: Path) -> None:
     """``metric`` against the swept field ``x``: one line per combination of the other swept fields, mean +- 95 % CI."""
-    from metarl.plotting import _save as save_figure, plt
 
     lines = grouped(runs, x, metric)
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
@@ -236,7 +235,7 @@ def plot_sweep(runs: list[dict], x: str, metric: str, path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m metarl.sweeps", description="Summarise a Hydra sweep's runs: one table, and a metric against a swept field.")
+    parser = argparse.ArgumentParser(prog="python -m metarl.analysis.sweeps", description="Summarise a Hydra sweep's runs: one table, and a metric against a swept field.")
     parser.add_argument("sweep_dir", help="the multirun folder (multirun/<date>/<time>)")
     parser.add_argument("--metric", action="append", default=[], help="<json stem>/<path> of a result, e.g. metrics/summary/sim1/direct_paper/J_p (repeatable)")
     parser.add_argument("--x", help="the swept field to plot the metrics against, e.g. gains.direct_paper.replay_size")
@@ -258,7 +257,6 @@ def main(argv: list[str] | None = None) -> int:
         for m in args.metric:
             plot_sweep(runs, args.x, m, sweep / f"summary_{m.replace('/', '_')}.png")
     return 0
-
 
 if __name__ == "__main__":
     sys.exit(main())

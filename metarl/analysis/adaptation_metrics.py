@@ -15,7 +15,7 @@ import torch
 from metarl import keys
 from metarl.data.steady_state import pad_harmonics, steady_state_control
 from metarl.envs import TrackingEnv
-from metarl.fourier import tfs_fit_period
+from metarl.fourier import tfs_fit, tfs_fit_period
 from metarl.modules.cgan_policy import best_latent
 
 ERROR_TIMES = (5.0, 21.0, 25.0, 40.0)  # s: the times of the adaptation issue's Gen(z(t)) error
@@ -86,7 +86,6 @@ def window_leakage(amplitude: float, omega_d: float, omega: float, n_harmonics: 
     sqrt(a_k^2 + b_k^2) per harmonic k = 1..n over ``starts`` window start times within one period of
     the disturbance, (n,). A disturbance off the harmonics (eq5.2: 10 rad/s against 2 pi) is what a
     windowed latent law mistakes for a steady-state control."""
-    from metarl.fourier import tfs_fit
 
     t = torch.arange(int(round(length / dt)), dtype=torch.float64) * dt
     worst = torch.zeros(n_harmonics, dtype=torch.float64)

@@ -1,8 +1,8 @@
 """The spine's closed loop with the controller compiled: ``engine="fused"`` for recipes/spine.py.
 
-:func:`metarl.rollout.run_closed_loop` on :func:`metarl.spine_loop.make_spine_loop` issues the
+:func:`metarl.loop.rollout.run_closed_loop` on :func:`metarl.loop.spine.make_spine_loop` issues the
 module chain's ~150 small tensor operations a step; here one compiled call
-(:func:`metarl.fused.kernels.control_step`, the manipulator's control law) gives every spine's
+(:func:`metarl.loop.fused.kernels.control_step`, the manipulator's control law) gives every spine's
 virtual-DoF torques, the CMC solver (:mod:`metarl.modules.cmc`, compiled already) turns them into
 activations, and the env steps MuJoCo as it always does (``SpineEnv.physics_step``, then
 ``read_state`` for the next state and torque model). The generator is refreshed with the torch CGAN
@@ -22,14 +22,15 @@ from tensordict import TensorDict
 from metarl import keys
 from metarl.envs.spine_env import ACTIVATION, MARKERS, SpineEnvConfig
 from metarl.envs.tracking_env import SimulationDiverged
-from metarl.fused.kernels import control_step
-from metarl.fused.loop import ControllerConstants, log_columns, label_for, log_layout, refresh
+from metarl.loop.fused.kernels import control_step
+from metarl.loop.fused.loop import ControllerConstants, ENGINES, label_for, log_columns, log_layout, refresh
+from metarl.loop.rollout import ChunkedLog, LOG_KEYS, closed_loop_run, run_closed_loop
+from metarl.loop.spine import make_spine_loop
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy
 from metarl.modules.cmc import CMC_TORQUE, STEPS, ComputedMuscleControl, _solve_batch
 from metarl.modules.error import FilteredError
 from metarl.modules.meta_rl import AdaptorUpdate, CriticUpdate, LatentFromAdaptor
 from metarl.modules.rise import RISE
-from metarl.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
 
 SPINE_FUSED = ("rise", "direct_paper")
 ADAPTIVE_KEYS = (keys.FF_U, keys.LATENT_Z, keys.CRITIC_VALUE, keys.CRITIC_REWARD, keys.CRITIC_TD, keys.REPLAY_LAMBDA_MIN)
@@ -39,7 +40,6 @@ class FusedSpineLoop:
     """``make_spine_loop(env_cfg, controller, gains)`` with the controller compiled."""
 
     def __init__(self, env_cfg: SpineEnvConfig, controller: str, gains):
-        from metarl.spine_loop import make_spine_loop
 
         if controller not in SPINE_FUSED:
             raise ValueError(f"engine='fused' runs the spine controllers {SPINE_FUSED}, not {controller!r}; use engine='modules'")
@@ -59,7 +59,7 @@ class FusedSpineLoop:
             partial_log_path: str | os.PathLike | None = None, log_every: int = 1, on_chunk=None, chunk: int = 1000,
             steps: int | None = None) -> TensorDict:
         """The episode from a reset (its first ``steps`` control periods if given); the same contract as
-        :func:`metarl.rollout.run_closed_loop`."""
+        :func:`metarl.loop.rollout.run_closed_loop`."""
         env, ctl, dt = self.env, self.ctl, self.env.dt
         env.reset()
         B, n, m, T = env.batch_size[0], env.n_dof, env.n_muscles, env.n_steps if steps is None else min(steps, env.n_steps)
@@ -124,8 +124,7 @@ class FusedSpineLoop:
 
 
 def spine_engine(engine: str, controller: str, gains) -> str:
-    """"modules" or "fused" for ``engine`` (one of metarl.fused.ENGINES) on the spine; "fused" where it cannot run is an error."""
-    from metarl.fused.loop import ENGINES
+    """"modules" or "fused" for ``engine`` (one of metarl.loop.fused.ENGINES) on the spine; "fused" where it cannot run is an error."""
 
     if engine not in ENGINES:
         raise ValueError(f"unknown engine {engine!r}; choose one of {ENGINES}")
@@ -138,7 +137,7 @@ def spine_engine(engine: str, controller: str, gains) -> str:
 
 def run_spine_loop(env_cfg: SpineEnvConfig, controller: str, gains, engine: str = "modules", **run):
     """The spine's closed loop of ``controller`` to the end of the episode with ``engine`` (modules, fused
-    or auto); ``run`` goes to :func:`metarl.rollout.run_closed_loop` (or its fused counterpart). Returns
+    or auto); ``run`` goes to :func:`metarl.loop.rollout.run_closed_loop` (or its fused counterpart). Returns
     (the log, the env, the wall time of the run in s: the loop's, its building not included)."""
     import time
 
@@ -146,8 +145,6 @@ def run_spine_loop(env_cfg: SpineEnvConfig, controller: str, gains, engine: str 
         loop = FusedSpineLoop(env_cfg, controller, gains)
         t0 = time.perf_counter()
         return loop.run(**run), loop.env, time.perf_counter() - t0
-    from metarl.rollout import run_closed_loop
-    from metarl.spine_loop import make_spine_loop
 
     env, policy = make_spine_loop(env_cfg, controller, gains)
     t0 = time.perf_counter()

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 from pathlib import Path
 
 import matplotlib
 
-matplotlib.use("Agg")
+if "ipykernel" not in sys.modules:  # files only (headless); in a notebook its own backend draws inline
+    matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from metarl import keys  # noqa: E402
@@ -27,7 +29,7 @@ STYLES = {
 }
 
 
-def _save(fig, path) -> None:
+def save_figure(fig, path) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
@@ -63,7 +65,7 @@ def plot_tracking_error(logs: dict, path, joint: int = 0, plant: int = 0, title:
     if title:
         ax.set_title(title)
     fig.tight_layout()
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def _plot(logs, path, plant, title, events, window, key, ylabel, reference):
@@ -92,7 +94,7 @@ def _plot(logs, path, plant, title, events, window, key, ylabel, reference):
         fig.suptitle(title, y=0.995)
     fig.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.955), fontsize=9, ncol=len(labels), frameon=False)
     fig.tight_layout(rect=(0, 0, 1, 0.91))
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def plot_cgan_diagnostics(history: dict, d_real, d_fake, tsne_real, tsne_fake, t, u_real, u_fake, path) -> None:
@@ -136,7 +138,7 @@ def plot_cgan_diagnostics(history: dict, d_real, d_fake, tsne_real, tsne_fake, t
     ax[1, 1].set(xlabel="t (s)", ylabel="u_ss (N m)", title="(d) steady-state control over one period")
     ax[1, 1].legend(fontsize=8)
     fig.tight_layout()
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def plot_latent_study(errors: dict, path) -> None:
@@ -161,7 +163,7 @@ def plot_latent_study(errors: dict, path) -> None:
     ax.legend([g["boxes"][0], p["boxes"][0]], ["generator, best z", "PCA, rank l_z"], fontsize=9)
     ax.set_title("held-out plants on the default trajectory (boxes: quartiles, whiskers: 1.5 IQR)")
     ax.grid(alpha=0.3, axis="y")
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def plot_latent(logs: dict, path, plant: int = 0, title: str = "", events: dict | None = None, targets: dict | None = None) -> None:
@@ -189,7 +191,7 @@ def plot_latent(logs: dict, path, plant: int = 0, title: str = "", events: dict 
         fig.suptitle(title, y=0.995)
     fig.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.95), fontsize=9, ncol=len(labels), frameon=False)
     fig.tight_layout(rect=(0, 0, 1, 0.9))
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def plot_fault_curve(log_fault, log_healthy, det, t_fault: float, path, title: str = "", plant: int = 0) -> None:
@@ -210,7 +212,7 @@ def plot_fault_curve(log_fault, log_healthy, det, t_fault: float, path, title: s
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="best")
     fig.tight_layout()
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def plot_fault_roc(roc: dict, half_width: float, path) -> None:
@@ -246,7 +248,7 @@ def plot_fault_roc(roc: dict, half_width: float, path) -> None:
     for ax in axes:
         ax.grid(alpha=0.3)
     fig.tight_layout()
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def plot_fault_scores(traces: dict, det, t_fault: float, path) -> None:
@@ -278,7 +280,7 @@ def plot_fault_scores(traces: dict, det, t_fault: float, path) -> None:
         ax.grid(alpha=0.3)
     ax1.legend(fontsize=8, ncol=2, loc="upper left")
     fig.tight_layout()
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def plot_activations(log, columns: list[int], names: list[str], path, plant: int = 0, title: str = "", events: dict | None = None) -> None:
@@ -297,7 +299,7 @@ def plot_activations(log, columns: list[int], names: list[str], path, plant: int
     if len(columns) <= 12:
         ax.legend(fontsize=7, ncol=4, loc="upper right")
     fig.tight_layout()
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def plot_marker_paths(tracked, desired, names: list[str], path, title: str = "") -> None:
@@ -313,7 +315,7 @@ def plot_marker_paths(tracked, desired, names: list[str], path, title: str = "")
     ax.set(xlabel="x (m)", ylabel="y (m)", zlabel="z (m)", title=title)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def plot_critic_gradient(studies: dict, path) -> None:
@@ -343,4 +345,4 @@ def plot_critic_gradient(studies: dict, path) -> None:
         ax.set_xlabel("t (s)")
     axes[0, 0].legend(fontsize=7, frameon=False)
     fig.tight_layout()
-    _save(fig, path)
+    save_figure(fig, path)

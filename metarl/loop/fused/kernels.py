@@ -3,13 +3,13 @@
 :func:`direct_steps` runs control steps k0 .. k1 - 1 of a batch of manipulators under the direct
 Meta-RL controller: the same per-step equations, in the same order, as the module chain
 ``error -> LatentFromAdaptor -> AdaptiveCGANPolicy -> RISE -> CriticUpdate -> AdaptorUpdate`` on
-the torch backend (metarl/controllers.py, metarl/envs/backends.py), with the per-plant helpers
+the torch backend (metarl/loop/controllers.py, metarl/envs/backends.py), with the per-plant helpers
 of :mod:`metarl.modules.direct_kernels`. Plants are independent, so each runs its k1 - k0 steps
 in turn (``prange``: the batch is split over the cores) with its state in cache. The generator
 is not evaluated here: steps k0 .. k1 - 1 lie between two refreshes (the driver,
-:mod:`metarl.fused.loop`, refreshes the held Gen(z_k), dGen/dz(z_k) with the torch generator).
+:mod:`metarl.loop.fused.loop`, refreshes the held Gen(z_k), dGen/dz(z_k) with the torch generator).
 The control law of one plant and step is :func:`direct_control`; :func:`control_step` applies it to
-a batch whose plant is stepped elsewhere (the spine in MuJoCo, :mod:`metarl.fused.spine`).
+a batch whose plant is stepped elsewhere (the spine in MuJoCo, :mod:`metarl.loop.fused.spine`).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from metarl.modules.direct_kernels import FAST, adaptor_plant, critic_features_p
 
 FRICTION_CODES = {"coulomb_viscous": 0, "tanh": 1, "stribeck": 2}
 
-# columns of one log row (metarl.fused.loop.log_layout): t, x, x_dot, x_d, x_d_dot, u, u_ff, u_reg, e, z, value, reward, delta, lambda_min
+# columns of one log row (metarl.loop.fused.loop.log_layout): t, x, x_dot, x_d, x_d_dot, u, u_ff, u_reg, e, z, value, reward, delta, lambda_min
 
 
 @njit(cache=True)
@@ -192,7 +192,7 @@ def direct_control(k, dt, q, qd, xd, xdd, phi, gains, state, scratch, act, log, 
     the held generator output (eq16), RISE (eq17) into ``act``; with ``adaptive``, the critic, TD and
     replay (eq4.81, eq3.19, eq3.20, eq4.10, eq4.11) and the adaptor (eq4.12, eq4.13); ``has_ff`` =
     False: no feedforward (RISE alone). The carried ``state`` is updated in place; row ``r`` of ``log``
-    gets the log entry (the layout of metarl.fused.loop.log_layout; indexed, not viewed: a view per
+    gets the log entry (the layout of metarl.loop.fused.loop.log_layout; indexed, not viewed: a view per
     step would count references on an array the threads share). Returns whether ``act`` is finite."""
     (l0, l1, z_init, eq414, bound, kp, ki, kb, zero_u0, gamma_t, q_w, r_w, gamma, eta_v, p_size, rec_every, mon_every, residual,
      cols, eta_w, has_ff, adaptive) = gains

@@ -1,11 +1,11 @@
 """The direct controller's closed loop on the manipulator, fused: ``engine="fused"``.
 
-:func:`metarl.rollout.run_closed_loop` steps the TorchRL module chain of a controller and the
+:func:`metarl.loop.rollout.run_closed_loop` steps the TorchRL module chain of a controller and the
 env once per control period: some 150 small tensor operations and kernel calls per step, whose
 Python overhead is most of a step's cost (700 us for one plant, measured in BENCHMARKS.md).
 :class:`FusedDirectLoop` runs the same closed loop (the direct Meta-RL controller of
 ``policy_chain("direct_paper", ...)``, on the torch backend's analytic manipulator) with every control
-step compiled: :func:`metarl.fused.kernels.direct_steps` advances each plant from one generator
+step compiled: :func:`metarl.loop.fused.kernels.direct_steps` advances each plant from one generator
 refresh to the next, and the generator and its Jacobian are refreshed here with the torch CGAN,
 for the whole batch, every ``generator_refresh`` periods. The modules are built first (so every
 gain and shape is checked as for the module chain) and their constants are what the kernel
@@ -25,14 +25,16 @@ import torch
 from tensordict import TensorDict
 
 from metarl import keys
+from metarl.data.steady_state import pad_harmonics
 from metarl.envs import SimulationDiverged, TrackingEnv
 from metarl.envs.manipulator import Manipulator2DoF
-from metarl.fused.kernels import FRICTION_CODES, direct_steps, latent_at
+from metarl.loop.controllers import policy_chain
+from metarl.loop.fused.kernels import FRICTION_CODES, direct_steps, latent_at
+from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy
 from metarl.modules.error import FilteredError
 from metarl.modules.meta_rl import AdaptorUpdate, CriticUpdate, LatentFromAdaptor
 from metarl.modules.rise import RISE
-from metarl.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
 
 ENGINES = ("modules", "fused", "auto")  # auto: fused where it applies (see fused_unsupported), else the module chain
 
@@ -45,7 +47,7 @@ def log_layout(n: int, lz: int) -> list[tuple]:
 
 
 class ControllerConstants:
-    """What the compiled control step (metarl.fused.kernels.direct_control) takes from the built modules:
+    """What the compiled control step (metarl.loop.fused.kernels.direct_control) takes from the built modules:
     ``law`` = (lambda0, lambda1, z(0) per plant, eq4.14?, z bound), ``rise`` = (k + 1, dt alpha (k + 1),
     dt beta, zero u(0)?), ``critic`` = (Gamma^T, Q, R, gamma, eta_v, p, record_every, monitor_every,
     residual?, Gamma_u, eta_w), and the sizes (l_z, l_c, n_c, p). Without the adaptive modules (RISE
@@ -80,7 +82,6 @@ def label_for(cgan, coeffs: torch.Tensor, omega: float, batch: int) -> tuple[tor
     """The generator's label for a reference's TFS coefficients (padded to the CGAN's harmonics) and omega, per plant."""
     x_coeffs = coeffs.expand(batch, -1, -1)
     if x_coeffs.shape[-1] != 2 * cgan.n_x + 1:
-        from metarl.data.steady_state import pad_harmonics
 
         x_coeffs = pad_harmonics(x_coeffs, cgan.n_x)
     return x_coeffs, torch.full((batch,), omega, dtype=torch.float64)
@@ -105,7 +106,6 @@ class FusedDirectLoop:
     """The direct controller (``policy_chain("direct_paper", env, cfg)``) and ``env`` as one compiled loop."""
 
     def __init__(self, env: TrackingEnv, cfg):
-        from metarl.controllers import policy_chain
 
         problems = fused_unsupported("direct_paper", env, cfg)
         if problems:
@@ -118,7 +118,7 @@ class FusedDirectLoop:
 
     def run(self, log_keys=LOG_KEYS, progress: bool = True, desc: str = "closed loop (fused)", partial_log_path: str | os.PathLike | None = None,
             log_every: int = 1, on_chunk=None, chunk: int = 1000) -> TensorDict:
-        """The episode from a reset; the same contract as :func:`metarl.rollout.run_closed_loop`."""
+        """The episode from a reset; the same contract as :func:`metarl.loop.rollout.run_closed_loop`."""
         env, dt = self.env, self.env.dt
         env.reset()
         B, n, T = env.batch_size[0], env.plant.n_dof, env.n_steps

@@ -17,16 +17,13 @@ from __future__ import annotations
 import dataclasses
 
 import torch
-from tensordict.nn import TensorDictSequential
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 
 from metarl import keys
-from metarl.cgan_training import load_cgan
-from metarl.controllers import ControllersConfig, cgan_feedforward, make_closed_loop, state_primer
 from metarl.envs import TrackingEnv, TrackingEnvConfig
-from metarl.modules.error import make_error_module
-from metarl.modules.rise import make_rise_module, rise_state
-from metarl.rollout import LOG_KEYS, run_closed_loop
+from metarl.loop.controllers import ControllersConfig, make_closed_loop, policy_chain, state_primer
+from metarl.loop.rollout import LOG_KEYS, run_closed_loop
+from metarl.training.cgan import load_cgan
 
 
 def period_cost_gradient(env_cfg: TrackingEnvConfig, gains: ControllersConfig, z: torch.Tensor, h: float, settle: float,
@@ -42,9 +39,7 @@ def period_cost_gradient(env_cfg: TrackingEnvConfig, gains: ControllersConfig, z
                               events=dataclasses.replace(env_cfg.events, load_time=None, disturbance=False))
     env = TrackingEnv(cfg)
     n, B = env.plant.n_dof, env.batch_size[0]
-    feedforward, _, ff_state = cgan_feedforward("cgan_z0", cgan, z_twins, n, env.dt, gains.direct_paper, gains.generator_refresh)  # z held per twin
-    policy = TensorDictSequential(make_error_module(gains.rise.lambda0, gains.rise.lambda1), *feedforward, make_rise_module(gains.rise, env.dt, feedforward=True))
-    state = {**ff_state, **rise_state(gains.rise, n, B)}
+    policy, state = policy_chain("cgan_z0", env, gains, z_init=z_twins)  # z held per twin
     loop = TransformedEnv(env, Compose(InitTracker(), state_primer(state, B)))
     log = run_closed_loop(loop, policy, progress=progress, desc="twin plants")
     t = log.get(keys.TIME)[0, :, 0]

@@ -1,7 +1,7 @@
 """The spine's closed loop: filtered error -> [CGAN steady-state policy, adapted] -> RISE
 (virtual-DoF torques) -> [critic + adaptor] -> computed muscle control -> activations.
 
-The modules are the manipulator's (:func:`metarl.controllers.cgan_feedforward`): only the
+The controllers are the manipulator's registered ones with ``spine=True`` (metarl.loop.registry): only the
 plant, the gains and the CMC stage at the end differ.
 """
 
@@ -15,15 +15,19 @@ import torch
 from tensordict.nn import TensorDictSequential
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 
-from metarl.controllers import cgan_feedforward, state_primer
+from metarl.data.spine_steady_state import SpineInverseDynamics, cached_spine_data
+from metarl.data.steady_state import pad_harmonics
 from metarl.envs.spine_env import SpineEnv, SpineEnvConfig
+from metarl.fourier import tfs_fit_period
+from metarl.loop.controllers import chain_context, state_primer
+from metarl.loop.registry import controller as registered
+from metarl.modules.cgan_policy import best_latent
 from metarl.modules.cmc import CMCConfig, cmc_state, make_cmc_module
 from metarl.modules.error import make_error_module
 from metarl.modules.latent_window import LatentAdaptationConfig
 from metarl.modules.meta_rl import DirectConfig
 from metarl.modules.rise import RISEConfig, make_rise_module, rise_state
-
-SPINE_CONTROLLERS = ("rise", "cgan_z0", "direct_paper", "direct")
+from metarl.training.cgan import ensure_cgan
 
 SPINE_RISE = RISEConfig(k=300.0, beta=50.0, alpha=10.0, lambda0=[10.0, 10.0, 10.0], lambda1=[1.0, 1.0, 1.0])  # measured to track (the paper gives no spine gains)
 
@@ -61,66 +65,50 @@ def spine_gains_with_cgan(gains: SpineControllerConfig, controllers, data_cfg, c
     in ``cache_dir`` if absent)."""
     if gains.cgan_checkpoint is not None or all(c == "rise" for c in controllers):
         return gains
-    from metarl.cgan_training import ensure_cgan
-    from metarl.data.spine_steady_state import cached_spine_data
 
     data = cached_spine_data(data_cfg, cache_dir, progress)
     return dataclasses.replace(gains, cgan_checkpoint=str(ensure_cgan(data_cfg, cgan_cfg, train_cfg, cache_dir, progress, data=data)))
 
 
 def make_spine_loop(env_cfg: SpineEnvConfig, controller: str = "rise", gains: SpineControllerConfig | None = None) -> tuple[TransformedEnv, TensorDictSequential]:
-    """The spine env with InitTracker and the carried state's primer, and the policy of
-    ``controller``: rise = error -> RISE -> CMC; cgan_z0 = error -> CGAN policy (z = 0) -> RISE -> CMC;
-    direct_paper = error -> z (eq4.14) -> CGAN policy -> RISE -> critic (eq4.10) -> adaptor (eq4.12) -> CMC;
-    direct = error -> z-hat -> CGAN policy -> RISE -> the windowed latent adaptation -> CMC."""
+    """The spine env with InitTracker and the carried state's primer, and the policy of ``controller``
+    (a registered controller with ``spine=True``; metarl.loop.controllers): error -> its modules ->
+    RISE -> its modules after RISE -> CMC. rise = error -> RISE -> CMC; cgan_z0 = error -> CGAN policy
+    (z = gains.z_init) -> RISE -> CMC; direct_paper and direct as on the manipulator."""
     gains = gains or SpineControllerConfig()
-    if controller not in SPINE_CONTROLLERS:
-        raise ValueError(f"unknown spine controller {controller!r}; choose one of {SPINE_CONTROLLERS}")
+    spec = registered(controller, spine=True)
     rise = gains.rise
     if len(rise.lambda0) != 3 or len(rise.lambda1) != 3:
         raise ValueError(f"gains.rise.lambda0 and lambda1 need 3 entries (the virtual DoF), got {rise.lambda0}, {rise.lambda1}")
     if gains.generator_refresh < 1:
         raise ValueError(f"generator_refresh must be >= 1, got {gains.generator_refresh}")
-    cgan = None
-    if controller != "rise":
-        from metarl.cgan_training import load_cgan
-
-        if gains.cgan_checkpoint is None:
-            raise ValueError(f"controller {controller!r} needs gains.cgan_checkpoint (a CGAN trained on spine data)")
-        cgan, _ = load_cgan(gains.cgan_checkpoint)
-        if cgan.n_dof != 3:
-            raise ValueError(f"the CGAN {gains.cgan_checkpoint} was trained for {cgan.n_dof} DoF, the spine has 3 (train it on spine data)")
+    if spec.needs_cgan and gains.cgan_checkpoint is None:
+        raise ValueError(f"controller {controller!r} needs gains.cgan_checkpoint (a CGAN trained on spine data)")
     env = SpineEnv(env_cfg)
     B = env_cfg.batch_size
-    before, after = [], []
-    state = {**rise_state(rise, 3, B), **cmc_state(3, B)}
-    if cgan is not None:
+    ctx = chain_context(spec, env, gains, n_dof=3)
+    if ctx.cgan is not None:
+        cgan = ctx.cgan
         n_x = (env.reference.coeffs.shape[-1] - 1) // 2
         if n_x > cgan.n_x:
             raise ValueError(f"the reference has {n_x} harmonics, the CGAN's labels {cgan.n_x}")
-        z_init = torch.zeros(B, cgan.cfg.latent_dim, dtype=torch.float64)
         if gains.z_init is not None:
             if len(gains.z_init) != cgan.cfg.latent_dim or not all(math.isfinite(v) for v in gains.z_init):
                 raise ValueError(f"gains.z_init needs {cgan.cfg.latent_dim} finite values (the CGAN's l_z), got {gains.z_init}")
-            z_init[:] = torch.tensor(gains.z_init, dtype=torch.float64)
-        before, after, ff_state = cgan_feedforward(controller, cgan, z_init, 3, env.dt, gains.direct_paper, gains.generator_refresh, gains.direct)
-        state.update(ff_state)
-    policy = TensorDictSequential(make_error_module(rise.lambda0, rise.lambda1), *before, make_rise_module(rise, env.dt, feedforward=cgan is not None),
-                                  *after, make_cmc_module(gains.cmc))
+            ctx.z_init[:] = torch.tensor(gains.z_init, dtype=torch.float64)
+    ff = spec.build(ctx)
+    state = {**rise_state(rise, 3, B), **cmc_state(3, B), **ff.state}
+    policy = TensorDictSequential(make_error_module(rise.lambda0, rise.lambda1), *ff.before, make_rise_module(ff.rise or rise, env.dt, feedforward=ff.feedforward),
+                                  *ff.after, make_cmc_module(gains.cmc))
     return TransformedEnv(env, Compose(InitTracker(), state_primer(state, B))), policy
 
 
 def best_spine_latent(cgan, env: SpineEnv, load_force, n_points: int = 64) -> tuple[torch.Tensor, torch.Tensor]:
     """The best z (B, l_z) of each of the env's spines (its sampled body masses) under the load
     ``load_force`` (3,) N on its reference, the generator fixed (what perfect adaptation could
-    reach; the spine's counterpart of :func:`metarl.controllers.best_latent_for`), and the
+    reach; the spine's counterpart of :func:`metarl.loop.controllers.best_latent_for`), and the
     relative coefficient error there (B,)."""
     import numpy as np
-
-    from metarl.data.spine_steady_state import SpineInverseDynamics
-    from metarl.data.steady_state import pad_harmonics
-    from metarl.fourier import tfs_fit_period
-    from metarl.modules.cgan_policy import best_latent
 
     inv = SpineInverseDynamics(env.cfg.model)
     ref = env.reference

@@ -12,9 +12,10 @@ import torch
 from tensordict import TensorDict
 from tqdm.auto import tqdm
 
-from metarl.losses.cgan import CGANLoss
-from metarl.modules.cgan import CGAN, CGANConfig
+from metarl.data.steady_state import SteadyStateDataConfig, dataset_hash, make_steady_state_data
 from metarl.io import atomic_save, cached, load_artefact, settings_hash
+from metarl.modules.cgan import CGAN, CGANConfig
+from metarl.training.cgan_loss import CGANLoss
 
 log = logging.getLogger(__name__)
 
@@ -95,8 +96,6 @@ def load_cgan(path) -> tuple[CGAN, dict]:
 def stored_data_config(meta: dict):
     """The SteadyStateDataConfig a checkpoint's CGAN was trained on (from its metadata)."""
     from omegaconf import OmegaConf
-
-    from metarl.data.steady_state import SteadyStateDataConfig
 
     if "data_config" not in meta:
         raise ValueError("this CGAN checkpoint does not record its data settings (train it with recipes/train_cgan.py or ensure_cgan)")
@@ -179,7 +178,6 @@ def ensure_cgan(data_cfg, cgan_cfg: CGANConfig, train_cfg: CGANTrainConfig, cach
     its own). The file name carries a hash of the data set and of every setting, so a cached
     checkpoint is only reused for exactly the same data, networks and optimisation.
     """
-    from metarl.data.steady_state import dataset_hash, make_steady_state_data
 
     if data is None:
         data = make_steady_state_data(data_cfg)

@@ -7,14 +7,14 @@ from pathlib import Path
 
 import torch
 
-from metarl.controllers import ControllersConfig, make_closed_loop
+from metarl.analysis.metrics import MetricsConfig, PerformanceAccumulator
 from metarl.data.replay import ReplayHistory
 from metarl.envs import TrackingEnv, TrackingEnvConfig
-from metarl.fused import FusedDirectLoop, resolve_engine
-from metarl.metrics import MetricsConfig, PerformanceAccumulator
-from metarl.modules.meta_rl import CriticUpdate
 from metarl.io import atomic_save
-from metarl.rollout import run_closed_loop
+from metarl.loop.controllers import ControllersConfig, make_closed_loop
+from metarl.loop.fused import FusedDirectLoop, resolve_engine
+from metarl.loop.rollout import run_closed_loop
+from metarl.modules.meta_rl import CriticUpdate
 
 SIMULATIONS = ("sim1", "sim2")
 
@@ -52,8 +52,8 @@ def run_controller(
     concurrent-learning replay (direct) saves what its replay was offered and held to
     ``out_dir/replay_<tag>_<name>.pt`` (:class:`~metarl.data.replay.ReplayHistory`; of the plants
     ``history_plants`` only, when given). ``engine``
-    (metarl.fused.ENGINES): "modules" steps the TorchRL module chain, "fused" the compiled closed
-    loop of :mod:`metarl.fused` (the direct controller on the torch backend; the same numbers),
+    (metarl.loop.fused.ENGINES): "modules" steps the TorchRL module chain, "fused" the compiled closed
+    loop of :mod:`metarl.loop.fused` (the direct controller on the torch backend; the same numbers),
     "auto" the fused loop where it applies."""
     env = TrackingEnv(env_cfg)
     engine = resolve_engine(engine, name, env, controllers, replay_history and out_dir is not None, fault_detector)
@@ -122,7 +122,7 @@ def _worker_threads(threads: int) -> None:
 def run_jobs(jobs: list[dict], workers: int) -> list[dict]:
     """``run_controllers(**job)`` for every job, in ``workers`` processes (1 = here, in order).
 
-    The closed loops of a few plants run on one thread each (see metarl.rollout), so on a
+    The closed loops of a few plants run on one thread each (see metarl.loop.rollout), so on a
     machine with c cores up to c simulations run side by side; results come back in job order
     and are the same numbers as a sequential run (each run seeds its own plants)."""
     if workers < 1:

@@ -17,11 +17,11 @@ import torch
 from tensordict import TensorDict
 
 from metarl import keys
-from metarl.controllers import ControllersConfig, make_closed_loop
 from metarl.envs import FrictionConfig, ReferenceConfig, TrackingEnv, TrackingEnvConfig
 from metarl.fourier import tfs_eval, tfs_fit_period
+from metarl.loop.controllers import ControllersConfig, make_closed_loop
+from metarl.loop.rollout import run_closed_loop
 from metarl.modules.rise import RISEConfig
-from metarl.rollout import run_closed_loop
 
 
 @dataclass

@@ -1,6 +1,0 @@
-"""Compiled closed loops (``engine="fused"``): the same controller and plant as the module chain, one
-compiled pass per plant per stretch of control steps (see :mod:`metarl.fused.loop`)."""
-
-from metarl.fused.loop import ENGINES, FusedDirectLoop, fused_unsupported, resolve_engine
-
-__all__ = ["ENGINES", "FusedDirectLoop", "fused_unsupported", "resolve_engine"]

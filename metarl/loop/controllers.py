@@ -1,0 +1,234 @@
+"""Builders of the closed loop: the built-in controllers (registered in :mod:`metarl.loop.registry`),
+the policy chain around RISE, and the transforms that carry its state.
+
+The chains (error = the filtered error, eq3.2-eq3.3):
+- rise: error -> RISE;
+- oracle: error -> the exact inverse dynamics of the true plant (and, with ``oracle_disturbance``,
+  the true d) -> RISE; oracle_nod: the same never cancelling d (the bound of a latent);
+- baseline: error -> NN feedforward -> RISE with adaptive beta;
+- cgan_z0 / cgan_best: error -> CGAN policy with z fixed at 0 / at each true plant's best z (the
+  generator fixed, against the plant's exact C_uss on the reference) -> RISE; cgan_ideal: the best
+  z, switched to the loaded plant's best z at the payload step (the ceiling of any latent law);
+- direct: error -> z-hat (+ dither) -> CGAN policy -> RISE -> the windowed latent adaptation
+  (metarl.modules.latent_window);
+- direct_paper: error -> z from the adaptor (eq4.14) -> CGAN policy -> RISE -> critic with
+  continuous TD and replay (eq4.10) -> adaptor weights (eq4.12);
+- indirect: error -> EKF theta-hat -> adaptor psi_w -> z -> CGAN policy -> RISE (the adaptor
+  trained on D3 of the CGAN's data and cached beside its checkpoint).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import torch
+from tensordict.nn import TensorDictSequential
+from torchrl.data import Composite
+from torchrl.envs import Compose, InitTracker, TensorDictPrimer, TransformedEnv
+
+from metarl.analysis.adaptation_metrics import true_coefficients
+from metarl.data.steady_state import pad_harmonics
+from metarl.envs import TrackingEnv
+from metarl.loop.registry import CONTROLLERS, ChainContext, Controller, Feedforward, adaptive_controllers, cgan_controllers, controller, register_controller
+from metarl.modules.cgan_policy import adaptive_cgan_state, best_latent, cgan_state, make_adaptive_cgan_policy, make_cgan_policy, make_switched_latent
+from metarl.modules.ekf import EKFConfig, ekf_state, make_ekf_modules
+from metarl.modules.error import make_error_module
+from metarl.modules.fault_detector import fault_detector_state, make_fault_detector
+from metarl.modules.indirect import IndirectAdaptorConfig, make_indirect_latent
+from metarl.modules.latent_window import LatentAdaptationConfig, latent_state, make_latent_modules
+from metarl.modules.meta_rl import DirectConfig, direct_state, make_direct_modules
+from metarl.modules.oracle import make_oracle_feedforward
+from metarl.modules.rise import RISEConfig, make_rise_module, rise_state
+from metarl.modules.rise_nn import RISENNConfig, make_nn_feedforward, nn_state
+from metarl.training.cgan import load_cgan, stored_data_config
+from metarl.training.indirect import ensure_latent_adaptor
+
+__all__ = ["CONTROLLERS", "ControllersConfig", "policy_chain", "make_policy", "make_closed_loop", "state_primer", "best_latent_for", "tunable_parameters",
+           "adaptive_controllers", "cgan_controllers"]
+
+
+@dataclass
+class ControllersConfig:
+    """Gains of every controller of the manipulator recipes."""
+
+    rise: RISEConfig = field(default_factory=RISEConfig)
+    """RISE regulator shared by all controllers (Table 3: alpha 5, k 20, lambda0 diag(4, 2))"""
+    baseline: RISENNConfig = field(default_factory=RISENNConfig)
+    """the RISE-NN baseline with adaptive beta"""
+    oracle_disturbance: bool = True
+    """the oracle's feedforward also cancels the true disturbance d(t)"""
+    cgan_checkpoint: str | None = None
+    """trained CGAN (recipes/train_cgan.py) for the cgan_*, direct and indirect controllers"""
+    direct: LatentAdaptationConfig = field(default_factory=LatentAdaptationConfig)
+    """the direct controller's windowed latent adaptation (metarl.modules.latent_window; beta = 0, Table 3)"""
+    direct_paper: DirectConfig = field(default_factory=DirectConfig)
+    """critic, reward and adaptor of the paper's direct (Meta-RL) approach, eq4.10-eq4.14 (beta = 0, Table 3)"""
+    generator_refresh: int = 10
+    """control periods between evaluations of the generator and its Jacobian in the adaptive
+    controllers (first-order hold in z between them; 1 = every period)"""
+    ekf: EKFConfig = field(default_factory=EKFConfig)
+    """the EKF identifier of the indirect approach"""
+    indirect: IndirectAdaptorConfig = field(default_factory=IndirectAdaptorConfig)
+    """the indirect adaptor psi_w(theta-hat) -> z and its training on D3"""
+
+
+def state_primer(state: dict, batch: int) -> TensorDictPrimer:
+    """The TensorDictPrimer of carried state given as key -> (spec, initial value)."""
+    return TensorDictPrimer(
+        Composite({k: spec for k, (spec, _) in state.items()}, shape=(batch,)),
+        default_value={k: v for k, (_, v) in state.items()},
+        reset_key="_reset",
+    )
+
+
+# --- the built-in controllers ----------------------------------------------------------------
+
+def _rise_alone(ctx: ChainContext) -> Feedforward:
+    return Feedforward(feedforward=False)
+
+
+def _oracle(cancel_d: bool):
+    def build(ctx: ChainContext) -> Feedforward:
+        return Feedforward([make_oracle_feedforward(ctx.env.plant, ctx.gains.oracle_disturbance and cancel_d)])
+    return build
+
+
+def _baseline(ctx: ChainContext) -> Feedforward:
+    cfg = ctx.gains
+    return Feedforward([make_nn_feedforward(cfg.baseline, ctx.n_dof, ctx.env.reference.omega, ctx.dt)], state=nn_state(cfg.baseline, ctx.n_dof, ctx.batch),
+                       rise=dataclasses.replace(cfg.rise, beta=cfg.baseline.beta0, beta_rate=cfg.baseline.beta_rate))
+
+
+def _cgan_fixed(ctx: ChainContext) -> Feedforward:
+    return Feedforward([make_cgan_policy(ctx.cgan, ctx.z_init)], state=cgan_state(ctx.cgan, ctx.batch))
+
+
+def _cgan_best(ctx: ChainContext) -> Feedforward:
+    return _cgan_fixed(dataclasses.replace(ctx, z_init=best_latent_for(ctx.env, ctx.cgan)))
+
+
+def _cgan_ideal(ctx: ChainContext) -> Feedforward:
+    env, z_best = ctx.env, best_latent_for(ctx.env, ctx.cgan)
+    ff = _cgan_fixed(dataclasses.replace(ctx, z_init=z_best))
+    if env.cfg.events.load_time is not None:
+        z_loaded = best_latent_for(env, ctx.cgan, env.events.loaded(env.base_params))
+        ff.before.insert(0, make_switched_latent(z_best, z_loaded, env.cfg.events.load_time))
+    return ff
+
+
+def _direct(ctx: ChainContext) -> Feedforward:
+    cgan, gains = ctx.cgan, ctx.gains
+    source, after = make_latent_modules(gains.direct, cgan, ctx.z_init, ctx.dt)
+    return Feedforward([source, make_adaptive_cgan_policy(cgan, ctx.dt, gains.generator_refresh)], after,
+                       {**latent_state(cgan, ctx.batch), **adaptive_cgan_state(cgan, ctx.batch)})
+
+
+def _direct_paper(ctx: ChainContext) -> Feedforward:
+    cgan, gains = ctx.cgan, ctx.gains
+    latent, after = make_direct_modules(gains.direct_paper, ctx.z_init, ctx.n_dof, ctx.dt)
+    return Feedforward([latent, make_adaptive_cgan_policy(cgan, ctx.dt, gains.generator_refresh)], after,
+                       {**direct_state(gains.direct_paper, ctx.n_dof, cgan.cfg.latent_dim, ctx.batch), **adaptive_cgan_state(cgan, ctx.batch)})
+
+
+def _indirect(ctx: ChainContext) -> Feedforward:
+    env, cgan, cfg = ctx.env, ctx.cgan, ctx.gains
+    adaptor = ensure_latent_adaptor(cfg.cgan_checkpoint, cgan, stored_data_config(ctx.cgan_meta), env.plant, cfg.indirect)
+    ekf, memory = make_ekf_modules(env.plant, env.nominal.expand(ctx.batch, -1), cfg.ekf, ctx.dt)
+    return Feedforward([ekf, make_indirect_latent(adaptor), make_adaptive_cgan_policy(cgan, ctx.dt, cfg.generator_refresh)], [memory],
+                       {**ekf_state(env.plant, ctx.batch, cfg.ekf), **adaptive_cgan_state(cgan, ctx.batch)})
+
+
+def _latent_dim(ctx: ChainContext) -> int:
+    return ctx.cgan.cfg.latent_dim
+
+
+for _c in (
+    Controller("rise", _rise_alone, spine=True),
+    Controller("oracle", _oracle(True)),
+    Controller("oracle_nod", _oracle(False), same_without_disturbance="oracle"),
+    Controller("baseline", _baseline, tunable=lambda ctx: ctx.gains.baseline.n_features * ctx.n_dof + 1),
+    Controller("cgan_z0", _cgan_fixed, needs_cgan=True, spine=True, tunable=_latent_dim),
+    Controller("cgan_best", _cgan_best, needs_cgan=True, tunable=_latent_dim),
+    Controller("cgan_ideal", _cgan_ideal, needs_cgan=True, tunable=_latent_dim),
+    Controller("direct", _direct, needs_cgan=True, adaptive=True, spine=True, tunable=_latent_dim),
+    Controller("direct_paper", _direct_paper, needs_cgan=True, adaptive=True, spine=True, tunable=_latent_dim),
+    Controller("indirect", _indirect, needs_cgan=True, adaptive=True, tunable=_latent_dim),
+):
+    register_controller(_c)
+
+
+def same_without_disturbance() -> dict[str, str]:
+    """controller -> the one whose closed loop it equals exactly when d = 0."""
+    return {n: c.same_without_disturbance for n, c in CONTROLLERS.items() if c.same_without_disturbance}
+
+
+# --- the chain ---------------------------------------------------------------------------------
+
+def chain_context(spec: Controller, env, gains, z_init: torch.Tensor | None = None, n_dof: int | None = None) -> ChainContext:
+    """The builder's context: the CGAN loaded (and checked against the plant's ``n_dof``) for a controller that needs one."""
+    cgan = meta = None
+    if spec.needs_cgan:
+        if gains.cgan_checkpoint is None:
+            raise ValueError(f"controller {spec.name!r} needs gains.cgan_checkpoint (train one with recipes/train_cgan.py)")
+        cgan, meta = load_cgan(gains.cgan_checkpoint)
+        if n_dof is not None and cgan.n_dof != n_dof:
+            raise ValueError(f"the CGAN {gains.cgan_checkpoint} was trained for {cgan.n_dof} DoF, the plant has {n_dof}")
+        if z_init is None:
+            z_init = torch.zeros(env.batch_size[0], cgan.cfg.latent_dim, dtype=torch.float64)
+    return ChainContext(env, gains, cgan, z_init, meta)
+
+
+def policy_chain(name: str, env: TrackingEnv, cfg: ControllersConfig, z_init: torch.Tensor | None = None) -> tuple[TensorDictSequential, dict]:
+    """The controller ``name`` as a TensorDictSequential (error -> its modules -> RISE -> its
+    modules after RISE; see the module docstring) and its carried state, key -> (spec, initial value).
+    ``z_init`` (B, l_z): the latent a CGAN controller starts from (default 0)."""
+    spec = controller(name)
+    n, B, dt = env.plant.n_dof, env.batch_size[0], env.dt
+    if cfg.generator_refresh < 1:
+        raise ValueError(f"generator_refresh must be >= 1, got {cfg.generator_refresh}")
+    if len(cfg.rise.lambda0) != n:
+        raise ValueError(f"rise.lambda0 has {len(cfg.rise.lambda0)} entries, the plant has {n} joints")
+    ff = spec.build(chain_context(spec, env, cfg, z_init))
+    rise_cfg = ff.rise or cfg.rise
+    state = {**ff.state, **rise_state(rise_cfg, n, B)}
+    chain = [make_error_module(cfg.rise.lambda0, cfg.rise.lambda1), *ff.before, make_rise_module(rise_cfg, dt, feedforward=ff.feedforward), *ff.after]
+    return TensorDictSequential(*chain), state
+
+
+def make_policy(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tuple[TensorDictSequential, TensorDictPrimer]:
+    """The controller ``name`` as a TensorDictSequential and the primer of its carried state (see :func:`policy_chain`)."""
+    policy, state = policy_chain(name, env, cfg)
+    return policy, state_primer(state, env.batch_size[0])
+
+
+def best_latent_for(env: TrackingEnv, cgan, params: torch.Tensor | None = None) -> torch.Tensor:
+    """The best z (B, l_z) of each of the env's true plants (or of the plants ``params`` (B, P)) on its
+    reference (generator fixed)."""
+    B = env.batch_size[0]
+    omega = torch.full((B,), env.reference.omega, dtype=torch.float64)
+    target = true_coefficients(env, env.base_params if params is None else params, cgan.n_u)
+    z, _ = best_latent(cgan, pad_harmonics(env.reference.coeffs.expand(B, -1, -1), cgan.n_x), omega, target)
+    return z
+
+
+def make_closed_loop(name: str, env: TrackingEnv, cfg: ControllersConfig, fault_detector=None) -> tuple[TransformedEnv, TensorDictSequential]:
+    """The env with InitTracker and the controller's primers, and the policy; with a
+    :class:`~metarl.modules.fault_detector.FaultDetectorConfig`, the discriminator of
+    ``cfg.cgan_checkpoint`` watches the applied control (appended after the controller)."""
+    policy, state = policy_chain(name, env, cfg)
+    if fault_detector is not None:
+        if cfg.cgan_checkpoint is None:
+            raise ValueError("the fault detector needs gains.cgan_checkpoint (its discriminator)")
+        cgan, _ = load_cgan(cfg.cgan_checkpoint)
+        omega = env.reference.omega
+        state = {**state, **fault_detector_state(cgan, fault_detector, env.dt, omega, env.batch_size[0])}
+        policy = TensorDictSequential(*policy.module, make_fault_detector(cgan, fault_detector, env.dt, omega))
+    return TransformedEnv(env, Compose(InitTracker(), state_primer(state, env.batch_size[0]))), policy
+
+
+def tunable_parameters(name: str, env: TrackingEnv, cfg: ControllersConfig) -> int:
+    """N_p of Table 3: the parameters the policy tunes online (the baseline's output weights
+    and beta-hat; the latent z of the CGAN controllers; none for RISE alone and the oracle)."""
+    spec = controller(name)
+    return 0 if spec.tunable is None else spec.tunable(chain_context(spec, env, cfg))
