@@ -20,14 +20,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import hydra
-from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf
 
 from metarl.analysis.latent_fit import latent_fit
 from metarl.analysis.metrics import write_json
 from metarl.analysis.plotting import plot_latent_study
-from metarl.analysis.sweeps import recipe_defaults
+from metarl.analysis.sweeps import recipe_defaults, store_recipe
 from metarl.data.steady_state import SteadyStateDataConfig, dataset_hash, make_steady_state_data
 from metarl.modules.cgan import CGANConfig
 from metarl.training.cgan import CGANTrainConfig, build_cgan, train_cgan
@@ -57,7 +56,7 @@ class LatentStudyRecipe:
     """show progress bars"""
 
 
-ConfigStore.instance().store(name="cgan_latent_study", node=LatentStudyRecipe)
+store_recipe("cgan_latent_study", LatentStudyRecipe)
 
 
 @hydra.main(version_base=None, config_name="cgan_latent_study")

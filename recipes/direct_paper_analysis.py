@@ -17,13 +17,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import hydra
-from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import to_absolute_path
 from omegaconf import OmegaConf
 
 from metarl.analysis.metrics import write_json
 from metarl.analysis.plotting import plot_critic_gradient
+from metarl.analysis.sweeps import store_recipe
 from metarl.data.steady_state import SteadyStateDataConfig
 from metarl.envs import TrackingEnvConfig
 from metarl.loop.controllers import ControllersConfig
@@ -62,7 +62,7 @@ class DirectPaperAnalysis:
     """show progress bars"""
 
 
-ConfigStore.instance().store(name="direct_paper_analysis", node=DirectPaperAnalysis)
+store_recipe("direct_paper_analysis", DirectPaperAnalysis)
 
 
 def run(cfg: DirectPaperAnalysis, out: Path) -> dict:

@@ -32,7 +32,6 @@ from pathlib import Path
 
 import hydra
 import torch
-from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import to_absolute_path
 from omegaconf import OmegaConf
@@ -42,7 +41,7 @@ from metarl.analysis.fault_study import FAULT_CASES, detection_summary, fault_ca
 from metarl.analysis.metrics import MetricsConfig, write_json
 from metarl.analysis.plotting import plot_fault_curve, plot_fault_roc, plot_fault_scores
 from metarl.analysis.run_logging import LoggerConfig, log_run
-from metarl.analysis.sweeps import config_record, recipe_defaults
+from metarl.analysis.sweeps import config_record, recipe_defaults, store_recipe
 from metarl.data.steady_state import SteadyStateDataConfig
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.envs.faults import FaultConfig
@@ -115,7 +114,7 @@ class FaultDetectionRecipe:
     """show a progress bar"""
 
 
-ConfigStore.instance().store(name="fault_detection", node=FaultDetectionRecipe)
+store_recipe("fault_detection", FaultDetectionRecipe)
 
 
 def check(cfg: FaultDetectionRecipe) -> dict:

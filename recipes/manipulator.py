@@ -30,7 +30,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import hydra
-from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import to_absolute_path
 from omegaconf import OmegaConf
@@ -39,7 +38,7 @@ from metarl.analysis.adaptation_metrics import ERROR_TIMES, LatentTargets, gener
 from metarl.analysis.metrics import PAPER_TABLE_4, MetricsConfig, adaptation_efficiency, markdown_table, median_table, summarize, summarize_median, write_json
 from metarl.analysis.plotting import plot_controls, plot_latent, plot_tracking
 from metarl.analysis.run_logging import LoggerConfig, log_run
-from metarl.analysis.sweeps import config_record, recipe_defaults
+from metarl.analysis.sweeps import config_record, recipe_defaults, store_recipe
 from metarl.data.steady_state import SteadyStateDataConfig
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.loop.controllers import CONTROLLERS, ControllersConfig, adaptive_controllers, cgan_controllers, make_policy, same_without_disturbance, tunable_parameters
@@ -113,7 +112,7 @@ class ManipulatorRecipe:
     """show a progress bar"""
 
 
-ConfigStore.instance().store(name="manipulator", node=ManipulatorRecipe)
+store_recipe("manipulator", ManipulatorRecipe)
 
 METRICS = ["IAE", "CE", "IAR", "J_p", "recovery_s"]
 POPULATION_LOG_EVERY = 100  # control periods between the population's logged entries (z(t) for the Gen(z) errors)

@@ -29,7 +29,6 @@ from pathlib import Path
 
 import hydra
 import torch
-from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import to_absolute_path
 from omegaconf import OmegaConf
@@ -38,7 +37,7 @@ from metarl import keys
 from metarl.analysis.metrics import summarize, write_json
 from metarl.analysis.plotting import plot_activations, plot_latent, plot_tracking, plot_tracking_error
 from metarl.analysis.run_logging import LoggerConfig, log_run, summary_means
-from metarl.analysis.sweeps import config_record, recipe_defaults
+from metarl.analysis.sweeps import config_record, recipe_defaults, store_recipe
 from metarl.data.spine_steady_state import SpineSteadyStateDataConfig
 from metarl.envs.spine import muscle_group
 from metarl.envs.spine_env import ACTIVATION, SpineEnvConfig
@@ -89,7 +88,7 @@ class SpineRecipe:
     """show progress bars"""
 
 
-ConfigStore.instance().store(name="spine", node=SpineRecipe)
+store_recipe("spine", SpineRecipe)
 
 
 def check(cfg: SpineRecipe) -> SpineControllerConfig:

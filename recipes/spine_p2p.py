@@ -31,7 +31,6 @@ from pathlib import Path
 import hydra
 import numpy as np
 import torch
-from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import to_absolute_path
 from omegaconf import OmegaConf
@@ -40,7 +39,7 @@ from metarl import keys
 from metarl.analysis.metrics import write_json
 from metarl.analysis.plotting import plot_activations, plot_marker_paths, plot_tracking
 from metarl.analysis.run_logging import LoggerConfig, log_run, summary_means
-from metarl.analysis.sweeps import config_record, recipe_defaults
+from metarl.analysis.sweeps import config_record, recipe_defaults, store_recipe
 from metarl.data.spine_steady_state import PointToPointRanges, SpineSteadyStateDataConfig
 from metarl.envs.reference import ReferenceConfig
 from metarl.envs.spine import SPINE_DOFS, SpineModelConfig, build_spine_model, muscle_group, virtual_jacobian
@@ -101,7 +100,7 @@ class SpineP2PRecipe:
     """show a progress bar"""
 
 
-ConfigStore.instance().store(name="spine_p2p", node=SpineP2PRecipe)
+store_recipe("spine_p2p", SpineP2PRecipe)
 
 
 def reference_from_coeffs(C: np.ndarray, period: float) -> ReferenceConfig:

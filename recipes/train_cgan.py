@@ -18,14 +18,13 @@ from pathlib import Path
 
 import hydra
 import torch
-from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf
 
 from metarl.analysis.latent_fit import default_trajectory_samples
 from metarl.analysis.metrics import write_json
 from metarl.analysis.plotting import plot_cgan_diagnostics
-from metarl.analysis.sweeps import recipe_defaults
+from metarl.analysis.sweeps import recipe_defaults, store_recipe
 from metarl.data.steady_state import SteadyStateDataConfig, dataset_hash, make_steady_state_data
 from metarl.fourier import tfs_eval
 from metarl.modules.cgan import CGANConfig
@@ -54,7 +53,7 @@ class TrainCGANRecipe:
     """show a progress bar"""
 
 
-ConfigStore.instance().store(name="train_cgan", node=TrainCGANRecipe)
+store_recipe("train_cgan", TrainCGANRecipe)
 
 
 def diagnostics(cgan, cfg: TrainCGANRecipe, history: dict, out: Path) -> dict:

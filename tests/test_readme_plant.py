@@ -1,4 +1,4 @@
-"""The README's worked example of a new plant, executed as written."""
+"""The worked example of a new plant (docs/adding_a_plant.md), executed as written."""
 
 import re
 from pathlib import Path
@@ -13,14 +13,14 @@ from metarl.loop.controllers import ControllersConfig, make_closed_loop
 from metarl.loop.rollout import run_closed_loop
 from metarl.modules.rise import RISEConfig
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+README = Path(__file__).resolve().parents[1] / "docs" / "adding_a_plant.md"
 
 
 @pytest.fixture
 def pendulum_module(tmp_path, monkeypatch):
     text = README.read_text()
     block = re.search(r"<!-- example: my_pendulum.py -->\n```python\n(.*?)```", text, re.S)
-    assert block, "the README lost its worked example"
+    assert block, "docs/adding_a_plant.md lost its worked example"
     (tmp_path / "my_pendulum.py").write_text(block.group(1))
     monkeypatch.syspath_prepend(str(tmp_path))
     return "my_pendulum:Pendulum"

@@ -28,6 +28,8 @@ import sys
 from pathlib import Path
 
 import yaml
+from hydra.core.config_store import ConfigStore
+from omegaconf import DictConfig, OmegaConf
 
 from metarl.analysis.metrics import summarize
 from metarl.analysis.plotting import plt, save_figure
@@ -60,6 +62,26 @@ register_ray_cluster_launcher()
 def recipe_defaults() -> list:
     """The defaults list of every recipe config: multirun through the joblib launcher."""
     return ["_self_", {"override hydra/launcher": "joblib"}]
+
+
+def store_recipe(name: str, recipe: type) -> None:
+    """Register a recipe's config class with Hydra under ``name``, its free-form dicts (e.g.
+    ``env.params``: plant parameters by name) open to new keys, so that ``env.params={m2: 5.0}`` and
+    ``env.params.m2=5.0`` both work on the command line (a structured config's dict is closed by
+    default); the recipe checks the names (an unknown plant parameter is an error)."""
+    node = OmegaConf.structured(recipe)
+    _open_dicts(node)
+    ConfigStore.instance().store(name=name, node=node)
+
+
+def _open_dicts(node: DictConfig) -> None:
+    for key in node:
+        child = node._get_node(key)
+        if isinstance(child, DictConfig):
+            if OmegaConf.get_type(child) is dict:
+                OmegaConf.set_struct(child, False)
+            else:
+                _open_dicts(child)
 
 
 def config_record(cfg) -> dict:

@@ -1,0 +1,64 @@
+"""Every recipe command line in the README and docs/ parses into its recipe's config (Hydra's compose
+on the recipe's own node, then the config dataclasses' checks): a documented command that a user
+copies does not fail on its overrides. The quick ones run elsewhere (test_recipes.py and others)."""
+
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+from recipe_config import recipe_config
+
+ROOT = Path(__file__).resolve().parents[1]
+PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+CONFIG_NAMES = {"calibrate_metrics.py": "manipulator"}  # recipes whose node has another name than the file
+
+
+def documented_commands() -> list[tuple[str, str, list[str]]]:
+    """(page, script, overrides) of every `python recipes/<script>.py ...` line (continuations joined)."""
+    found = []
+    for page in PAGES:
+        text = page.read_text().replace("\\\n", " ")
+        for match in re.finditer(r"python recipes/(\w+\.py)([^`\n]*)", text):
+            script, rest = match.group(1), match.group(2)
+            args = shlex.split(rest, comments=True)
+            overrides = []
+            for arg in args:
+                if arg == "-m" or arg.startswith("hydra") or arg.startswith("--"):
+                    continue  # the launcher and Hydra's own settings are not the recipe's config
+                key, _, value = arg.partition("=")
+                if "," in value and value[:1] not in "[{'\"":  # a sweep: its first value
+                    value = value.split(",")[0]
+                overrides.append(f"{key}={value}")
+            found.append((page.name, script, overrides))
+    return found
+
+
+COMMANDS = documented_commands()
+
+
+def test_the_pages_document_commands():
+    scripts = {script for _, script, _ in COMMANDS}
+    assert {"manipulator.py", "spine.py", "train_cgan.py", "fault_detection.py"} <= scripts, scripts
+    assert len(COMMANDS) >= 20
+
+
+@pytest.mark.parametrize("page, script, overrides", COMMANDS, ids=[f"{p}:{s}:{' '.join(o)[:60]}" for p, s, o in COMMANDS])
+def test_documented_command_parses(page, script, overrides, monkeypatch, tmp_path):
+    if any(o.startswith("env.plant=my_pendulum") for o in overrides):  # the worked example's plant, as docs/adding_a_plant.md writes it
+        block = re.search(r"<!-- example: my_pendulum.py -->\n```python\n(.*?)```", (ROOT / "docs" / "adding_a_plant.md").read_text(), re.S)
+        (tmp_path / "my_pendulum.py").write_text(block.group(1))
+        monkeypatch.syspath_prepend(str(tmp_path))
+    recipe_config(script, CONFIG_NAMES.get(script, Path(script).stem), overrides)
+
+
+def test_plant_parameters_override_in_both_syntaxes():
+    for overrides in (["env.params={m2: 5.0, g: 9.81}"], ["env.params.m2=5.0", "env.params.g=9.81"]):
+        cfg = recipe_config("manipulator.py", "manipulator", overrides)
+        assert cfg.env.params == {"m2": 5.0, "g": 9.81}
+    from metarl.envs import TrackingEnv
+
+    env = TrackingEnv(recipe_config("manipulator.py", "manipulator", ["env.params.m2=5.0"]).env)
+    assert float(env.nominal[env.plant.param_names.index("m2")]) == 5.0
+    with pytest.raises(ValueError, match=r"unknown parameters \['m9'\]"):
+        TrackingEnv(recipe_config("manipulator.py", "manipulator", ["env.params.m9=1.0"]).env)
