@@ -18,7 +18,7 @@ from metarl.envs import TrackingEnv
 from metarl.fourier import tfs_fit, tfs_fit_period
 from metarl.modules.cgan_policy import best_latent
 
-ERROR_TIMES = (5.0, 21.0, 25.0, 40.0)  # s: the times of the adaptation issue's Gen(z(t)) error
+ERROR_TIMES = (5.0, 21.0, 25.0, 40.0)  # s: early, just before / 3 s after sim1's payload at 22 s, the end
 
 
 def true_coefficients(env: TrackingEnv, params: torch.Tensor, n_u: int, n_points: int = 64) -> torch.Tensor:

@@ -110,8 +110,8 @@ class ConcurrentLearningBuffer:
         """(b (B, l_c), M (B, l_c, l_c), lambda_min(Pi) (B, 1), count (B, 1)) over the valid points.
 
         A given ``lam`` is returned as it is instead of lambda_min(Pi): the eigenvalues of B
-        l_c x l_c matrices cost ~20x the sums (30 ms for B = 1024, l_c = 32), so the monitor
-        of eq4.11 may be sampled less often than the points are written."""
+        l_c x l_c matrices cost far more than the sums, so the monitor of eq4.11 may be sampled
+        less often than the points are written."""
         if self.buffer is None or len(self.buffer) == 0:
             z = torch.zeros(batch, 1, dtype=dtype)
             return torch.zeros(batch, features, dtype=dtype), torch.zeros(batch, features, features, dtype=dtype), z, z.clone()

@@ -161,7 +161,7 @@ class SpineEnv(EnvBase):
         self.factors = factors
         self.physics = []
         for i in range(B):
-            physics = self._dm.Physics.from_model(self._dm.wrapper.MjModel(copy.deepcopy(self._base)))  # 20 ms vs 350 ms to rebuild
+            physics = self._dm.Physics.from_model(self._dm.wrapper.MjModel(copy.deepcopy(self._base)))  # a copy of the model, not a rebuild from XML
             m = physics.model.ptr
             m.body_mass[:] *= self.factors["mass"][i]
             m.body_inertia[:] *= self.factors["mass"][i][:, None]

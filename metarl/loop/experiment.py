@@ -115,7 +115,7 @@ def run_controllers(names, env_cfg: TrackingEnvConfig, controllers: ControllersC
 
 def _worker_threads(threads: int) -> None:
     """A worker's share of the cores: w processes with all the cores' threads each oversubscribe
-    them (measured: 2 workers on 2 cores spent 2.1x the CPU time of one process)."""
+    them."""
     torch.set_num_threads(threads)
 
 

@@ -27,7 +27,7 @@ LOG_KEYS = (keys.TIME, keys.POS, keys.VEL, keys.REF_POS, keys.REF_VEL, keys.ACTI
 log = logging.getLogger(__name__)
 
 
-SMALL_BATCH = 256  # below this many plants the closed loop runs on one thread (measured: 2.8x faster for B = 1 on a busy 2-core machine)
+SMALL_BATCH = 256  # below this many plants the closed loop runs on one thread (intra-op threads only synchronise tiny tensors)
 
 
 class ChunkedLog:

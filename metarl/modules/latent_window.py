@@ -1,7 +1,7 @@
 """The direct approach that adapts: a windowed, model-free adaptation of the latent z.
 
 The paper's direct law (eq4.10-eq4.14, :mod:`metarl.modules.meta_rl`, the ``direct_paper``
-controller) does not steer z here (see the README). This module keeps the paper's structure (the
+controller) does not steer z here (docs/adaptation.md). This module keeps the paper's structure (the
 generator fixed, z adapted online from the closed loop's signals, a concurrent-learning replay
 whose excitation matrix is monitored) with laws that use what tells how wrong z is. The signals:
 u the applied control, u_ss-hat = Phi(t)^T Gen(z | C_xd, omega) the feedforward (eq16), u_fb =

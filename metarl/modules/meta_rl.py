@@ -172,7 +172,7 @@ class CriticUpdate(nn.Module):
             reward = torch.exp(-J)  # eq3.19
             delta = td_error(reward, v, a, (a - a_used) / dt, cfg.gamma)  # eq3.20
             value = (v * a).sum(-1, keepdim=True)
-            replay_term = b + (v.unsqueeze(-2) @ M.mT).squeeze(-2)  # M v (row form: 1.4x faster than bmm for B = 1024, measured)
+            replay_term = b + (v.unsqueeze(-2) @ M.mT).squeeze(-2)  # M v (row form: faster than bmm at large B)
             next_v = v + dt * cfg.eta_v * (a_used * delta + replay_term)  # eq4.10, credited to a(t - dt)
         if self.replay.buffer is not None:
             init = as_numpy(is_init)  # the bookkeeping's tests on (B, 1) masks in numpy: ~1 us each, not ~4

@@ -1,12 +1,10 @@
 """A TensorDictModule with a lean call path for the per-step closed loop.
 
-tensordict 0.14.3 passes every output of a TensorDictModule through ``TensorDict.from_any``,
-which for a plain tensor ends in ``importlib.util.find_spec("pandas")`` (~90 us per output on
-this machine), and its dispatch/wrapper layers cost ~20 us per call. Our modules take and
-return plain tensors, so ``forward`` gets the in_keys (a missing key is an error, as with
-``strict=True``), calls the module and sets the outputs. Anything else (kwargs, ``tensordict_out``)
-goes through the regular TensorDictModule path. ``as_numpy`` hands a module's tensors to a
-compiled (numba) body without copies.
+Our modules take and return plain tensors, so ``forward`` gets the in_keys (a missing key is an
+error, as with ``strict=True``), calls the module and sets the outputs, skipping tensordict's
+conversion of every output (which costs more than a small module's arithmetic; BENCHMARKS.md).
+Anything else (kwargs, ``tensordict_out``) goes through the regular TensorDictModule path.
+``as_numpy`` hands a module's tensors to a compiled (numba) body without copies.
 """
 
 from __future__ import annotations

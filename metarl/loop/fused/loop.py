@@ -2,7 +2,7 @@
 
 :func:`metarl.loop.rollout.run_closed_loop` steps the TorchRL module chain of a controller and the
 env once per control period: some 150 small tensor operations and kernel calls per step, whose
-Python overhead is most of a step's cost (700 us for one plant, measured in BENCHMARKS.md).
+Python overhead is most of a step's cost for a few plants (BENCHMARKS.md).
 :class:`FusedDirectLoop` runs the same closed loop (the direct Meta-RL controller of
 ``policy_chain("direct_paper", ...)``, on the torch backend's analytic manipulator) with every control
 step compiled: :func:`metarl.loop.fused.kernels.direct_steps` advances each plant from one generator
