@@ -8,6 +8,7 @@ eta1 = (m1 + m2) l1^2, eta2 = m2 l2^2, eta3 = m2 l1 l2, eta4 = g / l1.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from metarl.envs.plant import EulerLagrangePlant
@@ -34,6 +35,13 @@ class Manipulator2DoF(EulerLagrangePlant):
         p["g1"] = eta4 * p["eta1"]  # gravity coefficient of cos(x1)
         p["g12"] = p["eta3"] * eta4  # gravity coefficient of cos(x1 + x2)
         return p
+
+    def kernel_params(self, params: torch.Tensor) -> np.ndarray:
+        """(B, 9) [eta1, eta2, eta3, g1, g12, fs1, fs2, fv1, fv2] from ``prepare``: the compiled step's plant
+        (metarl.loop.fused.kernels.manipulator_step)."""
+        p = self.prepare(params)
+        cols = [p["eta1"], p["eta2"], p["eta3"], p["g1"], p["g12"], p["fs"][:, 0], p["fs"][:, 1], p["fv"][:, 0], p["fv"][:, 1]]
+        return np.ascontiguousarray(torch.stack(cols, -1).numpy())
 
     def mass_matrix(self, q, p):
         eta2, eta3 = p["eta2"], p["eta3"]

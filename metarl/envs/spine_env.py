@@ -24,6 +24,7 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import mujoco
 import numpy as np
@@ -98,6 +99,21 @@ class SpineEnvConfig:
             raise ValueError(f"hold_after must be finite and >= 0, got {self.hold_after}")
         if len(self.load_force) != 3 or not all(math.isfinite(f) for f in self.load_force):
             raise ValueError(f"load_force needs 3 finite values (N), got {self.load_force}")
+
+
+class SpineTables(NamedTuple):
+    """What a compiled closed loop takes from a :class:`SpineEnv`."""
+
+    layout: tuple
+    """offsets of q, q_dot, the moment arms, the muscle forces and the markers in a read_state row"""
+    ref: np.ndarray
+    """(T + 1, 3, n) the reference at every control period"""
+    coeffs_obs: torch.Tensor
+    """(B, n, K) the reference's TFS coefficients (the CGAN's label)"""
+    hold_step: int | None
+    """P2PREG: the control period from which the reference holds (None: never)"""
+    coeffs_hold: torch.Tensor | None
+    """the coefficients of the held constant"""
 
 
 class SpineEnv(EnvBase):
@@ -236,6 +252,9 @@ class SpineEnv(EnvBase):
             LOAD_ON: self._load_flags[self._load_on],
             "done": self._flags[done], "terminated": self._flags[False], "truncated": self._flags2[done],
         }
+
+    def kernel_tables(self) -> SpineTables:
+        return SpineTables(self._layout, np.ascontiguousarray(self._ref_table.numpy()), self._coeffs_obs, self._hold_step, self._coeffs_hold)
 
     def read_state(self, buf: np.ndarray | None = None) -> np.ndarray:
         """Every plant's current q, q_dot, torque model A (3 x m, row-major), b and the two markers' positions,

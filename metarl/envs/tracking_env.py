@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
@@ -103,6 +105,17 @@ class _Clock:
     sync: bool = True  # all plants at the same step (no partial reset since the last full one)
     loaded: bool = False  # the parameter step has happened
     faulted: bool = False  # the fault is present
+
+
+class EnvTables(NamedTuple):
+    """What a compiled closed loop takes from a :class:`TrackingEnv`: the episode's tables, precomputed."""
+
+    ref: np.ndarray
+    """(T + 1, 3, n) x_d, x_d_dot, x_d_ddot at every control period"""
+    dist: np.ndarray
+    """((T + 1) S, n) the disturbance at every substep ((0, n) without one)"""
+    load_step: int
+    """the first control period with the payload (-1: none)"""
 
 
 class TrackingEnv(EnvBase):
@@ -271,6 +284,11 @@ class TrackingEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         return self._as_tensordict(self.advance(tensordict.get(keys.ACTION)))
+
+    def kernel_tables(self) -> EnvTables:
+        n = self.plant.n_dof
+        dist = np.zeros((0, n)) if self._dist_table is None else np.ascontiguousarray(self._dist_table.numpy())
+        return EnvTables(np.ascontiguousarray(self._ref_table.numpy()), dist, -1 if self._load_step is None else self._load_step)
 
     def advance(self, u: torch.Tensor) -> dict:
         """One control period under the control u (B, n); the next observation, reward and

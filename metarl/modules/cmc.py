@@ -115,7 +115,7 @@ def _all_finite(x):
 
 
 @njit(cache=True)
-def _solve_batch(A, b, tau, lam, w, tol, max_it, steps):
+def solve_batch(A, b, tau, lam, w, tol, max_it, steps):
     """The dual semi-smooth Newton method for each plant on its own (so a batch gives exactly
     what each plant alone would): activations (B, m), lambda (B, d), the torque A a + b (B, d),
     most iterations; (None, ..., -1) if an input is not finite (checked before any work)."""
@@ -188,7 +188,7 @@ def static_optimisation(A: torch.Tensor, b: torch.Tensor, tau: torch.Tensor, cfg
     lam = np.zeros(b.shape) if lam0 is None else _f64(lam0)  # copied inside the solver
     if lam.shape != b.shape:
         raise ValueError(f"lam0 must have the shape of tau {tuple(b.shape)}, got {tuple(lam.shape)}")
-    a, lam, achieved, it = _solve_batch(A, b, tau, lam, float(cfg.torque_weight), float(cfg.tolerance), int(cfg.max_iterations), STEPS)
+    a, lam, achieved, it = solve_batch(A, b, tau, lam, float(cfg.torque_weight), float(cfg.tolerance), int(cfg.max_iterations), STEPS)
     if it < 0:
         raise NonFiniteProblem("static optimisation: A, b, the required torques and the warm start must be finite")
     t = torch.from_numpy

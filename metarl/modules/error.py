@@ -2,11 +2,21 @@
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
+import numpy as np
 import torch
-from metarl.modules.td import TensorModule
 from torch import nn
 
 from metarl import keys
+from metarl.modules.td import TensorModule
+
+
+class ErrorConstants(NamedTuple):
+    """What a compiled step takes from :class:`FilteredError`."""
+
+    lambda0: np.ndarray
+    lambda1: np.ndarray
 
 
 class FilteredError(nn.Module):
@@ -26,6 +36,9 @@ class FilteredError(nn.Module):
         # plain attributes, not buffers: fixed gains, read every step (buffer lookup costs ~1 us)
         self.lambda0 = l0
         self.lambda1 = l1
+
+    def kernel_constants(self) -> ErrorConstants:
+        return ErrorConstants(self.lambda0.numpy(), self.lambda1.numpy())
 
     def forward(self, x, x_dot, x_d, x_d_dot):
         # the number of joints is checked against the plant when the chain is built (make_policy)

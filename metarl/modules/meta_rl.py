@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -43,6 +44,43 @@ from metarl.modules.direct_kernels import KERNEL_BATCH, adaptor_step, critic_ste
 from metarl.modules.td import TensorModule, as_numpy
 
 Z_LAWS = ("eq4.14", "gradient")
+
+
+class LatentConstants(NamedTuple):
+    """What a compiled step takes from :class:`LatentFromAdaptor`."""
+
+    z_init: np.ndarray
+    """(B, l_z) z(0), C-contiguous"""
+    eq414: bool
+    """the law is eq4.14 (else eq4.13)"""
+    bound: float
+    """the projection's box (inf: none)"""
+
+
+class CriticConstants(NamedTuple):
+    """What a compiled step takes from :class:`CriticUpdate`."""
+
+    gamma_T: np.ndarray
+    """(n_in, l_c) the critic's feature matrix, transposed and C-contiguous"""
+    q: np.ndarray
+    r: np.ndarray
+    gamma: float
+    eta_v: float
+    replay_size: int
+    record_every: int
+    monitor_every: int
+    residual: bool
+    """the replay's gradient is the residual one (else the paper's)"""
+    features: int
+    """l_c"""
+
+
+class AdaptorConstants(NamedTuple):
+    """What a compiled step takes from :class:`AdaptorUpdate`."""
+
+    columns: np.ndarray
+    """the critic features' action columns"""
+    eta_w: float
 
 
 @dataclass
@@ -128,6 +166,9 @@ class LatentFromAdaptor(nn.Module):
         self.z_init, self.law, self.z_bound = z_init.to(torch.float64), law, z_bound
         self._z_init_np, self._bound = as_numpy(self.z_init), math.inf if z_bound is None else float(z_bound)  # the kernel's arguments
 
+    def kernel_constants(self) -> LatentConstants:
+        return LatentConstants(np.ascontiguousarray(self._z_init_np), self.law == "eq4.14", self._bound)
+
     def forward(self, e, is_init, w, integral, e0):
         if e.shape[0] < KERNEL_BATCH and self.z_init.shape[0] == e.shape[0]:  # compiled, per plant (z_init given per plant)
             out = latent_step(self._z_init_np, *(as_numpy(x_) for x_ in (e, is_init, w, integral, e0)), self.law == "eq4.14", self._bound)
@@ -158,6 +199,11 @@ class CriticUpdate(nn.Module):
         self.replay = ConcurrentLearningBuffer(cfg.replay_size, cfg.gamma, cfg.replay_gradient)
         self.lc = cfg.critic_hidden
         self._gamma_np, self._q_np, self._r_np = (as_numpy(x_).copy() for x_ in (self.critic.gamma_matrix, self.q, self.r))
+
+    def kernel_constants(self) -> CriticConstants:
+        c = self.cfg
+        return CriticConstants(np.ascontiguousarray(self._gamma_np.T), self._q_np, self._r_np, float(c.gamma), float(c.eta_v), self.replay.size,
+                               c.record_every, c.monitor_every, c.replay_gradient == "residual", self.lc)
 
     def forward(self, t, x, x_dot, x_d, x_d_dot, u, is_init, v, a_prev, b, M, lam, count):
         cfg, dt = self.cfg, self.dt
@@ -198,6 +244,9 @@ class AdaptorUpdate(nn.Module):
         super().__init__()
         self.critic, self.eta_w, self.dt = critic, cfg.eta_w, dt
         self._columns = as_numpy(critic.action_columns).copy()
+
+    def kernel_constants(self) -> AdaptorConstants:
+        return AdaptorConstants(self._columns, float(self.eta_w))
 
     def forward(self, a, v, du_dz, e, w, integral):
         if a.shape[0] < KERNEL_BATCH:  # compiled, per plant

@@ -5,12 +5,26 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from typing import NamedTuple
+
 import torch
-from metarl.modules.td import TensorModule
 from torch import nn
 from torchrl.data import Unbounded
 
 from metarl import keys
+from metarl.modules.td import TensorModule
+
+
+class RISEConstants(NamedTuple):
+    """What a compiled step takes from :class:`RISE` (the forward-Euler gains of eq17, folded)."""
+
+    kp: float
+    """k + 1"""
+    ki: float
+    """dt alpha (k + 1)"""
+    kb: float
+    """dt beta"""
+    zero_initial_control: bool
 
 
 @dataclass
@@ -71,6 +85,9 @@ class RISE(nn.Module):
         # forward-Euler gains of the integrand of eq17, folded once
         self.ki = dt * cfg.alpha * self.kp
         self.kb = dt * cfg.beta
+
+    def kernel_constants(self) -> RISEConstants:
+        return RISEConstants(self.kp, self.ki, float(self.kb), self.cfg.zero_initial_control)
 
     def forward(self, e, is_init, integral, u0, *rest):
         rest = list(rest)

@@ -18,6 +18,7 @@ other than the 2-DoF manipulator, injected faults, the adaptive-beta RISE, and t
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 import os
 
 import numpy as np
@@ -39,11 +40,59 @@ from metarl.modules.rise import RISE
 ENGINES = ("modules", "fused", "auto")  # auto: fused where it applies (see fused_unsupported), else the module chain
 
 
-def log_layout(n: int, lz: int) -> list[tuple]:
-    """(key, width) of the columns of one row of the kernel's log, in order."""
-    return [(keys.TIME, 1), (keys.POS, n), (keys.VEL, n), (keys.REF_POS, n), (keys.REF_VEL, n), (keys.ACTION, n), (keys.FF_U, n),
-            (keys.REG_U, n), (keys.REG_E, n), (keys.LATENT_Z, lz), (keys.CRITIC_VALUE, 1), (keys.CRITIC_REWARD, 1), (keys.CRITIC_TD, 1),
-            (keys.REPLAY_LAMBDA_MIN, 1)]
+class LogColumn(NamedTuple):
+    """One logged quantity in a row of the kernel's log."""
+
+    key: tuple | str
+    width: int
+
+
+class DirectState(NamedTuple):
+    """The carried state of the compiled direct controller, in the kernels' argument order (per plant, leading axis B)."""
+
+    nu: np.ndarray
+    """RISE's integral"""
+    u0: np.ndarray
+    """RISE's u(0)"""
+    v: np.ndarray
+    """the critic's weights"""
+    a_prev: np.ndarray
+    """the critic features at the previous step"""
+    b: np.ndarray
+    """the replay's sum of targets"""
+    M: np.ndarray
+    """the replay's excitation sum"""
+    lam: np.ndarray
+    """lambda_min of the replay's Pi"""
+    count: np.ndarray
+    """points the replay holds"""
+    w: np.ndarray
+    """the adaptor's weights"""
+    integral: np.ndarray
+    """eq4.14's integral"""
+    e0: np.ndarray
+    """e(0)"""
+    c_hold: np.ndarray
+    """Gen(z) held since the last refresh"""
+    j_hold: np.ndarray
+    """dGen/dz held since the last refresh"""
+    z_hold: np.ndarray
+    """z at the last refresh"""
+    ra: np.ndarray
+    """replay: features"""
+    rg: np.ndarray
+    """replay: gradients"""
+    rad: np.ndarray
+    """replay: feature derivatives"""
+    rr: np.ndarray
+    """replay: rewards"""
+
+
+def log_layout(n: int, lz: int) -> list[LogColumn]:
+    """The columns of one row of the kernel's log, in order."""
+    return [LogColumn(k, w) for k, w in ((keys.TIME, 1), (keys.POS, n), (keys.VEL, n), (keys.REF_POS, n), (keys.REF_VEL, n), (keys.ACTION, n),
+                                         (keys.FF_U, n), (keys.REG_U, n), (keys.REG_E, n), (keys.LATENT_Z, lz), (keys.CRITIC_VALUE, 1),
+                                         (keys.CRITIC_REWARD, 1), (keys.CRITIC_TD, 1), (keys.REPLAY_LAMBDA_MIN, 1))]
 
 
 class ControllerConstants:
@@ -56,26 +105,26 @@ class ControllerConstants:
     def __init__(self, error: FilteredError, rise: RISE, latent: LatentFromAdaptor | None, critic: CriticUpdate | None,
                  adaptor: AdaptorUpdate | None, cgan=None, batch: int = 1):
         n = error.lambda0.shape[0]
-        l0, l1 = error.lambda0.numpy(), error.lambda1.numpy()
-        self.rise = (rise.kp, rise.ki, float(rise.kb), rise.cfg.zero_initial_control)
+        err = error.kernel_constants()
+        self.rise = tuple(rise.kernel_constants())
         if latent is None:
             self.lz, self.lc, self.nc, self.p = 1, 1, 1, 0
-            self.law = (l0, l1, np.zeros((batch, 1)), True, math.inf)
+            self.law = (err.lambda0, err.lambda1, np.zeros((batch, 1)), True, math.inf)
             self.critic = (np.zeros((5 * n, 1)), np.ones(n), np.ones(n), 1.0, 1.0, 0, 1, 1, True, np.zeros((1, n)), 1.0)
             return
-        dcfg = critic.cfg
-        self.lz, self.lc, self.nc, self.p = cgan.cfg.latent_dim, critic.lc, 2 * cgan.n_u + 1, critic.replay.size
-        self.law = (l0, l1, np.ascontiguousarray(latent._z_init_np), latent.law == "eq4.14", latent._bound)
-        self.critic = (np.ascontiguousarray(critic._gamma_np.T), critic._q_np, critic._r_np, float(dcfg.gamma), float(dcfg.eta_v), self.p,
-                       dcfg.record_every, dcfg.monitor_every, dcfg.replay_gradient == "residual", adaptor._columns, float(adaptor.eta_w))
+        lat, crit, adapt = latent.kernel_constants(), critic.kernel_constants(), adaptor.kernel_constants()
+        self.lz, self.lc, self.nc, self.p = cgan.cfg.latent_dim, crit.features, 2 * cgan.n_u + 1, crit.replay_size
+        self.law = (err.lambda0, err.lambda1, lat.z_init, lat.eq414, lat.bound)
+        self.critic = (crit.gamma_T, crit.q, crit.r, crit.gamma, crit.eta_v, crit.replay_size, crit.record_every, crit.monitor_every, crit.residual,
+                       adapt.columns, adapt.eta_w)
 
-    def initial_state(self, batch: int, n: int) -> dict:
-        """The carried state, all zeros (as direct_state, rise_state and adaptive_cgan_state start), in the kernels' order."""
+    def initial_state(self, batch: int, n: int) -> DirectState:
+        """The carried state, all zeros (as direct_state, rise_state and adaptive_cgan_state start)."""
         B, lz, lc, nc, p = batch, self.lz, self.lc, self.nc, max(self.p, 1)
         zeros = lambda *s: np.zeros((B, *s))  # noqa: E731
-        return dict(nu=zeros(n), u0=zeros(n), v=zeros(lc), a_prev=zeros(lc), b=zeros(lc), M=zeros(lc, lc), lam=zeros(1), count=zeros(1),
-                    w=zeros(lz, n), integral=zeros(lz), e0=zeros(n), c_hold=zeros(n, nc), j_hold=zeros(n, nc, lz), z_hold=zeros(lz),
-                    ra=zeros(p, lc), rg=zeros(p, lc), rad=zeros(p, lc), rr=zeros(p))
+        return DirectState(nu=zeros(n), u0=zeros(n), v=zeros(lc), a_prev=zeros(lc), b=zeros(lc), M=zeros(lc, lc), lam=zeros(1), count=zeros(1),
+                           w=zeros(lz, n), integral=zeros(lz), e0=zeros(n), c_hold=zeros(n, nc), j_hold=zeros(n, nc, lz), z_hold=zeros(lz),
+                           ra=zeros(p, lc), rg=zeros(p, lc), rad=zeros(p, lc), rr=zeros(p))
 
 
 def label_for(cgan, coeffs: torch.Tensor, omega: float, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -87,19 +136,12 @@ def label_for(cgan, coeffs: torch.Tensor, omega: float, batch: int) -> tuple[tor
     return x_coeffs, torch.full((batch,), omega, dtype=torch.float64)
 
 
-def refresh(cgan, ctl: ControllerConstants, k: int, ref: np.ndarray, q: np.ndarray, qd: np.ndarray, state: dict, x_coeffs, omega) -> None:
+def refresh(cgan, ctl: ControllerConstants, k: int, ref: np.ndarray, q: np.ndarray, qd: np.ndarray, state: DirectState, x_coeffs, omega) -> None:
     """AdaptiveCGANPolicy's refresh at step k: Gen(z_k) and dGen/dz(z_k) at this step's z, held in ``state``."""
     l0, l1, z_init, eq414, bound = ctl.law
-    z = latent_at(k, ref, q, qd, l0, l1, z_init, state["w"], state["integral"], state["e0"], eq414, bound)
+    z = latent_at(k, ref, q, qd, l0, l1, z_init, state.w, state.integral, state.e0, eq414, bound)
     C, J = cgan.generate_with_jacobian(torch.from_numpy(z), x_coeffs, omega)
-    state["c_hold"][:], state["j_hold"][:], state["z_hold"][:] = C.numpy(), J.numpy(), z
-
-
-def _packed_params(plant: Manipulator2DoF, params: torch.Tensor) -> np.ndarray:
-    """(B, 9) [eta1, eta2, eta3, g1, g12, fs1, fs2, fv1, fv2] from the plant's own ``prepare``."""
-    p = plant.prepare(params)
-    cols = [p["eta1"], p["eta2"], p["eta3"], p["g1"], p["g12"], p["fs"][:, 0], p["fs"][:, 1], p["fv"][:, 0], p["fv"][:, 1]]
-    return np.ascontiguousarray(torch.stack(cols, -1).numpy())
+    state.c_hold[:], state.j_hold[:], state.z_hold[:] = C.numpy(), J.numpy(), z
 
 
 class FusedDirectLoop:
@@ -125,12 +167,10 @@ class FusedDirectLoop:
         cgan, R = self.policy.cgan, self.policy.refresh_every
         f = env.cfg.friction
         friction = np.array([FRICTION_CODES[f.law], f.eps, f.stribeck_ratio, f.stribeck_velocity])
-        ref = np.ascontiguousarray(env._ref_table.numpy())
+        ref, dist, load_step = env.kernel_tables()
         lz = cgan.cfg.latent_dim
-        dist = np.zeros((0, n)) if env._dist_table is None else np.ascontiguousarray(env._dist_table.numpy())
-        load_step = -1 if env._load_step is None else env._load_step
-        pre = _packed_params(env.plant, env.params)
-        post = _packed_params(env.plant, env.events.loaded(env.params)) if load_step >= 0 else pre
+        pre = env.plant.kernel_params(env.params)
+        post = env.plant.kernel_params(env.events.loaded(env.params)) if load_step >= 0 else pre
         ctl = ControllerConstants(self.error, self.rise, self.latent, self.critic, self.adaptor, cgan, B)
         q, qd = env.backend.q.numpy().copy(), env.backend.qd.numpy().copy()
         state = ctl.initial_state(B, n)
@@ -142,7 +182,7 @@ class FusedDirectLoop:
         record = ChunkedLog(wanted, log_every, chunk, on_chunk)
         consts = (dt, dt / env.cfg.substeps, env.cfg.substeps, ref, dist, load_step, pre, post, friction, *ctl.law, float(env.reference.omega),
                   cgan.n_u, *ctl.rise, *ctl.critic, float(env.cfg.max_position), float(env.cfg.max_velocity))
-        carried = (q, qd, *state.values())
+        carried = (q, qd, *state)
         k = 0
         with closed_loop_run(B, T, desc, progress, partial_log_path, lambda: record) as bar:
             while k < T:

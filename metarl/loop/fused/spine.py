@@ -27,7 +27,7 @@ from metarl.loop.fused.loop import ControllerConstants, ENGINES, label_for, log_
 from metarl.loop.rollout import ChunkedLog, LOG_KEYS, closed_loop_run, run_closed_loop
 from metarl.loop.spine import make_spine_loop
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy
-from metarl.modules.cmc import CMC_TORQUE, STEPS, ComputedMuscleControl, _solve_batch
+from metarl.modules.cmc import CMC_TORQUE, STEPS, ComputedMuscleControl, solve_batch
 from metarl.modules.error import FilteredError
 from metarl.modules.meta_rl import AdaptorUpdate, CriticUpdate, LatentFromAdaptor
 from metarl.modules.rise import RISE
@@ -63,8 +63,8 @@ class FusedSpineLoop:
         env, ctl, dt = self.env, self.ctl, self.env.dt
         env.reset()
         B, n, m, T = env.batch_size[0], env.n_dof, env.n_muscles, env.n_steps if steps is None else min(steps, env.n_steps)
-        o = env._layout
-        ref = np.ascontiguousarray(env._ref_table.numpy())
+        tables = env.kernel_tables()
+        o, ref = tables.layout, tables.ref
         state = ctl.initial_state(B, n)
         layout = log_layout(n, ctl.lz)
         width = sum(w for _, w in layout)
@@ -73,12 +73,12 @@ class FusedSpineLoop:
         record = ChunkedLog(wanted, log_every, chunk, on_chunk)
         if self.adaptive:
             cgan, R = self.policy.cgan, self.policy.refresh_every
-            labels = {False: label_for(cgan, env._coeffs_obs[0], env.reference.omega, B)}
-            if env._hold_step is not None:
-                labels[True] = label_for(cgan, env._coeffs_hold[0], env.reference.omega, B)
+            labels = {False: label_for(cgan, tables.coeffs_obs[0], env.reference.omega, B)}
+            if tables.hold_step is not None:
+                labels[True] = label_for(cgan, tables.coeffs_hold[0], env.reference.omega, B)
         n_u = self.policy.cgan.n_u if self.adaptive else 0
         consts = (float(env.reference.omega), n_u, *ctl.law, *ctl.rise, *ctl.critic, self.adaptive, self.adaptive)
-        carried = tuple(state.values())
+        carried = tuple(state)
         cmc = (float(self.cmc.torque_weight), float(self.cmc.tolerance), int(self.cmc.max_iterations), STEPS)
         obs, lam = env.read_state(), np.zeros((B, n))
         act = np.empty((B, n))
@@ -91,10 +91,10 @@ class FusedSpineLoop:
                     r = k - start
                     if self.adaptive and k % R == 0:
                         q, qd = np.ascontiguousarray(obs[:, :n]), np.ascontiguousarray(obs[:, n : 2 * n])
-                        refresh(cgan, ctl, k, ref, q, qd, state, *labels[env._hold_step is not None and k >= env._hold_step])
+                        refresh(cgan, ctl, k, ref, q, qd, state, *labels[tables.hold_step is not None and k >= tables.hold_step])
                     bad = control_step(k, dt, obs, ref, *consts, *carried, act, buf, r)
                     A, b = np.ascontiguousarray(obs[:, o[2] : o[3]]).reshape(B, n, m), np.ascontiguousarray(obs[:, o[3] : o[4]])
-                    a, lam, achieved, it = _solve_batch(A, b, act, lam, *cmc)
+                    a, lam, achieved, it = solve_batch(A, b, act, lam, *cmc)
                     if it < 0 or bad >= 0:  # as ComputedMuscleControl: a controller that blew up stops the run, naming the time
                         record.add_chunk(columns(r))
                         plants = [i for i in range(B) if not np.isfinite(act[i]).all()][:4]
