@@ -288,3 +288,57 @@ def test_compiled_and_vectorised_forms_agree():
         halves = [module(*[a[:70] for a in args]), module(*[a[70:] for a in args])]
         for w, h0, h1 in zip(whole, *halves):
             torch.testing.assert_close(w, torch.cat([h0, h1]), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("B", [1, 7, 130])
+def test_each_law_compiled_and_torch_agree_over_steps_with_the_replay_wrapping(B, monkeypatch):
+    """Every per-step law of the direct approach in its two forms, the numba kernels and the vectorised
+    torch (the form is forced by the batch threshold the modules read), stepped 12 times on the same
+    inputs: the critic with a 3-slot replay that wraps around after 3 recordings (eq4.10-4.11), the
+    adaptor (eq4.12-4.13), both latent laws with projection (eq4.14 and the gradient law) and the held generator."""
+    from metarl.modules import cgan as cgan_module
+    from metarl.modules import cgan_policy, meta_rl
+    from metarl.modules.cgan_policy import AdaptiveCGANPolicy
+
+    n, lc, lz, dt, steps = 2, 8, 3, 1e-3, 12
+    g = torch.Generator().manual_seed(B)
+    rnd = lambda *s: torch.randn(*s, generator=g, dtype=torch.float64)  # noqa: E731
+    cfg = DirectConfig(critic_hidden=lc, gamma=0.7, eta_v=2.0, eta_w=3.0, replay_size=3, record_every=2)
+    inputs = [[rnd(B, n), rnd(B, n), rnd(B, n), rnd(B, n), 30 * rnd(B, n), torch.full((B, 1), k == 0)] for k in range(steps)]
+    adaptor_in = [[rnd(B, n, lz), rnd(B, n)] for _ in range(steps)]
+    cgan = CGAN(CGANConfig(hidden=16, latent_dim=lz), n, 1, 5)
+    z0, labels = rnd(B, lz), rnd(B, n, 3)
+    runs = {}
+    for form, threshold in (("compiled", 10**6), ("torch", 0)):
+        monkeypatch.setattr(meta_rl, "KERNEL_BATCH", threshold)
+        monkeypatch.setattr(cgan_policy, "KERNEL_BATCH", threshold)
+        monkeypatch.setattr(cgan_module, "COMPILED_BATCH", threshold)  # the generator and its Jacobian too
+        critic = CriticUpdate(cfg, n, dt)
+        adaptor = AdaptorUpdate(critic.critic, cfg, dt)
+        latents = {law: LatentFromAdaptor(z0, law, z_bound=0.5) for law in Z_LAWS}
+        policy = AdaptiveCGANPolicy(cgan, dt, refresh_every=5)
+        v, a_prev, b, M = torch.zeros(B, lc, dtype=torch.float64), torch.zeros(B, lc, dtype=torch.float64), torch.zeros(B, lc, dtype=torch.float64), torch.zeros(B, lc, lc, dtype=torch.float64)
+        lam, count = torch.zeros(B, 1, dtype=torch.float64), torch.zeros(B, 1, dtype=torch.float64)
+        w, integral = {law: torch.zeros(B, lz, n, dtype=torch.float64) for law in Z_LAWS}, {law: torch.zeros(B, lz, dtype=torch.float64) for law in Z_LAWS}
+        e0 = {law: torch.zeros(B, n, dtype=torch.float64) for law in Z_LAWS}
+        hold = [torch.zeros(B, n, 11, dtype=torch.float64), torch.zeros(B, n, 11, lz, dtype=torch.float64), torch.zeros(B, lz, dtype=torch.float64)]
+        out = []
+        for k in range(steps):
+            t = torch.full((B, 1), k * dt, dtype=torch.float64)
+            x, x_dot, x_d, x_d_dot, u, is_init = inputs[k]
+            value, reward, delta, a, v, a_prev, b, M, lam, count = critic(t, x, x_dot, x_d, x_d_dot, u, is_init, v, a_prev, b, M, lam, count)
+            du_dz, e = adaptor_in[k]
+            v_lambda, w_next, int_next = adaptor(a, v, du_dz, e, w["gradient"], integral["gradient"])
+            zs = {}
+            for law in Z_LAWS:
+                zs[law], integral[law], e0[law] = latents[law](e, is_init, w[law], integral[law], e0[law])
+                w[law] = w_next if law == "gradient" else w[law] + 0.1 * w_next
+            integral["gradient"] = int_next
+            C, u_ff, du_dz_gen, *hold = policy(t, labels, torch.full((B, 1), 6.0, dtype=torch.float64), zs["eq4.14"], is_init, *hold)
+            out.append((torch.cat([value, reward, delta, a, v, b, M.flatten(1), lam, count, v_lambda, w_next.flatten(1), int_next, *zs.values()], -1),
+                        torch.cat([u_ff, du_dz_gen.flatten(1), C.flatten(1)], -1)))
+        runs[form] = [torch.stack(parts, 1) for parts in zip(*out)]
+    compiled, vectorised = runs["compiled"], runs["torch"]
+    assert float(vectorised[0][:, :, 3 + 3 * lc + lc * lc + 1].max()) == 3  # the replay filled its 3 slots and wrapped (6 recordings)
+    torch.testing.assert_close(compiled[0], vectorised[0], rtol=1e-9, atol=1e-9)  # float64 laws: equal to rounding
+    torch.testing.assert_close(compiled[1], vectorised[1], rtol=1e-4, atol=1e-5)  # the float32 generator: to float32 rounding

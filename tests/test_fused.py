@@ -56,6 +56,19 @@ def test_fused_loop_equals_the_module_chain(checkpoint, case):
     assert_logs_equal(chain, fused)
 
 
+def test_fused_loop_equals_the_module_chain_at_a_large_batch(checkpoint):
+    # 130 plants: the module chain runs its vectorised torch form (not the kernels the fused loop shares
+    # below KERNEL_BATCH), so two independent forms of the whole closed loop meet
+    from metarl.modules.direct_kernels import KERNEL_BATCH
+
+    cfg, g = env_config(batch=130, steps=150, events=EventsConfig(load_time=0.08)), gains(checkpoint, replay_size=4)
+    assert cfg.batch_size >= KERNEL_BATCH
+    chain = run_closed_loop(*make_closed_loop("direct_paper", TrackingEnv(cfg), g), progress=False, log_every=3, chunk=64)
+    fused = FusedDirectLoop(TrackingEnv(cfg), g).run(progress=False, log_every=3, chunk=64)
+    assert float(fused.get(("latent", "z")).abs().max()) > 0
+    assert_logs_equal(chain, fused)
+
+
 def test_fused_plants_adapt_as_each_alone(checkpoint):
     cfg, g = env_config(batch=2, steps=300, events=EventsConfig(load_time=0.1)), gains(checkpoint)
     both = FusedDirectLoop(TrackingEnv(cfg), g).run(progress=False)

@@ -225,6 +225,27 @@ def test_fused_spine_loop_equals_the_module_chain(spine_cgan, controller):
 
 
 @SPINE_CGAN
+def test_fused_spine_loop_equals_the_torch_module_chain_at_a_large_batch(spine_cgan):
+    # 128 spines: the chain's vectorised torch form against the fused loop's kernels
+    from metarl.envs.spine_env import MARKERS
+    from metarl.loop.fused.spine import FusedSpineLoop
+    from metarl.loop.rollout import LOG_KEYS
+    from metarl.modules.cmc import CMC_TORQUE
+    from metarl.modules.direct_kernels import KERNEL_BATCH
+
+    _, ckpt = spine_cgan
+    gains = SpineControllerConfig(cgan_checkpoint=str(ckpt))
+    cfg = SpineEnvConfig(batch_size=128, uncertainty_pct=20.0, seed=5, t_final=0.04)
+    assert cfg.batch_size >= KERNEL_BATCH
+    lk = (*LOG_KEYS, ACTIVATION, CMC_TORQUE, MARKERS)
+    chain = run_closed_loop(*make_spine_loop(cfg, "direct_paper", gains), log_keys=lk, progress=False, chunk=32)
+    fused = FusedSpineLoop(cfg, "direct_paper", gains).run(log_keys=lk, progress=False, chunk=32)
+    for key in chain.keys(True, True):
+        atol = 1e-12 if key == keys.REPLAY_LAMBDA_MIN else 1e-8
+        torch.testing.assert_close(fused[key], chain[key], rtol=1e-7, atol=atol, msg=lambda m: f"{key}: {m}")
+
+
+@SPINE_CGAN
 def test_fused_spine_divergence_names_the_time_as_the_chain(spine_cgan):
     from metarl.envs.tracking_env import SimulationDiverged
     from metarl.loop.fused.spine import FusedSpineLoop
