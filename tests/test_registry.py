@@ -14,19 +14,22 @@ from metarl.loop.spine import make_spine_loop
 from metarl.modules.td import TensorModule
 
 
+NORM = ("zero_ff_test", "e_norm")  # a key of the user's own, logged through the registration
+
+
 class ZeroFeedforward(nn.Module):
     def forward(self, e):
-        return torch.zeros_like(e)
+        return torch.zeros_like(e), e.norm(dim=-1, keepdim=True)
 
 
 def _zero_ff(ctx):
-    return Feedforward([TensorModule(ZeroFeedforward(), in_keys=[keys.REG_E], out_keys=[keys.FF_U])])
+    return Feedforward([TensorModule(ZeroFeedforward(), in_keys=[keys.REG_E], out_keys=[keys.FF_U, NORM])])
 
 
 @pytest.fixture(scope="module")
 def zero_ff():
     """A user's controller, registered in this file: RISE plus a feedforward that is always 0."""
-    spec = register_controller(Controller("zero_ff_test", _zero_ff, spine=True))
+    spec = register_controller(Controller("zero_ff_test", _zero_ff, spine=True, log_keys=(NORM,)))
     yield spec
     del CONTROLLERS[spec.name]
 
@@ -47,6 +50,17 @@ def test_a_registered_controller_runs_on_the_manipulator_and_the_spine(zero_ff):
         loop, policy = make_spine_loop(SpineEnvConfig(t_final=0.1), name)
         spine[name] = run_closed_loop(loop, policy, progress=False)
     torch.testing.assert_close(spine[zero_ff.name][keys.POS], spine["rise"][keys.POS], rtol=0, atol=0)
+
+
+def test_a_registered_controllers_own_log_keys_are_logged(zero_ff):
+    from metarl.analysis.metrics import MetricsConfig
+    from metarl.loop.experiment import run_controller
+
+    cfg = TrackingEnvConfig(backend="torch", batch_size=1, t_final=0.2)
+    log, _ = run_controller(zero_ff.name, cfg, ControllersConfig(), MetricsConfig(rms_windows=[]), progress=False)
+    e = ControllersConfig().rise
+    x_err, v_err = log[keys.POS] - log[keys.REF_POS], log[keys.VEL] - log[keys.REF_VEL]
+    torch.testing.assert_close(log[NORM][..., 0], (torch.tensor(e.lambda1) * v_err + torch.tensor(e.lambda0) * x_err).norm(dim=-1))  # eq18's e, by hand
 
 
 def test_registry_errors_name_the_controller():

@@ -11,9 +11,9 @@ from metarl.analysis.metrics import MetricsConfig, PerformanceAccumulator
 from metarl.data.replay import ReplayHistory
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.io import atomic_save
-from metarl.loop.controllers import ControllersConfig, make_closed_loop
+from metarl.loop.controllers import CONTROLLERS, ControllersConfig, make_closed_loop
 from metarl.loop.fused import FusedDirectLoop, resolve_engine
-from metarl.loop.rollout import run_closed_loop
+from metarl.loop.rollout import LOG_KEYS, run_closed_loop
 from metarl.modules.meta_rl import CriticUpdate
 
 SIMULATIONS = ("sim1", "sim2")
@@ -68,7 +68,9 @@ def run_controller(
     critics = [m for m in policy.modules() if isinstance(m, CriticUpdate) and m.replay.buffer is not None] if replay_history and out_dir is not None else []
     for critic in critics:
         critic.replay.history = ReplayHistory()
-    trajectory = run_closed_loop(closed_loop, policy, progress=progress, desc=label, partial_log_path=partial, log_every=log_every, on_chunk=acc.update)
+    log_keys = (*LOG_KEYS, *CONTROLLERS[name].log_keys)  # a registered controller may log keys of its own
+    trajectory = run_closed_loop(closed_loop, policy, log_keys=log_keys, progress=progress, desc=label, partial_log_path=partial, log_every=log_every,
+                                 on_chunk=acc.update)
     for critic in critics:
         replay = critic.replay
         held = replay.history.as_dict(slice(None) if history_plants is None else history_plants)
