@@ -15,14 +15,14 @@ from metarl.loop.rollout import run_closed_loop
 from metarl.loop.spine import SpineControllerConfig, make_spine_loop
 
 SPINE_CGAN = pytest.mark.xdist_group("spine_cgan")  # the tests on the small CGAN run on one worker: it is set up once
-SMALL_DATA = dict(n_samples=400)  # the recipe test passes the same settings, so it reuses this CGAN
+SMALL_DATA = dict(n_samples=200)  # the recipe test passes the same settings, so it reuses this CGAN
 SMALL_STEPS = 1500
 SMALL_HIDDEN = 64  # the recipe's CGAN has 256: a quarter of the width trains ~4x faster and is enough for these tests
 
 
 @pytest.fixture(scope="module")
 def spine_cgan():
-    """A small CGAN on spine data (400 samples, 1500 steps, 64 wide), and its cache folder. Cached under
+    """A small CGAN on spine data (200 samples, 1500 steps, 64 wide), and its cache folder. Cached under
     checkpoints/ (file names carry the settings' hash); the caches' own locks make the pytest-xdist
     workers that each set this module fixture up generate and train it once."""
     from pathlib import Path
