@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-from metarl.modules.td import TensorModule
 from torch import nn
 
 from metarl import keys
 from metarl.envs.plant import EulerLagrangePlant
+from metarl.modules.td import TensorModule
 
 
 class InverseDynamicsFeedforward(nn.Module):

@@ -30,11 +30,11 @@ import math
 from dataclasses import dataclass
 
 import torch
-from metarl.modules.td import TensorModule
 from torch import nn
 from torchrl.data import Unbounded
 
 from metarl import keys
+from metarl.modules.td import TensorModule
 
 
 @dataclass
