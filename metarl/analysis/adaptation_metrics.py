@@ -86,7 +86,6 @@ def window_leakage(amplitude: float, omega_d: float, omega: float, n_harmonics: 
     sqrt(a_k^2 + b_k^2) per harmonic k = 1..n over ``starts`` window start times within one period of
     the disturbance, (n,). A disturbance off the harmonics (eq5.2: 10 rad/s against 2 pi) is what a
     windowed latent law mistakes for a steady-state control."""
-
     t = torch.arange(int(round(length / dt)), dtype=torch.float64) * dt
     worst = torch.zeros(n_harmonics, dtype=torch.float64)
     for s in torch.arange(starts, dtype=torch.float64) / starts * (2 * math.pi / omega_d):

@@ -165,18 +165,25 @@ def same_without_disturbance() -> dict[str, str]:
 
 # --- the chain ---------------------------------------------------------------------------------
 
-def chain_context(spec: Controller, env, gains, z_init: torch.Tensor | None = None, n_dof: int | None = None) -> ChainContext:
+def chain_context(spec: Controller, env, gains, n_dof: int, z_init: torch.Tensor | None = None) -> ChainContext:
     """The builder's context: the CGAN loaded (and checked against the plant's ``n_dof``) for a controller that needs one."""
     cgan = meta = None
     if spec.needs_cgan:
         if gains.cgan_checkpoint is None:
             raise ValueError(f"controller {spec.name!r} needs gains.cgan_checkpoint (train one with recipes/train_cgan.py)")
         cgan, meta = load_cgan(gains.cgan_checkpoint)
-        if n_dof is not None and cgan.n_dof != n_dof:
+        if cgan.n_dof != n_dof:
             raise ValueError(f"the CGAN {gains.cgan_checkpoint} was trained for {cgan.n_dof} DoF, the plant has {n_dof}")
         if z_init is None:
             z_init = torch.zeros(env.batch_size[0], cgan.cfg.latent_dim, dtype=torch.float64)
-    return ChainContext(env, gains, cgan, z_init, meta)
+    return ChainContext(env, gains, cgan, z_init, meta, n_dof)
+
+
+def around_rise(ff: Feedforward, error, rise_cfg: RISEConfig, dt: float) -> tuple[list, RISEConfig]:
+    """The chain error -> the controller's modules -> RISE -> its modules after RISE, and RISE's gains
+    (the controller's own, if it changes them)."""
+    rise_cfg = ff.rise or rise_cfg
+    return [error, *ff.before, make_rise_module(rise_cfg, dt, feedforward=ff.feedforward), *ff.after], rise_cfg
 
 
 def policy_chain(name: str, env: TrackingEnv, cfg: ControllersConfig, z_init: torch.Tensor | None = None) -> tuple[TensorDictSequential, dict]:
@@ -189,11 +196,9 @@ def policy_chain(name: str, env: TrackingEnv, cfg: ControllersConfig, z_init: to
         raise ValueError(f"generator_refresh must be >= 1, got {cfg.generator_refresh}")
     if len(cfg.rise.lambda0) != n:
         raise ValueError(f"rise.lambda0 has {len(cfg.rise.lambda0)} entries, the plant has {n} joints")
-    ff = spec.build(chain_context(spec, env, cfg, z_init))
-    rise_cfg = ff.rise or cfg.rise
-    state = {**ff.state, **rise_state(rise_cfg, n, B)}
-    chain = [make_error_module(cfg.rise.lambda0, cfg.rise.lambda1), *ff.before, make_rise_module(rise_cfg, dt, feedforward=ff.feedforward), *ff.after]
-    return TensorDictSequential(*chain), state
+    ff = spec.build(chain_context(spec, env, cfg, n, z_init))
+    chain, rise_cfg = around_rise(ff, make_error_module(cfg.rise.lambda0, cfg.rise.lambda1), cfg.rise, dt)
+    return TensorDictSequential(*chain), {**ff.state, **rise_state(rise_cfg, n, B)}
 
 
 def make_policy(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tuple[TensorDictSequential, TensorDictPrimer]:
@@ -231,4 +236,4 @@ def tunable_parameters(name: str, env: TrackingEnv, cfg: ControllersConfig) -> i
     """N_p of Table 3: the parameters the policy tunes online (the baseline's output weights
     and beta-hat; the latent z of the CGAN controllers; none for RISE alone and the oracle)."""
     spec = controller(name)
-    return 0 if spec.tunable is None else spec.tunable(chain_context(spec, env, cfg))
+    return 0 if spec.tunable is None else spec.tunable(chain_context(spec, env, cfg, env.plant.n_dof))

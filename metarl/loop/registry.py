@@ -30,10 +30,8 @@ class ChainContext:
     """(B, l_z) the latent a CGAN controller starts from (zeros, or the spine's gains.z_init)"""
     cgan_meta: dict | None = None
     """that CGAN's checkpoint metadata (its data settings)"""
-
-    @property
-    def n_dof(self) -> int:
-        return self.env.plant.n_dof if hasattr(self.env, "plant") else 3  # the spine: 3 virtual DoF
+    n_dof: int = 0
+    """the joints (on the spine: its 3 virtual DoF)"""
 
     @property
     def batch(self) -> int:

@@ -19,14 +19,14 @@ from metarl.data.spine_steady_state import SpineInverseDynamics, cached_spine_da
 from metarl.data.steady_state import pad_harmonics
 from metarl.envs.spine_env import SpineEnv, SpineEnvConfig
 from metarl.fourier import tfs_fit_period
-from metarl.loop.controllers import chain_context, state_primer
+from metarl.loop.controllers import around_rise, chain_context, state_primer
 from metarl.loop.registry import controller as registered
 from metarl.modules.cgan_policy import best_latent
 from metarl.modules.cmc import CMCConfig, cmc_state, make_cmc_module
 from metarl.modules.error import make_error_module
 from metarl.modules.latent_window import LatentAdaptationConfig
 from metarl.modules.meta_rl import DirectConfig
-from metarl.modules.rise import RISEConfig, make_rise_module, rise_state
+from metarl.modules.rise import RISEConfig, rise_state
 from metarl.training.cgan import ensure_cgan
 
 SPINE_RISE = RISEConfig(k=300.0, beta=50.0, alpha=10.0, lambda0=[10.0, 10.0, 10.0], lambda1=[1.0, 1.0, 1.0])  # measured to track (the paper gives no spine gains)
@@ -65,7 +65,6 @@ def spine_gains_with_cgan(gains: SpineControllerConfig, controllers, data_cfg, c
     in ``cache_dir`` if absent)."""
     if gains.cgan_checkpoint is not None or all(c == "rise" for c in controllers):
         return gains
-
     data = cached_spine_data(data_cfg, cache_dir, progress)
     return dataclasses.replace(gains, cgan_checkpoint=str(ensure_cgan(data_cfg, cgan_cfg, train_cfg, cache_dir, progress, data=data)))
 
@@ -86,7 +85,7 @@ def make_spine_loop(env_cfg: SpineEnvConfig, controller: str = "rise", gains: Sp
         raise ValueError(f"controller {controller!r} needs gains.cgan_checkpoint (a CGAN trained on spine data)")
     env = SpineEnv(env_cfg)
     B = env_cfg.batch_size
-    ctx = chain_context(spec, env, gains, n_dof=3)
+    ctx = chain_context(spec, env, gains, env.n_dof)
     if ctx.cgan is not None:
         cgan = ctx.cgan
         n_x = (env.reference.coeffs.shape[-1] - 1) // 2
@@ -97,9 +96,9 @@ def make_spine_loop(env_cfg: SpineEnvConfig, controller: str = "rise", gains: Sp
                 raise ValueError(f"gains.z_init needs {cgan.cfg.latent_dim} finite values (the CGAN's l_z), got {gains.z_init}")
             ctx.z_init[:] = torch.tensor(gains.z_init, dtype=torch.float64)
     ff = spec.build(ctx)
+    chain, rise = around_rise(ff, make_error_module(rise.lambda0, rise.lambda1), rise, env.dt)
     state = {**rise_state(rise, 3, B), **cmc_state(3, B), **ff.state}
-    policy = TensorDictSequential(make_error_module(rise.lambda0, rise.lambda1), *ff.before, make_rise_module(ff.rise or rise, env.dt, feedforward=ff.feedforward),
-                                  *ff.after, make_cmc_module(gains.cmc))
+    policy = TensorDictSequential(*chain, make_cmc_module(gains.cmc))
     return TransformedEnv(env, Compose(InitTracker(), state_primer(state, B))), policy
 
 

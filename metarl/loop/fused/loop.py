@@ -131,7 +131,6 @@ def label_for(cgan, coeffs: torch.Tensor, omega: float, batch: int) -> tuple[tor
     """The generator's label for a reference's TFS coefficients (padded to the CGAN's harmonics) and omega, per plant."""
     x_coeffs = coeffs.expand(batch, -1, -1)
     if x_coeffs.shape[-1] != 2 * cgan.n_x + 1:
-
         x_coeffs = pad_harmonics(x_coeffs, cgan.n_x)
     return x_coeffs, torch.full((batch,), omega, dtype=torch.float64)
 
@@ -148,7 +147,6 @@ class FusedDirectLoop:
     """The direct controller (``policy_chain("direct_paper", env, cfg)``) and ``env`` as one compiled loop."""
 
     def __init__(self, env: TrackingEnv, cfg):
-
         problems = fused_unsupported("direct_paper", env, cfg)
         if problems:
             raise ValueError("engine='fused' cannot run this closed loop: " + "; ".join(problems) + "; use engine='modules'")

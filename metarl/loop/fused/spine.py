@@ -40,7 +40,6 @@ class FusedSpineLoop:
     """``make_spine_loop(env_cfg, controller, gains)`` with the controller compiled."""
 
     def __init__(self, env_cfg: SpineEnvConfig, controller: str, gains):
-
         if controller not in SPINE_FUSED:
             raise ValueError(f"engine='fused' runs the spine controllers {SPINE_FUSED}, not {controller!r}; use engine='modules'")
         if gains.rise.beta_rate > 0 or gains.direct_paper.probe_std > 0:
