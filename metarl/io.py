@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Callable, TypeVar
 
 import torch
+from filelock import FileLock
 
 log = logging.getLogger(__name__)
 
@@ -33,8 +34,6 @@ def atomic_save(obj, path: str | os.PathLike) -> None:
 def cache_lock(path: str | os.PathLike):
     """An inter-process lock beside a cached file (``.<name>.lock``): parallel sweep jobs that need
     the same CGAN or data set make it once."""
-    from filelock import FileLock
-
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     return FileLock(str(path.with_name(f".{path.name}.lock")))

@@ -50,8 +50,6 @@ def register_ray_cluster_launcher() -> bool:
         from hydra_plugins.hydra_ray_launcher._config import RayConf, RayLauncherConf
     except ImportError:
         return False
-    from hydra.core.config_store import ConfigStore
-
     init = {"address": "${oc.env:" + RAY_ADDRESS_ENV + ",auto}", "object_store_memory": None}
     ConfigStore.instance().store(group="hydra/launcher", name="ray_cluster", node=RayLauncherConf(ray=RayConf(init=init)), provider="metarl")
     return True
