@@ -65,7 +65,7 @@ class PopulationConfig:
     controllers: list[str] = field(default_factory=lambda: ["oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_best", "indirect", "direct_paper", "direct"])
     """controllers of the population study (any of the recipe's; eta needs cgan_z0 and oracle_nod)"""
     engine: str = "auto"
-    """modules (the TorchRL module chain), fused (metarl.loop.fused: the direct controller compiled, torch backend; the same numbers) or auto (fused where it applies); when the single run rides along, the recipe's engine applies"""
+    """modules (the TorchRL module chain of torch modules), compiled (the same chain, its laws compiled), fused (metarl.loop.fused: the direct controller compiled whole, torch backend) or auto (fused where it applies, else compiled below 128 plants); the same numbers; when the single run rides along, the recipe's engine applies"""
 
 
 @dataclass
@@ -103,7 +103,7 @@ class ManipulatorRecipe:
     workers: int = 2
     """simulations run side by side in this many processes (1 = one after the other; same numbers)"""
     engine: str = "auto"
-    """closed loop of the single runs: modules, fused or auto (as population.engine; auto runs the module chain where a replay history is kept)"""
+    """closed loop of the single runs: modules, compiled, fused or auto (as population.engine; auto runs the module chain where a replay history is kept)"""
     replay_history: bool = True
     """save what the direct controller's replay was offered and held (replay_<sim>_direct_paper.pt, for notebooks/replay_buffer_analysis.ipynb)"""
     logger: LoggerConfig = field(default_factory=LoggerConfig)

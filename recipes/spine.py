@@ -83,7 +83,7 @@ class SpineRecipe:
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     """per-step scalars and figures (wandb offline by default)"""
     engine: str = "auto"
-    """closed loop: modules (the TorchRL module chain), fused (metarl.loop.fused: rise and direct compiled; the same numbers) or auto (fused where it applies)"""
+    """closed loop: modules (the TorchRL module chain of torch modules), compiled (the same chain, its laws compiled), fused (metarl.loop.fused: rise and direct compiled whole) or auto (fused where it applies, else compiled); the same numbers"""
     progress: bool = True
     """show progress bars"""
 

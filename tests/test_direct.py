@@ -195,30 +195,30 @@ def test_generator_jacobian_matches_autograd():
     torch.testing.assert_close(J, Jr, atol=1e-6, rtol=1e-4)
 
 
-def test_compiled_generator_agrees_with_torch_and_autograd(monkeypatch):
-    import metarl.modules.cgan as cgan_module
+def test_compiled_generator_agrees_with_torch_and_autograd():
+    from metarl.loop.fused.compiled import GENERATOR_BELOW, CompiledCGAN
 
     torch.manual_seed(1)
     cgan = CGAN(CGANConfig(latent_dim=2, hidden=64), 3, 1, 5)
     cgan.target_std.uniform_(0.5, 2.0)
     cgan.target_mean.uniform_(-1.0, 1.0)
+    compiled = CompiledCGAN.of(cgan)
     z = torch.randn(5, 2, dtype=torch.float64)
     x, w = torch.randn(5, 3, 3, dtype=torch.float64), torch.rand(5, dtype=torch.float64) + 4
-    assert 5 < cgan_module.COMPILED_BATCH
+    assert 5 < GENERATOR_BELOW
     with torch.no_grad():
-        C, J = cgan.generate_with_jacobian(z, x, w)  # compiled
-        monkeypatch.setattr(cgan_module, "COMPILED_BATCH", 0)
+        C, J = compiled.generate_with_jacobian(z, x, w)  # compiled
         C_t, J_t = cgan.generate_with_jacobian(z, x, w)  # torch
     assert C.shape == C_t.shape == (5, 3, 11) and J.shape == J_t.shape == (5, 3, 11, 2)
-    torch.testing.assert_close(C, C_t, rtol=1e-5, atol=1e-5)  # float32 both, summed in different orders
+    assert float((C - C_t).abs().max()) > 0  # two forms (float32, summed in different orders) ...
+    torch.testing.assert_close(C, C_t, rtol=1e-5, atol=1e-5)  # ... equal to float32 rounding
     torch.testing.assert_close(J, J_t, rtol=1e-5, atol=1e-5)
     Jr = torch.func.vmap(torch.func.jacrev(lambda zz, xx, ww: cgan.generate(zz, xx, ww)))(z, x, w)
     torch.testing.assert_close(J, Jr, atol=1e-5, rtol=1e-4)
-    with torch.no_grad():  # new weights (as training writes them) are picked up
-        cgan.generator[0].weight.mul_(2.0)
-        monkeypatch.setattr(cgan_module, "COMPILED_BATCH", 32)
-        C2, _ = cgan.generate_with_jacobian(z, x, w)
-        torch.testing.assert_close(C2, cgan.generate(z, x, w), rtol=1e-5, atol=1e-5)
+    with torch.no_grad():  # weights changed in place are picked up
+        compiled.generator[0].weight.mul_(2.0)
+        C2, _ = compiled.generate_with_jacobian(z, x, w)
+        torch.testing.assert_close(C2, compiled.generate(z, x, w), rtol=1e-5, atol=1e-5)
         assert float((C2 - C).abs().max()) > 1e-3
 
 
@@ -254,50 +254,13 @@ def test_adaptive_policy_holds_the_generator_to_first_order():
         torch.testing.assert_close(u, (C * phi.unsqueeze(-2)).sum(-1))
 
 
-def test_compiled_and_vectorised_forms_agree():
-    # below KERNEL_BATCH plants the direct approach's per-step math runs in numba kernels, from it on in
-    # torch: the same 140 plants in one batch (torch) and in two batches of 70 (kernels) give the same numbers
-    from metarl.modules.cgan_policy import AdaptiveCGANPolicy
-    from metarl.modules.direct_kernels import KERNEL_BATCH
-
-    B, n, lc, lz = 140, 2, 8, 3
-    assert B >= KERNEL_BATCH > B // 2
-    g = torch.Generator().manual_seed(7)
-    rnd = lambda *s: torch.randn(*s, generator=g, dtype=torch.float64)  # noqa: E731
-    cfg = DirectConfig(critic_hidden=lc, gamma=0.7, eta_v=2.0, eta_w=3.0, replay_size=0)
-    upd, dt = CriticUpdate(cfg, n, 1e-3), 1e-3
-    is_init = torch.rand(B, 1, generator=g) < 0.3
-    critic_in = [torch.full((B, 1), 0.005, dtype=torch.float64), rnd(B, n), rnd(B, n), rnd(B, n), rnd(B, n), 30 * rnd(B, n), is_init,
-                 rnd(B, lc), rnd(B, lc).tanh(), rnd(B, lc), rnd(B, lc, lc), torch.zeros(B, 1, dtype=torch.float64), torch.zeros(B, 1, dtype=torch.float64)]
-    adaptor = AdaptorUpdate(upd.critic, cfg, dt)
-    adaptor_in = [rnd(B, lc).tanh(), rnd(B, lc), rnd(B, n, lz), rnd(B, n), rnd(B, lz, n), rnd(B, lz)]
-    cgan = CGAN(CGANConfig(hidden=16, latent_dim=lz), n, 1, 5)
-    pol = AdaptiveCGANPolicy(cgan, dt, refresh_every=10)
-    pol_in = [torch.full((B, 1), 0.123, dtype=torch.float64), rnd(B, n, 3), torch.full((B, 1), 6.0, dtype=torch.float64), rnd(B, lz),
-              torch.zeros(B, 1, dtype=torch.bool), rnd(B, n, 11), rnd(B, n, 11, lz), rnd(B, lz)]
-    z0 = rnd(B, lz)
-    latent_in = [rnd(B, n), is_init, rnd(B, lz, n), rnd(B, lz), rnd(B, n)]
-    for law in Z_LAWS:
-        whole = LatentFromAdaptor(z0, law, z_bound=1.5)(*latent_in)
-        halves = [LatentFromAdaptor(z0[:70], law, 1.5)(*[a[:70] for a in latent_in]), LatentFromAdaptor(z0[70:], law, 1.5)(*[a[70:] for a in latent_in])]
-        assert float(whole[0].abs().max()) == 1.5  # some plants are projected
-        for w, h0, h1 in zip(whole, *halves):
-            torch.testing.assert_close(w, torch.cat([h0, h1]), rtol=1e-12, atol=1e-12)
-    for module, args in ((upd, critic_in), (adaptor, adaptor_in), (pol, pol_in)):
-        whole = module(*args)
-        halves = [module(*[a[:70] for a in args]), module(*[a[70:] for a in args])]
-        for w, h0, h1 in zip(whole, *halves):
-            torch.testing.assert_close(w, torch.cat([h0, h1]), rtol=1e-12, atol=1e-12)
-
-
 @pytest.mark.parametrize("B", [1, 7, 130])
-def test_each_law_compiled_and_torch_agree_over_steps_with_the_replay_wrapping(B, monkeypatch):
-    """Every per-step law of the direct approach in its two forms, the numba kernels and the vectorised
-    torch (the form is forced by the batch threshold the modules read), stepped 12 times on the same
-    inputs: the critic with a 3-slot replay that wraps around after 3 recordings (eq4.10-4.11), the
-    adaptor (eq4.12-4.13), both latent laws with projection (eq4.14 and the gradient law) and the held generator."""
-    from metarl.modules import cgan as cgan_module
-    from metarl.modules import cgan_policy, meta_rl
+def test_each_law_compiled_and_torch_agree_over_steps_with_the_replay_wrapping(B):
+    """Every per-step law of the direct approach in its two forms, the torch module and its compiled
+    form (metarl.loop.fused.compiled), stepped 12 times on the same inputs: the critic with a 3-slot
+    replay that wraps around after 3 recordings (eq4.10-4.11), the adaptor (eq4.12-4.13), both latent
+    laws with projection (eq4.14 and the gradient law), the held generator and the generator's refreshes."""
+    from metarl.loop.fused.compiled import CompiledAdaptiveCGANPolicy, CompiledAdaptor, CompiledCGAN, CompiledCritic, CompiledLatent
     from metarl.modules.cgan_policy import AdaptiveCGANPolicy
 
     n, lc, lz, dt, steps = 2, 8, 3, 1e-3, 12
@@ -309,14 +272,14 @@ def test_each_law_compiled_and_torch_agree_over_steps_with_the_replay_wrapping(B
     cgan = CGAN(CGANConfig(hidden=16, latent_dim=lz), n, 1, 5)
     z0, labels = rnd(B, lz), rnd(B, n, 3)
     runs = {}
-    for form, threshold in (("compiled", 10**6), ("torch", 0)):
-        monkeypatch.setattr(meta_rl, "KERNEL_BATCH", threshold)
-        monkeypatch.setattr(cgan_policy, "KERNEL_BATCH", threshold)
-        monkeypatch.setattr(cgan_module, "COMPILED_BATCH", threshold)  # the generator and its Jacobian too
+    for form in ("compiled", "torch"):
         critic = CriticUpdate(cfg, n, dt)
         adaptor = AdaptorUpdate(critic.critic, cfg, dt)
         latents = {law: LatentFromAdaptor(z0, law, z_bound=0.5) for law in Z_LAWS}
         policy = AdaptiveCGANPolicy(cgan, dt, refresh_every=5)
+        if form == "compiled":
+            critic, adaptor, latents = CompiledCritic(critic), CompiledAdaptor(adaptor), {law: CompiledLatent(m) for law, m in latents.items()}
+            policy = CompiledAdaptiveCGANPolicy(AdaptiveCGANPolicy(CompiledCGAN.of(cgan), dt, refresh_every=5))
         v, a_prev, b, M = torch.zeros(B, lc, dtype=torch.float64), torch.zeros(B, lc, dtype=torch.float64), torch.zeros(B, lc, dtype=torch.float64), torch.zeros(B, lc, lc, dtype=torch.float64)
         lam, count = torch.zeros(B, 1, dtype=torch.float64), torch.zeros(B, 1, dtype=torch.float64)
         w, integral = {law: torch.zeros(B, lz, n, dtype=torch.float64) for law in Z_LAWS}, {law: torch.zeros(B, lz, dtype=torch.float64) for law in Z_LAWS}

@@ -10,7 +10,7 @@ from metarl.envs.events import EventsConfig
 from metarl.envs.faults import FaultConfig
 from metarl.envs.friction import FrictionConfig
 from metarl.loop.controllers import ControllersConfig, make_closed_loop
-from metarl.loop.fused import FusedDirectLoop, resolve_engine
+from metarl.loop.fused import COMPILED_BELOW, FusedDirectLoop, compile_generator, resolve_engine
 from metarl.loop.rollout import run_closed_loop
 from metarl.modules.meta_rl import DirectConfig
 
@@ -33,6 +33,14 @@ def assert_logs_equal(a, b):
         torch.testing.assert_close(y, x, rtol=1e-9, atol=atol, msg=lambda m: f"{key}: {m}")
 
 
+def torch_chain(name, env, g):
+    """The module chain of torch modules, its generator compiled as the fused loop's is for a few plants
+    (the generator's two forms agree to float32 rounding only: tests/test_direct.py), so that the laws and
+    the plant meet their compiled forms to float64 rounding."""
+    loop, policy = make_closed_loop(name, env, g)
+    return loop, compile_generator(policy)
+
+
 CASES = {
     "payload step, residual replay": (dict(events=EventsConfig(load_time=0.2)), {}),
     "disturbance, 2 substeps, tanh friction, semi replay, bounded z": (
@@ -45,9 +53,7 @@ CASES = {
 def test_fused_loop_equals_the_module_chain(checkpoint, case):
     env_kw, direct = CASES[case]
     cfg, g = env_config(**env_kw), gains(checkpoint, **direct)
-    env = TrackingEnv(cfg)
-    loop, policy = make_closed_loop("direct_paper", env, g)
-    chain = run_closed_loop(loop, policy, progress=False, log_every=3, chunk=64)
+    chain = run_closed_loop(*torch_chain("direct_paper", TrackingEnv(cfg), g), progress=False, log_every=3, chunk=64)
     fused = FusedDirectLoop(TrackingEnv(cfg), g).run(progress=False, log_every=3, chunk=64)
     assert chain.shape == fused.shape == (2, 134)
     assert float(fused.get(("latent", "z")).abs().max()) > 0  # z adapted
@@ -57,12 +63,10 @@ def test_fused_loop_equals_the_module_chain(checkpoint, case):
 
 
 def test_fused_loop_equals_the_module_chain_at_a_large_batch(checkpoint):
-    # 130 plants: the module chain runs its vectorised torch form (not the kernels the fused loop shares
-    # below KERNEL_BATCH), so two independent forms of the whole closed loop meet
-    from metarl.modules.direct_kernels import KERNEL_BATCH
-
+    # 130 plants: the module chain of torch modules against the compiled loop, at a batch where the auto
+    # engine would not compile the chain's laws either
     cfg, g = env_config(batch=130, steps=150, events=EventsConfig(load_time=0.08)), gains(checkpoint, replay_size=4)
-    assert cfg.batch_size >= KERNEL_BATCH
+    assert cfg.batch_size >= COMPILED_BELOW
     chain = run_closed_loop(*make_closed_loop("direct_paper", TrackingEnv(cfg), g), progress=False, log_every=3, chunk=64)
     fused = FusedDirectLoop(TrackingEnv(cfg), g).run(progress=False, log_every=3, chunk=64)
     assert float(fused.get(("latent", "z")).abs().max()) > 0
@@ -88,7 +92,7 @@ def test_fused_metrics_match_the_chain_through_run_controller(checkpoint):
     from metarl.analysis.metrics import MetricsConfig
 
     cfg, g = env_config(steps=300, events=EventsConfig(load_time=0.1)), gains(checkpoint)
-    _, chain = run_controller("direct_paper", cfg, g, MetricsConfig(), progress=False, engine="modules")
+    _, chain = run_controller("direct_paper", cfg, g, MetricsConfig(), progress=False, engine="compiled")  # the chain, as auto runs it unfused
     _, fused = run_controller("direct_paper", cfg, g, MetricsConfig(), progress=False, engine="auto")
     assert set(chain) == set(fused)
     for m in chain:
@@ -98,7 +102,7 @@ def test_fused_metrics_match_the_chain_through_run_controller(checkpoint):
 def test_fused_divergence_names_the_same_time_and_keeps_the_log(checkpoint, tmp_path):
     cfg, g = env_config(steps=2000, max_velocity=4.0), gains(checkpoint)
     errors = []
-    for run in (lambda env: run_closed_loop(*make_closed_loop("direct_paper", env, g), progress=False),
+    for run in (lambda env: run_closed_loop(*torch_chain("direct_paper", env, g), progress=False),
                 lambda env: FusedDirectLoop(env, g).run(progress=False, partial_log_path=tmp_path / "partial.pt")):
         with pytest.raises(SimulationDiverged) as info:
             run(TrackingEnv(cfg))
@@ -116,10 +120,14 @@ def test_engine_choice_and_unsupported_loops(checkpoint):
     g = gains(checkpoint)
     torch_env, mujoco_env = TrackingEnv(env_config()), TrackingEnv(dataclasses.replace(env_config(), backend="mujoco"))
     assert resolve_engine("auto", "direct_paper", torch_env, g) == "fused"
-    assert resolve_engine("auto", "direct_paper", mujoco_env, g) == "modules"
-    assert resolve_engine("auto", "baseline", torch_env, g) == "modules"
-    assert resolve_engine("auto", "direct", torch_env, g) == "modules"  # the windowed latent law runs in the module chain only
-    assert resolve_engine("auto", "direct_paper", torch_env, g, replay_history=True) == "modules"
+    assert resolve_engine("auto", "direct_paper", mujoco_env, g) == "compiled"  # the module chain, its laws compiled for a few plants
+    assert resolve_engine("auto", "baseline", torch_env, g) == "compiled"
+    assert resolve_engine("auto", "direct", torch_env, g) == "compiled"  # the windowed latent law runs in the module chain only
+    assert resolve_engine("auto", "direct_paper", torch_env, g, replay_history=True) == "compiled"
+    many = TrackingEnv(dataclasses.replace(env_config(), batch_size=COMPILED_BELOW))
+    assert resolve_engine("auto", "baseline", many, g) == "modules"  # torch's vectorised modules for many plants
+    assert resolve_engine("auto", "direct_paper", many, g) == "fused"
+    assert resolve_engine("modules", "direct_paper", torch_env, g) == "modules" and resolve_engine("compiled", "direct_paper", torch_env, g) == "compiled"
     with pytest.raises(ValueError, match="unknown engine"):
         resolve_engine("jit", "direct_paper", torch_env, g)
     with pytest.raises(ValueError, match="torch backend"):
@@ -136,7 +144,7 @@ def test_fast_tanh_is_libm_tanh_to_rounding():
 
     import numpy as np
 
-    from metarl.modules.direct_kernels import fast_tanh
+    from metarl.loop.fused.law_kernels import fast_tanh
 
     x = np.concatenate([np.linspace(-30, 30, 20001), np.geomspace(1e-300, 1.0, 2000), -np.geomspace(1e-300, 1.0, 2000), [0.0, np.inf, -np.inf]])
     ours = np.array([fast_tanh(v) for v in x])

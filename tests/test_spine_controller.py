@@ -206,6 +206,7 @@ def test_point_to_point_references_are_plans_and_holds():
 @pytest.mark.parametrize("controller", ["rise", "direct_paper"])
 def test_fused_spine_loop_equals_the_module_chain(spine_cgan, controller):
     from metarl.envs.spine_env import MARKERS
+    from metarl.loop.fused import compile_generator
     from metarl.loop.fused.spine import FusedSpineLoop
     from metarl.modules.cmc import CMC_TORQUE
     from metarl.loop.rollout import LOG_KEYS
@@ -214,7 +215,10 @@ def test_fused_spine_loop_equals_the_module_chain(spine_cgan, controller):
     gains = SpineControllerConfig(cgan_checkpoint=str(ckpt))
     cfg = SpineEnvConfig(batch_size=2, uncertainty_pct=20.0, seed=5, t_final=0.5, load_time=0.2)
     lk = (*LOG_KEYS, ACTIVATION, CMC_TORQUE, MARKERS)
-    chain = run_closed_loop(*make_spine_loop(cfg, controller, gains), log_keys=lk, progress=False, log_every=3, chunk=64)
+    loop, policy = make_spine_loop(cfg, controller, gains)
+    # the torch modules, the generator compiled as the fused loop's is for a few spines (its two forms agree
+    # to float32 rounding only, tests/test_direct.py): the laws meet their compiled forms to float64 rounding
+    chain = run_closed_loop(loop, compile_generator(policy), log_keys=lk, progress=False, log_every=3, chunk=64)
     fused = FusedSpineLoop(cfg, controller, gains).run(log_keys=lk, progress=False, log_every=3, chunk=64)
     assert set(chain.keys(True, True)) == set(fused.keys(True, True)) and chain.shape == fused.shape == (2, 84)
     if controller == "direct_paper":
@@ -226,17 +230,18 @@ def test_fused_spine_loop_equals_the_module_chain(spine_cgan, controller):
 
 @SPINE_CGAN
 def test_fused_spine_loop_equals_the_torch_module_chain_at_a_large_batch(spine_cgan):
-    # 128 spines: the chain's vectorised torch form against the fused loop's kernels
+    # 128 spines: the chain of torch modules against the fused loop's kernels, at a batch where the auto engine
+    # would not compile the chain's laws either
     from metarl.envs.spine_env import MARKERS
     from metarl.loop.fused.spine import FusedSpineLoop
     from metarl.loop.rollout import LOG_KEYS
     from metarl.modules.cmc import CMC_TORQUE
-    from metarl.modules.direct_kernels import KERNEL_BATCH
+    from metarl.loop.fused import COMPILED_BELOW
 
     _, ckpt = spine_cgan
     gains = SpineControllerConfig(cgan_checkpoint=str(ckpt))
     cfg = SpineEnvConfig(batch_size=128, uncertainty_pct=20.0, seed=5, t_final=0.04)
-    assert cfg.batch_size >= KERNEL_BATCH
+    assert cfg.batch_size >= COMPILED_BELOW
     lk = (*LOG_KEYS, ACTIVATION, CMC_TORQUE, MARKERS)
     chain = run_closed_loop(*make_spine_loop(cfg, "direct_paper", gains), log_keys=lk, progress=False, chunk=32)
     fused = FusedSpineLoop(cfg, "direct_paper", gains).run(log_keys=lk, progress=False, chunk=32)
@@ -248,14 +253,18 @@ def test_fused_spine_loop_equals_the_torch_module_chain_at_a_large_batch(spine_c
 @SPINE_CGAN
 def test_fused_spine_divergence_names_the_time_as_the_chain(spine_cgan):
     from metarl.envs.tracking_env import SimulationDiverged
+    from metarl.loop.fused import compile_generator
     from metarl.loop.fused.spine import FusedSpineLoop
 
     _, ckpt = spine_cgan
     gains = SpineControllerConfig(cgan_checkpoint=str(ckpt))
     cfg = SpineEnvConfig(t_final=1.0, max_angle=0.05)  # the flexion reaches 0.05 rad within ~0.1 s
     errors = []
-    for run in (lambda: run_closed_loop(*make_spine_loop(cfg, "direct_paper", gains), progress=False),
-                lambda: FusedSpineLoop(cfg, "direct_paper", gains).run(progress=False)):
+    def chain_run():
+        loop, policy = make_spine_loop(cfg, "direct_paper", gains)
+        return run_closed_loop(loop, compile_generator(policy), progress=False)  # the generator as the fused loop's
+
+    for run in (chain_run, lambda: FusedSpineLoop(cfg, "direct_paper", gains).run(progress=False)):
         with pytest.raises(SimulationDiverged) as info:
             run()
         errors.append(info.value)

@@ -22,6 +22,7 @@ from torchrl.envs import Compose, InitTracker, TransformedEnv
 from metarl import keys
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.loop.controllers import ControllersConfig, make_closed_loop, policy_chain, state_primer
+from metarl.loop.fused import compile_laws
 from metarl.loop.rollout import LOG_KEYS, run_closed_loop
 from metarl.training.cgan import load_cgan
 
@@ -60,8 +61,9 @@ def critic_gradient_study(env_cfg: TrackingEnvConfig, gains: ControllersConfig, 
     period = 2 * torch.pi / env_cfg.reference.omega
     if min(times) < period or max(times) > env_cfg.t_final:
         raise ValueError(f"times must lie within [{period:.3g}, {env_cfg.t_final}] s, got {times}")
-    log = run_closed_loop(*make_closed_loop("direct_paper", TrackingEnv(env_cfg), gains), log_keys=(*LOG_KEYS, keys.ADAPT_GRAD), progress=progress,
-                          desc="direct_paper")  # the module chain, logging dV/dz
+    loop, policy = make_closed_loop("direct_paper", TrackingEnv(env_cfg), gains)
+    log = run_closed_loop(loop, compile_laws(policy), log_keys=(*LOG_KEYS, keys.ADAPT_GRAD), progress=progress,
+                          desc="direct_paper")  # the module chain (laws compiled: one plant), logging dV/dz
     t = log.get(keys.TIME)[0, :, 0]
     grad = log.get(keys.ADAPT_GRAD)[0] / gains.direct_paper.eta_w  # dV-hat/du du/dz_j (eq4.13 over eta_w)
     zs, critic = [], []

@@ -12,7 +12,7 @@ from metarl.data.replay import ReplayHistory
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.io import atomic_save
 from metarl.loop.controllers import CONTROLLERS, ControllersConfig, make_closed_loop
-from metarl.loop.fused import FusedDirectLoop, resolve_engine
+from metarl.loop.fused import FusedDirectLoop, compile_laws, resolve_engine
 from metarl.loop.rollout import LOG_KEYS, run_closed_loop
 from metarl.modules.meta_rl import CriticUpdate
 
@@ -41,7 +41,7 @@ def run_controller(
     log_every: int = 1,
     fault_detector=None,
     replay_history: bool = False,
-    engine: str = "modules",
+    engine: str = "auto",
     history_plants: slice | None = None,
 ):
     """Run one controller on the plants of ``env_cfg``; return (log, per-plant metrics).
@@ -52,9 +52,10 @@ def run_controller(
     concurrent-learning replay (direct) saves what its replay was offered and held to
     ``out_dir/replay_<tag>_<name>.pt`` (:class:`~metarl.data.replay.ReplayHistory`; of the plants
     ``history_plants`` only, when given). ``engine``
-    (metarl.loop.fused.ENGINES): "modules" steps the TorchRL module chain, "fused" the compiled closed
-    loop of :mod:`metarl.loop.fused` (the direct controller on the torch backend; the same numbers),
-    "auto" the fused loop where it applies."""
+    (metarl.loop.fused.ENGINES): "modules" steps the TorchRL module chain of torch modules, "compiled"
+    the same chain with its laws compiled (metarl.loop.fused.compiled), "fused" the compiled closed loop
+    of :mod:`metarl.loop.fused` (the direct controller on the torch backend), "auto" the fused loop where
+    it applies, else the compiled laws for a few plants; the same numbers (to float32 rounding of the generator)."""
     env = TrackingEnv(env_cfg)
     engine = resolve_engine(engine, name, env, controllers, replay_history and out_dir is not None, fault_detector)
     label = f"{tag}_{name}" if tag else name
@@ -65,6 +66,8 @@ def run_controller(
                                                            on_chunk=acc.update)
         return trajectory, acc.result()
     closed_loop, policy = make_closed_loop(name, env, controllers, fault_detector)
+    if engine == "compiled":
+        compile_laws(policy)
     critics = [m for m in policy.modules() if isinstance(m, CriticUpdate) and m.replay.buffer is not None] if replay_history and out_dir is not None else []
     for critic in critics:
         critic.replay.history = ReplayHistory()
@@ -103,7 +106,7 @@ def validate_names(names, allowed, what: str) -> None:
 
 def run_controllers(names, env_cfg: TrackingEnvConfig, controllers: ControllersConfig, metrics: MetricsConfig, progress: bool = True,
                     out_dir: Path | None = None, tag: str = "", log_every: int = 1, keep_logs: bool = True, fault_detector=None,
-                    replay_history: bool = False, engine: str = "modules", history_plants: slice | None = None) -> dict:
+                    replay_history: bool = False, engine: str = "auto", history_plants: slice | None = None) -> dict:
     """Run each controller of ``names`` in turn on ``env_cfg``: {name: (log or None, per-plant metrics)}.
 
     A module-level function so that a process pool can run one simulation per worker."""

@@ -10,11 +10,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
 
 import torch
 from torch import nn
 
-from metarl.modules.generator_kernel import COMPILED_BATCH, generator_with_tangents
 
 
 @dataclass
@@ -42,6 +44,19 @@ class CGANConfig:
             raise ValueError(f"CGAN sizes must be >= 1, got {self}")
         if self.target_scaling not in ("per_dim", "global"):
             raise ValueError(f"target_scaling must be per_dim or global, got {self.target_scaling!r}")
+
+
+class GeneratorConstants(NamedTuple):
+    """What the compiled generator takes from :class:`CGAN` (float32 numpy views)."""
+
+    weights: tuple
+    """the Linear layers' weights, (out, in) each"""
+    biases: tuple
+    """their biases"""
+    slope: float
+    """the LeakyReLU's negative slope"""
+    target_std: np.ndarray
+    target_mean: np.ndarray
 
 
 def _mlp(n_in: int, n_out: int, hidden: int, layers: int) -> nn.Sequential:
@@ -105,17 +120,12 @@ class CGAN(nn.Module):
         """C_uss-hat (B, n, 2 n_u + 1) and its Jacobian dC/dz (B, n, 2 n_u + 1, l_z), float64.
 
         One forward pass carrying the l_z tangents along (forward mode through the MLP's Linear
-        and LeakyReLU layers), for the adaptors' chain rule (eq3.22, eq4.13). Below
-        ``COMPILED_BATCH`` plants (and without autograd) the same passes run compiled
-        (:mod:`metarl.modules.generator_kernel`): equal to float32 rounding.
+        and LeakyReLU layers), for the adaptors' chain rule (eq3.22, eq4.13). Its compiled form is
+        :class:`metarl.loop.fused.compiled.CompiledCGAN`.
         """
-        label = self._label_n(x_coeffs, omega)
-        h = torch.cat([z.float().expand(*label.shape[:-1], -1), label], -1)
+        h = self.generator_input(z, x_coeffs, omega)
         lz = self.cfg.latent_dim
         shape = (self.n_dof, 2 * self.n_u + 1)
-        if h.ndim == 2 and h.shape[0] < COMPILED_BATCH and not torch.is_grad_enabled():  # a few plants: the compiled passes
-            out, jac = generator_with_tangents(h.numpy(), lz, *self._compiled_generator())
-            return torch.from_numpy(out).view(-1, *shape), torch.from_numpy(jac).view(-1, *shape, lz)
         first = self.generator[0]
         tangent = first.weight[:, :lz].T.expand(*h.shape[:-1], lz, -1)  # d(first layer)/dz, (B, l_z, hidden)
         h = first(h)
@@ -131,20 +141,18 @@ class CGAN(nn.Module):
         J = (tangent * self.target_std).double().transpose(-1, -2).unflatten(-2, shape)
         return C, J
 
-    def _compiled_generator(self) -> tuple:
-        """(weights, biases, LeakyReLU slope, target std, target mean) as numpy views for the compiled
-        generator, remade when a parameter or buffer changed in place (training and load_state_dict bump
-        their versions)."""
-        cached = getattr(self, "_compiled_cache", None)
-        if cached is not None and all(t._version == v for t, v in zip(cached[0], cached[1])):
-            return cached[2]
-        tensors = [*self.generator.parameters(), self.target_std, self.target_mean]
+    def generator_input(self, z: torch.Tensor, x_coeffs: torch.Tensor, omega: torch.Tensor) -> torch.Tensor:
+        """[z, standardised label] (..., l_z + label_dim), float32: the generator's input."""
+        label = self._label_n(x_coeffs, omega)
+        return torch.cat([z.float().expand(*label.shape[:-1], -1), label], -1)
+
+    def kernel_constants(self) -> GeneratorConstants:
+        """The generator's layers and the target's de-standardisation as numpy views (they follow in-place
+        updates of the parameters), for its compiled form."""
         linears = [m for m in self.generator if isinstance(m, nn.Linear)]
         slope = next(m.negative_slope for m in self.generator if isinstance(m, nn.LeakyReLU))
-        args = (tuple(m.weight.detach().numpy() for m in linears), tuple(m.bias.detach().numpy() for m in linears), slope,
-                self.target_std.numpy(), self.target_mean.numpy())
-        object.__setattr__(self, "_compiled_cache", (tensors, [t._version for t in tensors], args))  # past nn.Module.__setattr__
-        return args
+        return GeneratorConstants(tuple(m.weight.detach().numpy() for m in linears), tuple(m.bias.detach().numpy() for m in linears), float(slope),
+                                  self.target_std.numpy(), self.target_mean.numpy())
 
     def normalize_target(self, u_coeffs: torch.Tensor) -> torch.Tensor:
         return (u_coeffs.flatten(-2).float() - self.target_mean) / self.target_std

@@ -11,7 +11,6 @@ from metarl import keys
 from metarl.data.steady_state import pad_harmonics
 from metarl.fourier import tfs_kernel
 from metarl.modules.cgan import CGAN
-from metarl.modules.direct_kernels import KERNEL_BATCH, held_generator_output
 from metarl.modules.td import TensorModule, as_numpy
 
 
@@ -95,26 +94,30 @@ class AdaptiveCGANPolicy(nn.Module):
         self.cgan, self.dt, self.refresh_every = cgan.eval(), dt, refresh_every
 
     def forward(self, t, x_coeffs, omega, z, is_init, c_hold, j_hold, z_hold):
+        c_hold, j_hold, z_hold = self.refresh(t, x_coeffs, omega, z, is_init, c_hold, j_hold, z_hold)
+        return (*self.held_output(t, omega, c_hold, j_hold, z, z_hold), c_hold, j_hold, z_hold)
+
+    def refresh(self, t, x_coeffs, omega, z, is_init, c_hold, j_hold, z_hold):
+        """The held Gen(z_k), dGen/dz(z_k) and z_k, evaluated afresh at a reset and every ``refresh_every`` periods."""
         refresh_np = as_numpy(is_init) | ((np.rint(as_numpy(t) / self.dt) % self.refresh_every) == 0)  # (B, 1); numpy: tiny masks
-        if refresh_np.any():
-            refresh = torch.from_numpy(refresh_np)
-            if x_coeffs.shape[-1] != 2 * self.cgan.n_x + 1:
-                x_coeffs = pad_harmonics(x_coeffs, self.cgan.n_x)
-            with torch.no_grad():
-                C_new, J_new = self.cgan.generate_with_jacobian(z, x_coeffs, omega.squeeze(-1))
-            if refresh_np.all():
-                c_hold, j_hold, z_hold = C_new, J_new, z
-            else:
-                r = refresh.view(-1, 1, 1)
-                c_hold, j_hold, z_hold = torch.where(r, C_new, c_hold), torch.where(r.unsqueeze(-1), J_new, j_hold), torch.where(refresh, z, z_hold)
-        if t.shape[0] < KERNEL_BATCH:  # compiled, per plant
-            C, u, du_dz = (torch.from_numpy(o) for o in held_generator_output(*(as_numpy(x) for x in (t, omega, c_hold, j_hold, z, z_hold)), self.cgan.n_u))
-            return C, u, du_dz, c_hold, j_hold, z_hold
+        if not refresh_np.any():
+            return c_hold, j_hold, z_hold
+        if x_coeffs.shape[-1] != 2 * self.cgan.n_x + 1:
+            x_coeffs = pad_harmonics(x_coeffs, self.cgan.n_x)
+        with torch.no_grad():
+            C_new, J_new = self.cgan.generate_with_jacobian(z, x_coeffs, omega.squeeze(-1))
+        if refresh_np.all():
+            return C_new, J_new, z
+        r = torch.from_numpy(refresh_np)
+        return torch.where(r.view(-1, 1, 1), C_new, c_hold), torch.where(r.view(-1, 1, 1, 1), J_new, j_hold), torch.where(r, z, z_hold)
+
+    def held_output(self, t, omega, c_hold, j_hold, z, z_hold):
+        """C = Gen(z_k) + dGen/dz(z_k) (z - z_k), u = C Phi(t) (eq16) and du/dz = Phi^T dGen/dz(z_k)."""
         C = c_hold + (j_hold * (z - z_hold)[:, None, None, :]).sum(-1)
         phi = tfs_kernel(t.squeeze(-1), omega.squeeze(-1), self.cgan.n_u)  # (B, 2 n_u + 1)
         u = (C * phi.unsqueeze(-2)).sum(-1)
         du_dz = (j_hold * phi[:, None, :, None]).sum(-2)
-        return C, u, du_dz, c_hold, j_hold, z_hold
+        return C, u, du_dz
 
 
 HOLD_C, HOLD_J, HOLD_Z = ("ff", "gen_hold"), ("ff", "jac_hold"), ("ff", "z_hold")

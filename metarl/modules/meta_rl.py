@@ -40,7 +40,6 @@ from metarl import keys
 from metarl.data.replay import REPLAY_GRADIENTS, ConcurrentLearningBuffer
 from metarl.losses.td import td_error
 from metarl.modules.critic import Critic
-from metarl.modules.direct_kernels import KERNEL_BATCH, adaptor_step, critic_step, latent_step
 from metarl.modules.td import TensorModule, as_numpy
 
 Z_LAWS = ("eq4.14", "gradient")
@@ -164,15 +163,11 @@ class LatentFromAdaptor(nn.Module):
     def __init__(self, z_init: torch.Tensor, law: str, z_bound: float | None = None):
         super().__init__()
         self.z_init, self.law, self.z_bound = z_init.to(torch.float64), law, z_bound
-        self._z_init_np, self._bound = as_numpy(self.z_init), math.inf if z_bound is None else float(z_bound)  # the kernel's arguments
 
     def kernel_constants(self) -> LatentConstants:
-        return LatentConstants(np.ascontiguousarray(self._z_init_np), self.law == "eq4.14", self._bound)
+        return LatentConstants(np.ascontiguousarray(as_numpy(self.z_init)), self.law == "eq4.14", math.inf if self.z_bound is None else float(self.z_bound))
 
     def forward(self, e, is_init, w, integral, e0):
-        if e.shape[0] < KERNEL_BATCH and self.z_init.shape[0] == e.shape[0]:  # compiled, per plant (z_init given per plant)
-            out = latent_step(self._z_init_np, *(as_numpy(x_) for x_ in (e, is_init, w, integral, e0)), self.law == "eq4.14", self._bound)
-            return tuple(torch.from_numpy(o) for o in out)
         e0 = torch.where(is_init, e, e0)
         if self.law == "eq4.14":
             z = self.z_init + (w * e.unsqueeze(-2)).sum(-1) - integral  # w(0) = 0: no w(0)^T e(0) term
@@ -198,43 +193,50 @@ class CriticUpdate(nn.Module):
         self.register_buffer("r", cfg.weights("r", n_dof))
         self.replay = ConcurrentLearningBuffer(cfg.replay_size, cfg.gamma, cfg.replay_gradient)
         self.lc = cfg.critic_hidden
-        self._gamma_np, self._q_np, self._r_np = (as_numpy(x_).copy() for x_ in (self.critic.gamma_matrix, self.q, self.r))
 
     def kernel_constants(self) -> CriticConstants:
         c = self.cfg
-        return CriticConstants(np.ascontiguousarray(self._gamma_np.T), self._q_np, self._r_np, float(c.gamma), float(c.eta_v), self.replay.size,
+        return CriticConstants(np.ascontiguousarray(as_numpy(self.critic.gamma_matrix).T), as_numpy(self.q).copy(), as_numpy(self.r).copy(), float(c.gamma), float(c.eta_v), self.replay.size,
                                c.record_every, c.monitor_every, c.replay_gradient == "residual", self.lc)
 
     def forward(self, t, x, x_dot, x_d, x_d_dot, u, is_init, v, a_prev, b, M, lam, count):
-        cfg, dt = self.cfg, self.dt
-        if x.shape[0] < KERNEL_BATCH:  # eq4.81, eq3.192, eq3.19, eq3.20 and eq4.10 in one compiled pass per plant
-            outs = critic_step(*(as_numpy(x_) for x_ in (x, x_dot, x_d, x_d_dot, u, is_init, v, a_prev, b, M)), self._gamma_np, self._q_np, self._r_np,
-                               float(cfg.gamma), float(cfg.eta_v), float(dt))
-            value, reward, delta, a, next_v = (torch.from_numpy(o) for o in outs)
-        else:  # the same, vectorised over the batch
-            a = self.critic.features(x, x_dot, x_d, x_d_dot, u)  # eq4.81
-            a_used = torch.where(is_init, a, a_prev)
-            J = ((x - x_d).abs() * self.q).sum(-1, keepdim=True) + (u.abs() * self.r).sum(-1, keepdim=True)  # eq3.192
-            reward = torch.exp(-J)  # eq3.19
-            delta = td_error(reward, v, a, (a - a_used) / dt, cfg.gamma)  # eq3.20
-            value = (v * a).sum(-1, keepdim=True)
-            replay_term = b + (v.unsqueeze(-2) @ M.mT).squeeze(-2)  # M v (row form: faster than bmm at large B)
-            next_v = v + dt * cfg.eta_v * (a_used * delta + replay_term)  # eq4.10, credited to a(t - dt)
-        if self.replay.buffer is not None:
-            init = as_numpy(is_init)  # the bookkeeping's tests on (B, 1) masks in numpy: ~1 us each, not ~4
-            if init.any():
-                if init.all():
-                    self.replay.empty()
-                else:
-                    self.replay.invalidate(is_init.squeeze(-1))
-            step = np.rint(as_numpy(t) / dt)  # round half to even, as torch.round
-            rec = (step % cfg.record_every) == 0
-            if rec.any():
-                a_prev = torch.where(is_init, a, a_prev)
-                self.replay.record(a, (a - a_prev) / dt, reward, t, torch.from_numpy(rec), a_grad=a_prev)
-                monitor = bool(((step % (cfg.record_every * cfg.monitor_every)) == 0).any())
-                b, M, lam, count = self.replay.sums(a.shape[0], self.lc, lam=None if monitor else lam)
+        value, reward, delta, a, next_v = self.step(x, x_dot, x_d, x_d_dot, u, is_init, v, a_prev, b, M)
+        b, M, lam, count = self.record(t, a, reward, is_init, a_prev, b, M, lam, count)
         return value, reward, delta, a, next_v, a, b, M, lam, count
+
+    def step(self, x, x_dot, x_d, x_d_dot, u, is_init, v, a_prev, b, M):
+        """Features, reward, TD error, V-hat and the step of v: (value, reward, delta, a, next_v)."""
+        cfg = self.cfg
+        a = self.critic.features(x, x_dot, x_d, x_d_dot, u)  # eq4.81
+        a_used = torch.where(is_init, a, a_prev)
+        J = ((x - x_d).abs() * self.q).sum(-1, keepdim=True) + (u.abs() * self.r).sum(-1, keepdim=True)  # eq3.192
+        reward = torch.exp(-J)  # eq3.19
+        delta = td_error(reward, v, a, (a - a_used) / self.dt, cfg.gamma)  # eq3.20
+        value = (v * a).sum(-1, keepdim=True)
+        replay_term = b + (v.unsqueeze(-2) @ M.mT).squeeze(-2)  # M v (row form: faster than bmm at large B)
+        next_v = v + self.dt * cfg.eta_v * (a_used * delta + replay_term)  # eq4.10, credited to a(t - dt)
+        return value, reward, delta, a, next_v
+
+    def record(self, t, a, reward, is_init, a_prev, b, M, lam, count):
+        """The concurrent-learning replay's bookkeeping: emptied or invalidated at a reset, a point
+        recorded every ``record_every`` periods, and its sums (b, M, lambda_min, count) refreshed."""
+        cfg, dt = self.cfg, self.dt
+        if self.replay.buffer is None:
+            return b, M, lam, count
+        init = as_numpy(is_init)  # the bookkeeping's tests on (B, 1) masks in numpy: ~1 us each, not ~4
+        if init.any():
+            if init.all():
+                self.replay.empty()
+            else:
+                self.replay.invalidate(is_init.squeeze(-1))
+        step = np.rint(as_numpy(t) / dt)  # round half to even, as torch.round
+        rec = (step % cfg.record_every) == 0
+        if rec.any():
+            a_prev = torch.where(is_init, a, a_prev)
+            self.replay.record(a, (a - a_prev) / dt, reward, t, torch.from_numpy(rec), a_grad=a_prev)
+            monitor = bool(((step % (cfg.record_every * cfg.monitor_every)) == 0).any())
+            b, M, lam, count = self.replay.sums(a.shape[0], self.lc, lam=None if monitor else lam)
+        return b, M, lam, count
 
 
 class AdaptorUpdate(nn.Module):
@@ -243,15 +245,11 @@ class AdaptorUpdate(nn.Module):
     def __init__(self, critic: Critic, cfg: DirectConfig, dt: float):
         super().__init__()
         self.critic, self.eta_w, self.dt = critic, cfg.eta_w, dt
-        self._columns = as_numpy(critic.action_columns).copy()
 
     def kernel_constants(self) -> AdaptorConstants:
-        return AdaptorConstants(self._columns, float(self.eta_w))
+        return AdaptorConstants(as_numpy(self.critic.action_columns).copy(), float(self.eta_w))
 
     def forward(self, a, v, du_dz, e, w, integral):
-        if a.shape[0] < KERNEL_BATCH:  # compiled, per plant
-            outs = adaptor_step(*(as_numpy(x_) for x_ in (a, v, du_dz, e, w, integral)), self._columns, float(self.eta_w), float(self.dt))
-            return tuple(torch.from_numpy(o) for o in outs)
         dV_du = (v * (1 - a * a)) @ self.critic.action_columns  # (B, n)
         v_lambda = self.eta_w * (dV_du.unsqueeze(-1) * du_dz).sum(-2)  # (B, l_z) = eta_w dV/du du/dz_j (eq4.13)
         next_w = w + self.dt * v_lambda.unsqueeze(-1) * e.unsqueeze(-2)  # w_j-dot = v^T Lambda_j e (eq4.12)

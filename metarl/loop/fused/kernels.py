@@ -4,7 +4,7 @@
 Meta-RL controller: the same per-step equations, in the same order, as the module chain
 ``error -> LatentFromAdaptor -> AdaptiveCGANPolicy -> RISE -> CriticUpdate -> AdaptorUpdate`` on
 the torch backend (metarl/loop/controllers.py, metarl/envs/backends.py), with the per-plant helpers
-of :mod:`metarl.modules.direct_kernels`. Plants are independent, so each runs its k1 - k0 steps
+of :mod:`metarl.loop.fused.law_kernels`. Plants are independent, so each runs its k1 - k0 steps
 in turn (``prange``: the batch is split over the cores) with its state in cache. The generator
 is not evaluated here: steps k0 .. k1 - 1 lie between two refreshes (the driver,
 :mod:`metarl.loop.fused.loop`, refreshes the held Gen(z_k), dGen/dz(z_k) with the torch generator).
@@ -19,7 +19,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from metarl.modules.direct_kernels import FAST, adaptor_plant, critic_features_plant, critic_td_plant, held_plant, latent_plant, tfs_phi
+from metarl.loop.fused.law_kernels import FAST, adaptor_plant, critic_features_plant, critic_td_plant, held_plant, latent_plant, tfs_phi
 
 FRICTION_CODES = {"coulomb_viscous": 0, "tanh": 1, "stribeck": 2}
 

@@ -30,6 +30,7 @@ from metarl.data.steady_state import pad_harmonics
 from metarl.envs import SimulationDiverged, TrackingEnv
 from metarl.envs.manipulator import Manipulator2DoF
 from metarl.loop.controllers import policy_chain
+from metarl.loop.fused.compiled import COMPILED_BELOW, CompiledCGAN
 from metarl.loop.fused.kernels import FRICTION_CODES, direct_steps, latent_at
 from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy
@@ -37,7 +38,7 @@ from metarl.modules.error import FilteredError
 from metarl.modules.meta_rl import AdaptorUpdate, CriticUpdate, LatentFromAdaptor
 from metarl.modules.rise import RISE
 
-ENGINES = ("modules", "fused", "auto")  # auto: fused where it applies (see fused_unsupported), else the module chain
+ENGINES = ("modules", "compiled", "fused", "auto")  # auto: fused where it applies (see fused_unsupported), else the module chain, compiled for a few plants
 
 
 class LogColumn(NamedTuple):
@@ -155,6 +156,7 @@ class FusedDirectLoop:
         self.env = env
         self.error, self.latent, self.policy = found[FilteredError], found[LatentFromAdaptor], found[AdaptiveCGANPolicy]
         self.rise, self.critic, self.adaptor = found[RISE], found[CriticUpdate], found[AdaptorUpdate]
+        self.cgan = CompiledCGAN.of(self.policy.cgan)  # the refreshes' generator, compiled for a few plants as under engine="compiled"
 
     def run(self, log_keys=LOG_KEYS, progress: bool = True, desc: str = "closed loop (fused)", partial_log_path: str | os.PathLike | None = None,
             log_every: int = 1, on_chunk=None, chunk: int = 1000) -> TensorDict:
@@ -162,7 +164,7 @@ class FusedDirectLoop:
         env, dt = self.env, self.env.dt
         env.reset()
         B, n, T = env.batch_size[0], env.plant.n_dof, env.n_steps
-        cgan, R = self.policy.cgan, self.policy.refresh_every
+        cgan, R = self.cgan, self.policy.refresh_every
         f = env.cfg.friction
         friction = np.array([FRICTION_CODES[f.law], f.eps, f.stribeck_ratio, f.stribeck_velocity])
         ref, dist, load_step = env.kernel_tables()
@@ -246,12 +248,15 @@ def fused_unsupported(name: str, env: TrackingEnv, cfg, replay_history: bool = F
 
 
 def resolve_engine(engine: str, name: str, env: TrackingEnv, cfg, replay_history: bool = False, fault_detector=None) -> str:
-    """"modules" or "fused" for ``engine`` (one of ENGINES); "fused" where it cannot run is an error."""
+    """"modules", "compiled" or "fused" for ``engine`` (one of ENGINES); "fused" where it cannot run is an
+    error; "auto" is "fused" where it runs, else "compiled" below COMPILED_BELOW plants, else "modules"."""
     if engine not in ENGINES:
         raise ValueError(f"unknown engine {engine!r}; choose one of {ENGINES}")
-    if engine == "modules":
+    if engine in ("modules", "compiled"):
         return engine
     problems = fused_unsupported(name, env, cfg, replay_history, fault_detector)
     if engine == "fused" and problems:
-        raise ValueError(f"engine='fused' cannot run {name!r} here: " + "; ".join(problems) + "; use engine='modules' or 'auto'")
-    return "modules" if problems else "fused"
+        raise ValueError(f"engine='fused' cannot run {name!r} here: " + "; ".join(problems) + "; use engine='modules', 'compiled' or 'auto'")
+    if not problems:
+        return "fused"
+    return "compiled" if env.batch_size[0] < COMPILED_BELOW else "modules"

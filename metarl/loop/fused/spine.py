@@ -14,6 +14,7 @@ is tested equal to it. Controllers: rise and direct_paper (the paper's direct la
 from __future__ import annotations
 
 import os
+import time
 
 import numpy as np
 import torch
@@ -22,6 +23,7 @@ from tensordict import TensorDict
 from metarl import keys
 from metarl.envs.spine_env import ACTIVATION, MARKERS, SpineEnvConfig
 from metarl.envs.tracking_env import SimulationDiverged
+from metarl.loop.fused.compiled import COMPILED_BELOW, CompiledCGAN, compile_laws
 from metarl.loop.fused.kernels import control_step
 from metarl.loop.fused.loop import ControllerConstants, ENGINES, label_for, log_columns, log_layout, refresh
 from metarl.loop.rollout import ChunkedLog, LOG_KEYS, closed_loop_run, run_closed_loop
@@ -71,7 +73,7 @@ class FusedSpineLoop:
         wanted = [key for key in log_keys if key in produced]
         record = ChunkedLog(wanted, log_every, chunk, on_chunk)
         if self.adaptive:
-            cgan, R = self.policy.cgan, self.policy.refresh_every
+            cgan, R = CompiledCGAN.of(self.policy.cgan), self.policy.refresh_every  # compiled for a few plants, as under engine="compiled"
             labels = {False: label_for(cgan, tables.coeffs_obs[0], env.reference.omega, B)}
             if tables.hold_step is not None:
                 labels[True] = label_for(cgan, tables.coeffs_hold[0], env.reference.omega, B)
@@ -122,29 +124,32 @@ class FusedSpineLoop:
         return {key: out[key] for key in wanted}
 
 
-def spine_engine(engine: str, controller: str, gains) -> str:
-    """"modules" or "fused" for ``engine`` (one of metarl.loop.fused.ENGINES) on the spine; "fused" where it cannot run is an error."""
-
+def spine_engine(engine: str, controller: str, gains, batch: int = 1) -> str:
+    """"modules", "compiled" or "fused" for ``engine`` (one of metarl.loop.fused.ENGINES) on ``batch``
+    spines; "fused" where it cannot run is an error; "auto" is "fused" where it runs, else "compiled"
+    below COMPILED_BELOW spines, else "modules"."""
     if engine not in ENGINES:
         raise ValueError(f"unknown engine {engine!r}; choose one of {ENGINES}")
     fits = controller in SPINE_FUSED and gains.rise.beta_rate == 0 and gains.direct_paper.probe_std == 0
     if engine == "fused" and not fits:
         raise ValueError(f"engine='fused' runs the spine controllers {SPINE_FUSED} with a fixed RISE beta and no probing noise, not {controller!r}; "
-                         "use engine='modules' or 'auto'")
-    return "fused" if engine == "fused" or (engine == "auto" and fits) else "modules"
+                         "use engine='modules', 'compiled' or 'auto'")
+    if engine != "auto":
+        return engine
+    return "fused" if fits else ("compiled" if batch < COMPILED_BELOW else "modules")
 
 
 def run_spine_loop(env_cfg: SpineEnvConfig, controller: str, gains, engine: str = "modules", **run):
-    """The spine's closed loop of ``controller`` to the end of the episode with ``engine`` (modules, fused
-    or auto); ``run`` goes to :func:`metarl.loop.rollout.run_closed_loop` (or its fused counterpart). Returns
-    (the log, the env, the wall time of the run in s: the loop's, its building not included)."""
-    import time
-
-    if spine_engine(engine, controller, gains) == "fused":
+    """The spine's closed loop of ``controller`` to the end of the episode with ``engine`` (modules,
+    compiled, fused or auto); ``run`` goes to :func:`metarl.loop.rollout.run_closed_loop` (or its fused
+    counterpart). Returns (the log, the env, the wall time of the run in s: the loop's, its building not included)."""
+    engine = spine_engine(engine, controller, gains, env_cfg.batch_size)
+    if engine == "fused":
         loop = FusedSpineLoop(env_cfg, controller, gains)
         t0 = time.perf_counter()
         return loop.run(**run), loop.env, time.perf_counter() - t0
-
     env, policy = make_spine_loop(env_cfg, controller, gains)
+    if engine == "compiled":
+        compile_laws(policy)
     t0 = time.perf_counter()
     return run_closed_loop(env, policy, **run), env.base_env, time.perf_counter() - t0

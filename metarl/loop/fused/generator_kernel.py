@@ -1,11 +1,11 @@
-"""The generator and its Jacobian in z for small batches, compiled (numba, float32 as the torch generator).
+"""The generator and its Jacobian in z, compiled per plant (numba, float32 as the torch generator).
 
 At B = 1 the torch forward-mode pass of :meth:`metarl.modules.cgan.CGAN.generate_with_jacobian`
-is ~25 small tensor operations (~0.3-0.5 ms on this machine, most of it dispatch, not the
-0.4 M multiply-adds); this kernel does the same passes per plant in one call. Both compute in
-float32, in different orders: they agree to float32 rounding (tested), not bit for bit, so
-CGAN.generate_with_jacobian uses one of them for a given batch size (below ``COMPILED_BATCH``
-plants this one), and a batch and its plants alone share the path.
+is ~25 small tensor operations, most of their cost dispatch, not the 0.4 M multiply-adds; this
+kernel does the same passes per plant in one call, from the generator's
+:meth:`~metarl.modules.cgan.CGAN.kernel_constants`. Both compute in float32, in different orders:
+they agree to float32 rounding (tested), not bit for bit (:class:`metarl.loop.fused.compiled.CompiledCGAN`
+chooses one of them per batch size, so that a batch and its plants alone share the path).
 """
 
 from __future__ import annotations
@@ -13,9 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from metarl.modules.direct_kernels import FAST
-
-COMPILED_BATCH = 32  # below this many plants the compiled form (measured: 10x faster at B = 1; torch's GEMMs win at large B)
+from metarl.loop.fused.law_kernels import FAST
 
 
 @njit(cache=True, fastmath=FAST)

@@ -1,15 +1,11 @@
-"""Compiled per-step kernels of the direct approach (numba), one loop over the plants each.
+"""The direct approach's laws compiled (numba), per plant: the compiled form of the torch modules
+:class:`~metarl.modules.meta_rl.LatentFromAdaptor`, :class:`~metarl.modules.meta_rl.CriticUpdate`,
+:class:`~metarl.modules.meta_rl.AdaptorUpdate` and the held output of
+:class:`~metarl.modules.cgan_policy.AdaptiveCGANPolicy`.
 
-For a batch of B plants the per-step math of the direct approach is a few hundred flops per
-plant spread over ~100 small tensor operations; issued one by one from Python, their overhead
-(~2-5 us each) is most of a step at small B, and at large B their intermediates are the memory
-traffic. These kernels compute the same quantities in one pass per plant (float64, the
-equations' order of operations; tested against the torch formulas). The modules in
-:mod:`metarl.modules.meta_rl` and :mod:`metarl.modules.cgan_policy` call them; the replay
-buffer's bookkeeping and the generator stay in torch. For batches of ``KERNEL_BATCH`` plants and
-more the modules use their vectorised torch form instead (measured: at B = 64 the kernels are faster; at B = 1024: the kernel's
-scalar tanh and loops take 2.4 ms a critic step, torch 0.9 ms; at B = 1 the kernel saves the ~25
-tensor operations' overhead); both forms are tested equal.
+The per-plant helpers (``*_plant``) are shared by the fused closed loop (:mod:`metarl.loop.fused.kernels`)
+and by the batch functions below, which the compiled modules of :mod:`metarl.loop.fused.compiled` call:
+one pass per plant in float64, the equations' order of operations, each tested against its torch module.
 """
 
 from __future__ import annotations
@@ -19,7 +15,6 @@ import math
 import numpy as np
 from numba import njit
 
-KERNEL_BATCH = 128  # batches this large and larger use the modules' vectorised torch form
 # LLVM may reassociate and contract (vectorised sums; results equal to rounding), but keeps IEEE NaN
 # and infinity semantics (the divergence checks rely on them): not numba's fastmath=True
 FAST = {"reassoc", "contract", "nsz"}
@@ -157,11 +152,11 @@ def latent_plant(z_init, e, init, w, integral, e0, eq414, bound, z, integral_out
         z[j] = c
 
 
-# --- batches of plants: the modules' compiled bodies ------------------------------------------------------
+# --- batches of plants: the compiled modules' bodies ------------------------------------------------------
 
 
 @njit(cache=True)
-def critic_step(x, x_dot, x_d, x_d_dot, u, is_init, v, a_prev, b, M, gamma_matrix, q, r, gamma, eta_v, dt):
+def critic_step(x, x_dot, x_d, x_d_dot, u, is_init, v, a_prev, b, M, gamma_t, q, r, gamma, eta_v, dt):
     """Features a = tanh(Gamma [X; u]) (eq4.81), reward exp(-J) (eq3.19, eq3.192), the continuous TD
     error (eq3.20) with a_dot by a backward difference, V-hat = v^T a, and the concurrent-learning
     step v + dt eta_v (a(t - dt) delta + b + M v) (eq4.10). Returns (value, reward, delta, a, next_v)."""
@@ -170,7 +165,6 @@ def critic_step(x, x_dot, x_d, x_d_dot, u, is_init, v, a_prev, b, M, gamma_matri
     value, reward, delta = np.empty((B, 1)), np.empty((B, 1)), np.empty((B, 1))
     a_out, next_v = np.empty((B, lc)), np.empty((B, lc))
     X = np.empty(5 * n)
-    gamma_t = np.ascontiguousarray(gamma_matrix.T)
     for p in range(B):
         rew = critic_features_plant(x[p], x_dot[p], x_d[p], x_d_dot[p], u[p], gamma_t, q, r, X, a_out[p])
         val, td = critic_td_plant(a_out[p], a_prev[p], is_init[p, 0], v[p], b[p], M[p], rew, gamma, eta_v, dt, next_v[p])

@@ -1,0 +1,149 @@
+"""The compiled form of each accelerated law, as a drop-in for its torch module (``engine="compiled"``).
+
+The torch modules of :mod:`metarl.modules` are the reference and have one form each. Here each law
+the compiled engines accelerate gets its numba form, built from the torch module's
+``kernel_constants()`` record and keeping the module for what stays in torch (the replay's
+bookkeeping, the generator's refreshes):
+
+========================================  ===========================================================
+torch module (metarl.modules)             compiled form (here)
+========================================  ===========================================================
+``CGAN.generate_with_jacobian``           :class:`CompiledCGAN` (law: :mod:`.generator_kernel`)
+``meta_rl.LatentFromAdaptor``             :class:`CompiledLatent` (:func:`.law_kernels.latent_step`)
+``meta_rl.CriticUpdate``                  :class:`CompiledCritic` (:func:`.law_kernels.critic_step`)
+``meta_rl.AdaptorUpdate``                 :class:`CompiledAdaptor` (:func:`.law_kernels.adaptor_step`)
+``cgan_policy.AdaptiveCGANPolicy``        :class:`CompiledAdaptiveCGANPolicy` (:func:`.law_kernels.held_generator_output`)
+========================================  ===========================================================
+
+A compiled law loops over the plants: for a few plants it saves the ~2-5 us of dispatch of each of
+a law's tens of small tensor operations, for many torch's vectorised kernels win (BENCHMARKS.md).
+:func:`compile_laws` swaps them into a built chain; ``engine="auto"`` does so below
+:data:`COMPILED_BELOW` plants where the whole loop is not fused (:func:`metarl.loop.fused.resolve_engine`).
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+
+from metarl.loop.fused.generator_kernel import generator_with_tangents
+from metarl.loop.fused.law_kernels import adaptor_step, critic_step, held_generator_output, latent_step
+from metarl.modules.cgan import CGAN
+from metarl.modules.cgan_policy import AdaptiveCGANPolicy
+from metarl.modules.meta_rl import AdaptorUpdate, CriticUpdate, LatentFromAdaptor
+from metarl.modules.td import as_numpy
+
+COMPILED_BELOW = 128  # engine="auto": the module chain's laws compiled below this many plants (measured crossover, BENCHMARKS.md)
+GENERATOR_BELOW = 32  # CompiledCGAN: the compiled generator below this many plants, torch's GEMMs from it on
+
+
+def _tensors(*arrays):
+    return tuple(torch.from_numpy(a) for a in arrays)
+
+
+class CompiledCGAN(CGAN):
+    """The CGAN whose :meth:`generate_with_jacobian` runs the compiled forward-mode pass for a batch
+    of fewer than :data:`GENERATOR_BELOW` plants without autograd (equal to the torch pass to float32
+    rounding, tested); otherwise, and for everything else, it is the CGAN."""
+
+    @classmethod
+    def of(cls, cgan: CGAN) -> "CompiledCGAN":
+        """A copy of ``cgan`` (same sizes, weights and standardisation) in eval mode."""
+        compiled = cls(cgan.cfg, cgan.n_dof, cgan.n_x, cgan.n_u)
+        compiled.load_state_dict(cgan.state_dict())
+        return compiled.eval()
+
+    def generate_with_jacobian(self, z, x_coeffs, omega):
+        h = self.generator_input(z, x_coeffs, omega)
+        if h.ndim != 2 or h.shape[0] >= GENERATOR_BELOW or torch.is_grad_enabled():
+            return super().generate_with_jacobian(z, x_coeffs, omega)
+        lz, shape = self.cfg.latent_dim, (self.n_dof, 2 * self.n_u + 1)
+        out, jac = generator_with_tangents(h.numpy(), lz, *self.kernel_constants())
+        return torch.from_numpy(out).view(-1, *shape), torch.from_numpy(jac).view(-1, *shape, lz)
+
+
+class CompiledLatent(nn.Module):
+    """:class:`~metarl.modules.meta_rl.LatentFromAdaptor` compiled (z_init per plant)."""
+
+    def __init__(self, law: LatentFromAdaptor):
+        super().__init__()
+        self.law, self.k = law, law.kernel_constants()
+
+    def forward(self, e, is_init, w, integral, e0):
+        if self.k.z_init.shape[0] != e.shape[0]:  # one z_init for all plants: the torch law broadcasts it
+            return self.law(e, is_init, w, integral, e0)
+        return _tensors(*latent_step(self.k.z_init, *(as_numpy(x) for x in (e, is_init, w, integral, e0)), self.k.eq414, self.k.bound))
+
+
+class CompiledCritic(nn.Module):
+    """:class:`~metarl.modules.meta_rl.CriticUpdate` with its step (features, reward, TD, eq4.10) compiled;
+    the replay's bookkeeping is the module's."""
+
+    def __init__(self, law: CriticUpdate):
+        super().__init__()
+        self.law, self.k = law, law.kernel_constants()
+
+    def forward(self, t, x, x_dot, x_d, x_d_dot, u, is_init, v, a_prev, b, M, lam, count):
+        k = self.k
+        outs = critic_step(*(as_numpy(x_) for x_ in (x, x_dot, x_d, x_d_dot, u, is_init, v, a_prev, b, M)), k.gamma_T, k.q, k.r, k.gamma, k.eta_v,
+                           float(self.law.dt))
+        value, reward, delta, a, next_v = _tensors(*outs)
+        b, M, lam, count = self.law.record(t, a, reward, is_init, a_prev, b, M, lam, count)
+        return value, reward, delta, a, next_v, a, b, M, lam, count
+
+
+class CompiledAdaptor(nn.Module):
+    """:class:`~metarl.modules.meta_rl.AdaptorUpdate` compiled."""
+
+    def __init__(self, law: AdaptorUpdate):
+        super().__init__()
+        self.law, self.k = law, law.kernel_constants()
+
+    def forward(self, a, v, du_dz, e, w, integral):
+        return _tensors(*adaptor_step(*(as_numpy(x) for x in (a, v, du_dz, e, w, integral)), self.k.columns, self.k.eta_w, float(self.law.dt)))
+
+
+class CompiledAdaptiveCGANPolicy(nn.Module):
+    """:class:`~metarl.modules.cgan_policy.AdaptiveCGANPolicy` with its held output compiled; the
+    refreshes are the module's (with its CGAN, compiled by :func:`compile_laws`)."""
+
+    def __init__(self, law: AdaptiveCGANPolicy):
+        super().__init__()
+        self.law = law
+
+    def forward(self, t, x_coeffs, omega, z, is_init, c_hold, j_hold, z_hold):
+        c_hold, j_hold, z_hold = self.law.refresh(t, x_coeffs, omega, z, is_init, c_hold, j_hold, z_hold)
+        C, u, du_dz = _tensors(*held_generator_output(*(as_numpy(x) for x in (t, omega, c_hold, j_hold, z, z_hold)), self.law.cgan.n_u))
+        return C, u, du_dz, c_hold, j_hold, z_hold
+
+
+COMPILED_FORMS = {LatentFromAdaptor: CompiledLatent, CriticUpdate: CompiledCritic, AdaptorUpdate: CompiledAdaptor,
+                  AdaptiveCGANPolicy: CompiledAdaptiveCGANPolicy}
+
+
+def _chain_modules(policy: TensorDictSequential) -> list[TensorDictModule]:
+    return [m for m in policy.modules() if isinstance(m, TensorDictModule) and not isinstance(m, TensorDictSequential)]
+
+
+def compile_generator(policy: TensorDictSequential) -> TensorDictSequential:
+    """``policy`` with every CGAN a module holds (attribute ``cgan``) replaced by its :class:`CompiledCGAN`,
+    in place (one copy per CGAN). Returns ``policy``."""
+    compiled: dict[int, CompiledCGAN] = {}
+    for td_module in _chain_modules(policy):
+        for law in td_module.module.modules():
+            cgan = getattr(law, "cgan", None)
+            if isinstance(cgan, CGAN) and not isinstance(cgan, CompiledCGAN):
+                law.cgan = compiled.setdefault(id(cgan), CompiledCGAN.of(cgan))
+    return policy
+
+
+def compile_laws(policy: TensorDictSequential) -> TensorDictSequential:
+    """``policy`` with its generator compiled (:func:`compile_generator`) and each law that has a compiled
+    form (COMPILED_FORMS) swapped for it, in place; the same keys and state. Returns ``policy``."""
+    compile_generator(policy)
+    for td_module in _chain_modules(policy):
+        form = COMPILED_FORMS.get(type(td_module.module))
+        if form is not None:
+            td_module.module = form(td_module.module)
+    return policy
