@@ -73,6 +73,15 @@ def test_fused_loop_equals_the_module_chain_at_a_large_batch(checkpoint):
     assert_logs_equal(chain, fused)
 
 
+@pytest.mark.parametrize("batch", [2, 130])
+def test_fused_rise_equals_the_module_chain(batch):
+    cfg = env_config(batch=batch, steps=300, events=EventsConfig(load_time=0.1), friction=FrictionConfig(law="tanh"))
+    chain = run_closed_loop(*make_closed_loop("rise", TrackingEnv(cfg), ControllersConfig()), progress=False, log_every=3, chunk=64)
+    fused = FusedDirectLoop(TrackingEnv(cfg), ControllersConfig(), "rise").run(progress=False, log_every=3, chunk=64)
+    assert float((fused["x"] - fused[("ref", "x")]).abs().max()) > 1e-3  # a transient to follow
+    assert_logs_equal(chain, fused)
+
+
 def test_fused_plants_adapt_as_each_alone(checkpoint):
     cfg, g = env_config(batch=2, steps=300, events=EventsConfig(load_time=0.1)), gains(checkpoint)
     both = FusedDirectLoop(TrackingEnv(cfg), g).run(progress=False)
@@ -132,7 +141,7 @@ def test_engine_choice_and_unsupported_loops(checkpoint):
         resolve_engine("jit", "direct_paper", torch_env, g)
     with pytest.raises(ValueError, match="torch backend"):
         resolve_engine("fused", "direct_paper", mujoco_env, g)
-    with pytest.raises(ValueError, match="direct controller \(direct_paper\) only"):
+    with pytest.raises(ValueError, match="runs the controllers \('rise', 'direct_paper'\) only"):
         resolve_engine("fused", "indirect", torch_env, g)
     faulty = TrackingEnv(dataclasses.replace(env_config(), fault=FaultConfig(kind="actuator", time=0.1)))
     with pytest.raises(ValueError, match="injected faults"):

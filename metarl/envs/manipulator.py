@@ -8,12 +8,32 @@ eta1 = (m1 + m2) l1^2, eta2 = m2 l2^2, eta3 = m2 l1 l2, eta4 = g / l1.
 
 from __future__ import annotations
 
-import numpy as np
-import torch
+import math
 
-from metarl.envs.plant import EulerLagrangePlant
+import torch
+from numba import cfunc
+
+from metarl.envs.plant import ACCEL_SIGNATURE, EulerLagrangePlant
 
 TABLE_2 = {"m1": 7.0, "m2": 4.0, "l1": 0.5, "l2": 0.5, "fs1": 0.8, "fs2": 0.8, "fv1": 4.0, "fv2": 4.0, "g": 9.8}
+
+
+@cfunc(ACCEL_SIGNATURE, cache=True)
+def manipulator_accel(q, qd, tau, pp, qdd):
+    """Manipulator2DoF.forward_dynamics for one plant, compiled: q_ddot = M^-1 (tau - h), the closed-form
+    2x2 inverse. ``pp`` = [fs1, fs2, fv1, fv2, eta1, eta2, eta3, g1, g12] (kernel_params)."""
+    eta1, eta2, eta3, g1, g12c = pp[4], pp[5], pp[6], pp[7], pp[8]
+    q1, q2, v1, v2 = q[0], q[1], qd[0], qd[1]
+    s2 = eta3 * math.sin(q2)
+    g12 = g12c * math.cos(q1 + q2)
+    r1 = tau[0] - (g1 * math.cos(q1) + g12 - s2 * (2 * v1 + v2) * v2)
+    r2 = tau[1] - (s2 * v1 * v1 + g12)
+    c2 = math.cos(q2)
+    b = eta2 + eta3 * c2
+    a = eta1 + b + eta3 * c2
+    inv_det = 1.0 / (a * eta2 - b * b)
+    qdd[0] = (eta2 * r1 - b * r2) * inv_det
+    qdd[1] = (a * r2 - b * r1) * inv_det
 
 
 class Manipulator2DoF(EulerLagrangePlant):
@@ -36,12 +56,10 @@ class Manipulator2DoF(EulerLagrangePlant):
         p["g12"] = p["eta3"] * eta4  # gravity coefficient of cos(x1 + x2)
         return p
 
-    def kernel_params(self, params: torch.Tensor) -> np.ndarray:
-        """(B, 9) [eta1, eta2, eta3, g1, g12, fs1, fs2, fv1, fv2] from ``prepare``: the compiled step's plant
-        (metarl.loop.fused.kernels.manipulator_step)."""
-        p = self.prepare(params)
-        cols = [p["eta1"], p["eta2"], p["eta3"], p["g1"], p["g12"], p["fs"][:, 0], p["fs"][:, 1], p["fv"][:, 0], p["fv"][:, 1]]
-        return np.ascontiguousarray(torch.stack(cols, -1).numpy())
+    compiled_accel = manipulator_accel
+
+    def kernel_constants(self, p):
+        return torch.stack([p["eta1"], p["eta2"], p["eta3"], p["g1"], p["g12"]], -1)
 
     def mass_matrix(self, q, p):
         eta2, eta3 = p["eta2"], p["eta3"]

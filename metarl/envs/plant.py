@@ -8,13 +8,23 @@ the MuJoCo backend. Parameters travel as a ``(B, P)`` tensor whose columns follo
 ``param_names``; ``prepare`` turns it into the dict ``p`` the model functions take (one
 ``(B,)`` tensor per parameter, plus whatever derived constants a plant adds by overriding
 ``prepare``, computed once per parameter change instead of once per step).
+
+For the compiled closed loops (metarl.loop.fused) a plant may also provide ``compiled_accel``, a
+numba function q_ddot = M(q)^-1 (tau - h(q, q_dot)) of one plant, beside the torch model, reading
+its constants from one row of ``kernel_params`` (docs/adding_a_plant.md).
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
+from numba import types
 
 from metarl.envs.friction import FrictionConfig, coulomb_term
+
+
+ACCEL_SIGNATURE = types.void(*[types.float64[::1]] * 5)
+"""The signature of a plant's ``compiled_accel``: ``(q, qd, tau, pp, qdd)``, five contiguous float64 vectors."""
 
 
 class EulerLagrangePlant:
@@ -26,6 +36,11 @@ class EulerLagrangePlant:
     nominal: dict[str, float] = {}
     uncertain: tuple[str, ...] = ()  # parameters sampled within +-p % by default
     positive: tuple[str, ...] = ()  # parameters that must stay > 0 (masses, lengths, ...)
+    compiled_accel = None
+    """optional: a numba ``@cfunc(ACCEL_SIGNATURE, cache=True)`` function ``(q, qd, tau, pp, qdd)`` writing
+    q_ddot = M(q)^-1 (tau - h(q, q_dot)) of one plant into ``qdd`` (n,), with tau = u - tau_f - d (the
+    engine's) and ``pp`` its row of :meth:`kernel_params`. It lets the fused engine step this plant (a
+    cfunc: one compiled engine serves every plant, and stays in numba's cache)."""
 
     def __init__(self, friction: FrictionConfig | None = None):
         self.friction_cfg = friction or FrictionConfig()
@@ -64,6 +79,17 @@ class EulerLagrangePlant:
         p["fs"] = torch.stack([p[f"fs{i + 1}"] for i in range(self.n_dof)], dim=-1)
         p["fv"] = torch.stack([p[f"fv{i + 1}"] for i in range(self.n_dof)], dim=-1)
         return p
+
+    def kernel_params(self, params: torch.Tensor) -> np.ndarray:
+        """(B, 2 n + k) float64, C-contiguous: [fs_1..n, fv_1..n, *kernel_constants]: the row of constants
+        ``compiled_accel`` and the engine's friction read per plant."""
+        p = self.prepare(params)
+        return np.ascontiguousarray(torch.cat([p["fs"], p["fv"], self.kernel_constants(p)], -1).to(torch.float64).numpy())
+
+    def kernel_constants(self, p: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(B, k): the constants after the friction's in a row of :meth:`kernel_params`; by default every
+        parameter in ``param_names`` order (a plant with derived constants in ``prepare`` may pack those)."""
+        return torch.stack([p[name] for name in self.param_names], -1)
 
     def nominal_params(self, batch: int = 1, **overrides: float) -> torch.Tensor:
         """(B, P) tensor of nominal parameters, with named overrides."""

@@ -54,7 +54,7 @@ def run_controller(
     ``history_plants`` only, when given). ``engine``
     (metarl.loop.fused.ENGINES): "modules" steps the TorchRL module chain of torch modules, "compiled"
     the same chain with its laws compiled (metarl.loop.fused.compiled), "fused" the compiled closed loop
-    of :mod:`metarl.loop.fused` (the direct controller on the torch backend), "auto" the fused loop where
+    of :mod:`metarl.loop.fused` (rise and direct_paper on the torch backend), "auto" the fused loop where
     it applies, else the compiled laws for a few plants; the same numbers (to float32 rounding of the generator)."""
     env = TrackingEnv(env_cfg)
     engine = resolve_engine(engine, name, env, controllers, replay_history and out_dir is not None, fault_detector)
@@ -62,7 +62,7 @@ def run_controller(
     partial = None if out_dir is None else out_dir / f"partial_log_{label}.pt"
     acc = PerformanceAccumulator(metrics, env.dt, env_cfg.events.load_time)
     if engine == "fused":
-        trajectory = FusedDirectLoop(env, controllers).run(progress=progress, desc=f"{label} (fused)", partial_log_path=partial, log_every=log_every,
+        trajectory = FusedDirectLoop(env, controllers, name).run(progress=progress, desc=f"{label} (fused)", partial_log_path=partial, log_every=log_every,
                                                            on_chunk=acc.update)
         return trajectory, acc.result()
     closed_loop, policy = make_closed_loop(name, env, controllers, fault_detector)

@@ -1,7 +1,7 @@
-"""The direct approach's closed loop compiled (numba): on the 2-DoF manipulator one pass per plant.
+"""The direct approach's closed loop compiled (numba): one pass per plant.
 
-:func:`direct_steps` runs control steps k0 .. k1 - 1 of a batch of manipulators under the direct
-Meta-RL controller: the same per-step equations, in the same order, as the module chain
+:func:`direct_steps` runs control steps k0 .. k1 - 1 of a batch of plants (each plant's own compiled
+dynamics, ``EulerLagrangePlant.compiled_accel``) under the direct Meta-RL controller or RISE alone: the same per-step equations, in the same order, as the module chain
 ``error -> LatentFromAdaptor -> AdaptiveCGANPolicy -> RISE -> CriticUpdate -> AdaptorUpdate`` on
 the torch backend (metarl/loop/controllers.py, metarl/envs/backends.py), with the per-plant helpers
 of :mod:`metarl.loop.fused.law_kernels`. Plants are independent, so each runs its k1 - k0 steps
@@ -43,25 +43,17 @@ def _coulomb(qd, fs, law, eps, ratio, vs):
 
 
 @njit(cache=True)
-def manipulator_step(q, qd, u, d, pp, h, law, eps, ratio, vs):
-    """One semi-implicit Euler step of eq5.1111 (TorchBackend.step with Manipulator2DoF's closed-form
-    forward dynamics), in place. ``pp`` = [eta1, eta2, eta3, g1, g12, fs1, fs2, fv1, fv2]."""
-    eta1, eta2, eta3, g1, g12c = pp[0], pp[1], pp[2], pp[3], pp[4]
-    q1, q2, v1, v2 = q[0], q[1], qd[0], qd[1]
-    s2 = eta3 * math.sin(q2)
-    g12 = g12c * math.cos(q1 + q2)
-    h1 = g1 * math.cos(q1) + g12 - s2 * (2 * v1 + v2) * v2
-    h2 = s2 * v1 * v1 + g12
-    r1 = u[0] - h1 - (_coulomb(v1, pp[5], law, eps, ratio, vs) + pp[7] * v1) - d[0]
-    r2 = u[1] - h2 - (_coulomb(v2, pp[6], law, eps, ratio, vs) + pp[8] * v2) - d[1]
-    c2 = math.cos(q2)
-    b = eta2 + eta3 * c2
-    a = eta1 + b + eta3 * c2
-    inv_det = 1.0 / (a * eta2 - b * b)
-    qd[0] = v1 + h * ((eta2 * r1 - b * r2) * inv_det)
-    qd[1] = v2 + h * ((a * r2 - b * r1) * inv_det)
-    q[0] = q1 + h * qd[0]
-    q[1] = q2 + h * qd[1]
+def plant_step(q, qd, u, d, pp, h, law, eps, ratio, vs, accel, tau, qdd):
+    """One semi-implicit Euler step of M(q) q_ddot + h + tau_f + d = u (TorchBackend.step), in place:
+    tau = u - tau_f(q_dot) - d with fs, fv the first 2 n entries of ``pp`` (the plant's kernel_params row),
+    then the plant's ``accel`` (its compiled_accel) for q_ddot. ``tau``, ``qdd`` are (n,) scratch."""
+    n = q.shape[0]
+    for j in range(n):
+        tau[j] = u[j] - (_coulomb(qd[j], pp[j], law, eps, ratio, vs) + pp[n + j] * qd[j]) - d[j]
+    accel(q, qd, tau, pp, qdd)
+    for j in range(n):
+        qd[j] = qd[j] + h * qdd[j]
+        q[j] = q[j] + h * qd[j]
 
 
 @njit(cache=True, fastmath=FAST)
@@ -270,12 +262,13 @@ def control_scratch(n, lz, lc, nc):
 
 
 @njit(cache=True, parallel=True, fastmath=FAST)
-def direct_steps(k0, k1, log_start, dt, h, substeps, ref, dist, load_step, pre, post, friction,
+def direct_steps(k0, k1, log_start, dt, h, substeps, ref, dist, load_step, pre, post, friction, accel,
                  l0, l1, z_init, eq414, bound, omega, n_u, kp, ki, kb, zero_u0,
-                 gamma_t, q_w, r_w, gamma, eta_v, p_size, rec_every, mon_every, residual, cols, eta_w, max_pos, max_vel,
+                 gamma_t, q_w, r_w, gamma, eta_v, p_size, rec_every, mon_every, residual, cols, eta_w, has_ff, adaptive, max_pos, max_vel,
                  q, qd, nu, u0, v, a_prev, b, M, lam, count, w, integral, e0, c_hold, j_hold, z_hold,
                  ra, rg, rad, rr, log, status):
-    """Steps k0 .. k1 - 1 of every manipulator under the direct controller, in place on the carried
+    """Steps k0 .. k1 - 1 of every plant (its compiled dynamics ``accel``, :func:`plant_step`) under the
+    direct controller (``has_ff``, ``adaptive``) or RISE alone (neither), in place on the carried
     state; row k - log_start of ``log`` (B, L, W) gets step k's entry. A plant whose state leaves the
     box (or turns non-finite) stops with ``status[p]`` = (its step, 1 if the action was not finite
     else 2); 0 in ``status[p, 1]`` = running."""
@@ -290,11 +283,12 @@ def direct_steps(k0, k1, log_start, dt, h, substeps, ref, dist, load_step, pre, 
         # per-plant views made once (a view per step costs a reference count, shared by the threads)
         qp, qdp, pre_p, post_p, logp = q[p], qd[p], pre[p], post[p], log[p]
         gains = (l0, l1, z_init[p], eq414, bound, kp, ki, kb, zero_u0, gamma_t, q_w, r_w, gamma, eta_v, p_size, rec_every, mon_every, residual,
-                 cols, eta_w, True, True)
+                 cols, eta_w, has_ff, adaptive)
         state = (nu[p], u0[p], v[p], a_prev[p], b[p], M[p], w[p], integral[p], e0[p], c_hold[p], j_hold[p], z_hold[p], ra[p], rg[p], rad[p], rr[p],
                  lam[p], count[p])
         scratch = control_scratch(n, lz, lc, nc)
         act, xd, xdd, d, phi = np.empty(n), np.empty(n), np.empty(n), np.zeros(n), np.empty(nc)
+        tau, qdd = np.empty(n), np.empty(n)
         for k in range(k0, k1):
             if status[p, 1] != 0:
                 break
@@ -308,7 +302,7 @@ def direct_steps(k0, k1, log_start, dt, h, substeps, ref, dist, load_step, pre, 
                 if dist.shape[0] > 0:
                     for j in range(n):
                         d[j] = dist[k * substeps + s, j]
-                manipulator_step(qp, qdp, act, d, post_p if loaded else pre_p, h, law, eps, ratio, vs)
+                plant_step(qp, qdp, act, d, post_p if loaded else pre_p, h, law, eps, ratio, vs, accel, tau, qdd)
             for j in range(n):  # TrackingEnv.advance's check (NaN fails too)
                 if not (abs(qp[j]) <= max_pos and abs(qdp[j]) <= max_vel):
                     status[p, 0], status[p, 1] = k, 2 if finite else 1

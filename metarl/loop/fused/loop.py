@@ -1,18 +1,18 @@
-"""The direct controller's closed loop on the manipulator, fused: ``engine="fused"``.
+"""Closed loops of an analytic plant, fused: ``engine="fused"``.
 
 :func:`metarl.loop.rollout.run_closed_loop` steps the TorchRL module chain of a controller and the
 env once per control period: some 150 small tensor operations and kernel calls per step, whose
 Python overhead is most of a step's cost for a few plants (BENCHMARKS.md).
 :class:`FusedDirectLoop` runs the same closed loop (the direct Meta-RL controller of
-``policy_chain("direct_paper", ...)``, on the torch backend's analytic manipulator) with every control
-step compiled: :func:`metarl.loop.fused.kernels.direct_steps` advances each plant from one generator
+``policy_chain("direct_paper", ...)``, or RISE alone, on the torch backend of any plant with a
+``compiled_accel``: the manipulator, or a plant of your own) with every control step compiled: :func:`metarl.loop.fused.kernels.direct_steps` advances each plant from one generator
 refresh to the next, and the generator and its Jacobian are refreshed here with the torch CGAN,
 for the whole batch, every ``generator_refresh`` periods. The modules are built first (so every
 gain and shape is checked as for the module chain) and their constants are what the kernel
 uses; the log has the module chain's keys and layout and is tested equal to it.
 
 What it does not cover raises before any work: other controllers, the MuJoCo backend, plants
-other than the 2-DoF manipulator, injected faults, the adaptive-beta RISE, and the replay history.
+without a compiled_accel, injected faults, the adaptive-beta RISE, and the replay history.
 """
 
 from __future__ import annotations
@@ -28,7 +28,6 @@ from tensordict import TensorDict
 from metarl import keys
 from metarl.data.steady_state import pad_harmonics
 from metarl.envs import SimulationDiverged, TrackingEnv
-from metarl.envs.manipulator import Manipulator2DoF
 from metarl.loop.controllers import policy_chain
 from metarl.loop.fused.compiled import COMPILED_BELOW, CompiledCGAN
 from metarl.loop.fused.kernels import FRICTION_CODES, direct_steps, latent_at
@@ -144,19 +143,26 @@ def refresh(cgan, ctl: ControllerConstants, k: int, ref: np.ndarray, q: np.ndarr
     state.c_hold[:], state.j_hold[:], state.z_hold[:] = C.numpy(), J.numpy(), z
 
 
-class FusedDirectLoop:
-    """The direct controller (``policy_chain("direct_paper", env, cfg)``) and ``env`` as one compiled loop."""
+FUSED_CONTROLLERS = ("rise", "direct_paper")  # the controllers direct_steps runs (RISE alone, or the paper's direct controller)
+ADAPTIVE_KEYS = (keys.FF_U, keys.LATENT_Z, keys.CRITIC_VALUE, keys.CRITIC_REWARD, keys.CRITIC_TD, keys.REPLAY_LAMBDA_MIN)  # not logged by RISE alone
 
-    def __init__(self, env: TrackingEnv, cfg):
-        problems = fused_unsupported("direct_paper", env, cfg)
+
+class FusedDirectLoop:
+    """The controller (``policy_chain(controller, env, cfg)``, one of FUSED_CONTROLLERS) and ``env`` as one
+    compiled loop; the plant steps by its own ``compiled_accel``."""
+
+    def __init__(self, env: TrackingEnv, cfg, controller: str = "direct_paper"):
+        problems = fused_unsupported(controller, env, cfg)
         if problems:
             raise ValueError("engine='fused' cannot run this closed loop: " + "; ".join(problems) + "; use engine='modules'")
-        policy, _ = policy_chain("direct_paper", env, cfg)  # the modules: every gain and shape checked as for the chain
+        policy, _ = policy_chain(controller, env, cfg)  # the modules: every gain and shape checked as for the chain
         found = {type(m.module): m.module for m in policy.module}
-        self.env = env
-        self.error, self.latent, self.policy = found[FilteredError], found[LatentFromAdaptor], found[AdaptiveCGANPolicy]
-        self.rise, self.critic, self.adaptor = found[RISE], found[CriticUpdate], found[AdaptorUpdate]
-        self.cgan = CompiledCGAN.of(self.policy.cgan)  # the refreshes' generator, compiled for a few plants as under engine="compiled"
+        self.env, self.adaptive = env, controller == "direct_paper"
+        self.error, self.rise = found[FilteredError], found[RISE]
+        self.latent, self.policy = found.get(LatentFromAdaptor), found.get(AdaptiveCGANPolicy)
+        self.critic, self.adaptor = found.get(CriticUpdate), found.get(AdaptorUpdate)
+        # the refreshes' generator, compiled for a few plants as under engine="compiled"
+        self.cgan = CompiledCGAN.of(self.policy.cgan) if self.adaptive else None
 
     def run(self, log_keys=LOG_KEYS, progress: bool = True, desc: str = "closed loop (fused)", partial_log_path: str | os.PathLike | None = None,
             log_every: int = 1, on_chunk=None, chunk: int = 1000) -> TensorDict:
@@ -164,24 +170,25 @@ class FusedDirectLoop:
         env, dt = self.env, self.env.dt
         env.reset()
         B, n, T = env.batch_size[0], env.plant.n_dof, env.n_steps
-        cgan, R = self.cgan, self.policy.refresh_every
+        cgan, R = self.cgan, (self.policy.refresh_every if self.adaptive else T + 1)
         f = env.cfg.friction
         friction = np.array([FRICTION_CODES[f.law], f.eps, f.stribeck_ratio, f.stribeck_velocity])
         ref, dist, load_step = env.kernel_tables()
-        lz = cgan.cfg.latent_dim
         pre = env.plant.kernel_params(env.params)
         post = env.plant.kernel_params(env.events.loaded(env.params)) if load_step >= 0 else pre
         ctl = ControllerConstants(self.error, self.rise, self.latent, self.critic, self.adaptor, cgan, B)
         q, qd = env.backend.q.numpy().copy(), env.backend.qd.numpy().copy()
         state = ctl.initial_state(B, n)
         status = np.zeros((B, 2), dtype=np.int64)
-        x_coeffs, omega = label_for(cgan, env.reference.coeffs, env.reference.omega, B)
-        layout = log_layout(n, lz)
+        if self.adaptive:
+            x_coeffs, omega = label_for(cgan, env.reference.coeffs, env.reference.omega, B)
+        layout = log_layout(n, ctl.lz)
         width = sum(w for _, w in layout)
-        wanted = [key for key in log_keys if any(key == k for k, _ in layout)]
+        wanted = [key for key in log_keys if any(key == k for k, _ in layout) and (self.adaptive or key not in ADAPTIVE_KEYS)]
         record = ChunkedLog(wanted, log_every, chunk, on_chunk)
-        consts = (dt, dt / env.cfg.substeps, env.cfg.substeps, ref, dist, load_step, pre, post, friction, *ctl.law, float(env.reference.omega),
-                  cgan.n_u, *ctl.rise, *ctl.critic, float(env.cfg.max_position), float(env.cfg.max_velocity))
+        consts = (dt, dt / env.cfg.substeps, env.cfg.substeps, ref, dist, load_step, pre, post, friction, env.plant.compiled_accel, *ctl.law,
+                  float(env.reference.omega), cgan.n_u if self.adaptive else 0, *ctl.rise, *ctl.critic, self.adaptive, self.adaptive,
+                  float(env.cfg.max_position), float(env.cfg.max_velocity))
         carried = (q, qd, *state)
         k = 0
         with closed_loop_run(B, T, desc, progress, partial_log_path, lambda: record) as bar:
@@ -189,7 +196,7 @@ class FusedDirectLoop:
                 start, L = k, min(chunk, T - k)
                 buf = np.empty((B, L, width))
                 while k < start + L:
-                    if k % R == 0:
+                    if self.adaptive and k % R == 0:
                         refresh(cgan, ctl, k, ref, q, qd, state, x_coeffs, omega)
                     k1 = min((k // R + 1) * R, start + L)
                     direct_steps(k, k1, start, *consts, *carried, buf, status)
@@ -228,19 +235,19 @@ def log_columns(buf: np.ndarray, layout, wanted) -> dict:
 def fused_unsupported(name: str, env: TrackingEnv, cfg, replay_history: bool = False, fault_detector=None) -> list[str]:
     """Why ``engine='fused'`` cannot run controller ``name`` on ``env`` (empty: it can)."""
     problems = []
-    if name != "direct_paper":
-        problems.append(f"it runs the paper's direct controller (direct_paper) only (got {name!r})")
+    if name not in FUSED_CONTROLLERS:
+        problems.append(f"it runs the controllers {FUSED_CONTROLLERS} only (got {name!r})")
     if env.cfg.backend != "torch":
         problems.append(f"it needs the torch backend (got {env.cfg.backend!r})")
-    if not isinstance(env.plant, Manipulator2DoF):
-        problems.append(f"it needs the 2-DoF manipulator (got plant {env.plant.name!r})")
+    if env.plant.compiled_accel is None:
+        problems.append(f"the plant {env.plant.name!r} has no compiled_accel (docs/adding_a_plant.md)")
     if name == "direct_paper" and cfg.direct_paper.probe_std > 0:
         problems.append("it has no probing noise (got direct_paper.probe_std > 0)")
     if env.fault.active_kind:
         problems.append(f"it has no injected faults (got {env.cfg.fault.kind!r})")
     if cfg.rise.beta_rate > 0:
         problems.append("it needs a fixed RISE beta (got rise.beta_rate > 0)")
-    if replay_history:
+    if replay_history and name == "direct_paper":
         problems.append("it keeps no replay history")
     if fault_detector is not None:
         problems.append("it has no fault detector")
