@@ -36,6 +36,7 @@ from metarl.modules.td import as_numpy
 
 COMPILED_BELOW = 128  # engine="auto": the module chain's laws compiled below this many plants (measured crossover, BENCHMARKS.md)
 GENERATOR_BELOW = 32  # CompiledCGAN: the compiled generator below this many plants, torch's GEMMs from it on
+COMPILED_Z_LAWS = ("eq4.14", "gradient")  # the latent laws law_kernels.latent_plant implements (a new law runs its torch module)
 
 
 def _tensors(*arrays):
@@ -64,14 +65,15 @@ class CompiledCGAN(CGAN):
 
 
 class CompiledLatent(nn.Module):
-    """:class:`~metarl.modules.meta_rl.LatentFromAdaptor` compiled (z_init per plant)."""
+    """:class:`~metarl.modules.meta_rl.LatentFromAdaptor` compiled (z_init per plant, a law of COMPILED_Z_LAWS;
+    otherwise its torch module)."""
 
     def __init__(self, law: LatentFromAdaptor):
         super().__init__()
         self.law, self.k = law, law.kernel_constants()
 
     def forward(self, e, is_init, w, integral, e0):
-        if self.k.z_init.shape[0] != e.shape[0]:  # one z_init for all plants: the torch law broadcasts it
+        if self.k.z_init.shape[0] != e.shape[0] or self.law.law not in COMPILED_Z_LAWS:  # the torch law: it broadcasts one z_init
             return self.law(e, is_init, w, integral, e0)
         return _tensors(*latent_step(self.k.z_init, *(as_numpy(x) for x in (e, is_init, w, integral, e0)), self.k.eq414, self.k.bound))
 

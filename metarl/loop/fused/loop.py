@@ -29,7 +29,7 @@ from metarl import keys
 from metarl.data.steady_state import pad_harmonics
 from metarl.envs import SimulationDiverged, TrackingEnv
 from metarl.loop.controllers import policy_chain
-from metarl.loop.fused.compiled import COMPILED_BELOW, CompiledCGAN
+from metarl.loop.fused.compiled import COMPILED_BELOW, COMPILED_Z_LAWS, CompiledCGAN
 from metarl.loop.fused.kernels import FRICTION_CODES, direct_steps, latent_at
 from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy
@@ -241,6 +241,8 @@ def fused_unsupported(name: str, env: TrackingEnv, cfg, replay_history: bool = F
         problems.append(f"it needs the torch backend (got {env.cfg.backend!r})")
     if env.plant.compiled_accel is None:
         problems.append(f"the plant {env.plant.name!r} has no compiled_accel (docs/adding_a_plant.md)")
+    if name == "direct_paper" and cfg.direct_paper.z_law not in COMPILED_Z_LAWS:
+        problems.append(f"it has the z laws {COMPILED_Z_LAWS} only (got direct_paper.z_law={cfg.direct_paper.z_law!r})")
     if name == "direct_paper" and cfg.direct_paper.probe_std > 0:
         problems.append("it has no probing noise (got direct_paper.probe_std > 0)")
     if env.fault.active_kind:
