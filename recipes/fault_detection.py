@@ -142,12 +142,12 @@ def check(cfg: FaultDetectionRecipe) -> dict:
             runs[case] = dataclasses.replace(base, batch_size=st.n_per_fault, seed=st.seed + 1 + i, fault=fault)
     envs = [TrackingEnv(env_cfg) for env_cfg in runs.values()]  # env errors before any training
     if not CONTROLLERS[cfg.controller].needs_cgan:
-        make_policy(cfg.controller, envs[0], cfg.gains)  # and the controller's gains
+        make_policy(cfg.controller, envs[0], cfg.gains, cfg.progress)  # and the controller's gains
     if cfg.gains.cgan_checkpoint is None:
         path = ensure_cgan(cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, to_absolute_path(cfg.cgan_cache), cfg.progress)
         cfg.gains = dataclasses.replace(cfg.gains, cgan_checkpoint=str(path))
     for env in envs:
-        make_closed_loop(cfg.controller, env, cfg.gains, cfg.detector)  # builds every module: bad gains fail here
+        make_closed_loop(cfg.controller, env, cfg.gains, cfg.detector, cfg.progress)  # builds every module: bad gains fail here
     return runs
 
 

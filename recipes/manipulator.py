@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -42,7 +43,7 @@ from metarl.analysis.sweeps import config_record, recipe_defaults, store_recipe
 from metarl.data.steady_state import SteadyStateDataConfig
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.loop.controllers import CONTROLLERS, ControllersConfig, adaptive_controllers, cgan_controllers, make_policy, same_without_disturbance, tunable_parameters
-from metarl.loop.experiment import SIMULATIONS, run_jobs, save_log, simulation_env_config, validate_names
+from metarl.loop.experiment import DIVERGED, SIMULATIONS, run_jobs, save_log, simulation_env_config, validate_names
 from metarl.loop.fused import resolve_engine
 from metarl.modules.cgan import CGANConfig
 from metarl.training.cgan import CGANTrainConfig, ensure_cgan
@@ -137,14 +138,14 @@ def check(cfg: ManipulatorRecipe) -> dict:
     for env, names, *_ in runs:  # the controllers without a CGAN: their gains are checked before one is trained
         for name in names:
             if not needs_cgan(name):
-                make_policy(name, env, cfg.gains)
+                make_policy(name, env, cfg.gains, cfg.progress)
     if any(needs_cgan(name) for _, names, *_ in runs for name in names) and cfg.gains.cgan_checkpoint is None:
         path = ensure_cgan(cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, to_absolute_path(cfg.cgan_cache), cfg.progress)
         cfg.gains = dataclasses.replace(cfg.gains, cgan_checkpoint=str(path))
     for env, names, *_ in runs:
         for name in names:
             if needs_cgan(name):
-                make_policy(name, env, cfg.gains)
+                make_policy(name, env, cfg.gains, cfg.progress)
     for env, names, engine, history in runs:
         for name in names:
             resolve_engine(engine, name, env, cfg.gains, history)
@@ -152,7 +153,9 @@ def check(cfg: ManipulatorRecipe) -> dict:
 
 
 def population_env_config(env_cfg: TrackingEnvConfig, pop: PopulationConfig) -> TrackingEnvConfig:
-    return dataclasses.replace(env_cfg, batch_size=pop.n_plants, uncertainty_pct=pop.uncertainty_pct, seed=pop.seed, backend=pop.backend)
+    """The population's plants; a plant that leaves the box is held and marked, and the others run on (on_divergence="hold")."""
+    return dataclasses.replace(env_cfg, batch_size=pop.n_plants, uncertainty_pct=pop.uncertainty_pct, seed=pop.seed, backend=pop.backend,
+                               on_divergence="hold")
 
 
 def single_rides_along(cfg: ManipulatorRecipe) -> bool:
@@ -270,17 +273,34 @@ def population_results(cfg: ManipulatorRecipe, values_per_sim: dict) -> tuple[di
     """Mean +- 95 % CI and median [95 % CI] over random plants, and each controller's paired per-plant ratio to the baseline."""
     import torch
 
-    results, ratios, raw, medians = {}, {}, {}, {}
+    results, ratios, raw, medians, diverged = {}, {}, {}, {}, {}
     for sim, values in values_per_sim.items():
         for name, vals in values.items():
-            results[f"{sim}/{name}"] = {m: summarize(v[~torch.isnan(v)]) for m, v in vals.items()}
-            medians[f"{sim}/{name}"] = {m: summarize_median(v) for m, v in vals.items()}
+            results[f"{sim}/{name}"] = {m: summarize(v[~torch.isnan(v)]) for m, v in vals.items() if m != DIVERGED}
+            medians[f"{sim}/{name}"] = {m: summarize_median(v) for m, v in vals.items() if m != DIVERGED}
             raw[f"{sim}/{name}"] = {m: v.tolist() for m, v in vals.items()}
+            t = vals.get(DIVERGED)
+            if t is not None and bool(torch.isfinite(t).any()):
+                plants = torch.isfinite(t).nonzero().flatten().tolist()
+                diverged[f"{sim}/{name}"] = {"count": len(plants), "of": t.numel(), "plants": plants, "t": [float(t[i]) for i in plants]}
         if "baseline" in values:
-            for name, vals in values.items():
-                ratios[f"{sim}/{name}"] = {m: summarize(vals[m] / values["baseline"][m]) for m in ("IAE", "CE", "IAR", "J_p")}
-                ratios[f"{sim}/{name}"]["J_p below baseline"] = {"mean": float((vals["J_p"] < values["baseline"]["J_p"]).to(torch.float64).mean())}
-    return {"summary": results, "median": medians, "ratio_to_baseline": ratios, "per_plant": raw}, results
+            for name, vals in values.items():  # over the plants both kept in the box
+                both = ~(torch.isnan(vals["J_p"]) | torch.isnan(values["baseline"]["J_p"]))
+                ratios[f"{sim}/{name}"] = {m: summarize((vals[m] / values["baseline"][m])[both]) for m in ("IAE", "CE", "IAR", "J_p")}
+                below = (vals["J_p"] < values["baseline"]["J_p"])[both].to(torch.float64)
+                ratios[f"{sim}/{name}"]["J_p below baseline"] = {"mean": float(below.mean()) if below.numel() else math.nan}
+    return {"summary": results, "median": medians, "ratio_to_baseline": ratios, "per_plant": raw, "diverged": diverged}, results
+
+
+def divergence_text(diverged: dict, n_plants: int) -> str:
+    """The population table's account of the plants that left the box: how many and which, per simulation and controller."""
+    if not diverged:
+        return f"\nEvery plant stayed in the box under every controller (statistics over all {n_plants}).\n"
+    rows = [f"| {col} | {d['count']} of {d['of']} | " + ", ".join(f"{p} ({t:.2f} s)" for p, t in zip(d["plants"], d["t"])) + " |"
+            for col, d in diverged.items()]
+    return ("\n## Plants that left the box\n\nHeld at rest from then on and left out of that controller's statistics (the others' are over "
+            "the rest; eta and the paired ratios are NaN for them).\n\n| simulation/controller | diverged | plant (time) |\n|---|---|---|\n"
+            + "\n".join(rows) + "\n")
 
 
 def run(cfg: ManipulatorRecipe, out: Path) -> dict:
@@ -296,7 +316,7 @@ def run(cfg: ManipulatorRecipe, out: Path) -> dict:
         runs, targets = singles[sim]
         for name, (trajectory, values) in runs.items():
             logs[name] = all_logs[f"{sim}/{name}"] = trajectory
-            results[f"{sim}/{name}"] = {m: summarize(v) for m, v in values.items()}
+            results[f"{sim}/{name}"] = {m: summarize(v) for m, v in values.items() if m != DIVERGED}
             raw[f"{sim}/{name}"] = {m: v.tolist() for m, v in values.items()}
             save_log(trajectory, out / f"log_{sim}_{name}.pt", cfg.log_every)
         events = {"payload": cfg.load_time} if env_cfg.events.load_time is not None else {}
@@ -334,6 +354,7 @@ def run(cfg: ManipulatorRecipe, out: Path) -> dict:
                     "Median [95 % CI of the median, distribution-free] over the plants (eta: over the plants where the oracle_nod beats cgan_z0).\n\n"
                     + median_table(population["median"], METRICS + adaptation_rows(cfg.metrics))
                     + "\n## Mean +- 95 % CI (Student t) over the plants\n\n" + markdown_table(pop_results, METRICS + adaptation_rows(cfg.metrics)))
+        pop_text += divergence_text(population["diverged"], pop.n_plants)
         if population["ratio_to_baseline"]:
             pop_text += ("\n## Paired ratio to the baseline (per plant, then mean +- 95 % CI)\n\n"
                          + markdown_table(population["ratio_to_baseline"], ["IAE", "CE", "IAR", "J_p", "J_p below baseline"], digits=3))

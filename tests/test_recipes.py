@@ -22,6 +22,7 @@ def test_manipulator_recipe_writes_table_figures_and_logs(tmp_path):
     res = run("manipulator.py", "env.t_final=0.6", "load_time=0.3", "progress=false", "population.n_plants=3", "logger.backend=none", *tiny_cgan,
               f"hydra.run.dir={out}", cwd=tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
+    assert "%|" not in res.stderr + res.stdout  # progress=false: no bar, also not the CGAN's or the indirect adaptor's training
     table = (out / "table.md").read_text()
     assert "sim1/baseline" in table and "sim2/oracle" in table and "sim1/cgan_best" in table and "Ratio to the baseline" in table
     assert "| N_p | 0.00 | 0.00 | 0.00 | 31.00 |" in table and "sim2/direct" in table and "sim2/direct_paper" in table and "Paired ratio to the baseline" in table
@@ -65,6 +66,10 @@ def test_manipulator_recipe_rejects_bad_input_before_simulating(tmp_path, monkey
         (["env.t_final=10"], "not before t_final"),
         (["env.plant=nope"], "unknown plant"),
         (["gains.rise.lambda0=[1.0]"], "lambda0 has 1 entries"),
+        (["simulations=[sim1]", "env.events.dist_omega=nan"], "dist_omega must be finite and > 0"),  # checked while the disturbance is off
+        (["simulations=[sim1]", "env.events.dist_omega=-10"], "dist_omega must be finite and > 0"),
+        (["env.events.dist_sin=[1.0,inf]"], "dist_sin and dist_cos must be finite"),
+        (["env.events.load_frac=-1.5"], "load_frac must be finite and > -1"),
     ]:
         with pytest.raises(ValueError, match=message):
             check(recipe_config("manipulator.py", "manipulator", [*overrides, f"cgan_cache={tmp_path / 'cache'}"]))

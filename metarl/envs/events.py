@@ -27,6 +27,17 @@ class EventsConfig:
     dist_omega: float = 10.0
     """disturbance frequency (rad/s); eq5.2: 10"""
 
+    def __post_init__(self):
+        # every field, also while its event is off: a bad value fails when it is written, not when the event is turned on
+        if self.load_time is not None and not (math.isfinite(self.load_time) and self.load_time >= 0):
+            raise ValueError(f"events.load_time must be None or finite and >= 0, got {self.load_time}")
+        if not (math.isfinite(self.load_frac) and self.load_frac > -1):
+            raise ValueError(f"events.load_frac must be finite and > -1, got {self.load_frac}")
+        if not all(math.isfinite(a) for a in (*self.dist_sin, *self.dist_cos)):
+            raise ValueError(f"events.dist_sin and dist_cos must be finite, got {list(self.dist_sin)}, {list(self.dist_cos)}")
+        if not (math.isfinite(self.dist_omega) and self.dist_omega > 0):
+            raise ValueError(f"events.dist_omega must be finite and > 0 (rad/s), got {self.dist_omega}")
+
 
 class Events:
     """Evaluates the scheduled events of an :class:`EventsConfig` for one plant type."""
@@ -36,8 +47,6 @@ class Events:
         if cfg.load_time is not None:
             if cfg.load_param not in param_names:
                 raise ValueError(f"unknown load_param {cfg.load_param!r}; the plant has {param_names}")
-            if not (math.isfinite(cfg.load_time) and cfg.load_time >= 0 and math.isfinite(cfg.load_frac) and cfg.load_frac > -1):
-                raise ValueError(f"load_time must be >= 0 and load_frac > -1, got {cfg.load_time}, {cfg.load_frac}")
             self.load_index = param_names.index(cfg.load_param)
         self.a_sin = self.a_cos = None
         if cfg.disturbance:
@@ -45,8 +54,6 @@ class Events:
                 raise ValueError(f"disturbance amplitudes need {n_dof} entries, got {cfg.dist_sin}, {cfg.dist_cos}")
             self.a_sin = torch.tensor(cfg.dist_sin, dtype=torch.float64)
             self.a_cos = torch.tensor(cfg.dist_cos, dtype=torch.float64)
-            if not (torch.isfinite(self.a_sin).all() and torch.isfinite(self.a_cos).all() and math.isfinite(cfg.dist_omega)):
-                raise ValueError("disturbance amplitudes and frequency must be finite")
 
     def disturbance(self, t: torch.Tensor, n_dof: int) -> torch.Tensor:
         """d(t) for times t (B, 1) -> (B, n) (zeros when off)."""

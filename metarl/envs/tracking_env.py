@@ -31,6 +31,9 @@ class SimulationDiverged(RuntimeError):
         self.state = state
         self.log = None  # the runner attaches what it logged before the failure
 
+    def __reduce__(self):  # intact across processes (a pool re-raises it in the parent): message, time, state and log
+        return type(self), (str(self), self.t, self.state), {"log": self.log}
+
 
 @dataclass
 class TrackingEnvConfig:
@@ -76,6 +79,12 @@ class TrackingEnvConfig:
     """|x| above this (rad) counts as divergence"""
     max_velocity: float = 1e4
     """|x_dot| above this (rad/s) counts as divergence"""
+    on_divergence: str = "raise"
+    """a plant leaving the box: raise (SimulationDiverged, the run stops) or hold (that plant is held at its last
+    state inside the box, at rest, its controls ignored; env.diverged_at marks it and the others run on)"""
+
+
+DIVERGENCE_MODES = ("raise", "hold")
 
 
 def flat_to_tensordict(flat: dict, batch_size: torch.Size) -> TensorDict:
@@ -141,6 +150,8 @@ class TrackingEnv(EnvBase):
                 raise ValueError(f"{name} must be finite and > 0, got {v}")
         if cfg.substeps < 1:
             raise ValueError(f"substeps must be >= 1, got {cfg.substeps}")
+        if cfg.on_divergence not in DIVERGENCE_MODES:
+            raise ValueError(f"unknown on_divergence {cfg.on_divergence!r}; choose one of {DIVERGENCE_MODES}")
         if not (0 <= cfg.uncertainty_pct < 100):
             raise ValueError(f"uncertainty_pct must be in [0, 100), got {cfg.uncertainty_pct}")
         super().__init__(batch_size=torch.Size([cfg.batch_size]), device="cpu")
@@ -210,6 +221,8 @@ class TrackingEnv(EnvBase):
         # the step counters live on a plain object: setting attributes of an EnvBase (an
         # nn.Module) costs ~3 us each, twice a step
         self._clock = _Clock(k=torch.zeros(self.batch_size[0], dtype=torch.long))
+        self.diverged_at = torch.full((self.batch_size[0],), math.inf, dtype=torch.float64)  # on_divergence="hold": when each plant left the box
+        self.divergence: dict[int, dict] = {}  # and, per marked plant, the time, the cause and the state
 
     def sample_params(self, batch: int) -> torch.Tensor:
         """(B, P): every uncertain parameter uniform within +-p % of nominal (seeded)."""
@@ -264,6 +277,8 @@ class TrackingEnv(EnvBase):
             if bool(mask.all()):
                 mask = None
         if mask is None:
+            self.diverged_at = torch.full((self.batch_size[0],), math.inf, dtype=torch.float64)
+            self.divergence = {}
             self._clock.k.zero_()
             self._clock.n = 0
             self._clock.sync = True
@@ -308,6 +323,12 @@ class TrackingEnv(EnvBase):
         if self._clock.faulted:
             u = self.fault.applied(u)
         S, B = self.cfg.substeps, self.batch_size[0]
+        hold = self.cfg.on_divergence == "hold"
+        if hold:
+            held = torch.isfinite(self.diverged_at)  # plants already marked
+            q_before, qd_before = self.backend.q.clone(), self.backend.qd.clone()
+            if bool(held.any()):
+                u = torch.where(held[:, None], 0.0, u)
         for s in range(S):
             if self._dist_table is None:
                 d = None
@@ -319,6 +340,8 @@ class TrackingEnv(EnvBase):
         self._clock.k += 1
         self._clock.n += 1
         q, qd = self.backend.q, self.backend.qd
+        if hold:
+            q, qd = self._hold_diverged(held, q_before, qd_before, commanded)
         if not (float(q.abs().max()) <= self.cfg.max_position and float(qd.abs().max()) <= self.cfg.max_velocity):  # NaN fails too
             if not bool(torch.isfinite(commanded).all()):
                 self._diverged("the action is not finite", u=commanded)
@@ -333,6 +356,25 @@ class TrackingEnv(EnvBase):
             cost = cost + self.cfg.reward_r * commanded.abs().sum(-1, keepdim=True)
         obs["reward"] = torch.exp(-cost)  # eq3.19
         return obs
+
+    def _hold_diverged(self, held, q_before, qd_before, commanded) -> tuple[torch.Tensor, torch.Tensor]:
+        """on_divergence="hold": mark the plants that left the box in this step (time, cause, state) and put every
+        marked plant back at its state before the step, at rest. Returns the plants' (q, q_dot) after that."""
+        q, qd = self.backend.q, self.backend.qd
+        out = ~((q.abs() <= self.cfg.max_position).all(-1) & (qd.abs() <= self.cfg.max_velocity).all(-1))  # NaN counts as out
+        new = out & ~held
+        if bool(new.any()):
+            t = float(self._clock.k[0]) * self.dt
+            for p in new.nonzero().flatten().tolist():
+                finite = bool(torch.isfinite(commanded[p]).all())
+                self.divergence[p] = {"t": t, "what": "the plant state diverged" if finite else "the action is not finite",
+                                      "x": q[p].tolist(), "x_dot": qd[p].tolist(), "u": commanded[p].tolist()}
+            self.diverged_at[new] = t
+        frozen = held | new
+        if bool(frozen.any()):
+            self.backend.set_state(q_before, torch.where(frozen[:, None], 0.0, qd_before), frozen)
+            q, qd = self.backend.q, self.backend.qd
+        return q, qd
 
     def _diverged(self, what: str, **state) -> None:
         """Raise SimulationDiverged naming the time, the offending plants and their state."""

@@ -133,7 +133,7 @@ def _direct_paper(ctx: ChainContext) -> Feedforward:
 
 def _indirect(ctx: ChainContext) -> Feedforward:
     env, cgan, cfg = ctx.env, ctx.cgan, ctx.gains
-    adaptor = ensure_latent_adaptor(cfg.cgan_checkpoint, cgan, stored_data_config(ctx.cgan_meta), env.plant, cfg.indirect)
+    adaptor = ensure_latent_adaptor(cfg.cgan_checkpoint, cgan, stored_data_config(ctx.cgan_meta), env.plant, cfg.indirect, ctx.progress)
     ekf, memory = make_ekf_modules(env.plant, env.nominal.expand(ctx.batch, -1), cfg.ekf, ctx.dt)
     return Feedforward([ekf, make_indirect_latent(adaptor), make_adaptive_cgan_policy(cgan, ctx.dt, cfg.generator_refresh)], [memory],
                        {**ekf_state(env.plant, ctx.batch, cfg.ekf), **adaptive_cgan_state(cgan, ctx.batch)})
@@ -165,7 +165,7 @@ def same_without_disturbance() -> dict[str, str]:
 
 # --- the chain ---------------------------------------------------------------------------------
 
-def chain_context(spec: Controller, env, gains, n_dof: int, z_init: torch.Tensor | None = None) -> ChainContext:
+def chain_context(spec: Controller, env, gains, n_dof: int, z_init: torch.Tensor | None = None, progress: bool = True) -> ChainContext:
     """The builder's context: the CGAN loaded (and checked against the plant's ``n_dof``) for a controller that needs one."""
     cgan = meta = None
     if spec.needs_cgan:
@@ -176,7 +176,7 @@ def chain_context(spec: Controller, env, gains, n_dof: int, z_init: torch.Tensor
             raise ValueError(f"the CGAN {gains.cgan_checkpoint} was trained for {cgan.n_dof} DoF, the plant has {n_dof}")
         if z_init is None:
             z_init = torch.zeros(env.batch_size[0], cgan.cfg.latent_dim, dtype=torch.float64)
-    return ChainContext(env, gains, cgan, z_init, meta, n_dof)
+    return ChainContext(env, gains, cgan, z_init, meta, n_dof, progress)
 
 
 def around_rise(ff: Feedforward, error, rise_cfg: RISEConfig, dt: float) -> tuple[list, RISEConfig]:
@@ -186,24 +186,26 @@ def around_rise(ff: Feedforward, error, rise_cfg: RISEConfig, dt: float) -> tupl
     return [error, *ff.before, make_rise_module(rise_cfg, dt, feedforward=ff.feedforward), *ff.after], rise_cfg
 
 
-def policy_chain(name: str, env: TrackingEnv, cfg: ControllersConfig, z_init: torch.Tensor | None = None) -> tuple[TensorDictSequential, dict]:
+def policy_chain(name: str, env: TrackingEnv, cfg: ControllersConfig, z_init: torch.Tensor | None = None,
+                 progress: bool = True) -> tuple[TensorDictSequential, dict]:
     """The controller ``name`` as a TensorDictSequential (error -> its modules -> RISE -> its
     modules after RISE; see the module docstring) and its carried state, key -> (spec, initial value).
-    ``z_init`` (B, l_z): the latent a CGAN controller starts from (default 0)."""
+    ``z_init`` (B, l_z): the latent a CGAN controller starts from (default 0); ``progress``: a bar for
+    training a part the controller needs (the indirect adaptor)."""
     spec = controller(name)
     n, B, dt = env.plant.n_dof, env.batch_size[0], env.dt
     if cfg.generator_refresh < 1:
         raise ValueError(f"generator_refresh must be >= 1, got {cfg.generator_refresh}")
     if len(cfg.rise.lambda0) != n:
         raise ValueError(f"rise.lambda0 has {len(cfg.rise.lambda0)} entries, the plant has {n} joints")
-    ff = spec.build(chain_context(spec, env, cfg, n, z_init))
+    ff = spec.build(chain_context(spec, env, cfg, n, z_init, progress))
     chain, rise_cfg = around_rise(ff, make_error_module(cfg.rise.lambda0, cfg.rise.lambda1), cfg.rise, dt)
     return TensorDictSequential(*chain), {**ff.state, **rise_state(rise_cfg, n, B)}
 
 
-def make_policy(name: str, env: TrackingEnv, cfg: ControllersConfig) -> tuple[TensorDictSequential, TensorDictPrimer]:
+def make_policy(name: str, env: TrackingEnv, cfg: ControllersConfig, progress: bool = True) -> tuple[TensorDictSequential, TensorDictPrimer]:
     """The controller ``name`` as a TensorDictSequential and the primer of its carried state (see :func:`policy_chain`)."""
-    policy, state = policy_chain(name, env, cfg)
+    policy, state = policy_chain(name, env, cfg, progress=progress)
     return policy, state_primer(state, env.batch_size[0])
 
 
@@ -217,11 +219,11 @@ def best_latent_for(env: TrackingEnv, cgan, params: torch.Tensor | None = None) 
     return z
 
 
-def make_closed_loop(name: str, env: TrackingEnv, cfg: ControllersConfig, fault_detector=None) -> tuple[TransformedEnv, TensorDictSequential]:
+def make_closed_loop(name: str, env: TrackingEnv, cfg: ControllersConfig, fault_detector=None, progress: bool = True) -> tuple[TransformedEnv, TensorDictSequential]:
     """The env with InitTracker and the controller's primers, and the policy; with a
     :class:`~metarl.modules.fault_detector.FaultDetectorConfig`, the discriminator of
     ``cfg.cgan_checkpoint`` watches the applied control (appended after the controller)."""
-    policy, state = policy_chain(name, env, cfg)
+    policy, state = policy_chain(name, env, cfg, progress=progress)
     if fault_detector is not None:
         if cfg.cgan_checkpoint is None:
             raise ValueError("the fault detector needs gains.cgan_checkpoint (its discriminator)")

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import logging
+import math
 from pathlib import Path
 
 import torch
@@ -17,6 +19,8 @@ from metarl.loop.rollout import LOG_KEYS, run_closed_loop
 from metarl.modules.meta_rl import CriticUpdate
 
 SIMULATIONS = ("sim1", "sim2")
+DIVERGED = "diverged_at"  # in run_controller's values under on_divergence="hold": when each plant left the box (inf: it did not)
+log = logging.getLogger(__name__)
 
 
 def simulation_env_config(sim: str, env_cfg: TrackingEnvConfig, load_time: float = 22.0, load_frac: float = 0.25) -> TrackingEnvConfig:
@@ -63,9 +67,9 @@ def run_controller(
     acc = PerformanceAccumulator(metrics, env.dt, env_cfg.events.load_time)
     if engine == "fused":
         trajectory = FusedDirectLoop(env, controllers, name).run(progress=progress, desc=f"{label} (fused)", partial_log_path=partial, log_every=log_every,
-                                                           on_chunk=acc.update)
-        return trajectory, acc.result()
-    closed_loop, policy = make_closed_loop(name, env, controllers, fault_detector)
+                                                                 on_chunk=acc.update)
+        return trajectory, mark_diverged(acc.result(), env, label)
+    closed_loop, policy = make_closed_loop(name, env, controllers, fault_detector, progress)
     if engine == "compiled":
         compile_laws(policy)
     critics = [m for m in policy.modules() if isinstance(m, CriticUpdate) and m.replay.buffer is not None] if replay_history and out_dir is not None else []
@@ -79,7 +83,21 @@ def run_controller(
         held = replay.history.as_dict(slice(None) if history_plants is None else history_plants)
         atomic_save({**held, "p": torch.tensor(replay.size), "gamma": torch.tensor(replay.gamma, dtype=torch.float64),
                      "dt": torch.tensor(env.dt, dtype=torch.float64), "record_every": torch.tensor(critic.cfg.record_every)}, out_dir / f"replay_{label}.pt")
-    return trajectory, acc.result()
+    return trajectory, mark_diverged(acc.result(), env, label)
+
+
+def mark_diverged(values: dict, env: TrackingEnv, label: str) -> dict:
+    """Under on_divergence="hold": the metrics of each plant that left the box set to NaN (the statistics run over
+    the rest) and its time under DIVERGED, with a warning naming the plants, times and states. Otherwise ``values``."""
+    if env.cfg.on_divergence != "hold":
+        return values
+    gone = torch.isfinite(env.diverged_at)
+    out = {m: torch.where(gone.view(-1, *[1] * (v.ndim - 1)), math.nan, v) for m, v in values.items()}
+    out[DIVERGED] = env.diverged_at.clone()
+    for p, d in sorted(env.divergence.items()):
+        log.warning("%s: plant %d left the box at t = %.4f s (%s; x = %s, x_dot = %s); its metrics are excluded", label, p, d["t"], d["what"],
+                    d["x"], d["x_dot"])
+    return out
 
 
 def save_log(trajectory, path: Path, every: int) -> None:

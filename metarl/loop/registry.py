@@ -32,6 +32,8 @@ class ChainContext:
     """that CGAN's checkpoint metadata (its data settings)"""
     n_dof: int = 0
     """the joints (on the spine: its 3 virtual DoF)"""
+    progress: bool = True
+    """show a progress bar for work the builder does (training a cached part)"""
 
     @property
     def batch(self) -> int:

@@ -201,11 +201,28 @@ class FusedDirectLoop:
                     k1 = min((k // R + 1) * R, start + L)
                     direct_steps(k, k1, start, *consts, *carried, buf, status)
                     if status[:, 1].any():
-                        self._diverged(status, buf, start, layout, record, q, qd)
+                        if env.cfg.on_divergence == "hold":
+                            self._hold(status, buf, start, k, k1, q, qd)
+                        else:
+                            self._diverged(status, buf, start, layout, record, q, qd)
                     bar.update(k1 - k)
                     k = k1
                 record.add_chunk(log_columns(buf, layout, wanted))
         return record.result()
+
+    def _hold(self, status, buf, start, k, k1, q, qd) -> None:
+        """on_divergence="hold": mark each plant that stopped (the env's diverged_at and divergence, as the
+        env does) and write NaN into its log rows after the failing step (a stopped plant's rows are not written)."""
+        env, n = self.env, q.shape[1]
+        for p in np.flatnonzero(status[:, 1]):
+            kd = int(status[p, 0])
+            if p not in env.divergence:
+                t = (kd + 1) * env.dt
+                what = "the action is not finite" if status[p, 1] == 1 else "the plant state diverged"
+                env.divergence[int(p)] = {"t": t, "what": what, "x": q[p].tolist(), "x_dot": qd[p].tolist(),
+                                          "u": buf[p, kd - start, 1 + 4 * n : 1 + 5 * n].tolist() if kd >= start else []}
+                env.diverged_at[p] = t
+            buf[p, max(kd + 1, k) - start : k1 - start] = np.nan
 
     def _diverged(self, status, buf, start, layout, record, q, qd) -> None:
         """Keep the log up to the first failing step (its entry holds the control that diverged) and
