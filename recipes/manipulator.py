@@ -40,13 +40,14 @@ from metarl.analysis.metrics import PAPER_TABLE_4, MetricsConfig, adaptation_eff
 from metarl.analysis.plotting import plot_controls, plot_latent, plot_tracking
 from metarl.analysis.run_logging import LoggerConfig, log_run
 from metarl.analysis.sweeps import config_record, recipe_defaults, store_recipe
+from metarl.data.family import outside_family
 from metarl.data.steady_state import SteadyStateDataConfig
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.loop.controllers import CONTROLLERS, ControllersConfig, adaptive_controllers, cgan_controllers, make_policy, same_without_disturbance, tunable_parameters
 from metarl.loop.experiment import DIVERGED, SIMULATIONS, run_jobs, save_log, simulation_env_config, validate_names
 from metarl.loop.fused import resolve_engine
 from metarl.modules.cgan import CGANConfig
-from metarl.training.cgan import CGANTrainConfig, ensure_cgan
+from metarl.training.cgan import CGANTrainConfig, ensure_cgan, load_cgan, stored_data_config
 
 log = logging.getLogger("manipulator")
 
@@ -93,6 +94,8 @@ class ManipulatorRecipe:
     """its optimisation"""
     cgan_cache: str = "checkpoints"
     """folder (relative to where the recipe is started) caching trained CGANs by a hash of their settings"""
+    cgan_family: str = "error"
+    """when the env's plants or reference lie outside the family the CGAN's data was drawn from (metarl.data.family): error (before any work) or warn"""
     simulations: list[str] = field(default_factory=lambda: ["sim1", "sim2"])
     """simulations to run (sim1: payload step, sim2: disturbance eq5.2)"""
     load_time: float = 22.0
@@ -139,6 +142,7 @@ def check(cfg: ManipulatorRecipe) -> dict:
         for name in names:
             if not needs_cgan(name):
                 make_policy(name, env, cfg.gains, cfg.progress)
+    check_family(cfg, [env for env, names, *_ in runs if any(needs_cgan(name) for name in names)])
     if any(needs_cgan(name) for _, names, *_ in runs for name in names) and cfg.gains.cgan_checkpoint is None:
         path = ensure_cgan(cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, to_absolute_path(cfg.cgan_cache), cfg.progress)
         cfg.gains = dataclasses.replace(cfg.gains, cgan_checkpoint=str(path))
@@ -150,6 +154,26 @@ def check(cfg: ManipulatorRecipe) -> dict:
         for name in names:
             resolve_engine(engine, name, env, cfg.gains, history)
     return env_cfgs
+
+
+def check_family(cfg: ManipulatorRecipe, envs: list[TrackingEnv]) -> None:
+    """The envs of the CGAN controllers against the family of the CGAN they will use (the given checkpoint's
+    data, or cgan_data for the one to be trained): an error naming each parameter and range outside it, or
+    with cgan_family=warn a warning."""
+    if cfg.cgan_family not in ("error", "warn"):
+        raise ValueError(f"cgan_family must be error or warn, got {cfg.cgan_family!r}")
+    if not envs:
+        return
+    given = cfg.gains.cgan_checkpoint
+    data, source = (stored_data_config(load_cgan(given)[1]), f"the CGAN {given}") if given else (cfg.cgan_data, "the CGAN of cgan_data")
+    problems = list(dict.fromkeys(p for env in envs for p in outside_family(env, data)))
+    if not problems:
+        return
+    text = f"the env's plants or reference lie outside the family {source} was trained on: " + "; ".join(problems)
+    if cfg.cgan_family == "warn":
+        log.warning("%s (cgan_family=warn: running anyway)", text)
+        return
+    raise ValueError(text + ". Set cgan_data.* to a family that covers them (its CGAN is trained and cached), or cgan_family=warn to run anyway")
 
 
 def population_env_config(env_cfg: TrackingEnvConfig, pop: PopulationConfig) -> TrackingEnvConfig:
@@ -261,8 +285,6 @@ def adaptation_metrics(cfg: ManipulatorRecipe, env_cfg: TrackingEnvConfig, runs:
     with_latent = [name for name, (log, _) in runs.items() if log is not None and name in cgan_controllers()]
     targets = None
     if with_latent:
-        from metarl.training.cgan import load_cgan
-
         targets = LatentTargets(TrackingEnv(env_cfg), load_cgan(cfg.gains.cgan_checkpoint)[0])
         for name in with_latent:
             values[name].update(generator_errors(runs[name][0], targets))

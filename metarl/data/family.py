@@ -1,0 +1,71 @@
+"""Whether an env's plants and reference lie inside the family a CGAN's data was drawn from.
+
+A CGAN only knows the steady-state controls of the plants, friction laws and references of its
+data (:class:`~metarl.data.steady_state.SteadyStateDataConfig`): every uncertain parameter within
++-p % of the data's nominal (the others at it), one of its friction laws, references with offsets
+and amplitudes inside its ranges (or its default reference), its frequency band and harmonics.
+:func:`outside_family` names each way an env leaves that family, so that a run says so before it
+simulates instead of loading a CGAN for another arm without a word. Scheduled events (sim1's
+payload step, faults) are tests of adaptation away from the family and are not checked.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from metarl.data.steady_state import SteadyStateDataConfig, default_coefficients, pad_harmonics
+from metarl.envs import TrackingEnv
+
+
+def outside_family(env: TrackingEnv, data: SteadyStateDataConfig) -> list[str]:
+    """One line per parameter, friction setting or reference feature of ``env`` (its true or drawn plants,
+    ``env.base_params``) outside the family of ``data``, naming the env's value or span and the data's range."""
+    if data.plant != env.cfg.plant:
+        return [f"plant: the env's is {env.cfg.plant!r}, the CGAN's data {data.plant!r}"]
+    problems = []
+    plant = env.plant
+    nominal = plant.nominal_params(1, **data.params)[0]
+    u = data.uncertainty_pct / 100.0
+    for i, name in enumerate(plant.param_names):
+        a, b = (nominal[i] * (1 - u), nominal[i] * (1 + u)) if name in plant.uncertain else (nominal[i], nominal[i])
+        lo, hi = float(min(a, b)), float(max(a, b))
+        tol = 1e-9 * max(1.0, abs(lo), abs(hi))
+        col = env.base_params[:, i]
+        p_lo, p_hi = float(col.min()), float(col.max())
+        if p_lo < lo - tol or p_hi > hi + tol:
+            span = f"{p_lo:.4g}" if p_lo == p_hi else f"[{p_lo:.4g}, {p_hi:.4g}]"
+            problems.append(f"{name}: the env's plants have {span}, the CGAN's data [{lo:.4g}, {hi:.4g}]")
+    friction = env.cfg.friction
+    if friction.law not in data.friction_laws:
+        problems.append(f"friction law: the env's is {friction.law!r}, the CGAN's data {list(data.friction_laws)}")
+    elif friction.law == "tanh" and friction.eps != data.tanh_eps:
+        problems.append(f"tanh friction eps: the env's is {friction.eps:g} rad/s, the CGAN's data {data.tanh_eps:g}")
+    return problems + _reference_problems(env, data)
+
+
+def _reference_problems(env: TrackingEnv, data: SteadyStateDataConfig) -> list[str]:
+    r, ref, n = data.trajectories, env.reference, env.plant.n_dof
+    m = ref.n_harmonics
+    if m <= r.n_harmonics and len(data.reference.offset) == n:  # the data's default reference is in the family whatever the ranges
+        C_def, w_def = default_coefficients(data, n)
+        if w_def == ref.omega and torch.allclose(pad_harmonics(ref.coeffs, r.n_harmonics), C_def, rtol=0.0, atol=1e-12):
+            return []
+    problems = []
+    if m > r.n_harmonics:
+        problems.append(f"reference harmonics: the env's has {m}, the CGAN's data {r.n_harmonics}")
+    if not r.omega_low <= ref.omega <= r.omega_high:
+        problems.append(f"reference omega: the env's is {ref.omega:.4g} rad/s, the CGAN's data [{r.omega_low:.4g}, {r.omega_high:.4g}]")
+    if len(r.offset_low) != n:
+        return problems + [f"reference ranges: the CGAN's data has {len(r.offset_low)} joints, the plant {n}"]
+    C = ref.coeffs
+    for j in range(n):
+        offset = float(C[j, 0]) / 2
+        if not r.offset_low[j] - 1e-12 <= offset <= r.offset_high[j] + 1e-12:
+            problems.append(f"reference offset of joint {j + 1}: the env's is {offset:.4g} rad, the CGAN's data [{r.offset_low[j]:.4g}, {r.offset_high[j]:.4g}]")
+        for k in range(1, min(m, r.n_harmonics) + 1):
+            bound = r.amplitude[j] / k
+            for kind, value in (("cos", float(C[j, k])), ("sin", float(C[j, m + k]))):
+                if abs(value) > bound + 1e-12:
+                    problems.append(f"reference {kind} amplitude of joint {j + 1}, harmonic {k}: the env's is {value:.4g} rad, "
+                                    f"the CGAN's data at most {bound:.4g}")
+    return problems

@@ -1,0 +1,64 @@
+"""The family a CGAN's data covers, against the env's plants and reference (metarl.data.family)."""
+
+import dataclasses
+
+import pytest
+import torch
+
+from metarl.data.family import outside_family
+from metarl.data.steady_state import SteadyStateDataConfig, make_steady_state_data
+from metarl.envs import FrictionConfig, ReferenceConfig, TrackingEnv, TrackingEnvConfig
+from recipe_config import recipe_config, recipe_module
+
+
+def test_the_paper_population_lies_in_the_default_family():
+    data = SteadyStateDataConfig()
+    for cfg in (TrackingEnvConfig(uncertainty_pct=0.0), TrackingEnvConfig(batch_size=40, uncertainty_pct=50.0, seed=3)):
+        assert outside_family(TrackingEnv(cfg), data) == []
+
+
+def test_each_way_out_of_the_family_is_named_with_its_range():
+    data = SteadyStateDataConfig()
+    one = dict(uncertainty_pct=0.0)  # the true plant alone
+    light = outside_family(TrackingEnv(TrackingEnvConfig(params={"m2": 0.2}, **one)), data)
+    assert light == ["m2: the env's plants have 0.2, the CGAN's data [2, 6]"]
+    wide = outside_family(TrackingEnv(TrackingEnvConfig(batch_size=50, uncertainty_pct=70.0, seed=1)), data)
+    assert any(p.startswith("m1: the env's plants have [") and p.endswith("the CGAN's data [3.5, 10.5]") for p in wide)
+    g = outside_family(TrackingEnv(TrackingEnvConfig(params={"g": 9.81}, **one)), data)  # g is not uncertain: the data has 9.8 only
+    assert g == ["g: the env's plants have 9.81, the CGAN's data [9.8, 9.8]"]
+    tanh = outside_family(TrackingEnv(TrackingEnvConfig(friction=FrictionConfig(law="tanh", eps=0.01), **one)), data)
+    assert tanh == ["tanh friction eps: the env's is 0.01 rad/s, the CGAN's data 0.05"]
+    stribeck = outside_family(TrackingEnv(TrackingEnvConfig(friction=FrictionConfig(law="stribeck"), **one)), data)
+    assert stribeck == ["friction law: the env's is 'stribeck', the CGAN's data ['coulomb_viscous', 'tanh']"]
+    ref = ReferenceConfig(offset=[1.5, 0.0], cos=[[0.2], [0.0]], sin=[[0.0], [1.3]], omega=9.0)
+    out = outside_family(TrackingEnv(TrackingEnvConfig(reference=ref, **one)), data)
+    assert out == ["reference omega: the env's is 9 rad/s, the CGAN's data [5.027, 7.54]",
+                   "reference offset of joint 1: the env's is 1.5 rad, the CGAN's data [0.4, 1.2]",
+                   "reference sin amplitude of joint 2, harmonic 1: the env's is 1.3 rad, the CGAN's data at most 1.2"]
+
+
+def test_the_family_is_what_the_data_holds():
+    # an independent check of the ranges: every drawn sample of a small data set lies inside the family the check reports
+    data_cfg = SteadyStateDataConfig(n_samples=300, samples_per_period=32, uncertainty_pct=30.0, params={"m2": 3.0})
+    data = make_steady_state_data(data_cfg)
+    env = TrackingEnv(TrackingEnvConfig(batch_size=300, params={"m2": 3.0}))
+    env.base_params = data["params"].clone()  # the env's plants: the data's own samples
+    assert outside_family(env, data_cfg) == []
+    nudged = data["params"].clone()
+    nudged[0, 1] = 3.0 * 1.3 * 1.01  # m2 just beyond the data's 3 kg + 30 %
+    env.base_params = nudged
+    assert [p.split(":")[0] for p in outside_family(env, data_cfg)] == ["m2"]
+
+
+def test_the_recipe_says_so_before_any_work(tmp_path, monkeypatch, checkpoint):
+    check = recipe_module("manipulator.py").check
+    monkeypatch.chdir(tmp_path)
+    light = ["env.params={m2: 0.2}", "population.n_plants=0", f"cgan_cache={tmp_path / 'cache'}"]
+    with pytest.raises(ValueError, match=r"outside the family the CGAN of cgan_data was trained on: m2: the env's plants have 0.2, the CGAN's data \[2, 6\]"):
+        check(recipe_config("manipulator.py", "manipulator", light))
+    assert not (tmp_path / "cache").exists() or not list((tmp_path / "cache").glob("*.pt"))  # before training a CGAN
+    given = [*light, f"gains.cgan_checkpoint={checkpoint}"]
+    with pytest.raises(ValueError, match=f"outside the family the CGAN {checkpoint} was trained on: m2"):
+        check(recipe_config("manipulator.py", "manipulator", given))
+    check(recipe_config("manipulator.py", "manipulator", [*given, "cgan_family=warn", "controllers=[rise,cgan_z0]"]))  # warned, and on
+    check(recipe_config("manipulator.py", "manipulator", [*given, "controllers=[rise,baseline]"]))  # no CGAN controller: no check
