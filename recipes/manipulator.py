@@ -39,8 +39,8 @@ from metarl.analysis.adaptation_metrics import ERROR_TIMES, LatentTargets, gener
 from metarl.analysis.metrics import PAPER_TABLE_4, MetricsConfig, adaptation_efficiency, markdown_table, median_table, summarize, summarize_median, write_json
 from metarl.analysis.plotting import plot_controls, plot_latent, plot_tracking
 from metarl.analysis.run_logging import LoggerConfig, log_run
-from metarl.analysis.sweeps import config_record, recipe_defaults, store_recipe
-from metarl.data.family import outside_family
+from metarl.analysis.sweeps import config_record, explicit_fields, recipe_defaults, store_recipe
+from metarl.data.family import covering_data, outside_family
 from metarl.data.steady_state import SteadyStateDataConfig
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.loop.controllers import CONTROLLERS, ControllersConfig, adaptive_controllers, cgan_controllers, make_policy, same_without_disturbance, tunable_parameters
@@ -94,6 +94,8 @@ class ManipulatorRecipe:
     """its optimisation"""
     cgan_cache: str = "checkpoints"
     """folder (relative to where the recipe is started) caching trained CGANs by a hash of their settings"""
+    cgan_data_follows_env: bool = True
+    """the CGAN's data follows the env's nominal plant, friction and reference (metarl.data.family.covering_data) in every cgan_data field not set on the command line"""
     cgan_family: str = "error"
     """when the env's plants or reference lie outside the family the CGAN's data was drawn from (metarl.data.family): error (before any work) or warn"""
     simulations: list[str] = field(default_factory=lambda: ["sim1", "sim2"])
@@ -122,9 +124,10 @@ METRICS = ["IAE", "CE", "IAR", "J_p", "recovery_s"]
 POPULATION_LOG_EVERY = 100  # control periods between the population's logged entries (z(t) for the Gen(z) errors)
 
 
-def check(cfg: ManipulatorRecipe) -> dict:
+def check(cfg: ManipulatorRecipe, explicit: frozenset[str] = frozenset()) -> dict:
     """Validate everything before simulating: names, gains, env configs, controller chains
-    (training and caching the CGAN first if a cgan_* controller needs one)."""
+    (training and caching the CGAN first if a cgan_* controller needs one). ``explicit``: the cgan_data
+    fields set on the command line (kept when the data follow the env)."""
     validate_names(cfg.controllers, CONTROLLERS, "controllers")
     pop = cfg.population
     if pop.n_plants < 0 or not 0 <= pop.uncertainty_pct < 100:
@@ -142,7 +145,10 @@ def check(cfg: ManipulatorRecipe) -> dict:
         for name in names:
             if not needs_cgan(name):
                 make_policy(name, env, cfg.gains, cfg.progress)
-    check_family(cfg, [env for env, names, *_ in runs if any(needs_cgan(name) for name in names)])
+    cgan_envs = [env for env, names, *_ in runs if any(needs_cgan(name) for name in names)]
+    if cgan_envs and cfg.cgan_data_follows_env and cfg.gains.cgan_checkpoint is None:
+        cfg.cgan_data = covering_data(cfg.cgan_data, [env.cfg for env in cgan_envs], explicit)
+    check_family(cfg, cgan_envs)
     if any(needs_cgan(name) for _, names, *_ in runs for name in names) and cfg.gains.cgan_checkpoint is None:
         path = ensure_cgan(cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, to_absolute_path(cfg.cgan_cache), cfg.progress)
         cfg.gains = dataclasses.replace(cfg.gains, cgan_checkpoint=str(path))
@@ -325,8 +331,8 @@ def divergence_text(diverged: dict, n_plants: int) -> str:
             + "\n".join(rows) + "\n")
 
 
-def run(cfg: ManipulatorRecipe, out: Path) -> dict:
-    env_cfgs = check(cfg)
+def run(cfg: ManipulatorRecipe, out: Path, explicit: frozenset[str] = frozenset()) -> dict:
+    env_cfgs = check(cfg, explicit)
     out.mkdir(parents=True, exist_ok=True)
     results, raw = {}, {}
     common = dict(controllers=cfg.gains, metrics=cfg.metrics, progress=cfg.progress, out_dir=out)
@@ -392,7 +398,8 @@ def run(cfg: ManipulatorRecipe, out: Path) -> dict:
 
 @hydra.main(version_base=None, config_name="manipulator")
 def main(cfg) -> None:
-    run(OmegaConf.to_object(cfg), Path(HydraConfig.get().runtime.output_dir))
+    hydra_cfg = HydraConfig.get()
+    run(OmegaConf.to_object(cfg), Path(hydra_cfg.runtime.output_dir), explicit_fields(hydra_cfg.overrides.task, "cgan_data"))
 
 
 if __name__ == "__main__":

@@ -54,11 +54,44 @@ def test_the_recipe_says_so_before_any_work(tmp_path, monkeypatch, checkpoint):
     check = recipe_module("manipulator.py").check
     monkeypatch.chdir(tmp_path)
     light = ["env.params={m2: 0.2}", "population.n_plants=0", f"cgan_cache={tmp_path / 'cache'}"]
-    with pytest.raises(ValueError, match=r"outside the family the CGAN of cgan_data was trained on: m2: the env's plants have 0.2, the CGAN's data \[2, 6\]"):
-        check(recipe_config("manipulator.py", "manipulator", light))
+    message = r"outside the family the CGAN of cgan_data was trained on: m2: the env's plants have 0.2, the CGAN's data \[2, 6\]"
+    with pytest.raises(ValueError, match=message):
+        check(recipe_config("manipulator.py", "manipulator", [*light, "cgan_data_follows_env=false"]))
+    with pytest.raises(ValueError, match=message):  # cgan_data.params given on the command line: kept, not followed
+        check(recipe_config("manipulator.py", "manipulator", light), explicit=frozenset({"params"}))
     assert not (tmp_path / "cache").exists() or not list((tmp_path / "cache").glob("*.pt"))  # before training a CGAN
     given = [*light, f"gains.cgan_checkpoint={checkpoint}"]
     with pytest.raises(ValueError, match=f"outside the family the CGAN {checkpoint} was trained on: m2"):
         check(recipe_config("manipulator.py", "manipulator", given))
     check(recipe_config("manipulator.py", "manipulator", [*given, "cgan_family=warn", "controllers=[rise,cgan_z0]"]))  # warned, and on
     check(recipe_config("manipulator.py", "manipulator", [*given, "controllers=[rise,baseline]"]))  # no CGAN controller: no check
+
+
+def test_the_data_follow_the_env_and_leave_the_paper_arm_as_it_was():
+    from metarl.analysis.sweeps import explicit_fields
+    from metarl.data.family import covering_data
+    from metarl.io import settings_hash
+
+    data = SteadyStateDataConfig(n_samples=40000)
+    paper = covering_data(data, [TrackingEnvConfig(uncertainty_pct=0.0), TrackingEnvConfig(uncertainty_pct=50.0)])
+    assert paper == data and settings_hash(dataclasses.asdict(paper)) == settings_hash(dataclasses.asdict(data))  # the cached CGAN stays valid
+    other = TrackingEnvConfig(uncertainty_pct=0.0, params={"m2": 0.2, "g": 9.81}, friction=FrictionConfig(law="tanh", eps=0.01),
+                              reference=ReferenceConfig(offset=[1.6, -0.3], cos=[[0.1, 0.05], [0.0, 0.0]], sin=[[0.0, 0.0], [0.3, 0.0]], omega=3.0))
+    pop = dataclasses.replace(other, batch_size=30, uncertainty_pct=60.0, seed=2)
+    assert len(outside_family(TrackingEnv(pop), data)) >= 5  # m2, g, tanh eps, omega, offset, harmonics ...
+    follow = covering_data(data, [other, pop])
+    assert follow.params == {"m2": 0.2, "g": 9.81} and follow.tanh_eps == 0.01 and follow.uncertainty_pct == 60.0 and follow.reference == other.reference
+    r = follow.trajectories
+    assert r.n_harmonics == 2 and r.offset_low == pytest.approx([1.2, -0.7]) and r.offset_high == pytest.approx([2.0, 0.1])
+    assert r.omega_low == pytest.approx(0.8 * 3.0) and r.omega_high == pytest.approx(1.2 * 3.0)
+    assert outside_family(TrackingEnv(other), follow) == [] and outside_family(TrackingEnv(pop), follow) == []
+    # the data drawn from the followed config hold the env's reference and plants (an independent look at the samples)
+    small = make_steady_state_data(dataclasses.replace(follow, n_samples=200, samples_per_period=32))
+    m2 = small["params"][:, TrackingEnv(other).plant.param_names.index("m2")]
+    assert 0.2 * 0.4 - 1e-12 <= float(m2.min()) and float(m2.max()) <= 0.2 * 1.6 + 1e-12
+    assert torch.allclose(small["x_coeffs"][0], TrackingEnv(other).reference.coeffs) and float(small["omega"][0]) == 3.0
+    # a field set on the command line is kept
+    kept = covering_data(dataclasses.replace(data, params={"m2": 4.0}), [other], explicit_fields(["cgan_data.params={m2: 4.0}", "env.t_final=3"], "cgan_data"))
+    assert kept.params == {"m2": 4.0} and kept.tanh_eps == 0.01
+    assert explicit_fields(["+cgan_data.trajectories.omega_low=5", "cgan_data.seed=3", "cgan_model.hidden=8"], "cgan_data") == {"trajectories", "seed"}
+    assert covering_data(data, [other], explicit_fields(["cgan_data={}"], "cgan_data")) == data

@@ -62,6 +62,19 @@ def recipe_defaults() -> list:
     return ["_self_", {"override hydra/launcher": "joblib"}]
 
 
+def explicit_fields(overrides, group: str) -> frozenset[str]:
+    """The fields of the config group ``group`` (e.g. "cgan_data") that command-line ``overrides`` ("key=value",
+    Hydra's task overrides, + and ~ prefixes allowed) set: "cgan_data.trajectories.omega_low=5" gives "trajectories"."""
+    out = set()
+    for item in overrides:
+        key = item.split("=", 1)[0].lstrip("+~")
+        if key == group:
+            return frozenset({"*"})
+        if key.startswith(group + "."):
+            out.add(key[len(group) + 1 :].split(".", 1)[0])
+    return frozenset(out)
+
+
 def store_recipe(name: str, recipe: type) -> None:
     """Register a recipe's config class with Hydra under ``name``, its free-form dicts (e.g.
     ``env.params``: plant parameters by name) open to new keys, so that ``env.params={m2: 5.0}`` and

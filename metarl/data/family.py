@@ -7,14 +7,18 @@ and amplitudes inside its ranges (or its default reference), its frequency band 
 :func:`outside_family` names each way an env leaves that family, so that a run says so before it
 simulates instead of loading a CGAN for another arm without a word. Scheduled events (sim1's
 payload step, faults) are tests of adaptation away from the family and are not checked.
+:func:`covering_data` makes a data config follow an env instead.
 """
 
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 
-from metarl.data.steady_state import SteadyStateDataConfig, default_coefficients, pad_harmonics
-from metarl.envs import TrackingEnv
+from metarl.data.steady_state import SteadyStateDataConfig, TrajectoryRanges, default_coefficients, pad_harmonics
+from metarl.envs import ReferenceConfig, TrackingEnv, TrackingEnvConfig
+from metarl.fourier import from_offset_cos_sin
 
 
 def outside_family(env: TrackingEnv, data: SteadyStateDataConfig) -> list[str]:
@@ -69,3 +73,58 @@ def _reference_problems(env: TrackingEnv, data: SteadyStateDataConfig) -> list[s
                     problems.append(f"reference {kind} amplitude of joint {j + 1}, harmonic {k}: the env's is {value:.4g} rad, "
                                     f"the CGAN's data at most {bound:.4g}")
     return problems
+
+
+def covering_data(data: SteadyStateDataConfig, envs: list[TrackingEnvConfig], explicit: frozenset[str] = frozenset()) -> SteadyStateDataConfig:
+    """``data`` made to follow the envs' nominal plant, friction and reference (the first env's; every env's
+    uncertainty), except the fields named in ``explicit`` (set by the user; "trajectories" covers its ranges):
+
+    - ``plant``, ``params`` (the nominal's overrides) and ``reference`` (the data's default trajectory) are the env's;
+    - ``uncertainty_pct`` is the largest of the data's and the envs';
+    - the env's friction law joins ``friction_laws`` when it is not among them, and for tanh ``tanh_eps`` is the env's;
+    - when the env's reference lies outside ``trajectories``, the ranges are centred on it: offsets at the env's
+      with the data's half-widths, amplitudes and harmonics enough for it, the band of omega scaled to its omega.
+
+    On the paper's arm and reference this is ``data`` unchanged (tested), so its cached CGAN stays valid."""
+    env = envs[0]
+    keep = lambda name: name in explicit or "*" in explicit  # noqa: E731 ("*": the whole group was given)
+    out = dataclasses.replace(data)
+    if not keep("plant"):
+        out.plant = env.plant
+    if not keep("params"):
+        out.params = dict(env.params)
+    if not keep("uncertainty_pct"):
+        out.uncertainty_pct = max([data.uncertainty_pct, *(e.uncertainty_pct for e in envs)])
+    law = env.friction.law
+    if not keep("friction_laws") and law not in data.friction_laws:
+        out.friction_laws = [*data.friction_laws, law]
+    if not keep("tanh_eps") and law == "tanh":
+        out.tanh_eps = env.friction.eps
+    if not keep("reference"):
+        out.reference = dataclasses.replace(env.reference)
+    if not keep("trajectories"):
+        out.trajectories = _ranges_around(data.trajectories, env.reference, data.reference.omega)
+    return out
+
+
+def _ranges_around(r: TrajectoryRanges, ref: ReferenceConfig, omega_mid: float) -> TrajectoryRanges:
+    """``r`` if the reference ``ref`` lies inside it, else ``r`` centred on ``ref`` (see covering_data)."""
+    C = from_offset_cos_sin(ref.offset, ref.cos, ref.sin)
+    n, m = C.shape[0], (C.shape[1] - 1) // 2
+    k = torch.arange(1, m + 1, dtype=torch.float64)
+    offsets = [float(C[j, 0]) / 2 for j in range(n)]
+    needed = [float(max((C[j, 1 : m + 1].abs() * k).max(), (C[j, m + 1 :].abs() * k).max())) if m else 0.0 for j in range(n)]
+    inside = (len(r.offset_low) == n and m <= r.n_harmonics and r.omega_low <= ref.omega <= r.omega_high
+              and all(r.offset_low[j] <= offsets[j] <= r.offset_high[j] and needed[j] <= r.amplitude[j] for j in range(n)))
+    if inside:
+        return dataclasses.replace(r)
+    if len(r.offset_low) != n:  # another plant's ranges: keep their average half-width and amplitude per joint
+        half = [sum(h - lo for lo, h in zip(r.offset_low, r.offset_high)) / (2 * len(r.offset_low))] * n
+        amp = [max(r.amplitude)] * n
+    else:
+        half = [(h - lo) / 2 for lo, h in zip(r.offset_low, r.offset_high)]
+        amp = list(r.amplitude)
+    scale = ref.omega / omega_mid
+    return dataclasses.replace(r, n_harmonics=max(r.n_harmonics, m), offset_low=[o - h for o, h in zip(offsets, half)],
+                               offset_high=[o + h for o, h in zip(offsets, half)], amplitude=[max(a, x) for a, x in zip(amp, needed)],
+                               omega_low=r.omega_low * scale, omega_high=r.omega_high * scale)
