@@ -213,7 +213,7 @@ class SpineEnv(EnvBase):
 
     # --- dynamics ---------------------------------------------------------------------------
     def _set_clock(self, k: int, load_on: bool) -> None:
-        """The step index and the load flag, set past nn.Module.__setattr__ (~3 us per assignment)."""
+        """The step index and the load flag, set past nn.Module.__setattr__ (its bookkeeping costs more than the assignment)."""
         object.__setattr__(self, "_k", k)
         object.__setattr__(self, "_load_on", load_on)
 

@@ -90,7 +90,7 @@ DIVERGENCE_MODES = ("raise", "hold")
 def flat_to_tensordict(flat: dict, batch_size: torch.Size) -> TensorDict:
     """A flat dict keyed like a spec (nested keys as 2-tuples) as a TensorDict.
 
-    TensorDict._new_unsafe skips per-entry validation (~20 us a step for B = 1): the envs build
+    TensorDict._new_unsafe skips per-entry validation (most of a step at B = 1 otherwise): the envs build
     every entry with the spec's shape and dtype (check_env_specs is tested)."""
     new = TensorDict._new_unsafe
     groups: dict = {}

@@ -15,8 +15,8 @@ torch module (metarl.modules)             compiled form (here)
 ``cgan_policy.AdaptiveCGANPolicy``        :class:`CompiledAdaptiveCGANPolicy` (:func:`.law_kernels.held_generator_output`)
 ========================================  ===========================================================
 
-A compiled law loops over the plants: for a few plants it saves the ~2-5 us of dispatch of each of
-a law's tens of small tensor operations, for many torch's vectorised kernels win (BENCHMARKS.md).
+A compiled law loops over the plants: for a few plants it saves the dispatch of each of a law's tens
+of small tensor operations, for many torch's vectorised kernels win (BENCHMARKS.md).
 :func:`compile_laws` swaps them into a built chain; ``engine="auto"`` does so below
 :data:`COMPILED_BELOW` plants where the whole loop is not fused (:func:`metarl.loop.fused.resolve_engine`).
 """
