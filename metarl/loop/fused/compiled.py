@@ -53,6 +53,7 @@ class CompiledCGAN(CGAN):
         """A copy of ``cgan`` (same sizes, weights and standardisation) in eval mode."""
         compiled = cls(cgan.cfg, cgan.n_dof, cgan.n_x, cgan.n_u)
         compiled.load_state_dict(cgan.state_dict())
+        object.__setattr__(compiled, "constants", compiled.kernel_constants())  # numpy views: in-place updates of the weights show through
         return compiled.eval()
 
     def generate_with_jacobian(self, z, x_coeffs, omega):
@@ -60,7 +61,7 @@ class CompiledCGAN(CGAN):
         if h.ndim != 2 or h.shape[0] >= GENERATOR_BELOW or torch.is_grad_enabled():
             return super().generate_with_jacobian(z, x_coeffs, omega)
         lz, shape = self.cfg.latent_dim, (self.n_dof, 2 * self.n_u + 1)
-        out, jac = generator_with_tangents(h.numpy(), lz, *self.kernel_constants())
+        out, jac = generator_with_tangents(h.numpy(), lz, *self.constants)
         return torch.from_numpy(out).view(-1, *shape), torch.from_numpy(jac).view(-1, *shape, lz)
 
 
