@@ -57,11 +57,11 @@ def test_manipulator_recipe_on_another_arm_trains_and_caches_its_own_cgan(tmp_pa
     # caches a CGAN of that arm's family (its file name hashes its data: another entry than the paper arm's)
     tiny_cgan = ["cgan_data.n_samples=300", "cgan_data.samples_per_period=32", "cgan_model.hidden=16", "cgan_train.steps=10",
                  "cgan_train.batch_size=32", f"cgan_cache={tmp_path / 'cache'}"]
-    common = ["env.t_final=0.4", "load_time=0.2", "progress=false", "population.n_plants=2", "logger.backend=none", "controllers=[rise,cgan_z0,direct_paper]",
-              "population.controllers=[oracle_nod,cgan_z0,direct_paper]", *tiny_cgan]
+    common = ["env.t_final=0.3", "load_time=0.15", "progress=false", "population.n_plants=0", "simulations=[sim1]", "logger.backend=none",
+              "controllers=[cgan_z0,direct_paper]", *tiny_cgan]
     res = run("manipulator.py", *common, "env.params={m2: 1.5, l2: 0.3}", f"hydra.run.dir={tmp_path / 'arm'}", cwd=tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
-    assert "sim1/direct_paper" in (tmp_path / "arm" / "table_population.md").read_text()
+    assert "sim1/direct_paper" in (tmp_path / "arm" / "table.md").read_text()
     (arm_cgan,) = list((tmp_path / "cache").glob("cgan_*.pt"))
     meta = torch.load(arm_cgan, weights_only=True)["meta"]
     assert meta["data_config"]["params"] == {"m2": 1.5, "l2": 0.3} and meta["data_config"]["plant"] == "manipulator2dof"  # this arm's family

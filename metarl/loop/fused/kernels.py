@@ -261,7 +261,54 @@ def control_scratch(n, lz, lc, nc):
             np.empty(lc), np.empty(n), np.empty(lz), np.empty((lc, lc)), np.empty(lc), np.empty(lc), np.empty(lc))
 
 
-@njit(cache=True, parallel=True, fastmath=FAST)
+@njit(cache=True, fastmath=FAST)
+def plant_steps(p, k0, k1, log_start, dt, h, substeps, ref, dist, load_step, pre, post, friction, accel, phis,
+                l0, l1, z_init, eq414, bound, kp, ki, kb, zero_u0,
+                gamma_t, q_w, r_w, gamma, eta_v, p_size, rec_every, mon_every, residual, cols, eta_w, has_ff, adaptive, max_pos, max_vel,
+                q, qd, nu, u0, v, a_prev, b, M, lam, count, w, integral, e0, c_hold, j_hold, z_hold,
+                ra, rg, rad, rr, log, status):
+    """Steps k0 .. k1 - 1 of plant ``p`` (see :func:`direct_steps`; ``phis`` (k1 - k0, n_c) the TFS kernel at those steps)."""
+    n = q.shape[1]
+    lz, lc, nc = w.shape[1], v.shape[1], c_hold.shape[2]
+    law, eps, ratio, vs = int(friction[0]), friction[1], friction[2], friction[3]
+    # per-plant views made once (a view per step costs a reference count, shared by the threads)
+    qp, qdp, pre_p, post_p, logp = q[p], qd[p], pre[p], post[p], log[p]
+    gains = (l0, l1, z_init[p], eq414, bound, kp, ki, kb, zero_u0, gamma_t, q_w, r_w, gamma, eta_v, p_size, rec_every, mon_every, residual,
+             cols, eta_w, has_ff, adaptive)
+    state = (nu[p], u0[p], v[p], a_prev[p], b[p], M[p], w[p], integral[p], e0[p], c_hold[p], j_hold[p], z_hold[p], ra[p], rg[p], rad[p], rr[p],
+             lam[p], count[p])
+    scratch = control_scratch(n, lz, lc, nc)
+    act, xd, xdd, d, phi = np.empty(n), np.empty(n), np.empty(n), np.zeros(n), np.empty(nc)
+    tau, qdd = np.empty(n), np.empty(n)
+    for k in range(k0, k1):
+        if status[p, 1] != 0:
+            break
+        for j in range(n):
+            xd[j], xdd[j] = ref[k, 0, j], ref[k, 1, j]
+        for c in range(nc):
+            phi[c] = phis[k - k0, c]
+        finite = direct_control(k, dt, qp, qdp, xd, xdd, phi, gains, state, scratch, act, logp, k - log_start)
+        loaded = load_step >= 0 and k >= load_step
+        for s in range(substeps):
+            if dist.shape[0] > 0:
+                for j in range(n):
+                    d[j] = dist[k * substeps + s, j]
+            plant_step(qp, qdp, act, d, post_p if loaded else pre_p, h, law, eps, ratio, vs, accel, tau, qdd)
+        for j in range(n):  # TrackingEnv.advance's check (NaN fails too)
+            if not (abs(qp[j]) <= max_pos and abs(qdp[j]) <= max_vel):
+                status[p, 0], status[p, 1] = k, 2 if finite else 1
+
+
+@njit(cache=True, fastmath=FAST)
+def step_phis(k0, k1, dt, omega, n_u, nc):
+    """The TFS kernel Phi(t_k) (k1 - k0, n_c) of steps k0 .. k1 - 1."""
+    phis = np.empty((k1 - k0, nc))
+    for i in range(k1 - k0):
+        tfs_phi((k0 + i) * dt, omega, n_u, phis[i])
+    return phis
+
+
+@njit(cache=True, parallel=True)
 def direct_steps(k0, k1, log_start, dt, h, substeps, ref, dist, load_step, pre, post, friction, accel,
                  l0, l1, z_init, eq414, bound, omega, n_u, kp, ki, kb, zero_u0,
                  gamma_t, q_w, r_w, gamma, eta_v, p_size, rec_every, mon_every, residual, cols, eta_w, has_ff, adaptive, max_pos, max_vel,
@@ -271,41 +318,26 @@ def direct_steps(k0, k1, log_start, dt, h, substeps, ref, dist, load_step, pre, 
     direct controller (``has_ff``, ``adaptive``) or RISE alone (neither), in place on the carried
     state; row k - log_start of ``log`` (B, L, W) gets step k's entry. A plant whose state leaves the
     box (or turns non-finite) stops with ``status[p]`` = (its step, 1 if the action was not finite
-    else 2); 0 in ``status[p, 1]`` = running."""
-    B, n = q.shape
-    lz, lc, nc = w.shape[1], v.shape[1], c_hold.shape[2]
-    law, eps, ratio, vs = int(friction[0]), friction[1], friction[2], friction[3]
-    m = k1 - k0
-    phis = np.empty((m, nc))
-    for i in range(m):
-        tfs_phi((k0 + i) * dt, omega, n_u, phis[i])
-    for p in prange(B):
-        # per-plant views made once (a view per step costs a reference count, shared by the threads)
-        qp, qdp, pre_p, post_p, logp = q[p], qd[p], pre[p], post[p], log[p]
-        gains = (l0, l1, z_init[p], eq414, bound, kp, ki, kb, zero_u0, gamma_t, q_w, r_w, gamma, eta_v, p_size, rec_every, mon_every, residual,
-                 cols, eta_w, has_ff, adaptive)
-        state = (nu[p], u0[p], v[p], a_prev[p], b[p], M[p], w[p], integral[p], e0[p], c_hold[p], j_hold[p], z_hold[p], ra[p], rg[p], rad[p], rr[p],
-                 lam[p], count[p])
-        scratch = control_scratch(n, lz, lc, nc)
-        act, xd, xdd, d, phi = np.empty(n), np.empty(n), np.empty(n), np.zeros(n), np.empty(nc)
-        tau, qdd = np.empty(n), np.empty(n)
-        for k in range(k0, k1):
-            if status[p, 1] != 0:
-                break
-            for j in range(n):
-                xd[j], xdd[j] = ref[k, 0, j], ref[k, 1, j]
-            for c in range(nc):
-                phi[c] = phis[k - k0, c]
-            finite = direct_control(k, dt, qp, qdp, xd, xdd, phi, gains, state, scratch, act, logp, k - log_start)
-            loaded = load_step >= 0 and k >= load_step
-            for s in range(substeps):
-                if dist.shape[0] > 0:
-                    for j in range(n):
-                        d[j] = dist[k * substeps + s, j]
-                plant_step(qp, qdp, act, d, post_p if loaded else pre_p, h, law, eps, ratio, vs, accel, tau, qdd)
-            for j in range(n):  # TrackingEnv.advance's check (NaN fails too)
-                if not (abs(qp[j]) <= max_pos and abs(qdp[j]) <= max_vel):
-                    status[p, 0], status[p, 1] = k, 2 if finite else 1
+    else 2); 0 in ``status[p, 1]`` = running. The plants are split over the cores (:func:`direct_steps_serial`: one core)."""
+    phis = step_phis(k0, k1, dt, omega, n_u, c_hold.shape[2])
+    for p in prange(q.shape[0]):
+        plant_steps(p, k0, k1, log_start, dt, h, substeps, ref, dist, load_step, pre, post, friction, accel, phis, l0, l1, z_init, eq414, bound,
+                    kp, ki, kb, zero_u0, gamma_t, q_w, r_w, gamma, eta_v, p_size, rec_every, mon_every, residual, cols, eta_w, has_ff, adaptive,
+                    max_pos, max_vel, q, qd, nu, u0, v, a_prev, b, M, lam, count, w, integral, e0, c_hold, j_hold, z_hold, ra, rg, rad, rr, log, status)
+
+
+@njit(cache=True)
+def direct_steps_serial(k0, k1, log_start, dt, h, substeps, ref, dist, load_step, pre, post, friction, accel,
+                        l0, l1, z_init, eq414, bound, omega, n_u, kp, ki, kb, zero_u0,
+                        gamma_t, q_w, r_w, gamma, eta_v, p_size, rec_every, mon_every, residual, cols, eta_w, has_ff, adaptive, max_pos, max_vel,
+                        q, qd, nu, u0, v, a_prev, b, M, lam, count, w, integral, e0, c_hold, j_hold, z_hold,
+                        ra, rg, rad, rr, log, status):
+    """:func:`direct_steps` on one core, for one plant: a parallel region's launch with a cfunc argument costs more than the steps."""
+    phis = step_phis(k0, k1, dt, omega, n_u, c_hold.shape[2])
+    for p in range(q.shape[0]):
+        plant_steps(p, k0, k1, log_start, dt, h, substeps, ref, dist, load_step, pre, post, friction, accel, phis, l0, l1, z_init, eq414, bound,
+                    kp, ki, kb, zero_u0, gamma_t, q_w, r_w, gamma, eta_v, p_size, rec_every, mon_every, residual, cols, eta_w, has_ff, adaptive,
+                    max_pos, max_vel, q, qd, nu, u0, v, a_prev, b, M, lam, count, w, integral, e0, c_hold, j_hold, z_hold, ra, rg, rad, rr, log, status)
 
 
 @njit(cache=True)

@@ -30,7 +30,7 @@ from metarl.data.steady_state import pad_harmonics
 from metarl.envs import SimulationDiverged, TrackingEnv
 from metarl.loop.controllers import policy_chain
 from metarl.loop.fused.compiled import COMPILED_BELOW, COMPILED_Z_LAWS, CompiledCGAN
-from metarl.loop.fused.kernels import FRICTION_CODES, direct_steps, latent_at
+from metarl.loop.fused.kernels import FRICTION_CODES, direct_steps, direct_steps_serial, latent_at
 from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy
 from metarl.modules.error import FilteredError
@@ -190,6 +190,7 @@ class FusedDirectLoop:
                   float(env.reference.omega), cgan.n_u if self.adaptive else 0, *ctl.rise, *ctl.critic, self.adaptive, self.adaptive,
                   float(env.cfg.max_position), float(env.cfg.max_velocity))
         carried = (q, qd, *state)
+        steps = direct_steps if B > 1 else direct_steps_serial  # one plant: no parallel region to launch
         k = 0
         with closed_loop_run(B, T, desc, progress, partial_log_path, lambda: record) as bar:
             while k < T:
@@ -199,7 +200,7 @@ class FusedDirectLoop:
                     if self.adaptive and k % R == 0:
                         refresh(cgan, ctl, k, ref, q, qd, state, x_coeffs, omega)
                     k1 = min((k // R + 1) * R, start + L)
-                    direct_steps(k, k1, start, *consts, *carried, buf, status)
+                    steps(k, k1, start, *consts, *carried, buf, status)
                     if status[:, 1].any():
                         if env.cfg.on_divergence == "hold":
                             self._hold(status, buf, start, k, k1, q, qd)
