@@ -223,6 +223,7 @@ class TrackingEnv(EnvBase):
         self._clock = _Clock(k=torch.zeros(self.batch_size[0], dtype=torch.long))
         self.diverged_at = torch.full((self.batch_size[0],), math.inf, dtype=torch.float64)  # on_divergence="hold": when each plant left the box
         self.divergence: dict[int, dict] = {}  # and, per marked plant, the time, the cause and the state
+        self._hold = self.cfg.on_divergence == "hold"
 
     def sample_params(self, batch: int) -> torch.Tensor:
         """(B, P): every uncertain parameter uniform within +-p % of nominal (seeded)."""
@@ -323,7 +324,7 @@ class TrackingEnv(EnvBase):
         if self._clock.faulted:
             u = self.fault.applied(u)
         S, B = self.cfg.substeps, self.batch_size[0]
-        hold = self.cfg.on_divergence == "hold"
+        hold = self._hold
         if hold:
             held = torch.isfinite(self.diverged_at)  # plants already marked
             q_before, qd_before = self.backend.q.clone(), self.backend.qd.clone()

@@ -72,9 +72,10 @@ class CompiledLatent(nn.Module):
     def __init__(self, law: LatentFromAdaptor):
         super().__init__()
         self.law, self.k = law, law.kernel_constants()
+        self.kernel_has_law = law.law in COMPILED_Z_LAWS
 
     def forward(self, e, is_init, w, integral, e0):
-        if self.k.z_init.shape[0] != e.shape[0] or self.law.law not in COMPILED_Z_LAWS:  # the torch law: it broadcasts one z_init
+        if self.k.z_init.shape[0] != e.shape[0] or not self.kernel_has_law:  # the torch law: it broadcasts one z_init
             return self.law(e, is_init, w, integral, e0)
         return _tensors(*latent_step(self.k.z_init, *(as_numpy(x) for x in (e, is_init, w, integral, e0)), self.k.eq414, self.k.bound))
 
