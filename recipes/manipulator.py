@@ -39,7 +39,7 @@ from metarl.agents.networks import RecurrentConfig
 from metarl.agents.residual_env import ResidualEnvConfig
 from metarl.agents.sac import SACConfig
 from metarl.agents.store import ensure_agent
-from metarl.analysis.adaptation_metrics import ERROR_TIMES, LatentTargets, generator_errors
+from metarl.analysis.adaptation_metrics import ERROR_TIMES, LatentTargets, generator_errors, latent_settle_time
 from metarl.analysis.metrics import PAPER_TABLE_4, MetricsConfig, adaptation_efficiency, markdown_table, median_table, summarize, summarize_median, write_json
 from metarl.analysis.plotting import plot_controls, plot_latent, plot_tracking
 from metarl.analysis.run_logging import LoggerConfig, log_run
@@ -274,7 +274,7 @@ def latent_targets(targets: LatentTargets, t_final: float) -> dict:
 def adaptation_rows(metrics: MetricsConfig) -> list[str]:
     """The table rows of the adaptation measures: eta, the RMS windows, the Gen(z) errors at ERROR_TIMES (alone, then over the best z's)."""
     return ["eta", *(f"rms_{t0:g}_{t1:g}" for t0, t1 in metrics.rms_windows), *(f"gen_err_{t:g}" for t in ERROR_TIMES),
-            *(f"gen_err_ratio_{t:g}" for t in ERROR_TIMES)]
+            *(f"gen_err_ratio_{t:g}" for t in ERROR_TIMES), "settle_s"]
 
 
 def adaptation_metrics(cfg: ManipulatorRecipe, env_cfg: TrackingEnvConfig, runs: dict) -> tuple[dict, LatentTargets | None]:
@@ -292,6 +292,8 @@ def adaptation_metrics(cfg: ManipulatorRecipe, env_cfg: TrackingEnvConfig, runs:
         targets = LatentTargets(TrackingEnv(env_cfg), load_cgan(cfg.gains.cgan_checkpoint)[0])
         for name in with_latent:
             values[name].update(generator_errors(runs[name][0], targets))
+            if targets.load_time is not None:  # seconds until Gen(z) stays within 1.5x the loaded plant's best z's error
+                values[name]["settle_s"] = latent_settle_time(runs[name][0], targets)
     return values, targets
 
 

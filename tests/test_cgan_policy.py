@@ -114,3 +114,30 @@ def test_fourier_encoder_in_the_loop_learns_the_reference():
     log = run_closed_loop(loop, TensorDictSequential(encoder, hold), log_keys=(keys.TIME, keys.REF_COEFFS, keys.REF_OMEGA), progress=False)
     torch.testing.assert_close(log[keys.REF_OMEGA][:, -1, 0], torch.full((2,), 2 * math.pi, dtype=torch.float64), atol=5e-3, rtol=0)
     torch.testing.assert_close(log[keys.REF_COEFFS][:, -1], env.reference.coeffs.expand(2, -1, -1), atol=0.02, rtol=0)
+
+
+def test_nominal_latent_is_the_grid_minimum_of_the_nominal_plants_coefficient_error(trained):
+    """z_nom (cgan_nominal's and direct_nominal's prior) against an independent search: the nominal plant's steady-state
+    control from its inverse dynamics on x_d's samples, its TFS coefficients by least squares (tfs_fit), and the
+    generator's relative error on a 0.05 grid over the box |z_j| <= 3. z_nom is the same for every plant of the batch
+    (the family's nominal, not the drawn plants)."""
+    from metarl.data.steady_state import pad_harmonics
+    from metarl.fourier import tfs_fit
+    from metarl.loop.controllers import nominal_latent_for
+
+    cgan, _ = trained
+    env = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=3, uncertainty_pct=30.0, seed=4))
+    z_nom = nominal_latent_for(env, cgan)
+    assert z_nom.shape == (3, 2) and torch.equal(z_nom[0], z_nom[1]) and torch.equal(z_nom[0], z_nom[2])
+    w = env.reference.omega
+    t = torch.arange(400, dtype=torch.float64) / 400 * (2 * math.pi / w)
+    p = env.plant.prepare(env.nominal.reshape(1, -1).expand(len(t), -1))
+    u = env.plant.inverse_dynamics(env.reference(t, 0), env.reference(t, 1), env.reference(t, 2), p)  # (T, n)
+    target = tfs_fit(t, u, w, cgan.n_u)  # (n, 2 n_u + 1)
+    grid = torch.linspace(-3, 3, 121, dtype=torch.float64)
+    zs = torch.cartesian_prod(grid, grid)
+    label = pad_harmonics(env.reference.coeffs, cgan.n_x).expand(len(zs), -1, -1)
+    with torch.no_grad():
+        err = (cgan.generate(zs, label, torch.full((len(zs),), w, dtype=torch.float64)) - target).flatten(1).norm(dim=-1) / target.norm()
+        err_nom = (cgan.generate(z_nom[:1], label[:1], torch.full((1,), w, dtype=torch.float64)) - target).norm() / target.norm()
+    assert err_nom <= err.min() * 1.01 + 1e-4, (float(err_nom), float(err.min()), zs[err.argmin()])

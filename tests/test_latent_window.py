@@ -63,7 +63,7 @@ def test_one_step_equals_a_gauss_newton_step_computed_by_lstsq_and_autograd(chec
     fit error computed independently: the label by torch.linalg.lstsq on the samples, the Jacobian by
     autograd, the sums over the samples."""
     cgan, _ = load_cgan(checkpoint)
-    cfg = LatentAdaptationConfig(law=law, block=10, window=10, rate=0.7, damping=1e-2, start=0.0, z_bound=10.0)
+    cfg = LatentAdaptationConfig(law=law, block=10, window=10, rate=0.7, damping=1e-2, start=0.0, z_bound=10.0, trust=100.0)
     update = WindowedLatentUpdate(cfg, cgan, DT)
     z_true, z0 = torch.tensor([[0.6, -0.4]], dtype=torch.float64), torch.tensor([[0.1, 0.2]], dtype=torch.float64)
     x_coeffs = torch.tensor([[[1.5, 0.15, 0.05], [0.1, 0.03, 0.9]]], dtype=torch.float64)  # the realized trajectory differs from x_d
@@ -94,13 +94,13 @@ def test_one_step_equals_a_gauss_newton_step_computed_by_lstsq_and_autograd(chec
     torch.testing.assert_close(zs[0, n_steps - 1], z0[0] + cfg.rate * dz, rtol=2e-3, atol=2e-4)
 
 
-@pytest.mark.parametrize("law", ["realized", "fel"])
+@pytest.mark.parametrize("law", ["realized", "fel", "composite"])
 def test_fixed_point_is_the_latent_of_the_plants_steady_state_control(checkpoint, law):
     """With u = Phi^T Gen(z*) along x = x_d, both laws converge to z* (the wrong sign would leave it).
     FEL's residual holds the feedforward of the z's of the whole window (a delayed integrator), so it
     needs a step below ~1 / window; the realized law identifies z from (x, u) whatever z made them."""
     cgan, _ = load_cgan(checkpoint)
-    cfg = LatentAdaptationConfig(law=law, block=10, window=10, rate=0.5 if law == "realized" else 0.05, start=0.0)
+    cfg = LatentAdaptationConfig(law=law, block=10, window=10, rate=0.05 if law == "fel" else 0.5, start=0.0)
     z_true = torch.tensor([[0.2, -0.15], [-0.15, 0.1]], dtype=torch.float64)  # near z = 0: the tiny test CGAN is nearly flat in z, not globally invertible
     signals, _ = periodic(cgan, z_true)
     zs, state = drive(WindowedLatentUpdate(cfg, cgan, DT), signals, 3000, torch.zeros(2, 2, dtype=torch.float64))
@@ -143,9 +143,10 @@ def test_bad_config_is_refused():
             LatentAdaptationConfig(**kw)
 
 
-def test_two_plants_in_one_batch_adapt_as_each_alone(checkpoint):
+@pytest.mark.parametrize("law", ["realized", "composite"])
+def test_two_plants_in_one_batch_adapt_as_each_alone(checkpoint, law):
     """The closed loop of two different plants in one batch gives each plant's z(t) and metrics as its own run."""
-    gains = ControllersConfig(cgan_checkpoint=str(checkpoint), direct=LatentAdaptationConfig(block=50, window=10, start=0.5, rate=0.2))
+    gains = ControllersConfig(cgan_checkpoint=str(checkpoint), direct=LatentAdaptationConfig(law=law, block=50, window=10, start=0.5, rate=0.2))
     cfg = simulation_env_config("sim1", TrackingEnvConfig(backend="torch", batch_size=2, uncertainty_pct=40.0, seed=3, t_final=2.0), load_time=1.2)
     log2, m2 = run_controller("direct", cfg, gains, MetricsConfig(rms_windows=[]), progress=False)
     z2 = log2.get(keys.LATENT_Z)
@@ -157,7 +158,7 @@ def test_two_plants_in_one_batch_adapt_as_each_alone(checkpoint):
         one = dataclasses.replace(cfg, batch_size=1, uncertainty_pct=0.0, params={name: float(params[i, j]) for j, name in enumerate(TrackingEnv(cfg).plant.param_names)})
         log1, m1 = run_controller("direct", one, gains, MetricsConfig(rms_windows=[]), progress=False)
         torch.testing.assert_close(log1.get(keys.LATENT_Z)[0], z2[i], rtol=1e-6, atol=1e-6)
-        torch.testing.assert_close(m1["IAE"][0], m2["IAE"][i], rtol=1e-9, atol=1e-9)
+        torch.testing.assert_close(m1["IAE"][0], m2["IAE"][i], rtol=1e-7, atol=1e-9)  # batched linear algebra rounds differently
 
 
 def test_cgan_ideal_switches_to_the_loaded_plants_best_latent(checkpoint):
@@ -185,7 +186,7 @@ def test_line_search_takes_the_candidate_with_the_smallest_time_domain_fit_error
     """With line_search the step is the one of z0 + 2^-j dz (and z0) whose Gen(z | C_x) fits the applied u
     best over the window, the fit error summed over the samples (independent of the module's projections)."""
     cgan, _ = load_cgan(checkpoint)
-    cfg = LatentAdaptationConfig(block=10, window=10, rate=1.0, damping=1e-2, start=0.0, z_bound=10.0, line_search=4)
+    cfg = LatentAdaptationConfig(block=10, window=10, rate=1.0, damping=1e-2, start=0.0, z_bound=10.0, line_search=4, trust=100.0)
     z_true, z0 = torch.tensor([[1.4, -1.1]], dtype=torch.float64), torch.tensor([[-0.3, 0.5]], dtype=torch.float64)
     x_coeffs = torch.tensor([[[1.5, 0.15, 0.05], [0.1, 0.03, 0.9]]], dtype=torch.float64)
     signals, _ = periodic(cgan, z_true, label=x_coeffs, x_coeffs=x_coeffs)
@@ -203,3 +204,92 @@ def test_line_search_takes_the_candidate_with_the_smallest_time_domain_fit_error
     assert sorted(errors)[0] < 0.99 * sorted(errors)[1]  # a clear winner
     torch.testing.assert_close(zs[0, n_steps - 1], cands[best], rtol=1e-3, atol=1e-4)
 
+
+
+@pytest.mark.parametrize("observation", ["block", "window"])
+def test_composite_step_equals_a_kalman_step_computed_by_hand(checkpoint, observation):
+    """The composite law's first two updates against an extended Kalman step in covariance form on the samples
+    observed (the block's, or the window's with its noise counted once per block it spans: R = blocks x I / dt;
+    unit intensity otherwise, R = I / dt): the label by lstsq on the window's samples, the Jacobian by autograd, the
+    gain K = P Y^T (Y P Y^T + R)^-1 (not the module's information form). The first update's prior is the
+    information's steady state: P0^-1 = lambda / (1 - lambda) Y^T R^-1 Y; the second's is the first's posterior
+    covariance inflated by 1 / lambda (the forgetting)."""
+    cgan, _ = load_cgan(checkpoint)
+    cfg = LatentAdaptationConfig(law="composite", observation=observation, block=10, window=10, memory=0.25, damping=1e-9, start=0.0,
+                                 z_bound=10.0, trust=100.0)
+    update = WindowedLatentUpdate(cfg, cgan, DT)
+    z_true, z0 = torch.tensor([[0.6, -0.4]], dtype=torch.float64), torch.tensor([[0.1, 0.2]], dtype=torch.float64)
+    x_coeffs = torch.tensor([[[1.5, 0.15, 0.05], [0.1, 0.03, 0.9]]], dtype=torch.float64)
+    signals, _ = periodic(cgan, z_true, label=x_coeffs, x_coeffs=x_coeffs)
+    n1 = cfg.block * cfg.window  # the first update, at the end of the 10th block
+    zs, state = drive(update, signals, n1 + cfg.block, z0)
+    z1, z2 = zs[0, n1 - 1], zs[0, n1 + cfg.block - 1]
+    assert torch.equal(zs[0, n1 - 2], z0[0]) and not torch.equal(z1, z0[0]) and torch.equal(zs[0, n1 + cfg.block - 2], z1)
+    om = torch.tensor([OMEGA], dtype=torch.float64)
+    lam = math.exp(-cfg.block * DT / cfg.memory)
+
+    def observed(window_start, block_start, z):
+        """Y (samples n, l_z) and the residual of the samples observed at the update ending the block at block_start."""
+        t_w = torch.arange(window_start, block_start + cfg.block, dtype=torch.float64) * DT
+        x_w, _, _ = signals(t_w[:, None], z.expand(len(t_w), -1))
+        C_x = tfs_fit(t_w, x_w, OMEGA, 1)[None]  # the realized label over the window, by lstsq on the samples
+        t_o = t_w if observation == "window" else t_w[-cfg.block:]
+        _, u_o, _ = signals(t_o[:, None], z.expand(len(t_o), -1))
+        phi = tfs_kernel(t_o, OMEGA, cgan.n_u)
+
+        def predicted(zz):
+            return ((cgan.generate(zz[None], C_x, om)[0] @ phi.T).T).reshape(-1)  # (T n,)
+
+        Y = torch.autograd.functional.jacobian(predicted, z)
+        r = u_o.reshape(-1) - predicted(z).detach()
+        R = torch.eye(len(r), dtype=torch.float64) / DT * (cfg.window if observation == "window" else 1)
+        return Y, r, R
+
+    def kalman(z, P, Y, r, R):
+        K = P @ Y.T @ torch.linalg.inv(Y @ P @ Y.T + R)
+        return z + K @ r, (torch.eye(len(z), dtype=torch.float64) - K @ Y) @ P
+
+    Y1, r1, R1 = observed(0, n1 - cfg.block, z0[0])
+    P0 = torch.linalg.inv(lam / (1 - lam) * Y1.T @ torch.linalg.solve(R1, Y1))
+    z1_hand, P1 = kalman(z0[0], P0, Y1, r1, R1)
+    torch.testing.assert_close(z1, z1_hand, rtol=2e-3, atol=2e-4)
+    Y2, r2, R2 = observed(cfg.block, n1, z1)  # the next update, linearised at the module's z1
+    z2_hand, P2 = kalman(z1, P1 / lam, Y2, r2, R2)
+    torch.testing.assert_close(z2, z2_hand, rtol=2e-3, atol=2e-4)
+    torch.testing.assert_close(state[keys.ADAPT_INFO][0], torch.linalg.inv(P2), rtol=1e-3, atol=1e-8)
+
+
+def test_composite_converges_within_22_blocks_when_u_lies_in_the_generators_range(checkpoint):
+    """On a synthetic plant whose u is Gen(z* | C_x) Phi, the composite law brings z within 2 % of z* in 22 updates
+    (blocks): from the information's steady state each update takes 1 - lambda of the Gauss-Newton step, so a
+    linear model's error contracts by lambda = exp(-block dt / memory) = 0.82 per block (0.82^22 = 1.2 %); both
+    plants of the batch, from z = 0. Half as many updates are not enough (the rate is the forgetting's, not faster)."""
+    cgan, _ = load_cgan(checkpoint)
+    cfg = LatentAdaptationConfig(law="composite", block=10, window=10, start=0.0)
+    z_true = torch.tensor([[0.2, -0.15], [-0.15, 0.1]], dtype=torch.float64)
+    signals, _ = periodic(cgan, z_true)
+    n1 = cfg.block * cfg.window
+    zs, state = drive(WindowedLatentUpdate(cfg, cgan, DT), signals, n1 + 21 * cfg.block, torch.zeros(2, 2, dtype=torch.float64))
+    err = (zs[:, -1] - z_true).norm(dim=-1) / z_true.norm(dim=-1)
+    assert (err < 0.02).all(), (zs[:, -1], err)
+    half = (zs[:, n1 + 10 * cfg.block - 1] - z_true).norm(dim=-1) / z_true.norm(dim=-1)
+    assert (half > 0.05).all(), half
+    assert torch.equal(state[keys.ADAPT_UPDATES][:, 0], torch.full((2,), 22.0, dtype=torch.float64))
+
+
+def test_trust_region_bounds_every_step_and_counts_the_cut_ones(checkpoint):
+    """With a trust radius far below the first step, every update moves z by exactly that radius towards z*
+    and is counted in adapt/bound_hits; the box projection holds z inside |z_j| <= z_bound."""
+    cgan, _ = load_cgan(checkpoint)
+    z_true = torch.tensor([[0.6, -0.4]], dtype=torch.float64)
+    signals, _ = periodic(cgan, z_true)
+    cfg = LatentAdaptationConfig(law="composite", block=10, window=10, start=0.0, trust=0.02)
+    n1 = cfg.block * cfg.window
+    zs, state = drive(WindowedLatentUpdate(cfg, cgan, DT), signals, n1 + 2 * cfg.block, torch.zeros(1, 2, dtype=torch.float64))
+    steps = torch.stack([zs[0, n1 - 1], zs[0, n1 + cfg.block - 1], zs[0, -1]]) - torch.cat([torch.zeros(1, 2, dtype=torch.float64), zs[0, [n1 - 1, n1 + cfg.block - 1]]])
+    torch.testing.assert_close(steps.norm(dim=-1), torch.full((3,), 0.02, dtype=torch.float64))
+    assert ((steps @ z_true[0]) > 0).all()  # towards z*
+    assert state[keys.ADAPT_BOUND_HITS][0, 0] == 3 and state[keys.ADAPT_UPDATES][0, 0] == 3
+    boxed = LatentAdaptationConfig(law="composite", block=10, window=10, start=0.0, z_bound=0.1, trust=10.0)
+    zs, state = drive(WindowedLatentUpdate(boxed, cgan, DT), signals, n1 + 2 * cfg.block, torch.zeros(1, 2, dtype=torch.float64))
+    assert zs.abs().max() <= 0.1 and state[keys.ADAPT_BOUND_HITS][0, 0] >= 1

@@ -80,6 +80,30 @@ def generator_errors(log, targets: LatentTargets, times=ERROR_TIMES) -> dict[str
     return out
 
 
+SETTLE_FACTOR = 1.5  # a latent is settled after the payload once Gen(z)'s error stays within this multiple of the loaded best z's
+
+
+def latent_settle_time(log, targets: LatentTargets, factor: float = SETTLE_FACTOR) -> torch.Tensor:
+    """Seconds after the payload step until the error of Gen(z(t)) stays within ``factor`` x the loaded plant's best z's
+    error to the end of the log (B,), inf where it never settles; over the log's entries (its decimation is the
+    resolution). NaN without a payload step."""
+    B = log.batch_size[0]
+    if targets.load_time is None:
+        return torch.full((B,), math.nan, dtype=torch.float64)
+    times = log.get(keys.TIME)[0, :, 0]
+    after = (times >= targets.load_time - 1e-9).nonzero().flatten()
+    z = log.get(keys.LATENT_Z)
+    floor = targets.best_error(targets.load_time).clamp(min=1e-12)
+    outside = torch.stack([targets.error(z[:, int(i)], float(times[i])) > factor * floor for i in after], 1)  # (B, T_after)
+    settle = torch.full((B,), math.inf, dtype=torch.float64)
+    for b in range(B):
+        out = outside[b].nonzero().flatten()
+        last = int(out[-1]) if len(out) else -1
+        if last + 1 < len(after):
+            settle[b] = float(times[after[last + 1]]) - targets.load_time
+    return settle
+
+
 def window_leakage(amplitude: float, omega_d: float, omega: float, n_harmonics: int, length: float, starts: int = 64, dt: float = 1e-3) -> torch.Tensor:
     """What a sinusoid amplitude sin(omega_d t) leaks into the least-squares TFS coefficients (eq3.13) of
     ``n_harmonics`` harmonics of ``omega`` over a window of ``length`` s: the largest amplitude

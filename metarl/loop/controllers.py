@@ -6,11 +6,13 @@ The chains (error = the filtered error, eq3.2-eq3.3):
 - oracle: error -> the exact inverse dynamics of the true plant (and, with ``oracle_disturbance``,
   the true d) -> RISE; oracle_nod: the same never cancelling d (the bound of a latent);
 - baseline: error -> NN feedforward -> RISE with adaptive beta;
-- cgan_z0 / cgan_best: error -> CGAN policy with z fixed at 0 / at each true plant's best z (the
-  generator fixed, against the plant's exact C_uss on the reference) -> RISE; cgan_ideal: the best
-  z, switched to the loaded plant's best z at the payload step (the ceiling of any latent law);
-- direct: error -> z-hat (+ dither) -> CGAN policy -> RISE -> the windowed latent adaptation
-  (metarl.modules.latent_window);
+- cgan_z0 / cgan_nominal / cgan_best: error -> CGAN policy with z fixed at 0 / at the family's nominal
+  plant's latent z_nom / at each true plant's best z (the generator fixed, against the plant's exact C_uss
+  on the reference) -> RISE; cgan_ideal: the best z, switched to the loaded plant's best z at the payload
+  step (the ceiling of any latent law);
+- direct: error -> z-hat (+ dither) -> CGAN policy -> RISE -> the latent adaptation
+  (metarl.modules.latent_window), from the prior ``gains.direct.z_init``; direct_nominal: the same from
+  z_nom whatever that setting (the EKF's prior: the nominal plant);
 - direct_paper: error -> z from the adaptor (eq4.14) -> CGAN policy -> RISE -> critic with
   continuous TD and replay (eq4.10) -> adaptor weights (eq4.12);
 - indirect: error -> EKF theta-hat -> adaptor psi_w -> z -> CGAN policy -> RISE (the adaptor
@@ -20,6 +22,7 @@ The chains (error = the filtered error, eq3.2-eq3.3):
 from __future__ import annotations
 
 import dataclasses
+import logging
 from dataclasses import dataclass, field
 
 import torch
@@ -43,7 +46,9 @@ from metarl.modules.rise_nn import RISENNConfig, make_nn_feedforward, nn_state
 from metarl.training.cgan import load_cgan, stored_data_config
 from metarl.training.indirect import ensure_latent_adaptor
 
-__all__ = ["CONTROLLERS", "ControllersConfig", "policy_chain", "make_policy", "make_closed_loop", "state_primer", "best_latent_for", "tunable_parameters",
+log = logging.getLogger(__name__)
+
+__all__ = ["CONTROLLERS", "ControllersConfig", "policy_chain", "make_policy", "make_closed_loop", "state_primer", "best_latent_for", "nominal_latent_for", "tunable_parameters",
            "adaptive_controllers", "cgan_controllers"]
 
 
@@ -98,6 +103,10 @@ def _cgan_fixed(ctx: ChainContext) -> Feedforward:
     return Feedforward([make_cgan_policy(ctx.cgan, ctx.z_init)], state=cgan_state(ctx.cgan, ctx.batch))
 
 
+def _cgan_nominal(ctx: ChainContext) -> Feedforward:
+    return _cgan_fixed(dataclasses.replace(ctx, z_init=nominal_latent_for(ctx.env, ctx.cgan)))
+
+
 def _cgan_best(ctx: ChainContext) -> Feedforward:
     return _cgan_fixed(dataclasses.replace(ctx, z_init=best_latent_for(ctx.env, ctx.cgan)))
 
@@ -111,9 +120,22 @@ def _cgan_ideal(ctx: ChainContext) -> Feedforward:
     return ff
 
 
-def _direct(ctx: ChainContext) -> Feedforward:
+def _direct_from(prior: str | None):
+    """The direct controller from the prior ``prior`` (None: gains.direct.z_init)."""
+    def build(ctx: ChainContext) -> Feedforward:
+        cgan, gains = ctx.cgan, ctx.gains
+        start = prior or gains.direct.z_init
+        if start == "nominal" and not isinstance(ctx.env, TrackingEnv):
+            raise ValueError("gains.direct.z_init=nominal needs the manipulator's env (on the spine, set gains.z_init)")
+        z_init = nominal_latent_for(ctx.env, cgan) if start == "nominal" else ctx.z_init
+        log.info("direct (law %s) starts from z(0) = %s (%s prior)", gains.direct.law, [round(v, 4) for v in z_init[0].tolist()], start)
+        return _direct(ctx, z_init)
+    return build
+
+
+def _direct(ctx: ChainContext, z_init: torch.Tensor) -> Feedforward:
     cgan, gains = ctx.cgan, ctx.gains
-    source, after = make_latent_modules(gains.direct, cgan, ctx.z_init, ctx.dt)
+    source, after = make_latent_modules(gains.direct, cgan, z_init, ctx.dt)
     return Feedforward([source, make_adaptive_cgan_policy(cgan, ctx.dt, gains.generator_refresh)], after,
                        {**latent_state(cgan, ctx.batch), **adaptive_cgan_state(cgan, ctx.batch)})
 
@@ -128,6 +150,7 @@ def _direct_paper(ctx: ChainContext) -> Feedforward:
 def _indirect(ctx: ChainContext) -> Feedforward:
     env, cgan, cfg = ctx.env, ctx.cgan, ctx.gains
     adaptor = ensure_latent_adaptor(cfg.cgan_checkpoint, cgan, stored_data_config(ctx.cgan_meta), env.plant, cfg.indirect, ctx.progress)
+    log.info("indirect starts from theta-hat(0) = the nominal plant (the EKF's prior)")
     ekf, memory = make_ekf_modules(env.plant, env.nominal.expand(ctx.batch, -1), cfg.ekf, ctx.dt)
     return Feedforward([ekf, make_indirect_latent(adaptor), make_adaptive_cgan_policy(cgan, ctx.dt, cfg.generator_refresh)], [memory],
                        {**ekf_state(env.plant, ctx.batch, cfg.ekf), **adaptive_cgan_state(cgan, ctx.batch)})
@@ -143,9 +166,11 @@ for _c in (
     Controller("oracle_nod", _oracle(False), same_without_disturbance="oracle"),
     Controller("baseline", _baseline, tunable=lambda ctx: ctx.gains.baseline.n_features * ctx.n_dof + 1),
     Controller("cgan_z0", _cgan_fixed, needs_cgan=True, spine=True, tunable=_latent_dim),
+    Controller("cgan_nominal", _cgan_nominal, needs_cgan=True, tunable=_latent_dim),
     Controller("cgan_best", _cgan_best, needs_cgan=True, tunable=_latent_dim),
     Controller("cgan_ideal", _cgan_ideal, needs_cgan=True, tunable=_latent_dim),
-    Controller("direct", _direct, needs_cgan=True, adaptive=True, spine=True, tunable=_latent_dim),
+    Controller("direct", _direct_from(None), needs_cgan=True, adaptive=True, spine=True, tunable=_latent_dim),
+    Controller("direct_nominal", _direct_from("nominal"), needs_cgan=True, adaptive=True, tunable=_latent_dim),
     Controller("direct_paper", _direct_paper, needs_cgan=True, adaptive=True, spine=True, tunable=_latent_dim),
     Controller("indirect", _indirect, needs_cgan=True, adaptive=True, tunable=_latent_dim),
 ):
@@ -211,6 +236,16 @@ def best_latent_for(env: TrackingEnv, cgan, params: torch.Tensor | None = None) 
     target = true_coefficients(env, env.base_params if params is None else params, cgan.n_u)
     z, _ = best_latent(cgan, pad_harmonics(env.reference.coeffs.expand(B, -1, -1), cgan.n_x), omega, target)
     return z
+
+
+def nominal_latent_for(env: TrackingEnv, cgan) -> torch.Tensor:
+    """z_nom (B, l_z): the best z of the family's nominal plant on the env's reference (the same for every plant; computed offline,
+    as :func:`best_latent_for` of the nominal parameters)."""
+    B = env.batch_size[0]
+    one = torch.full((1,), env.reference.omega, dtype=torch.float64)
+    target = true_coefficients(env, env.nominal.reshape(1, -1), cgan.n_u)
+    z, _ = best_latent(cgan, pad_harmonics(env.reference.coeffs.expand(1, -1, -1), cgan.n_x), one, target)
+    return z.expand(B, -1).clone()
 
 
 def make_closed_loop(name: str, env: TrackingEnv, cfg: ControllersConfig, fault_detector=None, progress: bool = True) -> tuple[TransformedEnv, TensorDictSequential]:

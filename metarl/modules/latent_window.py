@@ -60,7 +60,8 @@ from metarl.data.steady_state import pad_harmonics
 from metarl.fourier import tfs_kernel
 from metarl.modules.td import TensorModule, as_numpy
 
-LATENT_LAWS = ("realized", "fel", "advantage")
+LATENT_LAWS = ("realized", "fel", "advantage", "composite")
+LATENT_PRIORS = ("zero", "nominal")  # z(0): the centre of the latent's prior, or the nominal plant's latent z_nom on the run's reference
 
 
 @dataclass
@@ -68,7 +69,9 @@ class LatentAdaptationConfig:
     """The windowed latent adaptation of the direct controller (law, window, step, projection)."""
 
     law: str = "realized"
-    """realized (FEL on the realized trajectory's label), fel (feedback-error learning) or advantage (dithered compatible critic)"""
+    """realized (FEL on the realized trajectory's label), fel (feedback-error learning), advantage (dithered compatible critic) or composite (recursive least squares on the realized residual, carried covariance)"""
+    z_init: str = "zero"
+    """the prior z(0): zero (the centre of the latent's prior) or nominal (z_nom, the best z of the family's nominal plant on the run's reference, as the EKF's theta(0))"""
     block: int = 100
     """control periods per block: the replay's unit and the update interval"""
     window: int = 20
@@ -85,6 +88,12 @@ class LatentAdaptationConfig:
     """realized: try the steps rate 2^-j, j < line_search, and take the one (or none) with the smallest fit error over the window (0 = the plain step of size rate)"""
     z_bound: float = 3.0
     """project z onto |z_j| <= z_bound (the generator's trained region)"""
+    trust: float = 0.25
+    """trust region: no update moves z by more than this (Euclidean) per block; a step cut by it or by the box is counted (adapt/bound_hits)"""
+    memory: float = 0.5
+    """composite: the time constant (s) of the information's exponential forgetting, lambda = exp(-block dt / memory) per block"""
+    observation: str = "window"
+    """composite: the residual observed at each block: window (the realized residual over the replay's window, weighted 1 / blocks held: its overlap with the next) or block (the block's own)"""
     dither: float = 0.2
     """advantage: std sigma of the block-held latent dither"""
     cost_q: float = 1.0
@@ -101,6 +110,10 @@ class LatentAdaptationConfig:
     def __post_init__(self):
         if self.law not in LATENT_LAWS:
             raise ValueError(f"direct.law must be one of {LATENT_LAWS}, got {self.law!r}")
+        if self.observation not in ("window", "block"):
+            raise ValueError(f"direct.observation must be window or block, got {self.observation!r}")
+        if self.z_init not in LATENT_PRIORS:
+            raise ValueError(f"direct.z_init must be one of {LATENT_PRIORS}, got {self.z_init!r}")
         if self.block < 1 or self.window < 1 or self.horizon < 1:
             raise ValueError(f"direct: block, window and horizon must be >= 1, got {self.block}, {self.window}, {self.horizon}")
         if not 0 <= self.min_blocks <= self.window or self.line_search < 0:
@@ -109,7 +122,7 @@ class LatentAdaptationConfig:
             raise ValueError(f"direct.line_search needs law=realized (got law={self.law!r})")
         if self.law == "advantage" and self.horizon >= self.window:
             raise ValueError(f"direct.horizon ({self.horizon}) must be below direct.window ({self.window}) blocks")
-        for name in ("rate", "damping", "z_bound", "dither", "cost_q", "cost_r", "gamma"):
+        for name in ("rate", "damping", "z_bound", "dither", "cost_q", "cost_r", "gamma", "trust", "memory"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"direct.{name} must be finite and > 0, got {v}")
@@ -150,8 +163,9 @@ class WindowedLatentUpdate(nn.Module):
         self.block_offsets = torch.arange(1 - cfg.block, 1, dtype=torch.float64) * dt  # the block's times before its last one
         self.replay = BlockReplay(cfg.window)
         self.rng = torch.Generator().manual_seed(cfg.seed)
+        self.forget = math.exp(-cfg.block * dt / cfg.memory)  # the composite law's forgetting factor per block
 
-    def forward(self, t, x, x_d, u, u_ff, x_coeffs, omega, is_init, z_hat, dither, acc, acc_cost, lam, resid):
+    def forward(self, t, x, x_d, u, u_ff, x_coeffs, omega, is_init, z_hat, dither, acc, acc_cost, lam, resid, info, updates, hits):
         cfg, dt = self.cfg, self.dt
         init = as_numpy(is_init)
         if init.any():
@@ -161,6 +175,7 @@ class WindowedLatentUpdate(nn.Module):
                 self.replay.invalidate(is_init.squeeze(-1))
             keep = (~is_init).to(torch.float64)
             acc, acc_cost = acc * keep.unsqueeze(-1), acc_cost * keep
+            info, updates, hits = info * keep.unsqueeze(-1), updates * keep, hits * keep
         phi_dt = tfs_kernel(t.squeeze(-1), omega.squeeze(-1), self.n_u).unsqueeze(-2) * dt  # (B, 1, K)
         acc = acc + torch.cat([x, u, u_ff], -1).unsqueeze(-1) * phi_dt
         if cfg.law == "advantage":
@@ -168,7 +183,7 @@ class WindowedLatentUpdate(nn.Module):
         step = np.rint(as_numpy(t) / dt) + 1  # control periods done after this one
         ends = (step % cfg.block) == 0  # (B, 1)
         if not ends.any():
-            return z_hat, dither, acc, acc_cost, lam, resid
+            return z_hat, dither, acc, acc_cost, lam, resid, info, updates, hits
         end = torch.from_numpy(ends)
         phi = tfs_kernel(t + self.block_offsets, omega, self.n_u)  # (B, block, K): the kernel over the block's times
         P_x, P_u, P_ff = acc.split(self.n, dim=-2)
@@ -181,17 +196,66 @@ class WindowedLatentUpdate(nn.Module):
         win = self.replay.window()
         due = end & (win["count"] >= (cfg.min_blocks or cfg.window)) & (t + dt >= cfg.start - 1e-9)
         if due.any():
-            dz, lam_new, resid_new = self.step_of(win, z_hat, x_coeffs, omega)
-            if cfg.line_search:
-                z_new = self._line_search(win, z_hat, dz, omega)
+            if cfg.law == "composite":
+                step, info_new, lam_new, resid_new = self._composite_step(win, block, z_hat, info, updates == 0, omega)
+                info = torch.where(due.unsqueeze(-1), info_new, info)
             else:
-                z_new = (z_hat + cfg.rate * dz).clamp(-cfg.z_bound, cfg.z_bound)
+                dz, lam_new, resid_new = self.step_of(win, z_hat, x_coeffs, omega)
+                step = self._line_search(win, z_hat, dz, omega) - z_hat if cfg.line_search else cfg.rate * dz
+            z_new, hit = self.bounded(z_hat, step)
             z_hat = torch.where(due, z_new, z_hat)
             lam, resid = torch.where(due, lam_new, lam), torch.where(due, resid_new, resid)
+            updates, hits = updates + due.to(updates.dtype), hits + (due & hit).to(hits.dtype)
         if cfg.law == "advantage":
             eps = cfg.dither * torch.randn(dither.shape, generator=self.rng, dtype=torch.float64)
             dither = torch.where(end, eps, dither)
-        return z_hat, dither, acc, acc_cost, lam, resid
+        return z_hat, dither, acc, acc_cost, lam, resid, info, updates, hits
+
+    def bounded(self, z, step) -> tuple[torch.Tensor, torch.Tensor]:
+        """z + step with the step cut to the trust region |step| <= trust and z projected onto the box |z_j| <= z_bound;
+        and whether either bound acted (B, 1)."""
+        cfg = self.cfg
+        norm = step.norm(dim=-1, keepdim=True)
+        cut = norm > cfg.trust
+        step = torch.where(cut, step * (cfg.trust / norm.clamp(min=1e-300)), step)
+        z_new = z + step
+        boxed = (z_new.abs() > cfg.z_bound).any(-1, keepdim=True)
+        return z_new.clamp(-cfg.z_bound, cfg.z_bound), cut | boxed
+
+    def _composite_step(self, win, block, z, info, first, omega):
+        """One recursive least-squares step with exponential forgetting on the block's realized residual
+        (an extended Kalman step in information form; Ljung & Soederstroem 1983, ch. 2; the covariance
+        recursion of Slotine & Li's composite adaptation, Automatica 25(4) 1989, and of Neural-Fly's
+        Kalman-Bucy law, O'Connell et al. 2022, here on the latent through the fixed generator):
+
+            Lambda <- lambda Lambda + H_b,           H_b = sum_n J_n^T G_b J_n  (the block's excitation)
+            z      <- z + (Lambda + mu I)^-1 g_b,    g_b = sum_n J_n^T (P_u,b - Gen(z | C_x) G_b)
+
+        with the label C_x of the realized trajectory over the window (as law=realized), J = dGen/dz there,
+        lambda = exp(-block dt / memory) and mu = damping x Lambda's mean diagonal (the covariance bounded
+        relative to the information held). Returns (step, Lambda, lambda_min(Lambda) per unit time of memory,
+        the block's relative residual)."""
+        cfg = self.cfg
+        if cfg.observation == "block":
+            G_b, P_u = block["G"], block["P_u"]
+        else:  # the window's residual, counted once over the blocks it spans
+            share = win["count"].clamp(min=1).unsqueeze(-1)
+            G_b, P_u = win["G"] / share, win["P_u"] / share
+        label = self._realized_label(win)
+        with torch.no_grad():
+            C, J = self.cgan.generate_with_jacobian(z, label, omega.squeeze(-1))
+        r = P_u - C @ G_b
+        H = torch.einsum("bnkz,bkl,bnly->bzy", J, G_b, J)
+        g = torch.einsum("bnkz,bnk->bz", J, r)
+        # the first update starts from the information's steady state under this excitation, H / (1 - lambda): a step of
+        # (1 - lambda) x the Gauss-Newton step, not the flat prior's full step on the window of the initial transient
+        info = torch.where(first.unsqueeze(-1), H / (1 - self.forget), self.forget * info + H)
+        mean_diag = info.diagonal(dim1=-2, dim2=-1).mean(-1)
+        eye = torch.eye(self.lz, dtype=info.dtype)
+        step = torch.linalg.solve(info + cfg.damping * mean_diag[:, None, None] * eye, g.unsqueeze(-1)).squeeze(-1)
+        lam = torch.linalg.eigvalsh(info)[:, :1] * (1 - self.forget) / (cfg.block * self.dt)
+        P_norm = P_u.flatten(1).norm(dim=-1, keepdim=True).clamp(min=1e-12)
+        return step, info, lam, r.flatten(1).norm(dim=-1, keepdim=True) / P_norm
 
     def _realized_label(self, win) -> torch.Tensor:
         """The generator's label of the realized trajectory over the window: the least-squares TFS coefficients C_x of x, to n_x harmonics."""
@@ -268,9 +332,10 @@ def make_latent_modules(cfg: LatentAdaptationConfig, cgan, z_init: torch.Tensor,
     update = TensorModule(
         WindowedLatentUpdate(cfg, cgan, dt),
         in_keys=[keys.TIME, keys.POS, keys.REF_POS, keys.ACTION, keys.FF_U, keys.REF_COEFFS, keys.REF_OMEGA, keys.IS_INIT, Z_HAT, DITHER,
-                 ACC, ACC_COST, keys.ADAPT_LAMBDA_MIN, keys.ADAPT_RESIDUAL],
+                 ACC, ACC_COST, keys.ADAPT_LAMBDA_MIN, keys.ADAPT_RESIDUAL, keys.ADAPT_INFO, keys.ADAPT_UPDATES, keys.ADAPT_BOUND_HITS],
         out_keys=[("next", *Z_HAT), ("next", *DITHER), ("next", *ACC), ("next", *ACC_COST),
-                  ("next", *keys.ADAPT_LAMBDA_MIN), ("next", *keys.ADAPT_RESIDUAL)],
+                  ("next", *keys.ADAPT_LAMBDA_MIN), ("next", *keys.ADAPT_RESIDUAL),
+                  ("next", *keys.ADAPT_INFO), ("next", *keys.ADAPT_UPDATES), ("next", *keys.ADAPT_BOUND_HITS)],
     )
     return source, [update]
 
@@ -279,5 +344,5 @@ def latent_state(cgan, batch: int) -> dict:
     """Carried state of the windowed latent adaptation, key -> (spec, initial value)."""
     n, K, lz, f64 = cgan.n_dof, 2 * cgan.n_u + 1, cgan.cfg.latent_dim, torch.float64
     shapes = {Z_HAT: (lz,), DITHER: (lz,), ACC: (3 * n, K), ACC_COST: (1,),
-              keys.ADAPT_LAMBDA_MIN: (1,), keys.ADAPT_RESIDUAL: (1,)}
+              keys.ADAPT_LAMBDA_MIN: (1,), keys.ADAPT_RESIDUAL: (1,), keys.ADAPT_INFO: (lz, lz), keys.ADAPT_UPDATES: (1,), keys.ADAPT_BOUND_HITS: (1,)}
     return {k: (Unbounded((batch, *s), dtype=f64), 0.0) for k, s in shapes.items()}
