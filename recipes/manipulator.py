@@ -301,11 +301,15 @@ def population_results(cfg: ManipulatorRecipe, values_per_sim: dict) -> tuple[di
     """Mean +- 95 % CI and median [95 % CI] over random plants, and each controller's paired per-plant ratio to the baseline."""
     import torch
 
-    results, ratios, raw, medians, diverged = {}, {}, {}, {}, {}
+    results, ratios, raw, medians, diverged, held_medians, held_count = {}, {}, {}, {}, {}, {}, {}
     for sim, values in values_per_sim.items():
+        held = oracle_holds(cfg.metrics, values)
         for name, vals in values.items():
             results[f"{sim}/{name}"] = {m: summarize(v[~torch.isnan(v)]) for m, v in vals.items() if m != DIVERGED}
             medians[f"{sim}/{name}"] = {m: summarize_median(v) for m, v in vals.items() if m != DIVERGED}
+            if held is not None:
+                held_medians[f"{sim}/{name}"] = {m: summarize_median(v[held]) for m, v in vals.items() if m != DIVERGED}
+                held_count[sim] = (int(held.sum()), held.numel())
             raw[f"{sim}/{name}"] = {m: v.tolist() for m, v in vals.items()}
             t = vals.get(DIVERGED)
             if t is not None and bool(torch.isfinite(t).any()):
@@ -317,7 +321,22 @@ def population_results(cfg: ManipulatorRecipe, values_per_sim: dict) -> tuple[di
                 ratios[f"{sim}/{name}"] = {m: summarize((vals[m] / values["baseline"][m])[both]) for m in ("IAE", "CE", "IAR", "J_p")}
                 below = (vals["J_p"] < values["baseline"]["J_p"])[both].to(torch.float64)
                 ratios[f"{sim}/{name}"]["J_p below baseline"] = {"mean": float(below.mean()) if below.numel() else math.nan}
-    return {"summary": results, "median": medians, "ratio_to_baseline": ratios, "per_plant": raw, "diverged": diverged}, results
+    return {"summary": results, "median": medians, "ratio_to_baseline": ratios, "per_plant": raw, "diverged": diverged, "median_held": held_medians,
+            "held": held_count}, results
+
+
+HOLD_TOL = 0.05  # rad: the oracle holds a plant when its RMS x-tilde over the last RMS window is at most this
+
+
+def oracle_holds(metrics: MetricsConfig, values: dict):
+    """(B,) bool: the plants on which oracle_nod (the true plant's inverse dynamics) holds x near x_d, RMS x-tilde <= HOLD_TOL
+    over the last of metrics.rms_windows; None without oracle_nod or an RMS window. Where even the exact feedforward
+    cannot hold a plant, every controller's eta there measures RISE failing, not the adaptation."""
+    if "oracle_nod" not in values or not metrics.rms_windows:
+        return None
+    t0, t1 = metrics.rms_windows[-1]
+    rms = values["oracle_nod"].get(f"rms_{t0:g}_{t1:g}")
+    return None if rms is None else rms <= HOLD_TOL
 
 
 def divergence_text(diverged: dict, n_plants: int) -> str:
@@ -382,6 +401,12 @@ def run(cfg: ManipulatorRecipe, out: Path, explicit: frozenset[str] = frozenset(
                     "Median [95 % CI of the median, distribution-free] over the plants (eta: over the plants where the oracle_nod beats cgan_z0).\n\n"
                     + median_table(population["median"], METRICS + adaptation_rows(cfg.metrics))
                     + "\n## Mean +- 95 % CI (Student t) over the plants\n\n" + markdown_table(pop_results, METRICS + adaptation_rows(cfg.metrics)))
+        if population["held"]:
+            t0, t1 = cfg.metrics.rms_windows[-1]
+            counts = ", ".join(f"{sim} {n} of {of}" for sim, (n, of) in population["held"].items())
+            pop_text += (f"\n## Over the plants the oracle holds\n\nMedian [95 % CI] over the plants where oracle_nod keeps RMS x̃ ≤ {HOLD_TOL} rad over "
+                         f"[{t0:g}, {t1:g}] s ({counts}): the headline of adaptation (elsewhere RISE itself fails).\n\n"
+                         + median_table(population["median_held"], METRICS + adaptation_rows(cfg.metrics)))
         pop_text += divergence_text(population["diverged"], pop.n_plants)
         if population["ratio_to_baseline"]:
             pop_text += ("\n## Paired ratio to the baseline (per plant, then mean +- 95 % CI)\n\n"

@@ -17,6 +17,7 @@ from metarl.modules.latent_window import LatentAdaptationConfig, WindowedLatentU
 from metarl.training.cgan import load_cgan
 
 DT, OMEGA = 0.01, 2 * math.pi
+BLOCK = 10  # control periods per block of the tests' laws: a period of 100 control periods in 10 blocks
 C_XD = torch.tensor([[[1.5708, 0.2, 0.0], [0.0, 0.0, 1.0]]], dtype=torch.float64)  # the paper's x_d, (1, n, 3)
 
 
@@ -63,12 +64,13 @@ def test_one_step_equals_a_gauss_newton_step_computed_by_lstsq_and_autograd(chec
     fit error computed independently: the label by torch.linalg.lstsq on the samples, the Jacobian by
     autograd, the sums over the samples."""
     cgan, _ = load_cgan(checkpoint)
-    cfg = LatentAdaptationConfig(law=law, block=10, window=10, rate=0.7, damping=1e-2, start=0.0, z_bound=10.0, trust=100.0)
-    update = WindowedLatentUpdate(cfg, cgan, DT)
+    cfg = LatentAdaptationConfig(law=law, blocks_per_period=10, window_periods=1.0, rate=0.7, damping=1e-2, start=0.0, z_bound=10.0, trust=100.0)
+    update = WindowedLatentUpdate(cfg, cgan, DT, OMEGA)
     z_true, z0 = torch.tensor([[0.6, -0.4]], dtype=torch.float64), torch.tensor([[0.1, 0.2]], dtype=torch.float64)
     x_coeffs = torch.tensor([[[1.5, 0.15, 0.05], [0.1, 0.03, 0.9]]], dtype=torch.float64)  # the realized trajectory differs from x_d
     signals, _ = periodic(cgan, z_true, label=x_coeffs, x_coeffs=x_coeffs)
-    n_steps = cfg.block * cfg.window
+    assert update.block == BLOCK
+    n_steps = BLOCK * cfg.window
     zs, _ = drive(update, signals, n_steps, z0)
     assert torch.equal(zs[:, n_steps - 2], z0)  # nothing moves before the window is full
     # the independent computation
@@ -100,10 +102,10 @@ def test_fixed_point_is_the_latent_of_the_plants_steady_state_control(checkpoint
     FEL's residual holds the feedforward of the z's of the whole window (a delayed integrator), so it
     needs a step below ~1 / window; the realized law identifies z from (x, u) whatever z made them."""
     cgan, _ = load_cgan(checkpoint)
-    cfg = LatentAdaptationConfig(law=law, block=10, window=10, rate=0.05 if law == "fel" else 0.5, start=0.0)
+    cfg = LatentAdaptationConfig(law=law, blocks_per_period=10, window_periods=1.0, rate=0.05 if law == "fel" else 0.5, start=0.0)
     z_true = torch.tensor([[0.2, -0.15], [-0.15, 0.1]], dtype=torch.float64)  # near z = 0: the tiny test CGAN is nearly flat in z, not globally invertible
     signals, _ = periodic(cgan, z_true)
-    zs, state = drive(WindowedLatentUpdate(cfg, cgan, DT), signals, 3000, torch.zeros(2, 2, dtype=torch.float64))
+    zs, state = drive(WindowedLatentUpdate(cfg, cgan, DT, OMEGA), signals, 3000, torch.zeros(2, 2, dtype=torch.float64))
     err0 = (z_true - 0).norm(dim=-1)
     assert ((zs[:, -1] - z_true).norm(dim=-1) < 0.02 * err0).all(), zs[:, -1]
     assert (state[keys.ADAPT_LAMBDA_MIN] > 0).all()  # the excitation matrix is positive definite
@@ -113,7 +115,7 @@ def test_advantage_law_descends_the_block_cost(checkpoint):
     """The dithered compatible-advantage law moves z towards the latent whose feedforward cancels the
     steady-state control (the block cost is |u_fb|, minimal at z*), from the dither alone."""
     cgan, _ = load_cgan(checkpoint)
-    cfg = LatentAdaptationConfig(law="advantage", block=10, window=40, horizon=1, rate=0.3, start=0.0, dither=0.1, cost_q=1e-9, cost_r=1.0)
+    cfg = LatentAdaptationConfig(law="advantage", blocks_per_period=10, window_periods=4.0, horizon=1, rate=0.3, start=0.0, dither=0.1, cost_q=1e-9, cost_r=1.0)
     z_true = torch.tensor([[0.8, -0.5]], dtype=torch.float64)
     signals, _ = periodic(cgan, z_true)
 
@@ -121,7 +123,7 @@ def test_advantage_law_descends_the_block_cost(checkpoint):
         return signals(t, z + with_dither.eps)
 
     with_dither.eps = torch.zeros(1, 2, dtype=torch.float64)
-    update = WindowedLatentUpdate(cfg, cgan, DT)
+    update = WindowedLatentUpdate(cfg, cgan, DT, OMEGA)
     B = 1
     state = {k: torch.zeros(s.shape, dtype=torch.float64) for k, (s, _) in latent_state(cgan, B).items()}
     z = torch.zeros(1, 2, dtype=torch.float64)
@@ -137,8 +139,10 @@ def test_advantage_law_descends_the_block_cost(checkpoint):
 
 
 def test_bad_config_is_refused():
-    for kw, msg in [({"law": "magic"}, "law must be one of"), ({"rate": 0.0}, "rate must be finite"), ({"block": 0}, "must be >= 1"),
-                    ({"law": "advantage", "horizon": 20, "window": 20}, "horizon"), ({"start": float("nan")}, "start")]:
+    for kw, msg in [({"law": "magic"}, "law must be one of"), ({"rate": 0.0}, "rate must be finite"), ({"blocks_per_period": 0}, "must be >= 1"),
+                    ({"law": "advantage", "horizon": 20, "window_periods": 2.0}, "horizon"), ({"start": float("nan")}, "start"),
+                    ({"window_periods": 0.01}, "window_periods"), ({"z_init": "best"}, "z_init"), ({"trust": 0.0}, "trust"),
+                    ({"memory_periods": math.inf}, "memory_periods"), ({"observation": "sample"}, "observation")]:
         with pytest.raises(ValueError, match=msg):
             LatentAdaptationConfig(**kw)
 
@@ -146,7 +150,7 @@ def test_bad_config_is_refused():
 @pytest.mark.parametrize("law", ["realized", "composite"])
 def test_two_plants_in_one_batch_adapt_as_each_alone(checkpoint, law):
     """The closed loop of two different plants in one batch gives each plant's z(t) and metrics as its own run."""
-    gains = ControllersConfig(cgan_checkpoint=str(checkpoint), direct=LatentAdaptationConfig(law=law, block=50, window=10, start=0.5, rate=0.2))
+    gains = ControllersConfig(cgan_checkpoint=str(checkpoint), direct=LatentAdaptationConfig(law=law, blocks_per_period=20, window_periods=0.5, start=0.5, rate=0.2))
     cfg = simulation_env_config("sim1", TrackingEnvConfig(backend="torch", batch_size=2, uncertainty_pct=40.0, seed=3, t_final=2.0), load_time=1.2)
     log2, m2 = run_controller("direct", cfg, gains, MetricsConfig(rms_windows=[]), progress=False)
     z2 = log2.get(keys.LATENT_Z)
@@ -186,13 +190,13 @@ def test_line_search_takes_the_candidate_with_the_smallest_time_domain_fit_error
     """With line_search the step is the one of z0 + 2^-j dz (and z0) whose Gen(z | C_x) fits the applied u
     best over the window, the fit error summed over the samples (independent of the module's projections)."""
     cgan, _ = load_cgan(checkpoint)
-    cfg = LatentAdaptationConfig(block=10, window=10, rate=1.0, damping=1e-2, start=0.0, z_bound=10.0, line_search=4, trust=100.0)
+    cfg = LatentAdaptationConfig(blocks_per_period=10, window_periods=1.0, rate=1.0, damping=1e-2, start=0.0, z_bound=10.0, line_search=4, trust=100.0)
     z_true, z0 = torch.tensor([[1.4, -1.1]], dtype=torch.float64), torch.tensor([[-0.3, 0.5]], dtype=torch.float64)
     x_coeffs = torch.tensor([[[1.5, 0.15, 0.05], [0.1, 0.03, 0.9]]], dtype=torch.float64)
     signals, _ = periodic(cgan, z_true, label=x_coeffs, x_coeffs=x_coeffs)
-    n_steps = cfg.block * cfg.window
-    zs, _ = drive(WindowedLatentUpdate(cfg, cgan, DT), signals, n_steps, z0)
-    plain, _ = drive(WindowedLatentUpdate(dataclasses.replace(cfg, line_search=0), cgan, DT), signals, n_steps, z0)
+    n_steps = BLOCK * cfg.window
+    zs, _ = drive(WindowedLatentUpdate(cfg, cgan, DT, OMEGA), signals, n_steps, z0)
+    plain, _ = drive(WindowedLatentUpdate(dataclasses.replace(cfg, line_search=0), cgan, DT, OMEGA), signals, n_steps, z0)
     dz = plain[0, n_steps - 1] - z0[0]  # the full damped Gauss-Newton step (rate 1; tested above)
     t = torch.arange(n_steps, dtype=torch.float64) * DT
     x, u, _ = signals(t[:, None], z0.expand(n_steps, -1))
@@ -215,25 +219,25 @@ def test_composite_step_equals_a_kalman_step_computed_by_hand(checkpoint, observ
     information's steady state: P0^-1 = lambda / (1 - lambda) Y^T R^-1 Y; the second's is the first's posterior
     covariance inflated by 1 / lambda (the forgetting)."""
     cgan, _ = load_cgan(checkpoint)
-    cfg = LatentAdaptationConfig(law="composite", observation=observation, block=10, window=10, memory=0.25, damping=1e-9, start=0.0,
+    cfg = LatentAdaptationConfig(law="composite", observation=observation, blocks_per_period=10, window_periods=1.0, memory_periods=0.25, damping=1e-9, start=0.0,
                                  z_bound=10.0, trust=100.0)
-    update = WindowedLatentUpdate(cfg, cgan, DT)
+    update = WindowedLatentUpdate(cfg, cgan, DT, OMEGA)
     z_true, z0 = torch.tensor([[0.6, -0.4]], dtype=torch.float64), torch.tensor([[0.1, 0.2]], dtype=torch.float64)
     x_coeffs = torch.tensor([[[1.5, 0.15, 0.05], [0.1, 0.03, 0.9]]], dtype=torch.float64)
     signals, _ = periodic(cgan, z_true, label=x_coeffs, x_coeffs=x_coeffs)
-    n1 = cfg.block * cfg.window  # the first update, at the end of the 10th block
-    zs, state = drive(update, signals, n1 + cfg.block, z0)
-    z1, z2 = zs[0, n1 - 1], zs[0, n1 + cfg.block - 1]
-    assert torch.equal(zs[0, n1 - 2], z0[0]) and not torch.equal(z1, z0[0]) and torch.equal(zs[0, n1 + cfg.block - 2], z1)
+    n1 = BLOCK * cfg.window  # the first update, at the end of the 10th block
+    zs, state = drive(update, signals, n1 + BLOCK, z0)
+    z1, z2 = zs[0, n1 - 1], zs[0, n1 + BLOCK - 1]
+    assert torch.equal(zs[0, n1 - 2], z0[0]) and not torch.equal(z1, z0[0]) and torch.equal(zs[0, n1 + BLOCK - 2], z1)
     om = torch.tensor([OMEGA], dtype=torch.float64)
-    lam = math.exp(-cfg.block * DT / cfg.memory)
+    lam = math.exp(-BLOCK * DT / (cfg.memory_periods * 2 * math.pi / OMEGA))
 
     def observed(window_start, block_start, z):
         """Y (samples n, l_z) and the residual of the samples observed at the update ending the block at block_start."""
-        t_w = torch.arange(window_start, block_start + cfg.block, dtype=torch.float64) * DT
+        t_w = torch.arange(window_start, block_start + BLOCK, dtype=torch.float64) * DT
         x_w, _, _ = signals(t_w[:, None], z.expand(len(t_w), -1))
         C_x = tfs_fit(t_w, x_w, OMEGA, 1)[None]  # the realized label over the window, by lstsq on the samples
-        t_o = t_w if observation == "window" else t_w[-cfg.block:]
+        t_o = t_w if observation == "window" else t_w[-BLOCK:]
         _, u_o, _ = signals(t_o[:, None], z.expand(len(t_o), -1))
         phi = tfs_kernel(t_o, OMEGA, cgan.n_u)
 
@@ -249,11 +253,11 @@ def test_composite_step_equals_a_kalman_step_computed_by_hand(checkpoint, observ
         K = P @ Y.T @ torch.linalg.inv(Y @ P @ Y.T + R)
         return z + K @ r, (torch.eye(len(z), dtype=torch.float64) - K @ Y) @ P
 
-    Y1, r1, R1 = observed(0, n1 - cfg.block, z0[0])
+    Y1, r1, R1 = observed(0, n1 - BLOCK, z0[0])
     P0 = torch.linalg.inv(lam / (1 - lam) * Y1.T @ torch.linalg.solve(R1, Y1))
     z1_hand, P1 = kalman(z0[0], P0, Y1, r1, R1)
     torch.testing.assert_close(z1, z1_hand, rtol=2e-3, atol=2e-4)
-    Y2, r2, R2 = observed(cfg.block, n1, z1)  # the next update, linearised at the module's z1
+    Y2, r2, R2 = observed(BLOCK, n1, z1)  # the next update, linearised at the module's z1
     z2_hand, P2 = kalman(z1, P1 / lam, Y2, r2, R2)
     torch.testing.assert_close(z2, z2_hand, rtol=2e-3, atol=2e-4)
     torch.testing.assert_close(state[keys.ADAPT_INFO][0], torch.linalg.inv(P2), rtol=1e-3, atol=1e-8)
@@ -265,14 +269,14 @@ def test_composite_converges_within_22_blocks_when_u_lies_in_the_generators_rang
     linear model's error contracts by lambda = exp(-block dt / memory) = 0.82 per block (0.82^22 = 1.2 %); both
     plants of the batch, from z = 0. Half as many updates are not enough (the rate is the forgetting's, not faster)."""
     cgan, _ = load_cgan(checkpoint)
-    cfg = LatentAdaptationConfig(law="composite", block=10, window=10, start=0.0)
+    cfg = LatentAdaptationConfig(law="composite", blocks_per_period=10, window_periods=1.0, start=0.0)
     z_true = torch.tensor([[0.2, -0.15], [-0.15, 0.1]], dtype=torch.float64)
     signals, _ = periodic(cgan, z_true)
-    n1 = cfg.block * cfg.window
-    zs, state = drive(WindowedLatentUpdate(cfg, cgan, DT), signals, n1 + 21 * cfg.block, torch.zeros(2, 2, dtype=torch.float64))
+    n1 = BLOCK * cfg.window
+    zs, state = drive(WindowedLatentUpdate(cfg, cgan, DT, OMEGA), signals, n1 + 21 * BLOCK, torch.zeros(2, 2, dtype=torch.float64))
     err = (zs[:, -1] - z_true).norm(dim=-1) / z_true.norm(dim=-1)
     assert (err < 0.02).all(), (zs[:, -1], err)
-    half = (zs[:, n1 + 10 * cfg.block - 1] - z_true).norm(dim=-1) / z_true.norm(dim=-1)
+    half = (zs[:, n1 + 10 * BLOCK - 1] - z_true).norm(dim=-1) / z_true.norm(dim=-1)
     assert (half > 0.05).all(), half
     assert torch.equal(state[keys.ADAPT_UPDATES][:, 0], torch.full((2,), 22.0, dtype=torch.float64))
 
@@ -283,13 +287,49 @@ def test_trust_region_bounds_every_step_and_counts_the_cut_ones(checkpoint):
     cgan, _ = load_cgan(checkpoint)
     z_true = torch.tensor([[0.6, -0.4]], dtype=torch.float64)
     signals, _ = periodic(cgan, z_true)
-    cfg = LatentAdaptationConfig(law="composite", block=10, window=10, start=0.0, trust=0.02)
-    n1 = cfg.block * cfg.window
-    zs, state = drive(WindowedLatentUpdate(cfg, cgan, DT), signals, n1 + 2 * cfg.block, torch.zeros(1, 2, dtype=torch.float64))
-    steps = torch.stack([zs[0, n1 - 1], zs[0, n1 + cfg.block - 1], zs[0, -1]]) - torch.cat([torch.zeros(1, 2, dtype=torch.float64), zs[0, [n1 - 1, n1 + cfg.block - 1]]])
+    cfg = LatentAdaptationConfig(law="composite", blocks_per_period=10, window_periods=1.0, start=0.0, trust=0.02)
+    n1 = BLOCK * cfg.window
+    zs, state = drive(WindowedLatentUpdate(cfg, cgan, DT, OMEGA), signals, n1 + 2 * BLOCK, torch.zeros(1, 2, dtype=torch.float64))
+    steps = torch.stack([zs[0, n1 - 1], zs[0, n1 + BLOCK - 1], zs[0, -1]]) - torch.cat([torch.zeros(1, 2, dtype=torch.float64), zs[0, [n1 - 1, n1 + BLOCK - 1]]])
     torch.testing.assert_close(steps.norm(dim=-1), torch.full((3,), 0.02, dtype=torch.float64))
     assert ((steps @ z_true[0]) > 0).all()  # towards z*
     assert state[keys.ADAPT_BOUND_HITS][0, 0] == 3 and state[keys.ADAPT_UPDATES][0, 0] == 3
-    boxed = LatentAdaptationConfig(law="composite", block=10, window=10, start=0.0, z_bound=0.1, trust=10.0)
-    zs, state = drive(WindowedLatentUpdate(boxed, cgan, DT), signals, n1 + 2 * cfg.block, torch.zeros(1, 2, dtype=torch.float64))
+    boxed = LatentAdaptationConfig(law="composite", blocks_per_period=10, window_periods=1.0, start=0.0, z_bound=0.1, trust=10.0)
+    zs, state = drive(WindowedLatentUpdate(boxed, cgan, DT, OMEGA), signals, n1 + 2 * BLOCK, torch.zeros(1, 2, dtype=torch.float64))
     assert zs.abs().max() <= 0.1 and state[keys.ADAPT_BOUND_HITS][0, 0] >= 1
+
+
+def test_block_and_window_follow_the_references_period():
+    """A block is T / blocks_per_period and the window window_periods x T whatever the period: the paper's 1 s reference at
+    1 ms gives the blocks of 100 control periods and the 20-block window, an 8 s reference blocks of 800."""
+    cfg = LatentAdaptationConfig()
+    assert cfg.block_steps(1.0, 1e-3) == 100 and cfg.window == 20
+    assert cfg.block_steps(8.0, 1e-3) == 800 and cfg.block_steps(1.5, 2e-3) == 75
+    cgan_free = LatentAdaptationConfig(blocks_per_period=4, window_periods=1.5)
+    assert cgan_free.window == 6 and cgan_free.block_steps(2.0, 0.01) == 50
+
+
+def test_settle_time_is_when_gen_z_stays_near_the_loaded_best(checkpoint):
+    """latent_settle_time on a log whose z is far from the loaded best z until t_s and at it from then on (with one
+    brief return to the far z before t_s): t_s - load_time; a z that never gets there: inf."""
+    from tensordict import TensorDict
+
+    from metarl.analysis.adaptation_metrics import LatentTargets, latent_settle_time
+    from metarl.envs import TrackingEnv
+
+    cgan, _ = load_cgan(checkpoint)
+    cfg = simulation_env_config("sim1", TrackingEnvConfig(backend="torch", batch_size=2, uncertainty_pct=30.0, seed=2, t_final=2.0), load_time=1.0)
+    targets = LatentTargets(TrackingEnv(cfg), cgan)
+    z_best = targets.best[1][0]
+    z_far = torch.full_like(z_best, 3.0)
+    ratio = targets.error(z_far, 1.5) / targets.best_error(1.5)
+    assert (ratio > 1.05).all(), ratio  # the far latent is measurably worse than the best
+    factor = float((1 + ratio.min()) / 2)
+    t = torch.arange(0, 2.0, 0.1, dtype=torch.float64)
+    z = torch.where((t < 1.4 - 1e-9)[None, :, None], z_far[:, None], z_best[:, None]).clone()  # (B, T, l_z): settles at 1.4 s
+    z[:, 12] = z_best  # at 1.2 s at the best for one entry, then away again: not yet settled
+    z[1, :] = z_far[1]  # plant 1 never settles
+    log = TensorDict({keys.TIME: t.expand(2, -1)[..., None].clone(), keys.LATENT_Z: z}, batch_size=[2, len(t)])
+    settle = latent_settle_time(log, targets, factor)
+    torch.testing.assert_close(settle[0], torch.tensor(0.4, dtype=torch.float64), rtol=0, atol=1e-9)
+    assert settle[1] == math.inf

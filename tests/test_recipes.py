@@ -285,3 +285,27 @@ def test_replay_history_of_plant_zero_in_a_batch_is_that_plants_own(checkpoint, 
     assert set(a) == set(b) and b["monitor/held_t"].shape[1:] == (int(b["p"]), 1)
     for key in a:
         torch.testing.assert_close(b[key], a[key], rtol=1e-6, atol=1e-7, equal_nan=True)
+
+
+def test_latent_size_recipe_collects_an_lz_sweep(tmp_path):
+    # step 1: the manipulator recipe swept over l_z (joblib), tiny CGANs; step 2: recipes/latent_size.py on the sweep's folder
+    tiny_cgan = ["cgan_data.n_samples=300", "cgan_data.samples_per_period=32", "cgan_model.hidden=16", "cgan_train.steps=10",
+                 "cgan_train.batch_size=32", f"cgan_cache={tmp_path / 'cache'}"]
+    names = "[oracle_nod,cgan_z0,cgan_ideal,direct]"
+    res = run("manipulator.py", "-m", "cgan_model.latent_dim=1,2", "env.t_final=0.6", "load_time=0.3", "progress=false", "population.n_plants=3",
+              "workers=1", "logger.backend=none", "env.x0=[0.985,0.0]", "metrics.rms_windows=[[0.3,0.6]]", f"controllers={names}",
+              f"population.controllers={names}", *tiny_cgan, f"hydra.sweep.dir={tmp_path / 'sweep'}", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    res = run("latent_size.py", f"sweep={tmp_path / 'sweep'}", "held_out=20", "pca_fit=60", "references=2", f"hydra.run.dir={tmp_path / 'study'}", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    study = json.loads((tmp_path / "study" / "latent_size.json").read_text())
+    assert set(study) == {"1", "2"}
+    for job in (tmp_path / "sweep").glob("*/metrics.json"):
+        metrics = json.loads(job.read_text())
+        lz = str(metrics["config"]["cgan_model"]["latent_dim"])
+        held = metrics["population"]["median_held"]
+        assert study[lz]["sim1/direct/eta"] == held["sim1/direct"]["eta"]  # the job's own medians over the plants the oracle holds
+        assert study[lz]["held"]["median"] == metrics["population"]["held"]["sim1"][0]
+        assert 0 < study[lz]["best_z_error/held_out"]["median"] and 0 < study[lz]["pca_bound/tuned"]["median"]
+    assert "l_z = 1" in (tmp_path / "study" / "latent_size.md").read_text()
+    assert (tmp_path / "study" / "F_latent_size.png").stat().st_size > 10_000

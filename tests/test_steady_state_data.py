@@ -54,7 +54,30 @@ def test_draws_are_seeded_and_within_ranges():
     assert set(a["friction_law"].tolist()) == {0, 1}
 
 
-@pytest.mark.parametrize("kw", [dict(n_samples=0), dict(n_u=20), dict(friction_laws=["magic"]), dict(trajectories=TrajectoryRanges(omega_low=-1.0))])
+def test_perturbed_references_lie_around_the_default_and_higher_harmonics_are_scaled():
+    """With perturbed_fraction, the samples after the default's lie within +-perturbation x each coefficient's random range
+    around the default trajectory (padded to 3 harmonics), on its omega, and are not the default; the random references'
+    harmonics k >= 2 stay within higher_harmonics x amplitude / k, the first within amplitude."""
+    r = TrajectoryRanges(n_harmonics=3, default_fraction=0.2, perturbed_fraction=0.3, perturbation=0.25, higher_harmonics=0.1)
+    data = make_steady_state_data(small(n_samples=100, trajectories=r))
+    n_def, n_pert = 20, 30
+    amp = torch.tensor(r.amplitude, dtype=torch.float64)[:, None]
+    k = torch.tensor([1, 2, 3, 1, 2, 3], dtype=torch.float64)
+    per_harmonic = amp / k * torch.where(k > 1, 0.1, 1.0)  # (n, 6): the random references' bounds of cos_k, sin_k
+    default = torch.zeros(2, 7, dtype=torch.float64)
+    default[0, 0], default[0, 1], default[1, 4] = math.pi / 2, 0.2, 1.0  # [pi/4 + 0.2 cos, sin] padded: cos_1..3 at 1..3, sin_1..3 at 4..6
+    pert = data["x_coeffs"][n_def : n_def + n_pert]
+    dev = (pert - default).abs()
+    assert (dev[..., 0] <= 0.25 * 2 * amp[:, 0]).all() and (dev[..., 1:] <= 0.25 * per_harmonic).all()
+    assert (dev[..., 1:] > 0.5 * 0.25 * per_harmonic).any() and torch.all(data["omega"][: n_def + n_pert] == 2 * math.pi)
+    torch.testing.assert_close(data["x_coeffs"][:n_def], default.expand(n_def, -1, -1))
+    rest = data["x_coeffs"][n_def + n_pert :]
+    assert (rest[..., 1:].abs() <= per_harmonic).all() and (rest[..., 1:].abs() > 0.5 * per_harmonic).any()
+
+
+@pytest.mark.parametrize("kw", [dict(n_samples=0), dict(n_u=20), dict(friction_laws=["magic"]), dict(trajectories=TrajectoryRanges(omega_low=-1.0)),
+                                dict(trajectories=TrajectoryRanges(default_fraction=0.6, perturbed_fraction=0.5)),
+                                dict(trajectories=TrajectoryRanges(higher_harmonics=-1.0))])
 def test_bad_data_config_is_rejected(kw):
     with pytest.raises(ValueError):
         small(**kw)

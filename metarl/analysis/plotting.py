@@ -18,6 +18,7 @@ from metarl import keys  # noqa: E402
 STYLES = {
     "baseline": dict(color="tab:green", ls="-"),
     "direct": dict(color="tab:blue", ls="-"),
+    "direct_nominal": dict(color="navy", ls="-."),
     "direct_paper": dict(color="tab:brown", ls="--"),
     "oracle_nod": dict(color="k", ls=":"),
     "indirect": dict(color="tab:purple", ls="--"),
@@ -25,6 +26,7 @@ STYLES = {
     "oracle": dict(color="tab:gray", ls=":"),
     "cgan_z0": dict(color="tab:cyan", ls="--"),
     "cgan_best": dict(color="tab:red", ls="--"),
+    "cgan_nominal": dict(color="tab:olive", ls=":"),
     "cgan_ideal": dict(color="tab:pink", ls=":"),
     "sac": dict(color="tab:olive", ls="-"),
     "rl2": dict(color="m", ls="-."),
@@ -347,4 +349,41 @@ def plot_critic_gradient(studies: dict, path) -> None:
         ax.set_xlabel("t (s)")
     axes[0, 0].legend(fontsize=7, frameon=False)
     fig.tight_layout()
+    save_figure(fig, path)
+
+
+def plot_latent_size(study: dict, path) -> None:
+    """The l_z study (recipes/latent_size.py): per l_z the medians with their 95 % CIs as error bars. ``study[l_z][row]``
+    = {"median", "lo", "hi"} with rows best_z_error/<kind>, pca_bound/<kind>, <sim>/<controller>/<metric>."""
+    import numpy as np
+
+    dims = sorted(study)
+    panels = [("best-z error / PCA bound", [("best_z_error/tuned", "generator, tuned ref"), ("pca_bound/tuned", "PCA rank l_z, tuned ref"),
+                                            ("best_z_error/held_out", "generator, held-out refs"), ("pca_bound/held_out", "PCA, held-out refs")], True),
+              ("eta (sim1 / sim2)", [("sim1/cgan_ideal/eta", "cgan_ideal sim1"), ("sim1/direct/eta", "direct sim1"), ("sim2/direct/eta", "direct sim2"),
+                                     ("sim1/indirect/eta", "indirect sim1"), ("sim2/indirect/eta", "indirect sim2")], False),
+              ("s after the payload", [("sim1/cgan_ideal/recovery_s", "cgan_ideal recovery"), ("sim1/direct/settle_s", "direct: Gen(z) within 1.5x best"),
+                                       ("sim1/indirect/settle_s", "indirect: Gen(z) within 1.5x best")], False)]
+    fig, axes = plt.subplots(1, len(panels), figsize=(15, 4.2))
+    for ax, (ylabel, rows, log_y) in zip(axes, panels):
+        for k, (row, label) in enumerate(rows):
+            cells = [study[d].get(row) for d in dims]
+            if all(c is None for c in cells):
+                continue
+            x = np.arange(len(dims)) + (k - (len(rows) - 1) / 2) * 0.08
+            med = np.array([np.nan if c is None else c["median"] for c in cells])
+            lo = np.array([np.nan if c is None else c["lo"] for c in cells])
+            hi = np.array([np.nan if c is None else c["hi"] for c in cells])
+            shown = np.where(np.isfinite(med), med, np.nan)
+            err = np.vstack([np.clip(shown - lo, 0, None), np.clip(hi - shown, 0, None)])
+            err = np.where(np.isfinite(err), err, 0.0)
+            ax.errorbar(x, shown, yerr=err, marker="o", ms=4, capsize=3, lw=1.0, label=label)
+        ax.set_xticks(np.arange(len(dims)), [f"l_z = {d}" for d in dims])
+        ax.set_ylabel(ylabel)
+        if log_y:
+            ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle("How large the latent must be: medians [95 % CI] over the plants the oracle holds (recovery/settle: inf not drawn)")
+    fig.tight_layout(rect=(0, 0, 1, 0.93))
     save_figure(fig, path)

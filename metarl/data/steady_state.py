@@ -39,6 +39,13 @@ class TrajectoryRanges:
     """highest fundamental frequency (rad/s)"""
     default_fraction: float = 0.25
     """share of the samples on the default trajectory (the paper's task)"""
+    perturbed_fraction: float = 0.0
+    """share of the samples around the default trajectory (the labels a closed loop realizes near it): its offsets and first
+    harmonics each moved uniformly within +-perturbation x the random references' range (amplitude / k), on its omega"""
+    perturbation: float = 0.5
+    """half-width of those moves, as a fraction of the random references' range of each coefficient"""
+    higher_harmonics: float = 1.0
+    """harmonics k >= 2 of the random and the perturbed references drawn within higher_harmonics x amplitude / k"""
 
 
 @dataclass
@@ -85,8 +92,12 @@ def check_sampling(n_samples: int, n_u: int, samples_per_period: int, trajectori
     r = trajectories
     if not (0 < r.omega_low <= r.omega_high and math.isfinite(r.omega_high)):
         raise ValueError(f"need 0 < omega_low <= omega_high, got {r.omega_low}, {r.omega_high}")
-    if not 0 <= r.default_fraction <= 1:
-        raise ValueError(f"default_fraction must be in [0, 1], got {r.default_fraction}")
+    if not (0 <= r.default_fraction and 0 <= r.perturbed_fraction and r.default_fraction + r.perturbed_fraction <= 1):
+        raise ValueError(f"default_fraction and perturbed_fraction must be >= 0 with a sum <= 1, got {r.default_fraction}, {r.perturbed_fraction}")
+    for name in ("perturbation", "higher_harmonics"):
+        v = getattr(r, name)
+        if not (math.isfinite(v) and v >= 0):
+            raise ValueError(f"trajectories.{name} must be finite and >= 0, got {v}")
 
 
 def default_coefficients(cfg: SteadyStateDataConfig, n_dof: int) -> tuple[torch.Tensor, float]:
@@ -122,13 +133,19 @@ def sample_references(cfg: SteadyStateDataConfig, n: int, n_dof: int, g: torch.G
     C = torch.zeros(n, n_dof, 2 * nx + 1, dtype=torch.float64)
     C[..., 0] = 2 * (lo + (hi - lo) * rand(n, n_dof))
     k = torch.arange(1, nx + 1, dtype=torch.float64)
-    C[..., 1:] = (2 * rand(n, n_dof, 2 * nx) - 1) * (amp[:, None] / torch.cat([k, k]))
+    kk = torch.cat([k, k])
+    scale = torch.where(kk > 1, r.higher_harmonics, 1.0)  # the random references' harmonics k >= 2 within higher_harmonics x amplitude / k
+    C[..., 1:] = (2 * rand(n, n_dof, 2 * nx) - 1) * (amp[:, None] / kk) * scale
     omega = r.omega_low + (r.omega_high - r.omega_low) * rand(n)
     n_default = int(round(r.default_fraction * n))
-    if n_default:
+    n_perturbed = int(round(r.perturbed_fraction * n))
+    if n_default or n_perturbed:
         C_def, w_def = default_coefficients(cfg, n_dof)
         C[:n_default] = C_def
-        omega[:n_default] = w_def
+        omega[: n_default + n_perturbed] = w_def
+    if n_perturbed:  # around the default: offsets and coefficients moved within +-perturbation x their random range
+        half = torch.cat([2 * amp[:, None], (amp[:, None] / kk) * scale], -1) * r.perturbation  # (n_dof, 2 n_x + 1); the offset's C_0 = 2 offset
+        C[n_default : n_default + n_perturbed] = C_def + (2 * rand(n_perturbed, n_dof, 2 * nx + 1) - 1) * half
     return C, omega
 
 

@@ -135,7 +135,7 @@ def _direct_from(prior: str | None):
 
 def _direct(ctx: ChainContext, z_init: torch.Tensor) -> Feedforward:
     cgan, gains = ctx.cgan, ctx.gains
-    source, after = make_latent_modules(gains.direct, cgan, z_init, ctx.dt)
+    source, after = make_latent_modules(gains.direct, cgan, z_init, ctx.dt, float(ctx.env.reference.omega))
     return Feedforward([source, make_adaptive_cgan_policy(cgan, ctx.dt, gains.generator_refresh)], after,
                        {**latent_state(cgan, ctx.batch), **adaptive_cgan_state(cgan, ctx.batch)})
 

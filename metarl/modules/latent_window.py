@@ -11,10 +11,17 @@ the last p blocks; over that window W, for a TFS coefficient matrix C,
 
     E_W(C; s) = int_W |s(t) - C Phi(t)|^2 dt = const - 2 <P_s, C> + <C G, C>,   P_s = int_W s Phi^T, G = int_W Phi Phi^T.
 
-Every ``block`` control periods, with t >= ``start`` and a full window, each plant takes a
-damped Gauss-Newton step of size ``rate`` on its own z:
+A block is T / ``blocks_per_period`` of the reference's period T and the window ``window_periods`` periods,
+so the laws scale with the reference, not with the Table 2 arm's numbers (on the paper's 1 s reference at
+1 ms: blocks of 100 control periods, a 20-block window); their steps are Gauss-Newton steps, invariant to the
+torque's scale (H and g both scale with it, the damping is relative to H). Every block, with t >= ``start``
+and a full window, each plant takes a damped Gauss-Newton step of size ``rate`` on its own z:
 
-    z <- proj_box( z + rate (H + mu I)^-1 g ),   H = sum J^T G J (the excitation matrix),  g = sum J^T r
+    z <- proj_box( z + trust( rate (H + mu I)^-1 g ) ),   H = sum J^T G J (the excitation matrix),  g = sum J^T r
+
+where trust() cuts a step longer than ``trust`` to that length (a trust region; the cut steps and those the box
+projection acted on are counted in ``adapt/bound_hits`` beside ``adapt/updates``, and a run reports the plants
+whose z keeps hitting its bounds).
 
 - ``fel``, feedback-error learning in the latent (Kawato et al. 1987; Nakanishi & Schaal 2004):
   r = P_fb = int_W u_fb Phi^T and J = dGen/dz at the reference's label, so g = int_W Y^T u_fb dt
@@ -37,6 +44,23 @@ damped Gauss-Newton step of size ``rate`` on its own z:
   after block i, less a value baseline (its mean over the replay), is regressed on the compatible
   features psi_i = eps_i / sigma (ridge least squares over the replay) and z descends along the
   natural gradient: the fitted w. ``rate`` scales that step, ``damping`` is the ridge.
+
+- ``composite``, the realized residual in a recursive estimator with a short memory (the adaptive-control
+  anchors' answer to speed: Slotine & Li's composite adaptation, Automatica 25(4) 1989, with a least-squares
+  gain; Neural-Fly's Kalman-Bucy update, O'Connell et al., Science Robotics 2022; recursive least squares with
+  exponential forgetting, Ljung & Soederstroem 1983): the information matrix Lambda (the inverse covariance of
+  z-hat) is carried per plant and, every block,
+
+      Lambda <- lambda Lambda + H_o,   z <- z + trust( (Lambda + mu I)^-1 g_o ),   lambda = exp(-1 / (memory_periods x blocks_per_period))
+
+  an extended Kalman step in information form, with the window's realized residual as the observation (its
+  H and g divided by the blocks it spans, each sample counted once over the updates it enters;
+  ``observation=block``: the block's own residual). The first update starts from Lambda's steady state
+  H_o / (1 - lambda), not from a flat prior's full step on the initial transient. P = Lambda^-1 is bounded
+  relative to the information held (mu = ``damping`` x Lambda's mean diagonal) and by the trust region.
+
+z(0) is ``z_init``: zero (the centre of the latent's prior) or nominal (z_nom, the best z of the family's
+nominal plant on the run's reference, computed offline: the EKF's prior is the nominal plant too).
 
 The excitation matrix H (per unit time of the window) and its lambda_min are carried and
 logged, beside the relative residual |r|/|P_u| of the fit. The generator stays fixed. z is
@@ -72,10 +96,10 @@ class LatentAdaptationConfig:
     """realized (FEL on the realized trajectory's label), fel (feedback-error learning), advantage (dithered compatible critic) or composite (recursive least squares on the realized residual, carried covariance)"""
     z_init: str = "zero"
     """the prior z(0): zero (the centre of the latent's prior) or nominal (z_nom, the best z of the family's nominal plant on the run's reference, as the EKF's theta(0))"""
-    block: int = 100
-    """control periods per block: the replay's unit and the update interval"""
-    window: int = 20
-    """blocks the replay holds: the fit's window (block x window control periods)"""
+    blocks_per_period: int = 10
+    """blocks per period T of the reference: a block (the replay's unit and the update interval) is T / blocks_per_period, rounded to control periods"""
+    window_periods: float = 2.0
+    """reference periods the replay holds: the fit's window (window_periods x blocks_per_period blocks, rounded)"""
     rate: float = 0.05
     """fraction of the damped Gauss-Newton (or natural-gradient) step taken per block"""
     damping: float = 1e-3
@@ -90,8 +114,8 @@ class LatentAdaptationConfig:
     """project z onto |z_j| <= z_bound (the generator's trained region)"""
     trust: float = 0.25
     """trust region: no update moves z by more than this (Euclidean) per block; a step cut by it or by the box is counted (adapt/bound_hits)"""
-    memory: float = 0.5
-    """composite: the time constant (s) of the information's exponential forgetting, lambda = exp(-block dt / memory) per block"""
+    memory_periods: float = 0.5
+    """composite: the time constant of the information's exponential forgetting, in reference periods: lambda = exp(-1 / (memory_periods x blocks_per_period)) per block"""
     observation: str = "window"
     """composite: the residual observed at each block: window (the realized residual over the replay's window, weighted 1 / blocks held: its overlap with the next) or block (the block's own)"""
     dither: float = 0.2
@@ -114,20 +138,32 @@ class LatentAdaptationConfig:
             raise ValueError(f"direct.observation must be window or block, got {self.observation!r}")
         if self.z_init not in LATENT_PRIORS:
             raise ValueError(f"direct.z_init must be one of {LATENT_PRIORS}, got {self.z_init!r}")
-        if self.block < 1 or self.window < 1 or self.horizon < 1:
-            raise ValueError(f"direct: block, window and horizon must be >= 1, got {self.block}, {self.window}, {self.horizon}")
+        if self.blocks_per_period < 1 or self.horizon < 1:
+            raise ValueError(f"direct: blocks_per_period and horizon must be >= 1, got {self.blocks_per_period}, {self.horizon}")
+        if not (math.isfinite(self.window_periods) and self.window_periods > 0) or self.window < 1:
+            raise ValueError(f"direct.window_periods must be finite and hold at least one block, got {self.window_periods}")
         if not 0 <= self.min_blocks <= self.window or self.line_search < 0:
-            raise ValueError(f"direct needs 0 <= min_blocks <= window and line_search >= 0, got {self.min_blocks}, {self.line_search}")
+            raise ValueError(f"direct needs 0 <= min_blocks <= the window's {self.window} blocks and line_search >= 0, got {self.min_blocks}, {self.line_search}")
         if self.law != "realized" and self.line_search:
             raise ValueError(f"direct.line_search needs law=realized (got law={self.law!r})")
         if self.law == "advantage" and self.horizon >= self.window:
-            raise ValueError(f"direct.horizon ({self.horizon}) must be below direct.window ({self.window}) blocks")
-        for name in ("rate", "damping", "z_bound", "dither", "cost_q", "cost_r", "gamma", "trust", "memory"):
+            raise ValueError(f"direct.horizon ({self.horizon}) must be below the window's {self.window} blocks (direct.window_periods)")
+        for name in ("rate", "damping", "z_bound", "dither", "cost_q", "cost_r", "gamma", "trust", "memory_periods"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"direct.{name} must be finite and > 0, got {v}")
         if not (math.isfinite(self.start) and self.start >= 0):
             raise ValueError(f"direct.start must be finite and >= 0, got {self.start}")
+
+
+    @property
+    def window(self) -> int:
+        """Blocks the replay holds."""
+        return round(self.window_periods * self.blocks_per_period)
+
+    def block_steps(self, period: float, dt: float) -> int:
+        """Control periods per block for a reference of period ``period`` (s) at control period ``dt``."""
+        return max(1, round(period / (self.blocks_per_period * dt)))
 
 
 Z_HAT = ("adapt", "z_hat")  # the adapted latent (without the dither)
@@ -154,16 +190,17 @@ class WindowedLatentUpdate(nn.Module):
     its Gram matrix int Phi Phi^T dt, a function of the block's times alone, formed there) and steps z
     (see the module docstring)."""
 
-    def __init__(self, cfg: LatentAdaptationConfig, cgan, dt: float):
+    def __init__(self, cfg: LatentAdaptationConfig, cgan, dt: float, omega: float):
         super().__init__()
-        if not (math.isfinite(dt) and dt > 0):
-            raise ValueError(f"dt must be finite and > 0, got {dt}")
+        if not (math.isfinite(dt) and dt > 0 and math.isfinite(omega) and omega > 0):
+            raise ValueError(f"dt and the reference's omega must be finite and > 0, got {dt}, {omega}")
         self.cfg, self.cgan, self.dt = cfg, cgan.eval(), dt
+        self.block = cfg.block_steps(2 * math.pi / omega, dt)  # scaled with the reference's period, not the Table 2 arm's numbers
         self.n, self.n_u, self.n_x, self.lz = cgan.n_dof, cgan.n_u, cgan.n_x, cgan.cfg.latent_dim
-        self.block_offsets = torch.arange(1 - cfg.block, 1, dtype=torch.float64) * dt  # the block's times before its last one
+        self.block_offsets = torch.arange(1 - self.block, 1, dtype=torch.float64) * dt  # the block's times before its last one
         self.replay = BlockReplay(cfg.window)
         self.rng = torch.Generator().manual_seed(cfg.seed)
-        self.forget = math.exp(-cfg.block * dt / cfg.memory)  # the composite law's forgetting factor per block
+        self.forget = math.exp(-1.0 / (cfg.memory_periods * cfg.blocks_per_period))  # the composite law's forgetting factor per block
 
     def forward(self, t, x, x_d, u, u_ff, x_coeffs, omega, is_init, z_hat, dither, acc, acc_cost, lam, resid, info, updates, hits):
         cfg, dt = self.cfg, self.dt
@@ -181,13 +218,13 @@ class WindowedLatentUpdate(nn.Module):
         if cfg.law == "advantage":
             acc_cost = acc_cost + dt * (cfg.cost_q * (x - x_d).abs().sum(-1, keepdim=True) + cfg.cost_r * (u - u_ff).abs().sum(-1, keepdim=True))
         step = np.rint(as_numpy(t) / dt) + 1  # control periods done after this one
-        ends = (step % cfg.block) == 0  # (B, 1)
+        ends = (step % self.block) == 0  # (B, 1)
         if not ends.any():
             return z_hat, dither, acc, acc_cost, lam, resid, info, updates, hits
         end = torch.from_numpy(ends)
         phi = tfs_kernel(t + self.block_offsets, omega, self.n_u)  # (B, block, K): the kernel over the block's times
         P_x, P_u, P_ff = acc.split(self.n, dim=-2)
-        block = {"P_x": P_x, "P_u": P_u, "P_ff": P_ff, "G": phi.mT @ phi * dt, "t": t + dt - cfg.block * dt, "valid": end}
+        block = {"P_x": P_x, "P_u": P_u, "P_ff": P_ff, "G": phi.mT @ phi * dt, "t": t + dt - self.block * dt, "valid": end}
         if cfg.law == "advantage":
             block.update(eps=dither, cost=acc_cost)
         self.replay.record(block)
@@ -253,7 +290,7 @@ class WindowedLatentUpdate(nn.Module):
         mean_diag = info.diagonal(dim1=-2, dim2=-1).mean(-1)
         eye = torch.eye(self.lz, dtype=info.dtype)
         step = torch.linalg.solve(info + cfg.damping * mean_diag[:, None, None] * eye, g.unsqueeze(-1)).squeeze(-1)
-        lam = torch.linalg.eigvalsh(info)[:, :1] * (1 - self.forget) / (cfg.block * self.dt)
+        lam = torch.linalg.eigvalsh(info)[:, :1] * (1 - self.forget) / (self.block * self.dt)
         P_norm = P_u.flatten(1).norm(dim=-1, keepdim=True).clamp(min=1e-12)
         return step, info, lam, r.flatten(1).norm(dim=-1, keepdim=True) / P_norm
 
@@ -311,7 +348,7 @@ class WindowedLatentUpdate(nn.Module):
         cost = torch.take_along_dim(pts["cost"], order.unsqueeze(-1), 0)[..., 0]  # (p, B)
         valid = torch.take_along_dim(pts["valid"], order.unsqueeze(-1), 0)[..., 0]
         p, h = eps.shape[0], cfg.horizon
-        disc = torch.exp(-cfg.gamma * cfg.block * self.dt * torch.arange(h, dtype=torch.float64))
+        disc = torch.exp(-cfg.gamma * self.block * self.dt * torch.arange(h, dtype=torch.float64))
         ret = torch.stack([(cost[i : i + h] * disc[:, None]).sum(0) for i in range(p - h + 1)])  # (p - h + 1, B)
         ok = torch.stack([valid[i : i + h].all(0) for i in range(p - h + 1)]).to(torch.float64)
         psi = eps[: p - h + 1] / cfg.dither  # compatible features of the Gaussian dither
@@ -326,11 +363,12 @@ class WindowedLatentUpdate(nn.Module):
         return -w, lam, (adv.abs().sum(0) / n_ok / baseline.abs().clamp(min=1e-12)).unsqueeze(-1)
 
 
-def make_latent_modules(cfg: LatentAdaptationConfig, cgan, z_init: torch.Tensor, dt: float) -> tuple[TensorModule, list[TensorModule]]:
-    """(the module giving the applied z before the CGAN policy, the update module after RISE)."""
+def make_latent_modules(cfg: LatentAdaptationConfig, cgan, z_init: torch.Tensor, dt: float, omega: float) -> tuple[TensorModule, list[TensorModule]]:
+    """(the module giving the applied z before the CGAN policy, the update module after RISE); ``omega`` the reference's
+    frequency (its period sets the block and the window)."""
     source = TensorModule(LatentSource(z_init), in_keys=[keys.IS_INIT, Z_HAT, DITHER], out_keys=[keys.LATENT_Z, Z_HAT, DITHER])
     update = TensorModule(
-        WindowedLatentUpdate(cfg, cgan, dt),
+        WindowedLatentUpdate(cfg, cgan, dt, omega),
         in_keys=[keys.TIME, keys.POS, keys.REF_POS, keys.ACTION, keys.FF_U, keys.REF_COEFFS, keys.REF_OMEGA, keys.IS_INIT, Z_HAT, DITHER,
                  ACC, ACC_COST, keys.ADAPT_LAMBDA_MIN, keys.ADAPT_RESIDUAL, keys.ADAPT_INFO, keys.ADAPT_UPDATES, keys.ADAPT_BOUND_HITS],
         out_keys=[("next", *Z_HAT), ("next", *DITHER), ("next", *ACC), ("next", *ACC_COST),
