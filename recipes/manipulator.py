@@ -69,7 +69,8 @@ class PopulationConfig:
     """seed of the plant draw"""
     backend: str = "compiled"
     """physics of the batched population runs: the analytic model, stepped per plant by its compiled dynamics (compiled, ~10 % faster here) or by torch (torch); the same numbers to rounding"""
-    controllers: list[str] = field(default_factory=lambda: ["oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_best", "indirect", "direct_paper", "direct"])
+    controllers: list[str] = field(default_factory=lambda: ["oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_nominal", "cgan_best", "indirect", "direct_paper",
+                                                            "direct", "direct_nominal"])
     """controllers of the population study (any of the recipe's; eta needs cgan_z0 and oracle_nod)"""
     engine: str = "auto"
     """modules (the TorchRL module chain of torch modules), compiled (the same chain, its laws compiled), fused (metarl.loop.fused: the direct controller compiled whole, torch backend) or auto (fused where it applies, else compiled below 128 plants); the same numbers; when the single run rides along, the recipe's engine applies"""
@@ -87,8 +88,9 @@ class ManipulatorRecipe:
     """controller gains"""
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     """weights of eq5.1 and the recovery tolerance"""
-    controllers: list[str] = field(default_factory=lambda: ["rise", "oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_best", "indirect", "direct_paper", "direct"])
-    """controllers to run (rise, oracle, oracle_nod, baseline, cgan_z0, cgan_best, indirect, direct_paper, direct; sac / rl2: the residual SAC agent of metarl.agents / its LSTM variant, trained and cached on first use)"""
+    controllers: list[str] = field(default_factory=lambda: ["rise", "oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_best", "indirect", "direct_paper", "direct",
+                                                            "direct_nominal"])
+    """controllers to run (rise, oracle, oracle_nod, baseline, cgan_z0, cgan_nominal, cgan_best, cgan_ideal, indirect, direct_paper, direct, direct_nominal; sac / rl2: the residual SAC agent of metarl.agents / its LSTM variant, trained and cached on first use)"""
     population: PopulationConfig = field(default_factory=PopulationConfig)
     """the population study"""
     cgan_data: SteadyStateDataConfig = field(default_factory=lambda: SteadyStateDataConfig(n_samples=40000))
@@ -215,7 +217,7 @@ def simulation_jobs(cfg: ManipulatorRecipe, env_cfgs: dict) -> list[dict]:
     return jobs
 
 
-RUN_COST = {"indirect": 3.0, "direct_paper": 1.3, "direct": 1.3, "cgan_best": 1.2, "rise": 0.5}  # a closed loop's cost relative to the oracle's (measured, B = 21): the slow ones start first
+RUN_COST = {"indirect": 3.0, "direct_paper": 1.3, "direct": 1.3, "direct_nominal": 1.3, "cgan_best": 1.2, "rise": 0.5}  # a closed loop's cost relative to the oracle's (measured, B = 21): the slow ones start first
 
 
 def run_closed_loops(jobs: list[dict], workers: int) -> list[dict]:
@@ -274,7 +276,7 @@ def latent_targets(targets: LatentTargets, t_final: float) -> dict:
 def adaptation_rows(metrics: MetricsConfig) -> list[str]:
     """The table rows of the adaptation measures: eta, the RMS windows, the Gen(z) errors at ERROR_TIMES (alone, then over the best z's)."""
     return ["eta", *(f"rms_{t0:g}_{t1:g}" for t0, t1 in metrics.rms_windows), *(f"gen_err_{t:g}" for t in ERROR_TIMES),
-            *(f"gen_err_ratio_{t:g}" for t in ERROR_TIMES), "settle_s"]
+            *(f"gen_err_ratio_{t:g}" for t in ERROR_TIMES), "settle_s", "bound_hit_frac"]
 
 
 def adaptation_metrics(cfg: ManipulatorRecipe, env_cfg: TrackingEnvConfig, runs: dict) -> tuple[dict, LatentTargets | None]:
@@ -303,7 +305,7 @@ def population_results(cfg: ManipulatorRecipe, values_per_sim: dict) -> tuple[di
 
     results, ratios, raw, medians, diverged, held_medians, held_count = {}, {}, {}, {}, {}, {}, {}
     for sim, values in values_per_sim.items():
-        held = oracle_holds(cfg.metrics, values)
+        held = oracle_holds(cfg.metrics, values_per_sim, sim)
         for name, vals in values.items():
             results[f"{sim}/{name}"] = {m: summarize(v[~torch.isnan(v)]) for m, v in vals.items() if m != DIVERGED}
             medians[f"{sim}/{name}"] = {m: summarize_median(v) for m, v in vals.items() if m != DIVERGED}
@@ -328,15 +330,19 @@ def population_results(cfg: ManipulatorRecipe, values_per_sim: dict) -> tuple[di
 HOLD_TOL = 0.05  # rad: the oracle holds a plant when its RMS x-tilde over the last RMS window is at most this
 
 
-def oracle_holds(metrics: MetricsConfig, values: dict):
-    """(B,) bool: the plants on which oracle_nod (the true plant's inverse dynamics) holds x near x_d, RMS x-tilde <= HOLD_TOL
-    over the last of metrics.rms_windows; None without oracle_nod or an RMS window. Where even the exact feedforward
-    cannot hold a plant, every controller's eta there measures RISE failing, not the adaptation."""
-    if "oracle_nod" not in values or not metrics.rms_windows:
+def oracle_holds(metrics: MetricsConfig, values_per_sim: dict, sim: str):
+    """(B,) bool: the plants on which the oracle (RISE with the true plant's inverse dynamics and d) holds x near x_d, RMS
+    x-tilde <= HOLD_TOL over the last of metrics.rms_windows: the simulation's own ``oracle`` if it ran, else sim1's
+    oracle_nod (equal to the oracle when d = 0; the plants are the same in every simulation); None without either.
+    Where even the exact feedforward cannot hold a plant, every controller's eta there measures RISE failing, not the adaptation."""
+    if not metrics.rms_windows:
         return None
     t0, t1 = metrics.rms_windows[-1]
-    rms = values["oracle_nod"].get(f"rms_{t0:g}_{t1:g}")
-    return None if rms is None else rms <= HOLD_TOL
+    key = f"rms_{t0:g}_{t1:g}"
+    for source in (values_per_sim[sim].get("oracle"), values_per_sim.get("sim1", {}).get("oracle_nod")):
+        if source is not None and key in source:
+            return source[key] <= HOLD_TOL
+    return None
 
 
 def divergence_text(diverged: dict, n_plants: int) -> str:
@@ -389,7 +395,11 @@ def run(cfg: ManipulatorRecipe, out: Path, explicit: frozenset[str] = frozenset(
         if base is not None:
             ratios[col] = {m: {"mean": res[m]["mean"] / base[m]["mean"]} for m in ("IAE", "CE", "IAR", "J_p")}
     paper = {f"{sim}/{name}": {m: {"mean": v} for m, v in vals.items()} for sim, cols in PAPER_TABLE_4.items() for name, vals in cols.items()}
+    priors = {name: CONTROLLERS[name].prior(cfg.gains) for name in dict.fromkeys([*cfg.controllers, *cfg.population.controllers]) if CONTROLLERS[name].prior}
     text = "# Manipulator: performance (eq5.1)\n\n" + table
+    if priors:
+        text += "\nThe adaptive controllers start from: " + "; ".join(f"{name} {p}" for name, p in priors.items()) + ".\n"
+        log.info("priors: %s", priors)
     if ratios:
         text += "\n## Ratio to the baseline\n\n" + markdown_table(ratios, ["IAE", "CE", "IAR", "J_p"], digits=3)
     text += "\n## The paper's Table 4\n\n" + markdown_table(paper, ["IAE", "CE", "IAR", "J_p"])

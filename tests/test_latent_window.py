@@ -333,3 +333,22 @@ def test_settle_time_is_when_gen_z_stays_near_the_loaded_best(checkpoint):
     settle = latent_settle_time(log, targets, factor)
     torch.testing.assert_close(settle[0], torch.tensor(0.4, dtype=torch.float64), rtol=0, atol=1e-9)
     assert settle[1] == math.inf
+
+
+def test_a_latent_that_keeps_hitting_its_bound_is_reported(checkpoint, caplog):
+    """With a trust radius no step fits in, every update is cut: bound_hit_frac is 1 for each plant and the run's log
+    names the plants; with bounds no step reaches on the same run, none is cut and no plant is named."""
+    import logging
+
+    cfg = simulation_env_config("sim1", TrackingEnvConfig(backend="torch", batch_size=2, uncertainty_pct=40.0, seed=3, t_final=2.0), load_time=1.2)
+    tight = ControllersConfig(cgan_checkpoint=str(checkpoint), direct=LatentAdaptationConfig(blocks_per_period=20, window_periods=0.5, start=0.5, rate=0.5,
+                                                                                            trust=1e-9))
+    with caplog.at_level(logging.WARNING, logger="metarl.loop.experiment"):
+        _, values = run_controller("direct", cfg, tight, MetricsConfig(rms_windows=[]), progress=False, tag="t")
+    assert torch.equal(values["bound_hit_frac"], torch.ones(2, dtype=torch.float64))
+    assert "t_direct: the latent's updates hit the trust region or the box on plant(s) [0, 1]" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="metarl.loop.experiment"):
+        _, values = run_controller("direct", cfg, dataclasses.replace(tight, direct=dataclasses.replace(tight.direct, trust=1e9, z_bound=1e9)),
+                                   MetricsConfig(rms_windows=[]), progress=False, tag="t")
+    assert torch.equal(values["bound_hit_frac"], torch.zeros(2, dtype=torch.float64)) and "hit the trust region" not in caplog.text

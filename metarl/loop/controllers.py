@@ -156,6 +156,9 @@ def _indirect(ctx: ChainContext) -> Feedforward:
                        {**ekf_state(env.plant, ctx.batch, cfg.ekf), **adaptive_cgan_state(cgan, ctx.batch)})
 
 
+PRIORS = {"zero": "z(0) = 0 (the latent prior's centre)", "nominal": "z(0) = z_nom (the nominal plant's latent on the run's reference)"}
+
+
 def _latent_dim(ctx: ChainContext) -> int:
     return ctx.cgan.cfg.latent_dim
 
@@ -169,10 +172,10 @@ for _c in (
     Controller("cgan_nominal", _cgan_nominal, needs_cgan=True, tunable=_latent_dim),
     Controller("cgan_best", _cgan_best, needs_cgan=True, tunable=_latent_dim),
     Controller("cgan_ideal", _cgan_ideal, needs_cgan=True, tunable=_latent_dim),
-    Controller("direct", _direct_from(None), needs_cgan=True, adaptive=True, spine=True, tunable=_latent_dim),
-    Controller("direct_nominal", _direct_from("nominal"), needs_cgan=True, adaptive=True, tunable=_latent_dim),
-    Controller("direct_paper", _direct_paper, needs_cgan=True, adaptive=True, spine=True, tunable=_latent_dim),
-    Controller("indirect", _indirect, needs_cgan=True, adaptive=True, tunable=_latent_dim),
+    Controller("direct", _direct_from(None), needs_cgan=True, adaptive=True, spine=True, tunable=_latent_dim, prior=lambda g: PRIORS[g.direct.z_init]),
+    Controller("direct_nominal", _direct_from("nominal"), needs_cgan=True, adaptive=True, tunable=_latent_dim, prior=lambda g: PRIORS["nominal"]),
+    Controller("direct_paper", _direct_paper, needs_cgan=True, adaptive=True, spine=True, tunable=_latent_dim, prior=lambda g: "z(0) = 0 (eq4.14's z(0))"),
+    Controller("indirect", _indirect, needs_cgan=True, adaptive=True, tunable=_latent_dim, prior=lambda g: "theta-hat(0) = the nominal plant (the EKF's)"),
 ):
     register_controller(_c)
 

@@ -79,29 +79,32 @@ def run_controller(
     log_keys = (*LOG_KEYS, *CONTROLLERS[name].log_keys)  # a registered controller may log keys of its own
     trajectory = run_closed_loop(closed_loop, policy, log_keys=log_keys, progress=progress, desc=label, partial_log_path=partial, log_every=log_every,
                                  on_chunk=acc.update)
-    warn_bound_hits(trajectory, label)
+    values = with_bound_hits(acc.result(), trajectory, label)
     for critic in critics:
         replay = critic.replay
         held = replay.history.as_dict(slice(None) if history_plants is None else history_plants)
         atomic_save({**held, "p": torch.tensor(replay.size), "gamma": torch.tensor(replay.gamma, dtype=torch.float64),
                      "dt": torch.tensor(env.dt, dtype=torch.float64), "record_every": torch.tensor(critic.cfg.record_every)}, out_dir / f"replay_{label}.pt")
-    return trajectory, mark_diverged(acc.result(), env, label)
+    return trajectory, mark_diverged(values, env, label)
 
 
 BOUND_HIT_WARNING = 0.5  # a latent whose updates were cut by the trust region or the box this often is reported
 
 
-def warn_bound_hits(trajectory, label: str) -> None:
-    """A warning naming the plants whose latent updates kept hitting the trust region or the box (more than
-    BOUND_HIT_WARNING of at least 10 updates): a z that keeps hitting its bound is not adapting, it is saturated."""
+def with_bound_hits(values: dict, trajectory, label: str) -> dict:
+    """``values`` with "bound_hit_frac" (B,), the share of a latent law's updates that the trust region or the box cut,
+    and a warning naming the plants where it exceeds BOUND_HIT_WARNING (of at least 10 updates): a z that keeps hitting
+    its bound is not adapting, it is saturated. ``values`` as they are for a controller without such a law."""
     if keys.ADAPT_BOUND_HITS not in trajectory.keys(True, True) or trajectory.batch_size[1] == 0:
-        return
+        return values
     hits, updates = trajectory.get(keys.ADAPT_BOUND_HITS)[:, -1, 0], trajectory.get(keys.ADAPT_UPDATES)[:, -1, 0]
     frac = hits / updates.clamp(min=1)
+    values = {**values, "bound_hit_frac": frac}
     bad = ((frac > BOUND_HIT_WARNING) & (updates >= 10)).nonzero().flatten().tolist()
     if bad:
         log.warning("%s: the latent's updates hit the trust region or the box on plant(s) %s (%s of their updates)", label, bad,
                     ", ".join(f"{100 * float(frac[p]):.0f} %" for p in bad))
+    return values
 
 
 def mark_diverged(values: dict, env: TrackingEnv, label: str) -> dict:

@@ -82,6 +82,8 @@ class Controller:
     """N_p of Table 3: the parameters it tunes online (None: 0)"""
     log_keys: tuple = ()
     """keys it adds to the closed loop's log beyond metarl.loop.rollout.LOG_KEYS"""
+    prior: Callable[[object], str] | None = None
+    """an adaptive controller's prior, said in the run's table and log: gains -> e.g. "z(0) = 0" (None: not adaptive)"""
 
 
 CONTROLLERS: dict[str, Controller] = {}
