@@ -49,6 +49,46 @@ def profile_shares(gains, controller: str, steps: int) -> list[tuple[str, float]
     return sorted(((k, v / total) for k, v in per_file.items()), key=lambda kv: -kv[1])[:6]
 
 
+def latent_law_costs(cgan_checkpoint: str, batches=(1, 51), blocks: int = 40) -> list[tuple[str, int, float, float]]:
+    """(law, B, ms per block update, ms per control period on average) of the direct controller's latent laws: the update
+    module stepped alone over ``blocks`` blocks after its window filled, on synthetic periodic signals (the paper's
+    reference, 1 ms), timed per call."""
+    import math
+
+    from metarl.modules.latent_window import LatentAdaptationConfig, WindowedLatentUpdate, latent_state
+    from metarl.training.cgan import load_cgan
+
+    cgan, _ = load_cgan(cgan_checkpoint)
+    dt, omega = 1e-3, 2 * math.pi
+    rows = []
+    for law in ("realized", "composite"):
+        for B in batches:
+            cfg = LatentAdaptationConfig(law=law, start=0.0)
+            update = WindowedLatentUpdate(cfg, cgan, dt, omega)
+            state = [torch.zeros(spec.shape, dtype=torch.float64) for spec, _ in latent_state(cgan, B).values()]
+            C_xd = torch.tensor([[math.pi / 2, 0.2, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+            from metarl.data.steady_state import pad_harmonics
+
+            label = pad_harmonics(C_xd, cgan.n_x).expand(B, -1, -1)
+            om = torch.full((B, 1), omega, dtype=torch.float64)
+            block_times, step_times = [], []
+            n_steps = update.block * (cfg.window + blocks)
+            for k in range(n_steps):
+                t = torch.full((B, 1), k * dt, dtype=torch.float64)
+                x = torch.cat([0.785 + 0.2 * torch.cos(omega * t), torch.sin(omega * t)], -1)
+                u = torch.cat([40 + 30 * torch.cos(omega * t), 10 * torch.sin(omega * t)], -1)
+                start = time.perf_counter()
+                out = update(t, x, x, u, 0.9 * u, label, om, torch.full((B, 1), k == 0), *state)
+                spent = time.perf_counter() - start
+                state = list(out)
+                if k >= update.block * cfg.window:
+                    (block_times if (k + 1) % update.block == 0 else step_times).append(spent)
+            per_block = sum(block_times) / len(block_times)
+            per_step = (sum(block_times) + sum(step_times)) / (len(block_times) + len(step_times))
+            rows.append((law, B, 1e3 * per_block, 1e3 * per_step))
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true")
@@ -59,6 +99,8 @@ def main() -> None:
     gains = gains_for("direct_paper")
     shares = {c: profile_shares(gains, c, 1000 if args.quick else 3000) for c in ("direct_paper", "indirect")}
     raw = raw_mujoco_rate(50_000 if args.quick else 200_000)
+    laws = latent_law_costs(gains.cgan_checkpoint, blocks=5 if args.quick else 40)
+    base = {B: per_block for law, B, per_block, _ in laws if law == "realized"}
     text = "\n".join([
         "## Adaptive controllers: where the time goes", "",
         f"Measured by `python benchmarks/adaptation.py` on {platform.machine()}, torch {torch.__version__} (2 threads), {time.strftime('%Y-%m-%d')}. "
@@ -68,6 +110,10 @@ def main() -> None:
         "(metarl/loop/fused/law_kernels.py, as engine=auto runs one plant).", "",
         "Where the time goes (cProfile, B = 1, MuJoCo, share of profiled time by file):", "",
         *[f"- **{c}**: " + "; ".join(f"{k} {100 * v:.0f} %" for k, v in s) for c, s in shares.items()], "",
+        "The direct controller's latent laws (`gains.direct.law`), the update module alone after its window filled (synthetic "
+        "periodic signals, the paper's reference at 1 ms; a block = 100 control periods; target: a composite step <= 1.5x the windowed one):", "",
+        "| law | plants | ms per block update | ms per control period (mean) | block update / realized's |", "|---|---|---|---|---|",
+        *[f"| {law} | {B} | {pb:.2f} | {ps:.3f} | {pb / base[B]:.2f} |" for law, B, pb, ps in laws], "",
     ])
     if args.quick:
         print(text)

@@ -69,8 +69,7 @@ class PopulationConfig:
     """seed of the plant draw"""
     backend: str = "compiled"
     """physics of the batched population runs: the analytic model, stepped per plant by its compiled dynamics (compiled, ~10 % faster here) or by torch (torch); the same numbers to rounding"""
-    controllers: list[str] = field(default_factory=lambda: ["oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_nominal", "cgan_best", "indirect", "direct_paper",
-                                                            "direct", "direct_nominal"])
+    controllers: list[str] = field(default_factory=lambda: ["oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_best", "indirect", "direct_paper", "direct"])
     """controllers of the population study (any of the recipe's; eta needs cgan_z0 and oracle_nod)"""
     engine: str = "auto"
     """modules (the TorchRL module chain of torch modules), compiled (the same chain, its laws compiled), fused (metarl.loop.fused: the direct controller compiled whole, torch backend) or auto (fused where it applies, else compiled below 128 plants); the same numbers; when the single run rides along, the recipe's engine applies"""
@@ -88,8 +87,7 @@ class ManipulatorRecipe:
     """controller gains"""
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     """weights of eq5.1 and the recovery tolerance"""
-    controllers: list[str] = field(default_factory=lambda: ["rise", "oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_best", "indirect", "direct_paper", "direct",
-                                                            "direct_nominal"])
+    controllers: list[str] = field(default_factory=lambda: ["rise", "oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_best", "indirect", "direct_paper", "direct"])
     """controllers to run (rise, oracle, oracle_nod, baseline, cgan_z0, cgan_nominal, cgan_best, cgan_ideal, indirect, direct_paper, direct, direct_nominal; sac / rl2: the residual SAC agent of metarl.agents / its LSTM variant, trained and cached on first use)"""
     population: PopulationConfig = field(default_factory=PopulationConfig)
     """the population study"""
@@ -299,13 +297,13 @@ def adaptation_metrics(cfg: ManipulatorRecipe, env_cfg: TrackingEnvConfig, runs:
     return values, targets
 
 
-def population_results(cfg: ManipulatorRecipe, values_per_sim: dict) -> tuple[dict, dict]:
+def population_results(metrics: MetricsConfig, values_per_sim: dict) -> tuple[dict, dict]:
     """Mean +- 95 % CI and median [95 % CI] over random plants, and each controller's paired per-plant ratio to the baseline."""
     import torch
 
     results, ratios, raw, medians, diverged, held_medians, held_count = {}, {}, {}, {}, {}, {}, {}
     for sim, values in values_per_sim.items():
-        held = oracle_holds(cfg.metrics, values_per_sim, sim)
+        held = oracle_holds(metrics, values_per_sim, sim)
         for name, vals in values.items():
             results[f"{sim}/{name}"] = {m: summarize(v[~torch.isnan(v)]) for m, v in vals.items() if m != DIVERGED}
             medians[f"{sim}/{name}"] = {m: summarize_median(v) for m, v in vals.items() if m != DIVERGED}
@@ -405,7 +403,7 @@ def run(cfg: ManipulatorRecipe, out: Path, explicit: frozenset[str] = frozenset(
     text += "\n## The paper's Table 4\n\n" + markdown_table(paper, ["IAE", "CE", "IAR", "J_p"])
     population = None
     if cfg.population.n_plants:
-        population, pop_results = population_results(cfg, pop_values)
+        population, pop_results = population_results(cfg.metrics, pop_values)
         pop = cfg.population
         pop_text = (f"# Population: {pop.n_plants} random plants within +-{pop.uncertainty_pct:g} % (seed {pop.seed}, {pop.backend} backend)\n\n"
                     "Median [95 % CI of the median, distribution-free] over the plants (eta: over the plants where the oracle_nod beats cgan_z0).\n\n"

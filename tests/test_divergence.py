@@ -63,7 +63,7 @@ def test_the_population_table_says_how_many_and_which():
     vals = {"IAE": torch.tensor([1.0, math.nan, 3.0]), "CE": torch.tensor([1.0, math.nan, 1.0]), "IAR": torch.ones(3), "J_p": torch.tensor([2.0, math.nan, 4.0]),
             DIVERGED: torch.tensor([math.inf, 2.5, math.inf])}
     base = {"IAE": torch.full((3,), 2.0), "CE": torch.ones(3), "IAR": torch.ones(3), "J_p": torch.full((3,), 3.0), DIVERGED: torch.full((3,), math.inf)}
-    population, summary = manipulator.population_results(None, {"sim1": {"oracle": vals, "baseline": base}})
+    population, summary = manipulator.population_results(MetricsConfig(), {"sim1": {"oracle": vals, "baseline": base}})
     assert population["diverged"] == {"sim1/oracle": {"count": 1, "of": 3, "plants": [1], "t": [2.5]}}
     assert summary["sim1/oracle"]["IAE"]["n"] == 2 and summary["sim1/oracle"]["IAE"]["mean"] == 2.0 and DIVERGED not in summary["sim1/oracle"]
     assert population["ratio_to_baseline"]["sim1/oracle"]["J_p below baseline"]["mean"] == 0.5  # over the 2 plants both kept

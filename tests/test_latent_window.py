@@ -352,3 +352,30 @@ def test_a_latent_that_keeps_hitting_its_bound_is_reported(checkpoint, caplog):
         _, values = run_controller("direct", cfg, dataclasses.replace(tight, direct=dataclasses.replace(tight.direct, trust=1e9, z_bound=1e9)),
                                    MetricsConfig(rms_windows=[]), progress=False, tag="t")
     assert torch.equal(values["bound_hit_frac"], torch.zeros(2, dtype=torch.float64)) and "hit the trust region" not in caplog.text
+
+
+def test_covariance_resetting_speeds_the_composite_law_after_a_change_and_is_silent_otherwise(checkpoint):
+    """A synthetic plant whose steady-state control switches from Gen(z_a) to Gen(z_b) after 3 s: with reset_ratio the
+    composite law (a long memory: 2 periods) is nearer z_b 3 s after the switch than without (by a quarter at least); on the
+    plant that does not switch, resetting never fires and z(t) is the same as without it."""
+    cgan, _ = load_cgan(checkpoint)
+    z_a, z_b = torch.tensor([[0.1, -0.1]], dtype=torch.float64), torch.tensor([[0.3, 0.2]], dtype=torch.float64)
+    before, _ = periodic(cgan, z_a)
+    after, _ = periodic(cgan, z_b)
+
+    def switching(t, z):
+        xa, ua, fa = before(t, z)
+        _, ub, _ = after(t, z)
+        return xa, torch.where(t >= 3.0, ub, ua), fa
+
+    base = LatentAdaptationConfig(law="composite", blocks_per_period=10, window_periods=1.0, start=0.0, memory_periods=2.0)
+    err = {}
+    for ratio in (math.inf, 2.0):
+        zs, _ = drive(WindowedLatentUpdate(dataclasses.replace(base, reset_ratio=ratio), cgan, DT, OMEGA), switching, 600, torch.zeros(1, 2, dtype=torch.float64))
+        err[ratio] = float((zs[0, -1] - z_b[0]).norm())  # 3 s after the switch
+    assert err[2.0] < 0.75 * err[math.inf], err
+    steady = {}
+    for ratio in (math.inf, 2.0):
+        cfg = dataclasses.replace(base, reset_ratio=ratio)
+        steady[ratio], _ = drive(WindowedLatentUpdate(cfg, cgan, DT, OMEGA), before, 600, torch.zeros(1, 2, dtype=torch.float64))
+    torch.testing.assert_close(steady[2.0], steady[math.inf], rtol=0, atol=0)

@@ -27,6 +27,8 @@ def test_manipulator_recipe_writes_table_figures_and_logs(tmp_path):
     table = (out / "table.md").read_text()
     assert "sim1/baseline" in table and "sim2/oracle" in table and "sim1/cgan_best" in table and "Ratio to the baseline" in table
     assert "| N_p | 0.00 | 0.00 | 0.00 | 31.00 |" in table and "sim2/direct" in table and "sim2/direct_paper" in table and "Paired ratio to the baseline" in table
+    assert "direct z(0) = 0 (the latent prior's centre)" in table and "indirect theta-hat(0) = the nominal plant" in table  # the priors, said
+    assert "direct (law realized) starts from z(0) = [0.0, 0.0] (zero prior)" in res.stdout + res.stderr
     population = (out / "table_population.md").read_text()
     assert "sim1/indirect" in population and "sim2/direct_paper" in population and "| eta |" in population and "Median [95 % CI" in population
     cached = list((tmp_path / "cache").glob("cgan_*.pt"))
@@ -40,7 +42,7 @@ def test_manipulator_recipe_writes_table_figures_and_logs(tmp_path):
         for fig in ("F_Result_x", "F_Result_u", "F_z"):
             assert (out / f"{fig}_{sim}.png").stat().st_size > 10_000
     metrics = json.loads((out / "metrics.json").read_text())
-    names = ("rise", "oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_best", "indirect", "direct_paper", "direct", "direct_nominal")
+    names = ("rise", "oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_best", "indirect", "direct_paper", "direct")
     assert set(metrics["summary"]) == {f"{s}/{c}" for s in ("sim1", "sim2") for c in names}
     assert len(metrics["population"]["per_plant"]["sim1/direct"]["J_p"]) == 3
     eta = metrics["population"]["per_plant"]["sim1/direct"]["eta"]  # eta from the per-plant IAEs of the same run

@@ -118,6 +118,10 @@ class LatentAdaptationConfig:
     """composite: the time constant of the information's exponential forgetting, in reference periods: lambda = exp(-1 / (memory_periods x blocks_per_period)) per block"""
     observation: str = "window"
     """composite: the residual observed at each block: window (the realized residual over the replay's window, weighted 1 / blocks held: its overlap with the next) or block (the block's own)"""
+    reset_ratio: float = math.inf
+    """composite, covariance resetting: when the relative residual over the last reference period exceeds reset_ratio x its average over the memory, the information is scaled by reset_scale (inf: never)"""
+    reset_scale: float = 0.1
+    """composite: the information's scale at a reset (the covariance grows by its inverse)"""
     dither: float = 0.2
     """advantage: std sigma of the block-held latent dither"""
     cost_q: float = 1.0
@@ -134,6 +138,8 @@ class LatentAdaptationConfig:
     def __post_init__(self):
         if self.law not in LATENT_LAWS:
             raise ValueError(f"direct.law must be one of {LATENT_LAWS}, got {self.law!r}")
+        if not (self.reset_ratio > 1) or not (0 < self.reset_scale <= 1):
+            raise ValueError(f"direct needs reset_ratio > 1 (inf: off) and 0 < reset_scale <= 1, got {self.reset_ratio}, {self.reset_scale}")
         if self.observation not in ("window", "block"):
             raise ValueError(f"direct.observation must be window or block, got {self.observation!r}")
         if self.z_init not in LATENT_PRIORS:
@@ -234,7 +240,7 @@ class WindowedLatentUpdate(nn.Module):
         due = end & (win["count"] >= (cfg.min_blocks or cfg.window)) & (t + dt >= cfg.start - 1e-9)
         if due.any():
             if cfg.law == "composite":
-                step, info_new, lam_new, resid_new = self._composite_step(win, block, z_hat, info, updates == 0, omega)
+                step, info_new, lam_new, resid_new = self._composite_step(win, block, z_hat, info, resid, updates == 0, omega)
                 info = torch.where(due.unsqueeze(-1), info_new, info)
             else:
                 dz, lam_new, resid_new = self.step_of(win, z_hat, x_coeffs, omega)
@@ -259,31 +265,36 @@ class WindowedLatentUpdate(nn.Module):
         boxed = (z_new.abs() > cfg.z_bound).any(-1, keepdim=True)
         return z_new.clamp(-cfg.z_bound, cfg.z_bound), cut | boxed
 
-    def _composite_step(self, win, block, z, info, first, omega):
-        """One recursive least-squares step with exponential forgetting on the block's realized residual
-        (an extended Kalman step in information form; Ljung & Soederstroem 1983, ch. 2; the covariance
-        recursion of Slotine & Li's composite adaptation, Automatica 25(4) 1989, and of Neural-Fly's
-        Kalman-Bucy law, O'Connell et al. 2022, here on the latent through the fixed generator):
+    def _composite_step(self, win, block, z, info, resid, first, omega):
+        """One recursive least-squares step with exponential forgetting on the realized residual (an extended Kalman
+        step in information form; Ljung & Soederstroem 1983; the covariance recursion of Slotine & Li's composite
+        adaptation, Automatica 25(4) 1989, and of Neural-Fly's Kalman-Bucy law, O'Connell et al. 2022, here on the
+        latent through the fixed generator):
 
-            Lambda <- lambda Lambda + H_b,           H_b = sum_n J_n^T G_b J_n  (the block's excitation)
-            z      <- z + (Lambda + mu I)^-1 g_b,    g_b = sum_n J_n^T (P_u,b - Gen(z | C_x) G_b)
+            Lambda <- lambda Lambda + H_o,           H_o = sum_n J_n^T G_o J_n
+            z      <- z + (Lambda + mu I)^-1 g_o,    g_o = sum_n J_n^T (P_u,o - Gen(z | C_x) G_o)
 
-        with the label C_x of the realized trajectory over the window (as law=realized), J = dGen/dz there,
-        lambda = exp(-block dt / memory) and mu = damping x Lambda's mean diagonal (the covariance bounded
-        relative to the information held). Returns (step, Lambda, lambda_min(Lambda) per unit time of memory,
-        the block's relative residual)."""
+        with the label C_x of the realized trajectory over the window (as law=realized), J = dGen/dz there, the
+        observed projections (P_u,o, G_o) those of the window over the blocks it holds (observation=window) or the
+        block's own, lambda the forgetting per block and mu = damping x Lambda's mean diagonal (the covariance
+        bounded relative to the information held). Covariance resetting (Goodwin & Sin 1984; Ioannou & Sun 1996,
+        ch. 4.3.8): when the relative residual over the last reference period exceeds reset_ratio x its average over the
+        memory (a change of the plant), Lambda is scaled by reset_scale first. Returns (step, Lambda, lambda_min(Lambda)
+        per unit time of memory, the last period's relative residual averaged over the memory)."""
         cfg = self.cfg
-        if cfg.observation == "block":
-            G_b, P_u = block["G"], block["P_u"]
-        else:  # the window's residual, counted once over the blocks it spans
-            share = win["count"].clamp(min=1).unsqueeze(-1)
-            G_b, P_u = win["G"] / share, win["P_u"] / share
+        share = win["count"].clamp(min=1).unsqueeze(-1)
+        G_o, P_o = (block["G"], block["P_u"]) if cfg.observation == "block" else (win["G"] / share, win["P_u"] / share)
         label = self._realized_label(win)
         with torch.no_grad():
             C, J = self.cgan.generate_with_jacobian(z, label, omega.squeeze(-1))
-        r = P_u - C @ G_b
-        H = torch.einsum("bnkz,bkl,bnly->bzy", J, G_b, J)
+        r = P_o - C @ G_o
+        H = torch.einsum("bnkz,bkl,bnly->bzy", J, G_o, J)
         g = torch.einsum("bnkz,bnk->bz", J, r)
+        recent = self._last_period()  # the residual over the last reference period: invariant to the block's phase in it
+        r_block = (recent["P_u"] - C @ recent["G"]).flatten(1).norm(dim=-1, keepdim=True) / recent["P_u"].flatten(1).norm(dim=-1, keepdim=True).clamp(min=1e-12)
+        average = torch.where(first, r_block, resid)
+        reset = (r_block > cfg.reset_ratio * average) & ~first
+        info = torch.where(reset.unsqueeze(-1), cfg.reset_scale * info, info)
         # the first update starts from the information's steady state under this excitation, H / (1 - lambda): a step of
         # (1 - lambda) x the Gauss-Newton step, not the flat prior's full step on the window of the initial transient
         info = torch.where(first.unsqueeze(-1), H / (1 - self.forget), self.forget * info + H)
@@ -291,8 +302,18 @@ class WindowedLatentUpdate(nn.Module):
         eye = torch.eye(self.lz, dtype=info.dtype)
         step = torch.linalg.solve(info + cfg.damping * mean_diag[:, None, None] * eye, g.unsqueeze(-1)).squeeze(-1)
         lam = torch.linalg.eigvalsh(info)[:, :1] * (1 - self.forget) / (self.block * self.dt)
-        P_norm = P_u.flatten(1).norm(dim=-1, keepdim=True).clamp(min=1e-12)
-        return step, info, lam, r.flatten(1).norm(dim=-1, keepdim=True) / P_norm
+        return step, info, lam, torch.where(reset, average, self.forget * average + (1 - self.forget) * r_block)
+
+    def _last_period(self) -> dict:
+        """The sums of P_u and G over the newest blocks_per_period valid blocks of the replay (one reference period), (B, ...)."""
+        pts = self.replay.entries()
+        order = torch.argsort(pts["t"][..., 0], 0, descending=True)[: self.cfg.blocks_per_period]  # (m, B): the newest slots per plant
+        out = {}
+        for key in ("P_u", "G"):
+            v = torch.take_along_dim(pts[key], order.view(*order.shape, 1, 1), 0)
+            valid = torch.take_along_dim(pts["valid"], order.unsqueeze(-1), 0).to(v.dtype)
+            out[key] = (v * valid.unsqueeze(-1)).sum(0)
+        return out
 
     def _realized_label(self, win) -> torch.Tensor:
         """The generator's label of the realized trajectory over the window: the least-squares TFS coefficients C_x of x, to n_x harmonics."""
