@@ -22,7 +22,7 @@ def pca_reconstruction_error(train: torch.Tensor, test: torch.Tensor, rank: int)
 def default_trajectory_samples(data_cfg: SteadyStateDataConfig, n: int, seed_offset: int):
     """``n`` samples of the default trajectory from a draw of its own (seed + ``seed_offset``),
     so the plants are outside the training draw."""
-    on_default = dataclasses.replace(data_cfg.trajectories, default_fraction=1.0)
+    on_default = dataclasses.replace(data_cfg.trajectories, default_fraction=1.0, perturbed_fraction=0.0)
     return make_steady_state_data(dataclasses.replace(data_cfg, n_samples=n, seed=data_cfg.seed + seed_offset, trajectories=on_default))
 
 
