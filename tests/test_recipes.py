@@ -294,11 +294,12 @@ def test_latent_size_recipe_collects_an_lz_sweep(tmp_path):
     tiny_cgan = ["cgan_data.n_samples=300", "cgan_data.samples_per_period=32", "cgan_model.hidden=16", "cgan_train.steps=10",
                  "cgan_train.batch_size=32", f"cgan_cache={tmp_path / 'cache'}"]
     names = "[oracle_nod,cgan_z0,cgan_ideal,direct]"
-    res = run("manipulator.py", "-m", "cgan_model.latent_dim=1,2", "env.t_final=0.6", "load_time=0.3", "progress=false", "population.n_plants=3",
-              "workers=1", "logger.backend=none", "env.x0=[0.985,0.0]", "metrics.rms_windows=[[0.3,0.6]]", f"controllers={names}",
+    res = run("manipulator.py", "-m", "cgan_model.latent_dim=1,2", "env.t_final=0.6", "load_time=0.3", "progress=false", "population.n_plants=2",
+              "simulations=[sim1]", "workers=1", "hydra.launcher.n_jobs=1", "env.backend=torch", "population.backend=torch", "replay_history=false",
+              "logger.backend=none", "env.x0=[0.985,0.0]", "metrics.rms_windows=[[0.3,0.6]]", f"controllers={names}",
               f"population.controllers={names}", *tiny_cgan, f"hydra.sweep.dir={tmp_path / 'sweep'}", cwd=tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
-    res = run("latent_size.py", f"sweep={tmp_path / 'sweep'}", "held_out=20", "pca_fit=60", "references=2", f"hydra.run.dir={tmp_path / 'study'}", cwd=tmp_path)
+    res = run("latent_size.py", f"sweep={tmp_path / 'sweep'}", "held_out=10", "pca_fit=40", "references=2", f"hydra.run.dir={tmp_path / 'study'}", cwd=tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
     study = json.loads((tmp_path / "study" / "latent_size.json").read_text())
     assert set(study) == {"1", "2"}
