@@ -55,6 +55,7 @@ def latent_law_costs(cgan_checkpoint: str, batches=(1, 51), blocks: int = 40) ->
     reference, 1 ms), timed per call."""
     import math
 
+    from metarl.data.steady_state import pad_harmonics
     from metarl.modules.latent_window import LatentAdaptationConfig, WindowedLatentUpdate, latent_state
     from metarl.training.cgan import load_cgan
 
@@ -67,8 +68,6 @@ def latent_law_costs(cgan_checkpoint: str, batches=(1, 51), blocks: int = 40) ->
             update = WindowedLatentUpdate(cfg, cgan, dt, omega)
             state = [torch.zeros(spec.shape, dtype=torch.float64) for spec, _ in latent_state(cgan, B).values()]
             C_xd = torch.tensor([[math.pi / 2, 0.2, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
-            from metarl.data.steady_state import pad_harmonics
-
             label = pad_harmonics(C_xd, cgan.n_x).expand(B, -1, -1)
             om = torch.full((B, 1), omega, dtype=torch.float64)
             block_times, step_times = [], []

@@ -20,7 +20,6 @@ latent_size.json, F_latent_size.png.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
 import math
@@ -28,7 +27,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import hydra
-import torch
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import to_absolute_path
 from omegaconf import OmegaConf
@@ -119,5 +117,4 @@ def main(cfg) -> None:
 
 
 if __name__ == "__main__":
-    torch.set_num_threads(max(1, torch.get_num_threads()))
     main()

@@ -95,13 +95,9 @@ def latent_settle_time(log, targets: LatentTargets, factor: float = SETTLE_FACTO
     z = log.get(keys.LATENT_Z)
     floor = targets.best_error(targets.load_time).clamp(min=1e-12)
     outside = torch.stack([targets.error(z[:, int(i)], float(times[i])) > factor * floor for i in after], 1)  # (B, T_after)
-    settle = torch.full((B,), math.inf, dtype=torch.float64)
-    for b in range(B):
-        out = outside[b].nonzero().flatten()
-        last = int(out[-1]) if len(out) else -1
-        if last + 1 < len(after):
-            settle[b] = float(times[after[last + 1]]) - targets.load_time
-    return settle
+    inside_to_end = (~outside).flip(1).cumprod(1).flip(1).bool()  # within the band from this entry to the end
+    first = inside_to_end.to(torch.int64).argmax(1)
+    return torch.where(inside_to_end.any(1), times[after[first]] - targets.load_time, math.inf)
 
 
 def window_leakage(amplitude: float, omega_d: float, omega: float, n_harmonics: int, length: float, starts: int = 64, dt: float = 1e-3) -> torch.Tensor:

@@ -232,11 +232,12 @@ def make_policy(name: str, env: TrackingEnv, cfg: ControllersConfig, progress: b
 
 
 def best_latent_for(env: TrackingEnv, cgan, params: torch.Tensor | None = None) -> torch.Tensor:
-    """The best z (B, l_z) of each of the env's true plants (or of the plants ``params`` (B, P)) on its
+    """The best z (B, l_z) of each of the env's true plants (or (N, l_z) of the plants ``params`` (N, P)) on its
     reference (generator fixed)."""
-    B = env.batch_size[0]
+    params = env.base_params if params is None else params
+    B = params.shape[0]
     omega = torch.full((B,), env.reference.omega, dtype=torch.float64)
-    target = true_coefficients(env, env.base_params if params is None else params, cgan.n_u)
+    target = true_coefficients(env, params, cgan.n_u)
     z, _ = best_latent(cgan, pad_harmonics(env.reference.coeffs.expand(B, -1, -1), cgan.n_x), omega, target)
     return z
 
@@ -244,11 +245,7 @@ def best_latent_for(env: TrackingEnv, cgan, params: torch.Tensor | None = None) 
 def nominal_latent_for(env: TrackingEnv, cgan) -> torch.Tensor:
     """z_nom (B, l_z): the best z of the family's nominal plant on the env's reference (the same for every plant; computed offline,
     as :func:`best_latent_for` of the nominal parameters)."""
-    B = env.batch_size[0]
-    one = torch.full((1,), env.reference.omega, dtype=torch.float64)
-    target = true_coefficients(env, env.nominal.reshape(1, -1), cgan.n_u)
-    z, _ = best_latent(cgan, pad_harmonics(env.reference.coeffs.expand(1, -1, -1), cgan.n_x), one, target)
-    return z.expand(B, -1).clone()
+    return best_latent_for(env, cgan, env.nominal.reshape(1, -1)).expand(env.batch_size[0], -1).clone()
 
 
 def make_closed_loop(name: str, env: TrackingEnv, cfg: ControllersConfig, fault_detector=None, progress: bool = True) -> tuple[TransformedEnv, TensorDictSequential]:
