@@ -69,5 +69,6 @@ FAULT_TIME = ("fault", "time")  # time of the alarm (inf while none)
 
 PLANT_PARAMS = ("plant", "params")  # privileged: true plant parameters (oracles, analysis)
 PLANT_DISTURBANCE = ("plant", "disturbance")  # privileged: disturbance d(t) acting now
+PLANT_POS = ("plant", "x")  # privileged: the true joint positions, when a sensor model makes the measured x differ (metrics, reward)
 
 IS_INIT = "is_init"  # written by torchrl's InitTracker at reset

@@ -85,7 +85,8 @@ class PerformanceAccumulator:
         self.rms = {tuple(w): None for w in cfg.rms_windows}  # window -> (sum |x_tilde|^2, samples), each (B,)
 
     def update(self, chunk: TensorDict) -> None:
-        x_tilde = chunk.get(keys.POS) - chunk.get(keys.REF_POS)
+        x = chunk.get(keys.PLANT_POS) if keys.PLANT_POS in chunk.keys(True) else chunk.get(keys.POS)  # the true x where a sensor model measures another
+        x_tilde = x - chunk.get(keys.REF_POS)
         u = chunk.get(keys.ACTION)
         if self.weights is None:
             self.weights = metric_weights(self.cfg, u.shape[-1])

@@ -20,6 +20,7 @@ from metarl.envs.friction import FrictionConfig
 from metarl.envs.plant import EulerLagrangePlant
 from metarl.envs.reference import ReferenceConfig, TFSReference
 from metarl.envs.registry import make_plant
+from metarl.envs.sensing import Actuator, ActuatorConfig, Sensor, SensorConfig
 
 
 class SimulationDiverged(RuntimeError):
@@ -63,6 +64,10 @@ class TrackingEnvConfig:
     """payload step and disturbance"""
     fault: FaultConfig = field(default_factory=FaultConfig)
     """a fault injected during the run (payload, friction, actuator, sensor bias; none by default)"""
+    sensor: SensorConfig = field(default_factory=SensorConfig)
+    """what the controllers measure: encoder noise, quantisation, the velocity estimate (off: the true state)"""
+    actuator: ActuatorConfig = field(default_factory=ActuatorConfig)
+    """what the plant receives: torque saturation and input delay (off: the command, at once)"""
     control_dt: float = 1e-3
     """control period (s)"""
     substeps: int = 1
@@ -185,6 +190,10 @@ class TrackingEnv(EnvBase):
         self._fault_step = int(math.ceil(cfg.fault.time / self.dt - 1e-6)) if self.fault.active_kind else None
         lt = cfg.events.load_time
         self._load_step = None if lt is None else int(math.ceil(lt / self.dt - 1e-6))  # first step with t >= load_time
+        B = cfg.batch_size
+        self.sensor = Sensor(cfg.sensor, n, B, self.dt) if cfg.sensor.active else None
+        self.actuator = Actuator(cfg.actuator, n, B) if cfg.actuator.active else None
+        self._measured = None  # (q_m, v) of the last measurement when a sensor model is on
         self._make_spec()
         self._set_seed(cfg.seed)
 
@@ -199,7 +208,7 @@ class TrackingEnv(EnvBase):
                 keys.POS: vec(n),
                 keys.VEL: vec(n),
                 "ref": Composite({"x": vec(n), "x_dot": vec(n), "x_ddot": vec(n), "coeffs": Unbounded((B, *self.reference.coeffs.shape), dtype=f64), "omega": vec(1)}, shape=(B,)),
-                "plant": Composite({"params": vec(P), "disturbance": vec(n)}, shape=(B,)),
+                "plant": Composite({"params": vec(P), "disturbance": vec(n), **({"x": vec(n)} if self.sensor is not None else {})}, shape=(B,)),
             },
             shape=(B,),
         )
@@ -211,6 +220,8 @@ class TrackingEnv(EnvBase):
     # --- seeding and plants ------------------------------------------------------------------
     def _set_seed(self, seed: int | None) -> None:
         self.rng = torch.Generator().manual_seed(int(seed) if seed is not None else 0)
+        if self.sensor is not None:  # the noise follows the env's seed and the sensor's own
+            self.sensor.rng.manual_seed((int(seed) if seed is not None else 0) * 1_000_003 + self.cfg.sensor.seed)
         B = self.batch_size[0]
         if self.cfg.nominal_first:  # plants 1.. are the same draw as a batch of B - 1 plants
             self.base_params = torch.cat([self.nominal.unsqueeze(0), self.sample_params(B - 1)])
@@ -239,7 +250,8 @@ class TrackingEnv(EnvBase):
     # --- dynamics ---------------------------------------------------------------------------
     def _observation(self, **extra) -> dict:
         """The observation as a flat dict keyed like the spec (nested keys as tuples)."""
-        q, qd = self.backend.q, self.backend.qd
+        q_true = self.backend.q
+        q, qd = (q_true, self.backend.qd) if self._measured is None else self._measured
         if self._clock.faulted:
             q = self.fault.measured(q)
         B, S = self.batch_size[0], self.cfg.substeps
@@ -265,6 +277,7 @@ class TrackingEnv(EnvBase):
             keys.REF_OMEGA: torch.full((B, 1), self.reference.omega, dtype=torch.float64),
             keys.PLANT_PARAMS: self.params.clone(),
             keys.PLANT_DISTURBANCE: dist,
+            **({keys.PLANT_POS: q_true.clone()} if self.sensor is not None else {}),
             **extra,
         }
 
@@ -295,6 +308,10 @@ class TrackingEnv(EnvBase):
         self.backend.set_params(self.params)
         x0 = self.x0.expand(self.batch_size[0], -1)
         self.backend.set_state(x0, torch.zeros_like(x0), mask)
+        if self.sensor is not None:
+            self._measured = self.sensor.reset(self.backend.q, self.backend.qd, mask)
+        if self.actuator is not None:
+            self.actuator.reset(mask)
         flag = lambda: torch.zeros(*self.batch_size, 1, dtype=torch.bool)  # noqa: E731
         return self._as_tensordict(self._observation(done=flag(), terminated=flag(), truncated=flag()))
 
@@ -321,6 +338,8 @@ class TrackingEnv(EnvBase):
             self.backend.set_params(self.params)
             self._clock.faulted = True
         commanded = u
+        if self.actuator is not None:
+            u = self.actuator.applied(u)  # delayed, then saturated
         if self._clock.faulted:
             u = self.fault.applied(u)
         S, B = self.cfg.substeps, self.batch_size[0]
@@ -343,6 +362,8 @@ class TrackingEnv(EnvBase):
         q, qd = self.backend.q, self.backend.qd
         if hold:
             q, qd = self._hold_diverged(held, q_before, qd_before, commanded)
+        if self.sensor is not None:
+            self._measured = self.sensor.measure(q, qd)
         if not (float(q.abs().max()) <= self.cfg.max_position and float(qd.abs().max()) <= self.cfg.max_velocity):  # NaN fails too
             if not bool(torch.isfinite(commanded).all()):
                 self._diverged("the action is not finite", u=commanded)

@@ -19,7 +19,7 @@ from metarl.envs import SimulationDiverged
 from metarl.io import atomic_save
 from metarl.modules.td import TensorModule
 
-LOG_KEYS = (keys.TIME, keys.POS, keys.VEL, keys.REF_POS, keys.REF_VEL, keys.ACTION, keys.FF_U, keys.REG_U, keys.REG_E, keys.REG_BETA,
+LOG_KEYS = (keys.TIME, keys.POS, keys.VEL, keys.PLANT_POS, keys.REF_POS, keys.REF_VEL, keys.ACTION, keys.FF_U, keys.REG_U, keys.REG_E, keys.REG_BETA,
             keys.LATENT_Z, keys.EKF_THETA, keys.CRITIC_VALUE, keys.CRITIC_REWARD, keys.CRITIC_TD, keys.REPLAY_LAMBDA_MIN,
             keys.ADAPT_LAMBDA_MIN, keys.ADAPT_RESIDUAL, keys.ADAPT_UPDATES, keys.ADAPT_BOUND_HITS,
             keys.FAULT_SCORE, keys.FAULT_FILTERED, keys.FAULT_ALARM, keys.FAULT_TIME)
