@@ -266,3 +266,15 @@ def afo_coefficients(phi, omega, alpha, beta, t) -> torch.Tensor:
     a, b = alpha[..., 1:], beta
     # a cos(k(Omega t + d)) + b sin(k(Omega t + d)) = (a c + b s) cos(k Omega t) + (b c - a s) sin(k Omega t)
     return torch.cat([alpha[..., :1], a * c + b * s, b * c - a * s], -1)
+
+
+def pad_harmonics(C: torch.Tensor, n: int) -> torch.Tensor:
+    """Coefficients (..., 2m+1) -> (..., 2n+1) with zeros for the missing harmonics (n >= m)."""
+    m = (C.shape[-1] - 1) // 2
+    if n < m:
+        raise ValueError(f"cannot pad {m} harmonics down to {n}")
+    out = torch.zeros(*C.shape[:-1], 2 * n + 1, dtype=C.dtype)
+    out[..., 0] = C[..., 0]
+    out[..., 1 : m + 1] = C[..., 1 : m + 1]
+    out[..., n + 1 : n + 1 + m] = C[..., m + 1 :]
+    return out

@@ -64,7 +64,8 @@ def test_torque_limit_needs_one_value_per_joint():
 
 def _rollout(cfg: TrackingEnvConfig, u_seq: torch.Tensor) -> list[dict]:
     env = TrackingEnv(cfg)
-    out = [env.reset().to_dict()]
+    td = env.reset()
+    out = [{k: td.get(k) for k in td.keys(True, True)}]
     for u in u_seq:
         out.append(env.advance(u))
     return out

@@ -18,7 +18,7 @@ from tensordict import TensorDict
 
 from metarl.envs import FrictionConfig, ReferenceConfig, make_plant
 from metarl.envs.friction import FRICTION_LAWS
-from metarl.fourier import from_offset_cos_sin, tfs_eval, tfs_fit_period
+from metarl.fourier import from_offset_cos_sin, pad_harmonics, tfs_eval, tfs_fit_period  # noqa: F401 (pad_harmonics: imported from here too)
 
 
 @dataclass
@@ -106,18 +106,6 @@ def default_coefficients(cfg: SteadyStateDataConfig, n_dof: int) -> tuple[torch.
     if C.shape[0] != n_dof:
         raise ValueError(f"the default reference has {C.shape[0]} joints, the plant has {n_dof}")
     return pad_harmonics(C, cfg.trajectories.n_harmonics), float(cfg.reference.omega)
-
-
-def pad_harmonics(C: torch.Tensor, n: int) -> torch.Tensor:
-    """Coefficients (..., 2m+1) -> (..., 2n+1) with zeros for the missing harmonics (n >= m)."""
-    m = (C.shape[-1] - 1) // 2
-    if n < m:
-        raise ValueError(f"cannot pad {m} harmonics down to {n}")
-    out = torch.zeros(*C.shape[:-1], 2 * n + 1, dtype=C.dtype)
-    out[..., 0] = C[..., 0]
-    out[..., 1 : m + 1] = C[..., 1 : m + 1]
-    out[..., n + 1 : n + 1 + m] = C[..., m + 1 :]
-    return out
 
 
 def sample_references(cfg: SteadyStateDataConfig, n: int, n_dof: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:

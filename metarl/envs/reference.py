@@ -8,7 +8,7 @@ from typing import Any
 
 import torch
 
-from metarl.fourier import from_offset_cos_sin, tfs_eval
+from metarl.fourier import from_offset_cos_sin, pad_harmonics, tfs_eval
 
 
 @dataclass
@@ -26,7 +26,8 @@ class ReferenceConfig:
 
 
 class TFSReference:
-    """A periodic reference x_d(t) = C_xd Phi_omega(t) with analytic derivatives."""
+    """A periodic reference x_d(t) = C_xd Phi_omega(t) with analytic derivatives: one for every plant (``coeffs`` (n, 2 n_x + 1)),
+    or one per plant (:meth:`per_plant`: ``coeffs`` (B, n, 2 n_x + 1)) on a shared omega."""
 
     def __init__(self, cfg: ReferenceConfig, n_dof: int):
         if not (math.isfinite(cfg.omega) and cfg.omega > 0):
@@ -34,7 +35,28 @@ class TFSReference:
         self.coeffs = from_offset_cos_sin(cfg.offset, cfg.cos, cfg.sin)
         if self.coeffs.shape[0] != n_dof:
             raise ValueError(f"reference has {self.coeffs.shape[0]} joints, the plant has {n_dof}")
+        if not torch.isfinite(self.coeffs).all():
+            raise ValueError(f"reference coefficients must be finite, got offset {cfg.offset}, cos {cfg.cos}, sin {cfg.sin}")
         self.omega = float(cfg.omega)
+
+    @classmethod
+    def per_plant(cls, cfgs: list[ReferenceConfig], n_dof: int) -> "TFSReference":
+        """One reference per plant (their harmonics padded to the most any has), all on the same omega: a latent law's
+        block follows the reference's period, which the plants of one batch share."""
+        refs = [cls(c, n_dof) for c in cfgs]
+        omegas = sorted({r.omega for r in refs})
+        if len(omegas) > 1:
+            raise ValueError(f"the plants' references must share omega (a batch has one period); got {omegas[:4]}: run each omega as its own batch")
+        m = max(r.n_harmonics for r in refs)
+        out = cls.__new__(cls)
+        out.coeffs = torch.stack([pad_harmonics(r.coeffs, m) for r in refs])
+        out.omega = omegas[0]
+        return out
+
+    @property
+    def shared(self) -> bool:
+        """Every plant tracks the same reference."""
+        return self.coeffs.dim() == 2
 
     @property
     def n_harmonics(self) -> int:

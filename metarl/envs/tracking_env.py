@@ -20,6 +20,7 @@ from metarl.envs.friction import FrictionConfig
 from metarl.envs.plant import EulerLagrangePlant
 from metarl.envs.reference import ReferenceConfig, TFSReference
 from metarl.envs.registry import make_plant
+from metarl.fourier import tfs_kernel
 from metarl.envs.sensing import Actuator, ActuatorConfig, Sensor, SensorConfig
 
 
@@ -60,6 +61,8 @@ class TrackingEnvConfig:
     """joint friction law"""
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
     """desired trajectory x_d(t)"""
+    plant_references: list[ReferenceConfig] | None = None
+    """one desired trajectory per plant (batch_size of them, on one omega), in place of ``reference``; None: every plant tracks ``reference``"""
     events: EventsConfig = field(default_factory=EventsConfig)
     """payload step and disturbance"""
     fault: FaultConfig = field(default_factory=FaultConfig)
@@ -168,7 +171,12 @@ class TrackingEnv(EnvBase):
         bad = set(self.uncertain) - set(self.plant.param_names)
         if bad:
             raise ValueError(f"unknown uncertain parameters {sorted(bad)}; the plant has {self.plant.param_names}")
-        self.reference = TFSReference(cfg.reference, n)
+        if cfg.plant_references is None:
+            self.reference = TFSReference(cfg.reference, n)
+        else:
+            if len(cfg.plant_references) != cfg.batch_size:
+                raise ValueError(f"plant_references needs one reference per plant ({cfg.batch_size}), got {len(cfg.plant_references)}")
+            self.reference = TFSReference.per_plant(cfg.plant_references, n)
         self.events = Events(cfg.events, self.plant.param_names, n)
         if cfg.events.load_time is not None and cfg.events.load_time >= cfg.t_final:
             raise ValueError(f"events.load_time = {cfg.events.load_time} s is not before t_final = {cfg.t_final} s")
@@ -178,9 +186,15 @@ class TrackingEnv(EnvBase):
         self.x0 = x0
         self.dt = cfg.control_dt
         self.n_steps = int(round(cfg.t_final / cfg.control_dt))
-        # the reference and the disturbance are known functions of time: tabulate them once
+        # the reference and the disturbance are known functions of time: tabulate them once (per plant: the kernel's
+        # table, shared, (T+1, 3, K); a plant's x_d and derivatives are its coefficients times that row)
         t_obs = torch.arange(self.n_steps + 1, dtype=torch.float64) * self.dt
-        self._ref_table = torch.stack([self.reference(t_obs, r) for r in range(3)], 1)  # (T+1, 3, n)
+        if self.reference.shared:
+            self._ref_table = torch.stack([self.reference(t_obs, r) for r in range(3)], 1)  # (T+1, 3, n)
+            self._phi_table = None
+        else:
+            self._ref_table = None
+            self._phi_table = torch.stack([tfs_kernel(t_obs, self.reference.omega, self.reference.n_harmonics, r) for r in range(3)], 1)  # (T+1, 3, K)
         h = self.dt / cfg.substeps
         t_sub = torch.arange((self.n_steps + 1) * cfg.substeps, dtype=torch.float64) * h
         self._dist_table = self.events.disturbance(t_sub.unsqueeze(-1), n) if cfg.events.disturbance else None  # ((T+1) S, n)
@@ -207,7 +221,7 @@ class TrackingEnv(EnvBase):
                 keys.TIME: vec(1),
                 keys.POS: vec(n),
                 keys.VEL: vec(n),
-                "ref": Composite({"x": vec(n), "x_dot": vec(n), "x_ddot": vec(n), "coeffs": Unbounded((B, *self.reference.coeffs.shape), dtype=f64), "omega": vec(1)}, shape=(B,)),
+                "ref": Composite({"x": vec(n), "x_dot": vec(n), "x_ddot": vec(n), "coeffs": Unbounded((B, *self.reference.coeffs.shape[-2:]), dtype=f64), "omega": vec(1)}, shape=(B,)),
                 "plant": Composite({"params": vec(P), "disturbance": vec(n), **({"x": vec(n)} if self.sensor is not None else {})}, shape=(B,)),
             },
             shape=(B,),
@@ -257,12 +271,12 @@ class TrackingEnv(EnvBase):
         B, S = self.batch_size[0], self.cfg.substeps
         if self._clock.sync:  # all plants at step n (the usual case): copy one table row per plant
             n = self._clock.n
-            ref = self._ref_table[n].expand(B, -1, -1).clone()
+            ref = self._ref_table[n].expand(B, -1, -1).clone() if self._phi_table is None else torch.einsum("bnk,rk->brn", self.reference.coeffs, self._phi_table[n])
             t = torch.full((B, 1), n * self.dt, dtype=torch.float64)
             dist = self._dist_table[n * S].expand(B, -1).clone() if self._dist_table is not None else torch.zeros_like(q)
         else:  # after a partial reset each plant has its own step k
             k = self._clock.k
-            ref = self._ref_table[k]
+            ref = self._ref_table[k] if self._phi_table is None else torch.einsum("bnk,brk->brn", self.reference.coeffs, self._phi_table[k])
             t = (k.to(torch.float64) * self.dt).unsqueeze(-1)
             dist = self._dist_table[k * S] if self._dist_table is not None else torch.zeros_like(q)
         x_d, x_d_dot, x_d_ddot = ref.unbind(1)
@@ -273,7 +287,7 @@ class TrackingEnv(EnvBase):
             keys.REF_POS: x_d,
             keys.REF_VEL: x_d_dot,
             keys.REF_ACC: x_d_ddot,
-            keys.REF_COEFFS: self.reference.coeffs.expand(B, -1, -1).clone(),
+            keys.REF_COEFFS: self.reference.coeffs.expand(B, -1, -1).clone(),  # (n, K) shared or (B, n, K) per plant
             keys.REF_OMEGA: torch.full((B, 1), self.reference.omega, dtype=torch.float64),
             keys.PLANT_PARAMS: self.params.clone(),
             keys.PLANT_DISTURBANCE: dist,
@@ -319,6 +333,8 @@ class TrackingEnv(EnvBase):
         return self._as_tensordict(self.advance(tensordict.get(keys.ACTION)))
 
     def kernel_tables(self) -> EnvTables:
+        if self._ref_table is None:
+            raise ValueError("the compiled closed loop takes one reference for every plant; this env has one per plant (plant_references)")
         n = self.plant.n_dof
         dist = np.zeros((0, n)) if self._dist_table is None else np.ascontiguousarray(self._dist_table.numpy())
         return EnvTables(np.ascontiguousarray(self._ref_table.numpy()), dist, -1 if self._load_step is None else self._load_step)

@@ -235,6 +235,8 @@ def best_latent_for(env: TrackingEnv, cgan, params: torch.Tensor | None = None) 
     """The best z (B, l_z) of each of the env's true plants (or (N, l_z) of the plants ``params`` (N, P)) on its
     reference (generator fixed)."""
     params = env.base_params if params is None else params
+    if not env.reference.shared and params.shape[0] == 1:  # one plant (the nominal) on each plant's own reference
+        params = params.expand(env.reference.coeffs.shape[0], -1)
     B = params.shape[0]
     omega = torch.full((B,), env.reference.omega, dtype=torch.float64)
     target = true_coefficients(env, params, cgan.n_u)
@@ -243,8 +245,8 @@ def best_latent_for(env: TrackingEnv, cgan, params: torch.Tensor | None = None) 
 
 
 def nominal_latent_for(env: TrackingEnv, cgan) -> torch.Tensor:
-    """z_nom (B, l_z): the best z of the family's nominal plant on the env's reference (the same for every plant; computed offline,
-    as :func:`best_latent_for` of the nominal parameters)."""
+    """z_nom (B, l_z): the best z of the family's nominal plant on the env's reference (the same for every plant, or on each plant's
+    own reference; computed offline, as :func:`best_latent_for` of the nominal parameters)."""
     return best_latent_for(env, cgan, env.nominal.reshape(1, -1)).expand(env.batch_size[0], -1).clone()
 
 

@@ -241,6 +241,8 @@ def fused_unsupported(name: str, env: TrackingEnv, cfg, replay_history: bool = F
         problems.append("it has no probing noise (got direct_paper.probe_std > 0)")
     if env.fault.active_kind:
         problems.append(f"it has no injected faults (got {env.cfg.fault.kind!r})")
+    if not env.reference.shared:
+        problems.append("it takes one reference for every plant (got env.plant_references)")
     if env.sensor is not None or env.actuator is not None:
         problems.append("it has no sensor or actuator model (got env.sensor or env.actuator set)")
     if cfg.rise.beta_rate > 0:

@@ -1,0 +1,66 @@
+"""One reference per plant (TrackingEnvConfig.plant_references): the env's x_d against tfs_eval, and every controller
+on a batch of plants with their own references acting as each plant alone with its reference as the shared one."""
+
+import dataclasses
+import math
+
+import pytest
+import torch
+
+from metarl import keys
+from metarl.envs import ReferenceConfig, TrackingEnv, TrackingEnvConfig
+from metarl.fourier import from_offset_cos_sin, tfs_eval
+from metarl.loop.controllers import ControllersConfig, make_closed_loop
+from metarl.loop.fused import fused_unsupported
+from metarl.loop.rollout import run_closed_loop
+from metarl.modules.indirect import IndirectAdaptorConfig
+
+REFS = [ReferenceConfig(offset=[0.6, 0.2], cos=[[-0.3], [0.8]], sin=[[0.1], [1.0]], omega=6.5),
+        ReferenceConfig(offset=[1.0, -0.1], cos=[[0.1, 0.05], [-0.9, 0.0]], sin=[[-0.35, 0.0], [0.3, 0.1]], omega=6.5)]
+REFS_1 = [REFS[0], ReferenceConfig(offset=[1.0, -0.1], cos=[[0.1], [-0.9]], sin=[[-0.35], [0.3]], omega=6.5)]  # the test CGAN's labels: 1 harmonic
+
+
+def test_each_plant_tracks_its_own_reference():
+    env = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=2, t_final=0.05, plant_references=REFS))
+    td = env.reset()
+    obs = [{k: td.get(k) for k in td.keys(True, True)}]
+    for _ in range(7):
+        obs.append(env.advance(torch.zeros(2, 2, dtype=torch.float64)))
+    for b, ref in enumerate(REFS):
+        C = from_offset_cos_sin(ref.offset, ref.cos, ref.sin)
+        for k, o in enumerate(obs):
+            t = torch.tensor(k * 1e-3, dtype=torch.float64)
+            for order, key in enumerate((keys.REF_POS, keys.REF_VEL, keys.REF_ACC)):
+                torch.testing.assert_close(o[key][b], tfs_eval(C, t, ref.omega, order), rtol=1e-12, atol=1e-12)
+        assert torch.equal(obs[0][keys.REF_COEFFS][b][..., : C.shape[-1] // 2 + 1], C[..., : C.shape[-1] // 2 + 1])  # the first harmonics; padded after
+    assert float(obs[0][keys.REF_OMEGA][1]) == 6.5
+
+
+def test_bad_plant_references_are_refused():
+    with pytest.raises(ValueError, match="one reference per plant"):
+        TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=3, plant_references=REFS))
+    with pytest.raises(ValueError, match="share omega"):
+        TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=2, plant_references=[REFS[0], dataclasses.replace(REFS[1], omega=7.0)]))
+    with pytest.raises(ValueError, match="finite"):
+        TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=2, plant_references=[REFS[0], dataclasses.replace(REFS[1], offset=[math.nan, 0.0])]))
+
+
+def test_the_fused_loop_refuses_plant_references():
+    env = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=2, t_final=0.05, plant_references=REFS))
+    assert any("one reference for every plant" in p for p in fused_unsupported("rise", env, ControllersConfig()))
+
+
+@pytest.mark.parametrize("name", ["oracle", "cgan_z0", "indirect", "direct"])  # (cgan_best: its search draws its starts per batch)
+def test_plants_with_their_own_references_act_as_each_alone(checkpoint, name):
+    gains = ControllersConfig(cgan_checkpoint=str(checkpoint), indirect=IndirectAdaptorConfig(steps=20, batch_size=64, hidden=16))
+    cfg = TrackingEnvConfig(backend="torch", batch_size=2, t_final=0.4, uncertainty_pct=40.0, seed=3)
+    env = TrackingEnv(dataclasses.replace(cfg, plant_references=REFS_1))
+    params = env.base_params.clone()
+    log = run_closed_loop(*make_closed_loop(name, env, gains), progress=False)
+    for b in range(2):
+        alone = TrackingEnv(dataclasses.replace(cfg, batch_size=1, reference=REFS_1[b]))
+        alone.set_params(params[b : b + 1])
+        single = run_closed_loop(*make_closed_loop(name, alone, gains), progress=False)
+        for key in (keys.ACTION, keys.POS):
+            torch.testing.assert_close(log[key][b], single[key][0], rtol=1e-5, atol=1e-6)  # float32 rounding of a batched generator
+    assert float((log[keys.REF_POS][0] - log[keys.REF_POS][1]).abs().max()) > 0.1
