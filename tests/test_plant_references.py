@@ -64,3 +64,35 @@ def test_plants_with_their_own_references_act_as_each_alone(checkpoint, name):
         for key in (keys.ACTION, keys.POS):
             torch.testing.assert_close(log[key][b], single[key][0], rtol=1e-5, atol=1e-6)  # float32 rounding of a batched generator
     assert float((log[keys.REF_POS][0] - log[keys.REF_POS][1]).abs().max()) > 0.1
+
+
+def test_a_batch_of_a_population_holds_the_same_plants():
+    whole = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=7, seed=4))
+    part = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=3, population=7, first_plant=2, seed=4))
+    assert torch.equal(part.base_params, whole.base_params[2:5])
+    with pytest.raises(ValueError, match="must lie in the population"):
+        TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=3, population=7, first_plant=5, seed=4))
+
+
+def test_x0_on_reference_starts_each_plant_on_its_own():
+    env = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=2, t_final=0.05, plant_references=REFS, x0_on_reference=True))
+    td = env.reset()
+    for b, ref in enumerate(REFS):
+        C = from_offset_cos_sin(ref.offset, ref.cos, ref.sin)
+        torch.testing.assert_close(td[keys.POS][b], tfs_eval(C, torch.tensor(0.0, dtype=torch.float64), ref.omega), rtol=0, atol=1e-15)
+    assert float(td[keys.VEL].abs().max()) == 0.0
+    with pytest.raises(ValueError, match="not both"):
+        TrackingEnv(TrackingEnvConfig(backend="torch", x0=[0.1, 0.0], x0_on_reference=True))
+
+
+def test_the_family_check_names_a_plant_reference_outside_the_cgan_ranges():
+    from metarl.data.family import outside_family
+    from metarl.data.steady_state import SteadyStateDataConfig
+
+    inside = ReferenceConfig(offset=[0.8, 0.0], cos=[[0.2], [0.0]], sin=[[0.0], [0.5]], omega=6.5)
+    outside = dataclasses.replace(inside, offset=[1.5, 0.0])  # the data's offsets of joint 1 lie in [0.4, 1.2]
+    env = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=2, uncertainty_pct=0.0, plant_references=[inside, outside]))
+    problems = outside_family(env, SteadyStateDataConfig())
+    assert any("reference offset of joint 1" in p and "1.5" in p for p in problems), problems
+    env_ok = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=2, uncertainty_pct=0.0, plant_references=[inside, inside]))
+    assert outside_family(env_ok, SteadyStateDataConfig()) == []

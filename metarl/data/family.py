@@ -67,20 +67,26 @@ def check_family(envs: list[TrackingEnv], data: SteadyStateDataConfig, source: s
 
 
 def _reference_problems(env: TrackingEnv, data: SteadyStateDataConfig) -> list[str]:
-    r, ref, n = data.trajectories, env.reference, env.plant.n_dof
-    m = ref.n_harmonics
+    """Where the env's reference (each plant's, with plant_references) lies outside the data's family."""
+    n = env.plant.n_dof
+    coeffs = env.reference.coeffs.reshape(-1, n, env.reference.coeffs.shape[-1])  # (plants, n, K): one row when shared
+    problems = [p for C in coeffs for p in _one_reference_problems(C, env.reference.omega, env.reference.n_harmonics, data, n)]
+    return list(dict.fromkeys(problems))
+
+
+def _one_reference_problems(C: torch.Tensor, omega: float, m: int, data: SteadyStateDataConfig, n: int) -> list[str]:
+    r = data.trajectories
     if m <= r.n_harmonics and len(data.reference.offset) == n:  # the data's default reference is in the family whatever the ranges
         C_def, w_def = default_coefficients(data, n)
-        if w_def == ref.omega and torch.allclose(pad_harmonics(ref.coeffs, r.n_harmonics), C_def, rtol=0.0, atol=1e-12):
+        if w_def == omega and torch.allclose(pad_harmonics(C, r.n_harmonics), C_def, rtol=0.0, atol=1e-12):
             return []
     problems = []
-    if m > r.n_harmonics:
+    if m > r.n_harmonics and bool((C[:, r.n_harmonics + 1 : m + 1] != 0).any() | (C[:, m + 1 + r.n_harmonics :] != 0).any()):
         problems.append(f"reference harmonics: the env's has {m}, the CGAN's data {r.n_harmonics}")
-    if not r.omega_low <= ref.omega <= r.omega_high:
-        problems.append(f"reference omega: the env's is {ref.omega:.4g} rad/s, the CGAN's data [{r.omega_low:.4g}, {r.omega_high:.4g}]")
+    if not r.omega_low <= omega <= r.omega_high:
+        problems.append(f"reference omega: the env's is {omega:.4g} rad/s, the CGAN's data [{r.omega_low:.4g}, {r.omega_high:.4g}]")
     if len(r.offset_low) != n:
         return problems + [f"reference ranges: the CGAN's data has {len(r.offset_low)} joints, the plant {n}"]
-    C = ref.coeffs
     for j in range(n):
         offset = float(C[j, 0]) / 2
         if not r.offset_low[j] - 1e-12 <= offset <= r.offset_high[j] + 1e-12:

@@ -55,6 +55,11 @@ class TrackingEnvConfig:
     """which parameters are uncertain; None = the plant's default (all 8 of the manipulator)"""
     seed: int = 0
     """seed of the parameter draw"""
+    population: int = 0
+    """plants drawn from seed (0: batch_size); the batch holds plants first_plant .. first_plant + batch_size - 1 of that draw
+    (a population split into batches: each plant the same whatever batch it runs in)"""
+    first_plant: int = 0
+    """the batch's first plant in that draw"""
     nominal_first: bool = False
     """plant 0 keeps the nominal parameters and plants 1..B-1 are the draw of B-1 plants (a single run riding in a population's batch)"""
     friction: FrictionConfig = field(default_factory=FrictionConfig)
@@ -79,6 +84,8 @@ class TrackingEnvConfig:
     """episode length (s); the env truncates there"""
     x0: list[float] | None = None
     """initial joint positions (rad); None = zeros (the paper)"""
+    x0_on_reference: bool = False
+    """start each plant on its reference, x(0) = x_d(0) at rest (in place of x0)"""
     reward_q: float = 1.0
     """Q of the reward r = exp(-(Q |x_tilde|_1 + R |u|_1)) (eq3.19)"""
     reward_r: float = 0.0
@@ -152,6 +159,9 @@ class TrackingEnv(EnvBase):
             raise ValueError(f"unknown backend {cfg.backend!r}; choose one of {BACKENDS}")
         if cfg.batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {cfg.batch_size}")
+        if cfg.first_plant < 0 or cfg.first_plant + cfg.batch_size > (cfg.population or cfg.batch_size) or ((cfg.first_plant or cfg.population) and cfg.nominal_first):
+            raise ValueError(f"the batch's plants first_plant .. first_plant + batch_size - 1 = {cfg.first_plant} .. {cfg.first_plant + cfg.batch_size - 1} "
+                             f"must lie in the population of {cfg.population or cfg.batch_size} (and nominal_first takes neither)")
         for name in ("control_dt", "t_final", "max_position", "max_velocity"):
             v = getattr(cfg, name)
             if not (math.isfinite(v) and v > 0):
@@ -183,6 +193,8 @@ class TrackingEnv(EnvBase):
         x0 = torch.zeros(n, dtype=torch.float64) if cfg.x0 is None else torch.tensor(cfg.x0, dtype=torch.float64)
         if x0.shape != (n,) or not torch.isfinite(x0).all():
             raise ValueError(f"x0 must hold {n} finite values, got {cfg.x0}")
+        if cfg.x0_on_reference and cfg.x0 is not None:
+            raise ValueError("give x0 or x0_on_reference, not both")
         self.x0 = x0
         self.dt = cfg.control_dt
         self.n_steps = int(round(cfg.t_final / cfg.control_dt))
@@ -240,7 +252,8 @@ class TrackingEnv(EnvBase):
         if self.cfg.nominal_first:  # plants 1.. are the same draw as a batch of B - 1 plants
             self.base_params = torch.cat([self.nominal.unsqueeze(0), self.sample_params(B - 1)])
         else:
-            self.base_params = self.sample_params(B)
+            drawn = self.sample_params(self.cfg.population or B)
+            self.base_params = drawn[self.cfg.first_plant : self.cfg.first_plant + B].clone()
         self.params = self.base_params.clone()
         self.backend = make_backend(self.cfg.backend, self.plant, self.params, self.dt / self.cfg.substeps)
         # the step counters live on a plain object: setting attributes of an EnvBase (an
@@ -295,6 +308,11 @@ class TrackingEnv(EnvBase):
             **extra,
         }
 
+    def _ref_at_start(self) -> torch.Tensor:
+        """x_d(0) of every plant (B, n)."""
+        B = self.batch_size[0]
+        return self._ref_table[0, 0].expand(B, -1).clone() if self._phi_table is None else self.reference.coeffs @ self._phi_table[0, 0]
+
     def _as_tensordict(self, flat: dict) -> TensorDict:
         return flat_to_tensordict(flat, self.batch_size)
 
@@ -320,7 +338,7 @@ class TrackingEnv(EnvBase):
             self._clock.n = int(self._clock.k.max())
             self._clock.sync = bool((self._clock.k == self._clock.k[0]).all())
         self.backend.set_params(self.params)
-        x0 = self.x0.expand(self.batch_size[0], -1)
+        x0 = self._ref_at_start() if self.cfg.x0_on_reference else self.x0.expand(self.batch_size[0], -1)
         self.backend.set_state(x0, torch.zeros_like(x0), mask)
         if self.sensor is not None:
             self._measured = self.sensor.reset(self.backend.q, self.backend.qd, mask)

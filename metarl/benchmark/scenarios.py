@@ -1,0 +1,107 @@
+"""The benchmark's named tasks: ``metarl/conf/scenario/<name>.yaml``, one documented task each.
+
+A scenario names a plant family (an arm preset and its uncertainty), how the references are drawn (the paper's, or one
+per plant at random within the CGAN's ranges, seeded), the events (a payload step, a disturbance, a fault such as a
+friction change), x(0), the sensor and actuator models, and the regulator's gains when they differ from Table 3's.
+:func:`scenario_env_config` turns it into the TrackingEnvConfig of a batch of its plants.
+
+The ``paper_*`` scenarios keep the paper's gains and family, as the paper has them (the oracle does not hold a third of
+a +-50 % family with them: docs/benchmark.md); every other scenario is designed to be well posed: its gains hold its
+family under the oracle (RISE plus the true plant's inverse dynamics).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from omegaconf import OmegaConf
+
+from metarl.data.steady_state import SteadyStateDataConfig, TrajectoryRanges, sample_references
+from metarl.envs import ReferenceConfig, TrackingEnvConfig
+from metarl.envs.events import EventsConfig
+from metarl.envs.faults import FaultConfig
+from metarl.envs.presets import preset_params
+from metarl.envs.sensing import ActuatorConfig, SensorConfig
+from metarl.modules.rise import RISEConfig
+
+SCENARIO_DIR = Path(__file__).resolve().parent.parent / "conf" / "scenario"
+REFERENCE_DRAWS = ("paper", "random")
+
+
+@dataclass
+class ScenarioConfig:
+    """A benchmark task (see the module docstring)."""
+
+    description: str = ""
+    """what the task is and why, in a sentence or two"""
+    plant: str = "table2"
+    """the arm: a preset of metarl/conf/plant (its nominal parameters)"""
+    uncertainty_pct: float = 50.0
+    """every uncertain parameter uniform within +-p % of the preset's nominal"""
+    references: str = "paper"
+    """paper (the paper's x_d for every plant) or random (one per plant within the CGAN's reference ranges, on the paper's omega)"""
+    reference_seed: int = 0
+    """seed of the random references (offset from the plants' seed, so each population draws its own)"""
+    t_final: float = 40.0
+    """episode length (s)"""
+    events: EventsConfig = field(default_factory=EventsConfig)
+    """the payload step and the disturbance (eq5.2)"""
+    fault: FaultConfig = field(default_factory=FaultConfig)
+    """a change of the plant mid-run (e.g. kind=friction)"""
+    x0_on_reference: bool = False
+    """start each plant on its reference at rest (else at x = 0, the paper's)"""
+    sensor: SensorConfig = field(default_factory=SensorConfig)
+    """encoder noise, quantisation and the velocity estimate (off: the true state)"""
+    actuator: ActuatorConfig = field(default_factory=ActuatorConfig)
+    """torque saturation and input delay (off)"""
+    rise: RISEConfig = field(default_factory=RISEConfig)
+    """the regulator's gains for this family (Table 3's in the paper_* scenarios)"""
+
+    def __post_init__(self):
+        if self.references not in REFERENCE_DRAWS:
+            raise ValueError(f"scenario references must be one of {REFERENCE_DRAWS}, got {self.references!r}")
+        if not 0 <= self.uncertainty_pct < 100:
+            raise ValueError(f"scenario uncertainty_pct must be in [0, 100), got {self.uncertainty_pct}")
+
+
+def scenario_names() -> list[str]:
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.yaml"))
+
+
+def load_scenario(name: str) -> ScenarioConfig:
+    """The scenario ``name`` (its YAML over the dataclass: an unknown field is an error naming it)."""
+    path = SCENARIO_DIR / f"{name}.yaml"
+    if not path.is_file():
+        raise ValueError(f"unknown scenario {name!r}; known: {scenario_names()}")
+    node = OmegaConf.merge(OmegaConf.structured(ScenarioConfig), OmegaConf.load(path))
+    scenario = OmegaConf.to_object(node)
+    preset_params(scenario.plant)  # an unknown preset fails here, naming the presets
+    return scenario
+
+
+def draw_references(ranges: TrajectoryRanges, n_plants: int, n_dof: int, omega: float, seed: int) -> list[ReferenceConfig]:
+    """``n_plants`` references within ``ranges`` (random draws only: no share on the default trajectory), seeded, on ``omega``."""
+    data = SteadyStateDataConfig(trajectories=dataclasses.replace(ranges, default_fraction=0.0, perturbed_fraction=0.0))
+    C, _ = sample_references(data, n_plants, n_dof, torch.Generator().manual_seed(seed))
+    nx = (C.shape[-1] - 1) // 2
+    return [ReferenceConfig(offset=(C[i, :, 0] / 2).tolist(), cos=C[i, :, 1 : nx + 1].tolist(), sin=C[i, :, nx + 1 :].tolist(), omega=omega)
+            for i in range(n_plants)]
+
+
+def scenario_env_config(scenario: ScenarioConfig, population: int, seed: int, ranges: TrajectoryRanges, backend: str = "torch",
+                        first: int = 0, n_plants: int | None = None) -> TrackingEnvConfig:
+    """The TrackingEnvConfig of plants ``first .. first + n_plants - 1`` (all by default) of the scenario's ``population`` plants
+    drawn from ``seed`` (each plant the same whatever batch it runs in), each with its reference when they are random."""
+    n_plants = population - first if n_plants is None else n_plants
+    base = ReferenceConfig()
+    cfg = TrackingEnvConfig(plant="manipulator2dof", backend=backend, batch_size=n_plants, population=population, first_plant=first, params=preset_params(scenario.plant),
+                            uncertainty_pct=scenario.uncertainty_pct, seed=seed, reference=base, events=scenario.events, fault=scenario.fault,
+                            t_final=scenario.t_final, x0_on_reference=scenario.x0_on_reference, sensor=scenario.sensor, actuator=scenario.actuator,
+                            on_divergence="hold")
+    if scenario.references == "random":
+        refs = draw_references(ranges, population, 2, base.omega, seed * 7919 + scenario.reference_seed)
+        cfg = dataclasses.replace(cfg, plant_references=refs[first : first + n_plants])
+    return cfg
