@@ -67,15 +67,18 @@ class ScenarioConfig:
             raise ValueError(f"scenario uncertainty_pct must be in [0, 100), got {self.uncertainty_pct}")
 
 
-def scenario_names() -> list[str]:
-    return sorted(p.stem for p in SCENARIO_DIR.glob("*.yaml"))
+def scenario_names(extra_dir: str | Path | None = None) -> list[str]:
+    """The packaged scenarios' names and those of the YAML files in ``extra_dir`` (a user's own tasks)."""
+    dirs = [SCENARIO_DIR] + ([Path(extra_dir)] if extra_dir else [])
+    return sorted({p.stem for d in dirs for p in d.glob("*.yaml")})
 
 
-def load_scenario(name: str) -> ScenarioConfig:
-    """The scenario ``name`` (its YAML over the dataclass: an unknown field is an error naming it)."""
-    path = SCENARIO_DIR / f"{name}.yaml"
-    if not path.is_file():
-        raise ValueError(f"unknown scenario {name!r}; known: {scenario_names()}")
+def load_scenario(name: str, extra_dir: str | Path | None = None) -> ScenarioConfig:
+    """The scenario ``name`` (its YAML over the dataclass: an unknown field is an error naming it), from ``extra_dir`` first."""
+    candidates = ([Path(extra_dir) / f"{name}.yaml"] if extra_dir else []) + [SCENARIO_DIR / f"{name}.yaml"]
+    path = next((p for p in candidates if p.is_file()), None)
+    if path is None:
+        raise ValueError(f"unknown scenario {name!r}; known: {scenario_names(extra_dir)}")
     node = OmegaConf.merge(OmegaConf.structured(ScenarioConfig), OmegaConf.load(path))
     scenario = OmegaConf.to_object(node)
     preset_params(scenario.plant)  # an unknown preset fails here, naming the presets

@@ -1,0 +1,200 @@
+"""The study runner: controllers x scenarios x plants, in batches, resumable, on local processes or a Ray cluster.
+
+A study is a list of jobs, one per (scenario, controller, batch of plants). A job runs one closed loop over its batch
+(:func:`metarl.loop.experiment.run_controller`) and returns one row per plant: the scenario, the controller, the plant's
+index, parameters and reference, and every metric (eq5.1, recovery, the RMS windows, for a latent controller the Gen(z)
+errors and the settle time; a plant that left the box has ``failed`` set, with the time and state, its metrics NaN).
+Each finished job's rows are written atomically to ``<out>/rows/<key>.json``, the key a hash of everything that sets
+its numbers (the scenario's settings, the controller, its gains, the CGAN, the plants), so a study started again after
+a kill runs only the jobs without a file and ends with every row exactly once and the same numbers (each plant is the
+same whatever batch it runs in: ``TrackingEnvConfig.population``/``first_plant``).
+
+eta and the oracle's hold are per plant across controllers, so they are formed by :mod:`metarl.benchmark.leaderboard`
+from the rows, not by the jobs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tqdm.auto import tqdm
+
+from metarl.analysis.adaptation_metrics import LatentTargets, generator_errors, latent_settle_time
+from metarl.analysis.metrics import MetricsConfig, write_json
+from metarl.analysis.sweeps import config_record
+from metarl.benchmark.scenarios import ScenarioConfig, scenario_env_config
+from metarl.data.steady_state import TrajectoryRanges
+from metarl.envs import TrackingEnv
+from metarl.loop.controllers import ControllersConfig, cgan_controllers
+from metarl.loop.experiment import DIVERGED, run_controller
+
+log = logging.getLogger(__name__)
+
+LAUNCHERS = ("local", "ray")
+ROW_VERSION = 1  # bump when a row's meaning changes: old row files then no longer match a job's key
+
+
+@dataclass(frozen=True)
+class Job:
+    """One closed loop of a study: a controller on plants first .. first + n - 1 of a scenario's population."""
+
+    scenario: str
+    settings: ScenarioConfig
+    controller: str
+    gains: ControllersConfig
+    population: int
+    seed: int
+    first: int
+    n: int
+    ranges: TrajectoryRanges
+    metrics: MetricsConfig
+    backend: str = "torch"
+    engine: str = "auto"
+    registration: object = None
+    """the controller's registry entry when it is not built in (a worker process registers it before the run)"""
+
+    @property
+    def key(self) -> str:
+        """A hash of everything that sets the job's numbers (and the row layout's version)."""
+        record = {"v": ROW_VERSION, "scenario": dataclasses.asdict(self.settings), "controller": self.controller, "gains": config_record(self.gains),
+                  "plants": [self.population, self.seed, self.first, self.n], "ranges": dataclasses.asdict(self.ranges),
+                  "metrics": dataclasses.asdict(self.metrics), "backend": self.backend}
+        cgan = self.gains.cgan_checkpoint
+        if cgan is not None and Path(cgan).is_file():  # the checkpoint's bytes, not its path: a retrained CGAN is another study
+            record["cgan"] = hashlib.sha256(Path(cgan).read_bytes()).hexdigest()[:16]
+        text = json.dumps(record, sort_keys=True, default=str)
+        return f"{self.scenario}__{self.controller}__{self.first:05d}_{self.n}__" + hashlib.sha256(text.encode()).hexdigest()[:12]
+
+    def env_config(self):
+        return scenario_env_config(self.settings, self.population, self.seed, self.ranges, self.backend, self.first, self.n)
+
+
+def plant_batches(n_plants: int, batch: int) -> list[tuple[int, int]]:
+    """(first, n) of each batch of at most ``batch`` plants."""
+    if n_plants < 1 or batch < 1:
+        raise ValueError(f"n_plants and batch must be >= 1, got {n_plants}, {batch}")
+    return [(first, min(batch, n_plants - first)) for first in range(0, n_plants, batch)]
+
+
+def run_job(job: Job) -> list[dict]:
+    """The rows of one job (see the module docstring)."""
+    from metarl.loop.registry import CONTROLLERS, register_controller
+
+    if job.registration is not None and job.controller not in CONTROLLERS:  # a user's controller, in a fresh worker process
+        register_controller(job.registration)
+    env_cfg = job.env_config()
+    trajectory, values = run_controller(job.controller, env_cfg, job.gains, job.metrics, progress=False, log_every=100, engine=job.engine)
+    env = TrackingEnv(env_cfg)
+    values = dict(values)
+    if job.controller in cgan_controllers() and trajectory is not None and trajectory.batch_size[1] > 0:
+        from metarl.training.cgan import load_cgan
+
+        targets = LatentTargets(env, load_cgan(job.gains.cgan_checkpoint)[0])
+        values.update(generator_errors(trajectory, targets))
+        if targets.load_time is not None:
+            values["settle_s"] = latent_settle_time(trajectory, targets)
+    return rows_of(job, env, values, trajectory)
+
+
+def rows_of(job: Job, env: TrackingEnv, values: dict, trajectory) -> list[dict]:
+    """One row per plant of the job's batch (a failed plant's state: where the env held it, its last logged x)."""
+    from metarl import keys
+
+    coeffs = env.reference.coeffs.expand(job.n, -1, -1)
+    failed_at = values.get(DIVERGED, torch.full((job.n,), math.inf))
+    rows = []
+    for b in range(job.n):
+        failed = bool(math.isfinite(float(failed_at[b])))
+        row = {"scenario": job.scenario, "controller": job.controller, "plant": job.first + b, "seed": job.seed, "failed": failed,
+               "failed_t": float(failed_at[b]) if failed else None,
+               "failed_x": trajectory.get(keys.POS)[b, -1].tolist() if failed else None}
+        row.update({f"param_{name}": float(env.base_params[b, i]) for i, name in enumerate(env.plant.param_names)})
+        row["ref_coeffs"] = coeffs[b].tolist()
+        row["ref_omega"] = float(env.reference.omega)
+        for metric, v in values.items():
+            if metric != DIVERGED and torch.is_tensor(v) and v.numel() == job.n:
+                row[metric] = float(v.reshape(-1)[b])
+        rows.append(row)
+    return rows
+
+
+def done_keys(rows_dir: Path) -> set[str]:
+    return {p.stem for p in rows_dir.glob("*.json")}
+
+
+def run_study(jobs: list[Job], out: Path, workers: int = 2, launcher: str = "local", ray_address: str | None = None, progress: bool = True) -> list[dict]:
+    """Run every job without a row file under ``out/rows`` (the others were done before a kill), each finished job's rows
+    written atomically as it ends; returns every job's rows, in job order."""
+    if launcher not in LAUNCHERS:
+        raise ValueError(f"unknown launcher {launcher!r}; choose one of {LAUNCHERS}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    rows_dir = out / "rows"
+    rows_dir.mkdir(parents=True, exist_ok=True)
+    keys = [job.key for job in jobs]
+    if len(set(keys)) != len(keys):
+        raise ValueError("the study holds the same job twice")
+    done = done_keys(rows_dir)
+    todo = [job for job, key in zip(jobs, keys) if key not in done]
+    if done & set(keys):
+        log.info("resuming: %d of %d jobs already done under %s", len(jobs) - len(todo), len(jobs), rows_dir)
+    bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="benchmark jobs", disable=not progress)
+
+    def finished(job: Job, rows: list[dict]) -> None:
+        write_json(rows, rows_dir / f"{job.key}.json")
+        bar.update(1)
+
+    if launcher == "ray":
+        _run_on_ray(todo, finished, ray_address)
+    elif workers == 1 or len(todo) <= 1:
+        for job in todo:
+            finished(job, run_job(job))
+    else:
+        _run_on_processes(todo, finished, workers)
+    bar.close()
+    return [row for key in keys for row in json.loads((rows_dir / f"{key}.json").read_text())]
+
+
+def _run_on_processes(todo: list[Job], finished, workers: int) -> None:
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    from metarl.loop.experiment import _worker_threads
+
+    threads = max(1, torch.get_num_threads() // workers)
+    with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=mp.get_context("spawn"), initializer=_worker_threads, initargs=(threads,)) as pool:
+        futures = {pool.submit(run_job, job): job for job in todo}
+        for future in as_completed(futures):
+            finished(futures[future], future.result())
+
+
+def _run_on_ray(todo: list[Job], finished, address: str | None) -> None:
+    """The jobs as Ray tasks (one CPU each) on the cluster at ``address`` (None: a local one, started here); the rows come
+    back to this process, which writes them (the workers need no shared file system)."""
+    import ray
+
+    started = not ray.is_initialized()
+    if started:
+        ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    try:
+        remote = ray.remote(num_cpus=1)(_ray_job)
+        pending = {remote.remote(job): job for job in todo}
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            for ref in ready:
+                finished(pending.pop(ref), ray.get(ref))
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def _ray_job(job: Job) -> list[dict]:
+    torch.set_num_threads(1)
+    return run_job(job)

@@ -1,0 +1,157 @@
+"""The study runner (metarl.benchmark): rows against single runs, a registered controller on the leaderboard, kill and
+resume, the packaged scenarios, eta and the hold against a hand computation."""
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from metarl.analysis.metrics import MetricsConfig
+from metarl.benchmark import StudyConfig, leaderboard, load_scenario, plan_study, run_study, scenario_names, with_eta_and_hold, write_results
+from metarl.benchmark.scenarios import ScenarioConfig
+from metarl.envs import TrackingEnvConfig
+from metarl.envs.events import EventsConfig
+from metarl.loop.controllers import ControllersConfig
+from metarl.loop.experiment import run_controller
+from metarl.loop.registry import CONTROLLERS, Controller, Feedforward, register_controller
+from metarl.modules.rise import RISEConfig
+
+ROOT = Path(__file__).resolve().parent.parent
+TINY = """description: "a test task: 1.5 s, +25 % of m2 at 1 s"
+plant: table2
+uncertainty_pct: 40.0
+t_final: 1.5
+events: {load_time: 1.0, load_frac: 0.25}
+"""
+METRICS = MetricsConfig(rms_windows=[[1.0, 1.5]])
+
+
+@pytest.fixture()
+def scenario_dir(tmp_path):
+    d = tmp_path / "scenarios"
+    d.mkdir()
+    (d / "tiny.yaml").write_text(TINY)
+    (d / "tiny_random.yaml").write_text(TINY + "references: random\nx0_on_reference: true\n")
+    return d
+
+
+def _study(scenario_dir, out, **kw):
+    base = dict(scenarios=["tiny"], scenario_dir=str(scenario_dir), controllers=["oracle_nod", "rise"], n_plants=3, batch=2, workers=1,
+                out=str(out), metrics=METRICS, progress=False, engine="modules")  # modules: no numba compile in a tiny study
+    return StudyConfig(**{**base, **kw})
+
+
+def test_every_packaged_scenario_loads_and_builds_its_env():
+    from metarl.benchmark.scenarios import scenario_env_config
+    from metarl.data.steady_state import TrajectoryRanges
+    from metarl.envs import TrackingEnv
+
+    names = scenario_names()
+    assert {"paper_sim1", "paper_sim2"} <= set(names)
+    for name in names:
+        s = load_scenario(name)
+        assert s.description, name
+        TrackingEnv(scenario_env_config(s, 4, 1, TrajectoryRanges()))
+
+
+def test_an_unknown_scenario_or_field_is_refused(scenario_dir, tmp_path):
+    with pytest.raises(ValueError, match="unknown scenario 'nope'"):
+        load_scenario("nope")
+    (scenario_dir / "bad.yaml").write_text("plant: table2\nuncertainty: 3\n")
+    with pytest.raises(Exception, match="uncertainty"):
+        load_scenario("bad", scenario_dir)
+    with pytest.raises(ValueError, match="unknown plant preset"):
+        (scenario_dir / "bad2.yaml").write_text("plant: nope\n")
+        load_scenario("bad2", scenario_dir)
+    with pytest.raises(ValueError, match="unknown controllers"):
+        plan_study(_study(scenario_dir, tmp_path / "o", controllers=["rise", "nope"]))
+
+
+def test_rows_for_one_plant_equal_a_single_run_of_that_plant(scenario_dir, tmp_path):
+    jobs, _, out = plan_study(_study(scenario_dir, tmp_path / "out"))
+    rows = run_study(jobs, out, workers=1, progress=False)
+    assert len(rows) == 2 * 3 and sorted((r["controller"], r["plant"]) for r in rows) == sorted((c, p) for c in ("oracle_nod", "rise") for p in range(3))
+    row = next(r for r in rows if r["controller"] == "rise" and r["plant"] == 2)  # the second batch's only plant
+    names = [k[len("param_"):] for k in row if k.startswith("param_")]
+    alone = TrackingEnvConfig(backend="torch", uncertainty_pct=0.0, params={n: row[f"param_{n}"] for n in names}, t_final=1.5,
+                              events=EventsConfig(load_time=1.0, load_frac=0.25))
+    _, values = run_controller("rise", alone, ControllersConfig(rise=RISEConfig()), METRICS, progress=False, engine="modules")
+    for metric in ("IAE", "CE", "IAR", "rms_1_1.5"):
+        assert row[metric] == pytest.approx(float(values[metric][0]), rel=1e-12), metric
+
+
+def test_eta_and_the_hold_from_the_rows():
+    base = {"scenario": "s", "failed": False}
+    rows = [{**base, "controller": "cgan_z0", "plant": 0, "IAE": 10.0, "rms_32_40": 0.2},
+            {**base, "controller": "oracle_nod", "plant": 0, "IAE": 2.0, "rms_32_40": 0.01},
+            {**base, "controller": "direct", "plant": 0, "IAE": 4.0, "rms_32_40": 0.02},
+            {**base, "controller": "cgan_z0", "plant": 1, "IAE": 10.0, "rms_32_40": 0.3},
+            {**base, "controller": "oracle_nod", "plant": 1, "IAE": 8.0, "rms_32_40": 0.5},
+            {**base, "controller": "direct", "plant": 1, "IAE": 9.0, "rms_32_40": 0.4, "failed": True}]
+    out = with_eta_and_hold(rows)
+    direct = [r for r in out if r["controller"] == "direct"]
+    assert direct[0]["eta"] == pytest.approx((10 - 4) / (10 - 2)) and direct[1]["eta"] == pytest.approx((10 - 9) / (10 - 8))
+    assert [r["oracle_holds"] for r in direct] == [True, False]
+    board = leaderboard(out)["s"]["direct"]
+    assert board["failure_rate"] == 0.5 and board["held"] == 1 and board["IAE"]["median"] == 4.0 and board["IAE"]["n"] == 1
+
+
+def _half_rise(ctx):
+    return Feedforward(feedforward=False, rise=RISEConfig(k=ctx.gains.rise.k / 2, alpha=ctx.gains.rise.alpha, lambda0=ctx.gains.rise.lambda0))
+
+
+def test_a_controller_added_by_one_registration_appears_on_the_leaderboard(scenario_dir, tmp_path):
+    spec = register_controller(Controller("half_rise_test", _half_rise))
+    try:
+        jobs, descriptions, out = plan_study(_study(scenario_dir, tmp_path / "out", controllers=["oracle_nod", "rise", "half_rise_test"],
+                                                    scenarios=["tiny", "tiny_random"]))
+        rows = run_study(jobs, out, workers=2, progress=False)
+        text = write_results(rows, out, descriptions)
+    finally:
+        del CONTROLLERS[spec.name]
+    assert "| half_rise_test |" in text and "## tiny_random" in text
+    board = json.loads((out / "leaderboard.json").read_text())
+    assert board["tiny"]["half_rise_test"]["plants"] == 3
+    # a weaker regulator tracks worse, plant by plant
+    by = {(r["scenario"], r["controller"], r["plant"]): r for r in rows}
+    assert all(by[("tiny", "half_rise_test", p)]["IAE"] > by[("tiny", "rise", p)]["IAE"] for p in range(3))
+    assert (out / "F_eta.png").stat().st_size > 0 and (out / "F_iae_cdf.png").stat().st_size > 0
+    header = (out / "rows.csv").read_text().splitlines()[0].split(",")
+    assert {"scenario", "controller", "plant", "IAE", "param_m2", "ref_coeffs"} <= set(header)
+    # random references differ per plant (and from the paper's)
+    refs = {json.dumps(by[("tiny_random", "rise", p)]["ref_coeffs"]) for p in range(3)}
+    assert len(refs) == 3
+
+
+def test_a_killed_study_resumes_with_every_row_once_and_the_same_numbers(scenario_dir, tmp_path):
+    out = tmp_path / "killed"
+    cmd = [sys.executable, str(ROOT / "recipes" / "benchmark.py"), f"scenario_dir={scenario_dir}", "scenarios=[tiny]", "controllers=[oracle_nod,rise]",
+           "n_plants=4", "batch=1", "workers=1", f"out={out}", "engine=modules", "progress=false", "metrics.rms_windows=[[1.0,1.5]]", f"hydra.run.dir={tmp_path / 'hydra'}"]
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    rows_dir = out / "rows"
+    deadline = time.time() + 300
+    while time.time() < deadline and len(list(rows_dir.glob("*.json"))) < 3 and proc.poll() is None:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    first = {p.name: p.read_text() for p in rows_dir.glob("*.json")}
+    assert 1 <= len(first) < 8, "the kill came before the first or after the last job"
+    subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    after = {p.name: p.read_text() for p in rows_dir.glob("*.json")}
+    assert len(after) == 8 and all(after[k] == v for k, v in first.items())  # the finished jobs were not run again
+    rows = [r for text in after.values() for r in json.loads(text)]
+    assert sorted((r["controller"], r["plant"]) for r in rows) == sorted((c, p) for c in ("oracle_nod", "rise") for p in range(4))
+    fresh = tmp_path / "fresh"
+    jobs, _, _ = plan_study(_study(scenario_dir, fresh, n_plants=4, batch=1))
+    clean = {(r["controller"], r["plant"]): r for r in run_study(jobs, fresh, workers=1, progress=False)}
+    for r in rows:
+        assert r["IAE"] == clean[(r["controller"], r["plant"])]["IAE"]
+    assert not list(rows_dir.glob(".*tmp*"))  # nothing half-written left behind
