@@ -167,3 +167,15 @@ def test_the_ray_launcher_gives_the_rows_of_the_local_one(scenario_dir, tmp_path
     assert sorted(map(key, on_ray)) == sorted(map(key, local))
     by = {key(r): r for r in local}
     assert all(r["IAE"] == by[key(r)]["IAE"] and r["CE"] == by[key(r)]["CE"] for r in on_ray)
+
+
+def test_oracle_nod_without_a_disturbance_is_the_oracles_rows(scenario_dir, tmp_path):
+    """Where d = 0 the two oracles are the same closed loop: one runs, the other takes its rows (and equals a run of its own)."""
+    jobs, _, out = plan_study(_study(scenario_dir, tmp_path / "out", controllers=["oracle", "oracle_nod"], n_plants=2))
+    assert [j.same_as for j in jobs] == [None, "oracle"]
+    rows = run_study(jobs, out, workers=1, progress=False)
+    by = {(r["controller"], r["plant"]): r for r in rows}
+    alone = plan_study(_study(scenario_dir, tmp_path / "alone", controllers=["oracle_nod"], n_plants=2))[0]
+    assert alone[0].same_as is None
+    for r in run_study(alone, tmp_path / "alone", workers=1, progress=False):
+        assert r["IAE"] == by[("oracle", r["plant"])]["IAE"] == by[("oracle_nod", r["plant"])]["IAE"]

@@ -112,6 +112,7 @@ def plot_leaderboard(rows: list[dict], eta_path: Path, cdf_path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
     cols = min(3, len(scenarios))
@@ -139,8 +140,9 @@ def plot_leaderboard(rows: list[dict], eta_path: Path, cdf_path: Path) -> None:
                 for c in controllers:
                     v = sorted(r["IAE"] for r in mine if r["controller"] == c and not r["failed"] and math.isfinite(r.get("IAE", math.nan)))
                     if v:
-                        ax.step(v, [(i + 1) / len(v) for i in range(len(v))], where="post", label=c)
+                        ax.step([v[0], *v], [0.0, *((i + 1) / len(v) for i in range(len(v)))], where="post", label=c)
                 ax.set_xscale("log")
+                ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
                 ax.set_xlabel("IAE (plants kept in the box)")
                 ax.set_ylabel("fraction of plants")
                 ax.legend(fontsize=7)

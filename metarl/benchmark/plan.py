@@ -13,14 +13,14 @@ from metarl.benchmark.scenarios import load_scenario, scenario_env_config, scena
 from metarl.benchmark.study import LAUNCHERS, Job, plant_batches
 from metarl.data.steady_state import SteadyStateDataConfig
 from metarl.envs import TrackingEnv
-from metarl.loop.controllers import CONTROLLERS, ControllersConfig, make_policy
+from metarl.loop.controllers import CONTROLLERS, ControllersConfig, make_policy, same_without_disturbance
 from metarl.loop.experiment import validate_names
 from metarl.modules.cgan import CGANConfig
 from metarl.training.cgan import CGANTrainConfig, cgan_for_envs
 
 log = logging.getLogger(__name__)
 
-DEFAULT_CONTROLLERS = ["oracle", "oracle_nod", "rise", "baseline", "cgan_z0", "indirect", "direct"]
+DEFAULT_CONTROLLERS = ["oracle", "oracle_nod", "rise", "baseline", "cgan_z0", "indirect", "direct_paper", "direct"]  # the paper's, and the references eta needs
 
 
 @dataclass
@@ -103,8 +103,14 @@ def plan_study(cfg: StudyConfig, resolve=lambda p: p) -> tuple[list[Job], dict[s
                     if CONTROLLERS[c].needs_cgan:
                         make_policy(c, _small(envs[n]), gains_of[n], progress=cfg.progress)
     builtin = {c for c in cfg.controllers if CONTROLLERS[c].build.__module__.startswith("metarl.")}  # a worker process has these on import
+    twins = same_without_disturbance()
+
+    def same_as(name: str, c: str) -> str | None:
+        twin = twins.get(c)
+        return twin if twin in cfg.controllers and not scenarios[name].events.disturbance else None
+
     jobs = [Job(name, scenarios[name], c, gains_of[name], cfg.n_plants, cfg.seed, first, n, ranges, cfg.metrics, cfg.backend, cfg.engine,
-                None if c in builtin else CONTROLLERS[c])
+                None if c in builtin else CONTROLLERS[c], same_as(name, c))
             for name in cfg.scenarios for c in cfg.controllers for first, n in plant_batches(cfg.n_plants, cfg.batch)]
     return jobs, {name: s.description for name, s in scenarios.items()}, Path(resolve(cfg.out))
 

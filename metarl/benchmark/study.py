@@ -59,11 +59,13 @@ class Job:
     engine: str = "auto"
     registration: object = None
     """the controller's registry entry when it is not built in (a worker process registers it before the run)"""
+    same_as: str | None = None
+    """a controller whose closed loop this one's equals exactly here (the oracle and oracle_nod without a disturbance): its rows, renamed, not a second run"""
 
     @property
     def key(self) -> str:
         """A hash of everything that sets the job's numbers (and the row layout's version)."""
-        record = {"v": ROW_VERSION, "scenario": dataclasses.asdict(self.settings), "controller": self.controller, "gains": config_record(self.gains),
+        record = {"v": ROW_VERSION, "scenario": dataclasses.asdict(self.settings), "controller": self.controller, "same_as": self.same_as, "gains": config_record(self.gains),
                   "plants": [self.population, self.seed, self.first, self.n], "ranges": dataclasses.asdict(self.ranges),
                   "metrics": dataclasses.asdict(self.metrics), "backend": self.backend}
         cgan = self.gains.cgan_checkpoint
@@ -142,7 +144,12 @@ def run_study(jobs: list[Job], out: Path, workers: int = 2, launcher: str = "loc
     if len(set(keys)) != len(keys):
         raise ValueError("the study holds the same job twice")
     done = done_keys(rows_dir)
-    todo = [job for job, key in zip(jobs, keys) if key not in done]
+    source = {(job.scenario, job.controller, job.first): job for job in jobs}
+    copies = [job for job in jobs if job.same_as is not None]
+    for job in copies:
+        if (job.scenario, job.same_as, job.first) not in source:
+            raise ValueError(f"{job.controller} on {job.scenario} copies {job.same_as}, which the study does not run")
+    todo = [job for job, key in zip(jobs, keys) if key not in done and job.same_as is None]
     if done & set(keys):
         log.info("resuming: %d of %d jobs already done under %s", len(jobs) - len(todo), len(jobs), rows_dir)
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="benchmark jobs", disable=not progress)
@@ -158,6 +165,10 @@ def run_study(jobs: list[Job], out: Path, workers: int = 2, launcher: str = "loc
             finished(job, run_job(job))
     else:
         _run_on_processes(todo, finished, workers)
+    for job in copies:  # the same closed loop as another job's: its rows under this controller's name
+        if job.key not in done:
+            twin = source[(job.scenario, job.same_as, job.first)]
+            finished(job, [{**row, "controller": job.controller} for row in json.loads((rows_dir / f"{twin.key}.json").read_text())])
     bar.close()
     return [row for key in keys for row in json.loads((rows_dir / f"{key}.json").read_text())]
 
