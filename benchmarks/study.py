@@ -1,0 +1,78 @@
+"""How the benchmark's wall time scales with plants and workers (metarl.benchmark.run_study).
+
+    python benchmarks/study.py             # rewrites the "study" section of BENCHMARKS.md
+    python benchmarks/study.py --quick     # fewer plants, prints only
+
+One scenario (paper_sim1's task cut to ``T`` seconds, its payload at T / 2), the controllers rise (fused), direct (the
+module chain) and indirect (the EKF, the slowest), n plants in batches of 50, on w local worker processes; wall time of
+run_study from a fresh output folder (the CGAN and the indirect adaptor cached before the clock starts), and plant-steps
+per second (plants x control periods x controllers / wall).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import platform
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "disable")
+
+from metarl.benchmark import StudyConfig, plan_study, run_study  # noqa: E402
+from metarl.benchmark.study import Job  # noqa: E402
+
+from report import write_section  # noqa: E402
+
+CONTROLLERS = ["rise", "direct", "indirect"]
+
+
+def shortened(jobs: list[Job], t_final: float) -> list[Job]:
+    out = []
+    for job in jobs:
+        s = dataclasses.replace(job.settings, t_final=t_final, events=dataclasses.replace(job.settings.events, load_time=t_final / 2))
+        out.append(dataclasses.replace(job, settings=s))
+    return out
+
+
+def wall(n_plants: int, workers: int, t_final: float, cache: str) -> float:
+    out = Path(tempfile.mkdtemp(prefix="study_bench_"))
+    try:
+        cfg = StudyConfig(scenarios=["paper_sim1"], controllers=CONTROLLERS, n_plants=n_plants, batch=50, workers=workers, out=str(out),
+                          cgan_cache=cache, progress=False)
+        jobs, _, _ = plan_study(cfg)
+        jobs = shortened(jobs, t_final)
+        t0 = time.perf_counter()
+        run_study(jobs, out, workers=workers, progress=False)
+        return time.perf_counter() - t0
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--t-final", type=float, default=4.0)
+    ap.add_argument("--cache", default=str(Path(__file__).resolve().parents[1] / "checkpoints"))
+    args = ap.parse_args()
+    grid = [(50, 1), (50, 2)] if args.quick else [(50, 1), (50, 2), (100, 2), (200, 2)]
+    steps = round(args.t_final / 1e-3)
+    lines = ["## The study runner: wall time against plants and workers", "",
+             f"`python benchmarks/study.py` ({platform.processor() or platform.machine()}, {os.cpu_count()} cores; {time.strftime('%Y-%m-%d')}): "
+             f"paper_sim1's task cut to {args.t_final:g} s, controllers {', '.join(CONTROLLERS)}, batches of 50 plants, local processes.", "",
+             "| plants | workers | wall (s) | plant-steps / s |", "|---|---|---|---|"]
+    for n, w in grid:
+        seconds = wall(n, w, args.t_final, args.cache)
+        lines.append(f"| {n} | {w} | {seconds:.1f} | {n * steps * len(CONTROLLERS) / seconds:,.0f} |")
+        print(lines[-1], flush=True)
+    text = "\n".join(lines) + "\n"
+    if not args.quick:
+        write_section("study", text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
