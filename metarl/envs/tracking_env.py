@@ -20,6 +20,7 @@ from metarl.envs.friction import FrictionConfig
 from metarl.envs.plant import EulerLagrangePlant
 from metarl.envs.reference import ReferenceConfig, TFSReference
 from metarl.envs.registry import make_plant
+from metarl.fourier import tfs_kernel
 from metarl.envs.sensing import Actuator, ActuatorConfig, Sensor, SensorConfig
 
 
@@ -54,12 +55,19 @@ class TrackingEnvConfig:
     """which parameters are uncertain; None = the plant's default (all 8 of the manipulator)"""
     seed: int = 0
     """seed of the parameter draw"""
+    population: int = 0
+    """plants drawn from seed (0: batch_size); the batch holds plants first_plant .. first_plant + batch_size - 1 of that draw
+    (a population split into batches: each plant the same whatever batch it runs in)"""
+    first_plant: int = 0
+    """the batch's first plant in that draw"""
     nominal_first: bool = False
     """plant 0 keeps the nominal parameters and plants 1..B-1 are the draw of B-1 plants (a single run riding in a population's batch)"""
     friction: FrictionConfig = field(default_factory=FrictionConfig)
     """joint friction law"""
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
     """desired trajectory x_d(t)"""
+    plant_references: list[ReferenceConfig] | None = None
+    """one desired trajectory per plant (batch_size of them, on one omega), in place of ``reference``; None: every plant tracks ``reference``"""
     events: EventsConfig = field(default_factory=EventsConfig)
     """payload step and disturbance"""
     fault: FaultConfig = field(default_factory=FaultConfig)
@@ -76,6 +84,8 @@ class TrackingEnvConfig:
     """episode length (s); the env truncates there"""
     x0: list[float] | None = None
     """initial joint positions (rad); None = zeros (the paper)"""
+    x0_on_reference: bool = False
+    """start each plant on its reference, x(0) = x_d(0) at rest (in place of x0)"""
     reward_q: float = 1.0
     """Q of the reward r = exp(-(Q |x_tilde|_1 + R |u|_1)) (eq3.19)"""
     reward_r: float = 0.0
@@ -149,6 +159,9 @@ class TrackingEnv(EnvBase):
             raise ValueError(f"unknown backend {cfg.backend!r}; choose one of {BACKENDS}")
         if cfg.batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {cfg.batch_size}")
+        if cfg.first_plant < 0 or cfg.first_plant + cfg.batch_size > (cfg.population or cfg.batch_size) or ((cfg.first_plant or cfg.population) and cfg.nominal_first):
+            raise ValueError(f"the batch's plants first_plant .. first_plant + batch_size - 1 = {cfg.first_plant} .. {cfg.first_plant + cfg.batch_size - 1} "
+                             f"must lie in the population of {cfg.population or cfg.batch_size} (and nominal_first takes neither)")
         for name in ("control_dt", "t_final", "max_position", "max_velocity"):
             v = getattr(cfg, name)
             if not (math.isfinite(v) and v > 0):
@@ -168,19 +181,32 @@ class TrackingEnv(EnvBase):
         bad = set(self.uncertain) - set(self.plant.param_names)
         if bad:
             raise ValueError(f"unknown uncertain parameters {sorted(bad)}; the plant has {self.plant.param_names}")
-        self.reference = TFSReference(cfg.reference, n)
+        if cfg.plant_references is None:
+            self.reference = TFSReference(cfg.reference, n)
+        else:
+            if len(cfg.plant_references) != cfg.batch_size:
+                raise ValueError(f"plant_references needs one reference per plant ({cfg.batch_size}), got {len(cfg.plant_references)}")
+            self.reference = TFSReference.per_plant(cfg.plant_references, n)
         self.events = Events(cfg.events, self.plant.param_names, n)
         if cfg.events.load_time is not None and cfg.events.load_time >= cfg.t_final:
             raise ValueError(f"events.load_time = {cfg.events.load_time} s is not before t_final = {cfg.t_final} s")
         x0 = torch.zeros(n, dtype=torch.float64) if cfg.x0 is None else torch.tensor(cfg.x0, dtype=torch.float64)
         if x0.shape != (n,) or not torch.isfinite(x0).all():
             raise ValueError(f"x0 must hold {n} finite values, got {cfg.x0}")
+        if cfg.x0_on_reference and cfg.x0 is not None:
+            raise ValueError("give x0 or x0_on_reference, not both")
         self.x0 = x0
         self.dt = cfg.control_dt
         self.n_steps = int(round(cfg.t_final / cfg.control_dt))
-        # the reference and the disturbance are known functions of time: tabulate them once
+        # the reference and the disturbance are known functions of time: tabulate them once (per plant: the kernel's
+        # table, shared, (T+1, 3, K); a plant's x_d and derivatives are its coefficients times that row)
         t_obs = torch.arange(self.n_steps + 1, dtype=torch.float64) * self.dt
-        self._ref_table = torch.stack([self.reference(t_obs, r) for r in range(3)], 1)  # (T+1, 3, n)
+        if self.reference.shared:
+            self._ref_table = torch.stack([self.reference(t_obs, r) for r in range(3)], 1)  # (T+1, 3, n)
+            self._phi_table = None
+        else:
+            self._ref_table = None
+            self._phi_table = torch.stack([tfs_kernel(t_obs, self.reference.omega, self.reference.n_harmonics, r) for r in range(3)], 1)  # (T+1, 3, K)
         h = self.dt / cfg.substeps
         t_sub = torch.arange((self.n_steps + 1) * cfg.substeps, dtype=torch.float64) * h
         self._dist_table = self.events.disturbance(t_sub.unsqueeze(-1), n) if cfg.events.disturbance else None  # ((T+1) S, n)
@@ -207,7 +233,7 @@ class TrackingEnv(EnvBase):
                 keys.TIME: vec(1),
                 keys.POS: vec(n),
                 keys.VEL: vec(n),
-                "ref": Composite({"x": vec(n), "x_dot": vec(n), "x_ddot": vec(n), "coeffs": Unbounded((B, *self.reference.coeffs.shape), dtype=f64), "omega": vec(1)}, shape=(B,)),
+                "ref": Composite({"x": vec(n), "x_dot": vec(n), "x_ddot": vec(n), "coeffs": Unbounded((B, *self.reference.coeffs.shape[-2:]), dtype=f64), "omega": vec(1)}, shape=(B,)),
                 "plant": Composite({"params": vec(P), "disturbance": vec(n), **({"x": vec(n)} if self.sensor is not None else {})}, shape=(B,)),
             },
             shape=(B,),
@@ -226,7 +252,8 @@ class TrackingEnv(EnvBase):
         if self.cfg.nominal_first:  # plants 1.. are the same draw as a batch of B - 1 plants
             self.base_params = torch.cat([self.nominal.unsqueeze(0), self.sample_params(B - 1)])
         else:
-            self.base_params = self.sample_params(B)
+            drawn = self.sample_params(self.cfg.population or B)
+            self.base_params = drawn[self.cfg.first_plant : self.cfg.first_plant + B].clone()
         self.params = self.base_params.clone()
         self.backend = make_backend(self.cfg.backend, self.plant, self.params, self.dt / self.cfg.substeps)
         # the step counters live on a plain object: setting attributes of an EnvBase (an
@@ -257,12 +284,12 @@ class TrackingEnv(EnvBase):
         B, S = self.batch_size[0], self.cfg.substeps
         if self._clock.sync:  # all plants at step n (the usual case): copy one table row per plant
             n = self._clock.n
-            ref = self._ref_table[n].expand(B, -1, -1).clone()
+            ref = self._ref_table[n].expand(B, -1, -1).clone() if self._phi_table is None else torch.einsum("bnk,rk->brn", self.reference.coeffs, self._phi_table[n])
             t = torch.full((B, 1), n * self.dt, dtype=torch.float64)
             dist = self._dist_table[n * S].expand(B, -1).clone() if self._dist_table is not None else torch.zeros_like(q)
         else:  # after a partial reset each plant has its own step k
             k = self._clock.k
-            ref = self._ref_table[k]
+            ref = self._ref_table[k] if self._phi_table is None else torch.einsum("bnk,brk->brn", self.reference.coeffs, self._phi_table[k])
             t = (k.to(torch.float64) * self.dt).unsqueeze(-1)
             dist = self._dist_table[k * S] if self._dist_table is not None else torch.zeros_like(q)
         x_d, x_d_dot, x_d_ddot = ref.unbind(1)
@@ -273,13 +300,18 @@ class TrackingEnv(EnvBase):
             keys.REF_POS: x_d,
             keys.REF_VEL: x_d_dot,
             keys.REF_ACC: x_d_ddot,
-            keys.REF_COEFFS: self.reference.coeffs.expand(B, -1, -1).clone(),
+            keys.REF_COEFFS: self.reference.coeffs.expand(B, -1, -1).clone(),  # (n, K) shared or (B, n, K) per plant
             keys.REF_OMEGA: torch.full((B, 1), self.reference.omega, dtype=torch.float64),
             keys.PLANT_PARAMS: self.params.clone(),
             keys.PLANT_DISTURBANCE: dist,
             **({keys.PLANT_POS: q_true.clone()} if self.sensor is not None else {}),
             **extra,
         }
+
+    def _ref_at_start(self) -> torch.Tensor:
+        """x_d(0) of every plant (B, n)."""
+        B = self.batch_size[0]
+        return self._ref_table[0, 0].expand(B, -1).clone() if self._phi_table is None else self.reference.coeffs @ self._phi_table[0, 0]
 
     def _as_tensordict(self, flat: dict) -> TensorDict:
         return flat_to_tensordict(flat, self.batch_size)
@@ -306,7 +338,7 @@ class TrackingEnv(EnvBase):
             self._clock.n = int(self._clock.k.max())
             self._clock.sync = bool((self._clock.k == self._clock.k[0]).all())
         self.backend.set_params(self.params)
-        x0 = self.x0.expand(self.batch_size[0], -1)
+        x0 = self._ref_at_start() if self.cfg.x0_on_reference else self.x0.expand(self.batch_size[0], -1)
         self.backend.set_state(x0, torch.zeros_like(x0), mask)
         if self.sensor is not None:
             self._measured = self.sensor.reset(self.backend.q, self.backend.qd, mask)
@@ -319,6 +351,8 @@ class TrackingEnv(EnvBase):
         return self._as_tensordict(self.advance(tensordict.get(keys.ACTION)))
 
     def kernel_tables(self) -> EnvTables:
+        if self._ref_table is None:
+            raise ValueError("the compiled closed loop takes one reference for every plant; this env has one per plant (plant_references)")
         n = self.plant.n_dof
         dist = np.zeros((0, n)) if self._dist_table is None else np.ascontiguousarray(self._dist_table.numpy())
         return EnvTables(np.ascontiguousarray(self._ref_table.numpy()), dist, -1 if self._load_step is None else self._load_step)
