@@ -158,13 +158,13 @@ def test_a_killed_study_resumes_with_every_row_once_and_the_same_numbers(scenari
 
 
 def test_the_ray_launcher_gives_the_rows_of_the_local_one(scenario_dir, tmp_path):
-    """launcher=ray on a local cluster the run starts (and stops): the same rows as local processes."""
+    """launcher=ray on a local cluster the run starts (and stops): the same rows as local processes (two jobs, each a Ray task)."""
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    jobs, _, _ = plan_study(_study(scenario_dir, tmp_path / "local"))
+    jobs, _, _ = plan_study(_study(scenario_dir, tmp_path / "local", controllers=["rise"], n_plants=2, batch=1))
     local = run_study(jobs, tmp_path / "local", workers=1, progress=False)
     on_ray = run_study(jobs, tmp_path / "ray", launcher="ray", progress=False)
     key = lambda r: (r["controller"], r["plant"])  # noqa: E731
-    assert sorted(map(key, on_ray)) == sorted(map(key, local))
+    assert sorted(map(key, on_ray)) == sorted(map(key, local)) == [("rise", 0), ("rise", 1)]
     by = {key(r): r for r in local}
     assert all(r["IAE"] == by[key(r)]["IAE"] and r["CE"] == by[key(r)]["CE"] for r in on_ray)
 
