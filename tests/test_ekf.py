@@ -1,5 +1,7 @@
 """The EKF identifier of the indirect approach, and the indirect adaptor's loss."""
 
+import math
+
 import pytest
 import torch
 
@@ -115,3 +117,29 @@ def test_tfs_loss_is_the_period_mean_for_harmonics():
     du = tfs_eval(C[:, None].expand(-1, 4000, -1, -1), t, omega) - tfs_eval(C_hat[:, None].expand(-1, 4000, -1, -1), t, omega)
     mean_sq = du.pow(2).sum(-1).mean(-1).mean()
     assert float(TFSLoss(5)(C_hat, C)) == pytest.approx(float(mean_sq), rel=1e-9)
+
+
+def test_a_plant_whose_ekf_blew_up_keeps_its_estimate_and_the_others_go_on():
+    """A held (diverged) plant's EKF state can become non-finite; its step must not raise (the compiled form's solve did) nor
+    touch the other plants: plant 1 non-finite keeps its mean and covariance, plant 0 steps as it does alone, in both forms."""
+    from metarl.loop.fused.compiled import CompiledEKF
+
+    env = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=2, uncertainty_pct=30.0, seed=2))
+    ekf = EKFIdentifier(env.plant, env.nominal.expand(2, -1), EKFConfig(), env.dt)
+    alone = EKFIdentifier(env.plant, env.nominal.expand(1, -1), EKFConfig(), env.dt)
+    S = ekf.cfg.state_size(2, 8)
+    y = torch.tensor([[0.1, -0.2], [0.3, 0.1]], dtype=torch.float64)
+    init = torch.tensor([[True], [True]])
+    for form, single in ((ekf, alone), (CompiledEKF(ekf), CompiledEKF(alone))):
+        _, mean, cov = form(y, init, torch.zeros(2, S, dtype=torch.float64), torch.zeros(2, S, S, dtype=torch.float64), torch.zeros(2, 2, dtype=torch.float64))
+        mean, cov = mean.clone(), cov.clone()
+        mean[1], cov[1] = math.inf, math.nan  # plant 1's model blew up
+        step = (y + 0.01, torch.tensor([[False], [False]]), mean, cov, torch.tensor([[5.0, 1.0], [3.0, 2.0]], dtype=torch.float64))
+        _, new_mean, new_cov = form(*step)
+        kept = mean[1].clone()
+        kept[4:12] = kept[4:12].clamp(ekf.cfg.theta_min, ekf.cfg.theta_max)  # as it was, its parameter ratios clamped as every step's
+        assert torch.equal(new_mean[1], kept) and bool(new_cov[1].isnan().all())
+        _, m0, c0 = single(step[0][:1], step[1][:1], mean[:1], cov[:1], step[4][:1])
+        torch.testing.assert_close(new_mean[0], m0[0], rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(new_cov[0], c0[0], rtol=1e-12, atol=1e-12)
+        assert float((new_mean[0] - mean[0]).abs().max()) > 0  # and it did step

@@ -181,11 +181,16 @@ class EKFIdentifier(nn.Module):
             P_pred = torch.where(predict.unsqueeze(-1), P_pred, cov)
         # correct with the measured positions (H = [I 0 0])
         S_mat = P_pred[:, :n, :n] + cfg.meas_std**2 * torch.eye(n, dtype=y.dtype)
+        ok = torch.isfinite(S_mat).flatten(1).all(-1)  # a plant whose model blew up (it left the box and is held) keeps its estimate
+        if not bool(ok.all()):
+            S_mat = torch.where(ok[:, None, None], S_mat, torch.eye(n, dtype=y.dtype))
         K = torch.linalg.solve(S_mat, P_pred[:, :n, :]).transpose(-1, -2)  # (B, S, n) = P H^T S^-1
         innov = y - s_pred[:, :n]
         new_mean = s_pred + (K @ innov.unsqueeze(-1)).squeeze(-1)
         new_cov = P_pred - K @ P_pred[:, :n, :]
         new_cov = 0.5 * (new_cov + new_cov.transpose(-1, -2))
+        if not bool(ok.all()):
+            new_mean, new_cov = torch.where(ok[:, None], new_mean, mean), torch.where(ok[:, None, None], new_cov, cov)
         ratio = new_mean[:, 2 * n : 2 * n + self.P].clamp(cfg.theta_min, cfg.theta_max)
         new_mean = torch.cat([new_mean[:, : 2 * n], ratio, new_mean[:, 2 * n + self.P :]], -1)
         theta = self.params(ratio, self.nominal)

@@ -89,6 +89,12 @@ def ekf_steps(y, predict, mean, cov, u, h, pp, n, P, osc, dt, Q, meas_var, fadin
         Sm = P_pred[:n, :n].copy()  # the correction with H = [I 0 0]
         for j in range(n):
             Sm[j, j] += meas_var
+        if not np.isfinite(Sm).all():  # a plant whose model blew up (it left the box and is held): its estimate stays, the others go on
+            new_mean[p, :] = mean[p]
+            new_cov[p, :, :] = cov[p]
+            for i in range(2 * n, 2 * n + P):
+                new_mean[p, i] = min(max(new_mean[p, i], theta_min), theta_max)
+            continue
         Kt = np.linalg.solve(Sm, P_pred[:n, :].copy())  # (n, S) = S^-1 H P = K^T
         for i in range(S):
             acc = s_pred[i]
