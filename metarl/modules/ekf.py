@@ -181,7 +181,7 @@ class EKFIdentifier(nn.Module):
             P_pred = torch.where(predict.unsqueeze(-1), P_pred, cov)
         # correct with the measured positions (H = [I 0 0])
         S_mat = P_pred[:, :n, :n] + cfg.meas_std**2 * torch.eye(n, dtype=y.dtype)
-        ok = torch.isfinite(S_mat).flatten(1).all(-1)  # a plant whose model blew up (it left the box and is held) keeps its estimate
+        ok = (torch.isfinite(S_mat) & (S_mat.abs() < 1e100)).flatten(1).all(-1)  # a plant whose model blew up (left the box, held) keeps its estimate
         if not bool(ok.all()):
             S_mat = torch.where(ok[:, None, None], S_mat, torch.eye(n, dtype=y.dtype))
         K = torch.linalg.solve(S_mat, P_pred[:, :n, :]).transpose(-1, -2)  # (B, S, n) = P H^T S^-1

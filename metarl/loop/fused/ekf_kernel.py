@@ -89,7 +89,7 @@ def ekf_steps(y, predict, mean, cov, u, h, pp, n, P, osc, dt, Q, meas_var, fadin
         Sm = P_pred[:n, :n].copy()  # the correction with H = [I 0 0]
         for j in range(n):
             Sm[j, j] += meas_var
-        if not np.isfinite(Sm).all():  # a plant whose model blew up (it left the box and is held): its estimate stays, the others go on
+        if not (np.isfinite(Sm).all() and np.abs(Sm).max() < 1e100):  # a plant whose model blew up (it left the box, held): its estimate stays
             new_mean[p, :] = mean[p]
             new_cov[p, :, :] = cov[p]
             for i in range(2 * n, 2 * n + P):
