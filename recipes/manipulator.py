@@ -44,6 +44,7 @@ from metarl.analysis.metrics import PAPER_TABLE_4, MetricsConfig, adaptation_eff
 from metarl.analysis.plotting import plot_controls, plot_latent, plot_tracking
 from metarl.analysis.run_logging import LoggerConfig, log_run
 from metarl.analysis.sweeps import config_record, explicit_fields, store_recipe
+from metarl.benchmark.leaderboard import HOLD_TOL  # rad: the oracle holds a plant when its RMS x-tilde over the last RMS window is at most this
 from metarl.data.family import FAMILY_MODES
 from metarl.data.steady_state import SteadyStateDataConfig
 from metarl.envs import TrackingEnv, TrackingEnvConfig
@@ -325,7 +326,6 @@ def population_results(metrics: MetricsConfig, values_per_sim: dict) -> tuple[di
             "held": held_count}, results
 
 
-HOLD_TOL = 0.05  # rad: the oracle holds a plant when its RMS x-tilde over the last RMS window is at most this
 
 
 def oracle_holds(metrics: MetricsConfig, values_per_sim: dict, sim: str):

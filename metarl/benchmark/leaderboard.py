@@ -23,7 +23,7 @@ import torch
 
 from metarl.analysis.metrics import adaptation_efficiency, summarize_median
 
-HOLD_TOL = 0.05  # rad
+HOLD_TOL = 0.05  # rad: the oracle holds a plant when its RMS x-tilde over the last RMS window is at most this (the recipes use it too)
 HOLD_METRIC = "rms_32_40"  # the last RMS window of the default MetricsConfig
 BOARD_METRICS = ("eta", "IAE", "recovery_s", "CE", "IAR")
 REFERENCE_ROWS = ("oracle", "oracle_nod", "cgan_z0")  # what eta and the hold are measured against

@@ -16,6 +16,7 @@ from the rows, not by the jobs.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import logging
@@ -70,12 +71,18 @@ class Job:
                   "metrics": dataclasses.asdict(self.metrics), "backend": self.backend}
         cgan = self.gains.cgan_checkpoint
         if cgan is not None and Path(cgan).is_file():  # the checkpoint's bytes, not its path: a retrained CGAN is another study
-            record["cgan"] = hashlib.sha256(Path(cgan).read_bytes()).hexdigest()[:16]
+            record["cgan"] = _file_digest(str(Path(cgan).resolve()), Path(cgan).stat().st_mtime_ns)
         text = json.dumps(record, sort_keys=True, default=str)
         return f"{self.scenario}__{self.controller}__{self.first:05d}_{self.n}__" + hashlib.sha256(text.encode()).hexdigest()[:12]
 
     def env_config(self):
         return scenario_env_config(self.settings, self.population, self.seed, self.ranges, self.backend, self.first, self.n)
+
+
+@functools.lru_cache(maxsize=None)
+def _file_digest(path: str, mtime_ns: int) -> str:
+    """The checkpoint's hash, read once per file version (every job's key asks for it)."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
 
 
 def plant_batches(n_plants: int, batch: int) -> list[tuple[int, int]]:
