@@ -70,8 +70,8 @@ def closed_loop(backend: str, batch: int, steps: int, controller: str = "rise", 
     COMPILED_BELOW plants), with "modules" the torch modules alone."""
     env = TrackingEnv(TrackingEnvConfig(backend=backend, batch_size=batch, t_final=steps * 1e-3, uncertainty_pct=50.0))
     loop, policy = make_closed_loop(controller, env, gains_for(controller))
-    if engine == "auto" and batch < COMPILED_BELOW:
-        compile_laws(policy)
+    if engine == "auto":
+        compile_laws(policy, batch)
     return loop, policy
 
 

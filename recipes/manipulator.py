@@ -73,7 +73,7 @@ class PopulationConfig:
     controllers: list[str] = field(default_factory=lambda: ["oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_best", "indirect", "direct_paper", "direct"])
     """controllers of the population study (any of the recipe's; eta needs cgan_z0 and oracle_nod)"""
     engine: str = "auto"
-    """modules (the TorchRL module chain of torch modules), compiled (the same chain, its laws compiled), fused (metarl.loop.fused: the direct controller compiled whole, torch backend) or auto (fused where it applies, else compiled below 128 plants); the same numbers; when the single run rides along, the recipe's engine applies"""
+    """modules (the TorchRL module chain of torch modules), compiled (the same chain, its laws compiled), fused (metarl.loop.fused: the direct controller compiled whole, torch backend) or auto (fused where it applies, else each law compiled where its compiled form wins: below 128 plants, the EKF with an analytic Jacobian at every size); the same numbers; when the single run rides along, the recipe's engine applies"""
 
 
 @dataclass

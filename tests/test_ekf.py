@@ -68,12 +68,15 @@ def test_ekf_with_the_oscillator_disturbance_converges_under_eq5_2():
     assert float(errors["oscillator"]) < 0.03 and float(errors["none"]) > 0.3, errors
 
 
-@pytest.mark.parametrize("B, dist", [(1, "oscillator"), (7, "random_walk"), (130, "none"), (7, "oscillator")])
-def test_compiled_ekf_agrees_with_the_torch_module(B, dist):
+@pytest.mark.parametrize("B, dist, analytic", [(1, "oscillator", False), (7, "random_walk", False), (130, "none", False), (7, "oscillator", False),
+                                               (7, "oscillator", True), (130, "none", True)])
+def test_compiled_ekf_agrees_with_the_torch_module(B, dist, analytic):
     # the compiled EKF (metarl.loop.fused.compiled.CompiledEKF: the plant's compiled_accel, per plant) against the torch
     # module on the same measured run (the oracle under eq5.2's disturbance, B plants within +-50 %), one plant
     # restarting half way; both take forward differences of step 1e-6 relative, which turn rounding differences
-    # of 1e-16 into ~1e-10 in F: theta agrees to 1e-5 (1e-6 seen), far below what the estimate moves (> 0.1)
+    # of 1e-16 into ~1e-10 in F: theta agrees to 1e-5 (1e-6 seen), far below what the estimate moves (> 0.1).
+    # With ``analytic`` the compiled EKF takes the plant's exact Jacobian, the torch module still forward
+    # differences, whose truncation error (~1e-6 in F) leaves theta within 3e-4 (1e-5 seen) and the state within 1e-2
     from metarl.envs.events import EventsConfig
     from metarl.loop.fused.compiled import CompiledEKF
 
@@ -82,7 +85,7 @@ def test_compiled_ekf_agrees_with_the_torch_module(B, dist):
     log, _ = run_controller("oracle", cfg, ControllersConfig(), MetricsConfig(rms_windows=[]), progress=False)
     x, u = log["x"], log["action"]
     ekf = EKFIdentifier(env.plant, env.nominal.expand(B, -1), EKFConfig(disturbance=dist), env.dt)
-    forms = [ekf, CompiledEKF(ekf)]
+    forms = [ekf, CompiledEKF(ekf, analytic=analytic)]
     S = ekf.cfg.state_size(2, 8)
     states = [[torch.zeros(B, S, dtype=torch.float64), torch.zeros(B, S, S, dtype=torch.float64)] for _ in forms]
     up, first = torch.zeros(B, 2, dtype=torch.float64), None
@@ -93,12 +96,60 @@ def test_compiled_ekf_agrees_with_the_torch_module(B, dist):
         for form, st in zip(forms, states):
             theta, st[0], st[1] = form(x[:, k], init, *st, up)
             out.append(theta)
-        torch.testing.assert_close(out[1], out[0], rtol=1e-5, atol=0)
+        torch.testing.assert_close(out[1], out[0], rtol=3e-4 if analytic else 1e-5, atol=0)
         first = out[0] if first is None else first
         up = u[:, k]
-    torch.testing.assert_close(states[1][0], states[0][0], rtol=1e-4, atol=1e-6)  # the disturbance's rate, the most sensitive state: 3e-5
+    torch.testing.assert_close(states[1][0], states[0][0], rtol=1e-2 if analytic else 1e-4, atol=1e-6)  # the disturbance's rate, the most sensitive state: 3e-5
     moving = first != 0  # the parameters with a nonzero nominal (com, gyr of the point masses: 1 or 0, not estimated)
     assert float((out[0] / first - 1)[moving].abs().max()) > 0.1  # the estimate moved
+
+
+@pytest.mark.parametrize("dist, law", [("oscillator", "coulomb_viscous"), ("random_walk", "tanh"), ("none", "stribeck")])
+def test_analytic_ekf_jacobian_matches_central_differences(dist, law):
+    # F = ds'/ds of the compiled EKF's analytic path (the plant's Jacobians, the friction and disturbance terms by the
+    # chain rule) against central differences of the EKF's model step, the ratio columns through the torch
+    # kernel_params of the perturbed estimate; 5 random states of plants within +-50 %
+    import numpy as np
+
+    from metarl.envs import FrictionConfig
+    from metarl.envs.compiled_step import friction_constants
+    from metarl.loop.fused.ekf_kernel import ekf_jacobian, ekf_model_step
+
+    cfg = TrackingEnvConfig(backend="torch", uncertainty_pct=50.0, batch_size=5, seed=8, friction=FrictionConfig(law=law))
+    env = TrackingEnv(cfg)
+    plant = env.plant
+    ekf = EKFIdentifier(plant, env.nominal.expand(5, -1), EKFConfig(disturbance=dist), env.dt)
+    n, P, S = 2, ekf.P, ekf.cfg.state_size(2, ekf.P)
+    fr, osc = friction_constants(plant.friction_cfg), dist == "oscillator"
+    rng = np.random.default_rng(2)
+    idx, nominal = ekf.idx.numpy().astype(np.int64), ekf.nominal.numpy()
+    K = plant.kernel_params(env.nominal.reshape(1, -1)).shape[1]
+    for b in range(5):
+        m = np.concatenate([rng.uniform(-2, 2, 2), rng.uniform(-3, 3, 2), rng.uniform(0.5, 1.8, P), rng.uniform(-5, 5, S - 2 * n - P)])
+        if osc:
+            m[-1] = 90.0  # w^2
+        u = rng.uniform(-80, 80, 2)
+
+        def pp_of(s):
+            return plant.kernel_params(ekf.params(torch.from_numpy(s[2 * n : 2 * n + P]).unsqueeze(0), ekf.nominal[b : b + 1]))[0]
+
+        def step(s):
+            out = np.empty(S)
+            ekf_model_step(s, u, pp_of(s), m[n : 2 * n].copy(), n, P, osc, env.dt, fr, plant.compiled_accel, out, np.empty(n), np.empty(n))
+            return out
+
+        theta = ekf.params(torch.from_numpy(m[2 * n : 2 * n + P]).unsqueeze(0), ekf.nominal[b : b + 1])[0].numpy().copy()
+        F = np.empty((S, S))
+        ekf_jacobian(m, u, pp_of(m), theta, nominal[b], idx, n, P, osc, env.dt, fr, plant.compiled_accel_jacobian, plant.compiled_kernel_params_jacobian,
+                     F, np.empty(n), np.empty(n), np.empty(n * (3 * n + K)), np.empty(K * theta.shape[0]), np.empty((n, K)))
+        fd = np.empty((S, S))
+        for k in range(S):
+            h = 1e-6 * (1 + abs(m[k]))
+            sp, sm = m.copy(), m.copy()
+            sp[k] += h
+            sm[k] -= h
+            fd[:, k] = (step(sp) - step(sm)) / (2 * h)
+        np.testing.assert_allclose(F, fd, rtol=1e-6, atol=1e-8)
 
 
 def test_bad_ekf_config():

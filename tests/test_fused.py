@@ -135,7 +135,21 @@ def test_engine_choice_and_unsupported_loops(checkpoint):
     assert resolve_engine("auto", "direct", torch_env, g) == "compiled"  # the windowed latent law runs in the module chain only
     assert resolve_engine("auto", "direct_paper", torch_env, g, replay_history=True) == "compiled"
     many = TrackingEnv(dataclasses.replace(env_config(), batch_size=COMPILED_BELOW))
-    assert resolve_engine("auto", "baseline", many, g) == "modules"  # torch's vectorised modules for many plants
+    assert resolve_engine("auto", "baseline", many, g) == "compiled"  # each law where its compiled form wins at this size:
+    from metarl.loop.controllers import make_closed_loop as build
+    from metarl.loop.fused import compile_laws
+    from metarl.loop.fused.compiled import CompiledEKF
+    from metarl.modules.ekf import EKFIdentifier
+
+    def laws(policy):
+        return {type(m.module).__name__ for m in policy.modules() if hasattr(m, "in_keys") and hasattr(m, "module")}
+
+    _, indirect = build("indirect", many, g)
+    compiled = laws(compile_laws(indirect, COMPILED_BELOW))
+    assert "CompiledEKF" in compiled and "AdaptiveCGANPolicy" in compiled  # the analytic EKF at every size, the others torch
+    _, few = build("indirect", TrackingEnv(env_config()), g)
+    assert {"CompiledEKF", "CompiledAdaptiveCGANPolicy"} <= laws(compile_laws(few, 1))
+    assert EKFIdentifier.__name__ not in compiled and CompiledEKF.__name__ == "CompiledEKF"
     assert resolve_engine("auto", "direct_paper", many, g) == "fused"
     assert resolve_engine("modules", "direct_paper", torch_env, g) == "modules" and resolve_engine("compiled", "direct_paper", torch_env, g) == "compiled"
     with pytest.raises(ValueError, match="unknown engine"):

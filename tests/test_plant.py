@@ -207,3 +207,63 @@ def test_friction_laws():
     np.testing.assert_allclose(smooth.friction(v, p).numpy(), [[0.8 * math.tanh(5) + 2, -0.8 * math.tanh(20) - 8]], rtol=1e-12)
     with pytest.raises(ValueError, match="unknown friction law"):
         FrictionConfig(law="magic")
+
+
+@pytest.mark.parametrize("preset", ["table2", "corke_twolink", "spong_acrobot"])
+def test_analytic_accel_jacobian_matches_central_differences(preset):
+    """The plant's compiled_accel_jacobian (d q_ddot / d [q, q_dot, tau, pp]) against central differences of its
+    compiled_accel, and compiled_kernel_params_jacobian (d pp / d params) against central differences of the torch
+    kernel_params, for the paper's arm and each preset (com, gyr not 1, 0), 6 random plants and states each."""
+    from numba import njit
+
+    from metarl.envs.presets import preset_params
+
+    plant = Manipulator2DoF()
+    accel, accel_jac, pp_jac = plant.compiled_accel, plant.compiled_accel_jacobian, plant.compiled_kernel_params_jacobian
+
+    @njit
+    def call_accel(q, qd, tau, pp, qdd):
+        accel(q, qd, tau, pp, qdd)
+
+    @njit
+    def call_jac(q, qd, tau, pp, qdd, jac):
+        accel_jac(q, qd, tau, pp, qdd, jac)
+
+    @njit
+    def call_pp_jac(params, dpp):
+        pp_jac(params, dpp)
+
+    env = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=6, seed=4, uncertainty_pct=50.0, params=preset_params(preset)))
+    params = env.base_params
+    kp = plant.kernel_params(params)
+    K, T = kp.shape[1], params.shape[1]
+    rng = np.random.default_rng(1)
+    for b in range(6):
+        x = np.concatenate([rng.uniform(-3, 3, 2), rng.uniform(-4, 4, 2), rng.uniform(-100, 100, 2), kp[b]])
+        qdd, jac = np.empty(2), np.empty(2 * (6 + K))
+        call_jac(x[0:2].copy(), x[2:4].copy(), x[4:6].copy(), x[6:].copy(), qdd, jac)
+
+        def f(v):
+            out = np.empty(2)
+            call_accel(v[0:2].copy(), v[2:4].copy(), v[4:6].copy(), v[6:].copy(), out)
+            return out
+
+        np.testing.assert_array_equal(qdd, f(x))
+        fd = np.empty((2, 6 + K))
+        for c in range(6 + K):
+            h = 1e-6 * (1 + abs(x[c]))
+            xp, xm = x.copy(), x.copy()
+            xp[c] += h
+            xm[c] -= h
+            fd[:, c] = (f(xp) - f(xm)) / (2 * h)
+        np.testing.assert_allclose(jac.reshape(2, -1), fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max())
+        dpp = np.empty(K * T)
+        call_pp_jac(np.ascontiguousarray(params[b].numpy()), dpp)
+        fd = np.empty((K, T))
+        for c in range(T):
+            h = 1e-6 * (1 + abs(float(params[b, c])))
+            tp, tm = params[b : b + 1].clone(), params[b : b + 1].clone()
+            tp[0, c] += h
+            tm[0, c] -= h
+            fd[:, c] = (plant.kernel_params(tp)[0] - plant.kernel_params(tm)[0]) / (2 * h)
+        np.testing.assert_allclose(dpp.reshape(K, T), fd, rtol=1e-7, atol=1e-7 * np.abs(fd).max())

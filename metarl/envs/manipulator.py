@@ -22,7 +22,7 @@ import math
 import torch
 from numba import cfunc
 
-from metarl.envs.plant import ACCEL_SIGNATURE, EulerLagrangePlant
+from metarl.envs.plant import ACCEL_JACOBIAN_SIGNATURE, ACCEL_SIGNATURE, KERNEL_PARAMS_JACOBIAN_SIGNATURE, EulerLagrangePlant
 
 TABLE_2 = {"m1": 7.0, "m2": 4.0, "l1": 0.5, "l2": 0.5, "fs1": 0.8, "fs2": 0.8, "fv1": 4.0, "fv2": 4.0, "g": 9.8}
 POINT_MASSES_AT_ENDS = {"com1": 1.0, "com2": 1.0, "gyr1": 0.0, "gyr2": 0.0}  # the paper's links (Table 1's figure)
@@ -44,6 +44,65 @@ def manipulator_accel(q, qd, tau, pp, qdd):
     inv_det = 1.0 / (a * eta2 - b * b)
     qdd[0] = (eta2 * r1 - b * r2) * inv_det
     qdd[1] = (a * r2 - b * r1) * inv_det
+
+
+@cfunc(ACCEL_JACOBIAN_SIGNATURE, cache=True)
+def manipulator_accel_jacobian(q, qd, tau, pp, qdd, jac):
+    """:func:`manipulator_accel` and its analytic Jacobian d q_ddot / d [q1, q2, v1, v2, tau1, tau2, pp_0..8]
+    (2 x 15, row-major): with M = [[a, b], [b, eta2]] and r = tau - h, M q_ddot = r gives
+    d q_ddot / dx = M^-1 (dr/dx - (dM/dx) q_ddot) for each column x."""
+    eta1, eta2, eta3, g1, g12c = pp[4], pp[5], pp[6], pp[7], pp[8]
+    q1, q2, v1, v2 = q[0], q[1], qd[0], qd[1]
+    sq, cq, c1 = math.sin(q2), math.cos(q2), math.cos(q1)
+    s12, c12 = math.sin(q1 + q2), math.cos(q1 + q2)
+    s2 = eta3 * sq
+    r1 = tau[0] - (g1 * c1 + g12c * c12 - s2 * (2 * v1 + v2) * v2)
+    r2 = tau[1] - (s2 * v1 * v1 + g12c * c12)
+    b = eta2 + eta3 * cq
+    a = eta1 + b + eta3 * cq
+    inv_det = 1.0 / (a * eta2 - b * b)
+    a1 = (eta2 * r1 - b * r2) * inv_det
+    a2 = (a * r2 - b * r1) * inv_det
+    qdd[0], qdd[1] = a1, a2
+    # (dr1/dx - (dM q_ddot)_1, dr2/dx - (dM q_ddot)_2) per column
+    v = ((g1 * math.sin(q1) + g12c * s12, g12c * s12),  # q1
+         (g12c * s12 + eta3 * cq * (2 * v1 + v2) * v2 + 2 * eta3 * sq * a1 + eta3 * sq * a2,
+          -eta3 * cq * v1 * v1 + g12c * s12 + eta3 * sq * a1),  # q2: da = -2 eta3 sin, db = -eta3 sin
+         (2 * s2 * v2, -2 * s2 * v1),  # v1
+         (s2 * (2 * v1 + 2 * v2), 0.0),  # v2
+         (1.0, 0.0), (0.0, 1.0),  # tau1, tau2
+         (0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (0.0, 0.0),  # fs1, fs2, fv1, fv2: friction is the engine's
+         (-a1, 0.0),  # eta1: da = 1
+         (-(a1 + a2), -(a1 + a2)),  # eta2: da = db = d(M22) = 1
+         (sq * (2 * v1 + v2) * v2 - 2 * cq * a1 - cq * a2, -sq * v1 * v1 - cq * a1),  # eta3: da = 2 cos, db = cos
+         (-c1, 0.0),  # g1
+         (-c12, -c12))  # g12
+    for c in range(15):
+        x1, x2 = v[c]
+        jac[c] = (eta2 * x1 - b * x2) * inv_det
+        jac[15 + c] = (a * x2 - b * x1) * inv_det
+
+
+@cfunc(KERNEL_PARAMS_JACOBIAN_SIGNATURE, cache=True)
+def manipulator_kernel_params_jacobian(params, dpp):
+    """d kernel_params row / d params row (9 x 13, row-major) of :meth:`Manipulator2DoF.prepare`'s constants."""
+    m1, m2, l1, l2, g, com1, com2, gyr1, gyr2 = params[0], params[1], params[2], params[3], params[8], params[9], params[10], params[11], params[12]
+    for i in range(9 * 13):
+        dpp[i] = 0.0
+    for j in range(4):  # fs1, fs2, fv1, fv2 are params 4..7
+        dpp[j * 13 + 4 + j] = 1.0
+    k1, k2 = com1 * com1 + gyr1 * gyr1, com2 * com2 + gyr2 * gyr2
+    r = 4 * 13  # eta1 = (m1 k1 + m2) l1^2
+    dpp[r + 0], dpp[r + 1], dpp[r + 2] = k1 * l1 * l1, l1 * l1, 2 * (m1 * k1 + m2) * l1
+    dpp[r + 9], dpp[r + 11] = 2 * m1 * com1 * l1 * l1, 2 * m1 * gyr1 * l1 * l1
+    r = 5 * 13  # eta2 = m2 k2 l2^2
+    dpp[r + 1], dpp[r + 3], dpp[r + 10], dpp[r + 12] = k2 * l2 * l2, 2 * m2 * k2 * l2, 2 * m2 * com2 * l2 * l2, 2 * m2 * gyr2 * l2 * l2
+    r = 6 * 13  # eta3 = m2 l1 l2 com2
+    dpp[r + 1], dpp[r + 2], dpp[r + 3], dpp[r + 10] = l1 * l2 * com2, m2 * l2 * com2, m2 * l1 * com2, m2 * l1 * l2
+    r = 7 * 13  # g1 = g (m1 com1 + m2) l1
+    dpp[r + 0], dpp[r + 1], dpp[r + 2], dpp[r + 8], dpp[r + 9] = g * com1 * l1, g * l1, g * (m1 * com1 + m2), (m1 * com1 + m2) * l1, g * m1 * l1
+    r = 8 * 13  # g12 = eta3 g / l1 = g m2 l2 com2
+    dpp[r + 1], dpp[r + 3], dpp[r + 8], dpp[r + 10] = g * l2 * com2, g * m2 * com2, m2 * l2 * com2, g * m2 * l2
 
 
 class Manipulator2DoF(EulerLagrangePlant):
@@ -78,6 +137,8 @@ class Manipulator2DoF(EulerLagrangePlant):
         return p
 
     compiled_accel = manipulator_accel
+    compiled_accel_jacobian = manipulator_accel_jacobian
+    compiled_kernel_params_jacobian = manipulator_kernel_params_jacobian
 
     def kernel_constants(self, p):
         return torch.stack([p["eta1"], p["eta2"], p["eta3"], p["g1"], p["g12"]], -1)

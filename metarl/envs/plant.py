@@ -25,6 +25,10 @@ from metarl.envs.friction import FrictionConfig, coulomb_term
 
 ACCEL_SIGNATURE = types.void(*[types.float64[::1]] * 5)
 """The signature of a plant's ``compiled_accel``: ``(q, qd, tau, pp, qdd)``, five contiguous float64 vectors."""
+ACCEL_JACOBIAN_SIGNATURE = types.void(*[types.float64[::1]] * 6)
+"""The signature of a plant's ``compiled_accel_jacobian``: ``(q, qd, tau, pp, qdd, jac)``, six contiguous float64 vectors."""
+KERNEL_PARAMS_JACOBIAN_SIGNATURE = types.void(*[types.float64[::1]] * 2)
+"""The signature of a plant's ``compiled_kernel_params_jacobian``: ``(params, dpp)``, two contiguous float64 vectors."""
 
 
 class EulerLagrangePlant:
@@ -41,6 +45,16 @@ class EulerLagrangePlant:
     q_ddot = M(q)^-1 (tau - h(q, q_dot)) of one plant into ``qdd`` (n,), with tau = u - tau_f - d (the
     engine's) and ``pp`` its row of :meth:`kernel_params`. It lets the fused engine step this plant (a
     cfunc: one compiled engine serves every plant, and stays in numba's cache)."""
+    compiled_accel_jacobian = None
+    """optional, with ``compiled_kernel_params_jacobian``: a ``@cfunc(ACCEL_JACOBIAN_SIGNATURE, cache=True)`` function
+    ``(q, qd, tau, pp, qdd, jac)`` writing ``compiled_accel``'s q_ddot into ``qdd`` and its analytic Jacobian
+    d q_ddot / d [q, q_dot, tau, pp] into ``jac`` (n x (3 n + K), row-major; K = the length of a kernel_params
+    row; the friction entries of ``pp``, which q_ddot does not read, have zero columns). With both, the compiled
+    EKF (metarl.loop.fused.ekf_kernel) takes its Jacobian analytically instead of by forward differences."""
+    compiled_kernel_params_jacobian = None
+    """optional: a ``@cfunc(KERNEL_PARAMS_JACOBIAN_SIGNATURE, cache=True)`` function ``(params, dpp)`` writing the
+    derivative of one :meth:`kernel_params` row by one plant's full parameter row (``param_names`` order) into
+    ``dpp`` (K x len(param_names), row-major)."""
 
     def __init__(self, friction: FrictionConfig | None = None):
         self.friction_cfg = friction or FrictionConfig()

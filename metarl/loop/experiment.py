@@ -62,7 +62,7 @@ def run_controller(
     of :mod:`metarl.loop.fused` (rise and direct_paper on the torch backend), "auto" the fused loop where
     it applies, else the compiled laws for a few plants; the same numbers (to float32 rounding of the generator)."""
     env = TrackingEnv(env_cfg)
-    engine = resolve_engine(engine, name, env, controllers, replay_history and out_dir is not None, fault_detector)
+    requested, engine = engine, resolve_engine(engine, name, env, controllers, replay_history and out_dir is not None, fault_detector)
     label = f"{tag}_{name}" if tag else name
     partial = None if out_dir is None else out_dir / f"partial_log_{label}.pt"
     acc = PerformanceAccumulator(metrics, env.dt, env_cfg.events.load_time)
@@ -72,7 +72,7 @@ def run_controller(
         return trajectory, mark_diverged(acc.result(), env, label)
     closed_loop, policy = make_closed_loop(name, env, controllers, fault_detector, progress)
     if engine == "compiled":
-        compile_laws(policy)
+        compile_laws(policy, env.batch_size[0] if requested == "auto" else None)
     critics = [m for m in policy.modules() if isinstance(m, CriticUpdate) and m.replay.buffer is not None] if replay_history and out_dir is not None else []
     for critic in critics:
         critic.replay.history = ReplayHistory()

@@ -181,10 +181,15 @@ class EKFIdentifier(nn.Module):
             P_pred = torch.where(predict.unsqueeze(-1), P_pred, cov)
         # correct with the measured positions (H = [I 0 0])
         S_mat = P_pred[:, :n, :n] + cfg.meas_std**2 * torch.eye(n, dtype=y.dtype)
-        ok = (torch.isfinite(S_mat) & (S_mat.abs() < 1e100)).flatten(1).all(-1)  # a plant whose model blew up (left the box, held) keeps its estimate
+        # a plant whose model blew up (it left the box, held) keeps its estimate: S not finite, past 1e100 or not positive definite
+        ok = (torch.isfinite(S_mat) & (S_mat.abs() < 1e100)).flatten(1).all(-1)
         if not bool(ok.all()):
             S_mat = torch.where(ok[:, None, None], S_mat, torch.eye(n, dtype=y.dtype))
-        K = torch.linalg.solve(S_mat, P_pred[:, :n, :]).transpose(-1, -2)  # (B, S, n) = P H^T S^-1
+        L, info = torch.linalg.cholesky_ex(S_mat)
+        ok = ok & (info == 0)
+        if not bool(ok.all()):
+            L = torch.where(ok[:, None, None], L, torch.eye(n, dtype=y.dtype))
+        K = torch.cholesky_solve(P_pred[:, :n, :], L).transpose(-1, -2)  # (B, S, n) = P H^T S^-1
         innov = y - s_pred[:, :n]
         new_mean = s_pred + (K @ innov.unsqueeze(-1)).squeeze(-1)
         new_cov = P_pred - K @ P_pred[:, :n, :]

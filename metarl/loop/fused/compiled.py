@@ -24,13 +24,14 @@ of small tensor operations, for many torch's vectorised kernels win (BENCHMARKS.
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 
 from metarl.envs.compiled_step import friction_constants
-from metarl.loop.fused.ekf_kernel import ekf_steps
+from metarl.loop.fused.ekf_kernel import ekf_steps, ekf_steps_analytic
 from metarl.loop.fused.generator_kernel import generator_with_tangents, pack_generator
 from metarl.loop.fused.law_kernels import adaptor_step, critic_step, held_generator_output, latent_step
 from metarl.modules.cgan import CGAN
@@ -38,38 +39,61 @@ from metarl.modules.cgan_policy import AdaptiveCGANPolicy
 from metarl.modules.ekf import EKFIdentifier
 from metarl.modules.meta_rl import AdaptorUpdate, CriticUpdate, LatentFromAdaptor
 from metarl.modules.td import as_numpy
+from metarl.loop.rollout import SMALL_BATCH
 
 COMPILED_BELOW = 128  # engine="auto": the module chain's laws compiled below this many plants (measured crossover, BENCHMARKS.md)
 GENERATOR_BELOW = 32  # CompiledCGAN: the compiled generator below this many plants, torch's GEMMs from it on
 COMPILED_Z_LAWS = ("eq4.14", "gradient")  # the latent laws law_kernels.latent_plant implements (a new law runs its torch module)
 
 
+def ekf_chunks(batch: int) -> int:
+    """Threads of the analytic EKF kernel: torch's share of the cores (the rollout runs fewer than SMALL_BATCH
+    plants on one thread; a worker of a study gets its share) for a batch of at least SMALL_BATCH plants."""
+    return max(1, min(torch.get_num_threads(), numba.get_num_threads())) if batch >= SMALL_BATCH else 1
+
+
+def has_analytic_jacobian(plant) -> bool:
+    """Whether ``plant`` gives the compiled EKF its Jacobian analytically (docs/adding_a_plant.md)."""
+    return plant.compiled_accel_jacobian is not None and plant.compiled_kernel_params_jacobian is not None
+
+
 class CompiledEKF(nn.Module):
     """:class:`~metarl.modules.ekf.EKFIdentifier` compiled: its start (the prior at a plant's first step) and
-    the plant constants of the perturbed estimates (the plant's torch ``kernel_params``, one batched call)
-    in torch, the prediction, propagation and correction per plant in :func:`.ekf_kernel.ekf_steps`."""
+    the plant constants (the plant's torch ``kernel_params``, one batched call) in torch, the prediction,
+    propagation and correction per plant in :func:`.ekf_kernel.ekf_steps_analytic` where the plant has an
+    analytic Jacobian (and ``analytic``), else by forward differences as the torch module in :func:`.ekf_kernel.ekf_steps`."""
 
-    def __init__(self, ekf: EKFIdentifier):
+    def __init__(self, ekf: EKFIdentifier, analytic: bool = True):
         super().__init__()
         if ekf.plant.compiled_accel is None:
             raise ValueError(f"plant {ekf.plant.name!r} has no compiled_accel: its EKF runs the torch module")
         self.ekf = ekf
         self.friction = friction_constants(ekf.plant.friction_cfg)
         self.Q = np.ascontiguousarray(ekf.Q.numpy())
+        self.analytic = analytic and has_analytic_jacobian(ekf.plant)
+        self.nominal = np.ascontiguousarray(ekf.nominal.numpy())
+        self.idx = np.ascontiguousarray(ekf.idx.numpy().astype(np.int64))
 
     def forward(self, y, is_init, mean, cov, u_prev):
-        ekf, n, P = self.ekf, self.ekf.n, self.ekf.P
+        ekf, n, P, plant = self.ekf, self.ekf.n, self.ekf.P, self.ekf.plant
         mean, cov, u_prev, predict = ekf.start(y, is_init, mean, cov, u_prev)
         B, S = mean.shape
-        h = 1e-6 * (1.0 + mean.abs())  # the torch module's forward-difference steps
-        ratios = mean[:, 2 * n : 2 * n + P].unsqueeze(1).repeat(1, 1 + P, 1)
-        ratios[:, 1:] += torch.diag_embed(h[:, 2 * n : 2 * n + P])
-        pp = ekf.plant.kernel_params(ekf.params(ratios.reshape(-1, P), ekf.nominal.repeat_interleave(1 + P, 0))).reshape(B, 1 + P, -1)
         go = torch.ones(B, dtype=torch.bool) if predict is None else predict.reshape(B)
         new_mean, new_cov = np.empty((B, S)), np.empty((B, S, S))
         c = ekf.cfg
-        ekf_steps(*(np.ascontiguousarray(as_numpy(x)) for x in (y, go, mean, cov, u_prev, h)), pp, n, P, c.disturbance == "oscillator", float(ekf.dt), self.Q,
-                  float(c.meas_std**2), float(c.fading), float(c.theta_min), float(c.theta_max), self.friction, ekf.plant.compiled_accel, new_mean, new_cov)
+        arrays = [np.ascontiguousarray(as_numpy(x)) for x in (y, go, mean, cov, u_prev)]
+        limits = (float(c.meas_std**2), float(c.fading), float(c.theta_min), float(c.theta_max), self.friction, plant.compiled_accel)
+        osc = c.disturbance == "oscillator"
+        if self.analytic:  # F from the plant's analytic Jacobian: one model evaluation per plant
+            theta = ekf.params(mean[:, 2 * n : 2 * n + P], ekf.nominal)
+            ekf_steps_analytic(*arrays, plant.kernel_params(theta), np.ascontiguousarray(theta.numpy()), self.nominal, self.idx, n, P, osc, float(ekf.dt),
+                               self.Q, *limits, plant.compiled_accel_jacobian, plant.compiled_kernel_params_jacobian, ekf_chunks(B), new_mean, new_cov)
+        else:  # forward differences, as the torch module
+            h = 1e-6 * (1.0 + mean.abs())  # the torch module's forward-difference steps
+            ratios = mean[:, 2 * n : 2 * n + P].unsqueeze(1).repeat(1, 1 + P, 1)
+            ratios[:, 1:] += torch.diag_embed(h[:, 2 * n : 2 * n + P])
+            pp = plant.kernel_params(ekf.params(ratios.reshape(-1, P), ekf.nominal.repeat_interleave(1 + P, 0))).reshape(B, 1 + P, -1)
+            ekf_steps(*arrays, np.ascontiguousarray(h.numpy()), pp, n, P, osc, float(ekf.dt), self.Q, *limits, new_mean, new_cov)
         new_mean, new_cov = torch.from_numpy(new_mean), torch.from_numpy(new_cov)
         return ekf.params(new_mean[:, 2 * n : 2 * n + P], ekf.nominal), new_mean, new_cov
 
@@ -170,8 +194,22 @@ def _compiled_ekf(ekf: EKFIdentifier) -> nn.Module:
     return CompiledEKF(ekf) if ekf.plant.compiled_accel is not None else ekf  # a plant without a compiled step: its torch EKF
 
 
+def _ekf_below(ekf: EKFIdentifier) -> float:
+    # the analytic Jacobian's kernel beats the batched torch module at every size measured (B = 1 ... 1024, BENCHMARKS.md)
+    return float("inf") if has_analytic_jacobian(ekf.plant) else COMPILED_BELOW
+
+
 COMPILED_FORMS = {LatentFromAdaptor: CompiledLatent, CriticUpdate: CompiledCritic, AdaptorUpdate: CompiledAdaptor,
                   AdaptiveCGANPolicy: CompiledAdaptiveCGANPolicy, EKFIdentifier: _compiled_ekf}
+"""torch module -> its compiled form."""
+COMPILED_BELOW_FOR = {EKFIdentifier: _ekf_below}
+"""engine="auto": the batch size from which a law runs its torch module, where it is not COMPILED_BELOW."""
+
+
+def compiled_below(module: nn.Module) -> float:
+    """engine="auto" swaps ``module`` for its compiled form for batches smaller than this (the one place of the rule)."""
+    rule = COMPILED_BELOW_FOR.get(type(module))
+    return COMPILED_BELOW if rule is None else rule(module)
 
 
 def _chain_modules(policy: TensorDictSequential) -> list[TensorDictModule]:
@@ -190,12 +228,14 @@ def compile_generator(policy: TensorDictSequential) -> TensorDictSequential:
     return policy
 
 
-def compile_laws(policy: TensorDictSequential) -> TensorDictSequential:
+def compile_laws(policy: TensorDictSequential, batch: int | None = None) -> TensorDictSequential:
     """``policy`` with its generator compiled (:func:`compile_generator`) and each law that has a compiled
-    form (COMPILED_FORMS) swapped for it, in place; the same keys and state. Returns ``policy``."""
-    compile_generator(policy)
+    form (COMPILED_FORMS) swapped for it, in place; the same keys and state. With ``batch`` (engine="auto"),
+    only the laws whose compiled form wins at that many plants (:func:`compiled_below`). Returns ``policy``."""
+    if batch is None or batch < GENERATOR_BELOW:
+        compile_generator(policy)
     for td_module in _chain_modules(policy):
         form = COMPILED_FORMS.get(type(td_module.module))
-        if form is not None:
+        if form is not None and (batch is None or batch < compiled_below(td_module.module)):
             td_module.module = form(td_module.module)
     return policy

@@ -1,6 +1,8 @@
 """The EKF identifier's step compiled per plant (numba): :class:`metarl.modules.ekf.EKFIdentifier`'s
 prediction (the plant's step at the estimate and at every forward-difference perturbation, through
-the plant's ``compiled_accel``), covariance propagation and correction by the measured positions.
+the plant's ``compiled_accel``), covariance propagation and correction by the measured positions;
+for a plant with an analytic Jacobian (``compiled_accel_jacobian`` and ``compiled_kernel_params_jacobian``)
+:func:`ekf_steps_analytic` takes F = ds'/ds from it in one model evaluation instead of 1 + S.
 
 The same equations, in the same order, as the torch module; the plant constants of the perturbed
 parameter estimates come from the plant's torch ``kernel_params`` (one batched call per step, so
@@ -10,7 +12,7 @@ any plant with a ``compiled_accel`` works). The arithmetic differs in summation 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from metarl.envs.compiled_step import _coulomb
 
@@ -43,15 +45,112 @@ def ekf_model_step(s, u, pp, qd_sign, n, P, osc, dt, friction, accel, out, tau, 
 
 
 @njit(cache=True)
+def _propagate(F, cov, Q, fading, P_pred, FP, nz, nnz):
+    """P- = F P F^T / lambda + Q over F's nonzero entries only (most rows of F hold one to three: a state
+    that does not move another); ``nz``, ``nnz`` (S, S), (S,) int scratch for their columns. P- is symmetric:
+    its upper triangle is computed and mirrored."""
+    S = F.shape[0]
+    for i in range(S):
+        c = 0
+        for l in range(S):
+            if F[i, l] != 0.0:
+                nz[i, c] = l
+                c += 1
+        nnz[i] = c
+    for i in range(S):  # FP = F P
+        for j in range(S):
+            FP[i, j] = 0.0
+        for c in range(nnz[i]):
+            l = nz[i, c]
+            f = F[i, l]
+            for j in range(S):
+                FP[i, j] += f * cov[l, j]
+    for i in range(S):  # P- = FP F^T
+        for j in range(i, S):
+            acc = 0.0
+            for c in range(nnz[j]):
+                l = nz[j, c]
+                acc += FP[i, l] * F[j, l]
+            P_pred[i, j] = acc / fading + Q[i, j]
+        for j in range(i):
+            P_pred[i, j] = P_pred[j, i]
+
+
+@njit(cache=True)
+def _correct(y, s_pred, P_pred, n, meas_var, new_mean, new_cov, FP, L, Kt):
+    """The correction by y = q (H = [I 0 0]) into new_mean, new_cov; False (nothing written) where the
+    innovation matrix S = H P- H^T + R is not finite, past 1e100 or not positive definite (its Cholesky
+    factor fails): the plant's model blew up (it left the box and is held)."""
+    S = s_pred.shape[0]
+    for i in range(n):
+        for j in range(n):
+            L[i, j] = P_pred[i, j]
+        L[i, i] += meas_var
+    for i in range(n):
+        for j in range(n):
+            if not abs(L[i, j]) < 1e100:  # NaN fails too
+                return False
+    for j in range(n):  # S = L L^T in place (lower triangle)
+        d = L[j, j]
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        if not d > 1e-300:
+            return False
+        L[j, j] = np.sqrt(d)
+        for i in range(j + 1, n):
+            acc = L[i, j]
+            for k in range(j):
+                acc -= L[i, k] * L[j, k]
+            L[i, j] = acc / L[j, j]
+    for i in range(n):  # Kt (n, S) = S^-1 H P- = K^T by the two triangular solves
+        for c in range(S):
+            Kt[i, c] = P_pred[i, c]
+    for c in range(S):
+        for i in range(n):
+            acc = Kt[i, c]
+            for k in range(i):
+                acc -= L[i, k] * Kt[k, c]
+            Kt[i, c] = acc / L[i, i]
+        for i in range(n - 1, -1, -1):
+            acc = Kt[i, c]
+            for k in range(i + 1, n):
+                acc -= L[k, i] * Kt[k, c]
+            Kt[i, c] = acc / L[i, i]
+    for i in range(S):
+        acc = s_pred[i]
+        for j in range(n):
+            acc += Kt[j, i] * (y[j] - s_pred[j])
+        new_mean[i] = acc
+    for i in range(S):
+        for j in range(S):
+            acc = 0.0
+            for l in range(n):
+                acc += Kt[l, i] * P_pred[l, j]
+            FP[i, j] = P_pred[i, j] - acc
+    for i in range(S):
+        for j in range(S):
+            new_cov[i, j] = 0.5 * (FP[i, j] + FP[j, i])
+    return True
+
+
+@njit(cache=True)
+def _clamp_ratios(row, n, P, theta_min, theta_max):
+    for i in range(2 * n, 2 * n + P):
+        row[i] = min(max(row[i], theta_min), theta_max)
+
+
+@njit(cache=True)
 def ekf_steps(y, predict, mean, cov, u, h, pp, n, P, osc, dt, Q, meas_var, fading, theta_min, theta_max, friction, accel, new_mean, new_cov):
     """One EKF step of every plant (B plants): prediction by forward differences (steps h (B, S); ``pp``
     (B, 1 + P, K): the plant constants at the estimate, then at each perturbed parameter ratio), skipped
     where ``predict`` is False (a plant's first step), then the correction by y = q. Writes the new
-    mean (ratios clamped to [theta_min, theta_max]) and the symmetrised covariance."""
+    mean (ratios clamped to [theta_min, theta_max]) and the symmetrised covariance; a plant whose
+    correction is not defined (:func:`_correct`) keeps its estimate."""
     B, S = mean.shape
     out0, out, tau, qdd = np.empty(S), np.empty(S), np.empty(n), np.empty(n)
     s, F, FP = np.empty(S), np.empty((S, S)), np.empty((S, S))
     s_pred, P_pred = np.empty(S), np.empty((S, S))
+    nz, nnz, L, Kt = np.empty((S, S), np.int64), np.empty(S, np.int64), np.empty((n, n)), np.empty((n, S))
     for p in range(B):
         m, qd_sign = mean[p], mean[p, n : 2 * n].copy()
         if predict[p]:
@@ -64,51 +163,103 @@ def ekf_steps(y, predict, mean, cov, u, h, pp, n, P, osc, dt, Q, meas_var, fadin
                 ekf_model_step(s, u[p], pp[p, row], qd_sign, n, P, osc, dt, friction, accel, out, tau, qdd)
                 for i in range(S):
                     F[i, k] = (out[i] - out0[i]) / h[p, k]
-            for i in range(S):  # P- = F P F^T / lambda + Q (F's exact zeros skipped: a state that does not move another)
-                s_pred[i] = out0[i]
-                for j in range(S):
-                    FP[i, j] = 0.0
-                for l in range(S):
-                    f = F[i, l]
-                    if f != 0.0:
-                        for j in range(S):
-                            FP[i, j] += f * cov[p, l, j]
-            for i in range(S):
-                for j in range(S):
-                    P_pred[i, j] = 0.0
-                for l in range(S):
-                    for j in range(S):
-                        f = F[j, l]
-                        if f != 0.0:
-                            P_pred[i, j] += FP[i, l] * f
-                for j in range(S):
-                    P_pred[i, j] = P_pred[i, j] / fading + Q[i, j]
+            s_pred[:] = out0
+            _propagate(F, cov[p], Q, fading, P_pred, FP, nz, nnz)
         else:
             s_pred[:] = m
             P_pred[:, :] = cov[p]
-        Sm = P_pred[:n, :n].copy()  # the correction with H = [I 0 0]
-        for j in range(n):
-            Sm[j, j] += meas_var
-        if not (np.isfinite(Sm).all() and np.abs(Sm).max() < 1e100):  # a plant whose model blew up (it left the box, held): its estimate stays
+        if not _correct(y[p], s_pred, P_pred, n, meas_var, new_mean[p], new_cov[p], FP, L, Kt):
             new_mean[p, :] = mean[p]
             new_cov[p, :, :] = cov[p]
-            for i in range(2 * n, 2 * n + P):
-                new_mean[p, i] = min(max(new_mean[p, i], theta_min), theta_max)
-            continue
-        Kt = np.linalg.solve(Sm, P_pred[:n, :].copy())  # (n, S) = S^-1 H P = K^T
-        for i in range(S):
-            acc = s_pred[i]
+        _clamp_ratios(new_mean[p], n, P, theta_min, theta_max)
+
+
+@njit(cache=True)
+def ekf_jacobian(m, u, pp, theta, nominal, idx, n, P, osc, dt, friction, accel_jacobian, params_jacobian, F, tau, qdd, jac, dpp, G):
+    """F = ds'/ds of :func:`ekf_model_step` at the state ``m`` analytically, from the plant's
+    ``compiled_accel_jacobian`` (d q_ddot / d [q, q_dot, tau, pp]) and ``compiled_kernel_params_jacobian``
+    (d pp / d theta at the full parameter row ``theta``; ratio k scales the parameter idx[k] of ``nominal``),
+    the friction and disturbance terms by the chain rule (the Coulomb term's sgn held: zero derivative in q_dot)."""
+    law, eps, ratio, vs = int(friction[0]), friction[1], friction[2], friction[3]
+    S = m.shape[0]
+    n_d = S - 2 * n - P
+    K = pp.shape[0]
+    W = 3 * n + K
+    q, qd = m[:n], m[n : 2 * n]
+    for j in range(n):
+        tau[j] = u[j] - _coulomb(qd[j], pp[j], law, eps, ratio, vs) - pp[n + j] * qd[j]
+        if n_d:
+            tau[j] = tau[j] - m[2 * n + P + j]
+    accel_jacobian(q, qd, tau, pp, qdd, jac)
+    params_jacobian(theta, dpp)
+    T = theta.shape[0]
+    for i in range(S):
+        for k in range(S):
+            F[i, k] = 0.0
+    for i in range(n):  # G = d q_ddot / d pp with tau's friction: d tau_j / d fs_j = -coulomb(sgn, 1), d tau_j / d fv_j = -q_dot_j
+        for c in range(K):
+            G[i, c] = jac[i * W + 3 * n + c]
+        for j in range(n):
+            G[i, j] -= jac[i * W + 2 * n + j] * _coulomb(qd[j], 1.0, law, eps, ratio, vs)
+            G[i, n + j] -= jac[i * W + 2 * n + j] * qd[j]
+    for i in range(n):  # rows of q_dot' = q_dot + dt q_ddot
+        r = n + i
+        for j in range(n):
+            F[r, j] = dt * jac[i * W + j]
+            F[r, n + j] = dt * (jac[i * W + n + j] - jac[i * W + 2 * n + j] * pp[n + j])
+            if n_d:
+                F[r, 2 * n + P + j] = -dt * jac[i * W + 2 * n + j]
+        F[r, r] += 1.0
+        for k in range(P):
+            col = idx[k]
+            acc = 0.0
+            for c in range(K):
+                acc += G[i, c] * dpp[c * T + col]
+            F[r, 2 * n + k] = dt * acc * nominal[col]
+    for i in range(n):  # rows of q' = q + dt q_dot'
+        for k in range(S):
+            F[i, k] = dt * F[n + i, k]
+        F[i, i] += 1.0
+    for i in range(2 * n, S):
+        F[i, i] = 1.0
+    if osc:  # d_dot' = d_dot - dt w^2 d, d' = d + dt d_dot'
+        d0 = 2 * n + P
+        wi = d0 + 2 * n
+        w2 = m[wi]
+        for j in range(n):
+            dj, dd = d0 + j, d0 + n + j
+            F[dd, dj], F[dd, dd], F[dd, wi] = -dt * w2, 1.0, -dt * m[dj]
+            F[dj, dj], F[dj, dd], F[dj, wi] = 1.0 - dt * dt * w2, dt, -dt * dt * m[dj]
+
+
+@njit(cache=True, parallel=True)
+def ekf_steps_analytic(y, predict, mean, cov, u, pp, theta, nominal, idx, n, P, osc, dt, Q, meas_var, fading, theta_min, theta_max, friction, accel,
+                       accel_jacobian, params_jacobian, chunks, new_mean, new_cov):
+    """:func:`ekf_steps` with the Jacobian of :func:`ekf_jacobian` in place of forward differences: ``pp`` (B, K)
+    the plant constants at the estimate, ``theta`` (B, T) its full parameter rows, ``nominal`` (B, T). The plants
+    are split into ``chunks`` runs of consecutive plants, one per thread (each plant's arithmetic is the same
+    whatever the split)."""
+    B, S = mean.shape
+    K = pp.shape[1]
+    for c in prange(chunks):
+        out0, tau, qdd, qd_sign = np.empty(S), np.empty(n), np.empty(n), np.empty(n)
+        F, FP, G = np.empty((S, S)), np.empty((S, S)), np.empty((n, K))
+        jac, dpp = np.empty(n * (3 * n + K)), np.empty(K * theta.shape[1])
+        s_pred, P_pred = np.empty(S), np.empty((S, S))
+        nz, nnz, L, Kt = np.empty((S, S), np.int64), np.empty(S, np.int64), np.empty((n, n)), np.empty((n, S))
+        for p in range(c * B // chunks, (c + 1) * B // chunks):
+            m = mean[p]
             for j in range(n):
-                acc += Kt[j, i] * (y[p, j] - s_pred[j])
-            new_mean[p, i] = acc
-        for i in range(S):
-            for j in range(S):
-                acc = 0.0
-                for l in range(n):
-                    acc += Kt[l, i] * P_pred[l, j]
-                FP[i, j] = P_pred[i, j] - acc
-        for i in range(S):
-            for j in range(S):
-                new_cov[p, i, j] = 0.5 * (FP[i, j] + FP[j, i])
-        for i in range(2 * n, 2 * n + P):
-            new_mean[p, i] = min(max(new_mean[p, i], theta_min), theta_max)
+                qd_sign[j] = m[n + j]
+            if predict[p]:
+                ekf_model_step(m, u[p], pp[p], qd_sign, n, P, osc, dt, friction, accel, out0, tau, qdd)
+                ekf_jacobian(m, u[p], pp[p], theta[p], nominal[p], idx, n, P, osc, dt, friction, accel_jacobian, params_jacobian, F, tau, qdd, jac, dpp, G)
+                s_pred[:] = out0
+                _propagate(F, cov[p], Q, fading, P_pred, FP, nz, nnz)
+            else:
+                s_pred[:] = m
+                P_pred[:, :] = cov[p]
+            if not _correct(y[p], s_pred, P_pred, n, meas_var, new_mean[p], new_cov[p], FP, L, Kt):
+                new_mean[p, :] = mean[p]
+                new_cov[p, :, :] = cov[p]
+            _clamp_ratios(new_mean[p], n, P, theta_min, theta_max)

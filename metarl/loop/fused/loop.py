@@ -256,7 +256,9 @@ def fused_unsupported(name: str, env: TrackingEnv, cfg, replay_history: bool = F
 
 def resolve_engine(engine: str, name: str, env: TrackingEnv, cfg, replay_history: bool = False, fault_detector=None) -> str:
     """"modules", "compiled" or "fused" for ``engine`` (one of ENGINES); "fused" where it cannot run is an
-    error; "auto" is "fused" where it runs, else "compiled" below COMPILED_BELOW plants, else "modules"."""
+    error; "auto" is "fused" where it runs, else "compiled", whose caller passes the batch size to
+    :func:`~metarl.loop.fused.compiled.compile_laws` (each law compiled where its compiled form wins:
+    below COMPILED_BELOW plants, the EKF with an analytic Jacobian at every size)."""
     if engine not in ENGINES:
         raise ValueError(f"unknown engine {engine!r}; choose one of {ENGINES}")
     if engine in ("modules", "compiled"):
@@ -266,4 +268,4 @@ def resolve_engine(engine: str, name: str, env: TrackingEnv, cfg, replay_history
         raise ValueError(f"engine='fused' cannot run {name!r} here: " + "; ".join(problems) + "; use engine='modules', 'compiled' or 'auto'")
     if not problems:
         return "fused"
-    return "compiled" if env.batch_size[0] < COMPILED_BELOW else "modules"
+    return "compiled"  # each law's compiled form where it wins at this batch size: compile_laws(policy, batch)

@@ -123,8 +123,8 @@ class FusedSpineLoop:
 
 def spine_engine(engine: str, controller: str, gains, batch: int = 1) -> str:
     """"modules", "compiled" or "fused" for ``engine`` (one of metarl.loop.fused.ENGINES) on ``batch``
-    spines; "fused" where it cannot run is an error; "auto" is "fused" where it runs, else "compiled"
-    below COMPILED_BELOW spines, else "modules"."""
+    spines; "fused" where it cannot run is an error; "auto" is "fused" where it runs, else "compiled" with the
+    batch size given to :func:`~metarl.loop.fused.compiled.compile_laws` (each law where its compiled form wins)."""
     if engine not in ENGINES:
         raise ValueError(f"unknown engine {engine!r}; choose one of {ENGINES}")
     fits = controller in SPINE_FUSED and gains.rise.beta_rate == 0 and gains.direct_paper.probe_std == 0
@@ -133,20 +133,20 @@ def spine_engine(engine: str, controller: str, gains, batch: int = 1) -> str:
                          "use engine='modules', 'compiled' or 'auto'")
     if engine != "auto":
         return engine
-    return "fused" if fits else ("compiled" if batch < COMPILED_BELOW else "modules")
+    return "fused" if fits else "compiled"  # each law's compiled form where it wins at this batch (compile_laws(policy, batch))
 
 
 def run_spine_loop(env_cfg: SpineEnvConfig, controller: str, gains, engine: str = "modules", **run):
     """The spine's closed loop of ``controller`` to the end of the episode with ``engine`` (modules,
     compiled, fused or auto); ``run`` goes to :func:`metarl.loop.rollout.run_closed_loop` (or its fused
     counterpart). Returns (the log, the env, the wall time of the run in s: the loop's, its building not included)."""
-    engine = spine_engine(engine, controller, gains, env_cfg.batch_size)
+    requested, engine = engine, spine_engine(engine, controller, gains, env_cfg.batch_size)
     if engine == "fused":
         loop = FusedSpineLoop(env_cfg, controller, gains)
         t0 = time.perf_counter()
         return loop.run(**run), loop.env, time.perf_counter() - t0
     env, policy = make_spine_loop(env_cfg, controller, gains)
     if engine == "compiled":
-        compile_laws(policy)
+        compile_laws(policy, env_cfg.batch_size if requested == "auto" else None)
     t0 = time.perf_counter()
     return run_closed_loop(env, policy, **run), env.base_env, time.perf_counter() - t0
