@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 
 import hydra
 from hydra.utils import to_absolute_path
-from omegaconf import OmegaConf
 
+from metarl.config_check import recipe_config
 from metarl.analysis.sweeps import recipe_defaults, store_recipe
 from metarl.benchmark import StudyConfig, plan_study, run_study, write_results
 
@@ -37,7 +37,7 @@ store_recipe("benchmark", BenchmarkRecipe)
 
 @hydra.main(version_base=None, config_name="benchmark")
 def main(cfg) -> None:
-    cfg: BenchmarkRecipe = OmegaConf.to_object(cfg)
+    cfg: BenchmarkRecipe = recipe_config(cfg)
     jobs, descriptions, out = plan_study(cfg, to_absolute_path)
     rows = run_study(jobs, out, cfg.workers, cfg.launcher, cfg.ray_address, cfg.progress)
     text = write_results(rows, out, descriptions)

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import OmegaConf
 
+from metarl.config_check import recipe_config
 from metarl.analysis.metrics import PAPER_TABLE_4, write_json
 from metarl.loop.experiment import run_controller, simulation_env_config
 
@@ -28,7 +28,7 @@ log = logging.getLogger("calibrate")
 
 @hydra.main(version_base=None, config_name="manipulator")
 def main(cfg) -> None:
-    cfg: ManipulatorRecipe = OmegaConf.to_object(cfg)
+    cfg: ManipulatorRecipe = recipe_config(cfg)
     unit = dataclasses.replace(cfg.metrics, q=[1.0], r1=[1.0], r2=[1.0])
     env_cfg = simulation_env_config("sim1", cfg.env, cfg.load_time, cfg.load_frac)
     _, values = run_controller("baseline", env_cfg, cfg.gains, unit, cfg.progress)

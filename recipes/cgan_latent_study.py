@@ -21,8 +21,8 @@ from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import OmegaConf
 
+from metarl.config_check import recipe_config
 from metarl.analysis.latent_fit import latent_fit
 from metarl.analysis.metrics import write_json
 from metarl.analysis.plotting import plot_latent_study
@@ -61,7 +61,7 @@ store_recipe("cgan_latent_study", LatentStudyRecipe)
 
 @hydra.main(version_base=None, config_name="cgan_latent_study")
 def main(cfg) -> None:
-    cfg: LatentStudyRecipe = OmegaConf.to_object(cfg)
+    cfg: LatentStudyRecipe = recipe_config(cfg)
     if not cfg.latent_dims or min(cfg.latent_dims) < 1:
         raise ValueError(f"latent_dims must be a non-empty list of sizes >= 1, got {cfg.latent_dims}")
     out = Path(HydraConfig.get().runtime.output_dir)

@@ -19,8 +19,8 @@ from pathlib import Path
 import hydra
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import to_absolute_path
-from omegaconf import OmegaConf
 
+from metarl.config_check import recipe_config
 from metarl.analysis.metrics import write_json
 from metarl.analysis.plotting import plot_critic_gradient
 from metarl.analysis.sweeps import explicit_fields, store_recipe
@@ -97,7 +97,7 @@ def run(cfg: DirectPaperAnalysis, out: Path, explicit: frozenset[str] = frozense
 @hydra.main(version_base=None, config_name="direct_paper_analysis")
 def main(cfg) -> None:
     hydra_cfg = HydraConfig.get()
-    run(OmegaConf.to_object(cfg), Path(hydra_cfg.runtime.output_dir), explicit_fields(hydra_cfg.overrides.task, "cgan_data"))
+    run(recipe_config(cfg), Path(hydra_cfg.runtime.output_dir), explicit_fields(hydra_cfg.overrides.task, "cgan_data"))
 
 
 if __name__ == "__main__":

@@ -34,9 +34,9 @@ import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import to_absolute_path
-from omegaconf import OmegaConf
 
 from metarl import keys
+from metarl.config_check import recipe_config
 from metarl.analysis.fault_study import FAULT_CASES, detection_summary, fault_cases, roc_curves, wilson_interval
 from metarl.analysis.metrics import MetricsConfig, write_json
 from metarl.analysis.plotting import plot_fault_curve, plot_fault_roc, plot_fault_scores
@@ -252,7 +252,7 @@ def fmt_rate(k: int, n: int) -> str:
 @hydra.main(version_base=None, config_name="fault_detection")
 def main(cfg) -> None:
     hydra_cfg = HydraConfig.get()
-    run(OmegaConf.to_object(cfg), Path(hydra_cfg.runtime.output_dir), explicit_fields(hydra_cfg.overrides.task, "cgan_data"))
+    run(recipe_config(cfg), Path(hydra_cfg.runtime.output_dir), explicit_fields(hydra_cfg.overrides.task, "cgan_data"))
 
 
 if __name__ == "__main__":

@@ -29,8 +29,8 @@ from pathlib import Path
 import hydra
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import to_absolute_path
-from omegaconf import OmegaConf
 
+from metarl.config_check import recipe_config
 from metarl.analysis.latent_fit import latent_fit, latent_fit_held_out
 from metarl.analysis.metrics import summarize_median, write_json
 from metarl.analysis.plotting import plot_latent_size
@@ -100,7 +100,7 @@ def markdown(study: dict) -> str:
 
 @hydra.main(version_base=None, config_name="latent_size")
 def main(cfg) -> None:
-    cfg: LatentSizeRecipe = OmegaConf.to_object(cfg)
+    cfg: LatentSizeRecipe = recipe_config(cfg)
     sweep = Path(to_absolute_path(cfg.sweep)) if cfg.sweep else None
     if sweep is None or not sweep.is_dir():
         raise FileNotFoundError(f"sweep= must name the manipulator recipe's multirun folder, got {cfg.sweep!r}")

@@ -31,9 +31,9 @@ import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import to_absolute_path
-from omegaconf import OmegaConf
 
 from metarl import keys
+from metarl.config_check import recipe_config
 from metarl.analysis.metrics import summarize, write_json
 from metarl.analysis.plotting import plot_activations, plot_latent, plot_tracking, plot_tracking_error
 from metarl.analysis.run_logging import LoggerConfig, log_run, summary_means
@@ -203,7 +203,7 @@ def fmt(values, digits: int = 3) -> str:
 
 @hydra.main(version_base=None, config_name="spine")
 def main(cfg) -> None:
-    run(OmegaConf.to_object(cfg), Path(HydraConfig.get().runtime.output_dir))
+    run(recipe_config(cfg), Path(HydraConfig.get().runtime.output_dir))
 
 
 if __name__ == "__main__":

@@ -33,9 +33,9 @@ import numpy as np
 import torch
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import to_absolute_path
-from omegaconf import OmegaConf
 
 from metarl import keys
+from metarl.config_check import recipe_config
 from metarl.analysis.metrics import write_json
 from metarl.analysis.plotting import plot_activations, plot_marker_paths, plot_tracking
 from metarl.analysis.run_logging import LoggerConfig, log_run, summary_means
@@ -205,7 +205,7 @@ def summarise(trajectory, fk, cfg: SpineP2PRecipe, plan_cfg, env, qf, report) ->
 
 @hydra.main(version_base=None, config_name="spine_p2p")
 def main(cfg) -> None:
-    run(OmegaConf.to_object(cfg), Path(HydraConfig.get().runtime.output_dir))
+    run(recipe_config(cfg), Path(HydraConfig.get().runtime.output_dir))
 
 
 if __name__ == "__main__":

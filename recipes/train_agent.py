@@ -26,8 +26,9 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import to_absolute_path
 from omegaconf import OmegaConf
 
+from metarl.config_check import recipe_config
 from metarl.agents.networks import RecurrentConfig
-from metarl.agents.residual_env import ResidualEnvConfig
+from metarl.agents.residual_env import ResidualEnvConfig, ResidualRISEEnv
 from metarl.agents.sac import SACConfig, evaluate, make_networks
 from metarl.agents.store import AGENT_KINDS, ensure_agent
 from metarl.analysis.metrics import write_json
@@ -76,6 +77,7 @@ def check(cfg: TrainAgentRecipe) -> None:
         raise ValueError(f"seeds must be a non-empty list of distinct seeds, got {cfg.seeds}")
     if cfg.eval_episodes < 1:
         raise ValueError(f"eval_episodes must be >= 1, got {cfg.eval_episodes}")
+    ResidualRISEEnv(dataclasses.replace(cfg.env, batch_size=1))  # the env's errors (plant, backend, gains, references) before any training
 
 
 def _band(ax, curves: dict[int, dict], x: str, y: str, color: str) -> None:
@@ -140,7 +142,7 @@ def run(cfg: TrainAgentRecipe, out: Path) -> dict:
 
 @hydra.main(version_base=None, config_name="train_agent")
 def main(cfg) -> None:
-    run(OmegaConf.to_object(cfg), Path(HydraConfig.get().runtime.output_dir))
+    run(recipe_config(cfg), Path(HydraConfig.get().runtime.output_dir))
 
 
 if __name__ == "__main__":

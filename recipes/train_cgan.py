@@ -21,6 +21,7 @@ import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf
 
+from metarl.config_check import recipe_config
 from metarl.analysis.latent_fit import default_trajectory_samples
 from metarl.analysis.metrics import write_json
 from metarl.analysis.plotting import plot_cgan_diagnostics
@@ -86,7 +87,7 @@ def diagnostics(cgan, cfg: TrainCGANRecipe, history: dict, out: Path) -> dict:
 
 @hydra.main(version_base=None, config_name="train_cgan")
 def main(cfg) -> None:
-    cfg: TrainCGANRecipe = OmegaConf.to_object(cfg)
+    cfg: TrainCGANRecipe = recipe_config(cfg)
     out = Path(HydraConfig.get().runtime.output_dir)
     data = make_steady_state_data(cfg.data)
     meta = {"data": dataset_hash(data), "data_config": OmegaConf.to_container(OmegaConf.structured(cfg.data))}

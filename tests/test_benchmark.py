@@ -2,7 +2,6 @@
 resume, the packaged scenarios, eta and the hold against a hand computation."""
 
 import json
-import math
 import os
 import signal
 import subprocess
@@ -11,11 +10,9 @@ import time
 from pathlib import Path
 
 import pytest
-import torch
 
 from metarl.analysis.metrics import MetricsConfig
 from metarl.benchmark import StudyConfig, leaderboard, load_scenario, plan_study, run_study, scenario_names, with_eta_and_hold, write_results
-from metarl.benchmark.scenarios import ScenarioConfig
 from metarl.envs import TrackingEnvConfig
 from metarl.envs.events import EventsConfig
 from metarl.loop.controllers import ControllersConfig

@@ -10,7 +10,6 @@ from metarl.analysis.metrics import MetricsConfig
 from metarl.envs import SimulationDiverged, TrackingEnvConfig
 from metarl.loop.controllers import ControllersConfig
 from metarl.loop.experiment import DIVERGED, run_controller, run_jobs
-from recipe_config import recipe_module
 
 
 def test_simulation_diverged_survives_pickling():
@@ -59,7 +58,8 @@ def test_a_population_holds_the_diverging_plants_and_runs_the_others_on(engine):
 
 
 def test_the_population_table_says_how_many_and_which():
-    manipulator = recipe_module("manipulator.py")
+    from metarl.analysis import population as manipulator
+
     vals = {"IAE": torch.tensor([1.0, math.nan, 3.0]), "CE": torch.tensor([1.0, math.nan, 1.0]), "IAR": torch.ones(3), "J_p": torch.tensor([2.0, math.nan, 4.0]),
             DIVERGED: torch.tensor([math.inf, 2.5, math.inf])}
     base = {"IAE": torch.full((3,), 2.0), "CE": torch.ones(3), "IAR": torch.ones(3), "J_p": torch.full((3,), 3.0), DIVERGED: torch.full((3,), math.inf)}

@@ -51,7 +51,8 @@ def test_the_family_is_what_the_data_holds():
 
 
 def test_the_recipe_says_so_before_any_work(tmp_path, monkeypatch, checkpoint):
-    check = recipe_module("manipulator.py").check
+    from metarl.benchmark.paper import check_paper_runs as check
+
     monkeypatch.chdir(tmp_path)
     light = ["env.params={m2: 0.2}", "population.n_plants=0", f"cgan_cache={tmp_path / 'cache'}"]
     message = r"outside the family the CGAN of cgan_data was trained on: m2: the env's plants have 0.2, the CGAN's data \[2, 6\]"

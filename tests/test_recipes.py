@@ -129,9 +129,10 @@ def test_manipulator_recipe_rejects_bad_input_before_simulating(tmp_path, monkey
     # in this process, the recipe's config from the same overrides and its check (what runs before any work);
     # the command line's own path is the recipe test above and test_recipe_command_line_error_is_clear below
     import pytest
-    from recipe_config import recipe_config, recipe_module
+    from recipe_config import recipe_config
 
-    check = recipe_module("manipulator.py").check
+    from metarl.benchmark.paper import check_paper_runs as check
+
     monkeypatch.chdir(tmp_path)
     for overrides, message in [
         (["controllers=[rise,pid]"], "unknown controllers"),
@@ -235,19 +236,20 @@ def test_single_run_riding_in_the_population_batch_gives_the_separate_runs_numbe
     sys.path.insert(0, str(ROOT / "recipes"))
     import manipulator as recipe
 
+    from metarl.benchmark import paper
     from metarl.loop.controllers import ControllersConfig
-    from metarl.loop.experiment import run_controller
+    from metarl.loop.experiment import run_closed_loops, run_controller
 
     cfg = recipe.ManipulatorRecipe(controllers=["oracle", "cgan_z0", "direct"], gains=ControllersConfig(cgan_checkpoint=str(checkpoint)), load_time=0.3,
                                    replay_history=False, progress=False)
     cfg.env = dataclasses.replace(cfg.env, t_final=0.6)
     cfg.population = dataclasses.replace(cfg.population, n_plants=3, controllers=["oracle", "oracle_nod", "cgan_z0", "direct"])
-    env_cfgs = recipe.check(cfg)
-    assert recipe.single_rides_along(cfg)
-    run = lambda: recipe.simulation_results(cfg, env_cfgs, recipe.run_closed_loops(  # noqa: E731
-        [{**job, "controllers": cfg.gains, "metrics": cfg.metrics, "progress": False} for job in recipe.simulation_jobs(cfg, env_cfgs)], 1))
+    env_cfgs = paper.check_paper_runs(cfg)
+    assert paper.single_rides_along(cfg)
+    run = lambda: paper.simulation_results(cfg, env_cfgs, run_closed_loops(  # noqa: E731
+        [{**job, "controllers": cfg.gains, "metrics": cfg.metrics, "progress": False} for job in paper.simulation_jobs(cfg, env_cfgs)], 1))
     singles, populations = run()
-    monkeypatch.setattr(recipe, "single_rides_along", lambda cfg: False)
+    monkeypatch.setattr(paper, "single_rides_along", lambda cfg: False)
     singles_apart, populations_apart = run()
     for sim in env_cfgs:
         assert set(singles[sim][0]) == set(cfg.controllers) and set(populations[sim]) == set(cfg.population.controllers)

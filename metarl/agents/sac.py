@@ -64,8 +64,8 @@ class SACConfig:
         for name in ("total_frames", "frames_per_batch", "updates_per_batch", "batch_size", "buffer_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.init_random_frames < 0:
-            raise ValueError(f"init_random_frames must be >= 0, got {self.init_random_frames}")
+        if self.init_random_frames < 0 or self.eval_every < 0:
+            raise ValueError(f"init_random_frames and eval_every must be >= 0, got {self.init_random_frames}, {self.eval_every}")
         for name in ("lr", "tau", "alpha_init", "time_budget_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):

@@ -8,6 +8,7 @@ import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from metarl.config_check import check_config_values
 from metarl.analysis.metrics import MetricsConfig
 from metarl.benchmark.scenarios import load_scenario, scenario_env_config, scenario_names
 from metarl.benchmark.study import LAUNCHERS, Job, plant_batches
@@ -70,6 +71,7 @@ class StudyConfig:
 def plan_study(cfg: StudyConfig, resolve=lambda p: p) -> tuple[list[Job], dict[str, str], Path]:
     """(the jobs, each scenario's description, the output folder) after every check; ``resolve`` makes a relative path
     absolute (Hydra's to_absolute_path in a recipe)."""
+    check_config_values(cfg)
     validate_names(cfg.controllers, CONTROLLERS, "controllers")
     if len(set(cfg.controllers)) != len(cfg.controllers) or len(set(cfg.scenarios)) != len(cfg.scenarios):
         raise ValueError(f"controllers and scenarios must not repeat, got {cfg.controllers}, {cfg.scenarios}")

@@ -14,7 +14,7 @@ from metarl.analysis.metrics import MetricsConfig, PerformanceAccumulator
 from metarl.data.replay import ReplayHistory
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.io import atomic_save
-from metarl.loop.controllers import CONTROLLERS, ControllersConfig, make_closed_loop
+from metarl.loop.controllers import CONTROLLERS, ControllersConfig, make_closed_loop, same_without_disturbance
 from metarl.loop.fused import FusedDirectLoop, compile_laws, resolve_engine
 from metarl.loop.rollout import LOG_KEYS, run_closed_loop
 from metarl.modules.meta_rl import CriticUpdate
@@ -180,3 +180,28 @@ def run_jobs(jobs: list[dict], workers: int) -> list[dict]:
                              initargs=(max(1, torch.get_num_threads() // workers),)) as pool:
         futures = [pool.submit(run_controllers, **job) for job in jobs]
         return [f.result() for f in futures]
+
+
+RUN_COST = {"indirect": 3.0, "direct_paper": 1.3, "direct": 1.3, "direct_nominal": 1.3, "cgan_best": 1.2, "rise": 0.5}  # a closed loop's cost relative to the oracle's (measured, B = 21): the slow ones start first
+
+
+def run_closed_loops(jobs: list[dict], workers: int) -> list[dict]:
+    """run_controllers for every job, one closed loop (controller) per task so that ``workers``
+    processes share the work evenly (the slowest first); a controller whose loop equals another's
+    exactly under the job's env (same_without_disturbance) is not run twice."""
+    tasks, copies = [], []
+    for i, job in enumerate(jobs):
+        no_d = not job["env_cfg"].events.disturbance
+        for name in job["names"]:
+            same = same_without_disturbance().get(name)
+            if no_d and same in job["names"]:
+                copies.append((i, name, same))
+            else:
+                tasks.append((i, name))
+    tasks.sort(key=lambda task: -RUN_COST.get(task[1], 1.0))
+    done = [{} for _ in jobs]
+    for (i, name), runs in zip(tasks, run_jobs([{**jobs[i], "names": [name]} for i, name in tasks], workers)):
+        done[i].update(runs)
+    for i, name, same in copies:
+        done[i][name] = done[i][same]
+    return [{name: done[i][name] for name in job["names"]} for i, job in enumerate(jobs)]

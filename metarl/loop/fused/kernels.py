@@ -22,7 +22,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit, prange
 
-from metarl.envs.compiled_step import FRICTION_CODES, _sign, plant_step
+from metarl.envs.compiled_step import _sign, plant_step
 from metarl.loop.fused.generator_kernel import generator_plant, generator_scratch
 from metarl.loop.fused.law_kernels import FAST, adaptor_plant, critic_features_plant, critic_td_plant, held_plant, latent_plant, tfs_phi
 

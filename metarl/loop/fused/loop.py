@@ -32,7 +32,7 @@ from metarl.data.steady_state import pad_harmonics
 from metarl.envs import SimulationDiverged, TrackingEnv
 from metarl.envs.compiled_step import friction_constants
 from metarl.loop.controllers import policy_chain
-from metarl.loop.fused.compiled import COMPILED_BELOW, COMPILED_Z_LAWS, GENERATOR_BELOW, CompiledCGAN
+from metarl.loop.fused.compiled import COMPILED_Z_LAWS, GENERATOR_BELOW, CompiledCGAN
 from metarl.loop.fused.generator_kernel import PackedGenerator
 from metarl.loop.fused.kernels import ControlGains, DirectState, PlantTables, direct_steps, direct_steps_serial, latent_at
 from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run

@@ -23,7 +23,7 @@ from tensordict import TensorDict
 from metarl import keys
 from metarl.envs.spine_env import ACTIVATION, MARKERS, SpineEnvConfig
 from metarl.envs.tracking_env import SimulationDiverged
-from metarl.loop.fused.compiled import COMPILED_BELOW, CompiledCGAN, compile_laws
+from metarl.loop.fused.compiled import CompiledCGAN, compile_laws
 from metarl.loop.fused.kernels import control_step
 from metarl.loop.fused.loop import ControllerConstants, ENGINES, label_for, log_columns, log_layout, refresh
 from metarl.loop.rollout import ChunkedLog, LOG_KEYS, closed_loop_run, run_closed_loop

@@ -1,0 +1,56 @@
+"""The finite-number check every recipe's config passes first (metarl.config_check), on hand-made configs and on a
+recipe's config from its command line."""
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+import pytest
+from recipe_config import recipe_config
+
+from metarl.config_check import check_config_values
+from metarl.data.steady_state import TrajectoryRanges
+
+
+@dataclass
+class Inner:
+    gain: float = 1.0
+    never: float = math.inf
+    weights: list[float] = field(default_factory=lambda: [1.0, 2.0])
+
+
+@dataclass
+class Outer:
+    inner: Inner = field(default_factory=Inner)
+    params: dict[str, float] = field(default_factory=dict)
+    name: str = "x"
+    count: int = 3
+    flag: bool = True
+
+
+def test_every_number_of_the_tree_is_checked_and_named():
+    check_config_values(Outer())  # the defaults pass, inf where the default is inf included
+    for bad, where in [(Outer(inner=Inner(gain=math.nan)), "inner.gain"), (Outer(inner=Inner(gain=math.inf)), "inner.gain"),
+                       (Outer(inner=Inner(weights=[1.0, math.nan])), r"inner.weights\[1\]"), (Outer(params={"m2": -math.inf}), "params.m2"),
+                       (Outer(inner=Inner(never=math.nan)), "inner.never")]:
+        with pytest.raises(ValueError, match=f"^{where} must be finite"):
+            check_config_values(bad)
+    check_config_values(Outer(inner=Inner(never=5.0), params={"m2": 1.0}, name="nan", count=-1))  # not numbers, or finite
+
+
+def test_a_recipe_refuses_a_non_finite_field_no_controller_reads():
+    # the manipulator recipe with RISE only: the logger's and the agent env's numbers are read by no controller, and still refused
+    for override, where in [("agent_env.payload_frac=inf", "agent_env.payload_frac"), ("env.friction.stribeck_velocity=inf", "env.friction.stribeck_velocity")]:
+        cfg = recipe_config("manipulator.py", "manipulator", ["controllers=[rise]", override])
+        with pytest.raises(ValueError, match=f"^{where} must be finite"):
+            check_config_values(cfg)
+    check_config_values(recipe_config("manipulator.py", "manipulator", []))
+
+
+def test_the_reference_ranges_check_themselves():
+    TrajectoryRanges()
+    for bad, message in [({"n_harmonics": 0}, "n_harmonics"), ({"offset_low": [0.4, -0.4, 0.0]}, "one entry per joint"), ({"amplitude": [-0.1, 1.0]}, "amplitude >= 0"),
+                         ({"offset_low": [2.0, -0.4]}, "offset_low <= offset_high"), ({"omega_low": 0.0}, "omega_low"), ({"default_fraction": 1.5}, "default_fraction"),
+                         ({"perturbation": -1.0}, "perturbation")]:
+        with pytest.raises(ValueError, match=message):
+            dataclasses.replace(TrajectoryRanges(), **bad)
