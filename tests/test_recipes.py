@@ -266,7 +266,7 @@ def test_single_run_riding_in_the_population_batch_gives_the_separate_runs_numbe
             for metric in ("IAE", "IAR", "eta", "gen_err_5"):
                 if metric in (values_apart := populations_apart[sim][name]):
                     torch.testing.assert_close(values[metric], values_apart[metric], rtol=1e-6, atol=1e-7, equal_nan=True)
-    env1 = recipe.combined_env_config(env_cfgs["sim1"], cfg.population)
+    env1 = paper.combined_env_config(env_cfgs["sim1"], cfg.population)
     _, own = run_controller("oracle_nod", env1, cfg.gains, cfg.metrics, progress=False)
     torch.testing.assert_close(own["IAE"][1:], populations["sim1"]["oracle_nod"]["IAE"], rtol=0, atol=0)
 
