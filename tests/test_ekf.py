@@ -194,3 +194,30 @@ def test_a_plant_whose_ekf_blew_up_keeps_its_estimate_and_the_others_go_on():
         torch.testing.assert_close(new_mean[0], m0[0], rtol=1e-12, atol=1e-12)
         torch.testing.assert_close(new_cov[0], c0[0], rtol=1e-12, atol=1e-12)
         assert float((new_mean[0] - mean[0]).abs().max()) > 0  # and it did step
+
+
+def test_the_threaded_analytic_kernel_equals_the_serial_one():
+    # from SMALL_BATCH plants the analytic EKF splits the plants over torch's threads: the same bits as one thread
+    from metarl.loop.fused.compiled import CompiledEKF, ekf_chunks
+    from metarl.loop.rollout import SMALL_BATCH
+
+    B = SMALL_BATCH + 44
+    env = TrackingEnv(TrackingEnvConfig(backend="torch", uncertainty_pct=50.0, batch_size=B, seed=3))
+    ekf = EKFIdentifier(env.plant, env.nominal.expand(B, -1), EKFConfig(), env.dt)
+    S = ekf.cfg.state_size(2, ekf.P)
+    g = torch.Generator().manual_seed(0)
+    rand = lambda *shape: torch.rand(*shape, generator=g, dtype=torch.float64)  # noqa: E731
+    mean = torch.cat([rand(B, 4), 1 + 0.2 * rand(B, ekf.P), rand(B, S - 4 - ekf.P)], -1)
+    args = (rand(B, 2), torch.zeros(B, 1, dtype=torch.bool), mean, ekf.P0.expand(B, -1, -1).clone(), 10 * rand(B, 2))
+    form, threads = CompiledEKF(ekf), torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        assert ekf_chunks(B) == 2 and ekf_chunks(SMALL_BATCH - 1) == 1
+        split = form(*args)
+        torch.set_num_threads(1)
+        whole = form(*args)
+    finally:
+        torch.set_num_threads(threads)
+    for a, b in zip(split, whole):
+        assert torch.equal(a, b)
+    assert not torch.equal(split[1], mean)  # it stepped

@@ -31,7 +31,7 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 
 from metarl.envs.compiled_step import friction_constants
-from metarl.loop.fused.ekf_kernel import ekf_steps, ekf_steps_analytic
+from metarl.loop.fused.ekf_kernel import ekf_steps, ekf_steps_analytic, ekf_steps_analytic_threads
 from metarl.loop.fused.generator_kernel import generator_with_tangents, pack_generator
 from metarl.loop.fused.law_kernels import adaptor_step, critic_step, held_generator_output, latent_step
 from metarl.modules.cgan import CGAN
@@ -86,8 +86,13 @@ class CompiledEKF(nn.Module):
         osc = c.disturbance == "oscillator"
         if self.analytic:  # F from the plant's analytic Jacobian: one model evaluation per plant
             theta = ekf.params(mean[:, 2 * n : 2 * n + P], ekf.nominal)
-            ekf_steps_analytic(*arrays, plant.kernel_params(theta), np.ascontiguousarray(theta.numpy()), self.nominal, self.idx, n, P, osc, float(ekf.dt),
-                               self.Q, *limits, plant.compiled_accel_jacobian, plant.compiled_kernel_params_jacobian, ekf_chunks(B), new_mean, new_cov)
+            args = (*arrays, plant.kernel_params(theta), np.ascontiguousarray(theta.numpy()), self.nominal, self.idx, n, P, osc, float(ekf.dt), self.Q, *limits,
+                    plant.compiled_accel_jacobian, plant.compiled_kernel_params_jacobian)
+            chunks = ekf_chunks(B)
+            if chunks > 1:
+                ekf_steps_analytic_threads(*args, chunks, new_mean, new_cov)
+            else:
+                ekf_steps_analytic(*args, new_mean, new_cov)
         else:  # forward differences, as the torch module
             h = 1e-6 * (1.0 + mean.abs())  # the torch module's forward-difference steps
             ratios = mean[:, 2 * n : 2 * n + P].unsqueeze(1).repeat(1, 1 + P, 1)

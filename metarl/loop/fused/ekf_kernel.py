@@ -232,34 +232,51 @@ def ekf_jacobian(m, u, pp, theta, nominal, idx, n, P, osc, dt, friction, accel_j
             F[dj, dj], F[dj, dd], F[dj, wi] = 1.0 - dt * dt * w2, dt, -dt * dt * m[dj]
 
 
-@njit(cache=True, parallel=True)
-def ekf_steps_analytic(y, predict, mean, cov, u, pp, theta, nominal, idx, n, P, osc, dt, Q, meas_var, fading, theta_min, theta_max, friction, accel,
-                       accel_jacobian, params_jacobian, chunks, new_mean, new_cov):
-    """:func:`ekf_steps` with the Jacobian of :func:`ekf_jacobian` in place of forward differences: ``pp`` (B, K)
-    the plant constants at the estimate, ``theta`` (B, T) its full parameter rows, ``nominal`` (B, T). The plants
-    are split into ``chunks`` runs of consecutive plants, one per thread (each plant's arithmetic is the same
-    whatever the split)."""
-    B, S = mean.shape
+@njit(cache=True)
+def _ekf_analytic_plants(lo, hi, y, predict, mean, cov, u, pp, theta, nominal, idx, n, P, osc, dt, Q, meas_var, fading, theta_min, theta_max, friction,
+                         accel, accel_jacobian, params_jacobian, new_mean, new_cov):
+    """Plants lo .. hi - 1 of :func:`ekf_steps_analytic`, with their own scratch."""
+    S = mean.shape[1]
     K = pp.shape[1]
+    out0, tau, qdd, qd_sign = np.empty(S), np.empty(n), np.empty(n), np.empty(n)
+    F, FP, G = np.empty((S, S)), np.empty((S, S)), np.empty((n, K))
+    jac, dpp = np.empty(n * (3 * n + K)), np.empty(K * theta.shape[1])
+    s_pred, P_pred = np.empty(S), np.empty((S, S))
+    nz, nnz, L, Kt = np.empty((S, S), np.int64), np.empty(S, np.int64), np.empty((n, n)), np.empty((n, S))
+    for p in range(lo, hi):
+        m = mean[p]
+        for j in range(n):
+            qd_sign[j] = m[n + j]
+        if predict[p]:
+            ekf_model_step(m, u[p], pp[p], qd_sign, n, P, osc, dt, friction, accel, out0, tau, qdd)
+            ekf_jacobian(m, u[p], pp[p], theta[p], nominal[p], idx, n, P, osc, dt, friction, accel_jacobian, params_jacobian, F, tau, qdd, jac, dpp, G)
+            s_pred[:] = out0
+            _propagate(F, cov[p], Q, fading, P_pred, FP, nz, nnz)
+        else:
+            s_pred[:] = m
+            P_pred[:, :] = cov[p]
+        if not _correct(y[p], s_pred, P_pred, n, meas_var, new_mean[p], new_cov[p], FP, L, Kt):
+            new_mean[p, :] = mean[p]
+            new_cov[p, :, :] = cov[p]
+        _clamp_ratios(new_mean[p], n, P, theta_min, theta_max)
+
+
+@njit(cache=True)
+def ekf_steps_analytic(y, predict, mean, cov, u, pp, theta, nominal, idx, n, P, osc, dt, Q, meas_var, fading, theta_min, theta_max, friction, accel,
+                       accel_jacobian, params_jacobian, new_mean, new_cov):
+    """:func:`ekf_steps` with the Jacobian of :func:`ekf_jacobian` in place of forward differences: ``pp`` (B, K)
+    the plant constants at the estimate, ``theta`` (B, T) its full parameter rows, ``nominal`` (B, T)."""
+    _ekf_analytic_plants(0, mean.shape[0], y, predict, mean, cov, u, pp, theta, nominal, idx, n, P, osc, dt, Q, meas_var, fading, theta_min, theta_max,
+                         friction, accel, accel_jacobian, params_jacobian, new_mean, new_cov)
+
+
+@njit(cache=True, parallel=True)
+def ekf_steps_analytic_threads(y, predict, mean, cov, u, pp, theta, nominal, idx, n, P, osc, dt, Q, meas_var, fading, theta_min, theta_max, friction,
+                               accel, accel_jacobian, params_jacobian, chunks, new_mean, new_cov):
+    """:func:`ekf_steps_analytic` with the plants split into ``chunks`` runs of consecutive plants, one per thread
+    (each plant's arithmetic the same whatever the split). A parallel region costs milliseconds when the cores are
+    busy: for many plants only."""
+    B = mean.shape[0]
     for c in prange(chunks):
-        out0, tau, qdd, qd_sign = np.empty(S), np.empty(n), np.empty(n), np.empty(n)
-        F, FP, G = np.empty((S, S)), np.empty((S, S)), np.empty((n, K))
-        jac, dpp = np.empty(n * (3 * n + K)), np.empty(K * theta.shape[1])
-        s_pred, P_pred = np.empty(S), np.empty((S, S))
-        nz, nnz, L, Kt = np.empty((S, S), np.int64), np.empty(S, np.int64), np.empty((n, n)), np.empty((n, S))
-        for p in range(c * B // chunks, (c + 1) * B // chunks):
-            m = mean[p]
-            for j in range(n):
-                qd_sign[j] = m[n + j]
-            if predict[p]:
-                ekf_model_step(m, u[p], pp[p], qd_sign, n, P, osc, dt, friction, accel, out0, tau, qdd)
-                ekf_jacobian(m, u[p], pp[p], theta[p], nominal[p], idx, n, P, osc, dt, friction, accel_jacobian, params_jacobian, F, tau, qdd, jac, dpp, G)
-                s_pred[:] = out0
-                _propagate(F, cov[p], Q, fading, P_pred, FP, nz, nnz)
-            else:
-                s_pred[:] = m
-                P_pred[:, :] = cov[p]
-            if not _correct(y[p], s_pred, P_pred, n, meas_var, new_mean[p], new_cov[p], FP, L, Kt):
-                new_mean[p, :] = mean[p]
-                new_cov[p, :, :] = cov[p]
-            _clamp_ratios(new_mean[p], n, P, theta_min, theta_max)
+        _ekf_analytic_plants(c * B // chunks, (c + 1) * B // chunks, y, predict, mean, cov, u, pp, theta, nominal, idx, n, P, osc, dt, Q, meas_var, fading,
+                             theta_min, theta_max, friction, accel, accel_jacobian, params_jacobian, new_mean, new_cov)
