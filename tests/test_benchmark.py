@@ -176,3 +176,30 @@ def test_oracle_nod_without_a_disturbance_is_the_oracles_rows(scenario_dir, tmp_
     assert alone[0].same_as is None
     for r in run_study(alone, tmp_path / "alone", workers=1, progress=False):
         assert r["IAE"] == by[("oracle", r["plant"])]["IAE"] == by[("oracle_nod", r["plant"])]["IAE"]
+
+
+@pytest.mark.parametrize("sim", ["sim1", "sim2"])
+def test_the_paper_scenarios_are_the_recipes_simulations(sim):
+    # paper_sim1 / paper_sim2 pose the manipulator recipe's sim1 / sim2 (README's table): the same events, reference,
+    # episode, x(0), no sensor or actuator model, Table 3's gains; the recipe's plant 0 (the Table 2 plant) run in the
+    # scenario's env and in the recipe's gives the same closed loop (the oracle over 3 s, sim1's payload moved to 2 s)
+    import dataclasses
+
+    import torch
+
+    from metarl.benchmark.scenarios import scenario_env_config
+    from metarl.data.steady_state import TrajectoryRanges
+    from metarl.envs import TrackingEnv
+    from metarl.loop.experiment import simulation_env_config
+
+    s = load_scenario(f"paper_{sim}")
+    assert s.rise == RISEConfig() and s.references == "paper" and s.uncertainty_pct == 50.0 and s.plant == "table2"
+    scen = scenario_env_config(s, 1, 1, TrajectoryRanges())
+    recipe = simulation_env_config(sim, TrackingEnvConfig(backend="torch"))
+    for field in ("events", "reference", "t_final", "x0_on_reference", "sensor", "actuator", "fault", "friction", "params", "plant"):
+        assert getattr(scen, field) == getattr(recipe, field), field
+    short = dict(uncertainty_pct=0.0, t_final=3.0, events=dataclasses.replace(recipe.events, load_time=2.0 if recipe.events.load_time else None))
+    logs = [run_controller("oracle", dataclasses.replace(c, **short), ControllersConfig(), MetricsConfig(rms_windows=[]), progress=False, engine="modules")[0]
+            for c in (scen, recipe)]
+    assert TrackingEnv(dataclasses.replace(scen, **short)).base_params.equal(TrackingEnv(dataclasses.replace(recipe, **short)).base_params)
+    torch.testing.assert_close(logs[0]["x"], logs[1]["x"], rtol=0, atol=0)

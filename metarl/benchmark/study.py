@@ -34,7 +34,7 @@ from metarl.benchmark.scenarios import ScenarioConfig, scenario_env_config
 from metarl.data.steady_state import TrajectoryRanges
 from metarl.envs import TrackingEnv
 from metarl.loop.controllers import ControllersConfig, cgan_controllers
-from metarl.loop.experiment import DIVERGED, run_controller
+from metarl.loop.experiment import DIVERGED, RUN_COST, run_controller
 
 log = logging.getLogger(__name__)
 
@@ -157,6 +157,7 @@ def run_study(jobs: list[Job], out: Path, workers: int = 2, launcher: str = "loc
         if (job.scenario, job.same_as, job.first) not in source:
             raise ValueError(f"{job.controller} on {job.scenario} copies {job.same_as}, which the study does not run")
     todo = [job for job, key in zip(jobs, keys) if key not in done and job.same_as is None]
+    todo.sort(key=lambda job: -RUN_COST.get(job.controller, 1.0))  # the slowest first: no worker idles at the end while one runs a long job
     if done & set(keys):
         log.info("resuming: %d of %d jobs already done under %s", len(jobs) - len(todo), len(jobs), rows_dir)
     bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="benchmark jobs", disable=not progress)

@@ -182,7 +182,7 @@ def run_jobs(jobs: list[dict], workers: int) -> list[dict]:
         return [f.result() for f in futures]
 
 
-RUN_COST = {"indirect": 3.0, "direct_paper": 1.3, "direct": 1.3, "direct_nominal": 1.3, "cgan_best": 1.2, "rise": 0.5}  # a closed loop's cost relative to the oracle's (measured, B = 21): the slow ones start first
+RUN_COST = {"indirect": 3.0, "direct_paper": 1.3, "direct": 1.6, "direct_nominal": 1.6, "cgan_best": 1.2, "rise": 0.5}  # a closed loop's cost relative to the oracle's (measured, B = 21 and 50): the slow ones start first
 
 
 def run_closed_loops(jobs: list[dict], workers: int) -> list[dict]:
