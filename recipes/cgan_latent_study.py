@@ -27,7 +27,7 @@ from metarl.analysis.latent_fit import latent_fit
 from metarl.analysis.metrics import write_json
 from metarl.analysis.plotting import plot_latent_study
 from metarl.analysis.sweeps import recipe_defaults, store_recipe
-from metarl.data.steady_state import SteadyStateDataConfig, dataset_hash, make_steady_state_data
+from metarl.data.steady_state import SteadyStateDataConfig, check_data_plant, dataset_hash, make_steady_state_data
 from metarl.modules.cgan import CGANConfig
 from metarl.training.cgan import CGANTrainConfig, build_cgan, train_cgan
 
@@ -59,11 +59,19 @@ class LatentStudyRecipe:
 store_recipe("cgan_latent_study", LatentStudyRecipe)
 
 
+def check(cfg: LatentStudyRecipe) -> None:
+    """Everything checked before the data are made."""
+    if not cfg.latent_dims or min(cfg.latent_dims) < 1 or len(set(cfg.latent_dims)) != len(cfg.latent_dims):
+        raise ValueError(f"latent_dims must be a non-empty list of distinct sizes >= 1, got {cfg.latent_dims}")
+    if cfg.held_out < 1 or cfg.pca_fit < 1:
+        raise ValueError(f"held_out and pca_fit must be >= 1, got {cfg.held_out}, {cfg.pca_fit}")
+    check_data_plant(cfg.data)
+
+
 @hydra.main(version_base=None, config_name="cgan_latent_study")
 def main(cfg) -> None:
     cfg: LatentStudyRecipe = recipe_config(cfg)
-    if not cfg.latent_dims or min(cfg.latent_dims) < 1:
-        raise ValueError(f"latent_dims must be a non-empty list of sizes >= 1, got {cfg.latent_dims}")
+    check(cfg)
     out = Path(HydraConfig.get().runtime.output_dir)
     data = make_steady_state_data(cfg.data)
     rows, errors = {}, {}

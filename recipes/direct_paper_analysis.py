@@ -73,14 +73,19 @@ store_plant_presets()
 store_recipe("direct_paper_analysis", DirectPaperAnalysis)
 
 
-def run(cfg: DirectPaperAnalysis, out: Path, explicit: frozenset[str] = frozenset()) -> dict:
+def check(cfg: DirectPaperAnalysis, explicit: frozenset[str] = frozenset()):
+    """Everything checked before any work (the CGAN trained or found, its family checked); returns the gains with it."""
     if cfg.env.batch_size != 1 or not (cfg.h > 0 and cfg.settle > 0 and cfg.probe_std > 0):
         raise ValueError(f"one plant (env.batch_size=1) and h, settle, probe_std > 0 needed, got {cfg.env.batch_size}, {cfg.h}, {cfg.settle}, {cfg.probe_std}")
     if cfg.env.events.load_time is not None or cfg.env.events.disturbance:
         raise ValueError("the critic study runs without events (env.events.load_time=null, env.events.disturbance=false)")
     path, _ = cgan_for_envs([TrackingEnv(cfg.env)], cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, to_absolute_path(cfg.cgan_cache), cfg.gains.cgan_checkpoint,
                             cfg.cgan_data_follows_env, cfg.cgan_family, explicit, cfg.progress)  # the family checked before training
-    gains = dataclasses.replace(cfg.gains, cgan_checkpoint=path)
+    return dataclasses.replace(cfg.gains, cgan_checkpoint=path)
+
+
+def run(cfg: DirectPaperAnalysis, out: Path, explicit: frozenset[str] = frozenset()) -> dict:
+    gains = check(cfg, explicit)
     out.mkdir(parents=True, exist_ok=True)
     studies = {}
     for label, probe in (("no probing", 0.0), (f"probing noise {cfg.probe_std:g} N m", cfg.probe_std)):

@@ -98,15 +98,26 @@ def markdown(study: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-@hydra.main(version_base=None, config_name="latent_size")
-def main(cfg) -> None:
-    cfg: LatentSizeRecipe = recipe_config(cfg)
+def check(cfg: LatentSizeRecipe) -> list[Path]:
+    """The sweep's finished jobs, after every check."""
+    for name in ("held_out", "pca_fit", "references"):
+        if getattr(cfg, name) < 1:
+            raise ValueError(f"{name} must be >= 1, got {getattr(cfg, name)}")
+    if cfg.held_out < cfg.references:
+        raise ValueError(f"held_out ({cfg.held_out}) must be at least references ({cfg.references}): each reference gets held_out / references plants")
     sweep = Path(to_absolute_path(cfg.sweep)) if cfg.sweep else None
     if sweep is None or not sweep.is_dir():
         raise FileNotFoundError(f"sweep= must name the manipulator recipe's multirun folder, got {cfg.sweep!r}")
     jobs = sorted(p.parent for p in sweep.glob("*/metrics.json"))
     if not jobs:
         raise FileNotFoundError(f"no finished job (a metrics.json) under {sweep}")
+    return jobs
+
+
+@hydra.main(version_base=None, config_name="latent_size")
+def main(cfg) -> None:
+    cfg: LatentSizeRecipe = recipe_config(cfg)
+    jobs = check(cfg)
     out = Path(HydraConfig.get().runtime.output_dir)
     study = dict(job_rows(job, cfg.held_out, cfg.pca_fit, cfg.references) for job in jobs)
     text = markdown(study)

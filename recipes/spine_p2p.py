@@ -109,7 +109,8 @@ def reference_from_coeffs(C: np.ndarray, period: float) -> ReferenceConfig:
     return ReferenceConfig(*to_offset_cos_sin(C), omega=2 * math.pi / period)
 
 
-def run(cfg: SpineP2PRecipe, out: Path) -> dict:
+def check(cfg: SpineP2PRecipe) -> None:
+    """The config's checks before the spine's model is built (the final markers' shape is checked against it in run)."""
     if cfg.mode not in MODES:
         raise ValueError(f"unknown mode {cfg.mode!r}; choose one of {MODES}")
     validate_names(cfg.controllers, spine_controllers(), "controllers")
@@ -117,6 +118,10 @@ def run(cfg: SpineP2PRecipe, out: Path) -> dict:
     if not (math.isfinite(cfg.t_final) and cfg.t_final > reach) or cfg.log_every < 1 or not cfg.reg_reach_time > 0:
         raise ValueError(f"t_final must exceed the time the final point is reached ({reach} s), log_every >= 1, reg_reach_time > 0; got {cfg.t_final}, {cfg.log_every}, {cfg.reg_reach_time}")
     cfg.logger.check_rate(cfg.log_every)
+
+
+def run(cfg: SpineP2PRecipe, out: Path) -> dict:
+    check(cfg)
     from myo_sim.build.compose import build_spec
 
     model = build_spine_model(SpineModelConfig())

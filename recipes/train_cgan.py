@@ -26,7 +26,7 @@ from metarl.analysis.latent_fit import default_trajectory_samples
 from metarl.analysis.metrics import write_json
 from metarl.analysis.plotting import plot_cgan_diagnostics
 from metarl.analysis.sweeps import recipe_defaults, store_recipe
-from metarl.data.steady_state import SteadyStateDataConfig, dataset_hash, make_steady_state_data
+from metarl.data.steady_state import SteadyStateDataConfig, check_data_plant, dataset_hash, make_steady_state_data
 from metarl.fourier import tfs_eval
 from metarl.modules.cgan import CGANConfig
 from metarl.training.cgan import CGANTrainConfig, build_cgan, train_cgan
@@ -85,9 +85,19 @@ def diagnostics(cgan, cfg: TrainCGANRecipe, history: dict, out: Path) -> dict:
     }
 
 
+def check(cfg: TrainCGANRecipe) -> None:
+    """Everything checked before the data are made."""
+    if cfg.held_out < 1:
+        raise ValueError(f"held_out must be >= 1, got {cfg.held_out}")
+    if cfg.checkpoint and not Path(cfg.checkpoint).resolve().parent.is_dir():
+        raise FileNotFoundError(f"checkpoint {cfg.checkpoint!r}: its folder does not exist")
+    check_data_plant(cfg.data)
+
+
 @hydra.main(version_base=None, config_name="train_cgan")
 def main(cfg) -> None:
     cfg: TrainCGANRecipe = recipe_config(cfg)
+    check(cfg)
     out = Path(HydraConfig.get().runtime.output_dir)
     data = make_steady_state_data(cfg.data)
     meta = {"data": dataset_hash(data), "data_config": OmegaConf.to_container(OmegaConf.structured(cfg.data))}

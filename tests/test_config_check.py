@@ -54,3 +54,19 @@ def test_the_reference_ranges_check_themselves():
                          ({"perturbation": -1.0}, "perturbation")]:
         with pytest.raises(ValueError, match=message):
             dataclasses.replace(TrajectoryRanges(), **bad)
+
+
+def test_the_audit_refuses_every_bad_value_of_a_small_recipe(tmp_path):
+    # tools/validation_audit.py on the latent-size recipe (4 fields: a folder and three counts): every bad value refused, naming its field
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    import validation_audit
+
+    result = validation_audit.audit("latent_size")
+    tried = {(t["field"], t["value"]) for t in result["trials"]}
+    assert {("held_out", "-1"), ("pca_fit", "nan"), ("references", "-1"), ("sweep", "no_such_value")} <= tried
+    assert all(t["outcome"] == "refused" and t["named"] for t in result["trials"]), [t for t in result["trials"] if not t["named"]]
+    text = validation_audit.markdown([result], 1.0)
+    assert f"| latent_size | {len(tried)} | {len(tried)} | {len(tried)} | 0 |" in text

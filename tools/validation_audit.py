@@ -38,6 +38,9 @@ from metarl.config_check import check_config_values  # noqa: E402
 
 CGAN = ROOT / "checkpoints" / "cgan_ecfcff51b5d6.pt"  # the default CGAN (python recipes/manipulator.py trains and caches it)
 SPINE_CGAN = ROOT / "checkpoints" / "cgan_236f70a10b0f.pt"
+SWEEP = Path(tempfile.mkdtemp(prefix="audit_sweep_"))  # a multirun folder with one finished job, for latent_size's check
+(SWEEP / "0").mkdir()
+(SWEEP / "0" / "metrics.json").write_text("{}")
 
 
 def _manipulator_check(cfg):
@@ -56,10 +59,6 @@ def _module_check(script):
     return lambda cfg: recipe_module(script).check(cfg)
 
 
-def _config_only(cfg):
-    """A recipe without a check of its own: the config's own checks and the finite-number check only."""
-
-
 # script, config name, the check run before any work, overrides that keep the check cheap (a cached CGAN, few plants)
 RECIPES = {
     "manipulator": ("manipulator.py", "manipulator", _manipulator_check, [f"gains.cgan_checkpoint={CGAN}", "population.n_plants=2", "controllers=[rise,oracle,baseline,cgan_z0,indirect,direct_paper,direct]"]),
@@ -67,11 +66,11 @@ RECIPES = {
     "spine": ("spine.py", "spine", _module_check("spine.py"), [f"gains.cgan_checkpoint={SPINE_CGAN}"]),
     "fault_detection": ("fault_detection.py", "fault_detection", _module_check("fault_detection.py"), [f"gains.cgan_checkpoint={CGAN}", "study.n_healthy=2", "study.n_per_fault=1"]),
     "train_agent": ("train_agent.py", "train_agent", _module_check("train_agent.py"), []),
-    "train_cgan": ("train_cgan.py", "train_cgan", _config_only, []),
-    "latent_size": ("latent_size.py", "latent_size", _config_only, []),
-    "cgan_latent_study": ("cgan_latent_study.py", "cgan_latent_study", _config_only, []),
-    "direct_paper_analysis": ("direct_paper_analysis.py", "direct_paper_analysis", _config_only, []),
-    "spine_p2p": ("spine_p2p.py", "spine_p2p", _config_only, []),
+    "train_cgan": ("train_cgan.py", "train_cgan", _module_check("train_cgan.py"), []),
+    "latent_size": ("latent_size.py", "latent_size", _module_check("latent_size.py"), [f"sweep={SWEEP}"]),
+    "cgan_latent_study": ("cgan_latent_study.py", "cgan_latent_study", _module_check("cgan_latent_study.py"), []),
+    "direct_paper_analysis": ("direct_paper_analysis.py", "direct_paper_analysis", _module_check("direct_paper_analysis.py"), [f"gains.cgan_checkpoint={CGAN}"]),
+    "spine_p2p": ("spine_p2p.py", "spine_p2p", _module_check("spine_p2p.py"), []),
 }
 
 

@@ -162,6 +162,19 @@ def steady_state_control(plant, params: torch.Tensor, C_xd: torch.Tensor, omega:
     return t, plant.inverse_dynamics(x, xd, xdd, p)
 
 
+def check_data_plant(cfg: SteadyStateDataConfig) -> None:
+    """The data's plant against the rest of ``cfg``, before any data are made: a known plant, known parameter
+    names of valid values, and one reference range and default-reference row per joint."""
+    from metarl.envs.reference import TFSReference
+
+    plant = make_plant(cfg.plant)
+    plant.validate_params(plant.nominal_params(1, **cfg.params))
+    n, r = plant.n_dof, cfg.trajectories
+    if len(r.offset_low) != n:
+        raise ValueError(f"trajectories.offset_low, offset_high and amplitude need {n} entries (the plant's joints), got {len(r.offset_low)}")
+    TFSReference(cfg.reference, n)  # the default reference's rows and values
+
+
 def make_steady_state_data(cfg: SteadyStateDataConfig) -> TensorDict:
     """D1 and D2 in one TensorDict of batch (N,):
 
