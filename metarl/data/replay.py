@@ -22,12 +22,24 @@ negative semi-definite in v whatever a_dot_i is.
 
 from __future__ import annotations
 
+import math
+
 import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
 REPLAY_GRADIENTS = ("semi", "residual")
 
+
+
+def min_eigenvalue(Pi: torch.Tensor) -> torch.Tensor:
+    """(B, 1): the smallest eigenvalue of each symmetric (B, l, l) matrix; NaN for a plant whose matrix is not finite or
+    past 1e100 (its state left the box: the monitor of a held plant), whose eigenvalues LAPACK may fail to converge on."""
+    ok = (torch.isfinite(Pi) & (Pi.abs() < 1e100)).flatten(1).all(-1)
+    if bool(ok.all()):
+        return torch.linalg.eigvalsh(Pi)[:, :1]
+    lam = torch.linalg.eigvalsh(torch.where(ok[:, None, None], Pi, torch.zeros((), dtype=Pi.dtype)))[:, :1]
+    return torch.where(ok[:, None], lam, torch.full((), math.nan, dtype=Pi.dtype))
 
 class ReplayHistory:
     """What a replay was offered and what it held, for analysis (``notebooks/replay_buffer_analysis.ipynb``).
@@ -128,7 +140,7 @@ class ConcurrentLearningBuffer:
             M = torch.einsum("nbi,nbj->bij", g, phi)
         count = m.sum(0)
         if lam is None:
-            lam = torch.linalg.eigvalsh(torch.einsum("nbi,nbj->bij", a, a))[:, :1]  # Pi = sum a_i a_i^T (eq4.11)
+            lam = min_eigenvalue(torch.einsum("nbi,nbj->bij", a, a))  # Pi = sum a_i a_i^T (eq4.11)
             if self.history is not None:
                 self.history.snapshot(pts, self.size, lam, count)
         return b, M, lam, count

@@ -80,6 +80,7 @@ from torchrl.data import Unbounded
 
 from metarl import keys
 from metarl.data.block_replay import BlockReplay
+from metarl.data.replay import min_eigenvalue
 from metarl.data.steady_state import pad_harmonics
 from metarl.fourier import tfs_kernel
 from metarl.modules.td import TensorModule, as_numpy
@@ -301,7 +302,7 @@ class WindowedLatentUpdate(nn.Module):
         mean_diag = info.diagonal(dim1=-2, dim2=-1).mean(-1)
         eye = torch.eye(self.lz, dtype=info.dtype)
         step = torch.linalg.solve(info + cfg.damping * mean_diag[:, None, None] * eye, g.unsqueeze(-1)).squeeze(-1)
-        lam = torch.linalg.eigvalsh(info)[:, :1] * (1 - self.forget) / (self.block * self.dt)
+        lam = min_eigenvalue(info) * (1 - self.forget) / (self.block * self.dt)
         return step, info, lam, torch.where(reset, average, self.forget * average + (1 - self.forget) * r_block)
 
     def _last_period(self) -> dict:
@@ -357,7 +358,7 @@ class WindowedLatentUpdate(nn.Module):
         H_mean = H.diagonal(dim1=-2, dim2=-1).mean(-1)
         eye = torch.eye(self.lz, dtype=H.dtype)
         dz = torch.linalg.solve(H + self.cfg.damping * H_mean[:, None, None] * eye, g.unsqueeze(-1)).squeeze(-1)
-        lam = torch.linalg.eigvalsh(H)[:, :1] / length.unsqueeze(-1)
+        lam = min_eigenvalue(H) / length.unsqueeze(-1)
         P_norm = P_u.flatten(1).norm(dim=-1, keepdim=True).clamp(min=1e-12)
         return dz, lam, r.flatten(1).norm(dim=-1, keepdim=True) / P_norm
 
@@ -380,7 +381,7 @@ class WindowedLatentUpdate(nn.Module):
         b = torch.einsum("pbi,pb->bi", psi, adv)
         eye = torch.eye(self.lz, dtype=A.dtype)
         w = torch.linalg.solve(A + cfg.damping * n_ok[:, None, None] * eye, b.unsqueeze(-1)).squeeze(-1)  # d return / d(eps / sigma)
-        lam = torch.linalg.eigvalsh(A)[:, :1] / n_ok.unsqueeze(-1)
+        lam = min_eigenvalue(A) / n_ok.unsqueeze(-1)
         return -w, lam, (adv.abs().sum(0) / n_ok / baseline.abs().clamp(min=1e-12)).unsqueeze(-1)
 
 
