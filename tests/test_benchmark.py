@@ -203,3 +203,36 @@ def test_the_paper_scenarios_are_the_recipes_simulations(sim):
             for c in (scen, recipe)]
     assert TrackingEnv(dataclasses.replace(scen, **short)).base_params.equal(TrackingEnv(dataclasses.replace(recipe, **short)).base_params)
     torch.testing.assert_close(logs[0]["x"], logs[1]["x"], rtol=0, atol=0)
+
+
+def test_the_workers_of_a_killed_run_die_with_it(tmp_path):
+    # a run's worker processes (the initializer of metarl.benchmark and the recipes' pools) get SIGKILL with their parent:
+    # a parent killed in the middle of a long job leaves no worker computing on
+    script = tmp_path / "parent.py"
+    script.write_text(
+        "import multiprocessing as mp, os, sys, time\n"
+        "from concurrent.futures import ProcessPoolExecutor\n"
+        "from metarl.loop.experiment import _worker_threads\n"
+        "if __name__ == '__main__':\n"
+        "    with ProcessPoolExecutor(2, mp_context=mp.get_context('spawn'), initializer=_worker_threads, initargs=(1,)) as pool:\n"
+        "        futures = [pool.submit(time.sleep, 600) for _ in range(2)]\n"
+        "        time.sleep(3)\n"
+        "        print(' '.join(str(p.pid) for p in pool._processes.values()), flush=True)\n"
+        "        time.sleep(600)\n")
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    workers = [int(p) for p in proc.stdout.readline().split()]
+    assert len(workers) == 2 and all(Path(f"/proc/{p}").exists() for p in workers)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    deadline = time.time() + 20
+    while time.time() < deadline and any(_alive(p) for p in workers):
+        time.sleep(0.1)
+    assert not any(_alive(p) for p in workers)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().split()[2]
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return state != "Z"  # a zombie has stopped

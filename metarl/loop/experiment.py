@@ -5,6 +5,9 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import os
+import signal
+import sys
 from pathlib import Path
 
 import torch
@@ -158,9 +161,25 @@ def run_controllers(names, env_cfg: TrackingEnvConfig, controllers: ControllersC
 
 
 def _worker_threads(threads: int) -> None:
-    """A worker's share of the cores: w processes with all the cores' threads each oversubscribe
-    them."""
+    """A worker's share of the cores (w processes with all the cores' threads each oversubscribe
+    them), and its end with the run's: a killed run leaves no worker computing on."""
+    die_with_parent()
     torch.set_num_threads(threads)
+
+
+def die_with_parent() -> None:
+    """This process gets SIGKILL when its parent dies (Linux: prctl PR_SET_PDEATHSIG; elsewhere nothing), so the
+    worker processes of a run killed by SIGKILL do not go on with their jobs, whose rows nobody would write."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):
+        return
+    if os.getppid() == 1:  # the parent died before the call
+        os._exit(1)
 
 
 def run_jobs(jobs: list[dict], workers: int) -> list[dict]:
