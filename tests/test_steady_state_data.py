@@ -75,11 +75,13 @@ def test_perturbed_references_lie_around_the_default_and_higher_harmonics_are_sc
     assert (rest[..., 1:].abs() <= per_harmonic).all() and (rest[..., 1:].abs() > 0.5 * per_harmonic).any()
 
 
-@pytest.mark.parametrize("kw", [dict(n_samples=0), dict(n_u=20), dict(friction_laws=["magic"]), dict(trajectories=TrajectoryRanges(omega_low=-1.0)),
-                                dict(trajectories=TrajectoryRanges(default_fraction=0.6, perturbed_fraction=0.5)),
-                                dict(trajectories=TrajectoryRanges(higher_harmonics=-1.0))])
+@pytest.mark.parametrize("kw", [dict(n_samples=0), dict(n_u=20), dict(friction_laws=["magic"]), dict(trajectories=dict(omega_low=-1.0)),
+                                dict(trajectories=dict(default_fraction=0.6, perturbed_fraction=0.5)),
+                                dict(trajectories=dict(higher_harmonics=-1.0))])
 def test_bad_data_config_is_rejected(kw):
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError):  # the reference ranges refuse themselves on construction, the rest the data config
+        if "trajectories" in kw:
+            kw = {**kw, "trajectories": TrajectoryRanges(**kw["trajectories"])}
         small(**kw)
 
 

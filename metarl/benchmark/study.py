@@ -201,7 +201,8 @@ def _run_on_ray(todo: list[Job], finished, address: str | None) -> None:
 
     started = not ray.is_initialized()
     if started:
-        ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+        # address None: a new local cluster ("local"), never one another process happens to run on this machine
+        ray.init(address=address or "local", include_dashboard=False, log_to_driver=False, configure_logging=False)
     try:
         remote = ray.remote(num_cpus=1)(_ray_job)
         pending = {remote.remote(job): job for job in todo}
