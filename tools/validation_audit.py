@@ -76,6 +76,8 @@ RECIPES = {
 
 def leaves(node, prefix=""):
     """(dotted path, default) of every leaf of a composed config (lists and dicts of numbers are leaves)."""
+    if OmegaConf.is_none(node):  # an optional block left unset (e.g. cgan_data.point_to_point): nothing to try
+        return
     if OmegaConf.is_dict(node):
         items = list(node.items_ex(resolve=False)) if hasattr(node, "items_ex") else list(node.items())
         if prefix and items and all(not (OmegaConf.is_dict(v) or OmegaConf.is_list(v)) for _, v in items) and prefix.endswith("params"):
@@ -181,9 +183,11 @@ def main() -> None:
     args = parser.parse_args()
     logging.disable(logging.WARNING)
     t0 = time.perf_counter()
-    results = [audit(name) for name in args.recipes]
-    text = markdown(results, time.perf_counter() - t0)
-    Path(args.out).write_text(text)
+    results = []
+    for name in args.recipes:  # the table rewritten after each recipe: a long audit stopped half way keeps what it measured
+        results.append(audit(name))
+        text = markdown(results, time.perf_counter() - t0)
+        Path(args.out).write_text(text)
     print(text)
 
 
