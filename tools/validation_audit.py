@@ -76,7 +76,7 @@ RECIPES = {
 
 def leaves(node, prefix=""):
     """(dotted path, default) of every leaf of a composed config (lists and dicts of numbers are leaves)."""
-    if OmegaConf.is_none(node):  # an optional block left unset (e.g. cgan_data.point_to_point): nothing to try
+    if node is None or (hasattr(node, "_is_none") and node._is_none()):  # an optional block left unset (e.g. cgan_data.point_to_point): nothing to try
         return
     if OmegaConf.is_dict(node):
         items = list(node.items_ex(resolve=False)) if hasattr(node, "items_ex") else list(node.items())
