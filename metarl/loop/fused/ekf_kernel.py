@@ -140,6 +140,24 @@ def _clamp_ratios(row, n, P, theta_min, theta_max):
 
 
 @njit(cache=True)
+def _filter_plant(predicted, m, cov, y, s_pred_model, F, Q, fading, meas_var, n, P, theta_min, theta_max, new_mean, new_cov,
+                  s_pred, P_pred, FP, nz, nnz, L, Kt):
+    """The rest of one plant's EKF step once its prediction ``s_pred_model`` and Jacobian ``F`` are made (``predicted``;
+    otherwise the estimate ``m``, ``cov`` itself): the propagation, the correction (the estimate kept where it is not
+    defined, :func:`_correct`) and the ratios' clamp, into ``new_mean``, ``new_cov``."""
+    if predicted:
+        s_pred[:] = s_pred_model
+        _propagate(F, cov, Q, fading, P_pred, FP, nz, nnz)
+    else:
+        s_pred[:] = m
+        P_pred[:, :] = cov
+    if not _correct(y, s_pred, P_pred, n, meas_var, new_mean, new_cov, FP, L, Kt):
+        new_mean[:] = m
+        new_cov[:, :] = cov
+    _clamp_ratios(new_mean, n, P, theta_min, theta_max)
+
+
+@njit(cache=True)
 def ekf_steps(y, predict, mean, cov, u, h, pp, n, P, osc, dt, Q, meas_var, fading, theta_min, theta_max, friction, accel, new_mean, new_cov):
     """One EKF step of every plant (B plants): prediction by forward differences (steps h (B, S); ``pp``
     (B, 1 + P, K): the plant constants at the estimate, then at each perturbed parameter ratio), skipped
@@ -151,8 +169,11 @@ def ekf_steps(y, predict, mean, cov, u, h, pp, n, P, osc, dt, Q, meas_var, fadin
     s, F, FP = np.empty(S), np.empty((S, S)), np.empty((S, S))
     s_pred, P_pred = np.empty(S), np.empty((S, S))
     nz, nnz, L, Kt = np.empty((S, S), np.int64), np.empty(S, np.int64), np.empty((n, n)), np.empty((n, S))
+    qd_sign = np.empty(n)
     for p in range(B):
-        m, qd_sign = mean[p], mean[p, n : 2 * n].copy()
+        m = mean[p]
+        for j in range(n):
+            qd_sign[j] = m[n + j]
         if predict[p]:
             ekf_model_step(m, u[p], pp[p, 0], qd_sign, n, P, osc, dt, friction, accel, out0, tau, qdd)
             for k in range(S):
@@ -163,15 +184,8 @@ def ekf_steps(y, predict, mean, cov, u, h, pp, n, P, osc, dt, Q, meas_var, fadin
                 ekf_model_step(s, u[p], pp[p, row], qd_sign, n, P, osc, dt, friction, accel, out, tau, qdd)
                 for i in range(S):
                     F[i, k] = (out[i] - out0[i]) / h[p, k]
-            s_pred[:] = out0
-            _propagate(F, cov[p], Q, fading, P_pred, FP, nz, nnz)
-        else:
-            s_pred[:] = m
-            P_pred[:, :] = cov[p]
-        if not _correct(y[p], s_pred, P_pred, n, meas_var, new_mean[p], new_cov[p], FP, L, Kt):
-            new_mean[p, :] = mean[p]
-            new_cov[p, :, :] = cov[p]
-        _clamp_ratios(new_mean[p], n, P, theta_min, theta_max)
+        _filter_plant(bool(predict[p]), m, cov[p], y[p], out0, F, Q, fading, meas_var, n, P, theta_min, theta_max, new_mean[p], new_cov[p],
+                      s_pred, P_pred, FP, nz, nnz, L, Kt)
 
 
 @njit(cache=True)
@@ -250,15 +264,8 @@ def _ekf_analytic_plants(lo, hi, y, predict, mean, cov, u, pp, theta, nominal, i
         if predict[p]:
             ekf_model_step(m, u[p], pp[p], qd_sign, n, P, osc, dt, friction, accel, out0, tau, qdd)
             ekf_jacobian(m, u[p], pp[p], theta[p], nominal[p], idx, n, P, osc, dt, friction, accel_jacobian, params_jacobian, F, tau, qdd, jac, dpp, G)
-            s_pred[:] = out0
-            _propagate(F, cov[p], Q, fading, P_pred, FP, nz, nnz)
-        else:
-            s_pred[:] = m
-            P_pred[:, :] = cov[p]
-        if not _correct(y[p], s_pred, P_pred, n, meas_var, new_mean[p], new_cov[p], FP, L, Kt):
-            new_mean[p, :] = mean[p]
-            new_cov[p, :, :] = cov[p]
-        _clamp_ratios(new_mean[p], n, P, theta_min, theta_max)
+        _filter_plant(bool(predict[p]), m, cov[p], y[p], out0, F, Q, fading, meas_var, n, P, theta_min, theta_max, new_mean[p], new_cov[p],
+                      s_pred, P_pred, FP, nz, nnz, L, Kt)
 
 
 @njit(cache=True)
