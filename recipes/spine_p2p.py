@@ -114,6 +114,20 @@ def check(cfg: SpineP2PRecipe) -> None:
     if cfg.mode not in MODES:
         raise ValueError(f"unknown mode {cfg.mode!r}; choose one of {MODES}")
     validate_names(cfg.controllers, spine_controllers(), "controllers")
+    if len(set(cfg.controllers)) != len(cfg.controllers):
+        raise ValueError(f"controllers must not repeat, got {cfg.controllers}")
+    for c in cfg.controllers:
+        spine_engine(cfg.engine, c, cfg.gains)
+    n = len(SPINE_DOFS)
+    if len(cfg.final_posture) != n:
+        raise ValueError(f"final_posture needs {n} entries ({', '.join(SPINE_DOFS)}), got {cfg.final_posture}")
+    if cfg.plan.obstacle is not None and len(cfg.plan.obstacle) != n:
+        raise ValueError(f"plan.obstacle needs {n} entries (a posture), got {cfg.plan.obstacle}")
+    for name in ("offset", "cos", "sin"):
+        v = getattr(cfg.cgan_data.reference, name)
+        if len(v) != n:
+            raise ValueError(f"cgan_data.reference.{name} needs {n} entries (one per virtual DoF), got {v}")
+    make_spine_loop(SpineEnvConfig(batch_size=1), "rise", cfg.gains)  # RISE's lengths, the refresh, CMC, before any training
     reach = cfg.reg_reach_time if cfg.mode == "P2PREG" else cfg.plan.period / 2
     if not (math.isfinite(cfg.t_final) and cfg.t_final > reach) or cfg.log_every < 1 or not cfg.reg_reach_time > 0:
         raise ValueError(f"t_final must exceed the time the final point is reached ({reach} s), log_every >= 1, reg_reach_time > 0; got {cfg.t_final}, {cfg.log_every}, {cfg.reg_reach_time}")

@@ -28,8 +28,8 @@ def assert_logs_equal(a, b):
     for key in a.keys(True, True):
         x, y = a.get(key), b.get(key)
         assert x.shape == y.shape, key
-        # lambda_min(Pi) is ~1e-8 of lambda_max: its rounding is relative to lambda_max
-        atol = 1e-13 if key == ("critic", "lambda_min") else 1e-9
+        # lambda_min(Pi) is ~1e-8 of lambda_max (up to ~1e3: p points of features in [-1, 1]): its rounding, n eps lambda_max
+        atol = 1e-12 if key == ("critic", "lambda_min") else 1e-9
         torch.testing.assert_close(y, x, rtol=1e-9, atol=atol, msg=lambda m: f"{key}: {m}")
 
 
@@ -80,6 +80,102 @@ def test_fused_rise_equals_the_module_chain(batch):
     fused = FusedDirectLoop(TrackingEnv(cfg), ControllersConfig(), "rise").run(progress=False, log_every=3, chunk=64)
     assert float((fused["x"] - fused[("ref", "x")]).abs().max()) > 1e-3  # a transient to follow
     assert_logs_equal(chain, fused)
+
+
+@pytest.mark.parametrize("name,batch", [("cgan_z0", 2), ("cgan_nominal", 2), ("cgan_z0", 40)])
+def test_fused_fixed_latent_equals_the_module_chain(checkpoint, name, batch):
+    cfg, g = env_config(batch=batch, steps=300, events=EventsConfig(load_time=0.1, disturbance=True)), gains(checkpoint)
+    chain = run_closed_loop(*make_closed_loop(name, TrackingEnv(cfg), g), progress=False, log_every=3, chunk=64)
+    fused = FusedDirectLoop(TrackingEnv(cfg), g, name).run(progress=False, log_every=3, chunk=64)
+    assert float(fused.get(("ff", "u")).abs().max()) > 1.0  # a feedforward
+    assert_logs_equal(chain, fused)
+
+
+def test_packed_mlp_is_the_torch_mlp_to_float32_rounding():
+    import numpy as np
+
+    from metarl.loop.fused.generator_kernel import generator_with_tangents
+    from metarl.loop.fused.indirect_loop import pack_mlp
+    from metarl.modules.cgan import _mlp
+
+    torch.manual_seed(0)
+    net = _mlp(15, 2, 64, 2)
+    x = torch.randn(9, 15)
+    out, _ = generator_with_tangents(x.numpy(), 0, pack_mlp(net))
+    np.testing.assert_allclose(out, net(x).detach().double().numpy(), rtol=0, atol=1e-6 * float(net(x).abs().max()))
+    with pytest.raises(ValueError, match="Linear, LeakyReLU"):
+        pack_mlp(torch.nn.Sequential(torch.nn.Linear(3, 3), torch.nn.Tanh(), torch.nn.Linear(3, 1)))
+
+
+@pytest.mark.parametrize("batch", [2, 40])
+def test_fused_indirect_equals_the_module_chain(checkpoint, batch):
+    """The EKF, psi_w, the held generator and RISE compiled in one loop against the module chain (its EKF compiled
+    with the same analytic Jacobian, its generator the fused loop's below GENERATOR_BELOW plants, torch's above):
+    equal to the float32 rounding of psi_w's MLP, whose torch GEMM sums in another order (the test above)."""
+    from metarl.loop.fused import FusedIndirectLoop, compile_laws
+
+    cfg, g = env_config(batch=batch, steps=300, events=EventsConfig(load_time=0.1, disturbance=True)), gains(checkpoint)
+    loop, policy = make_closed_loop("indirect", TrackingEnv(cfg), g)
+    chain = run_closed_loop(loop, compile_laws(policy, batch), progress=False, log_every=3, chunk=64)
+    fused = FusedIndirectLoop(TrackingEnv(cfg), g).run(progress=False, log_every=3, chunk=64)
+    assert set(chain.keys(True, True)) == set(fused.keys(True, True))
+    theta = fused.get(("ekf", "theta"))
+    assert float((theta[:, -1] - theta[:, 0]).abs().max()) > 1e-2  # the EKF moved its estimate
+    for key in chain.keys(True, True):
+        x, y = chain.get(key), fused.get(key)
+        torch.testing.assert_close(y, x, rtol=0, atol=2e-5 * float(x.abs().max()) + 1e-12, msg=lambda m: f"{key}: {m}")
+
+
+def test_fused_indirect_plants_as_each_alone(checkpoint):
+    from metarl.loop.fused import FusedIndirectLoop
+
+    cfg, g = env_config(batch=2, steps=200, events=EventsConfig(load_time=0.1)), gains(checkpoint)
+    both = FusedIndirectLoop(TrackingEnv(cfg), g).run(progress=False)
+    params = TrackingEnv(cfg).base_params
+    for i in range(2):
+        env = TrackingEnv(dataclasses.replace(cfg, batch_size=1))
+        env.set_params(params[i : i + 1])
+        alone = FusedIndirectLoop(env, g).run(progress=False)
+        for key in (("latent", "z"), "action", "x", ("ekf", "theta")):
+            torch.testing.assert_close(both[key][i], alone[key][0], rtol=0, atol=0)
+
+
+def instruments_env(batch, quantum=1e-4, **kw):
+    """Every env feature between the controller and the plant at once: a reference per plant, encoder noise and
+    quantisation with the filtered-difference velocity, a torque limit and one period of input delay."""
+    from metarl.envs.reference import ReferenceConfig
+    from metarl.envs.sensing import ActuatorConfig, SensorConfig
+
+    refs = [ReferenceConfig(offset=[0.7 + 0.05 * i, -0.1 * i], cos=[[0.8 - 0.1 * i], [0.5]], sin=[[0.1 * i], [-0.2]]) for i in range(batch)]
+    return env_config(batch=batch, steps=300, plant_references=refs, events=EventsConfig(load_time=0.1, disturbance=True),
+                      sensor=SensorConfig(noise_std=2e-4, quantum=quantum, velocity="filtered_difference", cutoff=200.0, seed=5),
+                      actuator=ActuatorConfig(torque_limit=[60.0, 25.0], delay_steps=1), **kw)
+
+
+@pytest.mark.parametrize("name,batch", [("rise", 2), ("cgan_z0", 2), ("direct_paper", 2), ("direct_paper", 40)])
+def test_fused_loop_with_sensor_actuator_and_a_reference_per_plant_equals_the_chain(checkpoint, name, batch):
+    cfg, g = instruments_env(batch), gains(checkpoint)
+    build = torch_chain if batch < 32 else make_closed_loop
+    chain = run_closed_loop(*build(name, TrackingEnv(cfg), g), progress=False, log_every=3, chunk=64)
+    fused = FusedDirectLoop(TrackingEnv(cfg), g, name).run(progress=False, log_every=3, chunk=64)
+    assert float(fused["action"].abs().max()) > 25.0  # the command passes the limit: the saturation acts
+    measured, true = fused["x"], fused[("plant", "x")]
+    assert 0 < float((measured - true).abs().max()) < 2e-3  # the controller sees the noisy, quantised positions
+    assert float((fused[("ref", "x")][0] - fused[("ref", "x")][1]).abs().max()) > 0.01  # each plant its own reference
+    assert_logs_equal(chain, fused)
+
+
+def test_fused_indirect_with_sensor_actuator_and_a_reference_per_plant_equals_the_chain(checkpoint):
+    from metarl.loop.fused import FusedIndirectLoop, compile_laws
+
+    cfg, g = instruments_env(2, quantum=0.0), gains(checkpoint)  # no rounding: psi_w's float32 differences would flip a quantum
+    loop, policy = make_closed_loop("indirect", TrackingEnv(cfg), g)
+    chain = run_closed_loop(loop, compile_laws(policy, 2), progress=False, log_every=3, chunk=64)
+    fused = FusedIndirectLoop(TrackingEnv(cfg), g).run(progress=False, log_every=3, chunk=64)
+    assert set(chain.keys(True, True)) == set(fused.keys(True, True)) and ("plant", "x") in fused.keys(True, True)
+    for key in chain.keys(True, True):
+        x, y = chain.get(key), fused.get(key)
+        torch.testing.assert_close(y, x, rtol=0, atol=2e-5 * float(x.abs().max()) + 1e-12, msg=lambda m: f"{key}: {m}")
 
 
 def test_fused_plants_adapt_as_each_alone(checkpoint):
@@ -156,8 +252,10 @@ def test_engine_choice_and_unsupported_loops(checkpoint):
         resolve_engine("jit", "direct_paper", torch_env, g)
     with pytest.raises(ValueError, match="backend torch or compiled"):
         resolve_engine("fused", "direct_paper", mujoco_env, g)
-    with pytest.raises(ValueError, match="runs the controllers \('rise', 'direct_paper'\) only"):
-        resolve_engine("fused", "indirect", torch_env, g)
+    with pytest.raises(ValueError, match="runs the controllers .* only \(got 'baseline'\)"):
+        resolve_engine("fused", "baseline", torch_env, g)
+    assert resolve_engine("auto", "indirect", torch_env, g) == "fused" and resolve_engine("auto", "cgan_z0", torch_env, g) == "fused"
+    assert resolve_engine("auto", "indirect", mujoco_env, g) == "compiled"
     faulty = TrackingEnv(dataclasses.replace(env_config(), fault=FaultConfig(kind="actuator", time=0.1)))
     with pytest.raises(ValueError, match="injected faults"):
         FusedDirectLoop(faulty, g)

@@ -213,13 +213,14 @@ def test_friction_laws():
 def test_analytic_accel_jacobian_matches_central_differences(preset):
     """The plant's compiled_accel_jacobian (d q_ddot / d [q, q_dot, tau, pp]) against central differences of its
     compiled_accel, and compiled_kernel_params_jacobian (d pp / d params) against central differences of the torch
-    kernel_params, for the paper's arm and each preset (com, gyr not 1, 0), 6 random plants and states each."""
+    kernel_params, and compiled_kernel_params against the torch kernel_params, for the paper's arm and each preset (com, gyr not 1, 0), 6 random plants and states each."""
     from numba import njit
 
     from metarl.envs.presets import preset_params
 
     plant = Manipulator2DoF()
     accel, accel_jac, pp_jac = plant.compiled_accel, plant.compiled_accel_jacobian, plant.compiled_kernel_params_jacobian
+    pp_fn = plant.compiled_kernel_params
 
     @njit
     def call_accel(q, qd, tau, pp, qdd):
@@ -232,6 +233,10 @@ def test_analytic_accel_jacobian_matches_central_differences(preset):
     @njit
     def call_pp_jac(params, dpp):
         pp_jac(params, dpp)
+
+    @njit
+    def call_pp(params, pp):
+        pp_fn(params, pp)
 
     env = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=6, seed=4, uncertainty_pct=50.0, params=preset_params(preset)))
     params = env.base_params
@@ -267,3 +272,6 @@ def test_analytic_accel_jacobian_matches_central_differences(preset):
             tm[0, c] -= h
             fd[:, c] = (plant.kernel_params(tp)[0] - plant.kernel_params(tm)[0]) / (2 * h)
         np.testing.assert_allclose(dpp.reshape(K, T), fd, rtol=1e-7, atol=1e-7 * np.abs(fd).max())
+        pp = np.empty(K)  # the compiled kernel_params row against the torch one
+        call_pp(np.ascontiguousarray(params[b].numpy()), pp)
+        np.testing.assert_allclose(pp, kp[b], rtol=1e-15, atol=0)

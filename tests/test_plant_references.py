@@ -45,9 +45,20 @@ def test_bad_plant_references_are_refused():
         TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=2, plant_references=[REFS[0], dataclasses.replace(REFS[1], offset=[math.nan, 0.0])]))
 
 
-def test_the_fused_loop_refuses_plant_references():
-    env = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=2, t_final=0.05, plant_references=REFS))
-    assert any("one reference for every plant" in p for p in fused_unsupported("rise", env, ControllersConfig()))
+def test_the_fused_loop_runs_plant_references_as_each_alone():
+    from metarl.loop.fused import FusedDirectLoop
+
+    cfg = TrackingEnvConfig(backend="torch", batch_size=2, t_final=0.3, uncertainty_pct=40.0, seed=3)
+    env = TrackingEnv(dataclasses.replace(cfg, plant_references=REFS_1))
+    assert fused_unsupported("rise", env, ControllersConfig()) == []
+    params = env.base_params.clone()
+    both = FusedDirectLoop(env, ControllersConfig(), "rise").run(progress=False)
+    for b in range(2):
+        alone = TrackingEnv(dataclasses.replace(cfg, batch_size=1, reference=REFS_1[b]))
+        alone.set_params(params[b : b + 1])
+        single = FusedDirectLoop(alone, ControllersConfig(), "rise").run(progress=False)
+        for key in ("x", "action", ("ref", "x")):  # the per-plant table against the shared one: the same sums, another order
+            torch.testing.assert_close(both[key][b], single[key][0], rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.parametrize("name", ["oracle", "cgan_z0", "indirect", "direct"])  # (cgan_best: its search draws its starts per batch)

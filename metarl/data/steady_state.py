@@ -102,6 +102,8 @@ class SteadyStateDataConfig:
         bad = [law for law in self.friction_laws if law not in FRICTION_LAWS]
         if bad or not self.friction_laws:
             raise ValueError(f"unknown friction laws {bad}; choose from {FRICTION_LAWS}")
+        if len(set(self.friction_laws)) != len(self.friction_laws):
+            raise ValueError(f"friction_laws must not repeat, got {self.friction_laws}")
 
 
 def check_sampling(n_samples: int, n_u: int, samples_per_period: int, trajectories: TrajectoryRanges) -> None:
@@ -109,6 +111,8 @@ def check_sampling(n_samples: int, n_u: int, samples_per_period: int, trajectori
     harmonics, the references' frequency range and default share."""
     if n_samples < 1:
         raise ValueError(f"n_samples must be >= 1, got {n_samples}")
+    if n_u < 0:
+        raise ValueError(f"n_u must be >= 0, got {n_u}")
     if 2 * n_u >= samples_per_period:
         raise ValueError(f"samples_per_period = {samples_per_period} cannot resolve n_u = {n_u} harmonics")
     trajectories.__post_init__()  # a config changed after it was made

@@ -22,7 +22,7 @@ import math
 import torch
 from numba import cfunc
 
-from metarl.envs.plant import ACCEL_JACOBIAN_SIGNATURE, ACCEL_SIGNATURE, KERNEL_PARAMS_JACOBIAN_SIGNATURE, EulerLagrangePlant
+from metarl.envs.plant import ACCEL_JACOBIAN_SIGNATURE, ACCEL_SIGNATURE, KERNEL_PARAMS_JACOBIAN_SIGNATURE, KERNEL_PARAMS_SIGNATURE, EulerLagrangePlant
 
 TABLE_2 = {"m1": 7.0, "m2": 4.0, "l1": 0.5, "l2": 0.5, "fs1": 0.8, "fs2": 0.8, "fv1": 4.0, "fv2": 4.0, "g": 9.8}
 POINT_MASSES_AT_ENDS = {"com1": 1.0, "com2": 1.0, "gyr1": 0.0, "gyr2": 0.0}  # the paper's links (Table 1's figure)
@@ -83,6 +83,22 @@ def manipulator_accel_jacobian(q, qd, tau, pp, qdd, jac):
         jac[15 + c] = (a * x2 - b * x1) * inv_det
 
 
+@cfunc(KERNEL_PARAMS_SIGNATURE, cache=True)
+def manipulator_kernel_params(params, pp):
+    """One kernel_params row [fs1, fs2, fv1, fv2, eta1, eta2, eta3, g1, g12] of :meth:`Manipulator2DoF.prepare`'s
+    constants, in its order of operations."""
+    m1, m2, l1, l2, g, com1, com2, gyr1, gyr2 = params[0], params[1], params[2], params[3], params[8], params[9], params[10], params[11], params[12]
+    for j in range(4):  # fs1, fs2, fv1, fv2 are params 4..7
+        pp[j] = params[4 + j]
+    eta3 = m2 * l1 * l2 * com2
+    pp[4] = (m1 * (com1 * com1 + gyr1 * gyr1) + m2) * (l1 * l1)
+    pp[5] = m2 * (com2 * com2 + gyr2 * gyr2) * (l2 * l2)
+    pp[6] = eta3
+    eta4 = g / l1
+    pp[7] = eta4 * ((m1 * com1 + m2) * (l1 * l1))
+    pp[8] = eta3 * eta4
+
+
 @cfunc(KERNEL_PARAMS_JACOBIAN_SIGNATURE, cache=True)
 def manipulator_kernel_params_jacobian(params, dpp):
     """d kernel_params row / d params row (9 x 13, row-major) of :meth:`Manipulator2DoF.prepare`'s constants."""
@@ -138,6 +154,7 @@ class Manipulator2DoF(EulerLagrangePlant):
 
     compiled_accel = manipulator_accel
     compiled_accel_jacobian = manipulator_accel_jacobian
+    compiled_kernel_params = manipulator_kernel_params
     compiled_kernel_params_jacobian = manipulator_kernel_params_jacobian
 
     def kernel_constants(self, p):

@@ -29,6 +29,8 @@ ACCEL_JACOBIAN_SIGNATURE = types.void(*[types.float64[::1]] * 6)
 """The signature of a plant's ``compiled_accel_jacobian``: ``(q, qd, tau, pp, qdd, jac)``, six contiguous float64 vectors."""
 KERNEL_PARAMS_JACOBIAN_SIGNATURE = types.void(*[types.float64[::1]] * 2)
 """The signature of a plant's ``compiled_kernel_params_jacobian``: ``(params, dpp)``, two contiguous float64 vectors."""
+KERNEL_PARAMS_SIGNATURE = KERNEL_PARAMS_JACOBIAN_SIGNATURE
+"""The signature of a plant's ``compiled_kernel_params``: ``(params, pp)``, two contiguous float64 vectors."""
 
 
 class EulerLagrangePlant:
@@ -51,6 +53,10 @@ class EulerLagrangePlant:
     d q_ddot / d [q, q_dot, tau, pp] into ``jac`` (n x (3 n + K), row-major; K = the length of a kernel_params
     row; the friction entries of ``pp``, which q_ddot does not read, have zero columns). With both, the compiled
     EKF (metarl.loop.fused.ekf_kernel) takes its Jacobian analytically instead of by forward differences."""
+    compiled_kernel_params = None
+    """optional: a ``@cfunc(KERNEL_PARAMS_SIGNATURE, cache=True)`` function ``(params, pp)`` writing one
+    :meth:`kernel_params` row (K,) from one plant's full parameter row (``param_names`` order): with the Jacobian
+    cfuncs, the fused indirect loop (metarl.loop.fused.indirect_loop) makes the EKF's plant constants itself."""
     compiled_kernel_params_jacobian = None
     """optional: a ``@cfunc(KERNEL_PARAMS_JACOBIAN_SIGNATURE, cache=True)`` function ``(params, dpp)`` writing the
     derivative of one :meth:`kernel_params` row by one plant's full parameter row (``param_names`` order) into

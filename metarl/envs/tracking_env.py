@@ -135,11 +135,15 @@ class EnvTables(NamedTuple):
     """What a compiled closed loop takes from a :class:`TrackingEnv`: the episode's tables, precomputed."""
 
     ref: np.ndarray
-    """(T + 1, 3, n) x_d, x_d_dot, x_d_ddot at every control period"""
+    """(T + 1, 3, n) x_d, x_d_dot, x_d_ddot at every control period, shared by the plants ((0, 3, n): one reference per plant)"""
     dist: np.ndarray
     """((T + 1) S, n) the disturbance at every substep ((0, n) without one)"""
     load_step: int
     """the first control period with the payload (-1: none)"""
+    coeffs: np.ndarray
+    """(B, n, K) each plant's reference coefficients (one reference per plant; (0, n, 1) when shared)"""
+    phi: np.ndarray
+    """(T + 1, 3, K) the TFS kernel and its two derivatives at every control period (one reference per plant; (0, 3, 1) when shared)"""
 
 
 class TrackingEnv(EnvBase):
@@ -351,11 +355,13 @@ class TrackingEnv(EnvBase):
         return self._as_tensordict(self.advance(tensordict.get(keys.ACTION)))
 
     def kernel_tables(self) -> EnvTables:
-        if self._ref_table is None:
-            raise ValueError("the compiled closed loop takes one reference for every plant; this env has one per plant (plant_references)")
         n = self.plant.n_dof
         dist = np.zeros((0, n)) if self._dist_table is None else np.ascontiguousarray(self._dist_table.numpy())
-        return EnvTables(np.ascontiguousarray(self._ref_table.numpy()), dist, -1 if self._load_step is None else self._load_step)
+        load_step = -1 if self._load_step is None else self._load_step
+        if self._ref_table is None:  # one reference per plant: its coefficients and the kernel's table
+            return EnvTables(np.zeros((0, 3, n)), dist, load_step, np.ascontiguousarray(self.reference.coeffs.to(torch.float64).numpy()),
+                             np.ascontiguousarray(self._phi_table.numpy()))
+        return EnvTables(np.ascontiguousarray(self._ref_table.numpy()), dist, load_step, np.zeros((0, n, 1)), np.zeros((0, 3, 1)))
 
     def advance(self, u: torch.Tensor) -> dict:
         """One control period under the control u (B, n); the next observation, reward and

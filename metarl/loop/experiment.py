@@ -18,7 +18,7 @@ from metarl.data.replay import ReplayHistory
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.io import atomic_save
 from metarl.loop.controllers import CONTROLLERS, ControllersConfig, make_closed_loop, same_without_disturbance
-from metarl.loop.fused import FusedDirectLoop, compile_laws, resolve_engine
+from metarl.loop.fused import compile_laws, fused_loop, resolve_engine
 from metarl.loop.rollout import LOG_KEYS, run_closed_loop
 from metarl.modules.meta_rl import CriticUpdate
 
@@ -70,7 +70,7 @@ def run_controller(
     partial = None if out_dir is None else out_dir / f"partial_log_{label}.pt"
     acc = PerformanceAccumulator(metrics, env.dt, env_cfg.events.load_time)
     if engine == "fused":
-        trajectory = FusedDirectLoop(env, controllers, name).run(progress=progress, desc=f"{label} (fused)", partial_log_path=partial, log_every=log_every,
+        trajectory = fused_loop(env, controllers, name).run(progress=progress, desc=f"{label} (fused)", partial_log_path=partial, log_every=log_every,
                                                                  on_chunk=acc.update)
         return trajectory, mark_diverged(acc.result(), env, label)
     closed_loop, policy = make_closed_loop(name, env, controllers, fault_detector, progress)

@@ -47,7 +47,7 @@ class CGANPolicy(nn.Module):
         phi = tfs_kernel(t.squeeze(-1), omega.squeeze(-1), self.cgan.n_u)  # (B, 2 n_u + 1)
         C = self._generate(z, x_coeffs, omega.squeeze(-1))  # (B, n, 2 n_u + 1)
         u = (C * phi.unsqueeze(-2)).sum(-1)
-        return C, u, z
+        return C, u, z, z  # z: the one used this step (logged), and carried
 
 
 class SwitchedLatent(nn.Module):
@@ -70,7 +70,7 @@ def make_cgan_policy(cgan: CGAN, z_init: torch.Tensor) -> TensorModule:
     return TensorModule(
         CGANPolicy(cgan, z_init),
         in_keys=[keys.TIME, keys.REF_COEFFS, keys.REF_OMEGA, keys.IS_INIT, keys.LATENT_Z],
-        out_keys=[keys.FF_COEFFS, keys.FF_U, ("next", *keys.LATENT_Z)],
+        out_keys=[keys.FF_COEFFS, keys.FF_U, keys.LATENT_Z, ("next", *keys.LATENT_Z)],
     )
 
 

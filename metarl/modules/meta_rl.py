@@ -274,6 +274,9 @@ def make_direct_modules(cfg: DirectConfig, z_init: torch.Tensor, n_dof: int, dt:
     probing noise comes first after RISE, so that the critic and the plant see the same u)."""
     if not (math.isfinite(dt) and dt > 0):
         raise ValueError(f"dt must be finite and > 0, got {dt}")
+    for name in ("q", "r"):
+        if len(getattr(cfg, name)) not in (1, n_dof):
+            raise ValueError(f"direct_paper.{name} needs 1 or {n_dof} entries (one per joint), got {getattr(cfg, name)}")
     latent = TensorModule(
         LatentFromAdaptor(z_init, cfg.z_law, cfg.z_bound),
         in_keys=[keys.REG_E, keys.IS_INIT, keys.ADAPT_W, keys.ADAPT_INTEGRAL, ("adapt", "e0")],

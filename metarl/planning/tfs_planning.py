@@ -58,6 +58,8 @@ class TrajectoryPlanConfig:
             raise ValueError(f"period must be finite and > 0, got {self.period}")
         if not (math.isfinite(self.obstacle_distance) and self.obstacle_distance >= 0):
             raise ValueError(f"obstacle_distance must be finite and >= 0, got {self.obstacle_distance}")
+        if self.dccp_iterations < 1:
+            raise ValueError(f"dccp_iterations must be >= 1, got {self.dccp_iterations}")
 
 
 def kernel(t: np.ndarray, omega: float, n: int) -> np.ndarray:

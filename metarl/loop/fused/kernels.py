@@ -24,6 +24,7 @@ from numba import njit, prange
 
 from metarl.envs.compiled_step import _sign, plant_step
 from metarl.loop.fused.generator_kernel import generator_plant, generator_scratch
+from metarl.loop.fused.instruments import actuate, seen_state, sense
 from metarl.loop.fused.law_kernels import FAST, adaptor_plant, critic_features_plant, critic_td_plant, held_plant, latent_plant, tfs_phi
 
 
@@ -38,7 +39,11 @@ class PlantTables(NamedTuple):
     substeps: int
     """integration steps per control period"""
     ref: np.ndarray
-    """(T + 1, 3, n) x_d and its first two derivatives per step"""
+    """(T + 1, 3, n) x_d and its first two derivatives per step, shared by the plants ((0, 3, n): one reference per plant)"""
+    coeffs: np.ndarray
+    """(B, n, K) each plant's reference coefficients (one reference per plant; (0, n, 1) when shared)"""
+    phi: np.ndarray
+    """(T + 1, 3, K) the TFS kernel and its first two derivatives per step (one reference per plant; (0, 3, 1) when shared)"""
     dist: np.ndarray
     """((T + 1) substeps, n) the disturbance per integration step ((0, n): none)"""
     load_step: int
@@ -53,6 +58,17 @@ class PlantTables(NamedTuple):
     """|q| bound of the divergence check"""
     max_vel: float
     """|q_dot| bound"""
+
+
+class SharedReference(NamedTuple):
+    """The reference part of :class:`PlantTables` alone, for a loop whose plant is stepped elsewhere (the spine): one table for every plant."""
+
+    ref: np.ndarray
+    """(T + 1, 3, n) x_d and its first two derivatives per step"""
+    coeffs: np.ndarray
+    """(0, n, 1): no per-plant coefficients"""
+    phi: np.ndarray
+    """(0, 3, 1)"""
 
 
 class ControlGains(NamedTuple):
@@ -259,24 +275,43 @@ def gram(ra, held, Pi):
             Pi[j, i] = Pi[i, j]
 
 
-@njit(cache=True, fastmath=FAST)
-def latent_plant_at(k, ref, q, qd, ctl, st, p, z, e, int_s, e0_s):
-    """z (l_z,) of plant p at step k from the carried state, without changing it (what the generator is
-    refreshed at), into ``z``; ``e``, ``int_s``, ``e0_s`` are scratch."""
-    n = q.shape[0]
+@njit(cache=True, fastmath=FAST, inline="always")
+def reference_at(plant, p, k, xd, xdd):
+    """x_d and x_d_dot of plant p at step k into ``xd``, ``xdd``: the shared table's row, or the plant's coefficients
+    times the TFS kernel's (TrackingEnv._observation's einsum)."""
+    n = xd.shape[0]
+    if plant.ref.shape[0] > 0:
+        for j in range(n):
+            xd[j], xdd[j] = plant.ref[k, 0, j], plant.ref[k, 1, j]
+        return
+    K = plant.phi.shape[2]
     for j in range(n):
-        e[j] = ctl.l1[j] * (qd[j] - ref[k, 1, j]) + ctl.l0[j] * (q[j] - ref[k, 0, j])
+        a, b = 0.0, 0.0
+        for c in range(K):
+            a += plant.coeffs[p, j, c] * plant.phi[k, 0, c]
+            b += plant.coeffs[p, j, c] * plant.phi[k, 1, c]
+        xd[j], xdd[j] = a, b
+
+
+@njit(cache=True, fastmath=FAST)
+def latent_plant_at(k, plant, q, qd, ctl, st, p, z, e, int_s, e0_s, xd, xdd):
+    """z (l_z,) of plant p at step k from the carried state, without changing it (what the generator is
+    refreshed at), into ``z``; ``e``, ``int_s``, ``e0_s``, ``xd``, ``xdd`` are scratch."""
+    n = q.shape[0]
+    reference_at(plant, p, k, xd, xdd)
+    for j in range(n):
+        e[j] = ctl.l1[j] * (qd[j] - xdd[j]) + ctl.l0[j] * (q[j] - xd[j])
     latent_plant(ctl.z_init[p], e, k == 0, st.w[p], st.integral[p], st.e0[p], ctl.eq414, ctl.bound, z, int_s, e0_s)
 
 
 @njit(cache=True)
-def latent_at(k, ref, q, qd, ctl, st):
-    """z (B, l_z) at step k of every plant (:func:`latent_plant_at`)."""
+def latent_at(k, plant, q, qd, ctl, st):
+    """z (B, l_z) at step k of every plant (:func:`latent_plant_at`) at the (q, q_dot) its controller sees."""
     B, lz, n = st.w.shape
     z = np.empty((B, lz))
-    e, e0_s, int_s = np.empty(n), np.empty(n), np.empty(lz)
+    e, e0_s, int_s, xd, xdd = np.empty(n), np.empty(n), np.empty(lz), np.empty(n), np.empty(n)
     for p in range(B):
-        latent_plant_at(k, ref, q[p], qd[p], ctl, st, p, z[p], e, int_s, e0_s)
+        latent_plant_at(k, plant, q[p], qd[p], ctl, st, p, z[p], e, int_s, e0_s, xd, xdd)
     return z
 
 
@@ -284,16 +319,23 @@ def latent_at(k, ref, q, qd, ctl, st):
 def refresh_scratch(gen, n, lz, n_out):
     """The scratch arrays of :func:`refresh_plant`."""
     return (np.empty(n), np.empty(lz), np.empty(lz), np.empty(n), np.empty(gen.dims[0], np.float32), np.empty(n_out), np.empty((n_out, lz)),
-            generator_scratch(gen, lz))
+            generator_scratch(gen, lz), np.empty(n), np.empty(n))
 
 
 @njit(cache=True, fastmath=FAST)
-def refresh_plant(k, ref, q, qd, ctl, st, p, gen, label, work):
+def refresh_plant(k, plant, q, qd, ctl, st, p, gen, label, work):
     """AdaptiveCGANPolicy's refresh of plant p at step k in the kernel: z_k, then Gen(z_k) and dGen/dz(z_k) of
     the generator's input [z_k, label] (float32, as CGAN.generator_input) held in the state."""
-    e, z, int_s, e0_s, h0, out, jac, gen_scratch = work
+    e, z, int_s, e0_s, h0, out, jac, gen_scratch, xd, xdd = work
+    latent_plant_at(k, plant, q, qd, ctl, st, p, z, e, int_s, e0_s, xd, xdd)
+    hold_generator_at(z, p, gen, label, st, h0, out, jac, gen_scratch)
+
+
+@njit(cache=True, fastmath=FAST)
+def hold_generator_at(z, p, gen, label, st, h0, out, jac, gen_scratch):
+    """Gen(z) and dGen/dz(z) of plant p's generator input [z, label] (float32, as CGAN.generator_input) held in ``st``
+    (c_hold, j_hold, z_hold); ``h0``, ``out``, ``jac``, ``gen_scratch`` are scratch."""
     lz, nc = z.shape[0], st.c_hold.shape[2]
-    latent_plant_at(k, ref, q, qd, ctl, st, p, z, e, int_s, e0_s)
     for j in range(lz):
         h0[j] = np.float32(z[j])
         st.z_hold[p, j] = z[j]
@@ -304,6 +346,52 @@ def refresh_plant(k, ref, q, qd, ctl, st, p, gen, label, work):
         st.c_hold[p, o // nc, o % nc] = out[o]
         for j in range(lz):
             st.j_hold[p, o // nc, o % nc, j] = jac[o, j]
+
+
+@njit(cache=True, fastmath=FAST, inline="always")
+def rise_and_log(k, dt, q, qd, xd, xdd, e, ff, has_ff, kp, ki, kb, zero_u0, nup, u0p, act, ureg, log, r):
+    """RISE (eq17, u_new = u - u(0)) on the filtered error ``e`` plus the feedforward ``ff`` (``has_ff``) into
+    ``act``, its integral ``nup`` advanced; the log columns t, x, x_dot, x_d, x_d_dot, u, u_ff, u_reg, e of row
+    ``r``. Returns whether ``act`` is finite."""
+    n = q.shape[0]
+    init = k == 0
+    finite = True
+    for j in range(n):
+        ureg[j] = -kp * e[j] - nup[j]
+        uj = ff[j] + ureg[j] if has_ff else ureg[j]
+        if zero_u0:
+            if init:
+                u0p[j] = uj
+            act[j] = uj - u0p[j]
+        else:
+            act[j] = uj
+        finite = finite and math.isfinite(act[j])
+        nup[j] = nup[j] + ki * e[j]
+        if kb != 0.0:
+            nup[j] = nup[j] + kb * _sign(e[j])
+    log[r, 0] = k * dt
+    for j in range(n):
+        log[r, 1 + j], log[r, 1 + n + j], log[r, 1 + 2 * n + j], log[r, 1 + 3 * n + j] = q[j], qd[j], xd[j], xdd[j]
+        log[r, 1 + 4 * n + j], log[r, 1 + 5 * n + j], log[r, 1 + 6 * n + j], log[r, 1 + 7 * n + j] = act[j], ff[j], ureg[j], e[j]
+    return finite
+
+
+@njit(cache=True, fastmath=FAST, inline="always")
+def advance_plant(k, plant, qp, qdp, act, finite, pre_p, post_p, law, eps, ratio, vs, accel, d, tau, qdd, status, p):
+    """Plant p over control period k under ``act`` (the payload's constants from its step on, the disturbance
+    per integration step), then TrackingEnv.advance's check: a state out of the box (or NaN) stops the plant
+    with ``status[p]`` = (k, 1 if ``act`` was not finite else 2)."""
+    n = qp.shape[0]
+    dist = plant.dist
+    loaded = plant.load_step >= 0 and k >= plant.load_step
+    for s in range(plant.substeps):
+        if dist.shape[0] > 0:
+            for j in range(n):
+                d[j] = dist[k * plant.substeps + s, j]
+        plant_step(qp, qdp, act, d, post_p if loaded else pre_p, plant.h, law, eps, ratio, vs, accel, tau, qdd)
+    for j in range(n):
+        if not (abs(qp[j]) <= plant.max_pos and abs(qdp[j]) <= plant.max_vel):
+            status[p, 0], status[p, 1] = k, 2 if finite else 1
 
 
 @njit(cache=True, fastmath=FAST, inline="always")
@@ -327,27 +415,12 @@ def direct_control(k, dt, q, qd, xd, xdd, phi, gains, state, scratch, act, log, 
         held_plant(phi, chp, jhp, z, zhp, C, ff, du)  # eq16, first-order hold
     else:
         ff[:] = 0.0
-    finite = True
-    for j in range(n):  # eq17, u_new = u - u(0)
-        ureg[j] = -kp * e[j] - nup[j]
-        uj = ff[j] + ureg[j] if has_ff else ureg[j]
-        if zero_u0:
-            if init:
-                u0p[j] = uj
-            act[j] = uj - u0p[j]
-        else:
-            act[j] = uj
-        finite = finite and math.isfinite(act[j])
-        nup[j] = nup[j] + ki * e[j]
-        if kb != 0.0:
-            nup[j] = nup[j] + kb * _sign(e[j])
-    log[r, 0] = k * dt
-    for j in range(n):
-        log[r, 1 + j], log[r, 1 + n + j], log[r, 1 + 2 * n + j], log[r, 1 + 3 * n + j] = q[j], qd[j], xd[j], xdd[j]
-        log[r, 1 + 4 * n + j], log[r, 1 + 5 * n + j], log[r, 1 + 6 * n + j], log[r, 1 + 7 * n + j] = act[j], ff[j], ureg[j], e[j]
-    if not adaptive:
-        for j in range(lz + 4):
-            log[r, 1 + 8 * n + j] = 0.0
+    finite = rise_and_log(k, dt, q, qd, xd, xdd, e, ff, has_ff, kp, ki, kb, zero_u0, nup, u0p, act, ureg, log, r)
+    if not adaptive:  # RISE alone (z 0) or a fixed z (the cgan_* controllers)
+        for j in range(lz):
+            log[r, 1 + 8 * n + j] = z[j] if has_ff else 0.0
+        for j in range(4):
+            log[r, 1 + 8 * n + lz + j] = 0.0
         return finite
     reward = critic_features_plant(q, qd, xd, xdd, act, gamma_t, q_w, r_w, X, a)  # eq4.81, eq3.19
     value, delta = critic_td_plant(a, app, init, vp, bp, Mp, reward, gamma, eta_v, dt, nv)  # eq3.20, eq4.10
@@ -404,7 +477,7 @@ def plant_state(st, p):
 
 
 @njit(cache=True, fastmath=FAST)
-def plant_steps(p, k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, phis, log, status):
+def plant_steps(p, k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, io, phis, log, status):
     """Steps k0 .. k1 - 1 of plant ``p`` (see :func:`direct_steps`; ``phis`` (k1 - k0, n_c) the TFS kernel at those steps)."""
     n = q.shape[1]
     lz, lc, nc = st.w.shape[1], st.v.shape[1], st.c_hold.shape[2]
@@ -412,31 +485,28 @@ def plant_steps(p, k0, k1, log_start, plant, accel, ctl, gen, label, refresh_eve
     law, eps, ratio, vs = int(friction[0]), friction[1], friction[2], friction[3]
     # per-plant views made once (a view per step costs a reference count, shared by the threads)
     qp, qdp, pre_p, post_p, logp = q[p], qd[p], plant.pre[p], plant.post[p], log[p]
-    ref, dist = plant.ref, plant.dist
+    qs, qds = seen_state(io, p, qp, qdp)
     gains, state = plant_gains(ctl, p), plant_state(st, p)
     scratch = control_scratch(n, lz, lc, nc)
     work = refresh_scratch(gen, n, lz, n * nc)
-    act, xd, xdd, d, phi = np.empty(n), np.empty(n), np.empty(n), np.zeros(n), np.empty(nc)
+    act, applied, xd, xdd, d, phi = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.zeros(n), np.empty(nc)
     tau, qdd = np.empty(n), np.empty(n)
     for k in range(k0, k1):
         if status[p, 1] != 0:
             break
         if refresh_every > 0 and k % refresh_every == 0:
-            refresh_plant(k, ref, qp, qdp, ctl, st, p, gen, label, work)
-        for j in range(n):
-            xd[j], xdd[j] = ref[k, 0, j], ref[k, 1, j]
+            refresh_plant(k, plant, qs, qds, ctl, st, p, gen, label, work)
+        reference_at(plant, p, k, xd, xdd)
         for c in range(nc):
             phi[c] = phis[k - k0, c]
-        finite = direct_control(k, plant.dt, qp, qdp, xd, xdd, phi, gains, state, scratch, act, logp, k - log_start)
-        loaded = plant.load_step >= 0 and k >= plant.load_step
-        for s in range(plant.substeps):
-            if dist.shape[0] > 0:
-                for j in range(n):
-                    d[j] = dist[k * plant.substeps + s, j]
-            plant_step(qp, qdp, act, d, post_p if loaded else pre_p, plant.h, law, eps, ratio, vs, accel, tau, qdd)
-        for j in range(n):  # TrackingEnv.advance's check (NaN fails too)
-            if not (abs(qp[j]) <= plant.max_pos and abs(qdp[j]) <= plant.max_vel):
-                status[p, 0], status[p, 1] = k, 2 if finite else 1
+        r = k - log_start
+        finite = direct_control(k, plant.dt, qs, qds, xd, xdd, phi, gains, state, scratch, act, logp, r)
+        if io.true_col >= 0:
+            for j in range(n):
+                logp[r, io.true_col + j] = qp[j]
+        actuate(io, p, k, act, applied)
+        advance_plant(k, plant, qp, qdp, applied, finite, pre_p, post_p, law, eps, ratio, vs, accel, d, tau, qdd, status, p)
+        sense(io, p, k - k0, qp, qdp)
 
 
 @njit(cache=True, fastmath=FAST)
@@ -449,10 +519,11 @@ def step_phis(k0, k1, dt, omega, n_u, nc):
 
 
 @njit(cache=True, parallel=True)
-def direct_steps(k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, log, status):
+def direct_steps(k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, io, log, status):
     """Steps k0 .. k1 - 1 of every plant (its tables ``plant``, a :class:`PlantTables`, and compiled dynamics
     ``accel``, :func:`plant_step`) under the direct controller (``ctl``, a :class:`ControlGains`: ``has_ff``,
-    ``adaptive``) or RISE alone (neither), in place on q, q_dot and the carried state ``st`` (a :class:`DirectState`);
+    ``adaptive``) or RISE alone (neither), in place on q, q_dot and the carried state ``st`` (a :class:`DirectState`), the
+    sensor and the actuator between them (``io``, a metarl.loop.fused.instruments.Instruments, its state in place too);
     row k - log_start of ``log`` (B, L, W) gets step k's entry. With ``refresh_every`` > 0 the held generator
     output is refreshed here at every multiple of it (the generator ``gen``, a PackedGenerator, on [z_k,
     ``label``]); with 0 it is the caller's (k0 .. k1 - 1 then lie between two refreshes). A plant whose
@@ -461,15 +532,15 @@ def direct_steps(k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every
     (:func:`direct_steps_serial`: one core)."""
     phis = step_phis(k0, k1, plant.dt, ctl.omega, ctl.n_u, st.c_hold.shape[2])
     for p in prange(q.shape[0]):
-        plant_steps(p, k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, phis, log, status)
+        plant_steps(p, k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, io, phis, log, status)
 
 
 @njit(cache=True)
-def direct_steps_serial(k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, log, status):
+def direct_steps_serial(k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, io, log, status):
     """:func:`direct_steps` on one core, for one plant: a parallel region's launch with a cfunc argument costs more than the steps."""
     phis = step_phis(k0, k1, plant.dt, ctl.omega, ctl.n_u, st.c_hold.shape[2])
     for p in range(q.shape[0]):
-        plant_steps(p, k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, phis, log, status)
+        plant_steps(p, k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, io, phis, log, status)
 
 
 @njit(cache=True)

@@ -32,11 +32,12 @@ from metarl.data.steady_state import pad_harmonics
 from metarl.envs import SimulationDiverged, TrackingEnv
 from metarl.envs.compiled_step import friction_constants
 from metarl.loop.controllers import policy_chain
-from metarl.loop.fused.compiled import COMPILED_Z_LAWS, GENERATOR_BELOW, CompiledCGAN
+from metarl.loop.fused.compiled import COMPILED_Z_LAWS, GENERATOR_BELOW, CompiledCGAN, has_analytic_jacobian
 from metarl.loop.fused.generator_kernel import PackedGenerator
+from metarl.loop.fused.instruments import Instruments, instruments, noise_draws
 from metarl.loop.fused.kernels import ControlGains, DirectState, PlantTables, direct_steps, direct_steps_serial, latent_at
 from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
-from metarl.modules.cgan_policy import AdaptiveCGANPolicy
+from metarl.modules.cgan_policy import AdaptiveCGANPolicy, CGANPolicy
 from metarl.modules.error import FilteredError
 from metarl.modules.meta_rl import AdaptorUpdate, CriticUpdate, LatentFromAdaptor
 from metarl.modules.rise import RISE
@@ -65,10 +66,16 @@ class ControllerConstants:
     the step does not read."""
 
     def __init__(self, error: FilteredError, rise: RISE, latent: LatentFromAdaptor | None, critic: CriticUpdate | None,
-                 adaptor: AdaptorUpdate | None, cgan, batch: int, omega: float):
+                 adaptor: AdaptorUpdate | None, cgan, batch: int, omega: float, fixed_z: np.ndarray | None = None):
         n = error.lambda0.shape[0]
         err, ris = error.kernel_constants(), rise.kernel_constants()
         rise_gains = dict(kp=float(ris.kp), ki=float(ris.ki), kb=float(ris.kb), zero_u0=bool(ris.zero_initial_control))
+        if fixed_z is not None:  # a fixed z (cgan_*): the held Gen(z) from the start, no adaptor (w = 0: z = z(0))
+            self.lz, self.lc, self.nc, self.p = fixed_z.shape[1], 1, 2 * cgan.n_u + 1, 0
+            self.gains = ControlGains(err.lambda0, err.lambda1, np.ascontiguousarray(fixed_z), True, math.inf, float(omega), int(cgan.n_u), **rise_gains,
+                                      gamma_t=np.zeros((5 * n, 1)), q_w=np.ones(n), r_w=np.ones(n), gamma=1.0, eta_v=1.0, p_size=0, rec_every=1,
+                                      mon_every=1, residual=True, cols=np.zeros((1, n)), eta_w=1.0, has_ff=True, adaptive=False)
+            return
         if latent is None:
             self.lz, self.lc, self.nc, self.p = 1, 1, 1, 0
             self.gains = ControlGains(err.lambda0, err.lambda1, np.zeros((batch, 1)), True, math.inf, float(omega), 0, **rise_gains,
@@ -99,11 +106,31 @@ def label_for(cgan, coeffs: torch.Tensor, omega: float, batch: int) -> tuple[tor
     return x_coeffs, torch.full((batch,), omega, dtype=torch.float64)
 
 
-def refresh(cgan, ctl: ControllerConstants, k: int, ref: np.ndarray, q: np.ndarray, qd: np.ndarray, state: DirectState, x_coeffs, omega) -> None:
-    """AdaptiveCGANPolicy's refresh at step k: Gen(z_k) and dGen/dz(z_k) at this step's z, held in ``state``."""
-    z = latent_at(k, ref, q, qd, ctl.gains, state)
+def refresh(cgan, ctl: ControllerConstants, k: int, plant: PlantTables, q: np.ndarray, qd: np.ndarray, state: DirectState, x_coeffs, omega) -> None:
+    """AdaptiveCGANPolicy's refresh at step k: Gen(z_k) and dGen/dz(z_k) at this step's z (of the (q, q_dot) the
+    controller sees), held in ``state``."""
+    z = latent_at(k, plant, q, qd, ctl.gains, state)
     C, J = cgan.generate_with_jacobian(torch.from_numpy(z), x_coeffs, omega)
     state.c_hold[:], state.j_hold[:], state.z_hold[:] = C.numpy(), J.numpy(), z
+
+
+def plant_tables(env: TrackingEnv) -> PlantTables:
+    """The kernels' record of ``env``'s steps, tables and bounds (its reference shared, or one per plant)."""
+    tables = env.kernel_tables()
+    pre = env.plant.kernel_params(env.params)
+    post = env.plant.kernel_params(env.events.loaded(env.params)) if tables.load_step >= 0 else pre
+    c = env.cfg
+    return PlantTables(float(env.dt), float(env.dt / c.substeps), int(c.substeps), tables.ref, tables.coeffs, tables.phi, tables.dist,
+                       int(tables.load_step), pre, post, friction_constants(c.friction), float(c.max_position), float(c.max_velocity))
+
+
+def with_true_positions(layout: list[LogColumn], env: TrackingEnv) -> tuple[list[LogColumn], Instruments]:
+    """The layout with the true positions last when a sensor is on (the chain logs them as ("plant", "x")), and the
+    record of the env's sensor and actuator (after its reset) writing them there."""
+    width = sum(w for _, w in layout)
+    if env.sensor is not None:
+        layout = [*layout, LogColumn(keys.PLANT_POS, env.plant.n_dof)]
+    return layout, instruments(env, width)
 
 
 def generator_record(cgan, x_coeffs, omega) -> tuple[PackedGenerator, np.ndarray]:
@@ -117,12 +144,15 @@ NO_GENERATOR = PackedGenerator(np.zeros(1, np.float32), np.zeros(1, np.float32),
                                np.zeros(1, np.float32))  # RISE alone: the kernel's generator argument, never read
 
 
-FUSED_CONTROLLERS = ("rise", "direct_paper")  # the controllers direct_steps runs (RISE alone, or the paper's direct controller)
+FIXED_Z_CONTROLLERS = ("cgan_z0", "cgan_nominal", "cgan_best")  # the CGAN's feedforward at a fixed z
+FUSED_CONTROLLERS = ("rise", "direct_paper", *FIXED_Z_CONTROLLERS, "indirect")  # direct_steps runs RISE alone, the paper's direct controller and a fixed z;
+# indirect_steps (metarl.loop.fused.indirect_loop) the indirect controller
 ADAPTIVE_KEYS = (keys.FF_U, keys.LATENT_Z, keys.CRITIC_VALUE, keys.CRITIC_REWARD, keys.CRITIC_TD, keys.REPLAY_LAMBDA_MIN)  # not logged by RISE alone
+FIXED_Z_KEYS = (keys.FF_U, keys.LATENT_Z)  # logged by a fixed-z controller (of ADAPTIVE_KEYS)
 
 
 class FusedDirectLoop:
-    """The controller (``policy_chain(controller, env, cfg)``, one of FUSED_CONTROLLERS) and ``env`` as one
+    """The controller (``policy_chain(controller, env, cfg)``, one of FUSED_CONTROLLERS but indirect) and ``env`` as one
     compiled loop; the plant steps by its own ``compiled_accel``."""
 
     def __init__(self, env: TrackingEnv, cfg, controller: str = "direct_paper"):
@@ -135,6 +165,7 @@ class FusedDirectLoop:
         self.error, self.rise = found[FilteredError], found[RISE]
         self.latent, self.policy = found.get(LatentFromAdaptor), found.get(AdaptiveCGANPolicy)
         self.critic, self.adaptor = found.get(CriticUpdate), found.get(AdaptorUpdate)
+        self.fixed = found.get(CGANPolicy)  # a fixed z: its Gen(z) once, held
         # the refreshes' generator, compiled for a few plants as under engine="compiled"
         self.cgan = CompiledCGAN.of(self.policy.cgan) if self.adaptive else None
 
@@ -145,13 +176,17 @@ class FusedDirectLoop:
         env.reset()
         B, n, T = env.batch_size[0], env.plant.n_dof, env.n_steps
         cgan, R = self.cgan, (self.policy.refresh_every if self.adaptive else T + 1)
-        friction = friction_constants(env.cfg.friction)
-        ref, dist, load_step = env.kernel_tables()
-        pre = env.plant.kernel_params(env.params)
-        post = env.plant.kernel_params(env.events.loaded(env.params)) if load_step >= 0 else pre
-        ctl = ControllerConstants(self.error, self.rise, self.latent, self.critic, self.adaptor, cgan, B, float(env.reference.omega))
+        plant = plant_tables(env)
+        fixed = self.fixed
+        ctl = ControllerConstants(self.error, self.rise, self.latent, self.critic, self.adaptor, fixed.cgan if fixed else cgan, B, float(env.reference.omega),
+                                  fixed.z_init.expand(B, -1).numpy() if fixed else None)
         q, qd = env.backend.q.numpy().copy(), env.backend.qd.numpy().copy()
         state = ctl.initial_state(B, n)
+        if fixed:  # CGANPolicy's Gen(z(0)), held (its Jacobian 0): u_ff = Gen(z(0)) Phi(t) (eq16)
+            x_coeffs, omega = label_for(fixed.cgan, env.reference.coeffs, env.reference.omega, B)
+            with torch.no_grad():
+                state.c_hold[:] = fixed.cgan.generate(fixed.z_init.expand(B, -1), x_coeffs, omega).to(torch.float64).numpy()
+            state.z_hold[:] = ctl.gains.z_init
         status = np.zeros((B, 2), dtype=np.int64)
         gen, label, in_kernel = NO_GENERATOR, np.zeros((B, 1), np.float32), False
         if self.adaptive:
@@ -159,12 +194,12 @@ class FusedDirectLoop:
             in_kernel = B < GENERATOR_BELOW  # the compiled generator, as CompiledCGAN chooses: one kernel call per chunk
             if in_kernel:
                 gen, label = generator_record(cgan, x_coeffs, omega)
-        layout = log_layout(n, ctl.lz)
+        layout, io = with_true_positions(log_layout(n, ctl.lz), env)
         width = sum(w for _, w in layout)
-        wanted = [key for key in log_keys if any(key == k for k, _ in layout) and (self.adaptive or key not in ADAPTIVE_KEYS)]
+        logged = ADAPTIVE_KEYS if self.adaptive else FIXED_Z_KEYS if fixed else ()
+        wanted = [key for key in log_keys if any(key == k for k, _ in layout) and (key in logged or key not in ADAPTIVE_KEYS)]
         record = ChunkedLog(wanted, log_every, chunk, on_chunk)
-        plant = PlantTables(float(dt), float(dt / env.cfg.substeps), int(env.cfg.substeps), ref, dist, int(load_step), pre, post, friction,
-                            float(env.cfg.max_position), float(env.cfg.max_velocity))
+        seen_q, seen_qd = (io.qm, io.vm) if io.sensing else (q, qd)  # what the controller sees (the refreshes' z)
         args = (plant, env.plant.compiled_accel, ctl.gains, gen, label, R if in_kernel else 0, q, qd, state)
         steps = direct_steps if B > 1 else direct_steps_serial  # one plant: no parallel region to launch
         k = 0
@@ -174,18 +209,23 @@ class FusedDirectLoop:
                 buf = np.empty((B, L, width))
                 while k < start + L:
                     if self.adaptive and not in_kernel and k % R == 0:
-                        refresh(cgan, ctl, k, ref, q, qd, state, x_coeffs, omega)
+                        refresh(cgan, ctl, k, plant, seen_q, seen_qd, state, x_coeffs, omega)
                     k1 = start + L if in_kernel else min((k // R + 1) * R, start + L)  # RISE alone: R = T + 1, the chunk
-                    steps(k, k1, start, *args, buf, status)
-                    if status[:, 1].any():
-                        if env.cfg.on_divergence == "hold":
-                            self._hold(status, buf, start, k, k1, q, qd)
-                        else:
-                            self._diverged(status, buf, start, layout, record, q, qd)
+                    io = noise_draws(env, io, k1 - k)
+                    steps(k, k1, start, *args, io, buf, status)
+                    self._stopped(status, buf, start, k, k1, layout, record, q, qd)
                     bar.update(k1 - k)
                     k = k1
                 record.add_chunk(log_columns(buf, layout, wanted))
         return record.result()
+
+    def _stopped(self, status, buf, start, k, k1, layout, record, q, qd) -> None:
+        """After a kernel call over steps k .. k1 - 1: the plants that stopped, held or raised as the env's on_divergence says."""
+        if status[:, 1].any():
+            if self.env.cfg.on_divergence == "hold":
+                self._hold(status, buf, start, k, k1, q, qd)
+            else:
+                self._diverged(status, buf, start, layout, record, q, qd)
 
     def _hold(self, status, buf, start, k, k1, q, qd) -> None:
         """on_divergence="hold": mark each plant that stopped (the env's diverged_at and divergence, as the
@@ -235,16 +275,14 @@ def fused_unsupported(name: str, env: TrackingEnv, cfg, replay_history: bool = F
         problems.append(f"it needs the analytic model: backend torch or compiled (got {env.cfg.backend!r})")
     if env.plant.compiled_accel is None:
         problems.append(f"the plant {env.plant.name!r} has no compiled_accel (docs/adding_a_plant.md)")
+    if name == "indirect" and not (has_analytic_jacobian(env.plant) and env.plant.compiled_kernel_params is not None):
+        problems.append(f"indirect needs the plant's analytic Jacobian cfuncs and compiled_kernel_params ({env.plant.name!r} lacks them; docs/adding_a_plant.md)")
     if name == "direct_paper" and cfg.direct_paper.z_law not in COMPILED_Z_LAWS:
         problems.append(f"it has the z laws {COMPILED_Z_LAWS} only (got direct_paper.z_law={cfg.direct_paper.z_law!r})")
     if name == "direct_paper" and cfg.direct_paper.probe_std > 0:
         problems.append("it has no probing noise (got direct_paper.probe_std > 0)")
     if env.fault.active_kind:
         problems.append(f"it has no injected faults (got {env.cfg.fault.kind!r})")
-    if not env.reference.shared:
-        problems.append("it takes one reference for every plant (got env.plant_references)")
-    if env.sensor is not None or env.actuator is not None:
-        problems.append("it has no sensor or actuator model (got env.sensor or env.actuator set)")
     if cfg.rise.beta_rate > 0:
         problems.append("it needs a fixed RISE beta (got rise.beta_rate > 0)")
     if replay_history and name == "direct_paper":

@@ -24,7 +24,7 @@ from metarl import keys
 from metarl.envs.spine_env import ACTIVATION, MARKERS, SpineEnvConfig
 from metarl.envs.tracking_env import SimulationDiverged
 from metarl.loop.fused.compiled import CompiledCGAN, compile_laws
-from metarl.loop.fused.kernels import control_step
+from metarl.loop.fused.kernels import SharedReference, control_step
 from metarl.loop.fused.loop import ControllerConstants, ENGINES, label_for, log_columns, log_layout, refresh
 from metarl.loop.rollout import ChunkedLog, LOG_KEYS, closed_loop_run, run_closed_loop
 from metarl.loop.spine import make_spine_loop
@@ -66,6 +66,7 @@ class FusedSpineLoop:
         B, n, m, T = env.batch_size[0], env.n_dof, env.n_muscles, env.n_steps if steps is None else min(steps, env.n_steps)
         tables = env.kernel_tables()
         o, ref = tables.layout, tables.ref
+        shared = SharedReference(ref, np.zeros((0, n, 1)), np.zeros((0, 3, 1)))  # the refreshes' reference, as PlantTables holds it
         state = ctl.initial_state(B, n)
         layout = log_layout(n, ctl.lz)
         width = sum(w for _, w in layout)
@@ -89,7 +90,7 @@ class FusedSpineLoop:
                     r = k - start
                     if self.adaptive and k % R == 0:
                         q, qd = np.ascontiguousarray(obs[:, :n]), np.ascontiguousarray(obs[:, n : 2 * n])
-                        refresh(cgan, ctl, k, ref, q, qd, state, *labels[tables.hold_step is not None and k >= tables.hold_step])
+                        refresh(cgan, ctl, k, shared, q, qd, state, *labels[tables.hold_step is not None and k >= tables.hold_step])
                     bad = control_step(k, dt, obs, ref, ctl.gains, state, act, buf, r)
                     A, b = np.ascontiguousarray(obs[:, o[2] : o[3]]).reshape(B, n, m), np.ascontiguousarray(obs[:, o[3] : o[4]])
                     a, lam, achieved, it = solve_batch(A, b, act, lam, *cmc)

@@ -1,0 +1,148 @@
+"""The indirect approach's closed loop of an analytic plant, fused: ``engine="fused"`` for ``indirect``.
+
+:class:`FusedIndirectLoop` runs the module chain of ``policy_chain("indirect", ...)`` (the EKF identifier, the
+adaptor psi_w, the held CGAN feedforward and RISE) on the analytic model of a plant with ``compiled_accel``,
+its analytic Jacobian cfuncs and ``compiled_kernel_params`` (the manipulator has them; docs/adding_a_plant.md),
+every control step compiled (:func:`metarl.loop.fused.indirect_kernel.indirect_steps`). The modules are built
+first, so every gain and shape is checked as for the chain, and their constants are what the kernel uses. The
+generator is refreshed every ``generator_refresh`` periods: inside the kernel with the compiled generator below
+GENERATOR_BELOW plants, else here with the torch CGAN after the kernel has made the step's estimate
+(:func:`~metarl.loop.fused.indirect_kernel.indirect_estimates`). The log has the module chain's keys and layout;
+tested equal to it to the float32 rounding of the adaptor's MLP (the torch module's GEMM and the kernel sum in
+different orders).
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from metarl import keys
+from metarl.envs import TrackingEnv
+from metarl.envs.compiled_step import friction_constants
+from metarl.loop.controllers import policy_chain
+from metarl.loop.fused.compiled import GENERATOR_BELOW, CompiledCGAN
+from metarl.loop.fused.generator_kernel import PackedGenerator
+from metarl.loop.fused.indirect_kernel import AdaptorNet, EKFConstants, IndirectState, indirect_estimates, indirect_steps, indirect_steps_serial
+from metarl.loop.fused.instruments import noise_draws
+from metarl.loop.fused.loop import (NO_GENERATOR, ControllerConstants, FusedDirectLoop, LogColumn, fused_unsupported, generator_record, label_for, log_columns,
+                                   log_layout, plant_tables, with_true_positions)
+from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
+from metarl.modules.cgan_policy import AdaptiveCGANPolicy
+from metarl.modules.ekf import EKFIdentifier
+from metarl.modules.error import FilteredError
+from metarl.modules.indirect import LatentAdaptor
+from metarl.modules.rise import RISE
+
+
+def indirect_layout(n: int, lz: int, n_params: int) -> list[LogColumn]:
+    """The columns of one row of the indirect kernel's log: the direct kernel's up to e, then z and theta-hat."""
+    return [*log_layout(n, lz)[:9], LogColumn(keys.LATENT_Z, lz), LogColumn(keys.EKF_THETA, n_params)]
+
+
+def pack_mlp(net: nn.Sequential) -> PackedGenerator:
+    """An MLP [Linear, LeakyReLU] * L + Linear (metarl.modules.cgan._mlp) as the generator kernel's record, untransformed
+    output (std 1, mean 0)."""
+    layers = list(net)
+    linears, acts = layers[0::2], layers[1::2]
+    if not (all(isinstance(m, nn.Linear) for m in linears) and all(isinstance(m, nn.LeakyReLU) for m in acts) and len(layers) % 2 == 1
+            and len({m.negative_slope for m in acts}) <= 1):
+        raise ValueError(f"pack_mlp takes [Linear, LeakyReLU] * L + Linear with one slope, got {net}")
+    slope = acts[0].negative_slope if acts else 0.0
+    dims = [linears[0].in_features] + [m.out_features for m in linears]
+    d_out = dims[-1]
+    return PackedGenerator(np.concatenate([m.weight.detach().numpy().ravel() for m in linears]).astype(np.float32),
+                           np.concatenate([m.bias.detach().numpy() for m in linears]).astype(np.float32), np.array(dims, dtype=np.int64),
+                           float(slope), np.ones(d_out, np.float32), np.zeros(d_out, np.float32))
+
+
+def ekf_constants(ekf: EKFIdentifier) -> EKFConstants:
+    """The kernel's record of the torch EKF's constants."""
+    c, n, P = ekf.cfg, ekf.n, ekf.P
+    init_dist = np.zeros(ekf.n_d)
+    if c.disturbance == "oscillator":
+        init_dist[-1] = c.oscillator_omega**2
+    return EKFConstants(np.ascontiguousarray(ekf.nominal.numpy()), np.ascontiguousarray(ekf.idx.numpy().astype(np.int64)),
+                        np.ascontiguousarray(ekf.Q.numpy()), np.ascontiguousarray(ekf.P0.numpy()), init_dist, float(c.meas_std**2), float(c.fading),
+                        float(c.theta_min), float(c.theta_max), friction_constants(ekf.plant.friction_cfg), c.disturbance == "oscillator", float(ekf.dt))
+
+
+def adaptor_net(adaptor: LatentAdaptor, x_coeffs: torch.Tensor, omega: torch.Tensor) -> tuple[AdaptorNet, PackedGenerator]:
+    """The kernel's records of the adaptor psi_w: each plant's standardised label (as LatentAdaptor.forward_latent), its MLP."""
+    with torch.no_grad():
+        label = adaptor.cgan._label_n(x_coeffs, omega).to(torch.float32)
+    return (AdaptorNet(np.ascontiguousarray(label.numpy()), np.ascontiguousarray(adaptor.denominator.numpy()), np.ascontiguousarray(adaptor.known.numpy())),
+            pack_mlp(adaptor.net))
+
+
+class FusedIndirectLoop(FusedDirectLoop):
+    """The indirect controller (``policy_chain("indirect", env, cfg)``) and ``env`` as one compiled loop."""
+
+    def __init__(self, env: TrackingEnv, cfg, controller: str = "indirect"):
+        problems = fused_unsupported(controller, env, cfg) if controller == "indirect" else [f"FusedIndirectLoop runs indirect only (got {controller!r})"]
+        if problems:
+            raise ValueError("engine='fused' cannot run this closed loop: " + "; ".join(problems) + "; use engine='modules'")
+        policy, _ = policy_chain(controller, env, cfg)  # the modules: every gain and shape checked as for the chain
+        found = {type(m.module): m.module for m in policy.module}
+        self.env = env
+        self.error, self.rise, self.ekf = found[FilteredError], found[RISE], found[EKFIdentifier]
+        self.adaptor, self.policy = found[LatentAdaptor], found[AdaptiveCGANPolicy]
+        self.cgan = CompiledCGAN.of(self.policy.cgan)  # the refreshes' generator, compiled for a few plants as under engine="compiled"
+
+    def run(self, log_keys=LOG_KEYS, progress: bool = True, desc: str = "closed loop (fused)", partial_log_path: str | os.PathLike | None = None,
+            log_every: int = 1, on_chunk=None, chunk: int = 1000) -> TensorDict:
+        """The episode from a reset; the same contract as :func:`metarl.loop.rollout.run_closed_loop`."""
+        env, dt = self.env, self.env.dt
+        env.reset()
+        B, n, T = env.batch_size[0], env.plant.n_dof, env.n_steps
+        cgan, R, plant_model = self.cgan, self.policy.refresh_every, env.plant
+        plant = plant_tables(env)
+        x_coeffs, omega = label_for(cgan, env.reference.coeffs, env.reference.omega, B)
+        lz = cgan.cfg.latent_dim
+        ctl = ControllerConstants(self.error, self.rise, None, None, None, cgan, B, float(env.reference.omega), np.zeros((B, lz)))
+        ekf, (adaptor, net) = ekf_constants(self.ekf), adaptor_net(self.adaptor, x_coeffs, omega)
+        S, n_params, nc = self.ekf.cfg.state_size(n, self.ekf.P), len(plant_model.param_names), ctl.nc
+        zeros = lambda *s: np.zeros((B, *s))  # noqa: E731
+        state = IndirectState(nu=zeros(n), u0=zeros(n), mean=zeros(S), cov=zeros(S, S), u_prev=zeros(n), theta=zeros(n_params), z=zeros(lz),
+                              c_hold=zeros(n, nc), j_hold=zeros(n, nc, lz), z_hold=zeros(lz))
+        q, qd = env.backend.q.numpy().copy(), env.backend.qd.numpy().copy()
+        status = np.zeros((B, 2), dtype=np.int64)
+        in_kernel = B < GENERATOR_BELOW  # the compiled generator, as CompiledCGAN chooses: one kernel call per chunk
+        gen, label = generator_record(cgan, x_coeffs, omega) if in_kernel else (NO_GENERATOR, np.zeros((B, 1), np.float32))
+        layout, io = with_true_positions(indirect_layout(n, lz, n_params), env)
+        width = sum(w for _, w in layout)
+        wanted = [key for key in log_keys if any(key == k for k, _ in layout)]
+        record = ChunkedLog(wanted, log_every, chunk, on_chunk)
+        seen_q = io.qm if io.sensing else q  # the positions the EKF measures
+        cfuncs = (plant_model.compiled_kernel_params, plant_model.compiled_accel_jacobian, plant_model.compiled_kernel_params_jacobian)
+        steps = indirect_steps if B > 1 else indirect_steps_serial  # one plant: no parallel region to launch
+        k = 0
+        with closed_loop_run(B, T, desc, progress, partial_log_path, lambda: record) as bar:
+            while k < T:
+                start, L = k, min(chunk, T - k)
+                buf = np.empty((B, L, width))
+                while k < start + L:
+                    estimated = not in_kernel and k % R == 0
+                    if estimated:  # the step's estimate first, then the torch generator at its z
+                        indirect_estimates(k, plant, plant_model.compiled_accel, ekf, adaptor, net, seen_q, state, *cfuncs, status)
+                        with torch.no_grad():
+                            C, J = cgan.generate_with_jacobian(torch.from_numpy(state.z.copy()), x_coeffs, omega)
+                        state.c_hold[:], state.j_hold[:], state.z_hold[:] = C.numpy(), J.numpy(), state.z
+                    k1 = start + L if in_kernel else min((k // R + 1) * R, start + L)
+                    io = noise_draws(env, io, k1 - k)
+                    steps(k, k1, estimated, start, plant, plant_model.compiled_accel, ctl.gains, ekf, adaptor, net, gen, label, R if in_kernel else 0,
+                          q, qd, state, io, *cfuncs, buf, status)
+                    self._stopped(status, buf, start, k, k1, layout, record, q, qd)
+                    bar.update(k1 - k)
+                    k = k1
+                record.add_chunk(log_columns(buf, layout, wanted))
+        return record.result()
+
+
+def fused_loop(env: TrackingEnv, cfg, controller: str) -> FusedDirectLoop:
+    """The fused closed loop of ``controller`` (one of FUSED_CONTROLLERS) on ``env``."""
+    return FusedIndirectLoop(env, cfg) if controller == "indirect" else FusedDirectLoop(env, cfg, controller)
