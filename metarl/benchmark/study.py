@@ -216,5 +216,7 @@ def _run_on_ray(todo: list[Job], finished, address: str | None) -> None:
 
 
 def _ray_job(job: Job) -> list[dict]:
-    torch.set_num_threads(1)
+    from metarl.loop.experiment import share_of_cores
+
+    share_of_cores(1)  # the task's one CPU
     return run_job(job)

@@ -164,7 +164,17 @@ def _worker_threads(threads: int) -> None:
     """A worker's share of the cores (w processes with all the cores' threads each oversubscribe
     them), and its end with the run's: a killed run leaves no worker computing on."""
     die_with_parent()
+    share_of_cores(threads)
+
+
+def share_of_cores(threads: int) -> None:
+    """This process's torch intra-op threads and numba's (the fused loops' parallel kernels): ``threads`` each. Numba's
+    default, every core, in each of w workers oversubscribes the cores (measured: the fused jobs of the benchmark ran
+    2-3x slower with 2 workers of 2 numba threads each on 2 cores)."""
+    import numba
+
     torch.set_num_threads(threads)
+    numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
 
 
 def die_with_parent() -> None:
