@@ -1,4 +1,5 @@
-"""The direct controller's fused closed loop (metarl/loop/fused): throughput, where its time goes, and the generator refresh.
+"""The fused closed loops (metarl/loop/fused): the direct controller's throughput, where its time goes and the generator
+refresh; every paper controller's throughput.
 
     python benchmarks/fused.py            # rewrites the "fused" section of BENCHMARKS.md
     python benchmarks/fused.py --quick    # fewer steps and plants, prints only
@@ -28,7 +29,8 @@ import metarl.loop.fused.loop as fused_loop  # noqa: E402
 from metarl.analysis.metrics import MetricsConfig  # noqa: E402
 from metarl.envs import TrackingEnv, TrackingEnvConfig  # noqa: E402
 from metarl.loop.experiment import run_controller, simulation_env_config  # noqa: E402
-from metarl.loop.fused import FusedDirectLoop  # noqa: E402
+from metarl.envs.events import EventsConfig  # noqa: E402
+from metarl.loop.fused import FusedDirectLoop, fused_loop  # noqa: E402
 from metarl.modules.cgan import CGAN  # noqa: E402
 
 from closed_loop import EPISODE_STEPS, closed_loop_rate, gains_for, raw_mujoco_rate  # noqa: E402
@@ -47,6 +49,19 @@ def fused_loop_for(batch: int, steps: int, refresh: int = 10) -> FusedDirectLoop
 
 def fused_rate(batch: int, steps: int, refresh: int = 10, repeats: int = 3) -> float:
     loop = fused_loop_for(batch, steps, refresh)
+    return median_rate(lambda: loop.run(progress=False), batch * steps, repeats)
+
+
+CONTROLLER_TARGET = (150_000.0, ">= 150 k plant-steps/s at B >= 64")  # issue 26: every paper controller
+PAPER_CONTROLLERS = ("rise", "baseline", "cgan_z0", "direct_paper", "indirect")
+
+
+def controller_rate(name: str, batch: int, steps: int, repeats: int = 3) -> float:
+    """Plant-steps/s of controller ``name``'s fused loop (metarl.loop.fused.fused_loop) on B plants, Table 3's gains, the
+    payload at half time; the median of ``repeats`` runs after a warm-up."""
+    env = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=batch, t_final=steps * 1e-3, uncertainty_pct=50.0,
+                                        events=EventsConfig(load_time=steps * 5e-4)))
+    loop = fused_loop(env, gains_for(name), name)
     return median_rate(lambda: loop.run(progress=False), batch * steps, repeats)
 
 
@@ -103,6 +118,10 @@ def main() -> None:
         chain = closed_loop_rate("torch", batch, max(int(CHAIN_STEPS[batch] * scale), 20), controller="direct_paper")
         rows.append((batch, rate, chain))
         print(f"fused B={batch}: {rate:,.0f} plant-steps/s (module chain {chain:,.0f})", flush=True)
+    per_controller = {(name, batch): controller_rate(name, batch, int((4000 if batch == 64 else 1000) * scale))
+                      for name in PAPER_CONTROLLERS for batch in (64, 1024)}
+    for (name, batch), rate in per_controller.items():
+        print(f"{name} fused B={batch}: {rate:,.0f} plant-steps/s", flush=True)
     parts = split(1024, int(STEPS[1024] * scale))
     refreshes = (1, 10, 20, 50)
     rates = {r: fused_rate(1024, int(STEPS[1024] * scale), r) for r in refreshes}
@@ -130,6 +149,16 @@ def main() -> None:
         if target is not None:
             headline.append({"what": f"direct closed loop, fused engine (torch backend), B = {batch}",
                              "measured": f"{rate:,.0f} plant-steps/s ({episode:.1f} s per 40 s episode)", "target": wording, "verdict": judged})
+    lines += ["", "### Every paper controller, fused", "",
+              "`metarl.loop.fused.fused_loop` of each (`engine=auto` picks it on the analytic model): Table 3's gains, the recipe's "
+              "CGAN and indirect adaptor, the payload at half time, 4 s at B = 64 and 1 s at B = 1024, the log of every step; the "
+              "kernels on numba's threads (the study's workers run one each).", "",
+              "| controller | B | plant-steps/s | target | vs target |", "|---|---|---|---|---|"]
+    for (name, batch), rate in per_controller.items():
+        judged = verdict(rate, CONTROLLER_TARGET[0])
+        lines.append(f"| {name} | {batch} | {rate:,.0f} | {CONTROLLER_TARGET[1]} | {judged} |")
+        headline.append({"what": f"{name} closed loop, fused, B = {batch}", "measured": f"{rate:,.0f} plant-steps/s", "target": CONTROLLER_TARGET[1],
+                         "verdict": judged})
     total = sum(parts.values())
     lines += ["", f"A B = 1024 step ({total:.2f} ms, {1024 / total * 1e3:,.0f} plant-steps/s in this run), split:", "",
               "| part | ms per control step | share |", "|---|---|---|"]

@@ -91,6 +91,21 @@ def test_fused_fixed_latent_equals_the_module_chain(checkpoint, name, batch):
     assert_logs_equal(chain, fused)
 
 
+@pytest.mark.parametrize("name,batch", [("baseline", 2), ("oracle", 2), ("oracle_nod", 2), ("baseline", 130)])
+def test_fused_baseline_and_oracle_equal_the_module_chain(name, batch):
+    """The RISE-NN baseline (its weights' law and adaptive beta in the kernel) and the oracle (the chunk's inverse
+    dynamics in torch, the payload's parameters from the step after the plant's, the disturbance) against the chain."""
+    cfg = env_config(batch=batch, steps=300, events=EventsConfig(load_time=0.1, disturbance=True), friction=FrictionConfig(law="tanh"))
+    g = ControllersConfig()
+    chain = run_closed_loop(*make_closed_loop(name, TrackingEnv(cfg), g), progress=False, log_every=3, chunk=64)
+    fused = FusedDirectLoop(TrackingEnv(cfg), g, name).run(progress=False, log_every=3, chunk=64)
+    assert float(fused.get(("ff", "u")).abs().max()) > 1.0
+    if name == "baseline":
+        beta = fused.get(("reg", "beta"))
+        assert float(beta[:, -1].min()) > float(beta[:, 0].max())  # beta-hat grew
+    assert_logs_equal(chain, fused)
+
+
 def test_packed_mlp_is_the_torch_mlp_to_float32_rounding():
     import numpy as np
 
@@ -152,7 +167,7 @@ def instruments_env(batch, quantum=1e-4, **kw):
                       actuator=ActuatorConfig(torque_limit=[60.0, 25.0], delay_steps=1), **kw)
 
 
-@pytest.mark.parametrize("name,batch", [("rise", 2), ("cgan_z0", 2), ("direct_paper", 2), ("direct_paper", 40)])
+@pytest.mark.parametrize("name,batch", [("rise", 2), ("cgan_z0", 2), ("direct_paper", 2), ("direct_paper", 40), ("baseline", 2), ("oracle", 2)])
 def test_fused_loop_with_sensor_actuator_and_a_reference_per_plant_equals_the_chain(checkpoint, name, batch):
     cfg, g = instruments_env(batch), gains(checkpoint)
     build = torch_chain if batch < 32 else make_closed_loop
@@ -227,11 +242,11 @@ def test_engine_choice_and_unsupported_loops(checkpoint):
     assert resolve_engine("auto", "direct_paper", torch_env, g) == "fused"
     assert resolve_engine("auto", "direct_paper", TrackingEnv(dataclasses.replace(env_config(), backend="compiled")), g) == "fused"  # the same model
     assert resolve_engine("auto", "direct_paper", mujoco_env, g) == "compiled"  # the module chain, its laws compiled for a few plants
-    assert resolve_engine("auto", "baseline", torch_env, g) == "compiled"
+    assert resolve_engine("auto", "baseline", torch_env, g) == "fused"
     assert resolve_engine("auto", "direct", torch_env, g) == "compiled"  # the windowed latent law runs in the module chain only
     assert resolve_engine("auto", "direct_paper", torch_env, g, replay_history=True) == "compiled"
     many = TrackingEnv(dataclasses.replace(env_config(), batch_size=COMPILED_BELOW))
-    assert resolve_engine("auto", "baseline", many, g) == "compiled"  # each law where its compiled form wins at this size:
+    assert resolve_engine("auto", "direct", many, g) == "compiled"  # each law where its compiled form wins at this size:
     from metarl.loop.controllers import make_closed_loop as build
     from metarl.loop.fused import compile_laws
     from metarl.loop.fused.compiled import CompiledEKF
@@ -252,8 +267,8 @@ def test_engine_choice_and_unsupported_loops(checkpoint):
         resolve_engine("jit", "direct_paper", torch_env, g)
     with pytest.raises(ValueError, match="backend torch or compiled"):
         resolve_engine("fused", "direct_paper", mujoco_env, g)
-    with pytest.raises(ValueError, match="runs the controllers .* only \(got 'baseline'\)"):
-        resolve_engine("fused", "baseline", torch_env, g)
+    with pytest.raises(ValueError, match="runs the controllers .* only \(got 'direct'\)"):
+        resolve_engine("fused", "direct", torch_env, g)
     assert resolve_engine("auto", "indirect", torch_env, g) == "fused" and resolve_engine("auto", "cgan_z0", torch_env, g) == "fused"
     assert resolve_engine("auto", "indirect", mujoco_env, g) == "compiled"
     faulty = TrackingEnv(dataclasses.replace(env_config(), fault=FaultConfig(kind="actuator", time=0.1)))

@@ -174,7 +174,7 @@ def indirect_plant_steps(p, k0, k1, estimated_first, log_start, plant, accel, ct
     qs, qds = seen_state(io, p, qp, qdp)
     work = estimate_scratch(S, n, pre_p.shape[0], T, ekf.idx.shape[0], adaptor.label.shape[1], net)
     gen_work = refresh_scratch_indirect(gen, lz, n * nc)
-    act, applied, xd, xdd, e, d, phi = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.zeros(n), np.empty(nc)
+    act, applied, xd, xdd, xddd, e, d, phi = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.zeros(n), np.empty(nc)
     C, ff, du, ureg, tau, qdd = np.empty((n, nc)), np.empty(n), np.empty((n, lz)), np.empty(n), np.empty(n), np.empty(n)
     nup, u0p, zp, chp, jhp, zhp = st.nu[p], st.u0[p], st.z[p], st.c_hold[p], st.j_hold[p], st.z_hold[p]
     for k in range(k0, k1):
@@ -184,7 +184,7 @@ def indirect_plant_steps(p, k0, k1, estimated_first, log_start, plant, accel, ct
             estimate_plant(k, qs, ekf, adaptor, net, st, p, params_fn, accel, accel_jacobian, params_jacobian, work)
         if refresh_every > 0 and k % refresh_every == 0:
             refresh_indirect(p, gen, label, st, gen_work)
-        reference_at(plant, p, k, xd, xdd)
+        reference_at(plant, p, k, xd, xdd, xddd)
         for j in range(n):
             e[j] = ctl.l1[j] * (qds[j] - xdd[j]) + ctl.l0[j] * (qs[j] - xd[j])  # eq18
         for c in range(nc):

@@ -122,6 +122,24 @@ class ControlGains(NamedTuple):
     """a feedforward from the held generator (False: RISE alone)"""
     adaptive: bool
     """the critic, replay and adaptor run"""
+    nn_features: bool = False
+    """the RISE-NN baseline's feedforward W^T phi(x_d), its weights in the state"""
+    nn_v: np.ndarray = np.zeros((1, 1))
+    """its fixed input weights V (1 + 3 n, H - 1)"""
+    nn_scale: np.ndarray = np.zeros(1)
+    """the desired state's scale (3 n,): 1, 1 / omega, 1 / omega^2"""
+    nn_rate: float = 0.0
+    """Gamma_w of the output-weight law"""
+    nn_leak: float = 0.0
+    """kappa of its e-modification"""
+    nn_bound: float = 0.0
+    """W_max of its projection (0: none)"""
+    beta_rate: float = 0.0
+    """gamma_beta of RISE's adaptive beta (0: beta fixed)"""
+    beta_col: int = -1
+    """the log's column of beta-hat (-1: not logged)"""
+    table_ff: bool = False
+    """the feedforward is the caller's table (the oracle's inverse dynamics)"""
 
 
 class DirectState(NamedTuple):
@@ -163,6 +181,10 @@ class DirectState(NamedTuple):
     """replay: feature derivatives"""
     rr: np.ndarray
     """replay: rewards"""
+    W: np.ndarray
+    """the RISE-NN baseline's output weights (H, n)"""
+    beta: np.ndarray
+    """RISE's adaptive beta-hat (1,)"""
 
 # columns of one log row (metarl.loop.fused.loop.log_layout): t, x, x_dot, x_d, x_d_dot, u, u_ff, u_reg, e, z, value, reward, delta, lambda_min
 
@@ -276,29 +298,30 @@ def gram(ra, held, Pi):
 
 
 @njit(cache=True, fastmath=FAST, inline="always")
-def reference_at(plant, p, k, xd, xdd):
-    """x_d and x_d_dot of plant p at step k into ``xd``, ``xdd``: the shared table's row, or the plant's coefficients
-    times the TFS kernel's (TrackingEnv._observation's einsum)."""
+def reference_at(plant, p, k, xd, xdd, xddd):
+    """x_d, x_d_dot and x_d_ddot of plant p at step k into ``xd``, ``xdd``, ``xddd``: the shared table's row, or the
+    plant's coefficients times the TFS kernel's (TrackingEnv._observation's einsum)."""
     n = xd.shape[0]
     if plant.ref.shape[0] > 0:
         for j in range(n):
-            xd[j], xdd[j] = plant.ref[k, 0, j], plant.ref[k, 1, j]
+            xd[j], xdd[j], xddd[j] = plant.ref[k, 0, j], plant.ref[k, 1, j], plant.ref[k, 2, j]
         return
     K = plant.phi.shape[2]
     for j in range(n):
-        a, b = 0.0, 0.0
+        a, b, c2 = 0.0, 0.0, 0.0
         for c in range(K):
             a += plant.coeffs[p, j, c] * plant.phi[k, 0, c]
             b += plant.coeffs[p, j, c] * plant.phi[k, 1, c]
-        xd[j], xdd[j] = a, b
+            c2 += plant.coeffs[p, j, c] * plant.phi[k, 2, c]
+        xd[j], xdd[j], xddd[j] = a, b, c2
 
 
 @njit(cache=True, fastmath=FAST)
-def latent_plant_at(k, plant, q, qd, ctl, st, p, z, e, int_s, e0_s, xd, xdd):
+def latent_plant_at(k, plant, q, qd, ctl, st, p, z, e, int_s, e0_s, xd, xdd, xddd):
     """z (l_z,) of plant p at step k from the carried state, without changing it (what the generator is
-    refreshed at), into ``z``; ``e``, ``int_s``, ``e0_s``, ``xd``, ``xdd`` are scratch."""
+    refreshed at), into ``z``; ``e``, ``int_s``, ``e0_s``, ``xd``, ``xdd``, ``xddd`` are scratch."""
     n = q.shape[0]
-    reference_at(plant, p, k, xd, xdd)
+    reference_at(plant, p, k, xd, xdd, xddd)
     for j in range(n):
         e[j] = ctl.l1[j] * (qd[j] - xdd[j]) + ctl.l0[j] * (q[j] - xd[j])
     latent_plant(ctl.z_init[p], e, k == 0, st.w[p], st.integral[p], st.e0[p], ctl.eq414, ctl.bound, z, int_s, e0_s)
@@ -309,9 +332,9 @@ def latent_at(k, plant, q, qd, ctl, st):
     """z (B, l_z) at step k of every plant (:func:`latent_plant_at`) at the (q, q_dot) its controller sees."""
     B, lz, n = st.w.shape
     z = np.empty((B, lz))
-    e, e0_s, int_s, xd, xdd = np.empty(n), np.empty(n), np.empty(lz), np.empty(n), np.empty(n)
+    e, e0_s, int_s, xd, xdd, xddd = np.empty(n), np.empty(n), np.empty(lz), np.empty(n), np.empty(n), np.empty(n)
     for p in range(B):
-        latent_plant_at(k, plant, q[p], qd[p], ctl, st, p, z[p], e, int_s, e0_s, xd, xdd)
+        latent_plant_at(k, plant, q[p], qd[p], ctl, st, p, z[p], e, int_s, e0_s, xd, xdd, xddd)
     return z
 
 
@@ -319,15 +342,15 @@ def latent_at(k, plant, q, qd, ctl, st):
 def refresh_scratch(gen, n, lz, n_out):
     """The scratch arrays of :func:`refresh_plant`."""
     return (np.empty(n), np.empty(lz), np.empty(lz), np.empty(n), np.empty(gen.dims[0], np.float32), np.empty(n_out), np.empty((n_out, lz)),
-            generator_scratch(gen, lz), np.empty(n), np.empty(n))
+            generator_scratch(gen, lz), np.empty(n), np.empty(n), np.empty(n))
 
 
 @njit(cache=True, fastmath=FAST)
 def refresh_plant(k, plant, q, qd, ctl, st, p, gen, label, work):
     """AdaptiveCGANPolicy's refresh of plant p at step k in the kernel: z_k, then Gen(z_k) and dGen/dz(z_k) of
     the generator's input [z_k, label] (float32, as CGAN.generator_input) held in the state."""
-    e, z, int_s, e0_s, h0, out, jac, gen_scratch, xd, xdd = work
-    latent_plant_at(k, plant, q, qd, ctl, st, p, z, e, int_s, e0_s, xd, xdd)
+    e, z, int_s, e0_s, h0, out, jac, gen_scratch, xd, xdd, xddd = work
+    latent_plant_at(k, plant, q, qd, ctl, st, p, z, e, int_s, e0_s, xd, xdd, xddd)
     hold_generator_at(z, p, gen, label, st, h0, out, jac, gen_scratch)
 
 
@@ -395,11 +418,12 @@ def advance_plant(k, plant, qp, qdp, act, finite, pre_p, post_p, law, eps, ratio
 
 
 @njit(cache=True, fastmath=FAST, inline="always")
-def direct_control(k, dt, q, qd, xd, xdd, phi, gains, state, scratch, act, log, r):
+def direct_control(k, dt, q, qd, xd, xdd, phi, gains, state, scratch, act, log, r, ext_ff, kb_now):
     """One control step of one plant (the module chain's order): the filtered error (eq18), z (eq4.14),
     the held generator output (eq16), RISE (eq17) into ``act``; with ``adaptive``, the critic, TD and
     replay (eq4.81, eq3.19, eq3.20, eq4.10, eq4.11) and the adaptor (eq4.12, eq4.13); ``has_ff`` =
-    False: no feedforward (RISE alone). The carried ``state`` is updated in place; row ``r`` of ``log``
+    False: no feedforward from the generator: RISE alone, or (``ext_ff``) the caller's in scratch's u_ff (the
+    baseline's, the oracle's). RISE's beta term is ``kb_now`` (dt beta, beta-hat when it adapts). The carried ``state`` is updated in place; row ``r`` of ``log``
     gets the log entry (the layout of metarl.loop.fused.loop.log_layout; indexed, not viewed: a view per
     step would count references on an array the threads share). Returns whether ``act`` is finite."""
     (l0, l1, z_init, eq414, bound, kp, ki, kb, zero_u0, gamma_t, q_w, r_w, gamma, eta_v, p_size, rec_every, mon_every, residual,
@@ -413,9 +437,9 @@ def direct_control(k, dt, q, qd, xd, xdd, phi, gains, state, scratch, act, log, 
     if has_ff:
         latent_plant(z_init, e, init, wp, intp, e0p, eq414, bound, z, intp, e0p)  # eq4.14
         held_plant(phi, chp, jhp, z, zhp, C, ff, du)  # eq16, first-order hold
-    else:
+    elif not ext_ff:
         ff[:] = 0.0
-    finite = rise_and_log(k, dt, q, qd, xd, xdd, e, ff, has_ff, kp, ki, kb, zero_u0, nup, u0p, act, ureg, log, r)
+    finite = rise_and_log(k, dt, q, qd, xd, xdd, e, ff, has_ff or ext_ff, kp, ki, kb_now, zero_u0, nup, u0p, act, ureg, log, r)
     if not adaptive:  # RISE alone (z 0) or a fixed z (the cgan_* controllers)
         for j in range(lz):
             log[r, 1 + 8 * n + j] = z[j] if has_ff else 0.0
@@ -476,9 +500,56 @@ def plant_state(st, p):
             st.z_hold[p], st.ra[p], st.rg[p], st.rad[p], st.rr[p], st.lam[p], st.count[p])
 
 
+@njit(cache=True, fastmath=FAST, inline="always")
+def nn_output(ctl, xd, xdd, xddd, W, s_in, feats, u):
+    """The baseline's u_nn = W^T phi(x_d) (NNFeedforward.forward): phi = [1, tanh(V^T [1, s])], s = the scaled desired
+    state, into ``u``; the features stay in ``feats`` for the weights' update."""
+    n = xd.shape[0]
+    s_in[0] = 1.0
+    for j in range(n):
+        s_in[1 + j] = xd[j] * ctl.nn_scale[j]
+        s_in[1 + n + j] = xdd[j] * ctl.nn_scale[n + j]
+        s_in[1 + 2 * n + j] = xddd[j] * ctl.nn_scale[2 * n + j]
+    V = ctl.nn_v
+    feats[0] = 1.0
+    for h in range(V.shape[1]):
+        acc = 0.0
+        for i in range(V.shape[0]):
+            acc += s_in[i] * V[i, h]
+        feats[1 + h] = math.tanh(acc)
+    for j in range(n):
+        acc = 0.0
+        for h in range(feats.shape[0]):
+            acc += feats[h] * W[h, j]
+        u[j] = acc
+
+
+@njit(cache=True, fastmath=FAST, inline="always")
+def nn_update(ctl, feats, e, W, dt):
+    """The output-weight law W -= dt Gamma_w (phi e^T + kappa |e| W), then the projection |W_j| <= W_max."""
+    n, H = e.shape[0], feats.shape[0]
+    ne = 0.0
+    for j in range(n):
+        ne += e[j] * e[j]
+    ne = math.sqrt(ne)
+    step = dt * ctl.nn_rate
+    for h in range(H):
+        for j in range(n):
+            W[h, j] = W[h, j] - step * (feats[h] * e[j] + ctl.nn_leak * ne * W[h, j])
+    if ctl.nn_bound > 0:
+        for j in range(n):
+            norm = 0.0
+            for h in range(H):
+                norm += W[h, j] * W[h, j]
+            scale = ctl.nn_bound / max(math.sqrt(norm), ctl.nn_bound)
+            for h in range(H):
+                W[h, j] = W[h, j] * scale
+
+
 @njit(cache=True, fastmath=FAST)
-def plant_steps(p, k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, io, phis, log, status):
-    """Steps k0 .. k1 - 1 of plant ``p`` (see :func:`direct_steps`; ``phis`` (k1 - k0, n_c) the TFS kernel at those steps)."""
+def plant_steps(p, k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, io, ff_table, phis, log, status):
+    """Steps k0 .. k1 - 1 of plant ``p`` (see :func:`direct_steps`; ``phis`` (k1 - k0, n_c) the TFS kernel at those steps;
+    ``ff_table`` (B, L, n) the feedforward of rows k - log_start under ``table_ff``)."""
     n = q.shape[1]
     lz, lc, nc = st.w.shape[1], st.v.shape[1], st.c_hold.shape[2]
     friction = plant.friction
@@ -489,18 +560,37 @@ def plant_steps(p, k0, k1, log_start, plant, accel, ctl, gen, label, refresh_eve
     gains, state = plant_gains(ctl, p), plant_state(st, p)
     scratch = control_scratch(n, lz, lc, nc)
     work = refresh_scratch(gen, n, lz, n * nc)
-    act, applied, xd, xdd, d, phi = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.zeros(n), np.empty(nc)
+    act, applied, xd, xdd, xddd, d, phi = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.zeros(n), np.empty(nc)
     tau, qdd = np.empty(n), np.empty(n)
+    nn, ext = ctl.nn_features, ctl.nn_features or ctl.table_ff
+    e_s, ff_s = scratch[0], scratch[2]  # the step's filtered error and feedforward (direct_control's scratch)
+    Wp, betap = st.W[p], st.beta[p]
+    s_in, feats = np.empty(ctl.nn_v.shape[0]), np.empty(ctl.nn_v.shape[1] + 1)
     for k in range(k0, k1):
         if status[p, 1] != 0:
             break
         if refresh_every > 0 and k % refresh_every == 0:
             refresh_plant(k, plant, qs, qds, ctl, st, p, gen, label, work)
-        reference_at(plant, p, k, xd, xdd)
+        reference_at(plant, p, k, xd, xdd, xddd)
         for c in range(nc):
             phi[c] = phis[k - k0, c]
         r = k - log_start
-        finite = direct_control(k, plant.dt, qs, qds, xd, xdd, phi, gains, state, scratch, act, logp, r)
+        if nn:
+            nn_output(ctl, xd, xdd, xddd, Wp, s_in, feats, ff_s)
+        elif ctl.table_ff:
+            for j in range(n):
+                ff_s[j] = ff_table[p, r, j]
+        kb_now = plant.dt * betap[0] if ctl.beta_rate > 0 else ctl.kb
+        finite = direct_control(k, plant.dt, qs, qds, xd, xdd, phi, gains, state, scratch, act, logp, r, ext, kb_now)
+        if nn:
+            nn_update(ctl, feats, e_s, Wp, plant.dt)
+        if ctl.beta_rate > 0:  # beta_hat_dot = gamma_beta |e|_1, after RISE used beta_hat(t)
+            if ctl.beta_col >= 0:
+                logp[r, ctl.beta_col] = betap[0]
+            acc = 0.0
+            for j in range(n):
+                acc += abs(e_s[j])
+            betap[0] = betap[0] + plant.dt * ctl.beta_rate * acc
         if io.true_col >= 0:
             for j in range(n):
                 logp[r, io.true_col + j] = qp[j]
@@ -519,7 +609,7 @@ def step_phis(k0, k1, dt, omega, n_u, nc):
 
 
 @njit(cache=True, parallel=True)
-def direct_steps(k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, io, log, status):
+def direct_steps(k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, io, ff_table, log, status):
     """Steps k0 .. k1 - 1 of every plant (its tables ``plant``, a :class:`PlantTables`, and compiled dynamics
     ``accel``, :func:`plant_step`) under the direct controller (``ctl``, a :class:`ControlGains`: ``has_ff``,
     ``adaptive``) or RISE alone (neither), in place on q, q_dot and the carried state ``st`` (a :class:`DirectState`), the
@@ -532,15 +622,15 @@ def direct_steps(k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every
     (:func:`direct_steps_serial`: one core)."""
     phis = step_phis(k0, k1, plant.dt, ctl.omega, ctl.n_u, st.c_hold.shape[2])
     for p in prange(q.shape[0]):
-        plant_steps(p, k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, io, phis, log, status)
+        plant_steps(p, k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, io, ff_table, phis, log, status)
 
 
 @njit(cache=True)
-def direct_steps_serial(k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, io, log, status):
+def direct_steps_serial(k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, io, ff_table, log, status):
     """:func:`direct_steps` on one core, for one plant: a parallel region's launch with a cfunc argument costs more than the steps."""
     phis = step_phis(k0, k1, plant.dt, ctl.omega, ctl.n_u, st.c_hold.shape[2])
     for p in range(q.shape[0]):
-        plant_steps(p, k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, io, phis, log, status)
+        plant_steps(p, k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, io, ff_table, phis, log, status)
 
 
 @njit(cache=True)
@@ -557,6 +647,6 @@ def control_step(k, dt, obs, ref, ctl, st, act, log, r):
     bad = -1
     for p in range(B):
         q, qd = obs[p, :n].copy(), obs[p, n : 2 * n].copy()
-        if not direct_control(k, dt, q, qd, xd, xdd, phi, plant_gains(ctl, p), plant_state(st, p), scratch, act[p], log[p], r) and bad < 0:
+        if not direct_control(k, dt, q, qd, xd, xdd, phi, plant_gains(ctl, p), plant_state(st, p), scratch, act[p], log[p], r, False, ctl.kb) and bad < 0:
             bad = p
     return bad

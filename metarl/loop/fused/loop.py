@@ -40,6 +40,8 @@ from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy, CGANPolicy
 from metarl.modules.error import FilteredError
 from metarl.modules.meta_rl import AdaptorUpdate, CriticUpdate, LatentFromAdaptor
+from metarl.modules.oracle import InverseDynamicsFeedforward
+from metarl.modules.rise_nn import NNFeedforward
 from metarl.modules.rise import RISE
 
 ENGINES = ("modules", "compiled", "fused", "auto")  # auto: fused where it applies (see fused_unsupported), else the module chain, compiled for a few plants
@@ -89,13 +91,26 @@ class ControllerConstants:
                                   p_size=int(crit.replay_size), rec_every=int(crit.record_every), mon_every=int(crit.monitor_every),
                                   residual=bool(crit.residual), cols=adapt.columns, eta_w=float(adapt.eta_w), has_ff=True, adaptive=True)
 
+    def with_external_feedforward(self, nn: NNFeedforward | None, rise: RISE, beta_col: int) -> None:
+        """The baseline's RISE-NN feedforward ``nn`` and adaptive beta (its log in column ``beta_col``), or (``nn`` None) the
+        oracle's: the caller's table."""
+        if nn is None:
+            self.gains = self.gains._replace(table_ff=True)
+            return
+        c = nn.cfg
+        self.gains = self.gains._replace(nn_features=True, nn_v=np.ascontiguousarray(nn.V.numpy()), nn_scale=np.ascontiguousarray(nn.scale.numpy()),
+                                         nn_rate=float(c.weight_rate), nn_leak=float(c.leakage), nn_bound=float(c.weight_bound),
+                                         beta_rate=float(rise.cfg.beta_rate), beta_col=beta_col)
+        self.beta0 = float(rise.cfg.beta)
+
     def initial_state(self, batch: int, n: int) -> DirectState:
-        """The carried state, all zeros (as direct_state, rise_state and adaptive_cgan_state start)."""
+        """The carried state, all zeros (as direct_state, rise_state, adaptive_cgan_state and nn_state start; beta-hat at beta)."""
         B, lz, lc, nc, p = batch, self.lz, self.lc, self.nc, max(self.p, 1)
         zeros = lambda *s: np.zeros((B, *s))  # noqa: E731
         return DirectState(nu=zeros(n), u0=zeros(n), v=zeros(lc), a_prev=zeros(lc), b=zeros(lc), M=zeros(lc, lc), lam=zeros(1), count=zeros(1),
                            w=zeros(lz, n), integral=zeros(lz), e0=zeros(n), c_hold=zeros(n, nc), j_hold=zeros(n, nc, lz), z_hold=zeros(lz),
-                           ra=zeros(p, lc), rg=zeros(p, lc), rad=zeros(p, lc), rr=zeros(p))
+                           ra=zeros(p, lc), rg=zeros(p, lc), rad=zeros(p, lc), rr=zeros(p), W=zeros(self.gains.nn_v.shape[1] + 1, n),
+                           beta=np.full((B, 1), getattr(self, "beta0", 0.0)))
 
 
 def label_for(cgan, coeffs: torch.Tensor, omega: float, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -112,6 +127,26 @@ def refresh(cgan, ctl: ControllerConstants, k: int, plant: PlantTables, q: np.nd
     z = latent_at(k, plant, q, qd, ctl.gains, state)
     C, J = cgan.generate_with_jacobian(torch.from_numpy(z), x_coeffs, omega)
     state.c_hold[:], state.j_hold[:], state.z_hold[:] = C.numpy(), J.numpy(), z
+
+
+def inverse_dynamics_table(oracle: InverseDynamicsFeedforward, env: TrackingEnv, plant: PlantTables, start: int, L: int) -> np.ndarray:
+    """(B, L, n) the oracle's feedforward at steps start .. start + L - 1, as the chain computes it from each step's
+    observation: x_d and its derivatives, the true parameters (the payload's from the observation after its step on, one
+    step after the plant's) and the disturbance."""
+    B, n = env.batch_size[0], env.plant.n_dof
+    steps = np.arange(start, start + L)
+    if plant.ref.shape[0] > 0:
+        ref = torch.from_numpy(plant.ref[start : start + L]).expand(B, -1, -1, -1)
+    else:
+        ref = torch.einsum("bnk,lrk->blrn", torch.from_numpy(plant.coeffs), torch.from_numpy(plant.phi[start : start + L]))
+    pre = env.params
+    loaded = torch.from_numpy(steps > plant.load_step) if plant.load_step >= 0 else torch.zeros(L, dtype=torch.bool)
+    params = torch.where(loaded[None, :, None], env.events.loaded(pre)[:, None, :], pre[:, None, :]) if bool(loaded.any()) else pre[:, None, :].expand(-1, L, -1)
+    dist = torch.from_numpy(plant.dist[steps * plant.substeps]).expand(B, -1, -1) if plant.dist.shape[0] else torch.zeros(B, L, n, dtype=torch.float64)
+    flat = lambda x: x.reshape(B * L, x.shape[-1])  # noqa: E731
+    with torch.no_grad():
+        u = oracle(flat(ref[:, :, 0]), flat(ref[:, :, 1]), flat(ref[:, :, 2]), flat(params), flat(dist))
+    return np.ascontiguousarray(u.reshape(B, L, n).numpy())
 
 
 def plant_tables(env: TrackingEnv) -> PlantTables:
@@ -145,8 +180,8 @@ NO_GENERATOR = PackedGenerator(np.zeros(1, np.float32), np.zeros(1, np.float32),
 
 
 FIXED_Z_CONTROLLERS = ("cgan_z0", "cgan_nominal", "cgan_best")  # the CGAN's feedforward at a fixed z
-FUSED_CONTROLLERS = ("rise", "direct_paper", *FIXED_Z_CONTROLLERS, "indirect")  # direct_steps runs RISE alone, the paper's direct controller and a fixed z;
-# indirect_steps (metarl.loop.fused.indirect_loop) the indirect controller
+FUSED_CONTROLLERS = ("rise", "direct_paper", *FIXED_Z_CONTROLLERS, "baseline", "oracle", "oracle_nod", "indirect")  # direct_steps runs RISE alone,
+# the paper's direct controller, a fixed z, the RISE-NN baseline and the oracle; indirect_steps (metarl.loop.fused.indirect_loop) the indirect controller
 ADAPTIVE_KEYS = (keys.FF_U, keys.LATENT_Z, keys.CRITIC_VALUE, keys.CRITIC_REWARD, keys.CRITIC_TD, keys.REPLAY_LAMBDA_MIN)  # not logged by RISE alone
 FIXED_Z_KEYS = (keys.FF_U, keys.LATENT_Z)  # logged by a fixed-z controller (of ADAPTIVE_KEYS)
 
@@ -166,6 +201,7 @@ class FusedDirectLoop:
         self.latent, self.policy = found.get(LatentFromAdaptor), found.get(AdaptiveCGANPolicy)
         self.critic, self.adaptor = found.get(CriticUpdate), found.get(AdaptorUpdate)
         self.fixed = found.get(CGANPolicy)  # a fixed z: its Gen(z) once, held
+        self.nn, self.oracle = found.get(NNFeedforward), found.get(InverseDynamicsFeedforward)  # the baseline's, the oracle's feedforward
         # the refreshes' generator, compiled for a few plants as under engine="compiled"
         self.cgan = CompiledCGAN.of(self.policy.cgan) if self.adaptive else None
 
@@ -181,6 +217,11 @@ class FusedDirectLoop:
         ctl = ControllerConstants(self.error, self.rise, self.latent, self.critic, self.adaptor, fixed.cgan if fixed else cgan, B, float(env.reference.omega),
                                   fixed.z_init.expand(B, -1).numpy() if fixed else None)
         q, qd = env.backend.q.numpy().copy(), env.backend.qd.numpy().copy()
+        layout = log_layout(n, ctl.lz)
+        if self.nn is not None or self.oracle is not None:
+            if self.nn is not None:  # beta-hat's column
+                layout.append(LogColumn(keys.REG_BETA, 1))
+            ctl.with_external_feedforward(self.nn, self.rise, sum(w for _, w in layout) - 1)
         state = ctl.initial_state(B, n)
         if fixed:  # CGANPolicy's Gen(z(0)), held (its Jacobian 0): u_ff = Gen(z(0)) Phi(t) (eq16)
             x_coeffs, omega = label_for(fixed.cgan, env.reference.coeffs, env.reference.omega, B)
@@ -194,14 +235,15 @@ class FusedDirectLoop:
             in_kernel = B < GENERATOR_BELOW  # the compiled generator, as CompiledCGAN chooses: one kernel call per chunk
             if in_kernel:
                 gen, label = generator_record(cgan, x_coeffs, omega)
-        layout, io = with_true_positions(log_layout(n, ctl.lz), env)
+        layout, io = with_true_positions(layout, env)
         width = sum(w for _, w in layout)
-        logged = ADAPTIVE_KEYS if self.adaptive else FIXED_Z_KEYS if fixed else ()
+        logged = ADAPTIVE_KEYS if self.adaptive else FIXED_Z_KEYS if fixed else (keys.FF_U,) if self.nn is not None or self.oracle is not None else ()
         wanted = [key for key in log_keys if any(key == k for k, _ in layout) and (key in logged or key not in ADAPTIVE_KEYS)]
         record = ChunkedLog(wanted, log_every, chunk, on_chunk)
         seen_q, seen_qd = (io.qm, io.vm) if io.sensing else (q, qd)  # what the controller sees (the refreshes' z)
         args = (plant, env.plant.compiled_accel, ctl.gains, gen, label, R if in_kernel else 0, q, qd, state)
         steps = direct_steps if B > 1 else direct_steps_serial  # one plant: no parallel region to launch
+        ff_table = np.zeros((B, 0, n))  # the oracle's feedforward, per chunk
         k = 0
         with closed_loop_run(B, T, desc, progress, partial_log_path, lambda: record) as bar:
             while k < T:
@@ -212,7 +254,9 @@ class FusedDirectLoop:
                         refresh(cgan, ctl, k, plant, seen_q, seen_qd, state, x_coeffs, omega)
                     k1 = start + L if in_kernel else min((k // R + 1) * R, start + L)  # RISE alone: R = T + 1, the chunk
                     io = noise_draws(env, io, k1 - k)
-                    steps(k, k1, start, *args, io, buf, status)
+                    if self.oracle is not None and k == start:  # the chunk's feedforward (RISE and the oracle: one call per chunk)
+                        ff_table = inverse_dynamics_table(self.oracle, env, plant, start, L)
+                    steps(k, k1, start, *args, io, ff_table, buf, status)
                     self._stopped(status, buf, start, k, k1, layout, record, q, qd)
                     bar.update(k1 - k)
                     k = k1
