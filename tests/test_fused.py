@@ -126,7 +126,8 @@ def test_packed_mlp_is_the_torch_mlp_to_float32_rounding():
 def test_fused_indirect_equals_the_module_chain(checkpoint, batch):
     """The EKF, psi_w, the held generator and RISE compiled in one loop against the module chain (its EKF compiled
     with the same analytic Jacobian, its generator the fused loop's below GENERATOR_BELOW plants, torch's above):
-    equal to the float32 rounding of psi_w's MLP, whose torch GEMM sums in another order (the test above)."""
+    equal to the float32 rounding of psi_w's MLP and (at 40 plants) of the generator, whose torch GEMMs sum in
+    another order than the kernel's per-plant passes (the test above; tests/test_direct.py)."""
     from metarl.loop.fused import FusedIndirectLoop, compile_laws
 
     cfg, g = env_config(batch=batch, steps=300, events=EventsConfig(load_time=0.1, disturbance=True)), gains(checkpoint)

@@ -163,7 +163,7 @@ def refresh_scratch_indirect(gen, lz, n_out):
 
 
 @njit(cache=True)
-def indirect_plant_steps(p, k0, k1, estimated_first, log_start, plant, accel, ctl, ekf, adaptor, net, gen, label, refresh_every, q, qd, st, io, phis,
+def indirect_plant_steps(p, k0, k1, log_start, plant, accel, ctl, ekf, adaptor, net, gen, label, refresh_every, q, qd, st, io, phis,
                          params_fn, accel_jacobian, params_jacobian, log, status):
     """Steps k0 .. k1 - 1 of plant ``p`` (see :func:`indirect_steps`)."""
     n = q.shape[1]
@@ -180,9 +180,8 @@ def indirect_plant_steps(p, k0, k1, estimated_first, log_start, plant, accel, ct
     for k in range(k0, k1):
         if status[p, 1] != 0:
             break
-        if not (estimated_first and k == k0):
-            estimate_plant(k, qs, ekf, adaptor, net, st, p, params_fn, accel, accel_jacobian, params_jacobian, work)
-        if refresh_every > 0 and k % refresh_every == 0:
+        estimate_plant(k, qs, ekf, adaptor, net, st, p, params_fn, accel, accel_jacobian, params_jacobian, work)
+        if k % refresh_every == 0:
             refresh_indirect(p, gen, label, st, gen_work)
         reference_at(plant, p, k, xd, xdd, xddd)
         for j in range(n):
@@ -207,39 +206,27 @@ def indirect_plant_steps(p, k0, k1, estimated_first, log_start, plant, accel, ct
 
 
 @njit(cache=True, parallel=True)
-def indirect_steps(k0, k1, estimated_first, log_start, plant, accel, ctl, ekf, adaptor, net, gen, label, refresh_every, q, qd, st, io, params_fn,
+def indirect_steps(k0, k1, log_start, plant, accel, ctl, ekf, adaptor, net, gen, label, refresh_every, q, qd, st, io, params_fn,
                    accel_jacobian, params_jacobian, log, status):
     """Steps k0 .. k1 - 1 of every plant (its tables ``plant``, a PlantTables, and compiled dynamics ``accel``) under the
     indirect controller (RISE's gains and the reference's harmonics in ``ctl``, a ControlGains; the EKF's ``ekf``, an
     :class:`EKFConstants`; the adaptor's ``adaptor``, an :class:`AdaptorNet`), in place on q, q_dot and the carried
-    state ``st`` (an :class:`IndirectState`), the sensor and the actuator between them (``io``, an Instruments); row k - log_start of ``log`` (B, L, W) gets step k's entry. With
-    ``estimated_first`` the EKF and z of step k0 are done already (:func:`indirect_estimates`, before the caller's
-    refresh). With ``refresh_every`` > 0 the held generator output is refreshed here at every multiple of it (the
-    generator ``gen`` on [z_k, ``label``]); with 0 it is the caller's. A plant that leaves the box stops with
+    state ``st`` (an :class:`IndirectState`), the sensor and the actuator between them (``io``, an Instruments); row k - log_start
+    of ``log`` (B, L, W) gets step k's entry. The held generator output is refreshed at every multiple of ``refresh_every``
+    with the compiled generator ``gen`` on [z_k, ``label``] (per plant, so a plant's numbers do not depend on its batch; at
+    the study's 50 plants as fast as torch's GEMMs between kernel calls, and no call per refresh). A plant that leaves the box stops with
     ``status[p]`` = (its step, 1 if the action was not finite else 2). The plants are split over the cores."""
     phis = step_phis(k0, k1, plant.dt, ctl.omega, ctl.n_u, st.c_hold.shape[2])
     for p in prange(q.shape[0]):
-        indirect_plant_steps(p, k0, k1, estimated_first, log_start, plant, accel, ctl, ekf, adaptor, net, gen, label, refresh_every, q, qd, st, io, phis,
+        indirect_plant_steps(p, k0, k1, log_start, plant, accel, ctl, ekf, adaptor, net, gen, label, refresh_every, q, qd, st, io, phis,
                              params_fn, accel_jacobian, params_jacobian, log, status)
 
 
 @njit(cache=True)
-def indirect_steps_serial(k0, k1, estimated_first, log_start, plant, accel, ctl, ekf, adaptor, net, gen, label, refresh_every, q, qd, st, io, params_fn,
+def indirect_steps_serial(k0, k1, log_start, plant, accel, ctl, ekf, adaptor, net, gen, label, refresh_every, q, qd, st, io, params_fn,
                           accel_jacobian, params_jacobian, log, status):
     """:func:`indirect_steps` on one core (one plant: no parallel region to launch)."""
     phis = step_phis(k0, k1, plant.dt, ctl.omega, ctl.n_u, st.c_hold.shape[2])
     for p in range(q.shape[0]):
-        indirect_plant_steps(p, k0, k1, estimated_first, log_start, plant, accel, ctl, ekf, adaptor, net, gen, label, refresh_every, q, qd, st, io, phis,
+        indirect_plant_steps(p, k0, k1, log_start, plant, accel, ctl, ekf, adaptor, net, gen, label, refresh_every, q, qd, st, io, phis,
                              params_fn, accel_jacobian, params_jacobian, log, status)
-
-
-@njit(cache=True, parallel=True)
-def indirect_estimates(k, plant, accel, ekf, adaptor, net, q, st, params_fn, accel_jacobian, params_jacobian, status):
-    """The EKF step and z of step k of every running plant at the positions ``q`` its controller sees (before a refresh
-    by the caller; :func:`indirect_steps` then runs from k with ``estimated_first``)."""
-    B, n = q.shape
-    S, T, K = st.mean.shape[1], st.theta.shape[1], plant.pre.shape[1]
-    for p in prange(B):
-        if status[p, 1] == 0:
-            work = estimate_scratch(S, n, K, T, ekf.idx.shape[0], adaptor.label.shape[1], net)
-            estimate_plant(k, q[p], ekf, adaptor, net, st, p, params_fn, accel, accel_jacobian, params_jacobian, work)

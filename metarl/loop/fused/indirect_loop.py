@@ -5,9 +5,8 @@ adaptor psi_w, the held CGAN feedforward and RISE) on the analytic model of a pl
 its analytic Jacobian cfuncs and ``compiled_kernel_params`` (the manipulator has them; docs/adding_a_plant.md),
 every control step compiled (:func:`metarl.loop.fused.indirect_kernel.indirect_steps`). The modules are built
 first, so every gain and shape is checked as for the chain, and their constants are what the kernel uses. The
-generator is refreshed every ``generator_refresh`` periods: inside the kernel with the compiled generator below
-GENERATOR_BELOW plants, else here with the torch CGAN after the kernel has made the step's estimate
-(:func:`~metarl.loop.fused.indirect_kernel.indirect_estimates`). The log has the module chain's keys and layout;
+generator is refreshed every ``generator_refresh`` periods inside the kernel, with the compiled generator (per plant) at
+every batch size. The log has the module chain's keys and layout;
 tested equal to it to the float32 rounding of the adaptor's MLP (the torch module's GEMM and the kernel sum in
 different orders).
 """
@@ -25,11 +24,11 @@ from metarl import keys
 from metarl.envs import TrackingEnv
 from metarl.envs.compiled_step import friction_constants
 from metarl.loop.controllers import policy_chain
-from metarl.loop.fused.compiled import GENERATOR_BELOW, CompiledCGAN
+from metarl.loop.fused.compiled import CompiledCGAN
 from metarl.loop.fused.generator_kernel import PackedGenerator
-from metarl.loop.fused.indirect_kernel import AdaptorNet, EKFConstants, IndirectState, indirect_estimates, indirect_steps, indirect_steps_serial
+from metarl.loop.fused.indirect_kernel import AdaptorNet, EKFConstants, IndirectState, indirect_steps, indirect_steps_serial
 from metarl.loop.fused.instruments import noise_draws
-from metarl.loop.fused.loop import (NO_GENERATOR, ControllerConstants, FusedDirectLoop, LogColumn, fused_unsupported, generator_record, label_for, log_columns,
+from metarl.loop.fused.loop import (ControllerConstants, FusedDirectLoop, LogColumn, fused_unsupported, generator_record, label_for, log_columns,
                                    log_layout, plant_tables, with_true_positions)
 from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy
@@ -111,34 +110,24 @@ class FusedIndirectLoop(FusedDirectLoop):
                               c_hold=zeros(n, nc), j_hold=zeros(n, nc, lz), z_hold=zeros(lz))
         q, qd = env.backend.q.numpy().copy(), env.backend.qd.numpy().copy()
         status = np.zeros((B, 2), dtype=np.int64)
-        in_kernel = B < GENERATOR_BELOW  # the compiled generator, as CompiledCGAN chooses: one kernel call per chunk
-        gen, label = generator_record(cgan, x_coeffs, omega) if in_kernel else (NO_GENERATOR, np.zeros((B, 1), np.float32))
+        gen, label = generator_record(cgan, x_coeffs, omega)  # the compiled generator in the kernel at every batch size
         layout, io = with_true_positions(indirect_layout(n, lz, n_params), env)
         width = sum(w for _, w in layout)
         wanted = [key for key in log_keys if any(key == k for k, _ in layout)]
         record = ChunkedLog(wanted, log_every, chunk, on_chunk)
-        seen_q = io.qm if io.sensing else q  # the positions the EKF measures
         cfuncs = (plant_model.compiled_kernel_params, plant_model.compiled_accel_jacobian, plant_model.compiled_kernel_params_jacobian)
         steps = indirect_steps if B > 1 else indirect_steps_serial  # one plant: no parallel region to launch
         k = 0
         with closed_loop_run(B, T, desc, progress, partial_log_path, lambda: record) as bar:
             while k < T:
                 start, L = k, min(chunk, T - k)
+                k1 = start + L
                 buf = np.empty((B, L, width))
-                while k < start + L:
-                    estimated = not in_kernel and k % R == 0
-                    if estimated:  # the step's estimate first, then the torch generator at its z
-                        indirect_estimates(k, plant, plant_model.compiled_accel, ekf, adaptor, net, seen_q, state, *cfuncs, status)
-                        with torch.no_grad():
-                            C, J = cgan.generate_with_jacobian(torch.from_numpy(state.z.copy()), x_coeffs, omega)
-                        state.c_hold[:], state.j_hold[:], state.z_hold[:] = C.numpy(), J.numpy(), state.z
-                    k1 = start + L if in_kernel else min((k // R + 1) * R, start + L)
-                    io = noise_draws(env, io, k1 - k)
-                    steps(k, k1, estimated, start, plant, plant_model.compiled_accel, ctl.gains, ekf, adaptor, net, gen, label, R if in_kernel else 0,
-                          q, qd, state, io, *cfuncs, buf, status)
-                    self._stopped(status, buf, start, k, k1, layout, record, q, qd)
-                    bar.update(k1 - k)
-                    k = k1
+                io = noise_draws(env, io, L)
+                steps(k, k1, start, plant, plant_model.compiled_accel, ctl.gains, ekf, adaptor, net, gen, label, R, q, qd, state, io, *cfuncs, buf, status)
+                self._stopped(status, buf, start, k, k1, layout, record, q, qd)
+                bar.update(k1 - k)
+                k = k1
                 record.add_chunk(log_columns(buf, layout, wanted))
         return record.result()
 
