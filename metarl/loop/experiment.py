@@ -211,7 +211,8 @@ def run_jobs(jobs: list[dict], workers: int) -> list[dict]:
         return [f.result() for f in futures]
 
 
-RUN_COST = {"indirect": 3.0, "direct_paper": 1.3, "direct": 1.6, "direct_nominal": 1.6, "cgan_best": 1.2, "rise": 0.5}  # a closed loop's cost relative to the oracle's (measured, B = 21 and 50): the slow ones start first
+RUN_COST = {"direct": 4.8, "direct_nominal": 4.8, "indirect": 2.6, "direct_paper": 1.6, "cgan_best": 1.2, "cgan_z0": 0.8, "cgan_nominal": 0.8,
+            "baseline": 0.25, "oracle": 0.2, "oracle_nod": 0.2, "rise": 0.15}  # a closed loop's cost in ~10 s units (measured: 50 plants, 40 s, one thread, fused where it runs): the slow ones start first
 
 
 def run_closed_loops(jobs: list[dict], workers: int) -> list[dict]:
