@@ -158,9 +158,10 @@ def run_study(jobs: list[Job], out: Path, workers: int = 2, launcher: str = "loc
             raise ValueError(f"{job.controller} on {job.scenario} copies {job.same_as}, which the study does not run")
     todo = [job for job, key in zip(jobs, keys) if key not in done and job.same_as is None]
     todo.sort(key=lambda job: -RUN_COST.get(job.controller, 1.0))  # the slowest first: no worker idles at the end while one runs a long job
-    if done & set(keys):
-        log.info("resuming: %d of %d jobs already done under %s", len(jobs) - len(todo), len(jobs), rows_dir)
-    bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="benchmark jobs", disable=not progress)
+    already = sum(key in done for key in keys)  # the copies among them too: a copy not yet written counts when it is
+    if already:
+        log.info("resuming: %d of %d jobs already done under %s", already, len(jobs), rows_dir)
+    bar = tqdm(total=len(jobs), initial=already, desc="benchmark jobs", disable=not progress)
 
     def finished(job: Job, rows: list[dict]) -> None:
         write_json(rows, rows_dir / f"{job.key}.json")
