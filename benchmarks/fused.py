@@ -65,6 +65,29 @@ def controller_rate(name: str, batch: int, steps: int, repeats: int = 3) -> floa
     return median_rate(lambda: loop.run(progress=False), batch * steps, repeats)
 
 
+def controllers_section() -> None:
+    """Every paper controller's fused rate at B = 64 and 1024 into the "fused_controllers" section of BENCHMARKS.md."""
+    rates = {(name, batch): controller_rate(name, batch, 4000 if batch == 64 else 1000) for name in PAPER_CONTROLLERS for batch in (64, 1024)}
+    raw = raw_mujoco_rate(200_000)
+    lines = ["## Every paper controller, fused", "",
+             f"Measured by `python benchmarks/fused.py --controllers` on {platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
+             f"{time.strftime('%Y-%m-%d %H:%M')}; raw MuJoCo `mj_step` {raw:,.0f} steps/s in the same run. `metarl.loop.fused.fused_loop` of each "
+             "(`engine=auto` picks it on the analytic model): Table 3's gains, the recipe's CGAN and indirect adaptor, plants within "
+             "+-50 %, the payload at half time, 4 s at B = 64 and 1 s at B = 1024, the log of every step; the kernels on numba's "
+             f"{os.cpu_count()} threads (a study's worker runs one); the median of three runs after a warm-up.", "",
+             "| controller | B | plant-steps/s | target | vs target |", "|---|---|---|---|---|"]
+    headline = []
+    for (name, batch), rate in rates.items():
+        judged = verdict(rate, CONTROLLER_TARGET[0])
+        lines.append(f"| {name} | {batch} | {rate:,.0f} | {CONTROLLER_TARGET[1]} | {judged} |")
+        headline.append({"what": f"{name} closed loop, fused, B = {batch}", "measured": f"{rate:,.0f} plant-steps/s", "target": CONTROLLER_TARGET[1],
+                         "verdict": judged})
+    text = "\n".join(lines) + "\n"
+    print(text)
+    write_section("fused_controllers", text)
+    record_headline("fused_controllers", headline)
+
+
 def split(batch: int, steps: int) -> dict:
     """ms per control step of a B-plant run in the compiled steps, the generator refreshes and the rest."""
     loop = fused_loop_for(batch, steps)
@@ -109,8 +132,12 @@ def refresh_study(refreshes, plants: int, t_final: float) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer steps and plants; print, do not write BENCHMARKS.md")
+    parser.add_argument("--controllers", action="store_true", help="only every paper controller's rate (the \"fused_controllers\" section)")
     args = parser.parse_args()
     torch.set_num_threads(2)
+    if args.controllers:
+        controllers_section()
+        return
     scale = 0.2 if args.quick else 1.0
     rows = []
     for batch in (1, 64, 1024):
@@ -118,10 +145,6 @@ def main() -> None:
         chain = closed_loop_rate("torch", batch, max(int(CHAIN_STEPS[batch] * scale), 20), controller="direct_paper")
         rows.append((batch, rate, chain))
         print(f"fused B={batch}: {rate:,.0f} plant-steps/s (module chain {chain:,.0f})", flush=True)
-    per_controller = {(name, batch): controller_rate(name, batch, int((4000 if batch == 64 else 1000) * scale))
-                      for name in PAPER_CONTROLLERS for batch in (64, 1024)}
-    for (name, batch), rate in per_controller.items():
-        print(f"{name} fused B={batch}: {rate:,.0f} plant-steps/s", flush=True)
     parts = split(1024, int(STEPS[1024] * scale))
     refreshes = (1, 10, 20, 50)
     rates = {r: fused_rate(1024, int(STEPS[1024] * scale), r) for r in refreshes}
@@ -149,16 +172,6 @@ def main() -> None:
         if target is not None:
             headline.append({"what": f"direct closed loop, fused engine (torch backend), B = {batch}",
                              "measured": f"{rate:,.0f} plant-steps/s ({episode:.1f} s per 40 s episode)", "target": wording, "verdict": judged})
-    lines += ["", "### Every paper controller, fused", "",
-              "`metarl.loop.fused.fused_loop` of each (`engine=auto` picks it on the analytic model): Table 3's gains, the recipe's "
-              "CGAN and indirect adaptor, the payload at half time, 4 s at B = 64 and 1 s at B = 1024, the log of every step; the "
-              "kernels on numba's threads (the study's workers run one each).", "",
-              "| controller | B | plant-steps/s | target | vs target |", "|---|---|---|---|---|"]
-    for (name, batch), rate in per_controller.items():
-        judged = verdict(rate, CONTROLLER_TARGET[0])
-        lines.append(f"| {name} | {batch} | {rate:,.0f} | {CONTROLLER_TARGET[1]} | {judged} |")
-        headline.append({"what": f"{name} closed loop, fused, B = {batch}", "measured": f"{rate:,.0f} plant-steps/s", "target": CONTROLLER_TARGET[1],
-                         "verdict": judged})
     total = sum(parts.values())
     lines += ["", f"A B = 1024 step ({total:.2f} ms, {1024 / total * 1e3:,.0f} plant-steps/s in this run), split:", "",
               "| part | ms per control step | share |", "|---|---|---|"]

@@ -35,16 +35,18 @@ def test_the_error_crosses_a_process_pool_intact():
 @pytest.mark.parametrize("engine", ["modules", "fused"])
 def test_a_population_holds_the_diverging_plants_and_runs_the_others_on(engine):
     # rise with a velocity box some plants leave: they are marked at the time their |x_dot| first crosses it (read
-    # off a run in the full box), and the plants that stay have exactly the metrics of that run
+    # off a run in the full box), and the plants that stay have exactly the metrics of that run (an RMS window past the
+    # first divergence included: the held plants' samples count in it, or the window would be dropped for every plant)
     base = dict(backend="torch", batch_size=6, t_final=1.5, uncertainty_pct=50.0, seed=4)
-    free_log, free = run_controller("rise", TrackingEnvConfig(**base), ControllersConfig(), MetricsConfig(rms_windows=[]), progress=False, engine="modules")
+    free_log, free = run_controller("rise", TrackingEnvConfig(**base), ControllersConfig(), MetricsConfig(rms_windows=[[1.0, 1.5]]), progress=False,
+                                    engine="modules")
     speed = free_log["x_dot"].abs().amax(-1)  # (B, T): the state logged at the start of each period
     peaks = speed.amax(-1).sort().values
     vmax = float(0.5 * (peaks[2] + peaks[3]))  # half the plants cross it, none within rounding of it (a median would be one plant's peak)
     boxed_log, boxed = run_controller("rise", TrackingEnvConfig(**base, max_velocity=vmax, on_divergence="hold"), ControllersConfig(),
-                                      MetricsConfig(rms_windows=[]), progress=False, engine=engine)
+                                      MetricsConfig(rms_windows=[[1.0, 1.5]]), progress=False, engine=engine)
     gone = torch.isfinite(boxed[DIVERGED])
-    assert 0 < int(gone.sum()) < 6
+    assert 0 < int(gone.sum()) < 6 and "rms_1_1.5" in boxed
     t = free_log["t"][0, :, 0]
     for p in range(6):
         crossed = (speed[p] > vmax).nonzero()

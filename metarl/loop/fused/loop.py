@@ -273,7 +273,8 @@ class FusedDirectLoop:
 
     def _hold(self, status, buf, start, k, k1, q, qd) -> None:
         """on_divergence="hold": mark each plant that stopped (the env's diverged_at and divergence, as the
-        env does) and write NaN into its log rows after the failing step (a stopped plant's rows are not written)."""
+        env does) and write NaN into its log rows after the failing step (a stopped plant's rows are not written), their
+        time column kept: the metrics' windows (rms_<t0>_<t1>) count the held plant's samples, as the env's log has them."""
         env, n = self.env, q.shape[1]
         for p in np.flatnonzero(status[:, 1]):
             kd = int(status[p, 0])
@@ -283,7 +284,9 @@ class FusedDirectLoop:
                 env.divergence[int(p)] = {"t": t, "what": what, "x": q[p].tolist(), "x_dot": qd[p].tolist(),
                                           "u": buf[p, kd - start, 1 + 4 * n : 1 + 5 * n].tolist() if kd >= start else []}
                 env.diverged_at[p] = t
-            buf[p, max(kd + 1, k) - start : k1 - start] = np.nan
+            a, b = max(kd + 1, k), k1
+            buf[p, a - start : b - start] = np.nan
+            buf[p, a - start : b - start, 0] = np.arange(a, b) * env.dt  # the time column (log_layout's first), as the kernel writes it
 
     def _diverged(self, status, buf, start, layout, record, q, qd) -> None:
         """Keep the log up to the first failing step (its entry holds the control that diverged) and
