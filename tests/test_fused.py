@@ -134,9 +134,14 @@ def test_fused_indirect_equals_the_module_chain(checkpoint, batch):
     loop, policy = make_closed_loop("indirect", TrackingEnv(cfg), g)
     chain = run_closed_loop(loop, compile_laws(policy, batch), progress=False, log_every=3, chunk=64)
     fused = FusedIndirectLoop(TrackingEnv(cfg), g).run(progress=False, log_every=3, chunk=64)
-    assert set(chain.keys(True, True)) == set(fused.keys(True, True))
     theta = fused.get(("ekf", "theta"))
     assert float((theta[:, -1] - theta[:, 0]).abs().max()) > 1e-2  # the EKF moved its estimate
+    assert_close_to_float32_rounding(chain, fused)
+
+
+def assert_close_to_float32_rounding(chain, fused):
+    """Every logged quantity of the two within 2e-5 of its scale (the indirect loop's float32 MLPs summed in other orders)."""
+    assert set(chain.keys(True, True)) == set(fused.keys(True, True))
     for key in chain.keys(True, True):
         x, y = chain.get(key), fused.get(key)
         torch.testing.assert_close(y, x, rtol=0, atol=2e-5 * float(x.abs().max()) + 1e-12, msg=lambda m: f"{key}: {m}")
@@ -188,10 +193,8 @@ def test_fused_indirect_with_sensor_actuator_and_a_reference_per_plant_equals_th
     loop, policy = make_closed_loop("indirect", TrackingEnv(cfg), g)
     chain = run_closed_loop(loop, compile_laws(policy, 2), progress=False, log_every=3, chunk=64)
     fused = FusedIndirectLoop(TrackingEnv(cfg), g).run(progress=False, log_every=3, chunk=64)
-    assert set(chain.keys(True, True)) == set(fused.keys(True, True)) and ("plant", "x") in fused.keys(True, True)
-    for key in chain.keys(True, True):
-        x, y = chain.get(key), fused.get(key)
-        torch.testing.assert_close(y, x, rtol=0, atol=2e-5 * float(x.abs().max()) + 1e-12, msg=lambda m: f"{key}: {m}")
+    assert ("plant", "x") in fused.keys(True, True)
+    assert_close_to_float32_rounding(chain, fused)
 
 
 def test_fused_plants_adapt_as_each_alone(checkpoint):
