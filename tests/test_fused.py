@@ -147,16 +147,21 @@ def assert_close_to_float32_rounding(chain, fused):
         torch.testing.assert_close(y, x, rtol=0, atol=2e-5 * float(x.abs().max()) + 1e-12, msg=lambda m: f"{key}: {m}")
 
 
+def batch_and_each_alone(loop, cfg, g):
+    """(plant i, its log in the batch's run, its log run alone) of ``loop`` (a fused loop class) on each plant of ``cfg``."""
+    both = loop(TrackingEnv(cfg), g).run(progress=False)
+    params = TrackingEnv(cfg).base_params
+    for i in range(cfg.batch_size):
+        env = TrackingEnv(dataclasses.replace(cfg, batch_size=1))
+        env.set_params(params[i : i + 1])
+        yield i, both, loop(env, g).run(progress=False)
+
+
 def test_fused_indirect_plants_as_each_alone(checkpoint):
     from metarl.loop.fused import FusedIndirectLoop
 
     cfg, g = env_config(batch=2, steps=200, events=EventsConfig(load_time=0.1)), gains(checkpoint)
-    both = FusedIndirectLoop(TrackingEnv(cfg), g).run(progress=False)
-    params = TrackingEnv(cfg).base_params
-    for i in range(2):
-        env = TrackingEnv(dataclasses.replace(cfg, batch_size=1))
-        env.set_params(params[i : i + 1])
-        alone = FusedIndirectLoop(env, g).run(progress=False)
+    for i, both, alone in batch_and_each_alone(FusedIndirectLoop, cfg, g):
         for key in (("latent", "z"), "action", "x", ("ekf", "theta")):
             torch.testing.assert_close(both[key][i], alone[key][0], rtol=0, atol=0)
 
@@ -199,12 +204,7 @@ def test_fused_indirect_with_sensor_actuator_and_a_reference_per_plant_equals_th
 
 def test_fused_plants_adapt_as_each_alone(checkpoint):
     cfg, g = env_config(batch=2, steps=300, events=EventsConfig(load_time=0.1)), gains(checkpoint)
-    both = FusedDirectLoop(TrackingEnv(cfg), g).run(progress=False)
-    params = TrackingEnv(cfg).base_params
-    for i in range(2):
-        env = TrackingEnv(dataclasses.replace(cfg, batch_size=1))
-        env.set_params(params[i : i + 1])
-        alone = FusedDirectLoop(env, g).run(progress=False)
+    for i, both, alone in batch_and_each_alone(FusedDirectLoop, cfg, g):
         for key in (("latent", "z"), "action", "x", ("critic", "td_error")):
             # equal to the bit: below GENERATOR_BELOW plants each plant's refresh is its own compiled pass, in the kernel
             torch.testing.assert_close(both[key][i], alone[key][0], rtol=0, atol=0)

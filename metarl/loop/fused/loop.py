@@ -70,6 +70,7 @@ class ControllerConstants:
     def __init__(self, error: FilteredError, rise: RISE, latent: LatentFromAdaptor | None, critic: CriticUpdate | None,
                  adaptor: AdaptorUpdate | None, cgan, batch: int, omega: float, fixed_z: np.ndarray | None = None):
         n = error.lambda0.shape[0]
+        self.beta0 = 0.0  # beta-hat(0) of an adaptive beta (with_external_feedforward)
         err, ris = error.kernel_constants(), rise.kernel_constants()
         rise_gains = dict(kp=float(ris.kp), ki=float(ris.ki), kb=float(ris.kb), zero_u0=bool(ris.zero_initial_control))
         if fixed_z is not None:  # a fixed z (cgan_*): the held Gen(z) from the start, no adaptor (w = 0: z = z(0))
@@ -110,7 +111,7 @@ class ControllerConstants:
         return DirectState(nu=zeros(n), u0=zeros(n), v=zeros(lc), a_prev=zeros(lc), b=zeros(lc), M=zeros(lc, lc), lam=zeros(1), count=zeros(1),
                            w=zeros(lz, n), integral=zeros(lz), e0=zeros(n), c_hold=zeros(n, nc), j_hold=zeros(n, nc, lz), z_hold=zeros(lz),
                            ra=zeros(p, lc), rg=zeros(p, lc), rad=zeros(p, lc), rr=zeros(p), W=zeros(self.gains.nn_v.shape[1] + 1, n),
-                           beta=np.full((B, 1), getattr(self, "beta0", 0.0)))
+                           beta=np.full((B, 1), self.beta0))
 
 
 def label_for(cgan, coeffs: torch.Tensor, omega: float, batch: int) -> tuple[torch.Tensor, torch.Tensor]:
