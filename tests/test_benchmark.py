@@ -236,3 +236,20 @@ def _alive(pid: int) -> bool:
     except (FileNotFoundError, ProcessLookupError):
         return False
     return state != "Z"  # a zombie has stopped
+
+
+def test_the_best_latents_are_searched_once_per_batch_and_give_the_uncached_rows(scenario_dir, tmp_path, checkpoint):
+    """Every latent controller of a scenario measures its Gen(z) errors against the same best latents: the study finds
+    them once per plant batch (cached in <out>/targets) and its rows equal those of each job alone, uncached."""
+    from metarl.benchmark.study import run_job
+
+    cfg = _study(scenario_dir, tmp_path / "out", controllers=["cgan_z0", "cgan_nominal"], gains=ControllersConfig(cgan_checkpoint=str(checkpoint)))
+    jobs, _, out = plan_study(cfg)
+    rows = run_study(jobs, out, workers=1, progress=False)
+    assert len(list((out / "targets").glob("*.pt"))) == 2  # the two batches (plants 0-1, 2), not one per controller
+    alone = [row for job in jobs for row in run_job(job)]
+    assert [job.targets_dir for job in jobs] == [None] * len(jobs)
+    for a, b in zip(rows, alone):
+        errors = [k for k in a if k.startswith("gen_err")]
+        assert errors and all(a[k] == b[k] for k in errors)
+        assert a["gen_err_ratio_5"] != a["gen_err_5"]  # measured against the best latent's error, not 1

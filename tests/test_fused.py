@@ -247,10 +247,11 @@ def test_engine_choice_and_unsupported_loops(checkpoint):
     assert resolve_engine("auto", "direct_paper", TrackingEnv(dataclasses.replace(env_config(), backend="compiled")), g) == "fused"  # the same model
     assert resolve_engine("auto", "direct_paper", mujoco_env, g) == "compiled"  # the module chain, its laws compiled for a few plants
     assert resolve_engine("auto", "baseline", torch_env, g) == "fused"
-    assert resolve_engine("auto", "direct", torch_env, g) == "compiled"  # the windowed latent law runs in the module chain only
+    assert resolve_engine("auto", "direct", torch_env, g) == "fused"  # the windowed latent law: its blocks fused (FusedLatentLoop)
     assert resolve_engine("auto", "direct_paper", torch_env, g, replay_history=True) == "compiled"
     many = TrackingEnv(dataclasses.replace(env_config(), batch_size=COMPILED_BELOW))
-    assert resolve_engine("auto", "direct", many, g) == "compiled"  # each law where its compiled form wins at this size:
+    assert resolve_engine("auto", "direct", many, g) == "fused"
+    # on the MuJoCo model the module chain, each law where its compiled form wins at this size:
     from metarl.loop.controllers import make_closed_loop as build
     from metarl.loop.fused import compile_laws
     from metarl.loop.fused.compiled import CompiledEKF
@@ -271,8 +272,10 @@ def test_engine_choice_and_unsupported_loops(checkpoint):
         resolve_engine("jit", "direct_paper", torch_env, g)
     with pytest.raises(ValueError, match="backend torch or compiled"):
         resolve_engine("fused", "direct_paper", mujoco_env, g)
-    with pytest.raises(ValueError, match="runs the controllers .* only \(got 'direct'\)"):
-        resolve_engine("fused", "direct", torch_env, g)
+    with pytest.raises(ValueError, match="runs the controllers .* only \(got 'advantage'\)"):
+        resolve_engine("fused", "advantage", torch_env, g)
+    with pytest.raises(ValueError, match="a fused loop of its own"):
+        FusedDirectLoop(torch_env, g, "direct")
     assert resolve_engine("auto", "indirect", torch_env, g) == "fused" and resolve_engine("auto", "cgan_z0", torch_env, g) == "fused"
     assert resolve_engine("auto", "indirect", mujoco_env, g) == "compiled"
     faulty = TrackingEnv(dataclasses.replace(env_config(), fault=FaultConfig(kind="actuator", time=0.1)))
@@ -322,3 +325,51 @@ def test_smallest_eigenvalue_against_lapack():
         assert abs(ours - exact[0]) <= n * 2.2e-16 * np.abs(exact).max(), (kind, ours, exact[0])
     assert sym_lambda_min(np.zeros((n, n)), d, e) == 0.0
     assert sym_lambda_min(np.array([[3.0]]), d, e) == 3.0
+
+
+def latent_gains(path, law="realized"):
+    """The windowed latent law on a one-period window from 1 s: updates within a short run (the paper's 2 s start and
+    2-period window need 4 s)."""
+    from metarl.modules.latent_window import LatentAdaptationConfig
+
+    return dataclasses.replace(gains(path), direct=LatentAdaptationConfig(law=law, start=1.0, window_periods=1.0), generator_refresh=7)
+
+
+@pytest.mark.parametrize("law,batch", [("realized", 2), ("fel", 2), ("advantage", 2), ("composite", 2), ("realized", 40)])
+def test_fused_latent_loop_equals_the_module_chain(checkpoint, law, batch):
+    """direct (the windowed latent law): the blocks' steps in the kernel, each block's update by the module's close_block on
+    sums of the kernel's log, the refreshes where z changed; a refresh period (7) that does not divide the block (100),
+    so the first-order hold between a change and the next refresh is exercised."""
+    from metarl.loop.fused import FusedLatentLoop
+
+    cfg = env_config(batch=batch, steps=1500, events=EventsConfig(load_time=1.2, disturbance=True))
+    g = latent_gains(checkpoint, law)
+    build = torch_chain if batch < 32 else make_closed_loop
+    chain = run_closed_loop(*build("direct", TrackingEnv(cfg), g), progress=False, log_every=3, chunk=64)
+    fused = FusedLatentLoop(TrackingEnv(cfg), g).run(progress=False, log_every=3, chunk=64)
+    updates = fused.get(("adapt", "updates"))[:, -1, 0]
+    assert float(updates.min()) >= 4  # z stepped at the blocks from 1 s
+    assert float(fused.get(("latent", "z")).abs().max()) > 1e-3
+    assert_logs_equal(chain, fused)
+
+
+def test_fused_latent_loop_with_sensor_actuator_and_a_reference_per_plant_equals_the_chain(checkpoint):
+    from metarl.loop.fused import FusedLatentLoop
+
+    cfg = dataclasses.replace(instruments_env(2), t_final=1.4)
+    g = latent_gains(checkpoint)
+    chain = run_closed_loop(*torch_chain("direct", TrackingEnv(cfg), g), progress=False, log_every=3, chunk=64)
+    fused = FusedLatentLoop(TrackingEnv(cfg), g).run(progress=False, log_every=3, chunk=64)
+    assert float(fused.get(("adapt", "updates"))[:, -1].min()) >= 3 and ("plant", "x") in fused.keys(True, True)
+    assert_logs_equal(chain, fused)
+
+
+def test_fused_latent_plants_adapt_as_each_alone(checkpoint):
+    from metarl.loop.fused import FusedLatentLoop
+
+    cfg, g = env_config(batch=2, steps=1300), latent_gains(checkpoint)
+    for i, both, alone in batch_and_each_alone(FusedLatentLoop, cfg, g):
+        for key in (("latent", "z"), "action", "x", ("adapt", "residual")):
+            # to rounding: the block updates' batched solves and contractions (torch) sum a batch of 2 and of 1 in other orders
+            torch.testing.assert_close(both[key][i], alone[key][0], rtol=1e-12, atol=1e-14)
+        assert float((both[("latent", "z")][1 - i] - alone[("latent", "z")][0]).abs().max()) > 1e-6  # and the plants adapt differently

@@ -34,7 +34,8 @@ class LatentTargets:
     """The true coefficients and the best z of every plant of ``env`` before and (with a payload
     step of ``load_frac`` on ``events.load_param`` at ``load_time``) after the step."""
 
-    def __init__(self, env: TrackingEnv, cgan):
+    def __init__(self, env: TrackingEnv, cgan, best: list[tuple[torch.Tensor, torch.Tensor]] | None = None):
+        """``best``: the best (z, error) of each phase when already found (:meth:`best_of_phases` of the same env and CGAN)."""
         self.cgan, self.env = cgan, env
         B = env.batch_size[0]
         self.label = pad_harmonics(env.reference.coeffs, cgan.n_x).expand(B, -1, -1)
@@ -44,7 +45,15 @@ class LatentTargets:
         if self.load_time is not None:
             params.append(env.events.loaded(env.base_params))
         self.coeffs = [true_coefficients(env, p, cgan.n_u) for p in params]
-        self.best = [best_latent(cgan, self.label, self.omega, c) for c in self.coeffs]  # [(z (B, l_z), error (B,))]
+        if best is None:
+            best = [best_latent(cgan, self.label, self.omega, c) for c in self.coeffs]
+        if len(best) != len(self.coeffs) or any(z.shape != (B, cgan.cfg.latent_dim) or err.shape != (B,) for z, err in best):
+            raise ValueError(f"best must hold a (z ({B}, {cgan.cfg.latent_dim}), error ({B},)) pair per phase ({len(self.coeffs)})")
+        self.best = best  # [(z (B, l_z), error (B,))]
+
+    def best_of_phases(self) -> dict:
+        """The best latents and their errors per phase, {"z": [...], "error": [...]}: what a cache keeps of these targets."""
+        return {"z": [z for z, _ in self.best], "error": [err for _, err in self.best]}
 
     def phase(self, t: float) -> int:
         """0 before the payload step, 1 after it."""

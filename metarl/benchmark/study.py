@@ -7,7 +7,9 @@ errors and the settle time; a plant that left the box has ``failed`` set, with t
 Each finished job's rows are written atomically to ``<out>/rows/<key>.json``, the key a hash of everything that sets
 its numbers (the scenario's settings, the controller, its gains, the CGAN, the plants), so a study started again after
 a kill runs only the jobs without a file and ends with every row exactly once and the same numbers (each plant is the
-same whatever batch it runs in: ``TrackingEnvConfig.population``/``first_plant``).
+same whatever batch it runs in: ``TrackingEnvConfig.population``/``first_plant``). The best latents the Gen(z) errors
+measure against (a search per plant, the same for every latent controller of a scenario) are found once per scenario and
+batch and cached in ``<out>/targets``.
 
 eta and the oracle's hold are per plant across controllers, so they are formed by :mod:`metarl.benchmark.leaderboard`
 from the rows, not by the jobs.
@@ -33,6 +35,7 @@ from metarl.analysis.sweeps import config_record
 from metarl.benchmark.scenarios import ScenarioConfig, scenario_env_config
 from metarl.data.steady_state import TrajectoryRanges
 from metarl.envs import TrackingEnv
+from metarl.io import BrokenArtefact, atomic_save, cached, load_artefact
 from metarl.loop.controllers import ControllersConfig, cgan_controllers
 from metarl.loop.experiment import DIVERGED, RUN_COST, run_controller
 
@@ -62,6 +65,8 @@ class Job:
     """the controller's registry entry when it is not built in (a worker process registers it before the run)"""
     same_as: str | None = None
     """a controller whose closed loop this one's equals exactly here (the oracle and oracle_nod without a disturbance): its rows, renamed, not a second run"""
+    targets_dir: str | None = None
+    """where the Gen(z) errors' best latents are cached, per scenario and plant batch (the study's ``targets`` folder; None: not cached)"""
 
     @property
     def key(self) -> str:
@@ -69,14 +74,25 @@ class Job:
         record = {"v": ROW_VERSION, "scenario": dataclasses.asdict(self.settings), "controller": self.controller, "same_as": self.same_as, "gains": config_record(self.gains),
                   "plants": [self.population, self.seed, self.first, self.n], "ranges": dataclasses.asdict(self.ranges),
                   "metrics": dataclasses.asdict(self.metrics), "backend": self.backend}
-        cgan = self.gains.cgan_checkpoint
-        if cgan is not None and Path(cgan).is_file():  # the checkpoint's bytes, not its path: a retrained CGAN is another study
-            record["cgan"] = _file_digest(str(Path(cgan).resolve()), Path(cgan).stat().st_mtime_ns)
+        digest = _checkpoint_digest(self.gains.cgan_checkpoint)
+        if digest is not None:  # the checkpoint's bytes, not its path: a retrained CGAN is another study
+            record["cgan"] = digest
         text = json.dumps(record, sort_keys=True, default=str)
         return f"{self.scenario}__{self.controller}__{self.first:05d}_{self.n}__" + hashlib.sha256(text.encode()).hexdigest()[:12]
 
+    @property
+    def targets_key(self) -> str:
+        """A hash of what sets the best latents of the job's plants: the scenario, the plants and the CGAN (not the controller)."""
+        record = {"v": ROW_VERSION, "scenario": dataclasses.asdict(self.settings), "plants": [self.population, self.seed, self.first, self.n],
+                  "ranges": dataclasses.asdict(self.ranges), "backend": self.backend, "cgan": _checkpoint_digest(self.gains.cgan_checkpoint)}
+        return f"{self.scenario}__{self.first:05d}_{self.n}__" + hashlib.sha256(json.dumps(record, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
     def env_config(self):
         return scenario_env_config(self.settings, self.population, self.seed, self.ranges, self.backend, self.first, self.n)
+
+
+def _checkpoint_digest(cgan: str | None) -> str | None:
+    return _file_digest(str(Path(cgan).resolve()), Path(cgan).stat().st_mtime_ns) if cgan is not None and Path(cgan).is_file() else None
 
 
 @functools.lru_cache(maxsize=None)
@@ -105,11 +121,33 @@ def run_job(job: Job) -> list[dict]:
     if job.controller in cgan_controllers() and trajectory is not None and trajectory.batch_size[1] > 0:
         from metarl.training.cgan import load_cgan
 
-        targets = LatentTargets(env, load_cgan(job.gains.cgan_checkpoint)[0])
+        targets = latent_targets(job, env, load_cgan(job.gains.cgan_checkpoint)[0])
         values.update(generator_errors(trajectory, targets))
         if targets.load_time is not None:
             values["settle_s"] = latent_settle_time(trajectory, targets)
     return rows_of(job, env, values, trajectory)
+
+
+def latent_targets(job: Job, env: TrackingEnv, cgan) -> LatentTargets:
+    """The Gen(z) errors' targets of the job's plants; their best latents (a search per plant and phase, the costly part)
+    found once per scenario and batch and cached under ``job.targets_dir`` for the study's other latent controllers."""
+    if job.targets_dir is None:
+        return LatentTargets(env, cgan)
+    path = Path(job.targets_dir) / f"{job.targets_key}.pt"
+
+    def load(p: Path) -> LatentTargets:
+        saved = load_artefact(p, "best-latent cache", ("z", "error"))
+        try:
+            return LatentTargets(env, cgan, list(zip(saved["z"], saved["error"])))
+        except (ValueError, TypeError) as err:
+            raise BrokenArtefact(f"{p} does not hold this batch's best latents: {err}") from err
+
+    def build() -> LatentTargets:
+        targets = LatentTargets(env, cgan)
+        atomic_save(targets.best_of_phases(), path)
+        return targets
+
+    return cached(path, load, build, "best latents")
 
 
 def rows_of(job: Job, env: TrackingEnv, values: dict, trajectory) -> list[dict]:
@@ -123,7 +161,7 @@ def rows_of(job: Job, env: TrackingEnv, values: dict, trajectory) -> list[dict]:
         failed = bool(math.isfinite(float(failed_at[b])))
         row = {"scenario": job.scenario, "controller": job.controller, "plant": job.first + b, "seed": job.seed, "failed": failed,
                "failed_t": float(failed_at[b]) if failed else None,
-               "failed_x": trajectory.get(keys.POS)[b, -1].tolist() if failed else None}
+               "failed_x": last_finite(trajectory.get(keys.POS)[b]) if failed else None}
         row.update({f"param_{name}": float(env.base_params[b, i]) for i, name in enumerate(env.plant.param_names)})
         row["ref_coeffs"] = coeffs[b].tolist()
         row["ref_omega"] = float(env.reference.omega)
@@ -132,6 +170,13 @@ def rows_of(job: Job, env: TrackingEnv, values: dict, trajectory) -> list[dict]:
                 row[metric] = float(v.reshape(-1)[b])
         rows.append(row)
     return rows
+
+
+def last_finite(x: torch.Tensor) -> list[float] | None:
+    """The last finite entry of a plant's logged positions (T, n): where a held plant was when it left the box (the module
+    chain logs its held state, a fused loop NaN after the step that left)."""
+    finite = torch.isfinite(x).all(-1).nonzero()
+    return x[int(finite[-1])].tolist() if len(finite) else None
 
 
 def done_keys(rows_dir: Path) -> set[str]:
@@ -156,7 +201,8 @@ def run_study(jobs: list[Job], out: Path, workers: int = 2, launcher: str = "loc
     for job in copies:
         if (job.scenario, job.same_as, job.first) not in source:
             raise ValueError(f"{job.controller} on {job.scenario} copies {job.same_as}, which the study does not run")
-    todo = [job for job, key in zip(jobs, keys) if key not in done and job.same_as is None]
+    targets = str(out / "targets")
+    todo = [dataclasses.replace(job, targets_dir=targets) for job, key in zip(jobs, keys) if key not in done and job.same_as is None]
     todo.sort(key=lambda job: -RUN_COST.get(job.controller, 1.0))  # the slowest first: no worker idles at the end while one runs a long job
     already = sum(key in done for key in keys)  # the copies among them too: a copy not yet written counts when it is
     if already:

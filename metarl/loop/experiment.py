@@ -62,7 +62,7 @@ def run_controller(
     ``history_plants`` only, when given). ``engine``
     (metarl.loop.fused.ENGINES): "modules" steps the TorchRL module chain of torch modules, "compiled"
     the same chain with its laws compiled (metarl.loop.fused.compiled), "fused" the compiled closed loop
-    of :mod:`metarl.loop.fused` (rise and direct_paper on the torch backend), "auto" the fused loop where
+    of :mod:`metarl.loop.fused` (its FUSED_CONTROLLERS on an analytic plant), "auto" the fused loop where
     it applies, else the compiled laws for a few plants; the same numbers (to float32 rounding of the generator)."""
     env = TrackingEnv(env_cfg)
     requested, engine = engine, resolve_engine(engine, name, env, controllers, replay_history and out_dir is not None, fault_detector)
@@ -72,7 +72,7 @@ def run_controller(
     if engine == "fused":
         trajectory = fused_loop(env, controllers, name).run(progress=progress, desc=f"{label} (fused)", partial_log_path=partial, log_every=log_every,
                                                                  on_chunk=acc.update)
-        return trajectory, mark_diverged(acc.result(), env, label)
+        return trajectory, mark_diverged(with_bound_hits(acc.result(), trajectory, label), env, label)
     closed_loop, policy = make_closed_loop(name, env, controllers, fault_detector, progress)
     if engine == "compiled":
         compile_laws(policy, env.batch_size[0] if requested == "auto" else None)

@@ -28,6 +28,7 @@ from metarl.loop.fused.compiled import CompiledCGAN
 from metarl.loop.fused.generator_kernel import PackedGenerator
 from metarl.loop.fused.indirect_kernel import AdaptorNet, EKFConstants, IndirectState, indirect_steps, indirect_steps_serial
 from metarl.loop.fused.instruments import noise_draws
+from metarl.loop.fused.latent_loop import FusedLatentLoop
 from metarl.loop.fused.loop import (ControllerConstants, FusedDirectLoop, LogColumn, fused_unsupported, generator_record, label_for, log_columns,
                                    log_layout, plant_tables, with_true_positions)
 from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
@@ -134,4 +135,5 @@ class FusedIndirectLoop(FusedDirectLoop):
 
 def fused_loop(env: TrackingEnv, cfg, controller: str) -> FusedDirectLoop:
     """The fused closed loop of ``controller`` (one of FUSED_CONTROLLERS) on ``env``."""
-    return FusedIndirectLoop(env, cfg) if controller == "indirect" else FusedDirectLoop(env, cfg, controller)
+    own = {"indirect": FusedIndirectLoop, "direct": FusedLatentLoop}
+    return own[controller](env, cfg) if controller in own else FusedDirectLoop(env, cfg, controller)

@@ -181,8 +181,10 @@ NO_GENERATOR = PackedGenerator(np.zeros(1, np.float32), np.zeros(1, np.float32),
 
 
 FIXED_Z_CONTROLLERS = ("cgan_z0", "cgan_nominal", "cgan_best")  # the CGAN's feedforward at a fixed z
-FUSED_CONTROLLERS = ("rise", "direct_paper", *FIXED_Z_CONTROLLERS, "baseline", "oracle", "oracle_nod", "indirect")  # direct_steps runs RISE alone,
-# the paper's direct controller, a fixed z, the RISE-NN baseline and the oracle; indirect_steps (metarl.loop.fused.indirect_loop) the indirect controller
+FUSED_CONTROLLERS = ("rise", "direct_paper", *FIXED_Z_CONTROLLERS, "baseline", "oracle", "oracle_nod", "indirect", "direct")  # direct_steps runs RISE
+# alone, the paper's direct controller, a fixed z, the RISE-NN baseline and the oracle (FusedDirectLoop), and the windowed latent law's blocks
+# (metarl.loop.fused.latent_loop); indirect_steps (metarl.loop.fused.indirect_loop) the indirect controller
+OWN_LOOPS = ("indirect", "direct")  # the controllers with a fused loop of their own (metarl.loop.fused.fused_loop)
 ADAPTIVE_KEYS = (keys.FF_U, keys.LATENT_Z, keys.CRITIC_VALUE, keys.CRITIC_REWARD, keys.CRITIC_TD, keys.REPLAY_LAMBDA_MIN)  # not logged by RISE alone
 FIXED_Z_KEYS = (keys.FF_U, keys.LATENT_Z)  # logged by a fixed-z controller (of ADAPTIVE_KEYS)
 
@@ -193,6 +195,8 @@ class FusedDirectLoop:
 
     def __init__(self, env: TrackingEnv, cfg, controller: str = "direct_paper"):
         problems = fused_unsupported(controller, env, cfg)
+        if controller in OWN_LOOPS:
+            problems.append(f"{controller!r} has a fused loop of its own (metarl.loop.fused.fused_loop)")
         if problems:
             raise ValueError("engine='fused' cannot run this closed loop: " + "; ".join(problems) + "; use engine='modules'")
         policy, _ = policy_chain(controller, env, cfg)  # the modules: every gain and shape checked as for the chain

@@ -1,0 +1,127 @@
+"""The windowed latent law's closed loop of an analytic plant, fused: ``engine="fused"`` for ``direct``.
+
+:class:`FusedLatentLoop` runs the module chain of ``policy_chain("direct", ...)`` (the latent source, the held CGAN
+feedforward, RISE and :class:`~metarl.modules.latent_window.WindowedLatentUpdate`) with every control step compiled:
+within a block z is constant, so :func:`metarl.loop.fused.kernels.direct_steps` runs the block's steps with the held
+Gen(z) (its first-order hold between a z's change and the next refresh, as the chain's), and at the block's end the
+module's own :meth:`~metarl.modules.latent_window.WindowedLatentUpdate.close_block` takes the block's projections,
+summed here from the kernel's log, and steps z in torch. The generator is refreshed (in torch, for the whole batch, as
+the chain's AdaptiveCGANPolicy) at the multiples of ``generator_refresh`` where z has changed since the last refresh (the
+others would recompute the same output). The log has the module chain's keys and layout and is tested equal to it.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from metarl import keys
+from metarl.envs import TrackingEnv
+from metarl.fourier import tfs_kernel
+from metarl.loop.controllers import policy_chain
+from metarl.loop.fused.compiled import CompiledCGAN
+from metarl.loop.fused.instruments import noise_draws
+from metarl.loop.fused.kernels import direct_steps, direct_steps_serial
+from metarl.loop.fused.loop import (NO_GENERATOR, ControllerConstants, FusedDirectLoop, LogColumn, fused_unsupported, label_for, log_columns,
+                                   log_layout, plant_tables, with_true_positions)
+from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
+from metarl.modules.cgan_policy import AdaptiveCGANPolicy
+from metarl.modules.error import FilteredError
+from metarl.modules.latent_window import LatentSource, WindowedLatentUpdate, latent_state, ACC, ACC_COST
+from metarl.modules.rise import RISE
+
+ADAPT_COLUMNS = (keys.ADAPT_LAMBDA_MIN, keys.ADAPT_RESIDUAL, keys.ADAPT_UPDATES, keys.ADAPT_BOUND_HITS)  # carried (B, 1) each, logged
+NOT_LOGGED = (keys.CRITIC_VALUE, keys.CRITIC_REWARD, keys.CRITIC_TD, keys.REPLAY_LAMBDA_MIN)  # the kernel's critic columns: not this law's
+SUMMED = (keys.TIME, keys.POS, keys.REF_POS, keys.ACTION, keys.FF_U)  # what a block's projections are summed from
+
+
+class FusedLatentLoop(FusedDirectLoop):
+    """The windowed latent controller (``policy_chain("direct", env, cfg)``) and ``env`` as one compiled loop."""
+
+    def __init__(self, env: TrackingEnv, cfg, controller: str = "direct"):
+        problems = fused_unsupported(controller, env, cfg) if controller == "direct" else [f"FusedLatentLoop runs direct only (got {controller!r})"]
+        if problems:
+            raise ValueError("engine='fused' cannot run this closed loop: " + "; ".join(problems) + "; use engine='modules'")
+        policy, _ = policy_chain(controller, env, cfg)  # the modules: every gain and shape checked as for the chain
+        found = {type(m.module): m.module for m in policy.module}
+        self.env = env
+        self.error, self.rise = found[FilteredError], found[RISE]
+        self.source, self.policy, self.update = found[LatentSource], found[AdaptiveCGANPolicy], found[WindowedLatentUpdate]
+        self.cgan = CompiledCGAN.of(self.policy.cgan)  # the refreshes' generator, compiled for a few plants as under engine="compiled"
+        self.update.cgan = self.cgan  # and the update's, as compile_generator makes it in the chain
+
+    def run(self, log_keys=LOG_KEYS, progress: bool = True, desc: str = "closed loop (fused)", partial_log_path: str | os.PathLike | None = None,
+            log_every: int = 1, on_chunk=None, chunk: int = 1000) -> TensorDict:
+        """The episode from a reset; the same contract as :func:`metarl.loop.rollout.run_closed_loop`."""
+        env, dt, update = self.env, self.env.dt, self.update
+        obs = env.reset()
+        B, n, T = env.batch_size[0], env.plant.n_dof, env.n_steps
+        cgan, R, block, lz = self.cgan, self.policy.refresh_every, update.block, self.cgan.cfg.latent_dim
+        plant = plant_tables(env)
+        x_coeffs, omega = label_for(cgan, env.reference.coeffs, env.reference.omega, B)  # the generator's label
+        ref_coeffs, ref_omega = obs.get(keys.REF_COEFFS), obs.get(keys.REF_OMEGA)  # what the update reads from the observation
+        carried = {key: torch.zeros(spec.shape, dtype=spec.dtype) for key, (spec, _) in latent_state(cgan, B).items()}
+        update.replay.empty()
+        z_hat, dither = self.source.z_init.expand(B, lz).clone(), torch.zeros(B, lz, dtype=torch.float64)  # LatentSource at the first step
+        ctl = ControllerConstants(self.error, self.rise, None, None, None, cgan, B, float(env.reference.omega), np.ascontiguousarray((z_hat + dither).numpy()))
+        z_now = ctl.gains.z_init  # the applied z, read by the kernel (a fixed z within each call), written here in place
+        state = ctl.initial_state(B, n)
+        q, qd = env.backend.q.numpy().copy(), env.backend.qd.numpy().copy()
+        status = np.zeros((B, 2), dtype=np.int64)
+        layout, io = with_true_positions([*log_layout(n, lz), *(LogColumn(key, 1) for key in ADAPT_COLUMNS)], env)
+        width = sum(w for _, w in layout)
+        col = {key: sum(w for _, w in layout[:i]) for i, (key, _) in enumerate(layout)}
+        wanted = [key for key in log_keys if any(key == k for k, _ in layout) and key not in NOT_LOGGED]
+        record = ChunkedLog(wanted, log_every, chunk, on_chunk)
+        steps = direct_steps if B > 1 else direct_steps_serial  # one plant: no parallel region to launch
+        no_table, label = np.zeros((B, 0, n)), np.zeros((B, 1), np.float32)
+        ends = torch.ones(B, 1, dtype=torch.bool)
+        k = 0
+        with closed_loop_run(B, T, desc, progress, partial_log_path, lambda: record) as bar:
+            while k < T:
+                start, L = k, min(chunk, T - k)
+                buf = np.empty((B, L, width))
+                while k < start + L:
+                    changed = not np.array_equal(z_now, state.z_hold, equal_nan=True)
+                    if k % R == 0 and (k == 0 or changed):  # AdaptiveCGANPolicy's refresh (the same output where z is unchanged)
+                        C, J = cgan.generate_with_jacobian(torch.from_numpy(z_now.copy()), x_coeffs, omega)
+                        state.c_hold[:], state.j_hold[:], state.z_hold[:] = C.numpy(), J.numpy(), z_now
+                        changed = False
+                    k1 = min(start + L, (k // block + 1) * block, (k // R + 1) * R if changed else T)
+                    io = noise_draws(env, io, k1 - k)
+                    steps(k, k1, start, plant, env.plant.compiled_accel, ctl.gains, NO_GENERATOR, label, 0, q, qd, state, io, no_table, buf, status)
+                    rows = slice(k - start, k1 - start)
+                    for key in ADAPT_COLUMNS:  # the carried values, logged before a step's update as the chain logs them
+                        buf[:, rows, col[key]] = carried[key].numpy()
+                    self._stopped(status, buf, start, k, k1, layout, record, q, qd)
+                    self._accumulate(buf[:, rows], layout, ref_omega, carried)
+                    if k1 % block == 0:  # the block's last step was k1 - 1: its update, z for the steps from k1
+                        t_end = torch.from_numpy(buf[:, k1 - 1 - start, :1].copy())
+                        out = update.close_block(ends, t_end, ref_coeffs, ref_omega, z_hat, dither, carried[ACC], carried[ACC_COST],
+                                                 *(carried[key] for key in (keys.ADAPT_LAMBDA_MIN, keys.ADAPT_RESIDUAL, keys.ADAPT_INFO,
+                                                                            keys.ADAPT_UPDATES, keys.ADAPT_BOUND_HITS)))
+                        z_hat, dither = out[0], out[1]
+                        for key, value in zip((ACC, ACC_COST, keys.ADAPT_LAMBDA_MIN, keys.ADAPT_RESIDUAL, keys.ADAPT_INFO, keys.ADAPT_UPDATES,
+                                               keys.ADAPT_BOUND_HITS), out[2:]):
+                            carried[key] = value
+                        z_now[:] = (z_hat + dither).numpy()
+                    bar.update(k1 - k)
+                    k = k1
+                record.add_chunk(log_columns(buf, layout, wanted))
+        return record.result()
+
+    def _accumulate(self, rows: np.ndarray, layout, omega: torch.Tensor, carried: dict) -> None:
+        """The block's sums over the kernel's log ``rows`` (B, m, W): int [x; u; u_ss-hat] Phi^T dt and, for the advantage
+        law, its cost (WindowedLatentUpdate.forward's, per step there)."""
+        update, dt = self.update, self.env.dt
+        v = log_columns(rows, layout, SUMMED)
+        phi_dt = tfs_kernel(v[keys.TIME][..., 0], omega, update.n_u) * dt  # (B, m, K)
+        x, u, u_ff = v[keys.POS], v[keys.ACTION], v[keys.FF_U]
+        carried[ACC] = carried[ACC] + torch.einsum("bmi,bmk->bik", torch.cat([x, u, u_ff], -1), phi_dt)
+        cfg = update.cfg
+        if cfg.law == "advantage":
+            cost = cfg.cost_q * (x - v[keys.REF_POS]).abs().sum(-1) + cfg.cost_r * (u - u_ff).abs().sum(-1)  # (B, m)
+            carried[ACC_COST] = carried[ACC_COST] + dt * cost.sum(-1, keepdim=True)
