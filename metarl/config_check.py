@@ -1,4 +1,4 @@
-"""The check every recipe's config passes before any work: each number in it finite.
+"""The check every recipe's config passes before any work: each number in it finite, each seed >= 0.
 
 A recipe's config is a tree of dataclasses, dicts and lists (what Hydra makes of the command line).
 :func:`check_config_values` walks all of it, the fields no controller of the run reads included, and
@@ -17,9 +17,11 @@ from omegaconf import OmegaConf
 
 
 def check_config_values(cfg, where: str = "", default=None) -> None:
-    """Raise ValueError naming the first non-finite number in ``cfg`` (a dataclass, dict, list or number)."""
+    """Raise ValueError naming the first non-finite number (or negative seed) in ``cfg`` (a dataclass, dict, list or number)."""
     if isinstance(cfg, bool) or cfg is None or isinstance(cfg, str):
         return
+    if isinstance(cfg, int) and (where == "seed" or where.endswith((".seed", "_seed"))) and cfg < 0:
+        raise ValueError(f"{where} must be >= 0 (a seed), got {cfg}")
     if isinstance(cfg, (int, float)):
         if math.isnan(cfg) or (math.isinf(cfg) and not (isinstance(default, float) and math.isinf(default))):
             raise ValueError(f"{where or 'the value'} must be finite, got {cfg}")

@@ -77,6 +77,8 @@ def check(cfg: DirectPaperAnalysis, explicit: frozenset[str] = frozenset()):
     """Everything checked before any work (the CGAN trained or found, its family checked); returns the gains with it."""
     if cfg.env.batch_size != 1 or not (cfg.h > 0 and cfg.settle > 0 and cfg.probe_std > 0):
         raise ValueError(f"one plant (env.batch_size=1) and h, settle, probe_std > 0 needed, got {cfg.env.batch_size}, {cfg.h}, {cfg.settle}, {cfg.probe_std}")
+    if not cfg.times or any(b <= a for a, b in zip(cfg.times, cfg.times[1:])) or not 0 < cfg.times[0] <= cfg.times[-1] <= cfg.env.t_final:
+        raise ValueError(f"times must increase strictly within (0, env.t_final = {cfg.env.t_final} s], got {list(cfg.times)}")
     if cfg.env.events.load_time is not None or cfg.env.events.disturbance:
         raise ValueError("the critic study runs without events (env.events.load_time=null, env.events.disturbance=false)")
     path, _ = cgan_for_envs([TrackingEnv(cfg.env)], cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, to_absolute_path(cfg.cgan_cache), cfg.gains.cgan_checkpoint,

@@ -114,8 +114,6 @@ def check(cfg: SpineP2PRecipe) -> None:
     if cfg.mode not in MODES:
         raise ValueError(f"unknown mode {cfg.mode!r}; choose one of {MODES}")
     validate_names(cfg.controllers, spine_controllers(), "controllers")
-    if len(set(cfg.controllers)) != len(cfg.controllers):
-        raise ValueError(f"controllers must not repeat, got {cfg.controllers}")
     for c in cfg.controllers:
         spine_engine(cfg.engine, c, cfg.gains)
     n = len(SPINE_DOFS)
@@ -127,6 +125,7 @@ def check(cfg: SpineP2PRecipe) -> None:
         v = getattr(cfg.cgan_data.reference, name)
         if len(v) != n:
             raise ValueError(f"cgan_data.reference.{name} needs {n} entries (one per virtual DoF), got {v}")
+    cfg.gains.direct_paper.check_joints(n)
     make_spine_loop(SpineEnvConfig(batch_size=1), "rise", cfg.gains)  # RISE's lengths, the refresh, CMC, before any training
     reach = cfg.reg_reach_time if cfg.mode == "P2PREG" else cfg.plan.period / 2
     if not (math.isfinite(cfg.t_final) and cfg.t_final > reach) or cfg.log_every < 1 or not cfg.reg_reach_time > 0:

@@ -69,6 +69,11 @@ def test_an_unknown_scenario_or_field_is_refused(scenario_dir, tmp_path):
         load_scenario("bad2", scenario_dir)
     with pytest.raises(ValueError, match="unknown controllers"):
         plan_study(_study(scenario_dir, tmp_path / "o", controllers=["rise", "nope"]))
+    for bad, message in [(dict(controllers=["rise", "rise"]), "controllers must not repeat"), (dict(engine="jit"), "unknown engine"),
+                         (dict(backend="nope"), "unknown backend"), (dict(gains=ControllersConfig(rise=RISEConfig(k=30.0))), "gains.rise is each scenario's"),
+                         (dict(seed=-1), "seed must be >= 0")]:
+        with pytest.raises(ValueError, match=message):
+            plan_study(_study(scenario_dir, tmp_path / "o", **bad))
 
 
 def test_rows_for_one_plant_equal_a_single_run_of_that_plant(scenario_dir, tmp_path):

@@ -38,6 +38,20 @@ def test_every_number_of_the_tree_is_checked_and_named():
     check_config_values(Outer(inner=Inner(never=5.0), params={"m2": 1.0}, name="nan", count=-1))  # not numbers, or finite
 
 
+@dataclass
+class Seeded:
+    seed: int = 0
+    eval_seed: int = 0
+    inner: Outer = field(default_factory=Outer)
+
+
+def test_a_negative_seed_is_refused_and_named():
+    check_config_values(Seeded(inner=Outer(count=-1)))  # a negative number that is not a seed
+    for bad, where in [(Seeded(seed=-1), "seed"), (Seeded(eval_seed=-3), "eval_seed")]:
+        with pytest.raises(ValueError, match=f"^{where} must be >= 0"):
+            check_config_values(bad)
+
+
 def test_a_recipe_refuses_a_non_finite_field_no_controller_reads():
     # the manipulator recipe with RISE only: the logger's and the agent env's numbers are read by no controller, and still refused
     for override, where in [("agent_env.payload_frac=inf", "agent_env.payload_frac"), ("env.friction.stribeck_velocity=inf", "env.friction.stribeck_velocity")]:

@@ -6,6 +6,7 @@ from torchrl.envs.utils import check_env_specs
 
 from metarl import keys
 from metarl.envs import EventsConfig, TrackingEnv, TrackingEnvConfig
+from metarl.envs.faults import FaultConfig
 from metarl.loop.controllers import ControllersConfig, make_closed_loop
 
 
@@ -112,8 +113,11 @@ def test_collector_drives_the_env():
         (dict(x0=[0.0]), "x0"),
         (dict(x0=[0.0, float("nan")]), "x0"),
         (dict(events=EventsConfig(load_time=50.0)), "not before t_final"),
-        (dict(events=EventsConfig(load_time=1.0, load_param="m9")), "unknown load_param"),
-        (dict(events=EventsConfig(disturbance=True, dist_sin=[1.0])), "disturbance amplitudes"),
+        (dict(events=EventsConfig(load_time=1.0, load_param="m9")), "events.load_param 'm9' is not a parameter"),
+        (dict(events=EventsConfig(load_param="m9")), "events.load_param 'm9' is not a parameter"),  # set, its event off: still checked
+        (dict(events=EventsConfig(disturbance=True, dist_sin=[1.0])), "events.dist_sin and events.dist_cos need 2 entries"),
+        (dict(events=EventsConfig(dist_cos=[1.0, 2.0, 3.0])), "events.dist_sin and events.dist_cos need 2 entries"),
+        (dict(fault=FaultConfig(sensor_bias=[0.1, 0.1, 0.1])), "fault.sensor_bias needs 2 values"),
     ],
 )
 def test_bad_config_is_rejected(overrides, match):

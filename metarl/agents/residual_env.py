@@ -30,7 +30,7 @@ from metarl import keys
 from metarl.agents.observation import OBS_KEY, agent_observation, observation_dim
 from metarl.analysis.metrics import MetricsConfig, metric_weights
 from metarl.data.steady_state import SteadyStateDataConfig, TrajectoryRanges, sample_references
-from metarl.envs import EventsConfig, FrictionConfig, ReferenceConfig, TrackingEnv, TrackingEnvConfig
+from metarl.envs import BACKENDS, EventsConfig, FrictionConfig, ReferenceConfig, TrackingEnv, TrackingEnvConfig
 from metarl.fourier import to_offset_cos_sin
 from metarl.loop.registry import state_primer
 from metarl.loop.rollout import carry_state, program_calls, run_calls, tensor_program
@@ -87,6 +87,14 @@ class ResidualEnvConfig:
             raise ValueError(f"uncertainty_pct must be in [0, 100), got {self.uncertainty_pct}")
 
 
+def check_agent_env(cfg: ResidualEnvConfig, n_dof: int, where: str = "agent_env") -> None:
+    """The agents' training env ``cfg`` against an ``n_dof``-joint plant, before any training: its backend and its RISE's
+    lengths (``where``: the field's name on the command line)."""
+    if cfg.backend not in BACKENDS:
+        raise ValueError(f"unknown {where}.backend {cfg.backend!r}; choose one of {BACKENDS}")
+    cfg.rise.check_joints(n_dof, f"{where}.rise")
+
+
 CONTROL_DT = TrackingEnvConfig.control_dt  # the training plants' control period (s): the tracking env's default
 
 
@@ -105,8 +113,7 @@ class ResidualRISEEnv(EnvBase):
         super().__init__(batch_size=torch.Size([cfg.batch_size]))
         probe = TrackingEnv(self._episode_config(0, ReferenceConfig(), None, False))
         self.n_dof = probe.plant.n_dof
-        if len(cfg.rise.lambda0) != self.n_dof:
-            raise ValueError(f"rise.lambda0 has {len(cfg.rise.lambda0)} entries, the plant has {self.n_dof} joints")
+        cfg.rise.check_joints(self.n_dof)
         B, n = cfg.batch_size, self.n_dof
         self.observation_spec = Composite({OBS_KEY: Unbounded((B, observation_dim(n)), dtype=torch.float32)}, shape=(B,))
         self.action_spec = Bounded(-1.0, 1.0, (B, n), dtype=torch.float32)

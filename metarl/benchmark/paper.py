@@ -15,10 +15,13 @@ from metarl.analysis.adaptation_metrics import ERROR_TIMES, LatentTargets, gener
 from metarl.analysis.metrics import MetricsConfig, adaptation_efficiency
 from metarl.config_check import check_config_values
 from metarl.data.family import FAMILY_MODES
-from metarl.envs import TrackingEnv, TrackingEnvConfig
+from metarl.data.steady_state import check_data_plant
+from metarl.agents.residual_env import check_agent_env
+from metarl.envs import BACKENDS, TrackingEnv, TrackingEnvConfig, make_plant
+from metarl.envs.tracking_env import DIVERGENCE_MODES
 from metarl.loop.controllers import CONTROLLERS, cgan_controllers, make_policy
 from metarl.loop.experiment import SIMULATIONS, simulation_env_config, validate_names
-from metarl.loop.fused import resolve_engine
+from metarl.loop.fused import ENGINES, resolve_engine
 from metarl.training.cgan import cgan_for_envs, load_cgan
 
 POPULATION_LOG_EVERY = 100  # control periods between the population's logged entries (z(t) for the Gen(z) errors)
@@ -39,7 +42,7 @@ class PopulationConfig:
     controllers: list[str] = field(default_factory=lambda: ["oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_best", "indirect", "direct_paper", "direct"])
     """controllers of the population study (any of the recipe's; eta needs cgan_z0 and oracle_nod)"""
     engine: str = "auto"
-    """modules (the TorchRL module chain of torch modules), compiled (the same chain, its laws compiled), fused (metarl.loop.fused: the direct controller compiled whole, torch backend) or auto (fused where it applies, else each law compiled where its compiled form wins: below 128 plants, the EKF with an analytic Jacobian at every size); the same numbers; when the single run rides along, the recipe's engine applies"""
+    """modules (the TorchRL module chain of torch modules), compiled (the same chain, its laws compiled), fused (metarl.loop.fused: the whole loop compiled, analytic plants) or auto (fused where it applies, else each law compiled where its compiled form wins: below 128 plants, the EKF with an analytic Jacobian at every size); the same numbers; when the single run rides along, the recipe's engine applies"""
 
 
 def check_paper_runs(cfg, explicit: frozenset[str] = frozenset()) -> dict:
@@ -53,9 +56,15 @@ def check_paper_runs(cfg, explicit: frozenset[str] = frozenset()) -> dict:
     if pop.n_plants < 0 or not 0 <= pop.uncertainty_pct < 100:
         raise ValueError(f"population needs n_plants >= 0 and 0 <= uncertainty_pct < 100, got {pop}")
     if pop.n_plants:
-        validate_names(pop.controllers, CONTROLLERS, "population controllers")
+        validate_names(pop.controllers, CONTROLLERS, "population.controllers")
     validate_names(cfg.simulations, SIMULATIONS, "simulations")
     validate_names([cfg.cgan_family], FAMILY_MODES, "cgan_family")
+    validate_names([cfg.engine], ENGINES, "engine")
+    validate_names([pop.engine], ENGINES, "population.engine")
+    validate_names([pop.backend], BACKENDS, "population.backend")
+    validate_names([cfg.env.on_divergence], DIVERGENCE_MODES, "env.on_divergence")  # the population's plants are held whatever it says
+    check_agent_env(cfg.agent_env, make_plant(cfg.env.plant).n_dof)
+    check_data_plant(cfg.cgan_data)
     if cfg.log_every < 1 or cfg.workers < 1:
         raise ValueError(f"log_every and workers must be >= 1, got {cfg.log_every}, {cfg.workers}")
     cfg.logger.check_rate(cfg.log_every)

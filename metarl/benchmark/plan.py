@@ -12,10 +12,13 @@ from metarl.config_check import check_config_values
 from metarl.analysis.metrics import MetricsConfig
 from metarl.benchmark.scenarios import load_scenario, scenario_env_config, scenario_names
 from metarl.benchmark.study import LAUNCHERS, Job, plant_batches
-from metarl.data.steady_state import SteadyStateDataConfig
+from metarl.data.steady_state import SteadyStateDataConfig, check_data_plant
+from metarl.envs import BACKENDS
 from metarl.envs import TrackingEnv
 from metarl.loop.controllers import CONTROLLERS, ControllersConfig, make_policy, same_without_disturbance
 from metarl.loop.experiment import validate_names
+from metarl.loop.fused import ENGINES
+from metarl.modules.rise import RISEConfig
 from metarl.modules.cgan import CGANConfig
 from metarl.training.cgan import CGANTrainConfig, cgan_for_envs
 
@@ -73,10 +76,15 @@ def plan_study(cfg: StudyConfig, resolve=lambda p: p) -> tuple[list[Job], dict[s
     absolute (Hydra's to_absolute_path in a recipe)."""
     check_config_values(cfg)
     validate_names(cfg.controllers, CONTROLLERS, "controllers")
-    if len(set(cfg.controllers)) != len(cfg.controllers) or len(set(cfg.scenarios)) != len(cfg.scenarios):
-        raise ValueError(f"controllers and scenarios must not repeat, got {cfg.controllers}, {cfg.scenarios}")
+    if len(set(cfg.scenarios)) != len(cfg.scenarios):
+        raise ValueError(f"scenarios must not repeat, got {cfg.scenarios}")
     if cfg.launcher not in LAUNCHERS:
         raise ValueError(f"launcher must be one of {LAUNCHERS}, got {cfg.launcher!r}")
+    validate_names([cfg.engine], ENGINES, "engine")
+    validate_names([cfg.backend], BACKENDS, "backend")
+    if cfg.gains.rise != RISEConfig():
+        raise ValueError(f"gains.rise is each scenario's (its rise: block, designed for its family; docs/benchmark.md), not the study's; got {cfg.gains.rise}")
+    check_data_plant(cfg.cgan_data)
     if cfg.n_plants < 1 or cfg.batch < 1 or cfg.workers < 1:
         raise ValueError(f"n_plants, batch and workers must be >= 1, got {cfg.n_plants}, {cfg.batch}, {cfg.workers}")
     extra = resolve(cfg.scenario_dir) if cfg.scenario_dir else None

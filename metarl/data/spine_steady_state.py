@@ -145,6 +145,7 @@ class SpineSteadyStateDataConfig:
         r = self.trajectories
         if not (len(r.offset_low) == len(r.offset_high) == len(r.amplitude) == 3):
             raise ValueError("the spine's trajectory ranges need 3 entries per list (the virtual DoF)")
+        TFSReference(self.reference, 3)  # reference.offset, cos and sin: one row per virtual DoF
 
 
 class SpineInverseDynamics:

@@ -44,14 +44,18 @@ class Events:
 
     def __init__(self, cfg: EventsConfig, param_names: tuple[str, ...], n_dof: int):
         self.cfg = cfg
+        default = EventsConfig()
+        # a field is checked against the plant when its event is on or when it was set (not the default, which is the
+        # Table 2 arm's): a wrong value fails before the run, and another plant need not restate what it does not use
+        if (cfg.load_time is not None or cfg.load_param != default.load_param) and cfg.load_param not in param_names:
+            raise ValueError(f"events.load_param {cfg.load_param!r} is not a parameter of the plant; it has {param_names}")
         if cfg.load_time is not None:
-            if cfg.load_param not in param_names:
-                raise ValueError(f"unknown load_param {cfg.load_param!r}; the plant has {param_names}")
             self.load_index = param_names.index(cfg.load_param)
         self.a_sin = self.a_cos = None
+        if (cfg.disturbance or list(cfg.dist_sin) != default.dist_sin or list(cfg.dist_cos) != default.dist_cos) and not (
+                len(cfg.dist_sin) == len(cfg.dist_cos) == n_dof):
+            raise ValueError(f"events.dist_sin and events.dist_cos need {n_dof} entries (the plant's joints), got {list(cfg.dist_sin)}, {list(cfg.dist_cos)}")
         if cfg.disturbance:
-            if len(cfg.dist_sin) != n_dof or len(cfg.dist_cos) != n_dof:
-                raise ValueError(f"disturbance amplitudes need {n_dof} entries, got {cfg.dist_sin}, {cfg.dist_cos}")
             self.a_sin = torch.tensor(cfg.dist_sin, dtype=torch.float64)
             self.a_cos = torch.tensor(cfg.dist_cos, dtype=torch.float64)
 

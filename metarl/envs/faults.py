@@ -71,9 +71,9 @@ class Fault:
             self.param_scale = torch.ones(len(param_names), dtype=torch.float64)
             self.param_scale[[param_names.index(p) for p in names]] = factor
         self.bias = None
+        if (cfg.kind == "sensor_bias" or list(cfg.sensor_bias) != FaultConfig().sensor_bias) and len(cfg.sensor_bias) != n_dof:  # on, or set
+            raise ValueError(f"fault.sensor_bias needs {n_dof} values (the plant's joints), got {list(cfg.sensor_bias)}")
         if cfg.kind == "sensor_bias":
-            if len(cfg.sensor_bias) != n_dof:
-                raise ValueError(f"fault.sensor_bias needs {n_dof} values, got {cfg.sensor_bias}")
             self.bias = torch.tensor(cfg.sensor_bias, dtype=torch.float64)
         self.effectiveness = 1.0 - cfg.actuator_loss if cfg.kind == "actuator" else 1.0
 

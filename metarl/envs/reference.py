@@ -32,9 +32,12 @@ class TFSReference:
     def __init__(self, cfg: ReferenceConfig, n_dof: int):
         if not (math.isfinite(cfg.omega) and cfg.omega > 0):
             raise ValueError(f"reference omega must be finite and > 0, got {cfg.omega}")
-        self.coeffs = from_offset_cos_sin(cfg.offset, cfg.cos, cfg.sin)
+        try:
+            self.coeffs = from_offset_cos_sin(cfg.offset, cfg.cos, cfg.sin)
+        except ValueError as err:
+            raise ValueError(f"reference.offset, cos and sin: {err}") from err
         if self.coeffs.shape[0] != n_dof:
-            raise ValueError(f"reference has {self.coeffs.shape[0]} joints, the plant has {n_dof}")
+            raise ValueError(f"reference.offset, cos and sin have {self.coeffs.shape[0]} rows (joints), the plant has {n_dof}")
         if not torch.isfinite(self.coeffs).all():
             raise ValueError(f"reference coefficients must be finite, got offset {cfg.offset}, cos {cfg.cos}, sin {cfg.sin}")
         self.omega = float(cfg.omega)

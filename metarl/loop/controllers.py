@@ -80,6 +80,10 @@ class ControllersConfig:
     indirect: IndirectAdaptorConfig = field(default_factory=IndirectAdaptorConfig)
     """the indirect adaptor psi_w(theta-hat) -> z and its training on D3"""
 
+    def __post_init__(self):
+        if self.generator_refresh < 1:
+            raise ValueError(f"gains.generator_refresh must be >= 1, got {self.generator_refresh}")
+
 
 # --- the built-in controllers ----------------------------------------------------------------
 
@@ -218,8 +222,7 @@ def policy_chain(name: str, env: TrackingEnv, cfg: ControllersConfig, z_init: to
     n, B, dt = env.plant.n_dof, env.batch_size[0], env.dt
     if cfg.generator_refresh < 1:
         raise ValueError(f"generator_refresh must be >= 1, got {cfg.generator_refresh}")
-    if len(cfg.rise.lambda0) != n:
-        raise ValueError(f"rise.lambda0 has {len(cfg.rise.lambda0)} entries, the plant has {n} joints")
+    cfg.rise.check_joints(n, "gains.rise")
     ff = spec.build(chain_context(spec, env, cfg, n, z_init, progress))
     chain, rise_cfg = around_rise(ff, make_error_module(cfg.rise.lambda0, cfg.rise.lambda1), cfg.rise, dt)
     return TensorDictSequential(*chain), {**ff.state, **rise_state(rise_cfg, n, B)}

@@ -144,6 +144,9 @@ def validate_names(names, allowed, what: str) -> None:
         raise ValueError(f"unknown {what} {bad}; choose from {list(allowed)}")
     if not names:
         raise ValueError(f"no {what} selected")
+    repeated = sorted({n for n in names if list(names).count(n) > 1})
+    if repeated:
+        raise ValueError(f"{what} must not repeat, got {repeated} more than once in {list(names)}")
 
 
 def run_controllers(names, env_cfg: TrackingEnvConfig, controllers: ControllersConfig, metrics: MetricsConfig, progress: bool = True,

@@ -148,6 +148,12 @@ class DirectConfig:
             raise ValueError(f"direct.{name} needs 1 or {n_dof} values, got {vals}")
         return torch.tensor(vals * (n_dof if len(vals) == 1 else 1), dtype=torch.float64)
 
+    def check_joints(self, n_dof: int) -> None:
+        """Raise ValueError unless q and r have 1 entry or one per joint of an ``n_dof``-joint plant."""
+        for name in ("q", "r"):
+            if len(getattr(self, name)) not in (1, n_dof):
+                raise ValueError(f"direct_paper.{name} needs 1 or {n_dof} entries (one per joint), got {getattr(self, name)}")
+
 
 class LatentFromAdaptor(nn.Module):
     """z(t) from the adaptor state (eq4.14, or the gradient law), before the CGAN policy.
@@ -274,9 +280,7 @@ def make_direct_modules(cfg: DirectConfig, z_init: torch.Tensor, n_dof: int, dt:
     probing noise comes first after RISE, so that the critic and the plant see the same u)."""
     if not (math.isfinite(dt) and dt > 0):
         raise ValueError(f"dt must be finite and > 0, got {dt}")
-    for name in ("q", "r"):
-        if len(getattr(cfg, name)) not in (1, n_dof):
-            raise ValueError(f"direct_paper.{name} needs 1 or {n_dof} entries (one per joint), got {getattr(cfg, name)}")
+    cfg.check_joints(n_dof)
     latent = TensorModule(
         LatentFromAdaptor(z_init, cfg.z_law, cfg.z_bound),
         in_keys=[keys.REG_E, keys.IS_INIT, keys.ADAPT_W, keys.ADAPT_INTEGRAL, ("adapt", "e0")],

@@ -13,7 +13,7 @@ from tensordict import TensorDict
 from tqdm.auto import tqdm
 
 from metarl.data.family import check_family, covering_data
-from metarl.data.steady_state import SteadyStateDataConfig, dataset_hash, make_steady_state_data
+from metarl.data.steady_state import SteadyStateDataConfig, check_data_plant, dataset_hash, make_steady_state_data
 from metarl.io import atomic_save, cached, load_artefact, settings_hash
 from metarl.modules.cgan import CGAN, CGANConfig
 from metarl.training.cgan_loss import CGANLoss
@@ -204,6 +204,7 @@ def cgan_for_envs(envs: list, data_cfg: SteadyStateDataConfig, cgan_cfg: CGANCon
     reference in every field not in ``explicit`` when ``follows_env`` (:func:`~metarl.data.family.covering_data`).
     Either way the envs are checked against its family first (:func:`~metarl.data.family.check_family`:
     ``family`` = error or warn), before any training."""
+    check_data_plant(data_cfg)  # what was set, before the data follow the envs
     if checkpoint is not None:
         data_cfg = stored_data_config(load_cgan(checkpoint)[1])
         check_family(envs, data_cfg, f"the CGAN {checkpoint}", family)
