@@ -54,6 +54,7 @@ def fused_rate(batch: int, steps: int, refresh: int = 10, repeats: int = 3) -> f
 
 CONTROLLER_TARGET = (150_000.0, ">= 150 k plant-steps/s at B >= 64")  # issue 26: every paper controller
 PAPER_CONTROLLERS = ("rise", "baseline", "cgan_z0", "direct_paper", "indirect")
+MEASURED_CONTROLLERS = (*PAPER_CONTROLLERS, "direct")  # and our windowed latent law, the default adaptive one
 
 
 def controller_rate(name: str, batch: int, steps: int, repeats: int = 3) -> float:
@@ -66,20 +67,22 @@ def controller_rate(name: str, batch: int, steps: int, repeats: int = 3) -> floa
 
 
 def controllers_section() -> None:
-    """Every paper controller's fused rate at B = 64 and 1024 into the "fused_controllers" section of BENCHMARKS.md."""
-    rates = {(name, batch): controller_rate(name, batch, 4000 if batch == 64 else 1000) for name in PAPER_CONTROLLERS for batch in (64, 1024)}
+    """Every paper controller's (and direct's) fused rate at B = 64 and 1024 into the "fused_controllers" section of BENCHMARKS.md."""
+    rates = {(name, batch): controller_rate(name, batch, 4000 if batch == 64 else 1000) for name in MEASURED_CONTROLLERS for batch in (64, 1024)}
     raw = raw_mujoco_rate(200_000)
     lines = ["## Every paper controller, fused", "",
              f"Measured by `python benchmarks/fused.py --controllers` on {platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
              f"{time.strftime('%Y-%m-%d %H:%M')}; raw MuJoCo `mj_step` {raw:,.0f} steps/s in the same run. `metarl.loop.fused.fused_loop` of each "
              "(`engine=auto` picks it on the analytic model): Table 3's gains, the recipe's CGAN and indirect adaptor, plants within "
-             "+-50 %, the payload at half time, 4 s at B = 64 and 1 s at B = 1024, the log of every step; the kernels on numba's "
+             "+-50 %, the payload at half time, 4 s at B = 64 and 1 s at B = 1024 (direct, our windowed law, steps z from 2 s: at B = 64 only), "
+             "the log of every step; the kernels on numba's "
              f"{os.cpu_count()} threads (a study's worker runs one); the median of three runs after a warm-up.", "",
              "| controller | B | plant-steps/s | target | vs target |", "|---|---|---|---|---|"]
     headline = []
     for (name, batch), rate in rates.items():
         judged = verdict(rate, CONTROLLER_TARGET[0])
-        lines.append(f"| {name} | {batch} | {rate:,.0f} | {CONTROLLER_TARGET[1]} | {judged} |")
+        label = name if name in PAPER_CONTROLLERS else f"{name} (ours)"
+        lines.append(f"| {label} | {batch} | {rate:,.0f} | {CONTROLLER_TARGET[1]} | {judged} |")
         headline.append({"what": f"{name} closed loop, fused, B = {batch}", "measured": f"{rate:,.0f} plant-steps/s", "target": CONTROLLER_TARGET[1],
                          "verdict": judged})
     text = "\n".join(lines) + "\n"

@@ -6,7 +6,8 @@
 
 The rows land in ``out`` (a fixed folder, so that the same command started again after a kill resumes: only the jobs
 without a row file run): ``rows/*.json`` (one per job), ``rows.csv`` (every row; pandas.read_csv reads it),
-``leaderboard.md`` / ``leaderboard.json``, ``F_eta.png`` (eta per controller and scenario) and ``F_iae_cdf.png``.
+``leaderboard.md`` / ``leaderboard.json``, ``F_eta.png`` (eta per controller and scenario) and ``F_iae_cdf.png``; ``targets/``
+caches the best latents the Gen(z) errors are measured against (one search per scenario and batch).
 """
 
 from __future__ import annotations

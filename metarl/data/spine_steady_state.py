@@ -34,7 +34,7 @@ from tensordict import TensorDict
 from tqdm.auto import tqdm
 
 from metarl.data.steady_state import TrajectoryRanges, check_sampling, dataset_hash, sample_references
-from metarl.envs.reference import ReferenceConfig
+from metarl.envs.reference import ReferenceConfig, TFSReference
 from metarl.envs.spine import SPINE_DOFS, SpineModelConfig, build_spine_model, virtual_jacobian
 from metarl.envs.spine_env import fe_reference
 from metarl.fourier import tfs_eval, tfs_fit_period

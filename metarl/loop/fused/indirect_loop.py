@@ -23,13 +23,12 @@ from torch import nn
 from metarl import keys
 from metarl.envs import TrackingEnv
 from metarl.envs.compiled_step import friction_constants
-from metarl.loop.controllers import policy_chain
 from metarl.loop.fused.compiled import CompiledCGAN
 from metarl.loop.fused.generator_kernel import PackedGenerator
 from metarl.loop.fused.indirect_kernel import AdaptorNet, EKFConstants, IndirectState, indirect_steps, indirect_steps_serial
 from metarl.loop.fused.instruments import noise_draws
 from metarl.loop.fused.latent_loop import FusedLatentLoop
-from metarl.loop.fused.loop import (ControllerConstants, FusedDirectLoop, LogColumn, fused_unsupported, generator_record, label_for, log_columns,
+from metarl.loop.fused.loop import (ControllerConstants, FusedDirectLoop, LogColumn, chain_modules, fused_unsupported, generator_record, label_for, log_columns,
                                    log_layout, plant_tables, with_true_positions)
 from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy
@@ -84,10 +83,7 @@ class FusedIndirectLoop(FusedDirectLoop):
 
     def __init__(self, env: TrackingEnv, cfg, controller: str = "indirect"):
         problems = fused_unsupported(controller, env, cfg) if controller == "indirect" else [f"FusedIndirectLoop runs indirect only (got {controller!r})"]
-        if problems:
-            raise ValueError("engine='fused' cannot run this closed loop: " + "; ".join(problems) + "; use engine='modules'")
-        policy, _ = policy_chain(controller, env, cfg)  # the modules: every gain and shape checked as for the chain
-        found = {type(m.module): m.module for m in policy.module}
+        found = chain_modules(controller, env, cfg, problems)
         self.env = env
         self.error, self.rise, self.ekf = found[FilteredError], found[RISE], found[EKFIdentifier]
         self.adaptor, self.policy = found[LatentAdaptor], found[AdaptiveCGANPolicy]

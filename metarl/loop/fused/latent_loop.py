@@ -21,11 +21,10 @@ from tensordict import TensorDict
 from metarl import keys
 from metarl.envs import TrackingEnv
 from metarl.fourier import tfs_kernel
-from metarl.loop.controllers import policy_chain
 from metarl.loop.fused.compiled import CompiledCGAN
 from metarl.loop.fused.instruments import noise_draws
 from metarl.loop.fused.kernels import direct_steps, direct_steps_serial
-from metarl.loop.fused.loop import (NO_GENERATOR, ControllerConstants, FusedDirectLoop, LogColumn, fused_unsupported, label_for, log_columns,
+from metarl.loop.fused.loop import (NO_GENERATOR, ControllerConstants, FusedDirectLoop, LogColumn, chain_modules, fused_unsupported, label_for, log_columns,
                                    log_layout, plant_tables, with_true_positions)
 from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy
@@ -43,10 +42,7 @@ class FusedLatentLoop(FusedDirectLoop):
 
     def __init__(self, env: TrackingEnv, cfg, controller: str = "direct"):
         problems = fused_unsupported(controller, env, cfg) if controller == "direct" else [f"FusedLatentLoop runs direct only (got {controller!r})"]
-        if problems:
-            raise ValueError("engine='fused' cannot run this closed loop: " + "; ".join(problems) + "; use engine='modules'")
-        policy, _ = policy_chain(controller, env, cfg)  # the modules: every gain and shape checked as for the chain
-        found = {type(m.module): m.module for m in policy.module}
+        found = chain_modules(controller, env, cfg, problems)
         self.env = env
         self.error, self.rise = found[FilteredError], found[RISE]
         self.source, self.policy, self.update = found[LatentSource], found[AdaptiveCGANPolicy], found[WindowedLatentUpdate]

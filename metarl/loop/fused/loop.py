@@ -189,6 +189,15 @@ ADAPTIVE_KEYS = (keys.FF_U, keys.LATENT_Z, keys.CRITIC_VALUE, keys.CRITIC_REWARD
 FIXED_Z_KEYS = (keys.FF_U, keys.LATENT_Z)  # logged by a fixed-z controller (of ADAPTIVE_KEYS)
 
 
+def chain_modules(controller: str, env: TrackingEnv, cfg, problems: list[str]) -> dict:
+    """The modules of ``policy_chain(controller, env, cfg)`` by type (built first: every gain and shape checked as for the
+    chain), after refusing the ``problems`` (what the fused loop cannot run) with a clear error."""
+    if problems:
+        raise ValueError("engine='fused' cannot run this closed loop: " + "; ".join(problems) + "; use engine='modules'")
+    policy, _ = policy_chain(controller, env, cfg)
+    return {type(m.module): m.module for m in policy.module}
+
+
 class FusedDirectLoop:
     """The controller (``policy_chain(controller, env, cfg)``, one of FUSED_CONTROLLERS but indirect) and ``env`` as one
     compiled loop; the plant steps by its own ``compiled_accel``."""
@@ -197,10 +206,7 @@ class FusedDirectLoop:
         problems = fused_unsupported(controller, env, cfg)
         if controller in OWN_LOOPS:
             problems.append(f"{controller!r} has a fused loop of its own (metarl.loop.fused.fused_loop)")
-        if problems:
-            raise ValueError("engine='fused' cannot run this closed loop: " + "; ".join(problems) + "; use engine='modules'")
-        policy, _ = policy_chain(controller, env, cfg)  # the modules: every gain and shape checked as for the chain
-        found = {type(m.module): m.module for m in policy.module}
+        found = chain_modules(controller, env, cfg, problems)
         self.env, self.adaptive = env, controller == "direct_paper"
         self.error, self.rise = found[FilteredError], found[RISE]
         self.latent, self.policy = found.get(LatentFromAdaptor), found.get(AdaptiveCGANPolicy)
