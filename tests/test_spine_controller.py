@@ -175,7 +175,7 @@ def test_spine_recipe_writes_table_figures_and_logs(tmp_path, spine_cgan):
     np.testing.assert_allclose(err[:, 1], (log["ref/x"] - log["x"])[0, idx, 0].numpy(), rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(np.loadtxt(scalars / "z_1.csv", delimiter=",")[:, 1], log["latent/z"][0, idx, 1].numpy(), rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(np.loadtxt(scalars / "u_2.csv", delimiter=",")[:, 1], log["action"][0, idx, 2].numpy(), rtol=1e-12, atol=1e-12)  # the torque command
-    for args, msg in [(["gains.rise.lambda0=[1.0]"], "need 3 entries"), (["controllers=[rise,oracle]"], "unknown controllers")]:
+    for args, msg in [(["gains.rise.lambda0=[1.0]"], "rise.lambda0 and rise.lambda1 need one entry per joint"), (["gains.rise.lambda0=[1.0,1.0]", "gains.rise.lambda1=[1.0,1.0]"], "need 3 entries"), (["controllers=[rise,oracle]"], "unknown controllers")]:
         res = subprocess.run([sys.executable, script, *args, f"cgan_cache={tmp_path / 'fresh'}", f"hydra.run.dir={tmp_path / 'bad'}"],
                              cwd=tmp_path, capture_output=True, text=True, timeout=600)
         assert res.returncode != 0 and msg in res.stderr, res.stderr[-2000:]

@@ -51,7 +51,7 @@ class SpineModelConfig:
 
     def __post_init__(self):
         if self.muscles not in MUSCLE_SETS:
-            raise ValueError(f"unknown muscles (muscle set) {self.muscles!r}; choose one of {MUSCLE_SETS}")
+            raise ValueError(f"unknown muscle set {self.muscles!r} (muscles); choose one of {MUSCLE_SETS}")
 
 
 def muscle_group(name: str) -> str:
