@@ -68,27 +68,34 @@ class Job:
     targets_dir: str | None = None
     """where the Gen(z) errors' best latents are cached, per scenario and plant batch (the study's ``targets`` folder; None: not cached)"""
 
+    def _plants_record(self) -> dict:
+        """What sets the job's plants and their references: the scenario, the plant draw, the ranges, the physics and the
+        CGAN's bytes (not its path: a retrained CGAN is another study), with the row layout's version."""
+        record = {"v": ROW_VERSION, "scenario": dataclasses.asdict(self.settings), "plants": [self.population, self.seed, self.first, self.n],
+                  "ranges": dataclasses.asdict(self.ranges), "backend": self.backend}
+        digest = _checkpoint_digest(self.gains.cgan_checkpoint)
+        if digest is not None:
+            record["cgan"] = digest
+        return record
+
     @property
     def key(self) -> str:
         """A hash of everything that sets the job's numbers (and the row layout's version)."""
-        record = {"v": ROW_VERSION, "scenario": dataclasses.asdict(self.settings), "controller": self.controller, "same_as": self.same_as, "gains": config_record(self.gains),
-                  "plants": [self.population, self.seed, self.first, self.n], "ranges": dataclasses.asdict(self.ranges),
-                  "metrics": dataclasses.asdict(self.metrics), "backend": self.backend}
-        digest = _checkpoint_digest(self.gains.cgan_checkpoint)
-        if digest is not None:  # the checkpoint's bytes, not its path: a retrained CGAN is another study
-            record["cgan"] = digest
-        text = json.dumps(record, sort_keys=True, default=str)
-        return f"{self.scenario}__{self.controller}__{self.first:05d}_{self.n}__" + hashlib.sha256(text.encode()).hexdigest()[:12]
+        record = {**self._plants_record(), "controller": self.controller, "same_as": self.same_as, "gains": config_record(self.gains),
+                  "metrics": dataclasses.asdict(self.metrics)}
+        return f"{self.scenario}__{self.controller}__{self.first:05d}_{self.n}__" + _digest(record)
 
     @property
     def targets_key(self) -> str:
         """A hash of what sets the best latents of the job's plants: the scenario, the plants and the CGAN (not the controller)."""
-        record = {"v": ROW_VERSION, "scenario": dataclasses.asdict(self.settings), "plants": [self.population, self.seed, self.first, self.n],
-                  "ranges": dataclasses.asdict(self.ranges), "backend": self.backend, "cgan": _checkpoint_digest(self.gains.cgan_checkpoint)}
-        return f"{self.scenario}__{self.first:05d}_{self.n}__" + hashlib.sha256(json.dumps(record, sort_keys=True, default=str).encode()).hexdigest()[:12]
+        return f"{self.scenario}__{self.first:05d}_{self.n}__" + _digest(self._plants_record())
 
     def env_config(self):
         return scenario_env_config(self.settings, self.population, self.seed, self.ranges, self.backend, self.first, self.n)
+
+
+def _digest(record: dict) -> str:
+    return hashlib.sha256(json.dumps(record, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
 def _checkpoint_digest(cgan: str | None) -> str | None:

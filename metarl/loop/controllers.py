@@ -220,8 +220,6 @@ def policy_chain(name: str, env: TrackingEnv, cfg: ControllersConfig, z_init: to
     training a part the controller needs (the indirect adaptor)."""
     spec = controller(name)
     n, B, dt = env.plant.n_dof, env.batch_size[0], env.dt
-    if cfg.generator_refresh < 1:
-        raise ValueError(f"generator_refresh must be >= 1, got {cfg.generator_refresh}")
     cfg.rise.check_joints(n, "gains.rise")
     ff = spec.build(chain_context(spec, env, cfg, n, z_init, progress))
     chain, rise_cfg = around_rise(ff, make_error_module(cfg.rise.lambda0, cfg.rise.lambda1), cfg.rise, dt)

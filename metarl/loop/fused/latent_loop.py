@@ -29,12 +29,14 @@ from metarl.loop.fused.loop import (NO_GENERATOR, ControllerConstants, FusedDire
 from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy
 from metarl.modules.error import FilteredError
-from metarl.modules.latent_window import LatentSource, WindowedLatentUpdate, latent_state, ACC, ACC_COST
+from metarl.modules.latent_window import ACC, ACC_COST, LatentSource, WindowedLatentUpdate, latent_state
 from metarl.modules.rise import RISE
 
 ADAPT_COLUMNS = (keys.ADAPT_LAMBDA_MIN, keys.ADAPT_RESIDUAL, keys.ADAPT_UPDATES, keys.ADAPT_BOUND_HITS)  # carried (B, 1) each, logged
 NOT_LOGGED = (keys.CRITIC_VALUE, keys.CRITIC_REWARD, keys.CRITIC_TD, keys.REPLAY_LAMBDA_MIN)  # the kernel's critic columns: not this law's
 SUMMED = (keys.TIME, keys.POS, keys.REF_POS, keys.ACTION, keys.FF_U)  # what a block's projections are summed from
+BLOCK_STATE = (ACC, ACC_COST, keys.ADAPT_LAMBDA_MIN, keys.ADAPT_RESIDUAL, keys.ADAPT_INFO, keys.ADAPT_UPDATES, keys.ADAPT_BOUND_HITS)
+"""the carried state WindowedLatentUpdate.close_block takes and returns after z-hat and the dither, in its order"""
 
 
 class FusedLatentLoop(FusedDirectLoop):
@@ -52,7 +54,7 @@ class FusedLatentLoop(FusedDirectLoop):
     def run(self, log_keys=LOG_KEYS, progress: bool = True, desc: str = "closed loop (fused)", partial_log_path: str | os.PathLike | None = None,
             log_every: int = 1, on_chunk=None, chunk: int = 1000) -> TensorDict:
         """The episode from a reset; the same contract as :func:`metarl.loop.rollout.run_closed_loop`."""
-        env, dt, update = self.env, self.env.dt, self.update
+        env, update = self.env, self.update
         obs = env.reset()
         B, n, T = env.batch_size[0], env.plant.n_dof, env.n_steps
         cgan, R, block, lz = self.cgan, self.policy.refresh_every, update.block, self.cgan.cfg.latent_dim
@@ -96,13 +98,8 @@ class FusedLatentLoop(FusedDirectLoop):
                     self._accumulate(buf[:, rows], layout, ref_omega, carried)
                     if k1 % block == 0:  # the block's last step was k1 - 1: its update, z for the steps from k1
                         t_end = torch.from_numpy(buf[:, k1 - 1 - start, :1].copy())
-                        out = update.close_block(ends, t_end, ref_coeffs, ref_omega, z_hat, dither, carried[ACC], carried[ACC_COST],
-                                                 *(carried[key] for key in (keys.ADAPT_LAMBDA_MIN, keys.ADAPT_RESIDUAL, keys.ADAPT_INFO,
-                                                                            keys.ADAPT_UPDATES, keys.ADAPT_BOUND_HITS)))
-                        z_hat, dither = out[0], out[1]
-                        for key, value in zip((ACC, ACC_COST, keys.ADAPT_LAMBDA_MIN, keys.ADAPT_RESIDUAL, keys.ADAPT_INFO, keys.ADAPT_UPDATES,
-                                               keys.ADAPT_BOUND_HITS), out[2:]):
-                            carried[key] = value
+                        z_hat, dither, *after = update.close_block(ends, t_end, ref_coeffs, ref_omega, z_hat, dither, *(carried[key] for key in BLOCK_STATE))
+                        carried.update(zip(BLOCK_STATE, after))
                         z_now[:] = (z_hat + dither).numpy()
                     bar.update(k1 - k)
                     k = k1
