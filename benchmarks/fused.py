@@ -54,7 +54,7 @@ def fused_rate(batch: int, steps: int, refresh: int = 10, repeats: int = 3) -> f
 
 CONTROLLER_TARGET = (150_000.0, ">= 150 k plant-steps/s at B >= 64")  # issue 26: every paper controller
 PAPER_CONTROLLERS = ("rise", "baseline", "cgan_z0", "direct_paper", "indirect")
-MEASURED_CONTROLLERS = (*PAPER_CONTROLLERS, "direct")  # and our windowed latent law, the default adaptive one
+MEASURED_CONTROLLERS = (*PAPER_CONTROLLERS, "direct", "nominal_id", "slotine_li", "slotine_li_composite")  # and our windowed latent law, the classical rows
 
 
 def controller_rate(name: str, batch: int, steps: int, repeats: int = 3) -> float:
@@ -81,7 +81,7 @@ def controllers_section() -> None:
     headline = []
     for (name, batch), rate in rates.items():
         judged = verdict(rate, CONTROLLER_TARGET[0])
-        label = name if name in PAPER_CONTROLLERS else f"{name} (ours)"
+        label = name if name in PAPER_CONTROLLERS else f"{name} (ours)" if name == "direct" else f"{name} (classical)"
         lines.append(f"| {label} | {batch} | {rate:,.0f} | {CONTROLLER_TARGET[1]} | {judged} |")
         headline.append({"what": f"{name} closed loop, fused, B = {batch}", "measured": f"{rate:,.0f} plant-steps/s", "target": CONTROLLER_TARGET[1],
                          "verdict": judged})

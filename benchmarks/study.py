@@ -3,8 +3,8 @@
     python benchmarks/study.py             # rewrites the "study" section of BENCHMARKS.md
     python benchmarks/study.py --quick     # fewer plants, prints only
 
-One scenario (paper_sim1's task cut to ``T`` seconds, its payload at T / 2), the controllers rise (fused), direct (the
-module chain) and indirect (the EKF, the slowest), n plants in batches of 50, on w local worker processes; wall time of
+One scenario (paper_sim1's task cut to ``T`` seconds, its payload at T / 2), the controllers rise, direct (our windowed
+latent law) and indirect (the EKF), each fused, n plants in batches of 50, on w local worker processes; wall time of
 run_study from a fresh output folder (the CGAN and the indirect adaptor cached before the clock starts), and plant-steps
 per second (plants x control periods x controllers / wall).
 """
@@ -28,6 +28,7 @@ from metarl.benchmark.study import Job  # noqa: E402
 from report import write_section  # noqa: E402
 
 CONTROLLERS = ["rise", "direct", "indirect"]
+NOTE = ("At 4 s per episode a job's fixed costs dominate: a worker process's start (imports, numba's cached kernels) and, for `direct`, the best-latent search its Gen(z) errors measure against (16 starts per plant and phase, cached per scenario and batch); so one worker in the driver's process beats two at 50 plants, and the rate grows with the plants as those costs spread. The default benchmark (40 s episodes, 99 jobs of 50 plants) ran its jobs in 9 min 2 s on 2 workers (2026-12-22).")
 
 
 def shortened(jobs: list[Job], t_final: float) -> list[Job]:
@@ -58,11 +59,12 @@ def main() -> None:
     ap.add_argument("--t-final", type=float, default=4.0)
     ap.add_argument("--cache", default=str(Path(__file__).resolve().parents[1] / "checkpoints"))
     args = ap.parse_args()
-    grid = [(50, 1), (50, 2)] if args.quick else [(50, 1), (50, 2), (100, 2), (200, 2)]
+    grid = [(50, 1), (50, 2)] if args.quick else [(50, 1), (50, 2), (100, 2), (200, 2), (1000, 2)]
     steps = round(args.t_final / 1e-3)
     lines = ["## The study runner: wall time against plants and workers", "",
              f"`python benchmarks/study.py` ({platform.processor() or platform.machine()}, {os.cpu_count()} cores; {time.strftime('%Y-%m-%d')}): "
              f"paper_sim1's task cut to {args.t_final:g} s, controllers {', '.join(CONTROLLERS)}, batches of 50 plants, local processes.", "",
+             NOTE, "",
              "| plants | workers | wall (s) | plant-steps / s |", "|---|---|---|---|"]
     for n, w in grid:
         seconds = wall(n, w, args.t_final, args.cache)

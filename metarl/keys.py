@@ -54,6 +54,13 @@ EKF_COV = ("ekf", "cov")  # its covariance, (B, 2n + P, 2n + P)
 EKF_THETA = ("ekf", "theta")  # estimated plant parameters theta-hat, (B, P)
 EKF_U_PREV = ("ekf", "u_prev")  # the control applied over the last period
 
+SLI_DELTA = ("sli", "delta")  # Slotine-Li: the base-parameter estimate, pi-hat = pi_nominal + half_width * delta, (B, K)
+SLI_THETA = ("sli", "theta")  # pi-hat itself, (B, K) (logged)
+SLI_YP_F = ("sli", "yp_f")  # the composite law's low-passed momentum regressor, (B, n, K)
+SLI_YR_F = ("sli", "yr_f")  # its low-passed remainder regressor, (B, n, K)
+SLI_U_F = ("sli", "u_f")  # its low-passed applied torque, (B, n)
+SLI_U_PREV = ("sli", "u_prev")  # the control applied over the last period (the filter's input)
+
 NN_WEIGHTS = ("nn", "weights")  # online-adapted output weights of the RISE-NN baseline
 
 AGENT_U = ("agent", "u")  # an RL agent's residual torque, held between its actions (metarl.agents)

@@ -60,8 +60,9 @@ class ManipulatorRecipe:
     """controller gains"""
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     """weights of eq5.1 and the recovery tolerance"""
-    controllers: list[str] = field(default_factory=lambda: ["rise", "oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_best", "indirect", "direct_paper", "direct"])
-    """controllers to run (rise, oracle, oracle_nod, baseline, cgan_z0, cgan_nominal, cgan_best, cgan_ideal, indirect, direct_paper, direct, direct_nominal; sac / rl2: the residual SAC agent of metarl.agents / its LSTM variant, trained and cached on first use)"""
+    controllers: list[str] = field(default_factory=lambda: ["rise", "oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_best", "indirect", "direct_paper", "direct",
+                                                                          "nominal_id", "slotine_li", "slotine_li_composite"])
+    """controllers to run (rise, oracle, oracle_nod, baseline, cgan_z0, cgan_nominal, cgan_best, cgan_ideal, indirect, direct_paper, direct, direct_nominal; nominal_id (RISE + the nominal model's inverse dynamics), slotine_li, slotine_li_composite (RISE + adaptive control on the regressor); sac / rl2: the residual SAC agent of metarl.agents / its LSTM variant, trained and cached on first use)"""
     population: PopulationConfig = field(default_factory=PopulationConfig)
     """the population study"""
     cgan_data: SteadyStateDataConfig = field(default_factory=lambda: SteadyStateDataConfig(n_samples=40000))

@@ -42,7 +42,7 @@ def test_manipulator_recipe_writes_table_figures_and_logs(tmp_path):
         for fig in ("F_Result_x", "F_Result_u", "F_z"):
             assert (out / f"{fig}_{sim}.png").stat().st_size > 10_000
     metrics = json.loads((out / "metrics.json").read_text())
-    names = ("rise", "oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_best", "indirect", "direct_paper", "direct")
+    names = ("rise", "oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_best", "indirect", "direct_paper", "direct", "nominal_id", "slotine_li", "slotine_li_composite")
     assert set(metrics["summary"]) == {f"{s}/{c}" for s in ("sim1", "sim2") for c in names}
     assert len(metrics["population"]["per_plant"]["sim1/direct"]["J_p"]) == 3
     eta = metrics["population"]["per_plant"]["sim1/direct"]["eta"]  # eta from the per-plant IAEs of the same run

@@ -187,7 +187,10 @@ def main() -> None:
     for name in args.recipes:  # the table rewritten after each recipe: a long audit stopped half way keeps what it measured
         results.append(audit(name))
         text = markdown(results, time.perf_counter() - t0)
-        Path(args.out).write_text(text)
+        out = Path(args.out)
+        tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+        tmp.write_text(text)
+        os.replace(tmp, out)  # never half-written
     print(text)
 
 

@@ -15,7 +15,7 @@ import torch
 from metarl import keys
 from metarl.data.steady_state import pad_harmonics, steady_state_control
 from metarl.envs import TrackingEnv
-from metarl.fourier import tfs_fit, tfs_fit_period
+from metarl.fourier import tfs_eval, tfs_fit, tfs_fit_period
 from metarl.modules.cgan_policy import best_latent
 
 ERROR_TIMES = (5.0, 21.0, 25.0, 40.0)  # s: early, just before / 3 s after sim1's payload at 22 s, the end
@@ -104,9 +104,15 @@ def latent_settle_time(log, targets: LatentTargets, factor: float = SETTLE_FACTO
     z = log.get(keys.LATENT_Z)
     floor = targets.best_error(targets.load_time).clamp(min=1e-12)
     outside = torch.stack([targets.error(z[:, int(i)], float(times[i])) > factor * floor for i in after], 1)  # (B, T_after)
+    return time_inside_to_end(outside, times[after], targets.load_time)
+
+
+def time_inside_to_end(outside: torch.Tensor, times: torch.Tensor, start: float) -> torch.Tensor:
+    """Seconds from ``start`` to the first of the entries ``times`` (T,) from which a plant's ``outside`` (B, T) stays False to
+    the last entry (B,), inf where it never does."""
     inside_to_end = (~outside).flip(1).cumprod(1).flip(1).bool()  # within the band from this entry to the end
     first = inside_to_end.to(torch.int64).argmax(1)
-    return torch.where(inside_to_end.any(1), times[after[first]] - targets.load_time, math.inf)
+    return torch.where(inside_to_end.any(1), times[first] - start, math.inf)
 
 
 def window_leakage(amplitude: float, omega_d: float, omega: float, n_harmonics: int, length: float, starts: int = 64, dt: float = 1e-3) -> torch.Tensor:
@@ -121,3 +127,82 @@ def window_leakage(amplitude: float, omega_d: float, omega: float, n_harmonics: 
         C = tfs_fit(t + s, (amplitude * torch.sin(omega_d * (t + s))).unsqueeze(-1), omega, n_harmonics)[0]  # (2n + 1,)
         worst = torch.maximum(worst, torch.hypot(C[1 : n_harmonics + 1], C[n_harmonics + 1 :]))
     return worst
+
+
+FF_ERROR_TIMES = (21.0, 25.0, 40.0)  # s: just before / 3 s after sim1's payload at 22 s, the end
+
+
+def feedforward_errors(log, env: TrackingEnv, times=FF_ERROR_TIMES) -> dict[str, torch.Tensor]:
+    """The feedforward's error against the true plant's steady-state control, for any controller with a feedforward (its
+    parametrisation aside: Gen(z), Y pi-hat, an agent's residual): at each log entry, over the reference period ending
+    there, e(t) = RMS|u_ff - u_ss| / RMS|u_ss|, u_ss the true plant's inverse dynamics along x_d (eq3.8, without d; the
+    loaded plant from the payload step on). Returns ff_err_<t> (B,): e at the last entry at or before each t. A
+    feedforward evaluated at the measured state (slotine_li's Y(x, x_dot, v, a) pi-hat) holds feedback too: its e need not
+    vanish where tracking is exact, and RISE's integral supplies the rest."""
+    t_log = log.get(keys.TIME)[0, :, 0]
+    u_ff = log.get(keys.FF_U).to(torch.float64)
+    B, T = u_ff.shape[:2]
+    load_time = env.cfg.events.load_time
+    pre = env.base_params
+    post = env.events.loaded(pre) if load_time is not None else pre
+    p_pre, p_post = env.plant.prepare(pre), env.plant.prepare(post)
+    u_ss = torch.empty_like(u_ff)
+    for i in range(T):
+        t = t_log[i].expand(B)
+        xd, xdd, xddd = (env.reference(t, order) for order in range(3))
+        loaded = load_time is not None and float(t_log[i]) >= load_time - 1e-9
+        u_ss[:, i] = env.plant.inverse_dynamics(xd, xdd, xddd, p_post if loaded else p_pre)
+    period = 2 * math.pi / env.reference.omega
+    span = max(1, int(round(period / float(t_log[1] - t_log[0])))) if T > 1 else 1
+    csum = lambda x: torch.nn.functional.pad(x.cumsum(1), (1, 0))  # noqa: E731
+    ce, cs = csum(((u_ff - u_ss) ** 2).sum(-1)), csum((u_ss**2).sum(-1))
+    lo, hi = (torch.arange(T) + 1 - span).clamp(min=0), torch.arange(T) + 1
+    err = ((ce[:, hi] - ce[:, lo]) / (cs[:, hi] - cs[:, lo]).clamp(min=1e-300)).sqrt()  # (B, T): the window ending at each entry
+    out = {}
+    for t in times:
+        i = int(torch.searchsorted(t_log, torch.tensor(t + 1e-9, dtype=t_log.dtype))) - 1
+        out[f"ff_err_{t:g}"] = err[:, max(i, 0)]
+    return out
+
+
+def estimate_coefficients(env: TrackingEnv, theta: torch.Tensor, n_u: int, n_points: int = 64) -> torch.Tensor:
+    """C (B, n, 2 n_u + 1) of the steady-state control an estimate of the base parameters ``theta`` (B, K) implies along
+    the reference, Y(x_d, x_d_dot, x_d_dot, x_d_ddot) theta, over one period as :func:`true_coefficients` fits C_uss."""
+    B = theta.shape[0]
+    t = torch.arange(n_points, dtype=torch.float64) / n_points * (2 * math.pi / env.reference.omega)
+    coeffs = env.reference.coeffs.expand(B, -1, -1)
+    x, xd, xdd = (tfs_eval(coeffs[:, None], t[None, :].expand(B, -1), env.reference.omega, order) for order in range(3))  # (B, N, n)
+    Y = env.plant.regressor(x, xd, xd, xdd)  # (B, N, n, K)
+    u = (Y @ theta.to(torch.float64)[:, None, :, None]).squeeze(-1)
+    return tfs_fit_period(u, n_u, 0.0, env.reference.omega)
+
+
+def estimate_errors(log, env: TrackingEnv, targets: LatentTargets, theta_key=keys.SLI_THETA, times=ERROR_TIMES,
+                    factor: float = SETTLE_FACTOR) -> dict[str, torch.Tensor]:
+    """For an estimator of the base parameters (slotine_li's pi-hat, logged under ``theta_key``): the error of the
+    steady-state control its estimate implies (:func:`estimate_coefficients`) against C_uss, the same relative error as
+    a latent's Gen(z) error (:meth:`LatentTargets.error`), at each time (model_err_<t>), and settle_s: seconds after the
+    payload step until that error stays within ``factor`` x the loaded plant's best z's error, the same threshold as a
+    latent's :func:`latent_settle_time`, so the two compare (inf if never, NaN without a payload)."""
+    times_log = log.get(keys.TIME)[0, :, 0]
+    theta = log.get(theta_key)
+    n_u = (targets.coeffs[0].shape[-1] - 1) // 2
+
+    def error(i: int) -> torch.Tensor:
+        target = targets.coeffs[targets.phase(float(times_log[i]))]
+        C = estimate_coefficients(env, theta[:, i], n_u)
+        return (C - target).flatten(1).norm(dim=-1) / target.flatten(1).norm(dim=-1)
+
+    out = {}
+    for t in times:
+        i = max(int(torch.searchsorted(times_log, torch.tensor(t + 1e-9, dtype=times_log.dtype))) - 1, 0)
+        out[f"model_err_{t:g}"] = error(i)
+    B = theta.shape[0]
+    if targets.load_time is None:
+        out["settle_s"] = torch.full((B,), math.nan, dtype=torch.float64)
+        return out
+    after = (times_log >= targets.load_time - 1e-9).nonzero().flatten()
+    floor = targets.best_error(targets.load_time).clamp(min=1e-12)
+    outside = torch.stack([error(int(i)) > factor * floor for i in after], 1)
+    out["settle_s"] = time_inside_to_end(outside, times_log[after], targets.load_time)
+    return out

@@ -25,8 +25,9 @@ from metarl.analysis.metrics import adaptation_efficiency, summarize_median
 
 HOLD_TOL = 0.05  # rad: the oracle holds a plant when its RMS x-tilde over the last RMS window is at most this (the recipes use it too)
 HOLD_METRIC = "rms_32_40"  # the last RMS window of the default MetricsConfig
-BOARD_METRICS = ("eta", "IAE", "recovery_s", "CE", "IAR")
+BOARD_METRICS = ("eta", "IAE", "recovery_s", "CE", "IAR", "settle_s")  # settle_s: a latent's or an estimate's model within 1.5x the best z after the payload
 REFERENCE_ROWS = ("oracle", "oracle_nod", "cgan_z0")  # what eta and the hold are measured against
+ETA_TOP = 1.2  # the eta strip plot's upper limit: plants above it drawn at it as triangles, a median above it written out
 
 
 def with_eta_and_hold(rows: list[dict], hold_metric: str = HOLD_METRIC) -> list[dict]:
@@ -115,6 +116,7 @@ def plot_leaderboard(rows: list[dict], eta_path: Path, cdf_path: Path) -> None:
     import matplotlib.ticker
 
     scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
+    palette = {c: plt.cm.tab20(i % 20) for i, c in enumerate(dict.fromkeys(r["controller"] for r in rows))}  # one colour per controller, both figures
     cols = min(3, len(scenarios))
     nrows = math.ceil(len(scenarios) / cols)
     for path, kind in ((eta_path, "eta"), (cdf_path, "cdf")):
@@ -126,21 +128,27 @@ def plot_leaderboard(rows: list[dict], eta_path: Path, cdf_path: Path) -> None:
                 shown = [c for c in controllers if c not in REFERENCE_ROWS]
                 for i, c in enumerate(shown):
                     v = [r["eta"] for r in mine if r["controller"] == c and r.get("oracle_holds", True) and not r["failed"] and math.isfinite(r.get("eta", math.nan))]
-                    jitter = torch.linspace(-0.18, 0.18, max(len(v), 1))[: len(v)]
-                    ax.plot([i + float(j) for j in jitter], v, "o", ms=3, alpha=0.6)
+                    jitter = [float(j) for j in torch.linspace(-0.18, 0.18, max(len(v), 1))[: len(v)]]
+                    line = ax.plot([i + j for j, x in zip(jitter, v) if x <= ETA_TOP], [x for x in v if x <= ETA_TOP], "o", ms=3, alpha=0.6, color=palette[c])[0]
+                    above = [i + j for j, x in zip(jitter, v) if x > ETA_TOP]
+                    if above:  # beyond the axis (eta > 1: better than the feedforward bound): at its top, as triangles
+                        ax.plot(above, [ETA_TOP - 0.05] * len(above), "^", ms=4, alpha=0.6, color=line.get_color())
                     if v:
-                        ax.plot([i - 0.3, i + 0.3], [float(torch.tensor(v).median())] * 2, "k-", lw=2)
+                        med = float(torch.tensor(v).median())
+                        ax.plot([i - 0.3, i + 0.3], [min(med, ETA_TOP - 0.05)] * 2, "k-", lw=2)
+                        if med > ETA_TOP:
+                            ax.annotate(f"{med:.1f}", (i, ETA_TOP - 0.05), textcoords="offset points", xytext=(0, -12), ha="center", fontsize=7)
                 ax.set_xticks(range(len(shown)), shown, rotation=30, ha="right", fontsize=8)
                 ax.axhline(0.0, color="0.6", lw=0.8)
                 ax.axhline(1.0, color="0.6", lw=0.8, ls="--")
                 ax.set_ylabel("eta (held plants; median: bar)")
                 lo = min([r.get("eta", 0.0) for r in mine if math.isfinite(r.get("eta", math.nan))] + [-0.5])
-                ax.set_ylim(max(lo, -3.0) - 0.1, 1.2)
+                ax.set_ylim(max(lo, -3.0) - 0.1, ETA_TOP)
             else:
                 for c in controllers:
                     v = sorted(r["IAE"] for r in mine if r["controller"] == c and not r["failed"] and math.isfinite(r.get("IAE", math.nan)))
                     if v:
-                        ax.step([v[0], *v], [0.0, *((i + 1) / len(v) for i in range(len(v)))], where="post", label=c)
+                        ax.step([v[0], *v], [0.0, *((i + 1) / len(v) for i in range(len(v)))], where="post", label=c, color=palette[c])
                 ax.set_xscale("log")
                 ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
                 ax.set_xlabel("IAE (plants kept in the box)")

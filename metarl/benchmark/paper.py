@@ -39,7 +39,8 @@ class PopulationConfig:
     """seed of the plant draw"""
     backend: str = "compiled"
     """physics of the batched population runs: the analytic model, stepped per plant by its compiled dynamics (compiled, ~10 % faster here) or by torch (torch); the same numbers to rounding"""
-    controllers: list[str] = field(default_factory=lambda: ["oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_best", "indirect", "direct_paper", "direct"])
+    controllers: list[str] = field(default_factory=lambda: ["oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_best", "indirect", "direct_paper", "direct",
+                                                                          "nominal_id", "slotine_li", "slotine_li_composite"])
     """controllers of the population study (any of the recipe's; eta needs cgan_z0 and oracle_nod)"""
     engine: str = "auto"
     """modules (the TorchRL module chain of torch modules), compiled (the same chain, its laws compiled), fused (metarl.loop.fused: the whole loop compiled, analytic plants) or auto (fused where it applies, else each law compiled where its compiled form wins: below 128 plants, the EKF with an analytic Jacobian at every size); the same numbers; when the single run rides along, the recipe's engine applies"""

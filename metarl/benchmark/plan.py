@@ -24,7 +24,8 @@ from metarl.training.cgan import CGANTrainConfig, cgan_for_envs
 
 log = logging.getLogger(__name__)
 
-DEFAULT_CONTROLLERS = ["oracle", "oracle_nod", "rise", "baseline", "cgan_z0", "indirect", "direct_paper", "direct"]  # the paper's, and the references eta needs
+DEFAULT_CONTROLLERS = ["oracle", "oracle_nod", "rise", "baseline", "cgan_z0", "indirect", "direct_paper", "direct", "nominal_id", "slotine_li",
+                       "slotine_li_composite"]  # the paper's, the references eta needs, and the classical rows
 
 
 @dataclass

@@ -3,7 +3,8 @@
 A study is a list of jobs, one per (scenario, controller, batch of plants). A job runs one closed loop over its batch
 (:func:`metarl.loop.experiment.run_controller`) and returns one row per plant: the scenario, the controller, the plant's
 index, parameters and reference, and every metric (eq5.1, recovery, the RMS windows, for a latent controller the Gen(z)
-errors and the settle time; a plant that left the box has ``failed`` set, with the time and state, its metrics NaN).
+errors and the settle time, for a Slotine-Li estimate the same against its implied model (estimate_errors); for any
+controller with a feedforward its error against the true u_ss (metarl.analysis.adaptation_metrics.feedforward_errors); a plant that left the box has ``failed`` set, with the time and state, its metrics NaN).
 Each finished job's rows are written atomically to ``<out>/rows/<key>.json``, the key a hash of everything that sets
 its numbers (the scenario's settings, the controller, its gains, the CGAN, the plants), so a study started again after
 a kill runs only the jobs without a file and ends with every row exactly once and the same numbers (each plant is the
@@ -29,7 +30,8 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
-from metarl.analysis.adaptation_metrics import LatentTargets, generator_errors, latent_settle_time
+from metarl import keys
+from metarl.analysis.adaptation_metrics import LatentTargets, estimate_errors, feedforward_errors, generator_errors, latent_settle_time
 from metarl.analysis.metrics import MetricsConfig, write_json
 from metarl.analysis.sweeps import config_record
 from metarl.benchmark.scenarios import ScenarioConfig, scenario_env_config
@@ -125,13 +127,20 @@ def run_job(job: Job) -> list[dict]:
     trajectory, values = run_controller(job.controller, env_cfg, job.gains, job.metrics, progress=False, log_every=100, engine=job.engine)
     env = TrackingEnv(env_cfg)
     values = dict(values)
-    if job.controller in cgan_controllers() and trajectory is not None and trajectory.batch_size[1] > 0:
+    logged = trajectory is not None and trajectory.batch_size[1] > 0
+    estimator = logged and keys.SLI_THETA in trajectory.keys(True) and job.gains.cgan_checkpoint is not None  # slotine_li's pi-hat
+    if logged and (job.controller in cgan_controllers() or estimator):
         from metarl.training.cgan import load_cgan
 
         targets = latent_targets(job, env, load_cgan(job.gains.cgan_checkpoint)[0])
-        values.update(generator_errors(trajectory, targets))
-        if targets.load_time is not None:
-            values["settle_s"] = latent_settle_time(trajectory, targets)
+        if estimator:  # its model's error against the same targets and floor as a latent's
+            values.update(estimate_errors(trajectory, env, targets))
+        else:
+            values.update(generator_errors(trajectory, targets))
+            if targets.load_time is not None:
+                values["settle_s"] = latent_settle_time(trajectory, targets)
+    if trajectory is not None and trajectory.batch_size[1] > 1 and keys.FF_U in trajectory.keys(True) and bool(trajectory.get(keys.FF_U).abs().amax() > 0):
+        values.update(feedforward_errors(trajectory, env))  # any controller with a feedforward
     return rows_of(job, env, values, trajectory)
 
 
@@ -159,8 +168,6 @@ def latent_targets(job: Job, env: TrackingEnv, cgan) -> LatentTargets:
 
 def rows_of(job: Job, env: TrackingEnv, values: dict, trajectory) -> list[dict]:
     """One row per plant of the job's batch (a failed plant's state: where the env held it, its last logged x)."""
-    from metarl import keys
-
     coeffs = env.reference.coeffs.expand(job.n, -1, -1)
     failed_at = values.get(DIVERGED, torch.full((job.n,), math.inf))
     rows = []

@@ -22,7 +22,10 @@ import math
 import torch
 from numba import cfunc
 
-from metarl.envs.plant import ACCEL_JACOBIAN_SIGNATURE, ACCEL_SIGNATURE, KERNEL_PARAMS_JACOBIAN_SIGNATURE, KERNEL_PARAMS_SIGNATURE, EulerLagrangePlant
+from metarl.envs.compiled_step import _coulomb
+from metarl.envs.friction import coulomb_term
+from metarl.envs.plant import (ACCEL_JACOBIAN_SIGNATURE, ACCEL_SIGNATURE, KERNEL_PARAMS_JACOBIAN_SIGNATURE, KERNEL_PARAMS_SIGNATURE,
+                               MOMENTUM_REGRESSOR_SIGNATURE, REGRESSOR_SIGNATURE, REMAINDER_REGRESSOR_SIGNATURE, EulerLagrangePlant)
 
 TABLE_2 = {"m1": 7.0, "m2": 4.0, "l1": 0.5, "l2": 0.5, "fs1": 0.8, "fs2": 0.8, "fv1": 4.0, "fv2": 4.0, "g": 9.8}
 POINT_MASSES_AT_ENDS = {"com1": 1.0, "com2": 1.0, "gyr1": 0.0, "gyr2": 0.0}  # the paper's links (Table 1's figure)
@@ -81,6 +84,51 @@ def manipulator_accel_jacobian(q, qd, tau, pp, qdd, jac):
         x1, x2 = v[c]
         jac[c] = (eta2 * x1 - b * x2) * inv_det
         jac[15 + c] = (a * x2 - b * x1) * inv_det
+
+
+@cfunc(REGRESSOR_SIGNATURE, cache=True)
+def manipulator_regressor(q, qd, v, a, friction, Y):
+    """Manipulator2DoF.regressor of one plant, compiled: Y (2 x 9, row-major) with Y pi = M a + C v + G + tau_f(v),
+    pi = [fs1, fs2, fv1, fv2, eta1, eta2, eta3, g1, g12]; ``friction`` = (law code, eps, Stribeck ratio, velocity)."""
+    law, eps, ratio, vs = int(friction[0]), friction[1], friction[2], friction[3]
+    q1, q2, w1, w2, v1, v2, a1, a2 = q[0], q[1], qd[0], qd[1], v[0], v[1], a[0], a[1]
+    c2, s2, c1, c12 = math.cos(q2), math.sin(q2), math.cos(q1), math.cos(q1 + q2)
+    for i in range(18):
+        Y[i] = 0.0
+    Y[0], Y[9 + 1] = _coulomb(v1, 1.0, law, eps, ratio, vs), _coulomb(v2, 1.0, law, eps, ratio, vs)
+    Y[2], Y[9 + 3] = v1, v2
+    Y[4] = a1
+    Y[5] = Y[9 + 5] = a1 + a2
+    Y[6] = 2 * c2 * a1 + c2 * a2 - s2 * (w2 * v1 + (w1 + w2) * v2)
+    Y[9 + 6] = c2 * a1 + s2 * w1 * v1
+    Y[7] = c1
+    Y[8] = Y[9 + 8] = c12
+
+
+@cfunc(MOMENTUM_REGRESSOR_SIGNATURE, cache=True)
+def manipulator_momentum_regressor(q, qd, Y):
+    """Manipulator2DoF.momentum_regressor of one plant: Y_p pi = M(q) q_dot (2 x 9, row-major)."""
+    c2, w1, w2 = math.cos(q[1]), qd[0], qd[1]
+    for i in range(18):
+        Y[i] = 0.0
+    Y[4] = w1
+    Y[5] = Y[9 + 5] = w1 + w2
+    Y[6] = 2 * c2 * w1 + c2 * w2
+    Y[9 + 6] = c2 * w1
+
+
+@cfunc(REMAINDER_REGRESSOR_SIGNATURE, cache=True)
+def manipulator_remainder_regressor(q, qd, friction, Y):
+    """Manipulator2DoF.remainder_regressor of one plant: Y_r pi = -C^T q_dot + G + tau_f(q_dot) (2 x 9, row-major)."""
+    law, eps, ratio, vs = int(friction[0]), friction[1], friction[2], friction[3]
+    q1, q2, w1, w2 = q[0], q[1], qd[0], qd[1]
+    for i in range(18):
+        Y[i] = 0.0
+    Y[0], Y[9 + 1] = _coulomb(w1, 1.0, law, eps, ratio, vs), _coulomb(w2, 1.0, law, eps, ratio, vs)
+    Y[2], Y[9 + 3] = w1, w2
+    Y[9 + 6] = math.sin(q2) * w1 * (w1 + w2)
+    Y[7] = math.cos(q1)
+    Y[8] = Y[9 + 8] = math.cos(q1 + q2)
 
 
 @cfunc(KERNEL_PARAMS_SIGNATURE, cache=True)
@@ -156,6 +204,9 @@ class Manipulator2DoF(EulerLagrangePlant):
     compiled_accel_jacobian = manipulator_accel_jacobian
     compiled_kernel_params = manipulator_kernel_params
     compiled_kernel_params_jacobian = manipulator_kernel_params_jacobian
+    compiled_regressor = manipulator_regressor
+    compiled_momentum_regressor = manipulator_momentum_regressor
+    compiled_remainder_regressor = manipulator_remainder_regressor
 
     def kernel_constants(self, p):
         return torch.stack([p["eta1"], p["eta2"], p["eta3"], p["g1"], p["g12"]], -1)
@@ -175,6 +226,51 @@ class Manipulator2DoF(EulerLagrangePlant):
         h1 = p["g1"] * torch.cos(q1) + g12 - s2 * (2 * v1 + v2) * v2
         h2 = s2 * v1 * v1 + g12
         return torch.stack([h1, h2], -1)
+
+    # the base parameters pi = [fs1, fs2, fv1, fv2, eta1, eta2, eta3, g1, g12] (kernel_params): M = [[eta1 + eta2 + 2 eta3 c2,
+    # eta2 + eta3 c2], [eta2 + eta3 c2, eta2]], C = eta3 s2 [[-q2_dot, -(q1_dot + q2_dot)], [q1_dot, 0]], G = [g1 c1 + g12 c12, g12 c12]
+    def _friction_columns(self, w, Y):
+        ones = torch.ones_like(w)
+        coulomb = coulomb_term(w, ones, self.friction_cfg)
+        for j in range(2):
+            Y[..., j, j] = coulomb[..., j]
+            Y[..., j, 2 + j] = w[..., j]
+
+    def regressor(self, q, qd, v, a):
+        q1, q2 = q.unbind(-1)
+        w1, w2 = qd.unbind(-1)
+        v1, v2 = v.unbind(-1)
+        a1, a2 = a.unbind(-1)
+        c2, s2, c1, c12 = torch.cos(q2), torch.sin(q2), torch.cos(q1), torch.cos(q1 + q2)
+        Y = q.new_zeros((*q.shape[:-1], 2, 9))
+        self._friction_columns(v, Y)
+        Y[..., 0, 4] = a1
+        Y[..., 0, 5] = Y[..., 1, 5] = a1 + a2
+        Y[..., 0, 6] = 2 * c2 * a1 + c2 * a2 - s2 * (w2 * v1 + (w1 + w2) * v2)
+        Y[..., 1, 6] = c2 * a1 + s2 * w1 * v1
+        Y[..., 0, 7] = c1
+        Y[..., 0, 8] = Y[..., 1, 8] = c12
+        return Y
+
+    def momentum_regressor(self, q, qd):
+        c2 = torch.cos(q[..., 1])
+        w1, w2 = qd.unbind(-1)
+        Y = q.new_zeros((*q.shape[:-1], 2, 9))
+        Y[..., 0, 4] = w1
+        Y[..., 0, 5] = Y[..., 1, 5] = w1 + w2
+        Y[..., 0, 6] = 2 * c2 * w1 + c2 * w2
+        Y[..., 1, 6] = c2 * w1
+        return Y
+
+    def remainder_regressor(self, q, qd):
+        q1, q2 = q.unbind(-1)
+        w1, w2 = qd.unbind(-1)
+        Y = q.new_zeros((*q.shape[:-1], 2, 9))
+        self._friction_columns(qd, Y)
+        Y[..., 1, 6] = torch.sin(q2) * w1 * (w1 + w2)  # -C^T q_dot
+        Y[..., 0, 7] = torch.cos(q1)
+        Y[..., 0, 8] = Y[..., 1, 8] = torch.cos(q1 + q2)
+        return Y
 
     def forward_dynamics(self, q, qd, u, p, disturbance=None):
         # the closed-form 2x2 inverse: several times faster than linalg.solve for small batches

@@ -31,6 +31,12 @@ KERNEL_PARAMS_JACOBIAN_SIGNATURE = types.void(*[types.float64[::1]] * 2)
 """The signature of a plant's ``compiled_kernel_params_jacobian``: ``(params, dpp)``, two contiguous float64 vectors."""
 KERNEL_PARAMS_SIGNATURE = KERNEL_PARAMS_JACOBIAN_SIGNATURE
 """The signature of a plant's ``compiled_kernel_params``: ``(params, pp)``, two contiguous float64 vectors."""
+REGRESSOR_SIGNATURE = ACCEL_JACOBIAN_SIGNATURE
+"""The signature of a plant's ``compiled_regressor``: ``(q, qd, v, a, friction, Y)``, six contiguous float64 vectors."""
+MOMENTUM_REGRESSOR_SIGNATURE = types.void(*[types.float64[::1]] * 3)
+"""The signature of a plant's ``compiled_momentum_regressor``: ``(q, qd, Y)``."""
+REMAINDER_REGRESSOR_SIGNATURE = types.void(*[types.float64[::1]] * 4)
+"""The signature of a plant's ``compiled_remainder_regressor``: ``(q, qd, friction, Y)``."""
 
 
 class EulerLagrangePlant:
@@ -57,6 +63,15 @@ class EulerLagrangePlant:
     """optional: a ``@cfunc(KERNEL_PARAMS_SIGNATURE, cache=True)`` function ``(params, pp)`` writing one
     :meth:`kernel_params` row (K,) from one plant's full parameter row (``param_names`` order): with the Jacobian
     cfuncs, the fused indirect loop (metarl.loop.fused.indirect_loop) makes the EKF's plant constants itself."""
+    compiled_regressor = None
+    """optional, with ``compiled_momentum_regressor`` and ``compiled_remainder_regressor``: a ``@cfunc(REGRESSOR_SIGNATURE,
+    cache=True)`` function ``(q, qd, v, a, friction, Y)`` writing :meth:`regressor` of one plant into ``Y`` (n x K,
+    row-major; ``friction`` the law as metarl.envs.compiled_step.friction_constants gives it). They let the fused engine
+    run slotine_li and slotine_li_composite (metarl.loop.fused.slotine_li_loop)."""
+    compiled_momentum_regressor = None
+    """optional: ``@cfunc(MOMENTUM_REGRESSOR_SIGNATURE, cache=True)`` ``(q, qd, Y)``: :meth:`momentum_regressor` into ``Y``."""
+    compiled_remainder_regressor = None
+    """optional: ``@cfunc(REMAINDER_REGRESSOR_SIGNATURE, cache=True)`` ``(q, qd, friction, Y)``: :meth:`remainder_regressor`."""
     compiled_kernel_params_jacobian = None
     """optional: a ``@cfunc(KERNEL_PARAMS_JACOBIAN_SIGNATURE, cache=True)`` function ``(params, dpp)`` writing the
     derivative of one :meth:`kernel_params` row by one plant's full parameter row (``param_names`` order) into
@@ -150,6 +165,32 @@ class EulerLagrangePlant:
     def friction(self, qd: torch.Tensor, p: dict[str, torch.Tensor]) -> torch.Tensor:
         """tau_f(q_dot) = Coulomb part + Fv q_dot."""
         return self.coulomb_friction(qd, p) + p["fv"] * qd
+
+    # --- optional: the linear parameterisation (metarl.modules.slotine_li) -------------------
+    @property
+    def has_regressor(self) -> bool:
+        return type(self).regressor is not EulerLagrangePlant.regressor
+
+    def base_params(self, params: torch.Tensor) -> torch.Tensor:
+        """(B, K) the base parameters pi in which the dynamics are linear: by default a :meth:`kernel_params` row
+        [fs_1..n, fv_1..n, *kernel_constants] (a plant whose ``kernel_constants`` are not linear coefficients overrides it)."""
+        p = self.prepare(params)
+        return torch.cat([p["fs"], p["fv"], self.kernel_constants(p)], -1).to(torch.float64)
+
+    def regressor(self, q: torch.Tensor, qd: torch.Tensor, v: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """Y(q, q_dot, v, a), (B, n, K): Y pi = M(q) a + C(q, q_dot) v + G(q) + tau_f(v), with C the Christoffel
+        matrix (M_dot - 2 C skew), so that v = q_dot, a = q_ddot give the inverse dynamics (Slotine & Li 1987)."""
+        raise NotImplementedError(f"plant {self.name!r} provides no regressor (slotine_li needs regressor, momentum_regressor, "
+                                  "remainder_regressor; docs/adding_a_plant.md)")
+
+    def momentum_regressor(self, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
+        """(B, n, K): Y_p pi = M(q) q_dot, the momentum, whose derivative the filtered (composite) law never forms."""
+        raise NotImplementedError(f"plant {self.name!r} provides no momentum_regressor")
+
+    def remainder_regressor(self, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
+        """(B, n, K): Y_r pi = -C(q, q_dot)^T q_dot + G(q) + tau_f(q_dot), so that u = d/dt (Y_p pi) + Y_r pi
+        (M_dot = C + C^T; Slotine & Li 1989)."""
+        raise NotImplementedError(f"plant {self.name!r} provides no remainder_regressor")
 
     def inverse_dynamics(self, q, qd, qdd, p, disturbance=None) -> torch.Tensor:
         """u = M(q) q_ddot + h(q, q_dot) + tau_f(q_dot) [+ d]; on the desired trajectory this is u_ss (eq3.8)."""

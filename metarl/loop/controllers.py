@@ -16,7 +16,12 @@ The chains (error = the filtered error, eq3.2-eq3.3):
 - direct_paper: error -> z from the adaptor (eq4.14) -> CGAN policy -> RISE -> critic with
   continuous TD and replay (eq4.10) -> adaptor weights (eq4.12);
 - indirect: error -> EKF theta-hat -> adaptor psi_w -> z -> CGAN policy -> RISE (the adaptor
-  trained on D3 of the CGAN's data and cached beside its checkpoint).
+  trained on D3 of the CGAN's data and cached beside its checkpoint);
+- nominal_id: error -> the inverse dynamics of the family's nominal plant along x_d -> RISE (computed torque with
+  the nominal model: non-adaptive, model-based);
+- slotine_li: error -> the regressor feedforward Y(x, x_dot, x_r_dot, x_r_ddot) pi-hat with the gradient law
+  (Slotine & Li 1987) -> RISE; slotine_li_composite: the same with the low-passed torque's prediction error
+  (Slotine & Li 1989) -> RISE -> the applied control kept for the filter (metarl.modules.slotine_li).
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ import torch
 from tensordict.nn import TensorDictSequential
 from torchrl.envs import Compose, InitTracker, TensorDictPrimer, TransformedEnv
 
+from metarl import keys
 from metarl.analysis.adaptation_metrics import true_coefficients
 from metarl.data.steady_state import pad_harmonics
 from metarl.envs import TrackingEnv
@@ -40,9 +46,10 @@ from metarl.modules.fault_detector import fault_detector_state, make_fault_detec
 from metarl.modules.indirect import IndirectAdaptorConfig, make_indirect_latent
 from metarl.modules.latent_window import LatentAdaptationConfig, latent_state, make_latent_modules
 from metarl.modules.meta_rl import DirectConfig, direct_state, make_direct_modules
-from metarl.modules.oracle import make_oracle_feedforward
+from metarl.modules.oracle import make_nominal_feedforward, make_oracle_feedforward
 from metarl.modules.rise import RISEConfig, make_rise_module, rise_state
 from metarl.modules.rise_nn import RISENNConfig, make_nn_feedforward, nn_state
+from metarl.modules.slotine_li import SlotineLiConfig, make_slotine_li_modules, slotine_li_state
 from metarl.training.cgan import load_cgan, stored_data_config
 from metarl.training.indirect import ensure_latent_adaptor
 
@@ -79,6 +86,8 @@ class ControllersConfig:
     """the EKF identifier of the indirect approach"""
     indirect: IndirectAdaptorConfig = field(default_factory=IndirectAdaptorConfig)
     """the indirect adaptor psi_w(theta-hat) -> z and its training on D3"""
+    slotine_li: SlotineLiConfig = field(default_factory=SlotineLiConfig)
+    """the Slotine-Li adaptive feedforward on the plant's regressor (slotine_li, slotine_li_composite)"""
 
     def __post_init__(self):
         if self.generator_refresh < 1:
@@ -160,7 +169,24 @@ def _indirect(ctx: ChainContext) -> Feedforward:
                        {**ekf_state(env.plant, ctx.batch, cfg.ekf), **adaptive_cgan_state(cgan, ctx.batch)})
 
 
+def _nominal_id(ctx: ChainContext) -> Feedforward:
+    return Feedforward([make_nominal_feedforward(ctx.env.plant, ctx.env.nominal)])
+
+
+def _slotine_li(composite: bool):
+    def build(ctx: ChainContext) -> Feedforward:
+        env, gains = ctx.env, ctx.gains
+        before, after = make_slotine_li_modules(env.plant, env.nominal, env.uncertain, gains.rise.lambda0, gains.rise.lambda1, gains.slotine_li,
+                                                ctx.dt, composite)
+        return Feedforward(before, after, slotine_li_state(env.plant, ctx.batch, composite))
+    return build
+
+
 PRIORS = {"zero": "z(0) = 0 (the latent prior's centre)", "nominal": "z(0) = z_nom (the nominal plant's latent on the run's reference)"}
+
+
+def _base_param_count(ctx: ChainContext) -> int:
+    return ctx.env.plant.base_params(ctx.env.nominal[None]).shape[-1]
 
 
 def _latent_dim(ctx: ChainContext) -> int:
@@ -180,6 +206,9 @@ for _c in (
     Controller("direct_nominal", _direct_from("nominal"), needs_cgan=True, adaptive=True, tunable=_latent_dim, prior=lambda g: PRIORS["nominal"]),
     Controller("direct_paper", _direct_paper, needs_cgan=True, adaptive=True, spine=True, tunable=_latent_dim, prior=lambda g: "z(0) = 0 (eq4.14's z(0))"),
     Controller("indirect", _indirect, needs_cgan=True, adaptive=True, tunable=_latent_dim, prior=lambda g: "theta-hat(0) = the nominal plant (the EKF's)"),
+    Controller("nominal_id", _nominal_id),
+    Controller("slotine_li", _slotine_li(False), tunable=_base_param_count, log_keys=(keys.SLI_THETA,)),
+    Controller("slotine_li_composite", _slotine_li(True), tunable=_base_param_count, log_keys=(keys.SLI_THETA,)),
 ):
     register_controller(_c)
 

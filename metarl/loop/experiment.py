@@ -69,9 +69,10 @@ def run_controller(
     label = f"{tag}_{name}" if tag else name
     partial = None if out_dir is None else out_dir / f"partial_log_{label}.pt"
     acc = PerformanceAccumulator(metrics, env.dt, env_cfg.events.load_time)
+    log_keys = (*LOG_KEYS, *CONTROLLERS[name].log_keys)  # a registered controller may log keys of its own
     if engine == "fused":
-        trajectory = fused_loop(env, controllers, name).run(progress=progress, desc=f"{label} (fused)", partial_log_path=partial, log_every=log_every,
-                                                                 on_chunk=acc.update)
+        trajectory = fused_loop(env, controllers, name).run(log_keys=log_keys, progress=progress, desc=f"{label} (fused)", partial_log_path=partial,
+                                                            log_every=log_every, on_chunk=acc.update)
         return trajectory, mark_diverged(with_bound_hits(acc.result(), trajectory, label), env, label)
     closed_loop, policy = make_closed_loop(name, env, controllers, fault_detector, progress)
     if engine == "compiled":
@@ -79,7 +80,6 @@ def run_controller(
     critics = [m for m in policy.modules() if isinstance(m, CriticUpdate) and m.replay.buffer is not None] if replay_history and out_dir is not None else []
     for critic in critics:
         critic.replay.history = ReplayHistory()
-    log_keys = (*LOG_KEYS, *CONTROLLERS[name].log_keys)  # a registered controller may log keys of its own
     trajectory = run_closed_loop(closed_loop, policy, log_keys=log_keys, progress=progress, desc=label, partial_log_path=partial, log_every=log_every,
                                  on_chunk=acc.update)
     values = with_bound_hits(acc.result(), trajectory, label)

@@ -24,7 +24,8 @@ class PackedGenerator(NamedTuple):
     """The generator [Linear, LeakyReLU] * L + Linear and its de-standardisation, flat (float32 copies)."""
 
     weights: np.ndarray
-    """every layer's weight (out, in), row-major, one after another"""
+    """every layer's weight transposed, (in, out) row-major, one after another (the kernel's inner loops run over a
+    layer's outputs: they vectorise without reassociating any sum, so the sums keep one order, compiled or cached)"""
     biases: np.ndarray
     """every layer's bias, one after another"""
     dims: np.ndarray
@@ -40,7 +41,7 @@ class PackedGenerator(NamedTuple):
 def pack_generator(constants: GeneratorConstants) -> PackedGenerator:
     """The layers of ``CGAN.kernel_constants()`` in one record."""
     dims = [constants.weights[0].shape[1]] + [W.shape[0] for W in constants.weights]
-    return PackedGenerator(np.concatenate([W.ravel() for W in constants.weights]).astype(np.float32),
+    return PackedGenerator(np.concatenate([np.asarray(W).T.ravel() for W in constants.weights]).astype(np.float32),
                            np.concatenate(constants.biases).astype(np.float32), np.array(dims, dtype=np.int64), float(constants.slope),
                            np.ascontiguousarray(constants.target_std, dtype=np.float32), np.ascontiguousarray(constants.target_mean, dtype=np.float32))
 
@@ -67,20 +68,24 @@ def generator_plant(h0, lz, gen, out, jac, scratch):
     w0, b0 = 0, 0
     for i in range(n_layers):
         n_i, n_o = gen.dims[i], gen.dims[i + 1]
-        W, bias = gen.weights[w0 : w0 + n_o * n_i].reshape((n_o, n_i)), gen.biases[b0 : b0 + n_o]  # this layer's views
-        for o in range(n_o):
-            acc = bias[o]
-            for c in range(n_i):
-                acc += W[o, c] * h[c]
-            hn[o] = acc
-            for j in range(lz):
-                if i == 0:  # d(W [z; label] + b)/dz_j = W[:, j]
-                    Tn[j, o] = W[o, j]
-                else:
-                    t = np.float32(0.0)
-                    for c in range(n_i):
-                        t += W[o, c] * T[j, c]
-                    Tn[j, o] = t
+        Wt, bias = gen.weights[w0 : w0 + n_o * n_i].reshape((n_i, n_o)), gen.biases[b0 : b0 + n_o]  # this layer's views, W^T
+        for o in range(n_o):  # hn = W h + b, each output's sum over c in order, vectorised over the outputs
+            hn[o] = bias[o]
+        for c in range(n_i):
+            hc = h[c]
+            for o in range(n_o):
+                hn[o] += Wt[c, o] * hc
+        for j in range(lz):
+            if i == 0:  # d(W [z; label] + b)/dz_j = W[:, j]
+                for o in range(n_o):
+                    Tn[j, o] = Wt[j, o]
+            else:
+                for o in range(n_o):
+                    Tn[j, o] = np.float32(0.0)
+                for c in range(n_i):
+                    tc = T[j, c]
+                    for o in range(n_o):
+                        Tn[j, o] += Wt[c, o] * tc
         if i < n_layers - 1:  # LeakyReLU: h * slope(h), its tangents likewise
             for o in range(n_o):
                 g = one if hn[o] > 0 else s

@@ -26,11 +26,11 @@ from metarl.envs.compiled_step import friction_constants
 from metarl.loop.fused.compiled import CompiledCGAN
 from metarl.loop.fused.generator_kernel import PackedGenerator
 from metarl.loop.fused.indirect_kernel import AdaptorNet, EKFConstants, IndirectState, indirect_steps, indirect_steps_serial
-from metarl.loop.fused.instruments import noise_draws
 from metarl.loop.fused.latent_loop import FusedLatentLoop
-from metarl.loop.fused.loop import (ControllerConstants, FusedDirectLoop, LogColumn, chain_modules, fused_unsupported, generator_record, label_for, log_columns,
-                                   log_layout, plant_tables, with_true_positions)
-from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
+from metarl.loop.fused.slotine_li_loop import FusedSlotineLiLoop
+from metarl.loop.fused.loop import (SLOTINE_LI_CONTROLLERS, ControllerConstants, FusedDirectLoop, LogColumn, chain_modules, fused_unsupported, generator_record,
+                                   label_for, log_layout, plant_tables, with_true_positions)
+from metarl.loop.rollout import LOG_KEYS
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy
 from metarl.modules.ekf import EKFIdentifier
 from metarl.modules.error import FilteredError
@@ -54,7 +54,7 @@ def pack_mlp(net: nn.Sequential) -> PackedGenerator:
     slope = acts[0].negative_slope if acts else 0.0
     dims = [linears[0].in_features] + [m.out_features for m in linears]
     d_out = dims[-1]
-    return PackedGenerator(np.concatenate([m.weight.detach().numpy().ravel() for m in linears]).astype(np.float32),
+    return PackedGenerator(np.concatenate([m.weight.detach().numpy().T.ravel() for m in linears]).astype(np.float32),
                            np.concatenate([m.bias.detach().numpy() for m in linears]).astype(np.float32), np.array(dims, dtype=np.int64),
                            float(slope), np.ones(d_out, np.float32), np.zeros(d_out, np.float32))
 
@@ -92,9 +92,9 @@ class FusedIndirectLoop(FusedDirectLoop):
     def run(self, log_keys=LOG_KEYS, progress: bool = True, desc: str = "closed loop (fused)", partial_log_path: str | os.PathLike | None = None,
             log_every: int = 1, on_chunk=None, chunk: int = 1000) -> TensorDict:
         """The episode from a reset; the same contract as :func:`metarl.loop.rollout.run_closed_loop`."""
-        env, dt = self.env, self.env.dt
+        env = self.env
         env.reset()
-        B, n, T = env.batch_size[0], env.plant.n_dof, env.n_steps
+        B, n = env.batch_size[0], env.plant.n_dof
         cgan, R, plant_model = self.cgan, self.policy.refresh_every, env.plant
         plant = plant_tables(env)
         x_coeffs, omega = label_for(cgan, env.reference.coeffs, env.reference.omega, B)
@@ -109,27 +109,16 @@ class FusedIndirectLoop(FusedDirectLoop):
         status = np.zeros((B, 2), dtype=np.int64)
         gen, label = generator_record(cgan, x_coeffs, omega)  # the compiled generator in the kernel at every batch size
         layout, io = with_true_positions(indirect_layout(n, lz, n_params), env)
-        width = sum(w for _, w in layout)
-        wanted = [key for key in log_keys if any(key == k for k, _ in layout)]
-        record = ChunkedLog(wanted, log_every, chunk, on_chunk)
         cfuncs = (plant_model.compiled_kernel_params, plant_model.compiled_accel_jacobian, plant_model.compiled_kernel_params_jacobian)
         steps = indirect_steps if B > 1 else indirect_steps_serial  # one plant: no parallel region to launch
-        k = 0
-        with closed_loop_run(B, T, desc, progress, partial_log_path, lambda: record) as bar:
-            while k < T:
-                start, L = k, min(chunk, T - k)
-                k1 = start + L
-                buf = np.empty((B, L, width))
-                io = noise_draws(env, io, L)
-                steps(k, k1, start, plant, plant_model.compiled_accel, ctl.gains, ekf, adaptor, net, gen, label, R, q, qd, state, io, *cfuncs, buf, status)
-                self._stopped(status, buf, start, k, k1, layout, record, q, qd)
-                bar.update(k1 - k)
-                k = k1
-                record.add_chunk(log_columns(buf, layout, wanted))
-        return record.result()
+
+        def kernel(k0, k1, io, buf):
+            steps(k0, k1, k0, plant, plant_model.compiled_accel, ctl.gains, ekf, adaptor, net, gen, label, R, q, qd, state, io, *cfuncs, buf, status)
+
+        return self._run_whole_chunks(kernel, layout, io, q, qd, status, log_keys, desc, progress, partial_log_path, log_every, on_chunk, chunk)
 
 
 def fused_loop(env: TrackingEnv, cfg, controller: str) -> FusedDirectLoop:
     """The fused closed loop of ``controller`` (one of FUSED_CONTROLLERS) on ``env``."""
-    own = {"indirect": FusedIndirectLoop, "direct": FusedLatentLoop}
-    return own[controller](env, cfg) if controller in own else FusedDirectLoop(env, cfg, controller)
+    own = {"indirect": FusedIndirectLoop, "direct": FusedLatentLoop, **dict.fromkeys(SLOTINE_LI_CONTROLLERS, FusedSlotineLiLoop)}
+    return own[controller](env, cfg, controller) if controller in own else FusedDirectLoop(env, cfg, controller)

@@ -15,9 +15,14 @@ import math
 import numpy as np
 from numba import njit
 
-# LLVM may reassociate and contract (vectorised sums; results equal to rounding), but keeps IEEE NaN
-# and infinity semantics (the divergence checks rely on them): not numba's fastmath=True
-FAST = {"reassoc", "contract", "nsz"}
+# Only "nsz" of numba's fastmath flags: IEEE NaN and infinity semantics kept (the divergence checks rely on them), and no
+# freedom to reorder a sum. With "contract" a fused multiply-add was formed where LLVM inlined one kernel's helper into
+# another, so the numbers depended on the order numba compiled the kernels in (8 plants x 3 s of rise after indirect and
+# direct: 167,137 of 360,000 logged values differed at 1e-13); with "reassoc" the code numba compiles in a process and
+# the code it loads from its cache differed (direct_paper's J_p at 1e-11 between a first and a second run: the sweep
+# tests compare them exactly). Loops that must vectorise are written so that their sums need no reordering (the
+# generator kernel runs over a layer's outputs, metarl.loop.fused.generator_kernel).
+FAST = {"nsz"}
 
 
 @njit(cache=True, fastmath=FAST)

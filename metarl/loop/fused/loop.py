@@ -181,10 +181,13 @@ NO_GENERATOR = PackedGenerator(np.zeros(1, np.float32), np.zeros(1, np.float32),
 
 
 FIXED_Z_CONTROLLERS = ("cgan_z0", "cgan_nominal", "cgan_best")  # the CGAN's feedforward at a fixed z
-FUSED_CONTROLLERS = ("rise", "direct_paper", *FIXED_Z_CONTROLLERS, "baseline", "oracle", "oracle_nod", "indirect", "direct")  # direct_steps runs RISE
-# alone, the paper's direct controller, a fixed z, the RISE-NN baseline and the oracle (FusedDirectLoop), and the windowed latent law's blocks
-# (metarl.loop.fused.latent_loop); indirect_steps (metarl.loop.fused.indirect_loop) the indirect controller
-OWN_LOOPS = ("indirect", "direct")  # the controllers with a fused loop of their own (metarl.loop.fused.fused_loop)
+SLOTINE_LI_CONTROLLERS = ("slotine_li", "slotine_li_composite")  # the regressor laws (metarl.loop.fused.slotine_li_loop)
+FUSED_CONTROLLERS = ("rise", "direct_paper", *FIXED_Z_CONTROLLERS, "baseline", "oracle", "oracle_nod", "nominal_id", "indirect",
+                     "direct", *SLOTINE_LI_CONTROLLERS)  # direct_steps runs RISE
+# alone, the paper's direct controller, a fixed z, the RISE-NN baseline, the oracle and nominal_id (FusedDirectLoop), and the windowed latent law's blocks
+# (metarl.loop.fused.latent_loop); indirect_steps (metarl.loop.fused.indirect_loop) the indirect controller; slotine_li_steps
+# (metarl.loop.fused.slotine_li_loop) the Slotine-Li controllers
+OWN_LOOPS = ("indirect", "direct", *SLOTINE_LI_CONTROLLERS)  # the controllers with a fused loop of their own (metarl.loop.fused.fused_loop)
 ADAPTIVE_KEYS = (keys.FF_U, keys.LATENT_Z, keys.CRITIC_VALUE, keys.CRITIC_REWARD, keys.CRITIC_TD, keys.REPLAY_LAMBDA_MIN)  # not logged by RISE alone
 FIXED_Z_KEYS = (keys.FF_U, keys.LATENT_Z)  # logged by a fixed-z controller (of ADAPTIVE_KEYS)
 
@@ -274,6 +277,29 @@ class FusedDirectLoop:
                 record.add_chunk(log_columns(buf, layout, wanted))
         return record.result()
 
+    def _run_whole_chunks(self, kernel, layout, io, q, qd, status, log_keys, desc, progress, partial_log_path, log_every, on_chunk,
+                          chunk) -> TensorDict:
+        """The episode in chunks of ``chunk`` steps, each one ``kernel(k0, k1, io, buf)`` call of a kernel that runs the whole
+        chunk (its noise drawn first), the stopped plants handled and the chunk's log kept: the loops of their own."""
+        env = self.env
+        B, T = env.batch_size[0], env.n_steps
+        width = sum(w for _, w in layout)
+        wanted = [key for key in log_keys if any(key == k for k, _ in layout)]
+        record = ChunkedLog(wanted, log_every, chunk, on_chunk)
+        k = 0
+        with closed_loop_run(B, T, desc, progress, partial_log_path, lambda: record) as bar:
+            while k < T:
+                start, L = k, min(chunk, T - k)
+                k1 = start + L
+                buf = np.empty((B, L, width))
+                io = noise_draws(env, io, L)
+                kernel(k, k1, io, buf)
+                self._stopped(status, buf, start, k, k1, layout, record, q, qd)
+                bar.update(k1 - k)
+                k = k1
+                record.add_chunk(log_columns(buf, layout, wanted))
+        return record.result()
+
     def _stopped(self, status, buf, start, k, k1, layout, record, q, qd) -> None:
         """After a kernel call over steps k .. k1 - 1: the plants that stopped, held or raised as the env's on_divergence says."""
         if status[:, 1].any():
@@ -335,6 +361,9 @@ def fused_unsupported(name: str, env: TrackingEnv, cfg, replay_history: bool = F
         problems.append(f"the plant {env.plant.name!r} has no compiled_accel (docs/adding_a_plant.md)")
     if name == "indirect" and not (has_analytic_jacobian(env.plant) and env.plant.compiled_kernel_params is not None):
         problems.append(f"indirect needs the plant's analytic Jacobian cfuncs and compiled_kernel_params ({env.plant.name!r} lacks them; docs/adding_a_plant.md)")
+    if name in SLOTINE_LI_CONTROLLERS and None in (env.plant.compiled_regressor, env.plant.compiled_momentum_regressor,
+                                                                   env.plant.compiled_remainder_regressor):
+        problems.append(f"{name} needs the plant's compiled regressor cfuncs ({env.plant.name!r} lacks them; docs/adding_a_plant.md)")
     if name == "direct_paper" and cfg.direct_paper.z_law not in COMPILED_Z_LAWS:
         problems.append(f"it has the z laws {COMPILED_Z_LAWS} only (got direct_paper.z_law={cfg.direct_paper.z_law!r})")
     if name == "direct_paper" and cfg.direct_paper.probe_std > 0:

@@ -1,0 +1,80 @@
+"""The Slotine-Li controllers' closed loop of an analytic plant, fused: ``engine="fused"`` for ``slotine_li`` and
+``slotine_li_composite``.
+
+:class:`FusedSlotineLiLoop` runs the module chain of ``policy_chain("slotine_li", ...)`` (the regressor feedforward, its
+projected gradient law and, composite, the filtered prediction error; RISE) on the analytic model of a plant with
+``compiled_accel`` and the compiled regressor cfuncs (the manipulator has them; docs/adding_a_plant.md), every control step
+compiled (:func:`metarl.loop.fused.slotine_li_kernel.slotine_li_steps`). The modules are built first, so every gain and
+shape is checked as for the chain, and their constants are what the kernel uses. The log has the module chain's keys and
+layout; tested equal to it to rounding.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+from tensordict import TensorDict
+
+from metarl import keys
+from metarl.envs import TrackingEnv
+from metarl.envs.compiled_step import friction_constants
+from metarl.loop.fused.loop import (SLOTINE_LI_CONTROLLERS, ControllerConstants, FusedDirectLoop, LogColumn, chain_modules, fused_unsupported,
+                                   log_layout, plant_tables, with_true_positions)
+from metarl.loop.fused.slotine_li_kernel import SlotineLiConstants, SlotineLiState, slotine_li_steps, slotine_li_steps_serial
+from metarl.loop.rollout import LOG_KEYS
+from metarl.modules.error import FilteredError
+from metarl.modules.rise import RISE
+from metarl.modules.slotine_li import SlotineLiFeedforward
+
+
+
+def slotine_li_layout(n: int, K: int) -> list[LogColumn]:
+    """The columns of one row of the Slotine-Li kernel's log: the direct kernel's up to e, then pi-hat."""
+    return [*log_layout(n, 1)[:9], LogColumn(keys.SLI_THETA, K)]
+
+
+def slotine_li_constants(law: SlotineLiFeedforward) -> SlotineLiConstants:
+    """The kernel's record of the torch module's constants."""
+    c = law.cfg
+    arr = lambda t: np.ascontiguousarray(t.detach().numpy().astype(np.float64))  # noqa: E731
+    return SlotineLiConstants(arr(law.pi_nominal), arr(law.scale), arr(law.delta_lo), arr(law.delta_hi), arr(law.ratio.expand(law.plant.n_dof)),
+                              friction_constants(law.plant.friction_cfg), float(c.gamma), float(c.prediction_weight), float(c.filter_bandwidth),
+                              float(law.dt), bool(law.composite), c.regressor_at == "state")
+
+
+class FusedSlotineLiLoop(FusedDirectLoop):
+    """slotine_li or slotine_li_composite (``policy_chain(controller, env, cfg)``) and ``env`` as one compiled loop."""
+
+    def __init__(self, env: TrackingEnv, cfg, controller: str = "slotine_li"):
+        problems = fused_unsupported(controller, env, cfg)
+        if controller not in SLOTINE_LI_CONTROLLERS:
+            problems.append(f"FusedSlotineLiLoop runs {SLOTINE_LI_CONTROLLERS} only (got {controller!r})")
+        found = chain_modules(controller, env, cfg, problems)
+        self.env = env
+        self.error, self.rise, self.law = found[FilteredError], found[RISE], found[SlotineLiFeedforward]
+
+    def run(self, log_keys=LOG_KEYS, progress: bool = True, desc: str = "closed loop (fused)", partial_log_path: str | os.PathLike | None = None,
+            log_every: int = 1, on_chunk=None, chunk: int = 1000) -> TensorDict:
+        """The episode from a reset; the same contract as :func:`metarl.loop.rollout.run_closed_loop`."""
+        env = self.env
+        env.reset()
+        B, n = env.batch_size[0], env.plant.n_dof
+        model = env.plant
+        plant = plant_tables(env)
+        ctl = ControllerConstants(self.error, self.rise, None, None, None, None, B, float(env.reference.omega))
+        sl = slotine_li_constants(self.law)
+        K = sl.pi_nominal.shape[0]
+        zeros = lambda *s: np.zeros((B, *s))  # noqa: E731
+        state = SlotineLiState(nu=zeros(n), u0=zeros(n), delta=zeros(K), yp_f=zeros(n * K), yr_f=zeros(n * K), u_f=zeros(n), u_prev=zeros(n),
+                               theta=zeros(K))
+        q, qd = env.backend.q.numpy().copy(), env.backend.qd.numpy().copy()
+        status = np.zeros((B, 2), dtype=np.int64)
+        layout, io = with_true_positions(slotine_li_layout(n, K), env)
+        cfuncs = (model.compiled_regressor, model.compiled_momentum_regressor, model.compiled_remainder_regressor)
+        steps = slotine_li_steps if B > 1 else slotine_li_steps_serial  # one plant: no parallel region to launch
+
+        def kernel(k0, k1, io, buf):
+            steps(k0, k1, k0, plant, model.compiled_accel, ctl.gains, sl, q, qd, state, io, *cfuncs, buf, status)
+
+        return self._run_whole_chunks(kernel, layout, io, q, qd, status, log_keys, desc, progress, partial_log_path, log_every, on_chunk, chunk)
