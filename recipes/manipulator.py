@@ -33,6 +33,7 @@ from hydra.core.hydra_config import HydraConfig
 from metarl.config_check import recipe_config
 from metarl.agents.networks import RecurrentConfig
 from metarl.agents.residual_env import ResidualEnvConfig
+from metarl.agents.ppo import PPOConfig
 from metarl.agents.sac import SACConfig
 from metarl.analysis.metrics import MetricsConfig
 from metarl.analysis.run_logging import LoggerConfig
@@ -62,7 +63,7 @@ class ManipulatorRecipe:
     """weights of eq5.1 and the recovery tolerance"""
     controllers: list[str] = field(default_factory=lambda: ["rise", "oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_best", "indirect", "direct_paper", "direct",
                                                                           "nominal_id", "slotine_li", "slotine_li_composite"])
-    """controllers to run (rise, oracle, oracle_nod, baseline, cgan_z0, cgan_nominal, cgan_best, cgan_ideal, indirect, direct_paper, direct, direct_nominal; nominal_id (RISE + the nominal model's inverse dynamics), slotine_li, slotine_li_composite (RISE + adaptive control on the regressor); sac / rl2: the residual SAC agent of metarl.agents / its LSTM variant, trained and cached on first use)"""
+    """controllers to run (rise, oracle, oracle_nod, baseline, cgan_z0, cgan_nominal, cgan_best, cgan_ideal, indirect, direct_paper, direct, direct_nominal; nominal_id (RISE + the nominal model's inverse dynamics), slotine_li, slotine_li_composite (RISE + adaptive control on the regressor); sac / ppo / rl2: the residual SAC and PPO agents of metarl.agents over nominal_id / the SAC's LSTM variant, trained and cached on first use)"""
     population: PopulationConfig = field(default_factory=PopulationConfig)
     """the population study"""
     cgan_data: SteadyStateDataConfig = field(default_factory=lambda: SteadyStateDataConfig(n_samples=40000))
@@ -74,10 +75,12 @@ class ManipulatorRecipe:
     cgan_cache: str = "checkpoints"
     """folder (relative to where the recipe is started) caching trained CGANs by a hash of their settings"""
     agent_env: ResidualEnvConfig = field(default_factory=lambda: ResidualEnvConfig(batch_size=64))
-    """training env of the sac controller's agent when gains.sac_checkpoint is not given (recipes/train_agent.py's; its plants
+    """training env of the agents (sac, ppo, rl2) when gains.<kind>_checkpoint is not given (recipes/train_agent.py's; its plants
     follow env.params and env.friction, its references cgan_data.trajectories)"""
     agent_sac: SACConfig = field(default_factory=SACConfig)
     """that agent's SAC settings (trained once, cached in cgan_cache by a hash of its settings); also the rl2 agent's"""
+    agent_ppo: PPOConfig = field(default_factory=PPOConfig)
+    """the ppo controller's PPO settings (trained once when gains.ppo_checkpoint is not given, cached the same way)"""
     agent_recurrent: RecurrentConfig = field(default_factory=RecurrentConfig)
     """the rl2 controller's recurrence (its LSTMs, its training slices)"""
     cgan_data_follows_env: bool = True

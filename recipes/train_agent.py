@@ -1,13 +1,14 @@
-"""Train a TorchRL agent on the manipulator benchmark (issue 17): a residual SAC over RISE, with domain
-randomisation over the +-50 % family, random references within the CGAN's trained ranges, and random payload
-steps and disturbances (metarl.agents.residual_env). One agent per seed, each cached by a hash of its settings
+"""Train a TorchRL agent on the manipulator benchmark (issues 17, 27): a residual SAC, PPO or RL²-style recurrent SAC over
+nominal_id's feedforward under RISE, with domain randomisation over the +-50 % family, random references within the CGAN's
+trained ranges, and random payload steps and disturbances (metarl.agents.residual_env). One agent per seed, each cached by a hash of its settings
 (``<cache>/agent_<kind>_<hash>.pt``); the learning curve of every seed in one figure.
 
     python recipes/train_agent.py                       # 3 seeds of the residual SAC, then F_agent_learning_curve_sac.png
     python recipes/train_agent.py 'seeds=[0]' sac.time_budget_s=300
+    python recipes/train_agent.py kind=ppo              # the residual PPO (ClipPPOLoss + GAE), F_agent_learning_curve_ppo.png
 
 Writes ``F_agent_learning_curve_<kind>.png`` (return, -J_p per episode (5 s by default), against environment steps: the
-training episodes, and the actor's mode on fixed held-out episodes beside RISE alone; each seed, their mean and min-max
+training episodes, and the actor's mode on fixed held-out episodes beside nominal_id (the untrained agent); each seed, their mean and min-max
 band), ``agent.json`` (per seed: checkpoint, steps, seconds, evaluation return) and
 the training logs (logger.*).
 """
@@ -29,8 +30,10 @@ from omegaconf import OmegaConf
 from metarl.config_check import recipe_config
 from metarl.agents.networks import RecurrentConfig
 from metarl.agents.residual_env import ResidualEnvConfig, ResidualRISEEnv
-from metarl.agents.sac import SACConfig, evaluate, make_networks
+from metarl.agents.ppo import PPOConfig, make_ppo_agent_env
+from metarl.agents.sac import SACConfig, make_networks
 from metarl.agents.store import AGENT_KINDS, ensure_agent
+from metarl.agents.training import controller_return, evaluate
 from metarl.analysis.metrics import write_json
 from metarl.analysis.plotting import plt, save_figure
 from metarl.analysis.run_logging import LoggerConfig, close_logger, make_logger
@@ -46,11 +49,14 @@ class TrainAgentRecipe:
     defaults: list = field(default_factory=recipe_defaults)
     """Hydra's defaults list: sweeps (-m) run through the joblib launcher"""
     kind: str = "sac"
-    """the agent: sac (residual SAC, MLP actor and critics) or rl2 (the same with LSTM actor and critics: RL²-style)"""
+    """the agent: sac (residual SAC, MLP actor and critics), rl2 (the same with LSTM actor and critics: RL²-style) or ppo
+    (residual PPO: ClipPPOLoss with GAE)"""
     env: ResidualEnvConfig = field(default_factory=lambda: ResidualEnvConfig(batch_size=64))
     """the training environment: plants, references, events, action repeat, the residual's bound"""
     sac: SACConfig = field(default_factory=SACConfig)
-    """SAC's settings and the time budget"""
+    """SAC's settings and the time budget (kinds sac and rl2)"""
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    """PPO's settings and the time budget (kind ppo)"""
     recurrent: RecurrentConfig = field(default_factory=RecurrentConfig)
     """rl2's recurrence (LSTM size, training slices)"""
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
@@ -96,14 +102,16 @@ def _band(ax, curves: dict[int, dict], x: str, y: str, color: str) -> None:
 
 def plot_learning_curves(curves: dict[int, dict], path: Path, title: str, baseline: float | None = None) -> None:
     """Return against environment steps: the training episodes (stochastic actor, each episode's own plants and events)
-    and the actor's mode on the fixed held-out evaluation episodes, with RISE alone's return there (``baseline``)."""
+    and the actor's mode on the fixed held-out evaluation episodes, with nominal_id's return there (``baseline``)."""
     fig, (ax_train, ax_eval) = plt.subplots(1, 2, figsize=(12, 4))
     _band(ax_train, curves, "frames", "episode_return", "C0")
     ax_train.set_title("training episodes")
     _band(ax_eval, curves, "eval_frames", "eval_return", "C2")
     if baseline is not None:
-        ax_eval.axhline(baseline, color="k", ls="--", lw=1, label="RISE alone (the untrained agent)")
-        ax_eval.legend(fontsize=7)
+        ax_eval.axhline(baseline, color="k", ls="--", lw=1, label="nominal_id (the untrained agent)")
+    if bound is not None:
+        ax_eval.axhline(bound, color="C3", ls=":", lw=1.5, label="oracle_nod (the true plant's inverse dynamics)")
+    ax_eval.legend(fontsize=7)
     ax_eval.set_title("evaluation: the actor's mode on fixed held-out episodes")
     for ax in (ax_train, ax_eval):
         ax.set_xlabel("environment steps (agent steps x plants)")
@@ -117,11 +125,11 @@ def run(cfg: TrainAgentRecipe, out: Path) -> dict:
     cache = Path(to_absolute_path(cfg.cache))
     logger = make_logger(cfg.logger, out, f"train_agent_{cfg.kind}")
     results, curves = {}, {}
+    recurrent = cfg.recurrent if cfg.kind == "rl2" else None
     for seed in cfg.seeds:
-        sac_cfg = dataclasses.replace(cfg.sac, seed=seed)
+        train_cfg = dataclasses.replace(cfg.ppo if cfg.kind == "ppo" else cfg.sac, seed=seed)
         start = time.monotonic()
-        path, agent = ensure_agent(cache, cfg.kind, cfg.env, sac_cfg, logger=logger, progress=cfg.progress,
-                                   recurrent=cfg.recurrent if cfg.kind == "rl2" else None)
+        path, agent = ensure_agent(cache, cfg.kind, cfg.env, train_cfg, logger=logger, progress=cfg.progress, recurrent=recurrent)
         curves[seed] = agent.curve
         eval_return = evaluate(agent.actor, cfg.env, cfg.eval_seed, cfg.eval_episodes)
         results[str(seed)] = {"checkpoint": str(path), "env_steps": int(agent.curve["frames"][-1]) if agent.curve["frames"] else 0,
@@ -129,12 +137,19 @@ def run(cfg: TrainAgentRecipe, out: Path) -> dict:
                               "plant_periods": (int(agent.curve["frames"][-1]) if agent.curve["frames"] else 0) * cfg.env.action_repeat,
                               "eval_return": eval_return, "wall_seconds_this_run": time.monotonic() - start}
         log.info("seed %d: %s", seed, results[str(seed)])
-    name = {"sac": "residual SAC", "rl2": "residual SAC with LSTM actor and critics (RL²-style)"}[cfg.kind]
-    untrained, _ = make_networks(cfg.env, cfg.sac, cfg.recurrent if cfg.kind == "rl2" else None)
-    rise_alone = evaluate(untrained, cfg.env, cfg.sac.eval_seed)  # the zero residual on the curves' evaluation episodes
-    rise_alone_eval = evaluate(untrained, cfg.env, cfg.eval_seed, cfg.eval_episodes)  # and on the episodes of each seed's eval_return
-    plot_learning_curves(curves, out / f"F_agent_learning_curve_{cfg.kind}.png", f"{name} over RISE", rise_alone)
-    summary = {"kind": cfg.kind, "seeds": results, "rise_alone_curve_return": rise_alone, "rise_alone_eval_return": rise_alone_eval, "config": OmegaConf.to_container(OmegaConf.structured(cfg))}
+    name = {"sac": "residual SAC", "rl2": "residual SAC with LSTM actor and critics (RL²-style)", "ppo": "residual PPO"}[cfg.kind]
+    if cfg.kind == "ppo":
+        untrained, eval_seed = make_ppo_agent_env(dataclasses.replace(cfg.env, batch_size=1), cfg.ppo)[1], cfg.ppo.eval_seed
+    else:
+        untrained, eval_seed = make_networks(cfg.env, cfg.sac, recurrent)[0], cfg.sac.eval_seed
+    nominal = evaluate(untrained, cfg.env, eval_seed)  # the zero residual (nominal_id) on the curves' evaluation episodes
+    nominal_eval = evaluate(untrained, cfg.env, cfg.eval_seed, cfg.eval_episodes)  # and on the episodes of each seed's eval_return
+    oracle = controller_return("oracle_nod", cfg.env, eval_seed)  # the bound on the curves' evaluation episodes
+    oracle_eval = controller_return("oracle_nod", cfg.env, cfg.eval_seed, cfg.eval_episodes)
+    plot_learning_curves(curves, out / f"F_agent_learning_curve_{cfg.kind}.png", f"{name} over nominal_id + RISE", nominal, oracle)
+    summary = {"kind": cfg.kind, "seeds": results, "nominal_id_curve_return": nominal, "nominal_id_eval_return": nominal_eval,
+               "oracle_nod_curve_return": oracle, "oracle_nod_eval_return": oracle_eval,
+               "config": OmegaConf.to_container(OmegaConf.structured(cfg))}
     write_json(summary, out / "agent.json")
     close_logger(logger)
     return summary

@@ -1,5 +1,6 @@
-"""The RL agents' environment, training and controller (metarl.agents): specs, the reward against the recipe's
-metrics on the same closed loop, a checkpoint's round trip, and the agent as a controller acting as in training."""
+"""The RL agents' environment, training and controller (metarl.agents): specs, the residual's bound against the family's
+steady-state control, the reward against the recipe's metrics on the same closed loop, a checkpoint's round trip, the
+agent as a controller acting as in training, and short SAC and PPO runs improving on a fixed seed."""
 
 import dataclasses
 
@@ -9,11 +10,13 @@ from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration
 
 from metarl import keys
 from metarl.agents.controller import SAC  # noqa: F401  (registers the controller)
+from metarl.agents.ppo import PPOConfig, make_ppo_agent_env, train_ppo
 from metarl.agents.residual_env import ResidualEnvConfig, ResidualRISEEnv
-from metarl.agents.sac import SACConfig, evaluate, make_networks, train_sac
+from metarl.agents.sac import SACConfig, make_networks, train_sac
 from metarl.agents.store import load_agent, save_agent
-from metarl.analysis.metrics import MetricsConfig, performance
-from metarl.envs import TrackingEnv
+from metarl.agents.training import controller_return, evaluate
+from metarl.analysis.metrics import performance
+from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.io import BrokenArtefact
 from metarl.loop.controllers import ControllersConfig, make_closed_loop
 from metarl.loop.rollout import run_closed_loop
@@ -25,12 +28,68 @@ def test_agent_env_passes_check_env_specs():
     check_env_specs(ResidualRISEEnv(dataclasses.replace(SMALL, batch_size=2)))
 
 
+def test_ppo_env_passes_check_env_specs_and_its_actor_acts_on_it():
+    env, actor, value = make_ppo_agent_env(dataclasses.replace(SMALL, batch_size=2), PPOConfig())
+    check_env_specs(env)
+    td = env.rollout(3, actor, break_when_any_done=False)  # the stochastic actor: actions within the spec, their log-probabilities
+    assert bool((td["action"].abs() <= 1).all()) and bool(torch.isfinite(td["action_log_prob"]).all())
+    assert value(td)["state_value"].shape == (2, 3, 1)
+
+
 def test_bad_agent_settings_are_errors():
-    for bad in (dict(action_repeat=0), dict(residual_max=float("nan")), dict(payload_prob=1.5), dict(uncertainty_pct=100.0)):
+    for bad in (dict(action_repeat=0), dict(residual_max=[float("nan"), 1.0]), dict(residual_max=[]), dict(payload_prob=1.5), dict(uncertainty_pct=100.0)):
         with pytest.raises(ValueError):
             ResidualEnvConfig(**bad)
+    with pytest.raises(ValueError, match="residual_max needs 2"):
+        ResidualRISEEnv(dataclasses.replace(SMALL, residual_max=[1.0, 2.0, 3.0]))
     with pytest.raises(ValueError, match="gamma"):
         SACConfig(gamma=1.0)
+    for bad in (dict(gae_lambda=0.0), dict(clip_epsilon=float("inf")), dict(epochs=0), dict(entropy_coef=-1.0)):
+        with pytest.raises(ValueError):
+            PPOConfig(**bad)
+
+
+def test_residual_bound_covers_the_family_steady_state_control():
+    """The default residual covers |u_ss - u_nom| of the family: on the paper's reference at the family's corners (all 8
+    parameters at +50 % and at -50 %), by the plant's inverse dynamics along x_d computed here on a time grid, and on fresh
+    plants and references drawn with another seed (eq3.8 evaluated independently by tfs_eval)."""
+    import math
+
+    from metarl.data.steady_state import SteadyStateDataConfig, sample_references
+    from metarl.fourier import from_offset_cos_sin, tfs_eval
+
+    env = ResidualRISEEnv(dataclasses.replace(SMALL, batch_size=1))
+    nominal, bound = env.nominal, env.residual_max
+    probe = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=1))  # the family's plant, built on its own
+    plant = probe.plant
+    torch.testing.assert_close(probe.nominal, nominal)
+
+    def u_along(params, C, omega, t):
+        x, xd, xdd = (tfs_eval(C, t, omega, k) for k in range(3))
+        return plant.inverse_dynamics(x, xd, xdd, plant.prepare(params.expand(t.shape[0], -1)))
+
+    t = torch.linspace(0, 1, 401, dtype=torch.float64)
+    C = from_offset_cos_sin([math.pi / 4, 0.0], [[0.2], [0.0]], [[0.0], [1.0]])
+    C = C.expand(t.shape[0], *C.shape)
+    u_nom = u_along(nominal, C, 2 * math.pi, t)
+    columns = [plant.param_names.index(name) for name in probe.uncertain]
+    for corner in (1.5, 0.5):
+        params = nominal.clone()
+        params[columns] *= corner
+        worst = (u_along(params, C, 2 * math.pi, t) - u_nom).abs().amax(0)
+        assert bool((worst < bound).all()), (corner, worst, bound)
+        if corner == 1.5:
+            assert float(worst[0]) > 250  # a wide family: the old bound of 30 N m covered about a tenth of it
+    g = torch.Generator().manual_seed(123)
+    params = plant.sample_params(256, nominal, probe.uncertain, SMALL.uncertainty_pct, g)
+    Cs, omegas = sample_references(SteadyStateDataConfig(n_samples=1, trajectories=dataclasses.replace(SMALL.trajectories, default_fraction=0.0)), 256, 2, g)
+    covered = 0
+    for i in range(256):
+        tt = torch.linspace(0, 2 * math.pi / float(omegas[i]), 97, dtype=torch.float64)
+        Ci = Cs[i].expand(tt.shape[0], *Cs[i].shape)
+        diff = (u_along(params[i], Ci, float(omegas[i]), tt) - u_along(nominal, Ci, float(omegas[i]), tt)).abs().amax(0)
+        covered += bool((diff <= bound).all())
+    assert covered == 256
 
 
 def _episode_env(env: ResidualRISEEnv):
@@ -40,19 +99,23 @@ def _episode_env(env: ResidualRISEEnv):
     return TrackingEnv(dataclasses.replace(cfg, t_final=SMALL.t_final))
 
 
-def test_return_with_no_residual_is_minus_jp_of_rise_alone():
+def test_return_with_no_residual_is_minus_jp_of_nominal_id():
     """Zero actions for one episode: the env's return per plant equals -J_p (eq5.1) that the recipe's metrics give for
-    RISE alone (the recipe's own closed loop) on the same plants, reference, payload step and disturbance."""
+    nominal_id (the recipe's own closed loop) on the same plants, reference, payload step and disturbance."""
     env = ResidualRISEEnv(SMALL)
     rise_env = _episode_env(env)
     td = env.rollout(50, lambda td: td.set("action", torch.zeros(3, 2)), break_when_any_done=False)
     returns = td["next", "reward"].sum(-2).squeeze(-1).to(torch.float64)
     assert bool(td["next", "done"][:, -1].all())
-    loop, policy = make_closed_loop("rise", rise_env, ControllersConfig(rise=SMALL.rise), progress=False)
+    loop, policy = make_closed_loop("nominal_id", rise_env, ControllersConfig(rise=SMALL.rise), progress=False)
     log = run_closed_loop(loop, policy, progress=False)
-    jp = performance(log, rise_env.dt, MetricsConfig())["J_p"]
+    jp = performance(log, rise_env.dt, SMALL.metrics)["J_p"]
     torch.testing.assert_close(returns, -jp, rtol=1e-5, atol=1e-5)  # the reward is float32
     assert float(jp.min()) > 0.1
+    # and the recipe-loop return of the learning curves' reference lines equals the untrained agent's evaluation
+    untrained = make_ppo_agent_env(SMALL, PPOConfig())[1]
+    assert controller_return("nominal_id", SMALL, seed=5) == pytest.approx(evaluate(untrained, SMALL, seed=5), rel=1e-5)
+    assert controller_return("oracle_nod", SMALL, seed=5) != pytest.approx(controller_return("nominal_id", SMALL, seed=5), rel=1e-3)
 
 
 def test_checkpoint_round_trip_and_the_agent_as_a_controller(tmp_path):
@@ -61,7 +124,7 @@ def test_checkpoint_round_trip_and_the_agent_as_a_controller(tmp_path):
     cfg = SACConfig(total_frames=3 * 50 * 2, init_random_frames=150, frames_per_batch=150, updates_per_batch=3, batch_size=32, seed=1)
     agent = train_sac(SMALL, cfg, progress=False)
     path = tmp_path / "agent.pt"
-    save_agent(agent, "sac", path)
+    save_agent(agent, path)
     loaded = load_agent(path)
     obs = torch.randn(7, agent.actor.module[0].module[0][0].in_features)
     from tensordict import TensorDict
@@ -78,7 +141,7 @@ def test_checkpoint_round_trip_and_the_agent_as_a_controller(tmp_path):
     returns = td["next", "reward"].sum(-2).squeeze(-1).to(torch.float64)
     loop, policy = make_closed_loop("sac", episode, ControllersConfig(sac_checkpoint=str(path)), progress=False)
     log = run_closed_loop(loop, policy, progress=False)
-    torch.testing.assert_close(returns, -performance(log, episode.dt, MetricsConfig())["J_p"], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(returns, -performance(log, episode.dt, SMALL.metrics)["J_p"], rtol=1e-5, atol=1e-5)
     assert float(log.get(keys.FF_U).abs().max()) > 0  # the residual acted
     # a broken checkpoint is named
     path.write_bytes(path.read_bytes()[:100])
@@ -97,12 +160,22 @@ def test_short_training_improves_the_return_on_a_fixed_seed():
     assert after > before + 0.005 * abs(before), (before, after)
 
 
-def test_untrained_actor_is_rise_alone():
+def test_short_ppo_run_improves_the_return_on_a_fixed_seed():
+    """PPO (16 plants, 1 s episodes, PPO_SHORT frames): the actor's mode does better on held-out episodes than the untrained
+    actor (nominal_id), by at least PPO_GAIN of -J_p (measured: see the constants)."""
+    env_cfg = ResidualEnvConfig(batch_size=16, t_final=1.0)
+    cfg = PPOConfig(total_frames=PPO_SHORT, frames_per_batch=1600, minibatch_size=400, eval_every=0, seed=0)
+    before = evaluate(make_ppo_agent_env(env_cfg, cfg)[1], env_cfg, seed=77)
+    after = evaluate(train_ppo(env_cfg, cfg, progress=False).actor, env_cfg, seed=77)
+    assert after > before + PPO_GAIN * abs(before), (before, after)
+
+
+def test_untrained_actors_are_nominal_id():
     env = ResidualRISEEnv(SMALL)
-    actor, _ = make_networks(SMALL, SACConfig())
-    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-        td = env.rollout(5, actor, break_when_any_done=False)
-    assert torch.equal(td["action"], torch.zeros_like(td["action"]))
+    for actor in (make_networks(SMALL, SACConfig())[0], make_ppo_agent_env(SMALL, PPOConfig())[1]):
+        with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+            td = env.rollout(5, actor, break_when_any_done=False)
+        assert torch.equal(td["action"], torch.zeros_like(td["action"]))
 
 
 def test_recurrent_agent_state_is_per_plant_and_survives_a_reload(tmp_path):
@@ -116,7 +189,7 @@ def test_recurrent_agent_state_is_per_plant_and_survives_a_reload(tmp_path):
     cfg = SACConfig(total_frames=2 * 30 * 3, frames_per_batch=60, updates_per_batch=3, batch_size=32, eval_every=0, seed=2)
     agent = train_sac(env_cfg, cfg, progress=False, recurrent=rec)
     path = tmp_path / "rl2.pt"
-    save_agent(agent, "rl2", path)
+    save_agent(agent, path)
     loaded = load_agent(path)
     assert loaded.recurrent == rec
     for a, b in zip(agent.actor.state_dict().values(), loaded.actor.state_dict().values()):

@@ -125,6 +125,19 @@ def test_train_agent_recipe_writes_curves_and_checkpoints(tmp_path):
     assert (out / "F_agent_learning_curve_sac.png").stat().st_size > 10_000
 
 
+def test_train_agent_recipe_trains_ppo(tmp_path):
+    out = tmp_path / "run"
+    tiny = ["env.batch_size=4", "env.t_final=0.3", "ppo.total_frames=240", "ppo.frames_per_batch=120", "ppo.minibatch_size=40", "ppo.epochs=2",
+            "ppo.eval_every=0"]
+    res = run("train_agent.py", "kind=ppo", "seeds=[0]", *tiny, "eval_episodes=1", "progress=false", "logger.backend=none", f"cache={tmp_path / 'cache'}",
+              f"hydra.run.dir={out}", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-3000:]
+    summary = json.loads((out / "agent.json").read_text())
+    assert math.isfinite(summary["seeds"]["0"]["eval_return"]) and summary["seeds"]["0"]["env_steps"] == 240
+    (path,) = list((tmp_path / "cache").glob("agent_ppo_*.pt"))
+    assert (out / "F_agent_learning_curve_ppo.png").stat().st_size > 10_000
+
+
 def test_manipulator_recipe_rejects_bad_input_before_simulating(tmp_path, monkeypatch):
     # in this process, the recipe's config from the same overrides and its check (what runs before any work);
     # the command line's own path is the recipe test above and test_recipe_command_line_error_is_clear below

@@ -1,10 +1,13 @@
-"""A trained agent as a controller of the recipes: its residual, held for ``action_repeat`` periods, is RISE's
-feedforward (the same loop it trained in, :mod:`metarl.agents.residual_env`), its actor's mode applied.
+"""A trained agent as a controller of the recipes: its residual, held for ``action_repeat`` periods, over nominal_id's
+u_nom(x_d) is RISE's feedforward (the same loop it trained in, :mod:`metarl.agents.residual_env`), its actor's mode applied.
 
-Registered as ``sac`` (the residual SAC of ``gains.sac_checkpoint``) and ``rl2`` (its history-conditioned variant of
-``gains.rl2_checkpoint``: the LSTM's state per plant in the TensorDict, stepped at the agent's steps, reset at t = 0)."""
+Registered as ``sac`` (the residual SAC of ``gains.sac_checkpoint``), ``ppo`` (the residual PPO of ``gains.ppo_checkpoint``)
+and ``rl2`` (the history-conditioned SAC of ``gains.rl2_checkpoint``: the LSTM's state per plant in the TensorDict, stepped
+at the agent's steps, reset at t = 0)."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import torch
 from tensordict import TensorDict
@@ -15,57 +18,60 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from metarl import keys
 from metarl.agents.networks import ACTOR_STATE
 from metarl.agents.observation import OBS_KEY, agent_observation
-from metarl.agents.residual_env import CONTROL_DT
+from metarl.agents.residual_env import CONTROL_DT, ResidualRISEEnv
 import metarl.agents.store as agent_store  # a module import: the loop imports this module while the store is loading
 from metarl.loop.registry import ChainContext, Controller, Feedforward, register_controller
+from metarl.modules.oracle import make_nominal_feedforward
 from metarl.modules.td import TensorModule
 
 
 class _Held(nn.Module):
     """What both held residuals share: the actor, the residual's bound, the hold, and one action of the actor's mode."""
 
-    def __init__(self, actor, residual_max: float, repeat: int):
+    def __init__(self, actor, residual_max: torch.Tensor, repeat: int):
         super().__init__()
-        self.actor, self.residual_max, self.repeat = actor, float(residual_max), int(repeat)
+        self.actor, self.repeat = actor, int(repeat)
+        self.register_buffer("residual_max", residual_max.to(torch.float64).reshape(1, -1))
 
     def act(self, td: TensorDict) -> tuple[torch.Tensor, TensorDict]:
-        """u_ff = residual_max pi(o) on ``td`` (the observation under OBS_KEY), and the actor's output."""
+        """The residual residual_max pi(o) on ``td`` (the observation under OBS_KEY), and the actor's output."""
         with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
             td = self.actor(td)
         return td["action"].to(torch.float64).clamp(-1.0, 1.0) * self.residual_max, td
 
 
 class HeldResidual(_Held):
-    """u_ff = residual_max pi(o_k), the actor's mode on the observation o_k at the periods k = 0, R, 2R, ...
-    (R = action_repeat), held in between (zero-order hold, as in training)."""
+    """u_ff = u_nom(x_d) + residual_max pi(o_k): the actor's mode on the observation o_k at the periods k = 0, R, 2R, ...
+    (R = action_repeat), held in between (zero-order hold, as in training), over nominal_id's u_nom of this period."""
 
-    def forward(self, x, x_dot, x_d, xd_dot, xd_ddot, t, omega, held, count):
+    def forward(self, x, x_dot, x_d, xd_dot, xd_ddot, t, omega, u_nom, held, count):
         if int(count[0, 0]) % self.repeat == 0:  # the plants of a batch step together
             obs = agent_observation(x, x_dot, x_d, xd_dot, xd_ddot, t, omega)
             held, _ = self.act(TensorDict({OBS_KEY: obs}, batch_size=obs.shape[:1]))
-        return held, held, count + 1
+        return u_nom + held, held, count + 1
 
 
 class HeldRecurrentResidual(_Held):
     """HeldResidual for the recurrent actor: its LSTM state (h, c) carried per plant and advanced at the agent's steps."""
 
-    def forward(self, x, x_dot, x_d, xd_dot, xd_ddot, t, omega, held, count, h, c):
+    def forward(self, x, x_dot, x_d, xd_dot, xd_ddot, t, omega, u_nom, held, count, h, c):
         if int(count[0, 0]) % self.repeat == 0:
             obs = agent_observation(x, x_dot, x_d, xd_dot, xd_ddot, t, omega)
             held, td = self.act(TensorDict({OBS_KEY: obs, "is_init": count == 0, ACTOR_STATE[0]: h, ACTOR_STATE[1]: c}, batch_size=obs.shape[:1]))
             h, c = td["next", ACTOR_STATE[0]], td["next", ACTOR_STATE[1]]
-        return held, held, count + 1, h, c
+        return u_nom + held, held, count + 1, h, c
 
 
-HELD_IN = [keys.POS, keys.VEL, keys.REF_POS, keys.REF_VEL, keys.REF_ACC, keys.TIME, keys.REF_OMEGA, keys.AGENT_U, keys.AGENT_COUNT]
+# FF_U in: nominal_id's u_nom of this period, written by the feedforward before it (make_nominal_feedforward)
+HELD_IN = [keys.POS, keys.VEL, keys.REF_POS, keys.REF_VEL, keys.REF_ACC, keys.TIME, keys.REF_OMEGA, keys.FF_U, keys.AGENT_U, keys.AGENT_COUNT]
 HELD_OUT = [keys.FF_U, ("next", *keys.AGENT_U), ("next", *keys.AGENT_COUNT)]
 
 
-def make_held_residual(actor, residual_max: float, repeat: int) -> TensorModule:
+def make_held_residual(actor, residual_max: torch.Tensor, repeat: int) -> TensorModule:
     return TensorModule(HeldResidual(actor, residual_max, repeat), in_keys=HELD_IN, out_keys=HELD_OUT)
 
 
-def make_held_recurrent_residual(actor, residual_max: float, repeat: int) -> TensorModule:
+def make_held_recurrent_residual(actor, residual_max: torch.Tensor, repeat: int) -> TensorModule:
     return TensorModule(HeldRecurrentResidual(actor, residual_max, repeat), in_keys=[*HELD_IN, keys.AGENT_H, keys.AGENT_C],
                         out_keys=[*HELD_OUT, ("next", *keys.AGENT_H), ("next", *keys.AGENT_C)])
 
@@ -86,20 +92,25 @@ def _agent(kind: str):
             raise ValueError(f"controller {kind!r} needs gains.{kind}_checkpoint (train one with recipes/train_agent.py kind={kind}; "
                              "the manipulator recipe trains and caches it)")
         agent = agent_store.load_agent(path)
-        if (agent.recurrent is not None) != (kind == "rl2"):
-            raise ValueError(f"{path} holds {'a recurrent' if agent.recurrent else 'an MLP'} agent, not controller {kind!r}'s")
+        if agent.kind != kind:
+            raise ValueError(f"{path} holds a {agent.kind!r} agent, not controller {kind!r}'s")
         env_cfg = agent.env_cfg
         if abs(ctx.dt - CONTROL_DT) > 1e-12:
             raise ValueError(f"the agent {path} was trained at a control period of {CONTROL_DT} s, the env's is {ctx.dt}")
+        trained_in = ResidualRISEEnv(dataclasses.replace(env_cfg, batch_size=1))  # its nominal plant and residual bound
+        if trained_in.n_dof != ctx.n_dof:
+            raise ValueError(f"the agent {path} was trained on a {trained_in.n_dof}-joint plant, the env's has {ctx.n_dof}")
+        nominal = make_nominal_feedforward(ctx.env.plant, trained_in.nominal)
         if agent.recurrent is None:
-            module, state = make_held_residual(agent.actor, env_cfg.residual_max, env_cfg.action_repeat), held_residual_state(ctx.n_dof, ctx.batch)
+            module, state = make_held_residual(agent.actor, trained_in.residual_max, env_cfg.action_repeat), held_residual_state(ctx.n_dof, ctx.batch)
         else:
-            module = make_held_recurrent_residual(agent.actor, env_cfg.residual_max, env_cfg.action_repeat)
+            module = make_held_recurrent_residual(agent.actor, trained_in.residual_max, env_cfg.action_repeat)
             state = held_residual_state(ctx.n_dof, ctx.batch, agent.recurrent.lstm_hidden)
-        return Feedforward([module], state=state, rise=env_cfg.rise)
+        return Feedforward([nominal, module], state=state, rise=env_cfg.rise)
 
     return build
 
 
 SAC = register_controller(Controller("sac", _agent("sac")))
+PPO = register_controller(Controller("ppo", _agent("ppo")))
 RL2 = register_controller(Controller("rl2", _agent("rl2")))

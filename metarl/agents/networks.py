@@ -3,9 +3,10 @@ observation of :mod:`metarl.agents.residual_env`."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
-from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
+from tensordict.nn import AddStateIndependentNormalScale, NormalParamExtractor, TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.modules import MLP, LSTMModule, ProbabilisticActor, TanhNormal, ValueOperator
 
@@ -97,3 +98,23 @@ def make_recurrent_qvalue(obs_dim: int, n_act: int, cfg: NetworkConfig, rec: Rec
                       out_keys=["critic_embed", *(("next", k) for k in CRITIC_STATE)])
     net = MLP(in_features=rec.lstm_hidden + n_act, out_features=1, num_cells=[cfg.hidden] * cfg.layers, activation_class=nn.ReLU)
     return TensorDictSequential(lstm, ValueOperator(net, in_keys=["critic_embed", "action"])), lstm
+
+
+def make_ppo_actor(obs_dim: int, n_act: int, cfg: NetworkConfig, action_spec) -> ProbabilisticActor:
+    """PPO's actor (after TorchRL's sota-implementations/ppo, mujoco): a ~ tanh(N(mu(o), sigma)) in [-1, 1]^n with a
+    state-independent, learned sigma starting at ``init_std``, and the log-probability of the sampled action kept for
+    ClipPPOLoss's ratio. mu's last layer zero: the untrained agent is nominal_id (the residual's mode 0)."""
+    mlp = MLP(in_features=obs_dim, out_features=n_act, num_cells=[cfg.hidden] * cfg.layers, activation_class=nn.Tanh)
+    last = [m for m in mlp.modules() if isinstance(m, nn.Linear)][-1]
+    nn.init.zeros_(last.weight)
+    nn.init.zeros_(last.bias)
+    net = nn.Sequential(mlp, AddStateIndependentNormalScale(n_act, scale_lb=1e-6, init_value=math.log(cfg.init_std)))
+    return ProbabilisticActor(TensorDictModule(net, in_keys=[OBS_KEY], out_keys=["loc", "scale"]), in_keys=["loc", "scale"], spec=action_spec,
+                              distribution_class=TanhNormal, distribution_kwargs={"low": -1.0, "high": 1.0, "tanh_loc": False},
+                              return_log_prob=True)
+
+
+def make_value(obs_dim: int, cfg: NetworkConfig) -> ValueOperator:
+    """PPO's state value V(o)."""
+    net = MLP(in_features=obs_dim, out_features=1, num_cells=[cfg.hidden] * cfg.layers, activation_class=nn.Tanh)
+    return ValueOperator(net, in_keys=[OBS_KEY])

@@ -10,19 +10,17 @@ import time
 from dataclasses import dataclass, field
 
 import torch
-from tensordict import TensorDict
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler, SliceSampler
-from torchrl.envs import Compose, InitTracker, TransformedEnv
-from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.modules import LSTMModule
+from torchrl.envs.utils import ExplorationType
 from torchrl.objectives import SACLoss, SoftUpdate
 from tqdm import tqdm
 
 from metarl.agents.networks import NetworkConfig, RecurrentConfig, init_lazy, make_actor, make_qvalue, make_recurrent_actor, make_recurrent_qvalue
 from metarl.agents.observation import observation_dim
 from metarl.agents.residual_env import ResidualEnvConfig, ResidualRISEEnv, steps_per_episode
+from metarl.agents.training import TrainedAgent, episode_returns, evaluate, with_recurrent_state
 
 
 @dataclass
@@ -49,16 +47,19 @@ class SACConfig:
     """soft update of the target critics"""
     alpha_init: float = 0.01
     """initial entropy temperature (learned)"""
-    time_budget_s: float = 600.0
-    """stop training after this many seconds (at most the issue's 20 min)"""
+    target_entropy: float | None = -7.0
+    """the entropy the learned temperature holds the actor at (nats per agent step; None: SACLoss's -dim(a)); -7: a std of
+    about 0.01 of the residual's bound per joint (6 / 2.5 N m), where -dim(a) holds about 0.1 (60 N m of jitter)"""
+    time_budget_s: float = 1200.0
+    """stop training after this many seconds (the issue's 20 min)"""
     eval_every: int = 160_000
     """environment steps between evaluations of the actor's mode on fixed episodes (0: none); they count in the time budget"""
     eval_seed: int = 10_000
     """seed of those episodes (plants, reference and events never trained on)"""
     seed: int = 0
     """seed of the networks, the collector's exploration and the episodes"""
-    network: NetworkConfig = field(default_factory=NetworkConfig)
-    """the actor's and critics' sizes"""
+    network: NetworkConfig = field(default_factory=lambda: NetworkConfig(init_std=0.01))
+    """the actor's and critics' sizes and the untrained actor's std (0.01 of the residual's bound)"""
 
     def __post_init__(self):
         for name in ("total_frames", "frames_per_batch", "updates_per_batch", "batch_size", "buffer_size"):
@@ -72,29 +73,8 @@ class SACConfig:
                 raise ValueError(f"{name} must be finite and > 0, got {v}")
         if not 0 < self.gamma < 1:
             raise ValueError(f"gamma must be in (0, 1), got {self.gamma}")
-
-
-@dataclass
-class TrainedAgent:
-    """An agent and how it was trained."""
-
-    actor: torch.nn.Module
-    qvalue: torch.nn.Module
-    env_cfg: ResidualEnvConfig
-    sac_cfg: SACConfig
-    curve: dict = field(default_factory=dict)
-    """frames (env steps at each training episode's end), episode_return (its mean over the batch's plants, -J_p), seconds;
-    eval_frames, eval_return (the actor's mode on the fixed evaluation episodes)"""
-    recurrent: RecurrentConfig | None = None
-    """the recurrence of the history-conditioned agent (None: the MLP agent)"""
-
-
-def with_recurrent_state(env: ResidualRISEEnv, *modules):
-    """``env`` as it is, or for modules with LSTMs (the recurrent agent's) with InitTracker and the LSTMs' primers."""
-    lstms = [m for module in modules for m in module.modules() if isinstance(m, LSTMModule)]
-    if not lstms:
-        return env
-    return TransformedEnv(env, Compose(InitTracker(), *(m.make_tensordict_primer() for m in lstms)))
+        if self.target_entropy is not None and not math.isfinite(self.target_entropy):
+            raise ValueError(f"target_entropy must be finite or None, got {self.target_entropy}")
 
 
 def make_agent_env(env_cfg: ResidualEnvConfig, cfg: SACConfig, recurrent: RecurrentConfig | None = None):
@@ -119,19 +99,6 @@ def make_networks(env_cfg: ResidualEnvConfig, cfg: SACConfig, recurrent: Recurre
     return actor, qvalue
 
 
-def episode_returns(batch: TensorDict, running: torch.Tensor) -> tuple[list[float], torch.Tensor]:
-    """Mean-over-plants returns of the episodes that ended in a collector ``batch`` (B, T), and the running sums."""
-    reward = batch["next", "reward"].squeeze(-1)  # (B, T)
-    done = batch["next", "done"].squeeze(-1)
-    out = []
-    for k in range(reward.shape[1]):
-        running = running + reward[:, k].to(torch.float64)
-        if bool(done[:, k].all()):
-            out.append(float(running.mean()))
-            running = torch.zeros_like(running)
-    return out, running
-
-
 def train_sac(env_cfg: ResidualEnvConfig, cfg: SACConfig, logger=None, progress: bool = True, recurrent: RecurrentConfig | None = None) -> TrainedAgent:
     """SAC on the residual env; returns the agent and its learning curve (training episodes' returns). With
     ``recurrent``, the history-conditioned agent: LSTM actor and critics, trained on slices of whole stored episodes."""
@@ -151,7 +118,7 @@ def train_sac(env_cfg: ResidualEnvConfig, cfg: SACConfig, logger=None, progress:
     sampler = SliceSampler(slice_len=recurrent.slice_len, traj_key=("collector", "traj_ids"), strict_length=True) if recurrent else RandomSampler()
     buffer = ReplayBuffer(storage=LazyTensorStorage(cfg.buffer_size), sampler=sampler, batch_size=cfg.batch_size)
     loss = SACLoss(actor, qvalue, num_qvalue_nets=2, loss_function="l2", alpha_init=cfg.alpha_init, delay_qvalue=True, action_spec=env.action_spec,
-                   deactivate_vmap=recurrent is not None)
+                   target_entropy="auto" if cfg.target_entropy is None else cfg.target_entropy, deactivate_vmap=recurrent is not None)
     loss.make_value_estimator(gamma=cfg.gamma)
     target = SoftUpdate(loss, tau=cfg.tau)
     opt_actor = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=cfg.lr)
@@ -200,15 +167,4 @@ def train_sac(env_cfg: ResidualEnvConfig, cfg: SACConfig, logger=None, progress:
             break
     bar.close()
     collector.shutdown()
-    return TrainedAgent(actor, qvalue, env_cfg, cfg, curve, recurrent)
-
-
-def evaluate(actor, env_cfg: ResidualEnvConfig, seed: int, episodes: int = 1) -> float:
-    """Mean return (-J_p, mean over plants and episodes) of the actor's mode on ``episodes`` episodes drawn with ``seed``."""
-    env, steps = with_recurrent_state(ResidualRISEEnv(dataclasses.replace(env_cfg, seed=seed)), actor), steps_per_episode(env_cfg)
-    total = 0.0
-    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-        for _ in range(episodes):
-            td = env.rollout(steps, actor, break_when_any_done=False)
-            total += float(td["next", "reward"].sum(-2).mean())
-    return total / episodes
+    return TrainedAgent("rl2" if recurrent is not None else "sac", actor, qvalue, env_cfg, cfg, curve, recurrent)

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 from hydra.utils import to_absolute_path
 
-from metarl.agents.store import ensure_agent
+from metarl.agents.store import AGENT_KINDS, ensure_agent
 from metarl.analysis.adaptation_metrics import ERROR_TIMES, LatentTargets, generator_errors, latent_settle_time
 from metarl.analysis.metrics import MetricsConfig, adaptation_efficiency
 from metarl.config_check import check_config_values
@@ -71,11 +71,11 @@ def check_paper_runs(cfg, explicit: frozenset[str] = frozenset()) -> dict:
     cfg.logger.check_rate(cfg.log_every)
     env_cfgs = {sim: simulation_env_config(sim, cfg.env, cfg.load_time, cfg.load_frac) for sim in cfg.simulations}
     runs = [(TrackingEnv(job["env_cfg"]), job["names"], job["engine"], job["replay_history"]) for job in simulation_jobs(cfg, env_cfgs)]  # env errors before any training
-    for kind in ("sac", "rl2"):  # the agents trained (or found in the cache) before any closed loop
+    for kind in AGENT_KINDS:  # the agents trained (or found in the cache) before any closed loop
         if any(kind in names for _, names, *_ in runs) and getattr(cfg.gains, f"{kind}_checkpoint") is None:
             agent_env = dataclasses.replace(cfg.agent_env, params=dict(cfg.env.params), friction=cfg.env.friction, trajectories=cfg.cgan_data.trajectories)
-            path, _ = ensure_agent(to_absolute_path(cfg.cgan_cache), kind, agent_env, cfg.agent_sac, progress=cfg.progress,
-                                   recurrent=cfg.agent_recurrent if kind == "rl2" else None)
+            path, _ = ensure_agent(to_absolute_path(cfg.cgan_cache), kind, agent_env, cfg.agent_ppo if kind == "ppo" else cfg.agent_sac,
+                                   progress=cfg.progress, recurrent=cfg.agent_recurrent if kind == "rl2" else None)
             cfg.gains = dataclasses.replace(cfg.gains, **{f"{kind}_checkpoint": str(path)})
     needs_cgan = lambda name: CONTROLLERS[name].needs_cgan  # noqa: E731
     for env, names, *_ in runs:  # the controllers without a CGAN: their gains are checked before one is trained

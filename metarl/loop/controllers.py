@@ -73,6 +73,8 @@ class ControllersConfig:
     """trained CGAN (recipes/train_cgan.py) for the cgan_*, direct and indirect controllers"""
     sac_checkpoint: str | None = None
     """the residual SAC agent of controller sac (recipes/train_agent.py; the manipulator recipe trains and caches one when unset)"""
+    ppo_checkpoint: str | None = None
+    """the residual PPO agent of controller ppo (recipes/train_agent.py kind=ppo; trained and cached when unset)"""
     rl2_checkpoint: str | None = None
     """the history-conditioned (RL²-style) residual agent of controller rl2 (recipes/train_agent.py kind=rl2; trained and cached when unset)"""
     direct: LatentAdaptationConfig = field(default_factory=LatentAdaptationConfig)
