@@ -100,9 +100,10 @@ def _band(ax, curves: dict[int, dict], x: str, y: str, color: str) -> None:
     ax.legend(fontsize=7)
 
 
-def plot_learning_curves(curves: dict[int, dict], path: Path, title: str, baseline: float | None = None) -> None:
+def plot_learning_curves(curves: dict[int, dict], path: Path, title: str, baseline: float | None = None, bound: float | None = None) -> None:
     """Return against environment steps: the training episodes (stochastic actor, each episode's own plants and events)
-    and the actor's mode on the fixed held-out evaluation episodes, with nominal_id's return there (``baseline``)."""
+    and the actor's mode on the fixed held-out evaluation episodes, with nominal_id's return there (``baseline``) and the
+    oracle's (``bound``: the true plant's inverse dynamics, what a perfect feedforward reaches)."""
     fig, (ax_train, ax_eval) = plt.subplots(1, 2, figsize=(12, 4))
     _band(ax_train, curves, "frames", "episode_return", "C0")
     ax_train.set_title("training episodes")
@@ -111,11 +112,14 @@ def plot_learning_curves(curves: dict[int, dict], path: Path, title: str, baseli
         ax_eval.axhline(baseline, color="k", ls="--", lw=1, label="nominal_id (the untrained agent)")
     if bound is not None:
         ax_eval.axhline(bound, color="C3", ls=":", lw=1.5, label="oracle_nod (the true plant's inverse dynamics)")
+    kept = [(c["kept_frames"][0], c["kept_eval_return"][0]) for c in curves.values() if c.get("kept_frames")]
+    if kept:
+        ax_eval.plot(*zip(*kept), "k*", ms=10, label="the kept weights (best evaluation)")
     ax_eval.legend(fontsize=7)
     ax_eval.set_title("evaluation: the actor's mode on fixed held-out episodes")
     for ax in (ax_train, ax_eval):
         ax.set_xlabel("environment steps (agent steps x plants)")
-        ax.set_ylabel("episode return (-J_p, mean over plants)")
+        ax.set_ylabel("episode return (-(Q IAE + R2 IAR), mean over plants)")
     fig.suptitle(title)
     save_figure(fig, path)
 

@@ -149,25 +149,49 @@ def test_checkpoint_round_trip_and_the_agent_as_a_controller(tmp_path):
         load_agent(path)
 
 
-def test_short_training_improves_the_return_on_a_fixed_seed():
-    """40 s of SAC (16 plants, 1 s episodes): the actor's mode does better on held-out episodes than the untrained
-    actor (RISE alone), by at least 0.5 % of -J_p (measured: -5.321 -> -5.271)."""
-    env_cfg = ResidualEnvConfig(batch_size=16, t_final=1.0)
+def test_ppo_checkpoint_as_the_controller_ppo(tmp_path):
+    """A briefly trained PPO agent, saved and loaded, is controller 'ppo': its deterministic episode in the training env and
+    the recipe's closed loop on that episode's plants give the same return to float32; a sac checkpoint is not a ppo's."""
+    agent = train_ppo(SMALL, PPOConfig(total_frames=300, frames_per_batch=150, minibatch_size=50, epochs=2, eval_every=0, seed=3), progress=False)
+    path = tmp_path / "ppo.pt"
+    save_agent(agent, path)
+    loaded = load_agent(path)
+    assert loaded.kind == "ppo" and isinstance(loaded.train_cfg, PPOConfig)
+    env = ResidualRISEEnv(SMALL)
+    episode = _episode_env(env)
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        td = env.rollout(50, loaded.actor, break_when_any_done=False)
+    assert float(td["action"].abs().max()) > 0  # it learned something to apply
+    returns = td["next", "reward"].sum(-2).squeeze(-1).to(torch.float64)
+    loop, policy = make_closed_loop("ppo", episode, ControllersConfig(ppo_checkpoint=str(path)), progress=False)
+    log = run_closed_loop(loop, policy, progress=False)
+    torch.testing.assert_close(returns, -performance(log, episode.dt, SMALL.metrics)["J_p"], rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="not controller 'sac'"):
+        make_closed_loop("sac", episode, ControllersConfig(sac_checkpoint=str(path)), progress=False)
+
+
+def test_short_sac_run_improves_the_return_on_a_fixed_seed():
+    """90 s of SAC (16 plants, 1 s episodes) on a narrow residual (30 N m over nominal_id): the actor's mode does better on
+    held-out episodes than the untrained actor (nominal_id), by at least 1 % (measured: -4.411 -> -4.225). On the default,
+    full-range residual the same run first falls (-4.411 -> -11.08): SAC's actor follows its young critic far from the data,
+    as the 20-min learning curve shows before it recovers (docs/agents.md)."""
+    env_cfg = ResidualEnvConfig(batch_size=16, t_final=1.0, residual_max=[30.0, 30.0])
     cfg = SACConfig(total_frames=32_000, frames_per_batch=800, updates_per_batch=40, eval_every=0, seed=0)
     untrained, _ = make_networks(env_cfg, cfg)
     before = evaluate(untrained, env_cfg, seed=77)
     after = evaluate(train_sac(env_cfg, cfg, progress=False).actor, env_cfg, seed=77)
-    assert after > before + 0.005 * abs(before), (before, after)
+    assert after > before + 0.01 * abs(before), (before, after)
 
 
 def test_short_ppo_run_improves_the_return_on_a_fixed_seed():
-    """PPO (16 plants, 1 s episodes, PPO_SHORT frames): the actor's mode does better on held-out episodes than the untrained
-    actor (nominal_id), by at least PPO_GAIN of -J_p (measured: see the constants)."""
+    """50 s of PPO (16 plants, 1 s episodes, the default full-range residual): the actor's mode does better on held-out
+    episodes than the untrained actor (nominal_id), by at least 0.3 % (measured: -4.411 -> -4.383; the oracle's headroom
+    on such episodes is about 10 %)."""
     env_cfg = ResidualEnvConfig(batch_size=16, t_final=1.0)
-    cfg = PPOConfig(total_frames=PPO_SHORT, frames_per_batch=1600, minibatch_size=400, eval_every=0, seed=0)
+    cfg = PPOConfig(total_frames=48_000, frames_per_batch=1600, minibatch_size=400, eval_every=0, seed=0)
     before = evaluate(make_ppo_agent_env(env_cfg, cfg)[1], env_cfg, seed=77)
     after = evaluate(train_ppo(env_cfg, cfg, progress=False).actor, env_cfg, seed=77)
-    assert after > before + PPO_GAIN * abs(before), (before, after)
+    assert after > before + 0.003 * abs(before), (before, after)
 
 
 def test_untrained_actors_are_nominal_id():

@@ -21,7 +21,7 @@ from tqdm import tqdm
 from metarl.agents.networks import NetworkConfig, init_lazy, make_ppo_actor, make_value
 from metarl.agents.observation import observation_dim
 from metarl.agents.residual_env import ResidualEnvConfig, ResidualRISEEnv
-from metarl.agents.training import TrainedAgent, episode_returns, evaluate
+from metarl.agents.training import BestActor, TrainedAgent, episode_returns, evaluate
 
 
 @dataclass
@@ -112,6 +112,7 @@ def train_ppo(env_cfg: ResidualEnvConfig, cfg: PPOConfig, logger=None, progress:
     next_eval, done_updates = 0, 0
     running = torch.zeros(B, dtype=torch.float64)
     start, frames = time.monotonic(), 0
+    best = BestActor(actor)  # the weights of the best evaluation are the agent's
     bar = tqdm(total=cfg.total_frames, desc="PPO", unit="step", disable=not progress)
     for batch in collector:
         frames += batch.numel()
@@ -143,6 +144,7 @@ def train_ppo(env_cfg: ResidualEnvConfig, cfg: PPOConfig, logger=None, progress:
         if cfg.eval_every and frames >= next_eval:
             curve["eval_frames"].append(frames)
             curve["eval_return"].append(evaluate(actor, env_cfg, cfg.eval_seed))
+            best.offer(curve["eval_return"][-1], frames)
             next_eval = frames + cfg.eval_every
             if logger is not None:
                 logger.log_scalar("eval/return", curve["eval_return"][-1], step=frames)
@@ -150,4 +152,5 @@ def train_ppo(env_cfg: ResidualEnvConfig, cfg: PPOConfig, logger=None, progress:
             break
     bar.close()
     collector.shutdown()
+    best.restore(curve)
     return TrainedAgent("ppo", actor, value, env_cfg, cfg, curve)

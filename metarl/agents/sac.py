@@ -20,7 +20,7 @@ from tqdm import tqdm
 from metarl.agents.networks import NetworkConfig, RecurrentConfig, init_lazy, make_actor, make_qvalue, make_recurrent_actor, make_recurrent_qvalue
 from metarl.agents.observation import observation_dim
 from metarl.agents.residual_env import ResidualEnvConfig, ResidualRISEEnv, steps_per_episode
-from metarl.agents.training import TrainedAgent, episode_returns, evaluate, with_recurrent_state
+from metarl.agents.training import BestActor, TrainedAgent, episode_returns, evaluate, with_recurrent_state
 
 
 @dataclass
@@ -129,6 +129,7 @@ def train_sac(env_cfg: ResidualEnvConfig, cfg: SACConfig, logger=None, progress:
     next_eval = 0
     running = torch.zeros(B, dtype=torch.float64)
     start, frames = time.monotonic(), 0
+    best = BestActor(actor)  # the weights of the best evaluation are the agent's
     bar = tqdm(total=cfg.total_frames, desc="SAC", unit="step", disable=not progress)
     for batch in collector:
         frames += batch.numel()
@@ -160,6 +161,7 @@ def train_sac(env_cfg: ResidualEnvConfig, cfg: SACConfig, logger=None, progress:
         if cfg.eval_every and frames >= next_eval:
             curve["eval_frames"].append(frames)
             curve["eval_return"].append(evaluate(actor, env_cfg, cfg.eval_seed))
+            best.offer(curve["eval_return"][-1], frames)
             next_eval = frames + cfg.eval_every
             if logger is not None:
                 logger.log_scalar("eval/return", curve["eval_return"][-1], step=frames)
@@ -167,4 +169,5 @@ def train_sac(env_cfg: ResidualEnvConfig, cfg: SACConfig, logger=None, progress:
             break
     bar.close()
     collector.shutdown()
+    best.restore(curve)
     return TrainedAgent("rl2" if recurrent is not None else "sac", actor, qvalue, env_cfg, cfg, curve, recurrent)

@@ -4,6 +4,7 @@ and the evaluation of an actor's mode on fixed episodes."""
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 import torch
@@ -83,3 +84,23 @@ def controller_return(name: str, env_cfg: ResidualEnvConfig, seed: int, episodes
         loop, policy = make_closed_loop(name, episode, ControllersConfig(rise=env_cfg.rise), progress=False)
         total -= float(performance(run_closed_loop(loop, policy, progress=False), episode.dt, env_cfg.metrics)["J_p"].mean())
     return total / episodes
+
+
+class BestActor:
+    """The actor's weights at its best evaluation so far (the held-out evaluation episodes, never the test populations):
+    training keeps them, as Stable-Baselines3's EvalCallback keeps its best model, since the residual agents' evaluation
+    return can fall late in training (docs/agents.md)."""
+
+    def __init__(self, actor: torch.nn.Module):
+        self.actor, self.best, self.state, self.frames = actor, -math.inf, None, None
+
+    def offer(self, eval_return: float, frames: int) -> None:
+        if eval_return > self.best:
+            self.best, self.frames = eval_return, frames
+            self.state = {k: v.detach().clone() for k, v in self.actor.state_dict().items()}
+
+    def restore(self, curve: dict) -> None:
+        """Load the best weights into the actor (if any evaluation ran) and note in ``curve`` where they were taken."""
+        if self.state is not None:
+            self.actor.load_state_dict(self.state)
+            curve["kept_frames"], curve["kept_eval_return"] = [self.frames], [self.best]
