@@ -8,6 +8,7 @@ at the agent's steps, reset at t = 0)."""
 from __future__ import annotations
 
 import dataclasses
+import logging
 
 import torch
 from tensordict import TensorDict
@@ -23,6 +24,8 @@ import metarl.agents.store as agent_store  # a module import: the loop imports t
 from metarl.loop.registry import ChainContext, Controller, Feedforward, register_controller
 from metarl.modules.oracle import make_nominal_feedforward
 from metarl.modules.td import TensorModule
+
+log = logging.getLogger(__name__)
 
 
 class _Held(nn.Module):
@@ -106,7 +109,9 @@ def _agent(kind: str):
         else:
             module = make_held_recurrent_residual(agent.actor, trained_in.residual_max, env_cfg.action_repeat)
             state = held_residual_state(ctx.n_dof, ctx.batch, agent.recurrent.lstm_hidden)
-        return Feedforward([nominal, module], state=state, rise=env_cfg.rise)
+        if ctx.gains.rise != env_cfg.rise:  # the run's regulator, as every controller's (a scenario's, designed for its family)
+            log.info("%s: the agent trained under RISE %s; this run's RISE is %s", kind, env_cfg.rise, ctx.gains.rise)
+        return Feedforward([nominal, module], state=state)
 
     return build
 
