@@ -171,16 +171,16 @@ def test_ppo_checkpoint_as_the_controller_ppo(tmp_path):
 
 
 def test_short_sac_run_improves_the_return_on_a_fixed_seed():
-    """90 s of SAC (16 plants, 1 s episodes) on a narrow residual (30 N m over nominal_id): the actor's mode does better on
-    held-out episodes than the untrained actor (nominal_id), by at least 1 % (measured: -4.411 -> -4.225). On the default,
-    full-range residual the same run first falls (-4.411 -> -11.08): SAC's actor follows its young critic far from the data,
+    """25 s of SAC (16 plants, 1 s episodes) on a narrow residual (30 N m over nominal_id): the actor's mode does better on
+    held-out episodes than the untrained actor (nominal_id), by at least 2 % (measured: -4.411 -> -4.124). On the default,
+    full-range residual a run of twice the steps first falls (-4.411 -> -11.08): SAC's actor follows its young critic far from the data,
     as the 20-min learning curve shows before it recovers (docs/agents.md)."""
     env_cfg = ResidualEnvConfig(batch_size=16, t_final=1.0, residual_max=[30.0, 30.0])
-    cfg = SACConfig(total_frames=32_000, frames_per_batch=800, updates_per_batch=40, eval_every=0, seed=0)
+    cfg = SACConfig(total_frames=16_000, frames_per_batch=800, updates_per_batch=40, eval_every=0, seed=0)
     untrained, _ = make_networks(env_cfg, cfg)
     before = evaluate(untrained, env_cfg, seed=77)
     after = evaluate(train_sac(env_cfg, cfg, progress=False).actor, env_cfg, seed=77)
-    assert after > before + 0.01 * abs(before), (before, after)
+    assert after > before + 0.02 * abs(before), (before, after)
 
 
 def test_short_ppo_run_improves_the_return_on_a_fixed_seed():

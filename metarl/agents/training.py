@@ -30,8 +30,9 @@ class TrainedAgent:
     train_cfg: object
     """its SACConfig or PPOConfig"""
     curve: dict = field(default_factory=dict)
-    """frames (env steps at each training episode's end), episode_return (its mean over the batch's plants, -J_p), seconds;
-    eval_frames, eval_return (the actor's mode on the fixed evaluation episodes)"""
+    """frames (env steps at each training episode's end), episode_return (its mean over the batch's plants: the reward's sum),
+    seconds; eval_frames, eval_return (the actor's mode on the fixed evaluation episodes); kept_frames, kept_eval_return
+    (where the kept weights were evaluated, BestActor)"""
     recurrent: RecurrentConfig | None = None
     """the recurrence of the history-conditioned agent (None: the MLP agent)"""
 
