@@ -168,6 +168,9 @@ def test_ppo_checkpoint_as_the_controller_ppo(tmp_path):
     torch.testing.assert_close(returns, -performance(log, episode.dt, SMALL.metrics)["J_p"], rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="not controller 'sac'"):
         make_closed_loop("sac", episode, ControllersConfig(sac_checkpoint=str(path)), progress=False)
+    other = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=1, params={"m1": 9.0}))  # another family's centre
+    with pytest.raises(ValueError, match="trained on the family around"):
+        make_closed_loop("ppo", other, ControllersConfig(ppo_checkpoint=str(path)), progress=False)
 
 
 def test_short_sac_run_improves_the_return_on_a_fixed_seed():

@@ -103,6 +103,9 @@ def _agent(kind: str):
         trained_in = ResidualRISEEnv(dataclasses.replace(env_cfg, batch_size=1))  # its nominal plant and residual bound
         if trained_in.n_dof != ctx.n_dof:
             raise ValueError(f"the agent {path} was trained on a {trained_in.n_dof}-joint plant, the env's has {ctx.n_dof}")
+        if trained_in.nominal.shape != ctx.env.nominal.shape or not torch.allclose(trained_in.nominal, ctx.env.nominal):
+            raise ValueError(f"the agent {path} was trained on the family around {trained_in.nominal.tolist()}; this run's nominal plant is "
+                             f"{ctx.env.nominal.tolist()} (train one on it: recipes/train_agent.py env.params=...)")
         nominal = make_nominal_feedforward(ctx.env.plant, trained_in.nominal)
         if agent.recurrent is None:
             module, state = make_held_residual(agent.actor, trained_in.residual_max, env_cfg.action_repeat), held_residual_state(ctx.n_dof, ctx.batch)
