@@ -134,7 +134,7 @@ def plot_leaderboard(rows: list[dict], eta_path: Path, cdf_path: Path) -> None:
                     if above:  # beyond the axis (eta > 1: better than the feedforward bound): at its top, as triangles
                         ax.plot(above, [ETA_TOP - 0.05] * len(above), "^", ms=4, alpha=0.6, color=line.get_color())
                     if v:
-                        med = float(torch.tensor(v).median())
+                        med = summarize_median(torch.tensor(v))["median"]  # the leaderboard's median (torch's is the lower of two)
                         ax.plot([i - 0.3, i + 0.3], [min(med, ETA_TOP - 0.05)] * 2, "k-", lw=2)
                         if med > ETA_TOP:
                             ax.annotate(f"{med:.1f}", (i, ETA_TOP - 0.05), textcoords="offset points", xytext=(0, -12), ha="center", fontsize=7)
