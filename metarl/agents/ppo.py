@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
 from dataclasses import dataclass, field
 
 import torch
@@ -21,7 +20,7 @@ from tqdm import tqdm
 from metarl.agents.networks import NetworkConfig, init_lazy, make_ppo_actor, make_value
 from metarl.agents.observation import observation_dim
 from metarl.agents.residual_env import ResidualEnvConfig, ResidualRISEEnv
-from metarl.agents.training import BestActor, TrainedAgent, episode_returns, evaluate
+from metarl.agents.training import LearningCurve, TrainedAgent
 
 
 @dataclass
@@ -108,22 +107,13 @@ def train_ppo(env_cfg: ResidualEnvConfig, cfg: PPOConfig, logger=None, progress:
     params = list(actor.parameters()) + list(value.parameters())
     opt = torch.optim.Adam(params, lr=cfg.lr, eps=1e-5)
     n_updates = max(1, cfg.total_frames // frames_per_batch * cfg.epochs * math.ceil(frames_per_batch / buffer.batch_size))
-    curve = {"frames": [], "episode_return": [], "seconds": [], "eval_frames": [], "eval_return": []}
-    next_eval, done_updates = 0, 0
-    running = torch.zeros(B, dtype=torch.float64)
-    start, frames = time.monotonic(), 0
-    best = BestActor(actor)  # the weights of the best evaluation are the agent's
+    curve = LearningCurve(actor, env_cfg, cfg.eval_seed, cfg.eval_every, cfg.time_budget_s, logger)
+    frames, done_updates = 0, 0
     bar = tqdm(total=cfg.total_frames, desc="PPO", unit="step", disable=not progress)
     for batch in collector:
         frames += batch.numel()
         bar.update(batch.numel())
-        returns, running = episode_returns(batch, running)
-        for r in returns:
-            curve["frames"].append(frames)
-            curve["episode_return"].append(r)
-            curve["seconds"].append(time.monotonic() - start)
-            if logger is not None:
-                logger.log_scalar("train/episode_return", r, step=frames)
+        curve.record(batch, frames)
         for _ in range(cfg.epochs):
             with torch.no_grad():  # GAE on the (B, T) batch, its values from the current value network
                 batch = advantage(batch)
@@ -141,16 +131,9 @@ def train_ppo(env_cfg: ResidualEnvConfig, cfg: PPOConfig, logger=None, progress:
         collector.update_policy_weights_()
         if logger is not None:
             logger.log_scalar("train/loss_critic", float(out["loss_critic"].detach()), step=frames)
-        if cfg.eval_every and frames >= next_eval:
-            curve["eval_frames"].append(frames)
-            curve["eval_return"].append(evaluate(actor, env_cfg, cfg.eval_seed))
-            best.offer(curve["eval_return"][-1], frames)
-            next_eval = frames + cfg.eval_every
-            if logger is not None:
-                logger.log_scalar("eval/return", curve["eval_return"][-1], step=frames)
-        if time.monotonic() - start > cfg.time_budget_s:
+        curve.evaluate_if_due(frames)
+        if curve.out_of_time():
             break
     bar.close()
     collector.shutdown()
-    best.restore(curve)
-    return TrainedAgent("ppo", actor, value, env_cfg, cfg, curve)
+    return TrainedAgent("ppo", actor, value, env_cfg, cfg, curve.finish())

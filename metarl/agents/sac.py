@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
 from dataclasses import dataclass, field
 
 import torch
@@ -20,7 +19,7 @@ from tqdm import tqdm
 from metarl.agents.networks import NetworkConfig, RecurrentConfig, init_lazy, make_actor, make_qvalue, make_recurrent_actor, make_recurrent_qvalue
 from metarl.agents.observation import observation_dim
 from metarl.agents.residual_env import ResidualEnvConfig, ResidualRISEEnv, steps_per_episode
-from metarl.agents.training import BestActor, TrainedAgent, episode_returns, evaluate, with_recurrent_state
+from metarl.agents.training import LearningCurve, TrainedAgent, with_recurrent_state
 
 
 @dataclass
@@ -125,22 +124,13 @@ def train_sac(env_cfg: ResidualEnvConfig, cfg: SACConfig, logger=None, progress:
     opt_critic = torch.optim.Adam(loss.qvalue_network_params.flatten_keys().values(), lr=cfg.lr)
     opt_alpha = torch.optim.Adam([loss.log_alpha], lr=cfg.lr)
     optimisers = (opt_actor, opt_critic, opt_alpha)
-    curve = {"frames": [], "episode_return": [], "seconds": [], "eval_frames": [], "eval_return": []}
-    next_eval = 0
-    running = torch.zeros(B, dtype=torch.float64)
-    start, frames = time.monotonic(), 0
-    best = BestActor(actor)  # the weights of the best evaluation are the agent's
+    curve = LearningCurve(actor, env_cfg, cfg.eval_seed, cfg.eval_every, cfg.time_budget_s, logger)
+    frames = 0
     bar = tqdm(total=cfg.total_frames, desc="SAC", unit="step", disable=not progress)
     for batch in collector:
         frames += batch.numel()
         bar.update(batch.numel())
-        returns, running = episode_returns(batch, running)
-        for r in returns:
-            curve["frames"].append(frames)
-            curve["episode_return"].append(r)
-            curve["seconds"].append(time.monotonic() - start)
-            if logger is not None:
-                logger.log_scalar("train/episode_return", r, step=frames)
+        curve.record(batch, frames)
         buffer.extend(batch.reshape(-1))
         if frames >= cfg.init_random_frames:
             for _ in range(updates_per_batch):
@@ -158,16 +148,9 @@ def train_sac(env_cfg: ResidualEnvConfig, cfg: SACConfig, logger=None, progress:
             if logger is not None:
                 logger.log_scalar("train/alpha", float(out["alpha"].detach()), step=frames)
                 logger.log_scalar("train/loss_qvalue", float(out["loss_qvalue"].detach()), step=frames)
-        if cfg.eval_every and frames >= next_eval:
-            curve["eval_frames"].append(frames)
-            curve["eval_return"].append(evaluate(actor, env_cfg, cfg.eval_seed))
-            best.offer(curve["eval_return"][-1], frames)
-            next_eval = frames + cfg.eval_every
-            if logger is not None:
-                logger.log_scalar("eval/return", curve["eval_return"][-1], step=frames)
-        if time.monotonic() - start > cfg.time_budget_s:
+        curve.evaluate_if_due(frames)
+        if curve.out_of_time():
             break
     bar.close()
     collector.shutdown()
-    best.restore(curve)
-    return TrainedAgent("rl2" if recurrent is not None else "sac", actor, qvalue, env_cfg, cfg, curve, recurrent)
+    return TrainedAgent("rl2" if recurrent is not None else "sac", actor, qvalue, env_cfg, cfg, curve.finish(), recurrent)

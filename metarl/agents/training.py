@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from dataclasses import dataclass, field
 
 import torch
@@ -32,7 +33,7 @@ class TrainedAgent:
     curve: dict = field(default_factory=dict)
     """frames (env steps at each training episode's end), episode_return (its mean over the batch's plants: the reward's sum),
     seconds; eval_frames, eval_return (the actor's mode on the fixed evaluation episodes); kept_frames, kept_eval_return
-    (where the kept weights were evaluated, BestActor)"""
+    (where the kept weights were evaluated, LearningCurve)"""
     recurrent: RecurrentConfig | None = None
     """the recurrence of the history-conditioned agent (None: the MLP agent)"""
 
@@ -87,21 +88,51 @@ def controller_return(name: str, env_cfg: ResidualEnvConfig, seed: int, episodes
     return total / episodes
 
 
-class BestActor:
-    """The actor's weights at its best evaluation so far (the held-out evaluation episodes, never the test populations):
-    training keeps them, as Stable-Baselines3's EvalCallback keeps its best model, since the residual agents' evaluation
-    return can fall late in training (docs/agents.md)."""
+class LearningCurve:
+    """What both trainers record as they go: each training episode's return (mean over the batch's plants) as it ends, the
+    actor's mode on the fixed held-out evaluation episodes every ``eval_every`` steps, and the weights of its best
+    evaluation, which the agent keeps (as Stable-Baselines3's EvalCallback keeps its best model: the residual agents'
+    evaluation return can fall late in training, docs/agents.md). The evaluation episodes are never a test population."""
 
-    def __init__(self, actor: torch.nn.Module):
-        self.actor, self.best, self.state, self.frames = actor, -math.inf, None, None
+    def __init__(self, actor: torch.nn.Module, env_cfg: ResidualEnvConfig, eval_seed: int, eval_every: int, time_budget_s: float, logger=None):
+        self.actor, self.env_cfg, self.eval_seed, self.eval_every, self.time_budget_s, self.logger = actor, env_cfg, eval_seed, eval_every, time_budget_s, logger
+        self.curve = {"frames": [], "episode_return": [], "seconds": [], "eval_frames": [], "eval_return": []}
+        self.running = torch.zeros(env_cfg.batch_size, dtype=torch.float64)
+        self.next_eval, self.best, self.best_state, self.best_frames = 0, -math.inf, None, None
+        self.start = time.monotonic()
 
-    def offer(self, eval_return: float, frames: int) -> None:
-        if eval_return > self.best:
-            self.best, self.frames = eval_return, frames
-            self.state = {k: v.detach().clone() for k, v in self.actor.state_dict().items()}
+    def record(self, batch: TensorDict, frames: int) -> None:
+        """The episodes that ended in a collector ``batch``; ``frames``: the steps collected so far, this batch included."""
+        returns, self.running = episode_returns(batch, self.running)
+        for r in returns:
+            self.curve["frames"].append(frames)
+            self.curve["episode_return"].append(r)
+            self.curve["seconds"].append(time.monotonic() - self.start)
+            if self.logger is not None:
+                self.logger.log_scalar("train/episode_return", r, step=frames)
 
-    def restore(self, curve: dict) -> None:
-        """Load the best weights into the actor (if any evaluation ran) and note in ``curve`` where they were taken."""
-        if self.state is not None:
-            self.actor.load_state_dict(self.state)
-            curve["kept_frames"], curve["kept_eval_return"] = [self.frames], [self.best]
+    def evaluate_if_due(self, frames: int) -> None:
+        """Evaluate the actor's mode when ``eval_every`` steps have passed since the last evaluation (0: never); keep its
+        weights if they are the best so far."""
+        if not self.eval_every or frames < self.next_eval:
+            return
+        value = evaluate(self.actor, self.env_cfg, self.eval_seed)
+        self.curve["eval_frames"].append(frames)
+        self.curve["eval_return"].append(value)
+        self.next_eval = frames + self.eval_every
+        if value > self.best:
+            self.best, self.best_frames = value, frames
+            self.best_state = {k: v.detach().clone() for k, v in self.actor.state_dict().items()}
+        if self.logger is not None:
+            self.logger.log_scalar("eval/return", value, step=frames)
+
+    def out_of_time(self) -> bool:
+        return time.monotonic() - self.start > self.time_budget_s
+
+    def finish(self) -> dict:
+        """Load the best evaluation's weights into the actor (if any evaluation ran) and return the curve, with where they
+        were taken (kept_frames, kept_eval_return)."""
+        if self.best_state is not None:
+            self.actor.load_state_dict(self.best_state)
+            self.curve["kept_frames"], self.curve["kept_eval_return"] = [self.best_frames], [self.best]
+        return self.curve
