@@ -33,6 +33,7 @@ from torchrl.data import Unbounded
 
 from metarl import keys
 from metarl.envs.plant import EulerLagrangePlant
+from metarl.modules.rise import make_control_memory
 from metarl.modules.td import TensorModule
 
 
@@ -202,13 +203,6 @@ class EKFIdentifier(nn.Module):
         return theta, new_mean, new_cov
 
 
-class EKFControlMemory(nn.Module):
-    """Keeps the applied control for the EKF's next prediction."""
-
-    def forward(self, u):
-        return u.clone()
-
-
 def make_ekf_modules(plant: EulerLagrangePlant, nominal: torch.Tensor, cfg: EKFConfig, dt: float) -> tuple[TensorModule, TensorModule]:
     """(the EKF step before the policy, the module after RISE that remembers u for the next prediction)."""
     ekf = TensorModule(
@@ -216,7 +210,7 @@ def make_ekf_modules(plant: EulerLagrangePlant, nominal: torch.Tensor, cfg: EKFC
         in_keys=[keys.POS, keys.IS_INIT, keys.EKF_MEAN, keys.EKF_COV, keys.EKF_U_PREV],
         out_keys=[keys.EKF_THETA, ("next", *keys.EKF_MEAN), ("next", *keys.EKF_COV)],
     )
-    memory = TensorModule(EKFControlMemory(), in_keys=[keys.ACTION], out_keys=[("next", *keys.EKF_U_PREV)])
+    memory = make_control_memory(keys.EKF_U_PREV)  # the applied control for the EKF's next prediction
     return ekf, memory
 
 

@@ -139,3 +139,16 @@ def rise_state(cfg: RISEConfig, n_dof: int, batch: int) -> dict:
     if cfg.beta_rate > 0:
         state[keys.REG_BETA] = (Unbounded((batch, 1), dtype=torch.float64), float(cfg.beta))
     return state
+
+
+class ControlMemory(nn.Module):
+    """Keeps the applied control u (RISE's output) for the next step: the EKF's prediction, Slotine-Li's torque filter."""
+
+    def forward(self, u):
+        return u.clone()
+
+
+def make_control_memory(key) -> TensorModule:
+    """The module after RISE writing this step's u under ("next", *key)."""
+    return TensorModule(ControlMemory(), in_keys=[keys.ACTION], out_keys=[("next", *key)])
+

@@ -30,6 +30,7 @@ from torchrl.data import Unbounded
 
 from metarl import keys
 from metarl.envs.plant import EulerLagrangePlant
+from metarl.modules.rise import make_control_memory
 from metarl.modules.td import TensorModule
 
 REGRESSOR_AT = ("state", "desired")
@@ -123,13 +124,6 @@ class SlotineLiFeedforward(nn.Module):
         return (u_ff, theta, torch.minimum(torch.maximum(step, self.delta_lo), self.delta_hi), *out)
 
 
-class ControlMemory(nn.Module):
-    """Keeps the applied control for the next step's filter."""
-
-    def forward(self, u):
-        return u.clone()
-
-
 def make_slotine_li_modules(plant: EulerLagrangePlant, nominal: torch.Tensor, uncertain, lambda0, lambda1, cfg: SlotineLiConfig, dt: float,
                             composite: bool) -> tuple[list, list]:
     """(the modules before RISE, the modules after it) of slotine_li (``composite``: slotine_li_composite)."""
@@ -143,7 +137,7 @@ def make_slotine_li_modules(plant: EulerLagrangePlant, nominal: torch.Tensor, un
         return [TensorModule(module, in_keys=ins, out_keys=outs)], []
     ins += [keys.IS_INIT, keys.SLI_YP_F, keys.SLI_YR_F, keys.SLI_U_F, keys.SLI_U_PREV]
     outs += [("next", *keys.SLI_YP_F), ("next", *keys.SLI_YR_F), ("next", *keys.SLI_U_F)]
-    memory = TensorModule(ControlMemory(), in_keys=[keys.ACTION], out_keys=[("next", *keys.SLI_U_PREV)])
+    memory = make_control_memory(keys.SLI_U_PREV)
     return [TensorModule(module, in_keys=ins, out_keys=outs)], [memory]
 
 

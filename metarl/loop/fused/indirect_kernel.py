@@ -2,7 +2,7 @@
 
 :func:`indirect_steps` runs control steps k0 .. k1 - 1 of a batch of plants under the indirect controller:
 the same per-step equations, in the same order, as the module chain
-``error -> EKFIdentifier -> LatentAdaptor (psi_w) -> AdaptiveCGANPolicy -> RISE -> EKFControlMemory``
+``error -> EKFIdentifier -> LatentAdaptor (psi_w) -> AdaptiveCGANPolicy -> RISE -> ControlMemory``
 (metarl/loop/controllers.py) with the compiled EKF of the analytic Jacobian (:mod:`metarl.loop.fused.ekf_kernel`;
 the plant constants of the estimate from the plant's ``compiled_kernel_params``), the adaptor MLP
 psi_w(theta-hat, C_xd, omega) -> z (eq3.244) in float32 as the torch module, the held generator output (eq16) and
@@ -198,7 +198,7 @@ def indirect_plant_steps(p, k0, k1, log_start, plant, accel, ctl, ekf, adaptor, 
         if io.true_col >= 0:
             for j in range(n):
                 logp[r, io.true_col + j] = qp[j]
-        for j in range(n):  # EKFControlMemory: the command for the next prediction
+        for j in range(n):  # ControlMemory: the command for the next prediction
             st.u_prev[p, j] = act[j]
         actuate(io, p, k, act, applied)
         advance_plant(k, plant, qp, qdp, applied, finite, pre_p, post_p, law, eps, ratio, vs, accel, d, tau, qdd, status, p)

@@ -2,7 +2,7 @@
 
 :func:`slotine_li_steps` runs control steps k0 .. k1 - 1 of a batch of plants under ``slotine_li`` or
 ``slotine_li_composite``: the same per-step equations, in the same order, as the module chain
-``error -> SlotineLiFeedforward -> RISE [-> ControlMemory]`` (metarl.modules.slotine_li), with the plant's compiled
+``error -> SlotineLiFeedforward -> RISE [-> ControlMemory]`` (metarl.modules.slotine_li, metarl.modules.rise), with the plant's compiled
 regressors (its ``compiled_regressor``, ``compiled_momentum_regressor``, ``compiled_remainder_regressor`` cfuncs) and RISE
 (eq17) of :mod:`metarl.loop.fused.kernels`. The arguments are named records: :class:`SlotineLiConstants` and
 :class:`SlotineLiState`, with the plant's :class:`~metarl.loop.fused.kernels.PlantTables` and the controller's
