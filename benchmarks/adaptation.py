@@ -26,7 +26,6 @@ import torch  # noqa: E402
 
 from metarl.envs import TrackingEnv, TrackingEnvConfig  # noqa: E402
 from metarl.loop.controllers import make_closed_loop  # noqa: E402
-from metarl.loop.fused import compile_laws  # noqa: E402
 from metarl.loop.rollout import run_closed_loop  # noqa: E402
 
 from report import record_headline, write_section  # noqa: E402
@@ -35,7 +34,6 @@ from report import record_headline, write_section  # noqa: E402
 def profile_shares(gains, controller: str, steps: int) -> list[tuple[str, float]]:
     env = TrackingEnv(TrackingEnvConfig(backend="mujoco", batch_size=1, t_final=steps * 1e-3, uncertainty_pct=50.0))
     loop, policy = make_closed_loop(controller, env, gains)
-    compile_laws(policy)  # as engine=auto runs one plant
     prof = cProfile.Profile()
     prof.enable()
     run_closed_loop(loop, policy, progress=False)
@@ -105,8 +103,7 @@ def main() -> None:
         f"Measured by `python benchmarks/adaptation.py` on {platform.machine()}, torch {torch.__version__} (2 threads), {time.strftime('%Y-%m-%d')}. "
         "Their throughput per backend and batch size, beside the targets, is in the closed-loop table above. "
         f"This host's speed in the same run: raw MuJoCo `mj_step` of the manipulator MJCF {raw:,.0f} steps/s (it has varied 3x between days). "
-        "The direct approach's per-step math (critic, TD, eq4.10 step, adaptor, held generator output) runs in compiled per-plant kernels "
-        "(metarl/loop/fused/law_kernels.py, as engine=auto runs one plant).", "",
+        "The profiles are of the module chain (engine=modules), torch modules only.", "",
         "Where the time goes (cProfile, B = 1, MuJoCo, share of profiled time by file):", "",
         *[f"- **{c}**: " + "; ".join(f"{k} {100 * v:.0f} %" for k, v in s) for c, s in shares.items()], "",
         "The direct controller's latent laws (`gains.direct.law`), the update module alone after its window filled (synthetic "

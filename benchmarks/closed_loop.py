@@ -25,8 +25,7 @@ import mujoco  # noqa: E402
 import torch  # noqa: E402
 
 from metarl.envs import Manipulator2DoF, TrackingEnv, TrackingEnvConfig  # noqa: E402
-from metarl.loop.controllers import ControllersConfig, make_closed_loop  # noqa: E402
-from metarl.loop.fused import COMPILED_BELOW, compile_laws  # noqa: E402
+from metarl.loop.controllers import GainsConfig, make_closed_loop  # noqa: E402
 from metarl.loop.rollout import run_closed_loop  # noqa: E402
 
 from report import median_rate, record_headline, verdict, write_section  # noqa: E402  (benchmarks/report.py, beside this script)
@@ -35,7 +34,6 @@ ROOT = Path(__file__).resolve().parents[1]
 EPISODE_STEPS = 40_000  # 40 s at 1 kHz
 
 CONTROLLERS = ("rise", "baseline", "cgan_z0", "indirect", "direct_paper", "direct")
-COMPILED_CONTROLLERS = ("cgan_z0", "indirect", "direct_paper", "direct")  # chains with a law that has a compiled form (metarl.loop.fused.compiled)
 # (controller, backend, B) -> target in plant-steps/s, and its wording (issues 1 and 4)
 TARGETS = {
     ("rise", "mujoco", 1): (EPISODE_STEPS / 4.0, "40 s at 1 kHz in <= 4 s"),
@@ -51,33 +49,30 @@ WINDOWED_STEPS = {1: 3000, 64: 2500, 1024: 2100}  # direct: past its first full 
 _GAINS = {}
 
 
-def gains_for(controller: str) -> ControllersConfig:
+def gains_for(controller: str) -> GainsConfig:
     """Table 3's gains, with the recipe's cached CGAN for the controllers that need one."""
     if controller in ("rise", "baseline", "oracle"):
-        return ControllersConfig()
+        return GainsConfig()
     if "cgan" not in _GAINS:
         from metarl.training.cgan import CGANTrainConfig, ensure_cgan
         from metarl.data.steady_state import SteadyStateDataConfig
         from metarl.modules.cgan import CGANConfig
 
         path = ensure_cgan(SteadyStateDataConfig(n_samples=40000), CGANConfig(), CGANTrainConfig(), ROOT / "checkpoints", progress=False)
-        _GAINS["cgan"] = ControllersConfig(cgan_checkpoint=str(path))
+        _GAINS["cgan"] = GainsConfig(cgan_checkpoint=str(path))
     return _GAINS["cgan"]
 
 
-def closed_loop(backend: str, batch: int, steps: int, controller: str = "rise", engine: str = "auto"):
-    """The module chain of ``controller``: with engine="auto" as the recipes run it (its laws compiled below
-    COMPILED_BELOW plants), with "modules" the torch modules alone."""
+def closed_loop(backend: str, batch: int, steps: int, controller: str = "rise"):
+    """The module chain of ``controller`` (engine=modules)."""
     env = TrackingEnv(TrackingEnvConfig(backend=backend, batch_size=batch, t_final=steps * 1e-3, uncertainty_pct=50.0))
     loop, policy = make_closed_loop(controller, env, gains_for(controller))
-    if engine == "auto":
-        compile_laws(policy, batch)
     return loop, policy
 
 
-def closed_loop_rate(backend: str, batch: int, steps: int, repeats: int = 3, controller: str = "rise", engine: str = "auto") -> float:
+def closed_loop_rate(backend: str, batch: int, steps: int, repeats: int = 3, controller: str = "rise") -> float:
     """Median over ``repeats`` runs (after a warm-up) of plant-steps per second."""
-    loop, policy = closed_loop(backend, batch, steps, controller, engine)
+    loop, policy = closed_loop(backend, batch, steps, controller)
     return median_rate(lambda: run_closed_loop(loop, policy, progress=False), batch * steps, repeats)
 
 
@@ -175,13 +170,6 @@ def main() -> None:
                 rate = closed_loop_rate(backend, batch, max(n, 20), controller=controller)
                 rows.append((controller, backend, batch, rate))
                 print(f"{controller:8s} {backend:6s} B={batch:5d}: {rate:,.0f} plant-steps/s", flush=True)
-    torch_rows = []  # the same chains on the torch modules alone, where engine=auto compiles laws
-    for controller in [c for c in args.controllers if c in COMPILED_CONTROLLERS]:
-        for batch in (1, 64):
-            n = int((WINDOWED_STEPS if controller == "direct" else ADAPTIVE_STEPS if controller in ("indirect", "direct_paper") else STEPS)[batch] * scale)
-            rate = closed_loop_rate("torch", batch, max(n, 20), controller=controller, engine="modules")
-            torch_rows.append((controller, batch, rate, dict(((c, b), r) for c, bk, b, r in rows if bk == "torch")[(controller, batch)]))
-            print(f"{controller:8s} torch  B={batch:5d} torch modules: {rate:,.0f} plant-steps/s", flush=True)
     raw = raw_mujoco_rate(int(200_000 * scale))
     print(f"raw MuJoCo mj_step: {raw:,.0f} steps/s")
     profiles = {b: profile(b, int(2000 * scale)) for b in ("mujoco", "torch")}
@@ -216,14 +204,6 @@ def main() -> None:
             headline.append({"what": f"{controller} closed loop (module chain), {backend}, B = {batch}", "measured": f"{rate:,.0f} plant-steps/s ({episode:.1f} s per 40 s episode)",
                              "target": wording, "verdict": judged})
     lines += [
-        "",
-        f"Below {COMPILED_BELOW} plants the chains run as `engine=auto` runs them: their laws with a compiled form "
-        "(metarl/loop/fused/compiled.py: the generator and its Jacobian, the latent, critic and adaptor laws, the held generator "
-        "output) compiled. The same chains on the torch modules alone (`engine=modules`, the reference form), torch backend:",
-        "",
-        "| controller | B | torch modules (plant-steps/s) | compiled laws (plant-steps/s) | compiled / torch |",
-        "|---|---|---|---|---|",
-        *(f"| {c} | {b} | {r:,.0f} | {rc:,.0f} | {rc / r:.2f}x |" for c, b, r, rc in torch_rows),
         "",
         f"Raw MuJoCo `mj_step` of the same MJCF (one model, no Python per step but the loop): **{raw:,.0f} steps/s** "
         f"(40 s at 1 kHz in {EPISODE_STEPS / raw:.2f} s).",

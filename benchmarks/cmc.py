@@ -84,8 +84,7 @@ def main() -> None:
         f"raw mj_step {step_us:,.0f} us ({1e6 / step_us:,.0f} steps/s = {2e-3 * 1e6 / step_us:.1f}x real time at dt = 2 ms).", "",
         "### The spine's closed loop (one spine, dt = 2 ms, every step logged; raw mj_step measured in the same run)", "",
         "| controller | engine | per control step (us) | x real time | target | vs target | raw mj_step share |", "|---|---|---|---|---|---|---|", *loop_rows, "",
-        "engine: modules = the TorchRL module chain of torch modules (metarl.loop.rollout.run_closed_loop), compiled = the same chain with its laws compiled "
-        "(metarl/loop/fused/compiled.py; what the module chain ran before the laws moved out of metarl/modules), fused = the controller's step compiled "
+        "engine: modules = the TorchRL module chain of torch modules (metarl.loop.rollout.run_closed_loop), fused = the controller's step compiled "
         "(metarl/loop/fused/spine.py, tested equal to the chain; the recipes' default, engine=auto). Both include CMC, MuJoCo and the log of every step.", "",
     ])
     if args.quick:
@@ -104,24 +103,21 @@ def closed_loop_rows(step_us: float, headline: list) -> list[str]:
     from metarl.envs.spine_env import SpineEnvConfig
     from metarl.modules.cgan import CGANConfig
     from metarl.loop.rollout import run_closed_loop
-    from metarl.loop.fused import compile_laws
     from metarl.loop.fused.spine import FusedSpineLoop
-    from metarl.loop.spine import SpineControllerConfig, make_spine_loop, spine_gains_with_cgan
+    from metarl.loop.spine import SpineGainsConfig, make_spine_loop, spine_gains_with_cgan
 
     cache = Path(__file__).resolve().parents[1] / "checkpoints"
     data_cfg = SpineSteadyStateDataConfig()  # the recipe's defaults, so its cached CGAN is shared
-    gains = spine_gains_with_cgan(SpineControllerConfig(), ["direct_paper"], data_cfg, CGANConfig(), CGANTrainConfig(steps=4000), cache, progress=False)
+    gains = spine_gains_with_cgan(SpineGainsConfig(), ["direct_paper"], data_cfg, CGANConfig(), CGANTrainConfig(steps=4000), cache, progress=False)
     rows = []
     for name, label in (("rise", "RISE + CMC"), ("direct_paper", "direct Meta-RL + RISE + CMC")):
-        for engine in ("modules", "compiled", "fused") if name != "rise" else ("modules", "fused"):  # rise has no law with a compiled form
+        for engine in ("modules", "fused"):
             env_cfg = SpineEnvConfig(t_final=4.0, load_time=2.0)
             if engine == "fused":
                 fused = FusedSpineLoop(env_cfg, name, gains)
                 run, n_steps = (lambda: fused.run(progress=False)), fused.env.n_steps
             else:
                 loop, policy = make_spine_loop(env_cfg, name, gains)
-                if engine == "compiled":
-                    compile_laws(policy)
                 run, n_steps = (lambda: run_closed_loop(loop, policy, progress=False)), loop.base_env.n_steps
             run()  # warm-up (numba, caches)
             walls = []

@@ -4,7 +4,7 @@ refresh; every paper controller's throughput.
     python benchmarks/fused.py            # rewrites the "fused" section of BENCHMARKS.md
     python benchmarks/fused.py --quick    # fewer steps and plants, prints only
 
-Plant-steps/s of ``FusedDirectLoop.run`` (the direct controller with Table 3's gains and the
+Plant-steps/s of ``FusedDirectPaperLoop.run`` (the direct controller with Table 3's gains and the
 recipe's cached CGAN, online learning and logging of every step included; torch backend, plants
 within +-50 %, 1 ms control period; the median of three runs after a warm-up) at B = 1/64/1024,
 beside the module chain's (``run_closed_loop``) at the same B; the split of a B = 1024 step into
@@ -30,7 +30,7 @@ from metarl.analysis.metrics import MetricsConfig  # noqa: E402
 from metarl.envs import TrackingEnv, TrackingEnvConfig  # noqa: E402
 from metarl.loop.experiment import run_controller, simulation_env_config  # noqa: E402
 from metarl.envs.events import EventsConfig  # noqa: E402
-from metarl.loop.fused import FusedDirectLoop, fused_loop  # noqa: E402
+from metarl.loop.fused import FusedDirectPaperLoop, fused_loop  # noqa: E402
 from metarl.modules.cgan import CGAN  # noqa: E402
 
 from closed_loop import EPISODE_STEPS, closed_loop_rate, gains_for, raw_mujoco_rate  # noqa: E402
@@ -41,10 +41,10 @@ STEPS = {1: 10_000, 64: 2000, 1024: 400}
 CHAIN_STEPS = {1: 1500, 64: 300, 1024: 100}
 
 
-def fused_loop_for(batch: int, steps: int, refresh: int = 10) -> FusedDirectLoop:
+def fused_loop_for(batch: int, steps: int, refresh: int = 10) -> FusedDirectPaperLoop:
     gains = dataclasses.replace(gains_for("direct_paper"), generator_refresh=refresh)
     env = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=batch, t_final=steps * 1e-3, uncertainty_pct=50.0))
-    return FusedDirectLoop(env, gains)
+    return FusedDirectPaperLoop(env, gains)
 
 
 def fused_rate(batch: int, steps: int, refresh: int = 10, repeats: int = 3) -> float:
@@ -95,13 +95,13 @@ def split(batch: int, steps: int) -> dict:
     """ms per control step of a B-plant run in the compiled steps, the generator refreshes and the rest."""
     loop = fused_loop_for(batch, steps)
     loop.run(progress=False)
-    spent = {"compiled steps (direct_steps)": 0.0, "generator + Jacobian refreshes (torch)": 0.0}
-    kernel, generate = fused_loop.direct_steps, CGAN.generate_with_jacobian
+    spent = {"compiled steps (direct_paper_steps)": 0.0, "generator + Jacobian refreshes (torch)": 0.0}
+    kernel, generate = fused_loop.direct_paper_steps, CGAN.generate_with_jacobian
 
     def timed_kernel(*a):
         t0 = time.perf_counter()
         kernel(*a)
-        spent["compiled steps (direct_steps)"] += time.perf_counter() - t0
+        spent["compiled steps (direct_paper_steps)"] += time.perf_counter() - t0
 
     def timed_generate(self, *a):
         t0 = time.perf_counter()
@@ -109,13 +109,13 @@ def split(batch: int, steps: int) -> dict:
         spent["generator + Jacobian refreshes (torch)"] += time.perf_counter() - t0
         return out
 
-    fused_loop.direct_steps, CGAN.generate_with_jacobian = timed_kernel, timed_generate
+    fused_loop.direct_paper_steps, CGAN.generate_with_jacobian = timed_kernel, timed_generate
     try:
         t0 = time.perf_counter()
         loop.run(progress=False)
         whole = time.perf_counter() - t0
     finally:
-        fused_loop.direct_steps, CGAN.generate_with_jacobian = kernel, generate
+        fused_loop.direct_paper_steps, CGAN.generate_with_jacobian = kernel, generate
     spent["the rest (z at the refreshes, the log, Python)"] = whole - sum(spent.values())
     return {k: 1e3 * v / steps for k, v in spent.items()}
 

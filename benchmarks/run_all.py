@@ -22,7 +22,7 @@ from tqdm.auto import tqdm
 from report import headline_table, write_section
 
 HERE = Path(__file__).resolve().parent
-ORDER = ["closed_loop", "fused", "ekf", "adaptation", "cgan", "cmc", "study"]  # closed-loop throughput per controller/backend/B; the fused engine; the EKF; profiles; data + CGAN; CMC + spine; the study runner's scaling
+ORDER = ["closed_loop", "fused", "adaptation", "cgan", "cmc", "study"]  # closed-loop throughput per controller/backend/B; the fused engine; profiles; data + CGAN; CMC + spine; the study runner's scaling
 
 
 def main() -> int:

@@ -27,7 +27,7 @@ from metarl.analysis.sweeps import explicit_fields, store_recipe
 from metarl.data.steady_state import SteadyStateDataConfig
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.envs.presets import arm_recipe_defaults, store_plant_presets
-from metarl.loop.controllers import ControllersConfig
+from metarl.loop.controllers import GainsConfig
 from metarl.loop.critic_analysis import critic_gradient_study
 from metarl.modules.cgan import CGANConfig
 from metarl.training.cgan import CGANTrainConfig, cgan_for_envs
@@ -43,7 +43,7 @@ class DirectPaperAnalysis:
     """Hydra's defaults list: the plant preset (plant=<name>, metarl/conf/plant), sweeps (-m) through the joblib launcher"""
     env: TrackingEnvConfig = field(default_factory=lambda: TrackingEnvConfig(uncertainty_pct=0.0, backend="torch", t_final=20.0))
     """the plant (Table 2) and reference; no payload, no disturbance"""
-    gains: ControllersConfig = field(default_factory=ControllersConfig)
+    gains: GainsConfig = field(default_factory=GainsConfig)
     """controller gains (gains.direct_paper: the paper's critic and adaptor)"""
     times: list[float] = field(default_factory=lambda: [2.0, 4.0, 6.0, 8.0, 10.0, 12.0, 14.0, 16.0, 18.0, 20.0])
     """times (s) at which the critic's gradient is compared with the finite difference"""

@@ -46,7 +46,7 @@ from metarl.data.steady_state import SteadyStateDataConfig
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.envs.faults import FaultConfig
 from metarl.envs.presets import arm_recipe_defaults, store_plant_presets
-from metarl.loop.controllers import CONTROLLERS, ControllersConfig, make_closed_loop, make_policy
+from metarl.loop.controllers import CONTROLLERS, GainsConfig, make_closed_loop, make_policy
 from metarl.loop.experiment import run_jobs, save_log, validate_names
 from metarl.modules.cgan import CGANConfig
 from metarl.modules.fault_detector import FaultDetectorConfig
@@ -87,7 +87,7 @@ class FaultDetectionRecipe:
     """the paper's scenario: the Table 2 plant, +60 % of m2 at 18 s"""
     controller: str = "rise"
     """the watched closed loop (the paper: RISE)"""
-    gains: ControllersConfig = field(default_factory=lambda: ControllersConfig(rise=RISEConfig(k=100.0, beta=100.0)))
+    gains: GainsConfig = field(default_factory=lambda: GainsConfig(rise=RISEConfig(k=100.0, beta=100.0)))
     """controller gains; the paper gives none for this figure, and Table 3's RISE alone (k 20,
     beta 0) tracks with ~0.4 rad of error, so its control is far from any steady-state control
     (the discriminator then says ~0.45 whatever the plant, measured); k 100, beta 100 track to ~0.05 rad"""

@@ -43,7 +43,7 @@ from metarl.benchmark.paper_report import write_paper_report
 from metarl.data.steady_state import SteadyStateDataConfig
 from metarl.envs import TrackingEnvConfig
 from metarl.envs.presets import arm_recipe_defaults, store_plant_presets
-from metarl.loop.controllers import ControllersConfig
+from metarl.loop.controllers import GainsConfig
 from metarl.loop.experiment import run_closed_loops
 from metarl.modules.cgan import CGANConfig
 from metarl.training.cgan import CGANTrainConfig
@@ -57,7 +57,7 @@ class ManipulatorRecipe:
     """Hydra's defaults list: the plant preset (plant=<name>: a standard arm of metarl/conf/plant; table2, the paper's, by default), sweeps (-m) through the joblib launcher (hydra/launcher=ray_cluster for a Ray cluster)"""
     env: TrackingEnvConfig = field(default_factory=lambda: TrackingEnvConfig(uncertainty_pct=0.0, backend="compiled"))
     """plants: by default one plant with Table 2's values (the paper's single run) on the analytic model (compiled step), riding in the population's batch (env.backend=mujoco: on MuJoCo, run apart)"""
-    gains: ControllersConfig = field(default_factory=ControllersConfig)
+    gains: GainsConfig = field(default_factory=GainsConfig)
     """controller gains"""
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     """weights of eq5.1 and the recovery tolerance"""
@@ -98,7 +98,7 @@ class ManipulatorRecipe:
     workers: int = 2
     """simulations run side by side in this many processes (1 = one after the other; same numbers)"""
     engine: str = "auto"
-    """closed loop of the single runs: modules, compiled, fused or auto (as population.engine; auto runs the module chain where a replay history is kept)"""
+    """closed loop of the single runs: modules, fused or auto (metarl.loop.fused.engine; auto runs the module chain where a replay history is kept)"""
     replay_history: bool = True
     """save what the direct controller's replay was offered and held (replay_<sim>_direct_paper.pt, for notebooks/replay_buffer_analysis.ipynb)"""
     logger: LoggerConfig = field(default_factory=LoggerConfig)

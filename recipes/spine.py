@@ -45,7 +45,7 @@ from metarl.loop.experiment import save_log, validate_names
 from metarl.loop.fused.spine import run_spine_loop, spine_engine
 from metarl.loop.registry import spine_controllers
 from metarl.loop.rollout import LOG_KEYS
-from metarl.loop.spine import SpineControllerConfig, best_spine_latent, make_spine_loop, spine_gains_with_cgan
+from metarl.loop.spine import SpineGainsConfig, best_spine_latent, make_spine_loop, spine_gains_with_cgan
 from metarl.modules.cgan import CGANConfig
 from metarl.modules.cmc import CMC_TORQUE
 from metarl.training.cgan import CGANTrainConfig, load_cgan
@@ -66,7 +66,7 @@ class SpineRecipe:
     """the spines, the reference (flexion to 50 deg and back, 1.5 s) and the load (100 N down at the torso from 8 s)"""
     controllers: list[str] = field(default_factory=lambda: ["rise", "cgan_z0", "direct_paper", "direct"])
     """controllers to run, each on the same spines (rise, cgan_z0, direct); the last one's activations and z are drawn"""
-    gains: SpineControllerConfig = field(default_factory=SpineControllerConfig)
+    gains: SpineGainsConfig = field(default_factory=SpineGainsConfig)
     """RISE, the direct approach, CMC and the CGAN checkpoint (None = train and cache the spine's CGAN)"""
     cgan_data: SpineSteadyStateDataConfig = field(default_factory=SpineSteadyStateDataConfig)
     """the spine's steady-state data the CGAN is trained on (when gains.cgan_checkpoint is None)"""
@@ -83,7 +83,7 @@ class SpineRecipe:
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     """per-step scalars and figures (wandb offline by default)"""
     engine: str = "auto"
-    """closed loop: modules (the TorchRL module chain of torch modules), compiled (the same chain, its laws compiled), fused (metarl.loop.fused: rise and direct compiled whole) or auto (fused where it applies, else compiled); the same numbers"""
+    """closed loop: modules, fused or auto (metarl.loop.fused.engine: fused where it runs, else modules); the same numbers"""
     progress: bool = True
     """show progress bars"""
 
@@ -91,7 +91,7 @@ class SpineRecipe:
 store_recipe("spine", SpineRecipe)
 
 
-def check(cfg: SpineRecipe) -> SpineControllerConfig:
+def check(cfg: SpineRecipe) -> SpineGainsConfig:
     """Validate everything before simulating (training and caching the spine's CGAN first if a
     controller needs one and no checkpoint is given); returns the gains with the checkpoint."""
     validate_names(cfg.controllers, spine_controllers(), "controllers")

@@ -49,7 +49,7 @@ from metarl.loop.experiment import save_log, validate_names
 from metarl.loop.fused.spine import run_spine_loop, spine_engine
 from metarl.loop.registry import spine_controllers
 from metarl.loop.rollout import LOG_KEYS
-from metarl.loop.spine import SpineControllerConfig, make_spine_loop, spine_gains_with_cgan
+from metarl.loop.spine import SpineGainsConfig, make_spine_loop, spine_gains_with_cgan
 from metarl.modules.cgan import CGANConfig
 from metarl.planning.marker_ik import MarkerIK, MarkerKinematics
 from metarl.planning.tfs_planning import TrajectoryPlanConfig, plan_tfs
@@ -81,7 +81,7 @@ class SpineP2PRecipe:
     """simulated time (s)"""
     controllers: list[str] = field(default_factory=lambda: ["rise", "direct_paper", "direct"])
     """controllers to run on the same plan (rise, cgan_z0, direct); the last one's activations are drawn"""
-    gains: SpineControllerConfig = field(default_factory=SpineControllerConfig)
+    gains: SpineGainsConfig = field(default_factory=SpineGainsConfig)
     """RISE, the direct approach, CMC and the CGAN checkpoint (None = train and cache the point-to-point CGAN)"""
     cgan_data: SpineSteadyStateDataConfig = field(default_factory=lambda: SpineSteadyStateDataConfig(point_to_point=PointToPointRanges()))
     """the CGAN's data: steady-state torques of uncertain, loaded spines along random point-to-point plans and holds"""
@@ -96,7 +96,7 @@ class SpineP2PRecipe:
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     """per-step scalars and figures (wandb offline by default)"""
     engine: str = "auto"
-    """closed loop: modules (the TorchRL module chain of torch modules), compiled (the same chain, its laws compiled), fused (metarl.loop.fused: rise and direct compiled whole) or auto (fused where it applies, else compiled); the same numbers"""
+    """closed loop: modules, fused or auto (metarl.loop.fused.engine: fused where it runs, else modules); the same numbers"""
     progress: bool = True
     """show a progress bar"""
 

@@ -8,15 +8,15 @@ from torchrl.envs.utils import check_env_specs
 
 from metarl import keys
 from metarl.envs import TrackingEnv, TrackingEnvConfig
-from metarl.loop.controllers import ControllersConfig, make_closed_loop
+from metarl.loop.controllers import GainsConfig, make_closed_loop
 from metarl.loop.rollout import run_closed_loop
 from metarl.modules.indirect import IndirectAdaptorConfig
-from metarl.modules.meta_rl import DirectConfig
+from metarl.modules.meta_rl import DirectPaperConfig
 
 
 def gains(path, **direct):
     # large learning rates so that 0.3 s of adaptation moves z visibly
-    return ControllersConfig(cgan_checkpoint=str(path), direct_paper=DirectConfig(eta_v=20.0, eta_w=200.0, replay_size=5, record_every=10, **direct),
+    return GainsConfig(cgan_checkpoint=str(path), direct_paper=DirectPaperConfig(eta_v=20.0, eta_w=200.0, replay_size=5, record_every=10, **direct),
                              indirect=IndirectAdaptorConfig(steps=20, batch_size=64, hidden=16))
 
 

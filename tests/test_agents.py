@@ -18,7 +18,7 @@ from metarl.agents.training import controller_return, evaluate
 from metarl.analysis.metrics import performance
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.io import BrokenArtefact
-from metarl.loop.controllers import ControllersConfig, make_closed_loop
+from metarl.loop.controllers import GainsConfig, make_closed_loop
 from metarl.loop.rollout import run_closed_loop
 
 SMALL = ResidualEnvConfig(batch_size=3, t_final=0.5, payload_prob=1.0, disturbance_prob=1.0, seed=4)
@@ -107,7 +107,7 @@ def test_return_with_no_residual_is_minus_jp_of_nominal_id():
     td = env.rollout(50, lambda td: td.set("action", torch.zeros(3, 2)), break_when_any_done=False)
     returns = td["next", "reward"].sum(-2).squeeze(-1).to(torch.float64)
     assert bool(td["next", "done"][:, -1].all())
-    loop, policy = make_closed_loop("nominal_id", rise_env, ControllersConfig(rise=SMALL.rise), progress=False)
+    loop, policy = make_closed_loop("nominal_id", rise_env, GainsConfig(rise=SMALL.rise), progress=False)
     log = run_closed_loop(loop, policy, progress=False)
     jp = performance(log, rise_env.dt, SMALL.metrics)["J_p"]
     torch.testing.assert_close(returns, -jp, rtol=1e-5, atol=1e-5)  # the reward is float32
@@ -139,7 +139,7 @@ def test_checkpoint_round_trip_and_the_agent_as_a_controller(tmp_path):
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         td = env.rollout(50, loaded.actor, break_when_any_done=False)
     returns = td["next", "reward"].sum(-2).squeeze(-1).to(torch.float64)
-    loop, policy = make_closed_loop("sac", episode, ControllersConfig(sac_checkpoint=str(path)), progress=False)
+    loop, policy = make_closed_loop("sac", episode, GainsConfig(sac_checkpoint=str(path)), progress=False)
     log = run_closed_loop(loop, policy, progress=False)
     torch.testing.assert_close(returns, -performance(log, episode.dt, SMALL.metrics)["J_p"], rtol=1e-5, atol=1e-5)
     assert float(log.get(keys.FF_U).abs().max()) > 0  # the residual acted
@@ -163,14 +163,14 @@ def test_ppo_checkpoint_as_the_controller_ppo(tmp_path):
         td = env.rollout(50, loaded.actor, break_when_any_done=False)
     assert float(td["action"].abs().max()) > 0  # it learned something to apply
     returns = td["next", "reward"].sum(-2).squeeze(-1).to(torch.float64)
-    loop, policy = make_closed_loop("ppo", episode, ControllersConfig(ppo_checkpoint=str(path)), progress=False)
+    loop, policy = make_closed_loop("ppo", episode, GainsConfig(ppo_checkpoint=str(path)), progress=False)
     log = run_closed_loop(loop, policy, progress=False)
     torch.testing.assert_close(returns, -performance(log, episode.dt, SMALL.metrics)["J_p"], rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="not controller 'sac'"):
-        make_closed_loop("sac", episode, ControllersConfig(sac_checkpoint=str(path)), progress=False)
+        make_closed_loop("sac", episode, GainsConfig(sac_checkpoint=str(path)), progress=False)
     other = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=1, params={"m1": 9.0}))  # another family's centre
     with pytest.raises(ValueError, match="trained on the family around"):
-        make_closed_loop("ppo", other, ControllersConfig(ppo_checkpoint=str(path)), progress=False)
+        make_closed_loop("ppo", other, GainsConfig(ppo_checkpoint=str(path)), progress=False)
 
 
 def test_short_sac_run_improves_the_return_on_a_fixed_seed():
@@ -221,7 +221,7 @@ def test_recurrent_agent_state_is_per_plant_and_survives_a_reload(tmp_path):
     assert loaded.recurrent == rec
     for a, b in zip(agent.actor.state_dict().values(), loaded.actor.state_dict().values()):
         assert torch.equal(a, b)
-    gains = ControllersConfig(rl2_checkpoint=str(path))
+    gains = GainsConfig(rl2_checkpoint=str(path))
     both = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=2, seed=9, t_final=0.3))
     loop, policy = make_closed_loop("rl2", both, gains, progress=False)
     u_both = run_closed_loop(loop, policy, progress=False).get(keys.FF_U)
@@ -232,4 +232,4 @@ def test_recurrent_agent_state_is_per_plant_and_survives_a_reload(tmp_path):
         loop, policy = make_closed_loop("rl2", alone, gains, progress=False)
         torch.testing.assert_close(run_closed_loop(loop, policy, progress=False).get(keys.FF_U)[0], u_both[i], rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="not controller 'sac'"):
-        make_closed_loop("sac", both, ControllersConfig(sac_checkpoint=str(path)), progress=False)
+        make_closed_loop("sac", both, GainsConfig(sac_checkpoint=str(path)), progress=False)

@@ -15,7 +15,7 @@ from metarl.analysis.metrics import MetricsConfig
 from metarl.benchmark import StudyConfig, leaderboard, load_scenario, plan_study, run_study, scenario_names, with_eta_and_hold, write_results
 from metarl.envs import TrackingEnvConfig
 from metarl.envs.events import EventsConfig
-from metarl.loop.controllers import ControllersConfig
+from metarl.loop.controllers import GainsConfig
 from metarl.loop.experiment import run_controller
 from metarl.loop.registry import CONTROLLERS, Controller, Feedforward, register_controller
 from metarl.modules.rise import RISEConfig
@@ -70,7 +70,7 @@ def test_an_unknown_scenario_or_field_is_refused(scenario_dir, tmp_path):
     with pytest.raises(ValueError, match="unknown controllers"):
         plan_study(_study(scenario_dir, tmp_path / "o", controllers=["rise", "nope"]))
     for bad, message in [(dict(controllers=["rise", "rise"]), "controllers must not repeat"), (dict(engine="jit"), "unknown engine"),
-                         (dict(backend="nope"), "unknown backend"), (dict(gains=ControllersConfig(rise=RISEConfig(k=30.0))), "gains.rise is each scenario's"),
+                         (dict(backend="nope"), "unknown backend"), (dict(gains=GainsConfig(rise=RISEConfig(k=30.0))), "gains.rise is each scenario's"),
                          (dict(seed=-1), "seed must be >= 0")]:
         with pytest.raises(ValueError, match=message):
             plan_study(_study(scenario_dir, tmp_path / "o", **bad))
@@ -84,7 +84,7 @@ def test_rows_for_one_plant_equal_a_single_run_of_that_plant(scenario_dir, tmp_p
     names = [k[len("param_"):] for k in row if k.startswith("param_")]
     alone = TrackingEnvConfig(backend="torch", uncertainty_pct=0.0, params={n: row[f"param_{n}"] for n in names}, t_final=1.5,
                               events=EventsConfig(load_time=1.0, load_frac=0.25))
-    _, values = run_controller("rise", alone, ControllersConfig(rise=RISEConfig()), METRICS, progress=False, engine="modules")
+    _, values = run_controller("rise", alone, GainsConfig(rise=RISEConfig()), METRICS, progress=False, engine="modules")
     for metric in ("IAE", "CE", "IAR", "rms_1_1.5"):
         assert row[metric] == pytest.approx(float(values[metric][0]), rel=1e-12), metric
 
@@ -204,7 +204,7 @@ def test_the_paper_scenarios_are_the_recipes_simulations(sim):
     for field in ("events", "reference", "t_final", "x0_on_reference", "sensor", "actuator", "fault", "friction", "params", "plant"):
         assert getattr(scen, field) == getattr(recipe, field), field
     short = dict(uncertainty_pct=0.0, t_final=3.0, events=dataclasses.replace(recipe.events, load_time=2.0 if recipe.events.load_time else None))
-    logs = [run_controller("oracle", dataclasses.replace(c, **short), ControllersConfig(), MetricsConfig(rms_windows=[]), progress=False, engine="modules")[0]
+    logs = [run_controller("oracle", dataclasses.replace(c, **short), GainsConfig(), MetricsConfig(rms_windows=[]), progress=False, engine="modules")[0]
             for c in (scen, recipe)]
     assert TrackingEnv(dataclasses.replace(scen, **short)).base_params.equal(TrackingEnv(dataclasses.replace(recipe, **short)).base_params)
     torch.testing.assert_close(logs[0]["x"], logs[1]["x"], rtol=0, atol=0)
@@ -248,7 +248,7 @@ def test_the_best_latents_are_searched_once_per_batch_and_give_the_uncached_rows
     them once per plant batch (cached in <out>/targets) and its rows equal those of each job alone, uncached."""
     from metarl.benchmark.study import run_job
 
-    cfg = _study(scenario_dir, tmp_path / "out", controllers=["cgan_z0", "cgan_nominal"], gains=ControllersConfig(cgan_checkpoint=str(checkpoint)))
+    cfg = _study(scenario_dir, tmp_path / "out", controllers=["cgan_z0", "cgan_nominal"], gains=GainsConfig(cgan_checkpoint=str(checkpoint)))
     jobs, _, out = plan_study(cfg)
     rows = run_study(jobs, out, workers=1, progress=False)
     assert len(list((out / "targets").glob("*.pt"))) == 2  # the two batches (plants 0-1, 2), not one per controller

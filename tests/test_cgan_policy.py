@@ -9,7 +9,7 @@ from metarl import keys
 from metarl.data.steady_state import SteadyStateDataConfig, dataset_hash, make_steady_state_data
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.fourier import tfs_eval
-from metarl.loop.controllers import ControllersConfig, make_closed_loop
+from metarl.loop.controllers import GainsConfig, make_closed_loop
 from metarl.loop.rollout import run_closed_loop
 from metarl.modules.cgan import CGANConfig
 from metarl.modules.cgan_policy import best_latent, make_cgan_policy
@@ -62,7 +62,7 @@ def test_best_latent_recovers_a_generated_target(trained):
 def test_cgan_controllers_run_in_the_loop(trained, name):
     _, path = trained
     env = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=2, t_final=0.2))
-    closed_loop, policy = make_closed_loop(name, env, ControllersConfig(cgan_checkpoint=str(path)))
+    closed_loop, policy = make_closed_loop(name, env, GainsConfig(cgan_checkpoint=str(path)))
     check_env_specs(closed_loop)
     log = run_closed_loop(closed_loop, policy, progress=False)
     assert torch.isfinite(log[keys.ACTION]).all() and log[keys.FF_U].abs().sum() > 0
@@ -73,9 +73,9 @@ def test_cgan_controllers_run_in_the_loop(trained, name):
 def test_cgan_controller_without_checkpoint_is_a_clear_error(tmp_path):
     env = TrackingEnv(TrackingEnvConfig(backend="torch"))
     with pytest.raises(ValueError, match="cgan_checkpoint"):
-        make_closed_loop("cgan_z0", env, ControllersConfig())
+        make_closed_loop("cgan_z0", env, GainsConfig())
     with pytest.raises(FileNotFoundError, match="no CGAN checkpoint"):
-        make_closed_loop("cgan_z0", env, ControllersConfig(cgan_checkpoint=str(tmp_path / "none.pt")))
+        make_closed_loop("cgan_z0", env, GainsConfig(cgan_checkpoint=str(tmp_path / "none.pt")))
 
 
 def test_pca_bound_matches_scikit_learn():

@@ -8,7 +8,7 @@ from tensordict import TensorDict
 
 from metarl import keys
 from metarl.envs import EventsConfig, TrackingEnv, TrackingEnvConfig
-from metarl.loop.controllers import ControllersConfig, make_closed_loop, make_policy
+from metarl.loop.controllers import GainsConfig, make_closed_loop, make_policy
 from metarl.loop.rollout import run_closed_loop
 from metarl.modules.rise import RISEConfig, make_rise_module
 from metarl.modules.rise_nn import RISENNConfig, make_nn_feedforward
@@ -77,14 +77,14 @@ def test_nn_feedforward_law_matches_hand_computation():
 
 def test_baseline_has_31_tunable_parameters():
     env = TrackingEnv(TrackingEnvConfig(backend="torch"))
-    closed_loop, _ = make_closed_loop("baseline", env, ControllersConfig())
+    closed_loop, _ = make_closed_loop("baseline", env, GainsConfig())
     td = closed_loop.reset()
     assert td[keys.NN_WEIGHTS][0].numel() + td[keys.REG_BETA][0].numel() == 31  # Table 3's N_p
 
 
 def test_oracle_feedforward_is_the_inverse_dynamics_of_the_true_plant():
     env = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=3, events=EventsConfig(disturbance=True)))
-    policy, _ = make_policy("oracle", env, ControllersConfig())
+    policy, _ = make_policy("oracle", env, GainsConfig())
     td = env.reset()
     td.set(keys.IS_INIT, torch.ones(3, 1, dtype=torch.bool))
     td.update({keys.REG_INTEGRAL: torch.zeros(3, 2, dtype=torch.float64), keys.REG_U0: torch.zeros(3, 2, dtype=torch.float64)})
@@ -103,11 +103,11 @@ def test_impossible_gains_are_rejected(overrides):
 def test_wrong_gain_shapes_are_rejected():
     env = TrackingEnv(TrackingEnvConfig(backend="torch"))
     with pytest.raises(ValueError, match="lambda0"):
-        make_policy("rise", env, ControllersConfig(rise=RISEConfig(lambda0=[4.0, 2.0, 1.0], lambda1=[1.0, 1.0, 1.0])))
+        make_policy("rise", env, GainsConfig(rise=RISEConfig(lambda0=[4.0, 2.0, 1.0], lambda1=[1.0, 1.0, 1.0])))
     with pytest.raises(ValueError, match="Hurwitz"):
-        make_policy("rise", env, ControllersConfig(rise=RISEConfig(lambda0=[4.0, -2.0])))
+        make_policy("rise", env, GainsConfig(rise=RISEConfig(lambda0=[4.0, -2.0])))
     with pytest.raises(ValueError, match="unknown controller"):
-        make_policy("pid", env, ControllersConfig())
+        make_policy("pid", env, GainsConfig())
 
 
 def test_exact_feedforward_drives_the_error_to_zero():
@@ -116,7 +116,7 @@ def test_exact_feedforward_drives_the_error_to_zero():
     env = TrackingEnv(TrackingEnvConfig(backend="torch", uncertainty_pct=0, t_final=12.0))
     errs = {}
     for name in ("oracle", "rise"):
-        closed_loop, policy = make_closed_loop(name, env, ControllersConfig())
+        closed_loop, policy = make_closed_loop(name, env, GainsConfig())
         log = run_closed_loop(closed_loop, policy, progress=False)
         errs[name] = float((log[keys.POS] - log[keys.REF_POS])[:, -1000:].abs().max())
     assert errs["oracle"] < 0.01

@@ -12,7 +12,7 @@ from metarl.data.replay import ConcurrentLearningBuffer
 from metarl.losses.td import ContinuousTDLoss
 from metarl.modules.cgan import CGAN, CGANConfig
 from metarl.modules.critic import glorot_uniform, make_critic
-from metarl.modules.meta_rl import Z_LAWS, AdaptorUpdate, CriticUpdate, DirectConfig, LatentFromAdaptor
+from metarl.modules.meta_rl import Z_LAWS, AdaptorUpdate, CriticUpdate, DirectPaperConfig, LatentFromAdaptor
 
 
 def test_td_loss_against_hand_computation():
@@ -75,7 +75,7 @@ def test_replay_sums_and_rank_condition():
 def test_critic_update_is_the_td_loss_descent():
     # the closed-form step of eq4.10 in the loop equals -eta_v dt dL/dv of the LossModule over
     # the current point and the recorded ones
-    cfg = DirectConfig(critic_hidden=8, gamma=0.8, eta_v=3.0, replay_size=5, record_every=7, replay_gradient="semi")
+    cfg = DirectPaperConfig(critic_hidden=8, gamma=0.8, eta_v=3.0, replay_size=5, record_every=7, replay_gradient="semi")
     dt = 1e-3
     upd = CriticUpdate(cfg, 2, dt)
     g = torch.Generator().manual_seed(2)
@@ -114,7 +114,7 @@ def test_critic_update_is_the_td_loss_descent():
 def test_rank_monitor_is_sampled_every_monitor_every_points():
     # lambda_min(Pi) is computed at every monitor_every-th recorded point and held in between;
     # where computed it is numpy's smallest eigenvalue of sum a_i a_i^T
-    cfg = DirectConfig(critic_hidden=3, replay_size=4, record_every=2, monitor_every=3)
+    cfg = DirectPaperConfig(critic_hidden=3, replay_size=4, record_every=2, monitor_every=3)
     dt = 1e-3
     upd = CriticUpdate(cfg, 1, dt)
     upd.critic.gamma_matrix.copy_(torch.randn(3, 5, generator=torch.Generator().manual_seed(5), dtype=torch.float64))
@@ -140,7 +140,7 @@ def test_rank_monitor_is_sampled_every_monitor_every_points():
 
 
 def test_adaptor_laws_by_hand():
-    cfg = DirectConfig(critic_hidden=4, eta_w=2.0)
+    cfg = DirectPaperConfig(critic_hidden=4, eta_w=2.0)
     upd = CriticUpdate(cfg, 2, 1e-3)
     adapt = AdaptorUpdate(upd.critic, cfg, 1e-3)
     g = torch.Generator().manual_seed(4)
@@ -180,7 +180,7 @@ def test_latent_projection_clips_and_reanchors_the_integral():
     torch.testing.assert_close(zg, (z0 + (w * e.unsqueeze(-2)).sum(-1)).clamp(-0.25, 0.25))
     assert torch.equal(ig, integral)
     with pytest.raises(ValueError, match="z_bound"):
-        DirectConfig(z_bound=0.0)
+        DirectPaperConfig(z_bound=0.0)
 
 
 def test_generator_jacobian_matches_autograd():
@@ -196,7 +196,7 @@ def test_generator_jacobian_matches_autograd():
 
 
 def test_compiled_generator_agrees_with_torch_and_autograd():
-    from metarl.loop.fused.compiled import GENERATOR_BELOW, CompiledCGAN
+    from metarl.loop.fused.generator import GENERATOR_BELOW, CompiledCGAN
 
     torch.manual_seed(1)
     cgan = CGAN(CGANConfig(latent_dim=2, hidden=64), 3, 1, 5)
@@ -225,7 +225,7 @@ def test_compiled_generator_agrees_with_torch_and_autograd():
 def test_bad_direct_config():
     for bad in ({"gamma": 0.0}, {"eta_v": -1.0}, {"z_law": "nope"}, {"replay_size": -1}, {"q": [float("nan")]}, {"input_scale": [1.0]}):
         with pytest.raises(ValueError):
-            DirectConfig(**bad)
+            DirectPaperConfig(**bad)
 
 
 def test_adaptive_policy_holds_the_generator_to_first_order():
@@ -254,54 +254,3 @@ def test_adaptive_policy_holds_the_generator_to_first_order():
         torch.testing.assert_close(u, (C * phi.unsqueeze(-2)).sum(-1))
 
 
-@pytest.mark.parametrize("B", [1, 7, 130])
-def test_each_law_compiled_and_torch_agree_over_steps_with_the_replay_wrapping(B):
-    """Every per-step law of the direct approach in its two forms, the torch module and its compiled
-    form (metarl.loop.fused.compiled), stepped 12 times on the same inputs: the critic with a 3-slot
-    replay that wraps around after 3 recordings (eq4.10-4.11), the adaptor (eq4.12-4.13), both latent
-    laws with projection (eq4.14 and the gradient law), the held generator and the generator's refreshes."""
-    from metarl.loop.fused.compiled import CompiledAdaptiveCGANPolicy, CompiledAdaptor, CompiledCGAN, CompiledCritic, CompiledLatent
-    from metarl.modules.cgan_policy import AdaptiveCGANPolicy
-
-    n, lc, lz, dt, steps = 2, 8, 3, 1e-3, 12
-    g = torch.Generator().manual_seed(B)
-    rnd = lambda *s: torch.randn(*s, generator=g, dtype=torch.float64)  # noqa: E731
-    cfg = DirectConfig(critic_hidden=lc, gamma=0.7, eta_v=2.0, eta_w=3.0, replay_size=3, record_every=2)
-    inputs = [[rnd(B, n), rnd(B, n), rnd(B, n), rnd(B, n), 30 * rnd(B, n), torch.full((B, 1), k == 0)] for k in range(steps)]
-    adaptor_in = [[rnd(B, n, lz), rnd(B, n)] for _ in range(steps)]
-    cgan = CGAN(CGANConfig(hidden=16, latent_dim=lz), n, 1, 5)
-    z0, labels = rnd(B, lz), rnd(B, n, 3)
-    runs = {}
-    for form in ("compiled", "torch"):
-        critic = CriticUpdate(cfg, n, dt)
-        adaptor = AdaptorUpdate(critic.critic, cfg, dt)
-        latents = {law: LatentFromAdaptor(z0, law, z_bound=0.5) for law in Z_LAWS}
-        policy = AdaptiveCGANPolicy(cgan, dt, refresh_every=5)
-        if form == "compiled":
-            critic, adaptor, latents = CompiledCritic(critic), CompiledAdaptor(adaptor), {law: CompiledLatent(m) for law, m in latents.items()}
-            policy = CompiledAdaptiveCGANPolicy(AdaptiveCGANPolicy(CompiledCGAN.of(cgan), dt, refresh_every=5))
-        v, a_prev, b, M = torch.zeros(B, lc, dtype=torch.float64), torch.zeros(B, lc, dtype=torch.float64), torch.zeros(B, lc, dtype=torch.float64), torch.zeros(B, lc, lc, dtype=torch.float64)
-        lam, count = torch.zeros(B, 1, dtype=torch.float64), torch.zeros(B, 1, dtype=torch.float64)
-        w, integral = {law: torch.zeros(B, lz, n, dtype=torch.float64) for law in Z_LAWS}, {law: torch.zeros(B, lz, dtype=torch.float64) for law in Z_LAWS}
-        e0 = {law: torch.zeros(B, n, dtype=torch.float64) for law in Z_LAWS}
-        hold = [torch.zeros(B, n, 11, dtype=torch.float64), torch.zeros(B, n, 11, lz, dtype=torch.float64), torch.zeros(B, lz, dtype=torch.float64)]
-        out = []
-        for k in range(steps):
-            t = torch.full((B, 1), k * dt, dtype=torch.float64)
-            x, x_dot, x_d, x_d_dot, u, is_init = inputs[k]
-            value, reward, delta, a, v, a_prev, b, M, lam, count = critic(t, x, x_dot, x_d, x_d_dot, u, is_init, v, a_prev, b, M, lam, count)
-            du_dz, e = adaptor_in[k]
-            v_lambda, w_next, int_next = adaptor(a, v, du_dz, e, w["gradient"], integral["gradient"])
-            zs = {}
-            for law in Z_LAWS:
-                zs[law], integral[law], e0[law] = latents[law](e, is_init, w[law], integral[law], e0[law])
-                w[law] = w_next if law == "gradient" else w[law] + 0.1 * w_next
-            integral["gradient"] = int_next
-            C, u_ff, du_dz_gen, *hold = policy(t, labels, torch.full((B, 1), 6.0, dtype=torch.float64), zs["eq4.14"], is_init, *hold)
-            out.append((torch.cat([value, reward, delta, a, v, b, M.flatten(1), lam, count, v_lambda, w_next.flatten(1), int_next, *zs.values()], -1),
-                        torch.cat([u_ff, du_dz_gen.flatten(1), C.flatten(1)], -1)))
-        runs[form] = [torch.stack(parts, 1) for parts in zip(*out)]
-    compiled, vectorised = runs["compiled"], runs["torch"]
-    assert float(vectorised[0][:, :, 3 + 3 * lc + lc * lc + 1].max()) == 3  # the replay filled its 3 slots and wrapped (6 recordings)
-    torch.testing.assert_close(compiled[0], vectorised[0], rtol=1e-9, atol=1e-9)  # float64 laws: equal to rounding
-    torch.testing.assert_close(compiled[1], vectorised[1], rtol=1e-4, atol=1e-5)  # the float32 generator: to float32 rounding

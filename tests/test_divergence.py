@@ -8,7 +8,7 @@ import torch
 
 from metarl.analysis.metrics import MetricsConfig
 from metarl.envs import SimulationDiverged, TrackingEnvConfig
-from metarl.loop.controllers import ControllersConfig
+from metarl.loop.controllers import GainsConfig
 from metarl.loop.experiment import DIVERGED, run_controller, run_jobs
 
 
@@ -23,7 +23,7 @@ def test_simulation_diverged_survives_pickling():
 def test_the_error_crosses_a_process_pool_intact():
     cfg = TrackingEnvConfig(backend="torch", batch_size=2, t_final=0.3, uncertainty_pct=50.0, seed=3, max_velocity=0.05)
     ok = TrackingEnvConfig(backend="torch", batch_size=2, t_final=0.3, uncertainty_pct=50.0, seed=3)
-    jobs = [dict(names=["rise"], env_cfg=env, controllers=ControllersConfig(), metrics=MetricsConfig(rms_windows=[]), progress=False) for env in (ok, cfg)]
+    jobs = [dict(names=["rise"], env_cfg=env, controllers=GainsConfig(), metrics=MetricsConfig(rms_windows=[]), progress=False) for env in (ok, cfg)]
     with pytest.raises(SimulationDiverged) as here:
         run_jobs(jobs[1:], workers=1)
     with pytest.raises(SimulationDiverged) as there:
@@ -38,12 +38,12 @@ def test_a_population_holds_the_diverging_plants_and_runs_the_others_on(engine):
     # off a run in the full box), and the plants that stay have exactly the metrics of that run (an RMS window past the
     # first divergence included: the held plants' samples count in it, or the window would be dropped for every plant)
     base = dict(backend="torch", batch_size=6, t_final=1.5, uncertainty_pct=50.0, seed=4)
-    free_log, free = run_controller("rise", TrackingEnvConfig(**base), ControllersConfig(), MetricsConfig(rms_windows=[[1.0, 1.5]]), progress=False,
+    free_log, free = run_controller("rise", TrackingEnvConfig(**base), GainsConfig(), MetricsConfig(rms_windows=[[1.0, 1.5]]), progress=False,
                                     engine="modules")
     speed = free_log["x_dot"].abs().amax(-1)  # (B, T): the state logged at the start of each period
     peaks = speed.amax(-1).sort().values
     vmax = float(0.5 * (peaks[2] + peaks[3]))  # half the plants cross it, none within rounding of it (a median would be one plant's peak)
-    boxed_log, boxed = run_controller("rise", TrackingEnvConfig(**base, max_velocity=vmax, on_divergence="hold"), ControllersConfig(),
+    boxed_log, boxed = run_controller("rise", TrackingEnvConfig(**base, max_velocity=vmax, on_divergence="hold"), GainsConfig(),
                                       MetricsConfig(rms_windows=[[1.0, 1.5]]), progress=False, engine=engine)
     gone = torch.isfinite(boxed[DIVERGED])
     assert 0 < int(gone.sum()) < 6 and "rms_1_1.5" in boxed

@@ -8,7 +8,7 @@ import torch
 from metarl.analysis.metrics import MetricsConfig
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.fourier import tfs_eval
-from metarl.loop.controllers import ControllersConfig
+from metarl.loop.controllers import GainsConfig
 from metarl.loop.experiment import run_controller
 from metarl.losses.tfs import TFSLoss
 from metarl.modules.ekf import EKFConfig, EKFIdentifier
@@ -20,7 +20,7 @@ def test_ekf_converges_on_a_noise_free_run_without_disturbance():
     # nominal parameters
     cfg = TrackingEnvConfig(backend="torch", t_final=8.0, uncertainty_pct=50.0, batch_size=3, seed=5)
     env = TrackingEnv(cfg)
-    log, _ = run_controller("oracle", cfg, ControllersConfig(), MetricsConfig(), progress=False)
+    log, _ = run_controller("oracle", cfg, GainsConfig(), MetricsConfig(), progress=False)
     x, u = log["x"], log["action"]
     ekf = EKFIdentifier(env.plant, env.nominal.expand(3, -1), EKFConfig(disturbance="none"), env.dt)
     B, T = x.shape[:2]
@@ -47,7 +47,7 @@ def test_ekf_with_the_oscillator_disturbance_converges_under_eq5_2():
 
     cfg = TrackingEnvConfig(backend="torch", t_final=16.0, uncertainty_pct=50.0, batch_size=3, seed=5, events=EventsConfig(disturbance=True))
     env = TrackingEnv(cfg)
-    log, _ = run_controller("oracle", cfg, ControllersConfig(), MetricsConfig(rms_windows=[]), progress=False)
+    log, _ = run_controller("oracle", cfg, GainsConfig(), MetricsConfig(rms_windows=[]), progress=False)
     x, u = log["x"], log["action"]
     t = log["t"][0, -1, 0]
     d_true = torch.stack([-80 * torch.sin(10 * t), 30 * torch.cos(10 * t)])
@@ -66,42 +66,6 @@ def test_ekf_with_the_oscillator_disturbance_converges_under_eq5_2():
             # d-hat predicts d over the last step (the state is d at the next control period)
             torch.testing.assert_close(mean[:, 12:14], d_true.expand(3, -1) + 0 * mean[:, 12:14], rtol=0, atol=3.0)
     assert float(errors["oscillator"]) < 0.03 and float(errors["none"]) > 0.3, errors
-
-
-@pytest.mark.parametrize("B, dist, analytic", [(1, "oscillator", False), (7, "random_walk", False), (130, "none", False), (7, "oscillator", False),
-                                               (7, "oscillator", True), (130, "none", True)])
-def test_compiled_ekf_agrees_with_the_torch_module(B, dist, analytic):
-    # the compiled EKF (metarl.loop.fused.compiled.CompiledEKF: the plant's compiled_accel, per plant) against the torch
-    # module on the same measured run (the oracle under eq5.2's disturbance, B plants within +-50 %), one plant
-    # restarting half way; both take forward differences of step 1e-6 relative, which turn rounding differences
-    # of 1e-16 into ~1e-10 in F: theta agrees to 1e-5 (1e-6 seen), far below what the estimate moves (> 0.1).
-    # With ``analytic`` the compiled EKF takes the plant's exact Jacobian, the torch module still forward
-    # differences, whose truncation error (~1e-6 in F) leaves theta within 3e-4 (1e-5 seen) and the state within 1e-2
-    from metarl.envs.events import EventsConfig
-    from metarl.loop.fused.compiled import CompiledEKF
-
-    cfg = TrackingEnvConfig(backend="torch", t_final=0.4, uncertainty_pct=50.0, batch_size=B, seed=3, events=EventsConfig(disturbance=True))
-    env = TrackingEnv(cfg)
-    log, _ = run_controller("oracle", cfg, ControllersConfig(), MetricsConfig(rms_windows=[]), progress=False)
-    x, u = log["x"], log["action"]
-    ekf = EKFIdentifier(env.plant, env.nominal.expand(B, -1), EKFConfig(disturbance=dist), env.dt)
-    forms = [ekf, CompiledEKF(ekf, analytic=analytic)]
-    S = ekf.cfg.state_size(2, 8)
-    states = [[torch.zeros(B, S, dtype=torch.float64), torch.zeros(B, S, S, dtype=torch.float64)] for _ in forms]
-    up, first = torch.zeros(B, 2, dtype=torch.float64), None
-    for k in range(x.shape[1]):
-        init = torch.full((B, 1), k == 0)
-        init[-1] = init[-1] | (k == 200)
-        out = []
-        for form, st in zip(forms, states):
-            theta, st[0], st[1] = form(x[:, k], init, *st, up)
-            out.append(theta)
-        torch.testing.assert_close(out[1], out[0], rtol=3e-4 if analytic else 1e-5, atol=0)
-        first = out[0] if first is None else first
-        up = u[:, k]
-    torch.testing.assert_close(states[1][0], states[0][0], rtol=1e-2 if analytic else 1e-4, atol=1e-6)  # the disturbance's rate, the most sensitive state: 3e-5
-    moving = first != 0  # the parameters with a nonzero nominal (com, gyr of the point masses: 1 or 0, not estimated)
-    assert float((out[0] / first - 1)[moving].abs().max()) > 0.1  # the estimate moved
 
 
 @pytest.mark.parametrize("dist, law", [("oscillator", "coulomb_viscous"), ("random_walk", "tanh"), ("none", "stribeck")])
@@ -171,17 +135,15 @@ def test_tfs_loss_is_the_period_mean_for_harmonics():
 
 
 def test_a_plant_whose_ekf_blew_up_keeps_its_estimate_and_the_others_go_on():
-    """A held (diverged) plant's EKF state can become non-finite; its step must not raise (the compiled form's solve did) nor
-    touch the other plants: plant 1 non-finite keeps its mean and covariance, plant 0 steps as it does alone, in both forms."""
-    from metarl.loop.fused.compiled import CompiledEKF
-
+    """A held (diverged) plant's EKF state can become non-finite; its step must not raise nor touch the other plants:
+    plant 1 non-finite keeps its mean and covariance, plant 0 steps as it does alone."""
     env = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=2, uncertainty_pct=30.0, seed=2))
     ekf = EKFIdentifier(env.plant, env.nominal.expand(2, -1), EKFConfig(), env.dt)
     alone = EKFIdentifier(env.plant, env.nominal.expand(1, -1), EKFConfig(), env.dt)
     S = ekf.cfg.state_size(2, 8)
     y = torch.tensor([[0.1, -0.2], [0.3, 0.1]], dtype=torch.float64)
     init = torch.tensor([[True], [True]])
-    for form, single in ((ekf, alone), (CompiledEKF(ekf), CompiledEKF(alone))):
+    for form, single in ((ekf, alone),):
         _, mean, cov = form(y, init, torch.zeros(2, S, dtype=torch.float64), torch.zeros(2, S, S, dtype=torch.float64), torch.zeros(2, 2, dtype=torch.float64))
         mean, cov = mean.clone(), cov.clone()
         mean[1], cov[1] = math.inf, math.nan  # plant 1's model blew up
@@ -194,30 +156,3 @@ def test_a_plant_whose_ekf_blew_up_keeps_its_estimate_and_the_others_go_on():
         torch.testing.assert_close(new_mean[0], m0[0], rtol=1e-12, atol=1e-12)
         torch.testing.assert_close(new_cov[0], c0[0], rtol=1e-12, atol=1e-12)
         assert float((new_mean[0] - mean[0]).abs().max()) > 0  # and it did step
-
-
-def test_the_threaded_analytic_kernel_equals_the_serial_one():
-    # from SMALL_BATCH plants the analytic EKF splits the plants over torch's threads: the same bits as one thread
-    from metarl.loop.fused.compiled import CompiledEKF, ekf_chunks
-    from metarl.loop.rollout import SMALL_BATCH
-
-    B = SMALL_BATCH + 44
-    env = TrackingEnv(TrackingEnvConfig(backend="torch", uncertainty_pct=50.0, batch_size=B, seed=3))
-    ekf = EKFIdentifier(env.plant, env.nominal.expand(B, -1), EKFConfig(), env.dt)
-    S = ekf.cfg.state_size(2, ekf.P)
-    g = torch.Generator().manual_seed(0)
-    rand = lambda *shape: torch.rand(*shape, generator=g, dtype=torch.float64)  # noqa: E731
-    mean = torch.cat([rand(B, 4), 1 + 0.2 * rand(B, ekf.P), rand(B, S - 4 - ekf.P)], -1)
-    args = (rand(B, 2), torch.zeros(B, 1, dtype=torch.bool), mean, ekf.P0.expand(B, -1, -1).clone(), 10 * rand(B, 2))
-    form, threads = CompiledEKF(ekf), torch.get_num_threads()
-    try:
-        torch.set_num_threads(2)
-        assert ekf_chunks(B) == 2 and ekf_chunks(SMALL_BATCH - 1) == 1
-        split = form(*args)
-        torch.set_num_threads(1)
-        whole = form(*args)
-    finally:
-        torch.set_num_threads(threads)
-    for a, b in zip(split, whole):
-        assert torch.equal(a, b)
-    assert not torch.equal(split[1], mean)  # it stepped

@@ -7,7 +7,7 @@ from torchrl.envs.utils import check_env_specs
 from metarl import keys
 from metarl.envs import EventsConfig, TrackingEnv, TrackingEnvConfig
 from metarl.envs.faults import FaultConfig
-from metarl.loop.controllers import ControllersConfig, make_closed_loop
+from metarl.loop.controllers import GainsConfig, make_closed_loop
 
 
 @pytest.mark.parametrize("backend", ["torch", "mujoco", "compiled"])
@@ -20,7 +20,7 @@ def test_check_env_specs(backend, batch):
 @pytest.mark.parametrize("backend", ["torch", "mujoco"])
 def test_check_env_specs_with_controller_state(backend):
     env = TrackingEnv(TrackingEnvConfig(backend=backend, batch_size=2, t_final=1.0))
-    closed_loop, _ = make_closed_loop("baseline", env, ControllersConfig())
+    closed_loop, _ = make_closed_loop("baseline", env, GainsConfig())
     check_env_specs(closed_loop)
 
 
@@ -65,7 +65,7 @@ def test_reference_and_disturbance_follow_the_paper():
 @pytest.mark.parametrize("backend", ["torch", "mujoco", "compiled"])
 def test_payload_step_changes_m2_at_load_time(backend):
     env = TrackingEnv(TrackingEnvConfig(backend=backend, uncertainty_pct=0, t_final=0.2, events=EventsConfig(load_time=0.1, load_frac=0.25)))
-    closed_loop, policy = make_closed_loop("rise", env, ControllersConfig())
+    closed_loop, policy = make_closed_loop("rise", env, GainsConfig())
     ro = closed_loop.rollout(200, policy, break_when_any_done=False)
     m2 = ro["next", "plant", "params"][0, :, env.plant.param_names.index("m2")]
     t = ro["next", "t"][0, :, 0]
@@ -83,7 +83,7 @@ def test_collector_drives_the_env():
     from torchrl.collectors import Collector
 
     env = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=2, t_final=0.05))
-    closed_loop, policy = make_closed_loop("rise", env, ControllersConfig())
+    closed_loop, policy = make_closed_loop("rise", env, GainsConfig())
     collector = Collector(closed_loop, policy, frames_per_batch=40, total_frames=120)
     batches = list(collector)
     collector.shutdown()

@@ -13,7 +13,7 @@ from metarl.analysis.fault_study import wilson_interval
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.envs.faults import FaultConfig
 from metarl.fourier import windowed_tfs
-from metarl.loop.controllers import ControllersConfig, make_closed_loop
+from metarl.loop.controllers import GainsConfig, make_closed_loop
 from metarl.loop.rollout import LOG_KEYS, run_closed_loop
 from metarl.modules.fault_detector import FaultDetectorConfig, alarm_times
 from metarl.modules.rise import RISEConfig
@@ -27,7 +27,7 @@ def detector_loop(checkpoint, det, batch=2, t_final=2.5, fault=None, seed=0, par
                                         fault=fault or FaultConfig()))
     if params is not None:
         env.set_params(params)
-    return make_closed_loop("rise", env, ControllersConfig(cgan_checkpoint=str(checkpoint), rise=TRACKING_RISE), det)
+    return make_closed_loop("rise", env, GainsConfig(cgan_checkpoint=str(checkpoint), rise=TRACKING_RISE), det)
 
 
 def test_moving_window_coefficients_equal_the_offline_fft(checkpoint):
@@ -143,7 +143,7 @@ def test_bad_fault_and_detector_settings_are_rejected(checkpoint):
         detector_loop(checkpoint, FaultDetectorConfig(arm_time=0.5))
     env = TrackingEnv(TrackingEnvConfig(backend="torch"))
     with pytest.raises(ValueError, match="needs gains.cgan_checkpoint"):
-        make_closed_loop("rise", env, ControllersConfig(), FaultDetectorConfig())
+        make_closed_loop("rise", env, GainsConfig(), FaultDetectorConfig())
 
 
 def test_wilson_interval_against_the_closed_form():
@@ -172,7 +172,7 @@ def test_detector_stays_in_band_on_a_healthy_plant_and_leaves_it_far_outside(rec
     for name in ("m1", "m2"):
         far[1, env.plant.param_names.index(name)] *= 3.0
     env.set_params(far)
-    loop, policy = make_closed_loop("rise", env, ControllersConfig(cgan_checkpoint=str(recipe_cgan), rise=TRACKING_RISE), det)
+    loop, policy = make_closed_loop("rise", env, GainsConfig(cgan_checkpoint=str(recipe_cgan), rise=TRACKING_RISE), det)
     log = run_closed_loop(loop, policy, progress=False)
     filtered, t = log[keys.FAULT_FILTERED][..., 0], log[keys.TIME][0, :, 0]
     armed = t >= det.arm_time

@@ -9,14 +9,15 @@ from metarl.envs import SimulationDiverged, TrackingEnv, TrackingEnvConfig
 from metarl.envs.events import EventsConfig
 from metarl.envs.faults import FaultConfig
 from metarl.envs.friction import FrictionConfig
-from metarl.loop.controllers import ControllersConfig, make_closed_loop
-from metarl.loop.fused import COMPILED_BELOW, FusedDirectLoop, compile_generator, resolve_engine
+from metarl.loop.controllers import GainsConfig, make_closed_loop
+from metarl.loop.fused import FusedDirectPaperLoop, resolve_engine
 from metarl.loop.rollout import run_closed_loop
-from metarl.modules.meta_rl import DirectConfig
+from metarl.modules.meta_rl import DirectPaperConfig
+from generator_forms import with_fused_generator
 
 
 def gains(path, **direct):
-    return ControllersConfig(cgan_checkpoint=str(path), direct_paper=DirectConfig(record_every=5, monitor_every=3, **direct))
+    return GainsConfig(cgan_checkpoint=str(path), direct_paper=DirectPaperConfig(record_every=5, monitor_every=3, **direct))
 
 
 def env_config(batch=2, steps=400, **kw):
@@ -34,11 +35,9 @@ def assert_logs_equal(a, b):
 
 
 def torch_chain(name, env, g):
-    """The module chain of torch modules, its generator compiled as the fused loop's is for a few plants
-    (the generator's two forms agree to float32 rounding only: tests/test_direct.py), so that the laws and
-    the plant meet their compiled forms to float64 rounding."""
+    """The module chain of torch modules with the fused loop's generator (tests/generator_forms.py)."""
     loop, policy = make_closed_loop(name, env, g)
-    return loop, compile_generator(policy)
+    return loop, with_fused_generator(policy)
 
 
 CASES = {
@@ -54,7 +53,7 @@ def test_fused_loop_equals_the_module_chain(checkpoint, case):
     env_kw, direct = CASES[case]
     cfg, g = env_config(**env_kw), gains(checkpoint, **direct)
     chain = run_closed_loop(*torch_chain("direct_paper", TrackingEnv(cfg), g), progress=False, log_every=3, chunk=64)
-    fused = FusedDirectLoop(TrackingEnv(cfg), g).run(progress=False, log_every=3, chunk=64)
+    fused = FusedDirectPaperLoop(TrackingEnv(cfg), g).run(progress=False, log_every=3, chunk=64)
     assert chain.shape == fused.shape == (2, 134)
     assert float(fused.get(("latent", "z")).abs().max()) > 0  # z adapted
     if direct.get("replay_size", 50):
@@ -63,12 +62,14 @@ def test_fused_loop_equals_the_module_chain(checkpoint, case):
 
 
 def test_fused_loop_equals_the_module_chain_at_a_large_batch(checkpoint):
-    # 130 plants: the module chain of torch modules against the compiled loop, at a batch where the auto
-    # engine would not compile the chain's laws either
+    # 130 plants: the module chain of torch modules against the compiled loop, at a batch where both refresh the
+    # generator with torch's GEMMs (GENERATOR_BELOW)
+    from metarl.loop.fused.generator import GENERATOR_BELOW
+
     cfg, g = env_config(batch=130, steps=150, events=EventsConfig(load_time=0.08)), gains(checkpoint, replay_size=4)
-    assert cfg.batch_size >= COMPILED_BELOW
+    assert cfg.batch_size >= GENERATOR_BELOW
     chain = run_closed_loop(*make_closed_loop("direct_paper", TrackingEnv(cfg), g), progress=False, log_every=3, chunk=64)
-    fused = FusedDirectLoop(TrackingEnv(cfg), g).run(progress=False, log_every=3, chunk=64)
+    fused = FusedDirectPaperLoop(TrackingEnv(cfg), g).run(progress=False, log_every=3, chunk=64)
     assert float(fused.get(("latent", "z")).abs().max()) > 0
     assert_logs_equal(chain, fused)
 
@@ -76,8 +77,8 @@ def test_fused_loop_equals_the_module_chain_at_a_large_batch(checkpoint):
 @pytest.mark.parametrize("batch", [2, 130])
 def test_fused_rise_equals_the_module_chain(batch):
     cfg = env_config(batch=batch, steps=300, events=EventsConfig(load_time=0.1), friction=FrictionConfig(law="tanh"))
-    chain = run_closed_loop(*make_closed_loop("rise", TrackingEnv(cfg), ControllersConfig()), progress=False, log_every=3, chunk=64)
-    fused = FusedDirectLoop(TrackingEnv(cfg), ControllersConfig(), "rise").run(progress=False, log_every=3, chunk=64)
+    chain = run_closed_loop(*make_closed_loop("rise", TrackingEnv(cfg), GainsConfig()), progress=False, log_every=3, chunk=64)
+    fused = FusedDirectPaperLoop(TrackingEnv(cfg), GainsConfig(), "rise").run(progress=False, log_every=3, chunk=64)
     assert float((fused["x"] - fused[("ref", "x")]).abs().max()) > 1e-3  # a transient to follow
     assert_logs_equal(chain, fused)
 
@@ -86,7 +87,7 @@ def test_fused_rise_equals_the_module_chain(batch):
 def test_fused_fixed_latent_equals_the_module_chain(checkpoint, name, batch):
     cfg, g = env_config(batch=batch, steps=300, events=EventsConfig(load_time=0.1, disturbance=True)), gains(checkpoint)
     chain = run_closed_loop(*make_closed_loop(name, TrackingEnv(cfg), g), progress=False, log_every=3, chunk=64)
-    fused = FusedDirectLoop(TrackingEnv(cfg), g, name).run(progress=False, log_every=3, chunk=64)
+    fused = FusedDirectPaperLoop(TrackingEnv(cfg), g, name).run(progress=False, log_every=3, chunk=64)
     assert float(fused.get(("ff", "u")).abs().max()) > 1.0  # a feedforward
     assert_logs_equal(chain, fused)
 
@@ -96,9 +97,9 @@ def test_fused_baseline_and_oracle_equal_the_module_chain(name, batch):
     """The RISE-NN baseline (its weights' law and adaptive beta in the kernel) and the oracle (the chunk's inverse
     dynamics in torch, the payload's parameters from the step after the plant's, the disturbance) against the chain."""
     cfg = env_config(batch=batch, steps=300, events=EventsConfig(load_time=0.1, disturbance=True), friction=FrictionConfig(law="tanh"))
-    g = ControllersConfig()
+    g = GainsConfig()
     chain = run_closed_loop(*make_closed_loop(name, TrackingEnv(cfg), g), progress=False, log_every=3, chunk=64)
-    fused = FusedDirectLoop(TrackingEnv(cfg), g, name).run(progress=False, log_every=3, chunk=64)
+    fused = FusedDirectPaperLoop(TrackingEnv(cfg), g, name).run(progress=False, log_every=3, chunk=64)
     assert float(fused.get(("ff", "u")).abs().max()) > 1.0
     if name == "baseline":
         beta = fused.get(("reg", "beta"))
@@ -124,15 +125,15 @@ def test_packed_mlp_is_the_torch_mlp_to_float32_rounding():
 
 @pytest.mark.parametrize("batch", [2, 40])
 def test_fused_indirect_equals_the_module_chain(checkpoint, batch):
-    """The EKF, psi_w, the held generator and RISE compiled in one loop against the module chain (its EKF compiled
-    with the same analytic Jacobian, its generator the fused loop's below GENERATOR_BELOW plants, torch's above):
-    equal to the float32 rounding of psi_w's MLP and (at 40 plants) of the generator, whose torch GEMMs sum in
-    another order than the kernel's per-plant passes (the test above; tests/test_direct.py)."""
-    from metarl.loop.fused import FusedIndirectLoop, compile_laws
+    """The EKF, psi_w, the held generator and RISE compiled in one loop against the module chain (its EKF the torch
+    module's, F by forward differences where the kernel takes the plant's analytic Jacobian; its generator the fused
+    loop's below GENERATOR_BELOW plants, torch's above): equal to the float32 rounding of psi_w's MLP and (at 40 plants)
+    of the generator, whose torch GEMMs sum in another order than the kernel's per-plant passes (tests/test_direct.py)."""
+    from metarl.loop.fused import FusedIndirectLoop
 
     cfg, g = env_config(batch=batch, steps=300, events=EventsConfig(load_time=0.1, disturbance=True)), gains(checkpoint)
     loop, policy = make_closed_loop("indirect", TrackingEnv(cfg), g)
-    chain = run_closed_loop(loop, compile_laws(policy, batch), progress=False, log_every=3, chunk=64)
+    chain = run_closed_loop(loop, with_fused_generator(policy), progress=False, log_every=3, chunk=64)
     fused = FusedIndirectLoop(TrackingEnv(cfg), g).run(progress=False, log_every=3, chunk=64)
     theta = fused.get(("ekf", "theta"))
     assert float((theta[:, -1] - theta[:, 0]).abs().max()) > 1e-2  # the EKF moved its estimate
@@ -183,7 +184,7 @@ def test_fused_loop_with_sensor_actuator_and_a_reference_per_plant_equals_the_ch
     cfg, g = instruments_env(batch), gains(checkpoint)
     build = torch_chain if batch < 32 else make_closed_loop
     chain = run_closed_loop(*build(name, TrackingEnv(cfg), g), progress=False, log_every=3, chunk=64)
-    fused = FusedDirectLoop(TrackingEnv(cfg), g, name).run(progress=False, log_every=3, chunk=64)
+    fused = FusedDirectPaperLoop(TrackingEnv(cfg), g, name).run(progress=False, log_every=3, chunk=64)
     assert float(fused["action"].abs().max()) > 25.0  # the command passes the limit: the saturation acts
     measured, true = fused["x"], fused[("plant", "x")]
     assert 0 < float((measured - true).abs().max()) < 2e-3  # the controller sees the noisy, quantised positions
@@ -192,11 +193,11 @@ def test_fused_loop_with_sensor_actuator_and_a_reference_per_plant_equals_the_ch
 
 
 def test_fused_indirect_with_sensor_actuator_and_a_reference_per_plant_equals_the_chain(checkpoint):
-    from metarl.loop.fused import FusedIndirectLoop, compile_laws
+    from metarl.loop.fused import FusedIndirectLoop
 
     cfg, g = instruments_env(2, quantum=0.0), gains(checkpoint)  # no rounding: psi_w's float32 differences would flip a quantum
     loop, policy = make_closed_loop("indirect", TrackingEnv(cfg), g)
-    chain = run_closed_loop(loop, compile_laws(policy, 2), progress=False, log_every=3, chunk=64)
+    chain = run_closed_loop(loop, with_fused_generator(policy), progress=False, log_every=3, chunk=64)
     fused = FusedIndirectLoop(TrackingEnv(cfg), g).run(progress=False, log_every=3, chunk=64)
     assert ("plant", "x") in fused.keys(True, True)
     assert_close_to_float32_rounding(chain, fused)
@@ -204,7 +205,7 @@ def test_fused_indirect_with_sensor_actuator_and_a_reference_per_plant_equals_th
 
 def test_fused_plants_adapt_as_each_alone(checkpoint):
     cfg, g = env_config(batch=2, steps=300, events=EventsConfig(load_time=0.1)), gains(checkpoint)
-    for i, both, alone in batch_and_each_alone(FusedDirectLoop, cfg, g):
+    for i, both, alone in batch_and_each_alone(FusedDirectPaperLoop, cfg, g):
         for key in (("latent", "z"), "action", "x", ("critic", "td_error")):
             # equal to the bit: below GENERATOR_BELOW plants each plant's refresh is its own compiled pass, in the kernel
             torch.testing.assert_close(both[key][i], alone[key][0], rtol=0, atol=0)
@@ -216,18 +217,18 @@ def test_fused_metrics_match_the_chain_through_run_controller(checkpoint):
     from metarl.analysis.metrics import MetricsConfig
 
     cfg, g = env_config(steps=300, events=EventsConfig(load_time=0.1)), gains(checkpoint)
-    _, chain = run_controller("direct_paper", cfg, g, MetricsConfig(), progress=False, engine="compiled")  # the chain, as auto runs it unfused
+    _, chain = run_controller("direct_paper", cfg, g, MetricsConfig(), progress=False, engine="modules")
     _, fused = run_controller("direct_paper", cfg, g, MetricsConfig(), progress=False, engine="auto")
     assert set(chain) == set(fused)
     for m in chain:
-        torch.testing.assert_close(fused[m], chain[m], rtol=1e-9, atol=1e-12)
+        torch.testing.assert_close(fused[m], chain[m], rtol=1e-6, atol=1e-9)  # the generator's two forms: float32 rounding
 
 
 def test_fused_divergence_names_the_same_time_and_keeps_the_log(checkpoint, tmp_path):
     cfg, g = env_config(steps=2000, max_velocity=4.0), gains(checkpoint)
     errors = []
     for run in (lambda env: run_closed_loop(*torch_chain("direct_paper", env, g), progress=False),
-                lambda env: FusedDirectLoop(env, g).run(progress=False, partial_log_path=tmp_path / "partial.pt")):
+                lambda env: FusedDirectPaperLoop(env, g).run(progress=False, partial_log_path=tmp_path / "partial.pt")):
         with pytest.raises(SimulationDiverged) as info:
             run(TrackingEnv(cfg))
         errors.append(info.value)
@@ -240,47 +241,36 @@ def test_fused_divergence_names_the_same_time_and_keeps_the_log(checkpoint, tmp_
     torch.testing.assert_close(saved["x"], fused.log.get("x"))
 
 
-def test_engine_choice_and_unsupported_loops(checkpoint):
+def test_engine_choice_and_unsupported_loops(checkpoint, caplog):
+    import logging
+
     g = gains(checkpoint)
     torch_env, mujoco_env = TrackingEnv(env_config()), TrackingEnv(dataclasses.replace(env_config(), backend="mujoco"))
     assert resolve_engine("auto", "direct_paper", torch_env, g) == "fused"
     assert resolve_engine("auto", "direct_paper", TrackingEnv(dataclasses.replace(env_config(), backend="compiled")), g) == "fused"  # the same model
-    assert resolve_engine("auto", "direct_paper", mujoco_env, g) == "compiled"  # the module chain, its laws compiled for a few plants
+    with caplog.at_level(logging.INFO, logger="metarl.loop.fused.engine"):
+        assert resolve_engine("auto", "direct_paper", mujoco_env, g) == "modules"  # the module chain
+    assert "engine auto -> modules (it needs the analytic model" in caplog.text  # the choice and its reason in the run's log
     assert resolve_engine("auto", "baseline", torch_env, g) == "fused"
     assert resolve_engine("auto", "direct", torch_env, g) == "fused"  # the windowed latent law: its blocks fused (FusedLatentLoop)
-    assert resolve_engine("auto", "direct_paper", torch_env, g, replay_history=True) == "compiled"
-    many = TrackingEnv(dataclasses.replace(env_config(), batch_size=COMPILED_BELOW))
-    assert resolve_engine("auto", "direct", many, g) == "fused"
-    # on the MuJoCo model the module chain, each law where its compiled form wins at this size:
-    from metarl.loop.controllers import make_closed_loop as build
-    from metarl.loop.fused import compile_laws
-    from metarl.loop.fused.compiled import CompiledEKF
-    from metarl.modules.ekf import EKFIdentifier
-
-    def laws(policy):
-        return {type(m.module).__name__ for m in policy.modules() if hasattr(m, "in_keys") and hasattr(m, "module")}
-
-    _, indirect = build("indirect", many, g)
-    compiled = laws(compile_laws(indirect, COMPILED_BELOW))
-    assert "CompiledEKF" in compiled and "AdaptiveCGANPolicy" in compiled  # the analytic EKF at every size, the others torch
-    _, few = build("indirect", TrackingEnv(env_config()), g)
-    assert {"CompiledEKF", "CompiledAdaptiveCGANPolicy"} <= laws(compile_laws(few, 1))
-    assert EKFIdentifier.__name__ not in compiled and CompiledEKF.__name__ == "CompiledEKF"
-    assert resolve_engine("auto", "direct_paper", many, g) == "fused"
-    assert resolve_engine("modules", "direct_paper", torch_env, g) == "modules" and resolve_engine("compiled", "direct_paper", torch_env, g) == "compiled"
-    with pytest.raises(ValueError, match="unknown engine"):
-        resolve_engine("jit", "direct_paper", torch_env, g)
+    assert resolve_engine("auto", "direct_paper", torch_env, g, replay_history=True) == "modules"
+    many = TrackingEnv(dataclasses.replace(env_config(), batch_size=130))
+    assert resolve_engine("auto", "direct", many, g) == "fused" and resolve_engine("auto", "direct_paper", many, g) == "fused"
+    assert resolve_engine("modules", "direct_paper", torch_env, g) == "modules"
+    for gone in ("jit", "compiled"):
+        with pytest.raises(ValueError, match="unknown engine"):
+            resolve_engine(gone, "direct_paper", torch_env, g)
     with pytest.raises(ValueError, match="backend torch or compiled"):
         resolve_engine("fused", "direct_paper", mujoco_env, g)
-    with pytest.raises(ValueError, match="runs the controllers .* only \(got 'advantage'\)"):
+    with pytest.raises(ValueError, match="runs the controllers .* only \\(got 'advantage'\\)"):
         resolve_engine("fused", "advantage", torch_env, g)
     with pytest.raises(ValueError, match="a fused loop of its own"):
-        FusedDirectLoop(torch_env, g, "direct")
+        FusedDirectPaperLoop(torch_env, g, "direct")
     assert resolve_engine("auto", "indirect", torch_env, g) == "fused" and resolve_engine("auto", "cgan_z0", torch_env, g) == "fused"
-    assert resolve_engine("auto", "indirect", mujoco_env, g) == "compiled"
+    assert resolve_engine("auto", "indirect", mujoco_env, g) == "modules"
     faulty = TrackingEnv(dataclasses.replace(env_config(), fault=FaultConfig(kind="actuator", time=0.1)))
     with pytest.raises(ValueError, match="injected faults"):
-        FusedDirectLoop(faulty, g)
+        FusedDirectPaperLoop(faulty, g)
 
 
 def test_fast_tanh_is_libm_tanh_to_rounding():

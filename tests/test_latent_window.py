@@ -11,7 +11,7 @@ from metarl.analysis.metrics import MetricsConfig
 from metarl.data.steady_state import pad_harmonics
 from metarl.envs import TrackingEnvConfig
 from metarl.fourier import tfs_fit, tfs_kernel
-from metarl.loop.controllers import ControllersConfig
+from metarl.loop.controllers import GainsConfig
 from metarl.loop.experiment import run_controller, simulation_env_config
 from metarl.modules.latent_window import LatentAdaptationConfig, WindowedLatentUpdate, latent_state
 from metarl.training.cgan import load_cgan
@@ -150,7 +150,7 @@ def test_bad_config_is_refused():
 @pytest.mark.parametrize("law", ["realized", "composite"])
 def test_two_plants_in_one_batch_adapt_as_each_alone(checkpoint, law):
     """The closed loop of two different plants in one batch gives each plant's z(t) and metrics as its own run."""
-    gains = ControllersConfig(cgan_checkpoint=str(checkpoint), direct=LatentAdaptationConfig(law=law, blocks_per_period=20, window_periods=0.5, start=0.5, rate=0.2))
+    gains = GainsConfig(cgan_checkpoint=str(checkpoint), direct=LatentAdaptationConfig(law=law, blocks_per_period=20, window_periods=0.5, start=0.5, rate=0.2))
     cfg = simulation_env_config("sim1", TrackingEnvConfig(backend="torch", batch_size=2, uncertainty_pct=40.0, seed=3, t_final=2.0), load_time=1.2)
     log2, m2 = run_controller("direct", cfg, gains, MetricsConfig(rms_windows=[]), progress=False)
     z2 = log2.get(keys.LATENT_Z)
@@ -171,7 +171,7 @@ def test_cgan_ideal_switches_to_the_loaded_plants_best_latent(checkpoint):
     from metarl.analysis.adaptation_metrics import true_coefficients
     from metarl.envs import TrackingEnv
 
-    gains = ControllersConfig(cgan_checkpoint=str(checkpoint))
+    gains = GainsConfig(cgan_checkpoint=str(checkpoint))
     cfg = simulation_env_config("sim1", TrackingEnvConfig(backend="torch", batch_size=2, uncertainty_pct=30.0, seed=2, t_final=0.4), load_time=0.2)
     log, _ = run_controller("cgan_ideal", cfg, gains, MetricsConfig(rms_windows=[]), progress=False)
     z, t = log.get(keys.LATENT_Z), log.get(keys.TIME)[0, :, 0]
@@ -341,7 +341,7 @@ def test_a_latent_that_keeps_hitting_its_bound_is_reported(checkpoint, caplog):
     import logging
 
     cfg = simulation_env_config("sim1", TrackingEnvConfig(backend="torch", batch_size=2, uncertainty_pct=40.0, seed=3, t_final=2.0), load_time=1.2)
-    tight = ControllersConfig(cgan_checkpoint=str(checkpoint), direct=LatentAdaptationConfig(blocks_per_period=20, window_periods=0.5, start=0.5, rate=0.5,
+    tight = GainsConfig(cgan_checkpoint=str(checkpoint), direct=LatentAdaptationConfig(blocks_per_period=20, window_periods=0.5, start=0.5, rate=0.5,
                                                                                             trust=1e-9))
     with caplog.at_level(logging.WARNING, logger="metarl.loop.experiment"):
         _, values = run_controller("direct", cfg, tight, MetricsConfig(rms_windows=[]), progress=False, tag="t")

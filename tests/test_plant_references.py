@@ -10,7 +10,7 @@ import torch
 from metarl import keys
 from metarl.envs import ReferenceConfig, TrackingEnv, TrackingEnvConfig
 from metarl.fourier import from_offset_cos_sin, tfs_eval
-from metarl.loop.controllers import ControllersConfig, make_closed_loop
+from metarl.loop.controllers import GainsConfig, make_closed_loop
 from metarl.loop.fused import fused_unsupported
 from metarl.loop.rollout import run_closed_loop
 from metarl.modules.indirect import IndirectAdaptorConfig
@@ -46,24 +46,24 @@ def test_bad_plant_references_are_refused():
 
 
 def test_the_fused_loop_runs_plant_references_as_each_alone():
-    from metarl.loop.fused import FusedDirectLoop
+    from metarl.loop.fused import FusedDirectPaperLoop
 
     cfg = TrackingEnvConfig(backend="torch", batch_size=2, t_final=0.3, uncertainty_pct=40.0, seed=3)
     env = TrackingEnv(dataclasses.replace(cfg, plant_references=REFS_1))
-    assert fused_unsupported("rise", env, ControllersConfig()) == []
+    assert fused_unsupported("rise", env, GainsConfig()) == []
     params = env.base_params.clone()
-    both = FusedDirectLoop(env, ControllersConfig(), "rise").run(progress=False)
+    both = FusedDirectPaperLoop(env, GainsConfig(), "rise").run(progress=False)
     for b in range(2):
         alone = TrackingEnv(dataclasses.replace(cfg, batch_size=1, reference=REFS_1[b]))
         alone.set_params(params[b : b + 1])
-        single = FusedDirectLoop(alone, ControllersConfig(), "rise").run(progress=False)
+        single = FusedDirectPaperLoop(alone, GainsConfig(), "rise").run(progress=False)
         for key in ("x", "action", ("ref", "x")):  # the per-plant table against the shared one: the same sums, another order
             torch.testing.assert_close(both[key][b], single[key][0], rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.parametrize("name", ["oracle", "cgan_z0", "indirect", "direct"])  # (cgan_best: its search draws its starts per batch)
 def test_plants_with_their_own_references_act_as_each_alone(checkpoint, name):
-    gains = ControllersConfig(cgan_checkpoint=str(checkpoint), indirect=IndirectAdaptorConfig(steps=20, batch_size=64, hidden=16))
+    gains = GainsConfig(cgan_checkpoint=str(checkpoint), indirect=IndirectAdaptorConfig(steps=20, batch_size=64, hidden=16))
     cfg = TrackingEnvConfig(backend="torch", batch_size=2, t_final=0.4, uncertainty_pct=40.0, seed=3)
     env = TrackingEnv(dataclasses.replace(cfg, plant_references=REFS_1))
     params = env.base_params.clone()

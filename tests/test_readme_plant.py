@@ -9,9 +9,9 @@ from torchrl.envs.utils import check_env_specs
 
 from metarl import keys
 from metarl.envs import ReferenceConfig, TrackingEnv, TrackingEnvConfig
-from metarl.loop.controllers import ControllersConfig, make_closed_loop
+from metarl.loop.controllers import GainsConfig, make_closed_loop
 from metarl.loop.rollout import run_closed_loop
-from metarl.modules.meta_rl import DirectConfig
+from metarl.modules.meta_rl import DirectPaperConfig
 from metarl.modules.rise import RISEConfig
 
 README = Path(__file__).resolve().parents[1] / "docs" / "adding_a_plant.md"
@@ -49,7 +49,7 @@ def test_example_plant_backends_agree(pendulum_module):
 
 def test_example_plant_tracks_with_rise_and_oracle(pendulum_module):
     env = TrackingEnv(config(pendulum_module, "torch", batch_size=4, t_final=8.0))
-    gains = ControllersConfig(rise=RISEConfig(lambda0=[4.0], lambda1=[1.0]))
+    gains = GainsConfig(rise=RISEConfig(lambda0=[4.0], lambda1=[1.0]))
     closed_loop, policy = make_closed_loop("oracle", env, gains)
     log = run_closed_loop(closed_loop, policy, progress=False)
     assert float((log[keys.POS] - log[keys.REF_POS])[:, -1000:].abs().max()) < 1e-2
@@ -57,7 +57,8 @@ def test_example_plant_tracks_with_rise_and_oracle(pendulum_module):
 
 def test_example_plant_runs_fused_as_the_module_chain(pendulum_module, tmp_path):
     # the fused engine steps the pendulum by its compiled_accel: no edit to metarl/loop/fused
-    from metarl.loop.fused import FusedDirectLoop, compile_generator, resolve_engine
+    from metarl.loop.fused import FusedDirectPaperLoop, resolve_engine
+    from generator_forms import with_fused_generator
     from metarl.modules.cgan import CGAN, CGANConfig
     from metarl.training.cgan import load_cgan, save_checkpoint
 
@@ -68,14 +69,14 @@ def test_example_plant_runs_fused_as_the_module_chain(pendulum_module, tmp_path)
     adam = torch.optim.Adam(cgan.parameters())
     save_checkpoint(tmp_path / "pendulum_cgan.pt", cgan, adam, adam, 0, {}, meta, torch.Generator(), None)
     assert torch.equal(load_cgan(tmp_path / "pendulum_cgan.pt")[0].generator[0].weight, cgan.generator[0].weight)
-    gains = ControllersConfig(cgan_checkpoint=str(tmp_path / "pendulum_cgan.pt"), rise=RISEConfig(lambda0=[4.0], lambda1=[1.0]),
-                              direct_paper=DirectConfig(eta_w=1e4, record_every=5, monitor_every=3))  # z moves visibly in 0.6 s
+    gains = GainsConfig(cgan_checkpoint=str(tmp_path / "pendulum_cgan.pt"), rise=RISEConfig(lambda0=[4.0], lambda1=[1.0]),
+                              direct_paper=DirectPaperConfig(eta_w=1e4, record_every=5, monitor_every=3))  # z moves visibly in 0.6 s
     cfg = config(pendulum_module, "torch", batch_size=3, seed=2, t_final=0.6, uncertainty_pct=30.0)
     for name in ("rise", "direct_paper"):
         assert resolve_engine("auto", name, TrackingEnv(cfg), gains) == "fused"
         loop, policy = make_closed_loop(name, TrackingEnv(cfg), gains)
-        chain = run_closed_loop(loop, compile_generator(policy), progress=False)  # torch modules, the fused loop's generator
-        fused = FusedDirectLoop(TrackingEnv(cfg), gains, name).run(progress=False)
+        chain = run_closed_loop(loop, with_fused_generator(policy), progress=False)  # torch modules, the fused loop's generator
+        fused = FusedDirectPaperLoop(TrackingEnv(cfg), gains, name).run(progress=False)
         assert set(chain.keys(True, True)) == set(fused.keys(True, True))
         if name == "direct_paper":
             assert float(fused[keys.LATENT_Z].abs().max()) > 1e-4  # z adapts

@@ -7,7 +7,7 @@ from torch import nn
 from metarl import keys
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.envs.spine_env import SpineEnvConfig
-from metarl.loop.controllers import ControllersConfig, make_closed_loop
+from metarl.loop.controllers import GainsConfig, make_closed_loop
 from metarl.loop.registry import CONTROLLERS, Controller, Feedforward, controller, register_controller, spine_controllers
 from metarl.loop.rollout import run_closed_loop
 from metarl.loop.spine import make_spine_loop
@@ -39,7 +39,7 @@ def test_a_registered_controller_runs_on_the_manipulator_and_the_spine(zero_ff):
     env_cfg = TrackingEnvConfig(backend="torch", batch_size=2, uncertainty_pct=30.0, seed=2, t_final=0.5)
     logs = {}
     for name in ("rise", zero_ff.name):
-        loop, policy = make_closed_loop(name, TrackingEnv(env_cfg), ControllersConfig())
+        loop, policy = make_closed_loop(name, TrackingEnv(env_cfg), GainsConfig())
         logs[name] = run_closed_loop(loop, policy, progress=False)
     assert keys.FF_U in logs[zero_ff.name].keys(True, True) and keys.FF_U not in logs["rise"].keys(True, True)
     torch.testing.assert_close(logs[zero_ff.name][keys.POS], logs["rise"][keys.POS], rtol=0, atol=0)
@@ -57,8 +57,8 @@ def test_a_registered_controllers_own_log_keys_are_logged(zero_ff):
     from metarl.loop.experiment import run_controller
 
     cfg = TrackingEnvConfig(backend="torch", batch_size=1, t_final=0.2)
-    log, _ = run_controller(zero_ff.name, cfg, ControllersConfig(), MetricsConfig(rms_windows=[]), progress=False)
-    e = ControllersConfig().rise
+    log, _ = run_controller(zero_ff.name, cfg, GainsConfig(), MetricsConfig(rms_windows=[]), progress=False)
+    e = GainsConfig().rise
     x_err, v_err = log[keys.POS] - log[keys.REF_POS], log[keys.VEL] - log[keys.REF_VEL]
     torch.testing.assert_close(log[NORM][..., 0], (torch.tensor(e.lambda1) * v_err + torch.tensor(e.lambda0) * x_err).norm(dim=-1))  # eq18's e, by hand
 

@@ -14,7 +14,7 @@ from metarl.envs.events import EventsConfig
 from metarl.envs.friction import FrictionConfig
 from metarl.envs.manipulator import Manipulator2DoF
 from metarl.envs.presets import preset_params
-from metarl.loop.controllers import ControllersConfig
+from metarl.loop.controllers import GainsConfig
 from metarl.loop.experiment import run_controller
 from metarl.modules.slotine_li import SlotineLiConfig, SlotineLiFeedforward, base_parameter_box
 
@@ -93,7 +93,7 @@ def _run(name, gains, env=ENV, engine="modules"):
 
 
 def test_slotine_li_along_the_reference_with_gamma_zero_is_nominal_id():
-    gains = ControllersConfig()
+    gains = GainsConfig()
     nominal = _run("nominal_id", gains)
     frozen = _run("slotine_li", dataclasses.replace(gains, slotine_li=SlotineLiConfig(gamma=0.0, regressor_at="desired")))
     for key in (keys.POS, keys.ACTION, keys.FF_U):
@@ -105,7 +105,7 @@ def test_slotine_li_along_the_reference_with_gamma_zero_is_nominal_id():
 
 @pytest.mark.parametrize("name", ["slotine_li", "slotine_li_composite"])
 def test_two_plants_in_one_batch_act_as_each_alone(name):
-    gains = ControllersConfig()
+    gains = GainsConfig()
     both = _run(name, gains, dataclasses.replace(ENV, batch_size=2, population=2))
     for p in range(2):
         alone = _run(name, gains, dataclasses.replace(ENV, batch_size=1, population=2, first_plant=p))
@@ -114,7 +114,7 @@ def test_two_plants_in_one_batch_act_as_each_alone(name):
 
 
 def test_the_estimate_adapts_and_stays_in_its_box():
-    gains = ControllersConfig()
+    gains = GainsConfig()
     log = _run("slotine_li_composite", gains)
     theta = log.get(keys.SLI_THETA)
     plant = Manipulator2DoF()
@@ -175,7 +175,7 @@ SENSED = dataclasses.replace(ENV, batch_size=4)
 def test_the_fused_loop_is_the_module_chain(name):
     from metarl.envs.sensing import ActuatorConfig, SensorConfig
 
-    gains = ControllersConfig()
+    gains = GainsConfig()
     for env in (SENSED, dataclasses.replace(SENSED, sensor=SensorConfig(noise_std=1e-4, quantum=1e-4, velocity="filtered_difference"),
                                                    actuator=ActuatorConfig(torque_limit=[100.0, 40.0], delay_steps=1))):
         chain, fused = _run(name, gains, env), _run(name, gains, env, engine="fused")
@@ -194,7 +194,7 @@ def test_feedforward_error_of_nominal_id_is_the_parseval_rms_of_the_model_error(
     from metarl.envs import TrackingEnv
 
     cfg = TrackingEnvConfig(backend="torch", batch_size=3, t_final=8.0, uncertainty_pct=50.0, seed=1)
-    log, _ = run_controller("nominal_id", cfg, ControllersConfig(), MetricsConfig(rms_windows=[]), progress=False, engine="fused")
+    log, _ = run_controller("nominal_id", cfg, GainsConfig(), MetricsConfig(rms_windows=[]), progress=False, engine="fused")
     env = TrackingEnv(cfg)
     got = feedforward_errors(log, env, times=(7.5,))["ff_err_7.5"]
     c_true = true_coefficients(env, env.base_params, 12, 256)

@@ -84,9 +84,9 @@ def test_cmc_on_the_spine_matches_osqp(spine):
 
 
 def spine_loop(cfg):
-    from metarl.loop.spine import SPINE_RISE, SpineControllerConfig, make_spine_loop
+    from metarl.loop.spine import SPINE_RISE, SpineGainsConfig, make_spine_loop
 
-    return make_spine_loop(cfg, "rise", SpineControllerConfig(rise=SPINE_RISE, cmc=CMCConfig()))
+    return make_spine_loop(cfg, "rise", SpineGainsConfig(rise=SPINE_RISE, cmc=CMCConfig()))
 
 
 def test_spine_env_specs_fast_path_and_seeding():

@@ -12,7 +12,8 @@ from metarl.data.spine_steady_state import SpineInverseDynamics, SpineSteadyStat
 from metarl.envs.spine_env import ACTIVATION, SpineEnvConfig
 from metarl.fourier import tfs_fit_period
 from metarl.loop.rollout import run_closed_loop
-from metarl.loop.spine import SpineControllerConfig, make_spine_loop
+from metarl.loop.spine import SpineGainsConfig, make_spine_loop
+from generator_forms import with_fused_generator
 
 SPINE_CGAN = pytest.mark.xdist_group("spine_cgan")  # the tests on the small CGAN run on one worker: it is set up once
 SMALL_DATA = dict(n_samples=200)  # the recipe test passes the same settings, so it reuses this CGAN
@@ -99,7 +100,7 @@ def test_spine_cgan_feedforward_beats_rise_alone(spine_cgan):
     cfg = SpineEnvConfig(t_final=3.0)
     rms = {}
     for name in ("rise", "cgan_z0"):
-        loop, policy = make_spine_loop(cfg, name, SpineControllerConfig(cgan_checkpoint=str(ckpt)))
+        loop, policy = make_spine_loop(cfg, name, SpineGainsConfig(cgan_checkpoint=str(ckpt)))
         log = run_closed_loop(loop, policy, log_keys=(keys.TIME, keys.POS, keys.REF_POS), progress=False)
         fe = torch.rad2deg(log[keys.POS] - log[keys.REF_POS])[0, 750:, 0]
         rms[name] = float(fe.pow(2).mean().sqrt())
@@ -109,7 +110,7 @@ def test_spine_cgan_feedforward_beats_rise_alone(spine_cgan):
 @SPINE_CGAN
 def test_direct_on_the_spine_two_plants_adapt_as_each_alone(spine_cgan):
     _, ckpt = spine_cgan
-    gains = SpineControllerConfig(cgan_checkpoint=str(ckpt))
+    gains = SpineGainsConfig(cgan_checkpoint=str(ckpt))
     cfg = SpineEnvConfig(batch_size=2, uncertainty_pct=20.0, seed=5, t_final=0.4, load_time=0.2)
     lk = (keys.LATENT_Z, ACTIVATION, keys.POS, keys.CRITIC_V)
     loop, policy = make_spine_loop(cfg, "direct_paper", gains)
@@ -134,9 +135,9 @@ def test_spine_controller_settings_are_checked(spine_cgan):
     with pytest.raises(ValueError, match="cgan_checkpoint"):
         make_spine_loop(cfg, "direct_paper")
     with pytest.raises(FileNotFoundError, match="no CGAN checkpoint"):
-        make_spine_loop(cfg, "direct_paper", SpineControllerConfig(cgan_checkpoint="/nonexistent/cgan.pt"))
+        make_spine_loop(cfg, "direct_paper", SpineGainsConfig(cgan_checkpoint="/nonexistent/cgan.pt"))
     with pytest.raises(ValueError, match="z_init"):
-        make_spine_loop(cfg, "cgan_z0", SpineControllerConfig(cgan_checkpoint=str(ckpt), z_init=[0.0]))
+        make_spine_loop(cfg, "cgan_z0", SpineGainsConfig(cgan_checkpoint=str(ckpt), z_init=[0.0]))
     loop, _ = make_spine_loop(cfg, "rise")
     with pytest.raises(ValueError, match="factors"):
         loop.base_env.set_factors({"mass": np.ones((1, 3))})
@@ -206,19 +207,18 @@ def test_point_to_point_references_are_plans_and_holds():
 @pytest.mark.parametrize("controller", ["rise", "direct_paper"])
 def test_fused_spine_loop_equals_the_module_chain(spine_cgan, controller):
     from metarl.envs.spine_env import MARKERS
-    from metarl.loop.fused import compile_generator
     from metarl.loop.fused.spine import FusedSpineLoop
     from metarl.modules.cmc import CMC_TORQUE
     from metarl.loop.rollout import LOG_KEYS
 
     _, ckpt = spine_cgan
-    gains = SpineControllerConfig(cgan_checkpoint=str(ckpt))
+    gains = SpineGainsConfig(cgan_checkpoint=str(ckpt))
     cfg = SpineEnvConfig(batch_size=2, uncertainty_pct=20.0, seed=5, t_final=0.5, load_time=0.2)
     lk = (*LOG_KEYS, ACTIVATION, CMC_TORQUE, MARKERS)
     loop, policy = make_spine_loop(cfg, controller, gains)
-    # the torch modules, the generator compiled as the fused loop's is for a few spines (its two forms agree
-    # to float32 rounding only, tests/test_direct.py): the laws meet their compiled forms to float64 rounding
-    chain = run_closed_loop(loop, compile_generator(policy), log_keys=lk, progress=False, log_every=3, chunk=64)
+    # the torch modules with the fused loop's generator (tests/generator_forms.py): the laws meet their compiled forms
+    # to float64 rounding
+    chain = run_closed_loop(loop, with_fused_generator(policy), log_keys=lk, progress=False, log_every=3, chunk=64)
     fused = FusedSpineLoop(cfg, controller, gains).run(log_keys=lk, progress=False, log_every=3, chunk=64)
     assert set(chain.keys(True, True)) == set(fused.keys(True, True)) and chain.shape == fused.shape == (2, 84)
     if controller == "direct_paper":
@@ -230,18 +230,18 @@ def test_fused_spine_loop_equals_the_module_chain(spine_cgan, controller):
 
 @SPINE_CGAN
 def test_fused_spine_loop_equals_the_torch_module_chain_at_a_large_batch(spine_cgan):
-    # 128 spines: the chain of torch modules against the fused loop's kernels, at a batch where the auto engine
-    # would not compile the chain's laws either
+    # 128 spines: the chain of torch modules against the fused loop's kernels, at a batch where both refresh the
+    # generator with torch's GEMMs (GENERATOR_BELOW)
     from metarl.envs.spine_env import MARKERS
     from metarl.loop.fused.spine import FusedSpineLoop
     from metarl.loop.rollout import LOG_KEYS
     from metarl.modules.cmc import CMC_TORQUE
-    from metarl.loop.fused import COMPILED_BELOW
+    from metarl.loop.fused.generator import GENERATOR_BELOW
 
     _, ckpt = spine_cgan
-    gains = SpineControllerConfig(cgan_checkpoint=str(ckpt))
+    gains = SpineGainsConfig(cgan_checkpoint=str(ckpt))
     cfg = SpineEnvConfig(batch_size=128, uncertainty_pct=20.0, seed=5, t_final=0.04)
-    assert cfg.batch_size >= COMPILED_BELOW
+    assert cfg.batch_size >= GENERATOR_BELOW
     lk = (*LOG_KEYS, ACTIVATION, CMC_TORQUE, MARKERS)
     chain = run_closed_loop(*make_spine_loop(cfg, "direct_paper", gains), log_keys=lk, progress=False, chunk=32)
     fused = FusedSpineLoop(cfg, "direct_paper", gains).run(log_keys=lk, progress=False, chunk=32)
@@ -253,16 +253,15 @@ def test_fused_spine_loop_equals_the_torch_module_chain_at_a_large_batch(spine_c
 @SPINE_CGAN
 def test_fused_spine_divergence_names_the_time_as_the_chain(spine_cgan):
     from metarl.envs.tracking_env import SimulationDiverged
-    from metarl.loop.fused import compile_generator
     from metarl.loop.fused.spine import FusedSpineLoop
 
     _, ckpt = spine_cgan
-    gains = SpineControllerConfig(cgan_checkpoint=str(ckpt))
+    gains = SpineGainsConfig(cgan_checkpoint=str(ckpt))
     cfg = SpineEnvConfig(t_final=1.0, max_angle=0.05)  # the flexion reaches 0.05 rad within ~0.1 s
     errors = []
     def chain_run():
         loop, policy = make_spine_loop(cfg, "direct_paper", gains)
-        return run_closed_loop(loop, compile_generator(policy), progress=False)  # the generator as the fused loop's
+        return run_closed_loop(loop, with_fused_generator(policy), progress=False)  # the generator as the fused loop's
 
     for run in (chain_run, lambda: FusedSpineLoop(cfg, "direct_paper", gains).run(progress=False)):
         with pytest.raises(SimulationDiverged) as info:

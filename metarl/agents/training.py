@@ -76,14 +76,14 @@ def controller_return(name: str, env_cfg: ResidualEnvConfig, seed: int, episodes
     ``evaluate`` draws with ``seed``: the same plants, references and events, through the recipe's own closed loop."""
     from metarl.analysis.metrics import performance  # the recipes' loop imports the agents' controller: imported here
     from metarl.envs import TrackingEnv
-    from metarl.loop.controllers import ControllersConfig, make_closed_loop
+    from metarl.loop.controllers import GainsConfig, make_closed_loop
     from metarl.loop.rollout import run_closed_loop
 
     env = ResidualRISEEnv(dataclasses.replace(env_cfg, seed=seed))
     total = 0.0
     for _ in range(episodes):
         episode = TrackingEnv(dataclasses.replace(env.draw_episode(), t_final=env_cfg.t_final))
-        loop, policy = make_closed_loop(name, episode, ControllersConfig(rise=env_cfg.rise), progress=False)
+        loop, policy = make_closed_loop(name, episode, GainsConfig(rise=env_cfg.rise), progress=False)
         total -= float(performance(run_closed_loop(loop, policy, progress=False), episode.dt, env_cfg.metrics)["J_p"].mean())
     return total / episodes
 

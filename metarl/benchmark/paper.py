@@ -43,7 +43,7 @@ class PopulationConfig:
                                                                           "nominal_id", "slotine_li", "slotine_li_composite"])
     """controllers of the population study (any of the recipe's; eta needs cgan_z0 and oracle_nod)"""
     engine: str = "auto"
-    """modules (the TorchRL module chain of torch modules), compiled (the same chain, its laws compiled), fused (metarl.loop.fused: the whole loop compiled, analytic plants) or auto (fused where it applies, else each law compiled where its compiled form wins: below 128 plants, the EKF with an analytic Jacobian at every size); the same numbers; when the single run rides along, the recipe's engine applies"""
+    """closed loop: modules, fused or auto (metarl.loop.fused.engine: fused where it runs, else modules); the same numbers; when the single run rides along, the recipe's engine applies"""
 
 
 def check_paper_runs(cfg, explicit: frozenset[str] = frozenset()) -> dict:

@@ -15,7 +15,7 @@ from metarl.benchmark.study import LAUNCHERS, Job, plant_batches
 from metarl.data.steady_state import SteadyStateDataConfig, check_data_plant
 from metarl.envs import BACKENDS
 from metarl.envs import TrackingEnv
-from metarl.loop.controllers import CONTROLLERS, ControllersConfig, make_policy, same_without_disturbance
+from metarl.loop.controllers import CONTROLLERS, GainsConfig, make_policy, same_without_disturbance
 from metarl.loop.experiment import validate_names
 from metarl.loop.fused import ENGINES
 from metarl.modules.rise import RISEConfig
@@ -55,8 +55,8 @@ class StudyConfig:
     backend: str = "torch"
     """physics of the batched plants (torch or compiled)"""
     engine: str = "auto"
-    """closed loop: modules, compiled, fused or auto (metarl.loop.fused.resolve_engine)"""
-    gains: ControllersConfig = field(default_factory=ControllersConfig)
+    """closed loop: modules, fused or auto (metarl.loop.fused.engine)"""
+    gains: GainsConfig = field(default_factory=GainsConfig)
     """the controllers' gains (the regulator's, RISE, come from each scenario)"""
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     """weights of eq5.1 and the recovery tolerance"""

@@ -38,7 +38,7 @@ from metarl.benchmark.scenarios import ScenarioConfig, scenario_env_config
 from metarl.data.steady_state import TrajectoryRanges
 from metarl.envs import TrackingEnv
 from metarl.io import BrokenArtefact, atomic_save, cached, load_artefact
-from metarl.loop.controllers import ControllersConfig, cgan_controllers
+from metarl.loop.controllers import GainsConfig, cgan_controllers
 from metarl.loop.experiment import DIVERGED, RUN_COST, run_controller
 
 log = logging.getLogger(__name__)
@@ -54,7 +54,7 @@ class Job:
     scenario: str
     settings: ScenarioConfig
     controller: str
-    gains: ControllersConfig
+    gains: GainsConfig
     population: int
     seed: int
     first: int

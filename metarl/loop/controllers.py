@@ -45,7 +45,7 @@ from metarl.modules.error import make_error_module
 from metarl.modules.fault_detector import fault_detector_state, make_fault_detector
 from metarl.modules.indirect import IndirectAdaptorConfig, make_indirect_latent
 from metarl.modules.latent_window import LatentAdaptationConfig, latent_state, make_latent_modules
-from metarl.modules.meta_rl import DirectConfig, direct_state, make_direct_modules
+from metarl.modules.meta_rl import DirectPaperConfig, direct_paper_state, make_direct_paper_modules
 from metarl.modules.oracle import make_nominal_feedforward, make_oracle_feedforward
 from metarl.modules.rise import RISEConfig, make_rise_module, rise_state
 from metarl.modules.rise_nn import RISENNConfig, make_nn_feedforward, nn_state
@@ -55,12 +55,12 @@ from metarl.training.indirect import ensure_latent_adaptor
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CONTROLLERS", "ControllersConfig", "policy_chain", "make_policy", "make_closed_loop", "state_primer", "best_latent_for", "nominal_latent_for", "tunable_parameters",
+__all__ = ["CONTROLLERS", "GainsConfig", "policy_chain", "make_policy", "make_closed_loop", "state_primer", "best_latent_for", "nominal_latent_for", "tunable_parameters",
            "adaptive_controllers", "cgan_controllers"]
 
 
 @dataclass
-class ControllersConfig:
+class GainsConfig:
     """Gains of every controller of the manipulator recipes."""
 
     rise: RISEConfig = field(default_factory=RISEConfig)
@@ -79,7 +79,7 @@ class ControllersConfig:
     """the history-conditioned (RL²-style) residual agent of controller rl2 (recipes/train_agent.py kind=rl2; trained and cached when unset)"""
     direct: LatentAdaptationConfig = field(default_factory=LatentAdaptationConfig)
     """the direct controller's windowed latent adaptation (metarl.modules.latent_window; beta = 0, Table 3)"""
-    direct_paper: DirectConfig = field(default_factory=DirectConfig)
+    direct_paper: DirectPaperConfig = field(default_factory=DirectPaperConfig)
     """critic, reward and adaptor of the paper's direct (Meta-RL) approach, eq4.10-eq4.14 (beta = 0, Table 3)"""
     generator_refresh: int = 10
     """control periods between evaluations of the generator and its Jacobian in the adaptive
@@ -157,9 +157,9 @@ def _direct(ctx: ChainContext, z_init: torch.Tensor) -> Feedforward:
 
 def _direct_paper(ctx: ChainContext) -> Feedforward:
     cgan, gains = ctx.cgan, ctx.gains
-    latent, after = make_direct_modules(gains.direct_paper, ctx.z_init, ctx.n_dof, ctx.dt)
+    latent, after = make_direct_paper_modules(gains.direct_paper, ctx.z_init, ctx.n_dof, ctx.dt)
     return Feedforward([latent, make_adaptive_cgan_policy(cgan, ctx.dt, gains.generator_refresh)], after,
-                       {**direct_state(gains.direct_paper, ctx.n_dof, cgan.cfg.latent_dim, ctx.batch), **adaptive_cgan_state(cgan, ctx.batch)})
+                       {**direct_paper_state(gains.direct_paper, ctx.n_dof, cgan.cfg.latent_dim, ctx.batch), **adaptive_cgan_state(cgan, ctx.batch)})
 
 
 def _indirect(ctx: ChainContext) -> Feedforward:
@@ -243,7 +243,7 @@ def around_rise(ff: Feedforward, error, rise_cfg: RISEConfig, dt: float) -> tupl
     return [error, *ff.before, make_rise_module(rise_cfg, dt, feedforward=ff.feedforward), *ff.after], rise_cfg
 
 
-def policy_chain(name: str, env: TrackingEnv, cfg: ControllersConfig, z_init: torch.Tensor | None = None,
+def policy_chain(name: str, env: TrackingEnv, cfg: GainsConfig, z_init: torch.Tensor | None = None,
                  progress: bool = True) -> tuple[TensorDictSequential, dict]:
     """The controller ``name`` as a TensorDictSequential (error -> its modules -> RISE -> its
     modules after RISE; see the module docstring) and its carried state, key -> (spec, initial value).
@@ -257,7 +257,7 @@ def policy_chain(name: str, env: TrackingEnv, cfg: ControllersConfig, z_init: to
     return TensorDictSequential(*chain), {**ff.state, **rise_state(rise_cfg, n, B)}
 
 
-def make_policy(name: str, env: TrackingEnv, cfg: ControllersConfig, progress: bool = True) -> tuple[TensorDictSequential, TensorDictPrimer]:
+def make_policy(name: str, env: TrackingEnv, cfg: GainsConfig, progress: bool = True) -> tuple[TensorDictSequential, TensorDictPrimer]:
     """The controller ``name`` as a TensorDictSequential and the primer of its carried state (see :func:`policy_chain`)."""
     policy, state = policy_chain(name, env, cfg, progress=progress)
     return policy, state_primer(state, env.batch_size[0])
@@ -282,7 +282,7 @@ def nominal_latent_for(env: TrackingEnv, cgan) -> torch.Tensor:
     return best_latent_for(env, cgan, env.nominal.reshape(1, -1)).expand(env.batch_size[0], -1).clone()
 
 
-def make_closed_loop(name: str, env: TrackingEnv, cfg: ControllersConfig, fault_detector=None, progress: bool = True) -> tuple[TransformedEnv, TensorDictSequential]:
+def make_closed_loop(name: str, env: TrackingEnv, cfg: GainsConfig, fault_detector=None, progress: bool = True) -> tuple[TransformedEnv, TensorDictSequential]:
     """The env with InitTracker and the controller's primers, and the policy; with a
     :class:`~metarl.modules.fault_detector.FaultDetectorConfig`, the discriminator of
     ``cfg.cgan_checkpoint`` watches the applied control (appended after the controller)."""
@@ -297,7 +297,7 @@ def make_closed_loop(name: str, env: TrackingEnv, cfg: ControllersConfig, fault_
     return TransformedEnv(env, Compose(InitTracker(), state_primer(state, env.batch_size[0]))), policy
 
 
-def tunable_parameters(name: str, env: TrackingEnv, cfg: ControllersConfig) -> int:
+def tunable_parameters(name: str, env: TrackingEnv, cfg: GainsConfig) -> int:
     """N_p of Table 3: the parameters the policy tunes online (the baseline's output weights
     and beta-hat; the latent z of the CGAN controllers; none for RISE alone and the oracle)."""
     spec = controller(name)

@@ -21,13 +21,12 @@ from torchrl.envs import Compose, InitTracker, TransformedEnv
 
 from metarl import keys
 from metarl.envs import TrackingEnv, TrackingEnvConfig
-from metarl.loop.controllers import ControllersConfig, make_closed_loop, policy_chain, state_primer
-from metarl.loop.fused import compile_laws
+from metarl.loop.controllers import GainsConfig, make_closed_loop, policy_chain, state_primer
 from metarl.loop.rollout import LOG_KEYS, run_closed_loop
 from metarl.training.cgan import load_cgan
 
 
-def period_cost_gradient(env_cfg: TrackingEnvConfig, gains: ControllersConfig, z: torch.Tensor, h: float, settle: float,
+def period_cost_gradient(env_cfg: TrackingEnvConfig, gains: GainsConfig, z: torch.Tensor, h: float, settle: float,
                          progress: bool = False) -> torch.Tensor:
     """-dJ_period/dz (N, l_z) at each latent of ``z`` (N, l_z) by central differences over twin plants
     (the env's plant, no events) with z held, measured over the last period after ``settle`` s."""
@@ -51,7 +50,7 @@ def period_cost_gradient(env_cfg: TrackingEnvConfig, gains: ControllersConfig, z
     return -(J_period[:, 0] - J_period[:, 1]) / (2 * h)
 
 
-def critic_gradient_study(env_cfg: TrackingEnvConfig, gains: ControllersConfig, times: list[float], h: float = 0.05, settle: float = 6.0,
+def critic_gradient_study(env_cfg: TrackingEnvConfig, gains: GainsConfig, times: list[float], h: float = 0.05, settle: float = 6.0,
                           progress: bool = False) -> dict:
     """The paper's direct controller on ``env_cfg`` (one plant), and at each of ``times`` its
     period-averaged dV-hat/dz beside the twin plants' -dJ_period/dz: {"t", "critic" (N, l_z),
@@ -62,8 +61,8 @@ def critic_gradient_study(env_cfg: TrackingEnvConfig, gains: ControllersConfig, 
     if min(times) < period or max(times) > env_cfg.t_final:
         raise ValueError(f"times must lie within [{period:.3g}, {env_cfg.t_final}] s, got {times}")
     loop, policy = make_closed_loop("direct_paper", TrackingEnv(env_cfg), gains)
-    log = run_closed_loop(loop, compile_laws(policy), log_keys=(*LOG_KEYS, keys.ADAPT_GRAD), progress=progress,
-                          desc="direct_paper")  # the module chain (laws compiled: one plant), logging dV/dz
+    log = run_closed_loop(loop, policy, log_keys=(*LOG_KEYS, keys.ADAPT_GRAD), progress=progress,
+                          desc="direct_paper")  # the module chain, logging dV/dz
     t = log.get(keys.TIME)[0, :, 0]
     grad = log.get(keys.ADAPT_GRAD)[0] / gains.direct_paper.eta_w  # dV-hat/du du/dz_j (eq4.13 over eta_w)
     zs, critic = [], []

@@ -19,7 +19,7 @@ from tensordict import TensorDict
 from metarl import keys
 from metarl.envs import FrictionConfig, ReferenceConfig, TrackingEnv, TrackingEnvConfig
 from metarl.fourier import tfs_eval, tfs_fit_period
-from metarl.loop.controllers import ControllersConfig, make_closed_loop
+from metarl.loop.controllers import GainsConfig, make_closed_loop
 from metarl.loop.rollout import run_closed_loop
 from metarl.modules.rise import RISEConfig
 
@@ -69,7 +69,7 @@ def distill_steady_state(
     env = TrackingEnv(env_cfg)
     env.set_params(params)
     n_dof = env.plant.n_dof
-    gains = ControllersConfig(rise=RISEConfig(k=cfg.k, alpha=cfg.alpha, beta=cfg.beta, lambda0=[4.0] * n_dof, lambda1=[1.0] * n_dof, zero_initial_control=False))
+    gains = GainsConfig(rise=RISEConfig(k=cfg.k, alpha=cfg.alpha, beta=cfg.beta, lambda0=[4.0] * n_dof, lambda1=[1.0] * n_dof, zero_initial_control=False))
     closed_loop, policy = make_closed_loop("rise", env, gains)
     log = run_closed_loop(closed_loop, policy, log_keys=(keys.TIME, keys.POS, keys.REF_POS, keys.ACTION), progress=progress, desc="distillation")
     last = log[:, -steps:]

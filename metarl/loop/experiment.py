@@ -17,8 +17,8 @@ from metarl.analysis.metrics import MetricsConfig, PerformanceAccumulator
 from metarl.data.replay import ReplayHistory
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.io import atomic_save
-from metarl.loop.controllers import CONTROLLERS, ControllersConfig, make_closed_loop, same_without_disturbance
-from metarl.loop.fused import compile_laws, fused_loop, resolve_engine
+from metarl.loop.controllers import CONTROLLERS, GainsConfig, make_closed_loop, same_without_disturbance
+from metarl.loop.fused import fused_loop, resolve_engine
 from metarl.loop.rollout import LOG_KEYS, run_closed_loop
 from metarl.modules.meta_rl import CriticUpdate
 
@@ -41,7 +41,7 @@ def simulation_env_config(sim: str, env_cfg: TrackingEnvConfig, load_time: float
 def run_controller(
     name: str,
     env_cfg: TrackingEnvConfig,
-    controllers: ControllersConfig,
+    controllers: GainsConfig,
     metrics: MetricsConfig,
     progress: bool = True,
     out_dir: Path | None = None,
@@ -60,12 +60,11 @@ def run_controller(
     concurrent-learning replay (direct) saves what its replay was offered and held to
     ``out_dir/replay_<tag>_<name>.pt`` (:class:`~metarl.data.replay.ReplayHistory`; of the plants
     ``history_plants`` only, when given). ``engine``
-    (metarl.loop.fused.ENGINES): "modules" steps the TorchRL module chain of torch modules, "compiled"
-    the same chain with its laws compiled (metarl.loop.fused.compiled), "fused" the compiled closed loop
-    of :mod:`metarl.loop.fused` (its FUSED_CONTROLLERS on an analytic plant), "auto" the fused loop where
-    it applies, else the compiled laws for a few plants; the same numbers (to float32 rounding of the generator)."""
+    (:mod:`metarl.loop.fused.engine`): "modules" steps the TorchRL module chain, "fused" the compiled closed loop
+    of :mod:`metarl.loop.fused` (its FUSED_CONTROLLERS on an analytic plant), "auto" the fused loop where it applies,
+    else the module chain; the same numbers (to float32 rounding of the generator)."""
     env = TrackingEnv(env_cfg)
-    requested, engine = engine, resolve_engine(engine, name, env, controllers, replay_history and out_dir is not None, fault_detector)
+    engine = resolve_engine(engine, name, env, controllers, replay_history and out_dir is not None, fault_detector)
     label = f"{tag}_{name}" if tag else name
     partial = None if out_dir is None else out_dir / f"partial_log_{label}.pt"
     acc = PerformanceAccumulator(metrics, env.dt, env_cfg.events.load_time)
@@ -75,8 +74,6 @@ def run_controller(
                                                             log_every=log_every, on_chunk=acc.update)
         return trajectory, mark_diverged(with_bound_hits(acc.result(), trajectory, label), env, label)
     closed_loop, policy = make_closed_loop(name, env, controllers, fault_detector, progress)
-    if engine == "compiled":
-        compile_laws(policy, env.batch_size[0] if requested == "auto" else None)
     critics = [m for m in policy.modules() if isinstance(m, CriticUpdate) and m.replay.buffer is not None] if replay_history and out_dir is not None else []
     for critic in critics:
         critic.replay.history = ReplayHistory()
@@ -149,7 +146,7 @@ def validate_names(names, allowed, what: str) -> None:
         raise ValueError(f"{what} must not repeat, got {repeated} more than once in {list(names)}")
 
 
-def run_controllers(names, env_cfg: TrackingEnvConfig, controllers: ControllersConfig, metrics: MetricsConfig, progress: bool = True,
+def run_controllers(names, env_cfg: TrackingEnvConfig, controllers: GainsConfig, metrics: MetricsConfig, progress: bool = True,
                     out_dir: Path | None = None, tag: str = "", log_every: int = 1, keep_logs: bool = True, fault_detector=None,
                     replay_history: bool = False, engine: str = "auto", history_plants: slice | None = None) -> dict:
     """Run each controller of ``names`` in turn on ``env_cfg``: {name: (log or None, per-plant metrics)}.

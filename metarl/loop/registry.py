@@ -25,7 +25,7 @@ class ChainContext:
     env: object
     """the env (a TrackingEnv, or on the spine a SpineEnv)"""
     gains: object
-    """the recipe's gains (ControllersConfig, or on the spine SpineControllerConfig)"""
+    """the recipe's gains (GainsConfig, or on the spine SpineGainsConfig)"""
     cgan: object | None
     """the loaded CGAN of ``gains.cgan_checkpoint`` for a controller that needs one, else None"""
     z_init: torch.Tensor | None

@@ -25,22 +25,22 @@ from metarl.modules.cgan_policy import best_latent
 from metarl.modules.cmc import CMCConfig, cmc_state, make_cmc_module
 from metarl.modules.error import make_error_module
 from metarl.modules.latent_window import LatentAdaptationConfig
-from metarl.modules.meta_rl import DirectConfig
+from metarl.modules.meta_rl import DirectPaperConfig
 from metarl.modules.rise import RISEConfig, rise_state
 from metarl.training.cgan import ensure_cgan
 
 SPINE_RISE = RISEConfig(k=300.0, beta=50.0, alpha=10.0, lambda0=[10.0, 10.0, 10.0], lambda1=[1.0, 1.0, 1.0])  # measured to track (the paper gives no spine gains)
 
 
-def spine_direct() -> DirectConfig:
+def spine_direct() -> DirectPaperConfig:
     """The direct approach's critic and adaptor scaled to the spine (torques ~100 N m, errors ~0.01 rad;
     eta_w 1e4 and the projection |z_j| <= 4 measured on the F_FE task: unbounded, eta_w 3e4 and 1e5 drove z
     out of the generator's range after the load and the spine fell)."""
-    return DirectConfig(input_scale=[0.02, 0.2, 0.5, 2.0, 100.0], q=[20.0], r=[0.002], eta_w=1e4, z_bound=4.0)
+    return DirectPaperConfig(input_scale=[0.02, 0.2, 0.5, 2.0, 100.0], q=[20.0], r=[0.002], eta_w=1e4, z_bound=4.0)
 
 
 @dataclass
-class SpineControllerConfig:
+class SpineGainsConfig:
     """Gains of the spine's controllers (torques on the 3 virtual DoF; CMC turns them into activations)."""
 
     rise: RISEConfig = field(default_factory=lambda: dataclasses.replace(SPINE_RISE))
@@ -51,7 +51,7 @@ class SpineControllerConfig:
     """the latent the CGAN controllers start from (l_z values; None = 0, the prior's mean)"""
     direct: LatentAdaptationConfig = field(default_factory=LatentAdaptationConfig)
     """the direct controller's windowed latent adaptation (the manipulator's law and modules, metarl.modules.latent_window)"""
-    direct_paper: DirectConfig = field(default_factory=spine_direct)
+    direct_paper: DirectPaperConfig = field(default_factory=spine_direct)
     """critic, reward and adaptor of the paper's direct (Meta-RL) approach on the spine (eq4.10-eq4.14)"""
     generator_refresh: int = 10
     """control periods between evaluations of the generator and its Jacobian (first-order hold in z between)"""
@@ -59,7 +59,7 @@ class SpineControllerConfig:
     """the static optimisation"""
 
 
-def spine_gains_with_cgan(gains: SpineControllerConfig, controllers, data_cfg, cgan_cfg, train_cfg, cache_dir, progress: bool = True) -> SpineControllerConfig:
+def spine_gains_with_cgan(gains: SpineGainsConfig, controllers, data_cfg, cgan_cfg, train_cfg, cache_dir, progress: bool = True) -> SpineGainsConfig:
     """``gains`` with a CGAN checkpoint if a controller needs one: the given one, or the spine CGAN of
     these data, network and training settings (the data set and the CGAN generated, trained and cached
     in ``cache_dir`` if absent)."""
@@ -69,12 +69,12 @@ def spine_gains_with_cgan(gains: SpineControllerConfig, controllers, data_cfg, c
     return dataclasses.replace(gains, cgan_checkpoint=str(ensure_cgan(data_cfg, cgan_cfg, train_cfg, cache_dir, progress, data=data)))
 
 
-def make_spine_loop(env_cfg: SpineEnvConfig, controller: str = "rise", gains: SpineControllerConfig | None = None) -> tuple[TransformedEnv, TensorDictSequential]:
+def make_spine_loop(env_cfg: SpineEnvConfig, controller: str = "rise", gains: SpineGainsConfig | None = None) -> tuple[TransformedEnv, TensorDictSequential]:
     """The spine env with InitTracker and the carried state's primer, and the policy of ``controller``
     (a registered controller with ``spine=True``; metarl.loop.controllers): error -> its modules ->
     RISE -> its modules after RISE -> CMC. rise = error -> RISE -> CMC; cgan_z0 = error -> CGAN policy
     (z = gains.z_init) -> RISE -> CMC; direct_paper and direct as on the manipulator."""
-    gains = gains or SpineControllerConfig()
+    gains = gains or SpineGainsConfig()
     spec = registered(controller, spine=True)
     rise = gains.rise
     if len(rise.lambda0) != 3 or len(rise.lambda1) != 3:

@@ -83,7 +83,7 @@ class AdaptorConstants(NamedTuple):
 
 
 @dataclass
-class DirectConfig:
+class DirectPaperConfig:
     """Critic, reward and adaptor of the direct (Meta-RL) approach."""
 
     critic_hidden: int = 32
@@ -190,7 +190,7 @@ class LatentFromAdaptor(nn.Module):
 class CriticUpdate(nn.Module):
     """Reward, critic features, continuous TD error and the concurrent-learning step of v (eq4.10)."""
 
-    def __init__(self, cfg: DirectConfig, n_dof: int, dt: float):
+    def __init__(self, cfg: DirectPaperConfig, n_dof: int, dt: float):
         super().__init__()
         self.cfg, self.dt = cfg, dt
         scale = torch.tensor([cfg.input_scale[i] for i in range(5) for _ in range(n_dof)], dtype=torch.float64)
@@ -248,7 +248,7 @@ class CriticUpdate(nn.Module):
 class AdaptorUpdate(nn.Module):
     """v^T Lambda_j (eq4.13), the adaptor weights' law (eq4.12) and the integral of eq4.14."""
 
-    def __init__(self, critic: Critic, cfg: DirectConfig, dt: float):
+    def __init__(self, critic: Critic, cfg: DirectPaperConfig, dt: float):
         super().__init__()
         self.critic, self.eta_w, self.dt = critic, cfg.eta_w, dt
 
@@ -275,7 +275,7 @@ class ProbingNoise(nn.Module):
         return u + self.std * torch.randn(u.shape, generator=self.rng, dtype=u.dtype)
 
 
-def make_direct_modules(cfg: DirectConfig, z_init: torch.Tensor, n_dof: int, dt: float) -> tuple[TensorModule, list[TensorModule]]:
+def make_direct_paper_modules(cfg: DirectPaperConfig, z_init: torch.Tensor, n_dof: int, dt: float) -> tuple[TensorModule, list[TensorModule]]:
     """(the module computing z before the CGAN policy, the modules after RISE; with ``probe_std`` the
     probing noise comes first after RISE, so that the critic and the plant see the same u)."""
     if not (math.isfinite(dt) and dt > 0):
@@ -304,7 +304,7 @@ def make_direct_modules(cfg: DirectConfig, z_init: torch.Tensor, n_dof: int, dt:
     return latent, [*probe, critic_module, adaptor]
 
 
-def direct_state(cfg: DirectConfig, n_dof: int, latent_dim: int, batch: int) -> dict:
+def direct_paper_state(cfg: DirectPaperConfig, n_dof: int, latent_dim: int, batch: int) -> dict:
     """Carried state of the direct approach, key -> (spec, initial value): everything starts at 0."""
     f64, lc = torch.float64, cfg.critic_hidden
     shapes = {

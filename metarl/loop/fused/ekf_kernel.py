@@ -1,18 +1,14 @@
-"""The EKF identifier's step compiled per plant (numba): :class:`metarl.modules.ekf.EKFIdentifier`'s
-prediction (the plant's step at the estimate and at every forward-difference perturbation, through
-the plant's ``compiled_accel``), covariance propagation and correction by the measured positions;
-for a plant with an analytic Jacobian (``compiled_accel_jacobian`` and ``compiled_kernel_params_jacobian``)
-:func:`ekf_steps_analytic` takes F = ds'/ds from it in one model evaluation instead of 1 + S.
-
-The same equations, in the same order, as the torch module; the plant constants of the perturbed
-parameter estimates come from the plant's torch ``kernel_params`` (one batched call per step, so
-any plant with a ``compiled_accel`` works). The arithmetic differs in summation order only.
+"""The EKF identifier's step per plant (numba), for the fused indirect loop (:mod:`metarl.loop.fused.indirect_kernel`):
+:class:`metarl.modules.ekf.EKFIdentifier`'s prediction (the plant's step at the estimate through its ``compiled_accel``),
+F = ds'/ds from the plant's analytic Jacobian (``compiled_accel_jacobian`` and ``compiled_kernel_params_jacobian``) in one
+model evaluation, covariance propagation and correction by the measured positions: the same equations, in the same
+order, as the torch module (the arithmetic differs in summation order only).
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 from metarl.envs.compiled_step import _coulomb
 
@@ -158,37 +154,6 @@ def _filter_plant(predicted, m, cov, y, s_pred_model, F, Q, fading, meas_var, n,
 
 
 @njit(cache=True)
-def ekf_steps(y, predict, mean, cov, u, h, pp, n, P, osc, dt, Q, meas_var, fading, theta_min, theta_max, friction, accel, new_mean, new_cov):
-    """One EKF step of every plant (B plants): prediction by forward differences (steps h (B, S); ``pp``
-    (B, 1 + P, K): the plant constants at the estimate, then at each perturbed parameter ratio), skipped
-    where ``predict`` is False (a plant's first step), then the correction by y = q. Writes the new
-    mean (ratios clamped to [theta_min, theta_max]) and the symmetrised covariance; a plant whose
-    correction is not defined (:func:`_correct`) keeps its estimate."""
-    B, S = mean.shape
-    out0, out, tau, qdd = np.empty(S), np.empty(S), np.empty(n), np.empty(n)
-    s, F, FP = np.empty(S), np.empty((S, S)), np.empty((S, S))
-    s_pred, P_pred = np.empty(S), np.empty((S, S))
-    nz, nnz, L, Kt = np.empty((S, S), np.int64), np.empty(S, np.int64), np.empty((n, n)), np.empty((n, S))
-    qd_sign = np.empty(n)
-    for p in range(B):
-        m = mean[p]
-        for j in range(n):
-            qd_sign[j] = m[n + j]
-        if predict[p]:
-            ekf_model_step(m, u[p], pp[p, 0], qd_sign, n, P, osc, dt, friction, accel, out0, tau, qdd)
-            for k in range(S):
-                for i in range(S):
-                    s[i] = m[i]
-                s[k] = m[k] + h[p, k]
-                row = 1 + k - 2 * n if 2 * n <= k < 2 * n + P else 0  # a ratio perturbed: its own plant constants
-                ekf_model_step(s, u[p], pp[p, row], qd_sign, n, P, osc, dt, friction, accel, out, tau, qdd)
-                for i in range(S):
-                    F[i, k] = (out[i] - out0[i]) / h[p, k]
-        _filter_plant(bool(predict[p]), m, cov[p], y[p], out0, F, Q, fading, meas_var, n, P, theta_min, theta_max, new_mean[p], new_cov[p],
-                      s_pred, P_pred, FP, nz, nnz, L, Kt)
-
-
-@njit(cache=True)
 def ekf_jacobian(m, u, pp, theta, nominal, idx, n, P, osc, dt, friction, accel_jacobian, params_jacobian, F, tau, qdd, jac, dpp, G):
     """F = ds'/ds of :func:`ekf_model_step` at the state ``m`` analytically, from the plant's
     ``compiled_accel_jacobian`` (d q_ddot / d [q, q_dot, tau, pp]) and ``compiled_kernel_params_jacobian``
@@ -244,46 +209,3 @@ def ekf_jacobian(m, u, pp, theta, nominal, idx, n, P, osc, dt, friction, accel_j
             dj, dd = d0 + j, d0 + n + j
             F[dd, dj], F[dd, dd], F[dd, wi] = -dt * w2, 1.0, -dt * m[dj]
             F[dj, dj], F[dj, dd], F[dj, wi] = 1.0 - dt * dt * w2, dt, -dt * dt * m[dj]
-
-
-@njit(cache=True)
-def _ekf_analytic_plants(lo, hi, y, predict, mean, cov, u, pp, theta, nominal, idx, n, P, osc, dt, Q, meas_var, fading, theta_min, theta_max, friction,
-                         accel, accel_jacobian, params_jacobian, new_mean, new_cov):
-    """Plants lo .. hi - 1 of :func:`ekf_steps_analytic`, with their own scratch."""
-    S = mean.shape[1]
-    K = pp.shape[1]
-    out0, tau, qdd, qd_sign = np.empty(S), np.empty(n), np.empty(n), np.empty(n)
-    F, FP, G = np.empty((S, S)), np.empty((S, S)), np.empty((n, K))
-    jac, dpp = np.empty(n * (3 * n + K)), np.empty(K * theta.shape[1])
-    s_pred, P_pred = np.empty(S), np.empty((S, S))
-    nz, nnz, L, Kt = np.empty((S, S), np.int64), np.empty(S, np.int64), np.empty((n, n)), np.empty((n, S))
-    for p in range(lo, hi):
-        m = mean[p]
-        for j in range(n):
-            qd_sign[j] = m[n + j]
-        if predict[p]:
-            ekf_model_step(m, u[p], pp[p], qd_sign, n, P, osc, dt, friction, accel, out0, tau, qdd)
-            ekf_jacobian(m, u[p], pp[p], theta[p], nominal[p], idx, n, P, osc, dt, friction, accel_jacobian, params_jacobian, F, tau, qdd, jac, dpp, G)
-        _filter_plant(bool(predict[p]), m, cov[p], y[p], out0, F, Q, fading, meas_var, n, P, theta_min, theta_max, new_mean[p], new_cov[p],
-                      s_pred, P_pred, FP, nz, nnz, L, Kt)
-
-
-@njit(cache=True)
-def ekf_steps_analytic(y, predict, mean, cov, u, pp, theta, nominal, idx, n, P, osc, dt, Q, meas_var, fading, theta_min, theta_max, friction, accel,
-                       accel_jacobian, params_jacobian, new_mean, new_cov):
-    """:func:`ekf_steps` with the Jacobian of :func:`ekf_jacobian` in place of forward differences: ``pp`` (B, K)
-    the plant constants at the estimate, ``theta`` (B, T) its full parameter rows, ``nominal`` (B, T)."""
-    _ekf_analytic_plants(0, mean.shape[0], y, predict, mean, cov, u, pp, theta, nominal, idx, n, P, osc, dt, Q, meas_var, fading, theta_min, theta_max,
-                         friction, accel, accel_jacobian, params_jacobian, new_mean, new_cov)
-
-
-@njit(cache=True, parallel=True)
-def ekf_steps_analytic_threads(y, predict, mean, cov, u, pp, theta, nominal, idx, n, P, osc, dt, Q, meas_var, fading, theta_min, theta_max, friction,
-                               accel, accel_jacobian, params_jacobian, chunks, new_mean, new_cov):
-    """:func:`ekf_steps_analytic` with the plants split into ``chunks`` runs of consecutive plants, one per thread
-    (each plant's arithmetic the same whatever the split). A parallel region costs milliseconds when the cores are
-    busy: for many plants only."""
-    B = mean.shape[0]
-    for c in prange(chunks):
-        _ekf_analytic_plants(c * B // chunks, (c + 1) * B // chunks, y, predict, mean, cov, u, pp, theta, nominal, idx, n, P, osc, dt, Q, meas_var, fading,
-                             theta_min, theta_max, friction, accel, accel_jacobian, params_jacobian, new_mean, new_cov)

@@ -23,12 +23,13 @@ from torch import nn
 from metarl import keys
 from metarl.envs import TrackingEnv
 from metarl.envs.compiled_step import friction_constants
-from metarl.loop.fused.compiled import CompiledCGAN
+from metarl.loop.fused.generator import CompiledCGAN
 from metarl.loop.fused.generator_kernel import PackedGenerator
 from metarl.loop.fused.indirect_kernel import AdaptorNet, EKFConstants, IndirectState, indirect_steps, indirect_steps_serial
 from metarl.loop.fused.latent_loop import FusedLatentLoop
 from metarl.loop.fused.slotine_li_loop import FusedSlotineLiLoop
-from metarl.loop.fused.loop import (SLOTINE_LI_CONTROLLERS, ControllerConstants, FusedDirectLoop, LogColumn, chain_modules, fused_unsupported, generator_record,
+from metarl.loop.fused.loop import (SLOTINE_LI_CONTROLLERS, ControllerConstants, FusedDirectPaperLoop, FusedLoop, LogColumn, chain_modules, fused_unsupported,
+                                   generator_record,
                                    label_for, log_layout, plant_tables, with_true_positions)
 from metarl.loop.rollout import LOG_KEYS
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy
@@ -78,7 +79,7 @@ def adaptor_net(adaptor: LatentAdaptor, x_coeffs: torch.Tensor, omega: torch.Ten
             pack_mlp(adaptor.net))
 
 
-class FusedIndirectLoop(FusedDirectLoop):
+class FusedIndirectLoop(FusedLoop):
     """The indirect controller (``policy_chain("indirect", env, cfg)``) and ``env`` as one compiled loop."""
 
     def __init__(self, env: TrackingEnv, cfg, controller: str = "indirect"):
@@ -87,7 +88,7 @@ class FusedIndirectLoop(FusedDirectLoop):
         self.env = env
         self.error, self.rise, self.ekf = found[FilteredError], found[RISE], found[EKFIdentifier]
         self.adaptor, self.policy = found[LatentAdaptor], found[AdaptiveCGANPolicy]
-        self.cgan = CompiledCGAN.of(self.policy.cgan)  # the refreshes' generator, compiled for a few plants as under engine="compiled"
+        self.cgan = CompiledCGAN.of(self.policy.cgan)  # the refreshes' generator: the compiled pass for a few plants
 
     def run(self, log_keys=LOG_KEYS, progress: bool = True, desc: str = "closed loop (fused)", partial_log_path: str | os.PathLike | None = None,
             log_every: int = 1, on_chunk=None, chunk: int = 1000) -> TensorDict:
@@ -118,7 +119,7 @@ class FusedIndirectLoop(FusedDirectLoop):
         return self._run_whole_chunks(kernel, layout, io, q, qd, status, log_keys, desc, progress, partial_log_path, log_every, on_chunk, chunk)
 
 
-def fused_loop(env: TrackingEnv, cfg, controller: str) -> FusedDirectLoop:
+def fused_loop(env: TrackingEnv, cfg, controller: str) -> FusedLoop:
     """The fused closed loop of ``controller`` (one of FUSED_CONTROLLERS) on ``env``."""
     own = {"indirect": FusedIndirectLoop, "direct": FusedLatentLoop, **dict.fromkeys(SLOTINE_LI_CONTROLLERS, FusedSlotineLiLoop)}
-    return own[controller](env, cfg, controller) if controller in own else FusedDirectLoop(env, cfg, controller)
+    return own[controller](env, cfg, controller) if controller in own else FusedDirectPaperLoop(env, cfg, controller)

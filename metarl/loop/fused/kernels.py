@@ -1,6 +1,6 @@
 """The direct approach's closed loop compiled (numba): one pass per plant.
 
-:func:`direct_steps` runs control steps k0 .. k1 - 1 of a batch of plants (each plant's own compiled
+:func:`direct_paper_steps` runs control steps k0 .. k1 - 1 of a batch of plants (each plant's own compiled
 dynamics, ``EulerLagrangePlant.compiled_accel``) under the direct Meta-RL controller or RISE alone: the same per-step equations, in the same order, as the module chain
 ``error -> LatentFromAdaptor -> AdaptiveCGANPolicy -> RISE -> CriticUpdate -> AdaptorUpdate`` on
 the torch backend (metarl/loop/controllers.py, metarl/envs/backends.py), with the per-plant helpers
@@ -9,8 +9,8 @@ in turn (``prange``: the batch is split over the cores) with its state in cache.
 generator output Gen(z_k), dGen/dz(z_k) is refreshed either inside the kernel, with the compiled
 generator (:mod:`metarl.loop.fused.generator_kernel`; for a few plants, where the torch generator's
 dispatch would cost more than the steps), or by the driver between calls (:mod:`metarl.loop.fused.loop`).
-The arguments are named records: :class:`PlantTables`, :class:`ControlGains`, :class:`DirectState`.
-The control law of one plant and step is :func:`direct_control`; :func:`control_step` applies it to
+The arguments are named records: :class:`PlantTables`, :class:`ControlGains`, :class:`DirectPaperState`.
+The control law of one plant and step is :func:`direct_paper_control`; :func:`control_step` applies it to
 a batch whose plant is stepped elsewhere (the spine in MuJoCo, :mod:`metarl.loop.fused.spine`).
 """
 
@@ -72,7 +72,7 @@ class SharedReference(NamedTuple):
 
 
 class ControlGains(NamedTuple):
-    """The controller's constants in :func:`direct_control`'s terms (metarl.loop.fused.loop.ControllerConstants builds them)."""
+    """The controller's constants in :func:`direct_paper_control`'s terms (metarl.loop.fused.loop.ControllerConstants builds them)."""
 
     l0: np.ndarray
     """the filtered error's lambda0 (n,)"""
@@ -142,7 +142,7 @@ class ControlGains(NamedTuple):
     """the feedforward is the caller's table (the oracle's inverse dynamics)"""
 
 
-class DirectState(NamedTuple):
+class DirectPaperState(NamedTuple):
     """The carried state of the compiled direct controller (per plant, leading axis B)."""
 
     nu: np.ndarray
@@ -418,7 +418,7 @@ def advance_plant(k, plant, qp, qdp, act, finite, pre_p, post_p, law, eps, ratio
 
 
 @njit(cache=True, fastmath=FAST, inline="always")
-def direct_control(k, dt, q, qd, xd, xdd, phi, gains, state, scratch, act, log, r, ext_ff, kb_now):
+def direct_paper_control(k, dt, q, qd, xd, xdd, phi, gains, state, scratch, act, log, r, ext_ff, kb_now):
     """One control step of one plant (the module chain's order): the filtered error (eq18), z (eq4.14),
     the held generator output (eq16), RISE (eq17) into ``act``; with ``adaptive``, the critic, TD and
     replay (eq4.81, eq3.19, eq3.20, eq4.10, eq4.11) and the adaptor (eq4.12, eq4.13); ``has_ff`` =
@@ -481,21 +481,21 @@ def direct_control(k, dt, q, qd, xd, xdd, phi, gains, state, scratch, act, log, 
 
 @njit(cache=True)
 def control_scratch(n, lz, lc, nc):
-    """The scratch arrays of :func:`direct_control`."""
+    """The scratch arrays of :func:`direct_paper_control`."""
     return (np.empty(n), np.empty(lz), np.empty(n), np.empty(n), np.empty((n, nc)), np.empty((n, lz)), np.empty(5 * n), np.empty(lc),
             np.empty(lc), np.empty(n), np.empty(lz), np.empty((lc, lc)), np.empty(lc), np.empty(lc), np.empty(lc))
 
 
 @njit(cache=True, inline="always")
 def plant_gains(ctl, p):
-    """The constants of :func:`direct_control` for plant p (its z(0))."""
+    """The constants of :func:`direct_paper_control` for plant p (its z(0))."""
     return (ctl.l0, ctl.l1, ctl.z_init[p], ctl.eq414, ctl.bound, ctl.kp, ctl.ki, ctl.kb, ctl.zero_u0, ctl.gamma_t, ctl.q_w, ctl.r_w, ctl.gamma,
             ctl.eta_v, ctl.p_size, ctl.rec_every, ctl.mon_every, ctl.residual, ctl.cols, ctl.eta_w, ctl.has_ff, ctl.adaptive)
 
 
 @njit(cache=True, inline="always")
 def plant_state(st, p):
-    """The carried state of :func:`direct_control` for plant p (views)."""
+    """The carried state of :func:`direct_paper_control` for plant p (views)."""
     return (st.nu[p], st.u0[p], st.v[p], st.a_prev[p], st.b[p], st.M[p], st.w[p], st.integral[p], st.e0[p], st.c_hold[p], st.j_hold[p],
             st.z_hold[p], st.ra[p], st.rg[p], st.rad[p], st.rr[p], st.lam[p], st.count[p])
 
@@ -548,7 +548,7 @@ def nn_update(ctl, feats, e, W, dt):
 
 @njit(cache=True, fastmath=FAST)
 def plant_steps(p, k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, io, ff_table, phis, log, status):
-    """Steps k0 .. k1 - 1 of plant ``p`` (see :func:`direct_steps`; ``phis`` (k1 - k0, n_c) the TFS kernel at those steps;
+    """Steps k0 .. k1 - 1 of plant ``p`` (see :func:`direct_paper_steps`; ``phis`` (k1 - k0, n_c) the TFS kernel at those steps;
     ``ff_table`` (B, L, n) the feedforward of rows k - log_start under ``table_ff``)."""
     n = q.shape[1]
     lz, lc, nc = st.w.shape[1], st.v.shape[1], st.c_hold.shape[2]
@@ -563,7 +563,7 @@ def plant_steps(p, k0, k1, log_start, plant, accel, ctl, gen, label, refresh_eve
     act, applied, xd, xdd, xddd, d, phi = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.zeros(n), np.empty(nc)
     tau, qdd = np.empty(n), np.empty(n)
     nn, ext = ctl.nn_features, ctl.nn_features or ctl.table_ff
-    e_s, ff_s = scratch[0], scratch[2]  # the step's filtered error and feedforward (direct_control's scratch)
+    e_s, ff_s = scratch[0], scratch[2]  # the step's filtered error and feedforward (direct_paper_control's scratch)
     Wp, betap = st.W[p], st.beta[p]
     s_in, feats = np.empty(ctl.nn_v.shape[0]), np.empty(ctl.nn_v.shape[1] + 1)
     for k in range(k0, k1):
@@ -581,7 +581,7 @@ def plant_steps(p, k0, k1, log_start, plant, accel, ctl, gen, label, refresh_eve
             for j in range(n):
                 ff_s[j] = ff_table[p, r, j]
         kb_now = plant.dt * betap[0] if ctl.beta_rate > 0 else ctl.kb
-        finite = direct_control(k, plant.dt, qs, qds, xd, xdd, phi, gains, state, scratch, act, logp, r, ext, kb_now)
+        finite = direct_paper_control(k, plant.dt, qs, qds, xd, xdd, phi, gains, state, scratch, act, logp, r, ext, kb_now)
         if nn:
             nn_update(ctl, feats, e_s, Wp, plant.dt)
         if ctl.beta_rate > 0:  # beta_hat_dot = gamma_beta |e|_1, after RISE used beta_hat(t)
@@ -609,25 +609,25 @@ def step_phis(k0, k1, dt, omega, n_u, nc):
 
 
 @njit(cache=True, parallel=True)
-def direct_steps(k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, io, ff_table, log, status):
+def direct_paper_steps(k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, io, ff_table, log, status):
     """Steps k0 .. k1 - 1 of every plant (its tables ``plant``, a :class:`PlantTables`, and compiled dynamics
     ``accel``, :func:`plant_step`) under the direct controller (``ctl``, a :class:`ControlGains`: ``has_ff``,
-    ``adaptive``) or RISE alone (neither), in place on q, q_dot and the carried state ``st`` (a :class:`DirectState`), the
+    ``adaptive``) or RISE alone (neither), in place on q, q_dot and the carried state ``st`` (a :class:`DirectPaperState`), the
     sensor and the actuator between them (``io``, a metarl.loop.fused.instruments.Instruments, its state in place too);
     row k - log_start of ``log`` (B, L, W) gets step k's entry. With ``refresh_every`` > 0 the held generator
     output is refreshed here at every multiple of it (the generator ``gen``, a PackedGenerator, on [z_k,
     ``label``]); with 0 it is the caller's (k0 .. k1 - 1 then lie between two refreshes). A plant whose
     state leaves the box (or turns non-finite) stops with ``status[p]`` = (its step, 1 if the action was not
     finite else 2); 0 in ``status[p, 1]`` = running. The plants are split over the cores
-    (:func:`direct_steps_serial`: one core)."""
+    (:func:`direct_paper_steps_serial`: one core)."""
     phis = step_phis(k0, k1, plant.dt, ctl.omega, ctl.n_u, st.c_hold.shape[2])
     for p in prange(q.shape[0]):
         plant_steps(p, k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, io, ff_table, phis, log, status)
 
 
 @njit(cache=True)
-def direct_steps_serial(k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, io, ff_table, log, status):
-    """:func:`direct_steps` on one core, for one plant: a parallel region's launch with a cfunc argument costs more than the steps."""
+def direct_paper_steps_serial(k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, io, ff_table, log, status):
+    """:func:`direct_paper_steps` on one core, for one plant: a parallel region's launch with a cfunc argument costs more than the steps."""
     phis = step_phis(k0, k1, plant.dt, ctl.omega, ctl.n_u, st.c_hold.shape[2])
     for p in range(q.shape[0]):
         plant_steps(p, k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, io, ff_table, phis, log, status)
@@ -647,6 +647,6 @@ def control_step(k, dt, obs, ref, ctl, st, act, log, r):
     bad = -1
     for p in range(B):
         q, qd = obs[p, :n].copy(), obs[p, n : 2 * n].copy()
-        if not direct_control(k, dt, q, qd, xd, xdd, phi, plant_gains(ctl, p), plant_state(st, p), scratch, act[p], log[p], r, False, ctl.kb) and bad < 0:
+        if not direct_paper_control(k, dt, q, qd, xd, xdd, phi, plant_gains(ctl, p), plant_state(st, p), scratch, act[p], log[p], r, False, ctl.kb) and bad < 0:
             bad = p
     return bad

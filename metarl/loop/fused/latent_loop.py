@@ -2,7 +2,7 @@
 
 :class:`FusedLatentLoop` runs the module chain of ``policy_chain("direct", ...)`` (the latent source, the held CGAN
 feedforward, RISE and :class:`~metarl.modules.latent_window.WindowedLatentUpdate`) with every control step compiled:
-within a block z is constant, so :func:`metarl.loop.fused.kernels.direct_steps` runs the block's steps with the held
+within a block z is constant, so :func:`metarl.loop.fused.kernels.direct_paper_steps` runs the block's steps with the held
 Gen(z) (its first-order hold between a z's change and the next refresh, as the chain's), and at the block's end the
 module's own :meth:`~metarl.modules.latent_window.WindowedLatentUpdate.close_block` takes the block's projections,
 summed here from the kernel's log, and steps z in torch. The generator is refreshed (in torch, for the whole batch, as
@@ -21,10 +21,10 @@ from tensordict import TensorDict
 from metarl import keys
 from metarl.envs import TrackingEnv
 from metarl.fourier import tfs_kernel
-from metarl.loop.fused.compiled import CompiledCGAN
+from metarl.loop.fused.generator import CompiledCGAN
 from metarl.loop.fused.instruments import noise_draws
-from metarl.loop.fused.kernels import direct_steps, direct_steps_serial
-from metarl.loop.fused.loop import (NO_GENERATOR, ControllerConstants, FusedDirectLoop, LogColumn, chain_modules, fused_unsupported, label_for, log_columns,
+from metarl.loop.fused.kernels import direct_paper_steps, direct_paper_steps_serial
+from metarl.loop.fused.loop import (NO_GENERATOR, ControllerConstants, FusedLoop, LogColumn, chain_modules, fused_unsupported, label_for, log_columns,
                                    log_layout, plant_tables, with_true_positions)
 from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy
@@ -39,7 +39,7 @@ BLOCK_STATE = (ACC, ACC_COST, keys.ADAPT_LAMBDA_MIN, keys.ADAPT_RESIDUAL, keys.A
 """the carried state WindowedLatentUpdate.close_block takes and returns after z-hat and the dither, in its order"""
 
 
-class FusedLatentLoop(FusedDirectLoop):
+class FusedLatentLoop(FusedLoop):
     """The windowed latent controller (``policy_chain("direct", env, cfg)``) and ``env`` as one compiled loop."""
 
     def __init__(self, env: TrackingEnv, cfg, controller: str = "direct"):
@@ -48,8 +48,8 @@ class FusedLatentLoop(FusedDirectLoop):
         self.env = env
         self.error, self.rise = found[FilteredError], found[RISE]
         self.source, self.policy, self.update = found[LatentSource], found[AdaptiveCGANPolicy], found[WindowedLatentUpdate]
-        self.cgan = CompiledCGAN.of(self.policy.cgan)  # the refreshes' generator, compiled for a few plants as under engine="compiled"
-        self.update.cgan = self.cgan  # and the update's, as compile_generator makes it in the chain
+        self.cgan = CompiledCGAN.of(self.policy.cgan)  # the refreshes' generator: the compiled pass for a few plants
+        self.update.cgan = self.cgan  # and the update's
 
     def run(self, log_keys=LOG_KEYS, progress: bool = True, desc: str = "closed loop (fused)", partial_log_path: str | os.PathLike | None = None,
             log_every: int = 1, on_chunk=None, chunk: int = 1000) -> TensorDict:
@@ -74,7 +74,7 @@ class FusedLatentLoop(FusedDirectLoop):
         col = {key: sum(w for _, w in layout[:i]) for i, (key, _) in enumerate(layout)}
         wanted = [key for key in log_keys if any(key == k for k, _ in layout) and key not in NOT_LOGGED]
         record = ChunkedLog(wanted, log_every, chunk, on_chunk)
-        steps = direct_steps if B > 1 else direct_steps_serial  # one plant: no parallel region to launch
+        steps = direct_paper_steps if B > 1 else direct_paper_steps_serial  # one plant: no parallel region to launch
         no_table, label = np.zeros((B, 0, n)), np.zeros((B, 1), np.float32)
         ends = torch.ones(B, 1, dtype=torch.bool)
         k = 0

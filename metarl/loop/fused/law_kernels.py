@@ -1,11 +1,8 @@
-"""The direct approach's laws compiled (numba), per plant: the compiled form of the torch modules
-:class:`~metarl.modules.meta_rl.LatentFromAdaptor`, :class:`~metarl.modules.meta_rl.CriticUpdate`,
+"""The direct approach's laws per plant (numba), for the fused closed loop (:mod:`metarl.loop.fused.kernels`): the
+compiled counterparts of :class:`~metarl.modules.meta_rl.LatentFromAdaptor`, :class:`~metarl.modules.meta_rl.CriticUpdate`,
 :class:`~metarl.modules.meta_rl.AdaptorUpdate` and the held output of
-:class:`~metarl.modules.cgan_policy.AdaptiveCGANPolicy`.
-
-The per-plant helpers (``*_plant``) are shared by the fused closed loop (:mod:`metarl.loop.fused.kernels`)
-and by the batch functions below, which the compiled modules of :mod:`metarl.loop.fused.compiled` call:
-one pass per plant in float64, the equations' order of operations, each tested against its torch module.
+:class:`~metarl.modules.cgan_policy.AdaptiveCGANPolicy`: one pass per plant in float64, the equations' order of
+operations (the fused loop is tested equal to the module chain).
 """
 
 from __future__ import annotations
@@ -155,58 +152,3 @@ def latent_plant(z_init, e, init, w, integral, e0, eq414, bound, z, integral_out
         c = min(max(s, -bound), bound)
         integral_out[j] = integral[j] + (s - c) if (eq414 and c != s) else integral[j]  # re-anchored only when clipped
         z[j] = c
-
-
-# --- batches of plants: the compiled modules' bodies ------------------------------------------------------
-
-
-@njit(cache=True)
-def critic_step(x, x_dot, x_d, x_d_dot, u, is_init, v, a_prev, b, M, gamma_t, q, r, gamma, eta_v, dt):
-    """Features a = tanh(Gamma [X; u]) (eq4.81), reward exp(-J) (eq3.19, eq3.192), the continuous TD
-    error (eq3.20) with a_dot by a backward difference, V-hat = v^T a, and the concurrent-learning
-    step v + dt eta_v (a(t - dt) delta + b + M v) (eq4.10). Returns (value, reward, delta, a, next_v)."""
-    B, n = x.shape
-    lc = v.shape[1]
-    value, reward, delta = np.empty((B, 1)), np.empty((B, 1)), np.empty((B, 1))
-    a_out, next_v = np.empty((B, lc)), np.empty((B, lc))
-    X = np.empty(5 * n)
-    for p in range(B):
-        rew = critic_features_plant(x[p], x_dot[p], x_d[p], x_d_dot[p], u[p], gamma_t, q, r, X, a_out[p])
-        val, td = critic_td_plant(a_out[p], a_prev[p], is_init[p, 0], v[p], b[p], M[p], rew, gamma, eta_v, dt, next_v[p])
-        value[p, 0], reward[p, 0], delta[p, 0] = val, rew, td
-    return value, reward, delta, a_out, next_v
-
-
-@njit(cache=True)
-def adaptor_step(a, v, du_dz, e, w, integral, action_columns, eta_w, dt):
-    """v^T Lambda_j (eq4.13), w_j + dt v^T Lambda_j e (eq4.12) and the integral of eq4.14 for a batch.
-    Returns (v_lambda (B, l_z), next_w (B, l_z, n), next_integral (B, l_z))."""
-    B, n, lz = du_dz.shape
-    v_lambda, next_w, next_int = np.empty((B, lz)), np.empty((B, lz, n)), np.empty((B, lz))
-    dV = np.empty(n)
-    for p in range(B):
-        adaptor_plant(a[p], v[p], du_dz[p], e[p], w[p], integral[p], action_columns, eta_w, dt, dV, v_lambda[p], next_w[p], next_int[p])
-    return v_lambda, next_w, next_int
-
-
-@njit(cache=True)
-def held_generator_output(t, omega, c_hold, j_hold, z, z_hold, n_u):
-    """Between refreshes, for a batch: C = Gen(z_k) + dGen/dz(z_k) (z - z_k), u = C Phi(t) (eq16) and
-    du/dz = Phi^T dGen/dz(z_k). Returns (C (B, n, 2 n_u + 1), u (B, n), du_dz (B, n, l_z))."""
-    B, n, nc, lz = j_hold.shape
-    C, u, du = np.empty((B, n, nc)), np.empty((B, n)), np.empty((B, n, lz))
-    phi = np.empty(nc)
-    for p in range(B):
-        tfs_phi(t[p, 0], omega[p, 0], n_u, phi)
-        held_plant(phi, c_hold[p], j_hold[p], z[p], z_hold[p], C[p], u[p], du[p])
-    return C, u, du
-
-
-@njit(cache=True)
-def latent_step(z_init, e, is_init, w, integral, e0, eq414, bound):
-    """z from the adaptor state for a batch (see :func:`latent_plant`). Returns (z, integral, e(0))."""
-    B, lz, n = w.shape
-    z, integral_out, e0_out = np.empty((B, lz)), np.empty((B, lz)), np.empty((B, n))
-    for p in range(B):
-        latent_plant(z_init[p], e[p], is_init[p, 0], w[p], integral[p], e0[p], eq414, bound, z[p], integral_out[p], e0_out[p])
-    return z, integral_out, e0_out

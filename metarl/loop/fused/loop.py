@@ -3,12 +3,12 @@
 :func:`metarl.loop.rollout.run_closed_loop` steps the TorchRL module chain of a controller and the
 env once per control period: some 150 small tensor operations and kernel calls per step, whose
 Python overhead is most of a step's cost for a few plants (BENCHMARKS.md).
-:class:`FusedDirectLoop` runs the same closed loop (the direct Meta-RL controller of
+:class:`FusedDirectPaperLoop` runs the same closed loop (the direct Meta-RL controller of
 ``policy_chain("direct_paper", ...)``, or RISE alone, on the analytic model (backend torch or compiled) of any plant with a
 ``compiled_accel``: the manipulator, or a plant of your own) with every control step compiled:
-:func:`metarl.loop.fused.kernels.direct_steps` advances each plant over a chunk of periods. The
+:func:`metarl.loop.fused.kernels.direct_paper_steps` advances each plant over a chunk of periods. The
 generator and its Jacobian are refreshed every ``generator_refresh`` periods: for fewer than
-GENERATOR_BELOW plants inside the kernel (the compiled generator, as CompiledCGAN runs it there), for
+GENERATOR_BELOW plants inside the kernel (the compiled generator, as CompiledCGAN runs it), for
 more here with the torch CGAN, for the whole batch, between kernel calls. The modules are built first (so every
 gain and shape is checked as for the module chain) and their constants are what the kernel
 uses; the log has the module chain's keys and layout and is tested equal to it.
@@ -32,10 +32,11 @@ from metarl.data.steady_state import pad_harmonics
 from metarl.envs import SimulationDiverged, TrackingEnv
 from metarl.envs.compiled_step import friction_constants
 from metarl.loop.controllers import policy_chain
-from metarl.loop.fused.compiled import COMPILED_Z_LAWS, GENERATOR_BELOW, CompiledCGAN, has_analytic_jacobian
+from metarl.loop.fused.engine import choose_engine
+from metarl.loop.fused.generator import GENERATOR_BELOW, CompiledCGAN
 from metarl.loop.fused.generator_kernel import PackedGenerator
 from metarl.loop.fused.instruments import Instruments, instruments, noise_draws
-from metarl.loop.fused.kernels import ControlGains, DirectState, PlantTables, direct_steps, direct_steps_serial, latent_at
+from metarl.loop.fused.kernels import ControlGains, DirectPaperState, PlantTables, direct_paper_steps, direct_paper_steps_serial, latent_at
 from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy, CGANPolicy
 from metarl.modules.error import FilteredError
@@ -44,7 +45,12 @@ from metarl.modules.oracle import InverseDynamicsFeedforward
 from metarl.modules.rise_nn import NNFeedforward
 from metarl.modules.rise import RISE
 
-ENGINES = ("modules", "compiled", "fused", "auto")  # auto: fused where it applies (see fused_unsupported), else the module chain, compiled for a few plants
+COMPILED_Z_LAWS = ("eq4.14", "gradient")  # the latent laws law_kernels.latent_plant implements (a new law runs the module chain)
+
+
+def has_analytic_jacobian(plant) -> bool:
+    """Whether ``plant`` gives the fused EKF its Jacobian analytically (docs/adding_a_plant.md)."""
+    return plant.compiled_accel_jacobian is not None and plant.compiled_kernel_params_jacobian is not None
 
 
 class LogColumn(NamedTuple):
@@ -62,7 +68,7 @@ def log_layout(n: int, lz: int) -> list[LogColumn]:
 
 
 class ControllerConstants:
-    """What the compiled control step (metarl.loop.fused.kernels.direct_control) takes from the built modules:
+    """What the compiled control step (metarl.loop.fused.kernels.direct_paper_control) takes from the built modules:
     ``gains``, a :class:`~metarl.loop.fused.kernels.ControlGains` record, and the sizes (l_z, l_c, n_c, p).
     Without the adaptive modules (RISE alone) the critic and latent parts are placeholders of size 1 that
     the step does not read."""
@@ -104,11 +110,11 @@ class ControllerConstants:
                                          beta_rate=float(rise.cfg.beta_rate), beta_col=beta_col)
         self.beta0 = float(rise.cfg.beta)
 
-    def initial_state(self, batch: int, n: int) -> DirectState:
-        """The carried state, all zeros (as direct_state, rise_state, adaptive_cgan_state and nn_state start; beta-hat at beta)."""
+    def initial_state(self, batch: int, n: int) -> DirectPaperState:
+        """The carried state, all zeros (as direct_paper_state, rise_state, adaptive_cgan_state and nn_state start; beta-hat at beta)."""
         B, lz, lc, nc, p = batch, self.lz, self.lc, self.nc, max(self.p, 1)
         zeros = lambda *s: np.zeros((B, *s))  # noqa: E731
-        return DirectState(nu=zeros(n), u0=zeros(n), v=zeros(lc), a_prev=zeros(lc), b=zeros(lc), M=zeros(lc, lc), lam=zeros(1), count=zeros(1),
+        return DirectPaperState(nu=zeros(n), u0=zeros(n), v=zeros(lc), a_prev=zeros(lc), b=zeros(lc), M=zeros(lc, lc), lam=zeros(1), count=zeros(1),
                            w=zeros(lz, n), integral=zeros(lz), e0=zeros(n), c_hold=zeros(n, nc), j_hold=zeros(n, nc, lz), z_hold=zeros(lz),
                            ra=zeros(p, lc), rg=zeros(p, lc), rad=zeros(p, lc), rr=zeros(p), W=zeros(self.gains.nn_v.shape[1] + 1, n),
                            beta=np.full((B, 1), self.beta0))
@@ -122,7 +128,7 @@ def label_for(cgan, coeffs: torch.Tensor, omega: float, batch: int) -> tuple[tor
     return x_coeffs, torch.full((batch,), omega, dtype=torch.float64)
 
 
-def refresh(cgan, ctl: ControllerConstants, k: int, plant: PlantTables, q: np.ndarray, qd: np.ndarray, state: DirectState, x_coeffs, omega) -> None:
+def refresh(cgan, ctl: ControllerConstants, k: int, plant: PlantTables, q: np.ndarray, qd: np.ndarray, state: DirectPaperState, x_coeffs, omega) -> None:
     """AdaptiveCGANPolicy's refresh at step k: Gen(z_k) and dGen/dz(z_k) at this step's z (of the (q, q_dot) the
     controller sees), held in ``state``."""
     z = latent_at(k, plant, q, qd, ctl.gains, state)
@@ -183,8 +189,8 @@ NO_GENERATOR = PackedGenerator(np.zeros(1, np.float32), np.zeros(1, np.float32),
 FIXED_Z_CONTROLLERS = ("cgan_z0", "cgan_nominal", "cgan_best")  # the CGAN's feedforward at a fixed z
 SLOTINE_LI_CONTROLLERS = ("slotine_li", "slotine_li_composite")  # the regressor laws (metarl.loop.fused.slotine_li_loop)
 FUSED_CONTROLLERS = ("rise", "direct_paper", *FIXED_Z_CONTROLLERS, "baseline", "oracle", "oracle_nod", "nominal_id", "indirect",
-                     "direct", *SLOTINE_LI_CONTROLLERS)  # direct_steps runs RISE
-# alone, the paper's direct controller, a fixed z, the RISE-NN baseline, the oracle and nominal_id (FusedDirectLoop), and the windowed latent law's blocks
+                     "direct", *SLOTINE_LI_CONTROLLERS)  # direct_paper_steps runs RISE
+# alone, the paper's direct controller, a fixed z, the RISE-NN baseline, the oracle and nominal_id (FusedDirectPaperLoop), and the windowed latent law's blocks
 # (metarl.loop.fused.latent_loop); indirect_steps (metarl.loop.fused.indirect_loop) the indirect controller; slotine_li_steps
 # (metarl.loop.fused.slotine_li_loop) the Slotine-Li controllers
 OWN_LOOPS = ("indirect", "direct", *SLOTINE_LI_CONTROLLERS)  # the controllers with a fused loop of their own (metarl.loop.fused.fused_loop)
@@ -196,86 +202,14 @@ def chain_modules(controller: str, env: TrackingEnv, cfg, problems: list[str]) -
     """The modules of ``policy_chain(controller, env, cfg)`` by type (built first: every gain and shape checked as for the
     chain), after refusing the ``problems`` (what the fused loop cannot run) with a clear error."""
     if problems:
-        raise ValueError("engine='fused' cannot run this closed loop: " + "; ".join(problems) + "; use engine='modules'")
+        raise ValueError("engine=fused cannot run this closed loop: " + "; ".join(problems) + "; use engine=modules")
     policy, _ = policy_chain(controller, env, cfg)
     return {type(m.module): m.module for m in policy.module}
 
 
-class FusedDirectLoop:
-    """The controller (``policy_chain(controller, env, cfg)``, one of FUSED_CONTROLLERS but indirect) and ``env`` as one
-    compiled loop; the plant steps by its own ``compiled_accel``."""
-
-    def __init__(self, env: TrackingEnv, cfg, controller: str = "direct_paper"):
-        problems = fused_unsupported(controller, env, cfg)
-        if controller in OWN_LOOPS:
-            problems.append(f"{controller!r} has a fused loop of its own (metarl.loop.fused.fused_loop)")
-        found = chain_modules(controller, env, cfg, problems)
-        self.env, self.adaptive = env, controller == "direct_paper"
-        self.error, self.rise = found[FilteredError], found[RISE]
-        self.latent, self.policy = found.get(LatentFromAdaptor), found.get(AdaptiveCGANPolicy)
-        self.critic, self.adaptor = found.get(CriticUpdate), found.get(AdaptorUpdate)
-        self.fixed = found.get(CGANPolicy)  # a fixed z: its Gen(z) once, held
-        self.nn, self.oracle = found.get(NNFeedforward), found.get(InverseDynamicsFeedforward)  # the baseline's, the oracle's feedforward
-        # the refreshes' generator, compiled for a few plants as under engine="compiled"
-        self.cgan = CompiledCGAN.of(self.policy.cgan) if self.adaptive else None
-
-    def run(self, log_keys=LOG_KEYS, progress: bool = True, desc: str = "closed loop (fused)", partial_log_path: str | os.PathLike | None = None,
-            log_every: int = 1, on_chunk=None, chunk: int = 1000) -> TensorDict:
-        """The episode from a reset; the same contract as :func:`metarl.loop.rollout.run_closed_loop`."""
-        env, dt = self.env, self.env.dt
-        env.reset()
-        B, n, T = env.batch_size[0], env.plant.n_dof, env.n_steps
-        cgan, R = self.cgan, (self.policy.refresh_every if self.adaptive else T + 1)
-        plant = plant_tables(env)
-        fixed = self.fixed
-        ctl = ControllerConstants(self.error, self.rise, self.latent, self.critic, self.adaptor, fixed.cgan if fixed else cgan, B, float(env.reference.omega),
-                                  fixed.z_init.expand(B, -1).numpy() if fixed else None)
-        q, qd = env.backend.q.numpy().copy(), env.backend.qd.numpy().copy()
-        layout = log_layout(n, ctl.lz)
-        if self.nn is not None or self.oracle is not None:
-            if self.nn is not None:  # beta-hat's column
-                layout.append(LogColumn(keys.REG_BETA, 1))
-            ctl.with_external_feedforward(self.nn, self.rise, sum(w for _, w in layout) - 1)
-        state = ctl.initial_state(B, n)
-        if fixed:  # CGANPolicy's Gen(z(0)), held (its Jacobian 0): u_ff = Gen(z(0)) Phi(t) (eq16)
-            x_coeffs, omega = label_for(fixed.cgan, env.reference.coeffs, env.reference.omega, B)
-            with torch.no_grad():
-                state.c_hold[:] = fixed.cgan.generate(fixed.z_init.expand(B, -1), x_coeffs, omega).to(torch.float64).numpy()
-            state.z_hold[:] = ctl.gains.z_init
-        status = np.zeros((B, 2), dtype=np.int64)
-        gen, label, in_kernel = NO_GENERATOR, np.zeros((B, 1), np.float32), False
-        if self.adaptive:
-            x_coeffs, omega = label_for(cgan, env.reference.coeffs, env.reference.omega, B)
-            in_kernel = B < GENERATOR_BELOW  # the compiled generator, as CompiledCGAN chooses: one kernel call per chunk
-            if in_kernel:
-                gen, label = generator_record(cgan, x_coeffs, omega)
-        layout, io = with_true_positions(layout, env)
-        width = sum(w for _, w in layout)
-        logged = ADAPTIVE_KEYS if self.adaptive else FIXED_Z_KEYS if fixed else (keys.FF_U,) if self.nn is not None or self.oracle is not None else ()
-        wanted = [key for key in log_keys if any(key == k for k, _ in layout) and (key in logged or key not in ADAPTIVE_KEYS)]
-        record = ChunkedLog(wanted, log_every, chunk, on_chunk)
-        seen_q, seen_qd = (io.qm, io.vm) if io.sensing else (q, qd)  # what the controller sees (the refreshes' z)
-        args = (plant, env.plant.compiled_accel, ctl.gains, gen, label, R if in_kernel else 0, q, qd, state)
-        steps = direct_steps if B > 1 else direct_steps_serial  # one plant: no parallel region to launch
-        ff_table = np.zeros((B, 0, n))  # the oracle's feedforward, per chunk
-        k = 0
-        with closed_loop_run(B, T, desc, progress, partial_log_path, lambda: record) as bar:
-            while k < T:
-                start, L = k, min(chunk, T - k)
-                buf = np.empty((B, L, width))
-                while k < start + L:
-                    if self.adaptive and not in_kernel and k % R == 0:
-                        refresh(cgan, ctl, k, plant, seen_q, seen_qd, state, x_coeffs, omega)
-                    k1 = start + L if in_kernel else min((k // R + 1) * R, start + L)  # RISE alone: R = T + 1, the chunk
-                    io = noise_draws(env, io, k1 - k)
-                    if self.oracle is not None and k == start:  # the chunk's feedforward (RISE and the oracle: one call per chunk)
-                        ff_table = inverse_dynamics_table(self.oracle, env, plant, start, L)
-                    steps(k, k1, start, *args, io, ff_table, buf, status)
-                    self._stopped(status, buf, start, k, k1, layout, record, q, qd)
-                    bar.update(k1 - k)
-                    k = k1
-                record.add_chunk(log_columns(buf, layout, wanted))
-        return record.result()
+class FusedLoop:
+    """What every fused loop shares: the episode in whole-chunk kernel calls, and the stopped plants held or raised as
+    the env's on_divergence says (as the module chain does). A subclass sets ``self.env`` and defines ``run``."""
 
     def _run_whole_chunks(self, kernel, layout, io, q, qd, status, log_keys, desc, progress, partial_log_path, log_every, on_chunk,
                           chunk) -> TensorDict:
@@ -340,6 +274,84 @@ class FusedDirectLoop:
         raise SimulationDiverged(f"simulation diverged at t = {t:.4f} s: {what} (plants {plants}); state {shown}", t, shown)
 
 
+class FusedDirectPaperLoop(FusedLoop):
+    """direct_paper (``policy_chain(controller, env, cfg)``) and ``env`` as one compiled loop, or one of the controllers its
+    kernel runs as special cases (rise, a fixed z, the RISE-NN baseline, the oracle, nominal_id: FUSED_CONTROLLERS
+    but OWN_LOOPS); the plant steps by its own ``compiled_accel``."""
+
+    def __init__(self, env: TrackingEnv, cfg, controller: str = "direct_paper"):
+        problems = fused_unsupported(controller, env, cfg)
+        if controller in OWN_LOOPS:
+            problems.append(f"{controller!r} has a fused loop of its own (metarl.loop.fused.fused_loop)")
+        found = chain_modules(controller, env, cfg, problems)
+        self.env, self.adaptive = env, controller == "direct_paper"
+        self.error, self.rise = found[FilteredError], found[RISE]
+        self.latent, self.policy = found.get(LatentFromAdaptor), found.get(AdaptiveCGANPolicy)
+        self.critic, self.adaptor = found.get(CriticUpdate), found.get(AdaptorUpdate)
+        self.fixed = found.get(CGANPolicy)  # a fixed z: its Gen(z) once, held
+        self.nn, self.oracle = found.get(NNFeedforward), found.get(InverseDynamicsFeedforward)  # the baseline's, the oracle's feedforward
+        # the refreshes' generator: the compiled pass for a few plants
+        self.cgan = CompiledCGAN.of(self.policy.cgan) if self.adaptive else None
+
+    def run(self, log_keys=LOG_KEYS, progress: bool = True, desc: str = "closed loop (fused)", partial_log_path: str | os.PathLike | None = None,
+            log_every: int = 1, on_chunk=None, chunk: int = 1000) -> TensorDict:
+        """The episode from a reset; the same contract as :func:`metarl.loop.rollout.run_closed_loop`."""
+        env, dt = self.env, self.env.dt
+        env.reset()
+        B, n, T = env.batch_size[0], env.plant.n_dof, env.n_steps
+        cgan, R = self.cgan, (self.policy.refresh_every if self.adaptive else T + 1)
+        plant = plant_tables(env)
+        fixed = self.fixed
+        ctl = ControllerConstants(self.error, self.rise, self.latent, self.critic, self.adaptor, fixed.cgan if fixed else cgan, B, float(env.reference.omega),
+                                  fixed.z_init.expand(B, -1).numpy() if fixed else None)
+        q, qd = env.backend.q.numpy().copy(), env.backend.qd.numpy().copy()
+        layout = log_layout(n, ctl.lz)
+        if self.nn is not None or self.oracle is not None:
+            if self.nn is not None:  # beta-hat's column
+                layout.append(LogColumn(keys.REG_BETA, 1))
+            ctl.with_external_feedforward(self.nn, self.rise, sum(w for _, w in layout) - 1)
+        state = ctl.initial_state(B, n)
+        if fixed:  # CGANPolicy's Gen(z(0)), held (its Jacobian 0): u_ff = Gen(z(0)) Phi(t) (eq16)
+            x_coeffs, omega = label_for(fixed.cgan, env.reference.coeffs, env.reference.omega, B)
+            with torch.no_grad():
+                state.c_hold[:] = fixed.cgan.generate(fixed.z_init.expand(B, -1), x_coeffs, omega).to(torch.float64).numpy()
+            state.z_hold[:] = ctl.gains.z_init
+        status = np.zeros((B, 2), dtype=np.int64)
+        gen, label, in_kernel = NO_GENERATOR, np.zeros((B, 1), np.float32), False
+        if self.adaptive:
+            x_coeffs, omega = label_for(cgan, env.reference.coeffs, env.reference.omega, B)
+            in_kernel = B < GENERATOR_BELOW  # the compiled generator, as CompiledCGAN chooses: one kernel call per chunk
+            if in_kernel:
+                gen, label = generator_record(cgan, x_coeffs, omega)
+        layout, io = with_true_positions(layout, env)
+        width = sum(w for _, w in layout)
+        logged = ADAPTIVE_KEYS if self.adaptive else FIXED_Z_KEYS if fixed else (keys.FF_U,) if self.nn is not None or self.oracle is not None else ()
+        wanted = [key for key in log_keys if any(key == k for k, _ in layout) and (key in logged or key not in ADAPTIVE_KEYS)]
+        record = ChunkedLog(wanted, log_every, chunk, on_chunk)
+        seen_q, seen_qd = (io.qm, io.vm) if io.sensing else (q, qd)  # what the controller sees (the refreshes' z)
+        args = (plant, env.plant.compiled_accel, ctl.gains, gen, label, R if in_kernel else 0, q, qd, state)
+        steps = direct_paper_steps if B > 1 else direct_paper_steps_serial  # one plant: no parallel region to launch
+        ff_table = np.zeros((B, 0, n))  # the oracle's feedforward, per chunk
+        k = 0
+        with closed_loop_run(B, T, desc, progress, partial_log_path, lambda: record) as bar:
+            while k < T:
+                start, L = k, min(chunk, T - k)
+                buf = np.empty((B, L, width))
+                while k < start + L:
+                    if self.adaptive and not in_kernel and k % R == 0:
+                        refresh(cgan, ctl, k, plant, seen_q, seen_qd, state, x_coeffs, omega)
+                    k1 = start + L if in_kernel else min((k // R + 1) * R, start + L)  # RISE alone: R = T + 1, the chunk
+                    io = noise_draws(env, io, k1 - k)
+                    if self.oracle is not None and k == start:  # the chunk's feedforward (RISE and the oracle: one call per chunk)
+                        ff_table = inverse_dynamics_table(self.oracle, env, plant, start, L)
+                    steps(k, k1, start, *args, io, ff_table, buf, status)
+                    self._stopped(status, buf, start, k, k1, layout, record, q, qd)
+                    bar.update(k1 - k)
+                    k = k1
+                record.add_chunk(log_columns(buf, layout, wanted))
+        return record.result()
+
+
 def log_columns(buf: np.ndarray, layout, wanted) -> dict:
     """The log keys of a (B, m, W) block as (B, m, width) tensors (strided views: the block is fresh per chunk)."""
     out, c = {}, 0
@@ -380,17 +392,6 @@ def fused_unsupported(name: str, env: TrackingEnv, cfg, replay_history: bool = F
 
 
 def resolve_engine(engine: str, name: str, env: TrackingEnv, cfg, replay_history: bool = False, fault_detector=None) -> str:
-    """"modules", "compiled" or "fused" for ``engine`` (one of ENGINES); "fused" where it cannot run is an
-    error; "auto" is "fused" where it runs, else "compiled", whose caller passes the batch size to
-    :func:`~metarl.loop.fused.compiled.compile_laws` (each law compiled where its compiled form wins:
-    below COMPILED_BELOW plants, the EKF with an analytic Jacobian at every size)."""
-    if engine not in ENGINES:
-        raise ValueError(f"unknown engine {engine!r}; choose one of {ENGINES}")
-    if engine in ("modules", "compiled"):
-        return engine
-    problems = fused_unsupported(name, env, cfg, replay_history, fault_detector)
-    if engine == "fused" and problems:
-        raise ValueError(f"engine='fused' cannot run {name!r} here: " + "; ".join(problems) + "; use engine='modules', 'compiled' or 'auto'")
-    if not problems:
-        return "fused"
-    return "compiled"  # each law's compiled form where it wins at this batch size: compile_laws(policy, batch)
+    """"modules" or "fused" for controller ``name`` on ``env`` (:func:`metarl.loop.fused.engine.choose_engine`'s rule on
+    :func:`fused_unsupported`)."""
+    return choose_engine(engine, fused_unsupported(name, env, cfg, replay_history, fault_detector), f"{name!r} on {env.plant.name!r}")

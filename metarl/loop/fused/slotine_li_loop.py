@@ -19,7 +19,7 @@ from tensordict import TensorDict
 from metarl import keys
 from metarl.envs import TrackingEnv
 from metarl.envs.compiled_step import friction_constants
-from metarl.loop.fused.loop import (SLOTINE_LI_CONTROLLERS, ControllerConstants, FusedDirectLoop, LogColumn, chain_modules, fused_unsupported,
+from metarl.loop.fused.loop import (SLOTINE_LI_CONTROLLERS, ControllerConstants, FusedLoop, LogColumn, chain_modules, fused_unsupported,
                                    log_layout, plant_tables, with_true_positions)
 from metarl.loop.fused.slotine_li_kernel import SlotineLiConstants, SlotineLiState, slotine_li_steps, slotine_li_steps_serial
 from metarl.loop.rollout import LOG_KEYS
@@ -43,7 +43,7 @@ def slotine_li_constants(law: SlotineLiFeedforward) -> SlotineLiConstants:
                               float(law.dt), bool(law.composite), c.regressor_at == "state")
 
 
-class FusedSlotineLiLoop(FusedDirectLoop):
+class FusedSlotineLiLoop(FusedLoop):
     """slotine_li or slotine_li_composite (``policy_chain(controller, env, cfg)``) and ``env`` as one compiled loop."""
 
     def __init__(self, env: TrackingEnv, cfg, controller: str = "slotine_li"):

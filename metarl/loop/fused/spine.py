@@ -23,9 +23,10 @@ from tensordict import TensorDict
 from metarl import keys
 from metarl.envs.spine_env import ACTIVATION, MARKERS, SpineEnvConfig
 from metarl.envs.tracking_env import SimulationDiverged
-from metarl.loop.fused.compiled import CompiledCGAN, compile_laws
+from metarl.loop.fused.engine import choose_engine
+from metarl.loop.fused.generator import CompiledCGAN
 from metarl.loop.fused.kernels import SharedReference, control_step
-from metarl.loop.fused.loop import ControllerConstants, ENGINES, label_for, log_columns, log_layout, refresh
+from metarl.loop.fused.loop import ControllerConstants, label_for, log_columns, log_layout, refresh
 from metarl.loop.rollout import ChunkedLog, LOG_KEYS, closed_loop_run, run_closed_loop
 from metarl.loop.spine import make_spine_loop
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy
@@ -42,10 +43,7 @@ class FusedSpineLoop:
     """``make_spine_loop(env_cfg, controller, gains)`` with the controller compiled."""
 
     def __init__(self, env_cfg: SpineEnvConfig, controller: str, gains):
-        if controller not in SPINE_FUSED:
-            raise ValueError(f"engine='fused' runs the spine controllers {SPINE_FUSED}, not {controller!r}; use engine='modules'")
-        if gains.rise.beta_rate > 0 or gains.direct_paper.probe_std > 0:
-            raise ValueError("engine='fused' needs a fixed RISE beta and no probing noise (got rise.beta_rate or direct_paper.probe_std > 0); use engine='modules'")
+        choose_engine("fused", spine_unsupported(controller, gains), f"{controller!r} on the spine")  # an error naming what it lacks
         loop, policy = make_spine_loop(env_cfg, controller, gains)  # every gain and shape checked as for the chain
         found = {type(m.module): m.module for m in policy.module}
         self.env, self.controller = loop.base_env, controller
@@ -74,7 +72,7 @@ class FusedSpineLoop:
         wanted = [key for key in log_keys if key in produced]
         record = ChunkedLog(wanted, log_every, chunk, on_chunk)
         if self.adaptive:
-            cgan, R = CompiledCGAN.of(self.policy.cgan), self.policy.refresh_every  # compiled for a few plants, as under engine="compiled"
+            cgan, R = CompiledCGAN.of(self.policy.cgan), self.policy.refresh_every  # the compiled pass for a few plants
             labels = {False: label_for(cgan, tables.coeffs_obs[0], env.reference.omega, B)}
             if tables.hold_step is not None:
                 labels[True] = label_for(cgan, tables.coeffs_hold[0], env.reference.omega, B)
@@ -122,32 +120,29 @@ class FusedSpineLoop:
         return {key: out[key] for key in wanted}
 
 
-def spine_engine(engine: str, controller: str, gains, batch: int = 1) -> str:
-    """"modules", "compiled" or "fused" for ``engine`` (one of metarl.loop.fused.ENGINES) on ``batch``
-    spines; "fused" where it cannot run is an error; "auto" is "fused" where it runs, else "compiled" with the
-    batch size given to :func:`~metarl.loop.fused.compiled.compile_laws` (each law where its compiled form wins)."""
-    if engine not in ENGINES:
-        raise ValueError(f"unknown engine {engine!r}; choose one of {ENGINES}")
-    fits = controller in SPINE_FUSED and gains.rise.beta_rate == 0 and gains.direct_paper.probe_std == 0
-    if engine == "fused" and not fits:
-        raise ValueError(f"engine='fused' runs the spine controllers {SPINE_FUSED} with a fixed RISE beta and no probing noise, not {controller!r}; "
-                         "use engine='modules', 'compiled' or 'auto'")
-    if engine != "auto":
-        return engine
-    return "fused" if fits else "compiled"  # each law's compiled form where it wins at this batch (compile_laws(policy, batch))
+def spine_unsupported(controller: str, gains) -> list[str]:
+    """Why ``engine=fused`` cannot run ``controller`` on the spine (empty: it can)."""
+    problems = [] if controller in SPINE_FUSED else [f"it runs the spine controllers {SPINE_FUSED} only (got {controller!r})"]
+    if gains.rise.beta_rate > 0:
+        problems.append("it needs a fixed RISE beta (got gains.rise.beta_rate > 0)")
+    if gains.direct_paper.probe_std > 0:
+        problems.append("it has no probing noise (got gains.direct_paper.probe_std > 0)")
+    return problems
+
+
+def spine_engine(engine: str, controller: str, gains) -> str:
+    """"modules" or "fused" for ``controller`` on the spine (:func:`metarl.loop.fused.engine.choose_engine`'s rule)."""
+    return choose_engine(engine, spine_unsupported(controller, gains), f"{controller!r} on the spine")
 
 
 def run_spine_loop(env_cfg: SpineEnvConfig, controller: str, gains, engine: str = "modules", **run):
-    """The spine's closed loop of ``controller`` to the end of the episode with ``engine`` (modules,
-    compiled, fused or auto); ``run`` goes to :func:`metarl.loop.rollout.run_closed_loop` (or its fused
-    counterpart). Returns (the log, the env, the wall time of the run in s: the loop's, its building not included)."""
-    requested, engine = engine, spine_engine(engine, controller, gains, env_cfg.batch_size)
-    if engine == "fused":
+    """The spine's closed loop of ``controller`` to the end of the episode with ``engine`` (modules, fused or auto:
+    :func:`metarl.loop.fused.engine.choose_engine`); ``run`` goes to :func:`metarl.loop.rollout.run_closed_loop` (or its
+    fused counterpart). Returns (the log, the env, the wall time of the run in s: the loop's, its building not included)."""
+    if spine_engine(engine, controller, gains) == "fused":
         loop = FusedSpineLoop(env_cfg, controller, gains)
         t0 = time.perf_counter()
         return loop.run(**run), loop.env, time.perf_counter() - t0
     env, policy = make_spine_loop(env_cfg, controller, gains)
-    if engine == "compiled":
-        compile_laws(policy, env_cfg.batch_size if requested == "auto" else None)
     t0 = time.perf_counter()
     return run_closed_loop(env, policy, **run), env.base_env, time.perf_counter() - t0
