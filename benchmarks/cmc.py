@@ -9,8 +9,10 @@ the dual at 0; "warm" from the previous solution of a 1 % different torque (a cl
 after the first). The torque model is MuJoCo's moment arms and the muscles' gains and passive
 forces at the current state (two mj_fwdActuation calls and the moment arms projected on the
 virtual DoF). Also the raw mj_step rate of the model, and the spine's closed loop (the F_FE task,
-one spine, 4 s with the load at 2 s) per controller: RISE + CMC, and the direct Meta-RL controller
-+ RISE + CMC (its CGAN trained and cached under checkpoints/ on first use, as recipes/spine.py does).
+one spine, 4 s with the load at 2 s) per controller and engine: RISE + CMC, the CGAN feedforward at z = 0
+(cgan_z0), the windowed latent law (direct: its first steps of z at t = 3 s, a full window after its start)
+and the paper's direct Meta-RL law (direct_paper), each + RISE + CMC (their CGAN trained and cached under
+checkpoints/ on first use, as recipes/spine.py does), with its cost in raw mj_steps (the host's speed divided out).
 """
 
 from __future__ import annotations
@@ -74,7 +76,12 @@ def main() -> None:
     torque_us = per_call_us(lambda: muscle_torque_model(model, data, ids, J), repeats)
     forward_us = per_call_us(lambda: mujoco.mj_forward(model, data), repeats)
     step_us = per_call_us(lambda: mujoco.mj_step(model, data), repeats)
-    loop_rows = closed_loop_rows(step_us, headline)
+    def raw_step_us() -> float:  # the host's speed now (it varies within minutes): a raw mj_step from the neutral posture
+        fresh = mujoco.MjData(model)
+        mujoco.mj_forward(model, fresh)
+        return per_call_us(lambda: mujoco.mj_step(model, fresh), repeats)
+
+    loop_rows = closed_loop_rows(raw_step_us, headline)
     text = "\n".join([
         "## Computed muscle control (MyoTorso, 162 muscles)", "",
         f"Measured by `python benchmarks/cmc.py` on {platform.machine()}, torch {torch.__version__} (1 thread), mujoco {mujoco.__version__}, "
@@ -82,10 +89,15 @@ def main() -> None:
         "| B | start | Newton iterations | per call (us) | per plant (us) | target | vs target |", "|---|---|---|---|---|---|---|", *rows, "",
         f"Per step besides: the torque model A, b (moment arms, gains, passive forces) {torque_us:,.0f} us; mj_forward {forward_us:,.0f} us; "
         f"raw mj_step {step_us:,.0f} us ({1e6 / step_us:,.0f} steps/s = {2e-3 * 1e6 / step_us:.1f}x real time at dt = 2 ms).", "",
-        "### The spine's closed loop (one spine, dt = 2 ms, every step logged; raw mj_step measured in the same run)", "",
-        "| controller | engine | per control step (us) | x real time | target | vs target | raw mj_step share |", "|---|---|---|---|---|---|---|", *loop_rows, "",
+        "### The spine's closed loop (one spine, dt = 2 ms, every step logged; raw mj_step measured beside each row)",
+        "",
+        "| controller | engine | per control step (us) | raw mj_steps per control step | x real time | target | vs target "
+        "| raw mj_step share |", "|---|---|---|---|---|---|---|---|", *loop_rows, "",
         "engine: modules = the TorchRL module chain of torch modules (metarl.loop.rollout.run_closed_loop), fused = the controller's step compiled "
-        "(metarl/loop/fused/spine.py, tested equal to the chain; the recipes' default, engine=auto). Both include CMC, MuJoCo and the log of every step.", "",
+        "(metarl/loop/fused/spine.py, tested equal to the chain; the recipes' default, engine=auto). Both include CMC, "
+        "MuJoCo and the log of every step. raw mj_steps per control step = the step's time / a raw MyoTorso mj_step "
+        "measured just before and after the row's runs (the host's speed divided out; every control step does one "
+        "mj_step's work (mj_step2 + mj_step1), the torque model and a CMC solve: \"Per step besides\" above).", "",
     ])
     if args.quick:
         print(text)
@@ -95,7 +107,9 @@ def main() -> None:
         record_headline("cmc", headline)
 
 
-def closed_loop_rows(step_us: float, headline: list) -> list[str]:
+def closed_loop_rows(raw_step_us, headline: list) -> list[str]:
+    """The table's rows: per controller and engine the median of 3 episodes after a warm-up, per control step, and in
+    raw mj_steps (``raw_step_us()``, measured before and after the row's episodes: their mean divides the step's time)."""
     from pathlib import Path
 
     from metarl.training.cgan import CGANTrainConfig
@@ -110,7 +124,9 @@ def closed_loop_rows(step_us: float, headline: list) -> list[str]:
     data_cfg = SpineSteadyStateDataConfig()  # the recipe's defaults, so its cached CGAN is shared
     gains = spine_gains_with_cgan(SpineGainsConfig(), ["direct_paper"], data_cfg, CGANConfig(), CGANTrainConfig(steps=4000), cache, progress=False)
     rows = []
-    for name, label in (("rise", "RISE + CMC"), ("direct_paper", "direct Meta-RL + RISE + CMC")):
+    labels = (("rise", "RISE + CMC"), ("cgan_z0", "CGAN z = 0 (cgan_z0) + RISE + CMC"),
+              ("direct", "windowed latent law (direct) + RISE + CMC"), ("direct_paper", "direct Meta-RL + RISE + CMC"))
+    for name, label in labels:
         for engine in ("modules", "fused"):
             env_cfg = SpineEnvConfig(t_final=4.0, load_time=2.0)
             if engine == "fused":
@@ -120,15 +136,17 @@ def closed_loop_rows(step_us: float, headline: list) -> list[str]:
                 loop, policy = make_spine_loop(env_cfg, name, gains)
                 run, n_steps = (lambda: run_closed_loop(loop, policy, progress=False)), loop.base_env.n_steps
             run()  # warm-up (numba, caches)
-            walls = []
+            walls, step_us = [], raw_step_us()
             for _ in range(3):
                 t0 = time.perf_counter()
                 run()
                 walls.append(time.perf_counter() - t0)
+            step_us = (step_us + raw_step_us()) / 2
             us = sorted(walls)[1] / n_steps * 1e6
             factor = env_cfg.control_dt * 1e6 / us
             judged = verdict(factor, 5.0)
-            rows.append(f"| {label} | {engine} | {us:,.0f} | {factor:.2f} | >= 5x | {judged} | {100 * step_us / us:.0f} % |")
+            rows.append(f"| {label} | {engine} | {us:,.0f} | {us / step_us:.2f} | {factor:.2f} | >= 5x | {judged} "
+                        f"| {100 * step_us / us:.0f} % |")
             headline.append({"what": f"spine closed loop, {label}, one spine, {engine} engine", "measured": f"{factor:.2f}x real time ({us:,.0f} us per 2 ms step)",
                              "target": ">= 5x real time", "verdict": judged})
             print(rows[-1], flush=True)

@@ -22,6 +22,7 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "disable")
 
+from metarl.training.cgan import CGANSourceConfig  # noqa: E402
 from metarl.benchmark import StudyConfig, plan_study, run_study  # noqa: E402
 from metarl.benchmark.study import Job  # noqa: E402
 
@@ -43,7 +44,7 @@ def wall(n_plants: int, workers: int, t_final: float, cache: str) -> float:
     out = Path(tempfile.mkdtemp(prefix="study_bench_"))
     try:
         cfg = StudyConfig(scenarios=["paper_sim1"], controllers=CONTROLLERS, n_plants=n_plants, batch=50, workers=workers, out=str(out),
-                          cgan_cache=cache, progress=False)
+                          cgan=CGANSourceConfig(cache=cache), progress=False)
         jobs, _, _ = plan_study(cfg)
         jobs = shortened(jobs, t_final)
         t0 = time.perf_counter()

@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 
 
 def check_config_values(cfg, where: str = "", default=None) -> None:
@@ -46,7 +46,37 @@ def _default_of(f: dataclasses.Field):
 
 
 def recipe_config(cfg):
-    """The recipe's dataclass from Hydra's config, its numbers checked (:func:`check_config_values`)."""
-    obj = OmegaConf.to_object(cfg)
+    """The recipe's dataclass from Hydra's config, its numbers checked (:func:`check_config_values`). A config class that
+    refuses its values (its ``__post_init__``) is named as the command line spells it: "gains.direct_paper.eta_v must be
+    ...", or "gains.direct_paper: ..." where the message does not start with one of its fields."""
+    try:
+        obj = OmegaConf.to_object(cfg)
+    except ValueError as err:
+        where = _refusing_node(cfg)
+        if not where:
+            raise
+        raise ValueError(_named(where, str(err), OmegaConf.select(cfg, where))) from err
     check_config_values(obj)
     return obj
+
+
+def _refusing_node(cfg, where: str = "") -> str:
+    """The path of the deepest structured node of ``cfg`` whose conversion raises ValueError ("" if none of its children does)."""
+    children = cfg.items_ex(resolve=False) if isinstance(cfg, DictConfig) else enumerate(cfg) if isinstance(cfg, ListConfig) else ()
+    for key, child in children:
+        if not isinstance(child, (DictConfig, ListConfig)):
+            continue
+        path = f"{where}[{key}]" if isinstance(cfg, ListConfig) else f"{where}.{key}" if where else str(key)
+        try:
+            OmegaConf.to_object(child)
+        except ValueError:
+            return _refusing_node(child, path) or path
+    return ""
+
+
+def _named(where: str, message: str, node) -> str:
+    first = message.split(" ", 1)[0].rstrip(":,")
+    fields = set(node.keys()) if isinstance(node, DictConfig) else set()
+    if first in fields:
+        return f"{where}.{message}"
+    return message if message.startswith(where) else f"{where}: {message}"

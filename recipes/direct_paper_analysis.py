@@ -24,13 +24,11 @@ from metarl.config_check import recipe_config
 from metarl.analysis.metrics import write_json
 from metarl.analysis.plotting import plot_critic_gradient
 from metarl.analysis.sweeps import explicit_fields, store_recipe
-from metarl.data.steady_state import SteadyStateDataConfig
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.envs.presets import arm_recipe_defaults, store_plant_presets
 from metarl.loop.controllers import GainsConfig
 from metarl.loop.critic_analysis import critic_gradient_study
-from metarl.modules.cgan import CGANConfig
-from metarl.training.cgan import CGANTrainConfig, cgan_for_envs
+from metarl.training.cgan import CGANSourceConfig, cgan_for_envs
 
 log = logging.getLogger("direct_paper_analysis")
 
@@ -53,18 +51,8 @@ class DirectPaperAnalysis:
     """seconds the twin plants run before their period cost is measured"""
     probe_std: float = 2.0
     """std (N m) of the probing noise of the second run"""
-    cgan_data: SteadyStateDataConfig = field(default_factory=lambda: SteadyStateDataConfig(n_samples=40000))
-    """data of the CGAN trained when gains.cgan_checkpoint is not given (the manipulator recipe's)"""
-    cgan_data_follows_env: bool = True
-    """the CGAN's data follows the env's nominal plant, friction and reference (metarl.data.family.covering_data) in every cgan_data field not set on the command line"""
-    cgan_family: str = "error"
-    """when the env's plants or reference lie outside the family the CGAN's data was drawn from (metarl.data.family): error (before any work) or warn"""
-    cgan_model: CGANConfig = field(default_factory=CGANConfig)
-    """sizes of that CGAN"""
-    cgan_train: CGANTrainConfig = field(default_factory=CGANTrainConfig)
-    """its optimisation"""
-    cgan_cache: str = "checkpoints"
-    """folder caching trained CGANs by a hash of their settings (shared with the manipulator recipe)"""
+    cgan: CGANSourceConfig = field(default_factory=CGANSourceConfig)
+    """the CGAN trained and cached when gains.cgan_checkpoint is not given (data, network, training, cache, family)"""
     progress: bool = True
     """show progress bars"""
 
@@ -81,8 +69,8 @@ def check(cfg: DirectPaperAnalysis, explicit: frozenset[str] = frozenset()):
         raise ValueError(f"times must increase strictly within (0, env.t_final = {cfg.env.t_final} s], got {list(cfg.times)}")
     if cfg.env.events.load_time is not None or cfg.env.events.disturbance:
         raise ValueError("the critic study runs without events (env.events.load_time=null, env.events.disturbance=false)")
-    path, _ = cgan_for_envs([TrackingEnv(cfg.env)], cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, to_absolute_path(cfg.cgan_cache), cfg.gains.cgan_checkpoint,
-                            cfg.cgan_data_follows_env, cfg.cgan_family, explicit, cfg.progress)  # the family checked before training
+    source = dataclasses.replace(cfg.cgan, cache=to_absolute_path(cfg.cgan.cache))
+    path, _ = cgan_for_envs([TrackingEnv(cfg.env)], source, cfg.gains.cgan_checkpoint, explicit, cfg.progress)  # the family checked before training
     return dataclasses.replace(cfg.gains, cgan_checkpoint=path)
 
 
@@ -104,7 +92,7 @@ def run(cfg: DirectPaperAnalysis, out: Path, explicit: frozenset[str] = frozense
 @hydra.main(version_base=None, config_name="direct_paper_analysis")
 def main(cfg) -> None:
     hydra_cfg = HydraConfig.get()
-    run(recipe_config(cfg), Path(hydra_cfg.runtime.output_dir), explicit_fields(hydra_cfg.overrides.task, "cgan_data"))
+    run(recipe_config(cfg), Path(hydra_cfg.runtime.output_dir), explicit_fields(hydra_cfg.overrides.task, "cgan.data"))
 
 
 if __name__ == "__main__":

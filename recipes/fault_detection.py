@@ -42,16 +42,14 @@ from metarl.analysis.metrics import MetricsConfig, write_json
 from metarl.analysis.plotting import plot_fault_curve, plot_fault_roc, plot_fault_scores
 from metarl.analysis.run_logging import LoggerConfig, log_run
 from metarl.analysis.sweeps import config_record, explicit_fields, store_recipe
-from metarl.data.steady_state import SteadyStateDataConfig
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.envs.faults import FaultConfig
 from metarl.envs.presets import arm_recipe_defaults, store_plant_presets
 from metarl.loop.controllers import CONTROLLERS, GainsConfig, make_closed_loop, make_policy
 from metarl.loop.experiment import run_jobs, save_log, validate_names
-from metarl.modules.cgan import CGANConfig
 from metarl.modules.fault_detector import FaultDetectorConfig
 from metarl.modules.rise import RISEConfig
-from metarl.training.cgan import CGANTrainConfig, cgan_for_envs
+from metarl.training.cgan import CGANSourceConfig, cgan_for_envs
 
 log = logging.getLogger("fault_detection")
 
@@ -97,18 +95,8 @@ class FaultDetectionRecipe:
     """the measured detector"""
     roc_points: int = 101
     """band half-widths of the ROC curves (0.5 / roc_points ... 0.5)"""
-    cgan_data: SteadyStateDataConfig = field(default_factory=lambda: SteadyStateDataConfig(n_samples=40000))
-    """data of the CGAN trained when gains.cgan_checkpoint is not given (the manipulator recipe's)"""
-    cgan_data_follows_env: bool = True
-    """the CGAN's data follows the env's nominal plant, friction and reference (metarl.data.family.covering_data) in every cgan_data field not set on the command line"""
-    cgan_family: str = "error"
-    """when the env's plants or reference lie outside the family the CGAN's data was drawn from (metarl.data.family): error (before any work) or warn"""
-    cgan_model: CGANConfig = field(default_factory=CGANConfig)
-    """sizes of that CGAN"""
-    cgan_train: CGANTrainConfig = field(default_factory=CGANTrainConfig)
-    """its optimisation"""
-    cgan_cache: str = "checkpoints"
-    """folder (relative to where the recipe is started) caching trained CGANs"""
+    cgan: CGANSourceConfig = field(default_factory=CGANSourceConfig)
+    """the CGAN trained and cached when gains.cgan_checkpoint is not given (data, network, training, cache, family)"""
     log_every: int = 10
     """keep every n-th control period in the logs (the ROC reads the kept entries)"""
     workers: int = 2
@@ -149,8 +137,9 @@ def check(cfg: FaultDetectionRecipe, explicit: frozenset[str] = frozenset()) -> 
     envs = [TrackingEnv(env_cfg) for env_cfg in runs.values()]  # env errors before any training
     if not CONTROLLERS[cfg.controller].needs_cgan:
         make_policy(cfg.controller, envs[0], cfg.gains, cfg.progress)  # and the controller's gains
-    path, cfg.cgan_data = cgan_for_envs(envs, cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, to_absolute_path(cfg.cgan_cache), cfg.gains.cgan_checkpoint,
-                                        cfg.cgan_data_follows_env, cfg.cgan_family, explicit, cfg.progress)  # the family checked before training
+    source = dataclasses.replace(cfg.cgan, cache=to_absolute_path(cfg.cgan.cache))
+    path, data = cgan_for_envs(envs, source, cfg.gains.cgan_checkpoint, explicit, cfg.progress)  # the family checked before training
+    cfg.cgan = dataclasses.replace(cfg.cgan, data=data)
     cfg.gains = dataclasses.replace(cfg.gains, cgan_checkpoint=path)
     for env in envs:
         make_closed_loop(cfg.controller, env, cfg.gains, cfg.detector, cfg.progress)  # builds every module: bad gains fail here
@@ -252,7 +241,7 @@ def fmt_rate(k: int, n: int) -> str:
 @hydra.main(version_base=None, config_name="fault_detection")
 def main(cfg) -> None:
     hydra_cfg = HydraConfig.get()
-    run(recipe_config(cfg), Path(hydra_cfg.runtime.output_dir), explicit_fields(hydra_cfg.overrides.task, "cgan_data"))
+    run(recipe_config(cfg), Path(hydra_cfg.runtime.output_dir), explicit_fields(hydra_cfg.overrides.task, "cgan.data"))
 
 
 if __name__ == "__main__":

@@ -7,13 +7,13 @@ RISE + the CGAN policy with z fixed at 0 (cgan_z0) or at the best z for each tru
 (cgan_best: what perfect adaptation could reach), and the paper's two adaptive controllers
 (beta = 0): indirect (EKF -> adaptor -> z) and direct (Meta-RL: critic + continuous TD +
 concurrent-learning replay -> adaptor -> z). Without gains.cgan_checkpoint the CGAN is trained
-first (~2 min) and cached under cgan_cache; the indirect adaptor is trained (~20 s) and cached
-beside it. Then the same simulations over population.n_plants random plants within +-50 %
-(the analytic model, batched) give mean +- 95 % CI and the paired ratio to the baseline.
+first (~2 min) and cached under cgan.cache; the indirect adaptor is trained (~20 s) and cached
+beside it. Then the same simulations over population.n_plants random plants within
++-env.uncertainty_pct % (50; the analytic model, batched) give mean +- 95 % CI and the paired ratio to the baseline.
 
     python recipes/manipulator.py                                   # defaults
     python recipes/manipulator.py controllers=[rise,baseline] env.backend=torch
-    python recipes/manipulator.py env.uncertainty_pct=50 env.batch_size=20 env.backend=torch
+    python recipes/manipulator.py population.n_plants=50 env.uncertainty_pct=30
     python recipes/manipulator.py -m gains.rise.k=10,20,40          # a Hydra sweep
 
 Outputs (in the Hydra run folder): table.md, metrics.json, F_Result_x_<sim>.png,
@@ -30,23 +30,19 @@ from pathlib import Path
 import hydra
 from hydra.core.hydra_config import HydraConfig
 
-from metarl.config_check import recipe_config
-from metarl.agents.networks import RecurrentConfig
-from metarl.agents.residual_env import ResidualEnvConfig
-from metarl.agents.ppo import PPOConfig
-from metarl.agents.sac import SACConfig
+from metarl.agents.store import AgentsConfig
 from metarl.analysis.metrics import MetricsConfig
 from metarl.analysis.run_logging import LoggerConfig
 from metarl.analysis.sweeps import explicit_fields, store_recipe
-from metarl.benchmark.paper import PopulationConfig, check_paper_runs, simulation_jobs, simulation_results
+from metarl.benchmark.paper import PopulationConfig, RunConfig, check_paper_runs, simulation_jobs, simulation_results
 from metarl.benchmark.paper_report import write_paper_report
-from metarl.data.steady_state import SteadyStateDataConfig
+from metarl.config_check import recipe_config
 from metarl.envs import TrackingEnvConfig
+from metarl.envs.events import EventsConfig
 from metarl.envs.presets import arm_recipe_defaults, store_plant_presets
 from metarl.loop.controllers import GainsConfig
 from metarl.loop.experiment import run_closed_loops
-from metarl.modules.cgan import CGANConfig
-from metarl.training.cgan import CGANTrainConfig
+from metarl.training.cgan import CGANSourceConfig
 
 
 @dataclass
@@ -55,56 +51,27 @@ class ManipulatorRecipe:
 
     defaults: list = field(default_factory=arm_recipe_defaults)
     """Hydra's defaults list: the plant preset (plant=<name>: a standard arm of metarl/conf/plant; table2, the paper's, by default), sweeps (-m) through the joblib launcher (hydra/launcher=ray_cluster for a Ray cluster)"""
-    env: TrackingEnvConfig = field(default_factory=lambda: TrackingEnvConfig(uncertainty_pct=0.0, backend="compiled"))
-    """plants: by default one plant with Table 2's values (the paper's single run) on the analytic model (compiled step), riding in the population's batch (env.backend=mujoco: on MuJoCo, run apart)"""
+    env: TrackingEnvConfig = field(default_factory=lambda: TrackingEnvConfig(uncertainty_pct=50.0, backend="compiled", events=EventsConfig(load_time=22.0)))
+    """the plant family: the single run is its nominal plant (Table 2's values, the paper's run), the population's plants lie within +-uncertainty_pct %; the analytic model (compiled step; env.backend=mujoco: on MuJoCo); sim1's payload step at events.load_time (s) of events.load_frac"""
     gains: GainsConfig = field(default_factory=GainsConfig)
-    """controller gains"""
-    metrics: MetricsConfig = field(default_factory=MetricsConfig)
-    """weights of eq5.1 and the recovery tolerance"""
+    """every controller's gains and the trained models they load"""
     controllers: list[str] = field(default_factory=lambda: ["rise", "oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_best", "indirect", "direct_paper", "direct",
                                                                           "nominal_id", "slotine_li", "slotine_li_composite"])
     """controllers to run (rise, oracle, oracle_nod, baseline, cgan_z0, cgan_nominal, cgan_best, cgan_ideal, indirect, direct_paper, direct, direct_nominal; nominal_id (RISE + the nominal model's inverse dynamics), slotine_li, slotine_li_composite (RISE + adaptive control on the regressor); sac / ppo / rl2: the residual SAC and PPO agents of metarl.agents over nominal_id / the SAC's LSTM variant, trained and cached on first use)"""
-    population: PopulationConfig = field(default_factory=PopulationConfig)
-    """the population study"""
-    cgan_data: SteadyStateDataConfig = field(default_factory=lambda: SteadyStateDataConfig(n_samples=40000))
-    """data of the CGAN trained when gains.cgan_checkpoint is not given"""
-    cgan_model: CGANConfig = field(default_factory=CGANConfig)
-    """sizes of that CGAN"""
-    cgan_train: CGANTrainConfig = field(default_factory=CGANTrainConfig)
-    """its optimisation"""
-    cgan_cache: str = "checkpoints"
-    """folder (relative to where the recipe is started) caching trained CGANs by a hash of their settings"""
-    agent_env: ResidualEnvConfig = field(default_factory=lambda: ResidualEnvConfig(batch_size=64))
-    """training env of the agents (sac, ppo, rl2) when gains.<kind>_checkpoint is not given (recipes/train_agent.py's; its plants
-    follow env.params and env.friction, its references cgan_data.trajectories)"""
-    agent_sac: SACConfig = field(default_factory=SACConfig)
-    """that agent's SAC settings (trained once, cached in cgan_cache by a hash of its settings); also the rl2 agent's"""
-    agent_ppo: PPOConfig = field(default_factory=PPOConfig)
-    """the ppo controller's PPO settings (trained once when gains.ppo_checkpoint is not given, cached the same way)"""
-    agent_recurrent: RecurrentConfig = field(default_factory=RecurrentConfig)
-    """the rl2 controller's recurrence (its LSTMs, its training slices)"""
-    cgan_data_follows_env: bool = True
-    """the CGAN's data follows the env's nominal plant, friction and reference (metarl.data.family.covering_data) in every cgan_data field not set on the command line"""
-    cgan_family: str = "error"
-    """when the env's plants or reference lie outside the family the CGAN's data was drawn from (metarl.data.family): error (before any work) or warn"""
     simulations: list[str] = field(default_factory=lambda: ["sim1", "sim2"])
     """simulations to run (sim1: payload step, sim2: disturbance eq5.2)"""
-    load_time: float = 22.0
-    """time of sim1's payload step (s)"""
-    load_frac: float = 0.25
-    """size of sim1's payload step (fraction of m2)"""
-    log_every: int = 10
-    """keep every n-th control period in the logs and figures (metrics use every period)"""
-    workers: int = 2
-    """simulations run side by side in this many processes (1 = one after the other; same numbers)"""
-    engine: str = "auto"
-    """closed loop of the single runs: modules, fused or auto (metarl.loop.fused.engine; auto runs the module chain where a replay history is kept)"""
-    replay_history: bool = True
-    """save what the direct controller's replay was offered and held (replay_<sim>_direct_paper.pt, for notebooks/replay_buffer_analysis.ipynb)"""
+    metrics: MetricsConfig = field(default_factory=MetricsConfig)
+    """weights of eq5.1 and the recovery tolerance"""
+    population: PopulationConfig = field(default_factory=PopulationConfig)
+    """the population study"""
+    cgan: CGANSourceConfig = field(default_factory=CGANSourceConfig)
+    """the CGAN trained and cached when gains.cgan_checkpoint is not given"""
+    agents: AgentsConfig = field(default_factory=AgentsConfig)
+    """the agents trained and cached when gains.<kind>_checkpoint is not given"""
+    run: RunConfig = field(default_factory=RunConfig)
+    """engine, workers, logs, progress"""
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     """per-step scalars and figures (wandb offline by default)"""
-    progress: bool = True
-    """show a progress bar"""
 
 
 store_plant_presets()
@@ -115,15 +82,15 @@ def run(cfg: ManipulatorRecipe, out: Path, explicit: frozenset[str] = frozenset(
     """Check everything, run the simulations' closed loops side by side, write the tables and figures."""
     env_cfgs = check_paper_runs(cfg, explicit)
     out.mkdir(parents=True, exist_ok=True)
-    common = dict(controllers=cfg.gains, metrics=cfg.metrics, progress=cfg.progress, out_dir=out)
-    done = run_closed_loops([{**job, **common} for job in simulation_jobs(cfg, env_cfgs)], cfg.workers)
+    common = dict(controllers=cfg.gains, metrics=cfg.metrics, progress=cfg.run.progress, out_dir=out)
+    done = run_closed_loops([{**job, **common} for job in simulation_jobs(cfg, env_cfgs)], cfg.run.workers)
     return write_paper_report(cfg, out, env_cfgs, *simulation_results(cfg, env_cfgs, done))
 
 
 @hydra.main(version_base=None, config_name="manipulator")
 def main(cfg) -> None:
     hydra_cfg = HydraConfig.get()
-    run(recipe_config(cfg), Path(hydra_cfg.runtime.output_dir), explicit_fields(hydra_cfg.overrides.task, "cgan_data"))
+    run(recipe_config(cfg), Path(hydra_cfg.runtime.output_dir), explicit_fields(hydra_cfg.overrides.task, "cgan.data"))
 
 
 if __name__ == "__main__":

@@ -9,7 +9,7 @@ alone; cgan_z0 = the spine's CGAN steady-state policy with z = 0 + RISE; direct 
 with z adapted online by the direct Meta-RL approach (critic, continuous TD, concurrent-learning
 replay, adaptor; the manipulator's modules) + RISE. The spine's CGAN is trained on
 steady-state torques of spines with sampled masses and loads (metarl/data/spine_steady_state.py)
-on first use and cached under cgan_cache (~45 s of data, ~90 s of training).
+on first use and cached under cgan.cache (~45 s of data, ~90 s of training).
 
     python recipes/spine.py                                  # defaults
     python recipes/spine.py controllers=[rise,direct] env.load_force=[0,0,-150] env.batch_size=4 env.uncertainty_pct=20
@@ -45,7 +45,7 @@ from metarl.loop.experiment import save_log, validate_names
 from metarl.loop.fused.spine import run_spine_loop, spine_engine
 from metarl.loop.registry import spine_controllers
 from metarl.loop.rollout import LOG_KEYS
-from metarl.loop.spine import SpineGainsConfig, best_spine_latent, make_spine_loop, spine_gains_with_cgan
+from metarl.loop.spine import SpineCGANSourceConfig, SpineGainsConfig, best_spine_latent, make_spine_loop, spine_gains_with_cgan
 from metarl.modules.cgan import CGANConfig
 from metarl.modules.cmc import CMC_TORQUE
 from metarl.training.cgan import CGANTrainConfig, load_cgan
@@ -68,14 +68,8 @@ class SpineRecipe:
     """controllers to run, each on the same spines (rise, cgan_z0, direct); the last one's activations and z are drawn"""
     gains: SpineGainsConfig = field(default_factory=SpineGainsConfig)
     """RISE, the direct approach, CMC and the CGAN checkpoint (None = train and cache the spine's CGAN)"""
-    cgan_data: SpineSteadyStateDataConfig = field(default_factory=SpineSteadyStateDataConfig)
-    """the spine's steady-state data the CGAN is trained on (when gains.cgan_checkpoint is None)"""
-    cgan_model: CGANConfig = field(default_factory=CGANConfig)
-    """sizes of the spine's CGAN"""
-    cgan_train: CGANTrainConfig = field(default_factory=lambda: CGANTrainConfig(steps=4000))
-    """its optimisation"""
-    cgan_cache: str = "checkpoints"
-    """folder of the cached data set and CGAN (relative to the launch folder)"""
+    cgan: SpineCGANSourceConfig = field(default_factory=SpineCGANSourceConfig)
+    """the spine's CGAN trained and cached when gains.cgan_checkpoint is None (data, network, training, cache)"""
     recovery_tol_deg: float = 2.0
     """recovered once the flexion-extension error stays below this (deg)"""
     log_every: int = 5
@@ -102,7 +96,7 @@ def check(cfg: SpineRecipe) -> SpineGainsConfig:
         spine_engine(cfg.engine, c, cfg.gains)
     make_spine_loop(dataclasses.replace(cfg.env, batch_size=1), "rise", cfg.gains)  # env and RISE/CMC errors before any training
     gains = cfg.gains if cfg.gains.cgan_checkpoint is None else dataclasses.replace(cfg.gains, cgan_checkpoint=to_absolute_path(cfg.gains.cgan_checkpoint))
-    gains = spine_gains_with_cgan(gains, cfg.controllers, cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, to_absolute_path(cfg.cgan_cache), cfg.progress)
+    gains = spine_gains_with_cgan(gains, cfg.controllers, cfg.cgan.data, cfg.cgan.model, cfg.cgan.train, to_absolute_path(cfg.cgan.cache), cfg.progress)
     for c in cfg.controllers:
         if c != "rise":
             make_spine_loop(dataclasses.replace(cfg.env, batch_size=1), c, gains)

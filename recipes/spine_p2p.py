@@ -49,7 +49,7 @@ from metarl.loop.experiment import save_log, validate_names
 from metarl.loop.fused.spine import run_spine_loop, spine_engine
 from metarl.loop.registry import spine_controllers
 from metarl.loop.rollout import LOG_KEYS
-from metarl.loop.spine import SpineGainsConfig, make_spine_loop, spine_gains_with_cgan
+from metarl.loop.spine import SpineCGANSourceConfig, SpineGainsConfig, make_spine_loop, spine_gains_with_cgan
 from metarl.modules.cgan import CGANConfig
 from metarl.planning.marker_ik import MarkerIK, MarkerKinematics
 from metarl.planning.tfs_planning import TrajectoryPlanConfig, plan_tfs
@@ -83,14 +83,8 @@ class SpineP2PRecipe:
     """controllers to run on the same plan (rise, cgan_z0, direct); the last one's activations are drawn"""
     gains: SpineGainsConfig = field(default_factory=SpineGainsConfig)
     """RISE, the direct approach, CMC and the CGAN checkpoint (None = train and cache the point-to-point CGAN)"""
-    cgan_data: SpineSteadyStateDataConfig = field(default_factory=lambda: SpineSteadyStateDataConfig(point_to_point=PointToPointRanges()))
-    """the CGAN's data: steady-state torques of uncertain, loaded spines along random point-to-point plans and holds"""
-    cgan_model: CGANConfig = field(default_factory=CGANConfig)
-    """sizes of the CGAN"""
-    cgan_train: CGANTrainConfig = field(default_factory=lambda: CGANTrainConfig(steps=4000))
-    """its optimisation"""
-    cgan_cache: str = "checkpoints"
-    """folder of the cached data set and CGAN (relative to the launch folder)"""
+    cgan: SpineCGANSourceConfig = field(default_factory=lambda: SpineCGANSourceConfig(data=SpineSteadyStateDataConfig(point_to_point=PointToPointRanges())))
+    """the spine's CGAN trained and cached when gains.cgan_checkpoint is None (data, network, training, cache)"""
     log_every: int = 5
     """keep every n-th control period in the log and figures"""
     logger: LoggerConfig = field(default_factory=LoggerConfig)
@@ -122,7 +116,7 @@ def check(cfg: SpineP2PRecipe) -> None:
     if cfg.plan.obstacle is not None and len(cfg.plan.obstacle) != n:
         raise ValueError(f"plan.obstacle needs {n} entries (a posture), got {cfg.plan.obstacle}")
     for name in ("offset", "cos", "sin"):
-        v = getattr(cfg.cgan_data.reference, name)
+        v = getattr(cfg.cgan.data.reference, name)
         if len(v) != n:
             raise ValueError(f"cgan_data.reference.{name} needs {n} entries (one per virtual DoF), got {v}")
     cfg.gains.direct_paper.check_joints(n)
@@ -159,7 +153,7 @@ def run(cfg: SpineP2PRecipe, out: Path) -> dict:
     for c in cfg.controllers:
         spine_engine(cfg.engine, c, cfg.gains)
     gains = cfg.gains if cfg.gains.cgan_checkpoint is None else dataclasses.replace(cfg.gains, cgan_checkpoint=to_absolute_path(cfg.gains.cgan_checkpoint))
-    gains = spine_gains_with_cgan(gains, cfg.controllers, cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, to_absolute_path(cfg.cgan_cache), cfg.progress)
+    gains = spine_gains_with_cgan(gains, cfg.controllers, cfg.cgan.data, cfg.cgan.model, cfg.cgan.train, to_absolute_path(cfg.cgan.cache), cfg.progress)
     out.mkdir(parents=True, exist_ok=True)
     summaries, logs = {}, {}
     for name in cfg.controllers:

@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 from hydra import compose, initialize
-from omegaconf import OmegaConf
+from metarl.config_check import recipe_config as checked_config
 
 ROOT = Path(__file__).resolve().parents[1]
 _loaded = {}
@@ -27,8 +27,8 @@ def recipe_module(script: str):
 
 def recipe_config(script: str, config_name: str, overrides: list[str]):
     """The recipe's config object for ``overrides`` (raises what the command line would: Hydra's
-    override errors, the config dataclasses' own checks)."""
+    override errors, the config dataclasses' own checks named by their path, the non-finite numbers)."""
     recipe_module(script)
     with initialize(version_base=None):
         cfg = compose(config_name=config_name, overrides=list(overrides))
-    return OmegaConf.to_object(cfg)
+    return checked_config(cfg)

@@ -54,7 +54,7 @@ def test_a_negative_seed_is_refused_and_named():
 
 def test_a_recipe_refuses_a_non_finite_field_no_controller_reads():
     # the manipulator recipe with RISE only: the logger's and the agent env's numbers are read by no controller, and still refused
-    for override, where in [("agent_env.payload_frac=inf", "agent_env.payload_frac"), ("env.friction.stribeck_velocity=inf", "env.friction.stribeck_velocity")]:
+    for override, where in [("agents.env.payload_frac=inf", "agents.env.payload_frac"), ("env.friction.stribeck_velocity=inf", "env.friction.stribeck_velocity")]:
         cfg = recipe_config("manipulator.py", "manipulator", ["controllers=[rise]", override])
         with pytest.raises(ValueError, match=f"^{where} must be finite"):
             check_config_values(cfg)

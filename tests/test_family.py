@@ -54,17 +54,17 @@ def test_the_recipe_says_so_before_any_work(tmp_path, monkeypatch, checkpoint):
     from metarl.benchmark.paper import check_paper_runs as check
 
     monkeypatch.chdir(tmp_path)
-    light = ["env.params={m2: 0.2}", "population.n_plants=0", f"cgan_cache={tmp_path / 'cache'}"]
-    message = r"outside the family the CGAN of cgan_data was trained on: m2: the env's plants have 0.2, the CGAN's data \[2, 6\]"
+    light = ["env.params={m2: 0.2}", "population.n_plants=0", f"cgan.cache={tmp_path / 'cache'}"]
+    message = r"outside the family the CGAN of cgan.data was trained on: m2: the env's plants have 0.2, the CGAN's data \[2, 6\]"
     with pytest.raises(ValueError, match=message):
-        check(recipe_config("manipulator.py", "manipulator", [*light, "cgan_data_follows_env=false"]))
-    with pytest.raises(ValueError, match=message):  # cgan_data.params given on the command line: kept, not followed
+        check(recipe_config("manipulator.py", "manipulator", [*light, "cgan.follows_env=false"]))
+    with pytest.raises(ValueError, match=message):  # cgan.data.params given on the command line: kept, not followed
         check(recipe_config("manipulator.py", "manipulator", light), explicit=frozenset({"params"}))
     assert not (tmp_path / "cache").exists() or not list((tmp_path / "cache").glob("*.pt"))  # before training a CGAN
     given = [*light, f"gains.cgan_checkpoint={checkpoint}"]
     with pytest.raises(ValueError, match=f"outside the family the CGAN {checkpoint} was trained on: m2"):
         check(recipe_config("manipulator.py", "manipulator", given))
-    check(recipe_config("manipulator.py", "manipulator", [*given, "cgan_family=warn", "controllers=[rise,cgan_z0]"]))  # warned, and on
+    check(recipe_config("manipulator.py", "manipulator", [*given, "cgan.family=warn", "controllers=[rise,cgan_z0]"]))  # warned, and on
     check(recipe_config("manipulator.py", "manipulator", [*given, "controllers=[rise,baseline]"]))  # no CGAN controller: no check
 
 
@@ -92,20 +92,20 @@ def test_the_data_follow_the_env_and_leave_the_paper_arm_as_it_was():
     assert 0.2 * 0.4 - 1e-12 <= float(m2.min()) and float(m2.max()) <= 0.2 * 1.6 + 1e-12
     assert torch.allclose(small["x_coeffs"][0], TrackingEnv(other).reference.coeffs) and float(small["omega"][0]) == 3.0
     # a field set on the command line is kept
-    kept = covering_data(dataclasses.replace(data, params={"m2": 4.0}), [other], explicit_fields(["cgan_data.params={m2: 4.0}", "env.t_final=3"], "cgan_data"))
+    kept = covering_data(dataclasses.replace(data, params={"m2": 4.0}), [other], explicit_fields(["cgan.data.params={m2: 4.0}", "env.t_final=3"], "cgan.data"))
     assert kept.params == {"m2": 4.0} and kept.tanh_eps == 0.01
-    assert explicit_fields(["+cgan_data.trajectories.omega_low=5", "cgan_data.seed=3", "cgan_model.hidden=8"], "cgan_data") == {"trajectories", "seed"}
-    assert covering_data(data, [other], explicit_fields(["cgan_data={}"], "cgan_data")) == data
+    assert explicit_fields(["+cgan.data.trajectories.omega_low=5", "cgan.data.seed=3", "cgan.model.hidden=8"], "cgan.data") == {"trajectories", "seed"}
+    assert covering_data(data, [other], explicit_fields(["cgan.data={}"], "cgan.data")) == data
 
 
 @pytest.mark.parametrize("recipe, name, first", [("fault_detection.py", "fault_detection", "check"), ("direct_paper_analysis.py", "direct_paper_analysis", "run")])
 def test_the_other_cgan_recipes_check_the_family_before_any_work(tmp_path, monkeypatch, checkpoint, recipe, name, first):
     entry = getattr(recipe_module(recipe), first)
     monkeypatch.chdir(tmp_path)
-    light = ["env.params={m2: 0.2}", f"cgan_cache={tmp_path / 'cache'}"] + (["study.n_healthy=0"] if name == "fault_detection" else [])
+    light = ["env.params={m2: 0.2}", f"cgan.cache={tmp_path / 'cache'}"] + (["study.n_healthy=0"] if name == "fault_detection" else [])
     args = (tmp_path / "out",) if first == "run" else ()
-    with pytest.raises(ValueError, match=r"outside the family the CGAN of cgan_data was trained on: m2: the env's plants have 0.2, the CGAN's data \[2, 6\]"):
-        entry(recipe_config(recipe, name, [*light, "cgan_data_follows_env=false"]), *args)
+    with pytest.raises(ValueError, match=r"outside the family the CGAN of cgan.data was trained on: m2: the env's plants have 0.2, the CGAN's data \[2, 6\]"):
+        entry(recipe_config(recipe, name, [*light, "cgan.follows_env=false"]), *args)
     assert not (tmp_path / "cache").exists() or not list((tmp_path / "cache").glob("*.pt"))  # before training a CGAN
     with pytest.raises(ValueError, match=f"outside the family the CGAN {checkpoint} was trained on: m2"):
         entry(recipe_config(recipe, name, [*light, f"gains.cgan_checkpoint={checkpoint}"]), *args)

@@ -216,5 +216,5 @@ def test_fault_recipe_writes_tables_and_figures(tmp_path, checkpoint):
     # without a checkpoint: bad input still fails before a CGAN is trained
     for overrides, message in [(["env.t_final=10"], "not before t_final"), (["gains.rise.lambda0=[1.0]"], "rise.lambda0 and rise.lambda1 need one entry per joint")]:
         with pytest.raises(ValueError, match=message):
-            check(recipe_config("fault_detection.py", "fault_detection", [*overrides, f"cgan_cache={tmp_path / 'cache'}"]))
+            check(recipe_config("fault_detection.py", "fault_detection", [*overrides, f"cgan.cache={tmp_path / 'cache'}"]))
         assert not (tmp_path / "cache").exists() or not list((tmp_path / "cache").iterdir())

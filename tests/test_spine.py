@@ -141,7 +141,7 @@ def test_p2p_recipe_plans_tracks_and_draws(tmp_path):
 
     root = Path(__file__).resolve().parents[1]
     script = str(root / "recipes" / "spine_p2p.py")
-    small = [f"cgan_cache={tmp_path / 'cache'}", "cgan_data.n_samples=200", "cgan_train.steps=100"]  # a small CGAN: the plumbing, not its quality
+    small = [f"cgan.cache={tmp_path / 'cache'}", "cgan.data.n_samples=200", "cgan.train.steps=100"]  # a small CGAN: the plumbing, not its quality
     for args, figs in [(["t_final=3.0", "plan.obstacle=null"], ("F_OSC_Mark", "F_OSC_Flex", "F_OSC_Ext", "F_P2POSC_q")),
                        (["mode=P2PREG", "reg_reach_time=1.0", "t_final=2.0", "plan.obstacle=null", "controllers=[direct_paper]"], ("F_REG", "F_P2PREG_q"))]:
         out = tmp_path / ("reg" if "mode=P2PREG" in args else "osc")
@@ -157,7 +157,7 @@ def test_p2p_recipe_plans_tracks_and_draws(tmp_path):
             assert summary["marker_rms_mm"] < 5.0 and max(summary["rms_error_deg"]) < 2.0
             assert (out / f"log_{mode}_{name}.pt").is_file()
         np.testing.assert_allclose(result["q_f_deg"], np.degrees([-1.0, 0.15, 0.1]), atol=1e-3)  # the IK of the default final markers
-    res = subprocess.run([sys.executable, script, "controllers=[rise,oracle]", f"cgan_cache={tmp_path / 'fresh'}", f"hydra.run.dir={tmp_path / 'bad'}"],
+    res = subprocess.run([sys.executable, script, "controllers=[rise,oracle]", f"cgan.cache={tmp_path / 'fresh'}", f"hydra.run.dir={tmp_path / 'bad'}"],
                          cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert res.returncode != 0 and "unknown controllers" in res.stderr and not (tmp_path / "fresh").exists()
 

@@ -13,6 +13,7 @@ from metarl.envs.spine_env import ACTIVATION, SpineEnvConfig
 from metarl.fourier import tfs_fit_period
 from metarl.loop.rollout import run_closed_loop
 from metarl.loop.spine import SpineGainsConfig, make_spine_loop
+from metarl.modules.latent_window import LatentAdaptationConfig
 from generator_forms import with_fused_generator
 
 SPINE_CGAN = pytest.mark.xdist_group("spine_cgan")  # the tests on the small CGAN run on one worker: it is set up once
@@ -152,7 +153,7 @@ def test_spine_recipe_writes_table_figures_and_logs(tmp_path, spine_cgan):
     cache, _ = spine_cgan
     root = Path(__file__).resolve().parents[1]
     script = str(root / "recipes" / "spine.py")
-    small = [f"cgan_cache={cache}", f"cgan_data.n_samples={SMALL_DATA['n_samples']}", f"cgan_train.steps={SMALL_STEPS}", f"cgan_model.hidden={SMALL_HIDDEN}"]
+    small = [f"cgan.cache={cache}", f"cgan.data.n_samples={SMALL_DATA['n_samples']}", f"cgan.train.steps={SMALL_STEPS}", f"cgan.model.hidden={SMALL_HIDDEN}"]
     before = sorted(p.name for p in cache.iterdir() if p.suffix == ".pt")
     out = tmp_path / "run"
     res = subprocess.run([sys.executable, script, "env.t_final=1.6", "env.load_time=0.8", "progress=false", "logger.backend=csv", *small, f"hydra.run.dir={out}"],
@@ -177,7 +178,7 @@ def test_spine_recipe_writes_table_figures_and_logs(tmp_path, spine_cgan):
     np.testing.assert_allclose(np.loadtxt(scalars / "z_1.csv", delimiter=",")[:, 1], log["latent/z"][0, idx, 1].numpy(), rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(np.loadtxt(scalars / "u_2.csv", delimiter=",")[:, 1], log["action"][0, idx, 2].numpy(), rtol=1e-12, atol=1e-12)  # the torque command
     for args, msg in [(["gains.rise.lambda0=[1.0]"], "rise.lambda0 and rise.lambda1 need one entry per joint"), (["gains.rise.lambda0=[1.0,1.0]", "gains.rise.lambda1=[1.0,1.0]"], "need 3 entries"), (["controllers=[rise,oracle]"], "unknown controllers")]:
-        res = subprocess.run([sys.executable, script, *args, f"cgan_cache={tmp_path / 'fresh'}", f"hydra.run.dir={tmp_path / 'bad'}"],
+        res = subprocess.run([sys.executable, script, *args, f"cgan.cache={tmp_path / 'fresh'}", f"hydra.run.dir={tmp_path / 'bad'}"],
                              cwd=tmp_path, capture_output=True, text=True, timeout=600)
         assert res.returncode != 0 and msg in res.stderr, res.stderr[-2000:]
         assert not (tmp_path / "fresh").exists()  # failed before generating data or training a CGAN
@@ -203,29 +204,75 @@ def test_point_to_point_references_are_plans_and_holds():
     torch.testing.assert_close(start[static], half[static])  # a hold stays put
 
 
+def direct_within(law: str = "realized", **settings) -> LatentAdaptationConfig:
+    """direct's law with z adapting within a short episode: blocks of half the 1.5 s reference's period (375 control
+    periods), steps from the first block on (the defaults wait for a full 3 s window and t = 2 s)."""
+    return LatentAdaptationConfig(law=law, blocks_per_period=2, start=0.0, min_blocks=1, **settings)
+
+
+FUSED_CASES = {  # controller, direct's law (None: the default), t_final, hold_after (P2PREG's held posture)
+    "rise": ("rise", None, 0.5, None),
+    "direct_paper": ("direct_paper", None, 0.5, None),
+    "cgan_z0-hold": ("cgan_z0", None, 1.0, 0.75),  # Gen(z(0)) anew for the held posture's label at t = 0.75 s
+    "direct": ("direct", direct_within(), 1.6, None),  # z steps at the blocks' ends, t = 0.75 s and 1.5 s
+    "direct-advantage": ("direct", direct_within("advantage", horizon=1), 1.6, None),  # the dither and block cost
+    "direct-fel-hold": ("direct", direct_within("fel"), 1.6, 0.75),  # the held posture's label from t = 0.75 s
+}
+
+
 @SPINE_CGAN
-@pytest.mark.parametrize("controller", ["rise", "direct_paper"])
-def test_fused_spine_loop_equals_the_module_chain(spine_cgan, controller):
+@pytest.mark.parametrize("case", list(FUSED_CASES))
+def test_fused_spine_loop_equals_the_module_chain(spine_cgan, case):
     from metarl.envs.spine_env import MARKERS
     from metarl.loop.fused.spine import FusedSpineLoop
     from metarl.modules.cmc import CMC_TORQUE
     from metarl.loop.rollout import LOG_KEYS
 
+    controller, direct, t_final, hold_after = FUSED_CASES[case]
     _, ckpt = spine_cgan
-    gains = SpineGainsConfig(cgan_checkpoint=str(ckpt))
-    cfg = SpineEnvConfig(batch_size=2, uncertainty_pct=20.0, seed=5, t_final=0.5, load_time=0.2)
+    gains = SpineGainsConfig(cgan_checkpoint=str(ckpt), **({"direct": direct} if direct is not None else {}))
+    cfg = SpineEnvConfig(batch_size=2, uncertainty_pct=20.0, seed=5, t_final=t_final, load_time=0.2,
+                         hold_after=hold_after)
     lk = (*LOG_KEYS, ACTIVATION, CMC_TORQUE, MARKERS)
     loop, policy = make_spine_loop(cfg, controller, gains)
     # the torch modules with the fused loop's generator (tests/generator_forms.py): the laws meet their compiled forms
     # to float64 rounding
     chain = run_closed_loop(loop, with_fused_generator(policy), log_keys=lk, progress=False, log_every=3, chunk=64)
-    fused = FusedSpineLoop(cfg, controller, gains).run(log_keys=lk, progress=False, log_every=3, chunk=64)
-    assert set(chain.keys(True, True)) == set(fused.keys(True, True)) and chain.shape == fused.shape == (2, 84)
-    if controller == "direct_paper":
-        assert float(fused[keys.LATENT_Z].abs().max()) > 1e-4  # z adapts
+    fused_loop = FusedSpineLoop(cfg, controller, gains)
+    fused = fused_loop.run(log_keys=lk, progress=False, log_every=3, chunk=64)
+    assert set(chain.keys(True, True)) == set(fused.keys(True, True))
+    assert chain.shape == fused.shape == (2, math.ceil(round(t_final / cfg.control_dt) / 3))
+    if controller in ("direct_paper", "direct"):
+        assert float(fused[keys.LATENT_Z].abs().max()) > 1e-3  # z adapts
+    if controller == "direct":
+        assert {*fused[keys.ADAPT_UPDATES][:, -1, 0].tolist()} == {2.0}  # at both blocks' ends
+        assert fused.get(keys.CRITIC_VALUE, None) is None  # the compiled step's critic columns: not this law's
     for key in chain.keys(True, True):
-        atol = 1e-12 if key == keys.REPLAY_LAMBDA_MIN else 1e-8  # lambda_min ~1e-8 of lambda_max: rounding relative to lambda_max
+        # lambda_min ~1e-8 of lambda_max: rounding relative to lambda_max
+        atol = 1e-12 if key == keys.REPLAY_LAMBDA_MIN else 1e-8
         torch.testing.assert_close(fused[key], chain[key], rtol=1e-7, atol=atol, msg=lambda m: f"{key}: {m}")
+    if controller == "direct":  # a second run of the loop gives the same numbers (its replay, state and dither anew)
+        again = fused_loop.run(log_keys=lk, progress=False, log_every=3, chunk=64)
+        assert all(torch.equal(again[key], fused[key]) for key in fused.keys(True, True))
+
+
+@SPINE_CGAN
+def test_fused_direct_on_two_spines_adapts_as_each_alone(spine_cgan):
+    from metarl.loop.fused.spine import FusedSpineLoop
+
+    _, ckpt = spine_cgan
+    gains = SpineGainsConfig(cgan_checkpoint=str(ckpt), direct=direct_within())
+    cfg = SpineEnvConfig(batch_size=2, uncertainty_pct=20.0, seed=5, t_final=1.6, load_time=0.2)
+    lk = (keys.LATENT_Z, keys.POS, keys.ACTION, keys.ADAPT_RESIDUAL, ACTIVATION)
+    both_loop = FusedSpineLoop(cfg, "direct", gains)
+    both = both_loop.run(log_keys=lk, progress=False)
+    assert not torch.allclose(both[keys.LATENT_Z][0, -1], both[keys.LATENT_Z][1, -1])  # each spine its own z
+    for i in range(2):
+        single = FusedSpineLoop(dataclasses.replace(cfg, batch_size=1), "direct", gains)
+        single.env.set_factors({k: v[i : i + 1] for k, v in both_loop.env.factors.items()})
+        alone = single.run(log_keys=lk, progress=False)
+        for key in lk:  # the update's batched solves and einsums round unlike one row's
+            torch.testing.assert_close(both[key][i], alone[key][0], rtol=1e-7, atol=1e-8, msg=lambda m: f"{key}: {m}")
 
 
 @SPINE_CGAN
@@ -272,4 +319,17 @@ def test_fused_spine_divergence_names_the_time_as_the_chain(spine_cgan):
     assert fused.log.shape == chain.log.shape
     torch.testing.assert_close(fused.log[keys.POS], chain.log[keys.POS], rtol=1e-7, atol=1e-8)
     with pytest.raises(ValueError, match="spine controllers"):
-        FusedSpineLoop(cfg, "cgan_z0", gains)
+        FusedSpineLoop(cfg, "oracle", gains)
+    with pytest.raises(ValueError, match="fixed RISE beta"):
+        FusedSpineLoop(cfg, "direct", dataclasses.replace(gains, rise=dataclasses.replace(gains.rise, beta_rate=1.0)))
+
+
+def test_auto_runs_every_spine_controller_fused():
+    from metarl.loop.fused.spine import SPINE_FUSED, spine_engine
+
+    gains = SpineGainsConfig()
+    assert {"rise", "cgan_z0", "direct_paper", "direct"} <= set(SPINE_FUSED)
+    assert all(spine_engine("auto", c, gains) == "fused" for c in SPINE_FUSED)
+    probing = dataclasses.replace(gains, direct_paper=dataclasses.replace(gains.direct_paper, probe_std=0.1))
+    assert spine_engine("auto", "direct_paper", probing) == "modules"
+    assert spine_engine("auto", "direct", probing) == "fused"  # direct_paper's probing is not direct's

@@ -139,9 +139,9 @@ def test_summary_ci_over_seeds_is_student_t(tmp_path):
     for i, ((lz, seed), v) in enumerate(values.items()):
         run = tmp_path / str(i)
         (run / ".hydra").mkdir(parents=True)
-        (run / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump([f"cgan_model.latent_dim={lz}", f"population.seed={seed}"]))
+        (run / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump([f"cgan.model.latent_dim={lz}", f"population.seed={seed}"]))
         (run / "metrics.json").write_text(json.dumps({"summary": {"J_p": {"mean": v, "ci95": 0.5 * v}}, "config": {"x": 1.0}}))
-    (line,) = grouped(collect(tmp_path), "cgan_model.latent_dim", "metrics/summary/J_p").values()
+    (line,) = grouped(collect(tmp_path), "cgan.model.latent_dim", "metrics/summary/J_p").values()
     (x1, m1, h1, n1), (x2, m2, h2, n2) = line
     sample = np.array([3.0, 4.0, 8.0])
     lo, hi = stats.t.interval(0.95, 2, loc=sample.mean(), scale=stats.sem(sample))

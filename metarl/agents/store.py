@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -18,6 +19,21 @@ from metarl.io import BrokenArtefact, atomic_save, cached, load_artefact, settin
 # the residual SAC; the same with LSTM actor and critics (RecurrentConfig); the residual PPO
 AGENT_KINDS = ("sac", "rl2", "ppo")
 TRAIN_CONFIGS = {"sac": SACConfig, "rl2": SACConfig, "ppo": PPOConfig}  # each kind's trainer settings
+
+
+@dataclass
+class AgentsConfig:
+    """How a recipe trains the agents (sac, ppo, rl2) when ``gains.<kind>_checkpoint`` is not given (once, cached in
+    ``cgan.cache`` by a hash of their settings; recipes/train_agent.py's settings)."""
+
+    env: ResidualEnvConfig = field(default_factory=lambda: ResidualEnvConfig(batch_size=64))
+    """their training env (its plants follow env.params and env.friction, its references cgan.data.trajectories)"""
+    sac: SACConfig = field(default_factory=SACConfig)
+    """the SAC settings of sac and rl2"""
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    """the PPO settings of ppo"""
+    recurrent: RecurrentConfig = field(default_factory=RecurrentConfig)
+    """rl2's recurrence (its LSTMs, its training slices)"""
 
 
 def agent_path(cache_dir: str | Path, kind: str, env_cfg: ResidualEnvConfig, train_cfg, recurrent: RecurrentConfig | None = None) -> Path:

@@ -40,7 +40,7 @@ class LoggerConfig:
         if self.backend not in LOGGER_BACKENDS:
             raise ValueError(f"unknown logger backend {self.backend!r}; choose from {LOGGER_BACKENDS}")
         if self.every < 1:
-            raise ValueError(f"logger.every must be >= 1, got {self.every}")
+            raise ValueError(f"every must be >= 1, got {self.every}")
 
     def check_rate(self, log_every: int) -> None:
         """The scalars are read off a log kept every ``log_every`` periods: ``every`` must be a multiple."""

@@ -14,7 +14,6 @@ from metarl.agents.store import AGENT_KINDS, ensure_agent
 from metarl.analysis.adaptation_metrics import ERROR_TIMES, LatentTargets, generator_errors, latent_settle_time
 from metarl.analysis.metrics import MetricsConfig, adaptation_efficiency
 from metarl.config_check import check_config_values
-from metarl.data.family import FAMILY_MODES
 from metarl.data.steady_state import check_data_plant
 from metarl.agents.residual_env import check_agent_env
 from metarl.envs import BACKENDS, TrackingEnv, TrackingEnvConfig, make_plant
@@ -29,107 +28,122 @@ POPULATION_LOG_EVERY = 100  # control periods between the population's logged en
 
 @dataclass
 class PopulationConfig:
-    """The same simulations over random plants (beyond the paper's single runs)."""
+    """The same simulations over random plants of the env's family (beyond the paper's single runs)."""
 
     n_plants: int = 20
-    """random plants per simulation (0 = skip the population study)"""
-    uncertainty_pct: float = 50.0
-    """each uncertain parameter uniform within +-p % of nominal"""
+    """random plants per simulation, each uncertain parameter uniform within +-env.uncertainty_pct % of nominal (0 = skip the population study)"""
     seed: int = 1
     """seed of the plant draw"""
-    backend: str = "compiled"
-    """physics of the batched population runs: the analytic model, stepped per plant by its compiled dynamics (compiled, ~10 % faster here) or by torch (torch); the same numbers to rounding"""
     controllers: list[str] = field(default_factory=lambda: ["oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_best", "indirect", "direct_paper", "direct",
                                                                           "nominal_id", "slotine_li", "slotine_li_composite"])
     """controllers of the population study (any of the recipe's; eta needs cgan_z0 and oracle_nod)"""
+
+
+@dataclass
+class RunConfig:
+    """How the recipe's closed loops run (the numbers do not depend on it)."""
+
     engine: str = "auto"
-    """closed loop: modules, fused or auto (metarl.loop.fused.engine: fused where it runs, else modules); the same numbers; when the single run rides along, the recipe's engine applies"""
+    """closed loop: modules, fused or auto (metarl.loop.fused.engine: fused where it runs, else modules; logged)"""
+    workers: int = 2
+    """simulations run side by side in this many processes (1 = one after the other; same numbers)"""
+    log_every: int = 10
+    """keep every n-th control period of the single runs in the logs and figures (metrics use every period)"""
+    replay_history: bool = True
+    """save what direct_paper's replay was offered and held (replay_<sim>_direct_paper.pt, for notebooks/replay_buffer_analysis.ipynb)"""
+    progress: bool = True
+    """show progress bars"""
+
+
+def single_env_config(env_cfg: TrackingEnvConfig) -> TrackingEnvConfig:
+    """The single run's plant: the nominal plant of the env's family (the paper's run on Table 2's plant)."""
+    return dataclasses.replace(env_cfg, uncertainty_pct=0.0, batch_size=1)
 
 
 def check_paper_runs(cfg, explicit: frozenset[str] = frozenset()) -> dict:
     """Validate everything of the manipulator recipe's config ``cfg`` (recipes/manipulator.py) before simulating:
     names, gains, env configs, controller chains (training and caching the CGAN and agents first where a controller
-    needs one; ``cfg.gains`` then names them). ``explicit``: the cgan_data fields set on the command line (kept when
+    needs one; ``cfg.gains`` then names them). ``explicit``: the cgan.data fields set on the command line (kept when
     the data follow the env). Returns each simulation's env config."""
     check_config_values(cfg)
     validate_names(cfg.controllers, CONTROLLERS, "controllers")
-    pop = cfg.population
-    if pop.n_plants < 0 or not 0 <= pop.uncertainty_pct < 100:
-        raise ValueError(f"population needs n_plants >= 0 and 0 <= uncertainty_pct < 100, got {pop}")
+    pop, run = cfg.population, cfg.run
+    if pop.n_plants < 0:
+        raise ValueError(f"population.n_plants must be >= 0, got {pop.n_plants}")
+    if not 0 <= cfg.env.uncertainty_pct < 100:
+        raise ValueError(f"env.uncertainty_pct (the population's box) must be in [0, 100), got {cfg.env.uncertainty_pct}")
+    if cfg.env.batch_size != 1:
+        raise ValueError(f"env.batch_size must be 1 (the single run is the nominal plant), got {cfg.env.batch_size}; the random plants are "
+                         "population.n_plants")
     if pop.n_plants:
         validate_names(pop.controllers, CONTROLLERS, "population.controllers")
     validate_names(cfg.simulations, SIMULATIONS, "simulations")
-    validate_names([cfg.cgan_family], FAMILY_MODES, "cgan_family")
-    validate_names([cfg.engine], ENGINES, "engine")
-    validate_names([pop.engine], ENGINES, "population.engine")
-    validate_names([pop.backend], BACKENDS, "population.backend")
+    validate_names([run.engine], ENGINES, "run.engine")
+    validate_names([cfg.env.backend], BACKENDS, "env.backend")
     validate_names([cfg.env.on_divergence], DIVERGENCE_MODES, "env.on_divergence")  # the population's plants are held whatever it says
-    check_agent_env(cfg.agent_env, make_plant(cfg.env.plant).n_dof)
-    check_data_plant(cfg.cgan_data)
-    if cfg.log_every < 1 or cfg.workers < 1:
-        raise ValueError(f"log_every and workers must be >= 1, got {cfg.log_every}, {cfg.workers}")
-    cfg.logger.check_rate(cfg.log_every)
-    env_cfgs = {sim: simulation_env_config(sim, cfg.env, cfg.load_time, cfg.load_frac) for sim in cfg.simulations}
+    check_agent_env(cfg.agents.env, make_plant(cfg.env.plant).n_dof, "agents.env")
+    check_data_plant(cfg.cgan.data)
+    if run.log_every < 1 or run.workers < 1:
+        raise ValueError(f"run.log_every and run.workers must be >= 1, got {run.log_every}, {run.workers}")
+    cfg.logger.check_rate(run.log_every)
+    events = cfg.env.events  # sim1's payload step: env.events.load_time and load_frac
+    env_cfgs = {sim: simulation_env_config(sim, single_env_config(cfg.env), events.load_time, events.load_frac) for sim in cfg.simulations}
     runs = [(TrackingEnv(job["env_cfg"]), job["names"], job["engine"], job["replay_history"]) for job in simulation_jobs(cfg, env_cfgs)]  # env errors before any training
     for kind in AGENT_KINDS:  # the agents trained (or found in the cache) before any closed loop
         if any(kind in names for _, names, *_ in runs) and getattr(cfg.gains, f"{kind}_checkpoint") is None:
-            agent_env = dataclasses.replace(cfg.agent_env, params=dict(cfg.env.params), friction=cfg.env.friction, trajectories=cfg.cgan_data.trajectories)
-            path, _ = ensure_agent(to_absolute_path(cfg.cgan_cache), kind, agent_env, cfg.agent_ppo if kind == "ppo" else cfg.agent_sac,
-                                   progress=cfg.progress, recurrent=cfg.agent_recurrent if kind == "rl2" else None)
+            agent_env = dataclasses.replace(cfg.agents.env, params=dict(cfg.env.params), friction=cfg.env.friction, trajectories=cfg.cgan.data.trajectories)
+            path, _ = ensure_agent(to_absolute_path(cfg.cgan.cache), kind, agent_env, cfg.agents.ppo if kind == "ppo" else cfg.agents.sac,
+                                   progress=run.progress, recurrent=cfg.agents.recurrent if kind == "rl2" else None)
             cfg.gains = dataclasses.replace(cfg.gains, **{f"{kind}_checkpoint": str(path)})
     needs_cgan = lambda name: CONTROLLERS[name].needs_cgan  # noqa: E731
     for env, names, *_ in runs:  # the controllers without a CGAN: their gains are checked before one is trained
         for name in names:
             if not needs_cgan(name):
-                make_policy(name, env, cfg.gains, cfg.progress)
+                make_policy(name, env, cfg.gains, run.progress)
     cgan_envs = [env for env, names, *_ in runs if any(needs_cgan(name) for name in names)]
     if cgan_envs:  # the family checked (and the data made to follow the env) before a CGAN is trained
-        path, cfg.cgan_data = cgan_for_envs(cgan_envs, cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, to_absolute_path(cfg.cgan_cache), cfg.gains.cgan_checkpoint,
-                                            cfg.cgan_data_follows_env, cfg.cgan_family, explicit, cfg.progress)
+        path, data = cgan_for_envs(cgan_envs, dataclasses.replace(cfg.cgan, cache=to_absolute_path(cfg.cgan.cache)), cfg.gains.cgan_checkpoint, explicit,
+                                   run.progress)
+        cfg.cgan = dataclasses.replace(cfg.cgan, data=data)
         cfg.gains = dataclasses.replace(cfg.gains, cgan_checkpoint=path)
     for env, names, *_ in runs:
         for name in names:
             if needs_cgan(name):
-                make_policy(name, env, cfg.gains, cfg.progress)
+                make_policy(name, env, cfg.gains, run.progress)
     for env, names, engine, history in runs:
         for name in names:
             resolve_engine(engine, name, env, cfg.gains, history)
     return env_cfgs
 
 
-def population_env_config(env_cfg: TrackingEnvConfig, pop: PopulationConfig) -> TrackingEnvConfig:
-    """The population's plants; a plant that leaves the box is held and marked, and the others run on (on_divergence="hold")."""
-    return dataclasses.replace(env_cfg, batch_size=pop.n_plants, uncertainty_pct=pop.uncertainty_pct, seed=pop.seed, backend=pop.backend,
-                               on_divergence="hold")
+def population_env_config(env_cfg: TrackingEnvConfig, pop: PopulationConfig, box_pct: float) -> TrackingEnvConfig:
+    """The population's plants (within +-``box_pct`` % of nominal); a plant that leaves the box is held and marked, and the
+    others run on (on_divergence="hold")."""
+    return dataclasses.replace(env_cfg, batch_size=pop.n_plants, uncertainty_pct=box_pct, seed=pop.seed, on_divergence="hold")
 
 
 def single_rides_along(cfg) -> bool:
-    """The single run (one plant, nominal) rides in the population's batch as its plant 0 when both
-    use the same physics: one closed loop per controller and simulation instead of two (the same
-    numbers: the plants of a batch are independent, tested)."""
-    env, pop = cfg.env, cfg.population
-    return bool(pop.n_plants) and env.batch_size == 1 and env.uncertainty_pct == 0 and env.backend == pop.backend
+    """The single run (the nominal plant) rides in the population's batch as its plant 0 whenever there is a population:
+    one closed loop per controller and simulation instead of two (the same numbers: the plants of a batch are
+    independent, tested)."""
+    return bool(cfg.population.n_plants)
 
 
-def combined_env_config(env_cfg: TrackingEnvConfig, pop: PopulationConfig) -> TrackingEnvConfig:
+def combined_env_config(env_cfg: TrackingEnvConfig, pop: PopulationConfig, box_pct: float) -> TrackingEnvConfig:
     """Plant 0 the nominal plant of ``env_cfg``, plants 1..n the population's draw."""
-    return dataclasses.replace(population_env_config(env_cfg, pop), batch_size=pop.n_plants + 1, nominal_first=True)
+    return dataclasses.replace(population_env_config(env_cfg, pop, box_pct), batch_size=pop.n_plants + 1, nominal_first=True)
 
 
 def simulation_jobs(cfg, env_cfgs: dict) -> list[dict]:
     """The closed-loop jobs (run_controllers' arguments): per simulation the single run and the
     population's, or one combined job when the single rides along (single_rides_along)."""
-    pop = cfg.population
+    pop, run, box = cfg.population, cfg.run, cfg.env.uncertainty_pct
     if single_rides_along(cfg):
         names = list(dict.fromkeys([*cfg.controllers, *pop.controllers]))
-        return [dict(names=names, env_cfg=combined_env_config(env_cfg, pop), tag=sim, log_every=cfg.log_every, replay_history=cfg.replay_history,
-                     engine=cfg.engine, history_plants=slice(0, 1)) for sim, env_cfg in env_cfgs.items()]
-    jobs = [dict(names=cfg.controllers, env_cfg=env_cfg, tag=sim, log_every=cfg.log_every, replay_history=cfg.replay_history, engine=cfg.engine)
+        return [dict(names=names, env_cfg=combined_env_config(env_cfg, pop, box), tag=sim, log_every=run.log_every, replay_history=run.replay_history,
+                     engine=run.engine, history_plants=slice(0, 1)) for sim, env_cfg in env_cfgs.items()]
+    return [dict(names=cfg.controllers, env_cfg=env_cfg, tag=sim, log_every=run.log_every, replay_history=run.replay_history, engine=run.engine)
             for sim, env_cfg in env_cfgs.items()]
-    if pop.n_plants:
-        jobs += [dict(names=pop.controllers, env_cfg=population_env_config(env_cfg, pop), tag=f"population_{sim}", log_every=POPULATION_LOG_EVERY,
-                      engine=pop.engine, replay_history=False) for sim, env_cfg in env_cfgs.items()]
-    return jobs
 
 
 def _plants(values: dict, plants: slice) -> dict:
@@ -139,19 +153,17 @@ def _plants(values: dict, plants: slice) -> dict:
 def simulation_results(cfg, env_cfgs: dict, done: list[dict]) -> tuple[dict, dict]:
     """From the jobs' runs: per simulation the single run's {name: (log, values)} with its latent
     targets, and the population's per-plant values {name: values}."""
-    n_sims, pop = len(env_cfgs), cfg.population
+    pop = cfg.population
     singles, populations = {}, {}
     for i, (sim, env_cfg) in enumerate(env_cfgs.items()):
         if single_rides_along(cfg):
             runs = done[i]
-            values, targets = adaptation_metrics(cfg, combined_env_config(env_cfg, pop), runs)
+            values, targets = adaptation_metrics(cfg, combined_env_config(env_cfg, pop, cfg.env.uncertainty_pct), runs)
             singles[sim] = ({name: (log[0:1], _plants(values[name], slice(0, 1))) for name, (log, _) in runs.items() if name in cfg.controllers}, targets)
             populations[sim] = {name: _plants(values[name], slice(1, None)) for name in pop.controllers}
             continue
         values, targets = adaptation_metrics(cfg, env_cfg, done[i])
         singles[sim] = ({name: (log, values[name]) for name, (log, _) in done[i].items()}, targets)
-        if pop.n_plants:
-            populations[sim] = adaptation_metrics(cfg, population_env_config(env_cfg, pop), done[n_sims + i])[0]
     return singles, populations
 
 

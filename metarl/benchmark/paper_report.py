@@ -35,16 +35,17 @@ def write_simulation_outputs(cfg, out: Path, env_cfgs: dict, singles: dict) -> t
             logs[name] = all_logs[f"{sim}/{name}"] = trajectory
             results[f"{sim}/{name}"] = {m: summarize(v) for m, v in values.items() if m != DIVERGED}
             raw[f"{sim}/{name}"] = {m: v.tolist() for m, v in values.items()}
-            save_log(trajectory, out / f"log_{sim}_{name}.pt", cfg.log_every)
-        events = {"payload": cfg.load_time} if env_cfg.events.load_time is not None else {}
-        title = f"{sim}: " + ("+%d %% payload at %g s" % (round(100 * cfg.load_frac), cfg.load_time) if events else "disturbance eq5.2")
+            save_log(trajectory, out / f"log_{sim}_{name}.pt", cfg.run.log_every)
+        load_time, load_frac = env_cfg.events.load_time, env_cfg.events.load_frac
+        events = {"payload": load_time} if load_time is not None else {}
+        title = f"{sim}: " + ("+%d %% payload at %g s" % (round(100 * load_frac), load_time) if events else "disturbance eq5.2")
         plot_tracking(logs, out / f"F_Result_x_{sim}.png", title=title, events=events)
         plot_controls(logs, out / f"F_Result_u_{sim}.png", title=title, events=events)
         if any(name in adaptive_controllers() for name in logs):
             plot_latent({n: lg for n, lg in logs.items() if n in adaptive_controllers()}, out / f"F_z_{sim}.png", title=f"{title}: the latent z(t)", events=events,
                         targets=latent_targets(targets, env_cfg.t_final))
         if events:  # a close look at the recovery after the payload
-            window = (cfg.load_time - 2.0, min(cfg.load_time + 4.0, env_cfg.t_final))
+            window = (load_time - 2.0, min(load_time + 4.0, env_cfg.t_final))
             plot_tracking(logs, out / f"F_Result_x_{sim}_zoom.png", title=title, events=events, window=window)
             plot_controls(logs, out / f"F_Result_u_{sim}_zoom.png", title=title, events=events, window=window)
     return results, raw, all_logs
@@ -78,7 +79,7 @@ def write_paper_report(cfg, out: Path, env_cfgs: dict, singles: dict, pop_values
     if cfg.population.n_plants:
         population, pop_results = population_results(cfg.metrics, pop_values)
         pop = cfg.population
-        pop_text = (f"# Population: {pop.n_plants} random plants within +-{pop.uncertainty_pct:g} % (seed {pop.seed}, {pop.backend} backend)\n\n"
+        pop_text = (f"# Population: {pop.n_plants} random plants within +-{cfg.env.uncertainty_pct:g} % (seed {pop.seed}, {cfg.env.backend} backend)\n\n"
                     "Median [95 % CI of the median, distribution-free] over the plants (eta: over the plants where the oracle_nod beats cgan_z0).\n\n"
                     + median_table(population["median"], METRICS + adaptation_rows(cfg.metrics))
                     + "\n## Mean +- 95 % CI (Student t) over the plants\n\n" + markdown_table(pop_results, METRICS + adaptation_rows(cfg.metrics)))
@@ -97,6 +98,6 @@ def write_paper_report(cfg, out: Path, env_cfgs: dict, singles: dict, pop_values
     (out / "table.md").write_text(text)
     config = config_record(cfg)
     write_json({"config": config, "summary": results, "per_plant": raw, "population": population}, out / "metrics.json")
-    log_run(cfg.logger, out, "manipulator", config, all_logs, cfg.log_every, any_env.dt, sorted(out.glob("F_*.png")), results)
+    log_run(cfg.logger, out, "manipulator", config, all_logs, cfg.run.log_every, any_env.dt, sorted(out.glob("F_*.png")), results)
     log.info("results in %s\n%s", out, text)
     return results

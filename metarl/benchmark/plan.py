@@ -12,15 +12,14 @@ from metarl.config_check import check_config_values
 from metarl.analysis.metrics import MetricsConfig
 from metarl.benchmark.scenarios import load_scenario, scenario_env_config, scenario_names
 from metarl.benchmark.study import LAUNCHERS, Job, plant_batches
-from metarl.data.steady_state import SteadyStateDataConfig, check_data_plant
+from metarl.data.steady_state import check_data_plant
 from metarl.envs import BACKENDS
 from metarl.envs import TrackingEnv
 from metarl.loop.controllers import CONTROLLERS, GainsConfig, make_policy, same_without_disturbance
 from metarl.loop.experiment import validate_names
 from metarl.loop.fused import ENGINES
 from metarl.modules.rise import RISEConfig
-from metarl.modules.cgan import CGANConfig
-from metarl.training.cgan import CGANTrainConfig, cgan_for_envs
+from metarl.training.cgan import CGANSourceConfig, cgan_for_envs
 
 log = logging.getLogger(__name__)
 
@@ -60,14 +59,8 @@ class StudyConfig:
     """the controllers' gains (the regulator's, RISE, come from each scenario)"""
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     """weights of eq5.1 and the recovery tolerance"""
-    cgan_data: SteadyStateDataConfig = field(default_factory=lambda: SteadyStateDataConfig(n_samples=40000))
-    """data of the CGAN of each family (its plant preset followed, metarl.data.family.covering_data); the random references are drawn within its trajectories"""
-    cgan_model: CGANConfig = field(default_factory=CGANConfig)
-    """sizes of those CGANs"""
-    cgan_train: CGANTrainConfig = field(default_factory=CGANTrainConfig)
-    """their optimisation"""
-    cgan_cache: str = "checkpoints"
-    """folder caching trained CGANs (and indirect adaptors) by a hash of their settings"""
+    cgan: CGANSourceConfig = field(default_factory=CGANSourceConfig)
+    """the CGAN of each family (trained and cached; its data follow the plant preset, metarl.data.family.covering_data); the random references are drawn within cgan.data.trajectories"""
     progress: bool = True
     """show a progress bar"""
 
@@ -85,7 +78,7 @@ def plan_study(cfg: StudyConfig, resolve=lambda p: p) -> tuple[list[Job], dict[s
     validate_names([cfg.backend], BACKENDS, "backend")
     if cfg.gains.rise != RISEConfig():
         raise ValueError(f"gains.rise is each scenario's (its rise: block, designed for its family; docs/benchmark.md), not the study's; got {cfg.gains.rise}")
-    check_data_plant(cfg.cgan_data)
+    check_data_plant(cfg.cgan.data)
     if cfg.n_plants < 1 or cfg.batch < 1 or cfg.workers < 1:
         raise ValueError(f"n_plants, batch and workers must be >= 1, got {cfg.n_plants}, {cfg.batch}, {cfg.workers}")
     extra = resolve(cfg.scenario_dir) if cfg.scenario_dir else None
@@ -94,7 +87,7 @@ def plan_study(cfg: StudyConfig, resolve=lambda p: p) -> tuple[list[Job], dict[s
     if not cfg.scenarios:
         raise ValueError("no scenarios selected")
     scenarios = {name: load_scenario(name, extra) for name in cfg.scenarios}
-    ranges = cfg.cgan_data.trajectories
+    ranges = cfg.cgan.data.trajectories
     envs = {name: TrackingEnv(scenario_env_config(s, cfg.n_plants, cfg.seed, ranges, cfg.backend)) for name, s in scenarios.items()}  # env errors first
     gains_of = {name: dataclasses.replace(cfg.gains, rise=s.rise) for name, s in scenarios.items()}
     for name, env in envs.items():  # the controllers without a CGAN: their gains checked before one is trained
@@ -106,8 +99,8 @@ def plan_study(cfg: StudyConfig, resolve=lambda p: p) -> tuple[list[Job], dict[s
         for name, s in scenarios.items():
             by_plant.setdefault(s.plant, []).append(name)
         for plant, names in by_plant.items():  # one CGAN per arm, covering every scenario's plants and references on it
-            path, _ = cgan_for_envs([envs[n] for n in names], cfg.cgan_data, cfg.cgan_model, cfg.cgan_train, resolve(cfg.cgan_cache), cfg.gains.cgan_checkpoint,
-                                    follows_env=True, family="error", explicit=frozenset({"trajectories"}), progress=cfg.progress)
+            source = dataclasses.replace(cfg.cgan, cache=str(resolve(cfg.cgan.cache)), follows_env=True)
+            path, _ = cgan_for_envs([envs[n] for n in names], source, cfg.gains.cgan_checkpoint, explicit=frozenset({"trajectories"}), progress=cfg.progress)
             for n in names:
                 gains_of[n] = dataclasses.replace(gains_of[n], cgan_checkpoint=path)
                 for c in cfg.controllers:  # trains (or finds) the indirect adaptor here, once, not in every worker

@@ -55,15 +55,15 @@ def check_family(envs: list[TrackingEnv], data: SteadyStateDataConfig, source: s
     """``envs`` against the family of ``data`` (the data ``source`` was trained on): a ValueError naming each
     parameter and range outside it, or with ``mode="warn"`` a warning."""
     if mode not in FAMILY_MODES:
-        raise ValueError(f"cgan_family must be one of {FAMILY_MODES}, got {mode!r}")
+        raise ValueError(f"cgan.family must be one of {FAMILY_MODES}, got {mode!r}")
     problems = list(dict.fromkeys(p for env in envs for p in outside_family(env, data)))
     if not problems:
         return
     text = f"the env's plants or reference lie outside the family {source} was trained on: " + "; ".join(problems)
     if mode == "warn":
-        log.warning("%s (cgan_family=warn: running anyway)", text)
+        log.warning("%s (cgan.family=warn: running anyway)", text)
         return
-    raise ValueError(text + ". Set cgan_data.* to a family that covers them (its CGAN is trained and cached), or cgan_family=warn to run anyway")
+    raise ValueError(text + ". Set cgan.data.* to a family that covers them (its CGAN is trained and cached), or cgan.family=warn to run anyway")
 
 
 def _reference_problems(env: TrackingEnv, data: SteadyStateDataConfig) -> list[str]:

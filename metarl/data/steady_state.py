@@ -49,25 +49,25 @@ class TrajectoryRanges:
 
     def __post_init__(self):
         if self.n_harmonics < 1:
-            raise ValueError(f"trajectories.n_harmonics must be >= 1, got {self.n_harmonics}")
+            raise ValueError(f"n_harmonics must be >= 1, got {self.n_harmonics}")
         lists = {"offset_low": self.offset_low, "offset_high": self.offset_high, "amplitude": self.amplitude}
         if len({len(v) for v in lists.values()}) != 1 or not self.amplitude:
             raise ValueError("trajectories.offset_low, offset_high and amplitude need one entry per joint each, got "
                              + ", ".join(f"{k} {len(v)}" for k, v in lists.items()))
         for name, values in lists.items():
             if not all(math.isfinite(v) for v in values):
-                raise ValueError(f"trajectories.{name} must be finite, got {values}")
+                raise ValueError(f"{name} must be finite, got {values}")
         if any(lo > hi for lo, hi in zip(self.offset_low, self.offset_high)) or any(a < 0 for a in self.amplitude):
             raise ValueError(f"trajectories need offset_low <= offset_high and amplitude >= 0, got {self.offset_low}, {self.offset_high}, {self.amplitude}")
         if not (0 < self.omega_low <= self.omega_high and math.isfinite(self.omega_high)):
             raise ValueError(f"trajectories need 0 < omega_low <= omega_high (finite), got {self.omega_low}, {self.omega_high}")
         if not (0 <= self.default_fraction and 0 <= self.perturbed_fraction and self.default_fraction + self.perturbed_fraction <= 1):
-            raise ValueError(f"trajectories.default_fraction and perturbed_fraction must be >= 0 with a sum <= 1, got {self.default_fraction}, "
+            raise ValueError(f"default_fraction and perturbed_fraction must be >= 0 with a sum <= 1, got {self.default_fraction}, "
                              f"{self.perturbed_fraction}")
         for name in ("perturbation", "higher_harmonics"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"trajectories.{name} must be finite and >= 0, got {v}")
+                raise ValueError(f"{name} must be finite and >= 0, got {v}")
 
 
 @dataclass

@@ -30,13 +30,13 @@ class EventsConfig:
     def __post_init__(self):
         # every field, also while its event is off: a bad value fails when it is written, not when the event is turned on
         if self.load_time is not None and not (math.isfinite(self.load_time) and self.load_time >= 0):
-            raise ValueError(f"events.load_time must be None or finite and >= 0, got {self.load_time}")
+            raise ValueError(f"load_time must be None or finite and >= 0, got {self.load_time}")
         if not (math.isfinite(self.load_frac) and self.load_frac > -1):
-            raise ValueError(f"events.load_frac must be finite and > -1, got {self.load_frac}")
+            raise ValueError(f"load_frac must be finite and > -1, got {self.load_frac}")
         if not all(math.isfinite(a) for a in (*self.dist_sin, *self.dist_cos)):
-            raise ValueError(f"events.dist_sin and dist_cos must be finite, got {list(self.dist_sin)}, {list(self.dist_cos)}")
+            raise ValueError(f"dist_sin and dist_cos must be finite, got {list(self.dist_sin)}, {list(self.dist_cos)}")
         if not (math.isfinite(self.dist_omega) and self.dist_omega > 0):
-            raise ValueError(f"events.dist_omega must be finite and > 0 (rad/s), got {self.dist_omega}")
+            raise ValueError(f"dist_omega must be finite and > 0 (rad/s), got {self.dist_omega}")
 
 
 class Events:

@@ -44,15 +44,15 @@ class FaultConfig:
         if self.kind not in FAULT_KINDS:
             raise ValueError(f"unknown fault kind {self.kind!r}; choose one of {FAULT_KINDS}")
         if not (math.isfinite(self.time) and self.time >= 0):
-            raise ValueError(f"fault.time must be finite and >= 0, got {self.time}")
+            raise ValueError(f"time must be finite and >= 0, got {self.time}")
         if not (math.isfinite(self.payload_frac) and self.payload_frac > -1):
-            raise ValueError(f"fault.payload_frac must be > -1, got {self.payload_frac}")
+            raise ValueError(f"payload_frac must be > -1, got {self.payload_frac}")
         if not (math.isfinite(self.friction_factor) and self.friction_factor >= 0):
-            raise ValueError(f"fault.friction_factor must be finite and >= 0, got {self.friction_factor}")
+            raise ValueError(f"friction_factor must be finite and >= 0, got {self.friction_factor}")
         if not (math.isfinite(self.actuator_loss) and 0 <= self.actuator_loss < 1):
-            raise ValueError(f"fault.actuator_loss must be in [0, 1), got {self.actuator_loss}")
+            raise ValueError(f"actuator_loss must be in [0, 1), got {self.actuator_loss}")
         if not all(math.isfinite(b) for b in self.sensor_bias):
-            raise ValueError(f"fault.sensor_bias must be finite, got {self.sensor_bias}")
+            raise ValueError(f"sensor_bias must be finite, got {self.sensor_bias}")
 
 
 class Fault:

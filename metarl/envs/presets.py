@@ -5,7 +5,7 @@ parameters (``env.params``) from a published source, cited in the file; :func:`s
 registers them as Hydra's config group ``plant`` (applied over the recipe's defaults, before the
 command line's overrides), and :func:`arm_recipe_defaults` is the defaults list of the recipes that
 run the manipulator (``plant: table2``, the paper's arm, unless told otherwise). With the CGAN's data
-following the env (``cgan_data_follows_env``), a preset's run trains and caches its own CGAN.
+following the env (``cgan.follows_env``), a preset's run trains and caches its own CGAN.
 """
 
 from __future__ import annotations

@@ -45,13 +45,13 @@ class SensorConfig:
 
     def __post_init__(self):
         if not (math.isfinite(self.noise_std) and self.noise_std >= 0):
-            raise ValueError(f"sensor.noise_std must be finite and >= 0 (rad), got {self.noise_std}")
+            raise ValueError(f"noise_std must be finite and >= 0 (rad), got {self.noise_std}")
         if not (math.isfinite(self.quantum) and self.quantum >= 0):
-            raise ValueError(f"sensor.quantum must be finite and >= 0 (rad), got {self.quantum}")
+            raise ValueError(f"quantum must be finite and >= 0 (rad), got {self.quantum}")
         if self.velocity not in VELOCITY_SOURCES:
-            raise ValueError(f"sensor.velocity must be one of {VELOCITY_SOURCES}, got {self.velocity!r}")
+            raise ValueError(f"velocity must be one of {VELOCITY_SOURCES}, got {self.velocity!r}")
         if not (math.isfinite(self.cutoff) and self.cutoff > 0):
-            raise ValueError(f"sensor.cutoff must be finite and > 0 (rad/s), got {self.cutoff}")
+            raise ValueError(f"cutoff must be finite and > 0 (rad/s), got {self.cutoff}")
 
     @property
     def active(self) -> bool:
@@ -69,9 +69,9 @@ class ActuatorConfig:
 
     def __post_init__(self):
         if self.torque_limit is not None and not all(math.isfinite(v) and v > 0 for v in self.torque_limit):
-            raise ValueError(f"actuator.torque_limit must be None or finite values > 0 (N m), got {self.torque_limit}")
+            raise ValueError(f"torque_limit must be None or finite values > 0 (N m), got {self.torque_limit}")
         if not (isinstance(self.delay_steps, int) and self.delay_steps >= 0):
-            raise ValueError(f"actuator.delay_steps must be an integer >= 0, got {self.delay_steps!r}")
+            raise ValueError(f"delay_steps must be an integer >= 0, got {self.delay_steps!r}")
 
     @property
     def active(self) -> bool:

@@ -93,7 +93,7 @@ class GainsConfig:
 
     def __post_init__(self):
         if self.generator_refresh < 1:
-            raise ValueError(f"gains.generator_refresh must be >= 1, got {self.generator_refresh}")
+            raise ValueError(f"generator_refresh must be >= 1, got {self.generator_refresh}")
 
 
 # --- the built-in controllers ----------------------------------------------------------------

@@ -15,7 +15,7 @@ import torch
 from tensordict.nn import TensorDictSequential
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 
-from metarl.data.spine_steady_state import SpineInverseDynamics, cached_spine_data
+from metarl.data.spine_steady_state import SpineInverseDynamics, SpineSteadyStateDataConfig, cached_spine_data
 from metarl.data.steady_state import pad_harmonics
 from metarl.envs.spine_env import SpineEnv, SpineEnvConfig
 from metarl.fourier import tfs_fit_period
@@ -27,7 +27,8 @@ from metarl.modules.error import make_error_module
 from metarl.modules.latent_window import LatentAdaptationConfig
 from metarl.modules.meta_rl import DirectPaperConfig
 from metarl.modules.rise import RISEConfig, rise_state
-from metarl.training.cgan import ensure_cgan
+from metarl.modules.cgan import CGANConfig
+from metarl.training.cgan import CGANTrainConfig, ensure_cgan
 
 SPINE_RISE = RISEConfig(k=300.0, beta=50.0, alpha=10.0, lambda0=[10.0, 10.0, 10.0], lambda1=[1.0, 1.0, 1.0])  # measured to track (the paper gives no spine gains)
 
@@ -57,6 +58,20 @@ class SpineGainsConfig:
     """control periods between evaluations of the generator and its Jacobian (first-order hold in z between)"""
     cmc: CMCConfig = field(default_factory=CMCConfig)
     """the static optimisation"""
+
+
+@dataclass
+class SpineCGANSourceConfig:
+    """The spine's CGAN, trained (and cached) when ``gains.cgan_checkpoint`` is not given: its data, network, training and cache."""
+
+    data: SpineSteadyStateDataConfig = field(default_factory=SpineSteadyStateDataConfig)
+    """the spine's steady-state data it is trained on"""
+    model: CGANConfig = field(default_factory=CGANConfig)
+    """its sizes"""
+    train: CGANTrainConfig = field(default_factory=lambda: CGANTrainConfig(steps=4000))
+    """its optimisation"""
+    cache: str = "checkpoints"
+    """folder of the cached data set and CGAN (relative to the launch folder)"""
 
 
 def spine_gains_with_cgan(gains: SpineGainsConfig, controllers, data_cfg, cgan_cfg, train_cfg, cache_dir, progress: bool = True) -> SpineGainsConfig:

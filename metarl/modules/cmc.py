@@ -55,7 +55,7 @@ class CMCConfig:
 
     def __post_init__(self):
         if not (math.isfinite(self.torque_weight) and self.torque_weight > 0):
-            raise ValueError(f"cmc.torque_weight must be finite and > 0, got {self.torque_weight}")
+            raise ValueError(f"torque_weight must be finite and > 0, got {self.torque_weight}")
         if self.max_iterations < 1 or not (math.isfinite(self.tolerance) and self.tolerance > 0):
             raise ValueError(f"cmc needs max_iterations >= 1 and a finite tolerance > 0, got {self}")
 

@@ -76,17 +76,17 @@ class EKFConfig:
         for name in ("meas_std", "pos_std", "vel_std", "param_std", "param_init_std"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"ekf.{name} must be finite and > 0, got {v}")
+                raise ValueError(f"{name} must be finite and > 0, got {v}")
         if not 0 < self.fading <= 1:
-            raise ValueError(f"ekf.fading must be in (0, 1], got {self.fading}")
+            raise ValueError(f"fading must be in (0, 1], got {self.fading}")
         if not 0 < self.theta_min < 1 < self.theta_max:
             raise ValueError(f"ekf needs 0 < theta_min < 1 < theta_max, got {self.theta_min}, {self.theta_max}")
         if self.disturbance not in EKF_DISTURBANCES:
-            raise ValueError(f"ekf.disturbance must be one of {EKF_DISTURBANCES}, got {self.disturbance!r}")
+            raise ValueError(f"disturbance must be one of {EKF_DISTURBANCES}, got {self.disturbance!r}")
         for name in ("disturbance_std", "disturbance_init_std", "oscillator_omega", "oscillator_omega_std"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"ekf.{name} must be finite and > 0, got {v}")
+                raise ValueError(f"{name} must be finite and > 0, got {v}")
 
     def state_size(self, n_dof: int, n_params: int) -> int:
         """2 n + P, plus n with the disturbance state."""

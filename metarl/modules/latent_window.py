@@ -138,29 +138,29 @@ class LatentAdaptationConfig:
 
     def __post_init__(self):
         if self.law not in LATENT_LAWS:
-            raise ValueError(f"direct.law must be one of {LATENT_LAWS}, got {self.law!r}")
+            raise ValueError(f"law must be one of {LATENT_LAWS}, got {self.law!r}")
         if not (self.reset_ratio > 1) or not (0 < self.reset_scale <= 1):
             raise ValueError(f"direct needs reset_ratio > 1 (inf: off) and 0 < reset_scale <= 1, got {self.reset_ratio}, {self.reset_scale}")
         if self.observation not in ("window", "block"):
-            raise ValueError(f"direct.observation must be window or block, got {self.observation!r}")
+            raise ValueError(f"observation must be window or block, got {self.observation!r}")
         if self.z_init not in LATENT_PRIORS:
-            raise ValueError(f"direct.z_init must be one of {LATENT_PRIORS}, got {self.z_init!r}")
+            raise ValueError(f"z_init must be one of {LATENT_PRIORS}, got {self.z_init!r}")
         if self.blocks_per_period < 1 or self.horizon < 1:
-            raise ValueError(f"direct: blocks_per_period and horizon must be >= 1, got {self.blocks_per_period}, {self.horizon}")
+            raise ValueError(f"blocks_per_period and horizon must be >= 1, got {self.blocks_per_period}, {self.horizon}")
         if not (math.isfinite(self.window_periods) and self.window_periods > 0) or self.window < 1:
-            raise ValueError(f"direct.window_periods must be finite and hold at least one block, got {self.window_periods}")
+            raise ValueError(f"window_periods must be finite and hold at least one block, got {self.window_periods}")
         if not 0 <= self.min_blocks <= self.window or self.line_search < 0:
             raise ValueError(f"direct needs 0 <= min_blocks <= the window's {self.window} blocks and line_search >= 0, got {self.min_blocks}, {self.line_search}")
         if self.law != "realized" and self.line_search:
-            raise ValueError(f"direct.line_search needs law=realized (got law={self.law!r})")
+            raise ValueError(f"line_search needs law=realized (got law={self.law!r})")
         if self.law == "advantage" and self.horizon >= self.window:
-            raise ValueError(f"direct.horizon ({self.horizon}) must be below the window's {self.window} blocks (direct.window_periods)")
+            raise ValueError(f"horizon ({self.horizon}) must be below the window's {self.window} blocks (direct.window_periods)")
         for name in ("rate", "damping", "z_bound", "dither", "cost_q", "cost_r", "gamma", "trust", "memory_periods"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"direct.{name} must be finite and > 0, got {v}")
+                raise ValueError(f"{name} must be finite and > 0, got {v}")
         if not (math.isfinite(self.start) and self.start >= 0):
-            raise ValueError(f"direct.start must be finite and >= 0, got {self.start}")
+            raise ValueError(f"start must be finite and >= 0, got {self.start}")
 
 
     @property

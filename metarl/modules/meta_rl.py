@@ -128,31 +128,31 @@ class DirectPaperConfig:
         for name in ("gamma", "eta_v", "eta_w"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"direct.{name} must be finite and > 0, got {v}")
+                raise ValueError(f"{name} must be finite and > 0, got {v}")
         if self.critic_hidden < 1 or self.replay_size < 0 or self.record_every < 1 or self.monitor_every < 1:
-            raise ValueError(f"direct: critic_hidden >= 1, replay_size >= 0, record_every >= 1, monitor_every >= 1 needed, got {self}")
+            raise ValueError(f"critic_hidden >= 1, replay_size >= 0, record_every >= 1, monitor_every >= 1 needed, got {self}")
         for name in ("q", "r", "input_scale"):
             vals = getattr(self, name)
             if not vals or not all(math.isfinite(x) and x > 0 for x in vals):
-                raise ValueError(f"direct.{name} must be finite positive values, got {vals}")
+                raise ValueError(f"{name} must be finite positive values, got {vals}")
         if self.z_bound is not None and not (math.isfinite(self.z_bound) and self.z_bound > 0):
-            raise ValueError(f"direct.z_bound must be finite and > 0 (or None), got {self.z_bound}")
+            raise ValueError(f"z_bound must be finite and > 0 (or None), got {self.z_bound}")
         if not (math.isfinite(self.probe_std) and self.probe_std >= 0):
-            raise ValueError(f"direct_paper.probe_std must be finite and >= 0, got {self.probe_std}")
+            raise ValueError(f"probe_std must be finite and >= 0, got {self.probe_std}")
         if len(self.input_scale) != 5:
-            raise ValueError(f"direct.input_scale needs 5 scales (x-tilde, x-tilde_dot, x_d, x_d_dot, u), got {self.input_scale}")
+            raise ValueError(f"input_scale needs 5 scales (x-tilde, x-tilde_dot, x_d, x_d_dot, u), got {self.input_scale}")
 
     def weights(self, name: str, n_dof: int) -> torch.Tensor:
         vals = getattr(self, name)
         if len(vals) not in (1, n_dof):
-            raise ValueError(f"direct.{name} needs 1 or {n_dof} values, got {vals}")
+            raise ValueError(f"gains.direct_paper.{name} needs 1 or {n_dof} values, got {vals}")
         return torch.tensor(vals * (n_dof if len(vals) == 1 else 1), dtype=torch.float64)
 
     def check_joints(self, n_dof: int) -> None:
         """Raise ValueError unless q and r have 1 entry or one per joint of an ``n_dof``-joint plant."""
         for name in ("q", "r"):
             if len(getattr(self, name)) not in (1, n_dof):
-                raise ValueError(f"direct_paper.{name} needs 1 or {n_dof} entries (one per joint), got {getattr(self, name)}")
+                raise ValueError(f"gains.direct_paper.{name} needs 1 or {n_dof} entries (one per joint), got {getattr(self, name)}")
 
 
 class LatentFromAdaptor(nn.Module):

@@ -59,7 +59,7 @@ class RISEConfig:
         if len(self.lambda0) != len(self.lambda1) or not self.lambda0:
             raise ValueError(f"rise.lambda0 and rise.lambda1 need one entry per joint each, got {list(self.lambda0)}, {list(self.lambda1)}")
         if not all(math.isfinite(v) and v > 0 for v in (*self.lambda0, *self.lambda1)):
-            raise ValueError(f"rise.lambda0 and rise.lambda1 must be finite and > 0 (Hurwitz), got {list(self.lambda0)}, {list(self.lambda1)}")
+            raise ValueError(f"lambda0 and lambda1 must be finite and > 0 (Hurwitz), got {list(self.lambda0)}, {list(self.lambda1)}")
 
     def check_joints(self, n_dof: int, where: str = "rise") -> None:
         """Raise ValueError unless lambda0 and lambda1 have one entry per joint of an ``n_dof``-joint plant."""

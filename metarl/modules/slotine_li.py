@@ -60,13 +60,13 @@ class SlotineLiConfig:
         for name in ("gamma", "prediction_weight"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"gains.slotine_li.{name} must be finite and >= 0, got {value}")
+                raise ValueError(f"{name} must be finite and >= 0, got {value}")
         if not (math.isfinite(self.filter_bandwidth) and self.filter_bandwidth > 0):
-            raise ValueError(f"gains.slotine_li.filter_bandwidth must be finite and > 0, got {self.filter_bandwidth}")
+            raise ValueError(f"filter_bandwidth must be finite and > 0, got {self.filter_bandwidth}")
         if self.regressor_at not in REGRESSOR_AT:
-            raise ValueError(f"gains.slotine_li.regressor_at must be one of {REGRESSOR_AT}, got {self.regressor_at!r}")
+            raise ValueError(f"regressor_at must be one of {REGRESSOR_AT}, got {self.regressor_at!r}")
         if not (math.isfinite(self.box_pct) and 0 <= self.box_pct < 100):
-            raise ValueError(f"gains.slotine_li.box_pct must be in [0, 100), got {self.box_pct}")
+            raise ValueError(f"box_pct must be in [0, 100), got {self.box_pct}")
 
 
 def base_parameter_box(plant: EulerLagrangePlant, nominal: torch.Tensor, uncertain, pct: float) -> tuple[torch.Tensor, torch.Tensor]:

@@ -5,14 +5,14 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 from tensordict import TensorDict
 from tqdm.auto import tqdm
 
-from metarl.data.family import check_family, covering_data
+from metarl.data.family import FAMILY_MODES, check_family, covering_data
 from metarl.data.steady_state import SteadyStateDataConfig, check_data_plant, dataset_hash, make_steady_state_data
 from metarl.io import atomic_save, cached, load_artefact, settings_hash
 from metarl.modules.cgan import CGAN, CGANConfig
@@ -196,20 +196,42 @@ def ensure_cgan(data_cfg, cgan_cfg: CGANConfig, train_cfg: CGANTrainConfig, cach
     return cached(path, complete, train, "CGAN")
 
 
-def cgan_for_envs(envs: list, data_cfg: SteadyStateDataConfig, cgan_cfg: CGANConfig, train_cfg: CGANTrainConfig, cache_dir: str | Path,
-                  checkpoint: str | None = None, follows_env: bool = True, family: str = "error", explicit: frozenset[str] = frozenset(),
+@dataclass
+class CGANSourceConfig:
+    """The CGAN a recipe trains (and caches) when ``gains.cgan_checkpoint`` is not given: its data, network, training, cache and family."""
+
+    data: SteadyStateDataConfig = field(default_factory=lambda: SteadyStateDataConfig(n_samples=40000))
+    """the steady-state data it is trained on"""
+    model: CGANConfig = field(default_factory=CGANConfig)
+    """its sizes"""
+    train: CGANTrainConfig = field(default_factory=CGANTrainConfig)
+    """its optimisation"""
+    cache: str = "checkpoints"
+    """folder (relative to where the recipe is started) caching trained CGANs (and agents) by a hash of their settings"""
+    follows_env: bool = True
+    """the data follow the env's nominal plant, friction and reference (metarl.data.family.covering_data) in every data field not set on the command line"""
+    family: str = "error"
+    """when the env's plants or reference lie outside the family the data were drawn from (metarl.data.family): error (before any work) or warn"""
+
+    def __post_init__(self):
+        if self.family not in FAMILY_MODES:
+            raise ValueError(f"family must be one of {FAMILY_MODES}, got {self.family!r}")
+
+
+def cgan_for_envs(envs: list, source: CGANSourceConfig, checkpoint: str | None = None, explicit: frozenset[str] = frozenset(),
                   progress: bool = True) -> tuple[str, SteadyStateDataConfig]:
     """The CGAN the controllers on ``envs`` (TrackingEnvs) use, and its data settings: ``checkpoint`` if given,
-    else the one trained and cached on ``data_cfg``, made to follow the envs' nominal plant, friction and
-    reference in every field not in ``explicit`` when ``follows_env`` (:func:`~metarl.data.family.covering_data`).
-    Either way the envs are checked against its family first (:func:`~metarl.data.family.check_family`:
-    ``family`` = error or warn), before any training."""
+    else the one of ``source`` trained and cached in ``source.cache``, its data made to follow the envs' nominal plant,
+    friction and reference in every field not in ``explicit`` when ``source.follows_env``
+    (:func:`~metarl.data.family.covering_data`). Either way the envs are checked against its family first
+    (:func:`~metarl.data.family.check_family`: ``source.family`` = error or warn), before any training."""
+    data_cfg, family = source.data, source.family
     check_data_plant(data_cfg)  # what was set, before the data follow the envs
     if checkpoint is not None:
         data_cfg = stored_data_config(load_cgan(checkpoint)[1])
         check_family(envs, data_cfg, f"the CGAN {checkpoint}", family)
         return checkpoint, data_cfg
-    if follows_env and envs:
+    if source.follows_env and envs:
         data_cfg = covering_data(data_cfg, [env.cfg for env in envs], explicit)
-    check_family(envs, data_cfg, "the CGAN of cgan_data", family)
-    return str(ensure_cgan(data_cfg, cgan_cfg, train_cfg, cache_dir, progress)), data_cfg
+    check_family(envs, data_cfg, "the CGAN of cgan.data", family)
+    return str(ensure_cgan(data_cfg, source.model, source.train, source.cache, progress)), data_cfg
