@@ -81,7 +81,8 @@ def main() -> None:
         mujoco.mj_forward(model, fresh)
         return per_call_us(lambda: mujoco.mj_step(model, fresh), repeats)
 
-    loop_rows = closed_loop_rows(raw_step_us, headline)
+    loop_rows, gains = closed_loop_rows(raw_step_us, headline)
+    split_rows = [f"| {part} | {us:,.1f} | {raw:.2f} |" for part, us, raw in fused_split("direct", gains, raw_step_us)]
     text = "\n".join([
         "## Computed muscle control (MyoTorso, 162 muscles)", "",
         f"Measured by `python benchmarks/cmc.py` on {platform.machine()}, torch {torch.__version__} (1 thread), mujoco {mujoco.__version__}, "
@@ -98,6 +99,9 @@ def main() -> None:
         "MuJoCo and the log of every step. raw mj_steps per control step = the step's time / a raw MyoTorso mj_step "
         "measured just before and after the row's runs (the host's speed divided out; every control step does one "
         "mj_step's work (mj_step2 + mj_step1), the torque model and a CMC solve: \"Per step besides\" above).", "",
+        "A fused direct step (one spine, the same episode), split (each part timed in place; raw mj_steps as above):",
+        "",
+        "| part | per control step (us) | raw mj_steps |", "|---|---|---|", *split_rows, "",
     ])
     if args.quick:
         print(text)
@@ -107,7 +111,7 @@ def main() -> None:
         record_headline("cmc", headline)
 
 
-def closed_loop_rows(raw_step_us, headline: list) -> list[str]:
+def closed_loop_rows(raw_step_us, headline: list) -> tuple[list[str], object]:
     """The table's rows: per controller and engine the median of 3 episodes after a warm-up, per control step, and in
     raw mj_steps (``raw_step_us()``, measured before and after the row's episodes: their mean divides the step's time)."""
     from pathlib import Path
@@ -150,7 +154,60 @@ def closed_loop_rows(raw_step_us, headline: list) -> list[str]:
             headline.append({"what": f"spine closed loop, {label}, one spine, {engine} engine", "measured": f"{factor:.2f}x real time ({us:,.0f} us per 2 ms step)",
                              "target": ">= 5x real time", "verdict": judged})
             print(rows[-1], flush=True)
-    return rows
+    return rows, gains
+
+
+def fused_split(name: str, gains, raw_step_us) -> list[tuple[str, float, float]]:
+    """(part, us per control step, raw mj_steps) of a fused spine step of ``name``: each part timed in place by wrapping
+    what does it (MuJoCo's mj_step1 and mj_step2, the env's read_state and physics_step, the compiled control step, the
+    CMC solve, direct's block ends and generator refreshes), the rest the loop's own Python and its log."""
+    import metarl.loop.fused.spine as fused_spine
+    from metarl.envs.spine_env import SpineEnvConfig
+
+    loop = fused_spine.FusedSpineLoop(SpineEnvConfig(t_final=4.0, load_time=2.0), name, gains)
+    env, spent = loop.env, {}
+    mujoco_part, physics_part = "MuJoCo's step (mj_step2 + mj_step1)", "physics_step besides (clip, controls, the load)"
+
+    def timed(part, fn):
+        def call(*args, **kwargs):
+            t0 = time.perf_counter()
+            out = fn(*args, **kwargs)
+            spent[part] = spent.get(part, 0.0) + time.perf_counter() - t0
+            return out
+        return call
+
+    module_fns = {"control_step": "the compiled control step (kernels.control_step)",
+                  "solve_batch": "CMC (solve_batch)"}
+    saved = {fn: getattr(fused_spine, fn) for fn in module_fns}
+    saved_mj, saved_sums = (mujoco.mj_step1, mujoco.mj_step2), fused_spine.FusedLatentLoop._accumulate
+    for fn, part in module_fns.items():
+        setattr(fused_spine, fn, timed(part, saved[fn]))
+    env.read_state = timed("the torque model and state (read_state)", env.read_state)
+    env.physics_step = timed(physics_part, env.physics_step)
+    if loop.update is not None:
+        loop.update.close_block = timed("direct: the block ends (close_block)", loop.update.close_block)
+        fused_spine.FusedLatentLoop._accumulate = timed("direct: the block sums", saved_sums)
+        loop.cgan.generate_with_jacobian = timed("direct: the generator refreshes", loop.cgan.generate_with_jacobian)
+    try:
+        loop.run(progress=False)  # warm-up
+        step_us = raw_step_us()
+        spent.clear()
+        mujoco.mj_step1, mujoco.mj_step2 = (timed(mujoco_part, f) for f in saved_mj)
+        t0 = time.perf_counter()
+        loop.run(progress=False)
+        whole = time.perf_counter() - t0
+    finally:
+        mujoco.mj_step1, mujoco.mj_step2 = saved_mj
+        for fn in module_fns:
+            setattr(fused_spine, fn, saved[fn])
+        fused_spine.FusedLatentLoop._accumulate = saved_sums
+    step_us = (step_us + raw_step_us()) / 2
+    spent[physics_part] -= spent[mujoco_part]  # physics_step's MuJoCo is its own row
+    spent["the rest (the loop's Python, the log, the state check)"] = whole - sum(spent.values())
+    spent["the whole step"] = whole
+    order = [mujoco_part, "the torque model and state (read_state)", physics_part, *module_fns.values()]
+    parts = [*order, *(part for part in spent if part not in order)]  # the env's, the solve's, then the controller's
+    return [(part, 1e6 * spent[part] / env.n_steps, 1e6 * spent[part] / env.n_steps / step_us) for part in parts]
 
 
 if __name__ == "__main__":
