@@ -149,7 +149,7 @@ def check(cfg: FaultDetectionRecipe, explicit: frozenset[str] = frozenset()) -> 
 def run(cfg: FaultDetectionRecipe, out: Path, explicit: frozenset[str] = frozenset()) -> dict:
     runs = check(cfg, explicit)
     out.mkdir(parents=True, exist_ok=True)
-    common = dict(names=[cfg.controller], controllers=cfg.gains, metrics=MetricsConfig(), progress=cfg.progress, out_dir=out,
+    common = dict(names=[cfg.controller], gains=cfg.gains, metrics=MetricsConfig(), progress=cfg.progress, out_dir=out,
                   log_every=cfg.log_every, fault_detector=cfg.detector)
     done = run_jobs([dict(env_cfg=env_cfg, tag=name, **common) for name, env_cfg in runs.items()], cfg.workers)
     logs = {name: d[cfg.controller][0] for name, d in zip(runs, done)}

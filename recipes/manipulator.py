@@ -82,7 +82,7 @@ def run(cfg: ManipulatorRecipe, out: Path, explicit: frozenset[str] = frozenset(
     """Check everything, run the simulations' closed loops side by side, write the tables and figures."""
     env_cfgs = check_paper_runs(cfg, explicit)
     out.mkdir(parents=True, exist_ok=True)
-    common = dict(controllers=cfg.gains, metrics=cfg.metrics, progress=cfg.run.progress, out_dir=out)
+    common = dict(gains=cfg.gains, metrics=cfg.metrics, progress=cfg.run.progress, out_dir=out)
     done = run_closed_loops([{**job, **common} for job in simulation_jobs(cfg, env_cfgs)], cfg.run.workers)
     return write_paper_report(cfg, out, env_cfgs, *simulation_results(cfg, env_cfgs, done))
 

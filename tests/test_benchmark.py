@@ -17,7 +17,7 @@ from metarl.envs import TrackingEnvConfig
 from metarl.envs.events import EventsConfig
 from metarl.loop.controllers import GainsConfig
 from metarl.loop.experiment import run_controller
-from metarl.loop.registry import CONTROLLERS, Controller, Feedforward, register_controller
+from metarl.loop.registry import CONTROLLERS, Controller, ChainPart, register_controller
 from metarl.modules.rise import RISEConfig
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -106,7 +106,7 @@ def test_eta_and_the_hold_from_the_rows():
 
 
 def _half_rise(ctx):
-    return Feedforward(feedforward=False, rise=RISEConfig(k=ctx.gains.rise.k / 2, alpha=ctx.gains.rise.alpha, lambda0=ctx.gains.rise.lambda0))
+    return ChainPart(rise_alone=True, rise=RISEConfig(k=ctx.gains.rise.k / 2, alpha=ctx.gains.rise.alpha, lambda0=ctx.gains.rise.lambda0))
 
 
 def test_a_controller_added_by_one_registration_appears_on_the_leaderboard(scenario_dir, tmp_path):

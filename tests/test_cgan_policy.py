@@ -108,9 +108,10 @@ def test_fourier_encoder_in_the_loop_learns_the_reference():
     encoder = make_fourier_encoder(cfg, env.dt)
     from tensordict.nn import TensorDictSequential
 
-    from metarl.modules.td import TensorModule as TM
+    from metarl.modules.tensor_module import TensorModule as TM
 
-    hold = TM(torch.nn.Identity(), in_keys=[keys.REF_VEL], out_keys=[keys.ACTION])  # any action: the plant does not matter here
+    # any action: the plant does not matter here
+    hold = TM(torch.nn.Identity(), in_keys={"input": keys.REF_VEL}, out_keys={"u": keys.ACTION})
     log = run_closed_loop(loop, TensorDictSequential(encoder, hold), log_keys=(keys.TIME, keys.REF_COEFFS, keys.REF_OMEGA), progress=False)
     torch.testing.assert_close(log[keys.REF_OMEGA][:, -1, 0], torch.full((2,), 2 * math.pi, dtype=torch.float64), atol=5e-3, rtol=0)
     torch.testing.assert_close(log[keys.REF_COEFFS][:, -1], env.reference.coeffs.expand(2, -1, -1), atol=0.02, rtol=0)

@@ -55,9 +55,8 @@ def test_a_negative_seed_is_refused_and_named():
 def test_a_recipe_refuses_a_non_finite_field_no_controller_reads():
     # the manipulator recipe with RISE only: the logger's and the agent env's numbers are read by no controller, and still refused
     for override, where in [("agents.env.payload_frac=inf", "agents.env.payload_frac"), ("env.friction.stribeck_velocity=inf", "env.friction.stribeck_velocity")]:
-        cfg = recipe_config("manipulator.py", "manipulator", ["controllers=[rise]", override])
-        with pytest.raises(ValueError, match=f"^{where} must be finite"):
-            check_config_values(cfg)
+        with pytest.raises(ValueError, match=f"^{where} must be finite"):  # recipe_config: what every recipe's main runs first
+            recipe_config("manipulator.py", "manipulator", ["controllers=[rise]", override])
     check_config_values(recipe_config("manipulator.py", "manipulator", []))
 
 
@@ -83,4 +82,4 @@ def test_the_audit_refuses_every_bad_value_of_a_small_recipe(tmp_path):
     assert {("held_out", "-1"), ("pca_fit", "nan"), ("references", "-1"), ("sweep", "no_such_value")} <= tried
     assert all(t["outcome"] == "refused" and t["named"] for t in result["trials"]), [t for t in result["trials"] if not t["named"]]
     text = validation_audit.markdown([result], 1.0)
-    assert f"| latent_size | {len(tried)} | {len(tried)} | {len(tried)} | 0 |" in text
+    assert f"| latent_size | {len(tried)} | {len(tried)} | {len(tried)} | {len(tried)} | 0 |" in text  # each named, by its path too

@@ -23,7 +23,7 @@ def test_simulation_diverged_survives_pickling():
 def test_the_error_crosses_a_process_pool_intact():
     cfg = TrackingEnvConfig(backend="torch", batch_size=2, t_final=0.3, uncertainty_pct=50.0, seed=3, max_velocity=0.05)
     ok = TrackingEnvConfig(backend="torch", batch_size=2, t_final=0.3, uncertainty_pct=50.0, seed=3)
-    jobs = [dict(names=["rise"], env_cfg=env, controllers=GainsConfig(), metrics=MetricsConfig(rms_windows=[]), progress=False) for env in (ok, cfg)]
+    jobs = [dict(names=["rise"], env_cfg=env, gains=GainsConfig(), metrics=MetricsConfig(rms_windows=[]), progress=False) for env in (ok, cfg)]
     with pytest.raises(SimulationDiverged) as here:
         run_jobs(jobs[1:], workers=1)
     with pytest.raises(SimulationDiverged) as there:

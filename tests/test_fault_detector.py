@@ -127,7 +127,7 @@ def test_injected_faults_act_as_specified():
 
 
 def test_bad_fault_and_detector_settings_are_rejected(checkpoint):
-    for bad, msg in [({"kind": "meteor"}, "unknown fault kind"), ({"actuator_loss": 1.0}, "actuator_loss"), ({"time": float("nan")}, "fault.time"),
+    for bad, msg in [({"kind": "meteor"}, "unknown fault kind"), ({"actuator_loss": 1.0}, "actuator_loss"), ({"time": float("nan")}, "^time must"),
                      ({"sensor_bias": [float("inf"), 0]}, "sensor_bias")]:
         with pytest.raises(ValueError, match=msg):
             FaultConfig(**bad)

@@ -271,7 +271,7 @@ def test_single_run_riding_in_the_population_batch_gives_the_separate_runs_numbe
     env_cfgs = paper.check_paper_runs(cfg)
     assert paper.single_rides_along(cfg)
     singles, populations = paper.simulation_results(cfg, env_cfgs, run_closed_loops(
-        [{**job, "controllers": cfg.gains, "metrics": cfg.metrics, "progress": False} for job in paper.simulation_jobs(cfg, env_cfgs)], 1))
+        [{**job, "gains": cfg.gains, "metrics": cfg.metrics, "progress": False} for job in paper.simulation_jobs(cfg, env_cfgs)], 1))
 
     def apart(env_cfg, names, log_every):  # each controller's own closed loop on these plants, with the recipe's adaptation measures
         runs = {name: run_controller(name, env_cfg, cfg.gains, cfg.metrics, progress=False, log_every=log_every) for name in names}

@@ -1,5 +1,7 @@
 """Controllers register themselves (metarl.loop.registry): a new one is a builder and one registration."""
 
+from typing import NamedTuple
+
 import pytest
 import torch
 from torch import nn
@@ -8,22 +10,30 @@ from metarl import keys
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.envs.spine_env import SpineEnvConfig
 from metarl.loop.controllers import GainsConfig, make_closed_loop
-from metarl.loop.registry import CONTROLLERS, Controller, Feedforward, controller, register_controller, spine_controllers
+from metarl.loop.registry import CONTROLLERS, Controller, ChainPart, controller, register_controller, spine_controllers
 from metarl.loop.rollout import run_closed_loop
 from metarl.loop.spine import make_spine_loop
-from metarl.modules.td import TensorModule
+from metarl.modules.tensor_module import TensorModule
 
 
 NORM = ("zero_ff_test", "e_norm")  # a key of the user's own, logged through the registration
 
 
+class ZeroFeedforwardOutput(NamedTuple):
+    u_ff: torch.Tensor
+    """(B, n) 0"""
+    e_norm: torch.Tensor
+    """(B, 1) |e|"""
+
+
 class ZeroFeedforward(nn.Module):
-    def forward(self, e):
-        return torch.zeros_like(e), e.norm(dim=-1, keepdim=True)
+    def forward(self, e) -> ZeroFeedforwardOutput:
+        return ZeroFeedforwardOutput(torch.zeros_like(e), e.norm(dim=-1, keepdim=True))
 
 
 def _zero_ff(ctx):
-    return Feedforward([TensorModule(ZeroFeedforward(), in_keys=[keys.REG_E], out_keys=[keys.FF_U, NORM])])
+    module = TensorModule(ZeroFeedforward(), in_keys={"e": keys.REG_E}, out_keys={"u_ff": keys.FF_U, "e_norm": NORM})
+    return ChainPart([module])
 
 
 @pytest.fixture(scope="module")

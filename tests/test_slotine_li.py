@@ -126,8 +126,13 @@ def test_the_estimate_adapts_and_stays_in_its_box():
 @pytest.mark.parametrize("field,value", [("gamma", -1.0), ("gamma", float("nan")), ("filter_bandwidth", 0.0), ("box_pct", 100.0),
                                          ("regressor_at", "nowhere"), ("prediction_weight", float("inf"))])
 def test_impossible_slotine_li_settings_are_refused(field, value):
-    with pytest.raises(ValueError, match=f"gains.slotine_li.{field}"):
+    from recipe_config import recipe_config
+
+    with pytest.raises(ValueError, match=f"^{field} "):
         SlotineLiConfig(**{field: value})
+    text = value if isinstance(value, str) else repr(value)
+    with pytest.raises(ValueError, match=f"^gains.slotine_li.{field} "):  # from the command line: the setting as it spells it
+        recipe_config("manipulator.py", "manipulator", [f"gains.slotine_li.{field}={text}"])
 
 
 @pytest.mark.parametrize("law", ["coulomb_viscous", "tanh", "stribeck"])

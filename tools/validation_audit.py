@@ -8,7 +8,8 @@ configs' checks, and the recipe's check where it has one), counted, and written 
 Bad values per leaf (its default decides the type): a number: nan, and inf unless the default is inf (a field
 where inf means "never"); an integer also -1; a string: "no_such_value"; a list: one entry more than the default
 (a wrong length) and a nan entry for a list of numbers; a dict: an unknown key. A value counts as refused when
-composing or checking raises, and as *named* when the message names the field (its last part). A refused value
+composing or checking raises, as *named* when the message names the field (its last part), and as *named by its path*
+when it names the setting as the command line spells it (e.g. ``gains.direct_paper.eta_v``). A refused value
 costs no work: the checks run before any simulation or training (a CGAN the check needs is passed as a cached
 checkpoint). Accepted values are listed: some are legitimately fine (a free-text string, a path, a seed of -1).
 """
@@ -144,7 +145,9 @@ def audit(name: str) -> dict:
                     except Exception as e:  # noqa: BLE001 - every refusal counts; its message is checked below
                         outcome, message = "refused", f"{type(e).__name__}: {e}".splitlines()[0][:200]
                     field = path.split(".")[-1]
-                    trials.append({"field": path, "value": value, "outcome": outcome, "named": outcome == "refused" and field in message, "message": message})
+                    refused = outcome == "refused"
+                    trials.append({"field": path, "value": value, "outcome": outcome, "named": refused and field in message,
+                                   "named_path": refused and path in message, "message": message})
         finally:
             os.chdir(cwd)
     return {"recipe": name, "trials": trials}
@@ -153,16 +156,16 @@ def audit(name: str) -> dict:
 def markdown(results: list[dict], seconds: float) -> str:
     lines = ["# Bad input: what the recipes refuse before any work", "",
              "Measured by `python tools/validation_audit.py` (its docstring says which values are tried). Refused: composing the override "
-             "or the recipe's check raised; named: the message names the field.", "",
-             "| recipe | values tried | refused | refused, naming the field | accepted |", "|---|---|---|---|---|"]
-    total = [0, 0, 0]
+             "or the recipe's check raised; named: the message names the field; by its path: as the command line spells it.", "",
+             "| recipe | values tried | refused | refused, naming the field | naming its path | accepted |", "|---|---|---|---|---|---|"]
+    total = [0, 0, 0, 0]
     for r in results:
         t = r["trials"]
         refused = sum(x["outcome"] == "refused" for x in t)
-        named = sum(x["named"] for x in t)
-        total = [total[0] + len(t), total[1] + refused, total[2] + named]
-        lines.append(f"| {r['recipe']} | {len(t)} | {refused} | {named} | {len(t) - refused} |")
-    lines.append(f"| **all** | **{total[0]}** | **{total[1]}** | **{total[2]}** | **{total[0] - total[1]}** |")
+        named, named_path = sum(x["named"] for x in t), sum(x.get("named_path", False) for x in t)
+        total = [total[0] + len(t), total[1] + refused, total[2] + named, total[3] + named_path]
+        lines.append(f"| {r['recipe']} | {len(t)} | {refused} | {named} | {named_path} | {len(t) - refused} |")
+    lines.append(f"| **all** | **{total[0]}** | **{total[1]}** | **{total[2]}** | **{total[3]}** | **{total[0] - total[1]}** |")
     lines += ["", f"({seconds:.0f} s.)", "", "## Accepted values", ""]
     for r in results:
         acc = [x for x in r["trials"] if x["outcome"] == "accepted"]

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from typing import NamedTuple
 
 import torch
 from tensordict import TensorDict
@@ -21,9 +22,9 @@ from metarl.agents.networks import ACTOR_STATE
 from metarl.agents.observation import OBS_KEY, agent_observation
 from metarl.agents.residual_env import CONTROL_DT, ResidualRISEEnv
 import metarl.agents.store as agent_store  # a module import: the loop imports this module while the store is loading
-from metarl.loop.registry import ChainContext, Controller, Feedforward, register_controller
+from metarl.loop.registry import ChainContext, Controller, ChainPart, register_controller
 from metarl.modules.oracle import make_nominal_feedforward
-from metarl.modules.td import TensorModule
+from metarl.modules.tensor_module import TensorModule
 
 log = logging.getLogger(__name__)
 
@@ -43,31 +44,58 @@ class _Held(nn.Module):
         return td["action"].to(torch.float64).clamp(-1.0, 1.0) * self.residual_max, td
 
 
+class HeldOutput(NamedTuple):
+    """What :class:`HeldResidual` returns each period."""
+
+    u_ff: torch.Tensor
+    """(B, n) RISE's feedforward u_nom + the held residual"""
+    next_held: torch.Tensor
+    """(B, n) the held residual, carried"""
+    next_count: torch.Tensor
+    """(B, 1) the periods done, carried (int64)"""
+
+
+class HeldRecurrentOutput(NamedTuple):
+    """What :class:`HeldRecurrentResidual` returns each period."""
+
+    u_ff: torch.Tensor
+    """(B, n) RISE's feedforward u_nom + the held residual"""
+    next_held: torch.Tensor
+    """(B, n) the held residual, carried"""
+    next_count: torch.Tensor
+    """(B, 1) the periods done, carried (int64)"""
+    next_h: torch.Tensor
+    """(B, 1, H) the actor's LSTM state h, carried"""
+    next_c: torch.Tensor
+    """(B, 1, H) the actor's LSTM state c, carried"""
+
+
 class HeldResidual(_Held):
     """u_ff = u_nom(x_d) + residual_max pi(o_k): the actor's mode on the observation o_k at the periods k = 0, R, 2R, ...
     (R = action_repeat), held in between (zero-order hold, as in training), over nominal_id's u_nom of this period."""
 
-    def forward(self, x, x_dot, x_d, xd_dot, xd_ddot, t, omega, u_nom, held, count):
+    def forward(self, x, x_dot, x_d, xd_dot, xd_ddot, t, omega, u_nom, held, count) -> HeldOutput:
         if int(count[0, 0]) % self.repeat == 0:  # the plants of a batch step together
             obs = agent_observation(x, x_dot, x_d, xd_dot, xd_ddot, t, omega)
             held, _ = self.act(TensorDict({OBS_KEY: obs}, batch_size=obs.shape[:1]))
-        return u_nom + held, held, count + 1
+        return HeldOutput(u_nom + held, held, count + 1)
 
 
 class HeldRecurrentResidual(_Held):
     """HeldResidual for the recurrent actor: its LSTM state (h, c) carried per plant and advanced at the agent's steps."""
 
-    def forward(self, x, x_dot, x_d, xd_dot, xd_ddot, t, omega, u_nom, held, count, h, c):
+    def forward(self, x, x_dot, x_d, xd_dot, xd_ddot, t, omega, u_nom, held, count, h, c) -> HeldRecurrentOutput:
         if int(count[0, 0]) % self.repeat == 0:
             obs = agent_observation(x, x_dot, x_d, xd_dot, xd_ddot, t, omega)
             held, td = self.act(TensorDict({OBS_KEY: obs, "is_init": count == 0, ACTOR_STATE[0]: h, ACTOR_STATE[1]: c}, batch_size=obs.shape[:1]))
             h, c = td["next", ACTOR_STATE[0]], td["next", ACTOR_STATE[1]]
-        return u_nom + held, held, count + 1, h, c
+        return HeldRecurrentOutput(u_nom + held, held, count + 1, h, c)
 
 
 # FF_U in: nominal_id's u_nom of this period, written by the feedforward before it (make_nominal_feedforward)
-HELD_IN = [keys.POS, keys.VEL, keys.REF_POS, keys.REF_VEL, keys.REF_ACC, keys.TIME, keys.REF_OMEGA, keys.FF_U, keys.AGENT_U, keys.AGENT_COUNT]
-HELD_OUT = [keys.FF_U, ("next", *keys.AGENT_U), ("next", *keys.AGENT_COUNT)]
+HELD_IN = {"x": keys.POS, "x_dot": keys.VEL, "x_d": keys.REF_POS, "xd_dot": keys.REF_VEL, "xd_ddot": keys.REF_ACC,
+           "t": keys.TIME, "omega": keys.REF_OMEGA, "u_nom": keys.FF_U, "held": keys.AGENT_U, "count": keys.AGENT_COUNT}
+HELD_OUT = {"u_ff": keys.FF_U, "next_held": ("next", *keys.AGENT_U), "next_count": ("next", *keys.AGENT_COUNT)}
 
 
 def make_held_residual(actor, residual_max: torch.Tensor, repeat: int) -> TensorModule:
@@ -75,8 +103,9 @@ def make_held_residual(actor, residual_max: torch.Tensor, repeat: int) -> Tensor
 
 
 def make_held_recurrent_residual(actor, residual_max: torch.Tensor, repeat: int) -> TensorModule:
-    return TensorModule(HeldRecurrentResidual(actor, residual_max, repeat), in_keys=[*HELD_IN, keys.AGENT_H, keys.AGENT_C],
-                        out_keys=[*HELD_OUT, ("next", *keys.AGENT_H), ("next", *keys.AGENT_C)])
+    return TensorModule(HeldRecurrentResidual(actor, residual_max, repeat),
+                        in_keys={**HELD_IN, "h": keys.AGENT_H, "c": keys.AGENT_C},
+                        out_keys={**HELD_OUT, "next_h": ("next", *keys.AGENT_H), "next_c": ("next", *keys.AGENT_C)})
 
 
 def held_residual_state(n_dof: int, batch: int, lstm_hidden: int | None = None) -> dict:
@@ -89,7 +118,7 @@ def held_residual_state(n_dof: int, batch: int, lstm_hidden: int | None = None) 
 
 
 def _agent(kind: str):
-    def build(ctx: ChainContext) -> Feedforward:
+    def build(ctx: ChainContext) -> ChainPart:
         path = getattr(ctx.gains, f"{kind}_checkpoint")
         if path is None:
             raise ValueError(f"controller {kind!r} needs gains.{kind}_checkpoint (train one with recipes/train_agent.py kind={kind}; "
@@ -114,7 +143,7 @@ def _agent(kind: str):
             state = held_residual_state(ctx.n_dof, ctx.batch, agent.recurrent.lstm_hidden)
         if ctx.gains.rise != env_cfg.rise:  # the run's regulator, as every controller's (a scenario's, designed for its family)
             log.info("%s: the agent trained under RISE %s; this run's RISE is %s", kind, env_cfg.rise, ctx.gains.rise)
-        return Feedforward([nominal, module], state=state)
+        return ChainPart([nominal, module], state=state)
 
     return build
 

@@ -38,7 +38,7 @@ from metarl import keys
 from metarl.analysis.adaptation_metrics import true_coefficients
 from metarl.data.steady_state import pad_harmonics
 from metarl.envs import TrackingEnv
-from metarl.loop.registry import CONTROLLERS, ChainContext, Controller, Feedforward, adaptive_controllers, cgan_controllers, controller, register_controller, state_primer
+from metarl.loop.registry import CONTROLLERS, ChainContext, Controller, ChainPart, adaptive_controllers, cgan_controllers, controller, register_controller, state_primer
 from metarl.modules.cgan_policy import adaptive_cgan_state, best_latent, cgan_state, make_adaptive_cgan_policy, make_cgan_policy, make_switched_latent
 from metarl.modules.ekf import EKFConfig, ekf_state, make_ekf_modules
 from metarl.modules.error import make_error_module
@@ -98,35 +98,35 @@ class GainsConfig:
 
 # --- the built-in controllers ----------------------------------------------------------------
 
-def _rise_alone(ctx: ChainContext) -> Feedforward:
-    return Feedforward(feedforward=False)
+def _rise_alone(ctx: ChainContext) -> ChainPart:
+    return ChainPart(rise_alone=True)
 
 
 def _oracle(cancel_d: bool):
-    def build(ctx: ChainContext) -> Feedforward:
-        return Feedforward([make_oracle_feedforward(ctx.env.plant, ctx.gains.oracle_disturbance and cancel_d)])
+    def build(ctx: ChainContext) -> ChainPart:
+        return ChainPart([make_oracle_feedforward(ctx.env.plant, ctx.gains.oracle_disturbance and cancel_d)])
     return build
 
 
-def _baseline(ctx: ChainContext) -> Feedforward:
+def _baseline(ctx: ChainContext) -> ChainPart:
     cfg = ctx.gains
-    return Feedforward([make_nn_feedforward(cfg.baseline, ctx.n_dof, ctx.env.reference.omega, ctx.dt)], state=nn_state(cfg.baseline, ctx.n_dof, ctx.batch),
+    return ChainPart([make_nn_feedforward(cfg.baseline, ctx.n_dof, ctx.env.reference.omega, ctx.dt)], state=nn_state(cfg.baseline, ctx.n_dof, ctx.batch),
                        rise=dataclasses.replace(cfg.rise, beta=cfg.baseline.beta0, beta_rate=cfg.baseline.beta_rate))
 
 
-def _cgan_fixed(ctx: ChainContext) -> Feedforward:
-    return Feedforward([make_cgan_policy(ctx.cgan, ctx.z_init)], state=cgan_state(ctx.cgan, ctx.batch))
+def _cgan_fixed(ctx: ChainContext) -> ChainPart:
+    return ChainPart([make_cgan_policy(ctx.cgan, ctx.z_init)], state=cgan_state(ctx.cgan, ctx.batch))
 
 
-def _cgan_nominal(ctx: ChainContext) -> Feedforward:
+def _cgan_nominal(ctx: ChainContext) -> ChainPart:
     return _cgan_fixed(dataclasses.replace(ctx, z_init=nominal_latent_for(ctx.env, ctx.cgan)))
 
 
-def _cgan_best(ctx: ChainContext) -> Feedforward:
+def _cgan_best(ctx: ChainContext) -> ChainPart:
     return _cgan_fixed(dataclasses.replace(ctx, z_init=best_latent_for(ctx.env, ctx.cgan)))
 
 
-def _cgan_ideal(ctx: ChainContext) -> Feedforward:
+def _cgan_ideal(ctx: ChainContext) -> ChainPart:
     env, z_best = ctx.env, best_latent_for(ctx.env, ctx.cgan)
     ff = _cgan_fixed(dataclasses.replace(ctx, z_init=z_best))
     if env.cfg.events.load_time is not None:
@@ -137,7 +137,7 @@ def _cgan_ideal(ctx: ChainContext) -> Feedforward:
 
 def _direct_from(prior: str | None):
     """The direct controller from the prior ``prior`` (None: gains.direct.z_init)."""
-    def build(ctx: ChainContext) -> Feedforward:
+    def build(ctx: ChainContext) -> ChainPart:
         cgan, gains = ctx.cgan, ctx.gains
         start = prior or gains.direct.z_init
         if start == "nominal" and not isinstance(ctx.env, TrackingEnv):
@@ -148,39 +148,39 @@ def _direct_from(prior: str | None):
     return build
 
 
-def _direct(ctx: ChainContext, z_init: torch.Tensor) -> Feedforward:
+def _direct(ctx: ChainContext, z_init: torch.Tensor) -> ChainPart:
     cgan, gains = ctx.cgan, ctx.gains
     source, after = make_latent_modules(gains.direct, cgan, z_init, ctx.dt, float(ctx.env.reference.omega))
-    return Feedforward([source, make_adaptive_cgan_policy(cgan, ctx.dt, gains.generator_refresh)], after,
+    return ChainPart([source, make_adaptive_cgan_policy(cgan, ctx.dt, gains.generator_refresh)], after,
                        {**latent_state(cgan, ctx.batch), **adaptive_cgan_state(cgan, ctx.batch)})
 
 
-def _direct_paper(ctx: ChainContext) -> Feedforward:
+def _direct_paper(ctx: ChainContext) -> ChainPart:
     cgan, gains = ctx.cgan, ctx.gains
     latent, after = make_direct_paper_modules(gains.direct_paper, ctx.z_init, ctx.n_dof, ctx.dt)
-    return Feedforward([latent, make_adaptive_cgan_policy(cgan, ctx.dt, gains.generator_refresh)], after,
+    return ChainPart([latent, make_adaptive_cgan_policy(cgan, ctx.dt, gains.generator_refresh)], after,
                        {**direct_paper_state(gains.direct_paper, ctx.n_dof, cgan.cfg.latent_dim, ctx.batch), **adaptive_cgan_state(cgan, ctx.batch)})
 
 
-def _indirect(ctx: ChainContext) -> Feedforward:
+def _indirect(ctx: ChainContext) -> ChainPart:
     env, cgan, cfg = ctx.env, ctx.cgan, ctx.gains
     adaptor = ensure_latent_adaptor(cfg.cgan_checkpoint, cgan, stored_data_config(ctx.cgan_meta), env.plant, cfg.indirect, ctx.progress)
     log.info("indirect starts from theta-hat(0) = the nominal plant (the EKF's prior)")
     ekf, memory = make_ekf_modules(env.plant, env.nominal.expand(ctx.batch, -1), cfg.ekf, ctx.dt)
-    return Feedforward([ekf, make_indirect_latent(adaptor), make_adaptive_cgan_policy(cgan, ctx.dt, cfg.generator_refresh)], [memory],
+    return ChainPart([ekf, make_indirect_latent(adaptor), make_adaptive_cgan_policy(cgan, ctx.dt, cfg.generator_refresh)], [memory],
                        {**ekf_state(env.plant, ctx.batch, cfg.ekf), **adaptive_cgan_state(cgan, ctx.batch)})
 
 
-def _nominal_id(ctx: ChainContext) -> Feedforward:
-    return Feedforward([make_nominal_feedforward(ctx.env.plant, ctx.env.nominal)])
+def _nominal_id(ctx: ChainContext) -> ChainPart:
+    return ChainPart([make_nominal_feedforward(ctx.env.plant, ctx.env.nominal)])
 
 
 def _slotine_li(composite: bool):
-    def build(ctx: ChainContext) -> Feedforward:
+    def build(ctx: ChainContext) -> ChainPart:
         env, gains = ctx.env, ctx.gains
         before, after = make_slotine_li_modules(env.plant, env.nominal, env.uncertain, gains.rise.lambda0, gains.rise.lambda1, gains.slotine_li,
                                                 ctx.dt, composite)
-        return Feedforward(before, after, slotine_li_state(env.plant, ctx.batch, composite))
+        return ChainPart(before, after, slotine_li_state(env.plant, ctx.batch, composite))
     return build
 
 
@@ -236,11 +236,11 @@ def chain_context(spec: Controller, env, gains, n_dof: int, z_init: torch.Tensor
     return ChainContext(env, gains, cgan, z_init, meta, n_dof, progress)
 
 
-def around_rise(ff: Feedforward, error, rise_cfg: RISEConfig, dt: float) -> tuple[list, RISEConfig]:
+def around_rise(ff: ChainPart, error, rise_cfg: RISEConfig, dt: float) -> tuple[list, RISEConfig]:
     """The chain error -> the controller's modules -> RISE -> its modules after RISE, and RISE's gains
     (the controller's own, if it changes them)."""
     rise_cfg = ff.rise or rise_cfg
-    return [error, *ff.before, make_rise_module(rise_cfg, dt, feedforward=ff.feedforward), *ff.after], rise_cfg
+    return [error, *ff.before, make_rise_module(rise_cfg, dt, feedforward=not ff.rise_alone), *ff.after], rise_cfg
 
 
 def policy_chain(name: str, env: TrackingEnv, cfg: GainsConfig, z_init: torch.Tensor | None = None,

@@ -38,23 +38,31 @@ def simulation_env_config(sim: str, env_cfg: TrackingEnvConfig, load_time: float
     return dataclasses.replace(env_cfg, events=events)
 
 
-def run_controller(
-    name: str,
-    env_cfg: TrackingEnvConfig,
-    controllers: GainsConfig,
-    metrics: MetricsConfig,
-    progress: bool = True,
-    out_dir: Path | None = None,
-    tag: str = "",
-    log_every: int = 1,
-    fault_detector=None,
-    replay_history: bool = False,
-    engine: str = "auto",
-    history_plants: slice | None = None,
-):
+@dataclasses.dataclass(frozen=True)
+class LoopOptions:
+    """How :func:`run_controller` runs one closed loop and what it keeps (not what it computes)."""
+
+    progress: bool = True
+    """show a progress bar"""
+    out_dir: Path | None = None
+    """where the partial log of a diverging run and the replay history go (None: nowhere)"""
+    tag: str = ""
+    """prefix of the files' labels (e.g. the simulation)"""
+    log_every: int = 1
+    """keep every n-th control period in the returned log (the metrics see every period)"""
+    replay_history: bool = False
+    """with out_dir: save what a concurrent-learning replay was offered and held"""
+    engine: str = "auto"
+    """modules, fused or auto (metarl.loop.fused.engine)"""
+    history_plants: slice | None = None
+    """the plants whose replay history is saved (None: all)"""
+
+
+def run_controller(name: str, env_cfg: TrackingEnvConfig, gains: GainsConfig, metrics: MetricsConfig, fault_detector=None, **options):
     """Run one controller on the plants of ``env_cfg``; return (log, per-plant metrics).
 
-    The metrics see every control period; the returned log keeps every ``log_every``-th. A
+    ``options`` are :class:`LoopOptions`' fields. The metrics see every control period; the returned log keeps every
+    ``log_every``-th. A
     :class:`~metarl.modules.fault_detector.FaultDetectorConfig` adds the discriminator's fault
     detector to the loop. With ``replay_history`` and an ``out_dir``, a controller with a
     concurrent-learning replay (direct) saves what its replay was offered and held to
@@ -63,17 +71,19 @@ def run_controller(
     (:mod:`metarl.loop.fused.engine`): "modules" steps the TorchRL module chain, "fused" the compiled closed loop
     of :mod:`metarl.loop.fused` (its FUSED_CONTROLLERS on an analytic plant), "auto" the fused loop where it applies,
     else the module chain; the same numbers (to float32 rounding of the generator)."""
+    opts = LoopOptions(**options)
+    progress, out_dir, log_every, replay_history, history_plants = opts.progress, opts.out_dir, opts.log_every, opts.replay_history, opts.history_plants
     env = TrackingEnv(env_cfg)
-    engine = resolve_engine(engine, name, env, controllers, replay_history and out_dir is not None, fault_detector)
-    label = f"{tag}_{name}" if tag else name
+    engine = resolve_engine(opts.engine, name, env, gains, replay_history and out_dir is not None, fault_detector)
+    label = f"{opts.tag}_{name}" if opts.tag else name
     partial = None if out_dir is None else out_dir / f"partial_log_{label}.pt"
     acc = PerformanceAccumulator(metrics, env.dt, env_cfg.events.load_time)
     log_keys = (*LOG_KEYS, *CONTROLLERS[name].log_keys)  # a registered controller may log keys of its own
     if engine == "fused":
-        trajectory = fused_loop(env, controllers, name).run(log_keys=log_keys, progress=progress, desc=f"{label} (fused)", partial_log_path=partial,
+        trajectory = fused_loop(env, gains, name).run(log_keys=log_keys, progress=progress, desc=f"{label} (fused)", partial_log_path=partial,
                                                             log_every=log_every, on_chunk=acc.update)
         return trajectory, mark_diverged(with_bound_hits(acc.result(), trajectory, label), env, label)
-    closed_loop, policy = make_closed_loop(name, env, controllers, fault_detector, progress)
+    closed_loop, policy = make_closed_loop(name, env, gains, fault_detector, progress)
     critics = [m for m in policy.modules() if isinstance(m, CriticUpdate) and m.replay.buffer is not None] if replay_history and out_dir is not None else []
     for critic in critics:
         critic.replay.history = ReplayHistory()
@@ -146,16 +156,15 @@ def validate_names(names, allowed, what: str) -> None:
         raise ValueError(f"{what} must not repeat, got {repeated} more than once in {list(names)}")
 
 
-def run_controllers(names, env_cfg: TrackingEnvConfig, controllers: GainsConfig, metrics: MetricsConfig, progress: bool = True,
-                    out_dir: Path | None = None, tag: str = "", log_every: int = 1, keep_logs: bool = True, fault_detector=None,
-                    replay_history: bool = False, engine: str = "auto", history_plants: slice | None = None) -> dict:
-    """Run each controller of ``names`` in turn on ``env_cfg``: {name: (log or None, per-plant metrics)}.
+def run_controllers(names, env_cfg: TrackingEnvConfig, gains: GainsConfig, metrics: MetricsConfig, keep_logs: bool = True, fault_detector=None,
+                    **options) -> dict:
+    """Run each controller of ``names`` in turn on ``env_cfg``: {name: (log or None, per-plant metrics)}; ``options``
+    are :class:`LoopOptions`' fields.
 
     A module-level function so that a process pool can run one simulation per worker."""
     runs = {}
     for name in names:
-        trajectory, values = run_controller(name, env_cfg, controllers, metrics, progress, out_dir, tag, log_every, fault_detector, replay_history, engine,
-                                            history_plants)
+        trajectory, values = run_controller(name, env_cfg, gains, metrics, fault_detector, **options)
         runs[name] = (trajectory if keep_logs else None, values)
     return runs
 

@@ -47,7 +47,7 @@ class ChainContext:
 
 
 @dataclass
-class Feedforward:
+class ChainPart:
     """A controller's part of the chain."""
 
     before: list = field(default_factory=list)
@@ -58,8 +58,8 @@ class Feedforward:
     """carried state, key -> (spec, initial value)"""
     rise: RISEConfig | None = None
     """RISE's gains when the controller changes them (None: the recipe's)"""
-    feedforward: bool = True
-    """RISE adds a feedforward (False: RISE alone)"""
+    rise_alone: bool = False
+    """RISE alone: no feedforward enters RISE (its u = u_RISE)"""
 
 
 @dataclass(frozen=True)
@@ -68,7 +68,7 @@ class Controller:
 
     name: str
     """its name in configs and tables"""
-    build: Callable[[ChainContext], Feedforward]
+    build: Callable[[ChainContext], ChainPart]
     """its part of the chain"""
     needs_cgan: bool = False
     """it needs gains.cgan_checkpoint"""

@@ -17,7 +17,7 @@ from tqdm.auto import tqdm
 from metarl import keys
 from metarl.envs import SimulationDiverged
 from metarl.io import atomic_save
-from metarl.modules.td import TensorModule
+from metarl.modules.tensor_module import TensorModule
 
 LOG_KEYS = (keys.TIME, keys.POS, keys.VEL, keys.PLANT_POS, keys.REF_POS, keys.REF_VEL, keys.ACTION, keys.FF_U, keys.REG_U, keys.REG_E, keys.REG_BETA,
             keys.LATENT_Z, keys.EKF_THETA, keys.CRITIC_VALUE, keys.CRITIC_REWARD, keys.CRITIC_TD, keys.REPLAY_LAMBDA_MIN,
@@ -99,7 +99,7 @@ def run_closed_loop(
     to the failure is attached to the raised :class:`SimulationDiverged` (``err.log``) and, if
     ``partial_log_path`` is given, saved there.
 
-    When the policy is a chain of :class:`~metarl.modules.td.TensorModule` and the env's only
+    When the policy is a chain of :class:`~metarl.modules.tensor_module.TensorModule` and the env's only
     transforms are InitTracker and TensorDictPrimers (every closed loop metarl builds), the loop
     runs the same modules and the same env dynamics on a plain dict of tensors instead of a
     TensorDict per step (TorchRL's per-step plumbing is most of a step's cost for small batches);

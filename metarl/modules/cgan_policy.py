@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 import torch
 from torch import nn
@@ -11,7 +13,37 @@ from metarl import keys
 from metarl.data.steady_state import pad_harmonics
 from metarl.fourier import tfs_kernel
 from metarl.modules.cgan import CGAN
-from metarl.modules.td import TensorModule, as_numpy
+from metarl.modules.tensor_module import TensorModule, as_numpy
+
+
+class CGANPolicyOutput(NamedTuple):
+    """What :class:`CGANPolicy` returns each step."""
+
+    coeffs: torch.Tensor
+    """(B, n, 2 n_u + 1) C_uss-hat = Gen(z | C_xd, omega)"""
+    u: torch.Tensor
+    """(B, n) u_ss-hat = C_uss-hat Phi(t) (eq16)"""
+    z: torch.Tensor
+    """(B, l_z) the z used this step (logged)"""
+    next_z: torch.Tensor
+    """(B, l_z) that z, carried"""
+
+
+class AdaptiveCGANPolicyOutput(NamedTuple):
+    """What :class:`AdaptiveCGANPolicy` returns each step."""
+
+    coeffs: torch.Tensor
+    """(B, n, 2 n_u + 1) C_uss-hat, linearised about the last refresh"""
+    u: torch.Tensor
+    """(B, n) u_ss-hat = C_uss-hat Phi(t) (eq16)"""
+    du_dz: torch.Tensor
+    """(B, n, l_z) du_ss-hat/dz = Phi^T dGen/dz(z_k)"""
+    next_c_hold: torch.Tensor
+    """(B, n, 2 n_u + 1) the held Gen(z_k), carried"""
+    next_j_hold: torch.Tensor
+    """(B, n, 2 n_u + 1, l_z) the held dGen/dz(z_k), carried"""
+    next_z_hold: torch.Tensor
+    """(B, l_z) z_k, carried"""
 
 
 class CGANPolicy(nn.Module):
@@ -40,14 +72,14 @@ class CGANPolicy(nn.Module):
         self._cache = (z.clone(), x_coeffs.clone(), omega.clone(), C)
         return C
 
-    def forward(self, t, x_coeffs, omega, is_init, z):
+    def forward(self, t, x_coeffs, omega, is_init, z) -> CGANPolicyOutput:
         z = torch.where(is_init, self.z_init, z)
         if x_coeffs.shape[-1] != 2 * self.cgan.n_x + 1:  # a reference with fewer harmonics than the CGAN's labels
             x_coeffs = pad_harmonics(x_coeffs, self.cgan.n_x)
         phi = tfs_kernel(t.squeeze(-1), omega.squeeze(-1), self.cgan.n_u)  # (B, 2 n_u + 1)
         C = self._generate(z, x_coeffs, omega.squeeze(-1))  # (B, n, 2 n_u + 1)
         u = (C * phi.unsqueeze(-2)).sum(-1)
-        return C, u, z, z  # z: the one used this step (logged), and carried
+        return CGANPolicyOutput(C, u, z, z)  # z: the one used this step (logged), and carried
 
 
 class SwitchedLatent(nn.Module):
@@ -63,14 +95,16 @@ class SwitchedLatent(nn.Module):
 
 def make_switched_latent(z_before: torch.Tensor, z_after: torch.Tensor, t_switch: float) -> TensorModule:
     """The latent of the cgan_ideal bound, written each step before the CGAN policy (which then holds it)."""
-    return TensorModule(SwitchedLatent(z_before, z_after, t_switch), in_keys=[keys.TIME], out_keys=[keys.LATENT_Z])
+    return TensorModule(SwitchedLatent(z_before, z_after, t_switch), in_keys={"t": keys.TIME},
+                        out_keys={"z": keys.LATENT_Z})
 
 
 def make_cgan_policy(cgan: CGAN, z_init: torch.Tensor) -> TensorModule:
     return TensorModule(
         CGANPolicy(cgan, z_init),
-        in_keys=[keys.TIME, keys.REF_COEFFS, keys.REF_OMEGA, keys.IS_INIT, keys.LATENT_Z],
-        out_keys=[keys.FF_COEFFS, keys.FF_U, keys.LATENT_Z, ("next", *keys.LATENT_Z)],
+        in_keys={"t": keys.TIME, "x_coeffs": keys.REF_COEFFS, "omega": keys.REF_OMEGA, "is_init": keys.IS_INIT,
+                 "z": keys.LATENT_Z},
+        out_keys={"coeffs": keys.FF_COEFFS, "u": keys.FF_U, "z": keys.LATENT_Z, "next_z": ("next", *keys.LATENT_Z)},
     )
 
 
@@ -93,9 +127,10 @@ class AdaptiveCGANPolicy(nn.Module):
             raise ValueError(f"refresh_every must be >= 1, got {refresh_every}")
         self.cgan, self.dt, self.refresh_every = cgan.eval(), dt, refresh_every
 
-    def forward(self, t, x_coeffs, omega, z, is_init, c_hold, j_hold, z_hold):
+    def forward(self, t, x_coeffs, omega, z, is_init, c_hold, j_hold, z_hold) -> AdaptiveCGANPolicyOutput:
         c_hold, j_hold, z_hold = self.refresh(t, x_coeffs, omega, z, is_init, c_hold, j_hold, z_hold)
-        return (*self.held_output(t, omega, c_hold, j_hold, z, z_hold), c_hold, j_hold, z_hold)
+        C, u, du_dz = self.held_output(t, omega, c_hold, j_hold, z, z_hold)
+        return AdaptiveCGANPolicyOutput(C, u, du_dz, c_hold, j_hold, z_hold)
 
     def refresh(self, t, x_coeffs, omega, z, is_init, c_hold, j_hold, z_hold):
         """The held Gen(z_k), dGen/dz(z_k) and z_k, evaluated afresh at a reset and every ``refresh_every`` periods."""
@@ -126,8 +161,10 @@ HOLD_C, HOLD_J, HOLD_Z = ("ff", "gen_hold"), ("ff", "jac_hold"), ("ff", "z_hold"
 def make_adaptive_cgan_policy(cgan: CGAN, dt: float, refresh_every: int) -> TensorModule:
     return TensorModule(
         AdaptiveCGANPolicy(cgan, dt, refresh_every),
-        in_keys=[keys.TIME, keys.REF_COEFFS, keys.REF_OMEGA, keys.LATENT_Z, keys.IS_INIT, HOLD_C, HOLD_J, HOLD_Z],
-        out_keys=[keys.FF_COEFFS, keys.FF_U, keys.FF_DU_DZ, ("next", *HOLD_C), ("next", *HOLD_J), ("next", *HOLD_Z)],
+        in_keys={"t": keys.TIME, "x_coeffs": keys.REF_COEFFS, "omega": keys.REF_OMEGA, "z": keys.LATENT_Z,
+                 "is_init": keys.IS_INIT, "c_hold": HOLD_C, "j_hold": HOLD_J, "z_hold": HOLD_Z},
+        out_keys={"coeffs": keys.FF_COEFFS, "u": keys.FF_U, "du_dz": keys.FF_DU_DZ, "next_c_hold": ("next", *HOLD_C),
+                  "next_j_hold": ("next", *HOLD_J), "next_z_hold": ("next", *HOLD_Z)},
     )
 
 

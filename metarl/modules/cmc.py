@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -37,7 +38,7 @@ from torchrl.data import Unbounded
 
 from metarl import keys
 from metarl.envs.tracking_env import SimulationDiverged
-from metarl.modules.td import TensorModule, as_numpy
+from metarl.modules.tensor_module import TensorModule, as_numpy
 
 STEPS = np.array([0.5, 0.25, 0.125, 0.0625, 1 / 32, 1 / 256])  # line-search fallbacks when the full Newton step does not ascend
 
@@ -200,6 +201,17 @@ def _f64(x) -> np.ndarray:
     return np.ascontiguousarray(as_numpy(x) if isinstance(x, torch.Tensor) else x, dtype=np.float64)
 
 
+class CMCOutput(NamedTuple):
+    """What :class:`ComputedMuscleControl` returns each step."""
+
+    activation: torch.Tensor
+    """(B, m) the muscles' activations a"""
+    torque: torch.Tensor
+    """(B, d) the torque A a + b they produce"""
+    next_lam: torch.Tensor
+    """(B, d) the dual variable, the next step's warm start"""
+
+
 class ComputedMuscleControl(torch.nn.Module):
     """The CMC step in the loop: the controller's required torques u (B, d) -> activations (B, m),
     with the env's torque model (A, b) and the previous step's dual variable as warm start."""
@@ -208,7 +220,7 @@ class ComputedMuscleControl(torch.nn.Module):
         super().__init__()
         self.cfg = cfg
 
-    def forward(self, t, u, A, b, is_init, lam):
+    def forward(self, t, u, A, b, is_init, lam) -> CMCOutput:
         lam = torch.where(is_init, torch.zeros_like(lam), lam)
         try:
             a, lam, achieved, _ = static_optimisation(A, b, u, self.cfg, lam0=lam)
@@ -218,15 +230,18 @@ class ComputedMuscleControl(torch.nn.Module):
             time = float(t.reshape(-1)[0])
             raise SimulationDiverged(f"the closed loop diverged at t = {time:.4f} s: computed muscle control got non-finite input "
                                      f"(required torques of plants {bad}: {u[bad].tolist()})", time, {"u": u[bad].tolist()}) from err
-        return a, achieved, lam
+        return CMCOutput(a, achieved, lam)
 
 CMC_LAMBDA = ("muscle", "dual")  # the static optimisation's dual variable: the next step's warm start
 CMC_TORQUE = ("muscle", "torque")  # the torque A a + b the activations produce (differs from u when saturated)
 
 
 def make_cmc_module(cfg: CMCConfig, activation_key=("muscle", "activation"), a_key=("muscle", "A"), b_key=("muscle", "b")) -> TensorModule:
-    return TensorModule(ComputedMuscleControl(cfg), in_keys=[keys.TIME, keys.ACTION, a_key, b_key, keys.IS_INIT, CMC_LAMBDA],
-                        out_keys=[activation_key, CMC_TORQUE, ("next", *CMC_LAMBDA)])
+    return TensorModule(ComputedMuscleControl(cfg),
+                        in_keys={"t": keys.TIME, "u": keys.ACTION, "A": a_key, "b": b_key, "is_init": keys.IS_INIT,
+                                 "lam": CMC_LAMBDA},
+                        out_keys={"activation": activation_key, "torque": CMC_TORQUE,
+                                  "next_lam": ("next", *CMC_LAMBDA)})
 
 
 def cmc_state(n_dof: int, batch: int) -> dict:

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import nn
@@ -34,7 +35,7 @@ from torchrl.data import Unbounded
 from metarl import keys
 from metarl.envs.plant import EulerLagrangePlant
 from metarl.modules.rise import make_control_memory
-from metarl.modules.td import TensorModule
+from metarl.modules.tensor_module import TensorModule
 
 
 EKF_DISTURBANCES = ("none", "random_walk", "oscillator")
@@ -91,6 +92,17 @@ class EKFConfig:
     def state_size(self, n_dof: int, n_params: int) -> int:
         """2 n + P, plus n with the disturbance state."""
         return 2 * n_dof + n_params + {"none": 0, "random_walk": n_dof, "oscillator": 2 * n_dof + 1}[self.disturbance]
+
+
+class EKFOutput(NamedTuple):
+    """What :class:`EKFIdentifier` returns each step."""
+
+    theta: torch.Tensor
+    """(B, P) theta-hat: the plant's parameters with the uncertain ones estimated"""
+    next_mean: torch.Tensor
+    """(B, S) the corrected estimate of the EKF's state, carried"""
+    next_cov: torch.Tensor
+    """(B, S, S) its covariance, carried"""
 
 
 class EKFIdentifier(nn.Module):
@@ -171,7 +183,7 @@ class EKFIdentifier(nn.Module):
             predict = ~is_init
         return mean, cov, u_prev, predict
 
-    def forward(self, y, is_init, mean, cov, u_prev):
+    def forward(self, y, is_init, mean, cov, u_prev) -> EKFOutput:
         cfg, n = self.cfg, self.n
         mean, cov, u_prev, predict = self.start(y, is_init, mean, cov, u_prev)
         # predict with the control applied over the last period
@@ -200,15 +212,16 @@ class EKFIdentifier(nn.Module):
         ratio = new_mean[:, 2 * n : 2 * n + self.P].clamp(cfg.theta_min, cfg.theta_max)
         new_mean = torch.cat([new_mean[:, : 2 * n], ratio, new_mean[:, 2 * n + self.P :]], -1)
         theta = self.params(ratio, self.nominal)
-        return theta, new_mean, new_cov
+        return EKFOutput(theta, new_mean, new_cov)
 
 
 def make_ekf_modules(plant: EulerLagrangePlant, nominal: torch.Tensor, cfg: EKFConfig, dt: float) -> tuple[TensorModule, TensorModule]:
     """(the EKF step before the policy, the module after RISE that remembers u for the next prediction)."""
     ekf = TensorModule(
         EKFIdentifier(plant, nominal, cfg, dt),
-        in_keys=[keys.POS, keys.IS_INIT, keys.EKF_MEAN, keys.EKF_COV, keys.EKF_U_PREV],
-        out_keys=[keys.EKF_THETA, ("next", *keys.EKF_MEAN), ("next", *keys.EKF_COV)],
+        in_keys={"y": keys.POS, "is_init": keys.IS_INIT, "mean": keys.EKF_MEAN, "cov": keys.EKF_COV,
+                 "u_prev": keys.EKF_U_PREV},
+        out_keys={"theta": keys.EKF_THETA, "next_mean": ("next", *keys.EKF_MEAN), "next_cov": ("next", *keys.EKF_COV)},
     )
     memory = make_control_memory(keys.EKF_U_PREV)  # the applied control for the EKF's next prediction
     return ekf, memory

@@ -9,7 +9,7 @@ import torch
 from torch import nn
 
 from metarl import keys
-from metarl.modules.td import TensorModule
+from metarl.modules.tensor_module import TensorModule
 
 
 class ErrorConstants(NamedTuple):
@@ -48,6 +48,6 @@ class FilteredError(nn.Module):
 def make_error_module(lambda0: list[float], lambda1: list[float]) -> TensorModule:
     return TensorModule(
         FilteredError(lambda0, lambda1),
-        in_keys=[keys.POS, keys.VEL, keys.REF_POS, keys.REF_VEL],
-        out_keys=[keys.REG_E],
+        in_keys={"x": keys.POS, "x_dot": keys.VEL, "x_d": keys.REF_POS, "x_d_dot": keys.REF_VEL},
+        out_keys={"e": keys.REG_E},
     )

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import torch
 from torch import nn
@@ -34,7 +35,7 @@ from metarl import keys
 from metarl.data.steady_state import pad_harmonics
 from metarl.fourier import tfs_kernel
 from metarl.modules.cgan import CGAN
-from metarl.modules.td import TensorModule
+from metarl.modules.tensor_module import TensorModule
 
 CENTERS = ("band", "learned")
 
@@ -98,6 +99,39 @@ class DetectorSchedule:
         self.alpha = 1.0 - math.exp(-self.step / cfg.filter_tau)  # exact first-order low-pass of the held verdict
 
 
+class FaultDetectorOutput(NamedTuple):
+    """What :class:`FaultDetector` returns each step: the logged verdicts and the carried state."""
+
+    score: torch.Tensor
+    """(B, 1) the discriminator's verdict D(C_u | C_xd, omega), held between evaluations"""
+    filtered: torch.Tensor
+    """(B, 1) its low-pass"""
+    alarm: torch.Tensor
+    """(B, 1) the latched fault flag (bool)"""
+    alarm_time: torch.Tensor
+    """(B, 1) the time of the alarm (inf while none)"""
+    coeffs: torch.Tensor
+    """(B, n, 2 n_u + 1) C_u of the applied u over the last period, at the last evaluation"""
+    next_window: torch.Tensor
+    """(B, N, n) the ring buffer of u over the last period, carried"""
+    next_sums: torch.Tensor
+    """(B, n, 2 n_u + 1) the sliding DFT's sums, carried"""
+    next_coeffs: torch.Tensor
+    """coeffs, carried"""
+    next_score: torch.Tensor
+    """score, carried"""
+    next_filtered: torch.Tensor
+    """filtered, carried"""
+    next_center: torch.Tensor
+    """(B, 1) the band's middle, carried"""
+    next_run: torch.Tensor
+    """(B, 1) consecutive verdicts outside the band, carried"""
+    next_alarm: torch.Tensor
+    """alarm, carried"""
+    next_alarm_time: torch.Tensor
+    """alarm_time, carried"""
+
+
 class FaultDetector(nn.Module):
     """Moving-window TFS of u -> discriminator -> low-pass -> band test (see the module doc)."""
 
@@ -113,7 +147,8 @@ class FaultDetector(nn.Module):
         self.mid = 0.5 * (cfg.band[0] + cfg.band[1])
         self.below, self.above = self.mid - cfg.band[0], cfg.band[1] - self.mid
 
-    def forward(self, t, u, x_coeffs, omega, is_init, window, sums, coeffs, score, filtered, center, run, alarm, alarm_time):
+    def forward(self, t, u, x_coeffs, omega, is_init, window, sums, coeffs, score, filtered, center, run, alarm,
+                alarm_time) -> FaultDetectorOutput:
         B, n = u.shape
         when = self.when
         k = torch.round(t / self.dt).long()  # (B, 1)
@@ -129,7 +164,8 @@ class FaultDetector(nn.Module):
         sums = sums + (u - leaving).unsqueeze(-1) * self.basis[slot.squeeze(-1)].unsqueeze(-2)
         evaluate = (k >= when.first) & (k % when.every == 0)  # (B, 1)
         if not bool(evaluate.any()):
-            return score, filtered, alarm, alarm_time, coeffs, window, sums, coeffs, score, filtered, center, run, alarm, alarm_time
+            return FaultDetectorOutput(score, filtered, alarm, alarm_time, coeffs, window, sums, coeffs, score,
+                                       filtered, center, run, alarm, alarm_time)
         # 2. the discriminator's verdict on C_u of eq3.13 over [t - T + dt, t]
         new_coeffs = sums * (2.0 / self.n_window)
         if x_coeffs.shape[-1] != 2 * self.cgan.n_x + 1:
@@ -149,15 +185,21 @@ class FaultDetector(nn.Module):
         fire = ~alarm & (run >= when.hold)
         alarm_time = torch.where(fire, t, alarm_time)
         alarm = alarm | fire
-        return score, filtered, alarm, alarm_time, coeffs, window, sums, coeffs, score, filtered, center, run, alarm, alarm_time
+        return FaultDetectorOutput(score, filtered, alarm, alarm_time, coeffs, window, sums, coeffs, score, filtered,
+                                   center, run, alarm, alarm_time)
 
 
 def make_fault_detector(cgan: CGAN, cfg: FaultDetectorConfig, dt: float, omega: float) -> TensorModule:
-    names = (WINDOW, SUMS, keys.FAULT_COEFFS, keys.FAULT_SCORE, keys.FAULT_FILTERED, CENTER, RUN, keys.FAULT_ALARM, keys.FAULT_TIME)
+    carried = {"window": WINDOW, "sums": SUMS, "coeffs": keys.FAULT_COEFFS, "score": keys.FAULT_SCORE,
+               "filtered": keys.FAULT_FILTERED, "center": CENTER, "run": RUN, "alarm": keys.FAULT_ALARM,
+               "alarm_time": keys.FAULT_TIME}
     return TensorModule(
         FaultDetector(cgan, cfg, dt, omega),
-        in_keys=[keys.TIME, keys.ACTION, keys.REF_COEFFS, keys.REF_OMEGA, keys.IS_INIT, *names],
-        out_keys=[keys.FAULT_SCORE, keys.FAULT_FILTERED, keys.FAULT_ALARM, keys.FAULT_TIME, keys.FAULT_COEFFS, *(("next", *k) for k in names)],
+        in_keys={"t": keys.TIME, "u": keys.ACTION, "x_coeffs": keys.REF_COEFFS, "omega": keys.REF_OMEGA,
+                 "is_init": keys.IS_INIT, **carried},
+        out_keys={"score": keys.FAULT_SCORE, "filtered": keys.FAULT_FILTERED, "alarm": keys.FAULT_ALARM,
+                  "alarm_time": keys.FAULT_TIME, "coeffs": keys.FAULT_COEFFS,
+                  **{f"next_{name}": ("next", *key) for name, key in carried.items()}},
     )
 
 

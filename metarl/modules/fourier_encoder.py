@@ -11,6 +11,7 @@ samples. ``coupling = 0`` keeps omega at ``omega0`` (a known frequency).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import nn
@@ -18,7 +19,7 @@ from torchrl.data import Unbounded
 
 from metarl import keys
 from metarl.fourier import afo_coefficients, afo_step
-from metarl.modules.td import TensorModule
+from metarl.modules.tensor_module import TensorModule
 
 ENC_PHI = ("encoder", "phi")
 ENC_OMEGA = ("encoder", "omega")
@@ -44,6 +45,23 @@ class FourierEncoderConfig:
             raise ValueError(f"need n_harmonics >= 0, omega0 > 0, coupling >= 0, learning_rate > 0; got {self}")
 
 
+class EncoderOutput(NamedTuple):
+    """What :class:`FourierEncoder` returns each step."""
+
+    coeffs: torch.Tensor
+    """(B, n, 2 n_x + 1) C_xd, the reference's estimated TFS coefficients"""
+    omega: torch.Tensor
+    """(B, 1) the estimated frequency"""
+    next_phi: torch.Tensor
+    """(B, 1) the oscillator's phase, carried"""
+    next_omega: torch.Tensor
+    """(B, 1) its frequency, carried"""
+    next_alpha: torch.Tensor
+    """(B, n, n_x + 1) its cosine coefficients, carried"""
+    next_beta: torch.Tensor
+    """(B, n, n_x) its sine coefficients, carried"""
+
+
 class FourierEncoder(nn.Module):
     """One oscillator step per control period on x_d; outputs C_xd (B, n, 2 n_x + 1) and omega (B, 1)."""
 
@@ -51,17 +69,20 @@ class FourierEncoder(nn.Module):
         super().__init__()
         self.cfg, self.dt = cfg, dt
 
-    def forward(self, t, x_d, phi, omega, alpha, beta):
+    def forward(self, t, x_d, phi, omega, alpha, beta) -> EncoderOutput:
         _, phi, omega, alpha, beta = afo_step(phi, omega, alpha, beta, x_d, self.dt, self.cfg.coupling, self.cfg.learning_rate)
         coeffs = afo_coefficients(phi, omega, alpha, beta, t + self.dt)
-        return coeffs, omega, phi, omega, alpha, beta
+        return EncoderOutput(coeffs, omega, phi, omega, alpha, beta)
 
 
 def make_fourier_encoder(cfg: FourierEncoderConfig, dt: float) -> TensorModule:
     return TensorModule(
         FourierEncoder(cfg, dt),
-        in_keys=[keys.TIME, keys.REF_POS, ENC_PHI, ENC_OMEGA, ENC_ALPHA, ENC_BETA],
-        out_keys=[keys.REF_COEFFS, keys.REF_OMEGA, ("next", *ENC_PHI), ("next", *ENC_OMEGA), ("next", *ENC_ALPHA), ("next", *ENC_BETA)],
+        in_keys={"t": keys.TIME, "x_d": keys.REF_POS, "phi": ENC_PHI, "omega": ENC_OMEGA, "alpha": ENC_ALPHA,
+                 "beta": ENC_BETA},
+        out_keys={"coeffs": keys.REF_COEFFS, "omega": keys.REF_OMEGA, "next_phi": ("next", *ENC_PHI),
+                  "next_omega": ("next", *ENC_OMEGA), "next_alpha": ("next", *ENC_ALPHA),
+                  "next_beta": ("next", *ENC_BETA)},
     )
 
 

@@ -13,7 +13,7 @@ from torch import nn
 from metarl import keys
 from metarl.data.steady_state import pad_harmonics
 from metarl.modules.cgan import CGAN, _mlp
-from metarl.modules.td import TensorModule
+from metarl.modules.tensor_module import TensorModule
 
 @dataclass
 class IndirectAdaptorConfig:
@@ -71,4 +71,6 @@ class LatentAdaptor(nn.Module):
 
 def make_indirect_latent(adaptor: LatentAdaptor) -> TensorModule:
     """z = psi_w(theta-hat, C_xd, omega) each step, from the EKF's estimate."""
-    return TensorModule(adaptor, in_keys=[keys.EKF_THETA, keys.REF_COEFFS, keys.REF_OMEGA], out_keys=[keys.LATENT_Z])
+    return TensorModule(adaptor,
+                        in_keys={"theta": keys.EKF_THETA, "x_coeffs": keys.REF_COEFFS, "omega": keys.REF_OMEGA},
+                        out_keys={"z": keys.LATENT_Z})

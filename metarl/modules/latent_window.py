@@ -72,6 +72,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -83,7 +84,7 @@ from metarl.data.block_replay import BlockReplay
 from metarl.data.replay import min_eigenvalue
 from metarl.data.steady_state import pad_harmonics
 from metarl.fourier import tfs_kernel
-from metarl.modules.td import TensorModule, as_numpy
+from metarl.modules.tensor_module import TensorModule, as_numpy
 
 LATENT_LAWS = ("realized", "fel", "advantage", "composite")
 LATENT_PRIORS = ("zero", "nominal")  # z(0): the centre of the latent's prior, or the nominal plant's latent z_nom on the run's reference
@@ -179,6 +180,40 @@ ACC = ("adapt", "acc")  # the block so far: int [x; u; u_ss-hat] Phi^T dt, (B, 3
 ACC_COST = ("adapt", "acc_cost")  # the advantage law's block cost so far
 
 
+class LatentSourceOutput(NamedTuple):
+    """What :class:`LatentSource` returns each step."""
+
+    z: torch.Tensor
+    """(B, l_z) the applied latent z-hat + eps"""
+    z_hat: torch.Tensor
+    """(B, l_z) z-hat (set to z(0) at a plant's first step)"""
+    dither: torch.Tensor
+    """(B, l_z) the dither eps (0 at a plant's first step)"""
+
+
+class LatentUpdateOutput(NamedTuple):
+    """What :class:`WindowedLatentUpdate` returns each step: the carried state (as its ``close_block``)."""
+
+    next_z_hat: torch.Tensor
+    """(B, l_z) z-hat, stepped at a block's end"""
+    next_dither: torch.Tensor
+    """(B, l_z) the advantage law's dither, drawn at a block's end"""
+    next_acc: torch.Tensor
+    """(B, 3 n, K) the block's projections so far, int [x; u; u_ss-hat] Phi^T dt"""
+    next_acc_cost: torch.Tensor
+    """(B, 1) the advantage law's block cost so far"""
+    next_lam: torch.Tensor
+    """(B, 1) lambda_min of the excitation per unit time, at the last update"""
+    next_resid: torch.Tensor
+    """(B, 1) the relative residual at the last update"""
+    next_info: torch.Tensor
+    """(B, l_z, l_z) the composite law's information matrix"""
+    next_updates: torch.Tensor
+    """(B, 1) the updates of z so far"""
+    next_hits: torch.Tensor
+    """(B, 1) the updates the trust region or the box cut"""
+
+
 class LatentSource(nn.Module):
     """The latent the CGAN policy applies: z-hat (set to ``z_init`` at a plant's first step) plus the dither."""
 
@@ -186,10 +221,10 @@ class LatentSource(nn.Module):
         super().__init__()
         self.z_init = z_init.to(torch.float64)
 
-    def forward(self, is_init, z_hat, dither):
+    def forward(self, is_init, z_hat, dither) -> LatentSourceOutput:
         z_hat = torch.where(is_init, self.z_init, z_hat)
         dither = torch.where(is_init, 0.0, dither)
-        return z_hat + dither, z_hat, dither
+        return LatentSourceOutput(z_hat + dither, z_hat, dither)
 
 
 class WindowedLatentUpdate(nn.Module):
@@ -209,7 +244,8 @@ class WindowedLatentUpdate(nn.Module):
         self.rng = torch.Generator().manual_seed(cfg.seed)
         self.forget = math.exp(-1.0 / (cfg.memory_periods * cfg.blocks_per_period))  # the composite law's forgetting factor per block
 
-    def forward(self, t, x, x_d, u, u_ff, x_coeffs, omega, is_init, z_hat, dither, acc, acc_cost, lam, resid, info, updates, hits):
+    def forward(self, t, x, x_d, u, u_ff, x_coeffs, omega, is_init, z_hat, dither, acc, acc_cost, lam, resid, info,
+                updates, hits) -> LatentUpdateOutput:
         cfg, dt = self.cfg, self.dt
         init = as_numpy(is_init)
         if init.any():
@@ -227,8 +263,9 @@ class WindowedLatentUpdate(nn.Module):
         step = np.rint(as_numpy(t) / dt) + 1  # control periods done after this one
         ends = (step % self.block) == 0  # (B, 1)
         if not ends.any():
-            return z_hat, dither, acc, acc_cost, lam, resid, info, updates, hits
-        return self.close_block(torch.from_numpy(ends), t, x_coeffs, omega, z_hat, dither, acc, acc_cost, lam, resid, info, updates, hits)
+            return LatentUpdateOutput(z_hat, dither, acc, acc_cost, lam, resid, info, updates, hits)
+        return LatentUpdateOutput(*self.close_block(torch.from_numpy(ends), t, x_coeffs, omega, z_hat, dither, acc,
+                                                    acc_cost, lam, resid, info, updates, hits))
 
     def close_block(self, end, t, x_coeffs, omega, z_hat, dither, acc, acc_cost, lam, resid, info, updates, hits):
         """At the last step t (B, 1) of a block (the plants ``end`` (B, 1) whose block ends): the block, its projections
@@ -394,14 +431,16 @@ class WindowedLatentUpdate(nn.Module):
 def make_latent_modules(cfg: LatentAdaptationConfig, cgan, z_init: torch.Tensor, dt: float, omega: float) -> tuple[TensorModule, list[TensorModule]]:
     """(the module giving the applied z before the CGAN policy, the update module after RISE); ``omega`` the reference's
     frequency (its period sets the block and the window)."""
-    source = TensorModule(LatentSource(z_init), in_keys=[keys.IS_INIT, Z_HAT, DITHER], out_keys=[keys.LATENT_Z, Z_HAT, DITHER])
+    source = TensorModule(LatentSource(z_init), in_keys={"is_init": keys.IS_INIT, "z_hat": Z_HAT, "dither": DITHER},
+                          out_keys={"z": keys.LATENT_Z, "z_hat": Z_HAT, "dither": DITHER})
+    carried = {"z_hat": Z_HAT, "dither": DITHER, "acc": ACC, "acc_cost": ACC_COST, "lam": keys.ADAPT_LAMBDA_MIN,
+               "resid": keys.ADAPT_RESIDUAL, "info": keys.ADAPT_INFO, "updates": keys.ADAPT_UPDATES,
+               "hits": keys.ADAPT_BOUND_HITS}
     update = TensorModule(
         WindowedLatentUpdate(cfg, cgan, dt, omega),
-        in_keys=[keys.TIME, keys.POS, keys.REF_POS, keys.ACTION, keys.FF_U, keys.REF_COEFFS, keys.REF_OMEGA, keys.IS_INIT, Z_HAT, DITHER,
-                 ACC, ACC_COST, keys.ADAPT_LAMBDA_MIN, keys.ADAPT_RESIDUAL, keys.ADAPT_INFO, keys.ADAPT_UPDATES, keys.ADAPT_BOUND_HITS],
-        out_keys=[("next", *Z_HAT), ("next", *DITHER), ("next", *ACC), ("next", *ACC_COST),
-                  ("next", *keys.ADAPT_LAMBDA_MIN), ("next", *keys.ADAPT_RESIDUAL),
-                  ("next", *keys.ADAPT_INFO), ("next", *keys.ADAPT_UPDATES), ("next", *keys.ADAPT_BOUND_HITS)],
+        in_keys={"t": keys.TIME, "x": keys.POS, "x_d": keys.REF_POS, "u": keys.ACTION, "u_ff": keys.FF_U,
+                 "x_coeffs": keys.REF_COEFFS, "omega": keys.REF_OMEGA, "is_init": keys.IS_INIT, **carried},
+        out_keys={f"next_{name}": ("next", *key) for name, key in carried.items()},
     )
     return source, [update]
 

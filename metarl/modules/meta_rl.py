@@ -40,9 +40,10 @@ from metarl import keys
 from metarl.data.replay import REPLAY_GRADIENTS, ConcurrentLearningBuffer
 from metarl.losses.td import td_error
 from metarl.modules.critic import Critic
-from metarl.modules.td import TensorModule, as_numpy
+from metarl.modules.tensor_module import TensorModule, as_numpy
 
 Z_LAWS = ("eq4.14", "gradient")
+E0 = ("adapt", "e0")  # e(0), carried for the gradient law
 
 
 class LatentConstants(NamedTuple):
@@ -80,6 +81,53 @@ class AdaptorConstants(NamedTuple):
     columns: np.ndarray
     """the critic features' action columns"""
     eta_w: float
+
+
+class LatentOutput(NamedTuple):
+    """What :class:`LatentFromAdaptor` returns each step."""
+
+    z: torch.Tensor
+    """(B, l_z) z(t), the CGAN policy's latent"""
+    integral: torch.Tensor
+    """(B, l_z) eq4.14's integral, re-anchored where z was projected onto its box"""
+    next_e0: torch.Tensor
+    """(B, n) e(0) (set at a plant's first step), carried"""
+
+
+class CriticOutput(NamedTuple):
+    """What :class:`CriticUpdate` returns each step."""
+
+    value: torch.Tensor
+    """(B, 1) V-hat = v^T a"""
+    reward: torch.Tensor
+    """(B, 1) r = exp(-J) (eq3.19)"""
+    delta: torch.Tensor
+    """(B, 1) the continuous TD error (eq3.20)"""
+    features: torch.Tensor
+    """(B, l_c) a = tanh(Gamma [X; u]) (eq4.81)"""
+    next_v: torch.Tensor
+    """(B, l_c) v after the concurrent-learning step (eq4.10)"""
+    next_features_prev: torch.Tensor
+    """(B, l_c) a, the next step's a(t - dt)"""
+    next_b: torch.Tensor
+    """(B, l_c) the replay's sum b, carried"""
+    next_M: torch.Tensor
+    """(B, l_c, l_c) the replay's sum M, carried"""
+    next_lam: torch.Tensor
+    """(B, 1) lambda_min(Pi) (eq4.11), carried"""
+    next_count: torch.Tensor
+    """(B, 1) the replay's recorded points, carried"""
+
+
+class AdaptorOutput(NamedTuple):
+    """What :class:`AdaptorUpdate` returns each step."""
+
+    v_lambda: torch.Tensor
+    """(B, l_z) v^T Lambda_j (eq4.13)"""
+    next_w: torch.Tensor
+    """(B, l_z, n) the adaptor weights after their step (eq4.12)"""
+    next_integral: torch.Tensor
+    """(B, l_z) eq4.14's integral after its step"""
 
 
 @dataclass
@@ -173,7 +221,7 @@ class LatentFromAdaptor(nn.Module):
     def kernel_constants(self) -> LatentConstants:
         return LatentConstants(np.ascontiguousarray(as_numpy(self.z_init)), self.law == "eq4.14", math.inf if self.z_bound is None else float(self.z_bound))
 
-    def forward(self, e, is_init, w, integral, e0):
+    def forward(self, e, is_init, w, integral, e0) -> LatentOutput:
         e0 = torch.where(is_init, e, e0)
         if self.law == "eq4.14":
             z = self.z_init + (w * e.unsqueeze(-2)).sum(-1) - integral  # w(0) = 0: no w(0)^T e(0) term
@@ -184,7 +232,7 @@ class LatentFromAdaptor(nn.Module):
             if self.law == "eq4.14":
                 integral = integral + (z - clipped)
             z = clipped
-        return z, integral, e0
+        return LatentOutput(z, integral, e0)
 
 
 class CriticUpdate(nn.Module):
@@ -205,10 +253,10 @@ class CriticUpdate(nn.Module):
         return CriticConstants(np.ascontiguousarray(as_numpy(self.critic.gamma_matrix).T), as_numpy(self.q).copy(), as_numpy(self.r).copy(), float(c.gamma), float(c.eta_v), self.replay.size,
                                c.record_every, c.monitor_every, c.replay_gradient == "residual", self.lc)
 
-    def forward(self, t, x, x_dot, x_d, x_d_dot, u, is_init, v, a_prev, b, M, lam, count):
+    def forward(self, t, x, x_dot, x_d, x_d_dot, u, is_init, v, a_prev, b, M, lam, count) -> CriticOutput:
         value, reward, delta, a, next_v = self.step(x, x_dot, x_d, x_d_dot, u, is_init, v, a_prev, b, M)
         b, M, lam, count = self.record(t, a, reward, is_init, a_prev, b, M, lam, count)
-        return value, reward, delta, a, next_v, a, b, M, lam, count
+        return CriticOutput(value, reward, delta, a, next_v, a, b, M, lam, count)
 
     def step(self, x, x_dot, x_d, x_d_dot, u, is_init, v, a_prev, b, M):
         """Features, reward, TD error, V-hat and the step of v: (value, reward, delta, a, next_v)."""
@@ -255,12 +303,12 @@ class AdaptorUpdate(nn.Module):
     def kernel_constants(self) -> AdaptorConstants:
         return AdaptorConstants(as_numpy(self.critic.action_columns).copy(), float(self.eta_w))
 
-    def forward(self, a, v, du_dz, e, w, integral):
+    def forward(self, a, v, du_dz, e, w, integral) -> AdaptorOutput:
         dV_du = (v * (1 - a * a)) @ self.critic.action_columns  # (B, n)
         v_lambda = self.eta_w * (dV_du.unsqueeze(-1) * du_dz).sum(-2)  # (B, l_z) = eta_w dV/du du/dz_j (eq4.13)
         next_w = w + self.dt * v_lambda.unsqueeze(-1) * e.unsqueeze(-2)  # w_j-dot = v^T Lambda_j e (eq4.12)
         next_integral = integral + self.dt * v_lambda * (e * e).sum(-1, keepdim=True)  # eq4.14's integrand
-        return v_lambda, next_w, next_integral
+        return AdaptorOutput(v_lambda, next_w, next_integral)
 
 
 class ProbingNoise(nn.Module):
@@ -283,24 +331,33 @@ def make_direct_paper_modules(cfg: DirectPaperConfig, z_init: torch.Tensor, n_do
     cfg.check_joints(n_dof)
     latent = TensorModule(
         LatentFromAdaptor(z_init, cfg.z_law, cfg.z_bound),
-        in_keys=[keys.REG_E, keys.IS_INIT, keys.ADAPT_W, keys.ADAPT_INTEGRAL, ("adapt", "e0")],
-        out_keys=[keys.LATENT_Z, keys.ADAPT_INTEGRAL, ("next", "adapt", "e0")],
+        in_keys={"e": keys.REG_E, "is_init": keys.IS_INIT, "w": keys.ADAPT_W, "integral": keys.ADAPT_INTEGRAL,
+                 "e0": E0},
+        out_keys={"z": keys.LATENT_Z, "integral": keys.ADAPT_INTEGRAL, "next_e0": ("next", *E0)},
     )
     critic = CriticUpdate(cfg, n_dof, dt)
     critic_module = TensorModule(
         critic,
-        in_keys=[keys.TIME, keys.POS, keys.VEL, keys.REF_POS, keys.REF_VEL, keys.ACTION, keys.IS_INIT, keys.CRITIC_V,
-                 keys.CRITIC_FEATURES_PREV, keys.REPLAY_B, keys.REPLAY_M, keys.REPLAY_LAMBDA_MIN, keys.REPLAY_COUNT],
-        out_keys=[keys.CRITIC_VALUE, keys.CRITIC_REWARD, keys.CRITIC_TD, keys.CRITIC_FEATURES, ("next", *keys.CRITIC_V),
-                  ("next", *keys.CRITIC_FEATURES_PREV), ("next", *keys.REPLAY_B), ("next", *keys.REPLAY_M),
-                  ("next", *keys.REPLAY_LAMBDA_MIN), ("next", *keys.REPLAY_COUNT)],
+        in_keys={"t": keys.TIME, "x": keys.POS, "x_dot": keys.VEL, "x_d": keys.REF_POS, "x_d_dot": keys.REF_VEL,
+                 "u": keys.ACTION, "is_init": keys.IS_INIT, "v": keys.CRITIC_V, "a_prev": keys.CRITIC_FEATURES_PREV,
+                 "b": keys.REPLAY_B, "M": keys.REPLAY_M, "lam": keys.REPLAY_LAMBDA_MIN, "count": keys.REPLAY_COUNT},
+        out_keys={"value": keys.CRITIC_VALUE, "reward": keys.CRITIC_REWARD, "delta": keys.CRITIC_TD,
+                  "features": keys.CRITIC_FEATURES, "next_v": ("next", *keys.CRITIC_V),
+                  "next_features_prev": ("next", *keys.CRITIC_FEATURES_PREV), "next_b": ("next", *keys.REPLAY_B),
+                  "next_M": ("next", *keys.REPLAY_M), "next_lam": ("next", *keys.REPLAY_LAMBDA_MIN),
+                  "next_count": ("next", *keys.REPLAY_COUNT)},
     )
     adaptor = TensorModule(
         AdaptorUpdate(critic.critic, cfg, dt),
-        in_keys=[keys.CRITIC_FEATURES, keys.CRITIC_V, keys.FF_DU_DZ, keys.REG_E, keys.ADAPT_W, keys.ADAPT_INTEGRAL],
-        out_keys=[keys.ADAPT_GRAD, ("next", *keys.ADAPT_W), ("next", *keys.ADAPT_INTEGRAL)],
+        in_keys={"a": keys.CRITIC_FEATURES, "v": keys.CRITIC_V, "du_dz": keys.FF_DU_DZ, "e": keys.REG_E,
+                 "w": keys.ADAPT_W, "integral": keys.ADAPT_INTEGRAL},
+        out_keys={"v_lambda": keys.ADAPT_GRAD, "next_w": ("next", *keys.ADAPT_W),
+                  "next_integral": ("next", *keys.ADAPT_INTEGRAL)},
     )
-    probe = [TensorModule(ProbingNoise(cfg.probe_std, cfg.probe_seed), in_keys=[keys.ACTION], out_keys=[keys.ACTION])] if cfg.probe_std > 0 else []
+    probe = []
+    if cfg.probe_std > 0:
+        probe = [TensorModule(ProbingNoise(cfg.probe_std, cfg.probe_seed), in_keys={"u": keys.ACTION},
+                              out_keys={"u": keys.ACTION})]
     return latent, [*probe, critic_module, adaptor]
 
 
@@ -310,6 +367,6 @@ def direct_paper_state(cfg: DirectPaperConfig, n_dof: int, latent_dim: int, batc
     shapes = {
         keys.CRITIC_V: (lc,), keys.CRITIC_FEATURES_PREV: (lc,), keys.REPLAY_B: (lc,), keys.REPLAY_M: (lc, lc),
         keys.REPLAY_LAMBDA_MIN: (1,), keys.REPLAY_COUNT: (1,), keys.ADAPT_W: (latent_dim, n_dof),
-        keys.ADAPT_INTEGRAL: (latent_dim,), ("adapt", "e0"): (n_dof,),
+        keys.ADAPT_INTEGRAL: (latent_dim,), E0: (n_dof,),
     }
     return {k: (Unbounded((batch, *s), dtype=f64), 0.0) for k, s in shapes.items()}

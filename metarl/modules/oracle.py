@@ -8,7 +8,7 @@ from torch import nn
 
 from metarl import keys
 from metarl.envs.plant import EulerLagrangePlant
-from metarl.modules.td import TensorModule
+from metarl.modules.tensor_module import TensorModule
 
 
 class InverseDynamicsFeedforward(nn.Module):
@@ -26,11 +26,15 @@ class InverseDynamicsFeedforward(nn.Module):
         return self.plant.inverse_dynamics(x_d, x_d_dot, x_d_ddot, p, disturbance if self.include_disturbance else None)
 
 
+FEEDFORWARD_IN = {"x_d": keys.REF_POS, "x_d_dot": keys.REF_VEL, "x_d_ddot": keys.REF_ACC, "params": keys.PLANT_PARAMS,
+                  "disturbance": keys.PLANT_DISTURBANCE}  # what InverseDynamicsFeedforward reads
+
+
 def make_oracle_feedforward(plant: EulerLagrangePlant, include_disturbance: bool = True) -> TensorModule:
     return TensorModule(
         InverseDynamicsFeedforward(plant, include_disturbance),
-        in_keys=[keys.REF_POS, keys.REF_VEL, keys.REF_ACC, keys.PLANT_PARAMS, keys.PLANT_DISTURBANCE],
-        out_keys=[keys.FF_U],
+        in_keys=FEEDFORWARD_IN,
+        out_keys={"u_ff": keys.FF_U},
     )
 
 
@@ -39,6 +43,6 @@ def make_nominal_feedforward(plant: EulerLagrangePlant, nominal: torch.Tensor) -
     as the oracle's, so the fused loop serves both; the true parameters and d are read but not used)."""
     return TensorModule(
         InverseDynamicsFeedforward(plant, False, nominal),
-        in_keys=[keys.REF_POS, keys.REF_VEL, keys.REF_ACC, keys.PLANT_PARAMS, keys.PLANT_DISTURBANCE],
-        out_keys=[keys.FF_U],
+        in_keys=FEEDFORWARD_IN,
+        out_keys={"u_ff": keys.FF_U},
     )

@@ -12,7 +12,7 @@ from torch import nn
 from torchrl.data import Unbounded
 
 from metarl import keys
-from metarl.modules.td import TensorModule
+from metarl.modules.tensor_module import TensorModule
 
 
 class RISEConstants(NamedTuple):
@@ -25,6 +25,34 @@ class RISEConstants(NamedTuple):
     kb: float
     """dt beta"""
     zero_initial_control: bool
+
+
+class RISEOutput(NamedTuple):
+    """What :class:`RISE` returns each step (a fixed beta)."""
+
+    u_reg: torch.Tensor
+    """(B, n) the regulator's control of eq17, -(k+1) e - nu"""
+    action: torch.Tensor
+    """(B, n) the applied u = u_ss-hat + u_reg - u(0)"""
+    next_integral: torch.Tensor
+    """(B, n) nu at the next step"""
+    next_u0: torch.Tensor
+    """(B, n) u(0) (set at a plant's first step), carried"""
+
+
+class AdaptiveRISEOutput(NamedTuple):
+    """What :class:`RISE` returns each step with the adaptive beta-hat (``beta_rate`` > 0)."""
+
+    u_reg: torch.Tensor
+    """(B, n) the regulator's control of eq17, -(k+1) e - nu"""
+    action: torch.Tensor
+    """(B, n) the applied u = u_ss-hat + u_reg - u(0)"""
+    next_integral: torch.Tensor
+    """(B, n) nu at the next step"""
+    next_u0: torch.Tensor
+    """(B, n) u(0) (set at a plant's first step), carried"""
+    next_beta: torch.Tensor
+    """(B, 1) beta-hat at the next step"""
 
 
 @dataclass
@@ -81,6 +109,7 @@ class RISE(nn.Module):
     with the tracking error; after Yang et al. 2015, see :mod:`metarl.modules.rise_nn`).
     The seed writes u(0) = k e(0) - C_uss(0) Phi(0); we subtract the actual first control
     u(0) = u_ss-hat(0) - (k+1) e(0), which is what "bring the initial control input to zero" needs.
+    With ``beta_rate`` > 0 the module's forward is :meth:`forward_adaptive` (it reads and returns beta-hat).
     """
 
     def __init__(self, cfg: RISEConfig, dt: float):
@@ -94,14 +123,28 @@ class RISE(nn.Module):
         # forward-Euler gains of the integrand of eq17, folded once
         self.ki = dt * cfg.alpha * self.kp
         self.kb = dt * cfg.beta
+        if self.adaptive:  # beta-hat is read and stepped: this RISE's arguments and outputs are forward_adaptive's
+            self.forward = self.forward_adaptive
 
     def kernel_constants(self) -> RISEConstants:
         return RISEConstants(self.kp, self.ki, float(self.kb), self.cfg.zero_initial_control)
 
-    def forward(self, e, is_init, integral, u0, *rest):
-        rest = list(rest)
-        beta = rest.pop(0) if self.adaptive else None
-        u_ff = rest.pop(0) if rest else None
+    def forward(self, e, is_init, integral, u0, u_ff=None) -> RISEOutput:
+        """One step with a fixed beta (``u_ff``: the feedforward, None: RISE alone)."""
+        u_reg, action, next_integral, u0 = self._law(e, is_init, integral, u0, u_ff)
+        if self.kb:
+            next_integral = next_integral + self.kb * torch.sign(e)
+        return RISEOutput(u_reg, action, next_integral, u0)
+
+    def forward_adaptive(self, e, is_init, integral, u0, beta, u_ff=None) -> AdaptiveRISEOutput:
+        """One step with the adaptive beta-hat ``beta`` (B, 1): the forward of a RISE with ``beta_rate`` > 0."""
+        u_reg, action, next_integral, u0 = self._law(e, is_init, integral, u0, u_ff)
+        next_integral = next_integral + self.dt * beta * torch.sign(e)
+        next_beta = beta + self.dt * self.cfg.beta_rate * e.abs().sum(-1, keepdim=True)
+        return AdaptiveRISEOutput(u_reg, action, next_integral, u0, next_beta)
+
+    def _law(self, e, is_init, integral, u0, u_ff):
+        """u_reg, the applied u, nu's proportional step and u(0): what both forwards share."""
         u_reg = -self.kp * e - integral  # eq17
         u = u_reg if u_ff is None else u_ff + u_reg
         if self.cfg.zero_initial_control:
@@ -109,24 +152,19 @@ class RISE(nn.Module):
             action = u - u0
         else:
             action = u
-        next_integral = integral + self.ki * e  # nu += dt [alpha (k+1) e + beta sgn(e)]
-        if self.adaptive:
-            next_integral = next_integral + self.dt * beta * torch.sign(e)
-            return u_reg, action, next_integral, u0, beta + self.dt * self.cfg.beta_rate * e.abs().sum(-1, keepdim=True)
-        if self.kb:
-            next_integral = next_integral + self.kb * torch.sign(e)
-        return u_reg, action, next_integral, u0
+        return u_reg, action, integral + self.ki * e, u0  # nu += dt [alpha (k+1) e + beta sgn(e)]
 
 
 def make_rise_module(cfg: RISEConfig, dt: float, feedforward: bool) -> TensorModule:
     """RISE as a TensorDictModule; reads ("reg", "e") and, if ``feedforward``, ("ff", "u")."""
-    in_keys = [keys.REG_E, keys.IS_INIT, keys.REG_INTEGRAL, keys.REG_U0]
-    out_keys = [keys.REG_U, keys.ACTION, ("next", *keys.REG_INTEGRAL), ("next", *keys.REG_U0)]
+    in_keys = {"e": keys.REG_E, "is_init": keys.IS_INIT, "integral": keys.REG_INTEGRAL, "u0": keys.REG_U0}
+    out_keys = {"u_reg": keys.REG_U, "action": keys.ACTION, "next_integral": ("next", *keys.REG_INTEGRAL),
+                "next_u0": ("next", *keys.REG_U0)}
     if cfg.beta_rate > 0:
-        in_keys.append(keys.REG_BETA)
-        out_keys.append(("next", *keys.REG_BETA))
+        in_keys["beta"] = keys.REG_BETA
+        out_keys["next_beta"] = ("next", *keys.REG_BETA)
     if feedforward:
-        in_keys.append(keys.FF_U)
+        in_keys["u_ff"] = keys.FF_U
     return TensorModule(RISE(cfg, dt), in_keys=in_keys, out_keys=out_keys)
 
 
@@ -150,5 +188,5 @@ class ControlMemory(nn.Module):
 
 def make_control_memory(key) -> TensorModule:
     """The module after RISE writing this step's u under ("next", *key)."""
-    return TensorModule(ControlMemory(), in_keys=[keys.ACTION], out_keys=[("next", *key)])
+    return TensorModule(ControlMemory(), in_keys={"u": keys.ACTION}, out_keys={"u": ("next", *key)})
 

@@ -28,13 +28,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import nn
 from torchrl.data import Unbounded
 
 from metarl import keys
-from metarl.modules.td import TensorModule
+from metarl.modules.tensor_module import TensorModule
 
 
 @dataclass
@@ -67,6 +68,15 @@ class RISENNConfig:
             raise ValueError("the baseline adapts beta: beta_rate must be > 0")
 
 
+class NNFeedforwardOutput(NamedTuple):
+    """What :class:`NNFeedforward` returns each step."""
+
+    u_ff: torch.Tensor
+    """(B, n) u_nn = W_hat^T phi(x_d)"""
+    next_weights: torch.Tensor
+    """(B, H, n) W_hat after its step"""
+
+
 class NNFeedforward(nn.Module):
     """u_nn = W_hat^T phi(x_d) with the output-weight law above (one Euler step per call)."""
 
@@ -86,7 +96,7 @@ class NNFeedforward(nn.Module):
         h = torch.tanh(s @ self.V)
         return torch.cat([torch.ones_like(h[..., :1]), h], -1)
 
-    def forward(self, x_d, x_d_dot, x_d_ddot, e, weights):
+    def forward(self, x_d, x_d_dot, x_d_ddot, e, weights) -> NNFeedforwardOutput:
         phi = self.features(x_d, x_d_dot, x_d_ddot)  # (B, H)
         u = (phi.unsqueeze(-1) * weights).sum(-2)  # W^T phi, (B, n)
         grad = phi.unsqueeze(-1) * e.unsqueeze(-2) + self.cfg.leakage * e.norm(dim=-1, keepdim=True).unsqueeze(-1) * weights
@@ -94,14 +104,15 @@ class NNFeedforward(nn.Module):
         if self.cfg.weight_bound > 0:  # projection onto the ball |W_hat_j| <= W_max
             norm = weights.norm(dim=-2, keepdim=True)
             weights = weights * (self.cfg.weight_bound / norm.clamp(min=self.cfg.weight_bound))
-        return u, weights
+        return NNFeedforwardOutput(u, weights)
 
 
 def make_nn_feedforward(cfg: RISENNConfig, n_dof: int, omega: float, dt: float) -> TensorModule:
     return TensorModule(
         NNFeedforward(cfg, n_dof, omega, dt),
-        in_keys=[keys.REF_POS, keys.REF_VEL, keys.REF_ACC, keys.REG_E, keys.NN_WEIGHTS],
-        out_keys=[keys.FF_U, ("next", *keys.NN_WEIGHTS)],
+        in_keys={"x_d": keys.REF_POS, "x_d_dot": keys.REF_VEL, "x_d_ddot": keys.REF_ACC, "e": keys.REG_E,
+                 "weights": keys.NN_WEIGHTS},
+        out_keys={"u_ff": keys.FF_U, "next_weights": ("next", *keys.NN_WEIGHTS)},
     )
 
 

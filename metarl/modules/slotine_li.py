@@ -23,6 +23,7 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import nn
@@ -31,7 +32,7 @@ from torchrl.data import Unbounded
 from metarl import keys
 from metarl.envs.plant import EulerLagrangePlant
 from metarl.modules.rise import make_control_memory
-from metarl.modules.td import TensorModule
+from metarl.modules.tensor_module import TensorModule
 
 REGRESSOR_AT = ("state", "desired")
 MAX_CORNERS = 1 << 16  # the box's corners taken (2 ** uncertain parameters)
@@ -83,6 +84,34 @@ def base_parameter_box(plant: EulerLagrangePlant, nominal: torch.Tensor, uncerta
     return pi.min(0).values, pi.max(0).values
 
 
+class SlotineLiOutput(NamedTuple):
+    """What :class:`SlotineLiFeedforward` returns each step (the gradient law)."""
+
+    u_ff: torch.Tensor
+    """(B, n) the feedforward Y pi-hat"""
+    theta: torch.Tensor
+    """(B, K) pi-hat, the estimated base parameters"""
+    next_delta: torch.Tensor
+    """(B, K) the scaled estimate delta after its projected step"""
+
+
+class CompositeSlotineLiOutput(NamedTuple):
+    """What :class:`SlotineLiFeedforward` returns each step with ``composite`` (the prediction error's filters too)."""
+
+    u_ff: torch.Tensor
+    """(B, n) the feedforward Y pi-hat"""
+    theta: torch.Tensor
+    """(B, K) pi-hat, the estimated base parameters"""
+    next_delta: torch.Tensor
+    """(B, K) the scaled estimate delta after its projected step"""
+    next_yp_f: torch.Tensor
+    """(B, n, K) f[Y_p], the low-passed momentum regressor"""
+    next_yr_f: torch.Tensor
+    """(B, n, K) f[Y_r], the low-passed remainder regressor"""
+    next_u_f: torch.Tensor
+    """(B, n) f[u], the low-passed applied torque"""
+
+
 class SlotineLiFeedforward(nn.Module):
     """Y(q, q_dot, v, a) pi-hat and the estimate's step (the module docstring); ``composite``: with the prediction error."""
 
@@ -100,16 +129,16 @@ class SlotineLiFeedforward(nn.Module):
         """pi-hat (B, K) of the scaled estimate ``delta``."""
         return self.pi_nominal + self.scale * delta
 
-    def forward(self, x, x_dot, x_d, x_d_dot, x_d_ddot, e, delta, *filters):
+    def forward(self, x, x_dot, x_d, x_d_dot, x_d_ddot, e, delta, is_init=None, yp_f=None, yr_f=None, u_f=None,
+                u_prev=None) -> SlotineLiOutput | CompositeSlotineLiOutput:
+        """One step; the composite law also reads is_init, its filters f[Y_p], f[Y_r], f[u] and the last period's u."""
         v = x_d_dot - self.ratio * (x - x_d)
         a = x_d_ddot - self.ratio * (x_dot - x_d_dot)
         Y = self.plant.regressor(x, x_dot, v, a) if self.cfg.regressor_at == "state" else self.plant.regressor(x_d, x_d_dot, x_d_dot, x_d_ddot)
         theta = self.theta(delta)
         u_ff = (Y @ theta.unsqueeze(-1)).squeeze(-1)
         grad = (Y.transpose(-1, -2) @ e.unsqueeze(-1)).squeeze(-1)
-        out = ()
         if self.composite:
-            is_init, yp_f, yr_f, u_f, u_prev = filters
             Yp, Yr = self.plant.momentum_regressor(x, x_dot), self.plant.remainder_regressor(x, x_dot)
             init = is_init.reshape(-1, 1, 1)
             yp_f = torch.where(init, Yp, yp_f)
@@ -119,9 +148,11 @@ class SlotineLiFeedforward(nn.Module):
             W = self.cfg.filter_bandwidth * (Yp - yp_f) + yr_f
             eps = (W @ theta.unsqueeze(-1)).squeeze(-1) - u_f
             grad = grad + self.cfg.prediction_weight * (W.transpose(-1, -2) @ eps.unsqueeze(-1)).squeeze(-1)
-            out = (yp_f, yr_f, u_f)
         step = delta - self.dt * self.cfg.gamma * self.scale * grad
-        return (u_ff, theta, torch.minimum(torch.maximum(step, self.delta_lo), self.delta_hi), *out)
+        next_delta = torch.minimum(torch.maximum(step, self.delta_lo), self.delta_hi)
+        if self.composite:
+            return CompositeSlotineLiOutput(u_ff, theta, next_delta, yp_f, yr_f, u_f)
+        return SlotineLiOutput(u_ff, theta, next_delta)
 
 
 def make_slotine_li_modules(plant: EulerLagrangePlant, nominal: torch.Tensor, uncertain, lambda0, lambda1, cfg: SlotineLiConfig, dt: float,
@@ -131,12 +162,14 @@ def make_slotine_li_modules(plant: EulerLagrangePlant, nominal: torch.Tensor, un
         raise ValueError(f"slotine_li needs the plant's regressor; plant {plant.name!r} provides none (docs/adding_a_plant.md)")
     lo, hi = base_parameter_box(plant, nominal, uncertain, cfg.box_pct)
     module = SlotineLiFeedforward(plant, nominal, lo, hi, lambda0, lambda1, cfg, dt, composite)
-    ins = [keys.POS, keys.VEL, keys.REF_POS, keys.REF_VEL, keys.REF_ACC, keys.REG_E, keys.SLI_DELTA]
-    outs = [keys.FF_U, keys.SLI_THETA, ("next", *keys.SLI_DELTA)]
+    ins = {"x": keys.POS, "x_dot": keys.VEL, "x_d": keys.REF_POS, "x_d_dot": keys.REF_VEL, "x_d_ddot": keys.REF_ACC,
+           "e": keys.REG_E, "delta": keys.SLI_DELTA}
+    outs = {"u_ff": keys.FF_U, "theta": keys.SLI_THETA, "next_delta": ("next", *keys.SLI_DELTA)}
     if not composite:
         return [TensorModule(module, in_keys=ins, out_keys=outs)], []
-    ins += [keys.IS_INIT, keys.SLI_YP_F, keys.SLI_YR_F, keys.SLI_U_F, keys.SLI_U_PREV]
-    outs += [("next", *keys.SLI_YP_F), ("next", *keys.SLI_YR_F), ("next", *keys.SLI_U_F)]
+    ins.update(is_init=keys.IS_INIT, yp_f=keys.SLI_YP_F, yr_f=keys.SLI_YR_F, u_f=keys.SLI_U_F, u_prev=keys.SLI_U_PREV)
+    outs.update(next_yp_f=("next", *keys.SLI_YP_F), next_yr_f=("next", *keys.SLI_YR_F),
+                next_u_f=("next", *keys.SLI_U_F))
     memory = make_control_memory(keys.SLI_U_PREV)
     return [TensorModule(module, in_keys=ins, out_keys=outs)], [memory]
 
