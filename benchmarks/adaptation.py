@@ -23,12 +23,11 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "disable")
 
 import torch  # noqa: E402
+from report import record_headline, write_section  # noqa: E402
 
 from metarl.envs import TrackingEnv, TrackingEnvConfig  # noqa: E402
 from metarl.loop.controllers import make_closed_loop  # noqa: E402
 from metarl.loop.rollout import run_closed_loop  # noqa: E402
-
-from report import record_headline, write_section  # noqa: E402
 
 
 def profile_shares(gains, controller: str, steps: int) -> list[tuple[str, float]]:
@@ -91,7 +90,10 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true")
     args = parser.parse_args()
     torch.set_num_threads(2)
-    from closed_loop import gains_for, raw_mujoco_rate  # benchmarks/closed_loop.py: the recipe's cached CGAN, the host's speed
+    from closed_loop import (  # benchmarks/closed_loop.py: the recipe's cached CGAN, the host's speed
+        gains_for,
+        raw_mujoco_rate,
+    )
 
     gains = gains_for("direct_paper")
     shares = {c: profile_shares(gains, c, 1000 if args.quick else 3000) for c in ("direct_paper", "indirect")}

@@ -15,14 +15,13 @@ import platform
 import time
 
 import torch
+from report import record_headline, verdict, write_section  # benchmarks/report.py
 
 from metarl.analysis.latent_fit import latent_fit
 from metarl.data.steady_state import SteadyStateDataConfig, dataset_hash, make_steady_state_data
 from metarl.modules.cgan import CGANConfig
 from metarl.training.cgan import CGANTrainConfig, build_cgan, train_cgan
 from metarl.training.cgan_loss import CGANLoss
-
-from report import record_headline, verdict, write_section  # benchmarks/report.py
 
 
 def step_phases(data, train_cfg: CGANTrainConfig, steps: int = 200, warmup: int = 20) -> dict:

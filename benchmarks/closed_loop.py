@@ -23,12 +23,11 @@ os.environ.setdefault("MUJOCO_GL", "disable")
 
 import mujoco  # noqa: E402
 import torch  # noqa: E402
+from report import median_rate, record_headline, verdict, write_section  # noqa: E402  (benchmarks/report.py, beside this script)
 
 from metarl.envs import Manipulator2DoF, TrackingEnv, TrackingEnvConfig  # noqa: E402
 from metarl.loop.controllers import GainsConfig, make_closed_loop  # noqa: E402
 from metarl.loop.rollout import run_closed_loop  # noqa: E402
-
-from report import median_rate, record_headline, verdict, write_section  # noqa: E402  (benchmarks/report.py, beside this script)
 
 ROOT = Path(__file__).resolve().parents[1]
 EPISODE_STEPS = 40_000  # 40 s at 1 kHz
@@ -54,9 +53,9 @@ def gains_for(controller: str) -> GainsConfig:
     if controller in ("rise", "baseline", "oracle"):
         return GainsConfig()
     if "cgan" not in _GAINS:
-        from metarl.training.cgan import CGANTrainConfig, ensure_cgan
         from metarl.data.steady_state import SteadyStateDataConfig
         from metarl.modules.cgan import CGANConfig
+        from metarl.training.cgan import CGANTrainConfig, ensure_cgan
 
         path = ensure_cgan(SteadyStateDataConfig(n_samples=40000), CGANConfig(), CGANTrainConfig(), ROOT / "checkpoints", progress=False)
         _GAINS["cgan"] = GainsConfig(cgan_checkpoint=str(path))

@@ -116,13 +116,13 @@ def closed_loop_rows(raw_step_us, headline: list) -> tuple[list[str], object]:
     raw mj_steps (``raw_step_us()``, measured before and after the row's episodes: their mean divides the step's time)."""
     from pathlib import Path
 
-    from metarl.training.cgan import CGANTrainConfig
     from metarl.data.spine_steady_state import SpineSteadyStateDataConfig
     from metarl.envs.spine_env import SpineEnvConfig
-    from metarl.modules.cgan import CGANConfig
-    from metarl.loop.rollout import run_closed_loop
     from metarl.loop.fused.spine import FusedSpineLoop
+    from metarl.loop.rollout import run_closed_loop
     from metarl.loop.spine import SpineGainsConfig, make_spine_loop, spine_gains_with_cgan
+    from metarl.modules.cgan import CGANConfig
+    from metarl.training.cgan import CGANTrainConfig
 
     cache = Path(__file__).resolve().parents[1] / "checkpoints"
     data_cfg = SpineSteadyStateDataConfig()  # the recipe's defaults, so its cached CGAN is shared

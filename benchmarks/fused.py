@@ -24,17 +24,16 @@ import time
 os.environ.setdefault("MUJOCO_GL", "disable")
 
 import torch  # noqa: E402
-
-import metarl.loop.fused.loop as fused_loop  # noqa: E402
-from metarl.analysis.metrics import MetricsConfig  # noqa: E402
-from metarl.envs import TrackingEnv, TrackingEnvConfig  # noqa: E402
-from metarl.loop.experiment import run_controller, simulation_env_config  # noqa: E402
-from metarl.envs.events import EventsConfig  # noqa: E402
-from metarl.loop.fused import FusedDirectPaperLoop, fused_loop  # noqa: E402
-from metarl.modules.cgan import CGAN  # noqa: E402
-
 from closed_loop import EPISODE_STEPS, closed_loop_rate, gains_for, raw_mujoco_rate  # noqa: E402
 from report import median_rate, record_headline, verdict, write_section  # noqa: E402
+
+import metarl.loop.fused.loop as fused_loop_module  # noqa: E402
+from metarl.analysis.metrics import MetricsConfig  # noqa: E402
+from metarl.envs import TrackingEnv, TrackingEnvConfig  # noqa: E402
+from metarl.envs.events import EventsConfig  # noqa: E402
+from metarl.loop.experiment import run_controller, simulation_env_config  # noqa: E402
+from metarl.loop.fused import FusedDirectPaperLoop, fused_loop  # noqa: E402
+from metarl.modules.cgan import CGAN  # noqa: E402
 
 TARGETS = {1: (EPISODE_STEPS / 4.0, "40 s at 1 kHz in <= 4 s"), 1024: (1e6, ">= 1 M plant-steps/s")}  # issue 4
 STEPS = {1: 10_000, 64: 2000, 1024: 400}
@@ -96,7 +95,7 @@ def split(batch: int, steps: int) -> dict:
     loop = fused_loop_for(batch, steps)
     loop.run(progress=False)
     spent = {"compiled steps (direct_paper_steps)": 0.0, "generator + Jacobian refreshes (torch)": 0.0}
-    kernel, generate = fused_loop.direct_paper_steps, CGAN.generate_with_jacobian
+    kernel, generate = fused_loop_module.direct_paper_steps, CGAN.generate_with_jacobian
 
     def timed_kernel(*a):
         t0 = time.perf_counter()
@@ -109,13 +108,13 @@ def split(batch: int, steps: int) -> dict:
         spent["generator + Jacobian refreshes (torch)"] += time.perf_counter() - t0
         return out
 
-    fused_loop.direct_paper_steps, CGAN.generate_with_jacobian = timed_kernel, timed_generate
+    fused_loop_module.direct_paper_steps, CGAN.generate_with_jacobian = timed_kernel, timed_generate
     try:
         t0 = time.perf_counter()
         loop.run(progress=False)
         whole = time.perf_counter() - t0
     finally:
-        fused_loop.direct_paper_steps, CGAN.generate_with_jacobian = kernel, generate
+        fused_loop_module.direct_paper_steps, CGAN.generate_with_jacobian = kernel, generate
     spent["the rest (z at the refreshes, the log, Python)"] = whole - sum(spent.values())
     return {k: 1e3 * v / steps for k, v in spent.items()}
 

@@ -17,9 +17,8 @@ import sys
 import time
 from pathlib import Path
 
-from tqdm.auto import tqdm
-
 from report import headline_table, write_section
+from tqdm.auto import tqdm
 
 HERE = Path(__file__).resolve().parent
 ORDER = ["closed_loop", "fused", "adaptation", "cgan", "cmc", "study"]  # closed-loop throughput per controller/backend/B; the fused engine; profiles; data + CGAN; CMC + spine; the study runner's scaling

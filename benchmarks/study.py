@@ -22,11 +22,11 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "disable")
 
-from metarl.training.cgan import CGANSourceConfig  # noqa: E402
+from report import write_section  # noqa: E402
+
 from metarl.benchmark import StudyConfig, plan_study, run_study  # noqa: E402
 from metarl.benchmark.study import Job  # noqa: E402
-
-from report import write_section  # noqa: E402
+from metarl.training.cgan import CGANSourceConfig  # noqa: E402
 
 CONTROLLERS = ["rise", "direct", "indirect"]
 NOTE = ("At 4 s per episode a job's fixed costs dominate: a worker process's start (imports, numba's cached kernels) and, for `direct`, the best-latent search its Gen(z) errors measure against (16 starts per plant and phase, cached per scenario and batch); so one worker in the driver's process beats two at 50 plants, and the rate grows with the plants as those costs spread. The default benchmark (40 s episodes, 99 jobs of 50 plants) ran its jobs in 9 min 2 s on 2 workers (2026-12-22).")

@@ -18,9 +18,9 @@ from dataclasses import dataclass, field
 import hydra
 from hydra.utils import to_absolute_path
 
-from metarl.config_check import recipe_config
 from metarl.analysis.sweeps import recipe_defaults, store_recipe
 from metarl.benchmark import StudyConfig, plan_study, run_study, write_results
+from metarl.config_check import recipe_config
 
 log = logging.getLogger("benchmark")
 

@@ -16,13 +16,13 @@ from pathlib import Path
 import hydra
 from hydra.core.hydra_config import HydraConfig
 
-from metarl.config_check import recipe_config
-from metarl.analysis.metrics import PAPER_TABLE_4, write_json
-from metarl.benchmark.paper import single_env_config
-from metarl.loop.experiment import run_controller, simulation_env_config
-
 # the manipulator recipe's config: same plant, gains and simulation
 from manipulator import ManipulatorRecipe  # noqa: F401  (registers the "manipulator" config)
+
+from metarl.analysis.metrics import PAPER_TABLE_4, write_json
+from metarl.benchmark.paper import single_env_config
+from metarl.config_check import recipe_config
+from metarl.loop.experiment import run_controller, simulation_env_config
 
 log = logging.getLogger("calibrate")
 

@@ -22,11 +22,11 @@ from pathlib import Path
 import hydra
 from hydra.core.hydra_config import HydraConfig
 
-from metarl.config_check import recipe_config
 from metarl.analysis.latent_fit import latent_fit
 from metarl.analysis.metrics import write_json
 from metarl.analysis.plotting import plot_latent_study
 from metarl.analysis.sweeps import recipe_defaults, store_recipe
+from metarl.config_check import recipe_config
 from metarl.data.steady_state import SteadyStateDataConfig, check_data_plant, dataset_hash, make_steady_state_data
 from metarl.modules.cgan import CGANConfig
 from metarl.training.cgan import CGANTrainConfig, build_cgan, train_cgan

@@ -20,10 +20,10 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import to_absolute_path
 
-from metarl.config_check import recipe_config
 from metarl.analysis.metrics import write_json
 from metarl.analysis.plotting import plot_critic_gradient
 from metarl.analysis.sweeps import explicit_fields, store_recipe
+from metarl.config_check import recipe_config
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.envs.presets import arm_recipe_defaults, store_plant_presets
 from metarl.loop.controllers import GainsConfig

@@ -36,12 +36,12 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import to_absolute_path
 
 from metarl import keys
-from metarl.config_check import recipe_config
 from metarl.analysis.fault_study import FAULT_CASES, detection_summary, fault_cases, roc_curves, wilson_interval
 from metarl.analysis.metrics import MetricsConfig, write_json
 from metarl.analysis.plotting import plot_fault_curve, plot_fault_roc, plot_fault_scores
 from metarl.analysis.run_logging import LoggerConfig, log_run
 from metarl.analysis.sweeps import config_record, explicit_fields, store_recipe
+from metarl.config_check import recipe_config
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.envs.faults import FaultConfig
 from metarl.envs.presets import arm_recipe_defaults, store_plant_presets

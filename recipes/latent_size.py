@@ -30,11 +30,11 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import to_absolute_path
 
-from metarl.config_check import recipe_config
 from metarl.analysis.latent_fit import latent_fit, latent_fit_held_out
 from metarl.analysis.metrics import summarize_median, write_json
 from metarl.analysis.plotting import plot_latent_size
 from metarl.analysis.sweeps import recipe_defaults, store_recipe
+from metarl.config_check import recipe_config
 from metarl.training.cgan import load_cgan, stored_data_config
 
 log = logging.getLogger("latent_size")

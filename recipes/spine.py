@@ -33,22 +33,26 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import to_absolute_path
 
 from metarl import keys
-from metarl.config_check import recipe_config
 from metarl.analysis.metrics import summarize, write_json
 from metarl.analysis.plotting import plot_activations, plot_latent, plot_tracking, plot_tracking_error
 from metarl.analysis.run_logging import LoggerConfig, log_run, summary_means
 from metarl.analysis.sweeps import config_record, recipe_defaults, store_recipe
-from metarl.data.spine_steady_state import SpineSteadyStateDataConfig
+from metarl.config_check import recipe_config
 from metarl.envs.spine import muscle_group
 from metarl.envs.spine_env import ACTIVATION, SpineEnvConfig
 from metarl.loop.experiment import save_log, validate_names
 from metarl.loop.fused.spine import run_spine_loop, spine_engine
 from metarl.loop.registry import spine_controllers
 from metarl.loop.rollout import LOG_KEYS
-from metarl.loop.spine import SpineCGANSourceConfig, SpineGainsConfig, best_spine_latent, make_spine_loop, spine_gains_with_cgan
-from metarl.modules.cgan import CGANConfig
+from metarl.loop.spine import (
+    SpineCGANSourceConfig,
+    SpineGainsConfig,
+    best_spine_latent,
+    make_spine_loop,
+    spine_gains_with_cgan,
+)
 from metarl.modules.cmc import CMC_TORQUE
-from metarl.training.cgan import CGANTrainConfig, load_cgan
+from metarl.training.cgan import load_cgan
 
 log = logging.getLogger("spine")
 

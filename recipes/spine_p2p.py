@@ -35,11 +35,11 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import to_absolute_path
 
 from metarl import keys
-from metarl.config_check import recipe_config
 from metarl.analysis.metrics import write_json
 from metarl.analysis.plotting import plot_activations, plot_marker_paths, plot_tracking
 from metarl.analysis.run_logging import LoggerConfig, log_run, summary_means
 from metarl.analysis.sweeps import config_record, recipe_defaults, store_recipe
+from metarl.config_check import recipe_config
 from metarl.data.spine_steady_state import PointToPointRanges, SpineSteadyStateDataConfig
 from metarl.envs.reference import ReferenceConfig
 from metarl.envs.spine import SPINE_DOFS, SpineModelConfig, build_spine_model, muscle_group, virtual_jacobian
@@ -50,10 +50,8 @@ from metarl.loop.fused.spine import run_spine_loop, spine_engine
 from metarl.loop.registry import spine_controllers
 from metarl.loop.rollout import LOG_KEYS
 from metarl.loop.spine import SpineCGANSourceConfig, SpineGainsConfig, make_spine_loop, spine_gains_with_cgan
-from metarl.modules.cgan import CGANConfig
 from metarl.planning.marker_ik import MarkerIK, MarkerKinematics
 from metarl.planning.tfs_planning import TrajectoryPlanConfig, plan_tfs
-from metarl.training.cgan import CGANTrainConfig
 
 log = logging.getLogger("spine_p2p")
 MODES = ("P2POSC", "P2PREG")

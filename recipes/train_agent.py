@@ -27,10 +27,9 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.utils import to_absolute_path
 from omegaconf import OmegaConf
 
-from metarl.config_check import recipe_config
 from metarl.agents.networks import RecurrentConfig
-from metarl.agents.residual_env import ResidualEnvConfig, ResidualRISEEnv
 from metarl.agents.ppo import PPOConfig, make_ppo_agent_env
+from metarl.agents.residual_env import ResidualEnvConfig, ResidualRISEEnv
 from metarl.agents.sac import SACConfig, make_networks
 from metarl.agents.store import AGENT_KINDS, ensure_agent
 from metarl.agents.training import controller_return, evaluate
@@ -38,6 +37,7 @@ from metarl.analysis.metrics import write_json
 from metarl.analysis.plotting import plt, save_figure
 from metarl.analysis.run_logging import LoggerConfig, close_logger, make_logger
 from metarl.analysis.sweeps import recipe_defaults, store_recipe
+from metarl.config_check import recipe_config
 
 log = logging.getLogger("train_agent")
 

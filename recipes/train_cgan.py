@@ -21,11 +21,11 @@ import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf
 
-from metarl.config_check import recipe_config
 from metarl.analysis.latent_fit import default_trajectory_samples
 from metarl.analysis.metrics import write_json
 from metarl.analysis.plotting import plot_cgan_diagnostics
 from metarl.analysis.sweeps import recipe_defaults, store_recipe
+from metarl.config_check import recipe_config
 from metarl.data.steady_state import SteadyStateDataConfig, check_data_plant, dataset_hash, make_steady_state_data
 from metarl.fourier import tfs_eval
 from metarl.modules.cgan import CGANConfig

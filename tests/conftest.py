@@ -18,9 +18,9 @@ def checkpoint(tmp_path_factory):
     """A tiny CGAN trained for a few steps: the plumbing of the CGAN controllers, not their quality."""
     import dataclasses
 
-    from metarl.training.cgan import CGANTrainConfig, build_cgan, train_cgan
     from metarl.data.steady_state import SteadyStateDataConfig, dataset_hash, make_steady_state_data
     from metarl.modules.cgan import CGANConfig
+    from metarl.training.cgan import CGANTrainConfig, build_cgan, train_cgan
 
     data_cfg = SteadyStateDataConfig(n_samples=512, samples_per_period=32)
     data = make_steady_state_data(data_cfg)

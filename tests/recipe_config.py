@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 from hydra import compose, initialize
+
 from metarl.config_check import recipe_config as checked_config
 
 ROOT = Path(__file__).resolve().parents[1]

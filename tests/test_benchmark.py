@@ -12,12 +12,21 @@ from pathlib import Path
 import pytest
 
 from metarl.analysis.metrics import MetricsConfig
-from metarl.benchmark import StudyConfig, leaderboard, load_scenario, plan_study, run_study, scenario_names, with_eta_and_hold, write_results
+from metarl.benchmark import (
+    StudyConfig,
+    leaderboard,
+    load_scenario,
+    plan_study,
+    run_study,
+    scenario_names,
+    with_eta_and_hold,
+    write_results,
+)
 from metarl.envs import TrackingEnvConfig
 from metarl.envs.events import EventsConfig
 from metarl.loop.controllers import GainsConfig
 from metarl.loop.experiment import run_controller
-from metarl.loop.registry import CONTROLLERS, Controller, ChainPart, register_controller
+from metarl.loop.registry import CONTROLLERS, ChainPart, Controller, register_controller
 from metarl.modules.rise import RISEConfig
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -12,7 +12,7 @@ from metarl.data.replay import ConcurrentLearningBuffer
 from metarl.losses.td import ContinuousTDLoss
 from metarl.modules.cgan import CGAN, CGANConfig
 from metarl.modules.critic import glorot_uniform, make_critic
-from metarl.modules.meta_rl import Z_LAWS, AdaptorUpdate, CriticUpdate, DirectPaperConfig, LatentFromAdaptor
+from metarl.modules.meta_rl import AdaptorUpdate, CriticUpdate, DirectPaperConfig, LatentFromAdaptor
 
 
 def test_td_loss_against_hand_computation():

@@ -76,17 +76,17 @@ def test_analytic_ekf_jacobian_matches_central_differences(dist, law):
     import numpy as np
 
     from metarl.envs import FrictionConfig
-    from metarl.envs.compiled_step import friction_constants
-    from metarl.loop.fused.ekf_kernel import ekf_jacobian, ekf_model_step
+    from metarl.loop.fused.ekf_kernel import ekf_jacobian, ekf_model_step, jacobian_scratch
+    from metarl.loop.fused.indirect_loop import ekf_constants
 
     cfg = TrackingEnvConfig(backend="torch", uncertainty_pct=50.0, batch_size=5, seed=8, friction=FrictionConfig(law=law))
     env = TrackingEnv(cfg)
     plant = env.plant
     ekf = EKFIdentifier(plant, env.nominal.expand(5, -1), EKFConfig(disturbance=dist), env.dt)
     n, P, S = 2, ekf.P, ekf.cfg.state_size(2, ekf.P)
-    fr, osc = friction_constants(plant.friction_cfg), dist == "oscillator"
+    osc, constants = dist == "oscillator", ekf_constants(ekf)  # the kernel's record: the model's friction, step, cfuncs
     rng = np.random.default_rng(2)
-    idx, nominal = ekf.idx.numpy().astype(np.int64), ekf.nominal.numpy()
+    nominal = ekf.nominal.numpy()
     K = plant.kernel_params(env.nominal.reshape(1, -1)).shape[1]
     for b in range(5):
         m = np.concatenate([rng.uniform(-2, 2, 2), rng.uniform(-3, 3, 2), rng.uniform(0.5, 1.8, P), rng.uniform(-5, 5, S - 2 * n - P)])
@@ -99,13 +99,12 @@ def test_analytic_ekf_jacobian_matches_central_differences(dist, law):
 
         def step(s):
             out = np.empty(S)
-            ekf_model_step(s, u, pp_of(s), m[n : 2 * n].copy(), n, P, osc, env.dt, fr, plant.compiled_accel, out, np.empty(n), np.empty(n))
+            ekf_model_step(s, u, pp_of(s), m[n : 2 * n].copy(), constants, out, np.empty(n), np.empty(n))
             return out
 
         theta = ekf.params(torch.from_numpy(m[2 * n : 2 * n + P]).unsqueeze(0), ekf.nominal[b : b + 1])[0].numpy().copy()
         F = np.empty((S, S))
-        ekf_jacobian(m, u, pp_of(m), theta, nominal[b], idx, n, P, osc, env.dt, fr, plant.compiled_accel_jacobian, plant.compiled_kernel_params_jacobian,
-                     F, np.empty(n), np.empty(n), np.empty(n * (3 * n + K)), np.empty(K * theta.shape[0]), np.empty((n, K)))
+        ekf_jacobian(m, u, pp_of(m), theta, nominal[b], constants, F, jacobian_scratch(n, K, theta.shape[0]))
         fd = np.empty((S, S))
         for k in range(S):
             h = 1e-6 * (1 + abs(m[k]))

@@ -4,11 +4,11 @@ import dataclasses
 
 import pytest
 import torch
+from recipe_config import recipe_config, recipe_module
 
 from metarl.data.family import outside_family
 from metarl.data.steady_state import SteadyStateDataConfig, make_steady_state_data
 from metarl.envs import FrictionConfig, ReferenceConfig, TrackingEnv, TrackingEnvConfig
-from recipe_config import recipe_config, recipe_module
 
 
 def test_the_paper_population_lies_in_the_default_family():

@@ -156,9 +156,9 @@ def test_wilson_interval_against_the_closed_form():
 @pytest.fixture(scope="module")
 def recipe_cgan():
     """The CGAN of the recipes (their defaults and cache; trained once, ~2 min, when absent)."""
-    from metarl.training.cgan import CGANTrainConfig, ensure_cgan
     from metarl.data.steady_state import SteadyStateDataConfig
     from metarl.modules.cgan import CGANConfig
+    from metarl.training.cgan import CGANTrainConfig, ensure_cgan
 
     torch.set_num_threads(1)  # the other xdist worker runs tests meanwhile: 2 threads on 2 shared cores measured 4x slower (566 s)
     return ensure_cgan(SteadyStateDataConfig(n_samples=40000), CGANConfig(), CGANTrainConfig(), ROOT / "checkpoints", progress=False)

@@ -4,6 +4,7 @@ import dataclasses
 
 import pytest
 import torch
+from generator_forms import with_fused_generator
 
 from metarl.envs import SimulationDiverged, TrackingEnv, TrackingEnvConfig
 from metarl.envs.events import EventsConfig
@@ -13,7 +14,6 @@ from metarl.loop.controllers import GainsConfig, make_closed_loop
 from metarl.loop.fused import FusedDirectPaperLoop, resolve_engine
 from metarl.loop.rollout import run_closed_loop
 from metarl.modules.meta_rl import DirectPaperConfig
-from generator_forms import with_fused_generator
 
 
 def gains(path, **direct):
@@ -213,8 +213,8 @@ def test_fused_plants_adapt_as_each_alone(checkpoint):
 
 
 def test_fused_metrics_match_the_chain_through_run_controller(checkpoint):
-    from metarl.loop.experiment import run_controller
     from metarl.analysis.metrics import MetricsConfig
+    from metarl.loop.experiment import run_controller
 
     cfg, g = env_config(steps=300, events=EventsConfig(load_time=0.1)), gains(checkpoint)
     _, chain = run_controller("direct_paper", cfg, g, MetricsConfig(), progress=False, engine="modules")

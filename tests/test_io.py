@@ -49,9 +49,9 @@ def test_cache_builds_once_loads_after_and_rebuilds_a_broken_entry(tmp_path, cap
 
 
 def test_a_truncated_cgan_cache_entry_is_retrained_to_the_same_weights(tmp_path):
-    from metarl.training.cgan import CGANTrainConfig, ensure_cgan, load_cgan
     from metarl.data.steady_state import SteadyStateDataConfig
     from metarl.modules.cgan import CGANConfig
+    from metarl.training.cgan import CGANTrainConfig, ensure_cgan, load_cgan
 
     settings = (SteadyStateDataConfig(n_samples=256, samples_per_period=32), CGANConfig(hidden=16), CGANTrainConfig(steps=5, batch_size=32))
     path = ensure_cgan(*settings, tmp_path, progress=False)

@@ -57,8 +57,9 @@ def test_example_plant_tracks_with_rise_and_oracle(pendulum_module):
 
 def test_example_plant_runs_fused_as_the_module_chain(pendulum_module, tmp_path):
     # the fused engine steps the pendulum by its compiled_accel: no edit to metarl/loop/fused
-    from metarl.loop.fused import FusedDirectPaperLoop, resolve_engine
     from generator_forms import with_fused_generator
+
+    from metarl.loop.fused import FusedDirectPaperLoop, resolve_engine
     from metarl.modules.cgan import CGAN, CGANConfig
     from metarl.training.cgan import load_cgan, save_checkpoint
 

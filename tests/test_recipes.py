@@ -240,9 +240,9 @@ def test_direct_paper_analysis_recipe(tmp_path, checkpoint):
 def test_period_cost_gradient_is_a_converged_central_difference(checkpoint):
     """The twin plants' central difference with h and h / 2 agree (the period cost is smooth in z there),
     and flipping the sign of a step flips nothing (a central difference is symmetric in h)."""
+    from metarl.envs import TrackingEnvConfig
     from metarl.loop.controllers import GainsConfig
     from metarl.loop.critic_analysis import period_cost_gradient
-    from metarl.envs import TrackingEnvConfig
 
     gains = GainsConfig(cgan_checkpoint=str(checkpoint))
     env_cfg = TrackingEnvConfig(backend="torch", uncertainty_pct=0.0, t_final=3.0)
@@ -302,10 +302,10 @@ def test_single_run_riding_in_the_population_batch_gives_the_separate_runs_numbe
 def test_replay_history_of_plant_zero_in_a_batch_is_that_plants_own(checkpoint, tmp_path):
     """The replay history saved for plant 0 of a batch (history_plants) equals a run of plant 0 alone, every entry
     with its layout: the offered points (N, 1, ...) and the held slots (N, p, 1)."""
-    from metarl.loop.controllers import GainsConfig
-    from metarl.envs import TrackingEnvConfig
-    from metarl.loop.experiment import run_controller, simulation_env_config
     from metarl.analysis.metrics import MetricsConfig
+    from metarl.envs import TrackingEnvConfig
+    from metarl.loop.controllers import GainsConfig
+    from metarl.loop.experiment import run_controller, simulation_env_config
 
     gains = GainsConfig(cgan_checkpoint=str(checkpoint))
     alone = simulation_env_config("sim1", TrackingEnvConfig(backend="torch", uncertainty_pct=0.0, t_final=0.6), load_time=0.3)

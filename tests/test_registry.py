@@ -10,11 +10,10 @@ from metarl import keys
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.envs.spine_env import SpineEnvConfig
 from metarl.loop.controllers import GainsConfig, make_closed_loop
-from metarl.loop.registry import CONTROLLERS, Controller, ChainPart, controller, register_controller, spine_controllers
+from metarl.loop.registry import CONTROLLERS, ChainPart, Controller, controller, register_controller, spine_controllers
 from metarl.loop.rollout import run_closed_loop
 from metarl.loop.spine import make_spine_loop
 from metarl.modules.tensor_module import TensorModule
-
 
 NORM = ("zero_ff_test", "e_norm")  # a key of the user's own, logged through the registration
 

@@ -193,7 +193,6 @@ def test_feedforward_error_of_nominal_id_is_the_parseval_rms_of_the_model_error(
     """feedforward_errors' level (a time-domain RMS over the period ending at t) against Parseval's theorem on the TFS
     coefficients of the nominal and the true steady-state control (metarl.analysis.adaptation_metrics.true_coefficients, an
     FFT of one period): RMS^2 = (c_0 / 2)^2 + (1/2) sum (a_k^2 + b_k^2) per joint (column 0 is twice the mean, eq3.13)."""
-    import math
 
     from metarl.analysis.adaptation_metrics import feedforward_errors, true_coefficients
     from metarl.envs import TrackingEnv

@@ -6,10 +6,18 @@ import mujoco
 import numpy as np
 import pytest
 import torch
-
-from metarl.envs.spine import SPINE_DOFS, SpineModelConfig, build_spine_model, muscle_group, muscle_torque_model, select_muscles, virtual_jacobian
-from metarl.modules.cmc import CMCConfig, static_optimisation
 from test_cmc import osqp_solution
+
+from metarl.envs.spine import (
+    SPINE_DOFS,
+    SpineModelConfig,
+    build_spine_model,
+    muscle_group,
+    muscle_torque_model,
+    select_muscles,
+    virtual_jacobian,
+)
+from metarl.modules.cmc import CMCConfig, static_optimisation
 
 
 @pytest.fixture(scope="module")

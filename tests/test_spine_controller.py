@@ -6,15 +6,20 @@ import math
 import numpy as np
 import pytest
 import torch
+from generator_forms import with_fused_generator
 
 from metarl import keys
-from metarl.data.spine_steady_state import SpineInverseDynamics, SpineSteadyStateDataConfig, cached_spine_data, make_spine_steady_state_data
+from metarl.data.spine_steady_state import (
+    SpineInverseDynamics,
+    SpineSteadyStateDataConfig,
+    cached_spine_data,
+    make_spine_steady_state_data,
+)
 from metarl.envs.spine_env import ACTIVATION, SpineEnvConfig
 from metarl.fourier import tfs_fit_period
 from metarl.loop.rollout import run_closed_loop
 from metarl.loop.spine import SpineGainsConfig, make_spine_loop
 from metarl.modules.latent_window import LatentAdaptationConfig
-from generator_forms import with_fused_generator
 
 SPINE_CGAN = pytest.mark.xdist_group("spine_cgan")  # the tests on the small CGAN run on one worker: it is set up once
 SMALL_DATA = dict(n_samples=200)  # the recipe test passes the same settings, so it reuses this CGAN
@@ -29,8 +34,8 @@ def spine_cgan():
     workers that each set this module fixture up generate and train it once."""
     from pathlib import Path
 
-    from metarl.training.cgan import CGANTrainConfig, ensure_cgan
     from metarl.modules.cgan import CGANConfig
+    from metarl.training.cgan import CGANTrainConfig, ensure_cgan
 
     cache = Path(__file__).resolve().parents[1] / "checkpoints" / "test_spine"
     cfg = SpineSteadyStateDataConfig(**SMALL_DATA)
@@ -225,8 +230,8 @@ FUSED_CASES = {  # controller, direct's law (None: the default), t_final, hold_a
 def test_fused_spine_loop_equals_the_module_chain(spine_cgan, case):
     from metarl.envs.spine_env import MARKERS
     from metarl.loop.fused.spine import FusedSpineLoop
-    from metarl.modules.cmc import CMC_TORQUE
     from metarl.loop.rollout import LOG_KEYS
+    from metarl.modules.cmc import CMC_TORQUE
 
     controller, direct, t_final, hold_after = FUSED_CASES[case]
     _, ckpt = spine_cgan
@@ -280,10 +285,10 @@ def test_fused_spine_loop_equals_the_torch_module_chain_at_a_large_batch(spine_c
     # 128 spines: the chain of torch modules against the fused loop's kernels, at a batch where both refresh the
     # generator with torch's GEMMs (GENERATOR_BELOW)
     from metarl.envs.spine_env import MARKERS
+    from metarl.loop.fused.generator import GENERATOR_BELOW
     from metarl.loop.fused.spine import FusedSpineLoop
     from metarl.loop.rollout import LOG_KEYS
     from metarl.modules.cmc import CMC_TORQUE
-    from metarl.loop.fused.generator import GENERATOR_BELOW
 
     _, ckpt = spine_cgan
     gains = SpineGainsConfig(cgan_checkpoint=str(ckpt))

@@ -3,9 +3,9 @@ import math
 import numpy as np
 import pytest
 import torch
+from test_plant import eq5_1111_numpy
 
 from metarl.data.steady_state import SteadyStateDataConfig, TrajectoryRanges, dataset_hash, make_steady_state_data
-from test_plant import eq5_1111_numpy
 
 
 def small(**kw):
@@ -87,8 +87,8 @@ def test_bad_data_config_is_rejected(kw):
 
 def test_distilled_steady_state_matches_the_inverse_dynamics():
     """Source (b) against source (a): two independent ways to the same C_uss."""
-    from metarl.loop.distillation import DistillationConfig, distill_steady_state
     from metarl.envs import Manipulator2DoF, ReferenceConfig
+    from metarl.loop.distillation import DistillationConfig, distill_steady_state
 
     plant = Manipulator2DoF()
     g = torch.Generator().manual_seed(5)

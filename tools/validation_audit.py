@@ -32,7 +32,6 @@ sys.path.insert(0, str(ROOT / "tests"))  # recipe_config: the recipe's config fr
 os.environ.setdefault("MUJOCO_GL", "disable")
 
 from omegaconf import OmegaConf  # noqa: E402
-
 from recipe_config import recipe_config, recipe_module  # noqa: E402
 
 from metarl.config_check import check_config_values  # noqa: E402

@@ -17,12 +17,12 @@ from torch import nn
 from torchrl.data import Unbounded
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+import metarl.agents.store as agent_store  # a module import: the loop imports this module while the store is loading
 from metarl import keys
 from metarl.agents.networks import ACTOR_STATE
 from metarl.agents.observation import OBS_KEY, agent_observation
 from metarl.agents.residual_env import CONTROL_DT, ResidualRISEEnv
-import metarl.agents.store as agent_store  # a module import: the loop imports this module while the store is loading
-from metarl.loop.registry import ChainContext, Controller, ChainPart, register_controller
+from metarl.loop.registry import ChainContext, ChainPart, Controller, register_controller
 from metarl.modules.oracle import make_nominal_feedforward
 from metarl.modules.tensor_module import TensorModule
 

@@ -43,6 +43,7 @@ from metarl.modules.error import make_error_module
 from metarl.modules.oracle import InverseDynamicsFeedforward
 from metarl.modules.rise import RISEConfig, make_rise_module, rise_state
 
+
 @dataclass
 class ResidualEnvConfig:
     """The agent's training environment."""

@@ -16,7 +16,15 @@ from torchrl.envs.utils import ExplorationType
 from torchrl.objectives import SACLoss, SoftUpdate
 from tqdm import tqdm
 
-from metarl.agents.networks import NetworkConfig, RecurrentConfig, init_lazy, make_actor, make_qvalue, make_recurrent_actor, make_recurrent_qvalue
+from metarl.agents.networks import (
+    NetworkConfig,
+    RecurrentConfig,
+    init_lazy,
+    make_actor,
+    make_qvalue,
+    make_recurrent_actor,
+    make_recurrent_qvalue,
+)
 from metarl.agents.observation import observation_dim
 from metarl.agents.residual_env import ResidualEnvConfig, ResidualRISEEnv, steps_per_episode
 from metarl.agents.training import LearningCurve, TrainedAgent, with_recurrent_state

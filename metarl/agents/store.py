@@ -10,8 +10,8 @@ import torch
 from omegaconf import OmegaConf
 
 from metarl.agents.networks import RecurrentConfig
-from metarl.agents.residual_env import ResidualEnvConfig
 from metarl.agents.ppo import PPOConfig, make_ppo_agent_env, train_ppo
+from metarl.agents.residual_env import ResidualEnvConfig
 from metarl.agents.sac import SACConfig, make_agent_env, train_sac
 from metarl.agents.training import TrainedAgent
 from metarl.io import BrokenArtefact, atomic_save, cached, load_artefact, settings_hash

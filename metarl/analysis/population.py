@@ -8,7 +8,9 @@ import math
 import torch
 
 from metarl.analysis.metrics import MetricsConfig, summarize, summarize_median
-from metarl.benchmark.leaderboard import HOLD_TOL  # rad: the oracle holds a plant when its RMS x-tilde over the last RMS window is at most this
+from metarl.benchmark.leaderboard import (
+    HOLD_TOL,  # rad: the oracle holds a plant when its RMS x-tilde over the last RMS window is at most this
+)
 from metarl.loop.experiment import DIVERGED
 
 

@@ -1,7 +1,13 @@
 """The benchmark: named scenarios (metarl/conf/scenario), a study runner over controllers x scenarios x plants that
 resumes after a kill and scales out on Ray, and a leaderboard (``python recipes/benchmark.py``; docs/benchmark.md)."""
 
-from metarl.benchmark.leaderboard import leaderboard, leaderboard_markdown, plot_leaderboard, with_eta_and_hold, write_rows_csv
+from metarl.benchmark.leaderboard import (
+    leaderboard,
+    leaderboard_markdown,
+    plot_leaderboard,
+    with_eta_and_hold,
+    write_rows_csv,
+)
 from metarl.benchmark.plan import DEFAULT_CONTROLLERS, StudyConfig, plan_study
 from metarl.benchmark.scenarios import ScenarioConfig, load_scenario, scenario_env_config, scenario_names
 from metarl.benchmark.study import Job, run_job, run_study

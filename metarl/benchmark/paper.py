@@ -10,12 +10,12 @@ from dataclasses import dataclass, field
 
 from hydra.utils import to_absolute_path
 
+from metarl.agents.residual_env import check_agent_env
 from metarl.agents.store import AGENT_KINDS, ensure_agent
 from metarl.analysis.adaptation_metrics import ERROR_TIMES, LatentTargets, generator_errors, latent_settle_time
 from metarl.analysis.metrics import MetricsConfig, adaptation_efficiency
 from metarl.config_check import check_config_values
 from metarl.data.steady_state import check_data_plant
-from metarl.agents.residual_env import check_agent_env
 from metarl.envs import BACKENDS, TrackingEnv, TrackingEnvConfig, make_plant
 from metarl.envs.tracking_env import DIVERGENCE_MODES
 from metarl.loop.controllers import CONTROLLERS, cgan_controllers, make_policy

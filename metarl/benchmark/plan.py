@@ -8,13 +8,12 @@ import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from metarl.config_check import check_config_values
 from metarl.analysis.metrics import MetricsConfig
 from metarl.benchmark.scenarios import load_scenario, scenario_env_config, scenario_names
 from metarl.benchmark.study import LAUNCHERS, Job, plant_batches
+from metarl.config_check import check_config_values
 from metarl.data.steady_state import check_data_plant
-from metarl.envs import BACKENDS
-from metarl.envs import TrackingEnv
+from metarl.envs import BACKENDS, TrackingEnv
 from metarl.loop.controllers import CONTROLLERS, GainsConfig, make_policy, same_without_disturbance
 from metarl.loop.experiment import validate_names
 from metarl.loop.fused import ENGINES

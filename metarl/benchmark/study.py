@@ -31,7 +31,13 @@ import torch
 from tqdm.auto import tqdm
 
 from metarl import keys
-from metarl.analysis.adaptation_metrics import LatentTargets, estimate_errors, feedforward_errors, generator_errors, latent_settle_time
+from metarl.analysis.adaptation_metrics import (
+    LatentTargets,
+    estimate_errors,
+    feedforward_errors,
+    generator_errors,
+    latent_settle_time,
+)
 from metarl.analysis.metrics import MetricsConfig, write_json
 from metarl.analysis.sweeps import config_record
 from metarl.benchmark.scenarios import ScenarioConfig, scenario_env_config

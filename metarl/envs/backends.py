@@ -18,7 +18,7 @@ import mujoco
 import numpy as np
 import torch
 
-from metarl.envs.compiled_step import batch_step, friction_constants
+from metarl.envs.compiled_step import PlantState, batch_step, friction_constants, step_model
 from metarl.envs.plant import EulerLagrangePlant
 
 BACKENDS = ("mujoco", "torch", "compiled")
@@ -60,7 +60,7 @@ class CompiledBackend(TorchBackend):
     def __init__(self, plant: EulerLagrangePlant, params: torch.Tensor, timestep: float):
         if plant.compiled_accel is None:
             raise ValueError(f"plant {plant.name!r} has no compiled_accel (docs/adding_a_plant.md); use backend='torch'")
-        self._friction = friction_constants(plant.friction_cfg)
+        self._model = step_model(plant.compiled_accel, float(timestep), friction_constants(plant.friction_cfg))
         super().__init__(plant, params, timestep)
         self._no_d = np.zeros((params.shape[0], plant.n_dof))
 
@@ -71,7 +71,7 @@ class CompiledBackend(TorchBackend):
     def step(self, u: torch.Tensor, d: torch.Tensor) -> None:
         q, qd = self.q.numpy().copy(), self.qd.numpy().copy()  # fresh tensors each step, as TorchBackend's
         d_np = self._no_d if d is None else np.ascontiguousarray(d.numpy())
-        batch_step(q, qd, np.ascontiguousarray(u.numpy()), d_np, self._pp, self.timestep, self._friction, self.plant.compiled_accel)
+        batch_step(PlantState(q, qd), np.ascontiguousarray(u.numpy()), d_np, self._pp, self._model)
         self.q, self.qd = torch.from_numpy(q), torch.from_numpy(qd)
 
 

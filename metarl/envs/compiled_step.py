@@ -9,6 +9,7 @@ q_ddot, q' = q + h v'; the arithmetic is ordered differently, so the two agree t
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -22,6 +23,40 @@ assert FRICTION_CODES == {"coulomb_viscous": 0, "tanh": 1, "stribeck": 2}  # wha
 def friction_constants(cfg: FrictionConfig) -> np.ndarray:
     """(law code, eps, Stribeck ratio, Stribeck velocity): the friction law as the kernels read it."""
     return np.array([FRICTION_CODES[cfg.law], cfg.eps, cfg.stribeck_ratio, cfg.stribeck_velocity], dtype=np.float64)
+
+
+class PlantState(NamedTuple):
+    """The plants' carried state: (B, n) each in a batch, or one plant's (n,) views."""
+
+    q: np.ndarray
+    """the joint positions"""
+    qd: np.ndarray
+    """the joint velocities"""
+
+
+class StepModel(NamedTuple):
+    """What :func:`plant_step` takes from the plant and the integrator: its dynamics, the step and the friction law
+    (decoded from :func:`friction_constants`' row)."""
+
+    accel: object
+    """the plant's compiled_accel (a cfunc: q_ddot = M(q)^-1 (tau - h))"""
+    h: float
+    """the integration step"""
+    law: int
+    """the friction law's code (FRICTION_CODES)"""
+    eps: float
+    """the tanh law's velocity scale"""
+    ratio: float
+    """the Stribeck ratio"""
+    vs: float
+    """the Stribeck velocity"""
+
+
+@njit(cache=True)
+def step_model(accel, h, friction):
+    """The :class:`StepModel` of ``accel``, the step ``h`` and the friction law ``friction``
+    (:func:`friction_constants`)."""
+    return StepModel(accel, h, int(friction[0]), friction[1], friction[2], friction[3])
 
 
 @njit(cache=True)
@@ -41,24 +76,26 @@ def _coulomb(qd, fs, law, eps, ratio, vs):
 
 
 @njit(cache=True)
-def plant_step(q, qd, u, d, pp, h, law, eps, ratio, vs, accel, tau, qdd):
-    """One semi-implicit Euler step of M(q) q_ddot + h + tau_f + d = u (TorchBackend.step), in place:
-    tau = u - tau_f(q_dot) - d with fs, fv the first 2 n entries of ``pp`` (the plant's kernel_params row),
-    then the plant's ``accel`` (its compiled_accel) for q_ddot. ``tau``, ``qdd`` are (n,) scratch."""
+def plant_step(q, qd, u, d, pp, model, tau, qdd):
+    """One semi-implicit Euler step of M(q) q_ddot + h + tau_f + d = u (TorchBackend.step), in place on one plant's
+    (q, q_dot) (n,): tau = u - tau_f(q_dot) - d with fs, fv the first 2 n entries of ``pp`` (the plant's kernel_params
+    row), then ``model.accel`` (its compiled_accel) for q_ddot, the step ``model.h`` (``model``: a :class:`StepModel`).
+    ``tau``, ``qdd`` are (n,) scratch."""
     n = q.shape[0]
+    law, eps, ratio, vs, h = model.law, model.eps, model.ratio, model.vs, model.h
     for j in range(n):
         tau[j] = u[j] - (_coulomb(qd[j], pp[j], law, eps, ratio, vs) + pp[n + j] * qd[j]) - d[j]
-    accel(q, qd, tau, pp, qdd)
+    model.accel(q, qd, tau, pp, qdd)
     for j in range(n):
         qd[j] = qd[j] + h * qdd[j]
         q[j] = q[j] + h * qd[j]
 
 
 @njit(cache=True)
-def batch_step(q, qd, u, d, pp, h, friction, accel):
-    """:func:`plant_step` of every plant of a batch, in place: q, qd, u, d (B, n) (d zeros: none), ``pp`` (B, P) their kernel_params."""
-    B, n = q.shape
-    law, eps, ratio, vs = int(friction[0]), friction[1], friction[2], friction[3]
+def batch_step(x, u, d, pp, model):
+    """:func:`plant_step` of every plant of a batch, in place on ``x`` (a :class:`PlantState`, (B, n) each): u, d (B, n)
+    (d zeros: none), ``pp`` (B, P) their kernel_params, ``model`` a :class:`StepModel`."""
+    B, n = x.q.shape
     tau, qdd = np.empty(n), np.empty(n)
     for p in range(B):
-        plant_step(q[p], qd[p], u[p], d[p], pp[p], h, law, eps, ratio, vs, accel, tau, qdd)
+        plant_step(x.q[p], x.qd[p], u[p], d[p], pp[p], model, tau, qdd)

@@ -24,8 +24,16 @@ from numba import cfunc
 
 from metarl.envs.compiled_step import _coulomb
 from metarl.envs.friction import coulomb_term
-from metarl.envs.plant import (ACCEL_JACOBIAN_SIGNATURE, ACCEL_SIGNATURE, KERNEL_PARAMS_JACOBIAN_SIGNATURE, KERNEL_PARAMS_SIGNATURE,
-                               MOMENTUM_REGRESSOR_SIGNATURE, REGRESSOR_SIGNATURE, REMAINDER_REGRESSOR_SIGNATURE, EulerLagrangePlant)
+from metarl.envs.plant import (
+    ACCEL_JACOBIAN_SIGNATURE,
+    ACCEL_SIGNATURE,
+    KERNEL_PARAMS_JACOBIAN_SIGNATURE,
+    KERNEL_PARAMS_SIGNATURE,
+    MOMENTUM_REGRESSOR_SIGNATURE,
+    REGRESSOR_SIGNATURE,
+    REMAINDER_REGRESSOR_SIGNATURE,
+    EulerLagrangePlant,
+)
 
 TABLE_2 = {"m1": 7.0, "m2": 4.0, "l1": 0.5, "l2": 0.5, "fs1": 0.8, "fs2": 0.8, "fv1": 4.0, "fv2": 4.0, "g": 9.8}
 POINT_MASSES_AT_ENDS = {"com1": 1.0, "com2": 1.0, "gyr1": 0.0, "gyr2": 0.0}  # the paper's links (Table 1's figure)

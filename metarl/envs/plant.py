@@ -22,7 +22,6 @@ from numba import types
 
 from metarl.envs.friction import FrictionConfig, coulomb_term
 
-
 ACCEL_SIGNATURE = types.void(*[types.float64[::1]] * 5)
 """The signature of a plant's ``compiled_accel``: ``(q, qd, tau, pp, qdd)``, five contiguous float64 vectors."""
 ACCEL_JACOBIAN_SIGNATURE = types.void(*[types.float64[::1]] * 6)

@@ -35,7 +35,15 @@ from torchrl.envs import EnvBase
 
 from metarl import keys
 from metarl.envs.reference import ReferenceConfig, TFSReference
-from metarl.envs.spine import SPINE_DOFS, SpineModelConfig, build_spine_model, joint_coupling, muscle_torque_model, select_muscles, virtual_jacobian
+from metarl.envs.spine import (
+    SPINE_DOFS,
+    SpineModelConfig,
+    build_spine_model,
+    joint_coupling,
+    muscle_torque_model,
+    select_muscles,
+    virtual_jacobian,
+)
 from metarl.envs.tracking_env import SimulationDiverged, flat_to_tensordict
 
 ACTIVATION = ("muscle", "activation")

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -20,8 +20,8 @@ from metarl.envs.friction import FrictionConfig
 from metarl.envs.plant import EulerLagrangePlant
 from metarl.envs.reference import ReferenceConfig, TFSReference
 from metarl.envs.registry import make_plant
-from metarl.fourier import tfs_kernel
 from metarl.envs.sensing import Actuator, ActuatorConfig, Sensor, SensorConfig
+from metarl.fourier import tfs_kernel
 
 
 class SimulationDiverged(RuntimeError):

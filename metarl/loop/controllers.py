@@ -38,8 +38,25 @@ from metarl import keys
 from metarl.analysis.adaptation_metrics import true_coefficients
 from metarl.data.steady_state import pad_harmonics
 from metarl.envs import TrackingEnv
-from metarl.loop.registry import CONTROLLERS, ChainContext, Controller, ChainPart, adaptive_controllers, cgan_controllers, controller, register_controller, state_primer
-from metarl.modules.cgan_policy import adaptive_cgan_state, best_latent, cgan_state, make_adaptive_cgan_policy, make_cgan_policy, make_switched_latent
+from metarl.loop.registry import (
+    CONTROLLERS,
+    ChainContext,
+    ChainPart,
+    Controller,
+    adaptive_controllers,
+    cgan_controllers,
+    controller,
+    register_controller,
+    state_primer,
+)
+from metarl.modules.cgan_policy import (
+    adaptive_cgan_state,
+    best_latent,
+    cgan_state,
+    make_adaptive_cgan_policy,
+    make_cgan_policy,
+    make_switched_latent,
+)
 from metarl.modules.ekf import EKFConfig, ekf_state, make_ekf_modules
 from metarl.modules.error import make_error_module
 from metarl.modules.fault_detector import fault_detector_state, make_fault_detector

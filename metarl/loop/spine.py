@@ -21,13 +21,13 @@ from metarl.envs.spine_env import SpineEnv, SpineEnvConfig
 from metarl.fourier import tfs_fit_period
 from metarl.loop.controllers import around_rise, chain_context, state_primer
 from metarl.loop.registry import controller as registered
+from metarl.modules.cgan import CGANConfig
 from metarl.modules.cgan_policy import best_latent
 from metarl.modules.cmc import CMCConfig, cmc_state, make_cmc_module
 from metarl.modules.error import make_error_module
 from metarl.modules.latent_window import LatentAdaptationConfig
 from metarl.modules.meta_rl import DirectPaperConfig
 from metarl.modules.rise import RISEConfig, rise_state
-from metarl.modules.cgan import CGANConfig
 from metarl.training.cgan import CGANTrainConfig, ensure_cgan
 
 SPINE_RISE = RISEConfig(k=300.0, beta=50.0, alpha=10.0, lambda0=[10.0, 10.0, 10.0], lambda1=[1.0, 1.0, 1.0])  # measured to track (the paper gives no spine gains)

@@ -13,10 +13,8 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-
 import torch
 from torch import nn
-
 
 
 @dataclass

@@ -37,7 +37,6 @@ from metarl.envs.plant import EulerLagrangePlant
 from metarl.modules.rise import make_control_memory
 from metarl.modules.tensor_module import TensorModule
 
-
 EKF_DISTURBANCES = ("none", "random_walk", "oscillator")
 
 

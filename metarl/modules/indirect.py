@@ -15,6 +15,7 @@ from metarl.data.steady_state import pad_harmonics
 from metarl.modules.cgan import CGAN, _mlp
 from metarl.modules.tensor_module import TensorModule
 
+
 @dataclass
 class IndirectAdaptorConfig:
     """The indirect adaptor network and its training on D3."""

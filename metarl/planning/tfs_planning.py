@@ -28,6 +28,7 @@ import torch
 
 from metarl.fourier import tfs_kernel
 
+
 @dataclass
 class TrajectoryPlanConfig:
     """The TFS trajectory planner."""

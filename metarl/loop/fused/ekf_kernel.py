@@ -7,16 +7,73 @@ order, as the torch module (the arithmetic differs in summation order only).
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 
 from metarl.envs.compiled_step import _coulomb
 
 
+class JacobianScratch(NamedTuple):
+    """The scratch arrays of :func:`ekf_jacobian` (:func:`jacobian_scratch` makes them; tau and qdd
+    :func:`ekf_model_step`'s too)."""
+
+    tau: np.ndarray
+    """(n,) the model's torque"""
+    qdd: np.ndarray
+    """(n,) its acceleration"""
+    jac: np.ndarray
+    """(n (3 n + K),) d q_ddot / d [q, q_dot, tau, pp], row-major"""
+    dpp: np.ndarray
+    """(K T,) d pp / d theta, row-major"""
+    G: np.ndarray
+    """(n, K) d q_ddot / d pp with the friction's terms"""
+
+
+class FilterScratch(NamedTuple):
+    """The scratch arrays of :func:`_filter_plant` (:func:`filter_scratch` makes them)."""
+
+    new_mean: np.ndarray
+    """(S,) the corrected mean"""
+    new_cov: np.ndarray
+    """(S, S) its covariance"""
+    s_pred: np.ndarray
+    """(S,) the prediction"""
+    P_pred: np.ndarray
+    """(S, S) its covariance"""
+    FP: np.ndarray
+    """(S, S) F P"""
+    nz: np.ndarray
+    """(S, S) int64: F's nonzero columns per row"""
+    nnz: np.ndarray
+    """(S,) int64: their count"""
+    L: np.ndarray
+    """(n, n) the innovation's Cholesky factor"""
+    Kt: np.ndarray
+    """(n, S) the gain, transposed"""
+
+
 @njit(cache=True)
-def ekf_model_step(s, u, pp, qd_sign, n, P, osc, dt, friction, accel, out, tau, qdd):
-    """EKFIdentifier._step for one state ``s`` (S,) under the control u with plant constants ``pp``,
-    the dry friction's sgn held at ``qd_sign``; s' into ``out``."""
+def jacobian_scratch(n, K, T):
+    """The scratch arrays of :func:`ekf_jacobian` for n joints, K kernel_params and T parameters."""
+    return JacobianScratch(np.empty(n), np.empty(n), np.empty(n * (3 * n + K)), np.empty(K * T), np.empty((n, K)))
+
+
+@njit(cache=True)
+def filter_scratch(S, n):
+    """The scratch arrays of :func:`_filter_plant` for S states and n measured positions."""
+    return FilterScratch(np.empty(S), np.empty((S, S)), np.empty(S), np.empty((S, S)), np.empty((S, S)),
+                         np.empty((S, S), np.int64), np.empty(S, np.int64), np.empty((n, n)), np.empty((n, S)))
+
+
+@njit(cache=True, inline="always")
+def ekf_model_step(s, u, pp, qd_sign, ekf, out, tau, qdd):
+    """EKFIdentifier._step for one state ``s`` (S,) under the control u (n,) with plant constants ``pp``, the dry
+    friction's sgn held at ``qd_sign``; s' into ``out``. ``ekf`` (an EKFConstants) gives the model (its ``accel``,
+    friction law and step), the disturbance's form and the number of ratios; ``tau``, ``qdd`` are (n,) scratch."""
+    n, P, osc, dt, accel = u.shape[0], ekf.idx.shape[0], ekf.osc, ekf.dt, ekf.accel
+    friction = ekf.friction
     law, eps, ratio, vs = int(friction[0]), friction[1], friction[2], friction[3]
     S = s.shape[0]
     n_d = S - 2 * n - P
@@ -135,30 +192,36 @@ def _clamp_ratios(row, n, P, theta_min, theta_max):
         row[i] = min(max(row[i], theta_min), theta_max)
 
 
-@njit(cache=True)
-def _filter_plant(predicted, m, cov, y, s_pred_model, F, Q, fading, meas_var, n, P, theta_min, theta_max, new_mean, new_cov,
-                  s_pred, P_pred, FP, nz, nnz, L, Kt):
+@njit(cache=True, inline="always")
+def _filter_plant(predicted, m, cov, y, s_pred_model, F, ekf, work):
     """The rest of one plant's EKF step once its prediction ``s_pred_model`` and Jacobian ``F`` are made (``predicted``;
-    otherwise the estimate ``m``, ``cov`` itself): the propagation, the correction (the estimate kept where it is not
-    defined, :func:`_correct`) and the ratios' clamp, into ``new_mean``, ``new_cov``."""
+    otherwise the estimate ``m``, ``cov`` itself): the propagation, the correction by ``y`` (the estimate kept where it
+    is not defined, :func:`_correct`) and the ratios' clamp (``ekf``'s constants), into ``work.new_mean``,
+    ``work.new_cov`` (``work``: a :class:`FilterScratch`)."""
+    n, P = y.shape[0], ekf.idx.shape[0]
+    s_pred, P_pred, FP, new_mean, new_cov = work.s_pred, work.P_pred, work.FP, work.new_mean, work.new_cov
     if predicted:
         s_pred[:] = s_pred_model
-        _propagate(F, cov, Q, fading, P_pred, FP, nz, nnz)
+        _propagate(F, cov, ekf.Q, ekf.fading, P_pred, FP, work.nz, work.nnz)
     else:
         s_pred[:] = m
         P_pred[:, :] = cov
-    if not _correct(y, s_pred, P_pred, n, meas_var, new_mean, new_cov, FP, L, Kt):
+    if not _correct(y, s_pred, P_pred, n, ekf.meas_var, new_mean, new_cov, FP, work.L, work.Kt):
         new_mean[:] = m
         new_cov[:, :] = cov
-    _clamp_ratios(new_mean, n, P, theta_min, theta_max)
+    _clamp_ratios(new_mean, n, P, ekf.theta_min, ekf.theta_max)
 
 
-@njit(cache=True)
-def ekf_jacobian(m, u, pp, theta, nominal, idx, n, P, osc, dt, friction, accel_jacobian, params_jacobian, F, tau, qdd, jac, dpp, G):
-    """F = ds'/ds of :func:`ekf_model_step` at the state ``m`` analytically, from the plant's
-    ``compiled_accel_jacobian`` (d q_ddot / d [q, q_dot, tau, pp]) and ``compiled_kernel_params_jacobian``
-    (d pp / d theta at the full parameter row ``theta``; ratio k scales the parameter idx[k] of ``nominal``),
-    the friction and disturbance terms by the chain rule (the Coulomb term's sgn held: zero derivative in q_dot)."""
+@njit(cache=True, inline="always")
+def ekf_jacobian(m, u, pp, theta, nominal, ekf, F, work):
+    """F = ds'/ds of :func:`ekf_model_step` at the state ``m`` under the control u analytically, from the plant's
+    ``compiled_accel_jacobian`` (d q_ddot / d [q, q_dot, tau, pp]) and ``compiled_kernel_params_jacobian`` (d pp / d
+    theta at the full parameter row ``theta``; ratio k scales the parameter ekf.idx[k] of ``nominal``), both in ``ekf``
+    (an EKFConstants), the friction and disturbance terms by the chain rule (the Coulomb term's sgn held: zero
+    derivative in q_dot). ``work`` is a :class:`JacobianScratch`."""
+    n, idx, osc, dt = u.shape[0], ekf.idx, ekf.osc, ekf.dt
+    P, friction, accel_jacobian, params_jacobian = idx.shape[0], ekf.friction, ekf.accel_jacobian, ekf.params_jacobian
+    tau, qdd, jac, dpp, G = work.tau, work.qdd, work.jac, work.dpp, work.G
     law, eps, ratio, vs = int(friction[0]), friction[1], friction[2], friction[3]
     S = m.shape[0]
     n_d = S - 2 * n - P

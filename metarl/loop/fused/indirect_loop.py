@@ -22,15 +22,36 @@ from torch import nn
 
 from metarl import keys
 from metarl.envs import TrackingEnv
-from metarl.envs.compiled_step import friction_constants
+from metarl.envs.compiled_step import PlantState, friction_constants
 from metarl.loop.fused.generator import CompiledCGAN
 from metarl.loop.fused.generator_kernel import PackedGenerator
-from metarl.loop.fused.indirect_kernel import AdaptorNet, EKFConstants, IndirectState, indirect_steps, indirect_steps_serial
+from metarl.loop.fused.indirect_kernel import (
+    AdaptorNet,
+    EKFConstants,
+    IndirectLaw,
+    IndirectState,
+    indirect_steps,
+    indirect_steps_serial,
+)
+from metarl.loop.fused.kernels import Chunk
 from metarl.loop.fused.latent_loop import FusedLatentLoop
+from metarl.loop.fused.loop import (
+    SLOTINE_LI_CONTROLLERS,
+    ControllerConstants,
+    FusedDirectPaperLoop,
+    FusedLoop,
+    LogColumn,
+    chain_modules,
+    fused_unsupported,
+    generator_record,
+    label_for,
+    log_layout,
+    log_offsets,
+    plant_model,
+    plant_tables,
+    with_true_positions,
+)
 from metarl.loop.fused.slotine_li_loop import FusedSlotineLiLoop
-from metarl.loop.fused.loop import (SLOTINE_LI_CONTROLLERS, ControllerConstants, FusedDirectPaperLoop, FusedLoop, LogColumn, chain_modules, fused_unsupported,
-                                   generator_record,
-                                   label_for, log_layout, plant_tables, with_true_positions)
 from metarl.loop.rollout import LOG_KEYS
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy
 from metarl.modules.ekf import EKFIdentifier
@@ -61,14 +82,17 @@ def pack_mlp(net: nn.Sequential) -> PackedGenerator:
 
 
 def ekf_constants(ekf: EKFIdentifier) -> EKFConstants:
-    """The kernel's record of the torch EKF's constants."""
-    c, n, P = ekf.cfg, ekf.n, ekf.P
+    """The kernel's record of the torch EKF's constants and its model plant's compiled functions."""
+    c, model = ekf.cfg, ekf.plant
     init_dist = np.zeros(ekf.n_d)
     if c.disturbance == "oscillator":
         init_dist[-1] = c.oscillator_omega**2
-    return EKFConstants(np.ascontiguousarray(ekf.nominal.numpy()), np.ascontiguousarray(ekf.idx.numpy().astype(np.int64)),
-                        np.ascontiguousarray(ekf.Q.numpy()), np.ascontiguousarray(ekf.P0.numpy()), init_dist, float(c.meas_std**2), float(c.fading),
-                        float(c.theta_min), float(c.theta_max), friction_constants(ekf.plant.friction_cfg), c.disturbance == "oscillator", float(ekf.dt))
+    return EKFConstants(np.ascontiguousarray(ekf.nominal.numpy()),
+                        np.ascontiguousarray(ekf.idx.numpy().astype(np.int64)), np.ascontiguousarray(ekf.Q.numpy()),
+                        np.ascontiguousarray(ekf.P0.numpy()), init_dist, float(c.meas_std**2), float(c.fading),
+                        float(c.theta_min), float(c.theta_max), friction_constants(model.friction_cfg),
+                        c.disturbance == "oscillator", float(ekf.dt), model.compiled_kernel_params,
+                        model.compiled_accel, model.compiled_accel_jacobian, model.compiled_kernel_params_jacobian)
 
 
 def adaptor_net(adaptor: LatentAdaptor, x_coeffs: torch.Tensor, omega: torch.Tensor) -> tuple[AdaptorNet, PackedGenerator]:
@@ -96,13 +120,13 @@ class FusedIndirectLoop(FusedLoop):
         env = self.env
         env.reset()
         B, n = env.batch_size[0], env.plant.n_dof
-        cgan, R, plant_model = self.cgan, self.policy.refresh_every, env.plant
+        cgan, R, env_plant = self.cgan, self.policy.refresh_every, env.plant
         plant = plant_tables(env)
         x_coeffs, omega = label_for(cgan, env.reference.coeffs, env.reference.omega, B)
         lz = cgan.cfg.latent_dim
         ctl = ControllerConstants(self.error, self.rise, None, None, None, cgan, B, float(env.reference.omega), np.zeros((B, lz)))
         ekf, (adaptor, net) = ekf_constants(self.ekf), adaptor_net(self.adaptor, x_coeffs, omega)
-        S, n_params, nc = self.ekf.cfg.state_size(n, self.ekf.P), len(plant_model.param_names), ctl.nc
+        S, n_params, nc = self.ekf.cfg.state_size(n, self.ekf.P), len(env_plant.param_names), ctl.nc
         zeros = lambda *s: np.zeros((B, *s))  # noqa: E731
         state = IndirectState(nu=zeros(n), u0=zeros(n), mean=zeros(S), cov=zeros(S, S), u_prev=zeros(n), theta=zeros(n_params), z=zeros(lz),
                               c_hold=zeros(n, nc), j_hold=zeros(n, nc, lz), z_hold=zeros(lz))
@@ -110,11 +134,13 @@ class FusedIndirectLoop(FusedLoop):
         status = np.zeros((B, 2), dtype=np.int64)
         gen, label = generator_record(cgan, x_coeffs, omega)  # the compiled generator in the kernel at every batch size
         layout, io = with_true_positions(indirect_layout(n, lz, n_params), env)
-        cfuncs = (plant_model.compiled_kernel_params, plant_model.compiled_accel_jacobian, plant_model.compiled_kernel_params_jacobian)
+        gains = ctl.gains._replace(refresh_every=R, label=label, log=log_offsets(layout))
+        law, x, model = IndirectLaw(ekf, adaptor, net, gen), PlantState(q, qd), plant_model(env)
         steps = indirect_steps if B > 1 else indirect_steps_serial  # one plant: no parallel region to launch
+        no_table = np.zeros((B, 0, n))
 
         def kernel(k0, k1, io, buf):
-            steps(k0, k1, k0, plant, plant_model.compiled_accel, ctl.gains, ekf, adaptor, net, gen, label, R, q, qd, state, io, *cfuncs, buf, status)
+            steps(Chunk(k0, k1, k0, no_table, buf, status), plant, model, gains, law, x, state, io)
 
         return self._run_whole_chunks(kernel, layout, io, q, qd, status, log_keys, desc, progress, partial_log_path, log_every, on_chunk, chunk)
 

@@ -15,6 +15,8 @@ import numpy as np
 import torch
 from numba import njit
 
+from metarl.envs.compiled_step import PlantState
+
 
 class Instruments(NamedTuple):
     """The sensor's and the actuator's constants, the noise of the periods a kernel call runs, and their carried state."""
@@ -37,8 +39,6 @@ class Instruments(NamedTuple):
     """(n,) the torque limit per joint (inf: none)"""
     delay: int
     """the input delay in control periods"""
-    true_col: int
-    """the log's column of the true positions (-1: not logged)"""
     qm: np.ndarray
     """(B, n) the measured positions the controller sees"""
     vm: np.ndarray
@@ -49,9 +49,8 @@ class Instruments(NamedTuple):
     """(B, max(delay, 1), n) the commands in flight, slot k mod delay"""
 
 
-def instruments(env, true_col: int) -> Instruments:
-    """The record of ``env``'s sensor and actuator after its reset (its first measurement made); ``true_col``: where the
-    log keeps the true positions when a sensor is on."""
+def instruments(env) -> Instruments:
+    """The record of ``env``'s sensor and actuator after its reset (its first measurement made)."""
     B, n = env.batch_size[0], env.plant.n_dof
     sensor, actuator = env.sensor, env.actuator
     if sensor is not None:
@@ -64,7 +63,7 @@ def instruments(env, true_col: int) -> Instruments:
     on, std, quantum, filtered, a = sensing
     limit = np.full(n, np.inf) if actuator is None or actuator.limit is None else actuator.limit.numpy().copy()
     delay = 0 if actuator is None else int(actuator.cfg.delay_steps)
-    return Instruments(on, std, np.zeros((0, B, n)), quantum, filtered, a, float(env.dt), limit, delay, true_col if on else -1, qm, vm, q_prev,
+    return Instruments(on, std, np.zeros((0, B, n)), quantum, filtered, a, float(env.dt), limit, delay, qm, vm, q_prev,
                        np.zeros((B, max(delay, 1), n)))
 
 
@@ -80,11 +79,12 @@ def noise_draws(env, io: Instruments, periods: int) -> Instruments:
 
 
 @njit(cache=True, inline="always")
-def seen_state(io, p, q, qd):
-    """The (q, q_dot) plant p's controller sees: the measurement, or the true state without a sensor."""
+def seen_state(io, p, x):
+    """The (q, q_dot) plant p's controller sees, a PlantState: the measurement, or its true state ``x`` without a
+    sensor."""
     if io.sensing:
-        return io.qm[p], io.vm[p]
-    return q, qd
+        return PlantState(io.qm[p], io.vm[p])
+    return x
 
 
 @njit(cache=True, inline="always")
@@ -105,9 +105,10 @@ def actuate(io, p, k, act, applied):
 
 
 @njit(cache=True, inline="always")
-def sense(io, p, i, q, qd):
-    """Sensor.measure after a period (its noise draw ``i`` of the call): q_m = Delta round((q + sigma n) / Delta),
-    v = a v + (1 - a) (q_m - q_m,prev) / dt (or the true velocity)."""
+def sense(io, p, i, x):
+    """Sensor.measure of plant p's state ``x`` (a PlantState) after a period (its noise draw ``i`` of the call):
+    q_m = Delta round((q + sigma n) / Delta), v = a v + (1 - a) (q_m - q_m,prev) / dt (or the true velocity)."""
+    q, qd = x.q, x.qd  # before the branch: a record's copy that lives past it costs a reference count per array and step
     if not io.sensing:
         return
     n = q.shape[0]

@@ -9,9 +9,12 @@ in turn (``prange``: the batch is split over the cores) with its state in cache.
 generator output Gen(z_k), dGen/dz(z_k) is refreshed either inside the kernel, with the compiled
 generator (:mod:`metarl.loop.fused.generator_kernel`; for a few plants, where the torch generator's
 dispatch would cost more than the steps), or by the driver between calls (:mod:`metarl.loop.fused.loop`).
-The arguments are named records: :class:`PlantTables`, :class:`ControlGains`, :class:`DirectPaperState`.
-The control law of one plant and step is :func:`direct_paper_control`; :func:`control_step` applies it to
-a batch whose plant is stepped elsewhere (the spine in MuJoCo, :mod:`metarl.loop.fused.spine`).
+The arguments are named records: the call's :class:`Chunk`, :class:`PlantTables`, :class:`ControlGains`, the plants'
+:class:`~metarl.envs.compiled_step.StepModel` and PlantState, :class:`DirectPaperState` and the instruments; a
+kernel writes its log row by the named columns of :class:`LogOffsets` (computed once from the loop's layout, a list of
+LogColumn: metarl.loop.fused.loop.log_offsets). The control law of one plant and step is :func:`direct_paper_control`;
+:func:`control_step` applies it to a batch whose plant is stepped elsewhere (the spine in MuJoCo,
+:mod:`metarl.loop.fused.spine`).
 """
 
 from __future__ import annotations
@@ -21,12 +24,21 @@ from typing import NamedTuple
 
 import numpy as np
 from numba import njit, prange
+from numba.np.unsafe.ndarray import to_fixed_tuple
 
-from metarl.envs.compiled_step import _sign, plant_step
+from metarl.envs.compiled_step import PlantState, StepModel, _sign, plant_step
 from metarl.loop.fused.generator_kernel import generator_plant, generator_scratch
 from metarl.loop.fused.instruments import actuate, seen_state, sense
-from metarl.loop.fused.law_kernels import FAST, adaptor_plant, critic_features_plant, critic_td_plant, held_plant, latent_plant, tfs_phi
-
+from metarl.loop.fused.law_kernels import (
+    FAST,
+    LatentOut,
+    adaptor_plant,
+    critic_features_plant,
+    critic_td_plant,
+    held_plant,
+    latent_plant,
+    tfs_phi,
+)
 
 
 class PlantTables(NamedTuple):
@@ -34,8 +46,6 @@ class PlantTables(NamedTuple):
 
     dt: float
     """the control period"""
-    h: float
-    """the integration step (dt / substeps)"""
     substeps: int
     """integration steps per control period"""
     ref: np.ndarray
@@ -52,8 +62,6 @@ class PlantTables(NamedTuple):
     """(B, P) the plants' kernel_params before the payload"""
     post: np.ndarray
     """(B, P) after it"""
-    friction: np.ndarray
-    """(law code of FRICTION_CODES, eps, Stribeck ratio, Stribeck velocity)"""
     max_pos: float
     """|q| bound of the divergence check"""
     max_vel: float
@@ -69,6 +77,58 @@ class SharedReference(NamedTuple):
     """(0, n, 1): no per-plant coefficients"""
     phi: np.ndarray
     """(0, 3, 1)"""
+
+
+class LogOffsets(NamedTuple):
+    """Where a kernel writes each logged quantity in a row of its log: the first column of each (-1: not in the layout).
+    metarl.loop.fused.loop.log_offsets computes them from the loop's layout (its list of LogColumn, the one place a
+    row's columns are declared); ControlGains.log carries them into the kernels, :func:`log_offsets_of` makes them this
+    record."""
+
+    t: int
+    """the time"""
+    x: int
+    """the (measured) positions x"""
+    x_dot: int
+    """the velocities"""
+    x_d: int
+    """the reference x_d"""
+    x_d_dot: int
+    """its derivative"""
+    u: int
+    """the control"""
+    u_ff: int
+    """its feedforward part"""
+    u_reg: int
+    """RISE's part"""
+    e: int
+    """the filtered error"""
+    z: int
+    """the latent z"""
+    value: int
+    """the critic's V-hat"""
+    reward: int
+    """the reward"""
+    delta: int
+    """the TD error"""
+    lambda_min: int
+    """lambda_min of the replay's Pi"""
+    theta: int
+    """the parameter estimate (the EKF's theta-hat, Slotine-Li's pi-hat)"""
+    beta: int
+    """RISE's adaptive beta-hat"""
+    true_x: int
+    """the true positions (a sensor on)"""
+
+
+N_LOG = len(LogOffsets._fields)
+
+
+@njit(cache=True, inline="always")
+def log_offsets_of(cols):
+    """The :class:`LogOffsets` of ``cols`` (N_LOG,) int64, its fields in order (ControlGains.log: numba's parallel loops
+    take no record nested in a record)."""
+    return LogOffsets(*to_fixed_tuple(cols, N_LOG))
 
 
 class ControlGains(NamedTuple):
@@ -136,10 +196,14 @@ class ControlGains(NamedTuple):
     """W_max of its projection (0: none)"""
     beta_rate: float = 0.0
     """gamma_beta of RISE's adaptive beta (0: beta fixed)"""
-    beta_col: int = -1
-    """the log's column of beta-hat (-1: not logged)"""
     table_ff: bool = False
-    """the feedforward is the caller's table (the oracle's inverse dynamics)"""
+    """the feedforward is the caller's table (the oracle's inverse dynamics, :attr:`Chunk.ff`)"""
+    refresh_every: int = 0
+    """the held generator output refreshed in the kernel at every multiple of it (0: by the caller, between calls)"""
+    label: np.ndarray = np.zeros((1, 1), np.float32)
+    """(B, label_dim) float32: the generator's label per plant (CGAN.generator_input's), for the kernel's refreshes"""
+    log: np.ndarray = np.full(N_LOG, -1, np.int64)
+    """(N_LOG,) int64: the log's :class:`LogOffsets`, its fields in order (metarl.loop.fused.loop.log_offsets)"""
 
 
 class DirectPaperState(NamedTuple):
@@ -186,13 +250,164 @@ class DirectPaperState(NamedTuple):
     beta: np.ndarray
     """RISE's adaptive beta-hat (1,)"""
 
-# columns of one log row (metarl.loop.fused.loop.log_layout): t, x, x_dot, x_d, x_d_dot, u, u_ff, u_reg, e, z, value, reward, delta, lambda_min
+
+class Chunk(NamedTuple):
+    """The control steps one kernel call runs, what the caller gives for them and what they write besides the carried
+    state."""
+
+    k0: int
+    """the first step"""
+    k1: int
+    """the step after the last"""
+    log_start: int
+    """the step of the log's first row: step k's entry goes to row k - log_start"""
+    ff: np.ndarray
+    """(B, L, n) the caller's feedforward of rows k - log_start under ControlGains.table_ff (the oracle's); (B, 0, n)"""
+    log: np.ndarray
+    """(B, L, W) the log rows (their columns: ControlGains.log)"""
+    status: np.ndarray
+    """(B, 2) int64: per plant (the step it stopped at, 1 if its action was not finite else 2); [p, 1] = 0: running"""
 
 
-@njit(cache=True, fastmath=FAST)
-def replay_point(a, g, a_dot, r, gamma, residual, sign, b, M, phi):
-    """Add (sign = 1) or remove (-1) one recorded point's terms of b and M (eq4.10; the
-    ConcurrentLearningBuffer.sums of metarl/data/replay.py). ``phi`` is (l_c,) scratch."""
+class ReferencePoint(NamedTuple):
+    """The reference of one plant at one step, (n,) each (:func:`reference_at` writes it)."""
+
+    xd: np.ndarray
+    """x_d"""
+    xd_dot: np.ndarray
+    """x_d_dot"""
+    xd_ddot: np.ndarray
+    """x_d_ddot"""
+
+
+class RiseAt(NamedTuple):
+    """One plant's RISE arrays in a kernel call, (n,) each: its inputs, outputs and (views) carried state."""
+
+    e: np.ndarray
+    """the filtered error (eq18)"""
+    ff: np.ndarray
+    """the feedforward u_ff"""
+    u_reg: np.ndarray
+    """RISE's part of the control"""
+    act: np.ndarray
+    """the control"""
+    nu: np.ndarray
+    """RISE's integral (the state's view)"""
+    u0: np.ndarray
+    """RISE's u(0) (the state's view)"""
+
+
+class ControlScratch(NamedTuple):
+    """The scratch arrays of :func:`direct_paper_control` (:func:`control_scratch` makes them)."""
+
+    z: np.ndarray
+    """(l_z,) the step's z"""
+    C: np.ndarray
+    """(n, n_c) the held generator output"""
+    du: np.ndarray
+    """(n, l_z) du/dz"""
+    X: np.ndarray
+    """(5 n,) the critic's input"""
+    a: np.ndarray
+    """(l_c,) the critic's features"""
+    next_v: np.ndarray
+    """(l_c,) the critic's next weights"""
+    dV: np.ndarray
+    """(n,) dV-hat/du"""
+    v_lambda: np.ndarray
+    """(l_z,) v^T Lambda"""
+    Pi: np.ndarray
+    """(l_c, l_c) the replay's Pi"""
+    phi_r: np.ndarray
+    """(l_c,) a replayed point's phi"""
+    sd: np.ndarray
+    """(l_c,) lambda_min's diagonal"""
+    se: np.ndarray
+    """(l_c,) lambda_min's off-diagonal"""
+
+
+class ControlAt(NamedTuple):
+    """Plant p's part of :func:`direct_paper_control`'s arguments over a kernel call (views made once: a view per step
+    would count references on arrays the threads share)."""
+
+    z_init: np.ndarray
+    """(l_z,) its z(0)"""
+    st: DirectPaperState
+    """its carried state (views)"""
+    work: ControlScratch
+    """the scratch arrays"""
+    rise: RiseAt
+    """its RISE arrays"""
+    log: np.ndarray
+    """(L, W) its log rows"""
+    cols: LogOffsets
+    """the rows' columns"""
+
+
+class PlantAt(NamedTuple):
+    """Plant p in a kernel call (views made once), with its step's constants and scratch."""
+
+    p: int
+    """its index in the batch"""
+    x: PlantState
+    """its state (views, stepped in place)"""
+    pre: np.ndarray
+    """(P,) its kernel_params before the payload"""
+    post: np.ndarray
+    """(P,) after it"""
+    model: StepModel
+    """its dynamics, integration step and friction law"""
+    d: np.ndarray
+    """(n,) the disturbance of the integration step (zeros: none)"""
+    tau: np.ndarray
+    """(n,) scratch"""
+    qdd: np.ndarray
+    """(n,) scratch"""
+
+
+class LatentScratch(NamedTuple):
+    """The scratch arrays of :func:`latent_plant_at`."""
+
+    e: np.ndarray
+    """(n,) the filtered error"""
+    integral: np.ndarray
+    """(l_z,) eq4.14's integral (not kept)"""
+    e0: np.ndarray
+    """(n,) e(0) (not kept)"""
+    ref: ReferencePoint
+    """the step's reference"""
+
+
+class HoldScratch(NamedTuple):
+    """The scratch arrays of :func:`hold_generator_at`."""
+
+    h0: np.ndarray
+    """(d_in,) float32 the generator's input"""
+    out: np.ndarray
+    """(n n_c,) its output"""
+    jac: np.ndarray
+    """(n n_c, l_z) its Jacobian"""
+    gen: tuple
+    """generator_scratch's arrays"""
+
+
+class RefreshScratch(NamedTuple):
+    """The scratch arrays of :func:`refresh_plant` (:func:`refresh_scratch` makes them)."""
+
+    latent: LatentScratch
+    """z's"""
+    z: np.ndarray
+    """(l_z,) z_k"""
+    hold: HoldScratch
+    """the generator's"""
+
+
+@njit(cache=True, fastmath=FAST, inline="always")
+def replay_point(st, s, sign, gamma, residual, phi):
+    """Add (sign = 1) or remove (-1) the terms of b and M (eq4.10; the ConcurrentLearningBuffer.sums of
+    metarl/data/replay.py) of the point in slot ``s`` of the plant's replay (``st``: its state, views), the discount
+    ``gamma``, the residual gradient or eq4.10's (``residual``). ``phi`` is (l_c,) scratch."""
+    a, g, a_dot, r, b, M = st.ra[s], st.rg[s], st.rad[s], st.rr[s], st.b, st.M
     lc = b.shape[0]
     pp = 0.0
     for i in range(lc):
@@ -298,85 +513,125 @@ def gram(ra, held, Pi):
 
 
 @njit(cache=True, fastmath=FAST, inline="always")
-def reference_at(plant, p, k, xd, xdd, xddd):
-    """x_d, x_d_dot and x_d_ddot of plant p at step k into ``xd``, ``xdd``, ``xddd``: the shared table's row, or the
-    plant's coefficients times the TFS kernel's (TrackingEnv._observation's einsum)."""
+def reference_at(plant, p, k, ref):
+    """x_d, x_d_dot and x_d_ddot of plant p at step k into ``ref`` (a :class:`ReferencePoint`): the shared table's row,
+    or the plant's coefficients times the TFS kernel's (TrackingEnv._observation's einsum)."""
+    xd, xd_dot, xd_ddot = ref.xd, ref.xd_dot, ref.xd_ddot
+    table, coeffs, phi = plant.ref, plant.coeffs, plant.phi
     n = xd.shape[0]
-    if plant.ref.shape[0] > 0:
+    if table.shape[0] > 0:
         for j in range(n):
-            xd[j], xdd[j], xddd[j] = plant.ref[k, 0, j], plant.ref[k, 1, j], plant.ref[k, 2, j]
+            xd[j], xd_dot[j], xd_ddot[j] = table[k, 0, j], table[k, 1, j], table[k, 2, j]
         return
-    K = plant.phi.shape[2]
+    K = phi.shape[2]
     for j in range(n):
         a, b, c2 = 0.0, 0.0, 0.0
         for c in range(K):
-            a += plant.coeffs[p, j, c] * plant.phi[k, 0, c]
-            b += plant.coeffs[p, j, c] * plant.phi[k, 1, c]
-            c2 += plant.coeffs[p, j, c] * plant.phi[k, 2, c]
-        xd[j], xdd[j], xddd[j] = a, b, c2
+            a += coeffs[p, j, c] * phi[k, 0, c]
+            b += coeffs[p, j, c] * phi[k, 1, c]
+            c2 += coeffs[p, j, c] * phi[k, 2, c]
+        xd[j], xd_dot[j], xd_ddot[j] = a, b, c2
 
 
-@njit(cache=True, fastmath=FAST)
-def latent_plant_at(k, plant, q, qd, ctl, st, p, z, e, int_s, e0_s, xd, xdd, xddd):
-    """z (l_z,) of plant p at step k from the carried state, without changing it (what the generator is
-    refreshed at), into ``z``; ``e``, ``int_s``, ``e0_s``, ``xd``, ``xdd``, ``xddd`` are scratch."""
-    n = q.shape[0]
-    reference_at(plant, p, k, xd, xdd, xddd)
-    for j in range(n):
-        e[j] = ctl.l1[j] * (qd[j] - xdd[j]) + ctl.l0[j] * (q[j] - xd[j])
-    latent_plant(ctl.z_init[p], e, k == 0, st.w[p], st.integral[p], st.e0[p], ctl.eq414, ctl.bound, z, int_s, e0_s)
+@njit(cache=True, inline="always")
+def reference_point(n):
+    """A :class:`ReferencePoint` to write into."""
+    return ReferencePoint(np.empty(n), np.empty(n), np.empty(n))
+
+
+@njit(cache=True, inline="always")
+def plant_state(st, p):
+    """The carried state of plant p, a :class:`DirectPaperState` of views."""
+    return DirectPaperState(st.nu[p], st.u0[p], st.v[p], st.a_prev[p], st.b[p], st.M[p], st.lam[p], st.count[p],
+                            st.w[p], st.integral[p], st.e0[p], st.c_hold[p], st.j_hold[p], st.z_hold[p], st.ra[p],
+                            st.rg[p], st.rad[p], st.rr[p], st.W[p], st.beta[p])
 
 
 @njit(cache=True)
-def latent_at(k, plant, q, qd, ctl, st):
-    """z (B, l_z) at step k of every plant (:func:`latent_plant_at`) at the (q, q_dot) its controller sees."""
+def latent_scratch(n, lz):
+    """The scratch arrays of :func:`latent_plant_at`."""
+    return LatentScratch(np.empty(n), np.empty(lz), np.empty(n), reference_point(n))
+
+
+@njit(cache=True, fastmath=FAST)
+def latent_plant_at(k, plant, p, seen, ctl, st, work, z):
+    """z (l_z,) of plant p at step k from its carried state ``st`` (views), at the state ``seen`` (q, q_dot) its
+    controller sees, without changing the state (what the generator is refreshed at), into ``z``; ``work`` a
+    :class:`LatentScratch`."""
+    n = seen.q.shape[0]
+    q, qd, e, ref = seen.q, seen.qd, work.e, work.ref
+    reference_at(plant, p, k, ref)
+    xd, xd_dot = ref.xd, ref.xd_dot
+    for j in range(n):
+        e[j] = ctl.l1[j] * (qd[j] - xd_dot[j]) + ctl.l0[j] * (q[j] - xd[j])
+    latent_plant(ctl.z_init[p], e, k == 0, ctl.eq414, ctl.bound, st, LatentOut(z, work.integral, work.e0))
+
+
+@njit(cache=True)
+def latent_at(k, plant, x, ctl, st):
+    """z (B, l_z) at step k of every plant (:func:`latent_plant_at`) at the (q, q_dot) its controller sees (``x``, a
+    PlantState)."""
     B, lz, n = st.w.shape
     z = np.empty((B, lz))
-    e, e0_s, int_s, xd, xdd, xddd = np.empty(n), np.empty(n), np.empty(lz), np.empty(n), np.empty(n), np.empty(n)
+    work = latent_scratch(n, lz)
     for p in range(B):
-        latent_plant_at(k, plant, q[p], qd[p], ctl, st, p, z[p], e, int_s, e0_s, xd, xdd, xddd)
+        latent_plant_at(k, plant, p, PlantState(x.q[p], x.qd[p]), ctl, plant_state(st, p), work, z[p])
     return z
+
+
+@njit(cache=True)
+def hold_scratch(gen, lz, n_out):
+    """The scratch arrays of :func:`hold_generator_at`."""
+    return HoldScratch(np.empty(gen.dims[0], np.float32), np.empty(n_out), np.empty((n_out, lz)),
+                       generator_scratch(gen, lz))
 
 
 @njit(cache=True)
 def refresh_scratch(gen, n, lz, n_out):
     """The scratch arrays of :func:`refresh_plant`."""
-    return (np.empty(n), np.empty(lz), np.empty(lz), np.empty(n), np.empty(gen.dims[0], np.float32), np.empty(n_out), np.empty((n_out, lz)),
-            generator_scratch(gen, lz), np.empty(n), np.empty(n), np.empty(n))
+    return RefreshScratch(latent_scratch(n, lz), np.empty(lz), hold_scratch(gen, lz, n_out))
 
 
 @njit(cache=True, fastmath=FAST)
-def refresh_plant(k, plant, q, qd, ctl, st, p, gen, label, work):
+def refresh_plant(k, plant, p, seen, ctl, gen, st, work):
     """AdaptiveCGANPolicy's refresh of plant p at step k in the kernel: z_k, then Gen(z_k) and dGen/dz(z_k) of
-    the generator's input [z_k, label] (float32, as CGAN.generator_input) held in the state."""
-    e, z, int_s, e0_s, h0, out, jac, gen_scratch, xd, xdd, xddd = work
-    latent_plant_at(k, plant, q, qd, ctl, st, p, z, e, int_s, e0_s, xd, xdd, xddd)
-    hold_generator_at(z, p, gen, label, st, h0, out, jac, gen_scratch)
+    the generator's input [z_k, label] (float32, as CGAN.generator_input) held in its state ``st`` (views)."""
+    latent_plant_at(k, plant, p, seen, ctl, st, work.latent, work.z)
+    hold_generator_at(work.z, ctl.label[p], gen, st, work.hold)
 
 
 @njit(cache=True, fastmath=FAST)
-def hold_generator_at(z, p, gen, label, st, h0, out, jac, gen_scratch):
-    """Gen(z) and dGen/dz(z) of plant p's generator input [z, label] (float32, as CGAN.generator_input) held in ``st``
-    (c_hold, j_hold, z_hold); ``h0``, ``out``, ``jac``, ``gen_scratch`` are scratch."""
-    lz, nc = z.shape[0], st.c_hold.shape[2]
+def hold_generator_at(z, label, gen, st, work):
+    """Gen(z) and dGen/dz(z) of a plant's generator input [z, ``label``] (float32, as CGAN.generator_input) held in its
+    state ``st`` (views: c_hold, j_hold, z_hold); ``work`` a :class:`HoldScratch`."""
+    h0, out, jac = work.h0, work.out, work.jac
+    lz, nc = z.shape[0], st.c_hold.shape[1]
     for j in range(lz):
         h0[j] = np.float32(z[j])
-        st.z_hold[p, j] = z[j]
-    for c in range(label.shape[1]):
-        h0[lz + c] = label[p, c]
-    generator_plant(h0, lz, gen, out, jac, gen_scratch)
+        st.z_hold[j] = z[j]
+    for c in range(label.shape[0]):
+        h0[lz + c] = label[c]
+    generator_plant(h0, lz, gen, out, jac, work.gen)
     for o in range(out.shape[0]):
-        st.c_hold[p, o // nc, o % nc] = out[o]
+        st.c_hold[o // nc, o % nc] = out[o]
         for j in range(lz):
-            st.j_hold[p, o // nc, o % nc, j] = jac[o, j]
+            st.j_hold[o // nc, o % nc, j] = jac[o, j]
+
+
+@njit(cache=True, inline="always")
+def rise_at(nu, u0):
+    """A plant's :class:`RiseAt`: fresh inputs and outputs, its state's (views) ``nu`` and ``u0``."""
+    n = nu.shape[0]
+    return RiseAt(np.empty(n), np.empty(n), np.empty(n), np.empty(n), nu, u0)
 
 
 @njit(cache=True, fastmath=FAST, inline="always")
-def rise_and_log(k, dt, q, qd, xd, xdd, e, ff, has_ff, kp, ki, kb, zero_u0, nup, u0p, act, ureg, log, r):
-    """RISE (eq17, u_new = u - u(0)) on the filtered error ``e`` plus the feedforward ``ff`` (``has_ff``) into
-    ``act``, its integral ``nup`` advanced; the log columns t, x, x_dot, x_d, x_d_dot, u, u_ff, u_reg, e of row
-    ``r``. Returns whether ``act`` is finite."""
-    n = q.shape[0]
+def rise_plant(k, kp, ki, kb, zero_u0, has_ff, rise):
+    """RISE (eq17, u_new = u - u(0) when ``zero_u0``; the gains k + 1, dt alpha (k + 1) and the beta term ``kb``) on
+    the filtered error ``rise.e`` plus the feedforward ``rise.ff`` (``has_ff``) into ``rise.act``, its integral
+    ``rise.nu`` advanced. Returns whether the control is finite."""
+    e, ff, ureg, act, nup, u0p = rise.e, rise.ff, rise.u_reg, rise.act, rise.nu, rise.u0
+    n = e.shape[0]
     init = k == 0
     finite = True
     for j in range(n):
@@ -392,87 +647,124 @@ def rise_and_log(k, dt, q, qd, xd, xdd, e, ff, has_ff, kp, ki, kb, zero_u0, nup,
         nup[j] = nup[j] + ki * e[j]
         if kb != 0.0:
             nup[j] = nup[j] + kb * _sign(e[j])
-    log[r, 0] = k * dt
-    for j in range(n):
-        log[r, 1 + j], log[r, 1 + n + j], log[r, 1 + 2 * n + j], log[r, 1 + 3 * n + j] = q[j], qd[j], xd[j], xdd[j]
-        log[r, 1 + 4 * n + j], log[r, 1 + 5 * n + j], log[r, 1 + 6 * n + j], log[r, 1 + 7 * n + j] = act[j], ff[j], ureg[j], e[j]
     return finite
 
 
 @njit(cache=True, fastmath=FAST, inline="always")
-def advance_plant(k, plant, qp, qdp, act, finite, pre_p, post_p, law, eps, ratio, vs, accel, d, tau, qdd, status, p):
-    """Plant p over control period k under ``act`` (the payload's constants from its step on, the disturbance
-    per integration step), then TrackingEnv.advance's check: a state out of the box (or NaN) stops the plant
-    with ``status[p]`` = (k, 1 if ``act`` was not finite else 2)."""
-    n = qp.shape[0]
-    dist = plant.dist
-    loaded = plant.load_step >= 0 and k >= plant.load_step
-    for s in range(plant.substeps):
+def log_tracking(k, r, dt, seen, ref, rise, log, cols):
+    """The columns t, x, x_dot, x_d, x_d_dot, u, u_ff, u_reg, e (``cols``, a :class:`LogOffsets`) of row ``r`` of a
+    plant's ``log`` at step k: the state its controller sees, the reference, RISE's arrays (indexed, not viewed: a view
+    per step would count references on an array the threads share)."""
+    q, qd, xd, xd_dot = seen.q, seen.qd, ref.xd, ref.xd_dot
+    act, ff, ureg, e = rise.act, rise.ff, rise.u_reg, rise.e
+    n = q.shape[0]
+    log[r, cols.t] = k * dt
+    for j in range(n):
+        log[r, cols.x + j], log[r, cols.x_dot + j], log[r, cols.x_d + j] = q[j], qd[j], xd[j]
+        log[r, cols.x_d_dot + j], log[r, cols.u + j], log[r, cols.u_ff + j] = xd_dot[j], act[j], ff[j]
+        log[r, cols.u_reg + j], log[r, cols.e + j] = ureg[j], e[j]
+
+
+@njit(cache=True, inline="always")
+def plant_at(plant, model, x, p):
+    """Plant p's :class:`PlantAt` in a kernel call (``model``: the plants' StepModel, ``x``: the batch's PlantState)."""
+    n = x.q.shape[1]
+    return PlantAt(p, PlantState(x.q[p], x.qd[p]), plant.pre[p], plant.post[p], model, np.zeros(n), np.empty(n),
+                   np.empty(n))
+
+
+@njit(cache=True, fastmath=FAST, inline="always")
+def advance_plant(k, plant, at, act, finite, status):
+    """Plant ``at`` (a :class:`PlantAt`) over control period k under ``act`` (the payload's constants from its step on,
+    the disturbance per integration step), then TrackingEnv.advance's check: a state out of the box (or NaN) stops the
+    plant with ``status[p]`` = (k, 1 if ``act`` was not finite else 2)."""
+    # the records' parts taken at the top (see direct_paper_control)
+    q, qd, pre, post, model, d, tau = at.x.q, at.x.qd, at.pre, at.post, at.model, at.d, at.tau
+    qdd, p = at.qdd, at.p
+    dist, substeps, load_step, max_pos, max_vel = plant.dist, plant.substeps, plant.load_step, plant.max_pos, plant.max_vel
+    pp = post if load_step >= 0 and k >= load_step else pre
+    n = q.shape[0]
+    for s in range(substeps):
         if dist.shape[0] > 0:
             for j in range(n):
-                d[j] = dist[k * plant.substeps + s, j]
-        plant_step(qp, qdp, act, d, post_p if loaded else pre_p, plant.h, law, eps, ratio, vs, accel, tau, qdd)
+                d[j] = dist[k * substeps + s, j]
+        plant_step(q, qd, act, d, pp, model, tau, qdd)
     for j in range(n):
-        if not (abs(qp[j]) <= plant.max_pos and abs(qdp[j]) <= plant.max_vel):
+        if not (abs(q[j]) <= max_pos and abs(qd[j]) <= max_vel):
             status[p, 0], status[p, 1] = k, 2 if finite else 1
 
 
 @njit(cache=True, fastmath=FAST, inline="always")
-def direct_paper_control(k, dt, q, qd, xd, xdd, phi, gains, state, scratch, act, log, r, ext_ff, kb_now):
-    """One control step of one plant (the module chain's order): the filtered error (eq18), z (eq4.14),
-    the held generator output (eq16), RISE (eq17) into ``act``; with ``adaptive``, the critic, TD and
-    replay (eq4.81, eq3.19, eq3.20, eq4.10, eq4.11) and the adaptor (eq4.12, eq4.13); ``has_ff`` =
-    False: no feedforward from the generator: RISE alone, or (``ext_ff``) the caller's in scratch's u_ff (the
-    baseline's, the oracle's). RISE's beta term is ``kb_now`` (dt beta, beta-hat when it adapts). The carried ``state`` is updated in place; row ``r`` of ``log``
-    gets the log entry (the layout of metarl.loop.fused.loop.log_layout; indexed, not viewed: a view per
-    step would count references on an array the threads share). Returns whether ``act`` is finite."""
-    (l0, l1, z_init, eq414, bound, kp, ki, kb, zero_u0, gamma_t, q_w, r_w, gamma, eta_v, p_size, rec_every, mon_every, residual,
-     cols, eta_w, has_ff, adaptive) = gains
-    nup, u0p, vp, app, bp, Mp, wp, intp, e0p, chp, jhp, zhp, rap, rgp, radp, rrp, lam, count = state
-    e, z, ff, ureg, C, du, X, a, nv, dV, vl, Pi, phi_r, sd, se = scratch
+def direct_paper_control(k, r, dt, seen, ref, phi, ctl, at):
+    """One control step k of one plant (the module chain's order) at the state ``seen`` (q, q_dot) its controller sees,
+    the reference ``ref`` and the TFS kernel ``phi``: the filtered error (eq18), z (eq4.14), the held generator output
+    (eq16), RISE (eq17) into ``at.rise.act``; with ``ctl.adaptive``, the critic, TD and replay (eq4.81, eq3.19, eq3.20,
+    eq4.10, eq4.11) and the adaptor (eq4.12, eq4.13); ``has_ff`` = False: no feedforward from the generator: RISE alone,
+    or (``nn_features``, ``table_ff``) the caller's in ``at.rise.ff`` (the baseline's, the oracle's). RISE's beta term
+    is dt beta-hat when it adapts (``beta_rate``), else ``kb``. The plant's carried state ``at.st`` (views) is updated
+    in place; row ``r`` of ``at.log`` gets the log entry (the columns ``at.cols``; indexed, not viewed: a view per step
+    would count references on an array the threads share). Returns whether the control is finite."""
+    # every record's part taken here, at the top: a record's copy that lives on past a loop or branch of the step costs
+    # a reference count per array of it and step (numba prunes them within a block only)
+    st, work, log, cols, z_init = at.st, at.work, at.log, at.cols, at.z_init
+    e, ff, u_reg, act = at.rise.e, at.rise.ff, at.rise.u_reg, at.rise.act
+    q, qd, xd, xd_dot, xd_ddot = seen.q, seen.qd, ref.xd, ref.xd_dot, ref.xd_ddot
+    l0, l1, eq414, bound, has_ff = ctl.l0, ctl.l1, ctl.eq414, ctl.bound, ctl.has_ff
+    kp, ki, kb0, zero_u0, beta_rate, adaptive = ctl.kp, ctl.ki, ctl.kb, ctl.zero_u0, ctl.beta_rate, ctl.adaptive
+    gamma_t, q_w, r_w, gamma, eta_v, gamma_u, eta_w = ctl.gamma_t, ctl.q_w, ctl.r_w, ctl.gamma, ctl.eta_v, ctl.cols, ctl.eta_w
+    p_size, rec_every, mon_every, residual = ctl.p_size, ctl.rec_every, ctl.mon_every, ctl.residual
+    nn_features, table_ff = ctl.nn_features, ctl.table_ff
+    z, a = work.z, work.a
+    ext_ff = nn_features or table_ff
     n, lz, lc = q.shape[0], z.shape[0], a.shape[0]
     init = k == 0
     for j in range(n):  # eq18
-        e[j] = l1[j] * (qd[j] - xdd[j]) + l0[j] * (q[j] - xd[j])
+        e[j] = l1[j] * (qd[j] - xd_dot[j]) + l0[j] * (q[j] - xd[j])
     if has_ff:
-        latent_plant(z_init, e, init, wp, intp, e0p, eq414, bound, z, intp, e0p)  # eq4.14
-        held_plant(phi, chp, jhp, z, zhp, C, ff, du)  # eq16, first-order hold
+        latent_plant(z_init, e, init, eq414, bound, st, LatentOut(z, st.integral, st.e0))  # eq4.14
+        held_plant(phi, st.c_hold, st.j_hold, z, st.z_hold, work.C, ff, work.du)  # eq16, first-order hold
     elif not ext_ff:
         ff[:] = 0.0
-    finite = rise_and_log(k, dt, q, qd, xd, xdd, e, ff, has_ff or ext_ff, kp, ki, kb_now, zero_u0, nup, u0p, act, ureg, log, r)
+    kb = dt * st.beta[0] if beta_rate > 0 else kb0
+    with_ff = has_ff or ext_ff
+    finite = rise_plant(k, kp, ki, kb, zero_u0, with_ff, RiseAt(e, ff, u_reg, act, st.nu, st.u0))
+    log_tracking(k, r, dt, PlantState(q, qd), ReferencePoint(xd, xd_dot, xd_ddot), RiseAt(e, ff, u_reg, act, st.nu, st.u0),
+                 log, cols)
     if not adaptive:  # RISE alone (z 0) or a fixed z (the cgan_* controllers)
         for j in range(lz):
-            log[r, 1 + 8 * n + j] = z[j] if has_ff else 0.0
-        for j in range(4):
-            log[r, 1 + 8 * n + lz + j] = 0.0
+            log[r, cols.z + j] = z[j] if has_ff else 0.0
+        log[r, cols.value], log[r, cols.reward], log[r, cols.delta], log[r, cols.lambda_min] = 0.0, 0.0, 0.0, 0.0
         return finite
-    reward = critic_features_plant(q, qd, xd, xdd, act, gamma_t, q_w, r_w, X, a)  # eq4.81, eq3.19
-    value, delta = critic_td_plant(a, app, init, vp, bp, Mp, reward, gamma, eta_v, dt, nv)  # eq3.20, eq4.10
+    reward = critic_features_plant(PlantState(q, qd), ReferencePoint(xd, xd_dot, xd_ddot), act, gamma_t, q_w, r_w, work.X,
+                                   a)  # eq4.81, eq3.19
+    value, delta = critic_td_plant(a, init, reward, dt, gamma, eta_v, st, work.next_v)  # eq3.20, eq4.10
     for j in range(lz):
-        log[r, 1 + 8 * n + j] = z[j]
-    c = 1 + 8 * n + lz
-    log[r, c], log[r, c + 1], log[r, c + 2], log[r, c + 3] = value, reward, delta, lam[0]
+        log[r, cols.z + j] = z[j]
+    log[r, cols.value], log[r, cols.reward] = value, reward
+    log[r, cols.delta], log[r, cols.lambda_min] = delta, st.lam[0]
     if p_size > 0 and k % rec_every == 0:  # record a point into the FIFO's slot (k / rec_every) mod p
+        rap, rgp, radp, rrp, app, phi_r = st.ra, st.rg, st.rad, st.rr, st.a_prev, work.phi_r
         n_rec = k // rec_every
         slot, held = n_rec % p_size, min(n_rec + 1, p_size)
         if n_rec >= p_size and slot != 0:  # the oldest point leaves: its terms out (b, M updated, not re-summed)
-            replay_point(rap[slot], rgp[slot], radp[slot], rrp[slot], gamma, residual, -1.0, bp, Mp, phi_r)
+            replay_point(st, slot, -1.0, gamma, residual, phi_r)
         for i in range(lc):
             ap = a[i] if init else app[i]
             rap[slot, i], rgp[slot, i], radp[slot, i] = a[i], ap, (a[i] - ap) / dt
         rrp[slot] = reward
         if slot == 0:  # once per turn of the FIFO, b and M re-summed from the points (no drift of the updates)
-            bp[:] = 0.0
-            Mp[:, :] = 0.0
+            st.b[:] = 0.0
+            st.M[:, :] = 0.0
             for s in range(held):
-                replay_point(rap[s], rgp[s], radp[s], rrp[s], gamma, residual, 1.0, bp, Mp, phi_r)
+                replay_point(st, s, 1.0, gamma, residual, phi_r)
         else:
-            replay_point(rap[slot], rgp[slot], radp[slot], rrp[slot], gamma, residual, 1.0, bp, Mp, phi_r)
-        count[0] = held
+            replay_point(st, slot, 1.0, gamma, residual, phi_r)
+        st.count[0] = held
         if k % (rec_every * mon_every) == 0:  # eq4.11
-            gram(rap, held, Pi)
-            lam[0] = sym_lambda_min(Pi, sd, se)
-    adaptor_plant(a, vp, du, e, wp, intp, cols, eta_w, dt, dV, vl, wp, intp)  # eq4.12, eq4.13
+            gram(rap, held, work.Pi)
+            st.lam[0] = sym_lambda_min(work.Pi, work.sd, work.se)
+    adaptor_plant(a, work.du, e, dt, gamma_u, eta_w, st, work)  # eq4.12, eq4.13
+    vp, app, nv = st.v, st.a_prev, work.next_v
     for i in range(lc):
         vp[i] = nv[i]
         app[i] = a[i]
@@ -481,36 +773,23 @@ def direct_paper_control(k, dt, q, qd, xd, xdd, phi, gains, state, scratch, act,
 
 @njit(cache=True)
 def control_scratch(n, lz, lc, nc):
-    """The scratch arrays of :func:`direct_paper_control`."""
-    return (np.empty(n), np.empty(lz), np.empty(n), np.empty(n), np.empty((n, nc)), np.empty((n, lz)), np.empty(5 * n), np.empty(lc),
-            np.empty(lc), np.empty(n), np.empty(lz), np.empty((lc, lc)), np.empty(lc), np.empty(lc), np.empty(lc))
-
-
-@njit(cache=True, inline="always")
-def plant_gains(ctl, p):
-    """The constants of :func:`direct_paper_control` for plant p (its z(0))."""
-    return (ctl.l0, ctl.l1, ctl.z_init[p], ctl.eq414, ctl.bound, ctl.kp, ctl.ki, ctl.kb, ctl.zero_u0, ctl.gamma_t, ctl.q_w, ctl.r_w, ctl.gamma,
-            ctl.eta_v, ctl.p_size, ctl.rec_every, ctl.mon_every, ctl.residual, ctl.cols, ctl.eta_w, ctl.has_ff, ctl.adaptive)
-
-
-@njit(cache=True, inline="always")
-def plant_state(st, p):
-    """The carried state of :func:`direct_paper_control` for plant p (views)."""
-    return (st.nu[p], st.u0[p], st.v[p], st.a_prev[p], st.b[p], st.M[p], st.w[p], st.integral[p], st.e0[p], st.c_hold[p], st.j_hold[p],
-            st.z_hold[p], st.ra[p], st.rg[p], st.rad[p], st.rr[p], st.lam[p], st.count[p])
+    """The scratch arrays of :func:`direct_paper_control`, a :class:`ControlScratch`."""
+    return ControlScratch(np.empty(lz), np.empty((n, nc)), np.empty((n, lz)), np.empty(5 * n), np.empty(lc),
+                          np.empty(lc), np.empty(n), np.empty(lz), np.empty((lc, lc)), np.empty(lc), np.empty(lc),
+                          np.empty(lc))
 
 
 @njit(cache=True, fastmath=FAST, inline="always")
-def nn_output(ctl, xd, xdd, xddd, W, s_in, feats, u):
+def nn_output(ctl, ref, W, s_in, feats, u):
     """The baseline's u_nn = W^T phi(x_d) (NNFeedforward.forward): phi = [1, tanh(V^T [1, s])], s = the scaled desired
-    state, into ``u``; the features stay in ``feats`` for the weights' update."""
+    state (``ref``), into ``u``; the features stay in ``feats`` for the weights' update."""
+    xd, xd_dot, xd_ddot, scale, V = ref.xd, ref.xd_dot, ref.xd_ddot, ctl.nn_scale, ctl.nn_v
     n = xd.shape[0]
     s_in[0] = 1.0
     for j in range(n):
-        s_in[1 + j] = xd[j] * ctl.nn_scale[j]
-        s_in[1 + n + j] = xdd[j] * ctl.nn_scale[n + j]
-        s_in[1 + 2 * n + j] = xddd[j] * ctl.nn_scale[2 * n + j]
-    V = ctl.nn_v
+        s_in[1 + j] = xd[j] * scale[j]
+        s_in[1 + n + j] = xd_dot[j] * scale[n + j]
+        s_in[1 + 2 * n + j] = xd_ddot[j] * scale[2 * n + j]
     feats[0] = 1.0
     for h in range(V.shape[1]):
         acc = 0.0
@@ -527,76 +806,75 @@ def nn_output(ctl, xd, xdd, xddd, W, s_in, feats, u):
 @njit(cache=True, fastmath=FAST, inline="always")
 def nn_update(ctl, feats, e, W, dt):
     """The output-weight law W -= dt Gamma_w (phi e^T + kappa |e| W), then the projection |W_j| <= W_max."""
-    n, H = e.shape[0], feats.shape[0]
+    n, H, rate, leak, bound = e.shape[0], feats.shape[0], ctl.nn_rate, ctl.nn_leak, ctl.nn_bound
     ne = 0.0
     for j in range(n):
         ne += e[j] * e[j]
     ne = math.sqrt(ne)
-    step = dt * ctl.nn_rate
+    step = dt * rate
     for h in range(H):
         for j in range(n):
-            W[h, j] = W[h, j] - step * (feats[h] * e[j] + ctl.nn_leak * ne * W[h, j])
-    if ctl.nn_bound > 0:
+            W[h, j] = W[h, j] - step * (feats[h] * e[j] + leak * ne * W[h, j])
+    if bound > 0:
         for j in range(n):
             norm = 0.0
             for h in range(H):
                 norm += W[h, j] * W[h, j]
-            scale = ctl.nn_bound / max(math.sqrt(norm), ctl.nn_bound)
+            scale = bound / max(math.sqrt(norm), bound)
             for h in range(H):
                 W[h, j] = W[h, j] * scale
 
 
 @njit(cache=True, fastmath=FAST)
-def plant_steps(p, k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, io, ff_table, phis, log, status):
-    """Steps k0 .. k1 - 1 of plant ``p`` (see :func:`direct_paper_steps`; ``phis`` (k1 - k0, n_c) the TFS kernel at those steps;
-    ``ff_table`` (B, L, n) the feedforward of rows k - log_start under ``table_ff``)."""
-    n = q.shape[1]
+def _plant_steps(p, chunk, phis, plant, model, ctl, gen, x, st, io):
+    """Steps chunk.k0 .. chunk.k1 - 1 of plant ``p`` (see :func:`direct_paper_steps`; ``phis`` (k1 - k0, n_c) the TFS
+    kernel at those steps)."""
+    n = x.q.shape[1]
     lz, lc, nc = st.w.shape[1], st.v.shape[1], st.c_hold.shape[2]
-    friction = plant.friction
-    law, eps, ratio, vs = int(friction[0]), friction[1], friction[2], friction[3]
+    k0, k1, log_start, ff_table, log, status = chunk
     # per-plant views made once (a view per step costs a reference count, shared by the threads)
-    qp, qdp, pre_p, post_p, logp = q[p], qd[p], plant.pre[p], plant.post[p], log[p]
-    qs, qds = seen_state(io, p, qp, qdp)
-    gains, state = plant_gains(ctl, p), plant_state(st, p)
-    scratch = control_scratch(n, lz, lc, nc)
+    at = plant_at(plant, model, x, p)
+    seen = seen_state(io, p, at.x)
+    stp = plant_state(st, p)
+    rise = rise_at(stp.nu, stp.u0)
+    c = ControlAt(ctl.z_init[p], stp, control_scratch(n, lz, lc, nc), rise, log[p], log_offsets_of(ctl.log))
+    logp, cols = c.log, c.cols
     work = refresh_scratch(gen, n, lz, n * nc)
-    act, applied, xd, xdd, xddd, d, phi = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.zeros(n), np.empty(nc)
-    tau, qdd = np.empty(n), np.empty(n)
-    nn, ext = ctl.nn_features, ctl.nn_features or ctl.table_ff
-    e_s, ff_s = scratch[0], scratch[2]  # the step's filtered error and feedforward (direct_paper_control's scratch)
-    Wp, betap = st.W[p], st.beta[p]
+    ref, applied, phi = reference_point(n), np.empty(n), np.empty(nc)
+    nn = ctl.nn_features
+    e_s, ff_s = rise.e, rise.ff  # the step's filtered error and feedforward
+    Wp, betap = stp.W, stp.beta
     s_in, feats = np.empty(ctl.nn_v.shape[0]), np.empty(ctl.nn_v.shape[1] + 1)
     for k in range(k0, k1):
         if status[p, 1] != 0:
             break
-        if refresh_every > 0 and k % refresh_every == 0:
-            refresh_plant(k, plant, qs, qds, ctl, st, p, gen, label, work)
-        reference_at(plant, p, k, xd, xdd, xddd)
-        for c in range(nc):
-            phi[c] = phis[k - k0, c]
+        if ctl.refresh_every > 0 and k % ctl.refresh_every == 0:
+            refresh_plant(k, plant, p, seen, ctl, gen, stp, work)
+        reference_at(plant, p, k, ref)
+        for j in range(nc):
+            phi[j] = phis[k - k0, j]
         r = k - log_start
         if nn:
-            nn_output(ctl, xd, xdd, xddd, Wp, s_in, feats, ff_s)
+            nn_output(ctl, ref, Wp, s_in, feats, ff_s)
         elif ctl.table_ff:
             for j in range(n):
                 ff_s[j] = ff_table[p, r, j]
-        kb_now = plant.dt * betap[0] if ctl.beta_rate > 0 else ctl.kb
-        finite = direct_paper_control(k, plant.dt, qs, qds, xd, xdd, phi, gains, state, scratch, act, logp, r, ext, kb_now)
+        finite = direct_paper_control(k, r, plant.dt, seen, ref, phi, ctl, c)
         if nn:
             nn_update(ctl, feats, e_s, Wp, plant.dt)
         if ctl.beta_rate > 0:  # beta_hat_dot = gamma_beta |e|_1, after RISE used beta_hat(t)
-            if ctl.beta_col >= 0:
-                logp[r, ctl.beta_col] = betap[0]
+            if cols.beta >= 0:
+                logp[r, cols.beta] = betap[0]
             acc = 0.0
             for j in range(n):
                 acc += abs(e_s[j])
             betap[0] = betap[0] + plant.dt * ctl.beta_rate * acc
-        if io.true_col >= 0:
+        if cols.true_x >= 0:
             for j in range(n):
-                logp[r, io.true_col + j] = qp[j]
-        actuate(io, p, k, act, applied)
-        advance_plant(k, plant, qp, qdp, applied, finite, pre_p, post_p, law, eps, ratio, vs, accel, d, tau, qdd, status, p)
-        sense(io, p, k - k0, qp, qdp)
+                logp[r, cols.true_x + j] = at.x.q[j]
+        actuate(io, p, k, rise.act, applied)
+        advance_plant(k, plant, at, applied, finite, status)
+        sense(io, p, k - k0, at.x)
 
 
 @njit(cache=True, fastmath=FAST)
@@ -609,44 +887,49 @@ def step_phis(k0, k1, dt, omega, n_u, nc):
 
 
 @njit(cache=True, parallel=True)
-def direct_paper_steps(k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, io, ff_table, log, status):
-    """Steps k0 .. k1 - 1 of every plant (its tables ``plant``, a :class:`PlantTables`, and compiled dynamics
-    ``accel``, :func:`plant_step`) under the direct controller (``ctl``, a :class:`ControlGains`: ``has_ff``,
-    ``adaptive``) or RISE alone (neither), in place on q, q_dot and the carried state ``st`` (a :class:`DirectPaperState`), the
-    sensor and the actuator between them (``io``, a metarl.loop.fused.instruments.Instruments, its state in place too);
-    row k - log_start of ``log`` (B, L, W) gets step k's entry. With ``refresh_every`` > 0 the held generator
-    output is refreshed here at every multiple of it (the generator ``gen``, a PackedGenerator, on [z_k,
-    ``label``]); with 0 it is the caller's (k0 .. k1 - 1 then lie between two refreshes). A plant whose
-    state leaves the box (or turns non-finite) stops with ``status[p]`` = (its step, 1 if the action was not
-    finite else 2); 0 in ``status[p, 1]`` = running. The plants are split over the cores
+def direct_paper_steps(chunk, plant, model, ctl, gen, x, st, io):
+    """The steps of ``chunk`` (a :class:`Chunk`) of every plant (its tables ``plant``, a :class:`PlantTables`, and its
+    compiled dynamics, step and friction ``model``, a StepModel: a record of its own, as numba types a record holding a
+    cfunc in Python at every call) under the direct controller (``ctl``, a :class:`ControlGains`: ``has_ff``,
+    ``adaptive``) or RISE alone (neither), in place on the plants' state ``x`` (a PlantState) and the controller's ``st``
+    (a :class:`DirectPaperState`), the sensor and the actuator between them (``io``, a
+    metarl.loop.fused.instruments.Instruments, its state in place too); row k - log_start of ``chunk.log`` (B, L, W) gets
+    step k's entry. With ``ctl.refresh_every`` > 0 the held generator output is refreshed here at every multiple of it
+    (the generator ``gen``, a PackedGenerator, on [z_k, ``ctl.label``]); with 0 it is the caller's (k0 .. k1 - 1 then lie
+    between two refreshes). A plant whose state leaves the box (or turns non-finite) stops with ``chunk.status[p]`` = (its
+    step, 1 if the action was not finite else 2); 0 in ``status[p, 1]`` = running. The plants are split over the cores
     (:func:`direct_paper_steps_serial`: one core)."""
-    phis = step_phis(k0, k1, plant.dt, ctl.omega, ctl.n_u, st.c_hold.shape[2])
-    for p in prange(q.shape[0]):
-        plant_steps(p, k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, io, ff_table, phis, log, status)
+    phis = step_phis(chunk.k0, chunk.k1, plant.dt, ctl.omega, ctl.n_u, st.c_hold.shape[2])
+    for p in prange(x.q.shape[0]):
+        _plant_steps(p, chunk, phis, plant, model, ctl, gen, x, st, io)
 
 
 @njit(cache=True)
-def direct_paper_steps_serial(k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, io, ff_table, log, status):
-    """:func:`direct_paper_steps` on one core, for one plant: a parallel region's launch with a cfunc argument costs more than the steps."""
-    phis = step_phis(k0, k1, plant.dt, ctl.omega, ctl.n_u, st.c_hold.shape[2])
-    for p in range(q.shape[0]):
-        plant_steps(p, k0, k1, log_start, plant, accel, ctl, gen, label, refresh_every, q, qd, st, io, ff_table, phis, log, status)
+def direct_paper_steps_serial(chunk, plant, model, ctl, gen, x, st, io):
+    """:func:`direct_paper_steps` on one core, for one plant: a parallel region's launch with a cfunc argument costs more
+    than the steps."""
+    phis = step_phis(chunk.k0, chunk.k1, plant.dt, ctl.omega, ctl.n_u, st.c_hold.shape[2])
+    for p in range(x.q.shape[0]):
+        _plant_steps(p, chunk, phis, plant, model, ctl, gen, x, st, io)
 
 
 @njit(cache=True)
 def control_step(k, dt, obs, ref, ctl, st, act, log, r):
-    """Control step k of every plant of a batch whose plant is stepped elsewhere (the spine, in MuJoCo):
-    ``obs`` (B, >= 2 n) holds q and q_dot first; the controls go to ``act`` (B, n), the log entries to
-    row r of ``log`` (B, L, W). Returns the first plant whose control is not finite (-1: none)."""
+    """Control step k of every plant of a batch whose plant is stepped elsewhere (the spine, in MuJoCo): ``obs`` (B, >=
+    2 n) holds q and q_dot first; the controls go to ``act`` (B, n), the log entries to row r of ``log`` (B, L, W, its
+    columns ``ctl.log``). Returns the first plant whose control is not finite (-1: none)."""
     B, n = act.shape
     lz, lc, nc = st.w.shape[1], st.v.shape[1], st.c_hold.shape[2]
-    scratch = control_scratch(n, lz, lc, nc)
+    work, cols = control_scratch(n, lz, lc, nc), log_offsets_of(ctl.log)
+    e, ff, ureg = np.empty(n), np.empty(n), np.empty(n)
     phi = np.empty(nc)
     tfs_phi(k * dt, ctl.omega, ctl.n_u, phi)
-    xd, xdd = ref[k, 0].copy(), ref[k, 1].copy()
+    point = ReferencePoint(ref[k, 0].copy(), ref[k, 1].copy(), ref[k, 2].copy())
     bad = -1
     for p in range(B):
-        q, qd = obs[p, :n].copy(), obs[p, n : 2 * n].copy()
-        if not direct_paper_control(k, dt, q, qd, xd, xdd, phi, plant_gains(ctl, p), plant_state(st, p), scratch, act[p], log[p], r, False, ctl.kb) and bad < 0:
+        seen = PlantState(obs[p, :n].copy(), obs[p, n : 2 * n].copy())
+        stp = plant_state(st, p)
+        at = ControlAt(ctl.z_init[p], stp, work, RiseAt(e, ff, ureg, act[p], stp.nu, stp.u0), log[p], cols)
+        if not direct_paper_control(k, r, dt, seen, point, phi, ctl, at) and bad < 0:
             bad = p
     return bad

@@ -20,12 +20,27 @@ from tensordict import TensorDict
 
 from metarl import keys
 from metarl.envs import TrackingEnv
+from metarl.envs.compiled_step import PlantState
 from metarl.fourier import tfs_kernel
 from metarl.loop.fused.generator import CompiledCGAN
 from metarl.loop.fused.instruments import noise_draws
-from metarl.loop.fused.kernels import direct_paper_steps, direct_paper_steps_serial
-from metarl.loop.fused.loop import (NO_GENERATOR, ControllerConstants, FusedLoop, LogColumn, chain_modules, fused_unsupported, label_for, log_columns,
-                                   log_layout, plant_tables, with_true_positions)
+from metarl.loop.fused.kernels import Chunk, direct_paper_steps, direct_paper_steps_serial
+from metarl.loop.fused.loop import (
+    NO_GENERATOR,
+    ControllerConstants,
+    FusedLoop,
+    LogColumn,
+    chain_modules,
+    column_slices,
+    fused_unsupported,
+    label_for,
+    log_columns,
+    log_layout,
+    log_offsets,
+    plant_model,
+    plant_tables,
+    with_true_positions,
+)
 from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy
 from metarl.modules.error import FilteredError
@@ -71,11 +86,12 @@ class FusedLatentLoop(FusedLoop):
         status = np.zeros((B, 2), dtype=np.int64)
         layout, io = with_true_positions([*log_layout(n, lz), *(LogColumn(key, 1) for key in ADAPT_COLUMNS)], env)
         width = sum(w for _, w in layout)
-        col = {key: sum(w for _, w in layout[:i]) for i, (key, _) in enumerate(layout)}
+        col = {key: cols.start for key, cols in column_slices(layout).items()}
+        gains, x, model = ctl.gains._replace(log=log_offsets(layout)), PlantState(q, qd), plant_model(env)
         wanted = [key for key in log_keys if any(key == k for k, _ in layout) and key not in NOT_LOGGED]
         record = ChunkedLog(wanted, log_every, chunk, on_chunk)
         steps = direct_paper_steps if B > 1 else direct_paper_steps_serial  # one plant: no parallel region to launch
-        no_table, label = np.zeros((B, 0, n)), np.zeros((B, 1), np.float32)
+        no_table = np.zeros((B, 0, n))
         ends = torch.ones(B, 1, dtype=torch.bool)
         k = 0
         with closed_loop_run(B, T, desc, progress, partial_log_path, lambda: record) as bar:
@@ -90,7 +106,7 @@ class FusedLatentLoop(FusedLoop):
                         changed = False
                     k1 = min(start + L, (k // block + 1) * block, (k // R + 1) * R if changed else T)
                     io = noise_draws(env, io, k1 - k)
-                    steps(k, k1, start, plant, env.plant.compiled_accel, ctl.gains, NO_GENERATOR, label, 0, q, qd, state, io, no_table, buf, status)
+                    steps(Chunk(k, k1, start, no_table, buf, status), plant, model, gains, NO_GENERATOR, x, state, io)
                     rows = slice(k - start, k1 - start)
                     for key in ADAPT_COLUMNS:  # the carried values, logged before a step's update as the chain logs them
                         buf[:, rows, col[key]] = carried[key].numpy()

@@ -8,6 +8,7 @@ operations (the fused loop is tested equal to the module chain).
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -31,14 +32,26 @@ def fast_tanh(x):
     return t if x >= 0 else -t
 
 
-# --- one plant: shared by the batch kernels below and the fused closed loop (metarl/loop/fused) ---------------
+# --- one plant: the fused closed loop's (metarl/loop/fused) ------------------------------------------------------
 
 
-@njit(cache=True, fastmath=FAST)
-def critic_features_plant(x, x_dot, x_d, x_d_dot, u, gamma_t, q, r, X, a):
-    """One plant: X = [x-tilde, x-tilde_dot, x_d, x_d_dot, u], a = tanh(Gamma X) (eq4.81, ``gamma_t`` =
-    Gamma^T, (5 n, l_c)) written into ``a``; returns the reward exp(-J), J = Q|x-tilde|_1 + R|u|_1
-    (eq3.19, eq3.192)."""
+class LatentOut(NamedTuple):
+    """Where :func:`latent_plant` writes: the state's own arrays (in place) or scratch."""
+
+    z: np.ndarray
+    """(l_z,) z"""
+    integral: np.ndarray
+    """(l_z,) eq4.14's integral, re-anchored"""
+    e0: np.ndarray
+    """(n,) e(0)"""
+
+
+@njit(cache=True, fastmath=FAST, inline="always")
+def critic_features_plant(seen, ref, u, gamma_t, q, r, X, a):
+    """One plant at its state ``seen`` (q, q_dot), its reference ``ref`` (x_d, x_d_dot) and control ``u``: X = [x-tilde,
+    x-tilde_dot, x_d, x_d_dot, u], a = tanh(Gamma X) (eq4.81, ``gamma_t`` = Gamma^T, (5 n, l_c)) written into ``a``;
+    returns the reward exp(-J), J = Q|x-tilde|_1 + R|u|_1 (eq3.19, eq3.192; ``q``, ``r`` the weights)."""
+    x, x_dot, x_d, x_d_dot = seen.q, seen.qd, ref.xd, ref.xd_dot
     n, lc = x.shape[0], a.shape[0]
     J = 0.0
     for k in range(n):
@@ -59,11 +72,12 @@ def critic_features_plant(x, x_dot, x_d, x_d_dot, u, gamma_t, q, r, X, a):
     return math.exp(-J)
 
 
-@njit(cache=True, fastmath=FAST)
-def critic_td_plant(a, a_prev, init, v, b, M, reward, gamma, eta_v, dt, next_v):
+@njit(cache=True, fastmath=FAST, inline="always")
+def critic_td_plant(a, init, reward, dt, gamma, eta_v, st, next_v):
     """One plant: the continuous TD error delta = r + (a_dot - gamma a)^T v (eq3.20, a_dot by a backward
-    difference), V-hat = v^T a, and next_v = v + dt eta_v (a(t - dt) delta + b + M v) (eq4.10).
-    Returns (value, delta)."""
+    difference), V-hat = v^T a, and next_v = v + dt eta_v (a(t - dt) delta + b + M v) (eq4.10); v, a(t - dt), b, M
+    from the plant's state ``st`` (views). Returns (value, delta)."""
+    a_prev, v, b, M = st.a_prev, st.v, st.b, st.M
     lc = a.shape[0]
     td, val = reward, 0.0
     for i in range(lc):
@@ -79,11 +93,14 @@ def critic_td_plant(a, a_prev, init, v, b, M, reward, gamma, eta_v, dt, next_v):
     return val, td
 
 
-@njit(cache=True, fastmath=FAST)
-def adaptor_plant(a, v, du_dz, e, w, integral, action_columns, eta_w, dt, dV, v_lambda, next_w, next_int):
+@njit(cache=True, fastmath=FAST, inline="always")
+def adaptor_plant(a, du_dz, e, dt, action_columns, eta_w, st, work):
     """One plant: v^T Lambda_j = eta_w (dV-hat/du)(du/dz_j) with dV-hat/du = (v * (1 - a^2))^T Gamma_u
-    (eq4.13), w_j + dt v^T Lambda_j e (eq4.12) and the integral of eq4.14 + dt v^T Lambda_j |e|^2;
-    the outputs may be the inputs (element-wise in place). ``dV`` is (n,) scratch."""
+    (eq4.13; ``action_columns`` = Gamma_u), w_j + dt v^T Lambda_j e (eq4.12) and the integral of eq4.14
+    + dt v^T Lambda_j |e|^2, in place on the plant's state ``st`` (views: v read, w and the integral updated
+    element-wise). ``work.dV`` (n,) is scratch, ``work.v_lambda`` (l_z,) gets v^T Lambda."""
+    v, w, integral, next_w, next_int = st.v, st.w, st.integral, st.w, st.integral
+    dV, v_lambda = work.dV, work.v_lambda
     n, lz = du_dz.shape
     lc = v.shape[0]
     ee = 0.0
@@ -135,11 +152,13 @@ def held_plant(phi, c_hold, j_hold, z, z_hold, C, u, du):
             du[k, l] = s
 
 
-@njit(cache=True, fastmath=FAST)
-def latent_plant(z_init, e, init, w, integral, e0, eq414, bound, z, integral_out, e0_out):
-    """One plant: z from the adaptor state, eq4.14 (z_j = z_j(0) + w_j^T e - integral_j) or the
-    gradient law (z_j(0) + w_j^T (e - e(0))), projected onto |z_j| <= bound (inf: none) with the
-    integral re-anchored under eq4.14; the outputs may be the inputs."""
+@njit(cache=True, fastmath=FAST, inline="always")
+def latent_plant(z_init, e, init, eq414, bound, st, out):
+    """One plant: z from the adaptor state (w, the integral and e(0) of the plant's state ``st``, views), eq4.14
+    (z_j = z_j(0) + w_j^T e - integral_j) or the gradient law (z_j(0) + w_j^T (e - e(0))) as ``eq414`` says,
+    projected onto |z_j| <= ``bound`` (inf: none) with the integral re-anchored under eq4.14, into ``out`` (a
+    :class:`LatentOut`: the state's own arrays or scratch)."""
+    w, integral, e0, z, integral_out, e0_out = st.w, st.integral, st.e0, out.z, out.integral, out.e0
     lz, n = w.shape
     for k in range(n):
         e0_out[k] = e[k] if init else e0[k]

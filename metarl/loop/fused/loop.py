@@ -20,8 +20,8 @@ without a compiled_accel, injected faults, the adaptive-beta RISE, and the repla
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
 import os
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -30,20 +30,29 @@ from tensordict import TensorDict
 from metarl import keys
 from metarl.data.steady_state import pad_harmonics
 from metarl.envs import SimulationDiverged, TrackingEnv
-from metarl.envs.compiled_step import friction_constants
+from metarl.envs.compiled_step import PlantState, StepModel, friction_constants, step_model
 from metarl.loop.controllers import policy_chain
 from metarl.loop.fused.engine import choose_engine
 from metarl.loop.fused.generator import GENERATOR_BELOW, CompiledCGAN
 from metarl.loop.fused.generator_kernel import PackedGenerator
 from metarl.loop.fused.instruments import Instruments, instruments, noise_draws
-from metarl.loop.fused.kernels import ControlGains, DirectPaperState, PlantTables, direct_paper_steps, direct_paper_steps_serial, latent_at
+from metarl.loop.fused.kernels import (
+    Chunk,
+    ControlGains,
+    DirectPaperState,
+    LogOffsets,
+    PlantTables,
+    direct_paper_steps,
+    direct_paper_steps_serial,
+    latent_at,
+)
 from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy, CGANPolicy
 from metarl.modules.error import FilteredError
 from metarl.modules.meta_rl import AdaptorUpdate, CriticUpdate, LatentFromAdaptor
 from metarl.modules.oracle import InverseDynamicsFeedforward
-from metarl.modules.rise_nn import NNFeedforward
 from metarl.modules.rise import RISE
+from metarl.modules.rise_nn import NNFeedforward
 
 COMPILED_Z_LAWS = ("eq4.14", "gradient")  # the latent laws law_kernels.latent_plant implements (a new law runs the module chain)
 
@@ -67,11 +76,39 @@ def log_layout(n: int, lz: int) -> list[LogColumn]:
                                          (keys.CRITIC_REWARD, 1), (keys.CRITIC_TD, 1), (keys.REPLAY_LAMBDA_MIN, 1))]
 
 
+LOG_FIELDS = {keys.TIME: "t", keys.POS: "x", keys.VEL: "x_dot", keys.REF_POS: "x_d", keys.REF_VEL: "x_d_dot",
+              keys.ACTION: "u", keys.FF_U: "u_ff", keys.REG_U: "u_reg", keys.REG_E: "e", keys.LATENT_Z: "z",
+              keys.CRITIC_VALUE: "value", keys.CRITIC_REWARD: "reward", keys.CRITIC_TD: "delta",
+              keys.REPLAY_LAMBDA_MIN: "lambda_min", keys.EKF_THETA: "theta", keys.SLI_THETA: "theta",
+              keys.REG_BETA: "beta", keys.PLANT_POS: "true_x"}
+"""the log keys a kernel writes, by their field of metarl.loop.fused.kernels.LogOffsets"""
+assert set(LOG_FIELDS.values()) == set(LogOffsets._fields)
+
+
+def column_slices(layout: list[LogColumn]) -> dict:
+    """Each key's columns (a slice) in a row of ``layout``."""
+    out, c = {}, 0
+    for key, w in layout:
+        out[key] = slice(c, c + w)
+        c += w
+    return out
+
+
+def log_offsets(layout: list[LogColumn]) -> np.ndarray:
+    """Where a kernel writes each quantity in a row of ``layout``: the first column of each field of
+    metarl.loop.fused.kernels.LogOffsets, in its order (-1: not in the layout), as ControlGains.log carries it."""
+    first = dict.fromkeys(LogOffsets._fields, -1)
+    for key, cols in column_slices(layout).items():
+        if key in LOG_FIELDS:
+            first[LOG_FIELDS[key]] = cols.start
+    return np.array(list(first.values()), dtype=np.int64)
+
+
 class ControllerConstants:
     """What the compiled control step (metarl.loop.fused.kernels.direct_paper_control) takes from the built modules:
-    ``gains``, a :class:`~metarl.loop.fused.kernels.ControlGains` record, and the sizes (l_z, l_c, n_c, p).
-    Without the adaptive modules (RISE alone) the critic and latent parts are placeholders of size 1 that
-    the step does not read."""
+    ``gains``, a :class:`~metarl.loop.fused.kernels.ControlGains` record (its log's columns those of
+    :func:`log_layout`), and the sizes (l_z, l_c, n_c, p). Without the adaptive modules (RISE alone) the critic and
+    latent parts are placeholders of size 1 that the step does not read."""
 
     def __init__(self, error: FilteredError, rise: RISE, latent: LatentFromAdaptor | None, critic: CriticUpdate | None,
                  adaptor: AdaptorUpdate | None, cgan, batch: int, omega: float, fixed_z: np.ndarray | None = None):
@@ -81,33 +118,39 @@ class ControllerConstants:
         rise_gains = dict(kp=float(ris.kp), ki=float(ris.ki), kb=float(ris.kb), zero_u0=bool(ris.zero_initial_control))
         if fixed_z is not None:  # a fixed z (cgan_*): the held Gen(z) from the start, no adaptor (w = 0: z = z(0))
             self.lz, self.lc, self.nc, self.p = fixed_z.shape[1], 1, 2 * cgan.n_u + 1, 0
-            self.gains = ControlGains(err.lambda0, err.lambda1, np.ascontiguousarray(fixed_z), True, math.inf, float(omega), int(cgan.n_u), **rise_gains,
-                                      gamma_t=np.zeros((5 * n, 1)), q_w=np.ones(n), r_w=np.ones(n), gamma=1.0, eta_v=1.0, p_size=0, rec_every=1,
-                                      mon_every=1, residual=True, cols=np.zeros((1, n)), eta_w=1.0, has_ff=True, adaptive=False)
+            self.gains = ControlGains(err.lambda0, err.lambda1, np.ascontiguousarray(fixed_z), True, math.inf,
+                                      float(omega), int(cgan.n_u), **rise_gains, gamma_t=np.zeros((5 * n, 1)),
+                                      q_w=np.ones(n), r_w=np.ones(n), gamma=1.0, eta_v=1.0, p_size=0, rec_every=1,
+                                      mon_every=1, residual=True, cols=np.zeros((1, n)), eta_w=1.0, has_ff=True,
+                                      adaptive=False, log=log_offsets(log_layout(n, self.lz)))
             return
         if latent is None:
             self.lz, self.lc, self.nc, self.p = 1, 1, 1, 0
-            self.gains = ControlGains(err.lambda0, err.lambda1, np.zeros((batch, 1)), True, math.inf, float(omega), 0, **rise_gains,
-                                      gamma_t=np.zeros((5 * n, 1)), q_w=np.ones(n), r_w=np.ones(n), gamma=1.0, eta_v=1.0, p_size=0, rec_every=1,
-                                      mon_every=1, residual=True, cols=np.zeros((1, n)), eta_w=1.0, has_ff=False, adaptive=False)
+            self.gains = ControlGains(err.lambda0, err.lambda1, np.zeros((batch, 1)), True, math.inf, float(omega), 0,
+                                      **rise_gains, gamma_t=np.zeros((5 * n, 1)), q_w=np.ones(n), r_w=np.ones(n),
+                                      gamma=1.0, eta_v=1.0, p_size=0, rec_every=1, mon_every=1, residual=True,
+                                      cols=np.zeros((1, n)), eta_w=1.0, has_ff=False, adaptive=False,
+                                      log=log_offsets(log_layout(n, self.lz)))
             return
         lat, crit, adapt = latent.kernel_constants(), critic.kernel_constants(), adaptor.kernel_constants()
         self.lz, self.lc, self.nc, self.p = cgan.cfg.latent_dim, crit.features, 2 * cgan.n_u + 1, crit.replay_size
-        self.gains = ControlGains(err.lambda0, err.lambda1, lat.z_init, bool(lat.eq414), float(lat.bound), float(omega), int(cgan.n_u), **rise_gains,
-                                  gamma_t=crit.gamma_T, q_w=crit.q, r_w=crit.r, gamma=float(crit.gamma), eta_v=float(crit.eta_v),
-                                  p_size=int(crit.replay_size), rec_every=int(crit.record_every), mon_every=int(crit.monitor_every),
-                                  residual=bool(crit.residual), cols=adapt.columns, eta_w=float(adapt.eta_w), has_ff=True, adaptive=True)
+        self.gains = ControlGains(err.lambda0, err.lambda1, lat.z_init, bool(lat.eq414), float(lat.bound), float(omega),
+                                  int(cgan.n_u), **rise_gains, gamma_t=crit.gamma_T, q_w=crit.q, r_w=crit.r,
+                                  gamma=float(crit.gamma), eta_v=float(crit.eta_v), p_size=int(crit.replay_size),
+                                  rec_every=int(crit.record_every), mon_every=int(crit.monitor_every),
+                                  residual=bool(crit.residual), cols=adapt.columns, eta_w=float(adapt.eta_w),
+                                  has_ff=True, adaptive=True, log=log_offsets(log_layout(n, self.lz)))
 
-    def with_external_feedforward(self, nn: NNFeedforward | None, rise: RISE, beta_col: int) -> None:
-        """The baseline's RISE-NN feedforward ``nn`` and adaptive beta (its log in column ``beta_col``), or (``nn`` None) the
-        oracle's: the caller's table."""
+    def with_external_feedforward(self, nn: NNFeedforward | None, rise: RISE) -> None:
+        """The baseline's RISE-NN feedforward ``nn`` and adaptive beta (logged where the layout has keys.REG_BETA), or
+        (``nn`` None) the oracle's: the caller's table."""
         if nn is None:
             self.gains = self.gains._replace(table_ff=True)
             return
         c = nn.cfg
         self.gains = self.gains._replace(nn_features=True, nn_v=np.ascontiguousarray(nn.V.numpy()), nn_scale=np.ascontiguousarray(nn.scale.numpy()),
                                          nn_rate=float(c.weight_rate), nn_leak=float(c.leakage), nn_bound=float(c.weight_bound),
-                                         beta_rate=float(rise.cfg.beta_rate), beta_col=beta_col)
+                                         beta_rate=float(rise.cfg.beta_rate))
         self.beta0 = float(rise.cfg.beta)
 
     def initial_state(self, batch: int, n: int) -> DirectPaperState:
@@ -131,7 +174,7 @@ def label_for(cgan, coeffs: torch.Tensor, omega: float, batch: int) -> tuple[tor
 def refresh(cgan, ctl: ControllerConstants, k: int, plant: PlantTables, q: np.ndarray, qd: np.ndarray, state: DirectPaperState, x_coeffs, omega) -> None:
     """AdaptiveCGANPolicy's refresh at step k: Gen(z_k) and dGen/dz(z_k) at this step's z (of the (q, q_dot) the
     controller sees), held in ``state``."""
-    z = latent_at(k, plant, q, qd, ctl.gains, state)
+    z = latent_at(k, plant, PlantState(q, qd), ctl.gains, state)
     C, J = cgan.generate_with_jacobian(torch.from_numpy(z), x_coeffs, omega)
     state.c_hold[:], state.j_hold[:], state.z_hold[:] = C.numpy(), J.numpy(), z
 
@@ -162,17 +205,23 @@ def plant_tables(env: TrackingEnv) -> PlantTables:
     pre = env.plant.kernel_params(env.params)
     post = env.plant.kernel_params(env.events.loaded(env.params)) if tables.load_step >= 0 else pre
     c = env.cfg
-    return PlantTables(float(env.dt), float(env.dt / c.substeps), int(c.substeps), tables.ref, tables.coeffs, tables.phi, tables.dist,
-                       int(tables.load_step), pre, post, friction_constants(c.friction), float(c.max_position), float(c.max_velocity))
+    return PlantTables(float(env.dt), int(c.substeps), tables.ref, tables.coeffs, tables.phi, tables.dist, int(tables.load_step), pre,
+                       post, float(c.max_position), float(c.max_velocity))
+
+
+def plant_model(env: TrackingEnv) -> StepModel:
+    """The kernels' record of ``env``'s plant step: its compiled_accel, the integration step dt / substeps, the friction
+    law (a record of its own beside PlantTables: numba types a record holding a cfunc in Python at every call)."""
+    c = env.cfg
+    return step_model(env.plant.compiled_accel, float(env.dt / c.substeps), friction_constants(c.friction))
 
 
 def with_true_positions(layout: list[LogColumn], env: TrackingEnv) -> tuple[list[LogColumn], Instruments]:
     """The layout with the true positions last when a sensor is on (the chain logs them as ("plant", "x")), and the
-    record of the env's sensor and actuator (after its reset) writing them there."""
-    width = sum(w for _, w in layout)
+    record of the env's sensor and actuator (after its reset)."""
     if env.sensor is not None:
         layout = [*layout, LogColumn(keys.PLANT_POS, env.plant.n_dof)]
-    return layout, instruments(env, width)
+    return layout, instruments(env)
 
 
 def generator_record(cgan, x_coeffs, omega) -> tuple[PackedGenerator, np.ndarray]:
@@ -238,26 +287,27 @@ class FusedLoop:
         """After a kernel call over steps k .. k1 - 1: the plants that stopped, held or raised as the env's on_divergence says."""
         if status[:, 1].any():
             if self.env.cfg.on_divergence == "hold":
-                self._hold(status, buf, start, k, k1, q, qd)
+                self._hold(status, buf, start, k, k1, layout, q, qd)
             else:
                 self._diverged(status, buf, start, layout, record, q, qd)
 
-    def _hold(self, status, buf, start, k, k1, q, qd) -> None:
+    def _hold(self, status, buf, start, k, k1, layout, q, qd) -> None:
         """on_divergence="hold": mark each plant that stopped (the env's diverged_at and divergence, as the
         env does) and write NaN into its log rows after the failing step (a stopped plant's rows are not written), their
         time column kept: the metrics' windows (rms_<t0>_<t1>) count the held plant's samples, as the env's log has them."""
-        env, n = self.env, q.shape[1]
+        env, cols = self.env, column_slices(layout)
+        u, t = cols[keys.ACTION], cols[keys.TIME].start
         for p in np.flatnonzero(status[:, 1]):
             kd = int(status[p, 0])
             if p not in env.divergence:
                 t = (kd + 1) * env.dt
                 what = "the action is not finite" if status[p, 1] == 1 else "the plant state diverged"
                 env.divergence[int(p)] = {"t": t, "what": what, "x": q[p].tolist(), "x_dot": qd[p].tolist(),
-                                          "u": buf[p, kd - start, 1 + 4 * n : 1 + 5 * n].tolist() if kd >= start else []}
+                                          "u": buf[p, kd - start, u].tolist() if kd >= start else []}
                 env.diverged_at[p] = t
             a, b = max(kd + 1, k), k1
             buf[p, a - start : b - start] = np.nan
-            buf[p, a - start : b - start, 0] = np.arange(a, b) * env.dt  # the time column (log_layout's first), as the kernel writes it
+            buf[p, a - start : b - start, t] = np.arange(a, b) * env.dt  # the time column, as the kernel writes it
 
     def _diverged(self, status, buf, start, layout, record, q, qd) -> None:
         """Keep the log up to the first failing step (its entry holds the control that diverged) and
@@ -267,7 +317,8 @@ class FusedLoop:
         plants = [p for p in range(status.shape[0]) if failed[p] and status[p, 0] == kd][:4]
         record.add_chunk(log_columns(buf[:, : kd - start + 1], layout, record.keys))
         if status[plants[0], 1] == 1:
-            what, shown = "the action is not finite", {"u": buf[plants, kd - start, 1 + 4 * q.shape[1] : 1 + 5 * q.shape[1]].tolist()}
+            u = column_slices(layout)[keys.ACTION]
+            what, shown = "the action is not finite", {"u": buf[plants, kd - start, u].tolist()}
         else:
             what, shown = "the plant state diverged", {"x": q[plants].tolist(), "x_dot": qd[plants].tolist()}
         t = (kd + 1) * self.env.dt
@@ -296,7 +347,7 @@ class FusedDirectPaperLoop(FusedLoop):
     def run(self, log_keys=LOG_KEYS, progress: bool = True, desc: str = "closed loop (fused)", partial_log_path: str | os.PathLike | None = None,
             log_every: int = 1, on_chunk=None, chunk: int = 1000) -> TensorDict:
         """The episode from a reset; the same contract as :func:`metarl.loop.rollout.run_closed_loop`."""
-        env, dt = self.env, self.env.dt
+        env = self.env
         env.reset()
         B, n, T = env.batch_size[0], env.plant.n_dof, env.n_steps
         cgan, R = self.cgan, (self.policy.refresh_every if self.adaptive else T + 1)
@@ -309,7 +360,7 @@ class FusedDirectPaperLoop(FusedLoop):
         if self.nn is not None or self.oracle is not None:
             if self.nn is not None:  # beta-hat's column
                 layout.append(LogColumn(keys.REG_BETA, 1))
-            ctl.with_external_feedforward(self.nn, self.rise, sum(w for _, w in layout) - 1)
+            ctl.with_external_feedforward(self.nn, self.rise)
         state = ctl.initial_state(B, n)
         if fixed:  # CGANPolicy's Gen(z(0)), held (its Jacobian 0): u_ff = Gen(z(0)) Phi(t) (eq16)
             x_coeffs, omega = label_for(fixed.cgan, env.reference.coeffs, env.reference.omega, B)
@@ -329,7 +380,8 @@ class FusedDirectPaperLoop(FusedLoop):
         wanted = [key for key in log_keys if any(key == k for k, _ in layout) and (key in logged or key not in ADAPTIVE_KEYS)]
         record = ChunkedLog(wanted, log_every, chunk, on_chunk)
         seen_q, seen_qd = (io.qm, io.vm) if io.sensing else (q, qd)  # what the controller sees (the refreshes' z)
-        args = (plant, env.plant.compiled_accel, ctl.gains, gen, label, R if in_kernel else 0, q, qd, state)
+        gains = ctl.gains._replace(refresh_every=R if in_kernel else 0, label=label, log=log_offsets(layout))
+        x, model = PlantState(q, qd), plant_model(env)
         steps = direct_paper_steps if B > 1 else direct_paper_steps_serial  # one plant: no parallel region to launch
         ff_table = np.zeros((B, 0, n))  # the oracle's feedforward, per chunk
         k = 0
@@ -344,7 +396,7 @@ class FusedDirectPaperLoop(FusedLoop):
                     io = noise_draws(env, io, k1 - k)
                     if self.oracle is not None and k == start:  # the chunk's feedforward (RISE and the oracle: one call per chunk)
                         ff_table = inverse_dynamics_table(self.oracle, env, plant, start, L)
-                    steps(k, k1, start, *args, io, ff_table, buf, status)
+                    steps(Chunk(k, k1, start, ff_table, buf, status), plant, model, gains, gen, x, state, io)
                     self._stopped(status, buf, start, k, k1, layout, record, q, qd)
                     bar.update(k1 - k)
                     k = k1

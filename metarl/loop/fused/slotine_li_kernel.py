@@ -4,9 +4,10 @@
 ``slotine_li_composite``: the same per-step equations, in the same order, as the module chain
 ``error -> SlotineLiFeedforward -> RISE [-> ControlMemory]`` (metarl.modules.slotine_li, metarl.modules.rise), with the plant's compiled
 regressors (its ``compiled_regressor``, ``compiled_momentum_regressor``, ``compiled_remainder_regressor`` cfuncs) and RISE
-(eq17) of :mod:`metarl.loop.fused.kernels`. The arguments are named records: :class:`SlotineLiConstants` and
-:class:`SlotineLiState`, with the plant's :class:`~metarl.loop.fused.kernels.PlantTables` and the controller's
-:class:`~metarl.loop.fused.kernels.ControlGains` (RISE's part).
+(eq17) of :mod:`metarl.loop.fused.kernels`. The arguments are named records: :class:`SlotineLiConstants` (the
+regressors' cfuncs with them) and :class:`SlotineLiState`, with the call's :class:`~metarl.loop.fused.kernels.Chunk`, the
+plant's :class:`~metarl.loop.fused.kernels.PlantTables`, :class:`~metarl.envs.compiled_step.StepModel` and PlantState,
+and the controller's :class:`~metarl.loop.fused.kernels.ControlGains` (RISE's part, the log's columns).
 """
 
 from __future__ import annotations
@@ -17,7 +18,16 @@ import numpy as np
 from numba import njit, prange
 
 from metarl.loop.fused.instruments import actuate, seen_state, sense
-from metarl.loop.fused.kernels import advance_plant, reference_at, rise_and_log
+from metarl.loop.fused.kernels import (
+    advance_plant,
+    log_offsets_of,
+    log_tracking,
+    plant_at,
+    reference_at,
+    reference_point,
+    rise_at,
+    rise_plant,
+)
 
 
 class SlotineLiConstants(NamedTuple):
@@ -47,6 +57,12 @@ class SlotineLiConstants(NamedTuple):
     """with the prediction-error term (slotine_li_composite)"""
     at_state: bool
     """Y at the measured state (else along the reference)"""
+    regressor: object
+    """the plant's compiled_regressor (a cfunc: Y(q, q_dot, v, a), row-major (n, K))"""
+    momentum: object
+    """its compiled_momentum_regressor (Y_p(q, q_dot))"""
+    remainder: object
+    """its compiled_remainder_regressor (Y_r(q, q_dot))"""
 
 
 class SlotineLiState(NamedTuple):
@@ -70,14 +86,43 @@ class SlotineLiState(NamedTuple):
     """(B, K) pi-hat of the step (logged)"""
 
 
-# columns of one log row (metarl.loop.fused.slotine_li_loop.slotine_li_layout): t, x, x_dot, x_d, x_d_dot, u, u_ff, u_reg, e, pi-hat
+class SlotineLiScratch(NamedTuple):
+    """The scratch arrays of :func:`slotine_li_feedforward` (:func:`slotine_li_scratch` makes them)."""
+
+    v: np.ndarray
+    """(n,) the reference velocity v = x_d_dot - ratio (x - x_d)"""
+    a: np.ndarray
+    """(n,) its derivative"""
+    Y: np.ndarray
+    """(n K,) the regressor"""
+    Yp: np.ndarray
+    """(n K,) the momentum regressor"""
+    Yr: np.ndarray
+    """(n K,) the remainder regressor"""
+    grad: np.ndarray
+    """(K,) the law's gradient"""
+    W: np.ndarray
+    """(n K,) the prediction's regressor"""
+    eps: np.ndarray
+    """(n,) the prediction error"""
 
 
 @njit(cache=True)
-def slotine_li_feedforward(k, x, x_dot, x_d, x_d_dot, x_d_ddot, e, sl, st, p, regressor, momentum, remainder, ff, work):
-    """SlotineLiFeedforward.forward of plant p at step k: u_ff into ``ff``, pi-hat into st.theta[p], the next delta in
-    st.delta[p] (and the composite law's filters advanced)."""
-    v, a, Y, Yp, Yr, grad, W, eps = work
+def slotine_li_scratch(n, K):
+    """The scratch arrays of :func:`slotine_li_feedforward`."""
+    return SlotineLiScratch(np.empty(n), np.empty(n), np.empty(n * K), np.empty(n * K), np.empty(n * K), np.empty(K),
+                            np.empty(n * K), np.empty(n))
+
+
+@njit(cache=True)
+def slotine_li_feedforward(k, seen, ref, e, sl, st, ff, work):
+    """SlotineLiFeedforward.forward of a plant at step k, at the state ``seen`` (q, q_dot) its controller sees and the
+    reference ``ref``, on the filtered error ``e``: u_ff into ``ff``, pi-hat into st.theta, the next delta in st.delta
+    (and the composite law's filters advanced), ``st`` the plant's :class:`SlotineLiState` (views)."""
+    v, a, grad, eps = work.v, work.a, work.grad, work.eps
+    Y, Yp, Yr, W = work.Y, work.Yp, work.Yr, work.W
+    x, x_dot, x_d, x_d_dot, x_d_ddot = seen.q, seen.qd, ref.xd, ref.xd_dot, ref.xd_ddot
+    regressor, momentum, remainder = sl.regressor, sl.momentum, sl.remainder
     n, K = x.shape[0], sl.pi_nominal.shape[0]
     for j in range(n):
         v[j] = x_d_dot[j] - sl.ratio[j] * (x[j] - x_d[j])
@@ -86,7 +131,7 @@ def slotine_li_feedforward(k, x, x_dot, x_d, x_d_dot, x_d_ddot, e, sl, st, p, re
         regressor(x, x_dot, v, a, sl.friction, Y)
     else:
         regressor(x_d, x_d_dot, x_d_dot, x_d_ddot, sl.friction, Y)
-    delta, theta = st.delta[p], st.theta[p]
+    delta, theta = st.delta, st.theta
     for c in range(K):
         theta[c] = sl.pi_nominal[c] + sl.scale[c] * delta[c]
     for j in range(n):
@@ -100,7 +145,7 @@ def slotine_li_feedforward(k, x, x_dot, x_d, x_d_dot, x_d_ddot, e, sl, st, p, re
             s += Y[j * K + c] * e[j]
         grad[c] = s
     if sl.composite:
-        yp_f, yr_f, u_f, u_prev = st.yp_f[p], st.yr_f[p], st.u_f[p], st.u_prev[p]
+        yp_f, yr_f, u_f, u_prev = st.yp_f, st.yr_f, st.u_f, st.u_prev
         momentum(x, x_dot, Yp)
         remainder(x, x_dot, sl.friction, Yr)
         if k == 0:  # the filters' start: f[Y_p] = Y_p(x(0)), f[Y_r] = 0, f[u] = 0
@@ -132,51 +177,54 @@ def slotine_li_feedforward(k, x, x_dot, x_d, x_d_dot, x_d_ddot, e, sl, st, p, re
 
 
 @njit(cache=True)
-def slotine_li_plant_steps(p, k0, k1, log_start, plant, accel, ctl, sl, q, qd, st, io, regressor, momentum, remainder, log, status):
-    """Steps k0 .. k1 - 1 of plant ``p`` (see :func:`slotine_li_steps`)."""
-    n, K = q.shape[1], sl.pi_nominal.shape[0]
-    friction = plant.friction
-    law, eps, ratio, vs = int(friction[0]), friction[1], friction[2], friction[3]
-    qp, qdp, pre_p, post_p, logp = q[p], qd[p], plant.pre[p], plant.post[p], log[p]
-    qs, qds = seen_state(io, p, qp, qdp)
-    work = (np.empty(n), np.empty(n), np.empty(n * K), np.empty(n * K), np.empty(n * K), np.empty(K), np.empty(n * K), np.empty(n))
-    act, applied, xd, xdd, xddd, e, d = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.zeros(n)
-    ff, ureg, tau, qdd = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
-    nup, u0p = st.nu[p], st.u0[p]
+def _slotine_li_plant_steps(p, chunk, plant, model, ctl, sl, x, st, io):
+    """Steps chunk.k0 .. chunk.k1 - 1 of plant ``p`` (see :func:`slotine_li_steps`)."""
+    n, K = x.q.shape[1], sl.pi_nominal.shape[0]
+    k0, k1, log_start, _, log, status = chunk
+    # per-plant views made once (a view per step costs a reference count, shared by the threads)
+    at = plant_at(plant, model, x, p)
+    seen = seen_state(io, p, at.x)
+    own = SlotineLiState(st.nu[p], st.u0[p], st.delta[p], st.yp_f[p], st.yr_f[p], st.u_f[p], st.u_prev[p], st.theta[p])
+    rise, work = rise_at(own.nu, own.u0), slotine_li_scratch(n, K)
+    logp, cols = log[p], log_offsets_of(ctl.log)
+    ref, applied = reference_point(n), np.empty(n)
+    q, qd, xd, xd_dot, e = seen.q, seen.qd, ref.xd, ref.xd_dot, rise.e
     for k in range(k0, k1):
         if status[p, 1] != 0:
             break
-        reference_at(plant, p, k, xd, xdd, xddd)
+        reference_at(plant, p, k, ref)
         for j in range(n):
-            e[j] = ctl.l1[j] * (qds[j] - xdd[j]) + ctl.l0[j] * (qs[j] - xd[j])  # eq18
-        slotine_li_feedforward(k, qs, qds, xd, xdd, xddd, e, sl, st, p, regressor, momentum, remainder, ff, work)
+            e[j] = ctl.l1[j] * (qd[j] - xd_dot[j]) + ctl.l0[j] * (q[j] - xd[j])  # eq18
+        slotine_li_feedforward(k, seen, ref, e, sl, own, rise.ff, work)
         r = k - log_start
-        finite = rise_and_log(k, plant.dt, qs, qds, xd, xdd, e, ff, True, ctl.kp, ctl.ki, ctl.kb, ctl.zero_u0, nup, u0p, act, ureg, logp, r)
+        finite = rise_plant(k, ctl.kp, ctl.ki, ctl.kb, ctl.zero_u0, True, rise)
+        log_tracking(k, r, plant.dt, seen, ref, rise, logp, cols)
         for c in range(K):
-            logp[r, 1 + 8 * n + c] = st.theta[p, c]
-        if io.true_col >= 0:
+            logp[r, cols.theta + c] = own.theta[c]
+        if cols.true_x >= 0:
             for j in range(n):
-                logp[r, io.true_col + j] = qp[j]
+                logp[r, cols.true_x + j] = at.x.q[j]
         for j in range(n):  # ControlMemory: the command for the next step's filter
-            st.u_prev[p, j] = act[j]
-        actuate(io, p, k, act, applied)
-        advance_plant(k, plant, qp, qdp, applied, finite, pre_p, post_p, law, eps, ratio, vs, accel, d, tau, qdd, status, p)
-        sense(io, p, k - k0, qp, qdp)
+            own.u_prev[j] = rise.act[j]
+        actuate(io, p, k, rise.act, applied)
+        advance_plant(k, plant, at, applied, finite, status)
+        sense(io, p, k - k0, at.x)
 
 
 @njit(cache=True, parallel=True)
-def slotine_li_steps(k0, k1, log_start, plant, accel, ctl, sl, q, qd, st, io, regressor, momentum, remainder, log, status):
-    """Steps k0 .. k1 - 1 of every plant (its tables ``plant``, a PlantTables, and compiled dynamics ``accel``) under the
-    Slotine-Li controller (RISE's gains in ``ctl``, a ControlGains; the law's ``sl``, a :class:`SlotineLiConstants`), in
-    place on q, q_dot and the carried state ``st`` (a :class:`SlotineLiState`), the sensor and the actuator between them
-    (``io``, an Instruments); row k - log_start of ``log`` (B, L, W) gets step k's entry. A plant that leaves the box stops
-    with ``status[p]`` = (its step, 1 if the action was not finite else 2). The plants are split over the cores."""
-    for p in prange(q.shape[0]):
-        slotine_li_plant_steps(p, k0, k1, log_start, plant, accel, ctl, sl, q, qd, st, io, regressor, momentum, remainder, log, status)
+def slotine_li_steps(chunk, plant, model, ctl, sl, x, st, io):
+    """The steps of ``chunk`` (a Chunk) of every plant (its tables ``plant``, a PlantTables, and its dynamics ``model``, a
+    StepModel) under the Slotine-Li controller (RISE's gains and the log's columns in ``ctl``, a ControlGains; the law's ``sl``, a
+    :class:`SlotineLiConstants`), in place on the plants' state ``x`` (a PlantState) and the controller's ``st`` (a
+    :class:`SlotineLiState`), the sensor and the actuator between them (``io``, an Instruments); row k - log_start of
+    ``chunk.log`` (B, L, W) gets step k's entry. A plant that leaves the box stops with ``chunk.status[p]`` = (its step, 1
+    if the action was not finite else 2). The plants are split over the cores."""
+    for p in prange(x.q.shape[0]):
+        _slotine_li_plant_steps(p, chunk, plant, model, ctl, sl, x, st, io)
 
 
 @njit(cache=True)
-def slotine_li_steps_serial(k0, k1, log_start, plant, accel, ctl, sl, q, qd, st, io, regressor, momentum, remainder, log, status):
+def slotine_li_steps_serial(chunk, plant, model, ctl, sl, x, st, io):
     """:func:`slotine_li_steps` on one core (one plant: no parallel region to launch)."""
-    for p in range(q.shape[0]):
-        slotine_li_plant_steps(p, k0, k1, log_start, plant, accel, ctl, sl, q, qd, st, io, regressor, momentum, remainder, log, status)
+    for p in range(x.q.shape[0]):
+        _slotine_li_plant_steps(p, chunk, plant, model, ctl, sl, x, st, io)

@@ -18,15 +18,31 @@ from tensordict import TensorDict
 
 from metarl import keys
 from metarl.envs import TrackingEnv
-from metarl.envs.compiled_step import friction_constants
-from metarl.loop.fused.loop import (SLOTINE_LI_CONTROLLERS, ControllerConstants, FusedLoop, LogColumn, chain_modules, fused_unsupported,
-                                   log_layout, plant_tables, with_true_positions)
-from metarl.loop.fused.slotine_li_kernel import SlotineLiConstants, SlotineLiState, slotine_li_steps, slotine_li_steps_serial
+from metarl.envs.compiled_step import PlantState, friction_constants
+from metarl.loop.fused.kernels import Chunk
+from metarl.loop.fused.loop import (
+    SLOTINE_LI_CONTROLLERS,
+    ControllerConstants,
+    FusedLoop,
+    LogColumn,
+    chain_modules,
+    fused_unsupported,
+    log_layout,
+    log_offsets,
+    plant_model,
+    plant_tables,
+    with_true_positions,
+)
+from metarl.loop.fused.slotine_li_kernel import (
+    SlotineLiConstants,
+    SlotineLiState,
+    slotine_li_steps,
+    slotine_li_steps_serial,
+)
 from metarl.loop.rollout import LOG_KEYS
 from metarl.modules.error import FilteredError
 from metarl.modules.rise import RISE
 from metarl.modules.slotine_li import SlotineLiFeedforward
-
 
 
 def slotine_li_layout(n: int, K: int) -> list[LogColumn]:
@@ -35,12 +51,13 @@ def slotine_li_layout(n: int, K: int) -> list[LogColumn]:
 
 
 def slotine_li_constants(law: SlotineLiFeedforward) -> SlotineLiConstants:
-    """The kernel's record of the torch module's constants."""
-    c = law.cfg
+    """The kernel's record of the torch module's constants and its plant's compiled regressors."""
+    c, model = law.cfg, law.plant
     arr = lambda t: np.ascontiguousarray(t.detach().numpy().astype(np.float64))  # noqa: E731
     return SlotineLiConstants(arr(law.pi_nominal), arr(law.scale), arr(law.delta_lo), arr(law.delta_hi), arr(law.ratio.expand(law.plant.n_dof)),
                               friction_constants(law.plant.friction_cfg), float(c.gamma), float(c.prediction_weight), float(c.filter_bandwidth),
-                              float(law.dt), bool(law.composite), c.regressor_at == "state")
+                              float(law.dt), bool(law.composite), c.regressor_at == "state", model.compiled_regressor,
+                              model.compiled_momentum_regressor, model.compiled_remainder_regressor)
 
 
 class FusedSlotineLiLoop(FusedLoop):
@@ -60,7 +77,6 @@ class FusedSlotineLiLoop(FusedLoop):
         env = self.env
         env.reset()
         B, n = env.batch_size[0], env.plant.n_dof
-        model = env.plant
         plant = plant_tables(env)
         ctl = ControllerConstants(self.error, self.rise, None, None, None, None, B, float(env.reference.omega))
         sl = slotine_li_constants(self.law)
@@ -71,10 +87,11 @@ class FusedSlotineLiLoop(FusedLoop):
         q, qd = env.backend.q.numpy().copy(), env.backend.qd.numpy().copy()
         status = np.zeros((B, 2), dtype=np.int64)
         layout, io = with_true_positions(slotine_li_layout(n, K), env)
-        cfuncs = (model.compiled_regressor, model.compiled_momentum_regressor, model.compiled_remainder_regressor)
+        gains, x, model = ctl.gains._replace(log=log_offsets(layout)), PlantState(q, qd), plant_model(env)
+        no_table = np.zeros((B, 0, n))
         steps = slotine_li_steps if B > 1 else slotine_li_steps_serial  # one plant: no parallel region to launch
 
         def kernel(k0, k1, io, buf):
-            steps(k0, k1, k0, plant, model.compiled_accel, ctl.gains, sl, q, qd, state, io, *cfuncs, buf, status)
+            steps(Chunk(k0, k1, k0, no_table, buf, status), plant, model, gains, sl, x, state, io)
 
         return self._run_whole_chunks(kernel, layout, io, q, qd, status, log_keys, desc, progress, partial_log_path, log_every, on_chunk, chunk)

@@ -36,9 +36,16 @@ from metarl.loop.fused.engine import choose_engine
 from metarl.loop.fused.generator import CompiledCGAN
 from metarl.loop.fused.kernels import SharedReference, control_step
 from metarl.loop.fused.latent_loop import ADAPT_COLUMNS, BLOCK_STATE, FusedLatentLoop
-from metarl.loop.fused.loop import (FIXED_Z_KEYS, ControllerConstants, LogColumn, label_for, log_columns, log_layout,
-                                   refresh)
-from metarl.loop.rollout import ChunkedLog, LOG_KEYS, closed_loop_run, run_closed_loop
+from metarl.loop.fused.loop import (
+    FIXED_Z_KEYS,
+    ControllerConstants,
+    LogColumn,
+    label_for,
+    log_columns,
+    log_layout,
+    refresh,
+)
+from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run, run_closed_loop
 from metarl.loop.spine import make_spine_loop
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy, CGANPolicy
 from metarl.modules.cmc import CMC_TORQUE, STEPS, ComputedMuscleControl, solve_batch
