@@ -32,7 +32,7 @@ def main(cfg) -> None:
     cfg: ManipulatorRecipe = recipe_config(cfg)
     unit = dataclasses.replace(cfg.metrics, q=[1.0], r1=[1.0], r2=[1.0])
     env_cfg = simulation_env_config("sim1", single_env_config(cfg.env), cfg.env.events.load_time, cfg.env.events.load_frac)
-    _, values = run_controller("baseline", env_cfg, cfg.gains, unit, cfg.run.progress)
+    _, values = run_controller("baseline", env_cfg, cfg.gains, unit, progress=cfg.run.progress)
     target = PAPER_TABLE_4["sim1"]["baseline"]
     weights = {w: target[m] / float(values[m][0]) for w, m in (("q", "IAE"), ("r1", "CE"), ("r2", "IAR"))}
     raw = {m: float(values[m][0]) for m in ("IAE", "CE", "IAR")}

@@ -3,7 +3,7 @@
 Step 1, the sweep (a Hydra multirun through the joblib launcher; each job trains and caches its CGAN, then runs the
 population; on a Ray cluster add ``hydra/launcher=ray_cluster hydra.launcher.ray.init.address=<head>:6379``):
 
-    python recipes/manipulator.py -m cgan_model.latent_dim=2,3,4,6,8 population.n_plants=50 hydra.launcher.n_jobs=1 \\
+    python recipes/manipulator.py -m cgan.model.latent_dim=2,3,4,6,8 population.n_plants=50 hydra.launcher.n_jobs=1 \\
         'controllers=[oracle_nod,cgan_z0,cgan_ideal,indirect,direct]' 'population.controllers=[oracle_nod,cgan_z0,cgan_ideal,indirect,direct]'
 
 Step 2, this recipe on the sweep's folder:
@@ -50,7 +50,7 @@ class LatentSizeRecipe:
     defaults: list = field(default_factory=recipe_defaults)
     """Hydra's defaults list (the joblib launcher)"""
     sweep: str = ""
-    """the multirun folder of the manipulator recipe swept over cgan_model.latent_dim"""
+    """the multirun folder of the manipulator recipe swept over cgan.model.latent_dim"""
     held_out: int = 300
     """held-out plants per reference kind for the best-z fit"""
     pca_fit: int = 3000
@@ -66,7 +66,7 @@ def job_rows(run_dir: Path, held_out: int, pca_fit: int, references: int) -> tup
     """(l_z, {row: {median, lo, hi, n}}) of one finished job of the sweep."""
     metrics = json.loads((run_dir / "metrics.json").read_text())
     cfg = metrics["config"]
-    lz = int(cfg["cgan_model"]["latent_dim"])
+    lz = int(cfg["cgan"]["model"]["latent_dim"])
     population = metrics.get("population") or {}
     held = population.get("median_held") or {}
     if not held:

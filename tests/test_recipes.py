@@ -335,7 +335,7 @@ def test_latent_size_recipe_collects_an_lz_sweep(tmp_path):
     assert set(study) == {"1", "2"}
     for job in (tmp_path / "sweep").glob("*/metrics.json"):
         metrics = json.loads(job.read_text())
-        lz = str(metrics["config"]["cgan.model"]["latent_dim"])
+        lz = str(metrics["config"]["cgan"]["model"]["latent_dim"])
         held = metrics["population"]["median_held"]
         assert study[lz]["sim1/direct/eta"] == held["sim1/direct"]["eta"]  # the job's own medians over the plants the oracle holds
         assert study[lz]["held"]["median"] == metrics["population"]["held"]["sim1"][0]

@@ -47,13 +47,13 @@ def test_actuator_delays_then_saturates():
 
 @pytest.mark.parametrize("bad", [dict(noise_std=-1.0), dict(quantum=math.nan), dict(velocity="kalman"), dict(cutoff=0.0)])
 def test_bad_sensor_settings_are_refused(bad):
-    with pytest.raises(ValueError, match="sensor\\."):
+    with pytest.raises(ValueError, match=f"^{next(iter(bad))} must"):  # the field (recipe_config adds its path: tests/test_recipes.py)
         SensorConfig(**bad)
 
 
 @pytest.mark.parametrize("bad", [dict(torque_limit=[1.0, -1.0]), dict(torque_limit=[math.inf, 1.0]), dict(delay_steps=-1), dict(delay_steps=1.5)])
 def test_bad_actuator_settings_are_refused(bad):
-    with pytest.raises(ValueError, match="actuator\\."):
+    with pytest.raises(ValueError, match=f"^{next(iter(bad))} must"):
         ActuatorConfig(**bad)
 
 

@@ -22,8 +22,8 @@ METRIC = "metrics/summary/sim1/direct_paper/J_p"
 
 
 def tiny(checkpoint) -> list[str]:
-    return ["controllers=[direct_paper]", "simulations=[sim1]", "population.n_plants=0", "env.t_final=1.5", "load_time=0.75", "progress=false",
-            "workers=1", "logger.every=50", f"gains.cgan_checkpoint={checkpoint}"]
+    return ["controllers=[direct_paper]", "simulations=[sim1]", "population.n_plants=0", "env.t_final=1.5", "env.events.load_time=0.75", "run.progress=false",
+            "run.workers=1", "logger.every=50", f"gains.cgan_checkpoint={checkpoint}"]
 
 
 def recipe(*overrides, cwd, env=None):

@@ -281,11 +281,11 @@ def _indirect_steps_serial(chunk, plant, model, ctl, ekf, adaptor, net, gen, x, 
 
 @njit(cache=True)
 def indirect_steps(chunk, plant, model, ctl, law, x, st, io):
-    """The steps of ``chunk`` (a Chunk) of every plant (its tables ``plant``, a PlantTables, and its dynamics ``model``, a
-    StepModel) under the indirect controller (RISE's gains, the reference's harmonics, the generator's label and refresh interval and the
-    log's columns in ``ctl``, a ControlGains; the EKF, the adaptor and the generator in ``law``, an
-    :class:`IndirectLaw`), in place on the plants' state ``x`` (a PlantState) and the controller's ``st`` (an
-    :class:`IndirectState`), the sensor and the actuator between them (``io``, an Instruments); row k - log_start of
+    """The steps of ``chunk`` (a Chunk) of every plant (its tables ``plant``, a PlantTables, and its dynamics ``model``,
+    a StepModel) under the indirect controller (RISE's gains, the reference's harmonics, the generator's label and
+    refresh interval and the log's columns in ``ctl``, a ControlGains; the EKF, the adaptor and the generator in
+    ``law``, an :class:`IndirectLaw`), in place on the plants' state ``x`` (a PlantState) and the controller's ``st``
+    (an :class:`IndirectState`), the sensor and the actuator between them (``io``, an Instruments); row k - log_start of
     ``chunk.log`` (B, L, W) gets step k's entry. The held generator output is refreshed at every multiple of
     ``ctl.refresh_every`` with the compiled generator ``law.gen`` on [z_k, ``ctl.label``] (per plant, so a plant's
     numbers do not depend on its batch; at the study's 50 plants as fast as torch's GEMMs between kernel calls, and no

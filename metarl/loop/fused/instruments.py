@@ -108,7 +108,7 @@ def actuate(io, p, k, act, applied):
 def sense(io, p, i, x):
     """Sensor.measure of plant p's state ``x`` (a PlantState) after a period (its noise draw ``i`` of the call):
     q_m = Delta round((q + sigma n) / Delta), v = a v + (1 - a) (q_m - q_m,prev) / dt (or the true velocity)."""
-    q, qd = x.q, x.qd  # before the branch: a record's copy that lives past it costs a reference count per array and step
+    q, qd = x.q, x.qd  # before the branch: a record's copy living past it costs a reference count per array and step
     if not io.sensing:
         return
     n = q.shape[0]

@@ -681,7 +681,8 @@ def advance_plant(k, plant, at, act, finite, status):
     # the records' parts taken at the top (see direct_paper_control)
     q, qd, pre, post, model, d, tau = at.x.q, at.x.qd, at.pre, at.post, at.model, at.d, at.tau
     qdd, p = at.qdd, at.p
-    dist, substeps, load_step, max_pos, max_vel = plant.dist, plant.substeps, plant.load_step, plant.max_pos, plant.max_vel
+    dist, substeps, load_step = plant.dist, plant.substeps, plant.load_step
+    max_pos, max_vel = plant.max_pos, plant.max_vel
     pp = post if load_step >= 0 and k >= load_step else pre
     n = q.shape[0]
     for s in range(substeps):
@@ -711,7 +712,8 @@ def direct_paper_control(k, r, dt, seen, ref, phi, ctl, at):
     q, qd, xd, xd_dot, xd_ddot = seen.q, seen.qd, ref.xd, ref.xd_dot, ref.xd_ddot
     l0, l1, eq414, bound, has_ff = ctl.l0, ctl.l1, ctl.eq414, ctl.bound, ctl.has_ff
     kp, ki, kb0, zero_u0, beta_rate, adaptive = ctl.kp, ctl.ki, ctl.kb, ctl.zero_u0, ctl.beta_rate, ctl.adaptive
-    gamma_t, q_w, r_w, gamma, eta_v, gamma_u, eta_w = ctl.gamma_t, ctl.q_w, ctl.r_w, ctl.gamma, ctl.eta_v, ctl.cols, ctl.eta_w
+    gamma_t, q_w, r_w, gamma, eta_v = ctl.gamma_t, ctl.q_w, ctl.r_w, ctl.gamma, ctl.eta_v
+    gamma_u, eta_w = ctl.cols, ctl.eta_w
     p_size, rec_every, mon_every, residual = ctl.p_size, ctl.rec_every, ctl.mon_every, ctl.residual
     nn_features, table_ff = ctl.nn_features, ctl.table_ff
     z, a = work.z, work.a
@@ -728,15 +730,16 @@ def direct_paper_control(k, r, dt, seen, ref, phi, ctl, at):
     kb = dt * st.beta[0] if beta_rate > 0 else kb0
     with_ff = has_ff or ext_ff
     finite = rise_plant(k, kp, ki, kb, zero_u0, with_ff, RiseAt(e, ff, u_reg, act, st.nu, st.u0))
-    log_tracking(k, r, dt, PlantState(q, qd), ReferencePoint(xd, xd_dot, xd_ddot), RiseAt(e, ff, u_reg, act, st.nu, st.u0),
-                 log, cols)
+    # the records for the helpers made where they are called (a copy dying in its block costs no reference count)
+    log_tracking(k, r, dt, PlantState(q, qd), ReferencePoint(xd, xd_dot, xd_ddot),
+                 RiseAt(e, ff, u_reg, act, st.nu, st.u0), log, cols)
     if not adaptive:  # RISE alone (z 0) or a fixed z (the cgan_* controllers)
         for j in range(lz):
             log[r, cols.z + j] = z[j] if has_ff else 0.0
         log[r, cols.value], log[r, cols.reward], log[r, cols.delta], log[r, cols.lambda_min] = 0.0, 0.0, 0.0, 0.0
         return finite
-    reward = critic_features_plant(PlantState(q, qd), ReferencePoint(xd, xd_dot, xd_ddot), act, gamma_t, q_w, r_w, work.X,
-                                   a)  # eq4.81, eq3.19
+    reward = critic_features_plant(PlantState(q, qd), ReferencePoint(xd, xd_dot, xd_ddot), act, gamma_t, q_w, r_w,
+                                   work.X, a)  # eq4.81, eq3.19
     value, delta = critic_td_plant(a, init, reward, dt, gamma, eta_v, st, work.next_v)  # eq3.20, eq4.10
     for j in range(lz):
         log[r, cols.z + j] = z[j]
@@ -891,14 +894,14 @@ def direct_paper_steps(chunk, plant, model, ctl, gen, x, st, io):
     """The steps of ``chunk`` (a :class:`Chunk`) of every plant (its tables ``plant``, a :class:`PlantTables`, and its
     compiled dynamics, step and friction ``model``, a StepModel: a record of its own, as numba types a record holding a
     cfunc in Python at every call) under the direct controller (``ctl``, a :class:`ControlGains`: ``has_ff``,
-    ``adaptive``) or RISE alone (neither), in place on the plants' state ``x`` (a PlantState) and the controller's ``st``
-    (a :class:`DirectPaperState`), the sensor and the actuator between them (``io``, a
-    metarl.loop.fused.instruments.Instruments, its state in place too); row k - log_start of ``chunk.log`` (B, L, W) gets
-    step k's entry. With ``ctl.refresh_every`` > 0 the held generator output is refreshed here at every multiple of it
-    (the generator ``gen``, a PackedGenerator, on [z_k, ``ctl.label``]); with 0 it is the caller's (k0 .. k1 - 1 then lie
-    between two refreshes). A plant whose state leaves the box (or turns non-finite) stops with ``chunk.status[p]`` = (its
-    step, 1 if the action was not finite else 2); 0 in ``status[p, 1]`` = running. The plants are split over the cores
-    (:func:`direct_paper_steps_serial`: one core)."""
+    ``adaptive``) or RISE alone (neither), in place on the plants' state ``x`` (a PlantState) and the controller's
+    ``st`` (a :class:`DirectPaperState`), the sensor and the actuator between them (``io``, a
+    metarl.loop.fused.instruments.Instruments, its state in place too); row k - log_start of ``chunk.log`` (B, L, W)
+    gets step k's entry. With ``ctl.refresh_every`` > 0 the held generator output is refreshed here at every multiple of
+    it (the generator ``gen``, a PackedGenerator, on [z_k, ``ctl.label``]); with 0 it is the caller's (k0 .. k1 - 1 then
+    lie between two refreshes). A plant whose state leaves the box (or turns non-finite) stops with ``chunk.status[p]``
+    = (its step, 1 if the action was not finite else 2); 0 in ``status[p, 1]`` = running. The plants are split over the
+    cores (:func:`direct_paper_steps_serial`: one core)."""
     phis = step_phis(chunk.k0, chunk.k1, plant.dt, ctl.omega, ctl.n_u, st.c_hold.shape[2])
     for p in prange(x.q.shape[0]):
         _plant_steps(p, chunk, phis, plant, model, ctl, gen, x, st, io)
@@ -906,8 +909,8 @@ def direct_paper_steps(chunk, plant, model, ctl, gen, x, st, io):
 
 @njit(cache=True)
 def direct_paper_steps_serial(chunk, plant, model, ctl, gen, x, st, io):
-    """:func:`direct_paper_steps` on one core, for one plant: a parallel region's launch with a cfunc argument costs more
-    than the steps."""
+    """:func:`direct_paper_steps` on one core, for one plant: a parallel region's launch with a cfunc argument costs
+    more than the steps."""
     phis = step_phis(chunk.k0, chunk.k1, plant.dt, ctl.omega, ctl.n_u, st.c_hold.shape[2])
     for p in range(x.q.shape[0]):
         _plant_steps(p, chunk, phis, plant, model, ctl, gen, x, st, io)

@@ -205,8 +205,8 @@ def plant_tables(env: TrackingEnv) -> PlantTables:
     pre = env.plant.kernel_params(env.params)
     post = env.plant.kernel_params(env.events.loaded(env.params)) if tables.load_step >= 0 else pre
     c = env.cfg
-    return PlantTables(float(env.dt), int(c.substeps), tables.ref, tables.coeffs, tables.phi, tables.dist, int(tables.load_step), pre,
-                       post, float(c.max_position), float(c.max_velocity))
+    return PlantTables(float(env.dt), int(c.substeps), tables.ref, tables.coeffs, tables.phi, tables.dist,
+                       int(tables.load_step), pre, post, float(c.max_position), float(c.max_velocity))
 
 
 def plant_model(env: TrackingEnv) -> StepModel:
@@ -296,7 +296,7 @@ class FusedLoop:
         env does) and write NaN into its log rows after the failing step (a stopped plant's rows are not written), their
         time column kept: the metrics' windows (rms_<t0>_<t1>) count the held plant's samples, as the env's log has them."""
         env, cols = self.env, column_slices(layout)
-        u, t = cols[keys.ACTION], cols[keys.TIME].start
+        u, time_col = cols[keys.ACTION], cols[keys.TIME].start
         for p in np.flatnonzero(status[:, 1]):
             kd = int(status[p, 0])
             if p not in env.divergence:
@@ -307,7 +307,7 @@ class FusedLoop:
                 env.diverged_at[p] = t
             a, b = max(kd + 1, k), k1
             buf[p, a - start : b - start] = np.nan
-            buf[p, a - start : b - start, t] = np.arange(a, b) * env.dt  # the time column, as the kernel writes it
+            buf[p, a - start : b - start, time_col] = np.arange(a, b) * env.dt  # the time column, as the kernel writes it
 
     def _diverged(self, status, buf, start, layout, record, q, qd) -> None:
         """Keep the log up to the first failing step (its entry holds the control that diverged) and

@@ -5,9 +5,9 @@
 ``error -> SlotineLiFeedforward -> RISE [-> ControlMemory]`` (metarl.modules.slotine_li, metarl.modules.rise), with the plant's compiled
 regressors (its ``compiled_regressor``, ``compiled_momentum_regressor``, ``compiled_remainder_regressor`` cfuncs) and RISE
 (eq17) of :mod:`metarl.loop.fused.kernels`. The arguments are named records: :class:`SlotineLiConstants` (the
-regressors' cfuncs with them) and :class:`SlotineLiState`, with the call's :class:`~metarl.loop.fused.kernels.Chunk`, the
-plant's :class:`~metarl.loop.fused.kernels.PlantTables`, :class:`~metarl.envs.compiled_step.StepModel` and PlantState,
-and the controller's :class:`~metarl.loop.fused.kernels.ControlGains` (RISE's part, the log's columns).
+regressors' cfuncs with them) and :class:`SlotineLiState`, with the call's :class:`~metarl.loop.fused.kernels.Chunk`,
+the plant's :class:`~metarl.loop.fused.kernels.PlantTables`, :class:`~metarl.envs.compiled_step.StepModel` and
+PlantState, and the controller's :class:`~metarl.loop.fused.kernels.ControlGains` (RISE's part, the log's columns).
 """
 
 from __future__ import annotations
@@ -213,12 +213,12 @@ def _slotine_li_plant_steps(p, chunk, plant, model, ctl, sl, x, st, io):
 
 @njit(cache=True, parallel=True)
 def slotine_li_steps(chunk, plant, model, ctl, sl, x, st, io):
-    """The steps of ``chunk`` (a Chunk) of every plant (its tables ``plant``, a PlantTables, and its dynamics ``model``, a
-    StepModel) under the Slotine-Li controller (RISE's gains and the log's columns in ``ctl``, a ControlGains; the law's ``sl``, a
-    :class:`SlotineLiConstants`), in place on the plants' state ``x`` (a PlantState) and the controller's ``st`` (a
-    :class:`SlotineLiState`), the sensor and the actuator between them (``io``, an Instruments); row k - log_start of
-    ``chunk.log`` (B, L, W) gets step k's entry. A plant that leaves the box stops with ``chunk.status[p]`` = (its step, 1
-    if the action was not finite else 2). The plants are split over the cores."""
+    """The steps of ``chunk`` (a Chunk) of every plant (its tables ``plant``, a PlantTables, and its dynamics ``model``,
+    a StepModel) under the Slotine-Li controller (RISE's gains and the log's columns in ``ctl``, a ControlGains; the
+    law's ``sl``, a :class:`SlotineLiConstants`), in place on the plants' state ``x`` (a PlantState) and the
+    controller's ``st`` (a :class:`SlotineLiState`), the sensor and the actuator between them (``io``, an Instruments);
+    row k - log_start of ``chunk.log`` (B, L, W) gets step k's entry. A plant that leaves the box stops with
+    ``chunk.status[p]`` = (its step, 1 if the action was not finite else 2). The plants are split over the cores."""
     for p in prange(x.q.shape[0]):
         _slotine_li_plant_steps(p, chunk, plant, model, ctl, sl, x, st, io)
 
