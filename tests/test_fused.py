@@ -13,7 +13,7 @@ from metarl.envs.friction import FrictionConfig
 from metarl.loop.controllers import GainsConfig, make_closed_loop
 from metarl.loop.fused import FusedDirectPaperLoop, resolve_engine
 from metarl.loop.rollout import run_closed_loop
-from metarl.modules.meta_rl import DirectPaperConfig
+from metarl.modules.meta_rl import CriticUpdate, DirectPaperConfig
 
 
 def gains(path, **direct):
@@ -224,6 +224,28 @@ def test_fused_metrics_match_the_chain_through_run_controller(checkpoint):
         torch.testing.assert_close(fused[m], chain[m], rtol=1e-6, atol=1e-9)  # the generator's two forms: float32 rounding
 
 
+@pytest.mark.parametrize("batch", [1, 2])
+def test_fused_replay_history_equals_the_module_chains(checkpoint, batch):
+    """What direct_paper's replay was offered and held (ReplayHistory), kept by the module chain's buffer and read from
+    the fused kernel's slots: the FIFO turns several times (p = 4 points of every 5th step over 400 steps), the
+    monitor every 3rd point, a payload step on the way."""
+    from metarl.data.replay import ReplayHistory
+
+    cfg, g = env_config(batch=batch, events=EventsConfig(load_time=0.2)), gains(checkpoint, replay_size=4)
+    chain_loop, policy = torch_chain("direct_paper", TrackingEnv(cfg), g)
+    critic = next(m for m in policy.modules() if isinstance(m, CriticUpdate))
+    critic.replay.history = ReplayHistory()
+    run_closed_loop(chain_loop, policy, progress=False, chunk=64)
+    fused = ReplayHistory()
+    FusedDirectPaperLoop(TrackingEnv(cfg), g).run(progress=False, chunk=64, replay_history=fused)
+    a, b = critic.replay.history.as_dict(), fused.as_dict()
+    assert set(a) == set(b) and a["offered/t"].shape == (80, batch) and a["monitor/held_t"].shape == (27, 4, batch)
+    assert bool(torch.isnan(a["monitor/held_t"][0, 1:]).all()) and float(a["monitor/count"][-1, 0]) == 4  # filling, then full
+    for key in a:
+        atol = 1e-12 if key == "monitor/lambda_min" else 1e-9  # as assert_logs_equal
+        torch.testing.assert_close(b[key], a[key], rtol=1e-9, atol=atol, equal_nan=True, msg=lambda m: f"{key}: {m}")
+
+
 def test_fused_divergence_names_the_same_time_and_keeps_the_log(checkpoint, tmp_path):
     cfg, g = env_config(steps=2000, max_velocity=4.0), gains(checkpoint)
     errors = []
@@ -253,7 +275,6 @@ def test_engine_choice_and_unsupported_loops(checkpoint, caplog):
     assert "engine auto -> modules (it needs the analytic model" in caplog.text  # the choice and its reason in the run's log
     assert resolve_engine("auto", "baseline", torch_env, g) == "fused"
     assert resolve_engine("auto", "direct", torch_env, g) == "fused"  # the windowed latent law: its blocks fused (FusedLatentLoop)
-    assert resolve_engine("auto", "direct_paper", torch_env, g, replay_history=True) == "modules"
     many = TrackingEnv(dataclasses.replace(env_config(), batch_size=130))
     assert resolve_engine("auto", "direct", many, g) == "fused" and resolve_engine("auto", "direct_paper", many, g) == "fused"
     assert resolve_engine("modules", "direct_paper", torch_env, g) == "modules"

@@ -88,7 +88,7 @@ def check_paper_runs(cfg, explicit: frozenset[str] = frozenset()) -> dict:
     cfg.logger.check_rate(run.log_every)
     events = cfg.env.events  # sim1's payload step: env.events.load_time and load_frac
     env_cfgs = {sim: simulation_env_config(sim, single_env_config(cfg.env), events.load_time, events.load_frac) for sim in cfg.simulations}
-    runs = [(TrackingEnv(job["env_cfg"]), job["names"], job["engine"], job["replay_history"]) for job in simulation_jobs(cfg, env_cfgs)]  # env errors before any training
+    runs = [(TrackingEnv(job["env_cfg"]), job["names"], job["engine"]) for job in simulation_jobs(cfg, env_cfgs)]  # env errors before any training
     for kind in AGENT_KINDS:  # the agents trained (or found in the cache) before any closed loop
         if any(kind in names for _, names, *_ in runs) and getattr(cfg.gains, f"{kind}_checkpoint") is None:
             agent_env = dataclasses.replace(cfg.agents.env, params=dict(cfg.env.params), friction=cfg.env.friction, trajectories=cfg.cgan.data.trajectories)
@@ -110,9 +110,9 @@ def check_paper_runs(cfg, explicit: frozenset[str] = frozenset()) -> dict:
         for name in names:
             if needs_cgan(name):
                 make_policy(name, env, cfg.gains, run.progress)
-    for env, names, engine, history in runs:
+    for env, names, engine in runs:
         for name in names:
-            resolve_engine(engine, name, env, cfg.gains, history)
+            resolve_engine(engine, name, env, cfg.gains)
     return env_cfgs
 
 

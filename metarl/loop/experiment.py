@@ -74,25 +74,32 @@ def run_controller(name: str, env_cfg: TrackingEnvConfig, gains: GainsConfig, me
     opts = LoopOptions(**options)
     progress, out_dir, log_every, replay_history, history_plants = opts.progress, opts.out_dir, opts.log_every, opts.replay_history, opts.history_plants
     env = TrackingEnv(env_cfg)
-    engine = resolve_engine(opts.engine, name, env, gains, replay_history and out_dir is not None, fault_detector)
+    engine = resolve_engine(opts.engine, name, env, gains, fault_detector)
     label = f"{opts.tag}_{name}" if opts.tag else name
     partial = None if out_dir is None else out_dir / f"partial_log_{label}.pt"
     acc = PerformanceAccumulator(metrics, env.dt, env_cfg.events.load_time)
     log_keys = (*LOG_KEYS, *CONTROLLERS[name].log_keys)  # a registered controller may log keys of its own
+    keep_history = replay_history and out_dir is not None
     if engine == "fused":
-        trajectory = fused_loop(env, gains, name).run(log_keys=log_keys, progress=progress, desc=f"{label} (fused)", partial_log_path=partial,
-                                                            log_every=log_every, on_chunk=acc.update)
-        return trajectory, mark_diverged(with_bound_hits(acc.result(), trajectory, label), env, label)
-    closed_loop, policy = make_closed_loop(name, env, gains, fault_detector, progress)
-    critics = [m for m in policy.modules() if isinstance(m, CriticUpdate) and m.replay.buffer is not None] if replay_history and out_dir is not None else []
-    for critic in critics:
-        critic.replay.history = ReplayHistory()
-    trajectory = run_closed_loop(closed_loop, policy, log_keys=log_keys, progress=progress, desc=label, partial_log_path=partial, log_every=log_every,
-                                 on_chunk=acc.update)
+        loop = fused_loop(env, gains, name)
+        critic = getattr(loop, "critic", None) if keep_history else None  # direct_paper's (FusedDirectPaperLoop)
+        critics = [critic] if critic is not None and critic.replay.buffer is not None else []
+        extra = {"replay_history": ReplayHistory()} if critics else {}
+        trajectory = loop.run(log_keys=log_keys, progress=progress, desc=f"{label} (fused)", partial_log_path=partial, log_every=log_every,
+                              on_chunk=acc.update, **extra)
+        histories = [extra["replay_history"]] if critics else []
+    else:
+        closed_loop, policy = make_closed_loop(name, env, gains, fault_detector, progress)
+        critics = [m for m in policy.modules() if isinstance(m, CriticUpdate) and m.replay.buffer is not None] if keep_history else []
+        for critic in critics:
+            critic.replay.history = ReplayHistory()
+        trajectory = run_closed_loop(closed_loop, policy, log_keys=log_keys, progress=progress, desc=label, partial_log_path=partial,
+                                     log_every=log_every, on_chunk=acc.update)
+        histories = [critic.replay.history for critic in critics]
     values = with_bound_hits(acc.result(), trajectory, label)
-    for critic in critics:
+    for critic, history in zip(critics, histories):
         replay = critic.replay
-        held = replay.history.as_dict(slice(None) if history_plants is None else history_plants)
+        held = history.as_dict(slice(None) if history_plants is None else history_plants)
         atomic_save({**held, "p": torch.tensor(replay.size), "gamma": torch.tensor(replay.gamma, dtype=torch.float64),
                      "dt": torch.tensor(env.dt, dtype=torch.float64), "record_every": torch.tensor(critic.cfg.record_every)}, out_dir / f"replay_{label}.pt")
     return trajectory, mark_diverged(values, env, label)

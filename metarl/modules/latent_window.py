@@ -264,14 +264,16 @@ class WindowedLatentUpdate(nn.Module):
         ends = (step % self.block) == 0  # (B, 1)
         if not ends.any():
             return LatentUpdateOutput(z_hat, dither, acc, acc_cost, lam, resid, info, updates, hits)
-        return LatentUpdateOutput(*self.close_block(torch.from_numpy(ends), t, x_coeffs, omega, z_hat, dither, acc,
-                                                    acc_cost, lam, resid, info, updates, hits))
+        carried = LatentUpdateOutput(z_hat, dither, acc, acc_cost, lam, resid, info, updates, hits)
+        return self.close_block(torch.from_numpy(ends), t, x_coeffs, omega, carried)
 
-    def close_block(self, end, t, x_coeffs, omega, z_hat, dither, acc, acc_cost, lam, resid, info, updates, hits):
+    def close_block(self, end, t, x_coeffs, omega, carried: LatentUpdateOutput) -> LatentUpdateOutput:
         """At the last step t (B, 1) of a block (the plants ``end`` (B, 1) whose block ends): the block, its projections
-        ``acc`` and cost, recorded in the replay and the due plants' z stepped (see the module docstring); returns the
-        carried state as :meth:`forward` does. The fused loop (metarl.loop.fused.latent_loop) calls it with the block's sums."""
+        ``carried.next_acc`` and cost, recorded in the replay and the due plants' z stepped (see the module docstring);
+        returns the ``carried`` state after it, as :meth:`forward` does. The fused loops (metarl.loop.fused.latent_loop,
+        .spine) call it with the block's sums."""
         cfg, dt = self.cfg, self.dt
+        z_hat, dither, acc, acc_cost, lam, resid, info, updates, hits = carried
         phi = tfs_kernel(t + self.block_offsets, omega, self.n_u)  # (B, block, K): the kernel over the block's times
         P_x, P_u, P_ff = acc.split(self.n, dim=-2)
         block = {"P_x": P_x, "P_u": P_u, "P_ff": P_ff, "G": phi.mT @ phi * dt, "t": t + dt - self.block * dt, "valid": end}
@@ -296,7 +298,7 @@ class WindowedLatentUpdate(nn.Module):
         if cfg.law == "advantage":
             eps = cfg.dither * torch.randn(dither.shape, generator=self.rng, dtype=torch.float64)
             dither = torch.where(end, eps, dither)
-        return z_hat, dither, acc, acc_cost, lam, resid, info, updates, hits
+        return LatentUpdateOutput(z_hat, dither, acc, acc_cost, lam, resid, info, updates, hits)
 
     def bounded(self, z, step) -> tuple[torch.Tensor, torch.Tensor]:
         """z + step with the step cut to the trust region |step| <= trust and z projected onto the box |z_j| <= z_bound;

@@ -254,11 +254,11 @@ class CriticUpdate(nn.Module):
                                c.record_every, c.monitor_every, c.replay_gradient == "residual", self.lc)
 
     def forward(self, t, x, x_dot, x_d, x_d_dot, u, is_init, v, a_prev, b, M, lam, count) -> CriticOutput:
-        value, reward, delta, a, next_v = self.step(x, x_dot, x_d, x_d_dot, u, is_init, v, a_prev, b, M)
-        b, M, lam, count = self.record(t, a, reward, is_init, a_prev, b, M, lam, count)
+        value, reward, delta, a, next_v = self._step(x, x_dot, x_d, x_d_dot, u, is_init, v, a_prev, b, M)
+        b, M, lam, count = self._record(t, a, reward, is_init, a_prev, b, M, lam, count)
         return CriticOutput(value, reward, delta, a, next_v, a, b, M, lam, count)
 
-    def step(self, x, x_dot, x_d, x_d_dot, u, is_init, v, a_prev, b, M):
+    def _step(self, x, x_dot, x_d, x_d_dot, u, is_init, v, a_prev, b, M):
         """Features, reward, TD error, V-hat and the step of v: (value, reward, delta, a, next_v)."""
         cfg = self.cfg
         a = self.critic.features(x, x_dot, x_d, x_d_dot, u)  # eq4.81
@@ -271,7 +271,7 @@ class CriticUpdate(nn.Module):
         next_v = v + self.dt * cfg.eta_v * (a_used * delta + replay_term)  # eq4.10, credited to a(t - dt)
         return value, reward, delta, a, next_v
 
-    def record(self, t, a, reward, is_init, a_prev, b, M, lam, count):
+    def _record(self, t, a, reward, is_init, a_prev, b, M, lam, count):
         """The concurrent-learning replay's bookkeeping: emptied or invalidated at a reset, a point
         recorded every ``record_every`` periods, and its sums (b, M, lambda_min, count) refreshed."""
         cfg, dt = self.cfg, self.dt

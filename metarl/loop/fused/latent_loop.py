@@ -44,7 +44,14 @@ from metarl.loop.fused.loop import (
 from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy
 from metarl.modules.error import FilteredError
-from metarl.modules.latent_window import ACC, ACC_COST, LatentSource, WindowedLatentUpdate, latent_state
+from metarl.modules.latent_window import (
+    ACC,
+    ACC_COST,
+    LatentSource,
+    LatentUpdateOutput,
+    WindowedLatentUpdate,
+    latent_state,
+)
 from metarl.modules.rise import RISE
 
 ADAPT_COLUMNS = (keys.ADAPT_LAMBDA_MIN, keys.ADAPT_RESIDUAL, keys.ADAPT_UPDATES, keys.ADAPT_BOUND_HITS)  # carried (B, 1) each, logged
@@ -114,7 +121,8 @@ class FusedLatentLoop(FusedLoop):
                     self._accumulate(buf[:, rows], layout, ref_omega, carried)
                     if k1 % block == 0:  # the block's last step was k1 - 1: its update, z for the steps from k1
                         t_end = torch.from_numpy(buf[:, k1 - 1 - start, :1].copy())
-                        z_hat, dither, *after = update.close_block(ends, t_end, ref_coeffs, ref_omega, z_hat, dither, *(carried[key] for key in BLOCK_STATE))
+                        before = LatentUpdateOutput(z_hat, dither, *(carried[key] for key in BLOCK_STATE))
+                        z_hat, dither, *after = update.close_block(ends, t_end, ref_coeffs, ref_omega, before)
                         carried.update(zip(BLOCK_STATE, after))
                         z_now[:] = (z_hat + dither).numpy()
                     bar.update(k1 - k)

@@ -14,7 +14,8 @@ gain and shape is checked as for the module chain) and their constants are what 
 uses; the log has the module chain's keys and layout and is tested equal to it.
 
 What it does not cover raises before any work: other controllers, the MuJoCo backend, plants
-without a compiled_accel, injected faults, the adaptive-beta RISE, and the replay history.
+without a compiled_accel, injected faults, the adaptive-beta RISE. direct_paper's replay history is read from the
+kernel's replay slots (metarl.loop.fused.replay_history).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ import torch
 from tensordict import TensorDict
 
 from metarl import keys
+from metarl.data.replay import ReplayHistory
 from metarl.data.steady_state import pad_harmonics
 from metarl.envs import SimulationDiverged, TrackingEnv
 from metarl.envs.compiled_step import PlantState, StepModel, friction_constants, step_model
@@ -46,6 +48,7 @@ from metarl.loop.fused.kernels import (
     direct_paper_steps_serial,
     latent_at,
 )
+from metarl.loop.fused.replay_history import add_recorded_points, history_chunk
 from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy, CGANPolicy
 from metarl.modules.error import FilteredError
@@ -345,8 +348,10 @@ class FusedDirectPaperLoop(FusedLoop):
         self.cgan = CompiledCGAN.of(self.policy.cgan) if self.adaptive else None
 
     def run(self, log_keys=LOG_KEYS, progress: bool = True, desc: str = "closed loop (fused)", partial_log_path: str | os.PathLike | None = None,
-            log_every: int = 1, on_chunk=None, chunk: int = 1000) -> TensorDict:
-        """The episode from a reset; the same contract as :func:`metarl.loop.rollout.run_closed_loop`."""
+            log_every: int = 1, on_chunk=None, chunk: int = 1000, replay_history: ReplayHistory | None = None) -> TensorDict:
+        """The episode from a reset; the same contract as :func:`metarl.loop.rollout.run_closed_loop`. A
+        ``replay_history`` gets what direct_paper's replay was offered and held, as the module chain's critic keeps it
+        (metarl.loop.fused.replay_history)."""
         env = self.env
         env.reset()
         B, n, T = env.batch_size[0], env.plant.n_dof, env.n_steps
@@ -383,6 +388,9 @@ class FusedDirectPaperLoop(FusedLoop):
         gains = ctl.gains._replace(refresh_every=R if in_kernel else 0, label=label, log=log_offsets(layout))
         x, model = PlantState(q, qd), plant_model(env)
         steps = direct_paper_steps if B > 1 else direct_paper_steps_serial  # one plant: no parallel region to launch
+        history = replay_history if self.adaptive and gains.p_size > 0 else None
+        if history is not None:
+            chunk, lam_col = history_chunk(chunk, gains), column_slices(layout)[keys.REPLAY_LAMBDA_MIN].start
         ff_table = np.zeros((B, 0, n))  # the oracle's feedforward, per chunk
         k = 0
         with closed_loop_run(B, T, desc, progress, partial_log_path, lambda: record) as bar:
@@ -398,6 +406,9 @@ class FusedDirectPaperLoop(FusedLoop):
                         ff_table = inverse_dynamics_table(self.oracle, env, plant, start, L)
                     steps(Chunk(k, k1, start, ff_table, buf, status), plant, model, gains, gen, x, state, io)
                     self._stopped(status, buf, start, k, k1, layout, record, q, qd)
+                    if history is not None:  # lambda_min after steps k .. k1 - 1: logged at the next step, the last in the state
+                        lam_after = np.concatenate([buf[:, k + 1 - start : k1 - start, lam_col], state.lam], 1)
+                        add_recorded_points(history, state, gains, k, k1, env.dt, status, lam_after)
                     bar.update(k1 - k)
                     k = k1
                 record.add_chunk(log_columns(buf, layout, wanted))
@@ -414,7 +425,7 @@ def log_columns(buf: np.ndarray, layout, wanted) -> dict:
     return out
 
 
-def fused_unsupported(name: str, env: TrackingEnv, cfg, replay_history: bool = False, fault_detector=None) -> list[str]:
+def fused_unsupported(name: str, env: TrackingEnv, cfg, fault_detector=None) -> list[str]:
     """Why ``engine='fused'`` cannot run controller ``name`` on ``env`` (empty: it can)."""
     problems = []
     if name not in FUSED_CONTROLLERS:
@@ -436,14 +447,12 @@ def fused_unsupported(name: str, env: TrackingEnv, cfg, replay_history: bool = F
         problems.append(f"it has no injected faults (got {env.cfg.fault.kind!r})")
     if cfg.rise.beta_rate > 0:
         problems.append("it needs a fixed RISE beta (got rise.beta_rate > 0)")
-    if replay_history and name == "direct_paper":
-        problems.append("it keeps no replay history")
     if fault_detector is not None:
         problems.append("it has no fault detector")
     return problems
 
 
-def resolve_engine(engine: str, name: str, env: TrackingEnv, cfg, replay_history: bool = False, fault_detector=None) -> str:
+def resolve_engine(engine: str, name: str, env: TrackingEnv, cfg, fault_detector=None) -> str:
     """"modules" or "fused" for controller ``name`` on ``env`` (:func:`metarl.loop.fused.engine.choose_engine`'s rule on
     :func:`fused_unsupported`)."""
-    return choose_engine(engine, fused_unsupported(name, env, cfg, replay_history, fault_detector), f"{name!r} on {env.plant.name!r}")
+    return choose_engine(engine, fused_unsupported(name, env, cfg, fault_detector), f"{name!r} on {env.plant.name!r}")
