@@ -317,6 +317,7 @@ def test_replay_history_of_plant_zero_in_a_batch_is_that_plants_own(checkpoint, 
     assert set(a) == set(b) and b["monitor/held_t"].shape[1:] == (int(b["p"]), 1)
     for key in a:  # the torch generator's float32 GEMMs round a batch of 3 unlike one row: float32 rounding, carried by the critic
         torch.testing.assert_close(b[key], a[key], rtol=1e-4, atol=1e-5, equal_nan=True)
+        assert b[key].untyped_storage().nbytes() == b[key].numel() * b[key].element_size(), key  # plant 0's, not the batch's storage
 
 
 def test_latent_size_recipe_collects_an_lz_sweep(tmp_path):

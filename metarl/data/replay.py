@@ -68,7 +68,8 @@ class ReplayHistory:
         self.count.append(count[:, 0].clone())
 
     def as_dict(self, plants: slice = slice(None)) -> dict:
-        """The history of the plants ``plants`` (all by default) as plain tensors, the plant axis kept."""
+        """The history of the plants ``plants`` (all by default) as plain tensors, the plant axis kept (copies: a view
+        would save the whole batch's storage)."""
         out = {}
         if self.offered:
             offered = torch.stack(self.offered, 0)  # (N, B, ...) entries
@@ -77,7 +78,7 @@ class ReplayHistory:
         if self.monitor_t:
             out.update({"monitor/t": torch.stack(self.monitor_t)[:, plants], "monitor/held_t": torch.stack(self.held_t)[..., plants],  # (N, p, B)
                         "monitor/lambda_min": torch.stack(self.lambda_min)[:, plants], "monitor/count": torch.stack(self.count)[:, plants]})
-        return out
+        return {key: value.clone() for key, value in out.items()}
 
 
 class ConcurrentLearningBuffer:
