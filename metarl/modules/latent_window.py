@@ -273,7 +273,8 @@ class WindowedLatentUpdate(nn.Module):
         returns the ``carried`` state after it, as :meth:`forward` does. The fused loops (metarl.loop.fused.latent_loop,
         .spine) call it with the block's sums."""
         cfg, dt = self.cfg, self.dt
-        z_hat, dither, acc, acc_cost, lam, resid, info, updates, hits = carried
+        z_hat, dither, acc, acc_cost = carried.next_z_hat, carried.next_dither, carried.next_acc, carried.next_acc_cost
+        lam, resid, info, updates, hits = carried.next_lam, carried.next_resid, carried.next_info, carried.next_updates, carried.next_hits
         phi = tfs_kernel(t + self.block_offsets, omega, self.n_u)  # (B, block, K): the kernel over the block's times
         P_x, P_u, P_ff = acc.split(self.n, dim=-2)
         block = {"P_x": P_x, "P_u": P_u, "P_ff": P_ff, "G": phi.mT @ phi * dt, "t": t + dt - self.block * dt, "valid": end}
