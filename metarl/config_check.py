@@ -10,6 +10,7 @@ recipes' ``check`` functions; ``tools/validation_audit.py`` measures what all of
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 
@@ -74,9 +75,36 @@ def _refusing_node(cfg, where: str = "") -> str:
     return ""
 
 
+@contextlib.contextmanager
+def settings_named(where: str, node):
+    """ValueErrors raised inside (e.g. by building an env from the config ``node`` at ``where``) named as the command
+    line spells the setting, as :func:`recipe_config` names a config's own refusals: "env.substeps must be >= 1"."""
+    try:
+        yield
+    except ValueError as err:
+        named = _named(where, str(err), node)
+        if named == str(err):
+            raise
+        raise ValueError(named) from err
+
+
 def _named(where: str, message: str, node) -> str:
+    """``message`` of the node at ``where`` (a DictConfig or a dataclass) with the setting's path: "<where>.<field> ..."
+    when it starts with one of the node's fields (or a field of one: "reference.offset, cos and sin: ..."), "<parent>.<name>.<field>
+    ..." when it starts with the node's own name and a field ("rise.lambda0 and ..." at gains.rise), else "<where>: ..."."""
+    if message.startswith(where):
+        return message
     first = message.split(" ", 1)[0].rstrip(":,")
-    fields = set(node.keys()) if isinstance(node, DictConfig) else set()
-    if first in fields:
+    if isinstance(node, DictConfig):
+        fields = set(node.keys())
+    elif dataclasses.is_dataclass(node):
+        fields = {f.name for f in dataclasses.fields(node)}
+    else:
+        fields = set()
+    head, _, rest = first.partition(".")
+    parent, _, name = where.rpartition(".")
+    if first in fields or (rest and head in fields):
         return f"{where}.{message}"
-    return message if message.startswith(where) else f"{where}: {message}"
+    if rest and head == name and rest.partition(".")[0] in fields:
+        return f"{parent}.{message}" if parent else message
+    return f"{where}: {message}"

@@ -23,7 +23,7 @@ from hydra.utils import to_absolute_path
 from metarl.analysis.metrics import write_json
 from metarl.analysis.plotting import plot_critic_gradient
 from metarl.analysis.sweeps import explicit_fields, store_recipe
-from metarl.config_check import recipe_config
+from metarl.config_check import recipe_config, settings_named
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.envs.presets import arm_recipe_defaults, store_plant_presets
 from metarl.loop.controllers import GainsConfig
@@ -70,7 +70,9 @@ def check(cfg: DirectPaperAnalysis, explicit: frozenset[str] = frozenset()):
     if cfg.env.events.load_time is not None or cfg.env.events.disturbance:
         raise ValueError("the critic study runs without events (env.events.load_time=null, env.events.disturbance=false)")
     source = dataclasses.replace(cfg.cgan, cache=to_absolute_path(cfg.cgan.cache))
-    path, _ = cgan_for_envs([TrackingEnv(cfg.env)], source, cfg.gains.cgan_checkpoint, explicit, cfg.progress)  # the family checked before training
+    with settings_named("env", cfg.env):  # env errors named by their setting
+        env = TrackingEnv(cfg.env)
+    path, _ = cgan_for_envs([env], source, cfg.gains.cgan_checkpoint, explicit, cfg.progress)  # the family checked before training
     return dataclasses.replace(cfg.gains, cgan_checkpoint=path)
 
 

@@ -41,7 +41,7 @@ from metarl.analysis.metrics import MetricsConfig, write_json
 from metarl.analysis.plotting import plot_fault_curve, plot_fault_roc, plot_fault_scores
 from metarl.analysis.run_logging import LoggerConfig, log_run
 from metarl.analysis.sweeps import config_record, explicit_fields, store_recipe
-from metarl.config_check import recipe_config
+from metarl.config_check import recipe_config, settings_named
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.envs.faults import FaultConfig
 from metarl.envs.presets import arm_recipe_defaults, store_plant_presets
@@ -134,7 +134,9 @@ def check(cfg: FaultDetectionRecipe, explicit: frozenset[str] = frozenset()) -> 
         runs["healthy"] = dataclasses.replace(base, batch_size=st.n_healthy, seed=st.seed, fault=dataclasses.replace(cfg.env.fault, kind="none"))
         for i, (case, fault) in enumerate(fault_cases(st.cases, cfg.env.fault.time, st.sensor_bias).items()):
             runs[case] = dataclasses.replace(base, batch_size=st.n_per_fault, seed=st.seed + 1 + i, fault=fault)
-    envs = [TrackingEnv(env_cfg) for env_cfg in runs.values()]  # env errors before any training
+    with settings_named("env", cfg.env):  # env errors before any training, the scenario's named by their setting
+        envs = [TrackingEnv(runs["scenario_fault"]), TrackingEnv(runs["scenario_healthy"])]
+    envs += [TrackingEnv(env_cfg) for case, env_cfg in runs.items() if not case.startswith("scenario_")]
     if not CONTROLLERS[cfg.controller].needs_cgan:
         make_policy(cfg.controller, envs[0], cfg.gains, cfg.progress)  # and the controller's gains
     source = dataclasses.replace(cfg.cgan, cache=to_absolute_path(cfg.cgan.cache))

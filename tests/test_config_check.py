@@ -3,6 +3,7 @@ recipe's config from its command line."""
 
 import dataclasses
 import math
+import re
 from dataclasses import dataclass, field
 
 import pytest
@@ -83,3 +84,14 @@ def test_the_audit_refuses_every_bad_value_of_a_small_recipe(tmp_path):
     assert all(t["outcome"] == "refused" and t["named"] for t in result["trials"]), [t for t in result["trials"] if not t["named"]]
     text = validation_audit.markdown([result], 1.0)
     assert f"| latent_size | {len(tried)} | {len(tried)} | {len(tried)} | {len(tried)} | 0 |" in text  # each named, by its path too
+
+
+def test_the_main_recipes_env_and_rule_errors_name_the_setting_by_its_path(checkpoint):
+    # the env's own checks (run when the recipe builds its envs) and rules over several fields: the path as the command line spells it
+    from metarl.benchmark.paper import check_paper_runs
+
+    base = ["controllers=[rise]", "population.n_plants=0", f"gains.cgan_checkpoint={checkpoint}"]
+    for override, where in [("env.substeps=-1", "env.substeps must be >= 1"), ("env.reference.offset=[0.7,0.0,0.0]", "env.reference.offset, cos and sin"),
+                            ("gains.rise.lambda0=[4.0,2.0,2.0]", "gains.rise.lambda0 and rise.lambda1")]:
+        with pytest.raises(ValueError, match=f"^{re.escape(where)}"):
+            check_paper_runs(recipe_config("manipulator.py", "manipulator", [*base, override]))

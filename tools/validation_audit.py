@@ -175,6 +175,19 @@ def markdown(results: list[dict], seconds: float) -> str:
         for x in r["trials"]:
             if x["outcome"] == "refused" and not x["named"]:
                 lines.append(f"- {r['recipe']} `{x['field']}={x['value']}`: {x['message']}")
+    lines += ["", "## Named, not by its path", "",
+              "Each setting once (the recipes that have it), with its first such message: mostly a rule over several fields, named "
+              "as the node's path and the fields' names (`data.trajectories: trajectories.offset_low, offset_high and amplitude "
+              "need ...`), and names checked by a registry (`unknown plant ...`).", ""]
+    seen: dict[str, list] = {}
+    for r in results:
+        for x in r["trials"]:
+            if x["named"] and not x.get("named_path", False):
+                entry = seen.setdefault(x["field"], [[], x["message"]])
+                if r["recipe"] not in entry[0]:
+                    entry[0].append(r["recipe"])
+    for field, (recipes, message) in seen.items():
+        lines.append(f"- `{field}` ({', '.join(recipes)}): {message}")
     return "\n".join(lines) + "\n"
 
 

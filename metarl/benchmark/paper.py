@@ -14,7 +14,7 @@ from metarl.agents.residual_env import check_agent_env
 from metarl.agents.store import AGENT_KINDS, ensure_agent
 from metarl.analysis.adaptation_metrics import ERROR_TIMES, LatentTargets, generator_errors, latent_settle_time
 from metarl.analysis.metrics import MetricsConfig, adaptation_efficiency
-from metarl.config_check import check_config_values
+from metarl.config_check import check_config_values, settings_named
 from metarl.data.steady_state import check_data_plant
 from metarl.envs import BACKENDS, TrackingEnv, TrackingEnvConfig, make_plant
 from metarl.envs.tracking_env import DIVERGENCE_MODES
@@ -88,7 +88,8 @@ def check_paper_runs(cfg, explicit: frozenset[str] = frozenset()) -> dict:
     cfg.logger.check_rate(run.log_every)
     events = cfg.env.events  # sim1's payload step: env.events.load_time and load_frac
     env_cfgs = {sim: simulation_env_config(sim, single_env_config(cfg.env), events.load_time, events.load_frac) for sim in cfg.simulations}
-    runs = [(TrackingEnv(job["env_cfg"]), job["names"], job["engine"]) for job in simulation_jobs(cfg, env_cfgs)]  # env errors before any training
+    with settings_named("env", cfg.env):  # env errors before any training, named by their setting
+        runs = [(TrackingEnv(job["env_cfg"]), job["names"], job["engine"]) for job in simulation_jobs(cfg, env_cfgs)]
     for kind in AGENT_KINDS:  # the agents trained (or found in the cache) before any closed loop
         if any(kind in names for _, names, *_ in runs) and getattr(cfg.gains, f"{kind}_checkpoint") is None:
             agent_env = dataclasses.replace(cfg.agents.env, params=dict(cfg.env.params), friction=cfg.env.friction, trajectories=cfg.cgan.data.trajectories)
