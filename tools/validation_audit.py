@@ -165,7 +165,11 @@ def markdown(results: list[dict], seconds: float) -> str:
         total = [total[0] + len(t), total[1] + refused, total[2] + named, total[3] + named_path]
         lines.append(f"| {r['recipe']} | {len(t)} | {refused} | {named} | {named_path} | {len(t) - refused} |")
     lines.append(f"| **all** | **{total[0]}** | **{total[1]}** | **{total[2]}** | **{total[3]}** | **{total[0] - total[1]}** |")
-    lines += ["", f"({seconds:.0f} s.)", "", "## Accepted values", ""]
+    note = "" if SPINE_CGAN.exists() else (
+        f" The spine's CGAN was not cached here (`checkpoints/{SPINE_CGAN.name}`, which the spine recipe's check loads): its values "
+        "that are fine are refused for the missing checkpoint (below, under \"Refused without naming the field\"); with it cached they "
+        "are accepted.")
+    lines += ["", f"({seconds:.0f} s, {time.strftime('%Y-%m-%d')}.){note}", "", "## Accepted values", ""]
     for r in results:
         acc = [x for x in r["trials"] if x["outcome"] == "accepted"]
         if acc:
