@@ -38,8 +38,9 @@ class CGANConfig:
     low harmonics keep their weight, as in the relative coefficient error)"""
 
     def __post_init__(self):
-        if self.encoder_layers < 0 or self.latent_dim < 1 or self.hidden < 1 or self.layers < 1 or self.disc_layers < 1:
-            raise ValueError(f"CGAN sizes must be >= 1, got {self}")
+        for name, least in (("latent_dim", 1), ("hidden", 1), ("layers", 1), ("disc_layers", 1), ("encoder_layers", 0)):
+            if getattr(self, name) < least:
+                raise ValueError(f"{name} must be >= {least} (a CGAN size), got {getattr(self, name)}")
         if self.target_scaling not in ("per_dim", "global"):
             raise ValueError(f"target_scaling must be per_dim or global, got {self.target_scaling!r}")
 

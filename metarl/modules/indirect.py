@@ -36,8 +36,9 @@ class IndirectAdaptorConfig:
     """seed of the initialisation and the batches"""
 
     def __post_init__(self):
-        if self.hidden < 1 or self.layers < 1 or self.steps < 1 or self.batch_size < 1:
-            raise ValueError(f"indirect adaptor sizes must be >= 1, got {self}")
+        for name in ("hidden", "layers", "steps", "batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1 (a size of the indirect adaptor), got {getattr(self, name)}")
         if not (math.isfinite(self.lr) and self.lr > 0) or not self.theta_noise >= 0:
             raise ValueError(f"indirect adaptor needs lr > 0 and theta_noise >= 0, got {self}")
 

@@ -78,11 +78,11 @@ class RISEConfig:
         for name in ("alpha", "k"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"RISE gain {name} must be finite and > 0, got {v}")
+                raise ValueError(f"{name} must be finite and > 0 (a RISE gain), got {v}")
         for name in ("beta", "beta_rate"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"RISE gain {name} must be finite and >= 0, got {v}")
+                raise ValueError(f"{name} must be finite and >= 0 (a RISE gain), got {v}")
         if len(self.lambda0) != len(self.lambda1) or not self.lambda0:
             raise ValueError(f"rise.lambda0 and rise.lambda1 need one entry per joint each, got {list(self.lambda0)}, {list(self.lambda1)}")
         if not all(math.isfinite(v) and v > 0 for v in (*self.lambda0, *self.lambda1)):
