@@ -13,7 +13,7 @@ before / after, ``--rounds`` times; the median wall time of each, and whether th
 - benchmark: ``python recipes/benchmark.py`` on three scenarios of the Table 2 arm (paper_sim1, payload_link1, sensor_noise)
   with every default controller, 50 plants, 2 workers.
 
-The checkouts' command lines may differ (a setting moved); ``OVERRIDES`` names the spelling of each.
+The checkouts' command lines may differ where a setting moved: :func:`_quiet` spells the progress switch for each.
 """
 
 from __future__ import annotations

@@ -80,24 +80,24 @@ def run_controller(name: str, env_cfg: TrackingEnvConfig, gains: GainsConfig, me
     acc = PerformanceAccumulator(metrics, env.dt, env_cfg.events.load_time)
     log_keys = (*LOG_KEYS, *CONTROLLERS[name].log_keys)  # a registered controller may log keys of its own
     keep_history = replay_history and out_dir is not None
+    kept = []  # (critic, its ReplayHistory) of each concurrent-learning replay whose history is saved
     if engine == "fused":
         loop = fused_loop(env, gains, name)
-        critic = getattr(loop, "critic", None) if keep_history else None  # direct_paper's (FusedDirectPaperLoop)
-        critics = [critic] if critic is not None and critic.replay.buffer is not None else []
-        extra = {"replay_history": ReplayHistory()} if critics else {}
+        critic = getattr(loop, "critic", None)  # direct_paper's (FusedDirectPaperLoop)
+        if keep_history and critic is not None and critic.replay.buffer is not None:
+            kept.append((critic, ReplayHistory()))
         trajectory = loop.run(log_keys=log_keys, progress=progress, desc=f"{label} (fused)", partial_log_path=partial, log_every=log_every,
-                              on_chunk=acc.update, **extra)
-        histories = [extra["replay_history"]] if critics else []
+                              on_chunk=acc.update, **({"replay_history": kept[0][1]} if kept else {}))
     else:
         closed_loop, policy = make_closed_loop(name, env, gains, fault_detector, progress)
-        critics = [m for m in policy.modules() if isinstance(m, CriticUpdate) and m.replay.buffer is not None] if keep_history else []
-        for critic in critics:
-            critic.replay.history = ReplayHistory()
+        if keep_history:
+            kept = [(m, ReplayHistory()) for m in policy.modules() if isinstance(m, CriticUpdate) and m.replay.buffer is not None]
+        for critic, history in kept:
+            critic.replay.history = history
         trajectory = run_closed_loop(closed_loop, policy, log_keys=log_keys, progress=progress, desc=label, partial_log_path=partial,
                                      log_every=log_every, on_chunk=acc.update)
-        histories = [critic.replay.history for critic in critics]
     values = with_bound_hits(acc.result(), trajectory, label)
-    for critic, history in zip(critics, histories):
+    for critic, history in kept:
         replay = critic.replay
         held = history.as_dict(slice(None) if history_plants is None else history_plants)
         atomic_save({**held, "p": torch.tensor(replay.size), "gamma": torch.tensor(replay.gamma, dtype=torch.float64),

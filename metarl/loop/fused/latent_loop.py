@@ -61,6 +61,15 @@ BLOCK_STATE = (ACC, ACC_COST, keys.ADAPT_LAMBDA_MIN, keys.ADAPT_RESIDUAL, keys.A
 """the carried state WindowedLatentUpdate.close_block takes and returns after z-hat and the dither, in its order"""
 
 
+def block_update(update: WindowedLatentUpdate, ends, t_end, x_coeffs, omega, z: tuple, carried: dict) -> tuple:
+    """A block's update by the module's own ``close_block`` (one law whatever the engine): (z_hat, dither) after it from
+    ``z`` = (z_hat, dither) before, the block's carried sums (BLOCK_STATE, in LatentUpdateOutput's order) updated in
+    ``carried``."""
+    out = update.close_block(ends, t_end, x_coeffs, omega, LatentUpdateOutput(*z, *(carried[key] for key in BLOCK_STATE)))
+    carried.update(zip(BLOCK_STATE, out[2:]))
+    return out.next_z_hat, out.next_dither
+
+
 class FusedLatentLoop(FusedLoop):
     """The windowed latent controller (``policy_chain("direct", env, cfg)``) and ``env`` as one compiled loop."""
 
@@ -121,9 +130,7 @@ class FusedLatentLoop(FusedLoop):
                     self._accumulate(buf[:, rows], layout, ref_omega, carried)
                     if k1 % block == 0:  # the block's last step was k1 - 1: its update, z for the steps from k1
                         t_end = torch.from_numpy(buf[:, k1 - 1 - start, :1].copy())
-                        before = LatentUpdateOutput(z_hat, dither, *(carried[key] for key in BLOCK_STATE))
-                        z_hat, dither, *after = update.close_block(ends, t_end, ref_coeffs, ref_omega, before)
-                        carried.update(zip(BLOCK_STATE, after))
+                        z_hat, dither = block_update(update, ends, t_end, ref_coeffs, ref_omega, (z_hat, dither), carried)
                         z_now[:] = (z_hat + dither).numpy()
                     bar.update(k1 - k)
                     k = k1

@@ -30,9 +30,7 @@ def add_recorded_points(history: ReplayHistory, state: DirectPaperState, gains: 
     order, the module's), lambda_min and the count. ``lam_after`` (B, m) is lambda_min as the log holds it at steps
     k + 1 .. k1 (the kernel logs a step's value before its record; the last column the state's after the call). A plant
     stopped at step s (``status``, the kernel's) recorded nothing after s: its later points are offered as invalid."""
-    p, every, monitor = gains.p_size, gains.rec_every, gains.mon_every
-    if p <= 0:
-        return
+    p, every, monitor = gains.p_size, gains.rec_every, gains.mon_every  # p >= 1: the loop keeps no history without a replay
     B = status.shape[0]
     stopped_at = np.where(status[:, 1] != 0, status[:, 0], NEVER)
     for n in range(-(-k // every), -(-k1 // every)):  # the records at steps n * every in [k, k1)

@@ -35,7 +35,7 @@ from metarl.envs.tracking_env import SimulationDiverged
 from metarl.loop.fused.engine import choose_engine
 from metarl.loop.fused.generator import CompiledCGAN
 from metarl.loop.fused.kernels import SharedReference, control_step
-from metarl.loop.fused.latent_loop import ADAPT_COLUMNS, BLOCK_STATE, FusedLatentLoop
+from metarl.loop.fused.latent_loop import ADAPT_COLUMNS, FusedLatentLoop, block_update
 from metarl.loop.fused.loop import (
     FIXED_Z_KEYS,
     ControllerConstants,
@@ -50,7 +50,7 @@ from metarl.loop.spine import make_spine_loop
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy, CGANPolicy
 from metarl.modules.cmc import CMC_TORQUE, STEPS, ComputedMuscleControl, solve_batch
 from metarl.modules.error import FilteredError
-from metarl.modules.latent_window import LatentSource, LatentUpdateOutput, WindowedLatentUpdate, latent_state
+from metarl.modules.latent_window import LatentSource, WindowedLatentUpdate, latent_state
 from metarl.modules.meta_rl import AdaptorUpdate, CriticUpdate, LatentFromAdaptor
 from metarl.modules.rise import RISE
 
@@ -179,9 +179,7 @@ class FusedSpineLoop:
                         if (k + 1) % block == 0:  # the block's last step was k: its update, z for the steps from k + 1
                             x_coeffs = tables.coeffs_hold if held else tables.coeffs_obs  # the observation's at step k
                             t_end = torch.from_numpy(buf[:, r, :1].copy())
-                            before = LatentUpdateOutput(z_hat, dither, *(carried[key] for key in BLOCK_STATE))
-                            z_hat, dither, *after = update.close_block(ends, t_end, x_coeffs, ref_omega, before)
-                            carried.update(zip(BLOCK_STATE, after))
+                            z_hat, dither = block_update(update, ends, t_end, x_coeffs, ref_omega, (z_hat, dither), carried)
                             z_now[:] = (z_hat + dither).numpy()
                             adapt = np.concatenate([carried[key].numpy() for key in ADAPT_COLUMNS], -1)
                     if k % 100 == 99:
