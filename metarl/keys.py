@@ -45,6 +45,8 @@ ADAPT_Z_INIT = ("adapt", "z0")  # z(0), (B, l_z)
 ADAPT_LAMBDA_MIN = ("adapt", "lambda_min")  # lambda_min of the windowed adaptation's excitation matrix int_W Y^T Y dt / |W| (metarl.modules.latent_window)
 ADAPT_RESIDUAL = ("adapt", "residual")  # its relative fit residual over the window
 ADAPT_INFO = ("adapt", "info")  # the composite law's information matrix (inverse covariance of z-hat), carried, (B, l_z, l_z)
+ADAPT_GAIN = ("adapt", "gain")  # Gamma of the tracking laws z_dot = -Gamma Y_z^T e, (B, l_z, l_z) (metarl.modules.latent_tracking)
+ADAPT_EXCITATION = ("adapt", "excitation")  # int_0^t Y_z^T Y_z dt of the tracking laws, (B, l_z, l_z)
 ADAPT_UPDATES = ("adapt", "updates")  # latent updates taken so far, (B, 1)
 ADAPT_BOUND_HITS = ("adapt", "bound_hits")  # of those, the ones cut by the trust region or the box projection, (B, 1)
 ADAPT_GRAD = ("adapt", "v_lambda")  # v^T Lambda_j = eta_w dV/du du/dz_j, (B, l_z) (eq4.13)

@@ -61,7 +61,8 @@ from metarl.modules.ekf import EKFConfig, ekf_state, make_ekf_modules
 from metarl.modules.error import make_error_module
 from metarl.modules.fault_detector import fault_detector_state, make_fault_detector
 from metarl.modules.indirect import IndirectAdaptorConfig, make_indirect_latent
-from metarl.modules.latent_window import LatentAdaptationConfig, latent_state, make_latent_modules
+from metarl.modules.latent_tracking import make_tracking_modules, tracking_state
+from metarl.modules.latent_window import TRACKING_LAWS, LatentAdaptationConfig, latent_state, make_latent_modules
 from metarl.modules.meta_rl import DirectPaperConfig, direct_paper_state, make_direct_paper_modules
 from metarl.modules.oracle import make_nominal_feedforward, make_oracle_feedforward
 from metarl.modules.rise import RISEConfig, make_rise_module, rise_state
@@ -167,9 +168,11 @@ def _direct_from(prior: str | None):
 
 def _direct(ctx: ChainContext, z_init: torch.Tensor) -> ChainPart:
     cgan, gains = ctx.cgan, ctx.gains
-    source, after = make_latent_modules(gains.direct, cgan, z_init, ctx.dt, float(ctx.env.reference.omega))
+    tracking = gains.direct.law in TRACKING_LAWS
+    make, state = (make_tracking_modules, tracking_state) if tracking else (make_latent_modules, latent_state)
+    source, after = make(gains.direct, cgan, z_init, ctx.dt, float(ctx.env.reference.omega))
     return ChainPart([source, make_adaptive_cgan_policy(cgan, ctx.dt, gains.generator_refresh)], after,
-                       {**latent_state(cgan, ctx.batch), **adaptive_cgan_state(cgan, ctx.batch)})
+                       {**state(cgan, ctx.batch), **adaptive_cgan_state(cgan, ctx.batch)})
 
 
 def _direct_paper(ctx: ChainContext) -> ChainPart:

@@ -86,7 +86,9 @@ from metarl.data.steady_state import pad_harmonics
 from metarl.fourier import tfs_kernel
 from metarl.modules.tensor_module import TensorModule, as_numpy
 
-LATENT_LAWS = ("realized", "fel", "advantage", "composite")
+LATENT_LAWS = ("realized", "fel", "advantage", "composite", "tracking", "tracking_composite")
+TRACKING_LAWS = ("tracking", "tracking_composite")  # the tracking error through the generator's Jacobian (metarl.modules.latent_tracking)
+GAIN_SCALINGS = ("box", "jacobian")
 LATENT_PRIORS = ("zero", "nominal")  # z(0): the centre of the latent's prior, or the nominal plant's latent z_nom on the run's reference
 
 
@@ -95,7 +97,7 @@ class LatentAdaptationConfig:
     """The windowed latent adaptation of the direct controller (law, window, step, projection)."""
 
     law: str = "realized"
-    """realized (FEL on the realized trajectory's label), fel (feedback-error learning), advantage (dithered compatible critic) or composite (recursive least squares on the realized residual, carried covariance)"""
+    """realized (FEL on the realized trajectory's label), fel (feedback-error learning), advantage (dithered compatible critic), composite (recursive least squares on the realized residual, carried covariance), tracking (the tracking error through the generator's Jacobian, every step: metarl.modules.latent_tracking) or tracking_composite (tracking plus the realized residual's prediction error)"""
     z_init: str = "zero"
     """the prior z(0): zero (the centre of the latent's prior) or nominal (z_nom, the best z of the family's nominal plant on the run's reference, as the EKF's theta(0))"""
     blocks_per_period: int = 10
@@ -124,6 +126,16 @@ class LatentAdaptationConfig:
     """composite, covariance resetting: when the relative residual over the last reference period exceeds reset_ratio x its average over the memory, the information is scaled by reset_scale (inf: never)"""
     reset_scale: float = 0.1
     """composite: the information's scale at a reset (the covariance grows by its inverse)"""
+    tracking_gain: float = 1.0
+    """tracking laws: gamma of z_dot = -Gamma Y_z^T e; Gamma = gamma z_bound^2 I (gain_scaling=box) or gamma M^-1 (jacobian)"""
+    gain_scaling: str = "box"
+    """tracking laws: box (Gamma = gamma h^2 I, h = z_bound: slotine_li's box-scaled coordinates; gamma in 1 / (N m rad s^-1 s)) or jacobian (Gamma = gamma M^-1, M = the period's mean of Y_z^T Y_z at z(0) on the run's reference; gamma in N m / (rad/s) / s: the rate at which the feedforward integrates e)"""
+    leakage: float = 0.0
+    """tracking laws: sigma-modification (Ioannou & Sun 1996): z_dot gets -sigma (z - z(0)), sigma in 1/s (0: off)"""
+    dead_zone: float = 0.0
+    """tracking laws: no adaptation on the part of |e| (rad/s, the filtered error's norm) below dead_zone: e scaled by max(0, 1 - dead_zone / |e|) (0: off)"""
+    prediction_weight: float = 0.001
+    """tracking_composite: kappa, the weight of the realized residual's prediction error against the tracking error (as slotine_li_composite's; (rad/s) / (N m))"""
     dither: float = 0.2
     """advantage: std sigma of the block-held latent dither"""
     cost_q: float = 1.0
@@ -142,6 +154,12 @@ class LatentAdaptationConfig:
             raise ValueError(f"law must be one of {LATENT_LAWS}, got {self.law!r}")
         if not (self.reset_ratio > 1) or not (0 < self.reset_scale <= 1):
             raise ValueError(f"direct needs reset_ratio > 1 (inf: off) and 0 < reset_scale <= 1, got {self.reset_ratio}, {self.reset_scale}")
+        if self.gain_scaling not in GAIN_SCALINGS:
+            raise ValueError(f"gain_scaling must be one of {GAIN_SCALINGS}, got {self.gain_scaling!r}")
+        for name in ("tracking_gain", "leakage", "dead_zone", "prediction_weight"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {v}")
         if self.observation not in ("window", "block"):
             raise ValueError(f"observation must be window or block, got {self.observation!r}")
         if self.z_init not in LATENT_PRIORS:
@@ -246,7 +264,6 @@ class WindowedLatentUpdate(nn.Module):
 
     def forward(self, t, x, x_d, u, u_ff, x_coeffs, omega, is_init, z_hat, dither, acc, acc_cost, lam, resid, info,
                 updates, hits) -> LatentUpdateOutput:
-        cfg, dt = self.cfg, self.dt
         init = as_numpy(is_init)
         if init.any():
             if init.all():
@@ -256,16 +273,40 @@ class WindowedLatentUpdate(nn.Module):
             keep = (~is_init).to(torch.float64)
             acc, acc_cost = acc * keep.unsqueeze(-1), acc_cost * keep
             info, updates, hits = info * keep.unsqueeze(-1), updates * keep, hits * keep
-        phi_dt = tfs_kernel(t.squeeze(-1), omega.squeeze(-1), self.n_u).unsqueeze(-2) * dt  # (B, 1, K)
-        acc = acc + torch.cat([x, u, u_ff], -1).unsqueeze(-1) * phi_dt
-        if cfg.law == "advantage":
-            acc_cost = acc_cost + dt * (cfg.cost_q * (x - x_d).abs().sum(-1, keepdim=True) + cfg.cost_r * (u - u_ff).abs().sum(-1, keepdim=True))
-        step = np.rint(as_numpy(t) / dt) + 1  # control periods done after this one
-        ends = (step % self.block) == 0  # (B, 1)
+        acc, acc_cost = self.accumulate(t, x, x_d, u, u_ff, omega, acc, acc_cost)
+        ends = self.block_ends(t)
         if not ends.any():
             return LatentUpdateOutput(z_hat, dither, acc, acc_cost, lam, resid, info, updates, hits)
         carried = LatentUpdateOutput(z_hat, dither, acc, acc_cost, lam, resid, info, updates, hits)
         return self.close_block(torch.from_numpy(ends), t, x_coeffs, omega, carried)
+
+    def accumulate(self, t, x, x_d, u, u_ff, omega, acc, acc_cost) -> tuple[torch.Tensor, torch.Tensor]:
+        """The block's projections int [x; u; u_ss-hat] Phi^T dt and (advantage) its cost, advanced by the step at t (B, 1)."""
+        cfg, dt = self.cfg, self.dt
+        phi_dt = tfs_kernel(t.squeeze(-1), omega.squeeze(-1), self.n_u).unsqueeze(-2) * dt  # (B, 1, K)
+        acc = acc + torch.cat([x, u, u_ff], -1).unsqueeze(-1) * phi_dt
+        if cfg.law == "advantage":
+            acc_cost = acc_cost + dt * (cfg.cost_q * (x - x_d).abs().sum(-1, keepdim=True) + cfg.cost_r * (u - u_ff).abs().sum(-1, keepdim=True))
+        return acc, acc_cost
+
+    def block_ends(self, t) -> np.ndarray:
+        """(B, 1) whether the step at t (B, 1) is the last of a block."""
+        step = np.rint(as_numpy(t) / self.dt) + 1  # control periods done after this one
+        return (step % self.block) == 0
+
+    def record_block(self, end, t, omega, acc, acc_cost, dither) -> tuple[dict, torch.Tensor, torch.Tensor]:
+        """The block ending at t (B, 1) for the plants ``end`` (B, 1), its projections ``acc`` and cost, recorded in the replay
+        (with its Gram matrix int Phi Phi^T dt, a function of the block's times alone); returns (the block, acc and acc_cost
+        emptied for the plants whose block ended)."""
+        dt = self.dt
+        phi = tfs_kernel(t + self.block_offsets, omega, self.n_u)  # (B, block, K): the kernel over the block's times
+        P_x, P_u, P_ff = acc.split(self.n, dim=-2)
+        block = {"P_x": P_x, "P_u": P_u, "P_ff": P_ff, "G": phi.mT @ phi * dt, "t": t + dt - self.block * dt, "valid": end}
+        if self.cfg.law == "advantage":
+            block.update(eps=dither, cost=acc_cost)
+        self.replay.record(block)
+        fresh = ~end
+        return block, torch.where(fresh.unsqueeze(-1), acc, 0.0), torch.where(fresh, acc_cost, 0.0)
 
     def close_block(self, end, t, x_coeffs, omega, carried: LatentUpdateOutput) -> LatentUpdateOutput:
         """At the last step t (B, 1) of a block (the plants ``end`` (B, 1) whose block ends): the block, its projections
@@ -275,14 +316,7 @@ class WindowedLatentUpdate(nn.Module):
         cfg, dt = self.cfg, self.dt
         z_hat, dither, acc, acc_cost = carried.next_z_hat, carried.next_dither, carried.next_acc, carried.next_acc_cost
         lam, resid, info, updates, hits = carried.next_lam, carried.next_resid, carried.next_info, carried.next_updates, carried.next_hits
-        phi = tfs_kernel(t + self.block_offsets, omega, self.n_u)  # (B, block, K): the kernel over the block's times
-        P_x, P_u, P_ff = acc.split(self.n, dim=-2)
-        block = {"P_x": P_x, "P_u": P_u, "P_ff": P_ff, "G": phi.mT @ phi * dt, "t": t + dt - self.block * dt, "valid": end}
-        if cfg.law == "advantage":
-            block.update(eps=dither, cost=acc_cost)
-        self.replay.record(block)
-        fresh = ~end
-        acc, acc_cost = torch.where(fresh.unsqueeze(-1), acc, 0.0), torch.where(fresh, acc_cost, 0.0)
+        block, acc, acc_cost = self.record_block(end, t, omega, acc, acc_cost, dither)
         win = self.replay.window()
         due = end & (win["count"] >= (cfg.min_blocks or cfg.window)) & (t + dt >= cfg.start - 1e-9)
         if due.any():
@@ -362,6 +396,17 @@ class WindowedLatentUpdate(nn.Module):
             out[key] = (v * valid.unsqueeze(-1)).sum(0)
         return out
 
+    def realized_fit(self, win, z, omega) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The realized residual's fit over the window ``win`` at z (B, l_z): (g = sum_n J_n^T r_n (B, l_z), H = sum_n J_n^T G
+        J_n (B, l_z, l_z), r = P_u - Gen(z | C_x) G (B, n, K)), with the label C_x of the realized trajectory and J =
+        dGen/dz there: g is minus the gradient of E_W / 2 in z, H its Gauss-Newton Hessian."""
+        G, P_u = win["G"], win["P_u"]
+        with torch.no_grad():
+            C, J = self.cgan.generate_with_jacobian(z, self._realized_label(win), omega.squeeze(-1))
+        r = P_u - C @ G
+        H = torch.einsum("bnkz,bnky->bzy", J, torch.einsum("bkl,bnlz->bnkz", G, J))
+        return torch.einsum("bnkz,bnk->bz", J, r), H, r
+
     def _realized_label(self, win) -> torch.Tensor:
         """The generator's label of the realized trajectory over the window: the least-squares TFS coefficients C_x of x, to n_x harmonics."""
         C_x = torch.linalg.solve(win["G"], win["P_x"].mT).mT  # (B, n, K)
@@ -395,12 +440,11 @@ class WindowedLatentUpdate(nn.Module):
                 _, J = self.cgan.generate_with_jacobian(z, label, om)  # J (B, n, K, l_z)
                 r = win["P_u"] - win["P_ff"]  # P_fb
             else:  # realized: the label of the realized trajectory over the window
-                label = self._realized_label(win)
-                C, J = self.cgan.generate_with_jacobian(z, label, om)
-                r = P_u - C @ G
-        GJ = torch.einsum("bkl,bnlz->bnkz", G, J)
-        H = torch.einsum("bnkz,bnky->bzy", J, GJ)  # sum_n J_n^T G J_n = int_W Y^T Y dt
-        g = torch.einsum("bnkz,bnk->bz", J, r)
+                g, H, r = self.realized_fit(win, z, omega)
+        if self.cfg.law == "fel":
+            GJ = torch.einsum("bkl,bnlz->bnkz", G, J)
+            H = torch.einsum("bnkz,bnky->bzy", J, GJ)  # sum_n J_n^T G J_n = int_W Y^T Y dt
+            g = torch.einsum("bnkz,bnk->bz", J, r)
         H_mean = H.diagonal(dim1=-2, dim2=-1).mean(-1)
         eye = torch.eye(self.lz, dtype=H.dtype)
         dz = torch.linalg.solve(H + self.cfg.damping * H_mean[:, None, None] * eye, g.unsqueeze(-1)).squeeze(-1)

@@ -52,11 +52,13 @@ from metarl.loop.fused.loop import (
     with_true_positions,
 )
 from metarl.loop.fused.slotine_li_loop import FusedSlotineLiLoop
+from metarl.loop.fused.tracking_loop import FusedTrackingLoop
 from metarl.loop.rollout import LOG_KEYS
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy
 from metarl.modules.ekf import EKFIdentifier
 from metarl.modules.error import FilteredError
 from metarl.modules.indirect import LatentAdaptor
+from metarl.modules.latent_window import TRACKING_LAWS
 from metarl.modules.rise import RISE
 
 
@@ -147,5 +149,6 @@ class FusedIndirectLoop(FusedLoop):
 
 def fused_loop(env: TrackingEnv, cfg, controller: str) -> FusedLoop:
     """The fused closed loop of ``controller`` (one of FUSED_CONTROLLERS) on ``env``."""
-    own = {"indirect": FusedIndirectLoop, "direct": FusedLatentLoop, **dict.fromkeys(SLOTINE_LI_CONTROLLERS, FusedSlotineLiLoop)}
+    own = {"indirect": FusedIndirectLoop, "direct": FusedTrackingLoop if cfg.direct.law in TRACKING_LAWS else FusedLatentLoop,
+           **dict.fromkeys(SLOTINE_LI_CONTROLLERS, FusedSlotineLiLoop)}
     return own[controller](env, cfg, controller) if controller in own else FusedDirectPaperLoop(env, cfg, controller)

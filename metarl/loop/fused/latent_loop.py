@@ -47,6 +47,7 @@ from metarl.modules.error import FilteredError
 from metarl.modules.latent_window import (
     ACC,
     ACC_COST,
+    TRACKING_LAWS,
     LatentSource,
     LatentUpdateOutput,
     WindowedLatentUpdate,
@@ -70,11 +71,27 @@ def block_update(update: WindowedLatentUpdate, ends, t_end, x_coeffs, omega, z: 
     return out.next_z_hat, out.next_dither
 
 
+def block_sums(update: WindowedLatentUpdate, rows: np.ndarray, layout, omega: torch.Tensor, carried: dict) -> None:
+    """The block's sums over the kernel's log ``rows`` (B, m, W) added to ``carried``: int [x; u; u_ss-hat] Phi^T dt and, for
+    the advantage law, its cost (WindowedLatentUpdate.accumulate's, per step there)."""
+    dt = update.dt
+    v = log_columns(rows, layout, SUMMED)
+    phi_dt = tfs_kernel(v[keys.TIME][..., 0], omega, update.n_u) * dt  # (B, m, K)
+    x, u, u_ff = v[keys.POS], v[keys.ACTION], v[keys.FF_U]
+    carried[ACC] = carried[ACC] + torch.einsum("bmi,bmk->bik", torch.cat([x, u, u_ff], -1), phi_dt)
+    cfg = update.cfg
+    if cfg.law == "advantage":
+        cost = cfg.cost_q * (x - v[keys.REF_POS]).abs().sum(-1) + cfg.cost_r * (u - u_ff).abs().sum(-1)  # (B, m)
+        carried[ACC_COST] = carried[ACC_COST] + dt * cost.sum(-1, keepdim=True)
+
+
 class FusedLatentLoop(FusedLoop):
     """The windowed latent controller (``policy_chain("direct", env, cfg)``) and ``env`` as one compiled loop."""
 
     def __init__(self, env: TrackingEnv, cfg, controller: str = "direct"):
         problems = fused_unsupported(controller, env, cfg) if controller == "direct" else [f"FusedLatentLoop runs direct only (got {controller!r})"]
+        if controller == "direct" and cfg.direct.law in TRACKING_LAWS:
+            problems.append(f"FusedLatentLoop runs the windowed laws (got gains.direct.law={cfg.direct.law!r}: FusedTrackingLoop)")
         found = chain_modules(controller, env, cfg, problems)
         self.env = env
         self.error, self.rise = found[FilteredError], found[RISE]
@@ -127,7 +144,7 @@ class FusedLatentLoop(FusedLoop):
                     for key in ADAPT_COLUMNS:  # the carried values, logged before a step's update as the chain logs them
                         buf[:, rows, col[key]] = carried[key].numpy()
                     self._stopped(status, buf, start, k, k1, layout, record, q, qd)
-                    self._accumulate(buf[:, rows], layout, ref_omega, carried)
+                    block_sums(update, buf[:, rows], layout, ref_omega, carried)
                     if k1 % block == 0:  # the block's last step was k1 - 1: its update, z for the steps from k1
                         t_end = torch.from_numpy(buf[:, k1 - 1 - start, :1].copy())
                         z_hat, dither = block_update(update, ends, t_end, ref_coeffs, ref_omega, (z_hat, dither), carried)
@@ -137,15 +154,3 @@ class FusedLatentLoop(FusedLoop):
                 record.add_chunk(log_columns(buf, layout, wanted))
         return record.result()
 
-    def _accumulate(self, rows: np.ndarray, layout, omega: torch.Tensor, carried: dict) -> None:
-        """The block's sums over the kernel's log ``rows`` (B, m, W): int [x; u; u_ss-hat] Phi^T dt and, for the advantage
-        law, its cost (WindowedLatentUpdate.forward's, per step there)."""
-        update, dt = self.update, self.env.dt
-        v = log_columns(rows, layout, SUMMED)
-        phi_dt = tfs_kernel(v[keys.TIME][..., 0], omega, update.n_u) * dt  # (B, m, K)
-        x, u, u_ff = v[keys.POS], v[keys.ACTION], v[keys.FF_U]
-        carried[ACC] = carried[ACC] + torch.einsum("bmi,bmk->bik", torch.cat([x, u, u_ff], -1), phi_dt)
-        cfg = update.cfg
-        if cfg.law == "advantage":
-            cost = cfg.cost_q * (x - v[keys.REF_POS]).abs().sum(-1) + cfg.cost_r * (u - u_ff).abs().sum(-1)  # (B, m)
-            carried[ACC_COST] = carried[ACC_COST] + dt * cost.sum(-1, keepdim=True)
