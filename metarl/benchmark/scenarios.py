@@ -16,10 +16,10 @@ import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import torch
 from omegaconf import OmegaConf
 
-from metarl.data.steady_state import SteadyStateDataConfig, TrajectoryRanges, sample_references
+from metarl.data.family import draw_references
+from metarl.data.steady_state import TrajectoryRanges
 from metarl.envs import ReferenceConfig, TrackingEnvConfig
 from metarl.envs.events import EventsConfig
 from metarl.envs.faults import FaultConfig
@@ -83,15 +83,6 @@ def load_scenario(name: str, extra_dir: str | Path | None = None) -> ScenarioCon
     scenario = OmegaConf.to_object(node)
     preset_params(scenario.plant)  # an unknown preset fails here, naming the presets
     return scenario
-
-
-def draw_references(ranges: TrajectoryRanges, n_plants: int, n_dof: int, omega: float, seed: int) -> list[ReferenceConfig]:
-    """``n_plants`` references within ``ranges`` (random draws only: no share on the default trajectory), seeded, on ``omega``."""
-    data = SteadyStateDataConfig(trajectories=dataclasses.replace(ranges, default_fraction=0.0, perturbed_fraction=0.0))
-    C, _ = sample_references(data, n_plants, n_dof, torch.Generator().manual_seed(seed))
-    nx = (C.shape[-1] - 1) // 2
-    return [ReferenceConfig(offset=(C[i, :, 0] / 2).tolist(), cos=C[i, :, 1 : nx + 1].tolist(), sin=C[i, :, nx + 1 :].tolist(), omega=omega)
-            for i in range(n_plants)]
 
 
 def scenario_env_config(scenario: ScenarioConfig, population: int, seed: int, ranges: TrajectoryRanges, backend: str = "torch",

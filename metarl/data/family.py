@@ -17,7 +17,13 @@ import logging
 
 import torch
 
-from metarl.data.steady_state import SteadyStateDataConfig, TrajectoryRanges, default_coefficients, pad_harmonics
+from metarl.data.steady_state import (
+    SteadyStateDataConfig,
+    TrajectoryRanges,
+    default_coefficients,
+    pad_harmonics,
+    sample_references,
+)
 from metarl.envs import ReferenceConfig, TrackingEnv, TrackingEnvConfig
 from metarl.fourier import from_offset_cos_sin
 
@@ -153,3 +159,12 @@ def _ranges_around(r: TrajectoryRanges, ref: ReferenceConfig, omega_mid: float) 
     return dataclasses.replace(r, n_harmonics=max(r.n_harmonics, m), offset_low=[o - h for o, h in zip(offsets, half)],
                                offset_high=[o + h for o, h in zip(offsets, half)], amplitude=[max(a, x) for a, x in zip(amp, needed)],
                                omega_low=r.omega_low * scale, omega_high=r.omega_high * scale)
+
+
+def draw_references(ranges: TrajectoryRanges, n_plants: int, n_dof: int, omega: float, seed: int) -> list[ReferenceConfig]:
+    """``n_plants`` references within ``ranges`` (random draws only: no share on the default trajectory), seeded, on ``omega``."""
+    data = SteadyStateDataConfig(trajectories=dataclasses.replace(ranges, default_fraction=0.0, perturbed_fraction=0.0))
+    C, _ = sample_references(data, n_plants, n_dof, torch.Generator().manual_seed(seed))
+    nx = (C.shape[-1] - 1) // 2
+    return [ReferenceConfig(offset=(C[i, :, 0] / 2).tolist(), cos=C[i, :, 1 : nx + 1].tolist(), sin=C[i, :, nx + 1 :].tolist(), omega=omega)
+            for i in range(n_plants)]

@@ -70,6 +70,7 @@ from metarl.modules.rise_nn import RISENNConfig, make_nn_feedforward, nn_state
 from metarl.modules.slotine_li import SlotineLiConfig, make_slotine_li_modules, slotine_li_state
 from metarl.training.cgan import load_cgan, stored_data_config
 from metarl.training.indirect import ensure_latent_adaptor
+from metarl.training.meta_generator import ensure_meta_generator
 
 log = logging.getLogger(__name__)
 
@@ -168,11 +169,25 @@ def _direct_from(prior: str | None):
 
 def _direct(ctx: ChainContext, z_init: torch.Tensor) -> ChainPart:
     cgan, gains = ctx.cgan, ctx.gains
+    if gains.direct.generator == "meta":
+        cgan = _meta_generator(ctx)
     tracking = gains.direct.law in TRACKING_LAWS
     make, state = (make_tracking_modules, tracking_state) if tracking else (make_latent_modules, latent_state)
     source, after = make(gains.direct, cgan, z_init, ctx.dt, float(ctx.env.reference.omega))
     return ChainPart([source, make_adaptive_cgan_policy(cgan, ctx.dt, gains.generator_refresh)], after,
                        {**state(cgan, ctx.batch), **adaptive_cgan_state(cgan, ctx.batch)})
+
+
+def _meta_generator(ctx: ChainContext):
+    """The CGAN whose generator is fine-tuned through the tracking law's closed loop (metarl.training.meta_generator), trained
+    and cached beside gains.cgan_checkpoint; the training's law is gains.direct's with law=tracking."""
+    gains = ctx.gains
+    if not isinstance(ctx.env, TrackingEnv):
+        raise ValueError("gains.direct.generator=meta needs the manipulator's env (the spine has no meta-trained generator)")
+    law = dataclasses.replace(gains.direct, law="tracking")
+    path = ensure_meta_generator(gains.cgan_checkpoint, stored_data_config(ctx.cgan_meta), law, gains.direct.meta, ctx.progress)
+    log.info("direct runs the meta-trained generator %s", path)
+    return load_cgan(path)[0]
 
 
 def _direct_paper(ctx: ChainContext) -> ChainPart:

@@ -71,7 +71,7 @@ has no integrator beyond z itself, so the projection needs no separate anti-wind
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
@@ -84,6 +84,7 @@ from metarl.data.block_replay import BlockReplay
 from metarl.data.replay import min_eigenvalue
 from metarl.data.steady_state import pad_harmonics
 from metarl.fourier import tfs_kernel
+from metarl.modules.meta_generator_config import GENERATORS, MetaGeneratorConfig
 from metarl.modules.tensor_module import TensorModule, as_numpy
 
 LATENT_LAWS = ("realized", "fel", "advantage", "composite", "tracking", "tracking_composite")
@@ -136,6 +137,10 @@ class LatentAdaptationConfig:
     """tracking laws: no adaptation on the part of |e| (rad/s, the filtered error's norm) below dead_zone: e scaled by max(0, 1 - dead_zone / |e|) (0: off)"""
     prediction_weight: float = 0.001
     """tracking_composite: kappa, the weight of the realized residual's prediction error against the tracking error (as slotine_li_composite's; (rad/s) / (N m))"""
+    generator: str = "cgan"
+    """the generator: cgan (the CGAN's) or meta (the CGAN's fine-tuned through the tracking law's closed loop, trained and cached beside it: metarl.training.meta_generator; the manipulator only)"""
+    meta: MetaGeneratorConfig = field(default_factory=MetaGeneratorConfig)
+    """generator=meta: its training (the tracking law's gain, scaling, leakage, dead zone and start are this config's)"""
     dither: float = 0.2
     """advantage: std sigma of the block-held latent dither"""
     cost_q: float = 1.0
@@ -154,6 +159,8 @@ class LatentAdaptationConfig:
             raise ValueError(f"law must be one of {LATENT_LAWS}, got {self.law!r}")
         if not (self.reset_ratio > 1) or not (0 < self.reset_scale <= 1):
             raise ValueError(f"direct needs reset_ratio > 1 (inf: off) and 0 < reset_scale <= 1, got {self.reset_ratio}, {self.reset_scale}")
+        if self.generator not in GENERATORS:
+            raise ValueError(f"generator must be one of {GENERATORS}, got {self.generator!r}")
         if self.gain_scaling not in GAIN_SCALINGS:
             raise ValueError(f"gain_scaling must be one of {GAIN_SCALINGS}, got {self.gain_scaling!r}")
         for name in ("tracking_gain", "leakage", "dead_zone", "prediction_weight"):
