@@ -387,3 +387,26 @@ def plot_latent_size(study: dict, path) -> None:
     fig.suptitle("How large the latent must be: medians [95 % CI] over the plants the oracle holds (recovery/settle: inf not drawn)")
     fig.tight_layout(rect=(0, 0, 1, 0.93))
     save_figure(fig, path)
+
+
+def plot_meta_learning_curve(curve: dict, path) -> None:
+    """The meta-trained generator's learning curve: the rollouts' IAE per step and the validation IAE (the kept step marked),
+    beside the CGAN's generator loss and the discriminator's mean output on real and generated samples."""
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 3.8))
+    a.plot(curve["step"], curve["train_iae"], color="tab:blue", alpha=0.5, lw=1, label="training rollouts")
+    a.plot(curve["val_step"], curve["val_iae"], "o-", color="k", label="validation (fixed draw)")
+    best = min(range(len(curve["val_iae"])), key=curve["val_iae"].__getitem__)
+    a.plot([curve["val_step"][best]], [curve["val_iae"][best]], "*", color="tab:red", ms=14, label="kept")
+    a.set(xlabel="Adam step", ylabel="IAE per plant (rad s)", title="tracking cost through the adaptive closed loop")
+    a.legend(fontsize=8)
+    b.plot(curve["step"], curve["loss_generator"], color="tab:green", label="CGAN generator loss")
+    b.set(xlabel="Adam step", ylabel="loss")
+    b2 = b.twinx()
+    b2.plot(curve["step"], curve["d_real"], color="tab:purple", ls="--", label="D(real)")
+    b2.plot(curve["step"], curve["d_fake"], color="tab:orange", ls="--", label="D(generated)")
+    b2.axhline(0.5, color="gray", lw=0.5)
+    b2.set_ylabel("discriminator output")
+    lines = b.get_legend_handles_labels(), b2.get_legend_handles_labels()
+    b.legend(lines[0][0] + lines[1][0], lines[0][1] + lines[1][1], fontsize=8)
+    b.set_title("the CGAN's own losses (the regulariser)")
+    save_figure(fig, path)

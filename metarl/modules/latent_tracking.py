@@ -72,6 +72,15 @@ class TrackingUpdateOutput(NamedTuple):
     """(B, 1) the steps the box cut"""
 
 
+def period_gram(j: torch.Tensor) -> torch.Tensor:
+    """M = (1/T) int_T Y_z^T Y_z dt = sum_n J_n^T D J_n (B, l_z, l_z) of dGen/dz ``j`` (B, n, K, l_z), with D = (1/T) int_T Phi Phi^T dt
+    = diag(1/4, 1/2, ..., 1/2) (Phi = [1/2, cos h w t, sin h w t])."""
+    K = j.shape[-2]
+    D = torch.full((K,), 0.5, dtype=torch.float64)
+    D[0] = 0.25
+    return torch.einsum("bnkz,k,bnky->bzy", j.to(torch.float64), D, j.to(torch.float64))
+
+
 def tracking_gain(cfg: LatentAdaptationConfig, j_hold: torch.Tensor) -> torch.Tensor:
     """Gamma (B, l_z, l_z) of the tracking laws from dGen/dz (B, n, K, l_z) at z(0) on the run's reference (gain_scaling=jacobian;
     see the module docstring)."""
@@ -79,10 +88,7 @@ def tracking_gain(cfg: LatentAdaptationConfig, j_hold: torch.Tensor) -> torch.Te
     eye = torch.eye(lz, dtype=torch.float64).expand(B, lz, lz)
     if cfg.gain_scaling == "box":
         return cfg.tracking_gain * cfg.z_bound**2 * eye.clone()
-    K = j_hold.shape[-2]
-    D = torch.full((K,), 0.5, dtype=torch.float64)
-    D[0] = 0.25  # (1/T) int_T Phi Phi^T dt: Phi = [1/2, cos h w t, sin h w t]
-    M = torch.einsum("bnkz,k,bnky->bzy", j_hold, D, j_hold)
+    M = period_gram(j_hold)
     scale = M.diagonal(dim1=-2, dim2=-1).mean(-1).clamp(min=1e-300)[:, None, None]
     return cfg.tracking_gain * torch.linalg.inv(M + 1e-9 * scale * eye)
 
