@@ -226,6 +226,24 @@ FUSED_CASES = {  # controller, direct's law (None: the default), t_final, hold_a
 
 
 @SPINE_CGAN
+@pytest.mark.parametrize("law", ["tracking", "tracking_composite"])
+def test_the_tracking_laws_run_on_the_spine_in_the_module_chain(spine_cgan, law):
+    """The spine's fused loop has direct's windowed laws only: auto runs a tracking law on the module chain, fused says why."""
+    from metarl.loop.fused.spine import spine_engine
+
+    _, ckpt = spine_cgan
+    gains = SpineGainsConfig(cgan_checkpoint=str(ckpt), direct=direct_within(law, tracking_gain=3.0))
+    assert spine_engine("auto", "direct", gains) == "modules"
+    with pytest.raises(ValueError, match="windowed laws on the spine"):
+        spine_engine("fused", "direct", gains)
+    cfg = SpineEnvConfig(batch_size=2, uncertainty_pct=20.0, seed=5, t_final=0.8, load_time=0.2)
+    log = run_closed_loop(*make_spine_loop(cfg, "direct", gains), progress=False)
+    z = log[keys.LATENT_Z]
+    assert float((z[:, -1] - z[:, 0]).abs().max()) > 1e-4 and torch.isfinite(log["action"]).all()  # z adapts, every step
+    assert log[keys.ADAPT_UPDATES][:, -1, 0].tolist() == [z.shape[1] - 1] * 2
+
+
+@SPINE_CGAN
 @pytest.mark.parametrize("case", list(FUSED_CASES))
 def test_fused_spine_loop_equals_the_module_chain(spine_cgan, case):
     from metarl.envs.spine_env import MARKERS

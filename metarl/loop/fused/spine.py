@@ -50,7 +50,7 @@ from metarl.loop.spine import make_spine_loop
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy, CGANPolicy
 from metarl.modules.cmc import CMC_TORQUE, STEPS, ComputedMuscleControl, solve_batch
 from metarl.modules.error import FilteredError
-from metarl.modules.latent_window import LatentSource, WindowedLatentUpdate, latent_state
+from metarl.modules.latent_window import TRACKING_LAWS, LatentSource, WindowedLatentUpdate, latent_state
 from metarl.modules.meta_rl import AdaptorUpdate, CriticUpdate, LatentFromAdaptor
 from metarl.modules.rise import RISE
 
@@ -224,6 +224,8 @@ def spine_unsupported(controller: str, gains) -> list[str]:
         problems.append("it needs a fixed RISE beta (got gains.rise.beta_rate > 0)")
     if controller == "direct_paper" and gains.direct_paper.probe_std > 0:
         problems.append("it has no probing noise (got gains.direct_paper.probe_std > 0)")
+    if controller == "direct" and gains.direct.law in TRACKING_LAWS:
+        problems.append(f"it runs direct's windowed laws on the spine (got gains.direct.law={gains.direct.law!r}: the module chain runs it)")
     return problems
 
 
