@@ -53,15 +53,20 @@ def fused_rate(batch: int, steps: int, refresh: int = 10, repeats: int = 3) -> f
 
 CONTROLLER_TARGET = (150_000.0, ">= 150 k plant-steps/s at B >= 64")  # issue 26: every paper controller
 PAPER_CONTROLLERS = ("rise", "baseline", "cgan_z0", "direct_paper", "indirect")
-MEASURED_CONTROLLERS = (*PAPER_CONTROLLERS, "direct", "nominal_id", "slotine_li", "slotine_li_composite")  # and our windowed latent law, the classical rows
+MEASURED_CONTROLLERS = (*PAPER_CONTROLLERS, "direct", "direct:realized", "direct:tracking", "direct:tracking_composite", "nominal_id", "slotine_li",
+                        "slotine_li_composite")  # and our latent laws (direct: its default law; direct:<law>), the classical rows
 
 
 def controller_rate(name: str, batch: int, steps: int, repeats: int = 3) -> float:
     """Plant-steps/s of controller ``name``'s fused loop (metarl.loop.fused.fused_loop) on B plants, Table 3's gains, the
-    payload at half time; the median of ``repeats`` runs after a warm-up."""
+    payload at half time; the median of ``repeats`` runs after a warm-up. ``direct:<law>``: direct with gains.direct.law=<law>."""
     env = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=batch, t_final=steps * 1e-3, uncertainty_pct=50.0,
                                         events=EventsConfig(load_time=steps * 5e-4)))
-    loop = fused_loop(env, gains_for(name), name)
+    name, _, law = name.partition(":")
+    gains = gains_for(name)
+    if law:
+        gains = dataclasses.replace(gains, direct=dataclasses.replace(gains.direct, law=law))
+    loop = fused_loop(env, gains, name)
     return median_rate(lambda: loop.run(progress=False), batch * steps, repeats)
 
 
@@ -73,14 +78,14 @@ def controllers_section() -> None:
              f"Measured by `python benchmarks/fused.py --controllers` on {platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
              f"{time.strftime('%Y-%m-%d %H:%M')}; raw MuJoCo `mj_step` {raw:,.0f} steps/s in the same run. `metarl.loop.fused.fused_loop` of each "
              "(`engine=auto` picks it on the analytic model): Table 3's gains, the recipe's CGAN and indirect adaptor, plants within "
-             "+-50 %, the payload at half time, 4 s at B = 64 and 1 s at B = 1024 (direct, our windowed law, steps z from 2 s: at B = 64 only), "
+             "+-50 %, the payload at half time, 4 s at B = 64 and 1 s at B = 1024 (direct's laws step z from 2 s: at B = 64 only), "
              "the log of every step; the kernels on numba's "
              f"{os.cpu_count()} threads (a study's worker runs one); the median of three runs after a warm-up.", "",
              "| controller | B | plant-steps/s | target | vs target |", "|---|---|---|---|---|"]
     headline = []
     for (name, batch), rate in rates.items():
         judged = verdict(rate, CONTROLLER_TARGET[0])
-        label = name if name in PAPER_CONTROLLERS else f"{name} (ours)" if name == "direct" else f"{name} (classical)"
+        label = name if name in PAPER_CONTROLLERS else f"{name} (ours)" if name.startswith("direct") else f"{name} (classical)"
         lines.append(f"| {label} | {batch} | {rate:,.0f} | {CONTROLLER_TARGET[1]} | {judged} |")
         headline.append({"what": f"{name} closed loop, fused, B = {batch}", "measured": f"{rate:,.0f} plant-steps/s", "target": CONTROLLER_TARGET[1],
                          "verdict": judged})

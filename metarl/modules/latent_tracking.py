@@ -27,7 +27,7 @@ lambda1) does not rise: the Slotine-Li argument with Y_z for Y (tests/test_laten
 ``law=tracking_composite`` adds the prediction error of the windowed estimator, the realized residual (``law=realized``'s
 fit of the applied u over the replay's window through the generator at the realized trajectory's label), weighted as
 ``slotine_li_composite`` weights its own (Slotine & Li 1989): at the end of each block (T / blocks_per_period) of t >=
-``start`` with a full window, z += tau_b kappa Gamma g / |W|, g = sum_n J_n^T (P_u - Gen(z | C_x) G) = minus the gradient of
+``start`` (``LatentAdaptationConfig.adapt_from``) with a full window, z += tau_b kappa Gamma g / |W|, g = sum_n J_n^T (P_u - Gen(z | C_x) G) = minus the gradient of
 1/2 int_W |u - u_ss-hat(C_x)|^2 dt, tau_b the block's length, |W| the window's, kappa = ``prediction_weight``; then the box.
 
 Logged beside z: ``adapt/lambda_min``, lambda_min of (1/t) int_0^t Y_z^T Y_z dt at each block's end (the excitation: z
@@ -114,7 +114,7 @@ class TrackingLatentUpdate(nn.Module):
         z_dot = -(gain @ grad).squeeze(-1)
         if cfg.leakage > 0:
             z_dot = z_dot - cfg.leakage * (z - self.z_init)
-        taken = t >= cfg.start - 1e-9
+        taken = t >= cfg.adapt_from - 1e-9
         return self.bounded(z, torch.where(taken, self.dt * z_dot, 0.0), taken)
 
     def bounded(self, z, step, taken) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -160,7 +160,7 @@ class TrackingLatentUpdate(nn.Module):
             return z_hat, acc, lam, resid, hits
         _, acc, _ = window.record_block(end, t, omega, acc, torch.zeros_like(lam), torch.zeros_like(z_hat))
         win = window.replay.window()
-        due = end & (win["count"] >= (cfg.min_blocks or cfg.window)) & (t + self.dt >= cfg.start - 1e-9)
+        due = end & (win["count"] >= (cfg.min_blocks or cfg.window)) & (t + self.dt >= cfg.adapt_from - 1e-9)
         if due.any():
             g, _, r = window.realized_fit(win, z_hat, omega)
             length = win["G"][:, 0, 0] * 4  # int_W (1/2)^2 dt = |W| / 4

@@ -109,8 +109,8 @@ class LatentAdaptationConfig:
     """fraction of the damped Gauss-Newton (or natural-gradient) step taken per block"""
     damping: float = 1e-3
     """Levenberg-Marquardt damping mu of (H + mu I), relative to H's mean diagonal (the advantage law's ridge)"""
-    start: float = 2.0
-    """no update before this time (s): the initial transient is not a steady state"""
+    start: float | None = None
+    """no update before this time (s); None: the law's own, 2 s for the windowed laws (the initial transient is not a steady state) and 0 for the tracking laws (a direct law adapts from the first step, as slotine_li; tuned on seed 1: docs/adaptation.md)"""
     min_blocks: int = 0
     """blocks the replay must hold before a step (0 = a full window; fewer: steps start before the window fills)"""
     line_search: int = 0
@@ -127,8 +127,8 @@ class LatentAdaptationConfig:
     """composite, covariance resetting: when the relative residual over the last reference period exceeds reset_ratio x its average over the memory, the information is scaled by reset_scale (inf: never)"""
     reset_scale: float = 0.1
     """composite: the information's scale at a reset (the covariance grows by its inverse)"""
-    tracking_gain: float = 1.0
-    """tracking laws: gamma of z_dot = -Gamma Y_z^T e; Gamma = gamma z_bound^2 I (gain_scaling=box) or gamma M^-1 (jacobian)"""
+    tracking_gain: float = 2.0
+    """tracking laws: gamma of z_dot = -Gamma Y_z^T e; Gamma = gamma z_bound^2 I (gain_scaling=box) or gamma M^-1 (jacobian); tuned once on the seed-1 population (payload_link1 and held_out_references, 50 plants each, from t = 0: median eta 0.95 / 0.96 / 0.95 and 0.85 / 0.86 / 0.86 at gamma 1 / 2 / 3, IAR 1.08-1.16 / 1.18-1.20 / 1.25-1.27 x the oracle's): 2, the largest within IAR <= 1.2 x the oracle's; docs/adaptation.md"""
     gain_scaling: str = "box"
     """tracking laws: box (Gamma = gamma h^2 I, h = z_bound: slotine_li's box-scaled coordinates; gamma in 1 / (N m rad s^-1 s)) or jacobian (Gamma = gamma M^-1, M = the period's mean of Y_z^T Y_z at z(0) on the run's reference; gamma in N m / (rad/s) / s: the rate at which the feedforward integrates e)"""
     leakage: float = 0.0
@@ -185,9 +185,16 @@ class LatentAdaptationConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be finite and > 0, got {v}")
-        if not (math.isfinite(self.start) and self.start >= 0):
-            raise ValueError(f"start must be finite and >= 0, got {self.start}")
+        if self.start is not None and not (math.isfinite(self.start) and self.start >= 0):
+            raise ValueError(f"start must be None or finite and >= 0, got {self.start}")
 
+
+    @property
+    def adapt_from(self) -> float:
+        """The time (s) from which z is updated: ``start``, or the law's own (2 s windowed, 0 tracking)."""
+        if self.start is not None:
+            return float(self.start)
+        return 0.0 if self.law in TRACKING_LAWS else 2.0
 
     @property
     def window(self) -> int:
@@ -325,7 +332,7 @@ class WindowedLatentUpdate(nn.Module):
         lam, resid, info, updates, hits = carried.next_lam, carried.next_resid, carried.next_info, carried.next_updates, carried.next_hits
         block, acc, acc_cost = self.record_block(end, t, omega, acc, acc_cost, dither)
         win = self.replay.window()
-        due = end & (win["count"] >= (cfg.min_blocks or cfg.window)) & (t + dt >= cfg.start - 1e-9)
+        due = end & (win["count"] >= (cfg.min_blocks or cfg.window)) & (t + dt >= cfg.adapt_from - 1e-9)
         if due.any():
             if cfg.law == "composite":
                 step, info_new, lam_new, resid_new = self._composite_step(win, block, z_hat, info, resid, updates == 0, omega)

@@ -187,7 +187,8 @@ def _meta_train(cgan: CGAN, data_cfg, law_cfg, cfg: MetaGeneratorConfig, train_m
 def meta_generator_path(cgan_path: str | Path, data_cfg, law_cfg, cfg: MetaGeneratorConfig) -> Path:
     """Where the meta-trained generator of this CGAN and these settings is cached: beside the CGAN, keyed by their hash."""
     cgan_path = Path(cgan_path)
-    law = {k: v for k, v in dataclasses.asdict(law_cfg).items() if k in ("tracking_gain", "gain_scaling", "z_bound", "leakage", "dead_zone", "start")}
+    law = {**{k: v for k, v in dataclasses.asdict(law_cfg).items() if k in ("tracking_gain", "gain_scaling", "z_bound", "leakage", "dead_zone")},
+           "start": law_cfg.adapt_from}
     key = settings_hash([file_hash(cgan_path), dataclasses.asdict(data_cfg), law, dataclasses.asdict(cfg)])
     return cgan_path.with_name(f"{cgan_path.stem}_meta_{key}.pt")
 

@@ -111,7 +111,7 @@ class FusedTrackingLoop(FusedLoop):
                         state.c_hold[:], state.j_hold[:], state.z_hold[:] = C.numpy(), J.numpy(), z_now
                         if tc is None:  # Gamma at the first step, from dGen/dz at z(0), as the module forms it
                             tc = TrackingConstants(z_init.numpy(), np.ascontiguousarray(tracking_gain(cfg, J).numpy()), float(cfg.z_bound),
-                                                   float(cfg.leakage), float(cfg.dead_zone), float(cfg.start),
+                                                   float(cfg.leakage), float(cfg.dead_zone), cfg.adapt_from,
                                                    np.array([col[keys.ADAPT_UPDATES], col[keys.ADAPT_BOUND_HITS]], dtype=np.int64))
                     k1 = min(start + L, (k // block + 1) * block, (k // R + 1) * R)
                     io = noise_draws(env, io, k1 - k)
