@@ -46,6 +46,7 @@ ADAPT_LAMBDA_MIN = ("adapt", "lambda_min")  # lambda_min of the windowed adaptat
 ADAPT_RESIDUAL = ("adapt", "residual")  # its relative fit residual over the window
 ADAPT_INFO = ("adapt", "info")  # the composite law's information matrix (inverse covariance of z-hat), carried, (B, l_z, l_z)
 ADAPT_GAIN = ("adapt", "gain")  # Gamma of the tracking laws z_dot = -Gamma Y_z^T e, (B, l_z, l_z) (metarl.modules.latent_tracking)
+ADAPT_PREDICTION_RATE = ("adapt", "prediction_rate")  # tracking_composite: kappa Gamma g / |W|, the prediction term's rate held over a block, (B, l_z)
 ADAPT_EXCITATION = ("adapt", "excitation")  # int_0^t Y_z^T Y_z dt of the tracking laws, (B, l_z, l_z)
 ADAPT_UPDATES = ("adapt", "updates")  # latent updates taken so far, (B, 1)
 ADAPT_BOUND_HITS = ("adapt", "bound_hits")  # of those, the ones cut by the trust region or the box projection, (B, 1)

@@ -26,9 +26,14 @@ lambda1) does not rise: the Slotine-Li argument with Y_z for Y (tests/test_laten
 
 ``law=tracking_composite`` adds the prediction error of the windowed estimator, the realized residual (``law=realized``'s
 fit of the applied u over the replay's window through the generator at the realized trajectory's label), weighted as
-``slotine_li_composite`` weights its own (Slotine & Li 1989): at the end of each block (T / blocks_per_period) of t >=
-``start`` (``LatentAdaptationConfig.adapt_from``) with a full window, z += tau_b kappa Gamma g / |W|, g = sum_n J_n^T (P_u - Gen(z | C_x) G) = minus the gradient of
-1/2 int_W |u - u_ss-hat(C_x)|^2 dt, tau_b the block's length, |W| the window's, kappa = ``prediction_weight``; then the box.
+``slotine_li_composite`` weights its own (Slotine & Li 1989):
+
+    z_dot = -Gamma (Y_z^T e_dz - kappa g / |W|) - sigma (z - z(0)),   g = sum_n J_n^T (P_u - Gen(z | C_x) G)
+
+g is minus the gradient of 1/2 int_W |u - u_ss-hat(C_x)|^2 dt over the replay's window W, kappa = ``prediction_weight``. The
+window's fit is formed at the end of each block (T / blocks_per_period) of t >= ``LatentAdaptationConfig.adapt_from`` with a
+full window, and its rate kappa Gamma g / |W| (``adapt/prediction_rate``) is held over the next block: z stays continuous
+(measured on seed 1 at gamma = 2: a step of z at each block's end instead raised the control rate IAR to 1.4x the oracle's).
 
 Logged beside z: ``adapt/lambda_min``, lambda_min of (1/t) int_0^t Y_z^T Y_z dt at each block's end (the excitation: z
 converges where it stays > 0); ``adapt/residual`` (composite) the realized residual's relative size; the steps taken
@@ -56,6 +61,8 @@ class TrackingUpdateOutput(NamedTuple):
 
     next_z_hat: torch.Tensor
     """(B, l_z) z after its step"""
+    next_pred: torch.Tensor
+    """(B, l_z) tracking_composite: the prediction term's rate kappa Gamma g / |W|, held over a block"""
     next_gain: torch.Tensor
     """(B, l_z, l_z) Gamma (formed at a plant's first step)"""
     next_excitation: torch.Tensor
@@ -103,9 +110,9 @@ class TrackingLatentUpdate(nn.Module):
         self.z_init = z_init.to(torch.float64)
         self.window = WindowedLatentUpdate(cfg, cgan, dt, omega)  # the block's clock; composite: its sums, replay and fit
 
-    def step(self, t, z, e, du_dz, gain) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """One tracking step at t (B, 1): (z + dt z_dot projected onto the box, whether the step is taken (B, 1), whether the
-        box cut it (B, 1))."""
+    def step(self, t, z, e, du_dz, gain, pred=None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One tracking step at t (B, 1), with the held prediction rate ``pred`` (B, l_z) of tracking_composite: (z + dt z_dot
+        projected onto the box, whether the step is taken (B, 1), whether the box cut it (B, 1))."""
         cfg = self.cfg
         if cfg.dead_zone > 0:
             norm = e.norm(dim=-1, keepdim=True)
@@ -114,6 +121,8 @@ class TrackingLatentUpdate(nn.Module):
         z_dot = -(gain @ grad).squeeze(-1)
         if cfg.leakage > 0:
             z_dot = z_dot - cfg.leakage * (z - self.z_init)
+        if pred is not None:
+            z_dot = z_dot + pred
         taken = t >= cfg.adapt_from - 1e-9
         return self.bounded(z, torch.where(taken, self.dt * z_dot, 0.0), taken)
 
@@ -124,57 +133,53 @@ class TrackingLatentUpdate(nn.Module):
         boxed = (z_new.abs() > bound).any(-1, keepdim=True) & taken
         return z_new.clamp(-bound, bound), taken, boxed
 
-    def forward(self, t, x, x_d, u, u_ff, omega, is_init, z_hat, e, du_dz, j_hold, gain, excitation, acc, lam, resid,
+    def forward(self, t, x, x_d, u, u_ff, omega, is_init, z_hat, pred, e, du_dz, j_hold, gain, excitation, acc, lam, resid,
                 updates, hits) -> TrackingUpdateOutput:
         window, dt = self.window, self.dt
         init = as_numpy(is_init)
         if init.any():
             keep = (~is_init).to(torch.float64)
             gain = torch.where(is_init.unsqueeze(-1), tracking_gain(self.cfg, j_hold), gain)
-            excitation, acc = excitation * keep.unsqueeze(-1), acc * keep.unsqueeze(-1)
+            excitation, acc, pred = excitation * keep.unsqueeze(-1), acc * keep.unsqueeze(-1), pred * keep
             updates, hits = updates * keep, hits * keep
             if init.all():
                 window.replay.empty()
             else:
                 window.replay.invalidate(is_init.squeeze(-1))
         excitation = excitation + dt * (du_dz.mT @ du_dz)
-        z_hat, taken, boxed = self.step(t, z_hat, e, du_dz, gain)
+        z_hat, taken, boxed = self.step(t, z_hat, e, du_dz, gain, pred if self.composite else None)
         updates, hits = updates + taken.to(updates.dtype), hits + boxed.to(hits.dtype)
         if self.composite:
             acc, _ = window.accumulate(t, x, x_d, u, u_ff, omega, acc, torch.zeros_like(lam))
         ends = window.block_ends(t)
         if ends.any():
             end = torch.from_numpy(ends)
-            carried = self.close_block(end, t, omega, z_hat, gain, excitation, acc, lam, resid, hits)
-            z_hat, acc, lam, resid, hits = carried
-        return TrackingUpdateOutput(z_hat, gain, excitation, acc, lam, resid, updates, hits)
+            pred, acc, lam, resid = self.close_block(end, t, omega, z_hat, pred, gain, excitation, acc, lam, resid)
+        return TrackingUpdateOutput(z_hat, pred, gain, excitation, acc, lam, resid, updates, hits)
 
-    def close_block(self, end, t, omega, z_hat, gain, excitation, acc, lam, resid, hits):
+    def close_block(self, end, t, omega, z_hat, pred, gain, excitation, acc, lam, resid):
         """At the last step t (B, 1) of a block (the plants ``end``): lambda_min of the excitation per unit time, and with
-        tracking_composite the block recorded in the replay and the prediction error's step (the module docstring). Returns
-        (z_hat, acc, lam, resid, hits) after it. The fused loop (metarl.loop.fused.tracking_loop) calls it with the
-        kernel's state."""
+        tracking_composite the block recorded in the replay and the prediction term's rate for the next block (the module
+        docstring). Returns (pred, acc, lam, resid) after it. The fused loop (metarl.loop.fused.tracking_loop) calls it
+        with the kernel's state."""
         cfg, window = self.cfg, self.window
         lam = torch.where(end, min_eigenvalue(excitation) / (t + self.dt), lam)
         if not self.composite:
-            return z_hat, acc, lam, resid, hits
+            return pred, acc, lam, resid
         _, acc, _ = window.record_block(end, t, omega, acc, torch.zeros_like(lam), torch.zeros_like(z_hat))
         win = window.replay.window()
         due = end & (win["count"] >= (cfg.min_blocks or cfg.window)) & (t + self.dt >= cfg.adapt_from - 1e-9)
         if due.any():
             g, _, r = window.realized_fit(win, z_hat, omega)
             length = win["G"][:, 0, 0] * 4  # int_W (1/2)^2 dt = |W| / 4
-            tau = window.block * self.dt
-            step = tau * cfg.prediction_weight * (gain @ (g / length.unsqueeze(-1)).unsqueeze(-1)).squeeze(-1)
-            z_new, _, boxed = self.bounded(z_hat, step, due)
-            z_hat = torch.where(due, z_new, z_hat)
+            rate = cfg.prediction_weight * (gain @ (g / length.unsqueeze(-1)).unsqueeze(-1)).squeeze(-1)
+            pred = torch.where(due, rate, pred)
             P_norm = win["P_u"].flatten(1).norm(dim=-1, keepdim=True).clamp(min=1e-12)
             resid = torch.where(due, r.flatten(1).norm(dim=-1, keepdim=True) / P_norm, resid)
-            hits = hits + boxed.to(hits.dtype)
-        return z_hat, acc, lam, resid, hits
+        return pred, acc, lam, resid
 
 
-CARRIED = {"z_hat": Z_HAT, "gain": keys.ADAPT_GAIN, "excitation": keys.ADAPT_EXCITATION, "acc": ACC, "lam": keys.ADAPT_LAMBDA_MIN,
+CARRIED = {"z_hat": Z_HAT, "pred": keys.ADAPT_PREDICTION_RATE, "gain": keys.ADAPT_GAIN, "excitation": keys.ADAPT_EXCITATION, "acc": ACC, "lam": keys.ADAPT_LAMBDA_MIN,
            "resid": keys.ADAPT_RESIDUAL, "updates": keys.ADAPT_UPDATES, "hits": keys.ADAPT_BOUND_HITS}
 """TrackingUpdateOutput's carried state by its input's name, in its order"""
 
@@ -198,6 +203,6 @@ def make_tracking_modules(cfg: LatentAdaptationConfig, cgan, z_init: torch.Tenso
 def tracking_state(cgan, batch: int) -> dict:
     """Carried state of the tracking laws, key -> (spec, initial value)."""
     n, K, lz, f64 = cgan.n_dof, 2 * cgan.n_u + 1, cgan.cfg.latent_dim, torch.float64
-    shapes = {Z_HAT: (lz,), DITHER: (lz,), keys.ADAPT_GAIN: (lz, lz), keys.ADAPT_EXCITATION: (lz, lz), ACC: (3 * n, K),
+    shapes = {Z_HAT: (lz,), DITHER: (lz,), keys.ADAPT_PREDICTION_RATE: (lz,), keys.ADAPT_GAIN: (lz, lz), keys.ADAPT_EXCITATION: (lz, lz), ACC: (3 * n, K),
               keys.ADAPT_LAMBDA_MIN: (1,), keys.ADAPT_RESIDUAL: (1,), keys.ADAPT_UPDATES: (1,), keys.ADAPT_BOUND_HITS: (1,)}
     return {k: (Unbounded((batch, *s), dtype=f64), 0.0) for k, s in shapes.items()}

@@ -4,7 +4,7 @@
 ``gains.direct.law=tracking`` or ``tracking_composite``: the same per-step equations, in the same order, as the module
 chain ``error -> LatentSource -> AdaptiveCGANPolicy -> RISE -> TrackingLatentUpdate`` (metarl.modules.latent_tracking):
 the filtered error (eq18), the held generator output and its du/dz (eq16, the first-order hold), RISE (eq17), then
-z_dot = -Gamma Y_z^T e (with the dead zone and the leakage), projected onto the box, and int Y_z^T Y_z dt. The
+z_dot = -Gamma Y_z^T e (with the dead zone, the leakage and tracking_composite's held prediction rate), projected onto the box, and int Y_z^T Y_z dt. The
 generator's refreshes, the blocks' lambda_min and tracking_composite's prediction step run between calls, in torch
 (metarl.loop.fused.tracking_loop), so a call lies between two refreshes.
 """
@@ -60,6 +60,8 @@ class TrackingState(NamedTuple):
     """RISE's u(0)"""
     z: np.ndarray
     """(B, l_z) z"""
+    pred: np.ndarray
+    """(B, l_z) tracking_composite's prediction rate, held over a block (0: tracking)"""
     c_hold: np.ndarray
     """(B, n, n_c) the held Gen(z_k)"""
     j_hold: np.ndarray
@@ -73,9 +75,9 @@ class TrackingState(NamedTuple):
 
 
 @njit(cache=True, fastmath=FAST, inline="always")
-def tracking_step(k, dt, e, du, tc, p, z, excitation, counts, grad, z_dot):
+def tracking_step(k, dt, e, du, tc, p, z, pred, excitation, counts, grad, z_dot):
     """TrackingLatentUpdate's step of plant p at step k (its z, excitation and counts in place): int Y^T Y dt, then z +
-    dt z_dot projected (see metarl.modules.latent_tracking)."""
+    dt z_dot projected, z_dot with the held prediction rate ``pred`` (see metarl.modules.latent_tracking)."""
     n, lz = du.shape
     for i in range(lz):
         for j in range(lz):
@@ -102,6 +104,7 @@ def tracking_step(k, dt, e, du, tc, p, z, excitation, counts, grad, z_dot):
         z_dot[i] = -s
         if tc.leakage > 0:
             z_dot[i] = z_dot[i] - tc.leakage * (z[i] - z0[i])
+        z_dot[i] = z_dot[i] + pred[i]
     if not (k * dt >= tc.start - 1e-9):
         return
     boxed = False
@@ -125,7 +128,7 @@ def _tracking_plant_steps(p, chunk, phis, plant, model, ctl, tc, x, st, io):
     at = plant_at(plant, model, x, p)
     seen = seen_state(io, p, at.x)
     rise = rise_at(st.nu[p], st.u0[p])
-    z, c_hold, j_hold, z_hold = st.z[p], st.c_hold[p], st.j_hold[p], st.z_hold[p]
+    z, pred, c_hold, j_hold, z_hold = st.z[p], st.pred[p], st.c_hold[p], st.j_hold[p], st.z_hold[p]
     excitation, counts = st.excitation[p], st.counts[p]
     logp, cols = log[p], log_offsets_of(ctl.log)
     c_up, c_hit = tc.cols[0], tc.cols[1]
@@ -150,7 +153,7 @@ def _tracking_plant_steps(p, chunk, phis, plant, model, ctl, tc, x, st, io):
         if cols.true_x >= 0:
             for j in range(n):
                 logp[r, cols.true_x + j] = at.x.q[j]
-        tracking_step(k, plant.dt, e, du, tc, p, z, excitation, counts, grad, z_dot)
+        tracking_step(k, plant.dt, e, du, tc, p, z, pred, excitation, counts, grad, z_dot)
         actuate(io, p, k, rise.act, applied)
         advance_plant(k, plant, at, applied, finite, status)
         sense(io, p, k - k0, at.x)

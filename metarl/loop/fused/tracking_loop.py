@@ -84,7 +84,7 @@ class FusedTrackingLoop(FusedLoop):
         z_init = self.source.z_init.expand(B, lz).clone()
         ctl = ControllerConstants(self.error, self.rise, None, None, None, cgan, B, float(env.reference.omega), np.ascontiguousarray(z_init.numpy()))
         n_c = 2 * cgan.n_u + 1
-        state = TrackingState(np.zeros((B, n)), np.zeros((B, n)), z_init.numpy().copy(), np.zeros((B, n, n_c)), np.zeros((B, n, n_c, lz)),
+        state = TrackingState(np.zeros((B, n)), np.zeros((B, n)), z_init.numpy().copy(), np.zeros((B, lz)), np.zeros((B, n, n_c)), np.zeros((B, n, n_c, lz)),
                               np.full((B, lz), np.nan), np.zeros((B, lz, lz)), np.zeros((B, 2)))
         q, qd = env.backend.q.numpy().copy(), env.backend.qd.numpy().copy()
         status = np.zeros((B, 2), dtype=np.int64)
@@ -121,13 +121,12 @@ class FusedTrackingLoop(FusedLoop):
                     self._stopped(status, buf, start, k, k1, layout, record, q, qd)
                     if update.composite:
                         block_sums(update.window, buf[:, rows], layout, ref_omega, carried)
-                    if k1 % block == 0:  # the block's last step was k1 - 1: its update, z for the steps from k1
+                    if k1 % block == 0:  # the block's last step was k1 - 1: its update, the prediction rate for the steps from k1
                         t_end = torch.from_numpy(buf[:, k1 - 1 - start, :1].copy())
-                        hits = torch.from_numpy(state.counts[:, 1:].copy())
-                        z_hat, carried[ACC], lam, resid, hits = update.close_block(
-                            ends, t_end, ref_omega, torch.from_numpy(z_now.copy()), torch.from_numpy(tc.gain), torch.from_numpy(state.excitation),
-                            carried[ACC], lam, resid, hits)
-                        z_now[:], state.counts[:, 1:] = z_hat.numpy(), hits.numpy()
+                        pred, carried[ACC], lam, resid = update.close_block(
+                            ends, t_end, ref_omega, torch.from_numpy(z_now.copy()), torch.from_numpy(state.pred.copy()), torch.from_numpy(tc.gain),
+                            torch.from_numpy(state.excitation), carried[ACC], lam, resid)
+                        state.pred[:] = pred.numpy()
                     bar.update(k1 - k)
                     k = k1
                 record.add_chunk(log_columns(buf, layout, wanted))
