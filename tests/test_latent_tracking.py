@@ -142,6 +142,56 @@ def test_lyapunov_function_does_not_rise_and_z_converges_on_a_matched_plant(chec
     assert (zs[-1] - z_star).abs().max() < 0.1, (zs[-1], z_star)
 
 
+def test_composite_rate_is_the_gradient_of_the_windows_fit_error_by_autograd(checkpoint):
+    """tracking_composite's held rate after a block: kappa Gamma (-grad_z 1/2 E_W(z)) / |W| with E_W(z) = int_W |u - Gen(z | C_x)
+    Phi|^2 dt (up to a constant) by autograd through the torch generator, the label C_x by least squares on the window's
+    samples of x; and it moves z over the next block at that rate."""
+    from metarl.data.steady_state import pad_harmonics
+
+    cgan, _ = load_cgan(checkpoint)
+    B, n, dt = 2, cgan.n_dof, 0.01
+    cfg = LatentAdaptationConfig(law="tracking_composite", blocks_per_period=10, window_periods=1.0, start=0.0, prediction_weight=0.3)
+    z0 = torch.zeros(B, cgan.cfg.latent_dim, dtype=torch.float64)
+    law = TrackingLatentUpdate(cfg, cgan, z0, dt, OMEGA)
+    g = torch.Generator().manual_seed(1)
+    C_x = C_XD.expand(B, -1, -1) + 0.05 * torch.randn(B, n, 3, generator=g, dtype=torch.float64)  # the realized trajectory
+    C_u = 30 * torch.randn(B, n, 2 * cgan.n_u + 1, generator=g, dtype=torch.float64)  # the applied control
+    state = {name: torch.zeros(B, *shape, dtype=torch.float64) for name, shape in (
+        ("pred", (2,)), ("gain", (2, 2)), ("excitation", (2, 2)), ("acc", (3 * n, 2 * cgan.n_u + 1)), ("lam", (1,)), ("resid", (1,)),
+        ("updates", (1,)), ("hits", (1,)))}
+    j_hold = torch.randn(B, n, 2 * cgan.n_u + 1, 2, generator=g, dtype=torch.float64)
+    z, xs, us, ts = z0.clone(), [], [], []
+    steps = 100  # one period: a full window at its last step
+    for k in range(steps + 1):
+        t = torch.full((B, 1), k * dt, dtype=torch.float64)
+        x = (C_x * tfs_kernel(t.squeeze(-1), OMEGA, 1)[:, None]).sum(-1)
+        u = (C_u * tfs_kernel(t.squeeze(-1), OMEGA, cgan.n_u)[:, None]).sum(-1)
+        e = torch.zeros(B, n, dtype=torch.float64)  # no tracking term: only the prediction rate moves z
+        du_dz = torch.zeros(B, n, 2, dtype=torch.float64)
+        out = law(t, x, x, u, torch.zeros_like(u), torch.full((B, 1), OMEGA, dtype=torch.float64), torch.full((B, 1), k == 0),
+                  z, e=e, du_dz=du_dz, j_hold=j_hold, **state)
+        if k == steps - 1:
+            pred_after_window = out.next_pred.clone()
+            z_at_fit = z.clone()
+        z = out.next_z_hat
+        state = {name: getattr(out, f"next_{name}") for name in state}
+        if k < steps:
+            xs.append(x), us.append(u), ts.append(t)
+    # by hand: the window's samples, the label C_x by lstsq on x (1 harmonic), E_W by the rectangle rule as the module sums
+    T, X, U = torch.cat(ts, 1), torch.stack(xs, 1), torch.stack(us, 1)  # (B, steps), (B, steps, n)
+    phi_x, phi_u = tfs_kernel(T, OMEGA, 1), tfs_kernel(T, OMEGA, cgan.n_u)
+    label = torch.linalg.lstsq(phi_x, X).solution.mT  # (B, n, 3)
+    zz = z_at_fit.clone().requires_grad_(True)
+    C = cgan.generate(zz, pad_harmonics(label, cgan.n_x), torch.full((B,), OMEGA, dtype=torch.float64))
+    u_hat = torch.einsum("bnk,btk->btn", C, phi_u)
+    E = dt * ((U - u_hat) ** 2).sum((1, 2))
+    (grad,) = torch.autograd.grad(-0.5 * E.sum(), zz)
+    gamma = tracking_gain(cfg, j_hold)
+    expected = 0.3 * (gamma @ (grad / (steps * dt)).unsqueeze(-1)).squeeze(-1)
+    torch.testing.assert_close(pred_after_window, expected, rtol=1e-4, atol=1e-8)
+    torch.testing.assert_close(z, z_at_fit + dt * pred_after_window, rtol=0, atol=1e-12)  # the next step moves z at that rate
+
+
 ENV = TrackingEnvConfig(backend="torch", batch_size=3, t_final=1.0, uncertainty_pct=50.0, seed=1, events=EventsConfig(load_time=0.5))
 
 
