@@ -32,8 +32,8 @@ def cell(row: dict, ref: dict) -> tuple[str, str, str, str]:
             _num(row["IAE"]["median"] / ref["slotine_li"]["IAE"]["median"]), _num(row["IAR"]["median"] / oracle["IAR"]["median"]))
 
 
-def table(variants: dict[str, tuple[dict, str]], reference: dict) -> str:
-    scenarios = list(reference)
+def table(variants: dict[str, tuple[dict, str]], reference: dict, scenarios: list[str] | None = None) -> str:
+    scenarios = scenarios or list(reference)
     lines = []
     for title, i in (("η, median [95 % CI]", 0), ("settle_s (s after the payload until Gen(z) stays within 1.5× the loaded best's)", 1),
                      ("median IAE ÷ slotine_li's", 2), ("median IAR ÷ the oracle's", 3)):
@@ -48,6 +48,7 @@ def table(variants: dict[str, tuple[dict, str]], reference: dict) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--reference", required=True, type=Path, help="leaderboard.json with slotine_li and the oracle's rows")
+    parser.add_argument("--scenarios", default=None, help="comma-separated scenarios (default: the reference's)")
     parser.add_argument("variants", nargs="+", help="label=path[:controller] (controller: direct by default)")
     args = parser.parse_args()
     variants = {}
@@ -55,7 +56,7 @@ def main() -> None:
         label, _, spec = item.rpartition("=")
         path, _, controller = spec.partition(":")
         variants[label] = (json.loads(Path(path).read_text()), controller or "direct")
-    print(table(variants, json.loads(args.reference.read_text())))
+    print(table(variants, json.loads(args.reference.read_text()), args.scenarios.split(",") if args.scenarios else None))
 
 
 if __name__ == "__main__":
