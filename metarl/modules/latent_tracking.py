@@ -32,8 +32,9 @@ fit of the applied u over the replay's window through the generator at the reali
 
 g is minus the gradient of 1/2 int_W |u - u_ss-hat(C_x)|^2 dt over the replay's window W, kappa = ``prediction_weight``. The
 window's fit is formed at the end of each block (T / blocks_per_period) of t >= ``LatentAdaptationConfig.adapt_from`` with a
-full window, and its rate kappa Gamma g / |W| (``adapt/prediction_rate``) is held over the next block: z stays continuous
-(measured on seed 1 at gamma = 2: a step of z at each block's end instead raised the control rate IAR to 1.4x the oracle's).
+full window, and its rate kappa Gamma g / |W| (``adapt/prediction_rate``) is held over the next block: z stays continuous, a
+continuous-time composite law (stepping z by the block's share at its end gave the same seed-1 medians to the printed
+digits, IAR included: a ramp and a step of u_ff have one total variation).
 
 Logged beside z: ``adapt/lambda_min``, lambda_min of (1/t) int_0^t Y_z^T Y_z dt at each block's end (the excitation: z
 converges where it stays > 0); ``adapt/residual`` (composite) the realized residual's relative size; the steps taken
