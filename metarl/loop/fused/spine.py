@@ -35,7 +35,7 @@ from metarl.envs.tracking_env import SimulationDiverged
 from metarl.loop.fused.engine import choose_engine
 from metarl.loop.fused.generator import CompiledCGAN
 from metarl.loop.fused.kernels import SharedReference, control_step
-from metarl.loop.fused.latent_loop import ADAPT_COLUMNS, FusedLatentLoop, block_update
+from metarl.loop.fused.latent_loop import ADAPT_COLUMNS, block_sums, block_update
 from metarl.loop.fused.loop import (
     FIXED_Z_KEYS,
     ControllerConstants,
@@ -173,8 +173,8 @@ class FusedSpineLoop:
                         raise
                     if latent and ((k + 1) % block == 0 or r == L - 1):
                         # the block's sums int [x; u; u_ss-hat] Phi^T dt over the rows since the last ones, as
-                        # FusedLatentLoop forms them (its method, on this loop's update and dt)
-                        FusedLatentLoop._accumulate(self, buf[:, summed : r + 1], layout, ref_omega, carried)
+                        # FusedLatentLoop forms them (block_sums, on this loop's update)
+                        block_sums(self.update, buf[:, summed : r + 1], layout, ref_omega, carried)
                         summed = r + 1
                         if (k + 1) % block == 0:  # the block's last step was k: its update, z for the steps from k + 1
                             x_coeffs = tables.coeffs_hold if held else tables.coeffs_obs  # the observation's at step k
