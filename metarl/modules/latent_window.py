@@ -448,17 +448,15 @@ class WindowedLatentUpdate(nn.Module):
         G, P_u = win["G"], win["P_u"]  # (B, K, K), (B, n, K)
         length = G[:, 0, 0] * 4  # int_W (1/2)^2 dt = |W| / 4
         om = omega.squeeze(-1)
-        with torch.no_grad():
-            if self.cfg.law == "fel":
-                label = pad_harmonics(x_coeffs, self.n_x) if x_coeffs.shape[-1] != 2 * self.n_x + 1 else x_coeffs
-                _, J = self.cgan.generate_with_jacobian(z, label, om)  # J (B, n, K, l_z)
-                r = win["P_u"] - win["P_ff"]  # P_fb
-            else:  # realized: the label of the realized trajectory over the window
-                g, H, r = self.realized_fit(win, z, omega)
         if self.cfg.law == "fel":
-            GJ = torch.einsum("bkl,bnlz->bnkz", G, J)
-            H = torch.einsum("bnkz,bnky->bzy", J, GJ)  # sum_n J_n^T G J_n = int_W Y^T Y dt
+            label = pad_harmonics(x_coeffs, self.n_x) if x_coeffs.shape[-1] != 2 * self.n_x + 1 else x_coeffs
+            with torch.no_grad():
+                _, J = self.cgan.generate_with_jacobian(z, label, om)  # J (B, n, K, l_z)
+            r = win["P_u"] - win["P_ff"]  # P_fb
+            H = torch.einsum("bnkz,bnky->bzy", J, torch.einsum("bkl,bnlz->bnkz", G, J))  # sum_n J_n^T G J_n = int_W Y^T Y dt
             g = torch.einsum("bnkz,bnk->bz", J, r)
+        else:  # realized: the label of the realized trajectory over the window
+            g, H, r = self.realized_fit(win, z, omega)
         H_mean = H.diagonal(dim1=-2, dim2=-1).mean(-1)
         eye = torch.eye(self.lz, dtype=H.dtype)
         dz = torch.linalg.solve(H + self.cfg.damping * H_mean[:, None, None] * eye, g.unsqueeze(-1)).squeeze(-1)

@@ -71,6 +71,19 @@ def block_update(update: WindowedLatentUpdate, ends, t_end, x_coeffs, omega, z: 
     return out.next_z_hat, out.next_dither
 
 
+def refresh_where_changed(cgan, k: int, every: int, z_now: np.ndarray, state, x_coeffs, omega) -> tuple[torch.Tensor | None, bool]:
+    """AdaptiveCGANPolicy's refresh at step k of a loop whose z (``z_now``) is written between kernel calls: Gen(z) and dGen/dz
+    held in ``state`` (c_hold, j_hold, z_hold) at k = 0 and at the multiples of ``every`` where z has changed since the last
+    refresh (elsewhere it would compute the same output). Returns (the new dGen/dz, or None; whether z still differs from the
+    held z_k)."""
+    changed = not np.array_equal(z_now, state.z_hold, equal_nan=True)
+    if not (k % every == 0 and (k == 0 or changed)):
+        return None, changed
+    C, J = cgan.generate_with_jacobian(torch.from_numpy(z_now.copy()), x_coeffs, omega)
+    state.c_hold[:], state.j_hold[:], state.z_hold[:] = C.numpy(), J.numpy(), z_now
+    return J, False
+
+
 def block_sums(update: WindowedLatentUpdate, rows: np.ndarray, layout, omega: torch.Tensor, carried: dict) -> None:
     """The block's sums over the kernel's log ``rows`` (B, m, W) added to ``carried``: int [x; u; u_ss-hat] Phi^T dt and, for
     the advantage law, its cost (WindowedLatentUpdate.accumulate's, per step there)."""
@@ -132,11 +145,7 @@ class FusedLatentLoop(FusedLoop):
                 start, L = k, min(chunk, T - k)
                 buf = np.empty((B, L, width))
                 while k < start + L:
-                    changed = not np.array_equal(z_now, state.z_hold, equal_nan=True)
-                    if k % R == 0 and (k == 0 or changed):  # AdaptiveCGANPolicy's refresh (the same output where z is unchanged)
-                        C, J = cgan.generate_with_jacobian(torch.from_numpy(z_now.copy()), x_coeffs, omega)
-                        state.c_hold[:], state.j_hold[:], state.z_hold[:] = C.numpy(), J.numpy(), z_now
-                        changed = False
+                    _, changed = refresh_where_changed(cgan, k, R, z_now, state, x_coeffs, omega)
                     k1 = min(start + L, (k // block + 1) * block, (k // R + 1) * R if changed else T)
                     io = noise_draws(env, io, k1 - k)
                     steps(Chunk(k, k1, start, no_table, buf, status), plant, model, gains, NO_GENERATOR, x, state, io)

@@ -25,7 +25,7 @@ from metarl.envs.compiled_step import PlantState
 from metarl.loop.fused.generator import CompiledCGAN
 from metarl.loop.fused.instruments import noise_draws
 from metarl.loop.fused.kernels import Chunk
-from metarl.loop.fused.latent_loop import ADAPT_COLUMNS, block_sums
+from metarl.loop.fused.latent_loop import ADAPT_COLUMNS, block_sums, refresh_where_changed
 from metarl.loop.fused.loop import (
     ControllerConstants,
     FusedLoop,
@@ -105,14 +105,11 @@ class FusedTrackingLoop(FusedLoop):
                 start, L = k, min(chunk, T - k)
                 buf = np.empty((B, L, width))
                 while k < start + L:
-                    changed = not np.array_equal(z_now, state.z_hold, equal_nan=True)
-                    if k % R == 0 and (k == 0 or changed):  # AdaptiveCGANPolicy's refresh (the same output where z is unchanged)
-                        C, J = cgan.generate_with_jacobian(torch.from_numpy(z_now.copy()), x_coeffs, omega)
-                        state.c_hold[:], state.j_hold[:], state.z_hold[:] = C.numpy(), J.numpy(), z_now
-                        if tc is None:  # Gamma at the first step, from dGen/dz at z(0), as the module forms it
-                            tc = TrackingConstants(z_init.numpy(), np.ascontiguousarray(tracking_gain(cfg, J).numpy()), float(cfg.z_bound),
-                                                   float(cfg.leakage), float(cfg.dead_zone), cfg.adapt_from,
-                                                   np.array([col[keys.ADAPT_UPDATES], col[keys.ADAPT_BOUND_HITS]], dtype=np.int64))
+                    J, _ = refresh_where_changed(cgan, k, R, z_now, state, x_coeffs, omega)
+                    if tc is None:  # Gamma at the first step, from dGen/dz at z(0), as the module forms it
+                        tc = TrackingConstants(z_init.numpy(), np.ascontiguousarray(tracking_gain(cfg, J).numpy()), float(cfg.z_bound),
+                                               float(cfg.leakage), float(cfg.dead_zone), cfg.adapt_from,
+                                               np.array([col[keys.ADAPT_UPDATES], col[keys.ADAPT_BOUND_HITS]], dtype=np.int64))
                     k1 = min(start + L, (k // block + 1) * block, (k // R + 1) * R)
                     io = noise_draws(env, io, k1 - k)
                     steps(Chunk(k, k1, start, no_table, buf, status), plant, model, gains, tc, x, state, io)
