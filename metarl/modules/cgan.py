@@ -16,6 +16,8 @@ import numpy as np
 import torch
 from torch import nn
 
+GENERATOR_FORMS = ("mlp", "affine")
+
 
 @dataclass
 class CGANConfig:
@@ -36,6 +38,9 @@ class CGANConfig:
     target_scaling: str = "global"
     """standardise C_uss per coefficient (per_dim) or by one common std (global: the large
     low harmonics keep their weight, as in the relative coefficient error)"""
+    generator_form: str = "mlp"
+    """the generator in z: mlp (one MLP of [z, label]) or affine (Gen = g0(C) + G1(C) z, one MLP of the label
+    giving g0 and G1, after Blanke & Lelarge 2023's task-affine models: dGen/dz = G1(C) whatever z)"""
 
     def __post_init__(self):
         for name, least in (("latent_dim", 1), ("hidden", 1), ("layers", 1), ("disc_layers", 1), ("encoder_layers", 0)):
@@ -43,6 +48,8 @@ class CGANConfig:
                 raise ValueError(f"{name} must be >= {least} (a CGAN size), got {getattr(self, name)}")
         if self.target_scaling not in ("per_dim", "global"):
             raise ValueError(f"target_scaling must be per_dim or global, got {self.target_scaling!r}")
+        if self.generator_form not in GENERATOR_FORMS:
+            raise ValueError(f"generator_form must be one of {GENERATOR_FORMS}, got {self.generator_form!r}")
 
 
 class GeneratorConstants(NamedTuple):
@@ -67,6 +74,25 @@ def _mlp(n_in: int, n_out: int, hidden: int, layers: int) -> nn.Sequential:
     return nn.Sequential(*mods)
 
 
+class AffineInLatent(nn.Module):
+    """Gen(z | label) = g0(label) + G1(label) z on standardised inputs and targets: one MLP of the label gives g0
+    (target_dim) and G1 (target_dim x l_z). Called, as the MLP generator, on [z, label]."""
+
+    def __init__(self, latent_dim: int, label_dim: int, target_dim: int, hidden: int, layers: int):
+        super().__init__()
+        self.latent_dim, self.target_dim = latent_dim, target_dim
+        self.net = _mlp(label_dim, target_dim * (1 + latent_dim), hidden, layers)
+
+    def parts(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(z (..., l_z), g0 (..., target_dim), G1 (..., target_dim, l_z)) of the input [z, label]."""
+        z, out = h[..., : self.latent_dim], self.net(h[..., self.latent_dim :])
+        return z, out[..., : self.target_dim], out[..., self.target_dim :].unflatten(-1, (self.target_dim, self.latent_dim))
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        z, g0, G1 = self.parts(h)
+        return g0 + (G1 @ z.unsqueeze(-1)).squeeze(-1)
+
+
 class CGAN(nn.Module):
     """Generator and discriminator with the standardisation of labels and targets.
 
@@ -79,7 +105,8 @@ class CGAN(nn.Module):
         self.cfg, self.n_dof, self.n_x, self.n_u = cfg, n_dof, n_x, n_u
         self.label_dim = n_dof * (2 * n_x + 1) + 1
         self.target_dim = n_dof * (2 * n_u + 1)
-        self.generator = _mlp(cfg.latent_dim + self.label_dim, self.target_dim, cfg.hidden, cfg.layers)
+        self.generator = (AffineInLatent(cfg.latent_dim, self.label_dim, self.target_dim, cfg.hidden, cfg.layers) if cfg.generator_form == "affine"
+                          else _mlp(cfg.latent_dim + self.label_dim, self.target_dim, cfg.hidden, cfg.layers))
         self.discriminator = _mlp(self.target_dim + self.label_dim, 1, cfg.hidden, cfg.disc_layers)
         self.encoder = _mlp(self.target_dim + self.label_dim, 2 * cfg.latent_dim, cfg.hidden, cfg.encoder_layers) if cfg.encoder_layers else None
         for name, dim in (("label", self.label_dim), ("target", self.target_dim)):
@@ -125,6 +152,10 @@ class CGAN(nn.Module):
         h = self.generator_input(z, x_coeffs, omega)
         lz = self.cfg.latent_dim
         shape = (self.n_dof, 2 * self.n_u + 1)
+        if isinstance(self.generator, AffineInLatent):  # dGen/dz = G1(label), exactly
+            z_in, g0, G1 = self.generator.parts(h)
+            C = ((g0 + (G1 @ z_in.unsqueeze(-1)).squeeze(-1)) * self.target_std + self.target_mean).double().unflatten(-1, shape)
+            return C, (G1 * self.target_std.unsqueeze(-1)).double().unflatten(-2, shape)
         first = self.generator[0]
         tangent = first.weight[:, :lz].T.expand(*h.shape[:-1], lz, -1)  # d(first layer)/dz, (B, l_z, hidden)
         h = first(h)
@@ -140,6 +171,11 @@ class CGAN(nn.Module):
         J = (tangent * self.target_std).double().transpose(-1, -2).unflatten(-2, shape)
         return C, J
 
+    @property
+    def compiles(self) -> bool:
+        """Whether the generator has the compiled form of metarl.loop.fused (the MLP of [z, label])."""
+        return self.cfg.generator_form == "mlp"
+
     def generator_input(self, z: torch.Tensor, x_coeffs: torch.Tensor, omega: torch.Tensor) -> torch.Tensor:
         """[z, standardised label] (..., l_z + label_dim), float32: the generator's input."""
         label = self._label_n(x_coeffs, omega)
@@ -147,7 +183,9 @@ class CGAN(nn.Module):
 
     def kernel_constants(self) -> GeneratorConstants:
         """The generator's layers and the target's de-standardisation as numpy views (they follow in-place
-        updates of the parameters), for its compiled form."""
+        updates of the parameters), for its compiled form (the MLP generator only: see :attr:`compiles`)."""
+        if not self.compiles:
+            raise ValueError("the affine-in-z generator has no compiled form: its Jacobian is one torch pass")
         linears = [m for m in self.generator if isinstance(m, nn.Linear)]
         slope = next(m.negative_slope for m in self.generator if isinstance(m, nn.LeakyReLU))
         return GeneratorConstants(tuple(m.weight.detach().numpy() for m in linears), tuple(m.bias.detach().numpy() for m in linears), float(slope),

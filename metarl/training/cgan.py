@@ -171,6 +171,15 @@ def train_cgan(
     return history
 
 
+def cgan_settings(cfg: CGANConfig) -> dict:
+    """The CGAN's sizes as they enter its cache key: ``generator_form`` (added after the caches were keyed) only when it is
+    not the MLP, so the MLP's cached CGANs keep their names."""
+    settings = dataclasses.asdict(cfg)
+    if settings["generator_form"] == "mlp":
+        del settings["generator_form"]
+    return settings
+
+
 def ensure_cgan(data_cfg, cgan_cfg: CGANConfig, train_cfg: CGANTrainConfig, cache_dir: str | Path, progress: bool = True,
                 data: TensorDict | None = None) -> Path:
     """The path of a CGAN trained with these settings, training (or finishing) it if needed.
@@ -184,7 +193,7 @@ def ensure_cgan(data_cfg, cgan_cfg: CGANConfig, train_cfg: CGANTrainConfig, cach
     if data is None:
         data = make_steady_state_data(data_cfg)
     meta = {"data": dataset_hash(data), "data_config": dataclasses.asdict(data_cfg)}
-    path = Path(cache_dir) / f"cgan_{settings_hash([meta['data'], dataclasses.asdict(cgan_cfg), dataclasses.asdict(train_cfg)])}.pt"
+    path = Path(cache_dir) / f"cgan_{settings_hash([meta['data'], cgan_settings(cgan_cfg), dataclasses.asdict(train_cfg)])}.pt"
 
     def complete(p: Path) -> Path | None:  # a checkpoint short of train_cfg.steps is resumed
         return p if load_artefact(p, "CGAN checkpoint", CHECKPOINT_KEYS)["step"] >= train_cfg.steps else None

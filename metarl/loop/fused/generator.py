@@ -2,7 +2,8 @@
 
 :class:`CompiledCGAN` is a :class:`~metarl.modules.cgan.CGAN` whose :meth:`generate_with_jacobian` runs
 :func:`metarl.loop.fused.generator_kernel.generator_with_tangents` for fewer than :data:`GENERATOR_BELOW`
-plants (the torch pass's ~25 small operations are mostly dispatch there) and torch's GEMMs from there on.
+plants (the torch pass's ~25 small operations are mostly dispatch there) and torch's GEMMs from there on
+(and always for the affine-in-z generator, which has no compiled form).
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ class CompiledCGAN(CGAN):
 
     def generate_with_jacobian(self, z, x_coeffs, omega):
         h = self.generator_input(z, x_coeffs, omega)
-        if h.ndim != 2 or h.shape[0] >= GENERATOR_BELOW or torch.is_grad_enabled():
+        if h.ndim != 2 or h.shape[0] >= GENERATOR_BELOW or torch.is_grad_enabled() or not self.compiles:
             return super().generate_with_jacobian(z, x_coeffs, omega)
         lz, shape = self.cfg.latent_dim, (self.n_dof, 2 * self.n_u + 1)
         out, jac = generator_with_tangents(h.numpy(), lz, self.packed)

@@ -376,7 +376,7 @@ class FusedDirectPaperLoop(FusedLoop):
         gen, label, in_kernel = NO_GENERATOR, np.zeros((B, 1), np.float32), False
         if self.adaptive:
             x_coeffs, omega = label_for(cgan, env.reference.coeffs, env.reference.omega, B)
-            in_kernel = B < GENERATOR_BELOW  # the compiled generator, as CompiledCGAN chooses: one kernel call per chunk
+            in_kernel = B < GENERATOR_BELOW and cgan.compiles  # the compiled generator, as CompiledCGAN chooses: one kernel call per chunk
             if in_kernel:
                 gen, label = generator_record(cgan, x_coeffs, omega)
         layout, io = with_true_positions(layout, env)
