@@ -50,8 +50,8 @@ class SpineGainsConfig:
     """the spine's trained CGAN (recipes/spine.py trains and caches one) for cgan_z0 and direct"""
     z_init: list[float] | None = None
     """the latent the CGAN controllers start from (l_z values; None = 0, the prior's mean)"""
-    direct: LatentAdaptationConfig = field(default_factory=LatentAdaptationConfig)
-    """the direct controller's windowed latent adaptation (the manipulator's law and modules, metarl.modules.latent_window)"""
+    direct: LatentAdaptationConfig = field(default_factory=lambda: LatentAdaptationConfig(law="realized"))
+    """the direct controller's latent adaptation (the manipulator's laws and modules, metarl.modules.latent_window); the spine keeps the windowed realized law (the tracking laws' gains were tuned on the arm, not on the spine)"""
     direct_paper: DirectPaperConfig = field(default_factory=spine_direct)
     """critic, reward and adaptor of the paper's direct (Meta-RL) approach on the spine (eq4.10-eq4.14)"""
     generator_refresh: int = 10

@@ -95,10 +95,10 @@ LATENT_PRIORS = ("zero", "nominal")  # z(0): the centre of the latent's prior, o
 
 @dataclass
 class LatentAdaptationConfig:
-    """The windowed latent adaptation of the direct controller (law, window, step, projection)."""
+    """The latent adaptation of the direct controller (law, window, step, projection)."""
 
-    law: str = "realized"
-    """realized (FEL on the realized trajectory's label), fel (feedback-error learning), advantage (dithered compatible critic), composite (recursive least squares on the realized residual, carried covariance), tracking (the tracking error through the generator's Jacobian, every step: metarl.modules.latent_tracking) or tracking_composite (tracking plus the realized residual's prediction error)"""
+    law: str = "tracking_composite"
+    """realized (FEL on the realized trajectory's label), fel (feedback-error learning), advantage (dithered compatible critic), composite (recursive least squares on the realized residual, carried covariance), tracking (the tracking error through the generator's Jacobian, every step: metarl.modules.latent_tracking) or tracking_composite (tracking plus the realized residual's prediction error; the default: on the seed-1 and seed-2 populations it beats realized and indirect in eta on every benchmark scenario, docs/adaptation.md)"""
     z_init: str = "zero"
     """the prior z(0): zero (the centre of the latent's prior) or nominal (z_nom, the best z of the family's nominal plant on the run's reference, as the EKF's theta(0))"""
     blocks_per_period: int = 10
@@ -135,8 +135,8 @@ class LatentAdaptationConfig:
     """tracking laws: sigma-modification (Ioannou & Sun 1996): z_dot gets -sigma (z - z(0)), sigma in 1/s (0: off)"""
     dead_zone: float = 0.0
     """tracking laws: no adaptation on the part of |e| (rad/s, the filtered error's norm) below dead_zone: e scaled by max(0, 1 - dead_zone / |e|) (0: off)"""
-    prediction_weight: float = 0.001
-    """tracking_composite: kappa, the weight of the realized residual's prediction error against the tracking error (as slotine_li_composite's; (rad/s) / (N m))"""
+    prediction_weight: float = 0.0005
+    """tracking_composite: kappa, the weight of the realized residual's prediction error against the tracking error (as slotine_li_composite's; (rad/s) / (N m)); tuned on the seed-1 population: 0.01 oscillates (IAR 3-8x the oracle's), 0.001 settles z on two scenarios at IAR 1.40x, 0.0005 keeps IAR <= 1.17x on six well-posed scenarios (docs/adaptation.md)"""
     generator: str = "cgan"
     """the generator: cgan (the CGAN's) or meta (the CGAN's fine-tuned through the tracking law's closed loop, trained and cached beside it: metarl.training.meta_generator; the manipulator only)"""
     meta: MetaGeneratorConfig = field(default_factory=MetaGeneratorConfig)
