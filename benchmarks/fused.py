@@ -78,7 +78,7 @@ def controllers_section() -> None:
              f"Measured by `python benchmarks/fused.py --controllers` on {platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
              f"{time.strftime('%Y-%m-%d %H:%M')}; raw MuJoCo `mj_step` {raw:,.0f} steps/s in the same run. `metarl.loop.fused.fused_loop` of each "
              "(`engine=auto` picks it on the analytic model): Table 3's gains, the recipe's CGAN and indirect adaptor, plants within "
-             "+-50 %, the payload at half time, 4 s at B = 64 and 1 s at B = 1024 (direct's laws step z from 2 s: at B = 64 only), "
+             "+-50 %, the payload at half time, 4 s at B = 64 and 1 s at B = 1024 (direct's windowed laws step z from 2 s, at B = 64 only; the tracking laws from 0), "
              "the log of every step; the kernels on numba's "
              f"{os.cpu_count()} threads (a study's worker runs one); the median of three runs after a warm-up.", "",
              "| controller | B | plant-steps/s | target | vs target |", "|---|---|---|---|---|"]
