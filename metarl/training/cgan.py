@@ -117,7 +117,7 @@ def train_cgan(
     other metadata is an error, not silently resumed. Returns the history of the losses and
     of the mean discriminator outputs (one entry per step).
     """
-    meta = {**meta, "cgan": dataclasses.asdict(cgan.cfg), "n_dof": cgan.n_dof, "n_x": cgan.n_x, "n_u": cgan.n_u, "train": dataclasses.asdict(cfg)}
+    meta = {**meta, "cgan": cgan_settings(cgan.cfg), "n_dof": cgan.n_dof, "n_x": cgan.n_x, "n_u": cgan.n_u, "train": dataclasses.asdict(cfg)}
     rng = torch.Generator().manual_seed(cfg.seed)
     loss_fn = CGANLoss(cgan, rng, cfg.r1_gamma, cfg.reconstruction_weight, cfg.kl_weight)
     g_params = list(cgan.generator.parameters()) + (list(cgan.encoder.parameters()) if cgan.encoder is not None else [])
