@@ -190,7 +190,8 @@ def test_line_search_takes_the_candidate_with_the_smallest_time_domain_fit_error
     """With line_search the step is the one of z0 + 2^-j dz (and z0) whose Gen(z | C_x) fits the applied u
     best over the window, the fit error summed over the samples (independent of the module's projections)."""
     cgan, _ = load_cgan(checkpoint)
-    cfg = LatentAdaptationConfig(blocks_per_period=10, window_periods=1.0, rate=1.0, damping=1e-2, start=0.0, z_bound=10.0, line_search=4, trust=100.0)
+    cfg = LatentAdaptationConfig(law="realized", blocks_per_period=10, window_periods=1.0, rate=1.0, damping=1e-2, start=0.0, z_bound=10.0, line_search=4,
+                                 trust=100.0)
     z_true, z0 = torch.tensor([[1.4, -1.1]], dtype=torch.float64), torch.tensor([[-0.3, 0.5]], dtype=torch.float64)
     x_coeffs = torch.tensor([[[1.5, 0.15, 0.05], [0.1, 0.03, 0.9]]], dtype=torch.float64)
     signals, _ = periodic(cgan, z_true, label=x_coeffs, x_coeffs=x_coeffs)
@@ -341,7 +342,7 @@ def test_a_latent_that_keeps_hitting_its_bound_is_reported(checkpoint, caplog):
     import logging
 
     cfg = simulation_env_config("sim1", TrackingEnvConfig(backend="torch", batch_size=2, uncertainty_pct=40.0, seed=3, t_final=2.0), load_time=1.2)
-    tight = GainsConfig(cgan_checkpoint=str(checkpoint), direct=LatentAdaptationConfig(blocks_per_period=20, window_periods=0.5, start=0.5, rate=0.5,
+    tight = GainsConfig(cgan_checkpoint=str(checkpoint), direct=LatentAdaptationConfig(law="realized", blocks_per_period=20, window_periods=0.5, start=0.5, rate=0.5,
                                                                                             trust=1e-9))
     with caplog.at_level(logging.WARNING, logger="metarl.loop.experiment"):
         _, values = run_controller("direct", cfg, tight, MetricsConfig(rms_windows=[]), progress=False, tag="t")

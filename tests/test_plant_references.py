@@ -14,6 +14,7 @@ from metarl.loop.controllers import GainsConfig, make_closed_loop
 from metarl.loop.fused import fused_unsupported
 from metarl.loop.rollout import run_closed_loop
 from metarl.modules.indirect import IndirectAdaptorConfig
+from metarl.modules.latent_window import LatentAdaptationConfig
 
 REFS = [ReferenceConfig(offset=[0.6, 0.2], cos=[[-0.3], [0.8]], sin=[[0.1], [1.0]], omega=6.5),
         ReferenceConfig(offset=[1.0, -0.1], cos=[[0.1, 0.05], [-0.9, 0.0]], sin=[[-0.35, 0.0], [0.3, 0.1]], omega=6.5)]
@@ -63,7 +64,10 @@ def test_the_fused_loop_runs_plant_references_as_each_alone():
 
 @pytest.mark.parametrize("name", ["oracle", "cgan_z0", "indirect", "direct"])  # (cgan_best: its search draws its starts per batch)
 def test_plants_with_their_own_references_act_as_each_alone(checkpoint, name):
-    gains = GainsConfig(cgan_checkpoint=str(checkpoint), indirect=IndirectAdaptorConfig(steps=20, batch_size=64, hidden=16))
+    # direct's windowed law: the tracking law integrates the batched generator's float32 rounding every step (its own batch against
+    # alone: tests/test_latent_tracking.py)
+    gains = GainsConfig(cgan_checkpoint=str(checkpoint), indirect=IndirectAdaptorConfig(steps=20, batch_size=64, hidden=16),
+                        direct=LatentAdaptationConfig(law="realized"))
     cfg = TrackingEnvConfig(backend="torch", batch_size=2, t_final=0.4, uncertainty_pct=40.0, seed=3)
     env = TrackingEnv(dataclasses.replace(cfg, plant_references=REFS_1))
     params = env.base_params.clone()

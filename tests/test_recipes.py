@@ -28,7 +28,7 @@ def test_manipulator_recipe_writes_table_figures_and_logs(tmp_path):
     assert "sim1/baseline" in table and "sim2/oracle" in table and "sim1/cgan_best" in table and "Ratio to the baseline" in table
     assert "| N_p | 0.00 | 0.00 | 0.00 | 31.00 |" in table and "sim2/direct" in table and "sim2/direct_paper" in table and "Paired ratio to the baseline" in table
     assert "direct z(0) = 0 (the latent prior's centre)" in table and "indirect theta-hat(0) = the nominal plant" in table  # the priors, said
-    assert "direct (law realized) starts from z(0) = [0.0, 0.0] (zero prior)" in res.stdout + res.stderr
+    assert "direct (law tracking_composite) starts from z(0) = [0.0, 0.0] (zero prior)" in res.stdout + res.stderr
     population = (out / "table_population.md").read_text()
     assert "sim1/indirect" in population and "sim2/direct_paper" in population and "| eta |" in population and "Median [95 % CI" in population
     cached = list((tmp_path / "cache").glob("cgan_*.pt"))
@@ -263,8 +263,12 @@ def test_single_run_riding_in_the_population_batch_gives_the_separate_runs_numbe
     from metarl.benchmark import paper
     from metarl.loop.controllers import GainsConfig
     from metarl.loop.experiment import run_closed_loops, run_controller
+    from metarl.modules.latent_window import LatentAdaptationConfig
 
-    cfg = recipe.ManipulatorRecipe(controllers=["oracle", "cgan_z0", "direct"], gains=GainsConfig(cgan_checkpoint=str(checkpoint)),
+    # direct's windowed law: the tracking law integrates the batched generator's float32 rounding every step, so its population
+    # rows differ from the separate runs' by more than rounding (its batch against alone: tests/test_latent_tracking.py)
+    cfg = recipe.ManipulatorRecipe(controllers=["oracle", "cgan_z0", "direct"], gains=GainsConfig(cgan_checkpoint=str(checkpoint),
+                                                                                                 direct=LatentAdaptationConfig(law="realized")),
                                    run=paper.RunConfig(replay_history=False, progress=False))
     cfg.env = dataclasses.replace(cfg.env, t_final=0.6, events=dataclasses.replace(cfg.env.events, load_time=0.3))
     cfg.population = dataclasses.replace(cfg.population, n_plants=3, controllers=["oracle", "oracle_nod", "cgan_z0", "direct"])
