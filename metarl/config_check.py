@@ -49,7 +49,11 @@ def _default_of(f: dataclasses.Field):
 def recipe_config(cfg):
     """The recipe's dataclass from Hydra's config, its numbers checked (:func:`check_config_values`). A config class that
     refuses its values (its ``__post_init__``) is named as the command line spells it: "gains.direct_paper.eta_v must be
-    ...", or "gains.direct_paper: ..." where the message does not start with one of its fields."""
+    ...", or "gains.direct_paper: ..." where the message does not start with one of its fields. The installed plugins and the
+    config's ``imports`` are loaded first (metarl.plugins), so that their controllers, plants and scenarios are known names."""
+    from metarl.plugins import load_plugins
+
+    load_plugins(list(cfg.get("imports") or []) if isinstance(cfg, DictConfig) else [])
     try:
         obj = OmegaConf.to_object(cfg)
     except ValueError as err:

@@ -29,13 +29,14 @@ from metarl.analysis.sweeps import recipe_defaults, store_recipe
 from metarl.config_check import recipe_config
 from metarl.data.steady_state import SteadyStateDataConfig, check_data_plant, dataset_hash, make_steady_state_data
 from metarl.modules.cgan import CGANConfig
+from metarl.plugins import WithPlugins
 from metarl.training.cgan import CGANTrainConfig, build_cgan, train_cgan
 
 log = logging.getLogger("latent_study")
 
 
 @dataclass
-class LatentStudyRecipe:
+class LatentStudyRecipe(WithPlugins):
     """Configuration of the latent study."""
 
     defaults: list = field(default_factory=recipe_defaults)

@@ -28,13 +28,14 @@ from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.envs.presets import arm_recipe_defaults, store_plant_presets
 from metarl.loop.controllers import GainsConfig
 from metarl.loop.critic_analysis import critic_gradient_study
+from metarl.plugins import WithPlugins
 from metarl.training.cgan import CGANSourceConfig, cgan_for_envs
 
 log = logging.getLogger("direct_paper_analysis")
 
 
 @dataclass
-class DirectPaperAnalysis:
+class DirectPaperAnalysis(WithPlugins):
     """Configuration of the critic-gradient study of the paper's direct law."""
 
     defaults: list = field(default_factory=arm_recipe_defaults)

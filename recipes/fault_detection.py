@@ -49,6 +49,7 @@ from metarl.loop.controllers import CONTROLLERS, GainsConfig, make_closed_loop, 
 from metarl.loop.experiment import run_jobs, save_log, validate_names
 from metarl.modules.fault_detector import FaultDetectorConfig
 from metarl.modules.rise import RISEConfig
+from metarl.plugins import WithPlugins
 from metarl.training.cgan import CGANSourceConfig, cgan_for_envs
 
 log = logging.getLogger("fault_detection")
@@ -75,7 +76,7 @@ class FaultStudyConfig:
 
 
 @dataclass
-class FaultDetectionRecipe:
+class FaultDetectionRecipe(WithPlugins):
     """Configuration of the fault-detection recipe."""
 
     defaults: list = field(default_factory=arm_recipe_defaults)

@@ -35,6 +35,7 @@ from metarl.analysis.metrics import summarize_median, write_json
 from metarl.analysis.plotting import plot_latent_size
 from metarl.analysis.sweeps import recipe_defaults, store_recipe
 from metarl.config_check import recipe_config
+from metarl.plugins import WithPlugins
 from metarl.training.cgan import load_cgan, stored_data_config
 
 log = logging.getLogger("latent_size")
@@ -44,7 +45,7 @@ ROWS = (("sim1", "cgan_ideal", "eta"), ("sim1", "cgan_ideal", "recovery_s"), ("s
 
 
 @dataclass
-class LatentSizeRecipe:
+class LatentSizeRecipe(WithPlugins):
     """Configuration of the l_z study's collection."""
 
     defaults: list = field(default_factory=recipe_defaults)

@@ -42,11 +42,12 @@ from metarl.envs.events import EventsConfig
 from metarl.envs.presets import arm_recipe_defaults, store_plant_presets
 from metarl.loop.controllers import GainsConfig
 from metarl.loop.experiment import run_closed_loops
+from metarl.plugins import WithPlugins
 from metarl.training.cgan import CGANSourceConfig
 
 
 @dataclass
-class ManipulatorRecipe:
+class ManipulatorRecipe(WithPlugins):
     """Configuration of the manipulator recipe."""
 
     defaults: list = field(default_factory=arm_recipe_defaults)

@@ -30,6 +30,7 @@ from metarl.config_check import recipe_config
 from metarl.envs import TrackingEnv
 from metarl.modules.latent_window import LatentAdaptationConfig
 from metarl.modules.meta_generator_config import MetaGeneratorConfig
+from metarl.plugins import WithPlugins
 from metarl.training.cgan import CGANSourceConfig, cgan_for_envs, load_cgan, stored_data_config
 from metarl.training.meta_generator import ensure_meta_generator
 
@@ -37,7 +38,7 @@ log = logging.getLogger("meta_generator")
 
 
 @dataclass
-class MetaGeneratorRecipe:
+class MetaGeneratorRecipe(WithPlugins):
     """Configuration of the meta-trained generator's recipe."""
 
     defaults: list = field(default_factory=recipe_defaults)

@@ -52,6 +52,7 @@ from metarl.loop.spine import (
     spine_gains_with_cgan,
 )
 from metarl.modules.cmc import CMC_TORQUE
+from metarl.plugins import WithPlugins
 from metarl.training.cgan import load_cgan
 
 log = logging.getLogger("spine")
@@ -61,7 +62,7 @@ EXTENSORS = ("IL", "LTpT", "LTpL", "MF", "QL")
 
 
 @dataclass
-class SpineRecipe:
+class SpineRecipe(WithPlugins):
     """Configuration of the spine recipe."""
 
     defaults: list = field(default_factory=recipe_defaults)

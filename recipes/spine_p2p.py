@@ -52,6 +52,7 @@ from metarl.loop.rollout import LOG_KEYS
 from metarl.loop.spine import SpineCGANSourceConfig, SpineGainsConfig, make_spine_loop, spine_gains_with_cgan
 from metarl.planning.marker_ik import MarkerIK, MarkerKinematics
 from metarl.planning.tfs_planning import TrajectoryPlanConfig, plan_tfs
+from metarl.plugins import WithPlugins
 
 log = logging.getLogger("spine_p2p")
 MODES = ("P2POSC", "P2PREG")
@@ -60,7 +61,7 @@ EXTENSORS = ("IL", "LTpT", "LTpL", "MF", "QL")
 
 
 @dataclass
-class SpineP2PRecipe:
+class SpineP2PRecipe(WithPlugins):
     """Configuration of the point-to-point spine recipe."""
 
     defaults: list = field(default_factory=recipe_defaults)

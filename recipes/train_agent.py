@@ -38,12 +38,13 @@ from metarl.analysis.plotting import plt, save_figure
 from metarl.analysis.run_logging import LoggerConfig, close_logger, make_logger
 from metarl.analysis.sweeps import recipe_defaults, store_recipe
 from metarl.config_check import recipe_config
+from metarl.plugins import WithPlugins
 
 log = logging.getLogger("train_agent")
 
 
 @dataclass
-class TrainAgentRecipe:
+class TrainAgentRecipe(WithPlugins):
     """Configuration of the agent-training recipe."""
 
     defaults: list = field(default_factory=recipe_defaults)

@@ -29,13 +29,14 @@ from metarl.config_check import recipe_config
 from metarl.data.steady_state import SteadyStateDataConfig, check_data_plant, dataset_hash, make_steady_state_data
 from metarl.fourier import tfs_eval
 from metarl.modules.cgan import CGANConfig
+from metarl.plugins import WithPlugins
 from metarl.training.cgan import CGANTrainConfig, build_cgan, train_cgan
 
 log = logging.getLogger("train_cgan")
 
 
 @dataclass
-class TrainCGANRecipe:
+class TrainCGANRecipe(WithPlugins):
     """Configuration of the CGAN training recipe."""
 
     defaults: list = field(default_factory=recipe_defaults)

@@ -49,6 +49,28 @@ def test_documented_command_parses(page, script, overrides, monkeypatch, tmp_pat
         block = re.search(r"<!-- example: my_pendulum.py -->\n```python\n(.*?)```", (ROOT / "docs" / "adding_a_plant.md").read_text(), re.S)
         (tmp_path / "my_pendulum.py").write_text(block.group(1))
         monkeypatch.syspath_prepend(str(tmp_path))
+    if any("example_" in o for o in overrides):  # the README's plugin example, as if `pip install -e examples/metarl_example_plugin`
+        from importlib.metadata import EntryPoint
+
+        import metarl.plugins as plugins
+
+        toml = (ROOT / "examples" / "metarl_example_plugin" / "pyproject.toml").read_text()
+        declared = {g: re.findall(r"^(\w+) = \"([\w.]+)\"", block, re.M)
+                    for g, block in re.findall(r'\[project\.entry-points\."([\w.]+)"\]\n(.*?)(?:\n\n|\Z)', toml, re.S)}
+        monkeypatch.syspath_prepend(str(ROOT / "examples" / "metarl_example_plugin"))
+        monkeypatch.setattr(plugins, "entry_points", lambda group: [EntryPoint(n, v, group) for n, v in declared.get(group, [])])
+        from metarl.benchmark.scenarios import PLUGIN_SCENARIO_DIRS
+        from metarl.envs.registry import PLANTS
+        from metarl.loop.registry import CONTROLLERS
+
+        saved = [(reg, reg.copy()) for reg in (CONTROLLERS, PLANTS, PLUGIN_SCENARIO_DIRS, plugins._LOADED)]  # undone after the test
+        try:
+            recipe_config(script, CONFIG_NAMES.get(script, Path(script).stem), overrides)
+        finally:
+            for reg, copy in saved:
+                reg.clear()
+                reg.update(copy)
+        return
     recipe_config(script, CONFIG_NAMES.get(script, Path(script).stem), overrides)
 
 

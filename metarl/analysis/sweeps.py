@@ -79,7 +79,13 @@ def store_recipe(name: str, recipe: type) -> None:
     """Register a recipe's config class with Hydra under ``name``, its free-form dicts (e.g.
     ``env.params``: plant parameters by name) open to new keys, so that ``env.params={m2: 5.0}`` and
     ``env.params.m2=5.0`` both work on the command line (a structured config's dict is closed by
-    default); the recipe checks the names (an unknown plant parameter is an error)."""
+    default); the recipe checks the names (an unknown plant parameter is an error). The installed plugins are loaded first
+    (metarl.plugins), so that their scenarios are among the defaults; every recipe has ``imports`` (a :class:`WithPlugins`)."""
+    from metarl.plugins import WithPlugins, load_plugins
+
+    if not (isinstance(recipe, type) and issubclass(recipe, WithPlugins)):
+        raise TypeError(f"the recipe config {recipe!r} must derive from metarl.plugins.WithPlugins (its imports field)")
+    load_plugins()
     node = OmegaConf.structured(recipe)
     _open_dicts(node)
     ConfigStore.instance().store(name=name, node=node)

@@ -81,7 +81,9 @@ def check_paper_runs(cfg, explicit: frozenset[str] = frozenset()) -> dict:
     validate_names([run.engine], ENGINES, "run.engine")
     validate_names([cfg.env.backend], BACKENDS, "env.backend")
     validate_names([cfg.env.on_divergence], DIVERGENCE_MODES, "env.on_divergence")  # the population's plants are held whatever it says
-    check_agent_env(cfg.agents.env, make_plant(cfg.env.plant).n_dof, "agents.env")
+    if set(AGENT_KINDS) & {*cfg.controllers, *(pop.controllers if pop.n_plants else [])} or cfg.agents.env != type(cfg)().agents.env:
+        # the agents' env where an agent runs or it is set (its default's two joints are the arms', not another plant's)
+        check_agent_env(cfg.agents.env, make_plant(cfg.env.plant).n_dof, "agents.env")
     check_data_plant(cfg.cgan.data)
     if run.log_every < 1 or run.workers < 1:
         raise ValueError(f"run.log_every and run.workers must be >= 1, got {run.log_every}, {run.workers}")

@@ -18,6 +18,7 @@ from metarl.loop.controllers import CONTROLLERS, GainsConfig, make_policy, same_
 from metarl.loop.experiment import validate_names
 from metarl.loop.fused import ENGINES
 from metarl.modules.rise import RISEConfig
+from metarl.plugins import WithPlugins
 from metarl.training.cgan import CGANSourceConfig, cgan_for_envs
 
 log = logging.getLogger(__name__)
@@ -27,7 +28,7 @@ DEFAULT_CONTROLLERS = ["oracle", "oracle_nod", "rise", "baseline", "cgan_z0", "i
 
 
 @dataclass
-class StudyConfig:
+class StudyConfig(WithPlugins):
     """Controllers x scenarios x plants (metarl.benchmark)."""
 
     scenarios: list[str] = field(default_factory=scenario_names)
@@ -113,7 +114,7 @@ def plan_study(cfg: StudyConfig, resolve=lambda p: p) -> tuple[list[Job], dict[s
         return twin if twin in cfg.controllers and not scenarios[name].events.disturbance else None
 
     jobs = [Job(name, scenarios[name], c, gains_of[name], cfg.n_plants, cfg.seed, first, n, ranges, cfg.metrics, cfg.backend, cfg.engine,
-                None if c in builtin else CONTROLLERS[c], same_as(name, c))
+                None if c in builtin else CONTROLLERS[c], same_as(name, c), imports=tuple(cfg.imports))
             for name in cfg.scenarios for c in cfg.controllers for first, n in plant_batches(cfg.n_plants, cfg.batch)]
     return jobs, {name: s.description for name, s in scenarios.items()}, Path(resolve(cfg.out))
 

@@ -67,15 +67,37 @@ class ScenarioConfig:
             raise ValueError(f"scenario uncertainty_pct must be in [0, 100), got {self.uncertainty_pct}")
 
 
+PLUGIN_SCENARIO_DIRS: dict[str, Path] = {}  # the metarl.scenarios plugins' folders, by entry point (metarl.plugins)
+
+
+def register_scenario_folder(folder: str | Path, plugin: str) -> Path:
+    """Add the YAML scenarios of ``folder`` (a plugin's: ``plugin`` names it in errors) to every study's known scenarios; a
+    name that a packaged scenario or another plugin already has is refused."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ValueError(f"the scenario plugin {plugin!r} names {folder}, which is not a folder")
+    taken = {p.stem: "metarl" for p in SCENARIO_DIR.glob("*.yaml")}
+    taken.update({p.stem: other for other, d in PLUGIN_SCENARIO_DIRS.items() if other != plugin for p in d.glob("*.yaml")})
+    clash = sorted(name for name in (p.stem for p in folder.glob("*.yaml")) if name in taken)
+    if clash:
+        raise ValueError(f"the scenario plugin {plugin!r} would redefine {[f'{n} (of {taken[n]})' for n in clash]}")
+    PLUGIN_SCENARIO_DIRS[plugin] = folder
+    return folder
+
+
+def _scenario_dirs(extra_dir: str | Path | None) -> list[Path]:
+    """Where scenarios are looked up, first match wins: ``extra_dir``, the packaged ones, the plugins'."""
+    return ([Path(extra_dir)] if extra_dir else []) + [SCENARIO_DIR, *PLUGIN_SCENARIO_DIRS.values()]
+
+
 def scenario_names(extra_dir: str | Path | None = None) -> list[str]:
-    """The packaged scenarios' names and those of the YAML files in ``extra_dir`` (a user's own tasks)."""
-    dirs = [SCENARIO_DIR] + ([Path(extra_dir)] if extra_dir else [])
-    return sorted({p.stem for d in dirs for p in d.glob("*.yaml")})
+    """The packaged scenarios' names, the plugins' and those of the YAML files in ``extra_dir`` (a user's own tasks)."""
+    return sorted({p.stem for d in _scenario_dirs(extra_dir) for p in d.glob("*.yaml")})
 
 
 def load_scenario(name: str, extra_dir: str | Path | None = None) -> ScenarioConfig:
     """The scenario ``name`` (its YAML over the dataclass: an unknown field is an error naming it), from ``extra_dir`` first."""
-    candidates = ([Path(extra_dir) / f"{name}.yaml"] if extra_dir else []) + [SCENARIO_DIR / f"{name}.yaml"]
+    candidates = [d / f"{name}.yaml" for d in _scenario_dirs(extra_dir)]
     path = next((p for p in candidates if p.is_file()), None)
     if path is None:
         raise ValueError(f"unknown scenario {name!r}; known: {scenario_names(extra_dir)}")

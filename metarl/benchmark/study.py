@@ -75,6 +75,8 @@ class Job:
     """a controller whose closed loop this one's equals exactly here (the oracle and oracle_nod without a disturbance): its rows, renamed, not a second run"""
     targets_dir: str | None = None
     """where the Gen(z) errors' best latents are cached, per scenario and plant batch (the study's ``targets`` folder; None: not cached)"""
+    imports: tuple[str, ...] = ()
+    """the study's ``imports`` (metarl.plugins): a worker process imports them, and loads the installed plugins, before the run"""
 
     def _plants_record(self) -> dict:
         """What sets the job's plants and their references: the scenario, the plant draw, the ranges, the physics and the
@@ -126,7 +128,9 @@ def plant_batches(n_plants: int, batch: int) -> list[tuple[int, int]]:
 def run_job(job: Job) -> list[dict]:
     """The rows of one job (see the module docstring)."""
     from metarl.loop.registry import CONTROLLERS, register_controller
+    from metarl.plugins import load_plugins
 
+    load_plugins(job.imports)  # a fresh worker process (local or Ray) knows the study's plugins as its driver does
     if job.registration is not None and job.controller not in CONTROLLERS:  # a user's controller, in a fresh worker process
         register_controller(job.registration)
     env_cfg = job.env_config()
