@@ -75,6 +75,9 @@ def explicit_fields(overrides, group: str) -> frozenset[str]:
     return frozenset(out)
 
 
+RECIPES: dict[str, type] = {}  # every stored recipe's config class, by its config name (docs/config.md lists them)
+
+
 def store_recipe(name: str, recipe: type) -> None:
     """Register a recipe's config class with Hydra under ``name``, its free-form dicts (e.g.
     ``env.params``: plant parameters by name) open to new keys, so that ``env.params={m2: 5.0}`` and
@@ -86,6 +89,7 @@ def store_recipe(name: str, recipe: type) -> None:
     if not (isinstance(recipe, type) and issubclass(recipe, WithPlugins)):
         raise TypeError(f"the recipe config {recipe!r} must derive from metarl.plugins.WithPlugins (its imports field)")
     load_plugins()
+    RECIPES[name] = recipe
     node = OmegaConf.structured(recipe)
     _open_dicts(node)
     ConfigStore.instance().store(name=name, node=node)
