@@ -10,7 +10,7 @@ import pytest
 from recipe_config import recipe_config
 
 ROOT = Path(__file__).resolve().parents[1]
-PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+PAGES = [ROOT / "README.md", *sorted(p for p in (ROOT / "docs").glob("*.md") if p.name != "config.md")]  # config.md: the fields' docstrings
 CONFIG_NAMES = {"calibrate_metrics.py": "manipulator"}  # recipes whose node has another name than the file
 
 
