@@ -410,3 +410,20 @@ def plot_meta_learning_curve(curve: dict, path) -> None:
     b.legend(lines[0][0] + lines[1][0], lines[0][1] + lines[1][1], fontsize=8)
     b.set_title("the CGAN's own losses (the regulariser)")
     save_figure(fig, path)
+
+
+def plot_encoder_quality(runs: dict, path) -> None:
+    """The FourierEncoder on sampled references: the coefficients' error against the designed description and omega(t)
+    against the reference's own, one line per run (``runs``: label -> dict of t, error, omega, omega_true as arrays)."""
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 3.8))
+    for i, (label, r) in enumerate(runs.items()):
+        color = f"C{i}"
+        a.semilogy(r["t"], r["error"], color=color, lw=1, label=label)
+        b.plot(r["t"], r["omega"], color=color, lw=1, label=f"{label}: encoder")
+        b.plot(r["t"], r["omega_true"], color=color, lw=1, ls=":", label=f"{label}: the reference's")
+    a.set(xlabel="t (s)", ylabel="relative error", title="C_xd(t) against the designed description (phase-free)")
+    a.axhline(0.02, color="gray", lw=0.5)
+    a.legend(fontsize=8)
+    b.set(xlabel="t (s)", ylabel="omega (rad/s)", title="the oscillator's frequency")
+    b.legend(fontsize=7)
+    save_figure(fig, path)
