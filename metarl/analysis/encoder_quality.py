@@ -16,7 +16,7 @@ import torch
 
 from metarl.envs.reference import ReferenceConfig
 from metarl.envs.reference_samples import ReferenceSamples
-from metarl.fourier import from_offset_cos_sin
+from metarl.fourier import from_offset_cos_sin, tfs_eval
 from metarl.modules.fourier_encoder import FourierEncoder, FourierEncoderConfig
 
 
@@ -27,11 +27,8 @@ def recorded_like(ref: ReferenceConfig, duration: float, rate: float = 100.0, no
     if not (duration > 0 and rate > 0 and noise >= 0 and math.isfinite(drift)):
         raise ValueError(f"need duration > 0, rate > 0, noise >= 0 and a finite drift; got {duration}, {rate}, {noise}, {drift}")
     C = from_offset_cos_sin(ref.offset, ref.cos, ref.sin)  # (n, 2 m + 1)
-    m = (C.shape[-1] - 1) // 2
     t = torch.arange(0.0, duration + 0.5 / rate, 1.0 / rate, dtype=torch.float64)
-    phase = ref.omega * (t + drift * t**2 / (2 * duration))
-    k = torch.arange(1, m + 1, dtype=torch.float64)
-    q = C[:, 0] / 2 + torch.cos(phase[:, None] * k) @ C[:, 1 : m + 1].T + torch.sin(phase[:, None] * k) @ C[:, m + 1 :].T
+    q = tfs_eval(C, t + drift * t**2 / (2 * duration), ref.omega)  # the series at the drifted phase's time, (T, n)
     if noise > 0:
         q = q + noise * torch.randn(q.shape, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
     return ReferenceSamples(t, q)

@@ -88,9 +88,13 @@ class AffineInLatent(nn.Module):
         z, out = h[..., : self.latent_dim], self.net(h[..., self.latent_dim :])
         return z, out[..., : self.target_dim], out[..., self.target_dim :].unflatten(-1, (self.target_dim, self.latent_dim))
 
-    def forward(self, h: torch.Tensor) -> torch.Tensor:
+    def value_and_jacobian(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(Gen (..., target_dim), dGen/dz = G1 (..., target_dim, l_z)) at the input [z, label]."""
         z, g0, G1 = self.parts(h)
-        return g0 + (G1 @ z.unsqueeze(-1)).squeeze(-1)
+        return g0 + (G1 @ z.unsqueeze(-1)).squeeze(-1), G1
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        return self.value_and_jacobian(h)[0]
 
 
 class CGAN(nn.Module):
@@ -153,8 +157,8 @@ class CGAN(nn.Module):
         lz = self.cfg.latent_dim
         shape = (self.n_dof, 2 * self.n_u + 1)
         if isinstance(self.generator, AffineInLatent):  # dGen/dz = G1(label), exactly
-            z_in, g0, G1 = self.generator.parts(h)
-            C = ((g0 + (G1 @ z_in.unsqueeze(-1)).squeeze(-1)) * self.target_std + self.target_mean).double().unflatten(-1, shape)
+            out, G1 = self.generator.value_and_jacobian(h)
+            C = (out * self.target_std + self.target_mean).double().unflatten(-1, shape)
             return C, (G1 * self.target_std.unsqueeze(-1)).double().unflatten(-2, shape)
         first = self.generator[0]
         tangent = first.weight[:, :lz].T.expand(*h.shape[:-1], lz, -1)  # d(first layer)/dz, (B, l_z, hidden)
