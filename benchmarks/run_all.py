@@ -21,7 +21,7 @@ from report import headline_table, write_section
 from tqdm.auto import tqdm
 
 HERE = Path(__file__).resolve().parent
-ORDER = ["closed_loop", "fused", "adaptation", "cgan", "cmc", "study"]  # closed-loop throughput per controller/backend/B; the fused engine; profiles; data + CGAN; CMC + spine; the study runner's scaling
+ORDER = ["closed_loop", "fused", "encoder", "adaptation", "cgan", "cmc", "study"]  # closed-loop throughput per controller/backend/B; the fused engine; the FourierEncoder; profiles; data + CGAN; CMC + spine; the study runner's scaling
 
 
 def main() -> int:

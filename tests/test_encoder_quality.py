@@ -10,10 +10,10 @@ from metarl.analysis.encoder_quality import (
     amplitude_error,
     coefficient_error,
     encode_samples,
-    recorded_like,
     true_omega,
 )
 from metarl.envs.reference import ReferenceConfig, TFSReference
+from metarl.envs.sampled_reference import recorded_like
 from metarl.fourier import from_offset_cos_sin
 from metarl.modules.fourier_encoder import FourierEncoderConfig
 

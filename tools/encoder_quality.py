@@ -2,7 +2,7 @@
 
     python tools/encoder_quality.py --out encoder_quality       # 100 Hz samples: clean, with 1 mrad noise, with 5 % drift
 
-Each run samples the paper's reference as a recording would (metarl.analysis.encoder_quality.recorded_like), encodes it
+Each run samples the paper's reference as a recording would (metarl.envs.sampled_reference.recorded_like), encodes it
 every 1 ms from omega0 = 0.9 x 2 pi, and compares C_xd(t) (phase-free: offsets and harmonic magnitudes) and omega(t) with
 the reference's own. Prints, per run, when the error falls below 2 % for good.
 """
@@ -15,9 +15,10 @@ from pathlib import Path
 
 import torch
 
-from metarl.analysis.encoder_quality import amplitude_error, encode_samples, recorded_like, true_omega
+from metarl.analysis.encoder_quality import amplitude_error, encode_samples, true_omega
 from metarl.analysis.plotting import plot_encoder_quality
 from metarl.envs.reference import ReferenceConfig
+from metarl.envs.sampled_reference import recorded_like
 from metarl.fourier import from_offset_cos_sin
 from metarl.modules.fourier_encoder import FourierEncoderConfig
 

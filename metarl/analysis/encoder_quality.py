@@ -1,6 +1,6 @@
 """How well the FourierEncoder (eq3.13) encodes a reference known only as samples: C_xd(t) and omega(t) against the designed.
 
-- :func:`recorded_like`: a designed reference as a recording would give it: resampled at ``rate`` Hz, with encoder noise
+- :func:`~metarl.envs.sampled_reference.recorded_like`: a designed reference as a recording would give it: resampled at ``rate`` Hz, with encoder noise
   and a slow linear drift of its frequency.
 - :func:`encode_samples`: the encoder module stepped every control period ``dt`` on the samples (linearly interpolated
   between them, as a controller reading the latest recorded point would see them).
@@ -14,24 +14,8 @@ import math
 import numpy as np
 import torch
 
-from metarl.envs.reference import ReferenceConfig
 from metarl.envs.reference_samples import ReferenceSamples
-from metarl.fourier import from_offset_cos_sin, tfs_eval
 from metarl.modules.fourier_encoder import FourierEncoder, FourierEncoderConfig
-
-
-def recorded_like(ref: ReferenceConfig, duration: float, rate: float = 100.0, noise: float = 0.0, drift: float = 0.0,
-                  seed: int = 0) -> ReferenceSamples:
-    """The reference ``ref`` sampled at ``rate`` Hz over ``duration`` s, its frequency drifting linearly from omega to
-    omega (1 + drift) over the duration (phase omega (t + drift t^2 / (2 duration))), plus Gaussian noise of ``noise`` rad."""
-    if not (duration > 0 and rate > 0 and noise >= 0 and math.isfinite(drift)):
-        raise ValueError(f"need duration > 0, rate > 0, noise >= 0 and a finite drift; got {duration}, {rate}, {noise}, {drift}")
-    C = from_offset_cos_sin(ref.offset, ref.cos, ref.sin)  # (n, 2 m + 1)
-    t = torch.arange(0.0, duration + 0.5 / rate, 1.0 / rate, dtype=torch.float64)
-    q = tfs_eval(C, t + drift * t**2 / (2 * duration), ref.omega)  # the series at the drifted phase's time, (T, n)
-    if noise > 0:
-        q = q + noise * torch.randn(q.shape, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
-    return ReferenceSamples(t, q)
 
 
 def encode_samples(samples: ReferenceSamples, cfg: FourierEncoderConfig, dt: float) -> dict[str, torch.Tensor]:

@@ -20,7 +20,7 @@ from omegaconf import OmegaConf
 
 from metarl.data.family import draw_references
 from metarl.data.steady_state import TrajectoryRanges
-from metarl.envs import ReferenceConfig, TrackingEnvConfig
+from metarl.envs import TrackedReferenceConfig, TrackingEnvConfig
 from metarl.envs.events import EventsConfig
 from metarl.envs.faults import FaultConfig
 from metarl.envs.presets import preset_params
@@ -43,6 +43,9 @@ class ScenarioConfig:
     """every uncertain parameter uniform within +-p % of the preset's nominal"""
     references: str = "paper"
     """paper (the paper's x_d for every plant) or random (one per plant within the CGAN's reference ranges, on the paper's omega)"""
+    reference: TrackedReferenceConfig = field(default_factory=TrackedReferenceConfig)
+    """the paper's reference by default; with recording.rate_hz > 0 (or samples) known only as samples, its controllers
+    encoding it online (references must then be paper)"""
     reference_seed: int = 0
     """seed of the random references (offset from the plants' seed, so each population draws its own)"""
     t_final: float = 40.0
@@ -63,6 +66,8 @@ class ScenarioConfig:
     def __post_init__(self):
         if self.references not in REFERENCE_DRAWS:
             raise ValueError(f"scenario references must be one of {REFERENCE_DRAWS}, got {self.references!r}")
+        if self.references == "random" and self.reference.sampled:
+            raise ValueError("a scenario's sampled reference is every plant's: it needs references=paper")
         if not 0 <= self.uncertainty_pct < 100:
             raise ValueError(f"scenario uncertainty_pct must be in [0, 100), got {self.uncertainty_pct}")
 
@@ -112,7 +117,7 @@ def scenario_env_config(scenario: ScenarioConfig, population: int, seed: int, ra
     """The TrackingEnvConfig of plants ``first .. first + n_plants - 1`` (all by default) of the scenario's ``population`` plants
     drawn from ``seed`` (each plant the same whatever batch it runs in), each with its reference when they are random."""
     n_plants = population - first if n_plants is None else n_plants
-    base = ReferenceConfig()
+    base = scenario.reference
     cfg = TrackingEnvConfig(plant="manipulator2dof", backend=backend, batch_size=n_plants, population=population, first_plant=first, params=preset_params(scenario.plant),
                             uncertainty_pct=scenario.uncertainty_pct, seed=seed, reference=base, events=scenario.events, fault=scenario.fault,
                             t_final=scenario.t_final, x0_on_reference=scenario.x0_on_reference, sensor=scenario.sensor, actuator=scenario.actuator,

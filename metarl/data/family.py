@@ -80,6 +80,11 @@ def _reference_problems(env: TrackingEnv, data: SteadyStateDataConfig) -> list[s
     return list(dict.fromkeys(problems))
 
 
+def reference_problems(C: torch.Tensor, omega: float, data: SteadyStateDataConfig, n: int) -> list[str]:
+    """How the reference of TFS coefficients ``C`` (n, 2 m + 1) and ``omega`` lies outside the family of ``data`` (empty: inside)."""
+    return _one_reference_problems(C, omega, (C.shape[-1] - 1) // 2, data, n)
+
+
 def _one_reference_problems(C: torch.Tensor, omega: float, m: int, data: SteadyStateDataConfig, n: int) -> list[str]:
     r = data.trajectories
     if m <= r.n_harmonics and len(data.reference.offset) == n:  # the data's default reference is in the family whatever the ranges
@@ -131,9 +136,10 @@ def covering_data(data: SteadyStateDataConfig, envs: list[TrackingEnvConfig], ex
         out.friction_laws = [*data.friction_laws, law]
     if not keep("tanh_eps") and law == "tanh":
         out.tanh_eps = env.friction.eps
-    if not keep("reference"):
-        out.reference = dataclasses.replace(env.reference)
-    if not keep("trajectories"):
+    if not keep("reference"):  # the designed TFS part (a sampled reference: the design it records, or the data's own)
+        if getattr(env.reference, "samples", None) is None:
+            out.reference = env.reference.designed() if hasattr(env.reference, "designed") else dataclasses.replace(env.reference)
+    if not keep("trajectories") and getattr(env.reference, "samples", None) is None:  # a file's reference: checked on its fit
         out.trajectories = _ranges_around(data.trajectories, env.reference, data.reference.omega)
     return out
 

@@ -18,8 +18,9 @@ from metarl.envs.events import Events, EventsConfig
 from metarl.envs.faults import Fault, FaultConfig
 from metarl.envs.friction import FrictionConfig
 from metarl.envs.plant import EulerLagrangePlant
-from metarl.envs.reference import ReferenceConfig, TFSReference
+from metarl.envs.reference import ReferenceConfig, TFSReference, TrackedReferenceConfig
 from metarl.envs.registry import make_plant
+from metarl.envs.sampled_reference import sampled_reference
 from metarl.envs.sensing import Actuator, ActuatorConfig, Sensor, SensorConfig
 from metarl.fourier import tfs_kernel
 
@@ -64,8 +65,9 @@ class TrackingEnvConfig:
     """plant 0 keeps the nominal parameters and plants 1..B-1 are the draw of B-1 plants (a single run riding in a population's batch)"""
     friction: FrictionConfig = field(default_factory=FrictionConfig)
     """joint friction law"""
-    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
-    """desired trajectory x_d(t)"""
+    reference: TrackedReferenceConfig = field(default_factory=TrackedReferenceConfig)
+    """desired trajectory x_d(t): designed, or known only as samples (a file, a recording), and whether the controllers
+    read its TFS description or encode it online"""
     plant_references: list[ReferenceConfig] | None = None
     """one desired trajectory per plant (batch_size of them, on one omega), in place of ``reference``; None: every plant tracks ``reference``"""
     events: EventsConfig = field(default_factory=EventsConfig)
@@ -150,7 +152,8 @@ class TrackingEnv(EnvBase):
     """B independent plants (each with its own parameters) tracking x_d(t).
 
     Observation: time, measured x and x_dot, the reference x_d, x_d_dot, x_d_ddot with its TFS
-    description (C_xd, omega: the designed trajectory, as a TFS planner outputs it), and under
+    description (C_xd, omega: the designed trajectory, as a TFS planner outputs it; none when
+    ``reference.source`` is the encoder, which the controllers' chain then runs), and under
     ``"plant"`` privileged information (true parameters, the disturbance acting now) meant
     for oracles and analysis only. Action: the joint torques u (float64). The episode is
     truncated at ``t_final``. Plants are drawn once from ``seed`` (``set_seed`` draws anew).
@@ -185,12 +188,18 @@ class TrackingEnv(EnvBase):
         bad = set(self.uncertain) - set(self.plant.param_names)
         if bad:
             raise ValueError(f"unknown uncertain parameters {sorted(bad)}; the plant has {self.plant.param_names}")
-        if cfg.plant_references is None:
+        ref_cfg = cfg.reference if isinstance(cfg.reference, TrackedReferenceConfig) else TrackedReferenceConfig(**vars(cfg.reference))
+        if ref_cfg.sampled:
+            if cfg.plant_references is not None:
+                raise ValueError("a sampled reference (reference.samples or reference.recording) is every plant's: give it or plant_references, not both")
+            self.reference = sampled_reference(ref_cfg, n, cfg.t_final)
+        elif cfg.plant_references is None:
             self.reference = TFSReference(cfg.reference, n)
         else:
             if len(cfg.plant_references) != cfg.batch_size:
                 raise ValueError(f"plant_references needs one reference per plant ({cfg.batch_size}), got {len(cfg.plant_references)}")
             self.reference = TFSReference.per_plant(cfg.plant_references, n)
+        self.encoded = ref_cfg.encoded  # the controllers encode x_d (FourierEncoder): no (C_xd, omega) published
         self.events = Events(cfg.events, self.plant.param_names, n)
         if cfg.events.load_time is not None and cfg.events.load_time >= cfg.t_final:
             raise ValueError(f"events.load_time = {cfg.events.load_time} s is not before t_final = {cfg.t_final} s")
@@ -237,7 +246,7 @@ class TrackingEnv(EnvBase):
                 keys.TIME: vec(1),
                 keys.POS: vec(n),
                 keys.VEL: vec(n),
-                "ref": Composite({"x": vec(n), "x_dot": vec(n), "x_ddot": vec(n), "coeffs": Unbounded((B, *self.reference.coeffs.shape[-2:]), dtype=f64), "omega": vec(1)}, shape=(B,)),
+                "ref": Composite({"x": vec(n), "x_dot": vec(n), "x_ddot": vec(n), **self._description_spec(vec)}, shape=(B,)),
                 "plant": Composite({"params": vec(P), "disturbance": vec(n), **({"x": vec(n)} if self.sensor is not None else {})}, shape=(B,)),
             },
             shape=(B,),
@@ -246,6 +255,12 @@ class TrackingEnv(EnvBase):
         self.reward_spec = Bounded(0.0, 1.0, (B, 1), dtype=f64)
         flag = lambda: Categorical(2, (B, 1), dtype=torch.bool)  # noqa: E731
         self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=(B,))
+
+    def _description_spec(self, vec) -> dict:
+        """The reference's published TFS description (C_xd, omega), none when the controllers encode it."""
+        if self.encoded:
+            return {}
+        return {"coeffs": Unbounded((self.batch_size[0], *self.reference.coeffs.shape[-2:]), dtype=torch.float64), "omega": vec(1)}
 
     # --- seeding and plants ------------------------------------------------------------------
     def _set_seed(self, seed: int | None) -> None:
@@ -304,8 +319,9 @@ class TrackingEnv(EnvBase):
             keys.REF_POS: x_d,
             keys.REF_VEL: x_d_dot,
             keys.REF_ACC: x_d_ddot,
-            keys.REF_COEFFS: self.reference.coeffs.expand(B, -1, -1).clone(),  # (n, K) shared or (B, n, K) per plant
-            keys.REF_OMEGA: torch.full((B, 1), self.reference.omega, dtype=torch.float64),
+            **({} if self.encoded else {  # (n, K) shared or (B, n, K) per plant
+                keys.REF_COEFFS: self.reference.coeffs.expand(B, -1, -1).clone(),
+                keys.REF_OMEGA: torch.full((B, 1), self.reference.omega, dtype=torch.float64)}),
             keys.PLANT_PARAMS: self.params.clone(),
             keys.PLANT_DISTURBANCE: dist,
             **({keys.PLANT_POS: q_true.clone()} if self.sensor is not None else {}),

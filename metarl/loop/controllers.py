@@ -36,6 +36,7 @@ from torchrl.envs import Compose, InitTracker, TensorDictPrimer, TransformedEnv
 
 from metarl import keys
 from metarl.analysis.adaptation_metrics import true_coefficients
+from metarl.data.family import reference_problems
 from metarl.data.steady_state import pad_harmonics
 from metarl.envs import TrackingEnv
 from metarl.loop.registry import (
@@ -60,6 +61,14 @@ from metarl.modules.cgan_policy import (
 from metarl.modules.ekf import EKFConfig, ekf_state, make_ekf_modules
 from metarl.modules.error import make_error_module
 from metarl.modules.fault_detector import fault_detector_state, make_fault_detector
+from metarl.modules.fourier_encoder import (
+    EncodedFamilyCheck,
+    FourierEncoderConfig,
+    encoder_state,
+    guard_state,
+    make_encoded_family_guard,
+    make_fourier_encoder,
+)
 from metarl.modules.indirect import IndirectAdaptorConfig, make_indirect_latent
 from metarl.modules.latent_tracking import make_tracking_modules, tracking_state
 from metarl.modules.latent_window import TRACKING_LAWS, LatentAdaptationConfig, latent_state, make_latent_modules
@@ -109,6 +118,10 @@ class GainsConfig:
     """the indirect adaptor psi_w(theta-hat) -> z and its training on D3"""
     slotine_li: SlotineLiConfig = field(default_factory=SlotineLiConfig)
     """the Slotine-Li adaptive feedforward on the plant's regressor (slotine_li, slotine_li_composite)"""
+    encoder: FourierEncoderConfig = field(default_factory=FourierEncoderConfig)
+    """the FourierEncoder (eq3.13) at the head of the chain when the env's reference is encoded (env.reference.source=encoder)"""
+    encoder_check: EncodedFamilyCheck = field(default_factory=EncodedFamilyCheck)
+    """the family check of the encoded reference against the CGAN's trained ranges, once the encoder has settled"""
 
     def __post_init__(self):
         if self.generator_refresh < 1:
@@ -287,9 +300,33 @@ def policy_chain(name: str, env: TrackingEnv, cfg: GainsConfig, z_init: torch.Te
     spec = controller(name)
     n, B, dt = env.plant.n_dof, env.batch_size[0], env.dt
     cfg.rise.check_joints(n, "gains.rise")
-    ff = spec.build(chain_context(spec, env, cfg, n, z_init, progress))
+    ctx = chain_context(spec, env, cfg, n, z_init, progress)
+    ff = spec.build(ctx)
     chain, rise_cfg = around_rise(ff, make_error_module(cfg.rise.lambda0, cfg.rise.lambda1), cfg.rise, dt)
-    return TensorDictSequential(*chain), {**ff.state, **rise_state(rise_cfg, n, B)}
+    chain, state = with_encoder(chain, {**ff.state, **rise_state(rise_cfg, n, B)}, env, cfg, ctx.cgan_meta)
+    return TensorDictSequential(*chain), state
+
+
+def reads_description(modules) -> bool:
+    """Whether any of ``modules`` reads the reference's TFS description (C_xd, omega)."""
+    return any(k in (keys.REF_COEFFS, keys.REF_OMEGA) for m in modules for k in m.in_keys)
+
+
+def with_encoder(modules: list, state: dict, env, cfg: GainsConfig, cgan_meta: dict | None = None) -> tuple[list, dict]:
+    """``modules`` with the FourierEncoder (and, when the CGAN's data are known, the family check of what it encodes) at
+    their head when the env's reference is encoded and a module reads (C_xd, omega); else ``modules`` as they are."""
+    if not getattr(env, "encoded", False) or not reads_description(modules) or any(
+            keys.REF_COEFFS in m.out_keys for m in modules):
+        return modules, state
+    n, B = env.plant.n_dof, env.batch_size[0]
+    head = [make_fourier_encoder(cfg.encoder, env.dt)]
+    state = {**encoder_state(cfg.encoder, n, B), **state}
+    if cgan_meta is not None:
+        data = stored_data_config(cgan_meta)
+        head.append(make_encoded_family_guard(cfg.encoder_check, lambda C, w: reference_problems(C, w, data, n), env.dt,
+                                              cfg.encoder.omega0))
+        state = {**guard_state(B), **state}
+    return head + list(modules), state
 
 
 def make_policy(name: str, env: TrackingEnv, cfg: GainsConfig, progress: bool = True) -> tuple[TensorDictSequential, TensorDictPrimer]:
@@ -328,7 +365,8 @@ def make_closed_loop(name: str, env: TrackingEnv, cfg: GainsConfig, fault_detect
         cgan, _ = load_cgan(cfg.cgan_checkpoint)
         omega = env.reference.omega
         state = {**state, **fault_detector_state(cgan, fault_detector, env.dt, omega, env.batch_size[0])}
-        policy = TensorDictSequential(*policy.module, make_fault_detector(cgan, fault_detector, env.dt, omega))
+        modules, state = with_encoder([*policy.module, make_fault_detector(cgan, fault_detector, env.dt, omega)], state, env, cfg)
+        policy = TensorDictSequential(*modules)
     return TransformedEnv(env, Compose(InitTracker(), state_primer(state, env.batch_size[0]))), policy
 
 

@@ -79,6 +79,8 @@ def run_controller(name: str, env_cfg: TrackingEnvConfig, gains: GainsConfig, me
     partial = None if out_dir is None else out_dir / f"partial_log_{label}.pt"
     acc = PerformanceAccumulator(metrics, env.dt, env_cfg.events.load_time)
     log_keys = (*LOG_KEYS, *CONTROLLERS[name].log_keys)  # a registered controller may log keys of its own
+    if env.encoded:  # what the FourierEncoder told the controllers, where it ran
+        log_keys = (*log_keys, keys.REF_COEFFS, keys.REF_OMEGA)
     keep_history = replay_history and out_dir is not None
     kept = []  # (critic, its ReplayHistory) of each concurrent-learning replay whose history is saved
     if engine == "fused":

@@ -49,6 +49,7 @@ from metarl.loop.fused.kernels import (
     latent_at,
 )
 from metarl.loop.fused.replay_history import add_recorded_points, history_chunk
+from metarl.loop.registry import cgan_controllers
 from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy, CGANPolicy
 from metarl.modules.error import FilteredError
@@ -443,6 +444,8 @@ def fused_unsupported(name: str, env: TrackingEnv, cfg, fault_detector=None) -> 
         problems.append(f"it has the z laws {COMPILED_Z_LAWS} only (got direct_paper.z_law={cfg.direct_paper.z_law!r})")
     if name == "direct_paper" and cfg.direct_paper.probe_std > 0:
         problems.append("it has no probing noise (got direct_paper.probe_std > 0)")
+    if getattr(env, "encoded", False) and name in cgan_controllers():
+        problems.append("the FourierEncoder of an encoded reference (env.reference.source=encoder) runs in the module chain only")
     if env.fault.active_kind:
         problems.append(f"it has no injected faults (got {env.cfg.fault.kind!r})")
     if cfg.rise.beta_rate > 0:
