@@ -32,12 +32,15 @@ from metarl.agents.ppo import PPOConfig, make_ppo_agent_env
 from metarl.agents.residual_env import ResidualEnvConfig, ResidualRISEEnv
 from metarl.agents.sac import SACConfig, make_networks
 from metarl.agents.store import AGENT_KINDS, ensure_agent
-from metarl.agents.training import controller_return, evaluate
-from metarl.analysis.metrics import write_json
+from metarl.agents.training import evaluate
+from metarl.analysis.metrics import performance, write_json
 from metarl.analysis.plotting import plt, save_figure
 from metarl.analysis.run_logging import LoggerConfig, close_logger, make_logger
 from metarl.analysis.sweeps import recipe_defaults, store_recipe
 from metarl.config_check import recipe_config
+from metarl.envs import TrackingEnv
+from metarl.loop.controllers import GainsConfig, make_closed_loop
+from metarl.loop.rollout import run_closed_loop
 from metarl.plugins import WithPlugins
 
 log = logging.getLogger("train_agent")
@@ -158,6 +161,20 @@ def run(cfg: TrainAgentRecipe, out: Path) -> dict:
     write_json(summary, out / "agent.json")
     close_logger(logger)
     return summary
+
+
+def controller_return(name: str, env_cfg: ResidualEnvConfig, seed: int, episodes: int = 1) -> float:
+    """Mean return (-J_p, mean over plants and episodes) of the recipes' controller ``name`` (e.g. oracle_nod: the true
+    plant's inverse dynamics, the bound an agent could reach; nominal_id: the untrained agent) on the episodes that
+    ``evaluate`` draws with ``seed``: the same plants, references and events, through the recipe's own closed loop."""
+    env = ResidualRISEEnv(dataclasses.replace(env_cfg, seed=seed))
+    total = 0.0
+    for _ in range(episodes):
+        episode = TrackingEnv(dataclasses.replace(env.draw_episode(), t_final=env_cfg.t_final))
+        loop, policy = make_closed_loop(name, episode, GainsConfig(rise=env_cfg.rise), progress=False)
+        total -= float(performance(run_closed_loop(loop, policy, progress=False), episode.dt, env_cfg.metrics)["J_p"].mean())
+    return total / episodes
+
 
 
 @hydra.main(version_base=None, config_name="train_agent")

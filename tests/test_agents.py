@@ -6,15 +6,15 @@ import dataclasses
 
 import pytest
 import torch
+from recipe_config import recipe_module
 from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type
 
 from metarl import keys
-from metarl.agents.controller import SAC  # noqa: F401  (registers the controller)
 from metarl.agents.ppo import PPOConfig, make_ppo_agent_env, train_ppo
 from metarl.agents.residual_env import ResidualEnvConfig, ResidualRISEEnv
 from metarl.agents.sac import SACConfig, make_networks, train_sac
 from metarl.agents.store import load_agent, save_agent
-from metarl.agents.training import controller_return, evaluate
+from metarl.agents.training import evaluate
 from metarl.analysis.metrics import performance
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.io import BrokenArtefact
@@ -114,6 +114,7 @@ def test_return_with_no_residual_is_minus_jp_of_nominal_id():
     assert float(jp.min()) > 0.1
     # and the recipe-loop return of the learning curves' reference lines equals the untrained agent's evaluation
     untrained = make_ppo_agent_env(SMALL, PPOConfig())[1]
+    controller_return = recipe_module("train_agent.py").controller_return  # the recipe's (where it is used)
     assert controller_return("nominal_id", SMALL, seed=5) == pytest.approx(evaluate(untrained, SMALL, seed=5), rel=1e-5)
     assert controller_return("oracle_nod", SMALL, seed=5) != pytest.approx(controller_return("nominal_id", SMALL, seed=5), rel=1e-3)
 

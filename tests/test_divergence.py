@@ -9,7 +9,8 @@ import torch
 from metarl.analysis.metrics import MetricsConfig
 from metarl.envs import SimulationDiverged, TrackingEnvConfig
 from metarl.loop.controllers import GainsConfig
-from metarl.loop.experiment import DIVERGED, run_controller, run_jobs
+from metarl.loop.experiment import run_controller, run_jobs
+from metarl.outcomes import DIVERGED
 
 
 def test_simulation_diverged_survives_pickling():

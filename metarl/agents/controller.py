@@ -1,9 +1,10 @@
 """A trained agent as a controller of the recipes: its residual, held for ``action_repeat`` periods, over nominal_id's
 u_nom(x_d) is RISE's feedforward (the same loop it trained in, :mod:`metarl.agents.residual_env`), its actor's mode applied.
 
-Registered as ``sac`` (the residual SAC of ``gains.sac_checkpoint``), ``ppo`` (the residual PPO of ``gains.ppo_checkpoint``)
-and ``rl2`` (the history-conditioned SAC of ``gains.rl2_checkpoint``: the LSTM's state per plant in the TensorDict, stepped
-at the agent's steps, reset at t = 0)."""
+:func:`agent_part` builds controller ``sac`` (the residual SAC of ``gains.sac_checkpoint``), ``ppo`` (the residual PPO of
+``gains.ppo_checkpoint``) and ``rl2`` (the history-conditioned SAC of ``gains.rl2_checkpoint``: the LSTM's state per plant in
+the TensorDict, stepped at the agent's steps, reset at t = 0). They are registered in :mod:`metarl.loop.controllers`, whose
+builders import this module only when an agent is built (the loop does not load SAC, PPO and their collectors)."""
 
 from __future__ import annotations
 
@@ -17,12 +18,12 @@ from torch import nn
 from torchrl.data import Unbounded
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-import metarl.agents.store as agent_store  # a module import: the loop imports this module while the store is loading
 from metarl import keys
 from metarl.agents.networks import ACTOR_STATE
 from metarl.agents.observation import OBS_KEY, agent_observation
 from metarl.agents.residual_env import CONTROL_DT, ResidualRISEEnv
-from metarl.loop.registry import ChainContext, ChainPart, Controller, register_controller
+from metarl.agents.store import load_agent
+from metarl.loop.registry import ChainContext, ChainPart
 from metarl.modules.oracle import make_nominal_feedforward
 from metarl.modules.tensor_module import TensorModule
 
@@ -117,37 +118,30 @@ def held_residual_state(n_dof: int, batch: int, lstm_hidden: int | None = None) 
     return state
 
 
-def _agent(kind: str):
-    def build(ctx: ChainContext) -> ChainPart:
-        path = getattr(ctx.gains, f"{kind}_checkpoint")
-        if path is None:
-            raise ValueError(f"controller {kind!r} needs gains.{kind}_checkpoint (train one with recipes/train_agent.py kind={kind}; "
-                             "the manipulator recipe trains and caches it)")
-        agent = agent_store.load_agent(path)
-        if agent.kind != kind:
-            raise ValueError(f"{path} holds a {agent.kind!r} agent, not controller {kind!r}'s")
-        env_cfg = agent.env_cfg
-        if abs(ctx.dt - CONTROL_DT) > 1e-12:
-            raise ValueError(f"the agent {path} was trained at a control period of {CONTROL_DT} s, the env's is {ctx.dt}")
-        trained_in = ResidualRISEEnv(dataclasses.replace(env_cfg, batch_size=1))  # its nominal plant and residual bound
-        if trained_in.n_dof != ctx.n_dof:
-            raise ValueError(f"the agent {path} was trained on a {trained_in.n_dof}-joint plant, the env's has {ctx.n_dof}")
-        if trained_in.nominal.shape != ctx.env.nominal.shape or not torch.allclose(trained_in.nominal, ctx.env.nominal):
-            raise ValueError(f"the agent {path} was trained on the family around {trained_in.nominal.tolist()}; this run's nominal plant is "
-                             f"{ctx.env.nominal.tolist()} (train one on it: recipes/train_agent.py env.params=...)")
-        nominal = make_nominal_feedforward(ctx.env.plant, trained_in.nominal)
-        if agent.recurrent is None:
-            module, state = make_held_residual(agent.actor, trained_in.residual_max, env_cfg.action_repeat), held_residual_state(ctx.n_dof, ctx.batch)
-        else:
-            module = make_held_recurrent_residual(agent.actor, trained_in.residual_max, env_cfg.action_repeat)
-            state = held_residual_state(ctx.n_dof, ctx.batch, agent.recurrent.lstm_hidden)
-        if ctx.gains.rise != env_cfg.rise:  # the run's regulator, as every controller's (a scenario's, designed for its family)
-            log.info("%s: the agent trained under RISE %s; this run's RISE is %s", kind, env_cfg.rise, ctx.gains.rise)
-        return ChainPart([nominal, module], state=state)
-
-    return build
-
-
-SAC = register_controller(Controller("sac", _agent("sac")))
-PPO = register_controller(Controller("ppo", _agent("ppo")))
-RL2 = register_controller(Controller("rl2", _agent("rl2")))
+def agent_part(kind: str, ctx: ChainContext) -> ChainPart:
+    """The chain part of the agent controller ``kind`` (sac, ppo or rl2) from its checkpoint in ``ctx.gains``."""
+    path = getattr(ctx.gains, f"{kind}_checkpoint")
+    if path is None:
+        raise ValueError(f"controller {kind!r} needs gains.{kind}_checkpoint (train one with recipes/train_agent.py kind={kind}; "
+                         "the manipulator recipe trains and caches it)")
+    agent = load_agent(path)
+    if agent.kind != kind:
+        raise ValueError(f"{path} holds a {agent.kind!r} agent, not controller {kind!r}'s")
+    env_cfg = agent.env_cfg
+    if abs(ctx.dt - CONTROL_DT) > 1e-12:
+        raise ValueError(f"the agent {path} was trained at a control period of {CONTROL_DT} s, the env's is {ctx.dt}")
+    trained_in = ResidualRISEEnv(dataclasses.replace(env_cfg, batch_size=1))  # its nominal plant and residual bound
+    if trained_in.n_dof != ctx.n_dof:
+        raise ValueError(f"the agent {path} was trained on a {trained_in.n_dof}-joint plant, the env's has {ctx.n_dof}")
+    if trained_in.nominal.shape != ctx.env.nominal.shape or not torch.allclose(trained_in.nominal, ctx.env.nominal):
+        raise ValueError(f"the agent {path} was trained on the family around {trained_in.nominal.tolist()}; this run's nominal plant is "
+                         f"{ctx.env.nominal.tolist()} (train one on it: recipes/train_agent.py env.params=...)")
+    nominal = make_nominal_feedforward(ctx.env.plant, trained_in.nominal)
+    if agent.recurrent is None:
+        module, state = make_held_residual(agent.actor, trained_in.residual_max, env_cfg.action_repeat), held_residual_state(ctx.n_dof, ctx.batch)
+    else:
+        module = make_held_recurrent_residual(agent.actor, trained_in.residual_max, env_cfg.action_repeat)
+        state = held_residual_state(ctx.n_dof, ctx.batch, agent.recurrent.lstm_hidden)
+    if ctx.gains.rise != env_cfg.rise:  # the run's regulator, as every controller's (a scenario's, designed for its family)
+        log.info("%s: the agent trained under RISE %s; this run's RISE is %s", kind, env_cfg.rise, ctx.gains.rise)
+    return ChainPart([nominal, module], state=state)

@@ -70,24 +70,6 @@ def evaluate(actor, env_cfg: ResidualEnvConfig, seed: int, episodes: int = 1) ->
     return total / episodes
 
 
-def controller_return(name: str, env_cfg: ResidualEnvConfig, seed: int, episodes: int = 1) -> float:
-    """Mean return (-J_p, mean over plants and episodes) of the recipes' controller ``name`` (e.g. oracle_nod: the true
-    plant's inverse dynamics, the bound an agent could reach; nominal_id: the untrained agent) on the episodes that
-    ``evaluate`` draws with ``seed``: the same plants, references and events, through the recipe's own closed loop."""
-    from metarl.analysis.metrics import performance  # the recipes' loop imports the agents' controller: imported here
-    from metarl.envs import TrackingEnv
-    from metarl.loop.controllers import GainsConfig, make_closed_loop
-    from metarl.loop.rollout import run_closed_loop
-
-    env = ResidualRISEEnv(dataclasses.replace(env_cfg, seed=seed))
-    total = 0.0
-    for _ in range(episodes):
-        episode = TrackingEnv(dataclasses.replace(env.draw_episode(), t_final=env_cfg.t_final))
-        loop, policy = make_closed_loop(name, episode, GainsConfig(rise=env_cfg.rise), progress=False)
-        total -= float(performance(run_closed_loop(loop, policy, progress=False), episode.dt, env_cfg.metrics)["J_p"].mean())
-    return total / episodes
-
-
 class LearningCurve:
     """What both trainers record as they go: each training episode's return (mean over the batch's plants) as it ends, the
     actor's mode on the fixed held-out evaluation episodes every ``eval_every`` steps, and the weights of its best

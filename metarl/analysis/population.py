@@ -8,10 +8,7 @@ import math
 import torch
 
 from metarl.analysis.metrics import MetricsConfig, summarize, summarize_median
-from metarl.benchmark.leaderboard import (
-    HOLD_TOL,  # rad: the oracle holds a plant when its RMS x-tilde over the last RMS window is at most this
-)
-from metarl.loop.experiment import DIVERGED
+from metarl.outcomes import DIVERGED, HOLD_TOL
 
 
 def population_results(metrics: MetricsConfig, values_per_sim: dict) -> tuple[dict, dict]:

@@ -22,8 +22,8 @@ from pathlib import Path
 import torch
 
 from metarl.analysis.metrics import adaptation_efficiency, summarize_median
+from metarl.outcomes import HOLD_TOL
 
-HOLD_TOL = 0.05  # rad: the oracle holds a plant when its RMS x-tilde over the last RMS window is at most this (the recipes use it too)
 HOLD_METRIC = "rms_32_40"  # the last RMS window of the default MetricsConfig
 BOARD_METRICS = ("eta", "IAE", "recovery_s", "CE", "IAR", "settle_s")  # settle_s: a latent's or an estimate's model within 1.5x the best z after the payload
 REFERENCE_ROWS = ("oracle", "oracle_nod", "cgan_z0")  # what eta and the hold are measured against

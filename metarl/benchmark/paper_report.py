@@ -12,11 +12,11 @@ from metarl.analysis.plotting import plot_controls, plot_latent, plot_tracking
 from metarl.analysis.population import divergence_text, population_results
 from metarl.analysis.run_logging import log_run
 from metarl.analysis.sweeps import config_record
-from metarl.benchmark.leaderboard import HOLD_TOL
 from metarl.benchmark.paper import adaptation_rows, latent_targets
 from metarl.envs import TrackingEnv
 from metarl.loop.controllers import CONTROLLERS, adaptive_controllers, tunable_parameters
-from metarl.loop.experiment import DIVERGED, save_log
+from metarl.loop.experiment import save_log
+from metarl.outcomes import DIVERGED, HOLD_TOL
 
 log = logging.getLogger("manipulator")
 

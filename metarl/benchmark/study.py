@@ -45,7 +45,8 @@ from metarl.data.steady_state import TrajectoryRanges
 from metarl.envs import TrackingEnv
 from metarl.io import BrokenArtefact, atomic_save, cached, load_artefact
 from metarl.loop.controllers import GainsConfig, cgan_controllers
-from metarl.loop.experiment import DIVERGED, RUN_COST, run_controller
+from metarl.loop.experiment import RUN_COST, run_controller
+from metarl.outcomes import DIVERGED
 
 log = logging.getLogger(__name__)
 

@@ -55,7 +55,7 @@ class CompiledBackend(TorchBackend):
     """:class:`TorchBackend`'s model and step, each plant stepped by the plant's ``compiled_accel`` in one
     numba call per step (:func:`metarl.envs.compiled_step.batch_step`): the same numbers to rounding
     (tested), without torch's dispatch of some twenty small operations per step, most of a step's
-    cost for a few plants (BENCHMARKS.md)."""
+    cost for a few plants (PERFORMANCE.md)."""
 
     def __init__(self, plant: EulerLagrangePlant, params: torch.Tensor, timestep: float):
         if plant.compiled_accel is None:

@@ -377,5 +377,15 @@ def tunable_parameters(name: str, env: TrackingEnv, cfg: GainsConfig) -> int:
     return 0 if spec.tunable is None else spec.tunable(chain_context(spec, env, cfg, env.plant.n_dof))
 
 
-# the agents' controllers (sac) register themselves; imported last: they build on this module's primers
-import metarl.agents.controller  # noqa: E402,F401
+def _agent_builder(kind: str):
+    def build(ctx: ChainContext) -> ChainPart:
+        # function-local: the agents (SAC, PPO, their collectors and losses) load only when an agent is built
+        from metarl.agents.controller import agent_part
+
+        return agent_part(kind, ctx)
+
+    return build
+
+
+for _kind in ("sac", "ppo", "rl2"):  # the trained agents (metarl.agents.controller): residuals over nominal_id
+    register_controller(Controller(_kind, _agent_builder(_kind)))

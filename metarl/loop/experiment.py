@@ -21,9 +21,9 @@ from metarl.loop.controllers import CONTROLLERS, GainsConfig, make_closed_loop, 
 from metarl.loop.fused import fused_loop, resolve_engine
 from metarl.loop.rollout import LOG_KEYS, run_closed_loop
 from metarl.modules.meta_rl import CriticUpdate
+from metarl.outcomes import DIVERGED
 
 SIMULATIONS = ("sim1", "sim2")
-DIVERGED = "diverged_at"  # in run_controller's values under on_divergence="hold": when each plant left the box (inf: it did not)
 log = logging.getLogger(__name__)
 
 

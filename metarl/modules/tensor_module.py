@@ -13,7 +13,7 @@ arguments read must be the leading ones of ``forward`` (a default one left out m
 
 Our modules take and return plain tensors, so ``forward`` gets the in_keys (a missing key is an
 error, as with ``strict=True``), calls the module and sets the outputs, skipping tensordict's
-conversion of every output (which costs more than a small module's arithmetic; BENCHMARKS.md).
+conversion of every output (which costs more than a small module's arithmetic; PERFORMANCE.md).
 Anything else (kwargs, ``tensordict_out``) goes through the regular TensorDictModule path.
 ``as_numpy`` hands a module's tensors to a compiled (numba) body without copies.
 """

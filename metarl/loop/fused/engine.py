@@ -3,7 +3,7 @@
 - ``modules``: the TorchRL module chain of torch modules (:func:`metarl.loop.rollout.run_closed_loop`), the reference form;
   it runs every controller, plant, backend, fault and instrument.
 - ``fused``: the whole closed loop compiled (:mod:`metarl.loop.fused`): tested equal to the chain, 5-60x faster
-  (BENCHMARKS.md, "Every paper controller, fused"), for the controllers and plants it covers; elsewhere an error naming why.
+  (PERFORMANCE.md, "Every paper controller, fused"), for the controllers and plants it covers; elsewhere an error naming why.
 - ``auto`` (the default): ``fused`` where it runs, else ``modules``. The choice and its reason go to the run's log.
 """
 

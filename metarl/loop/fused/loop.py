@@ -2,7 +2,7 @@
 
 :func:`metarl.loop.rollout.run_closed_loop` steps the TorchRL module chain of a controller and the
 env once per control period: some 150 small tensor operations and kernel calls per step, whose
-Python overhead is most of a step's cost for a few plants (BENCHMARKS.md).
+Python overhead is most of a step's cost for a few plants (PERFORMANCE.md).
 :class:`FusedDirectPaperLoop` runs the same closed loop (the direct Meta-RL controller of
 ``policy_chain("direct_paper", ...)``, or RISE alone, on the analytic model (backend torch or compiled) of any plant with a
 ``compiled_accel``: the manipulator, or a plant of your own) with every control step compiled:

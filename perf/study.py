@@ -1,7 +1,7 @@
 """How the benchmark's wall time scales with plants and workers (metarl.benchmark.run_study).
 
-    python benchmarks/study.py             # rewrites the "study" section of BENCHMARKS.md
-    python benchmarks/study.py --quick     # fewer plants, prints only
+    python perf/study.py             # rewrites the "study" section of PERFORMANCE.md
+    python perf/study.py --quick     # fewer plants, prints only
 
 One scenario (paper_sim1's task cut to ``T`` seconds, its payload at T / 2), the controllers rise, direct (our windowed
 latent law) and indirect (the EKF), each fused, n plants in batches of 50, on w local worker processes; wall time of
@@ -63,7 +63,7 @@ def main() -> None:
     grid = [(50, 1), (50, 2)] if args.quick else [(50, 1), (50, 2), (100, 2), (200, 2), (1000, 2)]
     steps = round(args.t_final / 1e-3)
     lines = ["## The study runner: wall time against plants and workers", "",
-             f"`python benchmarks/study.py` ({platform.processor() or platform.machine()}, {os.cpu_count()} cores; {time.strftime('%Y-%m-%d')}): "
+             f"`python perf/study.py` ({platform.processor() or platform.machine()}, {os.cpu_count()} cores; {time.strftime('%Y-%m-%d')}): "
              f"paper_sim1's task cut to {args.t_final:g} s, controllers {', '.join(CONTROLLERS)}, batches of 50 plants, local processes.", "",
              NOTE, "",
              "| plants | workers | wall (s) | plant-steps / s |", "|---|---|---|---|"]

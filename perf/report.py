@@ -1,4 +1,4 @@
-"""Shared by the benchmark scripts: each rewrites its own section of BENCHMARKS.md."""
+"""Shared by the benchmark scripts: each rewrites its own section of PERFORMANCE.md."""
 
 from __future__ import annotations
 
@@ -6,14 +6,14 @@ import os
 import re
 from pathlib import Path
 
-BENCHMARKS = Path(__file__).resolve().parents[1] / "BENCHMARKS.md"
+PERFORMANCE = Path(__file__).resolve().parents[1] / "PERFORMANCE.md"
 
 
 def write_section(name: str, text: str, first: bool = False) -> None:
     """Replace (or append; ``first``: insert after the title) the section between <!-- name --> and <!-- /name --> markers, atomically."""
     start, end = f"<!-- {name} -->", f"<!-- /{name} -->"
     block = f"{start}\n{text.rstrip()}\n{end}\n"
-    old = BENCHMARKS.read_text() if BENCHMARKS.exists() else "# Benchmarks\n\n"
+    old = PERFORMANCE.read_text() if PERFORMANCE.exists() else "# Performance\n\n"
     pattern = re.compile(re.escape(start) + r".*?" + re.escape(end) + r"\n?", re.S)
     if pattern.search(old):
         new = pattern.sub(lambda _: block, old)
@@ -22,9 +22,9 @@ def write_section(name: str, text: str, first: bool = False) -> None:
         new = title + "\n\n" + block + "\n" + rest.lstrip("\n")
     else:
         new = old.rstrip() + "\n\n" + block
-    tmp = BENCHMARKS.with_name(f".{BENCHMARKS.name}.tmp-{os.getpid()}")
+    tmp = PERFORMANCE.with_name(f".{PERFORMANCE.name}.tmp-{os.getpid()}")
     tmp.write_text(new)
-    os.replace(tmp, BENCHMARKS)
+    os.replace(tmp, PERFORMANCE)
 
 
 def median_rate(run, work: float, repeats: int = 3) -> float:
@@ -51,7 +51,7 @@ def verdict(measured: float, target: float, higher_is_better: bool = True) -> st
 
 def record_headline(benchmark: str, rows: list[dict]) -> None:
     """This benchmark's headline figures ({"what", "measured", "target", "verdict"}), replacing its
-    earlier ones in benchmarks/headline.json (atomically); ``benchmarks/run_all.py`` tabulates them."""
+    earlier ones in perf/headline.json (atomically); ``perf/run_all.py`` tabulates them."""
     import json
     import time
 

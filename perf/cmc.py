@@ -1,7 +1,7 @@
 """Computed muscle control on MyoTorso: the static optimisation's solve time, and the torque model.
 
-    python benchmarks/cmc.py            # rewrites the "cmc" section of BENCHMARKS.md
-    python benchmarks/cmc.py --quick    # fewer repeats, prints only
+    python perf/cmc.py            # rewrites the "cmc" section of PERFORMANCE.md
+    python perf/cmc.py --quick    # fewer repeats, prints only
 
 The problems are MyoTorso's (the paper's 162 muscles) at postures along a flexion-extension
 sweep with required virtual-DoF torques of the size the spine controller asks for. "cold" starts
@@ -24,7 +24,7 @@ import time
 import mujoco
 import numpy as np
 import torch
-from report import record_headline, verdict, write_section  # benchmarks/report.py
+from report import record_headline, verdict, write_section  # perf/report.py
 
 from metarl.envs.spine import SpineModelConfig, build_spine_model, muscle_torque_model, select_muscles, virtual_jacobian
 from metarl.modules.cmc import CMCConfig, static_optimisation
@@ -85,7 +85,7 @@ def main() -> None:
     split_rows = [f"| {part} | {us:,.1f} | {raw:.2f} |" for part, us, raw in fused_split("direct", gains, raw_step_us)]
     text = "\n".join([
         "## Computed muscle control (MyoTorso, 162 muscles)", "",
-        f"Measured by `python benchmarks/cmc.py` on {platform.machine()}, torch {torch.__version__} (1 thread), mujoco {mujoco.__version__}, "
+        f"Measured by `python perf/cmc.py` on {platform.machine()}, torch {torch.__version__} (1 thread), mujoco {mujoco.__version__}, "
         f"{time.strftime('%Y-%m-%d')}. Static optimisation (metarl/modules/cmc.py) on MyoTorso problems along a flexion-extension sweep.", "",
         "| B | start | Newton iterations | per call (us) | per plant (us) | target | vs target |", "|---|---|---|---|---|---|---|", *rows, "",
         f"Per step besides: the torque model A, b (moment arms, gains, passive forces) {torque_us:,.0f} us; mj_forward {forward_us:,.0f} us; "

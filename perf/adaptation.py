@@ -1,7 +1,7 @@
-"""Where the adaptive controllers' closed-loop time goes (their throughput is in benchmarks/closed_loop.py).
+"""Where the adaptive controllers' closed-loop time goes (their throughput is in perf/closed_loop.py).
 
-    python benchmarks/adaptation.py            # rewrites the "adaptation" section of BENCHMARKS.md
-    python benchmarks/adaptation.py --quick    # fewer steps, prints only
+    python perf/adaptation.py            # rewrites the "adaptation" section of PERFORMANCE.md
+    python perf/adaptation.py --quick    # fewer steps, prints only
 
 The direct controller (z from the adaptor -> CGAN policy with its Jacobian -> RISE -> critic,
 continuous TD and concurrent-learning replay -> adaptor weights) and the indirect one (EKF ->
@@ -90,7 +90,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true")
     args = parser.parse_args()
     torch.set_num_threads(2)
-    from closed_loop import (  # benchmarks/closed_loop.py: the recipe's cached CGAN, the host's speed
+    from closed_loop import (  # perf/closed_loop.py: the recipe's cached CGAN, the host's speed
         gains_for,
         raw_mujoco_rate,
     )
@@ -102,7 +102,7 @@ def main() -> None:
     base = {B: per_block for law, B, per_block, _ in laws if law == "realized"}
     text = "\n".join([
         "## Adaptive controllers: where the time goes", "",
-        f"Measured by `python benchmarks/adaptation.py` on {platform.machine()}, torch {torch.__version__} (2 threads), {time.strftime('%Y-%m-%d')}. "
+        f"Measured by `python perf/adaptation.py` on {platform.machine()}, torch {torch.__version__} (2 threads), {time.strftime('%Y-%m-%d')}. "
         "Their throughput per backend and batch size, beside the targets, is in the closed-loop table above. "
         f"This host's speed in the same run: raw MuJoCo `mj_step` of the manipulator MJCF {raw:,.0f} steps/s (it has varied 3x between days). "
         "The profiles are of the module chain (engine=modules), torch modules only.", "",

@@ -1,8 +1,8 @@
 """The FourierEncoder's cost (eq3.13): the module alone per plant-step, and the CGAN controllers' closed loop with the
 reference encoded online against the same loop reading the designed description.
 
-    python benchmarks/encoder.py            # rewrites its section of BENCHMARKS.md
-    python benchmarks/encoder.py --quick    # fewer steps, prints only
+    python perf/encoder.py            # rewrites its section of PERFORMANCE.md
+    python perf/encoder.py --quick    # fewer steps, prints only
 
 Per plant-step = wall time / (B x control steps), the median of three runs after a warm-up. The encoder alone: one
 oscillator step and the absolute-frame coefficients for B plants of the 2-DoF arm (one harmonic). The closed loops run
@@ -21,7 +21,7 @@ import time
 os.environ.setdefault("MUJOCO_GL", "disable")
 
 import torch  # noqa: E402
-from closed_loop import gains_for  # noqa: E402  (benchmarks/closed_loop.py, beside this script)
+from closed_loop import gains_for  # noqa: E402  (perf/closed_loop.py, beside this script)
 from report import median_rate, record_headline, write_section  # noqa: E402
 
 from metarl.envs import RecordingConfig, TrackedReferenceConfig, TrackingEnv, TrackingEnvConfig  # noqa: E402
@@ -60,14 +60,14 @@ def loop_rate(controller: str, batch: int, steps: int, source: str) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="fewer steps; print, do not rewrite BENCHMARKS.md")
+    parser.add_argument("--quick", action="store_true", help="fewer steps; print, do not rewrite PERFORMANCE.md")
     args = parser.parse_args()
     torch.set_num_threads(1)
     steps = {1: 2000, 64: 1000, 1024: 200} if not args.quick else {1: 300, 64: 200, 1024: 50}
     alone = {B: encoder_rate(B, steps[B]) for B in BATCHES}
     loops = {(c, B, s): loop_rate(c, B, 2500 if not args.quick else 300, s) for c in CONTROLLERS for B in (1, 64) for s in ("designed", "encoder")}
     lines = ["## The FourierEncoder's cost", "",
-             f"`python benchmarks/encoder.py` on {platform.machine()}, torch {torch.__version__}, {time.strftime('%Y-%m-%d')}, one thread. "
+             f"`python perf/encoder.py` on {platform.machine()}, torch {torch.__version__}, {time.strftime('%Y-%m-%d')}, one thread. "
              "The encoder alone (one oscillator step and its coefficients, 2 joints, 1 harmonic):", "",
              "| B | plant-steps/s | per plant-step |", "|---|---|---|"]
     lines += [f"| {B} | {alone[B]:,.0f} | {1e6 / alone[B]:.2f} µs |" for B in BATCHES]

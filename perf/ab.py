@@ -1,7 +1,7 @@
 """A/B of the runs users make, between two checkouts of the repository, in one session.
 
-    python benchmarks/ab.py --before /tmp/ab/before --after /tmp/ab/after     # rewrites the "ab" section of BENCHMARKS.md
-    python benchmarks/ab.py --before B --after A --runs main --quick          # prints only
+    python perf/ab.py --before /tmp/ab/before --after /tmp/ab/after     # rewrites the "ab" section of PERFORMANCE.md
+    python perf/ab.py --before B --after A --runs main --quick          # prints only
 
 Each checkout runs in its own venv (``<checkout>/.venv``, made by README command 1 there) and its own numba cache, the
 CGAN and the adaptors from its ``checkpoints/`` (link them to one folder so that both read the same ones). Per run: one
@@ -88,7 +88,7 @@ def main() -> None:
     text = "\n".join([
         "## A/B of a change (the runs users make)",
         "",
-        f"`python benchmarks/ab.py --before <checkout> --after <checkout>` on {platform.machine()}, {time.strftime('%Y-%m-%d %H:%M')}: "
+        f"`python perf/ab.py --before <checkout> --after <checkout>` on {platform.machine()}, {time.strftime('%Y-%m-%d %H:%M')}: "
         f"each checkout warmed up once, then {args.rounds} timed run(s) each, alternating; the median wall time; the tables "
         f"compared as files (every printed digit). main: `python recipes/manipulator.py` on its defaults (README command 1 "
         f"without the install); benchmark: `python recipes/benchmark.py '{SUBSET}'` (every default controller, 50 plants, 2 workers).",

@@ -1,7 +1,7 @@
 """Closed-loop throughput of every controller for both backends at B = 1/64/1024, beside the raw MuJoCo step rate.
 
-    python benchmarks/closed_loop.py            # rewrites BENCHMARKS.md
-    python benchmarks/closed_loop.py --quick    # fewer steps, prints only
+    python perf/closed_loop.py            # rewrites PERFORMANCE.md
+    python perf/closed_loop.py --quick    # fewer steps, prints only
 
 Plant-steps/s = batch size x control steps / wall time of ``run_closed_loop`` (env + policy +
 logging of every step, online learning included, after a warm-up run; the median of three runs).
@@ -23,7 +23,7 @@ os.environ.setdefault("MUJOCO_GL", "disable")
 
 import mujoco  # noqa: E402
 import torch  # noqa: E402
-from report import median_rate, record_headline, verdict, write_section  # noqa: E402  (benchmarks/report.py, beside this script)
+from report import median_rate, record_headline, verdict, write_section  # noqa: E402  (perf/report.py, beside this script)
 
 from metarl.envs import Manipulator2DoF, TrackingEnv, TrackingEnvConfig  # noqa: E402
 from metarl.loop.controllers import GainsConfig, make_closed_loop  # noqa: E402
@@ -156,7 +156,7 @@ def component_times(backend: str, reps: int = 3000) -> list[tuple[str, float]]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="fewer steps; print, do not write BENCHMARKS.md")
+    parser.add_argument("--quick", action="store_true", help="fewer steps; print, do not write PERFORMANCE.md")
     parser.add_argument("--controllers", nargs="+", default=list(CONTROLLERS), choices=CONTROLLERS)
     args = parser.parse_args()
     scale = 0.2 if args.quick else 1.0
@@ -180,7 +180,7 @@ def main() -> None:
     lines = [
         "## Closed loop",
         "",
-        f"Measured by `python benchmarks/closed_loop.py` on {platform.machine()}, {os.cpu_count()} cores, "
+        f"Measured by `python perf/closed_loop.py` on {platform.machine()}, {os.cpu_count()} cores, "
         f"torch {torch.__version__} ({torch.get_num_threads()} threads), MuJoCo {mujoco.__version__}, "
         f"{time.strftime('%Y-%m-%d')}. Closed loop = each controller (Table 3 gains; the CGAN controllers with the recipe's cached CGAN) "
         "on plants within +-50 %, 1 ms control period (backend compiled: the torch backend's model stepped per plant by its compiled_accel), including the env step, the policy chain, online learning (baseline, indirect, "

@@ -1,6 +1,6 @@
-"""D1 generation rate and CGAN training time to the diagnostics -> the "cgan" section of BENCHMARKS.md.
+"""D1 generation rate and CGAN training time to the diagnostics -> the "cgan" section of PERFORMANCE.md.
 
-    python benchmarks/cgan.py
+    python perf/cgan.py
 
 Targets (issue 3): 100 k inverse-dynamics samples in <= 10 s; training to the diagnostics in
 <= 2 min. The diagnostics measured after training with the default recipe settings: mean D on
@@ -15,7 +15,7 @@ import platform
 import time
 
 import torch
-from report import record_headline, verdict, write_section  # benchmarks/report.py
+from report import record_headline, verdict, write_section  # perf/report.py
 
 from metarl.analysis.latent_fit import latent_fit
 from metarl.data.steady_state import SteadyStateDataConfig, dataset_hash, make_steady_state_data
@@ -84,7 +84,7 @@ def main() -> None:
     lines = [
         "## CGAN",
         "",
-        f"Measured by `python benchmarks/cgan.py` on {platform.machine()}, torch {torch.__version__} ({torch.get_num_threads()} threads), {time.strftime('%Y-%m-%d')}.",
+        f"Measured by `python perf/cgan.py` on {platform.machine()}, torch {torch.__version__} ({torch.get_num_threads()} threads), {time.strftime('%Y-%m-%d')}.",
         "",
         "| what | measured | target | vs target |",
         "|---|---|---|---|",

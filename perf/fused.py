@@ -1,8 +1,8 @@
 """The fused closed loops (metarl/loop/fused): the direct controller's throughput, where its time goes and the generator
 refresh; every paper controller's throughput.
 
-    python benchmarks/fused.py            # rewrites the "fused" section of BENCHMARKS.md
-    python benchmarks/fused.py --quick    # fewer steps and plants, prints only
+    python perf/fused.py            # rewrites the "fused" section of PERFORMANCE.md
+    python perf/fused.py --quick    # fewer steps and plants, prints only
 
 Plant-steps/s of ``FusedDirectPaperLoop.run`` (the direct controller with Table 3's gains and the
 recipe's cached CGAN, online learning and logging of every step included; torch backend, plants
@@ -71,11 +71,11 @@ def controller_rate(name: str, batch: int, steps: int, repeats: int = 3) -> floa
 
 
 def controllers_section() -> None:
-    """Every paper controller's (and direct's) fused rate at B = 64 and 1024 into the "fused_controllers" section of BENCHMARKS.md."""
+    """Every paper controller's (and direct's) fused rate at B = 64 and 1024 into the "fused_controllers" section of PERFORMANCE.md."""
     rates = {(name, batch): controller_rate(name, batch, 4000 if batch == 64 else 1000) for name in MEASURED_CONTROLLERS for batch in (64, 1024)}
     raw = raw_mujoco_rate(200_000)
     lines = ["## Every paper controller, fused", "",
-             f"Measured by `python benchmarks/fused.py --controllers` on {platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
+             f"Measured by `python perf/fused.py --controllers` on {platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
              f"{time.strftime('%Y-%m-%d %H:%M')}; raw MuJoCo `mj_step` {raw:,.0f} steps/s in the same run. `metarl.loop.fused.fused_loop` of each "
              "(`engine=auto` picks it on the analytic model): Table 3's gains, the recipe's CGAN and indirect adaptor, plants within "
              "+-50 %, the payload at half time, 4 s at B = 64 and 1 s at B = 1024 (direct's windowed laws step z from 2 s, at B = 64 only; the tracking laws from 0), "
@@ -138,7 +138,7 @@ def refresh_study(refreshes, plants: int, t_final: float) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="fewer steps and plants; print, do not write BENCHMARKS.md")
+    parser.add_argument("--quick", action="store_true", help="fewer steps and plants; print, do not write PERFORMANCE.md")
     parser.add_argument("--controllers", action="store_true", help="only every paper controller's rate (the \"fused_controllers\" section)")
     args = parser.parse_args()
     torch.set_num_threads(2)
@@ -160,7 +160,7 @@ def main() -> None:
     lines = [
         "## The fused closed loop (direct controller, torch backend)",
         "",
-        f"Measured by `python benchmarks/fused.py` on {platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__} (2 threads; "
+        f"Measured by `python perf/fused.py` on {platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__} (2 threads; "
         f"the compiled steps on numba's {os.cpu_count()} threads), {time.strftime('%Y-%m-%d')}. This host's speed in the same run: raw MuJoCo "
         f"`mj_step` of the manipulator MJCF {raw:,.0f} steps/s. `engine=fused` (metarl/loop/fused) runs the same closed loop as the "
         "module chain (tested equal to rounding): the direct controller, Table 3's gains, the recipe's cached CGAN (l_z = 2, "
