@@ -18,7 +18,8 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 
 def check_config_values(cfg, where: str = "", default=None) -> None:
-    """Raise ValueError naming the first non-finite number (or negative seed) in ``cfg`` (a dataclass, dict, list or number)."""
+    """Raise ValueError naming the first non-finite number (or negative seed) in ``cfg`` (a dataclass, dict, list or
+    number)."""
     if isinstance(cfg, bool) or cfg is None or isinstance(cfg, str):
         return
     if isinstance(cfg, int) and (where == "seed" or where.endswith((".seed", "_seed"))) and cfg < 0:
@@ -47,10 +48,13 @@ def _default_of(f: dataclasses.Field):
 
 
 def recipe_config(cfg):
-    """The recipe's dataclass from Hydra's config, its numbers checked (:func:`check_config_values`). A config class that
+    """The recipe's dataclass from Hydra's config, its numbers checked (:func:`check_config_values`). A config class
+    that
     refuses its values (its ``__post_init__``) is named as the command line spells it: "gains.direct_paper.eta_v must be
-    ...", or "gains.direct_paper: ..." where the message does not start with one of its fields. The installed plugins and the
-    config's ``imports`` are loaded first (metarl.plugins), so that their controllers, plants and scenarios are known names."""
+    ...", or "gains.direct_paper: ..." where the message does not start with one of its fields. The installed plugins
+    and the
+    config's ``imports`` are loaded first (metarl.plugins), so that their controllers, plants and scenarios are known
+    names."""
     from metarl.plugins import load_plugins
 
     load_plugins(list(cfg.get("imports") or []) if isinstance(cfg, DictConfig) else [])
@@ -66,8 +70,15 @@ def recipe_config(cfg):
 
 
 def _refusing_node(cfg, where: str = "") -> str:
-    """The path of the deepest structured node of ``cfg`` whose conversion raises ValueError ("" if none of its children does)."""
-    children = cfg.items_ex(resolve=False) if isinstance(cfg, DictConfig) else enumerate(cfg) if isinstance(cfg, ListConfig) else ()
+    """The path of the deepest structured node of ``cfg`` whose conversion raises ValueError ("" if none of its
+    children does)."""
+    children = (
+        cfg.items_ex(resolve=False)
+        if isinstance(cfg, DictConfig)
+        else enumerate(cfg)
+        if isinstance(cfg, ListConfig)
+        else ()
+    )
     for key, child in children:
         if not isinstance(child, (DictConfig, ListConfig)):
             continue
@@ -94,8 +105,10 @@ def settings_named(where: str, node):
 
 def _named(where: str, message: str, node) -> str:
     """``message`` of the node at ``where`` (a DictConfig or a dataclass) with the setting's path: "<where>.<field> ..."
-    when it starts with one of the node's fields (or a field of one: "reference.offset, cos and sin: ..."), "<parent>.<name>.<field>
-    ..." when it starts with the node's own name and a field ("rise.lambda0 and ..." at gains.rise), else "<where>: ..."."""
+    when it starts with one of the node's fields (or a field of one: "reference.offset, cos and sin: ..."),
+    "<parent>.<name>.<field>
+    ..." when it starts with the node's own name and a field ("rise.lambda0 and ..." at gains.rise), else "<where>:
+    ..."."""
     if message.startswith(where):
         return message
     first = message.split(" ", 1)[0].rstrip(":,")

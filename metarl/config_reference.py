@@ -25,10 +25,20 @@ def attribute_docs(cls: type) -> dict[str, str]:
             continue
         body = tree.body[0].body
         for node, after in zip(body, body[1:]):
-            if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and isinstance(after, ast.Expr) \
-                    and isinstance(after.value, ast.Constant) and isinstance(after.value.value, str):
+            if (
+                isinstance(node, ast.AnnAssign)
+                and isinstance(node.target, ast.Name)
+                and isinstance(after, ast.Expr)
+                and isinstance(after.value, ast.Constant)
+                and isinstance(after.value.value, str)
+            ):
                 docs[node.target.id] = " ".join(after.value.value.split())
     return docs
+
+
+def summary(cls: type) -> str:
+    """The first paragraph of a class's docstring, on one line."""
+    return " ".join((inspect.getdoc(cls) or "").split("\n\n")[0].split())
 
 
 def _fields(cls: type) -> list[dataclasses.Field]:
@@ -69,7 +79,9 @@ def _table(instance, classes: dict[str, type]) -> list[str]:
             key = _key(sub, classes)
             classes.setdefault(key, sub)
             diff = differences(value, sub())
-            default = f"[`{key}`](#{key.lower().replace('.', '')})" + (f" with {', '.join(f'`{d}`' for d in diff)}" if diff else "")
+            default = f"[`{key}`](#{key.lower().replace('.', '')})" + (
+                f" with {', '.join(f'`{d}`' for d in diff)}" if diff else ""
+            )
         else:
             default = f"`{_text(value)}`"
         kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
@@ -80,20 +92,35 @@ def _table(instance, classes: dict[str, type]) -> list[str]:
 
 def config_page(recipes: dict[str, type]) -> str:
     """The markdown of docs/config.md for the recipe config classes ``recipes`` (name -> class)."""
-    lines = ["# Every setting", "",
-             "Made by `python tools/config_reference.py` from the config dataclasses' attribute docstrings (tests/test_config_reference.py",
-             "fails when this page and the code differ). A recipe's field is set on its command line as `python recipes/<recipe>.py",
-             "<field>=<value>`, a nested one by its dotted path (`gains.rise.k=30`); `-m` sweeps take the same names.", "",
-             "## Recipes", ""]
+    lines = [
+        "# Every setting",
+        "",
+        "Made by `python tools/config_reference.py` from the config dataclasses' attribute docstrings "
+        "(tests/test_config_reference.py",
+        "fails when this page and the code differ). A recipe's field is set on its command line as `python "
+        "recipes/<recipe>.py",
+        "<field>=<value>`, a nested one by its dotted path (`gains.rise.k=30`); `-m` sweeps take the same names.",
+        "",
+        "## Recipes",
+        "",
+    ]
     classes: dict[str, type] = {}
     for name in sorted(recipes):
         cls = recipes[name]
-        lines += [f"### `{name}`", "", (inspect.getdoc(cls) or "").splitlines()[0], "", *_table(cls(), classes), ""]
+        lines += [f"### `{name}`", "", summary(cls), "", *_table(cls(), classes), ""]
     lines += ["## Config classes", ""]
     done: set[str] = set()
     while len(done) < len(classes):
         for name in sorted(set(classes) - done):
             cls = classes[name]
-            lines += [f"### {name}", "", (inspect.getdoc(cls) or "").splitlines()[0], f"(`{cls.__module__}`)", "", *_table(cls(), classes), ""]
+            lines += [
+                f"### {name}",
+                "",
+                summary(cls),
+                f"(`{cls.__module__}`)",
+                "",
+                *_table(cls(), classes),
+                "",
+            ]
             done.add(name)
     return "\n".join(lines).rstrip() + "\n"

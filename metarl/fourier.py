@@ -103,7 +103,9 @@ def tfs_fit(t: torch.Tensor, signal: torch.Tensor, omega: float | torch.Tensor, 
     return sol.transpose(-1, -2)
 
 
-def tfs_fit_period(signal: torch.Tensor, n_harmonics: int, t0: float | torch.Tensor = 0.0, omega: float | torch.Tensor = 2 * math.pi) -> torch.Tensor:
+def tfs_fit_period(
+    signal: torch.Tensor, n_harmonics: int, t0: float | torch.Tensor = 0.0, omega: float | torch.Tensor = 2 * math.pi
+) -> torch.Tensor:
     """TFS coefficients by the FFT of exactly one period of uniformly spaced samples.
 
     Args:
@@ -121,14 +123,18 @@ def tfs_fit_period(signal: torch.Tensor, n_harmonics: int, t0: float | torch.Ten
     spec = torch.fft.rfft(signal.transpose(-1, -2), dim=-1)[..., : n_harmonics + 1] * (2.0 / n_samples)
     # samples start at t0: X_k = (N/2) (a_k - i b_k) e^{i k w t0} in the absolute frame
     k = torch.arange(n_harmonics + 1, dtype=signal.dtype)
-    rot = torch.polar(torch.ones_like(k), -k * torch.as_tensor(omega, dtype=signal.dtype) * torch.as_tensor(t0, dtype=signal.dtype))
+    rot = torch.polar(
+        torch.ones_like(k), -k * torch.as_tensor(omega, dtype=signal.dtype) * torch.as_tensor(t0, dtype=signal.dtype)
+    )
     spec = spec * rot
     a = spec.real
     b = -spec.imag
     return torch.cat([a[..., :1], a[..., 1:], b[..., 1:]], dim=-1)
 
 
-def windowed_tfs(signal: torch.Tensor, dt: float, omega: float, n_harmonics: int, hop: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+def windowed_tfs(
+    signal: torch.Tensor, dt: float, omega: float, n_harmonics: int, hop: int = 1
+) -> tuple[torch.Tensor, torch.Tensor]:
     """TFS coefficients over a moving window of one period (the offline FS transform).
 
     Args:
@@ -144,7 +150,9 @@ def windowed_tfs(signal: torch.Tensor, dt: float, omega: float, n_harmonics: int
     """
     window = int(round(2 * math.pi / (omega * dt)))
     if abs(window * dt * omega - 2 * math.pi) > 1e-6 * 2 * math.pi:
-        raise ValueError(f"the period 2 pi / omega = {2 * math.pi / omega} is not a whole number of samples of dt = {dt}")
+        raise ValueError(
+            f"the period 2 pi / omega = {2 * math.pi / omega} is not a whole number of samples of dt = {dt}"
+        )
     n = signal.shape[-2]
     if n < window:
         raise ValueError(f"signal of {n} samples is shorter than one period ({window} samples)")
@@ -200,7 +208,6 @@ def _harmonics_of(coeffs: torch.Tensor) -> int:
     return (m - 1) // 2
 
 
-
 class AdaptiveFrequencyOscillator:
     """The online TFS encoder of Gams et al. 2009: an adaptive-frequency phase oscillator with
     a Fourier-series output learned online (after Righetti, Buchli & Ijspeert 2006).
@@ -220,9 +227,13 @@ class AdaptiveFrequencyOscillator:
     fixed-frequency Fourier linear combiner.
     """
 
-    def __init__(self, shape: tuple[int, ...], n_harmonics: int, omega0: float, coupling: float = 2.0, learning_rate: float = 2.0):
+    def __init__(
+        self, shape: tuple[int, ...], n_harmonics: int, omega0: float, coupling: float = 2.0, learning_rate: float = 2.0
+    ):
         if not (omega0 > 0 and coupling >= 0 and learning_rate > 0):
-            raise ValueError(f"omega0 and learning_rate must be > 0 and coupling >= 0, got {omega0}, {coupling}, {learning_rate}")
+            raise ValueError(
+                f"omega0 and learning_rate must be > 0 and coupling >= 0, got {omega0}, {coupling}, {learning_rate}"
+            )
         self.n, self.K, self.eta = n_harmonics, coupling, learning_rate
         self.phi = torch.zeros(shape, dtype=torch.float64)
         self.omega = torch.full(shape, float(omega0), dtype=torch.float64)
@@ -231,7 +242,9 @@ class AdaptiveFrequencyOscillator:
 
     def step(self, y: torch.Tensor, dt: float) -> torch.Tensor:
         """Advance by dt with the sample y; returns the current estimate y-hat (before the update)."""
-        y_hat, self.phi, self.omega, self.alpha, self.beta = afo_step(self.phi, self.omega, self.alpha, self.beta, y, dt, self.K, self.eta)
+        y_hat, self.phi, self.omega, self.alpha, self.beta = afo_step(
+            self.phi, self.omega, self.alpha, self.beta, y, dt, self.K, self.eta
+        )
         return y_hat
 
     def coefficients(self, t) -> torch.Tensor:

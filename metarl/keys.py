@@ -2,7 +2,8 @@
 
 Keys are nested by what they hold: the plant's measured state at the top level, the reference
 under ``"ref"``, the feedforward (steady-state) control under ``"ff"``, the regulator under
-``"reg"``, the fault detector under ``"fault"``, privileged plant information (for oracles and analysis only) under ``"plant"``.
+``"reg"``, the fault detector under ``"fault"``, privileged plant information (for oracles and analysis only) under
+``"plant"``.
 """
 
 TIME = "t"
@@ -42,11 +43,23 @@ REPLAY_COUNT = ("critic", "replay_count")  # recorded points held
 ADAPT_W = ("adapt", "w")  # adaptor weights w_j, (B, l_z, n) (eq4.82, eq4.12)
 ADAPT_INTEGRAL = ("adapt", "integral")  # int_0^t v^T Lambda_j |e|^2 dtau of eq4.14, (B, l_z)
 ADAPT_Z_INIT = ("adapt", "z0")  # z(0), (B, l_z)
-ADAPT_LAMBDA_MIN = ("adapt", "lambda_min")  # lambda_min of the windowed adaptation's excitation matrix int_W Y^T Y dt / |W| (metarl.modules.latent_window)
+ADAPT_LAMBDA_MIN = (
+    "adapt",
+    "lambda_min",
+)  # lambda_min of the windowed adaptation's excitation matrix int_W Y^T Y dt / |W| (metarl.modules.latent_window)
 ADAPT_RESIDUAL = ("adapt", "residual")  # its relative fit residual over the window
-ADAPT_INFO = ("adapt", "info")  # the composite law's information matrix (inverse covariance of z-hat), carried, (B, l_z, l_z)
-ADAPT_GAIN = ("adapt", "gain")  # Gamma of the tracking laws z_dot = -Gamma Y_z^T e, (B, l_z, l_z) (metarl.modules.latent_tracking)
-ADAPT_PREDICTION_RATE = ("adapt", "prediction_rate")  # tracking_composite: kappa Gamma g / |W|, the prediction term's rate held over a block, (B, l_z)
+ADAPT_INFO = (
+    "adapt",
+    "info",
+)  # the composite law's information matrix (inverse covariance of z-hat), carried, (B, l_z, l_z)
+ADAPT_GAIN = (
+    "adapt",
+    "gain",
+)  # Gamma of the tracking laws z_dot = -Gamma Y_z^T e, (B, l_z, l_z) (metarl.modules.latent_tracking)
+ADAPT_PREDICTION_RATE = (
+    "adapt",
+    "prediction_rate",
+)  # tracking_composite: kappa Gamma g / |W|, the prediction term's rate held over a block, (B, l_z)
 ADAPT_EXCITATION = ("adapt", "excitation")  # int_0^t Y_z^T Y_z dt of the tracking laws, (B, l_z, l_z)
 ADAPT_UPDATES = ("adapt", "updates")  # latent updates taken so far, (B, 1)
 ADAPT_BOUND_HITS = ("adapt", "bound_hits")  # of those, the ones cut by the trust region or the box projection, (B, 1)
@@ -57,7 +70,10 @@ EKF_COV = ("ekf", "cov")  # its covariance, (B, 2n + P, 2n + P)
 EKF_THETA = ("ekf", "theta")  # estimated plant parameters theta-hat, (B, P)
 EKF_U_PREV = ("ekf", "u_prev")  # the control applied over the last period
 
-SLI_DELTA = ("sli", "delta")  # Slotine-Li: the base-parameter estimate, pi-hat = pi_nominal + half_width * delta, (B, K)
+SLI_DELTA = (
+    "sli",
+    "delta",
+)  # Slotine-Li: the base-parameter estimate, pi-hat = pi_nominal + half_width * delta, (B, K)
 SLI_THETA = ("sli", "theta")  # pi-hat itself, (B, K) (logged)
 SLI_YP_F = ("sli", "yp_f")  # the composite law's low-passed momentum regressor, (B, n, K)
 SLI_YR_F = ("sli", "yr_f")  # its low-passed remainder regressor, (B, n, K)
@@ -79,6 +95,9 @@ FAULT_TIME = ("fault", "time")  # time of the alarm (inf while none)
 
 PLANT_PARAMS = ("plant", "params")  # privileged: true plant parameters (oracles, analysis)
 PLANT_DISTURBANCE = ("plant", "disturbance")  # privileged: disturbance d(t) acting now
-PLANT_POS = ("plant", "x")  # privileged: the true joint positions, when a sensor model makes the measured x differ (metrics, reward)
+PLANT_POS = (
+    "plant",
+    "x",
+)  # privileged: the true joint positions, when a sensor model makes the measured x differ (metrics, reward)
 
 IS_INIT = "is_init"  # written by torchrl's InitTracker at reset

@@ -10,7 +10,8 @@ before / after, ``--rounds`` times; the median wall time of each, and whether th
 (``table.md`` and ``table_population.md`` of the main job, ``leaderboard.md`` of the benchmark).
 
 - main: ``python recipes/manipulator.py`` on its defaults (README command 1 without the install);
-- benchmark: ``python recipes/benchmark.py`` on three scenarios of the Table 2 arm (paper_sim1, payload_link1, sensor_noise)
+- benchmark: ``python recipes/benchmark.py`` on three scenarios of the Table 2 arm (paper_sim1, payload_link1,
+  sensor_noise)
   with every default controller, 50 plants, 2 workers.
 
 The checkouts' command lines may differ where a setting moved: :func:`_quiet` spells the progress switch for each.
@@ -67,8 +68,12 @@ def main() -> None:
     for side in (args.before, args.after):
         if not (side / ".venv" / "bin" / "python").exists():
             raise SystemExit(f"{side} has no .venv: run README command 1 there first")
-    heads = {side: subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=side, capture_output=True, text=True).stdout.strip()
-             for side in (args.before, args.after)}
+    heads = {
+        side: subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=side, capture_output=True, text=True
+        ).stdout.strip()
+        for side in (args.before, args.after)
+    }
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for run in args.runs:
@@ -79,24 +84,36 @@ def main() -> None:
                 for side in (args.before, args.after):
                     out = Path(tmp) / f"{run}_{heads[side]}_{r}"
                     walls[side].append(timed(run, side, out))
-            equal = all((Path(tmp) / f"{run}_{heads[args.before]}_0" / name).read_text() == (Path(tmp) / f"{run}_{heads[args.after]}_0" / name).read_text()
-                        for name in TABLES[run])
+            equal = all(
+                (Path(tmp) / f"{run}_{heads[args.before]}_0" / name).read_text()
+                == (Path(tmp) / f"{run}_{heads[args.after]}_0" / name).read_text()
+                for name in TABLES[run]
+            )
             b, a = statistics.median(walls[args.before]), statistics.median(walls[args.after])
-            rows.append(f"| {run} | {heads[args.before]} | {b:.1f} s | {heads[args.after]} | {a:.1f} s | {100 * (a / b - 1):+.1f} % | "
-                        f"{'equal' if equal else 'DIFFER'} |")
+            rows.append(
+                f"| {run} | {heads[args.before]} | {b:.1f} s | {heads[args.after]} | {a:.1f} s | "
+                f"{100 * (a / b - 1):+.1f} % | "
+                f"{'equal' if equal else 'DIFFER'} |"
+            )
             print(rows[-1], flush=True)
-    text = "\n".join([
-        "## A/B of a change (the runs users make)",
-        "",
-        f"`python perf/ab.py --before <checkout> --after <checkout>` on {platform.machine()}, {time.strftime('%Y-%m-%d %H:%M')}: "
-        f"each checkout warmed up once, then {args.rounds} timed run(s) each, alternating; the median wall time; the tables "
-        f"compared as files (every printed digit). main: `python recipes/manipulator.py` on its defaults (README command 1 "
-        f"without the install); benchmark: `python recipes/benchmark.py '{SUBSET}'` (every default controller, 50 plants, 2 workers).",
-        "",
-        "| run | before | wall | after | wall | change | tables |",
-        "|---|---|---|---|---|---|---|",
-        *rows,
-    ])
+    text = "\n".join(
+        [
+            "## A/B of a change (the runs users make)",
+            "",
+            f"`python perf/ab.py --before <checkout> --after <checkout>` on {platform.machine()}, "
+            f"{time.strftime('%Y-%m-%d %H:%M')}: "
+            f"each checkout warmed up once, then {args.rounds} timed run(s) each, alternating; the median wall time; "
+            "the tables "
+            "compared as files (every printed digit). main: `python recipes/manipulator.py` on its defaults (README "
+            "command 1 "
+            f"without the install); benchmark: `python recipes/benchmark.py '{SUBSET}'` (every default controller, 50 "
+            "plants, 2 workers).",
+            "",
+            "| run | before | wall | after | wall | change | tables |",
+            "|---|---|---|---|---|---|---|",
+            *rows,
+        ]
+    )
     if not args.quick:
         write_section("ab", text)
     print(text)

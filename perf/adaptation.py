@@ -47,7 +47,8 @@ def profile_shares(gains, controller: str, steps: int) -> list[tuple[str, float]
 
 
 def latent_law_costs(cgan_checkpoint: str, batches=(1, 51), blocks: int = 40) -> list[tuple[str, int, float, float]]:
-    """(law, B, ms per block update, ms per control period on average) of the direct controller's latent laws: the update
+    """(law, B, ms per block update, ms per control period on average) of the direct controller's latent laws: the
+    update
     module stepped alone over ``blocks`` blocks after its window filled, on synthetic periodic signals (the paper's
     reference, 1 ms), timed per call."""
     import math
@@ -100,19 +101,32 @@ def main() -> None:
     raw = raw_mujoco_rate(50_000 if args.quick else 200_000)
     laws = latent_law_costs(gains.cgan_checkpoint, blocks=5 if args.quick else 40)
     base = {B: per_block for law, B, per_block, _ in laws if law == "realized"}
-    text = "\n".join([
-        "## Adaptive controllers: where the time goes", "",
-        f"Measured by `python perf/adaptation.py` on {platform.machine()}, torch {torch.__version__} (2 threads), {time.strftime('%Y-%m-%d')}. "
-        "Their throughput per backend and batch size, beside the targets, is in the closed-loop table above. "
-        f"This host's speed in the same run: raw MuJoCo `mj_step` of the manipulator MJCF {raw:,.0f} steps/s (it has varied 3x between days). "
-        "The profiles are of the module chain (engine=modules), torch modules only.", "",
-        "Where the time goes (cProfile, B = 1, MuJoCo, share of profiled time by file):", "",
-        *[f"- **{c}**: " + "; ".join(f"{k} {100 * v:.0f} %" for k, v in s) for c, s in shares.items()], "",
-        "The direct controller's latent laws (`gains.direct.law`), the update module alone after its window filled (synthetic "
-        "periodic signals, the paper's reference at 1 ms; a block = 100 control periods; target: a composite step <= 1.5x the windowed one):", "",
-        "| law | plants | ms per block update | ms per control period (mean) | block update / realized's |", "|---|---|---|---|---|",
-        *[f"| {law} | {B} | {pb:.2f} | {ps:.3f} | {pb / base[B]:.2f} |" for law, B, pb, ps in laws], "",
-    ])
+    text = "\n".join(
+        [
+            "## Adaptive controllers: where the time goes",
+            "",
+            f"Measured by `python perf/adaptation.py` on {platform.machine()}, torch {torch.__version__} (2 threads), "
+            f"{time.strftime('%Y-%m-%d')}. "
+            "Their throughput per backend and batch size, beside the targets, is in the closed-loop table above. "
+            f"This host's speed in the same run: raw MuJoCo `mj_step` of the manipulator MJCF {raw:,.0f} steps/s (it "
+            "has varied 3x between days). "
+            "The profiles are of the module chain (engine=modules), torch modules only.",
+            "",
+            "Where the time goes (cProfile, B = 1, MuJoCo, share of profiled time by file):",
+            "",
+            *[f"- **{c}**: " + "; ".join(f"{k} {100 * v:.0f} %" for k, v in s) for c, s in shares.items()],
+            "",
+            "The direct controller's latent laws (`gains.direct.law`), the update module alone after its window filled "
+            "(synthetic "
+            "periodic signals, the paper's reference at 1 ms; a block = 100 control periods; target: a composite step "
+            "<= 1.5x the windowed one):",
+            "",
+            "| law | plants | ms per block update | ms per control period (mean) | block update / realized's |",
+            "|---|---|---|---|---|",
+            *[f"| {law} | {B} | {pb:.2f} | {ps:.3f} | {pb / base[B]:.2f} |" for law, B, pb, ps in laws],
+            "",
+        ]
+    )
     if args.quick:
         print(text)
     else:

@@ -25,14 +25,24 @@ from metarl.training.cgan_loss import CGANLoss
 
 
 def step_phases(data, train_cfg: CGANTrainConfig, steps: int = 200, warmup: int = 20) -> dict:
-    """ms per training step in each phase of train_cgan's step (the same calls, timed apart; the EMA and history left out)."""
+    """ms per training step in each phase of train_cgan's step (the same calls, timed apart; the EMA and history left
+    out)."""
     cgan = build_cgan(CGANConfig(), data, train_cfg.seed)
     rng = torch.Generator().manual_seed(train_cfg.seed)
     loss_fn = CGANLoss(cgan, rng, train_cfg.r1_gamma, train_cfg.reconstruction_weight, train_cfg.kl_weight)
     g_params = list(cgan.generator.parameters()) + list(cgan.encoder.parameters())
     d_params = list(cgan.discriminator.parameters())
-    opt_g, opt_d = torch.optim.Adam(g_params, lr=train_cfg.lr_generator), torch.optim.Adam(d_params, lr=train_cfg.lr_discriminator)
-    phases = ["batch", "losses forward (with R1's gradient)", "generator backward", "discriminator backward (R1's double backward)", "Adam steps"]
+    opt_g, opt_d = (
+        torch.optim.Adam(g_params, lr=train_cfg.lr_generator),
+        torch.optim.Adam(d_params, lr=train_cfg.lr_discriminator),
+    )
+    phases = [
+        "batch",
+        "losses forward (with R1's gradient)",
+        "generator backward",
+        "discriminator backward (R1's double backward)",
+        "Adam steps",
+    ]
     spent = dict.fromkeys(phases, 0.0)
     for step in range(warmup + steps):
         marks = [time.perf_counter()]
@@ -84,25 +94,53 @@ def main() -> None:
     lines = [
         "## CGAN",
         "",
-        f"Measured by `python perf/cgan.py` on {platform.machine()}, torch {torch.__version__} ({torch.get_num_threads()} threads), {time.strftime('%Y-%m-%d')}.",
+        f"Measured by `python perf/cgan.py` on {platform.machine()}, torch {torch.__version__} "
+        f"({torch.get_num_threads()} threads), {time.strftime('%Y-%m-%d')}.",
         "",
         "| what | measured | target | vs target |",
         "|---|---|---|---|",
-        f"| D1 inverse-dynamics samples (one period, 64 points) | {rate:,.0f} samples/s (100 k in {100_000 / rate:.1f} s) | 100 k in <= 10 s | {'met' if 100_000 / rate <= 10 else 'missed'} |",
-        f"| CGAN training to the diagnostics, defaults ({train_cfg.steps} steps, 40 k samples) | {wall:.0f} s | <= 120 s | {train_verdict} |",
-        f"| mean D, held-out real / generated | {d_real:.3f} / {d_fake:.3f} | in [0.45, 0.55] | {'met' if d_ok else 'missed'} |",
-        f"| best-z median relative error, l_z = {cgan.cfg.latent_dim} (PCA rank-{cgan.cfg.latent_dim} bound) | {gen:.3f} ({pca:.3f}) | <= 1.1 x bound | {'met' if fit_ok else f'missed: {gen / pca:.2f}x the bound'} |",
+        f"| D1 inverse-dynamics samples (one period, 64 points) | {rate:,.0f} samples/s (100 k in {100_000 / rate:.1f} "
+        f"s) | 100 k in <= 10 s | {'met' if 100_000 / rate <= 10 else 'missed'} |",
+        f"| CGAN training to the diagnostics, defaults ({train_cfg.steps} steps, 40 k samples) | {wall:.0f} s | <= 120 "
+        f"s | {train_verdict} |",
+        f"| mean D, held-out real / generated | {d_real:.3f} / {d_fake:.3f} | in [0.45, 0.55] | "
+        f"{'met' if d_ok else 'missed'} |",
+        f"| best-z median relative error, l_z = {cgan.cfg.latent_dim} (PCA rank-{cgan.cfg.latent_dim} bound) | "
+        f"{gen:.3f} ({pca:.3f}) | <= 1.1 x bound | {'met' if fit_ok else f'missed: {gen / pca:.2f}x the bound'} |",
     ]
     total = sum(phases.values())
-    lines += ["", f"One training step ({train_cfg.batch_size} samples), {total:.1f} ms, by phase:", "", "| phase | ms per step | share |", "|---|---|---|",
-              *(f"| {name} | {ms:.2f} | {100 * ms / total:.0f} % |" for name, ms in phases.items())]
+    lines += [
+        "",
+        f"One training step ({train_cfg.batch_size} samples), {total:.1f} ms, by phase:",
+        "",
+        "| phase | ms per step | share |",
+        "|---|---|---|",
+        *(f"| {name} | {ms:.2f} | {100 * ms / total:.0f} % |" for name, ms in phases.items()),
+    ]
     write_section("cgan", "\n".join(lines))
-    record_headline("cgan", [
-        {"what": "D1 inverse-dynamics data generation", "measured": f"{rate:,.0f} samples/s (100 k in {100_000 / rate:.1f} s)", "target": "100 k in <= 10 s",
-         "verdict": verdict(100_000 / rate, 10.0, higher_is_better=False)},
-        {"what": f"CGAN training to the diagnostics ({train_cfg.steps} steps, 40 k samples)", "measured": f"{wall:.0f} s", "target": "<= 120 s", "verdict": train_verdict},
-        {"what": "CGAN: mean D, held-out real / generated", "measured": f"{d_real:.3f} / {d_fake:.3f}", "target": "in [0.45, 0.55]", "verdict": "met" if d_ok else "missed"},
-    ])
+    record_headline(
+        "cgan",
+        [
+            {
+                "what": "D1 inverse-dynamics data generation",
+                "measured": f"{rate:,.0f} samples/s (100 k in {100_000 / rate:.1f} s)",
+                "target": "100 k in <= 10 s",
+                "verdict": verdict(100_000 / rate, 10.0, higher_is_better=False),
+            },
+            {
+                "what": f"CGAN training to the diagnostics ({train_cfg.steps} steps, 40 k samples)",
+                "measured": f"{wall:.0f} s",
+                "target": "<= 120 s",
+                "verdict": train_verdict,
+            },
+            {
+                "what": "CGAN: mean D, held-out real / generated",
+                "measured": f"{d_real:.3f} / {d_fake:.3f}",
+                "target": "in [0.45, 0.55]",
+                "verdict": "met" if d_ok else "missed",
+            },
+        ],
+    )
     print("\n".join(lines))
 
 

@@ -44,7 +44,11 @@ TARGETS = {
 }
 STEPS = {1: 4000, 64: 1000, 1024: 200}  # control steps per timed run (RISE, baseline, cgan_z0)
 ADAPTIVE_STEPS = {1: 1500, 64: 300, 1024: 100}  # indirect, direct_paper
-WINDOWED_STEPS = {1: 3000, 64: 2500, 1024: 2100}  # direct: past its first full window (2000 steps), so that z is updated
+WINDOWED_STEPS = {
+    1: 3000,
+    64: 2500,
+    1024: 2100,
+}  # direct: past its first full window (2000 steps), so that z is updated
 _GAINS = {}
 
 
@@ -57,7 +61,13 @@ def gains_for(controller: str) -> GainsConfig:
         from metarl.modules.cgan import CGANConfig
         from metarl.training.cgan import CGANTrainConfig, ensure_cgan
 
-        path = ensure_cgan(SteadyStateDataConfig(n_samples=40000), CGANConfig(), CGANTrainConfig(), ROOT / "checkpoints", progress=False)
+        path = ensure_cgan(
+            SteadyStateDataConfig(n_samples=40000),
+            CGANConfig(),
+            CGANTrainConfig(),
+            ROOT / "checkpoints",
+            progress=False,
+        )
         _GAINS["cgan"] = GainsConfig(cgan_checkpoint=str(path))
     return _GAINS["cgan"]
 
@@ -91,7 +101,10 @@ def raw_mujoco_rate(steps: int) -> float:
 CATEGORIES = [
     ("MuJoCo mj_step (C)", lambda f, fn: "mj_step" in fn),
     ("torch kernels (C++ ops)", lambda f, fn: f == "~" and ("torch" in fn or "Tensor" in fn)),
-    ("plant model (metarl/envs: model, friction)", lambda f, fn: any(s in f for s in ("metarl/envs/manipulator", "metarl/envs/plant", "metarl/envs/friction"))),
+    (
+        "plant model (metarl/envs: model, friction)",
+        lambda f, fn: any(s in f for s in ("metarl/envs/manipulator", "metarl/envs/plant", "metarl/envs/friction")),
+    ),
     ("env step + backends (metarl/envs)", lambda f, fn: "metarl/envs" in f),
     ("controller modules (metarl/modules)", lambda f, fn: "metarl/modules" in f or "metarl/loop/controllers" in f),
     ("runner + logging (metarl/loop/rollout)", lambda f, fn: "metarl/loop/rollout" in f),
@@ -164,7 +177,13 @@ def main() -> None:
     for controller in args.controllers:
         for backend in ("mujoco", "torch", "compiled"):
             for batch in (1, 64, 1024):
-                n = (WINDOWED_STEPS if controller == "direct" else ADAPTIVE_STEPS if controller in ("indirect", "direct_paper") else STEPS)[batch]
+                n = (
+                    WINDOWED_STEPS
+                    if controller == "direct"
+                    else ADAPTIVE_STEPS
+                    if controller in ("indirect", "direct_paper")
+                    else STEPS
+                )[batch]
                 n = int((100 if backend == "mujoco" and batch == 1024 else n) * scale)
                 rate = closed_loop_rate(backend, batch, max(n, 20), controller=controller)
                 rows.append((controller, backend, batch, rate))
@@ -182,10 +201,14 @@ def main() -> None:
         "",
         f"Measured by `python perf/closed_loop.py` on {platform.machine()}, {os.cpu_count()} cores, "
         f"torch {torch.__version__} ({torch.get_num_threads()} threads), MuJoCo {mujoco.__version__}, "
-        f"{time.strftime('%Y-%m-%d')}. Closed loop = each controller (Table 3 gains; the CGAN controllers with the recipe's cached CGAN) "
-        "on plants within +-50 %, 1 ms control period (backend compiled: the torch backend's model stepped per plant by its compiled_accel), including the env step, the policy chain, online learning (baseline, indirect, "
-        "direct_paper, direct) and logging every step; the median of three runs after a warm-up. indirect and direct_paper are timed on "
-        "1500 / 300 / 100 steps at B = 1 / 64 / 1024, direct (the windowed law) on 3000 / 2500 / 2100 (past its first full window), "
+        f"{time.strftime('%Y-%m-%d')}. Closed loop = each controller (Table 3 gains; the CGAN controllers with the "
+        "recipe's cached CGAN) "
+        "on plants within +-50 %, 1 ms control period (backend compiled: the torch backend's model stepped per plant "
+        "by its compiled_accel), including the env step, the policy chain, online learning (baseline, indirect, "
+        "direct_paper, direct) and logging every step; the median of three runs after a warm-up. indirect and "
+        "direct_paper are timed on "
+        "1500 / 300 / 100 steps at B = 1 / 64 / 1024, direct (the windowed law) on 3000 / 2500 / 2100 (past its first "
+        "full window), "
         "the others on 4000 / 1000 / 200 (100 on MuJoCo at B = 1024).",
         "",
         "### Throughput",
@@ -200,8 +223,14 @@ def main() -> None:
         wording, judged = ("–", "–") if target is None else (target[1], verdict(rate, target[0]))
         lines.append(f"| {controller} | {backend} | {batch} | {rate:,.0f} | {episode:.1f} | {wording} | {judged} |")
         if target is not None:
-            headline.append({"what": f"{controller} closed loop (module chain), {backend}, B = {batch}", "measured": f"{rate:,.0f} plant-steps/s ({episode:.1f} s per 40 s episode)",
-                             "target": wording, "verdict": judged})
+            headline.append(
+                {
+                    "what": f"{controller} closed loop (module chain), {backend}, B = {batch}",
+                    "measured": f"{rate:,.0f} plant-steps/s ({episode:.1f} s per 40 s episode)",
+                    "target": wording,
+                    "verdict": judged,
+                }
+            )
     lines += [
         "",
         f"Raw MuJoCo `mj_step` of the same MJCF (one model, no Python per step but the loop): **{raw:,.0f} steps/s** "
@@ -219,20 +248,37 @@ def main() -> None:
     per_step = {b: 1e6 / r for c, b, B, r in rows if B == 1 and c == "rise"}
     lines += [
         "",
-        f"Reading: a B = 1 RISE closed-loop step costs {per_step.get('mujoco', float('nan')):.0f} us (MuJoCo) and {per_step.get('torch', float('nan')):.0f} us (torch); "
+        f"Reading: a B = 1 RISE closed-loop step costs {per_step.get('mujoco', float('nan')):.0f} us (MuJoCo) and "
+        f"{per_step.get('torch', float('nan')):.0f} us (torch); "
         "MuJoCo's own step is a few us of it. The rest is Python issuing some 60-80 small tensor ops of ~1-2 us each "
         "(the reference gather, the divergence check and the reward in the env step; the filtered error and RISE; the "
-        "analytic plant model, ~45 ops, in the torch backend) plus the log. The closed loop already runs the modules and "
+        "analytic plant model, ~45 ops, in the torch backend) plus the log. The closed loop already runs the modules "
+        "and "
         "the env dynamics on a plain dict of tensors (the last row: the same step through TorchRL's TensorDict path). "
-        "The torch backend's B = 1 target (50 us a step) is below what the rest of the step costs even with free physics; "
-        "closing it needs the whole per-step math fused: for the direct controller that is `engine=fused` (metarl/loop/fused, the "
-        "section \"The fused closed loop\" below; torch.compile of the torch plant step alone measured 71 -> 34 us per call at an "
-        "18 s compile, which we do not pay by default). For batches the op overhead is shared, and MuJoCo is the backend for "
+        "The torch backend's B = 1 target (50 us a step) is below what the rest of the step costs even with free "
+        "physics; "
+        "closing it needs the whole per-step math fused: for the direct controller that is `engine=fused` "
+        "(metarl/loop/fused, the "
+        'section "The fused closed loop" below; torch.compile of the torch plant step alone measured 71 -> 34 us per '
+        "call at an "
+        "18 s compile, which we do not pay by default). For batches the op overhead is shared, and MuJoCo is the "
+        "backend for "
         "single plants in the module chain.",
     ]
-    lines.insert(lines.index("### Throughput") + 1, f"\nThis host's speed in the same run: raw MuJoCo `mj_step` {raw:,.0f} steps/s (it has varied 3x between days).")
+    lines.insert(
+        lines.index("### Throughput") + 1,
+        f"\nThis host's speed in the same run: raw MuJoCo `mj_step` {raw:,.0f} steps/s (it has varied 3x between "
+        "days).",
+    )
     write_section("closed_loop", "\n".join(lines))
-    headline.append({"what": "raw MuJoCo mj_step of the manipulator MJCF (the host's speed)", "measured": f"{raw:,.0f} steps/s", "target": "–", "verdict": "–"})
+    headline.append(
+        {
+            "what": "raw MuJoCo mj_step of the manipulator MJCF (the host's speed)",
+            "measured": f"{raw:,.0f} steps/s",
+            "target": "–",
+            "verdict": "–",
+        }
+    )
     record_headline("closed_loop", headline)
     print("\n".join(lines))
 

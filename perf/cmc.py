@@ -66,54 +66,98 @@ def main() -> None:
         warm = per_call_us(lambda: static_optimisation(A, b, 1.01 * tau, cfg, lam0=lam), repeats)
         for start, us, it in (("cold", cold, it_cold), ("warm", warm, it_warm)):
             judged = "–" if B != 1 else verdict(us, TARGET_US, higher_is_better=False)
-            rows.append(f"| {B} | {start} | {it} | {us:,.0f} | {us / B:,.1f} | {'<= 100 us' if B == 1 else '–'} | {judged} |")
+            rows.append(
+                f"| {B} | {start} | {it} | {us:,.0f} | {us / B:,.1f} | {'<= 100 us' if B == 1 else '–'} | {judged} |"
+            )
             if B == 1:
-                headline.append({"what": f"CMC static optimisation, 162 muscles, B = 1, {start} start", "measured": f"{us:,.0f} us per solve",
-                                 "target": "<= 100 us", "verdict": judged})
+                headline.append(
+                    {
+                        "what": f"CMC static optimisation, 162 muscles, B = 1, {start} start",
+                        "measured": f"{us:,.0f} us per solve",
+                        "target": "<= 100 us",
+                        "verdict": judged,
+                    }
+                )
             print(rows[-1], flush=True)
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     torque_us = per_call_us(lambda: muscle_torque_model(model, data, ids, J), repeats)
     forward_us = per_call_us(lambda: mujoco.mj_forward(model, data), repeats)
     step_us = per_call_us(lambda: mujoco.mj_step(model, data), repeats)
-    def raw_step_us() -> float:  # the host's speed now (it varies within minutes): a raw mj_step from the neutral posture
+
+    def raw_step_us() -> (
+        float
+    ):  # the host's speed now (it varies within minutes): a raw mj_step from the neutral posture
         fresh = mujoco.MjData(model)
         mujoco.mj_forward(model, fresh)
         return per_call_us(lambda: mujoco.mj_step(model, fresh), repeats)
 
     loop_rows, gains = closed_loop_rows(raw_step_us, headline)
     split_rows = [f"| {part} | {us:,.1f} | {raw:.2f} |" for part, us, raw in fused_split("direct", gains, raw_step_us)]
-    text = "\n".join([
-        "## Computed muscle control (MyoTorso, 162 muscles)", "",
-        f"Measured by `python perf/cmc.py` on {platform.machine()}, torch {torch.__version__} (1 thread), mujoco {mujoco.__version__}, "
-        f"{time.strftime('%Y-%m-%d')}. Static optimisation (metarl/modules/cmc.py) on MyoTorso problems along a flexion-extension sweep.", "",
-        "| B | start | Newton iterations | per call (us) | per plant (us) | target | vs target |", "|---|---|---|---|---|---|---|", *rows, "",
-        f"Per step besides: the torque model A, b (moment arms, gains, passive forces) {torque_us:,.0f} us; mj_forward {forward_us:,.0f} us; "
-        f"raw mj_step {step_us:,.0f} us ({1e6 / step_us:,.0f} steps/s = {2e-3 * 1e6 / step_us:.1f}x real time at dt = 2 ms).", "",
-        "### The spine's closed loop (one spine, dt = 2 ms, every step logged; raw mj_step measured beside each row)",
-        "",
-        "| controller | engine | per control step (us) | raw mj_steps per control step | x real time | target | vs target "
-        "| raw mj_step share |", "|---|---|---|---|---|---|---|---|", *loop_rows, "",
-        "engine: modules = the TorchRL module chain of torch modules (metarl.loop.rollout.run_closed_loop), fused = the controller's step compiled "
-        "(metarl/loop/fused/spine.py, tested equal to the chain; the recipes' default, engine=auto). Both include CMC, "
-        "MuJoCo and the log of every step. raw mj_steps per control step = the step's time / a raw MyoTorso mj_step "
-        "measured just before and after the row's runs (the host's speed divided out; every control step does one "
-        "mj_step's work (mj_step2 + mj_step1), the torque model and a CMC solve: \"Per step besides\" above).", "",
-        "A fused direct step (one spine, the same episode), split (each part timed in place; raw mj_steps as above):",
-        "",
-        "| part | per control step (us) | raw mj_steps |", "|---|---|---|", *split_rows, "",
-    ])
+    text = "\n".join(
+        [
+            "## Computed muscle control (MyoTorso, 162 muscles)",
+            "",
+            f"Measured by `python perf/cmc.py` on {platform.machine()}, torch {torch.__version__} (1 thread), mujoco "
+            f"{mujoco.__version__}, "
+            f"{time.strftime('%Y-%m-%d')}. Static optimisation (metarl/modules/cmc.py) on MyoTorso problems along a "
+            "flexion-extension sweep.",
+            "",
+            "| B | start | Newton iterations | per call (us) | per plant (us) | target | vs target |",
+            "|---|---|---|---|---|---|---|",
+            *rows,
+            "",
+            f"Per step besides: the torque model A, b (moment arms, gains, passive forces) {torque_us:,.0f} us; "
+            f"mj_forward {forward_us:,.0f} us; "
+            f"raw mj_step {step_us:,.0f} us ({1e6 / step_us:,.0f} steps/s = {2e-3 * 1e6 / step_us:.1f}x real time at "
+            "dt = 2 ms).",
+            "",
+            "### The spine's closed loop (one spine, dt = 2 ms, every step logged; raw mj_step measured beside each "
+            "row)",
+            "",
+            "| controller | engine | per control step (us) | raw mj_steps per control step | x real time | target | vs "
+            "target "
+            "| raw mj_step share |",
+            "|---|---|---|---|---|---|---|---|",
+            *loop_rows,
+            "",
+            "engine: modules = the TorchRL module chain of torch modules (metarl.loop.rollout.run_closed_loop), fused "
+            "= the controller's step compiled "
+            "(metarl/loop/fused/spine.py, tested equal to the chain; the recipes' default, engine=auto). Both include "
+            "CMC, "
+            "MuJoCo and the log of every step. raw mj_steps per control step = the step's time / a raw MyoTorso "
+            "mj_step "
+            "measured just before and after the row's runs (the host's speed divided out; every control step does one "
+            'mj_step\'s work (mj_step2 + mj_step1), the torque model and a CMC solve: "Per step besides" above).',
+            "",
+            "A fused direct step (one spine, the same episode), split (each part timed in place; raw mj_steps as "
+            "above):",
+            "",
+            "| part | per control step (us) | raw mj_steps |",
+            "|---|---|---|",
+            *split_rows,
+            "",
+        ]
+    )
     if args.quick:
         print(text)
     else:
         write_section("cmc", text)
-        headline.append({"what": "raw MyoTorso mj_step (the host's speed)", "measured": f"{step_us:,.0f} us", "target": "–", "verdict": "–"})
+        headline.append(
+            {
+                "what": "raw MyoTorso mj_step (the host's speed)",
+                "measured": f"{step_us:,.0f} us",
+                "target": "–",
+                "verdict": "–",
+            }
+        )
         record_headline("cmc", headline)
 
 
 def closed_loop_rows(raw_step_us, headline: list) -> tuple[list[str], object]:
     """The table's rows: per controller and engine the median of 3 episodes after a warm-up, per control step, and in
-    raw mj_steps (``raw_step_us()``, measured before and after the row's episodes: their mean divides the step's time)."""
+    raw mj_steps (``raw_step_us()``, measured before and after the row's episodes: their mean divides the step's
+    time)."""
     from pathlib import Path
 
     from metarl.data.spine_steady_state import SpineSteadyStateDataConfig
@@ -126,10 +170,16 @@ def closed_loop_rows(raw_step_us, headline: list) -> tuple[list[str], object]:
 
     cache = Path(__file__).resolve().parents[1] / "checkpoints"
     data_cfg = SpineSteadyStateDataConfig()  # the recipe's defaults, so its cached CGAN is shared
-    gains = spine_gains_with_cgan(SpineGainsConfig(), ["direct_paper"], data_cfg, CGANConfig(), CGANTrainConfig(steps=4000), cache, progress=False)
+    gains = spine_gains_with_cgan(
+        SpineGainsConfig(), ["direct_paper"], data_cfg, CGANConfig(), CGANTrainConfig(steps=4000), cache, progress=False
+    )
     rows = []
-    labels = (("rise", "RISE + CMC"), ("cgan_z0", "CGAN z = 0 (cgan_z0) + RISE + CMC"),
-              ("direct", "windowed latent law (direct) + RISE + CMC"), ("direct_paper", "direct Meta-RL + RISE + CMC"))
+    labels = (
+        ("rise", "RISE + CMC"),
+        ("cgan_z0", "CGAN z = 0 (cgan_z0) + RISE + CMC"),
+        ("direct", "windowed latent law (direct) + RISE + CMC"),
+        ("direct_paper", "direct Meta-RL + RISE + CMC"),
+    )
     for name, label in labels:
         for engine in ("modules", "fused"):
             env_cfg = SpineEnvConfig(t_final=4.0, load_time=2.0)
@@ -149,10 +199,18 @@ def closed_loop_rows(raw_step_us, headline: list) -> tuple[list[str], object]:
             us = sorted(walls)[1] / n_steps * 1e6
             factor = env_cfg.control_dt * 1e6 / us
             judged = verdict(factor, 5.0)
-            rows.append(f"| {label} | {engine} | {us:,.0f} | {us / step_us:.2f} | {factor:.2f} | >= 5x | {judged} "
-                        f"| {100 * step_us / us:.0f} % |")
-            headline.append({"what": f"spine closed loop, {label}, one spine, {engine} engine", "measured": f"{factor:.2f}x real time ({us:,.0f} us per 2 ms step)",
-                             "target": ">= 5x real time", "verdict": judged})
+            rows.append(
+                f"| {label} | {engine} | {us:,.0f} | {us / step_us:.2f} | {factor:.2f} | >= 5x | {judged} "
+                f"| {100 * step_us / us:.0f} % |"
+            )
+            headline.append(
+                {
+                    "what": f"spine closed loop, {label}, one spine, {engine} engine",
+                    "measured": f"{factor:.2f}x real time ({us:,.0f} us per 2 ms step)",
+                    "target": ">= 5x real time",
+                    "verdict": judged,
+                }
+            )
             print(rows[-1], flush=True)
     return rows, gains
 
@@ -174,10 +232,13 @@ def fused_split(name: str, gains, raw_step_us) -> list[tuple[str, float, float]]
             out = fn(*args, **kwargs)
             spent[part] = spent.get(part, 0.0) + time.perf_counter() - t0
             return out
+
         return call
 
-    module_fns = {"control_step": "the compiled control step (kernels.control_step)",
-                  "solve_batch": "CMC (solve_batch)"}
+    module_fns = {
+        "control_step": "the compiled control step (kernels.control_step)",
+        "solve_batch": "CMC (solve_batch)",
+    }
     saved = {fn: getattr(fused_spine, fn) for fn in module_fns}
     saved_mj, saved_sums = (mujoco.mj_step1, mujoco.mj_step2), fused_spine.FusedLatentLoop._accumulate
     for fn, part in module_fns.items():

@@ -53,7 +53,9 @@ def encoder_rate(batch: int, steps: int) -> float:
 
 def loop_rate(controller: str, batch: int, steps: int, source: str) -> float:
     ref = TrackedReferenceConfig(recording=RecordingConfig(rate_hz=100.0), source=source)
-    env = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=batch, t_final=steps * 1e-3, uncertainty_pct=50.0, reference=ref))
+    env = TrackingEnv(
+        TrackingEnvConfig(backend="torch", batch_size=batch, t_final=steps * 1e-3, uncertainty_pct=50.0, reference=ref)
+    )
     loop, policy = make_closed_loop(controller, env, gains_for(controller), progress=False)
     return median_rate(lambda: run_closed_loop(loop, policy, progress=False), batch * steps)
 
@@ -65,23 +67,53 @@ def main() -> None:
     torch.set_num_threads(1)
     steps = {1: 2000, 64: 1000, 1024: 200} if not args.quick else {1: 300, 64: 200, 1024: 50}
     alone = {B: encoder_rate(B, steps[B]) for B in BATCHES}
-    loops = {(c, B, s): loop_rate(c, B, 2500 if not args.quick else 300, s) for c in CONTROLLERS for B in (1, 64) for s in ("designed", "encoder")}
-    lines = ["## The FourierEncoder's cost", "",
-             f"`python perf/encoder.py` on {platform.machine()}, torch {torch.__version__}, {time.strftime('%Y-%m-%d')}, one thread. "
-             "The encoder alone (one oscillator step and its coefficients, 2 joints, 1 harmonic):", "",
-             "| B | plant-steps/s | per plant-step |", "|---|---|---|"]
+    loops = {
+        (c, B, s): loop_rate(c, B, 2500 if not args.quick else 300, s)
+        for c in CONTROLLERS
+        for B in (1, 64)
+        for s in ("designed", "encoder")
+    }
+    lines = [
+        "## The FourierEncoder's cost",
+        "",
+        f"`python perf/encoder.py` on {platform.machine()}, torch {torch.__version__}, {time.strftime('%Y-%m-%d')}, "
+        "one thread. "
+        "The encoder alone (one oscillator step and its coefficients, 2 joints, 1 harmonic):",
+        "",
+        "| B | plant-steps/s | per plant-step |",
+        "|---|---|---|",
+    ]
     lines += [f"| {B} | {alone[B]:,.0f} | {1e6 / alone[B]:.2f} µs |" for B in BATCHES]
-    lines += ["", "The module chain on a 100 Hz recording of the paper's reference, designed description against encoded (the encoder at "
-              "the head of the chain, the generator evaluated every period since its label moves):", "",
-              "| controller | B | designed (plant-steps/s) | encoded (plant-steps/s) | encoded ÷ designed |", "|---|---|---|---|---|"]
-    lines += [f"| {c} | {B} | {loops[c, B, 'designed']:,.0f} | {loops[c, B, 'encoder']:,.0f} | {loops[c, B, 'encoder'] / loops[c, B, 'designed']:.2f} |"
-              for c in CONTROLLERS for B in (1, 64)]
+    lines += [
+        "",
+        "The module chain on a 100 Hz recording of the paper's reference, designed description against encoded (the "
+        "encoder at "
+        "the head of the chain, the generator evaluated every period since its label moves):",
+        "",
+        "| controller | B | designed (plant-steps/s) | encoded (plant-steps/s) | encoded ÷ designed |",
+        "|---|---|---|---|---|",
+    ]
+    lines += [
+        f"| {c} | {B} | {loops[c, B, 'designed']:,.0f} | {loops[c, B, 'encoder']:,.0f} | "
+        f"{loops[c, B, 'encoder'] / loops[c, B, 'designed']:.2f} |"
+        for c in CONTROLLERS
+        for B in (1, 64)
+    ]
     text = "\n".join(lines)
     print(text)
     if not args.quick:
         write_section("encoder", text)
-        record_headline("encoder", [{"what": "the FourierEncoder per plant-step, B = 64 (module)", "measured": f"{1e6 / alone[64]:.2f} µs",
-                                     "target": "–", "verdict": "–"}])
+        record_headline(
+            "encoder",
+            [
+                {
+                    "what": "the FourierEncoder per plant-step, B = 64 (module)",
+                    "measured": f"{1e6 / alone[64]:.2f} µs",
+                    "target": "–",
+                    "verdict": "–",
+                }
+            ],
+        )
 
 
 if __name__ == "__main__":

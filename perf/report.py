@@ -10,7 +10,8 @@ PERFORMANCE = Path(__file__).resolve().parents[1] / "PERFORMANCE.md"
 
 
 def write_section(name: str, text: str, first: bool = False) -> None:
-    """Replace (or append; ``first``: insert after the title) the section between <!-- name --> and <!-- /name --> markers, atomically."""
+    """Replace (or append; ``first``: insert after the title) the section between <!-- name --> and <!-- /name -->
+    markers, atomically."""
     start, end = f"<!-- {name} -->", f"<!-- /{name} -->"
     block = f"{start}\n{text.rstrip()}\n{end}\n"
     old = PERFORMANCE.read_text() if PERFORMANCE.exists() else "# Performance\n\n"
@@ -44,7 +45,7 @@ HEADLINE = Path(__file__).resolve().parent / "headline.json"
 
 
 def verdict(measured: float, target: float, higher_is_better: bool = True) -> str:
-    """"met", or how far it is off ("missed: 1.6x too slow")."""
+    """ "met", or how far it is off ("missed: 1.6x too slow")."""
     ratio = target / measured if higher_is_better else measured / target
     return "met" if ratio <= 1 else f"missed: {ratio:.1f}x too slow"
 
@@ -75,5 +76,8 @@ def headline_table(order: list[str]) -> str:
         if not stored[name]["rows"]:
             continue  # a benchmark without targets (profiles only)
         for row in stored[name]["rows"]:
-            lines.append(f"| `{name}` ({stored[name]['date']}) | {row['what']} | {row['measured']} | {row['target']} | {row['verdict']} |")
+            lines.append(
+                f"| `{name}` ({stored[name]['date']}) | {row['what']} | {row['measured']} | {row['target']} | "
+                f"{row['verdict']} |"
+            )
     return "\n".join(lines)

@@ -29,13 +29,21 @@ from metarl.benchmark.study import Job  # noqa: E402
 from metarl.training.cgan import CGANSourceConfig  # noqa: E402
 
 CONTROLLERS = ["rise", "direct", "indirect"]
-NOTE = ("At 4 s per episode a job's fixed costs dominate: a worker process's start (imports, numba's cached kernels) and, for `direct`, the best-latent search its Gen(z) errors measure against (16 starts per plant and phase, cached per scenario and batch); so one worker in the driver's process beats two at 50 plants, and the rate grows with the plants as those costs spread. The default benchmark (40 s episodes, 99 jobs of 50 plants) ran its jobs in 9 min 2 s on 2 workers (2026-12-22).")
+NOTE = (
+    "At 4 s per episode a job's fixed costs dominate: a worker process's start (imports, numba's cached kernels) and, "
+    "for `direct`, the best-latent search its Gen(z) errors measure against (16 starts per plant and phase, cached per "
+    "scenario and batch); so one worker in the driver's process beats two at 50 plants, and the rate grows with the "
+    "plants as those costs spread. The default benchmark (40 s episodes, 99 jobs of 50 plants) ran its jobs in "
+    "9 min 2 s on 2 workers (2026-12-22)."
+)
 
 
 def shortened(jobs: list[Job], t_final: float) -> list[Job]:
     out = []
     for job in jobs:
-        s = dataclasses.replace(job.settings, t_final=t_final, events=dataclasses.replace(job.settings.events, load_time=t_final / 2))
+        s = dataclasses.replace(
+            job.settings, t_final=t_final, events=dataclasses.replace(job.settings.events, load_time=t_final / 2)
+        )
         out.append(dataclasses.replace(job, settings=s))
     return out
 
@@ -43,8 +51,16 @@ def shortened(jobs: list[Job], t_final: float) -> list[Job]:
 def wall(n_plants: int, workers: int, t_final: float, cache: str) -> float:
     out = Path(tempfile.mkdtemp(prefix="study_bench_"))
     try:
-        cfg = StudyConfig(scenarios=["paper_sim1"], controllers=CONTROLLERS, n_plants=n_plants, batch=50, workers=workers, out=str(out),
-                          cgan=CGANSourceConfig(cache=cache), progress=False)
+        cfg = StudyConfig(
+            scenarios=["paper_sim1"],
+            controllers=CONTROLLERS,
+            n_plants=n_plants,
+            batch=50,
+            workers=workers,
+            out=str(out),
+            cgan=CGANSourceConfig(cache=cache),
+            progress=False,
+        )
         jobs, _, _ = plan_study(cfg)
         jobs = shortened(jobs, t_final)
         t0 = time.perf_counter()
@@ -62,11 +78,19 @@ def main() -> None:
     args = ap.parse_args()
     grid = [(50, 1), (50, 2)] if args.quick else [(50, 1), (50, 2), (100, 2), (200, 2), (1000, 2)]
     steps = round(args.t_final / 1e-3)
-    lines = ["## The study runner: wall time against plants and workers", "",
-             f"`python perf/study.py` ({platform.processor() or platform.machine()}, {os.cpu_count()} cores; {time.strftime('%Y-%m-%d')}): "
-             f"paper_sim1's task cut to {args.t_final:g} s, controllers {', '.join(CONTROLLERS)}, batches of 50 plants, local processes.", "",
-             NOTE, "",
-             "| plants | workers | wall (s) | plant-steps / s |", "|---|---|---|---|"]
+    lines = [
+        "## The study runner: wall time against plants and workers",
+        "",
+        f"`python perf/study.py` ({platform.processor() or platform.machine()}, {os.cpu_count()} cores; "
+        f"{time.strftime('%Y-%m-%d')}): "
+        f"paper_sim1's task cut to {args.t_final:g} s, controllers {', '.join(CONTROLLERS)}, batches of 50 plants, "
+        "local processes.",
+        "",
+        NOTE,
+        "",
+        "| plants | workers | wall (s) | plant-steps / s |",
+        "|---|---|---|---|",
+    ]
     for n, w in grid:
         seconds = wall(n, w, args.t_final, args.cache)
         lines.append(f"| {n} | {w} | {seconds:.1f} | {n * steps * len(CONTROLLERS) / seconds:,.0f} |")

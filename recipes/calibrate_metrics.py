@@ -31,14 +31,22 @@ log = logging.getLogger("calibrate")
 def main(cfg) -> None:
     cfg: ManipulatorRecipe = recipe_config(cfg)
     unit = dataclasses.replace(cfg.metrics, q=[1.0], r1=[1.0], r2=[1.0])
-    env_cfg = simulation_env_config("sim1", single_env_config(cfg.env), cfg.env.events.load_time, cfg.env.events.load_frac)
+    env_cfg = simulation_env_config(
+        "sim1", single_env_config(cfg.env), cfg.env.events.load_time, cfg.env.events.load_frac
+    )
     _, values = run_controller("baseline", env_cfg, cfg.gains, unit, progress=cfg.run.progress)
     target = PAPER_TABLE_4["sim1"]["baseline"]
     weights = {w: target[m] / float(values[m][0]) for w, m in (("q", "IAE"), ("r1", "CE"), ("r2", "IAR"))}
     raw = {m: float(values[m][0]) for m in ("IAE", "CE", "IAR")}
     out = Path(HydraConfig.get().runtime.output_dir)
     write_json({"unit_weight_metrics": raw, "weights": weights, "target": target}, out / "calibration.json")
-    log.info("unit-weight metrics %s -> CALIBRATED_Q = %.6g, CALIBRATED_R1 = %.6g, CALIBRATED_R2 = %.6g", raw, weights["q"], weights["r1"], weights["r2"])
+    log.info(
+        "unit-weight metrics %s -> CALIBRATED_Q = %.6g, CALIBRATED_R1 = %.6g, CALIBRATED_R2 = %.6g",
+        raw,
+        weights["q"],
+        weights["r1"],
+        weights["r2"],
+    )
 
 
 if __name__ == "__main__":

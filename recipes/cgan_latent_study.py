@@ -40,7 +40,8 @@ class LatentStudyRecipe(WithPlugins):
     """Configuration of the latent study."""
 
     defaults: list = field(default_factory=recipe_defaults)
-    """Hydra's defaults list: sweeps (-m) run through the joblib launcher (hydra/launcher=ray_cluster for a Ray cluster)"""
+    """Hydra's defaults list: sweeps (-m) run through the joblib launcher (hydra/launcher=ray_cluster for a Ray
+    cluster)"""
     data: SteadyStateDataConfig = field(default_factory=lambda: SteadyStateDataConfig(n_samples=40000))
     """training data (D1/D2)"""
     cgan: CGANConfig = field(default_factory=CGANConfig)
@@ -78,18 +79,39 @@ def main(cfg) -> None:
     rows, errors = {}, {}
     for lz in cfg.latent_dims:
         cgan = build_cgan(dataclasses.replace(cfg.cgan, latent_dim=lz), data, cfg.train.seed)
-        train_cgan(cgan, data, cfg.train, {"data": dataset_hash(data)}, checkpoint=out / f"cgan_lz{lz}.pt", progress=cfg.progress)
+        train_cgan(
+            cgan,
+            data,
+            cfg.train,
+            {"data": dataset_hash(data)},
+            checkpoint=out / f"cgan_lz{lz}.pt",
+            progress=cfg.progress,
+        )
         fit = latent_fit(cgan, cfg.data, cfg.held_out, cfg.pca_fit)
         gen, pca, d_real, d_fake = fit["generator"], fit["pca"], fit["d_real"], fit["d_fake"]
         errors[lz] = (gen, pca)
-        rows[lz] = {"generator_median": float(gen.median()), "generator_p90": float(gen.quantile(0.9)), "pca_median": float(pca.median()),
-                    "pca_p90": float(pca.quantile(0.9)), "ratio_of_medians": float(gen.median() / pca.median()), "d_real": d_real, "d_fake": d_fake}
+        rows[lz] = {
+            "generator_median": float(gen.median()),
+            "generator_p90": float(gen.quantile(0.9)),
+            "pca_median": float(pca.median()),
+            "pca_p90": float(pca.quantile(0.9)),
+            "ratio_of_medians": float(gen.median() / pca.median()),
+            "d_real": d_real,
+            "d_fake": d_fake,
+        }
         log.info("l_z = %d: %s", lz, rows[lz])
-    lines = ["# Latent study: best-z fit on held-out plants (default trajectory, relative coefficient error)", "",
-             "| l_z | generator median | generator p90 | PCA median | PCA p90 | median ratio (<= 1.1 wanted) | D real | D generated |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "# Latent study: best-z fit on held-out plants (default trajectory, relative coefficient error)",
+        "",
+        "| l_z | generator median | generator p90 | PCA median | PCA p90 | median ratio (<= 1.1 wanted) | D real | D "
+        "generated |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for lz, r in rows.items():
-        lines.append(f"| {lz} | {r['generator_median']:.4f} | {r['generator_p90']:.4f} | {r['pca_median']:.4f} | {r['pca_p90']:.4f} | {r['ratio_of_medians']:.2f} | {r['d_real']:.3f} | {r['d_fake']:.3f} |")
+        lines.append(
+            f"| {lz} | {r['generator_median']:.4f} | {r['generator_p90']:.4f} | {r['pca_median']:.4f} | "
+            f"{r['pca_p90']:.4f} | {r['ratio_of_medians']:.2f} | {r['d_real']:.3f} | {r['d_fake']:.3f} |"
+        )
     (out / "latent_study.md").write_text("\n".join(lines) + "\n")
     write_json(rows, out / "latent_study.json")
     plot_latent_study({lz: (g.numpy(), p.numpy()) for lz, (g, p) in errors.items()}, out / "F_latent_study.png")

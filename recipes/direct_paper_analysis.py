@@ -39,8 +39,11 @@ class DirectPaperAnalysis(WithPlugins):
     """Configuration of the critic-gradient study of the paper's direct law."""
 
     defaults: list = field(default_factory=arm_recipe_defaults)
-    """Hydra's defaults list: the plant preset (plant=<name>, metarl/conf/plant), sweeps (-m) through the joblib launcher"""
-    env: TrackingEnvConfig = field(default_factory=lambda: TrackingEnvConfig(uncertainty_pct=0.0, backend="torch", t_final=20.0))
+    """Hydra's defaults list: the plant preset (plant=<name>, metarl/conf/plant), sweeps (-m) through the joblib
+    launcher"""
+    env: TrackingEnvConfig = field(
+        default_factory=lambda: TrackingEnvConfig(uncertainty_pct=0.0, backend="torch", t_final=20.0)
+    )
     """the plant (Table 2) and reference; no payload, no disturbance"""
     gains: GainsConfig = field(default_factory=GainsConfig)
     """controller gains (gains.direct_paper: the paper's critic and adaptor)"""
@@ -65,15 +68,28 @@ store_recipe("direct_paper_analysis", DirectPaperAnalysis)
 def check(cfg: DirectPaperAnalysis, explicit: frozenset[str] = frozenset()):
     """Everything checked before any work (the CGAN trained or found, its family checked); returns the gains with it."""
     if cfg.env.batch_size != 1 or not (cfg.h > 0 and cfg.settle > 0 and cfg.probe_std > 0):
-        raise ValueError(f"one plant (env.batch_size=1) and h, settle, probe_std > 0 needed, got {cfg.env.batch_size}, {cfg.h}, {cfg.settle}, {cfg.probe_std}")
-    if not cfg.times or any(b <= a for a, b in zip(cfg.times, cfg.times[1:])) or not 0 < cfg.times[0] <= cfg.times[-1] <= cfg.env.t_final:
-        raise ValueError(f"times must increase strictly within (0, env.t_final = {cfg.env.t_final} s], got {list(cfg.times)}")
+        raise ValueError(
+            f"one plant (env.batch_size=1) and h, settle, probe_std > 0 needed, got {cfg.env.batch_size}, {cfg.h}, "
+            f"{cfg.settle}, {cfg.probe_std}"
+        )
+    if (
+        not cfg.times
+        or any(b <= a for a, b in zip(cfg.times, cfg.times[1:]))
+        or not 0 < cfg.times[0] <= cfg.times[-1] <= cfg.env.t_final
+    ):
+        raise ValueError(
+            f"times must increase strictly within (0, env.t_final = {cfg.env.t_final} s], got {list(cfg.times)}"
+        )
     if cfg.env.events.load_time is not None or cfg.env.events.disturbance:
-        raise ValueError("the critic study runs without events (env.events.load_time=null, env.events.disturbance=false)")
+        raise ValueError(
+            "the critic study runs without events (env.events.load_time=null, env.events.disturbance=false)"
+        )
     source = dataclasses.replace(cfg.cgan, cache=to_absolute_path(cfg.cgan.cache))
     with settings_named("env", cfg.env):  # env errors named by their setting
         env = TrackingEnv(cfg.env)
-    path, _ = cgan_for_envs([env], source, cfg.gains.cgan_checkpoint, explicit, cfg.progress)  # the family checked before training
+    path, _ = cgan_for_envs(
+        [env], source, cfg.gains.cgan_checkpoint, explicit, cfg.progress
+    )  # the family checked before training
     return dataclasses.replace(cfg.gains, cgan_checkpoint=path)
 
 

@@ -51,14 +51,38 @@ class ManipulatorRecipe(WithPlugins):
     """Configuration of the manipulator recipe."""
 
     defaults: list = field(default_factory=arm_recipe_defaults)
-    """Hydra's defaults list: the plant preset (plant=<name>: a standard arm of metarl/conf/plant; table2, the paper's, by default), sweeps (-m) through the joblib launcher (hydra/launcher=ray_cluster for a Ray cluster)"""
-    env: TrackingEnvConfig = field(default_factory=lambda: TrackingEnvConfig(uncertainty_pct=50.0, backend="compiled", events=EventsConfig(load_time=22.0)))
-    """the plant family: the single run is its nominal plant (Table 2's values, the paper's run), the population's plants lie within +-uncertainty_pct %; the analytic model (compiled step; env.backend=mujoco: on MuJoCo); sim1's payload step at events.load_time (s) of events.load_frac"""
+    """Hydra's defaults list: the plant preset (plant=<name>: a standard arm of metarl/conf/plant; table2, the paper's,
+    by default), sweeps (-m) through the joblib launcher (hydra/launcher=ray_cluster for a Ray cluster)"""
+    env: TrackingEnvConfig = field(
+        default_factory=lambda: TrackingEnvConfig(
+            uncertainty_pct=50.0, backend="compiled", events=EventsConfig(load_time=22.0)
+        )
+    )
+    """the plant family: the single run is its nominal plant (Table 2's values, the paper's run), the population's
+    plants lie within +-uncertainty_pct %; the analytic model (compiled step; env.backend=mujoco: on MuJoCo); sim1's
+    payload step at events.load_time (s) of events.load_frac"""
     gains: GainsConfig = field(default_factory=GainsConfig)
     """every controller's gains and the trained models they load"""
-    controllers: list[str] = field(default_factory=lambda: ["rise", "oracle", "oracle_nod", "baseline", "cgan_z0", "cgan_best", "indirect", "direct_paper", "direct",
-                                                                          "nominal_id", "slotine_li", "slotine_li_composite"])
-    """controllers to run (rise, oracle, oracle_nod, baseline, cgan_z0, cgan_nominal, cgan_best, cgan_ideal, indirect, direct_paper, direct, direct_nominal; nominal_id (RISE + the nominal model's inverse dynamics), slotine_li, slotine_li_composite (RISE + adaptive control on the regressor); sac / ppo / rl2: the residual SAC and PPO agents of metarl.agents over nominal_id / the SAC's LSTM variant, trained and cached on first use)"""
+    controllers: list[str] = field(
+        default_factory=lambda: [
+            "rise",
+            "oracle",
+            "oracle_nod",
+            "baseline",
+            "cgan_z0",
+            "cgan_best",
+            "indirect",
+            "direct_paper",
+            "direct",
+            "nominal_id",
+            "slotine_li",
+            "slotine_li_composite",
+        ]
+    )
+    """controllers to run (rise, oracle, oracle_nod, baseline, cgan_z0, cgan_nominal, cgan_best, cgan_ideal, indirect,
+    direct_paper, direct, direct_nominal; nominal_id (RISE + the nominal model's inverse dynamics), slotine_li,
+    slotine_li_composite (RISE + adaptive control on the regressor); sac / ppo / rl2: the residual SAC and PPO agents
+    of metarl.agents over nominal_id / the SAC's LSTM variant, trained and cached on first use)"""
     simulations: list[str] = field(default_factory=lambda: ["sim1", "sim2"])
     """simulations to run (sim1: payload step, sim2: disturbance eq5.2)"""
     metrics: MetricsConfig = field(default_factory=MetricsConfig)

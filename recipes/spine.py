@@ -16,7 +16,8 @@ on first use and cached under cgan.cache (~45 s of data, ~90 s of training).
     python recipes/spine.py -m gains.direct_paper.eta_w=3000,10000,30000   # a Hydra sweep
 
 Outputs (in the Hydra run folder): table_spine.md, spine.json, F_FE_q.png, F_FE_Flex.png,
-F_FE_Ext.png, F_FE_z.png, F_FE_error.png (the FE error of every controller), log_spine_<controller>.pt (torch.load(weights_only=True)).
+F_FE_Ext.png, F_FE_z.png, F_FE_error.png (the FE error of every controller), log_spine_<controller>.pt
+(torch.load(weights_only=True)).
 """
 
 from __future__ import annotations
@@ -66,11 +67,13 @@ class SpineRecipe(WithPlugins):
     """Configuration of the spine recipe."""
 
     defaults: list = field(default_factory=recipe_defaults)
-    """Hydra's defaults list: sweeps (-m) run through the joblib launcher (hydra/launcher=ray_cluster for a Ray cluster)"""
+    """Hydra's defaults list: sweeps (-m) run through the joblib launcher (hydra/launcher=ray_cluster for a Ray
+    cluster)"""
     env: SpineEnvConfig = field(default_factory=lambda: SpineEnvConfig(t_final=12.0, load_time=8.0))
     """the spines, the reference (flexion to 50 deg and back, 1.5 s) and the load (100 N down at the torso from 8 s)"""
     controllers: list[str] = field(default_factory=lambda: ["rise", "cgan_z0", "direct_paper", "direct"])
-    """controllers to run, each on the same spines (rise, cgan_z0, direct); the last one's activations and z are drawn"""
+    """controllers to run, each on the same spines (rise, cgan_z0, direct); the last one's activations and z are
+    drawn"""
     gains: SpineGainsConfig = field(default_factory=SpineGainsConfig)
     """RISE, the direct approach, CMC and the CGAN checkpoint (None = train and cache the spine's CGAN)"""
     cgan: SpineCGANSourceConfig = field(default_factory=SpineCGANSourceConfig)
@@ -82,7 +85,8 @@ class SpineRecipe(WithPlugins):
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     """per-step scalars and figures (wandb offline by default)"""
     engine: str = "auto"
-    """closed loop: modules, fused or auto (metarl.loop.fused.engine: fused where it runs, else modules); the same numbers"""
+    """closed loop: modules, fused or auto (metarl.loop.fused.engine: fused where it runs, else modules); the same
+    numbers"""
     progress: bool = True
     """show progress bars"""
 
@@ -99,9 +103,23 @@ def check(cfg: SpineRecipe) -> SpineGainsConfig:
     cfg.logger.check_rate(cfg.log_every)
     for c in cfg.controllers:
         spine_engine(cfg.engine, c, cfg.gains)
-    make_spine_loop(dataclasses.replace(cfg.env, batch_size=1), "rise", cfg.gains)  # env and RISE/CMC errors before any training
-    gains = cfg.gains if cfg.gains.cgan_checkpoint is None else dataclasses.replace(cfg.gains, cgan_checkpoint=to_absolute_path(cfg.gains.cgan_checkpoint))
-    gains = spine_gains_with_cgan(gains, cfg.controllers, cfg.cgan.data, cfg.cgan.model, cfg.cgan.train, to_absolute_path(cfg.cgan.cache), cfg.progress)
+    make_spine_loop(
+        dataclasses.replace(cfg.env, batch_size=1), "rise", cfg.gains
+    )  # env and RISE/CMC errors before any training
+    gains = (
+        cfg.gains
+        if cfg.gains.cgan_checkpoint is None
+        else dataclasses.replace(cfg.gains, cgan_checkpoint=to_absolute_path(cfg.gains.cgan_checkpoint))
+    )
+    gains = spine_gains_with_cgan(
+        gains,
+        cfg.controllers,
+        cfg.cgan.data,
+        cfg.cgan.model,
+        cfg.cgan.train,
+        to_absolute_path(cfg.cgan.cache),
+        cfg.progress,
+    )
     for c in cfg.controllers:
         if c != "rise":
             make_spine_loop(dataclasses.replace(cfg.env, batch_size=1), c, gains)
@@ -136,8 +154,16 @@ def run(cfg: SpineRecipe, out: Path) -> dict:
     logs, summaries = {}, {}
     for name in cfg.controllers:
         extra = (keys.LATENT_Z,) if name != "rise" else ()
-        trajectory, env, wall = run_spine_loop(cfg.env, name, gains, cfg.engine, log_keys=(*LOG_KEYS, ACTIVATION, CMC_TORQUE, ("spine", "markers"), *extra),
-                                               progress=cfg.progress, desc=f"spine {name}", partial_log_path=out / f"partial_log_spine_{name}.pt")
+        trajectory, env, wall = run_spine_loop(
+            cfg.env,
+            name,
+            gains,
+            cfg.engine,
+            log_keys=(*LOG_KEYS, ACTIVATION, CMC_TORQUE, ("spine", "markers"), *extra),
+            progress=cfg.progress,
+            desc=f"spine {name}",
+            partial_log_path=out / f"partial_log_spine_{name}.pt",
+        )
         real_time = cfg.env.t_final / wall
         period = 2 * math.pi / env.reference.omega
         summaries[name] = {**summarise(trajectory, cfg, period), "real_time_factor": real_time}
@@ -147,11 +173,23 @@ def run(cfg: SpineRecipe, out: Path) -> dict:
     events = {"load": t_load} if t_load is not None else {}
     last = cfg.controllers[-1]
     names = [env._base.actuator(int(i)).name for i in env.muscles]
-    plot_tracking(logs, out / "F_FE_q.png", title="flexion-extension: the virtual DoF (negative flex_extension = flexion)", events=events)
+    plot_tracking(
+        logs,
+        out / "F_FE_q.png",
+        title="flexion-extension: the virtual DoF (negative flex_extension = flexion)",
+        events=events,
+    )
     plot_tracking_error(logs, out / "F_FE_error.png", joint=0, title="flexion-extension tracking error", events=events)
     for fig, groups, label in (("F_FE_Flex", FLEXORS, "flexors"), ("F_FE_Ext", EXTENSORS, "extensors")):
         cols = [k for k, n in enumerate(names) if muscle_group(n) in groups and n.endswith("_r")]
-        plot_activations(logs[last], cols, [names[k] for k in cols], out / f"{fig}.png", title=f"activations of the right-hand {label} ({last})", events=events)
+        plot_activations(
+            logs[last],
+            cols,
+            [names[k] for k in cols],
+            out / f"{fig}.png",
+            title=f"activations of the right-hand {label} ({last})",
+            events=events,
+        )
     best = {}
     if last != "rise":
         cgan, _ = load_cgan(gains.cgan_checkpoint)
@@ -162,30 +200,72 @@ def run(cfg: SpineRecipe, out: Path) -> dict:
             z, rel = best_spine_latent(cgan, env, force)
             best[label] = {"z": z[0].tolist(), "relative_error": float(rel[0])}
             spans[label] = (z[0], span)
-        plot_latent({last: logs[last]}, out / "F_FE_z.png", title=f"the latent z of {last} (plant 0)", events=events, targets=spans)
-    text = ("# Spine: flexion-extension to 50 deg and back (1.5 s) on MyoTorso (162 muscles), torques -> CMC\n\n"
-            f"Load {cfg.env.load_force} N at the torso from {t_load} s; {cfg.env.batch_size} plant(s), uncertainty +-{cfg.env.uncertainty_pct:g} %.\n\n"
-            "| controller | FE RMS before the load (deg) | FE RMS once re-converged (deg, target <= 2) | FE RMS over the last period (deg) | "
-            f"recovery (s, target <= 1.5; within {cfg.recovery_tol_deg:g} deg for good) | max LB / AR error (deg) | most muscles saturated | speed (x real time, target >= 5) |\n"
-            "|---|---|---|---|---|---|---|---|\n")
+        plot_latent(
+            {last: logs[last]},
+            out / "F_FE_z.png",
+            title=f"the latent z of {last} (plant 0)",
+            events=events,
+            targets=spans,
+        )
+    text = (
+        "# Spine: flexion-extension to 50 deg and back (1.5 s) on MyoTorso (162 muscles), torques -> CMC\n\n"
+        f"Load {cfg.env.load_force} N at the torso from {t_load} s; {cfg.env.batch_size} plant(s), uncertainty "
+        f"+-{cfg.env.uncertainty_pct:g} %.\n\n"
+        "| controller | FE RMS before the load (deg) | FE RMS once re-converged (deg, target <= 2) | FE RMS over the "
+        "last period (deg) | "
+        f"recovery (s, target <= 1.5; within {cfg.recovery_tol_deg:g} deg for good) | max LB / AR error (deg) | most "
+        "muscles saturated | speed (x real time, target >= 5) |\n"
+        "|---|---|---|---|---|---|---|---|\n"
+    )
     for name, s in summaries.items():
-        text += (f"| {name} | {fmt(s['rms_fe_deg_before_load'])} | {fmt(s['rms_fe_deg_after'])} | {fmt(s.get('rms_fe_deg_last_period'))} | {s['recovery_s']} | "
-                 f"{s['max_other_dof_error_deg']:.3f} | {s['saturated_muscles_max']} | {s['real_time_factor']:.2f} |\n")
+        text += (
+            f"| {name} | {fmt(s['rms_fe_deg_before_load'])} | {fmt(s['rms_fe_deg_after'])} | "
+            f"{fmt(s.get('rms_fe_deg_last_period'))} | {s['recovery_s']} | "
+            f"{s['max_other_dof_error_deg']:.3f} | {s['saturated_muscles_max']} | {s['real_time_factor']:.2f} |\n"
+        )
     first = cfg.controllers[0]
     key = "rms_fe_deg_last_period" if t_load is not None else "rms_fe_deg_after"
-    ratios = {name: [a / b for a, b in zip(summaries[name][key], summaries[first][key])] for name in cfg.controllers[1:]}
+    ratios = {
+        name: [a / b for a, b in zip(summaries[name][key], summaries[first][key])] for name in cfg.controllers[1:]
+    }
     if ratios:
-        text += (f"\nFE RMS over the last period relative to {first}, per plant: "
-                 + "; ".join(f"{name} {fmt(r)}" for name, r in ratios.items()) + "\n")
+        text += (
+            f"\nFE RMS over the last period relative to {first}, per plant: "
+            + "; ".join(f"{name} {fmt(r)}" for name, r in ratios.items())
+            + "\n"
+        )
     if best:
         z_end = logs[last][keys.LATENT_Z][0, -1].tolist()
-        text += f"\n{last} (plant 0): z at the end {', '.join(f'{v:.3f}' for v in z_end)}; " + "; ".join(f"{k}: {', '.join(f'{x:.3f}' for x in v['z'])} (generator error there {v['relative_error']:.3f})" for k, v in best.items()) + "\n"
+        text += (
+            f"\n{last} (plant 0): z at the end {', '.join(f'{v:.3f}' for v in z_end)}; "
+            + "; ".join(
+                f"{k}: {', '.join(f'{x:.3f}' for x in v['z'])} (generator error there {v['relative_error']:.3f})"
+                for k, v in best.items()
+            )
+            + "\n"
+        )
     (out / "table_spine.md").write_text(text)
-    write_json({"config": config_record(cfg), "cgan_checkpoint": gains.cgan_checkpoint, "summary": summaries,
-                "ratio_to_first": ratios, "best_latent": best},
-               out / "spine.json")
-    log_run(cfg.logger, out, "spine", config_record(cfg), {f"spine/{n}": lg for n, lg in logs.items()}, cfg.log_every, env.dt, sorted(out.glob("F_*.png")),
-            {n: summary_means(s) for n, s in summaries.items()})
+    write_json(
+        {
+            "config": config_record(cfg),
+            "cgan_checkpoint": gains.cgan_checkpoint,
+            "summary": summaries,
+            "ratio_to_first": ratios,
+            "best_latent": best,
+        },
+        out / "spine.json",
+    )
+    log_run(
+        cfg.logger,
+        out,
+        "spine",
+        config_record(cfg),
+        {f"spine/{n}": lg for n, lg in logs.items()},
+        cfg.log_every,
+        env.dt,
+        sorted(out.glob("F_*.png")),
+        {n: summary_means(s) for n, s in summaries.items()},
+    )
     log.info("results in %s\n%s", out, text)
     return summaries
 

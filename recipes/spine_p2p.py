@@ -65,15 +65,19 @@ class SpineP2PRecipe(WithPlugins):
     """Configuration of the point-to-point spine recipe."""
 
     defaults: list = field(default_factory=recipe_defaults)
-    """Hydra's defaults list: sweeps (-m) run through the joblib launcher (hydra/launcher=ray_cluster for a Ray cluster)"""
+    """Hydra's defaults list: sweeps (-m) run through the joblib launcher (hydra/launcher=ray_cluster for a Ray
+    cluster)"""
     mode: str = "P2POSC"
     """P2POSC (to the final point and back every period) or P2PREG (to the final point, then hold)"""
     final_posture: list[float] = field(default_factory=lambda: [-1.0, 0.15, 0.1])
     """virtual-DoF posture (rad) whose markers are the final point (flexion is negative)"""
     final_markers: list[list[float]] | None = None
     """the final marker positions (m, world frame, one row per C7 marker); None = those of final_posture"""
-    plan: TrajectoryPlanConfig = field(default_factory=lambda: TrajectoryPlanConfig(obstacle=[-0.5, 0.12, 0.02], obstacle_distance=0.0225))
-    """the TFS planner (n_x 3, T = 5 s; an obstacle in joint space at 0.15 rad distance; MyoTorso's range of motion is added)"""
+    plan: TrajectoryPlanConfig = field(
+        default_factory=lambda: TrajectoryPlanConfig(obstacle=[-0.5, 0.12, 0.02], obstacle_distance=0.0225)
+    )
+    """the TFS planner (n_x 3, T = 5 s; an obstacle in joint space at 0.15 rad distance; MyoTorso's range of motion is
+    added)"""
     reg_reach_time: float = 5.0
     """P2PREG: the final point is reached at this time (the paper: 5 s; the plan's period is twice it)"""
     t_final: float = 10.0
@@ -82,14 +86,19 @@ class SpineP2PRecipe(WithPlugins):
     """controllers to run on the same plan (rise, cgan_z0, direct); the last one's activations are drawn"""
     gains: SpineGainsConfig = field(default_factory=SpineGainsConfig)
     """RISE, the direct approach, CMC and the CGAN checkpoint (None = train and cache the point-to-point CGAN)"""
-    cgan: SpineCGANSourceConfig = field(default_factory=lambda: SpineCGANSourceConfig(data=SpineSteadyStateDataConfig(point_to_point=PointToPointRanges())))
+    cgan: SpineCGANSourceConfig = field(
+        default_factory=lambda: SpineCGANSourceConfig(
+            data=SpineSteadyStateDataConfig(point_to_point=PointToPointRanges())
+        )
+    )
     """the spine's CGAN trained and cached when gains.cgan_checkpoint is None (data, network, training, cache)"""
     log_every: int = 5
     """keep every n-th control period in the log and figures"""
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     """per-step scalars and figures (wandb offline by default)"""
     engine: str = "auto"
-    """closed loop: modules, fused or auto (metarl.loop.fused.engine: fused where it runs, else modules); the same numbers"""
+    """closed loop: modules, fused or auto (metarl.loop.fused.engine: fused where it runs, else modules); the same
+    numbers"""
     progress: bool = True
     """show a progress bar"""
 
@@ -119,10 +128,15 @@ def check(cfg: SpineP2PRecipe) -> None:
         if len(v) != n:
             raise ValueError(f"cgan_data.reference.{name} needs {n} entries (one per virtual DoF), got {v}")
     cfg.gains.direct_paper.check_joints(n)
-    make_spine_loop(SpineEnvConfig(batch_size=1), "rise", cfg.gains)  # RISE's lengths, the refresh, CMC, before any training
+    make_spine_loop(
+        SpineEnvConfig(batch_size=1), "rise", cfg.gains
+    )  # RISE's lengths, the refresh, CMC, before any training
     reach = cfg.reg_reach_time if cfg.mode == "P2PREG" else cfg.plan.period / 2
     if not (math.isfinite(cfg.t_final) and cfg.t_final > reach) or cfg.log_every < 1 or not cfg.reg_reach_time > 0:
-        raise ValueError(f"t_final must exceed the time the final point is reached ({reach} s), log_every >= 1, reg_reach_time > 0; got {cfg.t_final}, {cfg.log_every}, {cfg.reg_reach_time}")
+        raise ValueError(
+            f"t_final must exceed the time the final point is reached ({reach} s), log_every >= 1, reg_reach_time > 0; "
+            f"got {cfg.t_final}, {cfg.log_every}, {cfg.reg_reach_time}"
+        )
     cfg.logger.check_rate(cfg.log_every)
 
 
@@ -132,32 +146,70 @@ def run(cfg: SpineP2PRecipe, out: Path) -> dict:
 
     model = build_spine_model(SpineModelConfig())
     J = virtual_jacobian(model)
-    fk = MarkerKinematics(build_spec("myotorso").to_xml(), J, [model.joint(i).name for i in range(model.njnt)], list(MARKER_SITES))
+    fk = MarkerKinematics(
+        build_spec("myotorso").to_xml(), J, [model.joint(i).name for i in range(model.njnt)], list(MARKER_SITES)
+    )
     ranges = np.array([model.jnt_range[model.joint(name).id] for name in SPINE_DOFS])  # MyoTorso's range of motion
     q0 = np.zeros(3)  # upright: the start markers are those of q_v = 0
     with torch.no_grad():
-        final = fk(torch.tensor([cfg.final_posture], dtype=torch.float64)) if cfg.final_markers is None else torch.tensor([cfg.final_markers], dtype=torch.float64)
+        final = (
+            fk(torch.tensor([cfg.final_posture], dtype=torch.float64))
+            if cfg.final_markers is None
+            else torch.tensor([cfg.final_markers], dtype=torch.float64)
+        )
     if final.shape != (1, len(MARKER_SITES), 3):
         raise ValueError(f"final_markers needs {len(MARKER_SITES)} rows of 3 coordinates, got {cfg.final_markers}")
     qf, residual = MarkerIK(fk)(final)
     if float(residual[0]) > 1e-4:
-        raise ValueError(f"the final markers are out of reach: the closest posture leaves them {float(residual[0]):.4f} m away")
+        raise ValueError(
+            f"the final markers are out of reach: the closest posture leaves them {float(residual[0]):.4f} m away"
+        )
     qf = qf[0].numpy()
     period = 2 * cfg.reg_reach_time if cfg.mode == "P2PREG" else cfg.plan.period
-    plan_cfg = dataclasses.replace(cfg.plan, period=period, q_min=cfg.plan.q_min or ranges[:, 0].tolist(), q_max=cfg.plan.q_max or ranges[:, 1].tolist())
+    plan_cfg = dataclasses.replace(
+        cfg.plan,
+        period=period,
+        q_min=cfg.plan.q_min or ranges[:, 0].tolist(),
+        q_max=cfg.plan.q_max or ranges[:, 1].tolist(),
+    )
     C, report = plan_tfs(q0, qf, plan_cfg)
-    env_cfg = SpineEnvConfig(reference=reference_from_coeffs(C, plan_cfg.period), t_final=cfg.t_final,
-                             hold_after=plan_cfg.period / 2 if cfg.mode == "P2PREG" else None)
-    make_spine_loop(dataclasses.replace(env_cfg, t_final=env_cfg.control_dt), "rise", cfg.gains)  # gain errors before any training
+    env_cfg = SpineEnvConfig(
+        reference=reference_from_coeffs(C, plan_cfg.period),
+        t_final=cfg.t_final,
+        hold_after=plan_cfg.period / 2 if cfg.mode == "P2PREG" else None,
+    )
+    make_spine_loop(
+        dataclasses.replace(env_cfg, t_final=env_cfg.control_dt), "rise", cfg.gains
+    )  # gain errors before any training
     for c in cfg.controllers:
         spine_engine(cfg.engine, c, cfg.gains)
-    gains = cfg.gains if cfg.gains.cgan_checkpoint is None else dataclasses.replace(cfg.gains, cgan_checkpoint=to_absolute_path(cfg.gains.cgan_checkpoint))
-    gains = spine_gains_with_cgan(gains, cfg.controllers, cfg.cgan.data, cfg.cgan.model, cfg.cgan.train, to_absolute_path(cfg.cgan.cache), cfg.progress)
+    gains = (
+        cfg.gains
+        if cfg.gains.cgan_checkpoint is None
+        else dataclasses.replace(cfg.gains, cgan_checkpoint=to_absolute_path(cfg.gains.cgan_checkpoint))
+    )
+    gains = spine_gains_with_cgan(
+        gains,
+        cfg.controllers,
+        cfg.cgan.data,
+        cfg.cgan.model,
+        cfg.cgan.train,
+        to_absolute_path(cfg.cgan.cache),
+        cfg.progress,
+    )
     out.mkdir(parents=True, exist_ok=True)
     summaries, logs = {}, {}
     for name in cfg.controllers:
-        trajectory, env, _ = run_spine_loop(env_cfg, name, gains, cfg.engine, log_keys=(*LOG_KEYS, ACTIVATION, MARKERS), progress=cfg.progress,
-                                         desc=f"{cfg.mode} {name}", partial_log_path=out / f"partial_log_{cfg.mode}_{name}.pt")
+        trajectory, env, _ = run_spine_loop(
+            env_cfg,
+            name,
+            gains,
+            cfg.engine,
+            log_keys=(*LOG_KEYS, ACTIVATION, MARKERS),
+            progress=cfg.progress,
+            desc=f"{cfg.mode} {name}",
+            partial_log_path=out / f"partial_log_{cfg.mode}_{name}.pt",
+        )
         summaries[name], desired_markers = summarise(trajectory, fk, cfg, plan_cfg, env, qf, report)
         logs[name] = trajectory[:, :: cfg.log_every]
         save_log(logs[name], out / f"log_{cfg.mode}_{name}.pt", cfg.log_every)
@@ -166,31 +218,81 @@ def run(cfg: SpineP2PRecipe, out: Path) -> dict:
     decimated = logs[last]
     plot_tracking(logs, out / f"F_{cfg.mode}_q.png", title=f"{cfg.mode}: the virtual DoF against the plan")
     if cfg.mode == "P2POSC":
-        plot_marker_paths(decimated[MARKERS][0].numpy(), desired_markers[:: cfg.log_every].numpy(), list(MARKER_SITES), out / "F_OSC_Mark.png",
-                          title=f"P2POSC ({last}): the C7 markers, desired (dashed) and tracked; final point at T/2 = {plan_cfg.period / 2:g} s")
+        plot_marker_paths(
+            decimated[MARKERS][0].numpy(),
+            desired_markers[:: cfg.log_every].numpy(),
+            list(MARKER_SITES),
+            out / "F_OSC_Mark.png",
+            title=f"P2POSC ({last}): the C7 markers, desired (dashed) and tracked; final point at T/2 = "
+            f"{plan_cfg.period / 2:g} s",
+        )
         for fig, groups, label in (("F_OSC_Flex", FLEXORS, "flexors"), ("F_OSC_Ext", EXTENSORS, "extensors")):
             cols = [k for k, n in enumerate(names) if muscle_group(n) in groups and n.endswith("_r")]
-            plot_activations(decimated, cols, [names[k] for k in cols], out / f"{fig}.png", title=f"P2POSC ({last}): activations of the right-hand {label}")
+            plot_activations(
+                decimated,
+                cols,
+                [names[k] for k in cols],
+                out / f"{fig}.png",
+                title=f"P2POSC ({last}): activations of the right-hand {label}",
+            )
     else:
-        plot_tracking(logs, out / "F_REG.png", title=f"P2PREG: reach q_f at {plan_cfg.period / 2:g} s and hold", events={"q_f reached": plan_cfg.period / 2})
+        plot_tracking(
+            logs,
+            out / "F_REG.png",
+            title=f"P2PREG: reach q_f at {plan_cfg.period / 2:g} s and hold",
+            events={"q_f reached": plan_cfg.period / 2},
+        )
     fmt = lambda v: ", ".join(f"{x:.2f}" for x in v)  # noqa: E731
     cols = " | ".join(cfg.controllers)
     row = lambda label, f: f"| {label} | " + " | ".join(f(summaries[c]) for c in cfg.controllers) + " |\n"  # noqa: E731
     obstacle = lambda s: f"{s['obstacle_distance_min']:.4f}" if s["obstacle_distance_min"] is not None else "–"  # noqa: E731
-    text = (f"# Spine {cfg.mode}: planned in TFS space, torques -> CMC on MyoTorso\n\n"
-            f"Final posture from the markers' IK: {fmt(np.degrees(qf))} deg; plan: {report['status']}, cost {report['cost']:.4f}, "
-            f"least squared distance to the obstacle {report.get('min_obstacle_distance2', float('nan')):.4f} rad^2 (wanted >= {plan_cfg.obstacle_distance:g}).\n\n"
-            f"| | {cols} |\n|---|" + "---|" * len(cfg.controllers) + "\n"
-            + row("tracked: least squared distance to the obstacle (rad^2)", obstacle)
-            + row("RMS / max tracking error per DoF (deg)", lambda s: f"{fmt(s['rms_error_deg'])} / {fmt(s['max_error_deg'])}")
-            + (row("RMS tracking error per DoF once q_f is reached (deg)", lambda s: fmt(s["rms_error_deg_after_reach"])) if cfg.mode == "P2PREG" else "")
-            + row("marker RMS / max error (mm)", lambda s: f"{s['marker_rms_mm']:.2f} / {s['marker_max_mm']:.2f}")
-            + row("right-hand flexors saturated within 0.25 s of the final point", lambda s: str(s["flexors_saturated_near_final_point"])))
+    text = (
+        f"# Spine {cfg.mode}: planned in TFS space, torques -> CMC on MyoTorso\n\n"
+        f"Final posture from the markers' IK: {fmt(np.degrees(qf))} deg; plan: {report['status']}, cost "
+        f"{report['cost']:.4f}, "
+        f"least squared distance to the obstacle {report.get('min_obstacle_distance2', float('nan')):.4f} rad^2 "
+        f"(wanted >= {plan_cfg.obstacle_distance:g}).\n\n"
+        f"| | {cols} |\n|---|"
+        + "---|" * len(cfg.controllers)
+        + "\n"
+        + row("tracked: least squared distance to the obstacle (rad^2)", obstacle)
+        + row(
+            "RMS / max tracking error per DoF (deg)", lambda s: f"{fmt(s['rms_error_deg'])} / {fmt(s['max_error_deg'])}"
+        )
+        + (
+            row("RMS tracking error per DoF once q_f is reached (deg)", lambda s: fmt(s["rms_error_deg_after_reach"]))
+            if cfg.mode == "P2PREG"
+            else ""
+        )
+        + row("marker RMS / max error (mm)", lambda s: f"{s['marker_rms_mm']:.2f} / {s['marker_max_mm']:.2f}")
+        + row(
+            "right-hand flexors saturated within 0.25 s of the final point",
+            lambda s: str(s["flexors_saturated_near_final_point"]),
+        )
+    )
     (out / f"table_{cfg.mode}.md").write_text(text)
-    write_json({"config": config_record(cfg), "cgan_checkpoint": gains.cgan_checkpoint, "q_f_deg": np.degrees(qf).tolist(),
-                "plan": report, "summary": summaries, "coeffs": C.tolist()}, out / f"{cfg.mode}.json")
-    log_run(cfg.logger, out, f"spine_{cfg.mode}", config_record(cfg), {f"{cfg.mode}/{n}": lg for n, lg in logs.items()}, cfg.log_every, env.dt,
-            sorted(out.glob("F_*.png")), {f"{cfg.mode}/{n}": summary_means(s) for n, s in summaries.items()})
+    write_json(
+        {
+            "config": config_record(cfg),
+            "cgan_checkpoint": gains.cgan_checkpoint,
+            "q_f_deg": np.degrees(qf).tolist(),
+            "plan": report,
+            "summary": summaries,
+            "coeffs": C.tolist(),
+        },
+        out / f"{cfg.mode}.json",
+    )
+    log_run(
+        cfg.logger,
+        out,
+        f"spine_{cfg.mode}",
+        config_record(cfg),
+        {f"{cfg.mode}/{n}": lg for n, lg in logs.items()},
+        cfg.log_every,
+        env.dt,
+        sorted(out.glob("F_*.png")),
+        {f"{cfg.mode}/{n}": summary_means(s) for n, s in summaries.items()},
+    )
     log.info("results in %s\n%s", out, text)
     return summaries
 
@@ -206,11 +308,19 @@ def summarise(trajectory, fk, cfg: SpineP2PRecipe, plan_cfg, env, qf, report) ->
     flexors = [k for k, n in enumerate(names) if muscle_group(n) in FLEXORS and n.endswith("_r")]
     near_end = (t % plan_cfg.period - plan_cfg.period / 2).abs() < 0.25
     return {
-        "rms_error_deg": err.pow(2).mean(0).sqrt().tolist(), "max_error_deg": err.abs().max(0).values.tolist(),
+        "rms_error_deg": err.pow(2).mean(0).sqrt().tolist(),
+        "max_error_deg": err.abs().max(0).values.tolist(),
         "rms_error_deg_after_reach": err[after_first].pow(2).mean(0).sqrt().tolist() if cfg.mode == "P2PREG" else None,
-        "marker_rms_mm": float(1000 * marker_err.pow(2).mean().sqrt()), "marker_max_mm": float(1000 * marker_err.max()),
-        "flexors_saturated_near_final_point": int((trajectory[ACTIVATION][0][near_end][:, flexors] >= 0.999).any(0).sum()),
-        "obstacle_distance_min": float(((trajectory[keys.POS][0] - torch.tensor(plan_cfg.obstacle, dtype=torch.float64)) ** 2).sum(-1).min()) if plan_cfg.obstacle else None,
+        "marker_rms_mm": float(1000 * marker_err.pow(2).mean().sqrt()),
+        "marker_max_mm": float(1000 * marker_err.max()),
+        "flexors_saturated_near_final_point": int(
+            (trajectory[ACTIVATION][0][near_end][:, flexors] >= 0.999).any(0).sum()
+        ),
+        "obstacle_distance_min": float(
+            ((trajectory[keys.POS][0] - torch.tensor(plan_cfg.obstacle, dtype=torch.float64)) ** 2).sum(-1).min()
+        )
+        if plan_cfg.obstacle
+        else None,
     }, desired_markers
 
 

@@ -1,14 +1,20 @@
-"""Train a TorchRL agent on the manipulator benchmark (issues 17, 27): a residual SAC, PPO or RL²-style recurrent SAC over
-nominal_id's feedforward under RISE, with domain randomisation over the +-50 % family, random references within the CGAN's
-trained ranges, and random payload steps and disturbances (metarl.agents.residual_env). One agent per seed, each cached by a hash of its settings
+"""Train a TorchRL agent on the manipulator benchmark (issues 17, 27): a residual SAC, PPO or RL²-style recurrent SAC
+over
+nominal_id's feedforward under RISE, with domain randomisation over the +-50 % family, random references within the
+CGAN's
+trained ranges, and random payload steps and disturbances (metarl.agents.residual_env). One agent per seed, each cached
+by a hash of its settings
 (``<cache>/agent_<kind>_<hash>.pt``); the learning curve of every seed in one figure.
 
-    python recipes/train_agent.py                       # 3 seeds of the residual SAC, then F_agent_learning_curve_sac.png
+    python recipes/train_agent.py                       # 3 seeds of the residual SAC, then
+    F_agent_learning_curve_sac.png
     python recipes/train_agent.py 'seeds=[0]' sac.time_budget_s=300
-    python recipes/train_agent.py kind=ppo              # the residual PPO (ClipPPOLoss + GAE), F_agent_learning_curve_ppo.png
+    python recipes/train_agent.py kind=ppo              # the residual PPO (ClipPPOLoss + GAE),
+    F_agent_learning_curve_ppo.png
 
 Writes ``F_agent_learning_curve_<kind>.png`` (return, -J_p per episode (5 s by default), against environment steps: the
-training episodes, and the actor's mode on fixed held-out episodes beside nominal_id (the untrained agent); each seed, their mean and min-max
+training episodes, and the actor's mode on fixed held-out episodes beside nominal_id (the untrained agent); each seed,
+their mean and min-max
 band), ``agent.json`` (per seed: checkpoint, steps, seconds, evaluation return) and
 the training logs (logger.*).
 """
@@ -53,7 +59,8 @@ class TrainAgentRecipe(WithPlugins):
     defaults: list = field(default_factory=recipe_defaults)
     """Hydra's defaults list: sweeps (-m) run through the joblib launcher"""
     kind: str = "sac"
-    """the agent: sac (residual SAC, MLP actor and critics), rl2 (the same with LSTM actor and critics: RL²-style) or ppo
+    """the agent: sac (residual SAC, MLP actor and critics), rl2 (the same with LSTM actor and critics: RL²-style) or
+    ppo
     (residual PPO: ClipPPOLoss with GAE)"""
     env: ResidualEnvConfig = field(default_factory=lambda: ResidualEnvConfig(batch_size=64))
     """the training environment: plants, references, events, action repeat, the residual's bound"""
@@ -87,7 +94,9 @@ def check(cfg: TrainAgentRecipe) -> None:
         raise ValueError(f"seeds must be a non-empty list of distinct seeds, got {cfg.seeds}")
     if cfg.eval_episodes < 1:
         raise ValueError(f"eval_episodes must be >= 1, got {cfg.eval_episodes}")
-    ResidualRISEEnv(dataclasses.replace(cfg.env, batch_size=1))  # the env's errors (plant, backend, gains, references) before any training
+    ResidualRISEEnv(
+        dataclasses.replace(cfg.env, batch_size=1)
+    )  # the env's errors (plant, backend, gains, references) before any training
 
 
 def _band(ax, curves: dict[int, dict], x: str, y: str, color: str) -> None:
@@ -104,9 +113,12 @@ def _band(ax, curves: dict[int, dict], x: str, y: str, color: str) -> None:
     ax.legend(fontsize=7)
 
 
-def plot_learning_curves(curves: dict[int, dict], path: Path, title: str, baseline: float | None = None, bound: float | None = None) -> None:
+def plot_learning_curves(
+    curves: dict[int, dict], path: Path, title: str, baseline: float | None = None, bound: float | None = None
+) -> None:
     """Return against environment steps: the training episodes (stochastic actor, each episode's own plants and events)
-    and the actor's mode on the fixed held-out evaluation episodes, with nominal_id's return there (``baseline``) and the
+    and the actor's mode on the fixed held-out evaluation episodes, with nominal_id's return there (``baseline``) and
+    the
     oracle's (``bound``: the true plant's inverse dynamics, what a perfect feedforward reaches)."""
     fig, (ax_train, ax_eval) = plt.subplots(1, 2, figsize=(12, 4))
     _band(ax_train, curves, "frames", "episode_return", "C0")
@@ -137,27 +149,52 @@ def run(cfg: TrainAgentRecipe, out: Path) -> dict:
     for seed in cfg.seeds:
         train_cfg = dataclasses.replace(cfg.ppo if cfg.kind == "ppo" else cfg.sac, seed=seed)
         start = time.monotonic()
-        path, agent = ensure_agent(cache, cfg.kind, cfg.env, train_cfg, logger=logger, progress=cfg.progress, recurrent=recurrent)
+        path, agent = ensure_agent(
+            cache, cfg.kind, cfg.env, train_cfg, logger=logger, progress=cfg.progress, recurrent=recurrent
+        )
         curves[seed] = agent.curve
         eval_return = evaluate(agent.actor, cfg.env, cfg.eval_seed, cfg.eval_episodes)
-        results[str(seed)] = {"checkpoint": str(path), "env_steps": int(agent.curve["frames"][-1]) if agent.curve["frames"] else 0,
-                              "train_seconds": float(agent.curve["seconds"][-1]) if agent.curve["seconds"] else 0.0,
-                              "plant_periods": (int(agent.curve["frames"][-1]) if agent.curve["frames"] else 0) * cfg.env.action_repeat,
-                              "eval_return": eval_return, "wall_seconds_this_run": time.monotonic() - start}
+        results[str(seed)] = {
+            "checkpoint": str(path),
+            "env_steps": int(agent.curve["frames"][-1]) if agent.curve["frames"] else 0,
+            "train_seconds": float(agent.curve["seconds"][-1]) if agent.curve["seconds"] else 0.0,
+            "plant_periods": (int(agent.curve["frames"][-1]) if agent.curve["frames"] else 0) * cfg.env.action_repeat,
+            "eval_return": eval_return,
+            "wall_seconds_this_run": time.monotonic() - start,
+        }
         log.info("seed %d: %s", seed, results[str(seed)])
-    name = {"sac": "residual SAC", "rl2": "residual SAC with LSTM actor and critics (RL²-style)", "ppo": "residual PPO"}[cfg.kind]
+    name = {
+        "sac": "residual SAC",
+        "rl2": "residual SAC with LSTM actor and critics (RL²-style)",
+        "ppo": "residual PPO",
+    }[cfg.kind]
     if cfg.kind == "ppo":
-        untrained, eval_seed = make_ppo_agent_env(dataclasses.replace(cfg.env, batch_size=1), cfg.ppo)[1], cfg.ppo.eval_seed
+        untrained, eval_seed = (
+            make_ppo_agent_env(dataclasses.replace(cfg.env, batch_size=1), cfg.ppo)[1],
+            cfg.ppo.eval_seed,
+        )
     else:
         untrained, eval_seed = make_networks(cfg.env, cfg.sac, recurrent)[0], cfg.sac.eval_seed
-    nominal = evaluate(untrained, cfg.env, eval_seed)  # the zero residual (nominal_id) on the curves' evaluation episodes
-    nominal_eval = evaluate(untrained, cfg.env, cfg.eval_seed, cfg.eval_episodes)  # and on the episodes of each seed's eval_return
+    nominal = evaluate(
+        untrained, cfg.env, eval_seed
+    )  # the zero residual (nominal_id) on the curves' evaluation episodes
+    nominal_eval = evaluate(
+        untrained, cfg.env, cfg.eval_seed, cfg.eval_episodes
+    )  # and on the episodes of each seed's eval_return
     oracle = controller_return("oracle_nod", cfg.env, eval_seed)  # the bound on the curves' evaluation episodes
     oracle_eval = controller_return("oracle_nod", cfg.env, cfg.eval_seed, cfg.eval_episodes)
-    plot_learning_curves(curves, out / f"F_agent_learning_curve_{cfg.kind}.png", f"{name} over nominal_id + RISE", nominal, oracle)
-    summary = {"kind": cfg.kind, "seeds": results, "nominal_id_curve_return": nominal, "nominal_id_eval_return": nominal_eval,
-               "oracle_nod_curve_return": oracle, "oracle_nod_eval_return": oracle_eval,
-               "config": OmegaConf.to_container(OmegaConf.structured(cfg))}
+    plot_learning_curves(
+        curves, out / f"F_agent_learning_curve_{cfg.kind}.png", f"{name} over nominal_id + RISE", nominal, oracle
+    )
+    summary = {
+        "kind": cfg.kind,
+        "seeds": results,
+        "nominal_id_curve_return": nominal,
+        "nominal_id_eval_return": nominal_eval,
+        "oracle_nod_curve_return": oracle,
+        "oracle_nod_eval_return": oracle_eval,
+        "config": OmegaConf.to_container(OmegaConf.structured(cfg)),
+    }
     write_json(summary, out / "agent.json")
     close_logger(logger)
     return summary
@@ -172,9 +209,10 @@ def controller_return(name: str, env_cfg: ResidualEnvConfig, seed: int, episodes
     for _ in range(episodes):
         episode = TrackingEnv(dataclasses.replace(env.draw_episode(), t_final=env_cfg.t_final))
         loop, policy = make_closed_loop(name, episode, GainsConfig(rise=env_cfg.rise), progress=False)
-        total -= float(performance(run_closed_loop(loop, policy, progress=False), episode.dt, env_cfg.metrics)["J_p"].mean())
+        total -= float(
+            performance(run_closed_loop(loop, policy, progress=False), episode.dt, env_cfg.metrics)["J_p"].mean()
+        )
     return total / episodes
-
 
 
 @hydra.main(version_base=None, config_name="train_agent")

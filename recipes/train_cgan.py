@@ -40,7 +40,8 @@ class TrainCGANRecipe(WithPlugins):
     """Configuration of the CGAN training recipe."""
 
     defaults: list = field(default_factory=recipe_defaults)
-    """Hydra's defaults list: sweeps (-m) run through the joblib launcher (hydra/launcher=ray_cluster for a Ray cluster)"""
+    """Hydra's defaults list: sweeps (-m) run through the joblib launcher (hydra/launcher=ray_cluster for a Ray
+    cluster)"""
     data: SteadyStateDataConfig = field(default_factory=lambda: SteadyStateDataConfig(n_samples=40000))
     """D1/D2: plants, references, harmonics"""
     cgan: CGANConfig = field(default_factory=CGANConfig)
@@ -71,12 +72,23 @@ def diagnostics(cgan, cfg: TrainCGANRecipe, history: dict, out: Path) -> dict:
     # one embedding for all points: every (sample, joint) pair is a point of 2 n_u + 1 coefficients
     both = torch.cat([real, fake])  # (2N, n, 2nu+1)
     flat = both.reshape(-1, both.shape[-1]).numpy()
-    emb = torch.from_numpy(TSNE(2, random_state=0, init="pca", perplexity=30).fit_transform(flat)).reshape(both.shape[0], both.shape[1], 2)
+    emb = torch.from_numpy(TSNE(2, random_state=0, init="pca", perplexity=30).fit_transform(flat)).reshape(
+        both.shape[0], both.shape[1], 2
+    )
     S = cfg.data.samples_per_period
     t = torch.arange(S, dtype=torch.float64) / S * (2 * torch.pi / float(w[0]))
     series = lambda C: tfs_eval(C[:, None].expand(-1, S, -1, -1), t, float(w[0]))  # noqa: E731
-    plot_cgan_diagnostics(history, d_real, d_fake, emb[: cfg.held_out].numpy(), emb[cfg.held_out :].numpy(), t.numpy(),
-                          series(real[:100]).numpy(), series(fake[:100]).numpy(), out / "F_CGAN.png")
+    plot_cgan_diagnostics(
+        history,
+        d_real,
+        d_fake,
+        emb[: cfg.held_out].numpy(),
+        emb[cfg.held_out :].numpy(),
+        t.numpy(),
+        series(real[:100]).numpy(),
+        series(fake[:100]).numpy(),
+        out / "F_CGAN.png",
+    )
     tail = max(1, len(history["loss_generator"]) // 20)
     return {
         "d_real_held_out_mean": float(d_real.mean()),

@@ -11,7 +11,8 @@ from metarl.modules.cgan import CGAN
 
 
 def with_fused_generator(policy: TensorDictSequential) -> TensorDictSequential:
-    """``policy`` with every CGAN a module holds (attribute ``cgan``) replaced by its CompiledCGAN (one copy per CGAN), in place."""
+    """``policy`` with every CGAN a module holds (attribute ``cgan``) replaced by its CompiledCGAN (one copy per CGAN),
+    in place."""
     copies: dict[int, CompiledCGAN] = {}
     for td_module in policy.modules():
         if isinstance(td_module, TensorDictModule) and not isinstance(td_module, TensorDictSequential):

@@ -16,7 +16,9 @@ _loaded = {}
 def recipe_module(script: str):
     """recipes/<script> imported as a module (its ConfigStore node registered)."""
     if script not in _loaded:
-        if str(ROOT / "recipes") not in sys.path:  # as when run as a script: a recipe may import another (calibrate_metrics -> manipulator)
+        if (
+            str(ROOT / "recipes") not in sys.path
+        ):  # as when run as a script: a recipe may import another (calibrate_metrics -> manipulator)
             sys.path.insert(0, str(ROOT / "recipes"))
         spec = importlib.util.spec_from_file_location(f"recipe_{Path(script).stem}", ROOT / "recipes" / script)
         module = importlib.util.module_from_spec(spec)

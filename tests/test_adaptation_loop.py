@@ -16,8 +16,11 @@ from metarl.modules.meta_rl import DirectPaperConfig
 
 def gains(path, **direct):
     # large learning rates so that 0.3 s of adaptation moves z visibly
-    return GainsConfig(cgan_checkpoint=str(path), direct_paper=DirectPaperConfig(eta_v=20.0, eta_w=200.0, replay_size=5, record_every=10, **direct),
-                             indirect=IndirectAdaptorConfig(steps=20, batch_size=64, hidden=16))
+    return GainsConfig(
+        cgan_checkpoint=str(path),
+        direct_paper=DirectPaperConfig(eta_v=20.0, eta_w=200.0, replay_size=5, record_every=10, **direct),
+        indirect=IndirectAdaptorConfig(steps=20, batch_size=64, hidden=16),
+    )
 
 
 @pytest.mark.parametrize("name", ["direct_paper", "indirect"])
@@ -29,7 +32,11 @@ def test_adaptive_controllers_run_and_match_the_torchrl_rollout(checkpoint, name
     z = log[keys.LATENT_Z]
     assert torch.isfinite(log[keys.ACTION]).all() and torch.isfinite(z).all()
     assert float((z[:, -1] - z[:, 0]).abs().max()) > 1e-9  # z moves (the learning rates are small for 0.3 s)
-    closed_loop2, policy2 = make_closed_loop(name, TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=2, t_final=0.3, uncertainty_pct=30.0)), gains(checkpoint))
+    closed_loop2, policy2 = make_closed_loop(
+        name,
+        TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=2, t_final=0.3, uncertainty_pct=30.0)),
+        gains(checkpoint),
+    )
     reference = closed_loop2.rollout(300, policy2, break_when_any_done=False)
     torch.testing.assert_close(log[keys.ACTION], reference[keys.ACTION], rtol=0, atol=1e-12)
     if name == "direct_paper":
@@ -52,4 +59,6 @@ def test_two_plants_in_a_batch_adapt_exactly_as_each_alone(checkpoint, name):
             # equal up to float32 rounding of the generator (its batched matmul may round differently)
             torch.testing.assert_close(log[key][b], single[key][0], rtol=1e-5, atol=1e-6)
         other = 1 - b
-        assert float((log[keys.LATENT_Z][other] - single[keys.LATENT_Z][0]).abs().max()) > 1e-5  # and the plants do differ
+        assert (
+            float((log[keys.LATENT_Z][other] - single[keys.LATENT_Z][0]).abs().max()) > 1e-5
+        )  # and the plants do differ

@@ -1,5 +1,7 @@
-"""The generator affine in z (CGANConfig.generator_form=affine, after Blanke & Lelarge 2023): Gen(C, z) = g0(C) + G1(C) z, its
-Jacobian G1 exact and z-free, trained, saved and loaded as the MLP generator, and run in the closed loop by the tracking law."""
+"""The generator affine in z (CGANConfig.generator_form=affine, after Blanke & Lelarge 2023): Gen(C, z) = g0(C) + G1(C)
+z, its
+Jacobian G1 exact and z-free, trained, saved and loaded as the MLP generator, and run in the closed loop by the
+tracking law."""
 
 from __future__ import annotations
 
@@ -24,7 +26,8 @@ def affine(data, **kw):
 
 
 def test_gen_is_affine_in_z_and_its_jacobian_is_autograds(data):
-    """Gen(a z1 + (1 - a) z2) = a Gen(z1) + (1 - a) Gen(z2); generate_with_jacobian's J is autograd's dGen/dz, the same at
+    """Gen(a z1 + (1 - a) z2) = a Gen(z1) + (1 - a) Gen(z2); generate_with_jacobian's J is autograd's dGen/dz, the same
+    at
     every z; an MLP generator is not affine (the check can fail)."""
     cgan = affine(data, latent_dim=3)
     x, om = data["x_coeffs"][:4], data["omega"][:4]
@@ -32,7 +35,12 @@ def test_gen_is_affine_in_z_and_its_jacobian_is_autograds(data):
     z1, z2 = torch.randn(4, 3, generator=g, dtype=torch.float64), torch.randn(4, 3, generator=g, dtype=torch.float64)
     mix = 0.3 * z1 + 0.7 * z2
     with torch.no_grad():
-        torch.testing.assert_close(cgan.generate(mix, x, om), 0.3 * cgan.generate(z1, x, om) + 0.7 * cgan.generate(z2, x, om), rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(
+            cgan.generate(mix, x, om),
+            0.3 * cgan.generate(z1, x, om) + 0.7 * cgan.generate(z2, x, om),
+            rtol=1e-4,
+            atol=1e-4,
+        )
         mlp = build_cgan(CGANConfig(hidden=32, latent_dim=3), data, seed=0)
         gap = (mlp.generate(mix, x, om) - 0.3 * mlp.generate(z1, x, om) - 0.7 * mlp.generate(z2, x, om)).abs().max()
         assert gap > 1e-3
@@ -60,15 +68,27 @@ def test_the_compiled_cgan_takes_the_torch_pass_for_the_affine_generator(data):
 def test_the_affine_generator_trains_saves_and_loads_and_keys_its_own_cache(data, tmp_path):
     cgan = affine(data)
     path = tmp_path / "affine.pt"
-    history = train_cgan(cgan, data, CGANTrainConfig(steps=20, batch_size=32), {"data": dataset_hash(data)}, checkpoint=path, progress=False)
+    history = train_cgan(
+        cgan,
+        data,
+        CGANTrainConfig(steps=20, batch_size=32),
+        {"data": dataset_hash(data)},
+        checkpoint=path,
+        progress=False,
+    )
     assert len(history["loss_generator"]) == 20
     loaded, _ = load_cgan(path)
     assert loaded.cfg.generator_form == "affine"
     z = torch.randn(3, 2)
     with torch.no_grad():
-        assert torch.equal(loaded.generate(z, data["x_coeffs"][:3], data["omega"][:3]), cgan.generate(z, data["x_coeffs"][:3], data["omega"][:3]))
+        assert torch.equal(
+            loaded.generate(z, data["x_coeffs"][:3], data["omega"][:3]),
+            cgan.generate(z, data["x_coeffs"][:3], data["omega"][:3]),
+        )
     # the MLP's cache key has no generator_form (its cached CGANs keep their names); the affine's has
-    assert cgan_settings(CGANConfig()) == {k: v for k, v in dataclasses.asdict(CGANConfig()).items() if k != "generator_form"}
+    assert cgan_settings(CGANConfig()) == {
+        k: v for k, v in dataclasses.asdict(CGANConfig()).items() if k != "generator_form"
+    }
     assert cgan_settings(CGANConfig(generator_form="affine"))["generator_form"] == "affine"
 
 
@@ -78,8 +98,10 @@ def test_an_unknown_generator_form_is_refused():
 
 
 def test_the_first_order_hold_of_the_affine_generator_is_the_generator(data):
-    """AdaptiveCGANPolicy holds Gen(z_k) + dGen/dz (z - z_k) between refreshes: for the affine generator that is Gen(z) itself,
-    so the tracking law's u_ff is Phi^T (g0 + G1 z) exactly and the Slotine-Li argument holds with the regressor Phi^T G1."""
+    """AdaptiveCGANPolicy holds Gen(z_k) + dGen/dz (z - z_k) between refreshes: for the affine generator that is Gen(z)
+    itself,
+    so the tracking law's u_ff is Phi^T (g0 + G1 z) exactly and the Slotine-Li argument holds with the regressor Phi^T
+    G1."""
     from metarl.modules.cgan_policy import AdaptiveCGANPolicy
 
     cgan = affine(data)
@@ -90,7 +112,16 @@ def test_the_first_order_hold_of_the_affine_generator_is_the_generator(data):
     nothing = torch.zeros(B, cgan.n_dof, 2 * cgan.n_u + 1, dtype=torch.float64)
     t = torch.full((B, 1), 0.21, dtype=torch.float64)
     with torch.no_grad():
-        c, j, zk = policy.refresh(t, x, om[:, None], z0, torch.ones(B, 1, dtype=torch.bool), nothing, nothing[..., None].expand(-1, -1, -1, 2), z0)
+        c, j, zk = policy.refresh(
+            t,
+            x,
+            om[:, None],
+            z0,
+            torch.ones(B, 1, dtype=torch.bool),
+            nothing,
+            nothing[..., None].expand(-1, -1, -1, 2),
+            z0,
+        )
         z = torch.tensor([[1.5, -2.0], [0.3, 0.9], [-2.5, 2.5]], dtype=torch.float64)
         _, held, _ = policy.held_output(t, om[:, None], c, j, z, zk)
         c_true, j_true, _ = policy.refresh(t, x, om[:, None], z, torch.ones(B, 1, dtype=torch.bool), c, j, zk)

@@ -31,13 +31,21 @@ def test_agent_env_passes_check_env_specs():
 def test_ppo_env_passes_check_env_specs_and_its_actor_acts_on_it():
     env, actor, value = make_ppo_agent_env(dataclasses.replace(SMALL, batch_size=2), PPOConfig())
     check_env_specs(env)
-    td = env.rollout(3, actor, break_when_any_done=False)  # the stochastic actor: actions within the spec, their log-probabilities
+    td = env.rollout(
+        3, actor, break_when_any_done=False
+    )  # the stochastic actor: actions within the spec, their log-probabilities
     assert bool((td["action"].abs() <= 1).all()) and bool(torch.isfinite(td["action_log_prob"]).all())
     assert value(td)["state_value"].shape == (2, 3, 1)
 
 
 def test_bad_agent_settings_are_errors():
-    for bad in (dict(action_repeat=0), dict(residual_max=[float("nan"), 1.0]), dict(residual_max=[]), dict(payload_prob=1.5), dict(uncertainty_pct=100.0)):
+    for bad in (
+        dict(action_repeat=0),
+        dict(residual_max=[float("nan"), 1.0]),
+        dict(residual_max=[]),
+        dict(payload_prob=1.5),
+        dict(uncertainty_pct=100.0),
+    ):
         with pytest.raises(ValueError):
             ResidualEnvConfig(**bad)
     with pytest.raises(ValueError, match="residual_max needs 2"):
@@ -51,7 +59,8 @@ def test_bad_agent_settings_are_errors():
 
 def test_residual_bound_covers_the_family_steady_state_control():
     """The default residual covers |u_ss - u_nom| of the family: on the paper's reference at the family's corners (all 8
-    parameters at +50 % and at -50 %), by the plant's inverse dynamics along x_d computed here on a time grid, and on fresh
+    parameters at +50 % and at -50 %), by the plant's inverse dynamics along x_d computed here on a time grid, and on
+    fresh
     plants and references drawn with another seed (eq3.8 evaluated independently by tfs_eval)."""
     import math
 
@@ -82,7 +91,12 @@ def test_residual_bound_covers_the_family_steady_state_control():
             assert float(worst[0]) > 250  # a wide family: the old bound of 30 N m covered about a tenth of it
     g = torch.Generator().manual_seed(123)
     params = plant.sample_params(256, nominal, probe.uncertain, SMALL.uncertainty_pct, g)
-    Cs, omegas = sample_references(SteadyStateDataConfig(n_samples=1, trajectories=dataclasses.replace(SMALL.trajectories, default_fraction=0.0)), 256, 2, g)
+    Cs, omegas = sample_references(
+        SteadyStateDataConfig(n_samples=1, trajectories=dataclasses.replace(SMALL.trajectories, default_fraction=0.0)),
+        256,
+        2,
+        g,
+    )
     covered = 0
     for i in range(256):
         tt = torch.linspace(0, 2 * math.pi / float(omegas[i]), 97, dtype=torch.float64)
@@ -116,13 +130,22 @@ def test_return_with_no_residual_is_minus_jp_of_nominal_id():
     untrained = make_ppo_agent_env(SMALL, PPOConfig())[1]
     controller_return = recipe_module("train_agent.py").controller_return  # the recipe's (where it is used)
     assert controller_return("nominal_id", SMALL, seed=5) == pytest.approx(evaluate(untrained, SMALL, seed=5), rel=1e-5)
-    assert controller_return("oracle_nod", SMALL, seed=5) != pytest.approx(controller_return("nominal_id", SMALL, seed=5), rel=1e-3)
+    assert controller_return("oracle_nod", SMALL, seed=5) != pytest.approx(
+        controller_return("nominal_id", SMALL, seed=5), rel=1e-3
+    )
 
 
 def test_checkpoint_round_trip_and_the_agent_as_a_controller(tmp_path):
     """A (briefly) trained agent saved and loaded gives the same actions; as the recipe's controller 'sac' on an
     episode's plants it applies what the training env applies: the same return (-J_p) to float32."""
-    cfg = SACConfig(total_frames=3 * 50 * 2, init_random_frames=150, frames_per_batch=150, updates_per_batch=3, batch_size=32, seed=1)
+    cfg = SACConfig(
+        total_frames=3 * 50 * 2,
+        init_random_frames=150,
+        frames_per_batch=150,
+        updates_per_batch=3,
+        batch_size=32,
+        seed=1,
+    )
     agent = train_sac(SMALL, cfg, progress=False)
     path = tmp_path / "agent.pt"
     save_agent(agent, path)
@@ -151,9 +174,15 @@ def test_checkpoint_round_trip_and_the_agent_as_a_controller(tmp_path):
 
 
 def test_ppo_checkpoint_as_the_controller_ppo(tmp_path):
-    """A briefly trained PPO agent, saved and loaded, is controller 'ppo': its deterministic episode in the training env and
-    the recipe's closed loop on that episode's plants give the same return to float32; a sac checkpoint is not a ppo's."""
-    agent = train_ppo(SMALL, PPOConfig(total_frames=300, frames_per_batch=150, minibatch_size=50, epochs=2, eval_every=0, seed=3), progress=False)
+    """A briefly trained PPO agent, saved and loaded, is controller 'ppo': its deterministic episode in the training
+    env and
+    the recipe's closed loop on that episode's plants give the same return to float32; a sac checkpoint is not a
+    ppo's."""
+    agent = train_ppo(
+        SMALL,
+        PPOConfig(total_frames=300, frames_per_batch=150, minibatch_size=50, epochs=2, eval_every=0, seed=3),
+        progress=False,
+    )
     path = tmp_path / "ppo.pt"
     save_agent(agent, path)
     loaded = load_agent(path)
@@ -175,9 +204,12 @@ def test_ppo_checkpoint_as_the_controller_ppo(tmp_path):
 
 
 def test_short_sac_run_improves_the_return_on_a_fixed_seed():
-    """25 s of SAC (16 plants, 1 s episodes) on a narrow residual (30 N m over nominal_id): the actor's mode does better on
-    held-out episodes than the untrained actor (nominal_id), by at least 2 % (measured: -4.411 -> -4.124). On the default,
-    full-range residual a run of twice the steps first falls (-4.411 -> -11.08): SAC's actor follows its young critic far from the data,
+    """25 s of SAC (16 plants, 1 s episodes) on a narrow residual (30 N m over nominal_id): the actor's mode does
+    better on
+    held-out episodes than the untrained actor (nominal_id), by at least 2 % (measured: -4.411 -> -4.124). On the
+    default,
+    full-range residual a run of twice the steps first falls (-4.411 -> -11.08): SAC's actor follows its young critic
+    far from the data,
     as the 20-min learning curve shows before it recovers (docs/agents.md)."""
     env_cfg = ResidualEnvConfig(batch_size=16, t_final=1.0, residual_max=[30.0, 30.0])
     cfg = SACConfig(total_frames=16_000, frames_per_batch=800, updates_per_batch=40, eval_every=0, seed=0)
@@ -214,7 +246,9 @@ def test_recurrent_agent_state_is_per_plant_and_survives_a_reload(tmp_path):
 
     rec = RecurrentConfig(lstm_hidden=16, slice_len=8)
     env_cfg = dataclasses.replace(SMALL, batch_size=2, t_final=0.3)
-    cfg = SACConfig(total_frames=2 * 30 * 3, frames_per_batch=60, updates_per_batch=3, batch_size=32, eval_every=0, seed=2)
+    cfg = SACConfig(
+        total_frames=2 * 30 * 3, frames_per_batch=60, updates_per_batch=3, batch_size=32, eval_every=0, seed=2
+    )
     agent = train_sac(env_cfg, cfg, progress=False, recurrent=rec)
     path = tmp_path / "rl2.pt"
     save_agent(agent, path)
@@ -231,6 +265,8 @@ def test_recurrent_agent_state_is_per_plant_and_survives_a_reload(tmp_path):
         alone = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=1, seed=9, t_final=0.3))
         alone.set_params(both.base_params[i : i + 1])
         loop, policy = make_closed_loop("rl2", alone, gains, progress=False)
-        torch.testing.assert_close(run_closed_loop(loop, policy, progress=False).get(keys.FF_U)[0], u_both[i], rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(
+            run_closed_loop(loop, policy, progress=False).get(keys.FF_U)[0], u_both[i], rtol=1e-5, atol=1e-5
+        )
     with pytest.raises(ValueError, match="not controller 'sac'"):
         make_closed_loop("sac", both, GainsConfig(sac_checkpoint=str(path)), progress=False)

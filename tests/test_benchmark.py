@@ -49,8 +49,18 @@ def scenario_dir(tmp_path):
 
 
 def _study(scenario_dir, out, **kw):
-    base = dict(scenarios=["tiny"], scenario_dir=str(scenario_dir), controllers=["oracle_nod", "rise"], n_plants=3, batch=2, workers=1,
-                out=str(out), metrics=METRICS, progress=False, engine="modules")  # modules: no numba compile in a tiny study
+    base = dict(
+        scenarios=["tiny"],
+        scenario_dir=str(scenario_dir),
+        controllers=["oracle_nod", "rise"],
+        n_plants=3,
+        batch=2,
+        workers=1,
+        out=str(out),
+        metrics=METRICS,
+        progress=False,
+        engine="modules",
+    )  # modules: no numba compile in a tiny study
     return StudyConfig(**{**base, **kw})
 
 
@@ -78,9 +88,13 @@ def test_an_unknown_scenario_or_field_is_refused(scenario_dir, tmp_path):
         load_scenario("bad2", scenario_dir)
     with pytest.raises(ValueError, match="unknown controllers"):
         plan_study(_study(scenario_dir, tmp_path / "o", controllers=["rise", "nope"]))
-    for bad, message in [(dict(controllers=["rise", "rise"]), "controllers must not repeat"), (dict(engine="jit"), "unknown engine"),
-                         (dict(backend="nope"), "unknown backend"), (dict(gains=GainsConfig(rise=RISEConfig(k=30.0))), "gains.rise is each scenario's"),
-                         (dict(seed=-1), "seed must be >= 0")]:
+    for bad, message in [
+        (dict(controllers=["rise", "rise"]), "controllers must not repeat"),
+        (dict(engine="jit"), "unknown engine"),
+        (dict(backend="nope"), "unknown backend"),
+        (dict(gains=GainsConfig(rise=RISEConfig(k=30.0))), "gains.rise is each scenario's"),
+        (dict(seed=-1), "seed must be >= 0"),
+    ]:
         with pytest.raises(ValueError, match=message):
             plan_study(_study(scenario_dir, tmp_path / "o", **bad))
 
@@ -88,11 +102,18 @@ def test_an_unknown_scenario_or_field_is_refused(scenario_dir, tmp_path):
 def test_rows_for_one_plant_equal_a_single_run_of_that_plant(scenario_dir, tmp_path):
     jobs, _, out = plan_study(_study(scenario_dir, tmp_path / "out"))
     rows = run_study(jobs, out, workers=1, progress=False)
-    assert len(rows) == 2 * 3 and sorted((r["controller"], r["plant"]) for r in rows) == sorted((c, p) for c in ("oracle_nod", "rise") for p in range(3))
+    assert len(rows) == 2 * 3 and sorted((r["controller"], r["plant"]) for r in rows) == sorted(
+        (c, p) for c in ("oracle_nod", "rise") for p in range(3)
+    )
     row = next(r for r in rows if r["controller"] == "rise" and r["plant"] == 2)  # the second batch's only plant
-    names = [k[len("param_"):] for k in row if k.startswith("param_")]
-    alone = TrackingEnvConfig(backend="torch", uncertainty_pct=0.0, params={n: row[f"param_{n}"] for n in names}, t_final=1.5,
-                              events=EventsConfig(load_time=1.0, load_frac=0.25))
+    names = [k[len("param_") :] for k in row if k.startswith("param_")]
+    alone = TrackingEnvConfig(
+        backend="torch",
+        uncertainty_pct=0.0,
+        params={n: row[f"param_{n}"] for n in names},
+        t_final=1.5,
+        events=EventsConfig(load_time=1.0, load_frac=0.25),
+    )
     _, values = run_controller("rise", alone, GainsConfig(rise=RISEConfig()), METRICS, progress=False, engine="modules")
     for metric in ("IAE", "CE", "IAR", "rms_1_1.5"):
         assert row[metric] == pytest.approx(float(values[metric][0]), rel=1e-12), metric
@@ -100,29 +121,44 @@ def test_rows_for_one_plant_equal_a_single_run_of_that_plant(scenario_dir, tmp_p
 
 def test_eta_and_the_hold_from_the_rows():
     base = {"scenario": "s", "failed": False}
-    rows = [{**base, "controller": "cgan_z0", "plant": 0, "IAE": 10.0, "rms_32_40": 0.2},
-            {**base, "controller": "oracle_nod", "plant": 0, "IAE": 2.0, "rms_32_40": 0.01},
-            {**base, "controller": "direct", "plant": 0, "IAE": 4.0, "rms_32_40": 0.02},
-            {**base, "controller": "cgan_z0", "plant": 1, "IAE": 10.0, "rms_32_40": 0.3},
-            {**base, "controller": "oracle_nod", "plant": 1, "IAE": 8.0, "rms_32_40": 0.5},
-            {**base, "controller": "direct", "plant": 1, "IAE": 9.0, "rms_32_40": 0.4, "failed": True}]
+    rows = [
+        {**base, "controller": "cgan_z0", "plant": 0, "IAE": 10.0, "rms_32_40": 0.2},
+        {**base, "controller": "oracle_nod", "plant": 0, "IAE": 2.0, "rms_32_40": 0.01},
+        {**base, "controller": "direct", "plant": 0, "IAE": 4.0, "rms_32_40": 0.02},
+        {**base, "controller": "cgan_z0", "plant": 1, "IAE": 10.0, "rms_32_40": 0.3},
+        {**base, "controller": "oracle_nod", "plant": 1, "IAE": 8.0, "rms_32_40": 0.5},
+        {**base, "controller": "direct", "plant": 1, "IAE": 9.0, "rms_32_40": 0.4, "failed": True},
+    ]
     out = with_eta_and_hold(rows)
     direct = [r for r in out if r["controller"] == "direct"]
-    assert direct[0]["eta"] == pytest.approx((10 - 4) / (10 - 2)) and direct[1]["eta"] == pytest.approx((10 - 9) / (10 - 8))
+    assert direct[0]["eta"] == pytest.approx((10 - 4) / (10 - 2)) and direct[1]["eta"] == pytest.approx(
+        (10 - 9) / (10 - 8)
+    )
     assert [r["oracle_holds"] for r in direct] == [True, False]
     board = leaderboard(out)["s"]["direct"]
-    assert board["failure_rate"] == 0.5 and board["held"] == 1 and board["IAE"]["median"] == 4.0 and board["IAE"]["n"] == 1
+    assert (
+        board["failure_rate"] == 0.5 and board["held"] == 1 and board["IAE"]["median"] == 4.0 and board["IAE"]["n"] == 1
+    )
 
 
 def _half_rise(ctx):
-    return ChainPart(rise_alone=True, rise=RISEConfig(k=ctx.gains.rise.k / 2, alpha=ctx.gains.rise.alpha, lambda0=ctx.gains.rise.lambda0))
+    return ChainPart(
+        rise_alone=True,
+        rise=RISEConfig(k=ctx.gains.rise.k / 2, alpha=ctx.gains.rise.alpha, lambda0=ctx.gains.rise.lambda0),
+    )
 
 
 def test_a_controller_added_by_one_registration_appears_on_the_leaderboard(scenario_dir, tmp_path):
     spec = register_controller(Controller("half_rise_test", _half_rise))
     try:
-        jobs, descriptions, out = plan_study(_study(scenario_dir, tmp_path / "out", controllers=["oracle_nod", "rise", "half_rise_test"],
-                                                    scenarios=["tiny", "tiny_random"]))
+        jobs, descriptions, out = plan_study(
+            _study(
+                scenario_dir,
+                tmp_path / "out",
+                controllers=["oracle_nod", "rise", "half_rise_test"],
+                scenarios=["tiny", "tiny_random"],
+            )
+        )
         rows = run_study(jobs, out, workers=2, progress=False)
         text = write_results(rows, out, descriptions)
     finally:
@@ -143,8 +179,21 @@ def test_a_controller_added_by_one_registration_appears_on_the_leaderboard(scena
 
 def test_a_killed_study_resumes_with_every_row_once_and_the_same_numbers(scenario_dir, tmp_path):
     out = tmp_path / "killed"
-    cmd = [sys.executable, str(ROOT / "recipes" / "benchmark.py"), f"scenario_dir={scenario_dir}", "scenarios=[tiny]", "controllers=[oracle_nod,rise]",
-           "n_plants=4", "batch=1", "workers=1", f"out={out}", "engine=modules", "progress=false", "metrics.rms_windows=[[1.0,1.5]]", f"hydra.run.dir={tmp_path / 'hydra'}"]
+    cmd = [
+        sys.executable,
+        str(ROOT / "recipes" / "benchmark.py"),
+        f"scenario_dir={scenario_dir}",
+        "scenarios=[tiny]",
+        "controllers=[oracle_nod,rise]",
+        "n_plants=4",
+        "batch=1",
+        "workers=1",
+        f"out={out}",
+        "engine=modules",
+        "progress=false",
+        "metrics.rms_windows=[[1.0,1.5]]",
+        f"hydra.run.dir={tmp_path / 'hydra'}",
+    ]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     rows_dir = out / "rows"
@@ -159,7 +208,9 @@ def test_a_killed_study_resumes_with_every_row_once_and_the_same_numbers(scenari
     after = {p.name: p.read_text() for p in rows_dir.glob("*.json")}
     assert len(after) == 8 and all(after[k] == v for k, v in first.items())  # the finished jobs were not run again
     rows = [r for text in after.values() for r in json.loads(text)]
-    assert sorted((r["controller"], r["plant"]) for r in rows) == sorted((c, p) for c in ("oracle_nod", "rise") for p in range(4))
+    assert sorted((r["controller"], r["plant"]) for r in rows) == sorted(
+        (c, p) for c in ("oracle_nod", "rise") for p in range(4)
+    )
     fresh = tmp_path / "fresh"
     jobs, _, _ = plan_study(_study(scenario_dir, fresh, n_plants=4, batch=1))
     clean = {(r["controller"], r["plant"]): r for r in run_study(jobs, fresh, workers=1, progress=False)}
@@ -169,7 +220,8 @@ def test_a_killed_study_resumes_with_every_row_once_and_the_same_numbers(scenari
 
 
 def test_the_ray_launcher_gives_the_rows_of_the_local_one(scenario_dir, tmp_path):
-    """launcher=ray on a local cluster the run starts (and stops): the same rows as local processes (two jobs, each a Ray task)."""
+    """launcher=ray on a local cluster the run starts (and stops): the same rows as local processes (two jobs, each a
+    Ray task)."""
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     jobs, _, _ = plan_study(_study(scenario_dir, tmp_path / "local", controllers=["rise"], n_plants=2, batch=1))
     local = run_study(jobs, tmp_path / "local", workers=1, progress=False)
@@ -181,7 +233,8 @@ def test_the_ray_launcher_gives_the_rows_of_the_local_one(scenario_dir, tmp_path
 
 
 def test_oracle_nod_without_a_disturbance_is_the_oracles_rows(scenario_dir, tmp_path):
-    """Where d = 0 the two oracles are the same closed loop: one runs, the other takes its rows (and equals a run of its own)."""
+    """Where d = 0 the two oracles are the same closed loop: one runs, the other takes its rows (and equals a run of
+    its own)."""
     jobs, _, out = plan_study(_study(scenario_dir, tmp_path / "out", controllers=["oracle", "oracle_nod"], n_plants=2))
     assert [j.same_as for j in jobs] == [None, "oracle"]
     rows = run_study(jobs, out, workers=1, progress=False)
@@ -210,17 +263,44 @@ def test_the_paper_scenarios_are_the_recipes_simulations(sim):
     assert s.rise == RISEConfig() and s.references == "paper" and s.uncertainty_pct == 50.0 and s.plant == "table2"
     scen = scenario_env_config(s, 1, 1, TrajectoryRanges())
     recipe = simulation_env_config(sim, TrackingEnvConfig(backend="torch"))
-    for field in ("events", "reference", "t_final", "x0_on_reference", "sensor", "actuator", "fault", "friction", "params", "plant"):
+    for field in (
+        "events",
+        "reference",
+        "t_final",
+        "x0_on_reference",
+        "sensor",
+        "actuator",
+        "fault",
+        "friction",
+        "params",
+        "plant",
+    ):
         assert getattr(scen, field) == getattr(recipe, field), field
-    short = dict(uncertainty_pct=0.0, t_final=3.0, events=dataclasses.replace(recipe.events, load_time=2.0 if recipe.events.load_time else None))
-    logs = [run_controller("oracle", dataclasses.replace(c, **short), GainsConfig(), MetricsConfig(rms_windows=[]), progress=False, engine="modules")[0]
-            for c in (scen, recipe)]
-    assert TrackingEnv(dataclasses.replace(scen, **short)).base_params.equal(TrackingEnv(dataclasses.replace(recipe, **short)).base_params)
+    short = dict(
+        uncertainty_pct=0.0,
+        t_final=3.0,
+        events=dataclasses.replace(recipe.events, load_time=2.0 if recipe.events.load_time else None),
+    )
+    logs = [
+        run_controller(
+            "oracle",
+            dataclasses.replace(c, **short),
+            GainsConfig(),
+            MetricsConfig(rms_windows=[]),
+            progress=False,
+            engine="modules",
+        )[0]
+        for c in (scen, recipe)
+    ]
+    assert TrackingEnv(dataclasses.replace(scen, **short)).base_params.equal(
+        TrackingEnv(dataclasses.replace(recipe, **short)).base_params
+    )
     torch.testing.assert_close(logs[0]["x"], logs[1]["x"], rtol=0, atol=0)
 
 
 def test_the_workers_of_a_killed_run_die_with_it(tmp_path):
-    # a run's worker processes (the initializer of metarl.benchmark and the recipes' pools) get SIGKILL with their parent:
+    # a run's worker processes (the initializer of metarl.benchmark and the recipes' pools) get SIGKILL with their
+    # parent:
     # a parent killed in the middle of a long job leaves no worker computing on
     script = tmp_path / "parent.py"
     script.write_text(
@@ -228,12 +308,16 @@ def test_the_workers_of_a_killed_run_die_with_it(tmp_path):
         "from concurrent.futures import ProcessPoolExecutor\n"
         "from metarl.loop.experiment import _worker_threads\n"
         "if __name__ == '__main__':\n"
-        "    with ProcessPoolExecutor(2, mp_context=mp.get_context('spawn'), initializer=_worker_threads, initargs=(1,)) as pool:\n"
+        "    with ProcessPoolExecutor(2, mp_context=mp.get_context('spawn'), initializer=_worker_threads, "
+        "initargs=(1,)) as pool:\n"
         "        futures = [pool.submit(time.sleep, 600) for _ in range(2)]\n"
         "        time.sleep(3)\n"
         "        print(' '.join(str(p.pid) for p in pool._processes.values()), flush=True)\n"
-        "        time.sleep(600)\n")
-    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+        "        time.sleep(600)\n"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, str(script)], stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)}
+    )
     workers = [int(p) for p in proc.stdout.readline().split()]
     assert len(workers) == 2 and all(Path(f"/proc/{p}").exists() for p in workers)
     proc.send_signal(signal.SIGKILL)
@@ -257,7 +341,12 @@ def test_the_best_latents_are_searched_once_per_batch_and_give_the_uncached_rows
     them once per plant batch (cached in <out>/targets) and its rows equal those of each job alone, uncached."""
     from metarl.benchmark.study import run_job
 
-    cfg = _study(scenario_dir, tmp_path / "out", controllers=["cgan_z0", "cgan_nominal"], gains=GainsConfig(cgan_checkpoint=str(checkpoint)))
+    cfg = _study(
+        scenario_dir,
+        tmp_path / "out",
+        controllers=["cgan_z0", "cgan_nominal"],
+        gains=GainsConfig(cgan_checkpoint=str(checkpoint)),
+    )
     jobs, _, out = plan_study(cfg)
     rows = run_study(jobs, out, workers=1, progress=False)
     assert len(list((out / "targets").glob("*.pt"))) == 2  # the two batches (plants 0-1, 2), not one per controller

@@ -67,7 +67,14 @@ def test_checkpoint_resume_is_exact_and_loads_with_weights_only(data, tmp_path, 
     train_cgan(straight, data, cfg, meta, checkpoint=tmp_path / "a.pt", progress=False)
     # the same run interrupted after 10 steps, then resumed from its checkpoint
     first = small_cgan(data)
-    train_cgan(first, data, CGANTrainConfig(steps=10, batch_size=32, checkpoint_every=10, ema_decay=ema), meta, checkpoint=tmp_path / "b.pt", progress=False)
+    train_cgan(
+        first,
+        data,
+        CGANTrainConfig(steps=10, batch_size=32, checkpoint_every=10, ema_decay=ema),
+        meta,
+        checkpoint=tmp_path / "b.pt",
+        progress=False,
+    )
     resumed = small_cgan(data)
     history = train_cgan(resumed, data, cfg, meta, checkpoint=tmp_path / "b.pt", progress=False)
     assert len(history["loss_generator"]) == 20
@@ -76,14 +83,31 @@ def test_checkpoint_resume_is_exact_and_loads_with_weights_only(data, tmp_path, 
     loaded, loaded_meta = load_cgan(tmp_path / "a.pt")
     assert loaded_meta["data"] == meta["data"]
     z = torch.randn(5, 2)
-    assert torch.equal(loaded.generate(z, data["x_coeffs"][:5], data["omega"][:5]), straight.generate(z, data["x_coeffs"][:5], data["omega"][:5]))
+    assert torch.equal(
+        loaded.generate(z, data["x_coeffs"][:5], data["omega"][:5]),
+        straight.generate(z, data["x_coeffs"][:5], data["omega"][:5]),
+    )
     assert not list(tmp_path.glob(".*tmp*"))
 
 
 def test_checkpoint_of_other_data_is_refused_and_missing_is_clear(data, tmp_path):
     cgan = small_cgan(data)
-    train_cgan(cgan, data, CGANTrainConfig(steps=2, batch_size=16), {"data": "aaa"}, checkpoint=tmp_path / "c.pt", progress=False)
+    train_cgan(
+        cgan,
+        data,
+        CGANTrainConfig(steps=2, batch_size=16),
+        {"data": "aaa"},
+        checkpoint=tmp_path / "c.pt",
+        progress=False,
+    )
     with pytest.raises(ValueError, match="other data"):
-        train_cgan(small_cgan(data), data, CGANTrainConfig(steps=4, batch_size=16), {"data": "bbb"}, checkpoint=tmp_path / "c.pt", progress=False)
+        train_cgan(
+            small_cgan(data),
+            data,
+            CGANTrainConfig(steps=4, batch_size=16),
+            {"data": "bbb"},
+            checkpoint=tmp_path / "c.pt",
+            progress=False,
+        )
     with pytest.raises(FileNotFoundError, match="no CGAN checkpoint"):
         load_cgan(tmp_path / "missing.pt")

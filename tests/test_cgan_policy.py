@@ -21,7 +21,14 @@ def trained(tmp_path_factory):
     data = make_steady_state_data(SteadyStateDataConfig(n_samples=512, samples_per_period=32))
     cgan = build_cgan(CGANConfig(hidden=32), data, seed=0)
     path = tmp_path_factory.mktemp("ckpt") / "cgan.pt"
-    train_cgan(cgan, data, CGANTrainConfig(steps=30, batch_size=64), {"data": dataset_hash(data)}, checkpoint=path, progress=False)
+    train_cgan(
+        cgan,
+        data,
+        CGANTrainConfig(steps=30, batch_size=64),
+        {"data": dataset_hash(data)},
+        checkpoint=path,
+        progress=False,
+    )
     return cgan, path
 
 
@@ -30,9 +37,16 @@ def test_policy_output_is_the_generated_series_and_z_is_carried(trained):
     z0 = torch.tensor([[0.3, -1.0], [1.2, 0.4]], dtype=torch.float64)
     module = make_cgan_policy(cgan, z0)
     C_x = torch.tensor([[math.pi / 2, 0.2, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64).expand(2, -1, -1)
-    td = TensorDict({keys.TIME: torch.tensor([[0.13], [0.71]], dtype=torch.float64), keys.REF_COEFFS: C_x.clone(),
-                     keys.REF_OMEGA: torch.full((2, 1), 2 * math.pi, dtype=torch.float64), keys.IS_INIT: torch.ones(2, 1, dtype=torch.bool),
-                     keys.LATENT_Z: torch.zeros(2, 2, dtype=torch.float64)}, batch_size=[2])
+    td = TensorDict(
+        {
+            keys.TIME: torch.tensor([[0.13], [0.71]], dtype=torch.float64),
+            keys.REF_COEFFS: C_x.clone(),
+            keys.REF_OMEGA: torch.full((2, 1), 2 * math.pi, dtype=torch.float64),
+            keys.IS_INIT: torch.ones(2, 1, dtype=torch.bool),
+            keys.LATENT_Z: torch.zeros(2, 2, dtype=torch.float64),
+        },
+        batch_size=[2],
+    )
     module(td)
     C = cgan.generate(z0, C_x, torch.full((2,), 2 * math.pi, dtype=torch.float64))
     torch.testing.assert_close(td[keys.FF_COEFFS], C, rtol=1e-6, atol=1e-5)  # the generator runs in float32
@@ -84,8 +98,12 @@ def test_pca_bound_matches_scikit_learn():
     from metarl.analysis.latent_fit import pca_reconstruction_error
 
     g = torch.Generator().manual_seed(0)
-    train = torch.randn(300, 2, 11, generator=g, dtype=torch.float64) * torch.linspace(3, 0.1, 11, dtype=torch.float64) + 5
-    test = torch.randn(50, 2, 11, generator=g, dtype=torch.float64) * torch.linspace(3, 0.1, 11, dtype=torch.float64) + 5
+    train = (
+        torch.randn(300, 2, 11, generator=g, dtype=torch.float64) * torch.linspace(3, 0.1, 11, dtype=torch.float64) + 5
+    )
+    test = (
+        torch.randn(50, 2, 11, generator=g, dtype=torch.float64) * torch.linspace(3, 0.1, 11, dtype=torch.float64) + 5
+    )
     for rank in (1, 3):
         pca = PCA(rank).fit(train.flatten(1).numpy())
         rec = torch.from_numpy(pca.inverse_transform(pca.transform(test.flatten(1).numpy())))
@@ -103,7 +121,11 @@ def test_fourier_encoder_in_the_loop_learns_the_reference():
     env = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=2, t_final=20.0))
     cfg = FourierEncoderConfig(omega0=0.9 * 2 * math.pi)
     state = encoder_state(cfg, 2, 2)
-    primer = TensorDictPrimer(Composite({k: s for k, (s, _) in state.items()}, shape=(2,)), default_value={k: v for k, (_, v) in state.items()}, reset_key="_reset")
+    primer = TensorDictPrimer(
+        Composite({k: s for k, (s, _) in state.items()}, shape=(2,)),
+        default_value={k: v for k, (_, v) in state.items()},
+        reset_key="_reset",
+    )
     loop = TransformedEnv(env, Compose(InitTracker(), primer))
     encoder = make_fourier_encoder(cfg, env.dt)
     from tensordict.nn import TensorDictSequential
@@ -112,8 +134,12 @@ def test_fourier_encoder_in_the_loop_learns_the_reference():
 
     # any action: the plant does not matter here
     hold = TM(torch.nn.Identity(), in_keys={"input": keys.REF_VEL}, out_keys={"u": keys.ACTION})
-    log = run_closed_loop(loop, TensorDictSequential(encoder, hold), log_keys=(keys.TIME, keys.REF_COEFFS, keys.REF_OMEGA), progress=False)
-    torch.testing.assert_close(log[keys.REF_OMEGA][:, -1, 0], torch.full((2,), 2 * math.pi, dtype=torch.float64), atol=5e-3, rtol=0)
+    log = run_closed_loop(
+        loop, TensorDictSequential(encoder, hold), log_keys=(keys.TIME, keys.REF_COEFFS, keys.REF_OMEGA), progress=False
+    )
+    torch.testing.assert_close(
+        log[keys.REF_OMEGA][:, -1, 0], torch.full((2,), 2 * math.pi, dtype=torch.float64), atol=5e-3, rtol=0
+    )
     torch.testing.assert_close(log[keys.REF_COEFFS][:, -1], env.reference.coeffs.expand(2, -1, -1), atol=0.02, rtol=0)
 
 
@@ -139,6 +165,10 @@ def test_nominal_latent_is_the_grid_minimum_of_the_nominal_plants_coefficient_er
     zs = torch.cartesian_prod(grid, grid)
     label = pad_harmonics(env.reference.coeffs, cgan.n_x).expand(len(zs), -1, -1)
     with torch.no_grad():
-        err = (cgan.generate(zs, label, torch.full((len(zs),), w, dtype=torch.float64)) - target).flatten(1).norm(dim=-1) / target.norm()
-        err_nom = (cgan.generate(z_nom[:1], label[:1], torch.full((1,), w, dtype=torch.float64)) - target).norm() / target.norm()
+        err = (cgan.generate(zs, label, torch.full((len(zs),), w, dtype=torch.float64)) - target).flatten(1).norm(
+            dim=-1
+        ) / target.norm()
+        err_nom = (
+            cgan.generate(z_nom[:1], label[:1], torch.full((1,), w, dtype=torch.float64)) - target
+        ).norm() / target.norm()
     assert err_nom <= err.min() * 1.01 + 1e-4, (float(err_nom), float(err.min()), zs[err.argmin()])

@@ -13,11 +13,23 @@ def osqp_solution(A, b, tau, w):
     """min |a|^2 + w |r|^2 s.t. A a - r = tau - b, 0 <= a <= 1, in (a, r) (well conditioned for OSQP)."""
     d, m = A.shape
     P = sp.block_diag([2 * sp.eye(m), 2 * w * sp.eye(d)], format="csc")
-    con = sp.vstack([sp.hstack([sp.eye(m), sp.csc_matrix((m, d))]), sp.hstack([sp.csc_matrix(A), -sp.eye(d)])], format="csc")
+    con = sp.vstack(
+        [sp.hstack([sp.eye(m), sp.csc_matrix((m, d))]), sp.hstack([sp.csc_matrix(A), -sp.eye(d)])], format="csc"
+    )
     rhs = tau - b
     solver = osqp.OSQP()
-    solver.setup(P=P, q=np.zeros(m + d), A=con, l=np.concatenate([np.zeros(m), rhs]), u=np.concatenate([np.ones(m), rhs]),
-                 eps_abs=1e-10, eps_rel=1e-10, max_iter=400000, polishing=True, verbose=False)
+    solver.setup(
+        P=P,
+        q=np.zeros(m + d),
+        A=con,
+        l=np.concatenate([np.zeros(m), rhs]),
+        u=np.concatenate([np.ones(m), rhs]),
+        eps_abs=1e-10,
+        eps_rel=1e-10,
+        max_iter=400000,
+        polishing=True,
+        verbose=False,
+    )
     res = solver.solve()
     assert res.info.status == "solved"
     return res.x[:m]
@@ -25,7 +37,11 @@ def osqp_solution(A, b, tau, w):
 
 def problems(B=5, d=3, m=162, seed=0):
     g = torch.Generator().manual_seed(seed)
-    A = -torch.randn(B, d, m, generator=g, dtype=torch.float64) * torch.rand(B, 1, m, generator=g, dtype=torch.float64) * 20
+    A = (
+        -torch.randn(B, d, m, generator=g, dtype=torch.float64)
+        * torch.rand(B, 1, m, generator=g, dtype=torch.float64)
+        * 20
+    )
     b = torch.randn(B, d, generator=g, dtype=torch.float64) * 5
     tau = torch.randn(B, d, generator=g, dtype=torch.float64) * torch.tensor([50.0, 20.0, 10.0], dtype=torch.float64)
     tau[0] *= 100  # out of the muscles' reach: the activations saturate
@@ -75,5 +91,7 @@ def test_cmc_module_stops_a_diverged_loop_naming_the_time():
     u = torch.tensor([[1.0, 0.0, 0.0], [float("nan"), 0.0, 0.0]], dtype=torch.float64)
     t = torch.full((2, 1), 1.25, dtype=torch.float64)
     with pytest.raises(SimulationDiverged, match=r"t = 1\.2500 s.*plants \[1\]") as err:
-        ComputedMuscleControl(CMCConfig())(t, u, A, b, torch.ones(2, 1, dtype=torch.bool), torch.zeros(2, 3, dtype=torch.float64))
+        ComputedMuscleControl(CMCConfig())(
+            t, u, A, b, torch.ones(2, 1, dtype=torch.bool), torch.zeros(2, 3, dtype=torch.float64)
+        )
     assert err.value.t == 1.25

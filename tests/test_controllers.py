@@ -1,6 +1,5 @@
 """RISE, the baseline's laws and the oracle against hand computations, and closed-loop behaviour."""
 
-
 import numpy as np
 import pytest
 import torch
@@ -37,8 +36,14 @@ def test_rise_matches_hand_computation(beta_rate):
     e_seq, ff_seq = rng.normal(size=(T, 2)), rng.normal(size=(T, 2)) * 10
     cfg = RISEConfig(alpha=5.0, k=20.0, beta=0.7, beta_rate=beta_rate)
     module = make_rise_module(cfg, dt, feedforward=True)
-    td = TensorDict({keys.REG_INTEGRAL: torch.zeros(1, 2, dtype=torch.float64), keys.REG_U0: torch.zeros(1, 2, dtype=torch.float64),
-                     keys.REG_BETA: torch.full((1, 1), 0.7, dtype=torch.float64)}, batch_size=[1])
+    td = TensorDict(
+        {
+            keys.REG_INTEGRAL: torch.zeros(1, 2, dtype=torch.float64),
+            keys.REG_U0: torch.zeros(1, 2, dtype=torch.float64),
+            keys.REG_BETA: torch.full((1, 1), 0.7, dtype=torch.float64),
+        },
+        batch_size=[1],
+    )
     actions = []
     for i in range(T):
         td.set(keys.REG_E, torch.from_numpy(e_seq[i : i + 1]))
@@ -65,8 +70,16 @@ def test_nn_feedforward_law_matches_hand_computation():
     V = net.V.numpy()
     W = np.random.default_rng(1).normal(size=(1, cfg.n_features, 2))
     xd, xdd, xddd, e = (np.random.default_rng(i).normal(size=(1, 2)) for i in range(2, 6))
-    td = TensorDict({keys.REF_POS: torch.from_numpy(xd), keys.REF_VEL: torch.from_numpy(xdd), keys.REF_ACC: torch.from_numpy(xddd),
-                     keys.REG_E: torch.from_numpy(e), keys.NN_WEIGHTS: torch.from_numpy(W)}, batch_size=[1])
+    td = TensorDict(
+        {
+            keys.REF_POS: torch.from_numpy(xd),
+            keys.REF_VEL: torch.from_numpy(xdd),
+            keys.REF_ACC: torch.from_numpy(xddd),
+            keys.REG_E: torch.from_numpy(e),
+            keys.NN_WEIGHTS: torch.from_numpy(W),
+        },
+        batch_size=[1],
+    )
     module(td)
     s = np.concatenate([[1.0], xd[0], xdd[0] / 2.0, xddd[0] / 4.0])
     phi = np.concatenate([[1.0], np.tanh(s @ V)])
@@ -87,14 +100,18 @@ def test_oracle_feedforward_is_the_inverse_dynamics_of_the_true_plant():
     policy, _ = make_policy("oracle", env, GainsConfig())
     td = env.reset()
     td.set(keys.IS_INIT, torch.ones(3, 1, dtype=torch.bool))
-    td.update({keys.REG_INTEGRAL: torch.zeros(3, 2, dtype=torch.float64), keys.REG_U0: torch.zeros(3, 2, dtype=torch.float64)})
+    td.update(
+        {keys.REG_INTEGRAL: torch.zeros(3, 2, dtype=torch.float64), keys.REG_U0: torch.zeros(3, 2, dtype=torch.float64)}
+    )
     policy(td)
     p = env.plant.prepare(env.base_params)
     u = env.plant.inverse_dynamics(td[keys.REF_POS], td[keys.REF_VEL], td[keys.REF_ACC], p) + td[keys.PLANT_DISTURBANCE]
     np.testing.assert_allclose(td[keys.FF_U].numpy(), u.numpy(), rtol=1e-12)
 
 
-@pytest.mark.parametrize("overrides", [dict(alpha=0.0), dict(k=-1.0), dict(beta=-0.1), dict(k=float("nan")), dict(beta_rate=-1.0)])
+@pytest.mark.parametrize(
+    "overrides", [dict(alpha=0.0), dict(k=-1.0), dict(beta=-0.1), dict(k=float("nan")), dict(beta_rate=-1.0)]
+)
 def test_impossible_gains_are_rejected(overrides):
     with pytest.raises(ValueError, match="gain"):
         RISEConfig(**overrides)

@@ -22,7 +22,9 @@ def test_td_loss_against_hand_computation():
     r = torch.tensor([[0.3], [0.9]], dtype=torch.float64)
     v = torch.tensor([[2.0, -1.0], [2.0, -1.0]], dtype=torch.float64, requires_grad=True)
     gamma = 0.5
-    out = ContinuousTDLoss(gamma)(TensorDict({keys.CRITIC_FEATURES: a, ("critic", "a_dot"): a_dot, keys.CRITIC_REWARD: r, keys.CRITIC_V: v}, [2]))
+    out = ContinuousTDLoss(gamma)(
+        TensorDict({keys.CRITIC_FEATURES: a, ("critic", "a_dot"): a_dot, keys.CRITIC_REWARD: r, keys.CRITIC_V: v}, [2])
+    )
     d0 = 0.3 + (1.0 - 0.25) * 2.0 + (2.0 + 0.125) * -1.0  # = 0.3 + 1.5 - 2.125
     d1 = 0.9 + (0.0 - 0.05) * 2.0 + (-1.0 - 0.1) * -1.0  # = 0.9 - 0.1 + 1.1
     assert out["td_error"].squeeze(-1).tolist() == pytest.approx([d0, d1])
@@ -40,10 +42,25 @@ def test_critic_is_a_value_operator_with_glorot_gamma():
     torch.testing.assert_close(G, glorot_uniform(16, 10, 3))
     B = 3
     g = torch.Generator().manual_seed(0)
-    td = TensorDict({k: torch.randn(B, 2, generator=g, dtype=torch.float64) for k in (keys.POS, keys.VEL, keys.REF_POS, keys.REF_VEL, keys.ACTION)}, [B])
+    td = TensorDict(
+        {
+            k: torch.randn(B, 2, generator=g, dtype=torch.float64)
+            for k in (keys.POS, keys.VEL, keys.REF_POS, keys.REF_VEL, keys.ACTION)
+        },
+        [B],
+    )
     td[keys.CRITIC_V] = torch.randn(B, 16, generator=g, dtype=torch.float64)
     critic(td)
-    X = torch.cat([td[keys.POS] - td[keys.REF_POS], td[keys.VEL] - td[keys.REF_VEL], td[keys.REF_POS], td[keys.REF_VEL], td[keys.ACTION]], -1)
+    X = torch.cat(
+        [
+            td[keys.POS] - td[keys.REF_POS],
+            td[keys.VEL] - td[keys.REF_VEL],
+            td[keys.REF_POS],
+            td[keys.REF_VEL],
+            td[keys.ACTION],
+        ],
+        -1,
+    )
     a = np.tanh(X.numpy() @ G.numpy().T)
     np.testing.assert_allclose(td[keys.CRITIC_FEATURES].numpy(), a)
     np.testing.assert_allclose(td[keys.CRITIC_VALUE].squeeze(-1).numpy(), (a * td[keys.CRITIC_V].numpy()).sum(-1))
@@ -52,8 +69,14 @@ def test_critic_is_a_value_operator_with_glorot_gamma():
 def test_replay_sums_and_rank_condition():
     g = torch.Generator().manual_seed(1)
     buf = ConcurrentLearningBuffer(size=4, gamma=0.7)
-    pts = [(torch.randn(2, 3, generator=g, dtype=torch.float64), torch.randn(2, 3, generator=g, dtype=torch.float64),
-            torch.rand(2, 1, generator=g, dtype=torch.float64)) for _ in range(6)]
+    pts = [
+        (
+            torch.randn(2, 3, generator=g, dtype=torch.float64),
+            torch.randn(2, 3, generator=g, dtype=torch.float64),
+            torch.rand(2, 1, generator=g, dtype=torch.float64),
+        )
+        for _ in range(6)
+    ]
     for i, (a, ad, r) in enumerate(pts):
         buf.record(a, ad, r, torch.full((2, 1), float(i)), torch.ones(2, 1, dtype=torch.bool))
     b, M, lam, count = buf.sums(2, 3)
@@ -75,7 +98,9 @@ def test_replay_sums_and_rank_condition():
 def test_critic_update_is_the_td_loss_descent():
     # the closed-form step of eq4.10 in the loop equals -eta_v dt dL/dv of the LossModule over
     # the current point and the recorded ones
-    cfg = DirectPaperConfig(critic_hidden=8, gamma=0.8, eta_v=3.0, replay_size=5, record_every=7, replay_gradient="semi")
+    cfg = DirectPaperConfig(
+        critic_hidden=8, gamma=0.8, eta_v=3.0, replay_size=5, record_every=7, replay_gradient="semi"
+    )
     dt = 1e-3
     upd = CriticUpdate(cfg, 2, dt)
     g = torch.Generator().manual_seed(2)
@@ -83,20 +108,48 @@ def test_critic_update_is_the_td_loss_descent():
     rnd = lambda *s: torch.randn(*s, generator=g, dtype=torch.float64)  # noqa: E731
     for k in range(3):  # fill the replay with three recorded points
         a = rnd(B, 8).tanh()
-        upd.replay.record(a, rnd(B, 8), rnd(B, 1).abs(), torch.full((B, 1), 1.0 + k), torch.ones(B, 1, dtype=torch.bool))
+        upd.replay.record(
+            a, rnd(B, 8), rnd(B, 1).abs(), torch.full((B, 1), 1.0 + k), torch.ones(B, 1, dtype=torch.bool)
+        )
     b, M, lam, count = upd.replay.sums(B, 8)
-    x, xd, xr, xdr, u, v, a_prev = rnd(B, 2), rnd(B, 2), rnd(B, 2), rnd(B, 2), 30 * rnd(B, 2), rnd(B, 8), rnd(B, 8).tanh()
-    t = torch.full((B, 1), 0.010, dtype=torch.float64)  # step 10: not a recording step (every 7th), so the replay is as filled above
+    x, xd, xr, xdr, u, v, a_prev = (
+        rnd(B, 2),
+        rnd(B, 2),
+        rnd(B, 2),
+        rnd(B, 2),
+        30 * rnd(B, 2),
+        rnd(B, 8),
+        rnd(B, 8).tanh(),
+    )
+    t = torch.full(
+        (B, 1), 0.010, dtype=torch.float64
+    )  # step 10: not a recording step (every 7th), so the replay is as filled above
     is_init = torch.zeros(B, 1, dtype=torch.bool)
     value, reward, delta, a, next_v, *_ = upd(t, x, xd, xr, xdr, u, is_init, v, a_prev, b, M, lam, count)
     # the same through the LossModule, with autograd
     pts = upd.replay.points()
     vv = v.clone().requires_grad_(True)
     J = (5 * (x - xr).abs()).sum(-1, keepdim=True) + (0.01 * u.abs()).sum(-1, keepdim=True)  # the default Q and R
-    cur = TensorDict({keys.CRITIC_FEATURES: a, ("critic", "a_dot"): (a - a_prev) / dt, keys.CRITIC_FEATURES_PREV: a_prev,
-                      keys.CRITIC_REWARD: torch.exp(-J), keys.CRITIC_V: vv}, [B])
-    rep = TensorDict({keys.CRITIC_FEATURES: pts["a"], ("critic", "a_dot"): pts["a_dot"], keys.CRITIC_FEATURES_PREV: pts["a_grad"],
-                      keys.CRITIC_REWARD: pts["reward"], keys.CRITIC_V: vv.expand(pts["a"].shape[0], B, 8)}, [pts["a"].shape[0], B])
+    cur = TensorDict(
+        {
+            keys.CRITIC_FEATURES: a,
+            ("critic", "a_dot"): (a - a_prev) / dt,
+            keys.CRITIC_FEATURES_PREV: a_prev,
+            keys.CRITIC_REWARD: torch.exp(-J),
+            keys.CRITIC_V: vv,
+        },
+        [B],
+    )
+    rep = TensorDict(
+        {
+            keys.CRITIC_FEATURES: pts["a"],
+            ("critic", "a_dot"): pts["a_dot"],
+            keys.CRITIC_FEATURES_PREV: pts["a_grad"],
+            keys.CRITIC_REWARD: pts["reward"],
+            keys.CRITIC_V: vv.expand(pts["a"].shape[0], B, 8),
+        },
+        [pts["a"].shape[0], B],
+    )
     loss = ContinuousTDLoss(0.8)
     total = loss(cur)["loss_td"] + loss(rep)["loss_td"]
     total.backward()
@@ -121,7 +174,12 @@ def test_rank_monitor_is_sampled_every_monitor_every_points():
     g = torch.Generator().manual_seed(6)
     B, lc = 1, 3
     v, a_prev = torch.zeros(B, lc, dtype=torch.float64), torch.zeros(B, lc, dtype=torch.float64)
-    b, M, lam, count = torch.zeros(B, lc, dtype=torch.float64), torch.zeros(B, lc, lc, dtype=torch.float64), torch.zeros(B, 1, dtype=torch.float64), torch.zeros(B, 1, dtype=torch.float64)
+    b, M, lam, count = (
+        torch.zeros(B, lc, dtype=torch.float64),
+        torch.zeros(B, lc, lc, dtype=torch.float64),
+        torch.zeros(B, 1, dtype=torch.float64),
+        torch.zeros(B, 1, dtype=torch.float64),
+    )
     lams, recorded = [], []
     for k in range(14):
         x = [torch.randn(B, 1, generator=g, dtype=torch.float64) for _ in range(5)]
@@ -132,7 +190,7 @@ def test_rank_monitor_is_sampled_every_monitor_every_points():
         lams.append(float(lam[0]))
     for k in range(14):
         if k % 6 == 0:  # a monitor step: points 0, 3, 6 (steps 0, 6, 12)
-            A = np.stack(recorded[max(0, k // 2 - 3): k // 2 + 1])
+            A = np.stack(recorded[max(0, k // 2 - 3) : k // 2 + 1])
             assert lams[k] == pytest.approx(np.linalg.eigvalsh(A.T @ A).min(), abs=1e-12)
         else:
             assert lams[k] == lams[k - 1]
@@ -146,7 +204,11 @@ def test_adaptor_laws_by_hand():
     g = torch.Generator().manual_seed(4)
     a, v = torch.rand(1, 4, generator=g, dtype=torch.float64), torch.randn(1, 4, generator=g, dtype=torch.float64)
     du_dz = torch.randn(1, 2, 3, generator=g, dtype=torch.float64)  # n = 2, l_z = 3
-    e, w, integral = torch.randn(1, 2, generator=g, dtype=torch.float64), torch.randn(1, 3, 2, generator=g, dtype=torch.float64), torch.zeros(1, 3, dtype=torch.float64)
+    e, w, integral = (
+        torch.randn(1, 2, generator=g, dtype=torch.float64),
+        torch.randn(1, 3, 2, generator=g, dtype=torch.float64),
+        torch.zeros(1, 3, dtype=torch.float64),
+    )
     v_lambda, next_w, next_int = adapt(a, v, du_dz, e, w, integral)
     # dV/du by autograd through the critic's features, then eta_w dV/du du/dz_j
     u = torch.zeros(1, 2, dtype=torch.float64, requires_grad=True)
@@ -160,8 +222,12 @@ def test_adaptor_laws_by_hand():
     torch.testing.assert_close(next_int, 1e-3 * expected * (e * e).sum())
     # eq4.14: z = z0 + w^T e - integral
     lat = LatentFromAdaptor(torch.tensor([[0.5, 0.0, -0.5]], dtype=torch.float64), "eq4.14")
-    z, integral, _ = lat(e, torch.zeros(1, 1, dtype=torch.bool), next_w, next_int, torch.zeros(1, 2, dtype=torch.float64))
-    torch.testing.assert_close(z, torch.tensor([[0.5, 0.0, -0.5]], dtype=torch.float64) + (next_w * e.unsqueeze(-2)).sum(-1) - next_int)
+    z, integral, _ = lat(
+        e, torch.zeros(1, 1, dtype=torch.bool), next_w, next_int, torch.zeros(1, 2, dtype=torch.float64)
+    )
+    torch.testing.assert_close(
+        z, torch.tensor([[0.5, 0.0, -0.5]], dtype=torch.float64) + (next_w * e.unsqueeze(-2)).sum(-1) - next_int
+    )
     assert torch.equal(integral, next_int)  # no bound: the integral passes through
 
 
@@ -171,12 +237,16 @@ def test_latent_projection_clips_and_reanchors_the_integral():
     e, no = torch.tensor([[1.0, 0.5]], dtype=torch.float64), torch.zeros(1, 1, dtype=torch.bool)
     integral = torch.tensor([[0.5, 0.0, 0.0]], dtype=torch.float64)
     raw = z0 + (w * e.unsqueeze(-2)).sum(-1) - integral  # [4.0, 0.5, -6.5]
-    z, re_anchored, _ = LatentFromAdaptor(z0, "eq4.14", z_bound=2.0)(e, no, w, integral, torch.zeros(1, 2, dtype=torch.float64))
+    z, re_anchored, _ = LatentFromAdaptor(z0, "eq4.14", z_bound=2.0)(
+        e, no, w, integral, torch.zeros(1, 2, dtype=torch.float64)
+    )
     torch.testing.assert_close(z, torch.tensor([[2.0, 0.5, -2.0]], dtype=torch.float64))
     torch.testing.assert_close(re_anchored, integral + raw - z)
     # the re-anchored integral puts eq4.14 exactly on the bound, so the law continues from there
     torch.testing.assert_close(z0 + (w * e.unsqueeze(-2)).sum(-1) - re_anchored, z)
-    zg, ig, _ = LatentFromAdaptor(z0, "gradient", z_bound=0.25)(e, no, w, integral, torch.zeros(1, 2, dtype=torch.float64))
+    zg, ig, _ = LatentFromAdaptor(z0, "gradient", z_bound=0.25)(
+        e, no, w, integral, torch.zeros(1, 2, dtype=torch.float64)
+    )
     torch.testing.assert_close(zg, (z0 + (w * e.unsqueeze(-2)).sum(-1)).clamp(-0.25, 0.25))
     assert torch.equal(ig, integral)
     with pytest.raises(ValueError, match="z_bound"):
@@ -223,7 +293,14 @@ def test_compiled_generator_agrees_with_torch_and_autograd():
 
 
 def test_bad_direct_config():
-    for bad in ({"gamma": 0.0}, {"eta_v": -1.0}, {"z_law": "nope"}, {"replay_size": -1}, {"q": [float("nan")]}, {"input_scale": [1.0]}):
+    for bad in (
+        {"gamma": 0.0},
+        {"eta_v": -1.0},
+        {"z_law": "nope"},
+        {"replay_size": -1},
+        {"q": [float("nan")]},
+        {"input_scale": [1.0]},
+    ):
         with pytest.raises(ValueError):
             DirectPaperConfig(**bad)
 
@@ -237,7 +314,11 @@ def test_adaptive_policy_holds_the_generator_to_first_order():
     pol = AdaptiveCGANPolicy(cgan, dt=1e-3, refresh_every=10)
     x = torch.tensor([[[0.78, 0.2, 0.0], [0.0, 0.0, 1.0]]], dtype=torch.float64)
     w = torch.full((1, 1), 2 * math.pi, dtype=torch.float64)
-    hold = (torch.zeros(1, 2, 11, dtype=torch.float64), torch.zeros(1, 2, 11, 2, dtype=torch.float64), torch.zeros(1, 2, dtype=torch.float64))
+    hold = (
+        torch.zeros(1, 2, 11, dtype=torch.float64),
+        torch.zeros(1, 2, 11, 2, dtype=torch.float64),
+        torch.zeros(1, 2, dtype=torch.float64),
+    )
     z0 = torch.tensor([[0.3, -0.2]], dtype=torch.float64)
     for k in range(15):
         t = torch.full((1, 1), k * 1e-3, dtype=torch.float64)
@@ -246,11 +327,11 @@ def test_adaptive_policy_holds_the_generator_to_first_order():
         with torch.no_grad():
             exact = cgan.generate(z, x, w.squeeze(-1))
         if k % 10 == 0:
-            torch.testing.assert_close(C, exact, rtol=1e-5, atol=1e-5)  # refreshed: the generator itself (float32, compiled or torch)
+            torch.testing.assert_close(
+                C, exact, rtol=1e-5, atol=1e-5
+            )  # refreshed: the generator itself (float32, compiled or torch)
         else:
             err = float((C - exact).abs().max())
             assert err < 1e-3 * float(exact.abs().max())  # first-order hold between refreshes
         phi = tfs_kernel(t.squeeze(-1), w.squeeze(-1), 5)
         torch.testing.assert_close(u, (C * phi.unsqueeze(-2)).sum(-1))
-
-

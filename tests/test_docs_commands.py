@@ -10,7 +10,10 @@ import pytest
 from recipe_config import recipe_config
 
 ROOT = Path(__file__).resolve().parents[1]
-PAGES = [ROOT / "README.md", *sorted(p for p in (ROOT / "docs").glob("*.md") if p.name != "config.md")]  # config.md: the fields' docstrings
+PAGES = [
+    ROOT / "README.md",
+    *sorted(p for p in (ROOT / "docs").glob("*.md") if p.name != "config.md"),
+]  # config.md: the fields' docstrings
 CONFIG_NAMES = {"calibrate_metrics.py": "manipulator"}  # recipes whose node has another name than the file
 
 
@@ -43,27 +46,43 @@ def test_the_pages_document_commands():
     assert len(COMMANDS) >= 20
 
 
-@pytest.mark.parametrize("page, script, overrides", COMMANDS, ids=[f"{p}:{s}:{' '.join(o)[:60]}" for p, s, o in COMMANDS])
+@pytest.mark.parametrize(
+    "page, script, overrides", COMMANDS, ids=[f"{p}:{s}:{' '.join(o)[:60]}" for p, s, o in COMMANDS]
+)
 def test_documented_command_parses(page, script, overrides, monkeypatch, tmp_path):
-    if any(o.startswith("env.plant=my_pendulum") for o in overrides):  # the worked example's plant, as docs/adding_a_plant.md writes it
-        block = re.search(r"<!-- example: my_pendulum.py -->\n```python\n(.*?)```", (ROOT / "docs" / "adding_a_plant.md").read_text(), re.S)
+    if any(
+        o.startswith("env.plant=my_pendulum") for o in overrides
+    ):  # the worked example's plant, as docs/adding_a_plant.md writes it
+        block = re.search(
+            r"<!-- example: my_pendulum.py -->\n```python\n(.*?)```",
+            (ROOT / "docs" / "adding_a_plant.md").read_text(),
+            re.S,
+        )
         (tmp_path / "my_pendulum.py").write_text(block.group(1))
         monkeypatch.syspath_prepend(str(tmp_path))
-    if any("example_" in o for o in overrides):  # the README's plugin example, as if `pip install -e examples/metarl_example_plugin`
+    if any(
+        "example_" in o for o in overrides
+    ):  # the README's plugin example, as if `pip install -e examples/metarl_example_plugin`
         from importlib.metadata import EntryPoint
 
         import metarl.plugins as plugins
 
         toml = (ROOT / "examples" / "metarl_example_plugin" / "pyproject.toml").read_text()
-        declared = {g: re.findall(r"^(\w+) = \"([\w.]+)\"", block, re.M)
-                    for g, block in re.findall(r'\[project\.entry-points\."([\w.]+)"\]\n(.*?)(?:\n\n|\Z)', toml, re.S)}
+        declared = {
+            g: re.findall(r"^(\w+) = \"([\w.]+)\"", block, re.M)
+            for g, block in re.findall(r'\[project\.entry-points\."([\w.]+)"\]\n(.*?)(?:\n\n|\Z)', toml, re.S)
+        }
         monkeypatch.syspath_prepend(str(ROOT / "examples" / "metarl_example_plugin"))
-        monkeypatch.setattr(plugins, "entry_points", lambda group: [EntryPoint(n, v, group) for n, v in declared.get(group, [])])
+        monkeypatch.setattr(
+            plugins, "entry_points", lambda group: [EntryPoint(n, v, group) for n, v in declared.get(group, [])]
+        )
         from metarl.benchmark.scenarios import PLUGIN_SCENARIO_DIRS
         from metarl.envs.registry import PLANTS
         from metarl.loop.registry import CONTROLLERS
 
-        saved = [(reg, reg.copy()) for reg in (CONTROLLERS, PLANTS, PLUGIN_SCENARIO_DIRS, plugins._LOADED)]  # undone after the test
+        saved = [
+            (reg, reg.copy()) for reg in (CONTROLLERS, PLANTS, PLUGIN_SCENARIO_DIRS, plugins._LOADED)
+        ]  # undone after the test
         try:
             recipe_config(script, CONFIG_NAMES.get(script, Path(script).stem), overrides)
         finally:

@@ -57,14 +57,22 @@ def test_reference_and_disturbance_follow_the_paper():
         td = env.step(td)["next"]
     t = float(td[keys.TIME])
     assert t == pytest.approx(0.25)
-    assert td[keys.REF_POS][0].tolist() == pytest.approx([math.pi / 4 + 0.2 * math.cos(2 * math.pi * t), math.sin(2 * math.pi * t)])
-    assert td[keys.REF_ACC][0].tolist() == pytest.approx([-0.2 * (2 * math.pi) ** 2 * math.cos(2 * math.pi * t), -((2 * math.pi) ** 2) * math.sin(2 * math.pi * t)])
+    assert td[keys.REF_POS][0].tolist() == pytest.approx(
+        [math.pi / 4 + 0.2 * math.cos(2 * math.pi * t), math.sin(2 * math.pi * t)]
+    )
+    assert td[keys.REF_ACC][0].tolist() == pytest.approx(
+        [-0.2 * (2 * math.pi) ** 2 * math.cos(2 * math.pi * t), -((2 * math.pi) ** 2) * math.sin(2 * math.pi * t)]
+    )
     assert td[keys.PLANT_DISTURBANCE][0].tolist() == pytest.approx([-80 * math.sin(10 * t), 30 * math.cos(10 * t)])
 
 
 @pytest.mark.parametrize("backend", ["torch", "mujoco", "compiled"])
 def test_payload_step_changes_m2_at_load_time(backend):
-    env = TrackingEnv(TrackingEnvConfig(backend=backend, uncertainty_pct=0, t_final=0.2, events=EventsConfig(load_time=0.1, load_frac=0.25)))
+    env = TrackingEnv(
+        TrackingEnvConfig(
+            backend=backend, uncertainty_pct=0, t_final=0.2, events=EventsConfig(load_time=0.1, load_frac=0.25)
+        )
+    )
     closed_loop, policy = make_closed_loop("rise", env, GainsConfig())
     ro = closed_loop.rollout(200, policy, break_when_any_done=False)
     m2 = ro["next", "plant", "params"][0, :, env.plant.param_names.index("m2")]
@@ -114,8 +122,14 @@ def test_collector_drives_the_env():
         (dict(x0=[0.0, float("nan")]), "x0"),
         (dict(events=EventsConfig(load_time=50.0)), "not before t_final"),
         (dict(events=EventsConfig(load_time=1.0, load_param="m9")), "events.load_param 'm9' is not a parameter"),
-        (dict(events=EventsConfig(load_param="m9")), "events.load_param 'm9' is not a parameter"),  # set, its event off: still checked
-        (dict(events=EventsConfig(disturbance=True, dist_sin=[1.0])), "events.dist_sin and events.dist_cos need 2 entries"),
+        (
+            dict(events=EventsConfig(load_param="m9")),
+            "events.load_param 'm9' is not a parameter",
+        ),  # set, its event off: still checked
+        (
+            dict(events=EventsConfig(disturbance=True, dist_sin=[1.0])),
+            "events.dist_sin and events.dist_cos need 2 entries",
+        ),
         (dict(events=EventsConfig(dist_cos=[1.0, 2.0, 3.0])), "events.dist_sin and events.dist_cos need 2 entries"),
         (dict(fault=FaultConfig(sensor_bias=[0.1, 0.1, 0.1])), "fault.sensor_bias needs 2 values"),
     ],

@@ -24,7 +24,9 @@ def test_each_way_out_of_the_family_is_named_with_its_range():
     assert light == ["m2: the env's plants have 0.2, the CGAN's data [2, 6]"]
     wide = outside_family(TrackingEnv(TrackingEnvConfig(batch_size=50, uncertainty_pct=70.0, seed=1)), data)
     assert any(p.startswith("m1: the env's plants have [") and p.endswith("the CGAN's data [3.5, 10.5]") for p in wide)
-    g = outside_family(TrackingEnv(TrackingEnvConfig(params={"g": 9.81}, **one)), data)  # g is not uncertain: the data has 9.8 only
+    g = outside_family(
+        TrackingEnv(TrackingEnvConfig(params={"g": 9.81}, **one)), data
+    )  # g is not uncertain: the data has 9.8 only
     assert g == ["g: the env's plants have 9.81, the CGAN's data [9.8, 9.8]"]
     tanh = outside_family(TrackingEnv(TrackingEnvConfig(friction=FrictionConfig(law="tanh", eps=0.01), **one)), data)
     assert tanh == ["tanh friction eps: the env's is 0.01 rad/s, the CGAN's data 0.05"]
@@ -32,13 +34,16 @@ def test_each_way_out_of_the_family_is_named_with_its_range():
     assert stribeck == ["friction law: the env's is 'stribeck', the CGAN's data ['coulomb_viscous', 'tanh']"]
     ref = ReferenceConfig(offset=[1.5, 0.0], cos=[[0.2], [0.0]], sin=[[0.0], [1.3]], omega=9.0)
     out = outside_family(TrackingEnv(TrackingEnvConfig(reference=ref, **one)), data)
-    assert out == ["reference omega: the env's is 9 rad/s, the CGAN's data [5.027, 7.54]",
-                   "reference offset of joint 1: the env's is 1.5 rad, the CGAN's data [0.4, 1.2]",
-                   "reference sin amplitude of joint 2, harmonic 1: the env's is 1.3 rad, the CGAN's data at most 1.2"]
+    assert out == [
+        "reference omega: the env's is 9 rad/s, the CGAN's data [5.027, 7.54]",
+        "reference offset of joint 1: the env's is 1.5 rad, the CGAN's data [0.4, 1.2]",
+        "reference sin amplitude of joint 2, harmonic 1: the env's is 1.3 rad, the CGAN's data at most 1.2",
+    ]
 
 
 def test_the_family_is_what_the_data_holds():
-    # an independent check of the ranges: every drawn sample of a small data set lies inside the family the check reports
+    # an independent check of the ranges: every drawn sample of a small data set lies inside the family the check
+    # reports
     data_cfg = SteadyStateDataConfig(n_samples=300, samples_per_period=32, uncertainty_pct=30.0, params={"m2": 3.0})
     data = make_steady_state_data(data_cfg)
     env = TrackingEnv(TrackingEnvConfig(batch_size=300, params={"m2": 3.0}))
@@ -55,7 +60,10 @@ def test_the_recipe_says_so_before_any_work(tmp_path, monkeypatch, checkpoint):
 
     monkeypatch.chdir(tmp_path)
     light = ["env.params={m2: 0.2}", "population.n_plants=0", f"cgan.cache={tmp_path / 'cache'}"]
-    message = r"outside the family the CGAN of cgan.data was trained on: m2: the env's plants have 0.2, the CGAN's data \[2, 6\]"
+    message = (
+        r"outside the family the CGAN of cgan.data was trained on: m2: the env's plants have 0.2, "
+        r"the CGAN's data \[2, 6\]"
+    )
     with pytest.raises(ValueError, match=message):
         check(recipe_config("manipulator.py", "manipulator", [*light, "cgan.follows_env=false"]))
     with pytest.raises(ValueError, match=message):  # cgan.data.params given on the command line: kept, not followed
@@ -64,8 +72,12 @@ def test_the_recipe_says_so_before_any_work(tmp_path, monkeypatch, checkpoint):
     given = [*light, f"gains.cgan_checkpoint={checkpoint}"]
     with pytest.raises(ValueError, match=f"outside the family the CGAN {checkpoint} was trained on: m2"):
         check(recipe_config("manipulator.py", "manipulator", given))
-    check(recipe_config("manipulator.py", "manipulator", [*given, "cgan.family=warn", "controllers=[rise,cgan_z0]"]))  # warned, and on
-    check(recipe_config("manipulator.py", "manipulator", [*given, "controllers=[rise,baseline]"]))  # no CGAN controller: no check
+    check(
+        recipe_config("manipulator.py", "manipulator", [*given, "cgan.family=warn", "controllers=[rise,cgan_z0]"])
+    )  # warned, and on
+    check(
+        recipe_config("manipulator.py", "manipulator", [*given, "controllers=[rise,baseline]"])
+    )  # no CGAN controller: no check
 
 
 def test_the_data_follow_the_env_and_leave_the_paper_arm_as_it_was():
@@ -75,15 +87,30 @@ def test_the_data_follow_the_env_and_leave_the_paper_arm_as_it_was():
 
     data = SteadyStateDataConfig(n_samples=40000)
     paper = covering_data(data, [TrackingEnvConfig(uncertainty_pct=0.0), TrackingEnvConfig(uncertainty_pct=50.0)])
-    assert paper == data and settings_hash(dataclasses.asdict(paper)) == settings_hash(dataclasses.asdict(data))  # the cached CGAN stays valid
-    other = TrackingEnvConfig(uncertainty_pct=0.0, params={"m2": 0.2, "g": 9.81}, friction=FrictionConfig(law="tanh", eps=0.01),
-                              reference=ReferenceConfig(offset=[1.6, -0.3], cos=[[0.1, 0.05], [0.0, 0.0]], sin=[[0.0, 0.0], [0.3, 0.0]], omega=3.0))
+    assert paper == data and settings_hash(dataclasses.asdict(paper)) == settings_hash(
+        dataclasses.asdict(data)
+    )  # the cached CGAN stays valid
+    other = TrackingEnvConfig(
+        uncertainty_pct=0.0,
+        params={"m2": 0.2, "g": 9.81},
+        friction=FrictionConfig(law="tanh", eps=0.01),
+        reference=ReferenceConfig(
+            offset=[1.6, -0.3], cos=[[0.1, 0.05], [0.0, 0.0]], sin=[[0.0, 0.0], [0.3, 0.0]], omega=3.0
+        ),
+    )
     pop = dataclasses.replace(other, batch_size=30, uncertainty_pct=60.0, seed=2)
     assert len(outside_family(TrackingEnv(pop), data)) >= 5  # m2, g, tanh eps, omega, offset, harmonics ...
     follow = covering_data(data, [other, pop])
-    assert follow.params == {"m2": 0.2, "g": 9.81} and follow.tanh_eps == 0.01 and follow.uncertainty_pct == 60.0 and follow.reference == other.reference
+    assert (
+        follow.params == {"m2": 0.2, "g": 9.81}
+        and follow.tanh_eps == 0.01
+        and follow.uncertainty_pct == 60.0
+        and follow.reference == other.reference
+    )
     r = follow.trajectories
-    assert r.n_harmonics == 2 and r.offset_low == pytest.approx([1.2, -0.7]) and r.offset_high == pytest.approx([2.0, 0.1])
+    assert (
+        r.n_harmonics == 2 and r.offset_low == pytest.approx([1.2, -0.7]) and r.offset_high == pytest.approx([2.0, 0.1])
+    )
     assert r.omega_low == pytest.approx(0.8 * 3.0) and r.omega_high == pytest.approx(1.2 * 3.0)
     assert outside_family(TrackingEnv(other), follow) == [] and outside_family(TrackingEnv(pop), follow) == []
     # the data drawn from the followed config hold the env's reference and plants (an independent look at the samples)
@@ -92,19 +119,36 @@ def test_the_data_follow_the_env_and_leave_the_paper_arm_as_it_was():
     assert 0.2 * 0.4 - 1e-12 <= float(m2.min()) and float(m2.max()) <= 0.2 * 1.6 + 1e-12
     assert torch.allclose(small["x_coeffs"][0], TrackingEnv(other).reference.coeffs) and float(small["omega"][0]) == 3.0
     # a field set on the command line is kept
-    kept = covering_data(dataclasses.replace(data, params={"m2": 4.0}), [other], explicit_fields(["cgan.data.params={m2: 4.0}", "env.t_final=3"], "cgan.data"))
+    kept = covering_data(
+        dataclasses.replace(data, params={"m2": 4.0}),
+        [other],
+        explicit_fields(["cgan.data.params={m2: 4.0}", "env.t_final=3"], "cgan.data"),
+    )
     assert kept.params == {"m2": 4.0} and kept.tanh_eps == 0.01
-    assert explicit_fields(["+cgan.data.trajectories.omega_low=5", "cgan.data.seed=3", "cgan.model.hidden=8"], "cgan.data") == {"trajectories", "seed"}
+    assert explicit_fields(
+        ["+cgan.data.trajectories.omega_low=5", "cgan.data.seed=3", "cgan.model.hidden=8"], "cgan.data"
+    ) == {"trajectories", "seed"}
     assert covering_data(data, [other], explicit_fields(["cgan.data={}"], "cgan.data")) == data
 
 
-@pytest.mark.parametrize("recipe, name, first", [("fault_detection.py", "fault_detection", "check"), ("direct_paper_analysis.py", "direct_paper_analysis", "run")])
-def test_the_other_cgan_recipes_check_the_family_before_any_work(tmp_path, monkeypatch, checkpoint, recipe, name, first):
+@pytest.mark.parametrize(
+    "recipe, name, first",
+    [("fault_detection.py", "fault_detection", "check"), ("direct_paper_analysis.py", "direct_paper_analysis", "run")],
+)
+def test_the_other_cgan_recipes_check_the_family_before_any_work(
+    tmp_path, monkeypatch, checkpoint, recipe, name, first
+):
     entry = getattr(recipe_module(recipe), first)
     monkeypatch.chdir(tmp_path)
-    light = ["env.params={m2: 0.2}", f"cgan.cache={tmp_path / 'cache'}"] + (["study.n_healthy=0"] if name == "fault_detection" else [])
+    light = ["env.params={m2: 0.2}", f"cgan.cache={tmp_path / 'cache'}"] + (
+        ["study.n_healthy=0"] if name == "fault_detection" else []
+    )
     args = (tmp_path / "out",) if first == "run" else ()
-    with pytest.raises(ValueError, match=r"outside the family the CGAN of cgan.data was trained on: m2: the env's plants have 0.2, the CGAN's data \[2, 6\]"):
+    with pytest.raises(
+        ValueError,
+        match=r"outside the family the CGAN of cgan.data was trained on: m2: the env's plants have 0.2, the CGAN's "
+        r"data \[2, 6\]",
+    ):
         entry(recipe_config(recipe, name, [*light, "cgan.follows_env=false"]), *args)
     assert not (tmp_path / "cache").exists() or not list((tmp_path / "cache").glob("*.pt"))  # before training a CGAN
     with pytest.raises(ValueError, match=f"outside the family the CGAN {checkpoint} was trained on: m2"):

@@ -10,7 +10,10 @@ from metarl.fourier import from_offset_cos_sin, tfs_eval, tfs_fit, tfs_fit_perio
 def test_kernel_matches_definition():
     t, w = torch.tensor([0.3, 1.7], dtype=torch.float64), 2.5
     phi = tfs_kernel(t, w, 3)
-    expected = [[0.5] + [math.cos(k * w * ti) for k in (1, 2, 3)] + [math.sin(k * w * ti) for k in (1, 2, 3)] for ti in t.tolist()]
+    expected = [
+        [0.5] + [math.cos(k * w * ti) for k in (1, 2, 3)] + [math.sin(k * w * ti) for k in (1, 2, 3)]
+        for ti in t.tolist()
+    ]
     np.testing.assert_allclose(phi.numpy(), expected, rtol=1e-12)
 
 
@@ -65,7 +68,9 @@ def test_offset_cos_sin_and_errors():
     C = from_offset_cos_sin([math.pi / 4, 0.0], [[0.2], [0.0]], [[0.0], [1.0]])
     t = torch.tensor([0.1], dtype=torch.float64)
     x = tfs_eval(C, t, 2 * math.pi)
-    np.testing.assert_allclose(x.numpy(), [[math.pi / 4 + 0.2 * math.cos(0.2 * math.pi), math.sin(0.2 * math.pi)]], rtol=1e-12)
+    np.testing.assert_allclose(
+        x.numpy(), [[math.pi / 4 + 0.2 * math.cos(0.2 * math.pi), math.sin(0.2 * math.pi)]], rtol=1e-12
+    )
     with pytest.raises(ValueError):
         from_offset_cos_sin([0.0], [[1.0], [2.0]], [[0.0]])
     with pytest.raises(ValueError):

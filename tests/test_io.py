@@ -53,7 +53,11 @@ def test_a_truncated_cgan_cache_entry_is_retrained_to_the_same_weights(tmp_path)
     from metarl.modules.cgan import CGANConfig
     from metarl.training.cgan import CGANTrainConfig, ensure_cgan, load_cgan
 
-    settings = (SteadyStateDataConfig(n_samples=256, samples_per_period=32), CGANConfig(hidden=16), CGANTrainConfig(steps=5, batch_size=32))
+    settings = (
+        SteadyStateDataConfig(n_samples=256, samples_per_period=32),
+        CGANConfig(hidden=16),
+        CGANTrainConfig(steps=5, batch_size=32),
+    )
     path = ensure_cgan(*settings, tmp_path, progress=False)
     first = load_cgan(path)[0].state_dict()
     path.write_bytes(path.read_bytes()[:1000])
@@ -63,4 +67,6 @@ def test_a_truncated_cgan_cache_entry_is_retrained_to_the_same_weights(tmp_path)
     again = load_cgan(path)[0].state_dict()
     assert first.keys() == again.keys() and all(torch.equal(first[k], again[k]) for k in first)
     other = dataclasses.replace(settings[2], steps=6)
-    assert ensure_cgan(settings[0], settings[1], other, tmp_path, progress=False) != path  # other settings, another entry
+    assert (
+        ensure_cgan(settings[0], settings[1], other, tmp_path, progress=False) != path
+    )  # other settings, another entry

@@ -20,7 +20,11 @@ def test_npz_round_trip_gives_the_same_coefficients(d1, tmp_path):
 
 def test_csv_table(d1, tmp_path):
     n, S = 2, 32
-    header = ["omega"] + [f"x{i}_c{k}" for i in range(1, n + 1) for k in range(3)] + [f"u{i}_s{j}" for i in range(1, n + 1) for j in range(S)]
+    header = (
+        ["omega"]
+        + [f"x{i}_c{k}" for i in range(1, n + 1) for k in range(3)]
+        + [f"u{i}_s{j}" for i in range(1, n + 1) for j in range(S)]
+    )
     rows = []
     for r in range(4):
         row = [float(d1["omega"][r])] + d1["x_coeffs"][r].flatten().tolist() + d1["u"][r].T.flatten().tolist()

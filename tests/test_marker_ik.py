@@ -44,7 +44,9 @@ def test_marker_positions_match_mujoco_and_ik_recovers_the_posture(kinematics):
     for i in range(5):
         data.qpos[:] = J @ q[i].numpy()
         mujoco.mj_kinematics(model, data)
-        np.testing.assert_allclose(pos[i].numpy(), data.site_xpos[ids], atol=1e-7)  # the MJCF text round trip rounds at ~1e-9 m
+        np.testing.assert_allclose(
+            pos[i].numpy(), data.site_xpos[ids], atol=1e-7
+        )  # the MJCF text round trip rounds at ~1e-9 m
     q_ik, residual = MarkerIK(fk)(pos)
     torch.testing.assert_close(q_ik, q, atol=1e-6, rtol=0)
     assert float(residual.max()) < 1e-9

@@ -1,4 +1,5 @@
-"""The generator trained for adaptation (metarl.training.meta_generator): its differentiable closed loop against the module
+"""The generator trained for adaptation (metarl.training.meta_generator): its differentiable closed loop against the
+module
 chain and against finite differences, its cache, and the direct controller running it."""
 
 from __future__ import annotations
@@ -19,7 +20,9 @@ from metarl.training.cgan import load_cgan, stored_data_config
 from metarl.training.meta_generator import closed_loop_cost, draw_rollouts, ensure_meta_generator, meta_generator_path
 
 LAW = LatentAdaptationConfig(law="tracking", start=0.0, tracking_gain=1.0)
-SMALL = MetaGeneratorConfig(steps=4, plants=2, horizon=0.3, validate_every=2, validation_plants=2, cgan_batch=32, lr=3e-3)
+SMALL = MetaGeneratorConfig(
+    steps=4, plants=2, horizon=0.3, validate_every=2, validation_plants=2, cgan_batch=32, lr=3e-3
+)
 
 
 def _env_config(checkpoint, n=3, horizon=0.6, dt=1e-3):
@@ -28,8 +31,10 @@ def _env_config(checkpoint, n=3, horizon=0.6, dt=1e-3):
 
 
 def test_the_differentiable_closed_loop_is_the_module_chain(checkpoint):
-    """closed_loop_cost (no grad) against direct's module chain on the same plants, references and payload: x, z and u, and
-    its IAE against the chain's log's int |x - x_d|_1 dt. To the float32 generator's rounding: a z that differs by 1e-16 can
+    """closed_loop_cost (no grad) against direct's module chain on the same plants, references and payload: x, z and u,
+    and
+    its IAE against the chain's log's int |x - x_d|_1 dt. To the float32 generator's rounding: a z that differs by
+    1e-16 can
     round to another float32 input (measured: x 1e-9, z 6e-7 over 1 s)."""
     cgan, _ = load_cgan(checkpoint)
     cfg, rise = _env_config(checkpoint), RISEConfig(k=70.0)
@@ -46,7 +51,8 @@ def test_the_differentiable_closed_loop_is_the_module_chain(checkpoint):
 
 
 def test_the_gradient_through_the_closed_loop_matches_finite_differences(checkpoint):
-    """d IAE / d b (a bias of the generator's last layer, through the feedforward, the tracking law's z and the plant) by autograd
+    """d IAE / d b (a bias of the generator's last layer, through the feedforward, the tracking law's z and the plant)
+    by autograd
     against a central difference of the closed loop's IAE."""
     cgan, _ = load_cgan(checkpoint)
     cfg, rise = _env_config(checkpoint, n=2, horizon=0.4), RISEConfig(k=20.0)
@@ -77,7 +83,9 @@ def test_meta_generator_is_trained_once_cached_and_run_by_direct(checkpoint, tmp
     tuned, tuned_meta = load_cgan(out)
     assert tuned_meta["meta_training"]["config"]["steps"] == 4
     stamp = out.stat().st_mtime_ns
-    assert ensure_meta_generator(path, data_cfg, LAW, SMALL, progress=False) == out and out.stat().st_mtime_ns == stamp  # loaded, not retrained
+    assert (
+        ensure_meta_generator(path, data_cfg, LAW, SMALL, progress=False) == out and out.stat().st_mtime_ns == stamp
+    )  # loaded, not retrained
     other = meta_generator_path(path, data_cfg, dataclasses.replace(LAW, tracking_gain=2.0), SMALL)
     assert other != out  # keyed by the law's settings
     # the kept generator is the one with the best validation IAE: a changed one where a step improved on the CGAN's
@@ -105,8 +113,17 @@ def test_meta_generator_is_trained_once_cached_and_run_by_direct(checkpoint, tmp
     assert float((runs["meta"].get(keys.FF_U) - runs["cgan"].get(keys.FF_U)).abs().max()) > 1e-3
 
 
-@pytest.mark.parametrize("field,value", [("steps", 0), ("lr", 0.0), ("horizon", float("nan")), ("rise_k", []), ("cgan_weight", -1.0),
-                                         ("control_dt", -1e-3)])
+@pytest.mark.parametrize(
+    "field,value",
+    [
+        ("steps", 0),
+        ("lr", 0.0),
+        ("horizon", float("nan")),
+        ("rise_k", []),
+        ("cgan_weight", -1.0),
+        ("control_dt", -1e-3),
+    ],
+)
 def test_impossible_meta_generator_settings_are_refused(field, value):
     with pytest.raises(ValueError, match=f"^{field} "):
         MetaGeneratorConfig(**{field: value})

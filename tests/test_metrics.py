@@ -11,7 +11,15 @@ from metarl.analysis.metrics import MetricsConfig, markdown_table, performance, 
 def synthetic_log(x_tilde, u, dt):
     T = x_tilde.shape[0]
     t = torch.arange(T, dtype=torch.float64) * dt
-    return TensorDict({keys.TIME: t[None, :, None], keys.POS: x_tilde[None], keys.REF_POS: torch.zeros_like(x_tilde)[None], keys.ACTION: u[None]}, batch_size=[1, T])
+    return TensorDict(
+        {
+            keys.TIME: t[None, :, None],
+            keys.POS: x_tilde[None],
+            keys.REF_POS: torch.zeros_like(x_tilde)[None],
+            keys.ACTION: u[None],
+        },
+        batch_size=[1, T],
+    )
 
 
 def test_metrics_of_sinusoids_match_closed_form():
@@ -39,7 +47,10 @@ def test_recovery_time():
     x_tilde = err.T.unsqueeze(0).expand(2, -1, -1).clone()
     x_tilde[0, :, 1] = err[0]
     x_tilde[1, :, 1] = err[1]
-    log = TensorDict({keys.TIME: t[None, :, None].expand(2, -1, -1), keys.POS: x_tilde, keys.REF_POS: torch.zeros_like(x_tilde)}, batch_size=[2, 1000])
+    log = TensorDict(
+        {keys.TIME: t[None, :, None].expand(2, -1, -1), keys.POS: x_tilde, keys.REF_POS: torch.zeros_like(x_tilde)},
+        batch_size=[2, 1000],
+    )
     rec = recovery_time(log, 3.0, tol=0.05)
     assert float(rec[0]) == pytest.approx(1.5, abs=dt + 1e-9)
     assert math.isinf(float(rec[1]))
@@ -83,8 +94,12 @@ def test_median_ci_and_eta_against_independent_computations():
     ranked = np.sort(v.numpy())
     assert (s["lo"], s["hi"]) == (ranked[5], ranked[14])
     assert 1 - 2 * stats.binom.cdf(5, 20, 0.5) >= 0.95 > 1 - 2 * stats.binom.cdf(6, 20, 0.5)
-    eta = adaptation_efficiency(torch.tensor([10.0, 5.0, 3.0]), torch.tensor([20.0, 20.0, 3.0]), torch.tensor([0.0, 5.0, 4.0]))
-    assert eta[0] == pytest.approx(0.5) and eta[1] == pytest.approx(1.0) and torch.isnan(eta[2])  # no room between cgan_z0 and the oracle
+    eta = adaptation_efficiency(
+        torch.tensor([10.0, 5.0, 3.0]), torch.tensor([20.0, 20.0, 3.0]), torch.tensor([0.0, 5.0, 4.0])
+    )
+    assert (
+        eta[0] == pytest.approx(0.5) and eta[1] == pytest.approx(1.0) and torch.isnan(eta[2])
+    )  # no room between cgan_z0 and the oracle
 
 
 def test_rms_windows_equal_a_direct_computation():
@@ -97,7 +112,10 @@ def test_rms_windows_equal_a_direct_computation():
     T, dt = 400, 0.05
     t = (torch.arange(T, dtype=torch.float64) * dt).view(1, T, 1).expand(2, T, 1)
     x = torch.randn(2, T, 2, generator=g, dtype=torch.float64)
-    chunk = TensorDict({keys.TIME: t, keys.POS: x, keys.REF_POS: torch.zeros_like(x), keys.ACTION: torch.zeros_like(x)}, batch_size=[2, T])
+    chunk = TensorDict(
+        {keys.TIME: t, keys.POS: x, keys.REF_POS: torch.zeros_like(x), keys.ACTION: torch.zeros_like(x)},
+        batch_size=[2, T],
+    )
     acc = PerformanceAccumulator(MetricsConfig(rms_windows=[[5.0, 12.0]]), dt)
     acc.update(chunk[:, :150])
     acc.update(chunk[:, 150:])  # a window split across chunks
@@ -114,8 +132,12 @@ def test_window_leakage_equals_the_fourier_integrals_over_a_whole_period():
     expected = []
     for k in range(1, 4):
         b = k * w
-        a_k = (2 / L) * A * 0.5 * ((1 - math.cos((wd + b) * L)) / (wd + b) + (1 - math.cos((wd - b) * L)) / (wd - b))  # int sin(wd t) cos(b t)
-        b_k = (2 / L) * A * 0.5 * (math.sin((wd - b) * L) / (wd - b) - math.sin((wd + b) * L) / (wd + b))  # int sin(wd t) sin(b t)
+        a_k = (
+            (2 / L) * A * 0.5 * ((1 - math.cos((wd + b) * L)) / (wd + b) + (1 - math.cos((wd - b) * L)) / (wd - b))
+        )  # int sin(wd t) cos(b t)
+        b_k = (
+            (2 / L) * A * 0.5 * (math.sin((wd - b) * L) / (wd - b) - math.sin((wd + b) * L) / (wd + b))
+        )  # int sin(wd t) sin(b t)
         expected.append(math.hypot(a_k, b_k))
     got = window_leakage(A, wd, w, 3, L, starts=1, dt=1e-4)
     torch.testing.assert_close(got, torch.tensor(expected, dtype=torch.float64), rtol=2e-3, atol=0)

@@ -15,11 +15,21 @@ def eq5_1111_numpy(x, xd, xdd, m1, m2, l1, l2, fs1, fs2, fv1, fv2, g):
     e1, e2, e3, e4 = (m1 + m2) * l1**2, m2 * l2**2, m2 * l1 * l2, g / l1
     tf1 = fs1 * np.sign(xd[0]) + fv1 * xd[0]
     tf2 = fs2 * np.sign(xd[1]) + fv2 * xd[1]
-    u1 = ((e1 + e2 + 2 * e3 * math.cos(x[1])) * xdd[0] + (e2 + e3 * math.cos(x[1])) * xdd[1]
-          - e3 * (2 * xd[0] * xd[1] + xd[1] ** 2) * math.sin(x[1]) + e4 * e1 * math.cos(x[0])
-          + e3 * e4 * math.cos(x[0] + x[1]) + tf1)
-    u2 = ((e2 + e3 * math.cos(x[1])) * xdd[0] + e2 * xdd[1] + e3 * xd[0] ** 2 * math.sin(x[1])
-          + e3 * e4 * math.cos(x[0] + x[1]) + tf2)
+    u1 = (
+        (e1 + e2 + 2 * e3 * math.cos(x[1])) * xdd[0]
+        + (e2 + e3 * math.cos(x[1])) * xdd[1]
+        - e3 * (2 * xd[0] * xd[1] + xd[1] ** 2) * math.sin(x[1])
+        + e4 * e1 * math.cos(x[0])
+        + e3 * e4 * math.cos(x[0] + x[1])
+        + tf1
+    )
+    u2 = (
+        (e2 + e3 * math.cos(x[1])) * xdd[0]
+        + e2 * xdd[1]
+        + e3 * xd[0] ** 2 * math.sin(x[1])
+        + e3 * e4 * math.cos(x[0] + x[1])
+        + tf2
+    )
     return np.array([u1, u2])
 
 
@@ -37,8 +47,18 @@ def test_inverse_dynamics_matches_paper_equation():
     u = plant.inverse_dynamics(q, qd, qdd, plant.prepare(params))
     for i in range(16):
         named = dict(zip(plant.param_names, params[i].tolist()))
-        assert (named["com1"], named["com2"], named["gyr1"], named["gyr2"]) == (1.0, 1.0, 0.0, 0.0)  # point masses at the ends
-        ref = eq5_1111_numpy(q[i].numpy(), qd[i].numpy(), qdd[i].numpy(), *(named[k] for k in ("m1", "m2", "l1", "l2", "fs1", "fs2", "fv1", "fv2", "g")))
+        assert (named["com1"], named["com2"], named["gyr1"], named["gyr2"]) == (
+            1.0,
+            1.0,
+            0.0,
+            0.0,
+        )  # point masses at the ends
+        ref = eq5_1111_numpy(
+            q[i].numpy(),
+            qd[i].numpy(),
+            qdd[i].numpy(),
+            *(named[k] for k in ("m1", "m2", "l1", "l2", "fs1", "fs2", "fv1", "fv2", "g")),
+        )
         np.testing.assert_allclose(u[i].numpy(), ref, rtol=1e-12, atol=1e-10)
 
 
@@ -61,13 +81,16 @@ def rigid_arm_numpy(x, xd, xdd, m1, m2, l1, l2, lc1, lc2, I1, I2, fv1, fv2, g):
 # the presets' published values (the sources cited in metarl/conf/plant), as lc_i and I_i: no com/gyr conversion
 PUBLISHED = {
     "corke_twolink": dict(m1=1.0, m2=1.0, l1=1.0, l2=1.0, lc1=0.5, lc2=0.5, I1=0.0, I2=0.0, fv1=0.0, fv2=0.0, g=9.8),
-    "spong_acrobot": dict(m1=1.0, m2=1.0, l1=1.0, l2=2.0, lc1=0.5, lc2=1.0, I1=0.083, I2=0.33, fv1=0.1, fv2=0.1, g=9.81),
+    "spong_acrobot": dict(
+        m1=1.0, m2=1.0, l1=1.0, l2=2.0, lc1=0.5, lc2=1.0, I1=0.083, I2=0.33, fv1=0.1, fv2=0.1, g=9.81
+    ),
 }
 
 
 @pytest.mark.parametrize("preset", sorted(PUBLISHED))
 def test_preset_arms_match_the_textbook_rigid_arm(preset):
-    """A preset's plant (com/gyr in its config file) against the rigid-arm equations written from the published lc_i, I_i."""
+    """A preset's plant (com/gyr in its config file) against the rigid-arm equations written from the published lc_i,
+    I_i."""
     from metarl.envs.presets import preset_params
 
     plant = Manipulator2DoF()
@@ -120,7 +143,9 @@ def test_mujoco_model_matches_analytic_terms(preset):
     from metarl.envs.presets import preset_params
 
     plant = Manipulator2DoF()
-    env = TrackingEnv(TrackingEnvConfig(backend="mujoco", batch_size=4, seed=5, uncertainty_pct=50.0, params=preset_params(preset)))
+    env = TrackingEnv(
+        TrackingEnvConfig(backend="mujoco", batch_size=4, seed=5, uncertainty_pct=50.0, params=preset_params(preset))
+    )
     p = plant.prepare(env.base_params)
     q, qd, _ = random_states(4, seed=2)
     for i, physics in enumerate(env.backend.physics):
@@ -132,7 +157,12 @@ def test_mujoco_model_matches_analytic_terms(preset):
         mujoco.mj_fullM(m, d, M)
         sl = slice(i, i + 1)
         np.testing.assert_allclose(M, plant.mass_matrix(q[sl], {k: v[sl] for k, v in p.items()})[0].numpy(), rtol=1e-6)
-        np.testing.assert_allclose(d.qfrc_bias, plant.bias_forces(q[sl], qd[sl], {k: v[sl] for k, v in p.items()})[0].numpy(), rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(
+            d.qfrc_bias,
+            plant.bias_forces(q[sl], qd[sl], {k: v[sl] for k, v in p.items()})[0].numpy(),
+            rtol=1e-6,
+            atol=1e-9,
+        )
         np.testing.assert_allclose(-d.qfrc_passive, (p["fv"][i] * qd[i]).numpy(), rtol=1e-12)
 
 
@@ -168,17 +198,31 @@ def test_compiled_backend_steps_as_the_torch_model(law):
     rounding over 2 s, and the torch backend's fresh tensors each step."""
     from metarl.envs import EventsConfig
 
-    cfg = dict(batch_size=5, seed=4, t_final=2.0, substeps=2, friction=FrictionConfig(law=law), events=EventsConfig(disturbance=True, load_time=1.0))
+    cfg = dict(
+        batch_size=5,
+        seed=4,
+        t_final=2.0,
+        substeps=2,
+        friction=FrictionConfig(law=law),
+        events=EventsConfig(disturbance=True, load_time=1.0),
+    )
     envs = [TrackingEnv(TrackingEnvConfig(backend=b, **cfg)) for b in ("torch", "compiled")]
     tds = [e.reset() for e in envs]
     t = torch.arange(2000, dtype=torch.float64) * 1e-3
-    U = torch.stack([60 + 30 * torch.sin(4 * t), 10 * torch.sin(7 * t) + 5], -1) * torch.linspace(0.5, 1.5, 5, dtype=torch.float64)[:, None, None]
+    U = (
+        torch.stack([60 + 30 * torch.sin(4 * t), 10 * torch.sin(7 * t) + 5], -1)
+        * torch.linspace(0.5, 1.5, 5, dtype=torch.float64)[:, None, None]
+    )
     worst, moved, states = 0.0, 0.0, []
     for k in range(2000):
         for j, e in enumerate(envs):
             tds[j].set("action", U[:, k].clone())
             tds[j] = e.step(tds[j])["next"]
-        worst = max(worst, float((tds[0]["x"] - tds[1]["x"]).abs().max()), float((tds[0]["x_dot"] - tds[1]["x_dot"]).abs().max()))
+        worst = max(
+            worst,
+            float((tds[0]["x"] - tds[1]["x"]).abs().max()),
+            float((tds[0]["x_dot"] - tds[1]["x_dot"]).abs().max()),
+        )
         moved = max(moved, float(tds[1]["x"].abs().max()))
         if k < 2:
             states.append((envs[1].backend.q, envs[1].backend.q.clone()))
@@ -204,7 +248,9 @@ def test_friction_laws():
     v = torch.tensor([[0.5, -2.0]], dtype=torch.float64)
     np.testing.assert_allclose(plant.friction(v, p).numpy(), [[0.8 + 4 * 0.5, -0.8 - 8.0]])
     smooth = Manipulator2DoF(FrictionConfig(law="tanh", eps=0.1))
-    np.testing.assert_allclose(smooth.friction(v, p).numpy(), [[0.8 * math.tanh(5) + 2, -0.8 * math.tanh(20) - 8]], rtol=1e-12)
+    np.testing.assert_allclose(
+        smooth.friction(v, p).numpy(), [[0.8 * math.tanh(5) + 2, -0.8 * math.tanh(20) - 8]], rtol=1e-12
+    )
     with pytest.raises(ValueError, match="unknown friction law"):
         FrictionConfig(law="magic")
 
@@ -213,13 +259,18 @@ def test_friction_laws():
 def test_analytic_accel_jacobian_matches_central_differences(preset):
     """The plant's compiled_accel_jacobian (d q_ddot / d [q, q_dot, tau, pp]) against central differences of its
     compiled_accel, and compiled_kernel_params_jacobian (d pp / d params) against central differences of the torch
-    kernel_params, and compiled_kernel_params against the torch kernel_params, for the paper's arm and each preset (com, gyr not 1, 0), 6 random plants and states each."""
+    kernel_params, and compiled_kernel_params against the torch kernel_params, for the paper's arm and each preset
+    (com, gyr not 1, 0), 6 random plants and states each."""
     from numba import njit
 
     from metarl.envs.presets import preset_params
 
     plant = Manipulator2DoF()
-    accel, accel_jac, pp_jac = plant.compiled_accel, plant.compiled_accel_jacobian, plant.compiled_kernel_params_jacobian
+    accel, accel_jac, pp_jac = (
+        plant.compiled_accel,
+        plant.compiled_accel_jacobian,
+        plant.compiled_kernel_params_jacobian,
+    )
     pp_fn = plant.compiled_kernel_params
 
     @njit
@@ -238,7 +289,9 @@ def test_analytic_accel_jacobian_matches_central_differences(preset):
     def call_pp(params, pp):
         pp_fn(params, pp)
 
-    env = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=6, seed=4, uncertainty_pct=50.0, params=preset_params(preset)))
+    env = TrackingEnv(
+        TrackingEnvConfig(backend="torch", batch_size=6, seed=4, uncertainty_pct=50.0, params=preset_params(preset))
+    )
     params = env.base_params
     kp = plant.kernel_params(params)
     K, T = kp.shape[1], params.shape[1]

@@ -15,7 +15,9 @@ Q = np.column_stack([0.8 + 0.2 * np.cos(2 * np.pi * T), np.sin(2 * np.pi * T)])
 
 def _csv(tmp_path, rows, header="t,q1,q2", name="ref.csv"):
     path = tmp_path / name
-    path.write_text((header + "\n" if header else "") + "\n".join(",".join(f"{v:.17g}" for v in r) for r in rows) + "\n")
+    path.write_text(
+        (header + "\n" if header else "") + "\n".join(",".join(f"{v:.17g}" for v in r) for r in rows) + "\n"
+    )
     return path
 
 
@@ -41,10 +43,12 @@ def test_a_bad_file_is_refused_naming_its_path_and_row(tmp_path):
     back[50, 0] = back[49, 0]  # t stalls at the file's line 52 (header + 1-based)
     nan = rows.copy()
     nan[10, 2] = np.nan
-    for path, message in [(_csv(tmp_path, back, name="back.csv"), r"back.csv: t must increase strictly; line 52"),
-                          (_csv(tmp_path, nan, name="nan.csv"), r"nan.csv: line 12 has a non-finite value"),
-                          (_csv(tmp_path, rows[:, :2], name="narrow.csv"), r"1 joint columns after t, the plant has 2"),
-                          (_csv(tmp_path, rows[:50], name="short.csv"), r"span 0.49 s, less than one period \(1 s\)")]:
+    for path, message in [
+        (_csv(tmp_path, back, name="back.csv"), r"back.csv: t must increase strictly; line 52"),
+        (_csv(tmp_path, nan, name="nan.csv"), r"nan.csv: line 12 has a non-finite value"),
+        (_csv(tmp_path, rows[:, :2], name="narrow.csv"), r"1 joint columns after t, the plant has 2"),
+        (_csv(tmp_path, rows[:50], name="short.csv"), r"span 0.49 s, less than one period \(1 s\)"),
+    ]:
         with pytest.raises(ValueError, match=message):
             load_reference_samples(path, 2, period=1.0)
     ragged = tmp_path / "ragged.csv"

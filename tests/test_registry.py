@@ -69,7 +69,9 @@ def test_a_registered_controllers_own_log_keys_are_logged(zero_ff):
     log, _ = run_controller(zero_ff.name, cfg, GainsConfig(), MetricsConfig(rms_windows=[]), progress=False)
     e = GainsConfig().rise
     x_err, v_err = log[keys.POS] - log[keys.REF_POS], log[keys.VEL] - log[keys.REF_VEL]
-    torch.testing.assert_close(log[NORM][..., 0], (torch.tensor(e.lambda1) * v_err + torch.tensor(e.lambda0) * x_err).norm(dim=-1))  # eq18's e, by hand
+    torch.testing.assert_close(
+        log[NORM][..., 0], (torch.tensor(e.lambda1) * v_err + torch.tensor(e.lambda0) * x_err).norm(dim=-1)
+    )  # eq18's e, by hand
 
 
 def test_registry_errors_name_the_controller():
@@ -77,5 +79,7 @@ def test_registry_errors_name_the_controller():
         register_controller(Controller("rise", _zero_ff))
     with pytest.raises(ValueError, match="unknown controller 'nope'"):
         controller("nope")
-    with pytest.raises(ValueError, match="unknown spine controller 'oracle'"):  # the oracle needs the manipulator's plant equations
+    with pytest.raises(
+        ValueError, match="unknown spine controller 'oracle'"
+    ):  # the oracle needs the manipulator's plant equations
         make_spine_loop(SpineEnvConfig(t_final=0.2), "oracle")

@@ -1,5 +1,3 @@
-
-
 def test_the_monitor_of_a_plant_whose_features_blew_up_is_nan_not_an_abort():
     # eq4.11's lambda_min over a batch in which one plant's matrix is past 1e100 or not finite (its state left the box):
     # NaN there, LAPACK's value for the others (LAPACK itself may fail to converge on such a matrix)

@@ -36,7 +36,9 @@ def test_generic_path_with_other_transforms_equals_fast_path():
 def test_same_seed_same_metrics(backend):
     cfg = TrackingEnvConfig(backend=backend, batch_size=2, seed=4, t_final=0.5, events=EventsConfig(load_time=0.25))
     runs = [run_controller("baseline", cfg, GainsConfig(), MetricsConfig(), progress=False)[1] for _ in range(2)]
-    other = run_controller("baseline", TrackingEnvConfig(**{**cfg.__dict__, "seed": 5}), GainsConfig(), MetricsConfig(), progress=False)[1]
+    other = run_controller(
+        "baseline", TrackingEnvConfig(**{**cfg.__dict__, "seed": 5}), GainsConfig(), MetricsConfig(), progress=False
+    )[1]
     for m in ("IAE", "CE", "IAR", "J_p"):
         assert torch.equal(runs[0][m], runs[1][m])
         assert not torch.equal(runs[0][m], other[m])

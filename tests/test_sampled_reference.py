@@ -47,7 +47,8 @@ def test_the_spline_through_a_clean_recording_is_the_designed_reference_and_its_
 
 
 def test_the_least_squares_spline_smooths_the_recorders_noise():
-    """1 mrad of noise at 100 Hz: the spline with knots every 0.1 s keeps x_d within a fraction of the noise and x_d_ddot
+    """1 mrad of noise at 100 Hz: the spline with knots every 0.1 s keeps x_d within a fraction of the noise and
+    x_d_ddot
     within 2 % of the analytic one (the spline through every sample: x_d_ddot off by more than 100 %)."""
     t = torch.arange(0, 20.0, 1e-3, dtype=torch.float64)
     samples = recorded_like(PAPER, 20.0, 100.0, noise=1e-3, seed=3)
@@ -69,16 +70,24 @@ def test_the_offline_fit_finds_a_references_frequency_and_coefficients():
 
 
 def test_an_encoded_reference_publishes_no_description_and_a_designed_one_does():
-    encoded = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=2, t_final=2.0, reference=_recorded(noise=1e-3, drift=0.05)))
+    encoded = TrackingEnv(
+        TrackingEnvConfig(backend="torch", batch_size=2, t_final=2.0, reference=_recorded(noise=1e-3, drift=0.05))
+    )
     check_env_specs(encoded)
     obs = encoded.reset()
     assert encoded.encoded and keys.REF_COEFFS not in obs.keys(True) and keys.REF_OMEGA not in obs.keys(True)
-    designed = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=2, t_final=2.0, reference=_recorded(source="designed")))
+    designed = TrackingEnv(
+        TrackingEnvConfig(backend="torch", batch_size=2, t_final=2.0, reference=_recorded(source="designed"))
+    )
     check_env_specs(designed)
     obs = designed.reset()
     torch.testing.assert_close(obs[keys.REF_COEFFS], DESIGNED.expand(2, -1, -1))  # the design the recording resamples
     # the designed reference, encoded: x_d as designed, the description withheld
-    plain = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=1, t_final=2.0, reference=TrackedReferenceConfig(source="encoder")))
+    plain = TrackingEnv(
+        TrackingEnvConfig(
+            backend="torch", batch_size=1, t_final=2.0, reference=TrackedReferenceConfig(source="encoder")
+        )
+    )
     assert plain.encoded and keys.REF_COEFFS not in plain.reset().keys(True)
 
 
@@ -87,20 +96,41 @@ def test_a_file_of_samples_is_tracked_and_a_bad_one_refused_before_work(tmp_path
     q = tfs_eval(DESIGNED, torch.from_numpy(t), PAPER.omega).numpy()
     path = tmp_path / "ref.csv"
     path.write_text("t,q1,q2\n" + "\n".join(f"{a},{b},{c}" for a, (b, c) in zip(t, q)))
-    env = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=1, t_final=3.0, reference=TrackedReferenceConfig(samples=str(path))))
+    env = TrackingEnv(
+        TrackingEnvConfig(
+            backend="torch", batch_size=1, t_final=3.0, reference=TrackedReferenceConfig(samples=str(path))
+        )
+    )
     assert env.encoded
     obs = env.reset()
     torch.testing.assert_close(obs[keys.REF_POS][0], DESIGNED[:, 0] / 2 + DESIGNED[:, 1], atol=1e-6, rtol=0)  # x_d(0)
     torch.testing.assert_close(env.reference.coeffs, DESIGNED, atol=1e-5, rtol=0)  # the file's offline fit
     with pytest.raises(ValueError, match=r"ref.csv: the samples span 3 s, the episode runs to t_final = 5 s"):
-        TrackingEnv(TrackingEnvConfig(backend="torch", t_final=5.0, reference=TrackedReferenceConfig(samples=str(path))))
+        TrackingEnv(
+            TrackingEnvConfig(backend="torch", t_final=5.0, reference=TrackedReferenceConfig(samples=str(path)))
+        )
     with pytest.raises(ValueError, match="knot_spacing = 0.01 s is below twice the samples' largest gap"):
-        TrackingEnv(TrackingEnvConfig(backend="torch", t_final=3.0, reference=TrackedReferenceConfig(samples=str(path), knot_spacing=0.01)))
+        TrackingEnv(
+            TrackingEnvConfig(
+                backend="torch", t_final=3.0, reference=TrackedReferenceConfig(samples=str(path), knot_spacing=0.01)
+            )
+        )
     with pytest.raises(ValueError, match="every plant's: give it or plant_references"):
-        TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=1, t_final=3.0, reference=TrackedReferenceConfig(samples=str(path)),
-                                      plant_references=[PAPER]))
+        TrackingEnv(
+            TrackingEnvConfig(
+                backend="torch",
+                batch_size=1,
+                t_final=3.0,
+                reference=TrackedReferenceConfig(samples=str(path)),
+                plant_references=[PAPER],
+            )
+        )
     with pytest.raises(FileNotFoundError, match="no reference samples at"):
-        TrackingEnv(TrackingEnvConfig(backend="torch", t_final=3.0, reference=TrackedReferenceConfig(samples=str(tmp_path / "nope.csv"))))
+        TrackingEnv(
+            TrackingEnvConfig(
+                backend="torch", t_final=3.0, reference=TrackedReferenceConfig(samples=str(tmp_path / "nope.csv"))
+            )
+        )
     with pytest.raises(ValueError, match="unknown reference.source 'planner'"):
         TrackedReferenceConfig(source="planner")
     with pytest.raises(ValueError, match="not both"):
@@ -116,14 +146,26 @@ def test_the_chain_encodes_the_reference_only_for_controllers_that_read_it(check
     assert not any(keys.REF_COEFFS in m.out_keys for m in rise_chain.module) and ("encoder", "phi") not in state
     with pytest.raises(ValueError, match="FourierEncoder of an encoded reference .* runs in the module chain only"):
         resolve_engine("fused", "cgan_z0", env, gains)
-    assert resolve_engine("auto", "cgan_z0", env, gains) == "modules" and resolve_engine("auto", "rise", env, gains) == "fused"
+    assert (
+        resolve_engine("auto", "cgan_z0", env, gains) == "modules"
+        and resolve_engine("auto", "rise", env, gains) == "fused"
+    )
 
 
 def test_the_encoders_estimate_in_the_closed_loop_converges_to_the_designed_description(checkpoint):
-    """cgan_z0 on a clean 100 Hz recording: the logged (C_xd, omega) the CGAN read is the designed one within 2 % after 12 s."""
-    env_cfg = TrackingEnvConfig(backend="torch", batch_size=2, t_final=12.0, reference=_recorded(), on_divergence="hold")
-    log, _ = run_controller("cgan_z0", env_cfg, GainsConfig(cgan_checkpoint=str(checkpoint)), MetricsConfig(), progress=False,
-                            engine="modules")
+    """cgan_z0 on a clean 100 Hz recording: the logged (C_xd, omega) the CGAN read is the designed one within 2 % after
+    12 s."""
+    env_cfg = TrackingEnvConfig(
+        backend="torch", batch_size=2, t_final=12.0, reference=_recorded(), on_divergence="hold"
+    )
+    log, _ = run_controller(
+        "cgan_z0",
+        env_cfg,
+        GainsConfig(cgan_checkpoint=str(checkpoint)),
+        MetricsConfig(),
+        progress=False,
+        engine="modules",
+    )
     coeffs, omega = log[keys.REF_COEFFS][:, -1], log[keys.REF_OMEGA][:, -1, 0]
     assert float((coeffs - DESIGNED).flatten(1).norm(dim=-1).max() / DESIGNED.norm()) < 0.02
     torch.testing.assert_close(omega, torch.full((2,), PAPER.omega, dtype=torch.float64), atol=0.01, rtol=0)
@@ -131,17 +173,30 @@ def test_the_encoders_estimate_in_the_closed_loop_converges_to_the_designed_desc
 
 @pytest.mark.parametrize("controller", ["rise", "oracle"])
 def test_the_fused_loop_on_a_sampled_reference_equals_the_module_chain(controller):
-    env_cfg = TrackingEnvConfig(backend="torch", batch_size=3, t_final=3.0, uncertainty_pct=30.0, seed=2,
-                                reference=_recorded(noise=1e-3, drift=0.05))
-    logs = {e: run_controller(controller, env_cfg, GainsConfig(), MetricsConfig(), progress=False, engine=e)[0] for e in ("modules", "fused")}
+    env_cfg = TrackingEnvConfig(
+        backend="torch",
+        batch_size=3,
+        t_final=3.0,
+        uncertainty_pct=30.0,
+        seed=2,
+        reference=_recorded(noise=1e-3, drift=0.05),
+    )
+    logs = {
+        e: run_controller(controller, env_cfg, GainsConfig(), MetricsConfig(), progress=False, engine=e)[0]
+        for e in ("modules", "fused")
+    }
     torch.testing.assert_close(logs["fused"][keys.POS], logs["modules"][keys.POS], atol=1e-9, rtol=0)
 
 
 def _settled_guard_run(C: torch.Tensor, dt=1e-3, seconds=6.0):
     """The guard fed x_d = C Phi(t) exactly (its prediction error 0): the running error decays as (1 - dt / T)^k."""
     data = SteadyStateDataConfig()
-    guard = EncodedFamilyGuard(EncodedFamilyCheck(settle_tol=0.02, every_s=0.1), lambda c, w: reference_problems(c, w, data, 2), dt,
-                               PAPER.omega)
+    guard = EncodedFamilyGuard(
+        EncodedFamilyCheck(settle_tol=0.02, every_s=0.1),
+        lambda c, w: reference_problems(c, w, data, 2),
+        dt,
+        PAPER.omega,
+    )
     err = torch.ones(1, 1, dtype=torch.float64)
     omega = torch.full((1, 1), PAPER.omega, dtype=torch.float64)
     for k in range(int(seconds / dt)):
@@ -158,7 +213,9 @@ def test_the_family_check_of_an_encoded_reference_waits_for_it_to_settle_then_re
     outside = DESIGNED.clone()
     outside[1, 2] = 3.0  # joint 2's sine amplitude far beyond the data's range
     with caplog.at_level(logging.WARNING, logger="metarl.modules.fourier_encoder"):
-        with pytest.raises(ReferenceOutsideFamily, match=r"t = (\d+\.\d+) s: plant 0's encoded reference \(settled\) lies outside") as err:
+        with pytest.raises(
+            ReferenceOutsideFamily, match=r"t = (\d+\.\d+) s: plant 0's encoded reference \(settled\) lies outside"
+        ) as err:
             _settled_guard_run(outside)
     assert abs(err.value.t - first_check) <= 0.1 + 1e-9, (err.value.t, first_check)
     assert "has not settled on 1 of 1 plants" in caplog.text

@@ -19,7 +19,8 @@ def test_quantisation_rounds_to_the_encoder_resolution():
 
 
 def test_filtered_difference_on_a_ramp_is_the_first_order_response():
-    """q = c t: every difference is c dt, so v_k = a v_{k-1} + (1 - a) c, i.e. v_k = c (1 - a^k), a = exp(-omega_c dt)."""
+    """q = c t: every difference is c dt, so v_k = a v_{k-1} + (1 - a) c, i.e. v_k = c (1 - a^k), a = exp(-omega_c
+    dt)."""
     dt, wc, c = 1e-3, 100.0, torch.tensor([[0.7, -2.0]], dtype=torch.float64)
     s = Sensor(SensorConfig(velocity="filtered_difference", cutoff=wc), 2, 1, dt)
     s.reset(torch.zeros(1, 2, dtype=torch.float64), torch.zeros(1, 2, dtype=torch.float64))
@@ -33,25 +34,39 @@ def test_noise_has_the_stated_std_and_follows_the_seed():
     s = Sensor(SensorConfig(noise_std=2e-3, seed=3), 2, 5000, 1e-3)
     q = torch.zeros(5000, 2, dtype=torch.float64)
     q_m, _ = s.reset(q, q)
-    assert abs(float(q_m.std()) - 2e-3) < 2e-3 * 0.03 and abs(float(q_m.mean())) < 2e-3 * 0.03  # 10000 samples: 1 % std error
+    assert (
+        abs(float(q_m.std()) - 2e-3) < 2e-3 * 0.03 and abs(float(q_m.mean())) < 2e-3 * 0.03
+    )  # 10000 samples: 1 % std error
     again, _ = Sensor(SensorConfig(noise_std=2e-3, seed=3), 2, 5000, 1e-3).reset(q, q)
     assert torch.equal(q_m, again)
 
 
 def test_actuator_delays_then_saturates():
     act = Actuator(ActuatorConfig(torque_limit=[1.0, 2.0], delay_steps=2), 2, 1)
-    u = [torch.tensor([[0.5, 3.0]]), torch.tensor([[-4.0, 1.0]]), torch.tensor([[0.1, -0.2]]), torch.tensor([[9.0, 9.0]])]
+    u = [
+        torch.tensor([[0.5, 3.0]]),
+        torch.tensor([[-4.0, 1.0]]),
+        torch.tensor([[0.1, -0.2]]),
+        torch.tensor([[9.0, 9.0]]),
+    ]
     out = [act.applied(x.double()).tolist() for x in u]
     assert out == [[[0.0, 0.0]], [[0.0, 0.0]], [[0.5, 2.0]], [[-1.0, 1.0]]]
 
 
-@pytest.mark.parametrize("bad", [dict(noise_std=-1.0), dict(quantum=math.nan), dict(velocity="kalman"), dict(cutoff=0.0)])
+@pytest.mark.parametrize(
+    "bad", [dict(noise_std=-1.0), dict(quantum=math.nan), dict(velocity="kalman"), dict(cutoff=0.0)]
+)
 def test_bad_sensor_settings_are_refused(bad):
-    with pytest.raises(ValueError, match=f"^{next(iter(bad))} must"):  # the field (recipe_config adds its path: tests/test_recipes.py)
+    with pytest.raises(
+        ValueError, match=f"^{next(iter(bad))} must"
+    ):  # the field (recipe_config adds its path: tests/test_recipes.py)
         SensorConfig(**bad)
 
 
-@pytest.mark.parametrize("bad", [dict(torque_limit=[1.0, -1.0]), dict(torque_limit=[math.inf, 1.0]), dict(delay_steps=-1), dict(delay_steps=1.5)])
+@pytest.mark.parametrize(
+    "bad",
+    [dict(torque_limit=[1.0, -1.0]), dict(torque_limit=[math.inf, 1.0]), dict(delay_steps=-1), dict(delay_steps=1.5)],
+)
 def test_bad_actuator_settings_are_refused(bad):
     with pytest.raises(ValueError, match=f"^{next(iter(bad))} must"):
         ActuatorConfig(**bad)
@@ -95,10 +110,14 @@ def test_env_with_saturation_is_the_env_fed_the_clipped_commands():
 
 
 def test_env_measures_quantised_positions_and_keeps_the_true_ones_privileged():
-    cfg = TrackingEnvConfig(backend="torch", batch_size=2, sensor=SensorConfig(quantum=1e-3, velocity="filtered_difference", cutoff=50.0))
+    cfg = TrackingEnvConfig(
+        backend="torch", batch_size=2, sensor=SensorConfig(quantum=1e-3, velocity="filtered_difference", cutoff=50.0)
+    )
     u = _u_seq(2, 25)
     steps = _rollout(cfg, u)
-    truth = _rollout(TrackingEnvConfig(backend="torch", batch_size=2), u)  # the controller's u is given: the plant moves the same
+    truth = _rollout(
+        TrackingEnvConfig(backend="torch", batch_size=2), u
+    )  # the controller's u is given: the plant moves the same
     a, v = math.exp(-50.0 * 1e-3), torch.zeros(2, 2, dtype=torch.float64)
     for k in range(1, len(steps)):
         q = truth[k][keys.POS]

@@ -32,19 +32,34 @@ def test_regressor_times_base_parameters_is_the_inverse_dynamics(preset, law):
     M = plant.mass_matrix(q, p)
     _, M_dot = torch.func.jvp(lambda x: plant.mass_matrix(x, p), (q,), (qd,))  # dM/dt along q_dot, by forward-mode AD
     momentum = (M @ qd.unsqueeze(-1)).squeeze(-1)
-    assert torch.allclose((plant.momentum_regressor(q, qd) @ pi).squeeze(-1), momentum, rtol=0, atol=1e-12 * momentum.abs().max())
-    remainder = tau - (M @ qdd.unsqueeze(-1)).squeeze(-1) - (M_dot @ qd.unsqueeze(-1)).squeeze(-1)  # u = d/dt(M q_dot) + Y_r pi
-    assert torch.allclose((plant.remainder_regressor(q, qd) @ pi).squeeze(-1), remainder, rtol=0, atol=1e-12 * tau.abs().max())
+    assert torch.allclose(
+        (plant.momentum_regressor(q, qd) @ pi).squeeze(-1), momentum, rtol=0, atol=1e-12 * momentum.abs().max()
+    )
+    remainder = (
+        tau - (M @ qdd.unsqueeze(-1)).squeeze(-1) - (M_dot @ qd.unsqueeze(-1)).squeeze(-1)
+    )  # u = d/dt(M q_dot) + Y_r pi
+    assert torch.allclose(
+        (plant.remainder_regressor(q, qd) @ pi).squeeze(-1), remainder, rtol=0, atol=1e-12 * tau.abs().max()
+    )
 
 
 def _tau_of_pi(pi, q, qd, v, a):
-    """M(q) a + C(q, q_dot) v + G(q) + friction(v) of the 2-DoF arm written in its base parameters, by hand (coulomb_viscous)."""
+    """M(q) a + C(q, q_dot) v + G(q) + friction(v) of the 2-DoF arm written in its base parameters, by hand
+    (coulomb_viscous)."""
     fs1, fs2, fv1, fv2, e1, e2, e3, g1, g12 = pi
     c2, s2 = torch.cos(q[1]), torch.sin(q[1])
     m11, m12, m22 = e1 + e2 + 2 * e3 * c2, e2 + e3 * c2, e2
     cv1 = e3 * s2 * (-qd[1] * v[0] - (qd[0] + qd[1]) * v[1])
     cv2 = e3 * s2 * qd[0] * v[0]
-    t1 = m11 * a[0] + m12 * a[1] + cv1 + g1 * torch.cos(q[0]) + g12 * torch.cos(q[0] + q[1]) + fs1 * torch.sign(v[0]) + fv1 * v[0]
+    t1 = (
+        m11 * a[0]
+        + m12 * a[1]
+        + cv1
+        + g1 * torch.cos(q[0])
+        + g12 * torch.cos(q[0] + q[1])
+        + fs1 * torch.sign(v[0])
+        + fv1 * v[0]
+    )
     t2 = m12 * a[0] + m22 * a[1] + cv2 + g12 * torch.cos(q[0] + q[1]) + fs2 * torch.sign(v[1]) + fv2 * v[1]
     return torch.stack([t1, t2])
 
@@ -56,8 +71,11 @@ def test_gradient_law_matches_a_hand_computed_step():
     cfg = SlotineLiConfig(gamma=0.7)
     module = SlotineLiFeedforward(plant, nominal, lo, hi, [4.0, 2.0], [1.0, 1.0], cfg, 1e-3)
     x, x_dot = torch.tensor([[0.3, -0.2]], dtype=torch.float64), torch.tensor([[0.5, 0.1]], dtype=torch.float64)
-    x_d, x_d_dot, x_d_ddot = (torch.tensor([[0.25, -0.1]], dtype=torch.float64), torch.tensor([[0.4, 0.3]], dtype=torch.float64),
-                              torch.tensor([[-1.0, 2.0]], dtype=torch.float64))
+    x_d, x_d_dot, x_d_ddot = (
+        torch.tensor([[0.25, -0.1]], dtype=torch.float64),
+        torch.tensor([[0.4, 0.3]], dtype=torch.float64),
+        torch.tensor([[-1.0, 2.0]], dtype=torch.float64),
+    )
     e = 1.0 * (x_dot - x_d_dot) + torch.tensor([4.0, 2.0], dtype=torch.float64) * (x - x_d)
     delta = torch.full((1, 9), 0.1, dtype=torch.float64)
     u_ff, theta, delta_next = module(x, x_dot, x_d, x_d_dot, x_d_ddot, e, delta)
@@ -68,7 +86,11 @@ def test_gradient_law_matches_a_hand_computed_step():
     pi_hat = (plant.base_params(nominal[None])[0] + h * 0.1).requires_grad_(True)
     tau = _tau_of_pi(pi_hat, x[0], x_dot[0], v, a)
     (grad,) = torch.autograd.grad((e[0] * tau).sum(), pi_hat)
-    expected = torch.clamp(0.1 - 1e-3 * 0.7 * h * grad, (lo - plant.base_params(nominal[None])[0]) / h, (hi - plant.base_params(nominal[None])[0]) / h)
+    expected = torch.clamp(
+        0.1 - 1e-3 * 0.7 * h * grad,
+        (lo - plant.base_params(nominal[None])[0]) / h,
+        (hi - plant.base_params(nominal[None])[0]) / h,
+    )
     assert torch.allclose(u_ff[0], tau.detach(), rtol=0, atol=1e-12)
     assert torch.allclose(theta[0], pi_hat.detach(), rtol=0, atol=1e-14)
     assert torch.allclose(delta_next[0], expected, rtol=0, atol=1e-14)
@@ -84,7 +106,9 @@ def test_box_is_the_base_parameters_at_the_corners_of_the_family():
     assert torch.allclose(lo, plant.base_params(low)[0]) and torch.allclose(hi, plant.base_params(high)[0])
 
 
-ENV = TrackingEnvConfig(backend="torch", batch_size=3, t_final=1.0, uncertainty_pct=50.0, seed=1, events=EventsConfig(load_time=0.5))
+ENV = TrackingEnvConfig(
+    backend="torch", batch_size=3, t_final=1.0, uncertainty_pct=50.0, seed=1, events=EventsConfig(load_time=0.5)
+)
 
 
 def _run(name, gains, env=ENV, engine="modules"):
@@ -95,7 +119,9 @@ def _run(name, gains, env=ENV, engine="modules"):
 def test_slotine_li_along_the_reference_with_gamma_zero_is_nominal_id():
     gains = GainsConfig()
     nominal = _run("nominal_id", gains)
-    frozen = _run("slotine_li", dataclasses.replace(gains, slotine_li=SlotineLiConfig(gamma=0.0, regressor_at="desired")))
+    frozen = _run(
+        "slotine_li", dataclasses.replace(gains, slotine_li=SlotineLiConfig(gamma=0.0, regressor_at="desired"))
+    )
     for key in (keys.POS, keys.ACTION, keys.FF_U):
         assert torch.allclose(frozen.get(key), nominal.get(key), rtol=0, atol=1e-9)
     # and the fused loop's nominal_id is the chain's
@@ -123,28 +149,44 @@ def test_the_estimate_adapts_and_stays_in_its_box():
     assert (theta[:, -1] - theta[:, 0]).abs().max() > 1e-3  # it moved
 
 
-@pytest.mark.parametrize("field,value", [("gamma", -1.0), ("gamma", float("nan")), ("filter_bandwidth", 0.0), ("box_pct", 100.0),
-                                         ("regressor_at", "nowhere"), ("prediction_weight", float("inf"))])
+@pytest.mark.parametrize(
+    "field,value",
+    [
+        ("gamma", -1.0),
+        ("gamma", float("nan")),
+        ("filter_bandwidth", 0.0),
+        ("box_pct", 100.0),
+        ("regressor_at", "nowhere"),
+        ("prediction_weight", float("inf")),
+    ],
+)
 def test_impossible_slotine_li_settings_are_refused(field, value):
     from recipe_config import recipe_config
 
     with pytest.raises(ValueError, match=f"^{field} "):
         SlotineLiConfig(**{field: value})
     text = value if isinstance(value, str) else repr(value)
-    with pytest.raises(ValueError, match=f"^gains.slotine_li.{field} "):  # from the command line: the setting as it spells it
+    with pytest.raises(
+        ValueError, match=f"^gains.slotine_li.{field} "
+    ):  # from the command line: the setting as it spells it
         recipe_config("manipulator.py", "manipulator", [f"gains.slotine_li.{field}={text}"])
 
 
 @pytest.mark.parametrize("law", ["coulomb_viscous", "tanh", "stribeck"])
 def test_compiled_regressors_equal_the_torch_ones(law):
-    """The plant's compiled regressor cfuncs (the fused Slotine-Li loop's) against its torch regressors, 5 random states."""
+    """The plant's compiled regressor cfuncs (the fused Slotine-Li loop's) against its torch regressors, 5 random
+    states."""
     import numpy as np
     from numba import njit
 
     from metarl.envs.compiled_step import friction_constants
 
     plant = Manipulator2DoF(FrictionConfig(law=law))
-    regressor, momentum, remainder = plant.compiled_regressor, plant.compiled_momentum_regressor, plant.compiled_remainder_regressor
+    regressor, momentum, remainder = (
+        plant.compiled_regressor,
+        plant.compiled_momentum_regressor,
+        plant.compiled_remainder_regressor,
+    )
 
     @njit
     def call_regressor(q, qd, v, a, fr, Y):
@@ -162,7 +204,11 @@ def test_compiled_regressors_equal_the_torch_ones(law):
     q, qd, v, a = (torch.randn(5, 2, generator=g, dtype=torch.float64) for _ in range(4))
     qd[0, 1] = v[0, 0] = 0.0  # the dry friction's sign at 0
     fr = friction_constants(plant.friction_cfg)
-    Y, Yp, Yr = plant.regressor(q, qd, v, a).numpy(), plant.momentum_regressor(q, qd).numpy(), plant.remainder_regressor(q, qd).numpy()
+    Y, Yp, Yr = (
+        plant.regressor(q, qd, v, a).numpy(),
+        plant.momentum_regressor(q, qd).numpy(),
+        plant.remainder_regressor(q, qd).numpy(),
+    )
     row = lambda x, b: np.ascontiguousarray(x[b].numpy())  # noqa: E731
     for b in range(5):
         out = np.full((3, 18), np.nan)
@@ -181,24 +227,36 @@ def test_the_fused_loop_is_the_module_chain(name):
     from metarl.envs.sensing import ActuatorConfig, SensorConfig
 
     gains = GainsConfig()
-    for env in (SENSED, dataclasses.replace(SENSED, sensor=SensorConfig(noise_std=1e-4, quantum=1e-4, velocity="filtered_difference"),
-                                                   actuator=ActuatorConfig(torque_limit=[100.0, 40.0], delay_steps=1))):
+    for env in (
+        SENSED,
+        dataclasses.replace(
+            SENSED,
+            sensor=SensorConfig(noise_std=1e-4, quantum=1e-4, velocity="filtered_difference"),
+            actuator=ActuatorConfig(torque_limit=[100.0, 40.0], delay_steps=1),
+        ),
+    ):
         chain, fused = _run(name, gains, env), _run(name, gains, env, engine="fused")
         for key in (keys.POS, keys.ACTION, keys.FF_U, keys.SLI_THETA):
             assert torch.allclose(fused.get(key), chain.get(key), rtol=0, atol=1e-9), (name, key)
-        assert (chain.get(keys.SLI_THETA)[:, -1] - chain.get(keys.SLI_THETA)[:, 0]).abs().max() > 1e-3  # the estimate moved
+        assert (
+            chain.get(keys.SLI_THETA)[:, -1] - chain.get(keys.SLI_THETA)[:, 0]
+        ).abs().max() > 1e-3  # the estimate moved
 
 
 def test_feedforward_error_of_nominal_id_is_the_parseval_rms_of_the_model_error():
     """feedforward_errors' level (a time-domain RMS over the period ending at t) against Parseval's theorem on the TFS
-    coefficients of the nominal and the true steady-state control (metarl.analysis.adaptation_metrics.true_coefficients, an
-    FFT of one period): RMS^2 = (c_0 / 2)^2 + (1/2) sum (a_k^2 + b_k^2) per joint (column 0 is twice the mean, eq3.13)."""
+    coefficients of the nominal and the true steady-state control
+    (metarl.analysis.adaptation_metrics.true_coefficients, an
+    FFT of one period): RMS^2 = (c_0 / 2)^2 + (1/2) sum (a_k^2 + b_k^2) per joint (column 0 is twice the mean,
+    eq3.13)."""
 
     from metarl.analysis.adaptation_metrics import feedforward_errors, true_coefficients
     from metarl.envs import TrackingEnv
 
     cfg = TrackingEnvConfig(backend="torch", batch_size=3, t_final=8.0, uncertainty_pct=50.0, seed=1)
-    log, _ = run_controller("nominal_id", cfg, GainsConfig(), MetricsConfig(rms_windows=[]), progress=False, engine="fused")
+    log, _ = run_controller(
+        "nominal_id", cfg, GainsConfig(), MetricsConfig(rms_windows=[]), progress=False, engine="fused"
+    )
     env = TrackingEnv(cfg)
     got = feedforward_errors(log, env, times=(7.5,))["ff_err_7.5"]
     c_true = true_coefficients(env, env.base_params, 12, 256)
@@ -212,9 +270,11 @@ def test_feedforward_error_of_nominal_id_is_the_parseval_rms_of_the_model_error(
 
 
 def test_an_estimate_settles_when_its_implied_steady_state_control_is_near_the_latents_floor(checkpoint):
-    """estimate_errors on a log whose pi-hat is 3x the loaded plant's base parameters until t_s and exactly them from then
+    """estimate_errors on a log whose pi-hat is 3x the loaded plant's base parameters until t_s and exactly them from
+    then
     on: the implied control Y(x_d, ...) pi-hat, fitted over a period, equals C_uss of the plant's inverse dynamics
-    (true_coefficients) to 1e-9 at the end, the error before t_s is 2 (|3 C - C| / |C|), and settle_s = t_s - load_time."""
+    (true_coefficients) to 1e-9 at the end, the error before t_s is 2 (|3 C - C| / |C|), and settle_s = t_s -
+    load_time."""
     import math
 
     from tensordict import TensorDict
@@ -223,7 +283,9 @@ def test_an_estimate_settles_when_its_implied_steady_state_control_is_near_the_l
     from metarl.envs import TrackingEnv
     from metarl.training.cgan import load_cgan
 
-    cfg = TrackingEnvConfig(backend="torch", batch_size=2, t_final=3.0, uncertainty_pct=30.0, seed=2, events=EventsConfig(load_time=1.0))
+    cfg = TrackingEnvConfig(
+        backend="torch", batch_size=2, t_final=3.0, uncertainty_pct=30.0, seed=2, events=EventsConfig(load_time=1.0)
+    )
     env = TrackingEnv(cfg)
     targets = LatentTargets(env, load_cgan(checkpoint)[0])
     assert (targets.best_error(1.5) < 1.3).all()  # the far estimate lies outside 1.5 x the floor

@@ -59,7 +59,11 @@ def test_virtual_jacobian_satisfies_the_joint_equalities(spine):
 def test_torque_model_is_mujocos(spine):
     model, ids, J = spine
     rng = np.random.default_rng(0)
-    for q, qd in [((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)), ((-0.6, 0.1, -0.2), (1.0, -0.3, 0.2)), ((0.3, -0.2, 0.4), (-0.5, 0.4, 0.0))]:
+    for q, qd in [
+        ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)),
+        ((-0.6, 0.1, -0.2), (1.0, -0.3, 0.2)),
+        ((0.3, -0.2, 0.4), (-0.5, 0.4, 0.0)),
+    ]:
         data = posture(model, J, q, qd)
         A, b = muscle_torque_model(model, data, ids, J)
         a = rng.random(len(ids))
@@ -77,7 +81,11 @@ def test_torque_model_is_mujocos(spine):
 def test_cmc_on_the_spine_matches_osqp(spine):
     model, ids, J = spine
     cfg = CMCConfig()
-    problems = [((-0.5, 0.0, 0.0), (-40.0, 0.0, 0.0)), ((0.2, 0.1, 0.0), (60.0, -10.0, 3.0)), ((-0.9, -0.2, 0.3), (-300.0, 50.0, 20.0))]
+    problems = [
+        ((-0.5, 0.0, 0.0), (-40.0, 0.0, 0.0)),
+        ((0.2, 0.1, 0.0), (60.0, -10.0, 3.0)),
+        ((-0.9, -0.2, 0.3), (-300.0, 50.0, 20.0)),
+    ]
     As, bs, taus = [], [], []
     for q, tau in problems:
         A, b = muscle_torque_model(model, posture(model, J, q), ids, J)
@@ -135,8 +143,13 @@ def test_rise_with_cmc_tracks_flexion_extension():
 def test_bad_spine_settings_are_rejected():
     from metarl.envs.spine_env import SpineEnvConfig
 
-    for bad, msg in [({"batch_size": 0}, "batch_size"), ({"uncertainty_pct": 120.0}, "uncertainty_pct"), ({"load_time": 50.0}, "load_time"),
-                     ({"load_force": [1.0, 2.0]}, "load_force"), ({"control_dt": float("nan")}, "control_dt")]:
+    for bad, msg in [
+        ({"batch_size": 0}, "batch_size"),
+        ({"uncertainty_pct": 120.0}, "uncertainty_pct"),
+        ({"load_time": 50.0}, "load_time"),
+        ({"load_force": [1.0, 2.0]}, "load_force"),
+        ({"control_dt": float("nan")}, "control_dt"),
+    ]:
         with pytest.raises(ValueError, match=msg):
             SpineEnvConfig(**bad)
 
@@ -149,24 +162,51 @@ def test_p2p_recipe_plans_tracks_and_draws(tmp_path):
 
     root = Path(__file__).resolve().parents[1]
     script = str(root / "recipes" / "spine_p2p.py")
-    small = [f"cgan.cache={tmp_path / 'cache'}", "cgan.data.n_samples=200", "cgan.train.steps=100"]  # a small CGAN: the plumbing, not its quality
-    for args, figs in [(["t_final=3.0", "plan.obstacle=null"], ("F_OSC_Mark", "F_OSC_Flex", "F_OSC_Ext", "F_P2POSC_q")),
-                       (["mode=P2PREG", "reg_reach_time=1.0", "t_final=2.0", "plan.obstacle=null", "controllers=[direct_paper]"], ("F_REG", "F_P2PREG_q"))]:
+    small = [
+        f"cgan.cache={tmp_path / 'cache'}",
+        "cgan.data.n_samples=200",
+        "cgan.train.steps=100",
+    ]  # a small CGAN: the plumbing, not its quality
+    for args, figs in [
+        (["t_final=3.0", "plan.obstacle=null"], ("F_OSC_Mark", "F_OSC_Flex", "F_OSC_Ext", "F_P2POSC_q")),
+        (
+            ["mode=P2PREG", "reg_reach_time=1.0", "t_final=2.0", "plan.obstacle=null", "controllers=[direct_paper]"],
+            ("F_REG", "F_P2PREG_q"),
+        ),
+    ]:
         out = tmp_path / ("reg" if "mode=P2PREG" in args else "osc")
-        res = subprocess.run([sys.executable, script, *args, *small, "progress=false", "logger.backend=none", f"hydra.run.dir={out}"], cwd=tmp_path,
-                             capture_output=True, text=True, timeout=600)
+        res = subprocess.run(
+            [sys.executable, script, *args, *small, "progress=false", "logger.backend=none", f"hydra.run.dir={out}"],
+            cwd=tmp_path,
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
         assert res.returncode == 0, res.stderr[-3000:]
         for fig in figs:
             assert (out / f"{fig}.png").stat().st_size > 10_000
         mode = "P2PREG" if "mode=P2PREG" in args else "P2POSC"
         result = json.loads((out / f"{mode}.json").read_text())
-        for name in (("direct_paper",) if mode == "P2PREG" else ("rise", "direct_paper")):
+        for name in ("direct_paper",) if mode == "P2PREG" else ("rise", "direct_paper"):
             summary = result["summary"][name]
             assert summary["marker_rms_mm"] < 5.0 and max(summary["rms_error_deg"]) < 2.0
             assert (out / f"log_{mode}_{name}.pt").is_file()
-        np.testing.assert_allclose(result["q_f_deg"], np.degrees([-1.0, 0.15, 0.1]), atol=1e-3)  # the IK of the default final markers
-    res = subprocess.run([sys.executable, script, "controllers=[rise,oracle]", f"cgan.cache={tmp_path / 'fresh'}", f"hydra.run.dir={tmp_path / 'bad'}"],
-                         cwd=tmp_path, capture_output=True, text=True, timeout=600)
+        np.testing.assert_allclose(
+            result["q_f_deg"], np.degrees([-1.0, 0.15, 0.1]), atol=1e-3
+        )  # the IK of the default final markers
+    res = subprocess.run(
+        [
+            sys.executable,
+            script,
+            "controllers=[rise,oracle]",
+            f"cgan.cache={tmp_path / 'fresh'}",
+            f"hydra.run.dir={tmp_path / 'bad'}",
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert res.returncode != 0 and "unknown controllers" in res.stderr and not (tmp_path / "fresh").exists()
 
 
@@ -185,7 +225,9 @@ def test_held_reference_is_labelled_by_its_constant():
         t = obs[keys.TIME][:, 0]
         described = tfs_eval(obs[keys.REF_COEFFS], t, obs[keys.REF_OMEGA][:, 0])
         if k >= 150:
-            torch.testing.assert_close(described, obs[keys.REF_POS])  # the constant's coefficients give the held posture
+            torch.testing.assert_close(
+                described, obs[keys.REF_POS]
+            )  # the constant's coefficients give the held posture
             assert float(obs[keys.REF_VEL].abs().max()) == 0.0
         elif k == 149:
             assert not torch.allclose(obs[keys.REF_COEFFS], env._coeffs_hold)

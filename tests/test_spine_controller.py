@@ -1,4 +1,5 @@
-"""The spine's CGAN data (MuJoCo inverse dynamics), its CGAN feedforward and the direct Meta-RL controller on MyoTorso."""
+"""The spine's CGAN data (MuJoCo inverse dynamics), its CGAN feedforward and the direct Meta-RL controller on
+MyoTorso."""
 
 import dataclasses
 import math
@@ -40,7 +41,9 @@ def spine_cgan():
     cache = Path(__file__).resolve().parents[1] / "checkpoints" / "test_spine"
     cfg = SpineSteadyStateDataConfig(**SMALL_DATA)
     data = cached_spine_data(cfg, cache, progress=False)
-    return cache, ensure_cgan(cfg, CGANConfig(hidden=SMALL_HIDDEN), CGANTrainConfig(steps=SMALL_STEPS), cache, progress=False, data=data)
+    return cache, ensure_cgan(
+        cfg, CGANConfig(hidden=SMALL_HIDDEN), CGANTrainConfig(steps=SMALL_STEPS), cache, progress=False, data=data
+    )
 
 
 def last_period_coeffs(log, omega, dt, n_u=5):
@@ -56,7 +59,9 @@ def test_inverse_dynamics_torque_is_what_the_closed_loop_settles_on():
     cfg = SpineEnvConfig(uncertainty_pct=20.0, seed=3, load_time=0.0, load_force=[0.0, 0.0, -80.0], t_final=4.5)
     loop, policy = make_spine_loop(cfg, "rise")
     env = loop.base_env
-    closed = last_period_coeffs(run_closed_loop(loop, policy, log_keys=(keys.TIME, keys.ACTION), progress=False), env.reference.omega, env.dt)
+    closed = last_period_coeffs(
+        run_closed_loop(loop, policy, log_keys=(keys.TIME, keys.ACTION), progress=False), env.reference.omega, env.dt
+    )
     inv = SpineInverseDynamics(cfg.model)
     S = 64
     t = torch.arange(S, dtype=torch.float64) / S * (2 * math.pi / env.reference.omega)
@@ -71,7 +76,12 @@ def test_inverse_dynamics_torque_is_what_the_closed_loop_settles_on():
     assert rel(closed, loaded) < 0.04
     assert rel(unloaded, loaded) > 0.15
     # the plant's masses matter too: the nominal spine's torque is off by more than the loop's agreement
-    nominal = tfs_fit_period(torch.from_numpy(inv(np.ones(inv.model.nbody), np.array([0.0, 0.0, -80.0]), x, xd, xdd))[None], 5, 0.0, env.reference.omega)[0]
+    nominal = tfs_fit_period(
+        torch.from_numpy(inv(np.ones(inv.model.nbody), np.array([0.0, 0.0, -80.0]), x, xd, xdd))[None],
+        5,
+        0.0,
+        env.reference.omega,
+    )[0]
     assert rel(nominal, loaded) > rel(closed, loaded)
 
 
@@ -92,8 +102,12 @@ def test_spine_data_is_seeded_cached_and_checked(tmp_path):
     deep = dataclasses.replace(cfg.trajectories, amplitude=[1.5, 0.1, 0.1])
     with pytest.raises(ValueError, match="range of motion"):
         make_spine_steady_state_data(dataclasses.replace(cfg, trajectories=deep))
-    for bad, msg in [({"load_direction": [0.0, 0.0, 0.0]}, "load_direction"), ({"load_fraction": 2.0}, "load_fraction"),
-                     ({"n_u": 40}, "cannot resolve"), ({"uncertainty_pct": 100.0}, "uncertainty_pct")]:
+    for bad, msg in [
+        ({"load_direction": [0.0, 0.0, 0.0]}, "load_direction"),
+        ({"load_fraction": 2.0}, "load_fraction"),
+        ({"n_u": 40}, "cannot resolve"),
+        ({"uncertainty_pct": 100.0}, "uncertainty_pct"),
+    ]:
         with pytest.raises(ValueError, match=msg):
             SpineSteadyStateDataConfig(**bad)
 
@@ -128,7 +142,9 @@ def test_direct_on_the_spine_two_plants_adapt_as_each_alone(spine_cgan):
         single, policy1 = make_spine_loop(dataclasses.replace(cfg, batch_size=1), "direct_paper", gains)
         single.base_env.set_factors({k: v[i : i + 1] for k, v in factors.items()})
         alone = run_closed_loop(single, policy1, log_keys=lk, progress=False)
-        for key in lk:  # the generator runs in float32, whose batched kernels round unlike one row's (as on the manipulator)
+        for (
+            key
+        ) in lk:  # the generator runs in float32, whose batched kernels round unlike one row's (as on the manipulator)
             torch.testing.assert_close(both[key][i], alone[key][0], rtol=1e-5, atol=1e-6)
 
 
@@ -158,15 +174,38 @@ def test_spine_recipe_writes_table_figures_and_logs(tmp_path, spine_cgan):
     cache, _ = spine_cgan
     root = Path(__file__).resolve().parents[1]
     script = str(root / "recipes" / "spine.py")
-    small = [f"cgan.cache={cache}", f"cgan.data.n_samples={SMALL_DATA['n_samples']}", f"cgan.train.steps={SMALL_STEPS}", f"cgan.model.hidden={SMALL_HIDDEN}"]
+    small = [
+        f"cgan.cache={cache}",
+        f"cgan.data.n_samples={SMALL_DATA['n_samples']}",
+        f"cgan.train.steps={SMALL_STEPS}",
+        f"cgan.model.hidden={SMALL_HIDDEN}",
+    ]
     before = sorted(p.name for p in cache.iterdir() if p.suffix == ".pt")
     out = tmp_path / "run"
-    res = subprocess.run([sys.executable, script, "env.t_final=1.6", "env.load_time=0.8", "progress=false", "logger.backend=csv", *small, f"hydra.run.dir={out}"],
-                         cwd=tmp_path, capture_output=True, text=True, timeout=900)
+    res = subprocess.run(
+        [
+            sys.executable,
+            script,
+            "env.t_final=1.6",
+            "env.load_time=0.8",
+            "progress=false",
+            "logger.backend=csv",
+            *small,
+            f"hydra.run.dir={out}",
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert res.returncode == 0, res.stderr[-3000:]
-    assert sorted(p.name for p in cache.iterdir() if p.suffix == ".pt") == before  # the cached data set and CGAN were reused
+    assert (
+        sorted(p.name for p in cache.iterdir() if p.suffix == ".pt") == before
+    )  # the cached data set and CGAN were reused
     table = (out / "table_spine.md").read_text()
-    assert "FE RMS once re-converged" in table and all(f"| {c} |" in table for c in ("rise", "cgan_z0", "direct_paper", "direct"))
+    assert "FE RMS once re-converged" in table and all(
+        f"| {c} |" in table for c in ("rise", "cgan_z0", "direct_paper", "direct")
+    )
     for fig in ("F_FE_q", "F_FE_Flex", "F_FE_Ext", "F_FE_z", "F_FE_error"):
         assert (out / f"{fig}.png").stat().st_size > 10_000
     for c in ("rise", "cgan_z0", "direct_paper"):
@@ -180,11 +219,24 @@ def test_spine_recipe_writes_table_figures_and_logs(tmp_path, spine_cgan):
     np.testing.assert_array_equal(err[:, 0], np.arange(0, 800, 100))
     idx = err[:, 0].astype(int) // 5
     np.testing.assert_allclose(err[:, 1], (log["ref/x"] - log["x"])[0, idx, 0].numpy(), rtol=1e-12, atol=1e-15)
-    np.testing.assert_allclose(np.loadtxt(scalars / "z_1.csv", delimiter=",")[:, 1], log["latent/z"][0, idx, 1].numpy(), rtol=1e-12, atol=1e-15)
-    np.testing.assert_allclose(np.loadtxt(scalars / "u_2.csv", delimiter=",")[:, 1], log["action"][0, idx, 2].numpy(), rtol=1e-12, atol=1e-12)  # the torque command
-    for args, msg in [(["gains.rise.lambda0=[1.0]"], "rise.lambda0 and rise.lambda1 need one entry per joint"), (["gains.rise.lambda0=[1.0,1.0]", "gains.rise.lambda1=[1.0,1.0]"], "need 3 entries"), (["controllers=[rise,oracle]"], "unknown controllers")]:
-        res = subprocess.run([sys.executable, script, *args, f"cgan.cache={tmp_path / 'fresh'}", f"hydra.run.dir={tmp_path / 'bad'}"],
-                             cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    np.testing.assert_allclose(
+        np.loadtxt(scalars / "z_1.csv", delimiter=",")[:, 1], log["latent/z"][0, idx, 1].numpy(), rtol=1e-12, atol=1e-15
+    )
+    np.testing.assert_allclose(
+        np.loadtxt(scalars / "u_2.csv", delimiter=",")[:, 1], log["action"][0, idx, 2].numpy(), rtol=1e-12, atol=1e-12
+    )  # the torque command
+    for args, msg in [
+        (["gains.rise.lambda0=[1.0]"], "rise.lambda0 and rise.lambda1 need one entry per joint"),
+        (["gains.rise.lambda0=[1.0,1.0]", "gains.rise.lambda1=[1.0,1.0]"], "need 3 entries"),
+        (["controllers=[rise,oracle]"], "unknown controllers"),
+    ]:
+        res = subprocess.run(
+            [sys.executable, script, *args, f"cgan.cache={tmp_path / 'fresh'}", f"hydra.run.dir={tmp_path / 'bad'}"],
+            cwd=tmp_path,
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
         assert res.returncode != 0 and msg in res.stderr, res.stderr[-2000:]
         assert not (tmp_path / "fresh").exists()  # failed before generating data or training a CGAN
 
@@ -228,7 +280,8 @@ FUSED_CASES = {  # controller, direct's law (None: the default), t_final, hold_a
 @SPINE_CGAN
 @pytest.mark.parametrize("law", ["tracking", "tracking_composite"])
 def test_the_tracking_laws_run_on_the_spine_in_the_module_chain(spine_cgan, law):
-    """The spine's fused loop has direct's windowed laws only: auto runs a tracking law on the module chain, fused says why."""
+    """The spine's fused loop has direct's windowed laws only: auto runs a tracking law on the module chain, fused says
+    why."""
     from metarl.loop.fused.spine import spine_engine
 
     _, ckpt = spine_cgan
@@ -239,7 +292,9 @@ def test_the_tracking_laws_run_on_the_spine_in_the_module_chain(spine_cgan, law)
     cfg = SpineEnvConfig(batch_size=2, uncertainty_pct=20.0, seed=5, t_final=0.8, load_time=0.2)
     log = run_closed_loop(*make_spine_loop(cfg, "direct", gains), progress=False)
     z = log[keys.LATENT_Z]
-    assert float((z[:, -1] - z[:, 0]).abs().max()) > 1e-4 and torch.isfinite(log["action"]).all()  # z adapts, every step
+    assert (
+        float((z[:, -1] - z[:, 0]).abs().max()) > 1e-4 and torch.isfinite(log["action"]).all()
+    )  # z adapts, every step
     assert log[keys.ADAPT_UPDATES][:, -1, 0].tolist() == [z.shape[1] - 1] * 2
 
 
@@ -254,8 +309,9 @@ def test_fused_spine_loop_equals_the_module_chain(spine_cgan, case):
     controller, direct, t_final, hold_after = FUSED_CASES[case]
     _, ckpt = spine_cgan
     gains = SpineGainsConfig(cgan_checkpoint=str(ckpt), **({"direct": direct} if direct is not None else {}))
-    cfg = SpineEnvConfig(batch_size=2, uncertainty_pct=20.0, seed=5, t_final=t_final, load_time=0.2,
-                         hold_after=hold_after)
+    cfg = SpineEnvConfig(
+        batch_size=2, uncertainty_pct=20.0, seed=5, t_final=t_final, load_time=0.2, hold_after=hold_after
+    )
     lk = (*LOG_KEYS, ACTIVATION, CMC_TORQUE, MARKERS)
     loop, policy = make_spine_loop(cfg, controller, gains)
     # the torch modules with the fused loop's generator (tests/generator_forms.py): the laws meet their compiled forms
@@ -329,6 +385,7 @@ def test_fused_spine_divergence_names_the_time_as_the_chain(spine_cgan):
     gains = SpineGainsConfig(cgan_checkpoint=str(ckpt))
     cfg = SpineEnvConfig(t_final=1.0, max_angle=0.05)  # the flexion reaches 0.05 rad within ~0.1 s
     errors = []
+
     def chain_run():
         loop, policy = make_spine_loop(cfg, "direct_paper", gains)
         return run_closed_loop(loop, with_fused_generator(policy), progress=False)  # the generator as the fused loop's

@@ -1,4 +1,5 @@
-"""TensorModule reads its inputs into forward's arguments of their names and writes its outputs to the keys of their names."""
+"""TensorModule reads its inputs into forward's arguments of their names and writes its outputs to the keys of their
+names."""
 
 from typing import NamedTuple
 
@@ -45,8 +46,9 @@ def _td():
 
 def test_inputs_and_outputs_go_by_name_whatever_the_dicts_order():
     # the dicts in another order than forward's arguments and StepOutput's fields
-    module = TensorModule(Step(), in_keys={"b": ("nested", "in_b"), "a": "in_a"},
-                          out_keys={"diff": ("next", "diff"), "total": "total"})
+    module = TensorModule(
+        Step(), in_keys={"b": ("nested", "in_b"), "a": "in_a"}, out_keys={"diff": ("next", "diff"), "total": "total"}
+    )
     assert module.in_keys == ["in_a", ("nested", "in_b")] and module.arg_names == ("a", "b")
     assert module.out_keys == ["total", ("next", "diff")] and module.out_names == ("total", "diff")
     td = module(_td())
@@ -54,8 +56,11 @@ def test_inputs_and_outputs_go_by_name_whatever_the_dicts_order():
     state = {key: _td().get(key) for key in ("in_a", ("nested", "in_b"))}
     run_calls(program_calls([module]), state)  # the flat-dict closed loop's positional call binds the same
     assert float(state["total"]) == 7.0 and float(state[("next", "diff")]) == 4.0
-    scaled = TensorModule(Step(), in_keys={"scale": "in_a", "a": "in_a", "b": ("nested", "in_b")},
-                          out_keys={"total": "total", "diff": "diff"})
+    scaled = TensorModule(
+        Step(),
+        in_keys={"scale": "in_a", "a": "in_a", "b": ("nested", "in_b")},
+        out_keys={"total": "total", "diff": "diff"},
+    )
     assert float(scaled(_td())["total"]) == 35.0
 
 

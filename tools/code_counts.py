@@ -1,10 +1,14 @@
-"""Counts a maintainer reads the tree by (issue 28): wide signatures, tuple-unpacked state, the main recipe's config size.
+"""Counts a maintainer reads the tree by (issue 28): wide signatures, tuple-unpacked state, the main recipe's config
+size.
 
     python tools/code_counts.py
 
-- functions of metarl/ (public: no leading underscore, methods included, self/cls not counted) taking more than 8 parameters;
-- tuple-unpacked state: assignments in metarl/ unpacking a tuple into 8 or more names, and returns of a tuple of 8 or more;
-- the main recipe's (recipes/manipulator.py) top-level fields and leaf fields (dataclass fields that are not dataclasses).
+- functions of metarl/ (public: no leading underscore, methods included, self/cls not counted) taking more than 8
+  parameters;
+- tuple-unpacked state: assignments in metarl/ unpacking a tuple into 8 or more names, and returns of a tuple of 8 or
+  more;
+- the main recipe's (recipes/manipulator.py) top-level fields and leaf fields (dataclass fields that are not
+  dataclasses).
 """
 
 from __future__ import annotations
@@ -29,7 +33,11 @@ def wide_functions() -> list[tuple[str, int]]:
     out = []
     for path in sorted((ROOT / "metarl").rglob("*.py")):
         for node in ast.walk(ast.parse(path.read_text())):
-            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and not node.name.startswith("_") and _params(node) > WIDE:
+            if (
+                isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))
+                and not node.name.startswith("_")
+                and _params(node) > WIDE
+            ):
                 out.append((f"{path.relative_to(ROOT)}:{node.name}", _params(node)))
     return sorted(out, key=lambda x: -x[1])
 

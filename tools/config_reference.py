@@ -1,7 +1,7 @@
 """Write docs/config.md, the reference page of every recipe's settings (metarl.config_reference).
 
-    python tools/config_reference.py            # writes docs/config.md
-    python tools/config_reference.py --check    # exit 1 when docs/config.md differs from the code
+python tools/config_reference.py            # writes docs/config.md
+python tools/config_reference.py --check    # exit 1 when docs/config.md differs from the code
 """
 
 from __future__ import annotations

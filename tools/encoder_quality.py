@@ -1,9 +1,11 @@
 """The FourierEncoder (eq3.13) on the paper's reference known only as samples: F_encoder.png and the settle times.
 
-    python tools/encoder_quality.py --out encoder_quality       # 100 Hz samples: clean, with 1 mrad noise, with 5 % drift
+    python tools/encoder_quality.py --out encoder_quality       # 100 Hz samples: clean, with 1 mrad noise, with 5 %
+    drift
 
 Each run samples the paper's reference as a recording would (metarl.envs.sampled_reference.recorded_like), encodes it
-every 1 ms from omega0 = 0.9 x 2 pi, and compares C_xd(t) (phase-free: offsets and harmonic magnitudes) and omega(t) with
+every 1 ms from omega0 = 0.9 x 2 pi, and compares C_xd(t) (phase-free: offsets and harmonic magnitudes) and omega(t)
+with
 the reference's own. Prints, per run, when the error falls below 2 % for good.
 """
 
@@ -41,11 +43,22 @@ def main() -> None:
         out = encode_samples(recorded_like(ref, args.duration, args.rate, noise, drift), cfg, 1e-3)
         err = amplitude_error(out["coeffs"], designed)
         above = torch.nonzero(err > 0.02)
-        settle = float(out["t"][above[-1, 0] + 1]) if len(above) and above[-1, 0] + 1 < len(err) else (0.0 if not len(above) else math.inf)
-        runs[label] = {"t": out["t"].numpy(), "error": err.numpy(), "omega": out["omega"].numpy(),
-                       "omega_true": true_omega(out["t"], ref.omega, drift, args.duration).numpy()}
-        print(f"{label}: error < 2 % from {settle:.2f} s; at the end {float(err[-1]):.4f}; omega {float(out['omega'][-1]):.4f} rad/s "
-              f"against {float(runs[label]['omega_true'][-1]):.4f}")
+        settle = (
+            float(out["t"][above[-1, 0] + 1])
+            if len(above) and above[-1, 0] + 1 < len(err)
+            else (0.0 if not len(above) else math.inf)
+        )
+        runs[label] = {
+            "t": out["t"].numpy(),
+            "error": err.numpy(),
+            "omega": out["omega"].numpy(),
+            "omega_true": true_omega(out["t"], ref.omega, drift, args.duration).numpy(),
+        }
+        print(
+            f"{label}: error < 2 % from {settle:.2f} s; at the end {float(err[-1]):.4f}; omega "
+            f"{float(out['omega'][-1]):.4f} rad/s "
+            f"against {float(runs[label]['omega_true'][-1]):.4f}"
+        )
     args.out.mkdir(parents=True, exist_ok=True)
     plot_encoder_quality(runs, args.out / "F_encoder.png")
     print(f"wrote {args.out / 'F_encoder.png'}")

@@ -36,9 +36,13 @@ from recipe_config import recipe_config, recipe_module  # noqa: E402
 
 from metarl.config_check import check_config_values  # noqa: E402
 
-CGAN = ROOT / "checkpoints" / "cgan_ecfcff51b5d6.pt"  # the default CGAN (python recipes/manipulator.py trains and caches it)
+CGAN = (
+    ROOT / "checkpoints" / "cgan_ecfcff51b5d6.pt"
+)  # the default CGAN (python recipes/manipulator.py trains and caches it)
 SPINE_CGAN = ROOT / "checkpoints" / "cgan_236f70a10b0f.pt"
-SWEEP = Path(tempfile.mkdtemp(prefix="audit_sweep_"))  # a multirun folder with one finished job, for latent_size's check
+SWEEP = Path(
+    tempfile.mkdtemp(prefix="audit_sweep_")
+)  # a multirun folder with one finished job, for latent_size's check
 (SWEEP / "0").mkdir()
 (SWEEP / "0" / "metrics.json").write_text("{}")
 
@@ -61,26 +65,57 @@ def _module_check(script):
 
 # script, config name, the check run before any work, overrides that keep the check cheap (a cached CGAN, few plants)
 RECIPES = {
-    "manipulator": ("manipulator.py", "manipulator", _manipulator_check, [f"gains.cgan_checkpoint={CGAN}", "population.n_plants=2", "controllers=[rise,oracle,baseline,cgan_z0,indirect,direct_paper,direct]"]),
-    "benchmark": ("benchmark.py", "benchmark", _benchmark_check, [f"gains.cgan_checkpoint={CGAN}", "n_plants=2", "scenarios=[paper_sim1,sensor_noise]"]),
+    "manipulator": (
+        "manipulator.py",
+        "manipulator",
+        _manipulator_check,
+        [
+            f"gains.cgan_checkpoint={CGAN}",
+            "population.n_plants=2",
+            "controllers=[rise,oracle,baseline,cgan_z0,indirect,direct_paper,direct]",
+        ],
+    ),
+    "benchmark": (
+        "benchmark.py",
+        "benchmark",
+        _benchmark_check,
+        [f"gains.cgan_checkpoint={CGAN}", "n_plants=2", "scenarios=[paper_sim1,sensor_noise]"],
+    ),
     "spine": ("spine.py", "spine", _module_check("spine.py"), [f"gains.cgan_checkpoint={SPINE_CGAN}"]),
-    "fault_detection": ("fault_detection.py", "fault_detection", _module_check("fault_detection.py"), [f"gains.cgan_checkpoint={CGAN}", "study.n_healthy=2", "study.n_per_fault=1"]),
+    "fault_detection": (
+        "fault_detection.py",
+        "fault_detection",
+        _module_check("fault_detection.py"),
+        [f"gains.cgan_checkpoint={CGAN}", "study.n_healthy=2", "study.n_per_fault=1"],
+    ),
     "train_agent": ("train_agent.py", "train_agent", _module_check("train_agent.py"), []),
     "train_cgan": ("train_cgan.py", "train_cgan", _module_check("train_cgan.py"), []),
     "latent_size": ("latent_size.py", "latent_size", _module_check("latent_size.py"), [f"sweep={SWEEP}"]),
     "cgan_latent_study": ("cgan_latent_study.py", "cgan_latent_study", _module_check("cgan_latent_study.py"), []),
-    "direct_paper_analysis": ("direct_paper_analysis.py", "direct_paper_analysis", _module_check("direct_paper_analysis.py"), [f"gains.cgan_checkpoint={CGAN}"]),
+    "direct_paper_analysis": (
+        "direct_paper_analysis.py",
+        "direct_paper_analysis",
+        _module_check("direct_paper_analysis.py"),
+        [f"gains.cgan_checkpoint={CGAN}"],
+    ),
     "spine_p2p": ("spine_p2p.py", "spine_p2p", _module_check("spine_p2p.py"), []),
 }
 
 
 def leaves(node, prefix=""):
     """(dotted path, default) of every leaf of a composed config (lists and dicts of numbers are leaves)."""
-    if node is None or (hasattr(node, "_is_none") and node._is_none()):  # an optional block left unset (e.g. cgan_data.point_to_point): nothing to try
+    if node is None or (
+        hasattr(node, "_is_none") and node._is_none()
+    ):  # an optional block left unset (e.g. cgan_data.point_to_point): nothing to try
         return
     if OmegaConf.is_dict(node):
         items = list(node.items_ex(resolve=False)) if hasattr(node, "items_ex") else list(node.items())
-        if prefix and items and all(not (OmegaConf.is_dict(v) or OmegaConf.is_list(v)) for _, v in items) and prefix.endswith("params"):
+        if (
+            prefix
+            and items
+            and all(not (OmegaConf.is_dict(v) or OmegaConf.is_list(v)) for _, v in items)
+            and prefix.endswith("params")
+        ):
             yield prefix, OmegaConf.to_container(node)
             return
         for key, value in items:
@@ -139,24 +174,40 @@ def audit(name: str) -> dict:
                     try:
                         with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
                             cfg = recipe_config(script, config_name, overrides)
-                            check_config_values(cfg)  # what every recipe's main runs first (metarl.config_check.recipe_config)
+                            check_config_values(
+                                cfg
+                            )  # what every recipe's main runs first (metarl.config_check.recipe_config)
                             check(cfg)
                     except Exception as e:  # noqa: BLE001 - every refusal counts; its message is checked below
                         outcome, message = "refused", f"{type(e).__name__}: {e}".splitlines()[0][:200]
                     field = path.split(".")[-1]
                     refused = outcome == "refused"
-                    trials.append({"field": path, "value": value, "outcome": outcome, "named": refused and field in message,
-                                   "named_path": refused and path in message, "message": message})
+                    trials.append(
+                        {
+                            "field": path,
+                            "value": value,
+                            "outcome": outcome,
+                            "named": refused and field in message,
+                            "named_path": refused and path in message,
+                            "message": message,
+                        }
+                    )
         finally:
             os.chdir(cwd)
     return {"recipe": name, "trials": trials}
 
 
 def markdown(results: list[dict], seconds: float) -> str:
-    lines = ["# Bad input: what the recipes refuse before any work", "",
-             "Measured by `python tools/validation_audit.py` (its docstring says which values are tried). Refused: composing the override "
-             "or the recipe's check raised; named: the message names the field; by its path: as the command line spells it.", "",
-             "| recipe | values tried | refused | refused, naming the field | naming its path | accepted |", "|---|---|---|---|---|---|"]
+    lines = [
+        "# Bad input: what the recipes refuse before any work",
+        "",
+        "Measured by `python tools/validation_audit.py` (its docstring says which values are tried). Refused: "
+        "composing the override "
+        "or the recipe's check raised; named: the message names the field; by its path: as the command line spells it.",
+        "",
+        "| recipe | values tried | refused | refused, naming the field | naming its path | accepted |",
+        "|---|---|---|---|---|---|",
+    ]
     total = [0, 0, 0, 0]
     for r in results:
         t = r["trials"]
@@ -164,11 +215,20 @@ def markdown(results: list[dict], seconds: float) -> str:
         named, named_path = sum(x["named"] for x in t), sum(x.get("named_path", False) for x in t)
         total = [total[0] + len(t), total[1] + refused, total[2] + named, total[3] + named_path]
         lines.append(f"| {r['recipe']} | {len(t)} | {refused} | {named} | {named_path} | {len(t) - refused} |")
-    lines.append(f"| **all** | **{total[0]}** | **{total[1]}** | **{total[2]}** | **{total[3]}** | **{total[0] - total[1]}** |")
-    note = "" if SPINE_CGAN.exists() else (
-        f" The spine's CGAN was not cached here (`checkpoints/{SPINE_CGAN.name}`, which the spine recipe's check loads): its values "
-        "that are fine are refused for the missing checkpoint (below, under \"Refused without naming the field\"); with it cached they "
-        "are accepted.")
+    lines.append(
+        f"| **all** | **{total[0]}** | **{total[1]}** | **{total[2]}** | **{total[3]}** | **{total[0] - total[1]}** |"
+    )
+    note = (
+        ""
+        if SPINE_CGAN.exists()
+        else (
+            f" The spine's CGAN was not cached here (`checkpoints/{SPINE_CGAN.name}`, which the spine recipe's check "
+            "loads): its values "
+            'that are fine are refused for the missing checkpoint (below, under "Refused without naming the field"); '
+            "with it cached they "
+            "are accepted."
+        )
+    )
     lines += ["", f"({seconds:.0f} s, {time.strftime('%Y-%m-%d')}.){note}", "", "## Accepted values", ""]
     for r in results:
         acc = [x for x in r["trials"] if x["outcome"] == "accepted"]
@@ -179,10 +239,17 @@ def markdown(results: list[dict], seconds: float) -> str:
         for x in r["trials"]:
             if x["outcome"] == "refused" and not x["named"]:
                 lines.append(f"- {r['recipe']} `{x['field']}={x['value']}`: {x['message']}")
-    lines += ["", "## Named, not by its path", "",
-              "Each setting once (the recipes that have it), with its first such message: mostly a rule over several fields, named "
-              "as the node's path and the fields' names (`data.trajectories: trajectories.offset_low, offset_high and amplitude "
-              "need ...`), and names checked by a registry (`unknown plant ...`).", ""]
+    lines += [
+        "",
+        "## Named, not by its path",
+        "",
+        "Each setting once (the recipes that have it), with its first such message: mostly a rule over several fields, "
+        "named "
+        "as the node's path and the fields' names (`data.trajectories: trajectories.offset_low, offset_high and "
+        "amplitude "
+        "need ...`), and names checked by a registry (`unknown plant ...`).",
+        "",
+    ]
     seen: dict[str, list] = {}
     for r in results:
         for x in r["trials"]:
@@ -203,7 +270,9 @@ def main() -> None:
     logging.disable(logging.WARNING)
     t0 = time.perf_counter()
     results = []
-    for name in args.recipes:  # the table rewritten after each recipe: a long audit stopped half way keeps what it measured
+    for (
+        name
+    ) in args.recipes:  # the table rewritten after each recipe: a long audit stopped half way keeps what it measured
         results.append(audit(name))
         text = markdown(results, time.perf_counter() - t0)
         out = Path(args.out)

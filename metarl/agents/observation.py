@@ -21,5 +21,18 @@ def agent_observation(x, x_dot, x_d, xd_dot, xd_ddot, t, omega) -> torch.Tensor:
     w = omega.reshape(-1, 1).to(torch.float64)
     phase = w * t.reshape(-1, 1).to(torch.float64) * torch.arange(1, N_PHASE + 1, dtype=torch.float64)
     w_s = w.clamp(min=1e-6)
-    return torch.cat([(x_d - x) * 10.0, (xd_dot - x_dot), x, x_dot / w_s, x_d, xd_dot / w_s, xd_ddot / w_s**2, torch.sin(phase),
-                      torch.cos(phase), w / (2 * math.pi)], -1).to(torch.float32)
+    return torch.cat(
+        [
+            (x_d - x) * 10.0,
+            (xd_dot - x_dot),
+            x,
+            x_dot / w_s,
+            x_d,
+            xd_dot / w_s,
+            xd_ddot / w_s**2,
+            torch.sin(phase),
+            torch.cos(phase),
+            w / (2 * math.pi),
+        ],
+        -1,
+    ).to(torch.float32)

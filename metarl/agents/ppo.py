@@ -54,13 +54,15 @@ class PPOConfig:
     time_budget_s: float = 1200.0
     """stop training after this many seconds (the issue's 20 min)"""
     eval_every: int = 320_000
-    """environment steps between evaluations of the actor's mode on fixed episodes (0: none); they count in the time budget"""
+    """environment steps between evaluations of the actor's mode on fixed episodes (0: none); they count in the time
+    budget"""
     eval_seed: int = 10_000
     """seed of those episodes (plants, reference and events never trained on)"""
     seed: int = 0
     """seed of the networks, the collector's exploration and the episodes"""
     network: NetworkConfig = field(default_factory=lambda: NetworkConfig(hidden=64, init_std=0.01))
-    """the actor's and the value network's sizes (sota PPO's 64 x 64) and the initial exploration std (0.01 of the residual's
+    """the actor's and the value network's sizes (sota PPO's 64 x 64) and the initial exploration std (0.01 of the
+    residual's
     bound: about 6 / 2.5 N m; 0.05's jitter cost three times nominal_id's J_p)"""
 
     def __post_init__(self):
@@ -98,15 +100,35 @@ def train_ppo(env_cfg: ResidualEnvConfig, cfg: PPOConfig, logger=None, progress:
     env.set_seed(cfg.seed)
     B = env_cfg.batch_size
     frames_per_batch = max(B, cfg.frames_per_batch // B * B)
-    collector = Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=cfg.total_frames, exploration_type=ExplorationType.RANDOM,
-                          auto_register_policy_transforms=False)
-    buffer = ReplayBuffer(storage=LazyTensorStorage(frames_per_batch), sampler=SamplerWithoutReplacement(), batch_size=min(cfg.minibatch_size, frames_per_batch))
+    collector = Collector(
+        env,
+        actor,
+        frames_per_batch=frames_per_batch,
+        total_frames=cfg.total_frames,
+        exploration_type=ExplorationType.RANDOM,
+        auto_register_policy_transforms=False,
+    )
+    buffer = ReplayBuffer(
+        storage=LazyTensorStorage(frames_per_batch),
+        sampler=SamplerWithoutReplacement(),
+        batch_size=min(cfg.minibatch_size, frames_per_batch),
+    )
     advantage = GAE(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=value, average_gae=False)
-    loss = ClipPPOLoss(actor, value, clip_epsilon=cfg.clip_epsilon, loss_critic_type="l2", entropy_bonus=cfg.entropy_coef > 0,
-                       entropy_coeff=cfg.entropy_coef if cfg.entropy_coef > 0 else None, critic_coeff=cfg.critic_coef, normalize_advantage=True)
+    loss = ClipPPOLoss(
+        actor,
+        value,
+        clip_epsilon=cfg.clip_epsilon,
+        loss_critic_type="l2",
+        entropy_bonus=cfg.entropy_coef > 0,
+        entropy_coeff=cfg.entropy_coef if cfg.entropy_coef > 0 else None,
+        critic_coeff=cfg.critic_coef,
+        normalize_advantage=True,
+    )
     params = list(actor.parameters()) + list(value.parameters())
     opt = torch.optim.Adam(params, lr=cfg.lr, eps=1e-5)
-    n_updates = max(1, cfg.total_frames // frames_per_batch * cfg.epochs * math.ceil(frames_per_batch / buffer.batch_size))
+    n_updates = max(
+        1, cfg.total_frames // frames_per_batch * cfg.epochs * math.ceil(frames_per_batch / buffer.batch_size)
+    )
     curve = LearningCurve(actor, env_cfg, cfg.eval_seed, cfg.eval_every, cfg.time_budget_s, logger)
     frames, done_updates = 0, 0
     bar = tqdm(total=cfg.total_frames, desc="PPO", unit="step", disable=not progress)

@@ -7,7 +7,8 @@ dynamics of the family's nominal plant along x_d (controller ``nominal_id``'s fe
 held residual per joint within residual_max, by default the family's own bound (:func:`family_residual_bound`: the
 largest |u_ss - u_nom| over the family's plants and references), so the agent can represent every plant's steady-state
 control. Residual RL (Johannink et al. 2019, "Residual reinforcement learning for robot control"; Silver et al. 2018,
-"Residual policy learning"), the feedforward in the place the CGAN's u_ss takes in the paper's loop. Each episode draws new plants
+"Residual policy learning"), the feedforward in the place the CGAN's u_ss takes in the paper's loop. Each episode draws
+new plants
 (every uncertain parameter within +-uncertainty_pct of the nominal), a random reference within the CGAN data's
 trajectory ranges, and at random sim1's payload step (at a random time) and eq5.2's disturbance.
 
@@ -53,7 +54,8 @@ class ResidualEnvConfig:
     action_repeat: int = 10
     """control periods of the 1 kHz plant an action is held (10: the agent acts at 100 Hz)"""
     residual_max: list[float] | None = None
-    """|residual| bound per joint (N m) over nominal_id's feedforward: the action in [-1, 1] times this; None: the family's
+    """|residual| bound per joint (N m) over nominal_id's feedforward: the action in [-1, 1] times this; None: the
+    family's
     bound (the largest |u_ss - u_nom| over its plants and references, family_residual_bound)"""
     t_final: float = 5.0
     """episode length (s)"""
@@ -74,8 +76,10 @@ class ResidualEnvConfig:
     rise: RISEConfig = field(default_factory=RISEConfig)
     """the regulator under the residual (Table 3's gains)"""
     metrics: MetricsConfig = field(default_factory=lambda: MetricsConfig(r1=[0.0]))
-    """weights of eq5.1 (the reward is -J_p's increment); R1 = 0 by default: the reward is -(Q IAE + R2 IAR), the control's
-    size unpriced, since it is the feedforward's job (with the calibrated R1 the oracle's return on the evaluation episodes
+    """weights of eq5.1 (the reward is -J_p's increment); R1 = 0 by default: the reward is -(Q IAE + R2 IAR), the
+    control's
+    size unpriced, since it is the feedforward's job (with the calibrated R1 the oracle's return on the evaluation
+    episodes
     is 2.6 % above nominal_id's, without it 10 %)"""
     backend: str = "torch"
     """physics of the training plants (torch: the analytic model, batched)"""
@@ -87,8 +91,13 @@ class ResidualEnvConfig:
             raise ValueError(f"batch_size and action_repeat must be >= 1, got {self.batch_size}, {self.action_repeat}")
         if not (math.isfinite(self.t_final) and self.t_final > 0):
             raise ValueError(f"t_final must be finite and > 0, got {self.t_final}")
-        if self.residual_max is not None and not (self.residual_max and all(math.isfinite(v) and v > 0 for v in self.residual_max)):
-            raise ValueError(f"residual_max must be None (the family's bound) or a list of finite values > 0, got {self.residual_max}")
+        if self.residual_max is not None and not (
+            self.residual_max and all(math.isfinite(v) and v > 0 for v in self.residual_max)
+        ):
+            raise ValueError(
+                "residual_max must be None (the family's bound) or a list of finite values > 0, got "
+                f"{self.residual_max}"
+            )
         for name in ("payload_prob", "disturbance_prob"):
             v = getattr(self, name)
             if not (math.isfinite(v) and 0 <= v <= 1):
@@ -125,7 +134,9 @@ def family_residual_bound(cfg: ResidualEnvConfig, plant, nominal: torch.Tensor, 
     corners = nominal.expand(BOUND_SAMPLES, -1).clone()
     corners[:, columns] = corners[:, columns] * (1 + cfg.uncertainty_pct / 100.0 * signs)
     params = torch.cat([inside, corners])
-    data = SteadyStateDataConfig(n_samples=1, trajectories=dataclasses.replace(cfg.trajectories, default_fraction=0.0, perturbed_fraction=0.0))
+    data = SteadyStateDataConfig(
+        n_samples=1, trajectories=dataclasses.replace(cfg.trajectories, default_fraction=0.0, perturbed_fraction=0.0)
+    )
     C, omega = sample_references(data, 2 * BOUND_SAMPLES, plant.n_dof, g)
     u = steady_state_control(plant, params, C, omega, BOUND_POINTS)[1]
     u_nom = steady_state_control(plant, nominal.expand(2 * BOUND_SAMPLES, -1), C, omega, BOUND_POINTS)[1]
@@ -153,11 +164,18 @@ class ResidualRISEEnv(EnvBase):
         self.n_dof = probe.plant.n_dof
         check_agent_env(cfg, self.n_dof, "env")
         self.nominal = probe.nominal  # the family's centre (P,)
-        self.nominal_feedforward = InverseDynamicsFeedforward(probe.plant, False, probe.nominal)  # nominal_id's u_nom(x_d)
-        self.residual_max = (family_residual_bound(cfg, probe.plant, probe.nominal, probe.uncertain) if cfg.residual_max is None
-                             else torch.tensor(cfg.residual_max, dtype=torch.float64))
+        self.nominal_feedforward = InverseDynamicsFeedforward(
+            probe.plant, False, probe.nominal
+        )  # nominal_id's u_nom(x_d)
+        self.residual_max = (
+            family_residual_bound(cfg, probe.plant, probe.nominal, probe.uncertain)
+            if cfg.residual_max is None
+            else torch.tensor(cfg.residual_max, dtype=torch.float64)
+        )
         B, n = cfg.batch_size, self.n_dof
-        self.observation_spec = Composite({OBS_KEY: Unbounded((B, observation_dim(n)), dtype=torch.float32)}, shape=(B,))
+        self.observation_spec = Composite(
+            {OBS_KEY: Unbounded((B, observation_dim(n)), dtype=torch.float32)}, shape=(B,)
+        )
         self.action_spec = Bounded(-1.0, 1.0, (B, n), dtype=torch.float32)
         self.reward_spec = Unbounded((B, 1), dtype=torch.float32)
         flag = lambda: Categorical(2, (B, 1), dtype=torch.bool)  # noqa: E731
@@ -168,26 +186,42 @@ class ResidualRISEEnv(EnvBase):
     # --- an episode ---------------------------------------------------------------------------
     def _episode_config(self, seed: int, reference: ReferenceConfig, load_time, disturbance: bool) -> TrackingEnvConfig:
         c = self.cfg
-        return TrackingEnvConfig(backend=c.backend, batch_size=c.batch_size, params=dict(c.params), uncertainty_pct=c.uncertainty_pct, seed=seed,
-                                 friction=c.friction, reference=reference, t_final=c.t_final + 1.0, on_divergence="hold",
-                                 events=EventsConfig(load_time=load_time, load_frac=c.payload_frac, disturbance=disturbance))
+        return TrackingEnvConfig(
+            backend=c.backend,
+            batch_size=c.batch_size,
+            params=dict(c.params),
+            uncertainty_pct=c.uncertainty_pct,
+            seed=seed,
+            friction=c.friction,
+            reference=reference,
+            t_final=c.t_final + 1.0,
+            on_divergence="hold",
+            events=EventsConfig(load_time=load_time, load_frac=c.payload_frac, disturbance=disturbance),
+        )
 
     def draw_episode(self) -> TrackingEnvConfig:
         """The next episode's plants, reference and events, from the env's generator."""
         c, g = self.cfg, self.rng
-        data = SteadyStateDataConfig(n_samples=1, trajectories=dataclasses.replace(c.trajectories, default_fraction=0.0))
+        data = SteadyStateDataConfig(
+            n_samples=1, trajectories=dataclasses.replace(c.trajectories, default_fraction=0.0)
+        )
         C, omega = sample_references(data, 1, self.n_dof, g)
         seed = int(torch.randint(0, 2**31 - 1, (1,), generator=g))
         payload = float(torch.rand(1, generator=g)) < c.payload_prob
         load_time = c.t_final * (0.1 + 0.8 * float(torch.rand(1, generator=g))) if payload else None
         disturbance = float(torch.rand(1, generator=g)) < c.disturbance_prob
-        return self._episode_config(seed, ReferenceConfig(*to_offset_cos_sin(C[0]), omega=float(omega[0])), load_time, disturbance)
+        return self._episode_config(
+            seed, ReferenceConfig(*to_offset_cos_sin(C[0]), omega=float(omega[0])), load_time, disturbance
+        )
 
     def start(self, env_cfg: TrackingEnvConfig) -> None:
         """Begin an episode on ``env_cfg`` (its plants and reference): the closed loop error -> RISE(u_ff)."""
         self.plants = TrackingEnv(env_cfg)
         B, n, dt = self.cfg.batch_size, self.n_dof, self.plants.dt
-        chain = [make_error_module(self.cfg.rise.lambda0, self.cfg.rise.lambda1), make_rise_module(self.cfg.rise, dt, feedforward=True)]
+        chain = [
+            make_error_module(self.cfg.rise.lambda0, self.cfg.rise.lambda1),
+            make_rise_module(self.cfg.rise, dt, feedforward=True),
+        ]
         loop = TransformedEnv(self.plants, Compose(InitTracker(), state_primer(rise_state(self.cfg.rise, n, B), B)))
         modules, self._carried, self._init_keys = tensor_program(loop, TensorDictSequential(*chain))
         self._calls = program_calls(modules)
@@ -200,25 +234,40 @@ class ResidualRISEEnv(EnvBase):
 
     def _obs(self) -> torch.Tensor:
         s = self._state
-        return agent_observation(s[keys.POS], s[keys.VEL], s[keys.REF_POS], s[keys.REF_VEL], s[keys.REF_ACC], s[keys.TIME], s[keys.REF_OMEGA])
+        return agent_observation(
+            s[keys.POS], s[keys.VEL], s[keys.REF_POS], s[keys.REF_VEL], s[keys.REF_ACC], s[keys.TIME], s[keys.REF_OMEGA]
+        )
 
     # --- EnvBase ------------------------------------------------------------------------------
     def _reset(self, tensordict=None, **kwargs) -> TensorDict:
         self.start(self.draw_episode())
         B = self.cfg.batch_size
         false = torch.zeros(B, 1, dtype=torch.bool)
-        return TensorDict({OBS_KEY: self._obs(), "done": false, "terminated": false.clone(), "truncated": false.clone()}, batch_size=self.batch_size)
+        return TensorDict(
+            {OBS_KEY: self._obs(), "done": false, "terminated": false.clone(), "truncated": false.clone()},
+            batch_size=self.batch_size,
+        )
 
     def _step(self, tensordict: TensorDict) -> TensorDict:
         action = tensordict.get("action")
         if action.shape != (self.cfg.batch_size, self.n_dof) or not bool(torch.isfinite(action).all()):
-            raise ValueError(f"the action must be finite with shape {(self.cfg.batch_size, self.n_dof)}, got {tuple(action.shape)}")
+            raise ValueError(
+                f"the action must be finite with shape {(self.cfg.batch_size, self.n_dof)}, got {tuple(action.shape)}"
+            )
         self._residual = action.detach().to(torch.float64).clamp(-1.0, 1.0) * self.residual_max
         cost = self.hold(self.cfg.action_repeat)
         B = self.cfg.batch_size
         truncated = torch.full((B, 1), self._periods >= self._n_periods, dtype=torch.bool)
-        return TensorDict({OBS_KEY: self._obs(), "reward": (-cost).to(torch.float32).unsqueeze(-1), "done": truncated.clone(),
-                           "terminated": torch.zeros(B, 1, dtype=torch.bool), "truncated": truncated}, batch_size=self.batch_size)
+        return TensorDict(
+            {
+                OBS_KEY: self._obs(),
+                "reward": (-cost).to(torch.float32).unsqueeze(-1),
+                "done": truncated.clone(),
+                "terminated": torch.zeros(B, 1, dtype=torch.bool),
+                "truncated": truncated,
+            },
+            batch_size=self.batch_size,
+        )
 
     def hold(self, periods: int) -> torch.Tensor:
         """Step the closed loop ``periods`` control periods under the held residual (u_ff = u_nom(x_d) + residual, u_nom
@@ -231,12 +280,17 @@ class ResidualRISEEnv(EnvBase):
         for _ in range(periods):
             if self._periods >= self._n_periods:
                 break
-            state[keys.FF_U] = self.nominal_feedforward(state[keys.REF_POS], state[keys.REF_VEL], state[keys.REF_ACC], None, None) + self._residual
+            state[keys.FF_U] = (
+                self.nominal_feedforward(state[keys.REF_POS], state[keys.REF_VEL], state[keys.REF_ACC], None, None)
+                + self._residual
+            )
             run_calls(self._calls, state)
             u = state[keys.ACTION]
             x_tilde = state[keys.REF_POS] - state[keys.POS]
             cost += ((x_tilde.abs() * q).sum(-1) + (u.abs() * r1).sum(-1)) * dt
-            if self._u_prev is not None:  # IAR: the total variation of u from the first period on (as the metrics count it)
+            if (
+                self._u_prev is not None
+            ):  # IAR: the total variation of u from the first period on (as the metrics count it)
                 cost += ((u - self._u_prev).abs() * r2).sum(-1)
             self._u_prev = u
             nxt = carry_state(state, self.plants.advance(u), self._carried, self._init_keys, not_init)

@@ -55,12 +55,14 @@ class SACConfig:
     alpha_init: float = 0.01
     """initial entropy temperature (learned)"""
     target_entropy: float | None = -7.0
-    """the entropy the learned temperature holds the actor at (nats per agent step; None: SACLoss's -dim(a)); -7: a std of
+    """the entropy the learned temperature holds the actor at (nats per agent step; None: SACLoss's -dim(a)); -7: a std
+    of
     about 0.01 of the residual's bound per joint (6 / 2.5 N m), where -dim(a) holds about 0.1 (60 N m of jitter)"""
     time_budget_s: float = 1200.0
     """stop training after this many seconds (the issue's 20 min)"""
     eval_every: int = 160_000
-    """environment steps between evaluations of the actor's mode on fixed episodes (0: none); they count in the time budget"""
+    """environment steps between evaluations of the actor's mode on fixed episodes (0: none); they count in the time
+    budget"""
     eval_seed: int = 10_000
     """seed of those episodes (plants, reference and events never trained on)"""
     seed: int = 0
@@ -73,7 +75,9 @@ class SACConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.init_random_frames < 0 or self.eval_every < 0:
-            raise ValueError(f"init_random_frames and eval_every must be >= 0, got {self.init_random_frames}, {self.eval_every}")
+            raise ValueError(
+                f"init_random_frames and eval_every must be >= 0, got {self.init_random_frames}, {self.eval_every}"
+            )
         for name in ("lr", "tau", "alpha_init", "time_budget_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -106,7 +110,13 @@ def make_networks(env_cfg: ResidualEnvConfig, cfg: SACConfig, recurrent: Recurre
     return actor, qvalue
 
 
-def train_sac(env_cfg: ResidualEnvConfig, cfg: SACConfig, logger=None, progress: bool = True, recurrent: RecurrentConfig | None = None) -> TrainedAgent:
+def train_sac(
+    env_cfg: ResidualEnvConfig,
+    cfg: SACConfig,
+    logger=None,
+    progress: bool = True,
+    recurrent: RecurrentConfig | None = None,
+) -> TrainedAgent:
     """SAC on the residual env; returns the agent and its learning curve (training episodes' returns). With
     ``recurrent``, the history-conditioned agent: LSTM actor and critics, trained on slices of whole stored episodes."""
     if recurrent is not None and cfg.batch_size % recurrent.slice_len:
@@ -116,16 +126,40 @@ def train_sac(env_cfg: ResidualEnvConfig, cfg: SACConfig, logger=None, progress:
     B = env_cfg.batch_size
     frames_per_batch = max(B, cfg.frames_per_batch // B * B)
     updates_per_batch = cfg.updates_per_batch
-    if recurrent is not None:  # whole episodes per batch: each plant's episode lies contiguous in the buffer, for the slice sampler
+    if (
+        recurrent is not None
+    ):  # whole episodes per batch: each plant's episode lies contiguous in the buffer, for the slice sampler
         episode = B * steps_per_episode(env_cfg)
-        updates_per_batch = max(1, round(cfg.updates_per_batch * episode / frames_per_batch))  # the same updates per step
+        updates_per_batch = max(
+            1, round(cfg.updates_per_batch * episode / frames_per_batch)
+        )  # the same updates per step
         frames_per_batch = episode
-    collector = Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=cfg.total_frames, init_random_frames=cfg.init_random_frames,
-                          exploration_type=ExplorationType.RANDOM, auto_register_policy_transforms=False)
-    sampler = SliceSampler(slice_len=recurrent.slice_len, traj_key=("collector", "traj_ids"), strict_length=True) if recurrent else RandomSampler()
+    collector = Collector(
+        env,
+        actor,
+        frames_per_batch=frames_per_batch,
+        total_frames=cfg.total_frames,
+        init_random_frames=cfg.init_random_frames,
+        exploration_type=ExplorationType.RANDOM,
+        auto_register_policy_transforms=False,
+    )
+    sampler = (
+        SliceSampler(slice_len=recurrent.slice_len, traj_key=("collector", "traj_ids"), strict_length=True)
+        if recurrent
+        else RandomSampler()
+    )
     buffer = ReplayBuffer(storage=LazyTensorStorage(cfg.buffer_size), sampler=sampler, batch_size=cfg.batch_size)
-    loss = SACLoss(actor, qvalue, num_qvalue_nets=2, loss_function="l2", alpha_init=cfg.alpha_init, delay_qvalue=True, action_spec=env.action_spec,
-                   target_entropy="auto" if cfg.target_entropy is None else cfg.target_entropy, deactivate_vmap=recurrent is not None)
+    loss = SACLoss(
+        actor,
+        qvalue,
+        num_qvalue_nets=2,
+        loss_function="l2",
+        alpha_init=cfg.alpha_init,
+        delay_qvalue=True,
+        action_spec=env.action_spec,
+        target_entropy="auto" if cfg.target_entropy is None else cfg.target_entropy,
+        deactivate_vmap=recurrent is not None,
+    )
     loss.make_value_estimator(gamma=cfg.gamma)
     target = SoftUpdate(loss, tau=cfg.tau)
     opt_actor = torch.optim.Adam(loss.actor_network_params.flatten_keys().values(), lr=cfg.lr)
@@ -161,4 +195,6 @@ def train_sac(env_cfg: ResidualEnvConfig, cfg: SACConfig, logger=None, progress:
             break
     bar.close()
     collector.shutdown()
-    return TrainedAgent("rl2" if recurrent is not None else "sac", actor, qvalue, env_cfg, cfg, curve.finish(), recurrent)
+    return TrainedAgent(
+        "rl2" if recurrent is not None else "sac", actor, qvalue, env_cfg, cfg, curve.finish(), recurrent
+    )

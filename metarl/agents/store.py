@@ -36,10 +36,14 @@ class AgentsConfig:
     """rl2's recurrence (its LSTMs, its training slices)"""
 
 
-def agent_path(cache_dir: str | Path, kind: str, env_cfg: ResidualEnvConfig, train_cfg, recurrent: RecurrentConfig | None = None) -> Path:
+def agent_path(
+    cache_dir: str | Path, kind: str, env_cfg: ResidualEnvConfig, train_cfg, recurrent: RecurrentConfig | None = None
+) -> Path:
     """``<cache>/agent_<kind>_<hash of the settings>.pt`` (rl2: the recurrence in the hash too)."""
     check_kind(kind, train_cfg, recurrent)
-    settings = [kind, dataclasses.asdict(env_cfg), dataclasses.asdict(train_cfg)] + ([dataclasses.asdict(recurrent)] if recurrent else [])
+    settings = [kind, dataclasses.asdict(env_cfg), dataclasses.asdict(train_cfg)] + (
+        [dataclasses.asdict(recurrent)] if recurrent else []
+    )
     return Path(cache_dir) / f"agent_{kind}_{settings_hash(settings)}.pt"
 
 
@@ -47,16 +51,26 @@ def check_kind(kind: str, train_cfg, recurrent: RecurrentConfig | None) -> None:
     if kind not in AGENT_KINDS:
         raise ValueError(f"unknown agent kind {kind!r}; choose from {AGENT_KINDS}")
     if not isinstance(train_cfg, TRAIN_CONFIGS[kind]):
-        raise ValueError(f"agent kind {kind!r} trains with a {TRAIN_CONFIGS[kind].__name__}, got {type(train_cfg).__name__}")
+        raise ValueError(
+            f"agent kind {kind!r} trains with a {TRAIN_CONFIGS[kind].__name__}, got {type(train_cfg).__name__}"
+        )
     if (kind == "rl2") != (recurrent is not None):
         raise ValueError(f"agent kind {kind!r} {'needs' if kind == 'rl2' else 'takes no'} a RecurrentConfig")
 
 
 def save_agent(agent: TrainedAgent, path: str | Path) -> None:
-    atomic_save({"kind": agent.kind, "actor": agent.actor.state_dict(), "critic": agent.critic.state_dict(),
-                 "recurrent_config": dataclasses.asdict(agent.recurrent) if agent.recurrent else {},
-                 "env_config": dataclasses.asdict(agent.env_cfg), "train_config": dataclasses.asdict(agent.train_cfg),
-                 "curve": {k: torch.tensor(v, dtype=torch.float64) for k, v in agent.curve.items()}}, path)
+    atomic_save(
+        {
+            "kind": agent.kind,
+            "actor": agent.actor.state_dict(),
+            "critic": agent.critic.state_dict(),
+            "recurrent_config": dataclasses.asdict(agent.recurrent) if agent.recurrent else {},
+            "env_config": dataclasses.asdict(agent.env_cfg),
+            "train_config": dataclasses.asdict(agent.train_cfg),
+            "curve": {k: torch.tensor(v, dtype=torch.float64) for k, v in agent.curve.items()},
+        },
+        path,
+    )
 
 
 def _config(cls, stored: dict):
@@ -69,10 +83,15 @@ def load_agent(path: str | Path) -> TrainedAgent:
     stored = load_artefact(path, "agent checkpoint", ("kind", "actor", "critic", "env_config", "train_config", "curve"))
     try:
         kind = stored["kind"]
-        env_cfg, train_cfg = _config(ResidualEnvConfig, stored["env_config"]), _config(TRAIN_CONFIGS[kind], stored["train_config"])
+        env_cfg, train_cfg = (
+            _config(ResidualEnvConfig, stored["env_config"]),
+            _config(TRAIN_CONFIGS[kind], stored["train_config"]),
+        )
         recurrent = _config(RecurrentConfig, stored["recurrent_config"]) if stored.get("recurrent_config") else None
         one = dataclasses.replace(env_cfg, batch_size=1)
-        _, actor, critic = make_ppo_agent_env(one, train_cfg) if kind == "ppo" else make_agent_env(one, train_cfg, recurrent)
+        _, actor, critic = (
+            make_ppo_agent_env(one, train_cfg) if kind == "ppo" else make_agent_env(one, train_cfg, recurrent)
+        )
         actor.load_state_dict(stored["actor"])
         critic.load_state_dict(stored["critic"])
     except (RuntimeError, KeyError, ValueError, TypeError) as err:
@@ -81,9 +100,17 @@ def load_agent(path: str | Path) -> TrainedAgent:
     return TrainedAgent(kind, actor.eval(), critic.eval(), env_cfg, train_cfg, curve, recurrent)
 
 
-def ensure_agent(cache_dir: str | Path, kind: str, env_cfg: ResidualEnvConfig, train_cfg, logger=None, progress: bool = True,
-                 recurrent: RecurrentConfig | None = None) -> tuple[Path, TrainedAgent]:
-    """This agent's checkpoint and the agent (``train_cfg``: its kind's SACConfig or PPOConfig), trained and cached if it
+def ensure_agent(
+    cache_dir: str | Path,
+    kind: str,
+    env_cfg: ResidualEnvConfig,
+    train_cfg,
+    logger=None,
+    progress: bool = True,
+    recurrent: RecurrentConfig | None = None,
+) -> tuple[Path, TrainedAgent]:
+    """This agent's checkpoint and the agent (``train_cfg``: its kind's SACConfig or PPOConfig), trained and cached if
+    it
     is not there yet (a broken entry is rebuilt)."""
     path = agent_path(cache_dir, kind, env_cfg, train_cfg, recurrent)
 

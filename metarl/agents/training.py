@@ -1,4 +1,5 @@
-"""What the agents' trainers share: the trained agent's record, the recurrent agent's env, the training episodes' returns
+"""What the agents' trainers share: the trained agent's record, the recurrent agent's env, the training episodes'
+returns
 and the evaluation of an actor's mode on fixed episodes."""
 
 from __future__ import annotations
@@ -31,7 +32,8 @@ class TrainedAgent:
     train_cfg: object
     """its SACConfig or PPOConfig"""
     curve: dict = field(default_factory=dict)
-    """frames (env steps at each training episode's end), episode_return (its mean over the batch's plants: the reward's sum),
+    """frames (env steps at each training episode's end), episode_return (its mean over the batch's plants: the
+    reward's sum),
     seconds; eval_frames, eval_return (the actor's mode on the fixed evaluation episodes); kept_frames, kept_eval_return
     (where the kept weights were evaluated, LearningCurve)"""
     recurrent: RecurrentConfig | None = None
@@ -60,8 +62,12 @@ def episode_returns(batch: TensorDict, running: torch.Tensor) -> tuple[list[floa
 
 
 def evaluate(actor, env_cfg: ResidualEnvConfig, seed: int, episodes: int = 1) -> float:
-    """Mean return (-J_p, mean over plants and episodes) of the actor's mode on ``episodes`` episodes drawn with ``seed``."""
-    env, steps = with_recurrent_state(ResidualRISEEnv(dataclasses.replace(env_cfg, seed=seed)), actor), steps_per_episode(env_cfg)
+    """Mean return (-J_p, mean over plants and episodes) of the actor's mode on ``episodes`` episodes drawn with
+    ``seed``."""
+    env, steps = (
+        with_recurrent_state(ResidualRISEEnv(dataclasses.replace(env_cfg, seed=seed)), actor),
+        steps_per_episode(env_cfg),
+    )
     total = 0.0
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         for _ in range(episodes):
@@ -71,20 +77,38 @@ def evaluate(actor, env_cfg: ResidualEnvConfig, seed: int, episodes: int = 1) ->
 
 
 class LearningCurve:
-    """What both trainers record as they go: each training episode's return (mean over the batch's plants) as it ends, the
+    """What both trainers record as they go: each training episode's return (mean over the batch's plants) as it ends,
+    the
     actor's mode on the fixed held-out evaluation episodes every ``eval_every`` steps, and the weights of its best
     evaluation, which the agent keeps (as Stable-Baselines3's EvalCallback keeps its best model: the residual agents'
-    evaluation return can fall late in training, docs/agents.md). The evaluation episodes are never a test population."""
+    evaluation return can fall late in training, docs/agents.md). The evaluation episodes are never a test
+    population."""
 
-    def __init__(self, actor: torch.nn.Module, env_cfg: ResidualEnvConfig, eval_seed: int, eval_every: int, time_budget_s: float, logger=None):
-        self.actor, self.env_cfg, self.eval_seed, self.eval_every, self.time_budget_s, self.logger = actor, env_cfg, eval_seed, eval_every, time_budget_s, logger
+    def __init__(
+        self,
+        actor: torch.nn.Module,
+        env_cfg: ResidualEnvConfig,
+        eval_seed: int,
+        eval_every: int,
+        time_budget_s: float,
+        logger=None,
+    ):
+        self.actor, self.env_cfg, self.eval_seed, self.eval_every, self.time_budget_s, self.logger = (
+            actor,
+            env_cfg,
+            eval_seed,
+            eval_every,
+            time_budget_s,
+            logger,
+        )
         self.curve = {"frames": [], "episode_return": [], "seconds": [], "eval_frames": [], "eval_return": []}
         self.running = torch.zeros(env_cfg.batch_size, dtype=torch.float64)
         self.next_eval, self.best, self.best_state, self.best_frames = 0, -math.inf, None, None
         self.start = time.monotonic()
 
     def record(self, batch: TensorDict, frames: int) -> None:
-        """The episodes that ended in a collector ``batch``; ``frames``: the steps collected so far, this batch included."""
+        """The episodes that ended in a collector ``batch``; ``frames``: the steps collected so far, this batch
+        included."""
         returns, self.running = episode_returns(batch, self.running)
         for r in returns:
             self.curve["frames"].append(frames)
@@ -94,7 +118,8 @@ class LearningCurve:
                 self.logger.log_scalar("train/episode_return", r, step=frames)
 
     def evaluate_if_due(self, frames: int) -> None:
-        """Evaluate the actor's mode when ``eval_every`` steps have passed since the last evaluation (0: never); keep its
+        """Evaluate the actor's mode when ``eval_every`` steps have passed since the last evaluation (0: never); keep
+        its
         weights if they are the best so far."""
         if not self.eval_every or frames < self.next_eval:
             return
@@ -112,7 +137,8 @@ class LearningCurve:
         return time.monotonic() - self.start > self.time_budget_s
 
     def finish(self) -> dict:
-        """Load the best evaluation's weights into the actor (if any evaluation ran) and return the curve, with where they
+        """Load the best evaluation's weights into the actor (if any evaluation ran) and return the curve, with where
+        they
         were taken (kept_frames, kept_eval_return)."""
         if self.best_state is not None:
             self.actor.load_state_dict(self.best_state)

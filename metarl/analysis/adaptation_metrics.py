@@ -35,7 +35,8 @@ class LatentTargets:
     step of ``load_frac`` on ``events.load_param`` at ``load_time``) after the step."""
 
     def __init__(self, env: TrackingEnv, cgan, best: list[tuple[torch.Tensor, torch.Tensor]] | None = None):
-        """``best``: the best (z, error) of each phase when already found (:meth:`best_of_phases` of the same env and CGAN)."""
+        """``best``: the best (z, error) of each phase when already found (:meth:`best_of_phases` of the same env and
+        CGAN)."""
         self.cgan, self.env = cgan, env
         B = env.batch_size[0]
         self.label = pad_harmonics(env.reference.coeffs, cgan.n_x).expand(B, -1, -1)
@@ -47,12 +48,17 @@ class LatentTargets:
         self.coeffs = [true_coefficients(env, p, cgan.n_u) for p in params]
         if best is None:
             best = [best_latent(cgan, self.label, self.omega, c) for c in self.coeffs]
-        if len(best) != len(self.coeffs) or any(z.shape != (B, cgan.cfg.latent_dim) or err.shape != (B,) for z, err in best):
-            raise ValueError(f"best must hold a (z ({B}, {cgan.cfg.latent_dim}), error ({B},)) pair per phase ({len(self.coeffs)})")
+        if len(best) != len(self.coeffs) or any(
+            z.shape != (B, cgan.cfg.latent_dim) or err.shape != (B,) for z, err in best
+        ):
+            raise ValueError(
+                f"best must hold a (z ({B}, {cgan.cfg.latent_dim}), error ({B},)) pair per phase ({len(self.coeffs)})"
+            )
         self.best = best  # [(z (B, l_z), error (B,))]
 
     def best_of_phases(self) -> dict:
-        """The best latents and their errors per phase, {"z": [...], "error": [...]}: what a cache keeps of these targets."""
+        """The best latents and their errors per phase, {"z": [...], "error": [...]}: what a cache keeps of these
+        targets."""
         return {"z": [z for z, _ in self.best], "error": [err for _, err in self.best]}
 
     def phase(self, t: float) -> int:
@@ -89,7 +95,9 @@ def generator_errors(log, targets: LatentTargets, times=ERROR_TIMES) -> dict[str
     return out
 
 
-SETTLE_FACTOR = 1.5  # a latent is settled after the payload once Gen(z)'s error stays within this multiple of the loaded best z's
+SETTLE_FACTOR = (
+    1.5  # a latent is settled after the payload once Gen(z)'s error stays within this multiple of the loaded best z's
+)
 
 
 def latent_settle_time(log, targets: LatentTargets, factor: float = SETTLE_FACTOR) -> torch.Tensor:
@@ -103,19 +111,24 @@ def latent_settle_time(log, targets: LatentTargets, factor: float = SETTLE_FACTO
     after = (times >= targets.load_time - 1e-9).nonzero().flatten()
     z = log.get(keys.LATENT_Z)
     floor = targets.best_error(targets.load_time).clamp(min=1e-12)
-    outside = torch.stack([targets.error(z[:, int(i)], float(times[i])) > factor * floor for i in after], 1)  # (B, T_after)
+    outside = torch.stack(
+        [targets.error(z[:, int(i)], float(times[i])) > factor * floor for i in after], 1
+    )  # (B, T_after)
     return time_inside_to_end(outside, times[after], targets.load_time)
 
 
 def time_inside_to_end(outside: torch.Tensor, times: torch.Tensor, start: float) -> torch.Tensor:
-    """Seconds from ``start`` to the first of the entries ``times`` (T,) from which a plant's ``outside`` (B, T) stays False to
+    """Seconds from ``start`` to the first of the entries ``times`` (T,) from which a plant's ``outside`` (B, T) stays
+    False to
     the last entry (B,), inf where it never does."""
     inside_to_end = (~outside).flip(1).cumprod(1).flip(1).bool()  # within the band from this entry to the end
     first = inside_to_end.to(torch.int64).argmax(1)
     return torch.where(inside_to_end.any(1), times[first] - start, math.inf)
 
 
-def window_leakage(amplitude: float, omega_d: float, omega: float, n_harmonics: int, length: float, starts: int = 64, dt: float = 1e-3) -> torch.Tensor:
+def window_leakage(
+    amplitude: float, omega_d: float, omega: float, n_harmonics: int, length: float, starts: int = 64, dt: float = 1e-3
+) -> torch.Tensor:
     """What a sinusoid amplitude sin(omega_d t) leaks into the least-squares TFS coefficients (eq3.13) of
     ``n_harmonics`` harmonics of ``omega`` over a window of ``length`` s: the largest amplitude
     sqrt(a_k^2 + b_k^2) per harmonic k = 1..n over ``starts`` window start times within one period of
@@ -137,7 +150,8 @@ def feedforward_errors(log, env: TrackingEnv, times=FF_ERROR_TIMES) -> dict[str,
     parametrisation aside: Gen(z), Y pi-hat, an agent's residual): at each log entry, over the reference period ending
     there, e(t) = RMS|u_ff - u_ss| / RMS|u_ss|, u_ss the true plant's inverse dynamics along x_d (eq3.8, without d; the
     loaded plant from the payload step on). Returns ff_err_<t> (B,): e at the last entry at or before each t. A
-    feedforward evaluated at the measured state (slotine_li's Y(x, x_dot, v, a) pi-hat) holds feedback too: its e need not
+    feedforward evaluated at the measured state (slotine_li's Y(x, x_dot, v, a) pi-hat) holds feedback too: its e need
+    not
     vanish where tracking is exact, and RISE's integral supplies the rest."""
     t_log = log.get(keys.TIME)[0, :, 0]
     u_ff = log.get(keys.FF_U).to(torch.float64)
@@ -157,7 +171,9 @@ def feedforward_errors(log, env: TrackingEnv, times=FF_ERROR_TIMES) -> dict[str,
     csum = lambda x: torch.nn.functional.pad(x.cumsum(1), (1, 0))  # noqa: E731
     ce, cs = csum(((u_ff - u_ss) ** 2).sum(-1)), csum((u_ss**2).sum(-1))
     lo, hi = (torch.arange(T) + 1 - span).clamp(min=0), torch.arange(T) + 1
-    err = ((ce[:, hi] - ce[:, lo]) / (cs[:, hi] - cs[:, lo]).clamp(min=1e-300)).sqrt()  # (B, T): the window ending at each entry
+    err = (
+        (ce[:, hi] - ce[:, lo]) / (cs[:, hi] - cs[:, lo]).clamp(min=1e-300)
+    ).sqrt()  # (B, T): the window ending at each entry
     out = {}
     for t in times:
         i = int(torch.searchsorted(t_log, torch.tensor(t + 1e-9, dtype=t_log.dtype))) - 1
@@ -171,14 +187,22 @@ def estimate_coefficients(env: TrackingEnv, theta: torch.Tensor, n_u: int, n_poi
     B = theta.shape[0]
     t = torch.arange(n_points, dtype=torch.float64) / n_points * (2 * math.pi / env.reference.omega)
     coeffs = env.reference.coeffs.expand(B, -1, -1)
-    x, xd, xdd = (tfs_eval(coeffs[:, None], t[None, :].expand(B, -1), env.reference.omega, order) for order in range(3))  # (B, N, n)
+    x, xd, xdd = (
+        tfs_eval(coeffs[:, None], t[None, :].expand(B, -1), env.reference.omega, order) for order in range(3)
+    )  # (B, N, n)
     Y = env.plant.regressor(x, xd, xd, xdd)  # (B, N, n, K)
     u = (Y @ theta.to(torch.float64)[:, None, :, None]).squeeze(-1)
     return tfs_fit_period(u, n_u, 0.0, env.reference.omega)
 
 
-def estimate_errors(log, env: TrackingEnv, targets: LatentTargets, theta_key=keys.SLI_THETA, times=ERROR_TIMES,
-                    factor: float = SETTLE_FACTOR) -> dict[str, torch.Tensor]:
+def estimate_errors(
+    log,
+    env: TrackingEnv,
+    targets: LatentTargets,
+    theta_key=keys.SLI_THETA,
+    times=ERROR_TIMES,
+    factor: float = SETTLE_FACTOR,
+) -> dict[str, torch.Tensor]:
     """For an estimator of the base parameters (slotine_li's pi-hat, logged under ``theta_key``): the error of the
     steady-state control its estimate implies (:func:`estimate_coefficients`) against C_uss, the same relative error as
     a latent's Gen(z) error (:meth:`LatentTargets.error`), at each time (model_err_<t>), and settle_s: seconds after the

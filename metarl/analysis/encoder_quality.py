@@ -1,6 +1,8 @@
-"""How well the FourierEncoder (eq3.13) encodes a reference known only as samples: C_xd(t) and omega(t) against the designed.
+"""How well the FourierEncoder (eq3.13) encodes a reference known only as samples: C_xd(t) and omega(t) against the
+designed.
 
-- :func:`~metarl.envs.sampled_reference.recorded_like`: a designed reference as a recording would give it: resampled at ``rate`` Hz, with encoder noise
+- :func:`~metarl.envs.sampled_reference.recorded_like`: a designed reference as a recording would give it: resampled at
+  ``rate`` Hz, with encoder noise
   and a slow linear drift of its frequency.
 - :func:`encode_samples`: the encoder module stepped every control period ``dt`` on the samples (linearly interpolated
   between them, as a controller reading the latest recorded point would see them).
@@ -19,7 +21,8 @@ from metarl.modules.fourier_encoder import FourierEncoder, FourierEncoderConfig
 
 
 def encode_samples(samples: ReferenceSamples, cfg: FourierEncoderConfig, dt: float) -> dict[str, torch.Tensor]:
-    """The encoder's C_xd (T, n, 2 n_x + 1) and omega (T,) at every control period t_k = t_0 + k dt of the samples' span."""
+    """The encoder's C_xd (T, n, 2 n_x + 1) and omega (T,) at every control period t_k = t_0 + k dt of the samples'
+    span."""
     t0, t1 = float(samples.t[0]), float(samples.t[-1])
     steps = int(math.floor((t1 - t0) / dt + 1e-9))
     t = t0 + dt * torch.arange(steps, dtype=torch.float64)
@@ -41,13 +44,16 @@ def encode_samples(samples: ReferenceSamples, cfg: FourierEncoderConfig, dt: flo
 
 
 def coefficient_error(coeffs: torch.Tensor, designed: torch.Tensor) -> torch.Tensor:
-    """|C(t) - C_designed| / |C_designed| (Frobenius over joints and harmonics) per time, coeffs (T, n, K), designed (n, K)."""
+    """|C(t) - C_designed| / |C_designed| (Frobenius over joints and harmonics) per time, coeffs (T, n, K), designed
+    (n, K)."""
     return (coeffs - designed).flatten(1).norm(dim=-1) / designed.norm()
 
 
 def amplitude_error(coeffs: torch.Tensor, designed: torch.Tensor) -> torch.Tensor:
-    """The phase-free error per time: offsets and each harmonic's magnitude sqrt(a^2 + b^2) per joint against the designed,
+    """The phase-free error per time: offsets and each harmonic's magnitude sqrt(a^2 + b^2) per joint against the
+    designed,
     |.| / |designed's| (a drifting frequency rotates the absolute-frame coefficients, not these)."""
+
     def parts(C):
         m = (C.shape[-1] - 1) // 2
         return torch.cat([C[..., :1], torch.hypot(C[..., 1 : m + 1], C[..., m + 1 :])], -1)

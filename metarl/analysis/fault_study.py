@@ -18,7 +18,7 @@ def fault_cases(cases, time: float, sensor_bias: list[float]) -> dict[str, Fault
     out = {}
     for case in cases:
         if case.startswith("payload"):
-            out[case] = FaultConfig(kind="payload", time=time, payload_frac=int(case[len("payload"):]) / 100)
+            out[case] = FaultConfig(kind="payload", time=time, payload_frac=int(case[len("payload") :]) / 100)
         elif case == "friction3":
             out[case] = FaultConfig(kind="friction", time=time, friction_factor=3.0)
         elif case == "actuator30":
@@ -45,9 +45,12 @@ def _alarms(traces: dict, det: FaultDetectorConfig, dt: float, omega: float) -> 
     return {name: alarm_times(filtered, t, det, dt, omega) for name, (filtered, t) in traces.items()}
 
 
-def detection_summary(traces: dict, det: FaultDetectorConfig, dt: float, omega: float, t_fault: float, in_range: dict) -> dict:
+def detection_summary(
+    traces: dict, det: FaultDetectorConfig, dt: float, omega: float, t_fault: float, in_range: dict
+) -> dict:
     """``traces[name] = (filtered (B, T), t (T,))`` logged verdicts of each run set, ``dt`` the
-    control period, ``omega`` the reference's frequency. Per run set (``"healthy"`` and the fault cases): runs, early alarms (healthy: any alarm;
+    control period, ``omega`` the reference's frequency. Per run set (``"healthy"`` and the fault cases): runs, early
+    alarms (healthy: any alarm;
     faulty: an alarm before the fault), detections (an alarm at or after the fault), the
     delay's median and quartiles over the detected runs, and detections split by whether the
     faulty plant is still inside the training box (``in_range[name]``, (B,) bool, for the run
@@ -64,12 +67,30 @@ def detection_summary(traces: dict, det: FaultDetectorConfig, dt: float, omega: 
         early = torch.isfinite(alarm) if healthy else alarm < t_fault - 1e-9
         detected = torch.zeros_like(early) if healthy else torch.isfinite(alarm) & ~early
         delay = (alarm[detected] - t_fault).to(torch.float64)
-        q = torch.quantile(delay, torch.tensor([0.25, 0.5, 0.75], dtype=torch.float64)).tolist() if len(delay) else [math.nan] * 3
-        rows[name] = {"runs": len(alarm), "early": int(early.sum()), "detected": int(detected.sum()), "delay_q25": q[0], "delay_median": q[1],
-                      "delay_q75": q[2], "verdict_q05": verdict[0], "verdict_median": verdict[1], "verdict_q95": verdict[2], "shift_median": shift}
+        q = (
+            torch.quantile(delay, torch.tensor([0.25, 0.5, 0.75], dtype=torch.float64)).tolist()
+            if len(delay)
+            else [math.nan] * 3
+        )
+        rows[name] = {
+            "runs": len(alarm),
+            "early": int(early.sum()),
+            "detected": int(detected.sum()),
+            "delay_q25": q[0],
+            "delay_median": q[1],
+            "delay_q75": q[2],
+            "verdict_q05": verdict[0],
+            "verdict_median": verdict[1],
+            "verdict_q95": verdict[2],
+            "shift_median": shift,
+        }
         if name in in_range:
             inside = in_range[name]
-            rows[name].update(in_range=int(inside.sum()), detected_in=int((detected & inside).sum()), detected_out=int((detected & ~inside).sum()))
+            rows[name].update(
+                in_range=int(inside.sum()),
+                detected_in=int((detected & inside).sum()),
+                detected_out=int((detected & ~inside).sum()),
+            )
     return rows
 
 
@@ -83,7 +104,9 @@ def roc_curves(traces: dict, det: FaultDetectorConfig, dt: float, omega: float, 
     for h in half_widths:
         if not 0 < h <= min(mid, 1 - mid) + 1e-12:
             raise ValueError(f"half-width {h} does not fit around {mid} in [0, 1]")
-        rows = detection_summary(traces, dataclasses.replace(det, band=[max(0.0, mid - h), min(1.0, mid + h)]), dt, omega, t_fault, {})
+        rows = detection_summary(
+            traces, dataclasses.replace(det, band=[max(0.0, mid - h), min(1.0, mid + h)]), dt, omega, t_fault, {}
+        )
         out["half_width"].append(float(h))
         for name, r in rows.items():
             if name == "healthy":

@@ -30,12 +30,16 @@ CALIBRATED_R1 = 0.00579337
 CALIBRATED_R2 = 0.00147277
 
 PAPER_TABLE_4 = {
-    "sim1": {"baseline": {"IAE": 16.43, "CE": 30.55, "IAR": 49.25, "J_p": 96.23},
-             "indirect": {"IAE": 11.50, "CE": 29.20, "IAR": 30.5, "J_p": 71.2},
-             "direct": {"IAE": 11.25, "CE": 28.55, "IAR": 29.64, "J_p": 69.44}},
-    "sim2": {"baseline": {"IAE": 22.77, "CE": 36.15, "IAR": 63.74, "J_p": 122.66},
-             "indirect": {"IAE": 19.46, "CE": 32.70, "IAR": 44.06, "J_p": 96.22},
-             "direct": {"IAE": 15.33, "CE": 31.08, "IAR": 40.79, "J_p": 87.20}},
+    "sim1": {
+        "baseline": {"IAE": 16.43, "CE": 30.55, "IAR": 49.25, "J_p": 96.23},
+        "indirect": {"IAE": 11.50, "CE": 29.20, "IAR": 30.5, "J_p": 71.2},
+        "direct": {"IAE": 11.25, "CE": 28.55, "IAR": 29.64, "J_p": 69.44},
+    },
+    "sim2": {
+        "baseline": {"IAE": 22.77, "CE": 36.15, "IAR": 63.74, "J_p": 122.66},
+        "indirect": {"IAE": 19.46, "CE": 32.70, "IAR": 44.06, "J_p": 96.22},
+        "direct": {"IAE": 15.33, "CE": 31.08, "IAR": 40.79, "J_p": 87.20},
+    },
 }
 
 
@@ -54,7 +58,8 @@ class MetricsConfig:
     recovery_hold: float = 1.0
     """the error must stay below recovery_tol for at least this long (s) before the log ends"""
     rms_windows: list[list[float]] = field(default_factory=lambda: [[12.0, 22.0], [32.0, 40.0]])
-    """[t0, t1] windows (s) of the steady-state RMS of x-tilde (rms_<t0>_<t1>; windows past the run's end are skipped)"""
+    """[t0, t1] windows (s) of the steady-state RMS of x-tilde (rms_<t0>_<t1>; windows past the run's end are
+    skipped)"""
 
     def __post_init__(self):
         for name in ("q", "r1", "r2"):
@@ -85,7 +90,9 @@ class PerformanceAccumulator:
         self.rms = {tuple(w): None for w in cfg.rms_windows}  # window -> (sum |x_tilde|^2, samples), each (B,)
 
     def update(self, chunk: TensorDict) -> None:
-        x = chunk.get(keys.PLANT_POS) if keys.PLANT_POS in chunk.keys(True) else chunk.get(keys.POS)  # the true x where a sensor model measures another
+        x = (
+            chunk.get(keys.PLANT_POS) if keys.PLANT_POS in chunk.keys(True) else chunk.get(keys.POS)
+        )  # the true x where a sensor model measures another
         x_tilde = x - chunk.get(keys.REF_POS)
         u = chunk.get(keys.ACTION)
         if self.weights is None:
@@ -137,7 +144,9 @@ def metric_weights(cfg: MetricsConfig, n: int) -> list[torch.Tensor]:
     """Q, R1, R2 of eq5.1 as tensors for ``n`` joints (one entry per joint, or one for all)."""
     ws = [torch.tensor(getattr(cfg, w), dtype=torch.float64) for w in ("q", "r1", "r2")]
     if any(w.shape not in ((n,), (1,)) for w in ws):
-        raise ValueError(f"metric weights need one entry per joint ({n}) or one for all, got q={cfg.q}, r1={cfg.r1}, r2={cfg.r2}")
+        raise ValueError(
+            f"metric weights need one entry per joint ({n}) or one for all, got q={cfg.q}, r1={cfg.r1}, r2={cfg.r2}"
+        )
     return ws
 
 
@@ -223,7 +232,9 @@ def _table(results: dict, metrics: list[str], cell) -> str:
     cols = list(results)
     lines = ["| metric | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
     for m in metrics:
-        lines.append(f"| {m} | " + " | ".join("–" if results[c].get(m) is None else cell(results[c][m]) for c in cols) + " |")
+        lines.append(
+            f"| {m} | " + " | ".join("–" if results[c].get(m) is None else cell(results[c][m]) for c in cols) + " |"
+        )
     return "\n".join(lines) + "\n"
 
 

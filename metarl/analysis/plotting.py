@@ -42,23 +42,41 @@ def save_figure(fig, path) -> None:
     os.replace(tmp, path)
 
 
-def plot_tracking(logs: dict, path, plant: int = 0, title: str = "", events: dict | None = None, window: tuple[float, float] | None = None) -> None:
+def plot_tracking(
+    logs: dict,
+    path,
+    plant: int = 0,
+    title: str = "",
+    events: dict | None = None,
+    window: tuple[float, float] | None = None,
+) -> None:
     """Joint positions of each controller against x_d (Fig. F_Result_x), one panel per joint."""
     _plot(logs, path, plant, title, events, window, keys.POS, "x_{} (rad)", reference=True)
 
 
-def plot_controls(logs: dict, path, plant: int = 0, title: str = "", events: dict | None = None, window: tuple[float, float] | None = None) -> None:
+def plot_controls(
+    logs: dict,
+    path,
+    plant: int = 0,
+    title: str = "",
+    events: dict | None = None,
+    window: tuple[float, float] | None = None,
+) -> None:
     """Applied torques of each controller (Fig. F_Result_u), one panel per joint."""
     _plot(logs, path, plant, title, events, window, keys.ACTION, "u_{} (N m)", reference=False)
 
 
-def plot_tracking_error(logs: dict, path, joint: int = 0, plant: int = 0, title: str = "", events: dict | None = None, degrees: bool = True) -> None:
+def plot_tracking_error(
+    logs: dict, path, joint: int = 0, plant: int = 0, title: str = "", events: dict | None = None, degrees: bool = True
+) -> None:
     """The tracking error x - x_d of one joint for each controller (deg by default), on one axis."""
     fig, ax = plt.subplots(1, 1, figsize=(10, 3.2))
     for name, log in logs.items():
         t = log.get(keys.TIME)[plant, :, 0].numpy()
         err = (log.get(keys.POS) - log.get(keys.REF_POS))[plant, :, joint]
-        ax.plot(t, (err.numpy() * 180 / math.pi) if degrees else err.numpy(), lw=1.0, label=name, **STYLES.get(name, {}))
+        ax.plot(
+            t, (err.numpy() * 180 / math.pi) if degrees else err.numpy(), lw=1.0, label=name, **STYLES.get(name, {})
+        )
     for label, te in (events or {}).items():
         ax.axvline(te, color="r", lw=0.8, ls=":")
         ax.text(te, 1.0, f" {label}", color="r", fontsize=8, va="top", transform=ax.get_xaxis_transform())
@@ -85,7 +103,9 @@ def _plot(logs, path, plant, title, events, window, key, ylabel, reference):
         if reference:
             t = first.get(keys.TIME)[plant, :, 0].numpy()
             sl = slice(None) if window is None else (t >= window[0]) & (t <= window[1])
-            ax.plot(t[sl], first.get(keys.REF_POS)[plant, :, j].numpy()[sl], color="k", lw=0.8, alpha=0.6, label="desired")
+            ax.plot(
+                t[sl], first.get(keys.REF_POS)[plant, :, j].numpy()[sl], color="k", lw=0.8, alpha=0.6, label="desired"
+            )
         for label, te in (events or {}).items():
             ax.axvline(te, color="r", lw=0.8, ls=":")
             if j == 0:
@@ -96,7 +116,9 @@ def _plot(logs, path, plant, title, events, window, key, ylabel, reference):
     axes[-1, 0].set_xlabel("t (s)")
     if title:
         fig.suptitle(title, y=0.995)
-    fig.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.955), fontsize=9, ncol=len(labels), frameon=False)
+    fig.legend(
+        handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.955), fontsize=9, ncol=len(labels), frameon=False
+    )
     fig.tight_layout(rect=(0, 0, 1, 0.91))
     save_figure(fig, path)
 
@@ -131,7 +153,9 @@ def plot_cgan_diagnostics(history: dict, d_real, d_fake, tsne_real, tsne_fake, t
     for j in range(tsne_real.shape[1]):
         cr, cf = colors[j % 2]
         ax[1, 0].scatter(tsne_real[:, j, 0], tsne_real[:, j, 1], s=4, color=cr, alpha=0.6, label=f"real u_ss{j + 1}")
-        ax[1, 0].scatter(tsne_fake[:, j, 0], tsne_fake[:, j, 1], s=4, color=cf, alpha=0.6, label=f"generated u_ss{j + 1}")
+        ax[1, 0].scatter(
+            tsne_fake[:, j, 0], tsne_fake[:, j, 1], s=4, color=cf, alpha=0.6, label=f"generated u_ss{j + 1}"
+        )
     ax[1, 0].set(title="(c) t-SNE of C_uss", xticks=[], yticks=[])
     ax[1, 0].legend(fontsize=7, markerscale=3)
     for j in range(u_real.shape[-1]):
@@ -170,7 +194,9 @@ def plot_latent_study(errors: dict, path) -> None:
     save_figure(fig, path)
 
 
-def plot_latent(logs: dict, path, plant: int = 0, title: str = "", events: dict | None = None, targets: dict | None = None) -> None:
+def plot_latent(
+    logs: dict, path, plant: int = 0, title: str = "", events: dict | None = None, targets: dict | None = None
+) -> None:
     """The latent z(t) of each adaptive controller, one panel per component; ``targets`` maps a
     label to a best z (l_z,) drawn as a dashed level with the time span (t0, t1) it applies to."""
     logs = {name: log for name, log in logs.items() if keys.LATENT_Z in log.keys(True, True)}
@@ -184,7 +210,9 @@ def plot_latent(logs: dict, path, plant: int = 0, title: str = "", events: dict 
             t = log.get(keys.TIME)[plant, :, 0].numpy()
             ax.plot(t, log.get(keys.LATENT_Z)[plant, :, j].numpy(), lw=1.0, label=name, **STYLES.get(name, {}))
         for k, (label, (z, (t0, t1))) in enumerate((targets or {}).items()):
-            ax.hlines(float(z[j]), t0, t1, colors="k", linestyles=(0, (2, 2)), lw=1.0, alpha=0.5 + 0.5 * (k % 2), label=label)
+            ax.hlines(
+                float(z[j]), t0, t1, colors="k", linestyles=(0, (2, 2)), lw=1.0, alpha=0.5 + 0.5 * (k % 2), label=label
+            )
         for label, te in (events or {}).items():
             ax.axvline(te, color="r", lw=0.8, ls=":")
         ax.set_ylabel(f"z_{j + 1}")
@@ -193,7 +221,9 @@ def plot_latent(logs: dict, path, plant: int = 0, title: str = "", events: dict 
     handles, labels = axes[0, 0].get_legend_handles_labels()
     if title:
         fig.suptitle(title, y=0.995)
-    fig.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.95), fontsize=9, ncol=len(labels), frameon=False)
+    fig.legend(
+        handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.95), fontsize=9, ncol=len(labels), frameon=False
+    )
     fig.tight_layout(rect=(0, 0, 1, 0.9))
     save_figure(fig, path)
 
@@ -202,7 +232,10 @@ def plot_fault_curve(log_fault, log_healthy, det, t_fault: float, path, title: s
     """Fig. F_Fault_Curve: the filtered discriminator verdict against the ideal band, with the
     fault time and the alarm; the same plant without the fault for comparison."""
     fig, ax = plt.subplots(figsize=(10, 4))
-    for log, label, style in ((log_healthy, "no fault", dict(color="tab:gray", ls="--")), (log_fault, "with the fault", dict(color="tab:blue"))):
+    for log, label, style in (
+        (log_healthy, "no fault", dict(color="tab:gray", ls="--")),
+        (log_fault, "with the fault", dict(color="tab:blue")),
+    ):
         t = log.get(keys.TIME)[plant, :, 0].numpy()
         ax.plot(t, log.get(keys.FAULT_SCORE)[plant, :, 0].numpy(), lw=0.6, alpha=0.35, color=style["color"])
         ax.plot(t, log.get(keys.FAULT_FILTERED)[plant, :, 0].numpy(), lw=1.4, label=f"filtered D, {label}", **style)
@@ -234,11 +267,16 @@ def plot_fault_roc(roc: dict, half_width: float, path) -> None:
         h, fa = np.asarray(curves["half_width"]), np.asarray(curves["false_alarm"]["healthy"])
         i = int(np.abs(h - half_width).argmin())
         for case, det in curves["detection"].items():
-            line, = axes[0].plot(fa, det, lw=1.2, label=case)
+            (line,) = axes[0].plot(fa, det, lw=1.2, label=case)
             axes[0].plot(fa[i], det[i], "o", color=line.get_color(), ms=4)
         axes[0].plot([0, 1], [0, 1], color="k", lw=0.7, ls=":")
-        axes[0].set(xlim=(-0.02, 1.02), ylim=(-0.02, 1.02), xlabel="false-alarm rate (healthy plants)", ylabel="detection rate",
-                    title=f"(a) ROC, the paper's band (dots: half-width {half_width:g})")
+        axes[0].set(
+            xlim=(-0.02, 1.02),
+            ylim=(-0.02, 1.02),
+            xlabel="false-alarm rate (healthy plants)",
+            ylabel="detection rate",
+            title=f"(a) ROC, the paper's band (dots: half-width {half_width:g})",
+        )
         axes[0].legend(fontsize=7, loc="lower right")
     for ax, center, letter in zip(axes[1:], modes, "bcd"):
         curves = roc[center]
@@ -247,7 +285,13 @@ def plot_fault_roc(roc: dict, half_width: float, path) -> None:
             ax.plot(h, det, lw=1.1, label=case)
         ax.plot(h, curves["false_alarm"]["healthy"], color="k", lw=1.8, label="false alarm (healthy)")
         ax.axvline(half_width, color="k", lw=0.7, ls=":")
-        ax.set(xlim=(0, h.max()), ylim=(-0.02, 1.02), xlabel="band half-width", ylabel="rate", title=f"({letter}) center = {center}")
+        ax.set(
+            xlim=(0, h.max()),
+            ylim=(-0.02, 1.02),
+            xlabel="band half-width",
+            ylabel="rate",
+            title=f"({letter}) center = {center}",
+        )
         ax.legend(fontsize=7, loc="upper right")
     for ax in axes:
         ax.grid(alpha=0.3)
@@ -271,14 +315,20 @@ def plot_fault_scores(traces: dict, det, t_fault: float, path) -> None:
             ax0.fill_between(tt, lo, hi, color="k", alpha=0.15, label="healthy: 5-95 %")
         change = f - f[:, arm : arm + 1]
         lo, med, hi = np.quantile(change[:, arm:], [0.25, 0.5, 0.75], axis=0)
-        line, = ax1.plot(tt[arm:], med, lw=1.4 if name == "healthy" else 1.0, label=name, color="k" if name == "healthy" else None)
+        (line,) = ax1.plot(
+            tt[arm:], med, lw=1.4 if name == "healthy" else 1.0, label=name, color="k" if name == "healthy" else None
+        )
         ax1.fill_between(tt[arm:], lo, hi, color=line.get_color(), alpha=0.12)
     ax0.axhspan(det.band[0], det.band[1], color="tab:green", alpha=0.12, label=f"band {det.band}")
     ax0.set(xlabel="t (s)", ylabel="filtered D", title="(a) healthy plants within the training range", ylim=(0, 1))
     ax0.legend(fontsize=8, loc="lower right")
     half = 0.5 * (det.band[1] - det.band[0])
     ax1.axhspan(-half, half, color="tab:green", alpha=0.12)
-    ax1.set(xlabel="t (s)", ylabel=f"filtered D - filtered D({det.arm_time:g} s)", title="(b) change since the arming time (median, 25-75 %)")
+    ax1.set(
+        xlabel="t (s)",
+        ylabel=f"filtered D - filtered D({det.arm_time:g} s)",
+        title="(b) change since the arming time (median, 25-75 %)",
+    )
     for ax in (ax0, ax1):
         ax.axvline(t_fault, color="r", lw=0.9, ls=":")
         ax.grid(alpha=0.3)
@@ -287,14 +337,18 @@ def plot_fault_scores(traces: dict, det, t_fault: float, path) -> None:
     save_figure(fig, path)
 
 
-def plot_activations(log, columns: list[int], names: list[str], path, plant: int = 0, title: str = "", events: dict | None = None) -> None:
+def plot_activations(
+    log, columns: list[int], names: list[str], path, plant: int = 0, title: str = "", events: dict | None = None
+) -> None:
     """Muscle activations over time (Figs. F_FE_Flex, F_FE_Ext): one line per muscle of ``columns``."""
     fig, ax = plt.subplots(figsize=(10, 4))
     t = log.get(keys.TIME)[plant, :, 0].numpy()
     act = log.get(("muscle", "activation"))[plant].numpy()
     cmap = plt.get_cmap("viridis")
     for k, (col, name) in enumerate(zip(columns, names)):
-        ax.plot(t, act[:, col], lw=0.9, color=cmap(k / max(1, len(columns) - 1)), label=name if len(columns) <= 12 else None)
+        ax.plot(
+            t, act[:, col], lw=0.9, color=cmap(k / max(1, len(columns) - 1)), label=name if len(columns) <= 12 else None
+        )
     for label, te in (events or {}).items():
         ax.axvline(te, color="r", lw=0.8, ls=":")
         ax.text(te, 1.02, f" {label}", color="r", va="bottom", fontsize=8)
@@ -353,17 +407,44 @@ def plot_critic_gradient(studies: dict, path) -> None:
 
 
 def plot_latent_size(study: dict, path) -> None:
-    """The l_z study (recipes/latent_size.py): per l_z the medians with their 95 % CIs as error bars. ``study[l_z][row]``
+    """The l_z study (recipes/latent_size.py): per l_z the medians with their 95 % CIs as error bars.
+    ``study[l_z][row]``
     = {"median", "lo", "hi"} with rows best_z_error/<kind>, pca_bound/<kind>, <sim>/<controller>/<metric>."""
     import numpy as np
 
     dims = sorted(study)
-    panels = [("best-z error / PCA bound", [("best_z_error/tuned", "generator, tuned ref"), ("pca_bound/tuned", "PCA rank l_z, tuned ref"),
-                                            ("best_z_error/held_out", "generator, held-out refs"), ("pca_bound/held_out", "PCA, held-out refs")], True),
-              ("eta (sim1 / sim2)", [("sim1/cgan_ideal/eta", "cgan_ideal sim1"), ("sim1/direct/eta", "direct sim1"), ("sim2/direct/eta", "direct sim2"),
-                                     ("sim1/indirect/eta", "indirect sim1"), ("sim2/indirect/eta", "indirect sim2")], False),
-              ("s after the payload", [("sim1/cgan_ideal/recovery_s", "cgan_ideal recovery"), ("sim1/direct/settle_s", "direct: Gen(z) within 1.5x best"),
-                                       ("sim1/indirect/settle_s", "indirect: Gen(z) within 1.5x best")], False)]
+    panels = [
+        (
+            "best-z error / PCA bound",
+            [
+                ("best_z_error/tuned", "generator, tuned ref"),
+                ("pca_bound/tuned", "PCA rank l_z, tuned ref"),
+                ("best_z_error/held_out", "generator, held-out refs"),
+                ("pca_bound/held_out", "PCA, held-out refs"),
+            ],
+            True,
+        ),
+        (
+            "eta (sim1 / sim2)",
+            [
+                ("sim1/cgan_ideal/eta", "cgan_ideal sim1"),
+                ("sim1/direct/eta", "direct sim1"),
+                ("sim2/direct/eta", "direct sim2"),
+                ("sim1/indirect/eta", "indirect sim1"),
+                ("sim2/indirect/eta", "indirect sim2"),
+            ],
+            False,
+        ),
+        (
+            "s after the payload",
+            [
+                ("sim1/cgan_ideal/recovery_s", "cgan_ideal recovery"),
+                ("sim1/direct/settle_s", "direct: Gen(z) within 1.5x best"),
+                ("sim1/indirect/settle_s", "indirect: Gen(z) within 1.5x best"),
+            ],
+            False,
+        ),
+    ]
     fig, axes = plt.subplots(1, len(panels), figsize=(15, 4.2))
     for ax, (ylabel, rows, log_y) in zip(axes, panels):
         for k, (row, label) in enumerate(rows):
@@ -384,13 +465,17 @@ def plot_latent_size(study: dict, path) -> None:
             ax.set_yscale("log")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-    fig.suptitle("How large the latent must be: medians [95 % CI] over the plants the oracle holds (recovery/settle: inf not drawn)")
+    fig.suptitle(
+        "How large the latent must be: medians [95 % CI] over the plants the oracle holds (recovery/settle: inf not "
+        "drawn)"
+    )
     fig.tight_layout(rect=(0, 0, 1, 0.93))
     save_figure(fig, path)
 
 
 def plot_meta_learning_curve(curve: dict, path) -> None:
-    """The meta-trained generator's learning curve: the rollouts' IAE per step and the validation IAE (the kept step marked),
+    """The meta-trained generator's learning curve: the rollouts' IAE per step and the validation IAE (the kept step
+    marked),
     beside the CGAN's generator loss and the discriminator's mean output on real and generated samples."""
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 3.8))
     a.plot(curve["step"], curve["train_iae"], color="tab:blue", alpha=0.5, lw=1, label="training rollouts")

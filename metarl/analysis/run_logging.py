@@ -30,7 +30,8 @@ class LoggerConfig:
     backend: str = "wandb"
     """wandb (offline unless online=true), csv (plain files), or none"""
     online: bool = False
-    """wandb only: sync to the W&B server as the run goes (needs network and a login); false = nothing leaves the machine"""
+    """wandb only: sync to the W&B server as the run goes (needs network and a login); false = nothing leaves the
+    machine"""
     project: str = "metarl"
     """wandb project name"""
     every: int = 100
@@ -45,7 +46,10 @@ class LoggerConfig:
     def check_rate(self, log_every: int) -> None:
         """The scalars are read off a log kept every ``log_every`` periods: ``every`` must be a multiple."""
         if self.backend != "none" and self.every % log_every:
-            raise ValueError(f"logger.every ({self.every}) must be a multiple of log_every ({log_every}): the scalars are read off the kept log")
+            raise ValueError(
+                f"logger.every ({self.every}) must be a multiple of log_every ({log_every}): the scalars are read off "
+                "the kept log"
+            )
 
 
 # name -> (log key, reduction of one entry (B, d) to named scalars)
@@ -73,7 +77,9 @@ def make_logger(cfg: LoggerConfig, out: Path, name: str):
 
     os.environ.setdefault("WANDB_SILENT", "true")
     # offline: torchrl's WandbLogger sets WANDB_MODE before wandb.init
-    return WandbLogger(exp_name=name, offline=not cfg.online, save_dir=str(out), project=cfg.project, log_env_packages=False)
+    return WandbLogger(
+        exp_name=name, offline=not cfg.online, save_dir=str(out), project=cfg.project, log_env_packages=False
+    )
 
 
 def step_scalars(trajectory, log_every: int, every: int) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
@@ -131,7 +137,8 @@ def log_figures(logger, paths) -> None:
 
 
 def summary_means(summary: dict) -> dict:
-    """A summary of plain values and per-plant lists as {metric: {"mean": ...}} (lists averaged; None and text dropped)."""
+    """A summary of plain values and per-plant lists as {metric: {"mean": ...}} (lists averaged; None and text
+    dropped)."""
     out = {}
     for k, v in summary.items():
         if isinstance(v, bool) or v is None:
@@ -139,7 +146,11 @@ def summary_means(summary: dict) -> dict:
         if isinstance(v, (int, float)):
             out[k] = {"mean": float(v)}
         elif isinstance(v, list):
-            flat = torch.tensor(v, dtype=torch.float64).flatten() if v and all(isinstance(x, (int, float, list)) for x in v) else None
+            flat = (
+                torch.tensor(v, dtype=torch.float64).flatten()
+                if v and all(isinstance(x, (int, float, list)) for x in v)
+                else None
+            )
             if flat is not None and flat.numel():
                 out[k] = {"mean": float(flat.mean())}
     return out
@@ -149,8 +160,12 @@ def log_summary(logger, summary: dict) -> None:
     """Final metrics {column: {metric: {"mean": ...}}} as run summary scalars."""
     if logger is None:
         return
-    flat = {f"summary/{col}/{m}": v["mean"] for col, ms in summary.items() for m, v in ms.items()
-            if isinstance(v, dict) and isinstance(v.get("mean"), (int, float)) and math.isfinite(v["mean"])}
+    flat = {
+        f"summary/{col}/{m}": v["mean"]
+        for col, ms in summary.items()
+        for m, v in ms.items()
+        if isinstance(v, dict) and isinstance(v.get("mean"), (int, float)) and math.isfinite(v["mean"])
+    }
     if flat:
         logger.log_metrics(flat)
 
@@ -198,12 +213,23 @@ def read_wandb_history(run_dir: str | os.PathLike) -> list[dict]:
         record = pb.Record()
         record.ParseFromString(body)
         if record.WhichOneof("record_type") == "history":
-            rows.append({(item.key or "/".join(item.nested_key)): json.loads(item.value_json) for item in record.history.item})
+            rows.append(
+                {(item.key or "/".join(item.nested_key)): json.loads(item.value_json) for item in record.history.item}
+            )
     return rows
 
 
-def log_run(cfg: LoggerConfig, out: Path, name: str, config: dict, trajectories: dict, log_every: int, dt: float,
-            figures=(), summary: dict | None = None) -> None:
+def log_run(
+    cfg: LoggerConfig,
+    out: Path,
+    name: str,
+    config: dict,
+    trajectories: dict,
+    log_every: int,
+    dt: float,
+    figures=(),
+    summary: dict | None = None,
+) -> None:
     """Everything a recipe logs, at its end: the config as hyperparameters, the per-step scalars of
     each {prefix: closed-loop log}, the figures and the final metrics."""
     logger = make_logger(cfg, out, name)

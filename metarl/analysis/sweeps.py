@@ -4,13 +4,15 @@ Every recipe's config is a dataclass registered with Hydra, so a sweep is Hydra'
 its fields; ``recipe_defaults`` makes the joblib launcher (local processes) the default:
 
     python recipes/manipulator.py -m gains.direct_paper.replay_size=10,50,200 population.seed=1,2,3
-    python recipes/manipulator.py -m hydra/launcher=ray_cluster hydra.launcher.ray.init.address=HOST:6379 cgan_model.latent_dim=1,2,4
+    python recipes/manipulator.py -m hydra/launcher=ray_cluster hydra.launcher.ray.init.address=HOST:6379
+    cgan_model.latent_dim=1,2,4
 
 Then one command collects the metrics of the runs into a table and plots a metric against a
 swept field, mean +- 95 % CI over the runs sharing a value (e.g. seeds), or the run's own CI
 over its plants when there is one run per value:
 
-    python -m metarl.analysis.sweeps multirun/<date>/<time> --x gains.direct_paper.replay_size --metric metrics/summary/sim1/direct_paper/J_p
+    python -m metarl.analysis.sweeps multirun/<date>/<time> --x gains.direct_paper.replay_size --metric
+    metrics/summary/sim1/direct_paper/J_p
 
 writes ``summary.md``, ``summary.csv`` and ``summary_<metric>.png`` into the sweep folder.
 A metric is named ``<json file stem>/<path in the file>`` (``--list`` prints them all).
@@ -37,7 +39,9 @@ from metarl.analysis.plotting import plt, save_figure
 SUMMARY_SKIP = ("config",)  # top-level parts of a run's JSON that are not results
 RAY_ADDRESS_ENV = "RAY_ADDRESS"
 
-os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # no network at run time: Ray's usage report stays off unless the user turns it on
+os.environ.setdefault(
+    "RAY_USAGE_STATS_ENABLED", "0"
+)  # no network at run time: Ray's usage report stays off unless the user turns it on
 
 
 def register_ray_cluster_launcher() -> bool:
@@ -51,8 +55,11 @@ def register_ray_cluster_launcher() -> bool:
     except ImportError:
         return False
     init = {"address": "${oc.env:" + RAY_ADDRESS_ENV + ",auto}", "object_store_memory": None}
-    ConfigStore.instance().store(group="hydra/launcher", name="ray_cluster", node=RayLauncherConf(ray=RayConf(init=init)), provider="metarl")
+    ConfigStore.instance().store(
+        group="hydra/launcher", name="ray_cluster", node=RayLauncherConf(ray=RayConf(init=init)), provider="metarl"
+    )
     return True
+
 
 register_ray_cluster_launcher()
 
@@ -82,8 +89,10 @@ def store_recipe(name: str, recipe: type) -> None:
     """Register a recipe's config class with Hydra under ``name``, its free-form dicts (e.g.
     ``env.params``: plant parameters by name) open to new keys, so that ``env.params={m2: 5.0}`` and
     ``env.params.m2=5.0`` both work on the command line (a structured config's dict is closed by
-    default); the recipe checks the names (an unknown plant parameter is an error). The installed plugins are loaded first
-    (metarl.plugins), so that their scenarios are among the defaults; every recipe has ``imports`` (a :class:`WithPlugins`)."""
+    default); the recipe checks the names (an unknown plant parameter is an error). The installed plugins are loaded
+    first
+    (metarl.plugins), so that their scenarios are among the defaults; every recipe has ``imports`` (a
+    :class:`WithPlugins`)."""
     from metarl.plugins import WithPlugins, load_plugins
 
     if not (isinstance(recipe, type) and issubclass(recipe, WithPlugins)):
@@ -152,7 +161,8 @@ def _flatten(obj, prefix: str, out: dict) -> None:
 
 def run_metrics(run_dir: Path) -> dict[str, float]:
     """Every numeric leaf of the JSON files a run wrote, keyed ``<file stem>/<path>`` (the config skipped; a list of
-    numbers, e.g. per-plant values, becomes ``<path>/mean`` and ``<path>/ci95``; a list of objects ``<path>/<index>/...``;
+    numbers, e.g. per-plant values, becomes ``<path>/mean`` and ``<path>/ci95``; a list of objects
+    ``<path>/<index>/...``;
     other lists are skipped)."""
     out: dict[str, float] = {}
     for path in sorted(run_dir.glob("*.json")):
@@ -211,7 +221,9 @@ def grouped(runs: list[dict], x: str, metric: str) -> dict[tuple, list[tuple[obj
     if not any(x in r["overrides"] for r in runs):
         raise KeyError(f"{x!r} was not swept; swept fields: {sorted(set().union(*(r['overrides'] for r in runs)))}")
     seedlike = lambda k: k.split(".")[-1] in ("seed", "critic_seed")  # noqa: E731
-    varying = {k for r in runs for k in r["overrides"] if len({q["overrides"].get(k) for q in runs}) > 1}  # fixed fields do not split lines
+    varying = {
+        k for r in runs for k in r["overrides"] if len({q["overrides"].get(k) for q in runs}) > 1
+    }  # fixed fields do not split lines
     lines: dict[tuple, dict] = {}
     for r in runs:
         if key not in r["metrics"] or x not in r["overrides"]:
@@ -223,7 +235,11 @@ def grouped(runs: list[dict], x: str, metric: str) -> dict[tuple, list[tuple[obj
         rows = []
         for xv, members in sorted(points.items(), key=lambda kv: (isinstance(kv[0], str), kv[0])):
             stats = _summarize([m["metrics"][key] for m in members])
-            half = stats["ci95"] if stats["n"] > 1 else (members[0]["metrics"].get(ci_key, math.nan) if ci_key else math.nan)
+            half = (
+                stats["ci95"]
+                if stats["n"] > 1
+                else (members[0]["metrics"].get(ci_key, math.nan) if ci_key else math.nan)
+            )
             rows.append((xv, stats["mean"], half, stats["n"]))
         out[line] = rows
     return out
@@ -232,18 +248,31 @@ def grouped(runs: list[dict], x: str, metric: str) -> dict[tuple, list[tuple[obj
 def write_table(runs: list[dict], metrics: list[str], path: Path) -> str:
     """A markdown table (and a CSV beside it) of every run: its overrides and the chosen metrics."""
     every = sorted(set().union(*(r["overrides"] for r in runs)))
-    fields = [f for f in every if len({r["overrides"].get(f) for r in runs}) > 1]  # the swept ones; the fixed ones go above the table
+    fields = [
+        f for f in every if len({r["overrides"].get(f) for r in runs}) > 1
+    ]  # the swept ones; the fixed ones go above the table
     fixed = [f"{f}={runs[0]['overrides'][f]}" for f in every if f not in fields]
     keys = [resolve_metric(runs, m) for m in metrics]
     header = ["run", *fields, *(m for m in metrics), *(f"{m} ci95" for m, (_, ci) in zip(metrics, keys) if ci)]
     rows = []
     for r in runs:
-        cells = [r["dir"].name, *(r["overrides"].get(f, "") for f in fields), *(r["metrics"].get(k, math.nan) for k, _ in keys),
-                 *(r["metrics"].get(ci, math.nan) for _, ci in keys if ci)]
+        cells = [
+            r["dir"].name,
+            *(r["overrides"].get(f, "") for f in fields),
+            *(r["metrics"].get(k, math.nan) for k, _ in keys),
+            *(r["metrics"].get(ci, math.nan) for _, ci in keys if ci),
+        ]
         rows.append(cells)
     fmt = lambda v: f"{v:.6g}" if isinstance(v, float) else str(v)  # noqa: E731
-    text = "\n".join([f"{len(runs)} runs" + (f"; fixed: {' '.join(fixed)}" if fixed else ""), "",
-                      "| " + " | ".join(header) + " |", "|" + "---|" * len(header), *("| " + " | ".join(fmt(c) for c in row) + " |" for row in rows)])
+    text = "\n".join(
+        [
+            f"{len(runs)} runs" + (f"; fixed: {' '.join(fixed)}" if fixed else ""),
+            "",
+            "| " + " | ".join(header) + " |",
+            "|" + "---|" * len(header),
+            *("| " + " | ".join(fmt(c) for c in row) + " |" for row in rows),
+        ]
+    )
     _write_text(path, text + "\n")
     table = io.StringIO(newline="")
     csv.writer(table).writerows([header, *rows])
@@ -270,7 +299,9 @@ def plot_sweep(runs: list[dict], x: str, metric: str, path: Path) -> None:
     ax.set_xlabel(x)
     ax.set_ylabel(metric.split("/", 1)[-1])
     n = sorted({n for rows in lines.values() for *_, n in rows})
-    ax.set_title(f"{metric.split('/', 1)[-1]} vs {x} (mean ± 95 % CI; {'/'.join(map(str, n))} run(s) per point)", fontsize=9)
+    ax.set_title(
+        f"{metric.split('/', 1)[-1]} vs {x} (mean ± 95 % CI; {'/'.join(map(str, n))} run(s) per point)", fontsize=9
+    )
     if any(line for line in lines):
         ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
@@ -278,9 +309,17 @@ def plot_sweep(runs: list[dict], x: str, metric: str, path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m metarl.analysis.sweeps", description="Summarise a Hydra sweep's runs: one table, and a metric against a swept field.")
+    parser = argparse.ArgumentParser(
+        prog="python -m metarl.analysis.sweeps",
+        description="Summarise a Hydra sweep's runs: one table, and a metric against a swept field.",
+    )
     parser.add_argument("sweep_dir", help="the multirun folder (multirun/<date>/<time>)")
-    parser.add_argument("--metric", action="append", default=[], help="<json stem>/<path> of a result, e.g. metrics/summary/sim1/direct_paper/J_p (repeatable)")
+    parser.add_argument(
+        "--metric",
+        action="append",
+        default=[],
+        help="<json stem>/<path> of a result, e.g. metrics/summary/sim1/direct_paper/J_p (repeatable)",
+    )
     parser.add_argument("--x", help="the swept field to plot the metrics against, e.g. gains.direct_paper.replay_size")
     parser.add_argument("--list", action="store_true", help="print the metric names the runs have and stop")
     args = parser.parse_args(argv)
@@ -300,6 +339,7 @@ def main(argv: list[str] | None = None) -> int:
         for m in args.metric:
             plot_sweep(runs, args.x, m, sweep / f"summary_{m.replace('/', '_')}.png")
     return 0
+
 
 if __name__ == "__main__":
     sys.exit(main())

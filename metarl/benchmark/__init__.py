@@ -12,8 +12,24 @@ from metarl.benchmark.plan import DEFAULT_CONTROLLERS, StudyConfig, plan_study
 from metarl.benchmark.scenarios import ScenarioConfig, load_scenario, scenario_env_config, scenario_names
 from metarl.benchmark.study import Job, run_job, run_study
 
-__all__ = ["DEFAULT_CONTROLLERS", "Job", "ScenarioConfig", "StudyConfig", "leaderboard", "leaderboard_markdown", "load_scenario", "plan_study",
-           "plot_leaderboard", "run_job", "run_study", "scenario_env_config", "scenario_names", "with_eta_and_hold", "write_results", "write_rows_csv"]
+__all__ = [
+    "DEFAULT_CONTROLLERS",
+    "Job",
+    "ScenarioConfig",
+    "StudyConfig",
+    "leaderboard",
+    "leaderboard_markdown",
+    "load_scenario",
+    "plan_study",
+    "plot_leaderboard",
+    "run_job",
+    "run_study",
+    "scenario_env_config",
+    "scenario_names",
+    "with_eta_and_hold",
+    "write_results",
+    "write_rows_csv",
+]
 
 
 def write_results(rows: list[dict], out, descriptions: dict[str, str] | None = None) -> str:

@@ -24,7 +24,8 @@ METRICS = ["IAE", "CE", "IAR", "J_p", "recovery_s"]
 
 
 def write_simulation_outputs(cfg, out: Path, env_cfgs: dict, singles: dict) -> tuple[dict, dict, dict]:
-    """Each simulation's logs (log_<sim>_<controller>.pt) and figures (F_Result_x / F_Result_u, their zoom on the payload,
+    """Each simulation's logs (log_<sim>_<controller>.pt) and figures (F_Result_x / F_Result_u, their zoom on the
+    payload,
     F_z); returns the single runs' summaries, their per-plant values and their logs by "<sim>/<controller>"."""
     results, raw = {}, {}
     all_logs = {}
@@ -38,12 +39,19 @@ def write_simulation_outputs(cfg, out: Path, env_cfgs: dict, singles: dict) -> t
             save_log(trajectory, out / f"log_{sim}_{name}.pt", cfg.run.log_every)
         load_time, load_frac = env_cfg.events.load_time, env_cfg.events.load_frac
         events = {"payload": load_time} if load_time is not None else {}
-        title = f"{sim}: " + ("+%d %% payload at %g s" % (round(100 * load_frac), load_time) if events else "disturbance eq5.2")
+        title = f"{sim}: " + (
+            "+%d %% payload at %g s" % (round(100 * load_frac), load_time) if events else "disturbance eq5.2"
+        )
         plot_tracking(logs, out / f"F_Result_x_{sim}.png", title=title, events=events)
         plot_controls(logs, out / f"F_Result_u_{sim}.png", title=title, events=events)
         if any(name in adaptive_controllers() for name in logs):
-            plot_latent({n: lg for n, lg in logs.items() if n in adaptive_controllers()}, out / f"F_z_{sim}.png", title=f"{title}: the latent z(t)", events=events,
-                        targets=latent_targets(targets, env_cfg.t_final))
+            plot_latent(
+                {n: lg for n, lg in logs.items() if n in adaptive_controllers()},
+                out / f"F_z_{sim}.png",
+                title=f"{title}: the latent z(t)",
+                events=events,
+                targets=latent_targets(targets, env_cfg.t_final),
+            )
         if events:  # a close look at the recovery after the payload
             window = (load_time - 2.0, min(load_time + 4.0, env_cfg.t_final))
             plot_tracking(logs, out / f"F_Result_x_{sim}_zoom.png", title=title, events=events, window=window)
@@ -66,11 +74,21 @@ def write_paper_report(cfg, out: Path, env_cfgs: dict, singles: dict, pop_values
         base = results.get(f"{sim}/baseline")
         if base is not None:
             ratios[col] = {m: {"mean": res[m]["mean"] / base[m]["mean"]} for m in ("IAE", "CE", "IAR", "J_p")}
-    paper = {f"{sim}/{name}": {m: {"mean": v} for m, v in vals.items()} for sim, cols in PAPER_TABLE_4.items() for name, vals in cols.items()}
-    priors = {name: CONTROLLERS[name].prior(cfg.gains) for name in dict.fromkeys([*cfg.controllers, *cfg.population.controllers]) if CONTROLLERS[name].prior}
+    paper = {
+        f"{sim}/{name}": {m: {"mean": v} for m, v in vals.items()}
+        for sim, cols in PAPER_TABLE_4.items()
+        for name, vals in cols.items()
+    }
+    priors = {
+        name: CONTROLLERS[name].prior(cfg.gains)
+        for name in dict.fromkeys([*cfg.controllers, *cfg.population.controllers])
+        if CONTROLLERS[name].prior
+    }
     text = "# Manipulator: performance (eq5.1)\n\n" + table
     if priors:
-        text += "\nThe adaptive controllers start from: " + "; ".join(f"{name} {p}" for name, p in priors.items()) + ".\n"
+        text += (
+            "\nThe adaptive controllers start from: " + "; ".join(f"{name} {p}" for name, p in priors.items()) + ".\n"
+        )
         log.info("priors: %s", priors)
     if ratios:
         text += "\n## Ratio to the baseline\n\n" + markdown_table(ratios, ["IAE", "CE", "IAR", "J_p"], digits=3)
@@ -79,25 +97,44 @@ def write_paper_report(cfg, out: Path, env_cfgs: dict, singles: dict, pop_values
     if cfg.population.n_plants:
         population, pop_results = population_results(cfg.metrics, pop_values)
         pop = cfg.population
-        pop_text = (f"# Population: {pop.n_plants} random plants within +-{cfg.env.uncertainty_pct:g} % (seed {pop.seed}, {cfg.env.backend} backend)\n\n"
-                    "Median [95 % CI of the median, distribution-free] over the plants (eta: over the plants where the oracle_nod beats cgan_z0).\n\n"
-                    + median_table(population["median"], METRICS + adaptation_rows(cfg.metrics))
-                    + "\n## Mean +- 95 % CI (Student t) over the plants\n\n" + markdown_table(pop_results, METRICS + adaptation_rows(cfg.metrics)))
+        pop_text = (
+            f"# Population: {pop.n_plants} random plants within +-{cfg.env.uncertainty_pct:g} % (seed {pop.seed}, "
+            f"{cfg.env.backend} backend)\n\n"
+            "Median [95 % CI of the median, distribution-free] over the plants (eta: over the plants where the "
+            "oracle_nod beats cgan_z0).\n\n"
+            + median_table(population["median"], METRICS + adaptation_rows(cfg.metrics))
+            + "\n## Mean +- 95 % CI (Student t) over the plants\n\n"
+            + markdown_table(pop_results, METRICS + adaptation_rows(cfg.metrics))
+        )
         if population["held"]:
             t0, t1 = cfg.metrics.rms_windows[-1]
             counts = ", ".join(f"{sim} {n} of {of}" for sim, (n, of) in population["held"].items())
-            pop_text += (f"\n## Over the plants the oracle holds\n\nMedian [95 % CI] over the plants where oracle_nod keeps RMS x̃ ≤ {HOLD_TOL} rad over "
-                         f"[{t0:g}, {t1:g}] s ({counts}): the headline of adaptation (elsewhere RISE itself fails).\n\n"
-                         + median_table(population["median_held"], METRICS + adaptation_rows(cfg.metrics)))
+            pop_text += (
+                "\n## Over the plants the oracle holds\n\nMedian [95 % CI] over the plants where oracle_nod keeps RMS "
+                f"x̃ ≤ {HOLD_TOL} rad over "
+                f"[{t0:g}, {t1:g}] s ({counts}): the headline of adaptation (elsewhere RISE itself fails).\n\n"
+                + median_table(population["median_held"], METRICS + adaptation_rows(cfg.metrics))
+            )
         pop_text += divergence_text(population["diverged"], pop.n_plants)
         if population["ratio_to_baseline"]:
-            pop_text += ("\n## Paired ratio to the baseline (per plant, then mean +- 95 % CI)\n\n"
-                         + markdown_table(population["ratio_to_baseline"], ["IAE", "CE", "IAR", "J_p", "J_p below baseline"], digits=3))
+            pop_text += "\n## Paired ratio to the baseline (per plant, then mean +- 95 % CI)\n\n" + markdown_table(
+                population["ratio_to_baseline"], ["IAE", "CE", "IAR", "J_p", "J_p below baseline"], digits=3
+            )
         (out / "table_population.md").write_text(pop_text)
         text += "\n" + pop_text.replace("# Population", "## Population", 1).replace("\n## Paired", "\n### Paired")
     (out / "table.md").write_text(text)
     config = config_record(cfg)
     write_json({"config": config, "summary": results, "per_plant": raw, "population": population}, out / "metrics.json")
-    log_run(cfg.logger, out, "manipulator", config, all_logs, cfg.run.log_every, any_env.dt, sorted(out.glob("F_*.png")), results)
+    log_run(
+        cfg.logger,
+        out,
+        "manipulator",
+        config,
+        all_logs,
+        cfg.run.log_every,
+        any_env.dt,
+        sorted(out.glob("F_*.png")),
+        results,
+    )
     log.info("results in %s\n%s", out, text)
     return results

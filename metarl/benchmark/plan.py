@@ -23,8 +23,19 @@ from metarl.training.cgan import CGANSourceConfig, cgan_for_envs
 
 log = logging.getLogger(__name__)
 
-DEFAULT_CONTROLLERS = ["oracle", "oracle_nod", "rise", "baseline", "cgan_z0", "indirect", "direct_paper", "direct", "nominal_id", "slotine_li",
-                       "slotine_li_composite"]  # the paper's, the references eta needs, and the classical rows
+DEFAULT_CONTROLLERS = [
+    "oracle",
+    "oracle_nod",
+    "rise",
+    "baseline",
+    "cgan_z0",
+    "indirect",
+    "direct_paper",
+    "direct",
+    "nominal_id",
+    "slotine_li",
+    "slotine_li_composite",
+]  # the paper's, the references eta needs, and the classical rows
 
 
 @dataclass
@@ -60,7 +71,8 @@ class StudyConfig(WithPlugins):
     metrics: MetricsConfig = field(default_factory=MetricsConfig)
     """weights of eq5.1 and the recovery tolerance"""
     cgan: CGANSourceConfig = field(default_factory=CGANSourceConfig)
-    """the CGAN of each family (trained and cached; its data follow the plant preset, metarl.data.family.covering_data); the random references are drawn within cgan.data.trajectories"""
+    """the CGAN of each family (trained and cached; its data follow the plant preset,
+    metarl.data.family.covering_data); the random references are drawn within cgan.data.trajectories"""
     progress: bool = True
     """show a progress bar"""
 
@@ -77,7 +89,10 @@ def plan_study(cfg: StudyConfig, resolve=lambda p: p) -> tuple[list[Job], dict[s
     validate_names([cfg.engine], ENGINES, "engine")
     validate_names([cfg.backend], BACKENDS, "backend")
     if cfg.gains.rise != RISEConfig():
-        raise ValueError(f"gains.rise is each scenario's (its rise: block, designed for its family; docs/benchmark.md), not the study's; got {cfg.gains.rise}")
+        raise ValueError(
+            "gains.rise is each scenario's (its rise: block, designed for its family; docs/benchmark.md), not the "
+            f"study's; got {cfg.gains.rise}"
+        )
     check_data_plant(cfg.cgan.data)
     if cfg.n_plants < 1 or cfg.batch < 1 or cfg.workers < 1:
         raise ValueError(f"n_plants, batch and workers must be >= 1, got {cfg.n_plants}, {cfg.batch}, {cfg.workers}")
@@ -88,7 +103,10 @@ def plan_study(cfg: StudyConfig, resolve=lambda p: p) -> tuple[list[Job], dict[s
         raise ValueError("no scenarios selected")
     scenarios = {name: load_scenario(name, extra) for name in cfg.scenarios}
     ranges = cfg.cgan.data.trajectories
-    envs = {name: TrackingEnv(scenario_env_config(s, cfg.n_plants, cfg.seed, ranges, cfg.backend)) for name, s in scenarios.items()}  # env errors first
+    envs = {
+        name: TrackingEnv(scenario_env_config(s, cfg.n_plants, cfg.seed, ranges, cfg.backend))
+        for name, s in scenarios.items()
+    }  # env errors first
     gains_of = {name: dataclasses.replace(cfg.gains, rise=s.rise) for name, s in scenarios.items()}
     for name, env in envs.items():  # the controllers without a CGAN: their gains checked before one is trained
         for c in cfg.controllers:
@@ -100,26 +118,59 @@ def plan_study(cfg: StudyConfig, resolve=lambda p: p) -> tuple[list[Job], dict[s
             by_plant.setdefault(s.plant, []).append(name)
         for plant, names in by_plant.items():  # one CGAN per arm, covering every scenario's plants and references on it
             source = dataclasses.replace(cfg.cgan, cache=str(resolve(cfg.cgan.cache)), follows_env=True)
-            path, _ = cgan_for_envs([envs[n] for n in names], source, cfg.gains.cgan_checkpoint, explicit=frozenset({"trajectories"}), progress=cfg.progress)
+            path, _ = cgan_for_envs(
+                [envs[n] for n in names],
+                source,
+                cfg.gains.cgan_checkpoint,
+                explicit=frozenset({"trajectories"}),
+                progress=cfg.progress,
+            )
             for n in names:
                 gains_of[n] = dataclasses.replace(gains_of[n], cgan_checkpoint=path)
                 for c in cfg.controllers:  # trains (or finds) the indirect adaptor here, once, not in every worker
                     if CONTROLLERS[c].needs_cgan:
                         make_policy(c, _small(envs[n]), gains_of[n], progress=cfg.progress)
-    builtin = {c for c in cfg.controllers if CONTROLLERS[c].build.__module__.startswith("metarl.")}  # a worker process has these on import
+    builtin = {
+        c for c in cfg.controllers if CONTROLLERS[c].build.__module__.startswith("metarl.")
+    }  # a worker process has these on import
     twins = same_without_disturbance()
 
     def same_as(name: str, c: str) -> str | None:
         twin = twins.get(c)
         return twin if twin in cfg.controllers and not scenarios[name].events.disturbance else None
 
-    jobs = [Job(name, scenarios[name], c, gains_of[name], cfg.n_plants, cfg.seed, first, n, ranges, cfg.metrics, cfg.backend, cfg.engine,
-                None if c in builtin else CONTROLLERS[c], same_as(name, c), imports=tuple(cfg.imports))
-            for name in cfg.scenarios for c in cfg.controllers for first, n in plant_batches(cfg.n_plants, cfg.batch)]
+    jobs = [
+        Job(
+            name,
+            scenarios[name],
+            c,
+            gains_of[name],
+            cfg.n_plants,
+            cfg.seed,
+            first,
+            n,
+            ranges,
+            cfg.metrics,
+            cfg.backend,
+            cfg.engine,
+            None if c in builtin else CONTROLLERS[c],
+            same_as(name, c),
+            imports=tuple(cfg.imports),
+        )
+        for name in cfg.scenarios
+        for c in cfg.controllers
+        for first, n in plant_batches(cfg.n_plants, cfg.batch)
+    ]
     return jobs, {name: s.description for name, s in scenarios.items()}, Path(resolve(cfg.out))
 
 
 def _small(env: TrackingEnv) -> TrackingEnv:
-    """The env of the first plant of ``env``'s batch (building a controller on it checks its gains and trains its caches)."""
-    cfg = dataclasses.replace(env.cfg, batch_size=1, first_plant=0, plant_references=env.cfg.plant_references[:1] if env.cfg.plant_references else None)
+    """The env of the first plant of ``env``'s batch (building a controller on it checks its gains and trains its
+    caches)."""
+    cfg = dataclasses.replace(
+        env.cfg,
+        batch_size=1,
+        first_plant=0,
+        plant_references=env.cfg.plant_references[:1] if env.cfg.plant_references else None,
+    )
     return TrackingEnv(cfg)

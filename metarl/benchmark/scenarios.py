@@ -42,7 +42,8 @@ class ScenarioConfig:
     uncertainty_pct: float = 50.0
     """every uncertain parameter uniform within +-p % of the preset's nominal"""
     references: str = "paper"
-    """paper (the paper's x_d for every plant) or random (one per plant within the CGAN's reference ranges, on the paper's omega)"""
+    """paper (the paper's x_d for every plant) or random (one per plant within the CGAN's reference ranges, on the
+    paper's omega)"""
     reference: TrackedReferenceConfig = field(default_factory=TrackedReferenceConfig)
     """the paper's reference by default; with recording.rate_hz > 0 (or samples) known only as samples, its controllers
     encoding it online (references must then be paper)"""
@@ -76,13 +77,16 @@ PLUGIN_SCENARIO_DIRS: dict[str, Path] = {}  # the metarl.scenarios plugins' fold
 
 
 def register_scenario_folder(folder: str | Path, plugin: str) -> Path:
-    """Add the YAML scenarios of ``folder`` (a plugin's: ``plugin`` names it in errors) to every study's known scenarios; a
+    """Add the YAML scenarios of ``folder`` (a plugin's: ``plugin`` names it in errors) to every study's known
+    scenarios; a
     name that a packaged scenario or another plugin already has is refused."""
     folder = Path(folder)
     if not folder.is_dir():
         raise ValueError(f"the scenario plugin {plugin!r} names {folder}, which is not a folder")
     taken = {p.stem: "metarl" for p in SCENARIO_DIR.glob("*.yaml")}
-    taken.update({p.stem: other for other, d in PLUGIN_SCENARIO_DIRS.items() if other != plugin for p in d.glob("*.yaml")})
+    taken.update(
+        {p.stem: other for other, d in PLUGIN_SCENARIO_DIRS.items() if other != plugin for p in d.glob("*.yaml")}
+    )
     clash = sorted(name for name in (p.stem for p in folder.glob("*.yaml")) if name in taken)
     if clash:
         raise ValueError(f"the scenario plugin {plugin!r} would redefine {[f'{n} (of {taken[n]})' for n in clash]}")
@@ -101,7 +105,8 @@ def scenario_names(extra_dir: str | Path | None = None) -> list[str]:
 
 
 def load_scenario(name: str, extra_dir: str | Path | None = None) -> ScenarioConfig:
-    """The scenario ``name`` (its YAML over the dataclass: an unknown field is an error naming it), from ``extra_dir`` first."""
+    """The scenario ``name`` (its YAML over the dataclass: an unknown field is an error naming it), from ``extra_dir``
+    first."""
     candidates = [d / f"{name}.yaml" for d in _scenario_dirs(extra_dir)]
     path = next((p for p in candidates if p.is_file()), None)
     if path is None:
@@ -112,16 +117,39 @@ def load_scenario(name: str, extra_dir: str | Path | None = None) -> ScenarioCon
     return scenario
 
 
-def scenario_env_config(scenario: ScenarioConfig, population: int, seed: int, ranges: TrajectoryRanges, backend: str = "torch",
-                        first: int = 0, n_plants: int | None = None) -> TrackingEnvConfig:
-    """The TrackingEnvConfig of plants ``first .. first + n_plants - 1`` (all by default) of the scenario's ``population`` plants
-    drawn from ``seed`` (each plant the same whatever batch it runs in), each with its reference when they are random."""
+def scenario_env_config(
+    scenario: ScenarioConfig,
+    population: int,
+    seed: int,
+    ranges: TrajectoryRanges,
+    backend: str = "torch",
+    first: int = 0,
+    n_plants: int | None = None,
+) -> TrackingEnvConfig:
+    """The TrackingEnvConfig of plants ``first .. first + n_plants - 1`` (all by default) of the scenario's
+    ``population`` plants
+    drawn from ``seed`` (each plant the same whatever batch it runs in), each with its reference when they are
+    random."""
     n_plants = population - first if n_plants is None else n_plants
     base = scenario.reference
-    cfg = TrackingEnvConfig(plant="manipulator2dof", backend=backend, batch_size=n_plants, population=population, first_plant=first, params=preset_params(scenario.plant),
-                            uncertainty_pct=scenario.uncertainty_pct, seed=seed, reference=base, events=scenario.events, fault=scenario.fault,
-                            t_final=scenario.t_final, x0_on_reference=scenario.x0_on_reference, sensor=scenario.sensor, actuator=scenario.actuator,
-                            on_divergence="hold")
+    cfg = TrackingEnvConfig(
+        plant="manipulator2dof",
+        backend=backend,
+        batch_size=n_plants,
+        population=population,
+        first_plant=first,
+        params=preset_params(scenario.plant),
+        uncertainty_pct=scenario.uncertainty_pct,
+        seed=seed,
+        reference=base,
+        events=scenario.events,
+        fault=scenario.fault,
+        t_final=scenario.t_final,
+        x0_on_reference=scenario.x0_on_reference,
+        sensor=scenario.sensor,
+        actuator=scenario.actuator,
+        on_divergence="hold",
+    )
     if scenario.references == "random":
         refs = draw_references(ranges, population, 2, base.omega, seed * 7919 + scenario.reference_seed)
         cfg = dataclasses.replace(cfg, plant_references=refs[first : first + n_plants])

@@ -4,7 +4,8 @@ A study is a list of jobs, one per (scenario, controller, batch of plants). A jo
 (:func:`metarl.loop.experiment.run_controller`) and returns one row per plant: the scenario, the controller, the plant's
 index, parameters and reference, and every metric (eq5.1, recovery, the RMS windows, for a latent controller the Gen(z)
 errors and the settle time, for a Slotine-Li estimate the same against its implied model (estimate_errors); for any
-controller with a feedforward its error against the true u_ss (metarl.analysis.adaptation_metrics.feedforward_errors); a plant that left the box has ``failed`` set, with the time and state, its metrics NaN).
+controller with a feedforward its error against the true u_ss (metarl.analysis.adaptation_metrics.feedforward_errors);
+a plant that left the box has ``failed`` set, with the time and state, its metrics NaN).
 Each finished job's rows are written atomically to ``<out>/rows/<key>.json``, the key a hash of everything that sets
 its numbers (the scenario's settings, the controller, its gains, the CGAN, the plants), so a study started again after
 a kill runs only the jobs without a file and ends with every row exactly once and the same numbers (each plant is the
@@ -73,17 +74,26 @@ class Job:
     registration: object = None
     """the controller's registry entry when it is not built in (a worker process registers it before the run)"""
     same_as: str | None = None
-    """a controller whose closed loop this one's equals exactly here (the oracle and oracle_nod without a disturbance): its rows, renamed, not a second run"""
+    """a controller whose closed loop this one's equals exactly here (the oracle and oracle_nod without a disturbance):
+    its rows, renamed, not a second run"""
     targets_dir: str | None = None
-    """where the Gen(z) errors' best latents are cached, per scenario and plant batch (the study's ``targets`` folder; None: not cached)"""
+    """where the Gen(z) errors' best latents are cached, per scenario and plant batch (the study's ``targets`` folder;
+    None: not cached)"""
     imports: tuple[str, ...] = ()
-    """the study's ``imports`` (metarl.plugins): a worker process imports them, and loads the installed plugins, before the run"""
+    """the study's ``imports`` (metarl.plugins): a worker process imports them, and loads the installed plugins, before
+    the run"""
 
     def _plants_record(self) -> dict:
-        """What sets the job's plants and their references: the scenario, the plant draw, the ranges, the physics and the
+        """What sets the job's plants and their references: the scenario, the plant draw, the ranges, the physics and
+        the
         CGAN's bytes (not its path: a retrained CGAN is another study), with the row layout's version."""
-        record = {"v": ROW_VERSION, "scenario": dataclasses.asdict(self.settings), "plants": [self.population, self.seed, self.first, self.n],
-                  "ranges": dataclasses.asdict(self.ranges), "backend": self.backend}
+        record = {
+            "v": ROW_VERSION,
+            "scenario": dataclasses.asdict(self.settings),
+            "plants": [self.population, self.seed, self.first, self.n],
+            "ranges": dataclasses.asdict(self.ranges),
+            "backend": self.backend,
+        }
         digest = _checkpoint_digest(self.gains.cgan_checkpoint)
         if digest is not None:
             record["cgan"] = digest
@@ -92,17 +102,25 @@ class Job:
     @property
     def key(self) -> str:
         """A hash of everything that sets the job's numbers (and the row layout's version)."""
-        record = {**self._plants_record(), "controller": self.controller, "same_as": self.same_as, "gains": config_record(self.gains),
-                  "metrics": dataclasses.asdict(self.metrics)}
+        record = {
+            **self._plants_record(),
+            "controller": self.controller,
+            "same_as": self.same_as,
+            "gains": config_record(self.gains),
+            "metrics": dataclasses.asdict(self.metrics),
+        }
         return f"{self.scenario}__{self.controller}__{self.first:05d}_{self.n}__" + _digest(record)
 
     @property
     def targets_key(self) -> str:
-        """A hash of what sets the best latents of the job's plants: the scenario, the plants and the CGAN (not the controller)."""
+        """A hash of what sets the best latents of the job's plants: the scenario, the plants and the CGAN (not the
+        controller)."""
         return f"{self.scenario}__{self.first:05d}_{self.n}__" + _digest(self._plants_record())
 
     def env_config(self):
-        return scenario_env_config(self.settings, self.population, self.seed, self.ranges, self.backend, self.first, self.n)
+        return scenario_env_config(
+            self.settings, self.population, self.seed, self.ranges, self.backend, self.first, self.n
+        )
 
 
 def _digest(record: dict) -> str:
@@ -110,7 +128,11 @@ def _digest(record: dict) -> str:
 
 
 def _checkpoint_digest(cgan: str | None) -> str | None:
-    return _file_digest(str(Path(cgan).resolve()), Path(cgan).stat().st_mtime_ns) if cgan is not None and Path(cgan).is_file() else None
+    return (
+        _file_digest(str(Path(cgan).resolve()), Path(cgan).stat().st_mtime_ns)
+        if cgan is not None and Path(cgan).is_file()
+        else None
+    )
 
 
 @functools.lru_cache(maxsize=None)
@@ -132,14 +154,20 @@ def run_job(job: Job) -> list[dict]:
     from metarl.plugins import load_plugins
 
     load_plugins(job.imports)  # a fresh worker process (local or Ray) knows the study's plugins as its driver does
-    if job.registration is not None and job.controller not in CONTROLLERS:  # a user's controller, in a fresh worker process
+    if (
+        job.registration is not None and job.controller not in CONTROLLERS
+    ):  # a user's controller, in a fresh worker process
         register_controller(job.registration)
     env_cfg = job.env_config()
-    trajectory, values = run_controller(job.controller, env_cfg, job.gains, job.metrics, progress=False, log_every=100, engine=job.engine)
+    trajectory, values = run_controller(
+        job.controller, env_cfg, job.gains, job.metrics, progress=False, log_every=100, engine=job.engine
+    )
     env = TrackingEnv(env_cfg)
     values = dict(values)
     logged = trajectory is not None and trajectory.batch_size[1] > 0
-    estimator = logged and keys.SLI_THETA in trajectory.keys(True) and job.gains.cgan_checkpoint is not None  # slotine_li's pi-hat
+    estimator = (
+        logged and keys.SLI_THETA in trajectory.keys(True) and job.gains.cgan_checkpoint is not None
+    )  # slotine_li's pi-hat
     if logged and (job.controller in cgan_controllers() or estimator):
         from metarl.training.cgan import load_cgan
 
@@ -150,13 +178,19 @@ def run_job(job: Job) -> list[dict]:
             values.update(generator_errors(trajectory, targets))
             if targets.load_time is not None:
                 values["settle_s"] = latent_settle_time(trajectory, targets)
-    if trajectory is not None and trajectory.batch_size[1] > 1 and keys.FF_U in trajectory.keys(True) and bool(trajectory.get(keys.FF_U).abs().amax() > 0):
+    if (
+        trajectory is not None
+        and trajectory.batch_size[1] > 1
+        and keys.FF_U in trajectory.keys(True)
+        and bool(trajectory.get(keys.FF_U).abs().amax() > 0)
+    ):
         values.update(feedforward_errors(trajectory, env))  # any controller with a feedforward
     return rows_of(job, env, values, trajectory)
 
 
 def latent_targets(job: Job, env: TrackingEnv, cgan) -> LatentTargets:
-    """The Gen(z) errors' targets of the job's plants; their best latents (a search per plant and phase, the costly part)
+    """The Gen(z) errors' targets of the job's plants; their best latents (a search per plant and phase, the costly
+    part)
     found once per scenario and batch and cached under ``job.targets_dir`` for the study's other latent controllers."""
     if job.targets_dir is None:
         return LatentTargets(env, cgan)
@@ -184,9 +218,15 @@ def rows_of(job: Job, env: TrackingEnv, values: dict, trajectory) -> list[dict]:
     rows = []
     for b in range(job.n):
         failed = bool(math.isfinite(float(failed_at[b])))
-        row = {"scenario": job.scenario, "controller": job.controller, "plant": job.first + b, "seed": job.seed, "failed": failed,
-               "failed_t": float(failed_at[b]) if failed else None,
-               "failed_x": last_finite(trajectory.get(keys.POS)[b]) if failed else None}
+        row = {
+            "scenario": job.scenario,
+            "controller": job.controller,
+            "plant": job.first + b,
+            "seed": job.seed,
+            "failed": failed,
+            "failed_t": float(failed_at[b]) if failed else None,
+            "failed_x": last_finite(trajectory.get(keys.POS)[b]) if failed else None,
+        }
         row.update({f"param_{name}": float(env.base_params[b, i]) for i, name in enumerate(env.plant.param_names)})
         row["ref_coeffs"] = coeffs[b].tolist()
         row["ref_omega"] = float(env.reference.omega)
@@ -198,7 +238,8 @@ def rows_of(job: Job, env: TrackingEnv, values: dict, trajectory) -> list[dict]:
 
 
 def last_finite(x: torch.Tensor) -> list[float] | None:
-    """The last finite entry of a plant's logged positions (T, n): where a held plant was when it left the box (the module
+    """The last finite entry of a plant's logged positions (T, n): where a held plant was when it left the box (the
+    module
     chain logs its held state, a fused loop NaN after the step that left)."""
     finite = torch.isfinite(x).all(-1).nonzero()
     return x[int(finite[-1])].tolist() if len(finite) else None
@@ -208,8 +249,16 @@ def done_keys(rows_dir: Path) -> set[str]:
     return {p.stem for p in rows_dir.glob("*.json")}
 
 
-def run_study(jobs: list[Job], out: Path, workers: int = 2, launcher: str = "local", ray_address: str | None = None, progress: bool = True) -> list[dict]:
-    """Run every job without a row file under ``out/rows`` (the others were done before a kill), each finished job's rows
+def run_study(
+    jobs: list[Job],
+    out: Path,
+    workers: int = 2,
+    launcher: str = "local",
+    ray_address: str | None = None,
+    progress: bool = True,
+) -> list[dict]:
+    """Run every job without a row file under ``out/rows`` (the others were done before a kill), each finished job's
+    rows
     written atomically as it ends; returns every job's rows, in job order."""
     if launcher not in LAUNCHERS:
         raise ValueError(f"unknown launcher {launcher!r}; choose one of {LAUNCHERS}")
@@ -227,8 +276,14 @@ def run_study(jobs: list[Job], out: Path, workers: int = 2, launcher: str = "loc
         if (job.scenario, job.same_as, job.first) not in source:
             raise ValueError(f"{job.controller} on {job.scenario} copies {job.same_as}, which the study does not run")
     targets = str(out / "targets")
-    todo = [dataclasses.replace(job, targets_dir=targets) for job, key in zip(jobs, keys) if key not in done and job.same_as is None]
-    todo.sort(key=lambda job: -RUN_COST.get(job.controller, 1.0))  # the slowest first: no worker idles at the end while one runs a long job
+    todo = [
+        dataclasses.replace(job, targets_dir=targets)
+        for job, key in zip(jobs, keys)
+        if key not in done and job.same_as is None
+    ]
+    todo.sort(
+        key=lambda job: -RUN_COST.get(job.controller, 1.0)
+    )  # the slowest first: no worker idles at the end while one runs a long job
     already = sum(key in done for key in keys)  # the copies among them too: a copy not yet written counts when it is
     if already:
         log.info("resuming: %d of %d jobs already done under %s", already, len(jobs), rows_dir)
@@ -248,7 +303,13 @@ def run_study(jobs: list[Job], out: Path, workers: int = 2, launcher: str = "loc
     for job in copies:  # the same closed loop as another job's: its rows under this controller's name
         if job.key not in done:
             twin = source[(job.scenario, job.same_as, job.first)]
-            finished(job, [{**row, "controller": job.controller} for row in json.loads((rows_dir / f"{twin.key}.json").read_text())])
+            finished(
+                job,
+                [
+                    {**row, "controller": job.controller}
+                    for row in json.loads((rows_dir / f"{twin.key}.json").read_text())
+                ],
+            )
     bar.close()
     return [row for key in keys for row in json.loads((rows_dir / f"{key}.json").read_text())]
 
@@ -260,14 +321,20 @@ def _run_on_processes(todo: list[Job], finished, workers: int) -> None:
     from metarl.loop.experiment import _worker_threads
 
     threads = max(1, torch.get_num_threads() // workers)
-    with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=mp.get_context("spawn"), initializer=_worker_threads, initargs=(threads,)) as pool:
+    with ProcessPoolExecutor(
+        max_workers=min(workers, len(todo)),
+        mp_context=mp.get_context("spawn"),
+        initializer=_worker_threads,
+        initargs=(threads,),
+    ) as pool:
         futures = {pool.submit(run_job, job): job for job in todo}
         for future in as_completed(futures):
             finished(futures[future], future.result())
 
 
 def _run_on_ray(todo: list[Job], finished, address: str | None) -> None:
-    """The jobs as Ray tasks (one CPU each) on the cluster at ``address`` (None: a local one, started here); the rows come
+    """The jobs as Ray tasks (one CPU each) on the cluster at ``address`` (None: a local one, started here); the rows
+    come
     back to this process, which writes them (the workers need no shared file system)."""
     import ray
 

@@ -7,7 +7,8 @@ and amplitudes inside its ranges (or its default reference), its frequency band 
 :func:`outside_family` names each way an env leaves that family, so that a run says so before it
 simulates instead of loading a CGAN for another arm without a word. Scheduled events (sim1's
 payload step, faults) are tests of adaptation away from the family and are not checked.
-:func:`covering_data` makes a data config follow an env instead; :func:`check_family` stops a run (or warns) before it simulates.
+:func:`covering_data` makes a data config follow an env instead; :func:`check_family` stops a run (or warns) before it
+simulates.
 """
 
 from __future__ import annotations
@@ -69,49 +70,69 @@ def check_family(envs: list[TrackingEnv], data: SteadyStateDataConfig, source: s
     if mode == "warn":
         log.warning("%s (cgan.family=warn: running anyway)", text)
         return
-    raise ValueError(text + ". Set cgan.data.* to a family that covers them (its CGAN is trained and cached), or cgan.family=warn to run anyway")
+    raise ValueError(
+        text
+        + ". Set cgan.data.* to a family that covers them (its CGAN is trained and cached), or cgan.family=warn to run "
+        "anyway"
+    )
 
 
 def _reference_problems(env: TrackingEnv, data: SteadyStateDataConfig) -> list[str]:
     """Where the env's reference (each plant's, with plant_references) lies outside the data's family."""
     n = env.plant.n_dof
     coeffs = env.reference.coeffs.reshape(-1, n, env.reference.coeffs.shape[-1])  # (plants, n, K): one row when shared
-    problems = [p for C in coeffs for p in _one_reference_problems(C, env.reference.omega, env.reference.n_harmonics, data, n)]
+    problems = [
+        p for C in coeffs for p in _one_reference_problems(C, env.reference.omega, env.reference.n_harmonics, data, n)
+    ]
     return list(dict.fromkeys(problems))
 
 
 def reference_problems(C: torch.Tensor, omega: float, data: SteadyStateDataConfig, n: int) -> list[str]:
-    """How the reference of TFS coefficients ``C`` (n, 2 m + 1) and ``omega`` lies outside the family of ``data`` (empty: inside)."""
+    """How the reference of TFS coefficients ``C`` (n, 2 m + 1) and ``omega`` lies outside the family of ``data``
+    (empty: inside)."""
     return _one_reference_problems(C, omega, (C.shape[-1] - 1) // 2, data, n)
 
 
 def _one_reference_problems(C: torch.Tensor, omega: float, m: int, data: SteadyStateDataConfig, n: int) -> list[str]:
     r = data.trajectories
-    if m <= r.n_harmonics and len(data.reference.offset) == n:  # the data's default reference is in the family whatever the ranges
+    if (
+        m <= r.n_harmonics and len(data.reference.offset) == n
+    ):  # the data's default reference is in the family whatever the ranges
         C_def, w_def = default_coefficients(data, n)
         if w_def == omega and torch.allclose(pad_harmonics(C, r.n_harmonics), C_def, rtol=0.0, atol=1e-12):
             return []
     problems = []
-    if m > r.n_harmonics and bool((C[:, r.n_harmonics + 1 : m + 1] != 0).any() | (C[:, m + 1 + r.n_harmonics :] != 0).any()):
+    if m > r.n_harmonics and bool(
+        (C[:, r.n_harmonics + 1 : m + 1] != 0).any() | (C[:, m + 1 + r.n_harmonics :] != 0).any()
+    ):
         problems.append(f"reference harmonics: the env's has {m}, the CGAN's data {r.n_harmonics}")
     if not r.omega_low <= omega <= r.omega_high:
-        problems.append(f"reference omega: the env's is {omega:.4g} rad/s, the CGAN's data [{r.omega_low:.4g}, {r.omega_high:.4g}]")
+        problems.append(
+            f"reference omega: the env's is {omega:.4g} rad/s, the CGAN's data [{r.omega_low:.4g}, {r.omega_high:.4g}]"
+        )
     if len(r.offset_low) != n:
         return problems + [f"reference ranges: the CGAN's data has {len(r.offset_low)} joints, the plant {n}"]
     for j in range(n):
         offset = float(C[j, 0]) / 2
         if not r.offset_low[j] - 1e-12 <= offset <= r.offset_high[j] + 1e-12:
-            problems.append(f"reference offset of joint {j + 1}: the env's is {offset:.4g} rad, the CGAN's data [{r.offset_low[j]:.4g}, {r.offset_high[j]:.4g}]")
+            problems.append(
+                f"reference offset of joint {j + 1}: the env's is {offset:.4g} rad, the CGAN's data "
+                f"[{r.offset_low[j]:.4g}, {r.offset_high[j]:.4g}]"
+            )
         for k in range(1, min(m, r.n_harmonics) + 1):
             bound = r.amplitude[j] / k
             for kind, value in (("cos", float(C[j, k])), ("sin", float(C[j, m + k]))):
                 if abs(value) > bound + 1e-12:
-                    problems.append(f"reference {kind} amplitude of joint {j + 1}, harmonic {k}: the env's is {value:.4g} rad, "
-                                    f"the CGAN's data at most {bound:.4g}")
+                    problems.append(
+                        f"reference {kind} amplitude of joint {j + 1}, harmonic {k}: the env's is {value:.4g} rad, "
+                        f"the CGAN's data at most {bound:.4g}"
+                    )
     return problems
 
 
-def covering_data(data: SteadyStateDataConfig, envs: list[TrackingEnvConfig], explicit: frozenset[str] = frozenset()) -> SteadyStateDataConfig:
+def covering_data(
+    data: SteadyStateDataConfig, envs: list[TrackingEnvConfig], explicit: frozenset[str] = frozenset()
+) -> SteadyStateDataConfig:
     """``data`` made to follow the envs' nominal plant, friction and reference (the first env's; every env's
     uncertainty), except the fields named in ``explicit`` (set by the user; "trajectories" covers its ranges):
 
@@ -138,8 +159,12 @@ def covering_data(data: SteadyStateDataConfig, envs: list[TrackingEnvConfig], ex
         out.tanh_eps = env.friction.eps
     if not keep("reference"):  # the designed TFS part (a sampled reference: the design it records, or the data's own)
         if getattr(env.reference, "samples", None) is None:
-            out.reference = env.reference.designed() if hasattr(env.reference, "designed") else dataclasses.replace(env.reference)
-    if not keep("trajectories") and getattr(env.reference, "samples", None) is None:  # a file's reference: checked on its fit
+            out.reference = (
+                env.reference.designed() if hasattr(env.reference, "designed") else dataclasses.replace(env.reference)
+            )
+    if (
+        not keep("trajectories") and getattr(env.reference, "samples", None) is None
+    ):  # a file's reference: checked on its fit
         out.trajectories = _ranges_around(data.trajectories, env.reference, data.reference.omega)
     return out
 
@@ -150,9 +175,15 @@ def _ranges_around(r: TrajectoryRanges, ref: ReferenceConfig, omega_mid: float) 
     n, m = C.shape[0], (C.shape[1] - 1) // 2
     k = torch.arange(1, m + 1, dtype=torch.float64)
     offsets = [float(C[j, 0]) / 2 for j in range(n)]
-    needed = [float(max((C[j, 1 : m + 1].abs() * k).max(), (C[j, m + 1 :].abs() * k).max())) if m else 0.0 for j in range(n)]
-    inside = (len(r.offset_low) == n and m <= r.n_harmonics and r.omega_low <= ref.omega <= r.omega_high
-              and all(r.offset_low[j] <= offsets[j] <= r.offset_high[j] and needed[j] <= r.amplitude[j] for j in range(n)))
+    needed = [
+        float(max((C[j, 1 : m + 1].abs() * k).max(), (C[j, m + 1 :].abs() * k).max())) if m else 0.0 for j in range(n)
+    ]
+    inside = (
+        len(r.offset_low) == n
+        and m <= r.n_harmonics
+        and r.omega_low <= ref.omega <= r.omega_high
+        and all(r.offset_low[j] <= offsets[j] <= r.offset_high[j] and needed[j] <= r.amplitude[j] for j in range(n))
+    )
     if inside:
         return dataclasses.replace(r)
     if len(r.offset_low) != n:  # another plant's ranges: keep their average half-width and amplitude per joint
@@ -162,15 +193,31 @@ def _ranges_around(r: TrajectoryRanges, ref: ReferenceConfig, omega_mid: float) 
         half = [(h - lo) / 2 for lo, h in zip(r.offset_low, r.offset_high)]
         amp = list(r.amplitude)
     scale = ref.omega / omega_mid
-    return dataclasses.replace(r, n_harmonics=max(r.n_harmonics, m), offset_low=[o - h for o, h in zip(offsets, half)],
-                               offset_high=[o + h for o, h in zip(offsets, half)], amplitude=[max(a, x) for a, x in zip(amp, needed)],
-                               omega_low=r.omega_low * scale, omega_high=r.omega_high * scale)
+    return dataclasses.replace(
+        r,
+        n_harmonics=max(r.n_harmonics, m),
+        offset_low=[o - h for o, h in zip(offsets, half)],
+        offset_high=[o + h for o, h in zip(offsets, half)],
+        amplitude=[max(a, x) for a, x in zip(amp, needed)],
+        omega_low=r.omega_low * scale,
+        omega_high=r.omega_high * scale,
+    )
 
 
-def draw_references(ranges: TrajectoryRanges, n_plants: int, n_dof: int, omega: float, seed: int) -> list[ReferenceConfig]:
-    """``n_plants`` references within ``ranges`` (random draws only: no share on the default trajectory), seeded, on ``omega``."""
+def draw_references(
+    ranges: TrajectoryRanges, n_plants: int, n_dof: int, omega: float, seed: int
+) -> list[ReferenceConfig]:
+    """``n_plants`` references within ``ranges`` (random draws only: no share on the default trajectory), seeded, on
+    ``omega``."""
     data = SteadyStateDataConfig(trajectories=dataclasses.replace(ranges, default_fraction=0.0, perturbed_fraction=0.0))
     C, _ = sample_references(data, n_plants, n_dof, torch.Generator().manual_seed(seed))
     nx = (C.shape[-1] - 1) // 2
-    return [ReferenceConfig(offset=(C[i, :, 0] / 2).tolist(), cos=C[i, :, 1 : nx + 1].tolist(), sin=C[i, :, nx + 1 :].tolist(), omega=omega)
-            for i in range(n_plants)]
+    return [
+        ReferenceConfig(
+            offset=(C[i, :, 0] / 2).tolist(),
+            cos=C[i, :, 1 : nx + 1].tolist(),
+            sin=C[i, :, nx + 1 :].tolist(),
+            omega=omega,
+        )
+        for i in range(n_plants)
+    ]

@@ -48,9 +48,13 @@ def load_lookup_table(path: str | Path, n_u: int) -> TensorDict:
     omega, x, u = arrays["omega"], arrays["x_coeffs"], arrays["u"]
     N = omega.shape[0]
     if omega.ndim != 1 or x.ndim != 3 or u.ndim != 3 or x.shape[0] != N or u.shape[0] != N:
-        raise ValueError(f"shapes must be omega (N,), x_coeffs (N, n, 2n_x+1), u (N, S, n); got {omega.shape}, {x.shape}, {u.shape}")
+        raise ValueError(
+            f"shapes must be omega (N,), x_coeffs (N, n, 2n_x+1), u (N, S, n); got {omega.shape}, {x.shape}, {u.shape}"
+        )
     if x.shape[1] != u.shape[2] or x.shape[2] % 2 != 1:
-        raise ValueError(f"x_coeffs {x.shape} and u {u.shape} disagree on the joints, or x_coeffs has no 2n_x+1 columns")
+        raise ValueError(
+            f"x_coeffs {x.shape} and u {u.shape} disagree on the joints, or x_coeffs has no 2n_x+1 columns"
+        )
     if 2 * n_u >= u.shape[1]:
         raise ValueError(f"{u.shape[1]} samples per period cannot resolve n_u = {n_u} harmonics")
     for name, a in arrays.items():
@@ -60,7 +64,12 @@ def load_lookup_table(path: str | Path, n_u: int) -> TensorDict:
         raise ValueError(f"{path}: omega must be > 0")
     u_t = torch.from_numpy(u)
     w = torch.from_numpy(omega)
-    out = {"omega": w, "x_coeffs": torch.from_numpy(x), "u": u_t, "u_coeffs": tfs_fit_period(u_t, n_u, 0.0, w[:, None, None])}
+    out = {
+        "omega": w,
+        "x_coeffs": torch.from_numpy(x),
+        "u": u_t,
+        "u_coeffs": tfs_fit_period(u_t, n_u, 0.0, w[:, None, None]),
+    }
     if "params" in arrays:
         out["params"] = torch.from_numpy(arrays["params"])
     return TensorDict(out, batch_size=[N])

@@ -31,15 +31,16 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 REPLAY_GRADIENTS = ("semi", "residual")
 
 
-
 def min_eigenvalue(Pi: torch.Tensor) -> torch.Tensor:
     """(B, 1): the smallest eigenvalue of each symmetric (B, l, l) matrix; NaN for a plant whose matrix is not finite or
-    past 1e100 (its state left the box: the monitor of a held plant), whose eigenvalues LAPACK may fail to converge on."""
+    past 1e100 (its state left the box: the monitor of a held plant), whose eigenvalues LAPACK may fail to converge
+    on."""
     ok = (torch.isfinite(Pi) & (Pi.abs() < 1e100)).flatten(1).all(-1)
     if bool(ok.all()):
         return torch.linalg.eigvalsh(Pi)[:, :1]
     lam = torch.linalg.eigvalsh(torch.where(ok[:, None, None], Pi, torch.zeros((), dtype=Pi.dtype)))[:, :1]
     return torch.where(ok[:, None], lam, torch.full((), math.nan, dtype=Pi.dtype))
+
 
 class ReplayHistory:
     """What a replay was offered and what it held, for analysis (``notebooks/replay_buffer_analysis.ipynb``).
@@ -76,8 +77,14 @@ class ReplayHistory:
             out.update({f"offered/{k}": offered[k][:, plants] for k in ("a", "a_dot")})  # (N, B, l_c)
             out.update({f"offered/{k}": offered[k][:, plants, 0] for k in ("t", "reward", "valid")})  # (N, B)
         if self.monitor_t:
-            out.update({"monitor/t": torch.stack(self.monitor_t)[:, plants], "monitor/held_t": torch.stack(self.held_t)[..., plants],  # (N, p, B)
-                        "monitor/lambda_min": torch.stack(self.lambda_min)[:, plants], "monitor/count": torch.stack(self.count)[:, plants]})
+            out.update(
+                {
+                    "monitor/t": torch.stack(self.monitor_t)[:, plants],
+                    "monitor/held_t": torch.stack(self.held_t)[..., plants],  # (N, p, B)
+                    "monitor/lambda_min": torch.stack(self.lambda_min)[:, plants],
+                    "monitor/count": torch.stack(self.count)[:, plants],
+                }
+            )
         return {key: value.clone() for key, value in out.items()}
 
 
@@ -104,13 +111,22 @@ class ConcurrentLearningBuffer:
             valid = self.buffer.storage._storage["valid"]
             valid[: len(self.buffer)] &= ~plants.view(1, -1, 1)
 
-    def record(self, a: torch.Tensor, a_dot: torch.Tensor, reward: torch.Tensor, t: torch.Tensor, valid: torch.Tensor,
-               a_grad: torch.Tensor | None = None) -> None:
+    def record(
+        self,
+        a: torch.Tensor,
+        a_dot: torch.Tensor,
+        reward: torch.Tensor,
+        t: torch.Tensor,
+        valid: torch.Tensor,
+        a_grad: torch.Tensor | None = None,
+    ) -> None:
         """Record one instant for the batch; ``a_grad`` (default ``a``) is what the TD error is credited to."""
         if self.buffer is None:
             return
         a_grad = a if a_grad is None else a_grad
-        entry = TensorDict({"a": a, "a_grad": a_grad, "a_dot": a_dot, "reward": reward, "t": t, "valid": valid}, batch_size=[])
+        entry = TensorDict(
+            {"a": a, "a_grad": a_grad, "a_dot": a_dot, "reward": reward, "t": t, "valid": valid}, batch_size=[]
+        )
         self.buffer.add(entry)
         if self.history is not None:
             self.history.add(entry)
@@ -119,7 +135,9 @@ class ConcurrentLearningBuffer:
         """The held points, (n, B, ...) with n <= p (oldest first is not guaranteed)."""
         return self.buffer.storage._storage[: len(self.buffer)]
 
-    def sums(self, batch: int, features: int, dtype=torch.float64, lam: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def sums(
+        self, batch: int, features: int, dtype=torch.float64, lam: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """(b (B, l_c), M (B, l_c, l_c), lambda_min(Pi) (B, 1), count (B, 1)) over the valid points.
 
         A given ``lam`` is returned as it is instead of lambda_min(Pi): the eigenvalues of B
@@ -127,7 +145,12 @@ class ConcurrentLearningBuffer:
         less often than the points are written."""
         if self.buffer is None or len(self.buffer) == 0:
             z = torch.zeros(batch, 1, dtype=dtype)
-            return torch.zeros(batch, features, dtype=dtype), torch.zeros(batch, features, features, dtype=dtype), z, z.clone()
+            return (
+                torch.zeros(batch, features, dtype=dtype),
+                torch.zeros(batch, features, features, dtype=dtype),
+                z,
+                z.clone(),
+            )
         pts = self.points()
         m = pts["valid"].to(dtype)  # (n, B, 1)
         a, g, a_dot, r = pts["a"] * m, pts["a_grad"] * m, pts["a_dot"], pts["reward"]

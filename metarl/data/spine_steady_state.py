@@ -47,8 +47,15 @@ log = logging.getLogger(__name__)
 def spine_trajectories() -> TrajectoryRanges:
     """References around the paper's flexion task: flex_extension offset -0.6 ... -0.1 rad, amplitude
     0.45 rad; lateral bending and axial rotation within +-0.1 rad, amplitude 0.1 rad; periods 1.2 ... 2 s."""
-    return TrajectoryRanges(n_harmonics=1, offset_low=[-0.6, -0.1, -0.1], offset_high=[-0.1, 0.1, 0.1], amplitude=[0.45, 0.1, 0.1],
-                            omega_low=2 * math.pi / 2.0, omega_high=2 * math.pi / 1.2, default_fraction=0.25)
+    return TrajectoryRanges(
+        n_harmonics=1,
+        offset_low=[-0.6, -0.1, -0.1],
+        offset_high=[-0.1, 0.1, 0.1],
+        amplitude=[0.45, 0.1, 0.1],
+        omega_low=2 * math.pi / 2.0,
+        omega_high=2 * math.pi / 1.2,
+        default_fraction=0.25,
+    )
 
 
 def _fe_default() -> ReferenceConfig:
@@ -80,12 +87,21 @@ class PointToPointRanges:
     """share of the samples holding a constant posture within [final_low, final_high]"""
 
     def __post_init__(self):
-        if len(self.final_low) != 3 or len(self.final_high) != 3 or any(a > b for a, b in zip(self.final_low, self.final_high)):
-            raise ValueError(f"point_to_point needs final_low <= final_high, 3 values each, got {self.final_low}, {self.final_high}")
+        if (
+            len(self.final_low) != 3
+            or len(self.final_high) != 3
+            or any(a > b for a, b in zip(self.final_low, self.final_high))
+        ):
+            raise ValueError(
+                f"point_to_point needs final_low <= final_high, 3 values each, got {self.final_low}, {self.final_high}"
+            )
         if not (0 < self.period_low <= self.period_high and math.isfinite(self.period_high)) or self.n_harmonics < 1:
             raise ValueError(f"point_to_point needs 0 < period_low <= period_high and n_harmonics >= 1, got {self}")
         if not (self.jitter >= 0 and 0 <= self.static_fraction <= 1):
-            raise ValueError(f"point_to_point needs jitter >= 0 and static_fraction in [0, 1], got {self.jitter}, {self.static_fraction}")
+            raise ValueError(
+                f"point_to_point needs jitter >= 0 and static_fraction in [0, 1], got {self.jitter}, "
+                f"{self.static_fraction}"
+            )
 
 
 def sample_point_to_point(r: PointToPointRanges, n: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
@@ -95,7 +111,9 @@ def sample_point_to_point(r: PointToPointRanges, n: int, g: torch.Generator) -> 
     lo, hi = torch.tensor(r.final_low, dtype=torch.float64), torch.tensor(r.final_high, dtype=torch.float64)
     qf = lo + (hi - lo) * rand(n, 3)
     nx = r.n_harmonics
-    C = torch.stack([torch.from_numpy(analytic_symmetric_plan(np.zeros(3), q.numpy(), nx)) for q in qf])  # (n, 3, 2 nx + 1)
+    C = torch.stack(
+        [torch.from_numpy(analytic_symmetric_plan(np.zeros(3), q.numpy(), nx)) for q in qf]
+    )  # (n, 3, 2 nx + 1)
     C[..., 1 : nx + 1] += r.jitter * (2 * rand(n, 3, nx) - 1)
     static = rand(n) < r.static_fraction
     C[static] = 0.0
@@ -138,7 +156,9 @@ class SpineSteadyStateDataConfig:
         if not 0 <= self.uncertainty_pct < 100:
             raise ValueError(f"uncertainty_pct must be in [0, 100), got {self.uncertainty_pct}")
         if not 0 <= self.load_fraction <= 1 or not (math.isfinite(self.load_max) and self.load_max >= 0):
-            raise ValueError(f"load_fraction in [0, 1] and a finite load_max >= 0 needed, got {self.load_fraction}, {self.load_max}")
+            raise ValueError(
+                f"load_fraction in [0, 1] and a finite load_max >= 0 needed, got {self.load_fraction}, {self.load_max}"
+            )
         d = self.load_direction
         if len(d) != 3 or not all(math.isfinite(x) for x in d) or math.hypot(*d) == 0:
             raise ValueError(f"load_direction needs 3 finite values, not all 0, got {d}")
@@ -159,8 +179,11 @@ class SpineInverseDynamics:
         self.torso = int(self.model.body("torso").id)
         self.range = np.array([self.model.joint(n).range for n in SPINE_DOFS])  # (3, 2) rad
 
-    def __call__(self, mass_factors: np.ndarray, load: np.ndarray, x: np.ndarray, x_dot: np.ndarray, x_ddot: np.ndarray) -> np.ndarray:
-        """Torques (S, 3) at the S states x, x_dot, x_ddot (S, 3) of one spine; ``mass_factors`` (nbody,), ``load`` (3,) N."""
+    def __call__(
+        self, mass_factors: np.ndarray, load: np.ndarray, x: np.ndarray, x_dot: np.ndarray, x_ddot: np.ndarray
+    ) -> np.ndarray:
+        """Torques (S, 3) at the S states x, x_dot, x_ddot (S, 3) of one spine; ``mass_factors`` (nbody,), ``load``
+        (3,) N."""
         m, d, J = self.model, self.data, self.J
         m.body_mass[:] = self.mass0 * mass_factors
         m.body_inertia[:] = self.inertia0 * mass_factors[:, None]
@@ -187,7 +210,11 @@ def make_spine_steady_state_data(cfg: SpineSteadyStateDataConfig, progress: bool
     g = torch.Generator().manual_seed(cfg.seed)
     inv = SpineInverseDynamics(cfg.model)
     N, S = cfg.n_samples, cfg.samples_per_period
-    C_xd, omega = sample_references(cfg, N, 3, g) if cfg.point_to_point is None else sample_point_to_point(cfg.point_to_point, N, g)
+    C_xd, omega = (
+        sample_references(cfg, N, 3, g)
+        if cfg.point_to_point is None
+        else sample_point_to_point(cfg.point_to_point, N, g)
+    )
     t = torch.arange(S, dtype=torch.float64) / S * (2 * math.pi / omega[:, None])  # (N, S)
     Cr, wr = C_xd[:, None].expand(N, S, 3, C_xd.shape[-1]), omega[:, None].expand(N, S)
     x, xd, xdd = (tfs_eval(Cr, t, wr, order) for order in range(3))
@@ -197,14 +224,20 @@ def make_spine_steady_state_data(cfg: SpineSteadyStateDataConfig, progress: bool
     outside = ((path < lo) | (path > hi)).any(-1).any(-1)
     if bool(outside.any()):
         i = int(outside.nonzero()[0])
-        raise ValueError(f"{int(outside.sum())} sampled references leave MyoTorso's range of motion {np.rad2deg(inv.range).round(1).tolist()} deg "
-                         f"(e.g. sample {i}: {np.rad2deg(path[i].amin(0).numpy()).round(1).tolist()} ... {np.rad2deg(path[i].amax(0).numpy()).round(1).tolist()} deg); "
-                         "narrow data.trajectories")
+        raise ValueError(
+            f"{int(outside.sum())} sampled references leave MyoTorso's range of motion "
+            f"{np.rad2deg(inv.range).round(1).tolist()} deg "
+            f"(e.g. sample {i}: {np.rad2deg(path[i].amin(0).numpy()).round(1).tolist()} ... "
+            f"{np.rad2deg(path[i].amax(0).numpy()).round(1).tolist()} deg); "
+            "narrow data.trajectories"
+        )
     p = cfg.uncertainty_pct / 100
     nbody = inv.model.nbody
     mass = 1.0 + p * (2 * torch.rand(N, nbody, generator=g, dtype=torch.float64) - 1)
     loaded = torch.rand(N, generator=g, dtype=torch.float64) < cfg.load_fraction
-    size = torch.where(loaded, cfg.load_max * torch.rand(N, generator=g, dtype=torch.float64), torch.zeros(N, dtype=torch.float64))
+    size = torch.where(
+        loaded, cfg.load_max * torch.rand(N, generator=g, dtype=torch.float64), torch.zeros(N, dtype=torch.float64)
+    )
     direction = torch.tensor(cfg.load_direction, dtype=torch.float64)
     load = size[:, None] * direction / direction.norm()
     u = torch.empty(N, S, 3, dtype=torch.float64)
@@ -212,8 +245,17 @@ def make_spine_steady_state_data(cfg: SpineSteadyStateDataConfig, progress: bool
     for i in tqdm(range(N), desc="spine u_ss", disable=not progress, mininterval=1.0):
         u[i] = torch.from_numpy(inv(ms[i], ls[i], xs[i], xds[i], xdds[i]))
     u_coeffs = tfs_fit_period(u, cfg.n_u, t0=0.0, omega=omega[:, None, None])
-    return TensorDict({"params": torch.cat([mass, size[:, None]], -1), "load": load, "omega": omega, "x_coeffs": C_xd, "u": u, "u_coeffs": u_coeffs},
-                      batch_size=[N])
+    return TensorDict(
+        {
+            "params": torch.cat([mass, size[:, None]], -1),
+            "load": load,
+            "omega": omega,
+            "x_coeffs": C_xd,
+            "u": u,
+            "u_coeffs": u_coeffs,
+        },
+        batch_size=[N],
+    )
 
 
 def cached_spine_data(cfg: SpineSteadyStateDataConfig, cache_dir: str | Path, progress: bool = True) -> TensorDict:

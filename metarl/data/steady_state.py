@@ -40,7 +40,8 @@ class TrajectoryRanges:
     default_fraction: float = 0.25
     """share of the samples on the default trajectory (the paper's task)"""
     perturbed_fraction: float = 0.0
-    """share of the samples around the default trajectory (the labels a closed loop realizes near it): its offsets and first
+    """share of the samples around the default trajectory (the labels a closed loop realizes near it): its offsets and
+    first
     harmonics each moved uniformly within +-perturbation x the random references' range (amplitude / k), on its omega"""
     perturbation: float = 0.5
     """half-width of those moves, as a fraction of the random references' range of each coefficient"""
@@ -52,18 +53,31 @@ class TrajectoryRanges:
             raise ValueError(f"n_harmonics must be >= 1, got {self.n_harmonics}")
         lists = {"offset_low": self.offset_low, "offset_high": self.offset_high, "amplitude": self.amplitude}
         if len({len(v) for v in lists.values()}) != 1 or not self.amplitude:
-            raise ValueError("trajectories.offset_low, offset_high and amplitude need one entry per joint each, got "
-                             + ", ".join(f"{k} {len(v)}" for k, v in lists.items()))
+            raise ValueError(
+                "trajectories.offset_low, offset_high and amplitude need one entry per joint each, got "
+                + ", ".join(f"{k} {len(v)}" for k, v in lists.items())
+            )
         for name, values in lists.items():
             if not all(math.isfinite(v) for v in values):
                 raise ValueError(f"{name} must be finite, got {values}")
         if any(lo > hi for lo, hi in zip(self.offset_low, self.offset_high)) or any(a < 0 for a in self.amplitude):
-            raise ValueError(f"trajectories need offset_low <= offset_high and amplitude >= 0, got {self.offset_low}, {self.offset_high}, {self.amplitude}")
+            raise ValueError(
+                f"trajectories need offset_low <= offset_high and amplitude >= 0, got {self.offset_low}, "
+                f"{self.offset_high}, {self.amplitude}"
+            )
         if not (0 < self.omega_low <= self.omega_high and math.isfinite(self.omega_high)):
-            raise ValueError(f"trajectories need 0 < omega_low <= omega_high (finite), got {self.omega_low}, {self.omega_high}")
-        if not (0 <= self.default_fraction and 0 <= self.perturbed_fraction and self.default_fraction + self.perturbed_fraction <= 1):
-            raise ValueError(f"default_fraction and perturbed_fraction must be >= 0 with a sum <= 1, got {self.default_fraction}, "
-                             f"{self.perturbed_fraction}")
+            raise ValueError(
+                f"trajectories need 0 < omega_low <= omega_high (finite), got {self.omega_low}, {self.omega_high}"
+            )
+        if not (
+            0 <= self.default_fraction
+            and 0 <= self.perturbed_fraction
+            and self.default_fraction + self.perturbed_fraction <= 1
+        ):
+            raise ValueError(
+                f"default_fraction and perturbed_fraction must be >= 0 with a sum <= 1, got {self.default_fraction}, "
+                f"{self.perturbed_fraction}"
+            )
         for name in ("perturbation", "higher_harmonics"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
@@ -126,7 +140,9 @@ def default_coefficients(cfg: SteadyStateDataConfig, n_dof: int) -> tuple[torch.
     return pad_harmonics(C, cfg.trajectories.n_harmonics), float(cfg.reference.omega)
 
 
-def sample_references(cfg: SteadyStateDataConfig, n: int, n_dof: int, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+def sample_references(
+    cfg: SteadyStateDataConfig, n: int, n_dof: int, g: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
     """(C_xd (n, n_dof, 2 n_x + 1), omega (n,)): random references, a share on the default one."""
     r = cfg.trajectories
     nx = r.n_harmonics
@@ -140,7 +156,9 @@ def sample_references(cfg: SteadyStateDataConfig, n: int, n_dof: int, g: torch.G
     C[..., 0] = 2 * (lo + (hi - lo) * rand(n, n_dof))
     k = torch.arange(1, nx + 1, dtype=torch.float64)
     kk = torch.cat([k, k])
-    scale = torch.where(kk > 1, r.higher_harmonics, 1.0)  # the random references' harmonics k >= 2 within higher_harmonics x amplitude / k
+    scale = torch.where(
+        kk > 1, r.higher_harmonics, 1.0
+    )  # the random references' harmonics k >= 2 within higher_harmonics x amplitude / k
     C[..., 1:] = (2 * rand(n, n_dof, 2 * nx) - 1) * (amp[:, None] / kk) * scale
     omega = r.omega_low + (r.omega_high - r.omega_low) * rand(n)
     n_default = int(round(r.default_fraction * n))
@@ -150,12 +168,16 @@ def sample_references(cfg: SteadyStateDataConfig, n: int, n_dof: int, g: torch.G
         C[:n_default] = C_def
         omega[: n_default + n_perturbed] = w_def
     if n_perturbed:  # around the default: offsets and coefficients moved within +-perturbation x their random range
-        half = torch.cat([2 * amp[:, None], (amp[:, None] / kk) * scale], -1) * r.perturbation  # (n_dof, 2 n_x + 1); the offset's C_0 = 2 offset
+        half = (
+            torch.cat([2 * amp[:, None], (amp[:, None] / kk) * scale], -1) * r.perturbation
+        )  # (n_dof, 2 n_x + 1); the offset's C_0 = 2 offset
         C[n_default : n_default + n_perturbed] = C_def + (2 * rand(n_perturbed, n_dof, 2 * nx + 1) - 1) * half
     return C, omega
 
 
-def steady_state_control(plant, params: torch.Tensor, C_xd: torch.Tensor, omega: torch.Tensor, n_points: int) -> tuple[torch.Tensor, torch.Tensor]:
+def steady_state_control(
+    plant, params: torch.Tensor, C_xd: torch.Tensor, omega: torch.Tensor, n_points: int
+) -> tuple[torch.Tensor, torch.Tensor]:
     """u_ss of eq3.8 along x_d over one period: times (N, S) and controls (N, S, n_dof)."""
     t = torch.arange(n_points, dtype=torch.float64) / n_points * (2 * math.pi / omega[:, None])  # (N, S)
     N, S = t.shape
@@ -175,7 +197,10 @@ def check_data_plant(cfg: SteadyStateDataConfig) -> None:
     plant.validate_params(plant.nominal_params(1, **cfg.params))
     n, r = plant.n_dof, cfg.trajectories
     if len(r.offset_low) != n:
-        raise ValueError(f"trajectories.offset_low, offset_high and amplitude need {n} entries (the plant's joints), got {len(r.offset_low)}")
+        raise ValueError(
+            f"trajectories.offset_low, offset_high and amplitude need {n} entries (the plant's joints), got "
+            f"{len(r.offset_low)}"
+        )
     TFSReference(cfg.reference, n)  # the default reference's rows and values
 
 

@@ -10,6 +10,20 @@ from metarl.envs.registry import PLANTS, make_plant, register_plant
 from metarl.envs.tracking_env import SimulationDiverged, TrackingEnv, TrackingEnvConfig
 
 __all__ = [
-    "ACCEL_SIGNATURE", "BACKENDS", "EventsConfig", "FrictionConfig", "Manipulator2DoF", "EulerLagrangePlant", "ReferenceConfig", "RecordingConfig", "TrackedReferenceConfig",
-    "TFSReference", "SimulationDiverged", "TrackingEnv", "TrackingEnvConfig", "PLANTS", "register_plant", "make_plant",
+    "ACCEL_SIGNATURE",
+    "BACKENDS",
+    "EventsConfig",
+    "FrictionConfig",
+    "Manipulator2DoF",
+    "EulerLagrangePlant",
+    "ReferenceConfig",
+    "RecordingConfig",
+    "TrackedReferenceConfig",
+    "TFSReference",
+    "SimulationDiverged",
+    "TrackingEnv",
+    "TrackingEnvConfig",
+    "PLANTS",
+    "register_plant",
+    "make_plant",
 ]

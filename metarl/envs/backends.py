@@ -59,7 +59,9 @@ class CompiledBackend(TorchBackend):
 
     def __init__(self, plant: EulerLagrangePlant, params: torch.Tensor, timestep: float):
         if plant.compiled_accel is None:
-            raise ValueError(f"plant {plant.name!r} has no compiled_accel (docs/adding_a_plant.md); use backend='torch'")
+            raise ValueError(
+                f"plant {plant.name!r} has no compiled_accel (docs/adding_a_plant.md); use backend='torch'"
+            )
         self._model = step_model(plant.compiled_accel, float(timestep), friction_constants(plant.friction_cfg))
         super().__init__(plant, params, timestep)
         self._no_d = np.zeros((params.shape[0], plant.n_dof))
@@ -91,7 +93,9 @@ class MujocoBackend:
         self.set_params(params)
 
     def _build(self, row: torch.Tensor):
-        physics = self._dm_mujoco.Physics.from_xml_string(self.plant.mjcf(dict(zip(self.plant.param_names, row.tolist()))))
+        physics = self._dm_mujoco.Physics.from_xml_string(
+            self.plant.mjcf(dict(zip(self.plant.param_names, row.tolist())))
+        )
         physics.model.opt.timestep = self.timestep
         return physics
 

@@ -28,7 +28,8 @@ class EventsConfig:
     """disturbance frequency (rad/s); eq5.2: 10"""
 
     def __post_init__(self):
-        # every field, also while its event is off: a bad value fails when it is written, not when the event is turned on
+        # every field, also while its event is off: a bad value fails when it is written, not when the event is turned
+        # on
         if self.load_time is not None and not (math.isfinite(self.load_time) and self.load_time >= 0):
             raise ValueError(f"load_time must be None or finite and >= 0, got {self.load_time}")
         if not (math.isfinite(self.load_frac) and self.load_frac > -1):
@@ -48,13 +49,19 @@ class Events:
         # a field is checked against the plant when its event is on or when it was set (not the default, which is the
         # Table 2 arm's): a wrong value fails before the run, and another plant need not restate what it does not use
         if (cfg.load_time is not None or cfg.load_param != default.load_param) and cfg.load_param not in param_names:
-            raise ValueError(f"events.load_param {cfg.load_param!r} is not a parameter of the plant; it has {param_names}")
+            raise ValueError(
+                f"events.load_param {cfg.load_param!r} is not a parameter of the plant; it has {param_names}"
+            )
         if cfg.load_time is not None:
             self.load_index = param_names.index(cfg.load_param)
         self.a_sin = self.a_cos = None
-        if (cfg.disturbance or list(cfg.dist_sin) != default.dist_sin or list(cfg.dist_cos) != default.dist_cos) and not (
-                len(cfg.dist_sin) == len(cfg.dist_cos) == n_dof):
-            raise ValueError(f"events.dist_sin and events.dist_cos need {n_dof} entries (the plant's joints), got {list(cfg.dist_sin)}, {list(cfg.dist_cos)}")
+        if (
+            cfg.disturbance or list(cfg.dist_sin) != default.dist_sin or list(cfg.dist_cos) != default.dist_cos
+        ) and not (len(cfg.dist_sin) == len(cfg.dist_cos) == n_dof):
+            raise ValueError(
+                f"events.dist_sin and events.dist_cos need {n_dof} entries (the plant's joints), got "
+                f"{list(cfg.dist_sin)}, {list(cfg.dist_cos)}"
+            )
         if cfg.disturbance:
             self.a_sin = torch.tensor(cfg.dist_sin, dtype=torch.float64)
             self.a_cos = torch.tensor(cfg.dist_cos, dtype=torch.float64)

@@ -66,13 +66,19 @@ class Fault:
             names = ["m2"] if cfg.kind == "payload" else [p for p in param_names if p[:2] in ("fs", "fv")]
             missing = [p for p in names if p not in param_names]
             if missing or not names:
-                raise ValueError(f"a {cfg.kind} fault needs the parameters {names or 'fs*/fv*'}; the plant has {param_names}")
+                raise ValueError(
+                    f"a {cfg.kind} fault needs the parameters {names or 'fs*/fv*'}; the plant has {param_names}"
+                )
             factor = 1.0 + cfg.payload_frac if cfg.kind == "payload" else cfg.friction_factor
             self.param_scale = torch.ones(len(param_names), dtype=torch.float64)
             self.param_scale[[param_names.index(p) for p in names]] = factor
         self.bias = None
-        if (cfg.kind == "sensor_bias" or list(cfg.sensor_bias) != FaultConfig().sensor_bias) and len(cfg.sensor_bias) != n_dof:  # on, or set
-            raise ValueError(f"fault.sensor_bias needs {n_dof} values (the plant's joints), got {list(cfg.sensor_bias)}")
+        if (cfg.kind == "sensor_bias" or list(cfg.sensor_bias) != FaultConfig().sensor_bias) and len(
+            cfg.sensor_bias
+        ) != n_dof:  # on, or set
+            raise ValueError(
+                f"fault.sensor_bias needs {n_dof} values (the plant's joints), got {list(cfg.sensor_bias)}"
+            )
         if cfg.kind == "sensor_bias":
             self.bias = torch.tensor(cfg.sensor_bias, dtype=torch.float64)
         self.effectiveness = 1.0 - cfg.actuator_loss if cfg.kind == "actuator" else 1.0

@@ -76,18 +76,26 @@ def manipulator_accel_jacobian(q, qd, tau, pp, qdd, jac):
     a2 = (a * r2 - b * r1) * inv_det
     qdd[0], qdd[1] = a1, a2
     # (dr1/dx - (dM q_ddot)_1, dr2/dx - (dM q_ddot)_2) per column
-    v = ((g1 * math.sin(q1) + g12c * s12, g12c * s12),  # q1
-         (g12c * s12 + eta3 * cq * (2 * v1 + v2) * v2 + 2 * eta3 * sq * a1 + eta3 * sq * a2,
-          -eta3 * cq * v1 * v1 + g12c * s12 + eta3 * sq * a1),  # q2: da = -2 eta3 sin, db = -eta3 sin
-         (2 * s2 * v2, -2 * s2 * v1),  # v1
-         (s2 * (2 * v1 + 2 * v2), 0.0),  # v2
-         (1.0, 0.0), (0.0, 1.0),  # tau1, tau2
-         (0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (0.0, 0.0),  # fs1, fs2, fv1, fv2: friction is the engine's
-         (-a1, 0.0),  # eta1: da = 1
-         (-(a1 + a2), -(a1 + a2)),  # eta2: da = db = d(M22) = 1
-         (sq * (2 * v1 + v2) * v2 - 2 * cq * a1 - cq * a2, -sq * v1 * v1 - cq * a1),  # eta3: da = 2 cos, db = cos
-         (-c1, 0.0),  # g1
-         (-c12, -c12))  # g12
+    v = (
+        (g1 * math.sin(q1) + g12c * s12, g12c * s12),  # q1
+        (
+            g12c * s12 + eta3 * cq * (2 * v1 + v2) * v2 + 2 * eta3 * sq * a1 + eta3 * sq * a2,
+            -eta3 * cq * v1 * v1 + g12c * s12 + eta3 * sq * a1,
+        ),  # q2: da = -2 eta3 sin, db = -eta3 sin
+        (2 * s2 * v2, -2 * s2 * v1),  # v1
+        (s2 * (2 * v1 + 2 * v2), 0.0),  # v2
+        (1.0, 0.0),
+        (0.0, 1.0),  # tau1, tau2
+        (0.0, 0.0),
+        (0.0, 0.0),
+        (0.0, 0.0),
+        (0.0, 0.0),  # fs1, fs2, fv1, fv2: friction is the engine's
+        (-a1, 0.0),  # eta1: da = 1
+        (-(a1 + a2), -(a1 + a2)),  # eta2: da = db = d(M22) = 1
+        (sq * (2 * v1 + v2) * v2 - 2 * cq * a1 - cq * a2, -sq * v1 * v1 - cq * a1),  # eta3: da = 2 cos, db = cos
+        (-c1, 0.0),  # g1
+        (-c12, -c12),
+    )  # g12
     for c in range(15):
         x1, x2 = v[c]
         jac[c] = (eta2 * x1 - b * x2) * inv_det
@@ -143,7 +151,17 @@ def manipulator_remainder_regressor(q, qd, friction, Y):
 def manipulator_kernel_params(params, pp):
     """One kernel_params row [fs1, fs2, fv1, fv2, eta1, eta2, eta3, g1, g12] of :meth:`Manipulator2DoF.prepare`'s
     constants, in its order of operations."""
-    m1, m2, l1, l2, g, com1, com2, gyr1, gyr2 = params[0], params[1], params[2], params[3], params[8], params[9], params[10], params[11], params[12]
+    m1, m2, l1, l2, g, com1, com2, gyr1, gyr2 = (
+        params[0],
+        params[1],
+        params[2],
+        params[3],
+        params[8],
+        params[9],
+        params[10],
+        params[11],
+        params[12],
+    )
     for j in range(4):  # fs1, fs2, fv1, fv2 are params 4..7
         pp[j] = params[4 + j]
     eta3 = m2 * l1 * l2 * com2
@@ -158,7 +176,17 @@ def manipulator_kernel_params(params, pp):
 @cfunc(KERNEL_PARAMS_JACOBIAN_SIGNATURE, cache=True)
 def manipulator_kernel_params_jacobian(params, dpp):
     """d kernel_params row / d params row (9 x 13, row-major) of :meth:`Manipulator2DoF.prepare`'s constants."""
-    m1, m2, l1, l2, g, com1, com2, gyr1, gyr2 = params[0], params[1], params[2], params[3], params[8], params[9], params[10], params[11], params[12]
+    m1, m2, l1, l2, g, com1, com2, gyr1, gyr2 = (
+        params[0],
+        params[1],
+        params[2],
+        params[3],
+        params[8],
+        params[9],
+        params[10],
+        params[11],
+        params[12],
+    )
     for i in range(9 * 13):
         dpp[i] = 0.0
     for j in range(4):  # fs1, fs2, fv1, fv2 are params 4..7
@@ -168,11 +196,22 @@ def manipulator_kernel_params_jacobian(params, dpp):
     dpp[r + 0], dpp[r + 1], dpp[r + 2] = k1 * l1 * l1, l1 * l1, 2 * (m1 * k1 + m2) * l1
     dpp[r + 9], dpp[r + 11] = 2 * m1 * com1 * l1 * l1, 2 * m1 * gyr1 * l1 * l1
     r = 5 * 13  # eta2 = m2 k2 l2^2
-    dpp[r + 1], dpp[r + 3], dpp[r + 10], dpp[r + 12] = k2 * l2 * l2, 2 * m2 * k2 * l2, 2 * m2 * com2 * l2 * l2, 2 * m2 * gyr2 * l2 * l2
+    dpp[r + 1], dpp[r + 3], dpp[r + 10], dpp[r + 12] = (
+        k2 * l2 * l2,
+        2 * m2 * k2 * l2,
+        2 * m2 * com2 * l2 * l2,
+        2 * m2 * gyr2 * l2 * l2,
+    )
     r = 6 * 13  # eta3 = m2 l1 l2 com2
     dpp[r + 1], dpp[r + 2], dpp[r + 3], dpp[r + 10] = l1 * l2 * com2, m2 * l2 * com2, m2 * l1 * com2, m2 * l1 * l2
     r = 7 * 13  # g1 = g (m1 com1 + m2) l1
-    dpp[r + 0], dpp[r + 1], dpp[r + 2], dpp[r + 8], dpp[r + 9] = g * com1 * l1, g * l1, g * (m1 * com1 + m2), (m1 * com1 + m2) * l1, g * m1 * l1
+    dpp[r + 0], dpp[r + 1], dpp[r + 2], dpp[r + 8], dpp[r + 9] = (
+        g * com1 * l1,
+        g * l1,
+        g * (m1 * com1 + m2),
+        (m1 * com1 + m2) * l1,
+        g * m1 * l1,
+    )
     r = 8 * 13  # g12 = eta3 g / l1 = g m2 l2 com2
     dpp[r + 1], dpp[r + 3], dpp[r + 8], dpp[r + 10] = g * l2 * com2, g * m2 * com2, m2 * l2 * com2, g * m2 * l2
 
@@ -193,8 +232,10 @@ class Manipulator2DoF(EulerLagrangePlant):
         for i in (1, 2):
             com, gyr = p[f"com{i}"], p[f"gyr{i}"]
             if not ((com >= 0) & (gyr >= 0) & (com + gyr > 0)).all():
-                raise ValueError(f"link {i} needs com{i} >= 0 and gyr{i} >= 0, not both 0 (a link with no inertia about its "
-                                 f"joint makes M singular), got com{i}={com.tolist()}, gyr{i}={gyr.tolist()}")
+                raise ValueError(
+                    f"link {i} needs com{i} >= 0 and gyr{i} >= 0, not both 0 (a link with no inertia about its "
+                    f"joint makes M singular), got com{i}={com.tolist()}, gyr{i}={gyr.tolist()}"
+                )
 
     def prepare(self, params):
         # eq5.1111's constants; for rigid links the general ones of the module docstring, written so that
@@ -235,8 +276,10 @@ class Manipulator2DoF(EulerLagrangePlant):
         h2 = s2 * v1 * v1 + g12
         return torch.stack([h1, h2], -1)
 
-    # the base parameters pi = [fs1, fs2, fv1, fv2, eta1, eta2, eta3, g1, g12] (kernel_params): M = [[eta1 + eta2 + 2 eta3 c2,
-    # eta2 + eta3 c2], [eta2 + eta3 c2, eta2]], C = eta3 s2 [[-q2_dot, -(q1_dot + q2_dot)], [q1_dot, 0]], G = [g1 c1 + g12 c12, g12 c12]
+    # the base parameters pi = [fs1, fs2, fv1, fv2, eta1, eta2, eta3, g1, g12] (kernel_params): M = [[eta1 + eta2 + 2
+    # eta3 c2,
+    # eta2 + eta3 c2], [eta2 + eta3 c2, eta2]], C = eta3 s2 [[-q2_dot, -(q1_dot + q2_dot)], [q1_dot, 0]], G = [g1 c1 +
+    # g12 c12, g12 c12]
     def _friction_columns(self, w, Y):
         ones = torch.ones_like(w)
         coulomb = coulomb_term(w, ones, self.friction_cfg)
@@ -305,16 +348,16 @@ class Manipulator2DoF(EulerLagrangePlant):
         return f"""
 <mujoco model="manipulator2dof">
   <compiler angle="radian" inertiafromgeom="false"/>
-  <option timestep="0.001" integrator="Euler" gravity="0 0 {-p['g']!r}">
+  <option timestep="0.001" integrator="Euler" gravity="0 0 {-p["g"]!r}">
     <flag eulerdamp="disable" contact="disable"/>
   </option>
   <worldbody>
     <body name="link1">
-      <joint name="shoulder" type="hinge" axis="0 -1 0" damping="{p['fv1']!r}"/>
+      <joint name="shoulder" type="hinge" axis="0 -1 0" damping="{p["fv1"]!r}"/>
       <geom name="link1" type="capsule" fromto="0 0 0 {l1!r} 0 0" size="0.02" mass="0" contype="0" conaffinity="0"/>
       <inertial pos="{c1!r} 0 0" mass="{m1!r}" diaginertia="{i1!r} {i1!r} {i1!r}"/>
       <body name="link2" pos="{l1!r} 0 0">
-        <joint name="elbow" type="hinge" axis="0 -1 0" damping="{p['fv2']!r}"/>
+        <joint name="elbow" type="hinge" axis="0 -1 0" damping="{p["fv2"]!r}"/>
         <geom name="link2" type="capsule" fromto="0 0 0 {l2!r} 0 0" size="0.02" mass="0" contype="0" conaffinity="0"/>
         <inertial pos="{c2!r} 0 0" mass="{m2!r}" diaginertia="{i2!r} {i2!r} {i2!r}"/>
         <site name="tip" pos="{l2!r} 0 0"/>

@@ -25,7 +25,8 @@ from metarl.envs.friction import FrictionConfig, coulomb_term
 ACCEL_SIGNATURE = types.void(*[types.float64[::1]] * 5)
 """The signature of a plant's ``compiled_accel``: ``(q, qd, tau, pp, qdd)``, five contiguous float64 vectors."""
 ACCEL_JACOBIAN_SIGNATURE = types.void(*[types.float64[::1]] * 6)
-"""The signature of a plant's ``compiled_accel_jacobian``: ``(q, qd, tau, pp, qdd, jac)``, six contiguous float64 vectors."""
+"""The signature of a plant's ``compiled_accel_jacobian``: ``(q, qd, tau, pp, qdd, jac)``, six contiguous float64
+vectors."""
 KERNEL_PARAMS_JACOBIAN_SIGNATURE = types.void(*[types.float64[::1]] * 2)
 """The signature of a plant's ``compiled_kernel_params_jacobian``: ``(params, dpp)``, two contiguous float64 vectors."""
 KERNEL_PARAMS_SIGNATURE = KERNEL_PARAMS_JACOBIAN_SIGNATURE
@@ -63,14 +64,17 @@ class EulerLagrangePlant:
     :meth:`kernel_params` row (K,) from one plant's full parameter row (``param_names`` order): with the Jacobian
     cfuncs, the fused indirect loop (metarl.loop.fused.indirect_loop) makes the EKF's plant constants itself."""
     compiled_regressor = None
-    """optional, with ``compiled_momentum_regressor`` and ``compiled_remainder_regressor``: a ``@cfunc(REGRESSOR_SIGNATURE,
+    """optional, with ``compiled_momentum_regressor`` and ``compiled_remainder_regressor``: a
+    ``@cfunc(REGRESSOR_SIGNATURE,
     cache=True)`` function ``(q, qd, v, a, friction, Y)`` writing :meth:`regressor` of one plant into ``Y`` (n x K,
     row-major; ``friction`` the law as metarl.envs.compiled_step.friction_constants gives it). They let the fused engine
     run slotine_li and slotine_li_composite (metarl.loop.fused.slotine_li_loop)."""
     compiled_momentum_regressor = None
-    """optional: ``@cfunc(MOMENTUM_REGRESSOR_SIGNATURE, cache=True)`` ``(q, qd, Y)``: :meth:`momentum_regressor` into ``Y``."""
+    """optional: ``@cfunc(MOMENTUM_REGRESSOR_SIGNATURE, cache=True)`` ``(q, qd, Y)``: :meth:`momentum_regressor` into
+    ``Y``."""
     compiled_remainder_regressor = None
-    """optional: ``@cfunc(REMAINDER_REGRESSOR_SIGNATURE, cache=True)`` ``(q, qd, friction, Y)``: :meth:`remainder_regressor`."""
+    """optional: ``@cfunc(REMAINDER_REGRESSOR_SIGNATURE, cache=True)`` ``(q, qd, friction, Y)``:
+    :meth:`remainder_regressor`."""
     compiled_kernel_params_jacobian = None
     """optional: a ``@cfunc(KERNEL_PARAMS_JACOBIAN_SIGNATURE, cache=True)`` function ``(params, dpp)`` writing the
     derivative of one :meth:`kernel_params` row by one plant's full parameter row (``param_names`` order) into
@@ -78,7 +82,12 @@ class EulerLagrangePlant:
 
     def __init__(self, friction: FrictionConfig | None = None):
         self.friction_cfg = friction or FrictionConfig()
-        missing = [f"{kind}{i + 1}" for kind in ("fs", "fv") for i in range(self.n_dof) if f"{kind}{i + 1}" not in self.param_names]
+        missing = [
+            f"{kind}{i + 1}"
+            for kind in ("fs", "fv")
+            for i in range(self.n_dof)
+            if f"{kind}{i + 1}" not in self.param_names
+        ]
         if missing:
             raise TypeError(f"plant {self.name!r} must declare friction parameters {missing}")
 
@@ -103,7 +112,10 @@ class EulerLagrangePlant:
     def unpack(self, params: torch.Tensor) -> dict[str, torch.Tensor]:
         """(B, P) parameter tensor -> dict name -> (B,) tensor."""
         if params.shape[-1] != len(self.param_names):
-            raise ValueError(f"plant {self.name!r} has {len(self.param_names)} parameters, got a tensor of shape {tuple(params.shape)}")
+            raise ValueError(
+                f"plant {self.name!r} has {len(self.param_names)} parameters, got a tensor of shape "
+                f"{tuple(params.shape)}"
+            )
         return {name: params[..., i] for i, name in enumerate(self.param_names)}
 
     def prepare(self, params: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -118,7 +130,9 @@ class EulerLagrangePlant:
         """(B, 2 n + k) float64, C-contiguous: [fs_1..n, fv_1..n, *kernel_constants]: the row of constants
         ``compiled_accel`` and the engine's friction read per plant."""
         p = self.prepare(params)
-        return np.ascontiguousarray(torch.cat([p["fs"], p["fv"], self.kernel_constants(p)], -1).to(torch.float64).numpy())
+        return np.ascontiguousarray(
+            torch.cat([p["fs"], p["fv"], self.kernel_constants(p)], -1).to(torch.float64).numpy()
+        )
 
     def kernel_constants(self, p: dict[str, torch.Tensor]) -> torch.Tensor:
         """(B, k): the constants after the friction's in a row of :meth:`kernel_params`; by default every
@@ -135,7 +149,9 @@ class EulerLagrangePlant:
         self.validate_params(row[None])
         return row.expand(batch, -1).clone()
 
-    def sample_params(self, n: int, nominal: torch.Tensor, uncertain, pct: float, generator: torch.Generator) -> torch.Tensor:
+    def sample_params(
+        self, n: int, nominal: torch.Tensor, uncertain, pct: float, generator: torch.Generator
+    ) -> torch.Tensor:
         """(n, P): each parameter in ``uncertain`` uniform within +-pct % of ``nominal`` (P,)."""
         params = nominal.expand(n, -1).clone()
         for name in uncertain:
@@ -172,15 +188,18 @@ class EulerLagrangePlant:
 
     def base_params(self, params: torch.Tensor) -> torch.Tensor:
         """(B, K) the base parameters pi in which the dynamics are linear: by default a :meth:`kernel_params` row
-        [fs_1..n, fv_1..n, *kernel_constants] (a plant whose ``kernel_constants`` are not linear coefficients overrides it)."""
+        [fs_1..n, fv_1..n, *kernel_constants] (a plant whose ``kernel_constants`` are not linear coefficients overrides
+        it)."""
         p = self.prepare(params)
         return torch.cat([p["fs"], p["fv"], self.kernel_constants(p)], -1).to(torch.float64)
 
     def regressor(self, q: torch.Tensor, qd: torch.Tensor, v: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """Y(q, q_dot, v, a), (B, n, K): Y pi = M(q) a + C(q, q_dot) v + G(q) + tau_f(v), with C the Christoffel
         matrix (M_dot - 2 C skew), so that v = q_dot, a = q_ddot give the inverse dynamics (Slotine & Li 1987)."""
-        raise NotImplementedError(f"plant {self.name!r} provides no regressor (slotine_li needs regressor, momentum_regressor, "
-                                  "remainder_regressor; docs/adding_a_plant.md)")
+        raise NotImplementedError(
+            f"plant {self.name!r} provides no regressor (slotine_li needs regressor, momentum_regressor, "
+            "remainder_regressor; docs/adding_a_plant.md)"
+        )
 
     def momentum_regressor(self, q: torch.Tensor, qd: torch.Tensor) -> torch.Tensor:
         """(B, n, K): Y_p pi = M(q) q_dot, the momentum, whose derivative the filtered (composite) law never forms."""

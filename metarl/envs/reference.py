@@ -13,7 +13,8 @@ from metarl.fourier import from_offset_cos_sin, pad_harmonics, tfs_eval
 
 @dataclass
 class ReferenceConfig:
-    """x_d,i(t) = offset_i + sum_k cos[i][k] cos((k+1) omega t) + sin[i][k] sin((k+1) omega t): a designed TFS reference."""
+    """x_d,i(t) = offset_i + sum_k cos[i][k] cos((k+1) omega t) + sin[i][k] sin((k+1) omega t): a designed TFS
+    reference."""
 
     offset: list[float] = field(default_factory=lambda: [math.pi / 4, 0.0])
     """constant part of each joint's reference (rad); the paper: [pi/4, 0]"""
@@ -30,21 +31,31 @@ REFERENCE_SOURCES = ("designed", "encoder")
 
 @dataclass
 class RecordingConfig:
-    """The designed reference as a recording gives it: sampled, noisy, its frequency drifting (off while rate_hz = 0)."""
+    """The designed reference as a recording gives it: sampled, noisy, its frequency drifting (off while rate_hz =
+    0)."""
 
     rate_hz: float = 0.0
     """sampling rate of the recording (Hz); 0: no recording, the designed reference itself"""
     noise: float = 0.0
     """standard deviation of the recorder's encoder noise on every sample (rad)"""
     drift: float = 0.0
-    """relative change of the frequency over the episode: omega rises linearly from omega to omega (1 + drift) at t_final"""
+    """relative change of the frequency over the episode: omega rises linearly from omega to omega (1 + drift) at
+    t_final"""
     seed: int = 0
     """seed of the noise"""
 
     def __post_init__(self):
-        if not (math.isfinite(self.rate_hz) and self.rate_hz >= 0 and math.isfinite(self.noise) and self.noise >= 0
-                and math.isfinite(self.drift) and self.drift > -1):
-            raise ValueError(f"reference.recording needs rate_hz >= 0, noise >= 0 and drift > -1, all finite; got {self}")
+        if not (
+            math.isfinite(self.rate_hz)
+            and self.rate_hz >= 0
+            and math.isfinite(self.noise)
+            and self.noise >= 0
+            and math.isfinite(self.drift)
+            and self.drift > -1
+        ):
+            raise ValueError(
+                f"reference.recording needs rate_hz >= 0, noise >= 0 and drift > -1, all finite; got {self}"
+            )
 
 
 @dataclass
@@ -53,7 +64,8 @@ class TrackedReferenceConfig(ReferenceConfig):
     designed one recorded), and what its controllers are told of it (metarl.envs.sampled_reference)."""
 
     samples: str | None = None
-    """a CSV or .npz of t and q_d (one column per joint): the reference known only as samples (implies source=encoder)"""
+    """a CSV or .npz of t and q_d (one column per joint): the reference known only as samples (implies
+    source=encoder)"""
     recording: RecordingConfig = field(default_factory=RecordingConfig)
     """with rate_hz > 0, the designed reference resampled as a recorder gives it (implies source=encoder)"""
     knot_spacing: float = 0.1
@@ -84,11 +96,14 @@ class TrackedReferenceConfig(ReferenceConfig):
 
     def designed(self) -> ReferenceConfig:
         """The designed TFS part alone (offset, cos, sin, omega)."""
-        return ReferenceConfig(offset=list(self.offset), cos=[list(r) for r in self.cos], sin=[list(r) for r in self.sin], omega=self.omega)
+        return ReferenceConfig(
+            offset=list(self.offset), cos=[list(r) for r in self.cos], sin=[list(r) for r in self.sin], omega=self.omega
+        )
 
 
 class TFSReference:
-    """A periodic reference x_d(t) = C_xd Phi_omega(t) with analytic derivatives: one for every plant (``coeffs`` (n, 2 n_x + 1)),
+    """A periodic reference x_d(t) = C_xd Phi_omega(t) with analytic derivatives: one for every plant (``coeffs`` (n, 2
+    n_x + 1)),
     or one per plant (:meth:`per_plant`: ``coeffs`` (B, n, 2 n_x + 1)) on a shared omega."""
 
     def __init__(self, cfg: ReferenceConfig, n_dof: int):
@@ -99,9 +114,13 @@ class TFSReference:
         except ValueError as err:
             raise ValueError(f"reference.offset, cos and sin: {err}") from err
         if self.coeffs.shape[0] != n_dof:
-            raise ValueError(f"reference.offset, cos and sin have {self.coeffs.shape[0]} rows (joints), the plant has {n_dof}")
+            raise ValueError(
+                f"reference.offset, cos and sin have {self.coeffs.shape[0]} rows (joints), the plant has {n_dof}"
+            )
         if not torch.isfinite(self.coeffs).all():
-            raise ValueError(f"reference coefficients must be finite, got offset {cfg.offset}, cos {cfg.cos}, sin {cfg.sin}")
+            raise ValueError(
+                f"reference coefficients must be finite, got offset {cfg.offset}, cos {cfg.cos}, sin {cfg.sin}"
+            )
         self.omega = float(cfg.omega)
 
     @classmethod
@@ -111,7 +130,10 @@ class TFSReference:
         refs = [cls(c, n_dof) for c in cfgs]
         omegas = sorted({r.omega for r in refs})
         if len(omegas) > 1:
-            raise ValueError(f"the plants' references must share omega (a batch has one period); got {omegas[:4]}: run each omega as its own batch")
+            raise ValueError(
+                f"the plants' references must share omega (a batch has one period); got {omegas[:4]}: run each omega "
+                "as its own batch"
+            )
         m = max(r.n_harmonics for r in refs)
         out = cls.__new__(cls)
         out.coeffs = torch.stack([pad_harmonics(r.coeffs, m) for r in refs])

@@ -1,8 +1,11 @@
 """A reference known only as samples: t and q_d(t) from a CSV or ``.npz`` file, read and checked.
 
-The file a user records (motion capture, a planner): a CSV of rows ``t, q_1, ..., q_n`` (a header row of names allowed), or
-an ``.npz`` with arrays ``t`` (T,) and ``q_d`` (T, n) (or (T,) for one joint). Checked before any work: the joints' count,
-finite values, strictly increasing t, and a span of at least one period; a bad file is refused naming its path and the row
+The file a user records (motion capture, a planner): a CSV of rows ``t, q_1, ..., q_n`` (a header row of names
+allowed), or
+an ``.npz`` with arrays ``t`` (T,) and ``q_d`` (T, n) (or (T,) for one joint). Checked before any work: the joints'
+count,
+finite values, strictly increasing t, and a span of at least one period; a bad file is refused naming its path and the
+row
 that fails (the CSV's line number, the ``.npz`` array's index). The FourierEncoder (eq3.13) is what turns such samples
 into the (C_xd, omega) the CGAN reads (issue 39: not wired into the env yet).
 """
@@ -74,7 +77,10 @@ def load_reference_samples(path: str | Path, n_dof: int, period: float) -> Refer
         with np.load(path, allow_pickle=False) as data:
             missing = [k for k in ("t", "q_d") if k not in data.files]
             if missing:
-                raise ValueError(f"{path}: an .npz of reference samples needs arrays 't' and 'q_d'; it has no {missing} (it has {data.files})")
+                raise ValueError(
+                    f"{path}: an .npz of reference samples needs arrays 't' and 'q_d'; it has no {missing} (it has "
+                    f"{data.files})"
+                )
             t, q = np.asarray(data["t"], dtype=np.float64), np.asarray(data["q_d"], dtype=np.float64)
         q = q[:, None] if q.ndim == 1 else q
         if t.ndim != 1 or q.ndim != 2 or q.shape[0] != t.shape[0]:
@@ -95,5 +101,8 @@ def load_reference_samples(path: str | Path, n_dof: int, period: float) -> Refer
         k = int(np.argmax(steps <= 0)) + 1
         raise ValueError(f"{path}: t must increase strictly; {where[k]} has t = {t[k]} after {t[k - 1]}")
     if len(t) < 2 or t[-1] - t[0] < period:
-        raise ValueError(f"{path}: the samples span {t[-1] - t[0] if len(t) > 1 else 0.0:.4g} s, less than one period ({period:.4g} s)")
+        raise ValueError(
+            f"{path}: the samples span {t[-1] - t[0] if len(t) > 1 else 0.0:.4g} s, less than one period ({period:.4g} "
+            "s)"
+        )
     return ReferenceSamples(torch.from_numpy(t.copy()), torch.from_numpy(np.ascontiguousarray(q)))

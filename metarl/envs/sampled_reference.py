@@ -6,7 +6,8 @@ tracks the least-squares quintic spline through them (knots every ``knot_spacing
 x_d, x_d_dot and x_d_ddot exist at every control period; what the controllers are told of the reference's TFS
 description is the env's ``source`` (:class:`~metarl.envs.reference.TrackedReferenceConfig`).
 
-:class:`SampledReference` answers like a :class:`~metarl.envs.reference.TFSReference`: ``reference(t, order)``, and a TFS
+:class:`SampledReference` answers like a :class:`~metarl.envs.reference.TFSReference`: ``reference(t, order)``, and a
+TFS
 description ``coeffs``/``omega`` for the analysis and the privileged rows (the designed reference a recording resamples,
 or a file's offline fit, :func:`fit_tfs`), never read by the controllers when the source is the encoder.
 """
@@ -27,12 +28,16 @@ from metarl.fourier import from_offset_cos_sin, tfs_eval, tfs_kernel
 SPLINE_ORDER = 5  # quintic: x_d_ddot is twice continuously differentiable between knots, C^4 across them
 
 
-def recorded_like(ref: ReferenceConfig, duration: float, rate: float = 100.0, noise: float = 0.0, drift: float = 0.0,
-                  seed: int = 0) -> ReferenceSamples:
+def recorded_like(
+    ref: ReferenceConfig, duration: float, rate: float = 100.0, noise: float = 0.0, drift: float = 0.0, seed: int = 0
+) -> ReferenceSamples:
     """The reference ``ref`` sampled at ``rate`` Hz over ``duration`` s, its frequency drifting linearly from omega to
-    omega (1 + drift) over the duration (phase omega (t + drift t^2 / (2 duration))), plus Gaussian noise of ``noise`` rad."""
+    omega (1 + drift) over the duration (phase omega (t + drift t^2 / (2 duration))), plus Gaussian noise of ``noise``
+    rad."""
     if not (duration > 0 and rate > 0 and noise >= 0 and math.isfinite(drift)):
-        raise ValueError(f"need duration > 0, rate > 0, noise >= 0 and a finite drift; got {duration}, {rate}, {noise}, {drift}")
+        raise ValueError(
+            f"need duration > 0, rate > 0, noise >= 0 and a finite drift; got {duration}, {rate}, {noise}, {drift}"
+        )
     C = from_offset_cos_sin(ref.offset, ref.cos, ref.sin)  # (n, 2 m + 1)
     t = torch.arange(0.0, duration + 0.5 / rate, 1.0 / rate, dtype=torch.float64)
     q = tfs_eval(C, t + drift * t**2 / (2 * duration), ref.omega)  # the series at the drifted phase's time, (T, n)
@@ -59,14 +64,19 @@ def fit_tfs(samples: ReferenceSamples, n_harmonics: int, omega_low: float) -> tu
         C, *_ = np.linalg.lstsq(Phi, q, rcond=None)
         return C.T, float(((Phi @ C - q) ** 2).sum())
 
-    best = minimize_scalar(lambda w: fit(w)[1], bounds=(max(peak - step, omega_low), peak + step), method="bounded",
-                           options={"xatol": 1e-9})
+    best = minimize_scalar(
+        lambda w: fit(w)[1],
+        bounds=(max(peak - step, omega_low), peak + step),
+        method="bounded",
+        options={"xatol": 1e-9},
+    )
     omega = float(best.x)
     return torch.from_numpy(np.ascontiguousarray(fit(omega)[0])), omega
 
 
 class SampledReference:
-    """x_d(t) of samples: the least-squares quintic spline through them, on the episode's clock (the first sample at t = 0).
+    """x_d(t) of samples: the least-squares quintic spline through them, on the episode's clock (the first sample at t
+    = 0).
 
     ``coeffs`` (n, 2 n_x + 1) and ``omega``: its TFS description for the analysis (see the module docstring)."""
 
@@ -80,8 +90,10 @@ class SampledReference:
             self.spline = make_interp_spline(t, q, k=SPLINE_ORDER)
         else:
             if knot_spacing < 2 * gap:
-                raise ValueError(f"{where}: reference.knot_spacing = {knot_spacing:g} s is below twice the samples' largest gap "
-                                 f"({gap:.4g} s): choose at least {2 * gap:.4g} s, or 0 to pass through every sample")
+                raise ValueError(
+                    f"{where}: reference.knot_spacing = {knot_spacing:g} s is below twice the samples' largest gap "
+                    f"({gap:.4g} s): choose at least {2 * gap:.4g} s, or 0 to pass through every sample"
+                )
             inner = np.arange(knot_spacing, t[-1] - knot_spacing / 2, knot_spacing)
             knots = np.r_[[0.0] * (SPLINE_ORDER + 1), inner, [t[-1]] * (SPLINE_ORDER + 1)]
             self.spline = make_lsq_spline(t, q, knots, k=SPLINE_ORDER)
@@ -100,7 +112,10 @@ class SampledReference:
         """d^order x_d / dt^order at times t (T,) within the samples' span -> (T, n)."""
         tt = t.detach().to(torch.float64).reshape(-1).numpy()
         if tt.size and (tt.min() < -1e-12 or tt.max() > self.duration + 1e-9):
-            raise ValueError(f"the sampled reference spans [0, {self.duration:.4g}] s; asked for t in [{tt.min():.4g}, {tt.max():.4g}] s")
+            raise ValueError(
+                f"the sampled reference spans [0, {self.duration:.4g}] s; asked for t in [{tt.min():.4g}, "
+                f"{tt.max():.4g}] s"
+            )
         return torch.from_numpy(np.ascontiguousarray(self.spline(tt, order)))
 
 
@@ -110,8 +125,10 @@ def sampled_reference(cfg: TrackedReferenceConfig, n_dof: int, t_final: float) -
         samples = load_reference_samples(cfg.samples, n_dof, 2 * math.pi / cfg.omega)
         span = samples.duration
         if span < t_final - 1e-9:
-            raise ValueError(f"{cfg.samples}: the samples span {span:.4g} s, the episode runs to t_final = {t_final:g} s: "
-                             "record longer or shorten env.t_final")
+            raise ValueError(
+                f"{cfg.samples}: the samples span {span:.4g} s, the episode runs to t_final = {t_final:g} s: "
+                "record longer or shorten env.t_final"
+            )
         coeffs, omega = fit_tfs(samples, len(cfg.cos[0]) if cfg.cos else 1, 0.5 * 2 * math.pi / span)
         return SampledReference(samples, cfg.knot_spacing, coeffs, omega, str(cfg.samples))
     rec = cfg.recording
@@ -125,5 +142,4 @@ def sampled_reference(cfg: TrackedReferenceConfig, n_dof: int, t_final: float) -
     samples = recorded_like(designed, t_final, rec.rate_hz, rec.noise, rec.drift, rec.seed)
     if samples.duration < t_final - 1e-9:  # a rate slower than 1 / t_final
         raise ValueError(f"reference.recording.rate_hz = {rec.rate_hz:g} gives no sample at t_final = {t_final:g} s")
-    return SampledReference(samples, cfg.knot_spacing, coeffs, designed.omega,
-                            f"the recording at {rec.rate_hz:g} Hz")
+    return SampledReference(samples, cfg.knot_spacing, coeffs, designed.omega, f"the recording at {rec.rate_hz:g} Hz")

@@ -37,7 +37,8 @@ class SensorConfig:
     quantum: float = 0.0
     """encoder resolution Delta (rad): the measured position is rounded to a multiple of it (0: none)"""
     velocity: str = "true"
-    """the velocity the controllers see: true, or filtered_difference (a first-order low-pass of the measured positions' difference)"""
+    """the velocity the controllers see: true, or filtered_difference (a first-order low-pass of the measured
+    positions' difference)"""
     cutoff: float = 100.0
     """filtered_difference: the filter's corner frequency omega_c (rad/s)"""
     seed: int = 0
@@ -79,7 +80,8 @@ class ActuatorConfig:
 
 
 class Sensor:
-    """The measurement of a batch of B plants: call :meth:`reset` with the true state, then :meth:`measure` once a period."""
+    """The measurement of a batch of B plants: call :meth:`reset` with the true state, then :meth:`measure` once a
+    period."""
 
     def __init__(self, cfg: SensorConfig, n_dof: int, batch: int, dt: float):
         self.cfg, self.dt = cfg, dt
@@ -97,7 +99,9 @@ class Sensor:
             q = cfg.quantum * torch.round(q / cfg.quantum)
         return q
 
-    def reset(self, q: torch.Tensor, qd: torch.Tensor, mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def reset(
+        self, q: torch.Tensor, qd: torch.Tensor, mask: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """The measurement at a reset of the plants in ``mask`` (all: None); they start at rest (v = 0)."""
         q_m = self.positions(q)
         v = qd.clone() if self.cfg.velocity == "true" else torch.zeros_like(q)
@@ -127,7 +131,9 @@ class Actuator:
         if cfg.torque_limit is not None and len(cfg.torque_limit) != n_dof:
             raise ValueError(f"actuator.torque_limit needs {n_dof} values (one per joint), got {cfg.torque_limit}")
         self.limit = None if cfg.torque_limit is None else torch.tensor(cfg.torque_limit, dtype=torch.float64)
-        self.queue = torch.zeros(cfg.delay_steps, batch, n_dof, dtype=torch.float64)  # the commands in flight, oldest first
+        self.queue = torch.zeros(
+            cfg.delay_steps, batch, n_dof, dtype=torch.float64
+        )  # the commands in flight, oldest first
 
     def reset(self, mask: torch.Tensor | None = None) -> None:
         if mask is None:

@@ -84,7 +84,9 @@ def virtual_jacobian(model: mujoco.MjModel) -> np.ndarray:
             continue  # a locked joint: no motion
         poly = model.eq_data[i][:5]
         if abs(poly[0]) > 1e-12 or np.abs(poly[2:]).max() > 1e-12:
-            raise ValueError(f"joint equality {model.eq(i).name!r} is not linear through 0 ({poly}); J would depend on q")
+            raise ValueError(
+                f"joint equality {model.eq(i).name!r} is not linear through 0 ({poly}); J would depend on q"
+            )
         dof, source = int(model.jnt_dofadr[model.eq_obj1id[i]]), int(model.jnt_dofadr[model.eq_obj2id[i]])
         if source not in virt:
             raise ValueError(f"joint equality {model.eq(i).name!r} couples to a joint that is not a virtual DoF")
@@ -118,8 +120,15 @@ def moment_arms(model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
     return R
 
 
-def muscle_torque_model(model: mujoco.MjModel, data: mujoco.MjData, muscles: np.ndarray, J: np.ndarray, restore: bool = True,
-                        out: tuple[np.ndarray, np.ndarray] | None = None, coupling: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+def muscle_torque_model(
+    model: mujoco.MjModel,
+    data: mujoco.MjData,
+    muscles: np.ndarray,
+    J: np.ndarray,
+    restore: bool = True,
+    out: tuple[np.ndarray, np.ndarray] | None = None,
+    coupling: tuple[np.ndarray, np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """(A (3, m), b (3,)): the virtual-DoF torques tau = A a + b of the selected muscles'
     activations a, every other muscle at zero activation, at the state of ``data`` (its
     positions and velocities must be current: after mj_forward or mj_step1). ``restore=False``
@@ -138,7 +147,19 @@ def muscle_torque_model(model: mujoco.MjModel, data: mujoco.MjData, muscles: np.
     full = data.actuator_force  # gain + bias on the selected muscles, bias elsewhere
     A, b = out if out is not None else (np.empty((J.shape[1], len(muscles))), np.empty(J.shape[1]))
     column, weight = coupling if coupling is not None else joint_coupling(J)
-    _project_moments(data.actuator_moment, data.moment_rownnz, data.moment_rowadr, data.moment_colind, column, weight, np.asarray(muscles), full, bias, A, b)
+    _project_moments(
+        data.actuator_moment,
+        data.moment_rownnz,
+        data.moment_rowadr,
+        data.moment_colind,
+        column,
+        weight,
+        np.asarray(muscles),
+        full,
+        bias,
+        A,
+        b,
+    )
     if restore:
         data.ctrl[:] = ctrl
         mujoco.mj_fwdActuation(model, data)

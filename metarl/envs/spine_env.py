@@ -57,7 +57,9 @@ MARKER_SITES = ("C7_marker_r", "C7_marker_l")
 def fe_reference(amplitude_deg: float = 50.0, period: float = 1.5) -> ReferenceConfig:
     """Flexion to ``amplitude_deg`` and back every ``period`` s, from upright: x_FE = -A/2 (1 - cos w t)."""
     half = math.radians(amplitude_deg) / 2
-    return ReferenceConfig(offset=[-half, 0.0, 0.0], cos=[[half], [0.0], [0.0]], sin=[[0.0], [0.0], [0.0]], omega=2 * math.pi / period)
+    return ReferenceConfig(
+        offset=[-half, 0.0, 0.0], cos=[[half], [0.0], [0.0]], sin=[[0.0], [0.0], [0.0]], omega=2 * math.pi / period
+    )
 
 
 @dataclass
@@ -141,7 +143,9 @@ class SpineEnv(EnvBase):
         self.dofs = np.array([int(base.joint(name).dofadr[0]) for name in SPINE_DOFS])
         self.qpos_of = np.array([int(base.joint(name).qposadr[0]) for name in SPINE_DOFS])
         if not np.array_equal(self.dofs, self.qpos_of):
-            raise ValueError("MyoTorso's virtual DoF have different qpos and qvel addresses; this env assumes hinges only")
+            raise ValueError(
+                "MyoTorso's virtual DoF have different qpos and qvel addresses; this env assumes hinges only"
+            )
         self.sites = [int(base.site(name).id) for name in MARKER_SITES]
         self.torso = int(base.body("torso").id)
         self.n_dof, self.n_muscles = 3, len(self.muscles)
@@ -181,11 +185,15 @@ class SpineEnv(EnvBase):
         factors = {k: np.asarray(v, dtype=float) for k, v in factors.items()}
         for k, shape in shapes.items():
             if factors[k].shape != shape or not (np.isfinite(factors[k]).all() and (factors[k] > 0).all()):
-                raise ValueError(f"factors[{k!r}] must be finite, positive and of shape {shape}, got {factors[k].shape}")
+                raise ValueError(
+                    f"factors[{k!r}] must be finite, positive and of shape {shape}, got {factors[k].shape}"
+                )
         self.factors = factors
         self.physics = []
         for i in range(B):
-            physics = self._dm.Physics.from_model(self._dm.wrapper.MjModel(copy.deepcopy(self._base)))  # a copy of the model, not a rebuild from XML
+            physics = self._dm.Physics.from_model(
+                self._dm.wrapper.MjModel(copy.deepcopy(self._base))
+            )  # a copy of the model, not a rebuild from XML
             m = physics.model.ptr
             m.body_mass[:] *= self.factors["mass"][i]
             m.body_inertia[:] *= self.factors["mass"][i][:, None]
@@ -206,22 +214,36 @@ class SpineEnv(EnvBase):
         vec = lambda *s: Unbounded((B, *s), dtype=f64)  # noqa: E731
         self.observation_spec = Composite(
             {
-                keys.TIME: vec(1), keys.POS: vec(n), keys.VEL: vec(n),
-                "ref": Composite({"x": vec(n), "x_dot": vec(n), "x_ddot": vec(n), "coeffs": vec(*self.reference.coeffs.shape), "omega": vec(1)}, shape=(B,)),
+                keys.TIME: vec(1),
+                keys.POS: vec(n),
+                keys.VEL: vec(n),
+                "ref": Composite(
+                    {
+                        "x": vec(n),
+                        "x_dot": vec(n),
+                        "x_ddot": vec(n),
+                        "coeffs": vec(*self.reference.coeffs.shape),
+                        "omega": vec(1),
+                    },
+                    shape=(B,),
+                ),
                 "muscle": Composite({"A": vec(n, m), "b": vec(n)}, shape=(B,)),
                 "spine": Composite({"markers": vec(len(MARKER_SITES), 3)}, shape=(B,)),
                 "plant": Composite({"load_on": Categorical(2, (B, 1), dtype=torch.bool)}, shape=(B,)),
             },
             shape=(B,),
         )
-        self.full_action_spec = Composite({"muscle": Composite({"activation": Bounded(0.0, 1.0, (B, m), dtype=f64)}, shape=(B,))}, shape=(B,))
+        self.full_action_spec = Composite(
+            {"muscle": Composite({"activation": Bounded(0.0, 1.0, (B, m), dtype=f64)}, shape=(B,))}, shape=(B,)
+        )
         self.reward_spec = Bounded(0.0, 1.0, (B, 1), dtype=f64)
         flag = lambda: Categorical(2, (B, 1), dtype=torch.bool)  # noqa: E731
         self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=(B,))
 
     # --- dynamics ---------------------------------------------------------------------------
     def _set_clock(self, k: int, load_on: bool) -> None:
-        """The step index and the load flag, set past nn.Module.__setattr__ (its bookkeeping costs more than the assignment)."""
+        """The step index and the load flag, set past nn.Module.__setattr__ (its bookkeeping costs more than the
+        assignment)."""
         object.__setattr__(self, "_k", k)
         object.__setattr__(self, "_load_on", load_on)
 
@@ -231,13 +253,19 @@ class SpineEnv(EnvBase):
         self._t_obs = (torch.arange(self.n_steps + 1, dtype=torch.float64) * self.dt)[:, None, None].expand(-1, B, 1)
         self._coeffs_obs = self.reference.coeffs.expand(B, -1, -1).clone()
         self._hold_step, self._coeffs_hold = None, None
-        if self.cfg.hold_after is not None:  # from the hold on, the reference is the constant posture: its TFS is the offset alone
+        if (
+            self.cfg.hold_after is not None
+        ):  # from the hold on, the reference is the constant posture: its TFS is the offset alone
             self._hold_step = min(round(self.cfg.hold_after / self.dt), self.n_steps)
             self._coeffs_hold = torch.zeros_like(self._coeffs_obs)
             self._coeffs_hold[..., 0] = 2 * self._ref_table[self._hold_step, 0]
         self._omega_obs = torch.full((B, 1), self.reference.omega, dtype=torch.float64)
         flags = lambda: {v: torch.full((B, 1), v, dtype=torch.bool) for v in (False, True)}  # noqa: E731
-        self._flags, self._flags2, self._load_flags = flags(), flags(), flags()  # done, truncated, load_on: distinct tensors
+        self._flags, self._flags2, self._load_flags = (
+            flags(),
+            flags(),
+            flags(),
+        )  # done, truncated, load_on: distinct tensors
         # one buffer row per plant per step: q (n), q_dot (n), A (n m), b (n), markers (2 x 3)
         self._layout = tuple(int(v) for v in np.cumsum([0, n, n, n * m, n, 3 * len(MARKER_SITES)]))
         self._sizes = tuple(b - a for a, b in zip(self._layout[:-1], self._layout[1:]))
@@ -252,17 +280,30 @@ class SpineEnv(EnvBase):
         ref = self._ref_obs[k]
         return {
             keys.TIME: self._t_obs[k],
-            keys.POS: q, keys.VEL: q_dot,
-            keys.REF_POS: ref[0], keys.REF_VEL: ref[1], keys.REF_ACC: ref[2],
+            keys.POS: q,
+            keys.VEL: q_dot,
+            keys.REF_POS: ref[0],
+            keys.REF_VEL: ref[1],
+            keys.REF_ACC: ref[2],
             keys.REF_COEFFS: self._coeffs_obs if self._hold_step is None or k < self._hold_step else self._coeffs_hold,
             keys.REF_OMEGA: self._omega_obs,
-            MUSCLE_A: A.view(B, n, m), MUSCLE_B: b, MARKERS: markers.view(B, len(MARKER_SITES), 3),
+            MUSCLE_A: A.view(B, n, m),
+            MUSCLE_B: b,
+            MARKERS: markers.view(B, len(MARKER_SITES), 3),
             LOAD_ON: self._load_flags[self._load_on],
-            "done": self._flags[done], "terminated": self._flags[False], "truncated": self._flags2[done],
+            "done": self._flags[done],
+            "terminated": self._flags[False],
+            "truncated": self._flags2[done],
         }
 
     def kernel_tables(self) -> SpineTables:
-        return SpineTables(self._layout, np.ascontiguousarray(self._ref_table.numpy()), self._coeffs_obs, self._hold_step, self._coeffs_hold)
+        return SpineTables(
+            self._layout,
+            np.ascontiguousarray(self._ref_table.numpy()),
+            self._coeffs_obs,
+            self._hold_step,
+            self._coeffs_hold,
+        )
 
     def read_state(self, buf: np.ndarray | None = None) -> np.ndarray:
         """Every plant's current q, q_dot, torque model A (3 x m, row-major), b and the two markers' positions,
@@ -273,7 +314,15 @@ class SpineEnv(EnvBase):
             row = buf[i]
             row[o[0] : o[1]] = d.qpos[self.qpos_of]
             row[o[1] : o[2]] = d.qvel[self.dofs]
-            muscle_torque_model(mm, d, self.muscles, self.J, restore=False, out=(row[o[2] : o[3]].reshape(n, m), row[o[3] : o[4]]), coupling=self._coupling)
+            muscle_torque_model(
+                mm,
+                d,
+                self.muscles,
+                self.J,
+                restore=False,
+                out=(row[o[2] : o[3]].reshape(n, m), row[o[3] : o[4]]),
+                coupling=self._coupling,
+            )
             row[o[4] : o[5]] = d.site_xpos[self.sites].ravel()
         return buf
 
@@ -294,7 +343,9 @@ class SpineEnv(EnvBase):
         """One control period under the activations (B, m); the next observation, reward and
         done flags as a flat dict. Raises :class:`SimulationDiverged` naming the time and the state."""
         if act.shape != (self.batch_size[0], self.n_muscles):
-            raise ValueError(f"activations must have shape ({self.batch_size[0]}, {self.n_muscles}), got {tuple(act.shape)}")
+            raise ValueError(
+                f"activations must have shape ({self.batch_size[0]}, {self.n_muscles}), got {tuple(act.shape)}"
+            )
         self.physics_step(act.detach().to(torch.float64).numpy())
         obs = self._observation(done=self._k >= self.n_steps)
         q = obs[keys.POS]
@@ -322,5 +373,10 @@ class SpineEnv(EnvBase):
         """Raise SimulationDiverged naming the time and the plants if q (B, 3) left |q| <= max_angle (NaN fails)."""
         if not (np.abs(q) <= self.cfg.max_angle).all():
             bad = np.flatnonzero(~(np.abs(q) <= self.cfg.max_angle).all(-1))[:4].tolist() or [0]
-            raise SimulationDiverged(f"simulation diverged at t = {self._k * self.dt:.4f} s: the spine state left |q| <= {self.cfg.max_angle} rad "
-                                     f"(plants {bad}); state {{'x': {q[bad].tolist()}}}", self._k * self.dt, {"x": q[bad].tolist()})
+            raise SimulationDiverged(
+                f"simulation diverged at t = {self._k * self.dt:.4f} s: the spine state left |q| <= "
+                f"{self.cfg.max_angle} rad "
+                f"(plants {bad}); state {{'x': {q[bad].tolist()}}}",
+                self._k * self.dt,
+                {"x": q[bad].tolist()},
+            )

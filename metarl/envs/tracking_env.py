@@ -45,7 +45,8 @@ class TrackingEnvConfig:
     plant: str = "manipulator2dof"
     """registered plant name (see metarl.envs.PLANTS)"""
     backend: str = "mujoco"
-    """physics: mujoco (dm-control, the reference), torch (the analytic model, fast for large batches) or compiled (the analytic model stepped per plant by its compiled_accel, fast for a few)"""
+    """physics: mujoco (dm-control, the reference), torch (the analytic model, fast for large batches) or compiled (the
+    analytic model stepped per plant by its compiled_accel, fast for a few)"""
     batch_size: int = 1
     """number B of independent plants stepped together"""
     params: dict[str, float] = field(default_factory=dict)
@@ -57,19 +58,22 @@ class TrackingEnvConfig:
     seed: int = 0
     """seed of the parameter draw"""
     population: int = 0
-    """plants drawn from seed (0: batch_size); the batch holds plants first_plant .. first_plant + batch_size - 1 of that draw
+    """plants drawn from seed (0: batch_size); the batch holds plants first_plant .. first_plant + batch_size - 1 of
+    that draw
     (a population split into batches: each plant the same whatever batch it runs in)"""
     first_plant: int = 0
     """the batch's first plant in that draw"""
     nominal_first: bool = False
-    """plant 0 keeps the nominal parameters and plants 1..B-1 are the draw of B-1 plants (a single run riding in a population's batch)"""
+    """plant 0 keeps the nominal parameters and plants 1..B-1 are the draw of B-1 plants (a single run riding in a
+    population's batch)"""
     friction: FrictionConfig = field(default_factory=FrictionConfig)
     """joint friction law"""
     reference: TrackedReferenceConfig = field(default_factory=TrackedReferenceConfig)
     """desired trajectory x_d(t): designed, or known only as samples (a file, a recording), and whether the controllers
     read its TFS description or encode it online"""
     plant_references: list[ReferenceConfig] | None = None
-    """one desired trajectory per plant (batch_size of them, on one omega), in place of ``reference``; None: every plant tracks ``reference``"""
+    """one desired trajectory per plant (batch_size of them, on one omega), in place of ``reference``; None: every
+    plant tracks ``reference``"""
     events: EventsConfig = field(default_factory=EventsConfig)
     """payload step and disturbance"""
     fault: FaultConfig = field(default_factory=FaultConfig)
@@ -137,7 +141,8 @@ class EnvTables(NamedTuple):
     """What a compiled closed loop takes from a :class:`TrackingEnv`: the episode's tables, precomputed."""
 
     ref: np.ndarray
-    """(T + 1, 3, n) x_d, x_d_dot, x_d_ddot at every control period, shared by the plants ((0, 3, n): one reference per plant)"""
+    """(T + 1, 3, n) x_d, x_d_dot, x_d_ddot at every control period, shared by the plants ((0, 3, n): one reference per
+    plant)"""
     dist: np.ndarray
     """((T + 1) S, n) the disturbance at every substep ((0, n) without one)"""
     load_step: int
@@ -145,7 +150,8 @@ class EnvTables(NamedTuple):
     coeffs: np.ndarray
     """(B, n, K) each plant's reference coefficients (one reference per plant; (0, n, 1) when shared)"""
     phi: np.ndarray
-    """(T + 1, 3, K) the TFS kernel and its two derivatives at every control period (one reference per plant; (0, 3, 1) when shared)"""
+    """(T + 1, 3, K) the TFS kernel and its two derivatives at every control period (one reference per plant; (0, 3, 1)
+    when shared)"""
 
 
 class TrackingEnv(EnvBase):
@@ -166,9 +172,16 @@ class TrackingEnv(EnvBase):
             raise ValueError(f"unknown backend {cfg.backend!r}; choose one of {BACKENDS}")
         if cfg.batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {cfg.batch_size}")
-        if cfg.first_plant < 0 or cfg.first_plant + cfg.batch_size > (cfg.population or cfg.batch_size) or ((cfg.first_plant or cfg.population) and cfg.nominal_first):
-            raise ValueError(f"the batch's plants first_plant .. first_plant + batch_size - 1 = {cfg.first_plant} .. {cfg.first_plant + cfg.batch_size - 1} "
-                             f"must lie in the population of {cfg.population or cfg.batch_size} (and nominal_first takes neither)")
+        if (
+            cfg.first_plant < 0
+            or cfg.first_plant + cfg.batch_size > (cfg.population or cfg.batch_size)
+            or ((cfg.first_plant or cfg.population) and cfg.nominal_first)
+        ):
+            raise ValueError(
+                f"the batch's plants first_plant .. first_plant + batch_size - 1 = {cfg.first_plant} .. "
+                f"{cfg.first_plant + cfg.batch_size - 1} "
+                f"must lie in the population of {cfg.population or cfg.batch_size} (and nominal_first takes neither)"
+            )
         for name in ("control_dt", "t_final", "max_position", "max_velocity"):
             v = getattr(cfg, name)
             if not (math.isfinite(v) and v > 0):
@@ -188,16 +201,26 @@ class TrackingEnv(EnvBase):
         bad = set(self.uncertain) - set(self.plant.param_names)
         if bad:
             raise ValueError(f"unknown uncertain parameters {sorted(bad)}; the plant has {self.plant.param_names}")
-        ref_cfg = cfg.reference if isinstance(cfg.reference, TrackedReferenceConfig) else TrackedReferenceConfig(**vars(cfg.reference))
+        ref_cfg = (
+            cfg.reference
+            if isinstance(cfg.reference, TrackedReferenceConfig)
+            else TrackedReferenceConfig(**vars(cfg.reference))
+        )
         if ref_cfg.sampled:
             if cfg.plant_references is not None:
-                raise ValueError("a sampled reference (reference.samples or reference.recording) is every plant's: give it or plant_references, not both")
+                raise ValueError(
+                    "a sampled reference (reference.samples or reference.recording) is every plant's: give it or "
+                    "plant_references, not both"
+                )
             self.reference = sampled_reference(ref_cfg, n, cfg.t_final)
         elif cfg.plant_references is None:
             self.reference = TFSReference(cfg.reference, n)
         else:
             if len(cfg.plant_references) != cfg.batch_size:
-                raise ValueError(f"plant_references needs one reference per plant ({cfg.batch_size}), got {len(cfg.plant_references)}")
+                raise ValueError(
+                    f"plant_references needs one reference per plant ({cfg.batch_size}), got "
+                    f"{len(cfg.plant_references)}"
+                )
             self.reference = TFSReference.per_plant(cfg.plant_references, n)
         self.encoded = ref_cfg.encoded  # the controllers encode x_d (FourierEncoder): no (C_xd, omega) published
         self.events = Events(cfg.events, self.plant.param_names, n)
@@ -219,10 +242,14 @@ class TrackingEnv(EnvBase):
             self._phi_table = None
         else:
             self._ref_table = None
-            self._phi_table = torch.stack([tfs_kernel(t_obs, self.reference.omega, self.reference.n_harmonics, r) for r in range(3)], 1)  # (T+1, 3, K)
+            self._phi_table = torch.stack(
+                [tfs_kernel(t_obs, self.reference.omega, self.reference.n_harmonics, r) for r in range(3)], 1
+            )  # (T+1, 3, K)
         h = self.dt / cfg.substeps
         t_sub = torch.arange((self.n_steps + 1) * cfg.substeps, dtype=torch.float64) * h
-        self._dist_table = self.events.disturbance(t_sub.unsqueeze(-1), n) if cfg.events.disturbance else None  # ((T+1) S, n)
+        self._dist_table = (
+            self.events.disturbance(t_sub.unsqueeze(-1), n) if cfg.events.disturbance else None
+        )  # ((T+1) S, n)
         self.fault = Fault(cfg.fault, self.plant.param_names, n)
         if self.fault.active_kind and cfg.fault.time >= cfg.t_final:
             raise ValueError(f"fault.time = {cfg.fault.time} s is not before t_final = {cfg.t_final} s")
@@ -246,8 +273,13 @@ class TrackingEnv(EnvBase):
                 keys.TIME: vec(1),
                 keys.POS: vec(n),
                 keys.VEL: vec(n),
-                "ref": Composite({"x": vec(n), "x_dot": vec(n), "x_ddot": vec(n), **self._description_spec(vec)}, shape=(B,)),
-                "plant": Composite({"params": vec(P), "disturbance": vec(n), **({"x": vec(n)} if self.sensor is not None else {})}, shape=(B,)),
+                "ref": Composite(
+                    {"x": vec(n), "x_dot": vec(n), "x_ddot": vec(n), **self._description_spec(vec)}, shape=(B,)
+                ),
+                "plant": Composite(
+                    {"params": vec(P), "disturbance": vec(n), **({"x": vec(n)} if self.sensor is not None else {})},
+                    shape=(B,),
+                ),
             },
             shape=(B,),
         )
@@ -260,7 +292,10 @@ class TrackingEnv(EnvBase):
         """The reference's published TFS description (C_xd, omega), none when the controllers encode it."""
         if self.encoded:
             return {}
-        return {"coeffs": Unbounded((self.batch_size[0], *self.reference.coeffs.shape[-2:]), dtype=torch.float64), "omega": vec(1)}
+        return {
+            "coeffs": Unbounded((self.batch_size[0], *self.reference.coeffs.shape[-2:]), dtype=torch.float64),
+            "omega": vec(1),
+        }
 
     # --- seeding and plants ------------------------------------------------------------------
     def _set_seed(self, seed: int | None) -> None:
@@ -278,7 +313,9 @@ class TrackingEnv(EnvBase):
         # the step counters live on a plain object: setting attributes of an EnvBase (an
         # nn.Module) costs ~3 us each, twice a step
         self._clock = _Clock(k=torch.zeros(self.batch_size[0], dtype=torch.long))
-        self.diverged_at = torch.full((self.batch_size[0],), math.inf, dtype=torch.float64)  # on_divergence="hold": when each plant left the box
+        self.diverged_at = torch.full(
+            (self.batch_size[0],), math.inf, dtype=torch.float64
+        )  # on_divergence="hold": when each plant left the box
         self.divergence: dict[int, dict] = {}  # and, per marked plant, the time, the cause and the state
         self._hold = self.cfg.on_divergence == "hold"
 
@@ -303,12 +340,22 @@ class TrackingEnv(EnvBase):
         B, S = self.batch_size[0], self.cfg.substeps
         if self._clock.sync:  # all plants at step n (the usual case): copy one table row per plant
             n = self._clock.n
-            ref = self._ref_table[n].expand(B, -1, -1).clone() if self._phi_table is None else torch.einsum("bnk,rk->brn", self.reference.coeffs, self._phi_table[n])
+            ref = (
+                self._ref_table[n].expand(B, -1, -1).clone()
+                if self._phi_table is None
+                else torch.einsum("bnk,rk->brn", self.reference.coeffs, self._phi_table[n])
+            )
             t = torch.full((B, 1), n * self.dt, dtype=torch.float64)
-            dist = self._dist_table[n * S].expand(B, -1).clone() if self._dist_table is not None else torch.zeros_like(q)
+            dist = (
+                self._dist_table[n * S].expand(B, -1).clone() if self._dist_table is not None else torch.zeros_like(q)
+            )
         else:  # after a partial reset each plant has its own step k
             k = self._clock.k
-            ref = self._ref_table[k] if self._phi_table is None else torch.einsum("bnk,brk->brn", self.reference.coeffs, self._phi_table[k])
+            ref = (
+                self._ref_table[k]
+                if self._phi_table is None
+                else torch.einsum("bnk,brk->brn", self.reference.coeffs, self._phi_table[k])
+            )
             t = (k.to(torch.float64) * self.dt).unsqueeze(-1)
             dist = self._dist_table[k * S] if self._dist_table is not None else torch.zeros_like(q)
         x_d, x_d_dot, x_d_ddot = ref.unbind(1)
@@ -319,9 +366,14 @@ class TrackingEnv(EnvBase):
             keys.REF_POS: x_d,
             keys.REF_VEL: x_d_dot,
             keys.REF_ACC: x_d_ddot,
-            **({} if self.encoded else {  # (n, K) shared or (B, n, K) per plant
-                keys.REF_COEFFS: self.reference.coeffs.expand(B, -1, -1).clone(),
-                keys.REF_OMEGA: torch.full((B, 1), self.reference.omega, dtype=torch.float64)}),
+            **(
+                {}
+                if self.encoded
+                else {  # (n, K) shared or (B, n, K) per plant
+                    keys.REF_COEFFS: self.reference.coeffs.expand(B, -1, -1).clone(),
+                    keys.REF_OMEGA: torch.full((B, 1), self.reference.omega, dtype=torch.float64),
+                }
+            ),
             keys.PLANT_PARAMS: self.params.clone(),
             keys.PLANT_DISTURBANCE: dist,
             **({keys.PLANT_POS: q_true.clone()} if self.sensor is not None else {}),
@@ -331,7 +383,11 @@ class TrackingEnv(EnvBase):
     def _ref_at_start(self) -> torch.Tensor:
         """x_d(0) of every plant (B, n)."""
         B = self.batch_size[0]
-        return self._ref_table[0, 0].expand(B, -1).clone() if self._phi_table is None else self.reference.coeffs @ self._phi_table[0, 0]
+        return (
+            self._ref_table[0, 0].expand(B, -1).clone()
+            if self._phi_table is None
+            else self.reference.coeffs @ self._phi_table[0, 0]
+        )
 
     def _as_tensordict(self, flat: dict) -> TensorDict:
         return flat_to_tensordict(flat, self.batch_size)
@@ -353,7 +409,9 @@ class TrackingEnv(EnvBase):
             self.params = self.base_params.clone()
         else:
             if self._clock.loaded or self._clock.faulted:
-                raise NotImplementedError("a partial reset after the parameter step or the fault is not supported; reset all plants")
+                raise NotImplementedError(
+                    "a partial reset after the parameter step or the fault is not supported; reset all plants"
+                )
             self._clock.k[mask] = 0
             self._clock.n = int(self._clock.k.max())
             self._clock.sync = bool((self._clock.k == self._clock.k[0]).all())
@@ -375,9 +433,16 @@ class TrackingEnv(EnvBase):
         dist = np.zeros((0, n)) if self._dist_table is None else np.ascontiguousarray(self._dist_table.numpy())
         load_step = -1 if self._load_step is None else self._load_step
         if self._ref_table is None:  # one reference per plant: its coefficients and the kernel's table
-            return EnvTables(np.zeros((0, 3, n)), dist, load_step, np.ascontiguousarray(self.reference.coeffs.to(torch.float64).numpy()),
-                             np.ascontiguousarray(self._phi_table.numpy()))
-        return EnvTables(np.ascontiguousarray(self._ref_table.numpy()), dist, load_step, np.zeros((0, n, 1)), np.zeros((0, 3, 1)))
+            return EnvTables(
+                np.zeros((0, 3, n)),
+                dist,
+                load_step,
+                np.ascontiguousarray(self.reference.coeffs.to(torch.float64).numpy()),
+                np.ascontiguousarray(self._phi_table.numpy()),
+            )
+        return EnvTables(
+            np.ascontiguousarray(self._ref_table.numpy()), dist, load_step, np.zeros((0, n, 1)), np.zeros((0, 3, 1))
+        )
 
     def advance(self, u: torch.Tensor) -> dict:
         """One control period under the control u (B, n); the next observation, reward and
@@ -420,7 +485,9 @@ class TrackingEnv(EnvBase):
             q, qd = self._hold_diverged(held, q_before, qd_before, commanded)
         if self.sensor is not None:
             self._measured = self.sensor.measure(q, qd)
-        if not (float(q.abs().max()) <= self.cfg.max_position and float(qd.abs().max()) <= self.cfg.max_velocity):  # NaN fails too
+        if not (
+            float(q.abs().max()) <= self.cfg.max_position and float(qd.abs().max()) <= self.cfg.max_velocity
+        ):  # NaN fails too
             if not bool(torch.isfinite(commanded).all()):
                 self._diverged("the action is not finite", u=commanded)
             self._diverged("the plant state diverged", x=q, x_dot=qd)
@@ -428,7 +495,9 @@ class TrackingEnv(EnvBase):
             truncated = torch.full((B, 1), self._clock.n >= self.n_steps, dtype=torch.bool)
         else:
             truncated = (self._clock.k >= self.n_steps).unsqueeze(-1)
-        obs = self._observation(done=truncated, terminated=torch.zeros((B, 1), dtype=torch.bool), truncated=truncated.clone())
+        obs = self._observation(
+            done=truncated, terminated=torch.zeros((B, 1), dtype=torch.bool), truncated=truncated.clone()
+        )
         cost = self.cfg.reward_q * (q - obs[keys.REF_POS]).abs().sum(-1, keepdim=True)  # the true q
         if self.cfg.reward_r:
             cost = cost + self.cfg.reward_r * commanded.abs().sum(-1, keepdim=True)
@@ -439,14 +508,21 @@ class TrackingEnv(EnvBase):
         """on_divergence="hold": mark the plants that left the box in this step (time, cause, state) and put every
         marked plant back at its state before the step, at rest. Returns the plants' (q, q_dot) after that."""
         q, qd = self.backend.q, self.backend.qd
-        out = ~((q.abs() <= self.cfg.max_position).all(-1) & (qd.abs() <= self.cfg.max_velocity).all(-1))  # NaN counts as out
+        out = ~(
+            (q.abs() <= self.cfg.max_position).all(-1) & (qd.abs() <= self.cfg.max_velocity).all(-1)
+        )  # NaN counts as out
         new = out & ~held
         if bool(new.any()):
             t = float(self._clock.k[0]) * self.dt
             for p in new.nonzero().flatten().tolist():
                 finite = bool(torch.isfinite(commanded[p]).all())
-                self.divergence[p] = {"t": t, "what": "the plant state diverged" if finite else "the action is not finite",
-                                      "x": q[p].tolist(), "x_dot": qd[p].tolist(), "u": commanded[p].tolist()}
+                self.divergence[p] = {
+                    "t": t,
+                    "what": "the plant state diverged" if finite else "the action is not finite",
+                    "x": q[p].tolist(),
+                    "x_dot": qd[p].tolist(),
+                    "u": commanded[p].tolist(),
+                }
             self.diverged_at[new] = t
         frozen = held | new
         if bool(frozen.any()):
@@ -463,4 +539,6 @@ class TrackingEnv(EnvBase):
             bad |= ~(value.abs() <= limits[name]).all(-1)  # NaN counts as bad
         plants = bad.nonzero().flatten().tolist()[:4] or [0]
         shown = {name: value[plants].tolist() for name, value in state.items()}
-        raise SimulationDiverged(f"simulation diverged at t = {t:.4f} s: {what} (plants {plants}); state {shown}", t, shown)
+        raise SimulationDiverged(
+            f"simulation diverged at t = {t:.4f} s: {what} (plants {plants}); state {shown}", t, shown
+        )

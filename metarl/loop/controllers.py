@@ -83,8 +83,19 @@ from metarl.training.meta_generator import ensure_meta_generator
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CONTROLLERS", "GainsConfig", "policy_chain", "make_policy", "make_closed_loop", "state_primer", "best_latent_for", "nominal_latent_for", "tunable_parameters",
-           "adaptive_controllers", "cgan_controllers"]
+__all__ = [
+    "CONTROLLERS",
+    "GainsConfig",
+    "policy_chain",
+    "make_policy",
+    "make_closed_loop",
+    "state_primer",
+    "best_latent_for",
+    "nominal_latent_for",
+    "tunable_parameters",
+    "adaptive_controllers",
+    "cgan_controllers",
+]
 
 
 @dataclass
@@ -100,11 +111,13 @@ class GainsConfig:
     cgan_checkpoint: str | None = None
     """trained CGAN (recipes/train_cgan.py) for the cgan_*, direct and indirect controllers"""
     sac_checkpoint: str | None = None
-    """the residual SAC agent of controller sac (recipes/train_agent.py; the manipulator recipe trains and caches one when unset)"""
+    """the residual SAC agent of controller sac (recipes/train_agent.py; the manipulator recipe trains and caches one
+    when unset)"""
     ppo_checkpoint: str | None = None
     """the residual PPO agent of controller ppo (recipes/train_agent.py kind=ppo; trained and cached when unset)"""
     rl2_checkpoint: str | None = None
-    """the history-conditioned (RL²-style) residual agent of controller rl2 (recipes/train_agent.py kind=rl2; trained and cached when unset)"""
+    """the history-conditioned (RL²-style) residual agent of controller rl2 (recipes/train_agent.py kind=rl2; trained
+    and cached when unset)"""
     direct: LatentAdaptationConfig = field(default_factory=LatentAdaptationConfig)
     """the direct controller's windowed latent adaptation (metarl.modules.latent_window; beta = 0, Table 3)"""
     direct_paper: DirectPaperConfig = field(default_factory=DirectPaperConfig)
@@ -119,7 +132,8 @@ class GainsConfig:
     slotine_li: SlotineLiConfig = field(default_factory=SlotineLiConfig)
     """the Slotine-Li adaptive feedforward on the plant's regressor (slotine_li, slotine_li_composite)"""
     encoder: FourierEncoderConfig = field(default_factory=FourierEncoderConfig)
-    """the FourierEncoder (eq3.13) at the head of the chain when the env's reference is encoded (env.reference.source=encoder)"""
+    """the FourierEncoder (eq3.13) at the head of the chain when the env's reference is encoded
+    (env.reference.source=encoder)"""
     encoder_check: EncodedFamilyCheck = field(default_factory=EncodedFamilyCheck)
     """the family check of the encoded reference against the CGAN's trained ranges, once the encoder has settled"""
 
@@ -130,6 +144,7 @@ class GainsConfig:
 
 # --- the built-in controllers ----------------------------------------------------------------
 
+
 def _rise_alone(ctx: ChainContext) -> ChainPart:
     return ChainPart(rise_alone=True)
 
@@ -137,13 +152,17 @@ def _rise_alone(ctx: ChainContext) -> ChainPart:
 def _oracle(cancel_d: bool):
     def build(ctx: ChainContext) -> ChainPart:
         return ChainPart([make_oracle_feedforward(ctx.env.plant, ctx.gains.oracle_disturbance and cancel_d)])
+
     return build
 
 
 def _baseline(ctx: ChainContext) -> ChainPart:
     cfg = ctx.gains
-    return ChainPart([make_nn_feedforward(cfg.baseline, ctx.n_dof, ctx.env.reference.omega, ctx.dt)], state=nn_state(cfg.baseline, ctx.n_dof, ctx.batch),
-                       rise=dataclasses.replace(cfg.rise, beta=cfg.baseline.beta0, beta_rate=cfg.baseline.beta_rate))
+    return ChainPart(
+        [make_nn_feedforward(cfg.baseline, ctx.n_dof, ctx.env.reference.omega, ctx.dt)],
+        state=nn_state(cfg.baseline, ctx.n_dof, ctx.batch),
+        rise=dataclasses.replace(cfg.rise, beta=cfg.baseline.beta0, beta_rate=cfg.baseline.beta_rate),
+    )
 
 
 def _cgan_fixed(ctx: ChainContext) -> ChainPart:
@@ -169,14 +188,21 @@ def _cgan_ideal(ctx: ChainContext) -> ChainPart:
 
 def _direct_from(prior: str | None):
     """The direct controller from the prior ``prior`` (None: gains.direct.z_init)."""
+
     def build(ctx: ChainContext) -> ChainPart:
         cgan, gains = ctx.cgan, ctx.gains
         start = prior or gains.direct.z_init
         if start == "nominal" and not isinstance(ctx.env, TrackingEnv):
             raise ValueError("gains.direct.z_init=nominal needs the manipulator's env (on the spine, set gains.z_init)")
         z_init = nominal_latent_for(ctx.env, cgan) if start == "nominal" else ctx.z_init
-        log.info("direct (law %s) starts from z(0) = %s (%s prior)", gains.direct.law, [round(v, 4) for v in z_init[0].tolist()], start)
+        log.info(
+            "direct (law %s) starts from z(0) = %s (%s prior)",
+            gains.direct.law,
+            [round(v, 4) for v in z_init[0].tolist()],
+            start,
+        )
         return _direct(ctx, z_init)
+
     return build
 
 
@@ -187,18 +213,26 @@ def _direct(ctx: ChainContext, z_init: torch.Tensor) -> ChainPart:
     tracking = gains.direct.law in TRACKING_LAWS
     make, state = (make_tracking_modules, tracking_state) if tracking else (make_latent_modules, latent_state)
     source, after = make(gains.direct, cgan, z_init, ctx.dt, float(ctx.env.reference.omega))
-    return ChainPart([source, make_adaptive_cgan_policy(cgan, ctx.dt, gains.generator_refresh)], after,
-                       {**state(cgan, ctx.batch), **adaptive_cgan_state(cgan, ctx.batch)})
+    return ChainPart(
+        [source, make_adaptive_cgan_policy(cgan, ctx.dt, gains.generator_refresh)],
+        after,
+        {**state(cgan, ctx.batch), **adaptive_cgan_state(cgan, ctx.batch)},
+    )
 
 
 def _meta_generator(ctx: ChainContext):
-    """The CGAN whose generator is fine-tuned through the tracking law's closed loop (metarl.training.meta_generator), trained
+    """The CGAN whose generator is fine-tuned through the tracking law's closed loop (metarl.training.meta_generator),
+    trained
     and cached beside gains.cgan_checkpoint; the training's law is gains.direct's with law=tracking."""
     gains = ctx.gains
     if not isinstance(ctx.env, TrackingEnv):
-        raise ValueError("gains.direct.generator=meta needs the manipulator's env (the spine has no meta-trained generator)")
+        raise ValueError(
+            "gains.direct.generator=meta needs the manipulator's env (the spine has no meta-trained generator)"
+        )
     law = dataclasses.replace(gains.direct, law="tracking")
-    path = ensure_meta_generator(gains.cgan_checkpoint, stored_data_config(ctx.cgan_meta), law, gains.direct.meta, ctx.progress)
+    path = ensure_meta_generator(
+        gains.cgan_checkpoint, stored_data_config(ctx.cgan_meta), law, gains.direct.meta, ctx.progress
+    )
     log.info("direct runs the meta-trained generator %s", path)
     return load_cgan(path)[0]
 
@@ -206,17 +240,28 @@ def _meta_generator(ctx: ChainContext):
 def _direct_paper(ctx: ChainContext) -> ChainPart:
     cgan, gains = ctx.cgan, ctx.gains
     latent, after = make_direct_paper_modules(gains.direct_paper, ctx.z_init, ctx.n_dof, ctx.dt)
-    return ChainPart([latent, make_adaptive_cgan_policy(cgan, ctx.dt, gains.generator_refresh)], after,
-                       {**direct_paper_state(gains.direct_paper, ctx.n_dof, cgan.cfg.latent_dim, ctx.batch), **adaptive_cgan_state(cgan, ctx.batch)})
+    return ChainPart(
+        [latent, make_adaptive_cgan_policy(cgan, ctx.dt, gains.generator_refresh)],
+        after,
+        {
+            **direct_paper_state(gains.direct_paper, ctx.n_dof, cgan.cfg.latent_dim, ctx.batch),
+            **adaptive_cgan_state(cgan, ctx.batch),
+        },
+    )
 
 
 def _indirect(ctx: ChainContext) -> ChainPart:
     env, cgan, cfg = ctx.env, ctx.cgan, ctx.gains
-    adaptor = ensure_latent_adaptor(cfg.cgan_checkpoint, cgan, stored_data_config(ctx.cgan_meta), env.plant, cfg.indirect, ctx.progress)
+    adaptor = ensure_latent_adaptor(
+        cfg.cgan_checkpoint, cgan, stored_data_config(ctx.cgan_meta), env.plant, cfg.indirect, ctx.progress
+    )
     log.info("indirect starts from theta-hat(0) = the nominal plant (the EKF's prior)")
     ekf, memory = make_ekf_modules(env.plant, env.nominal.expand(ctx.batch, -1), cfg.ekf, ctx.dt)
-    return ChainPart([ekf, make_indirect_latent(adaptor), make_adaptive_cgan_policy(cgan, ctx.dt, cfg.generator_refresh)], [memory],
-                       {**ekf_state(env.plant, ctx.batch, cfg.ekf), **adaptive_cgan_state(cgan, ctx.batch)})
+    return ChainPart(
+        [ekf, make_indirect_latent(adaptor), make_adaptive_cgan_policy(cgan, ctx.dt, cfg.generator_refresh)],
+        [memory],
+        {**ekf_state(env.plant, ctx.batch, cfg.ekf), **adaptive_cgan_state(cgan, ctx.batch)},
+    )
 
 
 def _nominal_id(ctx: ChainContext) -> ChainPart:
@@ -226,13 +271,25 @@ def _nominal_id(ctx: ChainContext) -> ChainPart:
 def _slotine_li(composite: bool):
     def build(ctx: ChainContext) -> ChainPart:
         env, gains = ctx.env, ctx.gains
-        before, after = make_slotine_li_modules(env.plant, env.nominal, env.uncertain, gains.rise.lambda0, gains.rise.lambda1, gains.slotine_li,
-                                                ctx.dt, composite)
+        before, after = make_slotine_li_modules(
+            env.plant,
+            env.nominal,
+            env.uncertain,
+            gains.rise.lambda0,
+            gains.rise.lambda1,
+            gains.slotine_li,
+            ctx.dt,
+            composite,
+        )
         return ChainPart(before, after, slotine_li_state(env.plant, ctx.batch, composite))
+
     return build
 
 
-PRIORS = {"zero": "z(0) = 0 (the latent prior's centre)", "nominal": "z(0) = z_nom (the nominal plant's latent on the run's reference)"}
+PRIORS = {
+    "zero": "z(0) = 0 (the latent prior's centre)",
+    "nominal": "z(0) = z_nom (the nominal plant's latent on the run's reference)",
+}
 
 
 def _base_param_count(ctx: ChainContext) -> int:
@@ -252,10 +309,40 @@ for _c in (
     Controller("cgan_nominal", _cgan_nominal, needs_cgan=True, tunable=_latent_dim),
     Controller("cgan_best", _cgan_best, needs_cgan=True, tunable=_latent_dim),
     Controller("cgan_ideal", _cgan_ideal, needs_cgan=True, tunable=_latent_dim),
-    Controller("direct", _direct_from(None), needs_cgan=True, adaptive=True, spine=True, tunable=_latent_dim, prior=lambda g: PRIORS[g.direct.z_init]),
-    Controller("direct_nominal", _direct_from("nominal"), needs_cgan=True, adaptive=True, tunable=_latent_dim, prior=lambda g: PRIORS["nominal"]),
-    Controller("direct_paper", _direct_paper, needs_cgan=True, adaptive=True, spine=True, tunable=_latent_dim, prior=lambda g: "z(0) = 0 (eq4.14's z(0))"),
-    Controller("indirect", _indirect, needs_cgan=True, adaptive=True, tunable=_latent_dim, prior=lambda g: "theta-hat(0) = the nominal plant (the EKF's)"),
+    Controller(
+        "direct",
+        _direct_from(None),
+        needs_cgan=True,
+        adaptive=True,
+        spine=True,
+        tunable=_latent_dim,
+        prior=lambda g: PRIORS[g.direct.z_init],
+    ),
+    Controller(
+        "direct_nominal",
+        _direct_from("nominal"),
+        needs_cgan=True,
+        adaptive=True,
+        tunable=_latent_dim,
+        prior=lambda g: PRIORS["nominal"],
+    ),
+    Controller(
+        "direct_paper",
+        _direct_paper,
+        needs_cgan=True,
+        adaptive=True,
+        spine=True,
+        tunable=_latent_dim,
+        prior=lambda g: "z(0) = 0 (eq4.14's z(0))",
+    ),
+    Controller(
+        "indirect",
+        _indirect,
+        needs_cgan=True,
+        adaptive=True,
+        tunable=_latent_dim,
+        prior=lambda g: "theta-hat(0) = the nominal plant (the EKF's)",
+    ),
     Controller("nominal_id", _nominal_id),
     Controller("slotine_li", _slotine_li(False), tunable=_base_param_count, log_keys=(keys.SLI_THETA,)),
     Controller("slotine_li_composite", _slotine_li(True), tunable=_base_param_count, log_keys=(keys.SLI_THETA,)),
@@ -270,15 +357,23 @@ def same_without_disturbance() -> dict[str, str]:
 
 # --- the chain ---------------------------------------------------------------------------------
 
-def chain_context(spec: Controller, env, gains, n_dof: int, z_init: torch.Tensor | None = None, progress: bool = True) -> ChainContext:
-    """The builder's context: the CGAN loaded (and checked against the plant's ``n_dof``) for a controller that needs one."""
+
+def chain_context(
+    spec: Controller, env, gains, n_dof: int, z_init: torch.Tensor | None = None, progress: bool = True
+) -> ChainContext:
+    """The builder's context: the CGAN loaded (and checked against the plant's ``n_dof``) for a controller that needs
+    one."""
     cgan = meta = None
     if spec.needs_cgan:
         if gains.cgan_checkpoint is None:
-            raise ValueError(f"controller {spec.name!r} needs gains.cgan_checkpoint (train one with recipes/train_cgan.py)")
+            raise ValueError(
+                f"controller {spec.name!r} needs gains.cgan_checkpoint (train one with recipes/train_cgan.py)"
+            )
         cgan, meta = load_cgan(gains.cgan_checkpoint)
         if cgan.n_dof != n_dof:
-            raise ValueError(f"the CGAN {gains.cgan_checkpoint} was trained for {cgan.n_dof} DoF, the plant has {n_dof}")
+            raise ValueError(
+                f"the CGAN {gains.cgan_checkpoint} was trained for {cgan.n_dof} DoF, the plant has {n_dof}"
+            )
         if z_init is None:
             z_init = torch.zeros(env.batch_size[0], cgan.cfg.latent_dim, dtype=torch.float64)
     return ChainContext(env, gains, cgan, z_init, meta, n_dof, progress)
@@ -291,8 +386,9 @@ def around_rise(ff: ChainPart, error, rise_cfg: RISEConfig, dt: float) -> tuple[
     return [error, *ff.before, make_rise_module(rise_cfg, dt, feedforward=not ff.rise_alone), *ff.after], rise_cfg
 
 
-def policy_chain(name: str, env: TrackingEnv, cfg: GainsConfig, z_init: torch.Tensor | None = None,
-                 progress: bool = True) -> tuple[TensorDictSequential, dict]:
+def policy_chain(
+    name: str, env: TrackingEnv, cfg: GainsConfig, z_init: torch.Tensor | None = None, progress: bool = True
+) -> tuple[TensorDictSequential, dict]:
     """The controller ``name`` as a TensorDictSequential (error -> its modules -> RISE -> its
     modules after RISE; see the module docstring) and its carried state, key -> (spec, initial value).
     ``z_init`` (B, l_z): the latent a CGAN controller starts from (default 0); ``progress``: a bar for
@@ -315,22 +411,31 @@ def reads_description(modules) -> bool:
 def with_encoder(modules: list, state: dict, env, cfg: GainsConfig, cgan_meta: dict | None = None) -> tuple[list, dict]:
     """``modules`` with the FourierEncoder (and, when the CGAN's data are known, the family check of what it encodes) at
     their head when the env's reference is encoded and a module reads (C_xd, omega); else ``modules`` as they are."""
-    if not getattr(env, "encoded", False) or not reads_description(modules) or any(
-            keys.REF_COEFFS in m.out_keys for m in modules):
+    if (
+        not getattr(env, "encoded", False)
+        or not reads_description(modules)
+        or any(keys.REF_COEFFS in m.out_keys for m in modules)
+    ):
         return modules, state
     n, B = env.plant.n_dof, env.batch_size[0]
     head = [make_fourier_encoder(cfg.encoder, env.dt)]
     state = {**encoder_state(cfg.encoder, n, B), **state}
     if cgan_meta is not None:
         data = stored_data_config(cgan_meta)
-        head.append(make_encoded_family_guard(cfg.encoder_check, lambda C, w: reference_problems(C, w, data, n), env.dt,
-                                              cfg.encoder.omega0))
+        head.append(
+            make_encoded_family_guard(
+                cfg.encoder_check, lambda C, w: reference_problems(C, w, data, n), env.dt, cfg.encoder.omega0
+            )
+        )
         state = {**guard_state(B), **state}
     return head + list(modules), state
 
 
-def make_policy(name: str, env: TrackingEnv, cfg: GainsConfig, progress: bool = True) -> tuple[TensorDictSequential, TensorDictPrimer]:
-    """The controller ``name`` as a TensorDictSequential and the primer of its carried state (see :func:`policy_chain`)."""
+def make_policy(
+    name: str, env: TrackingEnv, cfg: GainsConfig, progress: bool = True
+) -> tuple[TensorDictSequential, TensorDictPrimer]:
+    """The controller ``name`` as a TensorDictSequential and the primer of its carried state (see
+    :func:`policy_chain`)."""
     policy, state = policy_chain(name, env, cfg, progress=progress)
     return policy, state_primer(state, env.batch_size[0])
 
@@ -349,12 +454,15 @@ def best_latent_for(env: TrackingEnv, cgan, params: torch.Tensor | None = None) 
 
 
 def nominal_latent_for(env: TrackingEnv, cgan) -> torch.Tensor:
-    """z_nom (B, l_z): the best z of the family's nominal plant on the env's reference (the same for every plant, or on each plant's
+    """z_nom (B, l_z): the best z of the family's nominal plant on the env's reference (the same for every plant, or on
+    each plant's
     own reference; computed offline, as :func:`best_latent_for` of the nominal parameters)."""
     return best_latent_for(env, cgan, env.nominal.reshape(1, -1)).expand(env.batch_size[0], -1).clone()
 
 
-def make_closed_loop(name: str, env: TrackingEnv, cfg: GainsConfig, fault_detector=None, progress: bool = True) -> tuple[TransformedEnv, TensorDictSequential]:
+def make_closed_loop(
+    name: str, env: TrackingEnv, cfg: GainsConfig, fault_detector=None, progress: bool = True
+) -> tuple[TransformedEnv, TensorDictSequential]:
     """The env with InitTracker and the controller's primers, and the policy; with a
     :class:`~metarl.modules.fault_detector.FaultDetectorConfig`, the discriminator of
     ``cfg.cgan_checkpoint`` watches the applied control (appended after the controller)."""
@@ -365,7 +473,9 @@ def make_closed_loop(name: str, env: TrackingEnv, cfg: GainsConfig, fault_detect
         cgan, _ = load_cgan(cfg.cgan_checkpoint)
         omega = env.reference.omega
         state = {**state, **fault_detector_state(cgan, fault_detector, env.dt, omega, env.batch_size[0])}
-        modules, state = with_encoder([*policy.module, make_fault_detector(cgan, fault_detector, env.dt, omega)], state, env, cfg)
+        modules, state = with_encoder(
+            [*policy.module, make_fault_detector(cgan, fault_detector, env.dt, omega)], state, env, cfg
+        )
         policy = TensorDictSequential(*modules)
     return TransformedEnv(env, Compose(InitTracker(), state_primer(state, env.batch_size[0]))), policy
 

@@ -26,17 +26,25 @@ from metarl.loop.rollout import LOG_KEYS, run_closed_loop
 from metarl.training.cgan import load_cgan
 
 
-def period_cost_gradient(env_cfg: TrackingEnvConfig, gains: GainsConfig, z: torch.Tensor, h: float, settle: float,
-                         progress: bool = False) -> torch.Tensor:
+def period_cost_gradient(
+    env_cfg: TrackingEnvConfig, gains: GainsConfig, z: torch.Tensor, h: float, settle: float, progress: bool = False
+) -> torch.Tensor:
     """-dJ_period/dz (N, l_z) at each latent of ``z`` (N, l_z) by central differences over twin plants
     (the env's plant, no events) with z held, measured over the last period after ``settle`` s."""
     cgan, _ = load_cgan(gains.cgan_checkpoint)
     N, lz = z.shape
     eye = torch.eye(lz, dtype=torch.float64)
-    z_twins = (z[:, None, None, :] + torch.tensor([h, -h], dtype=torch.float64)[None, :, None, None] * eye[None, None]).reshape(-1, lz)  # (N 2 l_z, l_z)
+    z_twins = (
+        z[:, None, None, :] + torch.tensor([h, -h], dtype=torch.float64)[None, :, None, None] * eye[None, None]
+    ).reshape(-1, lz)  # (N 2 l_z, l_z)
     period = 2 * torch.pi / env_cfg.reference.omega
-    cfg = dataclasses.replace(env_cfg, batch_size=z_twins.shape[0], uncertainty_pct=0.0, t_final=settle + period,
-                              events=dataclasses.replace(env_cfg.events, load_time=None, disturbance=False))
+    cfg = dataclasses.replace(
+        env_cfg,
+        batch_size=z_twins.shape[0],
+        uncertainty_pct=0.0,
+        t_final=settle + period,
+        events=dataclasses.replace(env_cfg.events, load_time=None, disturbance=False),
+    )
     env = TrackingEnv(cfg)
     n, B = env.plant.n_dof, env.batch_size[0]
     policy, state = policy_chain("cgan_z0", env, gains, z_init=z_twins)  # z held per twin
@@ -45,13 +53,21 @@ def period_cost_gradient(env_cfg: TrackingEnvConfig, gains: GainsConfig, z: torc
     t = log.get(keys.TIME)[0, :, 0]
     last = t >= settle - 1e-9
     q, r = gains.direct_paper.weights("q", n), gains.direct_paper.weights("r", n)
-    J = ((log.get(keys.POS) - log.get(keys.REF_POS)).abs() * q).sum(-1) + (log.get(keys.ACTION).abs() * r).sum(-1)  # (B, T) eq3.192
+    J = ((log.get(keys.POS) - log.get(keys.REF_POS)).abs() * q).sum(-1) + (log.get(keys.ACTION).abs() * r).sum(
+        -1
+    )  # (B, T) eq3.192
     J_period = (J[:, last] * env.dt).sum(-1).view(N, 2, lz)
     return -(J_period[:, 0] - J_period[:, 1]) / (2 * h)
 
 
-def critic_gradient_study(env_cfg: TrackingEnvConfig, gains: GainsConfig, times: list[float], h: float = 0.05, settle: float = 6.0,
-                          progress: bool = False) -> dict:
+def critic_gradient_study(
+    env_cfg: TrackingEnvConfig,
+    gains: GainsConfig,
+    times: list[float],
+    h: float = 0.05,
+    settle: float = 6.0,
+    progress: bool = False,
+) -> dict:
     """The paper's direct controller on ``env_cfg`` (one plant), and at each of ``times`` its
     period-averaged dV-hat/dz beside the twin plants' -dJ_period/dz: {"t", "critic" (N, l_z),
     "fd" (N, l_z), "cosine" (N,), "z" (N, l_z), "log"}."""
@@ -61,8 +77,9 @@ def critic_gradient_study(env_cfg: TrackingEnvConfig, gains: GainsConfig, times:
     if min(times) < period or max(times) > env_cfg.t_final:
         raise ValueError(f"times must lie within [{period:.3g}, {env_cfg.t_final}] s, got {times}")
     loop, policy = make_closed_loop("direct_paper", TrackingEnv(env_cfg), gains)
-    log = run_closed_loop(loop, policy, log_keys=(*LOG_KEYS, keys.ADAPT_GRAD), progress=progress,
-                          desc="direct_paper")  # the module chain, logging dV/dz
+    log = run_closed_loop(
+        loop, policy, log_keys=(*LOG_KEYS, keys.ADAPT_GRAD), progress=progress, desc="direct_paper"
+    )  # the module chain, logging dV/dz
     t = log.get(keys.TIME)[0, :, 0]
     grad = log.get(keys.ADAPT_GRAD)[0] / gains.direct_paper.eta_w  # dV-hat/du du/dz_j (eq4.13 over eta_w)
     zs, critic = [], []
@@ -73,4 +90,11 @@ def critic_gradient_study(env_cfg: TrackingEnvConfig, gains: GainsConfig, times:
     z, critic = torch.stack(zs), torch.stack(critic)
     fd = period_cost_gradient(env_cfg, gains, z, h, settle, progress)
     cosine = (critic * fd).sum(-1) / (critic.norm(dim=-1) * fd.norm(dim=-1)).clamp(min=1e-300)
-    return {"t": torch.tensor(times, dtype=torch.float64), "critic": critic, "fd": fd, "cosine": cosine, "z": z, "log": log}
+    return {
+        "t": torch.tensor(times, dtype=torch.float64),
+        "critic": critic,
+        "fd": fd,
+        "cosine": cosine,
+        "z": z,
+        "log": log,
+    }

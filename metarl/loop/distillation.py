@@ -64,14 +64,37 @@ def distill_steady_state(
     if abs(steps - round(steps)) > 1e-6 * steps:
         raise ValueError(f"the period {period} s is not a whole number of control periods of {cfg.control_dt} s")
     steps = int(round(steps))
-    env_cfg = TrackingEnvConfig(plant=plant, backend="torch", batch_size=params.shape[0], uncertainty_pct=0.0, reference=reference,
-                                control_dt=cfg.control_dt, t_final=(cfg.settle_periods + 1) * period, friction=friction or FrictionConfig())
+    env_cfg = TrackingEnvConfig(
+        plant=plant,
+        backend="torch",
+        batch_size=params.shape[0],
+        uncertainty_pct=0.0,
+        reference=reference,
+        control_dt=cfg.control_dt,
+        t_final=(cfg.settle_periods + 1) * period,
+        friction=friction or FrictionConfig(),
+    )
     env = TrackingEnv(env_cfg)
     env.set_params(params)
     n_dof = env.plant.n_dof
-    gains = GainsConfig(rise=RISEConfig(k=cfg.k, alpha=cfg.alpha, beta=cfg.beta, lambda0=[4.0] * n_dof, lambda1=[1.0] * n_dof, zero_initial_control=False))
+    gains = GainsConfig(
+        rise=RISEConfig(
+            k=cfg.k,
+            alpha=cfg.alpha,
+            beta=cfg.beta,
+            lambda0=[4.0] * n_dof,
+            lambda1=[1.0] * n_dof,
+            zero_initial_control=False,
+        )
+    )
     closed_loop, policy = make_closed_loop("rise", env, gains)
-    log = run_closed_loop(closed_loop, policy, log_keys=(keys.TIME, keys.POS, keys.REF_POS, keys.ACTION), progress=progress, desc="distillation")
+    log = run_closed_loop(
+        closed_loop,
+        policy,
+        log_keys=(keys.TIME, keys.POS, keys.REF_POS, keys.ACTION),
+        progress=progress,
+        desc="distillation",
+    )
     last = log[:, -steps:]
     error = (last.get(keys.POS) - last.get(keys.REF_POS)).abs().amax((-1, -2))
     t0 = float(last.get(keys.TIME)[0, 0, 0])

@@ -27,7 +27,9 @@ SIMULATIONS = ("sim1", "sim2")
 log = logging.getLogger(__name__)
 
 
-def simulation_env_config(sim: str, env_cfg: TrackingEnvConfig, load_time: float = 22.0, load_frac: float = 0.25) -> TrackingEnvConfig:
+def simulation_env_config(
+    sim: str, env_cfg: TrackingEnvConfig, load_time: float = 22.0, load_frac: float = 0.25
+) -> TrackingEnvConfig:
     """sim1: payload step (m2 x (1 + load_frac) at load_time), no disturbance; sim2: disturbance eq5.2."""
     if sim == "sim1":
         events = dataclasses.replace(env_cfg.events, load_time=load_time, load_frac=load_frac, disturbance=False)
@@ -58,7 +60,9 @@ class LoopOptions:
     """the plants whose replay history is saved (None: all)"""
 
 
-def run_controller(name: str, env_cfg: TrackingEnvConfig, gains: GainsConfig, metrics: MetricsConfig, fault_detector=None, **options):
+def run_controller(
+    name: str, env_cfg: TrackingEnvConfig, gains: GainsConfig, metrics: MetricsConfig, fault_detector=None, **options
+):
     """Run one controller on the plants of ``env_cfg``; return (log, per-plant metrics).
 
     ``options`` are :class:`LoopOptions`' fields. The metrics see every control period; the returned log keeps every
@@ -72,7 +76,13 @@ def run_controller(name: str, env_cfg: TrackingEnvConfig, gains: GainsConfig, me
     of :mod:`metarl.loop.fused` (its FUSED_CONTROLLERS on an analytic plant), "auto" the fused loop where it applies,
     else the module chain; the same numbers (to float32 rounding of the generator)."""
     opts = LoopOptions(**options)
-    progress, out_dir, log_every, replay_history, history_plants = opts.progress, opts.out_dir, opts.log_every, opts.replay_history, opts.history_plants
+    progress, out_dir, log_every, replay_history, history_plants = (
+        opts.progress,
+        opts.out_dir,
+        opts.log_every,
+        opts.replay_history,
+        opts.history_plants,
+    )
     env = TrackingEnv(env_cfg)
     engine = resolve_engine(opts.engine, name, env, gains, fault_detector)
     label = f"{opts.tag}_{name}" if opts.tag else name
@@ -88,22 +98,49 @@ def run_controller(name: str, env_cfg: TrackingEnvConfig, gains: GainsConfig, me
         critic = getattr(loop, "critic", None)  # direct_paper's (FusedDirectPaperLoop)
         if keep_history and critic is not None and critic.replay.buffer is not None:
             kept.append((critic, ReplayHistory()))
-        trajectory = loop.run(log_keys=log_keys, progress=progress, desc=f"{label} (fused)", partial_log_path=partial, log_every=log_every,
-                              on_chunk=acc.update, **({"replay_history": kept[0][1]} if kept else {}))
+        trajectory = loop.run(
+            log_keys=log_keys,
+            progress=progress,
+            desc=f"{label} (fused)",
+            partial_log_path=partial,
+            log_every=log_every,
+            on_chunk=acc.update,
+            **({"replay_history": kept[0][1]} if kept else {}),
+        )
     else:
         closed_loop, policy = make_closed_loop(name, env, gains, fault_detector, progress)
         if keep_history:
-            kept = [(m, ReplayHistory()) for m in policy.modules() if isinstance(m, CriticUpdate) and m.replay.buffer is not None]
+            kept = [
+                (m, ReplayHistory())
+                for m in policy.modules()
+                if isinstance(m, CriticUpdate) and m.replay.buffer is not None
+            ]
         for critic, history in kept:
             critic.replay.history = history
-        trajectory = run_closed_loop(closed_loop, policy, log_keys=log_keys, progress=progress, desc=label, partial_log_path=partial,
-                                     log_every=log_every, on_chunk=acc.update)
+        trajectory = run_closed_loop(
+            closed_loop,
+            policy,
+            log_keys=log_keys,
+            progress=progress,
+            desc=label,
+            partial_log_path=partial,
+            log_every=log_every,
+            on_chunk=acc.update,
+        )
     values = with_bound_hits(acc.result(), trajectory, label)
     for critic, history in kept:
         replay = critic.replay
         held = history.as_dict(slice(None) if history_plants is None else history_plants)
-        atomic_save({**held, "p": torch.tensor(replay.size), "gamma": torch.tensor(replay.gamma, dtype=torch.float64),
-                     "dt": torch.tensor(env.dt, dtype=torch.float64), "record_every": torch.tensor(critic.cfg.record_every)}, out_dir / f"replay_{label}.pt")
+        atomic_save(
+            {
+                **held,
+                "p": torch.tensor(replay.size),
+                "gamma": torch.tensor(replay.gamma, dtype=torch.float64),
+                "dt": torch.tensor(env.dt, dtype=torch.float64),
+                "record_every": torch.tensor(critic.cfg.record_every),
+            },
+            out_dir / f"replay_{label}.pt",
+        )
     return trajectory, mark_diverged(values, env, label)
 
 
@@ -121,8 +158,12 @@ def with_bound_hits(values: dict, trajectory, label: str) -> dict:
     values = {**values, "bound_hit_frac": frac}
     bad = ((frac > BOUND_HIT_WARNING) & (updates >= 10)).nonzero().flatten().tolist()
     if bad:
-        log.warning("%s: the latent's updates hit the trust region or the box on plant(s) %s (%s of their updates)", label, bad,
-                    ", ".join(f"{100 * float(frac[p]):.0f} %" for p in bad))
+        log.warning(
+            "%s: the latent's updates hit the trust region or the box on plant(s) %s (%s of their updates)",
+            label,
+            bad,
+            ", ".join(f"{100 * float(frac[p]):.0f} %" for p in bad),
+        )
     return values
 
 
@@ -135,8 +176,15 @@ def mark_diverged(values: dict, env: TrackingEnv, label: str) -> dict:
     out = {m: torch.where(gone.view(-1, *[1] * (v.ndim - 1)), math.nan, v) for m, v in values.items()}
     out[DIVERGED] = env.diverged_at.clone()
     for p, d in sorted(env.divergence.items()):
-        log.warning("%s: plant %d left the box at t = %.4f s (%s; x = %s, x_dot = %s); its metrics are excluded", label, p, d["t"], d["what"],
-                    d["x"], d["x_dot"])
+        log.warning(
+            "%s: plant %d left the box at t = %.4f s (%s; x = %s, x_dot = %s); its metrics are excluded",
+            label,
+            p,
+            d["t"],
+            d["what"],
+            d["x"],
+            d["x_dot"],
+        )
     return out
 
 
@@ -165,8 +213,15 @@ def validate_names(names, allowed, what: str) -> None:
         raise ValueError(f"{what} must not repeat, got {repeated} more than once in {list(names)}")
 
 
-def run_controllers(names, env_cfg: TrackingEnvConfig, gains: GainsConfig, metrics: MetricsConfig, keep_logs: bool = True, fault_detector=None,
-                    **options) -> dict:
+def run_controllers(
+    names,
+    env_cfg: TrackingEnvConfig,
+    gains: GainsConfig,
+    metrics: MetricsConfig,
+    keep_logs: bool = True,
+    fault_detector=None,
+    **options,
+) -> dict:
     """Run each controller of ``names`` in turn on ``env_cfg``: {name: (log or None, per-plant metrics)}; ``options``
     are :class:`LoopOptions`' fields.
 
@@ -223,14 +278,30 @@ def run_jobs(jobs: list[dict], workers: int) -> list[dict]:
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn"), initializer=_worker_threads,
-                             initargs=(max(1, torch.get_num_threads() // workers),)) as pool:
+    with ProcessPoolExecutor(
+        max_workers=min(workers, len(jobs)),
+        mp_context=mp.get_context("spawn"),
+        initializer=_worker_threads,
+        initargs=(max(1, torch.get_num_threads() // workers),),
+    ) as pool:
         futures = [pool.submit(run_controllers, **job) for job in jobs]
         return [f.result() for f in futures]
 
 
-RUN_COST = {"direct": 4.8, "direct_nominal": 4.8, "indirect": 2.6, "direct_paper": 1.6, "cgan_best": 1.2, "cgan_z0": 0.8, "cgan_nominal": 0.8,
-            "baseline": 0.25, "oracle": 0.2, "oracle_nod": 0.2, "rise": 0.15}  # a closed loop's cost in ~10 s units (measured: 50 plants, 40 s, one thread, fused where it runs): the slow ones start first
+RUN_COST = {
+    "direct": 4.8,
+    "direct_nominal": 4.8,
+    "indirect": 2.6,
+    "direct_paper": 1.6,
+    "cgan_best": 1.2,
+    "cgan_z0": 0.8,
+    "cgan_nominal": 0.8,
+    "baseline": 0.25,
+    "oracle": 0.2,
+    "oracle_nod": 0.2,
+    "rise": 0.15,
+}  # a closed loop's cost in ~10 s units (measured: 50 plants, 40 s, one thread, fused where it runs):
+# the slow ones start first
 
 
 def run_closed_loops(jobs: list[dict], workers: int) -> list[dict]:

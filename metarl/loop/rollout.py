@@ -19,15 +19,40 @@ from metarl.envs import SimulationDiverged
 from metarl.io import atomic_save
 from metarl.modules.tensor_module import TensorModule
 
-LOG_KEYS = (keys.TIME, keys.POS, keys.VEL, keys.PLANT_POS, keys.REF_POS, keys.REF_VEL, keys.ACTION, keys.FF_U, keys.REG_U, keys.REG_E, keys.REG_BETA,
-            keys.LATENT_Z, keys.EKF_THETA, keys.CRITIC_VALUE, keys.CRITIC_REWARD, keys.CRITIC_TD, keys.REPLAY_LAMBDA_MIN,
-            keys.ADAPT_LAMBDA_MIN, keys.ADAPT_RESIDUAL, keys.ADAPT_UPDATES, keys.ADAPT_BOUND_HITS,
-            keys.FAULT_SCORE, keys.FAULT_FILTERED, keys.FAULT_ALARM, keys.FAULT_TIME)
+LOG_KEYS = (
+    keys.TIME,
+    keys.POS,
+    keys.VEL,
+    keys.PLANT_POS,
+    keys.REF_POS,
+    keys.REF_VEL,
+    keys.ACTION,
+    keys.FF_U,
+    keys.REG_U,
+    keys.REG_E,
+    keys.REG_BETA,
+    keys.LATENT_Z,
+    keys.EKF_THETA,
+    keys.CRITIC_VALUE,
+    keys.CRITIC_REWARD,
+    keys.CRITIC_TD,
+    keys.REPLAY_LAMBDA_MIN,
+    keys.ADAPT_LAMBDA_MIN,
+    keys.ADAPT_RESIDUAL,
+    keys.ADAPT_UPDATES,
+    keys.ADAPT_BOUND_HITS,
+    keys.FAULT_SCORE,
+    keys.FAULT_FILTERED,
+    keys.FAULT_ALARM,
+    keys.FAULT_TIME,
+)
 
 log = logging.getLogger(__name__)
 
 
-SMALL_BATCH = 256  # below this many plants the closed loop runs on one thread (intra-op threads only synchronise tiny tensors)
+SMALL_BATCH = (
+    256  # below this many plants the closed loop runs on one thread (intra-op threads only synchronise tiny tensors)
+)
 
 
 class ChunkedLog:
@@ -70,7 +95,9 @@ class ChunkedLog:
             self.on_chunk(chunk)
         first = (-self.offset) % self.every  # keep global steps 0, every, 2 every, ...
         kept = chunk[:, first :: self.every]
-        self.kept.append(kept.clone() if self.every > 1 else kept)  # a copy: a strided view would keep the whole chunk alive
+        self.kept.append(
+            kept.clone() if self.every > 1 else kept
+        )  # a copy: a strided view would keep the whole chunk alive
         self.offset = self.n
 
     def result(self) -> TensorDict:
@@ -133,7 +160,9 @@ def run_closed_loop(
                 for k in range(n_steps):
                     td = policy(td)
                     if record is None:
-                        record = ChunkedLog([key for key in log_keys if key in td.keys(True, True)], log_every, chunk, on_chunk)
+                        record = ChunkedLog(
+                            [key for key in log_keys if key in td.keys(True, True)], log_every, chunk, on_chunk
+                        )
                     record.append(td)
                     td = step_mdp(env.step(td), exclude_action=False)
                     if k % 1000 == 999:
@@ -145,7 +174,9 @@ def run_closed_loop(
 
 
 @contextmanager
-def closed_loop_run(batch: int, steps: int, desc: str, progress: bool, partial_log_path: str | os.PathLike | None, record):
+def closed_loop_run(
+    batch: int, steps: int, desc: str, progress: bool, partial_log_path: str | os.PathLike | None, record
+):
     """What every closed-loop runner does around its steps: a progress bar (yielded), one intra-op
     thread below ``SMALL_BATCH`` plants, no autograd, and on a divergence the log so far (``record()``,
     the runner's ChunkedLog or None) attached to the error and saved (:func:`save_partial_log`)."""
@@ -169,11 +200,14 @@ def save_partial_log(err: SimulationDiverged, record: ChunkedLog | None, path: s
     err.log = record.result() if record is not None else TensorDict({}, batch_size=[])
     if path is not None:
         atomic_save(err.log.to_dict(), path)
-        log.error("%s; partial log of %d entries saved to %s", err, err.log.shape[-1] if err.log.batch_dims > 1 else 0, path)
+        log.error(
+            "%s; partial log of %d entries saved to %s", err, err.log.shape[-1] if err.log.batch_dims > 1 else 0, path
+        )
 
 
 def program_calls(modules) -> list:
-    """(function, in_keys, out_keys) of each module of a tensor program, called on a flat dict of tensors by :func:`run_calls`."""
+    """(function, in_keys, out_keys) of each module of a tensor program, called on a flat dict of tensors by
+    :func:`run_calls`."""
     return [(_callable(m.module), tuple(m.in_keys), tuple(m.out_keys)) for m in modules]
 
 
@@ -208,7 +242,12 @@ def tensor_program(env: TransformedEnv, policy):
     if modules is None:
         return None
     init_keys = [t.init_key for t in transforms if isinstance(t, InitTracker)]
-    carried = [key if isinstance(key, tuple) else (key,) for t in transforms if isinstance(t, TensorDictPrimer) for key in t.primers.keys(True, True)]
+    carried = [
+        key if isinstance(key, tuple) else (key,)
+        for t in transforms
+        if isinstance(t, TensorDictPrimer)
+        for key in t.primers.keys(True, True)
+    ]
     return modules, carried, init_keys
 
 
@@ -238,5 +277,8 @@ def _check_keys(modules, state) -> None:
     for m in modules:
         missing = [key for key in m.in_keys if key not in known]
         if missing:
-            raise KeyError(f"{type(m.module).__name__} needs the keys {missing}, which neither the env nor an earlier module provides")
+            raise KeyError(
+                f"{type(m.module).__name__} needs the keys {missing}, which neither the env nor an earlier module "
+                "provides"
+            )
         known.update(m.out_keys)

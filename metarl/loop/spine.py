@@ -30,7 +30,9 @@ from metarl.modules.meta_rl import DirectPaperConfig
 from metarl.modules.rise import RISEConfig, rise_state
 from metarl.training.cgan import CGANTrainConfig, ensure_cgan
 
-SPINE_RISE = RISEConfig(k=300.0, beta=50.0, alpha=10.0, lambda0=[10.0, 10.0, 10.0], lambda1=[1.0, 1.0, 1.0])  # measured to track (the paper gives no spine gains)
+SPINE_RISE = RISEConfig(
+    k=300.0, beta=50.0, alpha=10.0, lambda0=[10.0, 10.0, 10.0], lambda1=[1.0, 1.0, 1.0]
+)  # measured to track (the paper gives no spine gains)
 
 
 def spine_direct() -> DirectPaperConfig:
@@ -45,13 +47,15 @@ class SpineGainsConfig:
     """Gains of the spine's controllers (torques on the 3 virtual DoF; CMC turns them into activations)."""
 
     rise: RISEConfig = field(default_factory=lambda: dataclasses.replace(SPINE_RISE))
-    """RISE on the 3 virtual DoF (the paper gives no spine gains; k 300, beta 50, alpha 10, lambda0 10 measured to track)"""
+    """RISE on the 3 virtual DoF (the paper gives no spine gains; k 300, beta 50, alpha 10, lambda0 10 measured to
+    track)"""
     cgan_checkpoint: str | None = None
     """the spine's trained CGAN (recipes/spine.py trains and caches one) for cgan_z0 and direct"""
     z_init: list[float] | None = None
     """the latent the CGAN controllers start from (l_z values; None = 0, the prior's mean)"""
     direct: LatentAdaptationConfig = field(default_factory=lambda: LatentAdaptationConfig(law="realized"))
-    """the direct controller's latent adaptation (the manipulator's laws and modules, metarl.modules.latent_window); the spine keeps the windowed realized law (the tracking laws' gains were tuned on the arm, not on the spine)"""
+    """the direct controller's latent adaptation (the manipulator's laws and modules, metarl.modules.latent_window);
+    the spine keeps the windowed realized law (the tracking laws' gains were tuned on the arm, not on the spine)"""
     direct_paper: DirectPaperConfig = field(default_factory=spine_direct)
     """critic, reward and adaptor of the paper's direct (Meta-RL) approach on the spine (eq4.10-eq4.14)"""
     generator_refresh: int = 10
@@ -62,7 +66,8 @@ class SpineGainsConfig:
 
 @dataclass
 class SpineCGANSourceConfig:
-    """The spine's CGAN, trained (and cached) when ``gains.cgan_checkpoint`` is not given: its data, network, training and cache."""
+    """The spine's CGAN, trained (and cached) when ``gains.cgan_checkpoint`` is not given: its data, network, training
+    and cache."""
 
     data: SpineSteadyStateDataConfig = field(default_factory=SpineSteadyStateDataConfig)
     """the spine's steady-state data it is trained on"""
@@ -74,17 +79,23 @@ class SpineCGANSourceConfig:
     """folder of the cached data set and CGAN (relative to the launch folder)"""
 
 
-def spine_gains_with_cgan(gains: SpineGainsConfig, controllers, data_cfg, cgan_cfg, train_cfg, cache_dir, progress: bool = True) -> SpineGainsConfig:
+def spine_gains_with_cgan(
+    gains: SpineGainsConfig, controllers, data_cfg, cgan_cfg, train_cfg, cache_dir, progress: bool = True
+) -> SpineGainsConfig:
     """``gains`` with a CGAN checkpoint if a controller needs one: the given one, or the spine CGAN of
     these data, network and training settings (the data set and the CGAN generated, trained and cached
     in ``cache_dir`` if absent)."""
     if gains.cgan_checkpoint is not None or all(c == "rise" for c in controllers):
         return gains
     data = cached_spine_data(data_cfg, cache_dir, progress)
-    return dataclasses.replace(gains, cgan_checkpoint=str(ensure_cgan(data_cfg, cgan_cfg, train_cfg, cache_dir, progress, data=data)))
+    return dataclasses.replace(
+        gains, cgan_checkpoint=str(ensure_cgan(data_cfg, cgan_cfg, train_cfg, cache_dir, progress, data=data))
+    )
 
 
-def make_spine_loop(env_cfg: SpineEnvConfig, controller: str = "rise", gains: SpineGainsConfig | None = None) -> tuple[TransformedEnv, TensorDictSequential]:
+def make_spine_loop(
+    env_cfg: SpineEnvConfig, controller: str = "rise", gains: SpineGainsConfig | None = None
+) -> tuple[TransformedEnv, TensorDictSequential]:
     """The spine env with InitTracker and the carried state's primer, and the policy of ``controller``
     (a registered controller with ``spine=True``; metarl.loop.controllers): error -> its modules ->
     RISE -> its modules after RISE -> CMC. rise = error -> RISE -> CMC; cgan_z0 = error -> CGAN policy
@@ -93,7 +104,9 @@ def make_spine_loop(env_cfg: SpineEnvConfig, controller: str = "rise", gains: Sp
     spec = registered(controller, spine=True)
     rise = gains.rise
     if len(rise.lambda0) != 3 or len(rise.lambda1) != 3:
-        raise ValueError(f"gains.rise.lambda0 and lambda1 need 3 entries (the virtual DoF), got {rise.lambda0}, {rise.lambda1}")
+        raise ValueError(
+            f"gains.rise.lambda0 and lambda1 need 3 entries (the virtual DoF), got {rise.lambda0}, {rise.lambda1}"
+        )
     if gains.generator_refresh < 1:
         raise ValueError(f"generator_refresh must be >= 1, got {gains.generator_refresh}")
     if spec.needs_cgan and gains.cgan_checkpoint is None:
@@ -108,7 +121,9 @@ def make_spine_loop(env_cfg: SpineEnvConfig, controller: str = "rise", gains: Sp
             raise ValueError(f"the reference has {n_x} harmonics, the CGAN's labels {cgan.n_x}")
         if gains.z_init is not None:
             if len(gains.z_init) != cgan.cfg.latent_dim or not all(math.isfinite(v) for v in gains.z_init):
-                raise ValueError(f"gains.z_init needs {cgan.cfg.latent_dim} finite values (the CGAN's l_z), got {gains.z_init}")
+                raise ValueError(
+                    f"gains.z_init needs {cgan.cfg.latent_dim} finite values (the CGAN's l_z), got {gains.z_init}"
+                )
             ctx.z_init[:] = torch.tensor(gains.z_init, dtype=torch.float64)
     ff = spec.build(ctx)
     chain, rise = around_rise(ff, make_error_module(rise.lambda0, rise.lambda1), rise, env.dt)
@@ -129,7 +144,12 @@ def best_spine_latent(cgan, env: SpineEnv, load_force, n_points: int = 64) -> tu
     t = torch.arange(n_points, dtype=torch.float64) / n_points * (2 * math.pi / ref.omega)
     x, xd, xdd = (ref(t, r).numpy() for r in range(3))
     B = env.batch_size[0]
-    u = torch.stack([torch.from_numpy(inv(env.factors["mass"][i], np.asarray(load_force, dtype=float), x, xd, xdd)) for i in range(B)])
+    u = torch.stack(
+        [
+            torch.from_numpy(inv(env.factors["mass"][i], np.asarray(load_force, dtype=float), x, xd, xdd))
+            for i in range(B)
+        ]
+    )
     target = tfs_fit_period(u, cgan.n_u, 0.0, ref.omega)
     C_x = pad_harmonics(ref.coeffs, cgan.n_x).expand(B, -1, -1)
     return best_latent(cgan, C_x, torch.full((B,), ref.omega, dtype=torch.float64), target)

@@ -63,6 +63,10 @@ class ContinuousTDLoss(LossModule):
         delta = td_error(r, v, a, a_dot, self.gamma)
         value = (v * g).sum(-1, keepdim=True)
         return TensorDict(
-            {"loss_td": -(delta.detach() * value).sum(), "td_error": delta.detach(), "td_error_squared": delta.detach().pow(2).mean()},
+            {
+                "loss_td": -(delta.detach() * value).sum(),
+                "td_error": delta.detach(),
+                "td_error_squared": delta.detach().pow(2).mean(),
+            },
             batch_size=[],
         )

@@ -86,7 +86,11 @@ class AffineInLatent(nn.Module):
     def parts(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(z (..., l_z), g0 (..., target_dim), G1 (..., target_dim, l_z)) of the input [z, label]."""
         z, out = h[..., : self.latent_dim], self.net(h[..., self.latent_dim :])
-        return z, out[..., : self.target_dim], out[..., self.target_dim :].unflatten(-1, (self.target_dim, self.latent_dim))
+        return (
+            z,
+            out[..., : self.target_dim],
+            out[..., self.target_dim :].unflatten(-1, (self.target_dim, self.latent_dim)),
+        )
 
     def value_and_jacobian(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(Gen (..., target_dim), dGen/dz = G1 (..., target_dim, l_z)) at the input [z, label]."""
@@ -109,10 +113,17 @@ class CGAN(nn.Module):
         self.cfg, self.n_dof, self.n_x, self.n_u = cfg, n_dof, n_x, n_u
         self.label_dim = n_dof * (2 * n_x + 1) + 1
         self.target_dim = n_dof * (2 * n_u + 1)
-        self.generator = (AffineInLatent(cfg.latent_dim, self.label_dim, self.target_dim, cfg.hidden, cfg.layers) if cfg.generator_form == "affine"
-                          else _mlp(cfg.latent_dim + self.label_dim, self.target_dim, cfg.hidden, cfg.layers))
+        self.generator = (
+            AffineInLatent(cfg.latent_dim, self.label_dim, self.target_dim, cfg.hidden, cfg.layers)
+            if cfg.generator_form == "affine"
+            else _mlp(cfg.latent_dim + self.label_dim, self.target_dim, cfg.hidden, cfg.layers)
+        )
         self.discriminator = _mlp(self.target_dim + self.label_dim, 1, cfg.hidden, cfg.disc_layers)
-        self.encoder = _mlp(self.target_dim + self.label_dim, 2 * cfg.latent_dim, cfg.hidden, cfg.encoder_layers) if cfg.encoder_layers else None
+        self.encoder = (
+            _mlp(self.target_dim + self.label_dim, 2 * cfg.latent_dim, cfg.hidden, cfg.encoder_layers)
+            if cfg.encoder_layers
+            else None
+        )
         for name, dim in (("label", self.label_dim), ("target", self.target_dim)):
             self.register_buffer(f"{name}_mean", torch.zeros(dim))
             self.register_buffer(f"{name}_std", torch.ones(dim))
@@ -123,13 +134,19 @@ class CGAN(nn.Module):
         self.label_mean.copy_(label.mean(0))
         self.label_std.copy_(label.std(0).clamp(min=1e-6))
         self.target_mean.copy_(target.mean(0))
-        std = target.std(0) if self.cfg.target_scaling == "per_dim" else (target - target.mean(0)).pow(2).mean().sqrt().expand(target.shape[-1])
+        std = (
+            target.std(0)
+            if self.cfg.target_scaling == "per_dim"
+            else (target - target.mean(0)).pow(2).mean().sqrt().expand(target.shape[-1])
+        )
         self.target_std.copy_(std.clamp(min=1e-6))
 
     def label(self, x_coeffs: torch.Tensor, omega: torch.Tensor) -> torch.Tensor:
         """The raw label vector [C_xd flattened, omega] in float32."""
         if x_coeffs.shape[-2:] != (self.n_dof, 2 * self.n_x + 1):
-            raise ValueError(f"C_xd must have shape (..., {self.n_dof}, {2 * self.n_x + 1}), got {tuple(x_coeffs.shape)}")
+            raise ValueError(
+                f"C_xd must have shape (..., {self.n_dof}, {2 * self.n_x + 1}), got {tuple(x_coeffs.shape)}"
+            )
         return torch.cat([x_coeffs.flatten(-2), torch.as_tensor(omega).unsqueeze(-1).to(x_coeffs.dtype)], -1).float()
 
     def _label_n(self, x_coeffs, omega):
@@ -146,7 +163,9 @@ class CGAN(nn.Module):
         out = self.generate_normalized(z, x_coeffs, omega) * self.target_std + self.target_mean
         return out.double().unflatten(-1, (self.n_dof, 2 * self.n_u + 1))
 
-    def generate_with_jacobian(self, z: torch.Tensor, x_coeffs: torch.Tensor, omega: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def generate_with_jacobian(
+        self, z: torch.Tensor, x_coeffs: torch.Tensor, omega: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """C_uss-hat (B, n, 2 n_u + 1) and its Jacobian dC/dz (B, n, 2 n_u + 1, l_z), float64.
 
         One forward pass carrying the l_z tangents along (forward mode through the MLP's Linear
@@ -192,13 +211,20 @@ class CGAN(nn.Module):
             raise ValueError("the affine-in-z generator has no compiled form: its Jacobian is one torch pass")
         linears = [m for m in self.generator if isinstance(m, nn.Linear)]
         slope = next(m.negative_slope for m in self.generator if isinstance(m, nn.LeakyReLU))
-        return GeneratorConstants(tuple(m.weight.detach().numpy() for m in linears), tuple(m.bias.detach().numpy() for m in linears), float(slope),
-                                  self.target_std.numpy(), self.target_mean.numpy())
+        return GeneratorConstants(
+            tuple(m.weight.detach().numpy() for m in linears),
+            tuple(m.bias.detach().numpy() for m in linears),
+            float(slope),
+            self.target_std.numpy(),
+            self.target_mean.numpy(),
+        )
 
     def normalize_target(self, u_coeffs: torch.Tensor) -> torch.Tensor:
         return (u_coeffs.flatten(-2).float() - self.target_mean) / self.target_std
 
-    def encode_normalized(self, target_n: torch.Tensor, x_coeffs: torch.Tensor, omega: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def encode_normalized(
+        self, target_n: torch.Tensor, x_coeffs: torch.Tensor, omega: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """The encoder's (mu, log var) of z for a standardised target (training aid)."""
         if self.encoder is None:
             raise RuntimeError("this CGAN has no encoder (CGANConfig.encoder_layers = 0)")

@@ -65,7 +65,14 @@ class CGANPolicy(nn.Module):
 
     def _generate(self, z, x_coeffs, omega):
         c = self._cache
-        if c is not None and c[0].shape == z.shape and c[1].shape == x_coeffs.shape and torch.equal(c[0], z) and torch.equal(c[1], x_coeffs) and torch.equal(c[2], omega):
+        if (
+            c is not None
+            and c[0].shape == z.shape
+            and c[1].shape == x_coeffs.shape
+            and torch.equal(c[0], z)
+            and torch.equal(c[1], x_coeffs)
+            and torch.equal(c[2], omega)
+        ):
             return c[3]
         with torch.no_grad():
             C = self.cgan.generate(z, x_coeffs, omega)
@@ -87,7 +94,11 @@ class SwitchedLatent(nn.Module):
 
     def __init__(self, z_before: torch.Tensor, z_after: torch.Tensor, t_switch: float):
         super().__init__()
-        self.z_before, self.z_after, self.t_switch = z_before.to(torch.float64), z_after.to(torch.float64), float(t_switch)
+        self.z_before, self.z_after, self.t_switch = (
+            z_before.to(torch.float64),
+            z_after.to(torch.float64),
+            float(t_switch),
+        )
 
     def forward(self, t):
         return torch.where(t >= self.t_switch - 1e-9, self.z_after, self.z_before)
@@ -95,15 +106,21 @@ class SwitchedLatent(nn.Module):
 
 def make_switched_latent(z_before: torch.Tensor, z_after: torch.Tensor, t_switch: float) -> TensorModule:
     """The latent of the cgan_ideal bound, written each step before the CGAN policy (which then holds it)."""
-    return TensorModule(SwitchedLatent(z_before, z_after, t_switch), in_keys={"t": keys.TIME},
-                        out_keys={"z": keys.LATENT_Z})
+    return TensorModule(
+        SwitchedLatent(z_before, z_after, t_switch), in_keys={"t": keys.TIME}, out_keys={"z": keys.LATENT_Z}
+    )
 
 
 def make_cgan_policy(cgan: CGAN, z_init: torch.Tensor) -> TensorModule:
     return TensorModule(
         CGANPolicy(cgan, z_init),
-        in_keys={"t": keys.TIME, "x_coeffs": keys.REF_COEFFS, "omega": keys.REF_OMEGA, "is_init": keys.IS_INIT,
-                 "z": keys.LATENT_Z},
+        in_keys={
+            "t": keys.TIME,
+            "x_coeffs": keys.REF_COEFFS,
+            "omega": keys.REF_OMEGA,
+            "is_init": keys.IS_INIT,
+            "z": keys.LATENT_Z,
+        },
         out_keys={"coeffs": keys.FF_COEFFS, "u": keys.FF_U, "z": keys.LATENT_Z, "next_z": ("next", *keys.LATENT_Z)},
     )
 
@@ -134,7 +151,9 @@ class AdaptiveCGANPolicy(nn.Module):
 
     def refresh(self, t, x_coeffs, omega, z, is_init, c_hold, j_hold, z_hold):
         """The held Gen(z_k), dGen/dz(z_k) and z_k, evaluated afresh at a reset and every ``refresh_every`` periods."""
-        refresh_np = as_numpy(is_init) | ((np.rint(as_numpy(t) / self.dt) % self.refresh_every) == 0)  # (B, 1); numpy: tiny masks
+        refresh_np = as_numpy(is_init) | (
+            (np.rint(as_numpy(t) / self.dt) % self.refresh_every) == 0
+        )  # (B, 1); numpy: tiny masks
         if not refresh_np.any():
             return c_hold, j_hold, z_hold
         if x_coeffs.shape[-1] != 2 * self.cgan.n_x + 1:
@@ -144,7 +163,11 @@ class AdaptiveCGANPolicy(nn.Module):
         if refresh_np.all():
             return C_new, J_new, z
         r = torch.from_numpy(refresh_np)
-        return torch.where(r.view(-1, 1, 1), C_new, c_hold), torch.where(r.view(-1, 1, 1, 1), J_new, j_hold), torch.where(r, z, z_hold)
+        return (
+            torch.where(r.view(-1, 1, 1), C_new, c_hold),
+            torch.where(r.view(-1, 1, 1, 1), J_new, j_hold),
+            torch.where(r, z, z_hold),
+        )
 
     def held_output(self, t, omega, c_hold, j_hold, z, z_hold):
         """C = Gen(z_k) + dGen/dz(z_k) (z - z_k), u = C Phi(t) (eq16) and du/dz = Phi^T dGen/dz(z_k)."""
@@ -161,18 +184,35 @@ HOLD_C, HOLD_J, HOLD_Z = ("ff", "gen_hold"), ("ff", "jac_hold"), ("ff", "z_hold"
 def make_adaptive_cgan_policy(cgan: CGAN, dt: float, refresh_every: int) -> TensorModule:
     return TensorModule(
         AdaptiveCGANPolicy(cgan, dt, refresh_every),
-        in_keys={"t": keys.TIME, "x_coeffs": keys.REF_COEFFS, "omega": keys.REF_OMEGA, "z": keys.LATENT_Z,
-                 "is_init": keys.IS_INIT, "c_hold": HOLD_C, "j_hold": HOLD_J, "z_hold": HOLD_Z},
-        out_keys={"coeffs": keys.FF_COEFFS, "u": keys.FF_U, "du_dz": keys.FF_DU_DZ, "next_c_hold": ("next", *HOLD_C),
-                  "next_j_hold": ("next", *HOLD_J), "next_z_hold": ("next", *HOLD_Z)},
+        in_keys={
+            "t": keys.TIME,
+            "x_coeffs": keys.REF_COEFFS,
+            "omega": keys.REF_OMEGA,
+            "z": keys.LATENT_Z,
+            "is_init": keys.IS_INIT,
+            "c_hold": HOLD_C,
+            "j_hold": HOLD_J,
+            "z_hold": HOLD_Z,
+        },
+        out_keys={
+            "coeffs": keys.FF_COEFFS,
+            "u": keys.FF_U,
+            "du_dz": keys.FF_DU_DZ,
+            "next_c_hold": ("next", *HOLD_C),
+            "next_j_hold": ("next", *HOLD_J),
+            "next_z_hold": ("next", *HOLD_Z),
+        },
     )
 
 
 def adaptive_cgan_state(cgan: CGAN, batch: int) -> dict:
     """Carried state of the adaptive CGAN policy (the held generator output, Jacobian and z)."""
     f64, shape, lz = torch.float64, (cgan.n_dof, 2 * cgan.n_u + 1), cgan.cfg.latent_dim
-    return {HOLD_C: (Unbounded((batch, *shape), dtype=f64), 0.0), HOLD_J: (Unbounded((batch, *shape, lz), dtype=f64), 0.0),
-            HOLD_Z: (Unbounded((batch, lz), dtype=f64), 0.0)}
+    return {
+        HOLD_C: (Unbounded((batch, *shape), dtype=f64), 0.0),
+        HOLD_J: (Unbounded((batch, *shape, lz), dtype=f64), 0.0),
+        HOLD_Z: (Unbounded((batch, lz), dtype=f64), 0.0),
+    }
 
 
 def cgan_state(cgan: CGAN, batch: int) -> dict:
@@ -180,7 +220,15 @@ def cgan_state(cgan: CGAN, batch: int) -> dict:
     return {keys.LATENT_Z: (Unbounded((batch, cgan.cfg.latent_dim), dtype=torch.float64), 0.0)}
 
 
-def best_latent(cgan: CGAN, x_coeffs: torch.Tensor, omega: torch.Tensor, target: torch.Tensor, starts: int = 16, iters: int = 400, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+def best_latent(
+    cgan: CGAN,
+    x_coeffs: torch.Tensor,
+    omega: torch.Tensor,
+    target: torch.Tensor,
+    starts: int = 16,
+    iters: int = 400,
+    seed: int = 0,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """argmin_z |Gen(z | C_xd, omega) - C_uss| per sample (generator fixed), by Adam from
     ``starts`` random starts; the error is measured in the raw coefficient space (the
     standardised output times the training std), the space of the returned relative error.
@@ -205,7 +253,9 @@ def best_latent(cgan: CGAN, x_coeffs: torch.Tensor, omega: torch.Tensor, target:
         for p in cgan.parameters():
             p.requires_grad_(True)
     with torch.no_grad():
-        err = (cgan.generate(z, xs, ws) - target).flatten(-2).norm(dim=-1) / target.flatten(-2).norm(dim=-1)  # (starts, N)
+        err = (cgan.generate(z, xs, ws) - target).flatten(-2).norm(dim=-1) / target.flatten(-2).norm(
+            dim=-1
+        )  # (starts, N)
         best = err.argmin(0)
         idx = torch.arange(N)
         return z[best, idx].double(), err[best, idx]

@@ -40,7 +40,9 @@ from metarl import keys
 from metarl.envs.tracking_env import SimulationDiverged
 from metarl.modules.tensor_module import TensorModule, as_numpy
 
-STEPS = np.array([0.5, 0.25, 0.125, 0.0625, 1 / 32, 1 / 256])  # line-search fallbacks when the full Newton step does not ascend
+STEPS = np.array(
+    [0.5, 0.25, 0.125, 0.0625, 1 / 32, 1 / 256]
+)  # line-search fallbacks when the full Newton step does not ascend
 
 
 @dataclass
@@ -175,7 +177,9 @@ class NonFiniteProblem(ValueError):
     """The static optimisation was given non-finite numbers."""
 
 
-def static_optimisation(A: torch.Tensor, b: torch.Tensor, tau: torch.Tensor, cfg: CMCConfig, lam0: torch.Tensor | None = None):
+def static_optimisation(
+    A: torch.Tensor, b: torch.Tensor, tau: torch.Tensor, cfg: CMCConfig, lam0: torch.Tensor | None = None
+):
     """Activations (B, m) for the required torques ``tau`` (B, d), with the torque model
     tau(a) = A a + b, A (B, d, m), b (B, d).
 
@@ -184,12 +188,16 @@ def static_optimisation(A: torch.Tensor, b: torch.Tensor, tau: torch.Tensor, cfg
     wrong shapes or non-finite input. Compiled with numba (cached on disk after the first call):
     per plant a few Newton steps of O(d^2 m) loops, no per-operation overhead."""
     if A.ndim != 3 or tuple(b.shape) != tuple(A.shape[:2]) or tuple(tau.shape) != tuple(A.shape[:2]):
-        raise ValueError(f"need A (B, d, m), b and tau (B, d); got {tuple(A.shape)}, {tuple(b.shape)}, {tuple(tau.shape)}")
+        raise ValueError(
+            f"need A (B, d, m), b and tau (B, d); got {tuple(A.shape)}, {tuple(b.shape)}, {tuple(tau.shape)}"
+        )
     A, b, tau = _f64(A), _f64(b), _f64(tau)
     lam = np.zeros(b.shape) if lam0 is None else _f64(lam0)  # copied inside the solver
     if lam.shape != b.shape:
         raise ValueError(f"lam0 must have the shape of tau {tuple(b.shape)}, got {tuple(lam.shape)}")
-    a, lam, achieved, it = solve_batch(A, b, tau, lam, float(cfg.torque_weight), float(cfg.tolerance), int(cfg.max_iterations), STEPS)
+    a, lam, achieved, it = solve_batch(
+        A, b, tau, lam, float(cfg.torque_weight), float(cfg.tolerance), int(cfg.max_iterations), STEPS
+    )
     if it < 0:
         raise NonFiniteProblem("static optimisation: A, b, the required torques and the warm start must be finite")
     t = torch.from_numpy
@@ -225,23 +233,29 @@ class ComputedMuscleControl(torch.nn.Module):
         try:
             a, lam, achieved, _ = static_optimisation(A, b, u, self.cfg, lam0=lam)
         except NonFiniteProblem as err:  # a controller that blew up: stop as a diverged simulation, naming the time
-
             bad = (~torch.isfinite(u).all(-1)).nonzero().flatten()[:4].tolist()
             time = float(t.reshape(-1)[0])
-            raise SimulationDiverged(f"the closed loop diverged at t = {time:.4f} s: computed muscle control got non-finite input "
-                                     f"(required torques of plants {bad}: {u[bad].tolist()})", time, {"u": u[bad].tolist()}) from err
+            raise SimulationDiverged(
+                f"the closed loop diverged at t = {time:.4f} s: computed muscle control got non-finite input "
+                f"(required torques of plants {bad}: {u[bad].tolist()})",
+                time,
+                {"u": u[bad].tolist()},
+            ) from err
         return CMCOutput(a, achieved, lam)
+
 
 CMC_LAMBDA = ("muscle", "dual")  # the static optimisation's dual variable: the next step's warm start
 CMC_TORQUE = ("muscle", "torque")  # the torque A a + b the activations produce (differs from u when saturated)
 
 
-def make_cmc_module(cfg: CMCConfig, activation_key=("muscle", "activation"), a_key=("muscle", "A"), b_key=("muscle", "b")) -> TensorModule:
-    return TensorModule(ComputedMuscleControl(cfg),
-                        in_keys={"t": keys.TIME, "u": keys.ACTION, "A": a_key, "b": b_key, "is_init": keys.IS_INIT,
-                                 "lam": CMC_LAMBDA},
-                        out_keys={"activation": activation_key, "torque": CMC_TORQUE,
-                                  "next_lam": ("next", *CMC_LAMBDA)})
+def make_cmc_module(
+    cfg: CMCConfig, activation_key=("muscle", "activation"), a_key=("muscle", "A"), b_key=("muscle", "b")
+) -> TensorModule:
+    return TensorModule(
+        ComputedMuscleControl(cfg),
+        in_keys={"t": keys.TIME, "u": keys.ACTION, "A": a_key, "b": b_key, "is_init": keys.IS_INIT, "lam": CMC_LAMBDA},
+        out_keys={"activation": activation_key, "torque": CMC_TORQUE, "next_lam": ("next", *CMC_LAMBDA)},
+    )
 
 
 def cmc_state(n_dof: int, batch: int) -> dict:

@@ -37,7 +37,11 @@ class Critic(nn.Module):
         n_in = 4 * n_dof + n_dof
         if hidden < 1:
             raise ValueError(f"critic hidden size l_c must be >= 1, got {hidden}")
-        if input_scale.shape != (n_in,) or not bool((input_scale > 0).all()) or not bool(torch.isfinite(input_scale).all()):
+        if (
+            input_scale.shape != (n_in,)
+            or not bool((input_scale > 0).all())
+            or not bool(torch.isfinite(input_scale).all())
+        ):
             raise ValueError(f"input_scale must be {n_in} finite positive scales, got {input_scale}")
         self.n_dof, self.hidden = n_dof, hidden
         self.register_buffer("gamma_matrix", glorot_uniform(hidden, n_in, seed) / input_scale.to(torch.float64))

@@ -13,7 +13,8 @@ parameter error) and its model the plant's own discretisation (semi-implicit Eul
 q_dot' = q_dot + dt f(q, q_dot, u, theta), q' = q + dt q_dot', theta' = theta (a random walk
 with small process noise, so a payload step can be followed). The Jacobian F = ds'/ds is
 taken by forward differences in one batched model evaluation (torch.func.jacfwd was ~100x
-slower per step here); the Coulomb term's sgn is held at the current estimate (zero derivative). The measurement is y = q with noise std ``meas_std``.
+slower per step here); the Coulomb term's sgn is held at the current estimate (zero derivative). The measurement is y =
+q with noise std ``meas_std``.
 
 What we take from Boutayeb et al. 1997: their convergence analysis of the EKF as an observer of a
 deterministic system asks for a covariance that does not collapse; we keep P from collapsing
@@ -64,7 +65,8 @@ class EKFConfig:
     """none (the model has no disturbance: eq5.2 biases theta-hat), random_walk (a per-joint input disturbance state) or
     oscillator (per joint d, d_dot with d_ddot = -w^2 d, the frequency w^2 one shared state of unknown value)"""
     disturbance_std: float = 0.05
-    """process noise std of the disturbance state per step (N m; random_walk needs ~5: d of eq5.2 moves by up to 0.8 N m per 1 ms)"""
+    """process noise std of the disturbance state per step (N m; random_walk needs ~5: d of eq5.2 moves by up to 0.8 N
+    m per 1 ms)"""
     disturbance_init_std: float = 10.0
     """initial std of the disturbance state (N m)"""
     oscillator_omega: float = 8.0
@@ -118,14 +120,41 @@ class EKFIdentifier(nn.Module):
         self.nominal = nominal.to(torch.float64)
         n = self.n
         self.n_d = cfg.state_size(n, self.P) - 2 * n - self.P
-        d_q, d_p0 = [torch.full((self.n_d,), cfg.disturbance_std**2)], [torch.full((self.n_d,), cfg.disturbance_init_std**2)]
+        d_q, d_p0 = (
+            [torch.full((self.n_d,), cfg.disturbance_std**2)],
+            [torch.full((self.n_d,), cfg.disturbance_init_std**2)],
+        )
         if cfg.disturbance == "oscillator":  # [d, d_dot, w^2]: d_dot scaled by the frequency guess, w^2 nearly constant
             w0 = cfg.oscillator_omega
-            d_q = [torch.full((n,), cfg.disturbance_std**2), torch.full((n,), (w0 * cfg.disturbance_std) ** 2), torch.tensor([1e-6])]
-            d_p0 = [torch.full((n,), cfg.disturbance_init_std**2), torch.full((n,), (w0 * cfg.disturbance_init_std) ** 2), torch.tensor([cfg.oscillator_omega_std**2])]
-        q = torch.cat([torch.full((n,), cfg.pos_std**2), torch.full((n,), cfg.vel_std**2), torch.full((self.P,), cfg.param_std**2), *d_q])
+            d_q = [
+                torch.full((n,), cfg.disturbance_std**2),
+                torch.full((n,), (w0 * cfg.disturbance_std) ** 2),
+                torch.tensor([1e-6]),
+            ]
+            d_p0 = [
+                torch.full((n,), cfg.disturbance_init_std**2),
+                torch.full((n,), (w0 * cfg.disturbance_init_std) ** 2),
+                torch.tensor([cfg.oscillator_omega_std**2]),
+            ]
+        q = torch.cat(
+            [
+                torch.full((n,), cfg.pos_std**2),
+                torch.full((n,), cfg.vel_std**2),
+                torch.full((self.P,), cfg.param_std**2),
+                *d_q,
+            ]
+        )
         self.Q = torch.diag(q).to(torch.float64)
-        self.P0 = torch.diag(torch.cat([torch.full((n,), cfg.meas_std**2), torch.full((n,), 1e-2), torch.full((self.P,), cfg.param_init_std**2), *d_p0])).to(torch.float64)
+        self.P0 = torch.diag(
+            torch.cat(
+                [
+                    torch.full((n,), cfg.meas_std**2),
+                    torch.full((n,), 1e-2),
+                    torch.full((self.P,), cfg.param_init_std**2),
+                    *d_p0,
+                ]
+            )
+        ).to(torch.float64)
 
     def params(self, ratio: torch.Tensor, nominal: torch.Tensor) -> torch.Tensor:
         """Full parameter tensor with the uncertain columns at ``ratio`` x nominal."""
@@ -167,7 +196,8 @@ class EKFIdentifier(nn.Module):
 
     def start(self, y, is_init, mean, cov, u_prev):
         """The estimate this step starts from: a plant at its first step starts from the prior (no prediction).
-        Returns (mean, cov, u_prev, predict), ``predict`` (B, 1) False where no prediction is made (None: all predict)."""
+        Returns (mean, cov, u_prev, predict), ``predict`` (B, 1) False where no prediction is made (None: all
+        predict)."""
         cfg, n = self.cfg, self.n
         B = y.shape[0]
         predict = None
@@ -175,7 +205,9 @@ class EKFIdentifier(nn.Module):
             init_dist = torch.zeros(B, self.n_d, dtype=y.dtype)
             if cfg.disturbance == "oscillator":
                 init_dist[:, -1] = cfg.oscillator_omega**2
-            init_mean = torch.cat([y, torch.zeros(B, n, dtype=y.dtype), torch.ones(B, self.P, dtype=y.dtype), init_dist], -1)
+            init_mean = torch.cat(
+                [y, torch.zeros(B, n, dtype=y.dtype), torch.ones(B, self.P, dtype=y.dtype), init_dist], -1
+            )
             mean = torch.where(is_init, init_mean, mean)
             cov = torch.where(is_init.unsqueeze(-1), self.P0.expand(B, -1, -1), cov)
             u_prev = torch.where(is_init, 0.0, u_prev)
@@ -193,7 +225,8 @@ class EKFIdentifier(nn.Module):
             P_pred = torch.where(predict.unsqueeze(-1), P_pred, cov)
         # correct with the measured positions (H = [I 0 0])
         S_mat = P_pred[:, :n, :n] + cfg.meas_std**2 * torch.eye(n, dtype=y.dtype)
-        # a plant whose model blew up (it left the box, held) keeps its estimate: S not finite, past 1e100 or not positive definite
+        # a plant whose model blew up (it left the box, held) keeps its estimate: S not finite, past 1e100 or not
+        # positive definite
         ok = (torch.isfinite(S_mat) & (S_mat.abs() < 1e100)).flatten(1).all(-1)
         if not bool(ok.all()):
             S_mat = torch.where(ok[:, None, None], S_mat, torch.eye(n, dtype=y.dtype))
@@ -214,12 +247,19 @@ class EKFIdentifier(nn.Module):
         return EKFOutput(theta, new_mean, new_cov)
 
 
-def make_ekf_modules(plant: EulerLagrangePlant, nominal: torch.Tensor, cfg: EKFConfig, dt: float) -> tuple[TensorModule, TensorModule]:
+def make_ekf_modules(
+    plant: EulerLagrangePlant, nominal: torch.Tensor, cfg: EKFConfig, dt: float
+) -> tuple[TensorModule, TensorModule]:
     """(the EKF step before the policy, the module after RISE that remembers u for the next prediction)."""
     ekf = TensorModule(
         EKFIdentifier(plant, nominal, cfg, dt),
-        in_keys={"y": keys.POS, "is_init": keys.IS_INIT, "mean": keys.EKF_MEAN, "cov": keys.EKF_COV,
-                 "u_prev": keys.EKF_U_PREV},
+        in_keys={
+            "y": keys.POS,
+            "is_init": keys.IS_INIT,
+            "mean": keys.EKF_MEAN,
+            "cov": keys.EKF_COV,
+            "u_prev": keys.EKF_U_PREV,
+        },
         out_keys={"theta": keys.EKF_THETA, "next_mean": ("next", *keys.EKF_MEAN), "next_cov": ("next", *keys.EKF_COV)},
     )
     memory = make_control_memory(keys.EKF_U_PREV)  # the applied control for the EKF's next prediction

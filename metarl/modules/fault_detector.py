@@ -52,7 +52,8 @@ class FaultDetectorConfig:
     band: list[float] = field(default_factory=lambda: [0.45, 0.55])
     """ideal band of the filtered verdict (the paper: [0.45, 0.55])"""
     center: str = "band"
-    """band: the band as given (the paper); learned: the band's middle moved to the plant's filtered verdict at arm_time"""
+    """band: the band as given (the paper); learned: the band's middle moved to the plant's filtered verdict at
+    arm_time"""
     filter_tau: float = 1.0
     """time constant (s) of the first-order low-pass on the verdict"""
     hold: float = 0.5
@@ -63,7 +64,11 @@ class FaultDetectorConfig:
     """control periods between discriminator evaluations (held in between)"""
 
     def __post_init__(self):
-        if len(self.band) != 2 or not all(math.isfinite(b) for b in self.band) or not (0 <= self.band[0] < self.band[1] <= 1):
+        if (
+            len(self.band) != 2
+            or not all(math.isfinite(b) for b in self.band)
+            or not (0 <= self.band[0] < self.band[1] <= 1)
+        ):
             raise ValueError(f"fault band must be [low, high] with 0 <= low < high <= 1, got {self.band}")
         if self.center not in CENTERS:
             raise ValueError(f"fault center must be one of {CENTERS}, got {self.center!r}")
@@ -82,7 +87,9 @@ def period_samples(omega: float, dt: float) -> int:
     (to rounding: the window's basis is tabulated over one period)."""
     n = round(2 * math.pi / (omega * dt))
     if n < 1 or abs(n * dt * omega - 2 * math.pi) > 1e-9 * 2 * math.pi:
-        raise ValueError(f"the period 2 pi / omega = {2 * math.pi / omega} s is not a whole number of control periods dt = {dt}")
+        raise ValueError(
+            f"the period 2 pi / omega = {2 * math.pi / omega} s is not a whole number of control periods dt = {dt}"
+        )
     return n
 
 
@@ -141,14 +148,22 @@ class FaultDetector(nn.Module):
         self.n_window = period_samples(omega, dt)
         self.when = DetectorSchedule(cfg, dt, self.n_window)
         if cfg.arm_time < (self.n_window - 1) * dt - 1e-12:
-            raise ValueError(f"fault arm_time = {cfg.arm_time} s is shorter than one period ({self.n_window * dt} s): the window is not full yet")
-        phi = tfs_kernel(torch.arange(self.n_window, dtype=torch.float64) * dt, omega, cgan.n_u)  # [1/2, cos, sin] at j dt
-        self.basis = torch.cat([2 * phi[:, :1], phi[:, 1:]], -1)  # (N, 2 n_u + 1): [1, cos k w t, sin k w t], periodic in j
+            raise ValueError(
+                f"fault arm_time = {cfg.arm_time} s is shorter than one period ({self.n_window * dt} s): the window is "
+                "not full yet"
+            )
+        phi = tfs_kernel(
+            torch.arange(self.n_window, dtype=torch.float64) * dt, omega, cgan.n_u
+        )  # [1/2, cos, sin] at j dt
+        self.basis = torch.cat(
+            [2 * phi[:, :1], phi[:, 1:]], -1
+        )  # (N, 2 n_u + 1): [1, cos k w t, sin k w t], periodic in j
         self.mid = 0.5 * (cfg.band[0] + cfg.band[1])
         self.below, self.above = self.mid - cfg.band[0], cfg.band[1] - self.mid
 
-    def forward(self, t, u, x_coeffs, omega, is_init, window, sums, coeffs, score, filtered, center, run, alarm,
-                alarm_time) -> FaultDetectorOutput:
+    def forward(
+        self, t, u, x_coeffs, omega, is_init, window, sums, coeffs, score, filtered, center, run, alarm, alarm_time
+    ) -> FaultDetectorOutput:
         B, n = u.shape
         when = self.when
         k = torch.round(t / self.dt).long()  # (B, 1)
@@ -164,8 +179,22 @@ class FaultDetector(nn.Module):
         sums = sums + (u - leaving).unsqueeze(-1) * self.basis[slot.squeeze(-1)].unsqueeze(-2)
         evaluate = (k >= when.first) & (k % when.every == 0)  # (B, 1)
         if not bool(evaluate.any()):
-            return FaultDetectorOutput(score, filtered, alarm, alarm_time, coeffs, window, sums, coeffs, score,
-                                       filtered, center, run, alarm, alarm_time)
+            return FaultDetectorOutput(
+                score,
+                filtered,
+                alarm,
+                alarm_time,
+                coeffs,
+                window,
+                sums,
+                coeffs,
+                score,
+                filtered,
+                center,
+                run,
+                alarm,
+                alarm_time,
+            )
         # 2. the discriminator's verdict on C_u of eq3.13 over [t - T + dt, t]
         new_coeffs = sums * (2.0 / self.n_window)
         if x_coeffs.shape[-1] != 2 * self.cgan.n_x + 1:
@@ -175,7 +204,9 @@ class FaultDetector(nn.Module):
         coeffs = torch.where(evaluate.unsqueeze(-1), new_coeffs, coeffs)
         score = torch.where(evaluate, d, score)
         # 3. low-pass, started at the first verdict
-        filtered = torch.where(evaluate, torch.where(k == when.first, d, filtered + when.alpha * (d - filtered)), filtered)
+        filtered = torch.where(
+            evaluate, torch.where(k == when.first, d, filtered + when.alpha * (d - filtered)), filtered
+        )
         # 4. band test from arm_time on, hold, latch
         if self.cfg.center == "learned":
             center = torch.where(evaluate & (k == when.arm), filtered, center)
@@ -185,21 +216,54 @@ class FaultDetector(nn.Module):
         fire = ~alarm & (run >= when.hold)
         alarm_time = torch.where(fire, t, alarm_time)
         alarm = alarm | fire
-        return FaultDetectorOutput(score, filtered, alarm, alarm_time, coeffs, window, sums, coeffs, score, filtered,
-                                   center, run, alarm, alarm_time)
+        return FaultDetectorOutput(
+            score,
+            filtered,
+            alarm,
+            alarm_time,
+            coeffs,
+            window,
+            sums,
+            coeffs,
+            score,
+            filtered,
+            center,
+            run,
+            alarm,
+            alarm_time,
+        )
 
 
 def make_fault_detector(cgan: CGAN, cfg: FaultDetectorConfig, dt: float, omega: float) -> TensorModule:
-    carried = {"window": WINDOW, "sums": SUMS, "coeffs": keys.FAULT_COEFFS, "score": keys.FAULT_SCORE,
-               "filtered": keys.FAULT_FILTERED, "center": CENTER, "run": RUN, "alarm": keys.FAULT_ALARM,
-               "alarm_time": keys.FAULT_TIME}
+    carried = {
+        "window": WINDOW,
+        "sums": SUMS,
+        "coeffs": keys.FAULT_COEFFS,
+        "score": keys.FAULT_SCORE,
+        "filtered": keys.FAULT_FILTERED,
+        "center": CENTER,
+        "run": RUN,
+        "alarm": keys.FAULT_ALARM,
+        "alarm_time": keys.FAULT_TIME,
+    }
     return TensorModule(
         FaultDetector(cgan, cfg, dt, omega),
-        in_keys={"t": keys.TIME, "u": keys.ACTION, "x_coeffs": keys.REF_COEFFS, "omega": keys.REF_OMEGA,
-                 "is_init": keys.IS_INIT, **carried},
-        out_keys={"score": keys.FAULT_SCORE, "filtered": keys.FAULT_FILTERED, "alarm": keys.FAULT_ALARM,
-                  "alarm_time": keys.FAULT_TIME, "coeffs": keys.FAULT_COEFFS,
-                  **{f"next_{name}": ("next", *key) for name, key in carried.items()}},
+        in_keys={
+            "t": keys.TIME,
+            "u": keys.ACTION,
+            "x_coeffs": keys.REF_COEFFS,
+            "omega": keys.REF_OMEGA,
+            "is_init": keys.IS_INIT,
+            **carried,
+        },
+        out_keys={
+            "score": keys.FAULT_SCORE,
+            "filtered": keys.FAULT_FILTERED,
+            "alarm": keys.FAULT_ALARM,
+            "alarm_time": keys.FAULT_TIME,
+            "coeffs": keys.FAULT_COEFFS,
+            **{f"next_{name}": ("next", *key) for name, key in carried.items()},
+        },
     )
 
 
@@ -209,13 +273,21 @@ def fault_detector_state(cgan: CGAN, cfg: FaultDetectorConfig, dt: float, omega:
     mid = 0.5 * (cfg.band[0] + cfg.band[1])
     vec = lambda *s: Unbounded((batch, *s), dtype=f64)  # noqa: E731
     return {
-        WINDOW: (vec(N, n), 0.0), SUMS: (vec(n, 2 * cgan.n_u + 1), 0.0), keys.FAULT_COEFFS: (vec(n, 2 * cgan.n_u + 1), 0.0), keys.FAULT_SCORE: (vec(1), mid), keys.FAULT_FILTERED: (vec(1), mid),
-        CENTER: (vec(1), mid), RUN: (vec(1), 0.0), keys.FAULT_ALARM: (Categorical(2, (batch, 1), dtype=torch.bool), False),
+        WINDOW: (vec(N, n), 0.0),
+        SUMS: (vec(n, 2 * cgan.n_u + 1), 0.0),
+        keys.FAULT_COEFFS: (vec(n, 2 * cgan.n_u + 1), 0.0),
+        keys.FAULT_SCORE: (vec(1), mid),
+        keys.FAULT_FILTERED: (vec(1), mid),
+        CENTER: (vec(1), mid),
+        RUN: (vec(1), 0.0),
+        keys.FAULT_ALARM: (Categorical(2, (batch, 1), dtype=torch.bool), False),
         keys.FAULT_TIME: (vec(1), math.inf),
     }
 
 
-def alarm_times(filtered: torch.Tensor, t: torch.Tensor, cfg: FaultDetectorConfig, dt: float, omega: float) -> torch.Tensor:
+def alarm_times(
+    filtered: torch.Tensor, t: torch.Tensor, cfg: FaultDetectorConfig, dt: float, omega: float
+) -> torch.Tensor:
     """The detector's rule 4 applied offline to a log of filtered verdicts (B, T) at times t (T,)
     (every control period or every few, as long as every verdict instant is in the log): the
     alarm time of each plant (B,), inf if none. For sweeping the band, the hold or the arming
@@ -227,7 +299,9 @@ def alarm_times(filtered: torch.Tensor, t: torch.Tensor, cfg: FaultDetectorConfi
     at = (k >= when.first) & (k % when.every == 0)
     expected = torch.arange(when.first, int(k[-1]) + 1, when.every)
     if not torch.equal(k[at], expected):
-        raise ValueError(f"the log must hold every verdict instant (every {when.every} control periods from step {when.first})")
+        raise ValueError(
+            f"the log must hold every verdict instant (every {when.every} control periods from step {when.first})"
+        )
     f, k = filtered[:, at], k[at]
     if cfg.center == "learned":
         hit = (k == when.arm).nonzero().flatten()

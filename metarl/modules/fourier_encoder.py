@@ -73,13 +73,19 @@ class FourierEncoder(nn.Module):
         self.cfg, self.dt = cfg, dt
 
     def forward(self, t, x_d, phi, omega, alpha, beta, is_init=None) -> EncoderOutput:
-        if is_init is not None and bool(is_init.any()):  # a plant's first step: its oscillator starts at x_d(0), at rest
+        if is_init is not None and bool(
+            is_init.any()
+        ):  # a plant's first step: its oscillator starts at x_d(0), at rest
             fresh = is_init.reshape(-1, 1)
             phi = torch.where(fresh, 0.0, phi)
             omega = torch.where(fresh, self.cfg.omega0, omega)
-            alpha = torch.where(fresh.unsqueeze(-1), torch.cat([2 * x_d.unsqueeze(-1), torch.zeros_like(alpha[..., 1:])], -1), alpha)
+            alpha = torch.where(
+                fresh.unsqueeze(-1), torch.cat([2 * x_d.unsqueeze(-1), torch.zeros_like(alpha[..., 1:])], -1), alpha
+            )
             beta = torch.where(fresh.unsqueeze(-1), 0.0, beta)
-        _, phi, omega, alpha, beta = afo_step(phi, omega, alpha, beta, x_d, self.dt, self.cfg.coupling, self.cfg.learning_rate)
+        _, phi, omega, alpha, beta = afo_step(
+            phi, omega, alpha, beta, x_d, self.dt, self.cfg.coupling, self.cfg.learning_rate
+        )
         coeffs = afo_coefficients(phi, omega, alpha, beta, t + self.dt)
         return EncoderOutput(coeffs, omega, phi, omega, alpha, beta)
 
@@ -89,11 +95,23 @@ def make_fourier_encoder(cfg: FourierEncoderConfig, dt: float) -> TensorModule:
     is_init) its oscillator starts from the offset x_d(0) with no harmonics, at omega0."""
     return TensorModule(
         FourierEncoder(cfg, dt),
-        in_keys={"t": keys.TIME, "x_d": keys.REF_POS, "phi": ENC_PHI, "omega": ENC_OMEGA, "alpha": ENC_ALPHA,
-                 "beta": ENC_BETA, "is_init": keys.IS_INIT},
-        out_keys={"coeffs": keys.REF_COEFFS, "omega": keys.REF_OMEGA, "next_phi": ("next", *ENC_PHI),
-                  "next_omega": ("next", *ENC_OMEGA), "next_alpha": ("next", *ENC_ALPHA),
-                  "next_beta": ("next", *ENC_BETA)},
+        in_keys={
+            "t": keys.TIME,
+            "x_d": keys.REF_POS,
+            "phi": ENC_PHI,
+            "omega": ENC_OMEGA,
+            "alpha": ENC_ALPHA,
+            "beta": ENC_BETA,
+            "is_init": keys.IS_INIT,
+        },
+        out_keys={
+            "coeffs": keys.REF_COEFFS,
+            "omega": keys.REF_OMEGA,
+            "next_phi": ("next", *ENC_PHI),
+            "next_omega": ("next", *ENC_OMEGA),
+            "next_alpha": ("next", *ENC_ALPHA),
+            "next_beta": ("next", *ENC_BETA),
+        },
     )
 
 
@@ -127,7 +145,8 @@ class EncodedFamilyCheck:
 
 
 class ReferenceOutsideFamily(RuntimeError):
-    """The encoded reference, settled, lies outside the CGAN's trained family; names the time and the plants' (C_xd, omega)."""
+    """The encoded reference, settled, lies outside the CGAN's trained family; names the time and the plants' (C_xd,
+    omega)."""
 
     def __init__(self, message: str, t: float, state: dict):
         super().__init__(message)
@@ -138,9 +157,12 @@ class ReferenceOutsideFamily(RuntimeError):
 
 
 class EncodedFamilyGuard(nn.Module):
-    """Checks the encoder's (C_xd, omega) every ``every_s`` against ``problems`` (C (n, K), omega -> the ways it leaves the
-    CGAN's family, metarl.data.family): while a plant's oscillator has not settled, a warning (once) that the check waits;
-    once it has, a reference outside the family raises :class:`ReferenceOutsideFamily` (``mode="error"``) or warns once."""
+    """Checks the encoder's (C_xd, omega) every ``every_s`` against ``problems`` (C (n, K), omega -> the ways it leaves
+    the
+    CGAN's family, metarl.data.family): while a plant's oscillator has not settled, a warning (once) that the check
+    waits;
+    once it has, a reference outside the family raises :class:`ReferenceOutsideFamily` (``mode="error"``) or warns
+    once."""
 
     def __init__(self, cfg: EncodedFamilyCheck, problems, dt: float, omega0: float, mode: str = "error"):
         super().__init__()
@@ -150,7 +172,9 @@ class EncodedFamilyGuard(nn.Module):
         self.warned_unsettled = self.warned_outside = self.said_settled = False
 
     def forward(self, t, x_d, coeffs, omega, error) -> torch.Tensor:
-        x_hat = (coeffs * tfs_kernel(t.squeeze(-1), omega.squeeze(-1), (coeffs.shape[-1] - 1) // 2).unsqueeze(-2)).sum(-1)  # (B, n)
+        x_hat = (coeffs * tfs_kernel(t.squeeze(-1), omega.squeeze(-1), (coeffs.shape[-1] - 1) // 2).unsqueeze(-2)).sum(
+            -1
+        )  # (B, n)
         scale = coeffs[..., 1:].flatten(1).norm(dim=-1, keepdim=True).clamp_min(1e-9)
         error = error + self.rate * ((x_d - x_hat).norm(dim=-1, keepdim=True) / scale - error)
         k = int(round(float(t[0, 0]) / self.dt))
@@ -162,32 +186,58 @@ class EncodedFamilyGuard(nn.Module):
         settled = (error[:, 0] <= self.cfg.settle_tol).tolist()
         if not all(settled) and not self.warned_unsettled:
             self.warned_unsettled = True
-            log.warning("t = %.2f s: the FourierEncoder has not settled on %d of %d plants (running error %.3g > %g): the family "
-                        "check of the encoded reference waits for it", t, settled.count(False), len(settled),
-                        float(error.max()), self.cfg.settle_tol)
+            log.warning(
+                "t = %.2f s: the FourierEncoder has not settled on %d of %d plants (running error %.3g > %g): the "
+                "family "
+                "check of the encoded reference waits for it",
+                t,
+                settled.count(False),
+                len(settled),
+                float(error.max()),
+                self.cfg.settle_tol,
+            )
         if all(settled) and not self.said_settled:
             self.said_settled = True
-            log.info("t = %.2f s: the FourierEncoder has settled on every plant (running error %.3g <= %g)", t, float(error.max()),
-                     self.cfg.settle_tol)
+            log.info(
+                "t = %.2f s: the FourierEncoder has settled on every plant (running error %.3g <= %g)",
+                t,
+                float(error.max()),
+                self.cfg.settle_tol,
+            )
         for p in (i for i, ok in enumerate(settled) if ok):
             problems = self.problems(coeffs[p], float(omega[p, 0]))
             if not problems:
                 continue
-            text = (f"t = {t:.2f} s: plant {p}'s encoded reference (settled) lies outside the CGAN's family: " + "; ".join(problems))
+            text = (
+                f"t = {t:.2f} s: plant {p}'s encoded reference (settled) lies outside the CGAN's family: "
+                + "; ".join(problems)
+            )
             if self.mode == "error":
-                raise ReferenceOutsideFamily(text + " (cgan.family=warn runs anyway)", t,
-                                             {"coeffs": coeffs[p].tolist(), "omega": float(omega[p, 0])})
+                raise ReferenceOutsideFamily(
+                    text + " (cgan.family=warn runs anyway)",
+                    t,
+                    {"coeffs": coeffs[p].tolist(), "omega": float(omega[p, 0])},
+                )
             if not self.warned_outside:
                 self.warned_outside = True
                 log.warning("%s (cgan.family=warn: running anyway)", text)
             return
 
 
-def make_encoded_family_guard(cfg: EncodedFamilyCheck, problems, dt: float, omega0: float, mode: str = "error") -> TensorModule:
-    return TensorModule(EncodedFamilyGuard(cfg, problems, dt, omega0, mode),
-                        in_keys={"t": keys.TIME, "x_d": keys.REF_POS, "coeffs": keys.REF_COEFFS, "omega": keys.REF_OMEGA,
-                                 "error": ENC_ERROR},
-                        out_keys={"error": ("next", *ENC_ERROR)})
+def make_encoded_family_guard(
+    cfg: EncodedFamilyCheck, problems, dt: float, omega0: float, mode: str = "error"
+) -> TensorModule:
+    return TensorModule(
+        EncodedFamilyGuard(cfg, problems, dt, omega0, mode),
+        in_keys={
+            "t": keys.TIME,
+            "x_d": keys.REF_POS,
+            "coeffs": keys.REF_COEFFS,
+            "omega": keys.REF_OMEGA,
+            "error": ENC_ERROR,
+        },
+        out_keys={"error": ("next", *ENC_ERROR)},
+    )
 
 
 def guard_state(batch: int) -> dict:

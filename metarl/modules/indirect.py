@@ -61,7 +61,9 @@ class LatentAdaptor(nn.Module):
         self.net = _mlp(len(uncertain_idx) + cgan.label_dim, cgan.cfg.latent_dim, cfg.hidden, cfg.layers)
 
     def forward_latent(self, theta: torch.Tensor, x_coeffs: torch.Tensor, omega: torch.Tensor) -> torch.Tensor:
-        ratio = ((theta[..., self.idx] / self.denominator - 1.0) / 0.3).masked_fill(self.known, 0.0)  # about unit scale for +-50 %
+        ratio = ((theta[..., self.idx] / self.denominator - 1.0) / 0.3).masked_fill(
+            self.known, 0.0
+        )  # about unit scale for +-50 %
         return self.net(torch.cat([ratio.float(), self.cgan._label_n(x_coeffs, omega)], -1)).double()
 
     def forward(self, theta, x_coeffs, omega):
@@ -73,6 +75,8 @@ class LatentAdaptor(nn.Module):
 
 def make_indirect_latent(adaptor: LatentAdaptor) -> TensorModule:
     """z = psi_w(theta-hat, C_xd, omega) each step, from the EKF's estimate."""
-    return TensorModule(adaptor,
-                        in_keys={"theta": keys.EKF_THETA, "x_coeffs": keys.REF_COEFFS, "omega": keys.REF_OMEGA},
-                        out_keys={"z": keys.LATENT_Z})
+    return TensorModule(
+        adaptor,
+        in_keys={"theta": keys.EKF_THETA, "x_coeffs": keys.REF_COEFFS, "omega": keys.REF_OMEGA},
+        out_keys={"z": keys.LATENT_Z},
+    )

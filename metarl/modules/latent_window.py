@@ -9,7 +9,8 @@ u - u_ss-hat what the feedback (RISE) adds, x the measured positions. The replay
 (:class:`metarl.data.block_replay.BlockReplay`) holds their projections on the TFS kernel over
 the last p blocks; over that window W, for a TFS coefficient matrix C,
 
-    E_W(C; s) = int_W |s(t) - C Phi(t)|^2 dt = const - 2 <P_s, C> + <C G, C>,   P_s = int_W s Phi^T, G = int_W Phi Phi^T.
+    E_W(C; s) = int_W |s(t) - C Phi(t)|^2 dt = const - 2 <P_s, C> + <C G, C>,   P_s = int_W s Phi^T, G = int_W Phi
+    Phi^T.
 
 A block is T / ``blocks_per_period`` of the reference's period T and the window ``window_periods`` periods,
 so the laws scale with the reference, not with the Table 2 arm's numbers (on the paper's 1 s reference at
@@ -51,7 +52,8 @@ whose z keeps hitting its bounds).
   exponential forgetting, Ljung & Soederstroem 1983): the information matrix Lambda (the inverse covariance of
   z-hat) is carried per plant and, every block,
 
-      Lambda <- lambda Lambda + H_o,   z <- z + trust( (Lambda + mu I)^-1 g_o ),   lambda = exp(-1 / (memory_periods x blocks_per_period))
+      Lambda <- lambda Lambda + H_o,   z <- z + trust( (Lambda + mu I)^-1 g_o ),   lambda = exp(-1 / (memory_periods x
+      blocks_per_period))
 
   an extended Kalman step in information form, with the window's realized residual as the observation (its
   H and g divided by the blocks it spans, each sample counted once over the updates it enters;
@@ -88,9 +90,15 @@ from metarl.modules.meta_generator_config import GENERATORS, MetaGeneratorConfig
 from metarl.modules.tensor_module import TensorModule, as_numpy
 
 LATENT_LAWS = ("realized", "fel", "advantage", "composite", "tracking", "tracking_composite")
-TRACKING_LAWS = ("tracking", "tracking_composite")  # the tracking error through the generator's Jacobian (metarl.modules.latent_tracking)
+TRACKING_LAWS = (
+    "tracking",
+    "tracking_composite",
+)  # the tracking error through the generator's Jacobian (metarl.modules.latent_tracking)
 GAIN_SCALINGS = ("box", "jacobian")
-LATENT_PRIORS = ("zero", "nominal")  # z(0): the centre of the latent's prior, or the nominal plant's latent z_nom on the run's reference
+LATENT_PRIORS = (
+    "zero",
+    "nominal",
+)  # z(0): the centre of the latent's prior, or the nominal plant's latent z_nom on the run's reference
 
 
 @dataclass
@@ -98,11 +106,17 @@ class LatentAdaptationConfig:
     """The latent adaptation of the direct controller (law, window, step, projection)."""
 
     law: str = "tracking_composite"
-    """realized (FEL on the realized trajectory's label), fel (feedback-error learning), advantage (dithered compatible critic), composite (recursive least squares on the realized residual, carried covariance), tracking (the tracking error through the generator's Jacobian, every step: metarl.modules.latent_tracking) or tracking_composite (tracking plus the realized residual's prediction error; the default: on the seed-1 and seed-2 populations it beats realized and indirect in eta on every benchmark scenario, docs/adaptation.md)"""
+    """realized (FEL on the realized trajectory's label), fel (feedback-error learning), advantage (dithered compatible
+    critic), composite (recursive least squares on the realized residual, carried covariance), tracking (the tracking
+    error through the generator's Jacobian, every step: metarl.modules.latent_tracking) or tracking_composite (tracking
+    plus the realized residual's prediction error; the default: on the seed-1 and seed-2 populations it beats realized
+    and indirect in eta on every benchmark scenario, docs/adaptation.md)"""
     z_init: str = "zero"
-    """the prior z(0): zero (the centre of the latent's prior) or nominal (z_nom, the best z of the family's nominal plant on the run's reference, as the EKF's theta(0))"""
+    """the prior z(0): zero (the centre of the latent's prior) or nominal (z_nom, the best z of the family's nominal
+    plant on the run's reference, as the EKF's theta(0))"""
     blocks_per_period: int = 10
-    """blocks per period T of the reference: a block (the replay's unit and the update interval) is T / blocks_per_period, rounded to control periods"""
+    """blocks per period T of the reference: a block (the replay's unit and the update interval) is T /
+    blocks_per_period, rounded to control periods"""
     window_periods: float = 2.0
     """reference periods the replay holds: the fit's window (window_periods x blocks_per_period blocks, rounded)"""
     rate: float = 0.05
@@ -110,37 +124,55 @@ class LatentAdaptationConfig:
     damping: float = 1e-3
     """Levenberg-Marquardt damping mu of (H + mu I), relative to H's mean diagonal (the advantage law's ridge)"""
     start: float | None = None
-    """no update before this time (s); None: the law's own, 2 s for the windowed laws (the initial transient is not a steady state) and 0 for the tracking laws (a direct law adapts from the first step, as slotine_li; tuned on seed 1: docs/adaptation.md)"""
+    """no update before this time (s); None: the law's own, 2 s for the windowed laws (the initial transient is not a
+    steady state) and 0 for the tracking laws (a direct law adapts from the first step, as slotine_li; tuned on seed 1:
+    docs/adaptation.md)"""
     min_blocks: int = 0
     """blocks the replay must hold before a step (0 = a full window; fewer: steps start before the window fills)"""
     line_search: int = 0
-    """realized: try the steps rate 2^-j, j < line_search, and take the one (or none) with the smallest fit error over the window (0 = the plain step of size rate)"""
+    """realized: try the steps rate 2^-j, j < line_search, and take the one (or none) with the smallest fit error over
+    the window (0 = the plain step of size rate)"""
     z_bound: float = 3.0
     """project z onto |z_j| <= z_bound (the generator's trained region)"""
     trust: float = 0.25
-    """trust region: no update moves z by more than this (Euclidean) per block; a step cut by it or by the box is counted (adapt/bound_hits)"""
+    """trust region: no update moves z by more than this (Euclidean) per block; a step cut by it or by the box is
+    counted (adapt/bound_hits)"""
     memory_periods: float = 0.5
-    """composite: the time constant of the information's exponential forgetting, in reference periods: lambda = exp(-1 / (memory_periods x blocks_per_period)) per block"""
+    """composite: the time constant of the information's exponential forgetting, in reference periods: lambda = exp(-1
+    / (memory_periods x blocks_per_period)) per block"""
     observation: str = "window"
-    """composite: the residual observed at each block: window (the realized residual over the replay's window, weighted 1 / blocks held: its overlap with the next) or block (the block's own)"""
+    """composite: the residual observed at each block: window (the realized residual over the replay's window, weighted
+    1 / blocks held: its overlap with the next) or block (the block's own)"""
     reset_ratio: float = math.inf
-    """composite, covariance resetting: when the relative residual over the last reference period exceeds reset_ratio x its average over the memory, the information is scaled by reset_scale (inf: never)"""
+    """composite, covariance resetting: when the relative residual over the last reference period exceeds reset_ratio x
+    its average over the memory, the information is scaled by reset_scale (inf: never)"""
     reset_scale: float = 0.1
     """composite: the information's scale at a reset (the covariance grows by its inverse)"""
     tracking_gain: float = 2.0
-    """tracking laws: gamma of z_dot = -Gamma Y_z^T e; Gamma = gamma z_bound^2 I (gain_scaling=box) or gamma M^-1 (jacobian); tuned once on the seed-1 population (payload_link1 and held_out_references, 50 plants each, from t = 0: median eta 0.95 / 0.96 / 0.95 and 0.85 / 0.86 / 0.86 at gamma 1 / 2 / 3, IAR 1.08-1.16 / 1.18-1.20 / 1.25-1.27 x the oracle's): 2, the largest within IAR <= 1.2 x the oracle's; docs/adaptation.md"""
+    """tracking laws: gamma of z_dot = -Gamma Y_z^T e; Gamma = gamma z_bound^2 I (gain_scaling=box) or gamma M^-1
+    (jacobian); tuned once on the seed-1 population (payload_link1 and held_out_references, 50 plants each, from t = 0:
+    median eta 0.95 / 0.96 / 0.95 and 0.85 / 0.86 / 0.86 at gamma 1 / 2 / 3, IAR 1.08-1.16 / 1.18-1.20 / 1.25-1.27 x
+    the oracle's): 2, the largest within IAR <= 1.2 x the oracle's; docs/adaptation.md"""
     gain_scaling: str = "box"
-    """tracking laws: box (Gamma = gamma h^2 I, h = z_bound: slotine_li's box-scaled coordinates; gamma in 1 / (N m rad s^-1 s)) or jacobian (Gamma = gamma M^-1, M = the period's mean of Y_z^T Y_z at z(0) on the run's reference; gamma in N m / (rad/s) / s: the rate at which the feedforward integrates e)"""
+    """tracking laws: box (Gamma = gamma h^2 I, h = z_bound: slotine_li's box-scaled coordinates; gamma in 1 / (N m rad
+    s^-1 s)) or jacobian (Gamma = gamma M^-1, M = the period's mean of Y_z^T Y_z at z(0) on the run's reference; gamma
+    in N m / (rad/s) / s: the rate at which the feedforward integrates e)"""
     leakage: float = 0.0
     """tracking laws: sigma-modification (Ioannou & Sun 1996): z_dot gets -sigma (z - z(0)), sigma in 1/s (0: off)"""
     dead_zone: float = 0.0
-    """tracking laws: no adaptation on the part of |e| (rad/s, the filtered error's norm) below dead_zone: e scaled by max(0, 1 - dead_zone / |e|) (0: off)"""
+    """tracking laws: no adaptation on the part of |e| (rad/s, the filtered error's norm) below dead_zone: e scaled by
+    max(0, 1 - dead_zone / |e|) (0: off)"""
     prediction_weight: float = 0.0005
-    """tracking_composite: kappa, the weight of the realized residual's prediction error against the tracking error (as slotine_li_composite's; (rad/s) / (N m)); tuned on the seed-1 population: 0.01 oscillates (IAR 3-8x the oracle's), 0.001 settles z on two scenarios at IAR 1.40x, 0.0005 keeps IAR <= 1.17x on six well-posed scenarios (docs/adaptation.md)"""
+    """tracking_composite: kappa, the weight of the realized residual's prediction error against the tracking error (as
+    slotine_li_composite's; (rad/s) / (N m)); tuned on the seed-1 population: 0.01 oscillates (IAR 3-8x the oracle's),
+    0.001 settles z on two scenarios at IAR 1.40x, 0.0005 keeps IAR <= 1.17x on six well-posed scenarios
+    (docs/adaptation.md)"""
     generator: str = "cgan"
-    """the generator: cgan (the CGAN's) or meta (the CGAN's fine-tuned through the tracking law's closed loop, trained and cached beside it: metarl.training.meta_generator; the manipulator only)"""
+    """the generator: cgan (the CGAN's) or meta (the CGAN's fine-tuned through the tracking law's closed loop, trained
+    and cached beside it: metarl.training.meta_generator; the manipulator only)"""
     meta: MetaGeneratorConfig = field(default_factory=MetaGeneratorConfig)
-    """generator=meta: its training (the tracking law's gain, scaling, leakage, dead zone and start are this config's)"""
+    """generator=meta: its training (the tracking law's gain, scaling, leakage, dead zone and start are this
+    config's)"""
     dither: float = 0.2
     """advantage: std sigma of the block-held latent dither"""
     cost_q: float = 1.0
@@ -158,7 +190,10 @@ class LatentAdaptationConfig:
         if self.law not in LATENT_LAWS:
             raise ValueError(f"law must be one of {LATENT_LAWS}, got {self.law!r}")
         if not (self.reset_ratio > 1) or not (0 < self.reset_scale <= 1):
-            raise ValueError(f"direct needs reset_ratio > 1 (inf: off) and 0 < reset_scale <= 1, got {self.reset_ratio}, {self.reset_scale}")
+            raise ValueError(
+                f"direct needs reset_ratio > 1 (inf: off) and 0 < reset_scale <= 1, got {self.reset_ratio}, "
+                f"{self.reset_scale}"
+            )
         if self.generator not in GENERATORS:
             raise ValueError(f"generator must be one of {GENERATORS}, got {self.generator!r}")
         if self.gain_scaling not in GAIN_SCALINGS:
@@ -172,22 +207,28 @@ class LatentAdaptationConfig:
         if self.z_init not in LATENT_PRIORS:
             raise ValueError(f"z_init must be one of {LATENT_PRIORS}, got {self.z_init!r}")
         if self.blocks_per_period < 1 or self.horizon < 1:
-            raise ValueError(f"blocks_per_period and horizon must be >= 1, got {self.blocks_per_period}, {self.horizon}")
+            raise ValueError(
+                f"blocks_per_period and horizon must be >= 1, got {self.blocks_per_period}, {self.horizon}"
+            )
         if not (math.isfinite(self.window_periods) and self.window_periods > 0) or self.window < 1:
             raise ValueError(f"window_periods must be finite and hold at least one block, got {self.window_periods}")
         if not 0 <= self.min_blocks <= self.window or self.line_search < 0:
-            raise ValueError(f"direct needs 0 <= min_blocks <= the window's {self.window} blocks and line_search >= 0, got {self.min_blocks}, {self.line_search}")
+            raise ValueError(
+                f"direct needs 0 <= min_blocks <= the window's {self.window} blocks and line_search >= 0, got "
+                f"{self.min_blocks}, {self.line_search}"
+            )
         if self.law != "realized" and self.line_search:
             raise ValueError(f"line_search needs law=realized (got law={self.law!r})")
         if self.law == "advantage" and self.horizon >= self.window:
-            raise ValueError(f"horizon ({self.horizon}) must be below the window's {self.window} blocks (direct.window_periods)")
+            raise ValueError(
+                f"horizon ({self.horizon}) must be below the window's {self.window} blocks (direct.window_periods)"
+            )
         for name in ("rate", "damping", "z_bound", "dither", "cost_q", "cost_r", "gamma", "trust", "memory_periods"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be finite and > 0, got {v}")
         if self.start is not None and not (math.isfinite(self.start) and self.start >= 0):
             raise ValueError(f"start must be None or finite and >= 0, got {self.start}")
-
 
     @property
     def adapt_from(self) -> float:
@@ -269,15 +310,39 @@ class WindowedLatentUpdate(nn.Module):
         if not (math.isfinite(dt) and dt > 0 and math.isfinite(omega) and omega > 0):
             raise ValueError(f"dt and the reference's omega must be finite and > 0, got {dt}, {omega}")
         self.cfg, self.cgan, self.dt = cfg, cgan.eval(), dt
-        self.block = cfg.block_steps(2 * math.pi / omega, dt)  # scaled with the reference's period, not the Table 2 arm's numbers
+        self.block = cfg.block_steps(
+            2 * math.pi / omega, dt
+        )  # scaled with the reference's period, not the Table 2 arm's numbers
         self.n, self.n_u, self.n_x, self.lz = cgan.n_dof, cgan.n_u, cgan.n_x, cgan.cfg.latent_dim
-        self.block_offsets = torch.arange(1 - self.block, 1, dtype=torch.float64) * dt  # the block's times before its last one
+        self.block_offsets = (
+            torch.arange(1 - self.block, 1, dtype=torch.float64) * dt
+        )  # the block's times before its last one
         self.replay = BlockReplay(cfg.window)
         self.rng = torch.Generator().manual_seed(cfg.seed)
-        self.forget = math.exp(-1.0 / (cfg.memory_periods * cfg.blocks_per_period))  # the composite law's forgetting factor per block
+        self.forget = math.exp(
+            -1.0 / (cfg.memory_periods * cfg.blocks_per_period)
+        )  # the composite law's forgetting factor per block
 
-    def forward(self, t, x, x_d, u, u_ff, x_coeffs, omega, is_init, z_hat, dither, acc, acc_cost, lam, resid, info,
-                updates, hits) -> LatentUpdateOutput:
+    def forward(
+        self,
+        t,
+        x,
+        x_d,
+        u,
+        u_ff,
+        x_coeffs,
+        omega,
+        is_init,
+        z_hat,
+        dither,
+        acc,
+        acc_cost,
+        lam,
+        resid,
+        info,
+        updates,
+        hits,
+    ) -> LatentUpdateOutput:
         init = as_numpy(is_init)
         if init.any():
             if init.all():
@@ -295,12 +360,15 @@ class WindowedLatentUpdate(nn.Module):
         return self.close_block(torch.from_numpy(ends), t, x_coeffs, omega, carried)
 
     def accumulate(self, t, x, x_d, u, u_ff, omega, acc, acc_cost) -> tuple[torch.Tensor, torch.Tensor]:
-        """The block's projections int [x; u; u_ss-hat] Phi^T dt and (advantage) its cost, advanced by the step at t (B, 1)."""
+        """The block's projections int [x; u; u_ss-hat] Phi^T dt and (advantage) its cost, advanced by the step at t
+        (B, 1)."""
         cfg, dt = self.cfg, self.dt
         phi_dt = tfs_kernel(t.squeeze(-1), omega.squeeze(-1), self.n_u).unsqueeze(-2) * dt  # (B, 1, K)
         acc = acc + torch.cat([x, u, u_ff], -1).unsqueeze(-1) * phi_dt
         if cfg.law == "advantage":
-            acc_cost = acc_cost + dt * (cfg.cost_q * (x - x_d).abs().sum(-1, keepdim=True) + cfg.cost_r * (u - u_ff).abs().sum(-1, keepdim=True))
+            acc_cost = acc_cost + dt * (
+                cfg.cost_q * (x - x_d).abs().sum(-1, keepdim=True) + cfg.cost_r * (u - u_ff).abs().sum(-1, keepdim=True)
+            )
         return acc, acc_cost
 
     def block_ends(self, t) -> np.ndarray:
@@ -309,13 +377,22 @@ class WindowedLatentUpdate(nn.Module):
         return (step % self.block) == 0
 
     def record_block(self, end, t, omega, acc, acc_cost, dither) -> tuple[dict, torch.Tensor, torch.Tensor]:
-        """The block ending at t (B, 1) for the plants ``end`` (B, 1), its projections ``acc`` and cost, recorded in the replay
-        (with its Gram matrix int Phi Phi^T dt, a function of the block's times alone); returns (the block, acc and acc_cost
+        """The block ending at t (B, 1) for the plants ``end`` (B, 1), its projections ``acc`` and cost, recorded in
+        the replay
+        (with its Gram matrix int Phi Phi^T dt, a function of the block's times alone); returns (the block, acc and
+        acc_cost
         emptied for the plants whose block ended)."""
         dt = self.dt
         phi = tfs_kernel(t + self.block_offsets, omega, self.n_u)  # (B, block, K): the kernel over the block's times
         P_x, P_u, P_ff = acc.split(self.n, dim=-2)
-        block = {"P_x": P_x, "P_u": P_u, "P_ff": P_ff, "G": phi.mT @ phi * dt, "t": t + dt - self.block * dt, "valid": end}
+        block = {
+            "P_x": P_x,
+            "P_u": P_u,
+            "P_ff": P_ff,
+            "G": phi.mT @ phi * dt,
+            "t": t + dt - self.block * dt,
+            "valid": end,
+        }
         if self.cfg.law == "advantage":
             block.update(eps=dither, cost=acc_cost)
         self.replay.record(block)
@@ -329,13 +406,21 @@ class WindowedLatentUpdate(nn.Module):
         .spine) call it with the block's sums."""
         cfg, dt = self.cfg, self.dt
         z_hat, dither, acc, acc_cost = carried.next_z_hat, carried.next_dither, carried.next_acc, carried.next_acc_cost
-        lam, resid, info, updates, hits = carried.next_lam, carried.next_resid, carried.next_info, carried.next_updates, carried.next_hits
+        lam, resid, info, updates, hits = (
+            carried.next_lam,
+            carried.next_resid,
+            carried.next_info,
+            carried.next_updates,
+            carried.next_hits,
+        )
         block, acc, acc_cost = self.record_block(end, t, omega, acc, acc_cost, dither)
         win = self.replay.window()
         due = end & (win["count"] >= (cfg.min_blocks or cfg.window)) & (t + dt >= cfg.adapt_from - 1e-9)
         if due.any():
             if cfg.law == "composite":
-                step, info_new, lam_new, resid_new = self._composite_step(win, block, z_hat, info, resid, updates == 0, omega)
+                step, info_new, lam_new, resid_new = self._composite_step(
+                    win, block, z_hat, info, resid, updates == 0, omega
+                )
                 info = torch.where(due.unsqueeze(-1), info_new, info)
             else:
                 dz, lam_new, resid_new = self.step_of(win, z_hat, x_coeffs, omega)
@@ -385,8 +470,12 @@ class WindowedLatentUpdate(nn.Module):
         r = P_o - C @ G_o
         H = torch.einsum("bnkz,bkl,bnly->bzy", J, G_o, J)
         g = torch.einsum("bnkz,bnk->bz", J, r)
-        recent = self._last_period()  # the residual over the last reference period: invariant to the block's phase in it
-        r_block = (recent["P_u"] - C @ recent["G"]).flatten(1).norm(dim=-1, keepdim=True) / recent["P_u"].flatten(1).norm(dim=-1, keepdim=True).clamp(min=1e-12)
+        recent = (
+            self._last_period()
+        )  # the residual over the last reference period: invariant to the block's phase in it
+        r_block = (recent["P_u"] - C @ recent["G"]).flatten(1).norm(dim=-1, keepdim=True) / recent["P_u"].flatten(
+            1
+        ).norm(dim=-1, keepdim=True).clamp(min=1e-12)
         average = torch.where(first, r_block, resid)
         reset = (r_block > cfg.reset_ratio * average) & ~first
         info = torch.where(reset.unsqueeze(-1), cfg.reset_scale * info, info)
@@ -400,9 +489,12 @@ class WindowedLatentUpdate(nn.Module):
         return step, info, lam, torch.where(reset, average, self.forget * average + (1 - self.forget) * r_block)
 
     def _last_period(self) -> dict:
-        """The sums of P_u and G over the newest blocks_per_period valid blocks of the replay (one reference period), (B, ...)."""
+        """The sums of P_u and G over the newest blocks_per_period valid blocks of the replay (one reference period),
+        (B, ...)."""
         pts = self.replay.entries()
-        order = torch.argsort(pts["t"][..., 0], 0, descending=True)[: self.cfg.blocks_per_period]  # (m, B): the newest slots per plant
+        order = torch.argsort(pts["t"][..., 0], 0, descending=True)[
+            : self.cfg.blocks_per_period
+        ]  # (m, B): the newest slots per plant
         out = {}
         for key in ("P_u", "G"):
             v = torch.take_along_dim(pts[key], order.view(*order.shape, 1, 1), 0)
@@ -411,7 +503,8 @@ class WindowedLatentUpdate(nn.Module):
         return out
 
     def realized_fit(self, win, z, omega) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The realized residual's fit over the window ``win`` at z (B, l_z): (g = sum_n J_n^T r_n (B, l_z), H = sum_n J_n^T G
+        """The realized residual's fit over the window ``win`` at z (B, l_z): (g = sum_n J_n^T r_n (B, l_z), H = sum_n
+        J_n^T G
         J_n (B, l_z, l_z), r = P_u - Gen(z | C_x) G (B, n, K)), with the label C_x of the realized trajectory and J =
         dGen/dz there: g is minus the gradient of E_W / 2 in z, H its Gauss-Newton Hessian."""
         G, P_u = win["G"], win["P_u"]
@@ -422,7 +515,8 @@ class WindowedLatentUpdate(nn.Module):
         return torch.einsum("bnkz,bnk->bz", J, r), H, r
 
     def _realized_label(self, win) -> torch.Tensor:
-        """The generator's label of the realized trajectory over the window: the least-squares TFS coefficients C_x of x, to n_x harmonics."""
+        """The generator's label of the realized trajectory over the window: the least-squares TFS coefficients C_x of
+        x, to n_x harmonics."""
         C_x = torch.linalg.solve(win["G"], win["P_x"].mT).mT  # (B, n, K)
         return torch.cat([C_x[..., : self.n_x + 1], C_x[..., self.n_u + 1 : self.n_u + 1 + self.n_x]], -1)
 
@@ -431,18 +525,27 @@ class WindowedLatentUpdate(nn.Module):
         E_W(C) = -2 <P_u, C> + <C G, C> (the window's int |u - C Phi|^2 dt up to a constant), C = Gen(z | C_x)."""
         cfg = self.cfg
         steps = cfg.rate * 0.5 ** torch.arange(cfg.line_search, dtype=torch.float64)
-        cands = torch.cat([z.unsqueeze(1), (z.unsqueeze(1) + steps[None, :, None] * dz.unsqueeze(1)).clamp(-cfg.z_bound, cfg.z_bound)], 1)  # (B, m, l_z)
+        cands = torch.cat(
+            [
+                z.unsqueeze(1),
+                (z.unsqueeze(1) + steps[None, :, None] * dz.unsqueeze(1)).clamp(-cfg.z_bound, cfg.z_bound),
+            ],
+            1,
+        )  # (B, m, l_z)
         m = cands.shape[1]
         label = self._realized_label(win)
         with torch.no_grad():
-            C = self.cgan.generate(cands.flatten(0, 1), label.repeat_interleave(m, 0), omega.squeeze(-1).repeat_interleave(m, 0)).unflatten(0, (-1, m))
+            C = self.cgan.generate(
+                cands.flatten(0, 1), label.repeat_interleave(m, 0), omega.squeeze(-1).repeat_interleave(m, 0)
+            ).unflatten(0, (-1, m))
         G, P_u = win["G"].unsqueeze(1), win["P_u"].unsqueeze(1)  # (B, 1, ...)
         err = -2 * (P_u * C).sum((-1, -2)) + ((C @ G) * C).sum((-1, -2))  # (B, m)
         best = err.argmin(1)
         return cands[torch.arange(cands.shape[0]), best]
 
     def step_of(self, win, z, x_coeffs, omega) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(the step direction (B, l_z), lambda_min of the excitation per unit time (B, 1), the relative residual (B, 1))."""
+        """(the step direction (B, l_z), lambda_min of the excitation per unit time (B, 1), the relative residual (B,
+        1))."""
         if self.cfg.law == "advantage":
             return self._advantage_step(z)
         G, P_u = win["G"], win["P_u"]  # (B, K, K), (B, n, K)
@@ -453,7 +556,9 @@ class WindowedLatentUpdate(nn.Module):
             with torch.no_grad():
                 _, J = self.cgan.generate_with_jacobian(z, label, om)  # J (B, n, K, l_z)
             r = win["P_u"] - win["P_ff"]  # P_fb
-            H = torch.einsum("bnkz,bnky->bzy", J, torch.einsum("bkl,bnlz->bnkz", G, J))  # sum_n J_n^T G J_n = int_W Y^T Y dt
+            H = torch.einsum(
+                "bnkz,bnky->bzy", J, torch.einsum("bkl,bnlz->bnkz", G, J)
+            )  # sum_n J_n^T G J_n = int_W Y^T Y dt
             g = torch.einsum("bnkz,bnk->bz", J, r)
         else:  # realized: the label of the realized trajectory over the window
             g, H, r = self.realized_fit(win, z, omega)
@@ -482,23 +587,47 @@ class WindowedLatentUpdate(nn.Module):
         A = torch.einsum("pbi,pbj->bij", psi * ok.unsqueeze(-1), psi)  # (B, l_z, l_z)
         b = torch.einsum("pbi,pb->bi", psi, adv)
         eye = torch.eye(self.lz, dtype=A.dtype)
-        w = torch.linalg.solve(A + cfg.damping * n_ok[:, None, None] * eye, b.unsqueeze(-1)).squeeze(-1)  # d return / d(eps / sigma)
+        w = torch.linalg.solve(A + cfg.damping * n_ok[:, None, None] * eye, b.unsqueeze(-1)).squeeze(
+            -1
+        )  # d return / d(eps / sigma)
         lam = min_eigenvalue(A) / n_ok.unsqueeze(-1)
         return -w, lam, (adv.abs().sum(0) / n_ok / baseline.abs().clamp(min=1e-12)).unsqueeze(-1)
 
 
-def make_latent_modules(cfg: LatentAdaptationConfig, cgan, z_init: torch.Tensor, dt: float, omega: float) -> tuple[TensorModule, list[TensorModule]]:
+def make_latent_modules(
+    cfg: LatentAdaptationConfig, cgan, z_init: torch.Tensor, dt: float, omega: float
+) -> tuple[TensorModule, list[TensorModule]]:
     """(the module giving the applied z before the CGAN policy, the update module after RISE); ``omega`` the reference's
     frequency (its period sets the block and the window)."""
-    source = TensorModule(LatentSource(z_init), in_keys={"is_init": keys.IS_INIT, "z_hat": Z_HAT, "dither": DITHER},
-                          out_keys={"z": keys.LATENT_Z, "z_hat": Z_HAT, "dither": DITHER})
-    carried = {"z_hat": Z_HAT, "dither": DITHER, "acc": ACC, "acc_cost": ACC_COST, "lam": keys.ADAPT_LAMBDA_MIN,
-               "resid": keys.ADAPT_RESIDUAL, "info": keys.ADAPT_INFO, "updates": keys.ADAPT_UPDATES,
-               "hits": keys.ADAPT_BOUND_HITS}
+    source = TensorModule(
+        LatentSource(z_init),
+        in_keys={"is_init": keys.IS_INIT, "z_hat": Z_HAT, "dither": DITHER},
+        out_keys={"z": keys.LATENT_Z, "z_hat": Z_HAT, "dither": DITHER},
+    )
+    carried = {
+        "z_hat": Z_HAT,
+        "dither": DITHER,
+        "acc": ACC,
+        "acc_cost": ACC_COST,
+        "lam": keys.ADAPT_LAMBDA_MIN,
+        "resid": keys.ADAPT_RESIDUAL,
+        "info": keys.ADAPT_INFO,
+        "updates": keys.ADAPT_UPDATES,
+        "hits": keys.ADAPT_BOUND_HITS,
+    }
     update = TensorModule(
         WindowedLatentUpdate(cfg, cgan, dt, omega),
-        in_keys={"t": keys.TIME, "x": keys.POS, "x_d": keys.REF_POS, "u": keys.ACTION, "u_ff": keys.FF_U,
-                 "x_coeffs": keys.REF_COEFFS, "omega": keys.REF_OMEGA, "is_init": keys.IS_INIT, **carried},
+        in_keys={
+            "t": keys.TIME,
+            "x": keys.POS,
+            "x_d": keys.REF_POS,
+            "u": keys.ACTION,
+            "u_ff": keys.FF_U,
+            "x_coeffs": keys.REF_COEFFS,
+            "omega": keys.REF_OMEGA,
+            "is_init": keys.IS_INIT,
+            **carried,
+        },
         out_keys={f"next_{name}": ("next", *key) for name, key in carried.items()},
     )
     return source, [update]
@@ -507,6 +636,15 @@ def make_latent_modules(cfg: LatentAdaptationConfig, cgan, z_init: torch.Tensor,
 def latent_state(cgan, batch: int) -> dict:
     """Carried state of the windowed latent adaptation, key -> (spec, initial value)."""
     n, K, lz, f64 = cgan.n_dof, 2 * cgan.n_u + 1, cgan.cfg.latent_dim, torch.float64
-    shapes = {Z_HAT: (lz,), DITHER: (lz,), ACC: (3 * n, K), ACC_COST: (1,),
-              keys.ADAPT_LAMBDA_MIN: (1,), keys.ADAPT_RESIDUAL: (1,), keys.ADAPT_INFO: (lz, lz), keys.ADAPT_UPDATES: (1,), keys.ADAPT_BOUND_HITS: (1,)}
+    shapes = {
+        Z_HAT: (lz,),
+        DITHER: (lz,),
+        ACC: (3 * n, K),
+        ACC_COST: (1,),
+        keys.ADAPT_LAMBDA_MIN: (1,),
+        keys.ADAPT_RESIDUAL: (1,),
+        keys.ADAPT_INFO: (lz, lz),
+        keys.ADAPT_UPDATES: (1,),
+        keys.ADAPT_BOUND_HITS: (1,),
+    }
     return {k: (Unbounded((batch, *s), dtype=f64), 0.0) for k, s in shapes.items()}

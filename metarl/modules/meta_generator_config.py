@@ -5,7 +5,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-GENERATORS = ("cgan", "meta")  # the direct controller's generator: the CGAN's, or the CGAN's fine-tuned through the tracking law's closed loop
+GENERATORS = (
+    "cgan",
+    "meta",
+)  # the direct controller's generator: the CGAN's, or the CGAN's fine-tuned through the tracking law's closed loop
 
 
 @dataclass
@@ -21,7 +24,8 @@ class MetaGeneratorConfig:
     horizon: float = 2.0
     """seconds of closed loop per rollout; the payload steps at half of it"""
     control_dt: float = 2e-3
-    """the rollouts' control period (s): twice the runs' 1 ms, so that a step's back-propagation through its 1000 periods fits the budget"""
+    """the rollouts' control period (s): twice the runs' 1 ms, so that a step's back-propagation through its 1000
+    periods fits the budget"""
     refresh_every: int = 5
     """control periods between the generator's refreshes in the rollouts (10 ms, as generator_refresh = 10 at 1 ms)"""
     load_frac_max: float = 0.5
@@ -29,7 +33,8 @@ class MetaGeneratorConfig:
     rise_k: list[float] = field(default_factory=lambda: [20.0, 70.0])
     """RISE's k of the rollouts, cycled (Table 3's 20 and the well-posed scenarios' 70); the rest of RISE as Table 3"""
     cgan_weight: float = 1.0
-    """weight of the CGAN's generator loss (adversarial + reconstruction, as its training weighted them), relative to its value at the start, against the tracking cost relative to the unchanged generator's"""
+    """weight of the CGAN's generator loss (adversarial + reconstruction, as its training weighted them), relative to
+    its value at the start, against the tracking cost relative to the unchanged generator's"""
     cgan_batch: int = 256
     """D1 samples per step of the CGAN's losses"""
     validate_every: int = 10

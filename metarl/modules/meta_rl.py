@@ -178,7 +178,9 @@ class DirectPaperConfig:
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be finite and > 0, got {v}")
         if self.critic_hidden < 1 or self.replay_size < 0 or self.record_every < 1 or self.monitor_every < 1:
-            raise ValueError(f"critic_hidden >= 1, replay_size >= 0, record_every >= 1, monitor_every >= 1 needed, got {self}")
+            raise ValueError(
+                f"critic_hidden >= 1, replay_size >= 0, record_every >= 1, monitor_every >= 1 needed, got {self}"
+            )
         for name in ("q", "r", "input_scale"):
             vals = getattr(self, name)
             if not vals or not all(math.isfinite(x) and x > 0 for x in vals):
@@ -188,7 +190,9 @@ class DirectPaperConfig:
         if not (math.isfinite(self.probe_std) and self.probe_std >= 0):
             raise ValueError(f"probe_std must be finite and >= 0, got {self.probe_std}")
         if len(self.input_scale) != 5:
-            raise ValueError(f"input_scale needs 5 scales (x-tilde, x-tilde_dot, x_d, x_d_dot, u), got {self.input_scale}")
+            raise ValueError(
+                f"input_scale needs 5 scales (x-tilde, x-tilde_dot, x_d, x_d_dot, u), got {self.input_scale}"
+            )
 
     def weights(self, name: str, n_dof: int) -> torch.Tensor:
         vals = getattr(self, name)
@@ -200,7 +204,9 @@ class DirectPaperConfig:
         """Raise ValueError unless q and r have 1 entry or one per joint of an ``n_dof``-joint plant."""
         for name in ("q", "r"):
             if len(getattr(self, name)) not in (1, n_dof):
-                raise ValueError(f"gains.direct_paper.{name} needs 1 or {n_dof} entries (one per joint), got {getattr(self, name)}")
+                raise ValueError(
+                    f"gains.direct_paper.{name} needs 1 or {n_dof} entries (one per joint), got {getattr(self, name)}"
+                )
 
 
 class LatentFromAdaptor(nn.Module):
@@ -219,7 +225,11 @@ class LatentFromAdaptor(nn.Module):
         self.z_init, self.law, self.z_bound = z_init.to(torch.float64), law, z_bound
 
     def kernel_constants(self) -> LatentConstants:
-        return LatentConstants(np.ascontiguousarray(as_numpy(self.z_init)), self.law == "eq4.14", math.inf if self.z_bound is None else float(self.z_bound))
+        return LatentConstants(
+            np.ascontiguousarray(as_numpy(self.z_init)),
+            self.law == "eq4.14",
+            math.inf if self.z_bound is None else float(self.z_bound),
+        )
 
     def forward(self, e, is_init, w, integral, e0) -> LatentOutput:
         e0 = torch.where(is_init, e, e0)
@@ -250,8 +260,18 @@ class CriticUpdate(nn.Module):
 
     def kernel_constants(self) -> CriticConstants:
         c = self.cfg
-        return CriticConstants(np.ascontiguousarray(as_numpy(self.critic.gamma_matrix).T), as_numpy(self.q).copy(), as_numpy(self.r).copy(), float(c.gamma), float(c.eta_v), self.replay.size,
-                               c.record_every, c.monitor_every, c.replay_gradient == "residual", self.lc)
+        return CriticConstants(
+            np.ascontiguousarray(as_numpy(self.critic.gamma_matrix).T),
+            as_numpy(self.q).copy(),
+            as_numpy(self.r).copy(),
+            float(c.gamma),
+            float(c.eta_v),
+            self.replay.size,
+            c.record_every,
+            c.monitor_every,
+            c.replay_gradient == "residual",
+            self.lc,
+        )
 
     def forward(self, t, x, x_dot, x_d, x_d_dot, u, is_init, v, a_prev, b, M, lam, count) -> CriticOutput:
         value, reward, delta, a, next_v = self._step(x, x_dot, x_d, x_d_dot, u, is_init, v, a_prev, b, M)
@@ -323,7 +343,9 @@ class ProbingNoise(nn.Module):
         return u + self.std * torch.randn(u.shape, generator=self.rng, dtype=u.dtype)
 
 
-def make_direct_paper_modules(cfg: DirectPaperConfig, z_init: torch.Tensor, n_dof: int, dt: float) -> tuple[TensorModule, list[TensorModule]]:
+def make_direct_paper_modules(
+    cfg: DirectPaperConfig, z_init: torch.Tensor, n_dof: int, dt: float
+) -> tuple[TensorModule, list[TensorModule]]:
     """(the module computing z before the CGAN policy, the modules after RISE; with ``probe_std`` the
     probing noise comes first after RISE, so that the critic and the plant see the same u)."""
     if not (math.isfinite(dt) and dt > 0):
@@ -331,33 +353,69 @@ def make_direct_paper_modules(cfg: DirectPaperConfig, z_init: torch.Tensor, n_do
     cfg.check_joints(n_dof)
     latent = TensorModule(
         LatentFromAdaptor(z_init, cfg.z_law, cfg.z_bound),
-        in_keys={"e": keys.REG_E, "is_init": keys.IS_INIT, "w": keys.ADAPT_W, "integral": keys.ADAPT_INTEGRAL,
-                 "e0": E0},
+        in_keys={
+            "e": keys.REG_E,
+            "is_init": keys.IS_INIT,
+            "w": keys.ADAPT_W,
+            "integral": keys.ADAPT_INTEGRAL,
+            "e0": E0,
+        },
         out_keys={"z": keys.LATENT_Z, "integral": keys.ADAPT_INTEGRAL, "next_e0": ("next", *E0)},
     )
     critic = CriticUpdate(cfg, n_dof, dt)
     critic_module = TensorModule(
         critic,
-        in_keys={"t": keys.TIME, "x": keys.POS, "x_dot": keys.VEL, "x_d": keys.REF_POS, "x_d_dot": keys.REF_VEL,
-                 "u": keys.ACTION, "is_init": keys.IS_INIT, "v": keys.CRITIC_V, "a_prev": keys.CRITIC_FEATURES_PREV,
-                 "b": keys.REPLAY_B, "M": keys.REPLAY_M, "lam": keys.REPLAY_LAMBDA_MIN, "count": keys.REPLAY_COUNT},
-        out_keys={"value": keys.CRITIC_VALUE, "reward": keys.CRITIC_REWARD, "delta": keys.CRITIC_TD,
-                  "features": keys.CRITIC_FEATURES, "next_v": ("next", *keys.CRITIC_V),
-                  "next_features_prev": ("next", *keys.CRITIC_FEATURES_PREV), "next_b": ("next", *keys.REPLAY_B),
-                  "next_M": ("next", *keys.REPLAY_M), "next_lam": ("next", *keys.REPLAY_LAMBDA_MIN),
-                  "next_count": ("next", *keys.REPLAY_COUNT)},
+        in_keys={
+            "t": keys.TIME,
+            "x": keys.POS,
+            "x_dot": keys.VEL,
+            "x_d": keys.REF_POS,
+            "x_d_dot": keys.REF_VEL,
+            "u": keys.ACTION,
+            "is_init": keys.IS_INIT,
+            "v": keys.CRITIC_V,
+            "a_prev": keys.CRITIC_FEATURES_PREV,
+            "b": keys.REPLAY_B,
+            "M": keys.REPLAY_M,
+            "lam": keys.REPLAY_LAMBDA_MIN,
+            "count": keys.REPLAY_COUNT,
+        },
+        out_keys={
+            "value": keys.CRITIC_VALUE,
+            "reward": keys.CRITIC_REWARD,
+            "delta": keys.CRITIC_TD,
+            "features": keys.CRITIC_FEATURES,
+            "next_v": ("next", *keys.CRITIC_V),
+            "next_features_prev": ("next", *keys.CRITIC_FEATURES_PREV),
+            "next_b": ("next", *keys.REPLAY_B),
+            "next_M": ("next", *keys.REPLAY_M),
+            "next_lam": ("next", *keys.REPLAY_LAMBDA_MIN),
+            "next_count": ("next", *keys.REPLAY_COUNT),
+        },
     )
     adaptor = TensorModule(
         AdaptorUpdate(critic.critic, cfg, dt),
-        in_keys={"a": keys.CRITIC_FEATURES, "v": keys.CRITIC_V, "du_dz": keys.FF_DU_DZ, "e": keys.REG_E,
-                 "w": keys.ADAPT_W, "integral": keys.ADAPT_INTEGRAL},
-        out_keys={"v_lambda": keys.ADAPT_GRAD, "next_w": ("next", *keys.ADAPT_W),
-                  "next_integral": ("next", *keys.ADAPT_INTEGRAL)},
+        in_keys={
+            "a": keys.CRITIC_FEATURES,
+            "v": keys.CRITIC_V,
+            "du_dz": keys.FF_DU_DZ,
+            "e": keys.REG_E,
+            "w": keys.ADAPT_W,
+            "integral": keys.ADAPT_INTEGRAL,
+        },
+        out_keys={
+            "v_lambda": keys.ADAPT_GRAD,
+            "next_w": ("next", *keys.ADAPT_W),
+            "next_integral": ("next", *keys.ADAPT_INTEGRAL),
+        },
     )
     probe = []
     if cfg.probe_std > 0:
-        probe = [TensorModule(ProbingNoise(cfg.probe_std, cfg.probe_seed), in_keys={"u": keys.ACTION},
-                              out_keys={"u": keys.ACTION})]
+        probe = [
+            TensorModule(
+                ProbingNoise(cfg.probe_std, cfg.probe_seed), in_keys={"u": keys.ACTION}, out_keys={"u": keys.ACTION}
+            )
+        ]
     return latent, [*probe, critic_module, adaptor]
 
 
@@ -365,8 +423,14 @@ def direct_paper_state(cfg: DirectPaperConfig, n_dof: int, latent_dim: int, batc
     """Carried state of the direct approach, key -> (spec, initial value): everything starts at 0."""
     f64, lc = torch.float64, cfg.critic_hidden
     shapes = {
-        keys.CRITIC_V: (lc,), keys.CRITIC_FEATURES_PREV: (lc,), keys.REPLAY_B: (lc,), keys.REPLAY_M: (lc, lc),
-        keys.REPLAY_LAMBDA_MIN: (1,), keys.REPLAY_COUNT: (1,), keys.ADAPT_W: (latent_dim, n_dof),
-        keys.ADAPT_INTEGRAL: (latent_dim,), E0: (n_dof,),
+        keys.CRITIC_V: (lc,),
+        keys.CRITIC_FEATURES_PREV: (lc,),
+        keys.REPLAY_B: (lc,),
+        keys.REPLAY_M: (lc, lc),
+        keys.REPLAY_LAMBDA_MIN: (1,),
+        keys.REPLAY_COUNT: (1,),
+        keys.ADAPT_W: (latent_dim, n_dof),
+        keys.ADAPT_INTEGRAL: (latent_dim,),
+        E0: (n_dof,),
     }
     return {k: (Unbounded((batch, *s), dtype=f64), 0.0) for k, s in shapes.items()}

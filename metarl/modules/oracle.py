@@ -15,7 +15,9 @@ class InverseDynamicsFeedforward(nn.Module):
     """u_ss(x_d) of eq3.8 from the true (privileged) parameters, optionally plus the true d(t); with ``fixed_params``
     (P,) from those parameters instead, whatever the plant's (and never d)."""
 
-    def __init__(self, plant: EulerLagrangePlant, include_disturbance: bool = True, fixed_params: torch.Tensor | None = None):
+    def __init__(
+        self, plant: EulerLagrangePlant, include_disturbance: bool = True, fixed_params: torch.Tensor | None = None
+    ):
         super().__init__()
         self.plant = plant
         self.include_disturbance = include_disturbance and fixed_params is None
@@ -26,8 +28,13 @@ class InverseDynamicsFeedforward(nn.Module):
         return self.plant.inverse_dynamics(x_d, x_d_dot, x_d_ddot, p, disturbance if self.include_disturbance else None)
 
 
-FEEDFORWARD_IN = {"x_d": keys.REF_POS, "x_d_dot": keys.REF_VEL, "x_d_ddot": keys.REF_ACC, "params": keys.PLANT_PARAMS,
-                  "disturbance": keys.PLANT_DISTURBANCE}  # what InverseDynamicsFeedforward reads
+FEEDFORWARD_IN = {
+    "x_d": keys.REF_POS,
+    "x_d_dot": keys.REF_VEL,
+    "x_d_ddot": keys.REF_ACC,
+    "params": keys.PLANT_PARAMS,
+    "disturbance": keys.PLANT_DISTURBANCE,
+}  # what InverseDynamicsFeedforward reads
 
 
 def make_oracle_feedforward(plant: EulerLagrangePlant, include_disturbance: bool = True) -> TensorModule:

@@ -84,14 +84,22 @@ class RISEConfig:
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be finite and >= 0 (a RISE gain), got {v}")
         if len(self.lambda0) != len(self.lambda1) or not self.lambda0:
-            raise ValueError(f"rise.lambda0 and rise.lambda1 need one entry per joint each, got {list(self.lambda0)}, {list(self.lambda1)}")
+            raise ValueError(
+                f"rise.lambda0 and rise.lambda1 need one entry per joint each, got {list(self.lambda0)}, "
+                f"{list(self.lambda1)}"
+            )
         if not all(math.isfinite(v) and v > 0 for v in (*self.lambda0, *self.lambda1)):
-            raise ValueError(f"lambda0 and lambda1 must be finite and > 0 (Hurwitz), got {list(self.lambda0)}, {list(self.lambda1)}")
+            raise ValueError(
+                f"lambda0 and lambda1 must be finite and > 0 (Hurwitz), got {list(self.lambda0)}, {list(self.lambda1)}"
+            )
 
     def check_joints(self, n_dof: int, where: str = "rise") -> None:
         """Raise ValueError unless lambda0 and lambda1 have one entry per joint of an ``n_dof``-joint plant."""
         if len(self.lambda0) != n_dof:
-            raise ValueError(f"{where}.lambda0 and {where}.lambda1 need {n_dof} entries (the plant's joints), got {list(self.lambda0)}, {list(self.lambda1)}")
+            raise ValueError(
+                f"{where}.lambda0 and {where}.lambda1 need {n_dof} entries (the plant's joints), got "
+                f"{list(self.lambda0)}, {list(self.lambda1)}"
+            )
 
 
 class RISE(nn.Module):
@@ -157,8 +165,12 @@ class RISE(nn.Module):
 def make_rise_module(cfg: RISEConfig, dt: float, feedforward: bool) -> TensorModule:
     """RISE as a TensorDictModule; reads ("reg", "e") and, if ``feedforward``, ("ff", "u")."""
     in_keys = {"e": keys.REG_E, "is_init": keys.IS_INIT, "integral": keys.REG_INTEGRAL, "u0": keys.REG_U0}
-    out_keys = {"u_reg": keys.REG_U, "action": keys.ACTION, "next_integral": ("next", *keys.REG_INTEGRAL),
-                "next_u0": ("next", *keys.REG_U0)}
+    out_keys = {
+        "u_reg": keys.REG_U,
+        "action": keys.ACTION,
+        "next_integral": ("next", *keys.REG_INTEGRAL),
+        "next_u0": ("next", *keys.REG_U0),
+    }
     if cfg.beta_rate > 0:
         in_keys["beta"] = keys.REG_BETA
         out_keys["next_beta"] = ("next", *keys.REG_BETA)
@@ -179,7 +191,8 @@ def rise_state(cfg: RISEConfig, n_dof: int, batch: int) -> dict:
 
 
 class ControlMemory(nn.Module):
-    """Keeps the applied control u (RISE's output) for the next step: the EKF's prediction, Slotine-Li's torque filter."""
+    """Keeps the applied control u (RISE's output) for the next step: the EKF's prediction, Slotine-Li's torque
+    filter."""
 
     def forward(self, u):
         return u.clone()
@@ -188,4 +201,3 @@ class ControlMemory(nn.Module):
 def make_control_memory(key) -> TensorModule:
     """The module after RISE writing this step's u under ("next", *key)."""
     return TensorModule(ControlMemory(), in_keys={"u": keys.ACTION}, out_keys={"u": ("next", *key)})
-

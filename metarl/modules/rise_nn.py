@@ -88,7 +88,9 @@ class NNFeedforward(nn.Module):
         fan_in, fan_out = 3 * n_dof + 1, cfg.n_features - 1
         bound = math.sqrt(6.0 / (fan_in + fan_out))  # Glorot uniform
         self.register_buffer("V", (torch.rand(fan_in, fan_out, generator=g, dtype=torch.float64) * 2 - 1) * bound)
-        self.register_buffer("scale", torch.tensor([1.0] * n_dof + [1 / omega] * n_dof + [1 / omega**2] * n_dof, dtype=torch.float64))
+        self.register_buffer(
+            "scale", torch.tensor([1.0] * n_dof + [1 / omega] * n_dof + [1 / omega**2] * n_dof, dtype=torch.float64)
+        )
 
     def features(self, x_d, x_d_dot, x_d_ddot):
         s = torch.cat([x_d, x_d_dot, x_d_ddot], -1) * self.scale
@@ -99,7 +101,10 @@ class NNFeedforward(nn.Module):
     def forward(self, x_d, x_d_dot, x_d_ddot, e, weights) -> NNFeedforwardOutput:
         phi = self.features(x_d, x_d_dot, x_d_ddot)  # (B, H)
         u = (phi.unsqueeze(-1) * weights).sum(-2)  # W^T phi, (B, n)
-        grad = phi.unsqueeze(-1) * e.unsqueeze(-2) + self.cfg.leakage * e.norm(dim=-1, keepdim=True).unsqueeze(-1) * weights
+        grad = (
+            phi.unsqueeze(-1) * e.unsqueeze(-2)
+            + self.cfg.leakage * e.norm(dim=-1, keepdim=True).unsqueeze(-1) * weights
+        )
         weights = weights - self.dt * self.cfg.weight_rate * grad
         if self.cfg.weight_bound > 0:  # projection onto the ball |W_hat_j| <= W_max
             norm = weights.norm(dim=-2, keepdim=True)
@@ -110,8 +115,13 @@ class NNFeedforward(nn.Module):
 def make_nn_feedforward(cfg: RISENNConfig, n_dof: int, omega: float, dt: float) -> TensorModule:
     return TensorModule(
         NNFeedforward(cfg, n_dof, omega, dt),
-        in_keys={"x_d": keys.REF_POS, "x_d_dot": keys.REF_VEL, "x_d_ddot": keys.REF_ACC, "e": keys.REG_E,
-                 "weights": keys.NN_WEIGHTS},
+        in_keys={
+            "x_d": keys.REF_POS,
+            "x_d_dot": keys.REF_VEL,
+            "x_d_ddot": keys.REF_ACC,
+            "e": keys.REG_E,
+            "weights": keys.NN_WEIGHTS,
+        },
         out_keys={"u_ff": keys.FF_U, "next_weights": ("next", *keys.NN_WEIGHTS)},
     )
 

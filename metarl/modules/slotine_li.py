@@ -1,7 +1,10 @@
-"""Adaptive control on the arm's regressor (Slotine & Li 1987, IJRR; composite: Slotine & Li 1989, Automatica), beside RISE.
+"""Adaptive control on the arm's regressor (Slotine & Li 1987, IJRR; composite: Slotine & Li 1989, Automatica), beside
+RISE.
 
-The dynamics are linear in the base parameters pi (the plant's ``base_params``): M(q) a + C(q, q_dot) v + G(q) + tau_f(v)
-= Y(q, q_dot, v, a) pi. With RISE's filtered error e = lambda1 (q_dot - x_d_dot) + lambda0 (q - x_d) (eq18), the reference
+The dynamics are linear in the base parameters pi (the plant's ``base_params``): M(q) a + C(q, q_dot) v + G(q) +
+tau_f(v)
+= Y(q, q_dot, v, a) pi. With RISE's filtered error e = lambda1 (q_dot - x_d_dot) + lambda0 (q - x_d) (eq18), the
+reference
 velocity and acceleration are
     v = x_d_dot - (lambda0 / lambda1) (q - x_d),   a = x_d_ddot - (lambda0 / lambda1) (q_dot - x_d_dot),
 so that q_dot - v = e / lambda1, and the feedforward is Y(q, q_dot, v, a) pi-hat, added to RISE's control. The estimate
@@ -12,10 +15,12 @@ so that one gain gamma serves every parameter. The gradient law (Slotine & Li 19
 projected onto the box:
     delta_dot = -gamma H^T Y^T e,  H = diag(h).
 The composite law adds the prediction error of the low-passed torque (Slotine & Li 1989) with the filter
-f = lambda_f / (s + lambda_f): u = d/dt (Y_p pi) + Y_r pi (the plant's momentum and remainder regressors, M_dot = C + C^T),
+f = lambda_f / (s + lambda_f): u = d/dt (Y_p pi) + Y_r pi (the plant's momentum and remainder regressors, M_dot = C +
+C^T),
 so f[u] = W pi with W = lambda_f (Y_p - f[Y_p]) + f[Y_r], and no joint acceleration is measured:
     delta_dot = -gamma H^T (Y^T e + kappa W^T (W pi-hat - f[u])).
-The filters take the control applied over the last period; they start at f[Y_p] = Y_p(q(0), q_dot(0)), f[Y_r] = 0, f[u] = 0.
+The filters take the control applied over the last period; they start at f[Y_p] = Y_p(q(0), q_dot(0)), f[Y_r] = 0, f[u]
+= 0.
 """
 
 from __future__ import annotations
@@ -43,18 +48,23 @@ class SlotineLiConfig:
     """The Slotine-Li adaptive feedforward (slotine_li, slotine_li_composite) beside RISE (Table 3's gains)."""
 
     gamma: float = 3.0
-    """adaptation gain on the box-scaled base parameters delta (1 / (N m rad s^-1 s)); tuned once on the seed-1 population
-    (payload_link1 and held_out_references, 50 plants each: median eta 0.92 / 0.98 / 1.00 / 1.00 / 1.00 at gamma 0.1 / 0.3 / 1 /
+    """adaptation gain on the box-scaled base parameters delta (1 / (N m rad s^-1 s)); tuned once on the seed-1
+    population
+    (payload_link1 and held_out_references, 50 plants each: median eta 0.92 / 0.98 / 1.00 / 1.00 / 1.00 at gamma 0.1 /
+    0.3 / 1 /
     3 / 10; 3, the smallest within 0.005 of the best; docs/classical.md)"""
     prediction_weight: float = 0.001
-    """kappa: weight of the composite law's torque prediction error against the tracking error (1 / (N m) per rad/s); tuned
+    """kappa: weight of the composite law's torque prediction error against the tracking error (1 / (N m) per rad/s);
+    tuned
     at gamma = 3 on the same plants (median eta 0.98-1.00 / 0.98-0.99 / 0.87-0.88 at kappa 0.001 / 0.01 / 0.1)"""
     filter_bandwidth: float = 10.0
     """lambda_f (rad/s) of the composite law's low-pass on the torque and the regressors"""
     box_pct: float = 50.0
-    """the estimate's box: every uncertain parameter of the env within +-box_pct % of its nominal (the family's +-50 %)"""
+    """the estimate's box: every uncertain parameter of the env within +-box_pct % of its nominal (the family's +-50
+    %)"""
     regressor_at: str = "state"
-    """Y at the measured state Y(x, x_dot, x_r_dot, x_r_ddot) (Slotine & Li), or "desired": Y(x_d, x_d_dot, x_d_dot, x_d_ddot)
+    """Y at the measured state Y(x, x_dot, x_r_dot, x_r_ddot) (Slotine & Li), or "desired": Y(x_d, x_d_dot, x_d_dot,
+    x_d_ddot)
     along the reference (the desired-compensation law, Sadegh & Horowitz 1990; with gamma = 0 it is nominal_id)"""
 
     def __post_init__(self):
@@ -70,12 +80,17 @@ class SlotineLiConfig:
             raise ValueError(f"box_pct must be in [0, 100), got {self.box_pct}")
 
 
-def base_parameter_box(plant: EulerLagrangePlant, nominal: torch.Tensor, uncertain, pct: float) -> tuple[torch.Tensor, torch.Tensor]:
+def base_parameter_box(
+    plant: EulerLagrangePlant, nominal: torch.Tensor, uncertain, pct: float
+) -> tuple[torch.Tensor, torch.Tensor]:
     """(pi_lo, pi_hi), (K,) each: the componentwise bounds of the base parameters over the corners of the box of the
     ``uncertain`` parameters within +-pct % of ``nominal`` (P,)."""
     cols = [plant.param_names.index(name) for name in uncertain]
     if 2 ** len(cols) > MAX_CORNERS:
-        raise ValueError(f"the Slotine-Li box takes the corners of {len(cols)} uncertain parameters: at most {MAX_CORNERS.bit_length() - 1}")
+        raise ValueError(
+            f"the Slotine-Li box takes the corners of {len(cols)} uncertain parameters: at most "
+            f"{MAX_CORNERS.bit_length() - 1}"
+        )
     corners = nominal.to(torch.float64).expand(2 ** len(cols), -1).clone()
     for row, signs in enumerate(itertools.product((-1.0, 1.0), repeat=len(cols))):
         for c, sign in zip(cols, signs):
@@ -113,10 +128,21 @@ class CompositeSlotineLiOutput(NamedTuple):
 
 
 class SlotineLiFeedforward(nn.Module):
-    """Y(q, q_dot, v, a) pi-hat and the estimate's step (the module docstring); ``composite``: with the prediction error."""
+    """Y(q, q_dot, v, a) pi-hat and the estimate's step (the module docstring); ``composite``: with the prediction
+    error."""
 
-    def __init__(self, plant: EulerLagrangePlant, nominal: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, lambda0, lambda1,
-                 cfg: SlotineLiConfig, dt: float, composite: bool = False):
+    def __init__(
+        self,
+        plant: EulerLagrangePlant,
+        nominal: torch.Tensor,
+        lo: torch.Tensor,
+        hi: torch.Tensor,
+        lambda0,
+        lambda1,
+        cfg: SlotineLiConfig,
+        dt: float,
+        composite: bool = False,
+    ):
         super().__init__()
         self.plant, self.cfg, self.dt, self.composite = plant, cfg, float(dt), composite
         self.pi_nominal = plant.base_params(nominal.reshape(1, -1).to(torch.float64))[0]
@@ -129,12 +155,17 @@ class SlotineLiFeedforward(nn.Module):
         """pi-hat (B, K) of the scaled estimate ``delta``."""
         return self.pi_nominal + self.scale * delta
 
-    def forward(self, x, x_dot, x_d, x_d_dot, x_d_ddot, e, delta, is_init=None, yp_f=None, yr_f=None, u_f=None,
-                u_prev=None) -> SlotineLiOutput | CompositeSlotineLiOutput:
+    def forward(
+        self, x, x_dot, x_d, x_d_dot, x_d_ddot, e, delta, is_init=None, yp_f=None, yr_f=None, u_f=None, u_prev=None
+    ) -> SlotineLiOutput | CompositeSlotineLiOutput:
         """One step; the composite law also reads is_init, its filters f[Y_p], f[Y_r], f[u] and the last period's u."""
         v = x_d_dot - self.ratio * (x - x_d)
         a = x_d_ddot - self.ratio * (x_dot - x_d_dot)
-        Y = self.plant.regressor(x, x_dot, v, a) if self.cfg.regressor_at == "state" else self.plant.regressor(x_d, x_d_dot, x_d_dot, x_d_ddot)
+        Y = (
+            self.plant.regressor(x, x_dot, v, a)
+            if self.cfg.regressor_at == "state"
+            else self.plant.regressor(x_d, x_d_dot, x_d_dot, x_d_ddot)
+        )
         theta = self.theta(delta)
         u_ff = (Y @ theta.unsqueeze(-1)).squeeze(-1)
         grad = (Y.transpose(-1, -2) @ e.unsqueeze(-1)).squeeze(-1)
@@ -155,21 +186,39 @@ class SlotineLiFeedforward(nn.Module):
         return SlotineLiOutput(u_ff, theta, next_delta)
 
 
-def make_slotine_li_modules(plant: EulerLagrangePlant, nominal: torch.Tensor, uncertain, lambda0, lambda1, cfg: SlotineLiConfig, dt: float,
-                            composite: bool) -> tuple[list, list]:
+def make_slotine_li_modules(
+    plant: EulerLagrangePlant,
+    nominal: torch.Tensor,
+    uncertain,
+    lambda0,
+    lambda1,
+    cfg: SlotineLiConfig,
+    dt: float,
+    composite: bool,
+) -> tuple[list, list]:
     """(the modules before RISE, the modules after it) of slotine_li (``composite``: slotine_li_composite)."""
     if not plant.has_regressor:
-        raise ValueError(f"slotine_li needs the plant's regressor; plant {plant.name!r} provides none (docs/adding_a_plant.md)")
+        raise ValueError(
+            f"slotine_li needs the plant's regressor; plant {plant.name!r} provides none (docs/adding_a_plant.md)"
+        )
     lo, hi = base_parameter_box(plant, nominal, uncertain, cfg.box_pct)
     module = SlotineLiFeedforward(plant, nominal, lo, hi, lambda0, lambda1, cfg, dt, composite)
-    ins = {"x": keys.POS, "x_dot": keys.VEL, "x_d": keys.REF_POS, "x_d_dot": keys.REF_VEL, "x_d_ddot": keys.REF_ACC,
-           "e": keys.REG_E, "delta": keys.SLI_DELTA}
+    ins = {
+        "x": keys.POS,
+        "x_dot": keys.VEL,
+        "x_d": keys.REF_POS,
+        "x_d_dot": keys.REF_VEL,
+        "x_d_ddot": keys.REF_ACC,
+        "e": keys.REG_E,
+        "delta": keys.SLI_DELTA,
+    }
     outs = {"u_ff": keys.FF_U, "theta": keys.SLI_THETA, "next_delta": ("next", *keys.SLI_DELTA)}
     if not composite:
         return [TensorModule(module, in_keys=ins, out_keys=outs)], []
     ins.update(is_init=keys.IS_INIT, yp_f=keys.SLI_YP_F, yr_f=keys.SLI_YR_F, u_f=keys.SLI_U_F, u_prev=keys.SLI_U_PREV)
-    outs.update(next_yp_f=("next", *keys.SLI_YP_F), next_yr_f=("next", *keys.SLI_YR_F),
-                next_u_f=("next", *keys.SLI_U_F))
+    outs.update(
+        next_yp_f=("next", *keys.SLI_YP_F), next_yr_f=("next", *keys.SLI_YR_F), next_u_f=("next", *keys.SLI_U_F)
+    )
     memory = make_control_memory(keys.SLI_U_PREV)
     return [TensorModule(module, in_keys=ins, out_keys=outs)], [memory]
 
@@ -180,6 +229,12 @@ def slotine_li_state(plant: EulerLagrangePlant, batch: int, composite: bool) -> 
     f64 = torch.float64
     state = {keys.SLI_DELTA: (Unbounded((batch, K), dtype=f64), 0.0)}
     if composite:
-        state.update({keys.SLI_YP_F: (Unbounded((batch, n, K), dtype=f64), 0.0), keys.SLI_YR_F: (Unbounded((batch, n, K), dtype=f64), 0.0),
-                      keys.SLI_U_F: (Unbounded((batch, n), dtype=f64), 0.0), keys.SLI_U_PREV: (Unbounded((batch, n), dtype=f64), 0.0)})
+        state.update(
+            {
+                keys.SLI_YP_F: (Unbounded((batch, n, K), dtype=f64), 0.0),
+                keys.SLI_YR_F: (Unbounded((batch, n, K), dtype=f64), 0.0),
+                keys.SLI_U_F: (Unbounded((batch, n), dtype=f64), 0.0),
+                keys.SLI_U_PREV: (Unbounded((batch, n), dtype=f64), 0.0),
+            }
+        )
     return state

@@ -60,20 +60,25 @@ def _argument_order(module, names, where: str) -> list[str]:
     order = [p.name for p in positional]
     unknown = [name for name in names if name not in order]
     if unknown:
-        raise TypeError(f"TensorModule({where}): in_keys names {unknown}, which are not arguments of {where} "
-                        f"(its arguments: {order})")
+        raise TypeError(
+            f"TensorModule({where}): in_keys names {unknown}, which are not arguments of {where} "
+            f"(its arguments: {order})"
+        )
     read = set(names)
     variadic = (inspect.Parameter.VAR_POSITIONAL, inspect.Parameter.VAR_KEYWORD)
-    missing = [p.name for p in params if p.default is inspect.Parameter.empty and p.kind not in variadic
-               and p.name not in read]
+    missing = [
+        p.name for p in params if p.default is inspect.Parameter.empty and p.kind not in variadic and p.name not in read
+    ]
     if missing:
         raise TypeError(f"TensorModule({where}): {where} needs the arguments {missing}, which in_keys does not map")
     last = max((order.index(name) for name in names), default=-1)
     skipped = [name for name in order[: last + 1] if name not in read]
     if skipped:
-        raise TypeError(f"TensorModule({where}): in_keys leaves out the arguments {skipped} of {where} before "
-                        f"{order[last]!r}; map them, or move them after the arguments read (the values bind in "
-                        "forward's order)")
+        raise TypeError(
+            f"TensorModule({where}): in_keys leaves out the arguments {skipped} of {where} before "
+            f"{order[last]!r}; map them, or move them after the arguments read (the values bind in "
+            "forward's order)"
+        )
     return [name for name in order if name in read]
 
 
@@ -99,15 +104,18 @@ def _output_type(module, names, where: str):
         fields = " or ".join(f"{t.__name__}{t._fields}" for t in declared)
         raise TypeError(f"TensorModule({where}): out_keys names {list(names)}, but {where} returns {fields}")
     if len(names) != 1:
-        raise TypeError(f"TensorModule({where}): out_keys names {list(names)} outputs; a module with several outputs "
-                        f"declares them: {where} -> a typing.NamedTuple whose fields are those names")
+        raise TypeError(
+            f"TensorModule({where}): out_keys names {list(names)} outputs; a module with several outputs "
+            f"declares them: {where} -> a typing.NamedTuple whose fields are those names"
+        )
     return None
 
 
 def _check_keys(keys, what: str, where: str) -> None:
     if not isinstance(keys, Mapping):
-        raise TypeError(f"TensorModule({where}): {what} must be a dict, name -> key, "
-                        f"got {type(keys).__name__} {keys!r}")
+        raise TypeError(
+            f"TensorModule({where}): {what} must be a dict, name -> key, got {type(keys).__name__} {keys!r}"
+        )
     bad = [name for name in keys if not (isinstance(name, str) and name.isidentifier())]
     if bad:
         raise TypeError(f"TensorModule({where}): {what} names must be argument or field names, got {bad}")
@@ -125,8 +133,12 @@ class TensorModule(TensorDictModule):
         arg_names = _argument_order(module, list(in_keys), where)
         output_type = _output_type(module, list(out_keys), where)
         out_names = list(out_keys) if output_type is None else list(output_type._fields)
-        super().__init__(module, in_keys=[in_keys[name] for name in arg_names],
-                         out_keys=[out_keys[name] for name in out_names], strict=True)
+        super().__init__(
+            module,
+            in_keys=[in_keys[name] for name in arg_names],
+            out_keys=[out_keys[name] for name in out_names],
+            strict=True,
+        )
         self.arg_names, self.out_names, self.output_type = tuple(arg_names), tuple(out_names), output_type
 
     def forward(self, tensordict, *args, **kwargs):
@@ -136,17 +148,23 @@ class TensorModule(TensorDictModule):
             tensors = [tensordict.get(key) for key in self.in_keys]
         except KeyError as err:
             missing = [key for key in self.in_keys if key not in tensordict.keys(True, True)]
-            raise KeyError(f"{type(self.module).__name__} needs the keys {missing}, which the TensorDict does not hold") from err
+            raise KeyError(
+                f"{type(self.module).__name__} needs the keys {missing}, which the TensorDict does not hold"
+            ) from err
         out = self.module(*tensors)
         if self.output_type is None:
             if not isinstance(out, torch.Tensor):
-                raise TypeError(f"{type(self.module).__name__} returned a {type(out).__name__} for its one output "
-                                f"{self.out_names[0]!r}: a module with one output returns the tensor")
+                raise TypeError(
+                    f"{type(self.module).__name__} returned a {type(out).__name__} for its one output "
+                    f"{self.out_names[0]!r}: a module with one output returns the tensor"
+                )
             tensordict.set(self.out_keys[0], out)
             return tensordict
         if type(out) is not self.output_type:
-            raise TypeError(f"{type(self.module).__name__} returned a {type(out).__name__}, not its declared "
-                            f"{self.output_type.__name__}{self.output_type._fields}")
+            raise TypeError(
+                f"{type(self.module).__name__} returned a {type(out).__name__}, not its declared "
+                f"{self.output_type.__name__}{self.output_type._fields}"
+            )
         for key, tensor in zip(self.out_keys, out):
             tensordict.set(key, tensor)
         return tensordict
@@ -159,7 +177,9 @@ class TensorModule(TensorDictModule):
                 return super()._write_to_tensordict(tensordict, tensors, tensordict_out, out_keys)
             tensordict_out = tensordict
         if len(tensors) != len(out_keys):
-            raise RuntimeError(f"{type(self.module).__name__} returned {len(tensors)} tensors for {len(out_keys)} out_keys {out_keys}")
+            raise RuntimeError(
+                f"{type(self.module).__name__} returned {len(tensors)} tensors for {len(out_keys)} out_keys {out_keys}"
+            )
         for key, tensor in zip(out_keys, tensors):
             tensordict_out.set(key, tensor)
         return tensordict_out

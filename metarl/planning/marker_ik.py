@@ -5,7 +5,8 @@ pytorch-kinematics (0.10) builds a chain from MJCF but rejects bodies with sever
 the joints of a body one after the other in the body's frame, so the same kinematics is a
 chain of nested bodies at zero offset, one joint each: :func:`single_joint_mjcf` rewrites the
 MJCF that way (the original body keeps its first joint and its inertia; the other joints, each in a
-nested body of negligible mass, and everything else the body held move inward), which leaves every frame where it was (tested against MuJoCo's
+nested body of negligible mass, and everything else the body held move inward), which leaves every frame where it was
+(tested against MuJoCo's
 site positions).
 
 The markers then follow the 3 virtual DoF through the joint couplings q = J q_v, and
@@ -36,7 +37,9 @@ def single_joint_mjcf(xml: str) -> str:
         for k, joint in enumerate(joints[1:], start=2):
             body.remove(joint)
             child = ET.SubElement(parent, "body", {"name": f"{body.get('name', 'body')}__joint{k}", "pos": "0 0 0"})
-            ET.SubElement(child, "inertial", {"pos": "0 0 0", "mass": "1e-6", "diaginertia": "1e-9 1e-9 1e-9"})  # MuJoCo compiles only bodies with mass
+            ET.SubElement(
+                child, "inertial", {"pos": "0 0 0", "mass": "1e-6", "diaginertia": "1e-9 1e-9 1e-9"}
+            )  # MuJoCo compiles only bodies with mass
             child.append(joint)
             parent = child
         for c in content:  # geoms, sites, child bodies: into the innermost body
@@ -76,9 +79,14 @@ class MarkerIK:
     """q_v (B, 3) whose markers sit at the desired positions (B, k, 3): Levenberg-Marquardt with
     per-plant damping (a step is taken only where it lowers the residual), batched."""
 
-    def __init__(self, kinematics: MarkerKinematics, iterations: int = 100, damping: float = 1e-3, tolerance: float = 1e-11):
+    def __init__(
+        self, kinematics: MarkerKinematics, iterations: int = 100, damping: float = 1e-3, tolerance: float = 1e-11
+    ):
         if iterations < 1 or not damping > 0 or not tolerance > 0:
-            raise ValueError(f"marker IK needs iterations >= 1, damping > 0 and tolerance > 0, got {iterations}, {damping}, {tolerance}")
+            raise ValueError(
+                f"marker IK needs iterations >= 1, damping > 0 and tolerance > 0, got {iterations}, {damping}, "
+                f"{tolerance}"
+            )
         self.fk, self.iterations, self.damping, self.tolerance = kinematics, iterations, damping, tolerance
 
     def _jacobian(self, q: torch.Tensor) -> torch.Tensor:
@@ -104,8 +112,10 @@ class MarkerIK:
                     break
                 Jq = self._jacobian(q)  # (B, 3k, 3)
                 JtJ = Jq.transpose(1, 2) @ Jq
-                step = torch.linalg.solve(JtJ + mu * (eye + torch.diag_embed(torch.diagonal(JtJ, dim1=1, dim2=2))),
-                                          (Jq.transpose(1, 2) @ r.unsqueeze(-1))).squeeze(-1)
+                step = torch.linalg.solve(
+                    JtJ + mu * (eye + torch.diag_embed(torch.diagonal(JtJ, dim1=1, dim2=2))),
+                    (Jq.transpose(1, 2) @ r.unsqueeze(-1)),
+                ).squeeze(-1)
                 q_new = q - step
                 r_new = (self.fk(q_new) - target).reshape(B, -1)
                 cost_new = (r_new * r_new).sum(-1)

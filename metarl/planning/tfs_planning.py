@@ -54,7 +54,9 @@ class TrajectoryPlanConfig:
 
     def __post_init__(self):
         if self.n_harmonics < 1 or self.samples < 4 * self.n_harmonics:
-            raise ValueError(f"need n_harmonics >= 1 and samples >= 4 n_harmonics, got {self.n_harmonics}, {self.samples}")
+            raise ValueError(
+                f"need n_harmonics >= 1 and samples >= 4 n_harmonics, got {self.n_harmonics}, {self.samples}"
+            )
         if not (math.isfinite(self.period) and self.period > 0):
             raise ValueError(f"period must be finite and > 0, got {self.period}")
         if not (math.isfinite(self.obstacle_distance) and self.obstacle_distance >= 0):
@@ -87,7 +89,9 @@ def plan_tfs(q0, qf, cfg: TrajectoryPlanConfig) -> tuple[np.ndarray, dict]:
                 raise ValueError(f"{name} needs {n} finite values, got {getattr(cfg, name)}")
         bounds[name] = v
     for q, label in ((q0, "q0"), (qf, "qf")):
-        if (bounds["q_min"] is not None and (q < bounds["q_min"]).any()) or (bounds["q_max"] is not None and (q > bounds["q_max"]).any()):
+        if (bounds["q_min"] is not None and (q < bounds["q_min"]).any()) or (
+            bounds["q_max"] is not None and (q > bounds["q_max"]).any()
+        ):
             raise ValueError(f"{label} = {q} is outside the range of motion")
         if bounds["obstacle"] is not None and ((q - bounds["obstacle"]) ** 2).sum() < cfg.obstacle_distance:
             raise ValueError(f"{label} = {q} is inside the obstacle's distance")
@@ -115,9 +119,13 @@ def plan_tfs(q0, qf, cfg: TrajectoryPlanConfig) -> tuple[np.ndarray, dict]:
         import dccp  # noqa: F401  (registers method="dccp")
 
         q_obs = bounds["obstacle"][:, None]
-        obstacle = [cp.sum(cp.square(path[:, s] - q_obs[:, 0])) >= cfg.obstacle_distance for s in range(cfg.samples)]  # eq:cons_obs_TP
+        obstacle = [
+            cp.sum(cp.square(path[:, s] - q_obs[:, 0])) >= cfg.obstacle_distance for s in range(cfg.samples)
+        ]  # eq:cons_obs_TP
         problem = cp.Problem(cp.Minimize(cost), cons + obstacle)
-        problem.solve(method="dccp", solver=cp.CLARABEL, max_iter=cfg.dccp_iterations, seed=0)  # k_ccp = 1: starts from the obstacle-free plan
+        problem.solve(
+            method="dccp", solver=cp.CLARABEL, max_iter=cfg.dccp_iterations, seed=0
+        )  # k_ccp = 1: starts from the obstacle-free plan
         if C.value is None:
             raise RuntimeError("the convex-concave procedure found no plan around the obstacle")
         report.update(status=problem.status, dccp_max_iter=cfg.dccp_iterations)

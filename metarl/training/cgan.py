@@ -20,7 +20,15 @@ from metarl.training.cgan_loss import CGANLoss
 
 log = logging.getLogger(__name__)
 
-CHECKPOINT_KEYS = ("meta", "step", "model", "opt_generator", "opt_discriminator", "history", "rng")  # what save_checkpoint writes
+CHECKPOINT_KEYS = (
+    "meta",
+    "step",
+    "model",
+    "opt_generator",
+    "opt_discriminator",
+    "history",
+    "rng",
+)  # what save_checkpoint writes
 
 
 @dataclass
@@ -72,10 +80,20 @@ def build_cgan(cfg: CGANConfig, data: TensorDict, seed: int) -> CGAN:
     return cgan
 
 
-def save_checkpoint(path, cgan: CGAN, opt_g, opt_d, step: int, history: dict, meta: dict, rng: torch.Generator, ema: dict | None) -> None:
+def save_checkpoint(
+    path, cgan: CGAN, opt_g, opt_d, step: int, history: dict, meta: dict, rng: torch.Generator, ema: dict | None
+) -> None:
     atomic_save(
-        {"meta": meta, "step": step, "model": cgan.state_dict(), "opt_generator": opt_g.state_dict(),
-         "opt_discriminator": opt_d.state_dict(), "history": history, "rng": rng.get_state(), "ema_generator": ema or {}},
+        {
+            "meta": meta,
+            "step": step,
+            "model": cgan.state_dict(),
+            "opt_generator": opt_g.state_dict(),
+            "opt_discriminator": opt_d.state_dict(),
+            "history": history,
+            "rng": rng.get_state(),
+            "ema_generator": ema or {},
+        },
         path,
     )
 
@@ -99,7 +117,10 @@ def stored_data_config(meta: dict):
     from omegaconf import OmegaConf
 
     if "data_config" not in meta:
-        raise ValueError("this CGAN checkpoint does not record its data settings (train it with recipes/train_cgan.py or ensure_cgan)")
+        raise ValueError(
+            "this CGAN checkpoint does not record its data settings (train it with recipes/train_cgan.py or "
+            "ensure_cgan)"
+        )
     return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(SteadyStateDataConfig), meta["data_config"]))
 
 
@@ -117,7 +138,14 @@ def train_cgan(
     other metadata is an error, not silently resumed. Returns the history of the losses and
     of the mean discriminator outputs (one entry per step).
     """
-    meta = {**meta, "cgan": cgan_settings(cgan.cfg), "n_dof": cgan.n_dof, "n_x": cgan.n_x, "n_u": cgan.n_u, "train": dataclasses.asdict(cfg)}
+    meta = {
+        **meta,
+        "cgan": cgan_settings(cgan.cfg),
+        "n_dof": cgan.n_dof,
+        "n_x": cgan.n_x,
+        "n_u": cgan.n_u,
+        "train": dataclasses.asdict(cfg),
+    }
     rng = torch.Generator().manual_seed(cfg.seed)
     loss_fn = CGANLoss(cgan, rng, cfg.r1_gamma, cfg.reconstruction_weight, cfg.kl_weight)
     g_params = list(cgan.generator.parameters()) + (list(cgan.encoder.parameters()) if cgan.encoder is not None else [])
@@ -134,7 +162,10 @@ def train_cgan(
         saved = {k: v for k, v in ckpt["meta"].items() if k != "train"}
         wanted = {k: v for k, v in meta.items() if k != "train"}
         if saved != wanted or ckpt["meta"]["train"]["seed"] != cfg.seed:
-            raise ValueError(f"checkpoint {checkpoint} was made for other data or settings ({saved}); remove it or choose another path")
+            raise ValueError(
+                f"checkpoint {checkpoint} was made for other data or settings ({saved}); remove it or choose another "
+                "path"
+            )
         cgan.load_state_dict(ckpt["model"])
         opt_g.load_state_dict(ckpt["opt_generator"])
         opt_d.load_state_dict(ckpt["opt_discriminator"])
@@ -146,11 +177,15 @@ def train_cgan(
         log.info("resumed CGAN training from %s at step %d", checkpoint, start)
     n = data.batch_size[0]
     cgan.train()
-    for step in tqdm(range(start, cfg.steps), desc="CGAN", disable=not progress, initial=start, total=cfg.steps, mininterval=1.0):
+    for step in tqdm(
+        range(start, cfg.steps), desc="CGAN", disable=not progress, initial=start, total=cfg.steps, mininterval=1.0
+    ):
         batch = data[torch.randint(n, (cfg.batch_size,), generator=rng)]
         out = loss_fn(batch)
         opt_g.zero_grad()
-        out["loss_generator"].backward(inputs=g_params)  # only the generator's (and encoder's) gradients: D's are not computed
+        out["loss_generator"].backward(
+            inputs=g_params
+        )  # only the generator's (and encoder's) gradients: D's are not computed
         opt_g.step()
         if ema is not None:
             with torch.no_grad():
@@ -162,7 +197,10 @@ def train_cgan(
         for key in history:
             history[key].append(float(out[key].detach()))
         if not math.isfinite(history["loss_discriminator"][-1] + history["loss_generator"][-1]):
-            raise FloatingPointError(f"CGAN training diverged at step {step}: losses {history['loss_discriminator'][-1]}, {history['loss_generator'][-1]}")
+            raise FloatingPointError(
+                f"CGAN training diverged at step {step}: losses {history['loss_discriminator'][-1]}, "
+                f"{history['loss_generator'][-1]}"
+            )
         if checkpoint is not None and ((step + 1) % cfg.checkpoint_every == 0 or step + 1 == cfg.steps):
             save_checkpoint(checkpoint, cgan, opt_g, opt_d, step + 1, history, meta, rng, ema)
     if ema is not None:  # use the averaged generator from here on (the checkpoint keeps both)
@@ -172,7 +210,8 @@ def train_cgan(
 
 
 def cgan_settings(cfg: CGANConfig) -> dict:
-    """The CGAN's sizes as they enter its cache key: ``generator_form`` (added after the caches were keyed) only when it is
+    """The CGAN's sizes as they enter its cache key: ``generator_form`` (added after the caches were keyed) only when
+    it is
     not the MLP, so the MLP's cached CGANs keep their names."""
     settings = dataclasses.asdict(cfg)
     if settings["generator_form"] == "mlp":
@@ -180,8 +219,14 @@ def cgan_settings(cfg: CGANConfig) -> dict:
     return settings
 
 
-def ensure_cgan(data_cfg, cgan_cfg: CGANConfig, train_cfg: CGANTrainConfig, cache_dir: str | Path, progress: bool = True,
-                data: TensorDict | None = None) -> Path:
+def ensure_cgan(
+    data_cfg,
+    cgan_cfg: CGANConfig,
+    train_cfg: CGANTrainConfig,
+    cache_dir: str | Path,
+    progress: bool = True,
+    data: TensorDict | None = None,
+) -> Path:
     """The path of a CGAN trained with these settings, training (or finishing) it if needed.
 
     ``data`` is the data set made from ``data_cfg`` (default: D2 of
@@ -193,13 +238,18 @@ def ensure_cgan(data_cfg, cgan_cfg: CGANConfig, train_cfg: CGANTrainConfig, cach
     if data is None:
         data = make_steady_state_data(data_cfg)
     meta = {"data": dataset_hash(data), "data_config": dataclasses.asdict(data_cfg)}
-    path = Path(cache_dir) / f"cgan_{settings_hash([meta['data'], cgan_settings(cgan_cfg), dataclasses.asdict(train_cfg)])}.pt"
+    path = (
+        Path(cache_dir)
+        / f"cgan_{settings_hash([meta['data'], cgan_settings(cgan_cfg), dataclasses.asdict(train_cfg)])}.pt"
+    )
 
     def complete(p: Path) -> Path | None:  # a checkpoint short of train_cfg.steps is resumed
         return p if load_artefact(p, "CGAN checkpoint", CHECKPOINT_KEYS)["step"] >= train_cfg.steps else None
 
     def train() -> Path:
-        train_cgan(build_cgan(cgan_cfg, data, train_cfg.seed), data, train_cfg, meta, checkpoint=path, progress=progress)
+        train_cgan(
+            build_cgan(cgan_cfg, data, train_cfg.seed), data, train_cfg, meta, checkpoint=path, progress=progress
+        )
         return path
 
     return cached(path, complete, train, "CGAN")
@@ -207,7 +257,8 @@ def ensure_cgan(data_cfg, cgan_cfg: CGANConfig, train_cfg: CGANTrainConfig, cach
 
 @dataclass
 class CGANSourceConfig:
-    """The CGAN a recipe trains (and caches) when ``gains.cgan_checkpoint`` is not given: its data, network, training, cache and family."""
+    """The CGAN a recipe trains (and caches) when ``gains.cgan_checkpoint`` is not given: its data, network, training,
+    cache and family."""
 
     data: SteadyStateDataConfig = field(default_factory=lambda: SteadyStateDataConfig(n_samples=40000))
     """the steady-state data it is trained on"""
@@ -216,19 +267,27 @@ class CGANSourceConfig:
     train: CGANTrainConfig = field(default_factory=CGANTrainConfig)
     """its optimisation"""
     cache: str = "checkpoints"
-    """folder (relative to where the recipe is started) caching trained CGANs (and agents) by a hash of their settings"""
+    """folder (relative to where the recipe is started) caching trained CGANs (and agents) by a hash of their
+    settings"""
     follows_env: bool = True
-    """the data follow the env's nominal plant, friction and reference (metarl.data.family.covering_data) in every data field not set on the command line"""
+    """the data follow the env's nominal plant, friction and reference (metarl.data.family.covering_data) in every data
+    field not set on the command line"""
     family: str = "error"
-    """when the env's plants or reference lie outside the family the data were drawn from (metarl.data.family): error (before any work) or warn"""
+    """when the env's plants or reference lie outside the family the data were drawn from (metarl.data.family): error
+    (before any work) or warn"""
 
     def __post_init__(self):
         if self.family not in FAMILY_MODES:
             raise ValueError(f"family must be one of {FAMILY_MODES}, got {self.family!r}")
 
 
-def cgan_for_envs(envs: list, source: CGANSourceConfig, checkpoint: str | None = None, explicit: frozenset[str] = frozenset(),
-                  progress: bool = True) -> tuple[str, SteadyStateDataConfig]:
+def cgan_for_envs(
+    envs: list,
+    source: CGANSourceConfig,
+    checkpoint: str | None = None,
+    explicit: frozenset[str] = frozenset(),
+    progress: bool = True,
+) -> tuple[str, SteadyStateDataConfig]:
     """The CGAN the controllers on ``envs`` (TrackingEnvs) use, and its data settings: ``checkpoint`` if given,
     else the one of ``source`` trained and cached in ``source.cache``, its data made to follow the envs' nominal plant,
     friction and reference in every field not in ``explicit`` when ``source.follows_env``

@@ -51,10 +51,20 @@ class CGANLoss(LossModule):
 
     default_keys = _AcceptedKeys
 
-    def __init__(self, cgan: CGAN, generator: torch.Generator | None = None, r1_gamma: float = 0.0,
-                 reconstruction_weight: float = 0.0, kl_weight: float = 0.0):
+    def __init__(
+        self,
+        cgan: CGAN,
+        generator: torch.Generator | None = None,
+        r1_gamma: float = 0.0,
+        reconstruction_weight: float = 0.0,
+        kl_weight: float = 0.0,
+    ):
         super().__init__()
-        for name, v in (("r1_gamma", r1_gamma), ("reconstruction_weight", reconstruction_weight), ("kl_weight", kl_weight)):
+        for name, v in (
+            ("r1_gamma", r1_gamma),
+            ("reconstruction_weight", reconstruction_weight),
+            ("kl_weight", kl_weight),
+        ):
             if not v >= 0:
                 raise ValueError(f"{name} must be >= 0, got {v}")
         if reconstruction_weight > 0 and cgan.encoder is None:
@@ -78,8 +88,10 @@ class CGANLoss(LossModule):
             real_n = real_n.detach().requires_grad_(True)
         logit_real = self.cgan.logit_normalized(real_n, x, w)
         logit_fake_d = self.cgan.logit_normalized(fake_n.detach(), x, w)
-        loss_d = 0.5 * (F.binary_cross_entropy_with_logits(logit_real, torch.ones_like(logit_real))
-                        + F.binary_cross_entropy_with_logits(logit_fake_d, torch.zeros_like(logit_fake_d)))
+        loss_d = 0.5 * (
+            F.binary_cross_entropy_with_logits(logit_real, torch.ones_like(logit_real))
+            + F.binary_cross_entropy_with_logits(logit_fake_d, torch.zeros_like(logit_fake_d))
+        )
         if self.r1_gamma > 0:
             (grad,) = torch.autograd.grad(logit_real.sum(), real_n, create_graph=True)
             loss_d = loss_d + 0.5 * self.r1_gamma * grad.pow(2).sum(-1).mean()

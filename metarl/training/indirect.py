@@ -23,9 +23,16 @@ from metarl.modules.cgan import CGAN
 from metarl.modules.indirect import IndirectAdaptorConfig, LatentAdaptor
 
 
-def train_latent_adaptor(cgan: CGAN, data: TensorDict, nominal: torch.Tensor, uncertain_idx: list[int], cfg: IndirectAdaptorConfig,
-                         progress: bool = True) -> tuple[LatentAdaptor, list[float]]:
-    """Adam on the P-weighted TFS loss (eq3.27) of Gen(psi_w(theta) | C_xd, omega) against C_uss, generator fixed (eq3.28)."""
+def train_latent_adaptor(
+    cgan: CGAN,
+    data: TensorDict,
+    nominal: torch.Tensor,
+    uncertain_idx: list[int],
+    cfg: IndirectAdaptorConfig,
+    progress: bool = True,
+) -> tuple[LatentAdaptor, list[float]]:
+    """Adam on the P-weighted TFS loss (eq3.27) of Gen(psi_w(theta) | C_xd, omega) against C_uss, generator fixed
+    (eq3.28)."""
     torch.manual_seed(cfg.seed)
     adaptor = LatentAdaptor(cgan, nominal, uncertain_idx, cfg)
     g = torch.Generator().manual_seed(cfg.seed)
@@ -48,11 +55,14 @@ def train_latent_adaptor(cgan: CGAN, data: TensorDict, nominal: torch.Tensor, un
     return adaptor, history
 
 
-def ensure_latent_adaptor(cgan_path: str | Path, cgan: CGAN, data_cfg, plant, cfg: IndirectAdaptorConfig, progress: bool = True) -> LatentAdaptor:
+def ensure_latent_adaptor(
+    cgan_path: str | Path, cgan: CGAN, data_cfg, plant, cfg: IndirectAdaptorConfig, progress: bool = True
+) -> LatentAdaptor:
     """The indirect adaptor for this CGAN and data, trained and cached beside the CGAN checkpoint
     (atomically; the file name carries a hash of the CGAN file, the data settings and ``cfg``)."""
     cgan_path = Path(cgan_path)
-    path = cgan_path.with_name(f"{cgan_path.stem}_indirect_{settings_hash([file_hash(cgan_path), dataclasses.asdict(data_cfg), dataclasses.asdict(cfg)])}.pt")
+    key = settings_hash([file_hash(cgan_path), dataclasses.asdict(data_cfg), dataclasses.asdict(cfg)])
+    path = cgan_path.with_name(f"{cgan_path.stem}_indirect_{key}.pt")
     nominal = plant.nominal_params(1, **data_cfg.params)[0]
     idx = [plant.param_names.index(name) for name in plant.uncertain]
 
@@ -66,7 +76,9 @@ def ensure_latent_adaptor(cgan_path: str | Path, cgan: CGAN, data_cfg, plant, cf
 
     def train() -> LatentAdaptor:
         adaptor, history = train_latent_adaptor(cgan, make_steady_state_data(data_cfg), nominal, idx, cfg, progress)
-        atomic_save({"net": adaptor.net.state_dict(), "history": torch.tensor(history), "config": dataclasses.asdict(cfg)}, path)
+        atomic_save(
+            {"net": adaptor.net.state_dict(), "history": torch.tensor(history), "config": dataclasses.asdict(cfg)}, path
+        )
         return adaptor
 
     return cached(path, load, train, "indirect adaptor")

@@ -1,6 +1,7 @@
 """The controller ``example_zero_ff``: RISE plus a feedforward that is always zero, with a key of its own logged (|e|).
 
-Its closed loop is RISE's, through another chain: a benchmark row of it equals RISE's row (tests/test_plugins.py checks that).
+Its closed loop is RISE's, through another chain: a benchmark row of it equals RISE's row (tests/test_plugins.py checks
+that).
 """
 
 from typing import NamedTuple
@@ -29,7 +30,9 @@ class ZeroFeedforward(nn.Module):
 
 def build(ctx) -> ChainPart:
     """ctx: the env, the gains, the loaded CGAN (needs_cgan=True) and z(0); the modules run before RISE."""
-    return ChainPart([TensorModule(ZeroFeedforward(), in_keys={"e": keys.REG_E}, out_keys={"u_ff": keys.FF_U, "e_norm": E_NORM})])
+    return ChainPart(
+        [TensorModule(ZeroFeedforward(), in_keys={"e": keys.REG_E}, out_keys={"u_ff": keys.FF_U, "e_norm": E_NORM})]
+    )
 
 
 register_controller(Controller("example_zero_ff", build, spine=True, log_keys=(E_NORM,)))

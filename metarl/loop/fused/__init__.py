@@ -8,5 +8,15 @@ from metarl.loop.fused.indirect_loop import FusedIndirectLoop, fused_loop
 from metarl.loop.fused.latent_loop import FusedLatentLoop
 from metarl.loop.fused.loop import FusedDirectPaperLoop, FusedLoop, fused_unsupported, resolve_engine
 
-__all__ = ["ENGINES", "CompiledCGAN", "FusedDirectPaperLoop", "FusedIndirectLoop", "FusedLoop", "FusedLatentLoop", "choose_engine", "fused_loop", "fused_unsupported",
-           "resolve_engine"]
+__all__ = [
+    "ENGINES",
+    "CompiledCGAN",
+    "FusedDirectPaperLoop",
+    "FusedIndirectLoop",
+    "FusedLoop",
+    "FusedLatentLoop",
+    "choose_engine",
+    "fused_loop",
+    "fused_unsupported",
+    "resolve_engine",
+]

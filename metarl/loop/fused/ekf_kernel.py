@@ -1,6 +1,8 @@
 """The EKF identifier's step per plant (numba), for the fused indirect loop (:mod:`metarl.loop.fused.indirect_kernel`):
-:class:`metarl.modules.ekf.EKFIdentifier`'s prediction (the plant's step at the estimate through its ``compiled_accel``),
-F = ds'/ds from the plant's analytic Jacobian (``compiled_accel_jacobian`` and ``compiled_kernel_params_jacobian``) in one
+:class:`metarl.modules.ekf.EKFIdentifier`'s prediction (the plant's step at the estimate through its
+``compiled_accel``),
+F = ds'/ds from the plant's analytic Jacobian (``compiled_accel_jacobian`` and ``compiled_kernel_params_jacobian``) in
+one
 model evaluation, covariance propagation and correction by the measured positions: the same equations, in the same
 order, as the torch module (the arithmetic differs in summation order only).
 """
@@ -63,8 +65,17 @@ def jacobian_scratch(n, K, T):
 @njit(cache=True)
 def filter_scratch(S, n):
     """The scratch arrays of :func:`_filter_plant` for S states and n measured positions."""
-    return FilterScratch(np.empty(S), np.empty((S, S)), np.empty(S), np.empty((S, S)), np.empty((S, S)),
-                         np.empty((S, S), np.int64), np.empty(S, np.int64), np.empty((n, n)), np.empty((n, S)))
+    return FilterScratch(
+        np.empty(S),
+        np.empty((S, S)),
+        np.empty(S),
+        np.empty((S, S)),
+        np.empty((S, S)),
+        np.empty((S, S), np.int64),
+        np.empty(S, np.int64),
+        np.empty((n, n)),
+        np.empty((n, S)),
+    )
 
 
 @njit(cache=True, inline="always")
@@ -238,7 +249,9 @@ def ekf_jacobian(m, u, pp, theta, nominal, ekf, F, work):
     for i in range(S):
         for k in range(S):
             F[i, k] = 0.0
-    for i in range(n):  # G = d q_ddot / d pp with tau's friction: d tau_j / d fs_j = -coulomb(sgn, 1), d tau_j / d fv_j = -q_dot_j
+    for i in range(
+        n
+    ):  # G = d q_ddot / d pp with tau's friction: d tau_j / d fs_j = -coulomb(sgn, 1), d tau_j / d fv_j = -q_dot_j
         for c in range(K):
             G[i, c] = jac[i * W + 3 * n + c]
         for j in range(n):

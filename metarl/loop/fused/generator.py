@@ -31,7 +31,8 @@ class CompiledCGAN(CGAN):
 
     @property
     def packed(self):
-        """The generator packed for its kernel (a copy, made again when a weight or the standardisation changed in place)."""
+        """The generator packed for its kernel (a copy, made again when a weight or the standardisation changed in
+        place)."""
         tensors = [*self.generator.parameters(), self.target_std, self.target_mean]
         version = tuple(t._version for t in tensors)
         if self._packed[0] != version:

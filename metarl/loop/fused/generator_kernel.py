@@ -41,9 +41,14 @@ class PackedGenerator(NamedTuple):
 def pack_generator(constants: GeneratorConstants) -> PackedGenerator:
     """The layers of ``CGAN.kernel_constants()`` in one record."""
     dims = [constants.weights[0].shape[1]] + [W.shape[0] for W in constants.weights]
-    return PackedGenerator(np.concatenate([np.asarray(W).T.ravel() for W in constants.weights]).astype(np.float32),
-                           np.concatenate(constants.biases).astype(np.float32), np.array(dims, dtype=np.int64), float(constants.slope),
-                           np.ascontiguousarray(constants.target_std, dtype=np.float32), np.ascontiguousarray(constants.target_mean, dtype=np.float32))
+    return PackedGenerator(
+        np.concatenate([np.asarray(W).T.ravel() for W in constants.weights]).astype(np.float32),
+        np.concatenate(constants.biases).astype(np.float32),
+        np.array(dims, dtype=np.int64),
+        float(constants.slope),
+        np.ascontiguousarray(constants.target_std, dtype=np.float32),
+        np.ascontiguousarray(constants.target_mean, dtype=np.float32),
+    )
 
 
 @njit(cache=True)
@@ -52,7 +57,12 @@ def generator_scratch(gen, lz):
     width = 0
     for i in range(gen.dims.shape[0]):
         width = max(width, gen.dims[i])
-    return np.empty(width, np.float32), np.empty(width, np.float32), np.empty((lz, width), np.float32), np.empty((lz, width), np.float32)
+    return (
+        np.empty(width, np.float32),
+        np.empty(width, np.float32),
+        np.empty((lz, width), np.float32),
+        np.empty((lz, width), np.float32),
+    )
 
 
 @njit(cache=True, fastmath=FAST)
@@ -68,7 +78,10 @@ def generator_plant(h0, lz, gen, out, jac, scratch):
     w0, b0 = 0, 0
     for i in range(n_layers):
         n_i, n_o = gen.dims[i], gen.dims[i + 1]
-        Wt, bias = gen.weights[w0 : w0 + n_o * n_i].reshape((n_i, n_o)), gen.biases[b0 : b0 + n_o]  # this layer's views, W^T
+        Wt, bias = (
+            gen.weights[w0 : w0 + n_o * n_i].reshape((n_i, n_o)),
+            gen.biases[b0 : b0 + n_o],
+        )  # this layer's views, W^T
         for o in range(n_o):  # hn = W h + b, each output's sum over c in order, vectorised over the outputs
             hn[o] = bias[o]
         for c in range(n_i):

@@ -86,7 +86,8 @@ class EKFConstants(NamedTuple):
 
 
 class AdaptorNet(NamedTuple):
-    """The indirect adaptor psi_w (LatentAdaptor) but its MLP (a PackedGenerator of std 1, mean 0, passed beside it: numba's
+    """The indirect adaptor psi_w (LatentAdaptor) but its MLP (a PackedGenerator of std 1, mean 0, passed beside it:
+    numba's
     parallel loops take no record nested in a record): the inputs that do not change."""
 
     label: np.ndarray
@@ -120,6 +121,7 @@ class IndirectState(NamedTuple):
     """dGen/dz held since the last refresh"""
     z_hold: np.ndarray
     """z at the last refresh"""
+
 
 class IndirectLaw(NamedTuple):
     """The indirect controller's records but RISE's (ControlGains), for :func:`indirect_steps`."""
@@ -163,9 +165,18 @@ class EstimateScratch(NamedTuple):
 def estimate_scratch(S, n, K, T, P, L, net):
     """The scratch arrays of :func:`estimate_plant`: S states, n joints, K kernel constants, T parameters, P ratios, an
     L-wide label."""
-    return EstimateScratch(np.empty(S), np.empty(n), np.empty((S, S)), np.empty(T), np.empty(K),
-                           np.empty(P + L, np.float32), np.empty((net.dims[net.dims.shape[0] - 1], 0)),
-                           generator_scratch(net, 0), jacobian_scratch(n, K, T), filter_scratch(S, n))
+    return EstimateScratch(
+        np.empty(S),
+        np.empty(n),
+        np.empty((S, S)),
+        np.empty(T),
+        np.empty(K),
+        np.empty(P + L, np.float32),
+        np.empty((net.dims[net.dims.shape[0] - 1], 0)),
+        generator_scratch(net, 0),
+        jacobian_scratch(n, K, T),
+        filter_scratch(S, n),
+    )
 
 
 @njit(cache=True)
@@ -207,8 +218,12 @@ def estimate_plant(k, q, ekf, adaptor, net, st, p, work):
         theta[c] = nominal[c]
     for i in range(P):  # EKFIdentifier.params: the uncertain columns at ratio x nominal
         theta[idx[i]] = nominal[idx[i]] * m[2 * n + i]
-    for i in range(P):  # LatentAdaptor.forward_latent: (theta / theta_nominal - 1) / 0.3, 0 where the nominal is 0, float32
-        h0[i] = np.float32(0.0) if adaptor.known[i] else np.float32((theta[idx[i]] / adaptor.denominator[i] - 1.0) / 0.3)
+    for i in range(
+        P
+    ):  # LatentAdaptor.forward_latent: (theta / theta_nominal - 1) / 0.3, 0 where the nominal is 0, float32
+        h0[i] = (
+            np.float32(0.0) if adaptor.known[i] else np.float32((theta[idx[i]] / adaptor.denominator[i] - 1.0) / 0.3)
+        )
     for c in range(adaptor.label.shape[1]):
         h0[P + c] = adaptor.label[p, c]
     generator_plant(h0, 0, net, st.z[p], work.z_jac, work.net)
@@ -226,8 +241,18 @@ def _indirect_plant_steps(p, chunk, phis, plant, model, ctl, ekf, adaptor, net, 
     work = estimate_scratch(S, n, at.pre.shape[0], T, ekf.idx.shape[0], adaptor.label.shape[1], net)
     gen_work = hold_scratch(gen, lz, n * nc)
     # per-plant views made once (a view per step costs a reference count, shared by the threads)
-    own = IndirectState(st.nu[p], st.u0[p], st.mean[p], st.cov[p], st.u_prev[p], st.theta[p], st.z[p], st.c_hold[p],
-                        st.j_hold[p], st.z_hold[p])
+    own = IndirectState(
+        st.nu[p],
+        st.u0[p],
+        st.mean[p],
+        st.cov[p],
+        st.u_prev[p],
+        st.theta[p],
+        st.z[p],
+        st.c_hold[p],
+        st.j_hold[p],
+        st.z_hold[p],
+    )
     rise, label = rise_at(own.nu, own.u0), ctl.label[p]
     logp, cols = log[p], log_offsets_of(ctl.log)
     ref, applied, phi = reference_point(n), np.empty(n), np.empty(nc)

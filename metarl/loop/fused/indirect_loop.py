@@ -68,19 +68,29 @@ def indirect_layout(n: int, lz: int, n_params: int) -> list[LogColumn]:
 
 
 def pack_mlp(net: nn.Sequential) -> PackedGenerator:
-    """An MLP [Linear, LeakyReLU] * L + Linear (metarl.modules.cgan._mlp) as the generator kernel's record, untransformed
+    """An MLP [Linear, LeakyReLU] * L + Linear (metarl.modules.cgan._mlp) as the generator kernel's record,
+    untransformed
     output (std 1, mean 0)."""
     layers = list(net)
     linears, acts = layers[0::2], layers[1::2]
-    if not (all(isinstance(m, nn.Linear) for m in linears) and all(isinstance(m, nn.LeakyReLU) for m in acts) and len(layers) % 2 == 1
-            and len({m.negative_slope for m in acts}) <= 1):
+    if not (
+        all(isinstance(m, nn.Linear) for m in linears)
+        and all(isinstance(m, nn.LeakyReLU) for m in acts)
+        and len(layers) % 2 == 1
+        and len({m.negative_slope for m in acts}) <= 1
+    ):
         raise ValueError(f"pack_mlp takes [Linear, LeakyReLU] * L + Linear with one slope, got {net}")
     slope = acts[0].negative_slope if acts else 0.0
     dims = [linears[0].in_features] + [m.out_features for m in linears]
     d_out = dims[-1]
-    return PackedGenerator(np.concatenate([m.weight.detach().numpy().T.ravel() for m in linears]).astype(np.float32),
-                           np.concatenate([m.bias.detach().numpy() for m in linears]).astype(np.float32), np.array(dims, dtype=np.int64),
-                           float(slope), np.ones(d_out, np.float32), np.zeros(d_out, np.float32))
+    return PackedGenerator(
+        np.concatenate([m.weight.detach().numpy().T.ravel() for m in linears]).astype(np.float32),
+        np.concatenate([m.bias.detach().numpy() for m in linears]).astype(np.float32),
+        np.array(dims, dtype=np.int64),
+        float(slope),
+        np.ones(d_out, np.float32),
+        np.zeros(d_out, np.float32),
+    )
 
 
 def ekf_constants(ekf: EKFIdentifier) -> EKFConstants:
@@ -89,35 +99,68 @@ def ekf_constants(ekf: EKFIdentifier) -> EKFConstants:
     init_dist = np.zeros(ekf.n_d)
     if c.disturbance == "oscillator":
         init_dist[-1] = c.oscillator_omega**2
-    return EKFConstants(np.ascontiguousarray(ekf.nominal.numpy()),
-                        np.ascontiguousarray(ekf.idx.numpy().astype(np.int64)), np.ascontiguousarray(ekf.Q.numpy()),
-                        np.ascontiguousarray(ekf.P0.numpy()), init_dist, float(c.meas_std**2), float(c.fading),
-                        float(c.theta_min), float(c.theta_max), friction_constants(model.friction_cfg),
-                        c.disturbance == "oscillator", float(ekf.dt), model.compiled_kernel_params,
-                        model.compiled_accel, model.compiled_accel_jacobian, model.compiled_kernel_params_jacobian)
+    return EKFConstants(
+        np.ascontiguousarray(ekf.nominal.numpy()),
+        np.ascontiguousarray(ekf.idx.numpy().astype(np.int64)),
+        np.ascontiguousarray(ekf.Q.numpy()),
+        np.ascontiguousarray(ekf.P0.numpy()),
+        init_dist,
+        float(c.meas_std**2),
+        float(c.fading),
+        float(c.theta_min),
+        float(c.theta_max),
+        friction_constants(model.friction_cfg),
+        c.disturbance == "oscillator",
+        float(ekf.dt),
+        model.compiled_kernel_params,
+        model.compiled_accel,
+        model.compiled_accel_jacobian,
+        model.compiled_kernel_params_jacobian,
+    )
 
 
-def adaptor_net(adaptor: LatentAdaptor, x_coeffs: torch.Tensor, omega: torch.Tensor) -> tuple[AdaptorNet, PackedGenerator]:
-    """The kernel's records of the adaptor psi_w: each plant's standardised label (as LatentAdaptor.forward_latent), its MLP."""
+def adaptor_net(
+    adaptor: LatentAdaptor, x_coeffs: torch.Tensor, omega: torch.Tensor
+) -> tuple[AdaptorNet, PackedGenerator]:
+    """The kernel's records of the adaptor psi_w: each plant's standardised label (as LatentAdaptor.forward_latent),
+    its MLP."""
     with torch.no_grad():
         label = adaptor.cgan._label_n(x_coeffs, omega).to(torch.float32)
-    return (AdaptorNet(np.ascontiguousarray(label.numpy()), np.ascontiguousarray(adaptor.denominator.numpy()), np.ascontiguousarray(adaptor.known.numpy())),
-            pack_mlp(adaptor.net))
+    return (
+        AdaptorNet(
+            np.ascontiguousarray(label.numpy()),
+            np.ascontiguousarray(adaptor.denominator.numpy()),
+            np.ascontiguousarray(adaptor.known.numpy()),
+        ),
+        pack_mlp(adaptor.net),
+    )
 
 
 class FusedIndirectLoop(FusedLoop):
     """The indirect controller (``policy_chain("indirect", env, cfg)``) and ``env`` as one compiled loop."""
 
     def __init__(self, env: TrackingEnv, cfg, controller: str = "indirect"):
-        problems = fused_unsupported(controller, env, cfg) if controller == "indirect" else [f"FusedIndirectLoop runs indirect only (got {controller!r})"]
+        problems = (
+            fused_unsupported(controller, env, cfg)
+            if controller == "indirect"
+            else [f"FusedIndirectLoop runs indirect only (got {controller!r})"]
+        )
         found = chain_modules(controller, env, cfg, problems)
         self.env = env
         self.error, self.rise, self.ekf = found[FilteredError], found[RISE], found[EKFIdentifier]
         self.adaptor, self.policy = found[LatentAdaptor], found[AdaptiveCGANPolicy]
         self.cgan = CompiledCGAN.of(self.policy.cgan)  # the refreshes' generator: the compiled pass for a few plants
 
-    def run(self, log_keys=LOG_KEYS, progress: bool = True, desc: str = "closed loop (fused)", partial_log_path: str | os.PathLike | None = None,
-            log_every: int = 1, on_chunk=None, chunk: int = 1000) -> TensorDict:
+    def run(
+        self,
+        log_keys=LOG_KEYS,
+        progress: bool = True,
+        desc: str = "closed loop (fused)",
+        partial_log_path: str | os.PathLike | None = None,
+        log_every: int = 1,
+        on_chunk=None,
+        chunk: int = 1000,
+    ) -> TensorDict:
         """The episode from a reset; the same contract as :func:`metarl.loop.rollout.run_closed_loop`."""
         env = self.env
         env.reset()
@@ -126,12 +169,24 @@ class FusedIndirectLoop(FusedLoop):
         plant = plant_tables(env)
         x_coeffs, omega = label_for(cgan, env.reference.coeffs, env.reference.omega, B)
         lz = cgan.cfg.latent_dim
-        ctl = ControllerConstants(self.error, self.rise, None, None, None, cgan, B, float(env.reference.omega), np.zeros((B, lz)))
+        ctl = ControllerConstants(
+            self.error, self.rise, None, None, None, cgan, B, float(env.reference.omega), np.zeros((B, lz))
+        )
         ekf, (adaptor, net) = ekf_constants(self.ekf), adaptor_net(self.adaptor, x_coeffs, omega)
         S, n_params, nc = self.ekf.cfg.state_size(n, self.ekf.P), len(env_plant.param_names), ctl.nc
         zeros = lambda *s: np.zeros((B, *s))  # noqa: E731
-        state = IndirectState(nu=zeros(n), u0=zeros(n), mean=zeros(S), cov=zeros(S, S), u_prev=zeros(n), theta=zeros(n_params), z=zeros(lz),
-                              c_hold=zeros(n, nc), j_hold=zeros(n, nc, lz), z_hold=zeros(lz))
+        state = IndirectState(
+            nu=zeros(n),
+            u0=zeros(n),
+            mean=zeros(S),
+            cov=zeros(S, S),
+            u_prev=zeros(n),
+            theta=zeros(n_params),
+            z=zeros(lz),
+            c_hold=zeros(n, nc),
+            j_hold=zeros(n, nc, lz),
+            z_hold=zeros(lz),
+        )
         q, qd = env.backend.q.numpy().copy(), env.backend.qd.numpy().copy()
         status = np.zeros((B, 2), dtype=np.int64)
         gen, label = generator_record(cgan, x_coeffs, omega)  # the compiled generator in the kernel at every batch size
@@ -144,11 +199,16 @@ class FusedIndirectLoop(FusedLoop):
         def kernel(k0, k1, io, buf):
             steps(Chunk(k0, k1, k0, no_table, buf, status), plant, model, gains, law, x, state, io)
 
-        return self._run_whole_chunks(kernel, layout, io, q, qd, status, log_keys, desc, progress, partial_log_path, log_every, on_chunk, chunk)
+        return self._run_whole_chunks(
+            kernel, layout, io, q, qd, status, log_keys, desc, progress, partial_log_path, log_every, on_chunk, chunk
+        )
 
 
 def fused_loop(env: TrackingEnv, cfg, controller: str) -> FusedLoop:
     """The fused closed loop of ``controller`` (one of FUSED_CONTROLLERS) on ``env``."""
-    own = {"indirect": FusedIndirectLoop, "direct": FusedTrackingLoop if cfg.direct.law in TRACKING_LAWS else FusedLatentLoop,
-           **dict.fromkeys(SLOTINE_LI_CONTROLLERS, FusedSlotineLiLoop)}
+    own = {
+        "indirect": FusedIndirectLoop,
+        "direct": FusedTrackingLoop if cfg.direct.law in TRACKING_LAWS else FusedLatentLoop,
+        **dict.fromkeys(SLOTINE_LI_CONTROLLERS, FusedSlotineLiLoop),
+    }
     return own[controller](env, cfg, controller) if controller in own else FusedDirectPaperLoop(env, cfg, controller)

@@ -19,7 +19,8 @@ from metarl.envs.compiled_step import PlantState
 
 
 class Instruments(NamedTuple):
-    """The sensor's and the actuator's constants, the noise of the periods a kernel call runs, and their carried state."""
+    """The sensor's and the actuator's constants, the noise of the periods a kernel call runs, and their carried
+    state."""
 
     sensing: bool
     """a sensor model is on: the controller sees q_m, v (else the true state)"""
@@ -63,8 +64,21 @@ def instruments(env) -> Instruments:
     on, std, quantum, filtered, a = sensing
     limit = np.full(n, np.inf) if actuator is None or actuator.limit is None else actuator.limit.numpy().copy()
     delay = 0 if actuator is None else int(actuator.cfg.delay_steps)
-    return Instruments(on, std, np.zeros((0, B, n)), quantum, filtered, a, float(env.dt), limit, delay, qm, vm, q_prev,
-                       np.zeros((B, max(delay, 1), n)))
+    return Instruments(
+        on,
+        std,
+        np.zeros((0, B, n)),
+        quantum,
+        filtered,
+        a,
+        float(env.dt),
+        limit,
+        delay,
+        qm,
+        vm,
+        q_prev,
+        np.zeros((B, max(delay, 1), n)),
+    )
 
 
 def noise_draws(env, io: Instruments, periods: int) -> Instruments:
@@ -89,7 +103,8 @@ def seen_state(io, p, x):
 
 @njit(cache=True, inline="always")
 def actuate(io, p, k, act, applied):
-    """Actuator.applied: the command of ``io.delay`` periods before (0 before the start), clipped to +-limit, into ``applied``."""
+    """Actuator.applied: the command of ``io.delay`` periods before (0 before the start), clipped to +-limit, into
+    ``applied``."""
     n = act.shape[0]
     for j in range(n):
         u = act[j]

@@ -1,7 +1,8 @@
 """The direct approach's closed loop compiled (numba): one pass per plant.
 
 :func:`direct_paper_steps` runs control steps k0 .. k1 - 1 of a batch of plants (each plant's own compiled
-dynamics, ``EulerLagrangePlant.compiled_accel``) under the direct Meta-RL controller or RISE alone: the same per-step equations, in the same order, as the module chain
+dynamics, ``EulerLagrangePlant.compiled_accel``) under the direct Meta-RL controller or RISE alone: the same per-step
+equations, in the same order, as the module chain
 ``error -> LatentFromAdaptor -> AdaptiveCGANPolicy -> RISE -> CriticUpdate -> AdaptorUpdate`` on
 the torch backend (metarl/loop/controllers.py, metarl/envs/backends.py), with the per-plant helpers
 of :mod:`metarl.loop.fused.law_kernels`. Plants are independent, so each runs its k1 - k0 steps
@@ -49,11 +50,13 @@ class PlantTables(NamedTuple):
     substeps: int
     """integration steps per control period"""
     ref: np.ndarray
-    """(T + 1, 3, n) x_d and its first two derivatives per step, shared by the plants ((0, 3, n): one reference per plant)"""
+    """(T + 1, 3, n) x_d and its first two derivatives per step, shared by the plants ((0, 3, n): one reference per
+    plant)"""
     coeffs: np.ndarray
     """(B, n, K) each plant's reference coefficients (one reference per plant; (0, n, 1) when shared)"""
     phi: np.ndarray
-    """(T + 1, 3, K) the TFS kernel and its first two derivatives per step (one reference per plant; (0, 3, 1) when shared)"""
+    """(T + 1, 3, K) the TFS kernel and its first two derivatives per step (one reference per plant; (0, 3, 1) when
+    shared)"""
     dist: np.ndarray
     """((T + 1) substeps, n) the disturbance per integration step ((0, n): none)"""
     load_step: int
@@ -69,7 +72,8 @@ class PlantTables(NamedTuple):
 
 
 class SharedReference(NamedTuple):
-    """The reference part of :class:`PlantTables` alone, for a loop whose plant is stepped elsewhere (the spine): one table for every plant."""
+    """The reference part of :class:`PlantTables` alone, for a loop whose plant is stepped elsewhere (the spine): one
+    table for every plant."""
 
     ref: np.ndarray
     """(T + 1, 3, n) x_d and its first two derivatives per step"""
@@ -132,7 +136,8 @@ def log_offsets_of(cols):
 
 
 class ControlGains(NamedTuple):
-    """The controller's constants in :func:`direct_paper_control`'s terms (metarl.loop.fused.loop.ControllerConstants builds them)."""
+    """The controller's constants in :func:`direct_paper_control`'s terms (metarl.loop.fused.loop.ControllerConstants
+    builds them)."""
 
     l0: np.ndarray
     """the filtered error's lambda0 (n,)"""
@@ -542,9 +547,28 @@ def reference_point(n):
 @njit(cache=True, inline="always")
 def plant_state(st, p):
     """The carried state of plant p, a :class:`DirectPaperState` of views."""
-    return DirectPaperState(st.nu[p], st.u0[p], st.v[p], st.a_prev[p], st.b[p], st.M[p], st.lam[p], st.count[p],
-                            st.w[p], st.integral[p], st.e0[p], st.c_hold[p], st.j_hold[p], st.z_hold[p], st.ra[p],
-                            st.rg[p], st.rad[p], st.rr[p], st.W[p], st.beta[p])
+    return DirectPaperState(
+        st.nu[p],
+        st.u0[p],
+        st.v[p],
+        st.a_prev[p],
+        st.b[p],
+        st.M[p],
+        st.lam[p],
+        st.count[p],
+        st.w[p],
+        st.integral[p],
+        st.e0[p],
+        st.c_hold[p],
+        st.j_hold[p],
+        st.z_hold[p],
+        st.ra[p],
+        st.rg[p],
+        st.rad[p],
+        st.rr[p],
+        st.W[p],
+        st.beta[p],
+    )
 
 
 @njit(cache=True)
@@ -582,8 +606,9 @@ def latent_at(k, plant, x, ctl, st):
 @njit(cache=True)
 def hold_scratch(gen, lz, n_out):
     """The scratch arrays of :func:`hold_generator_at`."""
-    return HoldScratch(np.empty(gen.dims[0], np.float32), np.empty(n_out), np.empty((n_out, lz)),
-                       generator_scratch(gen, lz))
+    return HoldScratch(
+        np.empty(gen.dims[0], np.float32), np.empty(n_out), np.empty((n_out, lz)), generator_scratch(gen, lz)
+    )
 
 
 @njit(cache=True)
@@ -669,8 +694,9 @@ def log_tracking(k, r, dt, seen, ref, rise, log, cols):
 def plant_at(plant, model, x, p):
     """Plant p's :class:`PlantAt` in a kernel call (``model``: the plants' StepModel, ``x``: the batch's PlantState)."""
     n = x.q.shape[1]
-    return PlantAt(p, PlantState(x.q[p], x.qd[p]), plant.pre[p], plant.post[p], model, np.zeros(n), np.empty(n),
-                   np.empty(n))
+    return PlantAt(
+        p, PlantState(x.q[p], x.qd[p]), plant.pre[p], plant.post[p], model, np.zeros(n), np.empty(n), np.empty(n)
+    )
 
 
 @njit(cache=True, fastmath=FAST, inline="always")
@@ -731,15 +757,24 @@ def direct_paper_control(k, r, dt, seen, ref, phi, ctl, at):
     with_ff = has_ff or ext_ff
     finite = rise_plant(k, kp, ki, kb, zero_u0, with_ff, RiseAt(e, ff, u_reg, act, st.nu, st.u0))
     # the records for the helpers made where they are called (a copy dying in its block costs no reference count)
-    log_tracking(k, r, dt, PlantState(q, qd), ReferencePoint(xd, xd_dot, xd_ddot),
-                 RiseAt(e, ff, u_reg, act, st.nu, st.u0), log, cols)
+    log_tracking(
+        k,
+        r,
+        dt,
+        PlantState(q, qd),
+        ReferencePoint(xd, xd_dot, xd_ddot),
+        RiseAt(e, ff, u_reg, act, st.nu, st.u0),
+        log,
+        cols,
+    )
     if not adaptive:  # RISE alone (z 0) or a fixed z (the cgan_* controllers)
         for j in range(lz):
             log[r, cols.z + j] = z[j] if has_ff else 0.0
         log[r, cols.value], log[r, cols.reward], log[r, cols.delta], log[r, cols.lambda_min] = 0.0, 0.0, 0.0, 0.0
         return finite
-    reward = critic_features_plant(PlantState(q, qd), ReferencePoint(xd, xd_dot, xd_ddot), act, gamma_t, q_w, r_w,
-                                   work.X, a)  # eq4.81, eq3.19
+    reward = critic_features_plant(
+        PlantState(q, qd), ReferencePoint(xd, xd_dot, xd_ddot), act, gamma_t, q_w, r_w, work.X, a
+    )  # eq4.81, eq3.19
     value, delta = critic_td_plant(a, init, reward, dt, gamma, eta_v, st, work.next_v)  # eq3.20, eq4.10
     for j in range(lz):
         log[r, cols.z + j] = z[j]
@@ -777,9 +812,20 @@ def direct_paper_control(k, r, dt, seen, ref, phi, ctl, at):
 @njit(cache=True)
 def control_scratch(n, lz, lc, nc):
     """The scratch arrays of :func:`direct_paper_control`, a :class:`ControlScratch`."""
-    return ControlScratch(np.empty(lz), np.empty((n, nc)), np.empty((n, lz)), np.empty(5 * n), np.empty(lc),
-                          np.empty(lc), np.empty(n), np.empty(lz), np.empty((lc, lc)), np.empty(lc), np.empty(lc),
-                          np.empty(lc))
+    return ControlScratch(
+        np.empty(lz),
+        np.empty((n, nc)),
+        np.empty((n, lz)),
+        np.empty(5 * n),
+        np.empty(lc),
+        np.empty(lc),
+        np.empty(n),
+        np.empty(lz),
+        np.empty((lc, lc)),
+        np.empty(lc),
+        np.empty(lc),
+        np.empty(lc),
+    )
 
 
 @njit(cache=True, fastmath=FAST, inline="always")

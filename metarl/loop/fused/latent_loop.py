@@ -2,11 +2,13 @@
 
 :class:`FusedLatentLoop` runs the module chain of ``policy_chain("direct", ...)`` (the latent source, the held CGAN
 feedforward, RISE and :class:`~metarl.modules.latent_window.WindowedLatentUpdate`) with every control step compiled:
-within a block z is constant, so :func:`metarl.loop.fused.kernels.direct_paper_steps` runs the block's steps with the held
+within a block z is constant, so :func:`metarl.loop.fused.kernels.direct_paper_steps` runs the block's steps with the
+held
 Gen(z) (its first-order hold between a z's change and the next refresh, as the chain's), and at the block's end the
 module's own :meth:`~metarl.modules.latent_window.WindowedLatentUpdate.close_block` takes the block's projections,
 summed here from the kernel's log, and steps z in torch. The generator is refreshed (in torch, for the whole batch, as
-the chain's AdaptiveCGANPolicy) at the multiples of ``generator_refresh`` where z has changed since the last refresh (the
+the chain's AdaptiveCGANPolicy) at the multiples of ``generator_refresh`` where z has changed since the last refresh
+(the
 others would recompute the same output). The log has the module chain's keys and layout and is tested equal to it.
 """
 
@@ -55,10 +57,28 @@ from metarl.modules.latent_window import (
 )
 from metarl.modules.rise import RISE
 
-ADAPT_COLUMNS = (keys.ADAPT_LAMBDA_MIN, keys.ADAPT_RESIDUAL, keys.ADAPT_UPDATES, keys.ADAPT_BOUND_HITS)  # carried (B, 1) each, logged
-NOT_LOGGED = (keys.CRITIC_VALUE, keys.CRITIC_REWARD, keys.CRITIC_TD, keys.REPLAY_LAMBDA_MIN)  # the kernel's critic columns: not this law's
+ADAPT_COLUMNS = (
+    keys.ADAPT_LAMBDA_MIN,
+    keys.ADAPT_RESIDUAL,
+    keys.ADAPT_UPDATES,
+    keys.ADAPT_BOUND_HITS,
+)  # carried (B, 1) each, logged
+NOT_LOGGED = (
+    keys.CRITIC_VALUE,
+    keys.CRITIC_REWARD,
+    keys.CRITIC_TD,
+    keys.REPLAY_LAMBDA_MIN,
+)  # the kernel's critic columns: not this law's
 SUMMED = (keys.TIME, keys.POS, keys.REF_POS, keys.ACTION, keys.FF_U)  # what a block's projections are summed from
-BLOCK_STATE = (ACC, ACC_COST, keys.ADAPT_LAMBDA_MIN, keys.ADAPT_RESIDUAL, keys.ADAPT_INFO, keys.ADAPT_UPDATES, keys.ADAPT_BOUND_HITS)
+BLOCK_STATE = (
+    ACC,
+    ACC_COST,
+    keys.ADAPT_LAMBDA_MIN,
+    keys.ADAPT_RESIDUAL,
+    keys.ADAPT_INFO,
+    keys.ADAPT_UPDATES,
+    keys.ADAPT_BOUND_HITS,
+)
 """the carried state WindowedLatentUpdate.close_block takes and returns after z-hat and the dither, in its order"""
 
 
@@ -66,15 +86,22 @@ def block_update(update: WindowedLatentUpdate, ends, t_end, x_coeffs, omega, z: 
     """A block's update by the module's own ``close_block`` (one law whatever the engine): (z_hat, dither) after it from
     ``z`` = (z_hat, dither) before, the block's carried sums (BLOCK_STATE, in LatentUpdateOutput's order) updated in
     ``carried``."""
-    out = update.close_block(ends, t_end, x_coeffs, omega, LatentUpdateOutput(*z, *(carried[key] for key in BLOCK_STATE)))
+    out = update.close_block(
+        ends, t_end, x_coeffs, omega, LatentUpdateOutput(*z, *(carried[key] for key in BLOCK_STATE))
+    )
     carried.update(zip(BLOCK_STATE, out[2:]))
     return out.next_z_hat, out.next_dither
 
 
-def refresh_where_changed(cgan, k: int, every: int, z_now: np.ndarray, state, x_coeffs, omega) -> tuple[torch.Tensor | None, bool]:
-    """AdaptiveCGANPolicy's refresh at step k of a loop whose z (``z_now``) is written between kernel calls: Gen(z) and dGen/dz
-    held in ``state`` (c_hold, j_hold, z_hold) at k = 0 and at the multiples of ``every`` where z has changed since the last
-    refresh (elsewhere it would compute the same output). Returns (the new dGen/dz, or None; whether z still differs from the
+def refresh_where_changed(
+    cgan, k: int, every: int, z_now: np.ndarray, state, x_coeffs, omega
+) -> tuple[torch.Tensor | None, bool]:
+    """AdaptiveCGANPolicy's refresh at step k of a loop whose z (``z_now``) is written between kernel calls: Gen(z) and
+    dGen/dz
+    held in ``state`` (c_hold, j_hold, z_hold) at k = 0 and at the multiples of ``every`` where z has changed since the
+    last
+    refresh (elsewhere it would compute the same output). Returns (the new dGen/dz, or None; whether z still differs
+    from the
     held z_k)."""
     changed = not np.array_equal(z_now, state.z_hold, equal_nan=True)
     if not (k % every == 0 and (k == 0 or changed)):
@@ -85,7 +112,8 @@ def refresh_where_changed(cgan, k: int, every: int, z_now: np.ndarray, state, x_
 
 
 def block_sums(update: WindowedLatentUpdate, rows: np.ndarray, layout, omega: torch.Tensor, carried: dict) -> None:
-    """The block's sums over the kernel's log ``rows`` (B, m, W) added to ``carried``: int [x; u; u_ss-hat] Phi^T dt and, for
+    """The block's sums over the kernel's log ``rows`` (B, m, W) added to ``carried``: int [x; u; u_ss-hat] Phi^T dt
+    and, for
     the advantage law, its cost (WindowedLatentUpdate.accumulate's, per step there)."""
     dt = update.dt
     v = log_columns(rows, layout, SUMMED)
@@ -102,18 +130,36 @@ class FusedLatentLoop(FusedLoop):
     """The windowed latent controller (``policy_chain("direct", env, cfg)``) and ``env`` as one compiled loop."""
 
     def __init__(self, env: TrackingEnv, cfg, controller: str = "direct"):
-        problems = fused_unsupported(controller, env, cfg) if controller == "direct" else [f"FusedLatentLoop runs direct only (got {controller!r})"]
+        problems = (
+            fused_unsupported(controller, env, cfg)
+            if controller == "direct"
+            else [f"FusedLatentLoop runs direct only (got {controller!r})"]
+        )
         if controller == "direct" and cfg.direct.law in TRACKING_LAWS:
-            problems.append(f"FusedLatentLoop runs the windowed laws (got gains.direct.law={cfg.direct.law!r}: FusedTrackingLoop)")
+            problems.append(
+                f"FusedLatentLoop runs the windowed laws (got gains.direct.law={cfg.direct.law!r}: FusedTrackingLoop)"
+            )
         found = chain_modules(controller, env, cfg, problems)
         self.env = env
         self.error, self.rise = found[FilteredError], found[RISE]
-        self.source, self.policy, self.update = found[LatentSource], found[AdaptiveCGANPolicy], found[WindowedLatentUpdate]
+        self.source, self.policy, self.update = (
+            found[LatentSource],
+            found[AdaptiveCGANPolicy],
+            found[WindowedLatentUpdate],
+        )
         self.cgan = CompiledCGAN.of(self.policy.cgan)  # the refreshes' generator: the compiled pass for a few plants
         self.update.cgan = self.cgan  # and the update's
 
-    def run(self, log_keys=LOG_KEYS, progress: bool = True, desc: str = "closed loop (fused)", partial_log_path: str | os.PathLike | None = None,
-            log_every: int = 1, on_chunk=None, chunk: int = 1000) -> TensorDict:
+    def run(
+        self,
+        log_keys=LOG_KEYS,
+        progress: bool = True,
+        desc: str = "closed loop (fused)",
+        partial_log_path: str | os.PathLike | None = None,
+        log_every: int = 1,
+        on_chunk=None,
+        chunk: int = 1000,
+    ) -> TensorDict:
         """The episode from a reset; the same contract as :func:`metarl.loop.rollout.run_closed_loop`."""
         env, update = self.env, self.update
         obs = env.reset()
@@ -121,12 +167,30 @@ class FusedLatentLoop(FusedLoop):
         cgan, R, block, lz = self.cgan, self.policy.refresh_every, update.block, self.cgan.cfg.latent_dim
         plant = plant_tables(env)
         x_coeffs, omega = label_for(cgan, env.reference.coeffs, env.reference.omega, B)  # the generator's label
-        ref_coeffs, ref_omega = obs.get(keys.REF_COEFFS), obs.get(keys.REF_OMEGA)  # what the update reads from the observation
+        ref_coeffs, ref_omega = (
+            obs.get(keys.REF_COEFFS),
+            obs.get(keys.REF_OMEGA),
+        )  # what the update reads from the observation
         carried = {key: torch.zeros(spec.shape, dtype=spec.dtype) for key, (spec, _) in latent_state(cgan, B).items()}
         update.replay.empty()
-        z_hat, dither = self.source.z_init.expand(B, lz).clone(), torch.zeros(B, lz, dtype=torch.float64)  # LatentSource at the first step
-        ctl = ControllerConstants(self.error, self.rise, None, None, None, cgan, B, float(env.reference.omega), np.ascontiguousarray((z_hat + dither).numpy()))
-        z_now = ctl.gains.z_init  # the applied z, read by the kernel (a fixed z within each call), written here in place
+        z_hat, dither = (
+            self.source.z_init.expand(B, lz).clone(),
+            torch.zeros(B, lz, dtype=torch.float64),
+        )  # LatentSource at the first step
+        ctl = ControllerConstants(
+            self.error,
+            self.rise,
+            None,
+            None,
+            None,
+            cgan,
+            B,
+            float(env.reference.omega),
+            np.ascontiguousarray((z_hat + dither).numpy()),
+        )
+        z_now = (
+            ctl.gains.z_init
+        )  # the applied z, read by the kernel (a fixed z within each call), written here in place
         state = ctl.initial_state(B, n)
         q, qd = env.backend.q.numpy().copy(), env.backend.qd.numpy().copy()
         status = np.zeros((B, 2), dtype=np.int64)
@@ -150,16 +214,19 @@ class FusedLatentLoop(FusedLoop):
                     io = noise_draws(env, io, k1 - k)
                     steps(Chunk(k, k1, start, no_table, buf, status), plant, model, gains, NO_GENERATOR, x, state, io)
                     rows = slice(k - start, k1 - start)
-                    for key in ADAPT_COLUMNS:  # the carried values, logged before a step's update as the chain logs them
+                    for (
+                        key
+                    ) in ADAPT_COLUMNS:  # the carried values, logged before a step's update as the chain logs them
                         buf[:, rows, col[key]] = carried[key].numpy()
                     self._stopped(status, buf, start, k, k1, layout, record, q, qd)
                     block_sums(update, buf[:, rows], layout, ref_omega, carried)
                     if k1 % block == 0:  # the block's last step was k1 - 1: its update, z for the steps from k1
                         t_end = torch.from_numpy(buf[:, k1 - 1 - start, :1].copy())
-                        z_hat, dither = block_update(update, ends, t_end, ref_coeffs, ref_omega, (z_hat, dither), carried)
+                        z_hat, dither = block_update(
+                            update, ends, t_end, ref_coeffs, ref_omega, (z_hat, dither), carried
+                        )
                         z_now[:] = (z_hat + dither).numpy()
                     bar.update(k1 - k)
                     k = k1
                 record.add_chunk(log_columns(buf, layout, wanted))
         return record.result()
-

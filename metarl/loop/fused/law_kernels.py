@@ -1,5 +1,6 @@
 """The direct approach's laws per plant (numba), for the fused closed loop (:mod:`metarl.loop.fused.kernels`): the
-compiled counterparts of :class:`~metarl.modules.meta_rl.LatentFromAdaptor`, :class:`~metarl.modules.meta_rl.CriticUpdate`,
+compiled counterparts of :class:`~metarl.modules.meta_rl.LatentFromAdaptor`,
+:class:`~metarl.modules.meta_rl.CriticUpdate`,
 :class:`~metarl.modules.meta_rl.AdaptorUpdate` and the held output of
 :class:`~metarl.modules.cgan_policy.AdaptiveCGANPolicy`: one pass per plant in float64, the equations' order of
 operations (the fused loop is tested equal to the module chain).
@@ -13,7 +14,8 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-# Only "nsz" of numba's fastmath flags: IEEE NaN and infinity semantics kept (the divergence checks rely on them), and no
+# Only "nsz" of numba's fastmath flags: IEEE NaN and infinity semantics kept (the divergence checks rely on them), and
+# no
 # freedom to reorder a sum. With "contract" a fused multiply-add was formed where LLVM inlined one kernel's helper into
 # another, so the numbers depended on the order numba compiled the kernels in (8 plants x 3 s of rise after indirect and
 # direct: 167,137 of 360,000 logged values differed at 1e-13); with "reassoc" the code numba compiles in a process and

@@ -2,8 +2,10 @@
 
 :func:`slotine_li_steps` runs control steps k0 .. k1 - 1 of a batch of plants under ``slotine_li`` or
 ``slotine_li_composite``: the same per-step equations, in the same order, as the module chain
-``error -> SlotineLiFeedforward -> RISE [-> ControlMemory]`` (metarl.modules.slotine_li, metarl.modules.rise), with the plant's compiled
-regressors (its ``compiled_regressor``, ``compiled_momentum_regressor``, ``compiled_remainder_regressor`` cfuncs) and RISE
+``error -> SlotineLiFeedforward -> RISE [-> ControlMemory]`` (metarl.modules.slotine_li, metarl.modules.rise), with the
+plant's compiled
+regressors (its ``compiled_regressor``, ``compiled_momentum_regressor``, ``compiled_remainder_regressor`` cfuncs) and
+RISE
 (eq17) of :mod:`metarl.loop.fused.kernels`. The arguments are named records: :class:`SlotineLiConstants` (the
 regressors' cfuncs with them) and :class:`SlotineLiState`, with the call's :class:`~metarl.loop.fused.kernels.Chunk`,
 the plant's :class:`~metarl.loop.fused.kernels.PlantTables`, :class:`~metarl.envs.compiled_step.StepModel` and
@@ -110,8 +112,16 @@ class SlotineLiScratch(NamedTuple):
 @njit(cache=True)
 def slotine_li_scratch(n, K):
     """The scratch arrays of :func:`slotine_li_feedforward`."""
-    return SlotineLiScratch(np.empty(n), np.empty(n), np.empty(n * K), np.empty(n * K), np.empty(n * K), np.empty(K),
-                            np.empty(n * K), np.empty(n))
+    return SlotineLiScratch(
+        np.empty(n),
+        np.empty(n),
+        np.empty(n * K),
+        np.empty(n * K),
+        np.empty(n * K),
+        np.empty(K),
+        np.empty(n * K),
+        np.empty(n),
+    )
 
 
 @njit(cache=True)

@@ -3,7 +3,8 @@
 
 :class:`FusedSlotineLiLoop` runs the module chain of ``policy_chain("slotine_li", ...)`` (the regressor feedforward, its
 projected gradient law and, composite, the filtered prediction error; RISE) on the analytic model of a plant with
-``compiled_accel`` and the compiled regressor cfuncs (the manipulator has them; docs/adding_a_plant.md), every control step
+``compiled_accel`` and the compiled regressor cfuncs (the manipulator has them; docs/adding_a_plant.md), every control
+step
 compiled (:func:`metarl.loop.fused.slotine_li_kernel.slotine_li_steps`). The modules are built first, so every gain and
 shape is checked as for the chain, and their constants are what the kernel uses. The log has the module chain's keys and
 layout; tested equal to it to rounding.
@@ -54,10 +55,23 @@ def slotine_li_constants(law: SlotineLiFeedforward) -> SlotineLiConstants:
     """The kernel's record of the torch module's constants and its plant's compiled regressors."""
     c, model = law.cfg, law.plant
     arr = lambda t: np.ascontiguousarray(t.detach().numpy().astype(np.float64))  # noqa: E731
-    return SlotineLiConstants(arr(law.pi_nominal), arr(law.scale), arr(law.delta_lo), arr(law.delta_hi), arr(law.ratio.expand(law.plant.n_dof)),
-                              friction_constants(law.plant.friction_cfg), float(c.gamma), float(c.prediction_weight), float(c.filter_bandwidth),
-                              float(law.dt), bool(law.composite), c.regressor_at == "state", model.compiled_regressor,
-                              model.compiled_momentum_regressor, model.compiled_remainder_regressor)
+    return SlotineLiConstants(
+        arr(law.pi_nominal),
+        arr(law.scale),
+        arr(law.delta_lo),
+        arr(law.delta_hi),
+        arr(law.ratio.expand(law.plant.n_dof)),
+        friction_constants(law.plant.friction_cfg),
+        float(c.gamma),
+        float(c.prediction_weight),
+        float(c.filter_bandwidth),
+        float(law.dt),
+        bool(law.composite),
+        c.regressor_at == "state",
+        model.compiled_regressor,
+        model.compiled_momentum_regressor,
+        model.compiled_remainder_regressor,
+    )
 
 
 class FusedSlotineLiLoop(FusedLoop):
@@ -71,8 +85,16 @@ class FusedSlotineLiLoop(FusedLoop):
         self.env = env
         self.error, self.rise, self.law = found[FilteredError], found[RISE], found[SlotineLiFeedforward]
 
-    def run(self, log_keys=LOG_KEYS, progress: bool = True, desc: str = "closed loop (fused)", partial_log_path: str | os.PathLike | None = None,
-            log_every: int = 1, on_chunk=None, chunk: int = 1000) -> TensorDict:
+    def run(
+        self,
+        log_keys=LOG_KEYS,
+        progress: bool = True,
+        desc: str = "closed loop (fused)",
+        partial_log_path: str | os.PathLike | None = None,
+        log_every: int = 1,
+        on_chunk=None,
+        chunk: int = 1000,
+    ) -> TensorDict:
         """The episode from a reset; the same contract as :func:`metarl.loop.rollout.run_closed_loop`."""
         env = self.env
         env.reset()
@@ -82,8 +104,16 @@ class FusedSlotineLiLoop(FusedLoop):
         sl = slotine_li_constants(self.law)
         K = sl.pi_nominal.shape[0]
         zeros = lambda *s: np.zeros((B, *s))  # noqa: E731
-        state = SlotineLiState(nu=zeros(n), u0=zeros(n), delta=zeros(K), yp_f=zeros(n * K), yr_f=zeros(n * K), u_f=zeros(n), u_prev=zeros(n),
-                               theta=zeros(K))
+        state = SlotineLiState(
+            nu=zeros(n),
+            u0=zeros(n),
+            delta=zeros(K),
+            yp_f=zeros(n * K),
+            yr_f=zeros(n * K),
+            u_f=zeros(n),
+            u_prev=zeros(n),
+            theta=zeros(K),
+        )
         q, qd = env.backend.q.numpy().copy(), env.backend.qd.numpy().copy()
         status = np.zeros((B, 2), dtype=np.int64)
         layout, io = with_true_positions(slotine_li_layout(n, K), env)
@@ -94,4 +124,6 @@ class FusedSlotineLiLoop(FusedLoop):
         def kernel(k0, k1, io, buf):
             steps(Chunk(k0, k1, k0, no_table, buf, status), plant, model, gains, sl, x, state, io)
 
-        return self._run_whole_chunks(kernel, layout, io, q, qd, status, log_keys, desc, progress, partial_log_path, log_every, on_chunk, chunk)
+        return self._run_whole_chunks(
+            kernel, layout, io, q, qd, status, log_keys, desc, progress, partial_log_path, log_every, on_chunk, chunk
+        )

@@ -55,8 +55,14 @@ from metarl.modules.meta_rl import AdaptorUpdate, CriticUpdate, LatentFromAdapto
 from metarl.modules.rise import RISE
 
 SPINE_FUSED = ("rise", "direct_paper", "cgan_z0", "direct")
-ADAPTIVE_KEYS = (keys.FF_U, keys.LATENT_Z, keys.CRITIC_VALUE, keys.CRITIC_REWARD, keys.CRITIC_TD,
-                 keys.REPLAY_LAMBDA_MIN)  # not logged by RISE alone
+ADAPTIVE_KEYS = (
+    keys.FF_U,
+    keys.LATENT_Z,
+    keys.CRITIC_VALUE,
+    keys.CRITIC_REWARD,
+    keys.CRITIC_TD,
+    keys.REPLAY_LAMBDA_MIN,
+)  # not logged by RISE alone
 
 
 class FusedSpineLoop:
@@ -89,9 +95,17 @@ class FusedSpineLoop:
             self.ctl = ControllerConstants(error, rise, latent, critic, adaptor, cgan, B, omega)
         self.run(progress=False, steps=1)  # compiles or loads the kernels for these shapes now, not in the first run
 
-    def run(self, log_keys=(*LOG_KEYS, ACTIVATION, CMC_TORQUE, MARKERS), progress: bool = True,
-            desc: str = "spine (fused)", partial_log_path: str | os.PathLike | None = None, log_every: int = 1,
-            on_chunk=None, chunk: int = 1000, steps: int | None = None) -> TensorDict:
+    def run(
+        self,
+        log_keys=(*LOG_KEYS, ACTIVATION, CMC_TORQUE, MARKERS),
+        progress: bool = True,
+        desc: str = "spine (fused)",
+        partial_log_path: str | os.PathLike | None = None,
+        log_every: int = 1,
+        on_chunk=None,
+        chunk: int = 1000,
+        steps: int | None = None,
+    ) -> TensorDict:
         """The episode from a reset (its first ``steps`` control periods if given); the same contract as
         :func:`metarl.loop.rollout.run_closed_loop`."""
         env, ctl, dt = self.env, self.ctl, self.env.dt
@@ -134,7 +148,8 @@ class FusedSpineLoop:
                 buf, act_log = np.empty((B, L, width)), np.empty((B, L, m))
                 torque_log, marker_log = np.empty((B, L, n)), np.empty((B, L, 2, 3))
                 columns = lambda rows: self._chunk_columns(  # noqa: E731
-                    buf, act_log, torque_log, marker_log, rows, layout, wanted)
+                    buf, act_log, torque_log, marker_log, rows, layout, wanted
+                )
                 summed = 0  # direct: the chunk's rows before this one are in the block's sums
                 for k in range(start, start + L):
                     r = k - start
@@ -142,8 +157,11 @@ class FusedSpineLoop:
                     if self.adaptive and k % R == 0:
                         q, qd = np.ascontiguousarray(obs[:, :n]), np.ascontiguousarray(obs[:, n : 2 * n])
                         refresh(cgan, ctl, k, shared, q, qd, state, *labels[held])
-                    elif latent and k % R == 0 and (k == 0 or held != held_label
-                                                    or not np.array_equal(z_now, state.z_hold, equal_nan=True)):
+                    elif (
+                        latent
+                        and k % R == 0
+                        and (k == 0 or held != held_label or not np.array_equal(z_now, state.z_hold, equal_nan=True))
+                    ):
                         # AdaptiveCGANPolicy's refresh (the same output where z and the label are unchanged)
                         C, J = cgan.generate_with_jacobian(torch.from_numpy(z_now.copy()), *labels[held])
                         state.c_hold[:], state.j_hold[:], state.z_hold[:] = C.numpy(), J.numpy(), z_now
@@ -159,9 +177,13 @@ class FusedSpineLoop:
                     if it < 0 or bad >= 0:  # as ComputedMuscleControl: a controller that blew up stops the run
                         record.add_chunk(columns(r))
                         plants = [i for i in range(B) if not np.isfinite(act[i]).all()][:4]
-                        raise SimulationDiverged(f"the closed loop diverged at t = {k * dt:.4f} s: computed muscle "
-                                                 f"control got non-finite input (required torques of plants {plants}: "
-                                                 f"{act[plants].tolist()})", k * dt, {"u": act[plants].tolist()})
+                        raise SimulationDiverged(
+                            f"the closed loop diverged at t = {k * dt:.4f} s: computed muscle "
+                            f"control got non-finite input (required torques of plants {plants}: "
+                            f"{act[plants].tolist()})",
+                            k * dt,
+                            {"u": act[plants].tolist()},
+                        )
                     act_log[:, r], torque_log[:, r] = a, achieved
                     marker_log[:, r] = obs[:, o[4] : o[5]].reshape(B, 2, 3)
                     env.physics_step(a)
@@ -179,7 +201,9 @@ class FusedSpineLoop:
                         if (k + 1) % block == 0:  # the block's last step was k: its update, z for the steps from k + 1
                             x_coeffs = tables.coeffs_hold if held else tables.coeffs_obs  # the observation's at step k
                             t_end = torch.from_numpy(buf[:, r, :1].copy())
-                            z_hat, dither = block_update(update, ends, t_end, x_coeffs, ref_omega, (z_hat, dither), carried)
+                            z_hat, dither = block_update(
+                                update, ends, t_end, x_coeffs, ref_omega, (z_hat, dither), carried
+                            )
                             z_now[:] = (z_hat + dither).numpy()
                             adapt = np.concatenate([carried[key].numpy() for key in ADAPT_COLUMNS], -1)
                     if k % 100 == 99:
@@ -202,8 +226,9 @@ class FusedSpineLoop:
         update, lz = self.update, self.cgan.cfg.latent_dim
         update.replay.empty()
         update.rng.manual_seed(update.cfg.seed)
-        carried = {key: torch.zeros(spec.shape, dtype=spec.dtype)
-                   for key, (spec, _) in latent_state(self.cgan, B).items()}
+        carried = {
+            key: torch.zeros(spec.shape, dtype=spec.dtype) for key, (spec, _) in latent_state(self.cgan, B).items()
+        }
         return self.source.z_init.expand(B, lz).clone(), torch.zeros(B, lz, dtype=torch.float64), carried
 
     @staticmethod
@@ -218,26 +243,31 @@ class FusedSpineLoop:
 
 def spine_unsupported(controller: str, gains) -> list[str]:
     """Why ``engine=fused`` cannot run ``controller`` on the spine (empty: it can)."""
-    problems = [] if controller in SPINE_FUSED else [
-        f"it runs the spine controllers {SPINE_FUSED} only (got {controller!r})"]
+    problems = (
+        [] if controller in SPINE_FUSED else [f"it runs the spine controllers {SPINE_FUSED} only (got {controller!r})"]
+    )
     if gains.rise.beta_rate > 0:
         problems.append("it needs a fixed RISE beta (got gains.rise.beta_rate > 0)")
     if controller == "direct_paper" and gains.direct_paper.probe_std > 0:
         problems.append("it has no probing noise (got gains.direct_paper.probe_std > 0)")
     if controller == "direct" and gains.direct.law in TRACKING_LAWS:
-        problems.append(f"it runs direct's windowed laws on the spine (got gains.direct.law={gains.direct.law!r}: the module chain runs it)")
+        problems.append(
+            f"it runs direct's windowed laws on the spine (got gains.direct.law={gains.direct.law!r}: the module chain "
+            "runs it)"
+        )
     return problems
 
 
 def spine_engine(engine: str, controller: str, gains) -> str:
-    """"modules" or "fused" for ``controller`` on the spine (:func:`metarl.loop.fused.engine.choose_engine`'s rule)."""
+    """ "modules" or "fused" for ``controller`` on the spine (:func:`metarl.loop.fused.engine.choose_engine`'s rule)."""
     return choose_engine(engine, spine_unsupported(controller, gains), f"{controller!r} on the spine")
 
 
 def run_spine_loop(env_cfg: SpineEnvConfig, controller: str, gains, engine: str = "modules", **run):
     """The spine's closed loop of ``controller`` to the end of the episode with ``engine`` (modules, fused or auto:
     :func:`metarl.loop.fused.engine.choose_engine`); ``run`` goes to :func:`metarl.loop.rollout.run_closed_loop` (or its
-    fused counterpart). Returns (the log, the env, the wall time of the run in s: the loop's, its building not included)."""
+    fused counterpart). Returns (the log, the env, the wall time of the run in s: the loop's, its building not
+    included)."""
     if spine_engine(engine, controller, gains) == "fused":
         loop = FusedSpineLoop(env_cfg, controller, gains)
         t0 = time.perf_counter()

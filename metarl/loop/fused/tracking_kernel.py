@@ -4,7 +4,8 @@
 ``gains.direct.law=tracking`` or ``tracking_composite``: the same per-step equations, in the same order, as the module
 chain ``error -> LatentSource -> AdaptiveCGANPolicy -> RISE -> TrackingLatentUpdate`` (metarl.modules.latent_tracking):
 the filtered error (eq18), the held generator output and its du/dz (eq16, the first-order hold), RISE (eq17), then
-z_dot = -Gamma Y_z^T e (with the dead zone, the leakage and tracking_composite's held prediction rate), projected onto the box, and int Y_z^T Y_z dt. The
+z_dot = -Gamma Y_z^T e (with the dead zone, the leakage and tracking_composite's held prediction rate), projected onto
+the box, and int Y_z^T Y_z dt. The
 generator's refreshes, the blocks' lambda_min and tracking_composite's prediction step run between calls, in torch
 (metarl.loop.fused.tracking_loop), so a call lies between two refreshes.
 """
@@ -161,11 +162,15 @@ def _tracking_plant_steps(p, chunk, phis, plant, model, ctl, tc, x, st, io):
 
 @njit(cache=True, parallel=True)
 def tracking_steps(chunk, plant, model, ctl, tc, x, st, io):
-    """The steps of ``chunk`` (a Chunk) of every plant (its tables ``plant``, a PlantTables, and its dynamics ``model``, a
-    StepModel) under a tracking law (RISE's gains, omega, n_u and the log's columns in ``ctl``, a ControlGains; the law's
-    ``tc``, a :class:`TrackingConstants`), in place on the plants' state ``x`` (a PlantState) and the controller's ``st``
+    """The steps of ``chunk`` (a Chunk) of every plant (its tables ``plant``, a PlantTables, and its dynamics
+    ``model``, a
+    StepModel) under a tracking law (RISE's gains, omega, n_u and the log's columns in ``ctl``, a ControlGains; the
+    law's
+    ``tc``, a :class:`TrackingConstants`), in place on the plants' state ``x`` (a PlantState) and the controller's
+    ``st``
     (a :class:`TrackingState`), the sensor and the actuator between them (``io``, an Instruments); row k - log_start of
-    ``chunk.log`` (B, L, W) gets step k's entry. A plant that leaves the box stops with ``chunk.status[p]`` = (its step, 1
+    ``chunk.log`` (B, L, W) gets step k's entry. A plant that leaves the box stops with ``chunk.status[p]`` = (its
+    step, 1
     if the action was not finite else 2). The plants are split over the cores."""
     phis = step_phis(chunk.k0, chunk.k1, plant.dt, ctl.omega, ctl.n_u, st.c_hold.shape[2])
     for p in prange(x.q.shape[0]):

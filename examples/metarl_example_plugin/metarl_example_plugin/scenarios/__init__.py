@@ -1,1 +1,2 @@
-"""The example's benchmark scenarios: every <name>.yaml beside this file (a metarl.scenarios entry point names this package)."""
+"""The example's benchmark scenarios: every <name>.yaml beside this file (a metarl.scenarios entry point names this
+package)."""
