@@ -16,6 +16,8 @@ import math
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
+from metarl.plugins import load_plugins
+
 
 def check_config_values(cfg, where: str = "", default=None) -> None:
     """Raise ValueError naming the first non-finite number (or negative seed) in ``cfg`` (a dataclass, dict, list or
@@ -55,7 +57,6 @@ def recipe_config(cfg):
     and the
     config's ``imports`` are loaded first (metarl.plugins), so that their controllers, plants and scenarios are known
     names."""
-    from metarl.plugins import load_plugins
 
     load_plugins(list(cfg.get("imports") or []) if isinstance(cfg, DictConfig) else [])
     try:

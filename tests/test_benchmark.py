@@ -306,9 +306,9 @@ def test_the_workers_of_a_killed_run_die_with_it(tmp_path):
     script.write_text(
         "import multiprocessing as mp, os, sys, time\n"
         "from concurrent.futures import ProcessPoolExecutor\n"
-        "from metarl.loop.experiment import _worker_threads\n"
+        "from metarl.loop.experiment import worker_threads\n"
         "if __name__ == '__main__':\n"
-        "    with ProcessPoolExecutor(2, mp_context=mp.get_context('spawn'), initializer=_worker_threads, "
+        "    with ProcessPoolExecutor(2, mp_context=mp.get_context('spawn'), initializer=worker_threads, "
         "initargs=(1,)) as pool:\n"
         "        futures = [pool.submit(time.sleep, 600) for _ in range(2)]\n"
         "        time.sleep(3)\n"

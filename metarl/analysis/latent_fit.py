@@ -6,7 +6,8 @@ import dataclasses
 
 import torch
 
-from metarl.data.steady_state import SteadyStateDataConfig, make_steady_state_data
+from metarl.data.steady_state import SteadyStateDataConfig, make_steady_state_data, sample_references
+from metarl.envs import ReferenceConfig, make_plant
 from metarl.modules.cgan import CGAN
 from metarl.modules.cgan_policy import best_latent
 
@@ -55,8 +56,6 @@ def held_out_references(data_cfg: SteadyStateDataConfig, n: int, seed_offset: in
     """``n`` references drawn from the data's random-reference ranges with a seed of their own (not the training
     draw's),
     as ReferenceConfigs: the held-out references of the latent study."""
-    from metarl.data.steady_state import sample_references
-    from metarl.envs import ReferenceConfig, make_plant
 
     g = torch.Generator().manual_seed(data_cfg.seed + seed_offset)
     random_only = dataclasses.replace(

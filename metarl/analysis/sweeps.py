@@ -35,6 +35,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from metarl.analysis.metrics import summarize
 from metarl.analysis.plotting import plt, save_figure
+from metarl.plugins import WithPlugins, load_plugins
 
 SUMMARY_SKIP = ("config",)  # top-level parts of a run's JSON that are not results
 RAY_ADDRESS_ENV = "RAY_ADDRESS"
@@ -93,7 +94,6 @@ def store_recipe(name: str, recipe: type) -> None:
     first
     (metarl.plugins), so that their scenarios are among the defaults; every recipe has ``imports`` (a
     :class:`WithPlugins`)."""
-    from metarl.plugins import WithPlugins, load_plugins
 
     if not (isinstance(recipe, type) and issubclass(recipe, WithPlugins)):
         raise TypeError(f"the recipe config {recipe!r} must derive from metarl.plugins.WithPlugins (its imports field)")

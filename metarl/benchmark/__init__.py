@@ -1,6 +1,9 @@
 """The benchmark: named scenarios (metarl/conf/scenario), a study runner over controllers x scenarios x plants that
 resumes after a kill and scales out on Ray, and a leaderboard (``python recipes/benchmark.py``; docs/benchmark.md)."""
 
+from pathlib import Path
+
+from metarl.analysis.metrics import write_json
 from metarl.benchmark.leaderboard import (
     leaderboard,
     leaderboard_markdown,
@@ -34,10 +37,6 @@ __all__ = [
 
 def write_results(rows: list[dict], out, descriptions: dict[str, str] | None = None) -> str:
     """rows.csv, leaderboard.md / .json, F_eta.png and F_iae_cdf.png in ``out``; returns the leaderboard's text."""
-    from pathlib import Path
-
-    from metarl.analysis.metrics import write_json
-
     out = Path(out)
     rows = with_eta_and_hold(rows)
     write_rows_csv(rows, out / "rows.csv")

@@ -46,8 +46,11 @@ from metarl.data.steady_state import TrajectoryRanges
 from metarl.envs import TrackingEnv
 from metarl.io import BrokenArtefact, atomic_save, cached, load_artefact
 from metarl.loop.controllers import GainsConfig, cgan_controllers
-from metarl.loop.experiment import RUN_COST, run_controller
+from metarl.loop.experiment import RUN_COST, run_controller, share_of_cores, worker_threads
+from metarl.loop.registry import CONTROLLERS, register_controller
 from metarl.outcomes import DIVERGED
+from metarl.plugins import load_plugins
+from metarl.training.cgan import load_cgan
 
 log = logging.getLogger(__name__)
 
@@ -150,9 +153,6 @@ def plant_batches(n_plants: int, batch: int) -> list[tuple[int, int]]:
 
 def run_job(job: Job) -> list[dict]:
     """The rows of one job (see the module docstring)."""
-    from metarl.loop.registry import CONTROLLERS, register_controller
-    from metarl.plugins import load_plugins
-
     load_plugins(job.imports)  # a fresh worker process (local or Ray) knows the study's plugins as its driver does
     if (
         job.registration is not None and job.controller not in CONTROLLERS
@@ -169,8 +169,6 @@ def run_job(job: Job) -> list[dict]:
         logged and keys.SLI_THETA in trajectory.keys(True) and job.gains.cgan_checkpoint is not None
     )  # slotine_li's pi-hat
     if logged and (job.controller in cgan_controllers() or estimator):
-        from metarl.training.cgan import load_cgan
-
         targets = latent_targets(job, env, load_cgan(job.gains.cgan_checkpoint)[0])
         if estimator:  # its model's error against the same targets and floor as a latent's
             values.update(estimate_errors(trajectory, env, targets))
@@ -318,13 +316,11 @@ def _run_on_processes(todo: list[Job], finished, workers: int) -> None:
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    from metarl.loop.experiment import _worker_threads
-
     threads = max(1, torch.get_num_threads() // workers)
     with ProcessPoolExecutor(
         max_workers=min(workers, len(todo)),
         mp_context=mp.get_context("spawn"),
-        initializer=_worker_threads,
+        initializer=worker_threads,
         initargs=(threads,),
     ) as pool:
         futures = {pool.submit(run_job, job): job for job in todo}
@@ -355,7 +351,5 @@ def _run_on_ray(todo: list[Job], finished, address: str | None) -> None:
 
 
 def _ray_job(job: Job) -> list[dict]:
-    from metarl.loop.experiment import share_of_cores
-
     share_of_cores(1)  # the task's one CPU
     return run_job(job)

@@ -18,6 +18,7 @@ from tensordict import TensorDict
 
 from metarl.envs import FrictionConfig, ReferenceConfig, make_plant
 from metarl.envs.friction import FRICTION_LAWS
+from metarl.envs.reference import TFSReference
 from metarl.fourier import from_offset_cos_sin, pad_harmonics, tfs_eval, tfs_fit_period  # noqa: F401 (pad_harmonics: imported from here too)
 
 
@@ -191,7 +192,6 @@ def steady_state_control(
 def check_data_plant(cfg: SteadyStateDataConfig) -> None:
     """The data's plant against the rest of ``cfg``, before any data are made: a known plant, known parameter
     names of valid values, and one reference range and default-reference row per joint."""
-    from metarl.envs.reference import TFSReference
 
     plant = make_plant(cfg.plant)
     plant.validate_params(plant.nominal_params(1, **cfg.params))

@@ -233,7 +233,7 @@ def run_controllers(
     return runs
 
 
-def _worker_threads(threads: int) -> None:
+def worker_threads(threads: int) -> None:
     """A worker's share of the cores (w processes with all the cores' threads each oversubscribe
     them), and its end with the run's: a killed run leaves no worker computing on."""
     die_with_parent()
@@ -281,7 +281,7 @@ def run_jobs(jobs: list[dict], workers: int) -> list[dict]:
     with ProcessPoolExecutor(
         max_workers=min(workers, len(jobs)),
         mp_context=mp.get_context("spawn"),
-        initializer=_worker_threads,
+        initializer=worker_threads,
         initargs=(max(1, torch.get_num_threads() // workers),),
     ) as pool:
         futures = [pool.submit(run_controllers, **job) for job in jobs]

@@ -38,13 +38,14 @@ from metarl.data.family import draw_references
 from metarl.data.steady_state import make_steady_state_data, pad_harmonics
 from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.envs.events import EventsConfig
-from metarl.io import atomic_save, cached, file_hash, settings_hash
+from metarl.io import atomic_save, cached, file_hash, load_artefact, settings_hash
 from metarl.modules.cgan import CGAN
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy
 from metarl.modules.error import FilteredError
 from metarl.modules.latent_tracking import TrackingLatentUpdate, tracking_gain
 from metarl.modules.meta_generator_config import MetaGeneratorConfig
 from metarl.modules.rise import RISE, RISEConfig
+from metarl.training.cgan import CHECKPOINT_KEYS, load_cgan
 from metarl.training.cgan_loss import CGANLoss
 
 log = logging.getLogger(__name__)
@@ -255,12 +256,10 @@ def ensure_meta_generator(
     """The meta-trained generator's checkpoint (a CGAN checkpoint: load it with
     :func:`metarl.training.cgan.load_cgan`), trained
     and cached beside ``cgan_path`` (atomically) unless it is there."""
-    from metarl.training.cgan import CHECKPOINT_KEYS, load_cgan
 
     path = meta_generator_path(cgan_path, data_cfg, law_cfg, cfg)
 
     def complete(p: Path) -> Path | None:
-        from metarl.io import load_artefact
 
         return p if "meta_training" in load_artefact(p, "meta-trained generator", CHECKPOINT_KEYS)["meta"] else None
 
