@@ -131,10 +131,10 @@ def test_packed_mlp_is_the_torch_mlp_to_float32_rounding():
 
     from metarl.loop.fused.generator_kernel import generator_with_tangents
     from metarl.loop.fused.indirect_loop import pack_mlp
-    from metarl.modules.cgan import _mlp
+    from metarl.modules.cgan import mlp
 
     torch.manual_seed(0)
-    net = _mlp(15, 2, 64, 2)
+    net = mlp(15, 2, 64, 2)
     x = torch.randn(9, 15)
     out, _ = generator_with_tangents(x.numpy(), 0, pack_mlp(net))
     np.testing.assert_allclose(out, net(x).detach().double().numpy(), rtol=0, atol=1e-6 * float(net(x).abs().max()))

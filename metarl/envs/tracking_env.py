@@ -288,6 +288,12 @@ class TrackingEnv(EnvBase):
         flag = lambda: Categorical(2, (B, 1), dtype=torch.bool)  # noqa: E731
         self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=(B,))
 
+    @property
+    def measured(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """(q_m, v) of the sensor's last measurement when a sensor model is on, else None (the controllers see the true
+        state)."""
+        return self._measured
+
     def _description_spec(self, vec) -> dict:
         """The reference's published TFS description (C_xd, omega), none when the controllers encode it."""
         if self.encoded:

@@ -65,7 +65,7 @@ class GeneratorConstants(NamedTuple):
     target_mean: np.ndarray
 
 
-def _mlp(n_in: int, n_out: int, hidden: int, layers: int) -> nn.Sequential:
+def mlp(n_in: int, n_out: int, hidden: int, layers: int) -> nn.Sequential:
     mods, d = [], n_in
     for _ in range(layers):
         mods += [nn.Linear(d, hidden), nn.LeakyReLU(0.2)]
@@ -81,7 +81,7 @@ class AffineInLatent(nn.Module):
     def __init__(self, latent_dim: int, label_dim: int, target_dim: int, hidden: int, layers: int):
         super().__init__()
         self.latent_dim, self.target_dim = latent_dim, target_dim
-        self.net = _mlp(label_dim, target_dim * (1 + latent_dim), hidden, layers)
+        self.net = mlp(label_dim, target_dim * (1 + latent_dim), hidden, layers)
 
     def parts(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(z (..., l_z), g0 (..., target_dim), G1 (..., target_dim, l_z)) of the input [z, label]."""
@@ -116,11 +116,11 @@ class CGAN(nn.Module):
         self.generator = (
             AffineInLatent(cfg.latent_dim, self.label_dim, self.target_dim, cfg.hidden, cfg.layers)
             if cfg.generator_form == "affine"
-            else _mlp(cfg.latent_dim + self.label_dim, self.target_dim, cfg.hidden, cfg.layers)
+            else mlp(cfg.latent_dim + self.label_dim, self.target_dim, cfg.hidden, cfg.layers)
         )
-        self.discriminator = _mlp(self.target_dim + self.label_dim, 1, cfg.hidden, cfg.disc_layers)
+        self.discriminator = mlp(self.target_dim + self.label_dim, 1, cfg.hidden, cfg.disc_layers)
         self.encoder = (
-            _mlp(self.target_dim + self.label_dim, 2 * cfg.latent_dim, cfg.hidden, cfg.encoder_layers)
+            mlp(self.target_dim + self.label_dim, 2 * cfg.latent_dim, cfg.hidden, cfg.encoder_layers)
             if cfg.encoder_layers
             else None
         )
@@ -149,12 +149,13 @@ class CGAN(nn.Module):
             )
         return torch.cat([x_coeffs.flatten(-2), torch.as_tensor(omega).unsqueeze(-1).to(x_coeffs.dtype)], -1).float()
 
-    def _label_n(self, x_coeffs, omega):
+    def normalized_label(self, x_coeffs, omega):
+        """The label (C_xd, omega) standardised as in training, (..., label_dim)."""
         return (self.label(x_coeffs, omega) - self.label_mean) / self.label_std
 
     def generate_normalized(self, z: torch.Tensor, x_coeffs: torch.Tensor, omega: torch.Tensor) -> torch.Tensor:
         """Gen(z | label) in the standardised target space, (..., target_dim)."""
-        label = self._label_n(x_coeffs, omega)
+        label = self.normalized_label(x_coeffs, omega)
         z = z.float().expand(*label.shape[:-1], -1)
         return self.generator(torch.cat([z, label], -1))
 
@@ -188,7 +189,7 @@ class CGAN(nn.Module):
             elif isinstance(layer, nn.LeakyReLU):
                 slope = torch.where(h > 0, 1.0, layer.negative_slope)
                 h, tangent = layer(h), tangent * slope.unsqueeze(-2)
-            else:  # pragma: no cover - the generator is built by _mlp
+            else:  # pragma: no cover - the generator is built by mlp
                 raise TypeError(f"unexpected generator layer {layer}")
         C = (h * self.target_std + self.target_mean).double().unflatten(-1, shape)
         J = (tangent * self.target_std).double().transpose(-1, -2).unflatten(-2, shape)
@@ -201,7 +202,7 @@ class CGAN(nn.Module):
 
     def generator_input(self, z: torch.Tensor, x_coeffs: torch.Tensor, omega: torch.Tensor) -> torch.Tensor:
         """[z, standardised label] (..., l_z + label_dim), float32: the generator's input."""
-        label = self._label_n(x_coeffs, omega)
+        label = self.normalized_label(x_coeffs, omega)
         return torch.cat([z.float().expand(*label.shape[:-1], -1), label], -1)
 
     def kernel_constants(self) -> GeneratorConstants:
@@ -228,12 +229,12 @@ class CGAN(nn.Module):
         """The encoder's (mu, log var) of z for a standardised target (training aid)."""
         if self.encoder is None:
             raise RuntimeError("this CGAN has no encoder (CGANConfig.encoder_layers = 0)")
-        label = self._label_n(x_coeffs, omega).expand(*target_n.shape[:-1], -1)
+        label = self.normalized_label(x_coeffs, omega).expand(*target_n.shape[:-1], -1)
         return self.encoder(torch.cat([target_n, label], -1)).chunk(2, -1)
 
     def logit_normalized(self, target_n: torch.Tensor, x_coeffs: torch.Tensor, omega: torch.Tensor) -> torch.Tensor:
         """Discriminator logit on a standardised target, (...)."""
-        label = self._label_n(x_coeffs, omega).expand(*target_n.shape[:-1], -1)
+        label = self.normalized_label(x_coeffs, omega).expand(*target_n.shape[:-1], -1)
         return self.discriminator(torch.cat([target_n, label], -1)).squeeze(-1)
 
     def score(self, u_coeffs: torch.Tensor, x_coeffs: torch.Tensor, omega: torch.Tensor) -> torch.Tensor:

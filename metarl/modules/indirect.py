@@ -12,7 +12,7 @@ from torch import nn
 
 from metarl import keys
 from metarl.data.steady_state import pad_harmonics
-from metarl.modules.cgan import CGAN, _mlp
+from metarl.modules.cgan import CGAN, mlp
 from metarl.modules.tensor_module import TensorModule
 
 
@@ -58,13 +58,13 @@ class LatentAdaptor(nn.Module):
         # a parameter with nominal 0 (e.g. a frictionless arm's Fs) is 0 in the whole family: known, its input 0
         self.register_buffer("known", nominal_u == 0)
         self.register_buffer("denominator", torch.where(self.known, 1.0, nominal_u))
-        self.net = _mlp(len(uncertain_idx) + cgan.label_dim, cgan.cfg.latent_dim, cfg.hidden, cfg.layers)
+        self.net = mlp(len(uncertain_idx) + cgan.label_dim, cgan.cfg.latent_dim, cfg.hidden, cfg.layers)
 
     def forward_latent(self, theta: torch.Tensor, x_coeffs: torch.Tensor, omega: torch.Tensor) -> torch.Tensor:
         ratio = ((theta[..., self.idx] / self.denominator - 1.0) / 0.3).masked_fill(
             self.known, 0.0
         )  # about unit scale for +-50 %
-        return self.net(torch.cat([ratio.float(), self.cgan._label_n(x_coeffs, omega)], -1)).double()
+        return self.net(torch.cat([ratio.float(), self.cgan.normalized_label(x_coeffs, omega)], -1)).double()
 
     def forward(self, theta, x_coeffs, omega):
         if x_coeffs.shape[-1] != 2 * self.cgan.n_x + 1:

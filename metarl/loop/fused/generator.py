@@ -26,18 +26,16 @@ class CompiledCGAN(CGAN):
         """A copy of ``cgan`` (same sizes, weights and standardisation) in eval mode."""
         compiled = cls(cgan.cfg, cgan.n_dof, cgan.n_x, cgan.n_u)
         compiled.load_state_dict(cgan.state_dict())
-        object.__setattr__(compiled, "_packed", (None, None))
+        object.__setattr__(compiled, "_packed", None)
         return compiled.eval()
 
     @property
     def packed(self):
-        """The generator packed for its kernel (a copy, made again when a weight or the standardisation changed in
-        place)."""
-        tensors = [*self.generator.parameters(), self.target_std, self.target_mean]
-        version = tuple(t._version for t in tensors)
-        if self._packed[0] != version:
-            object.__setattr__(self, "_packed", (version, pack_generator(self.kernel_constants())))
-        return self._packed[1]
+        """The generator packed for its kernel: a copy of the weights and the standardisation, made at first use (a
+        CompiledCGAN is a frozen copy; make another with :meth:`of` after training the CGAN further)."""
+        if self._packed is None:
+            object.__setattr__(self, "_packed", pack_generator(self.kernel_constants()))
+        return self._packed
 
     def generate_with_jacobian(self, z, x_coeffs, omega):
         h = self.generator_input(z, x_coeffs, omega)

@@ -68,7 +68,7 @@ def indirect_layout(n: int, lz: int, n_params: int) -> list[LogColumn]:
 
 
 def pack_mlp(net: nn.Sequential) -> PackedGenerator:
-    """An MLP [Linear, LeakyReLU] * L + Linear (metarl.modules.cgan._mlp) as the generator kernel's record,
+    """An MLP [Linear, LeakyReLU] * L + Linear (metarl.modules.cgan.mlp) as the generator kernel's record,
     untransformed
     output (std 1, mean 0)."""
     layers = list(net)
@@ -125,7 +125,7 @@ def adaptor_net(
     """The kernel's records of the adaptor psi_w: each plant's standardised label (as LatentAdaptor.forward_latent),
     its MLP."""
     with torch.no_grad():
-        label = adaptor.cgan._label_n(x_coeffs, omega).to(torch.float32)
+        label = adaptor.cgan.normalized_label(x_coeffs, omega).to(torch.float32)
     return (
         AdaptorNet(
             np.ascontiguousarray(label.numpy()),

@@ -55,7 +55,7 @@ def instruments(env) -> Instruments:
     B, n = env.batch_size[0], env.plant.n_dof
     sensor, actuator = env.sensor, env.actuator
     if sensor is not None:
-        qm, vm = (x.numpy().copy() for x in env._measured)
+        qm, vm = (x.numpy().copy() for x in env.measured)
         q_prev, c = sensor.q_prev.numpy().copy(), sensor.cfg
         sensing = (True, float(c.noise_std), float(c.quantum), c.velocity == "filtered_difference", float(sensor.a))
     else:
