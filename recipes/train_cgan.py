@@ -19,15 +19,20 @@ from pathlib import Path
 import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
+from hydra.utils import to_absolute_path
 from omegaconf import OmegaConf
+from tensordict import TensorDict
 
 from metarl.analysis.latent_fit import default_trajectory_samples
 from metarl.analysis.metrics import write_json
 from metarl.analysis.plotting import plot_cgan_diagnostics
 from metarl.analysis.sweeps import recipe_defaults, store_recipe
 from metarl.config_check import recipe_config
+from metarl.data.lookup import load_lookup_table
 from metarl.data.steady_state import SteadyStateDataConfig, check_data_plant, dataset_hash, make_steady_state_data
+from metarl.envs import make_plant
 from metarl.fourier import tfs_eval
+from metarl.loop.distillation import DistillationConfig, distill_steady_state
 from metarl.modules.cgan import CGANConfig
 from metarl.plugins import WithPlugins
 from metarl.training.cgan import CGANTrainConfig, build_cgan, train_cgan
@@ -44,6 +49,14 @@ class TrainCGANRecipe(WithPlugins):
     cluster)"""
     data: SteadyStateDataConfig = field(default_factory=lambda: SteadyStateDataConfig(n_samples=40000))
     """D1/D2: plants, references, harmonics"""
+    data_source: str = "model"
+    """where D1 comes from (the paper's three sources): model (each plant's inverse dynamics along random references,
+    data), distillation (a high-gain RISE run on data's plants along its default reference, recorded over its last
+    period: metarl.loop.distillation) or lookup (a recorded table, data_file: metarl.data.lookup)"""
+    data_file: str | None = None
+    """the look-up table of data_source=lookup (.npz or .csv of omega, x_coeffs and u over one period)"""
+    distillation: DistillationConfig = field(default_factory=DistillationConfig)
+    """the base controller of data_source=distillation and how many plants it runs"""
     cgan: CGANConfig = field(default_factory=CGANConfig)
     """network sizes and l_z"""
     train: CGANTrainConfig = field(default_factory=CGANTrainConfig)
@@ -98,8 +111,17 @@ def diagnostics(cgan, cfg: TrainCGANRecipe, history: dict, out: Path) -> dict:
     }
 
 
+DATA_SOURCES = ("model", "distillation", "lookup")
+
+
 def check(cfg: TrainCGANRecipe) -> None:
     """Everything checked before the data are made."""
+    if cfg.data_source not in DATA_SOURCES:
+        raise ValueError(f"unknown data_source {cfg.data_source!r}; choose one of {DATA_SOURCES}")
+    if (cfg.data_source == "lookup") != (cfg.data_file is not None):
+        raise ValueError("data_file is the look-up table of data_source=lookup: give both or neither")
+    if cfg.data_file is not None and not Path(to_absolute_path(cfg.data_file)).is_file():
+        raise FileNotFoundError(f"no look-up table at {cfg.data_file}")
     if cfg.held_out < 1:
         raise ValueError(f"held_out must be >= 1, got {cfg.held_out}")
     if cfg.checkpoint and not Path(cfg.checkpoint).resolve().parent.is_dir():
@@ -107,12 +129,42 @@ def check(cfg: TrainCGANRecipe) -> None:
     check_data_plant(cfg.data)
 
 
+def make_data(cfg: TrainCGANRecipe) -> TensorDict:
+    """D1/D2 from cfg.data_source (see its field)."""
+    if cfg.data_source == "model":
+        return make_steady_state_data(cfg.data)
+    if cfg.data_source == "lookup":
+        return load_lookup_table(to_absolute_path(cfg.data_file), cfg.data.n_u)
+    plant = make_plant(cfg.data.plant)
+    nominal = plant.nominal_params(1, **cfg.data.params)[0]
+    g = torch.Generator().manual_seed(cfg.data.seed)
+    params = plant.sample_params(cfg.distillation.plants, nominal, plant.uncertain, cfg.data.uncertainty_pct, g)
+    data, dropped = distill_steady_state(
+        cfg.data.plant,
+        params,
+        cfg.data.reference,
+        cfg.data.n_u,
+        cfg.data.samples_per_period,
+        cfg.distillation,
+        progress=cfg.progress,
+    )
+    log.info(
+        "distillation: %d plants settled, %d dropped (|x_tilde| > %g rad)",
+        len(data),
+        dropped,
+        cfg.distillation.settle_tol,
+    )
+    if len(data) == 0:
+        raise ValueError("distillation: no plant settled; raise distillation.k or settle_periods")
+    return data
+
+
 @hydra.main(version_base=None, config_name="train_cgan")
 def main(cfg) -> None:
     cfg: TrainCGANRecipe = recipe_config(cfg)
     check(cfg)
     out = Path(HydraConfig.get().runtime.output_dir)
-    data = make_steady_state_data(cfg.data)
+    data = make_data(cfg)
     meta = {"data": dataset_hash(data), "data_config": OmegaConf.to_container(OmegaConf.structured(cfg.data))}
     cgan = build_cgan(cfg.cgan, data, cfg.train.seed)
     checkpoint = Path(cfg.checkpoint) if cfg.checkpoint else out / "cgan.pt"

@@ -11,7 +11,7 @@ from metarl import keys
 from metarl.data.replay import ConcurrentLearningBuffer
 from metarl.losses.td import ContinuousTDLoss
 from metarl.modules.cgan import CGAN, CGANConfig
-from metarl.modules.critic import glorot_uniform, make_critic
+from metarl.modules.critic import Critic, glorot_uniform
 from metarl.modules.meta_rl import AdaptorUpdate, CriticUpdate, DirectPaperConfig, LatentFromAdaptor
 
 
@@ -33,10 +33,10 @@ def test_td_loss_against_hand_computation():
     assert v.grad.sum(0).tolist() == pytest.approx(expected.tolist())
 
 
-def test_critic_is_a_value_operator_with_glorot_gamma():
+def test_critic_has_a_glorot_gamma_and_the_features_of_eq3_9():
     scale = torch.ones(10, dtype=torch.float64)
-    critic = make_critic(2, 16, scale, seed=3)
-    G = critic.module.gamma_matrix
+    critic = Critic(2, 16, scale, seed=3)
+    G = critic.gamma_matrix
     bound = math.sqrt(6 / (16 + 10))
     assert G.shape == (16, 10) and float(G.abs().max()) <= bound and float(G.abs().max()) > 0.8 * bound
     torch.testing.assert_close(G, glorot_uniform(16, 10, 3))
@@ -50,7 +50,9 @@ def test_critic_is_a_value_operator_with_glorot_gamma():
         [B],
     )
     td[keys.CRITIC_V] = torch.randn(B, 16, generator=g, dtype=torch.float64)
-    critic(td)
+    value, features = critic(
+        *(td[k] for k in (keys.POS, keys.VEL, keys.REF_POS, keys.REF_VEL, keys.ACTION, keys.CRITIC_V))
+    )
     X = torch.cat(
         [
             td[keys.POS] - td[keys.REF_POS],
@@ -62,8 +64,8 @@ def test_critic_is_a_value_operator_with_glorot_gamma():
         -1,
     )
     a = np.tanh(X.numpy() @ G.numpy().T)
-    np.testing.assert_allclose(td[keys.CRITIC_FEATURES].numpy(), a)
-    np.testing.assert_allclose(td[keys.CRITIC_VALUE].squeeze(-1).numpy(), (a * td[keys.CRITIC_V].numpy()).sum(-1))
+    np.testing.assert_allclose(features.numpy(), a)
+    np.testing.assert_allclose(value.squeeze(-1).numpy(), (a * td[keys.CRITIC_V].numpy()).sum(-1))
 
 
 def test_replay_sums_and_rank_condition():

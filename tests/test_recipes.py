@@ -367,6 +367,74 @@ def test_calibration_recipe(tmp_path):
         assert abs(cal["weights"][w] * cal["unit_weight_metrics"][m] - cal["target"][m]) < 1e-9
 
 
+def _in_a_process(expression: str) -> str:
+    """``expression`` printed by a fresh Python on the machine's default threads, as the recipe runs (a data set's bits,
+    and so its hash, depend on the thread count of the FFT that fits its u_coeffs)."""
+    imports = (
+        "import torch; from metarl.data.lookup import load_lookup_table; from metarl.envs import make_plant; "
+        "from metarl.data.steady_state import SteadyStateDataConfig, dataset_hash; "
+        "from metarl.loop.distillation import DistillationConfig, distill_steady_state; "
+        "plant = make_plant('manipulator2dof'); "
+    )
+    res = subprocess.run([sys.executable, "-c", imports + f"print({expression})"], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr[-2000:]
+    return res.stdout.strip().splitlines()[-1]
+
+
+def test_train_cgan_recipe_takes_d1_from_a_lookup_table_or_from_distillation(tmp_path):
+    """The paper's sources (c) and (b) of D1: the checkpoint's data hash is that of the table the recipe was given,
+    and of the distillation of the data's plants (drawn from data.seed) run here, not of the model's data."""
+    from metarl.data.lookup import save_lookup_table
+    from metarl.data.steady_state import SteadyStateDataConfig, dataset_hash, make_steady_state_data
+
+    small = ["data.samples_per_period=32", "cgan.hidden=16", "train.steps=3", "train.batch_size=16", "held_out=20"]
+    table = tmp_path / "table.npz"
+    save_lookup_table(table, make_steady_state_data(SteadyStateDataConfig(n_samples=64, samples_per_period=32, seed=9)))
+    out = tmp_path / "lookup"
+    res = run(
+        "train_cgan.py",
+        *small,
+        "data_source=lookup",
+        f"data_file={table}",
+        "progress=false",
+        f"hydra.run.dir={out}",
+        cwd=tmp_path,
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    stored = torch.load(out / "cgan.pt", weights_only=True)["meta"]["data"]
+    assert stored == _in_a_process(f"dataset_hash(load_lookup_table({str(table)!r}, 5))")
+    assert stored != dataset_hash(make_steady_state_data(SteadyStateDataConfig(n_samples=64, samples_per_period=32)))
+    dist = [
+        "distillation.plants=3",
+        "distillation.k=60",
+        "distillation.alpha=5",
+        "distillation.control_dt=0.001",
+        "distillation.settle_periods=1",
+        "distillation.settle_tol=10",
+    ]
+    out = tmp_path / "distilled"
+    res = run(
+        "train_cgan.py",
+        *small,
+        "data_source=distillation",
+        *dist,
+        "progress=false",
+        f"hydra.run.dir={out}",
+        cwd=tmp_path,
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    expected = _in_a_process(
+        "dataset_hash(distill_steady_state('manipulator2dof', plant.sample_params(3, plant.nominal_params(1)[0], "
+        "plant.uncertain, 50.0, torch.Generator().manual_seed(0)), SteadyStateDataConfig().reference, 5, 32, "
+        "DistillationConfig(plants=3, k=60.0, alpha=5.0, control_dt=1e-3, settle_periods=1, settle_tol=10.0))[0])"
+    )
+    assert torch.load(out / "cgan.pt", weights_only=True)["meta"]["data"] == expected
+    res = run(
+        "train_cgan.py", "data_source=lookup", "progress=false", f"hydra.run.dir={tmp_path / 'bad'}", cwd=tmp_path
+    )
+    assert res.returncode != 0 and "data_file is the look-up table of data_source=lookup" in res.stderr
+
+
 def test_train_cgan_recipe_writes_figure_checkpoint_and_resumes(tmp_path):
     out = tmp_path / "cgan"
     args = [

@@ -40,6 +40,8 @@ class DistillationConfig:
     """periods run before the recorded one"""
     settle_tol: float = 0.02
     """largest |x_tilde| (rad) over the recorded period for a plant to count as settled"""
+    plants: int = 256
+    """plants of the data's family distilled (recipes/train_cgan.py data_source=distillation)"""
 
 
 def distill_steady_state(

@@ -14,9 +14,6 @@ import math
 
 import torch
 from torch import nn
-from torchrl.modules import ValueOperator
-
-from metarl import keys
 
 
 def glorot_uniform(rows: int, cols: int, seed: int) -> torch.Tensor:
@@ -58,13 +55,3 @@ class Critic(nn.Module):
     def forward(self, x, x_dot, x_d, x_d_dot, u, v):
         a = self.features(x, x_dot, x_d, x_d_dot, u)
         return (v * a).sum(-1, keepdim=True), a
-
-
-def make_critic(n_dof: int, hidden: int, input_scale: torch.Tensor, seed: int) -> ValueOperator:
-    """The critic as a TorchRL ValueOperator: reads the plant and reference state, the action and
-    the per-plant v; writes ("critic", "value") and the features ("critic", "a")."""
-    return ValueOperator(
-        Critic(n_dof, hidden, input_scale, seed),
-        in_keys=[keys.POS, keys.VEL, keys.REF_POS, keys.REF_VEL, keys.ACTION, keys.CRITIC_V],
-        out_keys=[keys.CRITIC_VALUE, keys.CRITIC_FEATURES],
-    )
