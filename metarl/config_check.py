@@ -51,12 +51,10 @@ def _default_of(f: dataclasses.Field):
 
 def recipe_config(cfg):
     """The recipe's dataclass from Hydra's config, its numbers checked (:func:`check_config_values`). A config class
-    that
-    refuses its values (its ``__post_init__``) is named as the command line spells it: "gains.direct_paper.eta_v must be
-    ...", or "gains.direct_paper: ..." where the message does not start with one of its fields. The installed plugins
-    and the
-    config's ``imports`` are loaded first (metarl.plugins), so that their controllers, plants and scenarios are known
-    names."""
+    that refuses its values (its ``__post_init__``) is named as the command line spells it: "gains.direct_paper.eta_v
+    must be ...", or "gains.direct_paper: ..." where the message does not start with one of its fields. The installed
+    plugins and the config's ``imports`` are loaded first (metarl.plugins), so that their controllers, plants and
+    scenarios are known names."""
 
     load_plugins(list(cfg.get("imports") or []) if isinstance(cfg, DictConfig) else [])
     try:
@@ -107,9 +105,8 @@ def settings_named(where: str, node):
 def _named(where: str, message: str, node) -> str:
     """``message`` of the node at ``where`` (a DictConfig or a dataclass) with the setting's path: "<where>.<field> ..."
     when it starts with one of the node's fields (or a field of one: "reference.offset, cos and sin: ..."),
-    "<parent>.<name>.<field>
-    ..." when it starts with the node's own name and a field ("rise.lambda0 and ..." at gains.rise), else "<where>:
-    ..."."""
+    "<parent>.<name>.<field> ..." when it starts with the node's own name and a field ("rise.lambda0 and ..." at
+    gains.rise), else "<where>: ..."."""
     if message.startswith(where):
         return message
     first = message.split(" ", 1)[0].rstrip(":,")

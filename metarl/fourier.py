@@ -39,10 +39,8 @@ def tfs_kernel(t: torch.Tensor, omega: torch.Tensor | float, n_harmonics: int, o
     """The TFS kernel Phi_omega^n(t) of eq_Kernel, or its ``order``-th time derivative.
 
     Args:
-        t: times, any shape ``S``.
-        omega: fundamental frequency (rad/s), broadcastable to ``S``.
-        n_harmonics: number of harmonics n.
-        order: derivative order (0 = the kernel itself).
+        t: times, any shape ``S``. omega: fundamental frequency (rad/s), broadcastable to ``S``. n_harmonics: number of
+        harmonics n. order: derivative order (0 = the kernel itself).
 
     Returns:
         Tensor of shape ``S + (2n+1,)``.
@@ -66,8 +64,7 @@ def tfs_eval(coeffs: torch.Tensor, t: torch.Tensor, omega: torch.Tensor | float,
     """Evaluate ``C Phi_omega^n(t)`` (eq3.13, eq16), or its ``order``-th time derivative.
 
     Args:
-        coeffs: ``(..., channels, 2n+1)``.
-        t: times broadcastable to the batch ``...`` (one time per batch element).
+        coeffs: ``(..., channels, 2n+1)``. t: times broadcastable to the batch ``...`` (one time per batch element).
         omega: frequency broadcastable to the batch.
 
     Returns:
@@ -86,10 +83,8 @@ def tfs_fit(t: torch.Tensor, signal: torch.Tensor, omega: float | torch.Tensor, 
     discrete Fourier transform (see :func:`tfs_fit_period`).
 
     Args:
-        t: ``(N,)`` sample times.
-        signal: ``(..., N, channels)`` samples.
-        omega: fundamental frequency (rad/s), a float or a tensor broadcastable to the batch.
-        n_harmonics: number of harmonics n.
+        t: ``(N,)`` sample times. signal: ``(..., N, channels)`` samples. omega: fundamental frequency (rad/s), a float
+        or a tensor broadcastable to the batch. n_harmonics: number of harmonics n.
 
     Returns:
         ``(..., channels, 2n+1)``.
@@ -109,10 +104,9 @@ def tfs_fit_period(
     """TFS coefficients by the FFT of exactly one period of uniformly spaced samples.
 
     Args:
-        signal: ``(..., N, channels)`` samples at ``t0 + j T/N``, ``j = 0..N-1``, ``T = 2 pi / omega``.
-        n_harmonics: number of harmonics n (must be < N/2).
-        t0: time of the first sample; the coefficients are returned in the absolute time frame.
-        omega: fundamental frequency.
+        signal: ``(..., N, channels)`` samples at ``t0 + j T/N``, ``j = 0..N-1``, ``T = 2 pi / omega``. n_harmonics:
+        number of harmonics n (must be < N/2). t0: time of the first sample; the coefficients are returned in the
+        absolute time frame. omega: fundamental frequency.
 
     Returns:
         ``(..., channels, 2n+1)``.
@@ -138,11 +132,9 @@ def windowed_tfs(
     """TFS coefficients over a moving window of one period (the offline FS transform).
 
     Args:
-        signal: ``(..., N, channels)`` samples at times ``j dt``.
-        dt: sample spacing.
-        omega: fundamental frequency; the window holds ``round(2 pi / (omega dt))`` samples.
-        n_harmonics: number of harmonics.
-        hop: stride between consecutive windows.
+        signal: ``(..., N, channels)`` samples at times ``j dt``. dt: sample spacing. omega: fundamental frequency; the
+        window holds ``round(2 pi / (omega dt))`` samples. n_harmonics: number of harmonics. hop: stride between
+        consecutive windows.
 
     Returns:
         ``(t_end, coeffs)``: the time of the last sample of each window ``(W,)`` and the

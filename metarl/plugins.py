@@ -1,18 +1,15 @@
 """A user's own controllers, plants and scenarios, from the command line.
 
 Two ways in, both loaded before a recipe's config is checked (:func:`metarl.config_check.recipe_config`) and again in
-every
-worker process of a study (local or Ray) before it runs a job:
+every worker process of a study (local or Ray) before it runs a job:
 
 - **Installed plugins**: a package that declares an entry point in one of :data:`PLUGIN_GROUPS` in its
   ``pyproject.toml``::
 
-      [project.entry-points."metarl.controllers"]
-      mine = "my_pkg.controllers"          # a module that calls metarl.loop.registry.register_controller
-      [project.entry-points."metarl.plants"]
-      pendulum = "my_pkg.plants"           # a module that calls metarl.envs.registry.register_plant
-      [project.entry-points."metarl.scenarios"]
-      mine = "my_pkg.scenarios"            # a package (or a callable returning a folder) holding <name>.yaml scenarios
+      [project.entry-points."metarl.controllers"] mine = "my_pkg.controllers"          # a module that calls
+      metarl.loop.registry.register_controller [project.entry-points."metarl.plants"] pendulum = "my_pkg.plants"
+      # a module that calls metarl.envs.registry.register_plant [project.entry-points."metarl.scenarios"] mine =
+      "my_pkg.scenarios"            # a package (or a callable returning a folder) holding <name>.yaml scenarios
 
   is registered at start-up, whatever the recipe (``examples/metarl_example_plugin`` is one, tested).
 - **Code that is not installed**: ``imports=[my_module]`` (every recipe has the field, :class:`WithPlugins`) imports the
@@ -70,10 +67,8 @@ def scenario_folder(obj) -> Path:
 
 def load_plugins(imports=()) -> list[str]:
     """Load every installed plugin (:data:`PLUGIN_GROUPS`) and import the modules ``imports``, each once per process;
-    the
-    ``metarl.scenarios`` folders are registered with :func:`metarl.benchmark.scenarios.register_scenario_folder`.
-    Returns
-    what this call loaded ("group:name" or the module's name)."""
+    the ``metarl.scenarios`` folders are registered with :func:`metarl.benchmark.scenarios.register_scenario_folder`.
+    Returns what this call loaded ("group:name" or the module's name)."""
     loaded = []
     for group in PLUGIN_GROUPS:
         for ep in entry_points(group=group):

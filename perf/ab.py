@@ -11,8 +11,7 @@ before / after, ``--rounds`` times; the median wall time of each, and whether th
 
 - main: ``python recipes/manipulator.py`` on its defaults (README command 1 without the install);
 - benchmark: ``python recipes/benchmark.py`` on three scenarios of the Table 2 arm (paper_sim1, payload_link1,
-  sensor_noise)
-  with every default controller, 50 plants, 2 workers.
+  sensor_noise) with every default controller, 50 plants, 2 workers.
 
 The checkouts' command lines may differ where a setting moved: :func:`_quiet` spells the progress switch for each.
 """

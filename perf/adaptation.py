@@ -48,9 +48,8 @@ def profile_shares(gains, controller: str, steps: int) -> list[tuple[str, float]
 
 def latent_law_costs(cgan_checkpoint: str, batches=(1, 51), blocks: int = 40) -> list[tuple[str, int, float, float]]:
     """(law, B, ms per block update, ms per control period on average) of the direct controller's latent laws: the
-    update
-    module stepped alone over ``blocks`` blocks after its window filled, on synthetic periodic signals (the paper's
-    reference, 1 ms), timed per call."""
+    update module stepped alone over ``blocks`` blocks after its window filled, on synthetic periodic signals (the
+    paper's reference, 1 ms), timed per call."""
     import math
 
     from metarl.data.steady_state import pad_harmonics

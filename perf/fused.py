@@ -67,8 +67,7 @@ MEASURED_CONTROLLERS = (
 
 def controller_rate(name: str, batch: int, steps: int, repeats: int = 3) -> float:
     """Plant-steps/s of controller ``name``'s fused loop (metarl.loop.fused.fused_loop) on B plants, Table 3's gains,
-    the
-    payload at half time; the median of ``repeats`` runs after a warm-up. ``direct:<law>``: direct with
+    the payload at half time; the median of ``repeats`` runs after a warm-up. ``direct:<law>``: direct with
     gains.direct.law=<law>."""
     env = TrackingEnv(
         TrackingEnvConfig(

@@ -1,16 +1,13 @@
 """The benchmark: controllers x scenarios x plants, a leaderboard and its figures (metarl.benchmark).
 
-    python recipes/benchmark.py                                              # the paper's controllers, every scenario,
-    50 plants
+    python recipes/benchmark.py          # the paper's controllers, every scenario, 50 plants
     python recipes/benchmark.py scenarios=[paper_sim1,sensor_noise] n_plants=200 launcher=ray
-    python recipes/benchmark.py controllers=[oracle,oracle_nod,cgan_z0,my_controller]   # a registered controller of
-    your own
+    python recipes/benchmark.py controllers=[oracle,oracle_nod,cgan_z0,my_controller]   # a controller of your own
 
 The rows land in ``out`` (a fixed folder, so that the same command started again after a kill resumes: only the jobs
 without a row file run): ``rows/*.json`` (one per job), ``rows.csv`` (every row; pandas.read_csv reads it),
 ``leaderboard.md`` / ``leaderboard.json``, ``F_eta.png`` (eta per controller and scenario) and ``F_iae_cdf.png``;
-``targets/``
-caches the best latents the Gen(z) errors are measured against (one search per scenario and batch).
+``targets/`` caches the best latents the Gen(z) errors are measured against (one search per scenario and batch).
 """
 
 from __future__ import annotations

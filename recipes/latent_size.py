@@ -12,13 +12,12 @@ Step 2, this recipe on the sweep's folder:
 
     python recipes/latent_size.py sweep=multirun/<date>/<time>
 
-Per l_z it reports, from each job's metrics.json (medians [95 % CI] over the population's plants that the oracle
-holds) and its CGAN (the job's gains.cgan_checkpoint): the best-z error of the generator against the rank-l_z PCA
-bound on the tuned (default) reference and on held-out random references (plants and references outside the
-training draw; the PCA bound fitted per reference, on other plants); cgan_ideal's eta and recovery (sim1); direct's and
-indirect's eta (sim1, sim2); the time until
-Gen(z) stays within 1.5x the loaded best's after the payload (settle_s, sim1). Outputs: latent_size.md,
-latent_size.json, F_latent_size.png.
+Per l_z it reports, from each job's metrics.json (medians [95 % CI] over the population's plants that the oracle holds)
+and its CGAN (the job's gains.cgan_checkpoint): the best-z error of the generator against the rank-l_z PCA bound on the
+tuned (default) reference and on held-out random references (plants and references outside the training draw; the PCA
+bound fitted per reference, on other plants); cgan_ideal's eta and recovery (sim1); direct's and indirect's eta (sim1,
+sim2); the time until Gen(z) stays within 1.5x the loaded best's after the payload (settle_s, sim1). Outputs:
+latent_size.md, latent_size.json, F_latent_size.png.
 """
 
 from __future__ import annotations

@@ -1,13 +1,11 @@
 """The generator trained for adaptation: the CGAN's generator fine-tuned through the tracking law's closed loop.
 
-    python recipes/meta_generator.py                                    # the benchmark's Table 2 CGAN, the default
-    tracking law
+    python recipes/meta_generator.py          # the benchmark's Table 2 CGAN, the default tracking law
     python recipes/meta_generator.py cgan_checkpoint=checkpoints/cgan_ecfcff51b5d6.pt meta.steps=50
 
 Trains (or finds, cached beside the CGAN and keyed by its settings: metarl.training.meta_generator) the generator that
-``gains.direct.generator=meta`` runs, and compares it with the CGAN's: the best-z error on the paper's reference and
-off it,
-and the conditioning of the tracking law's regressor (metarl.analysis.generator_quality). Outputs in the run folder:
+``gains.direct.generator=meta`` runs, and compares it with the CGAN's: the best-z error on the paper's reference and off
+it, and the conditioning of the tracking law's regressor (metarl.analysis.generator_quality). Outputs in the run folder:
 F_meta_learning_curve.png and meta_generator.json.
 """
 

@@ -1,22 +1,16 @@
 """Train a TorchRL agent on the manipulator benchmark (issues 17, 27): a residual SAC, PPO or RL²-style recurrent SAC
-over
-nominal_id's feedforward under RISE, with domain randomisation over the +-50 % family, random references within the
-CGAN's
-trained ranges, and random payload steps and disturbances (metarl.agents.residual_env). One agent per seed, each cached
-by a hash of its settings
-(``<cache>/agent_<kind>_<hash>.pt``); the learning curve of every seed in one figure.
+over nominal_id's feedforward under RISE, with domain randomisation over the +-50 % family, random references within the
+CGAN's trained ranges, and random payload steps and disturbances (metarl.agents.residual_env). One agent per seed, each
+cached by a hash of its settings (``<cache>/agent_<kind>_<hash>.pt``); the learning curve of every seed in one figure.
 
-    python recipes/train_agent.py                       # 3 seeds of the residual SAC, then
-    F_agent_learning_curve_sac.png
+    python recipes/train_agent.py              # 3 seeds of the residual SAC, then F_agent_learning_curve_sac.png
     python recipes/train_agent.py 'seeds=[0]' sac.time_budget_s=300
-    python recipes/train_agent.py kind=ppo              # the residual PPO (ClipPPOLoss + GAE),
-    F_agent_learning_curve_ppo.png
+    python recipes/train_agent.py kind=ppo     # the residual PPO (ClipPPOLoss + GAE), F_agent_learning_curve_ppo.png
 
 Writes ``F_agent_learning_curve_<kind>.png`` (return, -J_p per episode (5 s by default), against environment steps: the
 training episodes, and the actor's mode on fixed held-out episodes beside nominal_id (the untrained agent); each seed,
-their mean and min-max
-band), ``agent.json`` (per seed: checkpoint, steps, seconds, evaluation return) and
-the training logs (logger.*).
+their mean and min-max band), ``agent.json`` (per seed: checkpoint, steps, seconds, evaluation return) and the training
+logs (logger.*).
 """
 
 from __future__ import annotations
@@ -60,8 +54,7 @@ class TrainAgentRecipe(WithPlugins):
     """Hydra's defaults list: sweeps (-m) run through the joblib launcher"""
     kind: str = "sac"
     """the agent: sac (residual SAC, MLP actor and critics), rl2 (the same with LSTM actor and critics: RL²-style) or
-    ppo
-    (residual PPO: ClipPPOLoss with GAE)"""
+    ppo (residual PPO: ClipPPOLoss with GAE)"""
     env: ResidualEnvConfig = field(default_factory=lambda: ResidualEnvConfig(batch_size=64))
     """the training environment: plants, references, events, action repeat, the residual's bound"""
     sac: SACConfig = field(default_factory=SACConfig)
@@ -118,8 +111,7 @@ def plot_learning_curves(
 ) -> None:
     """Return against environment steps: the training episodes (stochastic actor, each episode's own plants and events)
     and the actor's mode on the fixed held-out evaluation episodes, with nominal_id's return there (``baseline``) and
-    the
-    oracle's (``bound``: the true plant's inverse dynamics, what a perfect feedforward reaches)."""
+    the oracle's (``bound``: the true plant's inverse dynamics, what a perfect feedforward reaches)."""
     fig, (ax_train, ax_eval) = plt.subplots(1, 2, figsize=(12, 4))
     _band(ax_train, curves, "frames", "episode_return", "C0")
     ax_train.set_title("training episodes")

@@ -1,6 +1,5 @@
 """The generator affine in z (CGANConfig.generator_form=affine, after Blanke & Lelarge 2023): Gen(C, z) = g0(C) + G1(C)
-z, its
-Jacobian G1 exact and z-free, trained, saved and loaded as the MLP generator, and run in the closed loop by the
+z, its Jacobian G1 exact and z-free, trained, saved and loaded as the MLP generator, and run in the closed loop by the
 tracking law."""
 
 from __future__ import annotations
@@ -27,8 +26,7 @@ def affine(data, **kw):
 
 def test_gen_is_affine_in_z_and_its_jacobian_is_autograds(data):
     """Gen(a z1 + (1 - a) z2) = a Gen(z1) + (1 - a) Gen(z2); generate_with_jacobian's J is autograd's dGen/dz, the same
-    at
-    every z; an MLP generator is not affine (the check can fail)."""
+    at every z; an MLP generator is not affine (the check can fail)."""
     cgan = affine(data, latent_dim=3)
     x, om = data["x_coeffs"][:4], data["omega"][:4]
     g = torch.Generator().manual_seed(1)
@@ -99,9 +97,8 @@ def test_an_unknown_generator_form_is_refused():
 
 def test_the_first_order_hold_of_the_affine_generator_is_the_generator(data):
     """AdaptiveCGANPolicy holds Gen(z_k) + dGen/dz (z - z_k) between refreshes: for the affine generator that is Gen(z)
-    itself,
-    so the tracking law's u_ff is Phi^T (g0 + G1 z) exactly and the Slotine-Li argument holds with the regressor Phi^T
-    G1."""
+    itself, so the tracking law's u_ff is Phi^T (g0 + G1 z) exactly and the Slotine-Li argument holds with the regressor
+    Phi^T G1."""
     from metarl.modules.cgan_policy import AdaptiveCGANPolicy
 
     cgan = affine(data)

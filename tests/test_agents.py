@@ -60,8 +60,7 @@ def test_bad_agent_settings_are_errors():
 def test_residual_bound_covers_the_family_steady_state_control():
     """The default residual covers |u_ss - u_nom| of the family: on the paper's reference at the family's corners (all 8
     parameters at +50 % and at -50 %), by the plant's inverse dynamics along x_d computed here on a time grid, and on
-    fresh
-    plants and references drawn with another seed (eq3.8 evaluated independently by tfs_eval)."""
+    fresh plants and references drawn with another seed (eq3.8 evaluated independently by tfs_eval)."""
     import math
 
     from metarl.data.steady_state import SteadyStateDataConfig, sample_references
@@ -174,9 +173,8 @@ def test_checkpoint_round_trip_and_the_agent_as_a_controller(tmp_path):
 
 
 def test_ppo_checkpoint_as_the_controller_ppo(tmp_path):
-    """A briefly trained PPO agent, saved and loaded, is controller 'ppo': its deterministic episode in the training
-    env and
-    the recipe's closed loop on that episode's plants give the same return to float32; a sac checkpoint is not a
+    """A briefly trained PPO agent, saved and loaded, is controller 'ppo': its deterministic episode in the training env
+    and the recipe's closed loop on that episode's plants give the same return to float32; a sac checkpoint is not a
     ppo's."""
     agent = train_ppo(
         SMALL,
@@ -204,13 +202,10 @@ def test_ppo_checkpoint_as_the_controller_ppo(tmp_path):
 
 
 def test_short_sac_run_improves_the_return_on_a_fixed_seed():
-    """25 s of SAC (16 plants, 1 s episodes) on a narrow residual (30 N m over nominal_id): the actor's mode does
-    better on
-    held-out episodes than the untrained actor (nominal_id), by at least 2 % (measured: -4.411 -> -4.124). On the
-    default,
-    full-range residual a run of twice the steps first falls (-4.411 -> -11.08): SAC's actor follows its young critic
-    far from the data,
-    as the 20-min learning curve shows before it recovers (docs/agents.md)."""
+    """25 s of SAC (16 plants, 1 s episodes) on a narrow residual (30 N m over nominal_id): the actor's mode does better
+    on held-out episodes than the untrained actor (nominal_id), by at least 2 % (measured: -4.411 -> -4.124). On the
+    default, full-range residual a run of twice the steps first falls (-4.411 -> -11.08): SAC's actor follows its young
+    critic far from the data, as the 20-min learning curve shows before it recovers (docs/agents.md)."""
     env_cfg = ResidualEnvConfig(batch_size=16, t_final=1.0, residual_max=[30.0, 30.0])
     cfg = SACConfig(total_frames=16_000, frames_per_batch=800, updates_per_batch=40, eval_every=0, seed=0)
     untrained, _ = make_networks(env_cfg, cfg)

@@ -419,9 +419,8 @@ def latent_gains(path, law="realized"):
 )
 def test_fused_latent_loop_equals_the_module_chain(checkpoint, law, batch):
     """direct (the windowed latent law): the blocks' steps in the kernel, each block's update by the module's
-    close_block on
-    sums of the kernel's log, the refreshes where z changed; a refresh period (7) that does not divide the block (100),
-    so the first-order hold between a change and the next refresh is exercised."""
+    close_block on sums of the kernel's log, the refreshes where z changed; a refresh period (7) that does not divide
+    the block (100), so the first-order hold between a change and the next refresh is exercised."""
     from metarl.loop.fused import FusedLatentLoop
 
     cfg = env_config(batch=batch, steps=1500, events=EventsConfig(load_time=1.2, disturbance=True))

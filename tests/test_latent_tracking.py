@@ -1,6 +1,5 @@
 """The tracking laws of the latent (metarl.modules.latent_tracking): the direct law of adaptive control through the
-generator's
-Jacobian, tested as the Slotine-Li law is (tests/test_slotine_li.py)."""
+generator's Jacobian, tested as the Slotine-Li law is (tests/test_slotine_li.py)."""
 
 from __future__ import annotations
 
@@ -35,9 +34,8 @@ def _label(cgan, B):
 @pytest.mark.parametrize("scaling", ["box", "jacobian"])
 def test_one_step_equals_a_hand_computation_through_autograd(checkpoint, scaling):
     """z_next = proj(z - dt Gamma (d(e^T u_ff)/dz) - dt sigma (z - z0)), the gradient by autograd through the
-    generator's
-    torch forward, Gamma (jacobian) from a numerical quadrature of Y_z^T Y_z over the period; e inside the dead zone:
-    no step."""
+    generator's torch forward, Gamma (jacobian) from a numerical quadrature of Y_z^T Y_z over the period; e inside the
+    dead zone: no step."""
     cgan, _ = load_cgan(checkpoint)
     B = 3
     g = torch.Generator().manual_seed(0)
@@ -103,14 +101,11 @@ def test_one_step_equals_a_hand_computation_through_autograd(checkpoint, scaling
 @pytest.mark.parametrize("scaling", ["box", "jacobian"])
 def test_lyapunov_function_does_not_rise_and_z_converges_on_a_matched_plant(checkpoint, scaling):
     """A plant whose steady-state control is exactly the feedforward at z*: M q_ddot = u - f(t), f = Phi^T C(z*) - M
-    x_d_ddot,
-    with u_ff = Phi^T C(z) affine in z (AdaptiveCGANPolicy's first-order hold, never refreshed) and u = u_ff - K e,
-    e = lambda1 (q_dot - x_d_dot) (lambda0 = 0, so v = x_d_dot and u_ff along the reference is Slotine & Li's
-    feedforward).
-    V = 1/2 s^T M s + 1/2 z~^T Gamma^-1 z~ (s = e / lambda1, lambda1 = 1) has V_dot = -K |s|^2 in continuous time: it
-    does not
-    rise beyond the explicit Euler steps' O(dt^2), and z -> z* (the reference's two harmonics excite both
-    directions)."""
+    x_d_ddot, with u_ff = Phi^T C(z) affine in z (AdaptiveCGANPolicy's first-order hold, never refreshed) and u = u_ff -
+    K e, e = lambda1 (q_dot - x_d_dot) (lambda0 = 0, so v = x_d_dot and u_ff along the reference is Slotine & Li's
+    feedforward). V = 1/2 s^T M s + 1/2 z~^T Gamma^-1 z~ (s = e / lambda1, lambda1 = 1) has V_dot = -K |s|^2 in
+    continuous time: it does not rise beyond the explicit Euler steps' O(dt^2), and z -> z* (the reference's two
+    harmonics excite both directions)."""
     cgan, _ = load_cgan(checkpoint)
     B, n, dt, K = 2, cgan.n_dof, 1e-3, 30.0
     x_coeffs, omega = _label(cgan, B)
@@ -175,9 +170,8 @@ def test_lyapunov_function_does_not_rise_and_z_converges_on_a_matched_plant(chec
 
 def test_composite_rate_is_the_gradient_of_the_windows_fit_error_by_autograd(checkpoint):
     """tracking_composite's held rate after a block: kappa Gamma (-grad_z 1/2 E_W(z)) / |W| with E_W(z) = int_W |u -
-    Gen(z | C_x)
-    Phi|^2 dt (up to a constant) by autograd through the torch generator, the label C_x by least squares on the window's
-    samples of x; and it moves z over the next block at that rate."""
+    Gen(z | C_x) Phi|^2 dt (up to a constant) by autograd through the torch generator, the label C_x by least squares on
+    the window's samples of x; and it moves z over the next block at that rate."""
     from metarl.data.steady_state import pad_harmonics
 
     cgan, _ = load_cgan(checkpoint)
@@ -272,10 +266,8 @@ def _run(gains, env=ENV, engine="modules"):
 @pytest.mark.parametrize("engine", ["modules", "fused"])
 def test_two_plants_in_one_batch_adapt_as_each_alone(checkpoint, law, engine):
     """The fused loop's generator is the compiled per-plant pass below 32 plants: a plant's numbers are the same to
-    rounding in
-    a batch and alone. The module chain's is torch's float32 GEMM, which sums a batch of 2 and of 1 in other orders:
-    equal to
-    that rounding, carried through the closed loop (measured: 4e-6 of the torque's scale)."""
+    rounding in a batch and alone. The module chain's is torch's float32 GEMM, which sums a batch of 2 and of 1 in other
+    orders: equal to that rounding, carried through the closed loop (measured: 4e-6 of the torque's scale)."""
     gains = _gains(checkpoint, law=law)
     both = _run(gains, dataclasses.replace(ENV, batch_size=2, population=2), engine)
     for p in range(2):
@@ -294,10 +286,8 @@ SENSED = dataclasses.replace(ENV, batch_size=4)
 @pytest.mark.parametrize("law", ["tracking", "tracking_composite"])
 def test_the_fused_loop_is_the_module_chain(checkpoint, law):
     """The kernel's per-step law, the refreshes (7, not dividing the block of 100) and the blocks' updates in torch,
-    against
-    the module chain (its generator the fused loop's, tests/generator_forms.py), with and without a sensor and an
-    actuator;
-    leakage and a dead zone on."""
+    against the module chain (its generator the fused loop's, tests/generator_forms.py), with and without a sensor and
+    an actuator; leakage and a dead zone on."""
     from generator_forms import with_fused_generator
 
     from metarl.envs.sensing import ActuatorConfig, SensorConfig

@@ -406,9 +406,8 @@ def test_trust_region_bounds_every_step_and_counts_the_cut_ones(checkpoint):
 
 
 def test_block_and_window_follow_the_references_period():
-    """A block is T / blocks_per_period and the window window_periods x T whatever the period: the paper's 1 s
-    reference at
-    1 ms gives the blocks of 100 control periods and the 20-block window, an 8 s reference blocks of 800."""
+    """A block is T / blocks_per_period and the window window_periods x T whatever the period: the paper's 1 s reference
+    at 1 ms gives the blocks of 100 control periods and the 20-block window, an 8 s reference blocks of 800."""
     cfg = LatentAdaptationConfig()
     assert cfg.block_steps(1.0, 1e-3) == 100 and cfg.window == 20
     assert cfg.block_steps(8.0, 1e-3) == 800 and cfg.block_steps(1.5, 2e-3) == 75
@@ -486,9 +485,8 @@ def test_a_latent_that_keeps_hitting_its_bound_is_reported(checkpoint, caplog):
 
 def test_covariance_resetting_speeds_the_composite_law_after_a_change_and_is_silent_otherwise(checkpoint):
     """A synthetic plant whose steady-state control switches from Gen(z_a) to Gen(z_b) after 3 s: with reset_ratio the
-    composite law (a long memory: 2 periods) is nearer z_b 3 s after the switch than without (by a quarter at least);
-    on the
-    plant that does not switch, resetting never fires and z(t) is the same as without it."""
+    composite law (a long memory: 2 periods) is nearer z_b 3 s after the switch than without (by a quarter at least); on
+    the plant that does not switch, resetting never fires and z(t) is the same as without it."""
     cgan, _ = load_cgan(checkpoint)
     z_a, z_b = torch.tensor([[0.1, -0.1]], dtype=torch.float64), torch.tensor([[0.3, 0.2]], dtype=torch.float64)
     before, _ = periodic(cgan, z_a)

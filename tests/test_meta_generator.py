@@ -1,6 +1,5 @@
 """The generator trained for adaptation (metarl.training.meta_generator): its differentiable closed loop against the
-module
-chain and against finite differences, its cache, and the direct controller running it."""
+module chain and against finite differences, its cache, and the direct controller running it."""
 
 from __future__ import annotations
 
@@ -32,10 +31,8 @@ def _env_config(checkpoint, n=3, horizon=0.6, dt=1e-3):
 
 def test_the_differentiable_closed_loop_is_the_module_chain(checkpoint):
     """closed_loop_cost (no grad) against direct's module chain on the same plants, references and payload: x, z and u,
-    and
-    its IAE against the chain's log's int |x - x_d|_1 dt. To the float32 generator's rounding: a z that differs by
-    1e-16 can
-    round to another float32 input (measured: x 1e-9, z 6e-7 over 1 s)."""
+    and its IAE against the chain's log's int |x - x_d|_1 dt. To the float32 generator's rounding: a z that differs by
+    1e-16 can round to another float32 input (measured: x 1e-9, z 6e-7 over 1 s)."""
     cgan, _ = load_cgan(checkpoint)
     cfg, rise = _env_config(checkpoint), RISEConfig(k=70.0)
     gains = GainsConfig(rise=rise, cgan_checkpoint=str(checkpoint), direct=LAW, generator_refresh=10)
@@ -52,8 +49,7 @@ def test_the_differentiable_closed_loop_is_the_module_chain(checkpoint):
 
 def test_the_gradient_through_the_closed_loop_matches_finite_differences(checkpoint):
     """d IAE / d b (a bias of the generator's last layer, through the feedforward, the tracking law's z and the plant)
-    by autograd
-    against a central difference of the closed loop's IAE."""
+    by autograd against a central difference of the closed loop's IAE."""
     cgan, _ = load_cgan(checkpoint)
     cfg, rise = _env_config(checkpoint, n=2, horizon=0.4), RISEConfig(k=20.0)
     bias = cgan.generator[-1].bias

@@ -1,8 +1,6 @@
 """Plugins (metarl.plugins): the example package of examples/metarl_example_plugin installed into a fresh virtual
-environment
-adds a controller, a plant and a scenario that every recipe knows; code that is not installed comes in by ``imports=``;
-a
-plugin that fails to load is refused naming it."""
+environment adds a controller, a plant and a scenario that every recipe knows; code that is not installed comes in by
+``imports=``; a plugin that fails to load is refused naming it."""
 
 from __future__ import annotations
 

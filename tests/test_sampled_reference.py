@@ -48,8 +48,7 @@ def test_the_spline_through_a_clean_recording_is_the_designed_reference_and_its_
 
 def test_the_least_squares_spline_smooths_the_recorders_noise():
     """1 mrad of noise at 100 Hz: the spline with knots every 0.1 s keeps x_d within a fraction of the noise and
-    x_d_ddot
-    within 2 % of the analytic one (the spline through every sample: x_d_ddot off by more than 100 %)."""
+    x_d_ddot within 2 % of the analytic one (the spline through every sample: x_d_ddot off by more than 100 %)."""
     t = torch.arange(0, 20.0, 1e-3, dtype=torch.float64)
     samples = recorded_like(PAPER, 20.0, 100.0, noise=1e-3, seed=3)
     acc = tfs_eval(DESIGNED, t, PAPER.omega, 2)

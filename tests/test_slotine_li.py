@@ -271,10 +271,9 @@ def test_feedforward_error_of_nominal_id_is_the_parseval_rms_of_the_model_error(
 
 def test_an_estimate_settles_when_its_implied_steady_state_control_is_near_the_latents_floor(checkpoint):
     """estimate_errors on a log whose pi-hat is 3x the loaded plant's base parameters until t_s and exactly them from
-    then
-    on: the implied control Y(x_d, ...) pi-hat, fitted over a period, equals C_uss of the plant's inverse dynamics
-    (true_coefficients) to 1e-9 at the end, the error before t_s is 2 (|3 C - C| / |C|), and settle_s = t_s -
-    load_time."""
+    then on: the implied control Y(x_d, ...) pi-hat, fitted over a period, equals C_uss of the plant's inverse
+    dynamics (true_coefficients) to 1e-9 at the end, the error before t_s is 2 (|3 C - C| / |C|), and settle_s = t_s
+    - load_time."""
     import math
 
     from tensordict import TensorDict

@@ -58,9 +58,8 @@ def test_draws_are_seeded_and_within_ranges():
 
 def test_perturbed_references_lie_around_the_default_and_higher_harmonics_are_scaled():
     """With perturbed_fraction, the samples after the default's lie within +-perturbation x each coefficient's random
-    range
-    around the default trajectory (padded to 3 harmonics), on its omega, and are not the default; the random references'
-    harmonics k >= 2 stay within higher_harmonics x amplitude / k, the first within amplitude."""
+    range around the default trajectory (padded to 3 harmonics), on its omega, and are not the default; the random
+    references' harmonics k >= 2 stay within higher_harmonics x amplitude / k, the first within amplitude."""
     r = TrajectoryRanges(
         n_harmonics=3, default_fraction=0.2, perturbed_fraction=0.3, perturbation=0.25, higher_harmonics=0.1
     )

@@ -4,15 +4,11 @@
         realized=base/leaderboard.json tracking=tracking/leaderboard.json "tracking,
         meta=tracking_meta/leaderboard.json" ...
 
-Each ``label=path`` is the leaderboard.json of a study (``python recipes/benchmark.py out=...``) whose ``direct`` row
-is the
-variant ``label``; a label naming another controller (``indirect=path:indirect``) takes that controller's row.
-``--reference``
-holds the rows the ratios are taken against: ``slotine_li``'s IAE and the oracle's IAR (``oracle``, else
-``oracle_nod``). Per
-scenario: eta median [95 % CI], settle_s, and the ratios of the medians IAE / slotine_li's and IAR / the oracle's, over
-the
-plants the oracle holds (the leaderboard's own medians). Prints markdown.
+Each ``label=path`` is the leaderboard.json of a study (``python recipes/benchmark.py out=...``) whose ``direct`` row is
+the variant ``label``; a label naming another controller (``indirect=path:indirect``) takes that controller's row.
+``--reference`` holds the rows the ratios are taken against: ``slotine_li``'s IAE and the oracle's IAR (``oracle``, else
+``oracle_nod``). Per scenario: eta median [95 % CI], settle_s, and the ratios of the medians IAE / slotine_li's and IAR
+/ the oracle's, over the plants the oracle holds (the leaderboard's own medians). Prints markdown.
 """
 
 from __future__ import annotations

@@ -1,12 +1,10 @@
 """The FourierEncoder (eq3.13) on the paper's reference known only as samples: F_encoder.png and the settle times.
 
-    python tools/encoder_quality.py --out encoder_quality       # 100 Hz samples: clean, with 1 mrad noise, with 5 %
-    drift
+    python tools/encoder_quality.py --out encoder_quality   # 100 Hz samples: clean, 1 mrad noise, 5 % drift
 
 Each run samples the paper's reference as a recording would (metarl.envs.sampled_reference.recorded_like), encodes it
 every 1 ms from omega0 = 0.9 x 2 pi, and compares C_xd(t) (phase-free: offsets and harmonic magnitudes) and omega(t)
-with
-the reference's own. Prints, per run, when the error falls below 2 % for good.
+with the reference's own. Prints, per run, when the error falls below 2 % for good.
 """
 
 from __future__ import annotations

@@ -5,10 +5,8 @@
     --references 5
 
 Each checkpoint is judged on the family of its own training data (its stored data config), over ``--plants`` plants
-(seed
-2000, as recipes/meta_generator.py) on the paper's reference and on ``--references`` references within its ranges.
-Prints
-markdown.
+(seed 2000, as recipes/meta_generator.py) on the paper's reference and on ``--references`` references within its ranges.
+Prints markdown.
 """
 
 from __future__ import annotations

@@ -77,8 +77,8 @@ class HeldRecurrentOutput(NamedTuple):
 
 class HeldResidual(_Held):
     """u_ff = u_nom(x_d) + residual_max pi(o_k): the actor's mode on the observation o_k at the periods k = 0, R, 2R,
-    ...
-    (R = action_repeat), held in between (zero-order hold, as in training), over nominal_id's u_nom of this period."""
+    ... (R = action_repeat), held in between (zero-order hold, as in training), over nominal_id's u_nom of this
+    period."""
 
     def forward(self, x, x_dot, x_d, xd_dot, xd_ddot, t, omega, u_nom, held, count) -> HeldOutput:
         if int(count[0, 0]) % self.repeat == 0:  # the plants of a batch step together

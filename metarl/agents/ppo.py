@@ -62,8 +62,7 @@ class PPOConfig:
     """seed of the networks, the collector's exploration and the episodes"""
     network: NetworkConfig = field(default_factory=lambda: NetworkConfig(hidden=64, init_std=0.01))
     """the actor's and the value network's sizes (sota PPO's 64 x 64) and the initial exploration std (0.01 of the
-    residual's
-    bound: about 6 / 2.5 N m; 0.05's jitter cost three times nominal_id's J_p)"""
+    residual's bound: about 6 / 2.5 N m; 0.05's jitter cost three times nominal_id's J_p)"""
 
     def __post_init__(self):
         for name in ("total_frames", "frames_per_batch", "epochs", "minibatch_size"):

@@ -1,14 +1,13 @@
 """The environment an RL agent trains in: a residual torque over ``nominal_id``'s feedforward under RISE, with action
 repeat, over a domain-randomised family of arms and references (issues 17, 27).
 
-One agent step holds the action a in [-1, 1]^n for ``action_repeat`` control periods of the 1 kHz plant, and RISE
-(Table 3's gains, beta = 0 by default) gets the feedforward u_ff = u_nom(x_d(t)) + residual_max * a: u_nom the inverse
-dynamics of the family's nominal plant along x_d (controller ``nominal_id``'s feedforward, recomputed every period), the
-held residual per joint within residual_max, by default the family's own bound (:func:`family_residual_bound`: the
-largest |u_ss - u_nom| over the family's plants and references), so the agent can represent every plant's steady-state
-control. Residual RL (Johannink et al. 2019, "Residual reinforcement learning for robot control"; Silver et al. 2018,
-"Residual policy learning"), the feedforward in the place the CGAN's u_ss takes in the paper's loop. Each episode draws
-new plants
+One agent step holds the action a in [-1, 1]^n for ``action_repeat`` control periods of the 1 kHz plant, and RISE (Table
+3's gains, beta = 0 by default) gets the feedforward u_ff = u_nom(x_d(t)) + residual_max * a: u_nom the inverse dynamics
+of the family's nominal plant along x_d (controller ``nominal_id``'s feedforward, recomputed every period), the held
+residual per joint within residual_max, by default the family's own bound (:func:`family_residual_bound`: the largest
+|u_ss - u_nom| over the family's plants and references), so the agent can represent every plant's steady-state control.
+Residual RL (Johannink et al. 2019, "Residual reinforcement learning for robot control"; Silver et al. 2018, "Residual
+policy learning"), the feedforward in the place the CGAN's u_ss takes in the paper's loop. Each episode draws new plants
 (every uncertain parameter within +-uncertainty_pct of the nominal), a random reference within the CGAN data's
 trajectory ranges, and at random sim1's payload step (at a random time) and eq5.2's disturbance.
 
@@ -77,10 +76,8 @@ class ResidualEnvConfig:
     """the regulator under the residual (Table 3's gains)"""
     metrics: MetricsConfig = field(default_factory=lambda: MetricsConfig(r1=[0.0]))
     """weights of eq5.1 (the reward is -J_p's increment); R1 = 0 by default: the reward is -(Q IAE + R2 IAR), the
-    control's
-    size unpriced, since it is the feedforward's job (with the calibrated R1 the oracle's return on the evaluation
-    episodes
-    is 2.6 % above nominal_id's, without it 10 %)"""
+    control's size unpriced, since it is the feedforward's job (with the calibrated R1 the oracle's return on the
+    evaluation episodes is 2.6 % above nominal_id's, without it 10 %)"""
     backend: str = "torch"
     """physics of the training plants (torch: the analytic model, batched)"""
     seed: int = 0

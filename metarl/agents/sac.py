@@ -56,8 +56,7 @@ class SACConfig:
     """initial entropy temperature (learned)"""
     target_entropy: float | None = -7.0
     """the entropy the learned temperature holds the actor at (nats per agent step; None: SACLoss's -dim(a)); -7: a std
-    of
-    about 0.01 of the residual's bound per joint (6 / 2.5 N m), where -dim(a) holds about 0.1 (60 N m of jitter)"""
+    of about 0.01 of the residual's bound per joint (6 / 2.5 N m), where -dim(a) holds about 0.1 (60 N m of jitter)"""
     time_budget_s: float = 1200.0
     """stop training after this many seconds (the issue's 20 min)"""
     eval_every: int = 160_000

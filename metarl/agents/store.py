@@ -110,8 +110,7 @@ def ensure_agent(
     recurrent: RecurrentConfig | None = None,
 ) -> tuple[Path, TrainedAgent]:
     """This agent's checkpoint and the agent (``train_cfg``: its kind's SACConfig or PPOConfig), trained and cached if
-    it
-    is not there yet (a broken entry is rebuilt)."""
+    it is not there yet (a broken entry is rebuilt)."""
     path = agent_path(cache_dir, kind, env_cfg, train_cfg, recurrent)
 
     def train() -> TrainedAgent:

@@ -1,6 +1,5 @@
 """What the agents' trainers share: the trained agent's record, the recurrent agent's env, the training episodes'
-returns
-and the evaluation of an actor's mode on fixed episodes."""
+returns and the evaluation of an actor's mode on fixed episodes."""
 
 from __future__ import annotations
 
@@ -32,10 +31,9 @@ class TrainedAgent:
     train_cfg: object
     """its SACConfig or PPOConfig"""
     curve: dict = field(default_factory=dict)
-    """frames (env steps at each training episode's end), episode_return (its mean over the batch's plants: the
-    reward's sum),
-    seconds; eval_frames, eval_return (the actor's mode on the fixed evaluation episodes); kept_frames, kept_eval_return
-    (where the kept weights were evaluated, LearningCurve)"""
+    """frames (env steps at each training episode's end), episode_return (its mean over the batch's plants: the reward's
+    sum), seconds; eval_frames, eval_return (the actor's mode on the fixed evaluation episodes); kept_frames,
+    kept_eval_return (where the kept weights were evaluated, LearningCurve)"""
     recurrent: RecurrentConfig | None = None
     """the recurrence of the history-conditioned agent (None: the MLP agent)"""
 
@@ -77,12 +75,11 @@ def evaluate(actor, env_cfg: ResidualEnvConfig, seed: int, episodes: int = 1) ->
 
 
 class LearningCurve:
-    """What both trainers record as they go: each training episode's return (mean over the batch's plants) as it ends,
-    the
-    actor's mode on the fixed held-out evaluation episodes every ``eval_every`` steps, and the weights of its best
-    evaluation, which the agent keeps (as Stable-Baselines3's EvalCallback keeps its best model: the residual agents'
-    evaluation return can fall late in training, docs/agents.md). The evaluation episodes are never a test
-    population."""
+    """What both trainers record as they go: each training episode's return (mean over the batch's plants) as it
+    ends, the actor's mode on the fixed held-out evaluation episodes every ``eval_every`` steps, and the weights of
+    its best evaluation, which the agent keeps (as Stable-Baselines3's EvalCallback keeps its best model: the
+    residual agents' evaluation return can fall late in training, docs/agents.md). The evaluation episodes are never
+    a test population."""
 
     def __init__(
         self,
@@ -119,8 +116,7 @@ class LearningCurve:
 
     def evaluate_if_due(self, frames: int) -> None:
         """Evaluate the actor's mode when ``eval_every`` steps have passed since the last evaluation (0: never); keep
-        its
-        weights if they are the best so far."""
+        its weights if they are the best so far."""
         if not self.eval_every or frames < self.next_eval:
             return
         value = evaluate(self.actor, self.env_cfg, self.eval_seed)
@@ -138,8 +134,7 @@ class LearningCurve:
 
     def finish(self) -> dict:
         """Load the best evaluation's weights into the actor (if any evaluation ran) and return the curve, with where
-        they
-        were taken (kept_frames, kept_eval_return)."""
+        they were taken (kept_frames, kept_eval_return)."""
         if self.best_state is not None:
             self.actor.load_state_dict(self.best_state)
             self.curve["kept_frames"], self.curve["kept_eval_return"] = [self.best_frames], [self.best]

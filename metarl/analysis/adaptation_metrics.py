@@ -119,8 +119,7 @@ def latent_settle_time(log, targets: LatentTargets, factor: float = SETTLE_FACTO
 
 def time_inside_to_end(outside: torch.Tensor, times: torch.Tensor, start: float) -> torch.Tensor:
     """Seconds from ``start`` to the first of the entries ``times`` (T,) from which a plant's ``outside`` (B, T) stays
-    False to
-    the last entry (B,), inf where it never does."""
+    False to the last entry (B,), inf where it never does."""
     inside_to_end = (~outside).flip(1).cumprod(1).flip(1).bool()  # within the band from this entry to the end
     first = inside_to_end.to(torch.int64).argmax(1)
     return torch.where(inside_to_end.any(1), times[first] - start, math.inf)
@@ -151,8 +150,7 @@ def feedforward_errors(log, env: TrackingEnv, times=FF_ERROR_TIMES) -> dict[str,
     there, e(t) = RMS|u_ff - u_ss| / RMS|u_ss|, u_ss the true plant's inverse dynamics along x_d (eq3.8, without d; the
     loaded plant from the payload step on). Returns ff_err_<t> (B,): e at the last entry at or before each t. A
     feedforward evaluated at the measured state (slotine_li's Y(x, x_dot, v, a) pi-hat) holds feedback too: its e need
-    not
-    vanish where tracking is exact, and RISE's integral supplies the rest."""
+    not vanish where tracking is exact, and RISE's integral supplies the rest."""
     t_log = log.get(keys.TIME)[0, :, 0]
     u_ff = log.get(keys.FF_U).to(torch.float64)
     B, T = u_ff.shape[:2]

@@ -2,8 +2,7 @@
 designed.
 
 - :func:`~metarl.envs.sampled_reference.recorded_like`: a designed reference as a recording would give it: resampled at
-  ``rate`` Hz, with encoder noise
-  and a slow linear drift of its frequency.
+  ``rate`` Hz, with encoder noise and a slow linear drift of its frequency.
 - :func:`encode_samples`: the encoder module stepped every control period ``dt`` on the samples (linearly interpolated
   between them, as a controller reading the latest recorded point would see them).
 - :func:`coefficient_error`: |C_xd(t) - C_designed| / |C_designed| per time, in the designed reference's frame.
@@ -51,8 +50,7 @@ def coefficient_error(coeffs: torch.Tensor, designed: torch.Tensor) -> torch.Ten
 
 def amplitude_error(coeffs: torch.Tensor, designed: torch.Tensor) -> torch.Tensor:
     """The phase-free error per time: offsets and each harmonic's magnitude sqrt(a^2 + b^2) per joint against the
-    designed,
-    |.| / |designed's| (a drifting frequency rotates the absolute-frame coefficients, not these)."""
+    designed, |.| / |designed's| (a drifting frequency rotates the absolute-frame coefficients, not these)."""
 
     def parts(C):
         m = (C.shape[-1] - 1) // 2

@@ -48,14 +48,12 @@ def _alarms(traces: dict, det: FaultDetectorConfig, dt: float, omega: float) -> 
 def detection_summary(
     traces: dict, det: FaultDetectorConfig, dt: float, omega: float, t_fault: float, in_range: dict
 ) -> dict:
-    """``traces[name] = (filtered (B, T), t (T,))`` logged verdicts of each run set, ``dt`` the
-    control period, ``omega`` the reference's frequency. Per run set (``"healthy"`` and the fault cases): runs, early
-    alarms (healthy: any alarm;
-    faulty: an alarm before the fault), detections (an alarm at or after the fault), the
-    delay's median and quartiles over the detected runs, and detections split by whether the
-    faulty plant is still inside the training box (``in_range[name]``, (B,) bool, for the run
-    sets it holds); and the filtered verdict at the arming time (5 %, median, 95 % over the
-    plants) with the median |change| of the filtered verdict from then to the end of the run."""
+    """``traces[name] = (filtered (B, T), t (T,))`` logged verdicts of each run set, ``dt`` the control period,
+    ``omega`` the reference's frequency. Per run set (``"healthy"`` and the fault cases): runs, early alarms (healthy:
+    any alarm; faulty: an alarm before the fault), detections (an alarm at or after the fault), the delay's median and
+    quartiles over the detected runs, and detections split by whether the faulty plant is still inside the training box
+    (``in_range[name]``, (B,) bool, for the run sets it holds); and the filtered verdict at the arming time (5 %,
+    median, 95 % over the plants) with the median |change| of the filtered verdict from then to the end of the run."""
     rows = {}
     arm = det.arm_time
     for name, alarm in _alarms(traces, det, dt, omega).items():

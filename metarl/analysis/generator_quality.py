@@ -1,12 +1,11 @@
 """What a generator offers a latent law: its error off the reference and the conditioning of its regressor.
 
 - The best-z error: min_z |Gen(z | C_xd, omega) - C_uss| / |C_uss| per plant
-  (:func:`metarl.modules.cgan_policy.best_latent`),
-  on the paper's reference and on references drawn within the CGAN's ranges (off the reference the generator errs most:
-  docs/adaptation.md).
+  (:func:`metarl.modules.cgan_policy.best_latent`), on the paper's reference and on references drawn within the CGAN's
+  ranges (off the reference the generator errs most: docs/adaptation.md).
 - The conditioning of the tracking law's regressor Y_z = Phi^T dGen/dz: M = (1/T) int_T Y_z^T Y_z dt at each plant's
-  best z
-  (where the law should settle), lambda_min(M) / lambda_max(M); z converges along a direction only where M excites it.
+  best z (where the law should settle), lambda_min(M) / lambda_max(M); z converges along a direction only where M
+  excites it.
 """
 
 from __future__ import annotations
@@ -22,11 +21,9 @@ from metarl.modules.latent_tracking import period_gram
 
 
 def generator_quality(cgan, data_cfg, n_plants: int, n_references: int, seed: int) -> dict:
-    """Medians over ``n_plants`` plants of the CGAN's family (seeded) of the best-z error and of lambda_min /
-    lambda_max of M,
-    on the paper's reference ("on") and on ``n_references`` references within the CGAN's ranges, the plants split over
-    them
-    ("off")."""
+    """Medians over ``n_plants`` plants of the CGAN's family (seeded) of the best-z error and of lambda_min / lambda_max
+    of M, on the paper's reference ("on") and on ``n_references`` references within the CGAN's ranges, the plants split
+    over them ("off")."""
     refs = {
         "on": [ReferenceConfig()] * n_plants,
         "off": [

@@ -54,8 +54,7 @@ def latent_fit(cgan: CGAN, data_cfg: SteadyStateDataConfig, held_out: int = 500,
 
 def held_out_references(data_cfg: SteadyStateDataConfig, n: int, seed_offset: int = 30_000) -> list:
     """``n`` references drawn from the data's random-reference ranges with a seed of their own (not the training
-    draw's),
-    as ReferenceConfigs: the held-out references of the latent study."""
+    draw's), as ReferenceConfigs: the held-out references of the latent study."""
 
     g = torch.Generator().manual_seed(data_cfg.seed + seed_offset)
     random_only = dataclasses.replace(

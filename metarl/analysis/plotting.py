@@ -408,8 +408,8 @@ def plot_critic_gradient(studies: dict, path) -> None:
 
 def plot_latent_size(study: dict, path) -> None:
     """The l_z study (recipes/latent_size.py): per l_z the medians with their 95 % CIs as error bars.
-    ``study[l_z][row]``
-    = {"median", "lo", "hi"} with rows best_z_error/<kind>, pca_bound/<kind>, <sim>/<controller>/<metric>."""
+    ``study[l_z][row]`` = {"median", "lo", "hi"} with rows best_z_error/<kind>, pca_bound/<kind>,
+    <sim>/<controller>/<metric>."""
     import numpy as np
 
     dims = sorted(study)
@@ -475,8 +475,7 @@ def plot_latent_size(study: dict, path) -> None:
 
 def plot_meta_learning_curve(curve: dict, path) -> None:
     """The meta-trained generator's learning curve: the rollouts' IAE per step and the validation IAE (the kept step
-    marked),
-    beside the CGAN's generator loss and the discriminator's mean output on real and generated samples."""
+    marked), beside the CGAN's generator loss and the discriminator's mean output on real and generated samples."""
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 3.8))
     a.plot(curve["step"], curve["train_iae"], color="tab:blue", alpha=0.5, lw=1, label="training rollouts")
     a.plot(curve["val_step"], curve["val_iae"], "o-", color="k", label="validation (fixed draw)")

@@ -56,10 +56,9 @@ def population_results(metrics: MetricsConfig, values_per_sim: dict) -> tuple[di
 
 def oracle_holds(metrics: MetricsConfig, values_per_sim: dict, sim: str):
     """(B,) bool: the plants on which the oracle (RISE with the true plant's inverse dynamics and d) holds x near x_d,
-    RMS
-    x-tilde <= HOLD_TOL over the last of metrics.rms_windows: the simulation's own ``oracle`` if it ran, else sim1's
-    oracle_nod (equal to the oracle when d = 0; the plants are the same in every simulation); None without either.
-    Where even the exact feedforward cannot hold a plant, every controller's eta there measures RISE failing, not the
+    RMS x-tilde <= HOLD_TOL over the last of metrics.rms_windows: the simulation's own ``oracle`` if it ran, else sim1's
+    oracle_nod (equal to the oracle when d = 0; the plants are the same in every simulation); None without either. Where
+    even the exact feedforward cannot hold a plant, every controller's eta there measures RISE failing, not the
     adaptation."""
     if not metrics.rms_windows:
         return None

@@ -4,15 +4,15 @@ Every recipe's config is a dataclass registered with Hydra, so a sweep is Hydra'
 its fields; ``recipe_defaults`` makes the joblib launcher (local processes) the default:
 
     python recipes/manipulator.py -m gains.direct_paper.replay_size=10,50,200 population.seed=1,2,3
-    python recipes/manipulator.py -m hydra/launcher=ray_cluster hydra.launcher.ray.init.address=HOST:6379
-    cgan_model.latent_dim=1,2,4
+    python recipes/manipulator.py -m hydra/launcher=ray_cluster hydra.launcher.ray.init.address=HOST:6379 \
+        cgan.model.latent_dim=1,2,4
 
 Then one command collects the metrics of the runs into a table and plots a metric against a
 swept field, mean +- 95 % CI over the runs sharing a value (e.g. seeds), or the run's own CI
 over its plants when there is one run per value:
 
-    python -m metarl.analysis.sweeps multirun/<date>/<time> --x gains.direct_paper.replay_size --metric
-    metrics/summary/sim1/direct_paper/J_p
+    python -m metarl.analysis.sweeps multirun/<date>/<time> --x gains.direct_paper.replay_size \
+        --metric metrics/summary/sim1/direct_paper/J_p
 
 writes ``summary.md``, ``summary.csv`` and ``summary_<metric>.png`` into the sweep folder.
 A metric is named ``<json file stem>/<path in the file>`` (``--list`` prints them all).
@@ -87,13 +87,11 @@ RECIPES: dict[str, type] = {}  # every stored recipe's config class, by its conf
 
 
 def store_recipe(name: str, recipe: type) -> None:
-    """Register a recipe's config class with Hydra under ``name``, its free-form dicts (e.g.
-    ``env.params``: plant parameters by name) open to new keys, so that ``env.params={m2: 5.0}`` and
-    ``env.params.m2=5.0`` both work on the command line (a structured config's dict is closed by
-    default); the recipe checks the names (an unknown plant parameter is an error). The installed plugins are loaded
-    first
-    (metarl.plugins), so that their scenarios are among the defaults; every recipe has ``imports`` (a
-    :class:`WithPlugins`)."""
+    """Register a recipe's config class with Hydra under ``name``, its free-form dicts (e.g. ``env.params``: plant
+    parameters by name) open to new keys, so that ``env.params={m2: 5.0}`` and ``env.params.m2=5.0`` both work on the
+    command line (a structured config's dict is closed by default); the recipe checks the names (an unknown plant
+    parameter is an error). The installed plugins are loaded first (metarl.plugins), so that their scenarios are among
+    the defaults; every recipe has ``imports`` (a :class:`WithPlugins`)."""
 
     if not (isinstance(recipe, type) and issubclass(recipe, WithPlugins)):
         raise TypeError(f"the recipe config {recipe!r} must derive from metarl.plugins.WithPlugins (its imports field)")
@@ -162,8 +160,7 @@ def _flatten(obj, prefix: str, out: dict) -> None:
 def run_metrics(run_dir: Path) -> dict[str, float]:
     """Every numeric leaf of the JSON files a run wrote, keyed ``<file stem>/<path>`` (the config skipped; a list of
     numbers, e.g. per-plant values, becomes ``<path>/mean`` and ``<path>/ci95``; a list of objects
-    ``<path>/<index>/...``;
-    other lists are skipped)."""
+    ``<path>/<index>/...``; other lists are skipped)."""
     out: dict[str, float] = {}
     for path in sorted(run_dir.glob("*.json")):
         try:

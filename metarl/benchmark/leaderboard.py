@@ -3,9 +3,8 @@
 Per plant and scenario, across controllers:
 
 - the oracle holds the plant when its RMS x-tilde over the last RMS window is at most HOLD_TOL (the scenario's
-  ``oracle``
-  row, else its ``oracle_nod``): where even the exact feedforward cannot hold a plant, every controller measures the
-  regulator failing, not the adaptation;
+  ``oracle`` row, else its ``oracle_nod``): where even the exact feedforward cannot hold a plant, every controller
+  measures the regulator failing, not the adaptation;
 - eta = (IAE_cgan_z0 - IAE) / (IAE_cgan_z0 - IAE_oracle_nod) (DESIGN.md, "How adaptation is judged"), NaN where the
   oracle is not better than cgan_z0.
 

@@ -165,8 +165,7 @@ def check_paper_runs(cfg, explicit: frozenset[str] = frozenset()) -> dict:
 
 def population_env_config(env_cfg: TrackingEnvConfig, pop: PopulationConfig, box_pct: float) -> TrackingEnvConfig:
     """The population's plants (within +-``box_pct`` % of nominal); a plant that leaves the box is held and marked, and
-    the
-    others run on (on_divergence="hold")."""
+    the others run on (on_divergence="hold")."""
     return dataclasses.replace(
         env_cfg, batch_size=pop.n_plants, uncertainty_pct=box_pct, seed=pop.seed, on_divergence="hold"
     )

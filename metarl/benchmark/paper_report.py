@@ -25,8 +25,7 @@ METRICS = ["IAE", "CE", "IAR", "J_p", "recovery_s"]
 
 def write_simulation_outputs(cfg, out: Path, env_cfgs: dict, singles: dict) -> tuple[dict, dict, dict]:
     """Each simulation's logs (log_<sim>_<controller>.pt) and figures (F_Result_x / F_Result_u, their zoom on the
-    payload,
-    F_z); returns the single runs' summaries, their per-plant values and their logs by "<sim>/<controller>"."""
+    payload, F_z); returns the single runs' summaries, their per-plant values and their logs by "<sim>/<controller>"."""
     results, raw = {}, {}
     all_logs = {}
     for sim, env_cfg in env_cfgs.items():

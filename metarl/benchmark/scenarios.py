@@ -78,8 +78,7 @@ PLUGIN_SCENARIO_DIRS: dict[str, Path] = {}  # the metarl.scenarios plugins' fold
 
 def register_scenario_folder(folder: str | Path, plugin: str) -> Path:
     """Add the YAML scenarios of ``folder`` (a plugin's: ``plugin`` names it in errors) to every study's known
-    scenarios; a
-    name that a packaged scenario or another plugin already has is refused."""
+    scenarios; a name that a packaged scenario or another plugin already has is refused."""
     folder = Path(folder)
     if not folder.is_dir():
         raise ValueError(f"the scenario plugin {plugin!r} names {folder}, which is not a folder")
@@ -127,9 +126,8 @@ def scenario_env_config(
     n_plants: int | None = None,
 ) -> TrackingEnvConfig:
     """The TrackingEnvConfig of plants ``first .. first + n_plants - 1`` (all by default) of the scenario's
-    ``population`` plants
-    drawn from ``seed`` (each plant the same whatever batch it runs in), each with its reference when they are
-    random."""
+    ``population`` plants drawn from ``seed`` (each plant the same whatever batch it runs in), each with its reference
+    when they are random."""
     n_plants = population - first if n_plants is None else n_plants
     base = scenario.reference
     cfg = TrackingEnvConfig(

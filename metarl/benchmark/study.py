@@ -88,8 +88,7 @@ class Job:
 
     def _plants_record(self) -> dict:
         """What sets the job's plants and their references: the scenario, the plant draw, the ranges, the physics and
-        the
-        CGAN's bytes (not its path: a retrained CGAN is another study), with the row layout's version."""
+        the CGAN's bytes (not its path: a retrained CGAN is another study), with the row layout's version."""
         record = {
             "v": ROW_VERSION,
             "scenario": dataclasses.asdict(self.settings),
@@ -188,8 +187,8 @@ def run_job(job: Job) -> list[dict]:
 
 def latent_targets(job: Job, env: TrackingEnv, cgan) -> LatentTargets:
     """The Gen(z) errors' targets of the job's plants; their best latents (a search per plant and phase, the costly
-    part)
-    found once per scenario and batch and cached under ``job.targets_dir`` for the study's other latent controllers."""
+    part) found once per scenario and batch and cached under ``job.targets_dir`` for the study's other latent
+    controllers."""
     if job.targets_dir is None:
         return LatentTargets(env, cgan)
     path = Path(job.targets_dir) / f"{job.targets_key}.pt"
@@ -237,8 +236,7 @@ def rows_of(job: Job, env: TrackingEnv, values: dict, trajectory) -> list[dict]:
 
 def last_finite(x: torch.Tensor) -> list[float] | None:
     """The last finite entry of a plant's logged positions (T, n): where a held plant was when it left the box (the
-    module
-    chain logs its held state, a fused loop NaN after the step that left)."""
+    module chain logs its held state, a fused loop NaN after the step that left)."""
     finite = torch.isfinite(x).all(-1).nonzero()
     return x[int(finite[-1])].tolist() if len(finite) else None
 
@@ -256,8 +254,7 @@ def run_study(
     progress: bool = True,
 ) -> list[dict]:
     """Run every job without a row file under ``out/rows`` (the others were done before a kill), each finished job's
-    rows
-    written atomically as it ends; returns every job's rows, in job order."""
+    rows written atomically as it ends; returns every job's rows, in job order."""
     if launcher not in LAUNCHERS:
         raise ValueError(f"unknown launcher {launcher!r}; choose one of {LAUNCHERS}")
     if workers < 1:
@@ -330,8 +327,7 @@ def _run_on_processes(todo: list[Job], finished, workers: int) -> None:
 
 def _run_on_ray(todo: list[Job], finished, address: str | None) -> None:
     """The jobs as Ray tasks (one CPU each) on the cluster at ``address`` (None: a local one, started here); the rows
-    come
-    back to this process, which writes them (the workers need no shared file system)."""
+    come back to this process, which writes them (the workers need no shared file system)."""
     import ray
 
     started = not ray.is_initialized()

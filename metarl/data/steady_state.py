@@ -42,8 +42,8 @@ class TrajectoryRanges:
     """share of the samples on the default trajectory (the paper's task)"""
     perturbed_fraction: float = 0.0
     """share of the samples around the default trajectory (the labels a closed loop realizes near it): its offsets and
-    first
-    harmonics each moved uniformly within +-perturbation x the random references' range (amplitude / k), on its omega"""
+    first harmonics each moved uniformly within +-perturbation x the random references' range (amplitude / k), on its
+    omega"""
     perturbation: float = 0.5
     """half-width of those moves, as a fraction of the random references' range of each coefficient"""
     higher_harmonics: float = 1.0

@@ -6,13 +6,11 @@ has point masses at the link ends (``com1 = com2 = 1``, ``gyr1 = gyr2 = 0``, the
 gravity enters as eta4 eta1 cos(x1) + eta3 eta4 cos(x1 + x2) with eta1 = (m1 + m2) l1^2,
 eta2 = m2 l2^2, eta3 = m2 l1 l2, eta4 = g / l1.
 
-Rigid links in general (the standard arms of ``metarl/conf/plant``): link i's centre of mass at
-com_i l_i from its joint and its inertia about it m_i (gyr_i l_i)^2 (radius of gyration gyr_i l_i),
-the same equation with
-eta1 = (m1 (com1^2 + gyr1^2) + m2) l1^2, eta2 = m2 (com2^2 + gyr2^2) l2^2, eta3 = m2 com2 l1 l2,
-and the gravity coefficients (m1 com1 + m2) l1 g of cos(x1) and m2 com2 l2 g of cos(x1 + x2)
-(Spong, Hutchinson & Vidyasagar 2006, sec. 7.4, with lc_i = com_i l_i, I_i = m_i (gyr_i l_i)^2).
-For the paper's arm these are eq5.1111's constants, to the bit.
+Rigid links in general (the standard arms of ``metarl/conf/plant``): link i's centre of mass at com_i l_i from its joint
+and its inertia about it m_i (gyr_i l_i)^2 (radius of gyration gyr_i l_i), the same equation with eta1 = (m1 (com1^2 +
+gyr1^2) + m2) l1^2, eta2 = m2 (com2^2 + gyr2^2) l2^2, eta3 = m2 com2 l1 l2, and the gravity coefficients (m1 com1 + m2)
+l1 g of cos(x1) and m2 com2 l2 g of cos(x1 + x2) (Spong, Hutchinson & Vidyasagar 2006, sec. 7.4, with lc_i = com_i l_i,
+I_i = m_i (gyr_i l_i)^2). For the paper's arm these are eq5.1111's constants, to the bit.
 """
 
 from __future__ import annotations

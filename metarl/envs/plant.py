@@ -65,10 +65,9 @@ class EulerLagrangePlant:
     cfuncs, the fused indirect loop (metarl.loop.fused.indirect_loop) makes the EKF's plant constants itself."""
     compiled_regressor = None
     """optional, with ``compiled_momentum_regressor`` and ``compiled_remainder_regressor``: a
-    ``@cfunc(REGRESSOR_SIGNATURE,
-    cache=True)`` function ``(q, qd, v, a, friction, Y)`` writing :meth:`regressor` of one plant into ``Y`` (n x K,
-    row-major; ``friction`` the law as metarl.envs.compiled_step.friction_constants gives it). They let the fused engine
-    run slotine_li and slotine_li_composite (metarl.loop.fused.slotine_li_loop)."""
+    ``@cfunc(REGRESSOR_SIGNATURE, cache=True)`` function ``(q, qd, v, a, friction, Y)`` writing :meth:`regressor` of one
+    plant into ``Y`` (n x K, row-major; ``friction`` the law as metarl.envs.compiled_step.friction_constants gives it).
+    They let the fused engine run slotine_li and slotine_li_composite (metarl.loop.fused.slotine_li_loop)."""
     compiled_momentum_regressor = None
     """optional: ``@cfunc(MOMENTUM_REGRESSOR_SIGNATURE, cache=True)`` ``(q, qd, Y)``: :meth:`momentum_regressor` into
     ``Y``."""

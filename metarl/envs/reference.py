@@ -103,8 +103,7 @@ class TrackedReferenceConfig(ReferenceConfig):
 
 class TFSReference:
     """A periodic reference x_d(t) = C_xd Phi_omega(t) with analytic derivatives: one for every plant (``coeffs`` (n, 2
-    n_x + 1)),
-    or one per plant (:meth:`per_plant`: ``coeffs`` (B, n, 2 n_x + 1)) on a shared omega."""
+    n_x + 1)), or one per plant (:meth:`per_plant`: ``coeffs`` (B, n, 2 n_x + 1)) on a shared omega."""
 
     def __init__(self, cfg: ReferenceConfig, n_dof: int):
         if not (math.isfinite(cfg.omega) and cfg.omega > 0):

@@ -1,13 +1,10 @@
 """A reference known only as samples: t and q_d(t) from a CSV or ``.npz`` file, read and checked.
 
-The file a user records (motion capture, a planner): a CSV of rows ``t, q_1, ..., q_n`` (a header row of names
-allowed), or
-an ``.npz`` with arrays ``t`` (T,) and ``q_d`` (T, n) (or (T,) for one joint). Checked before any work: the joints'
-count,
-finite values, strictly increasing t, and a span of at least one period; a bad file is refused naming its path and the
-row
-that fails (the CSV's line number, the ``.npz`` array's index). The FourierEncoder (eq3.13) is what turns such samples
-into the (C_xd, omega) the CGAN reads (issue 39: not wired into the env yet).
+The file a user records (motion capture, a planner): a CSV of rows ``t, q_1, ..., q_n`` (a header row of names allowed),
+or an ``.npz`` with arrays ``t`` (T,) and ``q_d`` (T, n) (or (T,) for one joint). Checked before any work: the joints'
+count, finite values, strictly increasing t, and a span of at least one period; a bad file is refused naming its path
+and the row that fails (the CSV's line number, the ``.npz`` array's index). The FourierEncoder (eq3.13) is what turns
+such samples into the (C_xd, omega) the CGAN reads (issue 39: not wired into the env yet).
 """
 
 from __future__ import annotations

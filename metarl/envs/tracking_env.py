@@ -59,8 +59,7 @@ class TrackingEnvConfig:
     """seed of the parameter draw"""
     population: int = 0
     """plants drawn from seed (0: batch_size); the batch holds plants first_plant .. first_plant + batch_size - 1 of
-    that draw
-    (a population split into batches: each plant the same whatever batch it runs in)"""
+    that draw (a population split into batches: each plant the same whatever batch it runs in)"""
     first_plant: int = 0
     """the batch's first plant in that draw"""
     nominal_first: bool = False

@@ -222,8 +222,7 @@ def _direct(ctx: ChainContext, z_init: torch.Tensor) -> ChainPart:
 
 def _meta_generator(ctx: ChainContext):
     """The CGAN whose generator is fine-tuned through the tracking law's closed loop (metarl.training.meta_generator),
-    trained
-    and cached beside gains.cgan_checkpoint; the training's law is gains.direct's with law=tracking."""
+    trained and cached beside gains.cgan_checkpoint; the training's law is gains.direct's with law=tracking."""
     gains = ctx.gains
     if not isinstance(ctx.env, TrackingEnv):
         raise ValueError(
@@ -455,8 +454,7 @@ def best_latent_for(env: TrackingEnv, cgan, params: torch.Tensor | None = None) 
 
 def nominal_latent_for(env: TrackingEnv, cgan) -> torch.Tensor:
     """z_nom (B, l_z): the best z of the family's nominal plant on the env's reference (the same for every plant, or on
-    each plant's
-    own reference; computed offline, as :func:`best_latent_for` of the nominal parameters)."""
+    each plant's own reference; computed offline, as :func:`best_latent_for` of the nominal parameters)."""
     return best_latent_for(env, cgan, env.nominal.reshape(1, -1)).expand(env.batch_size[0], -1).clone()
 
 

@@ -66,15 +66,13 @@ def run_controller(
     """Run one controller on the plants of ``env_cfg``; return (log, per-plant metrics).
 
     ``options`` are :class:`LoopOptions`' fields. The metrics see every control period; the returned log keeps every
-    ``log_every``-th. A
-    :class:`~metarl.modules.fault_detector.FaultDetectorConfig` adds the discriminator's fault
-    detector to the loop. With ``replay_history`` and an ``out_dir``, a controller with a
-    concurrent-learning replay (direct) saves what its replay was offered and held to
-    ``out_dir/replay_<tag>_<name>.pt`` (:class:`~metarl.data.replay.ReplayHistory`; of the plants
-    ``history_plants`` only, when given). ``engine``
-    (:mod:`metarl.loop.fused.engine`): "modules" steps the TorchRL module chain, "fused" the compiled closed loop
-    of :mod:`metarl.loop.fused` (its FUSED_CONTROLLERS on an analytic plant), "auto" the fused loop where it applies,
-    else the module chain; the same numbers (to float32 rounding of the generator)."""
+    ``log_every``-th. A :class:`~metarl.modules.fault_detector.FaultDetectorConfig` adds the discriminator's fault
+    detector to the loop. With ``replay_history`` and an ``out_dir``, a controller with a concurrent-learning replay
+    (direct) saves what its replay was offered and held to ``out_dir/replay_<tag>_<name>.pt``
+    (:class:`~metarl.data.replay.ReplayHistory`; of the plants ``history_plants`` only, when given). ``engine``
+    (:mod:`metarl.loop.fused.engine`): "modules" steps the TorchRL module chain, "fused" the compiled closed loop of
+    :mod:`metarl.loop.fused` (its FUSED_CONTROLLERS on an analytic plant), "auto" the fused loop where it applies, else
+    the module chain; the same numbers (to float32 rounding of the generator)."""
     opts = LoopOptions(**options)
     progress, out_dir, log_every, replay_history, history_plants = (
         opts.progress,

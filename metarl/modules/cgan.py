@@ -171,7 +171,7 @@ class CGAN(nn.Module):
 
         One forward pass carrying the l_z tangents along (forward mode through the MLP's Linear
         and LeakyReLU layers), for the adaptors' chain rule (eq3.22, eq4.13). Its compiled form is
-        :class:`metarl.loop.fused.compiled.CompiledCGAN`.
+        :class:`metarl.loop.fused.generator.CompiledCGAN`.
         """
         h = self.generator_input(z, x_coeffs, omega)
         lz = self.cfg.latent_dim

@@ -13,9 +13,8 @@ the paper's P2POSC run) the solution saturates instead of failing. With d DoF (3
 and m muscles (162) the problem is solved in its d-dimensional dual: with lambda the
 multiplier of r = A a + b - tau_req,
 
-    a(lambda) = clip(-A^T lambda / 2, 0, 1),
-    g(lambda) = |a|^2 + lambda^T (A a + b - tau_req) - |lambda|^2 / (4 w),   (concave)
-    grad g = A a + b - tau_req - lambda / (2 w),
+    a(lambda) = clip(-A^T lambda / 2, 0, 1), g(lambda) = |a|^2 + lambda^T (A a + b - tau_req) - |lambda|^2 / (4 w),
+    (concave) grad g = A a + b - tau_req - lambda / (2 w),
 
 maximised by a semi-smooth Newton method (generalised Hessian -(A_F A_F^T / 2 + I / (2 w)), F
 the muscles inside their bounds) with a backtracking line search (tried only where the full step

@@ -158,11 +158,9 @@ class ReferenceOutsideFamily(RuntimeError):
 
 class EncodedFamilyGuard(nn.Module):
     """Checks the encoder's (C_xd, omega) every ``every_s`` against ``problems`` (C (n, K), omega -> the ways it leaves
-    the
-    CGAN's family, metarl.data.family): while a plant's oscillator has not settled, a warning (once) that the check
-    waits;
-    once it has, a reference outside the family raises :class:`ReferenceOutsideFamily` (``mode="error"``) or warns
-    once."""
+    the CGAN's family, metarl.data.family): while a plant's oscillator has not settled, a warning (once) that the check
+    waits; once it has, a reference outside the family raises :class:`ReferenceOutsideFamily` (``mode="error"``) or
+    warns once."""
 
     def __init__(self, cfg: EncodedFamilyCheck, problems, dt: float, omega0: float, mode: str = "error"):
         super().__init__()

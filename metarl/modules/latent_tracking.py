@@ -2,10 +2,8 @@
 
 The windowed laws (:mod:`metarl.modules.latent_window`) fit z to a *prediction* residual, an indirect law on the latent.
 This module is the direct law (Slotine & Li 1987; on learned features: CoML, Richards, Azizan, Slotine & Pavone, RSS
-2021;
-Neural-Fly, O'Connell et al., Science Robotics 2022): the feedforward u_ss-hat = Phi(t)^T Gen(z | C_xd, omega) (eq16)
-has
-the regressor
+2021; Neural-Fly, O'Connell et al., Science Robotics 2022): the feedforward u_ss-hat = Phi(t)^T Gen(z | C_xd, omega)
+(eq16) has the regressor
 
     Y_z(t) = d u_ss-hat / dz = Phi(t)^T dGen(C_xd, z)/dz      (B, n, l_z; AdaptiveCGANPolicy's held du/dz)
 
@@ -18,33 +16,27 @@ adaptive control's modifications (Ioannou & Sun 1996, ch. 8) are options: ``leak
 the prior z(0)) and ``dead_zone`` d (e_dz = e max(0, 1 - d / |e|), no adaptation while |e| <= d); both 0 by default.
 Gamma carries no number of the Table 2 arm:
 - ``gain_scaling=box``: Gamma = gamma h^2 I with h = z_bound, as ``slotine_li`` scales its estimate to its box (z = h
-  delta,
-  delta_dot = -gamma h Y^T e);
+  delta, delta_dot = -gamma h Y^T e);
 - ``gain_scaling=jacobian``: Gamma = gamma M^-1, M = (1/T) int_T Y_z^T Y_z dt = sum_n J_n^T D J_n at z(0) on the run's
   reference (D = (1/T) int_T Phi Phi^T dt = diag(1/4, 1/2, ..., 1/2)), so that Y_z z_dot ~ -gamma e: gamma is the rate
-  (N m
-  per rad/s per s) at which the feedforward integrates the error, whatever the generator's scale. M is formed at a
-  plant's
-  first step from the held Jacobian there and carried.
+  (N m per rad/s per s) at which the feedforward integrates the error, whatever the generator's scale. M is formed at a
+  plant's first step from the held Jacobian there and carried.
 Where u_ss-hat is affine in z and equals the plant's u_ss at some z*, V = 1/2 s^T M(q) s + 1/2 z~^T Gamma^-1 z~ (s = e /
 lambda1) does not rise: the Slotine-Li argument with Y_z for Y (tests/test_latent_tracking.py checks it on such a
 plant).
 
 ``law=tracking_composite`` adds the prediction error of the windowed estimator, the realized residual
-(``law=realized``'s
-fit of the applied u over the replay's window through the generator at the realized trajectory's label), weighted as
-``slotine_li_composite`` weights its own (Slotine & Li 1989):
+(``law=realized``'s fit of the applied u over the replay's window through the generator at the realized trajectory's
+label), weighted as ``slotine_li_composite`` weights its own (Slotine & Li 1989):
 
     z_dot = -Gamma (Y_z^T e_dz - kappa g / |W|) - sigma (z - z(0)),   g = sum_n J_n^T (P_u - Gen(z | C_x) G)
 
-g is minus the gradient of 1/2 int_W |u - u_ss-hat(C_x)|^2 dt over the replay's window W, kappa =
-``prediction_weight``. The
-window's fit is formed at the end of each block (T / blocks_per_period) of t >= ``LatentAdaptationConfig.adapt_from``
-with a
-full window, and its rate kappa Gamma g / |W| (``adapt/prediction_rate``) is held over the next block: z stays
-continuous, a
-continuous-time composite law (stepping z by the block's share at its end gave the same seed-1 medians to the printed
-digits, IAR included: a ramp and a step of u_ff have one total variation).
+g is minus the gradient of 1/2 int_W |u - u_ss-hat(C_x)|^2 dt over the replay's window W, kappa = ``prediction_weight``.
+The window's fit is formed at the end of each block (T / blocks_per_period) of t >=
+``LatentAdaptationConfig.adapt_from`` with a full window, and its rate kappa Gamma g / |W| (``adapt/prediction_rate``)
+is held over the next block: z stays continuous, a continuous-time composite law (stepping z by the block's share at its
+end gave the same seed-1 medians to the printed digits, IAR included: a ramp and a step of u_ff have one total
+variation).
 
 Logged beside z: ``adapt/lambda_min``, lambda_min of (1/t) int_0^t Y_z^T Y_z dt at each block's end (the excitation: z
 converges where it stays > 0); ``adapt/residual`` (composite) the realized residual's relative size; the steps taken
@@ -92,8 +84,7 @@ class TrackingUpdateOutput(NamedTuple):
 
 def period_gram(j: torch.Tensor) -> torch.Tensor:
     """M = (1/T) int_T Y_z^T Y_z dt = sum_n J_n^T D J_n (B, l_z, l_z) of dGen/dz ``j`` (B, n, K, l_z), with D = (1/T)
-    int_T Phi Phi^T dt
-    = diag(1/4, 1/2, ..., 1/2) (Phi = [1/2, cos h w t, sin h w t])."""
+    int_T Phi Phi^T dt = diag(1/4, 1/2, ..., 1/2) (Phi = [1/2, cos h w t, sin h w t])."""
     K = j.shape[-2]
     D = torch.full((K,), 0.5, dtype=torch.float64)
     D[0] = 0.25
@@ -102,8 +93,7 @@ def period_gram(j: torch.Tensor) -> torch.Tensor:
 
 def tracking_gain(cfg: LatentAdaptationConfig, j_hold: torch.Tensor) -> torch.Tensor:
     """Gamma (B, l_z, l_z) of the tracking laws from dGen/dz (B, n, K, l_z) at z(0) on the run's reference
-    (gain_scaling=jacobian;
-    see the module docstring)."""
+    (gain_scaling=jacobian; see the module docstring)."""
     B, lz = j_hold.shape[0], j_hold.shape[-1]
     eye = torch.eye(lz, dtype=torch.float64).expand(B, lz, lz)
     if cfg.gain_scaling == "box":
@@ -126,9 +116,8 @@ class TrackingLatentUpdate(nn.Module):
         )  # the block's clock; composite: its sums, replay and fit
 
     def step(self, t, z, e, du_dz, gain, pred=None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """One tracking step at t (B, 1), with the held prediction rate ``pred`` (B, l_z) of tracking_composite: (z +
-        dt z_dot
-        projected onto the box, whether the step is taken (B, 1), whether the box cut it (B, 1))."""
+        """One tracking step at t (B, 1), with the held prediction rate ``pred`` (B, l_z) of tracking_composite: (z + dt
+        z_dot projected onto the box, whether the step is taken (B, 1), whether the box cut it (B, 1))."""
         cfg = self.cfg
         if cfg.dead_zone > 0:
             norm = e.norm(dim=-1, keepdim=True)
@@ -195,11 +184,9 @@ class TrackingLatentUpdate(nn.Module):
 
     def close_block(self, end, t, omega, z_hat, pred, gain, excitation, acc, lam, resid):
         """At the last step t (B, 1) of a block (the plants ``end``): lambda_min of the excitation per unit time, and
-        with
-        tracking_composite the block recorded in the replay and the prediction term's rate for the next block (the
-        module
-        docstring). Returns (pred, acc, lam, resid) after it. The fused loop (metarl.loop.fused.tracking_loop) calls it
-        with the kernel's state."""
+        with tracking_composite the block recorded in the replay and the prediction term's rate for the next block (the
+        module docstring). Returns (pred, acc, lam, resid) after it. The fused loop (metarl.loop.fused.tracking_loop)
+        calls it with the kernel's state."""
         cfg, window = self.cfg, self.window
         lam = torch.where(end, min_eigenvalue(excitation) / (t + self.dt), lam)
         if not self.composite:

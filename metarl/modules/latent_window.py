@@ -377,11 +377,9 @@ class WindowedLatentUpdate(nn.Module):
         return (step % self.block) == 0
 
     def record_block(self, end, t, omega, acc, acc_cost, dither) -> tuple[dict, torch.Tensor, torch.Tensor]:
-        """The block ending at t (B, 1) for the plants ``end`` (B, 1), its projections ``acc`` and cost, recorded in
-        the replay
-        (with its Gram matrix int Phi Phi^T dt, a function of the block's times alone); returns (the block, acc and
-        acc_cost
-        emptied for the plants whose block ended)."""
+        """The block ending at t (B, 1) for the plants ``end`` (B, 1), its projections ``acc`` and cost, recorded in the
+        replay (with its Gram matrix int Phi Phi^T dt, a function of the block's times alone); returns (the block, acc
+        and acc_cost emptied for the plants whose block ended)."""
         dt = self.dt
         phi = tfs_kernel(t + self.block_offsets, omega, self.n_u)  # (B, block, K): the kernel over the block's times
         P_x, P_u, P_ff = acc.split(self.n, dim=-2)
@@ -504,9 +502,8 @@ class WindowedLatentUpdate(nn.Module):
 
     def realized_fit(self, win, z, omega) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The realized residual's fit over the window ``win`` at z (B, l_z): (g = sum_n J_n^T r_n (B, l_z), H = sum_n
-        J_n^T G
-        J_n (B, l_z, l_z), r = P_u - Gen(z | C_x) G (B, n, K)), with the label C_x of the realized trajectory and J =
-        dGen/dz there: g is minus the gradient of E_W / 2 in z, H its Gauss-Newton Hessian."""
+        J_n^T G J_n (B, l_z, l_z), r = P_u - Gen(z | C_x) G (B, n, K)), with the label C_x of the realized trajectory
+        and J = dGen/dz there: g is minus the gradient of E_W / 2 in z, H its Gauss-Newton Hessian."""
         G, P_u = win["G"], win["P_u"]
         with torch.no_grad():
             C, J = self.cgan.generate_with_jacobian(z, self._realized_label(win), omega.squeeze(-1))

@@ -106,8 +106,8 @@ class RISE(nn.Module):
     """The RISE law of eq17 in discrete time, with the feedforward added and the u(0) bias removed.
 
     .. math::
-        u_reg(t) = -(k+1) e(t) - \\nu(t),\\qquad
-        \\nu(t) = \\int_0^t [\\alpha (k+1) e + \\beta\\, sgn(e)] d\\tau          (eq17)
+        u_reg(t) = -(k+1) e(t) - \\nu(t),\\qquad \\nu(t) = \\int_0^t [\\alpha (k+1) e + \\beta\\, sgn(e)] d\\tau
+        (eq17)
 
         u = \\hat u_{ss} + u_{reg} - u(0)                                   (u_new of the paper)
 

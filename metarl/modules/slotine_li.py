@@ -2,10 +2,8 @@
 RISE.
 
 The dynamics are linear in the base parameters pi (the plant's ``base_params``): M(q) a + C(q, q_dot) v + G(q) +
-tau_f(v)
-= Y(q, q_dot, v, a) pi. With RISE's filtered error e = lambda1 (q_dot - x_d_dot) + lambda0 (q - x_d) (eq18), the
-reference
-velocity and acceleration are
+tau_f(v) = Y(q, q_dot, v, a) pi. With RISE's filtered error e = lambda1 (q_dot - x_d_dot) + lambda0 (q - x_d) (eq18),
+the reference velocity and acceleration are
     v = x_d_dot - (lambda0 / lambda1) (q - x_d),   a = x_d_ddot - (lambda0 / lambda1) (q_dot - x_d_dot),
 so that q_dot - v = e / lambda1, and the feedforward is Y(q, q_dot, v, a) pi-hat, added to RISE's control. The estimate
 lives in coordinates scaled to the family's box [pi_lo, pi_hi] (the image of the uncertain parameters' box, taken at its
@@ -14,10 +12,9 @@ corners: each base parameter is monotone in each physical one for the arms here)
 so that one gain gamma serves every parameter. The gradient law (Slotine & Li 1987), explicit Euler over the period,
 projected onto the box:
     delta_dot = -gamma H^T Y^T e,  H = diag(h).
-The composite law adds the prediction error of the low-passed torque (Slotine & Li 1989) with the filter
-f = lambda_f / (s + lambda_f): u = d/dt (Y_p pi) + Y_r pi (the plant's momentum and remainder regressors, M_dot = C +
-C^T),
-so f[u] = W pi with W = lambda_f (Y_p - f[Y_p]) + f[Y_r], and no joint acceleration is measured:
+The composite law adds the prediction error of the low-passed torque (Slotine & Li 1989) with the filter f = lambda_f /
+(s + lambda_f): u = d/dt (Y_p pi) + Y_r pi (the plant's momentum and remainder regressors, M_dot = C + C^T), so f[u] = W
+pi with W = lambda_f (Y_p - f[Y_p]) + f[Y_r], and no joint acceleration is measured:
     delta_dot = -gamma H^T (Y^T e + kappa W^T (W pi-hat - f[u])).
 The filters take the control applied over the last period; they start at f[Y_p] = Y_p(q(0), q_dot(0)), f[Y_r] = 0, f[u]
 = 0.
@@ -49,14 +46,11 @@ class SlotineLiConfig:
 
     gamma: float = 3.0
     """adaptation gain on the box-scaled base parameters delta (1 / (N m rad s^-1 s)); tuned once on the seed-1
-    population
-    (payload_link1 and held_out_references, 50 plants each: median eta 0.92 / 0.98 / 1.00 / 1.00 / 1.00 at gamma 0.1 /
-    0.3 / 1 /
-    3 / 10; 3, the smallest within 0.005 of the best; docs/classical.md)"""
+    population (payload_link1 and held_out_references, 50 plants each: median eta 0.92 / 0.98 / 1.00 / 1.00 / 1.00 at
+    gamma 0.1 / 0.3 / 1 / 3 / 10; 3, the smallest within 0.005 of the best; docs/classical.md)"""
     prediction_weight: float = 0.001
     """kappa: weight of the composite law's torque prediction error against the tracking error (1 / (N m) per rad/s);
-    tuned
-    at gamma = 3 on the same plants (median eta 0.98-1.00 / 0.98-0.99 / 0.87-0.88 at kappa 0.001 / 0.01 / 0.1)"""
+    tuned at gamma = 3 on the same plants (median eta 0.98-1.00 / 0.98-0.99 / 0.87-0.88 at kappa 0.001 / 0.01 / 0.1)"""
     filter_bandwidth: float = 10.0
     """lambda_f (rad/s) of the composite law's low-pass on the torque and the regressors"""
     box_pct: float = 50.0
@@ -64,8 +58,8 @@ class SlotineLiConfig:
     %)"""
     regressor_at: str = "state"
     """Y at the measured state Y(x, x_dot, x_r_dot, x_r_ddot) (Slotine & Li), or "desired": Y(x_d, x_d_dot, x_d_dot,
-    x_d_ddot)
-    along the reference (the desired-compensation law, Sadegh & Horowitz 1990; with gamma = 0 it is nominal_id)"""
+    x_d_ddot) along the reference (the desired-compensation law, Sadegh & Horowitz 1990; with gamma = 0 it is
+    nominal_id)"""
 
     def __post_init__(self):
         for name in ("gamma", "prediction_weight"):

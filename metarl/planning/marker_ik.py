@@ -1,13 +1,11 @@
 """The trunk markers' forward and inverse kinematics on MyoTorso, with pytorch-kinematics.
 
-pytorch-kinematics (0.10) builds a chain from MJCF but rejects bodies with several joints
-("composite joints"), and MyoTorso's lumbar bodies carry three hinges each. MuJoCo composes
-the joints of a body one after the other in the body's frame, so the same kinematics is a
-chain of nested bodies at zero offset, one joint each: :func:`single_joint_mjcf` rewrites the
-MJCF that way (the original body keeps its first joint and its inertia; the other joints, each in a
-nested body of negligible mass, and everything else the body held move inward), which leaves every frame where it was
-(tested against MuJoCo's
-site positions).
+pytorch-kinematics (0.10) builds a chain from MJCF but rejects bodies with several joints ("composite joints"), and
+MyoTorso's lumbar bodies carry three hinges each. MuJoCo composes the joints of a body one after the other in the body's
+frame, so the same kinematics is a chain of nested bodies at zero offset, one joint each: :func:`single_joint_mjcf`
+rewrites the MJCF that way (the original body keeps its first joint and its inertia; the other joints, each in a nested
+body of negligible mass, and everything else the body held move inward), which leaves every frame where it was (tested
+against MuJoCo's site positions).
 
 The markers then follow the 3 virtual DoF through the joint couplings q = J q_v, and
 :class:`MarkerIK` finds q_v for desired marker positions by damped Gauss-Newton on the

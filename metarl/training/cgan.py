@@ -210,9 +210,8 @@ def train_cgan(
 
 
 def cgan_settings(cfg: CGANConfig) -> dict:
-    """The CGAN's sizes as they enter its cache key: ``generator_form`` (added after the caches were keyed) only when
-    it is
-    not the MLP, so the MLP's cached CGANs keep their names."""
+    """The CGAN's sizes as they enter its cache key: ``generator_form`` (added after the caches were keyed) only when it
+    is not the MLP, so the MLP's cached CGANs keep their names."""
     settings = dataclasses.asdict(cfg)
     if settings["generator_form"] == "mlp":
         del settings["generator_form"]

@@ -10,16 +10,13 @@ modules' own torch forms so that autograd runs through it (tests/test_meta_gener
 
 Each Adam step runs ``plants`` plants drawn from the CGAN's family (its data's nominal and +-uncertainty), each on a
 reference drawn within the CGAN's ranges, from x(0) = x_d(0) at rest and z(0) = 0, over ``horizon`` seconds with a
-payload
-step half-way (m1 or m2 by +U(0, load_frac_max)), under RISE's k cycled over ``rise_k``. The loss is eq5.1's tracking
-cost
-(IAE, Q = I), relative to the unchanged generator's on the validation set, plus ``cgan_weight`` x the CGAN's own
-generator
-loss (adversarial and reconstruction, CGANLoss) on its D1 data, with the discriminator stepped on its loss as in
-training:
-the discriminator, and the fault detector on it, keep judging the changed generator. Every ``validate_every`` steps the
-validation plants (a fixed draw of their own) are run; the generator with the best validation IAE is kept (CoML's rule).
-The plants, references and events are drawn from a seed of their own, never the benchmark's populations.
+payload step half-way (m1 or m2 by +U(0, load_frac_max)), under RISE's k cycled over ``rise_k``. The loss is eq5.1's
+tracking cost (IAE, Q = I), relative to the unchanged generator's on the validation set, plus ``cgan_weight`` x the
+CGAN's own generator loss (adversarial and reconstruction, CGANLoss) on its D1 data, with the discriminator stepped on
+its loss as in training: the discriminator, and the fault detector on it, keep judging the changed generator. Every
+``validate_every`` steps the validation plants (a fixed draw of their own) are run; the generator with the best
+validation IAE is kept (CoML's rule). The plants, references and events are drawn from a seed of their own, never the
+benchmark's populations.
 """
 
 from __future__ import annotations
@@ -55,13 +52,10 @@ LOAD_PARAMS = ("m1", "m2")
 def closed_loop_cost(
     cgan: CGAN, env: TrackingEnv, rise_cfg: RISEConfig, law_cfg, refresh_every: int, z_init: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, dict]:
-    """The closed loop of ``direct`` under a tracking law on ``env`` (torch backend, no sensor, actuator, disturbance
-    or fault)
-    as differentiable torch: (IAE (B,) = int |x - x_d|_1 dt over the episode, eq5.1 with Q = I; the trajectory {"x",
-    "z",
-    "u"} (B, T, .)). The same equations and order as the module chain (error -> LatentSource -> AdaptiveCGANPolicy ->
-    RISE ->
-    TrackingLatentUpdate -> the plant's semi-implicit Euler), the modules' own forms."""
+    """The closed loop of ``direct`` under a tracking law on ``env`` (torch backend, no sensor, actuator, disturbance or
+    fault) as differentiable torch: (IAE (B,) = int |x - x_d|_1 dt over the episode, eq5.1 with Q = I; the trajectory
+    {"x", "z", "u"} (B, T, .)). The same equations and order as the module chain (error -> LatentSource ->
+    AdaptiveCGANPolicy -> RISE -> TrackingLatentUpdate -> the plant's semi-implicit Euler), the modules' own forms."""
     c = env.cfg
     if (
         c.backend != "torch"
@@ -123,8 +117,7 @@ def closed_loop_cost(
 
 def draw_rollouts(data_cfg, cfg: MetaGeneratorConfig, n: int, seed: int) -> TrackingEnvConfig:
     """``n`` plants of the CGAN's family (its data's nominal and uncertainty) with references within its ranges and a
-    payload
-    at half the horizon, from ``seed``: a TrackingEnvConfig (torch backend, x(0) = x_d(0) at rest)."""
+    payload at half the horizon, from ``seed``: a TrackingEnvConfig (torch backend, x(0) = x_d(0) at rest)."""
     g = torch.Generator().manual_seed(seed)
     which = LOAD_PARAMS[int(torch.randint(len(LOAD_PARAMS), (1,), generator=g))]
     frac = float(torch.rand(1, generator=g, dtype=torch.float64)) * cfg.load_frac_max
@@ -149,8 +142,7 @@ def meta_train_generator(
     cgan: CGAN, data_cfg, law_cfg, cfg: MetaGeneratorConfig, train_meta: dict | None = None, progress: bool = True
 ) -> tuple[CGAN, dict]:
     """A copy of ``cgan`` with its generator (and discriminator) fine-tuned as the module docstring says, and the
-    learning
-    curve {"step", "train_iae", "val_step", "val_iae", "loss_generator", "d_real", "d_fake", "seconds"}."""
+    learning curve {"step", "train_iae", "val_step", "val_iae", "loss_generator", "d_real", "d_fake", "seconds"}."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # the rollouts' tensors are (plants, 2): intra-op threads only synchronise them
     try:
@@ -253,9 +245,8 @@ def meta_generator_path(cgan_path: str | Path, data_cfg, law_cfg, cfg: MetaGener
 def ensure_meta_generator(
     cgan_path: str | Path, data_cfg, law_cfg, cfg: MetaGeneratorConfig, progress: bool = True
 ) -> Path:
-    """The meta-trained generator's checkpoint (a CGAN checkpoint: load it with
-    :func:`metarl.training.cgan.load_cgan`), trained
-    and cached beside ``cgan_path`` (atomically) unless it is there."""
+    """The meta-trained generator's checkpoint (a CGAN checkpoint: load it with :func:`metarl.training.cgan.load_cgan`),
+    trained and cached beside ``cgan_path`` (atomically) unless it is there."""
 
     path = meta_generator_path(cgan_path, data_cfg, law_cfg, cfg)
 

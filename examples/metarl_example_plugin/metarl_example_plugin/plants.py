@@ -1,6 +1,5 @@
 """The plant ``example_pendulum``: a point mass m on a massless rod of length l (docs/adding_a_plant.md's worked
-example),
-m l^2 q_ddot + m g l cos(q) + tau_f = u, registered by name."""
+example), m l^2 q_ddot + m g l cos(q) + tau_f = u, registered by name."""
 
 import torch
 

@@ -1,10 +1,8 @@
 """The EKF identifier's step per plant (numba), for the fused indirect loop (:mod:`metarl.loop.fused.indirect_kernel`):
 :class:`metarl.modules.ekf.EKFIdentifier`'s prediction (the plant's step at the estimate through its
-``compiled_accel``),
-F = ds'/ds from the plant's analytic Jacobian (``compiled_accel_jacobian`` and ``compiled_kernel_params_jacobian``) in
-one
-model evaluation, covariance propagation and correction by the measured positions: the same equations, in the same
-order, as the torch module (the arithmetic differs in summation order only).
+``compiled_accel``), F = ds'/ds from the plant's analytic Jacobian (``compiled_accel_jacobian`` and
+``compiled_kernel_params_jacobian``) in one model evaluation, covariance propagation and correction by the measured
+positions: the same equations, in the same order, as the torch module (the arithmetic differs in summation order only).
 """
 
 from __future__ import annotations

@@ -1,8 +1,7 @@
 """The one switch choosing how a closed loop runs, and ``auto``'s rule.
 
 - ``modules``: the TorchRL module chain of torch modules (:func:`metarl.loop.rollout.run_closed_loop`), the reference
-  form;
-  it runs every controller, plant, backend, fault and instrument.
+  form; it runs every controller, plant, backend, fault and instrument.
 - ``fused``: the whole closed loop compiled (:mod:`metarl.loop.fused`): tested equal to the chain, 5-60x faster
   (PERFORMANCE.md, "Every paper controller, fused"), for the controllers and plants it covers; elsewhere an error
   naming why.

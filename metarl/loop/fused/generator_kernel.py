@@ -5,7 +5,7 @@ is ~25 small tensor operations, most of their cost dispatch, not the 0.4 M multi
 kernel does the same passes per plant, from the generator's layers packed into one record
 (:func:`pack_generator`, one numba type whatever the widths). Both compute in float32, in different
 orders: they agree to float32 rounding (tested), not bit for bit
-(:class:`metarl.loop.fused.compiled.CompiledCGAN` chooses one of them per batch size, so that a batch
+(:class:`metarl.loop.fused.generator.CompiledCGAN` chooses one of them per batch size, so that a batch
 and its plants alone share the path). The fused loop calls :func:`generator_plant` at each refresh.
 """
 

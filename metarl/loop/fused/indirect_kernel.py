@@ -87,8 +87,7 @@ class EKFConstants(NamedTuple):
 
 class AdaptorNet(NamedTuple):
     """The indirect adaptor psi_w (LatentAdaptor) but its MLP (a PackedGenerator of std 1, mean 0, passed beside it:
-    numba's
-    parallel loops take no record nested in a record): the inputs that do not change."""
+    numba's parallel loops take no record nested in a record): the inputs that do not change."""
 
     label: np.ndarray
     """(B, L) float32: the CGAN's standardised label of each plant's reference"""

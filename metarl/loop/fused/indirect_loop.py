@@ -68,8 +68,7 @@ def indirect_layout(n: int, lz: int, n_params: int) -> list[LogColumn]:
 
 
 def pack_mlp(net: nn.Sequential) -> PackedGenerator:
-    """An MLP [Linear, LeakyReLU] * L + Linear (metarl.modules.cgan.mlp) as the generator kernel's record,
-    untransformed
+    """An MLP [Linear, LeakyReLU] * L + Linear (metarl.modules.cgan.mlp) as the generator kernel's record, untransformed
     output (std 1, mean 0)."""
     layers = list(net)
     linears, acts = layers[0::2], layers[1::2]

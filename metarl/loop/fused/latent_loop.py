@@ -97,12 +97,9 @@ def refresh_where_changed(
     cgan, k: int, every: int, z_now: np.ndarray, state, x_coeffs, omega
 ) -> tuple[torch.Tensor | None, bool]:
     """AdaptiveCGANPolicy's refresh at step k of a loop whose z (``z_now``) is written between kernel calls: Gen(z) and
-    dGen/dz
-    held in ``state`` (c_hold, j_hold, z_hold) at k = 0 and at the multiples of ``every`` where z has changed since the
-    last
-    refresh (elsewhere it would compute the same output). Returns (the new dGen/dz, or None; whether z still differs
-    from the
-    held z_k)."""
+    dGen/dz held in ``state`` (c_hold, j_hold, z_hold) at k = 0 and at the multiples of ``every`` where z has changed
+    since the last refresh (elsewhere it would compute the same output). Returns (the new dGen/dz, or None; whether z
+    still differs from the held z_k)."""
     changed = not np.array_equal(z_now, state.z_hold, equal_nan=True)
     if not (k % every == 0 and (k == 0 or changed)):
         return None, changed
@@ -113,8 +110,7 @@ def refresh_where_changed(
 
 def block_sums(update: WindowedLatentUpdate, rows: np.ndarray, layout, omega: torch.Tensor, carried: dict) -> None:
     """The block's sums over the kernel's log ``rows`` (B, m, W) added to ``carried``: int [x; u; u_ss-hat] Phi^T dt
-    and, for
-    the advantage law, its cost (WindowedLatentUpdate.accumulate's, per step there)."""
+    and, for the advantage law, its cost (WindowedLatentUpdate.accumulate's, per step there)."""
     dt = update.dt
     v = log_columns(rows, layout, SUMMED)
     phi_dt = tfs_kernel(v[keys.TIME][..., 0], omega, update.n_u) * dt  # (B, m, K)

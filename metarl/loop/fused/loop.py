@@ -446,8 +446,7 @@ FIXED_Z_KEYS = (keys.FF_U, keys.LATENT_Z)  # logged by a fixed-z controller (of 
 
 def chain_modules(controller: str, env: TrackingEnv, cfg, problems: list[str]) -> dict:
     """The modules of ``policy_chain(controller, env, cfg)`` by type (built first: every gain and shape checked as for
-    the
-    chain), after refusing the ``problems`` (what the fused loop cannot run) with a clear error."""
+    the chain), after refusing the ``problems`` (what the fused loop cannot run) with a clear error."""
     if problems:
         raise ValueError("engine=fused cannot run this closed loop: " + "; ".join(problems) + "; use engine=modules")
     policy, _ = policy_chain(controller, env, cfg)
@@ -461,9 +460,9 @@ class FusedLoop:
     def _run_whole_chunks(
         self, kernel, layout, io, q, qd, status, log_keys, desc, progress, partial_log_path, log_every, on_chunk, chunk
     ) -> TensorDict:
-        """The episode in chunks of ``chunk`` steps, each one ``kernel(k0, k1, io, buf)`` call of a kernel that runs
-        the whole
-        chunk (its noise drawn first), the stopped plants handled and the chunk's log kept: the loops of their own."""
+        """The episode in chunks of ``chunk`` steps, each one ``kernel(k0, k1, io, buf)`` call of a kernel that runs the
+        whole chunk (its noise drawn first), the stopped plants handled and the chunk's log kept: the loops of their
+        own."""
         env = self.env
         B, T = env.batch_size[0], env.n_steps
         width = sum(w for _, w in layout)
@@ -537,9 +536,8 @@ class FusedLoop:
 
 
 class FusedDirectPaperLoop(FusedLoop):
-    """direct_paper (``policy_chain(controller, env, cfg)``) and ``env`` as one compiled loop, or one of the
-    controllers its
-    kernel runs as special cases (rise, a fixed z, the RISE-NN baseline, the oracle, nominal_id: FUSED_CONTROLLERS
+    """direct_paper (``policy_chain(controller, env, cfg)``) and ``env`` as one compiled loop, or one of the controllers
+    its kernel runs as special cases (rise, a fixed z, the RISE-NN baseline, the oracle, nominal_id: FUSED_CONTROLLERS
     but OWN_LOOPS); the plant steps by its own ``compiled_accel``."""
 
     def __init__(self, env: TrackingEnv, cfg, controller: str = "direct_paper"):
@@ -717,6 +715,5 @@ def fused_unsupported(name: str, env: TrackingEnv, cfg, fault_detector=None) -> 
 
 def resolve_engine(engine: str, name: str, env: TrackingEnv, cfg, fault_detector=None) -> str:
     """ "modules" or "fused" for controller ``name`` on ``env`` (:func:`metarl.loop.fused.engine.choose_engine`'s rule
-    on
-    :func:`fused_unsupported`)."""
+    on :func:`fused_unsupported`)."""
     return choose_engine(engine, fused_unsupported(name, env, cfg, fault_detector), f"{name!r} on {env.plant.name!r}")

@@ -162,16 +162,12 @@ def _tracking_plant_steps(p, chunk, phis, plant, model, ctl, tc, x, st, io):
 
 @njit(cache=True, parallel=True)
 def tracking_steps(chunk, plant, model, ctl, tc, x, st, io):
-    """The steps of ``chunk`` (a Chunk) of every plant (its tables ``plant``, a PlantTables, and its dynamics
-    ``model``, a
-    StepModel) under a tracking law (RISE's gains, omega, n_u and the log's columns in ``ctl``, a ControlGains; the
-    law's
-    ``tc``, a :class:`TrackingConstants`), in place on the plants' state ``x`` (a PlantState) and the controller's
-    ``st``
-    (a :class:`TrackingState`), the sensor and the actuator between them (``io``, an Instruments); row k - log_start of
-    ``chunk.log`` (B, L, W) gets step k's entry. A plant that leaves the box stops with ``chunk.status[p]`` = (its
-    step, 1
-    if the action was not finite else 2). The plants are split over the cores."""
+    """The steps of ``chunk`` (a Chunk) of every plant (its tables ``plant``, a PlantTables, and its dynamics ``model``,
+    a StepModel) under a tracking law (RISE's gains, omega, n_u and the log's columns in ``ctl``, a ControlGains; the
+    law's ``tc``, a :class:`TrackingConstants`), in place on the plants' state ``x`` (a PlantState) and the controller's
+    ``st`` (a :class:`TrackingState`), the sensor and the actuator between them (``io``, an Instruments); row k -
+    log_start of ``chunk.log`` (B, L, W) gets step k's entry. A plant that leaves the box stops with ``chunk.status[p]``
+    = (its step, 1 if the action was not finite else 2). The plants are split over the cores."""
     phis = step_phis(chunk.k0, chunk.k1, plant.dt, ctl.omega, ctl.n_u, st.c_hold.shape[2])
     for p in prange(x.q.shape[0]):
         _tracking_plant_steps(p, chunk, phis, plant, model, ctl, tc, x, st, io)
