@@ -29,3 +29,18 @@ def checkpoint(tmp_path_factory):
     meta = {"data": dataset_hash(data), "data_config": dataclasses.asdict(data_cfg)}
     train_cgan(cgan, data, CGANTrainConfig(steps=30, batch_size=64), meta, checkpoint=path, progress=False)
     return path
+
+
+@pytest.fixture(scope="session")
+def recipe_cgan(tmp_path_factory):
+    """The CGAN of the recipes' defaults (the fault detector's band needs its discriminator), trained once per test
+    session into a temporary folder (~2-4 min), never into the repository's checkpoints/."""
+    from metarl.data.steady_state import SteadyStateDataConfig
+    from metarl.modules.cgan import CGANConfig
+    from metarl.training.cgan import CGANTrainConfig, ensure_cgan
+
+    torch.set_num_threads(
+        1
+    )  # the other xdist worker runs tests meanwhile: 2 threads on 2 shared cores measured 4x slower
+    cache = tmp_path_factory.mktemp("recipe_cgan")
+    return ensure_cgan(SteadyStateDataConfig(n_samples=40000), CGANConfig(), CGANTrainConfig(), cache, progress=False)

@@ -201,6 +201,7 @@ def test_ppo_checkpoint_as_the_controller_ppo(tmp_path):
         make_closed_loop("ppo", other, GainsConfig(ppo_checkpoint=str(path)), progress=False)
 
 
+@pytest.mark.slow
 def test_short_sac_run_improves_the_return_on_a_fixed_seed():
     """25 s of SAC (16 plants, 1 s episodes) on a narrow residual (30 N m over nominal_id): the actor's mode does better
     on held-out episodes than the untrained actor (nominal_id), by at least 2 % (measured: -4.411 -> -4.124). On the
@@ -214,6 +215,7 @@ def test_short_sac_run_improves_the_return_on_a_fixed_seed():
     assert after > before + 0.02 * abs(before), (before, after)
 
 
+@pytest.mark.slow
 def test_short_ppo_run_improves_the_return_on_a_fixed_seed():
     """50 s of PPO (16 plants, 1 s episodes, the default full-range residual): the actor's mode does better on held-out
     episodes than the untrained actor (nominal_id), by at least 0.3 % (measured: -4.411 -> -4.383; the oracle's headroom

@@ -2,6 +2,8 @@
 on the recipe's own node, then the config dataclasses' checks): a documented command that a user
 copies does not fail on its overrides. The quick ones run elsewhere (test_recipes.py and others)."""
 
+import dataclasses
+import math
 import re
 import shlex
 from pathlib import Path
@@ -14,6 +16,7 @@ PAGES = [
     ROOT / "README.md",
     *sorted(p for p in (ROOT / "docs").glob("*.md") if p.name != "config.md"),
 ]  # config.md: the fields' docstrings
+_MISSING = object()
 CONFIG_NAMES = {"calibrate_metrics.py": "manipulator"}  # recipes whose node has another name than the file
 
 
@@ -84,13 +87,27 @@ def test_documented_command_parses(page, script, overrides, monkeypatch, tmp_pat
             (reg, reg.copy()) for reg in (CONTROLLERS, PLANTS, PLUGIN_SCENARIO_DIRS, plugins._LOADED)
         ]  # undone after the test
         try:
-            recipe_config(script, CONFIG_NAMES.get(script, Path(script).stem), overrides)
+            cfg = recipe_config(script, CONFIG_NAMES.get(script, Path(script).stem), overrides)
         finally:
             for reg, copy in saved:
                 reg.clear()
                 reg.update(copy)
-        return
-    recipe_config(script, CONFIG_NAMES.get(script, Path(script).stem), overrides)
+    else:
+        cfg = recipe_config(script, CONFIG_NAMES.get(script, Path(script).stem), overrides)
+    assert dataclasses.is_dataclass(cfg), type(cfg)
+    for key, value in (o.split("=", 1) for o in overrides if "=" in o and not o.startswith(("+", "~"))):
+        if any(c in value for c in "[]{}$,'\""):
+            continue  # a list, a dict, an interpolation: Hydra's grammar, checked by the parse above
+        node = cfg
+        for part in key.split("."):
+            node = getattr(node, part, _MISSING)
+        if node is not _MISSING and not dataclasses.is_dataclass(node):  # a field (not a config group's choice)
+            if isinstance(node, bool):
+                assert node == (value.lower() == "true"), (key, node, value)
+            elif isinstance(node, (int, float)):
+                assert math.isclose(float(node), float(value), rel_tol=1e-12), (key, node, value)
+            else:
+                assert str(node) == value or (node is None and value in ("null", "None")), (key, node, value)
 
 
 def test_plant_parameters_override_in_both_syntaxes():

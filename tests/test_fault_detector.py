@@ -192,21 +192,6 @@ def test_wilson_interval_against_the_closed_form():
     )
 
 
-@pytest.fixture(scope="module")
-def recipe_cgan():
-    """The CGAN of the recipes (their defaults and cache; trained once, ~2 min, when absent)."""
-    from metarl.data.steady_state import SteadyStateDataConfig
-    from metarl.modules.cgan import CGANConfig
-    from metarl.training.cgan import CGANTrainConfig, ensure_cgan
-
-    torch.set_num_threads(
-        1
-    )  # the other xdist worker runs tests meanwhile: 2 threads on 2 shared cores measured 4x slower (566 s)
-    return ensure_cgan(
-        SteadyStateDataConfig(n_samples=40000), CGANConfig(), CGANTrainConfig(), ROOT / "checkpoints", progress=False
-    )
-
-
 def test_detector_stays_in_band_on_a_healthy_plant_and_leaves_it_far_outside(recipe_cgan):
     # plant 0: the Table 2 plant (inside the CGAN's +-50 % training range); plant 1: both masses x 3
     det = FaultDetectorConfig(arm_time=6.0)

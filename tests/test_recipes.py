@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -209,6 +210,7 @@ TINY_AGENT = [
 ]
 
 
+@pytest.mark.slow
 def test_manipulator_recipe_runs_the_sac_agent_and_caches_it(tmp_path):
     # controller sac: the recipe trains the residual SAC agent once (cached by its settings' hash), runs it beside RISE
     common = [
