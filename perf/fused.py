@@ -4,7 +4,7 @@ refresh; every paper controller's throughput.
     python perf/fused.py            # rewrites the "fused" section of PERFORMANCE.md
     python perf/fused.py --quick    # fewer steps and plants, prints only
 
-Plant-steps/s of ``FusedDirectPaperLoop.run`` (the direct controller with Table 3's gains and the
+Plant-steps/s of ``FusedFeedforwardLoop.run`` (the direct controller with Table 3's gains and the
 recipe's cached CGAN, online learning and logging of every step included; torch backend, plants
 within +-50 %, 1 ms control period; the median of three runs after a warm-up) at B = 1/64/1024,
 beside the module chain's (``run_closed_loop``) at the same B; the split of a B = 1024 step into
@@ -32,7 +32,7 @@ from metarl.analysis.metrics import MetricsConfig  # noqa: E402
 from metarl.envs import TrackingEnv, TrackingEnvConfig  # noqa: E402
 from metarl.envs.events import EventsConfig  # noqa: E402
 from metarl.loop.experiment import run_controller, simulation_env_config  # noqa: E402
-from metarl.loop.fused import FusedDirectPaperLoop, fused_loop  # noqa: E402
+from metarl.loop.fused import FusedFeedforwardLoop, fused_loop  # noqa: E402
 from metarl.modules.cgan import CGAN  # noqa: E402
 
 TARGETS = {1: (EPISODE_STEPS / 4.0, "40 s at 1 kHz in <= 4 s"), 1024: (1e6, ">= 1 M plant-steps/s")}  # issue 4
@@ -40,10 +40,10 @@ STEPS = {1: 10_000, 64: 2000, 1024: 400}
 CHAIN_STEPS = {1: 1500, 64: 300, 1024: 100}
 
 
-def fused_loop_for(batch: int, steps: int, refresh: int = 10) -> FusedDirectPaperLoop:
+def fused_loop_for(batch: int, steps: int, refresh: int = 10) -> FusedFeedforwardLoop:
     gains = dataclasses.replace(gains_for("direct_paper"), generator_refresh=refresh)
     env = TrackingEnv(TrackingEnvConfig(backend="torch", batch_size=batch, t_final=steps * 1e-3, uncertainty_pct=50.0))
-    return FusedDirectPaperLoop(env, gains)
+    return FusedFeedforwardLoop(env, gains)
 
 
 def fused_rate(batch: int, steps: int, refresh: int = 10, repeats: int = 3) -> float:
@@ -141,13 +141,13 @@ def split(batch: int, steps: int) -> dict:
     """ms per control step of a B-plant run in the compiled steps, the generator refreshes and the rest."""
     loop = fused_loop_for(batch, steps)
     loop.run(progress=False)
-    spent = {"compiled steps (direct_paper_steps)": 0.0, "generator + Jacobian refreshes (torch)": 0.0}
-    kernel, generate = fused_loop_module.direct_paper_steps, CGAN.generate_with_jacobian
+    spent = {"compiled steps (feedforward_steps)": 0.0, "generator + Jacobian refreshes (torch)": 0.0}
+    kernel, generate = fused_loop_module.feedforward_steps, CGAN.generate_with_jacobian
 
     def timed_kernel(*a):
         t0 = time.perf_counter()
         kernel(*a)
-        spent["compiled steps (direct_paper_steps)"] += time.perf_counter() - t0
+        spent["compiled steps (feedforward_steps)"] += time.perf_counter() - t0
 
     def timed_generate(self, *a):
         t0 = time.perf_counter()
@@ -155,13 +155,13 @@ def split(batch: int, steps: int) -> dict:
         spent["generator + Jacobian refreshes (torch)"] += time.perf_counter() - t0
         return out
 
-    fused_loop_module.direct_paper_steps, CGAN.generate_with_jacobian = timed_kernel, timed_generate
+    fused_loop_module.feedforward_steps, CGAN.generate_with_jacobian = timed_kernel, timed_generate
     try:
         t0 = time.perf_counter()
         loop.run(progress=False)
         whole = time.perf_counter() - t0
     finally:
-        fused_loop_module.direct_paper_steps, CGAN.generate_with_jacobian = kernel, generate
+        fused_loop_module.feedforward_steps, CGAN.generate_with_jacobian = kernel, generate
     spent["the rest (z at the refreshes, the log, Python)"] = whole - sum(spent.values())
     return {k: 1e3 * v / steps for k, v in spent.items()}
 

@@ -11,7 +11,7 @@ from metarl.envs.events import EventsConfig
 from metarl.envs.faults import FaultConfig
 from metarl.envs.friction import FrictionConfig
 from metarl.loop.controllers import GainsConfig, make_closed_loop
-from metarl.loop.fused import FusedDirectPaperLoop, resolve_engine
+from metarl.loop.fused import FusedFeedforwardLoop, resolve_engine
 from metarl.loop.rollout import run_closed_loop
 from metarl.modules.meta_rl import CriticUpdate, DirectPaperConfig
 
@@ -63,7 +63,7 @@ def test_fused_loop_equals_the_module_chain(checkpoint, case):
     env_kw, direct = CASES[case]
     cfg, g = env_config(**env_kw), gains(checkpoint, **direct)
     chain = run_closed_loop(*torch_chain("direct_paper", TrackingEnv(cfg), g), progress=False, log_every=3, chunk=64)
-    fused = FusedDirectPaperLoop(TrackingEnv(cfg), g).run(progress=False, log_every=3, chunk=64)
+    fused = FusedFeedforwardLoop(TrackingEnv(cfg), g).run(progress=False, log_every=3, chunk=64)
     assert chain.shape == fused.shape == (2, 134)
     assert float(fused.get(("latent", "z")).abs().max()) > 0  # z adapted
     if direct.get("replay_size", 50):
@@ -81,7 +81,7 @@ def test_fused_loop_equals_the_module_chain_at_a_large_batch(checkpoint):
     chain = run_closed_loop(
         *make_closed_loop("direct_paper", TrackingEnv(cfg), g), progress=False, log_every=3, chunk=64
     )
-    fused = FusedDirectPaperLoop(TrackingEnv(cfg), g).run(progress=False, log_every=3, chunk=64)
+    fused = FusedFeedforwardLoop(TrackingEnv(cfg), g).run(progress=False, log_every=3, chunk=64)
     assert float(fused.get(("latent", "z")).abs().max()) > 0
     assert_logs_equal(chain, fused)
 
@@ -92,7 +92,7 @@ def test_fused_rise_equals_the_module_chain(batch):
     chain = run_closed_loop(
         *make_closed_loop("rise", TrackingEnv(cfg), GainsConfig()), progress=False, log_every=3, chunk=64
     )
-    fused = FusedDirectPaperLoop(TrackingEnv(cfg), GainsConfig(), "rise").run(progress=False, log_every=3, chunk=64)
+    fused = FusedFeedforwardLoop(TrackingEnv(cfg), GainsConfig(), "rise").run(progress=False, log_every=3, chunk=64)
     assert float((fused["x"] - fused[("ref", "x")]).abs().max()) > 1e-3  # a transient to follow
     assert_logs_equal(chain, fused)
 
@@ -101,7 +101,7 @@ def test_fused_rise_equals_the_module_chain(batch):
 def test_fused_fixed_latent_equals_the_module_chain(checkpoint, name, batch):
     cfg, g = env_config(batch=batch, steps=300, events=EventsConfig(load_time=0.1, disturbance=True)), gains(checkpoint)
     chain = run_closed_loop(*make_closed_loop(name, TrackingEnv(cfg), g), progress=False, log_every=3, chunk=64)
-    fused = FusedDirectPaperLoop(TrackingEnv(cfg), g, name).run(progress=False, log_every=3, chunk=64)
+    fused = FusedFeedforwardLoop(TrackingEnv(cfg), g, name).run(progress=False, log_every=3, chunk=64)
     assert float(fused.get(("ff", "u")).abs().max()) > 1.0  # a feedforward
     assert_logs_equal(chain, fused)
 
@@ -118,7 +118,7 @@ def test_fused_baseline_and_oracle_equal_the_module_chain(name, batch):
     )
     g = GainsConfig()
     chain = run_closed_loop(*make_closed_loop(name, TrackingEnv(cfg), g), progress=False, log_every=3, chunk=64)
-    fused = FusedDirectPaperLoop(TrackingEnv(cfg), g, name).run(progress=False, log_every=3, chunk=64)
+    fused = FusedFeedforwardLoop(TrackingEnv(cfg), g, name).run(progress=False, log_every=3, chunk=64)
     assert float(fused.get(("ff", "u")).abs().max()) > 1.0
     if name == "baseline":
         beta = fused.get(("reg", "beta"))
@@ -218,7 +218,7 @@ def test_fused_loop_with_sensor_actuator_and_a_reference_per_plant_equals_the_ch
     cfg, g = instruments_env(batch), gains(checkpoint)
     build = torch_chain if batch < 32 else make_closed_loop
     chain = run_closed_loop(*build(name, TrackingEnv(cfg), g), progress=False, log_every=3, chunk=64)
-    fused = FusedDirectPaperLoop(TrackingEnv(cfg), g, name).run(progress=False, log_every=3, chunk=64)
+    fused = FusedFeedforwardLoop(TrackingEnv(cfg), g, name).run(progress=False, log_every=3, chunk=64)
     assert float(fused["action"].abs().max()) > 25.0  # the command passes the limit: the saturation acts
     measured, true = fused["x"], fused[("plant", "x")]
     assert 0 < float((measured - true).abs().max()) < 2e-3  # the controller sees the noisy, quantised positions
@@ -242,7 +242,7 @@ def test_fused_indirect_with_sensor_actuator_and_a_reference_per_plant_equals_th
 
 def test_fused_plants_adapt_as_each_alone(checkpoint):
     cfg, g = env_config(batch=2, steps=300, events=EventsConfig(load_time=0.1)), gains(checkpoint)
-    for i, both, alone in batch_and_each_alone(FusedDirectPaperLoop, cfg, g):
+    for i, both, alone in batch_and_each_alone(FusedFeedforwardLoop, cfg, g):
         for key in (("latent", "z"), "action", "x", ("critic", "td_error")):
             # equal to the bit: below GENERATOR_BELOW plants each plant's refresh is its own compiled pass, in the
             # kernel
@@ -277,7 +277,7 @@ def test_fused_replay_history_equals_the_module_chains(checkpoint, batch):
     critic.replay.history = ReplayHistory()
     run_closed_loop(chain_loop, policy, progress=False, chunk=64)
     fused = ReplayHistory()
-    FusedDirectPaperLoop(TrackingEnv(cfg), g).run(progress=False, chunk=64, replay_history=fused)
+    FusedFeedforwardLoop(TrackingEnv(cfg), g).run(progress=False, chunk=64, replay_history=fused)
     a, b = critic.replay.history.as_dict(), fused.as_dict()
     assert set(a) == set(b) and a["offered/t"].shape == (80, batch) and a["monitor/held_t"].shape == (27, 4, batch)
     assert (
@@ -293,7 +293,7 @@ def test_fused_divergence_names_the_same_time_and_keeps_the_log(checkpoint, tmp_
     errors = []
     for run in (
         lambda env: run_closed_loop(*torch_chain("direct_paper", env, g), progress=False),
-        lambda env: FusedDirectPaperLoop(env, g).run(progress=False, partial_log_path=tmp_path / "partial.pt"),
+        lambda env: FusedFeedforwardLoop(env, g).run(progress=False, partial_log_path=tmp_path / "partial.pt"),
     ):
         with pytest.raises(SimulationDiverged) as info:
             run(TrackingEnv(cfg))
@@ -342,7 +342,7 @@ def test_engine_choice_and_unsupported_loops(checkpoint, caplog):
     with pytest.raises(ValueError, match="runs the controllers .* only \\(got 'advantage'\\)"):
         resolve_engine("fused", "advantage", torch_env, g)
     with pytest.raises(ValueError, match="a fused loop of its own"):
-        FusedDirectPaperLoop(torch_env, g, "direct")
+        FusedFeedforwardLoop(torch_env, g, "direct")
     assert (
         resolve_engine("auto", "indirect", torch_env, g) == "fused"
         and resolve_engine("auto", "cgan_z0", torch_env, g) == "fused"
@@ -350,7 +350,7 @@ def test_engine_choice_and_unsupported_loops(checkpoint, caplog):
     assert resolve_engine("auto", "indirect", mujoco_env, g) == "modules"
     faulty = TrackingEnv(dataclasses.replace(env_config(), fault=FaultConfig(kind="actuator", time=0.1)))
     with pytest.raises(ValueError, match="injected faults"):
-        FusedDirectPaperLoop(faulty, g)
+        FusedFeedforwardLoop(faulty, g)
 
 
 def test_fast_tanh_is_libm_tanh_to_rounding():
@@ -377,7 +377,7 @@ def test_fast_tanh_is_libm_tanh_to_rounding():
 def test_smallest_eigenvalue_against_lapack():
     import numpy as np
 
-    from metarl.loop.fused.kernels import sym_lambda_min
+    from metarl.loop.fused.feedforward_kernel import sym_lambda_min
 
     rng, n = np.random.default_rng(0), 32
     d, e = np.empty(n), np.empty(n)

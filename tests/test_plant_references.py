@@ -64,17 +64,17 @@ def test_bad_plant_references_are_refused():
 
 
 def test_the_fused_loop_runs_plant_references_as_each_alone():
-    from metarl.loop.fused import FusedDirectPaperLoop
+    from metarl.loop.fused import FusedFeedforwardLoop
 
     cfg = TrackingEnvConfig(backend="torch", batch_size=2, t_final=0.3, uncertainty_pct=40.0, seed=3)
     env = TrackingEnv(dataclasses.replace(cfg, plant_references=REFS_1))
     assert fused_unsupported("rise", env, GainsConfig()) == []
     params = env.base_params.clone()
-    both = FusedDirectPaperLoop(env, GainsConfig(), "rise").run(progress=False)
+    both = FusedFeedforwardLoop(env, GainsConfig(), "rise").run(progress=False)
     for b in range(2):
         alone = TrackingEnv(dataclasses.replace(cfg, batch_size=1, reference=REFS_1[b]))
         alone.set_params(params[b : b + 1])
-        single = FusedDirectPaperLoop(alone, GainsConfig(), "rise").run(progress=False)
+        single = FusedFeedforwardLoop(alone, GainsConfig(), "rise").run(progress=False)
         for key in (
             "x",
             "action",

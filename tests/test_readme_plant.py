@@ -61,7 +61,7 @@ def test_example_plant_runs_fused_as_the_module_chain(pendulum_module, tmp_path)
     # the fused engine steps the pendulum by its compiled_accel: no edit to metarl/loop/fused
     from generator_forms import with_fused_generator
 
-    from metarl.loop.fused import FusedDirectPaperLoop, resolve_engine
+    from metarl.loop.fused import FusedFeedforwardLoop, resolve_engine
     from metarl.modules.cgan import CGAN, CGANConfig
     from metarl.training.cgan import load_cgan, save_checkpoint
 
@@ -95,7 +95,7 @@ def test_example_plant_runs_fused_as_the_module_chain(pendulum_module, tmp_path)
         chain = run_closed_loop(
             loop, with_fused_generator(policy), progress=False
         )  # torch modules, the fused loop's generator
-        fused = FusedDirectPaperLoop(TrackingEnv(cfg), gains, name).run(progress=False)
+        fused = FusedFeedforwardLoop(TrackingEnv(cfg), gains, name).run(progress=False)
         assert set(chain.keys(True, True)) == set(fused.keys(True, True))
         if name == "direct_paper":
             assert float(fused[keys.LATENT_Z].abs().max()) > 1e-4  # z adapts

@@ -93,7 +93,7 @@ def run_controller(
     kept = []  # (critic, its ReplayHistory) of each concurrent-learning replay whose history is saved
     if engine == "fused":
         loop = fused_loop(env, gains, name)
-        critic = getattr(loop, "critic", None)  # direct_paper's (FusedDirectPaperLoop)
+        critic = getattr(loop, "critic", None)  # direct_paper's (FusedFeedforwardLoop)
         if keep_history and critic is not None and critic.replay.buffer is not None:
             kept.append((critic, ReplayHistory()))
         trajectory = loop.run(

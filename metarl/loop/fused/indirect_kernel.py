@@ -6,10 +6,10 @@ the same per-step equations, in the same order, as the module chain
 (metarl/loop/controllers.py) with the compiled EKF of the analytic Jacobian (:mod:`metarl.loop.fused.ekf_kernel`;
 the plant constants of the estimate from the plant's ``compiled_kernel_params``), the adaptor MLP
 psi_w(theta-hat, C_xd, omega) -> z (eq3.244) in float32 as the torch module, the held generator output (eq16) and
-RISE (eq17) of :mod:`metarl.loop.fused.kernels`. The arguments are named records: :class:`IndirectLaw` (the
+RISE (eq17) of :mod:`metarl.loop.fused.step_kernel`. The arguments are named records: :class:`IndirectLaw` (the
 :class:`EKFConstants`, the :class:`AdaptorNet` and the two MLPs), :class:`IndirectState`, with the call's
-:class:`~metarl.loop.fused.kernels.Chunk`, the plant's :class:`~metarl.loop.fused.kernels.PlantTables` and
-:class:`~metarl.envs.compiled_step.PlantState`, the controller's :class:`~metarl.loop.fused.kernels.ControlGains`
+:class:`~metarl.loop.fused.step_kernel.Chunk`, the plant's :class:`~metarl.loop.fused.step_kernel.PlantTables` and
+:class:`~metarl.envs.compiled_step.PlantState`, the controller's :class:`~metarl.loop.fused.step_kernel.ControlGains`
 (RISE's part, the generator's label and refresh, the log's columns) and the plant's
 :class:`~metarl.envs.compiled_step.StepModel`.
 """
@@ -32,7 +32,8 @@ from metarl.loop.fused.ekf_kernel import (
 )
 from metarl.loop.fused.generator_kernel import PackedGenerator, generator_plant, generator_scratch
 from metarl.loop.fused.instruments import actuate, seen_state, sense
-from metarl.loop.fused.kernels import (
+from metarl.loop.fused.law_kernels import held_plant
+from metarl.loop.fused.step_kernel import (
     advance_plant,
     hold_generator_at,
     hold_scratch,
@@ -45,7 +46,6 @@ from metarl.loop.fused.kernels import (
     rise_plant,
     step_phis,
 )
-from metarl.loop.fused.law_kernels import held_plant
 
 
 class EKFConstants(NamedTuple):

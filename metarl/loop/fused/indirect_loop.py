@@ -33,12 +33,11 @@ from metarl.loop.fused.indirect_kernel import (
     indirect_steps,
     indirect_steps_serial,
 )
-from metarl.loop.fused.kernels import Chunk
 from metarl.loop.fused.latent_loop import FusedLatentLoop
 from metarl.loop.fused.loop import (
     SLOTINE_LI_CONTROLLERS,
     ControllerConstants,
-    FusedDirectPaperLoop,
+    FusedFeedforwardLoop,
     FusedLoop,
     LogColumn,
     chain_modules,
@@ -52,6 +51,7 @@ from metarl.loop.fused.loop import (
     with_true_positions,
 )
 from metarl.loop.fused.slotine_li_loop import FusedSlotineLiLoop
+from metarl.loop.fused.step_kernel import Chunk
 from metarl.loop.fused.tracking_loop import FusedTrackingLoop
 from metarl.loop.rollout import LOG_KEYS
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy
@@ -210,4 +210,4 @@ def fused_loop(env: TrackingEnv, cfg, controller: str) -> FusedLoop:
         "direct": FusedTrackingLoop if cfg.direct.law in TRACKING_LAWS else FusedLatentLoop,
         **dict.fromkeys(SLOTINE_LI_CONTROLLERS, FusedSlotineLiLoop),
     }
-    return own[controller](env, cfg, controller) if controller in own else FusedDirectPaperLoop(env, cfg, controller)
+    return own[controller](env, cfg, controller) if controller in own else FusedFeedforwardLoop(env, cfg, controller)

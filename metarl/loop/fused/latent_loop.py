@@ -2,7 +2,8 @@
 
 :class:`FusedLatentLoop` runs the module chain of ``policy_chain("direct", ...)`` (the latent source, the held CGAN
 feedforward, RISE and :class:`~metarl.modules.latent_window.WindowedLatentUpdate`) with every control step compiled:
-within a block z is constant, so :func:`metarl.loop.fused.kernels.direct_paper_steps` runs the block's steps with the
+within a block z is constant, so :func:`metarl.loop.fused.feedforward_kernel.feedforward_steps` runs the block's steps
+with the
 held
 Gen(z) (its first-order hold between a z's change and the next refresh, as the chain's), and at the block's end the
 module's own :meth:`~metarl.modules.latent_window.WindowedLatentUpdate.close_block` takes the block's projections,
@@ -24,9 +25,9 @@ from metarl import keys
 from metarl.envs import TrackingEnv
 from metarl.envs.compiled_step import PlantState
 from metarl.fourier import tfs_kernel
+from metarl.loop.fused.feedforward_kernel import feedforward_steps, feedforward_steps_serial
 from metarl.loop.fused.generator import CompiledCGAN
 from metarl.loop.fused.instruments import noise_draws
-from metarl.loop.fused.kernels import Chunk, direct_paper_steps, direct_paper_steps_serial
 from metarl.loop.fused.loop import (
     NO_GENERATOR,
     ControllerConstants,
@@ -43,6 +44,7 @@ from metarl.loop.fused.loop import (
     plant_tables,
     with_true_positions,
 )
+from metarl.loop.fused.step_kernel import Chunk
 from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy
 from metarl.modules.error import FilteredError
@@ -196,7 +198,7 @@ class FusedLatentLoop(FusedLoop):
         gains, x, model = ctl.gains._replace(log=log_offsets(layout)), PlantState(q, qd), plant_model(env)
         wanted = [key for key in log_keys if any(key == k for k, _ in layout) and key not in NOT_LOGGED]
         record = ChunkedLog(wanted, log_every, chunk, on_chunk)
-        steps = direct_paper_steps if B > 1 else direct_paper_steps_serial  # one plant: no parallel region to launch
+        steps = feedforward_steps if B > 1 else feedforward_steps_serial  # one plant: no parallel region to launch
         no_table = np.zeros((B, 0, n))
         ends = torch.ones(B, 1, dtype=torch.bool)
         k = 0

@@ -1,6 +1,7 @@
-"""The direct approach's laws per plant (numba), for the fused closed loop (:mod:`metarl.loop.fused.kernels`): the
-compiled counterparts of :class:`~metarl.modules.meta_rl.LatentFromAdaptor`,
-:class:`~metarl.modules.meta_rl.CriticUpdate`, :class:`~metarl.modules.meta_rl.AdaptorUpdate` and the held output of
+"""The direct approach's laws per plant (numba), for the fused closed loop
+(:mod:`metarl.loop.fused.feedforward_kernel`): the compiled counterparts of
+:class:`~metarl.modules.meta_rl.LatentFromAdaptor`, :class:`~metarl.modules.meta_rl.CriticUpdate`,
+:class:`~metarl.modules.meta_rl.AdaptorUpdate` and the held output of
 :class:`~metarl.modules.cgan_policy.AdaptiveCGANPolicy`: one pass per plant in float64, the equations' order of
 operations (the fused loop is tested equal to the module chain).
 """

@@ -3,11 +3,11 @@
 :func:`metarl.loop.rollout.run_closed_loop` steps the TorchRL module chain of a controller and the
 env once per control period: some 150 small tensor operations and kernel calls per step, whose
 Python overhead is most of a step's cost for a few plants (PERFORMANCE.md).
-:class:`FusedDirectPaperLoop` runs the same closed loop (the direct Meta-RL controller of
+:class:`FusedFeedforwardLoop` runs the same closed loop (the direct Meta-RL controller of
 ``policy_chain("direct_paper", ...)``, or RISE alone, on the analytic model (backend torch or compiled) of any plant
 with a
 ``compiled_accel``: the manipulator, or a plant of your own) with every control step compiled:
-:func:`metarl.loop.fused.kernels.direct_paper_steps` advances each plant over a chunk of periods. The
+:func:`metarl.loop.fused.feedforward_kernel.feedforward_steps` advances each plant over a chunk of periods. The
 generator and its Jacobian are refreshed every ``generator_refresh`` periods: for fewer than
 GENERATOR_BELOW plants inside the kernel (the compiled generator, as CompiledCGAN runs it), for
 more here with the torch CGAN, for the whole batch, between kernel calls. The modules are built first (so every
@@ -36,20 +36,17 @@ from metarl.envs import SimulationDiverged, TrackingEnv
 from metarl.envs.compiled_step import PlantState, StepModel, friction_constants, step_model
 from metarl.loop.controllers import policy_chain
 from metarl.loop.fused.engine import choose_engine
+from metarl.loop.fused.feedforward_kernel import (
+    FeedforwardState,
+    feedforward_steps,
+    feedforward_steps_serial,
+    latent_at,
+)
 from metarl.loop.fused.generator import GENERATOR_BELOW, CompiledCGAN
 from metarl.loop.fused.generator_kernel import PackedGenerator
 from metarl.loop.fused.instruments import Instruments, instruments, noise_draws
-from metarl.loop.fused.kernels import (
-    Chunk,
-    ControlGains,
-    DirectPaperState,
-    LogOffsets,
-    PlantTables,
-    direct_paper_steps,
-    direct_paper_steps_serial,
-    latent_at,
-)
 from metarl.loop.fused.replay_history import add_recorded_points, history_chunk
+from metarl.loop.fused.step_kernel import Chunk, ControlGains, LogOffsets, PlantTables
 from metarl.loop.registry import cgan_controllers
 from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy, CGANPolicy
@@ -120,7 +117,7 @@ LOG_FIELDS = {
     keys.REG_BETA: "beta",
     keys.PLANT_POS: "true_x",
 }
-"""the log keys a kernel writes, by their field of metarl.loop.fused.kernels.LogOffsets"""
+"""the log keys a kernel writes, by their field of metarl.loop.fused.step_kernel.LogOffsets"""
 assert set(LOG_FIELDS.values()) == set(LogOffsets._fields)
 
 
@@ -135,7 +132,7 @@ def column_slices(layout: list[LogColumn]) -> dict:
 
 def log_offsets(layout: list[LogColumn]) -> np.ndarray:
     """Where a kernel writes each quantity in a row of ``layout``: the first column of each field of
-    metarl.loop.fused.kernels.LogOffsets, in its order (-1: not in the layout), as ControlGains.log carries it."""
+    metarl.loop.fused.step_kernel.LogOffsets, in its order (-1: not in the layout), as ControlGains.log carries it."""
     first = dict.fromkeys(LogOffsets._fields, -1)
     for key, cols in column_slices(layout).items():
         if key in LOG_FIELDS:
@@ -144,8 +141,8 @@ def log_offsets(layout: list[LogColumn]) -> np.ndarray:
 
 
 class ControllerConstants:
-    """What the compiled control step (metarl.loop.fused.kernels.direct_paper_control) takes from the built modules:
-    ``gains``, a :class:`~metarl.loop.fused.kernels.ControlGains` record (its log's columns those of
+    """What the compiled control step (metarl.loop.fused.feedforward_kernel.feedforward_control) takes from the built
+    modules: ``gains``, a :class:`~metarl.loop.fused.step_kernel.ControlGains` record (its log's columns those of
     :func:`log_layout`), and the sizes (l_z, l_c, n_c, p). Without the adaptive modules (RISE alone) the critic and
     latent parts are placeholders of size 1 that the step does not read."""
 
@@ -264,12 +261,12 @@ class ControllerConstants:
         )
         self.beta0 = float(rise.cfg.beta)
 
-    def initial_state(self, batch: int, n: int) -> DirectPaperState:
+    def initial_state(self, batch: int, n: int) -> FeedforwardState:
         """The carried state, all zeros (as direct_paper_state, rise_state, adaptive_cgan_state and nn_state start;
         beta-hat at beta)."""
         B, lz, lc, nc, p = batch, self.lz, self.lc, self.nc, max(self.p, 1)
         zeros = lambda *s: np.zeros((B, *s))  # noqa: E731
-        return DirectPaperState(
+        return FeedforwardState(
             nu=zeros(n),
             u0=zeros(n),
             v=zeros(lc),
@@ -309,7 +306,7 @@ def refresh(
     plant: PlantTables,
     q: np.ndarray,
     qd: np.ndarray,
-    state: DirectPaperState,
+    state: FeedforwardState,
     x_coeffs,
     omega,
 ) -> None:
@@ -422,9 +419,9 @@ FUSED_CONTROLLERS = (
     "indirect",
     "direct",
     *SLOTINE_LI_CONTROLLERS,
-)  # direct_paper_steps runs RISE
+)  # feedforward_steps runs RISE
 # alone, the paper's direct controller, a fixed z, the RISE-NN baseline, the oracle and nominal_id
-# (FusedDirectPaperLoop), and the windowed latent law's blocks
+# (FusedFeedforwardLoop), and the windowed latent law's blocks
 # (metarl.loop.fused.latent_loop); indirect_steps (metarl.loop.fused.indirect_loop) the indirect controller;
 # slotine_li_steps
 # (metarl.loop.fused.slotine_li_loop) the Slotine-Li controllers
@@ -535,7 +532,7 @@ class FusedLoop:
         )
 
 
-class FusedDirectPaperLoop(FusedLoop):
+class FusedFeedforwardLoop(FusedLoop):
     """direct_paper (``policy_chain(controller, env, cfg)``) and ``env`` as one compiled loop, or one of the controllers
     its kernel runs as special cases (rise, a fixed z, the RISE-NN baseline, the oracle, nominal_id: FUSED_CONTROLLERS
     but OWN_LOOPS); the plant steps by its own ``compiled_accel``."""
@@ -629,7 +626,7 @@ class FusedDirectPaperLoop(FusedLoop):
         seen_q, seen_qd = (io.qm, io.vm) if io.sensing else (q, qd)  # what the controller sees (the refreshes' z)
         gains = ctl.gains._replace(refresh_every=R if in_kernel else 0, label=label, log=log_offsets(layout))
         x, model = PlantState(q, qd), plant_model(env)
-        steps = direct_paper_steps if B > 1 else direct_paper_steps_serial  # one plant: no parallel region to launch
+        steps = feedforward_steps if B > 1 else feedforward_steps_serial  # one plant: no parallel region to launch
         history = replay_history if self.adaptive and gains.p_size > 0 else None
         if history is not None:
             chunk, lam_col = history_chunk(chunk, gains), column_slices(layout)[keys.REPLAY_LAMBDA_MIN].start

@@ -1,7 +1,7 @@
 """direct_paper's replay history from the fused loop: what the concurrent-learning replay was offered and held
 (:class:`metarl.data.replay.ReplayHistory`, as the module chain's ConcurrentLearningBuffer keeps it), read after each
-kernel call from the kernel's FIFO slots (metarl.loop.fused.kernels.direct_paper_control records point n of a plant in
-slot n mod p, as LazyTensorStorage writes its cursor).
+kernel call from the kernel's FIFO slots (metarl.loop.fused.feedforward_kernel.feedforward_control records point n of a
+plant in slot n mod p, as LazyTensorStorage writes its cursor).
 
 A kernel call that records at most p points leaves every one of them in its slot; the loop's calls are cut to at most
 p x record_every steps while a history is kept (:func:`history_chunk`)."""
@@ -13,7 +13,8 @@ import torch
 from tensordict import TensorDict
 
 from metarl.data.replay import ReplayHistory
-from metarl.loop.fused.kernels import ControlGains, DirectPaperState
+from metarl.loop.fused.feedforward_kernel import FeedforwardState
+from metarl.loop.fused.step_kernel import ControlGains
 
 NEVER = np.iinfo(np.int64).max
 
@@ -25,7 +26,7 @@ def history_chunk(chunk: int, gains: ControlGains) -> int:
 
 def add_recorded_points(
     history: ReplayHistory,
-    state: DirectPaperState,
+    state: FeedforwardState,
     gains: ControlGains,
     k: int,
     k1: int,

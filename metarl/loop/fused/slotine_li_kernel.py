@@ -2,14 +2,14 @@
 
 :func:`slotine_li_steps` runs control steps k0 .. k1 - 1 of a batch of plants under ``slotine_li`` or
 ``slotine_li_composite``: the same per-step equations, in the same order, as the module chain
-``error -> SlotineLiFeedforward -> RISE [-> ControlMemory]`` (metarl.modules.slotine_li, metarl.modules.rise), with the
-plant's compiled
-regressors (its ``compiled_regressor``, ``compiled_momentum_regressor``, ``compiled_remainder_regressor`` cfuncs) and
-RISE
-(eq17) of :mod:`metarl.loop.fused.kernels`. The arguments are named records: :class:`SlotineLiConstants` (the
-regressors' cfuncs with them) and :class:`SlotineLiState`, with the call's :class:`~metarl.loop.fused.kernels.Chunk`,
-the plant's :class:`~metarl.loop.fused.kernels.PlantTables`, :class:`~metarl.envs.compiled_step.StepModel` and
-PlantState, and the controller's :class:`~metarl.loop.fused.kernels.ControlGains` (RISE's part, the log's columns).
+``error -> SlotineLiFeedforward -> RISE [-> ControlMemory]`` (metarl.modules.slotine_li, metarl.modules.rise), with
+the plant's compiled regressors (its ``compiled_regressor``, ``compiled_momentum_regressor``,
+``compiled_remainder_regressor`` cfuncs) and RISE (eq17) of :mod:`metarl.loop.fused.step_kernel`.
+The arguments are named records:
+:class:`SlotineLiConstants` (the regressors' cfuncs with them) and :class:`SlotineLiState`, with the call's
+:class:`~metarl.loop.fused.step_kernel.Chunk`, the plant's :class:`~metarl.loop.fused.step_kernel.PlantTables`,
+:class:`~metarl.envs.compiled_step.StepModel` and PlantState, and the controller's
+:class:`~metarl.loop.fused.step_kernel.ControlGains` (RISE's part, the log's columns).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import numpy as np
 from numba import njit, prange
 
 from metarl.loop.fused.instruments import actuate, seen_state, sense
-from metarl.loop.fused.kernels import (
+from metarl.loop.fused.step_kernel import (
     advance_plant,
     log_offsets_of,
     log_tracking,

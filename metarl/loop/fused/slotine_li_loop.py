@@ -20,7 +20,6 @@ from tensordict import TensorDict
 from metarl import keys
 from metarl.envs import TrackingEnv
 from metarl.envs.compiled_step import PlantState, friction_constants
-from metarl.loop.fused.kernels import Chunk
 from metarl.loop.fused.loop import (
     SLOTINE_LI_CONTROLLERS,
     ControllerConstants,
@@ -40,6 +39,7 @@ from metarl.loop.fused.slotine_li_kernel import (
     slotine_li_steps,
     slotine_li_steps_serial,
 )
+from metarl.loop.fused.step_kernel import Chunk
 from metarl.loop.rollout import LOG_KEYS
 from metarl.modules.error import FilteredError
 from metarl.modules.rise import RISE

@@ -2,7 +2,7 @@
 
 :func:`metarl.loop.rollout.run_closed_loop` on :func:`metarl.loop.spine.make_spine_loop` issues the
 module chain's ~150 small tensor operations a step; here one compiled call
-(:func:`metarl.loop.fused.kernels.control_step`, the manipulator's control law) gives every spine's
+(:func:`metarl.loop.fused.feedforward_kernel.control_step`, the manipulator's control law) gives every spine's
 virtual-DoF torques, the CMC solver (:mod:`metarl.modules.cmc`, compiled already) turns them into
 activations, and the env steps MuJoCo as it always does (``SpineEnv.physics_step``, then
 ``read_state`` for the next state and torque model). The modules are built first, so every gain is checked as for
@@ -11,7 +11,7 @@ is tested equal to it. Controllers (SPINE_FUSED):
 
 - rise: RISE alone;
 - direct_paper, the paper's direct law: the generator refreshed every ``generator_refresh`` periods;
-- cgan_z0: Gen(z(0)) held (its Jacobian 0), as FusedDirectPaperLoop runs a fixed z (evaluated anew when the label
+- cgan_z0: Gen(z(0)) held (its Jacobian 0), as FusedFeedforwardLoop runs a fixed z (evaluated anew when the label
   changes: a P2PREG hold);
 - direct, the windowed latent law, as :class:`metarl.loop.fused.latent_loop.FusedLatentLoop` runs it: within a block
   z is constant, so the compiled step runs with a fixed z (written in place); at the block's end the module's own
@@ -33,8 +33,8 @@ from metarl import keys
 from metarl.envs.spine_env import ACTIVATION, MARKERS, SpineEnvConfig
 from metarl.envs.tracking_env import SimulationDiverged
 from metarl.loop.fused.engine import choose_engine
+from metarl.loop.fused.feedforward_kernel import control_step
 from metarl.loop.fused.generator import CompiledCGAN
-from metarl.loop.fused.kernels import SharedReference, control_step
 from metarl.loop.fused.latent_loop import ADAPT_COLUMNS, block_sums, block_update
 from metarl.loop.fused.loop import (
     FIXED_Z_KEYS,
@@ -45,6 +45,7 @@ from metarl.loop.fused.loop import (
     log_layout,
     refresh,
 )
+from metarl.loop.fused.step_kernel import SharedReference
 from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run, run_closed_loop
 from metarl.loop.spine import make_spine_loop
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy, CGANPolicy

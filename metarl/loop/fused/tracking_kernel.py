@@ -19,7 +19,8 @@ import numpy as np
 from numba import njit, prange
 
 from metarl.loop.fused.instruments import actuate, seen_state, sense
-from metarl.loop.fused.kernels import (
+from metarl.loop.fused.law_kernels import FAST, held_plant
+from metarl.loop.fused.step_kernel import (
     advance_plant,
     log_offsets_of,
     log_tracking,
@@ -30,7 +31,6 @@ from metarl.loop.fused.kernels import (
     rise_plant,
     step_phis,
 )
-from metarl.loop.fused.law_kernels import FAST, held_plant
 
 
 class TrackingConstants(NamedTuple):

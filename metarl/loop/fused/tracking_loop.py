@@ -25,7 +25,6 @@ from metarl.envs import TrackingEnv
 from metarl.envs.compiled_step import PlantState
 from metarl.loop.fused.generator import CompiledCGAN
 from metarl.loop.fused.instruments import noise_draws
-from metarl.loop.fused.kernels import Chunk
 from metarl.loop.fused.latent_loop import ADAPT_COLUMNS, block_sums, refresh_where_changed
 from metarl.loop.fused.loop import (
     ControllerConstants,
@@ -42,6 +41,7 @@ from metarl.loop.fused.loop import (
     plant_tables,
     with_true_positions,
 )
+from metarl.loop.fused.step_kernel import Chunk
 from metarl.loop.fused.tracking_kernel import TrackingConstants, TrackingState, tracking_steps, tracking_steps_serial
 from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy

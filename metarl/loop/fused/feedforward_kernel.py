@@ -1,19 +1,20 @@
-"""The direct approach's closed loop compiled (numba): one pass per plant.
+"""RISE with a feedforward, compiled (numba): one pass per plant.
 
-:func:`direct_paper_steps` runs control steps k0 .. k1 - 1 of a batch of plants (each plant's own compiled
-dynamics, ``EulerLagrangePlant.compiled_accel``) under the direct Meta-RL controller or RISE alone: the same per-step
-equations, in the same order, as the module chain
-``error -> LatentFromAdaptor -> AdaptiveCGANPolicy -> RISE -> CriticUpdate -> AdaptorUpdate`` on
-the torch backend (metarl/loop/controllers.py, metarl/envs/backends.py), with the per-plant helpers
-of :mod:`metarl.loop.fused.law_kernels`. Plants are independent, so each runs its k1 - k0 steps
-in turn (``prange``: the batch is split over the cores) with its state in cache. The held
-generator output Gen(z_k), dGen/dz(z_k) is refreshed either inside the kernel, with the compiled
-generator (:mod:`metarl.loop.fused.generator_kernel`; for a few plants, where the torch generator's
-dispatch would cost more than the steps), or by the driver between calls (:mod:`metarl.loop.fused.loop`).
-The arguments are named records: the call's :class:`Chunk`, :class:`PlantTables`, :class:`ControlGains`, the plants'
-:class:`~metarl.envs.compiled_step.StepModel` and PlantState, :class:`DirectPaperState` and the instruments; a
-kernel writes its log row by the named columns of :class:`LogOffsets` (computed once from the loop's layout, a list of
-LogColumn: metarl.loop.fused.loop.log_offsets). The control law of one plant and step is :func:`direct_paper_control`;
+:func:`feedforward_steps` runs control steps k0 .. k1 - 1 of a batch of plants (each plant's own compiled dynamics,
+``EulerLagrangePlant.compiled_accel``) under RISE with one of the feedforwards of a fixed form: none (RISE alone), the
+CGAN's at a fixed z (cgan_z0, cgan_nominal, cgan_best, the windowed direct law's blocks), the RISE-NN baseline's, an
+inverse-dynamics model (the oracle's, nominal_id's), or the paper's direct Meta-RL controller (direct_paper: the
+adaptor's
+z, the critic with continuous TD and replay). The same per-step equations, in the same order, as the module chain
+``error -> LatentFromAdaptor -> AdaptiveCGANPolicy -> RISE -> CriticUpdate -> AdaptorUpdate`` on the torch backend
+(metarl/loop/controllers.py, metarl/envs/backends.py), with the per-plant helpers of
+:mod:`metarl.loop.fused.law_kernels`
+and the shared step of :mod:`metarl.loop.fused.step_kernel`. Plants are independent, so each runs its k1 - k0 steps in
+turn (``prange``: the batch is split over the cores) with its state in cache. The held generator output Gen(z_k),
+dGen/dz(z_k) is refreshed either inside the kernel, with the compiled generator
+(:mod:`metarl.loop.fused.generator_kernel`;
+for a few plants, where the torch generator's dispatch would cost more than the steps), or by the driver between calls
+(:mod:`metarl.loop.fused.loop`). The control law of one plant and step is :func:`feedforward_control`;
 :func:`control_step` applies it to a batch whose plant is stepped elsewhere (the spine in MuJoCo,
 :mod:`metarl.loop.fused.spine`).
 """
@@ -25,10 +26,8 @@ from typing import NamedTuple
 
 import numpy as np
 from numba import njit, prange
-from numba.np.unsafe.ndarray import to_fixed_tuple
 
-from metarl.envs.compiled_step import PlantState, StepModel, _sign, plant_step
-from metarl.loop.fused.generator_kernel import generator_plant, generator_scratch
+from metarl.envs.compiled_step import PlantState
 from metarl.loop.fused.instruments import actuate, seen_state, sense
 from metarl.loop.fused.law_kernels import (
     FAST,
@@ -40,178 +39,26 @@ from metarl.loop.fused.law_kernels import (
     latent_plant,
     tfs_phi,
 )
+from metarl.loop.fused.step_kernel import (
+    HoldScratch,
+    LogOffsets,
+    ReferencePoint,
+    RiseAt,
+    advance_plant,
+    hold_generator_at,
+    hold_scratch,
+    log_offsets_of,
+    log_tracking,
+    plant_at,
+    reference_at,
+    reference_point,
+    rise_at,
+    rise_plant,
+    step_phis,
+)
 
 
-class PlantTables(NamedTuple):
-    """What the kernels take from the env: its time steps, tables and bounds (TrackingEnv.kernel_tables)."""
-
-    dt: float
-    """the control period"""
-    substeps: int
-    """integration steps per control period"""
-    ref: np.ndarray
-    """(T + 1, 3, n) x_d and its first two derivatives per step, shared by the plants ((0, 3, n): one reference per
-    plant)"""
-    coeffs: np.ndarray
-    """(B, n, K) each plant's reference coefficients (one reference per plant; (0, n, 1) when shared)"""
-    phi: np.ndarray
-    """(T + 1, 3, K) the TFS kernel and its first two derivatives per step (one reference per plant; (0, 3, 1) when
-    shared)"""
-    dist: np.ndarray
-    """((T + 1) substeps, n) the disturbance per integration step ((0, n): none)"""
-    load_step: int
-    """the payload's step (-1: none)"""
-    pre: np.ndarray
-    """(B, P) the plants' kernel_params before the payload"""
-    post: np.ndarray
-    """(B, P) after it"""
-    max_pos: float
-    """|q| bound of the divergence check"""
-    max_vel: float
-    """|q_dot| bound"""
-
-
-class SharedReference(NamedTuple):
-    """The reference part of :class:`PlantTables` alone, for a loop whose plant is stepped elsewhere (the spine): one
-    table for every plant."""
-
-    ref: np.ndarray
-    """(T + 1, 3, n) x_d and its first two derivatives per step"""
-    coeffs: np.ndarray
-    """(0, n, 1): no per-plant coefficients"""
-    phi: np.ndarray
-    """(0, 3, 1)"""
-
-
-class LogOffsets(NamedTuple):
-    """Where a kernel writes each logged quantity in a row of its log: the first column of each (-1: not in the layout).
-    metarl.loop.fused.loop.log_offsets computes them from the loop's layout (its list of LogColumn, the one place a
-    row's columns are declared); ControlGains.log carries them into the kernels, :func:`log_offsets_of` makes them this
-    record."""
-
-    t: int
-    """the time"""
-    x: int
-    """the (measured) positions x"""
-    x_dot: int
-    """the velocities"""
-    x_d: int
-    """the reference x_d"""
-    x_d_dot: int
-    """its derivative"""
-    u: int
-    """the control"""
-    u_ff: int
-    """its feedforward part"""
-    u_reg: int
-    """RISE's part"""
-    e: int
-    """the filtered error"""
-    z: int
-    """the latent z"""
-    value: int
-    """the critic's V-hat"""
-    reward: int
-    """the reward"""
-    delta: int
-    """the TD error"""
-    lambda_min: int
-    """lambda_min of the replay's Pi"""
-    theta: int
-    """the parameter estimate (the EKF's theta-hat, Slotine-Li's pi-hat)"""
-    beta: int
-    """RISE's adaptive beta-hat"""
-    true_x: int
-    """the true positions (a sensor on)"""
-
-
-N_LOG = len(LogOffsets._fields)
-
-
-@njit(cache=True, inline="always")
-def log_offsets_of(cols):
-    """The :class:`LogOffsets` of ``cols`` (N_LOG,) int64, its fields in order (ControlGains.log: numba's parallel loops
-    take no record nested in a record)."""
-    return LogOffsets(*to_fixed_tuple(cols, N_LOG))
-
-
-class ControlGains(NamedTuple):
-    """The controller's constants in :func:`direct_paper_control`'s terms (metarl.loop.fused.loop.ControllerConstants
-    builds them)."""
-
-    l0: np.ndarray
-    """the filtered error's lambda0 (n,)"""
-    l1: np.ndarray
-    """its lambda1 (n,)"""
-    z_init: np.ndarray
-    """z(0) per plant (B, l_z)"""
-    eq414: bool
-    """the z law is eq4.14 (else the gradient law)"""
-    bound: float
-    """|z_j| bound (inf: none)"""
-    omega: float
-    """the reference's base frequency"""
-    n_u: int
-    """the control's harmonics (0: no feedforward)"""
-    kp: float
-    """RISE's k + 1"""
-    ki: float
-    """RISE's dt alpha (k + 1)"""
-    kb: float
-    """RISE's dt beta"""
-    zero_u0: bool
-    """RISE subtracts u(0)"""
-    gamma_t: np.ndarray
-    """the critic's Gamma^T"""
-    q_w: np.ndarray
-    """the reward's Q"""
-    r_w: np.ndarray
-    """the reward's R"""
-    gamma: float
-    """the critic's discount rate"""
-    eta_v: float
-    """the critic's learning rate"""
-    p_size: int
-    """replay points (0: none)"""
-    rec_every: int
-    """steps between recorded points"""
-    mon_every: int
-    """records between lambda_min(Pi) updates"""
-    residual: bool
-    """the replay's residual gradient (else eq4.10's)"""
-    cols: np.ndarray
-    """the adaptor's action columns Gamma_u"""
-    eta_w: float
-    """the adaptor's rate"""
-    has_ff: bool
-    """a feedforward from the held generator (False: RISE alone)"""
-    adaptive: bool
-    """the critic, replay and adaptor run"""
-    nn_features: bool = False
-    """the RISE-NN baseline's feedforward W^T phi(x_d), its weights in the state"""
-    nn_v: np.ndarray = np.zeros((1, 1))
-    """its fixed input weights V (1 + 3 n, H - 1)"""
-    nn_scale: np.ndarray = np.zeros(1)
-    """the desired state's scale (3 n,): 1, 1 / omega, 1 / omega^2"""
-    nn_rate: float = 0.0
-    """Gamma_w of the output-weight law"""
-    nn_leak: float = 0.0
-    """kappa of its e-modification"""
-    nn_bound: float = 0.0
-    """W_max of its projection (0: none)"""
-    beta_rate: float = 0.0
-    """gamma_beta of RISE's adaptive beta (0: beta fixed)"""
-    table_ff: bool = False
-    """the feedforward is the caller's table (the oracle's inverse dynamics, :attr:`Chunk.ff`)"""
-    refresh_every: int = 0
-    """the held generator output refreshed in the kernel at every multiple of it (0: by the caller, between calls)"""
-    label: np.ndarray = np.zeros((1, 1), np.float32)
-    """(B, label_dim) float32: the generator's label per plant (CGAN.generator_input's), for the kernel's refreshes"""
-    log: np.ndarray = np.full(N_LOG, -1, np.int64)
-    """(N_LOG,) int64: the log's :class:`LogOffsets`, its fields in order (metarl.loop.fused.loop.log_offsets)"""
-
-
-class DirectPaperState(NamedTuple):
+class FeedforwardState(NamedTuple):
     """The carried state of the compiled direct controller (per plant, leading axis B)."""
 
     nu: np.ndarray
@@ -256,54 +103,35 @@ class DirectPaperState(NamedTuple):
     """RISE's adaptive beta-hat (1,)"""
 
 
-class Chunk(NamedTuple):
-    """The control steps one kernel call runs, what the caller gives for them and what they write besides the carried
-    state."""
-
-    k0: int
-    """the first step"""
-    k1: int
-    """the step after the last"""
-    log_start: int
-    """the step of the log's first row: step k's entry goes to row k - log_start"""
-    ff: np.ndarray
-    """(B, L, n) the caller's feedforward of rows k - log_start under ControlGains.table_ff (the oracle's); (B, 0, n)"""
-    log: np.ndarray
-    """(B, L, W) the log rows (their columns: ControlGains.log)"""
-    status: np.ndarray
-    """(B, 2) int64: per plant (the step it stopped at, 1 if its action was not finite else 2); [p, 1] = 0: running"""
-
-
-class ReferencePoint(NamedTuple):
-    """The reference of one plant at one step, (n,) each (:func:`reference_at` writes it)."""
-
-    xd: np.ndarray
-    """x_d"""
-    xd_dot: np.ndarray
-    """x_d_dot"""
-    xd_ddot: np.ndarray
-    """x_d_ddot"""
-
-
-class RiseAt(NamedTuple):
-    """One plant's RISE arrays in a kernel call, (n,) each: its inputs, outputs and (views) carried state."""
-
-    e: np.ndarray
-    """the filtered error (eq18)"""
-    ff: np.ndarray
-    """the feedforward u_ff"""
-    u_reg: np.ndarray
-    """RISE's part of the control"""
-    act: np.ndarray
-    """the control"""
-    nu: np.ndarray
-    """RISE's integral (the state's view)"""
-    u0: np.ndarray
-    """RISE's u(0) (the state's view)"""
+@njit(cache=True, inline="always")
+def plant_state(st, p):
+    """The carried state of plant p, a :class:`FeedforwardState` of views."""
+    return FeedforwardState(
+        st.nu[p],
+        st.u0[p],
+        st.v[p],
+        st.a_prev[p],
+        st.b[p],
+        st.M[p],
+        st.lam[p],
+        st.count[p],
+        st.w[p],
+        st.integral[p],
+        st.e0[p],
+        st.c_hold[p],
+        st.j_hold[p],
+        st.z_hold[p],
+        st.ra[p],
+        st.rg[p],
+        st.rad[p],
+        st.rr[p],
+        st.W[p],
+        st.beta[p],
+    )
 
 
 class ControlScratch(NamedTuple):
-    """The scratch arrays of :func:`direct_paper_control` (:func:`control_scratch` makes them)."""
+    """The scratch arrays of :func:`feedforward_control` (:func:`control_scratch` makes them)."""
 
     z: np.ndarray
     """(l_z,) the step's z"""
@@ -332,12 +160,12 @@ class ControlScratch(NamedTuple):
 
 
 class ControlAt(NamedTuple):
-    """Plant p's part of :func:`direct_paper_control`'s arguments over a kernel call (views made once: a view per step
+    """Plant p's part of :func:`feedforward_control`'s arguments over a kernel call (views made once: a view per step
     would count references on arrays the threads share)."""
 
     z_init: np.ndarray
     """(l_z,) its z(0)"""
-    st: DirectPaperState
+    st: FeedforwardState
     """its carried state (views)"""
     work: ControlScratch
     """the scratch arrays"""
@@ -347,27 +175,6 @@ class ControlAt(NamedTuple):
     """(L, W) its log rows"""
     cols: LogOffsets
     """the rows' columns"""
-
-
-class PlantAt(NamedTuple):
-    """Plant p in a kernel call (views made once), with its step's constants and scratch."""
-
-    p: int
-    """its index in the batch"""
-    x: PlantState
-    """its state (views, stepped in place)"""
-    pre: np.ndarray
-    """(P,) its kernel_params before the payload"""
-    post: np.ndarray
-    """(P,) after it"""
-    model: StepModel
-    """its dynamics, integration step and friction law"""
-    d: np.ndarray
-    """(n,) the disturbance of the integration step (zeros: none)"""
-    tau: np.ndarray
-    """(n,) scratch"""
-    qdd: np.ndarray
-    """(n,) scratch"""
 
 
 class LatentScratch(NamedTuple):
@@ -381,19 +188,6 @@ class LatentScratch(NamedTuple):
     """(n,) e(0) (not kept)"""
     ref: ReferencePoint
     """the step's reference"""
-
-
-class HoldScratch(NamedTuple):
-    """The scratch arrays of :func:`hold_generator_at`."""
-
-    h0: np.ndarray
-    """(d_in,) float32 the generator's input"""
-    out: np.ndarray
-    """(n n_c,) its output"""
-    jac: np.ndarray
-    """(n n_c, l_z) its Jacobian"""
-    gen: tuple
-    """generator_scratch's arrays"""
 
 
 class RefreshScratch(NamedTuple):
@@ -517,60 +311,6 @@ def gram(ra, held, Pi):
             Pi[j, i] = Pi[i, j]
 
 
-@njit(cache=True, fastmath=FAST, inline="always")
-def reference_at(plant, p, k, ref):
-    """x_d, x_d_dot and x_d_ddot of plant p at step k into ``ref`` (a :class:`ReferencePoint`): the shared table's row,
-    or the plant's coefficients times the TFS kernel's (TrackingEnv._observation's einsum)."""
-    xd, xd_dot, xd_ddot = ref.xd, ref.xd_dot, ref.xd_ddot
-    table, coeffs, phi = plant.ref, plant.coeffs, plant.phi
-    n = xd.shape[0]
-    if table.shape[0] > 0:
-        for j in range(n):
-            xd[j], xd_dot[j], xd_ddot[j] = table[k, 0, j], table[k, 1, j], table[k, 2, j]
-        return
-    K = phi.shape[2]
-    for j in range(n):
-        a, b, c2 = 0.0, 0.0, 0.0
-        for c in range(K):
-            a += coeffs[p, j, c] * phi[k, 0, c]
-            b += coeffs[p, j, c] * phi[k, 1, c]
-            c2 += coeffs[p, j, c] * phi[k, 2, c]
-        xd[j], xd_dot[j], xd_ddot[j] = a, b, c2
-
-
-@njit(cache=True, inline="always")
-def reference_point(n):
-    """A :class:`ReferencePoint` to write into."""
-    return ReferencePoint(np.empty(n), np.empty(n), np.empty(n))
-
-
-@njit(cache=True, inline="always")
-def plant_state(st, p):
-    """The carried state of plant p, a :class:`DirectPaperState` of views."""
-    return DirectPaperState(
-        st.nu[p],
-        st.u0[p],
-        st.v[p],
-        st.a_prev[p],
-        st.b[p],
-        st.M[p],
-        st.lam[p],
-        st.count[p],
-        st.w[p],
-        st.integral[p],
-        st.e0[p],
-        st.c_hold[p],
-        st.j_hold[p],
-        st.z_hold[p],
-        st.ra[p],
-        st.rg[p],
-        st.rad[p],
-        st.rr[p],
-        st.W[p],
-        st.beta[p],
-    )
-
-
 @njit(cache=True)
 def latent_scratch(n, lz):
     """The scratch arrays of :func:`latent_plant_at`."""
@@ -604,14 +344,6 @@ def latent_at(k, plant, x, ctl, st):
 
 
 @njit(cache=True)
-def hold_scratch(gen, lz, n_out):
-    """The scratch arrays of :func:`hold_generator_at`."""
-    return HoldScratch(
-        np.empty(gen.dims[0], np.float32), np.empty(n_out), np.empty((n_out, lz)), generator_scratch(gen, lz)
-    )
-
-
-@njit(cache=True)
 def refresh_scratch(gen, n, lz, n_out):
     """The scratch arrays of :func:`refresh_plant`."""
     return RefreshScratch(latent_scratch(n, lz), np.empty(lz), hold_scratch(gen, lz, n_out))
@@ -625,104 +357,8 @@ def refresh_plant(k, plant, p, seen, ctl, gen, st, work):
     hold_generator_at(work.z, ctl.label[p], gen, st, work.hold)
 
 
-@njit(cache=True, fastmath=FAST)
-def hold_generator_at(z, label, gen, st, work):
-    """Gen(z) and dGen/dz(z) of a plant's generator input [z, ``label``] (float32, as CGAN.generator_input) held in its
-    state ``st`` (views: c_hold, j_hold, z_hold); ``work`` a :class:`HoldScratch`."""
-    h0, out, jac = work.h0, work.out, work.jac
-    lz, nc = z.shape[0], st.c_hold.shape[1]
-    for j in range(lz):
-        h0[j] = np.float32(z[j])
-        st.z_hold[j] = z[j]
-    for c in range(label.shape[0]):
-        h0[lz + c] = label[c]
-    generator_plant(h0, lz, gen, out, jac, work.gen)
-    for o in range(out.shape[0]):
-        st.c_hold[o // nc, o % nc] = out[o]
-        for j in range(lz):
-            st.j_hold[o // nc, o % nc, j] = jac[o, j]
-
-
-@njit(cache=True, inline="always")
-def rise_at(nu, u0):
-    """A plant's :class:`RiseAt`: fresh inputs and outputs, its state's (views) ``nu`` and ``u0``."""
-    n = nu.shape[0]
-    return RiseAt(np.empty(n), np.empty(n), np.empty(n), np.empty(n), nu, u0)
-
-
 @njit(cache=True, fastmath=FAST, inline="always")
-def rise_plant(k, kp, ki, kb, zero_u0, has_ff, rise):
-    """RISE (eq17, u_new = u - u(0) when ``zero_u0``; the gains k + 1, dt alpha (k + 1) and the beta term ``kb``) on
-    the filtered error ``rise.e`` plus the feedforward ``rise.ff`` (``has_ff``) into ``rise.act``, its integral
-    ``rise.nu`` advanced. Returns whether the control is finite."""
-    e, ff, ureg, act, nup, u0p = rise.e, rise.ff, rise.u_reg, rise.act, rise.nu, rise.u0
-    n = e.shape[0]
-    init = k == 0
-    finite = True
-    for j in range(n):
-        ureg[j] = -kp * e[j] - nup[j]
-        uj = ff[j] + ureg[j] if has_ff else ureg[j]
-        if zero_u0:
-            if init:
-                u0p[j] = uj
-            act[j] = uj - u0p[j]
-        else:
-            act[j] = uj
-        finite = finite and math.isfinite(act[j])
-        nup[j] = nup[j] + ki * e[j]
-        if kb != 0.0:
-            nup[j] = nup[j] + kb * _sign(e[j])
-    return finite
-
-
-@njit(cache=True, fastmath=FAST, inline="always")
-def log_tracking(k, r, dt, seen, ref, rise, log, cols):
-    """The columns t, x, x_dot, x_d, x_d_dot, u, u_ff, u_reg, e (``cols``, a :class:`LogOffsets`) of row ``r`` of a
-    plant's ``log`` at step k: the state its controller sees, the reference, RISE's arrays (indexed, not viewed: a view
-    per step would count references on an array the threads share)."""
-    q, qd, xd, xd_dot = seen.q, seen.qd, ref.xd, ref.xd_dot
-    act, ff, ureg, e = rise.act, rise.ff, rise.u_reg, rise.e
-    n = q.shape[0]
-    log[r, cols.t] = k * dt
-    for j in range(n):
-        log[r, cols.x + j], log[r, cols.x_dot + j], log[r, cols.x_d + j] = q[j], qd[j], xd[j]
-        log[r, cols.x_d_dot + j], log[r, cols.u + j], log[r, cols.u_ff + j] = xd_dot[j], act[j], ff[j]
-        log[r, cols.u_reg + j], log[r, cols.e + j] = ureg[j], e[j]
-
-
-@njit(cache=True, inline="always")
-def plant_at(plant, model, x, p):
-    """Plant p's :class:`PlantAt` in a kernel call (``model``: the plants' StepModel, ``x``: the batch's PlantState)."""
-    n = x.q.shape[1]
-    return PlantAt(
-        p, PlantState(x.q[p], x.qd[p]), plant.pre[p], plant.post[p], model, np.zeros(n), np.empty(n), np.empty(n)
-    )
-
-
-@njit(cache=True, fastmath=FAST, inline="always")
-def advance_plant(k, plant, at, act, finite, status):
-    """Plant ``at`` (a :class:`PlantAt`) over control period k under ``act`` (the payload's constants from its step on,
-    the disturbance per integration step), then TrackingEnv.advance's check: a state out of the box (or NaN) stops the
-    plant with ``status[p]`` = (k, 1 if ``act`` was not finite else 2)."""
-    # the records' parts taken at the top (see direct_paper_control)
-    q, qd, pre, post, model, d, tau = at.x.q, at.x.qd, at.pre, at.post, at.model, at.d, at.tau
-    qdd, p = at.qdd, at.p
-    dist, substeps, load_step = plant.dist, plant.substeps, plant.load_step
-    max_pos, max_vel = plant.max_pos, plant.max_vel
-    pp = post if load_step >= 0 and k >= load_step else pre
-    n = q.shape[0]
-    for s in range(substeps):
-        if dist.shape[0] > 0:
-            for j in range(n):
-                d[j] = dist[k * substeps + s, j]
-        plant_step(q, qd, act, d, pp, model, tau, qdd)
-    for j in range(n):
-        if not (abs(q[j]) <= max_pos and abs(qd[j]) <= max_vel):
-            status[p, 0], status[p, 1] = k, 2 if finite else 1
-
-
-@njit(cache=True, fastmath=FAST, inline="always")
-def direct_paper_control(k, r, dt, seen, ref, phi, ctl, at):
+def feedforward_control(k, r, dt, seen, ref, phi, ctl, at):
     """One control step k of one plant (the module chain's order) at the state ``seen`` (q, q_dot) its controller sees,
     the reference ``ref`` and the TFS kernel ``phi``: the filtered error (eq18), z (eq4.14), the held generator output
     (eq16), RISE (eq17) into ``at.rise.act``; with ``ctl.adaptive``, the critic, TD and replay (eq4.81, eq3.19, eq3.20,
@@ -811,7 +447,7 @@ def direct_paper_control(k, r, dt, seen, ref, phi, ctl, at):
 
 @njit(cache=True)
 def control_scratch(n, lz, lc, nc):
-    """The scratch arrays of :func:`direct_paper_control`, a :class:`ControlScratch`."""
+    """The scratch arrays of :func:`feedforward_control`, a :class:`ControlScratch`."""
     return ControlScratch(
         np.empty(lz),
         np.empty((n, nc)),
@@ -876,7 +512,7 @@ def nn_update(ctl, feats, e, W, dt):
 
 @njit(cache=True, fastmath=FAST)
 def _plant_steps(p, chunk, phis, plant, model, ctl, gen, x, st, io):
-    """Steps chunk.k0 .. chunk.k1 - 1 of plant ``p`` (see :func:`direct_paper_steps`; ``phis`` (k1 - k0, n_c) the TFS
+    """Steps chunk.k0 .. chunk.k1 - 1 of plant ``p`` (see :func:`feedforward_steps`; ``phis`` (k1 - k0, n_c) the TFS
     kernel at those steps)."""
     n = x.q.shape[1]
     lz, lc, nc = st.w.shape[1], st.v.shape[1], st.c_hold.shape[2]
@@ -908,7 +544,7 @@ def _plant_steps(p, chunk, phis, plant, model, ctl, gen, x, st, io):
         elif ctl.table_ff:
             for j in range(n):
                 ff_s[j] = ff_table[p, r, j]
-        finite = direct_paper_control(k, r, plant.dt, seen, ref, phi, ctl, c)
+        finite = feedforward_control(k, r, plant.dt, seen, ref, phi, ctl, c)
         if nn:
             nn_update(ctl, feats, e_s, Wp, plant.dt)
         if ctl.beta_rate > 0:  # beta_hat_dot = gamma_beta |e|_1, after RISE used beta_hat(t)
@@ -926,36 +562,27 @@ def _plant_steps(p, chunk, phis, plant, model, ctl, gen, x, st, io):
         sense(io, p, k - k0, at.x)
 
 
-@njit(cache=True, fastmath=FAST)
-def step_phis(k0, k1, dt, omega, n_u, nc):
-    """The TFS kernel Phi(t_k) (k1 - k0, n_c) of steps k0 .. k1 - 1."""
-    phis = np.empty((k1 - k0, nc))
-    for i in range(k1 - k0):
-        tfs_phi((k0 + i) * dt, omega, n_u, phis[i])
-    return phis
-
-
 @njit(cache=True, parallel=True)
-def direct_paper_steps(chunk, plant, model, ctl, gen, x, st, io):
+def feedforward_steps(chunk, plant, model, ctl, gen, x, st, io):
     """The steps of ``chunk`` (a :class:`Chunk`) of every plant (its tables ``plant``, a :class:`PlantTables`, and its
     compiled dynamics, step and friction ``model``, a StepModel: a record of its own, as numba types a record holding a
     cfunc in Python at every call) under the direct controller (``ctl``, a :class:`ControlGains`: ``has_ff``,
     ``adaptive``) or RISE alone (neither), in place on the plants' state ``x`` (a PlantState) and the controller's
-    ``st`` (a :class:`DirectPaperState`), the sensor and the actuator between them (``io``, a
+    ``st`` (a :class:`FeedforwardState`), the sensor and the actuator between them (``io``, a
     metarl.loop.fused.instruments.Instruments, its state in place too); row k - log_start of ``chunk.log`` (B, L, W)
     gets step k's entry. With ``ctl.refresh_every`` > 0 the held generator output is refreshed here at every multiple of
     it (the generator ``gen``, a PackedGenerator, on [z_k, ``ctl.label``]); with 0 it is the caller's (k0 .. k1 - 1 then
     lie between two refreshes). A plant whose state leaves the box (or turns non-finite) stops with ``chunk.status[p]``
     = (its step, 1 if the action was not finite else 2); 0 in ``status[p, 1]`` = running. The plants are split over the
-    cores (:func:`direct_paper_steps_serial`: one core)."""
+    cores (:func:`feedforward_steps_serial`: one core)."""
     phis = step_phis(chunk.k0, chunk.k1, plant.dt, ctl.omega, ctl.n_u, st.c_hold.shape[2])
     for p in prange(x.q.shape[0]):
         _plant_steps(p, chunk, phis, plant, model, ctl, gen, x, st, io)
 
 
 @njit(cache=True)
-def direct_paper_steps_serial(chunk, plant, model, ctl, gen, x, st, io):
-    """:func:`direct_paper_steps` on one core, for one plant: a parallel region's launch with a cfunc argument costs
+def feedforward_steps_serial(chunk, plant, model, ctl, gen, x, st, io):
+    """:func:`feedforward_steps` on one core, for one plant: a parallel region's launch with a cfunc argument costs
     more than the steps."""
     phis = step_phis(chunk.k0, chunk.k1, plant.dt, ctl.omega, ctl.n_u, st.c_hold.shape[2])
     for p in range(x.q.shape[0]):
@@ -979,6 +606,6 @@ def control_step(k, dt, obs, ref, ctl, st, act, log, r):
         seen = PlantState(obs[p, :n].copy(), obs[p, n : 2 * n].copy())
         stp = plant_state(st, p)
         at = ControlAt(ctl.z_init[p], stp, work, RiseAt(e, ff, ureg, act[p], stp.nu, stp.u0), log[p], cols)
-        if not direct_paper_control(k, r, dt, seen, point, phi, ctl, at) and bad < 0:
+        if not feedforward_control(k, r, dt, seen, point, phi, ctl, at) and bad < 0:
             bad = p
     return bad
