@@ -300,13 +300,42 @@ def _latent_dim(ctx: ChainContext) -> int:
 
 
 for _c in (
-    Controller("rise", _rise_alone, spine=True),
-    Controller("oracle", _oracle(True)),
-    Controller("oracle_nod", _oracle(False), same_without_disturbance="oracle"),
-    Controller("baseline", _baseline, tunable=lambda ctx: ctx.gains.baseline.n_features * ctx.n_dof + 1),
-    Controller("cgan_z0", _cgan_fixed, needs_cgan=True, spine=True, tunable=_latent_dim),
-    Controller("cgan_nominal", _cgan_nominal, needs_cgan=True, tunable=_latent_dim),
-    Controller("cgan_best", _cgan_best, needs_cgan=True, tunable=_latent_dim),
+    Controller("rise", _rise_alone, spine=True, fused="metarl.loop.fused.loop:FusedFeedforwardLoop"),
+    Controller("oracle", _oracle(True), fused="metarl.loop.fused.loop:FusedFeedforwardLoop"),
+    Controller(
+        "oracle_nod",
+        _oracle(False),
+        same_without_disturbance="oracle",
+        fused="metarl.loop.fused.loop:FusedFeedforwardLoop",
+    ),
+    Controller(
+        "baseline",
+        _baseline,
+        tunable=lambda ctx: ctx.gains.baseline.n_features * ctx.n_dof + 1,
+        fused="metarl.loop.fused.loop:FusedFeedforwardLoop",
+    ),
+    Controller(
+        "cgan_z0",
+        _cgan_fixed,
+        needs_cgan=True,
+        spine=True,
+        tunable=_latent_dim,
+        fused="metarl.loop.fused.loop:FusedFeedforwardLoop",
+    ),
+    Controller(
+        "cgan_nominal",
+        _cgan_nominal,
+        needs_cgan=True,
+        tunable=_latent_dim,
+        fused="metarl.loop.fused.loop:FusedFeedforwardLoop",
+    ),
+    Controller(
+        "cgan_best",
+        _cgan_best,
+        needs_cgan=True,
+        tunable=_latent_dim,
+        fused="metarl.loop.fused.loop:FusedFeedforwardLoop",
+    ),
     Controller("cgan_ideal", _cgan_ideal, needs_cgan=True, tunable=_latent_dim),
     Controller(
         "direct",
@@ -316,6 +345,7 @@ for _c in (
         spine=True,
         tunable=_latent_dim,
         prior=lambda g: PRIORS[g.direct.z_init],
+        fused="metarl.loop.fused.tracking_loop:direct_loop",
     ),
     Controller(
         "direct_nominal",
@@ -333,6 +363,7 @@ for _c in (
         spine=True,
         tunable=_latent_dim,
         prior=lambda g: "z(0) = 0 (eq4.14's z(0))",
+        fused="metarl.loop.fused.loop:FusedFeedforwardLoop",
     ),
     Controller(
         "indirect",
@@ -341,10 +372,23 @@ for _c in (
         adaptive=True,
         tunable=_latent_dim,
         prior=lambda g: "theta-hat(0) = the nominal plant (the EKF's)",
+        fused="metarl.loop.fused.indirect_loop:FusedIndirectLoop",
     ),
-    Controller("nominal_id", _nominal_id),
-    Controller("slotine_li", _slotine_li(False), tunable=_base_param_count, log_keys=(keys.SLI_THETA,)),
-    Controller("slotine_li_composite", _slotine_li(True), tunable=_base_param_count, log_keys=(keys.SLI_THETA,)),
+    Controller("nominal_id", _nominal_id, fused="metarl.loop.fused.loop:FusedFeedforwardLoop"),
+    Controller(
+        "slotine_li",
+        _slotine_li(False),
+        tunable=_base_param_count,
+        log_keys=(keys.SLI_THETA,),
+        fused="metarl.loop.fused.slotine_li_loop:FusedSlotineLiLoop",
+    ),
+    Controller(
+        "slotine_li_composite",
+        _slotine_li(True),
+        tunable=_base_param_count,
+        log_keys=(keys.SLI_THETA,),
+        fused="metarl.loop.fused.slotine_li_loop:FusedSlotineLiLoop",
+    ),
 ):
     register_controller(_c)
 

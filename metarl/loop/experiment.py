@@ -71,8 +71,8 @@ def run_controller(
     (direct) saves what its replay was offered and held to ``out_dir/replay_<tag>_<name>.pt``
     (:class:`~metarl.data.replay.ReplayHistory`; of the plants ``history_plants`` only, when given). ``engine``
     (:mod:`metarl.loop.fused.engine`): "modules" steps the TorchRL module chain, "fused" the compiled closed loop of
-    :mod:`metarl.loop.fused` (its FUSED_CONTROLLERS on an analytic plant), "auto" the fused loop where it applies, else
-    the module chain; the same numbers (to float32 rounding of the generator)."""
+    :mod:`metarl.loop.fused` (the controllers whose registration names a fused loop, on an analytic plant), "auto" the
+    fused loop where it applies, else the module chain; the same numbers (to float32 rounding of the generator)."""
     opts = LoopOptions(**options)
     progress, out_dir, log_every, replay_history, history_plants = (
         opts.progress,

@@ -84,6 +84,10 @@ class Controller:
     """keys it adds to the closed loop's log beyond metarl.loop.rollout.LOG_KEYS"""
     prior: Callable[[object], str] | None = None
     """an adaptive controller's prior, said in the run's table and log: gains -> e.g. "z(0) = 0" (None: not adaptive)"""
+    fused: str | None = None
+    """its fused closed loop as "module:name" (a FusedLoop class, or a function of (env, gains, controller) returning
+    one, metarl.loop.fused; an ``unsupported(env, gains, controller)`` on it lists what it cannot run); None: the
+    module chain only"""
 
 
 CONTROLLERS: dict[str, Controller] = {}

@@ -4,9 +4,9 @@ between them and the module chain."""
 
 from metarl.loop.fused.engine import ENGINES, choose_engine
 from metarl.loop.fused.generator import CompiledCGAN
-from metarl.loop.fused.indirect_loop import FusedIndirectLoop, fused_loop
+from metarl.loop.fused.indirect_loop import FusedIndirectLoop
 from metarl.loop.fused.latent_loop import FusedLatentLoop
-from metarl.loop.fused.loop import FusedFeedforwardLoop, FusedLoop, fused_unsupported, resolve_engine
+from metarl.loop.fused.loop import FusedFeedforwardLoop, FusedLoop, fused_loop, fused_unsupported, resolve_engine
 
 __all__ = [
     "ENGINES",

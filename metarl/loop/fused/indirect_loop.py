@@ -33,16 +33,14 @@ from metarl.loop.fused.indirect_kernel import (
     indirect_steps,
     indirect_steps_serial,
 )
-from metarl.loop.fused.latent_loop import FusedLatentLoop
 from metarl.loop.fused.loop import (
-    SLOTINE_LI_CONTROLLERS,
     ControllerConstants,
-    FusedFeedforwardLoop,
     FusedLoop,
     LogColumn,
     chain_modules,
     fused_unsupported,
     generator_record,
+    has_analytic_jacobian,
     label_for,
     log_layout,
     log_offsets,
@@ -50,15 +48,12 @@ from metarl.loop.fused.loop import (
     plant_tables,
     with_true_positions,
 )
-from metarl.loop.fused.slotine_li_loop import FusedSlotineLiLoop
 from metarl.loop.fused.step_kernel import Chunk
-from metarl.loop.fused.tracking_loop import FusedTrackingLoop
 from metarl.loop.rollout import LOG_KEYS
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy
 from metarl.modules.ekf import EKFIdentifier
 from metarl.modules.error import FilteredError
 from metarl.modules.indirect import LatentAdaptor
-from metarl.modules.latent_window import TRACKING_LAWS
 from metarl.modules.rise import RISE
 
 
@@ -138,13 +133,20 @@ def adaptor_net(
 class FusedIndirectLoop(FusedLoop):
     """The indirect controller (``policy_chain("indirect", env, cfg)``) and ``env`` as one compiled loop."""
 
+    @staticmethod
+    def unsupported(env: TrackingEnv, cfg, controller: str) -> list[str]:
+        """What this loop cannot run beyond :func:`fused_unsupported`'s common rules."""
+        if controller != "indirect":
+            return [f"FusedIndirectLoop runs indirect only (got {controller!r})"]
+        if not (has_analytic_jacobian(env.plant) and env.plant.compiled_kernel_params is not None):
+            return [
+                f"indirect needs the plant's analytic Jacobian cfuncs and compiled_kernel_params ({env.plant.name!r} "
+                "lacks them; docs/adding_a_plant.md)"
+            ]
+        return []
+
     def __init__(self, env: TrackingEnv, cfg, controller: str = "indirect"):
-        problems = (
-            fused_unsupported(controller, env, cfg)
-            if controller == "indirect"
-            else [f"FusedIndirectLoop runs indirect only (got {controller!r})"]
-        )
-        found = chain_modules(controller, env, cfg, problems)
+        found = chain_modules(controller, env, cfg, fused_unsupported(controller, env, cfg))
         self.env = env
         self.error, self.rise, self.ekf = found[FilteredError], found[RISE], found[EKFIdentifier]
         self.adaptor, self.policy = found[LatentAdaptor], found[AdaptiveCGANPolicy]
@@ -201,13 +203,3 @@ class FusedIndirectLoop(FusedLoop):
         return self._run_whole_chunks(
             kernel, layout, io, q, qd, status, log_keys, desc, progress, partial_log_path, log_every, on_chunk, chunk
         )
-
-
-def fused_loop(env: TrackingEnv, cfg, controller: str) -> FusedLoop:
-    """The fused closed loop of ``controller`` (one of FUSED_CONTROLLERS) on ``env``."""
-    own = {
-        "indirect": FusedIndirectLoop,
-        "direct": FusedTrackingLoop if cfg.direct.law in TRACKING_LAWS else FusedLatentLoop,
-        **dict.fromkeys(SLOTINE_LI_CONTROLLERS, FusedSlotineLiLoop),
-    }
-    return own[controller](env, cfg, controller) if controller in own else FusedFeedforwardLoop(env, cfg, controller)

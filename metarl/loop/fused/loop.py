@@ -21,6 +21,7 @@ kernel's replay slots (metarl.loop.fused.replay_history).
 
 from __future__ import annotations
 
+import importlib
 import math
 import os
 from typing import NamedTuple
@@ -47,7 +48,7 @@ from metarl.loop.fused.generator_kernel import PackedGenerator
 from metarl.loop.fused.instruments import Instruments, instruments, noise_draws
 from metarl.loop.fused.replay_history import add_recorded_points, history_chunk
 from metarl.loop.fused.step_kernel import Chunk, ControlGains, LogOffsets, PlantTables
-from metarl.loop.registry import cgan_controllers
+from metarl.loop.registry import CONTROLLERS, cgan_controllers
 from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy, CGANPolicy
 from metarl.modules.error import FilteredError
@@ -403,33 +404,6 @@ NO_GENERATOR = PackedGenerator(
 )  # RISE alone: the kernel's generator argument, never read
 
 
-FIXED_Z_CONTROLLERS = ("cgan_z0", "cgan_nominal", "cgan_best")  # the CGAN's feedforward at a fixed z
-SLOTINE_LI_CONTROLLERS = (
-    "slotine_li",
-    "slotine_li_composite",
-)  # the regressor laws (metarl.loop.fused.slotine_li_loop)
-FUSED_CONTROLLERS = (
-    "rise",
-    "direct_paper",
-    *FIXED_Z_CONTROLLERS,
-    "baseline",
-    "oracle",
-    "oracle_nod",
-    "nominal_id",
-    "indirect",
-    "direct",
-    *SLOTINE_LI_CONTROLLERS,
-)  # feedforward_steps runs RISE
-# alone, the paper's direct controller, a fixed z, the RISE-NN baseline, the oracle and nominal_id
-# (FusedFeedforwardLoop), and the windowed latent law's blocks
-# (metarl.loop.fused.latent_loop); indirect_steps (metarl.loop.fused.indirect_loop) the indirect controller;
-# slotine_li_steps
-# (metarl.loop.fused.slotine_li_loop) the Slotine-Li controllers
-OWN_LOOPS = (
-    "indirect",
-    "direct",
-    *SLOTINE_LI_CONTROLLERS,
-)  # the controllers with a fused loop of their own (metarl.loop.fused.fused_loop)
 ADAPTIVE_KEYS = (
     keys.FF_U,
     keys.LATENT_Z,
@@ -533,14 +507,30 @@ class FusedLoop:
 
 
 class FusedFeedforwardLoop(FusedLoop):
-    """direct_paper (``policy_chain(controller, env, cfg)``) and ``env`` as one compiled loop, or one of the controllers
-    its kernel runs as special cases (rise, a fixed z, the RISE-NN baseline, the oracle, nominal_id: FUSED_CONTROLLERS
-    but OWN_LOOPS); the plant steps by its own ``compiled_accel``."""
+    """RISE with a feedforward of fixed form (``policy_chain(controller, env, cfg)``) and ``env`` as one compiled loop:
+    RISE alone, the CGAN at a fixed z, the RISE-NN baseline, an inverse-dynamics model (the oracle's, nominal_id's) or
+    direct_paper's adaptive CGAN (metarl.loop.fused.feedforward_kernel); the plant steps by its own
+    ``compiled_accel``."""
+
+    @staticmethod
+    def unsupported(env: TrackingEnv, cfg, controller: str) -> list[str]:
+        """What this loop cannot run beyond :func:`fused_unsupported`'s common rules."""
+        problems = []
+        if fused_factory(controller) is not FusedFeedforwardLoop:
+            named = getattr(CONTROLLERS.get(controller), "fused", None)
+            problems.append(f"{controller!r} has a fused loop of its own ({named}), not FusedFeedforwardLoop")
+        if controller == "direct_paper" and cfg.direct_paper.z_law not in COMPILED_Z_LAWS:
+            problems.append(
+                f"it has the z laws {COMPILED_Z_LAWS} only (got direct_paper.z_law={cfg.direct_paper.z_law!r})"
+            )
+        if controller == "direct_paper" and cfg.direct_paper.probe_std > 0:
+            problems.append("it has no probing noise (got direct_paper.probe_std > 0)")
+        return problems
 
     def __init__(self, env: TrackingEnv, cfg, controller: str = "direct_paper"):
         problems = fused_unsupported(controller, env, cfg)
-        if controller in OWN_LOOPS:
-            problems.append(f"{controller!r} has a fused loop of its own (metarl.loop.fused.fused_loop)")
+        if fused_factory(controller) is not FusedFeedforwardLoop:  # fused_unsupported asked the registered loop
+            problems += FusedFeedforwardLoop.unsupported(env, cfg, controller)
         found = chain_modules(controller, env, cfg, problems)
         self.env, self.adaptive = env, controller == "direct_paper"
         self.error, self.rise = found[FilteredError], found[RISE]
@@ -670,33 +660,39 @@ def log_columns(buf: np.ndarray, layout, wanted) -> dict:
     return out
 
 
+def fused_factory(name: str):
+    """The fused loop registered for controller ``name`` (its Controller's ``fused``: a FusedLoop class or a function of
+    (env, gains, controller) returning one), or None."""
+    spec = CONTROLLERS.get(name)
+    target = None if spec is None else spec.fused
+    if target is None:
+        return None
+    module, _, attr = target.partition(":")
+    return getattr(importlib.import_module(module), attr)
+
+
+def fused_loop(env: TrackingEnv, cfg, name: str) -> FusedLoop:
+    """The fused closed loop of controller ``name`` on ``env`` (the loop its registration names)."""
+    factory = fused_factory(name)
+    if factory is None:
+        raise ValueError(f"controller {name!r} has no fused loop (its Controller's fused is None); use engine=modules")
+    return factory(env, cfg, name)
+
+
 def fused_unsupported(name: str, env: TrackingEnv, cfg, fault_detector=None) -> list[str]:
-    """Why ``engine='fused'`` cannot run controller ``name`` on ``env`` (empty: it can)."""
+    """Why ``engine='fused'`` cannot run controller ``name`` on ``env`` (empty: it can): the rules every fused loop
+    shares, then its own (an ``unsupported`` function on the loop its registration names)."""
     problems = []
-    if name not in FUSED_CONTROLLERS:
-        problems.append(f"it runs the controllers {FUSED_CONTROLLERS} only (got {name!r})")
+    factory = fused_factory(name)
+    if factory is None:
+        fused = [n for n, c in CONTROLLERS.items() if c.fused is not None]
+        problems.append(f"it runs the controllers {fused} only (got {name!r})")
+    elif hasattr(factory, "unsupported"):
+        problems += factory.unsupported(env, cfg, name)
     if env.cfg.backend not in ("torch", "compiled"):
         problems.append(f"it needs the analytic model: backend torch or compiled (got {env.cfg.backend!r})")
     if env.plant.compiled_accel is None:
         problems.append(f"the plant {env.plant.name!r} has no compiled_accel (docs/adding_a_plant.md)")
-    if name == "indirect" and not (has_analytic_jacobian(env.plant) and env.plant.compiled_kernel_params is not None):
-        problems.append(
-            f"indirect needs the plant's analytic Jacobian cfuncs and compiled_kernel_params ({env.plant.name!r} lacks "
-            "them; docs/adding_a_plant.md)"
-        )
-    if name in SLOTINE_LI_CONTROLLERS and None in (
-        env.plant.compiled_regressor,
-        env.plant.compiled_momentum_regressor,
-        env.plant.compiled_remainder_regressor,
-    ):
-        problems.append(
-            f"{name} needs the plant's compiled regressor cfuncs ({env.plant.name!r} lacks them; "
-            "docs/adding_a_plant.md)"
-        )
-    if name == "direct_paper" and cfg.direct_paper.z_law not in COMPILED_Z_LAWS:
-        problems.append(f"it has the z laws {COMPILED_Z_LAWS} only (got direct_paper.z_law={cfg.direct_paper.z_law!r})")
-    if name == "direct_paper" and cfg.direct_paper.probe_std > 0:
-        problems.append("it has no probing noise (got direct_paper.probe_std > 0)")
     if getattr(env, "encoded", False) and name in cgan_controllers():
         problems.append(
             "the FourierEncoder of an encoded reference (env.reference.source=encoder) runs in the module chain only"

@@ -21,7 +21,6 @@ from metarl import keys
 from metarl.envs import TrackingEnv
 from metarl.envs.compiled_step import PlantState, friction_constants
 from metarl.loop.fused.loop import (
-    SLOTINE_LI_CONTROLLERS,
     ControllerConstants,
     FusedLoop,
     LogColumn,
@@ -74,14 +73,27 @@ def slotine_li_constants(law: SlotineLiFeedforward) -> SlotineLiConstants:
     )
 
 
+SLOTINE_LI_CONTROLLERS = ("slotine_li", "slotine_li_composite")  # the regressor laws this loop runs
+
+
 class FusedSlotineLiLoop(FusedLoop):
     """slotine_li or slotine_li_composite (``policy_chain(controller, env, cfg)``) and ``env`` as one compiled loop."""
 
-    def __init__(self, env: TrackingEnv, cfg, controller: str = "slotine_li"):
-        problems = fused_unsupported(controller, env, cfg)
+    @staticmethod
+    def unsupported(env: TrackingEnv, cfg, controller: str) -> list[str]:
+        """What this loop cannot run beyond :func:`fused_unsupported`'s common rules."""
         if controller not in SLOTINE_LI_CONTROLLERS:
-            problems.append(f"FusedSlotineLiLoop runs {SLOTINE_LI_CONTROLLERS} only (got {controller!r})")
-        found = chain_modules(controller, env, cfg, problems)
+            return [f"FusedSlotineLiLoop runs {SLOTINE_LI_CONTROLLERS} only (got {controller!r})"]
+        plant = env.plant
+        if None in (plant.compiled_regressor, plant.compiled_momentum_regressor, plant.compiled_remainder_regressor):
+            return [
+                f"{controller} needs the plant's compiled regressor cfuncs ({plant.name!r} lacks them; "
+                "docs/adding_a_plant.md)"
+            ]
+        return []
+
+    def __init__(self, env: TrackingEnv, cfg, controller: str = "slotine_li"):
+        found = chain_modules(controller, env, cfg, fused_unsupported(controller, env, cfg))
         self.env = env
         self.error, self.rise, self.law = found[FilteredError], found[RISE], found[SlotineLiFeedforward]
 

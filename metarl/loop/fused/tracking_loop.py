@@ -25,7 +25,7 @@ from metarl.envs import TrackingEnv
 from metarl.envs.compiled_step import PlantState
 from metarl.loop.fused.generator import CompiledCGAN
 from metarl.loop.fused.instruments import noise_draws
-from metarl.loop.fused.latent_loop import ADAPT_COLUMNS, block_sums, refresh_where_changed
+from metarl.loop.fused.latent_loop import ADAPT_COLUMNS, FusedLatentLoop, block_sums, refresh_where_changed
 from metarl.loop.fused.loop import (
     ControllerConstants,
     FusedLoop,
@@ -47,7 +47,7 @@ from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy
 from metarl.modules.error import FilteredError
 from metarl.modules.latent_tracking import TrackingLatentUpdate, tracking_gain
-from metarl.modules.latent_window import ACC, LatentSource
+from metarl.modules.latent_window import ACC, TRACKING_LAWS, LatentSource
 from metarl.modules.rise import RISE
 
 
@@ -189,3 +189,8 @@ class FusedTrackingLoop(FusedLoop):
                     k = k1
                 record.add_chunk(log_columns(buf, layout, wanted))
         return record.result()
+
+
+def direct_loop(env: TrackingEnv, cfg, controller: str = "direct") -> FusedLoop:
+    """direct's fused loop for its law: the tracking laws' (FusedTrackingLoop), the windowed laws' (FusedLatentLoop)."""
+    return (FusedTrackingLoop if cfg.direct.law in TRACKING_LAWS else FusedLatentLoop)(env, cfg, controller)
