@@ -78,6 +78,7 @@ def load_plugins(imports=()) -> list[str]:
             try:
                 obj = ep.load()
                 if group == "metarl.scenarios":
+                    # function-local: the benchmark package imports its study, which loads the plugins (this module)
                     from metarl.benchmark.scenarios import register_scenario_folder
 
                     register_scenario_folder(scenario_folder(obj), ep.name)
