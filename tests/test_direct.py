@@ -287,10 +287,12 @@ def test_compiled_generator_agrees_with_torch_and_autograd():
     torch.testing.assert_close(J, J_t, rtol=1e-5, atol=1e-5)
     Jr = torch.func.vmap(torch.func.jacrev(lambda zz, xx, ww: cgan.generate(zz, xx, ww)))(z, x, w)
     torch.testing.assert_close(J, Jr, atol=1e-5, rtol=1e-4)
-    with torch.no_grad():  # weights changed in place are picked up
-        compiled.generator[0].weight.mul_(2.0)
-        C2, _ = compiled.generate_with_jacobian(z, x, w)
-        torch.testing.assert_close(C2, compiled.generate(z, x, w), rtol=1e-5, atol=1e-5)
+    with torch.no_grad():  # a frozen copy: the CGAN's later training does not reach it; a new copy has the new weights
+        cgan.generator[0].weight.mul_(2.0)
+        C_frozen, _ = compiled.generate_with_jacobian(z, x, w)
+        torch.testing.assert_close(C_frozen, C, rtol=0, atol=0)
+        C2, _ = CompiledCGAN.of(cgan).generate_with_jacobian(z, x, w)
+        torch.testing.assert_close(C2, cgan.generate(z, x, w), rtol=1e-5, atol=1e-5)
         assert float((C2 - C).abs().max()) > 1e-3
 
 

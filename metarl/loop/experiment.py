@@ -19,7 +19,7 @@ from metarl.envs import TrackingEnv, TrackingEnvConfig
 from metarl.io import atomic_save
 from metarl.loop.controllers import CONTROLLERS, GainsConfig, make_closed_loop, same_without_disturbance
 from metarl.loop.fused import fused_loop, resolve_engine
-from metarl.loop.rollout import LOG_KEYS, run_closed_loop
+from metarl.loop.rollout import LOG_KEYS, RunOptions, run_closed_loop
 from metarl.modules.meta_rl import CriticUpdate
 from metarl.outcomes import DIVERGED
 
@@ -91,20 +91,13 @@ def run_controller(
         log_keys = (*log_keys, keys.REF_COEFFS, keys.REF_OMEGA)
     keep_history = replay_history and out_dir is not None
     kept = []  # (critic, its ReplayHistory) of each concurrent-learning replay whose history is saved
+    run = RunOptions(log_keys, progress, label, partial, log_every, acc.update)  # the episode's, either engine
     if engine == "fused":
         loop = fused_loop(env, gains, name)
         critic = getattr(loop, "critic", None)  # direct_paper's (FusedFeedforwardLoop)
         if keep_history and critic is not None and critic.replay.buffer is not None:
             kept.append((critic, ReplayHistory()))
-        trajectory = loop.run(
-            log_keys=log_keys,
-            progress=progress,
-            desc=f"{label} (fused)",
-            partial_log_path=partial,
-            log_every=log_every,
-            on_chunk=acc.update,
-            **({"replay_history": kept[0][1]} if kept else {}),
-        )
+        trajectory = loop.run(run._replace(desc=f"{label} (fused)"), **({"replay_history": kept[0][1]} if kept else {}))
     else:
         closed_loop, policy = make_closed_loop(name, env, gains, fault_detector, progress)
         if keep_history:
@@ -115,16 +108,7 @@ def run_controller(
             ]
         for critic, history in kept:
             critic.replay.history = history
-        trajectory = run_closed_loop(
-            closed_loop,
-            policy,
-            log_keys=log_keys,
-            progress=progress,
-            desc=label,
-            partial_log_path=partial,
-            log_every=log_every,
-            on_chunk=acc.update,
-        )
+        trajectory = run_closed_loop(closed_loop, policy, run)
     values = with_bound_hits(acc.result(), trajectory, label)
     for critic, history in kept:
         replay = critic.replay

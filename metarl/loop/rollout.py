@@ -6,6 +6,7 @@ import gc
 import logging
 import os
 from contextlib import contextmanager
+from typing import NamedTuple
 
 import torch
 from tensordict import TensorDict
@@ -107,18 +108,38 @@ class ChunkedLog:
         return torch.cat(self.kept, 1)
 
 
-def run_closed_loop(
-    env: TransformedEnv,
-    policy,
-    log_keys=LOG_KEYS,
-    progress: bool = True,
-    desc: str = "closed loop",
-    partial_log_path: str | os.PathLike | None = None,
-    log_every: int = 1,
-    on_chunk=None,
-    chunk: int = 1000,
-) -> TensorDict:
-    """Step ``policy`` and ``env`` until the episode ends; return the log, shape (B, T / log_every).
+class RunOptions(NamedTuple):
+    """How a closed loop's episode runs and what it keeps: :func:`run_closed_loop` and every fused loop's ``run``."""
+
+    log_keys: tuple = LOG_KEYS
+    """the keys logged (those the loop has)"""
+    progress: bool = True
+    """show a progress bar"""
+    desc: str = "closed loop"
+    """the bar's label"""
+    partial_log_path: str | os.PathLike | None = None
+    """where the log up to a divergence is saved (None: attached to the error only)"""
+    log_every: int = 1
+    """keep every n-th control period in the returned log"""
+    on_chunk: object = None
+    """called with every chunk of the log (every period, e.g. the metrics' accumulator)"""
+    chunk: int = 1000
+    """control periods per chunk (per kernel call in a fused loop)"""
+
+
+def run_options(options: RunOptions | None, overrides: dict) -> RunOptions:
+    """``options`` (default: RunOptions()) with the fields named in ``overrides`` replaced (an unknown name: an
+    error)."""
+    base = options if options is not None else RunOptions()
+    unknown = set(overrides) - set(RunOptions._fields)
+    if unknown:
+        raise TypeError(f"unknown run options {sorted(unknown)}; RunOptions has {RunOptions._fields}")
+    return base._replace(**overrides)
+
+
+def run_closed_loop(env: TransformedEnv, policy, options: RunOptions | None = None, **overrides) -> TensorDict:
+    """Step ``policy`` and ``env`` until the episode ends; return the log, shape (B, T / log_every). ``options`` (a
+    :class:`RunOptions`) or its fields by name say how.
 
     Entry k of the log holds the observation at t_k and the control applied on [t_k, t_k+1).
     ``on_chunk`` sees every step (in chunks of ``chunk`` steps, e.g. to accumulate metrics)
@@ -132,6 +153,7 @@ def run_closed_loop(
     TensorDict per step (TorchRL's per-step plumbing is most of a step's cost for small batches);
     it is tested equal to ``env.rollout``. Otherwise it uses ``env.step`` and ``step_mdp``.
     """
+    log_keys, progress, desc, partial_log_path, log_every, on_chunk, chunk = run_options(options, overrides)
     base = env.base_env
     n_steps = base.n_steps
     program = tensor_program(env, policy)

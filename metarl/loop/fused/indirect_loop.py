@@ -13,8 +13,6 @@ different orders).
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import torch
 from tensordict import TensorDict
@@ -49,7 +47,7 @@ from metarl.loop.fused.loop import (
     with_true_positions,
 )
 from metarl.loop.fused.step_kernel import Chunk
-from metarl.loop.rollout import LOG_KEYS
+from metarl.loop.rollout import RunOptions, run_options
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy
 from metarl.modules.ekf import EKFIdentifier
 from metarl.modules.error import FilteredError
@@ -152,17 +150,9 @@ class FusedIndirectLoop(FusedLoop):
         self.adaptor, self.policy = found[LatentAdaptor], found[AdaptiveCGANPolicy]
         self.cgan = CompiledCGAN.of(self.policy.cgan)  # the refreshes' generator: the compiled pass for a few plants
 
-    def run(
-        self,
-        log_keys=LOG_KEYS,
-        progress: bool = True,
-        desc: str = "closed loop (fused)",
-        partial_log_path: str | os.PathLike | None = None,
-        log_every: int = 1,
-        on_chunk=None,
-        chunk: int = 1000,
-    ) -> TensorDict:
+    def run(self, options: RunOptions | None = None, **overrides) -> TensorDict:
         """The episode from a reset; the same contract as :func:`metarl.loop.rollout.run_closed_loop`."""
+        log_keys, progress, desc, partial_log_path, log_every, on_chunk, chunk = run_options(options, overrides)
         env = self.env
         env.reset()
         B, n = env.batch_size[0], env.plant.n_dof

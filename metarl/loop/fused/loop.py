@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import importlib
 import math
-import os
 from typing import NamedTuple
 
 import numpy as np
@@ -49,7 +48,7 @@ from metarl.loop.fused.instruments import Instruments, instruments, noise_draws
 from metarl.loop.fused.replay_history import add_recorded_points, history_chunk
 from metarl.loop.fused.step_kernel import Chunk, ControlGains, LogOffsets, PlantTables
 from metarl.loop.registry import CONTROLLERS, cgan_controllers
-from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
+from metarl.loop.rollout import ChunkedLog, RunOptions, closed_loop_run, run_options
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy, CGANPolicy
 from metarl.modules.error import FilteredError
 from metarl.modules.meta_rl import AdaptorUpdate, CriticUpdate, LatentFromAdaptor
@@ -545,19 +544,12 @@ class FusedFeedforwardLoop(FusedLoop):
         self.cgan = CompiledCGAN.of(self.policy.cgan) if self.adaptive else None
 
     def run(
-        self,
-        log_keys=LOG_KEYS,
-        progress: bool = True,
-        desc: str = "closed loop (fused)",
-        partial_log_path: str | os.PathLike | None = None,
-        log_every: int = 1,
-        on_chunk=None,
-        chunk: int = 1000,
-        replay_history: ReplayHistory | None = None,
+        self, options: RunOptions | None = None, replay_history: ReplayHistory | None = None, **overrides
     ) -> TensorDict:
         """The episode from a reset; the same contract as :func:`metarl.loop.rollout.run_closed_loop`. A
         ``replay_history`` gets what direct_paper's replay was offered and held, as the module chain's critic keeps it
         (metarl.loop.fused.replay_history)."""
+        log_keys, progress, desc, partial_log_path, log_every, on_chunk, chunk = run_options(options, overrides)
         env = self.env
         env.reset()
         B, n, T = env.batch_size[0], env.plant.n_dof, env.n_steps

@@ -12,8 +12,6 @@ layout; tested equal to it to rounding.
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 from tensordict import TensorDict
 
@@ -39,7 +37,7 @@ from metarl.loop.fused.slotine_li_kernel import (
     slotine_li_steps_serial,
 )
 from metarl.loop.fused.step_kernel import Chunk
-from metarl.loop.rollout import LOG_KEYS
+from metarl.loop.rollout import RunOptions, run_options
 from metarl.modules.error import FilteredError
 from metarl.modules.rise import RISE
 from metarl.modules.slotine_li import SlotineLiFeedforward
@@ -97,17 +95,9 @@ class FusedSlotineLiLoop(FusedLoop):
         self.env = env
         self.error, self.rise, self.law = found[FilteredError], found[RISE], found[SlotineLiFeedforward]
 
-    def run(
-        self,
-        log_keys=LOG_KEYS,
-        progress: bool = True,
-        desc: str = "closed loop (fused)",
-        partial_log_path: str | os.PathLike | None = None,
-        log_every: int = 1,
-        on_chunk=None,
-        chunk: int = 1000,
-    ) -> TensorDict:
+    def run(self, options: RunOptions | None = None, **overrides) -> TensorDict:
         """The episode from a reset; the same contract as :func:`metarl.loop.rollout.run_closed_loop`."""
+        log_keys, progress, desc, partial_log_path, log_every, on_chunk, chunk = run_options(options, overrides)
         env = self.env
         env.reset()
         B, n = env.batch_size[0], env.plant.n_dof

@@ -22,7 +22,6 @@ is tested equal to it. Controllers (SPINE_FUSED):
 
 from __future__ import annotations
 
-import os
 import time
 
 import numpy as np
@@ -46,7 +45,7 @@ from metarl.loop.fused.loop import (
     refresh,
 )
 from metarl.loop.fused.step_kernel import SharedReference
-from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run, run_closed_loop
+from metarl.loop.rollout import LOG_KEYS, ChunkedLog, RunOptions, closed_loop_run, run_closed_loop, run_options
 from metarl.loop.spine import make_spine_loop
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy, CGANPolicy
 from metarl.modules.cmc import CMC_TORQUE, STEPS, ComputedMuscleControl, solve_batch
@@ -64,6 +63,9 @@ ADAPTIVE_KEYS = (
     keys.CRITIC_TD,
     keys.REPLAY_LAMBDA_MIN,
 )  # not logged by RISE alone
+
+
+SPINE_LOG_KEYS = (*LOG_KEYS, ACTIVATION, CMC_TORQUE, MARKERS)  # what the spine's fused loop logs by default
 
 
 class FusedSpineLoop:
@@ -96,19 +98,13 @@ class FusedSpineLoop:
             self.ctl = ControllerConstants(error, rise, latent, critic, adaptor, cgan, B, omega)
         self.run(progress=False, steps=1)  # compiles or loads the kernels for these shapes now, not in the first run
 
-    def run(
-        self,
-        log_keys=(*LOG_KEYS, ACTIVATION, CMC_TORQUE, MARKERS),
-        progress: bool = True,
-        desc: str = "spine (fused)",
-        partial_log_path: str | os.PathLike | None = None,
-        log_every: int = 1,
-        on_chunk=None,
-        chunk: int = 1000,
-        steps: int | None = None,
-    ) -> TensorDict:
+    def run(self, options: RunOptions | None = None, steps: int | None = None, **overrides) -> TensorDict:
         """The episode from a reset (its first ``steps`` control periods if given); the same contract as
-        :func:`metarl.loop.rollout.run_closed_loop`."""
+        :func:`metarl.loop.rollout.run_closed_loop` (the spine's muscle activations, CMC torques and markers logged
+        by default)."""
+        if options is None:
+            options = RunOptions(log_keys=SPINE_LOG_KEYS, desc="spine (fused)")
+        log_keys, progress, desc, partial_log_path, log_every, on_chunk, chunk = run_options(options, overrides)
         env, ctl, dt = self.env, self.ctl, self.env.dt
         first = env.reset()
         B, n, m = env.batch_size[0], env.n_dof, env.n_muscles

@@ -14,8 +14,6 @@ layout and is tested equal to it.
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import torch
 from tensordict import TensorDict
@@ -43,7 +41,7 @@ from metarl.loop.fused.loop import (
 )
 from metarl.loop.fused.step_kernel import Chunk
 from metarl.loop.fused.tracking_kernel import TrackingConstants, TrackingState, tracking_steps, tracking_steps_serial
-from metarl.loop.rollout import LOG_KEYS, ChunkedLog, closed_loop_run
+from metarl.loop.rollout import ChunkedLog, RunOptions, closed_loop_run, run_options
 from metarl.modules.cgan_policy import AdaptiveCGANPolicy
 from metarl.modules.error import FilteredError
 from metarl.modules.latent_tracking import TrackingLatentUpdate, tracking_gain
@@ -78,17 +76,9 @@ class FusedTrackingLoop(FusedLoop):
         self.cgan = CompiledCGAN.of(self.policy.cgan)  # the refreshes' generator: the compiled pass for a few plants
         self.update.window.cgan = self.cgan  # and tracking_composite's fit
 
-    def run(
-        self,
-        log_keys=LOG_KEYS,
-        progress: bool = True,
-        desc: str = "closed loop (fused)",
-        partial_log_path: str | os.PathLike | None = None,
-        log_every: int = 1,
-        on_chunk=None,
-        chunk: int = 1000,
-    ) -> TensorDict:
+    def run(self, options: RunOptions | None = None, **overrides) -> TensorDict:
         """The episode from a reset; the same contract as :func:`metarl.loop.rollout.run_closed_loop`."""
+        log_keys, progress, desc, partial_log_path, log_every, on_chunk, chunk = run_options(options, overrides)
         env, update = self.env, self.update
         obs = env.reset()
         B, n, T = env.batch_size[0], env.plant.n_dof, env.n_steps
