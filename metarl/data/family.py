@@ -157,14 +157,10 @@ def covering_data(
         out.friction_laws = [*data.friction_laws, law]
     if not keep("tanh_eps") and law == "tanh":
         out.tanh_eps = env.friction.eps
-    if not keep("reference"):  # the designed TFS part (a sampled reference: the design it records, or the data's own)
-        if getattr(env.reference, "samples", None) is None:
-            out.reference = (
-                env.reference.designed() if hasattr(env.reference, "designed") else dataclasses.replace(env.reference)
-            )
-    if (
-        not keep("trajectories") and getattr(env.reference, "samples", None) is None
-    ):  # a file's reference: checked on its fit
+    from_file = getattr(env.reference, "samples", None) is not None  # a file's reference: checked on its offline fit
+    if not keep("reference") and not from_file:  # the designed TFS part (of a recording: the design it records)
+        out.reference = env.reference.designed()
+    if not keep("trajectories") and not from_file:
         out.trajectories = _ranges_around(data.trajectories, env.reference, data.reference.omega)
     return out
 

@@ -25,6 +25,12 @@ class ReferenceConfig:
     omega: float = 2 * math.pi
     """fundamental frequency (rad/s); the paper: 2 pi"""
 
+    def designed(self) -> ReferenceConfig:
+        """The designed TFS part alone (offset, cos, sin, omega), a plain ReferenceConfig."""
+        return ReferenceConfig(
+            offset=list(self.offset), cos=[list(r) for r in self.cos], sin=[list(r) for r in self.sin], omega=self.omega
+        )
+
 
 REFERENCE_SOURCES = ("designed", "encoder")
 
@@ -93,12 +99,6 @@ class TrackedReferenceConfig(ReferenceConfig):
     def encoded(self) -> bool:
         """The controllers read the FourierEncoder's (C_xd, omega), not the env's."""
         return self.source == "encoder" or (self.source is None and self.sampled)
-
-    def designed(self) -> ReferenceConfig:
-        """The designed TFS part alone (offset, cos, sin, omega)."""
-        return ReferenceConfig(
-            offset=list(self.offset), cos=[list(r) for r in self.cos], sin=[list(r) for r in self.sin], omega=self.omega
-        )
 
 
 class TFSReference:

@@ -21,9 +21,9 @@ import torch
 from scipy.interpolate import make_interp_spline, make_lsq_spline
 from scipy.optimize import minimize_scalar
 
-from metarl.envs.reference import ReferenceConfig, TrackedReferenceConfig
+from metarl.envs.reference import ReferenceConfig, TFSReference, TrackedReferenceConfig
 from metarl.envs.reference_samples import ReferenceSamples, load_reference_samples
-from metarl.fourier import from_offset_cos_sin, tfs_eval, tfs_kernel
+from metarl.fourier import from_offset_cos_sin, tfs_eval, tfs_fit
 
 SPLINE_ORDER = 5  # quintic: x_d_ddot is twice continuously differentiable between knots, C^4 across them
 
@@ -57,21 +57,20 @@ def fit_tfs(samples: ReferenceSamples, n_harmonics: int, omega_low: float) -> tu
     freqs = 2 * math.pi * np.fft.rfftfreq(len(grid), grid[1] - grid[0])
     power[freqs < omega_low] = 0.0
     peak, step = float(freqs[int(np.argmax(power))]), float(freqs[1])
-    tt = torch.from_numpy(t)
+    tt, qt = torch.from_numpy(t), torch.from_numpy(np.ascontiguousarray(q))
 
-    def fit(omega: float) -> tuple[np.ndarray, float]:
-        Phi = tfs_kernel(tt, omega, n_harmonics).numpy()  # (T, K)
-        C, *_ = np.linalg.lstsq(Phi, q, rcond=None)
-        return C.T, float(((Phi @ C - q) ** 2).sum())
+    def residual(omega: float) -> float:
+        C = tfs_fit(tt, qt, omega, n_harmonics)
+        return float((tfs_eval(C, tt, omega) - qt).pow(2).sum())
 
     best = minimize_scalar(
-        lambda w: fit(w)[1],
+        residual,
         bounds=(max(peak - step, omega_low), peak + step),
         method="bounded",
         options={"xatol": 1e-9},
     )
     omega = float(best.x)
-    return torch.from_numpy(np.ascontiguousarray(fit(omega)[0])), omega
+    return tfs_fit(tt, qt, omega, n_harmonics), omega
 
 
 class SampledReference:
@@ -133,12 +132,7 @@ def sampled_reference(cfg: TrackedReferenceConfig, n_dof: int, t_final: float) -
         return SampledReference(samples, cfg.knot_spacing, coeffs, omega, str(cfg.samples))
     rec = cfg.recording
     designed = cfg.designed()
-    try:
-        coeffs = from_offset_cos_sin(designed.offset, designed.cos, designed.sin)
-    except ValueError as err:
-        raise ValueError(f"reference.offset, cos and sin: {err}") from err
-    if coeffs.shape[0] != n_dof:
-        raise ValueError(f"reference.offset, cos and sin have {coeffs.shape[0]} rows (joints), the plant has {n_dof}")
+    coeffs = TFSReference(designed, n_dof).coeffs  # the design's checks: rows, finite values, omega
     samples = recorded_like(designed, t_final, rec.rate_hz, rec.noise, rec.drift, rec.seed)
     if samples.duration < t_final - 1e-9:  # a rate slower than 1 / t_final
         raise ValueError(f"reference.recording.rate_hz = {rec.rate_hz:g} gives no sample at t_final = {t_final:g} s")

@@ -20,7 +20,7 @@ from torch import nn
 from torchrl.data import Unbounded
 
 from metarl import keys
-from metarl.fourier import afo_coefficients, afo_step, tfs_kernel
+from metarl.fourier import afo_coefficients, afo_step, tfs_eval
 from metarl.modules.tensor_module import TensorModule
 
 ENC_PHI = ("encoder", "phi")
@@ -170,9 +170,7 @@ class EncodedFamilyGuard(nn.Module):
         self.warned_unsettled = self.warned_outside = self.said_settled = False
 
     def forward(self, t, x_d, coeffs, omega, error) -> torch.Tensor:
-        x_hat = (coeffs * tfs_kernel(t.squeeze(-1), omega.squeeze(-1), (coeffs.shape[-1] - 1) // 2).unsqueeze(-2)).sum(
-            -1
-        )  # (B, n)
+        x_hat = tfs_eval(coeffs, t.squeeze(-1), omega.squeeze(-1))  # (B, n)
         scale = coeffs[..., 1:].flatten(1).norm(dim=-1, keepdim=True).clamp_min(1e-9)
         error = error + self.rate * ((x_d - x_hat).norm(dim=-1, keepdim=True) / scale - error)
         k = int(round(float(t[0, 0]) / self.dt))

@@ -134,8 +134,6 @@ class FusedIndirectLoop(FusedLoop):
     @staticmethod
     def unsupported(env: TrackingEnv, cfg, controller: str) -> list[str]:
         """What this loop cannot run beyond :func:`fused_unsupported`'s common rules."""
-        if controller != "indirect":
-            return [f"FusedIndirectLoop runs indirect only (got {controller!r})"]
         if not (has_analytic_jacobian(env.plant) and env.plant.compiled_kernel_params is not None):
             return [
                 f"indirect needs the plant's analytic Jacobian cfuncs and compiled_kernel_params ({env.plant.name!r} "
@@ -144,7 +142,7 @@ class FusedIndirectLoop(FusedLoop):
         return []
 
     def __init__(self, env: TrackingEnv, cfg, controller: str = "indirect"):
-        found = chain_modules(controller, env, cfg, fused_unsupported(controller, env, cfg))
+        found = chain_modules(controller, env, cfg, fused_unsupported(controller, env, cfg, loop=FusedIndirectLoop))
         self.env = env
         self.error, self.rise, self.ekf = found[FilteredError], found[RISE], found[EKFIdentifier]
         self.adaptor, self.policy = found[LatentAdaptor], found[AdaptiveCGANPolicy]

@@ -515,9 +515,6 @@ class FusedFeedforwardLoop(FusedLoop):
     def unsupported(env: TrackingEnv, cfg, controller: str) -> list[str]:
         """What this loop cannot run beyond :func:`fused_unsupported`'s common rules."""
         problems = []
-        if fused_factory(controller) is not FusedFeedforwardLoop:
-            named = getattr(CONTROLLERS.get(controller), "fused", None)
-            problems.append(f"{controller!r} has a fused loop of its own ({named}), not FusedFeedforwardLoop")
         if controller == "direct_paper" and cfg.direct_paper.z_law not in COMPILED_Z_LAWS:
             problems.append(
                 f"it has the z laws {COMPILED_Z_LAWS} only (got direct_paper.z_law={cfg.direct_paper.z_law!r})"
@@ -527,10 +524,7 @@ class FusedFeedforwardLoop(FusedLoop):
         return problems
 
     def __init__(self, env: TrackingEnv, cfg, controller: str = "direct_paper"):
-        problems = fused_unsupported(controller, env, cfg)
-        if fused_factory(controller) is not FusedFeedforwardLoop:  # fused_unsupported asked the registered loop
-            problems += FusedFeedforwardLoop.unsupported(env, cfg, controller)
-        found = chain_modules(controller, env, cfg, problems)
+        found = chain_modules(controller, env, cfg, fused_unsupported(controller, env, cfg, loop=FusedFeedforwardLoop))
         self.env, self.adaptive = env, controller == "direct_paper"
         self.error, self.rise = found[FilteredError], found[RISE]
         self.latent, self.policy = found.get(LatentFromAdaptor), found.get(AdaptiveCGANPolicy)
@@ -671,16 +665,20 @@ def fused_loop(env: TrackingEnv, cfg, name: str) -> FusedLoop:
     return factory(env, cfg, name)
 
 
-def fused_unsupported(name: str, env: TrackingEnv, cfg, fault_detector=None) -> list[str]:
+def fused_unsupported(name: str, env: TrackingEnv, cfg, fault_detector=None, loop=None) -> list[str]:
     """Why ``engine='fused'`` cannot run controller ``name`` on ``env`` (empty: it can): the rules every fused loop
-    shares, then its own (an ``unsupported`` function on the loop its registration names)."""
+    shares, then its own (an ``unsupported`` function on the loop its registration names). ``loop``: the loop class
+    being built, which must be the one the registration names."""
     problems = []
     factory = fused_factory(name)
     if factory is None:
         fused = [n for n, c in CONTROLLERS.items() if c.fused is not None]
         problems.append(f"it runs the controllers {fused} only (got {name!r})")
-    elif hasattr(factory, "unsupported"):
-        problems += factory.unsupported(env, cfg, name)
+    elif loop is not None and factory is not loop:
+        problems.append(f"{name!r} has a fused loop of its own ({CONTROLLERS[name].fused}), not {loop.__name__}")
+    checker = loop if loop is not None else factory
+    if hasattr(checker, "unsupported"):
+        problems += checker.unsupported(env, cfg, name)
     if env.cfg.backend not in ("torch", "compiled"):
         problems.append(f"it needs the analytic model: backend torch or compiled (got {env.cfg.backend!r})")
     if env.plant.compiled_accel is None:

@@ -71,17 +71,12 @@ def slotine_li_constants(law: SlotineLiFeedforward) -> SlotineLiConstants:
     )
 
 
-SLOTINE_LI_CONTROLLERS = ("slotine_li", "slotine_li_composite")  # the regressor laws this loop runs
-
-
 class FusedSlotineLiLoop(FusedLoop):
     """slotine_li or slotine_li_composite (``policy_chain(controller, env, cfg)``) and ``env`` as one compiled loop."""
 
     @staticmethod
     def unsupported(env: TrackingEnv, cfg, controller: str) -> list[str]:
         """What this loop cannot run beyond :func:`fused_unsupported`'s common rules."""
-        if controller not in SLOTINE_LI_CONTROLLERS:
-            return [f"FusedSlotineLiLoop runs {SLOTINE_LI_CONTROLLERS} only (got {controller!r})"]
         plant = env.plant
         if None in (plant.compiled_regressor, plant.compiled_momentum_regressor, plant.compiled_remainder_regressor):
             return [
@@ -91,7 +86,7 @@ class FusedSlotineLiLoop(FusedLoop):
         return []
 
     def __init__(self, env: TrackingEnv, cfg, controller: str = "slotine_li"):
-        found = chain_modules(controller, env, cfg, fused_unsupported(controller, env, cfg))
+        found = chain_modules(controller, env, cfg, fused_unsupported(controller, env, cfg, loop=FusedSlotineLiLoop))
         self.env = env
         self.error, self.rise, self.law = found[FilteredError], found[RISE], found[SlotineLiFeedforward]
 
